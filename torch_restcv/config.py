@@ -1,0 +1,62 @@
+"""Render configuration: one pydantic model, the single source for the Python API, YAML and CLI.
+
+Each field carries a description; ``torch-restcv render --help`` and the docs read them from here.
+"""
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .errors import ConfigError
+
+__all__ = ["RenderConfig", "METHODS", "parse_config"]
+
+METHODS = ("pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio")
+Method = Literal["pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"]
+
+
+class RenderConfig(BaseModel):
+    """How to render a scene. Unknown keys are rejected so that typos do not pass silently."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    method: Method = Field("pt", description="Estimator: pt, restir_di, restcv_di, restir_pt, decoupled, stcv, restcv, const_ratio.")
+    width: Optional[int] = Field(None, gt=0, le=16384, description="Image width in pixels (default: the scene's film).")
+    height: Optional[int] = Field(None, gt=0, le=16384, description="Image height in pixels (default: the scene's film).")
+    max_depth: Optional[int] = Field(None, ge=-1, description="Longest path in vertices, Mitsuba's meaning (1: emitters seen directly, 2: direct light, -1: unbounded). Default: the scene file's, else 8.")
+    spp: int = Field(1, gt=0, le=1 << 20, description="Independent samples per pixel per frame.")
+    seed: int = Field(0, ge=0, lt=1 << 31, description="Base seed; frame f of a sequence uses (seed, f).")
+    device: str = Field("cpu", description="Torch device for everything but the Embree ray queries (cpu, cuda, cuda:1, ...).")
+    jitter: bool = Field(False, description="Jitter primary rays inside the pixel (box filter). Off: pixel-centre V-buffer, as ReSTIR reuse expects.")
+    rr_depth: int = Field(5, ge=1, description="Path vertex index from which Russian roulette may terminate paths (Mitsuba's rr_depth).")
+    russian_roulette: bool = Field(True, description="Enable Russian roulette (unbiased) in the path tracer.")
+    threads: int = Field(0, ge=0, description="Threads for Embree ray batches (0: all cores).")
+    aovs: list[Literal["albedo", "normal", "depth", "motion"]] = Field(
+        default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce.")
+
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, v: str) -> str:
+        import torch
+
+        try:
+            d = torch.device(v)
+        except (RuntimeError, TypeError) as e:
+            raise ValueError(f"not a torch device: {v!r}") from e
+        if d.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {v!r} requested but CUDA is not available")
+        return v
+
+
+def parse_config(data: dict, source: str = "<config>", model=RenderConfig):
+    """Validate ``data`` into ``model``; raise :class:`ConfigError` naming ``source`` and each bad field."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            loc = ".".join(str(p) for p in err["loc"]) or "<root>"
+            got = err.get("input")
+            lines.append(f"{source}: {loc}: {err['msg']} (got {got!r})")
+        raise ConfigError("\n".join(lines)) from None

@@ -1,0 +1,133 @@
+"""The in-memory scene: flat per-triangle tensors, a camera and material descriptions.
+
+Every loader (Mitsuba XML, trimesh formats, our YAML, plain dicts) produces a :class:`Scene`.
+The integrators only ever see this representation.
+
+Conventions (match Mitsuba 3):
+  * The camera looks down its local +Z, local +Y is up and local +X is image *left*.
+  * Triangles emit on the side of their winding normal ``(v1 - v0) x (v2 - v0)``.
+  * Materials are Mitsuba-style plain dicts (``{"type": "diffuse", "reflectance": {...}}``),
+    already resolved (no ``ref``), with bitmaps decoded into ``{"type": "bitmap", "data": (H, W, 3)}``
+    linear float32 arrays. ``torch_restcv.materials`` turns them into batched tensors.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+__all__ = ["Camera", "Scene", "SceneFeatures"]
+
+
+@dataclass
+class Camera:
+    """A perspective pinhole camera.
+
+    Attributes:
+        to_world: (4, 4) float64 camera-to-world matrix, Mitsuba convention (+Z forward, +X left).
+        fov: field of view in degrees along ``fov_axis``.
+        fov_axis: one of ``x``, ``y``, ``diagonal``, ``smaller``, ``larger`` (Mitsuba's meaning).
+        width, height: film resolution in pixels.
+    """
+
+    to_world: torch.Tensor
+    fov: float = 45.0
+    fov_axis: str = "x"
+    width: int = 256
+    height: int = 256
+
+    def with_resolution(self, width: int, height: int) -> "Camera":
+        return dataclasses.replace(self, width=int(width), height=int(height))
+
+
+@dataclass
+class Scene:
+    """Triangle scene as flat tensors, one row per triangle.
+
+    Shapes (T triangles, M materials):
+        vertices:    (T, 3, 3) float32 world-space corner positions.
+        normals:     (T, 3, 3) float32 per-corner shading normals (the face normal where the mesh has none).
+        uvs:         (T, 3, 2) float32 per-corner texture coordinates (zeros where the mesh has none).
+        material_id: (T,) int64 index into ``materials``.
+        emission:    (T, 3) float32 emitted radiance of area emitters (zero rows: not emissive).
+        shape_id:    (T,) int64 index of the shape (mesh instance) a triangle came from.
+
+    Attributes:
+        materials: M Mitsuba-style BSDF dicts (resolved, see module docstring).
+        material_names: M names (the XML ``id`` or a generated one).
+        shape_names: one name per shape.
+        camera: the scene's sensor.
+        env_radiance: (3,) float32 radiance of a ``constant`` environment emitter, or None.
+        max_depth: the integrator's ``max_depth`` from the file (Mitsuba meaning), or None.
+        spp: the sampler's ``sample_count`` from the file, or None.
+        source: where the scene came from (a path or ``"<dict>"``), used in error messages.
+    """
+
+    vertices: torch.Tensor
+    normals: torch.Tensor
+    uvs: torch.Tensor
+    material_id: torch.Tensor
+    emission: torch.Tensor
+    shape_id: torch.Tensor
+    materials: list[dict[str, Any]]
+    camera: Camera
+    material_names: list[str] = field(default_factory=list)
+    shape_names: list[str] = field(default_factory=list)
+    env_radiance: torch.Tensor | None = None
+    max_depth: int | None = None
+    spp: int | None = None
+    source: str = "<dict>"
+
+    @property
+    def num_triangles(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.vertices.device
+
+    def to(self, device: torch.device | str) -> "Scene":
+        """Return a copy with every tensor on ``device``."""
+        changes = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor):
+                changes[f.name] = v.to(device)
+        changes["camera"] = dataclasses.replace(self.camera, to_world=self.camera.to_world.to(device))
+        return dataclasses.replace(self, **changes)
+
+    def features(self) -> "SceneFeatures":
+        return SceneFeatures.of(self)
+
+
+@dataclass(frozen=True)
+class SceneFeatures:
+    """What a scene needs, so the pipeline can skip the rest."""
+
+    num_triangles: int
+    num_emissive_triangles: int
+    has_environment: bool
+    material_types: tuple[str, ...]
+    has_textures: bool
+
+    @staticmethod
+    def of(scene: Scene) -> "SceneFeatures":
+        def leaf_types(m: dict) -> list[str]:
+            if m.get("type") == "twosided":
+                return leaf_types(m["bsdf"])
+            return [m.get("type", "?")]
+
+        def has_tex(m: dict) -> bool:
+            return any(isinstance(v, dict) and (v.get("type") == "bitmap" or has_tex(v)) for v in m.values())
+
+        types = sorted({t for m in scene.materials for t in leaf_types(m)})
+        n_emit = int((scene.emission.amax(dim=1) > 0).sum()) if scene.num_triangles else 0
+        return SceneFeatures(
+            num_triangles=scene.num_triangles,
+            num_emissive_triangles=n_emit,
+            has_environment=scene.env_radiance is not None,
+            material_types=tuple(types),
+            has_textures=any(has_tex(m) for m in scene.materials),
+        )
