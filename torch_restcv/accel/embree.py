@@ -1,0 +1,163 @@
+"""Embree intersector: the single numpy boundary of the renderer.
+
+Rays arrive as torch tensors on any device; only the ray batch crosses to the host (float32,
+contiguous), Embree traces it on a thread pool (``EmbreeScene.run`` releases the GIL), and the hit
+records go back to the rays' device.
+
+Self-intersection is avoided by offsetting origins along the geometric normal, on the side the ray
+leaves (Mitsuba's ``spawn_ray``): ``o' = p + sign(n . d) * n * (1 + max|p|) * RAY_EPS``. Shadow
+rays are offset at both ends and shortened by ``SHADOW_EPS`` so that they neither hit their own
+surface nor the emitter they connect to.
+"""
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = ["EmbreeIntersector", "Hit", "offset_ray_origin", "RAY_EPS", "SHADOW_EPS"]
+
+RAY_EPS = 1e-5       # relative origin offset (Mitsuba uses 89 * 2^-24 ~ 5.3e-6 with float32 hit points)
+SHADOW_EPS = 1e-4    # relative shortening of shadow rays
+_MIN_CHUNK = 16384   # rays per thread task below which splitting does not pay
+
+
+@dataclass
+class Hit:
+    """Closest-hit record. Shapes: (N,) unless noted.
+
+    Attributes:
+        t: hit distance along the (unit) ray direction; +inf on a miss.
+        prim: triangle index into the scene, int64; -1 on a miss.
+        bary: (N, 2) barycentrics (b1, b2) of the hit: p = (1-b1-b2) v0 + b1 v1 + b2 v2.
+        valid: bool, the ray hit something.
+    """
+
+    t: torch.Tensor
+    prim: torch.Tensor
+    bary: torch.Tensor
+    valid: torch.Tensor
+
+
+def offset_ray_origin(p: torch.Tensor, n: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Offset points ``p`` (N, 3) along geometric normals ``n`` to the side of directions ``d``."""
+    mag = (1.0 + p.abs().amax(dim=-1, keepdim=True)) * RAY_EPS
+    side = torch.where((n * d).sum(-1, keepdim=True) >= 0, 1.0, -1.0).to(p.dtype)
+    return p + n * (mag * side)
+
+
+class EmbreeIntersector:
+    """Batched closest-hit and occlusion queries over a triangle soup.
+
+    Args:
+        vertices: (T, 3, 3) triangle corners (any device / float dtype).
+        threads: worker threads for a batch (0: all cores).
+
+    ``stats`` accumulates ``rays`` and ``seconds`` spent inside Embree (including the host copies),
+    which ``frame.stats`` reports.
+    """
+
+    def __init__(self, vertices: torch.Tensor, threads: int = 0):
+        from embreex import rtcore_scene, mesh_construction
+
+        self._rtcore_scene = rtcore_scene
+        self._mesh_construction = mesh_construction
+        self.threads = threads if threads > 0 else (os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(max_workers=self.threads) if self.threads > 1 else None
+        self.stats = {"rays": 0, "seconds": 0.0}
+        self._scene = None
+        self.build(vertices)
+
+    def build(self, vertices: torch.Tensor) -> None:
+        """(Re)build the BVH for new vertex positions (animated meshes)."""
+        v = vertices.detach().to("cpu", torch.float32).reshape(-1, 3).contiguous().numpy()
+        self.num_triangles = v.shape[0] // 3
+        scene = self._rtcore_scene.EmbreeScene()
+        if self.num_triangles > 0:
+            faces = np.arange(v.shape[0], dtype=np.int32).reshape(-1, 3)
+            self._mesh_construction.TriangleMesh(scene, v, faces)
+        self._scene = scene
+
+    # ---- host-side batch execution ------------------------------------------------------------
+    def _run(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray, occluded: bool):
+        n = o.shape[0]
+        query = "OCCLUDED" if occluded else None
+
+        def task(a: int, b: int):
+            if occluded:
+                return self._scene.run(o[a:b], d[a:b], dists=tmax[a:b], query=query)
+            return self._scene.run(o[a:b], d[a:b], dists=tmax[a:b], output=1)
+
+        if self._pool is None or n < 2 * _MIN_CHUNK:
+            return [task(0, n)]
+        k = min(self.threads * 2, max(1, n // _MIN_CHUNK))
+        bounds = np.linspace(0, n, k + 1).astype(np.int64)
+        return list(self._pool.map(lambda ab: task(*ab), zip(bounds[:-1], bounds[1:])))
+
+    @staticmethod
+    def _host(x: torch.Tensor, cols: int | None) -> np.ndarray:
+        x = x.detach().to("cpu", torch.float32)
+        return x.contiguous().numpy() if cols is None else x.reshape(-1, cols).contiguous().numpy()
+
+    def intersect(self, o: torch.Tensor, d: torch.Tensor, tmax: torch.Tensor | None = None) -> Hit:
+        """Closest hits of rays ``o + t d``, 0 < t < tmax. ``o``, ``d``: (N, 3); ``tmax``: (N,) or None."""
+        dev, n = o.device, o.shape[0]
+        t0 = time.perf_counter()
+        if n == 0 or self.num_triangles == 0:
+            hit = Hit(t=torch.full((n,), float("inf"), device=dev), prim=torch.full((n,), -1, dtype=torch.int64, device=dev),
+                      bary=torch.zeros(n, 2, device=dev), valid=torch.zeros(n, dtype=torch.bool, device=dev))
+            return hit
+        tm = np.full(n, np.float32(3.0e38)) if tmax is None else self._host(tmax, None)
+        parts = self._run(self._host(o, 3), self._host(d, 3), tm, occluded=False)
+        prim = np.concatenate([p["primID"] for p in parts]).astype(np.int64)
+        t = np.concatenate([p["tfar"] for p in parts])
+        uv = np.stack([np.concatenate([p["u"] for p in parts]), np.concatenate([p["v"] for p in parts])], axis=-1)
+        valid = prim >= 0
+        t = np.where(valid, t, np.float32(np.inf))
+        self.stats["rays"] += n
+        out = Hit(
+            t=torch.from_numpy(t).to(dev, non_blocking=True),
+            prim=torch.from_numpy(np.where(valid, prim, -1)).to(dev, non_blocking=True),
+            bary=torch.from_numpy(uv).to(dev, non_blocking=True),
+            valid=torch.from_numpy(valid).to(dev, non_blocking=True),
+        )
+        self.stats["seconds"] += time.perf_counter() - t0
+        return out
+
+    def occluded(self, o: torch.Tensor, d: torch.Tensor, tmax: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: something blocks ``o + t d`` for 0 < t < tmax."""
+        dev, n = o.device, o.shape[0]
+        if n == 0 or self.num_triangles == 0:
+            return torch.zeros(n, dtype=torch.bool, device=dev)
+        t0 = time.perf_counter()
+        parts = self._run(self._host(o, 3), self._host(d, 3), self._host(tmax, None), occluded=True)
+        occ = np.concatenate(parts) >= 0  # embreex: 0 occluded, -1 free
+        self.stats["rays"] += n
+        out = torch.from_numpy(occ).to(dev, non_blocking=True)
+        self.stats["seconds"] += time.perf_counter() - t0
+        return out
+
+    def visible(self, p0: torch.Tensor, n0: torch.Tensor, p1: torch.Tensor, n1: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: the segment between surface points p0 and p1 (geometric normals n0, n1) is free."""
+        d = p1 - p0
+        o0 = offset_ray_origin(p0, n0, d)
+        o1 = offset_ray_origin(p1, n1, -d)
+        seg = o1 - o0
+        dist = torch.linalg.norm(seg, dim=-1)
+        dirs = seg / dist.clamp_min(torch.finfo(dist.dtype).tiny).unsqueeze(-1)
+        return ~self.occluded(o0, dirs, dist * (1.0 - SHADOW_EPS))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass

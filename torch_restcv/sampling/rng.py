@@ -1,0 +1,91 @@
+"""Counter-based random numbers: every sample is a pure function of where it is used.
+
+A uniform number is ``hash(seed, frame, sample, pixel, bounce, dim)``, so any path can be replayed
+exactly (random-replay shifts, temporal re-tracing) without storing random state, and results do not
+depend on batch order, compaction or device (pbrt-v4's ``MixBits`` idea, here with the PCG "RXS-M-XS"
+output permutation of O'Neill 2014 on 32-bit words, carried in int64 because torch has no uint32).
+"""
+from __future__ import annotations
+
+from enum import IntEnum
+
+import torch
+
+__all__ = ["Dim", "Sampler", "hash_uniform", "mix32"]
+
+_MASK = 0xFFFFFFFF
+
+
+class Dim(IntEnum):
+    """Named dimension slots of one path vertex. Bounce ``b`` uses slots ``b * STRIDE + Dim``."""
+
+    CAMERA_X = 0
+    CAMERA_Y = 1
+    LIGHT_SELECT = 2
+    LIGHT_U = 3
+    LIGHT_V = 4
+    BSDF_LOBE = 5
+    BSDF_U = 6
+    BSDF_V = 7
+    RR = 8
+    RESERVOIR = 9  # candidate selection in streaming RIS
+    EXTRA0 = 10
+    EXTRA1 = 11
+    EXTRA2 = 12
+    EXTRA3 = 13
+    EXTRA4 = 14
+    EXTRA5 = 15
+    STRIDE = 16
+
+
+def mix32(x: torch.Tensor) -> torch.Tensor:
+    """Bijective 32-bit hash (PCG RXS-M-XS step). ``x``: int64 tensor holding uint32 values."""
+    x = (x * 747796405 + 2891336453) & _MASK
+    w = (((x >> ((x >> 28) + 4)) ^ x) * 277803737) & _MASK
+    return ((w >> 22) ^ w) & _MASK
+
+
+def hash_uniform(*keys: torch.Tensor | int) -> torch.Tensor:
+    """Uniform float32 in [0, 1) from a tuple of integer keys (tensors broadcast together).
+
+    Keys are folded one at a time, ``h = mix32(h ^ key)``; the result keeps 24 bits so it is exact in
+    float32 and strictly below 1.
+    """
+    h = None
+    for k in keys:
+        k = k & _MASK if isinstance(k, torch.Tensor) else int(k) & _MASK
+        h = mix32(torch.as_tensor(k, dtype=torch.int64) if h is None else (h ^ k))
+    return (h >> 8).to(torch.float32) * (1.0 / (1 << 24))
+
+
+class Sampler:
+    """Replayable per-pixel random numbers for one frame.
+
+    Args:
+        seed: base seed of the run.
+        frame: frame index in the sequence.
+
+    ``sampler.get(pixel, sample, bounce, dim, n)`` returns (N, n) uniforms for the ``n`` consecutive
+    dimension slots starting at ``dim`` of vertex ``bounce``. ``pixel`` (N,) int64 is the linear pixel
+    index, ``sample`` an int or (N,) tensor with the sample index inside the pixel.
+    """
+
+    def __init__(self, seed: int, frame: int):
+        self.seed = int(seed)
+        self.frame = int(frame)
+        # Fold the (seed, frame) prefix once on the host.
+        self._prefix = int(mix32(torch.tensor(int(mix32(torch.tensor(self.seed & _MASK))) ^ (self.frame & _MASK))))
+
+    def get(self, pixel: torch.Tensor, sample, bounce, dim: int, n: int = 1) -> torch.Tensor:
+        pixel = pixel.to(torch.int64)
+        base = mix32(mix32(pixel ^ self._prefix) ^ (sample if isinstance(sample, int) else sample.to(torch.int64)))
+        slot = (bounce * int(Dim.STRIDE) + int(dim)) if isinstance(bounce, int) else bounce.to(torch.int64) * int(Dim.STRIDE) + int(dim)
+        cols = []
+        for i in range(n):
+            h = mix32(base ^ ((slot + i) & _MASK))
+            cols.append((h >> 8).to(torch.float32) * (1.0 / (1 << 24)))
+        return torch.stack(cols, dim=-1)
+
+    def get1(self, pixel: torch.Tensor, sample, bounce, dim: int) -> torch.Tensor:
+        """(N,) uniforms: ``get(...)[:, 0]``."""
+        return self.get(pixel, sample, bounce, dim, 1)[..., 0]
