@@ -1,0 +1,168 @@
+"""Bitmap textures: read an image file into a linear float32 (H, W, 3) array, like Mitsuba 3's ``bitmap``.
+
+Mitsuba's rules, reproduced here:
+  * 8- and 16-bit images (PNG, JPEG, TGA, BMP, ...) are sRGB-encoded; unless ``raw`` is true they are
+    decoded to linear with the exact piecewise sRGB curve (:func:`srgb_to_linear`).
+  * Floating-point images (OpenEXR, float TIFF) are linear and kept as they are.
+  * Grey images become 3 equal channels; an alpha channel is dropped (no cut-outs).
+  * Row 0 of ``data`` is the *top* row of the file, which Mitsuba maps to ``v = 0``.
+
+The dict a bitmap texture becomes (what ``torch_restcv.materials`` receives)::
+
+    {"type": "bitmap", "data": float32 (H, W, 3), "filter_type": "bilinear" | "nearest",
+     "wrap_mode": "repeat" | "mirror" | "clamp", "raw": bool, "filename": str, ["to_uv": 4x4 list]}
+"""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import SceneError
+
+__all__ = ["srgb_to_linear", "read_image", "resolve_bitmap"]
+
+_FILTER_TYPES = ("bilinear", "nearest")
+_WRAP_MODES = ("repeat", "mirror", "clamp")
+_BITMAP_KEYS = {"type", "filename", "data", "filter_type", "wrap_mode", "raw", "to_uv", "id", "format"}
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """The sRGB electro-optical transfer function (IEC 61966-2-1), applied elementwise to values in [0, 1].
+
+    ``x / 12.92`` below 0.04045, else ``((x + 0.055) / 1.055) ** 2.4``, as Mitsuba's ``srgb_to_linear``.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.04045, x / 12.92, np.power((np.maximum(x, 0.04045) + 0.055) / 1.055, 2.4))
+
+
+def _read_exr(path: Path) -> np.ndarray:
+    import OpenEXR  # optional dependency, only needed for .exr textures
+
+    with OpenEXR.File(str(path)) as f:  # pixels must be read while the file is open
+        channels = {name: np.array(ch.pixels) for name, ch in f.channels().items()}
+    for group in ("RGB", "RGBA"):
+        if group in channels:
+            return channels[group][..., :3].astype(np.float32)
+    if {"R", "G", "B"} <= set(channels):
+        return np.stack([channels[c] for c in "RGB"], axis=-1).astype(np.float32)
+    if "Y" in channels:
+        return channels["Y"][..., None].astype(np.float32)
+    raise SceneError(f"{path}: EXR texture has no R/G/B or Y channels (found {sorted(channels)})")
+
+
+def read_image(path: str | Path, raw: bool = False) -> np.ndarray:
+    """Read an image file as a linear float32 (H, W, 3) array (see module docstring for the rules).
+
+    Raises:
+        SceneError: the file is missing or unreadable, or holds NaN/Inf values.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError(f"bitmap texture file '{path}' does not exist")
+    if path.suffix.lower() == ".exr":
+        try:
+            data = _read_exr(path)
+        except SceneError:
+            raise
+        except Exception as e:  # noqa: BLE001 - any reader failure is a bad input file
+            raise SceneError(f"{path}: could not read EXR texture: {e}") from e
+    else:
+        from PIL import Image
+
+        try:
+            with Image.open(path) as im:
+                im.load()
+                mode = im.mode
+                if mode in ("F", "I;16", "I;16B", "I;16L", "I"):
+                    arr = np.asarray(im).astype(np.float64)
+                    if mode == "F":
+                        data = arr.astype(np.float32)[..., None]
+                        raw = True  # floating-point images are linear already
+                    else:
+                        data = (arr / 65535.0)[..., None]
+                elif mode in ("L", "LA", "RGB", "RGBA", "P", "PA", "CMYK", "YCbCr", "1"):
+                    target = "L" if mode in ("L", "LA", "1") else "RGB"
+                    data = np.asarray(im.convert(target), dtype=np.float64) / 255.0
+                    if data.ndim == 2:
+                        data = data[..., None]
+                else:
+                    data = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0
+        except SceneError:
+            raise
+        except Exception as e:  # noqa: BLE001
+            raise SceneError(f"{path}: could not read image: {e}") from e
+        if not raw:
+            data = srgb_to_linear(data)
+        data = np.asarray(data, dtype=np.float32)
+    if data.ndim == 2:
+        data = data[..., None]
+    if data.shape[-1] == 1:
+        data = np.repeat(data, 3, axis=-1)
+    data = np.ascontiguousarray(data[..., :3], dtype=np.float32)
+    if not np.isfinite(data).all():
+        bad = int((~np.isfinite(data)).any(axis=-1).sum())
+        raise SceneError(f"{path}: texture contains {bad} pixels with NaN/Inf values")
+    return data
+
+
+def resolve_bitmap(tex: dict[str, Any], where: str, cache: dict | None = None) -> dict[str, Any]:
+    """Turn a ``{"type": "bitmap", "filename": ...}`` dict into the decoded form (see module docstring).
+
+    A dict that already carries ``data`` (an (H, W), (H, W, 1|3|4) array) is validated and normalised.
+    ``cache`` (optional) maps (path, raw) to decoded arrays so a file shared by materials is read once.
+    """
+    unknown = set(tex) - _BITMAP_KEYS
+    if unknown:
+        warnings.warn(f"{where}: bitmap texture: ignoring unsupported parameter(s) {sorted(unknown)}", stacklevel=3)
+    filter_type = str(tex.get("filter_type", "bilinear"))
+    wrap_mode = str(tex.get("wrap_mode", "repeat"))
+    if filter_type not in _FILTER_TYPES:
+        raise SceneError(f"{where}: bitmap filter_type must be one of {_FILTER_TYPES}, got {filter_type!r}")
+    if wrap_mode not in _WRAP_MODES:
+        raise SceneError(f"{where}: bitmap wrap_mode must be one of {_WRAP_MODES}, got {wrap_mode!r}")
+    raw = bool(tex.get("raw", False))
+    out: dict[str, Any] = {"type": "bitmap", "filter_type": filter_type, "wrap_mode": wrap_mode, "raw": raw}
+    if "data" in tex:
+        data = np.asarray(tex["data"], dtype=np.float32)
+        if data.ndim == 2:
+            data = data[..., None]
+        if data.ndim != 3 or data.shape[-1] not in (1, 3, 4) or data.shape[0] == 0 or data.shape[1] == 0:
+            raise SceneError(f"{where}: bitmap data must have shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), "
+                             f"got {tuple(np.shape(tex['data']))}")
+        if data.shape[-1] == 1:
+            data = np.repeat(data, 3, axis=-1)
+        data = np.ascontiguousarray(data[..., :3])
+        if not np.isfinite(data).all():
+            raise SceneError(f"{where}: bitmap data contains NaN/Inf values")
+        out["filename"] = str(tex.get("filename", "<array>"))
+    else:
+        if "filename" not in tex:
+            raise SceneError(f"{where}: bitmap texture needs a 'filename' (or 'data')")
+        path = Path(str(tex["filename"])).expanduser()
+        if not path.is_absolute():
+            path = Path.cwd() / path
+        key = (str(path), raw)
+        if cache is not None and key in cache:
+            data = cache[key]
+        else:
+            try:
+                data = read_image(path, raw=raw)
+            except SceneError as e:
+                raise SceneError(f"{where}: {e}") from None
+            if cache is not None:
+                cache[key] = data
+        out["filename"] = str(path)
+    out["data"] = data
+    if "to_uv" in tex:
+        m = np.asarray(tex["to_uv"], dtype=np.float64)
+        if m.shape == (3, 3):
+            m4 = np.eye(4)
+            m4[:2, :2], m4[:2, 3] = m[:2, :2], m[:2, 2]
+            m = m4
+        if m.shape != (4, 4) or not np.isfinite(m).all():
+            raise SceneError(f"{where}: bitmap to_uv must be a finite 4x4 (or 3x3) matrix")
+        out["to_uv"] = m.tolist()
+    return out
