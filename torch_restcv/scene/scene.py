@@ -48,8 +48,10 @@ class Scene:
 
     Shapes (T triangles, M materials):
         vertices:    (T, 3, 3) float32 world-space corner positions.
-        normals:     (T, 3, 3) float32 per-corner shading normals (the face normal where the mesh has none).
-        uvs:         (T, 3, 2) float32 per-corner texture coordinates (zeros where the mesh has none).
+        normals:     (T, 3, 3) float32 per-corner unit shading normals (the file's vertex normals, else
+                     recomputed smooth normals as Mitsuba does; the face normal with ``face_normals``).
+        uvs:         (T, 3, 2) float32 per-corner texture coordinates; where the mesh has none the corners
+                     are (0, 0), (1, 0), (0, 1), so interpolation gives the barycentrics, like Mitsuba.
         material_id: (T,) int64 index into ``materials``.
         emission:    (T, 3) float32 emitted radiance of area emitters (zero rows: not emissive).
         shape_id:    (T,) int64 index of the shape (mesh instance) a triangle came from.

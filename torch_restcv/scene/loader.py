@@ -1,0 +1,543 @@
+"""``load_scene``: every scene source becomes a Mitsuba-style dict, and one builder turns dicts into a Scene.
+
+    load_scene("scene.xml", resx=64)   # Mitsuba 3 XML (``$name`` parameters like mi.load_file)
+    load_scene("scene.yaml")           # our YAML format (torch_restcv.scene.yaml_scene)
+    load_scene("model.glb")            # .obj .ply .glb .gltf .stl .off via trimesh
+    load_scene({"type": "scene", ...}) # a dict in mi.load_dict format, to_world as a (4, 4) nested list
+
+Supported dict subset (anything else is a SceneError, or a warning naming the key where it can safely be
+ignored):
+
+====================  ==============================================================================
+shapes                ``ply``, ``obj`` (``filename``, ``face_normals``, ``flip_tex_coords``), ``sphere``
+                      (``center``, ``radius``), ``rectangle``, ``cube``, ``disk``; all with ``to_world``,
+                      ``flip_normals``, one BSDF (default: diffuse 0.5, like Mitsuba) and optionally an
+                      ``area`` emitter (``radiance``). ``mesh`` (ours): inline ``vertices``/``faces``
+                      [``normals``, ``uvs``] arrays. Analytic shapes are tessellated (``meshes``).
+bsdfs                 any Mitsuba BSDF dict; refs are resolved, ``spectrum`` values become grey ``rgb``,
+                      bitmaps are decoded (``textures``); ``torch_restcv.materials`` validates them.
+emitters              ``area`` (in a shape) -> per-triangle ``emission``; ``constant`` -> ``env_radiance``.
+                      ``envmap`` is not supported yet (SceneError).
+sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
+                      ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp.
+integrator            ``max_depth`` (Mitsuba meaning) -> ``Scene.max_depth``.
+====================  ==============================================================================
+
+Without a sensor, the camera frames the scene's bounding box (45 degrees along x, looking down +z from
+in front of it, as Mitsuba 2 did).
+"""
+from __future__ import annotations
+
+import copy
+import warnings
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from ..errors import SceneError
+from . import meshes as M
+from .scene import Camera, Scene
+from .textures import resolve_bitmap
+
+__all__ = ["load_scene", "build_scene", "MESH_EXTENSIONS"]
+
+MESH_EXTENSIONS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
+
+SHAPE_TYPES = {"ply", "obj", "sphere", "rectangle", "cube", "disk", "mesh"}
+_UNSUPPORTED_SHAPES = {"serialized", "cylinder", "instance", "shapegroup", "bsplinecurve", "linearcurve",
+                       "sdfgrid", "ellipsoids", "ellipsoidsmesh", "merge", "blender"}
+BSDF_TYPES = {"diffuse", "roughdiffuse", "conductor", "roughconductor", "plastic", "roughplastic", "pplastic",
+              "dielectric", "roughdielectric", "thindielectric", "twosided", "principled", "principledthin",
+              "bumpmap", "normalmap", "blendbsdf", "mask", "null", "hair", "measured", "polarizer",
+              "retarder", "circular", "measured_polarized"}
+EMITTER_TYPES = {"area", "constant", "envmap", "point", "spot", "directional", "projector", "directionalarea"}
+SENSOR_TYPES = {"perspective", "thinlens", "orthographic", "radiancemeter", "irradiancemeter", "batch", "distant"}
+INTEGRATOR_TYPES = {"path", "volpath", "volpathmis", "direct", "aov", "ptracer", "prb", "prb_basic", "depth",
+                    "direct_projective", "prb_projective", "moment", "stokes"}
+TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "volume", "rgb", "spectrum"}
+_FOV_AXES = ("x", "y", "diagonal", "smaller", "larger")
+_SHAPE_KEYS = {
+    "common": {"type", "id", "to_world", "flip_normals"},
+    "ply": {"filename", "face_normals", "flip_tex_coords"},
+    "obj": {"filename", "face_normals", "flip_tex_coords"},
+    "sphere": {"center", "radius"},
+    "rectangle": set(), "cube": set(), "disk": set(),
+    "mesh": {"vertices", "faces", "normals", "uvs", "face_normals", "name"},
+}
+DEFAULT_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}}
+
+
+def _warn(msg: str) -> None:
+    warnings.warn(msg, stacklevel=4)
+
+
+def _matrix(value: Any, where: str, what: str = "to_world") -> np.ndarray:
+    """A finite, affine, invertible (4, 4) float64 matrix from a nested list / array / tensor / mi transform."""
+    if hasattr(value, "matrix"):  # mi.ScalarTransform4f
+        value = value.matrix
+    try:
+        m = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SceneError(f"{where}: {what} must be a 4x4 matrix, got {type(value).__name__}") from None
+    if m.shape != (4, 4):
+        raise SceneError(f"{where}: {what} must be a 4x4 matrix, got shape {m.shape} ({m.size} numbers)")
+    if not np.isfinite(m).all():
+        raise SceneError(f"{where}: {what} contains NaN/Inf values")
+    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
+        raise SceneError(f"{where}: {what} must be affine (last row 0 0 0 1), got {m[3].tolist()}")
+    det = np.linalg.det(m[:3, :3])
+    if not np.isfinite(det) or abs(det) <= 1e-12 * max(np.abs(m[:3, :3]).max(), 1e-300) ** 3:
+        raise SceneError(f"{where}: {what} is singular (determinant {det:.3g})")
+    return m
+
+
+def _color(value: Any, where: str, what: str) -> np.ndarray:
+    """An (3,) float32 radiance from rgb / spectrum dicts, numbers or 3-sequences."""
+    if isinstance(value, dict):
+        t = value.get("type")
+        if t in ("rgb", "spectrum"):
+            value = value.get("value")
+        else:
+            raise SceneError(f"{where}: {what}: textured ({t!r}) values are not supported here, use an rgb")
+    try:
+        v = np.array(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise SceneError(f"{where}: {what} must be a number or 3 numbers, got {value!r}") from None
+    if v.size == 1:
+        v = np.repeat(v, 3)
+    if v.size != 3:
+        raise SceneError(f"{where}: {what} must be a number or 3 numbers, got {v.size}")
+    if not np.isfinite(v).all() or (v < 0).any():
+        raise SceneError(f"{where}: {what} must be finite and >= 0, got {v.tolist()}")
+    return v.astype(np.float32)
+
+
+class _Builder:
+    """One pass over a scene dict; see :func:`build_scene`."""
+
+    def __init__(self, scene: Mapping[str, Any], source: str, where: dict[int, str] | None):
+        self.d, self.source, self.locs = scene, source, where or {}
+        self.registry: dict[str, Any] = {}
+        self.tex_cache: dict = {}
+        self.materials: list[dict] = []
+        self.material_names: list[str] = []
+        self.material_index: dict[Any, int] = {}
+        self.warned: set[str] = set()
+
+    # -- messages ------------------------------------------------------------------------------------
+    def where(self, obj: Any, key: str) -> str:
+        loc = self.locs.get(id(obj))
+        if loc:
+            return loc
+        t = obj.get("type", "?") if isinstance(obj, dict) else "?"
+        return f"{self.source}: '{key}' (type {t!r})"
+
+    def warn_once(self, msg: str) -> None:
+        if msg not in self.warned:
+            self.warned.add(msg)
+            _warn(msg)
+
+    # -- references ----------------------------------------------------------------------------------
+    def collect_ids(self, obj: Any) -> None:
+        if isinstance(obj, dict):
+            if isinstance(obj.get("id"), str) and obj.get("type") != "ref":
+                self.registry.setdefault(obj["id"], obj)
+            for v in obj.values():
+                self.collect_ids(v)
+
+    def deref(self, obj: Any, where: str, stack: tuple = ()) -> tuple[Any, str | None]:
+        """Follow ``{"type": "ref", "id": ...}`` chains; returns (target, id or None)."""
+        rid = None
+        while isinstance(obj, dict) and obj.get("type") == "ref":
+            rid = obj.get("id")
+            if rid in stack:
+                raise SceneError(f"{where}: circular reference through id '{rid}'")
+            if rid not in self.registry:
+                raise SceneError(f"{self.locs.get(id(obj), where)}: unresolved reference: no object with id '{rid}'")
+            stack = stack + (rid,)
+            obj = self.registry[rid]
+        return obj, rid
+
+    def resolve_value(self, v: Any, where: str, stack: tuple = ()) -> Any:
+        """Deep copy of a BSDF parameter tree with refs resolved, spectra greyed and bitmaps decoded."""
+        if isinstance(v, dict):
+            if v.get("type") == "ref":
+                target, rid = self.deref(v, where, stack)
+                return self.resolve_value(target, where, stack + (rid,))
+            t = v.get("type")
+            if t == "spectrum":
+                val = v.get("value")
+                if not isinstance(val, (int, float)):
+                    raise SceneError(f"{where}: only constant spectra ({{'type': 'spectrum', 'value': x}}) are "
+                                     f"supported, got {val!r}")
+                return {"type": "rgb", "value": [float(val)] * 3}
+            if t == "rgb":
+                return {"type": "rgb", "value": _color(v, where, "rgb").astype(float).tolist()}
+            if t == "bitmap":
+                return resolve_bitmap(v, where, self.tex_cache)
+            return {k: self.resolve_value(x, where, stack) for k, x in v.items() if k != "id"}
+        if isinstance(v, (list, tuple)):
+            return [self.resolve_value(x, where, stack) for x in v]
+        return copy.deepcopy(v)
+
+    # -- materials -----------------------------------------------------------------------------------
+    def material(self, bsdf: Any, shape_key: str, where: str) -> int:
+        if bsdf is None:
+            key, name, obj = "__default__", "default", DEFAULT_BSDF
+        else:
+            obj, rid = self.deref(bsdf, where)
+            if not isinstance(obj, dict) or obj.get("type") not in BSDF_TYPES:
+                raise SceneError(f"{where}: expected a BSDF, got type {obj.get('type') if isinstance(obj, dict) else obj!r}")
+            key = rid if rid is not None else (obj.get("id") or id(obj))
+            name = rid or obj.get("id") or f"{shape_key}.bsdf"
+        if key not in self.material_index:
+            self.material_index[key] = len(self.materials)
+            self.materials.append(self.resolve_value(obj, self.locs.get(id(obj), where)))
+            self.material_names.append(str(name))
+        return self.material_index[key]
+
+    # -- shapes --------------------------------------------------------------------------------------
+    def shape(self, key: str, obj: dict) -> tuple[M.Triangles, int, np.ndarray, str]:
+        where = self.where(obj, key)
+        t = obj["type"]
+        allowed = _SHAPE_KEYS["common"] | _SHAPE_KEYS[t]
+        bsdf = emitter = None
+        for k, v in obj.items():
+            if isinstance(v, dict) and k not in allowed and "type" in v:
+                target, _ = self.deref(v, where)
+                tt = target.get("type") if isinstance(target, dict) else None
+                if tt in BSDF_TYPES:
+                    if bsdf is not None:
+                        raise SceneError(f"{where}: a shape can have only one BSDF ('{k}' is a second one)")
+                    bsdf = v
+                elif tt in EMITTER_TYPES:
+                    if emitter is not None:
+                        raise SceneError(f"{where}: a shape can have only one emitter ('{k}' is a second one)")
+                    emitter = target
+                else:
+                    raise SceneError(f"{where}: '{k}' of type {tt!r} cannot be attached to a shape")
+            elif k not in allowed:
+                if k in ("interior", "exterior"):
+                    raise SceneError(f"{where}: participating media ('{k}') are not supported")
+                raise SceneError(f"{where}: unknown parameter '{k}' for shape type '{t}' "
+                                 f"(allowed: {sorted(allowed - {'type', 'id'})})")
+        m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
+        flip = bool(obj.get("flip_normals", False))
+        face_normals = bool(obj.get("face_normals", False))
+        analytic = t in ("rectangle", "disk", "sphere")
+        if t in ("ply", "obj"):
+            if "filename" not in obj:
+                raise SceneError(f"{where}: missing 'filename'")
+            path = Path(str(obj["filename"])).expanduser()
+            path = path if path.is_absolute() else (Path.cwd() / path)
+            if not path.is_file():
+                also = "" if str(path) == str(obj["filename"]) else f" (resolved to {path})"
+                raise SceneError(f"{where}: mesh file '{obj['filename']}' does not exist{also}")
+            if t == "ply":
+                mesh = M.read_ply(path)
+                if obj.get("flip_tex_coords", False) and mesh.uvs is not None:
+                    mesh.uvs[:, 1] = 1.0 - mesh.uvs[:, 1]
+            else:
+                mesh = M.read_obj(path, flip_tex_coords=bool(obj.get("flip_tex_coords", True)))
+        elif t == "sphere":
+            mesh = M.sphere_mesh()
+            c = np.asarray(obj.get("center", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(-1)
+            r = float(obj.get("radius", 1.0))
+            if c.size != 3 or not np.isfinite(c).all() or not np.isfinite(r) or r <= 0:
+                raise SceneError(f"{where}: sphere needs a finite 3-vector center and radius > 0, got {c.tolist()}, {r}")
+            local = np.eye(4)
+            local[:3, :3] *= r
+            local[:3, 3] = c
+            m = m @ local
+        elif t == "rectangle":
+            mesh = M.rectangle_mesh()
+        elif t == "cube":
+            mesh = M.cube_mesh()
+        elif t == "disk":
+            mesh = M.disk_mesh()
+        else:  # "mesh": inline arrays (our extension, used by the trimesh loader)
+            mesh = _inline_mesh(obj, key, where)
+        tris = M.build_triangles(mesh, m, where=where, face_normals=face_normals, flip_normals=flip,
+                                 analytic=analytic)
+        mat = self.material(bsdf, key, where)
+        radiance = np.zeros(3, dtype=np.float32)
+        if emitter is not None:
+            ewhere = self.locs.get(id(emitter), where)
+            if emitter["type"] != "area":
+                raise SceneError(f"{ewhere}: only 'area' emitters can be attached to shapes, got {emitter['type']!r}")
+            extra = set(emitter) - {"type", "id", "radiance"}
+            if extra:
+                raise SceneError(f"{ewhere}: unknown parameter(s) {sorted(extra)} for an area emitter")
+            rad, _ = self.deref(emitter.get("radiance", 1.0), ewhere)
+            radiance = _color(rad, ewhere, "radiance")
+        name = key
+        if "filename" in obj and Path(str(obj["filename"])).stem not in key:
+            name = f"{key}:{Path(str(obj['filename'])).name}"  # e.g. "shape_004:Mesh015.ply"
+        return tris, mat, radiance, name
+
+    # -- sensor / integrator / environment -----------------------------------------------------------
+    def camera(self, key: str, obj: dict) -> tuple[Camera, int | None]:
+        where = self.where(obj, key)
+        if obj["type"] != "perspective":
+            raise SceneError(f"{where}: sensor type {obj['type']!r} is not supported (only 'perspective')")
+        known = {"type", "id", "fov", "fov_axis", "focal_length", "to_world", "film", "sampler"}
+        ignorable = {"near_clip", "far_clip", "focus_distance", "shutter_open", "shutter_close", "srf"}
+        for k in obj:
+            if k in ignorable:
+                self.warn_once(f"{where}: ignoring sensor parameter '{k}'")
+            elif k not in known:
+                raise SceneError(f"{where}: unknown or unsupported sensor parameter '{k}'")
+        if "fov" in obj and "focal_length" in obj:
+            raise SceneError(f"{where}: give either 'fov' or 'focal_length', not both")
+        if "fov" in obj:
+            fov = float(obj["fov"])
+            axis = str(obj.get("fov_axis", "x")).lower()
+        else:
+            f = str(obj.get("focal_length", "50mm"))
+            try:
+                fl = float(f[:-2] if f.endswith("mm") else f)
+            except ValueError:
+                raise SceneError(f"{where}: focal_length must look like '50mm', got {f!r}") from None
+            fov, axis = float(np.degrees(2 * np.arctan(np.hypot(36.0, 24.0) / (2 * fl)))), "diagonal"
+        if "fov_axis" in obj and str(obj["fov_axis"]).lower() not in _FOV_AXES:
+            axis = str(obj["fov_axis"]).lower()
+        if axis not in _FOV_AXES:
+            raise SceneError(f"{where}: fov_axis must be one of {_FOV_AXES}, got {axis!r}")
+        if not 0 < fov < 180:
+            raise SceneError(f"{where}: fov must be in (0, 180) degrees, got {fov}")
+        m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
+        if not np.allclose(np.linalg.norm(m[:3, :3], axis=0), 1.0, atol=1e-3):
+            raise SceneError(f"{where}: the camera to_world must not scale (column norms "
+                             f"{np.linalg.norm(m[:3, :3], axis=0).round(4).tolist()})")
+        width, height = 768, 576
+        film = obj.get("film")
+        if film is not None:
+            fw = self.locs.get(id(film), where)
+            for k, v in film.items():
+                if k in ("type", "id", "width", "height"):
+                    continue
+                if k == "rfilter":
+                    if v.get("type") != "box":
+                        self.warn_once(f"{fw}: reconstruction filter {v.get('type')!r} ignored: torch_restcv uses a box filter")
+                elif k == "pixel_format":
+                    if str(v).lower() not in ("rgb", "rgba"):
+                        self.warn_once(f"{fw}: pixel_format {v!r} ignored: frames are linear RGB")
+                elif k.startswith("crop_"):
+                    raise SceneError(f"{fw}: film cropping ('{k}') is not supported")
+                else:
+                    self.warn_once(f"{fw}: ignoring film parameter '{k}'")
+            if "rfilter" not in film:
+                self.warn_once(f"{fw}: no rfilter given (Mitsuba's default is gaussian); torch_restcv uses a box filter")
+            width, height = int(film.get("width", width)), int(film.get("height", height))
+            if width <= 0 or height <= 0:
+                raise SceneError(f"{fw}: film width/height must be > 0, got {width} x {height}")
+        spp = None
+        sampler = obj.get("sampler")
+        if sampler is not None:
+            sw = self.locs.get(id(sampler), where)
+            for k in sampler:
+                if k not in ("type", "id", "sample_count"):
+                    self.warn_once(f"{sw}: ignoring sampler parameter '{k}'")
+            if sampler.get("type") != "independent":
+                self.warn_once(f"{sw}: sampler {sampler.get('type')!r} ignored: torch_restcv uses its own counter-based RNG")
+            if "sample_count" in sampler:
+                spp = int(sampler["sample_count"])
+                if spp <= 0:
+                    raise SceneError(f"{sw}: sample_count must be > 0, got {spp}")
+        cam = Camera(to_world=torch.from_numpy(m.copy()), fov=fov, fov_axis=axis, width=width, height=height)
+        return cam, spp
+
+    def max_depth(self, key: str, obj: dict) -> int | None:
+        where = self.where(obj, key)
+        if obj["type"] not in ("path", "volpath"):
+            self.warn_once(f"{where}: integrator {obj['type']!r} is rendered as a path tracer")
+        for k in obj:
+            if k not in ("type", "id", "max_depth"):
+                self.warn_once(f"{where}: ignoring integrator parameter '{k}'")
+        if "max_depth" not in obj:
+            return None
+        md = obj["max_depth"]
+        if isinstance(md, bool) or not isinstance(md, (int, np.integer)) or md < -1:
+            raise SceneError(f"{where}: max_depth must be an integer >= -1 (-1: unbounded), got {md!r}")
+        return int(md)
+
+    def environment(self, key: str, obj: dict) -> np.ndarray:
+        where = self.where(obj, key)
+        t = obj["type"]
+        if t == "envmap":
+            raise SceneError(f"{where}: 'envmap' emitters are not supported yet (use 'constant')")
+        if t == "area":
+            raise SceneError(f"{where}: an 'area' emitter must be attached to a shape")
+        if t != "constant":
+            raise SceneError(f"{where}: emitter type {t!r} is not supported (area and constant are)")
+        extra = set(obj) - {"type", "id", "radiance"}
+        if extra:
+            raise SceneError(f"{where}: unknown parameter(s) {sorted(extra)} for a constant emitter")
+        rad, _ = self.deref(obj.get("radiance", 1.0), where)
+        return _color(rad, where, "radiance")
+
+    # -- whole scene ---------------------------------------------------------------------------------
+    def build(self, device) -> Scene:
+        d = self.d
+        if not isinstance(d, Mapping):
+            raise SceneError(f"{self.source}: a scene dict must be a mapping, got {type(d).__name__}")
+        if d.get("type") != "scene":
+            raise SceneError(f"{self.source}: the root dict needs \"type\": \"scene\", got {d.get('type')!r}")
+        entries = [(k, v) for k, v in d.items() if k != "type"]
+        for k, v in entries:
+            if not isinstance(v, dict) or not isinstance(v.get("type"), str):
+                raise SceneError(f"{self.source}: '{k}' must be a dict with a 'type', got {type(v).__name__}")
+            self.registry.setdefault(k, v)
+        for _, v in entries:
+            self.collect_ids(v)
+        shapes, camera, spp, max_depth, env = [], None, None, None, None
+        n_sensors = n_integrators = 0
+        for k, v in entries:
+            t = v["type"]
+            if t in SHAPE_TYPES:
+                shapes.append((k, v))
+            elif t in _UNSUPPORTED_SHAPES:
+                raise SceneError(f"{self.where(v, k)}: shape type {t!r} is not supported")
+            elif t in SENSOR_TYPES:
+                n_sensors += 1
+                if n_sensors == 1:
+                    camera, spp = self.camera(k, v)
+                else:
+                    self.warn_once(f"{self.where(v, k)}: only the first sensor is used")
+            elif t in INTEGRATOR_TYPES:
+                n_integrators += 1
+                if n_integrators == 1:
+                    max_depth = self.max_depth(k, v)
+                else:
+                    self.warn_once(f"{self.where(v, k)}: only the first integrator is used")
+            elif t in EMITTER_TYPES:
+                e = self.environment(k, v)
+                env = e if env is None else env + e
+            elif t in BSDF_TYPES or t in TEXTURE_TYPES:
+                continue  # used through references
+            elif t == "ref":
+                raise SceneError(f"{self.source}: '{k}': a reference cannot stand at the top level")
+            else:
+                raise SceneError(f"{self.where(v, k)}: unknown object type {t!r}")
+        if not shapes:
+            raise SceneError(f"{self.source}: the scene has no shapes")
+        # One material slot per BSDF actually used, in order of first use; shapes left without
+        # triangles (all degenerate) keep their place in shape_names.
+
+        verts, norms, uvs, mids, emis, sids, names = [], [], [], [], [], [], []
+        dropped: list[tuple[str, int]] = []
+        for i, (k, v) in enumerate(shapes):
+            tris, mat, rad, name = self.shape(k, v)
+            n = tris.vertices.shape[0]
+            verts.append(tris.vertices)
+            norms.append(tris.normals)
+            uvs.append(tris.uvs)
+            mids.append(np.full(n, mat, dtype=np.int64))
+            emis.append(np.broadcast_to(rad, (n, 3)))
+            sids.append(np.full(n, i, dtype=np.int64))
+            names.append(name)
+            if tris.n_dropped:
+                dropped.append((name, tris.n_dropped))
+        if dropped:
+            total = sum(n for _, n in dropped)
+            head = ", ".join(f"{s}: {n}" for s, n in dropped[:5]) + (", ..." if len(dropped) > 5 else "")
+            empty = [nm for nm, v in zip(names, verts) if v.shape[0] == 0]
+            tail = f"; {len(empty)} shape(s) had only degenerate triangles and are left out ({', '.join(empty[:5])})" if empty else ""
+            _warn(f"{self.source}: dropped {total} degenerate (zero-area) triangle(s) in {len(dropped)} shape(s) "
+                  f"({head}){tail}")
+        V = np.concatenate(verts)
+        if V.shape[0] == 0:
+            raise SceneError(f"{self.source}: empty scene: every triangle has zero area")
+        if camera is None:
+            camera = _default_camera(V)
+        t = lambda a, dt=torch.float32: torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dt)  # noqa: E731
+        camera.to_world = camera.to_world.to(device=device, dtype=torch.float64)
+        return Scene(
+            vertices=t(V), normals=t(np.concatenate(norms)), uvs=t(np.concatenate(uvs)),
+            material_id=t(np.concatenate(mids), torch.int64), emission=t(np.concatenate(emis)),
+            shape_id=t(np.concatenate(sids), torch.int64), materials=self.materials, camera=camera,
+            material_names=self.material_names, shape_names=names,
+            env_radiance=None if env is None else t(env), max_depth=max_depth, spp=spp, source=self.source)
+
+
+def _inline_mesh(obj: dict, key: str, where: str) -> M.MeshData:
+    """``{"type": "mesh", "vertices": (V, 3), "faces": (F, 3)[, "normals": (V, 3)][, "uvs": (V, 2)]}``."""
+    def arr(name: str, cols: int, dtype) -> np.ndarray | None:
+        if obj.get(name) is None:
+            return None
+        try:
+            a = np.asarray(obj[name], dtype=dtype)
+            return a.reshape(-1, cols)
+        except (TypeError, ValueError):
+            raise SceneError(f"{where}: inline mesh '{name}' must be an array of shape (N, {cols})") from None
+
+    vertices, faces = arr("vertices", 3, np.float64), arr("faces", 3, np.int64)
+    if vertices is None or faces is None:
+        raise SceneError(f"{where}: an inline mesh needs 'vertices' and 'faces'")
+    normals, uvs = arr("normals", 3, np.float64), arr("uvs", 2, np.float64)
+    for name, a in (("normals", normals), ("uvs", uvs)):
+        if a is not None and a.shape[0] != vertices.shape[0]:
+            raise SceneError(f"{where}: inline mesh has {vertices.shape[0]} vertices but {a.shape[0]} {name}")
+    return M.MeshData(vertices, faces, normals, uvs, name=str(obj.get("name", key)))
+
+
+def _default_camera(vertices: np.ndarray) -> Camera:
+    """Looks down +z at the bounding box from in front of it, 45 degrees along x (Mitsuba 2's default)."""
+    lo, hi = vertices.reshape(-1, 3).min(0).astype(np.float64), vertices.reshape(-1, 3).max(0).astype(np.float64)
+    c, ext = (lo + hi) / 2, hi - lo
+    dist = max(float(ext.max()), 1e-6) / (2 * np.tan(np.radians(45.0 / 2)))
+    m = np.eye(4)
+    m[:3, 3] = [c[0], c[1], lo[2] - dist]
+    return Camera(to_world=torch.from_numpy(m), fov=45.0, fov_axis="x")
+
+
+def build_scene(scene: Mapping[str, Any], device: torch.device | str = "cpu", source: str = "<dict>",
+                where: dict[int, str] | None = None) -> Scene:
+    """Build a :class:`Scene` from a Mitsuba-style dict (see module docstring).
+
+    Args:
+        where: optional map ``id(obj dict) -> location`` (from the XML/YAML converters) used in messages.
+    """
+    return _Builder(scene, source, where).build(device)
+
+
+def load_scene(source: str | Path | Mapping[str, Any], device: torch.device | str = "cpu", **params: Any) -> Scene:
+    """Load a scene from a file (.xml, .yaml/.yml, .obj .ply .glb .gltf .stl .off) or a Mitsuba-style dict.
+
+    Args:
+        source: path or dict (``mi.load_dict`` structure, ``to_world`` as a (4, 4) nested list).
+        device: where the Scene's tensors live.
+        **params: values for ``$name`` parameters of an XML file (override its ``<default>`` values),
+            like ``mi.load_file(path, resx=64)``.
+    Returns:
+        The :class:`~torch_restcv.scene.scene.Scene`, float32 tensors on ``device``.
+    Raises:
+        SceneError: the source is missing, malformed or uses unsupported features (the message names
+            the file, the element and what was expected).
+    """
+    if isinstance(source, Mapping):
+        if params:
+            raise SceneError(f"<dict>: parameters {sorted(params)} only apply to XML files")
+        return build_scene(source, device, "<dict>")
+    path = Path(source).expanduser()
+    if not path.is_file():
+        raise SceneError(f"{path}: scene file does not exist")
+    ext = path.suffix.lower()
+    if ext == ".xml":
+        from .mitsuba import parse_xml
+
+        d, where = parse_xml(path, params)
+        return build_scene(d, device, str(path), where)
+    if params:
+        raise SceneError(f"{path}: parameters {sorted(params)} only apply to XML files")
+    if ext in (".yaml", ".yml"):
+        from .yaml_scene import parse_yaml
+
+        d, where = parse_yaml(path)
+        return build_scene(d, device, str(path), where)
+    if ext in MESH_EXTENSIONS:
+        return build_scene(M.mesh_file_to_dict(path), device, str(path))
+    raise SceneError(f"{path}: unsupported scene file type '{ext}' (expected .xml, .yaml, .yml or one of "
+                     f"{', '.join(MESH_EXTENSIONS)})")
