@@ -1,0 +1,15 @@
+"""BSDFs of torch_restcv: Mitsuba 3's diffuse, (rough)conductor, (rough)plastic, dielectric and
+twosided models, batched in PyTorch.
+
+Public API::
+
+    table = MaterialTable(materials, names=None, device="cpu", dtype=torch.float32)
+    bsdf = table.gather(material_id, uv)          # SurfaceBSDF, N lanes
+    f, pdf = bsdf.eval_pdf(wo, wi)                 # local frame, (N, 3), (N,)
+    bs = bsdf.sample(wo, u1, u2)                   # BSDFSample
+"""
+from .record import BSDFSample, LobeFlags, MaterialKind
+from .surface import SurfaceBSDF
+from .table import MaterialTable
+
+__all__ = ["MaterialTable", "SurfaceBSDF", "BSDFSample", "MaterialKind", "LobeFlags"]

@@ -1,0 +1,79 @@
+"""Numerical guards and small vector helpers used by the BSDF code.
+
+Everything here follows the input's device and dtype and never produces NaN/Inf for finite
+inputs. The project will later get a shared numerics module; until then this file is
+self-contained (see ``ALGORITHM.md`` §7 for the guards these mirror).
+
+Shapes: ``(*,)`` for scalars per lane, ``(*, 3)`` for vectors.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "ALPHA_MIN", "tiny", "safe_div", "safe_rcp", "safe_sqrt", "finite_or_zero", "dot",
+    "normalize", "flip_z", "lerp",
+]
+
+#: Roughness floor, as Mitsuba's ``MicrofacetDistribution::configure`` (alpha clamped to 1e-4).
+ALPHA_MIN = 1e-4
+
+
+def tiny(x: torch.Tensor) -> float:
+    """Smallest positive normal number of ``x``'s dtype (kornia's ``safe_zero_division`` eps)."""
+    return torch.finfo(x.dtype).tiny
+
+
+def safe_div(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
+    """``num / den`` where ``den != 0`` and the quotient is finite, 0 elsewhere.
+
+    Mirrors Mitsuba's habit of ``select(active, value / pdf, 0)`` after ``active &= pdf > 0``.
+
+    Shape: broadcast of ``num`` and ``den``.
+    """
+    ok = den != 0
+    q = num / torch.where(ok, den, torch.ones_like(den))
+    return torch.where(ok & torch.isfinite(q), q, torch.zeros_like(q))
+
+
+def safe_rcp(x: torch.Tensor) -> torch.Tensor:
+    """``1 / x`` where finite, 0 elsewhere (``x == 0`` gives 0)."""
+    return safe_div(torch.ones_like(x), x)
+
+
+def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
+    """``sqrt(max(x, 0))`` (Dr.Jit's ``safe_sqrt``)."""
+    return torch.sqrt(torch.clamp(x, min=0.0))
+
+
+def finite_or_zero(x: torch.Tensor) -> torch.Tensor:
+    """Replace NaN/Inf entries by 0 (last-resort guard on returned values)."""
+    return torch.where(torch.isfinite(x), x, torch.zeros_like(x))
+
+
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Row-wise dot product: ``(*, 3), (*, 3) -> (*,)``."""
+    return (a * b).sum(-1)
+
+
+def normalize(v: torch.Tensor) -> torch.Tensor:
+    """Unit vectors ``(*, 3) -> (*, 3)``; zero vectors stay zero instead of becoming NaN.
+
+    The vector is first scaled by its largest component so that huge inputs (e.g. microfacet
+    normals built from steep slopes) do not overflow when squared.
+    """
+    s = torch.clamp(v.abs().amax(dim=-1, keepdim=True), min=tiny(v))
+    v = v / s
+    n = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    return v / torch.clamp(n, min=tiny(v))
+
+
+def flip_z(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Negate the z component of ``v (*, 3)`` where ``mask (*,)`` is set (twosided frame flip)."""
+    sign = torch.where(mask, -torch.ones_like(v[..., 2]), torch.ones_like(v[..., 2]))
+    return torch.cat([v[..., :2], (v[..., 2] * sign)[..., None]], dim=-1)
+
+
+def lerp(a: torch.Tensor, b: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``a + (b - a) t``."""
+    return a + (b - a) * t

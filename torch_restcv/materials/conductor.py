@@ -1,0 +1,114 @@
+"""Conductors: Mitsuba's ``roughconductor`` (microfacet) and ``conductor`` (smooth mirror).
+
+.. list-table::
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - material
+     - string
+     - Named measured metal (``Ag``, ``Al``, ``Au``, ``Cu``, ``Cr``, ... see ``_ior.CONDUCTOR_IOR``)
+       or ``none`` (Default: ``none``, i.e. ``eta = 0, k = 1``: a perfect mirror, F = 1).
+   * - eta, k
+     - spectrum
+     - Real and imaginary part of the complex IOR (Defaults: 0 and 1). Not with ``material``.
+   * - specular_reflectance
+     - spectrum or bitmap
+     - Multiplier of the reflected light (Default: 1).
+   * - distribution
+     - ``"beckmann"`` | ``"ggx"``
+     - ``roughconductor`` only (Default: ``"beckmann"``).
+   * - alpha / alpha_u, alpha_v
+     - float
+     - ``roughconductor`` only: roughness, or anisotropic tangent / bitangent roughness
+       (Default: 0.1; floored at 1e-4).
+   * - sample_visible
+     - bool
+     - ``roughconductor`` only: sample visible normals (Default: true).
+
+Rough model (Walter et al. 2007, Eq. 20 with the Fresnel term of a conductor):
+``f cos = F(wo.h) D(h) G1(wo, h) G1(wi, h) / (4 cos(theta_o))``, ``h = normalize(wo + wi)``.
+Sampling reflects ``wo`` about a sampled normal; the half-vector Jacobian ``1 / (4 |wi.h|)``
+turns the normal density into ``pdf(wi)``.
+"""
+from __future__ import annotations
+
+import torch
+
+from ._math import dot, normalize, safe_div
+from .fresnel import fresnel_conductor, reflect, reflect_local
+from .microfacet import Microfacet
+from .record import BSDFSample, LobeFlags
+
+__all__ = ["rough_eval_pdf", "rough_sample", "smooth_eval_pdf", "smooth_sample", "albedo"]
+
+
+def _distr(b) -> Microfacet:
+    return Microfacet(b.alpha_u, b.alpha_v, b.ggx, b.visible)
+
+
+def rough_eval_pdf(b, wo: torch.Tensor, wi: torch.Tensor):
+    """``(f cos (M, 3), pdf (M,))`` of the rough conductor."""
+    distr = _distr(b)
+    cos_o, cos_i = wo[:, 2], wi[:, 2]
+    h = normalize(wo + wi)
+    # Micro- and macro-surface must agree on the side (also enforced inside G1)
+    active = (cos_o > 0) & (cos_i > 0) & (dot(wo, h) > 0) & (dot(wi, h) > 0)
+    d = distr.D(h)
+    active = active & (d != 0)
+    g1_o = distr.smith_g1(wo, h)
+    g = g1_o * distr.smith_g1(wi, h)
+    value = safe_div(d * g, 4.0 * cos_o)
+    # Density of the visible-normal (or D cos) technique times the reflection Jacobian
+    pdf = torch.where(b.visible, safe_div(d * g1_o, 4.0 * cos_o), safe_div(distr.pdf(wo, h), 4.0 * dot(wi, h)))
+    f = fresnel_conductor(dot(wo, h), b.eta, b.k) * b.specular * value[:, None]
+    zero = torch.zeros_like(pdf)
+    return torch.where(active[:, None], f, torch.zeros_like(f)), torch.where(active, pdf, zero)
+
+
+def rough_sample(b, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSample:
+    """Sample the microfacet lobe; weight ``F G1(wi, m)`` (visible normals) or
+    ``F G |wo.m| / (cos(theta_o) cos(theta_m))`` (``D cos`` sampling)."""
+    distr = _distr(b)
+    cos_o = wo[:, 2]
+    m, pdf_m = distr.sample(wo, u2)
+    wi = reflect(wo, m)
+    om, im = dot(wo, m), dot(wi, m)
+    valid = (cos_o > 0) & (pdf_m != 0) & (wi[:, 2] > 0)
+    w = torch.where(b.visible, distr.smith_g1(wi, m),
+                    safe_div(distr.G(wo, wi, m) * om, cos_o * m[:, 2]))
+    pdf = safe_div(pdf_m, 4.0 * im)
+    valid = valid & (pdf > 0)
+    weight = fresnel_conductor(om, b.eta, b.k) * b.specular * w[:, None]
+    n = wo.shape[0]
+    return BSDFSample(
+        wi=wi, weight=torch.where(valid[:, None], weight, torch.zeros_like(weight)),
+        pdf=torch.where(valid, pdf, torch.zeros_like(pdf)),
+        delta=torch.zeros(n, dtype=torch.bool, device=wo.device),
+        lobe=torch.where(valid, int(LobeFlags.GLOSSY_REFLECTION), 0).to(torch.int64),
+        eta=torch.ones_like(pdf), valid=valid)
+
+
+def smooth_eval_pdf(b, wo: torch.Tensor, wi: torch.Tensor):
+    """A delta lobe has no density: zeros."""
+    return torch.zeros_like(wo), torch.zeros_like(wo[:, 0])
+
+
+def smooth_sample(b, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSample:
+    """Mirror reflection, weight ``F(cos(theta_o)) * specular_reflectance``, pdf 1 (discrete)."""
+    cos_o = wo[:, 2]
+    valid = cos_o > 0
+    weight = fresnel_conductor(cos_o, b.eta, b.k) * b.specular
+    one = torch.ones_like(cos_o)
+    return BSDFSample(
+        wi=reflect_local(wo), weight=torch.where(valid[:, None], weight, torch.zeros_like(weight)),
+        pdf=torch.where(valid, one, torch.zeros_like(one)), delta=valid.clone(),
+        lobe=torch.where(valid, int(LobeFlags.DELTA_REFLECTION), 0).to(torch.int64),
+        eta=one, valid=valid)
+
+
+def albedo(b, wo: torch.Tensor) -> torch.Tensor:
+    """``specular_reflectance * F(|cos(theta_o)|)``: exact for the mirror, an upper-bound-ish
+    approximation for rough conductors (ignores shadowing and the spread of ``wo.m``)."""
+    return fresnel_conductor(wo[:, 2].abs(), b.eta, b.k) * b.specular

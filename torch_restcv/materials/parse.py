@@ -1,0 +1,322 @@
+"""Validation of Mitsuba-style BSDF dicts into flat per-BSDF records (:class:`Slot`).
+
+Every problem raises :class:`~torch_restcv.errors.SceneError` naming the material (index and
+name) and the key path, what was expected and what arrived, e.g.::
+
+    material 3 ('Glass'): int_ior: expected a float > 0 or a known IOR name, got -1
+
+Accepted spectrum values: a float, a list of 3 floats, ``{"type": "rgb", "value": ...}``,
+``{"type": "spectrum", "value": float}`` and, for ``reflectance`` / ``diffuse_reflectance`` /
+``specular_reflectance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}``.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import SceneError
+from ._ior import CONDUCTOR_IOR, DIELECTRIC_IOR
+from .fresnel import fresnel_diffuse_reflectance
+from .record import MaterialKind
+from .texture import FILTERS, WRAP_MODES
+
+__all__ = ["Slot", "TextureSpec", "parse_material"]
+
+_TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance")
+_COMMON = {"type", "id", "name"}
+_KEYS = {
+    "diffuse": {"reflectance"},
+    "roughconductor": {"distribution", "alpha", "alpha_u", "alpha_v", "eta", "k", "material",
+                       "specular_reflectance", "sample_visible"},
+    "conductor": {"eta", "k", "material", "specular_reflectance"},
+    "roughplastic": {"distribution", "alpha", "alpha_u", "alpha_v", "int_ior", "ext_ior", "diffuse_reflectance",
+                     "specular_reflectance", "nonlinear", "sample_visible"},
+    "plastic": {"int_ior", "ext_ior", "diffuse_reflectance", "specular_reflectance", "nonlinear"},
+    "dielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
+}
+_TYPES = tuple(_KEYS) + ("twosided",)
+
+
+@dataclass
+class TextureSpec:
+    """A validated bitmap: (H, W, C) float64 ``data``, ``filter_type``, ``wrap_mode``, ``mean``."""
+
+    data: np.ndarray
+    filter_type: str
+    wrap_mode: str
+    mean: float
+
+
+Spectrum = Any  # tuple[float, float, float] | TextureSpec
+
+
+@dataclass
+class Slot:
+    """One flat (non-``twosided``) BSDF with all model parameters resolved; see :class:`SurfaceBSDF`."""
+
+    kind: MaterialKind
+    twosided: bool = False
+    ggx: bool = False
+    visible: bool = True
+    alpha_u: float = 0.0
+    alpha_v: float = 0.0
+    eta: tuple = (0.0, 0.0, 0.0)
+    k: tuple = (0.0, 0.0, 0.0)
+    ior: float = 1.0
+    diffuse: Spectrum = (0.0, 0.0, 0.0)
+    specular: Spectrum = (1.0, 1.0, 1.0)
+    transmittance: Spectrum = (1.0, 1.0, 1.0)
+    spec_weight: float = 0.5
+    nonlinear: bool = False
+    r_int: float = 0.0
+    t_avg: float = 1.0
+    table_key: tuple | None = None   # (ggx, alpha, eta) of the roughplastic tables
+
+
+class _Ctx:
+    """Error context: ``material <i> ('<name>'): <path>``."""
+
+    def __init__(self, index: int, name: str | None, path: str = ""):
+        self.index, self.name, self.path = index, name, path
+
+    def child(self, key: str) -> "_Ctx":
+        return _Ctx(self.index, self.name, f"{self.path}{key}.")
+
+    def error(self, key: str, msg: str) -> SceneError:
+        who = f"material {self.index}" + (f" ({self.name!r})" if self.name else "")
+        return SceneError(f"{who}: {self.path}{key}: {msg}")
+
+    def expected(self, key: str, what: str, got: Any) -> SceneError:
+        return self.error(key, f"expected {what}, got {_fmt(got)}")
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k!r}: ..." for k in v) + "}"
+    if isinstance(v, np.ndarray):
+        return f"array of shape {v.shape}"
+    if isinstance(v, numbers.Real) and not isinstance(v, bool):
+        return f"{float(v):g}" if isinstance(v, float) else str(v)
+    return repr(v)
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+# ---- Value parsers ---------------------------------------------------------------------------
+def _float(ctx: _Ctx, d: dict, key: str, default: float, lo: float = -math.inf, lo_open: bool = False) -> float:
+    v = d.get(key, default)
+    bound = f" {'>' if lo_open else '>='} {lo:g}" if lo > -math.inf else ""
+    if not _is_real(v) or not math.isfinite(float(v)) or (float(v) <= lo if lo_open else float(v) < lo):
+        raise ctx.expected(key, f"a finite float{bound}", v)
+    return float(v)
+
+
+def _bool(ctx: _Ctx, d: dict, key: str, default: bool) -> bool:
+    v = d.get(key, default)
+    if not isinstance(v, (bool, np.bool_)):
+        raise ctx.expected(key, "a bool", v)
+    return bool(v)
+
+
+def _choice(ctx: _Ctx, d: dict, key: str, default: str, choices) -> str:
+    v = d.get(key, default)
+    if not isinstance(v, str) or v.lower() not in choices:
+        raise ctx.expected(key, "one of " + ", ".join(repr(c) for c in choices), v)
+    return v.lower()
+
+
+def _ior(ctx: _Ctx, d: dict, key: str, default: str) -> float:
+    v = d.get(key, default)
+    if isinstance(v, str) and v.lower() in DIELECTRIC_IOR:
+        return DIELECTRIC_IOR[v.lower()]
+    if _is_real(v) and math.isfinite(float(v)) and float(v) > 0:
+        return float(v)
+    raise ctx.expected(key, "a float > 0 or a known IOR name", v)
+
+
+def _spectrum(ctx: _Ctx, d: dict, key: str, default, nonneg: bool = False) -> Spectrum:
+    v = d.get(key, default)
+    if isinstance(v, dict):
+        t = v.get("type")
+        if t == "bitmap":
+            if key not in _TEXTURABLE:
+                raise ctx.error(key, "textures are only supported for " + ", ".join(_TEXTURABLE))
+            return _bitmap(ctx.child(key), v)
+        if t not in ("rgb", "spectrum") or "value" not in v:
+            raise ctx.expected(key, "a float, 3 floats, {'type': 'rgb', 'value': ...} or a bitmap", v)
+        v = v["value"]
+    arr = np.asarray(v, dtype=object).ravel() if not _is_real(v) else np.asarray([v], dtype=object)
+    if arr.size not in (1, 3) or not all(_is_real(x) for x in arr):
+        raise ctx.expected(key, "a float or 3 floats", v)
+    vals = np.asarray(arr, dtype=np.float64)
+    vals = np.repeat(vals, 3) if vals.size == 1 else vals
+    if not np.all(np.isfinite(vals)):
+        raise ctx.expected(key, "finite values", v)
+    if nonneg and np.any(vals < 0):
+        raise ctx.expected(key, "values >= 0", v)
+    return tuple(float(x) for x in vals)
+
+
+def _bitmap(ctx: _Ctx, v: dict) -> TextureSpec:
+    for k in v:
+        if k not in ("type", "data", "filter_type", "wrap_mode", "raw", "filename", "id", "name"):
+            raise ctx.error(k, "unsupported bitmap parameter")
+    if "data" not in v:
+        raise ctx.error("data", "missing (expected an (H, W, 3) float array)")
+    raw = v["data"]
+    if hasattr(raw, "detach"):  # torch tensor
+        raw = raw.detach().cpu().numpy()
+    try:
+        data = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ctx.expected("data", "an (H, W, 3) float array", raw) from None
+    ok_shape = data.ndim == 2 or (data.ndim == 3 and data.shape[-1] in (1, 3, 4))
+    if not ok_shape or data.size == 0:
+        raise ctx.expected("data", "an (H, W, 3) float array", data)
+    if not np.all(np.isfinite(data)):
+        raise ctx.error("data", "expected finite texel values, got NaN/Inf")
+    filt = _choice(ctx, v, "filter_type", "bilinear", FILTERS)
+    wrap = _choice(ctx, v, "wrap_mode", "repeat", WRAP_MODES)
+    d3 = data[..., None] if data.ndim == 2 else data[..., :3]
+    d3 = np.repeat(d3, 3, axis=-1) if d3.shape[-1] == 1 else d3
+    mean = float((d3 @ np.asarray([0.212671, 0.715160, 0.072169])).mean())
+    return TextureSpec(d3, filt, wrap, mean)
+
+
+def _mean(s: Spectrum) -> float:
+    """Mitsuba's ``Texture::mean``: channel mean for RGB constants, luminance mean for bitmaps."""
+    return s.mean if isinstance(s, TextureSpec) else float(np.mean(s))
+
+
+def _spec_weight(diffuse: Spectrum, specular: Spectrum) -> float:
+    d, s = _mean(diffuse), _mean(specular)
+    return s / (d + s) if d + s > 0 else 0.5
+
+
+# ---- BSDF parsers ----------------------------------------------------------------------------
+def _microfacet(ctx: _Ctx, d: dict, slot: Slot) -> None:
+    slot.ggx = _choice(ctx, d, "distribution", "beckmann", ("beckmann", "ggx")) == "ggx"
+    slot.visible = _bool(ctx, d, "sample_visible", True)
+    has_uv = "alpha_u" in d or "alpha_v" in d
+    if has_uv and "alpha" in d:
+        raise ctx.error("alpha", "specify either 'alpha' or 'alpha_u'/'alpha_v', not both")
+    if has_uv:
+        for key in ("alpha_u", "alpha_v"):
+            if key not in d:
+                raise ctx.error(key, "missing ('alpha_u' and 'alpha_v' must both be given)")
+        slot.alpha_u = _float(ctx, d, "alpha_u", 0.1, lo=0.0)
+        slot.alpha_v = _float(ctx, d, "alpha_v", 0.1, lo=0.0)
+    else:
+        slot.alpha_u = slot.alpha_v = _float(ctx, d, "alpha", 0.1, lo=0.0)
+
+
+def _conductor_ior(ctx: _Ctx, d: dict, slot: Slot) -> None:
+    material = d.get("material", "none")
+    if not isinstance(material, str):
+        raise ctx.expected("material", "a conductor name", material)
+    if material != "none" and material not in CONDUCTOR_IOR:
+        lower = {m.lower(): m for m in CONDUCTOR_IOR}
+        if material.lower() not in lower:
+            raise ctx.expected("material", "a known conductor (" + ", ".join(sorted(CONDUCTOR_IOR)[:12]) + ", ...)",
+                               material)
+        material = lower[material.lower()]
+    if material == "none" or "eta" in d:
+        if material != "none":
+            raise ctx.error("eta", "specify either (eta, k) or material, not both")
+        slot.eta = _spectrum(ctx, d, "eta", 0.0, nonneg=True)
+        slot.k = _spectrum(ctx, d, "k", 1.0, nonneg=True)
+    else:
+        if "k" in d:
+            raise ctx.error("k", "cannot be combined with material (give eta and k, or material)")
+        slot.eta, slot.k = CONDUCTOR_IOR[material]
+
+
+def _dielectric_eta(ctx: _Ctx, d: dict, default_int: str, must_differ: bool = False) -> float:
+    int_ior = _ior(ctx, d, "int_ior", default_int)
+    ext_ior = _ior(ctx, d, "ext_ior", "air")
+    if must_differ and int_ior == ext_ior:
+        raise ctx.error("int_ior", f"must differ from ext_ior (both {int_ior:g})")
+    return int_ior / ext_ior
+
+
+def _parse_flat(ctx: _Ctx, d: dict) -> Slot:
+    t = d["type"]
+    for key in d:
+        if key not in _KEYS[t] and key not in _COMMON:
+            raise ctx.error(key, f"unknown parameter of a '{t}' BSDF")
+    if t == "diffuse":
+        return Slot(MaterialKind.DIFFUSE, diffuse=_spectrum(ctx, d, "reflectance", 0.5))
+    if t in ("roughconductor", "conductor"):
+        slot = Slot(MaterialKind.ROUGH_CONDUCTOR if t == "roughconductor" else MaterialKind.CONDUCTOR)
+        if t == "roughconductor":
+            _microfacet(ctx, d, slot)
+        _conductor_ior(ctx, d, slot)
+        slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
+        return slot
+    if t in ("roughplastic", "plastic"):
+        rough = t == "roughplastic"
+        slot = Slot(MaterialKind.ROUGH_PLASTIC if rough else MaterialKind.PLASTIC)
+        slot.ior = _dielectric_eta(ctx, d, "polypropylene", must_differ=rough)
+        slot.diffuse = _spectrum(ctx, d, "diffuse_reflectance", 0.5)
+        slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
+        slot.nonlinear = _bool(ctx, d, "nonlinear", False)
+        slot.spec_weight = _spec_weight(slot.diffuse, slot.specular)
+        if rough:
+            _microfacet(ctx, d, slot)
+            if slot.alpha_u != slot.alpha_v:
+                raise ctx.error("alpha_u", "roughplastic does not support anisotropic roughness")
+            slot.table_key = (slot.ggx, max(slot.alpha_u, 1e-4), slot.ior)
+        else:
+            # Hemispherical Fresnel averages of the smooth coating (inside and outside)
+            slot.r_int = fresnel_diffuse_reflectance(1.0 / slot.ior)
+            slot.t_avg = 1.0 - fresnel_diffuse_reflectance(slot.ior)
+        return slot
+    slot = Slot(MaterialKind.DIELECTRIC)
+    slot.ior = _dielectric_eta(ctx, d, "bk7")
+    slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
+    slot.transmittance = _spectrum(ctx, d, "specular_transmittance", 1.0)
+    return slot
+
+
+def _check_type(ctx: _Ctx, d: Any, key: str = "type") -> str:
+    if not isinstance(d, dict):
+        raise ctx.expected("bsdf", "a dict", d)
+    t = d.get("type")
+    if t not in _TYPES:
+        raise ctx.expected(key, "a BSDF type (" + ", ".join(_TYPES) + ")", t)
+    return t
+
+
+def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | None]:
+    """Validate material ``index`` and resolve it to ``(front, back)`` slots.
+
+    ``back`` is None unless ``twosided`` wraps two different BSDFs. A ``twosided`` slot has
+    ``twosided=True`` (its frame is flipped when ``wo`` is below the surface).
+    """
+    ctx = _Ctx(index, name)
+    if _check_type(ctx, d) != "twosided":
+        return _parse_flat(ctx, d), None
+    children = [(k, v) for k, v in d.items() if isinstance(v, dict) and "type" in v]
+    for key in d:
+        if key not in _COMMON and key not in dict(children):
+            raise ctx.error(key, "unknown parameter of a 'twosided' BSDF")
+    if not 1 <= len(children) <= 2:
+        raise ctx.error("bsdf", f"twosided needs one or two nested BSDFs, got {len(children)}")
+    slots = []
+    for key, child in children:
+        cctx = ctx.child(key)
+        t = _check_type(cctx, child)
+        if t == "twosided":
+            raise cctx.error("type", "a twosided BSDF cannot be nested in another twosided")
+        if t == "dielectric":
+            raise cctx.error("type", "only materials without transmission can be nested in twosided")
+        slot = _parse_flat(cctx, child)
+        slot.twosided = True
+        slots.append(slot)
+    return slots[0], (slots[1] if len(slots) == 2 else None)

@@ -1,0 +1,269 @@
+"""Per-lane BSDF parameters and the batched BSDF interface (:class:`SurfaceBSDF`).
+
+Everything is in the local shading frame (z = shading normal). ``wo`` points to the viewer /
+previous vertex (Mitsuba's ``si.wi``), ``wi`` to the light / next vertex (Mitsuba's ``wo``);
+both are unit vectors pointing away from the surface. Methods dispatch on ``kind``: lanes are
+grouped by index masks and only the kinds present in the batch are evaluated.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+from typing import Optional
+
+import torch
+
+from . import conductor, dielectric, diffuse, plastic
+from ._math import finite_or_zero, flip_z
+from .record import BSDFSample, MaterialKind
+
+__all__ = ["SurfaceBSDF"]
+
+K = MaterialKind
+# kind -> (eval_pdf, sample, albedo)
+_IMPL = {
+    K.DIFFUSE: (diffuse.eval_pdf, diffuse.sample, diffuse.albedo),
+    K.ROUGH_CONDUCTOR: (conductor.rough_eval_pdf, conductor.rough_sample, conductor.albedo),
+    K.CONDUCTOR: (conductor.smooth_eval_pdf, conductor.smooth_sample, conductor.albedo),
+    K.ROUGH_PLASTIC: (plastic.rough_eval_pdf, plastic.rough_sample, plastic.rough_albedo),
+    K.PLASTIC: (plastic.smooth_eval_pdf, plastic.smooth_sample, plastic.smooth_albedo),
+    K.DIELECTRIC: (dielectric.eval_pdf, dielectric.sample, dielectric.albedo),
+}
+_DELTA_ONLY = (int(K.CONDUCTOR), int(K.DIELECTRIC))
+
+
+@dataclass
+class SurfaceBSDF:
+    """Struct-of-tensors BSDF batch: every per-lane field shares the leading ``(N,)``.
+
+    Produced by :meth:`MaterialTable.gather` (texture lookups already done).
+
+    Shapes:
+        kind:          (N,) int64 :class:`MaterialKind` (after unwrapping ``twosided``; for a
+                       ``twosided`` with two different BSDFs, the front one).
+        twosided:      (N,) bool, flip the frame (negate z of both directions) when ``wo.z < 0``.
+        ggx:           (N,) bool, GGX (True) or Beckmann microfacets.
+        visible:       (N,) bool, visible-normal sampling.
+        alpha_u/v:     (N,) roughness (0 for non-microfacet kinds).
+        eta, k:        (N, 3) complex IOR of conductors.
+        ior:           (N,) relative IOR ``int_ior / ext_ior`` of dielectric coats / glass (else 1).
+        diffuse:       (N, 3) diffuse reflectance (``reflectance`` / ``diffuse_reflectance``).
+        specular:      (N, 3) ``specular_reflectance``.
+        transmittance: (N, 3) ``specular_transmittance`` (dielectric).
+        spec_weight:   (N,) plastics' specular sampling weight.
+        nonlinear:     (N,) bool, plastics' ``nonlinear``.
+        r_int:         (N,) plastics' internal reflectance of the coating.
+        t_avg:         (N,) plastics' cosine-averaged external transmittance (albedo only).
+        table:         (N,) int64 row of ``tables`` (roughplastic).
+        tables:        (T, 64) shared rough transmittance tables (not per lane).
+        back:          optional SurfaceBSDF (N lanes) of a distinct back-side BSDF, used where
+                       ``has_back & (wo.z < 0)``; ``has_back`` (N,) bool.
+    """
+
+    kind: torch.Tensor
+    twosided: torch.Tensor
+    ggx: torch.Tensor
+    visible: torch.Tensor
+    alpha_u: torch.Tensor
+    alpha_v: torch.Tensor
+    eta: torch.Tensor
+    k: torch.Tensor
+    ior: torch.Tensor
+    diffuse: torch.Tensor
+    specular: torch.Tensor
+    transmittance: torch.Tensor
+    spec_weight: torch.Tensor
+    nonlinear: torch.Tensor
+    r_int: torch.Tensor
+    t_avg: torch.Tensor
+    table: torch.Tensor
+    tables: torch.Tensor
+    back: Optional["SurfaceBSDF"] = None
+    has_back: Optional[torch.Tensor] = None
+    _kinds: Optional[list] = field(default=None, repr=False, compare=False)
+
+    _SHARED = ("tables", "back", "has_back", "_kinds")
+
+    # ---- Struct-of-tensors plumbing ----
+    def _lane_fields(self):
+        return [f.name for f in fields(self) if f.name not in self._SHARED]
+
+    def __len__(self) -> int:
+        return self.kind.shape[0]
+
+    def _replace(self, fn, back_fn=None, kinds=None) -> "SurfaceBSDF":
+        vals = {name: fn(name, getattr(self, name)) for name in self._lane_fields()}
+        back = has_back = None
+        if self.back is not None:
+            back, has_back = back_fn(self.back), fn("has_back", self.has_back)
+        return SurfaceBSDF(**vals, tables=self.tables, back=back, has_back=has_back, _kinds=kinds)
+
+    def __getitem__(self, idx) -> "SurfaceBSDF":
+        """Sub-batch by index tensor / boolean mask / slice."""
+        return self._replace(lambda n, t: t[idx], lambda b: b[idx])
+
+    def where(self, mask: torch.Tensor, other: "SurfaceBSDF") -> "SurfaceBSDF":
+        """Per lane ``self`` where ``mask (N,)``, else ``other`` (``torch.Tensor.where`` order).
+
+        Both must come from the same :class:`MaterialTable` (they share ``tables``).
+        """
+        def pick(name, t):
+            o = getattr(other, name)
+            return torch.where(mask.reshape(mask.shape + (1,) * (t.dim() - 1)), t, o)
+        if (self.back is None) != (other.back is None):
+            raise ValueError("SurfaceBSDF.where: both batches must (not) carry back-side parameters")
+        return self._replace(pick, lambda b: b.where(mask, other.back))
+
+    def to(self, device=None, dtype=None) -> "SurfaceBSDF":
+        """Move to ``device``; floating fields cast to ``dtype`` when given."""
+        def mv(t):
+            return t.to(device=device, dtype=dtype) if (dtype is not None and t.is_floating_point()) \
+                else t.to(device=device)
+        out = self._replace(lambda n, t: mv(t), lambda b: b.to(device, dtype), kinds=self._kinds)
+        out.tables = mv(self.tables)
+        return out
+
+    @property
+    def has_transmission(self) -> torch.Tensor:
+        """(N,) bool: the lane has a transmission lobe (dielectric)."""
+        return self.kind == int(K.DIELECTRIC)
+
+    def kinds_present(self) -> list:
+        """Sorted list of the :class:`MaterialKind` values present (one host sync, cached)."""
+        if self._kinds is None:
+            self._kinds = [int(k) for k in torch.unique(self.kind).tolist()]
+        return self._kinds
+
+    def _groups(self):
+        """Yield ``(kind, idx)``: ``idx`` None when the batch is a single kind."""
+        kinds = [k for k in self.kinds_present() if k in _IMPL]
+        if len(kinds) == 1 and len(self.kinds_present()) == 1:
+            yield K(kinds[0]), None
+            return
+        for k in kinds:
+            yield K(k), (self.kind == k).nonzero().squeeze(-1)
+
+    def _sub(self, kind, idx) -> "SurfaceBSDF":
+        if idx is None:
+            return self
+        sub = self[idx]
+        sub._kinds = [int(kind)]
+        return sub
+
+    def _resolve(self, wo: torch.Tensor) -> "SurfaceBSDF":
+        """Swap in the back-side BSDF where one exists and ``wo`` is below the surface."""
+        if self.back is None:
+            return self
+        use_back = self.has_back & (wo[:, 2] < 0)
+        if not bool(use_back.any()):
+            return self
+        front = dataclasses.replace(self, back=None, has_back=None, _kinds=None)
+        return self.back.where(use_back, front)
+
+    # ---- BSDF interface ----
+    def eval_pdf(self, wo: torch.Tensor, wi: torch.Tensor):
+        """BSDF times ``|cos(theta_wi)|`` and the sampling density, at once.
+
+        Args:
+            wo: (N, 3) direction to the viewer; wi: (N, 3) direction to the light.
+
+        Returns:
+            ``(f (N, 3), pdf (N,))``: ``f`` like Mitsuba's ``bsdf.eval`` (delta lobes give 0);
+            ``pdf`` the solid-angle density of :meth:`sample` for its non-delta part, lobe
+            selection probabilities included (0 for delta-only lanes).
+        """
+        b = self._resolve(wo)
+        flip = b.twosided & (wo[:, 2] < 0)
+        wo, wi = flip_z(wo, flip), flip_z(wi, flip)
+        f = wo.new_zeros(wo.shape[0], 3)
+        pdf = wo.new_zeros(wo.shape[0])
+        for kind, idx in b._groups():
+            sub = b._sub(kind, idx)
+            fk, pk = _IMPL[kind][0](sub, wo if idx is None else wo[idx], wi if idx is None else wi[idx])
+            if idx is None:
+                f, pdf = fk, pk
+            else:
+                f[idx], pdf[idx] = fk, pk
+        return finite_or_zero(f), finite_or_zero(pdf)
+
+    def eval(self, wo: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
+        """(N, 3) BSDF value times ``|cos(theta_wi)|``; see :meth:`eval_pdf`."""
+        return self.eval_pdf(wo, wi)[0]
+
+    def pdf(self, wo: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
+        """(N,) solid-angle density of :meth:`sample`; see :meth:`eval_pdf`."""
+        return self.eval_pdf(wo, wi)[1]
+
+    def sample(self, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSample:
+        """Importance-sample ``wi``.
+
+        Args:
+            wo: (N, 3) direction to the viewer.
+            u1: (N,) uniform number for the lobe choice.
+            u2: (N, 2) uniform numbers for the direction.
+
+        Returns:
+            :class:`BSDFSample` (see its docstring for the meaning of ``pdf`` and ``weight``
+            of delta samples).
+        """
+        b = self._resolve(wo)
+        n = wo.shape[0]
+        flip = b.twosided & (wo[:, 2] < 0)
+        wo_l = flip_z(wo, flip)
+        out = None
+        for kind, idx in b._groups():
+            sub = b._sub(kind, idx)
+            if idx is None:
+                out = _IMPL[kind][1](sub, wo_l, u1, u2)
+            else:
+                if out is None:
+                    out = BSDFSample.invalid(n, device=wo.device, dtype=wo.dtype)
+                out.scatter_(idx, _IMPL[kind][1](sub, wo_l[idx], u1[idx], u2[idx]))
+        if out is None:
+            return BSDFSample.invalid(n, device=wo.device, dtype=wo.dtype)
+        out.wi = flip_z(out.wi, flip)
+        out.weight = finite_or_zero(out.weight)
+        out.pdf = finite_or_zero(out.pdf)
+        out.valid = out.valid & (out.pdf > 0) & torch.isfinite(out.wi).all(-1)
+        return out
+
+    def albedo(self, wo: torch.Tensor) -> torch.Tensor:
+        """(N, 3) cheap directional-albedo estimate (denoiser AOV, control-variate ratios).
+
+        Diffuse: the reflectance. Conductors: ``specular_reflectance * F(|cos(theta_o)|)``.
+        Plastic: the exact albedo ``F specular + (1 - F) rho' (1 - F_dr) / eta^2``. Roughplastic:
+        the same with the tabulated rough transmittance. Dielectric: ``F R + (1 - F) T``.
+        Zero on the back of one-sided BSDFs and for ``MaterialKind.NONE``.
+        """
+        b = self._resolve(wo)
+        flip = b.twosided & (wo[:, 2] < 0)
+        wo_l = flip_z(wo, flip)
+        a = wo.new_zeros(wo.shape[0], 3)
+        for kind, idx in b._groups():
+            sub = b._sub(kind, idx)
+            ak = _IMPL[kind][2](sub, wo_l if idx is None else wo_l[idx])
+            if idx is None:
+                a = ak.clone()
+            else:
+                a[idx] = ak
+        front = (wo_l[:, 2] > 0) | (b.kind == int(K.DIELECTRIC))
+        return finite_or_zero(torch.where(front[:, None], a, torch.zeros_like(a)))
+
+    def roughness(self) -> torch.Tensor:
+        """(N,) GGX-equivalent alpha of the least rough *non-delta* lobe.
+
+        1 for diffuse and for smooth ``plastic`` (its only non-delta lobe is the diffuse base),
+        ``sqrt(alpha_u alpha_v)`` for rough conductors, ``alpha`` for roughplastic (Beckmann
+        alpha taken as is: both distributions share ``D(0) = 1 / (pi alpha^2)``), 0 for delta-only
+        kinds (conductor, dielectric) and ``NONE``.
+        """
+        one = torch.ones_like(self.alpha_u)
+        rough = torch.sqrt(self.alpha_u * self.alpha_v).clamp(min=1e-4)
+        r = torch.zeros_like(self.alpha_u)
+        r = torch.where((self.kind == int(K.DIFFUSE)) | (self.kind == int(K.PLASTIC)), one, r)
+        r = torch.where((self.kind == int(K.ROUGH_CONDUCTOR)) | (self.kind == int(K.ROUGH_PLASTIC)), rough, r)
+        return r
+
+    def is_delta(self) -> torch.Tensor:
+        """(N,) bool: every lobe is a Dirac delta (conductor, dielectric)."""
+        return (self.kind == _DELTA_ONLY[0]) | (self.kind == _DELTA_ONLY[1])

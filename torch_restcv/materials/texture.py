@@ -1,0 +1,112 @@
+"""Bitmap textures for spectrum-valued BSDF parameters (Mitsuba's ``bitmap`` texture, RGB only).
+
+.. list-table::
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - data
+     - ``np.ndarray`` (H, W, 3), (H, W, 1) or (H, W)
+     - Linear (already sRGB-decoded) texel values; one channel is broadcast to RGB, a fourth
+       (alpha) channel is dropped.
+   * - filter_type
+     - ``"bilinear"`` | ``"nearest"``
+     - Reconstruction filter (Default: ``"bilinear"``).
+   * - wrap_mode
+     - ``"repeat"`` | ``"clamp"`` | ``"mirror"``
+     - Behaviour outside [0, 1]^2 (Default: ``"repeat"``).
+
+UV convention: ``uv`` is the mesh-file texture coordinate, ``v`` pointing up. As in Mitsuba
+(whose mesh loaders store ``1 - v``), texel column ``x = u W`` and row ``y = (1 - v) H`` with row 0
+at the top of the image; bilinear filtering puts texel centres at ``+0.5``. Our ``uv = (u, v)``
+therefore reads what Mitsuba's ``bitmap`` returns for ``si.uv = (u, 1 - v)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["BitmapTexture", "FILTERS", "WRAP_MODES"]
+
+FILTERS = ("bilinear", "nearest")
+WRAP_MODES = ("repeat", "clamp", "mirror")
+
+#: Rec. 709 luminance weights, as Mitsuba's ``luminance()`` (used for the texture mean).
+_LUMINANCE = (0.212671, 0.715160, 0.072169)
+
+
+class BitmapTexture:
+    """A 2D RGB texture on a torch device.
+
+    Args:
+        data: (H, W, C) float array, C in {1, 3, 4}, or (H, W). Must be finite (checked by the
+            caller, which knows the material and field to name in errors).
+        filter_type: one of :data:`FILTERS`.
+        wrap_mode: one of :data:`WRAP_MODES`.
+        device, dtype: where the texels live.
+
+    Attributes:
+        data: (H, W, 3) texels.
+        mean: mean luminance of the texels (Mitsuba's ``BitmapTexture::mean``), used for the
+            plastics' lobe sampling weights.
+    """
+
+    def __init__(self, data, filter_type: str = "bilinear", wrap_mode: str = "repeat",
+                 device="cpu", dtype=torch.float32):
+        arr = np.asarray(data, dtype=np.float64)
+        if arr.ndim == 2:
+            arr = arr[..., None]
+        if arr.shape[-1] == 4:
+            arr = arr[..., :3]
+        if arr.shape[-1] == 1:
+            arr = np.repeat(arr, 3, axis=-1)
+        self.height, self.width = int(arr.shape[0]), int(arr.shape[1])
+        self.filter_type = filter_type
+        self.wrap_mode = wrap_mode
+        self.mean = float((arr @ np.asarray(_LUMINANCE)).mean())
+        self.data = torch.as_tensor(arr, dtype=dtype, device=device).contiguous()
+
+    def to(self, device=None, dtype=None) -> "BitmapTexture":
+        out = object.__new__(BitmapTexture)
+        out.__dict__.update(self.__dict__)
+        out.data = self.data.to(device=device, dtype=dtype or self.data.dtype)
+        return out
+
+    def _wrap(self, i: torch.Tensor, n: int) -> torch.Tensor:
+        if self.wrap_mode == "clamp":
+            return i.clamp(0, n - 1)
+        if self.wrap_mode == "mirror":
+            i = torch.remainder(i, 2 * n)
+            return torch.where(i >= n, 2 * n - 1 - i, i)
+        return torch.remainder(i, n)
+
+    def _fetch(self, ix: torch.Tensor, iy: torch.Tensor) -> torch.Tensor:
+        flat = self.data.view(-1, 3)
+        return flat[self._wrap(iy, self.height) * self.width + self._wrap(ix, self.width)]
+
+    def eval(self, uv: torch.Tensor) -> torch.Tensor:
+        """Look up the texture.
+
+        Args:
+            uv: (N, 2) texture coordinates (non-finite values are treated as 0).
+
+        Returns:
+            (N, 3) texel values in the texture's dtype.
+        """
+        uv = torch.nan_to_num(uv.to(self.data.dtype), nan=0.0, posinf=0.0, neginf=0.0).clamp(-1e6, 1e6)
+        x = uv[:, 0] * self.width
+        y = (1.0 - uv[:, 1]) * self.height
+        if self.filter_type == "nearest":
+            return self._fetch(torch.floor(x).long(), torch.floor(y).long())
+        # Bilinear, texel centres at +0.5
+        x = x - 0.5
+        y = y - 0.5
+        x0 = torch.floor(x)
+        y0 = torch.floor(y)
+        fx = (x - x0)[:, None]
+        fy = (y - y0)[:, None]
+        ix, iy = x0.long(), y0.long()
+        v00, v10 = self._fetch(ix, iy), self._fetch(ix + 1, iy)
+        v01, v11 = self._fetch(ix, iy + 1), self._fetch(ix + 1, iy + 1)
+        return (v00 * (1 - fx) + v10 * fx) * (1 - fy) + (v01 * (1 - fx) + v11 * fx) * fy
