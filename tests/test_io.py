@@ -287,3 +287,29 @@ class TestSrgb:
         assert torch.isfinite(g.grad).all()
         with pytest.raises(ImageIOError, match="floating"):
             srgb_to_linear(torch.zeros(3, dtype=torch.uint8))
+
+
+REFERENCES = Path(__file__).parent / "data" / "references"
+
+
+@pytest.mark.skipif(not (REFERENCES / "index.json").is_file(), reason="no references generated")
+class TestReferenceFiles:
+    """The checked-in Mitsuba references are readable and agree with their index."""
+
+    def test_index_matches_files(self):
+        import json
+
+        index = json.loads((REFERENCES / "index.json").read_text())
+        assert index["references"], "index.json lists no references"
+        for name, rec in index["references"].items():
+            path = REFERENCES / rec["file"]
+            layers = read_exr(path)
+            assert set(layers) == {"color", "stderr"}, name
+            for layer in layers.values():
+                assert layer.shape == (rec["height"], rec["width"], 3), name
+                assert np.isfinite(layer).all() and (layer >= 0).all(), name
+            meta = read_exr_metadata(path)
+            assert meta["max_depth"] == rec["max_depth"] and meta["spp"] == rec["spp"], name
+            assert meta["compression"] == OpenEXR.ZIP_COMPRESSION, name
+            assert rec["spp"] == rec["passes"] * rec["spp_per_pass"], name
+            assert layers["stderr"].mean() == pytest.approx(rec["mean_stderr"], rel=1e-3), name
