@@ -365,6 +365,8 @@ def _mi_cfg(mi, cfg):
     if isinstance(cfg, dict):
         if cfg.get("type") == "bitmap":
             out = {k: v for k, v in cfg.items() if k != "data"}
+            if "to_uv" in out:
+                out["to_uv"] = mi.ScalarTransform4f(np.asarray(out["to_uv"], dtype=np.float64))
             return dict(out, bitmap=mi.Bitmap(np.ascontiguousarray(cfg["data"], dtype=np.float32)), raw=True)
         return {k: _mi_cfg(mi, v) for k, v in cfg.items()}
     return cfg
@@ -391,7 +393,7 @@ def test_eval_pdf_match_mitsuba(mi, name):
     ctx = mi.BSDFContext()
     f_mi, p_mi = np.zeros((n, 3)), np.zeros(n)
     for j in range(n):
-        si = _mi_si(mi, wo[j], (uv[j, 0], 1.0 - uv[j, 1]))  # our v is Mitsuba's 1 - v (see texture.py)
+        si = _mi_si(mi, wo[j], uv[j])
         f_mi[j] = np.array(mb.eval(ctx, si, mi.Vector3f(*wi[j])))
         p_mi[j] = mb.pdf(ctx, si, mi.Vector3f(*wi[j]))
     b = bsdf_of(cfg, n, uv=torch.from_numpy(uv))
@@ -427,11 +429,14 @@ def test_sample_match_mitsuba(mi, name):
 def test_texture_lookup_matches_mitsuba(mi):
     rng = np.random.default_rng(2)
     uv = rng.uniform(-1.5, 2.5, (60, 2))
+    to_uv = [[2.0, 0.5, 0, 0.1], [-0.3, 1.5, 0, 0.7], [0, 0, 1, 0], [0, 0, 0, 1]]
     for filt in ("bilinear", "nearest"):
         for wrap in ("repeat", "clamp", "mirror"):
             cfg = {"type": "bitmap", "data": TEX, "filter_type": filt, "wrap_mode": wrap}
+            if wrap == "repeat":
+                cfg["to_uv"] = to_uv
             tex = mi.load_dict(_mi_cfg(mi, cfg))
-            ref = np.array([np.array(tex.eval(_mi_si(mi, (0, 0, 1), (u, 1 - v)))) for u, v in uv])
+            ref = np.array([np.array(tex.eval(_mi_si(mi, (0, 0, 1), (u, v)))) for u, v in uv])
             ours = MaterialTable([{"type": "diffuse", "reflectance": cfg}], dtype=F64).gather(
                 torch.zeros(len(uv), dtype=torch.int64), torch.from_numpy(uv)).diffuse.numpy()
             np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-6, err_msg=f"{filt}/{wrap}")

@@ -43,12 +43,14 @@ _TYPES = tuple(_KEYS) + ("twosided",)
 
 @dataclass
 class TextureSpec:
-    """A validated bitmap: (H, W, C) float64 ``data``, ``filter_type``, ``wrap_mode``, ``mean``."""
+    """A validated bitmap: (H, W, 3) float64 ``data``, ``filter_type``, ``wrap_mode``, luminance
+    ``mean`` and an optional (3, 3) ``to_uv`` affine matrix."""
 
     data: np.ndarray
     filter_type: str
     wrap_mode: str
     mean: float
+    to_uv: np.ndarray | None = None
 
 
 Spectrum = Any  # tuple[float, float, float] | TextureSpec
@@ -165,7 +167,7 @@ def _spectrum(ctx: _Ctx, d: dict, key: str, default, nonneg: bool = False) -> Sp
 
 def _bitmap(ctx: _Ctx, v: dict) -> TextureSpec:
     for k in v:
-        if k not in ("type", "data", "filter_type", "wrap_mode", "raw", "filename", "id", "name"):
+        if k not in ("type", "data", "filter_type", "wrap_mode", "raw", "filename", "format", "to_uv", "id", "name"):
             raise ctx.error(k, "unsupported bitmap parameter")
     if "data" not in v:
         raise ctx.error("data", "missing (expected an (H, W, 3) float array)")
@@ -186,7 +188,24 @@ def _bitmap(ctx: _Ctx, v: dict) -> TextureSpec:
     d3 = data[..., None] if data.ndim == 2 else data[..., :3]
     d3 = np.repeat(d3, 3, axis=-1) if d3.shape[-1] == 1 else d3
     mean = float((d3 @ np.asarray([0.212671, 0.715160, 0.072169])).mean())
-    return TextureSpec(d3, filt, wrap, mean)
+    return TextureSpec(d3, filt, wrap, mean, _to_uv(ctx, v.get("to_uv")))
+
+
+def _to_uv(ctx: _Ctx, m: Any) -> np.ndarray | None:
+    """Mitsuba's ``to_uv``: a 4x4 matrix whose rows / columns 0, 1, 3 act on (u, v, 1); or 3x3."""
+    if m is None:
+        return None
+    if hasattr(m, "matrix"):  # a Mitsuba / Dr.Jit transform object
+        m = m.matrix
+    try:
+        a = np.asarray(m, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ctx.expected("to_uv", "a 4x4 or 3x3 matrix", m) from None
+    if a.shape == (4, 4):
+        a = a[np.ix_([0, 1, 3], [0, 1, 3])]
+    if a.shape != (3, 3) or not np.all(np.isfinite(a)):
+        raise ctx.expected("to_uv", "a finite 4x4 or 3x3 matrix", m)
+    return a
 
 
 def _mean(s: Spectrum) -> float:

@@ -114,7 +114,7 @@ class MaterialTable:
                 v = getattr(s, name)
                 if isinstance(v, TextureSpec):
                     idx.append(len(self.textures))
-                    self.textures.append(BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt))
+                    self.textures.append(BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
                     setattr(s, name, (0.0, 0.0, 0.0))
                 else:
                     idx.append(-1)

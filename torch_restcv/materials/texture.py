@@ -16,11 +16,16 @@
    * - wrap_mode
      - ``"repeat"`` | ``"clamp"`` | ``"mirror"``
      - Behaviour outside [0, 1]^2 (Default: ``"repeat"``).
+   * - to_uv
+     - 4x4 (or 3x3) nested list
+     - Affine transform of the texture coordinates; as Mitsuba, rows/columns 0, 1 and 3 of a 4x4
+       matrix act on ``(u, v, 1)`` (Default: identity).
 
-UV convention: ``uv`` is the mesh-file texture coordinate, ``v`` pointing up. As in Mitsuba
-(whose mesh loaders store ``1 - v``), texel column ``x = u W`` and row ``y = (1 - v) H`` with row 0
-at the top of the image; bilinear filtering puts texel centres at ``+0.5``. Our ``uv = (u, v)``
-therefore reads what Mitsuba's ``bitmap`` returns for ``si.uv = (u, 1 - v)``.
+UV convention: ``uv`` is Mitsuba's surface-interaction ``si.uv`` (what the scene loader stores:
+OBJ files get ``v -> 1 - v`` on load, as in Mitsuba). Row 0 of ``data`` is the top row of the
+image and sits at ``v = 0``: texel column ``x = u W``, row ``y = v H``; bilinear filtering puts
+texel centres at ``+0.5``. This is exactly what Mitsuba's ``bitmap.eval(si)`` computes (checked
+in ``tests/test_materials.py``); in terms of the file's ``v`` it is row ``(1 - v_file) H``.
 """
 from __future__ import annotations
 
@@ -45,6 +50,7 @@ class BitmapTexture:
         filter_type: one of :data:`FILTERS`.
         wrap_mode: one of :data:`WRAP_MODES`.
         device, dtype: where the texels live.
+        to_uv: optional (3, 3) affine matrix acting on ``(u, v, 1)``.
 
     Attributes:
         data: (H, W, 3) texels.
@@ -53,7 +59,7 @@ class BitmapTexture:
     """
 
     def __init__(self, data, filter_type: str = "bilinear", wrap_mode: str = "repeat",
-                 device="cpu", dtype=torch.float32):
+                 device="cpu", dtype=torch.float32, to_uv=None):
         arr = np.asarray(data, dtype=np.float64)
         if arr.ndim == 2:
             arr = arr[..., None]
@@ -66,11 +72,15 @@ class BitmapTexture:
         self.wrap_mode = wrap_mode
         self.mean = float((arr @ np.asarray(_LUMINANCE)).mean())
         self.data = torch.as_tensor(arr, dtype=dtype, device=device).contiguous()
+        self.to_uv = None if to_uv is None else torch.as_tensor(np.asarray(to_uv, np.float64)[:2], dtype=dtype,
+                                                                device=device)
 
     def to(self, device=None, dtype=None) -> "BitmapTexture":
         out = object.__new__(BitmapTexture)
         out.__dict__.update(self.__dict__)
         out.data = self.data.to(device=device, dtype=dtype or self.data.dtype)
+        if self.to_uv is not None:
+            out.to_uv = self.to_uv.to(device=device, dtype=dtype or self.data.dtype)
         return out
 
     def _wrap(self, i: torch.Tensor, n: int) -> torch.Tensor:
@@ -94,9 +104,12 @@ class BitmapTexture:
         Returns:
             (N, 3) texel values in the texture's dtype.
         """
-        uv = torch.nan_to_num(uv.to(self.data.dtype), nan=0.0, posinf=0.0, neginf=0.0).clamp(-1e6, 1e6)
+        uv = uv.to(self.data.dtype)
+        if self.to_uv is not None:
+            uv = uv @ self.to_uv[:, :2].T + self.to_uv[:, 2]
+        uv = torch.nan_to_num(uv, nan=0.0, posinf=0.0, neginf=0.0).clamp(-1e6, 1e6)
         x = uv[:, 0] * self.width
-        y = (1.0 - uv[:, 1]) * self.height
+        y = uv[:, 1] * self.height
         if self.filter_type == "nearest":
             return self._fetch(torch.floor(x).long(), torch.floor(y).long())
         # Bilinear, texel centres at +0.5
