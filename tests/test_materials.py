@@ -170,6 +170,18 @@ class TestAPI:
                 for t in (s.wi, s.weight, s.pdf, f, p, b.albedo(w)):
                     assert torch.isfinite(t).all()
 
+    def test_unit_texture_orientation_and_where(self):
+        # Row 0 of the image (red) is at v = 0, as in Mitsuba's si.uv convention
+        data = np.zeros((2, 1, 3), np.float32)
+        data[0, 0, 0] = data[1, 0, 2] = 1.0
+        table = MaterialTable([{"type": "diffuse", "reflectance": {"type": "bitmap", "data": data,
+                                                                   "filter_type": "nearest"}}, {"type": "diffuse"}])
+        assert table.has_textures
+        b = table.gather(torch.tensor([0, 0, 1]), torch.tensor([[0.5, 0.25], [0.5, 0.75], [0.5, 0.5]]))
+        assert b.diffuse.tolist() == [[1, 0, 0], [0, 0, 1], [0.5, 0.5, 0.5]]
+        picked = b.where(torch.tensor([True, False, False]), b[torch.tensor([2, 2, 2])])
+        assert picked.diffuse.tolist() == [[1, 0, 0], [0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]
+
     def test_roughness_delta_flags(self):
         table = MaterialTable([CONFIGS[k] for k in ("diffuse", "rc_ggx", "rc_ggx_aniso", "conductor", "rp_ggx",
                                                      "plastic", "dielectric")])
@@ -254,7 +266,7 @@ def test_pdf_integrates_to_sampled_mass(name, theta):
 @pytest.mark.parametrize("name", ["diffuse", "rc_ggx", "rc_beckmann", "rc_ggx_aniso", "rc_beckmann_aniso_dcos",
                                   "rc_ggx_dcos", "rp_ggx", "rp_beckmann_nonlinear", "plastic", "twosided_two"])
 def test_chi2_sample_matches_pdf(name):
-    from scipy.stats import chi2
+    chi2 = pytest.importorskip("scipy.stats").chi2
     n, n_cos, n_phi, sub = 100_000, 16, 32, 8
     wo = wo_at(50.0, n) * (torch.tensor([1, 1, -1.0], dtype=F64) if name.startswith("twosided") else 1)
     b = bsdf_of(CONFIGS[name], n)

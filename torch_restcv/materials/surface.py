@@ -107,12 +107,19 @@ class SurfaceBSDF:
 
         Both must come from the same :class:`MaterialTable` (they share ``tables``).
         """
+        a, b = self._with_back(other), other._with_back(self)
+
         def pick(name, t):
-            o = getattr(other, name)
+            o = getattr(b, name)
             return torch.where(mask.reshape(mask.shape + (1,) * (t.dim() - 1)), t, o)
-        if (self.back is None) != (other.back is None):
-            raise ValueError("SurfaceBSDF.where: both batches must (not) carry back-side parameters")
-        return self._replace(pick, lambda b: b.where(mask, other.back))
+        return a._replace(pick, lambda bk: bk.where(mask, b.back))
+
+    def _with_back(self, other: "SurfaceBSDF") -> "SurfaceBSDF":
+        """``self``, given (unused) back-side parameters if ``other`` has them, so both match."""
+        if self.back is not None or other.back is None:
+            return self
+        front = dataclasses.replace(self, back=None, has_back=None, _kinds=None)
+        return dataclasses.replace(front, back=front, has_back=torch.zeros_like(self.twosided))
 
     def to(self, device=None, dtype=None) -> "SurfaceBSDF":
         """Move to ``device``; floating fields cast to ``dtype`` when given."""
