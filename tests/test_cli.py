@@ -1,0 +1,86 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from torch_restcv.cli import main
+from torch_restcv.errors import ConfigError
+from torch_restcv.jobs import apply_overrides, load_job
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _job(tmp_path, **over):
+    data = {"scene": "builtin:cornell_box", "render": {"method": "pt", "width": 16, "height": 12, "spp": 2, "max_depth": 3},
+            "output": {"dir": str(tmp_path / "out")}}
+    data.update(over)
+    p = tmp_path / "job.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def test_render_writes_exr_png_and_config(tmp_path):
+    from torch_restcv.io import read_exr
+
+    assert main(["render", str(_job(tmp_path)), "--set", "render.spp=3", "-q"]) == 0
+    out = tmp_path / "out"
+    exr = out / "cornell_box_pt_0000.exr"
+    assert exr.exists() and (out / "cornell_box_pt_0000.png").exists()
+    layers = read_exr(exr)
+    assert layers["color"].shape == (12, 16, 3) and layers["depth"].shape == (12, 16, 1)
+    assert np.isfinite(layers["color"]).all() and layers["color"].mean() > 0
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["render"]["spp"] == 3 and "git" in cfg["_run"]
+    assert not list(out.glob("*.tmp*")), "temporary files left behind"
+
+
+def test_reference_command(tmp_path):
+    assert main(["reference", str(_job(tmp_path)), "--spp", "8", "-q"]) == 0
+    assert (tmp_path / "out" / "cornell_box_reference_8spp.exr").exists()
+
+
+def test_info_prints_features(capsys):
+    from torch_restcv.scene import cornell_box_dict  # noqa: F401  (the info command takes files)
+
+    scene = REPO.parent / "shared" / "scenes" / "cornell-box" / "scene.xml"
+    if not scene.exists():
+        pytest.skip("shared scenes not available")
+    assert main(["info", str(scene)]) == 0
+    out = capsys.readouterr().out
+    assert '"triangles"' in out and '"emissive_triangles": 2' in out
+
+
+@pytest.mark.parametrize("override,field", [("render.spp=-1", "render.spp"), ("render.method=nope", "render.method"),
+                                            ("render.bogus=1", "render.bogus"), ("frames=0", "frames")])
+def test_bad_config_names_field(tmp_path, capsys, override, field):
+    assert main(["render", str(_job(tmp_path)), "--set", override, "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "job.yaml" in err and field in err
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").glob("*.exr"))
+
+
+def test_missing_config_and_scene(tmp_path, capsys):
+    assert main(["render", str(tmp_path / "nope.yaml")]) == 2
+    assert "nope.yaml" in capsys.readouterr().err
+    assert main(["render", str(_job(tmp_path, scene="missing/scene.xml")), "-q"]) == 2
+    assert "scene.xml" in capsys.readouterr().err
+
+
+def test_overrides_parse_yaml_values():
+    d = apply_overrides({"render": {"spp": 1}}, ["render.spp=4", "render.jitter=true", "output.dir=x/y"])
+    assert d == {"render": {"spp": 4, "jitter": True}, "output": {"dir": "x/y"}}
+    with pytest.raises(ConfigError):
+        apply_overrides({}, ["novalue"])
+
+
+def test_shipped_configs_validate():
+    for p in sorted((REPO / "configs").glob("*.yaml")):
+        load_job(p)
+
+
+def test_module_entry_point_help():
+    r = subprocess.run([sys.executable, "-m", "torch_restcv", "--help"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "render" in r.stdout and "reference" in r.stdout

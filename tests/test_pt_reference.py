@@ -1,0 +1,88 @@
+"""Our ``pt`` against converged Mitsuba 3 references (tests/data/references, scripts/make_references.py).
+
+A bias test, not a "looks close" threshold: for each reference we render an independent estimate
+with a known per-pixel variance (``render_reference``: spread between independent passes) and form
+z-scores of the difference, using both images' standard errors. Pixels are aggregated into blocks
+(sums over B x B pixels are close to Gaussian even where single pixels are heavy-tailed), and we
+require every block and the whole image to agree within bounds derived from those standard errors.
+Primary rays are jittered (box filter), as Mitsuba's film integrates over the pixel.
+"""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torch_restcv as trc
+from torch_restcv.io import read_exr, read_exr_metadata
+
+from conftest import DATA, SHARED_SCENES
+
+REFS = DATA / "references"
+
+# name -> our spp for the test (kept small enough for a 2-core CI; Mitsuba's side has 10^4-10^5 spp)
+CASES = {
+    "cornell-diffuse": 512,
+    "cornell-glossy": 512,
+    "cornell-plastic": 512,
+    "cornell-box": 512,
+    "veach-mis-tess": 512,
+    "veach-mis-colorized-tess": 512,
+    "veach-ajar": 128,
+    "staircase": 128,
+    "bathroom": 128,
+}
+
+
+def _meta(name: str) -> dict:
+    path = REFS / f"{name}.exr"
+    if not path.exists():
+        pytest.skip(f"reference {path.name} not generated")
+    return json.loads(read_exr_metadata(path)["reference"])
+
+
+def _load(meta: dict):
+    if meta["source_kind"] == "builtin":
+        variant = meta["name"].split("-", 1)[1]
+        return trc.scenes.cornell_box(variant, width=meta["width"], height=meta["height"], max_depth=meta["max_depth"])
+    rel = meta["source"].split("shared/scenes/", 1)[1]
+    path = SHARED_SCENES / rel
+    if not path.exists():
+        pytest.skip(f"shared scene {rel} not available")
+    return trc.load_scene(str(path), resx=meta["width"], resy=meta["height"])
+
+
+def block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
+    """z-scores of block sums of ``diff`` (H, W, 3) with per-pixel variances ``var``, per channel."""
+    H, W, C = diff.shape
+    hb, wb = H // block, W // block
+    d = diff[: hb * block, : wb * block].reshape(hb, block, wb, block, C).sum((1, 3))
+    v = var[: hb * block, : wb * block].reshape(hb, block, wb, block, C).sum((1, 3))
+    ok = v > 0
+    return d[ok] / np.sqrt(v[ok])
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_pt_matches_mitsuba(name):
+    meta = _meta(name)
+    ref = read_exr(REFS / f"{name}.exr")
+    scene = _load(meta)
+    cfg = trc.RenderConfig(method="pt", width=meta["width"], height=meta["height"], max_depth=meta["max_depth"],
+                           jitter=True, seed=1234, aovs=[])
+    ours = trc.render_reference(scene, cfg, spp=CASES[name], passes=64)
+    assert ours.stats["passes"] >= 32
+    m = ours.color.numpy().astype(np.float64)
+    assert np.isfinite(m).all()
+    var = ours.variance.numpy().astype(np.float64) + ref["stderr"].astype(np.float64) ** 2
+    diff = m - ref["color"].astype(np.float64)
+    # Whole image: the sum of all pixels agrees within 4 standard errors.
+    z_all = diff.sum() / math.sqrt(var.sum())
+    assert abs(z_all) < 4.0, f"{name}: image total differs by {z_all:.2f} standard errors"
+    # Blocks of 8x8 pixels: no block beyond 4.5 sigma (Bonferroni over <= 200 blocks: false alarm < 0.2%),
+    # and the block z-scores have unit spread (a wrong material region would inflate it).
+    z = block_z(diff, var, 8)
+    worst = float(np.abs(z).max())
+    assert worst < 4.5, f"{name}: worst 8x8 block differs by {worst:.2f} standard errors"
+    assert float(np.mean(z ** 2)) < 1.0 + 5.0 * math.sqrt(2.0 / z.size) + 0.25, f"{name}: block z spread {np.mean(z**2):.2f}"

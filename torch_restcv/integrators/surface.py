@@ -1,0 +1,77 @@
+"""Surface interactions: from Embree hit records to shading-ready tensors.
+
+``SceneGeometry`` holds the scene's per-triangle tensors on the render device (plus the unit winding
+normals) and turns a :class:`~torch_restcv.accel.Hit` into a :class:`SurfaceInteraction`.
+Positions are re-evaluated from the barycentrics (more accurate than ``o + t d`` in float32).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from ..accel import Hit
+from ..scene.scene import Scene
+
+__all__ = ["SceneGeometry", "SurfaceInteraction"]
+
+
+@dataclass
+class SurfaceInteraction:
+    """A ray-surface hit. Shapes: (N, 3) vectors, (N, 2) uvs, (N,) scalars.
+
+    Attributes:
+        p: hit position.  ng: unit geometric (winding) normal.  ns: unit shading normal.
+        uv: texture coordinates.  t: ray distance.  prim: triangle index.  material: material index.
+        emission: radiance emitted on the winding side (zero when not an emitter).
+    """
+
+    p: torch.Tensor
+    ng: torch.Tensor
+    ns: torch.Tensor
+    uv: torch.Tensor
+    t: torch.Tensor
+    prim: torch.Tensor
+    material: torch.Tensor
+    emission: torch.Tensor
+
+    def __getitem__(self, idx) -> "SurfaceInteraction":
+        return SurfaceInteraction(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+
+
+class SceneGeometry:
+    """Per-triangle scene tensors on ``device``.
+
+    Shapes: vertices (T, 3, 3), normals (T, 3, 3), uvs (T, 3, 2), face_normal (T, 3),
+    material_id (T,), emission (T, 3).
+    """
+
+    def __init__(self, scene: Scene, device: torch.device | str):
+        self.vertices = scene.vertices.to(device, torch.float32)
+        self.normals = scene.normals.to(device, torch.float32)
+        self.uvs = scene.uvs.to(device, torch.float32)
+        self.material_id = scene.material_id.to(device, torch.int64)
+        self.emission = scene.emission.to(device, torch.float32)
+        e1 = self.vertices[:, 1] - self.vertices[:, 0]
+        e2 = self.vertices[:, 2] - self.vertices[:, 0]
+        cr = torch.cross(e1, e2, dim=-1)
+        self.face_normal = cr / torch.linalg.norm(cr, dim=-1, keepdim=True).clamp_min(1e-30)
+        self.has_emitters = bool((self.emission.amax(dim=-1) > 0).any())
+
+    def interaction(self, hit: Hit) -> SurfaceInteraction:
+        """Interaction records for the *valid* hits of ``hit`` (callers filter ``hit.valid`` first)."""
+        prim = hit.prim
+        b1, b2 = hit.bary[:, 0:1], hit.bary[:, 1:2]
+        b0 = 1.0 - b1 - b2
+        v = self.vertices[prim]
+        p = v[:, 0] * b0 + v[:, 1] * b1 + v[:, 2] * b2
+        n = self.normals[prim]
+        ns = n[:, 0] * b0 + n[:, 1] * b1 + n[:, 2] * b2
+        ng = self.face_normal[prim]
+        ns_len = torch.linalg.norm(ns, dim=-1, keepdim=True)
+        # Guard: degenerate interpolated normals (opposite corner normals) fall back to the face normal.
+        ns = torch.where(ns_len > 1e-6, ns / ns_len.clamp_min(1e-6), ng)
+        uvc = self.uvs[prim]
+        uv = uvc[:, 0] * b0 + uvc[:, 1] * b1 + uvc[:, 2] * b2
+        return SurfaceInteraction(p=p, ng=ng, ns=ns, uv=uv, t=hit.t, prim=prim,
+                                  material=self.material_id[prim], emission=self.emission[prim])

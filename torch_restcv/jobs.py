@@ -1,0 +1,122 @@
+"""Job configs for the CLI: which scene, how to render it, how many frames, where outputs go.
+
+A job file is YAML::
+
+    scene: builtin:cornell_box          # a path (relative to this file), or builtin:<name>[:variant]
+    scene_params: {}                    # XML <default> substitutions, e.g. {resx: 64}
+    render: {method: pt, width: 256, height: 256, spp: 16}   # RenderConfig fields
+    frames: 1
+    output: {dir: ../out/cornell_box, exr: true, png: true}
+
+``--set key.sub=value`` overrides any field (the value is parsed as YAML: ``--set render.spp=64``).
+"""
+from __future__ import annotations
+
+import copy
+import subprocess
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from .config import RenderConfig, parse_config
+from .errors import ConfigError
+
+__all__ = ["OutputConfig", "JobConfig", "load_job", "apply_overrides", "load_job_scene", "git_revision"]
+
+
+class OutputConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    dir: str = Field("out", description="Output folder (relative paths: relative to the current directory).")
+    name: str = Field("{scene}_{method}_{frame:04d}", description="File stem template; fields: scene, method, frame, spp.")
+    exr: bool = Field(True, description="Write a multi-layer EXR (colour + AOVs) per frame.")
+    png: bool = Field(True, description="Write a tone-mapped sRGB PNG preview per frame.")
+    exposure: float = Field(0.0, description="Exposure (stops) of the PNG preview.")
+
+
+class JobConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    scene: str = Field(..., description="Scene file (xml, obj, ply, gltf, glb, yaml) or builtin:cornell_box[:variant].")
+    scene_params: dict[str, Any] = Field(default_factory=dict, description="Substitutions for the scene's <default> parameters.")
+    render: RenderConfig = Field(default_factory=RenderConfig, description="Render settings.")
+    frames: int = Field(1, gt=0, description="Frames of the sequence to render.")
+    reference_spp: int = Field(4096, gt=0, description="Samples per pixel for `torch-restcv reference`.")
+    output: OutputConfig = Field(default_factory=OutputConfig, description="Where and what to write.")
+    base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
+
+
+def _set_path(d: dict, dotted: str, value: Any, source: str) -> None:
+    keys = dotted.split(".")
+    cur = d
+    for k in keys[:-1]:
+        nxt = cur.get(k)
+        if nxt is None:
+            nxt = cur[k] = {}
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"{source}: --set {dotted}: '{k}' is not a section")
+        cur = nxt
+    cur[keys[-1]] = value
+
+
+def apply_overrides(data: dict, overrides: list[str], source: str = "--set") -> dict:
+    """Apply ``key.sub=value`` strings (values parsed as YAML) to a plain config dict."""
+    out = copy.deepcopy(data)
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"{source}: expected key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{source}: {key}: cannot parse value {raw!r}: {e}") from None
+        _set_path(out, key.strip(), value, source)
+    return out
+
+
+def load_job(path: str | Path, overrides: list[str] | None = None) -> JobConfig:
+    """Read, override and validate a job file. Errors name the file and the field."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    data = apply_overrides(data, overrides or [], source=f"{path}: --set")
+    data.setdefault("base_dir", str(path.resolve().parent))
+    return parse_config(data, source=str(path), model=JobConfig)
+
+
+def load_job_scene(job: JobConfig, device: str | None = None):
+    """Load the job's scene (``builtin:`` names or a path relative to ``base_dir``)."""
+    from .scene import cornell_box, load_scene
+
+    dev = device or job.render.device
+    if job.scene.startswith("builtin:"):
+        parts = job.scene.split(":")
+        if parts[1] != "cornell_box":
+            raise ConfigError(f"scene: unknown built-in scene {parts[1]!r} (available: cornell_box)")
+        variant = parts[2] if len(parts) > 2 else "diffuse"
+        kw = {k: v for k, v in job.scene_params.items() if k in ("width", "height", "max_depth")}
+        try:
+            return cornell_box(variant, device=dev, **kw)
+        except ValueError as e:
+            raise ConfigError(f"scene: {e}") from None
+    p = Path(job.scene)
+    if not p.is_absolute() and job.base_dir:
+        cand = Path(job.base_dir) / p
+        p = cand if cand.exists() or not p.exists() else p
+    return load_scene(str(p), device=dev, **job.scene_params)
+
+
+def git_revision() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).resolve().parent).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None

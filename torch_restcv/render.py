@@ -1,0 +1,265 @@
+"""The public rendering API: ``Renderer(scene, cfg).render_frame()`` and ``render_reference``.
+
+A :class:`Renderer` owns everything that lives across frames (the Embree BVH, material tables,
+emitter sampler, the previous camera for motion vectors, and later the reservoirs). Each call to
+:meth:`Renderer.render_frame` renders the next frame of the sequence with RNG key (seed, frame).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from .accel import EmbreeIntersector
+from .config import RenderConfig
+from .errors import ConfigError
+from .integrators import PathTracer, RenderContext, SceneGeometry
+from .materials import MaterialTable
+from .numerics import GuardStats
+from .sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local
+from .scene.camera import generate_rays, project_to_film
+from .scene.scene import Camera, Scene
+
+__all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
+
+IMPLEMENTED_METHODS = ("pt",)
+
+
+@dataclass
+class Frame:
+    """One rendered frame. Images are float32, (H, W, C), on the renderer's device.
+
+    Attributes:
+        color: (H, W, 3) linear radiance.
+        aovs: ``albedo`` (H, W, 3), ``normal`` (H, W, 3) world-space shading normal, ``depth`` (H, W, 1)
+            ray distance to the primary hit, ``motion`` (H, W, 2) pixels from this frame to the previous
+            one. Pixels without a hit hold 0.
+        stats: per-stage timings in seconds (``time.*``), ``rays``, ``embree_seconds``, ``nonfinite``
+            (per guard site), ``frame``, ``spp``.
+        variance: (H, W, 3) variance of the mean estimate when known (``render_reference``), else None.
+    """
+
+    color: torch.Tensor
+    aovs: dict[str, torch.Tensor] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
+    variance: torch.Tensor | None = None
+
+    def layers(self) -> dict[str, torch.Tensor]:
+        """All image layers by name (for EXR output): color, the AOVs and ``variance`` when present."""
+        out = {"color": self.color, **self.aovs}
+        if self.variance is not None:
+            out["variance"] = self.variance
+        return out
+
+
+class Renderer:
+    """Renders frames of ``scene`` with the settings of ``cfg``.
+
+    Args:
+        scene: a loaded :class:`~torch_restcv.scene.Scene`.
+        cfg: a :class:`~torch_restcv.config.RenderConfig` (or a dict of its fields).
+
+    Example:
+        >>> import torch_restcv as trc
+        >>> r = trc.Renderer(trc.scenes.cornell_box(width=16, height=16), trc.RenderConfig(spp=1))
+        >>> r.render_frame().color.shape
+        torch.Size([16, 16, 3])
+    """
+
+    def __init__(self, scene: Scene, cfg: RenderConfig | dict | None = None):
+        if cfg is None:
+            cfg = RenderConfig()
+        elif isinstance(cfg, dict):
+            from .config import parse_config
+
+            cfg = parse_config(cfg)
+        if cfg.method not in IMPLEMENTED_METHODS:
+            raise ConfigError(f"method: {cfg.method!r} is not available in this version (available: {', '.join(IMPLEMENTED_METHODS)})")
+        self.cfg = cfg
+        self.device = torch.device(cfg.device)
+        self.scene = scene
+        self.width = int(cfg.width or scene.camera.width)
+        self.height = int(cfg.height or scene.camera.height)
+        md = cfg.max_depth if cfg.max_depth is not None else (scene.max_depth if scene.max_depth is not None else 8)
+        self.max_depth = int(md)
+        t0 = time.perf_counter()
+        geometry = SceneGeometry(scene, self.device)
+        materials = MaterialTable(scene.materials, names=scene.material_names, device=self.device)
+        emitters = EmitterSampler(geometry.vertices, geometry.emission)
+        intersector = EmbreeIntersector(geometry.vertices, threads=cfg.threads)
+        env = None if scene.env_radiance is None else scene.env_radiance.to(self.device, torch.float32)
+        self.ctx = RenderContext(geometry=geometry, materials=materials, emitters=emitters,
+                                 intersector=intersector, env_radiance=env, device=self.device)
+        self.build_seconds = time.perf_counter() - t0
+        self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
+        self.frame_index = 0
+        self._prev_camera: Camera | None = None
+        self.camera = scene.camera
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the sequence: next frame is frame 0 again, with no temporal history."""
+        self.frame_index = 0
+        self._prev_camera = None
+
+    def set_camera(self, camera: Camera) -> None:
+        """Use ``camera`` from the next frame on (the previous one is kept for motion vectors)."""
+        self.camera = camera
+
+    def render_frame(self, frame: int | None = None) -> Frame:
+        """Render the next frame of the sequence (or frame ``frame``, which also moves the sequence)."""
+        if frame is not None:
+            self.frame_index = int(frame)
+        out = self._render(self.frame_index, self.cfg.spp)
+        self._prev_camera = self.camera
+        self.frame_index += 1
+        return out
+
+    # ------------------------------------------------------------------------------------------
+    def _render(self, frame: int, spp: int) -> Frame:
+        ctx, dev = self.ctx, self.device
+        ctx.timings.clear()
+        ray_count0, embree_s0 = ctx.intersector.stats["rays"], ctx.intersector.stats["seconds"]
+        guards = GuardStats()
+        sampler = Sampler(self.cfg.seed, frame)
+        W, H = self.width, self.height
+        npix = W * H
+        t_start = time.perf_counter()
+
+        # ---- Primary rays (V-buffer at the pixel centres) ------------------------------------
+        t0 = time.perf_counter()
+        pixel = torch.arange(npix, device=dev, dtype=torch.int64)
+        centre = torch.stack([(pixel % W).float() + 0.5, (pixel // W).float() + 0.5], dim=-1)
+        o_c, d_c = generate_rays(self.camera, centre, W, H)
+        hit_c = ctx.intersector.intersect(o_c, d_c)
+        ctx.timed("primary", t0)
+
+        # ---- Paths, spp samples per pixel (one wavefront of npix * spp paths) -------------------
+        t0 = time.perf_counter()
+        color = torch.zeros(npix, 3, device=dev)
+        # Samples are traced in chunks of about 2^20 paths to bound memory.
+        per_chunk = max(1, (1 << 20) // max(npix, 1))
+        for s0 in range(0, spp, per_chunk):
+            k = min(per_chunk, spp - s0)
+            pix = pixel.repeat(k)
+            smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
+            if self.cfg.jitter:
+                u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
+                xy = torch.stack([(pix % W).float(), (pix // W).float()], dim=-1) + u
+                o, d = generate_rays(self.camera, xy, W, H)
+                hit = ctx.intersector.intersect(o, d)
+            else:
+                o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
+                hit = type(hit_c)(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1),
+                                  valid=hit_c.valid.repeat(k))
+            L = self.tracer.trace(o, d, hit, pix, smp, sampler, guards).radiance
+            color += L.view(k, npix, 3).sum(0)
+        color /= spp
+        ctx.timed("paths", t0)
+
+        # ---- Auxiliary buffers at the primary hit ---------------------------------------------
+        t0 = time.perf_counter()
+        aovs = self._aovs(hit_c, d_c)
+        ctx.timed("aovs", t0)
+
+        stats: dict[str, Any] = {f"time.{k}": v for k, v in ctx.timings.items()}
+        stats["time.total"] = time.perf_counter() - t_start
+        stats["rays"] = ctx.intersector.stats["rays"] - ray_count0
+        stats["embree_seconds"] = ctx.intersector.stats["seconds"] - embree_s0
+        stats["nonfinite"] = guards.as_dict()
+        stats["frame"] = frame
+        stats["spp"] = spp
+        return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
+
+    def _aovs(self, hit, d) -> dict[str, torch.Tensor]:
+        ctx, dev, W, H = self.ctx, self.device, self.width, self.height
+        wanted = set(self.cfg.aovs)
+        out: dict[str, torch.Tensor] = {}
+        if not wanted:
+            return out
+        npix = W * H
+        valid = hit.valid
+        idx = torch.nonzero(valid).flatten()
+        from .accel import Hit
+
+        si = ctx.geometry.interaction(Hit(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=valid[idx]))
+        if "albedo" in wanted:
+            s, t = coordinate_system(si.ns)
+            wo = to_local(-d[idx], s, t, si.ns)
+            alb = torch.zeros(npix, 3, device=dev)
+            alb[idx] = ctx.materials.gather(si.material, si.uv).albedo(wo).to(torch.float32)
+            out["albedo"] = alb.view(H, W, 3)
+        if "normal" in wanted:
+            nrm = torch.zeros(npix, 3, device=dev)
+            nrm[idx] = si.ns
+            out["normal"] = nrm.view(H, W, 3)
+        if "depth" in wanted:
+            dep = torch.zeros(npix, 1, device=dev)
+            dep[idx, 0] = si.t
+            out["depth"] = dep.view(H, W, 1)
+        if "motion" in wanted:
+            mv = torch.zeros(npix, 2, device=dev)
+            prev = self._prev_camera
+            if prev is not None and prev is not self.camera:
+                xy_prev, front = project_to_film(prev, si.p, W, H)
+                pix = idx
+                xy_cur = torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], dim=-1)
+                mv[idx] = torch.where(front.unsqueeze(-1), xy_prev - xy_cur, torch.zeros_like(xy_cur))
+            out["motion"] = mv.view(H, W, 2)
+        return out
+
+
+def render_reference(scene: Scene, cfg: RenderConfig | dict | None = None, spp: int = 4096,
+                     batch_spp: int | None = None, passes: int | None = None, progress: bool = False) -> Frame:
+    """Converged path-traced image: the mean of independent ``pt`` passes, same conventions as frames.
+
+    The passes use frame keys 2^30 + i (never used by sequences), so a reference is independent of
+    any rendered sequence with the same seed. ``frame.variance`` holds the per-pixel variance of the
+    returned mean (from the spread between passes), for statistical tests.
+
+    Args:
+        spp: total samples per pixel.
+        batch_spp: samples per pass (default: enough for ~2^20 paths per pass, at least 16 passes).
+        passes: number of passes instead (``batch_spp = spp // passes``); more passes give a better
+            variance estimate for heavy-tailed images.
+    """
+    if cfg is None:
+        cfg = RenderConfig()
+    elif isinstance(cfg, dict):
+        from .config import parse_config
+
+        cfg = parse_config(cfg)
+    cfg = cfg.model_copy(update={"method": "pt"})
+    r = Renderer(scene, cfg)
+    npix = r.width * r.height
+    if passes is not None:
+        batch_spp = max(1, spp // max(1, int(passes)))
+    if batch_spp is None:
+        batch_spp = max(1, min(spp // 16 if spp >= 16 else 1, max(1, (1 << 20) // npix)))
+    passes = max(1, -(-spp // batch_spp))
+    it = range(passes)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="reference", unit="pass")
+    mean = m2 = None
+    stats: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    for i in it:
+        f = r._render((1 << 30) + i, batch_spp)
+        x = f.color.double()
+        if mean is None:
+            mean, m2 = x.clone(), torch.zeros_like(x)
+            first = f
+        else:  # Welford's running mean / sum of squared deviations
+            delta = x - mean
+            mean += delta / (i + 1)
+            m2 += delta * (x - mean)
+        for k, v in f.stats.items():
+            if k.startswith("time.") or k in ("rays", "embree_seconds"):
+                stats[k] = stats.get(k, 0.0) + v
+    var_of_mean = (m2 / max(passes - 1, 1) / passes) if passes > 1 else torch.full_like(mean, float("nan"))
+    stats.update({"spp": passes * batch_spp, "passes": passes, "time.total": time.perf_counter() - t0})
+    return Frame(color=mean.float(), aovs=first.aovs, stats=stats, variance=var_of_mean.float())
