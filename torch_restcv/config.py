@@ -35,6 +35,12 @@ class RenderConfig(BaseModel):
     aovs: list[Literal["albedo", "normal", "depth", "motion"]] = Field(
         default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce.")
 
+    def __init__(self, **data):
+        try:
+            super().__init__(**data)
+        except ValidationError as e:
+            raise ConfigError(format_validation_error(e, "RenderConfig")) from None
+
     @field_validator("device")
     @classmethod
     def _check_device(cls, v: str) -> str:
@@ -49,14 +55,18 @@ class RenderConfig(BaseModel):
         return v
 
 
+def format_validation_error(e: ValidationError, source: str) -> str:
+    """One line per bad field: ``source: key.path: what was expected (got value)``."""
+    lines = []
+    for err in e.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "<root>"
+        lines.append(f"{source}: {loc}: {err['msg']} (got {err.get('input')!r})")
+    return "\n".join(lines)
+
+
 def parse_config(data: dict, source: str = "<config>", model=RenderConfig):
     """Validate ``data`` into ``model``; raise :class:`ConfigError` naming ``source`` and each bad field."""
     try:
         return model.model_validate(data)
     except ValidationError as e:
-        lines = []
-        for err in e.errors():
-            loc = ".".join(str(p) for p in err["loc"]) or "<root>"
-            got = err.get("input")
-            lines.append(f"{source}: {loc}: {err['msg']} (got {got!r})")
-        raise ConfigError("\n".join(lines)) from None
+        raise ConfigError(format_validation_error(e, source)) from None

@@ -87,37 +87,34 @@ class PathTracer:
             return PathOutput(L)
         # ---- Loop state, one row per live path --------------------------------------------------
         lane = torch.arange(n, device=dev)                 # row of L this path writes to
+        key = sampler.key(pixel, sample)                   # RNG stream of the path
         beta = torch.ones(n, 3, device=dev)                # path throughput
         eta = torch.ones(n, device=dev)                    # accumulated relative IOR (for RR)
         prev_pdf = torch.ones(n, device=dev)               # solid-angle pdf of the last BSDF sample
         prev_delta = torch.ones(n, dtype=torch.bool, device=dev)  # camera ray counts as delta (MIS w = 1)
-        pix = pixel
-        smp = sample if isinstance(sample, int) else sample.clone()
+        uniform = sampler.uniform
         depth = 0
         while True:
             # ---- Environment on misses (no environment sampling yet: BSDF sampling only, w = 1) ----
             if ctx.env_radiance is not None:
                 miss = ~hit.valid
                 L.index_add_(0, lane[miss], beta[miss] * ctx.env_radiance)
-            keep = hit.valid
-            lane, beta, eta, prev_pdf, prev_delta, d, pix = (x[keep] for x in (lane, beta, eta, prev_pdf, prev_delta, d, pix))
-            if not isinstance(smp, int):
-                smp = smp[keep]
-            if lane.numel() == 0:
+            # Compaction with one index vector (boolean masks would redo a nonzero per tensor).
+            keep = torch.nonzero(hit.valid).flatten()
+            if keep.numel() == 0:
                 break
-            h = Hit(t=hit.t[keep], prim=hit.prim[keep], bary=hit.bary[keep], valid=hit.valid[keep])
-            si = ctx.geometry.interaction(h)
+            lane, key, beta, eta, prev_pdf, prev_delta, d = (x[keep] for x in (lane, key, beta, eta, prev_pdf, prev_delta, d))
+            si = ctx.geometry.interaction(Hit(t=hit.t[keep], prim=hit.prim[keep], bary=hit.bary[keep], valid=None))
 
             # ---- Emission of the hit surface, MIS-weighted against emitter sampling --------------
             if ctx.geometry.has_emitters:
                 cos_l = -(si.ng * d).sum(-1)
                 emits = (cos_l > 0) & (si.emission.amax(-1) > 0)
-                if bool(emits.any()):
-                    pdf_l = ctx.emitters.pdf_area(si.prim) * si.t * si.t / cos_l.clamp_min(1e-12)
-                    w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l))
-                    w = torch.where(emits, w, torch.zeros_like(w))
-                    contrib = finite_or_zero(beta * si.emission * w.unsqueeze(-1), guards, "pt.emission")
-                    L.index_add_(0, lane, contrib)
+                pdf_l = ctx.emitters.pdf_area(si.prim) * si.t * si.t / cos_l.clamp_min(1e-12)
+                w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l))
+                w = torch.where(emits, w, torch.zeros_like(w))
+                contrib = finite_or_zero(beta * si.emission * w.unsqueeze(-1), guards, "pt.emission")
+                L.index_add_(0, lane, contrib)
 
             if depth + 1 >= self.max_depth:
                 break
@@ -129,13 +126,12 @@ class PathTracer:
 
             # ---- Emitter sampling (NEE) --------------------------------------------------------
             if ctx.emitters.num_emitters > 0:
-                L_nee = self._nee(si, wo, s, t, bsdf, pix, smp, depth, sampler, guards)
+                L_nee = self._nee(si, wo, s, t, bsdf, key, depth, guards)
                 L.index_add_(0, lane, beta * L_nee)
 
             # ---- BSDF sampling -----------------------------------------------------------------
-            u_lobe = sampler.get1(pix, smp, depth, Dim.BSDF_LOBE)
-            u_dir = sampler.get(pix, smp, depth, Dim.BSDF_U, 2)
-            bs = bsdf.sample(wo, u_lobe, u_dir)
+            u = uniform(key, depth, Dim.BSDF_LOBE, 3)
+            bs = bsdf.sample(wo, u[:, 0], u[:, 1:3])
             beta = finite_or_zero(beta * bs.weight, guards, "pt.bsdf_weight")
             d_new = to_world(bs.wi, s, t, si.ns)
             d_new = d_new / torch.linalg.norm(d_new, dim=-1, keepdim=True).clamp_min(1e-12)
@@ -148,25 +144,22 @@ class PathTracer:
             # ---- Russian roulette (Mitsuba: from depth >= rr_depth, q = min(max(beta) eta^2, .95)) ----
             if self.russian_roulette and depth >= self.rr_depth:
                 q = torch.clamp(beta.amax(-1) * eta * eta, max=0.95)
-                u_rr = sampler.get1(pix, smp, depth, Dim.RR)
-                survive = u_rr < q
+                survive = uniform(key, depth, Dim.RR, 1)[:, 0] < q
                 beta = beta / torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
                 alive = alive & survive
 
-            lane, beta, eta, prev_pdf, prev_delta, pix = (x[alive] for x in (lane, beta, eta, prev_pdf, prev_delta, pix))
-            if not isinstance(smp, int):
-                smp = smp[alive]
-            o, d = o_new[alive], d_new[alive]
-            if lane.numel() == 0:
+            idx = torch.nonzero(alive).flatten()
+            if idx.numel() == 0:
                 break
+            lane, key, beta, eta, prev_pdf, prev_delta = (x[idx] for x in (lane, key, beta, eta, prev_pdf, prev_delta))
+            o, d = o_new[idx], d_new[idx]
             t0 = time.perf_counter()
             hit = ctx.intersector.intersect(o, d)
             ctx.timed("pt.intersect", t0)
         return PathOutput(L)
 
     # ------------------------------------------------------------------------------------------
-    def _nee(self, si: SurfaceInteraction, wo, s, t, bsdf, pix, smp, depth: int, sampler: Sampler,
-             guards: GuardStats) -> torch.Tensor:
+    def _nee(self, si: SurfaceInteraction, wo, s, t, bsdf, key, depth: int, guards: GuardStats) -> torch.Tensor:
         """Emitter-sampled estimate (N, 3) of the direct light at ``si`` (throughput excluded), MIS-weighted."""
         ctx = self.ctx
         n = si.p.shape[0]
@@ -174,9 +167,8 @@ class PathTracer:
         smooth = ~bsdf.is_delta()
         if not bool(smooth.any()):
             return out
-        u_sel = sampler.get1(pix, smp, depth, Dim.LIGHT_SELECT)
-        u_pos = sampler.get(pix, smp, depth, Dim.LIGHT_U, 2)
-        ls = ctx.emitters.sample(u_sel, u_pos)
+        u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
+        ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
         dvec = ls.p - si.p
         dist2 = (dvec * dvec).sum(-1)
         dist = torch.sqrt(dist2)

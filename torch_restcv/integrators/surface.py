@@ -57,21 +57,25 @@ class SceneGeometry:
         cr = torch.cross(e1, e2, dim=-1)
         self.face_normal = cr / torch.linalg.norm(cr, dim=-1, keepdim=True).clamp_min(1e-30)
         self.has_emitters = bool((self.emission.amax(dim=-1) > 0).any())
+        # Everything an interaction reads, packed per triangle so that a hit costs one gather:
+        # columns [0:9] corners, [9:18] corner normals, [18:24] corner uvs, [24:27] face normal,
+        # [27:30] emission.
+        t = self.vertices.shape[0]
+        self._packed = torch.cat([self.vertices.reshape(t, 9), self.normals.reshape(t, 9), self.uvs.reshape(t, 6),
+                                  self.face_normal, self.emission], dim=1).contiguous()
 
     def interaction(self, hit: Hit) -> SurfaceInteraction:
         """Interaction records for the *valid* hits of ``hit`` (callers filter ``hit.valid`` first)."""
         prim = hit.prim
+        g = self._packed[prim]
         b1, b2 = hit.bary[:, 0:1], hit.bary[:, 1:2]
         b0 = 1.0 - b1 - b2
-        v = self.vertices[prim]
-        p = v[:, 0] * b0 + v[:, 1] * b1 + v[:, 2] * b2
-        n = self.normals[prim]
-        ns = n[:, 0] * b0 + n[:, 1] * b1 + n[:, 2] * b2
-        ng = self.face_normal[prim]
+        p = g[:, 0:3] * b0 + g[:, 3:6] * b1 + g[:, 6:9] * b2
+        ns = g[:, 9:12] * b0 + g[:, 12:15] * b1 + g[:, 15:18] * b2
+        uv = g[:, 18:20] * b0 + g[:, 20:22] * b1 + g[:, 22:24] * b2
+        ng = g[:, 24:27]
         ns_len = torch.linalg.norm(ns, dim=-1, keepdim=True)
         # Guard: degenerate interpolated normals (opposite corner normals) fall back to the face normal.
         ns = torch.where(ns_len > 1e-6, ns / ns_len.clamp_min(1e-6), ng)
-        uvc = self.uvs[prim]
-        uv = uvc[:, 0] * b0 + uvc[:, 1] * b1 + uvc[:, 2] * b2
         return SurfaceInteraction(p=p, ng=ng, ns=ns, uv=uv, t=hit.t, prim=prim,
-                                  material=self.material_id[prim], emission=self.emission[prim])
+                                  material=self.material_id[prim], emission=g[:, 27:30])

@@ -121,19 +121,30 @@ class MaterialTable:
             self._tex_idx[name] = torch.tensor(idx, dtype=torch.int64, device=dev)
         self.has_textures = bool(self.textures)
 
-        p = {"kind": torch.tensor([int(s.kind) for s in slots], dtype=torch.int64, device=dev),
-             "table": torch.tensor(table_idx, dtype=torch.int64, device=dev)}
+        # Parameters packed into one float and one int matrix, so that a gather is two index ops
+        # (not one per field); ``_float_cols`` / ``_int_cols`` name the column ranges.
+        float_cols, cols, c = {}, [], 0
         for name in _VEC_FIELDS:
-            p[name] = torch.tensor([list(getattr(s, name)) for s in slots], dtype=dt, device=dev)
+            cols.append(np.array([list(getattr(s, name)) for s in slots], dtype=np.float64).reshape(len(slots), 3))
+            float_cols[name] = (c, c + 3)
+            c += 3
         for name in _SCALAR_FIELDS:
-            p[name] = torch.tensor([float(getattr(s, name)) for s in slots], dtype=dt, device=dev)
-        for name in _BOOL_FIELDS:
-            p[name] = torch.tensor([bool(getattr(s, name)) for s in slots], dtype=torch.bool, device=dev)
-        self._params = p
+            cols.append(np.array([[float(getattr(s, name))] for s in slots], dtype=np.float64))
+            float_cols[name] = (c, c + 1)
+            c += 1
+        self._floats = torch.tensor(np.concatenate(cols, axis=1), dtype=dt, device=dev)
+        ints = [[int(s.kind), t] + [int(bool(getattr(s, b))) for b in _BOOL_FIELDS] for s, t in zip(slots, table_idx)]
+        self._ints = torch.tensor(ints, dtype=torch.int64, device=dev).reshape(len(slots), 2 + len(_BOOL_FIELDS))
+        self._float_cols = float_cols
 
     # ---- Lookup ----
     def _gather_slots(self, slot: torch.Tensor, uv: torch.Tensor) -> SurfaceBSDF:
-        vals = {name: t[slot] for name, t in self._params.items()}
+        fl = self._floats[slot]
+        it = self._ints[slot]
+        vals = {name: (fl[:, a:b] if b - a > 1 else fl[:, a]) for name, (a, b) in self._float_cols.items()}
+        vals["kind"], vals["table"] = it[:, 0], it[:, 1]
+        for j, name in enumerate(_BOOL_FIELDS):
+            vals[name] = it[:, 2 + j] != 0
         for name, tex_of_slot in self._tex_idx.items():
             if not self.has_textures:
                 break

@@ -76,15 +76,27 @@ class Sampler:
         # Fold the (seed, frame) prefix once on the host.
         self._prefix = int(mix32(torch.tensor(int(mix32(torch.tensor(self.seed & _MASK))) ^ (self.frame & _MASK))))
 
-    def get(self, pixel: torch.Tensor, sample, bounce, dim: int, n: int = 1) -> torch.Tensor:
-        pixel = pixel.to(torch.int64)
-        base = mix32(mix32(pixel ^ self._prefix) ^ (sample if isinstance(sample, int) else sample.to(torch.int64)))
+    def key(self, pixel: torch.Tensor, sample) -> torch.Tensor:
+        """(N,) int64 stream key of (pixel, sample) in this frame; pass it to :meth:`uniform`.
+
+        Integrators compute it once per path and carry it along (cheaper than re-hashing the
+        pixel for every dimension).
+        """
+        s = sample if isinstance(sample, int) else sample.to(torch.int64)
+        return mix32(mix32(pixel.to(torch.int64) ^ self._prefix) ^ s)
+
+    @staticmethod
+    def uniform(key: torch.Tensor, bounce, dim: int, n: int = 1) -> torch.Tensor:
+        """(N, n) uniforms of dimension slots ``dim .. dim + n - 1`` of vertex ``bounce`` for stream ``key``."""
         slot = (bounce * int(Dim.STRIDE) + int(dim)) if isinstance(bounce, int) else bounce.to(torch.int64) * int(Dim.STRIDE) + int(dim)
         cols = []
         for i in range(n):
-            h = mix32(base ^ ((slot + i) & _MASK))
+            h = mix32(key ^ ((slot + i) & _MASK))
             cols.append((h >> 8).to(torch.float32) * (1.0 / (1 << 24)))
         return torch.stack(cols, dim=-1)
+
+    def get(self, pixel: torch.Tensor, sample, bounce, dim: int, n: int = 1) -> torch.Tensor:
+        return self.uniform(self.key(pixel, sample), bounce, dim, n)
 
     def get1(self, pixel: torch.Tensor, sample, bounce, dim: int) -> torch.Tensor:
         """(N,) uniforms: ``get(...)[:, 0]``."""
