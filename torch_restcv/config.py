@@ -39,7 +39,9 @@ class RenderConfig(BaseModel):
         try:
             super().__init__(**data)
         except ValidationError as e:
-            raise ConfigError(format_validation_error(e, "RenderConfig")) from None
+            err = ConfigError(format_validation_error(e, "RenderConfig"))
+            err.validation_error = e  # keeps the field paths when pydantic re-wraps this error
+            raise err from None
 
     @field_validator("device")
     @classmethod
@@ -55,18 +57,26 @@ class RenderConfig(BaseModel):
         return v
 
 
-def format_validation_error(e: ValidationError, source: str) -> str:
-    """One line per bad field: ``source: key.path: what was expected (got value)``."""
+def format_validation_error(e: ValidationError, source: str, prefix: str = "") -> str:
+    """One line per bad field: ``source: prefix.key.path: what was expected (got value)``."""
     lines = []
     for err in e.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "<root>"
+        inner = getattr((err.get("ctx") or {}).get("error"), "validation_error", None)
+        path = ".".join(str(p) for p in err["loc"])
+        if inner is not None:  # a nested model's own ConfigError: report its fields, not the wrapper
+            lines.append(format_validation_error(inner, source, prefix + (path + "." if path else "")))
+            continue
+        loc = prefix + (path or "<root>")
         lines.append(f"{source}: {loc}: {err['msg']} (got {err.get('input')!r})")
     return "\n".join(lines)
 
 
-def parse_config(data: dict, source: str = "<config>", model=RenderConfig):
-    """Validate ``data`` into ``model``; raise :class:`ConfigError` naming ``source`` and each bad field."""
+def parse_config(data: dict, source: str = "<config>", model=RenderConfig, prefix: str = ""):
+    """Validate ``data`` into ``model``; raise :class:`ConfigError` naming ``source`` and each bad field.
+
+    ``prefix`` (e.g. ``"render."``) is put before every field path, for sections of a larger file.
+    """
     try:
         return model.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, source)) from None
+        raise ConfigError(format_validation_error(e, source, prefix)) from None

@@ -89,6 +89,11 @@ def load_job(path: str | Path, overrides: list[str] | None = None) -> JobConfig:
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     data = apply_overrides(data, overrides or [], source=f"{path}: --set")
     data.setdefault("base_dir", str(path.resolve().parent))
+    # The render section is validated on its own so that its errors read ``file: render.field: ...``.
+    render = data.get("render", {})
+    if not isinstance(render, dict):
+        raise ConfigError(f"{path}: render: expected a mapping of RenderConfig fields, got {render!r}")
+    data["render"] = parse_config(render, source=str(path), model=RenderConfig, prefix="render.")
     return parse_config(data, source=str(path), model=JobConfig)
 
 
