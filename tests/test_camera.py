@@ -14,10 +14,10 @@ def test_rays_match_mitsuba(fov_axis, res):
     mi.set_variant("scalar_rgb")
     W, H = res
     m = look_at([1, 2, 3], [0, 0.5, 0], [0, 1, 0])
-    sensor = mi.load_dict({"type": "perspective", "fov": 35.0, "fov_axis": fov_axis, "near_clip": 1e-6,
+    sensor = mi.load_dict({"type": "perspective", "fov": 35.0, "fov_axis": fov_axis, "near_clip": 0.05,
                            "to_world": mi.ScalarTransform4f(m.tolist()),
                            "film": {"type": "hdrfilm", "width": W, "height": H}})
-    cam = Camera(to_world=torch.tensor(m), fov=35.0, fov_axis=fov_axis, width=W, height=H)
+    cam = Camera(to_world=torch.tensor(m), fov=35.0, fov_axis=fov_axis, width=W, height=H, near_clip=0.05)
     xy = torch.tensor([[0.5, 0.5], [W - 0.5, 0.5], [3.25, H - 2.5], [W / 2, H / 2]])
     o, d = generate_rays(cam, xy, W, H)
     for i in range(xy.shape[0]):

@@ -34,7 +34,7 @@ class Frame:
     Attributes:
         color: (H, W, 3) linear radiance.
         aovs: ``albedo`` (H, W, 3), ``normal`` (H, W, 3) world-space shading normal, ``depth`` (H, W, 1)
-            ray distance to the primary hit, ``motion`` (H, W, 2) pixels from this frame to the previous
+            distance along the primary ray from the near plane to the hit, ``motion`` (H, W, 2) pixels from this frame to the previous
             one. Pixels without a hit hold 0.
         stats: per-stage timings in seconds (``time.*``), ``rays``, ``embree_seconds``, ``nonfinite``
             (per guard site), ``frame``, ``spp``.

@@ -40,7 +40,7 @@ def generate_rays(camera: Camera, film_xy: torch.Tensor, width: int, height: int
         film_xy: (N, 2) film positions in pixels (pixel centres are ``i + 0.5``).
 
     Returns:
-        origins (N, 3) and unit directions (N, 3), float32, on ``film_xy``'s device.
+        origins (N, 3) on the near plane and unit directions (N, 3), float32, on ``film_xy``'s device.
     """
     tx, ty = tan_half_fov(camera, width, height)
     sx = film_xy[:, 0] / width
@@ -48,8 +48,11 @@ def generate_rays(camera: Camera, film_xy: torch.Tensor, width: int, height: int
     local = torch.stack([(1.0 - 2.0 * sx) * tx, (1.0 - 2.0 * sy) * ty, torch.ones_like(sx)], dim=-1)
     m = camera.to_world.to(film_xy.device, torch.float64)
     d = (local.to(torch.float64) @ m[:3, :3].T)
-    d = d / torch.linalg.norm(d, dim=-1, keepdim=True)
-    o = m[:3, 3].expand_as(d)
+    norm = torch.linalg.norm(d, dim=-1, keepdim=True)
+    d = d / norm
+    # Start on the near plane (Mitsuba: o + d * near_clip / cos(angle to the optical axis)); the
+    # local direction has z = 1, so that distance is near_clip * |local|.
+    o = m[:3, 3] + d * (camera.near_clip * torch.linalg.norm(local.to(torch.float64), dim=-1, keepdim=True))
     return o.to(torch.float32).contiguous(), d.to(torch.float32)
 
 

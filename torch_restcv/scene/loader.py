@@ -282,8 +282,8 @@ class _Builder:
         where = self.where(obj, key)
         if obj["type"] != "perspective":
             raise SceneError(f"{where}: sensor type {obj['type']!r} is not supported (only 'perspective')")
-        known = {"type", "id", "fov", "fov_axis", "focal_length", "to_world", "film", "sampler"}
-        ignorable = {"near_clip", "far_clip", "focus_distance", "shutter_open", "shutter_close", "srf"}
+        known = {"type", "id", "fov", "fov_axis", "focal_length", "to_world", "film", "sampler", "near_clip"}
+        ignorable = {"far_clip", "focus_distance", "shutter_open", "shutter_close", "srf"}
         for k in obj:
             if k in ignorable:
                 self.warn_once(f"{where}: ignoring sensor parameter '{k}'")
@@ -346,7 +346,11 @@ class _Builder:
                 spp = int(sampler["sample_count"])
                 if spp <= 0:
                     raise SceneError(f"{sw}: sample_count must be > 0, got {spp}")
-        cam = Camera(to_world=torch.from_numpy(m.copy()), fov=fov, fov_axis=axis, width=width, height=height)
+        near = float(obj.get("near_clip", 1e-2))
+        if not (np.isfinite(near) and near >= 0):
+            raise SceneError(f"{where}: near_clip must be a finite distance >= 0, got {obj['near_clip']!r}")
+        cam = Camera(to_world=torch.from_numpy(m.copy()), fov=fov, fov_axis=axis, width=width, height=height,
+                     near_clip=near)
         return cam, spp
 
     def max_depth(self, key: str, obj: dict) -> int | None:

@@ -30,6 +30,8 @@ class Camera:
         fov: field of view in degrees along ``fov_axis``.
         fov_axis: one of ``x``, ``y``, ``diagonal``, ``smaller``, ``larger`` (Mitsuba's meaning).
         width, height: film resolution in pixels.
+        near_clip: distance from the camera to the near plane, where primary rays start
+            (Mitsuba's default 0.01). Keeps a camera placed on a surface from hitting it at t = 0.
     """
 
     to_world: torch.Tensor
@@ -37,6 +39,7 @@ class Camera:
     fov_axis: str = "x"
     width: int = 256
     height: int = 256
+    near_clip: float = 1e-2
 
     def with_resolution(self, width: int, height: int) -> "Camera":
         return dataclasses.replace(self, width=int(width), height=int(height))
