@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+from ..numerics import safe_div  # noqa: F401  (one home for the guard; re-exported here)
+
 __all__ = [
     "ALPHA_MIN", "tiny", "safe_div", "safe_rcp", "safe_sqrt", "finite_or_zero", "dot",
     "normalize", "flip_z", "lerp",
@@ -22,18 +24,6 @@ ALPHA_MIN = 1e-4
 def tiny(x: torch.Tensor) -> float:
     """Smallest positive normal number of ``x``'s dtype (kornia's ``safe_zero_division`` eps)."""
     return torch.finfo(x.dtype).tiny
-
-
-def safe_div(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
-    """``num / den`` where ``den != 0`` and the quotient is finite, 0 elsewhere.
-
-    Mirrors Mitsuba's habit of ``select(active, value / pdf, 0)`` after ``active &= pdf > 0``.
-
-    Shape: broadcast of ``num`` and ``den``.
-    """
-    ok = den != 0
-    q = num / torch.where(ok, den, torch.ones_like(den))
-    return torch.where(ok & torch.isfinite(q), q, torch.zeros_like(q))
 
 
 def safe_rcp(x: torch.Tensor) -> torch.Tensor:

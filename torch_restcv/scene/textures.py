@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ..io.color import srgb_to_linear as _srgb_to_linear
+
 from ..errors import SceneError
 
 __all__ = ["srgb_to_linear", "read_image", "resolve_bitmap"]
@@ -30,12 +32,8 @@ _BITMAP_KEYS = {"type", "filename", "data", "filter_type", "wrap_mode", "raw", "
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """The sRGB electro-optical transfer function (IEC 61966-2-1), applied elementwise to values in [0, 1].
-
-    ``x / 12.92`` below 0.04045, else ``((x + 0.055) / 1.055) ** 2.4``, as Mitsuba's ``srgb_to_linear``.
-    """
-    x = np.asarray(x, dtype=np.float64)
-    return np.where(x <= 0.04045, x / 12.92, np.power((np.maximum(x, 0.04045) + 0.055) / 1.055, 2.4))
+    """sRGB decode (IEC 61966-2-1) in float64, as Mitsuba's ``srgb_to_linear`` (see :mod:`torch_restcv.io.color`)."""
+    return _srgb_to_linear(np.asarray(x, dtype=np.float64))
 
 
 def _read_exr(path: Path) -> np.ndarray:
