@@ -120,3 +120,24 @@ def test_config_dict_and_validation(box):
     assert r.cfg.spp == 1
     with pytest.raises(trc.ConfigError, match="spp"):
         trc.Renderer(box, {"spp": 0})
+
+
+def test_constant_environment_furnace():
+    """A diffuse convex object under a uniform environment L=1 reflects exactly rho (no interreflection)."""
+    d = {
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": 3},
+        "sensor": {"type": "perspective", "fov": 30, "to_world": look_at([0, 0, 5], [0, 0, 0], [0, 1, 0]).tolist(),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16}},
+        "ball": {"type": "sphere", "radius": 1.0, "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.5, 0.2]}}},
+        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}},
+    }
+    scene = trc.load_scene(d)
+    ref = trc.render_reference(scene, trc.RenderConfig(aovs=["depth"]), spp=256, passes=16)
+    hit = ref.aovs["depth"][..., 0] > 0
+    assert bool(hit.any()) and bool((~hit).any())
+    assert torch.allclose(ref.color[~hit], torch.ones(3).expand(int((~hit).sum()), 3))
+    on = ref.color[hit].double()
+    var = ref.variance[hit].double()
+    z = (on.sum(0) - torch.tensor([0.8, 0.5, 0.2], dtype=torch.float64) * on.shape[0]) / var.sum(0).sqrt()
+    assert bool((z.abs() < 4).all()), z
