@@ -185,3 +185,17 @@ def test_missing_and_unsupported_files(tmp_path):
     expect(tmp_path / "nope.xml", r"nope\.xml", "does not exist")
     (tmp_path / "scene.txt").write_text("x")
     expect(tmp_path / "scene.txt", r"scene\.txt", "unsupported scene file type")
+
+
+def test_unknown_bsdf_type_and_bad_bsdf_parameter_at_load(tmp_path):
+    from torch_restcv.scene.builtin import cornell_box_dict
+
+    d = cornell_box_dict()
+    d["floor"]["bsdf"] = {"type": "velvet"}
+    with pytest.raises(SceneError, match="unknown BSDF type 'velvet'"):
+        load_scene(d)
+    xml = tmp_path / "bad_alpha.xml"
+    xml.write_text('<scene version="3.0.0"><shape type="rectangle"><bsdf type="roughconductor" id="Metal">'
+                   '<float name="alpha" value="-1"/></bsdf></shape></scene>')
+    with pytest.raises(SceneError, match=r"bad_alpha\.xml.*alpha"):
+        load_scene(str(xml))

@@ -216,6 +216,8 @@ class _Builder:
                     if emitter is not None:
                         raise SceneError(f"{where}: a shape can have only one emitter ('{k}' is a second one)")
                     emitter = target
+                elif k.startswith("bsdf") or "bsdf" in str(target.get("id", "")).lower():
+                    raise SceneError(f"{where}: '{k}': unknown BSDF type {tt!r} (Mitsuba BSDF types: {sorted(BSDF_TYPES)})")
                 else:
                     raise SceneError(f"{where}: '{k}' of type {tt!r} cannot be attached to a shape")
             elif k not in allowed:
@@ -504,7 +506,15 @@ def build_scene(scene: Mapping[str, Any], device: torch.device | str = "cpu", so
     Args:
         where: optional map ``id(obj dict) -> location`` (from the XML/YAML converters) used in messages.
     """
-    return _Builder(scene, source, where).build(device)
+    out = _Builder(scene, source, where).build(device)
+    # Validate every material now, so that a bad parameter is reported at load time with the file.
+    from ..materials import MaterialTable
+
+    try:
+        MaterialTable(out.materials, names=out.material_names, device="cpu")
+    except SceneError as e:
+        raise SceneError(f"{source}: {e}") from None
+    return out
 
 
 def load_scene(source: str | Path | Mapping[str, Any], device: torch.device | str = "cpu", **params: Any) -> Scene:
