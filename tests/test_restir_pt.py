@@ -1,0 +1,169 @@
+"""ReSTIR PT (integrators/restir_pt): candidates equal the path tracer, and every reuse configuration
+is unbiased: the mean over independent frames / sequences matches the ``pt`` reference within a few
+standard errors. Standard errors come from the spread of per-frame *block sums* (8 x 8 pixels), so the
+pixel correlations introduced by spatial reuse are accounted for."""
+import dataclasses
+import math
+import types
+
+import pytest
+import torch
+
+import torch_restcv as trc
+from torch_restcv.integrators.restir_pt import ReSTIRPT, generate_candidates, primary_hits
+from torch_restcv.numerics import GuardStats
+from torch_restcv.sampling import Sampler
+from torch_restcv.scene.camera import generate_rays
+from torch_restcv.shift import RcRule
+
+W = H = 24
+DEPTH = 6
+
+
+def settings(**kw):
+    base = dict(candidates=1, direct_in_reservoir=True, shift="hybrid", roughness_threshold=0.2, near_field_distance=0.1,
+                jacobian_rejection=None, temporal=False, history=20.0, spatial=False, neighbors=3, radius=8.0,
+                pattern="disk", spatial_rounds=1, normal_threshold=0.5, depth_threshold=0.1)
+    base.update(kw)
+    return types.SimpleNamespace(**base)
+
+
+class Box:
+    def __init__(self, variant):
+        self.scene = trc.scenes.cornell_box(variant, width=W, height=H)
+        self.cfg = trc.RenderConfig(width=W, height=H, max_depth=DEPTH, aovs=[])
+        self.r = trc.Renderer(self.scene, self.cfg)
+        self.ctx = self.r.ctx
+        self._refs = {}
+
+    def rays(self, camera):
+        pix = torch.arange(W * H)
+        xy = torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], -1)
+        o, d = generate_rays(camera, xy, W, H)
+        return o, d, self.ctx.intersector.intersect(o, d)
+
+    def reference(self, camera):
+        key = tuple(camera.to_world.flatten().tolist())
+        if key not in self._refs:
+            scene = dataclasses.replace(self.scene, camera=camera)
+            self._refs[key] = trc.render_reference(scene, self.cfg, spp=2048, passes=64)
+        return self._refs[key]
+
+
+@pytest.fixture(scope="module")
+def boxes():
+    return {}
+
+
+def _box(boxes, variant):
+    if variant not in boxes:
+        boxes[variant] = Box(variant)
+    return boxes[variant]
+
+
+def z_scores(frames: torch.Tensor, ref: trc.Frame, block: int = 8):
+    """(z of the image total, (B,) z of block sums) of the mean of ``frames`` (F, P, 3) against ``ref``."""
+    n = frames.shape[0]
+    x = frames.double().view(n, H // block, block, W // block, block, 3).sum((2, 4)).reshape(n, -1)
+    r = ref.color.double().view(H // block, block, W // block, block, 3).sum((1, 3)).reshape(-1)
+    rv = ref.variance.double().view(H // block, block, W // block, block, 3).sum((1, 3)).reshape(-1)
+    zb = (x.mean(0) - r) / torch.sqrt(x.var(0) / n + rv)
+    tot = x.sum(1)
+    z_all = (tot.mean() - r.sum()) / torch.sqrt(tot.var() / n + rv.sum())
+    return float(z_all), zb
+
+
+def assert_unbiased(frames, ref, label):
+    z_all, zb = z_scores(frames, ref)
+    print(f"{label}: z_all={z_all:.2f} max|z_block|={float(zb.abs().max()):.2f} mean z^2={float((zb ** 2).mean()):.2f}")
+    assert abs(z_all) < 4.0, f"{label}: image total off by {z_all:.2f} standard errors"
+    assert float(zb.abs().max()) < 4.5, f"{label}: worst block off by {float(zb.abs().max()):.2f} standard errors"
+
+
+def rel_mse(frames, ref):
+    r = ref.color.view(1, -1, 3).double()
+    return float(((frames.double() - r) ** 2 / (r ** 2 + 1e-2)).mean())
+
+
+def run_frames(box, s, n, seq_len=1, cameras=None):
+    """Last frame of ``n`` independent sequences of ``seq_len`` frames, (n, P, 3)."""
+    pt = ReSTIRPT(box.ctx, s, DEPTH)
+    cams = cameras or [box.scene.camera] * seq_len
+    rays = [box.rays(c) for c in cams]
+    out = []
+    for i in range(n):
+        state = None
+        for t in range(seq_len):
+            o, d, hit = rays[t]
+            col, state, _ = pt.render(hit, o, d, cams[t], state, Sampler(11, 1000 * i + t), GuardStats(), W, H)
+        out.append(col)
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("variant", ["diffuse", "glossy"])
+def test_candidates_equal_path_tracer_events(variant, boxes):
+    """Sum of the streamed events (+ emission seen directly) is exactly pt's path (same keys, no RR)."""
+    box = _box(boxes, variant)
+    o, d, hit = box.rays(box.scene.camera)
+    prim = primary_hits(box.ctx, hit, o, d)
+    tracer = trc.integrators.PathTracer(box.ctx, DEPTH, russian_roulette=False)
+    for f in range(2):
+        out = generate_candidates(box.ctx, prim, Sampler(5, f), DEPTH, RcRule())
+        mine = out.emitted + out.reservoir.F + out.extra
+        ref = tracer.trace(o, d, hit, torch.arange(W * H), 0, Sampler(5, f), GuardStats()).radiance
+        assert torch.allclose(mine, ref, rtol=1e-4, atol=1e-5)
+        assert bool((out.reservoir.M == 1).all())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["diffuse", "glossy"])
+def test_candidates_unbiased(variant, boxes):
+    box = _box(boxes, variant)
+    frames = run_frames(box, settings(candidates=2), 48)
+    assert_unbiased(frames, box.reference(box.scene.camera), f"candidates {variant}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["diffuse", "glossy"])
+def test_spatial_unbiased_and_lower_error(variant, boxes):
+    box = _box(boxes, variant)
+    ref = box.reference(box.scene.camera)
+    frames = run_frames(box, settings(spatial=True, radius=4.0), 64)
+    assert_unbiased(frames, ref, f"spatial {variant}")
+    # Error against no reuse (one selected event per pixel) and against pt at 1 spp (all events summed).
+    # At 24 x 24 few neighbours pass the rejection tests, so the gain is modest here.
+    base = run_frames(box, settings(), 64)
+    ratio = rel_mse(frames, ref) / rel_mse(base, ref)
+    print(f"relMSE(spatial) / relMSE(no reuse) {variant}: {ratio:.3f}; vs pt 1spp: {rel_mse(frames, ref) / pt_rel_mse(box, ref):.3f}")
+    assert ratio < 0.95
+
+
+def pt_rel_mse(box, ref, n=64):
+    r = trc.Renderer(box.scene, box.cfg.model_copy(update={"seed": 3}))
+    return rel_mse(torch.stack([r.render_frame(i).color.view(-1, 3) for i in range(n)]), ref)
+
+
+def _moving_cameras(camera, n):
+    cams = []
+    for t in range(n):
+        m = camera.to_world.clone()
+        m[0, 3] += 0.02 * (t - n + 1)      # slides along x, ending at the scene's camera
+        m[1, 3] += 0.01 * (t - n + 1)
+        cams.append(dataclasses.replace(camera, to_world=m))
+    return cams
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("moving", [False, True])
+@pytest.mark.parametrize("spatial", [False, True])
+def test_temporal_unbiased(spatial, moving, boxes):
+    box = _box(boxes, "diffuse")
+    cams = _moving_cameras(box.scene.camera, 4) if moving else None
+    s = settings(temporal=True, spatial=spatial)
+    frames = run_frames(box, s, 32, seq_len=4, cameras=cams)
+    ref = box.reference(box.scene.camera)
+    assert_unbiased(frames, ref, f"temporal spatial={spatial} moving={moving}")
+    if spatial and not moving:  # the full pipeline after 3 frames of history is well below pt at 1 spp
+        ratio = rel_mse(frames, ref) / pt_rel_mse(box, ref)
+        print(f"relMSE(temporal+spatial, frame 4) / relMSE(pt 1spp): {ratio:.3f}")
+        assert ratio < 0.6

@@ -1,0 +1,99 @@
+"""``method: restir_pt``: ReSTIR PT, CV mode Disable (Lin et al. 2022; ALGORITHM.md 2.1-2.3, 4).
+
+Per frame: candidate paths from the pixel-centre V-buffer (``candidates``), temporal reuse with
+Talbot MIS against the previous frame's reservoirs (``temporal``), then ``spatial_rounds``
+rounds of pairwise-MIS spatial reuse (``spatial``). The pixel value is
+``Le(x_1) + f(y) W + extra`` (extra: the non-resampled environment / excluded direct light).
+
+Parameters (``RenderConfig.pt_reuse``, :class:`~torch_restcv.config.PTReuseSettings`):
+
+================== ========= ==============================================================
+name               default   meaning
+================== ========= ==============================================================
+candidates         1         candidate paths per pixel (M of the fresh reservoir)
+direct_in_reservoir true     NEE / emitter events of length 2 are resampled too
+shift              hybrid    hybrid, reconnection or random_replay
+roughness_threshold 0.2      rc-vertex rule: rough when roughness > this
+near_field_distance 0.1      rc-vertex rule: reconnection edge at least this long
+jacobian_rejection None      reject shifts with max(J, 1/J) > 1 + this
+temporal           true      temporal reuse (Talbot MIS)
+history            20        M cap of the previous reservoir, in multiples of M_c
+spatial            true      spatial reuse (pairwise MIS)
+neighbors          3         spatial neighbours (disk pattern)
+radius             20        spatial radius in pixels
+pattern            disk      disk (R2 sequence, random start) or four_connected
+spatial_rounds     1         spatial rounds per frame
+normal_threshold   0.5       rejection: N_i . N_j >= this
+depth_threshold    0.1       rejection: |d_i - d_j| < this d_i
+================== ========= ==============================================================
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ...numerics import GuardStats, finite_or_zero
+from ...sampling import Sampler
+from ...shift import PrimaryHits, RcRule
+from .candidates import generate_candidates
+from .reservoir import PathReservoir
+from .spatial import neighbor_offsets, spatial_reuse
+from .temporal import temporal_reuse
+from .vbuffer import primary_hits
+
+__all__ = ["ReSTIRPT", "PTState"]
+
+
+@dataclass
+class PTState:
+    """What ReSTIR PT keeps across frames: last frame's reservoirs, V-buffer and camera."""
+
+    reservoir: PathReservoir
+    prim: PrimaryHits
+    camera: object
+
+
+class ReSTIRPT:
+    """ReSTIR PT integrator (Disable mode). ``settings``: a ``PTReuseSettings`` (or any object with its fields)."""
+
+    def __init__(self, ctx, settings, max_depth: int):
+        self.ctx = ctx
+        self.s = settings
+        self.max_depth = 1024 if max_depth < 0 else int(max_depth)
+        self.rule = RcRule(settings.shift, settings.roughness_threshold, settings.near_field_distance,
+                           settings.jacobian_rejection)
+        self._offsets = None
+
+    def render(self, hit_c, o_c: torch.Tensor, d_c: torch.Tensor, camera, state: PTState | None, sampler: Sampler,
+               guards: GuardStats, width: int, height: int) -> tuple[torch.Tensor, PTState, dict]:
+        """Render one frame. Returns ((P, 3) colour, state for the next frame, info)."""
+        ctx, s = self.ctx, self.s
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        prim = primary_hits(ctx, hit_c, o_c, d_c)
+        cand = generate_candidates(ctx, prim, sampler, self.max_depth, self.rule, s.candidates, s.direct_in_reservoir,
+                                   guards)
+        res = cand.reservoir
+        timings["candidates"] = time.perf_counter() - t0
+        info: dict = {"temporal_reused": 0}
+        if s.temporal and state is not None:
+            t0 = time.perf_counter()
+            cam_pos = camera.to_world[:3, 3].to(prim.p)
+            res, used = temporal_reuse(ctx, res, prim, state.reservoir, state.prim, state.camera, cam_pos, width,
+                                       height, sampler, self.rule, s.history, s.normal_threshold, s.depth_threshold,
+                                       guards)
+            info["temporal_reused"] = int(used.sum())
+            timings["temporal"] = time.perf_counter() - t0
+        if s.spatial:
+            t0 = time.perf_counter()
+            if self._offsets is None:
+                self._offsets = neighbor_offsets(device=prim.p.device)
+            for r in range(int(s.spatial_rounds)):
+                res = spatial_reuse(ctx, res, prim, width, height, sampler, self.rule, s.neighbors, s.radius,
+                                    s.pattern, r, s.normal_threshold, s.depth_threshold, self._offsets, guards)
+            timings["spatial"] = time.perf_counter() - t0
+        color = finite_or_zero(cand.emitted + res.estimate() + cand.extra, guards, "restir_pt.color")
+        info["timings"] = timings
+        return color, PTState(reservoir=res, prim=prim, camera=camera), info

@@ -1,0 +1,108 @@
+"""Spatial reuse with pairwise MIS (ALGORITHM.md 2.3; Lin et al. 2022, GRIS with pairwise MIS).
+
+For the canonical pixel i and each valid neighbour j (Python loop over neighbours only):
+
+    q_ij  = p̂_j(T_{i->j} y_i) J_{i->j}
+    m̄_ij = (M_i p̂_i(y_i)/N) / (q_ij M_j + M_i p̂_i(y_i)/N)             (1 when q_ij = 0)
+    h_ji  = f_i(T_{j->i} y_j)
+    m_j   = (M_j p̂_j(y_j)/J_{j->i}) / (M_j p̂_j(y_j)/J_{j->i} + M_i p̂_i(h_ji)/N)   (0 on failure)
+    w_j   = p̂_i(h_ji) J_{j->i} W_j m_j,   w_c = p̂_i(y_i) W_i (1 + sum_j m̄_ij)
+    W     = sum w / p̂_i(y) / (N_v + 1),   M = M_i + sum_j M_j
+
+N is the configured neighbour count, N_v the number of valid neighbours.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ...numerics import GuardStats, safe_div
+from ...sampling import Dim, Sampler, hash_uniform
+from ...shift import PrimaryHits, RcRule, shift_paths
+from .reservoir import PathReservoir, p_hat, resample
+
+__all__ = ["neighbor_offsets", "spatial_reuse", "geometry_similar"]
+
+_PLASTIC = 1.32471795724474602596  # plastic number: R2 sequence alpha = (1/g, 1/g^2)
+_FOUR = ((1, 0), (-1, 0), (0, 1), (0, -1))
+
+
+def neighbor_offsets(count: int = 8192, device="cpu") -> torch.Tensor:
+    """(count, 2) points of the R2 (plastic-number) sequence that fall inside the unit disk."""
+    need = int(count * 1.35) + 64
+    i = torch.arange(need, dtype=torch.float64)
+    pts = torch.stack([(0.5 + i / _PLASTIC) % 1.0, (0.5 + i / _PLASTIC ** 2) % 1.0], -1) * 2.0 - 1.0
+    pts = pts[(pts * pts).sum(-1) <= 1.0][:count]
+    return pts.to(device, torch.float32)
+
+
+def geometry_similar(a: PrimaryHits, b: PrimaryHits, depth_b: torch.Tensor, normal_thr: float, depth_thr: float) -> torch.Tensor:
+    """(N,) bool: N_a . N_b >= normal_thr and |d_a - d_b| < depth_thr d_a (``isValidGeometry``)."""
+    return a.valid & b.valid & ((a.ns * b.ns).sum(-1) >= normal_thr) & ((a.depth - depth_b).abs() < depth_thr * a.depth)
+
+
+def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height: int, sampler: Sampler, rule: RcRule,
+                  neighbors: int = 3, radius: float = 20.0, pattern: str = "disk", round_index: int = 0,
+                  normal_threshold: float = 0.5, depth_threshold: float = 0.1, offsets: torch.Tensor | None = None,
+                  guards: GuardStats | None = None) -> PathReservoir:
+    """One round of pairwise-MIS spatial reuse over all P = width * height pixels; returns new reservoirs."""
+    dev = res.W.device
+    P = width * height
+    pix = torch.arange(P, device=dev)
+    x, y = pix % width, pix // width
+    stream = sampler.key(pix, (1 << 21) + round_index)      # reuse decisions: never a path's stream
+    if pattern == "four_connected":
+        steps = [(torch.full_like(pix, dx), torch.full_like(pix, dy)) for dx, dy in _FOUR]
+    else:
+        if offsets is None:
+            offsets = neighbor_offsets(device=dev)
+        start = (hash_uniform(stream, 7) * offsets.shape[0]).to(torch.int64)
+        steps = []
+        for t in range(int(neighbors)):
+            o = offsets[(start + t) % offsets.shape[0]] * float(radius)
+            steps.append((torch.round(o[:, 0]).to(torch.int64), torch.round(o[:, 1]).to(torch.int64)))
+    n_cfg = float(len(steps))
+    ph_i = p_hat(res.f)
+    mbar_sum = torch.zeros(P, device=dev)
+    n_valid = torch.zeros(P, device=dev)
+    M_new = res.M.clone()
+    weights, samples, fs = [], [], []
+    for dx, dy in steps:
+        nx, ny = x + dx, y + dy
+        on = (nx >= 0) & (nx < width) & (ny >= 0) & (ny < height) & ((dx != 0) | (dy != 0))
+        j = torch.where(on, ny * width + nx, pix)
+        pj = prim[j]
+        ok = on & geometry_similar(prim, pj, pj.depth, normal_threshold, depth_threshold)
+        idx = torch.nonzero(ok).flatten()
+        jj = j[idx]
+        Mi, Mj = res.M[idx], res.M[jj]
+        # ---- Canonical sample shifted i -> j: local canonical weight m̄_ij ----------------------
+        a = shift_paths(ctx, res.sample[idx], prim[jj], rule, guards)
+        q = p_hat(a.f) * a.jac
+        c_i = Mi * ph_i[idx] / n_cfg
+        mbar = torch.where(q > 0, safe_div(c_i, q * Mj + c_i), torch.ones_like(q))
+        # ---- Neighbour sample shifted j -> i: m_j and w_j ----------------------------------------
+        b = shift_paths(ctx, res.sample[jj], prim[idx], rule, guards)
+        ph_h = p_hat(b.f)
+        src = safe_div(Mj * ph_i[jj], b.jac)                 # M_j p̂_j(y_j) / J_{j->i}
+        m_j = torch.where(b.valid, safe_div(src, src + Mi * ph_h / n_cfg), torch.zeros_like(src))
+        w_j = torch.zeros(P, device=dev)
+        w_j[idx] = torch.nan_to_num(ph_h * b.jac * res.W[jj] * m_j, nan=0.0, posinf=0.0, neginf=0.0)
+        s_j = res.sample.clone()
+        s_j.scatter_(idx, b.sample)
+        f_j = torch.zeros_like(res.f)
+        f_j[idx] = b.f
+        weights.append(w_j)
+        samples.append(s_j)
+        fs.append(f_j)
+        mbar_sum[idx] += mbar
+        n_valid[idx] += 1.0
+        M_new[idx] += Mj
+    # ---- Resample canonical + neighbours, finalize GRIS --------------------------------------
+    w_c = ph_i * res.W * (1.0 + mbar_sum)
+    u = Sampler.uniform(stream, 0, Dim.RESERVOIR, 1)[:, 0]
+    total, sample, f = resample(u, [w_c] + weights, [res.sample] + samples, [res.f] + fs)
+    W = safe_div(total, p_hat(f)) / (n_valid + 1.0)
+    W = torch.where(torch.isfinite(W) & (W > 0), W, torch.zeros_like(W))
+    return PathReservoir(sample=sample, f=f, W=W, M=M_new, F=res.F)

@@ -1,0 +1,64 @@
+"""Temporal reuse with Talbot MIS over the current and the reprojected previous sample (ALGORITHM.md 2.2).
+
+    M_p' = min(H M_c, M_p)
+    m_c  = M_c p̂_c(y_c) / (M_c p̂_c(y_c) + M_p' p̂_p(T_{c->p} y_c) J_{c->p})        (0 if W_c = 0)
+    m_p  = M_p' p̂_p(y_p) / (M_p' p̂_p(y_p) + M_c p̂_c(T_{p->c} y_p) J_{p->c})      (0 on failure)
+    w_c  = p̂_c(y_c) W_c m_c,   w_p = p̂_c(T_{p->c} y_p) J_{p->c} W_p m_p
+    W    = (w_c + w_p) / p̂_c(y),   M = M_c + M_p'
+
+y_c -> p is shifted onto the *previous* frame's primary hit of pixel p (previous camera, same
+BVH: static scenes only), y_p -> c onto the current one. Pixels whose reprojection is off screen,
+hits nothing, or fails the normal / depth test keep their fresh reservoir.
+"""
+from __future__ import annotations
+
+import torch
+
+from ...numerics import GuardStats, safe_div
+from ...sampling import Dim, Sampler
+from ...shift import PrimaryHits, RcRule, shift_paths
+from .reservoir import PathReservoir, p_hat, resample
+from .vbuffer import reproject
+
+__all__ = ["temporal_reuse"]
+
+
+def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservoir, prim_prev: PrimaryHits,
+                   camera_prev, camera_pos: torch.Tensor, width: int, height: int, sampler: Sampler, rule: RcRule,
+                   history_cap: float = 20.0, normal_threshold: float = 0.5, depth_threshold: float = 0.1,
+                   guards: GuardStats | None = None) -> tuple[PathReservoir, torch.Tensor]:
+    """Talbot-MIS temporal resampling for all P pixels. Returns (reservoirs, (P,) bool reused)."""
+    dev = cur.W.device
+    P = width * height
+    pix = torch.arange(P, device=dev)
+    # ---- Reprojection and rejection -----------------------------------------------------------
+    pp, on = reproject(camera_prev, prim, width, height)
+    pv = prim_prev[pp]
+    d_prev = torch.linalg.norm(pv.p - camera_pos.to(pv.p), dim=-1)   # distance to the *current* camera
+    ok = on & pv.valid & prim.valid & ((prim.ns * pv.ns).sum(-1) >= normal_threshold) \
+        & ((prim.depth - d_prev).abs() < depth_threshold * prim.depth)
+    idx = torch.nonzero(ok).flatten()
+    out = cur.clone()
+    if idx.numel() == 0:
+        return out, ok
+    p = pp[idx]
+    c, q = cur[idx], prev[p]
+    Mc = c.M
+    Mp = torch.minimum(q.M, history_cap * Mc)
+    ph_c, ph_p = p_hat(c.f), p_hat(q.f)
+    # ---- Shifts: y_c -> p (previous V-buffer), y_p -> c (current V-buffer) ---------------------
+    a = shift_paths(ctx, c.sample, prim_prev[p], rule, guards)
+    b = shift_paths(ctx, q.sample, prim[idx], rule, guards)
+    ph_b = p_hat(b.f)
+    # ---- Talbot weights ---------------------------------------------------------------------
+    m_c = torch.where(c.W > 0, safe_div(Mc * ph_c, Mc * ph_c + Mp * p_hat(a.f) * a.jac), torch.zeros_like(Mc))
+    m_p = torch.where(b.valid, safe_div(Mp * ph_p, Mp * ph_p + Mc * ph_b * b.jac), torch.zeros_like(Mc))
+    w_c = ph_c * c.W * m_c
+    w_p = torch.nan_to_num(ph_b * b.jac * q.W * m_p, nan=0.0, posinf=0.0, neginf=0.0)
+    u = Sampler.uniform(sampler.key(pix[idx], (1 << 22)), 0, Dim.RESERVOIR, 1)[:, 0]
+    total, sample, f = resample(u, [w_c, w_p], [c.sample, b.sample], [c.f, b.f])
+    W = safe_div(total, p_hat(f))
+    W = torch.where(torch.isfinite(W) & (W > 0), W, torch.zeros_like(W))
+    out.sample.scatter_(idx, sample)
+    out.f[idx], out.W[idx], out.M[idx] = f, W, Mc + Mp
+    return out, ok

@@ -1,0 +1,34 @@
+"""V-buffer helpers: :class:`~torch_restcv.shift.PrimaryHits` from camera hits, reprojection."""
+from __future__ import annotations
+
+import torch
+
+from ...accel import Hit
+from ...scene.camera import project_to_film
+from ...shift import PrimaryHits
+
+__all__ = ["primary_hits", "reproject"]
+
+
+def primary_hits(ctx, hit: Hit, o: torch.Tensor, d: torch.Tensor) -> PrimaryHits:
+    """PrimaryHits (P pixels) of camera rays (o, d) and their closest hits ``hit``."""
+    P = d.shape[0]
+    dev = d.device
+    valid = hit.valid.clone()
+    idx = torch.nonzero(valid).flatten()
+    p, ng, ns = (torch.zeros(P, 3, device=dev) for _ in range(3))
+    bary = torch.zeros(P, 2, device=dev)
+    prim = torch.zeros(P, dtype=torch.int64, device=dev)
+    if idx.numel() > 0:
+        si = ctx.geometry.interaction(Hit(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=None))
+        p[idx], ng[idx], ns[idx], prim[idx], bary[idx] = si.p, si.ng, si.ns, si.prim, hit.bary[idx]
+    depth = torch.where(valid, torch.linalg.norm(p - o, dim=-1), torch.zeros(P, device=dev))
+    return PrimaryHits(valid=valid, p=p, ng=ng, ns=ns, wo=-d, prim=prim, bary=bary, depth=depth)
+
+
+def reproject(camera_prev, cur: PrimaryHits, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Previous-frame pixel (P,) int64 of each current primary hit and (P,) bool "on screen"."""
+    xy, front = project_to_film(camera_prev, cur.p, width, height)
+    ix, iy = torch.floor(xy[:, 0]).to(torch.int64), torch.floor(xy[:, 1]).to(torch.int64)
+    on = cur.valid & front & (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height) & torch.isfinite(xy).all(-1)
+    return torch.where(on, iy * width + ix, torch.zeros_like(ix)), on

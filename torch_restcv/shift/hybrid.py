@@ -1,0 +1,243 @@
+"""The hybrid shift T_{a->b} of ReSTIR PT (Lin et al. 2022, section 7; ALGORITHM.md 4.1-4.3).
+
+The offset path starts at the destination pixel's primary hit x'_1, replays the source's random
+numbers (its RNG ``key``) for the scatterings at x'_1 .. x'_{k-1}, and reconnects x'_k -> x_r;
+the suffix after x_r is reused unchanged (``rc_L``). Without an rc vertex (``rc = 0``) the whole
+path is replayed (random replay, J = 1 in primary sample space). ``RcRule.mode`` selects hybrid,
+reconnection-only (r = 2 or failure) or pure random replay.
+
+Integrands are in primary sample space (throughput / pdf, MIS-weighted like ``method: pt``), and
+the Jacobian is |J| = [ |cos'_r| / d'^2 ] / [ |cos_r| / d^2 ] * p'(w'_k) / p(w_k) * [p'(w_r) / p(w_r)]
+with the last factor only when x_r scatters by BSDF sampling (ALGORITHM.md 4.1).
+
+Failure (integrand 0, J 0, valid False), ALGORITHM.md 4.3: invalid destination, empty sample,
+replay lost (BSDF sample invalid, miss), a prefix edge that satisfies the rc rule earlier than
+k (non-invertible), reconnection edge not rough / shorter than the near-field distance, BSDF or
+emission zero, blocked visibility, J <= 0 or non-finite, non-finite integrand, optional
+Jacobian-ratio rejection.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..accel import Hit, offset_ray_origin
+from ..numerics import GuardStats, finite_or_zero
+from ..sampling import Dim, Sampler, coordinate_system, to_local, to_world
+from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
+
+__all__ = ["ShiftResult", "shift_paths", "shift", "reconnection_geometry"]
+
+
+@dataclass
+class ShiftResult:
+    """Output of :func:`shift_paths`. Shapes: f (N, 3), jac (N,), valid (N,) bool, sample (N lanes).
+
+    ``sample`` is T(y) expressed as a sample owned by the destination (cached Jacobian terms of
+    the offset path), ready to be stored in the destination's reservoir.
+    """
+
+    f: torch.Tensor
+    jac: torch.Tensor
+    valid: torch.Tensor
+    sample: PathSample
+
+
+def reconnection_geometry(p_k: torch.Tensor, p_r: torch.Tensor, ng_r: torch.Tensor):
+    """Edge x_k -> x_r: unit direction (N, 3), squared length (N,), signed cos at x_r (N,) and
+    the area-to-solid-angle factor |cos theta_r| / d^2 (N,), with the face normal ``ng_r``."""
+    dvec = p_r - p_k
+    d2 = (dvec * dvec).sum(-1)
+    w = dvec / torch.sqrt(d2).clamp_min(1e-20).unsqueeze(-1)
+    cos_r = (ng_r * w).sum(-1)
+    return w, d2, cos_r, cos_r.abs() / d2.clamp_min(1e-30)
+
+
+def _interaction(ctx, prim: torch.Tensor, bary: torch.Tensor):
+    return ctx.geometry.interaction(Hit(t=torch.zeros_like(bary[:, 0]), prim=prim, bary=bary, valid=None))
+
+
+def _eval(bsdf, ns: torch.Tensor, wo: torch.Tensor, wi: torch.Tensor):
+    """BSDF (times |cos|) and pdf for world directions ``wo`` (to the viewer) and ``wi``."""
+    s, t = coordinate_system(ns)
+    return bsdf.eval_pdf(to_local(wo, s, t, ns), to_local(wi, s, t, ns))
+
+
+def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: GuardStats | None = None) -> ShiftResult:
+    """Shift the samples ``ps`` (N lanes) to the destination primary hits ``dst`` (N lanes)."""
+    dev = dst.p.device
+    n_lanes = len(ps)
+    thr, dist = rule.gen_roughness, rule.gen_distance
+    hybrid = rule.mode != "random_replay"
+    ok = dst.valid & (ps.n >= 2)
+    rc = ps.rc if hybrid else torch.zeros_like(ps.rc)
+    if rule.mode == "reconnection":
+        ok = ok & (ps.rc == 2)
+    use_rc = rc > 0
+    n_scatter = torch.where(use_rc, rc - 2, torch.where(ps.nee_end, ps.n - 2, ps.n - 1))
+
+    # ---- Replay the prefix x'_1 .. x'_{last} with the source's random numbers -----------------
+    prim, bary, wo = dst.prim.clone(), dst.bary.clone(), dst.wo.clone()
+    beta = torch.ones(n_lanes, 3, device=dev)                   # prefix throughput T_p
+    prev_p = torch.zeros(n_lanes, 3, device=dev)                # previous vertex position
+    prev_rough = torch.zeros(n_lanes, dtype=torch.bool, device=dev)
+    prev_pdf = torch.zeros(n_lanes, device=dev)                 # pdf of the last BSDF sample
+    prev_delta = torch.ones(n_lanes, dtype=torch.bool, device=dev)
+    max_sc = int(n_scatter[ok].max()) if bool(ok.any()) else 0
+    for b in range(max_sc):
+        idx = torch.nonzero(ok & (n_scatter > b)).flatten()
+        if idx.numel() == 0:
+            break
+        si = _interaction(ctx, prim[idx], bary[idx])
+        bsdf = ctx.materials.gather(si.material, si.uv)
+        s, t = coordinate_system(si.ns)
+        u = Sampler.uniform(ps.key[idx], b, Dim.BSDF_LOBE, 3)
+        bs = bsdf.sample(to_local(wo[idx], s, t, si.ns), u[:, 0], u[:, 1:3])
+        rough = rough_vertex(bsdf, thr, bs.delta)
+        good = bs.valid & (bs.weight.amax(-1) > 0)
+        if hybrid and b >= 1:  # non-invertible: the edge (x'_b, x'_{b+1}) would be an earlier rc edge
+            good = good & ~is_connectable(prev_rough[idx], rough, prev_p[idx], si.p, dist)
+        beta[idx] = beta[idx] * bs.weight
+        prev_p[idx], prev_rough[idx], prev_pdf[idx], prev_delta[idx] = si.p, rough, bs.pdf, bs.delta
+        d_new = to_world(bs.wi, s, t, si.ns)
+        d_new = d_new / torch.linalg.norm(d_new, dim=-1, keepdim=True).clamp_min(1e-12)
+        gi = torch.nonzero(good).flatten()
+        ok[idx[~good]] = False
+        if gi.numel() == 0:
+            continue
+        lanes = idx[gi]
+        hit = ctx.intersector.intersect(offset_ray_origin(si.p[gi], si.ng[gi], d_new[gi]), d_new[gi])
+        ok[lanes[~hit.valid]] = False
+        prim[lanes], bary[lanes], wo[lanes] = torch.where(hit.valid, hit.prim, prim[lanes]), hit.bary, -d_new[gi]
+
+    f = torch.zeros(n_lanes, 3, device=dev)
+    jac = torch.zeros(n_lanes, device=dev)
+    out = ps.clone()
+    # ---- Reconnection x'_k -> x_r ----------------------------------------------------------------
+    a = torch.nonzero(ok & use_rc).flatten()
+    if a.numel() > 0:
+        fa, ja, ga, pk, pr, geo = _reconnect(ctx, ps[a], prim[a], bary[a], wo[a], beta[a], prev_p[a], prev_rough[a],
+                                             thr, dist, hybrid)
+        f[a], jac[a], ok[a] = fa, ja, ga
+        out.jac_pk[a], out.jac_pr[a], out.jac_geo[a] = pk, pr, geo
+    # ---- Random replay to the end of the path ----------------------------------------------------
+    r = torch.nonzero(ok & ~use_rc).flatten()
+    if r.numel() > 0:
+        fr, gr = _replay_end(ctx, ps[r], prim[r], bary[r], wo[r], beta[r], prev_p[r], prev_rough[r], prev_pdf[r],
+                             prev_delta[r], thr, dist, hybrid)
+        f[r], jac[r], ok[r] = fr, torch.ones_like(fr[:, 0]), gr
+
+    # ---- Guards: J <= 0 / non-finite, integrand non-finite, Jacobian-ratio rejection -------------
+    ok = ok & torch.isfinite(jac) & (jac > 0) & torch.isfinite(f).all(-1)
+    if rule.jacobian_reject is not None:
+        ok = ok & (torch.maximum(jac, 1.0 / jac.clamp_min(1e-30)) <= 1.0 + rule.jacobian_reject)
+    if guards is not None:
+        guards.add("shift.nonfinite", (~torch.isfinite(f).all(-1) | ~torch.isfinite(jac)).sum())
+    f = torch.where(ok.unsqueeze(-1), finite_or_zero(f), torch.zeros_like(f))
+    jac = torch.where(ok, finite_or_zero(jac), torch.zeros_like(jac))
+    return ShiftResult(f=f, jac=jac, valid=ok, sample=out)
+
+
+def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, thr: float, dist: float, hybrid: bool):
+    """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``."""
+    xk = _interaction(ctx, prim, bary)
+    bsdf_k = ctx.materials.gather(xk.material, xk.uv)
+    xr = _interaction(ctx, ps.rc_prim, ps.rc_bary)
+    wk, d2, cos_r, geo = reconnection_geometry(xk.p, xr.p, xr.ng)   # w'_k: x'_k -> x_r
+    # Connectability of (x'_k, x_r) and invertibility of the prefix (no earlier rc edge).
+    rough_k = rough_vertex(bsdf_k, thr)
+    good = (d2 > 0) & is_connectable(rough_k, torch.ones_like(rough_k), xk.p, xr.p, dist)
+    if hybrid:
+        good = good & ~((ps.rc >= 3) & is_connectable(prev_rough, rough_k, prev_p, xk.p, dist))
+    # BSDF at x'_k towards x_r.
+    f_k, p_bk = _eval(bsdf_k, xk.ns, wo, wk)
+    good = good & (f_k.amax(-1) > 0) & (p_bk > 0)
+    at_end = ps.rc == ps.n
+    # Case r = n: x_r is the emitter vertex (NEE or BSDF hit): f_k Le / (p_bsdf + p_light), balance heuristic.
+    emits = -cos_r > 0
+    Le = torch.where(emits.unsqueeze(-1), xr.emission, torch.zeros_like(xr.emission))
+    p_l = ctx.emitters.pdf_area(ps.rc_prim) * d2 / (-cos_r).clamp_min(1e-12)
+    f_end = f_k * Le / (p_l + p_bk).clamp_min(1e-30).unsqueeze(-1)
+    pk_end = torch.where(ps.nee_end, p_l, p_bk)
+    # Case r < n: BSDF at x_r from the new incoming direction, towards the cached rc_wi.
+    bsdf_r = ctx.materials.gather(xr.material, xr.uv)
+    f_r, p_br = _eval(bsdf_r, xr.ns, -wk, ps.rc_wi)
+    nee_next = ps.nee_end & (ps.n == ps.rc + 1)
+    hit_next = ~ps.nee_end & (ps.n == ps.rc + 1)
+    lp = ps.light_pdf
+    fac_r = torch.where(nee_next.unsqueeze(-1), f_r * ps.rc_L * (lp / (lp + p_br).clamp_min(1e-30)).unsqueeze(-1),
+                        torch.where(hit_next.unsqueeze(-1), f_r * ps.rc_L / (p_br + lp).clamp_min(1e-30).unsqueeze(-1),
+                                    f_r * ps.rc_L / p_br.clamp_min(1e-30).unsqueeze(-1)))
+    f_mid = f_k / p_bk.clamp_min(1e-30).unsqueeze(-1) * fac_r
+    j_r = torch.where(nee_next, torch.ones_like(p_br), p_br / ps.jac_pr)
+    good_mid = (f_r.amax(-1) > 0) & (nee_next | (p_br > 0))
+    # Jacobian (ALGORITHM.md 4.1) and integrand.
+    pk = torch.where(at_end, pk_end, p_bk)
+    jac = geo / ps.jac_geo * pk / ps.jac_pk * torch.where(at_end, torch.ones_like(j_r), j_r)
+    f = beta * torch.where(at_end.unsqueeze(-1), f_end, f_mid)
+    good = good & torch.where(at_end, Le.amax(-1) > 0, good_mid)
+    # Visibility of the reconnection edge (always evaluated, only where it can matter).
+    gi = torch.nonzero(good).flatten()
+    if gi.numel() > 0:
+        vis = ctx.intersector.visible(xk.p[gi], xk.ng[gi], xr.p[gi], xr.ng[gi])
+        good[gi[~vis]] = False
+    pr = torch.where(at_end, ps.jac_pr, p_br)
+    return f, jac, good, pk, pr, geo
+
+
+def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, prev_pdf, prev_delta,
+                thr: float, dist: float, hybrid: bool):
+    """Finish a fully replayed path: emitter hit at x'_n, or NEE from x'_{n-1} (same uniforms)."""
+    si = _interaction(ctx, prim, bary)
+    bsdf = ctx.materials.gather(si.material, si.uv)
+    f = torch.zeros_like(beta)
+    good = torch.ones_like(ps.nee_end)
+    # BSDF-sampled emitter hit at x'_n: Le times the balance weight against light sampling.
+    e = torch.nonzero(~ps.nee_end).flatten()
+    if e.numel() > 0:
+        cos_l = (si.ng[e] * wo[e]).sum(-1)
+        d2 = ((si.p[e] - prev_p[e]) ** 2).sum(-1)
+        emits = (cos_l > 0) & (si.emission[e].amax(-1) > 0)
+        pdf_l = ctx.emitters.pdf_area(si.prim[e]) * d2 / cos_l.clamp_min(1e-12)
+        w = torch.where(prev_delta[e], torch.ones_like(pdf_l), prev_pdf[e] / (prev_pdf[e] + pdf_l).clamp_min(1e-30))
+        f[e] = beta[e] * si.emission[e] * w.unsqueeze(-1)
+        g = emits
+        if hybrid:  # the edge (x'_{n-1}, x'_n) must not be an rc edge
+            g = g & ~is_connectable(prev_rough[e], torch.ones_like(g), prev_p[e], si.p[e], dist)
+        good[e] = g
+    # NEE from x'_{n-1} with the source's light uniforms of vertex n - 2.
+    q = torch.nonzero(ps.nee_end).flatten()
+    if q.numel() > 0:
+        sq = si[q]
+        bq = bsdf[q]
+        u = Sampler.uniform(ps.key[q], ps.n[q] - 2, Dim.LIGHT_SELECT, 3)
+        ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
+        dvec = ls.p - sq.p
+        d2 = (dvec * dvec).sum(-1)
+        wi = dvec / torch.sqrt(d2).clamp_min(1e-20).unsqueeze(-1)
+        cos_l = -(ls.n * wi).sum(-1)
+        pdf_l = ls.pdf_area * d2 / cos_l.clamp_min(1e-12)
+        f_s, p_b = _eval(bq, sq.ns, wo[q], wi)
+        g = ~bq.is_delta() & (cos_l > 0) & (d2 > 0) & (f_s.amax(-1) > 0)
+        if hybrid:
+            rough = rough_vertex(bq, thr)
+            g = g & ~((ps.n[q] >= 3) & is_connectable(prev_rough[q], rough, prev_p[q], sq.p, dist))
+            g = g & ~is_connectable(rough, torch.ones_like(rough), sq.p, ls.p, dist)
+        gi = torch.nonzero(g).flatten()
+        if gi.numel() > 0:
+            vis = ctx.intersector.visible(sq.p[gi], sq.ng[gi], ls.p[gi], ls.n[gi])
+            g[gi[~vis]] = False
+        f[q] = beta[q] * f_s * ls.radiance / (pdf_l + p_b).clamp_min(1e-30).unsqueeze(-1)
+        good[q] = g
+    return f, good
+
+
+def shift(path_samples: PathSample, dst_vertices: PrimaryHits, ctx, rule: RcRule | None = None):
+    """``shift(path_samples, dst_vertices) -> (integrand_rgb (N, 3), jacobian (N,), valid (N,))``.
+
+    The shifted integrand f_dst(T(y)) in primary sample space and |J| of T; failures give
+    (0, 0, False). ``rule`` defaults to the hybrid shift with the release's thresholds.
+    """
+    res = shift_paths(ctx, path_samples, dst_vertices, rule or RcRule())
+    return res.f, res.jac, res.valid

@@ -1,0 +1,148 @@
+"""Records shared by the shift mappings: :class:`PathSample`, :class:`PrimaryHits`, :class:`RcRule`.
+
+Vertex numbering follows ALGORITHM.md 4.1: x_0 is the camera, x_1 the primary hit (pixel-centre
+V-buffer), x_n the emitter vertex of the path (n >= 2). The reconnection (rc) vertex is x_r with
+r = k + 1 >= 2; the shift replays x'_1 .. x'_k with the source's random numbers and reconnects
+x'_k -> x_r. ``rc = 0`` means "no rc vertex": the path is shifted by random replay.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+__all__ = ["PathSample", "PrimaryHits", "RcRule", "rough_vertex", "is_connectable"]
+
+
+def _pick(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.where(mask.reshape(mask.shape + (1,) * (a.dim() - 1)), a, b)
+
+
+class _Struct:
+    """Struct-of-tensors plumbing: every field shares the leading (N,)."""
+
+    def __getitem__(self, idx):
+        return type(self)(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+
+    def where(self, mask: torch.Tensor, other):
+        """Per lane ``self`` where ``mask`` (N,) else ``other`` (``torch.where`` order)."""
+        return type(self)(**{f.name: _pick(mask, getattr(self, f.name), getattr(other, f.name)) for f in fields(self)})
+
+    def scatter_(self, idx: torch.Tensor, src) -> None:
+        """In place: lanes ``idx`` (M,) take ``src``'s (M lanes) values."""
+        for f in fields(self):
+            getattr(self, f.name)[idx] = getattr(src, f.name).to(getattr(self, f.name).dtype)
+
+    def clone(self):
+        return type(self)(**{f.name: getattr(self, f.name).clone() for f in fields(self)})
+
+    def to(self, device):
+        return type(self)(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+    def __len__(self) -> int:
+        return getattr(self, fields(self)[0].name).shape[0]
+
+
+@dataclass
+class PathSample(_Struct):
+    """The reservoir sample y of ReSTIR PT: everything a shift needs (ALGORITHM.md 1.1).
+
+    Shapes (N lanes):
+        key:       (N,) int64 RNG stream key of the source path (random replay, ``Sampler.uniform``).
+        n:         (N,) int64 index of the emitter vertex x_n (path length in vertices); 0: empty.
+        nee_end:   (N,) bool, x_n was sampled by next-event estimation (else a BSDF-sampled hit).
+        rc:        (N,) int64 index r of the rc vertex x_r (2 <= r <= n), 0: none (random replay).
+        rc_prim:   (N,) int64 triangle of x_r.   rc_bary: (N, 2) its barycentrics (b1, b2).
+        rc_wi:     (N, 3) world direction leaving x_r towards x_{r+1} (unused when r = n).
+        rc_L:      (N, 3) cached suffix: r = n: unused (emission is re-read); r = n - 1 with NEE
+                   end: Le / p_light; r = n - 1 with BSDF end: Le; r < n - 1: throughput after
+                   x_{r+1}'s incoming edge times Le times the end's MIS weight.
+        light_pdf: (N,) solid-angle light pdf of x_n seen from x_{n-1} (MIS at r = n - 1).
+        jac_pk:    (N,) source pdf (solid angle) of the direction x_k -> x_r (BSDF, or light for
+                   an NEE rc vertex).  jac_pr: (N,) source BSDF pdf of rc_wi at x_r (r < n).
+        jac_geo:   (N,) source |cos theta_r| / |x_r - x_k|^2 (face normal at x_r).
+    """
+
+    key: torch.Tensor
+    n: torch.Tensor
+    nee_end: torch.Tensor
+    rc: torch.Tensor
+    rc_prim: torch.Tensor
+    rc_bary: torch.Tensor
+    rc_wi: torch.Tensor
+    rc_L: torch.Tensor
+    light_pdf: torch.Tensor
+    jac_pk: torch.Tensor
+    jac_pr: torch.Tensor
+    jac_geo: torch.Tensor
+
+    @staticmethod
+    def empty(n: int, device) -> "PathSample":
+        i = lambda: torch.zeros(n, dtype=torch.int64, device=device)  # noqa: E731
+        z = lambda *s: torch.zeros(n, *s, device=device)  # noqa: E731
+        return PathSample(key=i(), n=i(), nee_end=torch.zeros(n, dtype=torch.bool, device=device), rc=i(),
+                          rc_prim=i(), rc_bary=z(2), rc_wi=z(3), rc_L=z(3), light_pdf=z(), jac_pk=z(),
+                          jac_pr=z(), jac_geo=z())
+
+
+@dataclass
+class PrimaryHits(_Struct):
+    """Destination vertices of a shift: the primary hit x_1 of each pixel (a V-buffer).
+
+    Shapes: valid (N,) bool; p, ng, ns (N, 3) position, face and shading normals; wo (N, 3) unit
+    world direction from x_1 to the camera; prim (N,) int64; bary (N, 2); depth (N,) distance to
+    the camera that rendered it.
+    """
+
+    valid: torch.Tensor
+    p: torch.Tensor
+    ng: torch.Tensor
+    ns: torch.Tensor
+    wo: torch.Tensor
+    prim: torch.Tensor
+    bary: torch.Tensor
+    depth: torch.Tensor
+
+
+@dataclass(frozen=True)
+class RcRule:
+    """Reconnection-vertex rule and shift options (ALGORITHM.md 4.1, 4.3).
+
+    Attributes:
+        mode: ``hybrid`` (replay up to x_k, reconnect to x_r), ``reconnection`` (always reconnect at
+            x_2; fails otherwise) or ``random_replay`` (replay everything, J = 1).
+        roughness: a vertex is rough when its BSDF roughness exceeds this and its lobe is not delta.
+        distance: the reconnection segment must be at least this long (near-field rejection).
+        jacobian_reject: reject shifts with max(J, 1/J) > 1 + this (None: off).
+    """
+
+    mode: str = "hybrid"
+    roughness: float = 0.2
+    distance: float = 0.1
+    jacobian_reject: float | None = None
+
+    @property
+    def gen_roughness(self) -> float:
+        """Roughness threshold used to pick the rc vertex (reconnection: any non-delta lobe)."""
+        return -1.0 if self.mode == "reconnection" else self.roughness
+
+    @property
+    def gen_distance(self) -> float:
+        return 0.0 if self.mode == "reconnection" else self.distance
+
+
+def rough_vertex(bsdf, threshold: float, lobe_delta: torch.Tensor | None = None) -> torch.Tensor:
+    """(N,) bool: the vertex can be an end of a reconnection edge.
+
+    Rough means the material has a non-delta lobe with roughness > ``threshold`` and, when the
+    vertex scattered by BSDF sampling, the sampled lobe was not a delta lobe.
+    """
+    r = (bsdf.roughness() > threshold) & ~bsdf.is_delta()
+    return r if lobe_delta is None else r & ~lobe_delta
+
+
+def is_connectable(rough_a: torch.Tensor, rough_b: torch.Tensor, pa: torch.Tensor, pb: torch.Tensor,
+                   distance: float) -> torch.Tensor:
+    """(N,) bool: the edge (x_k = a, x_{k+1} = b) satisfies the rc-vertex rule of ALGORITHM.md 4.1."""
+    d2 = ((pb - pa) ** 2).sum(-1)
+    return rough_a & rough_b & (d2 >= distance * distance)
