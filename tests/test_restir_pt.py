@@ -167,3 +167,22 @@ def test_temporal_unbiased(spatial, moving, boxes):
         ratio = rel_mse(frames, ref) / pt_rel_mse(box, ref)
         print(f"relMSE(temporal+spatial, frame 4) / relMSE(pt 1spp): {ratio:.3f}")
         assert ratio < 0.6
+
+
+def test_renderer_dispatch_state_and_stats():
+    scene = trc.scenes.cornell_box(width=16, height=16)
+    cfg = trc.RenderConfig(method="restir_pt", max_depth=4, pt_reuse={"neighbors": 2, "radius": 4.0})
+    assert isinstance(cfg.pt_reuse, trc.config.PTReuseSettings) and cfg.pt_reuse.neighbors == 2
+    r = trc.Renderer(scene, cfg)
+    f0 = r.render_frame()
+    assert f0.color.shape == (16, 16, 3) and bool(torch.isfinite(f0.color).all())
+    assert {"time.candidates", "time.spatial", "time.total"} <= set(f0.stats) and "time.temporal" not in f0.stats
+    f1 = r.render_frame()
+    assert f1.stats["time.temporal"] > 0 and f1.stats["restir_pt.temporal_reused"] > 0
+    assert all(v == 0 for v in f1.stats["nonfinite"].values())
+    r.reset()
+    assert "time.temporal" not in r.render_frame().stats
+    with pytest.raises(trc.ConfigError):
+        trc.RenderConfig(method="restir_pt", pt_reuse={"neighbours": 3})
+    with pytest.raises(trc.ConfigError):
+        trc.Renderer(scene, trc.RenderConfig(method="restir_pt", spp=2))

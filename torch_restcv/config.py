@@ -16,6 +16,28 @@ METHODS = ("pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "re
 Method = Literal["pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"]
 
 
+class PTReuseSettings(BaseModel):
+    """ReSTIR PT settings (``method: restir_pt``); defaults follow the release (ALGORITHM.md 6)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    candidates: int = Field(1, ge=1, le=64, description="Candidate paths per pixel per frame (M of the fresh reservoir).")
+    direct_in_reservoir: bool = Field(True, description="Resample direct light at the primary hit (path length 2) inside the path reservoir; off: add it unresampled.")
+    shift: Literal["hybrid", "reconnection", "random_replay"] = Field("hybrid", description="Shift mapping: hybrid (replay to the rc vertex, then reconnect), reconnection (always at x_2), random_replay.")
+    roughness_threshold: float = Field(0.2, ge=0, le=1, description="rc-vertex rule: a vertex is rough when its BSDF roughness exceeds this (and its lobe is not delta).")
+    near_field_distance: float = Field(0.1, ge=0, description="rc-vertex rule: the reconnection edge must be at least this long (world units).")
+    jacobian_rejection: Optional[float] = Field(None, gt=0, description="Reject shifts with max(J, 1/J) > 1 + this (None: off; the release uses 10 for animated scenes).")
+    temporal: bool = Field(True, description="Temporal reuse of the reprojected previous reservoir (Talbot MIS).")
+    history: float = Field(20.0, gt=0, description="Temporal M cap, in multiples of the current reservoir's M.")
+    spatial: bool = Field(True, description="Spatial reuse (pairwise MIS).")
+    neighbors: int = Field(3, ge=0, le=16, description="Spatial neighbours per pixel (disk pattern).")
+    radius: float = Field(20.0, gt=0, description="Spatial reuse radius in pixels (disk pattern).")
+    pattern: Literal["disk", "four_connected"] = Field("disk", description="Neighbours: R2-sequence disk offsets with a random per-pixel start, or the 4-connected pixels.")
+    spatial_rounds: int = Field(1, ge=1, le=8, description="Spatial reuse rounds per frame.")
+    normal_threshold: float = Field(0.5, ge=-1, le=1, description="Reuse rejection: minimum dot product of the shading normals.")
+    depth_threshold: float = Field(0.1, gt=0, description="Reuse rejection: maximum relative difference of camera distances.")
+
+
 class RenderConfig(BaseModel):
     """How to render a scene. Unknown keys are rejected so that typos do not pass silently."""
 
@@ -34,6 +56,7 @@ class RenderConfig(BaseModel):
     threads: int = Field(0, ge=0, description="Threads for Embree ray batches (0: all cores).")
     aovs: list[Literal["albedo", "normal", "depth", "motion"]] = Field(
         default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce.")
+    pt_reuse: PTReuseSettings = Field(default_factory=PTReuseSettings, description="ReSTIR PT settings (restir_pt).")
 
     def __init__(self, **data):
         try:

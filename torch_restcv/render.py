@@ -25,6 +25,7 @@ from .scene.scene import Camera, Scene
 __all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
 
 IMPLEMENTED_METHODS = ("pt",)
+IMPLEMENTED_METHODS = IMPLEMENTED_METHODS + ("restir_pt",)
 
 
 @dataclass
@@ -94,6 +95,15 @@ class Renderer:
                                  intersector=intersector, env_radiance=env, device=self.device)
         self.build_seconds = time.perf_counter() - t0
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
+        # ReSTIR PT: the integrator, and the reservoirs + V-buffer it keeps across frames.
+        self._pt, self._pt_state = None, None
+        if cfg.method == "restir_pt":
+            if cfg.spp != 1 or cfg.jitter:
+                raise ConfigError(f"spp, jitter: restir_pt keeps one reservoir per pixel on the pixel-centre V-buffer, "
+                                  f"expected spp=1 and jitter=false, got spp={cfg.spp}, jitter={cfg.jitter}")
+            from .integrators.restir_pt import ReSTIRPT
+
+            self._pt = ReSTIRPT(self.ctx, cfg.pt_reuse, self.max_depth)
         self.frame_index = 0
         self._prev_camera: Camera | None = None
         self.camera = scene.camera
@@ -103,6 +113,7 @@ class Renderer:
         """Forget the sequence: next frame is frame 0 again, with no temporal history."""
         self.frame_index = 0
         self._prev_camera = None
+        self._pt_state = None
 
     def set_camera(self, camera: Camera) -> None:
         """Use ``camera`` from the next frame on (the previous one is kept for motion vectors)."""
@@ -135,6 +146,8 @@ class Renderer:
         o_c, d_c = generate_rays(self.camera, centre, W, H)
         hit_c = ctx.intersector.intersect(o_c, d_c)
         ctx.timed("primary", t0)
+        if self._pt is not None:  # ReSTIR PT renders the whole frame from the V-buffer
+            return self._render_restir_pt(frame, sampler, guards, o_c, d_c, hit_c, t_start, ray_count0, embree_s0)
 
         # ---- Paths, spp samples per pixel (one wavefront of npix * spp paths) -------------------
         t0 = time.perf_counter()
@@ -171,6 +184,20 @@ class Renderer:
         stats["nonfinite"] = guards.as_dict()
         stats["frame"] = frame
         stats["spp"] = spp
+        return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
+
+    def _render_restir_pt(self, frame, sampler, guards, o_c, d_c, hit_c, t_start, ray_count0, embree_s0) -> Frame:
+        """``method: restir_pt`` (integrators/restir_pt); reservoirs and V-buffer live in ``self._pt_state``."""
+        ctx, W, H = self.ctx, self.width, self.height
+        color, self._pt_state, info = self._pt.render(hit_c, o_c, d_c, self.camera, self._pt_state, sampler, guards, W, H)
+        ctx.timings.update(info.pop("timings"))
+        t0 = time.perf_counter()
+        aovs = self._aovs(hit_c, d_c)
+        ctx.timed("aovs", t0)
+        stats: dict[str, Any] = {f"time.{k}": v for k, v in ctx.timings.items()}
+        stats.update({"time.total": time.perf_counter() - t_start, "rays": ctx.intersector.stats["rays"] - ray_count0,
+                      "embree_seconds": ctx.intersector.stats["seconds"] - embree_s0, "nonfinite": guards.as_dict(),
+                      "frame": frame, "spp": 1, **{f"restir_pt.{k}": v for k, v in info.items()}})
         return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
 
     def _aovs(self, hit, d) -> dict[str, torch.Tensor]:
