@@ -12,11 +12,12 @@ from . import scene as scenes
 from .config import METHODS, RenderConfig
 from .errors import ConfigError, SceneError
 from .render import Frame, Renderer, render_reference
+from .batch import render_batch
 from .scene import Scene, load_scene
 
 __version__ = "0.1.0"
 
 __all__ = [
     "load_scene", "Scene", "scenes", "RenderConfig", "METHODS", "Renderer", "Frame", "render_reference",
-    "SceneError", "ConfigError", "__version__",
+    "SceneError", "ConfigError", "render_batch", "__version__",
 ]

@@ -12,67 +12,33 @@ from .errors import ConfigError, SceneError
 __all__ = ["main"]
 
 
-def _scene_name(job) -> str:
-    s = job.scene
-    return s.split(":", 1)[1].replace(":", "_") if s.startswith("builtin:") else Path(s).parent.name or Path(s).stem
-
-
-def _write_outputs(job, frame, stem: str, out_dir: Path) -> list[Path]:
-    from .io import write_exr, write_png
-
-    written = []
-    if job.output.exr:
-        p = out_dir / f"{stem}.exr"
-        write_exr(p, frame.layers())
-        written.append(p)
-    if job.output.png:
-        p = out_dir / f"{stem}.png"
-        write_png(p, frame.color, exposure=job.output.exposure)
-        written.append(p)
-    return written
-
-
-def _save_resolved_config(job, out_dir: Path, extra: dict) -> None:
-    import yaml
-
-    from .io import atomic_write
-    from .jobs import git_revision
-
-    data = job.model_dump(mode="json")
-    data["_run"] = {"git": git_revision(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
-    text = yaml.safe_dump(data, sort_keys=False)
-    atomic_write(out_dir / "config.yaml", lambda tmp: Path(tmp).write_text(text))
-
-
 def cmd_render(args) -> int:
     from tqdm import tqdm
 
-    from .jobs import load_job, load_job_scene
-    from .render import Renderer
+    from .batch import is_batch_file, render_batch
+    from .jobs import load_job, run_job, save_resolved_config
 
+    if is_batch_file(args.config):
+        summary = render_batch(args.config, overrides=args.set, dry_run=args.dry_run, fail_fast=args.fail_fast,
+                               progress=not args.quiet)
+        return 1 if any(j["status"] == "failed" for j in summary["jobs"]) else 0
     job = load_job(args.config, args.set)
-    scene = load_job_scene(job)
-    renderer = Renderer(scene, job.render)
+    if args.dry_run:
+        print(f"1 job: {job.scene} ({job.render.method}) -> {job.output.dir}/{job.output.name}")
+        return 0
     out_dir = Path(job.output.dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _save_resolved_config(job, out_dir, {"command": "render"})
-    name = _scene_name(job)
-    bar = tqdm(range(job.frames), desc=f"render {name} ({job.render.method})", unit="frame", disable=args.quiet or job.frames == 1)
-    for _ in bar:
-        frame = renderer.render_frame()
-        stem = job.output.name.format(scene=name, method=job.render.method, frame=frame.stats["frame"], spp=job.render.spp)
-        files = _write_outputs(job, frame, stem, out_dir)
-        bar.set_postfix(ms=f"{frame.stats['time.total'] * 1e3:.0f}")
+    save_resolved_config(job, out_dir, {"command": "render"})
+    with tqdm(total=job.frames, desc=f"render ({job.render.method})", unit="frame", disable=args.quiet or job.frames == 1) as bar:
+        s = run_job(job, on_frame=lambda f: (bar.update(1), bar.set_postfix(ms=f"{f.stats['time.total'] * 1e3:.0f}")))
     if not args.quiet:
-        s = frame.stats
-        print(f"{name}: {renderer.width}x{renderer.height}, {job.render.method}, spp {job.render.spp}, "
-              f"{s['time.total'] * 1e3:.1f} ms/frame, {s['rays'] / max(s['time.total'], 1e-9) / 1e6:.2f} Mrays/s, "
-              f"Embree {100 * s['embree_seconds'] / max(s['time.total'], 1e-9):.0f}% -> {', '.join(map(str, files))}")
+        print(f"{s['scene']}: {s['width']}x{s['height']}, {s['method']}, spp {s['spp']}, {s['ms_per_frame']:.1f} ms/frame, "
+              f"{s['rays'] / max(s['ms_per_frame'] * 1e-3, 1e-9) / 1e6:.2f} Mrays/s, Embree {100 * s['embree_share']:.0f}% "
+              f"-> {', '.join(s['files'][-2:])}")
     return 0
 
 
 def cmd_reference(args) -> int:
-    from .jobs import load_job, load_job_scene
+    from .jobs import load_job, load_job_scene, save_resolved_config, scene_name, write_frame_outputs
     from .render import render_reference
 
     job = load_job(args.config, args.set)
@@ -81,9 +47,9 @@ def cmd_reference(args) -> int:
     frame = render_reference(scene, job.render, spp=spp, progress=not args.quiet)
     out_dir = Path(job.output.dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    _save_resolved_config(job, out_dir, {"command": "reference", "spp": frame.stats["spp"]})
-    name = _scene_name(job)
-    files = _write_outputs(job, frame, f"{name}_reference_{frame.stats['spp']}spp", out_dir)
+    save_resolved_config(job, out_dir, {"command": "reference", "spp": frame.stats["spp"]})
+    name = scene_name(job)
+    files = write_frame_outputs(job, frame, f"{name}_reference_{frame.stats['spp']}spp", out_dir)
     if not args.quiet:
         print(f"{name}: reference {frame.stats['spp']} spp in {frame.stats['time.total']:.1f} s -> {', '.join(map(str, files))}")
     return 0
@@ -125,7 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.set_defaults(fn=fn)
         return sp
 
-    job_cmd("render", cmd_render, "Render the frames of a job to EXR + PNG.")
+    sp = job_cmd("render", cmd_render, "Render the frames of a job, or every job of a batch file, to EXR + PNG.")
+    sp.add_argument("--dry-run", action="store_true", help="print the jobs and their output paths, render nothing")
+    sp.add_argument("--fail-fast", action="store_true", help="batch: stop at the first failing job")
     sp = job_cmd("reference", cmd_reference, "Render a converged path-traced reference of a job's scene.")
     sp.add_argument("--spp", type=int, default=None, help="samples per pixel (default: the job's reference_spp)")
     sp = sub.add_parser("info", help="Print what a scene contains and needs.", description="Print what a scene contains and needs.")

@@ -23,7 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from .config import RenderConfig, parse_config
 from .errors import ConfigError
 
-__all__ = ["OutputConfig", "JobConfig", "load_job", "apply_overrides", "load_job_scene", "git_revision"]
+__all__ = ["OutputConfig", "JobConfig", "load_job", "apply_overrides", "load_job_scene", "git_revision", "scene_name",
+           "run_job", "save_resolved_config"]
 
 
 class OutputConfig(BaseModel):
@@ -44,6 +45,7 @@ class JobConfig(BaseModel):
     render: RenderConfig = Field(default_factory=RenderConfig, description="Render settings.")
     frames: int = Field(1, gt=0, description="Frames of the sequence to render.")
     reference_spp: int = Field(4096, gt=0, description="Samples per pixel for `torch-restcv reference`.")
+    reference: Optional[str] = Field(None, description="Reference EXR (relative to base_dir) to report the error of the last frame against.")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Where and what to write.")
     base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
 
@@ -112,11 +114,7 @@ def load_job_scene(job: JobConfig, device: str | None = None):
             return cornell_box(variant, device=dev, **kw)
         except ValueError as e:
             raise ConfigError(f"scene: {e}") from None
-    p = Path(job.scene)
-    if not p.is_absolute() and job.base_dir:
-        cand = Path(job.base_dir) / p
-        p = cand if cand.exists() or not p.exists() else p
-    return load_scene(str(p), device=dev, **job.scene_params)
+    return load_scene(str(_resolve(job, job.scene)), device=dev, **job.scene_params)
 
 
 def git_revision() -> str | None:
@@ -125,3 +123,94 @@ def git_revision() -> str | None:
                               cwd=Path(__file__).resolve().parent).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def _resolve(job: JobConfig, rel: str) -> Path:
+    p = Path(rel)
+    if not p.is_absolute() and job.base_dir:
+        cand = Path(job.base_dir) / p
+        p = cand if cand.exists() or not p.exists() else p
+    return p
+
+
+def scene_name(job: JobConfig) -> str:
+    """Short scene name for output templates: the built-in's name, else the scene file's folder."""
+    s = job.scene
+    if s.startswith("builtin:"):
+        return s.split(":", 1)[1].replace(":", "_")
+    p = Path(s)
+    return p.parent.name or p.stem
+
+
+def save_resolved_config(job: JobConfig, out_dir: Path, extra: dict, name: str = "config.yaml") -> None:
+    """Write the resolved job (plain YAML) with the git revision and ``extra`` next to its outputs."""
+    import time
+
+    from .io import atomic_write
+
+    data = job.model_dump(mode="json")
+    data["_run"] = {"git": git_revision(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
+    text = yaml.safe_dump(data, sort_keys=False)
+    atomic_write(out_dir / name, lambda tmp: Path(tmp).write_text(text))
+
+
+def write_frame_outputs(job: JobConfig, frame, stem: str, out_dir: Path) -> list[Path]:
+    """EXR (all layers) and PNG preview of ``frame`` as ``out_dir/stem.{exr,png}``, written atomically."""
+    from .io import write_exr, write_png
+
+    written = []
+    if job.output.exr:
+        written.append(write_exr(out_dir / f"{stem}.exr", frame.layers()))
+    if job.output.png:
+        written.append(write_png(out_dir / f"{stem}.png", frame.color, exposure=job.output.exposure))
+    return written
+
+
+def run_job(job: JobConfig, out_dir: Path | None = None, template: str | None = None, on_frame=None,
+            fields: dict | None = None) -> dict:
+    """Render every frame of ``job``; returns a summary dict (frames, seconds, files, non-finite counts, error).
+
+    Args:
+        out_dir: output folder (default ``job.output.dir``).
+        template: file stem template (default ``job.output.name``); fields ``scene``, ``method``,
+            ``frame``, ``spp``, ``seed`` and those of ``fields``. May contain ``/`` (sub-folders).
+        on_frame: called with each :class:`Frame` after it is written (progress bars).
+    """
+    import time
+
+    from .render import Renderer
+
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir or job.output.dir)
+    template = template or job.output.name
+    scene = load_job_scene(job)
+    renderer = Renderer(scene, job.render)
+    name = scene_name(job)
+    files: list[str] = []
+    nonfinite: dict[str, int] = {}
+    frame = None
+    for _ in range(job.frames):
+        frame = renderer.render_frame()
+        stem = template.format(scene=name, method=job.render.method, frame=frame.stats["frame"], spp=job.render.spp,
+                               seed=job.render.seed, **(fields or {}))
+        files += [str(p) for p in write_frame_outputs(job, frame, stem, out_dir)]
+        for k, v in frame.stats["nonfinite"].items():
+            nonfinite[k] = nonfinite.get(k, 0) + int(v)
+        if on_frame is not None:
+            on_frame(frame)
+    summary = {"scene": name, "method": job.render.method, "frames": job.frames, "width": renderer.width,
+               "height": renderer.height, "spp": job.render.spp, "seconds": time.perf_counter() - t0,
+               "ms_per_frame": 1e3 * frame.stats["time.total"], "rays": frame.stats["rays"],
+               "embree_share": frame.stats["embree_seconds"] / max(frame.stats["time.total"], 1e-12),
+               "nonfinite": sum(nonfinite.values()), "files": files}
+    if job.reference:
+        from .io import read_exr
+        from .metrics import mse, relmse
+
+        ref = read_exr(_resolve(job, job.reference))["color"]
+        if ref.shape != tuple(frame.color.shape):
+            raise ConfigError(f"reference: {job.reference} is {ref.shape[1]}x{ref.shape[0]}, the render is "
+                              f"{renderer.width}x{renderer.height}")
+        summary["relmse"] = relmse(frame.color, ref)
+        summary["mse"] = mse(frame.color, ref)
+    return summary
