@@ -1,0 +1,296 @@
+"""Struct-of-tensors reservoirs: streaming RIS, merges, finalisation and MIS weights.
+
+One reservoir type serves every reuse method (ReSTIR DI, ReSTIR PT, the control variates). The sample
+``y`` is a *generic payload*: a dict of ``(N, ...)`` tensors (a light point ``{"tri", "bary"}`` for DI,
+path records for PT). Nothing here looks inside it; the functions only select rows.
+
+Notation of ``ALGORITHM.md``: ``p_hat`` is the target function p̂, ``W`` the unbiased contribution
+weight, ``M`` the confidence, ``F`` the accumulated colour estimate (control variate) F_i.
+
+Random numbers come in as arguments (``u``), never drawn inside, so that every decision is a pure
+function of the counter-based sampler (``STYLE.md`` 3).
+
+Guards (``ALGORITHM.md`` section 7, ``PathReservoir.slang`` / DI ``Reservoir.slang``):
+
+* a candidate with w NaN, inf, <= 0 is not added and never selected (``add`` / ``merge*``);
+* ``finalize_ris``: p̂ = 0 or M = 0 -> W = 0; ``finalize_gris``: p̂ = 0 -> W = 0;
+* W negative or non-finite -> 0 (``Reservoir.unpack``, temporal and spatial passes);
+* F is only increased by finite values (``add``, ``mergeWithResamplingMIS``);
+* pairwise MIS: a zero denominator gives weight 0 (the canonical weight is 1 when q = 0).
+
+Example:
+    >>> import torch
+    >>> res = Reservoir.empty({"x": torch.zeros(2)})
+    >>> res = update(res, {"x": torch.tensor([1.0, 2.0])}, torch.tensor([1.0, 0.0]), torch.tensor([0.5, 0.5]),
+    ...              p_hat=torch.tensor([2.0, 0.0]))
+    >>> finalize_ris(res).W
+    tensor([0.5000, 0.0000])
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from .numerics import GuardStats
+
+__all__ = [
+    "Reservoir", "update", "merge", "resample", "finalize_ris", "finalize_gris", "clean_weight", "add_finite",
+    "pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "select_rows",
+]
+
+Payload = dict  # dict[str, torch.Tensor], every value (N, ...)
+
+
+def _bcast(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``mask`` (N,) reshaped to broadcast against ``t`` (N, ...)."""
+    return mask.reshape(mask.shape + (1,) * (t.dim() - mask.dim()))
+
+
+def select_rows(mask: torch.Tensor, a: Payload, b: Payload) -> Payload:
+    """Per row: payload ``a`` where ``mask`` (N,) else ``b`` (same keys and shapes)."""
+    if a.keys() != b.keys():
+        raise ValueError(f"payload keys differ: {sorted(a)} vs {sorted(b)}")
+    return {k: torch.where(_bcast(mask, a[k]), a[k], b[k]) for k in a}
+
+
+@dataclass
+class Reservoir:
+    """A batch of N reservoirs (one per pixel, or per candidate chain).
+
+    Shapes:
+        y:     dict of (N, ...) tensors, the selected sample (payload; meaningless where ``W == 0``
+               and ``w_sum == 0``).
+        w_sum: (N,) sum of resampling weights during RIS (before finalisation).
+        W:     (N,) unbiased contribution weight of ``y`` (after finalisation; 0: no sample).
+        M:     (N,) confidence (float, may be fractional).
+        F:     (N, 3) accumulated colour estimate F_i of the control variates (0 when unused).
+        p_hat: (N,) target function of ``y`` at the reservoir's owner, p̂(y) (kept so that
+               finalisation and MIS need not re-evaluate it).
+    """
+
+    y: Payload
+    w_sum: torch.Tensor
+    W: torch.Tensor
+    M: torch.Tensor
+    F: torch.Tensor
+    p_hat: torch.Tensor
+
+    # ---- construction ----
+    @staticmethod
+    def empty(y: Payload, M: float = 0.0) -> "Reservoir":
+        """N empty reservoirs; ``y`` gives the payload layout (its values are kept as placeholders)."""
+        if not y:
+            raise ValueError("Reservoir.empty: the payload needs at least one tensor")
+        first = next(iter(y.values()))
+        n, dev = first.shape[0], first.device
+        for k, v in y.items():
+            if v.shape[0] != n:
+                raise ValueError(f"Reservoir.empty: payload {k!r} has {v.shape[0]} rows, expected {n}")
+        z = torch.zeros(n, device=dev)
+        return Reservoir(y=dict(y), w_sum=z, W=z.clone(), M=torch.full((n,), float(M), device=dev),
+                         F=torch.zeros(n, 3, device=dev), p_hat=z.clone())
+
+    # ---- struct-of-tensors plumbing ----
+    def _map(self, fn) -> "Reservoir":
+        return Reservoir(y={k: fn(v) for k, v in self.y.items()}, w_sum=fn(self.w_sum), W=fn(self.W), M=fn(self.M),
+                         F=fn(self.F), p_hat=fn(self.p_hat))
+
+    def __len__(self) -> int:
+        return self.W.shape[0]
+
+    def __getitem__(self, idx) -> "Reservoir":
+        """Sub-batch by index tensor, boolean mask or slice."""
+        return self._map(lambda t: t[idx])
+
+    def where(self, mask: torch.Tensor, other: "Reservoir") -> "Reservoir":
+        """Per row ``self`` where ``mask`` (N,) else ``other`` (``torch.Tensor.where`` order)."""
+        return Reservoir(y=select_rows(mask, self.y, other.y),
+                         **{name: torch.where(_bcast(mask, getattr(self, name)), getattr(self, name), getattr(other, name))
+                            for name in ("w_sum", "W", "M", "F", "p_hat")})
+
+    def to(self, device) -> "Reservoir":
+        return self._map(lambda t: t.to(device))
+
+    def clone(self) -> "Reservoir":
+        return self._map(lambda t: t.clone())
+
+    def scatter(self, idx: torch.Tensor, src: "Reservoir") -> "Reservoir":
+        """Copy with rows ``idx`` (K,) replaced by ``src`` (K rows)."""
+        def put(dst, s):
+            out = dst.clone()
+            out[idx] = s.to(dst.dtype)
+            return out
+        return Reservoir(y={k: put(v, src.y[k]) for k, v in self.y.items()}, w_sum=put(self.w_sum, src.w_sum),
+                         W=put(self.W, src.W), M=put(self.M, src.M), F=put(self.F, src.F), p_hat=put(self.p_hat, src.p_hat))
+
+
+# ---- guards ----------------------------------------------------------------------------------
+def clean_weight(w: torch.Tensor, guards: Optional[GuardStats] = None, site: str = "reservoir.w") -> torch.Tensor:
+    """``w`` with NaN, inf and negative entries set to 0 (release: W < 0, NaN or inf -> 0)."""
+    bad = ~torch.isfinite(w)
+    if guards is not None and guards.count:
+        guards.add(site, bad.sum())
+    return torch.where(bad | (w < 0), torch.zeros_like(w), w)
+
+
+def add_finite(F: torch.Tensor, x: torch.Tensor, guards: Optional[GuardStats] = None,
+               site: str = "reservoir.F") -> torch.Tensor:
+    """``F + x`` per row, where the row of ``x`` (N, C) is finite; other rows keep ``F`` (release ``add``)."""
+    ok = torch.isfinite(x).all(-1, keepdim=True) if x.dim() > 1 else torch.isfinite(x)
+    if guards is not None and guards.count:
+        guards.add(site, (~ok).sum())
+    return torch.where(ok, F + torch.where(ok, x, torch.zeros_like(x)), F)
+
+
+# ---- RIS ---------------------------------------------------------------------------------------
+def update(res: Reservoir, y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,
+           M=1.0) -> Reservoir:
+    """Streaming RIS step: add candidate ``y`` with resampling weight ``w``.
+
+    The candidate replaces the current sample with probability ``w / w_sum`` (``w_sum`` after adding
+    ``w``), decided by ``u < w / w_sum`` with the given uniforms. Weighted reservoir sampling
+    (Chao 1982); over a stream this selects candidate k with probability w_k / sum w.
+
+    Args:
+        res: N reservoirs.
+        y: candidate payload, (N, ...) per key.
+        w: (N,) resampling weights; NaN, inf or <= 0: not added, not selected.
+        u: (N,) uniforms in [0, 1).
+        p_hat: (N,) target of the candidate at the owner (stored with the selection).
+        M: confidence added, a float or (N,) tensor (1 for a fresh candidate).
+
+    Returns:
+        The updated reservoirs (a new object; ``res`` is not modified).
+    """
+    w = clean_weight(w)
+    w_sum = res.w_sum + w
+    take = (w > 0) & (u * w_sum < w)
+    ph = res.p_hat if p_hat is None else torch.where(take, p_hat.to(res.p_hat.dtype), res.p_hat)
+    return Reservoir(y=select_rows(take, y, res.y), w_sum=w_sum, W=res.W, M=res.M + M, F=res.F, p_hat=ph)
+
+
+def merge(res: Reservoir, other: Reservoir, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,
+          add_M: bool = True) -> Reservoir:
+    """Merge reservoir ``other`` into ``res`` as one candidate of resampling weight ``w``.
+
+    ``w`` is the GRIS weight of ``other.y`` at the owner of ``res``, e.g. ``p̂_i(T y_j) J W_j m_j``.
+    The confidence ``other.M`` is added when ``add_M``. ``F`` is left to the caller (its update is
+    method specific, see :func:`add_finite`).
+    """
+    return update(res, other.y, w, u, p_hat=p_hat, M=other.M if add_M else 0.0)
+
+
+def resample(y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,
+             M: Optional[torch.Tensor] = None) -> Reservoir:
+    """RIS over K candidates at once: the batched equivalent of K :func:`update` calls.
+
+    Args:
+        y: candidate payloads, each (N, K, ...).
+        w: (N, K) resampling weights (cleaned like :func:`update`).
+        u: (N,) one uniform per reservoir; candidate k is chosen with probability w_k / sum w
+            (inverse CDF of the running sum).
+        p_hat: (N, K) targets of the candidates.
+        M: (N,) confidence of the result (default K).
+
+    Returns:
+        N reservoirs with ``w_sum`` = sum of weights, ``W`` = 0 (call a finaliser), ``F`` = 0.
+    """
+    n, k = w.shape
+    w = clean_weight(w)
+    csum = torch.cumsum(w, dim=1)
+    w_sum = csum[:, -1]
+    # First k with u * w_sum < csum_k and w_k > 0 (u < 1, so it exists whenever w_sum > 0).
+    hit = (u[:, None] * w_sum[:, None] < csum) & (w > 0)
+    idx = torch.where(hit.any(1), hit.to(torch.int8).argmax(1), torch.zeros_like(w_sum, dtype=torch.int64))
+    rows = torch.arange(n, device=w.device)
+    sel = {key: v[rows, idx] for key, v in y.items()}
+    ph = torch.zeros_like(w_sum) if p_hat is None else torch.where(w_sum > 0, p_hat[rows, idx], torch.zeros_like(w_sum))
+    m = torch.full_like(w_sum, float(k)) if M is None else M.to(w_sum.dtype)
+    return Reservoir(y=sel, w_sum=w_sum, W=torch.zeros_like(w_sum), M=m, F=torch.zeros(n, 3, device=w.device), p_hat=ph)
+
+
+def finalize_ris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
+    """RIS contribution weight ``W = w_sum / (p̂(y) M)``; 0 where p̂ = 0, M = 0 or W is not finite.
+
+    ``p_hat`` defaults to ``res.p_hat`` (Talbot et al. 2005, Eq. 3; Lin et al. 2022 Eq. 4.1).
+    """
+    ph = res.p_hat if p_hat is None else p_hat
+    ok = (ph > 0) & (res.M > 0)
+    W = res.w_sum / torch.where(ok, ph * res.M, torch.ones_like(ph))
+    W = clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, "reservoir.finalize_ris")
+    return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
+
+
+def finalize_gris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, norm=1.0,
+                  guards: Optional[GuardStats] = None) -> Reservoir:
+    """GRIS contribution weight ``W = w_sum / (p̂(y) norm)`` (MIS weights already in ``w``).
+
+    ``norm`` is e.g. ``N_v + 1`` for pairwise MIS (Lin et al. 2022, Eq. 5.4). 0 where p̂ = 0 or W is
+    not finite.
+    """
+    ph = res.p_hat if p_hat is None else p_hat
+    den = ph * norm
+    ok = den > 0
+    W = res.w_sum / torch.where(ok, den, torch.ones_like(den))
+    W = clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, "reservoir.finalize_gris")
+    return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
+
+
+# ---- MIS weights -------------------------------------------------------------------------------
+def _ratio(num: torch.Tensor, den: torch.Tensor, if_zero: float) -> torch.Tensor:
+    ok = den > 0
+    r = num / torch.where(ok, den, torch.ones_like(den))
+    r = torch.where(ok & torch.isfinite(r), r, torch.full_like(r, if_zero))
+    return r.clamp(0.0, 1.0)
+
+
+def pairwise_canonical_weight(M_c: torch.Tensor, p_c: torch.Tensor, M_j: torch.Tensor, q_j: torch.Tensor,
+                              n: float) -> torch.Tensor:
+    """Local canonical weight m̄_ij of the canonical sample y_i against neighbour j (pairwise MIS).
+
+    ``m̄_ij = (M_i p̂_i(y_i) / N) / (M_j q_ij + M_i p̂_i(y_i) / N)`` with q_ij = p̂_j(T_{i→j} y_i) J_{i→j};
+    1 when the denominator is 0 (ALGORITHM.md 2.3). ``p_c`` = p̂_i(y_i), ``q_j`` = q_ij, ``n`` = N.
+    All (K,) tensors; the result is in [0, 1].
+    """
+    a = M_c * p_c / n
+    return _ratio(a, M_j * q_j + a, 1.0)
+
+
+def pairwise_neighbor_weight(M_j: torch.Tensor, p_j: torch.Tensor, M_c: torch.Tensor, h_c: torch.Tensor,
+                             n: float, jac: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Weight m_j of neighbour j's sample y_j at the canonical pixel i (pairwise MIS).
+
+    ``m_j = (M_j p̂_j(y_j) / J) / (M_j p̂_j(y_j) / J + M_i p̂_i(T_{j→i} y_j) / N)``, 0 when the
+    denominator is 0 or the value is not finite. ``p_j`` = p̂_j(y_j), ``h_c`` = p̂_i(T_{j→i} y_j),
+    ``jac`` = J_{j→i} (1 for DI). With :func:`pairwise_canonical_weight` evaluated at the same point,
+    ``m̄_ij + m_j = 1`` for every pair, so the canonical technique's total weight
+    ``(1 + Σ_j m̄_ij) / (N + 1)`` and the neighbours' ``m_j / (N + 1)`` sum to 1.
+    """
+    a = M_j * p_j
+    if jac is not None:
+        a = _ratio_div(a, jac)
+    return _ratio(a, a + M_c * h_c / n, 0.0)
+
+
+def _ratio_div(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    ok = b > 0
+    q = a / torch.where(ok, b, torch.ones_like(b))
+    return torch.where(ok & torch.isfinite(q), q, torch.zeros_like(q))
+
+
+def talbot_weights(Mp: torch.Tensor) -> torch.Tensor:
+    """Generalised balance heuristic (Talbot MIS) over K techniques.
+
+    Args:
+        Mp: (N, K) ``M_k p̂_k(x)`` of every technique k, evaluated at the same sample x.
+
+    Returns:
+        (N, K) weights ``M_k p̂_k(x) / Σ_l M_l p̂_l(x)``; rows with an empty sum get 0 (release: an
+        empty Talbot p_sum -> MIS weight 0).
+    """
+    Mp = torch.where(torch.isfinite(Mp) & (Mp > 0), Mp, torch.zeros_like(Mp))
+    s = Mp.sum(-1, keepdim=True)
+    ok = s > 0
+    return torch.where(ok, Mp / torch.where(ok, s, torch.ones_like(s)), torch.zeros_like(Mp))
