@@ -7,6 +7,9 @@ A job file is YAML::
     render: {method: pt, width: 256, height: 256, spp: 16}   # RenderConfig fields
     frames: 1
     output: {dir: ../out/cornell_box, exr: true, png: true}
+    animation:                          # optional: camera path + keyframed shapes (scene/animation.py)
+      camera: {orbit: {center: [0, 0, 0], radius: 4, height: 0.5, degrees_per_frame: 0.5}}
+      objects: {tall_box: {keyframes: [{frame: 0}, {frame: 30, translate: [0.2, 0, 0]}]}}
 
 ``--set key.sub=value`` overrides any field (the value is parsed as YAML: ``--set render.spp=64``).
 """
@@ -22,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .config import RenderConfig, parse_config
 from .errors import ConfigError
+from .scene.animation import Animation
 
 __all__ = ["OutputConfig", "JobConfig", "load_job", "apply_overrides", "load_job_scene", "git_revision", "scene_name",
            "run_job", "save_resolved_config"]
@@ -47,6 +51,7 @@ class JobConfig(BaseModel):
     reference_spp: int = Field(4096, gt=0, description="Samples per pixel for `torch-restcv reference`.")
     reference: Optional[str] = Field(None, description="Reference EXR (relative to base_dir) to report the error of the last frame against.")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Where and what to write.")
+    animation: Optional[Animation] = Field(None, description="Camera path and keyframed shapes (scene/animation.py).")
     base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
 
 
@@ -184,7 +189,9 @@ def run_job(job: JobConfig, out_dir: Path | None = None, template: str | None = 
     out_dir = Path(out_dir or job.output.dir)
     template = template or job.output.name
     scene = load_job_scene(job)
-    renderer = Renderer(scene, job.render)
+    if job.animation is not None:
+        job.animation.check(scene, source="animation")
+    renderer = Renderer(scene, job.render, animation=job.animation)
     name = scene_name(job)
     files: list[str] = []
     nonfinite: dict[str, int] = {}

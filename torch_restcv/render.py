@@ -61,6 +61,8 @@ class Renderer:
     Args:
         scene: a loaded :class:`~torch_restcv.scene.Scene`.
         cfg: a :class:`~torch_restcv.config.RenderConfig` (or a dict of its fields).
+        animation: a :class:`~torch_restcv.scene.animation.Animation` (or its dict / YAML form):
+            camera path and keyframed shapes, evaluated at each frame number. None: static.
 
     Example:
         >>> import torch_restcv as trc
@@ -69,7 +71,7 @@ class Renderer:
         torch.Size([16, 16, 3])
     """
 
-    def __init__(self, scene: Scene, cfg: RenderConfig | dict | None = None):
+    def __init__(self, scene: Scene, cfg: RenderConfig | dict | None = None, animation=None):
         if cfg is None:
             cfg = RenderConfig()
         elif isinstance(cfg, dict):
@@ -107,6 +109,20 @@ class Renderer:
         self.frame_index = 0
         self._prev_camera: Camera | None = None
         self.camera = scene.camera
+        # ---- Animation: camera path, keyframed shapes (static scenes: nothing below is used) -------
+        from .scene.animation import parse_animation
+
+        self.animation = parse_animation(animation)
+        self._base_camera = scene.camera
+        self.ctx_prev = self.ctx.ctx_prev = None   # last frame's context when shapes moved, else None
+        self._moved_tri = None                     # (T,) bool: triangles whose shape moved since last frame
+        if self.animation is not None and self.animation.objects:
+            import numpy as np
+
+            self._pivots = self.animation.pivots(scene)   # also checks the shape names
+            self._xf = {s: np.eye(4) for s in self._pivots}   # transforms of the geometry in ctx
+            self._shape_id = scene.shape_id.to(self.device)
+            self._emissive_shapes = set(scene.shape_id[scene.emission.amax(-1) > 0].unique().tolist())
 
     # ------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -114,6 +130,8 @@ class Renderer:
         self.frame_index = 0
         self._prev_camera = None
         self._pt_state = None
+        self.ctx_prev = self.ctx.ctx_prev = None
+        self._moved_tri = None
 
     def set_camera(self, camera: Camera) -> None:
         """Use ``camera`` from the next frame on (the previous one is kept for motion vectors)."""
@@ -123,12 +141,61 @@ class Renderer:
         """Render the next frame of the sequence (or frame ``frame``, which also moves the sequence)."""
         if frame is not None:
             self.frame_index = int(frame)
+        anim_s = self._animate(self.frame_index) if self.animation is not None else None
         out = self._render(self.frame_index, self.cfg.spp)
+        if anim_s is not None:
+            out.stats["time.animate"] = anim_s
+            out.stats["time.total"] += anim_s
         self._prev_camera = self.camera
         self.frame_index += 1
         return out
 
     # ------------------------------------------------------------------------------------------
+    def _animate(self, frame: int) -> float:
+        """Move the camera and the animated shapes to ``frame``; returns the seconds spent.
+
+        Scene tensors and the BVH are rebuilt only when a shape's transform differs from the last
+        rendered frame's. That frame's context is then kept as ``self.ctx_prev`` (also ``ctx.ctx_prev``,
+        which ReSTIR PT's temporal pass shifts into: ALGORITHM.md 0), else it is None (same geometry).
+        The two Embree scenes are double-buffered (the older one is rebuilt) and share one ``stats``.
+        """
+        import dataclasses
+
+        import numpy as np
+
+        from .scene.animation import apply_transforms
+
+        t0 = time.perf_counter()
+        anim, ctx = self.animation, self.ctx
+        if anim.camera is not None:
+            self.set_camera(anim.camera_at(frame, self._base_camera))
+        if not anim.objects:
+            return time.perf_counter() - t0
+        xf = anim.transforms_at(frame, self.scene, self._pivots)
+        changed = [s for s, m in xf.items() if not np.array_equal(m, self._xf[s])]
+        spare = self.ctx_prev.intersector if self.ctx_prev is not None else None
+        if not changed:
+            self.ctx_prev = ctx.ctx_prev = None
+            self._moved_tri = None
+            return time.perf_counter() - t0
+        prev = RenderContext(geometry=ctx.geometry, materials=ctx.materials, emitters=ctx.emitters,
+                             intersector=ctx.intersector, env_radiance=ctx.env_radiance, device=ctx.device)
+        v, n = apply_transforms(self.scene, xf)
+        geometry = SceneGeometry(dataclasses.replace(self.scene, vertices=v, normals=n), self.device)
+        if spare is None:
+            spare = EmbreeIntersector(geometry.vertices, threads=self.cfg.threads)
+            spare.stats = ctx.intersector.stats
+        else:
+            spare.build(geometry.vertices)
+        ctx.geometry, ctx.intersector = geometry, spare
+        if any(s in self._emissive_shapes for s in changed):
+            ctx.emitters = EmitterSampler(geometry.vertices, geometry.emission)
+        has_prev = self._prev_camera is not None
+        self.ctx_prev = ctx.ctx_prev = prev if has_prev else None
+        self._moved_tri = torch.isin(self._shape_id, torch.tensor(changed, device=self.device)) if has_prev else None
+        self._xf = xf
+        return time.perf_counter() - t0
+
     def _render(self, frame: int, spp: int) -> Frame:
         ctx, dev = self.ctx, self.device
         ctx.timings.clear()
@@ -229,8 +296,17 @@ class Renderer:
         if "motion" in wanted:
             mv = torch.zeros(npix, 2, device=dev)
             prev = self._prev_camera
-            if prev is not None and prev is not self.camera:
-                xy_prev, front = project_to_film(prev, si.p, W, H)
+            cam_moved = prev is not None and prev is not self.camera
+            obj_moved = prev is not None and self.ctx_prev is not None and self._moved_tri is not None
+            if cam_moved or obj_moved:
+                p_prev = si.p
+                if obj_moved:  # last frame's position of the same surface point (same triangle, barycentrics)
+                    on_obj = self._moved_tri[si.prim]
+                    sp = self.ctx_prev.geometry.interaction(Hit(t=si.t, prim=si.prim, bary=hit.bary[idx], valid=None))
+                    p_prev = torch.where(on_obj.unsqueeze(-1), sp.p, si.p)
+                xy_prev, front = project_to_film(prev, p_prev, W, H)
+                if not cam_moved:  # static camera: exactly zero on static geometry
+                    front = front & on_obj
                 pix = idx
                 xy_cur = torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], dim=-1)
                 mv[idx] = torch.where(front.unsqueeze(-1), xy_prev - xy_cur, torch.zeros_like(xy_cur))

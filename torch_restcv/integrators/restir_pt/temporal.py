@@ -32,11 +32,23 @@ def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservo
     P = width * height
     pix = torch.arange(P, device=dev)
     # ---- Reprojection and rejection -----------------------------------------------------------
-    pp, on = reproject(camera_prev, prim, width, height)
+    # Animated meshes: the Renderer sets ``ctx.ctx_prev`` (last frame's geometry and BVH; None when
+    # nothing moved). The current hits are reprojected from where their surface points were last
+    # frame, and y_c -> p is shifted in last frame's scene.
+    ctx_prev = getattr(ctx, "ctx_prev", None)
+    moved = prim
+    if ctx_prev is not None:
+        from ...accel import Hit
+
+        sp = ctx_prev.geometry.interaction(Hit(t=prim.depth, prim=prim.prim, bary=prim.bary, valid=None))
+        moved = PrimaryHits(valid=prim.valid, p=sp.p, ng=sp.ng, ns=sp.ns, wo=prim.wo, prim=prim.prim, bary=prim.bary,
+                            depth=prim.depth)
+    pp, on = reproject(camera_prev, moved, width, height)
     pv = prim_prev[pp]
     d_prev = torch.linalg.norm(pv.p - camera_pos.to(pv.p), dim=-1)   # distance to the *current* camera
-    ok = on & pv.valid & prim.valid & ((prim.ns * pv.ns).sum(-1) >= normal_threshold) \
-        & ((prim.depth - d_prev).abs() < depth_threshold * prim.depth)
+    d_ref = prim.depth if ctx_prev is None else torch.linalg.norm(moved.p - camera_pos.to(pv.p), dim=-1)
+    ok = on & pv.valid & prim.valid & ((moved.ns * pv.ns).sum(-1) >= normal_threshold) \
+        & ((d_ref - d_prev).abs() < depth_threshold * prim.depth)
     idx = torch.nonzero(ok).flatten()
     out = cur.clone()
     if idx.numel() == 0:
@@ -47,7 +59,7 @@ def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservo
     Mp = torch.minimum(q.M, history_cap * Mc)
     ph_c, ph_p = p_hat(c.f), p_hat(q.f)
     # ---- Shifts: y_c -> p (previous V-buffer), y_p -> c (current V-buffer) ---------------------
-    a = shift_paths(ctx, c.sample, prim_prev[p], rule, guards)
+    a = shift_paths(ctx if ctx_prev is None else ctx_prev, c.sample, prim_prev[p], rule, guards)
     b = shift_paths(ctx, q.sample, prim[idx], rule, guards)
     ph_b = p_hat(b.f)
     # ---- Talbot weights ---------------------------------------------------------------------
