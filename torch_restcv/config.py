@@ -36,6 +36,8 @@ class PTReuseSettings(BaseModel):
     spatial_rounds: int = Field(1, ge=1, le=8, description="Spatial reuse rounds per frame.")
     normal_threshold: float = Field(0.5, ge=-1, le=1, description="Reuse rejection: minimum dot product of the shading normals.")
     depth_threshold: float = Field(0.1, gt=0, description="Reuse rejection: maximum relative difference of camera distances.")
+    center_weight: Optional[float] = Field(None, gt=0, description="CV modes: centre weight k of the spatial CV merge (None: the variance recursion of ALGORITHM.md 2.5, -> 1.6 for 3 neighbours).")
+    spatial_update_rounds: int = Field(1, ge=1, le=16, description="CV modes: U; U - 1 extra CV-only update rounds with the stored differences after each spatial round (ablation, ALGORITHM.md 2.4).")
 
 
 class RenderConfig(BaseModel):
@@ -56,7 +58,7 @@ class RenderConfig(BaseModel):
     threads: int = Field(0, ge=0, description="Threads for Embree ray batches (0: all cores).")
     aovs: list[Literal["albedo", "normal", "depth", "motion"]] = Field(
         default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce.")
-    pt_reuse: PTReuseSettings = Field(default_factory=PTReuseSettings, description="ReSTIR PT settings (restir_pt).")
+    pt_reuse: PTReuseSettings = Field(default_factory=PTReuseSettings, description="ReSTIR PT settings (restir_pt, decoupled, stcv, restcv, const_ratio).")
 
     def __init__(self, **data):
         try:

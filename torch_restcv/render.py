@@ -26,6 +26,8 @@ __all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
 
 IMPLEMENTED_METHODS = ("pt",)
 IMPLEMENTED_METHODS = IMPLEMENTED_METHODS + ("restir_pt",)
+PT_METHODS = ("restir_pt", "decoupled", "stcv", "restcv", "const_ratio")  # ReSTIR PT, CV mode = method
+IMPLEMENTED_METHODS = IMPLEMENTED_METHODS + PT_METHODS[1:]
 
 
 @dataclass
@@ -99,13 +101,13 @@ class Renderer:
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # ReSTIR PT: the integrator, and the reservoirs + V-buffer it keeps across frames.
         self._pt, self._pt_state = None, None
-        if cfg.method == "restir_pt":
+        if cfg.method in PT_METHODS:
             if cfg.spp != 1 or cfg.jitter:
-                raise ConfigError(f"spp, jitter: restir_pt keeps one reservoir per pixel on the pixel-centre V-buffer, "
+                raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "
                                   f"expected spp=1 and jitter=false, got spp={cfg.spp}, jitter={cfg.jitter}")
             from .integrators.restir_pt import ReSTIRPT
 
-            self._pt = ReSTIRPT(self.ctx, cfg.pt_reuse, self.max_depth)
+            self._pt = ReSTIRPT(self.ctx, cfg.pt_reuse, self.max_depth, mode=cfg.method)
         self.frame_index = 0
         self._prev_camera: Camera | None = None
         self.camera = scene.camera

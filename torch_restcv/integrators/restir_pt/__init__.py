@@ -2,9 +2,10 @@
 from .candidates import CandidateOutput, generate_candidates
 from .integrator import PTState, ReSTIRPT
 from .reservoir import PathReservoir, p_hat
-from .spatial import neighbor_offsets, spatial_reuse
+from .spatial import SpatialLinks, neighbor_offsets, spatial_reuse, spatial_update
 from .temporal import temporal_reuse
-from .vbuffer import primary_hits, reproject
+from .vbuffer import primary_albedo, primary_hits, reproject
 
 __all__ = ["CandidateOutput", "generate_candidates", "PTState", "ReSTIRPT", "PathReservoir", "p_hat",
-           "neighbor_offsets", "spatial_reuse", "temporal_reuse", "primary_hits", "reproject"]
+           "neighbor_offsets", "spatial_reuse", "spatial_update", "SpatialLinks", "temporal_reuse", "primary_hits",
+           "primary_albedo", "reproject"]

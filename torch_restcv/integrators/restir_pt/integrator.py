@@ -1,4 +1,11 @@
-"""``method: restir_pt``: ReSTIR PT, CV mode Disable (Lin et al. 2022; ALGORITHM.md 2.1-2.3, 4).
+"""ReSTIR PT (Lin et al. 2022) and ReSTCV over it (ALGORITHM.md 2.1-2.5, 3, 4).
+
+``method: restir_pt`` is CV mode Disable; ``decoupled``, ``stcv``, ``restcv`` and ``const_ratio``
+are the CV modes of :class:`~torch_restcv.cv.CVMode` (switches: :func:`~torch_restcv.cv.cv_rules`).
+With a CV mode the pixel value is ``Le(x_1) + F + extra``: F is the accumulated colour estimate,
+initialised with the candidates' full path-traced estimates and updated by the temporal and
+spatial CV passes; the centre weight k follows the variance recursion of
+:class:`~torch_restcv.cv.CenterWeight` (reset on the first frame of a sequence).
 
 Per frame: candidate paths from the pixel-centre V-buffer (``candidates``), temporal reuse with
 Talbot MIS against the previous frame's reservoirs (``temporal``), then ``spatial_rounds``
@@ -25,6 +32,8 @@ pattern            disk      disk (R2 sequence, random start) or four_connected
 spatial_rounds     1         spatial rounds per frame
 normal_threshold   0.5       rejection: N_i . N_j >= this
 depth_threshold    0.1       rejection: |d_i - d_j| < this d_i
+center_weight      None      CV centre weight k: None = variance recursion (-> 1.6), else fixed
+spatial_update_rounds 1      U: CV-only update rounds (stored differences) after each spatial round
 ================== ========= ==============================================================
 """
 from __future__ import annotations
@@ -34,14 +43,15 @@ from dataclasses import dataclass
 
 import torch
 
+from ...cv import CenterWeight, CVMode, cv_rules
 from ...numerics import GuardStats, finite_or_zero
 from ...sampling import Sampler
 from ...shift import PrimaryHits, RcRule
 from .candidates import generate_candidates
 from .reservoir import PathReservoir
-from .spatial import neighbor_offsets, spatial_reuse
+from .spatial import neighbor_offsets, spatial_reuse, spatial_update
 from .temporal import temporal_reuse
-from .vbuffer import primary_hits
+from .vbuffer import primary_albedo, primary_hits
 
 __all__ = ["ReSTIRPT", "PTState"]
 
@@ -53,14 +63,18 @@ class PTState:
     reservoir: PathReservoir
     prim: PrimaryHits
     camera: object
+    center: CenterWeight | None = None   # CV modes: the variance recursion of the centre weight k
 
 
 class ReSTIRPT:
-    """ReSTIR PT integrator (Disable mode). ``settings``: a ``PTReuseSettings`` (or any object with its fields)."""
+    """ReSTIR PT integrator. ``settings``: a ``PTReuseSettings`` (or any object with its fields);
+    ``mode``: a :class:`~torch_restcv.cv.CVMode` (or its method name)."""
 
-    def __init__(self, ctx, settings, max_depth: int):
+    def __init__(self, ctx, settings, max_depth: int, mode: CVMode | str = CVMode.DISABLE):
         self.ctx = ctx
         self.s = settings
+        self.mode = CVMode(mode)
+        self.rules = cv_rules(self.mode)
         self.max_depth = 1024 if max_depth < 0 else int(max_depth)
         self.rule = RcRule(settings.shift, settings.roughness_threshold, settings.near_field_distance,
                            settings.jacobian_rejection)
@@ -78,22 +92,46 @@ class ReSTIRPT:
         res = cand.reservoir
         timings["candidates"] = time.perf_counter() - t0
         info: dict = {"temporal_reused": 0}
+        rules = self.rules if self.rules.output_F else None
+        center = None
+        if rules is not None:
+            n_eff = 4 if s.pattern == "four_connected" else int(s.neighbors)
+            center = state.center if (state is not None and state.center is not None) else None
+            if center is None:
+                center = CenterWeight(0.8 * n_eff, s.history, getattr(s, "center_weight", None), rules.track_variance)
+            if not (s.temporal and state is not None):
+                center.reset()
+            albedo = primary_albedo(ctx, prim)
         if s.temporal and state is not None:
             t0 = time.perf_counter()
             cam_pos = camera.to_world[:3, 3].to(prim.p)
             res, used = temporal_reuse(ctx, res, prim, state.reservoir, state.prim, state.camera, cam_pos, width,
                                        height, sampler, self.rule, s.history, s.normal_threshold, s.depth_threshold,
-                                       guards)
+                                       guards, rules)
+            if center is not None:
+                center.temporal_pass()
             info["temporal_reused"] = int(used.sum())
             timings["temporal"] = time.perf_counter() - t0
         if s.spatial:
             t0 = time.perf_counter()
             if self._offsets is None:
                 self._offsets = neighbor_offsets(device=prim.p.device)
+            ks = []
             for r in range(int(s.spatial_rounds)):
-                res = spatial_reuse(ctx, res, prim, width, height, sampler, self.rule, s.neighbors, s.radius,
-                                    s.pattern, r, s.normal_threshold, s.depth_threshold, self._offsets, guards)
+                k = center.spatial_pass() if center is not None else 1.0
+                res, links = spatial_reuse(ctx, res, prim, width, height, sampler, self.rule, s.neighbors, s.radius,
+                                           s.pattern, r, s.normal_threshold, s.depth_threshold, self._offsets, guards,
+                                           rules, k, albedo if rules is not None else None)
+                ks.append(k)
+                if rules is not None and not rules.decoupled:
+                    for _ in range(int(getattr(s, "spatial_update_rounds", 1)) - 1):
+                        k = center.spatial_pass()
+                        res.F = spatial_update(res.F, links, k if rules.center_k else 1.0)
+                        ks.append(k)
+            if center is not None:
+                info["center_weight"] = ks
             timings["spatial"] = time.perf_counter() - t0
-        color = finite_or_zero(cand.emitted + res.estimate() + cand.extra, guards, "restir_pt.color")
+        est = res.F if rules is not None else res.estimate()
+        color = finite_or_zero(cand.emitted + est + cand.extra, guards, "restir_pt.color")
         info["timings"] = timings
-        return color, PTState(reservoir=res, prim=prim, camera=camera), info
+        return color, PTState(reservoir=res, prim=prim, camera=camera, center=center), info

@@ -10,19 +10,46 @@ For the canonical pixel i and each valid neighbour j (Python loop over neighbour
     W     = sum w / p̂_i(y) / (N_v + 1),   M = M_i + sum_j M_j
 
 N is the configured neighbour count, N_v the number of valid neighbours.
+
+Control variates (``rules``, :func:`torch_restcv.cv.cv_rules`), with g_ij = f_j(T_{i->j} y_i):
+
+    Ŝ_i^(j) = m_j W_j J_{j->i} h_ji + m̄_ij W_i f_i(y_i)                   (estimate of ∫f_i)
+    Ŝ_j^(i) = ω_j W_j f_j(y_j) + ω̄_ij W_i J_{i->j} g_ij                   (estimate of ∫f_j)
+              ω_j = m_j if the j -> i shift succeeded else 1,  ω̄_ij = m̄_ij if q_ij > 0 else 0
+    D̂_ij   = Ŝ_i^(j) - r_ij Ŝ_j^(i),   r_ij = min(ρ_i / ρ_j, 2) (ConstRatio round 0: 1)
+    F_i     = (k F_i + sum_j [r_ij F_j + D̂_ij]) / (N_v + k)              (ReSTCV, ConstRatio, STCV k = 1)
+    F_i     = (F_i + sum_j Ŝ_i^(j)) / (N_v + 1)                           (Decoupled)
+
+F_j are the neighbours' values before this round (Jacobi). :func:`spatial_update` iterates only
+the CV with the stored sum_j D̂_ij (``spatial_update_rounds`` > 1, ALGORITHM.md 2.4).
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
+from ...cv import CVRules, albedo_ratio
 from ...numerics import GuardStats, safe_div
 from ...sampling import Dim, Sampler, hash_uniform
 from ...shift import PrimaryHits, RcRule, shift_paths
 from .reservoir import PathReservoir, p_hat, resample
 
-__all__ = ["neighbor_offsets", "spatial_reuse", "geometry_similar"]
+__all__ = ["neighbor_offsets", "spatial_reuse", "spatial_update", "geometry_similar", "SpatialLinks"]
+
+
+@dataclass
+class SpatialLinks:
+    """The valid neighbour pairs of one spatial round, kept for the update rounds.
+
+    Shapes: pairs is a list over neighbour slots of (idx (V,), jj (V,), r (V, 3)) canonical pixels,
+    their neighbours and the ratios applied to F_j; D_sum (P, 3) sum_j D̂_ij; n_valid (P,) N_v.
+    """
+
+    pairs: list
+    D_sum: torch.Tensor
+    n_valid: torch.Tensor
 
 _PLASTIC = 1.32471795724474602596  # plastic number: R2 sequence alpha = (1/g, 1/g^2)
 _FOUR = ((1, 0), (-1, 0), (0, 1), (0, -1))
@@ -45,8 +72,14 @@ def geometry_similar(a: PrimaryHits, b: PrimaryHits, depth_b: torch.Tensor, norm
 def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height: int, sampler: Sampler, rule: RcRule,
                   neighbors: int = 3, radius: float = 20.0, pattern: str = "disk", round_index: int = 0,
                   normal_threshold: float = 0.5, depth_threshold: float = 0.1, offsets: torch.Tensor | None = None,
-                  guards: GuardStats | None = None) -> PathReservoir:
-    """One round of pairwise-MIS spatial reuse over all P = width * height pixels; returns new reservoirs."""
+                  guards: GuardStats | None = None, rules: CVRules | None = None, k: float = 1.0,
+                  albedo: torch.Tensor | None = None) -> tuple[PathReservoir, SpatialLinks | None]:
+    """One round of pairwise-MIS spatial reuse over all P = width * height pixels.
+
+    ``rules`` (None: Disable) selects the CV update of F with centre weight ``k`` and the (P, 3)
+    primary-hit ``albedo`` for the ratios. Returns the new reservoirs and, with a CV mode, the
+    neighbour links for :func:`spatial_update`.
+    """
     dev = res.W.device
     P = width * height
     pix = torch.arange(P, device=dev)
@@ -68,6 +101,12 @@ def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height
     n_valid = torch.zeros(P, device=dev)
     M_new = res.M.clone()
     weights, samples, fs = [], [], []
+    cv = rules is not None and rules.output_F
+    if cv:
+        F_sum = torch.zeros_like(res.F)          # sum_j [r_ij F_j + D̂_ij]  (Decoupled: sum_j Ŝ_i^(j))
+        D_sum = torch.zeros_like(res.F)          # sum_j D̂_ij (update rounds)
+        n_cv = torch.zeros(P, device=dev)        # neighbours with a finite CV term
+        pairs = []
     for dx, dy in steps:
         nx, ny = x + dx, y + dy
         on = (nx >= 0) & (nx < width) & (ny >= 0) & (ny < height) & ((dx != 0) | (dy != 0))
@@ -99,10 +138,52 @@ def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height
         mbar_sum[idx] += mbar
         n_valid[idx] += 1.0
         M_new[idx] += Mj
+        if cv:
+            # ---- CV terms of the pair (i, j) ------------------------------------------------
+            Wi, Wj = res.W[idx].unsqueeze(-1), res.W[jj].unsqueeze(-1)
+            S_i = Wj * (m_j * b.jac).unsqueeze(-1) * b.f + Wi * mbar.unsqueeze(-1) * res.f[idx]
+            if rules.decoupled:
+                term, D, r = S_i, torch.zeros_like(S_i), torch.ones_like(S_i)
+            else:
+                w_j = torch.where(b.valid, m_j, torch.ones_like(m_j))
+                w_bar = torch.where(q > 0, mbar, torch.zeros_like(mbar))
+                S_j = Wj * w_j.unsqueeze(-1) * res.f[jj] + Wi * (w_bar * a.jac).unsqueeze(-1) * a.f
+                r = albedo_ratio(albedo[idx], albedo[jj])
+                r0 = r if rules.ratio_round0 else torch.ones_like(r)
+                D = S_i - r0 * S_j
+                term = r0 * res.F[jj] + D
+            good = torch.isfinite(term).all(-1) & torch.isfinite(D).all(-1)   # non-finite terms are dropped
+            if guards is not None:
+                guards.add("restcv.spatial", (~good).sum())
+            gi = idx[good]
+            F_sum[gi] += term[good]
+            D_sum[gi] += D[good]
+            n_cv[gi] += 1.0
+            pairs.append((gi, jj[good], r[good] if rules.ratio_update else torch.ones_like(r[good])))
     # ---- Resample canonical + neighbours, finalize GRIS --------------------------------------
     w_c = ph_i * res.W * (1.0 + mbar_sum)
     u = Sampler.uniform(stream, 0, Dim.RESERVOIR, 1)[:, 0]
     total, sample, f = resample(u, [w_c] + weights, [res.sample] + samples, [res.f] + fs)
     W = safe_div(total, p_hat(f)) / (n_valid + 1.0)
     W = torch.where(torch.isfinite(W) & (W > 0), W, torch.zeros_like(W))
-    return PathReservoir(sample=sample, f=f, W=W, M=M_new, F=res.F)
+    if not cv:
+        return PathReservoir(sample=sample, f=f, W=W, M=M_new, F=res.F), None
+    c = k if rules.center_k else 1.0
+    F = (c * res.F + F_sum) / (n_cv + c).unsqueeze(-1)
+    links = SpatialLinks(pairs=pairs, D_sum=D_sum, n_valid=n_cv)
+    if not rules.resample:  # STCV: keep the pixel's own sample and W; M still accumulates
+        return PathReservoir(sample=res.sample, f=res.f, W=res.W, M=M_new, F=F), links
+    return PathReservoir(sample=sample, f=f, W=W, M=M_new, F=F), links
+
+
+def spatial_update(F: torch.Tensor, links: SpatialLinks, k: float) -> torch.Tensor:
+    """One update round u >= 1 (ALGORITHM.md 2.4): F_i = (k F_i + sum_j r_ij F_j + sum_j D̂_ij) / (N_v + k).
+
+    ``F`` (P, 3) is the previous update's output (Jacobi); the neighbour sets, ratios and D̂ sums
+    are those of round 0. Non-finite results keep the previous F.
+    """
+    acc = k * F + links.D_sum
+    for gi, jj, r in links.pairs:
+        acc[gi] += r * F[jj]
+    out = acc / (links.n_valid + k).unsqueeze(-1)
+    return torch.where(torch.isfinite(out).all(-1, keepdim=True), out, F)

@@ -8,12 +8,21 @@
 
 y_c -> p is shifted onto the *previous* frame's primary hit of pixel p (previous camera, same
 BVH: static scenes only), y_p -> c onto the current one. Pixels whose reprojection is off screen,
-hits nothing, or fails the normal / depth test keep their fresh reservoir.
+hits nothing, or fails the normal / depth test keep their fresh reservoir (and fresh F: disocclusion).
+
+Control variates (``rules``, :func:`torch_restcv.cv.cv_rules`), with g = f_p(T_{c->p} y_c),
+h = f_c(T_{p->c} y_p):
+
+    D̂_t = W_c [m_c f_c(y_c) - ω̄_c J_{c->p} g] + W_p [m_p J_{p->c} h - ω_p f_p(y_p)]
+    ω̄_c = m_c if p̂_p(g) J_{c->p} > 0 else 0,   ω_p = m_p if the p -> c shift succeeded else 1
+    F   = (M_c F_c + M_p' (F_p + D̂_t)) / (M_c + M_p')                    (ReSTCV, ConstRatio, STCV)
+    F   = m_c W_c f_c(y_c) + m_p W_p J_{p->c} h                           (Decoupled)
 """
 from __future__ import annotations
 
 import torch
 
+from ...cv import CVRules
 from ...numerics import GuardStats, safe_div
 from ...sampling import Dim, Sampler
 from ...shift import PrimaryHits, RcRule, shift_paths
@@ -26,8 +35,11 @@ __all__ = ["temporal_reuse"]
 def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservoir, prim_prev: PrimaryHits,
                    camera_prev, camera_pos: torch.Tensor, width: int, height: int, sampler: Sampler, rule: RcRule,
                    history_cap: float = 20.0, normal_threshold: float = 0.5, depth_threshold: float = 0.1,
-                   guards: GuardStats | None = None) -> tuple[PathReservoir, torch.Tensor]:
-    """Talbot-MIS temporal resampling for all P pixels. Returns (reservoirs, (P,) bool reused)."""
+                   guards: GuardStats | None = None, rules: CVRules | None = None) -> tuple[PathReservoir, torch.Tensor]:
+    """Talbot-MIS temporal resampling for all P pixels. Returns (reservoirs, (P,) bool reused).
+
+    ``rules`` (None: Disable) selects the CV update of F and whether the sample is resampled.
+    """
     dev = cur.W.device
     P = width * height
     pix = torch.arange(P, device=dev)
@@ -67,6 +79,11 @@ def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservo
     m_p = torch.where(b.valid, safe_div(Mp * ph_p, Mp * ph_p + Mc * ph_b * b.jac), torch.zeros_like(Mc))
     w_c = ph_c * c.W * m_c
     w_p = torch.nan_to_num(ph_b * b.jac * q.W * m_p, nan=0.0, posinf=0.0, neginf=0.0)
+    if rules is not None and rules.output_F:
+        out.F[idx] = _temporal_F(rules, c, q, Mc, Mp, m_c, m_p, a, b, guards)
+    if rules is not None and not rules.resample:  # STCV: keep the fresh sample and W, accumulate M
+        out.M[idx] = Mc + Mp
+        return out, ok
     u = Sampler.uniform(sampler.key(pix[idx], (1 << 22)), 0, Dim.RESERVOIR, 1)[:, 0]
     total, sample, f = resample(u, [w_c, w_p], [c.sample, b.sample], [c.f, b.f])
     W = safe_div(total, p_hat(f))
@@ -74,3 +91,23 @@ def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservo
     out.sample.scatter_(idx, sample)
     out.f[idx], out.W[idx], out.M[idx] = f, W, Mc + Mp
     return out, ok
+
+
+def _temporal_F(rules: CVRules, c: PathReservoir, q: PathReservoir, Mc, Mp, m_c, m_p, a, b, guards) -> torch.Tensor:
+    """Temporal update of the accumulated estimate F (module docstring). Non-finite: keep F_c."""
+    Wc, Wp = c.W.unsqueeze(-1), q.W.unsqueeze(-1)
+    # ---- Current-domain estimate of ∫f_c from both samples (Talbot MIS) -------------------------
+    s_c = Wc * m_c.unsqueeze(-1) * c.f + Wp * (m_p * b.jac).unsqueeze(-1) * b.f
+    if rules.decoupled:
+        F = s_c
+    else:
+        # ---- Previous-domain estimate of ∫f_p with the same weights, ω / ω̄ fallbacks ----------
+        w_bar = torch.where(p_hat(a.f) * a.jac > 0, m_c, torch.zeros_like(m_c))
+        w_p = torch.where(b.valid, m_p, torch.ones_like(m_p))
+        s_p = Wc * (w_bar * a.jac).unsqueeze(-1) * a.f + Wp * w_p.unsqueeze(-1) * q.f
+        D = s_c - s_p
+        F = (Mc.unsqueeze(-1) * c.F + Mp.unsqueeze(-1) * (q.F + D)) / (Mc + Mp).unsqueeze(-1)
+    bad = ~torch.isfinite(F).all(-1)
+    if guards is not None:
+        guards.add("restcv.temporal", bad.sum())
+    return torch.where(bad.unsqueeze(-1), c.F, F)

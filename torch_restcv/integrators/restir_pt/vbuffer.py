@@ -4,10 +4,11 @@ from __future__ import annotations
 import torch
 
 from ...accel import Hit
+from ...sampling import coordinate_system, to_local
 from ...scene.camera import project_to_film
 from ...shift import PrimaryHits
 
-__all__ = ["primary_hits", "reproject"]
+__all__ = ["primary_hits", "primary_albedo", "reproject"]
 
 
 def primary_hits(ctx, hit: Hit, o: torch.Tensor, d: torch.Tensor) -> PrimaryHits:
@@ -32,3 +33,15 @@ def reproject(camera_prev, cur: PrimaryHits, width: int, height: int) -> tuple[t
     ix, iy = torch.floor(xy[:, 0]).to(torch.int64), torch.floor(xy[:, 1]).to(torch.int64)
     on = cur.valid & front & (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height) & torch.isfinite(xy).all(-1)
     return torch.where(on, iy * width + ix, torch.zeros_like(ix)), on
+
+
+def primary_albedo(ctx, prim: PrimaryHits) -> torch.Tensor:
+    """(P, 3) ``SurfaceBSDF.albedo`` at the primary hits (0 where invalid): ρ of the CV ratio (ALGORITHM.md 4.4)."""
+    out = torch.zeros(prim.p.shape[0], 3, device=prim.p.device)
+    idx = torch.nonzero(prim.valid).flatten()
+    if idx.numel() > 0:
+        si = ctx.geometry.interaction(Hit(t=torch.zeros_like(prim.depth[idx]), prim=prim.prim[idx], bary=prim.bary[idx],
+                                          valid=None))
+        s, t = coordinate_system(si.ns)
+        out[idx] = ctx.materials.gather(si.material, si.uv).albedo(to_local(prim.wo[idx], s, t, si.ns)).to(out.dtype)
+    return out
