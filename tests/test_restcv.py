@@ -113,3 +113,15 @@ def test_renderer_methods_and_centre_weight():
     assert r.render_frame().stats["restir_pt.center_weight"] == [1.3, 1.3, 1.3]
     with pytest.raises(trc.ConfigError):
         trc.RenderConfig(method="restcv", pt_reuse={"spatial_update_rounds": 0})
+
+
+@pytest.mark.slow
+def test_const_ratio_biased_with_update_rounds(boxes):
+    """Documented bias: const_ratio with U = 5 (as in the release, update rounds apply r_ij to F_j but
+    the stored D̂_ij used r_ij = 1). The Cornell box's coloured walls next to the white floor / ceiling
+    (4-connected neighbours) make it visible: the image total is off by more than 3 standard errors."""
+    box = _box(boxes, "diffuse")
+    frames = run_mode(box, "const_ratio", pattern="four_connected", spatial_update_rounds=5)
+    z_all, zb = z_scores(frames, box.reference(box.scene.camera))
+    print(f"const_ratio U=5 four_connected diffuse: z_all={z_all:.2f} max|z_block|={float(zb.abs().max()):.2f}")
+    assert abs(z_all) > 3.0 or float(zb.abs().max()) > 4.5
