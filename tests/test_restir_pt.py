@@ -186,3 +186,25 @@ def test_renderer_dispatch_state_and_stats():
         trc.RenderConfig(method="restir_pt", pt_reuse={"neighbours": 3})
     with pytest.raises(trc.ConfigError):
         trc.Renderer(scene, trc.RenderConfig(method="restir_pt", spp=2))
+
+
+class SharedSceneBox(Box):
+    """A shared test scene at W x H, same interface as :class:`Box`."""
+
+    def __init__(self, rel):
+        from conftest import shared_scene
+
+        self.scene = trc.load_scene(str(shared_scene(rel)))
+        self.cfg = trc.RenderConfig(width=W, height=H, max_depth=DEPTH, aovs=[])
+        self.r = trc.Renderer(self.scene, self.cfg)
+        self.ctx = self.r.ctx
+        self._refs = {}
+
+
+@pytest.mark.slow
+def test_veach_mis_temporal_spatial_unbiased():
+    """The glossy plates and the 3000x brighter small light of veach-mis (tessellated spheres)."""
+    box = SharedSceneBox("veach-mis/scene_tess.xml")
+    cams = _moving_cameras(box.scene.camera, 3)
+    frames = run_frames(box, settings(temporal=True, spatial=True), 40, seq_len=3, cameras=cams)
+    assert_unbiased(frames, box.reference(box.scene.camera), "veach-mis temporal+spatial moving")

@@ -1,8 +1,9 @@
-# All six shared scenes, path traced at a small size: one job per scene.
-# torch-restcv render configs/batch/shared_scenes_small.yaml --dry-run
-# (restir_pt / restcv join the method list as those methods land.)
+# All six shared scenes x {pt, restir_pt, restcv} at a small size: 18 jobs.
+#   torch-restcv render configs/batch/shared_scenes_small.yaml --dry-run
+# pt renders 16 spp in one frame; the reuse methods render a 4-frame sequence at 1 spp (the output of
+# each frame is written; the last one carries 3 frames of temporal history).
 scene: builtin:cornell_box
-render: {method: pt, width: 96, height: 64, spp: 16, max_depth: 8}
+render: {method: pt, width: 96, height: 64, spp: 1, max_depth: 8}
 frames: 1
 output: {dir: out/batch_shared, exr: true, png: true}
 matrix:
@@ -13,7 +14,10 @@ matrix:
     - ../../../shared/scenes/veach-ajar/scene.xml
     - ../../../shared/scenes/staircase/scene.xml
     - ../../../shared/scenes/bathroom/scene.xml
-  render.method: [pt]
+jobs:
+  - {render: {method: pt, spp: 16}}
+  - {render: {method: restir_pt}, frames: 4}
+  - {render: {method: restcv}, frames: 4}
 batch:
   template: "{scene}/{method}/{frame:04d}"
   contact_sheet: true

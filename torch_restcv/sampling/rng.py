@@ -2,8 +2,10 @@
 
 A uniform number is ``hash(seed, frame, sample, pixel, bounce, dim)``, so any path can be replayed
 exactly (random-replay shifts, temporal re-tracing) without storing random state, and results do not
-depend on batch order, compaction or device (pbrt-v4's ``MixBits`` idea, here with the PCG "RXS-M-XS"
-output permutation of O'Neill 2014 on 32-bit words, carried in int64 because torch has no uint32).
+depend on batch order, compaction or device (pbrt-v4's ``MixBits`` idea, here with a low-bias 32-bit
+integer hash on 32-bit words, carried in int64 because torch has no uint32). Keys are folded one at a
+time, ``h = mix32(h ^ key)``; a weaker single-multiply hash left measurable correlations between
+pixels whose keys differ in a few bits.
 """
 from __future__ import annotations
 
@@ -39,10 +41,17 @@ class Dim(IntEnum):
 
 
 def mix32(x: torch.Tensor) -> torch.Tensor:
-    """Bijective 32-bit hash (PCG RXS-M-XS step). ``x``: int64 tensor holding uint32 values."""
-    x = (x * 747796405 + 2891336453) & _MASK
-    w = (((x >> ((x >> 28) + 4)) ^ x) * 277803737) & _MASK
-    return ((w >> 22) ^ w) & _MASK
+    """Bijective 32-bit hash with low bias ("lowbias32", C. Wellons 2018: xor-shift / multiply rounds).
+
+    ``x``: int64 tensor holding uint32 values. Products may wrap past 2^63; only the low 32 bits
+    are kept, which two's-complement wrapping leaves exact.
+    """
+    x = x & _MASK
+    x = x ^ (x >> 16)
+    x = (x * 0x7FEB352D) & _MASK
+    x = x ^ (x >> 15)
+    x = (x * 0x846CA68B) & _MASK
+    return x ^ (x >> 16)
 
 
 def hash_uniform(*keys: torch.Tensor | int) -> torch.Tensor:
