@@ -33,27 +33,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-import yaml
 
 from .errors import ConfigError, SceneError
-from .jobs import JobConfig, apply_overrides, parse_config, run_job, save_resolved_config, scene_name
+from .jobs import (JobConfig, apply_overrides, parse_config, read_yaml_mapping, run_job, save_resolved_config,
+                   scene_name)
 from .config import RenderConfig
 
 __all__ = ["render_batch", "expand_batch", "load_batch_data", "is_batch_file", "BatchJob"]
 
 _BATCH_KEYS = ("matrix", "jobs", "batch")
-
-
-def _read_yaml(path: Path) -> dict:
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file does not exist")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
-    return data
 
 
 def _deep_merge(base: dict, over: dict) -> dict:
@@ -72,7 +60,7 @@ def load_batch_data(path: str | Path, _seen: tuple = ()) -> dict:
     path = Path(path).resolve()
     if path in _seen:
         raise ConfigError(f"{path}: 'base' inheritance loops back to itself")
-    data = _read_yaml(path)
+    data = read_yaml_mapping(path)
     if "scene" in data or "reference" in data:
         data.setdefault("base_dir", str(path.parent))
     base = data.pop("base", None)

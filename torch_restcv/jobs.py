@@ -83,8 +83,8 @@ def apply_overrides(data: dict, overrides: list[str], source: str = "--set") -> 
     return out
 
 
-def load_job(path: str | Path, overrides: list[str] | None = None) -> JobConfig:
-    """Read, override and validate a job file. Errors name the file and the field."""
+def read_yaml_mapping(path: str | Path) -> dict:
+    """The top-level mapping of a YAML config file; ConfigError naming the file otherwise."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: config file does not exist")
@@ -94,6 +94,13 @@ def load_job(path: str | Path, overrides: list[str] | None = None) -> JobConfig:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_job(path: str | Path, overrides: list[str] | None = None) -> JobConfig:
+    """Read, override and validate a job file. Errors name the file and the field."""
+    path = Path(path)
+    data = read_yaml_mapping(path)
     data = apply_overrides(data, overrides or [], source=f"{path}: --set")
     data.setdefault("base_dir", str(path.resolve().parent))
     # The render section is validated on its own so that its errors read ``file: render.field: ...``.
