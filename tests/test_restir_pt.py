@@ -208,3 +208,11 @@ def test_veach_mis_temporal_spatial_unbiased():
     cams = _moving_cameras(box.scene.camera, 3)
     frames = run_frames(box, settings(temporal=True, spatial=True), 40, seq_len=3, cameras=cams)
     assert_unbiased(frames, box.reference(box.scene.camera), "veach-mis temporal+spatial moving")
+
+
+@pytest.mark.slow
+def test_two_spatial_rounds_unbiased(boxes):
+    """Several spatial rounds per frame (with the confidence normalisation M / (0.8 N) between them)."""
+    box = _box(boxes, "diffuse")
+    frames = run_frames(box, settings(spatial=True, spatial_rounds=2, radius=4.0), 160)
+    assert_unbiased(frames, box.reference(box.scene.camera), "spatial 2 rounds")

@@ -123,6 +123,10 @@ class ReSTIRPT:
                                            s.pattern, r, s.normal_threshold, s.depth_threshold, self._offsets, guards,
                                            rules, k, albedo if rules is not None else None)
                 ks.append(k)
+                if int(s.spatial_rounds) > 1:
+                    # Several rounds: normalise confidence by the expected number of valid neighbours
+                    # (release: M <- M / (0.8 N)), so that M does not grow geometrically with the rounds.
+                    res.M = res.M / (0.8 * max(int(s.neighbors), 1))
                 if rules is not None and not rules.decoupled:
                     for _ in range(int(getattr(s, "spatial_update_rounds", 1)) - 1):
                         k = center.spatial_pass()
