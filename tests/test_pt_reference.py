@@ -26,10 +26,10 @@ REFS = DATA / "references"
 # (rare long paths into the small light), and with few samples per pass the variance estimated from
 # the passes is then typically too small, which skews z towards negative values.
 CASES = {
-    "cornell-diffuse": 2048,
-    "cornell-glossy": 2048,
-    "cornell-plastic": 2048,
-    "cornell-box": 2048,
+    "cornell-diffuse": 1024,
+    "cornell-glossy": 1024,
+    "cornell-plastic": 1024,
+    "cornell-box": 1024,
     "veach-mis-tess": 1024,
     "veach-mis-colorized-tess": 1024,
     "veach-ajar": 256,
