@@ -96,10 +96,12 @@ def test_motion_vectors_from_camera_motion():
 def test_unknown_or_unavailable_method_is_a_config_error(box):
     with pytest.raises(trc.ConfigError):
         trc.RenderConfig(method="nope")
-    for m in trc.METHODS:
-        if m not in trc.render.IMPLEMENTED_METHODS if hasattr(trc, "render") else ():
-            with pytest.raises(trc.ConfigError, match="method"):
-                trc.Renderer(box, trc.RenderConfig(method=m))
+    from torch_restcv.render import IMPLEMENTED_METHODS
+
+    assert "pt" in IMPLEMENTED_METHODS and set(IMPLEMENTED_METHODS) <= set(trc.METHODS)
+    for m in set(trc.METHODS) - set(IMPLEMENTED_METHODS):  # methods not built yet say so clearly
+        with pytest.raises(trc.ConfigError, match="not available"):
+            trc.Renderer(box, trc.RenderConfig(method=m))
 
 
 def test_render_reference_is_mean_of_independent_passes(box):
