@@ -10,10 +10,28 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from .errors import ConfigError
 
-__all__ = ["RenderConfig", "METHODS", "parse_config"]
+__all__ = ["RenderConfig", "DISettings", "METHODS", "parse_config"]
 
 METHODS = ("pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio")
 Method = Literal["pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"]
+
+
+class DISettings(BaseModel):
+    """ReSTIR DI settings (``method: restir_di`` / ``restcv_di``); defaults follow the release (ALGORITHM.md 6)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    light_candidates: int = Field(32, ge=0, le=1024, description="Power-proportional light samples per pixel in the initial RIS.")
+    bsdf_candidate: bool = Field(True, description="Add one BSDF sample to the initial RIS (balance-heuristic MIS with the light samples).")
+    target: Literal["luminance", "proxy"] = Field("luminance", description="Target p_hat: luminance of the unshadowed f*Le*G, or the paper's scalar proxy (albedo-normalised diffuse + GGX lobes).")
+    temporal: bool = Field(True, description="Temporal reuse of the reprojected previous reservoir.")
+    spatial: bool = Field(True, description="Spatial reuse from random neighbours.")
+    history: float = Field(20.0, gt=0, description="Temporal M cap, in multiples of the current reservoir's M.")
+    neighbors: int = Field(5, ge=0, le=16, description="Spatial neighbours per pixel.")
+    radius: float = Field(30.0, gt=0, description="Spatial reuse radius in pixels.")
+    normal_threshold: float = Field(0.5, ge=-1, le=1, description="Reuse rejection: minimum dot product of the shading normals.")
+    depth_threshold: float = Field(0.1, gt=0, description="Reuse rejection: maximum relative difference of camera distances.")
+    center_weight: Optional[float] = Field(None, gt=0, description="restcv_di: centre weight of the spatial CV merge (default: supplement eq. 7 for 0.8 x neighbors).")
 
 
 class PTReuseSettings(BaseModel):
@@ -59,6 +77,7 @@ class RenderConfig(BaseModel):
     aovs: list[Literal["albedo", "normal", "depth", "motion"]] = Field(
         default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce.")
     pt_reuse: PTReuseSettings = Field(default_factory=PTReuseSettings, description="ReSTIR PT settings (restir_pt, decoupled, stcv, restcv, const_ratio).")
+    di: DISettings = Field(default_factory=DISettings, description="ReSTIR DI settings (restir_di, restcv_di).")
 
     def __init__(self, **data):
         try:

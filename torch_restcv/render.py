@@ -24,10 +24,11 @@ from .scene.scene import Camera, Scene
 
 __all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
 
-IMPLEMENTED_METHODS = ("pt",)
+IMPLEMENTED_METHODS = ("pt", "restir_di", "restcv_di")
 IMPLEMENTED_METHODS = IMPLEMENTED_METHODS + ("restir_pt",)
 PT_METHODS = ("restir_pt", "decoupled", "stcv", "restcv", "const_ratio")  # ReSTIR PT, CV mode = method
 IMPLEMENTED_METHODS = IMPLEMENTED_METHODS + PT_METHODS[1:]
+DI_METHODS = ("restir_di", "restcv_di")
 
 
 @dataclass
@@ -108,6 +109,15 @@ class Renderer:
             from .integrators.restir_pt import ReSTIRPT
 
             self._pt = ReSTIRPT(self.ctx, cfg.pt_reuse, self.max_depth, mode=cfg.method)
+        # ReSTIR DI: the integrator, and the reservoirs + V-buffer it keeps across frames.
+        self._di, self._di_state = None, None
+        if cfg.method in DI_METHODS:
+            if cfg.spp != 1 or cfg.jitter:
+                raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "
+                                  f"expected spp=1 and jitter=false, got spp={cfg.spp}, jitter={cfg.jitter}")
+            from .integrators.restir_di import ReSTIRDI
+
+            self._di = ReSTIRDI(self.ctx, cfg.di, control_variate=cfg.method == "restcv_di", max_depth=self.max_depth)
         self.frame_index = 0
         self._prev_camera: Camera | None = None
         self.camera = scene.camera
@@ -134,6 +144,7 @@ class Renderer:
         self._pt_state = None
         self.ctx_prev = self.ctx.ctx_prev = None
         self._moved_tri = None
+        self._di_state = None
 
     def set_camera(self, camera: Camera) -> None:
         """Use ``camera`` from the next frame on (the previous one is kept for motion vectors)."""
@@ -218,28 +229,35 @@ class Renderer:
         if self._pt is not None:  # ReSTIR PT renders the whole frame from the V-buffer
             return self._render_restir_pt(frame, sampler, guards, o_c, d_c, hit_c, t_start, ray_count0, embree_s0)
 
-        # ---- Paths, spp samples per pixel (one wavefront of npix * spp paths) -------------------
         t0 = time.perf_counter()
-        color = torch.zeros(npix, 3, device=dev)
-        # Samples are traced in chunks of about 2^20 paths to bound memory.
-        per_chunk = max(1, (1 << 20) // max(npix, 1))
-        for s0 in range(0, spp, per_chunk):
-            k = min(per_chunk, spp - s0)
-            pix = pixel.repeat(k)
-            smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
-            if self.cfg.jitter:
-                u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
-                xy = torch.stack([(pix % W).float(), (pix // W).float()], dim=-1) + u
-                o, d = generate_rays(self.camera, xy, W, H)
-                hit = ctx.intersector.intersect(o, d)
-            else:
-                o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
-                hit = type(hit_c)(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1),
-                                  valid=hit_c.valid.repeat(k))
-            L = self.tracer.trace(o, d, hit, pix, smp, sampler, guards).radiance
-            color += L.view(k, npix, 3).sum(0)
-        color /= spp
-        ctx.timed("paths", t0)
+        di_info: dict[str, Any] = {}
+        if self._di is not None:
+            # ---- ReSTIR DI at the V-buffer hits (direct light only; reservoirs kept across frames) ----
+            color, self._di_state, di_info = self._di.render(hit_c, d_c, self.camera, self._prev_camera,
+                                                              self._di_state, sampler, guards, W, H)
+            ctx.timed("di", t0)
+        else:
+            # ---- Paths, spp samples per pixel (one wavefront of npix * spp paths) ---------------
+            color = torch.zeros(npix, 3, device=dev)
+            # Samples are traced in chunks of about 2^20 paths to bound memory.
+            per_chunk = max(1, (1 << 20) // max(npix, 1))
+            for s0 in range(0, spp, per_chunk):
+                k = min(per_chunk, spp - s0)
+                pix = pixel.repeat(k)
+                smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
+                if self.cfg.jitter:
+                    u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
+                    xy = torch.stack([(pix % W).float(), (pix // W).float()], dim=-1) + u
+                    o, d = generate_rays(self.camera, xy, W, H)
+                    hit = ctx.intersector.intersect(o, d)
+                else:
+                    o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
+                    hit = type(hit_c)(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1),
+                                      valid=hit_c.valid.repeat(k))
+                L = self.tracer.trace(o, d, hit, pix, smp, sampler, guards).radiance
+                color += L.view(k, npix, 3).sum(0)
+            color /= spp
+            ctx.timed("paths", t0)
 
         # ---- Auxiliary buffers at the primary hit ---------------------------------------------
         t0 = time.perf_counter()
@@ -253,6 +271,7 @@ class Renderer:
         stats["nonfinite"] = guards.as_dict()
         stats["frame"] = frame
         stats["spp"] = spp
+        stats.update({f"di.{k}": v for k, v in di_info.items()})
         return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
 
     def _render_restir_pt(self, frame, sampler, guards, o_c, d_c, hit_c, t_start, ray_count0, embree_s0) -> Frame:

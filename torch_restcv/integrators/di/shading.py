@@ -1,0 +1,315 @@
+"""Shading of DI light samples at primary hits: the integrand, the target p̂ and the CV proxy.
+
+A DI sample ``y`` is a point on an emissive triangle, ``{"tri": (N,) int64, "bary": (N, 2)}``
+(barycentrics (b1, b2) as in :class:`~torch_restcv.accel.Hit`). It can be re-evaluated at any
+pixel's primary hit, so the DI "shift" is the identity on the light point and the Jacobian is 1
+(all densities are in the area measure of the emitters).
+
+At a surface x with BSDF f_s, for the light point y with normal n_y and radiance Le(y):
+
+* ``G(x, y) = max(0, -n_y . w) / |y - x|^2`` with w = (y - x) / |y - x|;
+* the unshadowed integrand ``c(y) = f_s(wo, w) |cos| Le(y) G`` (RGB, what ``pt`` at max_depth 2
+  integrates; f_s includes the cosine at x, ``SurfaceBSDF.eval``);
+* the target p̂ (scalar): ``luminance(c)``, or the paper's scalar proxy
+  ``p̂ = lum(Le) G B̂`` with ``B̂ = mix Lambert + (1 - mix) GGX`` (albedo-normalised lobes,
+  supplement eq. 10; ``ALGORITHM.md`` 5 "Scalar proxies"), see :func:`proxy_lobes`;
+* the control-variate integrand ``g(y) = (|cos_x| / pi) Le(y) G`` (RGB): the albedo-normalised
+  diffuse proxy lobe B̂_d with the *full-spectrum* light (supplement eq. 12). The auxiliary
+  function of the CV is ``Ḋ = cv_scale * g * V`` with ``cv_scale = (ρ / ρ̂) mix``.
+
+Visibility is never part of these functions; callers trace it and multiply.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+
+from ...accel import Hit
+from ...materials import MaterialKind, SurfaceBSDF
+from ...materials.fresnel import fresnel_dielectric
+from ...sampling import coordinate_system, to_local
+from ...sampling.lights import luminance
+
+__all__ = ["DISurface", "LightEval", "LightTable", "light_point", "evaluate", "proxy_lobes", "proxy_weights", "visibility"]
+
+_INV_PI = 1.0 / math.pi
+MIX_EPS = 1e-7        # release: diffuseSpecularMix guard (dw + sw <= 1e-7 -> mix 1)
+FRESNEL_EPS = 1e-8    # release: specularWeight < 1e-8 -> no specular proxy lobe
+ALPHA_MIN = 1e-4      # release: ROUGHNESS_THRESHOLD 0.01 on linear roughness -> alpha = 1e-4
+K = MaterialKind
+
+
+@dataclass
+class DISurface:
+    """Primary-hit shading data of one frame's pixel-centre V-buffer (struct of tensors, N lanes).
+
+    Lanes without a hit have ``valid`` False and placeholder values (material ``NONE``).
+
+    Shapes:
+        valid:  (N,) bool, the camera ray hit a surface.
+        p:      (N, 3) hit position.  ng: (N, 3) geometric (winding) normal.  ns, s, t: (N, 3) shading frame.
+        wo:     (N, 3) direction to the camera *of that frame*, in the local shading frame.
+        depth:  (N,) distance to that frame's camera.
+        emission: (N, 3) radiance emitted towards the camera (0 unless an emitter faces it).
+        bsdf:   :class:`SurfaceBSDF` of N lanes.
+        rho:    (N, 3) directional albedo ``bsdf.albedo(wo)`` (ρ).
+        flip:   (N,) bool, two-sided frame flip (``wo.z < 0`` on a two-sided BSDF).
+        dw, sw: (N,) diffuse / specular weights of the proxy (luminances).
+        alpha:  (N,) GGX alpha of the proxy specular lobe.
+        smooth: (N,) bool, the BSDF has a non-delta lobe (p̂ may be > 0).
+        cv_scale: (N, 3) ρ mix: coefficient of the CV proxy (0 where the CV is not used).
+        material: (N,) int64 material id (-1 without a hit).  uv: (N, 2) texture coordinates.
+        prim: (N,) int64 triangle of the hit (-1 without a hit).  bary: (N, 2) its barycentrics.
+    """
+
+    valid: torch.Tensor
+    p: torch.Tensor
+    ng: torch.Tensor
+    ns: torch.Tensor
+    s: torch.Tensor
+    t: torch.Tensor
+    wo: torch.Tensor
+    depth: torch.Tensor
+    emission: torch.Tensor
+    bsdf: SurfaceBSDF
+    rho: torch.Tensor
+    flip: torch.Tensor
+    dw: torch.Tensor
+    sw: torch.Tensor
+    alpha: torch.Tensor
+    smooth: torch.Tensor
+    cv_scale: torch.Tensor
+    material: torch.Tensor
+    uv: torch.Tensor
+    prim: torch.Tensor
+    bary: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.valid.shape[0]
+
+    def __getitem__(self, idx) -> "DISurface":
+        return DISurface(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+
+    def repeat(self, k: int, materials) -> "DISurface":
+        """Every lane repeated ``k`` times in a row (lane ``i * k + r``), e.g. for k candidates per pixel.
+
+        The BSDF is gathered again from ``materials`` (one packed lookup, cheaper than copying its fields).
+        """
+        def rep(t):
+            return t[:, None].expand(t.shape[0], k, *t.shape[1:]).reshape(t.shape[0] * k, *t.shape[1:])
+        out = {f.name: rep(getattr(self, f.name)) for f in fields(self) if f.name != "bsdf"}
+        return DISurface(**out, bsdf=materials.gather(out["material"], out["uv"]))
+
+    def to(self, device) -> "DISurface":
+        return DISurface(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+    @staticmethod
+    def from_hits(ctx, hit: Hit, d: torch.Tensor) -> "DISurface":
+        """Shading data of all N camera rays (``d`` (N, 3) unit directions, ``hit`` their hits)."""
+        n, dev = d.shape[0], d.device
+        valid = hit.valid
+        idx = torch.nonzero(valid).flatten()
+        si = ctx.geometry.interaction(Hit(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=None))
+        z3 = torch.zeros(n, 3, device=dev)
+        p, ng, emission = z3.clone(), z3.clone(), z3.clone()
+        ns = torch.zeros(n, 3, device=dev)
+        ns[:, 2] = 1.0
+        ng[:, 2] = 1.0
+        depth = torch.zeros(n, device=dev)
+        material = torch.full((n,), -1, dtype=torch.int64, device=dev)
+        uv = torch.zeros(n, 2, device=dev)
+        p[idx], ng[idx], ns[idx], depth[idx] = si.p, si.ng, si.ns, si.t
+        material[idx], uv[idx] = si.material, si.uv
+        # Emission seen directly (emitters are one-sided: the winding side faces the camera).
+        facing = (-(si.ng * d[idx]).sum(-1) > 0).unsqueeze(-1)
+        emission[idx] = torch.where(facing, si.emission, torch.zeros_like(si.emission))
+        s, t = coordinate_system(ns)
+        wo = to_local(-d, s, t, ns)
+        bsdf = ctx.materials.gather(material, uv)
+        rho = torch.where(valid[:, None], bsdf.albedo(wo).to(torch.float32), z3)
+        flip = bsdf.twosided & (wo[:, 2] < 0)
+        dw, sw, alpha = proxy_weights(bsdf, wo, rho)
+        smooth = valid & ~bsdf.is_delta() & (bsdf.kind != int(K.NONE))
+        mix = _mix(dw, sw)
+        cv_scale = torch.where(smooth[:, None], rho * mix[:, None], z3)
+        return DISurface(valid=valid, p=p, ng=ng, ns=ns, s=s, t=t, wo=wo, depth=depth, emission=emission, bsdf=bsdf,
+                         rho=rho, flip=flip, dw=dw, sw=sw, alpha=alpha, smooth=smooth, cv_scale=cv_scale,
+                         material=material, uv=uv, prim=torch.where(valid, hit.prim, torch.full_like(hit.prim, -1)),
+                         bary=torch.where(valid[:, None], hit.bary, torch.zeros_like(hit.bary)))
+
+
+@dataclass
+class LightEval:
+    """A light sample evaluated at N surfaces (everything unshadowed).
+
+    Shapes:
+        q, n_l: (N, 3) light point and its emitting-side normal.  Le: (N, 3) its radiance.
+        dist: (N,) |q - p|.  G: (N,) geometry term |cos_l| / dist^2 (0 on the back of the emitter).
+        c: (N, 3) integrand ``f_s Le G`` (area measure).  p_hat: (N,) target p̂.
+        g: (N, 3) CV integrand ``B̂_d Le G`` (0 outside the support of p̂).  pdf_b: (N,) BSDF-sampling density of q (area measure).
+        ok: (N,) bool, p̂ > 0 (the sample is in the target's support).
+    """
+
+    q: torch.Tensor
+    n_l: torch.Tensor
+    Le: torch.Tensor
+    dist: torch.Tensor
+    G: torch.Tensor
+    c: torch.Tensor
+    p_hat: torch.Tensor
+    g: torch.Tensor
+    pdf_b: torch.Tensor
+    ok: torch.Tensor
+
+
+class LightTable:
+    """Per-triangle data a light point needs, packed so that a lookup is one gather.
+
+    Shapes: ``packed`` (T, 15): corner v0, edges v1 - v0 and v2 - v0, winding normal, emission;
+    ``area`` (T,) triangle areas (for the Jacobian of a light point whose triangle was scaled).
+    """
+
+    def __init__(self, geometry):
+        v = geometry.vertices
+        e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        self.geometry = geometry
+        self.packed = torch.cat([v[:, 0], e1, e2, geometry.face_normal, geometry.emission], dim=1).contiguous()
+        self.area = 0.5 * torch.linalg.norm(torch.cross(e1, e2, dim=-1), dim=-1)
+
+    def point(self, y: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Position, emitting-side normal and radiance (each (N, 3)) of light samples ``y``.
+
+        Rows with ``tri < 0`` (no sample) get zero radiance; callers mask them.
+        """
+        tri = y["tri"]
+        g = self.packed[tri.clamp_min(0)]
+        b = y["bary"]
+        q = g[:, 0:3] + g[:, 3:6] * b[:, 0:1] + g[:, 6:9] * b[:, 1:2]
+        Le = torch.where((tri >= 0)[:, None], g[:, 12:15], torch.zeros_like(q))
+        return q, g[:, 9:12], Le
+
+
+def light_point(geometry, y: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Position, emitting-side normal and radiance of light samples ``y`` (see :class:`LightTable`)."""
+    return LightTable(geometry).point(y)
+
+
+def _mix(dw: torch.Tensor, sw: torch.Tensor) -> torch.Tensor:
+    """Diffuse fraction of the proxy, ``dw / (dw + sw)``, 1 if ``dw + sw <= 1e-7`` (release guard)."""
+    tot = dw + sw
+    return torch.where(tot > MIX_EPS, dw / torch.where(tot > MIX_EPS, tot, torch.ones_like(tot)), torch.ones_like(tot))
+
+
+def proxy_weights(bsdf: SurfaceBSDF, wo: torch.Tensor, rho: torch.Tensor):
+    """Diffuse and specular weights ``(dw, sw)`` and alpha of the scalar proxy BSDF, each (N,).
+
+    From our BSDF models (``PrepareSurfaceData.cs.slang`` uses Falcor's diffuse / specular albedos):
+    diffuse ``dw = lum(ρ)``; rough conductor ``sw = lum(ρ)``; (rough) plastic: the coating's Fresnel
+    reflectance ``lum(specular) F(cos_o)`` is specular (0 for the smooth ``plastic``, whose coat is a
+    delta lobe handled outside the reservoirs) and the rest of ``lum(ρ)`` diffuse; delta-only BSDFs
+    get 0 and 0. ``alpha = max(roughness, 1e-4)``.
+    """
+    kind = bsdf.kind
+    lum_rho = luminance(rho).clamp_min(0.0)
+    cos_o = wo[:, 2].abs().clamp(0.0, 1.0)
+    coat = fresnel_dielectric(cos_o, bsdf.ior)[0] * luminance(bsdf.specular).clamp_min(0.0)
+    plastic = (kind == int(K.PLASTIC)) | (kind == int(K.ROUGH_PLASTIC))
+    zero = torch.zeros_like(lum_rho)
+    dw = torch.where(kind == int(K.DIFFUSE), lum_rho, torch.where(plastic, (lum_rho - coat).clamp_min(0.0), zero))
+    sw = torch.where(kind == int(K.ROUGH_CONDUCTOR), lum_rho, torch.where(kind == int(K.ROUGH_PLASTIC), coat, zero))
+    alpha = bsdf.roughness().clamp_min(ALPHA_MIN)
+    return dw, sw, alpha
+
+
+def proxy_lobes(wo: torch.Tensor, wi: torch.Tensor, dw: torch.Tensor, sw: torch.Tensor, alpha: torch.Tensor):
+    """The scalar proxy BSDF (times cos) and its diffuse lobe, for local directions (N, 3) with z up.
+
+    ``B̂ = mix |cos_i| / pi + (1 - mix) D G F / (4 cos_o)`` where ``mix = dw / (dw + sw)``, D and G are
+    isotropic GGX with ``alpha``, and F is Schlick's Fresnel with ``F0 = sw`` divided by ``sw`` (so
+    both lobes are albedo-normalised; ``EvalContext.slang``). Returns ``(B̂ (N,), B̂_d (N,))`` with
+    ``B̂_d = |cos_i| / pi`` (albedo 1). Both 0 unless ``wo.z > 0`` and ``wi.z > 0``.
+    """
+    cos_o, cos_i = wo[:, 2], wi[:, 2]
+    front = (cos_o > 0) & (cos_i > 0)
+    lam = torch.where(front, cos_i * _INV_PI, torch.zeros_like(cos_i))
+    h = wo + wi
+    h = h / torch.linalg.norm(h, dim=-1, keepdim=True).clamp_min(1e-12)
+    a2 = alpha * alpha
+    cos_h = h[:, 2].clamp_min(0.0)
+    den = cos_h * cos_h * (a2 - 1.0) + 1.0
+    D = a2 / (math.pi * den * den).clamp_min(1e-30)
+
+    def g1(c):
+        c = c.clamp_min(0.0)
+        return 2.0 * c / (c + torch.sqrt(a2 + (1.0 - a2) * c * c)).clamp_min(1e-30)
+
+    oh = (wo * h).sum(-1)
+    f0 = sw.clamp(0.0, 1.0)
+    schlick = f0 + (1.0 - f0) * (1.0 - oh.clamp(0.0, 1.0)) ** 5
+    f_norm = torch.where(sw > FRESNEL_EPS, schlick / sw.clamp_min(FRESNEL_EPS), torch.zeros_like(sw))
+    spec = D * g1(cos_o) * g1(cos_i) * f_norm / (4.0 * cos_o.clamp_min(1e-12))
+    spec = torch.where(front & (oh > 0) & torch.isfinite(spec), spec.clamp_min(0.0), torch.zeros_like(spec))
+    mix = _mix(dw, sw)
+    return mix * lam + (1.0 - mix) * spec, lam
+
+
+def _flip_z(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``v`` (N, 3) with z negated where ``mask`` (N,)."""
+    return torch.cat([v[:, :2], torch.where(mask, -v[:, 2], v[:, 2])[:, None]], dim=-1)
+
+
+def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "luminance", need_g: bool = True) -> LightEval:
+    """Evaluate light samples ``y`` (N rows) at surfaces ``surf`` (N lanes), unshadowed.
+
+    Args:
+        surf: N surfaces (row i pairs with sample row i).
+        y: ``{"tri": (N,), "bary": (N, 2)}``; ``tri < 0`` means no sample (everything 0).
+        lights: the scene's :class:`LightTable`.
+        target: ``"luminance"`` (p̂ = lum(c)) or ``"proxy"`` (the paper's scalar proxy).
+        need_g: compute the CV integrand ``g`` (else it is left 0).
+    """
+    if target not in ("luminance", "proxy"):
+        raise ValueError(f"di.target: expected 'luminance' or 'proxy', got {target!r}")
+    q, n_l, Le = lights.point(y)
+    dvec = q - surf.p
+    dist2 = (dvec * dvec).sum(-1)
+    dist = torch.sqrt(dist2)
+    w = dvec / dist.clamp_min(1e-20).unsqueeze(-1)
+    cos_l = -(n_l * w).sum(-1)
+    live = surf.valid & (y["tri"] >= 0) & (cos_l > 0) & (dist2 > 0) & surf.smooth
+    G = torch.where(live, cos_l / dist2.clamp_min(1e-30), torch.zeros_like(dist2))
+    wi = to_local(w, surf.s, surf.t, surf.ns)
+    f, pdf = surf.bsdf.eval_pdf(surf.wo, wi)
+    c = f.to(torch.float32) * Le * G[:, None]
+    # Two-sided BSDFs flip the frame so that wo.z > 0 (as the materials do).
+    wo_p, wi_p = _flip_z(surf.wo, surf.flip), _flip_z(wi, surf.flip)
+    p_hat = luminance(c).clamp_min(0.0)
+    if target == "proxy":
+        B, _ = proxy_lobes(wo_p, wi_p, surf.dw, surf.sw, surf.alpha)
+        p_prox = luminance(Le).clamp_min(0.0) * G * B
+        # Support guard: wherever the true integrand is non-zero the target must be too.
+        p_hat = torch.where(p_prox > 0, p_prox, p_hat)
+    if need_g:
+        lam = torch.where((wo_p[:, 2] > 0) & (wi_p[:, 2] > 0), wi_p[:, 2] * _INV_PI, torch.zeros_like(G))
+        g = (lam * G)[:, None] * Le
+    else:
+        g = torch.zeros_like(c)
+    p_hat = torch.where(live & torch.isfinite(p_hat), p_hat, torch.zeros_like(p_hat))
+    pdf_b = torch.where(live, pdf * G, torch.zeros_like(G))
+    ok = p_hat > 0
+    # g is restricted to the target's support, so that every estimate of its integral (initial,
+    # temporal, spatial, and the residual) covers the same domain.
+    g = torch.where(ok[:, None], g, torch.zeros_like(g))
+    return LightEval(q=q, n_l=n_l, Le=Le, dist=dist, G=G, c=c, p_hat=p_hat, g=g, pdf_b=pdf_b, ok=ok)
+
+
+def visibility(intersector, surf: DISurface, ev: LightEval, need: torch.Tensor, timings=None) -> torch.Tensor:
+    """(N,) bool: the segment surface -> light point is free, traced only where ``need`` (else False)."""
+    out = torch.zeros_like(need)
+    idx = torch.nonzero(need).flatten()
+    if idx.numel() == 0:
+        return out
+    out[idx] = intersector.visible(surf.p[idx], surf.ng[idx], ev.q[idx], ev.n_l[idx])
+    return out

@@ -1,0 +1,461 @@
+"""ReSTIR DI (``method: restir_di``) and ReSTIR DI with the DI control variate (``method: restcv_di``).
+
+Direct illumination at the pixel-centre primary hit, with spatio-temporal reservoir reuse
+(Bitterli et al. 2020; the unbiased pairwise-MIS variant of Lin et al. 2022 / ``ALGORITHM.md`` 5).
+**Indirect light is not part of these methods**: a frame holds the emission seen directly plus the
+direct light at the primary hit, i.e. the same integral as ``pt`` with ``max_depth = 2`` (and a
+``max_depth`` of 0 or 1 gives black / emission only, as there).
+
+Per frame, for every pixel (batched; Python loops only over neighbours):
+
+1. **Initial candidates**: ``light_candidates`` (32) power-proportional light samples and one BSDF
+   sample, combined by the balance heuristic into RIS with a target p̂ that ignores visibility;
+   then the visibility of the chosen candidate is traced (occluded: W = 0), and M = 1.
+   BSDF samples of delta lobes (and BSDF rays escaping to a constant environment) cannot be light
+   points; they are added directly, unweighted, exactly as ``pt`` does.
+2. **Temporal reuse**: the primary hit is reprojected with the previous camera, the previous
+   pixel's reservoir is accepted if its normal and depth agree (n.n >= 0.5, |Δd| < 0.1 d), its M is
+   capped at ``history`` x M, and the two reservoirs are combined with Talbot (balance) MIS whose
+   targets include visibility: V of the previous sample at the current point and V of the current
+   sample at the previous point are both traced (the scene is static, so the current BVH is last
+   frame's), which keeps the result unbiased.
+3. **Spatial reuse**: ``neighbors`` (5) pixels within ``radius`` (30 px) from an R2 disk sequence
+   with a random per-pixel start, the same rejection, pairwise MIS against the canonical sample,
+   both cross visibilities traced.
+4. **Shading** with the true BSDF: ``L = Le + W f(y) Le(y) G`` (the selected sample is visible).
+
+``restcv_di`` adds the DI control variate (supplement section 2.2, ``ALGORITHM.md`` 5): every
+reservoir carries F, an estimate of the proxy integral ∫ B̂_d G V Le (B̂_d the albedo-normalised
+diffuse proxy lobe, full-spectrum Le), built from the final selected candidate only:
+
+* initial ``F = W g(y)``;
+* temporal ``F ← [M_p (F_p − W_p g_p(y_p) + m_p W_p V g_i(y_p) + m_c W_c g_i(y_c)) + M_c F_c] / (M_p + M_c)``
+  (the previous residual plus a two-sample Talbot estimate of the current integral);
+* spatial ``F ← [Σ_j M_j (F_j + D̂_ij) + c M_i F_i] / (Σ_j M_j + c M_i)`` with the pairwise
+  difference estimator ``D̂_ij = m_j W_j (V_i g_i(y_j) − g_j(y_j)) + m̄_ij W_i (g_i(y_i) − V_j g_j(y_i))``
+  and the centre weight c of supplement eq. (7) for 0.8 x ``neighbors``;
+* shading ``L = Le + ρ mix (F − W g(y)) + W f(y) Le(y) G``: ⟨D⟩ = ⟨Ḋ⟩ + ⟨D − Ḋ⟩ with
+  Ḋ = (ρ / ρ̂) B̂_d V Le, ρ̂ = 1 / mix (the lobes are albedo-normalised). Every step has expectation
+  equal to the proxy integral, so ``restcv_di`` is unbiased too; on Lambertian surfaces the
+  residual vanishes and the pixel is ρ F, averaged over about 20 frames and 6 pixels.
+
+Where we differ from the release (``ALGORITHM.md`` 0: "where the release is biased, do better"):
+
+* the visibility of the current sample at the previous frame's point is traced (the release assumes
+  1); the geometry is static, so the current BVH is exact for the previous frame;
+* reprojection takes the pixel containing the reprojected hit (no U[0,1)^2 jitter), so a static
+  camera reuses exactly its own pixel;
+* spatial reuse sums the confidences (M = M_i + Σ_j M_j); the next temporal cap bounds it;
+* the CV coefficient is the paper's (ρ / ρ̂) B̂_d (diffuse lobe only, eq. 12), not the release's ρ
+  times the full lerp; ρ = ``bsdf.albedo(wo)``, and CV is off (coefficient 0) on delta-only BSDFs.
+
+Variance. With one light colour and the luminance target, ``W f Le G`` of a diffuse pixel only
+carries the noise of the RIS normalisation, which ReSTIR already averages over the history; the
+CV then gains little (its temporal step gives the fresh sample about twice the weight of ReSTIR's
+implicit average, and the spatial difference estimators add the variance of g_i - g_j). Its gain
+is on *colour* noise: with differently coloured lights the single selected sample makes one-sample
+DI as noisy as path tracing, while F accumulates the full-spectrum light (about 4-7x lower relMSE
+in ``tests/test_restir_di.py``).
+
+Frame statistics: ``time.di.*`` per stage, ``di.temporal_reused`` (fraction of hit pixels whose
+history was accepted) and ``di.spatial_neighbors`` (accepted neighbours per hit pixel).
+
+Parameters (``RenderConfig.di``):
+
+=================  =========  ====================================================================
+name               default    meaning
+=================  =========  ====================================================================
+light_candidates   32         light samples per pixel in the initial RIS
+bsdf_candidate     True       add one BSDF sample to the initial RIS
+target             luminance  p̂: ``luminance`` of f Le G, or the paper's scalar ``proxy``
+temporal           True       temporal reuse
+spatial            True       spatial reuse
+history            20         temporal M cap, in multiples of the current M
+neighbors          5          spatial neighbours
+radius             30         spatial radius in pixels
+normal_threshold   0.5        rejection: minimum n_i . n_j
+depth_threshold    0.1        rejection: maximum relative depth difference
+center_weight      None       ``restcv_di`` centre weight c (None: eq. 7)
+=================  =========  ====================================================================
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import torch
+
+from ..accel import Hit, offset_ray_origin
+from ..numerics import GuardStats, finite_or_zero
+from ..reservoir import (Reservoir, finalize_gris, finalize_ris, pairwise_canonical_weight,
+                         pairwise_neighbor_weight, resample, talbot_weights, update)
+from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
+from .di.screen import center_weight, disk_offsets, reproject, similar, spatial_neighbors
+from .di.shading import DISurface, LightEval, LightTable, evaluate, visibility
+
+__all__ = ["ReSTIRDI", "DIState", "DIDefaults"]
+
+
+@dataclass
+class DIDefaults:
+    """The settings :class:`ReSTIRDI` reads, with their defaults (``RenderConfig.di`` has the same fields)."""
+
+    light_candidates: int = 32
+    bsdf_candidate: bool = True
+    target: str = "luminance"
+    temporal: bool = True
+    spatial: bool = True
+    history: float = 20.0
+    neighbors: int = 5
+    radius: float = 30.0
+    normal_threshold: float = 0.5
+    depth_threshold: float = 0.1
+    center_weight: Optional[float] = None
+
+
+@dataclass
+class DIState:
+    """What a DI sequence keeps between frames (owned by the Renderer).
+
+    Attributes:
+        reservoir: final reservoirs of the last frame (N = width x height).
+        surface: the last frame's V-buffer shading data (its ``wo`` uses that frame's camera).
+    """
+
+    reservoir: Reservoir
+    surface: DISurface
+
+
+def _y_empty(n: int, device) -> dict:
+    return {"tri": torch.full((n,), -1, dtype=torch.int64, device=device), "bary": torch.zeros(n, 2, device=device)}
+
+
+class ReSTIRDI:
+    """Spatio-temporal reservoir reuse for direct light (see the module docstring).
+
+    Args:
+        ctx: the scene's :class:`~torch_restcv.integrators.RenderContext`.
+        settings: an object with the fields of :class:`DIDefaults` (``RenderConfig.di``).
+        control_variate: ``restcv_di`` (True) or ``restir_di`` (False).
+        max_depth: Mitsuba's max_depth; 0 black, 1 emission only, anything else direct light.
+    """
+
+    def __init__(self, ctx, settings: Any = None, control_variate: bool = False, max_depth: int = 2):
+        self.ctx = ctx
+        self.opt = settings if settings is not None else DIDefaults()
+        if self.opt.target not in ("luminance", "proxy"):
+            raise ValueError(f"di.target: expected 'luminance' or 'proxy', got {self.opt.target!r}")
+        self.cv = bool(control_variate)
+        self.max_depth = int(max_depth)
+        self.table = disk_offsets(8192, ctx.device)
+        self._light_tables: list[LightTable] = []
+        c = self.opt.center_weight
+        self.c = float(c) if c is not None else center_weight(self.opt.neighbors)
+
+    # ------------------------------------------------------------------------------------------
+    def lights_for(self, geometry) -> LightTable:
+        """The :class:`LightTable` of ``geometry`` (cached for the current and the previous geometry)."""
+        for t in self._light_tables:
+            if t.geometry is geometry:
+                return t
+        t = LightTable(geometry)
+        self._light_tables = [t] + self._light_tables[:1]
+        return t
+
+    @property
+    def lights(self) -> LightTable:
+        """Light table of the current geometry."""
+        return self.lights_for(self.ctx.geometry)
+
+    def render(self, hit: Hit, d: torch.Tensor, camera, prev_camera, state: Optional[DIState], sampler: Sampler,
+               guards: GuardStats, width: int, height: int) -> tuple[torch.Tensor, DIState, dict]:
+        """One frame.
+
+        Args:
+            hit, d: the pixel-centre V-buffer (N = width x height rays, unit directions ``d``).
+            camera, prev_camera: this frame's and the last frame's camera (``prev_camera`` None: no
+                temporal reuse).
+            state: what the last frame left (None on the first frame or after a reset).
+
+        Returns:
+            ``(color (N, 3), new state, info)``; info holds counters (fractions of reused pixels).
+        """
+        ctx = self.ctx
+        t0 = time.perf_counter()
+        surf = DISurface.from_hits(ctx, hit, d)
+        n = len(surf)
+        pix = torch.arange(n, device=d.device, dtype=torch.int64)
+        key0 = sampler.key(pix, 0)
+        color = surf.emission.clone()
+        if ctx.env_radiance is not None:
+            color = torch.where(hit.valid[:, None], color, ctx.env_radiance.to(color.dtype).expand_as(color))
+        ctx.timed("di.surface", t0)
+        info: dict = {}
+        if self.max_depth in (0, 1):
+            if self.max_depth == 0:
+                color = torch.zeros_like(color)
+            res = Reservoir.empty(_y_empty(n, d.device))
+            return color, DIState(res, surf), info
+
+        # ---- Initial candidates (RIS) and their visibility ------------------------------------
+        t0 = time.perf_counter()
+        res, L_direct = self._initial(surf, pix, key0, sampler, guards)
+        color = color + L_direct
+        ctx.timed("di.initial", t0)
+
+        # ---- Temporal reuse --------------------------------------------------------------------
+        if self.opt.temporal and state is not None and prev_camera is not None:
+            t0 = time.perf_counter()
+            res, frac = self._temporal(surf, res, state, prev_camera, camera, key0, width, height, guards)
+            info["temporal_reused"] = frac
+            ctx.timed("di.temporal", t0)
+
+        # ---- Spatial reuse ---------------------------------------------------------------------
+        if self.opt.spatial and self.opt.neighbors > 0:
+            t0 = time.perf_counter()
+            res, nv = self._spatial(surf, res, sampler, key0, width, height, guards)
+            info["spatial_neighbors"] = nv
+            ctx.timed("di.spatial", t0)
+
+        # ---- Shading with the true BSDF ------------------------------------------------------
+        t0 = time.perf_counter()
+        ev = evaluate(surf, res.y, self.lights, self.opt.target, need_g=self.cv)
+        L = res.W[:, None] * ev.c
+        if self.cv:
+            L = L + surf.cv_scale * (res.F - res.W[:, None] * ev.g)
+        color = color + finite_or_zero(L, guards, "di.shade")
+        ctx.timed("di.shade", t0)
+        return color, DIState(res, surf), info
+
+    # ------------------------------------------------------------------------------------------
+    def _initial(self, surf: DISurface, pix, key0, sampler: Sampler, guards: GuardStats):
+        """Initial RIS over light + BSDF candidates, then the chosen candidate's visibility."""
+        ctx, opt = self.ctx, self.opt
+        n, dev = len(surf), pix.device
+        K = int(opt.light_candidates) if ctx.emitters.num_emitters > 0 else 0
+        nB = 1 if opt.bsdf_candidate else 0
+        L_direct = torch.zeros(n, 3, device=dev)
+        ys, ws, ps = [], [], []
+
+        # Light candidates, pixel-major lanes (i * K + k), keys of samples k = 0 .. K-1.
+        if K > 0:
+            keys = sampler.key(pix.repeat_interleave(K), torch.arange(K, device=dev).repeat(n))
+            u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
+            ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
+            yl = {"tri": ls.tri, "bary": square_to_uniform_triangle(u[:, 1:3])}
+            ev = evaluate(surf.repeat(K, ctx.materials), yl, self.lights, opt.target, need_g=False)
+            src = K * ls.pdf_area + nB * ev.pdf_b
+            w = _div(ev.p_hat * (K + nB), src)
+            ys.append({k: v.view(n, K, *v.shape[1:]) for k, v in yl.items()})
+            ws.append(w.view(n, K))
+            ps.append(ev.p_hat.view(n, K))
+
+        # One BSDF candidate; delta lobes and escaped rays are added directly (no reservoir).
+        if nB:
+            u = Sampler.uniform(key0, 0, Dim.BSDF_LOBE, 3)
+            bs = surf.bsdf.sample(surf.wo, u[:, 0], u[:, 1:3])
+            live = surf.valid & bs.valid
+            yb = {"tri": torch.full((n,), -1, dtype=torch.int64, device=dev), "bary": torch.zeros(n, 2, device=dev)}
+            idx = torch.nonzero(live).flatten()
+            if idx.numel() > 0:
+                dw = to_world(bs.wi[idx], surf.s[idx], surf.t[idx], surf.ns[idx])
+                dw = dw / torch.linalg.norm(dw, dim=-1, keepdim=True).clamp_min(1e-12)
+                t1 = time.perf_counter()
+                h = ctx.intersector.intersect(offset_ray_origin(surf.p[idx], surf.ng[idx], dw), dw)
+                ctx.timed("di.bsdf_ray", t1)
+                prim = h.prim.clamp_min(0)
+                Le = ctx.geometry.emission[prim]
+                emits = h.valid & ((ctx.geometry.face_normal[prim] * dw).sum(-1) < 0) & (Le.amax(-1) > 0)
+                weight = bs.weight[idx].to(torch.float32)
+                delta = bs.delta[idx]
+                direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
+                if ctx.env_radiance is not None:
+                    direct = direct + torch.where((~h.valid)[:, None], weight * ctx.env_radiance, torch.zeros_like(Le))
+                L_direct[idx] = finite_or_zero(direct, guards, "di.bsdf_direct")
+                cand = emits & ~delta
+                yb["tri"][idx] = torch.where(cand, h.prim, torch.full_like(h.prim, -1))
+                yb["bary"][idx] = h.bary
+            ev = evaluate(surf, yb, self.lights, opt.target, need_g=False)
+            src = K * ctx.emitters.pdf_area(yb["tri"].clamp_min(0)) * (yb["tri"] >= 0) if K > 0 else \
+                torch.zeros_like(ev.pdf_b)
+            src = src + ev.pdf_b
+            w = _div(ev.p_hat * (K + nB), src)
+            ys.append({k: v[:, None] for k, v in yb.items()})
+            ws.append(w[:, None])
+            ps.append(ev.p_hat[:, None])
+
+        if not ws:
+            return Reservoir.empty(_y_empty(n, dev), M=1.0), L_direct
+        y = {k: torch.cat([c[k] for c in ys], dim=1) for k in ys[0]}
+        u_sel = Sampler.uniform(key0, 0, Dim.RESERVOIR, 1)[:, 0]
+        res = resample(y, torch.cat(ws, 1), u_sel, torch.cat(ps, 1),
+                       M=torch.full((n,), float(K + nB), device=dev))
+        res = finalize_ris(res, guards=guards)
+        res.M = torch.ones_like(res.M)
+
+        # Visibility of the chosen candidate: occluded -> W = 0 (and p̂ V = 0).
+        ev = evaluate(surf, res.y, self.lights, opt.target, need_g=self.cv)
+        t1 = time.perf_counter()
+        vis = visibility(ctx.intersector, surf, ev, res.W > 0)
+        ctx.timed("di.shadow", t1)
+        res.W = torch.where(vis, res.W, torch.zeros_like(res.W))
+        res.p_hat = torch.where(vis, res.p_hat, torch.zeros_like(res.p_hat))
+        if self.cv:
+            res.F = finite_or_zero(res.W[:, None] * ev.g, guards, "di.cv_initial")
+        return res, L_direct
+
+    # ------------------------------------------------------------------------------------------
+    def _cross(self, surf: DISurface, y: dict, need: torch.Tensor, ctx=None) -> tuple[LightEval, torch.Tensor]:
+        """Evaluate samples ``y`` at ``surf`` in the scene of ``ctx`` (default: this frame's) and trace
+        their visibility where ``need``: ``(ev, p̂ V)``."""
+        ctx = self.ctx if ctx is None else ctx
+        ev = evaluate(surf, y, self.lights_for(ctx.geometry), self.opt.target, need_g=self.cv)
+        t1 = time.perf_counter()
+        vis = visibility(ctx.intersector, surf, ev, need & ev.ok)
+        self.ctx.timed("di.shadow", t1)
+        return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
+
+    def _temporal(self, surf: DISurface, res: Reservoir, state: DIState, prev_camera, camera, key0, width, height,
+                  guards: GuardStats):
+        """Combine each pixel's fresh reservoir with its reprojected predecessor (Talbot MIS).
+
+        With animated meshes the Renderer sets ``ctx.ctx_prev`` (last frame's geometry and BVH): the
+        current hit is reprojected from where its surface point was last frame, and the current
+        sample is evaluated at the previous pixel in last frame's scene. A light point keeps its
+        (triangle, barycentrics); the area Jacobian is the ratio of the triangle's areas.
+        """
+        opt, ctx = self.opt, self.ctx
+        n = len(surf)
+        prev = state.surface
+        if len(prev) != n:
+            return res, 0.0
+        ctx_prev = getattr(ctx, "ctx_prev", None)
+        pctx = ctx if ctx_prev is None else ctx_prev
+        cam_pos = camera.to_world[:3, 3].to(surf.p.device, torch.float32)
+        p_ref, n_ref = surf.p, surf.ns
+        if ctx_prev is not None:  # last frame's position of the same surface point
+            sp = ctx_prev.geometry.interaction(Hit(t=surf.depth, prim=surf.prim.clamp_min(0), bary=surf.bary, valid=None))
+            p_ref = torch.where(surf.valid[:, None], sp.p, surf.p)
+            n_ref = torch.where(surf.valid[:, None], sp.ns, surf.ns)
+        j, on = reproject(prev_camera, p_ref, width, height)
+        d_prev = torch.linalg.norm(prev.p[j] - cam_pos, dim=-1)
+        d_ref = torch.linalg.norm(p_ref - cam_pos, dim=-1)
+        ok = on & surf.valid & prev.valid[j] & similar(n_ref, d_ref, prev.ns[j], d_prev,
+                                                       opt.normal_threshold, opt.depth_threshold)
+        idx = torch.nonzero(ok).flatten()
+        if idx.numel() == 0:
+            return res, 0.0
+        j = j[idx]
+        Rc, Rp = res[idx], state.reservoir[j]
+        Sc, Sp = surf[idx], prev[j]
+        Mc = Rc.M
+        Mp = torch.minimum(Rp.M, opt.history * Mc)
+        Wp = torch.where(Rp.p_hat > 0, Rp.W, torch.zeros_like(Rp.W))
+
+        # ---- Cross evaluations: previous sample here, current sample at the previous point ----
+        ev_cp, h = self._cross(Sc, Rp.y, Wp > 0)                 # p̂_c(y_p) V_c(y_p)
+        ev_pc, q = self._cross(Sp, Rc.y, Rc.W > 0, pctx)         # p̂_p(y_c) V_p(y_c), last frame's scene
+        jac = torch.ones_like(h)                                 # J_{p→c} = dA_c / dA_p of the light point
+        if ctx_prev is not None:
+            tri = Rp.y["tri"].clamp_min(0)
+            jac = _div(self.lights.area[tri], self.lights_for(pctx.geometry).area[tri])
+            tri_c = Rc.y["tri"].clamp_min(0)
+            q = q * _div(self.lights_for(pctx.geometry).area[tri_c], self.lights.area[tri_c])   # J_{c→p}
+
+        # ---- Talbot MIS weights and GRIS ----------------------------------------------------
+        m_c = talbot_weights(torch.stack([Mc * Rc.p_hat, Mp * q], -1))[:, 0]
+        m_p = talbot_weights(torch.stack([Mp * Rp.p_hat, Mc * h * jac], -1))[:, 0]
+        w = torch.stack([m_c * Rc.p_hat * Rc.W, m_p * h * jac * Wp], -1)
+        y = {k: torch.stack([Rc.y[k], Rp.y[k]], 1) for k in Rc.y}
+        u = Sampler.uniform(key0[idx], 0, Dim.EXTRA1, 1)[:, 0]
+        out = resample(y, w, u, torch.stack([Rc.p_hat, h], -1), M=Mc + Mp)
+        out = finalize_gris(out, guards=guards)
+
+        # ---- Temporal CV: previous residual + two-sample estimate of this pixel's integral ----
+        if self.cv:
+            ev_pp = evaluate(Sp, Rp.y, self.lights_for(pctx.geometry), opt.target)
+            diff = (Wp[:, None] * (m_p * jac * (h > 0))[:, None] * ev_cp.g + (m_c * Rc.W)[:, None] * _g_own(Sc, Rc, self)
+                    - Wp[:, None] * ev_pp.g)
+            hist = finite_or_zero(Rp.F, guards, "di.cv_history") + diff
+            F_new = (Mp[:, None] * hist + Mc[:, None] * Rc.F) / (Mp + Mc)[:, None]
+            ok_f = torch.isfinite(F_new).all(-1, keepdim=True)
+            guards.add("di.cv_temporal", (~ok_f).sum())
+            out.F = torch.where(ok_f, F_new, Rc.F)
+        else:
+            out.F = Rc.F
+        return res.scatter(idx, out), float(idx.numel()) / max(1, int(surf.valid.sum()))
+
+    def _spatial(self, surf: DISurface, res: Reservoir, sampler: Sampler, key0, width, height, guards: GuardStats):
+        """Pairwise-MIS spatial reuse from ``neighbors`` random pixels in ``radius``."""
+        opt, ctx = self.opt, self.ctx
+        n, dev = len(surf), surf.p.device
+        N = int(opt.neighbors)
+        u_start = Sampler.uniform(key0, 0, Dim.EXTRA0, 1)[:, 0]
+        nbr, on = spatial_neighbors(width, height, u_start, N, opt.radius, self.table)
+        pix = torch.arange(n, device=dev)
+        keys = sampler.key(pix[None, :], torch.arange(N + 1, device=dev)[:, None])   # (N+1, n)
+        u_sel = Sampler.uniform(keys, 0, Dim.EXTRA2, 1)[..., 0]
+
+        Mi, Wi, pi = res.M, res.W, res.p_hat
+        out = Reservoir(y=dict(res.y), w_sum=torch.zeros(n, device=dev), W=torch.zeros(n, device=dev), M=Mi.clone(),
+                        F=res.F, p_hat=torch.zeros(n, device=dev))
+        mbar_sum = torch.zeros(n, device=dev)
+        n_valid = torch.zeros(n, device=dev)
+        if self.cv:
+            g_ii = _g_own(surf, res, self)
+            num = torch.zeros(n, 3, device=dev)
+            den = torch.zeros(n, device=dev)
+        for k in range(N):
+            j = nbr[k]
+            ok = on[k] & surf.valid & surf.valid[j] & similar(surf.ns, surf.depth, surf.ns[j], surf.depth[j],
+                                                              opt.normal_threshold, opt.depth_threshold)
+            idx = torch.nonzero(ok).flatten()
+            if idx.numel() == 0:
+                continue
+            jj = j[idx]
+            Rj = res[jj]
+            Si, Sj = surf[idx], surf[jj]
+            Wj = torch.where(Rj.p_hat > 0, Rj.W, torch.zeros_like(Rj.W))
+            ev_ij, q = self._cross(Sj, {kk: v[idx] for kk, v in res.y.items()}, Wi[idx] > 0)  # p̂_j(y_i) V_j
+            ev_ji, h = self._cross(Si, Rj.y, Wj > 0)                                          # p̂_i(y_j) V_i
+            mbar = pairwise_canonical_weight(Mi[idx], pi[idx], Rj.M, q, N)
+            m_j = pairwise_neighbor_weight(Rj.M, Rj.p_hat, Mi[idx], h, N)
+            sub = out[idx]
+            sub = update(sub, Rj.y, h * Wj * m_j, u_sel[k, idx], p_hat=h, M=Rj.M)
+            out = out.scatter(idx, sub)
+            mbar_sum[idx] += mbar
+            n_valid[idx] += 1.0
+            if self.cv:
+                ev_jj = evaluate(Sj, Rj.y, self.lights, opt.target)
+                vi = (h > 0).to(h.dtype)[:, None]
+                vj = (q > 0).to(q.dtype)[:, None]
+                D = ((m_j * Wj)[:, None] * (vi * ev_ji.g - ev_jj.g)
+                     + (mbar * Wi[idx])[:, None] * (g_ii[idx] - vj * ev_ij.g))
+                term = Rj.M[:, None] * (finite_or_zero(Rj.F) + D)
+                good = torch.isfinite(term).all(-1)
+                guards.add("di.cv_spatial", (~good).sum())
+                num[idx] += torch.where(good[:, None], term, torch.zeros_like(term))
+                den[idx] += torch.where(good, Rj.M, torch.zeros_like(Rj.M))
+
+        # ---- Canonical sample, with its total pairwise weight 1 + Σ_j m̄_ij ---------------------
+        out = update(out, res.y, pi * Wi * (1.0 + mbar_sum), u_sel[N], p_hat=pi, M=0.0)
+        out = finalize_gris(out, norm=n_valid + 1.0, guards=guards)
+        if self.cv:
+            c = self.c
+            F = (num + c * Mi[:, None] * res.F) / (den + c * Mi)[:, None].clamp_min(1e-30)
+            F = torch.where(((den + c * Mi) > 0)[:, None], F, torch.zeros_like(F))
+            out.F = finite_or_zero(F, guards, "di.cv_spatial_out")
+        nv = float(n_valid.sum()) / max(1, int(surf.valid.sum()))
+        return out, nv
+
+
+def _div(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    ok = b > 0
+    q = a / torch.where(ok, b, torch.ones_like(b))
+    return torch.where(ok & torch.isfinite(q), q, torch.zeros_like(q))
+
+
+def _g_own(surf: DISurface, res: Reservoir, integ: ReSTIRDI) -> torch.Tensor:
+    """CV integrand g of each reservoir's own sample at its own surface (visible where W > 0)."""
+    return evaluate(surf, res.y, integ.lights, integ.opt.target).g
