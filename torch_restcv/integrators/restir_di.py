@@ -238,18 +238,27 @@ class ReSTIRDI:
         L_direct = torch.zeros(n, 3, device=dev)
         ys, ws, ps = [], [], []
 
-        # Light candidates, pixel-major lanes (i * K + k), keys of samples k = 0 .. K-1.
+        # Light candidates, pixel-major lanes (i * K + k), keys of samples k = 0 .. K-1; only pixels
+        # whose BSDF has a non-delta lobe draw them (the others have p̂ = 0 everywhere).
         if K > 0:
-            keys = sampler.key(pix.repeat_interleave(K), torch.arange(K, device=dev).repeat(n))
+            live = torch.nonzero(surf.smooth).flatten()
+            nl = live.numel()
+            keys = sampler.key(live.repeat_interleave(K), torch.arange(K, device=dev).repeat(nl))
             u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
             ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
             yl = {"tri": ls.tri, "bary": square_to_uniform_triangle(u[:, 1:3])}
-            ev = evaluate(surf.repeat(K, ctx.materials), yl, self.lights, opt.target, need_g=False)
+            ev = evaluate(surf[live].repeat(K, ctx.materials), yl, self.lights, opt.target, need_g=False)
             src = K * ls.pdf_area + nB * ev.pdf_b
             w = _div(ev.p_hat * (K + nB), src)
-            ys.append({k: v.view(n, K, *v.shape[1:]) for k, v in yl.items()})
-            ws.append(w.view(n, K))
-            ps.append(ev.p_hat.view(n, K))
+            y_all = _y_empty(n * K, dev)
+            y_all = {k: v.view(n, K, *v.shape[1:]) for k, v in y_all.items()}
+            for k, v in yl.items():
+                y_all[k][live] = v.view(nl, K, *v.shape[1:])
+            w_all, p_all = torch.zeros(n, K, device=dev), torch.zeros(n, K, device=dev)
+            w_all[live], p_all[live] = w.view(nl, K), ev.p_hat.view(nl, K)
+            ys.append(y_all)
+            ws.append(w_all)
+            ps.append(p_all)
 
         # One BSDF candidate; delta lobes and escaped rays are added directly (no reservoir).
         if nB:
