@@ -23,6 +23,7 @@ from ..accel import EmbreeIntersector, Hit, offset_ray_origin
 from ..materials import MaterialTable
 from ..numerics import GuardStats, finite_or_zero
 from ..sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local, to_world
+from ..sampling.lights import connect_to_light
 from .surface import SceneGeometry, SurfaceInteraction
 
 __all__ = ["RenderContext", "PathTracer", "PathOutput"]
@@ -169,13 +170,8 @@ class PathTracer:
             return out
         u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
         ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-        dvec = ls.p - si.p
-        dist2 = (dvec * dvec).sum(-1)
-        dist = torch.sqrt(dist2)
-        wi = dvec / dist.clamp_min(1e-20).unsqueeze(-1)
-        cos_l = -(ls.n * wi).sum(-1)
-        ok = smooth & (cos_l > 0) & (dist > 0)
-        pdf_l = ls.pdf_area * dist2 / cos_l.clamp_min(1e-12)
+        wi, dist2, cos_l, pdf_l = connect_to_light(ls, si.p)
+        ok = smooth & (cos_l > 0) & (dist2 > 0)
         wi_local = to_local(wi, s, t, si.ns)
         f, pdf_b = bsdf.eval_pdf(wo, wi_local)
         ok = ok & (f.amax(-1) > 0)

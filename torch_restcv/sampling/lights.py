@@ -13,7 +13,7 @@ import torch
 
 from .warps import square_to_uniform_triangle
 
-__all__ = ["AliasTable", "EmitterSampler", "LightSample", "luminance"]
+__all__ = ["AliasTable", "EmitterSampler", "LightSample", "luminance", "connect_to_light"]
 
 _LUM = (0.2126, 0.7152, 0.0722)  # Rec. 709 luminance weights
 
@@ -117,3 +117,18 @@ class EmitterSampler:
     def pdf_area(self, tri: torch.Tensor) -> torch.Tensor:
         """Area density with which :meth:`sample` produces a point on scene triangle ``tri`` (N,)."""
         return self.tri_pdf[tri] / self.area[tri].clamp_min(torch.finfo(self.area.dtype).tiny)
+
+
+def connect_to_light(ls: LightSample, p: torch.Tensor):
+    """Connection from shading points ``p`` (N, 3) to the sampled light points ``ls``.
+
+    Returns ``(wi, dist2, cos_l, pdf_sa)``: unit directions towards the light (N, 3), squared
+    distances (N,), cosines at the light on its emitting side (N,; <= 0 means the light faces away),
+    and the light density converted to solid angle at ``p``, ``pdf_area * dist^2 / cos_l`` (N,).
+    """
+    dvec = ls.p - p
+    dist2 = (dvec * dvec).sum(-1)
+    wi = dvec / torch.sqrt(dist2).clamp_min(1e-20).unsqueeze(-1)
+    cos_l = -(ls.n * wi).sum(-1)
+    pdf_sa = ls.pdf_area * dist2 / cos_l.clamp_min(1e-12)
+    return wi, dist2, cos_l, pdf_sa

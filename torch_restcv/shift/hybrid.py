@@ -25,6 +25,7 @@ import torch
 from ..accel import Hit, offset_ray_origin
 from ..numerics import GuardStats, finite_or_zero
 from ..sampling import Dim, Sampler, coordinate_system, to_local, to_world
+from ..sampling.lights import connect_to_light
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
 
 __all__ = ["ShiftResult", "shift_paths", "shift", "reconnection_geometry"]
@@ -213,11 +214,7 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
         bq = bsdf[q]
         u = Sampler.uniform(ps.key[q], ps.n[q] - 2, Dim.LIGHT_SELECT, 3)
         ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-        dvec = ls.p - sq.p
-        d2 = (dvec * dvec).sum(-1)
-        wi = dvec / torch.sqrt(d2).clamp_min(1e-20).unsqueeze(-1)
-        cos_l = -(ls.n * wi).sum(-1)
-        pdf_l = ls.pdf_area * d2 / cos_l.clamp_min(1e-12)
+        wi, d2, cos_l, pdf_l = connect_to_light(ls, sq.p)
         f_s, p_b = _eval(bq, sq.ns, wo[q], wi)
         g = ~bq.is_delta() & (cos_l > 0) & (d2 > 0) & (f_s.amax(-1) > 0)
         if hybrid:

@@ -18,6 +18,7 @@ import torch
 from ...accel import Hit, offset_ray_origin
 from ...numerics import GuardStats, finite_or_zero, safe_div
 from ...sampling import Dim, Sampler, coordinate_system, square_to_uniform_triangle, to_local, to_world
+from ...sampling.lights import connect_to_light
 from ...shift import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
 from .reservoir import PathReservoir, p_hat
 
@@ -142,11 +143,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         if ctx.emitters.num_emitters > 0:
             u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
             ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-            dvec = ls.p - si.p
-            d2 = (dvec * dvec).sum(-1)
-            wi = dvec / torch.sqrt(d2).clamp_min(1e-20).unsqueeze(-1)
-            cos_l = -(ls.n * wi).sum(-1)
-            pdf_l = ls.pdf_area * d2 / cos_l.clamp_min(1e-12)
+            wi, d2, cos_l, pdf_l = connect_to_light(ls, si.p)
             f_s, p_b = bsdf.eval_pdf(wo_l, to_local(wi, s, t, si.ns))
             ok = ~bsdf.is_delta() & (cos_l > 0) & (d2 > 0) & (f_s.amax(-1) > 0)
             idx = torch.nonzero(ok).flatten()
