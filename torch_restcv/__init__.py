@@ -10,7 +10,7 @@ Quick tour::
 """
 from . import scene as scenes
 from .config import METHODS, RenderConfig
-from .errors import ConfigError, SceneError
+from .errors import ConfigError, NumericalError, SceneError
 from .render import Frame, Renderer, render_reference
 from .batch import render_batch
 from .scene import Scene, load_scene
@@ -19,5 +19,5 @@ __version__ = "0.1.0"
 
 __all__ = [
     "load_scene", "Scene", "scenes", "RenderConfig", "METHODS", "Renderer", "Frame", "render_reference",
-    "SceneError", "ConfigError", "render_batch", "__version__",
+    "SceneError", "ConfigError", "NumericalError", "render_batch", "__version__",
 ]

@@ -6,7 +6,7 @@ message names the file, the element or field, what was expected and what arrived
     scene.xml: <shape type="ply"> #3: filename 'meshes/a.ply' does not exist
 """
 
-__all__ = ["SceneError", "ConfigError"]
+__all__ = ["SceneError", "ConfigError", "NumericalError"]
 
 
 class SceneError(ValueError):
@@ -15,3 +15,12 @@ class SceneError(ValueError):
 
 class ConfigError(ValueError):
     """A render / batch / dataset configuration is invalid."""
+
+
+class NumericalError(RuntimeError):
+    """A guard caught a non-finite value while ``RenderConfig.debug_nonfinite`` is on.
+
+    Raised on the *first* guard site that catches one; the message names the site (the key of
+    ``frame.stats["nonfinite"]``) and the frame. Normal renders never raise it: the guard replaces
+    the value and counts it (``torch_restcv.numerics``).
+    """

@@ -17,7 +17,7 @@ from .config import RenderConfig
 from .errors import ConfigError
 from .integrators import PathTracer, RenderContext, SceneGeometry
 from .materials import MaterialTable
-from .numerics import GuardStats
+from .numerics import GuardStats, finite_or_zero, storage_dtype
 from .sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local
 from .scene.camera import generate_rays, project_to_film
 from .scene.scene import Camera, Scene
@@ -85,6 +85,8 @@ class Renderer:
             raise ConfigError(f"method: {cfg.method!r} is not available in this version (available: {', '.join(IMPLEMENTED_METHODS)})")
         self.cfg = cfg
         self.device = torch.device(cfg.device)
+        # Reservoirs kept across frames are stored in this dtype (None: float32), see _store_states.
+        self._storage = storage_dtype(cfg.precision)
         self.scene = scene
         self.width = int(cfg.width or scene.camera.width)
         self.height = int(cfg.height or scene.camera.height)
@@ -156,6 +158,8 @@ class Renderer:
             self.frame_index = int(frame)
         anim_s = self._animate(self.frame_index) if self.animation is not None else None
         out = self._render(self.frame_index, self.cfg.spp)
+        if self._storage is not None:
+            self._store_states()
         if anim_s is not None:
             out.stats["time.animate"] = anim_s
             out.stats["time.total"] += anim_s
@@ -213,7 +217,7 @@ class Renderer:
         ctx, dev = self.ctx, self.device
         ctx.timings.clear()
         ray_count0, embree_s0 = ctx.intersector.stats["rays"], ctx.intersector.stats["seconds"]
-        guards = GuardStats()
+        guards = GuardStats(debug=self.cfg.debug_nonfinite, frame=frame)
         sampler = Sampler(self.cfg.seed, frame)
         W, H = self.width, self.height
         npix = W * H
@@ -257,6 +261,8 @@ class Renderer:
                 L = self.tracer.trace(o, d, hit, pix, smp, sampler, guards).radiance
                 color += L.view(k, npix, 3).sum(0)
             color /= spp
+            # Guard: the sum over events and samples can overflow where each event was finite.
+            color = finite_or_zero(color, guards, "pt.color")
             ctx.timed("paths", t0)
 
         # ---- Auxiliary buffers at the primary hit ---------------------------------------------
@@ -287,6 +293,15 @@ class Renderer:
                       "embree_seconds": ctx.intersector.stats["seconds"] - embree_s0, "nonfinite": guards.as_dict(),
                       "frame": frame, "spp": 1, **{f"restir_pt.{k}": v for k, v in info.items()}})
         return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
+
+    def _store_states(self) -> None:
+        """Reduced-precision storage (``RenderConfig.precision``) of the reservoirs kept for the next
+        frame: cast on store here, upcast to float32 when the next frame indexes them. V-buffers
+        (positions, normals for reconnection), M and integer fields stay float32 / integer."""
+        if self._pt_state is not None:
+            self._pt_state.reservoir = self._pt_state.reservoir.store(self._storage)
+        if self._di_state is not None:
+            self._di_state.reservoir = self._di_state.reservoir.store(self._storage)
 
     def _aovs(self, hit, d) -> dict[str, torch.Tensor]:
         ctx, dev, W, H = self.ctx, self.device, self.width, self.height

@@ -16,7 +16,18 @@ Guards (``ALGORITHM.md`` section 7, ``PathReservoir.slang`` / DI ``Reservoir.sla
 * ``finalize_ris``: p̂ = 0 or M = 0 -> W = 0; ``finalize_gris``: p̂ = 0 -> W = 0;
 * W negative or non-finite -> 0 (``Reservoir.unpack``, temporal and spatial passes);
 * F is only increased by finite values (``add``, ``mergeWithResamplingMIS``);
-* pairwise MIS: a zero denominator gives weight 0 (the canonical weight is 1 when q = 0).
+* pairwise MIS: a zero denominator gives weight 0 (the canonical weight is 1 when q = 0);
+* ``w_sum`` is accumulated in float64 (:func:`update`, :func:`resample`) and stored as float32
+  saturated at 3.4e38 (``numerics.saturate_f32``, counted as ``reservoir.w_sum_overflow`` where a
+  ``guards`` is passed): a float32 sum of a few huge finite weights would become inf and zero W;
+  the finalisers divide in float64 (W overflowing float32 is counted and zeroed by clean_weight);
+* :func:`confidence`: a reservoir that holds no sample (p̂ = 0 or W = 0) adds no confidence M when
+  merged; otherwise empty neighbours inflate M and the history they stand for (the darkening bias
+  of 1/M-normalised reuse).
+
+Reduced-precision storage (``RenderConfig.precision``): :meth:`Reservoir.store` casts W, F and p̂
+(``numerics.pack``); indexing a stored reservoir returns float32 rows. y (light point: triangle
+index, barycentrics), M and w_sum stay as they are (README "Numerical robustness").
 
 Example:
     >>> import torch
@@ -33,12 +44,15 @@ from typing import Optional
 
 import torch
 
-from .numerics import GuardStats
+from .numerics import GuardStats, pack, saturate_f32, unpack
 
 __all__ = [
     "Reservoir", "update", "merge", "resample", "finalize_ris", "finalize_gris", "clean_weight", "add_finite",
-    "pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "select_rows",
+    "pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "select_rows", "confidence",
 ]
+
+#: Fields cast by :meth:`Reservoir.store` (reduced-precision storage across frames).
+STORED_FIELDS = ("W", "F", "p_hat")
 
 Payload = dict  # dict[str, torch.Tensor], every value (N, ...)
 
@@ -62,12 +76,15 @@ class Reservoir:
     Shapes:
         y:     dict of (N, ...) tensors, the selected sample (payload; meaningless where ``W == 0``
                and ``w_sum == 0``).
-        w_sum: (N,) sum of resampling weights during RIS (before finalisation).
+        w_sum: (N,) sum of resampling weights during RIS (before finalisation); float32,
+               accumulated in float64 and saturated at the float32 maximum.
         W:     (N,) unbiased contribution weight of ``y`` (after finalisation; 0: no sample).
         M:     (N,) confidence (float, may be fractional).
         F:     (N, 3) accumulated colour estimate F_i of the control variates (0 when unused).
         p_hat: (N,) target function of ``y`` at the reservoir's owner, p̂(y) (kept so that
                finalisation and MIS need not re-evaluate it).
+        scales: None for a compute reservoir; for one made by :meth:`store`, the float16 scale of
+               each stored field (``numerics.pack``). Indexing a stored reservoir gives float32 rows.
     """
 
     y: Payload
@@ -76,6 +93,7 @@ class Reservoir:
     M: torch.Tensor
     F: torch.Tensor
     p_hat: torch.Tensor
+    scales: Optional[dict] = None
 
     # ---- construction ----
     @staticmethod
@@ -101,8 +119,29 @@ class Reservoir:
         return self.W.shape[0]
 
     def __getitem__(self, idx) -> "Reservoir":
-        """Sub-batch by index tensor, boolean mask or slice."""
+        """Sub-batch by index tensor, boolean mask or slice (float32 rows of a stored reservoir)."""
+        if self.scales is not None:
+            return self.load(idx)
         return self._map(lambda t: t[idx])
+
+    # ---- reduced-precision storage across frames ----
+    def store(self, dtype: Optional[torch.dtype]) -> "Reservoir":
+        """Copy for storage across frames: W, F, p̂ cast to ``dtype`` (None: self, unchanged).
+
+        Cast on store, upcast on load (:meth:`load`, indexing): compute stays float32.
+        """
+        if dtype is None or self.scales is not None:
+            return self
+        packed = {name: pack(getattr(self, name), dtype) for name in STORED_FIELDS}
+        return Reservoir(y=self.y, w_sum=self.w_sum, M=self.M, scales={k: v[1] for k, v in packed.items()},
+                         **{k: v[0] for k, v in packed.items()})
+
+    def load(self, idx=slice(None)) -> "Reservoir":
+        """float32 compute reservoir of rows ``idx`` of a stored one (``self[idx]`` for a compute one)."""
+        if self.scales is None:
+            return self._map(lambda t: t[idx])
+        up = {name: unpack(getattr(self, name)[idx], self.scales[name]) for name in STORED_FIELDS}
+        return Reservoir(y={k: v[idx] for k, v in self.y.items()}, w_sum=self.w_sum[idx], M=self.M[idx], **up)
 
     def where(self, mask: torch.Tensor, other: "Reservoir") -> "Reservoir":
         """Per row ``self`` where ``mask`` (N,) else ``other`` (``torch.Tensor.where`` order)."""
@@ -135,6 +174,21 @@ def clean_weight(w: torch.Tensor, guards: Optional[GuardStats] = None, site: str
     return torch.where(bad | (w < 0), torch.zeros_like(w), w)
 
 
+def confidence(M: torch.Tensor, p_hat: torch.Tensor, W: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Confidence a merged reservoir contributes: ``M`` where it holds a sample (p̂ > 0, W > 0), else 0.
+
+    An empty neighbour (every candidate it saw had zero target, or its sample was rejected) has
+    learnt nothing usable; counting its M would let empty regions inflate the merged confidence,
+    and with it the weight of that history later (the darkening bias of 1/M normalisation). The MIS
+    weights still use the neighbour's true M, so this changes confidence only, never the estimate.
+    Shapes: (N,) -> (N,).
+    """
+    has = torch.isfinite(p_hat) & (p_hat > 0)
+    if W is not None:
+        has = has & torch.isfinite(W) & (W > 0)
+    return torch.where(has, M, torch.zeros_like(M))
+
+
 def add_finite(F: torch.Tensor, x: torch.Tensor, guards: Optional[GuardStats] = None,
                site: str = "reservoir.F") -> torch.Tensor:
     """``F + x`` per row, where the row of ``x`` (N, C) is finite; other rows keep ``F`` (release ``add``)."""
@@ -146,7 +200,7 @@ def add_finite(F: torch.Tensor, x: torch.Tensor, guards: Optional[GuardStats] = 
 
 # ---- RIS ---------------------------------------------------------------------------------------
 def update(res: Reservoir, y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,
-           M=1.0) -> Reservoir:
+           M=1.0, guards: Optional[GuardStats] = None) -> Reservoir:
     """Streaming RIS step: add candidate ``y`` with resampling weight ``w``.
 
     The candidate replaces the current sample with probability ``w / w_sum`` (``w_sum`` after adding
@@ -160,30 +214,33 @@ def update(res: Reservoir, y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: 
         u: (N,) uniforms in [0, 1).
         p_hat: (N,) target of the candidate at the owner (stored with the selection).
         M: confidence added, a float or (N,) tensor (1 for a fresh candidate).
+        guards: counts ``reservoir.w_sum_overflow`` (sums saturated at the float32 maximum).
 
     Returns:
         The updated reservoirs (a new object; ``res`` is not modified).
     """
-    w = clean_weight(w)
-    w_sum = res.w_sum + w
-    take = (w > 0) & (u * w_sum < w)
+    w = clean_weight(w).to(torch.float64)
+    w_sum = res.w_sum.to(torch.float64) + w   # float64: float32 sums of huge weights overflow
+    take = (w > 0) & (u.to(torch.float64) * w_sum < w)
     ph = res.p_hat if p_hat is None else torch.where(take, p_hat.to(res.p_hat.dtype), res.p_hat)
+    w_sum = saturate_f32(w_sum, guards, "reservoir.w_sum_overflow")
     return Reservoir(y=select_rows(take, y, res.y), w_sum=w_sum, W=res.W, M=res.M + M, F=res.F, p_hat=ph)
 
 
 def merge(res: Reservoir, other: Reservoir, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,
-          add_M: bool = True) -> Reservoir:
+          add_M: bool = True, guards: Optional[GuardStats] = None) -> Reservoir:
     """Merge reservoir ``other`` into ``res`` as one candidate of resampling weight ``w``.
 
     ``w`` is the GRIS weight of ``other.y`` at the owner of ``res``, e.g. ``p̂_i(T y_j) J W_j m_j``.
-    The confidence ``other.M`` is added when ``add_M``. ``F`` is left to the caller (its update is
-    method specific, see :func:`add_finite`).
+    The confidence ``other.M`` is added when ``add_M`` (spatial reuse passes
+    :func:`confidence` instead, so that empty neighbours add none). ``F`` is left to the caller
+    (its update is method specific, see :func:`add_finite`).
     """
-    return update(res, other.y, w, u, p_hat=p_hat, M=other.M if add_M else 0.0)
+    return update(res, other.y, w, u, p_hat=p_hat, M=other.M if add_M else 0.0, guards=guards)
 
 
 def resample(y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,
-             M: Optional[torch.Tensor] = None) -> Reservoir:
+             M: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
     """RIS over K candidates at once: the batched equivalent of K :func:`update` calls.
 
     Args:
@@ -193,22 +250,24 @@ def resample(y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch
             (inverse CDF of the running sum).
         p_hat: (N, K) targets of the candidates.
         M: (N,) confidence of the result (default K).
+        guards: counts ``reservoir.w_sum_overflow`` (sums saturated at the float32 maximum).
 
     Returns:
         N reservoirs with ``w_sum`` = sum of weights, ``W`` = 0 (call a finaliser), ``F`` = 0.
     """
     n, k = w.shape
-    w = clean_weight(w)
-    csum = torch.cumsum(w, dim=1)
+    w = clean_weight(w).to(torch.float64)
+    csum = torch.cumsum(w, dim=1)   # float64: float32 sums of huge weights overflow
     w_sum = csum[:, -1]
     # First k with u * w_sum < csum_k and w_k > 0 (u < 1, so it exists whenever w_sum > 0).
-    hit = (u[:, None] * w_sum[:, None] < csum) & (w > 0)
+    hit = (u.to(torch.float64)[:, None] * w_sum[:, None] < csum) & (w > 0)
     idx = torch.where(hit.any(1), hit.to(torch.int8).argmax(1), torch.zeros_like(w_sum, dtype=torch.int64))
     rows = torch.arange(n, device=w.device)
     sel = {key: v[rows, idx] for key, v in y.items()}
-    ph = torch.zeros_like(w_sum) if p_hat is None else torch.where(w_sum > 0, p_hat[rows, idx], torch.zeros_like(w_sum))
-    m = torch.full_like(w_sum, float(k)) if M is None else M.to(w_sum.dtype)
-    return Reservoir(y=sel, w_sum=w_sum, W=torch.zeros_like(w_sum), M=m, F=torch.zeros(n, 3, device=w.device), p_hat=ph)
+    z = torch.zeros(n, device=w.device)
+    ph = z if p_hat is None else torch.where(w_sum > 0, p_hat[rows, idx].to(z.dtype), z)
+    m = torch.full_like(z, float(k)) if M is None else M.to(z.dtype)
+    return Reservoir(y=sel, w_sum=saturate_f32(w_sum, guards, "reservoir.w_sum_overflow"), W=z.clone(), M=m, F=torch.zeros(n, 3, device=w.device), p_hat=ph)
 
 
 def finalize_ris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
@@ -218,7 +277,8 @@ def finalize_ris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, guards: O
     """
     ph = res.p_hat if p_hat is None else p_hat
     ok = (ph > 0) & (res.M > 0)
-    W = res.w_sum / torch.where(ok, ph * res.M, torch.ones_like(ph))
+    den = torch.where(ok, ph * res.M, torch.ones_like(ph)).to(torch.float64)
+    W = (res.w_sum.to(torch.float64) / den).to(ph.dtype)   # inf if W itself overflows float32: counted
     W = clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, "reservoir.finalize_ris")
     return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
 
@@ -233,7 +293,7 @@ def finalize_gris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, norm=1.0
     ph = res.p_hat if p_hat is None else p_hat
     den = ph * norm
     ok = den > 0
-    W = res.w_sum / torch.where(ok, den, torch.ones_like(den))
+    W = (res.w_sum.to(torch.float64) / torch.where(ok, den, torch.ones_like(den)).to(torch.float64)).to(ph.dtype)
     W = clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, "reservoir.finalize_gris")
     return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
 

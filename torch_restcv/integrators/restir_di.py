@@ -88,7 +88,7 @@ import torch
 
 from ..accel import Hit, offset_ray_origin
 from ..numerics import GuardStats, finite_or_zero
-from ..reservoir import (Reservoir, finalize_gris, finalize_ris, pairwise_canonical_weight,
+from ..reservoir import (Reservoir, confidence, finalize_gris, finalize_ris, pairwise_canonical_weight,
                          pairwise_neighbor_weight, resample, talbot_weights, update)
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
 from .di.screen import center_weight, disk_offsets, reproject, similar, spatial_neighbors
@@ -299,7 +299,7 @@ class ReSTIRDI:
         y = {k: torch.cat([c[k] for c in ys], dim=1) for k in ys[0]}
         u_sel = Sampler.uniform(key0, 0, Dim.RESERVOIR, 1)[:, 0]
         res = resample(y, torch.cat(ws, 1), u_sel, torch.cat(ps, 1),
-                       M=torch.full((n,), float(K + nB), device=dev))
+                       M=torch.full((n,), float(K + nB), device=dev), guards=guards)
         res = finalize_ris(res, guards=guards)
         res.M = torch.ones_like(res.M)
 
@@ -378,7 +378,7 @@ class ReSTIRDI:
         w = torch.stack([m_c * Rc.p_hat * Rc.W, m_p * h * jac * Wp], -1)
         y = {k: torch.stack([Rc.y[k], Rp.y[k]], 1) for k in Rc.y}
         u = Sampler.uniform(key0[idx], 0, Dim.EXTRA1, 1)[:, 0]
-        out = resample(y, w, u, torch.stack([Rc.p_hat, h], -1), M=Mc + Mp)
+        out = resample(y, w, u, torch.stack([Rc.p_hat, h], -1), M=Mc + Mp, guards=guards)
         out = finalize_gris(out, guards=guards)
 
         # ---- Temporal CV: previous residual + two-sample estimate of this pixel's integral ----
@@ -431,7 +431,8 @@ class ReSTIRDI:
             mbar = pairwise_canonical_weight(Mi[idx], pi[idx], Rj.M, q, N)
             m_j = pairwise_neighbor_weight(Rj.M, Rj.p_hat, Mi[idx], h, N)
             sub = out[idx]
-            sub = update(sub, Rj.y, h * Wj * m_j, u_sel[k, idx], p_hat=h, M=Rj.M)
+            sub = update(sub, Rj.y, h * Wj * m_j, u_sel[k, idx], p_hat=h, M=confidence(Rj.M, Rj.p_hat, Wj),
+                         guards=guards)   # guard: empty neighbours add no confidence
             out = out.scatter(idx, sub)
             mbar_sum[idx] += mbar
             n_valid[idx] += 1.0

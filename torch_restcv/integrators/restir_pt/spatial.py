@@ -32,6 +32,7 @@ import torch
 
 from ...cv import CVRules, albedo_ratio
 from ...numerics import GuardStats, safe_div
+from ...reservoir import confidence
 from ...sampling import Dim, Sampler, hash_uniform
 from ...shift import PrimaryHits, RcRule, shift_paths
 from .reservoir import PathReservoir, p_hat, resample
@@ -137,7 +138,7 @@ def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height
         fs.append(f_j)
         mbar_sum[idx] += mbar
         n_valid[idx] += 1.0
-        M_new[idx] += Mj
+        M_new[idx] += confidence(Mj, ph_i[jj], res.W[jj])   # guard: empty neighbours add no confidence
         if cv:
             # ---- CV terms of the pair (i, j) ------------------------------------------------
             Wi, Wj = res.W[idx].unsqueeze(-1), res.W[jj].unsqueeze(-1)
@@ -163,7 +164,7 @@ def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height
     # ---- Resample canonical + neighbours, finalize GRIS --------------------------------------
     w_c = ph_i * res.W * (1.0 + mbar_sum)
     u = Sampler.uniform(stream, 0, Dim.RESERVOIR, 1)[:, 0]
-    total, sample, f = resample(u, [w_c] + weights, [res.sample] + samples, [res.f] + fs)
+    total, sample, f = resample(u, [w_c] + weights, [res.sample] + samples, [res.f] + fs, guards)
     W = safe_div(total, p_hat(f)) / (n_valid + 1.0)
     W = torch.where(torch.isfinite(W) & (W > 0), W, torch.zeros_like(W))
     if not cv:

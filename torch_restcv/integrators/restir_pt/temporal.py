@@ -85,7 +85,7 @@ def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservo
         out.M[idx] = Mc + Mp
         return out, ok
     u = Sampler.uniform(sampler.key(pix[idx], (1 << 22)), 0, Dim.RESERVOIR, 1)[:, 0]
-    total, sample, f = resample(u, [w_c, w_p], [c.sample, b.sample], [c.f, b.f])
+    total, sample, f = resample(u, [w_c, w_p], [c.sample, b.sample], [c.f, b.f], guards)
     W = safe_div(total, p_hat(f))
     W = torch.where(torch.isfinite(W) & (W > 0), W, torch.zeros_like(W))
     out.sample.scatter_(idx, sample)
