@@ -21,7 +21,7 @@ DEPTH = 6
 
 
 def settings(**kw):
-    base = dict(candidates=1, direct_in_reservoir=True, shift="hybrid", roughness_threshold=0.2, near_field_distance=0.1,
+    base = dict(candidates=1, direct="reservoir", shift="hybrid", roughness_threshold=0.2, near_field_distance=0.1,
                 jacobian_rejection=None, temporal=False, history=20.0, spatial=False, neighbors=3, radius=8.0,
                 pattern="disk", spatial_rounds=1, normal_threshold=0.5, depth_threshold=0.1)
     base.update(kw)

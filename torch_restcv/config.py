@@ -40,7 +40,8 @@ class PTReuseSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     candidates: int = Field(1, ge=1, le=64, description="Candidate paths per pixel per frame (M of the fresh reservoir).")
-    direct_in_reservoir: bool = Field(True, description="Resample direct light at the primary hit (path length 2) inside the path reservoir; off: add it unresampled.")
+    direct: Literal["auto", "restcv_di", "restir_di", "reservoir", "unresampled"] = Field(
+        "auto", description="Direct light at the primary hit (path length 2): restcv_di / restir_di (ReSTIR DI, with or without the DI control variate; the path reservoir then holds lengths >= 3), reservoir (resampled inside the path reservoir), unresampled (added as plain NEE + BSDF MIS). auto: restcv_di for the CV modes, restir_di for restir_pt (ALGORITHM.md 0).")
     shift: Literal["hybrid", "reconnection", "random_replay"] = Field("hybrid", description="Shift mapping: hybrid (replay to the rc vertex, then reconnect), reconnection (always at x_2), random_replay.")
     roughness_threshold: float = Field(0.2, ge=0, le=1, description="rc-vertex rule: a vertex is rough when its BSDF roughness exceeds this (and its lobe is not delta).")
     near_field_distance: float = Field(0.1, ge=0, description="rc-vertex rule: the reconnection edge must be at least this long (world units).")

@@ -111,15 +111,19 @@ class Renderer:
             from .integrators.restir_pt import ReSTIRPT
 
             self._pt = ReSTIRPT(self.ctx, cfg.pt_reuse, self.max_depth, mode=cfg.method)
+        # Direct light at the primary hit from ReSTIR DI (restir_di / restcv_di), beside the path reuse
+        # (``pt_reuse.direct``; auto: restcv_di for the CV modes, restir_di for restir_pt).
+        self._di_for_pt = self._pt is not None and self._pt.direct in ("restir_di", "restcv_di")
         # ReSTIR DI: the integrator, and the reservoirs + V-buffer it keeps across frames.
         self._di, self._di_state = None, None
-        if cfg.method in DI_METHODS:
+        if cfg.method in DI_METHODS or self._di_for_pt:
             if cfg.spp != 1 or cfg.jitter:
                 raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "
                                   f"expected spp=1 and jitter=false, got spp={cfg.spp}, jitter={cfg.jitter}")
             from .integrators.restir_di import ReSTIRDI
 
-            self._di = ReSTIRDI(self.ctx, cfg.di, control_variate=cfg.method == "restcv_di", max_depth=self.max_depth)
+            cv = cfg.method == "restcv_di" or (self._di_for_pt and self._pt.direct == "restcv_di")
+            self._di = ReSTIRDI(self.ctx, cfg.di, control_variate=cv, max_depth=self.max_depth)
         self.frame_index = 0
         self._prev_camera: Camera | None = None
         self.camera = scene.camera
@@ -285,13 +289,26 @@ class Renderer:
         ctx, W, H = self.ctx, self.width, self.height
         color, self._pt_state, info = self._pt.render(hit_c, o_c, d_c, self.camera, self._pt_state, sampler, guards, W, H)
         ctx.timings.update(info.pop("timings"))
+        if self._di_for_pt:
+            # Emission seen directly + direct light at x_1 (path lengths 1, 2), which the path
+            # reservoirs left out. Its own RNG stream (seed + 2^31, unreachable by user seeds) keeps it
+            # independent of the path candidates, which use the same (pixel, sample) keys.
+            t0 = time.perf_counter()
+            di_color, self._di_state, di_info = self._di.render(hit_c, d_c, self.camera, self._prev_camera,
+                                                                self._di_state, Sampler(self.cfg.seed + (1 << 31), frame),
+                                                                guards, W, H)
+            color = color + di_color
+            ctx.timed("di", t0)
+        else:
+            di_info = {}
         t0 = time.perf_counter()
         aovs = self._aovs(hit_c, d_c)
         ctx.timed("aovs", t0)
         stats: dict[str, Any] = {f"time.{k}": v for k, v in ctx.timings.items()}
         stats.update({"time.total": time.perf_counter() - t_start, "rays": ctx.intersector.stats["rays"] - ray_count0,
                       "embree_seconds": ctx.intersector.stats["seconds"] - embree_s0, "nonfinite": guards.as_dict(),
-                      "frame": frame, "spp": 1, **{f"restir_pt.{k}": v for k, v in info.items()}})
+                      "frame": frame, "spp": 1, **{f"restir_pt.{k}": v for k, v in info.items()},
+                      **{f"di.{k}": v for k, v in di_info.items()}})
         return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
 
     def _store_states(self) -> None:

@@ -6,8 +6,10 @@ and BSDF sampling with balance-heuristic MIS, Mitsuba's ``max_depth``), without 
 event of path length n >= 2 (NEE at x_{n-1}, or a BSDF-sampled emitter hit x_n) is streamed
 into the candidate's reservoir with weight p̂ = luminance of its PSS contribution; for the
 selected event we record what the shifts need (:class:`~torch_restcv.shift.PathSample`).
-Emission seen directly (n = 1), environment hits and, when ``direct_in_reservoir`` is off, the
-n = 2 events are not resampled: they go to ``emitted`` / ``extra``.
+Emission seen directly (n = 1), environment hits and, with ``direct="unresampled"``, the n = 2
+events are not resampled: they go to ``emitted`` / ``extra``. With ``direct="none"`` the n <= 2
+part (emission seen directly, direct light at x_1, environment seen from x_0 or x_1) is left out
+entirely: ReSTIR DI estimates it (``method: restcv`` with ``pt_reuse.direct: restcv_di``).
 """
 from __future__ import annotations
 
@@ -60,14 +62,20 @@ class _Stream:
 
 
 def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int, rule: RcRule,
-                        candidates: int = 1, direct_in_reservoir: bool = True,
+                        candidates: int = 1, direct: str = "reservoir",
                         guards: GuardStats | None = None) -> CandidateOutput:
     """Trace ``candidates`` paths per pixel from the primary hits ``prim`` (P pixels) and resample.
 
     Returns a reservoir with W = w_sum / (p̂(y) K), M = K and F = the mean over the K candidates
     of each candidate's summed event contributions, so ``f(y) W + emitted + extra`` is an unbiased
-    estimate of the pixel's radiance.
+    estimate of the pixel's radiance (``direct``: ``reservoir`` / ``unresampled``), or of its
+    path-length >= 3 part (``direct="none"``).
     """
+    if direct not in ("reservoir", "unresampled", "none"):
+        raise ValueError(f"direct: expected reservoir, unresampled or none, got {direct!r}")
+    direct_in_reservoir = direct == "reservoir"
+    # Path lengths below `n_min` are estimated elsewhere (ReSTIR DI) and skipped here.
+    n_min = 3 if direct == "none" else 1
     guards = guards if guards is not None else GuardStats()
     dev = prim.p.device
     P, K = prim.valid.shape[0], int(candidates)
@@ -107,7 +115,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         has_rc = rc_r > 0
 
         # ---- Emission of x_m: seen directly (m = 1) or a BSDF-sampled event of length n = m ------
-        if ctx.geometry.has_emitters:
+        if ctx.geometry.has_emitters and m >= n_min:
             emits = (cos_in > 0) & (si.emission.amax(-1) > 0)
             if m == 1:
                 emitted.index_add_(0, lane, torch.where(emits.unsqueeze(-1), si.emission, torch.zeros_like(si.emission)))
@@ -140,7 +148,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         bsdf = ctx.materials.gather(si.material, si.uv)
 
         # ---- Emitter sampling (NEE): an event of length n = m + 1 ------------------------------
-        if ctx.emitters.num_emitters > 0:
+        if ctx.emitters.num_emitters > 0 and m + 1 >= n_min:
             u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
             ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
             wi, d2, cos_l, pdf_l = connect_to_light(ls, si.p)
@@ -200,7 +208,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         (lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk, rc_pr,
          rc_geo, beta_rc, d_new, p_cur, ng_cur) = (x[alive] for x in state)
         hit = ctx.intersector.intersect(offset_ray_origin(p_cur, ng_cur, d_new), d_new)
-        if ctx.env_radiance is not None:  # environment: not resampled (no environment NEE yet)
+        if ctx.env_radiance is not None and depth + 1 >= n_min:  # environment: not resampled (no env NEE yet)
             miss = ~hit.valid
             extra.index_add_(0, lane[miss], beta[miss] * ctx.env_radiance)
         keep = torch.nonzero(hit.valid).flatten()
@@ -211,7 +219,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         prim_id, bary, wo = hit.prim[keep], hit.bary[keep], -d_new
 
     # ---- Merge the K candidates of each pixel (sum M, sum F), then finalize RIS ----------------
-    if ctx.env_radiance is not None:
+    if ctx.env_radiance is not None and n_min <= 1:
         emitted = emitted + torch.where(prim.valid.repeat(K).unsqueeze(-1), torch.zeros_like(emitted), ctx.env_radiance.expand_as(emitted))
     w_sum = res.w_sum.view(K, P)
     sample, f = res.sample[torch.arange(P, device=dev)], res.f[:P]

@@ -10,7 +10,10 @@ spatial CV passes; the centre weight k follows the variance recursion of
 Per frame: candidate paths from the pixel-centre V-buffer (``candidates``), temporal reuse with
 Talbot MIS against the previous frame's reservoirs (``temporal``), then ``spatial_rounds``
 rounds of pairwise-MIS spatial reuse (``spatial``). The pixel value is
-``Le(x_1) + f(y) W + extra`` (extra: the non-resampled environment / excluded direct light).
+``Le(x_1) + f(y) W + extra`` (extra: the non-resampled environment / unresampled direct light).
+With ``direct`` = ``restcv_di`` / ``restir_di`` (the default, ALGORITHM.md 0) the candidates leave path
+lengths <= 2 out entirely (``Le(x_1)`` and ``extra``'s length-2 part are then 0) and the Renderer adds
+ReSTIR DI's estimate of them: the two parts partition pt's paths, so their sum stays unbiased.
 
 Parameters (``RenderConfig.pt_reuse``, :class:`~torch_restcv.config.PTReuseSettings`):
 
@@ -18,7 +21,9 @@ Parameters (``RenderConfig.pt_reuse``, :class:`~torch_restcv.config.PTReuseSetti
 name               default   meaning
 ================== ========= ==============================================================
 candidates         1         candidate paths per pixel (M of the fresh reservoir)
-direct_in_reservoir true     NEE / emitter events of length 2 are resampled too
+direct             auto      length-2 light: restcv_di / restir_di (ReSTIR DI, added by the
+                             Renderer), reservoir (resampled here) or unresampled;
+                             auto = restcv_di for CV modes, restir_di for restir_pt
 shift              hybrid    hybrid, reconnection or random_replay
 roughness_threshold 0.2      rc-vertex rule: rough when roughness > this
 near_field_distance 0.1      rc-vertex rule: reconnection edge at least this long
@@ -53,7 +58,22 @@ from .spatial import neighbor_offsets, spatial_reuse, spatial_update
 from .temporal import temporal_reuse
 from .vbuffer import primary_albedo, primary_hits
 
-__all__ = ["ReSTIRPT", "PTState"]
+__all__ = ["ReSTIRPT", "PTState", "resolve_direct", "DI_DIRECT"]
+
+DI_DIRECT = ("restcv_di", "restir_di")
+
+
+def resolve_direct(direct: str, mode: CVMode | str) -> str:
+    """Where length-2 light (direct light at the primary hit) comes from, ``auto`` resolved.
+
+    ``auto`` follows ALGORITHM.md 0 (the release's demo graph): the CV modes take it from ReSTIR DI
+    with the DI control variate (``restcv_di``), ``restir_pt`` from plain ReSTIR DI. ``reservoir``
+    keeps it in the path reservoir (the release's ``useDirectLighting=False``).
+    """
+    if direct != "auto":
+        return direct
+    return "restir_di" if CVMode(mode) == CVMode.DISABLE else "restcv_di"
+
 
 
 @dataclass
@@ -79,6 +99,7 @@ class ReSTIRPT:
         self.rule = RcRule(settings.shift, settings.roughness_threshold, settings.near_field_distance,
                            settings.jacobian_rejection)
         self._offsets = None
+        self.direct = resolve_direct(getattr(settings, "direct", "reservoir"), self.mode)
 
     def render(self, hit_c, o_c: torch.Tensor, d_c: torch.Tensor, camera, state: PTState | None, sampler: Sampler,
                guards: GuardStats, width: int, height: int) -> tuple[torch.Tensor, PTState, dict]:
@@ -87,8 +108,8 @@ class ReSTIRPT:
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         prim = primary_hits(ctx, hit_c, o_c, d_c)
-        cand = generate_candidates(ctx, prim, sampler, self.max_depth, self.rule, s.candidates, s.direct_in_reservoir,
-                                   guards)
+        cand = generate_candidates(ctx, prim, sampler, self.max_depth, self.rule, s.candidates,
+                                   "none" if self.direct in DI_DIRECT else self.direct, guards)
         res = cand.reservoir
         timings["candidates"] = time.perf_counter() - t0
         info: dict = {"temporal_reused": 0}

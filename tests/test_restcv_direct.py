@@ -1,0 +1,152 @@
+"""Direct light for the path-reuse methods (``pt_reuse.direct``, ALGORITHM.md 0) and ReSTIR DI on
+many-light scenes.
+
+``method: restcv`` takes the emission seen directly and the direct light at the primary hit (path
+lengths 1 and 2) from ReSTIR DI with the DI control variate, and everything longer from ReSTIR PT with
+ReSTCV; ``restir_pt`` takes them from plain ReSTIR DI. The path candidates then leave lengths <= 2 out
+(``generate_candidates(direct="none")``), so the two parts partition pt's paths exactly.
+
+Statistical tests: mean of independent sequences against the ``pt`` reference (same ``max_depth``),
+with the block z-score bounds of ``tests/test_restir_di.py`` (image total within 3 SE, every 4 x 4
+block within 5, at most 1/8 of the blocks beyond 3). The veach-mis scenes are the many-light case:
+their tessellated lights have 15,360 (veach-mis) and 25,600 (colorized) emissive triangles.
+"""
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import shared_scene
+from test_restir_di import _blocks, _camera, _zscores  # noqa: F401
+
+import torch_restcv as trc
+from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
+from torch_restcv.integrators.restir_pt.integrator import resolve_direct
+from torch_restcv.numerics import GuardStats
+from torch_restcv.sampling import Sampler
+from torch_restcv.scene.camera import generate_rays
+
+RES = 16
+DEPTH = 5
+NSEQ = 32
+FRAMES = 3
+
+
+def _cfg(method, res=RES, seed=0, **kw):
+    return trc.RenderConfig(method=method, width=kw.pop("width", res), height=kw.pop("height", res), aovs=[], threads=1,
+                            seed=seed, **kw)
+
+
+def _check(imgs, ref, ref_var, label):
+    z_tot, z = _zscores(imgs, ref, ref_var)
+    msg = (f"{label}: z_total={z_tot:+.2f}, worst block |z|={np.abs(z).max():.2f}, "
+           f"{int((np.abs(z) > 3).sum())} of {z.size} blocks beyond 3")
+    print(msg)
+    assert abs(z_tot) < 3.0, msg
+    assert float(np.abs(z).max()) < 5.0, msg
+    assert int((np.abs(z) > 3.0).sum()) <= max(1, z.size // 8), msg
+
+
+def _sequences(scene, cfg, nseq=NSEQ, frames=FRAMES, cameras=None):
+    """Last frames of ``nseq`` independent sequences (one Renderer, reseeded and reset per sequence)."""
+    r = trc.Renderer(scene, cfg)
+    out = []
+    for s in range(nseq):
+        r.cfg.seed = 1000 + s
+        r.reset()
+        for f in range(frames):
+            if cameras is not None:
+                r.set_camera(cameras[f])
+            fr = r.render_frame()
+        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+        out.append(fr.color.numpy().astype(np.float64))
+    return np.stack(out), fr
+
+
+def _reference(scene, max_depth, spp=4096, **kw):
+    ref = trc.render_reference(scene, _cfg("pt", max_depth=max_depth, seed=99, **kw), spp=spp, passes=32)
+    return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+
+
+# ---- the direct / indirect split --------------------------------------------------------------------
+def test_resolve_direct_defaults():
+    assert resolve_direct("auto", "restcv") == "restcv_di"
+    assert resolve_direct("auto", "stcv") == "restcv_di"
+    assert resolve_direct("auto", "restir_pt") == "restir_di"
+    assert resolve_direct("reservoir", "restcv") == "reservoir"
+    with pytest.raises(trc.ConfigError, match="pt_reuse.direct"):
+        trc.RenderConfig(method="restcv", pt_reuse={"direct": "sometimes"})
+
+
+def test_candidates_without_direct_are_pt_minus_depth2():
+    """Candidates with ``direct="none"`` sum to (pt at max_depth D) - (pt at max_depth 2), path for path:
+    same RNG keys, so the per-pixel difference of the full and the split candidate estimates is exactly the
+    length <= 2 part, which must not depend on the deeper events."""
+    sc = trc.scenes.cornell_box("glossy", width=RES, height=RES)
+    r = trc.Renderer(sc, _cfg("pt", max_depth=DEPTH))
+    ctx = r.ctx
+    pix = torch.arange(RES * RES)
+    xy = torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1)
+    o, d = generate_rays(sc.camera, xy, RES, RES)
+    hit = ctx.intersector.intersect(o, d)
+    prim = primary_hits(ctx, hit, o, d)
+    from torch_restcv.shift import RcRule
+
+    rule = RcRule("hybrid", 0.2, 0.1, None)
+    est = {}
+    for depth in (2, DEPTH):
+        for direct in ("reservoir", "none"):
+            c = generate_candidates(ctx, prim, Sampler(3, 0), depth, rule, 1, direct, GuardStats())
+            est[depth, direct] = c.emitted + c.reservoir.F + c.extra
+    # At max_depth 2 nothing is left without the direct part; at depth D the split removes exactly it.
+    assert float(est[2, "none"].abs().max()) == 0.0
+    torch.testing.assert_close(est[DEPTH, "none"], est[DEPTH, "reservoir"] - est[2, "reservoir"], atol=1e-5, rtol=1e-4)
+    assert float(est[DEPTH, "none"].sum()) > 0
+
+
+def test_renderer_stats_and_options():
+    sc = trc.scenes.cornell_box("diffuse", width=RES, height=RES)
+    f = trc.Renderer(sc, _cfg("restcv", max_depth=DEPTH)).render_frame()
+    assert "time.di" in f.stats and any(k.startswith("di.") for k in f.stats)
+    f = trc.Renderer(sc, _cfg("restcv", max_depth=DEPTH, pt_reuse={"direct": "reservoir"})).render_frame()
+    assert "time.di" not in f.stats
+    r = trc.Renderer(sc, _cfg("restir_pt", max_depth=DEPTH))
+    assert r._di is not None and not r._di.cv
+    r = trc.Renderer(sc, _cfg("restcv", max_depth=DEPTH))
+    assert r._di is not None and r._di.cv
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["restcv"])
+def test_path_reuse_with_di_unbiased_moving_glossy(method):
+    """ReSTIR DI (+ DI CV) for lengths <= 2 and ReSTIR PT (+ ReSTCV) for the rest, moving camera."""
+    sc = trc.scenes.cornell_box("glossy", width=RES, height=RES)
+    cams = [_camera(sc, f, True) for f in range(FRAMES)]
+    cfg = _cfg(method, max_depth=DEPTH, pt_reuse={"radius": 6.0}, di={"radius": 6.0})
+    imgs, fr = _sequences(sc, cfg, cameras=cams)
+    assert "time.di" in fr.stats
+    ref, ref_var = _reference(dataclasses.replace(sc, camera=cams[-1]), DEPTH)
+    _check(imgs, ref, ref_var, f"{method} + DI glossy moving")
+
+
+# ---- ReSTIR DI on many-light scenes (tessellated veach-mis lights) -----------------------------------
+@functools.lru_cache(maxsize=None)
+def _veach(name):
+    path = shared_scene(f"{name}/scene_tess.xml")
+    sc = trc.load_scene(str(path), resx=32, resy=16)
+    return sc
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,method", [("veach-mis", "restir_di"), ("veach-mis", "restcv_di"),
+                                         ("veach-mis-colorized", "restcv_di")])
+def test_di_unbiased_many_lights(name, method):
+    sc = _veach(name)
+    n_emissive = int((sc.emission.amax(-1) > 0).sum())
+    assert n_emissive >= 10_000, n_emissive
+    cfg = _cfg(method, width=32, height=16, di={"radius": 6.0})
+    imgs, _ = _sequences(sc, cfg, nseq=NSEQ)
+    ref, ref_var = _reference(sc, 2, width=32, height=16)
+    _check(imgs, ref, ref_var, f"{method} {name} ({n_emissive} emissive triangles)")
