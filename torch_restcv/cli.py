@@ -55,6 +55,13 @@ def cmd_reference(args) -> int:
     return 0
 
 
+def cmd_dataset(args) -> int:
+    from .dataset import run_dataset
+
+    s = run_dataset(args.config, overrides=args.set, ray_address=args.ray_address, progress=not args.quiet)
+    return 1 if s["missing"] else 0
+
+
 def cmd_info(args) -> int:
     from .scene import load_scene
 
@@ -96,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--fail-fast", action="store_true", help="batch: stop at the first failing job")
     sp = job_cmd("reference", cmd_reference, "Render a converged path-traced reference of a job's scene.")
     sp.add_argument("--spp", type=int, default=None, help="samples per pixel (default: the job's reference_spp)")
+    sp = job_cmd("dataset", cmd_dataset, "Generate training data: scenes x camera paths x seeds x methods -> multi-layer EXRs + manifest.jsonl (resumable).")
+    sp.add_argument("--ray-address", default=None, metavar="auto|local|HOST:PORT",
+                    help="shard the job into Ray tasks, one per (scene, path): local starts a local cluster")
     sp = sub.add_parser("info", help="Print what a scene contains and needs.", description="Print what a scene contains and needs.")
     sp.add_argument("scene", help="scene file")
     sp.add_argument("--param", action="append", metavar="NAME=VALUE", help="XML <default> substitution")

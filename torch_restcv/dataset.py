@@ -1,0 +1,612 @@
+"""Training-data generation: ``torch-restcv dataset CONFIG`` / :func:`run_dataset`.
+
+A dataset job renders scenes x camera paths x seeds x methods. Every frame becomes one multi-layer
+EXR with the noisy colour of each method, a reference, and the auxiliary buffers::
+
+    color.R/G/B              the first method's colour (what viewers and FLIP show)
+    <method>.R/G/B           each method's colour (layer name: the method's ``name``)
+    reference.R/G/B          the reference (independent seed)
+    albedo.R/G/B, normal.X/Y/Z, depth.Z, motion.X/Y   primary-hit buffers (the first method's)
+    variance.R/G/B           variance of the reference's mean (``reference.variance: true``)
+
+A diffuse / specular split is *not* written: the renderer does not separate its lobes.
+
+Config (YAML; relative scene paths resolve against the config file's folder)::
+
+    scenes: [builtin:cornell_box, {scene: ../shared/scenes/veach-mis/scene_tess.xml, name: veach}]
+    render: {width: 64, height: 64, max_depth: 8}          # RenderConfig fields shared by all methods
+    methods: [pt, {method: restir_pt, name: restir}, {method: pt, spp: 4, name: pt4}]
+    seeds: [0, 1]
+    camera: {mode: trajectory, count: 2, frames: 8}       # scene | random | trajectory | orbit
+    reference: {kind: spp, spp: 256}                      # spp | accumulate | none
+    output: {dir: out/dataset, oidn_files: true}
+    ray: {num_cpus: 1}                                    # per task, with --ray-address
+
+Camera paths are reproducible (seeded by ``camera.seed``, the scene and the path index) and reuse
+:mod:`torch_restcv.scene.animation`: ``random`` is one static random view per path, ``trajectory``
+a straight keyframed move between two random views, ``orbit`` an arc around the scene camera's
+target. Random views perturb the scene camera (``strategy: perturb``) or look from a point in the
+scene's bounding box at another (``strategy: bbox``); a view (every frame of a path) is rejected
+when fewer than ``min_coverage`` of its probe rays hit the scene.
+
+Resumable and safe. All files are written atomically, and each frame's record (``frame_NNNN.json``
+next to its EXR) is written last: a frame is complete iff its record exists, names the frame's
+config hash and all its files exist. A rerun skips complete frames and redoes the others; a kill
+loses at most the frames in flight. Temporal methods (everything but ``pt``) carry state across
+frames, so a sequence resumed at frame k re-renders frames 0..k-1 *without writing them* and then
+produces exactly the frames of an uninterrupted run; ``pt`` re-renders only frame k-1 (its camera
+gives frame k's motion vectors). ``manifest.jsonl`` (one record per frame, sorted) and
+``summary.json`` are rebuilt from the records at the end of every run.
+
+Distributed: ``ray_address`` (``auto``, ``local`` or ``HOST:PORT``) runs one Ray task per (scene,
+path) unit, with ``ray.num_gpus`` GPUs per task (default 1 when the render device is CUDA). Tasks
+write their frames themselves, so on a multi-node cluster ``output.dir`` must be a shared file system.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, Literal, Optional, Union
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from .config import RenderConfig, parse_config
+from .errors import ConfigError
+
+__all__ = ["DatasetConfig", "CameraSpec", "ReferenceSpec", "load_dataset_config", "camera_paths", "random_view",
+           "run_dataset", "run_unit", "expected_frames", "TEMPORAL_FREE_METHODS"]
+
+TEMPORAL_FREE_METHODS = ("pt",)
+"""Methods whose frame f depends on nothing rendered before it (except the previous camera, for motion)."""
+
+_RESERVED_LAYERS = ("color", "reference", "albedo", "normal", "depth", "motion", "variance")
+
+
+# ---- Config ----------------------------------------------------------------------------------
+class SceneEntry(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    scene: str = Field(..., description="Scene file (relative to the config's folder) or builtin:cornell_box[:variant].")
+    scene_params: dict[str, Any] = Field(default_factory=dict, description="XML <default> substitutions.")
+    name: Optional[str] = Field(None, description="Name in output paths (default: as `torch-restcv render` names it).")
+
+
+class MethodEntry(BaseModel):
+    """One method: a RenderConfig ``method`` plus any RenderConfig overrides; ``name`` is its EXR layer."""
+
+    model_config = ConfigDict(extra="allow")
+
+    method: str = Field(..., description="RenderConfig.method.")
+    name: Optional[str] = Field(None, description="Layer / folder name (default: the method).")
+
+
+class CameraSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["scene", "random", "trajectory", "orbit"] = Field("random", description="scene: the scene camera; random: one static random view per path; trajectory: straight move between two random views; orbit: arc around the scene camera's target.")
+    count: int = Field(1, gt=0, le=100000, description="Camera paths per scene.")
+    frames: int = Field(1, gt=0, le=100000, description="Frames per path (a continuous sequence: temporal methods reuse across it).")
+    seed: int = Field(0, ge=0, description="Seed of the random views (with the scene and path index).")
+    strategy: Literal["perturb", "bbox"] = Field("perturb", description="Random views: perturb the scene camera, or look from a point in the bounding box at another.")
+    jitter: float = Field(0.08, ge=0, description="perturb: origin jitter, in units of the bounding-box diagonal.")
+    target_jitter: float = Field(0.08, ge=0, description="perturb: target jitter, in units of the bounding-box diagonal.")
+    origin_scale: float = Field(0.8, gt=0, description="bbox: origins uniform in the bounding box scaled by this about its centre.")
+    target_scale: float = Field(0.5, gt=0, description="bbox: targets uniform in the bounding box scaled by this.")
+    min_coverage: float = Field(0.6, ge=0, le=1, description="Reject a view when fewer probe rays than this fraction hit the scene.")
+    probe: int = Field(16, gt=0, le=256, description="Probe resolution (rays per side) of the coverage test.")
+    max_tries: int = Field(200, gt=0, description="Random draws per view before giving up (ConfigError).")
+    degrees_per_frame: float = Field(1.0, description="orbit: angular speed (the direction is random per path).")
+    arc: float = Field(20.0, ge=0, description="orbit: start angle uniform in [-arc, arc] degrees from the scene camera.")
+
+
+class ReferenceSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["spp", "accumulate", "none"] = Field("spp", description="spp: trc.render_reference with `spp` samples; accumulate: mean of `spp` consecutive 1-spp pt frames; none.")
+    spp: int = Field(256, gt=0, description="Samples per pixel of the reference.")
+    passes: int = Field(16, ge=2, description="spp: independent passes the samples are split into (the variance comes from their spread).")
+    seed: int = Field(7919, ge=0, lt=1 << 31, description="Reference seed (independent of the noisy seeds: references also use other frame keys).")
+    variance: bool = Field(True, description="Write the per-pixel variance of the reference mean as variance.R/G/B.")
+
+
+class OutputSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    dir: str = Field("out/dataset", description="Output folder (relative: to the current directory).")
+    oidn_files: bool = Field(False, description="Also write OIDN training files per method: <name>_<spp>spp.{hdr,alb,nrm}.exr, <name>_ref.hdr.exr.")
+    half: bool = Field(False, description="Store EXR pixels as 16-bit half floats.")
+
+
+class RaySpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    num_cpus: float = Field(1.0, gt=0, description="CPUs per task (also its torch threads).")
+    num_gpus: Optional[float] = Field(None, ge=0, description="GPUs per task (default: 1 when render.device is CUDA, else 0).")
+
+
+class DatasetConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    scenes: list[Union[str, SceneEntry]] = Field(..., min_length=1, description="Scenes.")
+    render: dict[str, Any] = Field(default_factory=dict, description="RenderConfig fields shared by every method.")
+    methods: list[Union[str, MethodEntry]] = Field(default_factory=lambda: ["pt"], min_length=1, description="Methods (names or mappings with overrides).")
+    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, description="Render seeds.")
+    camera: CameraSpec = Field(default_factory=CameraSpec)
+    reference: ReferenceSpec = Field(default_factory=ReferenceSpec)
+    output: OutputSpec = Field(default_factory=OutputSpec)
+    ray: RaySpec = Field(default_factory=RaySpec)
+    base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, v):
+        if any(s < 0 or s >= 1 << 31 for s in v) or len(set(v)) != len(v):
+            raise ValueError(f"expected distinct seeds in [0, 2^31), got {v}")
+        return v
+
+    # -- resolved views (after load_dataset_config) --
+    def scene_entries(self) -> list[SceneEntry]:
+        return [SceneEntry(scene=s) if isinstance(s, str) else s for s in self.scenes]
+
+    def method_configs(self) -> list[tuple[str, RenderConfig]]:
+        """(layer name, RenderConfig) per method, the shared ``render`` fields under each entry's overrides."""
+        out = []
+        for m in self.methods:
+            m = MethodEntry(method=m) if isinstance(m, str) else m
+            over = {k: v for k, v in m.model_dump().items() if k != "name"}
+            out.append((m.name or m.method, RenderConfig(**{**self.render, **over})))
+        return out
+
+
+def _scene_label(entry: SceneEntry) -> str:
+    if entry.name:
+        return entry.name
+    s = entry.scene
+    if s.startswith("builtin:"):
+        return s.split(":", 1)[1].replace(":", "_")
+    p = Path(s)
+    return p.parent.name or p.stem
+
+
+def _job_for(cfg: DatasetConfig, entry: SceneEntry, render: RenderConfig):
+    from .jobs import JobConfig
+
+    return JobConfig(scene=entry.scene, scene_params=entry.scene_params, render=render, base_dir=cfg.base_dir)
+
+
+def load_dataset_config(config: str | Path | dict, overrides: list[str] | None = None) -> DatasetConfig:
+    """Read, override and validate a dataset config; every check runs here, before any rendering.
+
+    Raises:
+        ConfigError: naming the file and the field (``methods[1]: ...``, ``camera.frames: ...``).
+    """
+    from .jobs import apply_overrides, read_yaml_mapping
+    from .render import Renderer
+    from .scene import cornell_box
+
+    if isinstance(config, dict):
+        source, data = "<dataset>", dict(config)
+    else:
+        source, data = str(config), read_yaml_mapping(config)
+        data.setdefault("base_dir", str(Path(config).resolve().parent))
+    data = apply_overrides(data, overrides or [], source=f"{source}: --set")
+    cfg = parse_config(data, source=source, model=DatasetConfig)
+    parse_config(cfg.render, source=source, model=RenderConfig, prefix="render.")
+    # ---- Methods: valid RenderConfigs that a Renderer accepts (checked on a 4x4 box, no duplicated rules) ----
+    probe_scene = cornell_box(width=4, height=4)
+    names = []
+    for i, m in enumerate(cfg.methods):
+        entry = MethodEntry(method=m) if isinstance(m, str) else m
+        over = {k: v for k, v in entry.model_dump().items() if k != "name"}
+        rc = parse_config({**cfg.render, **over}, source=source, model=RenderConfig, prefix=f"methods[{i}].")
+        try:
+            Renderer(probe_scene, rc.model_copy(update={"width": 4, "height": 4, "device": "cpu"}))
+        except ConfigError as e:
+            raise ConfigError(f"{source}: methods[{i}] ({entry.method}): {e}") from None
+        name = entry.name or entry.method
+        if not name.isidentifier() or name in _RESERVED_LAYERS:
+            raise ConfigError(f"{source}: methods[{i}].name: expected an identifier other than {_RESERVED_LAYERS}, got {name!r}")
+        names.append(name)
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{source}: methods: layer names must be distinct (give repeated methods a `name`), got {names}")
+    # ---- Scenes: built-in names and files exist (loading them is the units' work) ----
+    labels = []
+    for i, entry in enumerate(cfg.scene_entries()):
+        if entry.scene.startswith("builtin:"):
+            parts = entry.scene.split(":")
+            from .scene.builtin import CORNELL_VARIANTS
+
+            if parts[1] != "cornell_box" or (len(parts) > 2 and parts[2] not in CORNELL_VARIANTS):
+                raise ConfigError(f"{source}: scenes[{i}]: unknown built-in {entry.scene!r} "
+                                  f"(available: builtin:cornell_box[:{'|'.join(CORNELL_VARIANTS)}])")
+        else:
+            p = Path(entry.scene)
+            if not p.is_absolute() and cfg.base_dir:
+                p = Path(cfg.base_dir) / p
+            if not p.is_file():
+                raise ConfigError(f"{source}: scenes[{i}]: scene file {entry.scene!r} does not exist (looked at {p})")
+        labels.append(_scene_label(entry))
+    if len(set(labels)) != len(labels):
+        raise ConfigError(f"{source}: scenes: output names must be distinct (set `name`), got {labels}")
+    return cfg
+
+
+# ---- Camera paths ------------------------------------------------------------------------------
+def _bbox(scene) -> tuple[np.ndarray, np.ndarray]:
+    v = scene.vertices.reshape(-1, 3).double().cpu().numpy()
+    return v.min(0), v.max(0)
+
+
+def _coverage(intersector, camera, res: int) -> float:
+    from .scene.camera import generate_rays
+
+    aspect = camera.width / camera.height
+    w, h = (res, max(1, round(res / aspect))) if aspect >= 1 else (max(1, round(res * aspect)), res)
+    pix = torch.arange(w * h)
+    xy = torch.stack([(pix % w).float() + 0.5, (pix // w).float() + 0.5], -1)
+    o, d = generate_rays(camera.with_resolution(w, h), xy, w, h)
+    return float(intersector.intersect(o, d).valid.float().mean())
+
+
+def _camera_frame(scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Scene camera origin, target (along its axis, at the distance of the bounding-box centre), up, diagonal."""
+    lo, hi = _bbox(scene)
+    m = scene.camera.to_world.double().cpu().numpy()
+    o, fwd, up = m[:3, 3], m[:3, 2] / np.linalg.norm(m[:3, 2]), m[:3, 1] / np.linalg.norm(m[:3, 1])
+    dist = max(float(np.dot(0.5 * (lo + hi) - o, fwd)), 1e-3 * float(np.linalg.norm(hi - lo)))
+    return o, o + fwd * dist, up, float(np.linalg.norm(hi - lo))
+
+
+def random_view(scene, spec: CameraSpec, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One random (origin, target, up) drawn with ``rng`` by ``spec.strategy`` (not yet coverage-tested)."""
+    o, t, up, diag = _camera_frame(scene)
+    if spec.strategy == "perturb":
+        return o + rng.normal(size=3) * spec.jitter * diag, t + rng.normal(size=3) * spec.target_jitter * diag, up
+    lo, hi = _bbox(scene)
+    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    return (c + (rng.uniform(-1, 1, 3) * half * spec.origin_scale), c + rng.uniform(-1, 1, 3) * half * spec.target_scale, up)
+
+
+def camera_paths(scene, spec: CameraSpec, scene_index: int, width: int, height: int):
+    """The ``spec.count`` camera paths of a scene: a list of :class:`~torch_restcv.scene.animation.Animation` (or None: the scene camera).
+
+    Reproducible: path p draws from ``numpy.random.default_rng([spec.seed, scene_index, p])``, so a
+    path does not depend on how many others there are or on which worker renders it.
+
+    Raises:
+        ConfigError: no view with enough coverage in ``spec.max_tries`` draws.
+    """
+    from .accel import EmbreeIntersector
+    from .scene.animation import Animation, CameraKeyframe, CameraPath, OrbitPath
+    from .scene.transforms import look_at
+
+    if spec.mode == "scene":
+        return [None] * spec.count
+    inter = EmbreeIntersector(scene.vertices.float().cpu(), threads=1)
+    base = scene.camera.with_resolution(width, height)
+    last = spec.frames - 1
+
+    def covered(anim) -> bool:
+        frames = [0] if spec.mode == "random" else range(spec.frames)
+        return all(_coverage(inter, anim.camera_at(f, base), spec.probe) >= spec.min_coverage for f in frames)
+
+    def draw_view(rng) -> np.ndarray:
+        for _ in range(spec.max_tries):
+            o, t, up = random_view(scene, spec, rng)
+            try:
+                m = look_at(o, t, up)
+            except ValueError:
+                continue
+            if covered(Animation(camera=CameraPath(matrices=[m.tolist()]))):
+                return o, t, up
+        raise ConfigError(f"camera: no view of {scene.source} with coverage >= {spec.min_coverage} in {spec.max_tries} "
+                          f"draws (strategy {spec.strategy}); lower camera.min_coverage or change the strategy")
+
+    out = []
+    for p in range(spec.count):
+        rng = np.random.default_rng([spec.seed, scene_index, p])
+        for _ in range(spec.max_tries):
+            if spec.mode == "random":
+                o, t, up = draw_view(rng)
+                anim = Animation(camera=CameraPath(matrices=[look_at(o, t, up).tolist()]))
+            elif spec.mode == "trajectory":
+                a, b = draw_view(rng), draw_view(rng)
+                keys = [CameraKeyframe(frame=0, origin=tuple(a[0]), target=tuple(a[1]), up=tuple(a[2]))]
+                if last > 0:
+                    keys.append(CameraKeyframe(frame=last, origin=tuple(b[0]), target=tuple(b[1]), up=tuple(a[2])))
+                anim = Animation(camera=CameraPath(keyframes=keys))
+            else:  # orbit around the scene camera's target, starting near the scene camera
+                o, t, up, _ = _camera_frame(scene)
+                v = o - t
+                h = float(np.dot(v, up))
+                r = float(np.linalg.norm(v - h * up))
+                probe = OrbitPath(center=tuple(t), radius=1.0, degrees_per_frame=90.0, up=tuple(up))
+                path = CameraPath(orbit=probe)
+                e2 = path.matrix_at(0, base)[0][:3, 3] - t   # the orbit's own axes (angle 0 and 90 degrees)
+                e1 = path.matrix_at(1, base)[0][:3, 3] - t
+                a0 = math.degrees(math.atan2(float(np.dot(v, e1)), float(np.dot(v, e2))))
+                sign = 1.0 if rng.uniform() < 0.5 else -1.0
+                anim = Animation(camera=CameraPath(orbit=OrbitPath(
+                    center=tuple(t), radius=max(r, 1e-6), height=h, up=tuple(up), degrees_per_frame=sign * spec.degrees_per_frame,
+                    start_degrees=a0 + rng.uniform(-spec.arc, spec.arc))))
+            if spec.mode == "random" or covered(anim):
+                break
+        else:
+            raise ConfigError(f"camera: no {spec.mode} path of {scene.source} keeps coverage >= {spec.min_coverage} "
+                              f"on all {spec.frames} frames in {spec.max_tries} draws")
+        out.append(anim)
+    return out
+
+
+# ---- Units: (scene, path) ------------------------------------------------------------------------
+def _sha(data) -> str:
+    return hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _unit_definition(cfg: DatasetConfig, scene_index: int, path_index: int) -> dict:
+    """Everything that defines a unit's pixels (not where they go): hashed into each frame's config hash."""
+    entry = cfg.scene_entries()[scene_index]
+    scene = entry.scene if entry.scene.startswith("builtin:") or not cfg.base_dir else str((Path(cfg.base_dir) / entry.scene).resolve())
+    return {"scene": scene, "scene_params": entry.scene_params,
+            "methods": [(n, rc.model_dump(mode="json")) for n, rc in cfg.method_configs()],
+            "camera": cfg.camera.model_dump(mode="json"), "reference": cfg.reference.model_dump(mode="json"),
+            "half": cfg.output.half, "oidn_files": cfg.output.oidn_files, "scene_index": scene_index, "path": path_index}
+
+
+def _frame_paths(cfg: DatasetConfig, scene_index: int, path_index: int, seed: int, frame: int) -> tuple[Path, Path]:
+    label = _scene_label(cfg.scene_entries()[scene_index])
+    d = Path(cfg.output.dir) / label / f"path_{path_index:03d}" / f"seed_{seed}"
+    return d / f"frame_{frame:04d}.exr", d / f"frame_{frame:04d}.json"
+
+
+def _config_hash(unit_hash: str, seed: int, frame: int) -> str:
+    return _sha([unit_hash, seed, frame])
+
+
+def _complete(record_path: Path, config_hash: str) -> bool:
+    try:
+        rec = json.loads(record_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return rec.get("config_hash") == config_hash and all(Path(f).is_file() for f in rec.get("files", []))
+
+
+def expected_frames(cfg: DatasetConfig) -> list[tuple[int, int, int, int, Path, Path, str]]:
+    """Every frame of the job: (scene, path, seed, frame, exr path, record path, config hash)."""
+    out = []
+    for si in range(len(cfg.scenes)):
+        for p in range(cfg.camera.count):
+            uh = _sha(_unit_definition(cfg, si, p))
+            for s in cfg.seeds:
+                for f in range(cfg.camera.frames):
+                    exr, rec = _frame_paths(cfg, si, p, s, f)
+                    out.append((si, p, s, f, exr, rec, _config_hash(uh, s, f)))
+    return out
+
+
+def _reference(scene, camera, cfg: DatasetConfig, render: RenderConfig):
+    """(colour (H, W, 3), variance of the mean (H, W, 3) or None, seconds) of the reference at ``camera``."""
+    from .render import Renderer, render_reference
+
+    t0 = time.perf_counter()
+    spec = cfg.reference
+    sc = dataclasses.replace(scene, camera=camera)
+    rc = render.model_copy(update={"method": "pt", "seed": spec.seed, "aovs": []})
+    if spec.kind == "spp":
+        f = render_reference(sc, rc, spp=spec.spp, passes=min(spec.passes, spec.spp))
+        return f.color, f.variance, time.perf_counter() - t0
+    # accumulate: running mean / sum of squares of a 1-spp pt sequence at this camera
+    r = Renderer(sc, rc.model_copy(update={"spp": 1}))
+    s1 = s2 = None
+    for _ in range(spec.spp):
+        c = r.render_frame().color.double()
+        s1, s2 = (c, c * c) if s1 is None else (s1 + c, s2 + c * c)
+    n = spec.spp
+    mean = s1 / n
+    var = ((s2 / n - mean * mean).clamp_min(0) * n / max(n - 1, 1) / n) if n > 1 else torch.full_like(mean, float("nan"))
+    return mean.float(), var.float(), time.perf_counter() - t0
+
+
+def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Callable[[dict], None] | None = None) -> dict:
+    """Render the missing frames of one (scene, path) unit, all seeds and methods. Returns counts.
+
+    Every written frame's record is passed to ``on_frame`` (progress bars).
+    """
+    from .io import atomic_write, write_exr
+    from .jobs import git_revision, load_job_scene
+    from .metrics import mse, relmse
+    from .render import Renderer
+
+    t_unit = time.perf_counter()
+    entry = cfg.scene_entries()[scene_index]
+    methods = cfg.method_configs()
+    unit_hash = _sha(_unit_definition(cfg, scene_index, path_index))
+    frames = cfg.camera.frames
+    todo: dict[int, list[int]] = {}
+    for s in cfg.seeds:
+        missing = [f for f in range(frames) if not _complete(_frame_paths(cfg, scene_index, path_index, s, f)[1],
+                                                               _config_hash(unit_hash, s, f))]
+        if missing:
+            todo[s] = missing
+    if not todo:
+        return {"rendered": 0, "skipped": len(cfg.seeds) * frames, "seconds": time.perf_counter() - t_unit}
+    render0 = methods[0][1]
+    scene = load_job_scene(_job_for(cfg, entry, render0))
+    width, height = int(render0.width or scene.camera.width), int(render0.height or scene.camera.height)
+    anim = camera_paths(scene, cfg.camera, scene_index, width, height)[path_index]
+    base_cam = scene.camera.with_resolution(width, height)
+    static_cam = anim is None or cfg.camera.mode == "random" or frames == 1
+    temporal = any(rc.method not in TEMPORAL_FREE_METHODS for _, rc in methods)
+    label = _scene_label(entry)
+    refs: dict[int, tuple] = {}
+    git = git_revision()
+    rendered = 0
+    for seed, missing in todo.items():
+        renderers = [(name, Renderer(scene, rc.model_copy(update={"seed": seed}), animation=anim)) for name, rc in methods]
+        want = set(missing)
+        # Frames before the first missing one are re-rendered (not written) for the temporal state
+        # (temporal methods) or for the previous camera of the motion vectors (pt only).
+        start = 0 if temporal else max(0, min(missing) - 1)
+        for f in range(start, max(missing) + 1):
+            if not temporal and f not in want and f + 1 not in want:
+                continue
+            t0 = time.perf_counter()
+            outs = [(name, r.render_frame(f)) for name, r in renderers]
+            if f not in want:
+                continue
+            cam = renderers[0][1].camera
+            rkey = 0 if static_cam else f
+            if cfg.reference.kind != "none" and rkey not in refs:
+                refs[rkey] = _reference(scene, cam, cfg, render0)
+            ref, var, ref_s = refs.get(rkey, (None, None, 0.0))
+            # ---- The frame's EXR: methods, reference, buffers --------------------------------
+            first = outs[0][1]
+            layers = {"color": first.color, **{name: fr.color for name, fr in outs}}
+            if ref is not None:
+                layers["reference"] = ref
+            layers.update(first.aovs)
+            if var is not None and cfg.reference.variance:
+                layers["variance"] = var
+            exr, rec_path = _frame_paths(cfg, scene_index, path_index, seed, f)
+            chash = _config_hash(unit_hash, seed, f)
+            meta = {"torch_restcv.config_hash": chash, "torch_restcv.frame": f, "torch_restcv.seed": seed,
+                    "torch_restcv.methods": [n for n, _ in outs]}
+            files = [write_exr(exr, layers, half=cfg.output.half, metadata=meta)]
+            if cfg.output.oidn_files:
+                files += _write_oidn(cfg, label, path_index, seed, f, outs, ref)
+            record = {
+                "id": f"{label}/path_{path_index:03d}/seed_{seed}/frame_{f:04d}", "scene": label, "scene_index": scene_index,
+                "path": path_index, "seed": seed, "frame": f, "config_hash": chash, "unit_hash": unit_hash,
+                "seeds": {"render": seed, "reference": cfg.reference.seed if ref is not None else None,
+                          "camera": [cfg.camera.seed, scene_index, path_index]},
+                "width": width, "height": height, "methods": [n for n, _ in outs],
+                "spp": {n: int(fr.stats.get("spp", 1)) for n, fr in outs},
+                "camera": cam.to_world.double().cpu().tolist(), "fov": cam.fov,
+                "timings": {**{n: float(fr.stats["time.total"]) for n, fr in outs}, "reference": ref_s,
+                            "frame": time.perf_counter() - t0},
+                "nonfinite": {n: int(sum(fr.stats["nonfinite"].values())) for n, fr in outs},
+                "error": ({n: {"relmse": relmse(fr.color, ref), "mse": mse(fr.color, ref)} for n, fr in outs}
+                          if ref is not None else None),
+                "layers": sorted(layers), "files": [str(p) for p in files], "git": git,
+            }
+            text = json.dumps(record, sort_keys=True)
+            atomic_write(rec_path, lambda tmp: Path(tmp).write_text(text))   # last: marks the frame complete
+            rendered += 1
+            if on_frame is not None:
+                on_frame(record)
+    skipped = len(cfg.seeds) * frames - rendered
+    return {"rendered": rendered, "skipped": skipped, "seconds": time.perf_counter() - t_unit}
+
+
+def _write_oidn(cfg, label, path_index, seed, frame, outs, ref) -> list[Path]:
+    """OIDN training-set files (``<name>_<spp>spp.hdr.exr`` / ``.alb.exr`` / ``.nrm.exr``, ``<name>_ref.hdr.exr``) per method."""
+    from .io import write_exr
+
+    stem = f"{label}_p{path_index:03d}_s{seed}_f{frame:04d}"
+    files = []
+    for name, fr in outs:
+        d = Path(cfg.output.dir) / "oidn" / name
+        spp = int(fr.stats.get("spp", 1))
+        files.append(write_exr(d / f"{stem}_{spp:04d}spp.hdr.exr", {"color": fr.color}, half=cfg.output.half))
+        if "albedo" in fr.aovs:
+            files.append(write_exr(d / f"{stem}_{spp:04d}spp.alb.exr", {"color": fr.aovs["albedo"]}, half=cfg.output.half))
+        if "normal" in fr.aovs:
+            files.append(write_exr(d / f"{stem}_{spp:04d}spp.nrm.exr", {"color": fr.aovs["normal"]}, half=cfg.output.half))
+        if ref is not None:
+            files.append(write_exr(d / f"{stem}_ref.hdr.exr", {"color": ref}, half=cfg.output.half))
+    return files
+
+
+def _ray_unit(cfg_data: dict, scene_index: int, path_index: int, threads: int) -> dict:
+    """Ray task body: one unit, from the plain config dict (re-validated in the worker)."""
+    torch.set_num_threads(max(1, threads))
+    cfg = parse_config(cfg_data, source="<dataset>", model=DatasetConfig)
+    return run_unit(cfg, scene_index, path_index)
+
+
+def _run_on_ray(cfg: DatasetConfig, units, address: str, bar) -> list[dict]:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--ray-address: ray is not installed (pip install torch_restcv[distributed])") from None
+    if not ray.is_initialized():
+        ray.init(address=None if address == "local" else address, ignore_reinit_error=True, log_to_driver=False)
+    num_gpus = cfg.ray.num_gpus
+    if num_gpus is None:
+        num_gpus = 1.0 if torch.device(cfg.method_configs()[0][1].device).type == "cuda" else 0.0
+    task = ray.remote(num_cpus=cfg.ray.num_cpus, num_gpus=num_gpus)(_ray_unit)
+    data = cfg.model_dump(mode="json")
+    pending = {task.remote(data, si, p, int(math.ceil(cfg.ray.num_cpus))): (si, p) for si, p in units}
+    results = []
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        for ref in done:
+            pending.pop(ref)
+            res = ray.get(ref)
+            results.append(res)
+            bar.update(res["rendered"])
+    return results
+
+
+def run_dataset(config: str | Path | dict | DatasetConfig, overrides: list[str] | None = None,
+                ray_address: str | None = None, progress: bool = True) -> dict:
+    """Run a dataset job (see the module docstring); returns the summary (also ``summary.json``).
+
+    Args:
+        config: a config file, a dict, or a validated :class:`DatasetConfig`.
+        overrides: ``key=value`` strings (``camera.frames=4``).
+        ray_address: None: render here; ``local``: start (or join the already initialised) local
+            Ray; ``auto`` / ``HOST:PORT``: connect to that cluster.
+        progress: tqdm bar (frames, frames/s, ETA) and a closing summary line.
+
+    Returns:
+        ``{"frames", "rendered", "skipped", "seconds", "frames_per_second", "manifest", ...}``.
+    """
+    from tqdm import tqdm
+
+    from .io import atomic_write
+    from .jobs import git_revision
+
+    cfg = config if isinstance(config, DatasetConfig) else load_dataset_config(config, overrides)
+    out = Path(cfg.output.dir)
+    t0 = time.perf_counter()
+    plan = expected_frames(cfg)
+    todo = sum(not _complete(rec, h) for *_, rec, h in plan)
+    units = [(si, p) for si in range(len(cfg.scenes)) for p in range(cfg.camera.count)]
+    import yaml
+
+    resolved = {**cfg.model_dump(mode="json"), "_run": {"git": git_revision(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                                                         "ray_address": ray_address}}
+    text = yaml.safe_dump(resolved, sort_keys=False)
+    atomic_write(out / "dataset.yaml", lambda tmp: Path(tmp).write_text(text))
+    with tqdm(total=todo, desc="dataset", unit="frame", disable=not progress or todo == 0) as bar:
+        if ray_address:
+            results = _run_on_ray(cfg, units, ray_address, bar)
+        else:
+            results = [run_unit(cfg, si, p, on_frame=lambda rec: bar.update(1)) for si, p in units]
+    seconds = time.perf_counter() - t0
+    # ---- Manifest: every complete frame's record, in plan order (rebuilt each run, atomically) ----
+    lines, missing = [], 0
+    for *_, rec, h in plan:
+        if _complete(rec, h):
+            lines.append(json.dumps(json.loads(rec.read_text()), sort_keys=True))
+        else:
+            missing += 1
+    body = "".join(line + "\n" for line in lines)
+    atomic_write(out / "manifest.jsonl", lambda tmp: Path(tmp).write_text(body))
+    rendered = sum(r["rendered"] for r in results)
+    summary = {"frames": len(plan), "complete": len(lines), "missing": missing, "rendered": rendered,
+               "skipped": len(plan) - todo, "seconds": seconds, "frames_per_second": rendered / max(seconds, 1e-9),
+               "units": len(units), "ray_address": ray_address, "manifest": str(out / "manifest.jsonl")}
+    stext = json.dumps(summary, indent=1)
+    atomic_write(out / "summary.json", lambda tmp: Path(tmp).write_text(stext))
+    if progress:
+        print(f"dataset: {rendered} frame(s) rendered, {summary['skipped']} skipped, {len(plan)} in the job, "
+              f"{seconds:.1f} s ({summary['frames_per_second']:.2f} frames/s) -> {summary['manifest']}")
+    return summary
