@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from ..accel import Hit, offset_ray_origin
-from ..numerics import GuardStats, finite_or_zero
+from ..numerics import GuardStats, finite_or_zero, jacobian_valid
 from ..sampling import Dim, Sampler, coordinate_system, to_local, to_world
 from ..sampling.lights import connect_to_light
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
@@ -130,9 +130,7 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
         f[r], jac[r], ok[r] = fr, torch.ones_like(fr[:, 0]), gr
 
     # ---- Guards: J <= 0 / non-finite, integrand non-finite, Jacobian-ratio rejection -------------
-    ok = ok & torch.isfinite(jac) & (jac > 0) & torch.isfinite(f).all(-1)
-    if rule.jacobian_reject is not None:
-        ok = ok & (torch.maximum(jac, 1.0 / jac.clamp_min(1e-30)) <= 1.0 + rule.jacobian_reject)
+    ok = ok & jacobian_valid(jac, rule.jacobian_reject) & torch.isfinite(f).all(-1)
     if guards is not None:
         guards.add("shift.nonfinite", (~torch.isfinite(f).all(-1) | ~torch.isfinite(jac)).sum())
     f = torch.where(ok.unsqueeze(-1), finite_or_zero(f), torch.zeros_like(f))
