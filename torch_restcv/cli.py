@@ -86,6 +86,21 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from .bench import QUICK_CONFIG, run_bench
+
+    if args.config is None and not args.quick:
+        raise ConfigError("bench: expected a CONFIG file (or --quick for the smoke preset configs/bench/quick.yaml)")
+    config = args.config or QUICK_CONFIG
+    r = run_bench(config, overrides=args.set, quick=args.quick and args.config is not None, out_dir=args.out,
+                  mitsuba=False if args.no_mitsuba else None, quiet=args.quiet,
+                  metrics=["relmse", "mse", "flip", "psnr"] + (["ssim"] if args.ssim else []))
+    if not args.quiet:
+        print(Path(r["files"]["equal_time_md"]).read_text())
+        print(f"results: {r['out_dir']} (report.md, results.json, *.csv, plots/, strips/)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torch-restcv", description="ReSTIR / ReSTCV renderer in PyTorch with Embree ray queries.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -110,6 +125,17 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("scene", help="scene file")
     sp.add_argument("--param", action="append", metavar="NAME=VALUE", help="XML <default> substitution")
     sp.set_defaults(fn=cmd_info)
+    help_ = ("Benchmark scenes x methods x settings: per-stage times, rays, Embree share, memory, error against a cached "
+             "reference, equal-time tables, Mitsuba 3 baseline, scaling (configs/bench/).")
+    sp = sub.add_parser("bench", help=help_, description=help_)
+    sp.add_argument("config", nargs="?", default=None, help="bench YAML (configs/bench/*.yaml); optional with --quick")
+    sp.add_argument("--quick", action="store_true", help="smoke size (< 5 min on 2 cores): the config's quick caps, or configs/bench/quick.yaml")
+    sp.add_argument("--out", default=None, metavar="DIR", help="results folder (default: bench_out/<config-stem>-<timestamp>/)")
+    sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a bench field, e.g. defaults.resolution=32")
+    sp.add_argument("--no-mitsuba", action="store_true", help="skip the Mitsuba 3 baseline")
+    sp.add_argument("--ssim", action="store_true", help="also compute SSIM")
+    sp.add_argument("-q", "--quiet", action="store_true", help="no progress lines or summary")
+    sp.set_defaults(fn=cmd_bench)
     return p
 
 

@@ -1,10 +1,14 @@
-"""Image error metrics against a reference. Inputs (H, W, 3) tensors or arrays, linear radiance."""
+"""Image error metrics against a reference. Inputs (H, W, 3) tensors or arrays, linear radiance.
+
+``mse``, ``relmse`` and ``psnr`` are plain means; ``flip`` is NVIDIA's HDR-FLIP (package
+``flip-evaluator``, arrays in, no files); ``ssim`` is kornia's SSIM on the clamped [0, 1] image.
+"""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-__all__ = ["mse", "relmse", "psnr"]
+__all__ = ["mse", "relmse", "psnr", "flip", "ssim"]
 
 
 def _t(x) -> torch.Tensor:
@@ -28,3 +32,44 @@ def psnr(img, ref, peak: float = 1.0) -> float:
     a, b = _t(img).clamp(0, peak), _t(ref).clamp(0, peak)
     m = float(((a - b) ** 2).mean())
     return float("inf") if m == 0 else 10.0 * float(np.log10(peak * peak / m))
+
+
+def _hwc3(x, name: str) -> np.ndarray:
+    a = _t(x).float().numpy()
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"{name}: expected an image of shape (H, W, 3), got {tuple(a.shape)}")
+    return a
+
+
+def flip(img, ref, ppd: float | None = None) -> float:
+    """Mean HDR-FLIP error of ``img`` against ``ref`` (0: identical; Andersson et al. 2021).
+
+    HDR-FLIP tone maps both images at a range of exposures chosen from ``ref`` and keeps the worst
+    LDR-FLIP per pixel, so it needs non-negative finite input: non-finite values count as 0 and
+    negatives (possible in control-variate estimates) are clamped to 0 here.
+
+    Args:
+        img, ref: (H, W, 3) linear radiance.
+        ppd: pixels per degree of visual angle (default: FLIP's 67, a 0.7 m viewing distance).
+    """
+    a, b = _hwc3(img, "img"), _hwc3(ref, "ref")
+    if a.shape != b.shape:
+        raise ValueError(f"flip: img {a.shape} and ref {b.shape} differ in shape")
+    import flip_evaluator
+
+    def clean(x):
+        return np.ascontiguousarray(np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None), dtype=np.float32)
+
+    params = {} if ppd is None else {"ppd": float(ppd)}
+    _, mean, _ = flip_evaluator.evaluate(clean(b), clean(a), "HDR", applyMagma=False, computeMeanError=True,
+                                         parameters=params)
+    return float(mean)
+
+
+def ssim(img, ref, window: int = 7) -> float:
+    """Mean SSIM of the images clamped to [0, 1] (1: identical), kornia's Gaussian-window SSIM."""
+    import kornia
+
+    a = _t(img).float().clamp(0, 1).nan_to_num(0.0).permute(2, 0, 1)[None]
+    b = _t(ref).float().clamp(0, 1).nan_to_num(0.0).permute(2, 0, 1)[None]
+    return float(kornia.metrics.ssim(a, b, window).mean())

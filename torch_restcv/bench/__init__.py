@@ -1,0 +1,26 @@
+"""The benchmark suite: ``torch-restcv bench CONFIG`` (configs/bench/*.yaml).
+
+For each scene x method x setting it renders a warm-up and then a measured sequence and records,
+per frame, the wall time of each stage and in total, rays traced, the share of time inside Embree,
+peak memory and the error against a converged, cached reference (relMSE, MSE, HDR-FLIP, PSNR,
+optionally SSIM). From these it builds the equal-time comparison (each reuse method's error
+against the error ``pt`` reaches in the same time), runs Mitsuba 3's path tracer on the same scene
+as an external baseline, and sweeps frame time against resolution, triangle count and emitter
+count (log-log slopes). Outputs: ``results.json``, CSV, markdown and PNG plots / image strips.
+
+    from torch_restcv.bench import run_bench
+    results = run_bench("configs/bench/quick.yaml", out_dir="bench_out/quick")
+
+Modules: ``config`` (the YAML schema), ``measure`` (one series: timings, memory, errors),
+``references`` (the on-disk reference cache), ``mitsuba`` (the external baseline), ``run``
+(entries, Mitsuba rows, scaling sweeps), ``report`` (files).
+"""
+from .config import BenchConfig, load_bench_config
+from .run import run_bench
+
+__all__ = ["BenchConfig", "load_bench_config", "run_bench", "QUICK_CONFIG"]
+
+from pathlib import Path as _Path
+
+QUICK_CONFIG = _Path(__file__).resolve().parents[2] / "configs" / "bench" / "quick.yaml"
+"""The ``--quick`` preset used when ``torch-restcv bench --quick`` is given no CONFIG."""

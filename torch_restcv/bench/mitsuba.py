@@ -1,0 +1,105 @@
+"""The external baseline: Mitsuba 3's ``path`` integrator on the same scene, resolution, spp and max_depth.
+
+``llvm_ad_rgb`` is used where it loads (it needs Debian's ``libllvm19``), else ``scalar_rgb``; the
+variant is recorded beside every time. File scenes load with ``mi.load_file(path, resx, resy, spp)``;
+built-in scenes with ``mi.load_dict`` of :func:`~torch_restcv.scene.builtin.cornell_box_dict` (its
+``to_world`` lists become ``mi.ScalarTransform4f``). The first render of a scene (LLVM JIT
+compilation, kernel caches) is not timed; each timed render forces evaluation of the image.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["mitsuba_variant", "to_mitsuba_dict", "load_mitsuba_scene", "MitsubaBaseline"]
+
+_VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
+
+
+def mitsuba_variant(requested: str | None = None):
+    """Import Mitsuba and set the first variant that loads: ``(mi, variant)``; raises RuntimeError (why) if none."""
+    try:
+        import mitsuba as mi
+    except ImportError as e:
+        raise RuntimeError(f"mitsuba is not installed ({e})") from None
+    errors = []
+    for v in ([requested] if requested else _VARIANTS):
+        try:
+            mi.set_variant(v)
+            return mi, v
+        except Exception as e:  # noqa: BLE001 - any failure to load a variant means: try the next
+            errors.append(f"{v}: {e}")
+    raise RuntimeError("no usable Mitsuba variant (" + "; ".join(errors) + ")")
+
+
+def to_mitsuba_dict(d: Any, mi) -> Any:
+    """Recursively turn every ``to_world`` nested 4x4 list of a scene dict into ``mi.ScalarTransform4f``."""
+    if isinstance(d, dict):
+        return {k: (mi.ScalarTransform4f(v) if k == "to_world" and isinstance(v, list) else to_mitsuba_dict(v, mi))
+                for k, v in d.items()}
+    return d
+
+
+def load_mitsuba_scene(mi, scene: str, scene_file: Path | None, scene_params: dict, width: int, height: int,
+                       spp: int, max_depth: int):
+    """A Mitsuba scene for a bench entry: ``builtin:cornell_box[:variant]`` or an XML file."""
+    if scene_file is None:
+        from ..scene.builtin import cornell_box_dict
+
+        parts = scene.split(":")
+        variant = parts[2] if len(parts) > 2 else "diffuse"
+        return mi.load_dict(to_mitsuba_dict(cornell_box_dict(variant, width, height, max_depth), mi))
+    if Path(scene_file).suffix.lower() != ".xml":
+        raise RuntimeError(f"{scene_file}: Mitsuba loads XML scenes only")
+    params = {k: v for k, v in scene_params.items() if k not in ("resx", "resy", "spp")}
+    return mi.load_file(str(scene_file), resx=width, resy=height, spp=spp, **params)
+
+
+class MitsubaBaseline:
+    """Times Mitsuba renders of one scene; keeps the loaded scene per spp (the film's sampler holds spp)."""
+
+    def __init__(self, mi, variant: str, scene: str, scene_file: Path | None, scene_params: dict,
+                 width: int, height: int, max_depth: int):
+        self.mi, self.variant = mi, variant
+        self.args = (scene, scene_file, scene_params, width, height)
+        self.max_depth = max_depth
+        self.integrator = mi.load_dict({"type": "path", "max_depth": int(max_depth)})
+        self._scenes: dict[int, Any] = {}
+
+    def _scene(self, spp: int):
+        if spp not in self._scenes:
+            scene, scene_file, params, w, h = self.args
+            self._scenes[spp] = load_mitsuba_scene(self.mi, scene, scene_file, params, w, h, spp, self.max_depth)
+        return self._scenes[spp]
+
+    def render(self, spp: int, seed: int) -> tuple[np.ndarray, float]:
+        """One render: ((H, W, 3) float32 linear RGB, seconds including forcing the result)."""
+        ms = self._scene(spp)
+        t0 = time.perf_counter()
+        img = self.mi.render(ms, integrator=self.integrator, spp=int(spp), seed=int(seed))
+        arr = np.array(img, dtype=np.float32)  # forces evaluation (LLVM: the kernel runs here)
+        dt = time.perf_counter() - t0
+        return arr[..., :3], dt
+
+    def timed(self, spp: int, repeats: int, seed0: int = 1) -> tuple[list[np.ndarray], list[float]]:
+        """One untimed warm-up render, then ``repeats`` timed ones with seeds seed0, seed0 + 1, ..."""
+        self.render(spp, seed=0)
+        imgs, times = [], []
+        for i in range(repeats):
+            a, dt = self.render(spp, seed=seed0 + i)
+            imgs.append(a)
+            times.append(dt)
+        return imgs, times
+
+    def reference(self, spp: int, seed: int = 1 << 20, chunk: int = 256) -> np.ndarray:
+        """A converged Mitsuba image: the mean of renders of ``chunk`` spp with distinct seeds."""
+        passes = max(1, -(-int(spp) // chunk))
+        per = max(1, int(spp) // passes)
+        acc = None
+        for i in range(passes):
+            a, _ = self.render(per, seed=seed + i)
+            acc = a.astype(np.float64) if acc is None else acc + a
+        return (acc / passes).astype(np.float32)

@@ -1,0 +1,284 @@
+"""Bench outputs: ``results.json``, ``series.csv``, ``equal_time.csv``, ``report.md``, PNG plots and strips.
+
+Every file is written atomically. Plots use matplotlib's Agg backend (no display needed):
+``plots/<scene>_error_vs_time.png`` (relMSE and FLIP against ms/frame, log-log: a curve for pt over
+its spp, a point per reuse method, Mitsuba's curve), ``plots/scaling_<sweep>.png`` and
+``strips/<scene>.png`` (the same crop of each method's last frame beside the reference, tone mapped).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["write_outputs", "markdown_report", "equal_time_markdown"]
+
+
+def _atomic_text(path: Path, text: str) -> Path:
+    from ..io import atomic_write
+
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def _f(x, fmt: str = ".3g") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return format(x, fmt)
+
+
+def _series_rows(results: dict) -> list[dict]:
+    metrics = results["metrics"]
+    rows = []
+    for e in results["entries"]:
+        for s in e["series"]:
+            row = {"scene": e["scene"], "label": s["label"], "method": s["method"], "spp": s["spp"],
+                   "width": s["width"], "height": s["height"], "max_depth": s["max_depth"], "frames": s["frames"],
+                   "warmup": s["warmup"], "ms_median": s["ms"]["median"], "ms_min": s["ms"]["min"],
+                   "ms_max": s["ms"]["max"], "ms_iqr": s["ms"]["iqr"], "rays": s["rays"], "mrays_per_s": s["mrays_per_s"],
+                   "embree_share": s["embree_share"], "peak_mb": s["peak_mb"], "nonfinite": s["nonfinite"]}
+            row.update({m: s.get(m) for m in metrics})
+            row.update({f"stage_{k}_ms": v for k, v in s["stages_ms"].items()})
+            rows.append(row)
+    return rows
+
+
+def _csv(rows: list[dict]) -> str:
+    cols: list[str] = []
+    for r in rows:
+        cols += [k for k in r if k not in cols]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: r.get(k, "") for k in cols})
+    return buf.getvalue()
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def markdown_report(results: dict) -> str:
+    """The run as markdown: machine, per-series timings and errors, equal-time, Mitsuba and scaling tables."""
+    m = results["machine"]
+    out = [f"# Bench `{results['name']}`" + (" (--quick)" if results.get("quick") else ""), ""]
+    if results.get("description"):
+        out += [results["description"], ""]
+    out += [f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads), "
+            f"Mitsuba {m.get('mitsuba') or '-'}, git {(m.get('git') or '?')[:10]}, {m['time']}; "
+            f"{results['seconds']:.0f} s in all; reference cache {results['reference_cache']['hits']} hit(s), "
+            f"{results['reference_cache']['misses']} miss(es).", ""]
+    for e in results["entries"]:
+        out += [f"## {e['scene']} ({e['width']}x{e['height']}, max_depth {e['max_depth']}, {e['triangles']} triangles, "
+                f"{e['frames']} frames after {e['warmup']} warm-up, reference {e['reference'].get('spp')} spp)", ""]
+        stage_names = sorted({k for s in e["series"] for k in s["stages_ms"]})
+        hdr = ["method", "spp", "ms/frame (median)", "spread (min-max)"] + [f"{k} ms" for k in stage_names] + [
+            "Mrays", "Embree", "peak MB", "relMSE", "MSE", "FLIP"]
+        rows = []
+        for s in e["series"]:
+            rows.append([s["label"], str(s["spp"]), _f(s["ms"]["median"], ".1f"),
+                         f"{s['ms']['min']:.1f}-{s['ms']['max']:.1f}"]
+                        + [_f(s["stages_ms"].get(k), ".1f") for k in stage_names]
+                        + [_f(s["rays"] / 1e6, ".3f"), f"{100 * s['embree_share']:.0f}%", _f(s["peak_mb"], ".0f"),
+                           _f(s.get("relmse"), ".4g"), _f(s.get("mse"), ".4g"), _f(s.get("flip"), ".4f")])
+        out += [_table(hdr, rows), ""]
+        if e["equal_time"]:
+            out += ["Equal time (pt's relMSE at the method's ms/frame: log-log interpolation over pt's spp curve; "
+                    "ratio > 1: the method wins; * extrapolated):", ""]
+            rows = [[r["label"], _f(r["ms"], ".1f"), _f(r["relmse"], ".4g"), _f(r["pt_relmse"], ".4g") + ("*" if r["extrapolated"] else ""),
+                     _f(r["ratio"], ".2f") + "x" if r["ratio"] else "-", _f(r.get("flip"), ".4f"),
+                     _f(r["vs_restir_pt"], ".2f") + "x" if r["vs_restir_pt"] else "-"] for r in e["equal_time"]]
+            out += [_table(["method", "ms/frame", "relMSE", "pt relMSE @ same time", "ratio", "FLIP",
+                            "ms / restir_pt ms"], rows), ""]
+        mi = e.get("mitsuba")
+        if mi:
+            if "skipped" in mi:
+                out += [f"Mitsuba baseline skipped: {mi['skipped']}", ""]
+            else:
+                out += [f"Mitsuba 3 {mi.get('version')} `{mi['variant']}` path tracer, same scene, resolution, spp, "
+                        f"max_depth (median of timed renders after a warm-up; its error against a "
+                        f"{mi['reference']} pixel-integrated reference; speed ratio = Mitsuba ms / ours, > 1: we are faster):", ""]
+                rows = [[str(r["spp"]), _f(r["ours_ms"], ".1f"), _f(r["mitsuba_ms"], ".1f"), _f(r["speed_ratio"], ".2f") + "x" if r["speed_ratio"] else "-",
+                         _f(r.get("ours_relmse"), ".4g"), _f(r.get("mitsuba_relmse"), ".4g"),
+                         _f(r.get("ours_flip"), ".4f"), _f(r.get("mitsuba_flip"), ".4f")] for r in mi["rows"]]
+                out += [_table(["spp", "ours ms", "Mitsuba ms", "speed ratio", "ours relMSE", "Mitsuba relMSE",
+                                "ours FLIP", "Mitsuba FLIP"], rows), ""]
+    sc = results.get("scaling")
+    if sc:
+        out += ["## Scaling", ""]
+        for key, part in sc.items():
+            x = part["x"]
+            rows = [[p["label"], str(p[x]), p.get("scene", ""), f"{p['width']}x{p['height']}", _f(p["ms"], ".1f"),
+                     _f(p["rays"] / 1e6, ".3f"), f"{100 * p['embree_share']:.0f}%"] for p in part["points"]]
+            slopes = ", ".join(f"{k}: {_f(v, '.2f')}" for k, v in part["slope"].items())
+            out += [f"### ms/frame vs {x} (log-log slope: {slopes})", "",
+                    _table(["method", x, "scene", "size", "ms/frame", "Mrays", "Embree"], rows), ""]
+    return "\n".join(out) + "\n"
+
+
+def equal_time_markdown(results: dict) -> str:
+    """One table over all entries: ms/frame and relMSE of each reuse method, pt's relMSE at that time, ratio."""
+    rows = []
+    for e in results["entries"]:
+        for r in e["equal_time"]:
+            rows.append([e["scene"], f"{e['width']}x{e['height']}", r["label"], _f(r["ms"], ".1f"), _f(r["relmse"], ".4g"),
+                         _f(r["pt_relmse"], ".4g") + ("*" if r["extrapolated"] else ""),
+                         (_f(r["ratio"], ".2f") + "x") if r["ratio"] else "-", _f(r.get("flip"), ".4f"),
+                         (_f(r["vs_restir_pt"], ".2f") + "x") if r["vs_restir_pt"] else "-"])
+    m = results["machine"]
+    head = (f"Equal-time comparison, `{results['name']}`: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
+            f"git {(m.get('git') or '?')[:10]}. pt relMSE @ same time: log-log interpolation over pt's spp curve "
+            f"(* extrapolated); ratio = pt relMSE / method relMSE (> 1: the method wins at equal time).\n\n")
+    return head + _table(["scene", "size", "method", "ms/frame", "relMSE", "pt relMSE @ same time", "ratio", "FLIP",
+                          "ms / restir_pt ms"], rows) + "\n"
+
+
+def _plot_error_vs_time(e: dict, path: Path, metrics: list[str]) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ms = [k for k in ("relmse", "flip") if k in metrics]
+    fig, axes = plt.subplots(1, len(ms), figsize=(5.5 * len(ms), 4.2), squeeze=False)
+    for ax, metric in zip(axes[0], ms):
+        labels = []
+        for s in e["series"]:
+            if s["label"] not in labels:
+                labels.append(s["label"])
+        for lab in labels:
+            ss = sorted((s for s in e["series"] if s["label"] == lab), key=lambda s: s["ms"]["median"])
+            x, y = [s["ms"]["median"] for s in ss], [s[metric] for s in ss]
+            if len(ss) > 1:
+                ax.plot(x, y, "o-", label=lab)
+                for s in ss:
+                    ax.annotate(f"{s['spp']}", (s["ms"]["median"], s[metric]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+            else:
+                ax.plot(x, y, "s", markersize=7, label=lab)
+        mi = e.get("mitsuba") or {}
+        if mi.get("rows") and all(f"mitsuba_{metric}" in r for r in mi["rows"]):
+            ax.plot([r["mitsuba_ms"] for r in mi["rows"]], [r[f"mitsuba_{metric}"] for r in mi["rows"]], "x--",
+                    color="gray", label=f"Mitsuba {mi['variant']}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("ms / frame")
+        ax.set_ylabel(metric)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.set_title(f"{e['scene']} {e['width']}x{e['height']}: {metric} vs time")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    from ..io import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def _plot_scaling(key: str, part: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    x = part["x"]
+    for lab in sorted({p["label"] for p in part["points"]}):
+        ps = sorted((p for p in part["points"] if p["label"] == lab), key=lambda p: p[x])
+        ax.plot([p[x] for p in ps], [p["ms"] for p in ps], "o-", label=f"{lab} (slope {_f(part['slope'].get(lab), '.2f')})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(x)
+    ax.set_ylabel("ms / frame")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"scaling: {key}")
+    fig.tight_layout()
+    from ..io import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def _strip(e: dict, images: dict[str, torch.Tensor], path: Path) -> Path:
+    """Crops of each method's last frame and of the reference, tone mapped (exposure from the reference)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..io import atomic_path, tonemap
+
+    x, y, cw, ch = e["crop"]
+    ref = images["reference"]
+    # One exposure for the whole strip: the reference's 99th luminance percentile maps to 2 (ACES -> ~0.9).
+    lum = (ref[..., :3].float() @ torch.tensor([0.2126, 0.7152, 0.0722])).flatten()
+    p99 = float(torch.quantile(lum[torch.isfinite(lum)], 0.99)) if lum.numel() else 1.0
+    exposure = math.log2(2.0 / max(p99, 1e-6))
+    names = ["reference"] + [k for k in images if k != "reference"]
+    fig, axes = plt.subplots(1, len(names), figsize=(1.9 * len(names), 2.3), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        img = images[name][y:y + ch, x:x + cw]
+        ax.imshow(tonemap(img, exposure=exposure, method="aces"), interpolation="nearest")
+        ax.set_title(name, fontsize=7)
+        ax.axis("off")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def write_outputs(results: dict, images: dict[str, dict[str, torch.Tensor]], out: Path) -> dict[str, Any]:
+    """Write every output of a run into ``out``; returns {kind: path or list of paths}."""
+    files: dict[str, Any] = {}
+    rows = _series_rows(results)
+    files["series_csv"] = str(_atomic_text(out / "series.csv", _csv(rows)))
+    eq = [r for e in results["entries"] for r in e["equal_time"]]
+    files["equal_time_csv"] = str(_atomic_text(out / "equal_time.csv", _csv(eq) if eq else ""))
+    files["equal_time_md"] = str(_atomic_text(out / "equal_time.md", equal_time_markdown(results)))
+    mi_rows = [{"scene": e["scene"], "variant": e["mitsuba"].get("variant"),
+                **{k: v for k, v in r.items() if k != "mitsuba_ms_all"}}
+               for e in results["entries"] if e.get("mitsuba") and "rows" in e["mitsuba"] for r in e["mitsuba"]["rows"]]
+    if mi_rows:
+        files["mitsuba_csv"] = str(_atomic_text(out / "mitsuba.csv", _csv(mi_rows)))
+    if results.get("scaling"):
+        sc_rows = [{"sweep": k, **{kk: vv for kk, vv in p.items() if kk != "stages_ms"}, "slope": part["slope"].get(p["label"])}
+                   for k, part in results["scaling"].items() for p in part["points"]]
+        files["scaling_csv"] = str(_atomic_text(out / "scaling.csv", _csv(sc_rows)))
+    plots, strips = [], []
+    for e in results["entries"]:
+        plots.append(str(_plot_error_vs_time(e, out / "plots" / f"{_safe(e['scene'])}_error_vs_time.png", results["metrics"])))
+        strips.append(str(_strip(e, images[e["scene"]], out / "strips" / f"{_safe(e['scene'])}.png")))
+    for k, part in (results.get("scaling") or {}).items():
+        if part["points"]:
+            plots.append(str(_plot_scaling(k, part, out / "plots" / f"scaling_{k}.png")))
+    files["plots"], files["strips"] = plots, strips
+    files["report_md"] = str(out / "report.md")
+    files["results_json"] = str(out / "results.json")
+    results["files"] = files
+    _atomic_text(out / "report.md", markdown_report(results))
+    _atomic_text(out / "results.json", json.dumps(results, indent=1, default=_json_default))
+    return files
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, Path):
+        return str(x)
+    return str(x)
