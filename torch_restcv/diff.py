@@ -1,0 +1,362 @@
+"""Differentiable shading of a fixed set of paths, and the spatial CV merge as a pure function.
+
+The renderer itself is not differentiable: sampling decisions (directions, light picks, Russian
+roulette, resampling) are discrete, and Embree answers ray queries on the host. What *is* smooth,
+once the paths are fixed, is their shading. This module separates the two, like Mitsuba's
+detached sampling:
+
+1. :func:`trace_paths` traces the paths of a ``pt`` frame with the normal machinery (the
+   Renderer's scene context, the same counter-based random numbers, the same decisions as
+   :class:`~torch_restcv.integrators.PathTracer`), all detached, and records every contribution
+   event: an emitter hit or an NEE connection (or an environment miss). Each event keeps its
+   pixel, the material ids of the diffuse vertices before it (and at it, for NEE), the emitter it
+   reached, and a detached factor with everything else (cosines, pdfs, MIS weights, RR, the weights
+   of non-differentiable BSDFs).
+2. :meth:`PathRecord.image` evaluates the frame as a differentiable function of a reflectance
+   tensor (M, 3) and an emission tensor (G, 3):
+
+       I(p) = 1/spp * sum_{e in p} factor_e * prod_{v in chain_e} rho[m_v] * Le[emitter_e]
+
+   At the traced parameters this *is* the renderer's ``pt`` image for the same seed and frame
+   (tested to float tolerance), so gradients are those of the real estimator with its paths held.
+3. :func:`spatial_cv_merge` is the spatial control-variate merge of ALGORITHM.md 2.3 as a pure
+   function of the centre weight ``k`` and the albedo-ratio clamp.
+
+Differentiable: reflectances of untextured ``diffuse`` materials (also inside a one-BSDF
+``twosided``); emitted radiance of area emitters, one parameter row per emitting shape with one
+radiance; the CV merge in ``k``, the clamp and all its inputs. Not differentiable (held at their
+traced values, inside ``factor``): other BSDFs' parameters (conductors, plastics, dielectrics),
+textured reflectances, the environment, geometry and the camera (no edge / visibility
+derivatives), and everything that only steers sampling: light-selection and MIS pdfs (they depend
+on emission through the power-proportional light sampler) and the RR survival probabilities.
+Materials at exactly zero reflectance get no gradient (the tracer culls paths through them).
+Gradients are therefore those of the detached estimator: exact for this set of paths, and equal to
+finite differences of the real renderer wherever a parameter change leaves the decisions alone
+(diffuse reflectances without Russian roulette, a uniform scale of one emitter's radiance).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .accel import Hit, offset_ray_origin
+from .cv import albedo_ratio
+from .numerics import GuardStats, finite_or_zero
+from .sampling import Dim, Sampler, coordinate_system, to_local, to_world
+from .sampling.lights import connect_to_light
+
+__all__ = ["PathRecord", "trace_paths", "scene_parameters", "with_parameters", "spatial_cv_merge"]
+
+
+@dataclass
+class PathRecord:
+    """Contribution events of one traced frame. E events, chains of up to D diffuse vertices.
+
+    Shapes:
+        pixel: (E,) int64 linear pixel index.
+        factor: (E, 3) detached float32: everything but reflectances and emission.
+        chain: (E, D) int64 material ids of the differentiable diffuse vertices (-1: none).
+        emitter: (E,) int64 row of the emission parameters (-1: environment, already in factor).
+        reflectance: (M, 3) traced reflectances (0 for materials that are not differentiable).
+        emission: (G, 3) traced radiance per emitter group.
+        differentiable: (M,) bool, the material's reflectance is a parameter.
+        emitter_of_triangle: (T,) int64 group of each triangle (-1: not emissive).
+    """
+
+    pixel: torch.Tensor
+    factor: torch.Tensor
+    chain: torch.Tensor
+    emitter: torch.Tensor
+    reflectance: torch.Tensor
+    emission: torch.Tensor
+    differentiable: torch.Tensor
+    emitter_of_triangle: torch.Tensor
+    width: int
+    height: int
+    spp: int
+
+    def image(self, reflectance: torch.Tensor | None = None, emission: torch.Tensor | None = None) -> torch.Tensor:
+        """The frame (H, W, 3) as a differentiable function of ``reflectance`` (M, 3) and ``emission`` (G, 3).
+
+        Defaults are the traced values. The result takes the parameters' dtype and device; no
+        in-place op touches a tensor autograd needs.
+        """
+        rho = self.reflectance if reflectance is None else reflectance
+        le = self.emission if emission is None else emission
+        M, G = self.reflectance.shape[0], self.emission.shape[0]
+        if rho.shape != (M, 3) or le.shape != (G, 3):
+            raise ValueError(f"PathRecord.image: expected reflectance ({M}, 3) and emission ({G}, 3), "
+                             f"got {tuple(rho.shape)} and {tuple(le.shape)}")
+        dtype = torch.promote_types(rho.dtype, le.dtype)
+        rho, le = rho.to(dtype), le.to(dtype)
+        # Product of the chain's reflectances: a row of ones stands for "no differentiable vertex".
+        rho_ext = torch.cat([rho, torch.ones_like(rho[:1])], 0)
+        chain = torch.where(self.chain < 0, torch.full_like(self.chain, M), self.chain)
+        path_rho = rho_ext[chain].prod(dim=1) if chain.shape[1] else torch.ones(chain.shape[0], 3, dtype=dtype, device=rho.device)
+        le_ext = torch.cat([le, torch.ones_like(le[:1])], 0)
+        e = le_ext[torch.where(self.emitter < 0, torch.full_like(self.emitter, G), self.emitter)]
+        contrib = self.factor.to(dtype) * path_rho * e
+        img = torch.zeros(self.width * self.height, 3, dtype=dtype, device=rho.device).index_add(0, self.pixel, contrib)
+        return (img / self.spp).view(self.height, self.width, 3)
+
+
+def _diffuse_leaf(m: dict) -> dict | None:
+    """The diffuse BSDF dict of a material whose reflectance can be a parameter, else None."""
+    if m.get("type") == "twosided":
+        inner = [v for k, v in m.items() if isinstance(v, dict) and k != "type"]
+        if len(inner) != 1:
+            return None
+        m = inner[0]
+    if m.get("type") != "diffuse":
+        return None
+    refl = m.get("reflectance")
+    if isinstance(refl, dict) and refl.get("type") not in (None, "rgb", "spectrum"):
+        return None  # bitmap textures stay fixed
+    return m
+
+
+def _rgb(value) -> list[float]:
+    if value is None:
+        return [0.5, 0.5, 0.5]   # Mitsuba's default reflectance
+    if isinstance(value, dict):
+        value = value.get("value", 0.5)
+    if isinstance(value, (int, float)):
+        return [float(value)] * 3
+    v = [float(x) for x in value]
+    return v * 3 if len(v) == 1 else v
+
+
+def scene_parameters(scene, device="cpu") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(reflectance (M, 3), differentiable (M,) bool, emission (G, 3), emitter_of_triangle (T,)) of ``scene``.
+
+    Emitter groups are the distinct (shape, radiance) pairs of the emissive triangles.
+    """
+    rho, diff = [], []
+    for m in scene.materials:
+        leaf = _diffuse_leaf(m)
+        diff.append(leaf is not None)
+        rho.append(_rgb(leaf.get("reflectance")) if leaf is not None else [0.0, 0.0, 0.0])
+    em = scene.emission.to(device, torch.float32)
+    emissive = em.amax(-1) > 0
+    tri_group = torch.full((em.shape[0],), -1, dtype=torch.int64, device=device)
+    if bool(emissive.any()):
+        keys = torch.cat([scene.shape_id.to(device, torch.float32)[emissive].unsqueeze(-1), em[emissive]], 1)
+        uniq, inv = torch.unique(keys, dim=0, return_inverse=True)
+        tri_group[emissive] = inv
+        emission = uniq[:, 1:].contiguous()
+    else:
+        emission = torch.zeros(0, 3, device=device)
+    return (torch.tensor(rho, dtype=torch.float32, device=device), torch.tensor(diff, dtype=torch.bool, device=device),
+            emission, tri_group)
+
+
+def with_parameters(scene, record: PathRecord, reflectance: torch.Tensor | None = None, emission: torch.Tensor | None = None):
+    """A copy of ``scene`` with new diffuse reflectances (M, 3) and emitter radiances (G, 3) (e.g. after optimisation)."""
+    import copy
+    import dataclasses
+
+    mats = copy.deepcopy(scene.materials)
+    if reflectance is not None:
+        for i, m in enumerate(mats):
+            leaf = _diffuse_leaf(m)
+            if leaf is not None and bool(record.differentiable[i]):
+                leaf["reflectance"] = {"type": "rgb", "value": [float(x) for x in reflectance[i].detach().cpu()]}
+    em = scene.emission
+    if emission is not None:
+        g = record.emitter_of_triangle.to(scene.emission.device)
+        em = scene.emission.clone()
+        sel = g >= 0
+        em[sel] = emission.detach().to(em.device, em.dtype)[g[sel]]
+    return dataclasses.replace(scene, materials=mats, emission=em)
+
+
+def trace_paths(scene, cfg=None, frame: int = 0) -> PathRecord:
+    """Trace frame ``frame`` of ``method: pt`` for ``scene`` / ``cfg`` and record its contribution events.
+
+    Mirrors the Renderer's pt frame (pixel-centre V-buffer or jittered primaries, chunks of
+    samples) and :meth:`PathTracer.trace` decision for decision, with the same random numbers,
+    so :meth:`PathRecord.image` at the traced parameters equals ``Renderer(scene, cfg).render_frame(frame).color``.
+    """
+    from .render import Renderer
+    from .scene.camera import generate_rays
+
+    r = Renderer(scene, cfg)
+    if r.cfg.method != "pt":
+        raise ValueError(f"trace_paths: records the pt estimator, got method {r.cfg.method!r}")
+    ctx, dev, W, H, spp = r.ctx, r.device, r.width, r.height, r.cfg.spp
+    rho0, diff, emission0, tri_group = scene_parameters(scene, dev)
+    sampler = Sampler(r.cfg.seed, frame)
+    npix = W * H
+    pixel = torch.arange(npix, device=dev, dtype=torch.int64)
+    centre = torch.stack([(pixel % W).float() + 0.5, (pixel // W).float() + 0.5], dim=-1)
+    o_c, d_c = generate_rays(r.camera, centre, W, H)
+    hit_c = ctx.intersector.intersect(o_c, d_c)
+    events: list[tuple] = []
+    per_chunk = max(1, (1 << 20) // max(npix, 1))
+    for s0 in range(0, spp, per_chunk):
+        k = min(per_chunk, spp - s0)
+        pix = pixel.repeat(k)
+        smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
+        if r.cfg.jitter:
+            u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
+            xy = torch.stack([(pix % W).float(), (pix // W).float()], dim=-1) + u
+            o, d = generate_rays(r.camera, xy, W, H)
+            hit = ctx.intersector.intersect(o, d)
+        else:
+            o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
+            hit = Hit(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1), valid=hit_c.valid.repeat(k))
+        events += _trace(r.tracer, o, d, hit, pix, smp, sampler, diff, tri_group)
+    D = max([c.shape[1] for _, _, c, _ in events] + [0])
+    pad = lambda c: torch.cat([c, torch.full((c.shape[0], D - c.shape[1]), -1, dtype=torch.int64, device=dev)], 1)  # noqa: E731
+    cat = lambda i: torch.cat([e[i] for e in events]) if events else None  # noqa: E731
+    if events:
+        pix_e, factor, emitter = cat(0) % npix, cat(1), cat(3)
+        chain = torch.cat([pad(e[2]) for e in events])
+    else:
+        pix_e, factor = torch.zeros(0, dtype=torch.int64, device=dev), torch.zeros(0, 3, device=dev)
+        chain, emitter = torch.zeros(0, 0, dtype=torch.int64, device=dev), torch.zeros(0, dtype=torch.int64, device=dev)
+    return PathRecord(pixel=pix_e, factor=factor, chain=chain, emitter=emitter, reflectance=rho0, emission=emission0,
+                      differentiable=diff, emitter_of_triangle=tri_group, width=W, height=H, spp=spp)
+
+
+def _trace(tracer, o, d, hit, pixel, sample, sampler, diff, tri_group) -> list[tuple]:
+    """:meth:`PathTracer.trace`, recording (row, factor, chain, emitter) per contribution instead of summing.
+
+    ``beta`` is the tracer's throughput (it drives every decision: RR, termination); ``bconst`` is
+    its detached part (beta divided by the reflectances of the chain's diffuse vertices).
+    """
+    ctx = tracer.ctx
+    dev = o.device
+    n = o.shape[0]
+    out: list[tuple] = []
+    if n == 0 or tracer.max_depth == 0:
+        return out
+    guards = GuardStats(count=False)
+    lane = torch.arange(n, device=dev)                    # row of the path (pixel + sample)
+    key = sampler.key(pixel, sample)
+    beta = torch.ones(n, 3, device=dev)                   # full throughput (decisions)
+    bconst = torch.ones(n, 3, device=dev)                 # detached part of beta
+    chain = torch.zeros(n, 0, dtype=torch.int64, device=dev)   # diffuse material ids so far
+    eta = torch.ones(n, device=dev)
+    prev_pdf = torch.ones(n, device=dev)
+    prev_delta = torch.ones(n, dtype=torch.bool, device=dev)
+    uniform = sampler.uniform
+    depth = 0
+    while True:
+        # ---- Environment on misses ------------------------------------------------------------
+        if ctx.env_radiance is not None:
+            miss = torch.nonzero(~hit.valid).flatten()
+            if miss.numel():
+                out.append((lane[miss], bconst[miss] * ctx.env_radiance, chain[miss],
+                            torch.full_like(lane[miss], -1)))
+        keep = torch.nonzero(hit.valid).flatten()
+        if keep.numel() == 0:
+            break
+        lane, key, beta, bconst, chain, eta, prev_pdf, prev_delta, d = (
+            x[keep] for x in (lane, key, beta, bconst, chain, eta, prev_pdf, prev_delta, d))
+        si = ctx.geometry.interaction(Hit(t=hit.t[keep], prim=hit.prim[keep], bary=hit.bary[keep], valid=None))
+
+        # ---- Emitter hit, MIS-weighted (weight detached) -----------------------------------------
+        if ctx.geometry.has_emitters:
+            cos_l = -(si.ng * d).sum(-1)
+            emits = (cos_l > 0) & (si.emission.amax(-1) > 0)
+            pdf_l = ctx.emitters.pdf_area(si.prim) * si.t * si.t / cos_l.clamp_min(1e-12)
+            w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l))
+            contrib = beta * si.emission * w.unsqueeze(-1)
+            sel = torch.nonzero(emits & torch.isfinite(contrib).all(-1)).flatten()   # pt.emission guard
+            if sel.numel():
+                out.append((lane[sel], bconst[sel] * w[sel].unsqueeze(-1), chain[sel], tri_group[si.prim[sel]]))
+
+        if depth + 1 >= tracer.max_depth:
+            break
+
+        s, t = coordinate_system(si.ns)
+        wo = to_local(-d, s, t, si.ns)
+        bsdf = ctx.materials.gather(si.material, si.uv)
+        is_diff = diff[si.material]
+        vertex_id = torch.where(is_diff, si.material, torch.full_like(si.material, -1)).unsqueeze(-1)
+
+        # ---- NEE: the tracer's _nee, recording instead of summing --------------------------------
+        if ctx.emitters.num_emitters > 0:
+            smooth = ~bsdf.is_delta()
+            if bool(smooth.any()):
+                u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
+                ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
+                wi, dist2, cos_ll, pdf_ll = connect_to_light(ls, si.p)
+                ok = smooth & (cos_ll > 0) & (dist2 > 0)
+                f, pdf_b = bsdf.eval_pdf(wo, to_local(wi, s, t, si.ns))
+                ok = ok & (f.amax(-1) > 0)
+                idx = torch.nonzero(ok).flatten()
+                if idx.numel():
+                    vis = ctx.intersector.visible(si.p[idx], si.ng[idx], ls.p[idx], ls.n[idx])
+                    idx = idx[vis]
+                    wl = pdf_ll[idx] / (pdf_ll[idx] + pdf_b[idx])
+                    contrib = f[idx] * ls.radiance[idx] * (wl / pdf_ll[idx]).unsqueeze(-1)
+                    good = torch.isfinite(contrib).all(-1)        # pt.nee guard
+                    idx, wl = idx[good], wl[good]
+                    # Diffuse: f = rho cos / pi = rho * pdf_b, so the detached part is pdf_b.
+                    fc = torch.where(is_diff[idx].unsqueeze(-1), pdf_b[idx].unsqueeze(-1).expand(-1, 3), f[idx])
+                    out.append((lane[idx], bconst[idx] * fc * (wl / pdf_ll[idx]).unsqueeze(-1),
+                                torch.cat([chain[idx], vertex_id[idx]], 1), tri_group[ls.tri[idx]]))
+
+        # ---- BSDF sampling: diffuse weight = rho (a chain entry), others detached -----------------
+        u = uniform(key, depth, Dim.BSDF_LOBE, 3)
+        bs = bsdf.sample(wo, u[:, 0], u[:, 1:3])
+        beta = finite_or_zero(beta * bs.weight, guards, "pt.bsdf_weight")
+        bconst = torch.where(is_diff.unsqueeze(-1), bconst, bconst * bs.weight)
+        chain = torch.cat([chain, vertex_id], 1)
+        d_new = to_world(bs.wi, s, t, si.ns)
+        d_new = d_new / torch.linalg.norm(d_new, dim=-1, keepdim=True).clamp_min(1e-12)
+        o_new = offset_ray_origin(si.p, si.ng, d_new)
+        prev_pdf, prev_delta = bs.pdf, bs.delta
+        eta = eta * bs.eta
+        depth += 1
+        alive = bs.valid & (beta.amax(-1) > 0)
+        if tracer.russian_roulette and depth >= tracer.rr_depth:
+            q = torch.clamp(beta.amax(-1) * eta * eta, max=0.95)
+            survive = uniform(key, depth, Dim.RR, 1)[:, 0] < q
+            inv_q = torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
+            beta, bconst = beta / inv_q, bconst / inv_q
+            alive = alive & survive
+        idx = torch.nonzero(alive).flatten()
+        if idx.numel() == 0:
+            break
+        lane, key, beta, bconst, chain, eta, prev_pdf, prev_delta = (
+            x[idx] for x in (lane, key, beta, bconst, chain, eta, prev_pdf, prev_delta))
+        o, d = o_new[idx], d_new[idx]
+        hit = ctx.intersector.intersect(o, d)
+    return out
+
+
+def spatial_cv_merge(F_i: torch.Tensor, F_j: torch.Tensor, S_i: torch.Tensor, S_j: torch.Tensor,
+                     rho_i: torch.Tensor, rho_j: torch.Tensor, valid: torch.Tensor,
+                     k: torch.Tensor | float, clamp: torch.Tensor | float = 2.0) -> torch.Tensor:
+    """Spatial CV merge (ALGORITHM.md 2.3) as a pure, differentiable function.
+
+        r_ij = min(rho_i / rho_j, clamp)   (non-finite -> 1; cv.albedo_ratio)
+        D_ij = S_i^(j) - r_ij S_j^(i)
+        F_i  <- (k F_i + sum_{j valid} [r_ij F_j + D_ij]) / (N_v + k)
+
+    Args:
+        F_i: (P, 3) the pixels' F.  F_j: (P, N, 3) the neighbours' F (before the round).
+        S_i, S_j: (P, N, 3) the two-sample estimates Ŝ_i^(j) and Ŝ_j^(i) of each pair.
+        rho_i: (P, 3) primary-hit albedo.  rho_j: (P, N, 3) the neighbours' albedo.
+        valid: (P, N) bool, neighbour j was reused.  k: centre weight.  clamp: albedo-ratio cap.
+
+    Returns:
+        (P, 3) merged F. Differentiable in every float input, ``k`` and ``clamp`` included (a zero
+        neighbour albedo gives r = 1 without a NaN gradient).
+    """
+    if F_j.dim() != 3 or F_j.shape[-1] != 3 or F_i.shape != (F_j.shape[0], 3) or valid.shape != F_j.shape[:2]:
+        raise ValueError(f"spatial_cv_merge: expected F_i (P, 3), F_j (P, N, 3), valid (P, N); got "
+                         f"{tuple(F_i.shape)}, {tuple(F_j.shape)}, {tuple(valid.shape)}")
+    k = torch.as_tensor(k, dtype=F_i.dtype, device=F_i.device)
+    clamp = torch.as_tensor(clamp, dtype=F_i.dtype, device=F_i.device)
+    zero = rho_j == 0
+    r = albedo_ratio(rho_i.unsqueeze(1).expand_as(rho_j), torch.where(zero, torch.ones_like(rho_j), rho_j), clamp)
+    r = torch.where(zero, torch.ones_like(r), r)
+    term = r * F_j + (S_i - r * S_j)
+    v = valid.unsqueeze(-1)
+    acc = k * F_i + torch.where(v, term, torch.zeros_like(term)).sum(1)
+    return acc / (valid.to(F_i.dtype).sum(1, keepdim=True) + k)
