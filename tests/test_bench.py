@@ -222,3 +222,13 @@ def test_chromatic_cornell_box_loads_and_renders():
     assert trc.load_scene(trc.scenes.cornell_box_dict("chromatic")).num_triangles == sc.num_triangles
     with pytest.raises(ValueError, match="chromatic"):
         trc.scenes.cornell_box("nope")
+
+
+def test_overrides_index_lists(tmp_path):
+    cfg = _write(tmp_path, dict(TINY, entries=[TINY["entries"][0], dict(TINY["entries"][0], label="cb2")]))
+    b = load_bench_config(cfg, ["entries.1.frames=7", "entries.*.resolution=[8, 4]", "entries.0.methods.0.spp=[2]"])
+    assert [e.frames for e in b.entries] == [None, 7]
+    assert [e.resolution for e in b.entries] == [(8, 4), (8, 4)]
+    assert b.entries[0].methods[0].spp == [2] and b.entries[1].methods[0].spp == [1, 16]
+    with pytest.raises(trc.ConfigError, match="entries.5.frames"):
+        load_bench_config(cfg, ["entries.5.frames=1"])

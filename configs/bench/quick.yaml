@@ -3,6 +3,7 @@
 # and small scaling sweeps. References are cached (~/.cache/torch_restcv/references by default).
 description: "Smoke bench: Cornell box 64x64, pt 1-16 spp vs restir_pt vs restcv, Mitsuba 3 baseline, small scaling sweeps."
 seed: 0
+torch_threads: 1   # steadier timings on a shared 2-core machine (OpenMP spin-waits hurt 2 busy threads)
 defaults: {resolution: 64, max_depth: 8, frames: 3, warmup: 2}
 reference: {spp: 1024}
 mitsuba: {enabled: true, repeats: 3}

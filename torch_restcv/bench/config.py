@@ -158,6 +158,7 @@ class BenchConfig(_Strict):
     name: Optional[str] = Field(None, description="Run name (default: the config file's stem).")
     description: str = Field("", description="One line on what this bench measures.")
     seed: int = Field(0, ge=0, description="Base seed of every render (fixed: runs are reproducible).")
+    torch_threads: int = Field(0, ge=0, description="torch intra-op threads for the run (0: torch's default). 1 is steadier on a shared machine.")
     defaults: Defaults = Field(default_factory=Defaults)
     reference: ReferenceConfig = Field(default_factory=ReferenceConfig)
     mitsuba: MitsubaConfig = Field(default_factory=MitsubaConfig)
@@ -196,7 +197,7 @@ def _render_cfg(bench: BenchConfig, base: dict, m: MethodSpec, spp: int, source:
     data.update({"method": m.method, "spp": spp})
     if width is not None:
         data.update({"width": width, "height": height})
-    if max_depth is not None:
+    if max_depth is not None and "max_depth" not in m.render:  # a method's own max_depth wins
         data["max_depth"] = max_depth
     return parse_config(data, source=source, model=RenderConfig, prefix=where)
 
@@ -284,8 +285,9 @@ def _apply_quick(data: dict) -> dict:
         sc["frames"], sc["warmup"] = 1, min(int(sc.get("warmup", 1)), 1)
         if isinstance(sc.get("resolution"), dict):
             r = dict(sc["resolution"])
-            sizes = [s for s in r.get("sizes", [64, 128, 256, 512]) if int(s) <= max(q.resolution, 64)]
-            r["sizes"] = sizes if len(sizes) >= 2 else [16, 32]
+            cap = max(q.resolution, 64)
+            sizes = [s for s in r.get("sizes", [64, 128, 256, 512]) if int(s) <= cap]
+            r["sizes"] = sizes if len(sizes) >= 2 else [cap // 2, cap]
             sc["resolution"] = r
         if isinstance(sc.get("triangles"), dict):
             sc["triangles"] = dict(sc["triangles"], resolution=min(int(sc["triangles"].get("resolution", 64)), q.resolution))
@@ -302,11 +304,11 @@ def _apply_quick(data: dict) -> dict:
 def apply_overrides(data: dict, overrides: list[str], source: str = "--set") -> dict:
     """``key.sub=value`` overrides (values parsed as YAML), like :func:`torch_restcv.jobs.apply_overrides`,
     where a path may also index lists: ``entries.0.frames=1``, or ``entries.*.frames=1`` for every item."""
-    import copy
-
     import yaml
 
-    out = copy.deepcopy(data)
+    # A rebuilt tree, not copy.deepcopy: YAML aliases (``methods: *methods``) load as one shared
+    # object, and an override of one entry must not reach the others.
+    out = _unshare(data)
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"{source}: expected key=value, got {item!r}")
@@ -344,10 +346,15 @@ def _set(cur: Any, keys: list[str], value: Any, dotted: str, source: str) -> Non
     _set(cur[k], rest, value, dotted, source)
 
 
-def copy_value(v: Any) -> Any:
-    import copy
+def _unshare(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _unshare(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_unshare(v) for v in x]
+    return x
 
-    return copy.deepcopy(v)
+
+copy_value = _unshare
 
 
 def load_bench_config(path: str | Path, overrides: list[str] | None = None, quick: bool = False) -> BenchConfig:

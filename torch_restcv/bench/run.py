@@ -131,7 +131,11 @@ def _run_entry(bench: BenchConfig, i: int, cache: ReferenceCache, metrics: list[
     f = scene.features()
     _log(f"[{label}] {w}x{h}, max_depth {md}, {f.num_triangles} triangles, {f.num_emissive_triangles} emissive; "
          f"reference {ref_spp} spp", quiet)
-    ref, ref_rec = our_reference(cache, scene, e.scene, scene_file, e.scene_params, runs[0].cfg, ref_spp)
+    # The reference takes the entry's settings (resolution, max_depth, seed, render section), no method's.
+    from .config import _render_cfg
+
+    ref_cfg = _render_cfg(bench, e.render, MethodSpec(method="pt"), 1, source, f"entries.{i}.render.", w, h, md)
+    ref, ref_rec = our_reference(cache, scene, e.scene, scene_file, e.scene_params, ref_cfg, ref_spp)
     _log(f"[{label}] reference {'cached' if ref_rec['cached'] else 'rendered'} ({ref_rec['path']})", quiet)
     series, images = [], {"reference": ref}
     for run in runs:
@@ -176,11 +180,10 @@ def _run_mitsuba(bench, e, scene, scene_file, w, h, md, ref_spp, series, cache, 
             ref, ref_rec = cache.get(key, lambda: (torch.from_numpy(base.reference(ref_spp)), None, {}),
                                      {"scene": e.scene, **settings})
         else:
-            cfg0 = next(s for s in series)["settings"]
-            from ..config import RenderConfig
+            from .config import _render_cfg
 
-            ref, ref_rec = our_reference(cache, scene, e.scene, scene_file, e.scene_params,
-                                         RenderConfig(**{**cfg0, "method": "pt", "spp": 1}), ref_spp, jitter=True)
+            ref_cfg = _render_cfg(bench, e.render, MethodSpec(method="pt"), 1, "<bench>", "render.", w, h, md)
+            ref, ref_rec = our_reference(cache, scene, e.scene, scene_file, e.scene_params, ref_cfg, ref_spp, jitter=True)
         rows = []
         for spp in spps:
             imgs, times = base.timed(int(spp), bench.mitsuba.repeats, seed0=1 + bench.seed)
@@ -321,8 +324,6 @@ def run_bench(config: str | Path, overrides: list[str] | None = None, quick: boo
         mitsuba: force the Mitsuba baseline on/off (None: the config's ``mitsuba.enabled``).
         metrics: error metrics (default relmse, mse, flip, psnr; ``ssim`` optional).
     """
-    from .report import write_outputs
-
     bench = load_bench_config(config, overrides, quick=quick)
     metrics = list(metrics or DEFAULT_METRICS)
     bad = [m for m in metrics if m not in ("relmse", "mse", "flip", "psnr", "ssim")]
@@ -330,6 +331,18 @@ def run_bench(config: str | Path, overrides: list[str] | None = None, quick: boo
         raise ConfigError(f"metrics: expected a list containing relmse, from relmse, mse, flip, psnr, ssim, got {metrics}")
     if mitsuba is not None:
         bench.mitsuba.enabled = bool(mitsuba)
+    threads_before = torch.get_num_threads()
+    if bench.torch_threads > 0:
+        torch.set_num_threads(bench.torch_threads)
+    try:
+        return _run(bench, config, overrides, quick, out_dir, metrics, quiet)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _run(bench: BenchConfig, config, overrides, quick: bool, out_dir, metrics: list[str], quiet: bool) -> dict:
+    from .report import write_outputs
+
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(out_dir) if out_dir else Path(bench.output) / f"{bench.name}-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
