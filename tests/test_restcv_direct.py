@@ -148,5 +148,44 @@ def test_di_unbiased_many_lights(name, method):
     assert n_emissive >= 10_000, n_emissive
     cfg = _cfg(method, width=32, height=16, di={"radius": 6.0})
     imgs, _ = _sequences(sc, cfg, nseq=NSEQ)
-    ref, ref_var = _reference(sc, 2, width=32, height=16)
+    # 16k spp: at 4k the reference's own heavy tail (tiny bright lights) moves z_total by ~1.6.
+    ref, ref_var = _reference(sc, 2, spp=16384, width=32, height=16)
     _check(imgs, ref, ref_var, f"{method} {name} ({n_emissive} emissive triangles)")
+
+
+# ---- colour noise: the paper's claim, end to end ----------------------------------------------------
+def _two_colour_box(res):
+    """The Cornell box with its light split into a saturated red and a saturated blue triangle."""
+    sc = trc.scenes.cornell_box("glossy", width=res, height=res)
+    em = sc.emission.clone()
+    lit = torch.nonzero(em.amax(-1) > 0).flatten()
+    em[lit[0]] = torch.tensor([30.0, 2.0, 1.0])
+    em[lit[1]] = torch.tensor([1.0, 4.0, 40.0])
+    return dataclasses.replace(sc, emission=em)
+
+
+@pytest.mark.slow
+def test_restcv_lower_variance_than_restir_pt_chromatic():
+    """Per-pixel variance over independent sequences after convergence (frame 5), red + blue lights:
+    restcv (DI CV + ReSTCV) is well below restir_pt (ReSTIR DI + ReSTIR PT), and its relMSE too."""
+    sc = _two_colour_box(RES)
+    ref, ref_var = _reference(sc, DEPTH, spp=2048)
+    out = {}
+    for method in ("restir_pt", "restcv"):
+        cfg = _cfg(method, max_depth=DEPTH, pt_reuse={"radius": 6.0}, di={"radius": 6.0})
+        out[method], _ = _sequences(sc, cfg, nseq=12, frames=5)
+    def var_ratio(keep):
+        v = {m: x[keep].var(0, ddof=1).sum(-1).mean() for m, x in out.items()}
+        return float(v["restcv"] / v["restir_pt"])
+
+    n = out["restcv"].shape[0]
+    ratio = var_ratio(np.arange(n))
+    # Jackknife standard error of the ratio over the independent sequences.
+    loo = np.array([var_ratio(np.delete(np.arange(n), i)) for i in range(n)])
+    se = float(np.sqrt((n - 1) / n * ((loo - loo.mean()) ** 2).sum()))
+    den = ref ** 2 + 1e-2
+    rel = {m: float(np.mean((x - ref) ** 2 / den)) for m, x in out.items()}
+    print(f"two-colour glossy box: variance restcv / restir_pt {ratio:.3f} +- {se:.3f}; relMSE restir_pt "
+          f"{rel['restir_pt']:.4f}, restcv {rel['restcv']:.4f}")
+    assert ratio + 3 * se < 1.0, (ratio, se)
+    assert rel["restcv"] < rel["restir_pt"]
