@@ -13,11 +13,12 @@ from .config import METHODS, RenderConfig
 from .errors import ConfigError, NumericalError, SceneError
 from .render import Frame, Renderer, render_reference
 from .batch import render_batch
+from . import denoise  # trc.denoise.oidn(frame), the tiny CNN (pyoidn is imported on first use)
 from .scene import Scene, load_scene
 
 __version__ = "0.1.0"
 
 __all__ = [
     "load_scene", "Scene", "scenes", "RenderConfig", "METHODS", "Renderer", "Frame", "render_reference",
-    "SceneError", "ConfigError", "NumericalError", "render_batch", "__version__",
+    "SceneError", "ConfigError", "NumericalError", "render_batch", "denoise", "__version__",
 ]
