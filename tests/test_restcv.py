@@ -72,6 +72,18 @@ def test_unbiased_static_glossy(mode, boxes):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("mode", ["restcv"])   # stcv passes too (z_all -0.44, worst block 1.96); kept out for time
+def test_unbiased_veach_mis_colorized_moving(mode):
+    """Chromatic lights of very different sizes and powers, glossy plates, moving camera."""
+    from test_restir_pt import SharedSceneBox
+
+    box = SharedSceneBox("veach-mis-colorized/scene_tess.xml")
+    cams = _moving_cameras(box.scene.camera, SEQ)
+    frames = run_mode(box, mode, cameras=cams)
+    assert_unbiased(frames, box.reference(cams[-1]), f"{mode} veach-mis-colorized moving")
+
+
+@pytest.mark.slow
 def test_ablations_unbiased_four_connected_multi_update(boxes):
     """Supplement 3.2 ablations: 4 fixed neighbours and U = 5 CV update rounds (restcv stays unbiased)."""
     box = _box(boxes, "diffuse")
