@@ -535,8 +535,12 @@ def _run_on_ray(cfg: DatasetConfig, units, address: str, bar) -> list[dict]:
         import ray
     except ImportError:
         raise ConfigError("--ray-address: ray is not installed (pip install torch_restcv[distributed])") from None
-    if not ray.is_initialized():
-        ray.init(address=None if address == "local" else address, ignore_reinit_error=True, log_to_driver=False)
+    started = not ray.is_initialized()   # an already initialised Ray (e.g. a test's local cluster) is used as is
+    if started:
+        try:
+            ray.init(address=None if address == "local" else address, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise ConfigError(f"--ray-address {address}: cannot start or reach a Ray cluster: {e}") from None
     num_gpus = cfg.ray.num_gpus
     if num_gpus is None:
         num_gpus = 1.0 if torch.device(cfg.method_configs()[0][1].device).type == "cuda" else 0.0
@@ -544,13 +548,17 @@ def _run_on_ray(cfg: DatasetConfig, units, address: str, bar) -> list[dict]:
     data = cfg.model_dump(mode="json")
     pending = {task.remote(data, si, p, int(math.ceil(cfg.ray.num_cpus))): (si, p) for si, p in units}
     results = []
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1)
-        for ref in done:
-            pending.pop(ref)
-            res = ray.get(ref)
-            results.append(res)
-            bar.update(res["rendered"])
+    try:
+        while pending:   # progress advances by unit: each finished task reports its frame count
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                pending.pop(ref)
+                res = ray.get(ref)
+                results.append(res)
+                bar.update(res["rendered"])
+    finally:
+        if started:
+            ray.shutdown()
     return results
 
 
