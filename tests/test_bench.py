@@ -58,7 +58,9 @@ def test_outputs_exist_and_parse(tiny_run):
     assert all(float(r["ms_median"]) > 0 and float(r["relmse"]) > 0 for r in rows)
     with open(out / "equal_time.csv") as f:
         eq = list(csv.DictReader(f))
-    assert [r["label"] for r in eq] == ["restir_pt"] and float(eq[0]["pt_relmse"]) > 0
+    assert [r["label"] for r in eq] == ["restir_pt"] and float(eq[0]["ms"]) > 0 and float(eq[0]["relmse"]) > 0
+    # pt's error at restir_pt's time, unless that time is more than 2x beyond pt's curve (flagged).
+    assert float(eq[0]["pt_relmse"]) > 0 if eq[0]["pt_relmse"] else eq[0]["extrapolated"] == "True"
     md = (out / "equal_time.md").read_text()
     assert "| cb | 16x16 | restir_pt |" in md
     assert "## cb" in (out / "report.md").read_text()
@@ -178,8 +180,9 @@ def test_interp_and_slope_on_a_power_law():
     assert log_log_slope(xs, ys) == pytest.approx(-1.0)
     v, extrap = interp_log_log(xs, ys, 30.0)
     assert v == pytest.approx(0.1) and not extrap
-    v, extrap = interp_log_log(xs, ys, 160.0)
-    assert v == pytest.approx(3.0 / 160) and extrap
+    v, extrap = interp_log_log(xs, ys, 150.0)   # extended along the end segment, flagged
+    assert v == pytest.approx(3.0 / 150) and extrap
+    assert interp_log_log(xs, ys, 1000.0) == (None, True)   # > 2x beyond the curve: no guess
     assert interp_log_log(xs[:1], ys[:1], 30.0) == (None, False)
     assert log_log_slope([1.0, 1.0], [2.0, 3.0]) is None
 

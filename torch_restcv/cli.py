@@ -82,6 +82,13 @@ def cmd_info(args) -> int:
         "camera": {"width": scene.camera.width, "height": scene.camera.height, "fov": scene.camera.fov, "fov_axis": scene.camera.fov_axis},
         "max_depth": scene.max_depth,
     }
+    # What the pipeline will skip for this scene (scene/features.py), per method family.
+    from .scene.features import STAGES, Pipeline, SceneFeatures
+
+    feats = SceneFeatures.of(scene, scene.max_depth if scene.max_depth is not None else 8)
+    info["features"] = feats.as_dict()
+    info["skipped_stages"] = {m: Pipeline.of(feats, m).skipped() for m in ("pt", "restir_di", "restir_pt", "restcv")}
+    info["stages"] = STAGES
     print(json.dumps(info, indent=2))
     return 0
 
@@ -130,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("bench", help=help_, description=help_)
     sp.add_argument("config", nargs="?", default=None, help="bench YAML (configs/bench/*.yaml); optional with --quick")
     sp.add_argument("--quick", action="store_true", help="smoke size (< 5 min on 2 cores): the config's quick caps, or configs/bench/quick.yaml")
-    sp.add_argument("--out", default=None, metavar="DIR", help="results folder (default: bench_out/<config-stem>-<timestamp>/)")
+    sp.add_argument("--out", default=None, metavar="DIR", help="results folder (default: out/bench/<config-stem>-<timestamp>/)")
     sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a bench field, e.g. defaults.resolution=32")
     sp.add_argument("--no-mitsuba", action="store_true", help="skip the Mitsuba 3 baseline")
     sp.add_argument("--ssim", action="store_true", help="also compute SSIM")

@@ -2,6 +2,7 @@
 #   torch-restcv bench configs/bench/di.yaml
 description: "Direct light (max_depth 2): pt 1-64 spp vs restir_di vs restcv_di on veach-mis and veach-mis-colorized (128 px)."
 seed: 0
+torch_threads: 1   # robust timings on 2 shared cores (two busy OpenMP threads stall under contention); --set torch_threads=0 for torch's default
 defaults: {resolution: 128, max_depth: 2, frames: 4, warmup: 4}
 reference: {spp: 1024}
 mitsuba: {enabled: true, repeats: 3}

@@ -6,6 +6,7 @@
 #   torch-restcv bench configs/bench/full.yaml --set defaults.resolution=256   # bigger
 description: "Equal time on cornell-box, veach-ajar, veach-mis, bathroom (128 px): pt 1-64 spp vs restir_pt, decoupled, stcv, restcv, const_ratio; Mitsuba 3 baseline."
 seed: 0
+torch_threads: 1   # robust timings on 2 shared cores (two busy OpenMP threads stall under contention); --set torch_threads=0 for torch's default
 defaults: {resolution: 128, max_depth: 8, frames: 4, warmup: 4}
 reference: {spp: 1024}
 mitsuba: {enabled: true, repeats: 3}

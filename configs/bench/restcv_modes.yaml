@@ -5,6 +5,7 @@
 #   torch-restcv bench configs/bench/restcv_modes.yaml
 description: "ReSTCV modes and ablations on veach-mis-colorized and the chromatic Cornell box (128 px)."
 seed: 0
+torch_threads: 1   # robust timings on 2 shared cores (two busy OpenMP threads stall under contention); --set torch_threads=0 for torch's default
 defaults: {resolution: 128, max_depth: 8, frames: 4, warmup: 4}
 reference: {spp: 1024}
 mitsuba: {enabled: false}

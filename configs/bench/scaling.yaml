@@ -4,6 +4,7 @@
 #   torch-restcv bench configs/bench/scaling.yaml
 description: "Frame time vs resolution, triangles and emitters (log-log slopes)."
 seed: 0
+torch_threads: 1   # robust timings on 2 shared cores (two busy OpenMP threads stall under contention); --set torch_threads=0 for torch's default
 scaling:
   frames: 2
   warmup: 1

@@ -9,7 +9,7 @@ as an external baseline, and sweeps frame time against resolution, triangle coun
 count (log-log slopes). Outputs: ``results.json``, CSV, markdown and PNG plots / image strips.
 
     from torch_restcv.bench import run_bench
-    results = run_bench("configs/bench/quick.yaml", out_dir="bench_out/quick")
+    results = run_bench("configs/bench/quick.yaml", out_dir="out/bench/quick")
 
 Modules: ``config`` (the YAML schema), ``measure`` (one series: timings, memory, errors),
 ``references`` (the on-disk reference cache), ``mitsuba`` (the external baseline), ``run``

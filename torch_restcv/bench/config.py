@@ -165,7 +165,7 @@ class BenchConfig(_Strict):
     entries: list[EntryConfig] = Field(default_factory=list, description="Scenes x methods x settings.")
     scaling: Optional[ScalingConfig] = Field(None, description="Scaling sweeps.")
     quick: QuickConfig = Field(default_factory=QuickConfig, description="The --quick preset's caps.")
-    output: str = Field("bench_out", description="Results root (relative: to the current directory); a run writes <output>/<name>-<timestamp>/.")
+    output: str = Field("out/bench", description="Results root (relative: to the current directory; out/ is git-ignored); a run writes <output>/<name>-<timestamp>/.")
     base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
 
 

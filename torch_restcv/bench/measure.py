@@ -128,8 +128,9 @@ def measure_series(scene, cfg, frames: int, warmup: int, ref: torch.Tensor | Non
                    animation=None) -> tuple[dict[str, Any], torch.Tensor]:
     """Render ``warmup`` + ``frames`` frames of ``cfg`` on ``scene``; returns (record, last frame's colour).
 
-    Record keys: ``per_frame`` (list of dicts: ``ms``, ``stages_ms``, ``substages_ms``, ``rays``,
-    ``embree_share``, errors), ``ms`` (median/min/max/iqr/mean of the frame time), ``stages_ms``
+    Record keys: ``per_frame`` (list of dicts: ``ms`` (``time.total``), ``wall_ms`` (around
+    ``render_frame``, CUDA synchronised), ``stages_ms``, ``substages_ms``, ``rays``,
+    ``embree_share``, errors), ``ms`` / ``wall_ms`` (median/min/max/iqr/mean over frames), ``stages_ms``
     (median per top-level stage), ``substages_ms``, ``rays`` (median), ``mrays_per_s``, ``embree_share``
     (median), ``peak_mb`` / ``cuda_peak_mb``, ``build_ms`` and the mean over frames of each error metric.
     """
@@ -142,14 +143,19 @@ def measure_series(scene, cfg, frames: int, warmup: int, ref: torch.Tensor | Non
         for _ in range(warmup):
             r.render_frame()
         per_frame, last = [], None
+        cuda = torch.device(cfg.device).type == "cuda"
         for _ in range(frames):
+            t_f = time.perf_counter()
             f = r.render_frame()
+            if cuda:  # the frame is done when its kernels are, not when they are queued
+                torch.cuda.synchronize(cfg.device)
+            wall_ms = 1e3 * (time.perf_counter() - t_f)
             st = f.stats
             total = float(st["time.total"])
             stages = {k[5:]: 1e3 * float(v) for k, v in st.items()
                       if k.startswith("time.") and k != "time.total" and "." not in k[5:]}
             sub = {k[5:]: 1e3 * float(v) for k, v in st.items() if k.startswith("time.") and "." in k[5:]}
-            rec = {"frame": int(st["frame"]), "ms": 1e3 * total, "stages_ms": stages, "substages_ms": sub,
+            rec = {"frame": int(st["frame"]), "ms": 1e3 * total, "wall_ms": wall_ms, "stages_ms": stages, "substages_ms": sub,
                    "rays": int(st["rays"]), "embree_share": float(st["embree_seconds"]) / max(total, 1e-12),
                    "nonfinite": int(sum(int(v) for v in st.get("nonfinite", {}).values()))}
             if ref is not None:
@@ -157,12 +163,13 @@ def measure_series(scene, cfg, frames: int, warmup: int, ref: torch.Tensor | Non
             per_frame.append(rec)
             last = f.color.detach().float().cpu()
     ms = _spread([p["ms"] for p in per_frame])
+    wall = _spread([p["wall_ms"] for p in per_frame])
     stage_names = sorted({k for p in per_frame for k in p["stages_ms"]})
     sub_names = sorted({k for p in per_frame for k in p["substages_ms"]})
     rays = float(np.median([p["rays"] for p in per_frame]))
     out = {
         "frames": frames, "warmup": warmup, "width": r.width, "height": r.height, "max_depth": r.max_depth,
-        "ms": ms, "stages_ms": {k: float(np.median([p["stages_ms"].get(k, 0.0) for p in per_frame])) for k in stage_names},
+        "ms": ms, "wall_ms": wall, "stages_ms": {k: float(np.median([p["stages_ms"].get(k, 0.0) for p in per_frame])) for k in stage_names},
         "substages_ms": {k: float(np.median([p["substages_ms"].get(k, 0.0) for p in per_frame])) for k in sub_names},
         "rays": rays, "mrays_per_s": rays / max(ms["median"] * 1e-3, 1e-12) / 1e6,
         "embree_share": float(np.median([p["embree_share"] for p in per_frame])),
@@ -184,11 +191,12 @@ def log_log_slope(x: list[float], y: list[float]) -> float | None:
     return float(np.polyfit(lx, ly, 1)[0])
 
 
-def interp_log_log(xs: list[float], ys: list[float], x: float) -> tuple[float | None, bool]:
+def interp_log_log(xs: list[float], ys: list[float], x: float, max_factor: float = 2.0) -> tuple[float | None, bool]:
     """y at ``x`` on the piecewise-linear log-log curve through (xs, ys); (value, extrapolated?).
 
     Outside the curve's range the end segment is extended (flagged), as pt's error falls as a
-    power of its time (about 1/t); with one point there is nothing to interpolate (None).
+    power of its time (about 1/t), but only up to ``max_factor`` beyond the first / last x: further
+    out the answer would be a guess (None). With one point there is nothing to interpolate (None).
     """
     pts = sorted((a, b) for a, b in zip(xs, ys) if a > 0 and b > 0 and np.isfinite(a) and np.isfinite(b))
     if len(pts) < 2 or not (x > 0):
@@ -198,6 +206,8 @@ def interp_log_log(xs: list[float], ys: list[float], x: float) -> tuple[float | 
     t = float(np.log(x))
     if lx[0] <= t <= lx[-1]:
         return float(np.exp(np.interp(t, lx, ly))), False
+    if t < lx[0] - np.log(max_factor) or t > lx[-1] + np.log(max_factor):
+        return None, True
     i0, i1 = (0, 1) if t < lx[0] else (-2, -1)
     if lx[i1] == lx[i0]:
         return float(np.exp(ly[i0])), True

@@ -40,7 +40,7 @@ def _series_rows(results: dict) -> list[dict]:
             row = {"scene": e["scene"], "label": s["label"], "method": s["method"], "spp": s["spp"],
                    "width": s["width"], "height": s["height"], "max_depth": s["max_depth"], "frames": s["frames"],
                    "warmup": s["warmup"], "ms_median": s["ms"]["median"], "ms_min": s["ms"]["min"],
-                   "ms_max": s["ms"]["max"], "ms_iqr": s["ms"]["iqr"], "rays": s["rays"], "mrays_per_s": s["mrays_per_s"],
+                   "ms_max": s["ms"]["max"], "ms_iqr": s["ms"]["iqr"], "wall_ms_median": s["wall_ms"]["median"], "rays": s["rays"], "mrays_per_s": s["mrays_per_s"],
                    "embree_share": s["embree_share"], "peak_mb": s["peak_mb"], "nonfinite": s["nonfinite"]}
             row.update({m: s.get(m) for m in metrics})
             row.update({f"stage_{k}_ms": v for k, v in s["stages_ms"].items()})
@@ -93,7 +93,7 @@ def markdown_report(results: dict) -> str:
         if e["equal_time"]:
             out += ["Equal time (pt's relMSE at the method's ms/frame: log-log interpolation over pt's spp curve; "
                     "ratio > 1: the method wins; * extrapolated):", ""]
-            rows = [[r["label"], _f(r["ms"], ".1f"), _f(r["relmse"], ".4g"), _f(r["pt_relmse"], ".4g") + ("*" if r["extrapolated"] else ""),
+            rows = [[r["label"], _f(r["ms"], ".1f"), _f(r["relmse"], ".4g"), _pt_at(r),
                      _f(r["ratio"], ".2f") + "x" if r["ratio"] else "-", _f(r.get("flip"), ".4f"),
                      _f(r["vs_restir_pt"], ".2f") + "x" if r["vs_restir_pt"] else "-"] for r in e["equal_time"]]
             out += [_table(["method", "ms/frame", "relMSE", "pt relMSE @ same time", "ratio", "FLIP",
@@ -124,19 +124,25 @@ def markdown_report(results: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def _pt_at(r: dict) -> str:
+    if r["pt_relmse"] is None:
+        return "out of pt's range" if r["extrapolated"] else "-"
+    return _f(r["pt_relmse"], ".4g") + ("*" if r["extrapolated"] else "")
+
+
 def equal_time_markdown(results: dict) -> str:
     """One table over all entries: ms/frame and relMSE of each reuse method, pt's relMSE at that time, ratio."""
     rows = []
     for e in results["entries"]:
         for r in e["equal_time"]:
             rows.append([e["scene"], f"{e['width']}x{e['height']}", r["label"], _f(r["ms"], ".1f"), _f(r["relmse"], ".4g"),
-                         _f(r["pt_relmse"], ".4g") + ("*" if r["extrapolated"] else ""),
+                         _pt_at(r),
                          (_f(r["ratio"], ".2f") + "x") if r["ratio"] else "-", _f(r.get("flip"), ".4f"),
                          (_f(r["vs_restir_pt"], ".2f") + "x") if r["vs_restir_pt"] else "-"])
     m = results["machine"]
     head = (f"Equal-time comparison, `{results['name']}`: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
             f"git {(m.get('git') or '?')[:10]}. pt relMSE @ same time: log-log interpolation over pt's spp curve "
-            f"(* extrapolated); ratio = pt relMSE / method relMSE (> 1: the method wins at equal time).\n\n")
+            f"(* extrapolated, at most 2x beyond pt's time range); ratio = pt relMSE / method relMSE (> 1: the method wins at equal time).\n\n")
     return head + _table(["scene", "size", "method", "ms/frame", "relMSE", "pt relMSE @ same time", "ratio", "FLIP",
                           "ms / restir_pt ms"], rows) + "\n"
 

@@ -139,7 +139,9 @@ def _run_entry(bench: BenchConfig, i: int, cache: ReferenceCache, metrics: list[
     _log(f"[{label}] reference {'cached' if ref_rec['cached'] else 'rendered'} ({ref_rec['path']})", quiet)
     series, images = [], {"reference": ref}
     for run in runs:
-        rec, last = measure_series(scene, run.cfg, frames, warmup, ref, metrics)
+        # pt has no state across frames: one warm-up frame (caches, allocator) is enough.
+        wu = min(warmup, 1) if run.method == "pt" else warmup
+        rec, last = measure_series(scene, run.cfg, frames, wu, ref, metrics)
         rec.update({"scene": label, "label": run.label, "method": run.method, "spp": run.spp,
                     "settings": run.cfg.model_dump(mode="json")})
         series.append(rec)
