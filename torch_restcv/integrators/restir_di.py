@@ -442,7 +442,7 @@ class ReSTIRDI:
                 vj = (q > 0).to(q.dtype)[:, None]
                 D = ((m_j * Wj)[:, None] * (vi * ev_ji.g - ev_jj.g)
                      + (mbar * Wi[idx])[:, None] * (g_ii[idx] - vj * ev_ij.g))
-                term = Rj.M[:, None] * (finite_or_zero(Rj.F) + D)
+                term = Rj.M[:, None] * (finite_or_zero(Rj.F, guards, "di.cv_neighbor_F") + D)
                 good = torch.isfinite(term).all(-1)
                 guards.add("di.cv_spatial", (~good).sum())
                 num[idx] += torch.where(good[:, None], term, torch.zeros_like(term))

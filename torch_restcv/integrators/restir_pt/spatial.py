@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import torch
 
 from ...cv import CVRules, albedo_ratio
-from ...numerics import GuardStats, safe_div
+from ...numerics import GuardStats, finite_or_zero, safe_div
 from ...reservoir import confidence
 from ...sampling import Dim, Sampler, hash_uniform
 from ...shift import PrimaryHits, RcRule, shift_paths
@@ -128,7 +128,7 @@ def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height
         src = safe_div(Mj * ph_i[jj], b.jac)                 # M_j p̂_j(y_j) / J_{j->i}
         m_j = torch.where(b.valid, safe_div(src, src + Mi * ph_h / n_cfg), torch.zeros_like(src))
         w_j = torch.zeros(P, device=dev)
-        w_j[idx] = torch.nan_to_num(ph_h * b.jac * res.W[jj] * m_j, nan=0.0, posinf=0.0, neginf=0.0)
+        w_j[idx] = finite_or_zero(ph_h * b.jac * res.W[jj] * m_j, guards, "restir_pt.spatial_weight")
         s_j = res.sample.clone()
         s_j.scatter_(idx, b.sample)
         f_j = torch.zeros_like(res.f)

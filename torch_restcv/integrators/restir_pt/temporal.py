@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 
 from ...cv import CVRules
-from ...numerics import GuardStats, safe_div
+from ...numerics import GuardStats, finite_or_zero, safe_div
 from ...sampling import Dim, Sampler
 from ...shift import PrimaryHits, RcRule, shift_paths
 from .reservoir import PathReservoir, p_hat, resample
@@ -78,7 +78,7 @@ def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservo
     m_c = torch.where(c.W > 0, safe_div(Mc * ph_c, Mc * ph_c + Mp * p_hat(a.f) * a.jac), torch.zeros_like(Mc))
     m_p = torch.where(b.valid, safe_div(Mp * ph_p, Mp * ph_p + Mc * ph_b * b.jac), torch.zeros_like(Mc))
     w_c = ph_c * c.W * m_c
-    w_p = torch.nan_to_num(ph_b * b.jac * q.W * m_p, nan=0.0, posinf=0.0, neginf=0.0)
+    w_p = finite_or_zero(ph_b * b.jac * q.W * m_p, guards, "restir_pt.temporal_weight")
     if rules is not None and rules.output_F:
         out.F[idx] = _temporal_F(rules, c, q, Mc, Mp, m_c, m_p, a, b, guards)
     if rules is not None and not rules.resample:  # STCV: keep the fresh sample and W, accumulate M
