@@ -188,6 +188,7 @@ def test_camera_paths_reproducible_and_reject_empty_views():
     ms = [p.camera.matrices[0] for p in a]
     assert ms == [p.camera.matrices[0] for p in b]          # reproducible
     assert ms[0] != ms[1] and camera_paths(scene, spec, 1, 16, 16)[0].camera.matrices[0] != ms[0]
+    assert camera_paths(scene, spec, 0, 16, 16, paths=[2])[0].camera.matrices[0] == ms[2]   # paths are independent
     # A scene camera that looks away from the scene, with no jitter: every draw sees nothing.
     import dataclasses
 

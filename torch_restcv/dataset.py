@@ -99,6 +99,7 @@ class CameraSpec(BaseModel):
     origin_scale: float = Field(0.8, gt=0, description="bbox: origins uniform in the bounding box scaled by this about its centre.")
     target_scale: float = Field(0.5, gt=0, description="bbox: targets uniform in the bounding box scaled by this.")
     min_coverage: float = Field(0.6, ge=0, le=1, description="Reject a view when fewer probe rays than this fraction hit the scene.")
+    min_distance: float = Field(0.01, ge=0, description="Reject a view whose median probe hit is closer than this (units of the bounding-box diagonal): cameras inside or against geometry.")
     probe: int = Field(16, gt=0, le=256, description="Probe resolution (rays per side) of the coverage test.")
     max_tries: int = Field(200, gt=0, description="Random draws per view before giving up (ConfigError).")
     degrees_per_frame: float = Field(1.0, description="orbit: angular speed (the direction is random per path).")
@@ -243,7 +244,8 @@ def _bbox(scene) -> tuple[np.ndarray, np.ndarray]:
     return v.min(0), v.max(0)
 
 
-def _coverage(intersector, camera, res: int) -> float:
+def _coverage(intersector, camera, res: int) -> tuple[float, float]:
+    """(fraction of probe rays that hit, median hit distance) of a ``res``-wide probe image of ``camera``."""
     from .scene.camera import generate_rays
 
     aspect = camera.width / camera.height
@@ -251,7 +253,9 @@ def _coverage(intersector, camera, res: int) -> float:
     pix = torch.arange(w * h)
     xy = torch.stack([(pix % w).float() + 0.5, (pix // w).float() + 0.5], -1)
     o, d = generate_rays(camera.with_resolution(w, h), xy, w, h)
-    return float(intersector.intersect(o, d).valid.float().mean())
+    hit = intersector.intersect(o, d)
+    t = hit.t[hit.valid]
+    return float(hit.valid.float().mean()), float(t.median()) if t.numel() else 0.0
 
 
 def _camera_frame(scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -273,11 +277,12 @@ def random_view(scene, spec: CameraSpec, rng: np.random.Generator) -> tuple[np.n
     return (c + (rng.uniform(-1, 1, 3) * half * spec.origin_scale), c + rng.uniform(-1, 1, 3) * half * spec.target_scale, up)
 
 
-def camera_paths(scene, spec: CameraSpec, scene_index: int, width: int, height: int):
-    """The ``spec.count`` camera paths of a scene: a list of :class:`~torch_restcv.scene.animation.Animation` (or None: the scene camera).
+def camera_paths(scene, spec: CameraSpec, scene_index: int, width: int, height: int, paths: list[int] | None = None):
+    """Camera paths of a scene: a list of :class:`~torch_restcv.scene.animation.Animation` (or None: the scene camera).
 
     Reproducible: path p draws from ``numpy.random.default_rng([spec.seed, scene_index, p])``, so a
-    path does not depend on how many others there are or on which worker renders it.
+    path does not depend on how many others there are or on which worker renders it. ``paths``
+    selects path indices (default: all ``spec.count``).
 
     Raises:
         ConfigError: no view with enough coverage in ``spec.max_tries`` draws.
@@ -286,15 +291,21 @@ def camera_paths(scene, spec: CameraSpec, scene_index: int, width: int, height: 
     from .scene.animation import Animation, CameraKeyframe, CameraPath, OrbitPath
     from .scene.transforms import look_at
 
+    paths = list(range(spec.count)) if paths is None else list(paths)
     if spec.mode == "scene":
-        return [None] * spec.count
+        return [None] * len(paths)
     inter = EmbreeIntersector(scene.vertices.float().cpu(), threads=1)
     base = scene.camera.with_resolution(width, height)
     last = spec.frames - 1
+    near = spec.min_distance * _camera_frame(scene)[3]
 
     def covered(anim) -> bool:
         frames = [0] if spec.mode == "random" else range(spec.frames)
-        return all(_coverage(inter, anim.camera_at(f, base), spec.probe) >= spec.min_coverage for f in frames)
+        for f in frames:
+            cov, dist = _coverage(inter, anim.camera_at(f, base), spec.probe)
+            if cov < spec.min_coverage or dist < near:
+                return False
+        return True
 
     def draw_view(rng) -> np.ndarray:
         for _ in range(spec.max_tries):
@@ -305,11 +316,12 @@ def camera_paths(scene, spec: CameraSpec, scene_index: int, width: int, height: 
                 continue
             if covered(Animation(camera=CameraPath(matrices=[m.tolist()]))):
                 return o, t, up
-        raise ConfigError(f"camera: no view of {scene.source} with coverage >= {spec.min_coverage} in {spec.max_tries} "
+        raise ConfigError(f"camera: no view of {scene.source} with coverage >= {spec.min_coverage} (median hit distance "
+                          f">= {spec.min_distance} x diagonal) in {spec.max_tries} "
                           f"draws (strategy {spec.strategy}); lower camera.min_coverage or change the strategy")
 
     out = []
-    for p in range(spec.count):
+    for p in paths:
         rng = np.random.default_rng([spec.seed, scene_index, p])
         for _ in range(spec.max_tries):
             if spec.mode == "random":
@@ -439,8 +451,7 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
     render0 = methods[0][1]
     scene = load_job_scene(_job_for(cfg, entry, render0))
     width, height = int(render0.width or scene.camera.width), int(render0.height or scene.camera.height)
-    anim = camera_paths(scene, cfg.camera, scene_index, width, height)[path_index]
-    base_cam = scene.camera.with_resolution(width, height)
+    anim = camera_paths(scene, cfg.camera, scene_index, width, height, paths=[path_index])[0]
     static_cam = anim is None or cfg.camera.mode == "random" or frames == 1
     temporal = any(rc.method not in TEMPORAL_FREE_METHODS for _, rc in methods)
     label = _scene_label(entry)
