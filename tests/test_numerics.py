@@ -252,3 +252,19 @@ def test_reduced_precision_agrees_with_float32(method):
         # rounding; bound it by the frame-to-frame standard error of the float32 sequence.
         se = float(ref.std() / T ** 0.5)
         assert abs(float(x.mean() - ref.mean())) < 3 * se + 1e-6, (prec, float(x.mean()), float(ref.mean()), se)
+
+
+@pytest.mark.parametrize("k", [1e30, 1e-30])
+def test_float16_storage_survives_extreme_radiance(k):
+    """float16 alone would overflow at 1e30 and flush at 1e-30; the per-tensor power-of-two scale keeps
+    the stored reservoirs finite and the sequence within rounding of float32 (same seed)."""
+    d = cornell_box_dict(width=8, height=8)
+    d["light"]["emitter"]["radiance"]["value"] = [v * k for v in d["light"]["emitter"]["radiance"]["value"]]
+    scene = trc.load_scene(d)
+    out = {}
+    for prec in ("float32", "float16"):
+        r = trc.Renderer(scene, trc.RenderConfig(method="restir_pt", max_depth=3, aovs=[], precision=prec, seed=2))
+        acc = sum(r.render_frame().color.double() for _ in range(4))
+        assert bool(torch.isfinite(acc).all())
+        out[prec] = float(acc.mean())
+    assert out["float32"] > 0 and abs(out["float16"] / out["float32"] - 1.0) < 0.05, out
