@@ -10,4 +10,4 @@ entries:
   - {scene: ../../../shared/scenes/veach-mis/scene_tess.xml, label: veach-mis, methods: &methods [
       {method: pt, spp: [1, 2, 4, 8, 16, 32, 64]}, {method: restir_di}, {method: restcv_di}]}
   - {scene: ../../../shared/scenes/veach-mis-colorized/scene_tess.xml, label: veach-mis-colorized, methods: *methods}
-quick: {resolution: 32, frames: 2, warmup: 2, reference_spp: 256, max_spp: 8, mitsuba_repeats: 1}
+quick: {resolution: 32, frames: 2, warmup: 2, reference_spp: 256, max_spp: 64, mitsuba_repeats: 1}

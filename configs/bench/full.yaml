@@ -17,4 +17,4 @@ entries:
   - {scene: ../../../shared/scenes/veach-ajar/scene.xml, label: veach-ajar, methods: *methods}
   - {scene: ../../../shared/scenes/veach-mis/scene_tess.xml, label: veach-mis, methods: *methods}
   - {scene: ../../../shared/scenes/bathroom/scene.xml, label: bathroom, methods: *methods}
-quick: {resolution: 32, frames: 2, warmup: 2, reference_spp: 256, max_spp: 8, mitsuba_repeats: 1}
+quick: {resolution: 32, frames: 2, warmup: 2, reference_spp: 256, max_spp: 64, mitsuba_repeats: 1}

@@ -21,4 +21,4 @@ entries:
       {method: restcv, label: restcv U=5, render: {pt_reuse: {spatial_update_rounds: 5}}},
       {method: const_ratio, label: const_ratio U=5, render: {pt_reuse: {spatial_update_rounds: 5}}}]}
   - {scene: "builtin:cornell_box:chromatic", label: cornell-chromatic, methods: *methods}
-quick: {resolution: 32, frames: 2, warmup: 2, reference_spp: 256, max_spp: 8}
+quick: {resolution: 32, frames: 2, warmup: 2, reference_spp: 256, max_spp: 64}

@@ -148,7 +148,7 @@ class QuickConfig(_Strict):
     frames: int = Field(2, ge=1, description="Measured frames.")
     warmup: int = Field(1, ge=0, description="Warm-up frames.")
     reference_spp: int = Field(256, ge=1, description="Reference spp.")
-    max_spp: int = Field(8, ge=1, description="Largest pt spp kept.")
+    max_spp: int = Field(64, ge=1, description="Largest pt spp kept (pt is cheap at the quick resolution; its curve must reach the reuse methods' time).")
     mitsuba_repeats: int = Field(1, ge=1, description="Mitsuba timed renders.")
     max_entries: Optional[int] = Field(None, ge=1, description="Keep only the first N entries.")
     max_emitters: int = Field(100, ge=1, description="Emitter-scaling cap.")

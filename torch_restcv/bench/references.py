@@ -2,8 +2,8 @@
 
 A cached reference is ``<cache_dir>/<key>.exr`` (``color`` + ``variance`` layers) with
 ``<key>.json`` beside it (what was rendered, how long it took). The key hashes everything that
-changes the image: the scene (builtin name + variant, or the scene file's bytes and its
-substitution parameters), width, height, max_depth, spp, seed, jitter, Russian roulette settings and
+changes the image: the scene (a built-in's dict, or the scene file's bytes, its folder's file
+names and sizes and its substitution parameters), width, height, max_depth, spp, seed, jitter, Russian roulette settings and
 the source (``ours``: ``trc.render_reference``; ``mitsuba``: a Mitsuba render). Files are written
 atomically, so an interrupted run leaves no half-written reference for the next one to trust.
 """
@@ -34,10 +34,28 @@ def default_cache_dir() -> Path:
 
 
 def _scene_identity(scene: str, scene_file: Path | None, scene_params: dict) -> dict:
-    if scene_file is None:  # built-in: its code is the identity (versioned by CACHE_VERSION + the git tree)
-        return {"scene": scene, "params": scene_params}
-    digest = hashlib.sha256(Path(scene_file).read_bytes()).hexdigest()
-    return {"scene_sha256": digest, "params": scene_params}
+    """What names a scene's content: a built-in's full dict, or a file's bytes plus its folder's listing.
+
+    For a file scene the folder's files (meshes, textures) enter by relative name and size, not by
+    content (hashing a 600k-triangle scene's meshes on every run would cost more than it saves):
+    an edited mesh of the same size would go unnoticed, which ``reference.cache: false`` works around.
+    """
+    if scene_file is None:
+        from ..scene.builtin import cornell_box_dict
+
+        parts = scene.split(":")
+        d = cornell_box_dict(parts[2] if len(parts) > 2 else "diffuse")
+        digest = hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+        return {"scene": scene, "dict_sha256": digest, "params": scene_params}
+    scene_file = Path(scene_file)
+    h = hashlib.sha256(scene_file.read_bytes())
+    root = scene_file.parent
+    for i, f in enumerate(sorted(root.rglob("*"))):
+        if i >= 20000:
+            break
+        if f.is_file() and f != scene_file:
+            h.update(f"{f.relative_to(root)}:{f.stat().st_size};".encode())
+    return {"scene_sha256": h.hexdigest(), "params": scene_params}
 
 
 def reference_key(scene: str, scene_file: Path | None, scene_params: dict, settings: dict[str, Any]) -> str:

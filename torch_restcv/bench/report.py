@@ -227,10 +227,11 @@ def _strip(e: dict, images: dict[str, torch.Tensor], path: Path) -> Path:
 
     x, y, cw, ch = e["crop"]
     ref = images["reference"]
-    # One exposure for the whole strip: the reference's 99th luminance percentile maps to 2 (ACES -> ~0.9).
-    lum = (ref[..., :3].float() @ torch.tensor([0.2126, 0.7152, 0.0722])).flatten()
-    p99 = float(torch.quantile(lum[torch.isfinite(lum)], 0.99)) if lum.numel() else 1.0
-    exposure = math.log2(2.0 / max(p99, 1e-6))
+    # One exposure for the whole strip, from the reference: its log-average luminance maps to
+    # middle grey 0.18 (Reinhard et al. 2002's key value), then the ACES curve.
+    lum = (ref[..., :3].float().nan_to_num(0.0).clamp_min(0.0) @ torch.tensor([0.2126, 0.7152, 0.0722])).flatten()
+    log_avg = float(torch.exp(torch.log(lum + 1e-4).mean())) if lum.numel() else 0.18
+    exposure = max(-16.0, min(16.0, math.log2(0.18 / max(log_avg, 1e-6))))
     names = ["reference"] + [k for k in images if k != "reference"]
     fig, axes = plt.subplots(1, len(names), figsize=(1.9 * len(names), 2.3), squeeze=False)
     for ax, name in zip(axes[0], names):
