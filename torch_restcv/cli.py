@@ -82,6 +82,13 @@ def cmd_info(args) -> int:
         "camera": {"width": scene.camera.width, "height": scene.camera.height, "fov": scene.camera.fov, "fov_axis": scene.camera.fov_axis},
         "max_depth": scene.max_depth,
     }
+    # What the pipeline will skip for this scene (scene/features.py), per method family.
+    from .scene.features import STAGES, Pipeline, SceneFeatures
+
+    feats = SceneFeatures.of(scene, scene.max_depth if scene.max_depth is not None else 8)
+    info["features"] = feats.as_dict()
+    info["skipped_stages"] = {m: Pipeline.of(feats, m).skipped() for m in ("pt", "restir_di", "restir_pt", "restcv")}
+    info["stages"] = STAGES
     print(json.dumps(info, indent=2))
     return 0
 

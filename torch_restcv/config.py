@@ -75,6 +75,7 @@ class RenderConfig(BaseModel):
     rr_depth: int = Field(5, ge=1, description="Path vertex index from which Russian roulette may terminate paths (Mitsuba's rr_depth).")
     russian_roulette: bool = Field(True, description="Enable Russian roulette (unbiased) in the path tracer.")
     threads: int = Field(0, ge=0, description="Threads for Embree ray batches (0: all cores).")
+    specialize: bool = Field(True, description="Skip the stages the scene does not need (scene.features: no glossy / delta lobes, textures, environment, single light, static sequence, ...). False forces every stage on (the generic pipeline, for comparisons); the image is the same.")
     aovs: list[Literal["albedo", "normal", "depth", "motion"]] = Field(
         default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce.")
     pt_reuse: PTReuseSettings = Field(default_factory=PTReuseSettings, description="ReSTIR PT settings (restir_pt, decoupled, stcv, restcv, const_ratio).")

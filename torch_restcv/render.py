@@ -134,6 +134,13 @@ class Renderer:
         self._base_camera = scene.camera
         self.ctx_prev = self.ctx.ctx_prev = None   # last frame's context when shapes moved, else None
         self._moved_tri = None                     # (T,) bool: triangles whose shape moved since last frame
+        # ---- What this scene needs: the stages it skips (scene/features.py; cfg.specialize) -------
+        from .scene.features import Pipeline, SceneFeatures, specialize_context
+
+        self.features = SceneFeatures.of(scene, self.max_depth, self.animation, cfg.aovs)
+        self.pipeline = Pipeline.of(self.features, cfg.method, cfg.specialize, cfg.pt_reuse.shift,
+                                    cfg.pt_reuse.near_field_distance)
+        specialize_context(self.ctx, self.features, self.pipeline)
         if self.animation is not None and self.animation.objects:
             import numpy as np
 

@@ -2,7 +2,13 @@
 
 Rays arrive as torch tensors on any device; only the ray batch crosses to the host (float32,
 contiguous), Embree traces it on a thread pool (``EmbreeScene.run`` releases the GIL), and the hit
-records go back to the rays' device.
+records go back to the rays' device. A wavefront is one call: it is split into one contiguous
+chunk per worker thread (from ``2 * _MIN_CHUNK`` rays on), never into per-bounce or per-pixel calls.
+
+On CUDA both directions are staged in pinned (page-locked) host memory, from torch's caching host
+allocator: device -> host copies are DMA transfers, and host -> device copies are issued
+``non_blocking`` (the allocator keeps a staging block alive until its copy has completed), so the
+only host synchronisation in a bounce is the ray batch itself.
 
 Self-intersection is avoided by offsetting origins along the geometric normal, on the side the ray
 leaves (Mitsuba's ``spawn_ray``): ``o' = p + sign(n . d) * n * (1 + max|p|) * RAY_EPS``. Shadow
@@ -23,7 +29,7 @@ __all__ = ["EmbreeIntersector", "Hit", "offset_ray_origin", "RAY_EPS", "SHADOW_E
 
 RAY_EPS = 1e-5       # relative origin offset (Mitsuba uses 89 * 2^-24 ~ 5.3e-6 with float32 hit points)
 SHADOW_EPS = 1e-4    # relative shortening of shadow rays
-_MIN_CHUNK = 16384   # rays per thread task below which splitting does not pay
+_MIN_CHUNK = 8192    # rays per thread task below which splitting does not pay
 
 
 @dataclass
@@ -94,14 +100,29 @@ class EmbreeIntersector:
 
         if self._pool is None or n < 2 * _MIN_CHUNK:
             return [task(0, n)]
-        k = min(self.threads * 2, max(1, n // _MIN_CHUNK))
+        k = min(self.threads, max(1, n // _MIN_CHUNK))   # one contiguous chunk per worker
         bounds = np.linspace(0, n, k + 1).astype(np.int64)
         return list(self._pool.map(lambda ab: task(*ab), zip(bounds[:-1], bounds[1:])))
 
     @staticmethod
     def _host(x: torch.Tensor, cols: int | None) -> np.ndarray:
-        x = x.detach().to("cpu", torch.float32)
+        x = x.detach()
+        if x.device.type != "cpu":   # DMA into a pinned staging buffer (cached by torch's host allocator)
+            buf = torch.empty(x.shape, dtype=torch.float32, pin_memory=True)
+            buf.copy_(x)
+            x = buf
+        x = x.to(torch.float32)
         return x.contiguous().numpy() if cols is None else x.reshape(-1, cols).contiguous().numpy()
+
+    @staticmethod
+    def _device(a: np.ndarray, dev: torch.device) -> torch.Tensor:
+        """numpy hit records -> ``dev``: zero-copy on CPU; pinned staging + async copy on CUDA."""
+        t = torch.from_numpy(a)
+        if dev.type == "cpu":
+            return t
+        buf = torch.empty(t.shape, dtype=t.dtype, pin_memory=True)
+        buf.copy_(t)
+        return buf.to(dev, non_blocking=True)
 
     def intersect(self, o: torch.Tensor, d: torch.Tensor, tmax: torch.Tensor | None = None) -> Hit:
         """Closest hits of rays ``o + t d``, 0 < t < tmax. ``o``, ``d``: (N, 3); ``tmax``: (N,) or None."""
@@ -113,18 +134,14 @@ class EmbreeIntersector:
             return hit
         tm = np.full(n, np.float32(3.0e38)) if tmax is None else self._host(tmax, None)
         parts = self._run(self._host(o, 3), self._host(d, 3), tm, occluded=False)
-        prim = np.concatenate([p["primID"] for p in parts]).astype(np.int64)
-        t = np.concatenate([p["tfar"] for p in parts])
-        uv = np.stack([np.concatenate([p["u"] for p in parts]), np.concatenate([p["v"] for p in parts])], axis=-1)
+        cat = (lambda k: parts[0][k]) if len(parts) == 1 else (lambda k: np.concatenate([p[k] for p in parts]))
+        prim = cat("primID").astype(np.int64)
         valid = prim >= 0
-        t = np.where(valid, t, np.float32(np.inf))
+        t = np.where(valid, cat("tfar"), np.float32(np.inf))
+        uv = np.stack([cat("u"), cat("v")], axis=-1)
         self.stats["rays"] += n
-        out = Hit(
-            t=torch.from_numpy(t).to(dev, non_blocking=True),
-            prim=torch.from_numpy(np.where(valid, prim, -1)).to(dev, non_blocking=True),
-            bary=torch.from_numpy(uv).to(dev, non_blocking=True),
-            valid=torch.from_numpy(valid).to(dev, non_blocking=True),
-        )
+        out = Hit(t=self._device(t, dev), prim=self._device(np.where(valid, prim, -1), dev),
+                  bary=self._device(uv, dev), valid=self._device(valid, dev))
         self.stats["seconds"] += time.perf_counter() - t0
         return out
 
@@ -135,9 +152,9 @@ class EmbreeIntersector:
             return torch.zeros(n, dtype=torch.bool, device=dev)
         t0 = time.perf_counter()
         parts = self._run(self._host(o, 3), self._host(d, 3), self._host(tmax, None), occluded=True)
-        occ = np.concatenate(parts) >= 0  # embreex: 0 occluded, -1 free
+        occ = (parts[0] if len(parts) == 1 else np.concatenate(parts)) >= 0  # embreex: 0 occluded, -1 free
         self.stats["rays"] += n
-        out = torch.from_numpy(occ).to(dev, non_blocking=True)
+        out = self._device(occ, dev)
         self.stats["seconds"] += time.perf_counter() - t0
         return out
 

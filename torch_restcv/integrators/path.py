@@ -11,17 +11,27 @@ integrator semantics exactly:
 
 The loop is a wavefront: all live paths advance one vertex per iteration, and finished paths are
 compacted away. Random numbers come from the counter-based sampler keyed by (pixel, sample, vertex).
+
+Performance notes (CPU, eager torch; ``scripts/profile_frame.py`` shows where a frame goes): the
+loop state is packed into two matrices (ints: lane, key; floats: throughput, eta, pdf, delta,
+direction, position, normal) so that compaction is two ``index_select`` row gathers instead of one
+advanced-indexing gather per variable (several times cheaper); emission and NEE contributions are
+computed on the few lanes that have one and added with ``index_add_``; masked selections use
+arithmetic where the operands are finite (torch's boolean kernels are not vectorised on CPU).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
 from ..accel import EmbreeIntersector, Hit, offset_ray_origin
 from ..materials import MaterialTable
+from ..materials._math import take
 from ..numerics import GuardStats, finite_or_zero
+from ..scene.features import Pipeline
 from ..sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local, to_world
 from ..sampling.lights import connect_to_light
 from .surface import SceneGeometry, SurfaceInteraction
@@ -40,6 +50,8 @@ class RenderContext:
     env_radiance: torch.Tensor | None
     device: torch.device
     timings: dict[str, float] = field(default_factory=dict)
+    features: Any = None                                            # scene.features.SceneFeatures
+    pipeline: Pipeline = field(default_factory=Pipeline.generic)    # stages that run (all: generic)
 
     def timed(self, stage: str, t0: float) -> None:
         self.timings[stage] = self.timings.get(stage, 0.0) + (time.perf_counter() - t0)
@@ -86,36 +98,48 @@ class PathTracer:
         L = torch.zeros(n, 3, device=dev)
         if n == 0 or self.max_depth == 0:
             return PathOutput(L)
-        # ---- Loop state, one row per live path --------------------------------------------------
-        lane = torch.arange(n, device=dev)                 # row of L this path writes to
-        key = sampler.key(pixel, sample)                   # RNG stream of the path
-        beta = torch.ones(n, 3, device=dev)                # path throughput
-        eta = torch.ones(n, device=dev)                    # accumulated relative IOR (for RR)
-        prev_pdf = torch.ones(n, device=dev)               # solid-angle pdf of the last BSDF sample
-        prev_delta = torch.ones(n, dtype=torch.bool, device=dev)  # camera ray counts as delta (MIS w = 1)
+        env = ctx.env_radiance
+        # ---- Loop state, one row per live path (packed: compaction = two row gathers) -------------
+        # ints (N, 2):  [lane (row of L this path writes to), key (RNG stream of the path)]
+        # fl   (N, 9):  [beta (3) path throughput, eta (accumulated relative IOR, for RR),
+        #                prev_pdf (solid-angle pdf of the last BSDF sample), prev_delta (1: delta; the
+        #                camera ray counts as delta, MIS w = 1), d (3) current ray direction]
+        ints = torch.stack([torch.arange(n, device=dev), sampler.key(pixel, sample).expand(n)], dim=1)
+        fl = torch.cat([torch.ones(n, 6, device=dev), d.to(torch.float32)], dim=1)
         uniform = sampler.uniform
         depth = 0
         while True:
+            valid = hit.valid
             # ---- Environment on misses (no environment sampling yet: BSDF sampling only, w = 1) ----
-            if ctx.env_radiance is not None:
-                miss = ~hit.valid
-                L.index_add_(0, lane[miss], beta[miss] * ctx.env_radiance)
-            # Compaction with one index vector (boolean masks would redo a nonzero per tensor).
-            keep = torch.nonzero(hit.valid).flatten()
-            if keep.numel() == 0:
+            if env is not None:
+                # Masked by multiplication: valid lanes add exact zeros (beta is finite, guarded).
+                miss = (~valid).to(fl.dtype).unsqueeze(-1)
+                L.index_add_(0, ints[:, 0], fl[:, 0:3] * env * miss)
+            keep = torch.nonzero(valid).flatten()
+            m = keep.numel()
+            if m == 0:
                 break
-            lane, key, beta, eta, prev_pdf, prev_delta, d = (x[keep] for x in (lane, key, beta, eta, prev_pdf, prev_delta, d))
-            si = ctx.geometry.interaction(Hit(t=hit.t[keep], prim=hit.prim[keep], bary=hit.bary[keep], valid=None))
+            if m != ints.shape[0]:
+                ints, fl = ints.index_select(0, keep), fl.index_select(0, keep)
+                hit = Hit(t=hit.t.index_select(0, keep), prim=hit.prim.index_select(0, keep),
+                          bary=hit.bary.index_select(0, keep), valid=None)
+            si = ctx.geometry.interaction(Hit(t=hit.t, prim=hit.prim, bary=hit.bary, valid=None))
+            lane, key = ints[:, 0], ints[:, 1]
+            beta, d = fl[:, 0:3], fl[:, 6:9]
 
             # ---- Emission of the hit surface, MIS-weighted against emitter sampling --------------
             if ctx.geometry.has_emitters:
                 cos_l = -(si.ng * d).sum(-1)
-                emits = (cos_l > 0) & (si.emission.amax(-1) > 0)
-                pdf_l = ctx.emitters.pdf_area(si.prim) * si.t * si.t / cos_l.clamp_min(1e-12)
-                w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l))
-                w = torch.where(emits, w, torch.zeros_like(w))
-                contrib = finite_or_zero(beta * si.emission * w.unsqueeze(-1), guards, "pt.emission")
-                L.index_add_(0, lane, contrib)
+                e = torch.nonzero((cos_l > 0) & (si.emission.amax(-1) > 0)).flatten()
+                if e.numel() > 0:
+                    fe = fl.index_select(0, e)
+                    te = si.t.index_select(0, e)
+                    pdf_l = ctx.emitters.pdf_area(si.prim.index_select(0, e)) * te * te / cos_l.index_select(0, e).clamp_min(1e-12)
+                    prev_pdf = fe[:, 4]
+                    w = torch.where(fe[:, 5] > 0, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l))
+                    contrib = finite_or_zero(fe[:, 0:3] * si.emission.index_select(0, e) * w.unsqueeze(-1), guards,
+                                             "pt.emission")
+                    L.index_add_(0, lane.index_select(0, e), contrib)
 
             if depth + 1 >= self.max_depth:
                 break
@@ -123,12 +147,11 @@ class PathTracer:
             # ---- Shading frame and BSDF --------------------------------------------------------
             s, t = coordinate_system(si.ns)
             wo = to_local(-d, s, t, si.ns)
-            bsdf = ctx.materials.gather(si.material, si.uv)
+            bsdf = ctx.materials.gather(si.material, si.uv, in_range=True)
 
             # ---- Emitter sampling (NEE) --------------------------------------------------------
             if ctx.emitters.num_emitters > 0:
-                L_nee = self._nee(si, wo, s, t, bsdf, key, depth, guards)
-                L.index_add_(0, lane, beta * L_nee)
+                self._nee(si, wo, s, t, bsdf, key, depth, guards, L, lane, beta)
 
             # ---- BSDF sampling -----------------------------------------------------------------
             u = uniform(key, depth, Dim.BSDF_LOBE, 3)
@@ -136,9 +159,7 @@ class PathTracer:
             beta = finite_or_zero(beta * bs.weight, guards, "pt.bsdf_weight")
             d_new = to_world(bs.wi, s, t, si.ns)
             d_new = d_new / torch.linalg.norm(d_new, dim=-1, keepdim=True).clamp_min(1e-12)
-            o_new = offset_ray_origin(si.p, si.ng, d_new)
-            prev_pdf, prev_delta = bs.pdf, bs.delta
-            eta = eta * bs.eta
+            eta = fl[:, 3] * bs.eta
             depth += 1
             alive = bs.valid & (beta.amax(-1) > 0)
 
@@ -152,38 +173,41 @@ class PathTracer:
             idx = torch.nonzero(alive).flatten()
             if idx.numel() == 0:
                 break
-            lane, key, beta, eta, prev_pdf, prev_delta = (x[idx] for x in (lane, key, beta, eta, prev_pdf, prev_delta))
-            o, d = o_new[idx], d_new[idx]
+            # Next state plus the spawn point (p, ng), compacted together: (m', 15) -> state + ray.
+            nxt = torch.cat([beta, eta.unsqueeze(-1), bs.pdf.unsqueeze(-1), bs.delta.to(fl.dtype).unsqueeze(-1),
+                             d_new, si.p, si.ng], dim=1)
+            if idx.numel() != m:
+                ints, nxt = ints.index_select(0, idx), nxt.index_select(0, idx)
+            fl, d = nxt[:, 0:9], nxt[:, 6:9]
+            o = offset_ray_origin(nxt[:, 9:12], nxt[:, 12:15], d)
             t0 = time.perf_counter()
             hit = ctx.intersector.intersect(o, d)
             ctx.timed("pt.intersect", t0)
         return PathOutput(L)
 
     # ------------------------------------------------------------------------------------------
-    def _nee(self, si: SurfaceInteraction, wo, s, t, bsdf, key, depth: int, guards: GuardStats) -> torch.Tensor:
-        """Emitter-sampled estimate (N, 3) of the direct light at ``si`` (throughput excluded), MIS-weighted."""
+    def _nee(self, si: SurfaceInteraction, wo, s, t, bsdf, key, depth: int, guards: GuardStats, L: torch.Tensor,
+             lane: torch.Tensor, beta: torch.Tensor) -> None:
+        """Add the emitter-sampled direct light at ``si`` (MIS-weighted, times ``beta``) to rows ``lane`` of ``L``."""
         ctx = self.ctx
-        n = si.p.shape[0]
-        out = torch.zeros(n, 3, device=si.p.device)
-        smooth = ~bsdf.is_delta()
-        if not bool(smooth.any()):
-            return out
         u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
         ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
         wi, dist2, cos_l, pdf_l = connect_to_light(ls, si.p)
-        ok = smooth & (cos_l > 0) & (dist2 > 0)
+        ok = (cos_l > 0) & (dist2 > 0)
+        if bsdf.may_have_delta:   # scene.features: no delta lobes -> no delta mask
+            ok = ok & ~bsdf.is_delta()
         wi_local = to_local(wi, s, t, si.ns)
         f, pdf_b = bsdf.eval_pdf(wo, wi_local)
         ok = ok & (f.amax(-1) > 0)
         # Visibility only where the unshadowed contribution is non-zero.
         idx = torch.nonzero(ok).flatten()
         if idx.numel() == 0:
-            return out
+            return
         t0 = time.perf_counter()
-        vis = ctx.intersector.visible(si.p[idx], si.ng[idx], ls.p[idx], ls.n[idx])
+        vis = ctx.intersector.visible(take(si.p, idx), take(si.ng, idx), take(ls.p, idx), take(ls.n, idx))
         ctx.timed("pt.shadow", t0)
         idx = idx[vis]
-        w = pdf_l[idx] / (pdf_l[idx] + pdf_b[idx])  # balance heuristic
-        contrib = f[idx] * ls.radiance[idx] * (w / pdf_l[idx]).unsqueeze(-1)
-        out[idx] = finite_or_zero(contrib, guards, "pt.nee")
-        return out
+        pl, pb = take(pdf_l, idx), take(pdf_b, idx)
+        w = pl / (pl + pb)  # balance heuristic
+        contrib = take(f, idx) * take(ls.radiance, idx) * (w / pl).unsqueeze(-1)
+        L.index_add_(0, take(lane, idx), take(beta, idx) * finite_or_zero(contrib, guards, "pt.nee"))

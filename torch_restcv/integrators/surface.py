@@ -67,7 +67,7 @@ class SceneGeometry:
     def interaction(self, hit: Hit) -> SurfaceInteraction:
         """Interaction records for the *valid* hits of ``hit`` (callers filter ``hit.valid`` first)."""
         prim = hit.prim
-        g = self._packed[prim]
+        g = self._packed.index_select(0, prim.reshape(-1))   # one row gather (cheaper than packed[prim])
         b1, b2 = hit.bary[:, 0:1], hit.bary[:, 1:2]
         b0 = 1.0 - b1 - b2
         p = g[:, 0:3] * b0 + g[:, 3:6] * b1 + g[:, 6:9] * b2
@@ -76,6 +76,8 @@ class SceneGeometry:
         ng = g[:, 24:27]
         ns_len = torch.linalg.norm(ns, dim=-1, keepdim=True)
         # Guard: degenerate interpolated normals (opposite corner normals) fall back to the face normal.
-        ns = torch.where(ns_len > 1e-6, ns / ns_len.clamp_min(1e-6), ng)
+        # Blend with a 0/1 factor: both operands are finite, and it avoids a (slow on CPU) where().
+        ok = (ns_len > 1e-6).to(ns.dtype)
+        ns = ns / ns_len.clamp_min(1e-6) * ok + ng * (1.0 - ok)
         return SurfaceInteraction(p=p, ng=ng, ns=ns, uv=uv, t=hit.t, prim=prim,
-                                  material=self.material_id[prim], emission=g[:, 27:30])
+                                  material=self.material_id.index_select(0, prim.reshape(-1)), emission=g[:, 27:30])

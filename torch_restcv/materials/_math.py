@@ -14,7 +14,7 @@ from ..numerics import safe_div  # noqa: F401  (one home for the guard; re-expor
 
 __all__ = [
     "ALPHA_MIN", "tiny", "safe_div", "safe_rcp", "safe_sqrt", "finite_or_zero", "dot",
-    "normalize", "flip_z", "lerp",
+    "normalize", "flip_z", "lerp", "take",
 ]
 
 #: Roughness floor, as Mitsuba's ``MicrofacetDistribution::configure`` (alpha clamped to 1e-4).
@@ -37,8 +37,12 @@ def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
 
 
 def finite_or_zero(x: torch.Tensor) -> torch.Tensor:
-    """Replace NaN/Inf entries by 0 (last-resort guard on returned values)."""
-    return torch.where(torch.isfinite(x), x, torch.zeros_like(x))
+    """Replace NaN/Inf entries by 0 (last-resort guard on returned values).
+
+    ``nan_to_num`` is one fused pass; ``where(isfinite(x), x, 0)`` costs about 10x more on CPU
+    (torch's boolean kernels are not vectorised).
+    """
+    return torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -60,8 +64,16 @@ def normalize(v: torch.Tensor) -> torch.Tensor:
 
 def flip_z(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Negate the z component of ``v (*, 3)`` where ``mask (*,)`` is set (twosided frame flip)."""
-    sign = torch.where(mask, -torch.ones_like(v[..., 2]), torch.ones_like(v[..., 2]))
+    sign = 1.0 - 2.0 * mask.to(v.dtype)   # arithmetic, not where(): exact (+-1) and cheaper
     return torch.cat([v[..., :2], (v[..., 2] * sign)[..., None]], dim=-1)
+
+
+def take(t: torch.Tensor, idx) -> torch.Tensor:
+    """Rows ``t[idx]``; ``index_select`` for an int64 index vector (several times cheaper on CPU
+    than advanced indexing), plain indexing for masks and slices."""
+    if isinstance(idx, torch.Tensor) and idx.dtype == torch.int64 and idx.dim() == 1:
+        return t.index_select(0, idx)
+    return t[idx]
 
 
 def lerp(a: torch.Tensor, b: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

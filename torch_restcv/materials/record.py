@@ -86,7 +86,9 @@ class BSDFSample:
         return self.pdf.shape[0]
 
     def __getitem__(self, idx) -> "BSDFSample":
-        return BSDFSample(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+        from ._math import take
+
+        return BSDFSample(**{f.name: take(getattr(self, f.name), idx) for f in fields(self)})
 
     def where(self, mask: torch.Tensor, other: "BSDFSample") -> "BSDFSample":
         """Per lane: ``self`` where ``mask (N,)`` is True, ``other`` elsewhere (``torch.where`` order)."""
@@ -109,5 +111,9 @@ class BSDFSample:
     def scatter_(self, idx: torch.Tensor, src: "BSDFSample") -> "BSDFSample":
         """In place: lanes ``idx (M,)`` take the values of ``src`` (M lanes). Returns ``self``."""
         for f in fields(self):
-            getattr(self, f.name)[idx] = getattr(src, f.name).to(getattr(self, f.name).dtype)
+            dst = getattr(self, f.name)
+            if idx.dtype == torch.int64:   # index_copy_: one pass, much cheaper than index_put_ on CPU
+                dst.index_copy_(0, idx, getattr(src, f.name).to(dst.dtype))
+            else:
+                dst[idx] = getattr(src, f.name).to(dst.dtype)
         return self

@@ -14,7 +14,7 @@ from typing import Optional
 import torch
 
 from . import conductor, dielectric, diffuse, plastic
-from ._math import finite_or_zero, flip_z
+from ._math import finite_or_zero, flip_z, take
 from .record import BSDFSample, MaterialKind
 
 __all__ = ["SurfaceBSDF"]
@@ -81,8 +81,10 @@ class SurfaceBSDF:
     back: Optional["SurfaceBSDF"] = None
     has_back: Optional[torch.Tensor] = None
     _kinds: Optional[list] = field(default=None, repr=False, compare=False)
+    # Static knowledge from the scene (``MaterialTable.specialize``): no lane is a delta kind.
+    _no_delta: bool = field(default=False, repr=False, compare=False)
 
-    _SHARED = ("tables", "back", "has_back", "_kinds")
+    _SHARED = ("tables", "back", "has_back", "_kinds", "_no_delta")
 
     # ---- Struct-of-tensors plumbing ----
     def _lane_fields(self):
@@ -96,11 +98,12 @@ class SurfaceBSDF:
         back = has_back = None
         if self.back is not None:
             back, has_back = back_fn(self.back), fn("has_back", self.has_back)
-        return SurfaceBSDF(**vals, tables=self.tables, back=back, has_back=has_back, _kinds=kinds)
+        return SurfaceBSDF(**vals, tables=self.tables, back=back, has_back=has_back, _kinds=kinds,
+                           _no_delta=self._no_delta)
 
     def __getitem__(self, idx) -> "SurfaceBSDF":
         """Sub-batch by index tensor / boolean mask / slice."""
-        return self._replace(lambda n, t: t[idx], lambda b: b[idx])
+        return self._replace(lambda n, t: take(t, idx), lambda b: b[idx])
 
     def where(self, mask: torch.Tensor, other: "SurfaceBSDF") -> "SurfaceBSDF":
         """Per lane ``self`` where ``mask (N,)``, else ``other`` (``torch.Tensor.where`` order).
@@ -186,11 +189,12 @@ class SurfaceBSDF:
         pdf = wo.new_zeros(wo.shape[0])
         for kind, idx in b._groups():
             sub = b._sub(kind, idx)
-            fk, pk = _IMPL[kind][0](sub, wo if idx is None else wo[idx], wi if idx is None else wi[idx])
+            fk, pk = _IMPL[kind][0](sub, wo if idx is None else take(wo, idx), wi if idx is None else take(wi, idx))
             if idx is None:
                 f, pdf = fk, pk
             else:
-                f[idx], pdf[idx] = fk, pk
+                f.index_copy_(0, idx, fk.to(f.dtype))
+                pdf.index_copy_(0, idx, pk.to(pdf.dtype))
         return finite_or_zero(f), finite_or_zero(pdf)
 
     def eval(self, wo: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
@@ -225,7 +229,7 @@ class SurfaceBSDF:
             else:
                 if out is None:
                     out = BSDFSample.invalid(n, device=wo.device, dtype=wo.dtype)
-                out.scatter_(idx, _IMPL[kind][1](sub, wo_l[idx], u1[idx], u2[idx]))
+                out.scatter_(idx, _IMPL[kind][1](sub, take(wo_l, idx), take(u1, idx), take(u2, idx)))
         if out is None:
             return BSDFSample.invalid(n, device=wo.device, dtype=wo.dtype)
         out.wi = flip_z(out.wi, flip)
@@ -248,11 +252,11 @@ class SurfaceBSDF:
         a = wo.new_zeros(wo.shape[0], 3)
         for kind, idx in b._groups():
             sub = b._sub(kind, idx)
-            ak = _IMPL[kind][2](sub, wo_l if idx is None else wo_l[idx])
+            ak = _IMPL[kind][2](sub, wo_l if idx is None else take(wo_l, idx))
             if idx is None:
                 a = ak.clone()
             else:
-                a[idx] = ak
+                a.index_copy_(0, idx, ak.to(a.dtype))
         front = (wo_l[:, 2] > 0) | (b.kind == int(K.DIELECTRIC))
         return finite_or_zero(torch.where(front[:, None], a, torch.zeros_like(a)))
 
@@ -264,6 +268,8 @@ class SurfaceBSDF:
         alpha taken as is: both distributions share ``D(0) = 1 / (pi alpha^2)``), 0 for delta-only
         kinds (conductor, dielectric) and ``NONE``.
         """
+        if self._kinds is not None and set(self._kinds) <= {int(K.DIFFUSE)}:
+            return torch.ones_like(self.alpha_u)   # statically all diffuse: no per-kind selection
         one = torch.ones_like(self.alpha_u)
         rough = torch.sqrt(self.alpha_u * self.alpha_v).clamp(min=1e-4)
         r = torch.zeros_like(self.alpha_u)
@@ -271,6 +277,14 @@ class SurfaceBSDF:
         r = torch.where((self.kind == int(K.ROUGH_CONDUCTOR)) | (self.kind == int(K.ROUGH_PLASTIC)), rough, r)
         return r
 
+    @property
+    def may_have_delta(self) -> bool:
+        """False when the scene is known to have no delta kinds (then :meth:`is_delta` is all False
+        and callers may skip their delta masks); True otherwise."""
+        return not self._no_delta
+
     def is_delta(self) -> torch.Tensor:
         """(N,) bool: every lobe is a Dirac delta (conductor, dielectric)."""
+        if self._no_delta:
+            return torch.zeros_like(self.twosided)
         return (self.kind == _DELTA_ONLY[0]) | (self.kind == _DELTA_ONLY[1])

@@ -84,6 +84,26 @@ class MaterialTable:
         self.has_delta = bool(self.kinds & {MaterialKind.CONDUCTOR, MaterialKind.PLASTIC, MaterialKind.DIELECTRIC})
         self.has_glossy = bool(self.kinds & {MaterialKind.ROUGH_CONDUCTOR, MaterialKind.ROUGH_PLASTIC})
         self._build(slots)
+        self.specialize()
+
+    def specialize(self, dispatch: bool = True, delta: bool = True, textures: bool = True,
+                   ids_valid: bool = False) -> None:
+        """Use what the scene is known to contain (``scene.features.Pipeline``); defaults: generic.
+
+        Args:
+            dispatch: False: with a single material kind, batches carry that kind statically (no
+                per-batch ``unique`` and sub-batches in :class:`SurfaceBSDF`). Needs ``ids_valid``.
+            delta: False: the table has no delta kinds; ``SurfaceBSDF.is_delta`` is constant.
+            textures: True on a table without textures runs the (empty) texture lookups anyway:
+                the generic pipeline's cost, for comparisons.
+            ids_valid: every material id passed to :meth:`gather` is in range (ids come from
+                the scene, whose ids were checked), so the range guard can be skipped.
+        """
+        single = len(self.kinds) == 1 and not self._has_back
+        self._ids_valid = bool(ids_valid)
+        self._static_kinds = [int(next(iter(self.kinds)))] if (not dispatch and single and ids_valid) else None
+        self._no_delta = (not delta) and not self.has_delta
+        self._force_tex = bool(textures) and not self.has_textures
 
     def __len__(self) -> int:
         return len(self.names)
@@ -135,26 +155,28 @@ class MaterialTable:
         self._floats = torch.tensor(np.concatenate(cols, axis=1), dtype=dt, device=dev)
         ints = [[int(s.kind), t] + [int(bool(getattr(s, b))) for b in _BOOL_FIELDS] for s, t in zip(slots, table_idx)]
         self._ints = torch.tensor(ints, dtype=torch.int64, device=dev).reshape(len(slots), 2 + len(_BOOL_FIELDS))
+        self._bools = self._ints[:, 2:] != 0   # bool columns gathered as bools (no per-lane compare)
         self._float_cols = float_cols
 
     # ---- Lookup ----
-    def _gather_slots(self, slot: torch.Tensor, uv: torch.Tensor) -> SurfaceBSDF:
-        fl = self._floats[slot]
-        it = self._ints[slot]
+    def _gather_slots(self, slot: torch.Tensor, uv: torch.Tensor, kinds: list | None = None) -> SurfaceBSDF:
+        fl = self._floats.index_select(0, slot)
+        it = self._ints.index_select(0, slot)
+        bl = self._bools.index_select(0, slot)
         vals = {name: (fl[:, a:b] if b - a > 1 else fl[:, a]) for name, (a, b) in self._float_cols.items()}
         vals["kind"], vals["table"] = it[:, 0], it[:, 1]
         for j, name in enumerate(_BOOL_FIELDS):
-            vals[name] = it[:, 2 + j] != 0
+            vals[name] = bl[:, j]
         for name, tex_of_slot in self._tex_idx.items():
-            if not self.has_textures:
+            if not (self.has_textures or self._force_tex):
                 break
             tex = tex_of_slot[slot]
             for t_id in torch.unique(tex[tex >= 0]).tolist():
                 lanes = (tex == t_id).nonzero().squeeze(-1)
                 vals[name][lanes] = self.textures[t_id].eval(uv[lanes])
-        return SurfaceBSDF(**vals, tables=self._tables)
+        return SurfaceBSDF(**vals, tables=self._tables, _kinds=kinds, _no_delta=self._no_delta)
 
-    def gather(self, material_id: torch.Tensor, uv: torch.Tensor | None = None) -> SurfaceBSDF:
+    def gather(self, material_id: torch.Tensor, uv: torch.Tensor | None = None, in_range: bool = False) -> SurfaceBSDF:
         """Per-lane BSDF parameters.
 
         Args:
@@ -162,19 +184,25 @@ class MaterialTable:
                 misses) give ``MaterialKind.NONE`` lanes (black, never a valid sample).
             uv: (N, 2) texture coordinates (only read for textured materials; may be None
                 when the table has no textures).
+            in_range: the caller guarantees ids in ``[0, M)`` (ids read from the scene's triangles
+                at real hits). With a specialised table (:meth:`specialize` with ``ids_valid``)
+                the range guard is then skipped and a single-kind scene's batches carry their
+                kind statically (no ``NONE`` lanes possible).
 
         Returns:
             :class:`SurfaceBSDF` with N lanes, on the table's device and dtype.
         """
         mid = material_id.to(device=self.device, dtype=torch.int64).reshape(-1)
         n_mat = len(self.names)
-        mid = torch.where((mid >= 0) & (mid < n_mat), mid, torch.full_like(mid, n_mat))
+        trusted = in_range and self._ids_valid
+        if not trusted:
+            mid = torch.where((mid >= 0) & (mid < n_mat), mid, torch.full_like(mid, n_mat))
         if uv is None:
             if self.has_textures:
                 raise ValueError("MaterialTable.gather: uv is required, the scene has textures")
             uv = torch.zeros(mid.shape[0], 2, device=self.device, dtype=self.dtype)
         uv = uv.to(device=self.device).reshape(-1, 2)
-        out = self._gather_slots(self._front[mid], uv)
+        out = self._gather_slots(self._front.index_select(0, mid), uv, self._static_kinds if trusted else None)
         if self._has_back:
             back_slot = self._back[mid]
             has_back = back_slot >= 0

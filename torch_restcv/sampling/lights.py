@@ -59,7 +59,9 @@ class AliasTable:
         x = u * self.n
         i = x.to(torch.int64).clamp_(0, self.n - 1)
         frac = x - i.to(x.dtype)
-        return torch.where(frac < self.prob[i], i, self.alias[i])
+        flat = i.reshape(-1)
+        prob, alias = self.prob.index_select(0, flat).view(i.shape), self.alias.index_select(0, flat).view(i.shape)
+        return torch.where(frac < prob, i, alias)
 
 
 @dataclass
@@ -83,6 +85,9 @@ class EmitterSampler:
     Attributes:
         emissive: (E,) int64 indices of emissive triangles in the scene.
         tri_pdf: (T,) selection probability of every scene triangle (0 when not emissive), for MIS.
+        use_cdf: select through the alias table (True), or uniformly (False; exact only when all
+            emissive triangles have the same power, which ``scene.features`` checks before it
+            turns the CDF off).
     """
 
     def __init__(self, vertices: torch.Tensor, emission: torch.Tensor):
@@ -98,25 +103,37 @@ class EmitterSampler:
         self._vertices = vertices
         self._emission = emission
         self._normal = cr / area.clamp_min(torch.finfo(area.dtype).tiny).unsqueeze(-1) * 0.5
+        self.use_cdf = True
         if self.num_emitters == 0:
             self.table = None
             return
         self.table = AliasTable(power[self.emissive])
         self.tri_pdf[self.emissive] = self.table.pmf.to(area.dtype)
+        self._pdf_area = self.tri_pdf / area.clamp_min(torch.finfo(area.dtype).tiny)   # (T,) area density
+        # One row per emissive triangle, so that a light sample is one row gather:
+        # [0:9] corners, [9:12] unit normal, [12:15] radiance, [15] area density.
+        e = self.emissive
+        self._rows = torch.cat([vertices[e].reshape(-1, 9), self._normal[e], emission[e],
+                                (self.tri_pdf[e] / area[e]).unsqueeze(-1)], dim=1).contiguous()
 
     def sample(self, u_select: torch.Tensor, u_pos: torch.Tensor) -> LightSample:
         """Sample (N,) emitter points from (N,) and (N, 2) uniforms."""
-        k = self.table.sample(u_select)
-        tri = self.emissive[k]
-        v = self._vertices[tri]
+        if self.use_cdf:
+            k = self.table.sample(u_select)
+        else:   # equal powers: uniform selection, no alias-table lookups
+            k = (u_select * self.num_emitters).to(torch.int64).clamp_(0, self.num_emitters - 1)
+        tri = self.emissive.index_select(0, k)
+        g = self._rows.index_select(0, k)
         b = square_to_uniform_triangle(u_pos)
-        p = v[:, 0] * (1.0 - b[:, 0:1] - b[:, 1:2]) + v[:, 1] * b[:, 0:1] + v[:, 2] * b[:, 1:2]
-        pdf = self.tri_pdf[tri] / self.area[tri]
-        return LightSample(p=p, n=self._normal[tri], radiance=self._emission[tri], pdf_area=pdf, tri=tri)
+        b1, b2 = b[:, 0:1], b[:, 1:2]
+        p = g[:, 0:3] * (1.0 - b1 - b2) + g[:, 3:6] * b1 + g[:, 6:9] * b2
+        return LightSample(p=p, n=g[:, 9:12], radiance=g[:, 12:15], pdf_area=g[:, 15], tri=tri)
 
     def pdf_area(self, tri: torch.Tensor) -> torch.Tensor:
         """Area density with which :meth:`sample` produces a point on scene triangle ``tri`` (N,)."""
-        return self.tri_pdf[tri] / self.area[tri].clamp_min(torch.finfo(self.area.dtype).tiny)
+        if self.num_emitters == 0:
+            return torch.zeros(tri.shape, dtype=self.area.dtype, device=self.area.device)
+        return self._pdf_area.index_select(0, tri.reshape(-1)).reshape(tri.shape)
 
 
 def connect_to_light(ls: LightSample, p: torch.Tensor):

@@ -97,7 +97,13 @@ class Sampler:
     @staticmethod
     def uniform(key: torch.Tensor, bounce, dim: int, n: int = 1) -> torch.Tensor:
         """(N, n) uniforms of dimension slots ``dim .. dim + n - 1`` of vertex ``bounce`` for stream ``key``."""
-        slot = (bounce * int(Dim.STRIDE) + int(dim)) if isinstance(bounce, int) else bounce.to(torch.int64) * int(Dim.STRIDE) + int(dim)
+        if isinstance(bounce, int):
+            # All n slots in one (N, n) hash: one op chain instead of n chains and a stack.
+            slot = bounce * int(Dim.STRIDE) + int(dim)
+            slots = torch.arange(slot, slot + n, dtype=torch.int64, device=key.device) & _MASK
+            h = mix32(key.unsqueeze(-1) ^ slots)
+            return (h >> 8).to(torch.float32) * (1.0 / (1 << 24))
+        slot = bounce.to(torch.int64) * int(Dim.STRIDE) + int(dim)
         cols = []
         for i in range(n):
             h = mix32(key ^ ((slot + i) & _MASK))

@@ -85,13 +85,17 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     prev_rough = torch.zeros(n_lanes, dtype=torch.bool, device=dev)
     prev_pdf = torch.zeros(n_lanes, device=dev)                 # pdf of the last BSDF sample
     prev_delta = torch.ones(n_lanes, dtype=torch.bool, device=dev)
-    max_sc = int(n_scatter[ok].max()) if bool(ok.any()) else 0
+    pipe = getattr(ctx, "pipeline", None)
+    # scene.features: every vertex rough and reconnection always applies -> rc = 2 on every path,
+    # nothing to replay (skips the pass and its host sync).
+    replay = hybrid is False or pipe is None or pipe.random_replay or not (thr < 1.0)
+    max_sc = (int(n_scatter[ok].max()) if bool(ok.any()) else 0) if replay else 0
     for b in range(max_sc):
         idx = torch.nonzero(ok & (n_scatter > b)).flatten()
         if idx.numel() == 0:
             break
         si = _interaction(ctx, prim[idx], bary[idx])
-        bsdf = ctx.materials.gather(si.material, si.uv)
+        bsdf = ctx.materials.gather(si.material, si.uv, in_range=True)
         s, t = coordinate_system(si.ns)
         u = Sampler.uniform(ps.key[idx], b, Dim.BSDF_LOBE, 3)
         bs = bsdf.sample(to_local(wo[idx], s, t, si.ns), u[:, 0], u[:, 1:3])
@@ -123,7 +127,7 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
         f[a], jac[a], ok[a] = fa, ja, ga
         out.jac_pk[a], out.jac_pr[a], out.jac_geo[a] = pk, pr, geo
     # ---- Random replay to the end of the path ----------------------------------------------------
-    r = torch.nonzero(ok & ~use_rc).flatten()
+    r = torch.nonzero(ok & ~use_rc).flatten() if replay else ok.new_zeros(0, dtype=torch.int64)
     if r.numel() > 0:
         fr, gr = _replay_end(ctx, ps[r], prim[r], bary[r], wo[r], beta[r], prev_p[r], prev_rough[r], prev_pdf[r],
                              prev_delta[r], thr, dist, hybrid)
@@ -141,7 +145,7 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
 def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, thr: float, dist: float, hybrid: bool):
     """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``."""
     xk = _interaction(ctx, prim, bary)
-    bsdf_k = ctx.materials.gather(xk.material, xk.uv)
+    bsdf_k = ctx.materials.gather(xk.material, xk.uv, in_range=True)
     xr = _interaction(ctx, ps.rc_prim, ps.rc_bary)
     wk, d2, cos_r, geo = reconnection_geometry(xk.p, xr.p, xr.ng)   # w'_k: x'_k -> x_r
     # Connectability of (x'_k, x_r) and invertibility of the prefix (no earlier rc edge).
@@ -160,17 +164,21 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
     f_end = f_k * Le / (p_l + p_bk).clamp_min(1e-30).unsqueeze(-1)
     pk_end = torch.where(ps.nee_end, p_l, p_bk)
     # Case r < n: BSDF at x_r from the new incoming direction, towards the cached rc_wi.
-    bsdf_r = ctx.materials.gather(xr.material, xr.uv)
-    f_r, p_br = _eval(bsdf_r, xr.ns, -wk, ps.rc_wi)
-    nee_next = ps.nee_end & (ps.n == ps.rc + 1)
-    hit_next = ~ps.nee_end & (ps.n == ps.rc + 1)
-    lp = ps.light_pdf
-    fac_r = torch.where(nee_next.unsqueeze(-1), f_r * ps.rc_L * (lp / (lp + p_br).clamp_min(1e-30)).unsqueeze(-1),
-                        torch.where(hit_next.unsqueeze(-1), f_r * ps.rc_L / (p_br + lp).clamp_min(1e-30).unsqueeze(-1),
-                                    f_r * ps.rc_L / p_br.clamp_min(1e-30).unsqueeze(-1)))
-    f_mid = f_k / p_bk.clamp_min(1e-30).unsqueeze(-1) * fac_r
-    j_r = torch.where(nee_next, torch.ones_like(p_br), p_br / ps.jac_pr)
-    good_mid = (f_r.amax(-1) > 0) & (nee_next | (p_br > 0))
+    if getattr(getattr(ctx, "pipeline", None), "path_reuse", True):
+        bsdf_r = ctx.materials.gather(xr.material, xr.uv, in_range=True)
+        f_r, p_br = _eval(bsdf_r, xr.ns, -wk, ps.rc_wi)
+        nee_next = ps.nee_end & (ps.n == ps.rc + 1)
+        hit_next = ~ps.nee_end & (ps.n == ps.rc + 1)
+        lp = ps.light_pdf
+        fac_r = torch.where(nee_next.unsqueeze(-1), f_r * ps.rc_L * (lp / (lp + p_br).clamp_min(1e-30)).unsqueeze(-1),
+                            torch.where(hit_next.unsqueeze(-1), f_r * ps.rc_L / (p_br + lp).clamp_min(1e-30).unsqueeze(-1),
+                                        f_r * ps.rc_L / p_br.clamp_min(1e-30).unsqueeze(-1)))
+        f_mid = f_k / p_bk.clamp_min(1e-30).unsqueeze(-1) * fac_r
+        j_r = torch.where(nee_next, torch.ones_like(p_br), p_br / ps.jac_pr)
+        good_mid = (f_r.amax(-1) > 0) & (nee_next | (p_br > 0))
+    else:  # scene.features: max_depth <= 2, so r = n on every path (no suffix after x_r)
+        p_br, f_mid, j_r = torch.zeros_like(p_bk), torch.zeros_like(f_end), torch.ones_like(p_bk)
+        good_mid = torch.zeros_like(at_end)
     # Jacobian (ALGORITHM.md 4.1) and integrand.
     pk = torch.where(at_end, pk_end, p_bk)
     jac = geo / ps.jac_geo * pk / ps.jac_pk * torch.where(at_end, torch.ones_like(j_r), j_r)
@@ -189,7 +197,7 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
                 thr: float, dist: float, hybrid: bool):
     """Finish a fully replayed path: emitter hit at x'_n, or NEE from x'_{n-1} (same uniforms)."""
     si = _interaction(ctx, prim, bary)
-    bsdf = ctx.materials.gather(si.material, si.uv)
+    bsdf = ctx.materials.gather(si.material, si.uv, in_range=True)
     f = torch.zeros_like(beta)
     good = torch.ones_like(ps.nee_end)
     # BSDF-sampled emitter hit at x'_n: Le times the balance weight against light sampling.

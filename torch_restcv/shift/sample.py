@@ -22,6 +22,9 @@ class _Struct:
     """Struct-of-tensors plumbing: every field shares the leading (N,)."""
 
     def __getitem__(self, idx):
+        if isinstance(idx, torch.Tensor) and idx.dtype == torch.int64 and idx.dim() == 1:
+            # index_select: several times cheaper on CPU than advanced indexing, same result
+            return type(self)(**{f.name: getattr(self, f.name).index_select(0, idx) for f in fields(self)})
         return type(self)(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
 
     def where(self, mask: torch.Tensor, other):
@@ -31,7 +34,11 @@ class _Struct:
     def scatter_(self, idx: torch.Tensor, src) -> None:
         """In place: lanes ``idx`` (M,) take ``src``'s (M lanes) values."""
         for f in fields(self):
-            getattr(self, f.name)[idx] = getattr(src, f.name).to(getattr(self, f.name).dtype)
+            dst = getattr(self, f.name)
+            if idx.dtype == torch.int64:   # index_copy_: much cheaper than index_put_ on CPU
+                dst.index_copy_(0, idx, getattr(src, f.name).to(dst.dtype))
+            else:
+                dst[idx] = getattr(src, f.name).to(dst.dtype)
 
     def clone(self):
         return type(self)(**{f.name: getattr(self, f.name).clone() for f in fields(self)})

@@ -145,7 +145,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
             break
         s, t = coordinate_system(si.ns)
         wo_l = to_local(wo, s, t, si.ns)
-        bsdf = ctx.materials.gather(si.material, si.uv)
+        bsdf = ctx.materials.gather(si.material, si.uv, in_range=True)
 
         # ---- Emitter sampling (NEE): an event of length n = m + 1 ------------------------------
         if ctx.emitters.num_emitters > 0 and m + 1 >= n_min:
@@ -206,7 +206,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         state = [lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk,
                  rc_pr, rc_geo, beta_rc, d_new, si.p, si.ng]
         (lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk, rc_pr,
-         rc_geo, beta_rc, d_new, p_cur, ng_cur) = (x[alive] for x in state)
+         rc_geo, beta_rc, d_new, p_cur, ng_cur) = (x.index_select(0, alive) for x in state)
         hit = ctx.intersector.intersect(offset_ray_origin(p_cur, ng_cur, d_new), d_new)
         if ctx.env_radiance is not None and depth + 1 >= n_min:  # environment: not resampled (no env NEE yet)
             miss = ~hit.valid
@@ -215,7 +215,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         state = [lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk,
                  rc_pr, rc_geo, beta_rc, d_new]
         (lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk, rc_pr,
-         rc_geo, beta_rc, d_new) = (x[keep] for x in state)
+         rc_geo, beta_rc, d_new) = (x.index_select(0, keep) for x in state)
         prim_id, bary, wo = hit.prim[keep], hit.bary[keep], -d_new
 
     # ---- Merge the K candidates of each pixel (sum M, sum F), then finalize RIS ----------------

@@ -106,6 +106,11 @@ class ReSTIRPT:
         """Render one frame. Returns ((P, 3) colour, state for the next frame, info)."""
         ctx, s = self.ctx, self.s
         timings: dict[str, float] = {}
+        pipe = getattr(ctx, "pipeline", None)
+        if self.direct in DI_DIRECT and pipe is not None and not pipe.path_reuse:
+            # scene.features: max_depth <= 2 with direct light from ReSTIR DI. The path reservoir
+            # would hold lengths >= 3 only, which cannot exist: no path reuse at all (exactly 0).
+            return torch.zeros(d_c.shape[0], 3, device=d_c.device), state, {"temporal_reused": 0, "timings": timings}
         t0 = time.perf_counter()
         prim = primary_hits(ctx, hit_c, o_c, d_c)
         cand = generate_candidates(ctx, prim, sampler, self.max_depth, self.rule, s.candidates,
@@ -128,7 +133,7 @@ class ReSTIRPT:
             cam_pos = camera.to_world[:3, 3].to(prim.p)
             res, used = temporal_reuse(ctx, res, prim, state.reservoir, state.prim, state.camera, cam_pos, width,
                                        height, sampler, self.rule, s.history, s.normal_threshold, s.depth_threshold,
-                                       guards, rules)
+                                       guards, rules, static=pipe is not None and not pipe.reprojection and state.camera is camera)
             if center is not None:
                 center.temporal_pass()
             info["temporal_reused"] = int(used.sum())

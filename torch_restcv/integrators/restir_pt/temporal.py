@@ -35,10 +35,12 @@ __all__ = ["temporal_reuse"]
 def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservoir, prim_prev: PrimaryHits,
                    camera_prev, camera_pos: torch.Tensor, width: int, height: int, sampler: Sampler, rule: RcRule,
                    history_cap: float = 20.0, normal_threshold: float = 0.5, depth_threshold: float = 0.1,
-                   guards: GuardStats | None = None, rules: CVRules | None = None) -> tuple[PathReservoir, torch.Tensor]:
+                   guards: GuardStats | None = None, rules: CVRules | None = None,
+                   static: bool = False) -> tuple[PathReservoir, torch.Tensor]:
     """Talbot-MIS temporal resampling for all P pixels. Returns (reservoirs, (P,) bool reused).
 
     ``rules`` (None: Disable) selects the CV update of F and whether the sample is resampled.
+    ``static``: the camera did not move (``scene.features``): reprojection is the identity.
     """
     dev = cur.W.device
     P = width * height
@@ -55,7 +57,10 @@ def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservo
         sp = ctx_prev.geometry.interaction(Hit(t=prim.depth, prim=prim.prim, bary=prim.bary, valid=None))
         moved = PrimaryHits(valid=prim.valid, p=sp.p, ng=sp.ng, ns=sp.ns, wo=prim.wo, prim=prim.prim, bary=prim.bary,
                             depth=prim.depth)
-    pp, on = reproject(camera_prev, moved, width, height)
+    if static and ctx_prev is None:   # same camera, same geometry: pixel p was pixel p last frame
+        pp, on = pix, prim.valid
+    else:
+        pp, on = reproject(camera_prev, moved, width, height)
     pv = prim_prev[pp]
     d_prev = torch.linalg.norm(pv.p - camera_pos.to(pv.p), dim=-1)   # distance to the *current* camera
     d_ref = prim.depth if ctx_prev is None else torch.linalg.norm(moved.p - camera_pos.to(pv.p), dim=-1)

@@ -1,0 +1,240 @@
+"""What a scene needs (:class:`SceneFeatures`) and which pipeline stages therefore run (:class:`Pipeline`).
+
+A frame only pays for what its scene uses. ``SceneFeatures.of(scene, ...)`` looks at the materials,
+emitters, environment, animation, ``max_depth`` and the requested AOVs once (at Renderer build);
+``Pipeline.of(features, method, specialize)`` turns that into per-stage switches that the
+integrators read from ``ctx.pipeline``. ``RenderConfig.specialize = False`` forces every stage on
+(the generic pipeline), which tests and ``scripts/bench_features.py`` compare against: skipping a
+stage must never change the image.
+
+Stages and when they are skipped (``specialize = True``):
+
+================ ================================================================================
+stage            skipped when / what is skipped
+================ ================================================================================
+bsdf_dispatch    one material kind in the scene: no per-batch ``unique`` of the kinds (a host sync)
+                 and no per-kind sub-batches (all-diffuse: the roughness of the rc-vertex rule is a
+                 constant); GGX / microfacet code only ever runs for lanes of glossy kinds
+delta            no delta lobes (conductor, plastic, dielectric): no delta masks in NEE, MIS and
+                 the rc-vertex rule
+random_replay    restir methods, every vertex rough and reconnection always applies (near-field
+                 distance 0 or ``shift: reconnection``): no prefix-replay pass in the shifts
+textures         no bitmap textures: no texture lookups
+light_cdf        a single emitter, or emitters of equal power: uniform selection, no alias table
+environment      no environment emitter: no miss lookups
+reprojection     temporal methods, static camera: previous pixel = current pixel
+previous_scene   no animated meshes: no previous-frame geometry / BVH
+path_reuse       ``max_depth <= 2`` (direct light only): the rc vertex is always the emitter, no
+                 BSDF evaluation at x_r towards a cached suffix in reconnection shifts
+embree_rebuild   no animated meshes: the BVH is built once
+aovs             only the AOVs in ``RenderConfig.aovs`` are produced
+================ ================================================================================
+
+``previous_scene``, ``embree_rebuild`` and ``aovs`` are reported here but decided by the Renderer
+itself (it rebuilds only the shapes whose transform changed and renders only ``cfg.aovs``); the
+other switches are read by the integrators and can be forced on one at a time
+(``scripts/bench_features.py``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+import torch
+
+__all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context"]
+
+GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic"})
+DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric"})
+ALL_AOVS = ("albedo", "normal", "depth", "motion")
+_TEMPORAL_METHODS = frozenset({"restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"})
+_PT_REUSE_METHODS = frozenset({"restir_pt", "decoupled", "stcv", "restcv", "const_ratio"})
+
+#: stage name -> what it does (for ``torch-restcv info`` and the docs).
+STAGES = {
+    "bsdf_dispatch": "per-batch material-kind dispatch (unique kinds, sub-batches; GGX for glossy kinds)",
+    "delta": "delta-lobe handling (delta masks in NEE, MIS, rc-vertex rule)",
+    "random_replay": "prefix random replay in the ReSTIR PT shifts",
+    "textures": "bitmap texture lookups",
+    "light_cdf": "alias-table (CDF) light selection",
+    "environment": "environment lookups on misses",
+    "reprojection": "temporal reprojection of the primary hits",
+    "previous_scene": "previous-frame geometry and BVH (animated meshes)",
+    "path_reuse": "suffix reuse at the rc vertex (BSDF towards the cached suffix, max_depth > 2)",
+    "embree_rebuild": "BVH rebuild per frame (animated meshes)",
+    "aovs": "auxiliary buffers",
+}
+
+
+def _leaf_types(m: dict) -> list[str]:
+    if m.get("type") == "twosided":
+        out = []
+        for k, v in m.items():
+            if isinstance(v, dict) and "type" in v:
+                out += _leaf_types(v)
+        return out
+    return [str(m.get("type", "?"))]
+
+
+def _has_texture(m: Any) -> bool:
+    return isinstance(m, dict) and any(isinstance(v, dict) and (v.get("type") == "bitmap" or _has_texture(v))
+                                       for v in m.values())
+
+
+@dataclass(frozen=True)
+class SceneFeatures:
+    """What a scene (with its render settings) needs.
+
+    Attributes:
+        num_triangles, num_emissive_triangles: scene size and emissive triangle count.
+        num_emitter_shapes: distinct shapes with an area emitter.
+        uniform_emitter_power: every emissive triangle has the same power (one quad light, or a
+            single triangle): light selection is uniform, no CDF needed.
+        material_types: sorted leaf BSDF types (``twosided`` unwrapped).
+        has_glossy: microfacet lobes (roughconductor, roughplastic).
+        has_delta: delta lobes (conductor, plastic's coat, dielectric).
+        has_textures: some BSDF parameter is a bitmap.
+        has_environment: an environment emitter.
+        animated_meshes, animated_camera: the sequence moves shapes / the camera.
+        max_depth: the effective Mitsuba max_depth (-1: unbounded), None if not known.
+        aovs: the AOVs requested.
+    """
+
+    num_triangles: int
+    num_emissive_triangles: int
+    num_emitter_shapes: int
+    uniform_emitter_power: bool
+    material_types: tuple[str, ...]
+    has_glossy: bool
+    has_delta: bool
+    has_textures: bool
+    has_environment: bool
+    animated_meshes: bool = False
+    animated_camera: bool = False
+    max_depth: int | None = None
+    aovs: tuple[str, ...] = ALL_AOVS
+
+    @property
+    def single_emitter(self) -> bool:
+        """One emitter shape (its triangles may still need a CDF if their powers differ)."""
+        return self.num_emitter_shapes == 1
+
+    @property
+    def direct_only(self) -> bool:
+        """``max_depth`` in 0..2: paths end at the first bounce's light (direct illumination only)."""
+        return self.max_depth is not None and 0 <= self.max_depth <= 2
+
+    @property
+    def all_rough(self) -> bool:
+        """Every lobe is diffuse: every vertex passes the roughness test of the rc rule."""
+        return not self.has_glossy and not self.has_delta and set(self.material_types) <= {"diffuse"}
+
+    @staticmethod
+    def of(scene, max_depth: int | None = None, animation=None, aovs=ALL_AOVS) -> "SceneFeatures":
+        """Features of ``scene`` rendered with ``max_depth`` (default: the scene's), ``animation``
+        (an :class:`~torch_restcv.scene.animation.Animation` or None) and the requested ``aovs``."""
+        types = sorted({t for m in scene.materials for t in _leaf_types(m)})
+        T = scene.num_triangles
+        power_tri = torch.zeros(0, dtype=torch.float64)
+        n_shapes = 0
+        if T:
+            # Only the emissive rows go to the host (float64: the equal-power test is exact enough).
+            emissive = torch.nonzero(scene.emission.detach().amax(dim=1) > 0).flatten()
+            emission = scene.emission.detach()[emissive].to("cpu", torch.float64)
+            v = scene.vertices.detach()[emissive].to("cpu", torch.float64)
+            area = 0.5 * torch.linalg.norm(torch.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], dim=-1), dim=-1)
+            lum = emission @ torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float64)
+            power_tri = area * lum
+            n_shapes = int(torch.unique(scene.shape_id.detach()[emissive].cpu()).numel())
+        n_emit = int(power_tri.numel())
+        uniform = n_emit > 0 and bool(((power_tri - power_tri[0]).abs() <= 1e-6 * power_tri[0].abs()).all())
+        md = max_depth if max_depth is not None else scene.max_depth
+        return SceneFeatures(
+            num_triangles=T, num_emissive_triangles=n_emit, num_emitter_shapes=n_shapes,
+            uniform_emitter_power=uniform, material_types=tuple(types),
+            has_glossy=bool(GLOSSY_TYPES & set(types)), has_delta=bool(DELTA_TYPES & set(types)),
+            has_textures=any(_has_texture(m) for m in scene.materials),
+            has_environment=scene.env_radiance is not None,
+            animated_meshes=bool(animation is not None and getattr(animation, "objects", None)),
+            animated_camera=bool(animation is not None and getattr(animation, "camera", None) is not None),
+            max_depth=None if md is None else int(md), aovs=tuple(aovs))
+
+    def as_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d.update(single_emitter=self.single_emitter, direct_only=self.direct_only, all_rough=self.all_rough)
+        d["material_types"], d["aovs"] = list(self.material_types), list(self.aovs)
+        return d
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """Which stages run (True) for a scene and method. Read by the integrators as ``ctx.pipeline``.
+
+    Build with :meth:`of`; ``Pipeline.generic()`` is everything on (``specialize = False``).
+    ``static_kind`` is the scene's single :class:`~torch_restcv.materials.MaterialKind` value when
+    ``bsdf_dispatch`` is off (else None).
+    """
+
+    bsdf_dispatch: bool = True
+    delta: bool = True
+    random_replay: bool = True
+    textures: bool = True
+    light_cdf: bool = True
+    environment: bool = True
+    reprojection: bool = True
+    previous_scene: bool = True
+    path_reuse: bool = True
+    embree_rebuild: bool = True
+    aovs: tuple[str, ...] = ALL_AOVS
+    specialized: bool = False
+
+    @staticmethod
+    def generic(aovs=ALL_AOVS) -> "Pipeline":
+        return Pipeline(aovs=tuple(aovs))
+
+    @staticmethod
+    def of(features: SceneFeatures, method: str = "pt", specialize: bool = True, shift: str = "hybrid",
+           near_field_distance: float = 0.1) -> "Pipeline":
+        """The stages ``method`` needs on a scene with ``features`` (all on unless ``specialize``)."""
+        if not specialize:
+            return Pipeline.generic(features.aovs)
+        f = features
+        restir = method in _PT_REUSE_METHODS
+        reconnect_always = shift == "reconnection" or (shift == "hybrid" and near_field_distance <= 0)
+        return Pipeline(
+            bsdf_dispatch=len(f.material_types) != 1,
+            delta=f.has_delta,
+            random_replay=not (restir and f.all_rough and reconnect_always),
+            textures=f.has_textures,
+            light_cdf=not f.uniform_emitter_power,
+            environment=f.has_environment,
+            reprojection=method in _TEMPORAL_METHODS and (f.animated_camera or f.animated_meshes),
+            previous_scene=f.animated_meshes,
+            path_reuse=not f.direct_only,
+            embree_rebuild=f.animated_meshes,
+            aovs=f.aovs,
+            specialized=True)
+
+    def skipped(self) -> list[str]:
+        """Names of the stages this pipeline skips (``aovs:<name>`` for each AOV not produced)."""
+        out = [f.name for f in fields(self) if f.type in ("bool", bool) and f.name != "specialized"
+               and not getattr(self, f.name)]
+        out += [f"aovs:{a}" for a in ALL_AOVS if a not in self.aovs]
+        return out
+
+
+def specialize_context(ctx, features: SceneFeatures, pipeline: Pipeline) -> None:
+    """Configure a RenderContext's parts for ``pipeline`` (called once by the Renderer).
+
+    Sets ``ctx.features`` / ``ctx.pipeline``, the material table's static dispatch, the emitter
+    sampler's selection mode and, for the generic pipeline, a zero environment so that the miss
+    lookups run (the "forced on" baseline, numerically identical).
+    """
+    ctx.features, ctx.pipeline = features, pipeline
+    mid = ctx.geometry.material_id
+    ids_valid = pipeline.specialized and bool(((mid >= 0) & (mid < len(ctx.materials))).all())
+    ctx.materials.specialize(dispatch=pipeline.bsdf_dispatch, delta=pipeline.delta, textures=pipeline.textures,
+                             ids_valid=ids_valid)
+    ctx.emitters.use_cdf = pipeline.light_cdf or ctx.emitters.num_emitters == 0
+    if pipeline.environment and ctx.env_radiance is None:
+        ctx.env_radiance = torch.zeros(3, device=ctx.device)
