@@ -24,7 +24,7 @@ zero_area_light     an emissive triangle of zero area beside the real light (pow
 bright_dim_lights   a small light 3000x brighter than a large dim one (veach-mis like)
 near_mirror         GGX alpha 1e-4 conductor and plastic next to diffuse walls
 camera_inside       camera inside the closed tall box: black, every primary ray hits
-camera_on_surface   camera exactly on the floor plane
+camera_on_surface   camera exactly on the floor plane (Mitsuba's near clip 0.01; ``_noclip``: 0)
 z_fighting          coincident back walls of different colours
 black               no emitters at all
 huge_radiance       light radiance x 1e30 (z-score is scale free)
@@ -171,10 +171,14 @@ def case_camera_inside(w, h):
     return Case("camera_inside", _load(d), CORNELL_LE_MAX, CORNELL_ALBEDO_MAX, note="expects a black image")
 
 
-def case_camera_on_surface(w, h):
+def case_camera_on_surface(w, h, near_clip=None):
     d = _box(w, h)
-    d["sensor"]["to_world"] = look_at([0, -1.0, 0.5], [0, -0.5, -1], [0, 1, 0]).tolist()
-    return Case("camera_on_surface", _load(d), CORNELL_LE_MAX, CORNELL_ALBEDO_MAX)
+    d["sensor"]["to_world"] = look_at([-0.6, -1.0, 0.9], [0, -0.3, -1], [0, 1, 0]).tolist()   # eye on the floor plane
+    if near_clip is None:   # Mitsuba's near clip (0.01): the rays start above the floor
+        return Case("camera_on_surface", _load(d), CORNELL_LE_MAX, CORNELL_ALBEDO_MAX)
+    d["sensor"]["near_clip"] = near_clip   # 0: primary rays start exactly on the floor and hit it at t = 0
+    return Case("camera_on_surface_noclip", _load(d), CORNELL_LE_MAX, CORNELL_ALBEDO_MAX,
+                note="near_clip 0: every ray hits the floor at the eye (black in every method)")
 
 
 def case_z_fighting(w, h):
@@ -246,7 +250,8 @@ def _expect_scene_error(name, d):
 CASES = {
     "degenerate_tris": case_degenerate_tris, "zero_area_light": case_zero_area_light,
     "bright_dim_lights": case_bright_dim_lights, "near_mirror": case_near_mirror,
-    "camera_inside": case_camera_inside, "camera_on_surface": case_camera_on_surface, "z_fighting": case_z_fighting,
+    "camera_inside": case_camera_inside, "camera_on_surface": case_camera_on_surface,
+    "camera_on_surface_noclip": lambda w, h: case_camera_on_surface(w, h, near_clip=0.0), "z_fighting": case_z_fighting,
     "black": case_black, "huge_radiance": case_huge_radiance, "overflow_radiance": case_overflow_radiance,
     "tiny_radiance": case_tiny_radiance, "res_1x1": case_res_1x1, "res_1x4096": case_res_1x4096,
     "nan_texture": case_nan_texture, "nan_vertex": case_nan_vertex,
@@ -306,6 +311,8 @@ def z_score(seq_mean: float, seq_se: float, ref) -> float:
     """z of the sequence's image mean against the reference's (combined standard error)."""
     ref_mean = float(ref.color.double().mean())
     ref_se = float(ref.variance.double().sum().sqrt()) / ref.color.numel()   # independent pixels and channels
+    if not math.isfinite(ref_se):   # render_reference's float32 variance overflows above ~1e19 radiance
+        return None
     se = math.sqrt(seq_se ** 2 + ref_se ** 2)
     if se == 0.0:
         return 0.0 if seq_mean == ref_mean else float("inf")
@@ -379,6 +386,8 @@ def run_case(case: Case, methods, frames, width, height, max_depth, ref_spp, seq
                 refs[key] = reference_for(case.scene, m, w, h, max_depth, ref_spp)
             x = np.array(seq_means)
             z = z_score(float(x.mean()), float(x.std(ddof=1) / math.sqrt(x.size)), refs[key])
+            if z is None:
+                case.note = "z: reference variance overflows float32 (render_reference)"
         bound = None
         if case.le_max is not None:
             bound = check_emission_bound(case.scene, m, case.le_max, w, h)
