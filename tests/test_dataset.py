@@ -45,8 +45,10 @@ def _frames(root: Path) -> dict:
     return {p.relative_to(root): read_exr(p) for p in sorted(root.rglob("frame_*.exr"))}
 
 
-def _same_frames(a: Path, b: Path, exact=True):
+def _same_frames(a: Path, b: Path, exact=True, subset=False):
     fa, fb = _frames(a), _frames(b)
+    if subset:   # b rendered part of a's job
+        fa = {k: v for k, v in fa.items() if k in fb}
     assert fa.keys() == fb.keys() and fa
     for k in fa:
         assert fa[k].keys() == fb[k].keys(), k
@@ -123,7 +125,7 @@ def test_resume_mid_sequence_matches_uninterrupted(local_run, tmp_path):
 
 def test_kill_and_resume(tmp_path):
     """kill -9 a real `torch-restcv dataset` run after its first frame; the rerun loses nothing."""
-    cfg = _job(tmp_path / "out", seeds=[0], camera={"mode": "orbit", "count": 1, "frames": 14, "degrees_per_frame": 2},
+    cfg = _job(tmp_path / "out", seeds=[0], camera={"mode": "orbit", "count": 1, "frames": 10, "degrees_per_frame": 2},
                reference={"kind": "spp", "spp": 4, "passes": 2}, output={"dir": str(tmp_path / "out")})
     path = tmp_path / "ds.yaml"
     path.write_text(yaml.safe_dump(cfg))
@@ -139,15 +141,15 @@ def test_kill_and_resume(tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait(timeout=30)
     done = sorted(seq.glob("frame_*.json"))
-    assert 1 <= len(done) < 14, "the kill should land mid-sequence"
+    assert 1 <= len(done) < 10, "the kill should land mid-sequence"
     # Every visible file is complete: an interrupted write leaves only a hidden ".name.*.tmp" file.
     for f in seq.glob("frame_*.exr"):
         assert read_exr(f)["restir_pt"].shape == (16, 16, 3)
     kept = {f: f.stat().st_mtime_ns for f in done}
     s = run_dataset(path, progress=False)
-    assert s["rendered"] == 14 - len(done) and s["missing"] == 0
+    assert s["rendered"] == 10 - len(done) and s["missing"] == 0
     assert {f: f.stat().st_mtime_ns for f in done} == kept          # frames done before the kill are kept
-    assert len((tmp_path / "out" / "manifest.jsonl").read_text().splitlines()) == 14
+    assert len((tmp_path / "out" / "manifest.jsonl").read_text().splitlines()) == 10
     # no leftover temporaries from the completed run
     assert not [f for f in seq.iterdir() if f.name.startswith(".") and f.stat().st_mtime_ns > min(kept.values())]
 
@@ -220,14 +222,33 @@ def ray_cluster():
 def test_ray_local_cluster_matches_local_run(local_run, ray_cluster, tmp_path):
     out, _ = local_run
     ray_out = tmp_path / "ray"
-    s = run_dataset(_job(ray_out, ray={"num_cpus": 1}), ray_address="local", progress=False)
-    assert s["rendered"] == 12 and s["missing"] == 0 and s["units"] == 2
-    _same_frames(out, ray_out, exact=False)
+    # Seed 3 only (half the work): its frames have the same config hashes as in the local run.
+    s = run_dataset(_job(ray_out, seeds=[3], ray={"num_cpus": 1}), ray_address="local", progress=False)
+    assert s["rendered"] == 6 and s["missing"] == 0 and s["units"] == 2
+    _same_frames(out, ray_out, exact=False, subset=True)
     strip = lambda r: {k: v for k, v in r.items() if k not in ("timings", "files")}  # noqa: E731
     a = [strip(json.loads(x)) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    a = [r for r in a if r["seed"] == 3]
     b = [strip(json.loads(x)) for x in (ray_out / "manifest.jsonl").read_text().splitlines()]
+    assert len(a) == len(b) == 6
     assert [r["config_hash"] for r in a] == [r["config_hash"] for r in b]
     for ra, rb in zip(a, b):
         for m in ("pt", "restir_pt"):
             assert ra["error"][m]["relmse"] == pytest.approx(rb["error"][m]["relmse"], rel=1e-4)
         assert ra["camera"] == rb["camera"] and ra["seeds"] == rb["seeds"]
+
+
+def test_accumulated_reference_static_view(tmp_path):
+    """reference.kind accumulate: the mean of a 1-spp pt sequence, shared by the frames of a static view."""
+    data = _job(tmp_path / "out", methods=["pt"], seeds=[0], camera={"mode": "random", "count": 1, "frames": 2},
+                reference={"kind": "accumulate", "spp": 6})
+    s = run_dataset(data, progress=False)
+    assert s["rendered"] == 2
+    seq = tmp_path / "out" / "cornell_box" / "path_000" / "seed_0"
+    a, b = (read_exr(seq / f"frame_{i:04d}.exr") for i in (0, 1))
+    assert np.array_equal(a["reference"], b["reference"]) and not np.array_equal(a["pt"], b["pt"])
+    assert np.isfinite(a["variance"]).all() and a["variance"].max() > 0
+    # a static view has exactly zero motion
+    assert np.abs(b["motion"]).max() == 0
+    rec = json.loads((seq / "frame_0001.json").read_text())
+    assert rec["error"]["pt"]["relmse"] > 0

@@ -452,6 +452,11 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
     scene = load_job_scene(_job_for(cfg, entry, render0))
     width, height = int(render0.width or scene.camera.width), int(render0.height or scene.camera.height)
     anim = camera_paths(scene, cfg.camera, scene_index, width, height, paths=[path_index])[0]
+    if cfg.camera.mode == "random":
+        # A static view is the scene's camera, not an animation: the Renderer then keeps one Camera
+        # object and the motion vectors are exactly zero (not projection round-off).
+        scene = dataclasses.replace(scene, camera=anim.camera_at(0, scene.camera))
+        anim = None
     static_cam = anim is None or cfg.camera.mode == "random" or frames == 1
     temporal = any(rc.method not in TEMPORAL_FREE_METHODS for _, rc in methods)
     label = _scene_label(entry)
