@@ -478,9 +478,11 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
                 continue
             cam = renderers[0][1].camera
             rkey = 0 if static_cam else f
+            ref_s = 0.0   # seconds spent on this frame's reference (0 when shared with an earlier frame)
             if cfg.reference.kind != "none" and rkey not in refs:
                 refs[rkey] = _reference(scene, cam, cfg, render0)
-            ref, var, ref_s = refs.get(rkey, (None, None, 0.0))
+                ref_s = refs[rkey][2]
+            ref, var, _ = refs.get(rkey, (None, None, 0.0))
             # ---- The frame's EXR: methods, reference, buffers --------------------------------
             first = outs[0][1]
             layers = {"color": first.color, **{name: fr.color for name, fr in outs}}
