@@ -119,7 +119,7 @@ def _crop(entry: EntryConfig, w: int, h: int) -> tuple[int, int, int, int]:
 
 
 def _run_entry(bench: BenchConfig, i: int, cache: ReferenceCache, metrics: list[str], mitsuba: dict,
-               source: str, quiet: bool) -> dict:
+               source: str, quiet: bool) -> tuple[dict, dict[str, torch.Tensor]]:
     e = bench.entries[i]
     md = e.max_depth or bench.defaults.max_depth
     frames = e.frames or bench.defaults.frames
