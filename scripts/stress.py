@@ -222,7 +222,9 @@ def case_res_1x1(w, h):
 
 
 def case_res_1x4096(w, h):
-    return Case("res_1x4096", _load(_box(1, 4096)), CORNELL_LE_MAX, CORNELL_ALBEDO_MAX)
+    d = _box(1, 4096)
+    d["sensor"]["fov_axis"] = "y"   # with fov along x the 4096 rows span ~180 degrees and all miss the box
+    return Case("res_1x4096", _load(d), CORNELL_LE_MAX, CORNELL_ALBEDO_MAX)
 
 
 def case_nan_texture(w, h):
