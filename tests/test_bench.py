@@ -106,6 +106,7 @@ def test_timings_positive_and_stages_within_frame(tiny_run):
 
 def test_mitsuba_baseline_row_or_reason(tiny_run):
     _, _, res = tiny_run
+    assert res["entries"][0]["series"][0]["relmse"] > 0  # a lit scene, measured
     mi = res["entries"][0]["mitsuba"]
     if "skipped" in mi:
         assert mi["skipped"]  # a recorded reason
@@ -235,3 +236,40 @@ def test_overrides_index_lists(tmp_path):
     assert b.entries[0].methods[0].spp == [2] and b.entries[1].methods[0].spp == [1, 16]
     with pytest.raises(trc.ConfigError, match="entries.5.frames"):
         load_bench_config(cfg, ["entries.5.frames=1"])
+
+
+def test_flip_and_ssim_metrics():
+    from torch_restcv.metrics import flip, ssim
+
+    g = torch.Generator().manual_seed(0)
+    ref = torch.rand(24, 24, 3, generator=g) * 2.0
+    small = (ref * (1 + 0.05 * torch.randn(ref.shape, generator=g))).clamp_min(0)
+    large = (ref * (1 + 0.5 * torch.randn(ref.shape, generator=g))).clamp_min(0)
+    assert flip(ref, ref) == 0.0 and ssim(ref, ref) == pytest.approx(1.0)
+    assert 0 < flip(small, ref) < flip(large, ref) <= 1
+    assert ssim(large, ref) < ssim(small, ref) < 1
+    bad = large.clone()
+    bad[0, 0] = float("nan")
+    bad[1, 1] = -5.0
+    assert math.isfinite(flip(bad, ref))  # non-finite and negative values do not poison the mean
+    with pytest.raises(ValueError, match="shape"):
+        flip(ref[:, :, :2], ref)
+    # An all-black reference (FLIP's own exposure search would abort the process).
+    black = torch.zeros_like(ref)
+    assert flip(black, black) == 0.0 and 0 < flip(ref, black) <= 1
+
+
+def test_mitsuba_skipped_with_a_reason_for_non_xml_scenes(tmp_path):
+    (tmp_path / "box.yaml").write_text(yaml.safe_dump({
+        "camera": {"origin": [0, 0, 3], "target": [0, 0, 0], "up": [0, 1, 0], "fov": 40, "width": 8, "height": 8},
+        "shapes": [{"type": "rectangle"},
+                   {"type": "rectangle", "emitter": {"radiance": [2, 2, 2]},
+                    "transform": [{"scale": 0.2}, {"rotate": {"axis": [1, 0, 0], "angle": 180}}, {"translate": [0, 0, 1]}]}]}))
+    data = {"defaults": {"resolution": 8, "max_depth": 3, "frames": 1, "warmup": 0},
+            "reference": {"spp": 16, "cache_dir": str(tmp_path / "rc")}, "mitsuba": {"enabled": True, "repeats": 1},
+            "entries": [{"scene": "box.yaml", "methods": [{"method": "pt", "spp": [1]}]}]}
+    res = run_bench(_write(tmp_path, data), out_dir=tmp_path / "o", quiet=True)
+    assert res["entries"][0]["series"][0]["relmse"] > 0  # a lit scene, measured
+    mi = res["entries"][0]["mitsuba"]
+    assert "skipped" in mi and ("XML" in mi["skipped"] or "Mitsuba" in mi["skipped"] or "mitsuba" in mi["skipped"])
+    assert "skipped" in (tmp_path / "o" / "report.md").read_text()

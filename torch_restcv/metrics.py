@@ -60,9 +60,18 @@ def flip(img, ref, ppd: float | None = None) -> float:
     def clean(x):
         return np.ascontiguousarray(np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None), dtype=np.float32)
 
+    a, b = clean(a), clean(b)
     params = {} if ppd is None else {"ppd": float(ppd)}
-    _, mean, _ = flip_evaluator.evaluate(clean(b), clean(a), "HDR", applyMagma=False, computeMeanError=True,
-                                         parameters=params)
+    lum = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+    ref_max, img_max = float((b @ lum).max(initial=0.0)), float((a @ lum).max(initial=0.0))
+    if ref_max <= 0.0:
+        # FLIP picks its exposure range from the reference and aborts the process (a C++ assert,
+        # not an exception) on an all-black one: take the range from the test image instead.
+        if img_max <= 0.0:
+            return 0.0
+        start = float(-np.log2(img_max))
+        params.update({"startExposure": start, "stopExposure": start + 1.0, "numExposures": 2})
+    _, mean, _ = flip_evaluator.evaluate(b, a, "HDR", applyMagma=False, computeMeanError=True, parameters=params)
     return float(mean)
 
 
