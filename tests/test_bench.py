@@ -199,6 +199,11 @@ def test_equal_time_rows():
     assert rows["restir_pt"]["ratio"] == pytest.approx(4.0)
     assert rows["restcv"]["vs_restir_pt"] == pytest.approx(1.5)
     assert set(rows) == {"restir_pt", "restcv"}
+    # Timing noise (pt 2 spp measured faster than 1 spp) must not fold pt's curve back on itself.
+    noisy = [s("pt", "pt", 1, 12.0, 0.4), s("pt", "pt", 2, 10.0, 0.2), s("pt", "pt", 4, 40.0, 0.1),
+             s("restir_pt", "restir_pt", 1, 20.0, 0.05)]
+    (row,) = equal_time_rows(noisy)
+    assert 0.1 < row["pt_relmse"] < 0.2 and not row["extrapolated"]
 
 
 def test_emitter_grid_scene():

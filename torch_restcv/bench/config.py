@@ -4,6 +4,8 @@ A bench file (see ``configs/bench/*.yaml``)::
 
     name: quick                         # default: the file's stem
     seed: 0
+    torch_threads: 1                    # torch intra-op threads for the run (0: torch's default)
+    output: out/bench                   # a run writes <output>/<name>-<timestamp>/ (or --out DIR)
     reference: {spp: 1024, cache_dir: null}          # null: ~/.cache/torch_restcv/references
     mitsuba: {enabled: true, variant: null, repeats: 3, spp: null, reference: mitsuba}
     defaults: {resolution: 64, max_depth: 8, frames: 4, warmup: 2}   # per-entry defaults
@@ -15,10 +17,14 @@ A bench file (see ``configs/bench/*.yaml``)::
         methods:
           - {method: pt, spp: [1, 2, 4, 8, 16]}          # pt: one run per spp -> the equal-time curve
           - {method: restir_pt}
-          - {method: restcv, label: restcv-disk5, render: {pt_reuse: {spatial_update_rounds: 5}}}
+          - {method: restcv, label: restcv U=5, render: {pt_reuse: {spatial_update_rounds: 5}}}
     scaling:                            # optional, see ScalingConfig
       resolution: {sizes: [64, 128, 256, 512]}
     quick: {resolution: 32, frames: 2}  # what ``--quick`` shrinks to (QuickConfig)
+
+``--set key=value`` overrides any field before validation; paths may index lists
+(``entries.0.frames=8``, ``entries.*.resolution=32``). ``--quick`` then applies the ``quick`` caps.
+pt frames are independent, so pt warms up one frame whatever ``warmup`` says.
 
 Every (entry, method, spp) becomes a :class:`~torch_restcv.config.RenderConfig` at load time, so a
 bad override fails before the first ray with ``file: entries.0.methods.2.render.pt_reuse.pattern: ...``.

@@ -88,12 +88,16 @@ def equal_time_rows(series: list[dict], metric: str = "relmse") -> list[dict]:
     """The equal-time table of one entry: each non-pt series against pt's error at the same ms/frame.
 
     pt's curve is its (median ms/frame, mean error) points over the spp list; its error at a reuse
-    method's time is read off the log-log interpolation (extrapolated beyond the curve, flagged).
+    method's time is read off the log-log interpolation (extrapolated up to 2x beyond the curve,
+    flagged; further out: None).
     ``ratio`` = pt's error / the method's error (> 1: the method is better at equal time);
     ``vs_restir_pt`` = the method's ms/frame / restir_pt's (overhead of the control variates).
     """
-    pt = [s for s in series if s["method"] == "pt" and metric in s]
-    xs, ys = [s["ms"]["median"] for s in pt], [s[metric] for s in pt]
+    pt = sorted((s for s in series if s["method"] == "pt" and metric in s), key=lambda s: s["spp"])
+    # pt's time grows with spp; where timing noise breaks that (tiny images, fixed per-frame costs)
+    # the running maximum keeps the curve a function of time instead of a zigzag.
+    xs = np.maximum.accumulate([s["ms"]["median"] for s in pt]).tolist() if pt else []
+    ys = [s[metric] for s in pt]
     base = next((s for s in series if s["method"] == "restir_pt" and s["label"] == "restir_pt"),
                 next((s for s in series if s["method"] == "restir_pt"), None))
     rows = []
