@@ -96,8 +96,11 @@ def equal_time_rows(series: list[dict], metric: str = "relmse") -> list[dict]:
     pt = sorted((s for s in series if s["method"] == "pt" and metric in s), key=lambda s: s["spp"])
     # pt's time grows with spp; where timing noise breaks that (tiny images, fixed per-frame costs)
     # the running maximum keeps the curve a function of time instead of a zigzag.
-    xs = np.maximum.accumulate([s["ms"]["median"] for s in pt]).tolist() if pt else []
-    ys = [s[metric] for s in pt]
+    # At equal times the larger spp (lower error) is what pt reaches.
+    best: dict[float, float] = {}
+    for x, s in zip(np.maximum.accumulate([s["ms"]["median"] for s in pt]).tolist() if pt else [], pt):
+        best[x] = min(best.get(x, float("inf")), s[metric])
+    xs, ys = list(best), list(best.values())
     base = next((s for s in series if s["method"] == "restir_pt" and s["label"] == "restir_pt"),
                 next((s for s in series if s["method"] == "restir_pt"), None))
     rows = []
