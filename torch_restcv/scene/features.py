@@ -15,8 +15,8 @@ stage            skipped when / what is skipped
 bsdf_dispatch    one material kind in the scene: no per-batch ``unique`` of the kinds (a host sync)
                  and no per-kind sub-batches (all-diffuse: the roughness of the rc-vertex rule is a
                  constant); GGX / microfacet code only ever runs for lanes of glossy kinds
-delta            no delta lobes (conductor, plastic, dielectric): no delta masks in NEE, MIS and
-                 the rc-vertex rule
+delta            no delta lobes (conductor, plastic, dielectric): ``is_delta`` is a constant, no
+                 delta mask in NEE and the rc-vertex rule
 random_replay    restir methods, every vertex rough and reconnection always applies (near-field
                  distance 0 or ``shift: reconnection``): no prefix-replay pass in the shifts
 textures         no bitmap textures: no texture lookups
@@ -25,7 +25,9 @@ environment      no environment emitter: no miss lookups
 reprojection     temporal methods, static camera: previous pixel = current pixel
 previous_scene   no animated meshes: no previous-frame geometry / BVH
 path_reuse       ``max_depth <= 2`` (direct light only): the rc vertex is always the emitter, no
-                 BSDF evaluation at x_r towards a cached suffix in reconnection shifts
+                 BSDF evaluation at x_r towards a cached suffix in reconnection shifts; with direct
+                 light from ReSTIR DI (``pt_reuse.direct``) the path reservoir would only hold
+                 lengths >= 3, so candidates, temporal and spatial path reuse are skipped entirely
 embree_rebuild   no animated meshes: the BVH is built once
 aovs             only the AOVs in ``RenderConfig.aovs`` are produced
 ================ ================================================================================
@@ -53,14 +55,14 @@ _PT_REUSE_METHODS = frozenset({"restir_pt", "decoupled", "stcv", "restcv", "cons
 #: stage name -> what it does (for ``torch-restcv info`` and the docs).
 STAGES = {
     "bsdf_dispatch": "per-batch material-kind dispatch (unique kinds, sub-batches; GGX for glossy kinds)",
-    "delta": "delta-lobe handling (delta masks in NEE, MIS, rc-vertex rule)",
+    "delta": "delta-lobe handling (per-lane delta test and masks in NEE and the rc-vertex rule)",
     "random_replay": "prefix random replay in the ReSTIR PT shifts",
     "textures": "bitmap texture lookups",
     "light_cdf": "alias-table (CDF) light selection",
     "environment": "environment lookups on misses",
     "reprojection": "temporal reprojection of the primary hits",
     "previous_scene": "previous-frame geometry and BVH (animated meshes)",
-    "path_reuse": "suffix reuse at the rc vertex (BSDF towards the cached suffix, max_depth > 2)",
+    "path_reuse": "path reuse beyond direct light (suffix at the rc vertex; all of it with ReSTIR DI direct light)",
     "embree_rebuild": "BVH rebuild per frame (animated meshes)",
     "aovs": "auxiliary buffers",
 }
