@@ -15,7 +15,6 @@ A job file is YAML::
 """
 from __future__ import annotations
 
-import copy
 import subprocess
 from pathlib import Path
 from typing import Any, Optional
@@ -55,22 +54,12 @@ class JobConfig(BaseModel):
     base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
 
 
-def _set_path(d: dict, dotted: str, value: Any, source: str) -> None:
-    keys = dotted.split(".")
-    cur = d
-    for k in keys[:-1]:
-        nxt = cur.get(k)
-        if nxt is None:
-            nxt = cur[k] = {}
-        if not isinstance(nxt, dict):
-            raise ConfigError(f"{source}: --set {dotted}: '{k}' is not a section")
-        cur = nxt
-    cur[keys[-1]] = value
-
-
 def apply_overrides(data: dict, overrides: list[str], source: str = "--set") -> dict:
-    """Apply ``key.sub=value`` strings (values parsed as YAML) to a plain config dict."""
-    out = copy.deepcopy(data)
+    """Apply ``key.sub=value`` strings (values parsed as YAML) to a plain config dict; a path may also
+    index lists: ``entries.0.frames=1``, or ``entries.*.frames=1`` for every item."""
+    # A rebuilt tree, not copy.deepcopy: YAML aliases (``methods: *methods``) load as one shared
+    # object, and an override of one entry must not reach the others.
+    out = _unshare(data)
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"{source}: expected key=value, got {item!r}")
@@ -79,8 +68,41 @@ def apply_overrides(data: dict, overrides: list[str], source: str = "--set") -> 
             value = yaml.safe_load(raw)
         except yaml.YAMLError as e:
             raise ConfigError(f"{source}: {key}: cannot parse value {raw!r}: {e}") from None
-        _set_path(out, key.strip(), value, source)
+        _set(out, key.strip().split("."), value, key.strip(), source)
     return out
+
+
+def _set(cur: Any, keys: list[str], value: Any, dotted: str, source: str) -> None:
+    k, rest = keys[0], keys[1:]
+    if isinstance(cur, list):
+        if k == "*":
+            idx = range(len(cur))
+        elif k.lstrip("-").isdigit() and -len(cur) <= int(k) < len(cur):
+            idx = [int(k)]
+        else:
+            raise ConfigError(f"{source}: {dotted}: '{k}' is not an index of a list of {len(cur)} (or '*')")
+        for i in idx:
+            if rest:
+                _set(cur[i], rest, _unshare(value), dotted, source)
+            else:
+                cur[i] = _unshare(value)
+        return
+    if not isinstance(cur, dict):
+        raise ConfigError(f"{source}: {dotted}: '{k}' is inside a value that is not a section")
+    if not rest:
+        cur[k] = value
+        return
+    if cur.get(k) is None:
+        cur[k] = {}
+    _set(cur[k], rest, value, dotted, source)
+
+
+def _unshare(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _unshare(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_unshare(v) for v in x]
+    return x
 
 
 def read_yaml_mapping(path: str | Path) -> dict:

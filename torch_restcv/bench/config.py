@@ -38,6 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..config import METHODS, RenderConfig, parse_config
 from ..errors import ConfigError
+from ..jobs import apply_overrides
 
 __all__ = ["BenchConfig", "EntryConfig", "MethodSpec", "MitsubaConfig", "ReferenceConfig", "ScalingConfig",
            "QuickConfig", "RunSpec", "load_bench_config", "method_runs", "entry_resolution"]
@@ -305,62 +306,6 @@ def _apply_quick(data: dict) -> dict:
             sc["emitters"] = em
         d["scaling"] = sc
     return d
-
-
-def apply_overrides(data: dict, overrides: list[str], source: str = "--set") -> dict:
-    """``key.sub=value`` overrides (values parsed as YAML), like :func:`torch_restcv.jobs.apply_overrides`,
-    where a path may also index lists: ``entries.0.frames=1``, or ``entries.*.frames=1`` for every item."""
-    import yaml
-
-    # A rebuilt tree, not copy.deepcopy: YAML aliases (``methods: *methods``) load as one shared
-    # object, and an override of one entry must not reach the others.
-    out = _unshare(data)
-    for item in overrides or []:
-        if "=" not in item:
-            raise ConfigError(f"{source}: expected key=value, got {item!r}")
-        key, raw = item.split("=", 1)
-        try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{source}: {key}: cannot parse value {raw!r}: {e}") from None
-        _set(out, key.strip().split("."), value, key.strip(), source)
-    return out
-
-
-def _set(cur: Any, keys: list[str], value: Any, dotted: str, source: str) -> None:
-    k, rest = keys[0], keys[1:]
-    if isinstance(cur, list):
-        if k == "*":
-            idx = range(len(cur))
-        elif k.lstrip("-").isdigit() and -len(cur) <= int(k) < len(cur):
-            idx = [int(k)]
-        else:
-            raise ConfigError(f"{source}: {dotted}: '{k}' is not an index of a list of {len(cur)} (or '*')")
-        for i in idx:
-            if rest:
-                _set(cur[i], rest, copy_value(value), dotted, source)
-            else:
-                cur[i] = copy_value(value)
-        return
-    if not isinstance(cur, dict):
-        raise ConfigError(f"{source}: {dotted}: '{k}' is inside a value that is not a section")
-    if not rest:
-        cur[k] = value
-        return
-    if cur.get(k) is None:
-        cur[k] = {}
-    _set(cur[k], rest, value, dotted, source)
-
-
-def _unshare(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _unshare(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_unshare(v) for v in x]
-    return x
-
-
-copy_value = _unshare
 
 
 def load_bench_config(path: str | Path, overrides: list[str] | None = None, quick: bool = False) -> BenchConfig:
