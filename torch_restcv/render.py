@@ -304,7 +304,8 @@ class Renderer:
             di_color, self._di_state, di_info = self._di.render(hit_c, d_c, self.camera, self._prev_camera,
                                                                 self._di_state, Sampler(self.cfg.seed + (1 << 31), frame),
                                                                 guards, W, H)
-            color = color + di_color
+            # Each part is guarded; the sum can still overflow float32 near 3.4e38.
+            color = finite_or_zero(color + di_color, guards, "restir_pt.color_with_di")
             ctx.timed("di", t0)
         else:
             di_info = {}

@@ -136,7 +136,7 @@ class PathTracer:
                     te = si.t.index_select(0, e)
                     pdf_l = ctx.emitters.pdf_area(si.prim.index_select(0, e)) * te * te / cos_l.index_select(0, e).clamp_min(1e-12)
                     prev_pdf = fe[:, 4]
-                    w = torch.where(fe[:, 5] > 0, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l))
+                    w = torch.where(fe[:, 5] > 0, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l).clamp_min(1e-30))  # 0/0 -> 0
                     contrib = finite_or_zero(fe[:, 0:3] * si.emission.index_select(0, e) * w.unsqueeze(-1), guards,
                                              "pt.emission")
                     L.index_add_(0, lane.index_select(0, e), contrib)

@@ -95,7 +95,8 @@ class EmitterSampler:
         e2 = vertices[:, 2] - vertices[:, 0]
         cr = torch.cross(e1, e2, dim=-1)
         area = 0.5 * torch.linalg.norm(cr, dim=-1)
-        power = area * luminance(emission).clamp_min(0.0)
+        # In float64: area x radiance overflows float32 for emitters brighter than ~1e38 / area.
+        power = area.double() * luminance(emission.double()).clamp_min(0.0)
         self.emissive = torch.nonzero(power > 0).flatten()
         self.num_emitters = int(self.emissive.numel())
         self.area = area
