@@ -193,19 +193,7 @@ def trace_paths(scene, cfg=None, frame: int = 0) -> PathRecord:
     o_c, d_c = generate_rays(r.camera, centre, W, H)
     hit_c = ctx.intersector.intersect(o_c, d_c)
     events: list[tuple] = []
-    per_chunk = max(1, (1 << 20) // max(npix, 1))
-    for s0 in range(0, spp, per_chunk):
-        k = min(per_chunk, spp - s0)
-        pix = pixel.repeat(k)
-        smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
-        if r.cfg.jitter:
-            u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
-            xy = torch.stack([(pix % W).float(), (pix // W).float()], dim=-1) + u
-            o, d = generate_rays(r.camera, xy, W, H)
-            hit = ctx.intersector.intersect(o, d)
-        else:
-            o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
-            hit = Hit(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1), valid=hit_c.valid.repeat(k))
+    for o, d, hit, pix, smp in r.sample_chunks(sampler, o_c, d_c, hit_c, spp):
         events += _trace(r.tracer, o, d, hit, pix, smp, sampler, diff, tri_group)
     D = max([c.shape[1] for _, _, c, _ in events] + [0])
     pad = lambda c: torch.cat([c, torch.full((c.shape[0], D - c.shape[1]), -1, dtype=torch.int64, device=dev)], 1)  # noqa: E731

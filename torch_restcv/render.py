@@ -254,23 +254,9 @@ class Renderer:
         else:
             # ---- Paths, spp samples per pixel (one wavefront of npix * spp paths) ---------------
             color = torch.zeros(npix, 3, device=dev)
-            # Samples are traced in chunks of about 2^20 paths to bound memory.
-            per_chunk = max(1, (1 << 20) // max(npix, 1))
-            for s0 in range(0, spp, per_chunk):
-                k = min(per_chunk, spp - s0)
-                pix = pixel.repeat(k)
-                smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
-                if self.cfg.jitter:
-                    u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
-                    xy = torch.stack([(pix % W).float(), (pix // W).float()], dim=-1) + u
-                    o, d = generate_rays(self.camera, xy, W, H)
-                    hit = ctx.intersector.intersect(o, d)
-                else:
-                    o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
-                    hit = type(hit_c)(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1),
-                                      valid=hit_c.valid.repeat(k))
+            for o, d, hit, pix, smp in self.sample_chunks(sampler, o_c, d_c, hit_c, spp):
                 L = self.tracer.trace(o, d, hit, pix, smp, sampler, guards).radiance
-                color += L.view(k, npix, 3).sum(0)
+                color += L.view(-1, npix, 3).sum(0)
             color /= spp
             # Guard: the sum over events and samples can overflow where each event was finite.
             color = finite_or_zero(color, guards, "pt.color")
@@ -290,6 +276,33 @@ class Renderer:
         stats["spp"] = spp
         stats.update({f"di.{k}": v for k, v in di_info.items()})
         return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
+
+    def sample_chunks(self, sampler: Sampler, o_c: torch.Tensor, d_c: torch.Tensor, hit_c, spp: int):
+        """The primary rays of ``spp`` samples per pixel, in chunks of about 2^20 paths (bounded memory).
+
+        Yields ``(o, d, hit, pixel, sample)`` per chunk of k samples: (k P, 3) rays, their hits and
+        (k P,) int64 pixel / sample indices (sample-major). Without jitter the pixel-centre V-buffer
+        ``o_c, d_c, hit_c`` (P rays) is repeated; with jitter each sample gets its own sub-pixel ray.
+        """
+        W, H = self.width, self.height
+        npix = W * H
+        dev = o_c.device
+        pixel = torch.arange(npix, device=dev, dtype=torch.int64)
+        per_chunk = max(1, (1 << 20) // max(npix, 1))
+        for s0 in range(0, spp, per_chunk):
+            k = min(per_chunk, spp - s0)
+            pix = pixel.repeat(k)
+            smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
+            if self.cfg.jitter:
+                u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
+                xy = torch.stack([(pix % W).float(), (pix // W).float()], dim=-1) + u
+                o, d = generate_rays(self.camera, xy, W, H)
+                hit = self.ctx.intersector.intersect(o, d)
+            else:
+                o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
+                hit = type(hit_c)(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1),
+                                  valid=hit_c.valid.repeat(k))
+            yield o, d, hit, pix, smp
 
     def _render_restir_pt(self, frame, sampler, guards, o_c, d_c, hit_c, t_start, ray_count0, embree_s0) -> Frame:
         """``method: restir_pt`` (integrators/restir_pt); reservoirs and V-buffer live in ``self._pt_state``."""
