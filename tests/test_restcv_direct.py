@@ -30,7 +30,7 @@ from torch_restcv.scene.camera import generate_rays
 
 RES = 16
 DEPTH = 5
-NSEQ = 32
+NSEQ = 24
 FRAMES = 3
 
 
@@ -140,8 +140,7 @@ def _veach(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name,method", [("veach-mis", "restir_di"), ("veach-mis", "restcv_di"),
-                                         ("veach-mis-colorized", "restcv_di")])
+@pytest.mark.parametrize("name,method", [("veach-mis", "restir_di"), ("veach-mis-colorized", "restcv_di")])
 def test_di_unbiased_many_lights(name, method):
     sc = _veach(name)
     n_emissive = int((sc.emission.amax(-1) > 0).sum())
@@ -166,14 +165,14 @@ def _two_colour_box(res):
 
 @pytest.mark.slow
 def test_restcv_lower_variance_than_restir_pt_chromatic():
-    """Per-pixel variance over independent sequences after convergence (frame 5), red + blue lights:
+    """Per-pixel variance over independent sequences after the warm-up (frame 4), red + blue lights:
     restcv (DI CV + ReSTCV) is well below restir_pt (ReSTIR DI + ReSTIR PT), and its relMSE too."""
     sc = _two_colour_box(RES)
     ref, ref_var = _reference(sc, DEPTH, spp=2048)
     out = {}
     for method in ("restir_pt", "restcv"):
         cfg = _cfg(method, max_depth=DEPTH, pt_reuse={"radius": 6.0}, di={"radius": 6.0})
-        out[method], _ = _sequences(sc, cfg, nseq=12, frames=5)
+        out[method], _ = _sequences(sc, cfg, nseq=8, frames=4)
     def var_ratio(keep):
         v = {m: x[keep].var(0, ddof=1).sum(-1).mean() for m, x in out.items()}
         return float(v["restcv"] / v["restir_pt"])

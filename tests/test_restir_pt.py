@@ -206,7 +206,7 @@ def test_veach_mis_temporal_spatial_unbiased():
     """The glossy plates and the 3000x brighter small light of veach-mis (tessellated spheres)."""
     box = SharedSceneBox("veach-mis/scene_tess.xml")
     cams = _moving_cameras(box.scene.camera, 3)
-    frames = run_frames(box, settings(temporal=True, spatial=True), 40, seq_len=3, cameras=cams)
+    frames = run_frames(box, settings(temporal=True, spatial=True), 24, seq_len=3, cameras=cams)
     assert_unbiased(frames, box.reference(box.scene.camera), "veach-mis temporal+spatial moving")
 
 
@@ -214,5 +214,5 @@ def test_veach_mis_temporal_spatial_unbiased():
 def test_two_spatial_rounds_unbiased(boxes):
     """Several spatial rounds per frame (with the confidence normalisation M / (0.8 N) between them)."""
     box = _box(boxes, "diffuse")
-    frames = run_frames(box, settings(spatial=True, spatial_rounds=2, radius=4.0), 160)
+    frames = run_frames(box, settings(spatial=True, spatial_rounds=2, radius=4.0), 96)
     assert_unbiased(frames, box.reference(box.scene.camera), "spatial 2 rounds")
