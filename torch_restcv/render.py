@@ -113,7 +113,7 @@ class Renderer:
             self._pt = ReSTIRPT(self.ctx, cfg.pt_reuse, self.max_depth, mode=cfg.method)
         # Direct light at the primary hit from ReSTIR DI (restir_di / restcv_di), beside the path reuse
         # (``pt_reuse.direct``; auto: restcv_di for the CV modes, restir_di for restir_pt).
-        self._di_for_pt = self._pt is not None and self._pt.direct in ("restir_di", "restcv_di")
+        self._di_for_pt = self._pt is not None and self._pt.direct in DI_METHODS
         # ReSTIR DI: the integrator, and the reservoirs + V-buffer it keeps across frames.
         self._di, self._di_state = None, None
         if cfg.method in DI_METHODS or self._di_for_pt:
