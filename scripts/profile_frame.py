@@ -38,6 +38,8 @@ def main() -> None:
     ap.add_argument("--method", default="pt")
     ap.add_argument("--res", type=int, default=128)
     ap.add_argument("--max-depth", type=int, default=8)
+    ap.add_argument("--spp", type=int, default=1)
+    ap.add_argument("--jitter", action="store_true")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (Embree threads follow RenderConfig.threads=1 too)")
@@ -53,7 +55,7 @@ def main() -> None:
         if not path.exists():
             raise SystemExit(f"{path} not found (use --builtin diffuse)")
         scene = trc.load_scene(str(path))
-    cfg = trc.RenderConfig(method=args.method, width=args.res, height=args.res, spp=1, max_depth=args.max_depth,
+    cfg = trc.RenderConfig(method=args.method, width=args.res, height=args.res, spp=args.spp, jitter=args.jitter, max_depth=args.max_depth,
                            seed=0, threads=args.threads, specialize=not args.no_specialize)
     r = trc.Renderer(scene, cfg)
     for _ in range(args.warmup):

@@ -45,6 +45,7 @@ from .cv import albedo_ratio
 from .numerics import GuardStats, finite_or_zero
 from .sampling import Dim, Sampler, coordinate_system, to_local, to_world
 from .sampling.lights import connect_to_light
+from .vecmath import dot, length, max_component
 
 __all__ = ["PathRecord", "trace_paths", "scene_parameters", "with_parameters", "spatial_cv_merge"]
 
@@ -138,7 +139,7 @@ def scene_parameters(scene, device="cpu") -> tuple[torch.Tensor, torch.Tensor, t
         diff.append(leaf is not None)
         rho.append(_rgb(leaf.get("reflectance")) if leaf is not None else [0.0, 0.0, 0.0])
     em = scene.emission.to(device, torch.float32)
-    emissive = em.amax(-1) > 0
+    emissive = max_component(em) > 0
     tri_group = torch.full((em.shape[0],), -1, dtype=torch.int64, device=device)
     if bool(emissive.any()):
         keys = torch.cat([scene.shape_id.to(device, torch.float32)[emissive].unsqueeze(-1), em[emissive]], 1)
@@ -247,8 +248,8 @@ def _trace(tracer, o, d, hit, pixel, sample, sampler, diff, tri_group) -> list[t
 
         # ---- Emitter hit, MIS-weighted (weight detached) -----------------------------------------
         if ctx.geometry.has_emitters:
-            cos_l = -(si.ng * d).sum(-1)
-            emits = (cos_l > 0) & (si.emission.amax(-1) > 0)
+            cos_l = -dot(si.ng, d)
+            emits = (cos_l > 0) & (max_component(si.emission) > 0)
             pdf_l = ctx.emitters.pdf_area(si.prim) * si.t * si.t / cos_l.clamp_min(1e-12)
             w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l))
             contrib = beta * si.emission * w.unsqueeze(-1)
@@ -274,7 +275,7 @@ def _trace(tracer, o, d, hit, pixel, sample, sampler, diff, tri_group) -> list[t
                 wi, dist2, cos_ll, pdf_ll = connect_to_light(ls, si.p)
                 ok = smooth & (cos_ll > 0) & (dist2 > 0)
                 f, pdf_b = bsdf.eval_pdf(wo, to_local(wi, s, t, si.ns))
-                ok = ok & (f.amax(-1) > 0)
+                ok = ok & (max_component(f) > 0)
                 idx = torch.nonzero(ok).flatten()
                 if idx.numel():
                     vis = ctx.intersector.visible(si.p[idx], si.ng[idx], ls.p[idx], ls.n[idx])
@@ -295,14 +296,14 @@ def _trace(tracer, o, d, hit, pixel, sample, sampler, diff, tri_group) -> list[t
         bconst = torch.where(is_diff.unsqueeze(-1), bconst, bconst * bs.weight)
         chain = torch.cat([chain, vertex_id], 1)
         d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = d_new / torch.linalg.norm(d_new, dim=-1, keepdim=True).clamp_min(1e-12)
+        d_new = d_new / length(d_new).unsqueeze(-1).clamp_min(1e-12)
         o_new = offset_ray_origin(si.p, si.ng, d_new)
         prev_pdf, prev_delta = bs.pdf, bs.delta
         eta = eta * bs.eta
         depth += 1
-        alive = bs.valid & (beta.amax(-1) > 0)
+        alive = bs.valid & (max_component(beta) > 0)
         if tracer.russian_roulette and depth >= tracer.rr_depth:
-            q = torch.clamp(beta.amax(-1) * eta * eta, max=0.95)
+            q = torch.clamp(max_component(beta) * eta * eta, max=0.95)
             survive = uniform(key, depth, Dim.RR, 1)[:, 0] < q
             inv_q = torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
             beta, bconst = beta / inv_q, bconst / inv_q

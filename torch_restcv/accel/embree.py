@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..vecmath import dot, length, max_component
+
 __all__ = ["EmbreeIntersector", "Hit", "offset_ray_origin", "RAY_EPS", "SHADOW_EPS"]
 
 RAY_EPS = 1e-5       # relative origin offset (Mitsuba uses 89 * 2^-24 ~ 5.3e-6 with float32 hit points)
@@ -51,9 +53,9 @@ class Hit:
 
 def offset_ray_origin(p: torch.Tensor, n: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """Offset points ``p`` (N, 3) along geometric normals ``n`` to the side of directions ``d``."""
-    mag = (1.0 + p.abs().amax(dim=-1, keepdim=True)) * RAY_EPS
-    side = torch.where((n * d).sum(-1, keepdim=True) >= 0, 1.0, -1.0).to(p.dtype)
-    return p + n * (mag * side)
+    mag = (1.0 + max_component(p.abs())) * RAY_EPS
+    side = 2.0 * (dot(n, d) >= 0).to(p.dtype) - 1.0     # +-1 (arithmetic: where() is slow on CPU)
+    return p + n * (mag * side).unsqueeze(-1)
 
 
 class EmbreeIntersector:
@@ -164,7 +166,7 @@ class EmbreeIntersector:
         o0 = offset_ray_origin(p0, n0, d)
         o1 = offset_ray_origin(p1, n1, -d)
         seg = o1 - o0
-        dist = torch.linalg.norm(seg, dim=-1)
+        dist = length(seg)
         dirs = seg / dist.clamp_min(torch.finfo(dist.dtype).tiny).unsqueeze(-1)
         return ~self.occluded(o0, dirs, dist * (1.0 - SHADOW_EPS))
 

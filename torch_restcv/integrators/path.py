@@ -35,6 +35,7 @@ from ..scene.features import Pipeline
 from ..sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local, to_world
 from ..sampling.lights import connect_to_light
 from .surface import SceneGeometry, SurfaceInteraction
+from ..vecmath import dot, length, max_component
 
 __all__ = ["RenderContext", "PathTracer", "PathOutput"]
 
@@ -129,8 +130,8 @@ class PathTracer:
 
             # ---- Emission of the hit surface, MIS-weighted against emitter sampling --------------
             if ctx.geometry.has_emitters:
-                cos_l = -(si.ng * d).sum(-1)
-                e = torch.nonzero((cos_l > 0) & (si.emission.amax(-1) > 0)).flatten()
+                cos_l = -dot(si.ng, d)
+                e = torch.nonzero((cos_l > 0) & (max_component(si.emission) > 0)).flatten()
                 if e.numel() > 0:
                     fe = fl.index_select(0, e)
                     te = si.t.index_select(0, e)
@@ -158,14 +159,14 @@ class PathTracer:
             bs = bsdf.sample(wo, u[:, 0], u[:, 1:3])
             beta = finite_or_zero(beta * bs.weight, guards, "pt.bsdf_weight")
             d_new = to_world(bs.wi, s, t, si.ns)
-            d_new = d_new / torch.linalg.norm(d_new, dim=-1, keepdim=True).clamp_min(1e-12)
+            d_new = d_new / length(d_new).unsqueeze(-1).clamp_min(1e-12)
             eta = fl[:, 3] * bs.eta
             depth += 1
-            alive = bs.valid & (beta.amax(-1) > 0)
+            alive = bs.valid & (max_component(beta) > 0)
 
             # ---- Russian roulette (Mitsuba: from depth >= rr_depth, q = min(max(beta) eta^2, .95)) ----
             if self.russian_roulette and depth >= self.rr_depth:
-                q = torch.clamp(beta.amax(-1) * eta * eta, max=0.95)
+                q = torch.clamp(max_component(beta) * eta * eta, max=0.95)
                 survive = uniform(key, depth, Dim.RR, 1)[:, 0] < q
                 beta = beta / torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
                 alive = alive & survive
@@ -198,7 +199,7 @@ class PathTracer:
             ok = ok & ~bsdf.is_delta()
         wi_local = to_local(wi, s, t, si.ns)
         f, pdf_b = bsdf.eval_pdf(wo, wi_local)
-        ok = ok & (f.amax(-1) > 0)
+        ok = ok & (max_component(f) > 0)
         # Visibility only where the unshadowed contribution is non-zero.
         idx = torch.nonzero(ok).flatten()
         if idx.numel() == 0:

@@ -93,6 +93,7 @@ from ..reservoir import (Reservoir, confidence, finalize_gris, finalize_ris, pai
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
 from .di.screen import center_weight, disk_offsets, reproject, similar, spatial_neighbors
 from .di.shading import DISurface, LightEval, LightTable, evaluate, visibility
+from ..vecmath import dot, length, max_component
 
 __all__ = ["ReSTIRDI", "DIState", "DIDefaults"]
 
@@ -269,13 +270,13 @@ class ReSTIRDI:
             idx = torch.nonzero(live).flatten()
             if idx.numel() > 0:
                 dw = to_world(bs.wi[idx], surf.s[idx], surf.t[idx], surf.ns[idx])
-                dw = dw / torch.linalg.norm(dw, dim=-1, keepdim=True).clamp_min(1e-12)
+                dw = dw / length(dw).unsqueeze(-1).clamp_min(1e-12)
                 t1 = time.perf_counter()
                 h = ctx.intersector.intersect(offset_ray_origin(surf.p[idx], surf.ng[idx], dw), dw)
                 ctx.timed("di.bsdf_ray", t1)
                 prim = h.prim.clamp_min(0)
                 Le = ctx.geometry.emission[prim]
-                emits = h.valid & ((ctx.geometry.face_normal[prim] * dw).sum(-1) < 0) & (Le.amax(-1) > 0)
+                emits = h.valid & (dot(ctx.geometry.face_normal[prim], dw) < 0) & (max_component(Le) > 0)
                 weight = bs.weight[idx].to(torch.float32)
                 delta = bs.delta[idx]
                 direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
@@ -348,8 +349,8 @@ class ReSTIRDI:
             p_ref = torch.where(surf.valid[:, None], sp.p, surf.p)
             n_ref = torch.where(surf.valid[:, None], sp.ns, surf.ns)
         j, on = reproject(prev_camera, p_ref, width, height)
-        d_prev = torch.linalg.norm(prev.p[j] - cam_pos, dim=-1)
-        d_ref = torch.linalg.norm(p_ref - cam_pos, dim=-1)
+        d_prev = length(prev.p[j] - cam_pos)
+        d_ref = length(p_ref - cam_pos)
         ok = on & surf.valid & prev.valid[j] & similar(n_ref, d_ref, prev.ns[j], d_prev,
                                                        opt.normal_threshold, opt.depth_threshold)
         idx = torch.nonzero(ok).flatten()

@@ -12,6 +12,7 @@ import torch
 
 from ..accel import Hit
 from ..scene.scene import Scene
+from ..vecmath import length, max_component
 
 __all__ = ["SceneGeometry", "SurfaceInteraction"]
 
@@ -55,8 +56,8 @@ class SceneGeometry:
         e1 = self.vertices[:, 1] - self.vertices[:, 0]
         e2 = self.vertices[:, 2] - self.vertices[:, 0]
         cr = torch.cross(e1, e2, dim=-1)
-        self.face_normal = cr / torch.linalg.norm(cr, dim=-1, keepdim=True).clamp_min(1e-30)
-        self.has_emitters = bool((self.emission.amax(dim=-1) > 0).any())
+        self.face_normal = cr / length(cr).unsqueeze(-1).clamp_min(1e-30)
+        self.has_emitters = bool((max_component(self.emission) > 0).any())
         # Everything an interaction reads, packed per triangle so that a hit costs one gather:
         # columns [0:9] corners, [9:18] corner normals, [18:24] corner uvs, [24:27] face normal,
         # [27:30] emission.
@@ -74,7 +75,7 @@ class SceneGeometry:
         ns = g[:, 9:12] * b0 + g[:, 12:15] * b1 + g[:, 15:18] * b2
         uv = g[:, 18:20] * b0 + g[:, 20:22] * b1 + g[:, 22:24] * b2
         ng = g[:, 24:27]
-        ns_len = torch.linalg.norm(ns, dim=-1, keepdim=True)
+        ns_len = length(ns).unsqueeze(-1)
         # Guard: degenerate interpolated normals (opposite corner normals) fall back to the face normal.
         # Blend with a 0/1 factor: both operands are finite, and it avoids a (slow on CPU) where().
         ok = (ns_len > 1e-6).to(ns.dtype)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from ..numerics import safe_div  # noqa: F401  (one home for the guard; re-exported here)
+from ..vecmath import dot, length, max_component  # noqa: F401  (one home for 3-vector reductions)
 
 __all__ = [
     "ALPHA_MIN", "tiny", "safe_div", "safe_rcp", "safe_sqrt", "finite_or_zero", "dot",
@@ -45,20 +46,15 @@ def finite_or_zero(x: torch.Tensor) -> torch.Tensor:
     return torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Row-wise dot product: ``(*, 3), (*, 3) -> (*,)``."""
-    return (a * b).sum(-1)
-
-
 def normalize(v: torch.Tensor) -> torch.Tensor:
     """Unit vectors ``(*, 3) -> (*, 3)``; zero vectors stay zero instead of becoming NaN.
 
     The vector is first scaled by its largest component so that huge inputs (e.g. microfacet
     normals built from steep slopes) do not overflow when squared.
     """
-    s = torch.clamp(v.abs().amax(dim=-1, keepdim=True), min=tiny(v))
+    s = torch.clamp(max_component(v.abs()), min=tiny(v)).unsqueeze(-1)
     v = v / s
-    n = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    n = length(v).unsqueeze(-1)
     return v / torch.clamp(n, min=tiny(v))
 
 

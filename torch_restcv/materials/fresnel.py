@@ -8,6 +8,7 @@ from __future__ import annotations
 import torch
 
 from ._math import safe_sqrt
+from ..vecmath import dot
 
 __all__ = ["fresnel_dielectric", "fresnel_conductor", "fresnel_diffuse_reflectance", "reflect",
            "reflect_local", "refract", "refract_local"]
@@ -108,7 +109,7 @@ def reflect_local(w: torch.Tensor) -> torch.Tensor:
 
 def reflect(w: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     """Mirror ``w (N, 3)`` about the microfacet normal ``m (N, 3)``: ``2 (w.m) m - w``."""
-    return 2.0 * (w * m).sum(-1, keepdim=True) * m - w
+    return 2.0 * dot(w, m).unsqueeze(-1) * m - w
 
 
 def refract_local(w: torch.Tensor, cos_theta_t: torch.Tensor, eta_ti: torch.Tensor) -> torch.Tensor:
@@ -121,5 +122,5 @@ def refract(w: torch.Tensor, m: torch.Tensor, cos_theta_t: torch.Tensor, eta_ti:
 
     ``t = m ((w.m) eta_ti + cos_theta_t) - w eta_ti`` (Walter et al. 2007, Eq. 40 rearranged).
     """
-    wm = (w * m).sum(-1, keepdim=True)
+    wm = dot(w, m).unsqueeze(-1)
     return m * (wm * eta_ti[..., None] + cos_theta_t[..., None]) - w * eta_ti[..., None]

@@ -24,6 +24,7 @@ import torch
 
 from ._math import ALPHA_MIN, normalize, safe_sqrt, tiny
 from ._warp import square_to_uniform_disk_concentric
+from ..vecmath import dot
 
 __all__ = ["Microfacet"]
 
@@ -103,7 +104,7 @@ class Microfacet:
         g = self._pick(ggx, beckmann)
         g = torch.where(xy_a2 == 0, torch.ones_like(g), g)  # normal incidence: no masking
         # Consistent orientation: the back of a microfacet is never visible from the front
-        g = torch.where((v * m).sum(-1) * v[..., 2] <= 0, torch.zeros_like(g), g)
+        g = torch.where(dot(v, m) * v[..., 2] <= 0, torch.zeros_like(g), g)
         return torch.where(v[..., 2] == 0, torch.zeros_like(g), g)
 
     def G(self, wo: torch.Tensor, wi: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
@@ -114,7 +115,7 @@ class Microfacet:
         """Density (w.r.t. solid angle of ``m``) of :meth:`sample` given the view direction ``wo``."""
         d = self.D(m)
         cos_wo = wo[..., 2]
-        vis = self.smith_g1(wo, m) * (wo * m).sum(-1).abs() / torch.where(cos_wo == 0, torch.ones_like(cos_wo), cos_wo)
+        vis = self.smith_g1(wo, m) * dot(wo, m).abs() / torch.where(cos_wo == 0, torch.ones_like(cos_wo), cos_wo)
         vis = torch.where(cos_wo == 0, torch.zeros_like(vis), vis)
         return d * torch.where(self.visible, vis, m[..., 2])
 

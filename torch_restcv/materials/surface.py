@@ -153,12 +153,12 @@ class SurfaceBSDF:
         for k in kinds:
             yield K(k), (self.kind == k).nonzero().squeeze(-1)
 
-    def _sub(self, kind, idx) -> "SurfaceBSDF":
+    def _sub(self, kind, idx):
+        """The lanes ``idx`` of one kind, for that kind's kernels: a :class:`_LaneView` that gathers
+        only the fields the kernel reads (a diffuse kernel reads one of the 18)."""
         if idx is None:
             return self
-        sub = self[idx]
-        sub._kinds = [int(kind)]
-        return sub
+        return _LaneView(self, idx, int(kind))
 
     def _resolve(self, wo: torch.Tensor) -> "SurfaceBSDF":
         """Swap in the back-side BSDF where one exists and ``wo`` is below the surface."""
@@ -288,3 +288,30 @@ class SurfaceBSDF:
         if self._no_delta:
             return torch.zeros_like(self.twosided)
         return (self.kind == _DELTA_ONLY[0]) | (self.kind == _DELTA_ONLY[1])
+
+
+class _LaneView:
+    """Read-only sub-batch ``bsdf[idx]`` of a single kind whose per-lane fields are gathered on first
+    read (``index_select``) and kept. The BSDF kernels only read fields, so a kernel pays for the
+    fields it uses instead of all of them; shared fields (``tables``) pass through.
+    """
+
+    __slots__ = ("_src", "_idx", "_kinds", "_cache")
+
+    def __init__(self, src: SurfaceBSDF, idx: torch.Tensor, kind: int):
+        self._src, self._idx, self._kinds, self._cache = src, idx, [kind], {}
+
+    def __getattr__(self, name: str):
+        cache = self._cache
+        if name not in cache:
+            value = getattr(self._src, name)
+            if name in SurfaceBSDF._SHARED:
+                if name in ("back", "has_back") and value is not None:
+                    raise AttributeError(f"_LaneView.{name}: resolve the back side before dispatching on kinds")
+                cache[name] = value
+            else:
+                cache[name] = take(value, self._idx)
+        return cache[name]
+
+    def __len__(self) -> int:
+        return self._idx.shape[0]

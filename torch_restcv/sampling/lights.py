@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .warps import square_to_uniform_triangle
+from ..vecmath import dot, length
 
 __all__ = ["AliasTable", "EmitterSampler", "LightSample", "luminance", "connect_to_light"]
 
@@ -94,7 +95,7 @@ class EmitterSampler:
         e1 = vertices[:, 1] - vertices[:, 0]
         e2 = vertices[:, 2] - vertices[:, 0]
         cr = torch.cross(e1, e2, dim=-1)
-        area = 0.5 * torch.linalg.norm(cr, dim=-1)
+        area = 0.5 * length(cr)
         # In float64: area x radiance overflows float32 for emitters brighter than ~1e38 / area.
         power = area.double() * luminance(emission.double()).clamp_min(0.0)
         self.emissive = torch.nonzero(power > 0).flatten()
@@ -145,8 +146,8 @@ def connect_to_light(ls: LightSample, p: torch.Tensor):
     and the light density converted to solid angle at ``p``, ``pdf_area * dist^2 / cos_l`` (N,).
     """
     dvec = ls.p - p
-    dist2 = (dvec * dvec).sum(-1)
+    dist2 = dot(dvec, dvec)
     wi = dvec / torch.sqrt(dist2).clamp_min(1e-20).unsqueeze(-1)
-    cos_l = -(ls.n * wi).sum(-1)
+    cos_l = -dot(ls.n, wi)
     pdf_sa = ls.pdf_area * dist2 / cos_l.clamp_min(1e-12)
     return wi, dist2, cos_l, pdf_sa

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import torch
 
+from ..vecmath import to_local  # noqa: F401  (re-exported: the frame transforms live together here)
+
 __all__ = [
     "coordinate_system", "to_local", "to_world", "square_to_uniform_triangle",
     "uniform_triangle_to_square", "square_to_uniform_sphere", "uniform_sphere_pdf",
@@ -21,11 +23,6 @@ def coordinate_system(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     s = torch.stack([1.0 + sign * n[..., 0] * n[..., 0] * a, sign * b, -sign * n[..., 0]], dim=-1)
     t = torch.stack([b, sign + n[..., 1] * n[..., 1] * a, -n[..., 1]], dim=-1)
     return s, t
-
-
-def to_local(v: torch.Tensor, s: torch.Tensor, t: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    """World vector (*, 3) -> frame (s, t, n) coordinates (*, 3)."""
-    return torch.stack([(v * s).sum(-1), (v * t).sum(-1), (v * n).sum(-1)], dim=-1)
 
 
 def to_world(v: torch.Tensor, s: torch.Tensor, t: torch.Tensor, n: torch.Tensor) -> torch.Tensor:

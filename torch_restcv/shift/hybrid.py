@@ -27,6 +27,7 @@ from ..numerics import GuardStats, finite_or_zero, jacobian_valid
 from ..sampling import Dim, Sampler, coordinate_system, to_local, to_world
 from ..sampling.lights import connect_to_light
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
+from ..vecmath import dot, length, length_squared, max_component
 
 __all__ = ["ShiftResult", "shift_paths", "shift", "reconnection_geometry"]
 
@@ -49,9 +50,9 @@ def reconnection_geometry(p_k: torch.Tensor, p_r: torch.Tensor, ng_r: torch.Tens
     """Edge x_k -> x_r: unit direction (N, 3), squared length (N,), signed cos at x_r (N,) and
     the area-to-solid-angle factor |cos theta_r| / d^2 (N,), with the face normal ``ng_r``."""
     dvec = p_r - p_k
-    d2 = (dvec * dvec).sum(-1)
+    d2 = dot(dvec, dvec)
     w = dvec / torch.sqrt(d2).clamp_min(1e-20).unsqueeze(-1)
-    cos_r = (ng_r * w).sum(-1)
+    cos_r = dot(ng_r, w)
     return w, d2, cos_r, cos_r.abs() / d2.clamp_min(1e-30)
 
 
@@ -100,13 +101,13 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
         u = Sampler.uniform(ps.key[idx], b, Dim.BSDF_LOBE, 3)
         bs = bsdf.sample(to_local(wo[idx], s, t, si.ns), u[:, 0], u[:, 1:3])
         rough = rough_vertex(bsdf, thr, bs.delta)
-        good = bs.valid & (bs.weight.amax(-1) > 0)
+        good = bs.valid & (max_component(bs.weight) > 0)
         if hybrid and b >= 1:  # non-invertible: the edge (x'_b, x'_{b+1}) would be an earlier rc edge
             good = good & ~is_connectable(prev_rough[idx], rough, prev_p[idx], si.p, dist)
         beta[idx] = beta[idx] * bs.weight
         prev_p[idx], prev_rough[idx], prev_pdf[idx], prev_delta[idx] = si.p, rough, bs.pdf, bs.delta
         d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = d_new / torch.linalg.norm(d_new, dim=-1, keepdim=True).clamp_min(1e-12)
+        d_new = d_new / length(d_new).unsqueeze(-1).clamp_min(1e-12)
         gi = torch.nonzero(good).flatten()
         ok[idx[~good]] = False
         if gi.numel() == 0:
@@ -155,7 +156,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
         good = good & ~((ps.rc >= 3) & is_connectable(prev_rough, rough_k, prev_p, xk.p, dist))
     # BSDF at x'_k towards x_r.
     f_k, p_bk = _eval(bsdf_k, xk.ns, wo, wk)
-    good = good & (f_k.amax(-1) > 0) & (p_bk > 0)
+    good = good & (max_component(f_k) > 0) & (p_bk > 0)
     at_end = ps.rc == ps.n
     # Case r = n: x_r is the emitter vertex (NEE or BSDF hit): f_k Le / (p_bsdf + p_light), balance heuristic.
     emits = -cos_r > 0
@@ -175,7 +176,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
                                         f_r * ps.rc_L / p_br.clamp_min(1e-30).unsqueeze(-1)))
         f_mid = f_k / p_bk.clamp_min(1e-30).unsqueeze(-1) * fac_r
         j_r = torch.where(nee_next, torch.ones_like(p_br), p_br / ps.jac_pr)
-        good_mid = (f_r.amax(-1) > 0) & (nee_next | (p_br > 0))
+        good_mid = (max_component(f_r) > 0) & (nee_next | (p_br > 0))
     else:  # scene.features: max_depth <= 2, so r = n on every path (no suffix after x_r)
         p_br, f_mid, j_r = torch.zeros_like(p_bk), torch.zeros_like(f_end), torch.ones_like(p_bk)
         good_mid = torch.zeros_like(at_end)
@@ -183,7 +184,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
     pk = torch.where(at_end, pk_end, p_bk)
     jac = geo / ps.jac_geo * pk / ps.jac_pk * torch.where(at_end, torch.ones_like(j_r), j_r)
     f = beta * torch.where(at_end.unsqueeze(-1), f_end, f_mid)
-    good = good & torch.where(at_end, Le.amax(-1) > 0, good_mid)
+    good = good & torch.where(at_end, max_component(Le) > 0, good_mid)
     # Visibility of the reconnection edge (always evaluated, only where it can matter).
     gi = torch.nonzero(good).flatten()
     if gi.numel() > 0:
@@ -203,9 +204,9 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
     # BSDF-sampled emitter hit at x'_n: Le times the balance weight against light sampling.
     e = torch.nonzero(~ps.nee_end).flatten()
     if e.numel() > 0:
-        cos_l = (si.ng[e] * wo[e]).sum(-1)
-        d2 = ((si.p[e] - prev_p[e]) ** 2).sum(-1)
-        emits = (cos_l > 0) & (si.emission[e].amax(-1) > 0)
+        cos_l = dot(si.ng[e], wo[e])
+        d2 = length_squared(si.p[e] - prev_p[e])
+        emits = (cos_l > 0) & (max_component(si.emission[e]) > 0)
         pdf_l = ctx.emitters.pdf_area(si.prim[e]) * d2 / cos_l.clamp_min(1e-12)
         w = torch.where(prev_delta[e], torch.ones_like(pdf_l), prev_pdf[e] / (prev_pdf[e] + pdf_l).clamp_min(1e-30))
         f[e] = beta[e] * si.emission[e] * w.unsqueeze(-1)
@@ -222,7 +223,7 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
         ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
         wi, d2, cos_l, pdf_l = connect_to_light(ls, sq.p)
         f_s, p_b = _eval(bq, sq.ns, wo[q], wi)
-        g = ~bq.is_delta() & (cos_l > 0) & (d2 > 0) & (f_s.amax(-1) > 0)
+        g = ~bq.is_delta() & (cos_l > 0) & (d2 > 0) & (max_component(f_s) > 0)
         if hybrid:
             rough = rough_vertex(bq, thr)
             g = g & ~((ps.n[q] >= 3) & is_connectable(prev_rough[q], rough, prev_p[q], sq.p, dist))

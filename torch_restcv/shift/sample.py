@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import torch
+from ..vecmath import length_squared
 
 __all__ = ["PathSample", "PrimaryHits", "RcRule", "rough_vertex", "is_connectable"]
 
@@ -151,5 +152,5 @@ def rough_vertex(bsdf, threshold: float, lobe_delta: torch.Tensor | None = None)
 def is_connectable(rough_a: torch.Tensor, rough_b: torch.Tensor, pa: torch.Tensor, pb: torch.Tensor,
                    distance: float) -> torch.Tensor:
     """(N,) bool: the edge (x_k = a, x_{k+1} = b) satisfies the rc-vertex rule of ALGORITHM.md 4.1."""
-    d2 = ((pb - pa) ** 2).sum(-1)
+    d2 = length_squared(pb - pa)
     return rough_a & rough_b & (d2 >= distance * distance)

@@ -11,6 +11,7 @@ from functools import lru_cache
 import torch
 
 from ...scene.camera import project_to_film
+from ...vecmath import dot
 
 __all__ = ["disk_offsets", "spatial_neighbors", "reproject", "similar", "center_weight"]
 
@@ -83,7 +84,7 @@ def similar(ns_a: torch.Tensor, depth_a: torch.Tensor, ns_b: torch.Tensor, depth
             normal_threshold: float = 0.5, depth_threshold: float = 0.1) -> torch.Tensor:
     """Geometric similarity test of reuse (``isValidGeometry``): ``n_a . n_b >= 0.5`` and
     ``|d_a - d_b| < 0.1 d_a``, with d the distance to the *current* camera. (N,) bool."""
-    return ((ns_a * ns_b).sum(-1) >= normal_threshold) & ((depth_a - depth_b).abs() < depth_threshold * depth_a)
+    return (dot(ns_a, ns_b) >= normal_threshold) & ((depth_a - depth_b).abs() < depth_threshold * depth_a)
 
 
 def center_weight(neighbors: int, rejection: float = 0.8) -> float:

@@ -31,6 +31,7 @@ from ...materials import MaterialKind, SurfaceBSDF
 from ...materials.fresnel import fresnel_dielectric
 from ...sampling import coordinate_system, to_local
 from ...sampling.lights import luminance
+from ...vecmath import dot, length
 
 __all__ = ["DISurface", "LightEval", "LightTable", "light_point", "evaluate", "proxy_lobes", "proxy_weights", "visibility"]
 
@@ -123,7 +124,7 @@ class DISurface:
         p[idx], ng[idx], ns[idx], depth[idx] = si.p, si.ng, si.ns, si.t
         material[idx], uv[idx] = si.material, si.uv
         # Emission seen directly (emitters are one-sided: the winding side faces the camera).
-        facing = (-(si.ng * d[idx]).sum(-1) > 0).unsqueeze(-1)
+        facing = (-dot(si.ng, d[idx]) > 0).unsqueeze(-1)
         emission[idx] = torch.where(facing, si.emission, torch.zeros_like(si.emission))
         s, t = coordinate_system(ns)
         wo = to_local(-d, s, t, ns)
@@ -235,7 +236,7 @@ def proxy_lobes(wo: torch.Tensor, wi: torch.Tensor, dw: torch.Tensor, sw: torch.
     front = (cos_o > 0) & (cos_i > 0)
     lam = torch.where(front, cos_i * _INV_PI, torch.zeros_like(cos_i))
     h = wo + wi
-    h = h / torch.linalg.norm(h, dim=-1, keepdim=True).clamp_min(1e-12)
+    h = h / length(h).unsqueeze(-1).clamp_min(1e-12)
     a2 = alpha * alpha
     cos_h = h[:, 2].clamp_min(0.0)
     den = cos_h * cos_h * (a2 - 1.0) + 1.0
@@ -245,7 +246,7 @@ def proxy_lobes(wo: torch.Tensor, wi: torch.Tensor, dw: torch.Tensor, sw: torch.
         c = c.clamp_min(0.0)
         return 2.0 * c / (c + torch.sqrt(a2 + (1.0 - a2) * c * c)).clamp_min(1e-30)
 
-    oh = (wo * h).sum(-1)
+    oh = dot(wo, h)
     f0 = sw.clamp(0.0, 1.0)
     schlick = f0 + (1.0 - f0) * (1.0 - oh.clamp(0.0, 1.0)) ** 5
     f_norm = torch.where(sw > FRESNEL_EPS, schlick / sw.clamp_min(FRESNEL_EPS), torch.zeros_like(sw))
@@ -274,10 +275,10 @@ def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "lumina
         raise ValueError(f"di.target: expected 'luminance' or 'proxy', got {target!r}")
     q, n_l, Le = lights.point(y)
     dvec = q - surf.p
-    dist2 = (dvec * dvec).sum(-1)
+    dist2 = dot(dvec, dvec)
     dist = torch.sqrt(dist2)
     w = dvec / dist.clamp_min(1e-20).unsqueeze(-1)
-    cos_l = -(n_l * w).sum(-1)
+    cos_l = -dot(n_l, w)
     live = surf.valid & (y["tri"] >= 0) & (cos_l > 0) & (dist2 > 0) & surf.smooth
     G = torch.where(live, cos_l / dist2.clamp_min(1e-30), torch.zeros_like(dist2))
     wi = to_local(w, surf.s, surf.t, surf.ns)

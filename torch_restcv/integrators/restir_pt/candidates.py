@@ -23,6 +23,7 @@ from ...sampling import Dim, Sampler, coordinate_system, square_to_uniform_trian
 from ...sampling.lights import connect_to_light
 from ...shift import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
 from .reservoir import PathReservoir, p_hat
+from ...vecmath import dot, length, length_squared, max_component
 
 __all__ = ["CandidateOutput", "generate_candidates"]
 
@@ -108,15 +109,15 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
     while lane.numel() > 0:
         m = depth + 1                                        # current vertex is x_m
         si = ctx.geometry.interaction(Hit(t=torch.zeros_like(bary[:, 0]), prim=prim_id, bary=bary, valid=None))
-        seg2 = ((si.p - prev_p) ** 2).sum(-1)                # |x_m - x_{m-1}|^2 (unused at m = 1)
-        cos_in = (si.ng * wo).sum(-1)
+        seg2 = length_squared(si.p - prev_p)                # |x_m - x_{m-1}|^2 (unused at m = 1)
+        cos_in = dot(si.ng, wo)
         # |cos| / d^2 from the vertex positions, exactly as the shifts compute it.
-        geo_in = safe_div((si.ng * (prev_p - si.p)).sum(-1).abs(), seg2 * torch.sqrt(seg2))
+        geo_in = safe_div(dot(si.ng, prev_p - si.p).abs(), seg2 * torch.sqrt(seg2))
         has_rc = rc_r > 0
 
         # ---- Emission of x_m: seen directly (m = 1) or a BSDF-sampled event of length n = m ------
         if ctx.geometry.has_emitters and m >= n_min:
-            emits = (cos_in > 0) & (si.emission.amax(-1) > 0)
+            emits = (cos_in > 0) & (max_component(si.emission) > 0)
             if m == 1:
                 emitted.index_add_(0, lane, torch.where(emits.unsqueeze(-1), si.emission, torch.zeros_like(si.emission)))
             else:
@@ -153,7 +154,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
             ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
             wi, d2, cos_l, pdf_l = connect_to_light(ls, si.p)
             f_s, p_b = bsdf.eval_pdf(wo_l, to_local(wi, s, t, si.ns))
-            ok = ~bsdf.is_delta() & (cos_l > 0) & (d2 > 0) & (f_s.amax(-1) > 0)
+            ok = ~bsdf.is_delta() & (cos_l > 0) & (d2 > 0) & (max_component(f_s) > 0)
             idx = torch.nonzero(ok).flatten()
             if idx.numel() > 0:
                 vis = ctx.intersector.visible(si.p[idx], si.ng[idx], ls.p[idx], ls.n[idx])
@@ -188,7 +189,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         bs = bsdf.sample(wo_l, u[:, 0], u[:, 1:3])
         rough_s = rough_vertex(bsdf, thr, bs.delta)
         d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = d_new / torch.linalg.norm(d_new, dim=-1, keepdim=True).clamp_min(1e-12)
+        d_new = d_new / length(d_new).unsqueeze(-1).clamp_min(1e-12)
         beta_rc = _w(has_rc, beta_rc * bs.weight, beta_rc)
         found = ~has_rc & is_connectable(prev_rough, rough_s, prev_p, si.p, dist)      # rc vertex x_m
         rc_r = torch.where(found, torch.full_like(rc_r, m), rc_r)
@@ -200,7 +201,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         beta = finite_or_zero(beta * bs.weight, guards, "restir_pt.bsdf_weight")
         prev_p, prev_rough, prev_pdf, prev_delta = si.p, rough_s, bs.pdf, bs.delta
         depth += 1
-        alive = torch.nonzero(bs.valid & (beta.amax(-1) > 0)).flatten()
+        alive = torch.nonzero(bs.valid & (max_component(beta) > 0)).flatten()
         if alive.numel() == 0:
             break
         state = [lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk,

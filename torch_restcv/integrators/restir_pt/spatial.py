@@ -36,6 +36,7 @@ from ...reservoir import confidence
 from ...sampling import Dim, Sampler, hash_uniform
 from ...shift import PrimaryHits, RcRule, shift_paths
 from .reservoir import PathReservoir, p_hat, resample
+from ...vecmath import dot
 
 __all__ = ["neighbor_offsets", "spatial_reuse", "spatial_update", "geometry_similar", "SpatialLinks"]
 
@@ -67,7 +68,7 @@ def neighbor_offsets(count: int = 8192, device="cpu") -> torch.Tensor:
 
 def geometry_similar(a: PrimaryHits, b: PrimaryHits, depth_b: torch.Tensor, normal_thr: float, depth_thr: float) -> torch.Tensor:
     """(N,) bool: N_a . N_b >= normal_thr and |d_a - d_b| < depth_thr d_a (``isValidGeometry``)."""
-    return a.valid & b.valid & ((a.ns * b.ns).sum(-1) >= normal_thr) & ((a.depth - depth_b).abs() < depth_thr * a.depth)
+    return a.valid & b.valid & (dot(a.ns, b.ns) >= normal_thr) & ((a.depth - depth_b).abs() < depth_thr * a.depth)
 
 
 def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height: int, sampler: Sampler, rule: RcRule,

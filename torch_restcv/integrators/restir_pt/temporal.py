@@ -28,6 +28,7 @@ from ...sampling import Dim, Sampler
 from ...shift import PrimaryHits, RcRule, shift_paths
 from .reservoir import PathReservoir, p_hat, resample
 from .vbuffer import reproject
+from ...vecmath import dot, length
 
 __all__ = ["temporal_reuse"]
 
@@ -62,9 +63,9 @@ def temporal_reuse(ctx, cur: PathReservoir, prim: PrimaryHits, prev: PathReservo
     else:
         pp, on = reproject(camera_prev, moved, width, height)
     pv = prim_prev[pp]
-    d_prev = torch.linalg.norm(pv.p - camera_pos.to(pv.p), dim=-1)   # distance to the *current* camera
-    d_ref = prim.depth if ctx_prev is None else torch.linalg.norm(moved.p - camera_pos.to(pv.p), dim=-1)
-    ok = on & pv.valid & prim.valid & ((moved.ns * pv.ns).sum(-1) >= normal_threshold) \
+    d_prev = length(pv.p - camera_pos.to(pv.p))   # distance to the *current* camera
+    d_ref = prim.depth if ctx_prev is None else length(moved.p - camera_pos.to(pv.p))
+    ok = on & pv.valid & prim.valid & (dot(moved.ns, pv.ns) >= normal_threshold) \
         & ((d_ref - d_prev).abs() < depth_threshold * prim.depth)
     idx = torch.nonzero(ok).flatten()
     out = cur.clone()

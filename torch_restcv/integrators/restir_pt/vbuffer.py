@@ -7,6 +7,7 @@ from ...accel import Hit
 from ...sampling import coordinate_system, to_local
 from ...scene.camera import project_to_film
 from ...shift import PrimaryHits
+from ...vecmath import length
 
 __all__ = ["primary_hits", "primary_albedo", "reproject"]
 
@@ -23,7 +24,7 @@ def primary_hits(ctx, hit: Hit, o: torch.Tensor, d: torch.Tensor) -> PrimaryHits
     if idx.numel() > 0:
         si = ctx.geometry.interaction(Hit(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=None))
         p[idx], ng[idx], ns[idx], prim[idx], bary[idx] = si.p, si.ng, si.ns, si.prim, hit.bary[idx]
-    depth = torch.where(valid, torch.linalg.norm(p - o, dim=-1), torch.zeros(P, device=dev))
+    depth = torch.where(valid, length(p - o), torch.zeros(P, device=dev))
     return PrimaryHits(valid=valid, p=p, ng=ng, ns=ns, wo=-d, prim=prim, bary=bary, depth=depth)
 
 

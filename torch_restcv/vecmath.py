@@ -1,0 +1,60 @@
+"""Row-wise 3-vector arithmetic: dot products, lengths, largest components. Shapes ``(*, 3) -> (*,)``.
+
+One home for the small reductions every stage needs (pbrt-v4's ``util/vecmath``). They are written
+over the three components rather than as a reduction over the last axis because torch's CPU kernels
+reduce a trailing axis of length 3 very slowly: ``(a * b).sum(-1)`` on 65k rows costs about 2.5x
+``a0 b0 + a1 b1 + a2 b2`` with fused multiply-adds, ``v.amax(-1)`` about 1.7x two ``maximum``
+calls. The component form costs more kernel calls, which only pays from a few thousand rows on
+(measured crossovers: ~1.5k rows for ``dot``, ~4k for ``max_component``), so small batches and CUDA
+(one kernel instead of three to five) keep the reduction. Results agree to float32 rounding.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["dot", "length_squared", "length", "max_component", "to_local"]
+
+_COMPONENT_WISE_MIN = 3 * 4096   # elements from which the component form is cheaper on CPU
+
+
+def _component_wise(v: torch.Tensor) -> bool:
+    return v.device.type == "cpu" and v.numel() >= _COMPONENT_WISE_MIN
+
+
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``sum_k a_k b_k``: ``(*, 3), (*, 3) -> (*,)`` (broadcasting like ``a * b``)."""
+    if not (_component_wise(a) or _component_wise(b)):
+        return (a * b).sum(-1)
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.addcmul(torch.addcmul(a0 * b0, a1, b1), a2, b2)
+
+
+def length_squared(v: torch.Tensor) -> torch.Tensor:
+    """``|v|^2``: ``(*, 3) -> (*,)``."""
+    return dot(v, v)
+
+
+def length(v: torch.Tensor) -> torch.Tensor:
+    """``|v|``: ``(*, 3) -> (*,)`` (no overflow guard; see ``numerics.safe_normalize`` for one)."""
+    return torch.sqrt(dot(v, v))
+
+
+def max_component(v: torch.Tensor) -> torch.Tensor:
+    """``max_k v_k``: ``(*, 3) -> (*,)`` (NaN propagates, like ``amax``)."""
+    if not _component_wise(v):
+        return v.amax(-1)
+    v0, v1, v2 = v.unbind(-1)
+    return torch.maximum(torch.maximum(v0, v1), v2)
+
+
+def to_local(v: torch.Tensor, s: torch.Tensor, t: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """World vector (*, 3) -> coordinates (*, 3) in the orthonormal frame (s, t, n)."""
+    if not _component_wise(v):
+        return torch.stack([(v * s).sum(-1), (v * t).sum(-1), (v * n).sum(-1)], dim=-1)
+    shape = torch.broadcast_shapes(v.shape, s.shape, t.shape, n.shape)
+    out = torch.empty(shape, dtype=torch.result_type(v, s), device=v.device)
+    # Written column by column: cheaper on CPU than stacking three (*,) results.
+    for k, axis in enumerate((s, t, n)):
+        out.select(-1, k).copy_(dot(v, axis))
+    return out
