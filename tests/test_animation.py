@@ -13,7 +13,7 @@ from torch_restcv.accel import Hit
 from torch_restcv.scene.animation import Animation, CameraPath, dolly, orbit, parse_animation
 from torch_restcv.scene.camera import generate_rays, tan_half_fov
 
-from conftest import REPO, shared_scene
+from conftest import REPO, reference, shared_scene
 
 
 def _box(w=16, h=16):
@@ -174,7 +174,7 @@ def test_restir_pt_unbiased_with_a_moving_object():
         totals.append(f.color.double().sum())
     assert reused > n * W * H * 0.5          # temporal reuse did run on most pixels
     v, nrm = anim.vertices_at(seq - 1, scene)
-    ref = trc.render_reference(dataclasses.replace(scene, vertices=v, normals=nrm),
+    ref = reference(dataclasses.replace(scene, vertices=v, normals=nrm),
                                trc.RenderConfig(width=W, height=H, max_depth=4, aovs=[]), spp=1024, passes=32)
     tot = torch.stack(totals)
     se = math.sqrt(float(tot.var()) / n + float(ref.variance.double().sum()))

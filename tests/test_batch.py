@@ -114,6 +114,7 @@ def test_resume_after_kill(tmp_path):
     jobs_dir = tmp_path / "out" / "jobs"
     deadline = time.time() + 120
     while time.time() < deadline and not list(jobs_dir.glob("*/done.json")):
+        assert p.poll() is None, f"the batch run exited early (status {p.returncode})"
         time.sleep(0.05)
     p.send_signal(signal.SIGKILL)
     p.wait(timeout=30)

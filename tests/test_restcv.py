@@ -17,12 +17,13 @@ import torch
 
 from test_restir_pt import DEPTH, _box, _moving_cameras, assert_unbiased, boxes, rel_mse, run_frames, settings, z_scores  # noqa: F401
 
+from conftest import run_once
+
 import torch_restcv as trc
 from torch_restcv.cv import CVMode
 
 SEQ = 3        # frames per sequence (the test looks at the last one)
 RUNS = 24      # independent sequences
-_CACHE: dict = {}
 
 
 def cv_settings(**kw):
@@ -32,11 +33,9 @@ def cv_settings(**kw):
 
 
 def run_mode(box, mode, n=RUNS, seq=SEQ, cameras=None, **kw):
-    """Last frames (n, P, 3) of ``n`` independent sequences in CV mode ``mode`` (cached per module run)."""
-    key = (id(box), mode, n, seq, cameras is not None, tuple(sorted(kw.items())))
-    if key not in _CACHE:
-        _CACHE[key] = _run_mode(box, mode, n, seq, cameras, **kw)
-    return _CACHE[key]
+    """Last frames (n, P, 3) of ``n`` independent sequences in CV mode ``mode`` (once per test run)."""
+    key = ("restcv.run_mode", box.scene, mode, n, seq, cameras, sorted(kw.items()))
+    return run_once(key, lambda: _run_mode(box, mode, n, seq, cameras, **kw))
 
 
 def _run_mode(box, mode, n, seq, cameras, **kw):

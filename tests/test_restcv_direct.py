@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import shared_scene
+from conftest import reference, shared_scene
 from test_restir_di import _blocks, _camera, _zscores  # noqa: F401
 
 import torch_restcv as trc
@@ -66,7 +66,7 @@ def _sequences(scene, cfg, nseq=NSEQ, frames=FRAMES, cameras=None):
 
 
 def _reference(scene, max_depth, spp=4096, **kw):
-    ref = trc.render_reference(scene, _cfg("pt", max_depth=max_depth, seed=99, **kw), spp=spp, passes=32)
+    ref = reference(scene, _cfg("pt", max_depth=max_depth, seed=99, **kw), spp=spp, passes=32)
     return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
 
 
@@ -168,7 +168,8 @@ def test_restcv_lower_variance_than_restir_pt_chromatic():
     """Per-pixel variance over independent sequences after the warm-up (frame 4), red + blue lights:
     restcv (DI CV + ReSTCV) is well below restir_pt (ReSTIR DI + ReSTIR PT), and its relMSE too."""
     sc = _two_colour_box(RES)
-    ref, ref_var = _reference(sc, DEPTH, spp=2048)
+    # The reference only enters the relMSE comparison: its noise adds the same term to both methods.
+    ref, ref_var = _reference(sc, DEPTH, spp=512)
     out = {}
     for method in ("restir_pt", "restcv"):
         cfg = _cfg(method, max_depth=DEPTH, pt_reuse={"radius": 6.0}, di={"radius": 6.0})

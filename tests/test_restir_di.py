@@ -25,6 +25,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import reference
+
 import torch_restcv as trc
 from torch_restcv.integrators.di import (DISurface, center_weight, disk_offsets, evaluate, proxy_lobes, reproject, similar,
                                          spatial_neighbors)
@@ -70,7 +72,7 @@ def _reference(variant: str, moving: bool, res: int = RES, spp: int = 4096, anim
 
         v, nrm = parse_animation(ANIMATIONS[animation]).vertices_at(FRAMES - 1, sc)
         sc = dataclasses.replace(sc, vertices=v, normals=nrm)
-    ref = trc.render_reference(sc, _cfg("pt", res, max_depth=2, seed=99), spp=spp, passes=32)
+    ref = reference(sc, _cfg("pt", res, max_depth=2, seed=99), spp=spp, passes=32)
     return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
 
 
@@ -154,7 +156,7 @@ def _two_colour_box(res: int):
 
 
 def _mean_relmse(scene, methods, res, frames, ref_spp):
-    ref = trc.render_reference(scene, _cfg("pt", res, max_depth=2, seed=99), spp=ref_spp, passes=32)
+    ref = reference(scene, _cfg("pt", res, max_depth=2, seed=99), spp=ref_spp, passes=32)
     R, V = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
     err = {}
     for name, method, kw in methods:

@@ -9,6 +9,8 @@ import types
 import pytest
 import torch
 
+from conftest import reference
+
 import torch_restcv as trc
 from torch_restcv.integrators.restir_pt import ReSTIRPT, generate_candidates, primary_hits
 from torch_restcv.numerics import GuardStats
@@ -46,7 +48,7 @@ class Box:
         key = tuple(camera.to_world.flatten().tolist())
         if key not in self._refs:
             scene = dataclasses.replace(self.scene, camera=camera)
-            self._refs[key] = trc.render_reference(scene, self.cfg, spp=2048, passes=64)
+            self._refs[key] = reference(scene, self.cfg, spp=2048, passes=64)
         return self._refs[key]
 
 
