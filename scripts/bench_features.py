@@ -38,7 +38,7 @@ import torch_restcv as trc  # noqa: E402
 from torch_restcv.scene.features import specialize_context  # noqa: E402
 
 SCENES = {"cornell-box": "cornell-box/scene.xml", "veach-ajar": "veach-ajar/scene.xml",
-          "veach-mis": "veach-mis/scene_tess.xml"}
+          "veach-mis": "veach-mis/scene_tess.xml", "bathroom": "bathroom/scene.xml"}
 
 
 def _box(res: int, env: bool = False, texture: bool = False):

@@ -116,3 +116,10 @@ def pytest_unconfigure(config):
         import shutil
 
         shutil.rmtree(_run_folder(), ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Long statistical tests (``slow``) first, so that no worker is left running a long test alone at
+    the end (longest-first scheduling; pytest-xdist's ``worksteal`` mode, set in pyproject.toml, lets an
+    idle worker take queued tests from a busy one, which ``load`` mode's contiguous chunks would not)."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -154,6 +154,7 @@ def test_motion_vectors_for_a_moving_object(camera_moves):
 
 
 # ---- ReSTIR PT with a moving object --------------------------------------------------------------
+@pytest.mark.slow
 def test_restir_pt_unbiased_with_a_moving_object():
     """Mean of the 3rd frame over independent sequences (temporal + spatial reuse, the tall box sliding
     0.06 per frame) matches a ``pt`` reference of that frame's geometry within 3 standard errors of the

@@ -66,6 +66,7 @@ def block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
     return d[ok] / np.sqrt(v[ok])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(CASES))
 def test_pt_matches_mitsuba(name):
     meta = _meta(name)

@@ -127,7 +127,7 @@ def test_path_reuse_with_di_unbiased_moving_glossy(method):
     cfg = _cfg(method, max_depth=DEPTH, pt_reuse={"radius": 6.0}, di={"radius": 6.0})
     imgs, fr = _sequences(sc, cfg, cameras=cams)
     assert "time.di" in fr.stats
-    ref, ref_var = _reference(dataclasses.replace(sc, camera=cams[-1]), DEPTH)
+    ref, ref_var = _reference(dataclasses.replace(sc, camera=cams[-1]), DEPTH, spp=2048)
     _check(imgs, ref, ref_var, f"{method} + DI glossy moving")
 
 

@@ -121,6 +121,7 @@ CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_unbiased_against_pt_depth2(case):
     variant, method, temporal, spatial, moving = CASES[case]

@@ -48,7 +48,8 @@ class Box:
         key = tuple(camera.to_world.flatten().tolist())
         if key not in self._refs:
             scene = dataclasses.replace(self.scene, camera=camera)
-            self._refs[key] = reference(scene, self.cfg, spp=2048, passes=64)
+            # 1024 spp: the reference then carries ~5 % of the variance of the z-scores (the sequences the rest).
+            self._refs[key] = reference(scene, self.cfg, spp=1024, passes=32)
         return self._refs[key]
 
 

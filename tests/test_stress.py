@@ -123,6 +123,7 @@ def _centre_fixed_point(n_hat, history):
     return (v + 1.0) / v
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["restir_pt", "restcv"])
 def test_long_sequence_unbiased_and_stable(method):
     frames = 120
