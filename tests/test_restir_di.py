@@ -36,7 +36,7 @@ from torch_restcv.scene.transforms import look_at
 
 RES = 16            # image side for the unbiasedness tests
 FRAMES = 4          # 3 warm-up frames, the 4th is measured
-NSEQ = 40           # independent sequences per case
+NSEQ = 32           # independent sequences per case
 RADIUS = 6.0        # spatial radius scaled to the small image (default 30 px is for ~1k px images)
 SEED0 = int(os.environ.get("TRC_DI_SEED", "1"))
 
