@@ -45,7 +45,7 @@ from .cv import albedo_ratio
 from .numerics import GuardStats, finite_or_zero
 from .sampling import Dim, Sampler, coordinate_system, to_local, to_world
 from .sampling.lights import connect_to_light
-from .vecmath import dot, length, max_component
+from .vecmath import dot, max_component, unit
 
 __all__ = ["PathRecord", "trace_paths", "scene_parameters", "with_parameters", "spatial_cv_merge"]
 
@@ -296,7 +296,7 @@ def _trace(tracer, o, d, hit, pixel, sample, sampler, diff, tri_group) -> list[t
         bconst = torch.where(is_diff.unsqueeze(-1), bconst, bconst * bs.weight)
         chain = torch.cat([chain, vertex_id], 1)
         d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = d_new / length(d_new).unsqueeze(-1).clamp_min(1e-12)
+        d_new = unit(d_new)
         o_new = offset_ray_origin(si.p, si.ng, d_new)
         prev_pdf, prev_delta = bs.pdf, bs.delta
         eta = eta * bs.eta

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["dot", "length_squared", "length", "max_component", "to_local"]
+__all__ = ["dot", "length_squared", "length", "unit", "max_component", "to_local"]
 
 _COMPONENT_WISE_MIN = 3 * 4096   # elements from which the component form is cheaper on CPU
 
@@ -38,6 +38,13 @@ def length_squared(v: torch.Tensor) -> torch.Tensor:
 def length(v: torch.Tensor) -> torch.Tensor:
     """``|v|``: ``(*, 3) -> (*,)`` (no overflow guard; see ``numerics.safe_normalize`` for one)."""
     return torch.sqrt(dot(v, v))
+
+
+def unit(v: torch.Tensor, min_length: float = 1e-12) -> torch.Tensor:
+    """``v / max(|v|, min_length)``: ``(*, 3) -> (*, 3)``; renormalises directions that are unit up to
+    rounding (sampled, rotated) and maps zero vectors to zero. Overflow-safe scaling for arbitrary
+    magnitudes is ``materials._math.normalize`` / ``numerics.safe_normalize``."""
+    return v / length(v).clamp_min(min_length).unsqueeze(-1)
 
 
 def max_component(v: torch.Tensor) -> torch.Tensor:

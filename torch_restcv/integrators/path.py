@@ -35,7 +35,7 @@ from ..scene.features import Pipeline
 from ..sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local, to_world
 from ..sampling.lights import connect_to_light
 from .surface import SceneGeometry, SurfaceInteraction
-from ..vecmath import dot, length, max_component
+from ..vecmath import dot, max_component, unit
 
 __all__ = ["RenderContext", "PathTracer", "PathOutput"]
 
@@ -159,7 +159,7 @@ class PathTracer:
             bs = bsdf.sample(wo, u[:, 0], u[:, 1:3])
             beta = finite_or_zero(beta * bs.weight, guards, "pt.bsdf_weight")
             d_new = to_world(bs.wi, s, t, si.ns)
-            d_new = d_new / length(d_new).unsqueeze(-1).clamp_min(1e-12)
+            d_new = unit(d_new)
             eta = fl[:, 3] * bs.eta
             depth += 1
             alive = bs.valid & (max_component(beta) > 0)

@@ -93,7 +93,7 @@ from ..reservoir import (Reservoir, confidence, finalize_gris, finalize_ris, pai
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
 from .di.screen import center_weight, disk_offsets, reproject, similar, spatial_neighbors
 from .di.shading import DISurface, LightEval, LightTable, evaluate, visibility
-from ..vecmath import dot, length, max_component
+from ..vecmath import dot, length, max_component, unit
 
 __all__ = ["ReSTIRDI", "DIState", "DIDefaults"]
 
@@ -270,7 +270,7 @@ class ReSTIRDI:
             idx = torch.nonzero(live).flatten()
             if idx.numel() > 0:
                 dw = to_world(bs.wi[idx], surf.s[idx], surf.t[idx], surf.ns[idx])
-                dw = dw / length(dw).unsqueeze(-1).clamp_min(1e-12)
+                dw = unit(dw)
                 t1 = time.perf_counter()
                 h = ctx.intersector.intersect(offset_ray_origin(surf.p[idx], surf.ng[idx], dw), dw)
                 ctx.timed("di.bsdf_ray", t1)

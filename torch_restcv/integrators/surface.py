@@ -12,7 +12,7 @@ import torch
 
 from ..accel import Hit
 from ..scene.scene import Scene
-from ..vecmath import length, max_component
+from ..vecmath import length, max_component, unit
 
 __all__ = ["SceneGeometry", "SurfaceInteraction"]
 
@@ -56,7 +56,7 @@ class SceneGeometry:
         e1 = self.vertices[:, 1] - self.vertices[:, 0]
         e2 = self.vertices[:, 2] - self.vertices[:, 0]
         cr = torch.cross(e1, e2, dim=-1)
-        self.face_normal = cr / length(cr).unsqueeze(-1).clamp_min(1e-30)
+        self.face_normal = unit(cr, 1e-30)
         self.has_emitters = bool((max_component(self.emission) > 0).any())
         # Everything an interaction reads, packed per triangle so that a hit costs one gather:
         # columns [0:9] corners, [9:18] corner normals, [18:24] corner uvs, [24:27] face normal,

@@ -27,7 +27,7 @@ from ..numerics import GuardStats, finite_or_zero, jacobian_valid
 from ..sampling import Dim, Sampler, coordinate_system, to_local, to_world
 from ..sampling.lights import connect_to_light
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
-from ..vecmath import dot, length, length_squared, max_component
+from ..vecmath import dot, length_squared, max_component, unit
 
 __all__ = ["ShiftResult", "shift_paths", "shift", "reconnection_geometry"]
 
@@ -107,7 +107,7 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
         beta[idx] = beta[idx] * bs.weight
         prev_p[idx], prev_rough[idx], prev_pdf[idx], prev_delta[idx] = si.p, rough, bs.pdf, bs.delta
         d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = d_new / length(d_new).unsqueeze(-1).clamp_min(1e-12)
+        d_new = unit(d_new)
         gi = torch.nonzero(good).flatten()
         ok[idx[~good]] = False
         if gi.numel() == 0:

@@ -31,7 +31,7 @@ from ...materials import MaterialKind, SurfaceBSDF
 from ...materials.fresnel import fresnel_dielectric
 from ...sampling import coordinate_system, to_local
 from ...sampling.lights import luminance
-from ...vecmath import dot, length
+from ...vecmath import dot, unit
 
 __all__ = ["DISurface", "LightEval", "LightTable", "light_point", "evaluate", "proxy_lobes", "proxy_weights", "visibility"]
 
@@ -236,7 +236,7 @@ def proxy_lobes(wo: torch.Tensor, wi: torch.Tensor, dw: torch.Tensor, sw: torch.
     front = (cos_o > 0) & (cos_i > 0)
     lam = torch.where(front, cos_i * _INV_PI, torch.zeros_like(cos_i))
     h = wo + wi
-    h = h / length(h).unsqueeze(-1).clamp_min(1e-12)
+    h = unit(h)
     a2 = alpha * alpha
     cos_h = h[:, 2].clamp_min(0.0)
     den = cos_h * cos_h * (a2 - 1.0) + 1.0

@@ -23,7 +23,7 @@ from ...sampling import Dim, Sampler, coordinate_system, square_to_uniform_trian
 from ...sampling.lights import connect_to_light
 from ...shift import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
 from .reservoir import PathReservoir, p_hat
-from ...vecmath import dot, length, length_squared, max_component
+from ...vecmath import dot, length_squared, max_component, unit
 
 __all__ = ["CandidateOutput", "generate_candidates"]
 
@@ -189,7 +189,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         bs = bsdf.sample(wo_l, u[:, 0], u[:, 1:3])
         rough_s = rough_vertex(bsdf, thr, bs.delta)
         d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = d_new / length(d_new).unsqueeze(-1).clamp_min(1e-12)
+        d_new = unit(d_new)
         beta_rc = _w(has_rc, beta_rc * bs.weight, beta_rc)
         found = ~has_rc & is_connectable(prev_rough, rough_s, prev_p, si.p, dist)      # rc vertex x_m
         rc_r = torch.where(found, torch.full_like(rc_r, m), rc_r)
