@@ -398,7 +398,7 @@ class ReSTIRDI:
 
     def _spatial(self, surf: DISurface, res: Reservoir, sampler: Sampler, key0, width, height, guards: GuardStats):
         """Pairwise-MIS spatial reuse from ``neighbors`` random pixels in ``radius``."""
-        opt, ctx = self.opt, self.ctx
+        opt = self.opt
         n, dev = len(surf), surf.p.device
         N = int(opt.neighbors)
         u_start = Sampler.uniform(key0, 0, Dim.EXTRA0, 1)[:, 0]

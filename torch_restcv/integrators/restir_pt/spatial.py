@@ -25,7 +25,6 @@ the CV with the stored sum_j D̂_ij (``spatial_update_rounds`` > 1, ALGORITHM.md
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
