@@ -17,7 +17,6 @@ block |z| > 10, ignoring the animated meshes' previous geometry z_total = -284.
 ``TRC_DI_SEED`` overrides the seed base.
 """
 import dataclasses
-import functools
 import math
 import os
 
@@ -62,7 +61,6 @@ ANIMATIONS = {
 }
 
 
-@functools.lru_cache(maxsize=None)
 def _reference(variant: str, moving: bool, res: int = RES, spp: int = 4096, animation: str | None = None):
     """``pt`` with max_depth 2 at the measured frame's camera: (mean, variance of the mean), float64 numpy."""
     sc = trc.scenes.cornell_box(variant, width=res, height=res)

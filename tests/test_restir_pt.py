@@ -3,7 +3,6 @@ is unbiased: the mean over independent frames / sequences matches the ``pt`` ref
 standard errors. Standard errors come from the spread of per-frame *block sums* (8 x 8 pixels), so the
 pixel correlations introduced by spatial reuse are accounted for."""
 import dataclasses
-import math
 import types
 
 import pytest
@@ -36,7 +35,6 @@ class Box:
         self.cfg = trc.RenderConfig(width=W, height=H, max_depth=DEPTH, aovs=[])
         self.r = trc.Renderer(self.scene, self.cfg)
         self.ctx = self.r.ctx
-        self._refs = {}
 
     def rays(self, camera):
         pix = torch.arange(W * H)
@@ -45,12 +43,9 @@ class Box:
         return o, d, self.ctx.intersector.intersect(o, d)
 
     def reference(self, camera):
-        key = tuple(camera.to_world.flatten().tolist())
-        if key not in self._refs:
-            scene = dataclasses.replace(self.scene, camera=camera)
-            # 1024 spp: the reference then carries ~5 % of the variance of the z-scores (the sequences the rest).
-            self._refs[key] = reference(scene, self.cfg, spp=1024, passes=32)
-        return self._refs[key]
+        """Converged ``pt`` at ``camera`` (rendered once per test run, conftest.reference). 1024 spp: the
+        reference then carries ~5 % of the variance of the z-scores (the sequences the rest)."""
+        return reference(dataclasses.replace(self.scene, camera=camera), self.cfg, spp=1024, passes=32)
 
 
 @pytest.fixture(scope="module")
@@ -201,7 +196,6 @@ class SharedSceneBox(Box):
         self.cfg = trc.RenderConfig(width=W, height=H, max_depth=DEPTH, aovs=[])
         self.r = trc.Renderer(self.scene, self.cfg)
         self.ctx = self.r.ctx
-        self._refs = {}
 
 
 @pytest.mark.slow
