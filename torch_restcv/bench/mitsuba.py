@@ -27,12 +27,39 @@ def mitsuba_variant(requested: str | None = None):
         raise RuntimeError(f"mitsuba is not installed ({e})") from None
     errors = []
     for v in ([requested] if requested else _VARIANTS):
+        if v.startswith("llvm") and not _llvm_renders(v):
+            errors.append(f"{v}: a probe render failed in a subprocess (Dr.Jit needs libLLVM >= 19; Debian: libllvm19)")
+            continue
         try:
             mi.set_variant(v)
             return mi, v
         except Exception as e:  # noqa: BLE001 - any failure to load a variant means: try the next
             errors.append(f"{v}: {e}")
     raise RuntimeError("no usable Mitsuba variant (" + "; ".join(errors) + ")")
+
+
+_LLVM_OK: dict[str, bool] = {}
+
+
+def _llvm_renders(variant: str) -> bool:
+    """Whether ``variant`` renders a tiny scene, probed once per process in a subprocess.
+
+    Setting an LLVM variant succeeds with any libLLVM on the library path, but Dr.Jit's JIT aborts the
+    whole process at the first kernel with an older libLLVM (Debian 12 ships 14/15 by default); a
+    subprocess turns that abort into a clean fallback to ``scalar_rgb``.
+    """
+    if variant not in _LLVM_OK:
+        import subprocess
+        import sys
+
+        probe = (f"import mitsuba as mi; mi.set_variant({variant!r}); "
+                 "img = mi.render(mi.load_dict(mi.cornell_box()), spp=1); print(float(mi.TensorXf(img).numpy().mean()))")
+        try:
+            r = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=300)
+            _LLVM_OK[variant] = r.returncode == 0
+        except (OSError, subprocess.TimeoutExpired):
+            _LLVM_OK[variant] = False
+    return _LLVM_OK[variant]
 
 
 def to_mitsuba_dict(d: Any, mi) -> Any:
