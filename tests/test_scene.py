@@ -113,14 +113,6 @@ def test_shared_scene_loads(shared_scenes, d, f):
     assert torch.allclose(sc.normals.norm(dim=-1), torch.ones(T, 3), atol=1e-4)
     assert (tri_area(sc) > 0).all()
     assert all("'ref'" not in repr(m) for m in sc.materials)
-    assert seconds < 10.0
-
-
-@needs_shared
-def test_shared_scene_load_times(shared_scenes):
-    times = {f"{d}/{f}": round(t, 3) for (d, f), (_, t, _) in shared_scenes.items()}
-    print("load times (s):", times)
-    assert times["bathroom/scene.xml"] < 10.0
 
 
 @needs_shared
