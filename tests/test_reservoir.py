@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from torch_restcv import reservoir as rv
-from torch_restcv.reservoir import (Reservoir, add_finite, finalize_gris, finalize_ris, merge, pairwise_canonical_weight,
-                                    pairwise_neighbor_weight, resample, talbot_weights, update)
+from torch_restcv.integrators.screen import pairwise_canonical_weight, pairwise_neighbor_weight, talbot_weights
+from torch_restcv.reservoir import Reservoir, add_finite, finalize_gris, finalize_ris, merge, resample, update
 
 
 def _chi2_crit(dof: int, z: float = 4.0) -> float:
@@ -154,10 +154,42 @@ def test_pairwise_weights_sum_to_one():
     assert math.isclose(m1.item(), 0.5 / 1.5, rel_tol=1e-6)
 
 
+def test_pairwise_weights_partition_of_unity_with_shifts():
+    """Shifted pairs (ReSTIR PT): evaluate every technique at one x in the canonical domain.
+
+    Neighbour j's sample is y_j = T_{i->j} x with J_{j->i} = 1 / J_{i->j}; its target there is
+    p̂_j(y_j), and q_ij = p̂_j(T_{i->j} x) J_{i->j}. For random M's, targets and Jacobians (some
+    shifts failing) the N + 1 weights (1 + Σ m̄_ij) / (N + 1) and m_j / (N + 1) sum to 1.
+    """
+    g = torch.Generator().manual_seed(7)
+    for N in (1, 3, 4):
+        S = 2000
+        M_c = torch.rand(S, generator=g) * 20 + 0.5
+        M_j = torch.rand(N, S, generator=g) * 20 + 0.5
+        p_c = torch.rand(S, generator=g) + 0.01                 # p̂_i(x) > 0: x is in the canonical support
+        p_j = torch.rand(N, S, generator=g)                     # p̂_j(T_{i->j} x)
+        jac_ij = torch.exp(torch.randn(N, S, generator=g))      # J_{i->j}
+        valid = torch.rand(N, S, generator=g) > 0.2             # shift j -> i of y_j succeeds (and back)
+        p_j = torch.where(valid, p_j, torch.zeros_like(p_j))    # a failed shift: q_ij = 0
+        mbar = torch.stack([pairwise_canonical_weight(M_c, p_c, M_j[k], p_j[k] * jac_ij[k], N) for k in range(N)])
+        m = torch.stack([pairwise_neighbor_weight(M_j[k], p_j[k], M_c, p_c, N, jac=1.0 / jac_ij[k], valid=valid[k])
+                         for k in range(N)])
+        total = (1.0 + mbar.sum(0)) / (N + 1) + m.sum(0) / (N + 1)
+        torch.testing.assert_close(total, torch.ones(S), atol=1e-5, rtol=0)
+        assert torch.all(m[~valid] == 0) and torch.all(mbar[~valid] == 1)
+    # closed form: N = 1, M = 1, p̂_i = 1, p̂_j = 2, J_{i->j} = 0.5: m̄ = 1 / (2 * 0.5 + 1) = 1/2, m_j = 1/2
+    one = torch.ones(1)
+    assert math.isclose(pairwise_canonical_weight(one, one, one, torch.tensor([2.0 * 0.5]), 1).item(), 0.5)
+    assert math.isclose(pairwise_neighbor_weight(one, torch.tensor([2.0]), one, one, 1, jac=torch.tensor([2.0])).item(), 0.5)
+
+
 def test_talbot_weights():
     Mp = torch.tensor([[1.0, 3.0], [0.0, 0.0], [float("nan"), 2.0], [2.0, -1.0]])
     w = talbot_weights(Mp)
     assert w.tolist() == [[0.25, 0.75], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0]]
+    g = torch.Generator().manual_seed(2)
+    Mp = torch.rand(500, 3, generator=g) * torch.tensor([1.0, 20.0, 0.0])   # a technique that cannot produce x
+    torch.testing.assert_close(talbot_weights(Mp).sum(-1), torch.ones(500))
 
 
 # ---- unbiasedness of RIS -----------------------------------------------------------------------

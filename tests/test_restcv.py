@@ -111,7 +111,7 @@ def test_renderer_methods_and_centre_weight():
     scene = trc.scenes.cornell_box(width=16, height=16)
     for method in ("decoupled", "stcv", "restcv", "const_ratio"):
         r = trc.Renderer(scene, trc.RenderConfig(method=method, max_depth=4, pt_reuse={"radius": 4.0}))
-        assert r._pt.mode is CVMode(method)
+        assert r.integrator.mode is CVMode(method)
         f0, f1 = r.render_frame(), r.render_frame()
         assert bool(torch.isfinite(f1.color).all()) and f1.stats["restir_pt.temporal_reused"] > 0
     r = trc.Renderer(scene, trc.RenderConfig(method="restcv", max_depth=4, pt_reuse={"radius": 4.0}))

@@ -113,9 +113,9 @@ def test_renderer_stats_and_options():
     f = trc.Renderer(sc, _cfg("restcv", max_depth=DEPTH, pt_reuse={"direct": "reservoir"})).render_frame()
     assert "time.di" not in f.stats
     r = trc.Renderer(sc, _cfg("restir_pt", max_depth=DEPTH))
-    assert r._di is not None and not r._di.cv
+    assert r.integrator.di is not None and not r.integrator.di.cv
     r = trc.Renderer(sc, _cfg("restcv", max_depth=DEPTH))
-    assert r._di is not None and r._di.cv
+    assert r.integrator.di is not None and r.integrator.di.cv
 
 
 @pytest.mark.slow

@@ -27,8 +27,9 @@ import torch
 from conftest import reference
 
 import torch_restcv as trc
-from torch_restcv.integrators.di import (DISurface, center_weight, disk_offsets, evaluate, proxy_lobes, reproject, similar,
-                                         spatial_neighbors)
+from torch_restcv.cv import center_weight_closed_form
+from torch_restcv.integrators.di import DISurface, evaluate, proxy_lobes
+from torch_restcv.integrators.screen import disk_offsets, reproject, similar, spatial_neighbors
 from torch_restcv.integrators.di.shading import LightTable
 from torch_restcv.scene.camera import generate_rays, project_to_film
 from torch_restcv.scene.transforms import look_at
@@ -221,6 +222,13 @@ def test_neighbor_pattern_in_radius():
     assert float(ok[:, corners].float().mean()) < 0.6
     # per-pixel random starts: different pixels get different patterns
     assert len({tuple(dx[:, p].tolist() + dy[:, p].tolist()) for p in range(100)}) > 90
+    # four-connected pattern (ReSTIR PT's option): the 4 direct neighbours, off-screen ones rejected
+    j4, ok4 = spatial_neighbors(W, H, u, 0, 0.0, pattern="four_connected")
+    d4 = torch.stack([(j4 % W) - (pix % W), (j4 // W) - (pix // W)], -1)
+    assert j4.shape == (4, W * H) and bool(ok4[:, inner].all()) and int(ok4[:, 0].sum()) == 2
+    assert torch.equal((d4.abs().sum(-1) == 1), ok4)
+    with pytest.raises(ValueError, match="pattern"):
+        spatial_neighbors(W, H, u, K, R, pattern="ring")
 
 
 def test_reprojection_and_rejection_masks():
@@ -257,9 +265,14 @@ def test_reprojection_and_rejection_masks():
 
 
 def test_center_weight_eq7():
+    def center_weight(neighbors):   # DI: supplement eq. (7) with N = 0.8 x neighbours
+        return center_weight_closed_form(0.8 * neighbors)[0]
+
     assert abs(center_weight(3) - 1.6) < 1e-9
     assert abs(center_weight(5) - 1.7016) < 1e-3
     assert center_weight(0) == 1.0
+    r = trc.Renderer(trc.scenes.cornell_box(width=8, height=8), _cfg("restcv_di", 8))
+    assert r.integrator.c == center_weight(r.cfg.di.neighbors)
 
 
 def test_proxy_target_covers_the_integrand():

@@ -11,6 +11,7 @@ import torch
 from conftest import reference
 
 import torch_restcv as trc
+from torch_restcv.integrators import FrameInputs
 from torch_restcv.integrators.restir_pt import ReSTIRPT, generate_candidates, primary_hits
 from torch_restcv.numerics import GuardStats
 from torch_restcv.sampling import Sampler
@@ -93,8 +94,11 @@ def run_frames(box, s, n, seq_len=1, cameras=None):
         state = None
         for t in range(seq_len):
             o, d, hit = rays[t]
-            col, state, _ = pt.render(hit, o, d, cams[t], state, Sampler(11, 1000 * i + t), GuardStats(), W, H)
-        out.append(col)
+            frame = FrameInputs(hit=hit, o=o, d=d, camera=cams[t], prev_camera=cams[t - 1] if t else None, prev_ctx=None,
+                                sampler=Sampler(11, 1000 * i + t), guards=GuardStats(), width=W, height=H)
+            res = pt.render(frame, state)
+            state = res.state
+        out.append(res.color)
     return torch.stack(out)
 
 

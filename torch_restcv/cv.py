@@ -82,11 +82,14 @@ def cv_rules(mode: CVMode | str) -> CVRules:
 def center_weight_closed_form(n_hat: float) -> tuple[float, float]:
     """Fixed point of the variance model, supplement eq. (7) and (8): (k, Var(F) / Var(D)).
 
-    ``n_hat`` is the effective neighbour count (0.8 x neighbours with feature rejection).
+    ``n_hat`` is the effective neighbour count (0.8 x neighbours with feature rejection). With no
+    neighbours (n_hat = 0) k = 1 and the variance ratio is unbounded (inf): nothing is averaged.
+    ReSTIR DI uses k with n_hat = 0.8 x ``di.neighbors``; ReSTIR PT runs the recursion of
+    :class:`CenterWeight`, whose fixed point this is.
     """
     s = math.sqrt(1.0 + 6.0 * n_hat + n_hat * n_hat)
     k = 0.5 * (s - n_hat + 1.0)
-    return k, k / n_hat
+    return k, (k / n_hat if n_hat > 0 else math.inf)
 
 
 class CenterWeight:

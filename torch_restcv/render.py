@@ -1,8 +1,10 @@
 """The public rendering API: ``Renderer(scene, cfg).render_frame()`` and ``render_reference``.
 
 A :class:`Renderer` owns everything that lives across frames (the Embree BVH, material tables,
-emitter sampler, the previous camera for motion vectors, and later the reservoirs). Each call to
-:meth:`Renderer.render_frame` renders the next frame of the sequence with RNG key (seed, frame).
+emitter sampler, the previous camera for motion vectors, the integrator's state: reservoirs and
+V-buffers). Each call to :meth:`Renderer.render_frame` renders the next frame of the sequence with
+RNG key (seed, frame): the V-buffer, then ``integrator.render(FrameInputs, state)`` (the method's
+registered :class:`~torch_restcv.integrators.Integrator`), then the AOVs.
 """
 from __future__ import annotations
 
@@ -15,20 +17,19 @@ import torch
 from .accel import EmbreeIntersector
 from .config import RenderConfig
 from .errors import ConfigError
-from .integrators import PathTracer, RenderContext, SceneGeometry
+from .integrators import INTEGRATORS, FrameInputs, PathTracer, RenderContext, SceneGeometry, create_integrator
+from .integrators.pt import sample_chunks
 from .materials import MaterialTable
-from .numerics import GuardStats, finite_or_zero, storage_dtype
-from .sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local
+from .numerics import GuardStats, storage_dtype
+from .sampling import EmitterSampler, Sampler, coordinate_system, to_local
+from .sampling.rng import Stream
 from .scene.camera import generate_rays, project_to_film
 from .scene.scene import Camera, Scene
 
 __all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
 
-IMPLEMENTED_METHODS = ("pt", "restir_di", "restcv_di")
-IMPLEMENTED_METHODS = IMPLEMENTED_METHODS + ("restir_pt",)
-PT_METHODS = ("restir_pt", "decoupled", "stcv", "restcv", "const_ratio")  # ReSTIR PT, CV mode = method
-IMPLEMENTED_METHODS = IMPLEMENTED_METHODS + PT_METHODS[1:]
-DI_METHODS = ("restir_di", "restcv_di")
+#: Every method a Renderer accepts (the registered integrators).
+IMPLEMENTED_METHODS = tuple(INTEGRATORS)
 
 
 @dataclass
@@ -81,8 +82,6 @@ class Renderer:
             from .config import parse_config
 
             cfg = parse_config(cfg)
-        if cfg.method not in IMPLEMENTED_METHODS:
-            raise ConfigError(f"method: {cfg.method!r} is not available in this version (available: {', '.join(IMPLEMENTED_METHODS)})")
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         # Reservoirs kept across frames are stored in this dtype (None: float32), see _store_states.
@@ -102,28 +101,9 @@ class Renderer:
                                  intersector=intersector, env_radiance=env, device=self.device)
         self.build_seconds = time.perf_counter() - t0
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
-        # ReSTIR PT: the integrator, and the reservoirs + V-buffer it keeps across frames.
-        self._pt, self._pt_state = None, None
-        if cfg.method in PT_METHODS:
-            if cfg.spp != 1 or cfg.jitter:
-                raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "
-                                  f"expected spp=1 and jitter=false, got spp={cfg.spp}, jitter={cfg.jitter}")
-            from .integrators.restir_pt import ReSTIRPT
-
-            self._pt = ReSTIRPT(self.ctx, cfg.pt_reuse, self.max_depth, mode=cfg.method)
-        # Direct light at the primary hit from ReSTIR DI (restir_di / restcv_di), beside the path reuse
-        # (``pt_reuse.direct``; auto: restcv_di for the CV modes, restir_di for restir_pt).
-        self._di_for_pt = self._pt is not None and self._pt.direct in DI_METHODS
-        # ReSTIR DI: the integrator, and the reservoirs + V-buffer it keeps across frames.
-        self._di, self._di_state = None, None
-        if cfg.method in DI_METHODS or self._di_for_pt:
-            if cfg.spp != 1 or cfg.jitter:
-                raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "
-                                  f"expected spp=1 and jitter=false, got spp={cfg.spp}, jitter={cfg.jitter}")
-            from .integrators.restir_di import ReSTIRDI
-
-            cv = cfg.method == "restcv_di" or (self._di_for_pt and self._pt.direct == "restcv_di")
-            self._di = ReSTIRDI(self.ctx, cfg.di, control_variate=cv, max_depth=self.max_depth)
+        # The method's integrator, and the state it hands from frame to frame (reservoirs, V-buffers).
+        self.integrator = create_integrator(self.ctx, cfg, self.max_depth)
+        self.state = None
         self.frame_index = 0
         self._prev_camera: Camera | None = None
         self.camera = scene.camera
@@ -132,7 +112,7 @@ class Renderer:
 
         self.animation = parse_animation(animation)
         self._base_camera = scene.camera
-        self.ctx_prev = self.ctx.ctx_prev = None   # last frame's context when shapes moved, else None
+        self.ctx_prev: RenderContext | None = None   # last frame's context when shapes moved, else None
         self._moved_tri = None                     # (T,) bool: triangles whose shape moved since last frame
         # ---- What this scene needs: the stages it skips (scene/features.py; cfg.specialize) -------
         from .scene.features import Pipeline, SceneFeatures, specialize_context
@@ -154,10 +134,33 @@ class Renderer:
         """Forget the sequence: next frame is frame 0 again, with no temporal history."""
         self.frame_index = 0
         self._prev_camera = None
-        self._pt_state = None
-        self.ctx_prev = self.ctx.ctx_prev = None
+        self.state = None
+        self.ctx_prev = None
         self._moved_tri = None
-        self._di_state = None
+
+    # ---- Read-only views of the integrator and its state (tests, scripts/stress.py) -------------
+    @property
+    def _pt(self):
+        """The ReSTIR PT integrator (None for other methods)."""
+        from .integrators.restir_pt import ReSTIRPT
+
+        return self.integrator if isinstance(self.integrator, ReSTIRPT) else None
+
+    @property
+    def _di(self):
+        """The ReSTIR DI integrator: the method's, or the one adding direct light to ReSTIR PT."""
+        from .integrators.restir_di import ReSTIRDI
+
+        return self._pt.di if self._pt is not None else (self.integrator if isinstance(self.integrator, ReSTIRDI) else None)
+
+    @property
+    def _pt_state(self):
+        st = self.state if self._pt is not None else None
+        return st if st is not None and st.reservoir is not None else None
+
+    @property
+    def _di_state(self):
+        return self.state.di if self._pt is not None and self.state is not None else (self.state if self._di is not None else None)
 
     def set_camera(self, camera: Camera) -> None:
         """Use ``camera`` from the next frame on (the previous one is kept for motion vectors)."""
@@ -183,8 +186,9 @@ class Renderer:
         """Move the camera and the animated shapes to ``frame``; returns the seconds spent.
 
         Scene tensors and the BVH are rebuilt only when a shape's transform differs from the last
-        rendered frame's. That frame's context is then kept as ``self.ctx_prev`` (also ``ctx.ctx_prev``,
-        which ReSTIR PT's temporal pass shifts into: ALGORITHM.md 0), else it is None (same geometry).
+        rendered frame's. That frame's context is then kept as ``self.ctx_prev`` and passed to the
+        integrator (``FrameInputs.prev_ctx``: ReSTIR's temporal passes reproject and shift into it,
+        ALGORITHM.md 0), else it is None (same geometry).
         The two Embree scenes are double-buffered (the older one is rebuilt) and share one ``stats``.
         """
         import dataclasses
@@ -203,11 +207,10 @@ class Renderer:
         changed = [s for s, m in xf.items() if not np.array_equal(m, self._xf[s])]
         spare = self.ctx_prev.intersector if self.ctx_prev is not None else None
         if not changed:
-            self.ctx_prev = ctx.ctx_prev = None
+            self.ctx_prev = None
             self._moved_tri = None
             return time.perf_counter() - t0
-        prev = RenderContext(geometry=ctx.geometry, materials=ctx.materials, emitters=ctx.emitters,
-                             intersector=ctx.intersector, env_radiance=ctx.env_radiance, device=ctx.device)
+        prev = ctx.snapshot()
         v, n = apply_transforms(self.scene, xf)
         geometry = SceneGeometry(dataclasses.replace(self.scene, vertices=v, normals=n), self.device)
         if spare is None:
@@ -219,7 +222,7 @@ class Renderer:
         if any(s in self._emissive_shapes for s in changed):
             ctx.emitters = EmitterSampler(geometry.vertices, geometry.emission)
         has_prev = self._prev_camera is not None
-        self.ctx_prev = ctx.ctx_prev = prev if has_prev else None
+        self.ctx_prev = prev if has_prev else None
         self._moved_tri = torch.isin(self._shape_id, torch.tensor(changed, device=self.device)) if has_prev else None
         self._xf = xf
         return time.perf_counter() - t0
@@ -241,26 +244,16 @@ class Renderer:
         o_c, d_c = generate_rays(self.camera, centre, W, H)
         hit_c = ctx.intersector.intersect(o_c, d_c)
         ctx.timed("primary", t0)
-        if self._pt is not None:  # ReSTIR PT renders the whole frame from the V-buffer
-            return self._render_restir_pt(frame, sampler, guards, o_c, d_c, hit_c, t_start, ray_count0, embree_s0)
 
+        # ---- The method's integrator (state kept across frames) -------------------------------
         t0 = time.perf_counter()
-        di_info: dict[str, Any] = {}
-        if self._di is not None:
-            # ---- ReSTIR DI at the V-buffer hits (direct light only; reservoirs kept across frames) ----
-            color, self._di_state, di_info = self._di.render(hit_c, d_c, self.camera, self._prev_camera,
-                                                              self._di_state, sampler, guards, W, H)
-            ctx.timed("di", t0)
-        else:
-            # ---- Paths, spp samples per pixel (one wavefront of npix * spp paths) ---------------
-            color = torch.zeros(npix, 3, device=dev)
-            for o, d, hit, pix, smp in self.sample_chunks(sampler, o_c, d_c, hit_c, spp):
-                L = self.tracer.trace(o, d, hit, pix, smp, sampler, guards).radiance
-                color += L.view(-1, npix, 3).sum(0)
-            color /= spp
-            # Guard: the sum over events and samples can overflow where each event was finite.
-            color = finite_or_zero(color, guards, "pt.color")
-            ctx.timed("paths", t0)
+        inputs = FrameInputs(hit=hit_c, o=o_c, d=d_c, camera=self.camera, prev_camera=self._prev_camera,
+                             prev_ctx=self.ctx_prev, sampler=sampler, guards=guards, width=W, height=H, spp=spp)
+        out = self.integrator.render(inputs, self.state)
+        self.state = out.state
+        if self.integrator.stage is not None:
+            ctx.timed(self.integrator.stage, t0)
+        color = out.color
 
         # ---- Auxiliary buffers at the primary hit ---------------------------------------------
         t0 = time.perf_counter()
@@ -274,7 +267,7 @@ class Renderer:
         stats["nonfinite"] = guards.as_dict()
         stats["frame"] = frame
         stats["spp"] = spp
-        stats.update({f"di.{k}": v for k, v in di_info.items()})
+        stats.update(out.stats)
         return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
 
     def sample_chunks(self, sampler: Sampler, o_c: torch.Tensor, d_c: torch.Tensor, hit_c, spp: int):
@@ -284,62 +277,15 @@ class Renderer:
         (k P,) int64 pixel / sample indices (sample-major). Without jitter the pixel-centre V-buffer
         ``o_c, d_c, hit_c`` (P rays) is repeated; with jitter each sample gets its own sub-pixel ray.
         """
-        W, H = self.width, self.height
-        npix = W * H
-        dev = o_c.device
-        pixel = torch.arange(npix, device=dev, dtype=torch.int64)
-        per_chunk = max(1, (1 << 20) // max(npix, 1))
-        for s0 in range(0, spp, per_chunk):
-            k = min(per_chunk, spp - s0)
-            pix = pixel.repeat(k)
-            smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
-            if self.cfg.jitter:
-                u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
-                xy = torch.stack([(pix % W).float(), (pix // W).float()], dim=-1) + u
-                o, d = generate_rays(self.camera, xy, W, H)
-                hit = self.ctx.intersector.intersect(o, d)
-            else:
-                o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
-                hit = type(hit_c)(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1),
-                                  valid=hit_c.valid.repeat(k))
-            yield o, d, hit, pix, smp
-
-    def _render_restir_pt(self, frame, sampler, guards, o_c, d_c, hit_c, t_start, ray_count0, embree_s0) -> Frame:
-        """``method: restir_pt`` (integrators/restir_pt); reservoirs and V-buffer live in ``self._pt_state``."""
-        ctx, W, H = self.ctx, self.width, self.height
-        color, self._pt_state, info = self._pt.render(hit_c, o_c, d_c, self.camera, self._pt_state, sampler, guards, W, H)
-        ctx.timings.update(info.pop("timings"))
-        if self._di_for_pt:
-            # Emission seen directly + direct light at x_1 (path lengths 1, 2), which the path
-            # reservoirs left out. Its own RNG stream (seed + 2^31, unreachable by user seeds) keeps it
-            # independent of the path candidates, which use the same (pixel, sample) keys.
-            t0 = time.perf_counter()
-            di_color, self._di_state, di_info = self._di.render(hit_c, d_c, self.camera, self._prev_camera,
-                                                                self._di_state, Sampler(self.cfg.seed + (1 << 31), frame),
-                                                                guards, W, H)
-            # Each part is guarded; the sum can still overflow float32 near 3.4e38.
-            color = finite_or_zero(color + di_color, guards, "restir_pt.color_with_di")
-            ctx.timed("di", t0)
-        else:
-            di_info = {}
-        t0 = time.perf_counter()
-        aovs = self._aovs(hit_c, d_c)
-        ctx.timed("aovs", t0)
-        stats: dict[str, Any] = {f"time.{k}": v for k, v in ctx.timings.items()}
-        stats.update({"time.total": time.perf_counter() - t_start, "rays": ctx.intersector.stats["rays"] - ray_count0,
-                      "embree_seconds": ctx.intersector.stats["seconds"] - embree_s0, "nonfinite": guards.as_dict(),
-                      "frame": frame, "spp": 1, **{f"restir_pt.{k}": v for k, v in info.items()},
-                      **{f"di.{k}": v for k, v in di_info.items()}})
-        return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
+        return sample_chunks(self.ctx, self.camera, self.cfg.jitter, sampler, o_c, d_c, hit_c, spp, self.width,
+                             self.height)
 
     def _store_states(self) -> None:
         """Reduced-precision storage (``RenderConfig.precision``) of the reservoirs kept for the next
         frame: cast on store here, upcast to float32 when the next frame indexes them. V-buffers
         (positions, normals for reconnection), M and integer fields stay float32 / integer."""
-        if self._pt_state is not None:
-            self._pt_state.reservoir = self._pt_state.reservoir.store(self._storage)
-        if self._di_state is not None:
-            self._di_state.reservoir = self._di_state.reservoir.store(self._storage)
+        if self.state is not None and hasattr(self.state, "store"):
+            self.state = self.state.store(self._storage)
 
     def _aovs(self, hit, d) -> dict[str, torch.Tensor]:
         ctx, dev, W, H = self.ctx, self.device, self.width, self.height
@@ -392,7 +338,7 @@ def render_reference(scene: Scene, cfg: RenderConfig | dict | None = None, spp: 
                      batch_spp: int | None = None, passes: int | None = None, progress: bool = False) -> Frame:
     """Converged path-traced image: the mean of independent ``pt`` passes, same conventions as frames.
 
-    The passes use frame keys 2^30 + i (never used by sequences), so a reference is independent of
+    The passes use frame keys 2^30 + i (``Stream.REFERENCE_FRAME``, never used by sequences), so a reference is independent of
     any rendered sequence with the same seed. ``frame.variance`` holds the per-pixel variance of the
     returned mean (from the spread between passes), for statistical tests.
 
@@ -425,7 +371,7 @@ def render_reference(scene: Scene, cfg: RenderConfig | dict | None = None, spp: 
     stats: dict[str, Any] = {}
     t0 = time.perf_counter()
     for i in it:
-        f = r._render((1 << 30) + i, batch_spp)
+        f = r._render(int(Stream.REFERENCE_FRAME) + i, batch_spp)
         x = f.color.double()
         if mean is None:
             mean, m2 = x.clone(), torch.zeros_like(x)

@@ -29,6 +29,10 @@ Reduced-precision storage (``RenderConfig.precision``): :meth:`Reservoir.store` 
 (``numerics.pack``); indexing a stored reservoir returns float32 rows. y (light point: triangle
 index, barycentrics), M and w_sum stay as they are (README "Numerical robustness").
 
+The ReSTIR PT reservoir :class:`PathReservoir` carries a :class:`~torch_restcv.shift.PathSample`
+and the integrand f (RGB) instead of p̂; :func:`resample_paths` is :func:`resample` for it (the same
+selection, :func:`select_candidate`).
+
 Example:
     >>> import torch
     >>> res = Reservoir.empty({"x": torch.zeros(2)})
@@ -39,16 +43,19 @@ Example:
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Optional
 
 import torch
 
 from .numerics import GuardStats, pack, saturate_f32, unpack
+from .sampling.lights import luminance
+from .shift.sample import PathSample
 
 __all__ = [
-    "Reservoir", "update", "merge", "resample", "finalize_ris", "finalize_gris", "clean_weight", "add_finite",
-    "pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "select_rows", "confidence",
+    "Reservoir", "PathReservoir", "update", "merge", "resample", "resample_paths", "select_candidate", "finalize_ris",
+    "finalize_gris", "clean_weight", "add_finite", "select_rows", "confidence", "path_target",
 ]
 
 #: Fields cast by :meth:`Reservoir.store` (reduced-precision storage across frames).
@@ -256,18 +263,35 @@ def resample(y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch
         N reservoirs with ``w_sum`` = sum of weights, ``W`` = 0 (call a finaliser), ``F`` = 0.
     """
     n, k = w.shape
-    w = clean_weight(w).to(torch.float64)
-    csum = torch.cumsum(w, dim=1)   # float64: float32 sums of huge weights overflow
-    w_sum = csum[:, -1]
-    # First k with u * w_sum < csum_k and w_k > 0 (u < 1, so it exists whenever w_sum > 0).
-    hit = (u.to(torch.float64)[:, None] * w_sum[:, None] < csum) & (w > 0)
-    idx = torch.where(hit.any(1), hit.to(torch.int8).argmax(1), torch.zeros_like(w_sum, dtype=torch.int64))
+    idx, w_sum = select_candidate(w, u)
     rows = torch.arange(n, device=w.device)
     sel = {key: v[rows, idx] for key, v in y.items()}
     z = torch.zeros(n, device=w.device)
     ph = z if p_hat is None else torch.where(w_sum > 0, p_hat[rows, idx].to(z.dtype), z)
     m = torch.full_like(z, float(k)) if M is None else M.to(z.dtype)
     return Reservoir(y=sel, w_sum=saturate_f32(w_sum, guards, "reservoir.w_sum_overflow"), W=z.clone(), M=m, F=torch.zeros(n, 3, device=w.device), p_hat=ph)
+
+
+def select_candidate(w: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The RIS selection of :func:`resample` and :func:`resample_paths`: candidate k of each row with
+    probability w_k / Σ w (inverse CDF of the running sum, one uniform per row).
+
+    Args:
+        w: (N, K) resampling weights; NaN, inf, <= 0 are never picked (:func:`clean_weight`).
+        u: (N,) uniforms in [0, 1).
+
+    Returns:
+        ``(idx (N,) int64, w_sum (N,) float64)``: the first k with ``u Σw < Σ_{l<=k} w_l`` and
+        w_k > 0 (0 where Σw = 0), and the sum of the cleaned weights (float64: float32 sums of
+        huge weights overflow; :func:`~torch_restcv.numerics.saturate_f32` stores it).
+    """
+    w = clean_weight(w).to(torch.float64)
+    csum = torch.cumsum(w, dim=1)
+    w_sum = csum[:, -1]
+    # First k with u * w_sum < csum_k and w_k > 0 (u < 1, so it exists whenever w_sum > 0).
+    hit = (u.to(torch.float64)[:, None] * w_sum[:, None] < csum) & (w > 0)
+    idx = torch.where(hit.any(1), hit.to(torch.int8).argmax(1), torch.zeros_like(w_sum, dtype=torch.int64))
+    return idx, w_sum
 
 
 def finalize_ris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
@@ -298,59 +322,105 @@ def finalize_gris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, norm=1.0
     return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
 
 
-# ---- MIS weights -------------------------------------------------------------------------------
-def _ratio(num: torch.Tensor, den: torch.Tensor, if_zero: float) -> torch.Tensor:
-    ok = den > 0
-    r = num / torch.where(ok, den, torch.ones_like(den))
-    r = torch.where(ok & torch.isfinite(r), r, torch.full_like(r, if_zero))
-    return r.clamp(0.0, 1.0)
+# ---- The ReSTIR PT reservoir ---------------------------------------------------------------------
+#: Fields cast by :meth:`PathReservoir.store` (plus ``sample.rc_L``).
+PATH_STORED_FIELDS = ("f", "W", "F")
 
 
-def pairwise_canonical_weight(M_c: torch.Tensor, p_c: torch.Tensor, M_j: torch.Tensor, q_j: torch.Tensor,
-                              n: float) -> torch.Tensor:
-    """Local canonical weight m̄_ij of the canonical sample y_i against neighbour j (pairwise MIS).
+def path_target(f: torch.Tensor) -> torch.Tensor:
+    """ReSTIR PT target function p̂ = Rec.709 luminance of the RGB integrand, clamped at 0. (N, 3) -> (N,)."""
+    return luminance(f).clamp_min(0.0)
 
-    ``m̄_ij = (M_i p̂_i(y_i) / N) / (M_j q_ij + M_i p̂_i(y_i) / N)`` with q_ij = p̂_j(T_{i→j} y_i) J_{i→j};
-    1 when the denominator is 0 (ALGORITHM.md 2.3). ``p_c`` = p̂_i(y_i), ``q_j`` = q_ij, ``n`` = N.
-    All (K,) tensors; the result is in [0, 1].
+
+@dataclass
+class PathReservoir:
+    """One ReSTIR PT reservoir per pixel (ALGORITHM.md 1.1). p̂ = :func:`path_target` (f).
+
+    Reduced-precision storage across frames (``RenderConfig.precision``): :meth:`store` casts f, W,
+    F and the cached suffix radiance ``sample.rc_L``; indexing a stored reservoir gives float32 rows.
+    Everything a shift's Jacobian or geometry reads (rc vertex barycentrics, ``rc_wi``,
+    ``light_pdf``, ``jac_*``), M and the integer fields stay as they are.
+
+    Shapes:
+        sample: :class:`PathSample` (N lanes), the selected path y.
+        f:      (N, 3) integrand f_i(y) at the owner pixel (primary sample space, RGB).
+        W:      (N,) unbiased contribution weight.
+        M:      (N,) confidence.
+        F:      (N, 3) accumulated colour estimate F_i (sum over the candidates' events / M);
+                carried for ReSTCV, untouched by the Disable mode's reuse.
+        scales: None for a compute reservoir; for one made by :meth:`store`, the float16 scale of
+                each stored field (``numerics.pack``).
     """
-    a = M_c * p_c / n
-    return _ratio(a, M_j * q_j + a, 1.0)
+
+    sample: PathSample
+    f: torch.Tensor
+    W: torch.Tensor
+    M: torch.Tensor
+    F: torch.Tensor
+    scales: Optional[dict] = None
+
+    def __getitem__(self, idx) -> "PathReservoir":
+        """Rows ``idx``; always float32 (a stored reservoir is upcast on load)."""
+        if self.scales is not None:
+            return self.load(idx)
+        return PathReservoir(self.sample[idx], self.f[idx], self.W[idx], self.M[idx], self.F[idx])
+
+    def __len__(self) -> int:
+        return self.W.shape[0]
+
+    def clone(self) -> "PathReservoir":
+        return PathReservoir(self.sample.clone(), self.f.clone(), self.W.clone(), self.M.clone(), self.F.clone(),
+                             None if self.scales is None else dict(self.scales))
+
+    def estimate(self) -> torch.Tensor:
+        """(N, 3) f(y) W, the Disable-mode pixel estimate."""
+        r = self.load() if self.scales is not None else self
+        return r.f * r.W.unsqueeze(-1)
+
+    # ---- reduced-precision storage across frames ----
+    def store(self, dtype: Optional[torch.dtype]) -> "PathReservoir":
+        """Copy for storage across frames with f, W, F, ``sample.rc_L`` cast to ``dtype`` (None: self)."""
+        if dtype is None or self.scales is not None:
+            return self
+        packed = {name: pack(getattr(self, name), dtype) for name in PATH_STORED_FIELDS}
+        rc_L, s_rc = pack(self.sample.rc_L, dtype)
+        scales = {k: v[1] for k, v in packed.items()}
+        scales["rc_L"] = s_rc
+        return PathReservoir(sample=dataclasses.replace(self.sample, rc_L=rc_L), M=self.M, scales=scales,
+                             **{k: v[0] for k, v in packed.items()})
+
+    def load(self, idx=slice(None)) -> "PathReservoir":
+        """float32 compute copy of rows ``idx`` (of a stored reservoir; a compute one is just indexed)."""
+        if self.scales is None:
+            return self[idx]
+        sample = self.sample[idx]
+        sample.rc_L = unpack(sample.rc_L, self.scales["rc_L"])
+        up = {name: unpack(getattr(self, name)[idx], self.scales[name]) for name in PATH_STORED_FIELDS}
+        return PathReservoir(sample=sample, M=self.M[idx], **up)
+
+    def nbytes(self) -> int:
+        """Bytes held by the reservoir's tensors (storage size across frames)."""
+        ts = [self.f, self.W, self.M, self.F] + [getattr(self.sample, f.name) for f in dataclasses.fields(self.sample)]
+        return sum(t.numel() * t.element_size() for t in ts)
 
 
-def pairwise_neighbor_weight(M_j: torch.Tensor, p_j: torch.Tensor, M_c: torch.Tensor, h_c: torch.Tensor,
-                             n: float, jac: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """Weight m_j of neighbour j's sample y_j at the canonical pixel i (pairwise MIS).
-
-    ``m_j = (M_j p̂_j(y_j) / J) / (M_j p̂_j(y_j) / J + M_i p̂_i(T_{j→i} y_j) / N)``, 0 when the
-    denominator is 0 or the value is not finite. ``p_j`` = p̂_j(y_j), ``h_c`` = p̂_i(T_{j→i} y_j),
-    ``jac`` = J_{j→i} (1 for DI). With :func:`pairwise_canonical_weight` evaluated at the same point,
-    ``m̄_ij + m_j = 1`` for every pair, so the canonical technique's total weight
-    ``(1 + Σ_j m̄_ij) / (N + 1)`` and the neighbours' ``m_j / (N + 1)`` sum to 1.
-    """
-    a = M_j * p_j
-    if jac is not None:
-        a = _ratio_div(a, jac)
-    return _ratio(a, a + M_c * h_c / n, 0.0)
-
-
-def _ratio_div(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    ok = b > 0
-    q = a / torch.where(ok, b, torch.ones_like(b))
-    return torch.where(ok & torch.isfinite(q), q, torch.zeros_like(q))
-
-
-def talbot_weights(Mp: torch.Tensor) -> torch.Tensor:
-    """Generalised balance heuristic (Talbot MIS) over K techniques.
+def resample_paths(u: torch.Tensor, weights: list[torch.Tensor], samples: list[PathSample], fs: list[torch.Tensor],
+                   guards: Optional[GuardStats] = None):
+    """:func:`resample` over C path candidates given as lists (the C candidates of ReSTIR PT's passes).
 
     Args:
-        Mp: (N, K) ``M_k p̂_k(x)`` of every technique k, evaluated at the same sample x.
+        u: (N,) uniforms.  weights: C tensors (N,) of resampling weights (non-finite / <= 0: never
+        picked).  samples, fs: the C candidates and their integrands at the target pixel.
+        guards: counts ``restir_pt.w_sum_overflow`` (totals saturated at the float32 maximum).
 
     Returns:
-        (N, K) weights ``M_k p̂_k(x) / Σ_l M_l p̂_l(x)``; rows with an empty sum get 0 (release: an
-        empty Talbot p_sum -> MIS weight 0).
+        ``(w_sum (N,), sample, f (N, 3))`` of the selected candidate (candidate 0 where w_sum = 0);
+        w_sum is float32, summed in float64.
     """
-    Mp = torch.where(torch.isfinite(Mp) & (Mp > 0), Mp, torch.zeros_like(Mp))
-    s = Mp.sum(-1, keepdim=True)
-    ok = s > 0
-    return torch.where(ok, Mp / torch.where(ok, s, torch.ones_like(s)), torch.zeros_like(Mp))
+    idx, total = select_candidate(torch.stack(weights, 1), u)
+    sel_s, sel_f = samples[0], fs[0]
+    for c in range(1, len(samples)):
+        take = idx == c
+        sel_s = samples[c].where(take, sel_s)
+        sel_f = torch.where(take.unsqueeze(-1), fs[c], sel_f)
+    return saturate_f32(total, guards, "restir_pt.w_sum_overflow"), sel_s, sel_f

@@ -1,5 +1,13 @@
-"""Integrators: the path tracer (reference and candidate generation) and the reuse methods."""
-from .path import PathTracer, RenderContext
-from .surface import SceneGeometry, SurfaceInteraction
+"""Integrators: the path tracer (reference and candidate generation) and the reuse methods.
 
-__all__ = ["PathTracer", "RenderContext", "SceneGeometry", "SurfaceInteraction"]
+Each method is an :class:`Integrator` registered under its ``RenderConfig.method`` name
+(:data:`INTEGRATORS`); importing this package registers them all.
+"""
+from .base import INTEGRATORS, FrameInputs, FrameOutput, Integrator, create_integrator, register_integrator
+from .context import RenderContext
+from .path import PathTracer
+from .surface import SceneGeometry, SurfaceInteraction
+from . import pt, restir_di, restir_pt  # noqa: F401  (register pt, restir_di / restcv_di, restir_pt and the CV modes)
+
+__all__ = ["PathTracer", "RenderContext", "SceneGeometry", "SurfaceInteraction", "Integrator", "FrameInputs",
+           "FrameOutput", "INTEGRATORS", "register_integrator", "create_integrator"]

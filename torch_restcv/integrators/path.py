@@ -22,40 +22,20 @@ arithmetic where the operands are finite (torch's boolean kernels are not vector
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 
-from ..accel import EmbreeIntersector, Hit, offset_ray_origin
-from ..materials import MaterialTable
+from ..accel import Hit, offset_ray_origin
 from ..materials._math import take
 from ..numerics import GuardStats, finite_or_zero
-from ..scene.features import Pipeline
-from ..sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local, to_world
+from ..sampling import Dim, Sampler, coordinate_system, to_local, to_world
 from ..sampling.lights import connect_to_light
-from .surface import SceneGeometry, SurfaceInteraction
+from .context import RenderContext
+from .surface import SurfaceInteraction
 from ..vecmath import dot, max_component, unit
 
 __all__ = ["RenderContext", "PathTracer", "PathOutput"]
-
-
-@dataclass
-class RenderContext:
-    """Everything the integrators need about a scene, built once per Renderer on its device."""
-
-    geometry: SceneGeometry
-    materials: MaterialTable
-    emitters: EmitterSampler
-    intersector: EmbreeIntersector
-    env_radiance: torch.Tensor | None
-    device: torch.device
-    timings: dict[str, float] = field(default_factory=dict)
-    features: Any = None                                            # scene.features.SceneFeatures
-    pipeline: Pipeline = field(default_factory=Pipeline.generic)    # stages that run (all: generic)
-
-    def timed(self, stage: str, t0: float) -> None:
-        self.timings[stage] = self.timings.get(stage, 0.0) + (time.perf_counter() - t0)
 
 
 @dataclass

@@ -87,11 +87,13 @@ from typing import Any, Optional
 import torch
 
 from ..accel import Hit, offset_ray_origin
-from ..numerics import GuardStats, finite_or_zero
-from ..reservoir import (Reservoir, confidence, finalize_gris, finalize_ris, pairwise_canonical_weight,
-                         pairwise_neighbor_weight, resample, talbot_weights, update)
+from ..cv import center_weight_closed_form
+from ..numerics import GuardStats, finite_or_zero, safe_div
+from ..reservoir import Reservoir, confidence, finalize_gris, finalize_ris, resample, update
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
-from .di.screen import center_weight, disk_offsets, reproject, similar, spatial_neighbors
+from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
+                     spatial_neighbors, talbot_weights)
+from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from .di.shading import DISurface, LightEval, LightTable, evaluate, visibility
 from ..vecmath import dot, length, max_component, unit
 
@@ -127,12 +129,18 @@ class DIState:
     reservoir: Reservoir
     surface: DISurface
 
+    def store(self, dtype) -> "DIState":
+        """This state with its reservoir in reduced-precision storage (``Reservoir.store``)."""
+        self.reservoir = self.reservoir.store(dtype)
+        return self
+
 
 def _y_empty(n: int, device) -> dict:
     return {"tri": torch.full((n,), -1, dtype=torch.int64, device=device), "bary": torch.zeros(n, 2, device=device)}
 
 
-class ReSTIRDI:
+@register_integrator("restir_di", "restcv_di")
+class ReSTIRDI(Integrator):
     """Spatio-temporal reservoir reuse for direct light (see the module docstring).
 
     Args:
@@ -152,7 +160,14 @@ class ReSTIRDI:
         self.table = disk_offsets(8192, ctx.device)
         self._light_tables: list[LightTable] = []
         c = self.opt.center_weight
-        self.c = float(c) if c is not None else center_weight(self.opt.neighbors)
+        # Centre weight of the spatial CV merge: supplement eq. (7) with N = 0.8 x neighbours.
+        self.c = float(c) if c is not None else center_weight_closed_form(max(float(self.opt.neighbors) * 0.8, 0.0))[0]
+
+    stage = "di"
+
+    @classmethod
+    def from_config(cls, method, ctx, cfg, max_depth):
+        return cls(ctx, cfg.di, control_variate=method == "restcv_di", max_depth=max_depth)
 
     # ------------------------------------------------------------------------------------------
     def lights_for(self, geometry) -> LightTable:
@@ -169,19 +184,16 @@ class ReSTIRDI:
         """Light table of the current geometry."""
         return self.lights_for(self.ctx.geometry)
 
-    def render(self, hit: Hit, d: torch.Tensor, camera, prev_camera, state: Optional[DIState], sampler: Sampler,
-               guards: GuardStats, width: int, height: int) -> tuple[torch.Tensor, DIState, dict]:
-        """One frame.
-
-        Args:
-            hit, d: the pixel-centre V-buffer (N = width x height rays, unit directions ``d``).
-            camera, prev_camera: this frame's and the last frame's camera (``prev_camera`` None: no
-                temporal reuse).
-            state: what the last frame left (None on the first frame or after a reset).
+    def render(self, frame: FrameInputs, state: Optional[DIState]) -> FrameOutput:
+        """One frame at the pixel-centre V-buffer ``frame.hit`` (N = width x height rays, unit
+        directions ``frame.d``). No temporal reuse without ``frame.prev_camera`` or ``state``.
 
         Returns:
-            ``(color (N, 3), new state, info)``; info holds counters (fractions of reused pixels).
+            ``FrameOutput(color (N, 3), new DIState, stats)``; stats hold ``di.temporal_reused`` and
+            ``di.spatial_neighbors`` (fractions of hit pixels, accepted neighbours per hit pixel).
         """
+        hit, d, sampler, guards = frame.hit, frame.d, frame.sampler, frame.guards
+        width, height = frame.width, frame.height
         ctx = self.ctx
         t0 = time.perf_counter()
         surf = DISurface.from_hits(ctx, hit, d)
@@ -197,7 +209,7 @@ class ReSTIRDI:
             if self.max_depth == 0:
                 color = torch.zeros_like(color)
             res = Reservoir.empty(_y_empty(n, d.device))
-            return color, DIState(res, surf), info
+            return FrameOutput(color, DIState(res, surf), info)
 
         # ---- Initial candidates (RIS) and their visibility ------------------------------------
         t0 = time.perf_counter()
@@ -206,17 +218,17 @@ class ReSTIRDI:
         ctx.timed("di.initial", t0)
 
         # ---- Temporal reuse --------------------------------------------------------------------
-        if self.opt.temporal and state is not None and prev_camera is not None:
+        if self.opt.temporal and state is not None and frame.prev_camera is not None:
             t0 = time.perf_counter()
-            res, frac = self._temporal(surf, res, state, prev_camera, camera, key0, width, height, guards)
-            info["temporal_reused"] = frac
+            res, frac = self._temporal(surf, res, state, frame, key0)
+            info["di.temporal_reused"] = frac
             ctx.timed("di.temporal", t0)
 
         # ---- Spatial reuse ---------------------------------------------------------------------
         if self.opt.spatial and self.opt.neighbors > 0:
             t0 = time.perf_counter()
             res, nv = self._spatial(surf, res, sampler, key0, width, height, guards)
-            info["spatial_neighbors"] = nv
+            info["di.spatial_neighbors"] = nv
             ctx.timed("di.spatial", t0)
 
         # ---- Shading with the true BSDF ------------------------------------------------------
@@ -227,7 +239,7 @@ class ReSTIRDI:
             L = L + surf.cv_scale * (res.F - res.W[:, None] * ev.g)
         color = color + finite_or_zero(L, guards, "di.shade")
         ctx.timed("di.shade", t0)
-        return color, DIState(res, surf), info
+        return FrameOutput(color, DIState(res, surf), info)
 
     # ------------------------------------------------------------------------------------------
     def _initial(self, surf: DISurface, pix, key0, sampler: Sampler, guards: GuardStats):
@@ -326,29 +338,28 @@ class ReSTIRDI:
         self.ctx.timed("di.shadow", t1)
         return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
 
-    def _temporal(self, surf: DISurface, res: Reservoir, state: DIState, prev_camera, camera, key0, width, height,
-                  guards: GuardStats):
+    def _temporal(self, surf: DISurface, res: Reservoir, state: DIState, frame: FrameInputs, key0):
         """Combine each pixel's fresh reservoir with its reprojected predecessor (Talbot MIS).
 
-        With animated meshes the Renderer sets ``ctx.ctx_prev`` (last frame's geometry and BVH): the
-        current hit is reprojected from where its surface point was last frame, and the current
-        sample is evaluated at the previous pixel in last frame's scene. A light point keeps its
-        (triangle, barycentrics); the area Jacobian is the ratio of the triangle's areas.
+        With animated meshes (``frame.prev_ctx``: last frame's geometry and BVH) the current hit is
+        reprojected from where its surface point was last frame, and the current sample is
+        evaluated at the previous pixel in last frame's scene. A light point keeps its (triangle,
+        barycentrics); the area Jacobian is the ratio of the triangle's areas.
         """
-        opt, ctx = self.opt, self.ctx
+        opt, ctx, guards = self.opt, self.ctx, frame.guards
         n = len(surf)
         prev = state.surface
         if len(prev) != n:
             return res, 0.0
-        ctx_prev = getattr(ctx, "ctx_prev", None)
+        ctx_prev = frame.prev_ctx
         pctx = ctx if ctx_prev is None else ctx_prev
-        cam_pos = camera.to_world[:3, 3].to(surf.p.device, torch.float32)
+        cam_pos = frame.camera.to_world[:3, 3].to(surf.p.device, torch.float32)
         p_ref, n_ref = surf.p, surf.ns
         if ctx_prev is not None:  # last frame's position of the same surface point
             sp = ctx_prev.geometry.interaction(Hit(t=surf.depth, prim=surf.prim.clamp_min(0), bary=surf.bary, valid=None))
             p_ref = torch.where(surf.valid[:, None], sp.p, surf.p)
             n_ref = torch.where(surf.valid[:, None], sp.ns, surf.ns)
-        j, on = reproject(prev_camera, p_ref, width, height)
+        j, on = reproject(frame.prev_camera, p_ref, frame.width, frame.height)
         d_prev = length(prev.p[j] - cam_pos)
         d_ref = length(p_ref - cam_pos)
         ok = on & surf.valid & prev.valid[j] & similar(n_ref, d_ref, prev.ns[j], d_prev,
@@ -369,9 +380,9 @@ class ReSTIRDI:
         jac = torch.ones_like(h)                                 # J_{p→c} = dA_c / dA_p of the light point
         if ctx_prev is not None:
             tri = Rp.y["tri"].clamp_min(0)
-            jac = _div(self.lights.area[tri], self.lights_for(pctx.geometry).area[tri])
+            jac = safe_div(self.lights.area[tri], self.lights_for(pctx.geometry).area[tri])
             tri_c = Rc.y["tri"].clamp_min(0)
-            q = q * _div(self.lights_for(pctx.geometry).area[tri_c], self.lights.area[tri_c])   # J_{c→p}
+            q = q * safe_div(self.lights_for(pctx.geometry).area[tri_c], self.lights.area[tri_c])   # J_{c→p}
 
         # ---- Talbot MIS weights and GRIS ----------------------------------------------------
         m_c = talbot_weights(torch.stack([Mc * Rc.p_hat, Mp * q], -1))[:, 0]
@@ -461,10 +472,7 @@ class ReSTIRDI:
         return out, nv
 
 
-def _div(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    ok = b > 0
-    q = a / torch.where(ok, b, torch.ones_like(b))
-    return torch.where(ok & torch.isfinite(q), q, torch.zeros_like(q))
+_div = safe_div   # the name ``_initial`` uses (numerics.safe_div is the one safe division)
 
 
 def _g_own(surf: DISurface, res: Reservoir, integ: ReSTIRDI) -> torch.Tensor:

@@ -13,7 +13,7 @@ from enum import IntEnum
 
 import torch
 
-__all__ = ["Dim", "Sampler", "hash_uniform", "mix32"]
+__all__ = ["Dim", "Stream", "Sampler", "hash_uniform", "mix32"]
 
 _MASK = 0xFFFFFFFF
 
@@ -38,6 +38,20 @@ class Dim(IntEnum):
     EXTRA4 = 14
     EXTRA5 = 15
     STRIDE = 16
+
+
+class Stream(IntEnum):
+    """Named RNG streams beside the paths' own: ``Sampler.key(pixel, Stream.X)`` (or a frame / seed
+    offset). A path of pixel p uses ``key(p, sample)`` with sample < spp <= 2^20, so sample indices
+    from 2^20 on (and frames from 2^30, seeds from 2^31, both beyond what a config accepts) never
+    collide with a path's stream.
+    """
+
+    CANDIDATE_MERGE = 1 << 20   #: ReSTIR PT: choice among a pixel's K candidate paths
+    SPATIAL_REUSE = 1 << 21     #: ReSTIR PT spatial reuse, + the round index (< 2^20)
+    TEMPORAL_REUSE = 1 << 22    #: ReSTIR PT temporal reuse
+    REFERENCE_FRAME = 1 << 30   #: frame keys of ``render_reference`` passes: 2^30 + pass index
+    DI_SEED_OFFSET = 1 << 31    #: seed offset of ReSTIR DI's direct light beside the path reuse
 
 
 def mix32(x: torch.Tensor) -> torch.Tensor:

@@ -43,18 +43,24 @@ spatial_update_rounds 1      U: CV-only update rounds (stored differences) after
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
 import torch
 
 from ...cv import CenterWeight, CVMode, cv_rules
-from ...numerics import GuardStats, finite_or_zero
+from ...numerics import finite_or_zero
+from ...reservoir import PathReservoir
 from ...sampling import Sampler
+from ...sampling.rng import Stream
 from ...shift import PrimaryHits, RcRule
+from ..base import FrameInputs, FrameOutput, Integrator, register_integrator
+from ..restir_di import DIState, ReSTIRDI
+from ..screen import disk_offsets
 from .candidates import generate_candidates
-from .reservoir import PathReservoir
-from .spatial import neighbor_offsets, spatial_reuse, spatial_update
+from .passes import ReusePass
+from .spatial import spatial_reuse, spatial_update
 from .temporal import temporal_reuse
 from .vbuffer import primary_albedo, primary_hits
 
@@ -75,93 +81,133 @@ def resolve_direct(direct: str, mode: CVMode | str) -> str:
     return "restir_di" if CVMode(mode) == CVMode.DISABLE else "restcv_di"
 
 
-
 @dataclass
 class PTState:
     """What ReSTIR PT keeps across frames: last frame's reservoirs, V-buffer and camera."""
 
-    reservoir: PathReservoir
-    prim: PrimaryHits
+    reservoir: PathReservoir | None     # None: no path reuse runs (max_depth <= 2 with ReSTIR DI)
+    prim: PrimaryHits | None
     camera: object
     center: CenterWeight | None = None   # CV modes: the variance recursion of the centre weight k
+    di: DIState | None = None            # direct light from ReSTIR DI: its own state
+
+    def store(self, dtype) -> "PTState":
+        """This state with its reservoirs in reduced-precision storage (``PathReservoir.store``)."""
+        if self.reservoir is not None:
+            self.reservoir = self.reservoir.store(dtype)
+        if self.di is not None:
+            self.di.store(dtype)
+        return self
 
 
-class ReSTIRPT:
+@register_integrator(*(m.value for m in CVMode))
+class ReSTIRPT(Integrator):
     """ReSTIR PT integrator. ``settings``: a ``PTReuseSettings`` (or any object with its fields);
-    ``mode``: a :class:`~torch_restcv.cv.CVMode` (or its method name)."""
+    ``mode``: a :class:`~torch_restcv.cv.CVMode` (or its method name); ``di``: the ReSTIR DI
+    integrator of the direct light when ``settings.direct`` resolves to ``restir_di`` /
+    ``restcv_di`` (None: this object does not add it; :meth:`from_config` builds it)."""
 
-    def __init__(self, ctx, settings, max_depth: int, mode: CVMode | str = CVMode.DISABLE):
+    def __init__(self, ctx, settings, max_depth: int, mode: CVMode | str = CVMode.DISABLE, di: ReSTIRDI | None = None):
         self.ctx = ctx
         self.s = settings
         self.mode = CVMode(mode)
-        self.rules = cv_rules(self.mode)
+        self.cv = cv_rules(self.mode)
         self.max_depth = 1024 if max_depth < 0 else int(max_depth)
-        self.rule = RcRule(settings.shift, settings.roughness_threshold, settings.near_field_distance,
-                           settings.jacobian_rejection)
-        self._offsets = None
+        self.shift_rule = RcRule(settings.shift, settings.roughness_threshold, settings.near_field_distance,
+                                 settings.jacobian_rejection)
+        self._table = None
         self.direct = resolve_direct(getattr(settings, "direct", "reservoir"), self.mode)
+        self.di = di
 
-    def render(self, hit_c, o_c: torch.Tensor, d_c: torch.Tensor, camera, state: PTState | None, sampler: Sampler,
-               guards: GuardStats, width: int, height: int) -> tuple[torch.Tensor, PTState, dict]:
-        """Render one frame. Returns ((P, 3) colour, state for the next frame, info)."""
+    @classmethod
+    def from_config(cls, method, ctx, cfg, max_depth):
+        direct = resolve_direct(cfg.pt_reuse.direct, method)
+        di = None
+        if direct in DI_DIRECT:   # lengths <= 2 from ReSTIR DI, beside the path reuse
+            di = ReSTIRDI(ctx, cfg.di, control_variate=direct == "restcv_di", max_depth=max_depth)
+        return cls(ctx, cfg.pt_reuse, max_depth, mode=method, di=di)
+
+    def render(self, frame: FrameInputs, state: PTState | None) -> FrameOutput:
+        """Render one frame: ``FrameOutput((P, 3) colour, PTState for the next frame, stats)``.
+
+        Stats: ``restir_pt.temporal_reused`` (pixels), ``restir_pt.center_weight`` (CV modes), and
+        ReSTIR DI's ``di.*`` when it adds the direct light.
+        """
+        out = self._render_paths(frame, state)
+        if self.di is not None:
+            # Emission seen directly + direct light at x_1 (path lengths 1, 2), which the path
+            # reservoirs left out. Its own RNG stream (seed + 2^31, unreachable by user seeds) keeps it
+            # independent of the path candidates, which use the same (pixel, sample) keys.
+            t0 = time.perf_counter()
+            sampler = Sampler(frame.sampler.seed + int(Stream.DI_SEED_OFFSET), frame.sampler.frame)
+            di_frame = dataclasses.replace(frame, sampler=sampler)
+            di = self.di.render(di_frame, state.di if state is not None else None)
+            # Each part is guarded; the sum can still overflow float32 near 3.4e38.
+            out.color = finite_or_zero(out.color + di.color, frame.guards, "restir_pt.color_with_di")
+            out.state.di = di.state
+            out.stats.update(di.stats)
+            self.ctx.timed("di", t0)
+        return out
+
+    def _render_paths(self, frame: FrameInputs, state: PTState | None) -> FrameOutput:
+        """The path reuse: candidates, temporal and spatial passes."""
         ctx, s = self.ctx, self.s
-        timings: dict[str, float] = {}
-        pipe = getattr(ctx, "pipeline", None)
-        if self.direct in DI_DIRECT and pipe is not None and not pipe.path_reuse:
+        hit_c, o_c, d_c, camera = frame.hit, frame.o, frame.d, frame.camera
+        pipe = ctx.pipeline
+        if self.direct in DI_DIRECT and not pipe.path_reuse:
             # scene.features: max_depth <= 2 with direct light from ReSTIR DI. The path reservoir
             # would hold lengths >= 3 only, which cannot exist: no path reuse at all (exactly 0).
-            return torch.zeros(d_c.shape[0], 3, device=d_c.device), state, {"temporal_reused": 0, "timings": timings}
+            empty = state if state is not None else PTState(reservoir=None, prim=None, camera=camera)
+            return FrameOutput(torch.zeros(d_c.shape[0], 3, device=d_c.device), empty, {"restir_pt.temporal_reused": 0})
         t0 = time.perf_counter()
         prim = primary_hits(ctx, hit_c, o_c, d_c)
-        cand = generate_candidates(ctx, prim, sampler, self.max_depth, self.rule, s.candidates,
-                                   "none" if self.direct in DI_DIRECT else self.direct, guards)
+        cand = generate_candidates(ctx, prim, frame.sampler, self.max_depth, self.shift_rule, s.candidates,
+                                   "none" if self.direct in DI_DIRECT else self.direct, frame.guards)
         res = cand.reservoir
-        timings["candidates"] = time.perf_counter() - t0
-        info: dict = {"temporal_reused": 0}
-        rules = self.rules if self.rules.output_F else None
+        ctx.timed("candidates", t0)
+        stats: dict = {"restir_pt.temporal_reused": 0}
+        cv = self.cv if self.cv.output_F else None
+        rp = ReusePass(ctx=ctx, settings=s, shift_rule=self.shift_rule, sampler=frame.sampler, width=frame.width,
+                       height=frame.height, cv=cv, guards=frame.guards)
         center = None
-        if rules is not None:
+        if cv is not None:
             n_eff = 4 if s.pattern == "four_connected" else int(s.neighbors)
             center = state.center if (state is not None and state.center is not None) else None
             if center is None:
-                center = CenterWeight(0.8 * n_eff, s.history, getattr(s, "center_weight", None), rules.track_variance)
+                center = CenterWeight(0.8 * n_eff, s.history, getattr(s, "center_weight", None), cv.track_variance)
             if not (s.temporal and state is not None):
                 center.reset()
             albedo = primary_albedo(ctx, prim)
-        if s.temporal and state is not None:
+        if s.temporal and state is not None and state.reservoir is not None:
             t0 = time.perf_counter()
-            cam_pos = camera.to_world[:3, 3].to(prim.p)
-            res, used = temporal_reuse(ctx, res, prim, state.reservoir, state.prim, state.camera, cam_pos, width,
-                                       height, sampler, self.rule, s.history, s.normal_threshold, s.depth_threshold,
-                                       guards, rules, static=pipe is not None and not pipe.reprojection and state.camera is camera)
+            static = not pipe.reprojection and state.camera is camera
+            res, used = temporal_reuse(rp, res, prim, state.reservoir, state.prim, camera, state.camera,
+                                       frame.prev_ctx, static=static)
             if center is not None:
                 center.temporal_pass()
-            info["temporal_reused"] = int(used.sum())
-            timings["temporal"] = time.perf_counter() - t0
+            stats["restir_pt.temporal_reused"] = int(used.sum())
+            ctx.timed("temporal", t0)
         if s.spatial:
             t0 = time.perf_counter()
-            if self._offsets is None:
-                self._offsets = neighbor_offsets(device=prim.p.device)
+            if self._table is None:
+                self._table = disk_offsets(device=prim.p.device)
             ks = []
             for r in range(int(s.spatial_rounds)):
                 k = center.spatial_pass() if center is not None else 1.0
-                res, links = spatial_reuse(ctx, res, prim, width, height, sampler, self.rule, s.neighbors, s.radius,
-                                           s.pattern, r, s.normal_threshold, s.depth_threshold, self._offsets, guards,
-                                           rules, k, albedo if rules is not None else None)
+                res, links = spatial_reuse(rp, res, prim, r, self._table, k, albedo if cv is not None else None)
                 ks.append(k)
                 if int(s.spatial_rounds) > 1:
                     # Several rounds: normalise confidence by the expected number of valid neighbours
                     # (release: M <- M / (0.8 N)), so that M does not grow geometrically with the rounds.
                     res.M = res.M / (0.8 * max(int(s.neighbors), 1))
-                if rules is not None and not rules.decoupled:
+                if cv is not None and not cv.decoupled:
                     for _ in range(int(getattr(s, "spatial_update_rounds", 1)) - 1):
                         k = center.spatial_pass()
-                        res.F = spatial_update(res.F, links, k if rules.center_k else 1.0)
+                        res.F = spatial_update(res.F, links, k if cv.center_k else 1.0)
                         ks.append(k)
             if center is not None:
-                info["center_weight"] = ks
-            timings["spatial"] = time.perf_counter() - t0
-        est = res.F if rules is not None else res.estimate()
-        color = finite_or_zero(cand.emitted + est + cand.extra, guards, "restir_pt.color")
-        info["timings"] = timings
-        return color, PTState(reservoir=res, prim=prim, camera=camera, center=center), info
+                stats["restir_pt.center_weight"] = ks
+            ctx.timed("spatial", t0)
+        est = res.F if cv is not None else res.estimate()
+        color = finite_or_zero(cand.emitted + est + cand.extra, frame.guards, "restir_pt.color")
+        return FrameOutput(color, PTState(reservoir=res, prim=prim, camera=camera, center=center), stats)

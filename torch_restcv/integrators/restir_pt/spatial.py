@@ -6,12 +6,13 @@ For the canonical pixel i and each valid neighbour j (Python loop over neighbour
     m̄_ij = (M_i p̂_i(y_i)/N) / (q_ij M_j + M_i p̂_i(y_i)/N)             (1 when q_ij = 0)
     h_ji  = f_i(T_{j->i} y_j)
     m_j   = (M_j p̂_j(y_j)/J_{j->i}) / (M_j p̂_j(y_j)/J_{j->i} + M_i p̂_i(h_ji)/N)   (0 on failure)
-    w_j   = p̂_i(h_ji) J_{j->i} W_j m_j,   w_c = p̂_i(y_i) W_i (1 + sum_j m̄_ij)
+    w_j   = p̂_i(h_ji) J_{j->i} W_j m_j,   w_c = p̂_i(y_i) W_i (1 + sum_j m̄_ij)   (resampling weights)
     W     = sum w / p̂_i(y) / (N_v + 1),   M = M_i + sum_j M_j
 
-N is the configured neighbour count, N_v the number of valid neighbours.
+N is the configured neighbour count, N_v the number of valid neighbours. The neighbour pattern,
+rejection test and pairwise weights are the shared ones of :mod:`torch_restcv.integrators.screen`.
 
-Control variates (``rules``, :func:`torch_restcv.cv.cv_rules`), with g_ij = f_j(T_{i->j} y_i):
+Control variates (``cv``, :func:`torch_restcv.cv.cv_rules`), with g_ij = f_j(T_{i->j} y_i):
 
     Ŝ_i^(j) = m_j W_j J_{j->i} h_ji + m̄_ij W_i f_i(y_i)                   (estimate of ∫f_i)
     Ŝ_j^(i) = ω_j W_j f_j(y_j) + ω̄_ij W_i J_{i->j} g_ij                   (estimate of ∫f_j)
@@ -29,15 +30,16 @@ from dataclasses import dataclass
 
 import torch
 
-from ...cv import CVRules, albedo_ratio
-from ...numerics import GuardStats, finite_or_zero, safe_div
-from ...reservoir import confidence
+from ...cv import albedo_ratio
+from ...numerics import finite_or_zero, safe_div
+from ...reservoir import PathReservoir, confidence, path_target, resample_paths
 from ...sampling import Dim, Sampler, hash_uniform
-from ...shift import PrimaryHits, RcRule, shift_paths
-from .reservoir import PathReservoir, p_hat, resample
-from ...vecmath import dot
+from ...sampling.rng import Stream
+from ...shift import PrimaryHits, shift_paths
+from ..screen import pairwise_canonical_weight, pairwise_neighbor_weight, similar, spatial_neighbors
+from .passes import ReusePass
 
-__all__ = ["neighbor_offsets", "spatial_reuse", "spatial_update", "geometry_similar", "SpatialLinks"]
+__all__ = ["spatial_reuse", "spatial_update", "SpatialLinks"]
 
 
 @dataclass
@@ -52,81 +54,52 @@ class SpatialLinks:
     D_sum: torch.Tensor
     n_valid: torch.Tensor
 
-_PLASTIC = 1.32471795724474602596  # plastic number: R2 sequence alpha = (1/g, 1/g^2)
-_FOUR = ((1, 0), (-1, 0), (0, 1), (0, -1))
 
-
-def neighbor_offsets(count: int = 8192, device="cpu") -> torch.Tensor:
-    """(count, 2) points of the R2 (plastic-number) sequence that fall inside the unit disk."""
-    need = int(count * 1.35) + 64
-    i = torch.arange(need, dtype=torch.float64)
-    pts = torch.stack([(0.5 + i / _PLASTIC) % 1.0, (0.5 + i / _PLASTIC ** 2) % 1.0], -1) * 2.0 - 1.0
-    pts = pts[(pts * pts).sum(-1) <= 1.0][:count]
-    return pts.to(device, torch.float32)
-
-
-def geometry_similar(a: PrimaryHits, b: PrimaryHits, depth_b: torch.Tensor, normal_thr: float, depth_thr: float) -> torch.Tensor:
-    """(N,) bool: N_a . N_b >= normal_thr and |d_a - d_b| < depth_thr d_a (``isValidGeometry``)."""
-    return a.valid & b.valid & (dot(a.ns, b.ns) >= normal_thr) & ((a.depth - depth_b).abs() < depth_thr * a.depth)
-
-
-def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height: int, sampler: Sampler, rule: RcRule,
-                  neighbors: int = 3, radius: float = 20.0, pattern: str = "disk", round_index: int = 0,
-                  normal_threshold: float = 0.5, depth_threshold: float = 0.1, offsets: torch.Tensor | None = None,
-                  guards: GuardStats | None = None, rules: CVRules | None = None, k: float = 1.0,
+def spatial_reuse(rp: ReusePass, res: PathReservoir, prim: PrimaryHits, round_index: int = 0,
+                  table: torch.Tensor | None = None, k: float = 1.0,
                   albedo: torch.Tensor | None = None) -> tuple[PathReservoir, SpatialLinks | None]:
     """One round of pairwise-MIS spatial reuse over all P = width * height pixels.
 
-    ``rules`` (None: Disable) selects the CV update of F with centre weight ``k`` and the (P, 3)
-    primary-hit ``albedo`` for the ratios. Returns the new reservoirs and, with a CV mode, the
-    neighbour links for :func:`spatial_update`.
+    ``rp.cv`` (None: Disable) selects the CV update of F with centre weight ``k`` and the (P, 3)
+    primary-hit ``albedo`` for the ratios; ``table`` is the disk pattern's offset table
+    (:func:`~torch_restcv.integrators.screen.disk_offsets`). Returns the new reservoirs and, with a
+    CV mode, the neighbour links for :func:`spatial_update`.
     """
+    ctx, s, cv, guards = rp.ctx, rp.settings, rp.cv, rp.guards
+    width, height = rp.width, rp.height
     dev = res.W.device
     P = width * height
     pix = torch.arange(P, device=dev)
-    x, y = pix % width, pix // width
-    stream = sampler.key(pix, (1 << 21) + round_index)      # reuse decisions: never a path's stream
-    if pattern == "four_connected":
-        steps = [(torch.full_like(pix, dx), torch.full_like(pix, dy)) for dx, dy in _FOUR]
-    else:
-        if offsets is None:
-            offsets = neighbor_offsets(device=dev)
-        start = (hash_uniform(stream, 7) * offsets.shape[0]).to(torch.int64)
-        steps = []
-        for t in range(int(neighbors)):
-            o = offsets[(start + t) % offsets.shape[0]] * float(radius)
-            steps.append((torch.round(o[:, 0]).to(torch.int64), torch.round(o[:, 1]).to(torch.int64)))
-    n_cfg = float(len(steps))
-    ph_i = p_hat(res.f)
+    stream = rp.sampler.key(pix, int(Stream.SPATIAL_REUSE) + round_index)   # reuse decisions: never a path's stream
+    nbr, on = spatial_neighbors(width, height, hash_uniform(stream, 7), int(s.neighbors), s.radius, table, s.pattern)
+    n_cfg = float(nbr.shape[0])
+    ph_i = path_target(res.f)
     mbar_sum = torch.zeros(P, device=dev)
     n_valid = torch.zeros(P, device=dev)
     M_new = res.M.clone()
     weights, samples, fs = [], [], []
-    cv = rules is not None and rules.output_F
-    if cv:
+    cv = cv if cv is not None and cv.output_F else None
+    if cv is not None:
         F_sum = torch.zeros_like(res.F)          # sum_j [r_ij F_j + D̂_ij]  (Decoupled: sum_j Ŝ_i^(j))
         D_sum = torch.zeros_like(res.F)          # sum_j D̂_ij (update rounds)
         n_cv = torch.zeros(P, device=dev)        # neighbours with a finite CV term
         pairs = []
-    for dx, dy in steps:
-        nx, ny = x + dx, y + dy
-        on = (nx >= 0) & (nx < width) & (ny >= 0) & (ny < height) & ((dx != 0) | (dy != 0))
-        j = torch.where(on, ny * width + nx, pix)
+    for slot in range(nbr.shape[0]):
+        j = nbr[slot]
         pj = prim[j]
-        ok = on & geometry_similar(prim, pj, pj.depth, normal_threshold, depth_threshold)
+        ok = on[slot] & prim.valid & pj.valid & similar(prim.ns, prim.depth, pj.ns, pj.depth, s.normal_threshold,
+                                                        s.depth_threshold)
         idx = torch.nonzero(ok).flatten()
         jj = j[idx]
         Mi, Mj = res.M[idx], res.M[jj]
         # ---- Canonical sample shifted i -> j: local canonical weight m̄_ij ----------------------
-        a = shift_paths(ctx, res.sample[idx], prim[jj], rule, guards)
-        q = p_hat(a.f) * a.jac
-        c_i = Mi * ph_i[idx] / n_cfg
-        mbar = torch.where(q > 0, safe_div(c_i, q * Mj + c_i), torch.ones_like(q))
-        # ---- Neighbour sample shifted j -> i: m_j and w_j ----------------------------------------
-        b = shift_paths(ctx, res.sample[jj], prim[idx], rule, guards)
-        ph_h = p_hat(b.f)
-        src = safe_div(Mj * ph_i[jj], b.jac)                 # M_j p̂_j(y_j) / J_{j->i}
-        m_j = torch.where(b.valid, safe_div(src, src + Mi * ph_h / n_cfg), torch.zeros_like(src))
+        a = shift_paths(ctx, res.sample[idx], prim[jj], rp.shift_rule, guards)
+        q = path_target(a.f) * a.jac
+        mbar = pairwise_canonical_weight(Mi, ph_i[idx], Mj, q, n_cfg)
+        # ---- Neighbour sample shifted j -> i: m_j and its resampling weight ----------------------
+        b = shift_paths(ctx, res.sample[jj], prim[idx], rp.shift_rule, guards)
+        ph_h = path_target(b.f)
+        m_j = pairwise_neighbor_weight(Mj, ph_i[jj], Mi, ph_h, n_cfg, jac=b.jac, valid=b.valid)
         w_j = torch.zeros(P, device=dev)
         w_j[idx] = finite_or_zero(ph_h * b.jac * res.W[jj] * m_j, guards, "restir_pt.spatial_weight")
         s_j = res.sample.clone()
@@ -139,18 +112,18 @@ def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height
         mbar_sum[idx] += mbar
         n_valid[idx] += 1.0
         M_new[idx] += confidence(Mj, ph_i[jj], res.W[jj])   # guard: empty neighbours add no confidence
-        if cv:
+        if cv is not None:
             # ---- CV terms of the pair (i, j) ------------------------------------------------
             Wi, Wj = res.W[idx].unsqueeze(-1), res.W[jj].unsqueeze(-1)
             S_i = Wj * (m_j * b.jac).unsqueeze(-1) * b.f + Wi * mbar.unsqueeze(-1) * res.f[idx]
-            if rules.decoupled:
+            if cv.decoupled:
                 term, D, r = S_i, torch.zeros_like(S_i), torch.ones_like(S_i)
             else:
-                w_j = torch.where(b.valid, m_j, torch.ones_like(m_j))
-                w_bar = torch.where(q > 0, mbar, torch.zeros_like(mbar))
-                S_j = Wj * w_j.unsqueeze(-1) * res.f[jj] + Wi * (w_bar * a.jac).unsqueeze(-1) * a.f
+                omega_j = torch.where(b.valid, m_j, torch.ones_like(m_j))        # ω_j
+                omega_bar = torch.where(q > 0, mbar, torch.zeros_like(mbar))     # ω̄_ij
+                S_j = Wj * omega_j.unsqueeze(-1) * res.f[jj] + Wi * (omega_bar * a.jac).unsqueeze(-1) * a.f
                 r = albedo_ratio(albedo[idx], albedo[jj])
-                r0 = r if rules.ratio_round0 else torch.ones_like(r)
+                r0 = r if cv.ratio_round0 else torch.ones_like(r)
                 D = S_i - r0 * S_j
                 term = r0 * res.F[jj] + D
             good = torch.isfinite(term).all(-1) & torch.isfinite(D).all(-1)   # non-finite terms are dropped
@@ -160,19 +133,19 @@ def spatial_reuse(ctx, res: PathReservoir, prim: PrimaryHits, width: int, height
             F_sum[gi] += term[good]
             D_sum[gi] += D[good]
             n_cv[gi] += 1.0
-            pairs.append((gi, jj[good], r[good] if rules.ratio_update else torch.ones_like(r[good])))
+            pairs.append((gi, jj[good], r[good] if cv.ratio_update else torch.ones_like(r[good])))
     # ---- Resample canonical + neighbours, finalize GRIS --------------------------------------
     w_c = ph_i * res.W * (1.0 + mbar_sum)
     u = Sampler.uniform(stream, 0, Dim.RESERVOIR, 1)[:, 0]
-    total, sample, f = resample(u, [w_c] + weights, [res.sample] + samples, [res.f] + fs, guards)
-    W = safe_div(total, p_hat(f)) / (n_valid + 1.0)
+    total, sample, f = resample_paths(u, [w_c] + weights, [res.sample] + samples, [res.f] + fs, guards)
+    W = safe_div(total, path_target(f)) / (n_valid + 1.0)
     W = torch.where(torch.isfinite(W) & (W > 0), W, torch.zeros_like(W))
-    if not cv:
+    if cv is None:
         return PathReservoir(sample=sample, f=f, W=W, M=M_new, F=res.F), None
-    c = k if rules.center_k else 1.0
+    c = k if cv.center_k else 1.0
     F = (c * res.F + F_sum) / (n_cv + c).unsqueeze(-1)
     links = SpatialLinks(pairs=pairs, D_sum=D_sum, n_valid=n_cv)
-    if not rules.resample:  # STCV: keep the pixel's own sample and W; M still accumulates
+    if not cv.resample:  # STCV: keep the pixel's own sample and W; M still accumulates
         return PathReservoir(sample=res.sample, f=res.f, W=res.W, M=M_new, F=F), links
     return PathReservoir(sample=sample, f=f, W=W, M=M_new, F=F), links
 

@@ -1,15 +1,17 @@
-"""V-buffer helpers: :class:`~torch_restcv.shift.PrimaryHits` from camera hits, reprojection."""
+"""V-buffer helpers: :class:`~torch_restcv.shift.PrimaryHits` from camera hits, the albedo there.
+
+Reprojection is the shared :func:`torch_restcv.integrators.screen.reproject`.
+"""
 from __future__ import annotations
 
 import torch
 
 from ...accel import Hit
 from ...sampling import coordinate_system, to_local
-from ...scene.camera import project_to_film
 from ...shift import PrimaryHits
 from ...vecmath import length
 
-__all__ = ["primary_hits", "primary_albedo", "reproject"]
+__all__ = ["primary_hits", "primary_albedo"]
 
 
 def primary_hits(ctx, hit: Hit, o: torch.Tensor, d: torch.Tensor) -> PrimaryHits:
@@ -26,14 +28,6 @@ def primary_hits(ctx, hit: Hit, o: torch.Tensor, d: torch.Tensor) -> PrimaryHits
         p[idx], ng[idx], ns[idx], prim[idx], bary[idx] = si.p, si.ng, si.ns, si.prim, hit.bary[idx]
     depth = torch.where(valid, length(p - o), torch.zeros(P, device=dev))
     return PrimaryHits(valid=valid, p=p, ng=ng, ns=ns, wo=-d, prim=prim, bary=bary, depth=depth)
-
-
-def reproject(camera_prev, cur: PrimaryHits, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Previous-frame pixel (P,) int64 of each current primary hit and (P,) bool "on screen"."""
-    xy, front = project_to_film(camera_prev, cur.p, width, height)
-    ix, iy = torch.floor(xy[:, 0]).to(torch.int64), torch.floor(xy[:, 1]).to(torch.int64)
-    on = cur.valid & front & (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height) & torch.isfinite(xy).all(-1)
-    return torch.where(on, iy * width + ix, torch.zeros_like(ix)), on
 
 
 def primary_albedo(ctx, prim: PrimaryHits) -> torch.Tensor:

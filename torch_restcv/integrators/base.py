@@ -1,0 +1,117 @@
+"""The integrator interface and the method registry.
+
+Every ``RenderConfig.method`` names one registered :class:`Integrator`. The Renderer builds it with
+:func:`create_integrator` and calls ``integrator.render(frame, state)`` once per frame: ``frame``
+(:class:`FrameInputs`) holds the pixel-centre V-buffer, both cameras, last frame's scene context
+and the RNG; ``state`` is what the integrator returned last frame (None on the first frame or after
+``Renderer.reset``). Integrators keep nothing across frames themselves, so a sequence is a pure
+function of (scene, config, seed).
+
+Register next to the definition (``STYLE.md``, Mitsuba's ``register_integrator``)::
+
+    @register_integrator("restir_di", "restcv_di")
+    class ReSTIRDI(Integrator):
+        @classmethod
+        def from_config(cls, method, ctx, cfg, max_depth): ...
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import torch
+
+from ..accel import Hit
+from ..errors import ConfigError
+from ..numerics import GuardStats
+from ..sampling import Sampler
+from .context import RenderContext
+
+__all__ = ["FrameInputs", "FrameOutput", "Integrator", "register_integrator", "create_integrator", "INTEGRATORS"]
+
+
+@dataclass
+class FrameInputs:
+    """What one frame hands an integrator. P = width x height pixels.
+
+    Attributes:
+        hit: closest hits of the pixel-centre camera rays (the V-buffer), P lanes.
+        o, d: (P, 3) those rays' origins and unit directions.
+        camera: this frame's camera.
+        prev_camera: last frame's camera (None: first frame of the sequence, no temporal reuse).
+        prev_ctx: last frame's scene context when animated shapes moved since then (its geometry
+            and BVH), else None (the current context is also last frame's).
+        sampler: this frame's counter-based sampler (seed, frame).
+        guards: counters of the numerical guards.
+        width, height: film size.
+        spp: samples per pixel (path tracing; the reuse methods run at 1).
+    """
+
+    hit: Hit
+    o: torch.Tensor
+    d: torch.Tensor
+    camera: Any
+    prev_camera: Any
+    prev_ctx: Optional[RenderContext]
+    sampler: Sampler
+    guards: GuardStats
+    width: int
+    height: int
+    spp: int = 1
+
+
+@dataclass
+class FrameOutput:
+    """``color`` (P, 3) linear radiance, the ``state`` for the next frame, and ``stats`` (frame.stats
+    entries, already prefixed, e.g. ``di.temporal_reused``)."""
+
+    color: torch.Tensor
+    state: Any = None
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+class Integrator(ABC):
+    """A rendering method. Subclasses set :attr:`vbuffer_only` and implement :meth:`render`."""
+
+    #: One reservoir per pixel on the pixel-centre V-buffer: the Renderer refuses spp > 1 and jitter.
+    vbuffer_only: bool = True
+    #: Timing stage of the whole :meth:`render` call (``frame.stats["time.<stage>"]``); None: the
+    #: integrator times its own stages.
+    stage: Optional[str] = None
+
+    @classmethod
+    @abstractmethod
+    def from_config(cls, method: str, ctx: RenderContext, cfg, max_depth: int) -> "Integrator":
+        """Build the integrator of ``method`` from a :class:`~torch_restcv.config.RenderConfig`."""
+
+    @abstractmethod
+    def render(self, frame: FrameInputs, state: Any) -> FrameOutput:
+        """Render one frame from last frame's ``state`` (None: a fresh sequence)."""
+
+
+#: method name -> integrator class (filled by :func:`register_integrator`).
+INTEGRATORS: dict[str, type[Integrator]] = {}
+
+
+def register_integrator(*methods: str):
+    """Class decorator: ``cls`` renders each of ``methods`` (``cls.from_config`` gets the name)."""
+    def deco(cls):
+        for m in methods:
+            if m in INTEGRATORS and INTEGRATORS[m] is not cls:
+                raise ValueError(f"register_integrator: method {m!r} is already registered to {INTEGRATORS[m].__name__}")
+            INTEGRATORS[m] = cls
+        return cls
+    return deco
+
+
+def create_integrator(ctx: RenderContext, cfg, max_depth: int) -> Integrator:
+    """The integrator of ``cfg.method``; a method that is not registered raises ConfigError."""
+    cls = INTEGRATORS.get(cfg.method)
+    if cls is None:
+        raise ConfigError(f"method: {cfg.method!r} is not available in this version (available: {', '.join(INTEGRATORS)})")
+    integ = cls.from_config(cfg.method, ctx, cfg, max_depth)
+    if integ.vbuffer_only and (cfg.spp != 1 or cfg.jitter):
+        raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "
+                          f"expected spp=1 and jitter=false, got spp={cfg.spp}, jitter={cfg.jitter}")
+    return integ

@@ -1,0 +1,46 @@
+"""The scene context every integrator reads, built once per Renderer on its device."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from ..accel import EmbreeIntersector
+from ..materials import MaterialTable
+from ..sampling import EmitterSampler
+from ..scene.features import Pipeline
+from .surface import SceneGeometry
+
+__all__ = ["RenderContext"]
+
+
+@dataclass
+class RenderContext:
+    """Everything the integrators need about a scene, built once per Renderer on its device.
+
+    With animated shapes the Renderer also keeps *last* frame's context (its geometry and BVH) and
+    hands it to the integrators explicitly (``FrameInputs.prev_ctx``); a context never points to
+    another one.
+    """
+
+    geometry: SceneGeometry
+    materials: MaterialTable
+    emitters: EmitterSampler
+    intersector: EmbreeIntersector
+    env_radiance: torch.Tensor | None
+    device: torch.device
+    timings: dict[str, float] = field(default_factory=dict)
+    features: Any = None                                            # scene.features.SceneFeatures
+    pipeline: Pipeline = field(default_factory=Pipeline.generic)    # stages that run (all: generic)
+
+    def timed(self, stage: str, t0: float) -> None:
+        """Add the seconds since ``t0`` (``time.perf_counter``) to stage ``stage``."""
+        self.timings[stage] = self.timings.get(stage, 0.0) + (time.perf_counter() - t0)
+
+    def snapshot(self) -> "RenderContext":
+        """A context holding this one's current geometry, materials, emitters and BVH (the previous
+        frame's scene, kept when animated shapes move)."""
+        return RenderContext(geometry=self.geometry, materials=self.materials, emitters=self.emitters,
+                             intersector=self.intersector, env_radiance=self.env_radiance, device=self.device)

@@ -1,0 +1,69 @@
+"""``method: pt``: the path tracer (``path.PathTracer``) behind the :class:`~.base.Integrator` interface."""
+from __future__ import annotations
+
+import torch
+
+from ..numerics import finite_or_zero
+from ..sampling import Dim, Sampler
+from ..scene.camera import generate_rays
+from .base import FrameInputs, FrameOutput, Integrator, register_integrator
+from .context import RenderContext
+from .path import PathTracer
+
+__all__ = ["PathTracing", "sample_chunks"]
+
+
+def sample_chunks(ctx: RenderContext, camera, jitter: bool, sampler: Sampler, o_c: torch.Tensor, d_c: torch.Tensor,
+                  hit_c, spp: int, width: int, height: int):
+    """The primary rays of ``spp`` samples per pixel, in chunks of about 2^20 paths (bounded memory).
+
+    Yields ``(o, d, hit, pixel, sample)`` per chunk of k samples: (k P, 3) rays, their hits and
+    (k P,) int64 pixel / sample indices (sample-major). Without jitter the pixel-centre V-buffer
+    ``o_c, d_c, hit_c`` (P rays) is repeated; with jitter each sample gets its own sub-pixel ray.
+    """
+    npix = width * height
+    dev = o_c.device
+    pixel = torch.arange(npix, device=dev, dtype=torch.int64)
+    per_chunk = max(1, (1 << 20) // max(npix, 1))
+    for s0 in range(0, spp, per_chunk):
+        k = min(per_chunk, spp - s0)
+        pix = pixel.repeat(k)
+        smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
+        if jitter:
+            u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
+            xy = torch.stack([(pix % width).float(), (pix // width).float()], dim=-1) + u
+            o, d = generate_rays(camera, xy, width, height)
+            hit = ctx.intersector.intersect(o, d)
+        else:
+            o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)
+            hit = type(hit_c)(t=hit_c.t.repeat(k), prim=hit_c.prim.repeat(k), bary=hit_c.bary.repeat(k, 1),
+                              valid=hit_c.valid.repeat(k))
+        yield o, d, hit, pix, smp
+
+
+@register_integrator("pt")
+class PathTracing(Integrator):
+    """Independent path-traced samples per pixel, ``spp`` per frame (no state across frames)."""
+
+    vbuffer_only = False
+    stage = "paths"
+
+    def __init__(self, ctx: RenderContext, tracer: PathTracer, jitter: bool):
+        self.ctx = ctx
+        self.tracer = tracer
+        self.jitter = bool(jitter)
+
+    @classmethod
+    def from_config(cls, method, ctx, cfg, max_depth):
+        return cls(ctx, PathTracer(ctx, max_depth, cfg.rr_depth, cfg.russian_roulette), cfg.jitter)
+
+    def render(self, frame: FrameInputs, state=None) -> FrameOutput:
+        npix = frame.width * frame.height
+        color = torch.zeros(npix, 3, device=frame.d.device)
+        for o, d, hit, pix, smp in sample_chunks(self.ctx, frame.camera, self.jitter, frame.sampler, frame.o, frame.d,
+                                                 frame.hit, frame.spp, frame.width, frame.height):
+            L = self.tracer.trace(o, d, hit, pix, smp, frame.sampler, frame.guards).radiance
+            color += L.view(-1, npix, 3).sum(0)
+        color /= frame.spp
+        # Guard: the sum over events and samples can overflow where each event was finite.
+        return FrameOutput(finite_or_zero(color, frame.guards, "pt.color"))
