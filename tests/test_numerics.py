@@ -10,7 +10,7 @@ from torch_restcv import numerics
 from torch_restcv.integrators.restir_pt.reservoir import PathReservoir, resample as pt_resample
 from torch_restcv.numerics import (F32_MAX, GuardStats, balance_heuristic, finite_or_zero, jacobian_valid, pack,
                                    positive_or_zero, safe_div, safe_normalize, saturate_f32, storage_dtype, unpack)
-from torch_restcv.reservoir import Reservoir, confidence, finalize_gris, finalize_ris, resample, update
+from torch_restcv.reservoir import Reservoir, finalize_gris, finalize_ris, resample, update
 from torch_restcv.scene.builtin import cornell_box_dict
 from torch_restcv.shift import PathSample
 
@@ -132,11 +132,6 @@ def test_w_sum_overflow_is_saturated_not_inf():
     tot, _, _ = pt_resample(torch.rand(2), [torch.full((2,), 2e38)] * 3, [PathSample.empty(2, "cpu")] * 3,
                             [torch.ones(2, 3)] * 3, g)
     assert torch.isfinite(tot).all() and g.as_dict()["restir_pt.w_sum_overflow"] == 2
-
-
-def test_confidence_of_empty_neighbours():
-    M = torch.tensor([5.0, 5.0, 5.0, 5.0])
-    assert confidence(M, torch.tensor([1.0, 0.0, NAN, 1.0]), torch.tensor([1.0, 1.0, 1.0, 0.0])).tolist() == [5, 0, 0, 0]
 
 
 # ---- debug mode -----------------------------------------------------------------------------------

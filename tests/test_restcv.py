@@ -136,3 +136,40 @@ def test_const_ratio_biased_with_update_rounds(boxes):
     z_all, zb = z_scores(frames, box.reference(box.scene.camera))
     print(f"const_ratio U=5 four_connected diffuse: z_all={z_all:.2f} max|z_block|={float(zb.abs().max()):.2f}")
     assert abs(z_all) > 3.0 or float(zb.abs().max()) > 4.5
+
+
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di", "restir_pt", "restcv", "stcv"])
+def test_confidence_independent_of_samples(method):
+    """Confidence M is a function of geometry, candidate counts and the (independent) neighbour pattern,
+    never of sampled values: two boxes with the same geometry and seed, one with a black floor and
+    tall box (so that many reservoirs there and around hold no sample), give the same M at every pixel
+    and frame, moving camera included. The MIS weights (Talbot, pairwise) and the CV blend weights built
+    on M are a partition of unity for each fixed set of M's; an M that depends on sampled values (e.g.
+    counting only non-empty neighbours) correlates those weights with the estimates they weight, which
+    biases the next frames (torch_restcv/cv.py, "Unbiasedness")."""
+    import dataclasses
+
+    from torch_restcv.scene.builtin import cornell_box_dict
+
+    black = {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0] * 3}}}
+    dark = cornell_box_dict("diffuse", width=16, height=16)
+    dark["floor"]["bsdf"] = dark["tall_box"]["bsdf"] = black
+    scenes = [trc.scenes.cornell_box("diffuse", width=16, height=16), trc.load_scene(dark)]
+    cam = scenes[0].camera
+    moved = dataclasses.replace(cam, to_world=cam.to_world.clone())
+    moved.to_world[0, 3] += 0.05
+    Ms = []
+    for scene in scenes:
+        r = trc.Renderer(scene, trc.RenderConfig(method=method, max_depth=4, seed=5, aovs=[], pt_reuse={"radius": 6.0},
+                                                 di={"radius": 6.0}))
+        per_frame = []
+        for f in range(4):
+            if f == 2:
+                r.set_camera(moved)
+            r.render_frame()
+            st = r._pt_state if r._pt_state is not None else r._di_state
+            per_frame.append(st.reservoir.M.clone())
+        Ms.append(per_frame)
+    for f, (a, b) in enumerate(zip(*Ms)):
+        assert torch.equal(a, b), f"{method} frame {f}: M depends on sampled values at {int((a != b).sum())} pixels"
+    assert float(Ms[0][-1].max()) > 2.0   # reuse did merge neighbours and history

@@ -7,13 +7,31 @@ place that says what each mode does. The reuse passes (``integrators/restir_pt/t
 Unbiasedness (tested in ``tests/test_restcv.py``). Every per-pixel estimate F_i is a fixed-weight
 combination of unbiased estimates of the pixel integral I_i: the fresh F⁰, F_p + D̂_t (temporal) and
 r_ij F_j + D̂_ij (spatial), where D̂ are two-sample MIS difference estimators whose ω / ω̄ fallbacks
-keep each side a partition of unity. The weights (M's, k, N_v, r_ij) depend only on geometry and
-confidences, never on sampled values, so
+keep each side a partition of unity. The blend weights (M's, k, N_v, r_ij) depend only on geometry
+(the V-buffers, reprojection, rejection, albedos) and candidate counts, never on sampled values, so
+
 
 * ``decoupled``, ``restcv`` and ``stcv`` are unbiased;
 * ``const_ratio`` is unbiased for ``spatial_update_rounds = 1`` (r_ij ≡ 1 in both F_j and D̂_ij),
   and **biased** for U > 1: as in the release, the update rounds apply the albedo ratio to F_j
   while the stored differences D̂_ij were formed with r_ij = 1, so E[r F_j + D̂_ij] = I_i + (r - 1) I_j.
+
+Why M must not depend on sampled values. A weighted combination Σ_s w_s X_s of unbiased estimates
+X_s is unbiased when the weights are fixed numbers summing to 1; for random weights it needs
+E[w_s X_s] = E[w_s] I, i.e. weights independent of the estimates they weight. The same holds for
+the MIS weights of resampling (Talbot's m_k = M_k p̂_k / Σ_l M_l p̂_l, pairwise m̄_ij, m_j): they are a
+partition of unity for *any fixed* M's, and GRIS is unbiased conditionally on the M's only if the
+inputs' contribution weights stay unbiased given them. Counting a neighbour's M only when it holds
+a sample (p̂ > 0, W > 0; the former ``reservoir.confidence``) breaks this: with one neighbour k,
+M_p = 1 + [k non-empty], and given "k empty" pixel p's reuse lost technique k's share, so
+E[f W_p | k empty] = I - Δ, E[f W_p | k non-empty] = I + Δ' (P_e Δ = P_n Δ'). Next frame, Talbot
+with a static target gives the history the weight M_p / (M_p + M_c): 1/2 when empty, 2/3 when not,
+so the mean is I + P_e Δ (2/3 - 1/2) > 0, a brightening bias while M is below the history cap (the
+first frames, and dark or shadowed regions with many empty neighbours). The DI CV merge, which
+weights F_j by M_j, is biased the same way. So a merge adds every accepted neighbour's M, empty or
+not (M = M_i + Σ_j M_j over the neighbours that passed the V-buffer rejection), as ALGORITHM.md
+2.3 specifies; ``tests/test_restcv.py::test_confidence_independent_of_samples`` checks that M is
+the same for every seed.
 """
 from __future__ import annotations
 

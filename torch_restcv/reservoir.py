@@ -21,9 +21,9 @@ Guards (``ALGORITHM.md`` section 7, ``PathReservoir.slang`` / DI ``Reservoir.sla
   saturated at 3.4e38 (``numerics.saturate_f32``, counted as ``reservoir.w_sum_overflow`` where a
   ``guards`` is passed): a float32 sum of a few huge finite weights would become inf and zero W;
   the finalisers divide in float64 (W overflowing float32 is counted and zeroed by clean_weight);
-* :func:`confidence`: a reservoir that holds no sample (p̂ = 0 or W = 0) adds no confidence M when
-  merged; otherwise empty neighbours inflate M and the history they stand for (the darkening bias
-  of 1/M-normalised reuse).
+* confidence is never a guard: a merge adds the neighbour's whole M, empty or not, so that M stays
+  a function of geometry and candidate counts (``cv.py``, "Unbiasedness"; counting only non-empty
+  neighbours made M, and the next frame's MIS / CV weights, depend on sampled values: biased).
 
 Reduced-precision storage (``RenderConfig.precision``): :meth:`Reservoir.store` casts W, F and p̂
 (``numerics.pack``); indexing a stored reservoir returns float32 rows. y (light point: triangle
@@ -55,7 +55,7 @@ from .shift.sample import PathSample
 
 __all__ = [
     "Reservoir", "PathReservoir", "update", "merge", "resample", "resample_paths", "select_candidate", "finalize_ris",
-    "finalize_gris", "clean_weight", "add_finite", "select_rows", "confidence", "path_target",
+    "finalize_gris", "clean_weight", "add_finite", "select_rows", "path_target",
 ]
 
 #: Fields cast by :meth:`Reservoir.store` (reduced-precision storage across frames).
@@ -181,21 +181,6 @@ def clean_weight(w: torch.Tensor, guards: Optional[GuardStats] = None, site: str
     return torch.where(bad | (w < 0), torch.zeros_like(w), w)
 
 
-def confidence(M: torch.Tensor, p_hat: torch.Tensor, W: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """Confidence a merged reservoir contributes: ``M`` where it holds a sample (p̂ > 0, W > 0), else 0.
-
-    An empty neighbour (every candidate it saw had zero target, or its sample was rejected) has
-    learnt nothing usable; counting its M would let empty regions inflate the merged confidence,
-    and with it the weight of that history later (the darkening bias of 1/M normalisation). The MIS
-    weights still use the neighbour's true M, so this changes confidence only, never the estimate.
-    Shapes: (N,) -> (N,).
-    """
-    has = torch.isfinite(p_hat) & (p_hat > 0)
-    if W is not None:
-        has = has & torch.isfinite(W) & (W > 0)
-    return torch.where(has, M, torch.zeros_like(M))
-
-
 def add_finite(F: torch.Tensor, x: torch.Tensor, guards: Optional[GuardStats] = None,
                site: str = "reservoir.F") -> torch.Tensor:
     """``F + x`` per row, where the row of ``x`` (N, C) is finite; other rows keep ``F`` (release ``add``)."""
@@ -239,9 +224,9 @@ def merge(res: Reservoir, other: Reservoir, w: torch.Tensor, u: torch.Tensor, p_
     """Merge reservoir ``other`` into ``res`` as one candidate of resampling weight ``w``.
 
     ``w`` is the GRIS weight of ``other.y`` at the owner of ``res``, e.g. ``p̂_i(T y_j) J W_j m_j``.
-    The confidence ``other.M`` is added when ``add_M`` (spatial reuse passes
-    :func:`confidence` instead, so that empty neighbours add none). ``F`` is left to the caller
-    (its update is method specific, see :func:`add_finite`).
+    The confidence ``other.M`` is added when ``add_M``, whatever ``w`` is (an empty neighbour still
+    counts: M must not depend on sampled values). ``F`` is left to the caller (its update is method
+    specific, see :func:`add_finite`).
     """
     return update(res, other.y, w, u, p_hat=p_hat, M=other.M if add_M else 0.0, guards=guards)
 

@@ -45,7 +45,8 @@ Where we differ from the release (``ALGORITHM.md`` 0: "where the release is bias
   1); the geometry is static, so the current BVH is exact for the previous frame;
 * reprojection takes the pixel containing the reprojected hit (no U[0,1)^2 jitter), so a static
   camera reuses exactly its own pixel;
-* spatial reuse sums the confidences (M = M_i + Σ_j M_j); the next temporal cap bounds it;
+* spatial reuse sums the confidences of all accepted neighbours (M = M_i + Σ_j M_j, empty ones
+  included, so that M depends on geometry only); the next temporal cap bounds it;
 * the CV coefficient is the paper's (ρ / ρ̂) B̂_d (diffuse lobe only, eq. 12), not the release's ρ
   times the full lerp; ρ = ``bsdf.albedo(wo)``, and CV is off (coefficient 0) on delta-only BSDFs.
 
@@ -89,7 +90,7 @@ import torch
 from ..accel import Hit, offset_ray_origin
 from ..cv import center_weight_closed_form
 from ..numerics import GuardStats, finite_or_zero, safe_div
-from ..reservoir import Reservoir, confidence, finalize_gris, finalize_ris, resample, update
+from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
@@ -443,8 +444,8 @@ class ReSTIRDI(Integrator):
             mbar = pairwise_canonical_weight(Mi[idx], pi[idx], Rj.M, q, N)
             m_j = pairwise_neighbor_weight(Rj.M, Rj.p_hat, Mi[idx], h, N)
             sub = out[idx]
-            sub = update(sub, Rj.y, h * Wj * m_j, u_sel[k, idx], p_hat=h, M=confidence(Rj.M, Rj.p_hat, Wj),
-                         guards=guards)   # guard: empty neighbours add no confidence
+            # Confidence M_j counts whether or not the neighbour holds a sample (M is never sample-dependent).
+            sub = update(sub, Rj.y, h * Wj * m_j, u_sel[k, idx], p_hat=h, M=Rj.M, guards=guards)
             out = out.scatter(idx, sub)
             mbar_sum[idx] += mbar
             n_valid[idx] += 1.0

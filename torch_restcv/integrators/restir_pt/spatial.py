@@ -32,7 +32,7 @@ import torch
 
 from ...cv import albedo_ratio
 from ...numerics import finite_or_zero, safe_div
-from ...reservoir import PathReservoir, confidence, path_target, resample_paths
+from ...reservoir import PathReservoir, path_target, resample_paths
 from ...sampling import Dim, Sampler, hash_uniform
 from ...sampling.rng import Stream
 from ...shift import PrimaryHits, shift_paths
@@ -111,7 +111,7 @@ def spatial_reuse(rp: ReusePass, res: PathReservoir, prim: PrimaryHits, round_in
         fs.append(f_j)
         mbar_sum[idx] += mbar
         n_valid[idx] += 1.0
-        M_new[idx] += confidence(Mj, ph_i[jj], res.W[jj])   # guard: empty neighbours add no confidence
+        M_new[idx] += Mj   # every accepted neighbour, empty or not: M never depends on sampled values
         if cv is not None:
             # ---- CV terms of the pair (i, j) ------------------------------------------------
             Wi, Wj = res.W[idx].unsqueeze(-1), res.W[jj].unsqueeze(-1)
