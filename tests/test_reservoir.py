@@ -7,7 +7,7 @@ import torch
 
 from torch_restcv import reservoir as rv
 from torch_restcv.integrators.screen import pairwise_canonical_weight, pairwise_neighbor_weight, talbot_weights
-from torch_restcv.reservoir import Reservoir, add_finite, finalize_gris, finalize_ris, merge, resample, update
+from torch_restcv.reservoir import Reservoir, finalize_gris, finalize_ris, merge, resample, update
 
 
 def _chi2_crit(dof: int, z: float = 4.0) -> float:
@@ -101,9 +101,8 @@ def test_merge_adds_confidence():
     b.M = torch.tensor([2.0, 5.0, 1.0])
     b.y["x"] = torch.tensor([7, 8, 9])
     m = merge(a, b, torch.tensor([1.0, 0.0, 2.0]), torch.full((3,), 0.5), p_hat=torch.ones(3))
+    # the zero-weight (empty) neighbour's M counts too: confidence never depends on sampled values
     assert m.M.tolist() == [2.0, 5.0, 1.0] and m.y["x"].tolist() == [7, -1, 9]
-    m2 = merge(a, b, torch.ones(3), torch.zeros(3), add_M=False)
-    assert m2.M.tolist() == [0.0, 0.0, 0.0]
 
 
 # ---- finalisation ------------------------------------------------------------------------------
@@ -121,11 +120,7 @@ def test_finalize_edge_cases():
     assert finalize_ris(r).W[0] == 0.0
 
 
-def test_add_finite_and_clean_weight():
-    F = torch.ones(3, 3)
-    x = torch.tensor([[1.0, 2.0, 3.0], [float("nan"), 0.0, 0.0], [float("inf"), 1.0, 1.0]])
-    out = add_finite(F, x)
-    assert out.tolist() == [[2.0, 3.0, 4.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0]]
+def test_clean_weight():
     assert rv.clean_weight(torch.tensor([-1.0, float("nan"), 2.0, float("-inf")])).tolist() == [0.0, 0.0, 2.0, 0.0]
 
 

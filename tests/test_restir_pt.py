@@ -217,3 +217,31 @@ def test_two_spatial_rounds_unbiased(boxes):
     box = _box(boxes, "diffuse")
     frames = run_frames(box, settings(spatial=True, spatial_rounds=2, radius=4.0), 96)
     assert_unbiased(frames, box.reference(box.scene.camera), "spatial 2 rounds")
+
+
+def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
+    """ReSTIR PT's passes call the pairwise / Talbot weights, neighbour pattern and rejection of
+    integrators/screen.py (the ones tests/test_reservoir.py and test_restir_di.py check), the same
+    objects ReSTIR DI uses."""
+    from torch_restcv.integrators import restir_di, screen
+    from torch_restcv.integrators.restir_pt import spatial, temporal
+
+    for mod, names in ((spatial, ("pairwise_canonical_weight", "pairwise_neighbor_weight", "similar", "spatial_neighbors")),
+                       (temporal, ("talbot_weights", "reproject", "similar")),
+                       (restir_di, ("pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "reproject",
+                                    "similar", "spatial_neighbors"))):
+        for name in names:
+            assert getattr(mod, name) is getattr(screen, name), (mod.__name__, name)
+    calls = []
+
+    def spy(*a, **kw):
+        calls.append(1)
+        return screen.pairwise_neighbor_weight(*a, **kw)
+
+    monkeypatch.setattr(spatial, "pairwise_neighbor_weight", spy)
+    box = _box(boxes, "diffuse")
+    o, d, hit = box.rays(box.scene.camera)
+    frame = FrameInputs(hit=hit, o=o, d=d, camera=box.scene.camera, prev_camera=None, prev_ctx=None,
+                        sampler=Sampler(1, 0), guards=GuardStats(), width=W, height=H)
+    ReSTIRPT(box.ctx, settings(spatial=True), DEPTH).render(frame, None)
+    assert len(calls) == 3   # one per neighbour slot

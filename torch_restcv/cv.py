@@ -81,20 +81,21 @@ class CVRules:
     track_variance: bool
 
 
+#: The switches of every mode (ALGORITHM.md 3, table of modes), in CVRules' field order:
+#: output_F, resample, decoupled, control, ratio_round0, ratio_update, center_k, track_variance.
+_MODE_RULES = {
+    CVMode.DISABLE: CVRules(False, True, False, False, False, False, False, False),
+    CVMode.DECOUPLED: CVRules(True, True, True, False, False, False, False, False),
+    CVMode.RESTCV: CVRules(True, True, False, True, True, True, True, True),
+    CVMode.CONST_RATIO: CVRules(True, True, False, True, False, True, True, True),
+    CVMode.STCV: CVRules(True, False, False, True, True, True, False, True),
+}
+
+
 def cv_rules(mode: CVMode | str) -> CVRules:
-    """The switches of ``mode`` (ALGORITHM.md 3, table of modes). The only function that branches on a mode."""
-    mode = CVMode(mode)
-    if mode is CVMode.DISABLE:
-        return CVRules(False, True, False, False, False, False, False, False)
-    if mode is CVMode.DECOUPLED:
-        return CVRules(True, True, True, False, False, False, False, False)
-    if mode is CVMode.RESTCV:
-        return CVRules(True, True, False, True, True, True, True, True)
-    if mode is CVMode.CONST_RATIO:
-        return CVRules(True, True, False, True, False, True, True, True)
-    if mode is CVMode.STCV:
-        return CVRules(True, False, False, True, True, True, False, True)
-    raise ValueError(f"unknown CV mode {mode!r}")
+    """The switches of ``mode``: the only place that says what a mode does (a ValueError names an
+    unknown mode)."""
+    return _MODE_RULES[CVMode(mode)]
 
 
 def center_weight_closed_form(n_hat: float) -> tuple[float, float]:

@@ -15,8 +15,10 @@ Guards (``ALGORITHM.md`` section 7, ``PathReservoir.slang`` / DI ``Reservoir.sla
 * a candidate with w NaN, inf, <= 0 is not added and never selected (``add`` / ``merge*``);
 * ``finalize_ris``: p̂ = 0 or M = 0 -> W = 0; ``finalize_gris``: p̂ = 0 -> W = 0;
 * W negative or non-finite -> 0 (``Reservoir.unpack``, temporal and spatial passes);
-* F is only increased by finite values (``add``, ``mergeWithResamplingMIS``);
-* pairwise MIS: a zero denominator gives weight 0 (the canonical weight is 1 when q = 0);
+* F is only increased by finite values (``add``, ``mergeWithResamplingMIS``): the CV passes drop a
+  non-finite term (``restir_pt.temporal`` / ``spatial``, ``restir_di``);
+* pairwise MIS (``integrators.screen``): a zero denominator gives weight 0 (the canonical weight is
+  1 when q = 0);
 * ``w_sum`` is accumulated in float64 (:func:`update`, :func:`resample`) and stored as float32
   saturated at 3.4e38 (``numerics.saturate_f32``, counted as ``reservoir.w_sum_overflow`` where a
   ``guards`` is passed): a float32 sum of a few huge finite weights would become inf and zero W;
@@ -55,7 +57,7 @@ from .shift.sample import PathSample
 
 __all__ = [
     "Reservoir", "PathReservoir", "update", "merge", "resample", "resample_paths", "select_candidate", "finalize_ris",
-    "finalize_gris", "clean_weight", "add_finite", "select_rows", "path_target",
+    "finalize_gris", "clean_weight", "select_rows", "path_target",
 ]
 
 #: Fields cast by :meth:`Reservoir.store` (reduced-precision storage across frames).
@@ -181,15 +183,6 @@ def clean_weight(w: torch.Tensor, guards: Optional[GuardStats] = None, site: str
     return torch.where(bad | (w < 0), torch.zeros_like(w), w)
 
 
-def add_finite(F: torch.Tensor, x: torch.Tensor, guards: Optional[GuardStats] = None,
-               site: str = "reservoir.F") -> torch.Tensor:
-    """``F + x`` per row, where the row of ``x`` (N, C) is finite; other rows keep ``F`` (release ``add``)."""
-    ok = torch.isfinite(x).all(-1, keepdim=True) if x.dim() > 1 else torch.isfinite(x)
-    if guards is not None and guards.count:
-        guards.add(site, (~ok).sum())
-    return torch.where(ok, F + torch.where(ok, x, torch.zeros_like(x)), F)
-
-
 # ---- RIS ---------------------------------------------------------------------------------------
 def update(res: Reservoir, y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,
            M=1.0, guards: Optional[GuardStats] = None) -> Reservoir:
@@ -220,15 +213,15 @@ def update(res: Reservoir, y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: 
 
 
 def merge(res: Reservoir, other: Reservoir, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,
-          add_M: bool = True, guards: Optional[GuardStats] = None) -> Reservoir:
+          guards: Optional[GuardStats] = None) -> Reservoir:
     """Merge reservoir ``other`` into ``res`` as one candidate of resampling weight ``w``.
 
     ``w`` is the GRIS weight of ``other.y`` at the owner of ``res``, e.g. ``p̂_i(T y_j) J W_j m_j``.
-    The confidence ``other.M`` is added when ``add_M``, whatever ``w`` is (an empty neighbour still
-    counts: M must not depend on sampled values). ``F`` is left to the caller (its update is method
-    specific, see :func:`add_finite`).
+    The confidence ``other.M`` is added whatever ``w`` is (an empty neighbour still counts: M must
+    not depend on sampled values). ``F`` is left to the caller (its update is method
+    specific).
     """
-    return update(res, other.y, w, u, p_hat=p_hat, M=other.M if add_M else 0.0, guards=guards)
+    return update(res, other.y, w, u, p_hat=p_hat, M=other.M, guards=guards)
 
 
 def resample(y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,

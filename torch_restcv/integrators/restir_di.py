@@ -90,7 +90,7 @@ import torch
 from ..accel import Hit, offset_ray_origin
 from ..cv import center_weight_closed_form
 from ..numerics import GuardStats, finite_or_zero, safe_div
-from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update
+from ..reservoir import Reservoir, finalize_gris, finalize_ris, merge, resample, update
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
@@ -444,8 +444,8 @@ class ReSTIRDI(Integrator):
             mbar = pairwise_canonical_weight(Mi[idx], pi[idx], Rj.M, q, N)
             m_j = pairwise_neighbor_weight(Rj.M, Rj.p_hat, Mi[idx], h, N)
             sub = out[idx]
-            # Confidence M_j counts whether or not the neighbour holds a sample (M is never sample-dependent).
-            sub = update(sub, Rj.y, h * Wj * m_j, u_sel[k, idx], p_hat=h, M=Rj.M, guards=guards)
+            # M_j is added whether or not the neighbour holds a sample (M is never sample-dependent).
+            sub = merge(sub, Rj, h * Wj * m_j, u_sel[k, idx], p_hat=h, guards=guards)
             out = out.scatter(idx, sub)
             mbar_sum[idx] += mbar
             n_valid[idx] += 1.0
