@@ -214,3 +214,46 @@ def test_ris_unbiased_1d(batched):
     assert abs(mean - exact) < 3 * se, (mean, exact, se)
     # and RIS with this target has a lower variance than plain uniform sampling
     assert float(est.var()) < float(f(x[:, 0]).var())
+
+
+def test_sample_dependent_confidence_biases_the_next_frame():
+    """Why M must not depend on sampled values (torch_restcv/cv.py, "Unbiasedness"), with the shared helpers.
+
+    Pixel p and one neighbour k share f(x) = (1 + 4x) [x < 0.3] on [0, 1] (∫f = 0.48, identity shift).
+    Frame 0: one uniform candidate each, pairwise spatial reuse at p. Frame 1: a fresh candidate and
+    p's reservoir, Talbot temporal reuse. With M_p = 1 + M_k (fixed) frame 1 is unbiased; with M_k
+    counted only where k holds a sample, the history weight M_p / (M_p + 1) is larger exactly when p's
+    estimate is high, and frame 1 is biased by P_empty Δ (2/3 - 1/2) = 0.7 * 0.12 / 6 = 0.014.
+    """
+    from torch_restcv.integrators.screen import pairwise_canonical_weight, pairwise_neighbor_weight, talbot_weights
+
+    g = torch.Generator().manual_seed(11)
+    S = 1 << 18
+
+    def f(x):
+        return torch.where(x < 0.3, 1.0 + 4.0 * x, torch.zeros_like(x))
+
+    def resample2(x0, w0, x1, w1):
+        """Pick x0 or x1 by weight, W = Σw / f(y) (the GRIS step of both passes)."""
+        idx, w_sum = rv.select_candidate(torch.stack([w0, w1], 1), torch.rand(S, generator=g))
+        y = torch.where(idx == 0, x0, x1)
+        return y, torch.where(f(y) > 0, w_sum.float() / f(y).clamp_min(1e-30), torch.zeros(S))
+
+    one = torch.ones(S)
+    means = {}
+    for rule in ("fixed", "sample_dependent"):
+        xp, xk, xc = (torch.rand(S, generator=g) for _ in range(3))
+        W0 = (f(xp) > 0).float(), (f(xk) > 0).float()   # one-candidate RIS from U[0, 1]: W = 1 where p̂ > 0
+        mbar = pairwise_canonical_weight(one, f(xp), one, f(xp), 1.0)
+        m_k = pairwise_neighbor_weight(one, f(xk), one, f(xk), 1.0)
+        y, W = resample2(xp, f(xp) * W0[0] * (1 + mbar), xk, f(xk) * W0[1] * m_k)
+        W = W / 2.0                                                      # N_v + 1
+        M_p = 1.0 + (one if rule == "fixed" else W0[1])
+        m_c = talbot_weights(torch.stack([f(xc), M_p * f(xc)], -1))[:, 0]
+        m_p = talbot_weights(torch.stack([M_p * f(y), f(y)], -1))[:, 0]
+        z, W1 = resample2(xc, f(xc) * (f(xc) > 0).float() * m_c, y, f(y) * W * m_p)
+        est = (f(z) * W1).double()
+        means[rule] = (float(est.mean()), float(est.std()) / S ** 0.5)
+    (m_fixed, se_fixed), (m_dep, se_dep) = means["fixed"], means["sample_dependent"]
+    assert abs(m_fixed - 0.48) < 4 * se_fixed, means
+    assert abs(m_dep - 0.48 - 0.014) < 4 * se_dep + 1e-3 and (m_dep - 0.48) > 6 * se_dep, means

@@ -245,3 +245,19 @@ def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
                         sampler=Sampler(1, 0), guards=GuardStats(), width=W, height=H)
     ReSTIRPT(box.ctx, settings(spatial=True), DEPTH).render(frame, None)
     assert len(calls) == 3   # one per neighbour slot
+
+
+def test_method_registry():
+    """Every method has one registered integrator; V-buffer methods refuse spp > 1; names are unique."""
+    from torch_restcv.integrators import INTEGRATORS, register_integrator
+    from torch_restcv.integrators.restir_di import ReSTIRDI
+
+    assert set(INTEGRATORS) == set(trc.METHODS)
+    assert INTEGRATORS["restcv"] is ReSTIRPT and INTEGRATORS["restcv_di"] is ReSTIRDI
+    scene = trc.scenes.cornell_box(width=8, height=8)
+    r = trc.Renderer(scene, trc.RenderConfig(method="stcv", max_depth=3))
+    assert isinstance(r.integrator, ReSTIRPT) and r.integrator.di is not None and r.integrator.di.cv
+    with pytest.raises(trc.ConfigError, match="spp"):
+        trc.Renderer(scene, trc.RenderConfig(method="restir_di", spp=2))
+    with pytest.raises(ValueError, match="already registered"):
+        register_integrator("restir_pt")(ReSTIRDI)

@@ -151,6 +151,8 @@ class ReSTIRDI(Integrator):
         max_depth: Mitsuba's max_depth; 0 black, 1 emission only, anything else direct light.
     """
 
+    stage = "di"
+
     def __init__(self, ctx, settings: Any = None, control_variate: bool = False, max_depth: int = 2):
         self.ctx = ctx
         self.opt = settings if settings is not None else DIDefaults()
@@ -163,8 +165,6 @@ class ReSTIRDI(Integrator):
         c = self.opt.center_weight
         # Centre weight of the spatial CV merge: supplement eq. (7) with N = 0.8 x neighbours.
         self.c = float(c) if c is not None else center_weight_closed_form(max(float(self.opt.neighbors) * 0.8, 0.0))[0]
-
-    stage = "di"
 
     @classmethod
     def from_config(cls, method, ctx, cfg, max_depth):
