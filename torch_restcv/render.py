@@ -16,7 +16,6 @@ import torch
 
 from .accel import EmbreeIntersector
 from .config import RenderConfig
-from .errors import ConfigError
 from .integrators import INTEGRATORS, FrameInputs, PathTracer, RenderContext, SceneGeometry, create_integrator
 from .integrators.pt import sample_chunks
 from .materials import MaterialTable
@@ -155,12 +154,16 @@ class Renderer:
 
     @property
     def _pt_state(self):
+        """ReSTIR PT's state when it holds path reservoirs, else None."""
         st = self.state if self._pt is not None else None
         return st if st is not None and st.reservoir is not None else None
 
     @property
     def _di_state(self):
-        return self.state.di if self._pt is not None and self.state is not None else (self.state if self._di is not None else None)
+        """ReSTIR DI's state: the method's, or the one kept beside ReSTIR PT's."""
+        if self._pt is not None:
+            return self.state.di if self.state is not None else None
+        return self.state if self._di is not None else None
 
     def set_camera(self, camera: Camera) -> None:
         """Use ``camera`` from the next frame on (the previous one is kept for motion vectors)."""
