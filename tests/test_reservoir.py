@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from torch_restcv import reservoir as rv
-from torch_restcv.reservoir import (Reservoir, add_finite, finalize_gris, finalize_ris, merge, pairwise_canonical_weight,
-                                    pairwise_neighbor_weight, resample, talbot_weights, update)
+from torch_restcv.integrators.screen import pairwise_canonical_weight, pairwise_neighbor_weight, talbot_weights
+from torch_restcv.reservoir import Reservoir, finalize_gris, finalize_ris, merge, resample, update
 
 
 def _chi2_crit(dof: int, z: float = 4.0) -> float:
@@ -101,9 +101,8 @@ def test_merge_adds_confidence():
     b.M = torch.tensor([2.0, 5.0, 1.0])
     b.y["x"] = torch.tensor([7, 8, 9])
     m = merge(a, b, torch.tensor([1.0, 0.0, 2.0]), torch.full((3,), 0.5), p_hat=torch.ones(3))
+    # the zero-weight (empty) neighbour's M counts too: confidence never depends on sampled values
     assert m.M.tolist() == [2.0, 5.0, 1.0] and m.y["x"].tolist() == [7, -1, 9]
-    m2 = merge(a, b, torch.ones(3), torch.zeros(3), add_M=False)
-    assert m2.M.tolist() == [0.0, 0.0, 0.0]
 
 
 # ---- finalisation ------------------------------------------------------------------------------
@@ -121,11 +120,7 @@ def test_finalize_edge_cases():
     assert finalize_ris(r).W[0] == 0.0
 
 
-def test_add_finite_and_clean_weight():
-    F = torch.ones(3, 3)
-    x = torch.tensor([[1.0, 2.0, 3.0], [float("nan"), 0.0, 0.0], [float("inf"), 1.0, 1.0]])
-    out = add_finite(F, x)
-    assert out.tolist() == [[2.0, 3.0, 4.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0]]
+def test_clean_weight():
     assert rv.clean_weight(torch.tensor([-1.0, float("nan"), 2.0, float("-inf")])).tolist() == [0.0, 0.0, 2.0, 0.0]
 
 
@@ -154,10 +149,42 @@ def test_pairwise_weights_sum_to_one():
     assert math.isclose(m1.item(), 0.5 / 1.5, rel_tol=1e-6)
 
 
+def test_pairwise_weights_partition_of_unity_with_shifts():
+    """Shifted pairs (ReSTIR PT): evaluate every technique at one x in the canonical domain.
+
+    Neighbour j's sample is y_j = T_{i->j} x with J_{j->i} = 1 / J_{i->j}; its target there is
+    p̂_j(y_j), and q_ij = p̂_j(T_{i->j} x) J_{i->j}. For random M's, targets and Jacobians (some
+    shifts failing) the N + 1 weights (1 + Σ m̄_ij) / (N + 1) and m_j / (N + 1) sum to 1.
+    """
+    g = torch.Generator().manual_seed(7)
+    for N in (1, 3, 4):
+        S = 2000
+        M_c = torch.rand(S, generator=g) * 20 + 0.5
+        M_j = torch.rand(N, S, generator=g) * 20 + 0.5
+        p_c = torch.rand(S, generator=g) + 0.01                 # p̂_i(x) > 0: x is in the canonical support
+        p_j = torch.rand(N, S, generator=g)                     # p̂_j(T_{i->j} x)
+        jac_ij = torch.exp(torch.randn(N, S, generator=g))      # J_{i->j}
+        valid = torch.rand(N, S, generator=g) > 0.2             # shift j -> i of y_j succeeds (and back)
+        p_j = torch.where(valid, p_j, torch.zeros_like(p_j))    # a failed shift: q_ij = 0
+        mbar = torch.stack([pairwise_canonical_weight(M_c, p_c, M_j[k], p_j[k] * jac_ij[k], N) for k in range(N)])
+        m = torch.stack([pairwise_neighbor_weight(M_j[k], p_j[k], M_c, p_c, N, jac=1.0 / jac_ij[k], valid=valid[k])
+                         for k in range(N)])
+        total = (1.0 + mbar.sum(0)) / (N + 1) + m.sum(0) / (N + 1)
+        torch.testing.assert_close(total, torch.ones(S), atol=1e-5, rtol=0)
+        assert torch.all(m[~valid] == 0) and torch.all(mbar[~valid] == 1)
+    # closed form: N = 1, M = 1, p̂_i = 1, p̂_j = 2, J_{i->j} = 0.5: m̄ = 1 / (2 * 0.5 + 1) = 1/2, m_j = 1/2
+    one = torch.ones(1)
+    assert math.isclose(pairwise_canonical_weight(one, one, one, torch.tensor([2.0 * 0.5]), 1).item(), 0.5)
+    assert math.isclose(pairwise_neighbor_weight(one, torch.tensor([2.0]), one, one, 1, jac=torch.tensor([2.0])).item(), 0.5)
+
+
 def test_talbot_weights():
     Mp = torch.tensor([[1.0, 3.0], [0.0, 0.0], [float("nan"), 2.0], [2.0, -1.0]])
     w = talbot_weights(Mp)
     assert w.tolist() == [[0.25, 0.75], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0]]
+    g = torch.Generator().manual_seed(2)
+    Mp = torch.rand(500, 3, generator=g) * torch.tensor([1.0, 20.0, 0.0])   # a technique that cannot produce x
+    torch.testing.assert_close(talbot_weights(Mp).sum(-1), torch.ones(500))
 
 
 # ---- unbiasedness of RIS -----------------------------------------------------------------------
@@ -187,3 +214,46 @@ def test_ris_unbiased_1d(batched):
     assert abs(mean - exact) < 3 * se, (mean, exact, se)
     # and RIS with this target has a lower variance than plain uniform sampling
     assert float(est.var()) < float(f(x[:, 0]).var())
+
+
+def test_sample_dependent_confidence_biases_the_next_frame():
+    """Why M must not depend on sampled values (torch_restcv/cv.py, "Unbiasedness"), with the shared helpers.
+
+    Pixel p and one neighbour k share f(x) = (1 + 4x) [x < 0.3] on [0, 1] (∫f = 0.48, identity shift).
+    Frame 0: one uniform candidate each, pairwise spatial reuse at p. Frame 1: a fresh candidate and
+    p's reservoir, Talbot temporal reuse. With M_p = 1 + M_k (fixed) frame 1 is unbiased; with M_k
+    counted only where k holds a sample, the history weight M_p / (M_p + 1) is larger exactly when p's
+    estimate is high, and frame 1 is biased by P_empty Δ (2/3 - 1/2) = 0.7 * 0.12 / 6 = 0.014.
+    """
+    from torch_restcv.integrators.screen import pairwise_canonical_weight, pairwise_neighbor_weight, talbot_weights
+
+    g = torch.Generator().manual_seed(11)
+    S = 1 << 18
+
+    def f(x):
+        return torch.where(x < 0.3, 1.0 + 4.0 * x, torch.zeros_like(x))
+
+    def resample2(x0, w0, x1, w1):
+        """Pick x0 or x1 by weight, W = Σw / f(y) (the GRIS step of both passes)."""
+        idx, w_sum = rv.select_candidate(torch.stack([w0, w1], 1), torch.rand(S, generator=g))
+        y = torch.where(idx == 0, x0, x1)
+        return y, torch.where(f(y) > 0, w_sum.float() / f(y).clamp_min(1e-30), torch.zeros(S))
+
+    one = torch.ones(S)
+    means = {}
+    for rule in ("fixed", "sample_dependent"):
+        xp, xk, xc = (torch.rand(S, generator=g) for _ in range(3))
+        W0 = (f(xp) > 0).float(), (f(xk) > 0).float()   # one-candidate RIS from U[0, 1]: W = 1 where p̂ > 0
+        mbar = pairwise_canonical_weight(one, f(xp), one, f(xp), 1.0)
+        m_k = pairwise_neighbor_weight(one, f(xk), one, f(xk), 1.0)
+        y, W = resample2(xp, f(xp) * W0[0] * (1 + mbar), xk, f(xk) * W0[1] * m_k)
+        W = W / 2.0                                                      # N_v + 1
+        M_p = 1.0 + (one if rule == "fixed" else W0[1])
+        m_c = talbot_weights(torch.stack([f(xc), M_p * f(xc)], -1))[:, 0]
+        m_p = talbot_weights(torch.stack([M_p * f(y), f(y)], -1))[:, 0]
+        z, W1 = resample2(xc, f(xc) * (f(xc) > 0).float() * m_c, y, f(y) * W * m_p)
+        est = (f(z) * W1).double()
+        means[rule] = (float(est.mean()), float(est.std()) / S ** 0.5)
+    (m_fixed, se_fixed), (m_dep, se_dep) = means["fixed"], means["sample_dependent"]
+    assert abs(m_fixed - 0.48) < 4 * se_fixed, means
+    assert abs(m_dep - 0.48 - 0.014) < 4 * se_dep + 1e-3 and (m_dep - 0.48) > 6 * se_dep, means

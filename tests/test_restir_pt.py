@@ -11,6 +11,7 @@ import torch
 from conftest import reference
 
 import torch_restcv as trc
+from torch_restcv.integrators import FrameInputs
 from torch_restcv.integrators.restir_pt import ReSTIRPT, generate_candidates, primary_hits
 from torch_restcv.numerics import GuardStats
 from torch_restcv.sampling import Sampler
@@ -93,8 +94,11 @@ def run_frames(box, s, n, seq_len=1, cameras=None):
         state = None
         for t in range(seq_len):
             o, d, hit = rays[t]
-            col, state, _ = pt.render(hit, o, d, cams[t], state, Sampler(11, 1000 * i + t), GuardStats(), W, H)
-        out.append(col)
+            frame = FrameInputs(hit=hit, o=o, d=d, camera=cams[t], prev_camera=cams[t - 1] if t else None, prev_ctx=None,
+                                sampler=Sampler(11, 1000 * i + t), guards=GuardStats(), width=W, height=H)
+            res = pt.render(frame, state)
+            state = res.state
+        out.append(res.color)
     return torch.stack(out)
 
 
@@ -213,3 +217,47 @@ def test_two_spatial_rounds_unbiased(boxes):
     box = _box(boxes, "diffuse")
     frames = run_frames(box, settings(spatial=True, spatial_rounds=2, radius=4.0), 96)
     assert_unbiased(frames, box.reference(box.scene.camera), "spatial 2 rounds")
+
+
+def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
+    """ReSTIR PT's passes call the pairwise / Talbot weights, neighbour pattern and rejection of
+    integrators/screen.py (the ones tests/test_reservoir.py and test_restir_di.py check), the same
+    objects ReSTIR DI uses."""
+    from torch_restcv.integrators import restir_di, screen
+    from torch_restcv.integrators.restir_pt import spatial, temporal
+
+    for mod, names in ((spatial, ("pairwise_canonical_weight", "pairwise_neighbor_weight", "similar", "spatial_neighbors")),
+                       (temporal, ("talbot_weights", "reproject", "similar")),
+                       (restir_di, ("pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "reproject",
+                                    "similar", "spatial_neighbors"))):
+        for name in names:
+            assert getattr(mod, name) is getattr(screen, name), (mod.__name__, name)
+    calls = []
+
+    def spy(*a, **kw):
+        calls.append(1)
+        return screen.pairwise_neighbor_weight(*a, **kw)
+
+    monkeypatch.setattr(spatial, "pairwise_neighbor_weight", spy)
+    box = _box(boxes, "diffuse")
+    o, d, hit = box.rays(box.scene.camera)
+    frame = FrameInputs(hit=hit, o=o, d=d, camera=box.scene.camera, prev_camera=None, prev_ctx=None,
+                        sampler=Sampler(1, 0), guards=GuardStats(), width=W, height=H)
+    ReSTIRPT(box.ctx, settings(spatial=True), DEPTH).render(frame, None)
+    assert len(calls) == 3   # one per neighbour slot
+
+
+def test_method_registry():
+    """Every method has one registered integrator; V-buffer methods refuse spp > 1; names are unique."""
+    from torch_restcv.integrators import INTEGRATORS, register_integrator
+    from torch_restcv.integrators.restir_di import ReSTIRDI
+
+    assert set(INTEGRATORS) == set(trc.METHODS)
+    assert INTEGRATORS["restcv"] is ReSTIRPT and INTEGRATORS["restcv_di"] is ReSTIRDI
+    scene = trc.scenes.cornell_box(width=8, height=8)
+    r = trc.Renderer(scene, trc.RenderConfig(method="stcv", max_depth=3))
+    assert isinstance(r.integrator, ReSTIRPT) and r.integrator.di is not None and r.integrator.di.cv
+    with pytest.raises(trc.ConfigError, match="spp"):
+        trc.Renderer(scene, trc.RenderConfig(method="restir_di", spp=2))
+    with pytest.raises(ValueError, match="already registered"):
+        register_integrator("restir_pt")(ReSTIRDI)

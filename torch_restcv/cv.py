@@ -7,13 +7,33 @@ place that says what each mode does. The reuse passes (``integrators/restir_pt/t
 Unbiasedness (tested in ``tests/test_restcv.py``). Every per-pixel estimate F_i is a fixed-weight
 combination of unbiased estimates of the pixel integral I_i: the fresh F⁰, F_p + D̂_t (temporal) and
 r_ij F_j + D̂_ij (spatial), where D̂ are two-sample MIS difference estimators whose ω / ω̄ fallbacks
-keep each side a partition of unity. The weights (M's, k, N_v, r_ij) depend only on geometry and
-confidences, never on sampled values, so
+keep each side a partition of unity. The blend weights (M's, k, N_v, r_ij) depend only on geometry
+(the V-buffers, reprojection, rejection, albedos) and candidate counts, never on sampled values, so
+
 
 * ``decoupled``, ``restcv`` and ``stcv`` are unbiased;
 * ``const_ratio`` is unbiased for ``spatial_update_rounds = 1`` (r_ij ≡ 1 in both F_j and D̂_ij),
   and **biased** for U > 1: as in the release, the update rounds apply the albedo ratio to F_j
   while the stored differences D̂_ij were formed with r_ij = 1, so E[r F_j + D̂_ij] = I_i + (r - 1) I_j.
+
+Why M must not depend on sampled values. A weighted combination Σ_s w_s X_s of unbiased estimates
+X_s is unbiased when the weights are fixed numbers summing to 1; for random weights it needs
+E[w_s X_s] = E[w_s] I, i.e. weights independent of the estimates they weight. The same holds for
+the MIS weights of resampling (Talbot's m_k = M_k p̂_k / Σ_l M_l p̂_l, pairwise m̄_ij, m_j): they are a
+partition of unity for *any fixed* M's, and GRIS is unbiased conditionally on the M's only if the
+inputs' contribution weights stay unbiased given them. Counting a neighbour's M only when it holds
+a sample (p̂ > 0, W > 0; the former ``reservoir.confidence``) breaks this: with one neighbour k,
+M_p = 1 + [k non-empty], and given "k empty" pixel p's reuse lost technique k's share, so
+E[f W_p | k empty] = I - Δ, E[f W_p | k non-empty] = I + Δ' (P_e Δ = P_n Δ'). Next frame, Talbot
+with a static target gives the history the weight M_p / (M_p + M_c): 1/2 when empty, 2/3 when not,
+so the mean is I + P_e Δ (2/3 - 1/2) > 0, a brightening bias while M is below the history cap (the
+first frames, and dark or shadowed regions with many empty neighbours). The DI CV merge, which
+weights F_j by M_j, is biased the same way. So a merge adds every accepted neighbour's M, empty or
+not (M = M_i + Σ_j M_j over the neighbours that passed the V-buffer rejection), as ALGORITHM.md
+2.3 specifies. ``tests/test_restcv.py::test_confidence_independent_of_samples`` checks that M does
+not change when the sampled values do (same geometry and seed, black materials);
+``tests/test_reservoir.py::test_sample_dependent_confidence_biases_the_next_frame`` measures the
+bias of the old rule on this two-pixel example (+0.014 on 0.48, as derived).
 """
 from __future__ import annotations
 
@@ -63,30 +83,34 @@ class CVRules:
     track_variance: bool
 
 
+#: The switches of every mode (ALGORITHM.md 3, table of modes), in CVRules' field order:
+#: output_F, resample, decoupled, control, ratio_round0, ratio_update, center_k, track_variance.
+_MODE_RULES = {
+    CVMode.DISABLE: CVRules(False, True, False, False, False, False, False, False),
+    CVMode.DECOUPLED: CVRules(True, True, True, False, False, False, False, False),
+    CVMode.RESTCV: CVRules(True, True, False, True, True, True, True, True),
+    CVMode.CONST_RATIO: CVRules(True, True, False, True, False, True, True, True),
+    CVMode.STCV: CVRules(True, False, False, True, True, True, False, True),
+}
+
+
 def cv_rules(mode: CVMode | str) -> CVRules:
-    """The switches of ``mode`` (ALGORITHM.md 3, table of modes). The only function that branches on a mode."""
-    mode = CVMode(mode)
-    if mode is CVMode.DISABLE:
-        return CVRules(False, True, False, False, False, False, False, False)
-    if mode is CVMode.DECOUPLED:
-        return CVRules(True, True, True, False, False, False, False, False)
-    if mode is CVMode.RESTCV:
-        return CVRules(True, True, False, True, True, True, True, True)
-    if mode is CVMode.CONST_RATIO:
-        return CVRules(True, True, False, True, False, True, True, True)
-    if mode is CVMode.STCV:
-        return CVRules(True, False, False, True, True, True, False, True)
-    raise ValueError(f"unknown CV mode {mode!r}")
+    """The switches of ``mode``: the only place that says what a mode does (a ValueError names an
+    unknown mode)."""
+    return _MODE_RULES[CVMode(mode)]
 
 
 def center_weight_closed_form(n_hat: float) -> tuple[float, float]:
     """Fixed point of the variance model, supplement eq. (7) and (8): (k, Var(F) / Var(D)).
 
-    ``n_hat`` is the effective neighbour count (0.8 x neighbours with feature rejection).
+    ``n_hat`` is the effective neighbour count (0.8 x neighbours with feature rejection). With no
+    neighbours (n_hat = 0) k = 1 and the variance ratio is unbounded (inf): nothing is averaged.
+    ReSTIR DI uses k with n_hat = 0.8 x ``di.neighbors``; ReSTIR PT runs the recursion of
+    :class:`CenterWeight`, whose fixed point this is.
     """
     s = math.sqrt(1.0 + 6.0 * n_hat + n_hat * n_hat)
     k = 0.5 * (s - n_hat + 1.0)
-    return k, k / n_hat
+    return k, (k / n_hat if n_hat > 0 else math.inf)
 
 
 class CenterWeight:
