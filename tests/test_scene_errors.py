@@ -48,12 +48,18 @@ def test_missing_mesh_file(tmp_path):
 
 def test_unknown_shape_type(tmp_path):
     expect(xml(tmp_path, '<shape type="teapot"/>'), r"broken\.xml", r'<shape type="teapot">', "teapot")
-    expect(xml(tmp_path, '<shape type="serialized"/>'), r"broken\.xml", "not supported")
+    expect(xml(tmp_path, '<shape type="cylinder"/>'), r"broken\.xml", "not supported")
+    expect(xml(tmp_path, '<shape type="serialized"/>'), r"broken\.xml", "missing 'filename'")
+    expect(xml(tmp_path, '<shape type="Rectangle"/>'), r"broken\.xml", r"did you mean 'rectangle'")
 
 
 def test_unknown_element_and_unsupported_objects(tmp_path):
     expect(xml(tmp_path, "<shapes/>"), r"broken\.xml", r"line 2", r"unknown element <shapes>")
-    expect(xml(tmp_path, '<medium type="homogeneous"/>'), r"broken\.xml", "<medium", "not supported")
+    # A medium is only an error where a shape uses one; an unused one is a warning naming it
+    expect(xml(tmp_path, '<medium type="homogeneous" id="fog"/>' + SHAPE.format('<ref name="interior" id="fog"/>')),
+           r"broken\.xml", r'<shape type="rectangle">', "interior", "not supported")
+    with pytest.warns(UserWarning, match=r'<medium type="homogeneous" id="fog">.*unused'):
+        load_scene(xml(tmp_path, '<medium type="homogeneous" id="fog"/>' + SHAPE.format("")))
     expect(xml(tmp_path, '<emitter type="envmap"><string name="filename" value="sky.exr"/></emitter>'),
            r"broken\.xml", r'<emitter type="envmap">', "not supported yet")
     expect(xml(tmp_path, '<emitter type="point"/>'), r"broken\.xml", r"point")
@@ -148,7 +154,7 @@ def test_bad_values(tmp_path):
 def test_bad_textures(tmp_path):
     body = SHAPE.format('<bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
                         '<string name="filename" value="{}"/></texture></bsdf>')
-    expect(xml(tmp_path, body.format("missing.png")), r"broken\.xml", r'<bsdf type="diffuse">', r"missing\.png")
+    expect(xml(tmp_path, body.format("missing.png")), r"broken\.xml", r'<texture type="bitmap"', r"missing\.png")
     OpenEXR = pytest.importorskip("OpenEXR")
     px = np.ones((2, 2, 3), np.float32)
     px[1, 1, 0] = np.inf

@@ -7,7 +7,8 @@ name) and the key path, what was expected and what arrived, e.g.::
 
 Accepted spectrum values: a float, a list of 3 floats, ``{"type": "rgb", "value": ...}``,
 ``{"type": "spectrum", "value": float}`` and, for ``reflectance`` / ``diffuse_reflectance`` /
-``specular_reflectance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}``.
+``specular_reflectance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}`` and
+``{"type": "checkerboard", "color0": ..., "color1": ..., "to_uv": ...}``.
 """
 from __future__ import annotations
 
@@ -146,12 +147,12 @@ def _spectrum(ctx: _Ctx, d: dict, key: str, default, nonneg: bool = False) -> Sp
     v = d.get(key, default)
     if isinstance(v, dict):
         t = v.get("type")
-        if t == "bitmap":
+        if t in ("bitmap", "checkerboard"):
             if key not in _TEXTURABLE:
                 raise ctx.error(key, "textures are only supported for " + ", ".join(_TEXTURABLE))
-            return _bitmap(ctx.child(key), v)
+            return _bitmap(ctx.child(key), v) if t == "bitmap" else _checkerboard(ctx.child(key), v)
         if t not in ("rgb", "spectrum") or "value" not in v:
-            raise ctx.expected(key, "a float, 3 floats, {'type': 'rgb', 'value': ...} or a bitmap", v)
+            raise ctx.expected(key, "a float, 3 floats, {'type': 'rgb', 'value': ...}, a bitmap or a checkerboard", v)
         v = v["value"]
     arr = np.asarray(v, dtype=object).ravel() if not _is_real(v) else np.asarray([v], dtype=object)
     if arr.size not in (1, 3) or not all(_is_real(x) for x in arr):
@@ -189,6 +190,25 @@ def _bitmap(ctx: _Ctx, v: dict) -> TextureSpec:
     d3 = np.repeat(d3, 3, axis=-1) if d3.shape[-1] == 1 else d3
     mean = float((d3 @ np.asarray([0.212671, 0.715160, 0.072169])).mean())
     return TextureSpec(d3, filt, wrap, mean, _to_uv(ctx, v.get("to_uv")))
+
+
+def _checkerboard(ctx: _Ctx, v: dict) -> TextureSpec:
+    """Mitsuba's ``checkerboard`` (``color0`` default 0.4, ``color1`` default 0.2, ``to_uv``).
+
+    Mitsuba returns ``color0`` where ``frac(u) > 1/2`` equals ``frac(v) > 1/2``, else ``color1``: that is
+    exactly a 2 x 2 texture ``[[color0, color1], [color1, color0]]`` with nearest filtering and repeat
+    wrapping (texel column ``floor(2u) mod 2``, row ``floor(2v) mod 2``; they differ only on the
+    measure-zero lines ``frac = 1/2``), so it runs through the bitmap lookup. Its ``mean`` is Mitsuba's:
+    the average of the two colours' channel means.
+    """
+    for k in v:
+        if k not in ("type", "color0", "color1", "to_uv", "id", "name"):
+            raise ctx.error(k, "unsupported checkerboard parameter (color0, color1, to_uv)")
+    c0 = np.asarray(_spectrum(ctx, v, "color0", 0.4))
+    c1 = np.asarray(_spectrum(ctx, v, "color1", 0.2))
+    data = np.stack([np.stack([c0, c1]), np.stack([c1, c0])])   # (2, 2, 3): rows v, columns u
+    mean = 0.5 * (float(c0.mean()) + float(c1.mean()))
+    return TextureSpec(data, "nearest", "repeat", mean, _to_uv(ctx, v.get("to_uv")))
 
 
 def _to_uv(ctx: _Ctx, m: Any) -> np.ndarray | None:

@@ -29,6 +29,7 @@ in front of it, as Mitsuba 2 did).
 from __future__ import annotations
 
 import copy
+import sys
 import warnings
 from pathlib import Path
 from typing import Any, Mapping
@@ -38,16 +39,19 @@ import torch
 
 from ..errors import SceneError
 from . import meshes as M
+from .mitsuba import Location
 from .scene import Camera, Scene
+from .serialized import read_serialized
+from .spectra import spectrum_value_to_rgb
 from .textures import resolve_bitmap
 
 __all__ = ["load_scene", "build_scene", "MESH_EXTENSIONS"]
 
 MESH_EXTENSIONS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 
-SHAPE_TYPES = {"ply", "obj", "sphere", "rectangle", "cube", "disk", "mesh"}
-_UNSUPPORTED_SHAPES = {"serialized", "cylinder", "instance", "shapegroup", "bsplinecurve", "linearcurve",
-                       "sdfgrid", "ellipsoids", "ellipsoidsmesh", "merge", "blender"}
+SHAPE_TYPES = {"ply", "obj", "serialized", "sphere", "rectangle", "cube", "disk", "mesh", "instance"}
+_UNSUPPORTED_SHAPES = {"cylinder", "bsplinecurve", "linearcurve", "sdfgrid", "ellipsoids", "ellipsoidsmesh",
+                       "merge", "blender"}
 BSDF_TYPES = {"diffuse", "roughdiffuse", "conductor", "roughconductor", "plastic", "roughplastic", "pplastic",
               "dielectric", "roughdielectric", "thindielectric", "twosided", "principled", "principledthin",
               "bumpmap", "normalmap", "blendbsdf", "mask", "null", "hair", "measured", "polarizer",
@@ -57,10 +61,20 @@ SENSOR_TYPES = {"perspective", "thinlens", "orthographic", "radiancemeter", "irr
 INTEGRATOR_TYPES = {"path", "volpath", "volpathmis", "direct", "aov", "ptracer", "prb", "prb_basic", "depth",
                     "direct_projective", "prb_projective", "moment", "stokes"}
 TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "volume", "rgb", "spectrum"}
+FILM_TYPES = {"hdrfilm", "specfilm"}
+SAMPLER_TYPES = {"independent", "stratified", "multijitter", "orthogonal", "ldsampler"}
+RFILTER_TYPES = {"box", "tent", "gaussian", "mitchell", "catmullrom", "lanczos"}
+#: participating media: an error only where a shape or the sensor uses one
+MEDIUM_TYPES = {"homogeneous", "heterogeneous", "isotropic", "hg", "rayleigh", "blendphase", "tabphase", "sggx",
+                "gridvolume", "constvolume"}
+_KNOWN_TYPES = (SHAPE_TYPES | _UNSUPPORTED_SHAPES | {"shapegroup"} | BSDF_TYPES | EMITTER_TYPES | SENSOR_TYPES
+                | INTEGRATOR_TYPES | TEXTURE_TYPES | FILM_TYPES | SAMPLER_TYPES | RFILTER_TYPES | MEDIUM_TYPES)
 _FOV_AXES = ("x", "y", "diagonal", "smaller", "larger")
 _SHAPE_KEYS = {
     "common": {"type", "id", "to_world", "flip_normals"},
     "ply": {"filename", "face_normals", "flip_tex_coords"},
+    "serialized": {"filename", "shape_index", "face_normals"},
+    "instance": set(),
     "obj": {"filename", "face_normals", "flip_tex_coords"},
     "sphere": {"center", "radius"},
     "rectangle": set(), "cube": set(), "disk": set(),
@@ -69,8 +83,62 @@ _SHAPE_KEYS = {
 DEFAULT_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}}
 
 
-def _warn(msg: str) -> None:
-    warnings.warn(msg, stacklevel=4)
+def _user_stacklevel() -> int:
+    """``stacklevel`` for ``warnings.warn`` that points at the first caller outside torch_restcv."""
+    pkg = str(Path(__file__).resolve().parents[1])
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_code.co_filename.startswith(pkg):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
+def _warn(msg: str, loc: Any = None) -> None:
+    """Warn about the user's input: at the file and line of ``loc`` (an XML ``Location``) when known,
+    else at the user's call into torch_restcv (never at a line of our own source)."""
+    file, line = getattr(loc, "file", None), getattr(loc, "line", None)
+    if file is not None and line is not None:
+        warnings.warn_explicit(msg, UserWarning, str(file), int(line), module="torch_restcv.scene")
+    else:
+        warnings.warn(msg, UserWarning, stacklevel=_user_stacklevel())
+
+
+def _did_you_mean(t: Any) -> str:
+    """Mitsuba's plugin names are case-sensitive (``Rectangle`` fails there too): suggest the spelling."""
+    if isinstance(t, str) and t not in _KNOWN_TYPES and t.lower() in _KNOWN_TYPES:
+        return f" (Mitsuba plugin names are lower case: did you mean {t.lower()!r}?)"
+    return ""
+
+
+def _supported_bsdfs() -> tuple[str, ...]:
+    from ..materials.parse import _TYPES  # the materials package is the one home of what it accepts
+
+    return tuple(_TYPES)
+
+
+def _bsdf_types_message() -> str:
+    ok = _supported_bsdfs()
+    missing = sorted(BSDF_TYPES - set(ok))
+    return f"supported: {', '.join(ok)}" + (f"; Mitsuba types not supported yet: {', '.join(missing)}" if missing else "")
+
+
+def _suffixed(loc: Any, suffix: str) -> Any:
+    """``loc + suffix``, keeping the file and line of an XML ``Location``."""
+    if hasattr(loc, "file"):
+        return Location(f"{loc}{suffix}", loc.file, loc.line)
+    return f"{loc}{suffix}"
+
+
+def _referenced_ids(obj: Any, out: set[str]) -> set[str]:
+    """Every id that a ``{"type": "ref"}`` anywhere under ``obj`` points to."""
+    if isinstance(obj, dict):
+        if obj.get("type") == "ref" and isinstance(obj.get("id"), str):
+            out.add(obj["id"])
+        for v in obj.values():
+            _referenced_ids(v, out)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            _referenced_ids(v, out)
+    return out
 
 
 def _matrix(value: Any, where: str, what: str = "to_world") -> np.ndarray:
@@ -93,11 +161,17 @@ def _matrix(value: Any, where: str, what: str = "to_world") -> np.ndarray:
     return m
 
 
-def _color(value: Any, where: str, what: str) -> np.ndarray:
-    """An (3,) float32 radiance from rgb / spectrum dicts, numbers or 3-sequences."""
+def _color(value: Any, where: str, what: str, emitter: bool = False) -> np.ndarray:
+    """An (3,) float32 colour from rgb / spectrum dicts, numbers or 3-sequences; a ``spectrum`` becomes
+    sRGB as Mitsuba's RGB variants convert it (``emitter``: as an emitted radiance; see ``spectra``)."""
     if isinstance(value, dict):
         t = value.get("type")
-        if t in ("rgb", "spectrum"):
+        if t == "spectrum":
+            try:
+                value = spectrum_value_to_rgb(value.get("value"), emitter=emitter)
+            except ValueError as e:
+                raise SceneError(f"{where}: {what}: {e}") from None
+        elif t == "rgb":
             value = value.get("value")
         else:
             raise SceneError(f"{where}: {what}: textured ({t!r}) values are not supported here, use an rgb")
@@ -134,10 +208,11 @@ class _Builder:
         t = obj.get("type", "?") if isinstance(obj, dict) else "?"
         return f"{self.source}: '{key}' (type {t!r})"
 
-    def warn_once(self, msg: str) -> None:
+    def warn_once(self, msg: str, loc: Any = None) -> None:
+        """Warn once per message, at ``loc`` (the element's location) when it is known."""
         if msg not in self.warned:
             self.warned.add(msg)
-            _warn(msg)
+            _warn(msg, loc)
 
     # -- references ----------------------------------------------------------------------------------
     def collect_ids(self, obj: Any) -> None:
@@ -160,26 +235,33 @@ class _Builder:
             obj = self.registry[rid]
         return obj, rid
 
-    def resolve_value(self, v: Any, where: str, stack: tuple = ()) -> Any:
-        """Deep copy of a BSDF parameter tree with refs resolved, spectra greyed and bitmaps decoded."""
+    def resolve_value(self, v: Any, where: str, stack: tuple = (), key: str = "") -> Any:
+        """Deep copy of a BSDF parameter tree with refs resolved, spectra turned into rgb (as Mitsuba's
+        RGB variants do: uniform -> grey, wavelength:value pairs -> integrated sRGB, clamped to [0, 1]
+        except for the conductors' ``eta`` / ``k``) and bitmaps decoded. ``key``: the parameter name."""
         if isinstance(v, dict):
             if v.get("type") == "ref":
                 target, rid = self.deref(v, where, stack)
-                return self.resolve_value(target, where, stack + (rid,))
+                return self.resolve_value(target, where, stack + (rid,), key)
             t = v.get("type")
+            loc = self.locs.get(id(v), where)
             if t == "spectrum":
-                val = v.get("value")
-                if not isinstance(val, (int, float)):
-                    raise SceneError(f"{where}: only constant spectra ({{'type': 'spectrum', 'value': x}}) are "
-                                     f"supported, got {val!r}")
-                return {"type": "rgb", "value": [float(val)] * 3}
+                try:
+                    rgb = spectrum_value_to_rgb(v.get("value"), bounded=key not in ("eta", "k"))
+                except ValueError as e:
+                    raise SceneError(f"{loc}: '{key}': {e}") from None
+                return {"type": "rgb", "value": rgb}
             if t == "rgb":
-                return {"type": "rgb", "value": _color(v, where, "rgb").astype(float).tolist()}
+                return {"type": "rgb", "value": _color(v, loc, "rgb").astype(float).tolist()}
             if t == "bitmap":
-                return resolve_bitmap(v, where, self.tex_cache)
-            return {k: self.resolve_value(x, where, stack) for k, x in v.items() if k != "id"}
+                return resolve_bitmap(v, loc, self.tex_cache)
+            if t in MEDIUM_TYPES or t == "volume":
+                raise SceneError(f"{loc}: '{key}': participating media / volumes ({t!r}) are not supported")
+            if t == "mesh_attribute":
+                raise SceneError(f"{loc}: '{key}': 'mesh_attribute' textures are not supported (use a bitmap)")
+            return {k: self.resolve_value(x, where, stack, k) for k, x in v.items() if k != "id"}
         if isinstance(v, (list, tuple)):
-            return [self.resolve_value(x, where, stack) for x in v]
+            return [self.resolve_value(x, where, stack, key) for x in v]
         return copy.deepcopy(v)
 
     # -- materials -----------------------------------------------------------------------------------
@@ -190,6 +272,9 @@ class _Builder:
             obj, rid = self.deref(bsdf, where)
             if not isinstance(obj, dict) or obj.get("type") not in BSDF_TYPES:
                 raise SceneError(f"{where}: expected a BSDF, got type {obj.get('type') if isinstance(obj, dict) else obj!r}")
+            if obj["type"] not in _supported_bsdfs():
+                raise SceneError(f"{self.locs.get(id(obj), where)}: BSDF type {obj['type']!r} is not supported "
+                                 f"({_bsdf_types_message()})")
             key = rid if rid is not None else (obj.get("id") or id(obj))
             name = rid or obj.get("id") or f"{shape_key}.bsdf"
         if key not in self.material_index:
@@ -217,9 +302,12 @@ class _Builder:
                         raise SceneError(f"{where}: a shape can have only one emitter ('{k}' is a second one)")
                     emitter = target
                 elif k.startswith("bsdf") or "bsdf" in str(target.get("id", "")).lower():
-                    raise SceneError(f"{where}: '{k}': unknown BSDF type {tt!r} (Mitsuba BSDF types: {sorted(BSDF_TYPES)})")
+                    raise SceneError(f"{where}: '{k}': unknown BSDF type {tt!r}{_did_you_mean(tt)} "
+                                     f"({_bsdf_types_message()})")
+                elif tt in MEDIUM_TYPES:
+                    raise SceneError(f"{where}: '{k}': participating media ({tt!r}) are not supported")
                 else:
-                    raise SceneError(f"{where}: '{k}' of type {tt!r} cannot be attached to a shape")
+                    raise SceneError(f"{where}: '{k}' of type {tt!r} cannot be attached to a shape{_did_you_mean(tt)}")
             elif k not in allowed:
                 if k in ("interior", "exterior"):
                     raise SceneError(f"{where}: participating media ('{k}') are not supported")
@@ -229,7 +317,7 @@ class _Builder:
         flip = bool(obj.get("flip_normals", False))
         face_normals = bool(obj.get("face_normals", False))
         analytic = t in ("rectangle", "disk", "sphere")
-        if t in ("ply", "obj"):
+        if t in ("ply", "obj", "serialized"):
             if "filename" not in obj:
                 raise SceneError(f"{where}: missing 'filename'")
             path = Path(str(obj["filename"])).expanduser()
@@ -237,7 +325,14 @@ class _Builder:
             if not path.is_file():
                 also = "" if str(path) == str(obj["filename"]) else f" (resolved to {path})"
                 raise SceneError(f"{where}: mesh file '{obj['filename']}' does not exist{also}")
-            if t == "ply":
+            if t == "serialized":
+                try:
+                    # The file's own face-normal flag is ignored, as Mitsuba 3 does: only the
+                    # shape's ``face_normals`` parameter counts.
+                    mesh, _ = read_serialized(path, obj.get("shape_index", 0))
+                except SceneError as e:
+                    raise SceneError(f"{where}: {e}") from None
+            elif t == "ply":
                 mesh = M.read_ply(path)
                 if obj.get("flip_tex_coords", False) and mesh.uvs is not None:
                     mesh.uvs[:, 1] = 1.0 - mesh.uvs[:, 1]
@@ -273,22 +368,82 @@ class _Builder:
             if extra:
                 raise SceneError(f"{ewhere}: unknown parameter(s) {sorted(extra)} for an area emitter")
             rad, _ = self.deref(emitter.get("radiance", 1.0), ewhere)
-            radiance = _color(rad, ewhere, "radiance")
+            radiance = _color(rad, ewhere, "radiance", emitter=True)
         name = key
         if "filename" in obj and Path(str(obj["filename"])).stem not in key:
             name = f"{key}:{Path(str(obj['filename'])).name}"  # e.g. "shape_004:Mesh015.ply"
         return tris, mat, radiance, name
+
+    # -- instancing --------------------------------------------------------------------------------
+    def shapegroup_children(self, key: str, group: dict) -> list[tuple[str, dict]]:
+        """The shapes of a ``shapegroup`` (no nesting of groups or instances, as in Mitsuba)."""
+        where = self.where(group, key)
+        out = []
+        for k, v in group.items():
+            if k in ("type", "id"):
+                continue
+            target, _ = self.deref(v, where) if isinstance(v, dict) else (v, None)
+            tt = target.get("type") if isinstance(target, dict) else None
+            if tt in ("instance", "shapegroup"):
+                raise SceneError(f"{where}: '{k}': a shapegroup cannot contain another {tt} (nested instancing)")
+            if tt not in SHAPE_TYPES:
+                raise SceneError(f"{where}: '{k}': a shapegroup can only contain shapes, got "
+                                 f"{tt if tt is not None else v!r}{_did_you_mean(tt)}")
+            out.append((k, target))
+        if not out:
+            raise SceneError(f"{where}: empty shapegroup")
+        return out
+
+    def instance(self, key: str, obj: dict) -> list[tuple[str, dict]]:
+        """An ``instance`` flattened into copies of its group's shapes: ``to_world = M_instance @ M_shape``."""
+        where = self.where(obj, key)
+        group = None
+        for k, v in obj.items():
+            if k in ("type", "id", "to_world"):
+                continue
+            target, rid = self.deref(v, where) if isinstance(v, dict) else (v, None)
+            if isinstance(target, dict) and target.get("type") == "shapegroup" and group is None:
+                group, gkey = target, rid or k
+            else:
+                raise SceneError(f"{where}: unknown parameter '{k}' of an instance (expected one shapegroup "
+                                 f"reference and to_world)")
+        if group is None:
+            raise SceneError(f"{where}: an instance needs a shapegroup (e.g. <ref id=\"my_group\"/>)")
+        m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
+        out = []
+        for k, child in self.shapegroup_children(gkey, group):
+            cw = self.where(child, k)
+            copy_ = dict(child)
+            local = _matrix(child["to_world"], cw) if "to_world" in child else np.eye(4)
+            copy_["to_world"] = (m @ local).tolist()
+            self.locs[id(copy_)] = _suffixed(cw, f" (instance '{key}')")
+            out.append((f"{key}.{k}", copy_))
+        return out
 
     # -- sensor / integrator / environment -----------------------------------------------------------
     def camera(self, key: str, obj: dict) -> tuple[Camera, int | None]:
         where = self.where(obj, key)
         if obj["type"] != "perspective":
             raise SceneError(f"{where}: sensor type {obj['type']!r} is not supported (only 'perspective')")
-        known = {"type", "id", "fov", "fov_axis", "focal_length", "to_world", "film", "sampler", "near_clip"}
+        known = {"type", "id", "fov", "fov_axis", "focal_length", "to_world", "near_clip"}
         ignorable = {"far_clip", "focus_distance", "shutter_open", "shutter_close", "srf"}
-        for k in obj:
-            if k in ignorable:
-                self.warn_once(f"{where}: ignoring sensor parameter '{k}'")
+        film = sampler = None
+        for k, v in obj.items():
+            if isinstance(v, dict) and "type" in v and k != "to_world":
+                # Nested or referenced (<ref id="film"/>) objects are told apart by type, as Mitsuba does
+                target, _ = self.deref(v, where)
+                tt = target.get("type") if isinstance(target, dict) else None
+                if tt in FILM_TYPES and film is None:
+                    film = target
+                elif tt in SAMPLER_TYPES and sampler is None:
+                    sampler = target
+                elif tt in MEDIUM_TYPES:
+                    raise SceneError(f"{where}: '{k}': participating media ({tt!r}) are not supported")
+                else:
+                    raise SceneError(f"{where}: '{k}' of type {tt!r} cannot be part of a sensor (expected one film "
+                                     f"{sorted(FILM_TYPES)} and one sampler {sorted(SAMPLER_TYPES)})")
+            elif k in ignorable:
+                self.warn_once(f"{where}: ignoring sensor parameter '{k}'", where)
             elif k not in known:
                 raise SceneError(f"{where}: unknown or unsupported sensor parameter '{k}'")
         if "fov" in obj and "focal_length" in obj:
@@ -314,36 +469,35 @@ class _Builder:
             raise SceneError(f"{where}: the camera to_world must not scale (column norms "
                              f"{np.linalg.norm(m[:3, :3], axis=0).round(4).tolist()})")
         width, height = 768, 576
-        film = obj.get("film")
         if film is not None:
             fw = self.locs.get(id(film), where)
             for k, v in film.items():
                 if k in ("type", "id", "width", "height"):
                     continue
-                if k == "rfilter":
+                if isinstance(v, dict) and v.get("type") == "ref":
+                    v, _ = self.deref(v, fw)
+                if isinstance(v, dict) and (k == "rfilter" or v.get("type") in RFILTER_TYPES):
+                    # Without an rfilter Mitsuba uses a gaussian; only an explicit request is worth a warning
                     if v.get("type") != "box":
-                        self.warn_once(f"{fw}: reconstruction filter {v.get('type')!r} ignored: torch_restcv uses a box filter")
+                        self.warn_once(f"{fw}: reconstruction filter {v.get('type')!r} ignored: torch_restcv uses a box filter", fw)
                 elif k == "pixel_format":
                     if str(v).lower() not in ("rgb", "rgba"):
-                        self.warn_once(f"{fw}: pixel_format {v!r} ignored: frames are linear RGB")
+                        self.warn_once(f"{fw}: pixel_format {v!r} ignored: frames are linear RGB", fw)
                 elif k.startswith("crop_"):
                     raise SceneError(f"{fw}: film cropping ('{k}') is not supported")
                 else:
-                    self.warn_once(f"{fw}: ignoring film parameter '{k}'")
-            if "rfilter" not in film:
-                self.warn_once(f"{fw}: no rfilter given (Mitsuba's default is gaussian); torch_restcv uses a box filter")
+                    self.warn_once(f"{fw}: ignoring film parameter '{k}'", fw)
             width, height = int(film.get("width", width)), int(film.get("height", height))
             if width <= 0 or height <= 0:
                 raise SceneError(f"{fw}: film width/height must be > 0, got {width} x {height}")
         spp = None
-        sampler = obj.get("sampler")
         if sampler is not None:
             sw = self.locs.get(id(sampler), where)
             for k in sampler:
                 if k not in ("type", "id", "sample_count"):
-                    self.warn_once(f"{sw}: ignoring sampler parameter '{k}'")
+                    self.warn_once(f"{sw}: ignoring sampler parameter '{k}'", sw)
             if sampler.get("type") != "independent":
-                self.warn_once(f"{sw}: sampler {sampler.get('type')!r} ignored: torch_restcv uses its own counter-based RNG")
+                self.warn_once(f"{sw}: sampler {sampler.get('type')!r} ignored: torch_restcv uses its own counter-based RNG", sw)
             if "sample_count" in sampler:
                 spp = int(sampler["sample_count"])
                 if spp <= 0:
@@ -358,10 +512,10 @@ class _Builder:
     def max_depth(self, key: str, obj: dict) -> int | None:
         where = self.where(obj, key)
         if obj["type"] not in ("path", "volpath"):
-            self.warn_once(f"{where}: integrator {obj['type']!r} is rendered as a path tracer")
+            self.warn_once(f"{where}: integrator {obj['type']!r} is rendered as a path tracer", where)
         for k in obj:
             if k not in ("type", "id", "max_depth"):
-                self.warn_once(f"{where}: ignoring integrator parameter '{k}'")
+                self.warn_once(f"{where}: ignoring integrator parameter '{k}'", where)
         if "max_depth" not in obj:
             return None
         md = obj["max_depth"]
@@ -382,7 +536,7 @@ class _Builder:
         if extra:
             raise SceneError(f"{where}: unknown parameter(s) {sorted(extra)} for a constant emitter")
         rad, _ = self.deref(obj.get("radiance", 1.0), where)
-        return _color(rad, where, "radiance")
+        return _color(rad, where, "radiance", emitter=True)
 
     # -- whole scene ---------------------------------------------------------------------------------
     def build(self, device) -> Scene:
@@ -398,35 +552,52 @@ class _Builder:
             self.registry.setdefault(k, v)
         for _, v in entries:
             self.collect_ids(v)
+        referenced: set[str] = set()
+        for _, v in entries:
+            _referenced_ids(v, referenced)
         shapes, camera, spp, max_depth, env = [], None, None, None, None
         n_sensors = n_integrators = 0
         for k, v in entries:
             t = v["type"]
-            if t in SHAPE_TYPES:
+            loc = self.where(v, k)
+            used = k in referenced or v.get("id") in referenced
+            if t == "instance":
+                shapes += self.instance(k, v)
+            elif t in SHAPE_TYPES:
                 shapes.append((k, v))
+            elif t == "shapegroup":
+                self.shapegroup_children(k, v)  # validated even when unused
+                if not used:
+                    self.warn_once(f"{loc}: shapegroup '{k}' is not used by any instance: ignored", loc)
             elif t in _UNSUPPORTED_SHAPES:
-                raise SceneError(f"{self.where(v, k)}: shape type {t!r} is not supported")
+                raise SceneError(f"{loc}: shape type {t!r} is not supported")
             elif t in SENSOR_TYPES:
                 n_sensors += 1
                 if n_sensors == 1:
                     camera, spp = self.camera(k, v)
                 else:
-                    self.warn_once(f"{self.where(v, k)}: only the first sensor is used")
+                    self.warn_once(f"{loc}: only the first sensor is used", loc)
             elif t in INTEGRATOR_TYPES:
                 n_integrators += 1
                 if n_integrators == 1:
                     max_depth = self.max_depth(k, v)
                 else:
-                    self.warn_once(f"{self.where(v, k)}: only the first integrator is used")
+                    self.warn_once(f"{loc}: only the first integrator is used", loc)
             elif t in EMITTER_TYPES:
+                if t == "area" and used:
+                    continue  # declared here, attached to shapes through <ref>
                 e = self.environment(k, v)
                 env = e if env is None else env + e
-            elif t in BSDF_TYPES or t in TEXTURE_TYPES:
-                continue  # used through references
+            elif t in BSDF_TYPES | TEXTURE_TYPES:
+                continue  # used through references; a library of unused materials is normal (Mitsuba is silent)
+            elif t in FILM_TYPES | SAMPLER_TYPES | RFILTER_TYPES | MEDIUM_TYPES:
+                # Declared at the top level for references; media are only an error where something uses one
+                if not used:
+                    self.warn_once(f"{loc}: unused {t!r} object '{k}' (nothing references it): ignored", loc)
             elif t == "ref":
                 raise SceneError(f"{self.source}: '{k}': a reference cannot stand at the top level")
             else:
-                raise SceneError(f"{self.where(v, k)}: unknown object type {t!r}")
+                raise SceneError(f"{loc}: unknown object type {t!r}{_did_you_mean(t)}")
         if not shapes:
             raise SceneError(f"{self.source}: the scene has no shapes")
         # One material slot per BSDF actually used, in order of first use; shapes left without

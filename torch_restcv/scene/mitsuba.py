@@ -13,7 +13,8 @@ Reproduced from Mitsuba's ``src/core/xml.cpp``:
     ``value``) and ``angle`` in degrees, ``matrix`` 16 (or 9) numbers row-major, ``lookat`` ``origin``
     ``target`` [``up``].
   * ``<rgb value="a, b, c">`` (or one value) -> ``{"type": "rgb", "value": [a, b, c]}``; ``<spectrum value="x">``
-    -> ``{"type": "spectrum", "value": x}``; ``<ref id>`` -> ``{"type": "ref", "id": ...}``; ``<include>``
+    -> ``{"type": "spectrum", "value": x}``, ``<spectrum value="400:0.1, 500:0.5">`` (or ``filename`` of a
+    ``.spd`` file) -> ``{"type": "spectrum", "value": [[400, 0.1], [500, 0.5]]}``; ``<ref id>`` -> ``{"type": "ref", "id": ...}``; ``<include>``
     and ``<path>`` are supported; version < 2.0.0 files get the camelCase -> snake_case upgrade.
 
 Errors are :class:`~torch_restcv.errors.SceneError` naming the file, the line and the element.
@@ -31,15 +32,27 @@ import numpy as np
 from ..errors import SceneError
 from .transforms import look_at, rotate, scale, translate
 
-__all__ = ["xml_to_dict", "parse_xml"]
+__all__ = ["xml_to_dict", "parse_xml", "Location"]
 
 #: Tags of objects (plugins) and where their children go in the dict.
 _OBJECT_TAGS = {"scene", "shape", "bsdf", "emitter", "sensor", "film", "sampler", "rfilter", "integrator",
                 "texture", "medium", "phase", "volume"}
-_UNSUPPORTED_OBJECTS = {"medium", "phase", "volume"}
 _PROPERTY_TAGS = {"boolean", "integer", "float", "string", "rgb", "spectrum", "point", "vector", "transform"}
 _TRANSFORM_OPS = {"translate", "rotate", "scale", "matrix", "lookat"}
 _MAX_INCLUDE_DEPTH = 15
+
+
+class Location(str):
+    """An element's location as text (``"scene.xml: line 12: <shape type=\"ply\">"``) that also keeps the
+    file and line, so that warnings can point at the user's file (``warnings.warn_explicit``)."""
+
+    file: str
+    line: int
+
+    def __new__(cls, text: str, file: str, line: int) -> "Location":
+        obj = super().__new__(cls, text)
+        obj.file, obj.line = file, line
+        return obj
 
 
 @dataclass
@@ -54,8 +67,8 @@ class _Node:
         a = " ".join(f'{k}="{self.attrs[k]}"' for k in ("type", "name", "id") if k in self.attrs)
         return f"<{self.tag}{' ' + a if a else ''}>"
 
-    def where(self) -> str:
-        return f"{self.file.name}: line {self.line}: {self.describe()}"
+    def where(self) -> Location:
+        return Location(f"{self.file.name}: line {self.line}: {self.describe()}", str(self.file), self.line)
 
 
 def _parse_tree(path: Path) -> _Node:
@@ -255,8 +268,6 @@ class _Converter:
 
     def object(self, node: _Node) -> dict[str, Any]:
         """Convert a plugin element (``<shape>``, ``<bsdf>``, ...) into a dict."""
-        if node.tag in _UNSUPPORTED_OBJECTS:
-            raise SceneError(f"{node.where()}: <{node.tag}> (participating media) is not supported")
         self.check_attrs(node, {"type", "id", "name"})
         typ = self.attr(node, "type")
         obj: dict[str, Any] = {"type": typ}
@@ -352,13 +363,16 @@ class _Converter:
         if tag == "spectrum":
             self.check_attrs(node, {"name", "value", "filename"})
             if "filename" in node.attrs:
-                raise SceneError(f"{node.where()}: spectra from files are not supported (use <rgb>)")
+                if "value" in node.attrs:
+                    raise SceneError(f"{node.where()}: give either 'value' or 'filename', not both")
+                return {"type": "spectrum", "value": self.spectrum_file(node, self.resolve(self.attr(node, "filename")))}
             text = self.attr(node, "value")
             if ":" in text:
-                raise SceneError(f"{node.where()}: wavelength:value spectra are not supported (use <rgb>)")
+                return {"type": "spectrum", "value": self.spectrum_pairs(node, text)}
             vals = _floats(node, text, "spectrum value")
             if len(vals) != 1:
-                raise SceneError(f"{node.where()}: <spectrum value> must be one number, got {len(vals)}")
+                raise SceneError(f"{node.where()}: <spectrum value> must be one number or wavelength:value pairs, "
+                                 f"got {len(vals)} numbers")
             return {"type": "spectrum", "value": vals[0]}
         if tag in ("point", "vector"):
             self.check_attrs(node, {"name", "value", "x", "y", "z"})
@@ -371,6 +385,49 @@ class _Converter:
                 return vals
             return [self.number(node, c, 0.0) for c in "xyz"]
         raise SceneError(f"{node.where()}: unsupported property <{tag}>")  # pragma: no cover
+
+    def spectrum_pairs(self, node: _Node, text: str) -> list[list[float]]:
+        """``"400:0.1, 500:0.5"`` -> ``[[400, 0.1], [500, 0.5]]`` (Mitsuba's dict form), wavelengths increasing."""
+        pairs = []
+        for tok in (t for t in re.split(r"[,\s]+", text.strip()) if t):
+            parts = tok.split(":")
+            try:
+                if len(parts) != 2:
+                    raise ValueError
+                pairs.append([float(parts[0]), float(parts[1])])
+            except ValueError:
+                raise SceneError(f"{node.where()}: invalid spectrum entry {tok!r} (expected wavelength:value)") from None
+        return self.check_pairs(node, pairs)
+
+    def spectrum_file(self, node: _Node, filename: str) -> list[list[float]]:
+        """A ``.spd`` file: one ``wavelength value`` pair per line, ``#`` comments."""
+        try:
+            lines = Path(filename).read_text().splitlines()
+        except OSError as e:
+            raise SceneError(f"{node.where()}: cannot read spectrum file '{filename}' ({e.strerror})") from None
+        pairs = []
+        for i, line in enumerate(lines, 1):
+            if not line.strip() or line.lstrip().startswith("#"):
+                continue
+            toks = line.split()
+            try:
+                if len(toks) != 2:
+                    raise ValueError
+                pairs.append([float(toks[0]), float(toks[1])])
+            except ValueError:
+                raise SceneError(f"{node.where()}: {filename}: line {i}: expected 'wavelength value', got {line!r}") from None
+        return self.check_pairs(node, pairs)
+
+    @staticmethod
+    def check_pairs(node: _Node, pairs: list[list[float]]) -> list[list[float]]:
+        if len(pairs) < 2:
+            raise SceneError(f"{node.where()}: a spectrum needs at least two wavelength:value pairs, got {len(pairs)}")
+        w = [p[0] for p in pairs]
+        if any(b <= a for a, b in zip(w, w[1:])):
+            raise SceneError(f"{node.where()}: spectrum wavelengths must be strictly increasing, got {w}")
+        if not np.isfinite(np.asarray(pairs)).all():
+            raise SceneError(f"{node.where()}: spectrum contains NaN/Inf values")
+        return pairs
 
     def number(self, node: _Node, key: str, default: float) -> float:
         v = self.attr(node, key, required=False)
