@@ -303,3 +303,60 @@ def test_checkerboard_image_matches_mitsuba(mi, tmp_path):
     # shifts whole blocks by many sigma
     assert np.abs(z).max() < 4.5, f"worst 4x4 block differs by {np.abs(z).max():.2f} standard errors"
     assert float(np.mean(z ** 2)) < 1.0 + 5.0 * math.sqrt(2.0 / z.size) + 0.25
+
+
+# ---- textured roughness -----------------------------------------------------------------------
+ALPHA_TEX = np.random.default_rng(5).uniform(0.02, 0.6, (3, 4, 3)).astype(np.float32)
+ROUGH_TEXTURED = {
+    "checker_alpha": {"type": "roughconductor", "distribution": "ggx", "material": "Au",
+                      "alpha": {"type": "checkerboard", "color0": 0.05, "color1": 0.5,
+                                "to_uv": [[2, 0, 0, 0], [0, 3, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}},
+    "bitmap_alpha_u": {"type": "roughconductor", "distribution": "beckmann", "alpha_v": 0.2,
+                       "alpha_u": {"type": "bitmap", "data": ALPHA_TEX, "raw": True}},
+}
+
+
+def _to_mitsuba(mi, cfg):
+    if isinstance(cfg, dict):
+        out = {k: _to_mitsuba(mi, v) for k, v in cfg.items() if k != "data"}
+        if cfg.get("type") == "bitmap":
+            out["bitmap"] = mi.Bitmap(np.ascontiguousarray(cfg["data"]))
+        if "to_uv" in cfg:
+            out["to_uv"] = mi.ScalarTransform4f(np.asarray(cfg["to_uv"], dtype=np.float64))
+        return out
+    return cfg
+
+
+@pytest.mark.parametrize("name", list(ROUGH_TEXTURED))
+def test_textured_roughness_matches_mitsuba(mi, name):
+    cfg = ROUGH_TEXTURED[name]
+    rng = np.random.default_rng(11)
+    n = 200
+    def hemi(k):
+        v = rng.normal(size=(k, 3))
+        v[:, 2] = np.abs(v[:, 2]) + 0.05
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+    wo, uv = hemi(n), rng.uniform(-0.5, 1.5, (n, 2))
+    wi = wo * [-1, -1, 1] + 0.3 * rng.normal(size=(n, 3))      # near the mirror direction: the lobe matters
+    wi[:, 2] = np.abs(wi[:, 2]) + 0.02
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    mb = mi.load_dict(_to_mitsuba(mi, cfg))
+    ctx = mi.BSDFContext()
+    f_mi, p_mi = np.zeros((n, 3)), np.zeros(n)
+    for j in range(n):
+        si = mi.SurfaceInteraction3f()
+        si.sh_frame, si.n, si.wi, si.uv = mi.Frame3f([0, 0, 1]), [0, 0, 1], mi.Vector3f(*wo[j]), mi.Point2f(*uv[j])
+        f_mi[j] = np.array(mb.eval(ctx, si, mi.Vector3f(*wi[j])))
+        p_mi[j] = mb.pdf(ctx, si, mi.Vector3f(*wi[j]))
+    table = MaterialTable([cfg], dtype=torch.float64)
+    b = table.gather(torch.zeros(n, dtype=torch.int64), torch.from_numpy(uv))
+    f, p = b.eval_pdf(torch.from_numpy(wo), torch.from_numpy(wi))
+    assert len(torch.unique(b.alpha_u)) > 1                       # the roughness really varies per lane
+    # Exact up to float32 texel rounding, except for lookups within rounding of a checkerboard edge
+    close = np.isclose(p.numpy(), p_mi, rtol=2e-3, atol=1e-6) & np.isclose(f.numpy(), f_mi, rtol=2e-3, atol=1e-6).all(1)
+    assert close.mean() > 0.98, f"{(~close).sum()} of {n} evaluations differ from Mitsuba"
+
+
+def test_textured_roughness_rejected_for_roughplastic():
+    with pytest.raises(SceneError, match=r"alpha.*roughplastic takes a float"):
+        MaterialTable([{"type": "roughplastic", "alpha": ROUGH_TEXTURED["checker_alpha"]["alpha"]}])

@@ -211,6 +211,38 @@ def _checkerboard(ctx: _Ctx, v: dict) -> TextureSpec:
     return TextureSpec(data, "nearest", "repeat", mean, _to_uv(ctx, v.get("to_uv")))
 
 
+def _scalar_texture(ctx: _Ctx, v: dict) -> TextureSpec:
+    """A bitmap or checkerboard used for a float parameter (roughness), as Mitsuba's ``Texture::eval_1``:
+    the luminance of an RGB bitmap (the value of a grey one), and for a checkerboard the channel mean of
+    its colours -- with color0 / color1 on the *other* squares than ``eval`` puts them (Mitsuba's
+    ``eval_1`` tests ``!=`` where ``eval`` tests ``==``; reproduced so that renders agree). The texels
+    hold the scalar in all three channels."""
+    if v.get("type") == "bitmap":
+        spec = _bitmap(ctx, v)
+        lum = spec.data @ np.asarray([0.212671, 0.715160, 0.072169])
+    else:
+        spec = _checkerboard(ctx, v)
+        c0, c1 = spec.data[0, 0].mean(), spec.data[0, 1].mean()
+        lum = np.asarray([[c1, c0], [c0, c1]])
+    spec.data = np.repeat(lum[..., None], 3, axis=-1)
+    spec.mean = float(lum.mean()) if v.get("type") == "bitmap" else spec.mean
+    return spec
+
+
+def _roughness(ctx: _Ctx, d: dict, key: str) -> float | TextureSpec:
+    """``alpha`` / ``alpha_u`` / ``alpha_v``: a float >= 0, or a texture where Mitsuba takes one (not
+    roughplastic, whose roughness is a plain float there)."""
+    v = d.get(key)
+    if isinstance(v, dict) and v.get("type") in ("bitmap", "checkerboard"):
+        if d.get("type") == "roughplastic":
+            raise ctx.error(key, "roughplastic takes a float roughness, not a texture (as in Mitsuba)")
+        spec = _scalar_texture(ctx.child(key), v)
+        if (spec.data < 0).any():
+            raise ctx.expected(key, "texture values >= 0", f"a minimum of {spec.data.min():g}")
+        return spec
+    return _float(ctx, d, key, 0.1, lo=0.0)
+
+
 def _to_uv(ctx: _Ctx, m: Any) -> np.ndarray | None:
     """Mitsuba's ``to_uv``: a 4x4 matrix whose rows / columns 0, 1, 3 act on (u, v, 1); or 3x3."""
     if m is None:
@@ -249,10 +281,10 @@ def _microfacet(ctx: _Ctx, d: dict, slot: Slot) -> None:
         for key in ("alpha_u", "alpha_v"):
             if key not in d:
                 raise ctx.error(key, "missing ('alpha_u' and 'alpha_v' must both be given)")
-        slot.alpha_u = _float(ctx, d, "alpha_u", 0.1, lo=0.0)
-        slot.alpha_v = _float(ctx, d, "alpha_v", 0.1, lo=0.0)
+        slot.alpha_u = _roughness(ctx, d, "alpha_u")
+        slot.alpha_v = _roughness(ctx, d, "alpha_v")
     else:
-        slot.alpha_u = slot.alpha_v = _float(ctx, d, "alpha", 0.1, lo=0.0)
+        slot.alpha_u = slot.alpha_v = _roughness(ctx, d, "alpha")
 
 
 def _conductor_ior(ctx: _Ctx, d: dict, slot: Slot) -> None:

@@ -23,6 +23,7 @@ from .texture import BitmapTexture
 __all__ = ["MaterialTable"]
 
 _TEX_FIELDS = ("diffuse", "specular", "transmittance")
+_TEX_SCALAR_FIELDS = ("alpha_u", "alpha_v")   # textured roughness: looked up only where some slot has one
 _VEC_FIELDS = ("eta", "k") + _TEX_FIELDS
 _SCALAR_FIELDS = ("alpha_u", "alpha_v", "ior", "spec_weight", "r_int", "t_avg")
 _BOOL_FIELDS = ("twosided", "ggx", "visible", "nonlinear")
@@ -128,17 +129,18 @@ class MaterialTable:
         # Textures: constants hold 0, a per-field index selects the bitmap
         self.textures: list[BitmapTexture] = []
         self._tex_idx = {}
-        for name in _TEX_FIELDS:
+        for name in _TEX_FIELDS + _TEX_SCALAR_FIELDS:
             idx = []
             for s in slots:
                 v = getattr(s, name)
                 if isinstance(v, TextureSpec):
                     idx.append(len(self.textures))
                     self.textures.append(BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
-                    setattr(s, name, (0.0, 0.0, 0.0))
+                    setattr(s, name, (0.0, 0.0, 0.0) if name in _TEX_FIELDS else 0.0)
                 else:
                     idx.append(-1)
-            self._tex_idx[name] = torch.tensor(idx, dtype=torch.int64, device=dev)
+            if name in _TEX_FIELDS or max(idx) >= 0:
+                self._tex_idx[name] = torch.tensor(idx, dtype=torch.int64, device=dev)
         self.has_textures = bool(self.textures)
 
         # Parameters packed into one float and one int matrix, so that a gather is two index ops
@@ -173,7 +175,8 @@ class MaterialTable:
             tex = tex_of_slot[slot]
             for t_id in torch.unique(tex[tex >= 0]).tolist():
                 lanes = (tex == t_id).nonzero().squeeze(-1)
-                vals[name][lanes] = self.textures[t_id].eval(uv[lanes])
+                val = self.textures[t_id].eval(uv[lanes])
+                vals[name][lanes] = val if vals[name].dim() == 2 else val[:, 0]   # scalar texels: 3 equal channels
         return SurfaceBSDF(**vals, tables=self._tables, _kinds=kinds, _no_delta=self._no_delta)
 
     def gather(self, material_id: torch.Tensor, uv: torch.Tensor | None = None, in_range: bool = False) -> SurfaceBSDF:
