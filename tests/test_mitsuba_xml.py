@@ -360,3 +360,18 @@ def test_textured_roughness_matches_mitsuba(mi, name):
 def test_textured_roughness_rejected_for_roughplastic():
     with pytest.raises(SceneError, match=r"alpha.*roughplastic takes a float"):
         MaterialTable([{"type": "roughplastic", "alpha": ROUGH_TEXTURED["checker_alpha"]["alpha"]}])
+
+
+def test_info_lists_texture_types(tmp_path, capsys):
+    import json
+
+    from torch_restcv.cli import main
+
+    path = scene_xml(tmp_path, '<texture type="checkerboard" id="c"/>'
+                               '<shape type="cube"><bsdf type="roughconductor"><ref name="alpha" id="c"/></bsdf></shape>'
+                               '<shape type="rectangle"><bsdf type="diffuse"><ref name="reflectance" id="c"/></bsdf>'
+                               '<emitter type="area"/></shape>')
+    assert main(["info", str(path)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["textures"] is True and info["features"]["texture_types"] == ["checkerboard"]
+    assert "textures" not in info["skipped_stages"]["pt"]

@@ -19,7 +19,7 @@ delta            no delta lobes (conductor, plastic, dielectric): ``is_delta`` i
                  delta mask in NEE and the rc-vertex rule
 random_replay    restir methods, every vertex rough and reconnection always applies (near-field
                  distance 0 or ``shift: reconnection``): no prefix-replay pass in the shifts
-textures         no bitmap textures: no texture lookups
+textures         no textures (bitmap, checkerboard): no texture lookups
 light_cdf        a single emitter, or emitters of equal power: uniform selection, no alias table
 environment      no environment emitter: no miss lookups
 reprojection     temporal methods, static camera: previous pixel = current pixel
@@ -57,7 +57,7 @@ STAGES = {
     "bsdf_dispatch": "per-batch material-kind dispatch (unique kinds, sub-batches; GGX for glossy kinds)",
     "delta": "delta-lobe handling (per-lane delta test and masks in NEE and the rc-vertex rule)",
     "random_replay": "prefix random replay in the ReSTIR PT shifts",
-    "textures": "bitmap texture lookups",
+    "textures": "texture lookups (bitmap, checkerboard)",
     "light_cdf": "alias-table (CDF) light selection",
     "environment": "environment lookups on misses",
     "reprojection": "temporal reprojection of the primary hits",
@@ -78,9 +78,20 @@ def _leaf_types(m: dict) -> list[str]:
     return [str(m.get("type", "?"))]
 
 
-def _has_texture(m: Any) -> bool:
-    return isinstance(m, dict) and any(isinstance(v, dict) and (v.get("type") == "bitmap" or _has_texture(v))
-                                       for v in m.values())
+#: texture plugins that vary over the surface (``rgb`` / ``spectrum`` constants are not textures)
+_VARYING_TEXTURES = frozenset({"bitmap", "checkerboard"})
+
+
+def _texture_types(m: Any) -> set[str]:
+    """Texture types used anywhere in a (resolved) BSDF dict, e.g. ``{"checkerboard"}``."""
+    out: set[str] = set()
+    if isinstance(m, dict):
+        for v in m.values():
+            if isinstance(v, dict):
+                if v.get("type") in _VARYING_TEXTURES:
+                    out.add(v["type"])
+                out |= _texture_types(v)
+    return out
 
 
 @dataclass(frozen=True)
@@ -95,7 +106,8 @@ class SceneFeatures:
         material_types: sorted leaf BSDF types (``twosided`` unwrapped).
         has_glossy: microfacet lobes (roughconductor, roughplastic).
         has_delta: delta lobes (conductor, plastic's coat, dielectric).
-        has_textures: some BSDF parameter is a bitmap.
+        has_textures: some BSDF parameter is a texture (bitmap, checkerboard).
+        texture_types: sorted texture types in use (``torch-restcv info`` lists them).
         has_environment: an environment emitter.
         animated_meshes, animated_camera: the sequence moves shapes / the camera.
         max_depth: the effective Mitsuba max_depth (-1: unbounded), None if not known.
@@ -111,6 +123,7 @@ class SceneFeatures:
     has_delta: bool
     has_textures: bool
     has_environment: bool
+    texture_types: tuple[str, ...] = ()
     animated_meshes: bool = False
     animated_camera: bool = False
     max_depth: int | None = None
@@ -136,6 +149,7 @@ class SceneFeatures:
         """Features of ``scene`` rendered with ``max_depth`` (default: the scene's), ``animation``
         (an :class:`~torch_restcv.scene.animation.Animation` or None) and the requested ``aovs``."""
         types = sorted({t for m in scene.materials for t in _leaf_types(m)})
+        tex_types = set().union(*(_texture_types(m) for m in scene.materials))
         T = scene.num_triangles
         power_tri = torch.zeros(0, dtype=torch.float64)
         n_shapes = 0
@@ -155,7 +169,7 @@ class SceneFeatures:
             num_triangles=T, num_emissive_triangles=n_emit, num_emitter_shapes=n_shapes,
             uniform_emitter_power=uniform, material_types=tuple(types),
             has_glossy=bool(GLOSSY_TYPES & set(types)), has_delta=bool(DELTA_TYPES & set(types)),
-            has_textures=any(_has_texture(m) for m in scene.materials),
+            has_textures=bool(tex_types), texture_types=tuple(sorted(tex_types)),
             has_environment=scene.env_radiance is not None,
             animated_meshes=bool(animation is not None and getattr(animation, "objects", None)),
             animated_camera=bool(animation is not None and getattr(animation, "camera", None) is not None),
@@ -165,6 +179,7 @@ class SceneFeatures:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d.update(single_emitter=self.single_emitter, direct_only=self.direct_only, all_rough=self.all_rough)
         d["material_types"], d["aovs"] = list(self.material_types), list(self.aovs)
+        d["texture_types"] = list(self.texture_types)
         return d
 
 

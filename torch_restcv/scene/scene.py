@@ -125,7 +125,8 @@ class SceneFeatures:
             return [m.get("type", "?")]
 
         def has_tex(m: dict) -> bool:
-            return any(isinstance(v, dict) and (v.get("type") == "bitmap" or has_tex(v)) for v in m.values())
+            return any(isinstance(v, dict) and (v.get("type") in ("bitmap", "checkerboard") or has_tex(v))
+                       for v in m.values())
 
         types = sorted({t for m in scene.materials for t in leaf_types(m)})
         n_emit = int((scene.emission.amax(dim=1) > 0).sum()) if scene.num_triangles else 0
