@@ -9,19 +9,32 @@ Supported dict subset (anything else is a SceneError, or a warning naming the ke
 ignored):
 
 ====================  ==============================================================================
-shapes                ``ply``, ``obj`` (``filename``, ``face_normals``, ``flip_tex_coords``), ``sphere``
+shapes                ``ply``, ``obj`` (``filename``, ``face_normals``, ``flip_tex_coords``), ``serialized``
+                      (``filename``, ``shape_index``, ``face_normals``; :mod:`.serialized`), ``sphere``
                       (``center``, ``radius``), ``rectangle``, ``cube``, ``disk``; all with ``to_world``,
                       ``flip_normals``, one BSDF (default: diffuse 0.5, like Mitsuba) and optionally an
                       ``area`` emitter (``radiance``). ``mesh`` (ours): inline ``vertices``/``faces``
                       [``normals``, ``uvs``] arrays. Analytic shapes are tessellated (``meshes``).
-bsdfs                 any Mitsuba BSDF dict; refs are resolved, ``spectrum`` values become grey ``rgb``,
-                      bitmaps are decoded (``textures``); ``torch_restcv.materials`` validates them.
-emitters              ``area`` (in a shape) -> per-triangle ``emission``; ``constant`` -> ``env_radiance``.
-                      ``envmap`` is not supported yet (SceneError).
+                      ``shapegroup`` + ``instance`` (a ref to the group, ``to_world``): flattened into
+                      copies of the group's shapes under ``M_instance @ M_shape``.
+bsdfs                 any Mitsuba BSDF dict; refs are resolved, ``spectrum`` values become ``rgb`` as in
+                      Mitsuba's RGB variants (:mod:`.spectra`), bitmaps are decoded (``textures``),
+                      ``checkerboard`` passes through; ``torch_restcv.materials`` validates them.
+emitters              ``area`` (in a shape, or at the top level and attached by ``ref``) -> per-triangle
+                      ``emission``; ``constant`` -> ``env_radiance``. ``envmap`` and delta lights are
+                      not supported yet (SceneError naming the element).
 sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
-                      ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp.
+                      ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp;
+                      film and sampler nested or referenced by id.
 integrator            ``max_depth`` (Mitsuba meaning) -> ``Scene.max_depth``.
+media                 ``medium`` / ``phase`` / ``volume`` objects are a SceneError only where a shape (or the
+                      sensor, or a used BSDF) uses one; unused ones (and unused films, samplers, filters,
+                      shapegroups) are ignored with a warning. Unused BSDFs and textures are silent.
 ====================  ==============================================================================
+
+Warnings name the element and are issued at the user's file and line (XML) or at the user's call.
+Plugin names are case-sensitive, as in Mitsuba 3 (which rejects ``Rectangle`` too); the error suggests
+the lower-case name.
 
 Without a sensor, the camera frames the scene's bounding box (45 degrees along x, looking down +z from
 in front of it, as Mitsuba 2 did).

@@ -242,7 +242,9 @@ class _Converter:
             raise SceneError(f"{node.where()}: property <{node.tag}> cannot appear here")
         if node.tag in _TRANSFORM_OPS:
             raise SceneError(f"{node.where()}: transform operations can only occur in a <transform>")
-        raise SceneError(f"{node.where()}: unknown element <{node.tag}>")
+        hint = f" (Mitsuba's element names are lower case: <{node.tag.lower()}>)" \
+            if node.tag.lower() in _OBJECT_TAGS | _PROPERTY_TAGS | {"ref", "default", "include", "path"} else ""
+        raise SceneError(f"{node.where()}: unknown element <{node.tag}>{hint}")
 
     def default(self, node: _Node) -> None:
         self.check_attrs(node, {"name", "value"})
