@@ -17,7 +17,7 @@ d65 = np.array([mi.cie_d65(float(w)) for w in wl]) / mi.MI_CIE_D65_NORMALIZATION
 
 
 def rows(a):
-    return "\n".join("    " + ", ".join(f"{x:.9g}" for x in a[i:i + 8]) + "," for i in range(0, len(a), 8))
+    return "\n".join("    " + ", ".join(f"{x:.9g}" for x in a[i:i + 6]) + "," for i in range(0, len(a), 6))
 
 
 out = Path(__file__).resolve().parents[1] / "torch_restcv" / "scene" / "_cie.py"

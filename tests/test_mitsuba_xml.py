@@ -115,7 +115,6 @@ def test_instances_flatten_like_mitsuba(mi, tmp_path):
     ours = load_scene(path)
     assert ours.num_triangles == 2 * (2 + 12)
     assert len(ours.materials) == 2                     # red (shared by both instances) and the default
-    bbox = ref_bbox = None
     bbox = ours.vertices.reshape(-1, 3).amin(0).numpy(), ours.vertices.reshape(-1, 3).amax(0).numpy()
     b = mi.load_file(str(path)).bbox()
     ref_bbox = np.array(b.min), np.array(b.max)
@@ -224,6 +223,11 @@ def test_xml_spectra_like_mitsuba(mi, tmp_path):
     np.testing.assert_allclose(ours.materials[1]["k"]["value"], [p_cube["bsdf.k.value"]] * 3, atol=1e-6)
     # A uniform emitter spectrum is not grey in Mitsuba's RGB variants (equal energy, not D65)
     np.testing.assert_allclose(ours.emission[-1].numpy(), p_cube["emitter.radiance.value"], atol=1e-5)
+    # The same spectrum from a .spd file (one "wavelength value" pair per line)
+    (tmp_path / "refl.spd").write_text("# reflectance\n400 0.1\n500 0.6\n650 0.3\n")
+    spd = load_scene(scene_xml(tmp_path, '<shape type="rectangle"><bsdf type="diffuse"><spectrum name="reflectance" '
+                                         'filename="refl.spd"/></bsdf></shape>', "spd.xml"))
+    np.testing.assert_allclose(spd.materials[0]["reflectance"]["value"], ours.materials[0]["reflectance"]["value"])
     with pytest.raises(SceneError, match=r"<spectrum name=\"reflectance\">.*increasing"):
         load_scene(scene_xml(tmp_path, '<shape type="cube"><bsdf type="diffuse">'
                                        '<spectrum name="reflectance" value="500:1, 400:1"/></bsdf></shape>', "bad.xml"))
