@@ -142,14 +142,12 @@ def _suffixed(loc: Any, suffix: str) -> Any:
 
 
 def _referenced_ids(obj: Any, out: set[str]) -> set[str]:
-    """Every id that a ``{"type": "ref"}`` anywhere under ``obj`` points to."""
+    """Every id that a ``{"type": "ref"}`` anywhere under ``obj`` points to (refs live in dict values,
+    as in ``mi.load_dict``; arrays such as inline vertices are not walked)."""
     if isinstance(obj, dict):
         if obj.get("type") == "ref" and isinstance(obj.get("id"), str):
             out.add(obj["id"])
         for v in obj.values():
-            _referenced_ids(v, out)
-    elif isinstance(obj, (list, tuple)):
-        for v in obj:
             _referenced_ids(v, out)
     return out
 
