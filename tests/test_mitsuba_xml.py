@@ -305,6 +305,8 @@ def test_checkerboard_image_matches_mitsuba(mi, tmp_path):
     z = d[ok] / np.sqrt(v[ok])
     # <= 108 block-channels: Bonferroni 4.5 sigma (false alarm < 0.1%); a wrong tiling or swapped colours
     # shifts whole blocks by many sigma
+    print(f"\n[checkerboard vs Mitsuba] image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
+          f"block mean z^2 {np.mean(z ** 2):.2f} over {z.size} block-channels")
     assert np.abs(z).max() < 4.5, f"worst 4x4 block differs by {np.abs(z).max():.2f} standard errors"
     assert float(np.mean(z ** 2)) < 1.0 + 5.0 * math.sqrt(2.0 / z.size) + 0.25
 
