@@ -7,7 +7,8 @@ name) and the key path, what was expected and what arrived, e.g.::
 
 Accepted spectrum values: a float, a list of 3 floats, ``{"type": "rgb", "value": ...}``,
 ``{"type": "spectrum", "value": float}`` and, for ``reflectance`` / ``diffuse_reflectance`` /
-``specular_reflectance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}``.
+``specular_reflectance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}`` and
+``{"type": "checkerboard", "color0": ..., "color1": ..., "to_uv": ...}``.
 """
 from __future__ import annotations
 
@@ -146,12 +147,12 @@ def _spectrum(ctx: _Ctx, d: dict, key: str, default, nonneg: bool = False) -> Sp
     v = d.get(key, default)
     if isinstance(v, dict):
         t = v.get("type")
-        if t == "bitmap":
+        if t in ("bitmap", "checkerboard"):
             if key not in _TEXTURABLE:
                 raise ctx.error(key, "textures are only supported for " + ", ".join(_TEXTURABLE))
-            return _bitmap(ctx.child(key), v)
+            return _bitmap(ctx.child(key), v) if t == "bitmap" else _checkerboard(ctx.child(key), v)
         if t not in ("rgb", "spectrum") or "value" not in v:
-            raise ctx.expected(key, "a float, 3 floats, {'type': 'rgb', 'value': ...} or a bitmap", v)
+            raise ctx.expected(key, "a float, 3 floats, {'type': 'rgb', 'value': ...}, a bitmap or a checkerboard", v)
         v = v["value"]
     arr = np.asarray(v, dtype=object).ravel() if not _is_real(v) else np.asarray([v], dtype=object)
     if arr.size not in (1, 3) or not all(_is_real(x) for x in arr):
@@ -189,6 +190,57 @@ def _bitmap(ctx: _Ctx, v: dict) -> TextureSpec:
     d3 = np.repeat(d3, 3, axis=-1) if d3.shape[-1] == 1 else d3
     mean = float((d3 @ np.asarray([0.212671, 0.715160, 0.072169])).mean())
     return TextureSpec(d3, filt, wrap, mean, _to_uv(ctx, v.get("to_uv")))
+
+
+def _checkerboard(ctx: _Ctx, v: dict) -> TextureSpec:
+    """Mitsuba's ``checkerboard`` (``color0`` default 0.4, ``color1`` default 0.2, ``to_uv``).
+
+    Mitsuba returns ``color0`` where ``frac(u) > 1/2`` equals ``frac(v) > 1/2``, else ``color1``: that is
+    exactly a 2 x 2 texture ``[[color0, color1], [color1, color0]]`` with nearest filtering and repeat
+    wrapping (texel column ``floor(2u) mod 2``, row ``floor(2v) mod 2``; they differ only on the
+    measure-zero lines ``frac = 1/2``), so it runs through the bitmap lookup. Its ``mean`` is Mitsuba's:
+    the average of the two colours' channel means.
+    """
+    for k in v:
+        if k not in ("type", "color0", "color1", "to_uv", "id", "name"):
+            raise ctx.error(k, "unsupported checkerboard parameter (color0, color1, to_uv)")
+    c0 = np.asarray(_spectrum(ctx, v, "color0", 0.4))
+    c1 = np.asarray(_spectrum(ctx, v, "color1", 0.2))
+    data = np.stack([np.stack([c0, c1]), np.stack([c1, c0])])   # (2, 2, 3): rows v, columns u
+    mean = 0.5 * (float(c0.mean()) + float(c1.mean()))
+    return TextureSpec(data, "nearest", "repeat", mean, _to_uv(ctx, v.get("to_uv")))
+
+
+def _scalar_texture(ctx: _Ctx, v: dict) -> TextureSpec:
+    """A bitmap or checkerboard used for a float parameter (roughness), as Mitsuba's ``Texture::eval_1``:
+    the luminance of an RGB bitmap (the value of a grey one), and for a checkerboard the channel mean of
+    its colours -- with color0 / color1 on the *other* squares than ``eval`` puts them (Mitsuba's
+    ``eval_1`` tests ``!=`` where ``eval`` tests ``==``; reproduced so that renders agree). The texels
+    hold the scalar in all three channels."""
+    if v.get("type") == "bitmap":
+        spec = _bitmap(ctx, v)
+        lum = spec.data @ np.asarray([0.212671, 0.715160, 0.072169])
+    else:
+        spec = _checkerboard(ctx, v)
+        c0, c1 = spec.data[0, 0].mean(), spec.data[0, 1].mean()
+        lum = np.asarray([[c1, c0], [c0, c1]])
+    spec.data = np.repeat(lum[..., None], 3, axis=-1)
+    spec.mean = float(lum.mean()) if v.get("type") == "bitmap" else spec.mean
+    return spec
+
+
+def _roughness(ctx: _Ctx, d: dict, key: str) -> float | TextureSpec:
+    """``alpha`` / ``alpha_u`` / ``alpha_v``: a float >= 0, or a texture where Mitsuba takes one (not
+    roughplastic, whose roughness is a plain float there)."""
+    v = d.get(key)
+    if isinstance(v, dict) and v.get("type") in ("bitmap", "checkerboard"):
+        if d.get("type") == "roughplastic":
+            raise ctx.error(key, "roughplastic takes a float roughness, not a texture (as in Mitsuba)")
+        spec = _scalar_texture(ctx.child(key), v)
+        if (spec.data < 0).any():
+            raise ctx.expected(key, "texture values >= 0", f"a minimum of {spec.data.min():g}")
+        return spec
+    return _float(ctx, d, key, 0.1, lo=0.0)
 
 
 def _to_uv(ctx: _Ctx, m: Any) -> np.ndarray | None:
@@ -229,10 +281,10 @@ def _microfacet(ctx: _Ctx, d: dict, slot: Slot) -> None:
         for key in ("alpha_u", "alpha_v"):
             if key not in d:
                 raise ctx.error(key, "missing ('alpha_u' and 'alpha_v' must both be given)")
-        slot.alpha_u = _float(ctx, d, "alpha_u", 0.1, lo=0.0)
-        slot.alpha_v = _float(ctx, d, "alpha_v", 0.1, lo=0.0)
+        slot.alpha_u = _roughness(ctx, d, "alpha_u")
+        slot.alpha_v = _roughness(ctx, d, "alpha_v")
     else:
-        slot.alpha_u = slot.alpha_v = _float(ctx, d, "alpha", 0.1, lo=0.0)
+        slot.alpha_u = slot.alpha_v = _roughness(ctx, d, "alpha")
 
 
 def _conductor_ior(ctx: _Ctx, d: dict, slot: Slot) -> None:
