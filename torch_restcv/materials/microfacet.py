@@ -57,6 +57,11 @@ class Microfacet:
             n_ggx = int(self.ggx.sum())
             self.mode = "ggx" if n_ggx == self.ggx.numel() else ("beckmann" if n_ggx == 0 else "mixed")
 
+    def scaled(self, s: torch.Tensor) -> "Microfacet":
+        """The distribution with both roughnesses multiplied by ``s (N,)`` (Mitsuba's ``scale_alpha``;
+        the floor was applied before scaling, as there)."""
+        return Microfacet(self.alpha_u * s, self.alpha_v * s, self.ggx, self.visible, self.mode)
+
     def _sub(self, idx: torch.Tensor, mode: str) -> "Microfacet":
         return Microfacet(self.alpha_u[idx], self.alpha_v[idx], self.ggx[idx], self.visible[idx], mode)
 

@@ -37,8 +37,17 @@ _KEYS = {
                      "specular_reflectance", "nonlinear", "sample_visible"},
     "plastic": {"int_ior", "ext_ior", "diffuse_reflectance", "specular_reflectance", "nonlinear"},
     "dielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
+    "roughdielectric": {"distribution", "alpha", "alpha_u", "alpha_v", "int_ior", "ext_ior", "specular_reflectance",
+                        "specular_transmittance", "sample_visible"},
+    "thindielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
+    "null": set(),
 }
-_TYPES = tuple(_KEYS) + ("twosided",)
+#: BSDFs that wrap others: ``twosided`` (one or two), ``mask`` (one, plus ``opacity``),
+#: ``blendbsdf`` (two, plus ``weight``).
+_WRAPPERS = ("twosided", "mask", "blendbsdf")
+_TYPES = tuple(_KEYS) + _WRAPPERS
+#: Types with a transmission (or null) lobe: not allowed inside ``twosided`` (as in Mitsuba).
+_TRANSMISSIVE = ("dielectric", "roughdielectric", "thindielectric", "null", "mask")
 
 
 @dataclass
@@ -77,6 +86,8 @@ class Slot:
     r_int: float = 0.0
     t_avg: float = 1.0
     table_key: tuple | None = None   # (ggx, alpha, eta) of the roughplastic tables
+    opacity: Any = 1.0               # float | TextureSpec (luminance): ``mask`` opacity, 1 when unmasked
+    blend_w: Any = 0.0               # float | TextureSpec (luminance): ``blendbsdf`` weight of the second BSDF
 
 
 class _Ctx:
@@ -296,10 +307,16 @@ def _parse_flat(ctx: _Ctx, d: dict) -> Slot:
             slot.r_int = fresnel_diffuse_reflectance(1.0 / slot.ior)
             slot.t_avg = 1.0 - fresnel_diffuse_reflectance(slot.ior)
         return slot
-    slot = Slot(MaterialKind.DIELECTRIC)
-    slot.ior = _dielectric_eta(ctx, d, "bk7")
+    if t == "null":
+        return Slot(MaterialKind.NULL)
+    kind = {"dielectric": MaterialKind.DIELECTRIC, "roughdielectric": MaterialKind.ROUGH_DIELECTRIC,
+            "thindielectric": MaterialKind.THIN_DIELECTRIC}[t]
+    slot = Slot(kind)
+    slot.ior = _dielectric_eta(ctx, d, "bk7", must_differ=kind == MaterialKind.ROUGH_DIELECTRIC)
     slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
     slot.transmittance = _spectrum(ctx, d, "specular_transmittance", 1.0)
+    if kind == MaterialKind.ROUGH_DIELECTRIC:
+        _microfacet(ctx, d, slot)
     return slot
 
 
@@ -312,30 +329,115 @@ def _check_type(ctx: _Ctx, d: Any, key: str = "type") -> str:
     return t
 
 
-def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | None]:
-    """Validate material ``index`` and resolve it to ``(front, back)`` slots.
-
-    ``back`` is None unless ``twosided`` wraps two different BSDFs. A ``twosided`` slot has
-    ``twosided=True`` (its frame is flipped when ``wo`` is below the surface).
-    """
-    ctx = _Ctx(index, name)
-    if _check_type(ctx, d) != "twosided":
-        return _parse_flat(ctx, d), None
-    children = [(k, v) for k, v in d.items() if isinstance(v, dict) and "type" in v]
+def _children(ctx: _Ctx, d: dict, t: str, params: tuple = ()) -> list:
+    """The nested BSDF dicts ``[(key, dict)]`` of wrapper ``d`` (type ``t``); other keys must be ``params``."""
+    children = [(k, v) for k, v in d.items() if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap"]
     for key in d:
-        if key not in _COMMON and key not in dict(children):
-            raise ctx.error(key, "unknown parameter of a 'twosided' BSDF")
+        if key not in _COMMON and key not in params and key not in dict(children):
+            raise ctx.error(key, f"unknown parameter of a '{t}' BSDF")
+    return children
+
+
+def _unit_scalar(ctx: _Ctx, d: dict, key: str, default: float | None) -> Any:
+    """A float in [0, 1] or a bitmap (stored as its luminance, Mitsuba's ``eval_1``; values are
+    clipped to [0, 1] at lookup)."""
+    if key not in d and default is None:
+        raise ctx.error(key, "missing (expected a float in [0, 1] or a bitmap)")
+    v = d.get(key, default)
+    if isinstance(v, dict) and v.get("type") == "bitmap":
+        tex = _bitmap(ctx.child(key), v)
+        lum = tex.data @ np.asarray([0.212671, 0.715160, 0.072169])
+        tex.data = np.repeat(lum[..., None], 3, axis=-1)
+        return tex
+    if isinstance(v, dict) and v.get("type") in ("rgb", "spectrum") and "value" in v:
+        vals = np.atleast_1d(np.asarray(v["value"], dtype=object))
+        if vals.size == 1 and _is_real(vals[0]):
+            v = vals[0]
+    if not _is_real(v) or not 0.0 <= float(v) <= 1.0:
+        raise ctx.expected(key, "a float in [0, 1] or a bitmap", v)
+    return float(v)
+
+
+def _parse_sided(ctx: _Ctx, d: dict) -> tuple[Slot, Slot | None]:
+    """A flat BSDF or a ``twosided`` one as ``(front, back)`` slots (``back`` None unless two BSDFs)."""
+    t = _check_type(ctx, d)
+    if t in ("mask", "blendbsdf"):
+        raise ctx.error("type", f"a '{t}' BSDF can only be the outermost BSDF (or a mask's child)")
+    if t != "twosided":
+        return _parse_flat(ctx, d), None
+    children = _children(ctx, d, t)
     if not 1 <= len(children) <= 2:
         raise ctx.error("bsdf", f"twosided needs one or two nested BSDFs, got {len(children)}")
     slots = []
     for key, child in children:
         cctx = ctx.child(key)
         t = _check_type(cctx, child)
-        if t == "twosided":
-            raise cctx.error("type", "a twosided BSDF cannot be nested in another twosided")
-        if t == "dielectric":
+        if t in _WRAPPERS:
+            raise cctx.error("type", f"a '{t}' BSDF cannot be nested in a twosided")
+        if t in _TRANSMISSIVE:
             raise cctx.error("type", "only materials without transmission can be nested in twosided")
         slot = _parse_flat(cctx, child)
         slot.twosided = True
         slots.append(slot)
     return slots[0], (slots[1] if len(slots) == 2 else None)
+
+
+def _twosided_blend(d: dict) -> dict:
+    """``twosided(blendbsdf(a, b))`` -> ``blendbsdf(twosided(a), twosided(b))`` (the same BSDF: both
+    children are evaluated in the flipped frame)."""
+    children = [(k, v) for k, v in d.items() if isinstance(v, dict) and "type" in v]
+    if len(children) != 1 or children[0][1].get("type") != "blendbsdf":
+        return d
+    key, blend = children[0]
+    out = {k: v for k, v in blend.items()}
+    for k, v in blend.items():
+        if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap":
+            out[k] = {"type": "twosided", key: v}
+    return out
+
+
+def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | None, tuple | None]:
+    """Validate material ``index`` and resolve it to ``(front, back, blend)``.
+
+    ``back`` is None unless ``twosided`` wraps two different BSDFs. A ``twosided`` slot has
+    ``twosided=True`` (its frame is flipped when ``wo`` is below the surface). ``blend`` is None
+    or the ``(front, back)`` slots of a ``blendbsdf``'s second BSDF, whose weight is the first's
+    ``blend_w``. A ``mask`` sets ``opacity`` on the (first) front and back slots.
+    """
+    ctx = _Ctx(index, name)
+    t = _check_type(ctx, d)
+    if t == "twosided":
+        d = _twosided_blend(d)
+        t = d["type"]
+    opacity: Any = 1.0
+    if t == "mask":
+        children = _children(ctx, d, t, ("opacity",))
+        if len(children) != 1:
+            raise ctx.error("bsdf", f"mask needs exactly one nested BSDF, got {len(children)}")
+        opacity = _unit_scalar(ctx, d, "opacity", 0.5)
+        key, d = children[0]
+        ctx = ctx.child(key)
+        t = _check_type(ctx, d)
+        if t == "mask":
+            raise ctx.error("type", "a mask cannot be nested in another mask")
+        if t == "twosided":
+            d = _twosided_blend(d)
+            t = d["type"]
+    blend = None
+    if t == "blendbsdf":
+        children = _children(ctx, d, t, ("weight",))
+        if len(children) != 2:
+            raise ctx.error("bsdf", f"blendbsdf needs exactly two nested BSDFs, got {len(children)}")
+        weight = _unit_scalar(ctx, d, "weight", None)
+        (k0, c0), (k1, c1) = children
+        first = _parse_sided(ctx.child(k0), c0)
+        blend = _parse_sided(ctx.child(k1), c1)
+        for slot in first:
+            if slot is not None:
+                slot.blend_w = weight
+    else:
+        first = _parse_sided(ctx, d)
+    for slot in first:
+        if slot is not None:
+            slot.opacity = opacity
+    return first[0], first[1], blend

@@ -13,7 +13,8 @@ class MaterialKind(enum.IntEnum):
     """Per-lane BSDF model (after unwrapping ``twosided``).
 
     ``NONE`` is used for lanes whose material id is out of range (e.g. ``-1`` for misses):
-    they evaluate to zero and never produce a valid sample.
+    they evaluate to zero and never produce a valid sample. ``mask`` and ``blendbsdf`` are not
+    kinds: they wrap kinds (``SurfaceBSDF.opacity`` / ``SurfaceBSDF.blend``).
     """
 
     NONE = 0
@@ -23,6 +24,9 @@ class MaterialKind(enum.IntEnum):
     ROUGH_PLASTIC = 4
     PLASTIC = 5
     DIELECTRIC = 6
+    ROUGH_DIELECTRIC = 7
+    THIN_DIELECTRIC = 8
+    NULL = 9
 
 
 class LobeFlags(enum.IntFlag):
@@ -35,9 +39,10 @@ class LobeFlags(enum.IntFlag):
     DIFFUSE_TRANSMISSION = 8
     GLOSSY_TRANSMISSION = 16
     DELTA_TRANSMISSION = 32
+    NULL = 64   # straight pass-through (``null``, ``mask``, ``thindielectric``): wi = -wo, no vertex change
     REFLECTION = DIFFUSE_REFLECTION | GLOSSY_REFLECTION | DELTA_REFLECTION
-    TRANSMISSION = DIFFUSE_TRANSMISSION | GLOSSY_TRANSMISSION | DELTA_TRANSMISSION
-    DELTA = DELTA_REFLECTION | DELTA_TRANSMISSION
+    TRANSMISSION = DIFFUSE_TRANSMISSION | GLOSSY_TRANSMISSION | DELTA_TRANSMISSION | NULL
+    DELTA = DELTA_REFLECTION | DELTA_TRANSMISSION | NULL
     SMOOTH = DIFFUSE_REFLECTION | GLOSSY_REFLECTION | DIFFUSE_TRANSMISSION | GLOSSY_TRANSMISSION
 
 

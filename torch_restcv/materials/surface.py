@@ -13,7 +13,7 @@ from typing import Optional
 
 import torch
 
-from . import conductor, dielectric, diffuse, plastic
+from . import composite, conductor, dielectric, diffuse, null, plastic, roughdielectric, thindielectric
 from ._math import finite_or_zero, flip_z, take
 from .record import BSDFSample, MaterialKind
 
@@ -28,8 +28,12 @@ _IMPL = {
     K.ROUGH_PLASTIC: (plastic.rough_eval_pdf, plastic.rough_sample, plastic.rough_albedo),
     K.PLASTIC: (plastic.smooth_eval_pdf, plastic.smooth_sample, plastic.smooth_albedo),
     K.DIELECTRIC: (dielectric.eval_pdf, dielectric.sample, dielectric.albedo),
+    K.ROUGH_DIELECTRIC: (roughdielectric.eval_pdf, roughdielectric.sample, roughdielectric.albedo),
+    K.THIN_DIELECTRIC: (thindielectric.eval_pdf, thindielectric.sample, thindielectric.albedo),
+    K.NULL: (null.eval_pdf, null.sample, null.albedo),
 }
-_DELTA_ONLY = (int(K.CONDUCTOR), int(K.DIELECTRIC))
+_DELTA_ONLY = (int(K.CONDUCTOR), int(K.DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL))
+_TRANSMISSIVE = (int(K.DIELECTRIC), int(K.ROUGH_DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL))
 
 
 @dataclass
@@ -54,10 +58,17 @@ class SurfaceBSDF:
         nonlinear:     (N,) bool, plastics' ``nonlinear``.
         r_int:         (N,) plastics' internal reflectance of the coating.
         t_avg:         (N,) plastics' cosine-averaged external transmittance (albedo only).
+        opacity:       (N,) ``mask`` opacity in [0, 1] (1: opaque); read only when ``_masked``.
+        blend_w:       (N,) ``blendbsdf`` weight of ``blend`` in [0, 1] (0: no blend).
         table:         (N,) int64 row of ``tables`` (roughplastic).
         tables:        (T, 64) shared rough transmittance tables (not per lane).
         back:          optional SurfaceBSDF (N lanes) of a distinct back-side BSDF, used where
                        ``has_back & (wo.z < 0)``; ``has_back`` (N,) bool.
+        blend:         optional SurfaceBSDF (N lanes) of a ``blendbsdf``'s second BSDF (with its
+                       own ``back``); the BSDF is ``(1 - blend_w) self + blend_w blend``.
+
+    A ``mask`` (``_masked`` True: some lane may have ``opacity < 1``) multiplies everything by the
+    opacity and adds a null lobe of probability ``1 - opacity`` (:mod:`.composite`).
     """
 
     kind: torch.Tensor
@@ -76,15 +87,20 @@ class SurfaceBSDF:
     nonlinear: torch.Tensor
     r_int: torch.Tensor
     t_avg: torch.Tensor
+    opacity: torch.Tensor
+    blend_w: torch.Tensor
     table: torch.Tensor
     tables: torch.Tensor
     back: Optional["SurfaceBSDF"] = None
     has_back: Optional[torch.Tensor] = None
+    blend: Optional["SurfaceBSDF"] = None
     _kinds: Optional[list] = field(default=None, repr=False, compare=False)
     # Static knowledge from the scene (``MaterialTable.specialize``): no lane is a delta kind.
     _no_delta: bool = field(default=False, repr=False, compare=False)
+    # Some lane may be masked (opacity < 1): ``eval`` scales by it and ``sample`` may pass through.
+    _masked: bool = field(default=False, repr=False, compare=False)
 
-    _SHARED = ("tables", "back", "has_back", "_kinds", "_no_delta")
+    _SHARED = ("tables", "back", "has_back", "blend", "_kinds", "_no_delta", "_masked")
 
     # ---- Struct-of-tensors plumbing ----
     def _lane_fields(self):
@@ -93,13 +109,14 @@ class SurfaceBSDF:
     def __len__(self) -> int:
         return self.kind.shape[0]
 
-    def _replace(self, fn, back_fn=None, kinds=None) -> "SurfaceBSDF":
+    def _replace(self, fn, back_fn=None, kinds=None, blend_fn=None) -> "SurfaceBSDF":
         vals = {name: fn(name, getattr(self, name)) for name in self._lane_fields()}
         back = has_back = None
         if self.back is not None:
             back, has_back = back_fn(self.back), fn("has_back", self.has_back)
-        return SurfaceBSDF(**vals, tables=self.tables, back=back, has_back=has_back, _kinds=kinds,
-                           _no_delta=self._no_delta)
+        blend = None if self.blend is None else (blend_fn or back_fn)(self.blend)
+        return SurfaceBSDF(**vals, tables=self.tables, back=back, has_back=has_back, blend=blend, _kinds=kinds,
+                           _no_delta=self._no_delta, _masked=self._masked)
 
     def __getitem__(self, idx) -> "SurfaceBSDF":
         """Sub-batch by index tensor / boolean mask / slice."""
@@ -111,18 +128,23 @@ class SurfaceBSDF:
         Both must come from the same :class:`MaterialTable` (they share ``tables``).
         """
         a, b = self._with_back(other), other._with_back(self)
+        # A missing blend takes the other's as filler: its lanes have blend_w = 0
+        if (a.blend is None) != (b.blend is None):
+            a, b = (dataclasses.replace(a, blend=b.blend), b) if a.blend is None else (a, dataclasses.replace(b, blend=a.blend))
 
         def pick(name, t):
             o = getattr(b, name)
             return torch.where(mask.reshape(mask.shape + (1,) * (t.dim() - 1)), t, o)
-        return a._replace(pick, lambda bk: bk.where(mask, b.back))
+        out = a._replace(pick, lambda bk: bk.where(mask, b.back), blend_fn=lambda bl: bl.where(mask, b.blend))
+        out._masked = self._masked or other._masked
+        return out
 
     def _with_back(self, other: "SurfaceBSDF") -> "SurfaceBSDF":
         """``self``, given (unused) back-side parameters if ``other`` has them, so both match."""
         if self.back is not None or other.back is None:
             return self
-        front = dataclasses.replace(self, back=None, has_back=None, _kinds=None)
-        return dataclasses.replace(front, back=front, has_back=torch.zeros_like(self.twosided))
+        front = dataclasses.replace(self, back=None, has_back=None, blend=None, _kinds=None)
+        return dataclasses.replace(self, back=front, has_back=torch.zeros_like(self.twosided), _kinds=None)
 
     def to(self, device=None, dtype=None) -> "SurfaceBSDF":
         """Move to ``device``; floating fields cast to ``dtype`` when given."""
@@ -135,8 +157,14 @@ class SurfaceBSDF:
 
     @property
     def has_transmission(self) -> torch.Tensor:
-        """(N,) bool: the lane has a transmission lobe (dielectric)."""
-        return self.kind == int(K.DIELECTRIC)
+        """(N,) bool: the lane has a transmission or null lobe (dielectrics, ``null``, a ``mask``
+        with opacity < 1, a blend with such a BSDF)."""
+        t = _kind_in(self.kind, _TRANSMISSIVE)
+        if self._masked:
+            t = t | (self.opacity < 1)
+        if self.blend is not None:
+            t = t | ((self.blend_w > 0) & self.blend.has_transmission)
+        return t
 
     def kinds_present(self) -> list:
         """Sorted list of the :class:`MaterialKind` values present (one host sync, cached)."""
@@ -167,8 +195,10 @@ class SurfaceBSDF:
         use_back = self.has_back & (wo[:, 2] < 0)
         if not bool(use_back.any()):
             return self
-        front = dataclasses.replace(self, back=None, has_back=None, _kinds=None)
-        return self.back.where(use_back, front)
+        front = dataclasses.replace(self, back=None, has_back=None, blend=None, _kinds=None)
+        out = self.back.where(use_back, front)
+        out.blend, out._masked = self.blend, self._masked   # both sides share the blend and the mask
+        return out
 
     # ---- BSDF interface ----
     def eval_pdf(self, wo: torch.Tensor, wi: torch.Tensor):
@@ -183,19 +213,28 @@ class SurfaceBSDF:
             selection probabilities included (0 for delta-only lanes).
         """
         b = self._resolve(wo)
-        flip = b.twosided & (wo[:, 2] < 0)
+        f, pdf = b._eval_pdf_kinds(wo, wi)
+        if b.blend is not None:
+            f, pdf = composite.blend_eval_pdf(b, wo, wi, f, pdf)
+        if b._masked:
+            f, pdf = composite.mask_eval_pdf(b.opacity, f, pdf)
+        return finite_or_zero(f), finite_or_zero(pdf)
+
+    def _eval_pdf_kinds(self, wo: torch.Tensor, wi: torch.Tensor):
+        """``eval_pdf`` of the per-lane kinds alone (no blend, no mask) on a resolved batch."""
+        flip = self.twosided & (wo[:, 2] < 0)
         wo, wi = flip_z(wo, flip), flip_z(wi, flip)
         f = wo.new_zeros(wo.shape[0], 3)
         pdf = wo.new_zeros(wo.shape[0])
-        for kind, idx in b._groups():
-            sub = b._sub(kind, idx)
+        for kind, idx in self._groups():
+            sub = self._sub(kind, idx)
             fk, pk = _IMPL[kind][0](sub, wo if idx is None else take(wo, idx), wi if idx is None else take(wi, idx))
             if idx is None:
                 f, pdf = fk, pk
             else:
                 f.index_copy_(0, idx, fk.to(f.dtype))
                 pdf.index_copy_(0, idx, pk.to(pdf.dtype))
-        return finite_or_zero(f), finite_or_zero(pdf)
+        return f, pdf
 
     def eval(self, wo: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
         """(N, 3) BSDF value times ``|cos(theta_wi)|``; see :meth:`eval_pdf`."""
@@ -210,7 +249,8 @@ class SurfaceBSDF:
 
         Args:
             wo: (N, 3) direction to the viewer.
-            u1: (N,) uniform number for the lobe choice.
+            u1: (N,) uniform number for the lobe choice (a mask, then a blend, use it first
+                and pass it on rescaled to [0, 1), as Mitsuba).
             u2: (N, 2) uniform numbers for the direction.
 
         Returns:
@@ -218,12 +258,29 @@ class SurfaceBSDF:
             of delta samples).
         """
         b = self._resolve(wo)
+        nested = second = None
+        if b._masked:
+            nested, u1 = composite.mask_choose(b.opacity, u1)
+        if b.blend is not None:
+            second, u1 = composite.blend_choose(b.blend_w, u1)
+        out = b._sample_kinds(wo, u1, u2)
+        if second is not None:
+            out = composite.blend_sample(b, wo, u1, u2, second, out)
+        if nested is not None:
+            out = composite.mask_sample(b.opacity, wo, nested, out)
+        out.weight = finite_or_zero(out.weight)
+        out.pdf = finite_or_zero(out.pdf)
+        out.valid = out.valid & (out.pdf > 0) & torch.isfinite(out.wi).all(-1)
+        return out
+
+    def _sample_kinds(self, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSample:
+        """``sample`` of the per-lane kinds alone (no blend, no mask) on a resolved batch."""
         n = wo.shape[0]
-        flip = b.twosided & (wo[:, 2] < 0)
+        flip = self.twosided & (wo[:, 2] < 0)
         wo_l = flip_z(wo, flip)
         out = None
-        for kind, idx in b._groups():
-            sub = b._sub(kind, idx)
+        for kind, idx in self._groups():
+            sub = self._sub(kind, idx)
             if idx is None:
                 out = _IMPL[kind][1](sub, wo_l, u1, u2)
             else:
@@ -233,9 +290,6 @@ class SurfaceBSDF:
         if out is None:
             return BSDFSample.invalid(n, device=wo.device, dtype=wo.dtype)
         out.wi = flip_z(out.wi, flip)
-        out.weight = finite_or_zero(out.weight)
-        out.pdf = finite_or_zero(out.pdf)
-        out.valid = out.valid & (out.pdf > 0) & torch.isfinite(out.wi).all(-1)
         return out
 
     def albedo(self, wo: torch.Tensor) -> torch.Tensor:
@@ -243,8 +297,10 @@ class SurfaceBSDF:
 
         Diffuse: the reflectance. Conductors: ``specular_reflectance * F(|cos(theta_o)|)``.
         Plastic: the exact albedo ``F specular + (1 - F) rho' (1 - F_dr) / eta^2``. Roughplastic:
-        the same with the tabulated rough transmittance. Dielectric: ``F R + (1 - F) T``.
-        Zero on the back of one-sided BSDFs and for ``MaterialKind.NONE``.
+        the same with the tabulated rough transmittance. Dielectrics: ``F R + (1 - F) T``
+        (thindielectric: with its slab reflectance); null: 1. A blend mixes its two albedos, a
+        mask gives ``opacity a + 1 - opacity``. Zero on the back of one-sided BSDFs and for
+        ``MaterialKind.NONE``.
         """
         b = self._resolve(wo)
         flip = b.twosided & (wo[:, 2] < 0)
@@ -257,16 +313,24 @@ class SurfaceBSDF:
                 a = ak.clone()
             else:
                 a.index_copy_(0, idx, ak.to(a.dtype))
-        front = (wo_l[:, 2] > 0) | (b.kind == int(K.DIELECTRIC))
-        return finite_or_zero(torch.where(front[:, None], a, torch.zeros_like(a)))
+        front = (wo_l[:, 2] > 0) | _kind_in(b.kind, _TRANSMISSIVE)
+        a = torch.where(front[:, None], a, torch.zeros_like(a))
+        if b.blend is not None:
+            w = b.blend_w[:, None]
+            a = (1.0 - w) * a + w * b.blend.albedo(wo)
+        if b._masked:
+            a = b.opacity[:, None] * a + (1.0 - b.opacity[:, None])
+        return finite_or_zero(a)
 
     def roughness(self) -> torch.Tensor:
         """(N,) GGX-equivalent alpha of the least rough *non-delta* lobe.
 
         1 for diffuse and for smooth ``plastic`` (its only non-delta lobe is the diffuse base),
-        ``sqrt(alpha_u alpha_v)`` for rough conductors, ``alpha`` for roughplastic (Beckmann
-        alpha taken as is: both distributions share ``D(0) = 1 / (pi alpha^2)``), 0 for delta-only
-        kinds (conductor, dielectric) and ``NONE``.
+        ``sqrt(alpha_u alpha_v)`` for rough conductors and rough dielectrics, ``alpha`` for
+        roughplastic (Beckmann alpha taken as is: both distributions share ``D(0) = 1 / (pi alpha^2)``),
+        0 for delta-only kinds (conductor, dielectric, thindielectric, null) and ``NONE``. A blend
+        takes the smaller non-zero value of its two BSDFs; a mask's null lobe is a delta (it does
+        not change the value).
         """
         if self._kinds is not None and set(self._kinds) <= {int(K.DIFFUSE)}:
             return torch.ones_like(self.alpha_u)   # statically all diffuse: no per-kind selection
@@ -274,7 +338,10 @@ class SurfaceBSDF:
         rough = torch.sqrt(self.alpha_u * self.alpha_v).clamp(min=1e-4)
         r = torch.zeros_like(self.alpha_u)
         r = torch.where((self.kind == int(K.DIFFUSE)) | (self.kind == int(K.PLASTIC)), one, r)
-        r = torch.where((self.kind == int(K.ROUGH_CONDUCTOR)) | (self.kind == int(K.ROUGH_PLASTIC)), rough, r)
+        r = torch.where(_kind_in(self.kind, (int(K.ROUGH_CONDUCTOR), int(K.ROUGH_PLASTIC), int(K.ROUGH_DIELECTRIC))),
+                        rough, r)
+        if self.blend is not None:
+            r = composite.blend_roughness(self.blend_w, r, self.blend.roughness())
         return r
 
     @property
@@ -284,10 +351,24 @@ class SurfaceBSDF:
         return not self._no_delta
 
     def is_delta(self) -> torch.Tensor:
-        """(N,) bool: every lobe is a Dirac delta (conductor, dielectric)."""
+        """(N,) bool: every lobe is a Dirac delta (conductor, dielectric, thindielectric, null; a
+        blend of two such; a mask of one)."""
         if self._no_delta:
             return torch.zeros_like(self.twosided)
-        return (self.kind == _DELTA_ONLY[0]) | (self.kind == _DELTA_ONLY[1])
+        d = _kind_in(self.kind, _DELTA_ONLY)
+        if self.blend is not None:
+            w = self.blend_w
+            d_b = self.blend.is_delta()
+            d = torch.where(w >= 1, d_b, torch.where(w > 0, d & d_b, d))
+        return d
+
+
+def _kind_in(kind: torch.Tensor, kinds) -> torch.Tensor:
+    """(N,) bool: ``kind`` is one of ``kinds`` (a few compares; ``isin`` is slower at these sizes)."""
+    out = kind == kinds[0]
+    for k in kinds[1:]:
+        out = out | (kind == k)
+    return out
 
 
 class _LaneView:

@@ -23,8 +23,12 @@ from .texture import BitmapTexture
 __all__ = ["MaterialTable"]
 
 _TEX_FIELDS = ("diffuse", "specular", "transmittance")
+_TEX_SCALAR_FIELDS = ("opacity", "blend_w")   # one channel (the luminance), clipped to [0, 1]
 _VEC_FIELDS = ("eta", "k") + _TEX_FIELDS
-_SCALAR_FIELDS = ("alpha_u", "alpha_v", "ior", "spec_weight", "r_int", "t_avg")
+_SCALAR_FIELDS = ("alpha_u", "alpha_v", "ior", "spec_weight", "r_int", "t_avg") + _TEX_SCALAR_FIELDS
+_DELTA_KINDS = frozenset({MaterialKind.CONDUCTOR, MaterialKind.PLASTIC, MaterialKind.DIELECTRIC,
+                          MaterialKind.THIN_DIELECTRIC, MaterialKind.NULL})
+_GLOSSY_KINDS = frozenset({MaterialKind.ROUGH_CONDUCTOR, MaterialKind.ROUGH_PLASTIC, MaterialKind.ROUGH_DIELECTRIC})
 _BOOL_FIELDS = ("twosided", "ggx", "visible", "nonlinear")
 
 
@@ -33,9 +37,12 @@ class MaterialTable:
 
     Supported types (Mitsuba 3 semantics and defaults; see each module's parameter table):
     ``diffuse`` (:mod:`.diffuse`), ``roughconductor`` / ``conductor`` (:mod:`.conductor`),
-    ``roughplastic`` / ``plastic`` (:mod:`.plastic`), ``dielectric`` (:mod:`.dielectric`) and
-    ``twosided`` wrapping one BSDF (used on both sides by flipping the local frame) or two
-    (front / back, first and second nested dict, e.g. ``bsdf_0`` / ``bsdf_1``).
+    ``roughplastic`` / ``plastic`` (:mod:`.plastic`), ``dielectric`` (:mod:`.dielectric`),
+    ``roughdielectric`` (:mod:`.roughdielectric`), ``thindielectric`` (:mod:`.thindielectric`),
+    ``null`` (:mod:`.null`), ``twosided`` wrapping one BSDF (used on both sides by flipping the
+    local frame) or two (front / back, first and second nested dict, e.g. ``bsdf_0`` / ``bsdf_1``),
+    ``blendbsdf`` of two (flat or twosided) BSDFs and ``mask`` around any of these
+    (:mod:`.composite`).
 
     Args:
         materials: M Mitsuba ``load_dict``-style BSDF dicts (already resolved).
@@ -48,8 +55,10 @@ class MaterialTable:
 
     Attributes:
         kinds: set of :class:`MaterialKind` present.
-        has_delta: some material has a delta lobe (conductor, plastic, dielectric).
+        has_delta: some material has a delta lobe (conductor, plastic, dielectric, thindielectric,
+            null, mask).
         has_glossy: some material has a microfacet lobe.
+        has_mask, has_blend: some material is a ``mask`` / ``blendbsdf``.
         has_textures: some parameter is a bitmap.
     """
 
@@ -63,26 +72,34 @@ class MaterialTable:
 
         # ---- Parse every material into front / back slots ----
         slots: list[Slot] = []
-        front, back = [], []
+
+        def add(slot):
+            if slot is None:
+                return -1
+            slots.append(slot)
+            return len(slots) - 1
+
+        front, back, blend_front, blend_back = [], [], [], []
         for i, d in enumerate(materials):
-            f, b = parse_material(i, self.names[i], d)
-            front.append(len(slots))
-            slots.append(f)
-            if b is not None:
-                back.append(len(slots))
-                slots.append(b)
-            else:
-                back.append(-1)
+            f, b, blend = parse_material(i, self.names[i], d)
+            front.append(add(f))
+            back.append(add(b))
+            blend_front.append(add(blend[0]) if blend is not None else -1)
+            blend_back.append(add(blend[1]) if blend is not None else -1)
         none_slot = len(slots)  # target of out-of-range material ids
         slots.append(Slot(MaterialKind.NONE))
         self._none_slot = none_slot
-        self._front = torch.tensor(front + [none_slot], dtype=torch.int64, device=self.device)
-        self._back = torch.tensor(back + [-1], dtype=torch.int64, device=self.device)
+        idx = lambda v: torch.tensor(v, dtype=torch.int64, device=self.device)  # noqa: E731
+        self._front, self._back = idx(front + [none_slot]), idx(back + [-1])
+        self._blend_front, self._blend_back = idx(blend_front + [-1]), idx(blend_back + [-1])
         self._has_back = any(b >= 0 for b in back)
+        self.has_blend = any(b >= 0 for b in blend_front)
+        self._blend_has_back = any(b >= 0 for b in blend_back)
+        self.has_mask = any(isinstance(s.opacity, TextureSpec) or s.opacity < 1.0 for s in slots)
 
         self.kinds = {s.kind for s in slots[:-1]}
-        self.has_delta = bool(self.kinds & {MaterialKind.CONDUCTOR, MaterialKind.PLASTIC, MaterialKind.DIELECTRIC})
-        self.has_glossy = bool(self.kinds & {MaterialKind.ROUGH_CONDUCTOR, MaterialKind.ROUGH_PLASTIC})
+        self.has_delta = bool(self.kinds & _DELTA_KINDS) or self.has_mask
+        self.has_glossy = bool(self.kinds & _GLOSSY_KINDS)
         self._build(slots)
         self.specialize()
 
@@ -99,7 +116,7 @@ class MaterialTable:
             ids_valid: every material id passed to :meth:`gather` is in range (ids come from
                 the scene, whose ids were checked), so the range guard can be skipped.
         """
-        single = len(self.kinds) == 1 and not self._has_back
+        single = len(self.kinds) == 1 and not (self._has_back or self.has_blend or self.has_mask)
         self._ids_valid = bool(ids_valid)
         self._static_kinds = [int(next(iter(self.kinds)))] if (not dispatch and single and ids_valid) else None
         self._no_delta = (not delta) and not self.has_delta
@@ -128,14 +145,14 @@ class MaterialTable:
         # Textures: constants hold 0, a per-field index selects the bitmap
         self.textures: list[BitmapTexture] = []
         self._tex_idx = {}
-        for name in _TEX_FIELDS:
+        for name in _TEX_FIELDS + _TEX_SCALAR_FIELDS:
             idx = []
             for s in slots:
                 v = getattr(s, name)
                 if isinstance(v, TextureSpec):
                     idx.append(len(self.textures))
                     self.textures.append(BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
-                    setattr(s, name, (0.0, 0.0, 0.0))
+                    setattr(s, name, (0.0, 0.0, 0.0) if name in _TEX_FIELDS else 0.0)
                 else:
                     idx.append(-1)
             self._tex_idx[name] = torch.tensor(idx, dtype=torch.int64, device=dev)
@@ -173,8 +190,10 @@ class MaterialTable:
             tex = tex_of_slot[slot]
             for t_id in torch.unique(tex[tex >= 0]).tolist():
                 lanes = (tex == t_id).nonzero().squeeze(-1)
-                vals[name][lanes] = self.textures[t_id].eval(uv[lanes])
-        return SurfaceBSDF(**vals, tables=self._tables, _kinds=kinds, _no_delta=self._no_delta)
+                value = self.textures[t_id].eval(uv[lanes])
+                vals[name][lanes] = value if name in _TEX_FIELDS else value[:, 0].clamp(0.0, 1.0)
+        return SurfaceBSDF(**vals, tables=self._tables, _kinds=kinds, _no_delta=self._no_delta,
+                           _masked=self.has_mask)
 
     def gather(self, material_id: torch.Tensor, uv: torch.Tensor | None = None, in_range: bool = False) -> SurfaceBSDF:
         """Per-lane BSDF parameters.
@@ -209,4 +228,17 @@ class MaterialTable:
             if bool(has_back.any()):
                 out.back = self._gather_slots(torch.where(has_back, back_slot, self._front[mid]), uv)
                 out.has_back = has_back
+        if self.has_blend:
+            # The second BSDF of blendbsdf lanes (NONE elsewhere, where the weight is 0)
+            b_slot = self._blend_front[mid]
+            if bool((b_slot >= 0).any()):
+                b_slot = torch.where(b_slot >= 0, b_slot, torch.full_like(b_slot, self._none_slot))
+                out.blend = self._gather_slots(b_slot, uv)
+                out.blend._masked = False   # a mask wraps the whole blend (opacity of the first BSDF)
+                if self._blend_has_back:
+                    b_back = self._blend_back[mid]
+                    has_back = b_back >= 0
+                    if bool(has_back.any()):
+                        out.blend.back = self._gather_slots(torch.where(has_back, b_back, b_slot), uv)
+                        out.blend.has_back = has_back
         return out
