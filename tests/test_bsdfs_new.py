@@ -15,7 +15,7 @@ import torch
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
 
-from test_materials import F64, _mi_cfg, _mi_si, bsdf_of, direction_pairs, draw, sphere_grid, wo_at
+from test_materials import F64, _mi_cfg, _mi_si, bsdf_of, chi2_pvalue, direction_pairs, draw, sphere_grid, wo_at
 
 K = MaterialKind
 TEX = np.random.default_rng(1).random((4, 6, 3)).astype(np.float32)
@@ -133,6 +133,12 @@ def test_sample_match_mitsuba(mi, name):
     assert ok.mean() > 0.5
     # Sampled normals come from float32 routines in Mitsuba (Beckmann: a Newton inversion), so the
     # weights (which depend on the normal) agree to 1e-3 rather than the 1e-4 of eval / pdf
+    if cfg.get("sample_visible", True) is False:
+        # Mitsuba's weight leaves out D / D_widened here (see roughdielectric.sample): compare
+        # with Mitsuba's eval / pdf at its sampled direction instead
+        for j in np.flatnonzero(ok):
+            si = _mi_si(mi, wo[j], uv[j])
+            w_mi[j] = np.array(mb.eval(ctx, si, mi.Vector3f(*wi_mi[j]))) / mb.pdf(ctx, si, mi.Vector3f(*wi_mi[j]))
     np.testing.assert_allclose(s.weight.numpy(), w_mi, rtol=1e-3, atol=1e-6)
     np.testing.assert_allclose(s.wi.numpy()[ok], wi_mi[ok], atol=1e-4)
     np.testing.assert_allclose(s.pdf.numpy()[ok], pdf_mi[ok], rtol=1e-3, atol=1e-7)
@@ -173,3 +179,187 @@ def test_blend_delta_lobe_is_not_mixed(mi):
             np.testing.assert_allclose(s.weight[j].numpy(), np.array(weight), rtol=1e-3, atol=1e-6)
             assert float(s.pdf[j]) == pytest.approx(bs.pdf, rel=1e-3)
     assert 10 < n_delta < n - 10
+
+
+# ---- Math properties -------------------------------------------------------------------------
+DOWN = torch.tensor([1, 1, -1.0], dtype=F64)
+CHI2 = ["rd_ggx", "rd_beckmann", "rd_ggx_aniso", "rd_ggx_dcos", "rd_beckmann_dcos_inv", "mask_diffuse", "blend",
+        "blend_delta", "blend_rd", "mask_blend"]
+
+
+@pytest.mark.parametrize("name", CHI2)
+@pytest.mark.parametrize("side", ["outside", "inside"])
+def test_chi2_sample_matches_pdf(name, side):
+    if side == "inside" and not name.startswith(("rd", "blend_rd")):
+        pytest.skip("one-sided")
+    wo = wo_at(35.0, phi=0.7) * (DOWN if side == "inside" else 1)
+    pval = chi2_pvalue(CONFIGS[name], wo, n=60_000, sub=16)   # sub-bins resolve the alpha = 0.1 lobes
+    assert pval > 1e-4, pval
+
+
+@pytest.mark.parametrize("name", ["rd_ggx", "rd_beckmann_dcos_inv", "mask_twosided_tex", "blend_delta", "blend_rd"])
+@pytest.mark.parametrize("theta", [20.0, 70.0, 160.0])
+def test_pdf_integrates_to_sampled_mass(name, theta):
+    """The pdf integrates to the probability that ``sample`` returns a valid non-delta direction."""
+    d, w = sphere_grid(200, 400)
+    wo = wo_at(theta, phi=0.4)
+    integral = float((bsdf_of(CONFIGS[name], d.shape[0]).pdf(wo.expand_as(d), d) * w).sum())
+    n = 40_000
+    s = bsdf_of(CONFIGS[name], n).sample(wo.expand(n, 3), *draw(n, 3))
+    mass = float((s.valid & ~s.delta).double().mean())
+    assert integral <= 1.0 + 1e-2
+    assert abs(integral - mass) < 1e-2 + 3 * math.sqrt(mass * (1 - mass) / n), (integral, mass)
+
+
+@pytest.mark.parametrize("name", SMOOTH)
+def test_weight_is_eval_over_pdf(name):
+    n = 3000
+    wo = torch.from_numpy(direction_pairs(np.random.default_rng(12), n, both_sides=_both(name))[0])
+    uv = torch.rand(n, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
+    b = bsdf_of(CONFIGS[name], n, uv=uv)
+    s = b.sample(wo, *draw(n, 5))
+    m = s.valid & ~s.delta
+    assert m.sum() > n // 4
+    f, p = b[m].eval_pdf(wo[m], s.wi[m])
+    torch.testing.assert_close(s.pdf[m], p, rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(s.weight[m], f / p[:, None], rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["rd_ggx", "rd_beckmann_dcos_inv", "thin", "null", "mask_diffuse", "blend", "mask_blend"])
+def test_albedo_matches_monte_carlo(name):
+    """``albedo`` is the expected sample weight (refraction without its 1 / eta^2 radiance scaling)."""
+    n = 100_000
+    wo = wo_at(40.0, n)
+    b = bsdf_of(CONFIGS[name], n)
+    s = b.sample(wo, *draw(n, 9))
+    refr = (s.lobe & int(LobeFlags.GLOSSY_TRANSMISSION | LobeFlags.DELTA_TRANSMISSION)) != 0
+    w = s.weight * torch.where(refr, s.eta ** 2, 1.0)[:, None]
+    se = w.std(0) / math.sqrt(n)
+    # exact for the smooth kinds and the wrappers of exact ones; the rough dielectric's (the
+    # (an approximation)
+    # smooth interface's and the rough conductor's (in the blends) are approximations
+    tol = 5e-2 if name.startswith(("rd", "blend", "mask_blend")) else 4 * se + 1e-3
+    a = b[:1].albedo(wo[:1])[0]
+    assert (a - w.mean(0)).abs().le(tol).all(), (a, w.mean(0))
+
+
+def test_rough_dielectric_generalised_reciprocity():
+    """``f(wi -> wo) / eta_o^2 = f(wo -> wi) / eta_i^2`` (radiance transport; Veach 1997, Eq. 5.14),
+    with eta the IOR on each direction's side."""
+    n = 2000
+    wo, wi = (torch.from_numpy(a) for a in _transmissive_pairs(np.random.default_rng(8), n))
+    cfg = CONFIGS["rd_ggx_aniso"]
+    b = bsdf_of(cfg, n)
+    ior = float(b.ior[0])
+    side = lambda v: torch.where(v[:, 2] > 0, 1.0, ior).to(F64)[:, None]  # noqa: E731
+    lhs = b.eval(wo, wi) / wi[:, 2:].abs() / side(wo) ** 2    # f(wi -> wo) / eta_o^2
+    rhs = b.eval(wi, wo) / wo[:, 2:].abs() / side(wi) ** 2    # f(wo -> wi) / eta_i^2
+    assert (lhs > 0).float().mean() > 0.3
+    torch.testing.assert_close(lhs, rhs, rtol=1e-6, atol=1e-9)
+
+
+def test_mask_opacity_bounds_and_null_pass_through():
+    n = 50_000
+    wo = wo_at(30.0, n)
+    s = bsdf_of(CONFIGS["mask_diffuse"], n).sample(wo, *draw(n, 1))
+    through = s.lobe == int(LobeFlags.NULL)
+    # pass-through probability 1 - opacity, straight on, weight 1, eta 1
+    assert abs(float(through.double().mean()) - 0.7) < 4 * math.sqrt(0.21 / n)
+    torch.testing.assert_close(s.wi[through], -wo[through])
+    assert (s.weight[through] == 1).all() and (s.pdf[through] == pytest.approx(0.7)) and s.delta[through].all()
+    assert (s.eta == 1).all()
+    s0 = bsdf_of({"type": "null"}, 4).sample(wo[:4], *draw(4, 0))
+    assert s0.valid.all() and s0.delta.all() and (s0.pdf == 1).all() and torch.equal(s0.wi, -wo[:4])
+
+
+# ---- Flags the integrators and the shift read ------------------------------------------------
+def test_flags():
+    names = ["rd_ggx_aniso", "thin", "null", "mask_diffuse", "blend", "blend_delta", "mask_dielectric"]
+    table = MaterialTable([CONFIGS[k] for k in names], dtype=F64)
+    b = table.gather(torch.arange(len(names)), torch.zeros(len(names), 2, dtype=F64))
+    assert b.kind.tolist()[:3] == [int(K.ROUGH_DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL)]
+    torch.testing.assert_close(b.roughness(), torch.tensor([math.sqrt(0.08 * 0.35), 0, 0, 1, 0.15, 0.3, 0], dtype=F64))
+    assert b.is_delta().tolist() == [False, True, True, False, False, False, True]
+    assert b.has_transmission.tolist() == [True, True, True, True, False, False, True]
+    assert table.has_delta and table.has_glossy and table.has_mask and table.has_blend
+    assert not MaterialTable([CONFIGS["rd_ggx"]]).has_delta
+    assert MaterialTable([CONFIGS["null"]]).has_delta and not MaterialTable([CONFIGS["null"]]).has_glossy
+    # a mask with opacity 1 is the nested BSDF
+    wo, wi = (torch.from_numpy(a) for a in direction_pairs(np.random.default_rng(0), 64))
+    opaque = bsdf_of({"type": "mask", "opacity": 1.0, "bsdf": ROUGH}, 64)
+    torch.testing.assert_close(opaque.eval_pdf(wo, wi), bsdf_of(ROUGH, 64).eval_pdf(wo, wi))
+
+
+def test_mixed_batch_matches_single_material():
+    """New kinds and wrappers mixed with each other and the old kinds give per-lane the same results."""
+    names = list(CONFIGS)
+    cfgs = [CONFIGS[k] for k in names] + [{"type": "diffuse"}, {"type": "dielectric"}]
+    table = MaterialTable(cfgs, dtype=F64)
+    n = 30 * len(cfgs)
+    wo, wi = (torch.from_numpy(a) for a in _transmissive_pairs(np.random.default_rng(3), n))
+    mid = torch.arange(n) % len(cfgs)
+    uv = torch.rand(n, 2, generator=torch.Generator().manual_seed(1), dtype=F64)
+    u1, u2 = draw(n, 5)
+    b = table.gather(mid, uv)
+    f, p = b.eval_pdf(wo, wi)
+    s = b.sample(wo, u1, u2)
+    a = b.albedo(wo)
+    for i, cfg in enumerate(cfgs):
+        lanes = mid == i
+        bi = bsdf_of(cfg, int(lanes.sum()), uv=uv[lanes])
+        fi, pi_ = bi.eval_pdf(wo[lanes], wi[lanes])
+        si = bi.sample(wo[lanes], u1[lanes], u2[lanes])
+        torch.testing.assert_close(f[lanes], fi)
+        torch.testing.assert_close(p[lanes], pi_)
+        torch.testing.assert_close(s.weight[lanes], si.weight)
+        torch.testing.assert_close(s.wi[lanes], si.wi)
+        torch.testing.assert_close(a[lanes], bi.albedo(wo[lanes]))
+    # struct plumbing: sub-batches and where() keep the blend / mask parts
+    half = torch.arange(n) % 2 == 0
+    torch.testing.assert_close(b[half].eval_pdf(wo[half], wi[half])[0], f[half])
+    other = table.gather(torch.full((n,), len(cfgs) - 2), uv)   # the diffuse material, same table
+    mixed = b.where(half, other)
+    torch.testing.assert_close(mixed.eval(wo, wi)[half], f[half])
+    torch.testing.assert_close(mixed.eval(wo, wi)[~half], other.eval(wo, wi)[~half])
+    mixed2 = other.where(~half, b)
+    torch.testing.assert_close(mixed2.eval(wo, wi), mixed.eval(wo, wi))
+
+
+def test_edge_cases_finite():
+    wos = torch.tensor([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0], [0.6, 0, -0.8], [1e-7, 0, 1.0]], dtype=torch.float32)
+    cfgs = list(CONFIGS.values()) + [{"type": "roughdielectric", "alpha": 0.0},
+                                     {"type": "roughdielectric", "distribution": "ggx", "alpha": 0.0}]
+    table = MaterialTable(cfgs)
+    n = len(cfgs)
+    b = table.gather(torch.arange(n), torch.zeros(n, 2))
+    for wo in wos:
+        for u in (0.0, 0.5, 1.0 - 1e-7):
+            w = wo.expand(n, 3)
+            s = b.sample(w, torch.full((n,), u), torch.full((n, 2), u))
+            f, p = b.eval_pdf(w, torch.nn.functional.normalize(w * torch.tensor([-1, -1, 1.0]) + 1e-3, dim=-1))
+            f2, p2 = b.eval_pdf(w, -w)
+            for t in (s.wi, s.weight, s.pdf, f, p, f2, p2, b.albedo(w)):
+                assert torch.isfinite(t).all()
+
+
+@pytest.mark.parametrize("cfg, field", [
+    ({"type": "roughdielectric", "int_ior": 1.5, "ext_ior": 1.5}, "int_ior"),
+    ({"type": "roughdielectric", "alpha": -1}, "alpha"),
+    ({"type": "thindielectric", "alpha": 0.1}, "alpha"),
+    ({"type": "null", "reflectance": 0.5}, "reflectance"),
+    ({"type": "mask", "opacity": 1.5, "bsdf": {"type": "diffuse"}}, "opacity"),
+    ({"type": "mask", "opacity": 0.5}, "bsdf"),
+    ({"type": "mask", "bsdf": {"type": "mask", "bsdf": {"type": "diffuse"}}}, "bsdf.type"),
+    ({"type": "mask", "bsdf": {"type": "diffuse", "reflectance": -1}, "tint": 1}, "tint"),
+    ({"type": "blendbsdf", "bsdf_0": {"type": "diffuse"}, "bsdf_1": {"type": "diffuse"}}, "weight"),
+    ({"type": "blendbsdf", "weight": 0.5, "bsdf_0": {"type": "diffuse"}}, "bsdf"),
+    ({"type": "blendbsdf", "weight": 0.5, "a": {"type": "diffuse"}, "b": {"type": "blendbsdf"}}, "b.type"),
+    ({"type": "blendbsdf", "weight": 0.5, "a": {"type": "diffuse"}, "b": {"type": "mask", "bsdf": {"type": "null"}}},
+     "b.type"),
+    ({"type": "twosided", "bsdf": {"type": "roughdielectric"}}, "bsdf.type"),
+    ({"type": "twosided", "bsdf": {"type": "null"}}, "bsdf.type"),
+    ({"type": "twosided", "bsdf": {"type": "mask", "bsdf": {"type": "diffuse"}}}, "bsdf.type"),
+])
+def test_exceptions(cfg, field):
+    with pytest.raises(SceneError, match=f"material 1 \\('Mat'\\): {field}: "):
+        MaterialTable([{"type": "diffuse"}, cfg], names=["ok", "Mat"])

@@ -263,38 +263,46 @@ def test_pdf_integrates_to_sampled_mass(name, theta):
         assert abs(integral - 1.0) < 1e-3
 
 
-@pytest.mark.parametrize("name", ["diffuse", "rc_ggx", "rc_beckmann", "rc_ggx_aniso", "rc_beckmann_aniso_dcos",
-                                  "rc_ggx_dcos", "rp_ggx", "rp_beckmann_nonlinear", "plastic", "twosided_two"])
-def test_chi2_sample_matches_pdf(name):
+def chi2_pvalue(cfg: dict, wo: torch.Tensor, n: int = 100_000, seed: int = 7, n_cos: int = 16, n_phi: int = 32,
+                sub: int = 8) -> float:
+    """p-value of a chi-square test of ``sample`` against ``pdf`` for the view direction ``wo`` (1, 3).
+
+    Samples are binned over the whole sphere in (cos(theta), phi); expected counts are a midpoint
+    quadrature of the pdf over each bin; small bins are pooled, and one more bin holds invalid and
+    delta samples (expected: ``n`` minus the pdf's integral).
+    """
     chi2 = pytest.importorskip("scipy.stats").chi2
-    n, n_cos, n_phi, sub = 100_000, 16, 32, 8
-    wo = wo_at(50.0, n) * (torch.tensor([1, 1, -1.0], dtype=F64) if name.startswith("twosided") else 1)
-    b = bsdf_of(CONFIGS[name], n)
-    s = b.sample(wo, *draw(n, 7))
+    b = bsdf_of(cfg, n)
+    s = b.sample(wo.expand(n, 3), *draw(n, seed))
     keep = s.valid & ~s.delta
     wi = s.wi[keep]
     phi = torch.remainder(torch.atan2(wi[:, 1], wi[:, 0]), 2 * math.pi)
     ic = ((wi[:, 2] + 1) * 0.5 * n_cos).long().clamp(0, n_cos - 1)
     ip = (phi / (2 * math.pi) * n_phi).long().clamp(0, n_phi - 1)
     obs = torch.bincount(ic * n_phi + ip, minlength=n_cos * n_phi).double()
-    # Expected counts: midpoint quadrature of the pdf over each (cos, phi) bin
     c = -1 + (torch.arange(n_cos * sub, dtype=F64) + 0.5) * (2.0 / (n_cos * sub))
     p = (torch.arange(n_phi * sub, dtype=F64) + 0.5) * (2 * math.pi / (n_phi * sub))
     cc, pp = torch.meshgrid(c, p, indexing="ij")
     st = torch.sqrt(1 - cc * cc)
     d = torch.stack([st * pp.cos(), st * pp.sin(), cc], -1).reshape(-1, 3)
-    bq = bsdf_of(CONFIGS[name], d.shape[0])
-    dens = bq.pdf(wo[:1].expand_as(d), d).reshape(n_cos, sub, n_phi, sub)
+    bq = bsdf_of(cfg, d.shape[0])
+    dens = bq.pdf(wo.expand_as(d), d).reshape(n_cos, sub, n_phi, sub)
     exp = dens.sum((1, 3)).reshape(-1) * (2.0 / (n_cos * sub)) * (2 * math.pi / (n_phi * sub)) * n
-    # Pool small bins, plus one bin for invalid / delta samples
     small = exp < 5
     o = torch.cat([obs[~small], obs[small].sum()[None], torch.tensor([n - obs.sum()], dtype=F64)])
     e = torch.cat([exp[~small], exp[small].sum()[None], torch.tensor([n - exp.sum()], dtype=F64)])
     ok = e > 0
     assert (o[~ok] == 0).all()
     stat = float(((o[ok] - e[ok]) ** 2 / e[ok]).sum())
-    pval = chi2.sf(stat, int(ok.sum()) - 1)
-    assert pval > 1e-4, (stat, int(ok.sum()), pval)
+    return float(chi2.sf(stat, int(ok.sum()) - 1))
+
+
+@pytest.mark.parametrize("name", ["diffuse", "rc_ggx", "rc_beckmann", "rc_ggx_aniso", "rc_beckmann_aniso_dcos",
+                                  "rc_ggx_dcos", "rp_ggx", "rp_beckmann_nonlinear", "plastic", "twosided_two"])
+def test_chi2_sample_matches_pdf(name):
+    wo = wo_at(50.0) * (torch.tensor([1, 1, -1.0], dtype=F64) if name.startswith("twosided") else 1)
+    pval = chi2_pvalue(CONFIGS[name], wo)
+    assert pval > 1e-4, pval
 
 
 @pytest.mark.parametrize("name", SMOOTH)

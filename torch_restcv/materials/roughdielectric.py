@@ -97,9 +97,14 @@ def eval_pdf(b, wo: torch.Tensor, wi: torch.Tensor):
 
 
 def sample(b, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSample:
-    """Sample a normal, then reflect (``u1 <= F``) or refract; the weight is ``F``-free:
-    ``G1(wi, m)`` (visible normals) or ``G |wo.m| / (|cos(theta_o)| cos(theta_m))``, times
-    ``specular_reflectance`` or ``specular_transmittance / eta_it^2``."""
+    """Sample a normal, then reflect (``u1 <= F``) or refract; the weight is ``eval / pdf``:
+    ``G1(wi, m)`` (visible normals) or ``G |wo.m| D(m) / (|cos(theta_o)| cos(theta_m) D'(m))``
+    with ``D'`` the widened distribution sampled from, times ``specular_reflectance`` or
+    ``specular_transmittance / eta_it^2``.
+
+    Mitsuba 3.9 leaves out ``D / D'`` in the second case (its weight is not ``eval / pdf`` with
+    ``sample_visible = false``, which biases its renders); we keep the estimator unbiased.
+    """
     cos_o = wo[:, 2]
     distr, sample_distr = _distrs(b, cos_o)
     m, pdf_m = sample_distr.sample(_upper(wo, cos_o), u2)
@@ -116,9 +121,10 @@ def sample(b, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSampl
                           safe_div(eta_it * eta_it * dot_i, den_t * den_t))
     pdf = (pdf_m * torch.where(sel_r, f_r, 1.0 - f_r) * dwh_dwi).abs()
 
-    # Shadowing part of the weight (the D and F of f cancel against the pdf)
+    # Shadowing part of the weight (the F of f cancels against the lobe choice, D against the
+    # normal density; with widened D cos sampling the ratio D / D_widened remains)
     g = torch.where(b.visible, distr.smith_g1(wi, m),
-                    safe_div(distr.G(wo, wi, m) * dot_o, cos_o * m[:, 2]))
+                    safe_div(distr.G(wo, wi, m) * dot_o * distr.D(m), cos_o * m[:, 2] * sample_distr.D(m)))
     tint = torch.where(sel_r[:, None], b.specular, b.transmittance * (eta_ti * eta_ti)[:, None])
     weight = tint * g[:, None]
     valid = active & (pdf > 0) & (weight.abs().amax(-1) > 0)
