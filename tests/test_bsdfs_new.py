@@ -363,3 +363,114 @@ def test_edge_cases_finite():
 def test_exceptions(cfg, field):
     with pytest.raises(SceneError, match=f"material 1 \\('Mat'\\): {field}: "):
         MaterialTable([{"type": "diffuse"}, cfg], names=["ok", "Mat"])
+
+
+# ---- Images: pt against Mitsuba 3, the ReSTIR methods against pt ---------------------------
+IMG = 24          # image side (pt against Mitsuba)
+IMG_RESTIR = 16   # image side (ReSTIR methods against pt: about 0.5 s per frame on a busy CPU core)
+IMG_DEPTH = 6     # max_depth (null / mask crossings count, as in Mitsuba)
+
+
+def _scene_dict(size: int = IMG):
+    """The Cornell box with a rough glass box, a half-transparent (mask) box, a blended back wall,
+    a thin glass pane and an invisible (null) sheet in front of the camera."""
+    from torch_restcv.scene.builtin import cornell_box_dict
+
+    d = cornell_box_dict("diffuse", size, size, IMG_DEPTH)
+    # alpha 0.3: above ReSTIR PT's roughness threshold (0.2), so its vertices are reconnectable
+    d["tall_box"]["bsdf"] = {"type": "roughdielectric", "distribution": "ggx", "alpha": 0.3, "int_ior": 1.5,
+                             "ext_ior": 1.0}
+    d["short_box"]["bsdf"] = {"type": "mask", "opacity": 0.5, "bsdf": {
+        "type": "twosided", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.2, 0.4, 0.8]}}}}
+    d["back"]["bsdf"] = {"type": "blendbsdf", "weight": 0.5, "bsdf_0": {"type": "diffuse", "reflectance": 0.6},
+                         "bsdf_1": {"type": "roughconductor", "distribution": "ggx", "alpha": 0.25}}
+    d["pane"] = {"type": "rectangle", "to_world": [[0.35, 0, 0, 0.4], [0, 0.35, 0, 0.2], [0, 0, 1, 1.2], [0, 0, 0, 1]],
+                 "bsdf": {"type": "thindielectric", "int_ior": 1.5, "ext_ior": 1.0}}
+    d["veil"] = {"type": "rectangle", "to_world": [[0.4, 0, 0, -0.45], [0, 0.3, 0, 0.45], [0, 0, 1, 1.5], [0, 0, 0, 1]],
+                 "bsdf": {"type": "null"}}
+    return d
+
+
+def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
+    """z-scores of ``block`` x ``block`` sums of ``diff`` (H, W, 3) with per-pixel variances ``var``."""
+    h, w, c = diff.shape
+    d = diff.reshape(h // block, block, w // block, block, c).sum((1, 3))
+    v = var.reshape(h // block, block, w // block, block, c).sum((1, 3))
+    return d / np.sqrt(v)
+
+
+def _mitsuba_reference(passes: int = 16, spp: int = 64):
+    """Mitsuba's ``path`` on :func:`_scene_dict`: (mean (H, W, 3), variance of the mean), once per run."""
+    from conftest import run_once
+
+    def render():
+        mi = pytest.importorskip("mitsuba")
+        mi.set_variant("scalar_rgb")
+
+        def conv(v):
+            if isinstance(v, dict):
+                return {k: (mi.ScalarTransform4f(x) if k == "to_world" else conv(x)) for k, x in v.items()}
+            return v
+        scene = mi.load_dict(conv(_scene_dict()))
+        integrator = mi.load_dict({"type": "path", "max_depth": IMG_DEPTH})
+        imgs = np.stack([np.array(mi.render(scene, integrator=integrator, spp=spp, seed=k), dtype=np.float64)[..., :3]
+                         for k in range(passes)])
+        return {"color": torch.from_numpy(imgs.mean(0)), "variance": torch.from_numpy(imgs.var(0, ddof=1) / passes)}
+
+    return run_once(("bsdfs_new.mitsuba", _scene_dict(), passes, spp), render)
+
+
+@pytest.mark.slow
+def test_pt_matches_mitsuba_new_bsdfs(mi):
+    """Block z-test of our ``pt`` (jittered, as Mitsuba's box-filtered film) against Mitsuba."""
+    import torch_restcv as trc
+
+    ref = _mitsuba_reference()
+    scene = trc.load_scene(_scene_dict())
+    cfg = trc.RenderConfig(method="pt", width=IMG, height=IMG, max_depth=IMG_DEPTH, jitter=True, seed=5, aovs=[])
+    ours = trc.render_reference(scene, cfg, spp=256, passes=16)
+    m = ours.color.numpy().astype(np.float64)
+    assert np.isfinite(m).all()
+    diff = m - ref["color"].numpy()
+    var = ours.variance.numpy().astype(np.float64) + ref["variance"].numpy()
+    z_all = diff.sum() / math.sqrt(var.sum())
+    z = _block_z(diff, var, 4)
+    print(f"\n[new bsdfs] pt vs Mitsuba: image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
+          f"mean z^2 {np.mean(z ** 2):.2f}, relative difference {diff.sum() / ref['color'].numpy().sum():+.4f}")
+    # Both variances are estimated from 16 passes (t-distributed z, variance ~1.15): 4.5 sigma bounds
+    assert abs(z_all) < 4.5
+    assert np.abs(z).max() < 4.5
+    assert np.mean(z ** 2) < 1.15 + 5.0 * math.sqrt(2.0 / z.size) + 0.25
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["restir_pt", "restcv"])
+def test_restir_methods_unbiased_new_bsdfs(method):
+    """Mean of independent 2-frame sequences (temporal and spatial reuse in the second frame)
+    against our converged pixel-centre ``pt``: the rough dielectric is a reconnectable vertex, the
+    delta lobes (thin pane, null sheet, mask pass-through) are not."""
+    import torch_restcv as trc
+    from conftest import reference
+
+    size = IMG_RESTIR
+    scene = trc.load_scene(_scene_dict(size))
+    ref = reference(scene, trc.RenderConfig(width=size, height=size, max_depth=IMG_DEPTH, aovs=[]), spp=512, passes=32)
+    frames = []
+    for seed in range(12):
+        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=size, height=size, max_depth=IMG_DEPTH,
+                                                 seed=seed, aovs=[]))
+        for _ in range(2):
+            color = r.render_frame().color
+        frames.append(color.reshape(-1, 3))
+    frames = torch.stack(frames)
+    assert torch.isfinite(frames).all()
+    n, b = frames.shape[0], 8
+    x = frames.double().view(n, size // b, b, size // b, b, 3).sum((2, 4)).reshape(n, -1)
+    r = ref.color.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
+    rv = ref.variance.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
+    zb = (x.mean(0) - r) / torch.sqrt(x.var(0) / n + rv)
+    tot = x.sum(1)
+    z_all = float((tot.mean() - r.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
+    print(f"\n[new bsdfs] {method}: z_all {z_all:+.2f}, worst 8x8 block |z| {float(zb.abs().max()):.2f}")
+    assert abs(z_all) < 4.0
+    assert float(zb.abs().max()) < 4.5

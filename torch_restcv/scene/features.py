@@ -15,7 +15,7 @@ stage            skipped when / what is skipped
 bsdf_dispatch    one material kind in the scene: no per-batch ``unique`` of the kinds (a host sync)
                  and no per-kind sub-batches (all-diffuse: the roughness of the rc-vertex rule is a
                  constant); GGX / microfacet code only ever runs for lanes of glossy kinds
-delta            no delta lobes (conductor, plastic, dielectric): ``is_delta`` is a constant, no
+delta            no delta lobes (conductor, plastic, (thin)dielectric, null, mask): ``is_delta`` is constant, no
                  delta mask in NEE and the rc-vertex rule
 random_replay    restir methods, every vertex rough and reconnection always applies (near-field
                  distance 0 or ``shift: reconnection``): no prefix-replay pass in the shifts
@@ -46,8 +46,8 @@ import torch
 
 __all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context"]
 
-GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic"})
-DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric"})
+GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric"})
+DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric", "thindielectric", "null", "mask"})
 ALL_AOVS = ("albedo", "normal", "depth", "motion")
 _TEMPORAL_METHODS = frozenset({"restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"})
 _PT_REUSE_METHODS = frozenset({"restir_pt", "decoupled", "stcv", "restcv", "const_ratio"})
@@ -69,10 +69,11 @@ STAGES = {
 
 
 def _leaf_types(m: dict) -> list[str]:
-    if m.get("type") == "twosided":
-        out = []
+    """BSDF types of ``m`` with wrappers unwrapped; ``mask`` stays listed (it adds a null lobe)."""
+    if m.get("type") in ("twosided", "blendbsdf", "mask"):
+        out = ["mask"] if m.get("type") == "mask" else []
         for k, v in m.items():
-            if isinstance(v, dict) and "type" in v:
+            if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap":
                 out += _leaf_types(v)
         return out
     return [str(m.get("type", "?"))]
@@ -93,8 +94,8 @@ class SceneFeatures:
         uniform_emitter_power: every emissive triangle has the same power (one quad light, or a
             single triangle): light selection is uniform, no CDF needed.
         material_types: sorted leaf BSDF types (``twosided`` unwrapped).
-        has_glossy: microfacet lobes (roughconductor, roughplastic).
-        has_delta: delta lobes (conductor, plastic's coat, dielectric).
+        has_glossy: microfacet lobes (roughconductor, roughplastic, roughdielectric).
+        has_delta: delta lobes (conductor, plastic's coat, (thin)dielectric, null, a mask's pass-through).
         has_textures: some BSDF parameter is a bitmap.
         has_environment: an environment emitter.
         animated_meshes, animated_camera: the sequence moves shapes / the camera.
