@@ -49,6 +49,10 @@ CONFIGS = {
     "mask_blend": {"type": "mask", "opacity": 0.7, "bsdf": {
         "type": "blendbsdf", "weight": 0.4, "bsdf_0": {"type": "diffuse"},
         "bsdf_1": {"type": "roughconductor", "alpha": 0.2}}},
+    "pplastic": {"type": "pplastic", "distribution": "ggx", "alpha": 0.2,
+                 "diffuse_reflectance": {"type": "rgb", "value": [0.7, 0.4, 0.2]}},
+    "pplastic_aniso_dcos": {"type": "pplastic", "alpha_u": 0.1, "alpha_v": 0.3, "sample_visible": False, "eta": 1.7,
+                            "specular_reflectance": 0.6},
     "twosided_blend": {"type": "twosided", "bsdf": {
         "type": "blendbsdf", "weight": 0.5, "bsdf_0": {"type": "diffuse"}, "bsdf_1": ROUGH}},
 }
@@ -183,7 +187,7 @@ def test_blend_delta_lobe_is_not_mixed(mi):
 
 # ---- Math properties -------------------------------------------------------------------------
 DOWN = torch.tensor([1, 1, -1.0], dtype=F64)
-CHI2 = ["rd_ggx", "rd_beckmann", "rd_ggx_aniso", "rd_ggx_dcos", "rd_beckmann_dcos_inv", "mask_diffuse", "blend",
+CHI2 = ["pplastic", "pplastic_aniso_dcos", "rd_ggx", "rd_beckmann", "rd_ggx_aniso", "rd_ggx_dcos", "rd_beckmann_dcos_inv", "mask_diffuse", "blend",
         "blend_delta", "blend_rd", "mask_blend"]
 
 
@@ -225,7 +229,8 @@ def test_weight_is_eval_over_pdf(name):
     torch.testing.assert_close(s.weight[m], f / p[:, None], rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.parametrize("name", ["rd_ggx", "rd_beckmann_dcos_inv", "thin", "null", "mask_diffuse", "blend", "mask_blend"])
+@pytest.mark.parametrize("name", ["rd_ggx", "rd_beckmann_dcos_inv", "thin", "null", "mask_diffuse", "blend", "mask_blend",
+                                  "pplastic"])
 def test_albedo_matches_monte_carlo(name):
     """``albedo`` is the expected sample weight (refraction without its 1 / eta^2 radiance scaling)."""
     n = 100_000
@@ -238,7 +243,7 @@ def test_albedo_matches_monte_carlo(name):
     # exact for the smooth kinds and the wrappers of exact ones; the rough dielectric's (the
     # (an approximation)
     # smooth interface's and the rough conductor's (in the blends) are approximations
-    tol = 5e-2 if name.startswith(("rd", "blend", "mask_blend")) else 4 * se + 1e-3
+    tol = 5e-2 if name.startswith(("rd", "blend", "mask_blend", "pplastic")) else 4 * se + 1e-3
     a = b[:1].albedo(wo[:1])[0]
     assert (a - w.mean(0)).abs().le(tol).all(), (a, w.mean(0))
 
@@ -347,6 +352,8 @@ def test_edge_cases_finite():
     ({"type": "roughdielectric", "alpha": -1}, "alpha"),
     ({"type": "thindielectric", "alpha": 0.1}, "alpha"),
     ({"type": "null", "reflectance": 0.5}, "reflectance"),
+    ({"type": "pplastic", "eta": 1.5, "int_ior": 1.4}, "eta"),
+    ({"type": "pplastic", "int_ior": 1.4, "ext_ior": 1.4}, "int_ior"),
     ({"type": "mask", "opacity": 1.5, "bsdf": {"type": "diffuse"}}, "opacity"),
     ({"type": "mask", "opacity": 0.5}, "bsdf"),
     ({"type": "mask", "bsdf": {"type": "mask", "bsdf": {"type": "diffuse"}}}, "bsdf.type"),

@@ -41,6 +41,8 @@ _KEYS = {
                         "specular_transmittance", "sample_visible"},
     "thindielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
     "null": set(),
+    "pplastic": {"distribution", "alpha", "alpha_u", "alpha_v", "int_ior", "ext_ior", "eta", "diffuse_reflectance",
+                 "specular_reflectance", "sample_visible"},
 }
 #: BSDFs that wrap others: ``twosided`` (one or two), ``mask`` (one, plus ``opacity``),
 #: ``blendbsdf`` (two, plus ``weight``).
@@ -309,6 +311,19 @@ def _parse_flat(ctx: _Ctx, d: dict) -> Slot:
         return slot
     if t == "null":
         return Slot(MaterialKind.NULL)
+    if t == "pplastic":
+        slot = Slot(MaterialKind.P_PLASTIC)
+        if "eta" in d:
+            if "int_ior" in d or "ext_ior" in d:
+                raise ctx.error("eta", "specify either eta or int_ior / ext_ior, not both")
+            slot.ior = _float(ctx, d, "eta", 1.0, lo=0.0, lo_open=True)
+        else:
+            slot.ior = _dielectric_eta(ctx, d, "polypropylene", must_differ=True)
+        slot.diffuse = _spectrum(ctx, d, "diffuse_reflectance", 0.5)
+        slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
+        slot.spec_weight = _spec_weight(slot.diffuse, slot.specular)
+        _microfacet(ctx, d, slot)
+        return slot
     kind = {"dielectric": MaterialKind.DIELECTRIC, "roughdielectric": MaterialKind.ROUGH_DIELECTRIC,
             "thindielectric": MaterialKind.THIN_DIELECTRIC}[t]
     slot = Slot(kind)

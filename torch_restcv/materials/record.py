@@ -27,6 +27,7 @@ class MaterialKind(enum.IntEnum):
     ROUGH_DIELECTRIC = 7
     THIN_DIELECTRIC = 8
     NULL = 9
+    P_PLASTIC = 10
 
 
 class LobeFlags(enum.IntFlag):

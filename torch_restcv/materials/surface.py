@@ -13,7 +13,7 @@ from typing import Optional
 
 import torch
 
-from . import composite, conductor, dielectric, diffuse, null, plastic, roughdielectric, thindielectric
+from . import composite, conductor, dielectric, diffuse, null, plastic, pplastic, roughdielectric, thindielectric
 from ._math import finite_or_zero, flip_z, take
 from .record import BSDFSample, MaterialKind
 
@@ -31,6 +31,7 @@ _IMPL = {
     K.ROUGH_DIELECTRIC: (roughdielectric.eval_pdf, roughdielectric.sample, roughdielectric.albedo),
     K.THIN_DIELECTRIC: (thindielectric.eval_pdf, thindielectric.sample, thindielectric.albedo),
     K.NULL: (null.eval_pdf, null.sample, null.albedo),
+    K.P_PLASTIC: (pplastic.eval_pdf, pplastic.sample, pplastic.albedo),
 }
 _DELTA_ONLY = (int(K.CONDUCTOR), int(K.DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL))
 _TRANSMISSIVE = (int(K.DIELECTRIC), int(K.ROUGH_DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL))
@@ -326,7 +327,7 @@ class SurfaceBSDF:
         """(N,) GGX-equivalent alpha of the least rough *non-delta* lobe.
 
         1 for diffuse and for smooth ``plastic`` (its only non-delta lobe is the diffuse base),
-        ``sqrt(alpha_u alpha_v)`` for rough conductors and rough dielectrics, ``alpha`` for
+        ``sqrt(alpha_u alpha_v)`` for rough conductors, rough dielectrics and pplastic, ``alpha`` for
         roughplastic (Beckmann alpha taken as is: both distributions share ``D(0) = 1 / (pi alpha^2)``),
         0 for delta-only kinds (conductor, dielectric, thindielectric, null) and ``NONE``. A blend
         takes the smaller non-zero value of its two BSDFs; a mask's null lobe is a delta (it does
@@ -338,8 +339,8 @@ class SurfaceBSDF:
         rough = torch.sqrt(self.alpha_u * self.alpha_v).clamp(min=1e-4)
         r = torch.zeros_like(self.alpha_u)
         r = torch.where((self.kind == int(K.DIFFUSE)) | (self.kind == int(K.PLASTIC)), one, r)
-        r = torch.where(_kind_in(self.kind, (int(K.ROUGH_CONDUCTOR), int(K.ROUGH_PLASTIC), int(K.ROUGH_DIELECTRIC))),
-                        rough, r)
+        r = torch.where(_kind_in(self.kind, (int(K.ROUGH_CONDUCTOR), int(K.ROUGH_PLASTIC), int(K.ROUGH_DIELECTRIC),
+                                             int(K.P_PLASTIC))), rough, r)
         if self.blend is not None:
             r = composite.blend_roughness(self.blend_w, r, self.blend.roughness())
         return r

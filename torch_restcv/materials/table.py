@@ -28,7 +28,8 @@ _VEC_FIELDS = ("eta", "k") + _TEX_FIELDS
 _SCALAR_FIELDS = ("alpha_u", "alpha_v", "ior", "spec_weight", "r_int", "t_avg") + _TEX_SCALAR_FIELDS
 _DELTA_KINDS = frozenset({MaterialKind.CONDUCTOR, MaterialKind.PLASTIC, MaterialKind.DIELECTRIC,
                           MaterialKind.THIN_DIELECTRIC, MaterialKind.NULL})
-_GLOSSY_KINDS = frozenset({MaterialKind.ROUGH_CONDUCTOR, MaterialKind.ROUGH_PLASTIC, MaterialKind.ROUGH_DIELECTRIC})
+_GLOSSY_KINDS = frozenset({MaterialKind.ROUGH_CONDUCTOR, MaterialKind.ROUGH_PLASTIC, MaterialKind.ROUGH_DIELECTRIC,
+                           MaterialKind.P_PLASTIC})
 _BOOL_FIELDS = ("twosided", "ggx", "visible", "nonlinear")
 
 
@@ -39,7 +40,7 @@ class MaterialTable:
     ``diffuse`` (:mod:`.diffuse`), ``roughconductor`` / ``conductor`` (:mod:`.conductor`),
     ``roughplastic`` / ``plastic`` (:mod:`.plastic`), ``dielectric`` (:mod:`.dielectric`),
     ``roughdielectric`` (:mod:`.roughdielectric`), ``thindielectric`` (:mod:`.thindielectric`),
-    ``null`` (:mod:`.null`), ``twosided`` wrapping one BSDF (used on both sides by flipping the
+    ``null`` (:mod:`.null`), ``pplastic`` (:mod:`.pplastic`), ``twosided`` wrapping one BSDF (used on both sides by flipping the
     local frame) or two (front / back, first and second nested dict, e.g. ``bsdf_0`` / ``bsdf_1``),
     ``blendbsdf`` of two (flat or twosided) BSDFs and ``mask`` around any of these
     (:mod:`.composite`).

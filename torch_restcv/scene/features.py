@@ -46,7 +46,7 @@ import torch
 
 __all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context"]
 
-GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric"})
+GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric", "pplastic"})
 DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric", "thindielectric", "null", "mask"})
 ALL_AOVS = ("albedo", "normal", "depth", "motion")
 _TEMPORAL_METHODS = frozenset({"restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"})
@@ -94,7 +94,7 @@ class SceneFeatures:
         uniform_emitter_power: every emissive triangle has the same power (one quad light, or a
             single triangle): light selection is uniform, no CDF needed.
         material_types: sorted leaf BSDF types (``twosided`` unwrapped).
-        has_glossy: microfacet lobes (roughconductor, roughplastic, roughdielectric).
+        has_glossy: microfacet lobes (roughconductor, roughplastic, roughdielectric, pplastic).
         has_delta: delta lobes (conductor, plastic's coat, (thin)dielectric, null, a mask's pass-through).
         has_textures: some BSDF parameter is a bitmap.
         has_environment: an environment emitter.
