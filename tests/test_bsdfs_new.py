@@ -53,6 +53,9 @@ CONFIGS = {
                  "diffuse_reflectance": {"type": "rgb", "value": [0.7, 0.4, 0.2]}},
     "pplastic_aniso_dcos": {"type": "pplastic", "alpha_u": 0.1, "alpha_v": 0.3, "sample_visible": False, "eta": 1.7,
                             "specular_reflectance": 0.6},
+    "twosided_in_blend": {"type": "blendbsdf", "weight": 0.35,
+                          "bsdf_0": {"type": "twosided", "bsdf_0": {"type": "diffuse", "reflectance": 0.7}, "bsdf_1": ROUGH},
+                          "bsdf_1": {"type": "twosided", "bsdf": {"type": "roughconductor", "alpha": 0.2}}},
     "twosided_blend": {"type": "twosided", "bsdf": {
         "type": "blendbsdf", "weight": 0.5, "bsdf_0": {"type": "diffuse"}, "bsdf_1": ROUGH}},
 }

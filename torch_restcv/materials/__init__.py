@@ -1,5 +1,6 @@
-"""BSDFs of torch_restcv: Mitsuba 3's diffuse, (rough)conductor, (rough)plastic, dielectric and
-twosided models, batched in PyTorch.
+"""BSDFs of torch_restcv: Mitsuba 3's diffuse, (rough)conductor, (rough)plastic, pplastic,
+(rough / thin) dielectric and null models, and the twosided, blendbsdf and mask wrappers,
+batched in PyTorch.
 
 Public API::
 
