@@ -60,8 +60,10 @@ class BSDFSample:
                 procedure at ``wi`` (equals :meth:`SurfaceBSDF.pdf`, lobe selection included);
                 for delta samples: the *discrete* probability of having chosen that delta lobe
                 (1 for a mirror conductor, ``F`` / ``1 - F`` for a dielectric, the specular
-                selection probability for ``plastic``), as Mitsuba's ``bs.pdf``.
-        delta:  (N,) bool, the sampled lobe is a Dirac delta.
+                selection probability for ``plastic``, ``1 - opacity`` for a mask's pass-through),
+                as Mitsuba's ``bs.pdf``.
+        delta:  (N,) bool, the sampled lobe is a Dirac delta (``LobeFlags.NULL`` included: a
+                pass-through is a vertex whose next emitter hit gets MIS weight 1).
         lobe:   (N,) int64 :class:`LobeFlags` value of the sampled lobe (0 where invalid).
         eta:    (N,) relative IOR of the event: 1 for reflection; for refraction Mitsuba's
                 ``eta_it`` (``int_ior / ext_ior`` when entering from the outside, its inverse
