@@ -54,7 +54,8 @@ CONFIGS = {
     "pplastic_aniso_dcos": {"type": "pplastic", "alpha_u": 0.1, "alpha_v": 0.3, "sample_visible": False, "eta": 1.7,
                             "specular_reflectance": 0.6},
     "twosided_in_blend": {"type": "blendbsdf", "weight": 0.35,
-                          "bsdf_0": {"type": "twosided", "bsdf_0": {"type": "diffuse", "reflectance": 0.7}, "bsdf_1": ROUGH},
+                          "bsdf_0": {"type": "twosided", "bsdf_0": {"type": "diffuse", "reflectance": 0.7},
+                                     "bsdf_1": ROUGH},
                           "bsdf_1": {"type": "twosided", "bsdf": {"type": "roughconductor", "alpha": 0.2}}},
     "twosided_blend": {"type": "twosided", "bsdf": {
         "type": "blendbsdf", "weight": 0.5, "bsdf_0": {"type": "diffuse"}, "bsdf_1": ROUGH}},
@@ -190,7 +191,8 @@ def test_blend_delta_lobe_is_not_mixed(mi):
 
 # ---- Math properties -------------------------------------------------------------------------
 DOWN = torch.tensor([1, 1, -1.0], dtype=F64)
-CHI2 = ["pplastic", "pplastic_aniso_dcos", "rd_ggx", "rd_beckmann", "rd_ggx_aniso", "rd_ggx_dcos", "rd_beckmann_dcos_inv", "mask_diffuse", "blend",
+CHI2 = ["pplastic", "pplastic_aniso_dcos", "rd_ggx", "rd_beckmann", "rd_ggx_aniso", "rd_ggx_dcos", "rd_beckmann_dcos_inv",
+        "mask_diffuse", "blend",
         "blend_delta", "blend_rd", "mask_blend"]
 
 

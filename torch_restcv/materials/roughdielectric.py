@@ -90,7 +90,8 @@ def eval_pdf(b, wo: torch.Tensor, wi: torch.Tensor):
 
     # Density: sampled normal, lobe choice, half-vector Jacobian
     prob = sample_distr.pdf(_upper(wo, cos_o), h) * torch.where(reflected, f_r, 1.0 - f_r)
-    dwh_dwi = torch.where(reflected, safe_div(torch.ones_like(dot_i), 4.0 * dot_i), safe_div(eta * eta * dot_i, den_t * den_t))
+    dwh_dwi = torch.where(reflected, safe_div(torch.ones_like(dot_i), 4.0 * dot_i),
+                          safe_div(eta * eta * dot_i, den_t * den_t))
     pdf = (prob * dwh_dwi).abs()
     zero = torch.zeros_like(pdf)
     return torch.where(active[:, None], f, torch.zeros_like(f)), torch.where(active, pdf, zero)

@@ -131,7 +131,10 @@ class SurfaceBSDF:
         a, b = self._with_back(other), other._with_back(self)
         # A missing blend takes the other's as filler: its lanes have blend_w = 0
         if (a.blend is None) != (b.blend is None):
-            a, b = (dataclasses.replace(a, blend=b.blend), b) if a.blend is None else (a, dataclasses.replace(b, blend=a.blend))
+            if a.blend is None:
+                a = dataclasses.replace(a, blend=b.blend)
+            else:
+                b = dataclasses.replace(b, blend=a.blend)
 
         def pick(name, t):
             o = getattr(b, name)

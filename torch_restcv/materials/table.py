@@ -40,10 +40,10 @@ class MaterialTable:
     ``diffuse`` (:mod:`.diffuse`), ``roughconductor`` / ``conductor`` (:mod:`.conductor`),
     ``roughplastic`` / ``plastic`` (:mod:`.plastic`), ``dielectric`` (:mod:`.dielectric`),
     ``roughdielectric`` (:mod:`.roughdielectric`), ``thindielectric`` (:mod:`.thindielectric`),
-    ``null`` (:mod:`.null`), ``pplastic`` (:mod:`.pplastic`), ``twosided`` wrapping one BSDF (used on both sides by flipping the
-    local frame) or two (front / back, first and second nested dict, e.g. ``bsdf_0`` / ``bsdf_1``),
-    ``blendbsdf`` of two (flat or twosided) BSDFs and ``mask`` around any of these
-    (:mod:`.composite`).
+    ``null`` (:mod:`.null`), ``pplastic`` (:mod:`.pplastic`), ``twosided`` wrapping one BSDF (used on
+    both sides by flipping the local frame) or two (front / back, first and second nested dict, e.g.
+    ``bsdf_0`` / ``bsdf_1``), ``blendbsdf`` of two (flat or twosided) BSDFs and ``mask`` around any
+    of these (:mod:`.composite`).
 
     Args:
         materials: M Mitsuba ``load_dict``-style BSDF dicts (already resolved).
