@@ -1,4 +1,8 @@
-"""Command line: ``torch-restcv render|reference|info`` (also ``python -m torch_restcv``)."""
+"""Command line: ``torch-restcv render|reference|dataset|info|bench`` (also ``python -m torch_restcv``).
+
+Every command imports what it needs when it runs: ``--help``, argument errors and invalid job files
+answer without importing torch (seconds on a busy machine); rendering imports it.
+"""
 from __future__ import annotations
 
 import argparse
@@ -19,7 +23,7 @@ def cmd_render(args) -> int:
 
     if is_batch_file(args.config):
         summary = render_batch(args.config, overrides=args.set, dry_run=args.dry_run, fail_fast=args.fail_fast,
-                               progress=not args.quiet)
+                               progress=not (args.quiet or args.no_progress))
         return 1 if any(j["status"] == "failed" for j in summary["jobs"]) else 0
     job = load_job(args.config, args.set)
     if args.dry_run:
@@ -27,7 +31,7 @@ def cmd_render(args) -> int:
         return 0
     out_dir = Path(job.output.dir)
     save_resolved_config(job, out_dir, {"command": "render"})
-    with tqdm(total=job.frames, desc=f"render ({job.render.method})", unit="frame", disable=args.quiet or job.frames == 1) as bar:
+    with tqdm(total=job.frames, desc=f"render ({job.render.method})", unit="frame", disable=args.quiet or args.no_progress or job.frames == 1) as bar:
         s = run_job(job, on_frame=lambda f: (bar.update(1), bar.set_postfix(ms=f"{f.stats['time.total'] * 1e3:.0f}")))
     if not args.quiet:
         print(f"{s['scene']}: {s['width']}x{s['height']}, {s['method']}, spp {s['spp']}, {s['ms_per_frame']:.1f} ms/frame, "
@@ -38,12 +42,15 @@ def cmd_render(args) -> int:
 
 def cmd_reference(args) -> int:
     from .jobs import load_job, load_job_scene, save_resolved_config, scene_name, write_frame_outputs
-    from .render import render_reference
 
+    if args.spp is not None and args.spp < 1:  # before loading anything: 0 is not "the job's default"
+        raise ConfigError(f"reference: --spp: expected a positive number of samples per pixel, got {args.spp}")
     job = load_job(args.config, args.set)
+    from .render import render_reference  # torch: only once the job is valid
+
     scene = load_job_scene(job)
-    spp = args.spp or job.reference_spp
-    frame = render_reference(scene, job.render, spp=spp, progress=not args.quiet)
+    spp = job.reference_spp if args.spp is None else args.spp
+    frame = render_reference(scene, job.render, spp=spp, progress=not (args.quiet or args.no_progress))
     out_dir = Path(job.output.dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     save_resolved_config(job, out_dir, {"command": "reference", "spp": frame.stats["spp"]})
@@ -57,7 +64,8 @@ def cmd_reference(args) -> int:
 def cmd_dataset(args) -> int:
     from .dataset import run_dataset
 
-    s = run_dataset(args.config, overrides=args.set, ray_address=args.ray_address, progress=not args.quiet)
+    s = run_dataset(args.config, overrides=args.set, ray_address=args.ray_address,
+                    progress=not (args.quiet or args.no_progress))
     return 1 if s["missing"] else 0
 
 
@@ -116,14 +124,16 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("config", help="job YAML file (see configs/)")
         sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field, e.g. render.spp=64")
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+        sp.add_argument("--no-progress", action="store_true", help="no progress bar (on stderr by default); keep the summary")
         sp.set_defaults(fn=fn)
         return sp
 
     sp = job_cmd("render", cmd_render, "Render the frames of a job, or every job of a batch file, to EXR + PNG.")
     sp.add_argument("--dry-run", action="store_true", help="print the jobs and their output paths, render nothing")
     sp.add_argument("--fail-fast", action="store_true", help="batch: stop at the first failing job")
-    sp = job_cmd("reference", cmd_reference, "Render a converged path-traced reference of a job's scene.")
-    sp.add_argument("--spp", type=int, default=None, help="samples per pixel (default: the job's reference_spp)")
+    sp = job_cmd("reference", cmd_reference, "Render a converged path-traced reference of a job's scene (slow: "
+                 "4096 spp at 128x128 is about 40 minutes on 2 CPU cores; the progress bar shows the ETA).")
+    sp.add_argument("--spp", type=int, default=None, help="samples per pixel, >= 1 (default: the job's reference_spp)")
     sp = job_cmd("dataset", cmd_dataset, "Generate training data: scenes x camera paths x seeds x methods -> multi-layer EXRs + manifest.jsonl (resumable).")
     sp.add_argument("--ray-address", default=None, metavar="auto|local|HOST:PORT",
                     help="shard the job into Ray tasks, one per (scene, path): local starts a local cluster")

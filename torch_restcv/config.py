@@ -94,6 +94,10 @@ class RenderConfig(BaseModel):
     @field_validator("device")
     @classmethod
     def _check_device(cls, v: str) -> str:
+        # "cpu" needs no torch: validating a job file (and reporting its errors) must not pay torch's
+        # import (seconds); any other device string is parsed and checked by torch itself.
+        if v == "cpu":
+            return v
         import torch
 
         try:

@@ -20,11 +20,10 @@ from pathlib import Path
 from typing import Any, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .config import RenderConfig, parse_config
 from .errors import ConfigError
-from .scene.animation import Animation
 
 __all__ = ["OutputConfig", "JobConfig", "load_job", "apply_overrides", "load_job_scene", "git_revision", "scene_name",
            "run_job", "save_resolved_config"]
@@ -50,8 +49,25 @@ class JobConfig(BaseModel):
     reference_spp: int = Field(4096, gt=0, description="Samples per pixel for `torch-restcv reference`.")
     reference: Optional[str] = Field(None, description="Reference EXR (relative to base_dir) to report the error of the last frame against.")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Where and what to write.")
-    animation: Optional[Animation] = Field(None, description="Camera path and keyframed shapes (scene/animation.py).")
+    # An Animation (scene/animation.py), validated by `_check_animation`: the model lives beside the
+    # scene code, which imports torch, and a job file without animation must validate without torch.
+    animation: Optional[Any] = Field(None, description="Camera path and keyframed shapes (scene/animation.py: Animation).")
     base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
+
+    @field_validator("animation")
+    @classmethod
+    def _check_animation(cls, v: Any) -> Any:
+        if v is None:
+            return None
+        from .scene.animation import Animation
+
+        try:
+            return v if isinstance(v, Animation) else Animation.model_validate(v)
+        except ValidationError as e:
+            # format_validation_error reports the inner fields (animation.camera.orbit.radius: ...)
+            err = ConfigError(str(e))
+            err.validation_error = e
+            raise err from None
 
 
 def apply_overrides(data: dict, overrides: list[str], source: str = "--set") -> dict:
