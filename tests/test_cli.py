@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -84,3 +85,69 @@ def test_shipped_configs_validate():
 def test_module_entry_point_help():
     r = subprocess.run([sys.executable, "-m", "torch_restcv", "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "render" in r.stdout and "reference" in r.stdout
+
+
+@pytest.mark.parametrize("spp", ["0", "-5"])
+def test_reference_rejects_non_positive_spp(tmp_path, capsys, spp):
+    """0 used to fall back to the job's 4096 spp and -5 rendered 1 spp with exit status 0."""
+    assert main(["reference", str(_job(tmp_path)), "--spp", spp, "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "--spp" in err and spp in err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kw", [{"spp": 0}, {"spp": -3}, {"spp": 2.5}, {"spp": 8, "passes": 0}, {"spp": 8, "batch_spp": -1}])
+def test_render_reference_rejects_bad_counts(kw):
+    import torch_restcv as trc
+
+    scene = trc.scenes.cornell_box(width=4, height=4)
+    with pytest.raises(ConfigError, match=next(k for k, v in kw.items() if not (isinstance(v, int) and v > 0))):
+        trc.render_reference(scene, trc.RenderConfig(max_depth=2), **kw)
+
+
+def test_reference_progress_on_stderr_by_default(tmp_path, capsys):
+    assert main(["reference", str(_job(tmp_path)), "--spp", "4"]) == 0
+    cap = capsys.readouterr()
+    assert "reference" in cap.err and "pass" in cap.err        # the tqdm bar (stderr), with its unit
+    assert "4 spp" in cap.out                                   # the summary line (stdout)
+    assert main(["reference", str(_job(tmp_path)), "--spp", "4", "--no-progress"]) == 0
+    cap = capsys.readouterr()
+    assert "pass" not in cap.err and "4 spp" in cap.out
+
+
+def test_help_and_config_errors_do_not_import_torch(tmp_path):
+    """`--help` and an invalid job file answer without importing torch (6-22 s on a loaded machine)."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"scene": "builtin:cornell_box", "render": {"device": "cpu", "spp": 4, "widht": 64}}))
+    code = f"""
+import sys
+from torch_restcv.cli import main
+for argv in (["--help"], ["render", "--help"], ["reference", "--help"], ["dataset", "--help"]):
+    try:
+        main(argv)
+    except SystemExit as e:
+        assert e.code == 0, (argv, e.code)
+assert main(["render", {str(bad)!r}]) == 2
+assert main(["reference", {str(bad)!r}, "--spp", "0"]) == 2
+assert main(["reference", {str(bad)!r}]) == 2
+import torch_restcv as trc
+trc.ConfigError, trc.SceneError, trc.__version__
+loaded = sorted(m for m in sys.modules if m == "torch" or m.startswith("torch."))
+assert not loaded, loaded
+print("OK")
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stdout + r.stderr
+    assert "render.widht" in r.stderr and "bad.yaml" in r.stderr
+
+
+def test_lazy_package_names_resolve():
+    import torch_restcv as trc
+
+    for name in trc.__all__:
+        assert getattr(trc, name) is not None, name
+    assert trc.scenes.cornell_box is trc.scene.cornell_box
+    assert trc.load_scene is trc.scenes.load_scene and callable(trc.diff.trace_paths)
+    with pytest.raises(AttributeError):
+        trc.no_such_name

@@ -402,6 +402,11 @@ def render_reference(scene: Scene, cfg: RenderConfig | dict | None = None, spp: 
         passes: number of passes instead (``batch_spp = spp // passes``); more passes give a better
             variance estimate for heavy-tailed images.
     """
+    from numbers import Integral  # (local: this check is the only user)
+
+    for name, n in (("spp", spp), ("batch_spp", batch_spp), ("passes", passes)):
+        if n is not None and (isinstance(n, bool) or not isinstance(n, Integral) or n < 1):
+            raise ConfigError(f"render_reference: {name} must be a positive integer, got {n!r}")
     if cfg is None:
         cfg = RenderConfig()
     elif isinstance(cfg, dict):
