@@ -136,3 +136,15 @@ def test_shipped_batches_expand():
     for p in sorted((REPO / "configs" / "batch").glob("*.yaml")):
         jobs, _ = expand_batch(p)
         assert jobs and all(j.error is None for j in jobs), p
+
+
+def test_set_output_dir_moves_the_whole_batch(tmp_path, capsys):
+    """`--set output.dir=X` on a batch file used to be ignored for the batch's output root."""
+    cfg = _batch(tmp_path, matrix={"render.seed": [0]}, batch={"template": "s{seed}/{frame:04d}"})
+    elsewhere = tmp_path / "elsewhere"
+    assert main(["render", str(cfg), "--set", f"output.dir={elsewhere}", "--dry-run"]) == 0
+    assert str(elsewhere / "s0" / "0000.exr") in capsys.readouterr().out
+    assert main(["render", str(cfg), "--set", f"output.dir={elsewhere}", "-q"]) == 0
+    assert (elsewhere / "s0" / "0000.exr").exists() and (elsewhere / "summary.json").exists()
+    assert len(list(elsewhere.glob("jobs/*/done.json"))) == 1
+    assert not (tmp_path / "out").exists()

@@ -39,7 +39,7 @@ from .jobs import (JobConfig, apply_overrides, parse_config, read_yaml_mapping, 
                    scene_name)
 from .config import RenderConfig
 
-__all__ = ["render_batch", "expand_batch", "load_batch_data", "is_batch_file", "BatchJob"]
+__all__ = ["render_batch", "expand_batch", "load_batch_data", "is_batch_file", "batch_output_dir", "BatchJob"]
 
 _BATCH_KEYS = ("matrix", "jobs", "batch")
 
@@ -131,6 +131,16 @@ def expand_batch(path: str | Path, overrides: list[str] | None = None) -> tuple[
     return jobs, options
 
 
+def batch_output_dir(path: str | Path, overrides: list[str] | None = None) -> Path:
+    """The batch's output root: ``output.dir`` of its defaults after the ``--set`` overrides (a
+    ``matrix`` or ``jobs`` entry cannot move it: summary.json and the job folders share one root)."""
+    data = apply_overrides(load_batch_data(path), overrides or [], source=f"{path}: --set")
+    out = data.get("output") or {}
+    if not isinstance(out, dict):
+        raise ConfigError(f"{path}: output: expected a mapping (dir, name, exr, png, exposure), got {out!r}")
+    return Path(out.get("dir", "out"))
+
+
 def _done_marker(out_root: Path, job: BatchJob) -> Path:
     return out_root / "jobs" / job.hash / "done.json"
 
@@ -191,8 +201,7 @@ def render_batch(config: str | Path, overrides: list[str] | None = None, dry_run
 
     jobs, options = expand_batch(config, overrides)
     template = options.get("template")
-    defaults = load_batch_data(config)
-    out_root = Path((defaults.get("output") or {}).get("dir", "out"))
+    out_root = batch_output_dir(config, overrides)
     rows: list[dict[str, Any]] = []
 
     def job_dir(j: BatchJob) -> Path:
