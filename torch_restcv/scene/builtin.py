@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from ..errors import ConfigError
 from .transforms import look_at, rotate, scale, translate
 
 __all__ = ["cornell_box_dict", "cornell_box", "CORNELL_VARIANTS", "ALL_CORNELL_VARIANTS"]
@@ -48,7 +49,7 @@ def _m(x) -> list[list[float]]:
 def cornell_box_dict(variant: str = "diffuse", width: int = 256, height: int = 256, max_depth: int = 8) -> dict[str, Any]:
     """The Cornell box as a Mitsuba-style scene dict. Box spans [-1, 1]^3, camera at z = 3.9."""
     if variant not in ALL_CORNELL_VARIANTS:
-        raise ValueError(f"cornell_box: variant must be one of {ALL_CORNELL_VARIANTS}, got {variant!r}")
+        raise ConfigError(f"cornell_box: variant must be one of {', '.join(ALL_CORNELL_VARIANTS)}, got {variant!r}")
     short_box, tall_box, floor, back = _diffuse(_WHITE), _diffuse(_WHITE), _diffuse(_WHITE), _diffuse(_WHITE)
     if variant == "glossy":
         tall_box = {"type": "twosided", "bsdf": {"type": "roughconductor", "distribution": "ggx", "alpha": 0.15,
