@@ -195,11 +195,12 @@ def render_batch(config: str | Path, overrides: list[str] | None = None, dry_run
         ``{"config", "jobs": [{"index", "hash", "status" (ok|skipped|failed|not_run|planned), "error",
         "seconds", "frames", "nonfinite", "relmse", ...}], "failed": n}``.
     """
-    from tqdm import tqdm
+    jobs, options = expand_batch(config, overrides)
+
+    from tqdm import tqdm  # (here: an invalid batch file is reported without paying its import)
 
     from .io import atomic_write
 
-    jobs, options = expand_batch(config, overrides)
     template = options.get("template")
     out_root = batch_output_dir(config, overrides)
     rows: list[dict[str, Any]] = []

@@ -16,8 +16,6 @@ __all__ = ["main"]
 
 
 def cmd_render(args) -> int:
-    from tqdm import tqdm
-
     from .batch import is_batch_file, render_batch
     from .jobs import load_job, run_job, save_resolved_config
 
@@ -29,6 +27,8 @@ def cmd_render(args) -> int:
     if args.dry_run:
         print(f"1 job: {job.scene} ({job.render.method}) -> {job.output.dir}/{job.output.name}")
         return 0
+    from tqdm import tqdm
+
     out_dir = Path(job.output.dir)
     save_resolved_config(job, out_dir, {"command": "render"})
     with tqdm(total=job.frames, desc=f"render ({job.render.method})", unit="frame", disable=args.quiet or args.no_progress or job.frames == 1) as bar:

@@ -2,7 +2,7 @@
 
 Every guard returns the cleaned tensor; ``GuardStats`` counts what each guard caught so that
 ``frame.stats["nonfinite"]`` shows trouble instead of a silently clamped image. The table of all
-guard sites (guard -> where -> counter -> test) is the "Numerical robustness" section of README.md.
+guard sites (guard -> where -> counter -> test) is docs/robustness.md.
 
 Guards sit where a value is *produced* (a pdf, a target, a Jacobian, an MIS weight, a throughput),
 not on the final image: a NaN caught late has already poisoned a reservoir that lives for 20 frames.

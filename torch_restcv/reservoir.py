@@ -27,7 +27,7 @@ Guards (``ALGORITHM.md`` section 7, ``PathReservoir.slang`` / DI ``Reservoir.sla
 
 Reduced-precision storage (``RenderConfig.precision``): :meth:`Reservoir.store` casts W, F and p̂
 (``numerics.pack``); indexing a stored reservoir returns float32 rows. y (light point: triangle
-index, barycentrics), M and w_sum stay as they are (README "Numerical robustness").
+index, barycentrics), M and w_sum stay as they are (docs/robustness.md).
 
 Example:
     >>> import torch

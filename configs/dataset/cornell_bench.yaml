@@ -1,4 +1,4 @@
-# Throughput measurement: 256x256, one method, 4 views x 2 frames (README "Training data").
+# Throughput measurement: 256x256, one method, 4 views x 2 frames (docs/training-data.md).
 #   torch-restcv dataset configs/dataset/cornell_bench.yaml
 #   torch-restcv dataset configs/dataset/cornell_bench.yaml --ray-address local --set output.dir=out/dataset/bench_ray
 scenes: [builtin:cornell_box]
