@@ -157,3 +157,11 @@ def test_readme_keeps_the_two_commands():
 def test_unknown_builtin_variant_is_a_config_error():
     with pytest.raises(trc.ConfigError, match="shiny"):
         trc.scenes.cornell_box("shiny")
+
+
+def test_cited_tests_exist():
+    """`tests/test_x.py::test_name` and `test_x.py::test_name` citations name real test functions."""
+    cited = {m for p in [README] + DOCS for m in re.findall(r"(test_\w+\.py)::(test_\w+)", p.read_text())}
+    assert len(cited) >= 5
+    for module, name in cited:
+        assert re.search(rf"^def {name}\(", (REPO / "tests" / module).read_text(), flags=re.M), f"{module}::{name}"

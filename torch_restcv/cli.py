@@ -131,8 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp = job_cmd("render", cmd_render, "Render the frames of a job, or every job of a batch file, to EXR + PNG.")
     sp.add_argument("--dry-run", action="store_true", help="print the jobs and their output paths, render nothing")
     sp.add_argument("--fail-fast", action="store_true", help="batch: stop at the first failing job")
-    sp = job_cmd("reference", cmd_reference, "Render a converged path-traced reference of a job's scene (slow: "
-                 "4096 spp at 128x128 is about 40 minutes on 2 CPU cores; the progress bar shows the ETA).")
+    sp = job_cmd("reference", cmd_reference, "Render a converged path-traced reference of a job's scene. Slow: 4096 spp "
+                 "at 128x128 takes about 7 minutes on 2 quiet CPU cores, up to 40 when they are shared "
+                 "(the cost grows with width x height x spp); the progress bar shows the remaining time.")
     sp.add_argument("--spp", type=int, default=None, help="samples per pixel, >= 1 (default: the job's reference_spp)")
     sp = job_cmd("dataset", cmd_dataset, "Generate training data: scenes x camera paths x seeds x methods -> multi-layer EXRs + manifest.jsonl (resumable).")
     sp.add_argument("--ray-address", default=None, metavar="auto|local|HOST:PORT",
