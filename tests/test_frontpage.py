@@ -165,3 +165,12 @@ def test_cited_tests_exist():
     assert len(cited) >= 5
     for module, name in cited:
         assert re.search(rf"^def {name}\(", (REPO / "tests" / module).read_text(), flags=re.M), f"{module}::{name}"
+
+
+def test_named_repository_files_exist():
+    """Every `scripts/...`, `configs/...`, `examples/...`, `tests/...` file the pages name exists."""
+    pat = r"\b((?:scripts|configs|examples|tests)/[\w/.-]+\.(?:py|yaml|md))"
+    named = {m for p in [README] + DOCS for m in re.findall(pat, p.read_text())}
+    assert len(named) >= 10
+    missing = sorted(f for f in named if not (REPO / f).exists())
+    assert not missing, missing
