@@ -29,7 +29,7 @@ Guards (``ALGORITHM.md`` section 7, ``PathReservoir.slang`` / DI ``Reservoir.sla
 
 Reduced-precision storage (``RenderConfig.precision``): :meth:`Reservoir.store` casts W, F and p̂
 (``numerics.pack``); indexing a stored reservoir returns float32 rows. y (light point: triangle
-index, barycentrics), M and w_sum stay as they are (README "Numerical robustness").
+index, barycentrics), M and w_sum stay as they are (docs/robustness.md).
 
 The ReSTIR PT reservoir :class:`PathReservoir` carries a :class:`~torch_restcv.shift.PathSample`
 and the integrand f (RGB) instead of p̂; :func:`resample_paths` is :func:`resample` for it (the same
