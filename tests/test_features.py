@@ -160,11 +160,13 @@ def test_info_prints_features_and_skipped_stages(capsys):
     assert "reprojection" in info["skipped_stages"]["restcv"]
 
 
-def test_device_agnostic(device):
-    """The specialised pipeline renders on any device (CUDA when present) and matches the CPU image."""
+@pytest.mark.skipif(not torch.cuda.is_available(),
+                    reason="needs CUDA: on a CPU-only machine it would compare the CPU image with itself")
+def test_device_agnostic():
+    """The specialised pipeline renders on CUDA and matches the CPU image (same seed, same keys)."""
     sc = _box()
     cfg = dict(method="pt", width=RES, height=RES, spp=2, seed=1, threads=1)
-    f_dev = trc.Renderer(sc, trc.RenderConfig(device=str(device), **cfg)).render_frame()
-    assert f_dev.color.device.type == device.type
+    f_dev = trc.Renderer(sc, trc.RenderConfig(device="cuda", **cfg)).render_frame()
+    assert f_dev.color.device.type == "cuda"
     f_cpu = trc.Renderer(sc, trc.RenderConfig(**cfg)).render_frame()
     assert torch.allclose(f_dev.color.cpu(), f_cpu.color, rtol=1e-3, atol=1e-4)
