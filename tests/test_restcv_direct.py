@@ -35,8 +35,9 @@ FRAMES = 3
 
 
 def _cfg(method, res=RES, seed=0, **kw):
+    # negative: keep, the raw estimate (the default clamp is biased by design, docs/negative-pixels.md).
     return trc.RenderConfig(method=method, width=kw.pop("width", res), height=kw.pop("height", res), aovs=[], threads=1,
-                            seed=seed, **kw)
+                            seed=seed, negative="keep", **kw)
 
 
 def _check(imgs, ref, ref_var, label):

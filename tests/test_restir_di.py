@@ -49,7 +49,8 @@ def _camera(scene, f: int, moving: bool):
 
 
 def _cfg(method="pt", res=RES, **kw):
-    return trc.RenderConfig(method=method, width=res, height=res, aovs=[], threads=1, **kw)
+    # negative: keep, the raw estimate (the default clamp is biased by design, docs/negative-pixels.md).
+    return trc.RenderConfig(method=method, width=res, height=res, aovs=[], threads=1, negative="keep", **kw)
 
 
 # Animated meshes: the light slides and grows (area Jacobian != 1), the short box slides and turns.

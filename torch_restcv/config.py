@@ -76,8 +76,9 @@ class RenderConfig(BaseModel):
     russian_roulette: bool = Field(True, description="Enable Russian roulette (unbiased) in the path tracer.")
     threads: int = Field(0, ge=0, description="Threads for Embree ray batches (0: all cores).")
     specialize: bool = Field(True, description="Skip the stages the scene does not need (scene.features: no glossy / delta lobes, textures, environment, single light, static sequence, ...). False forces every stage on (the generic pipeline, for comparisons); the image is the same.")
-    aovs: list[Literal["albedo", "normal", "depth", "motion"]] = Field(
-        default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce.")
+    aovs: list[Literal["albedo", "normal", "depth", "motion", "color_raw"]] = Field(
+        default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce (color_raw: the colour before the `negative` policy).")
+    negative: Literal["clamp", "keep"] = Field("clamp", description="Negative radiance of the control-variate estimators: clamp (frame.color = max(0, .) per channel, biased upwards by the clamped mass, counted in frame.stats['negative']) or keep (the raw unbiased estimate). Reservoirs are never clamped. docs/negative-pixels.md.")
     pt_reuse: PTReuseSettings = Field(default_factory=PTReuseSettings, description="ReSTIR PT settings (restir_pt, decoupled, stcv, restcv, const_ratio).")
     di: DISettings = Field(default_factory=DISettings, description="ReSTIR DI settings (restir_di, restcv_di).")
     debug_nonfinite: bool = Field(False, description="Raise trc.NumericalError at the first guard that catches a non-finite value (names the guard site and frame). Reads every guard count on the host: slow, for debugging.")

@@ -16,6 +16,7 @@ from .accel import EmbreeIntersector
 from .config import RenderConfig
 from .errors import ConfigError
 from .integrators import PathTracer, RenderContext, SceneGeometry
+from .integrators.output import resolve_negative
 from .materials import MaterialTable
 from .numerics import GuardStats, finite_or_zero, storage_dtype
 from .sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local
@@ -39,9 +40,10 @@ class Frame:
         color: (H, W, 3) linear radiance.
         aovs: ``albedo`` (H, W, 3), ``normal`` (H, W, 3) world-space shading normal, ``depth`` (H, W, 1)
             distance along the primary ray from the near plane to the hit, ``motion`` (H, W, 2) pixels from this frame to the previous
-            one. Pixels without a hit hold 0.
+            one. Pixels without a hit hold 0. ``color_raw`` (H, W, 3) when asked: the colour before
+            ``RenderConfig.negative``.
         stats: per-stage timings in seconds (``time.*``), ``rays``, ``embree_seconds``, ``nonfinite``
-            (per guard site), ``frame``, ``spp``.
+            (per guard site), ``frame``, ``spp``, ``negative`` (negative radiance: integrators/output.py).
         variance: (H, W, 3) variance of the mean estimate when known (``render_reference``), else None.
     """
 
@@ -169,6 +171,10 @@ class Renderer:
             self.frame_index = int(frame)
         anim_s = self._animate(self.frame_index) if self.animation is not None else None
         out = self._render(self.frame_index, self.cfg.spp)
+        # Negative radiance of the CV estimators: clamp (default) or keep, once per finished frame.
+        out.color, raw, out.stats["negative"] = resolve_negative(out.color, self.cfg.negative)
+        if "color_raw" in self.cfg.aovs:
+            out.aovs["color_raw"] = raw
         if self._storage is not None:
             self._store_states()
         if anim_s is not None:
