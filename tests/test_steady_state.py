@@ -1,0 +1,158 @@
+"""Steady state: every reuse method stays unbiased once its recursions have converged.
+
+The other statistical tests look at frames 3-4 of a sequence, where the centre weight k of the CV
+modes is still 1.10-1.24 (its fixed point is 1.6, ALGORITHM.md 2.5) and the confidences M are below
+the temporal cap. Here each sequence runs FRAMES = 28 frames and the test asserts that k sits at its
+fixed point (closed form of ``cv.center_weight_closed_form``) and that M sits at the cap
+(history x M_c) on most pixels before it looks at the image. The scene has every kind of pixel the
+reuse passes must not mis-weight:
+
+* image borders: a wider field of view than the box, so a ring of pixels has no primary hit (no
+  reservoir), and a reuse radius (10 px) at which many neighbours fall off screen;
+* dark regions: a black quad on the back wall (p̂ = 0, empty reservoirs) and, with max_depth 3 and
+  direct light from ReSTIR DI, the path reservoirs hold length-3 paths only, which many pixels lack;
+* a moving occluder: the short box jumps 0.25 between two positions every frame, so pixels on both of
+  its sides are disoccluded (fresh reservoirs) every frame, and temporal shifts go into last frame's
+  geometry; glossy gold / aluminium surfaces exercise the replay part of the hybrid shift.
+
+Test: per sequence the mean of the last WINDOW = 4 frames (two at each occluder position), whose
+expectation is the mean of the two positions' ``pt`` references (pixel centres, no jitter;
+``conftest.reference``, 1024 spp). z of the image total and of 8 x 8 block sums, with standard errors
+from the spread of the NSEQ independent sequences (different seeds) plus the references' own. Where
+the window means are Gaussian, z is t-distributed with NSEQ - 1 = 11 degrees of freedom; the bounds
+(total < 4, each of the 27 block-channel sums < 5) then have false-alarm rates P(|t_11| > 4) = 0.2 %
+and 27 P(|t_11| > 5) = 1.1 % per method. ``negative: keep``: the raw estimate (the default clamp is biased by design,
+tests/test_negative_pixels.py).
+
+``const_ratio`` with one update round is ``restcv`` with r_ij = 1 (unbiased, torch_restcv/cv.py) and
+with U > 1 biased by design (tests/test_restcv.py); it is not repeated here.
+"""
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from conftest import reference
+
+import torch_restcv as trc
+from torch_restcv.cv import center_weight_closed_form
+from torch_restcv.scene.animation import parse_animation
+from torch_restcv.scene.transforms import scale, translate
+
+RES = 24
+FRAMES = 28          # >= 24: k and M have converged (asserted)
+WINDOW = 4           # frames averaged per sequence (the last ones; two per occluder position)
+NSEQ = 12            # independent sequences per method
+BLOCK = 8
+RADIUS = 10.0        # px: neighbours at up to 10 px in a 24 px image, many off screen
+DX = 0.25            # the occluder's jump (world units; the box spans 2)
+ANIMATION = {"objects": {"short_box": {"keyframes": [{"frame": f, "translate": [DX * (f % 2), 0, 0]}
+                                                     for f in range(FRAMES)]}}}
+PT_MODES = ["restir_pt", "decoupled", "stcv", "restcv"]
+DI_MODES = ["restir_di", "restcv_di"]
+
+
+def _m(x):
+    return [[float(v) for v in row] for row in x]
+
+
+def _scene():
+    d = trc.scenes.cornell_box_dict("glossy", width=RES, height=RES, max_depth=3)
+    d["sensor"]["fov"] = 46.0    # the box fills ~70 % of the image: a ring of misses at the borders
+    d["dark"] = {"type": "rectangle", "to_world": _m(translate([0.45, 0.3, -0.99]) @ scale([0.4, 0.4, 1.0])),
+                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}}
+    return trc.load_scene(d)
+
+
+def _depth(method):
+    return 2 if method in DI_MODES else 3
+
+
+def _cfg(method, seed=0):
+    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=_depth(method), aovs=[], threads=1,
+                            seed=seed, negative="keep", pt_reuse={"radius": RADIUS}, di={"radius": RADIUS})
+
+
+def _reference(scene, method):
+    """Expectation of the window mean: the two occluder positions' ``pt`` references, averaged."""
+    anim = parse_animation(ANIMATION)
+    cols, vars_ = [], []
+    for f in (FRAMES - 2, FRAMES - 1):
+        v, n = anim.vertices_at(f, scene)
+        ref = reference(dataclasses.replace(scene, vertices=v, normals=n),
+                        trc.RenderConfig(width=RES, height=RES, max_depth=_depth(method), aovs=[], threads=1),
+                        spp=1024, passes=32)
+        cols.append(ref.color.double())
+        vars_.append(ref.variance.double())
+    return (cols[0] + cols[1]) / 2, (vars_[0] + vars_[1]) / 4
+
+
+def _run(method):
+    """NSEQ sequences: window means (NSEQ, H, W, 3), and the last sequence's final stats and reservoirs."""
+    scene = _scene()
+    means = []
+    for s in range(NSEQ):
+        r = trc.Renderer(scene, _cfg(method, seed=1000 + 17 * s), animation=ANIMATION)
+        acc = torch.zeros(RES, RES, 3, dtype=torch.float64)
+        for f in range(FRAMES):
+            fr = r.render_frame()
+            assert all(v == 0 for v in fr.stats["nonfinite"].values()), (method, f, fr.stats["nonfinite"])
+            if f >= FRAMES - WINDOW:
+                acc += fr.color.double()
+        means.append(acc / WINDOW)
+        state = r._pt_state if method in PT_MODES else r._di_state
+    info = dict(stats=fr.stats, M=state.reservoir.M, W=state.reservoir.W,
+                valid=state.prim.valid if method in PT_MODES else state.surface.valid)
+    return torch.stack(means), info
+
+
+def _z(x, ref, ref_var):
+    """(z of the image total, (B,) z of block sums) of the mean of ``x`` (n, H, W, 3)."""
+    n, b = x.shape[0], RES // BLOCK
+
+    def blocks(t):
+        return t.reshape(*t.shape[:-3], b, BLOCK, b, BLOCK, 3).sum((-4, -2)).flatten(-3)
+
+    xb, rb, vb = blocks(x), blocks(ref), blocks(ref_var)
+    ok = (xb.var(0) + vb) > 0
+    zb = (xb.mean(0) - rb)[ok] / torch.sqrt(xb.var(0)[ok] / n + vb[ok])
+    tot = x.sum((1, 2, 3))
+    z_tot = (tot.mean() - ref.sum()) / torch.sqrt(tot.var() / n + ref_var.sum())
+    return float(z_tot), zb
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return _scene()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", PT_MODES + DI_MODES)
+def test_unbiased_at_steady_state(method, scene):
+    x, info = _run(method)
+    ref, ref_var = _reference(scene, method)
+    valid = info["valid"]
+    n_valid = int(valid.sum())
+    # ---- The scene has what the docstring promises: misses, empty reservoirs, disocclusions ----------
+    assert RES * RES - n_valid > 0.15 * RES * RES                        # image borders without a hit
+    empty = float(((info["W"] == 0) & valid).sum()) / n_valid
+    assert empty > 0.05, empty                                           # dark: empty reservoirs
+    if method in PT_MODES:
+        reused = info["stats"]["restir_pt.temporal_reused"]
+        assert 0.5 * n_valid < reused < n_valid - 10, (reused, n_valid)  # disoccluded pixels every frame
+    # ---- Converged: M at the temporal cap (history x M_c; the fresh M_c is 1 in both integrators) -----
+    cap = 20.0
+    at_cap = float((info["M"][valid] >= cap - 1e-3).float().mean())
+    # ---- ... and k at its fixed point (restcv applies it; stcv runs the recursion but merges with 1) ------
+    if method in ("stcv", "restcv"):
+        k_star = center_weight_closed_form(0.8 * 3)[0]
+        assert k_star == pytest.approx(1.6, abs=1e-3)
+        assert info["stats"]["restir_pt.center_weight"][0] == pytest.approx(k_star, abs=1e-3)
+    z_tot, zb = _z(x, ref, ref_var)
+    print(f"{method} steady state (frames {FRAMES - WINDOW}-{FRAMES - 1}): z_total={z_tot:+.2f}, "
+          f"worst block |z|={float(zb.abs().max()):.2f} of {zb.numel()}, M at cap on {at_cap:.2f} of the hit pixels, "
+          f"empty reservoirs {empty:.2f}")
+    assert at_cap > 0.5, at_cap
+    assert abs(z_tot) < 4.0, (method, z_tot)
+    assert float(zb.abs().max()) < 5.0, (method, zb)
