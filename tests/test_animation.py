@@ -1,6 +1,6 @@
 """Animation (scene/animation.py) and its use by the Renderer: camera paths, keyframed shapes, exact
-motion vectors for moving objects, ReSTIR PT staying unbiased when shapes move, and the shipped
-moving-camera job."""
+motion vectors for moving objects, ReSTIR PT and the CV modes (restcv, stcv) staying unbiased, block
+by block, when shapes move, and the shipped moving-camera job."""
 import dataclasses
 import math
 
@@ -153,35 +153,46 @@ def test_motion_vectors_for_a_moving_object(camera_moves):
         assert float(mv[box, 0].abs().min()) > 0.1
 
 
-# ---- ReSTIR PT with a moving object --------------------------------------------------------------
+# ---- ReSTIR PT and the CV modes with a moving object -----------------------------------------------
 @pytest.mark.slow
-def test_restir_pt_unbiased_with_a_moving_object():
+@pytest.mark.parametrize("method", ["restir_pt", "restcv", "stcv"])
+def test_unbiased_with_a_moving_object(method):
     """Mean of the 3rd frame over independent sequences (temporal + spatial reuse, the tall box sliding
-    0.06 per frame) matches a ``pt`` reference of that frame's geometry within 3 standard errors of the
-    image total (errors from the spread of per-sequence totals plus the reference's own)."""
+    0.06 per frame) matches a ``pt`` reference of that frame's geometry: the image total within 4 and
+    every 8 x 8 block (per channel) within 4.5 standard errors (from the spread of the 24 sequences plus
+    the reference's own; the bounds of tests/test_restir_pt.py). Blocks, not only the total: a bias at
+    the box's edges (disocclusion, shifts into last frame's geometry) cancels in an image total."""
     W = H = 16
-    n, seq, dx = 24, 3, 0.06
+    n, seq, dx, b = 24, 3, 0.06, 8
     scene = _box(W, H)
     anim = _slide(dx)
-    cfg = trc.RenderConfig(method="restir_pt", width=W, height=H, max_depth=4, aovs=[],
+    cfg = trc.RenderConfig(method=method, width=W, height=H, max_depth=4, aovs=[], negative="keep",
                            pt_reuse={"radius": 6.0, "neighbors": 3})
-    totals, reused = [], 0
+    frames, reused = [], 0
     for i in range(n):
         r = trc.Renderer(scene, cfg.model_copy(update={"seed": 100 + i}), animation=anim)
         for _ in range(seq):
             f = r.render_frame()
         assert r.ctx_prev is not None and r.ctx_prev.intersector is not r.ctx.intersector
         reused += f.stats["restir_pt.temporal_reused"]
-        totals.append(f.color.double().sum())
+        frames.append(f.color.double())
     assert reused > n * W * H * 0.5          # temporal reuse did run on most pixels
     v, nrm = anim.vertices_at(seq - 1, scene)
     ref = reference(dataclasses.replace(scene, vertices=v, normals=nrm),
-                               trc.RenderConfig(width=W, height=H, max_depth=4, aovs=[]), spp=1024, passes=32)
-    tot = torch.stack(totals)
-    se = math.sqrt(float(tot.var()) / n + float(ref.variance.double().sum()))
-    z = (float(tot.mean()) - float(ref.color.double().sum())) / se
-    print(f"restir_pt moving object: z = {z:.2f} (mean {float(tot.mean()):.3f}, ref {float(ref.color.sum()):.3f})")
-    assert abs(z) < 3.0
+                    trc.RenderConfig(width=W, height=H, max_depth=4, aovs=[]), spp=1024, passes=32)
+    x = torch.stack(frames)
+    rc, rv = ref.color.double(), ref.variance.double()
+
+    def blocks(t):
+        return t.reshape(*t.shape[:-3], H // b, b, W // b, b, 3).sum((-4, -2)).flatten(-3)
+
+    xb = blocks(x)
+    zb = (xb.mean(0) - blocks(rc)) / torch.sqrt(xb.var(0) / n + blocks(rv))
+    tot = x.sum((1, 2, 3))
+    z = float((tot.mean() - rc.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
+    print(f"{method} moving object: z_total = {z:+.2f}, worst block |z| = {float(zb.abs().max()):.2f} of {zb.numel()}")
+    assert abs(z) < 4.0
+    assert float(zb.abs().max()) < 4.5, zb
 
 
 # ---- The shipped job ----------------------------------------------------------------------------

@@ -79,7 +79,7 @@ def test_clamp_is_max0_of_the_raw_estimate_and_counted():
 def test_keep_is_unbiased_and_the_clamp_bias_is_bounded(method):
     """16 independent sequences of 6 frames. keep: image total and 8 x 8 blocks within 4 / 5 standard
     errors of the reference. clamp: biased upwards by the counted mass, which stays below 5 % of the
-    image total on this scene (measured 0.7 % for restcv, 2.1 % for stcv; docs/negative-pixels.md)."""
+    image total on this scene (measured here: 0.8 % for restcv, 1.9 % for stcv; docs/negative-pixels.md)."""
     n, frames, b = 16, 6, 8
     scene = negative_scene()
     ref = reference(scene, _cfg("pt"), spp=2048, passes=32)
