@@ -7,13 +7,16 @@ summed into 4 x 4 blocks (close to Gaussian where single pixels are heavy-tailed
 ``test_pt_reference.py``. Bounds: the image total within 3 standard errors, every block within 5, and
 at most 1/8 of the ~48 block z-scores beyond 3 (a broad mis-weighting moves many blocks).
 
-The z-scores of 40 sequences of these small, strongly reused images are heavier-tailed than t(39)
-(a run's pixels share samples, so a run total has few effective degrees of freedom, and spatial reuse
-moves neighbouring blocks together). The false-alarm rate of these bounds was measured by drawing
-groups of 40 from 160-672 sequences per case (about 0.5 % per case, most of it from the 3-sigma
-total) and on 8 seed bases x 9 cases (z_total spread 1.09). The large populations themselves give
-|z_total| < 1.8 and no block beyond 3; skipping the visibility of shifted samples (a known bias) gives
-block |z| > 10, ignoring the animated meshes' previous geometry z_total = -284.
+The z-scores of NSEQ = 32 sequences of these small, strongly reused images are heavier-tailed than
+t(31) (a run's pixels share samples, so a run total has few effective degrees of freedom, and spatial
+reuse moves neighbouring blocks together), so the bounds' false-alarm rate was measured, not taken
+from t: 400 groups of 32 drawn from 128 sequences per case (seed base 10000, disjoint from the test's)
+fail any of the three bounds 11 times in 3600 (0.3 % per case; worst case animated-both, 5 in 400),
+about half of it from the 3-sigma total. (The bounds were first calibrated for 40 sequences, groups of
+40 from 160-672 sequences: about 0.5 % per case; 8 seed bases x 9 cases gave a z_total spread of 1.09.)
+The 128-sequence populations themselves give |z_total| <= 1.85 and no block beyond 2.7; skipping the
+visibility of shifted samples (a known bias) gives block |z| > 10, ignoring the animated meshes'
+previous geometry z_total = -284.
 ``TRC_DI_SEED`` overrides the seed base.
 """
 import dataclasses
