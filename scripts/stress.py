@@ -323,6 +323,7 @@ def z_score(seq_mean: float, seq_se: float, ref) -> float:
 
 def render_sequence(scene, method, frames, width=None, height=None, max_depth=3, seed=0, **cfg):
     """Render ``frames`` frames; returns a dict of per-frame image means, non-finite pixels, guards."""
+    cfg.setdefault("negative", "keep")   # bias is measured on the raw estimate (the clamp is biased)
     c = trc.RenderConfig(method=method, width=width, height=height, max_depth=max_depth, seed=seed,
                          aovs=["albedo", "normal", "depth"], **cfg)
     r = trc.Renderer(scene, c)
@@ -413,7 +414,8 @@ def long_sequence(method, frames, width=8, height=8, max_depth=3, ref_spp=4096, 
     CV centre weights of the last frames (must sit at the fixed point of the recursion).
     """
     scene = trc.scenes.cornell_box("diffuse", width=width, height=height)
-    c = trc.RenderConfig(method=method, width=width, height=height, max_depth=max_depth, seed=seed, aovs=[])
+    c = trc.RenderConfig(method=method, width=width, height=height, max_depth=max_depth, seed=seed, aovs=[],
+                         negative="keep")
     r = trc.Renderer(scene, c)
     means, M_max, centre, nonfinite = [], [], [], 0
     for _ in range(frames):

@@ -470,7 +470,7 @@ def test_restir_methods_unbiased_new_bsdfs(method):
     frames = []
     for seed in range(12):
         r = trc.Renderer(scene, trc.RenderConfig(method=method, width=size, height=size, max_depth=IMG_DEPTH,
-                                                 seed=seed, aovs=[]))
+                                                 seed=seed, aovs=[], negative="keep"))
         for _ in range(2):
             color = r.render_frame().color
         frames.append(color.reshape(-1, 3))
