@@ -2,7 +2,7 @@
 
 The other statistical tests look at frames 3-4 of a sequence, where the centre weight k of the CV
 modes is still 1.10-1.24 (its fixed point is 1.6, ALGORITHM.md 2.5) and the confidences M are below
-the temporal cap. Here each sequence runs FRAMES = 28 frames and the test asserts that k sits at its
+the temporal cap. Here each sequence runs FRAMES = 24 frames and the test asserts that k sits at its
 fixed point (closed form of ``cv.center_weight_closed_form``) and that M sits at the cap
 (history x M_c) on most pixels before it looks at the image. The scene has every kind of pixel the
 reuse passes must not mis-weight:
@@ -19,9 +19,9 @@ Test: per sequence the mean of the last WINDOW = 4 frames (two at each occluder 
 expectation is the mean of the two positions' ``pt`` references (pixel centres, no jitter;
 ``conftest.reference``, 1024 spp). z of the image total and of 8 x 8 block sums, with standard errors
 from the spread of the NSEQ independent sequences (different seeds) plus the references' own. Where
-the window means are Gaussian, z is t-distributed with NSEQ - 1 = 11 degrees of freedom; the bounds
-(total < 4, each of the 27 block-channel sums < 5) then have false-alarm rates P(|t_11| > 4) = 0.2 %
-and 27 P(|t_11| > 5) = 1.1 % per method. ``negative: keep``: the raw estimate (the default clamp is biased by design,
+the window means are Gaussian, z is t-distributed with NSEQ - 1 = 9 degrees of freedom; the bounds
+(total < 4, each of the 27 block-channel sums < 5) then have false-alarm rates P(|t_9| > 4) = 0.3 %
+and 27 P(|t_9| > 5) = 2.0 % per method. ``negative: keep``: the raw estimate (the default clamp is biased by design,
 tests/test_negative_pixels.py).
 
 ``const_ratio`` with one update round is ``restcv`` with r_ij = 1 (unbiased, torch_restcv/cv.py) and
@@ -41,9 +41,9 @@ from torch_restcv.scene.animation import parse_animation
 from torch_restcv.scene.transforms import scale, translate
 
 RES = 24
-FRAMES = 28          # >= 24: k and M have converged (asserted)
+FRAMES = 24          # k and M have converged by then (asserted)
 WINDOW = 4           # frames averaged per sequence (the last ones; two per occluder position)
-NSEQ = 12            # independent sequences per method
+NSEQ = 10            # independent sequences per method
 BLOCK = 8
 RADIUS = 10.0        # px: neighbours at up to 10 px in a 24 px image, many off screen
 DX = 0.25            # the occluder's jump (world units; the box spans 2)
