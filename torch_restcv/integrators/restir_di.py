@@ -231,62 +231,36 @@ class ReSTIRDI:
 
     # ------------------------------------------------------------------------------------------
     def _initial(self, surf: DISurface, pix, key0, sampler: Sampler, guards: GuardStats):
-        """Initial RIS over light + BSDF candidates, then the chosen candidate's visibility."""
+        """Initial RIS over light + BSDF candidates, then the chosen candidate's visibility.
+
+        Only pixels whose BSDF has a non-delta lobe (``surf.smooth``, the "live" rows) can have p̂ > 0:
+        the RIS runs over those rows alone and the others keep an empty reservoir (W = 0, M = 1).
+        Stage timings: ``di.light_candidates``, ``di.bsdf_candidate``, ``di.ris``, ``di.initial_visibility``.
+        """
         ctx, opt = self.ctx, self.opt
         n, dev = len(surf), pix.device
         K = int(opt.light_candidates) if ctx.emitters.num_emitters > 0 else 0
         nB = 1 if opt.bsdf_candidate else 0
         L_direct = torch.zeros(n, 3, device=dev)
+        empty = Reservoir.empty(_y_empty(n, dev), M=1.0)
+        live = torch.nonzero(surf.smooth).flatten()
+        sl = surf[live]
         ys, ws, ps = [], [], []
 
-        # Light candidates, pixel-major lanes (i * K + k), keys of samples k = 0 .. K-1; only pixels
-        # whose BSDF has a non-delta lobe draw them (the others have p̂ = 0 everywhere).
+        t0 = time.perf_counter()
         if K > 0:
-            live = torch.nonzero(surf.smooth).flatten()
-            nl = live.numel()
-            keys = sampler.key(live.repeat_interleave(K), torch.arange(K, device=dev).repeat(nl))
-            u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
-            ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-            yl = {"tri": ls.tri, "bary": square_to_uniform_triangle(u[:, 1:3])}
-            ev = evaluate(surf[live].repeat(K, ctx.materials), yl, self.lights, opt.target, need_g=False)
-            src = K * ls.pdf_area + nB * ev.pdf_b
-            w = _div(ev.p_hat * (K + nB), src)
-            y_all = _y_empty(n * K, dev)
-            y_all = {k: v.view(n, K, *v.shape[1:]) for k, v in y_all.items()}
-            for k, v in yl.items():
-                y_all[k][live] = v.view(nl, K, *v.shape[1:])
-            w_all, p_all = torch.zeros(n, K, device=dev), torch.zeros(n, K, device=dev)
-            w_all[live], p_all[live] = w.view(nl, K), ev.p_hat.view(nl, K)
-            ys.append(y_all)
-            ws.append(w_all)
-            ps.append(p_all)
+            y, w, p = self._light_candidates(sl, live, K, nB, sampler)
+            ys.append(y)
+            ws.append(w)
+            ps.append(p)
+        ctx.timed("di.light_candidates", t0)
 
         # One BSDF candidate; delta lobes and escaped rays are added directly (no reservoir).
+        t0 = time.perf_counter()
         if nB:
-            u = Sampler.uniform(key0, 0, Dim.BSDF_LOBE, 3)
-            bs = surf.bsdf.sample(surf.wo, u[:, 0], u[:, 1:3])
-            live = surf.valid & bs.valid
-            yb = {"tri": torch.full((n,), -1, dtype=torch.int64, device=dev), "bary": torch.zeros(n, 2, device=dev)}
-            idx = torch.nonzero(live).flatten()
-            if idx.numel() > 0:
-                dw = to_world(bs.wi[idx], surf.s[idx], surf.t[idx], surf.ns[idx])
-                dw = unit(dw)
-                t1 = time.perf_counter()
-                h = ctx.intersector.intersect(offset_ray_origin(surf.p[idx], surf.ng[idx], dw), dw)
-                ctx.timed("di.bsdf_ray", t1)
-                prim = h.prim.clamp_min(0)
-                Le = ctx.geometry.emission[prim]
-                emits = h.valid & (dot(ctx.geometry.face_normal[prim], dw) < 0) & (max_component(Le) > 0)
-                weight = bs.weight[idx].to(torch.float32)
-                delta = bs.delta[idx]
-                direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
-                if ctx.env_radiance is not None:
-                    direct = direct + torch.where((~h.valid)[:, None], weight * ctx.env_radiance, torch.zeros_like(Le))
-                L_direct[idx] = finite_or_zero(direct, guards, "di.bsdf_direct")
-                cand = emits & ~delta
-                yb["tri"][idx] = torch.where(cand, h.prim, torch.full_like(h.prim, -1))
-                yb["bary"][idx] = h.bary
-            ev = evaluate(surf, yb, self.lights, opt.target, need_g=False)
+            yb = self._bsdf_candidate(surf, key0, L_direct, guards)
+            yb = {k: v[live] for k, v in yb.items()}
+            ev = evaluate(sl, yb, self.lights, opt.target, need_g=False)
             src = K * ctx.emitters.pdf_area(yb["tri"].clamp_min(0)) * (yb["tri"] >= 0) if K > 0 else \
                 torch.zeros_like(ev.pdf_b)
             src = src + ev.pdf_b
@@ -294,26 +268,85 @@ class ReSTIRDI:
             ys.append({k: v[:, None] for k, v in yb.items()})
             ws.append(w[:, None])
             ps.append(ev.p_hat[:, None])
+        ctx.timed("di.bsdf_candidate", t0)
+        if not ws or live.numel() == 0:
+            return empty, L_direct
 
-        if not ws:
-            return Reservoir.empty(_y_empty(n, dev), M=1.0), L_direct
+        t0 = time.perf_counter()
         y = {k: torch.cat([c[k] for c in ys], dim=1) for k in ys[0]}
-        u_sel = Sampler.uniform(key0, 0, Dim.RESERVOIR, 1)[:, 0]
+        u_sel = Sampler.uniform(key0[live], 0, Dim.RESERVOIR, 1)[:, 0]
         res = resample(y, torch.cat(ws, 1), u_sel, torch.cat(ps, 1),
-                       M=torch.full((n,), float(K + nB), device=dev), guards=guards)
+                       M=torch.full((live.numel(),), float(K + nB), device=dev), guards=guards)
         res = finalize_ris(res, guards=guards)
         res.M = torch.ones_like(res.M)
+        ctx.timed("di.ris", t0)
 
         # Visibility of the chosen candidate: occluded -> W = 0 (and p̂ V = 0).
-        ev = evaluate(surf, res.y, self.lights, opt.target, need_g=self.cv)
+        t0 = time.perf_counter()
+        ev = evaluate(sl, res.y, self.lights, opt.target, need_g=self.cv)
         t1 = time.perf_counter()
-        vis = visibility(ctx.intersector, surf, ev, res.W > 0)
+        vis = visibility(ctx.intersector, sl, ev, res.W > 0)
         ctx.timed("di.shadow", t1)
         res.W = torch.where(vis, res.W, torch.zeros_like(res.W))
         res.p_hat = torch.where(vis, res.p_hat, torch.zeros_like(res.p_hat))
         if self.cv:
             res.F = finite_or_zero(res.W[:, None] * ev.g, guards, "di.cv_initial")
+        res = empty.scatter(live, res)
+        ctx.timed("di.initial_visibility", t0)
         return res, L_direct
+
+    def _light_candidates(self, sl: DISurface, live, K: int, nB: int, sampler: Sampler):
+        """``K`` power-proportional light candidates for each live pixel and their RIS weights.
+
+        Keys of samples k = 0 .. K-1 of each pixel; the surface data of a pixel is broadcast over its
+        candidates (:func:`evaluate` with ``per_surface = K``). The balance-heuristic weight of a
+        candidate with target p̂ is ``(K + nB) p̂ / (K p_light + nB p_bsdf)`` (densities in area measure).
+
+        Returns:
+            ``(y, w, p̂)``: payload ``{"tri": (L, K), "bary": (L, K, 2)}``, weights and targets (L, K),
+            for the L = ``len(sl)`` pixels ``live``.
+        """
+        ctx, dev = self.ctx, live.device
+        nl = live.numel()
+        keys = sampler.key(live[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1)   # (L K,) pixel-major
+        u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
+        tri = ctx.emitters.select(u[:, 0])
+        y = {"tri": tri, "bary": square_to_uniform_triangle(u[:, 1:3])}
+        ev = evaluate(sl, y, self.lights, self.opt.target, need_g=False, per_surface=K)
+        src = K * ctx.emitters.pdf_area(tri) + nB * ev.pdf_b
+        w = _div(ev.p_hat * (K + nB), src)
+        return {k: v.view(nl, K, *v.shape[1:]) for k, v in y.items()}, w.view(nl, K), ev.p_hat.view(nl, K)
+
+    def _bsdf_candidate(self, surf: DISurface, key0, L_direct: torch.Tensor, guards: GuardStats) -> dict:
+        """Trace one BSDF sample per pixel: the light point it hits (``tri`` -1 if none) as payload
+        (N rows); light reached through a delta lobe, or the constant environment, is added to
+        ``L_direct`` (N, 3) in place, exactly as ``pt`` adds it."""
+        ctx = self.ctx
+        n, dev = len(surf), key0.device
+        u = Sampler.uniform(key0, 0, Dim.BSDF_LOBE, 3)
+        bs = surf.bsdf.sample(surf.wo, u[:, 0], u[:, 1:3])
+        yb = _y_empty(n, dev)
+        idx = torch.nonzero(surf.valid & bs.valid).flatten()
+        if idx.numel() == 0:
+            return yb
+        dw = to_world(bs.wi[idx], surf.s[idx], surf.t[idx], surf.ns[idx])
+        dw = unit(dw)
+        t1 = time.perf_counter()
+        h = ctx.intersector.intersect(offset_ray_origin(surf.p[idx], surf.ng[idx], dw), dw)
+        ctx.timed("di.bsdf_ray", t1)
+        prim = h.prim.clamp_min(0)
+        Le = ctx.geometry.emission[prim]
+        emits = h.valid & (dot(ctx.geometry.face_normal[prim], dw) < 0) & (max_component(Le) > 0)
+        weight = bs.weight[idx].to(torch.float32)
+        delta = bs.delta[idx]
+        direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
+        if ctx.env_radiance is not None:
+            direct = direct + torch.where((~h.valid)[:, None], weight * ctx.env_radiance, torch.zeros_like(Le))
+        L_direct[idx] = finite_or_zero(direct, guards, "di.bsdf_direct")
+        cand = emits & ~delta
+        yb["tri"][idx] = torch.where(cand, h.prim, torch.full_like(h.prim, -1))
+        yb["bary"][idx] = h.bary
+        return yb
 
     # ------------------------------------------------------------------------------------------
     def _cross(self, surf: DISurface, y: dict, need: torch.Tensor, ctx=None) -> tuple[LightEval, torch.Tensor]:

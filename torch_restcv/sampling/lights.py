@@ -118,12 +118,21 @@ class EmitterSampler:
         self._rows = torch.cat([vertices[e].reshape(-1, 9), self._normal[e], emission[e],
                                 (self.tri_pdf[e] / area[e]).unsqueeze(-1)], dim=1).contiguous()
 
+    def _select(self, u_select: torch.Tensor) -> torch.Tensor:
+        """(N,) rows of the emissive triangles chosen by (N,) uniforms (proportionally to power)."""
+        if self.use_cdf:
+            return self.table.sample(u_select)
+        # equal powers: uniform selection, no alias-table lookups
+        return (u_select * self.num_emitters).to(torch.int64).clamp_(0, self.num_emitters - 1)
+
+    def select(self, u_select: torch.Tensor) -> torch.Tensor:
+        """(N,) scene triangles chosen by (N,) uniforms, the triangle choice of :meth:`sample` alone
+        (for callers that look up the point themselves; its area density is :meth:`pdf_area`)."""
+        return self.emissive.index_select(0, self._select(u_select))
+
     def sample(self, u_select: torch.Tensor, u_pos: torch.Tensor) -> LightSample:
         """Sample (N,) emitter points from (N,) and (N, 2) uniforms."""
-        if self.use_cdf:
-            k = self.table.sample(u_select)
-        else:   # equal powers: uniform selection, no alias-table lookups
-            k = (u_select * self.num_emitters).to(torch.int64).clamp_(0, self.num_emitters - 1)
+        k = self._select(u_select)
         tri = self.emissive.index_select(0, k)
         g = self._rows.index_select(0, k)
         b = square_to_uniform_triangle(u_pos)

@@ -21,6 +21,7 @@ Visibility is never part of these functions; callers trace it and multiply.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, fields
 
@@ -33,7 +34,7 @@ from ...sampling import coordinate_system, to_local
 from ...sampling.lights import luminance
 from ...vecmath import dot, unit
 
-__all__ = ["DISurface", "LightEval", "LightTable", "light_point", "evaluate", "proxy_lobes", "proxy_weights", "visibility"]
+__all__ = ["DISurface", "LightEval", "LightTable", "evaluate", "proxy_lobes", "proxy_weights", "visibility"]
 
 _INV_PI = 1.0 / math.pi
 MIX_EPS = 1e-7        # release: diffuseSpecularMix guard (dw + sw <= 1e-7 -> mix 1)
@@ -166,17 +167,21 @@ class LightEval:
 
 
 class LightTable:
-    """Per-triangle data a light point needs, packed so that a lookup is one gather.
+    """Per-triangle data a light point needs, one contiguous (T, 3) table per quantity.
 
-    Shapes: ``packed`` (T, 15): corner v0, edges v1 - v0 and v2 - v0, winding normal, emission;
-    ``area`` (T,) triangle areas (for the Jacobian of a light point whose triangle was scaled).
+    Shapes: ``v0`` corners, ``e1`` / ``e2`` edges v1 - v0 and v2 - v0, ``normal`` winding normals,
+    ``emission`` radiance, each (T, 3); ``area`` (T,) triangle areas (for the Jacobian of a light point
+    whose triangle was scaled). Separate tables, gathered with ``index_select``: the lookups and the
+    arithmetic on them run on contiguous rows (several times cheaper on CPU than slices of one packed
+    row table read through advanced indexing).
     """
 
     def __init__(self, geometry):
         v = geometry.vertices
         e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         self.geometry = geometry
-        self.packed = torch.cat([v[:, 0], e1, e2, geometry.face_normal, geometry.emission], dim=1).contiguous()
+        self.v0, self.e1, self.e2 = v[:, 0].contiguous(), e1.contiguous(), e2.contiguous()
+        self.normal, self.emission = geometry.face_normal.contiguous(), geometry.emission.contiguous()
         self.area = 0.5 * torch.linalg.norm(torch.cross(e1, e2, dim=-1), dim=-1)
 
     def point(self, y: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -185,16 +190,13 @@ class LightTable:
         Rows with ``tri < 0`` (no sample) get zero radiance; callers mask them.
         """
         tri = y["tri"]
-        g = self.packed[tri.clamp_min(0)]
-        b = y["bary"]
-        q = g[:, 0:3] + g[:, 3:6] * b[:, 0:1] + g[:, 6:9] * b[:, 1:2]
-        Le = torch.where((tri >= 0)[:, None], g[:, 12:15], torch.zeros_like(q))
-        return q, g[:, 9:12], Le
-
-
-def light_point(geometry, y: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Position, emitting-side normal and radiance of light samples ``y`` (see :class:`LightTable`)."""
-    return LightTable(geometry).point(y)
+        row = tri.clamp_min(0)
+        b1, b2 = y["bary"].unbind(-1)
+        q = self.v0.index_select(0, row) + self.e1.index_select(0, row) * b1[:, None] \
+            + self.e2.index_select(0, row) * b2[:, None]
+        Le = self.emission.index_select(0, row)
+        Le = torch.where((tri >= 0)[:, None], Le, torch.zeros_like(Le))
+        return q, self.normal.index_select(0, row), Le
 
 
 def _mix(dw: torch.Tensor, sw: torch.Tensor) -> torch.Tensor:
@@ -225,20 +227,20 @@ def proxy_weights(bsdf: SurfaceBSDF, wo: torch.Tensor, rho: torch.Tensor):
 
 
 def proxy_lobes(wo: torch.Tensor, wi: torch.Tensor, dw: torch.Tensor, sw: torch.Tensor, alpha: torch.Tensor):
-    """The scalar proxy BSDF (times cos) and its diffuse lobe, for local directions (N, 3) with z up.
+    """The scalar proxy BSDF (times cos) and its diffuse lobe, for local directions (*, 3) with z up.
 
     ``B̂ = mix |cos_i| / pi + (1 - mix) D G F / (4 cos_o)`` where ``mix = dw / (dw + sw)``, D and G are
     isotropic GGX with ``alpha``, and F is Schlick's Fresnel with ``F0 = sw`` divided by ``sw`` (so
-    both lobes are albedo-normalised; ``EvalContext.slang``). Returns ``(B̂ (N,), B̂_d (N,))`` with
+    both lobes are albedo-normalised; ``EvalContext.slang``). Returns ``(B̂ (*,), B̂_d (*,))`` with
     ``B̂_d = |cos_i| / pi`` (albedo 1). Both 0 unless ``wo.z > 0`` and ``wi.z > 0``.
     """
-    cos_o, cos_i = wo[:, 2], wi[:, 2]
+    cos_o, cos_i = wo[..., 2], wi[..., 2]
     front = (cos_o > 0) & (cos_i > 0)
     lam = torch.where(front, cos_i * _INV_PI, torch.zeros_like(cos_i))
     h = wo + wi
     h = unit(h)
     a2 = alpha * alpha
-    cos_h = h[:, 2].clamp_min(0.0)
+    cos_h = h[..., 2].clamp_min(0.0)
     den = cos_h * cos_h * (a2 - 1.0) + 1.0
     D = a2 / (math.pi * den * den).clamp_min(1e-30)
 
@@ -257,53 +259,84 @@ def proxy_lobes(wo: torch.Tensor, wi: torch.Tensor, dw: torch.Tensor, sw: torch.
 
 
 def _flip_z(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``v`` (N, 3) with z negated where ``mask`` (N,)."""
-    return torch.cat([v[:, :2], torch.where(mask, -v[:, 2], v[:, 2])[:, None]], dim=-1)
+    """``v`` (*, 3) with z negated where ``mask`` (*,)."""
+    return torch.cat([v[..., :2], torch.where(mask, -v[..., 2], v[..., 2])[..., None]], dim=-1)
 
 
-def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "luminance", need_g: bool = True) -> LightEval:
-    """Evaluate light samples ``y`` (N rows) at surfaces ``surf`` (N lanes), unshadowed.
+def _repeat_bsdf(bsdf: SurfaceBSDF, k: int) -> SurfaceBSDF:
+    """Every lane of ``bsdf`` repeated ``k`` times in a row (lane ``i * k + r``).
+
+    The kinds present are those of ``bsdf`` (a host sync over its N lanes, not the N k copies).
+    """
+    if k == 1:
+        return bsdf
+    kinds = bsdf.kinds_present()
+    rows = torch.arange(len(bsdf), device=bsdf.kind.device).repeat_interleave(k)
+    return dataclasses.replace(bsdf[rows], _kinds=kinds)
+
+
+def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "luminance", need_g: bool = True,
+             per_surface: int = 1) -> LightEval:
+    """Evaluate light samples ``y`` at surfaces ``surf`` (N lanes), unshadowed.
 
     Args:
-        surf: N surfaces (row i pairs with sample row i).
-        y: ``{"tri": (N,), "bary": (N, 2)}``; ``tri < 0`` means no sample (everything 0).
+        surf: N surfaces.
+        y: ``{"tri": (N k,), "bary": (N k, 2)}``, ``k = per_surface`` samples per surface, pixel-major
+            (row ``i * k + r`` pairs with lane i); ``tri < 0`` means no sample (everything 0).
         lights: the scene's :class:`LightTable`.
         target: ``"luminance"`` (p̂ = lum(c)) or ``"proxy"`` (the paper's scalar proxy).
         need_g: compute the CV integrand ``g`` (else it is left 0).
+        per_surface: k. The surface data is broadcast over the k samples (k candidates of one pixel
+            share its hit point, frame and BSDF; only the BSDF is copied, for its per-lane kernels).
+
+    Returns:
+        :class:`LightEval` of N k rows.
     """
     if target not in ("luminance", "proxy"):
         raise ValueError(f"di.target: expected 'luminance' or 'proxy', got {target!r}")
-    q, n_l, Le = lights.point(y)
-    dvec = q - surf.p
+    n, k = len(surf), int(per_surface)
+
+    def lanes(t):   # (N, ...) surface data -> (N, 1, ...), broadcast over the k samples
+        return t.unsqueeze(1)
+
+    tri = y["tri"].view(n, k)
+    q, n_l, Le = (v.view(n, k, 3) for v in lights.point(y))
+    dvec = q - lanes(surf.p)
     dist2 = dot(dvec, dvec)
     dist = torch.sqrt(dist2)
     w = dvec / dist.clamp_min(1e-20).unsqueeze(-1)
     cos_l = -dot(n_l, w)
-    live = surf.valid & (y["tri"] >= 0) & (cos_l > 0) & (dist2 > 0) & surf.smooth
+    live = lanes(surf.valid & surf.smooth) & (tri >= 0) & (cos_l > 0) & (dist2 > 0)
     G = torch.where(live, cos_l / dist2.clamp_min(1e-30), torch.zeros_like(dist2))
-    wi = to_local(w, surf.s, surf.t, surf.ns)
-    f, pdf = surf.bsdf.eval_pdf(surf.wo, wi)
-    c = f.to(torch.float32) * Le * G[:, None]
-    # Two-sided BSDFs flip the frame so that wo.z > 0 (as the materials do).
-    wo_p, wi_p = _flip_z(surf.wo, surf.flip), _flip_z(wi, surf.flip)
+    wi = to_local(w, lanes(surf.s), lanes(surf.t), lanes(surf.ns))
+    wo = lanes(surf.wo).expand(n, k, 3)
+    f, pdf = _repeat_bsdf(surf.bsdf, k).eval_pdf(wo.reshape(n * k, 3), wi.reshape(n * k, 3))
+    f, pdf = f.view(n, k, 3), pdf.view(n, k)
+    c = f.to(torch.float32) * Le * G[..., None]
     p_hat = luminance(c).clamp_min(0.0)
+    if target == "proxy" or need_g:
+        # Two-sided BSDFs flip the frame so that wo.z > 0 (as the materials do).
+        flip = lanes(surf.flip)
+        wo_p, wi_p = _flip_z(wo, flip), _flip_z(wi, flip)
     if target == "proxy":
-        B, _ = proxy_lobes(wo_p, wi_p, surf.dw, surf.sw, surf.alpha)
+        B, _ = proxy_lobes(wo_p, wi_p, lanes(surf.dw), lanes(surf.sw), lanes(surf.alpha))
         p_prox = luminance(Le).clamp_min(0.0) * G * B
         # Support guard: wherever the true integrand is non-zero the target must be too.
         p_hat = torch.where(p_prox > 0, p_prox, p_hat)
-    if need_g:
-        lam = torch.where((wo_p[:, 2] > 0) & (wi_p[:, 2] > 0), wi_p[:, 2] * _INV_PI, torch.zeros_like(G))
-        g = (lam * G)[:, None] * Le
-    else:
-        g = torch.zeros_like(c)
     p_hat = torch.where(live & torch.isfinite(p_hat), p_hat, torch.zeros_like(p_hat))
     pdf_b = torch.where(live, pdf * G, torch.zeros_like(G))
     ok = p_hat > 0
-    # g is restricted to the target's support, so that every estimate of its integral (initial,
-    # temporal, spatial, and the residual) covers the same domain.
-    g = torch.where(ok[:, None], g, torch.zeros_like(g))
-    return LightEval(q=q, n_l=n_l, Le=Le, dist=dist, G=G, c=c, p_hat=p_hat, g=g, pdf_b=pdf_b, ok=ok)
+    if need_g:
+        lam = torch.where((wo_p[..., 2] > 0) & (wi_p[..., 2] > 0), wi_p[..., 2] * _INV_PI, torch.zeros_like(G))
+        g = (lam * G)[..., None] * Le
+        # g is restricted to the target's support, so that every estimate of its integral (initial,
+        # temporal, spatial, and the residual) covers the same domain.
+        g = torch.where(ok[..., None], g, torch.zeros_like(g))
+    else:
+        g = torch.zeros_like(c)
+    m = n * k
+    return LightEval(q=q.view(m, 3), n_l=n_l.view(m, 3), Le=Le.view(m, 3), dist=dist.view(m), G=G.view(m),
+                     c=c.view(m, 3), p_hat=p_hat.view(m), g=g.view(m, 3), pdf_b=pdf_b.view(m), ok=ok.view(m))
 
 
 def visibility(intersector, surf: DISurface, ev: LightEval, need: torch.Tensor, timings=None) -> torch.Tensor:
