@@ -94,16 +94,6 @@ class DISurface:
     def __getitem__(self, idx) -> "DISurface":
         return DISurface(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
 
-    def repeat(self, k: int, materials) -> "DISurface":
-        """Every lane repeated ``k`` times in a row (lane ``i * k + r``), e.g. for k candidates per pixel.
-
-        The BSDF is gathered again from ``materials`` (one packed lookup, cheaper than copying its fields).
-        """
-        def rep(t):
-            return t[:, None].expand(t.shape[0], k, *t.shape[1:]).reshape(t.shape[0] * k, *t.shape[1:])
-        out = {f.name: rep(getattr(self, f.name)) for f in fields(self) if f.name != "bsdf"}
-        return DISurface(**out, bsdf=materials.gather(out["material"], out["uv"]))
-
     def to(self, device) -> "DISurface":
         return DISurface(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
