@@ -8,7 +8,9 @@ each in turn, ``--frames`` rounds, so that load on a shared machine hits all of 
 table gives the median over the rounds of every ``frame.stats["time.*"]`` stage in ms (the
 ``di.*`` rows are the ReSTIR DI stages: ``di.light_candidates``, ``di.bsdf_candidate``, ``di.ris``,
 ``di.initial_visibility`` inside ``di.initial``; ``di.shadow`` / ``di.bsdf_ray`` are the Embree
-parts of all of them) and each method's frame time over the ``pt`` 1-spp frame of its checkout.
+parts of all of them), the frame's CPU time (``cpu_total``, process time: less sensitive than the
+wall-clock stages to other processes on a shared machine) and each method's frame time over the
+``pt`` 1-spp frame of its checkout (wall and CPU).
 
     python scripts/profile_di.py --res 64                       # built-in Cornell box, this checkout
     python scripts/profile_di.py --res 128 --methods pt restir_di restir_pt --base /tmp/base
@@ -21,6 +23,7 @@ import json
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,8 +46,11 @@ def worker(repo: str, method: str, scene: str, res: int, max_depth: int, warmup:
     for line in sys.stdin:
         if line.strip() != "frame":
             break
+        c0 = time.process_time()
         f = r.render_frame()
-        print(json.dumps({k: v for k, v in f.stats.items() if k.startswith("time.")}), flush=True)
+        stats = {k: v for k, v in f.stats.items() if k.startswith("time.")}
+        stats["time.cpu_total"] = time.process_time() - c0
+        print(json.dumps(stats), flush=True)
 
 
 def main() -> None:
@@ -84,7 +90,7 @@ def main() -> None:
         p.stdin.close()
         p.wait()
     med = {key: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for key, rs in runs.items()}
-    stages = sorted({k for m in med.values() for k in m}, key=lambda k: (k == "time.total", k))
+    stages = sorted({k for m in med.values() for k in m}, key=lambda k: (k in ("time.total", "time.cpu_total"), k))
     cols = list(procs)
     print(f"scene {args.scene}, {args.res}x{args.res}, max_depth {args.max_depth}, median of {args.frames} frames (ms)")
     print(f"{'stage':28s}" + "".join(f"{t + ':' + m:>18s}" for t, m in cols))
@@ -92,9 +98,10 @@ def main() -> None:
         print(f"{s[5:]:28s}" + "".join(f"{med[c][s] * 1e3:18.1f}" if s in med[c] else f"{'-':>18s}" for c in cols))
     for tag in repos:
         if (tag, "pt") in med:
-            pt = med[(tag, "pt")]["time.total"]
-            print(f"{tag}: " + ", ".join(f"{m} / pt = {med[(tag, m)]['time.total'] / pt:.2f}"
-                                         for m in args.methods if m != "pt"))
+            for k in ("total", "cpu_total"):
+                pt = med[(tag, "pt")][f"time.{k}"]
+                print(f"{tag} ({k}): " + ", ".join(f"{m} / pt = {med[(tag, m)][f'time.{k}'] / pt:.2f}"
+                                                    for m in args.methods if m != "pt"))
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ class DISettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
-    light_candidates: int = Field(32, ge=0, le=1024, description="Power-proportional light samples per pixel in the initial RIS.")
+    light_candidates: int = Field(8, ge=0, le=1024, description="Power-proportional light samples per pixel in the initial RIS (the release: 32; 8 is cheaper at equal error, see restir_di).")
     bsdf_candidate: bool = Field(True, description="Add one BSDF sample to the initial RIS (balance-heuristic MIS with the light samples).")
     target: Literal["luminance", "proxy"] = Field("luminance", description="Target p_hat: luminance of the unshadowed f*Le*G, or the paper's scalar proxy (albedo-normalised diffuse + GGX lobes).")
     temporal: bool = Field(True, description="Temporal reuse of the reprojected previous reservoir.")

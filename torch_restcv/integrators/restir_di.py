@@ -8,7 +8,7 @@ direct light at the primary hit, i.e. the same integral as ``pt`` with ``max_dep
 
 Per frame, for every pixel (batched; Python loops only over neighbours):
 
-1. **Initial candidates**: ``light_candidates`` (32) power-proportional light samples and one BSDF
+1. **Initial candidates**: ``light_candidates`` (8) power-proportional light samples and one BSDF
    sample, combined by the balance heuristic into RIS with a target p̂ that ignores visibility;
    then the visibility of the chosen candidate is traced (occluded: W = 0), and M = 1.
    BSDF samples of delta lobes (and BSDF rays escaping to a constant environment) cannot be light
@@ -48,6 +48,12 @@ Where we differ from the release (``ALGORITHM.md`` 0: "where the release is bias
 * spatial reuse sums the confidences (M = M_i + Σ_j M_j); the next temporal cap bounds it;
 * the CV coefficient is the paper's (ρ / ρ̂) B̂_d (diffuse lobe only, eq. 12), not the release's ρ
   times the full lerp; ρ = ``bsdf.albedo(wo)``, and CV is off (coefficient 0) on delta-only BSDFs.
+* 8 light candidates instead of the release's 32 (which its light tiles make cheap on a GPU): here a
+  candidate costs about as much as everything else per pixel, while the reuse makes the frame's error
+  nearly independent of their number. Measured with ``scripts/di_candidates.py`` (64 x 64, 8 sequences
+  of 10 frames, static camera; relMSE per frame against ``pt`` at max_depth 2; CPU time): 8 instead of
+  32 gives +2 % relMSE at 0.63 x the frame time in the Cornell box (diffuse and glossy) and in
+  veach-mis (15,360 emissive triangles), i.e. 0.64 - 0.66 x the relMSE at equal time.
 
 Variance. With one light colour and the luminance target, ``W f Le G`` of a diffuse pixel only
 carries the noise of the RIS normalisation, which ReSTIR already averages over the history; the
@@ -65,7 +71,7 @@ Parameters (``RenderConfig.di``):
 =================  =========  ====================================================================
 name               default    meaning
 =================  =========  ====================================================================
-light_candidates   32         light samples per pixel in the initial RIS
+light_candidates   8          light samples per pixel in the initial RIS (the release: 32, see above)
 bsdf_candidate     True       add one BSDF sample to the initial RIS
 target             luminance  p̂: ``luminance`` of f Le G, or the paper's scalar ``proxy``
 temporal           True       temporal reuse
@@ -102,7 +108,7 @@ __all__ = ["ReSTIRDI", "DIState", "DIDefaults"]
 class DIDefaults:
     """The settings :class:`ReSTIRDI` reads, with their defaults (``RenderConfig.di`` has the same fields)."""
 
-    light_candidates: int = 32
+    light_candidates: int = 8
     bsdf_candidate: bool = True
     target: str = "luminance"
     temporal: bool = True
