@@ -29,6 +29,7 @@ import torch
 
 from ...accel import Hit
 from ...materials import MaterialKind, SurfaceBSDF
+from ...materials._math import take
 from ...materials.fresnel import fresnel_dielectric
 from ...sampling import coordinate_system, to_local
 from ...sampling.lights import luminance
@@ -41,6 +42,11 @@ MIX_EPS = 1e-7        # release: diffuseSpecularMix guard (dw + sw <= 1e-7 -> mi
 FRESNEL_EPS = 1e-8    # release: specularWeight < 1e-8 -> no specular proxy lobe
 ALPHA_MIN = 1e-4      # release: ROUGHNESS_THRESHOLD 0.01 on linear roughness -> alpha = 1e-4
 K = MaterialKind
+
+
+def _take(t, idx):
+    """Rows ``idx`` of a per-lane field (tensor or :class:`SurfaceBSDF`)."""
+    return t[idx] if isinstance(t, SurfaceBSDF) else take(t, idx)
 
 
 @dataclass
@@ -92,7 +98,8 @@ class DISurface:
         return self.valid.shape[0]
 
     def __getitem__(self, idx) -> "DISurface":
-        return DISurface(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+        """Sub-batch by index tensor (``index_select``), boolean mask or slice."""
+        return DISurface(**{f.name: _take(getattr(self, f.name), idx) for f in fields(self)})
 
     def to(self, device) -> "DISurface":
         return DISurface(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
@@ -335,5 +342,5 @@ def visibility(intersector, surf: DISurface, ev: LightEval, need: torch.Tensor, 
     idx = torch.nonzero(need).flatten()
     if idx.numel() == 0:
         return out
-    out[idx] = intersector.visible(surf.p[idx], surf.ng[idx], ev.q[idx], ev.n_l[idx])
+    out[idx] = intersector.visible(take(surf.p, idx), take(surf.ng, idx), take(ev.q, idx), take(ev.n_l, idx))
     return out
