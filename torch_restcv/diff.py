@@ -40,12 +40,11 @@ from dataclasses import dataclass
 
 import torch
 
-from .accel import Hit, offset_ray_origin
 from .cv import albedo_ratio
-from .numerics import GuardStats, finite_or_zero
-from .sampling import Dim, Sampler, coordinate_system, to_local, to_world
-from .sampling.lights import connect_to_light
-from .vecmath import dot, max_component, unit
+from .integrators.bounce import Lanes, Recorder
+from .numerics import GuardStats
+from .sampling import Sampler
+from .vecmath import max_component
 
 __all__ = ["PathRecord", "trace_paths", "scene_parameters", "with_parameters", "spatial_cv_merge"]
 
@@ -209,113 +208,71 @@ def trace_paths(scene, cfg=None, frame: int = 0) -> PathRecord:
                       differentiable=diff, emitter_of_triangle=tri_group, width=W, height=H, spp=spp)
 
 
-def _trace(tracer, o, d, hit, pixel, sample, sampler, diff, tri_group) -> list[tuple]:
-    """:meth:`PathTracer.trace`, recording (row, factor, chain, emitter) per contribution instead of summing.
+class _Events(Recorder):
+    """BounceEngine recorder of :func:`trace_paths`: one (row, factor, chain, emitter) tuple per
+    contribution event instead of a sum.
 
-    ``beta`` is the tracer's throughput (it drives every decision: RR, termination); ``bconst`` is
-    its detached part (beta divided by the reflectances of the chain's diffuse vertices).
+    ``beta`` is the engine's throughput (it drives every decision: RR, termination); the recorder's
+    ``bconst`` lane field is its detached part (beta divided by the reflectances of the chain's
+    diffuse vertices) and ``chain`` (N, D) the diffuse material ids so far.
     """
-    ctx = tracer.ctx
-    dev = o.device
+
+    def __init__(self, ctx, diff: torch.Tensor, tri_group: torch.Tensor):
+        self.ctx, self.diff, self.tri_group = ctx, diff, tri_group
+        self.out: list[tuple] = []
+        self._m = None
+
+    def _vertex(self, si, m: int):
+        """(is_diff (N,), vertex_id (N, 1)) of x_m: its material id where its reflectance is a parameter, else -1."""
+        if self._m != m:
+            self._is_diff = self.diff[si.material]
+            self._vid = torch.where(self._is_diff, si.material, torch.full_like(si.material, -1)).unsqueeze(-1)
+            self._m = m
+        return self._is_diff, self._vid
+
+    def miss(self, lanes, miss, m):
+        sel = torch.nonzero(miss).flatten()
+        if sel.numel():
+            self.out.append((lanes.lane[sel], lanes.bconst[sel] * self.ctx.env_radiance, lanes.chain[sel],
+                             torch.full_like(lanes.lane[sel], -1)))
+
+    def emission(self, lanes, si, m, ev):
+        # Emitter hit, MIS weight detached; the finite test mirrors pt's emission guard.
+        contrib = lanes.beta * ev.Le * ev.w.unsqueeze(-1)
+        sel = torch.nonzero(ev.emits & torch.isfinite(contrib).all(-1)).flatten()
+        if sel.numel():
+            self.out.append((lanes.lane[sel], lanes.bconst[sel] * ev.w[sel].unsqueeze(-1), lanes.chain[sel],
+                             self.tri_group[si.prim[sel]]))
+
+    def nee(self, lanes, v, m, es, visible):
+        is_diff, vid = self._vertex(v.si, m)
+        idx = torch.nonzero(visible & torch.isfinite(es.value()).all(-1)).flatten()   # pt's NEE guard
+        if idx.numel():
+            # Diffuse: f = rho cos / pi = rho * pdf_b, so the detached part is pdf_b.
+            fc = torch.where(is_diff[idx].unsqueeze(-1), es.pdf_b[idx].unsqueeze(-1).expand(-1, 3), es.f[idx])
+            inv = 1.0 / (es.pdf_l[idx] + es.pdf_b[idx]).clamp_min(1e-30)
+            self.out.append((lanes.lane[idx], lanes.bconst[idx] * fc * inv.unsqueeze(-1),
+                             torch.cat([lanes.chain[idx], vid[idx]], 1), self.tri_group[es.ls.tri[idx]]))
+
+    def scatter(self, lanes, v, m, bs, d_new, rr_q):
+        # Diffuse BSDF-sampling weight = rho (a chain entry); the others are detached.
+        is_diff, vid = self._vertex(v.si, m)
+        bconst = torch.where(is_diff.unsqueeze(-1), lanes.bconst, lanes.bconst * bs.weight)
+        lanes.bconst = bconst if rr_q is None else bconst / rr_q.unsqueeze(-1)
+        lanes.chain = torch.cat([lanes.chain, vid], 1)
+
+
+def _trace(tracer, o, d, hit, pixel, sample, sampler, diff, tri_group) -> list[tuple]:
+    """:meth:`PathTracer.trace` (its engine, same decisions), recording the contribution events."""
     n = o.shape[0]
-    out: list[tuple] = []
     if n == 0 or tracer.max_depth == 0:
-        return out
-    guards = GuardStats(count=False)
-    lane = torch.arange(n, device=dev)                    # row of the path (pixel + sample)
-    key = sampler.key(pixel, sample)
-    beta = torch.ones(n, 3, device=dev)                   # full throughput (decisions)
-    bconst = torch.ones(n, 3, device=dev)                 # detached part of beta
-    chain = torch.zeros(n, 0, dtype=torch.int64, device=dev)   # diffuse material ids so far
-    eta = torch.ones(n, device=dev)
-    prev_pdf = torch.ones(n, device=dev)
-    prev_delta = torch.ones(n, dtype=torch.bool, device=dev)
-    uniform = sampler.uniform
-    depth = 0
-    while True:
-        # ---- Environment on misses ------------------------------------------------------------
-        if ctx.env_radiance is not None:
-            miss = torch.nonzero(~hit.valid).flatten()
-            if miss.numel():
-                out.append((lane[miss], bconst[miss] * ctx.env_radiance, chain[miss],
-                            torch.full_like(lane[miss], -1)))
-        keep = torch.nonzero(hit.valid).flatten()
-        if keep.numel() == 0:
-            break
-        lane, key, beta, bconst, chain, eta, prev_pdf, prev_delta, d = (
-            x[keep] for x in (lane, key, beta, bconst, chain, eta, prev_pdf, prev_delta, d))
-        si = ctx.geometry.interaction(Hit(t=hit.t[keep], prim=hit.prim[keep], bary=hit.bary[keep], valid=None))
-
-        # ---- Emitter hit, MIS-weighted (weight detached) -----------------------------------------
-        if ctx.geometry.has_emitters:
-            cos_l = -dot(si.ng, d)
-            emits = (cos_l > 0) & (max_component(si.emission) > 0)
-            pdf_l = ctx.emitters.pdf_area(si.prim) * si.t * si.t / cos_l.clamp_min(1e-12)
-            w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l))
-            contrib = beta * si.emission * w.unsqueeze(-1)
-            sel = torch.nonzero(emits & torch.isfinite(contrib).all(-1)).flatten()   # pt.emission guard
-            if sel.numel():
-                out.append((lane[sel], bconst[sel] * w[sel].unsqueeze(-1), chain[sel], tri_group[si.prim[sel]]))
-
-        if depth + 1 >= tracer.max_depth:
-            break
-
-        s, t = coordinate_system(si.ns)
-        wo = to_local(-d, s, t, si.ns)
-        bsdf = ctx.materials.gather(si.material, si.uv)
-        is_diff = diff[si.material]
-        vertex_id = torch.where(is_diff, si.material, torch.full_like(si.material, -1)).unsqueeze(-1)
-
-        # ---- NEE: the tracer's _nee, recording instead of summing --------------------------------
-        if ctx.emitters.num_emitters > 0:
-            smooth = ~bsdf.is_delta()
-            if bool(smooth.any()):
-                u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
-                ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-                wi, dist2, cos_ll, pdf_ll = connect_to_light(ls, si.p)
-                ok = smooth & (cos_ll > 0) & (dist2 > 0)
-                f, pdf_b = bsdf.eval_pdf(wo, to_local(wi, s, t, si.ns))
-                ok = ok & (max_component(f) > 0)
-                idx = torch.nonzero(ok).flatten()
-                if idx.numel():
-                    vis = ctx.intersector.visible(si.p[idx], si.ng[idx], ls.p[idx], ls.n[idx])
-                    idx = idx[vis]
-                    wl = pdf_ll[idx] / (pdf_ll[idx] + pdf_b[idx])
-                    contrib = f[idx] * ls.radiance[idx] * (wl / pdf_ll[idx]).unsqueeze(-1)
-                    good = torch.isfinite(contrib).all(-1)        # pt.nee guard
-                    idx, wl = idx[good], wl[good]
-                    # Diffuse: f = rho cos / pi = rho * pdf_b, so the detached part is pdf_b.
-                    fc = torch.where(is_diff[idx].unsqueeze(-1), pdf_b[idx].unsqueeze(-1).expand(-1, 3), f[idx])
-                    out.append((lane[idx], bconst[idx] * fc * (wl / pdf_ll[idx]).unsqueeze(-1),
-                                torch.cat([chain[idx], vertex_id[idx]], 1), tri_group[ls.tri[idx]]))
-
-        # ---- BSDF sampling: diffuse weight = rho (a chain entry), others detached -----------------
-        u = uniform(key, depth, Dim.BSDF_LOBE, 3)
-        bs = bsdf.sample(wo, u[:, 0], u[:, 1:3])
-        beta = finite_or_zero(beta * bs.weight, guards, "pt.bsdf_weight")
-        bconst = torch.where(is_diff.unsqueeze(-1), bconst, bconst * bs.weight)
-        chain = torch.cat([chain, vertex_id], 1)
-        d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = unit(d_new)
-        o_new = offset_ray_origin(si.p, si.ng, d_new)
-        prev_pdf, prev_delta = bs.pdf, bs.delta
-        eta = eta * bs.eta
-        depth += 1
-        alive = bs.valid & (max_component(beta) > 0)
-        if tracer.russian_roulette and depth >= tracer.rr_depth:
-            q = torch.clamp(max_component(beta) * eta * eta, max=0.95)
-            survive = uniform(key, depth, Dim.RR, 1)[:, 0] < q
-            inv_q = torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
-            beta, bconst = beta / inv_q, bconst / inv_q
-            alive = alive & survive
-        idx = torch.nonzero(alive).flatten()
-        if idx.numel() == 0:
-            break
-        lane, key, beta, bconst, chain, eta, prev_pdf, prev_delta = (
-            x[idx] for x in (lane, key, beta, bconst, chain, eta, prev_pdf, prev_delta))
-        o, d = o_new[idx], d_new[idx]
-        hit = ctx.intersector.intersect(o, d)
-    return out
+        return []
+    dev = o.device
+    lanes = Lanes(key=sampler.key(pixel, sample).expand(n), d=d.to(torch.float32), prev_p=o.to(torch.float32),
+                  bconst=torch.ones(n, 3, device=dev), chain=torch.zeros(n, 0, dtype=torch.int64, device=dev))
+    rec = _Events(tracer.ctx, diff, tri_group)
+    tracer.engine.run(lanes, hit, rec, GuardStats(count=False))
+    return rec.out
 
 
 def spatial_cv_merge(F_i: torch.Tensor, F_j: torch.Tensor, S_i: torch.Tensor, S_j: torch.Tensor,

@@ -153,22 +153,32 @@ class EmbreeIntersector:
         if n == 0 or self.num_triangles == 0:
             return torch.zeros(n, dtype=torch.bool, device=dev)
         t0 = time.perf_counter()
-        parts = self._run(self._host(o, 3), self._host(d, 3), self._host(tmax, None), occluded=True)
+        tm = self._host(tmax, None)
+        parts = self._run(self._host(o, 3), self._host(d, 3), tm, occluded=True)
         occ = (parts[0] if len(parts) == 1 else np.concatenate(parts)) >= 0  # embreex: 0 occluded, -1 free
-        self.stats["rays"] += n
+        self.stats["rays"] += int(np.count_nonzero(tm >= 0))   # masked-off rays (tmax < 0) are not traced
         out = self._device(occ, dev)
         self.stats["seconds"] += time.perf_counter() - t0
         return out
 
-    def visible(self, p0: torch.Tensor, n0: torch.Tensor, p1: torch.Tensor, n1: torch.Tensor) -> torch.Tensor:
-        """(N,) bool: the segment between surface points p0 and p1 (geometric normals n0, n1) is free."""
+    def visible(self, p0: torch.Tensor, n0: torch.Tensor, p1: torch.Tensor, n1: torch.Tensor,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(N,) bool: the segment between surface points p0 and p1 (geometric normals n0, n1) is free.
+
+        ``mask`` (N,) bool: only these lanes are tested, the others answer False. The batch keeps
+        its shape (no compaction, no host sync): masked-off rays get ``tmax = -1``, which Embree
+        rejects before any traversal.
+        """
         d = p1 - p0
         o0 = offset_ray_origin(p0, n0, d)
         o1 = offset_ray_origin(p1, n1, -d)
         seg = o1 - o0
         dist = length(seg)
         dirs = seg / dist.clamp_min(torch.finfo(dist.dtype).tiny).unsqueeze(-1)
-        return ~self.occluded(o0, dirs, dist * (1.0 - SHADOW_EPS))
+        tmax = dist * (1.0 - SHADOW_EPS)
+        if mask is None:
+            return ~self.occluded(o0, dirs, tmax)
+        return ~self.occluded(o0, dirs, torch.where(mask, tmax, torch.full_like(tmax, -1.0))) & mask
 
     def close(self) -> None:
         if self._pool is not None:

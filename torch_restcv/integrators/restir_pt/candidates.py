@@ -17,13 +17,13 @@ from dataclasses import dataclass
 
 import torch
 
-from ...accel import Hit, offset_ray_origin
+from ...accel import Hit
 from ...numerics import GuardStats, finite_or_zero, safe_div
-from ...sampling import Dim, Sampler, coordinate_system, square_to_uniform_triangle, to_local, to_world
-from ...sampling.lights import connect_to_light
+from ...sampling import Dim, Sampler, square_to_uniform_triangle
 from ...shift import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
+from ..bounce import BounceEngine, Lanes, Recorder
 from .reservoir import PathReservoir, p_hat
-from ...vecmath import dot, length_squared, max_component, unit
+from ...vecmath import dot, length_squared
 
 __all__ = ["CandidateOutput", "generate_candidates"]
 
@@ -43,7 +43,11 @@ def _w(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 class _Stream:
-    """Per-lane streaming RIS over the events of one path (weight = p̂ of the event)."""
+    """Per-lane streaming RIS over the events of one path (weight = p̂ of the event), fixed shape.
+
+    Every call covers all live paths (``lane``: their distinct rows); lanes without an event bring
+    c = 0 (weight 0, never selected), so no lane list is compacted and nothing syncs.
+    """
 
     def __init__(self, n: int, device):
         self.sample = PathSample.empty(n, device)
@@ -56,10 +60,115 @@ class _Stream:
         w = p_hat(c)
         self.F.index_add_(0, lane, c)
         self.w_sum.index_add_(0, lane, w)
-        acc = torch.nonzero((w > 0) & (u * self.w_sum[lane] < w)).flatten()
-        if acc.numel() > 0:
-            self.sample.scatter_(lane[acc], cand[acc])
-            self.f[lane[acc]] = c[acc]
+        acc = (w > 0) & (u * self.w_sum.index_select(0, lane) < w)
+        self.sample.scatter_(lane, cand.where(acc, self.sample[lane]))
+        self.f.index_copy_(0, lane, _w(acc, c, self.f.index_select(0, lane)))
+
+
+class _Candidates(Recorder):
+    """BounceEngine recorder of candidate generation: streams the events of path length >= n_min
+    into the reservoir rows ``lanes.lane`` and tracks the rc vertex of the continuing path.
+
+    Per-path fields it adds to the engine's lanes: ``prev_rough`` (previous vertex rough; camera:
+    no), ``rc_r`` (rc vertex index of the continuing path, 0: none), ``rc_prim``, ``rc_bary``,
+    ``rc_wi``, cached Jacobian terms ``rc_pk``, ``rc_pr``, ``rc_geo``, and ``beta_rc`` (throughput
+    after the rc vertex).
+    """
+
+    guard_site = "restir_pt"
+
+    def __init__(self, ctx, res: _Stream, emitted, extra, rule: RcRule, n_min: int, direct_in_reservoir: bool,
+                 guards: GuardStats):
+        self.ctx, self.res, self.emitted, self.extra, self.guards = ctx, res, emitted, extra, guards
+        self.thr, self.dist = rule.gen_roughness, rule.gen_distance
+        self.n_min, self.direct_in_reservoir = n_min, direct_in_reservoir
+        self.emission_from, self.nee_from = n_min, n_min
+        self._geo_m = None
+
+    def _geo_in(self, lanes, si, m: int) -> torch.Tensor:
+        """|cos| / d^2 of the edge x_{m-1} -> x_m from the vertex positions, exactly as the shifts compute it."""
+        if self._geo_m != m:
+            seg2 = length_squared(si.p - lanes.prev_p)
+            self._geo = safe_div(dot(si.ng, lanes.prev_p - si.p).abs(), seg2 * torch.sqrt(seg2))
+            self._geo_m = m
+        return self._geo
+
+    def miss(self, lanes, miss, m):
+        # Environment: not resampled (no environment NEE yet).
+        if m >= self.n_min:
+            out = self.emitted if m == 1 else self.extra
+            out.index_add_(0, lanes.lane, lanes.beta * self.ctx.env_radiance * miss.to(out.dtype).unsqueeze(-1))
+
+    def emission(self, lanes, si, m, ev):
+        """Emission of x_m: seen directly (m = 1) or a BSDF-sampled event of length n = m."""
+        if m == 1:
+            self.emitted.index_add_(0, lanes.lane, ev.Le)
+            return
+        c = lanes.beta * ev.Le * ev.w.unsqueeze(-1)
+        if not (m >= 3 or self.direct_in_reservoir):
+            self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.emission"))
+            return
+        rc_r = lanes.rc_r
+        has_rc = rc_r > 0
+        here = ~has_rc & is_connectable(lanes.prev_rough, torch.ones_like(lanes.prev_rough), lanes.prev_p, si.p,
+                                        self.dist)
+        adj = has_rc & (rc_r == m - 1)
+        cand = PathSample(
+            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc),
+            rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
+            rc_prim=torch.where(has_rc, lanes.rc_prim, si.prim), rc_bary=_w(has_rc, lanes.rc_bary, lanes.bary),
+            rc_wi=_w(has_rc, lanes.rc_wi, torch.zeros_like(lanes.rc_wi)),
+            rc_L=_w(has_rc & ~adj, lanes.beta_rc * ev.Le * ev.w.unsqueeze(-1), ev.Le), light_pdf=ev.pdf_l,
+            jac_pk=torch.where(has_rc, lanes.rc_pk, lanes.prev_pdf),
+            jac_pr=torch.where(has_rc, lanes.rc_pr, torch.zeros_like(lanes.rc_pr)),
+            jac_geo=torch.where(has_rc, lanes.rc_geo, self._geo_in(lanes, si, m)))
+        u = Sampler.uniform(lanes.key, m - 1, Dim.RESERVOIR, 1)[:, 0]
+        self.res.add(lanes.lane, cand, c, u, self.guards, "restir_pt.emission")
+
+    def nee(self, lanes, v, m, es, visible):
+        """Emitter sampling at x_m: an event of length n = m + 1."""
+        c = _w(visible, lanes.beta * es.value(), torch.zeros_like(es.f))
+        if not (m >= 2 or self.direct_in_reservoir):
+            self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.nee"))
+            return
+        si, ls, dist = v.si, es.ls, self.dist
+        rc_r = lanes.rc_r
+        has_rc = rc_r > 0
+        geo_in = self._geo_in(lanes, si, m)
+        rough_m = rough_vertex(v.bsdf, self.thr)
+        here1 = ~has_rc & is_connectable(lanes.prev_rough, rough_m, lanes.prev_p, si.p, dist)      # r = m
+        here2 = ~has_rc & ~here1 & is_connectable(rough_m, torch.ones_like(rough_m), si.p, ls.p, dist)
+        b_l = square_to_uniform_triangle(es.u[:, 1:3])
+        rc_c = torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
+                                                      torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r))))
+        cand = PathSample(
+            key=lanes.key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), rc=rc_c,
+            rc_prim=torch.where(has_rc, lanes.rc_prim, torch.where(here1, si.prim, ls.tri)),
+            rc_bary=_w(has_rc, lanes.rc_bary, _w(here1, lanes.bary, b_l)),
+            rc_wi=_w(has_rc, lanes.rc_wi, _w(here1, es.wi, torch.zeros_like(es.wi))),
+            rc_L=_w(has_rc, lanes.beta_rc * es.value(),
+                    _w(here1, ls.radiance / es.pdf_l.clamp_min(1e-30).unsqueeze(-1), ls.radiance)),
+            light_pdf=es.pdf_l,
+            jac_pk=torch.where(has_rc, lanes.rc_pk, torch.where(here1, lanes.prev_pdf, es.pdf_l)),
+            jac_pr=torch.where(has_rc, lanes.rc_pr, torch.zeros_like(lanes.rc_pr)),
+            jac_geo=torch.where(has_rc, lanes.rc_geo, torch.where(here1, geo_in, safe_div(es.cos_l, es.dist2))))
+        uu = Sampler.uniform(lanes.key, m - 1, Dim.EXTRA0, 1)[:, 0]
+        self.res.add(lanes.lane, cand, c, uu, self.guards, "restir_pt.nee")
+
+    def scatter(self, lanes, v, m, bs, d_new, rr_q):
+        """BSDF sampling extends the path to x_{m+1}: is x_m the rc vertex of the continuing path?"""
+        si = v.si
+        has_rc = lanes.rc_r > 0
+        rough_s = rough_vertex(v.bsdf, self.thr, bs.delta)
+        beta_rc = _w(has_rc, lanes.beta_rc * bs.weight, lanes.beta_rc)
+        found = ~has_rc & is_connectable(lanes.prev_rough, rough_s, lanes.prev_p, si.p, self.dist)   # rc vertex x_m
+        lanes.rc_r = torch.where(found, torch.full_like(lanes.rc_r, m), lanes.rc_r)
+        lanes.rc_prim = torch.where(found, si.prim, lanes.rc_prim)
+        lanes.rc_bary, lanes.rc_wi = _w(found, lanes.bary, lanes.rc_bary), _w(found, d_new, lanes.rc_wi)
+        lanes.rc_pk, lanes.rc_pr = torch.where(found, lanes.prev_pdf, lanes.rc_pk), torch.where(found, bs.pdf, lanes.rc_pr)
+        lanes.rc_geo = torch.where(found, self._geo_in(lanes, si, m), lanes.rc_geo)
+        lanes.beta_rc = _w(found, torch.ones_like(beta_rc), beta_rc)
+        lanes.prev_rough = rough_s
 
 
 def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int, rule: RcRule,
@@ -80,148 +189,28 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
     guards = guards if guards is not None else GuardStats()
     dev = prim.p.device
     P, K = prim.valid.shape[0], int(candidates)
-    thr, dist = rule.gen_roughness, rule.gen_distance
     pixel = torch.arange(P, device=dev).repeat(K)
     smp = torch.arange(K, device=dev).repeat_interleave(P)
     L = P * K
     res = _Stream(L, dev)
     emitted = torch.zeros(L, 3, device=dev)
     extra = torch.zeros(L, 3, device=dev)
-    z1, z3 = (lambda m: torch.zeros(m, device=dev)), (lambda m: torch.zeros(m, 3, device=dev))
 
-    # ---- Loop state, one row per live path ----------------------------------------------------
-    lane = torch.nonzero(prim.valid.repeat(K)).flatten()   # row of the reservoir this path writes to
-    m0 = lane.numel()
-    key = sampler.key(pixel[lane], smp[lane])                # RNG stream of the path (replay key)
-    pix = pixel[lane]
-    prim_id, bary = prim.prim[pix], prim.bary[pix]           # current vertex hit
-    wo = prim.wo[pix]                                        # unit direction to the previous vertex
-    beta = torch.ones(m0, 3, device=dev)                     # throughput up to the current vertex
-    prev_p = z3(m0)                                          # previous vertex position
-    prev_rough = torch.zeros(m0, dtype=torch.bool, device=dev)  # previous vertex rough (camera: no)
-    prev_pdf = z1(m0)                                        # pdf of the last BSDF sample
-    prev_delta = torch.ones(m0, dtype=torch.bool, device=dev)   # camera counts as delta (MIS w = 1)
-    rc_r = torch.zeros(m0, dtype=torch.int64, device=dev)    # rc vertex of the continuing path, 0: none
-    rc_prim, rc_bary, rc_wi = torch.zeros_like(rc_r), torch.zeros(m0, 2, device=dev), z3(m0)
-    rc_pk, rc_pr, rc_geo = z1(m0), z1(m0), z1(m0)            # cached Jacobian terms
-    beta_rc = torch.ones(m0, 3, device=dev)                  # throughput after the rc vertex
-    depth = 0
-    while lane.numel() > 0:
-        m = depth + 1                                        # current vertex is x_m
-        si = ctx.geometry.interaction(Hit(t=torch.zeros_like(bary[:, 0]), prim=prim_id, bary=bary, valid=None))
-        seg2 = length_squared(si.p - prev_p)                # |x_m - x_{m-1}|^2 (unused at m = 1)
-        cos_in = dot(si.ng, wo)
-        # |cos| / d^2 from the vertex positions, exactly as the shifts compute it.
-        geo_in = safe_div(dot(si.ng, prev_p - si.p).abs(), seg2 * torch.sqrt(seg2))
-        has_rc = rc_r > 0
-
-        # ---- Emission of x_m: seen directly (m = 1) or a BSDF-sampled event of length n = m ------
-        if ctx.geometry.has_emitters and m >= n_min:
-            emits = (cos_in > 0) & (max_component(si.emission) > 0)
-            if m == 1:
-                emitted.index_add_(0, lane, torch.where(emits.unsqueeze(-1), si.emission, torch.zeros_like(si.emission)))
-            else:
-                pdf_l = ctx.emitters.pdf_area(prim_id) * seg2 / cos_in.clamp_min(1e-12)
-                w = torch.where(prev_delta, torch.ones_like(pdf_l), safe_div(prev_pdf, prev_pdf + pdf_l))
-                Le = torch.where(emits.unsqueeze(-1), si.emission, torch.zeros_like(si.emission))
-                c = beta * Le * w.unsqueeze(-1)
-                if m >= 3 or direct_in_reservoir:
-                    here = ~has_rc & is_connectable(prev_rough, torch.ones_like(prev_rough), prev_p, si.p, dist)
-                    adj = has_rc & (rc_r == m - 1)
-                    cand = PathSample(
-                        key=key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc),
-                        rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
-                        rc_prim=torch.where(has_rc, rc_prim, prim_id), rc_bary=_w(has_rc, rc_bary, bary),
-                        rc_wi=_w(has_rc, rc_wi, torch.zeros_like(rc_wi)),
-                        rc_L=_w(has_rc & ~adj, beta_rc * Le * w.unsqueeze(-1), Le), light_pdf=pdf_l,
-                        jac_pk=torch.where(has_rc, rc_pk, prev_pdf), jac_pr=torch.where(has_rc, rc_pr, torch.zeros_like(rc_pr)),
-                        jac_geo=torch.where(has_rc, rc_geo, geo_in))
-                    sel = torch.nonzero(emits).flatten()
-                    u = Sampler.uniform(key[sel], depth, Dim.RESERVOIR, 1)[:, 0]
-                    res.add(lane[sel], cand[sel], c[sel], u, guards, "restir_pt.emission")
-                else:
-                    extra.index_add_(0, lane, finite_or_zero(c, guards, "restir_pt.emission"))
-
-        if m >= max_depth:
-            break
-        s, t = coordinate_system(si.ns)
-        wo_l = to_local(wo, s, t, si.ns)
-        bsdf = ctx.materials.gather(si.material, si.uv, in_range=True)
-
-        # ---- Emitter sampling (NEE): an event of length n = m + 1 ------------------------------
-        if ctx.emitters.num_emitters > 0 and m + 1 >= n_min:
-            u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
-            ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-            wi, d2, cos_l, pdf_l = connect_to_light(ls, si.p)
-            f_s, p_b = bsdf.eval_pdf(wo_l, to_local(wi, s, t, si.ns))
-            ok = ~bsdf.is_delta() & (cos_l > 0) & (d2 > 0) & (max_component(f_s) > 0)
-            idx = torch.nonzero(ok).flatten()
-            if idx.numel() > 0:
-                vis = ctx.intersector.visible(si.p[idx], si.ng[idx], ls.p[idx], ls.n[idx])
-                idx = idx[vis]
-            if idx.numel() > 0:
-                c = beta * f_s * ls.radiance / (pdf_l + p_b).clamp_min(1e-30).unsqueeze(-1)
-                if m >= 2 or direct_in_reservoir:
-                    rough_m = rough_vertex(bsdf, thr)
-                    here1 = ~has_rc & is_connectable(prev_rough, rough_m, prev_p, si.p, dist)      # r = m
-                    here2 = ~has_rc & ~here1 & is_connectable(rough_m, torch.ones_like(rough_m), si.p, ls.p, dist)
-                    b_l = square_to_uniform_triangle(u[:, 1:3])
-                    rc_c = torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
-                                                                  torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r))))
-                    nee_val = f_s * ls.radiance / (pdf_l + p_b).clamp_min(1e-30).unsqueeze(-1)
-                    cand = PathSample(
-                        key=key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), rc=rc_c,
-                        rc_prim=torch.where(has_rc, rc_prim, torch.where(here1, prim_id, ls.tri)),
-                        rc_bary=_w(has_rc, rc_bary, _w(here1, bary, b_l)),
-                        rc_wi=_w(has_rc, rc_wi, _w(here1, wi, torch.zeros_like(wi))),
-                        rc_L=_w(has_rc, beta_rc * nee_val, _w(here1, ls.radiance / pdf_l.clamp_min(1e-30).unsqueeze(-1), ls.radiance)),
-                        light_pdf=pdf_l,
-                        jac_pk=torch.where(has_rc, rc_pk, torch.where(here1, prev_pdf, pdf_l)),
-                        jac_pr=torch.where(has_rc, rc_pr, torch.zeros_like(rc_pr)),
-                        jac_geo=torch.where(has_rc, rc_geo, torch.where(here1, geo_in, safe_div(cos_l, d2))))
-                    uu = Sampler.uniform(key[idx], depth, Dim.EXTRA0, 1)[:, 0]
-                    res.add(lane[idx], cand[idx], c[idx], uu, guards, "restir_pt.nee")
-                else:
-                    extra.index_add_(0, lane[idx], finite_or_zero(c[idx], guards, "restir_pt.nee"))
-
-        # ---- BSDF sampling: extend the path to x_{m+1} ----------------------------------------
-        u = Sampler.uniform(key, depth, Dim.BSDF_LOBE, 3)
-        bs = bsdf.sample(wo_l, u[:, 0], u[:, 1:3])
-        rough_s = rough_vertex(bsdf, thr, bs.delta)
-        d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = unit(d_new)
-        beta_rc = _w(has_rc, beta_rc * bs.weight, beta_rc)
-        found = ~has_rc & is_connectable(prev_rough, rough_s, prev_p, si.p, dist)      # rc vertex x_m
-        rc_r = torch.where(found, torch.full_like(rc_r, m), rc_r)
-        rc_prim = torch.where(found, prim_id, rc_prim)
-        rc_bary, rc_wi = _w(found, bary, rc_bary), _w(found, d_new, rc_wi)
-        rc_pk, rc_pr = torch.where(found, prev_pdf, rc_pk), torch.where(found, bs.pdf, rc_pr)
-        rc_geo = torch.where(found, geo_in, rc_geo)
-        beta_rc = _w(found, torch.ones_like(beta_rc), beta_rc)
-        beta = finite_or_zero(beta * bs.weight, guards, "restir_pt.bsdf_weight")
-        prev_p, prev_rough, prev_pdf, prev_delta = si.p, rough_s, bs.pdf, bs.delta
-        depth += 1
-        alive = torch.nonzero(bs.valid & (max_component(beta) > 0)).flatten()
-        if alive.numel() == 0:
-            break
-        state = [lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk,
-                 rc_pr, rc_geo, beta_rc, d_new, si.p, si.ng]
-        (lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk, rc_pr,
-         rc_geo, beta_rc, d_new, p_cur, ng_cur) = (x.index_select(0, alive) for x in state)
-        hit = ctx.intersector.intersect(offset_ray_origin(p_cur, ng_cur, d_new), d_new)
-        if ctx.env_radiance is not None and depth + 1 >= n_min:  # environment: not resampled (no env NEE yet)
-            miss = ~hit.valid
-            extra.index_add_(0, lane[miss], beta[miss] * ctx.env_radiance)
-        keep = torch.nonzero(hit.valid).flatten()
-        state = [lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk,
-                 rc_pr, rc_geo, beta_rc, d_new]
-        (lane, key, beta, prev_p, prev_rough, prev_pdf, prev_delta, rc_r, rc_prim, rc_bary, rc_wi, rc_pk, rc_pr,
-         rc_geo, beta_rc, d_new) = (x.index_select(0, keep) for x in state)
-        prim_id, bary, wo = hit.prim[keep], hit.bary[keep], -d_new
+    # ---- One path per (pixel, candidate); row = lane of the reservoir --------------------------
+    # Pixels without a primary hit enter as misses (fixed shape): they see the environment and
+    # are dropped at the first compaction.
+    rep = lambda x: x.repeat((K,) + (1,) * (x.dim() - 1))  # noqa: E731
+    z1 = torch.zeros(L, device=dev)
+    lanes = Lanes(key=sampler.key(pixel, smp), d=-rep(prim.wo), prev_p=torch.zeros(L, 3, device=dev),
+                  prev_rough=torch.zeros(L, dtype=torch.bool, device=dev),
+                  rc_r=torch.zeros(L, dtype=torch.int64, device=dev), rc_prim=torch.zeros(L, dtype=torch.int64, device=dev),
+                  rc_bary=torch.zeros(L, 2, device=dev), rc_wi=torch.zeros(L, 3, device=dev),
+                  rc_pk=z1, rc_pr=z1, rc_geo=z1, beta_rc=torch.ones(L, 3, device=dev))
+    first = Hit(t=z1, prim=rep(prim.prim), bary=rep(prim.bary), valid=rep(prim.valid))
+    rec = _Candidates(ctx, res, emitted, extra, rule, n_min, direct_in_reservoir, guards)
+    BounceEngine(ctx, max_depth, rr_depth=None).run(lanes, first, rec, guards)
 
     # ---- Merge the K candidates of each pixel (sum M, sum F), then finalize RIS ----------------
-    if ctx.env_radiance is not None and n_min <= 1:
-        emitted = emitted + torch.where(prim.valid.repeat(K).unsqueeze(-1), torch.zeros_like(emitted), ctx.env_radiance.expand_as(emitted))
     w_sum = res.w_sum.view(K, P)
     sample, f = res.sample[torch.arange(P, device=dev)], res.f[:P]
     if K > 1:

@@ -1,0 +1,337 @@
+"""The bounce engine: one home for the NEE + MIS + BSDF-sampling step of every path tracer.
+
+``method: pt`` (:class:`~torch_restcv.integrators.PathTracer`), ReSTIR PT's candidate generation
+(:func:`~torch_restcv.integrators.restir_pt.generate_candidates`), the hybrid shift's prefix replay
+and path ends (:mod:`torch_restcv.shift.hybrid`) and the differentiable path record
+(:func:`torch_restcv.diff.trace_paths`) all scatter with the functions of this module, with the same
+random numbers, so that one path traced by any of them takes the same decisions and has the same
+value. Mitsuba 3 ``path`` semantics:
+
+* emitter hit at x_m: ``L += beta Le w_b`` with the balance heuristic w_b = p_b / (p_b + p_l), both
+  densities in solid angle, p_l = p_area |x_m - x_{m-1}|^2 / cos theta_l (w_b = 1 after a delta
+  lobe or the camera), :func:`emitter_hit`;
+* emitter sampling (NEE) at every non-delta vertex: ``L += beta f Le / (p_l + p_b)`` (the balance
+  weight p_l / (p_l + p_b) times 1 / p_l), :func:`sample_emitter` + :func:`shadow_test`;
+* BSDF sampling of the next direction, :func:`sample_bsdf`;
+* Russian roulette from vertex ``rr_depth`` on, survival q = min(max(beta) eta^2, 0.95),
+  :func:`russian_roulette`.
+
+:class:`BounceEngine` runs these steps as a wavefront over all live paths: a :class:`Recorder`
+says which events it wants (emitter hits, NEE, misses) and receives them, and carries its own
+per-path state in the engine's :class:`Lanes` (compacted with the engine's). The loop is built so
+that a bounce costs one host sync besides its Embree batches: emission, NEE and misses are fixed
+shape (masked lanes, no compaction), shadow rays are traced for every lane (masked lanes get a
+negative ``tmax``, which Embree skips), a ray that misses stays in its lane until the next
+compaction, and the one ``nonzero`` per bounce compacts the paths that survive BSDF sampling and
+Russian roulette just before the next ray batch.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ..accel import Hit, offset_ray_origin
+from ..numerics import GuardStats, finite_or_zero
+from ..sampling import Dim, LightSample, Sampler, coordinate_system, to_local, to_world
+from ..sampling.lights import connect_to_light
+from ..vecmath import dot, length_squared, max_component, unit
+from .surface import SurfaceInteraction
+
+__all__ = ["Vertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "shadow_test",
+           "sample_bsdf", "russian_roulette", "Lanes", "Recorder", "BounceEngine", "interaction"]
+
+
+# ---- One vertex ---------------------------------------------------------------------------------
+def interaction(ctx, prim: torch.Tensor, bary: torch.Tensor, t: torch.Tensor | None = None) -> SurfaceInteraction:
+    """Surface interaction at triangle ``prim`` (N,), barycentrics ``bary`` (N, 2) (``t``: ray distance)."""
+    return ctx.geometry.interaction(Hit(t=torch.zeros_like(bary[:, 0]) if t is None else t, prim=prim, bary=bary,
+                                        valid=None))
+
+
+@dataclass
+class Vertex:
+    """A scattering vertex: its interaction, shading frame (s, t, ns), local ``wo`` and BSDF."""
+
+    si: SurfaceInteraction
+    s: torch.Tensor     # (N, 3) shading tangent
+    t: torch.Tensor     # (N, 3) shading bitangent
+    wo: torch.Tensor    # (N, 3) unit direction to the previous vertex, local frame
+    bsdf: object        # materials.SurfaceBSDF of the N lanes
+
+    def to_local(self, w: torch.Tensor) -> torch.Tensor:
+        return to_local(w, self.s, self.t, self.si.ns)
+
+    def to_world(self, w: torch.Tensor) -> torch.Tensor:
+        return to_world(w, self.s, self.t, self.si.ns)
+
+
+def shade(ctx, si: SurfaceInteraction, wo_world: torch.Tensor) -> Vertex:
+    """Shading frame and BSDF of ``si`` seen from ``wo_world`` (N, 3), unit, towards the viewer."""
+    s, t = coordinate_system(si.ns)
+    return Vertex(si=si, s=s, t=t, wo=to_local(wo_world, s, t, si.ns),
+                  bsdf=ctx.materials.gather(si.material, si.uv, in_range=True))
+
+
+# ---- Emitter hit (BSDF-sampled emission, MIS against emitter sampling) --------------------------
+@dataclass
+class EmitterHit:
+    """Emission of x_m reached by BSDF sampling. Shapes (N,) / (N, 3).
+
+    ``emits``: the winding side faces x_{m-1} and Le > 0.  ``Le``: radiance (0 where not ``emits``).
+    ``pdf_l``: solid-angle density of emitter sampling for this point seen from x_{m-1}.
+    ``w``: balance weight p_b / (p_b + p_l) of the BSDF sample (1 after a delta lobe / the camera).
+    ``dist2``: |x_m - x_{m-1}|^2.
+    """
+
+    emits: torch.Tensor
+    Le: torch.Tensor
+    pdf_l: torch.Tensor
+    w: torch.Tensor
+    dist2: torch.Tensor
+
+
+def emitter_hit(ctx, si: SurfaceInteraction, wo_world: torch.Tensor, prev_p: torch.Tensor, prev_pdf: torch.Tensor,
+                prev_delta: torch.Tensor, valid: torch.Tensor | None = None) -> EmitterHit:
+    """MIS-weighted emission of ``si`` (N lanes) reached from ``prev_p`` by a BSDF sample of density ``prev_pdf``.
+
+    Distances come from the vertex positions (as the shifts recompute them), not from the ray's t.
+    ``valid`` (N,) bool masks lanes whose ray missed (their ``si`` is a placeholder).
+    """
+    cos_l = dot(si.ng, wo_world)
+    dist2 = length_squared(si.p - prev_p)
+    emits = (cos_l > 0) & (max_component(si.emission) > 0)
+    if valid is not None:
+        emits = emits & valid
+    pdf_l = ctx.emitters.pdf_area(si.prim) * dist2 / cos_l.clamp_min(1e-12)
+    w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l).clamp_min(1e-30))  # 0/0 -> 0
+    Le = torch.where(emits.unsqueeze(-1), si.emission, torch.zeros_like(si.emission))
+    return EmitterHit(emits=emits, Le=Le, pdf_l=pdf_l, w=w, dist2=dist2)
+
+
+# ---- Emitter sampling (NEE) ---------------------------------------------------------------------
+@dataclass
+class EmitterSample:
+    """A light sample connected to a vertex. Shapes (N,) / (N, 3).
+
+    ``ls``: the light point; ``u``: (N, 3) its uniforms (selection, position);
+    ``wi``: unit world direction to it; ``dist2``; ``cos_l``: cosine at the light (emitting side);
+    ``pdf_l``: solid-angle light density; ``f``: BSDF times |cos| towards it; ``pdf_b``: BSDF
+    density of ``wi``; ``ok``: the unshadowed contribution is non-zero (light faces the vertex,
+    non-delta BSDF, f > 0, ray hit); visibility is :func:`shadow_test`'s.
+    """
+
+    ls: LightSample
+    u: torch.Tensor
+    wi: torch.Tensor
+    dist2: torch.Tensor
+    cos_l: torch.Tensor
+    pdf_l: torch.Tensor
+    f: torch.Tensor
+    pdf_b: torch.Tensor
+    ok: torch.Tensor
+
+    def value(self) -> torch.Tensor:
+        """(N, 3) MIS-weighted NEE estimate without throughput or visibility: f Le / (p_l + p_b)."""
+        return self.f * self.ls.radiance / (self.pdf_l + self.pdf_b).clamp_min(1e-30).unsqueeze(-1)
+
+
+def sample_emitter(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Tensor | None = None) -> EmitterSample:
+    """Sample a light point for each vertex of ``v`` (uniforms of vertex ``depth``, int or (N,))."""
+    u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
+    ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
+    wi, dist2, cos_l, pdf_l = connect_to_light(ls, v.si.p)
+    f, pdf_b = v.bsdf.eval_pdf(v.wo, v.to_local(wi))
+    ok = (cos_l > 0) & (dist2 > 0) & (max_component(f) > 0)
+    if v.bsdf.may_have_delta:   # scene.features: no delta lobes -> no delta mask
+        ok = ok & ~v.bsdf.is_delta()
+    if valid is not None:
+        ok = ok & valid
+    return EmitterSample(ls=ls, u=u, wi=wi, dist2=dist2, cos_l=cos_l, pdf_l=pdf_l, f=f, pdf_b=pdf_b, ok=ok)
+
+
+def shadow_test(ctx, p: torch.Tensor, ng: torch.Tensor, q: torch.Tensor, nq: torch.Tensor,
+                mask: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: ``mask`` and the segment p -> q is free, fixed shape (no compaction).
+
+    Every lane goes to Embree; lanes outside ``mask`` get ``tmax = -1``, which Embree skips (and
+    reports as blocked), so the ray batch is the only host round trip.
+    """
+    return ctx.intersector.visible(p, ng, q, nq, mask=mask)
+
+
+# ---- BSDF sampling and Russian roulette ----------------------------------------------------------
+def sample_bsdf(v: Vertex, key: torch.Tensor, depth):
+    """Sample the next direction at ``v``: ``(bs, d_world)`` with ``d_world`` (N, 3) unit."""
+    u = Sampler.uniform(key, depth, Dim.BSDF_LOBE, 3)
+    bs = v.bsdf.sample(v.wo, u[:, 0], u[:, 1:3])
+    return bs, unit(v.to_world(bs.wi))
+
+
+def russian_roulette(beta: torch.Tensor, eta: torch.Tensor, key: torch.Tensor, depth: int):
+    """Mitsuba's roulette at vertex count ``depth``: ``(q, survive)``, q = min(max(beta) eta^2, 0.95) (N,)."""
+    q = torch.clamp(max_component(beta) * eta * eta, max=0.95)
+    survive = Sampler.uniform(key, depth, Dim.RR, 1)[:, 0] < q
+    return q, survive
+
+
+# ---- Wavefront state ----------------------------------------------------------------------------
+class Lanes:
+    """Struct-of-tensors state of the live paths, every field with the leading (N,).
+
+    Fields are plain attributes (``lanes.beta``); :meth:`compact` keeps rows ``idx`` of all of them
+    with one ``torch.cat`` + ``index_select`` per dtype (several times cheaper on CPU than one
+    gather per field).
+    """
+
+    def __init__(self, **fields: torch.Tensor):
+        self.__dict__["_names"] = list(fields)
+        self.__dict__.update(fields)
+
+    def __setattr__(self, name: str, value: torch.Tensor) -> None:
+        if name not in self._names:
+            self._names.append(name)
+        self.__dict__[name] = value
+
+    def __len__(self) -> int:
+        return self.__dict__[self._names[0]].shape[0]
+
+    def compact(self, idx: torch.Tensor) -> None:
+        """In place: keep rows ``idx`` (M,) int64 of every field."""
+        groups: dict[torch.dtype, list[str]] = {}
+        for name in self._names:
+            groups.setdefault(self.__dict__[name].dtype, []).append(name)
+        n = len(self)
+        for names in groups.values():
+            cols = [self.__dict__[k].reshape(n, -1) for k in names]
+            if len(cols) == 1:
+                self.__dict__[names[0]] = self.__dict__[names[0]].index_select(0, idx)
+                continue
+            packed = torch.cat(cols, dim=1).index_select(0, idx)
+            c = 0
+            for k, col in zip(names, cols):
+                w = col.shape[1]
+                x = packed[:, c:c + w]
+                shape = self.__dict__[k].shape
+                self.__dict__[k] = x.reshape((idx.shape[0],) + tuple(shape[1:])) if len(shape) > 1 else x[:, 0]
+                c += w
+
+
+class Recorder:
+    """What a tracer does with the events of the engine's paths (all hooks optional).
+
+    Hooks receive the live :class:`Lanes` (with the engine's fields ``lane``, ``key``, ``beta``,
+    ``eta``, ``prev_p``, ``prev_pdf``, ``prev_delta``, ``d`` and the recorder's own) and fixed-shape
+    masks; ``m`` is the index of the current vertex x_m (1: primary hit).
+
+    Attributes:
+        emission_from: smallest m whose emitter hits are wanted (a large number: none).
+        nee_from: smallest path length n = m + 1 whose NEE events are wanted.
+        guard_site: prefix of the engine's guard sites (throughput).
+    """
+
+    emission_from = 1
+    nee_from = 2
+    guard_site = "pt"
+
+    def miss(self, lanes: Lanes, miss: torch.Tensor, m: int) -> None:
+        """The ray to x_m left the scene on lanes ``miss`` (N,) bool (the environment is seen)."""
+
+    def emission(self, lanes: Lanes, si: SurfaceInteraction, m: int, ev: EmitterHit) -> None:
+        """Emitter hit at x_m (``ev.emits`` marks the lanes)."""
+
+    def nee(self, lanes: Lanes, v: Vertex, m: int, es: EmitterSample, visible: torch.Tensor) -> None:
+        """NEE from x_m: an event of path length m + 1 on lanes ``visible`` (N,) bool."""
+
+    def scatter(self, lanes: Lanes, v: Vertex, m: int, bs, d_new: torch.Tensor, rr_q: torch.Tensor | None) -> None:
+        """BSDF sample ``bs`` at x_m (before the engine updates its fields). ``rr_q``: Russian roulette
+        survival probability (N,) where it was applied (None: no roulette at this vertex)."""
+
+
+class BounceEngine:
+    """Wavefront path tracing with the module's bounce steps.
+
+    Args:
+        ctx: the scene context (``RenderContext``).
+        max_depth: Mitsuba's max_depth, >= 1 (the vertex count at which paths stop).
+        rr_depth: first vertex count with Russian roulette; None: no roulette.
+    """
+
+    def __init__(self, ctx, max_depth: int, rr_depth: int | None = None):
+        self.ctx = ctx
+        self.max_depth = int(max_depth)
+        self.rr_depth = rr_depth
+
+    def run(self, lanes: Lanes, hit: Hit, rec: Recorder, guards: GuardStats | None = None) -> None:
+        """Trace the paths of ``lanes`` from their first hits ``hit`` (N lanes) to the end.
+
+        ``lanes`` needs ``key`` (N,) int64 RNG stream, ``d`` (N, 3) direction of the ray that made
+        ``hit`` and ``prev_p`` (N, 3) its origin vertex; the engine adds ``beta``, ``eta``,
+        ``prev_pdf``, ``prev_delta`` (camera: delta) when absent, ``lane`` (row id), and sets
+        ``bary`` (barycentrics of x_m) and ``ng`` (face normal of the spawn vertex) as it goes.
+        """
+        ctx = self.ctx
+        n = len(lanes)
+        dev = lanes.d.device
+        if n == 0 or self.max_depth <= 0:
+            return
+        for name, make in (("lane", lambda: torch.arange(n, device=dev)), ("beta", lambda: torch.ones(n, 3, device=dev)),
+                           ("eta", lambda: torch.ones(n, device=dev)), ("prev_pdf", lambda: torch.zeros(n, device=dev)),
+                           ("prev_delta", lambda: torch.ones(n, dtype=torch.bool, device=dev))):
+            if name not in lanes._names:
+                setattr(lanes, name, make())
+        env = ctx.env_radiance
+        site = rec.guard_site
+        depth = 0
+        while True:
+            m = depth + 1                                     # the current vertex is x_m
+            valid = hit.valid
+            # ---- Misses: the lane stays (fixed shape) and is dropped at the next compaction -------
+            if env is not None:
+                rec.miss(lanes, ~valid, m)
+            # A missed ray reads triangle 0 at barycentrics 0 (finite placeholders, masked below).
+            si = ctx.geometry.interaction(Hit(t=hit.t, prim=hit.prim.clamp_min(0), bary=hit.bary, valid=None))
+            lanes.bary = hit.bary                             # (N, 2) of x_m, for the recorders
+            wo_world = -lanes.d
+
+            # ---- Emitter hit, MIS-weighted against emitter sampling ---------------------------------
+            if ctx.geometry.has_emitters and m >= rec.emission_from:
+                rec.emission(lanes, si, m, emitter_hit(ctx, si, wo_world, lanes.prev_p, lanes.prev_pdf,
+                                                       lanes.prev_delta, valid))
+            if m >= self.max_depth:
+                break
+            v = shade(ctx, si, wo_world)
+
+            # ---- Emitter sampling (NEE) ------------------------------------------------------------
+            if ctx.emitters.num_emitters > 0 and m + 1 >= rec.nee_from:
+                es = sample_emitter(ctx, v, lanes.key, depth, valid)
+                t0 = time.perf_counter()
+                vis = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
+                ctx.timed(f"{site}.shadow", t0)
+                rec.nee(lanes, v, m, es, vis)
+
+            # ---- BSDF sampling and Russian roulette ------------------------------------------------
+            bs, d_new = sample_bsdf(v, lanes.key, depth)
+            beta = finite_or_zero(lanes.beta * bs.weight, guards, f"{site}.bsdf_weight")
+            eta = lanes.eta * bs.eta
+            depth += 1
+            alive = bs.valid & valid & (max_component(beta) > 0)
+            q = None
+            if self.rr_depth is not None and depth >= self.rr_depth:
+                q, survive = russian_roulette(beta, eta, lanes.key, depth)
+                beta = beta / torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
+                alive = alive & survive
+            rec.scatter(lanes, v, m, bs, d_new, q)
+            lanes.beta, lanes.eta, lanes.prev_pdf, lanes.prev_delta = beta, eta, bs.pdf, bs.delta
+            lanes.prev_p, lanes.d, lanes.ng = si.p, d_new, si.ng
+
+            # ---- The bounce's one compaction, then the next ray batch ------------------------------
+            idx = torch.nonzero(alive).flatten()
+            if idx.numel() == 0:
+                break
+            if idx.numel() != len(lanes):
+                lanes.compact(idx)
+            t0 = time.perf_counter()
+            hit = ctx.intersector.intersect(offset_ray_origin(lanes.prev_p, lanes.ng, lanes.d), lanes.d)
+            ctx.timed(f"{site}.intersect", t0)
