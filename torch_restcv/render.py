@@ -6,6 +6,7 @@ emitter sampler, the previous camera for motion vectors, and later the reservoir
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,6 +22,7 @@ from .numerics import GuardStats, finite_or_zero, storage_dtype
 from .sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local
 from .scene.camera import generate_rays, project_to_film
 from .scene.scene import Camera, Scene
+from .syncs import SyncCounter
 
 __all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
 
@@ -168,7 +170,11 @@ class Renderer:
         if frame is not None:
             self.frame_index = int(frame)
         anim_s = self._animate(self.frame_index) if self.animation is not None else None
-        out = self._render(self.frame_index, self.cfg.spp)
+        counter, batches0 = (SyncCounter(), self.ctx.intersector.stats["batches"]) if self.cfg.count_syncs else (None, 0)
+        with counter if counter is not None else contextlib.nullcontext():
+            out = self._render(self.frame_index, self.cfg.spp)
+        if counter is not None:
+            out.stats["syncs"] = {**counter.as_dict(), "embree_batches": self.ctx.intersector.stats["batches"] - batches0}
         if self._storage is not None:
             self._store_states()
         if anim_s is not None:

@@ -65,8 +65,8 @@ class EmbreeIntersector:
         vertices: (T, 3, 3) triangle corners (any device / float dtype).
         threads: worker threads for a batch (0: all cores).
 
-    ``stats`` accumulates ``rays`` and ``seconds`` spent inside Embree (including the host copies),
-    which ``frame.stats`` reports.
+    ``stats`` accumulates ``rays``, ``batches`` (calls that reached Embree) and ``seconds`` spent
+    inside Embree (including the host copies), which ``frame.stats`` reports.
     """
 
     def __init__(self, vertices: torch.Tensor, threads: int = 0):
@@ -76,7 +76,7 @@ class EmbreeIntersector:
         self._mesh_construction = mesh_construction
         self.threads = threads if threads > 0 else (os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(max_workers=self.threads) if self.threads > 1 else None
-        self.stats = {"rays": 0, "seconds": 0.0}
+        self.stats = {"rays": 0, "seconds": 0.0, "batches": 0}
         self._scene = None
         self.build(vertices)
 
@@ -141,7 +141,8 @@ class EmbreeIntersector:
         valid = prim >= 0
         t = np.where(valid, cat("tfar"), np.float32(np.inf))
         uv = np.stack([cat("u"), cat("v")], axis=-1)
-        self.stats["rays"] += n
+        self.stats["rays"] += n if tmax is None else int(np.count_nonzero(tm >= 0))   # tmax < 0: not traced
+        self.stats["batches"] += 1
         out = Hit(t=self._device(t, dev), prim=self._device(np.where(valid, prim, -1), dev),
                   bary=self._device(uv, dev), valid=self._device(valid, dev))
         self.stats["seconds"] += time.perf_counter() - t0
@@ -157,6 +158,7 @@ class EmbreeIntersector:
         parts = self._run(self._host(o, 3), self._host(d, 3), tm, occluded=True)
         occ = (parts[0] if len(parts) == 1 else np.concatenate(parts)) >= 0  # embreex: 0 occluded, -1 free
         self.stats["rays"] += int(np.count_nonzero(tm >= 0))   # masked-off rays (tmax < 0) are not traced
+        self.stats["batches"] += 1
         out = self._device(occ, dev)
         self.stats["seconds"] += time.perf_counter() - t0
         return out

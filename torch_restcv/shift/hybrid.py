@@ -22,12 +22,12 @@ from dataclasses import dataclass
 
 import torch
 
-from ..accel import Hit, offset_ray_origin
+from ..accel import offset_ray_origin
+from ..integrators.bounce import emitter_hit, interaction, sample_bsdf, sample_emitter, shade, shadow_test
 from ..numerics import GuardStats, finite_or_zero, jacobian_valid
-from ..sampling import Dim, Sampler, coordinate_system, to_local, to_world
-from ..sampling.lights import connect_to_light
+from ..sampling import coordinate_system, to_local
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
-from ..vecmath import dot, length_squared, max_component, unit
+from ..vecmath import dot, max_component
 
 __all__ = ["ShiftResult", "shift_paths", "shift", "reconnection_geometry"]
 
@@ -54,10 +54,6 @@ def reconnection_geometry(p_k: torch.Tensor, p_r: torch.Tensor, ng_r: torch.Tens
     w = dvec / torch.sqrt(d2).clamp_min(1e-20).unsqueeze(-1)
     cos_r = dot(ng_r, w)
     return w, d2, cos_r, cos_r.abs() / d2.clamp_min(1e-30)
-
-
-def _interaction(ctx, prim: torch.Tensor, bary: torch.Tensor):
-    return ctx.geometry.interaction(Hit(t=torch.zeros_like(bary[:, 0]), prim=prim, bary=bary, valid=None))
 
 
 def _eval(bsdf, ns: torch.Tensor, wo: torch.Tensor, wi: torch.Tensor):
@@ -90,32 +86,32 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     # scene.features: every vertex rough and reconnection always applies -> rc = 2 on every path,
     # nothing to replay (skips the pass and its host sync).
     replay = hybrid is False or pipe is None or pipe.random_replay or not (thr < 1.0)
-    max_sc = (int(n_scatter[ok].max()) if bool(ok.any()) else 0) if replay else 0
+    max_sc = int(torch.where(ok, n_scatter, torch.zeros_like(n_scatter)).max()) if replay and n_lanes > 0 else 0
     for b in range(max_sc):
+        # The lanes that still scatter (one compaction per replayed vertex); BSDF sampling with the
+        # bounce engine's step and the source's uniforms of vertex b.
         idx = torch.nonzero(ok & (n_scatter > b)).flatten()
         if idx.numel() == 0:
             break
-        si = _interaction(ctx, prim[idx], bary[idx])
-        bsdf = ctx.materials.gather(si.material, si.uv, in_range=True)
-        s, t = coordinate_system(si.ns)
-        u = Sampler.uniform(ps.key[idx], b, Dim.BSDF_LOBE, 3)
-        bs = bsdf.sample(to_local(wo[idx], s, t, si.ns), u[:, 0], u[:, 1:3])
-        rough = rough_vertex(bsdf, thr, bs.delta)
+        v = shade(ctx, interaction(ctx, prim.index_select(0, idx), bary.index_select(0, idx)), wo.index_select(0, idx))
+        si = v.si
+        bs, d_new = sample_bsdf(v, ps.key.index_select(0, idx), b)
+        rough = rough_vertex(v.bsdf, thr, bs.delta)
         good = bs.valid & (max_component(bs.weight) > 0)
         if hybrid and b >= 1:  # non-invertible: the edge (x'_b, x'_{b+1}) would be an earlier rc edge
-            good = good & ~is_connectable(prev_rough[idx], rough, prev_p[idx], si.p, dist)
-        beta[idx] = beta[idx] * bs.weight
-        prev_p[idx], prev_rough[idx], prev_pdf[idx], prev_delta[idx] = si.p, rough, bs.pdf, bs.delta
-        d_new = to_world(bs.wi, s, t, si.ns)
-        d_new = unit(d_new)
-        gi = torch.nonzero(good).flatten()
-        ok[idx[~good]] = False
-        if gi.numel() == 0:
-            continue
-        lanes = idx[gi]
-        hit = ctx.intersector.intersect(offset_ray_origin(si.p[gi], si.ng[gi], d_new[gi]), d_new[gi])
-        ok[lanes[~hit.valid]] = False
-        prim[lanes], bary[lanes], wo[lanes] = torch.where(hit.valid, hit.prim, prim[lanes]), hit.bary, -d_new[gi]
+            good = good & ~is_connectable(prev_rough.index_select(0, idx), rough, prev_p.index_select(0, idx), si.p, dist)
+        beta.index_copy_(0, idx, beta.index_select(0, idx) * bs.weight)
+        prev_p.index_copy_(0, idx, si.p)
+        prev_rough.index_copy_(0, idx, rough)
+        prev_pdf.index_copy_(0, idx, bs.pdf)
+        prev_delta.index_copy_(0, idx, bs.delta)
+        # Fixed shape: lanes that failed trace nothing (tmax = -1 reads as a miss).
+        tmax = torch.where(good, torch.full_like(bs.pdf, float("inf")), torch.full_like(bs.pdf, -1.0))
+        hit = ctx.intersector.intersect(offset_ray_origin(si.p, si.ng, d_new), d_new, tmax)
+        ok.index_copy_(0, idx, good & hit.valid)
+        prim.index_copy_(0, idx, torch.where(hit.valid, hit.prim, prim.index_select(0, idx)))
+        bary.index_copy_(0, idx, hit.bary)
+        wo.index_copy_(0, idx, -d_new)
 
     f = torch.zeros(n_lanes, 3, device=dev)
     jac = torch.zeros(n_lanes, device=dev)
@@ -145,9 +141,9 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
 
 def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, thr: float, dist: float, hybrid: bool):
     """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``."""
-    xk = _interaction(ctx, prim, bary)
+    xk = interaction(ctx, prim, bary)
     bsdf_k = ctx.materials.gather(xk.material, xk.uv, in_range=True)
-    xr = _interaction(ctx, ps.rc_prim, ps.rc_bary)
+    xr = interaction(ctx, ps.rc_prim, ps.rc_bary)
     wk, d2, cos_r, geo = reconnection_geometry(xk.p, xr.p, xr.ng)   # w'_k: x'_k -> x_r
     # Connectability of (x'_k, x_r) and invertibility of the prefix (no earlier rc edge).
     rough_k = rough_vertex(bsdf_k, thr)
@@ -186,55 +182,37 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
     f = beta * torch.where(at_end.unsqueeze(-1), f_end, f_mid)
     good = good & torch.where(at_end, max_component(Le) > 0, good_mid)
     # Visibility of the reconnection edge (always evaluated, only where it can matter).
-    gi = torch.nonzero(good).flatten()
-    if gi.numel() > 0:
-        vis = ctx.intersector.visible(xk.p[gi], xk.ng[gi], xr.p[gi], xr.ng[gi])
-        good[gi[~vis]] = False
+    good = shadow_test(ctx, xk.p, xk.ng, xr.p, xr.ng, good)
     pr = torch.where(at_end, ps.jac_pr, p_br)
     return f, jac, good, pk, pr, geo
 
 
 def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, prev_pdf, prev_delta,
                 thr: float, dist: float, hybrid: bool):
-    """Finish a fully replayed path: emitter hit at x'_n, or NEE from x'_{n-1} (same uniforms)."""
-    si = _interaction(ctx, prim, bary)
-    bsdf = ctx.materials.gather(si.material, si.uv, in_range=True)
-    f = torch.zeros_like(beta)
-    good = torch.ones_like(ps.nee_end)
+    """Finish a fully replayed path: emitter hit at x'_n, or NEE from x'_{n-1} (same uniforms).
+
+    Both ends are evaluated on every lane (fixed shape, the bounce engine's steps) and picked by
+    ``ps.nee_end``.
+    """
+    si = interaction(ctx, prim, bary)
+    v = shade(ctx, si, wo)
     # BSDF-sampled emitter hit at x'_n: Le times the balance weight against light sampling.
-    e = torch.nonzero(~ps.nee_end).flatten()
-    if e.numel() > 0:
-        cos_l = dot(si.ng[e], wo[e])
-        d2 = length_squared(si.p[e] - prev_p[e])
-        emits = (cos_l > 0) & (max_component(si.emission[e]) > 0)
-        pdf_l = ctx.emitters.pdf_area(si.prim[e]) * d2 / cos_l.clamp_min(1e-12)
-        w = torch.where(prev_delta[e], torch.ones_like(pdf_l), prev_pdf[e] / (prev_pdf[e] + pdf_l).clamp_min(1e-30))
-        f[e] = beta[e] * si.emission[e] * w.unsqueeze(-1)
-        g = emits
-        if hybrid:  # the edge (x'_{n-1}, x'_n) must not be an rc edge
-            g = g & ~is_connectable(prev_rough[e], torch.ones_like(g), prev_p[e], si.p[e], dist)
-        good[e] = g
+    ev = emitter_hit(ctx, si, wo, prev_p, prev_pdf, prev_delta)
+    f_hit = beta * ev.Le * ev.w.unsqueeze(-1)
+    g_hit = ev.emits
+    if hybrid:  # the edge (x'_{n-1}, x'_n) must not be an rc edge
+        g_hit = g_hit & ~is_connectable(prev_rough, torch.ones_like(g_hit), prev_p, si.p, dist)
     # NEE from x'_{n-1} with the source's light uniforms of vertex n - 2.
-    q = torch.nonzero(ps.nee_end).flatten()
-    if q.numel() > 0:
-        sq = si[q]
-        bq = bsdf[q]
-        u = Sampler.uniform(ps.key[q], ps.n[q] - 2, Dim.LIGHT_SELECT, 3)
-        ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-        wi, d2, cos_l, pdf_l = connect_to_light(ls, sq.p)
-        f_s, p_b = _eval(bq, sq.ns, wo[q], wi)
-        g = ~bq.is_delta() & (cos_l > 0) & (d2 > 0) & (max_component(f_s) > 0)
-        if hybrid:
-            rough = rough_vertex(bq, thr)
-            g = g & ~((ps.n[q] >= 3) & is_connectable(prev_rough[q], rough, prev_p[q], sq.p, dist))
-            g = g & ~is_connectable(rough, torch.ones_like(rough), sq.p, ls.p, dist)
-        gi = torch.nonzero(g).flatten()
-        if gi.numel() > 0:
-            vis = ctx.intersector.visible(sq.p[gi], sq.ng[gi], ls.p[gi], ls.n[gi])
-            g[gi[~vis]] = False
-        f[q] = beta[q] * f_s * ls.radiance / (pdf_l + p_b).clamp_min(1e-30).unsqueeze(-1)
-        good[q] = g
-    return f, good
+    es = sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.nee_end)
+    g_nee = es.ok
+    if hybrid:
+        rough = rough_vertex(v.bsdf, thr)
+        g_nee = g_nee & ~((ps.n >= 3) & is_connectable(prev_rough, rough, prev_p, si.p, dist))
+        g_nee = g_nee & ~is_connectable(rough, torch.ones_like(rough), si.p, es.ls.p, dist)
+    g_nee = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, g_nee)
+    f_nee = beta * es.value()
+    nee = ps.nee_end
+    return torch.where(nee.unsqueeze(-1), f_nee, f_hit), torch.where(nee, g_nee, g_hit)
 
 
 def shift(path_samples: PathSample, dst_vertices: PrimaryHits, ctx, rule: RcRule | None = None):
