@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import torch
 
 from .cv import albedo_ratio
-from .integrators.bounce import Lanes, Recorder
+from .integrators.bounce import Lanes, Recorder, env_select_prob, environment_hit
 from .numerics import GuardStats
 from .sampling import Sampler
 from .vecmath import max_component
@@ -232,8 +232,10 @@ class _Events(Recorder):
 
     def miss(self, lanes, miss, m):
         sel = torch.nonzero(miss).flatten()
-        if sel.numel():
-            self.out.append((lanes.lane[sel], lanes.bconst[sel] * self.ctx.env_radiance, lanes.chain[sel],
+        if sel.numel():   # environment, MIS weight (detached) as pt's
+            Le, w = environment_hit(self.ctx, lanes.d[sel], lanes.prev_pdf[sel], lanes.prev_delta[sel],
+                                    env_select_prob(self.ctx, True))
+            self.out.append((lanes.lane[sel], lanes.bconst[sel] * Le * w.unsqueeze(-1), lanes.chain[sel],
                              torch.full_like(lanes.lane[sel], -1)))
 
     def emission(self, lanes, si, m, ev):
@@ -252,7 +254,8 @@ class _Events(Recorder):
             fc = torch.where(is_diff[idx].unsqueeze(-1), es.pdf_b[idx].unsqueeze(-1).expand(-1, 3), es.f[idx])
             inv = 1.0 / (es.pdf_l[idx] + es.pdf_b[idx]).clamp_min(1e-30)
             self.out.append((lanes.lane[idx], lanes.bconst[idx] * fc * inv.unsqueeze(-1),
-                             torch.cat([lanes.chain[idx], vid[idx]], 1), self.tri_group[es.ls.tri[idx]]))
+                             torch.cat([lanes.chain[idx], vid[idx]], 1),
+                             torch.where(es.ls.tri[idx] >= 0, self.tri_group[es.ls.tri[idx].clamp_min(0)], -1)))
 
     def scatter(self, lanes, v, m, bs, d_new, rr_q):
         # Diffuse BSDF-sampling weight = rho (a chain entry); the others are detached.

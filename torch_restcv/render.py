@@ -20,6 +20,7 @@ from .integrators import PathTracer, RenderContext, SceneGeometry
 from .materials import MaterialTable
 from .numerics import GuardStats, finite_or_zero, storage_dtype
 from .sampling import Dim, EmitterSampler, Sampler, coordinate_system, to_local
+from .sampling.environment import Environment
 from .scene.camera import generate_rays, project_to_film
 from .scene.scene import Camera, Scene
 from .syncs import SyncCounter
@@ -101,7 +102,8 @@ class Renderer:
         intersector = EmbreeIntersector(geometry.vertices, threads=cfg.threads)
         env = None if scene.env_radiance is None else scene.env_radiance.to(self.device, torch.float32)
         self.ctx = RenderContext(geometry=geometry, materials=materials, emitters=emitters,
-                                 intersector=intersector, env_radiance=env, device=self.device)
+                                 intersector=intersector, env_radiance=env, device=self.device,
+                                 environment=Environment.of_scene(scene, self.device, geometry.vertices))
         self.build_seconds = time.perf_counter() - t0
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # ReSTIR PT: the integrator, and the reservoirs + V-buffer it keeps across frames.
@@ -213,7 +215,8 @@ class Renderer:
             self._moved_tri = None
             return time.perf_counter() - t0
         prev = RenderContext(geometry=ctx.geometry, materials=ctx.materials, emitters=ctx.emitters,
-                             intersector=ctx.intersector, env_radiance=ctx.env_radiance, device=ctx.device)
+                             intersector=ctx.intersector, env_radiance=ctx.env_radiance, device=ctx.device,
+                             environment=ctx.environment)
         v, n = apply_transforms(self.scene, xf)
         geometry = SceneGeometry(dataclasses.replace(self.scene, vertices=v, normals=n), self.device)
         if spare is None:

@@ -40,7 +40,8 @@ from ..vecmath import dot, length_squared, max_component, unit
 from .surface import SurfaceInteraction
 
 __all__ = ["Vertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "shadow_test",
-           "sample_bsdf", "russian_roulette", "Lanes", "Recorder", "BounceEngine", "interaction"]
+           "sample_bsdf", "russian_roulette", "Lanes", "Recorder", "BounceEngine", "interaction",
+           "env_select_prob", "environment_hit"]
 
 
 # ---- One vertex ---------------------------------------------------------------------------------
@@ -93,11 +94,12 @@ class EmitterHit:
 
 
 def emitter_hit(ctx, si: SurfaceInteraction, wo_world: torch.Tensor, prev_p: torch.Tensor, prev_pdf: torch.Tensor,
-                prev_delta: torch.Tensor, valid: torch.Tensor | None = None) -> EmitterHit:
+                prev_delta: torch.Tensor, valid: torch.Tensor | None = None, env_select: float = 0.0) -> EmitterHit:
     """MIS-weighted emission of ``si`` (N lanes) reached from ``prev_p`` by a BSDF sample of density ``prev_pdf``.
 
     Distances come from the vertex positions (as the shifts recompute them), not from the ray's t.
     ``valid`` (N,) bool masks lanes whose ray missed (their ``si`` is a placeholder).
+    ``env_select``: probability with which NEE picks the environment (area emitters: 1 - it).
     """
     cos_l = dot(si.ng, wo_world)
     dist2 = length_squared(si.p - prev_p)
@@ -105,6 +107,8 @@ def emitter_hit(ctx, si: SurfaceInteraction, wo_world: torch.Tensor, prev_p: tor
     if valid is not None:
         emits = emits & valid
     pdf_l = ctx.emitters.pdf_area(si.prim) * dist2 / cos_l.clamp_min(1e-12)
+    if env_select > 0:
+        pdf_l = pdf_l * (1.0 - env_select)
     w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l).clamp_min(1e-30))  # 0/0 -> 0
     Le = torch.where(emits.unsqueeze(-1), si.emission, torch.zeros_like(si.emission))
     return EmitterHit(emits=emits, Le=Le, pdf_l=pdf_l, w=w, dist2=dist2)
@@ -137,11 +141,21 @@ class EmitterSample:
         return self.f * self.ls.radiance / (self.pdf_l + self.pdf_b).clamp_min(1e-30).unsqueeze(-1)
 
 
-def sample_emitter(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Tensor | None = None) -> EmitterSample:
-    """Sample a light point for each vertex of ``v`` (uniforms of vertex ``depth``, int or (N,))."""
+def sample_emitter(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Tensor | None = None,
+                   env_select: float = 0.0) -> EmitterSample:
+    """Sample a light point for each vertex of ``v`` (uniforms of vertex ``depth``, int or (N,)).
+
+    ``env_select`` > 0: the environment is picked with that probability (u0 < env_select, u0
+    rescaled for the environment's cell choice, or for the area emitter selection otherwise); an
+    environment sample has ``ls.tri`` = -1, its point far outside the scene and ``pdf_l`` its
+    solid-angle density times ``env_select``.
+    """
     u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
-    ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-    wi, dist2, cos_l, pdf_l = connect_to_light(ls, v.si.p)
+    if env_select <= 0:
+        ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
+        wi, dist2, cos_l, pdf_l = connect_to_light(ls, v.si.p)
+    else:
+        ls, wi, dist2, cos_l, pdf_l = _sample_with_environment(ctx, v.si.p, u, env_select)
     f, pdf_b = v.bsdf.eval_pdf(v.wo, v.to_local(wi))
     ok = (cos_l > 0) & (dist2 > 0) & (max_component(f) > 0)
     if v.bsdf.may_have_delta:   # scene.features: no delta lobes -> no delta mask
@@ -149,6 +163,50 @@ def sample_emitter(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Tensor
     if valid is not None:
         ok = ok & valid
     return EmitterSample(ls=ls, u=u, wi=wi, dist2=dist2, cos_l=cos_l, pdf_l=pdf_l, f=f, pdf_b=pdf_b, ok=ok)
+
+
+def _sample_with_environment(ctx, p: torch.Tensor, u: torch.Tensor, env_select: float):
+    """NEE over area emitters and the environment: (LightSample, wi, dist2, cos_l, pdf_l), see :func:`sample_emitter`."""
+    env = ctx.environment
+    pick_env = u[:, 0] < env_select
+    d, Le, pdf_env = env.sample(torch.cat([(u[:, :1] / env_select).clamp(max=1.0 - 2 ** -24), u[:, 1:3]], dim=1))
+    far = env.far_point(p, d)
+    if env_select >= 1:
+        ones = torch.ones_like(pdf_env)
+        ls = LightSample(p=far, n=-d, radiance=Le, pdf_area=torch.zeros_like(pdf_env),
+                         tri=torch.full_like(pick_env, -1, dtype=torch.int64))
+        return ls, d, (far - p).pow(2).sum(-1), ones, pdf_env
+    u_area = ((u[:, 0] - env_select) / (1.0 - env_select)).clamp(0.0, 1.0 - 2 ** -24)
+    la = ctx.emitters.sample(u_area, u[:, 1:3])
+    la = LightSample(p=la.p, n=la.n, radiance=la.radiance, pdf_area=la.pdf_area * (1.0 - env_select), tri=la.tri)
+    wi, dist2, cos_l, pdf_l = connect_to_light(la, p)
+    pe = pick_env.unsqueeze(-1)
+    ls = LightSample(p=torch.where(pe, far, la.p), n=torch.where(pe, -d, la.n), radiance=torch.where(pe, Le, la.radiance),
+                     pdf_area=torch.where(pick_env, torch.zeros_like(la.pdf_area), la.pdf_area),
+                     tri=torch.where(pick_env, torch.full_like(la.tri, -1), la.tri))
+    return (ls, torch.where(pe, d, wi), torch.where(pick_env, (far - p).pow(2).sum(-1), dist2),
+            torch.where(pick_env, torch.ones_like(cos_l), cos_l), torch.where(pick_env, env_select * pdf_env, pdf_l))
+
+
+def env_select_prob(ctx, enabled: bool) -> float:
+    """Probability with which NEE samples the environment: 0 when not ``enabled`` or not samplable
+    (constant environment: BSDF sampling only), 1 without area emitters, else 1/2."""
+    env = getattr(ctx, "environment", None)
+    if not enabled or env is None or not env.samplable:
+        return 0.0
+    return 1.0 if ctx.emitters.num_emitters == 0 else 0.5
+
+
+def environment_hit(ctx, d: torch.Tensor, prev_pdf: torch.Tensor, prev_delta: torch.Tensor, env_select: float = 0.0):
+    """Radiance of the environment along missed rays ``d`` (N, 3) and its balance weight (N,)
+    w_b = p_b / (p_b + env_select p_env(d)) against environment NEE (1 after a delta lobe / the camera,
+    or when NEE does not sample the environment): ``(Le, w)``."""
+    Le = ctx.environment.eval(d)
+    if env_select <= 0:
+        return Le, torch.ones_like(prev_pdf)
+    p_l = env_select * ctx.environment.pdf(d)
+    w = torch.where(prev_delta, torch.ones_like(prev_pdf), prev_pdf / (prev_pdf + p_l).clamp_min(1e-30))
+    return Le, w
 
 
 def shadow_test(ctx, p: torch.Tensor, ng: torch.Tensor, q: torch.Tensor, nq: torch.Tensor,
@@ -256,10 +314,13 @@ class BounceEngine:
         ctx: the scene context (``RenderContext``).
         max_depth: Mitsuba's max_depth, >= 1 (the vertex count at which paths stop).
         rr_depth: first vertex count with Russian roulette; None: no roulette.
+        env_nee: NEE samples the environment too (:func:`env_select_prob`); recorders then weight
+            their misses with :func:`environment_hit`'s w.
     """
 
-    def __init__(self, ctx, max_depth: int, rr_depth: int | None = None):
+    def __init__(self, ctx, max_depth: int, rr_depth: int | None = None, env_nee: bool = False):
         self.ctx = ctx
+        self.env_nee = bool(env_nee)
         self.max_depth = int(max_depth)
         self.rr_depth = rr_depth
 
@@ -281,7 +342,8 @@ class BounceEngine:
                            ("prev_delta", lambda: torch.ones(n, dtype=torch.bool, device=dev))):
             if name not in lanes._names:
                 setattr(lanes, name, make())
-        env = ctx.env_radiance
+        env = ctx.environment
+        p_env = env_select_prob(ctx, self.env_nee)
         site = rec.guard_site
         depth = 0
         while True:
@@ -298,14 +360,14 @@ class BounceEngine:
             # ---- Emitter hit, MIS-weighted against emitter sampling ---------------------------------
             if ctx.geometry.has_emitters and m >= rec.emission_from:
                 rec.emission(lanes, si, m, emitter_hit(ctx, si, wo_world, lanes.prev_p, lanes.prev_pdf,
-                                                       lanes.prev_delta, valid))
+                                                       lanes.prev_delta, valid, p_env))
             if m >= self.max_depth:
                 break
             v = shade(ctx, si, wo_world)
 
             # ---- Emitter sampling (NEE) ------------------------------------------------------------
-            if ctx.emitters.num_emitters > 0 and m + 1 >= rec.nee_from:
-                es = sample_emitter(ctx, v, lanes.key, depth, valid)
+            if (ctx.emitters.num_emitters > 0 or p_env > 0) and m + 1 >= rec.nee_from:
+                es = sample_emitter(ctx, v, lanes.key, depth, valid, p_env)
                 t0 = time.perf_counter()
                 vis = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
                 ctx.timed(f"{site}.shadow", t0)

@@ -28,7 +28,8 @@ from ..materials import MaterialTable
 from ..numerics import GuardStats, finite_or_zero
 from ..scene.features import Pipeline
 from ..sampling import EmitterSampler, Sampler
-from .bounce import BounceEngine, Lanes, Recorder
+from ..sampling.environment import Environment
+from .bounce import BounceEngine, Lanes, Recorder, env_select_prob, environment_hit
 from .surface import SceneGeometry
 
 __all__ = ["RenderContext", "PathTracer", "PathOutput"]
@@ -47,6 +48,11 @@ class RenderContext:
     timings: dict[str, float] = field(default_factory=dict)
     features: Any = None                                            # scene.features.SceneFeatures
     pipeline: Pipeline = field(default_factory=Pipeline.generic)    # stages that run (all: generic)
+    environment: Any = None     # sampling.environment.Environment (None: no environment; built from env_radiance)
+
+    def __post_init__(self):
+        if self.environment is None and self.env_radiance is not None:
+            self.environment = Environment.constant(self.env_radiance, self.device)
 
     def timed(self, stage: str, t0: float) -> None:
         self.timings[stage] = self.timings.get(stage, 0.0) + (time.perf_counter() - t0)
@@ -62,13 +68,15 @@ class PathOutput:
 class _Radiance(Recorder):
     """The pt estimator: every event is summed into rows ``lane`` of ``L`` (N, 3)."""
 
-    def __init__(self, L: torch.Tensor, env: torch.Tensor | None, guards: GuardStats):
-        self.L, self.env, self.guards = L, env, guards
+    def __init__(self, L: torch.Tensor, ctx, env_select: float, guards: GuardStats):
+        self.L, self.ctx, self.env_select, self.guards = L, ctx, env_select, guards
 
     def miss(self, lanes, miss, m):
-        # Environment (no environment sampling yet: BSDF sampling only, w = 1). Masked by
-        # multiplication: hit lanes add exact zeros (beta is finite, guarded).
-        self.L.index_add_(0, lanes.lane, lanes.beta * self.env * miss.to(self.L.dtype).unsqueeze(-1))
+        # Environment, MIS-weighted against environment NEE (w = 1 where it is not sampled). Masked
+        # by multiplication: hit lanes add exact zeros (beta is finite, guarded).
+        Le, w = environment_hit(self.ctx, lanes.d, lanes.prev_pdf, lanes.prev_delta, self.env_select)
+        c = finite_or_zero(Le * (w * miss.to(self.L.dtype)).unsqueeze(-1), self.guards, "pt.environment")
+        self.L.index_add_(0, lanes.lane, lanes.beta * c)
 
     def emission(self, lanes, si, m, ev):
         c = finite_or_zero(lanes.beta * ev.Le * ev.w.unsqueeze(-1), self.guards, "pt.emission")
@@ -96,7 +104,7 @@ class PathTracer:
         self.max_depth = self.HARD_MAX_DEPTH if max_depth < 0 else int(max_depth)
         self.rr_depth = int(rr_depth)
         self.russian_roulette = bool(russian_roulette)
-        self.engine = BounceEngine(ctx, self.max_depth, self.rr_depth if self.russian_roulette else None)
+        self.engine = BounceEngine(ctx, self.max_depth, self.rr_depth if self.russian_roulette else None, env_nee=True)
 
     def trace(self, o: torch.Tensor, d: torch.Tensor, hit: Hit, pixel: torch.Tensor, sample,
               sampler: Sampler, guards: GuardStats) -> PathOutput:
@@ -112,5 +120,6 @@ class PathTracer:
         if n == 0 or self.max_depth == 0:
             return PathOutput(L)
         lanes = Lanes(key=sampler.key(pixel, sample).expand(n), d=d.to(torch.float32), prev_p=o.to(torch.float32))
-        self.engine.run(lanes, hit, _Radiance(L, self.ctx.env_radiance, guards), guards)
+        rec = _Radiance(L, self.ctx, env_select_prob(self.ctx, self.engine.env_nee), guards)
+        self.engine.run(lanes, hit, rec, guards)
         return PathOutput(L)

@@ -189,8 +189,8 @@ class ReSTIRDI:
         pix = torch.arange(n, device=d.device, dtype=torch.int64)
         key0 = sampler.key(pix, 0)
         color = surf.emission.clone()
-        if ctx.env_radiance is not None:
-            color = torch.where(hit.valid[:, None], color, ctx.env_radiance.to(color.dtype).expand_as(color))
+        if ctx.environment is not None:
+            color = torch.where(hit.valid[:, None], color, ctx.environment.eval(d.to(torch.float32)).to(color.dtype))
         ctx.timed("di.surface", t0)
         info: dict = {}
         if self.max_depth in (0, 1):

@@ -44,6 +44,8 @@ from typing import Any
 
 import torch
 
+from ..sampling.environment import Environment
+
 __all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context"]
 
 GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic"})
@@ -170,7 +172,7 @@ class SceneFeatures:
             uniform_emitter_power=uniform, material_types=tuple(types),
             has_glossy=bool(GLOSSY_TYPES & set(types)), has_delta=bool(DELTA_TYPES & set(types)),
             has_textures=bool(tex_types), texture_types=tuple(sorted(tex_types)),
-            has_environment=scene.env_radiance is not None,
+            has_environment=scene.env_radiance is not None or getattr(scene, "envmap", None) is not None,
             animated_meshes=bool(animation is not None and getattr(animation, "objects", None)),
             animated_camera=bool(animation is not None and getattr(animation, "camera", None) is not None),
             max_depth=None if md is None else int(md), aovs=tuple(aovs))
@@ -253,5 +255,6 @@ def specialize_context(ctx, features: SceneFeatures, pipeline: Pipeline) -> None
     ctx.materials.specialize(dispatch=pipeline.bsdf_dispatch, delta=pipeline.delta, textures=pipeline.textures,
                              ids_valid=ids_valid)
     ctx.emitters.use_cdf = pipeline.light_cdf or ctx.emitters.num_emitters == 0
-    if pipeline.environment and ctx.env_radiance is None:
+    if pipeline.environment and ctx.env_radiance is None and getattr(ctx, "environment", None) is None:
         ctx.env_radiance = torch.zeros(3, device=ctx.device)
+        ctx.environment = Environment.constant(ctx.env_radiance, ctx.device)

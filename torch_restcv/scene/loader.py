@@ -21,7 +21,8 @@ bsdfs                 any Mitsuba BSDF dict; refs are resolved, ``spectrum`` val
                       Mitsuba's RGB variants (:mod:`.spectra`), bitmaps are decoded (``textures``),
                       ``checkerboard`` passes through; ``torch_restcv.materials`` validates them.
 emitters              ``area`` (in a shape, or at the top level and attached by ``ref``) -> per-triangle
-                      ``emission``; ``constant`` -> ``env_radiance``. ``envmap`` and delta lights are
+                      ``emission``; ``constant`` -> ``env_radiance``; ``envmap`` (``filename``, ``scale``,
+                      ``to_world``; one per scene, as in Mitsuba) -> ``Scene.envmap``. Delta lights are
                       not supported yet (SceneError naming the element).
 sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
                       ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp;
@@ -57,6 +58,7 @@ from .scene import Camera, Scene
 from .serialized import read_serialized
 from .spectra import spectrum_value_to_rgb
 from .textures import resolve_bitmap
+from ..sampling.environment import EnvironmentMap, load_envmap
 
 __all__ = ["load_scene", "build_scene", "MESH_EXTENSIONS"]
 
@@ -534,11 +536,20 @@ class _Builder:
             raise SceneError(f"{where}: max_depth must be an integer >= -1 (-1: unbounded), got {md!r}")
         return int(md)
 
-    def environment(self, key: str, obj: dict) -> np.ndarray:
+    def environment(self, key: str, obj: dict) -> np.ndarray | EnvironmentMap:
         where = self.where(obj, key)
         t = obj["type"]
         if t == "envmap":
-            raise SceneError(f"{where}: 'envmap' emitters are not supported yet (use 'constant')")
+            extra = set(obj) - {"type", "id", "filename", "scale", "to_world"}
+            if extra:
+                raise SceneError(f"{where}: unknown parameter(s) {sorted(extra)} for an envmap emitter")
+            if "filename" not in obj:
+                raise SceneError(f"{where}: envmap needs a 'filename'")
+            scale, _ = self.deref(obj.get("scale", 1.0), where)
+            if isinstance(scale, bool) or not isinstance(scale, (int, float, np.integer, np.floating)):
+                raise SceneError(f"{where}: envmap 'scale' must be a number, got {scale!r}")
+            m = _matrix(obj["to_world"], where) if "to_world" in obj else None
+            return load_envmap(str(obj["filename"]), float(scale), m, where)
         if t == "area":
             raise SceneError(f"{where}: an 'area' emitter must be attached to a shape")
         if t != "constant":
@@ -566,7 +577,7 @@ class _Builder:
         referenced: set[str] = set()
         for _, v in entries:
             _referenced_ids(v, referenced)
-        shapes, camera, spp, max_depth, env = [], None, None, None, None
+        shapes, camera, spp, max_depth, env, envmap = [], None, None, None, None, None
         n_sensors = n_integrators = 0
         for k, v in entries:
             t = v["type"]
@@ -598,6 +609,11 @@ class _Builder:
                 if t == "area" and used:
                     continue  # declared here, attached to shapes through <ref>
                 e = self.environment(k, v)
+                if isinstance(e, EnvironmentMap) or envmap is not None:
+                    if env is not None or envmap is not None:   # Mitsuba: one environment emitter per scene
+                        raise SceneError(f"{loc}: only one environment emitter per scene when one is an 'envmap'")
+                    envmap = e
+                    continue
                 env = e if env is None else env + e
             elif t in BSDF_TYPES | TEXTURE_TYPES:
                 continue  # used through references; a library of unused materials is normal (Mitsuba is silent)
@@ -647,7 +663,7 @@ class _Builder:
             material_id=t(np.concatenate(mids), torch.int64), emission=t(np.concatenate(emis)),
             shape_id=t(np.concatenate(sids), torch.int64), materials=self.materials, camera=camera,
             material_names=self.material_names, shape_names=names,
-            env_radiance=None if env is None else t(env), max_depth=max_depth, spp=spp, source=self.source)
+            env_radiance=None if env is None else t(env), envmap=envmap, max_depth=max_depth, spp=spp, source=self.source)
 
 
 def _inline_mesh(obj: dict, key: str, where: str) -> M.MeshData:

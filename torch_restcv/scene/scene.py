@@ -65,6 +65,7 @@ class Scene:
         shape_names: one name per shape.
         camera: the scene's sensor.
         env_radiance: (3,) float32 radiance of a ``constant`` environment emitter, or None.
+        envmap: the ``envmap`` emitter (:class:`~torch_restcv.sampling.environment.EnvironmentMap`), or None.
         max_depth: the integrator's ``max_depth`` from the file (Mitsuba meaning), or None.
         spp: the sampler's ``sample_count`` from the file, or None.
         source: where the scene came from (a path or ``"<dict>"``), used in error messages.
@@ -81,6 +82,7 @@ class Scene:
     material_names: list[str] = field(default_factory=list)
     shape_names: list[str] = field(default_factory=list)
     env_radiance: torch.Tensor | None = None
+    envmap: Any = None      # sampling.environment.EnvironmentMap
     max_depth: int | None = None
     spp: int | None = None
     source: str = "<dict>"
@@ -133,7 +135,7 @@ class SceneFeatures:
         return SceneFeatures(
             num_triangles=scene.num_triangles,
             num_emissive_triangles=n_emit,
-            has_environment=scene.env_radiance is not None,
+            has_environment=scene.env_radiance is not None or scene.envmap is not None,
             material_types=tuple(types),
             has_textures=any(has_tex(m) for m in scene.materials),
         )

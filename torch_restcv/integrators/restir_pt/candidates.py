@@ -94,10 +94,11 @@ class _Candidates(Recorder):
         return self._geo
 
     def miss(self, lanes, miss, m):
-        # Environment: not resampled (no environment NEE yet).
+        # Environment: not resampled (BSDF-sampled only, w = 1: candidates do no environment NEE).
         if m >= self.n_min:
             out = self.emitted if m == 1 else self.extra
-            out.index_add_(0, lanes.lane, lanes.beta * self.ctx.env_radiance * miss.to(out.dtype).unsqueeze(-1))
+            Le = self.ctx.environment.eval(lanes.d)
+            out.index_add_(0, lanes.lane, lanes.beta * Le * miss.to(out.dtype).unsqueeze(-1))
 
     def emission(self, lanes, si, m, ev):
         """Emission of x_m: seen directly (m = 1) or a BSDF-sampled event of length n = m."""
