@@ -216,3 +216,40 @@ def test_pt_envmap_matches_mitsuba(mi, tmp_path):
     cfg = trc.RenderConfig(method="pt", width=16, height=16, max_depth=3, jitter=True, seed=11, aovs=[])
     ours = trc.render_reference(scene, cfg, spp=512, passes=32)
     _block_z_test(ours, ref, ref_var, "envmap pt vs Mitsuba")
+
+
+# ---- Reuse methods stay unbiased under an envmap (environment reached by BSDF sampling, weight 1) ----
+@pytest.mark.slow
+def test_restir_pt_envmap_unbiased(tmp_path):
+    from test_restir_pt import settings
+
+    from torch_restcv.integrators.restir_pt import ReSTIRPT
+    from torch_restcv.numerics import GuardStats
+    from torch_restcv.sampling import Sampler
+    from torch_restcv.scene.camera import generate_rays
+
+    write_sky(tmp_path / "sky.exr", sky())
+    scene = load_scene(_xml(tmp_path, ENVMAP.format(scale=0.8, angle=35)))
+    n, depth, W = 48, 4, 16
+    cfg = trc.RenderConfig(method="pt", width=W, height=W, max_depth=depth, jitter=False, seed=3, aovs=[])
+    ref = trc.render_reference(scene, cfg, spp=1024, passes=32)
+    r = trc.Renderer(scene, cfg)
+    pix = torch.arange(W * W)
+    o, d = generate_rays(scene.camera, torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], -1), W, W)
+    hit = r.ctx.intersector.intersect(o, d)
+    pt = ReSTIRPT(r.ctx, settings(candidates=2, spatial=True), depth)
+    frames = torch.stack([pt.render(hit, o, d, scene.camera, None, Sampler(21, i), GuardStats(), W, W)[0]
+                          for i in range(n)]).double()
+    b = 4
+    x = frames.view(n, W // b, b, W // b, b, 3).sum((2, 4)).reshape(n, -1)
+    rb = ref.color.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
+    rv = ref.variance.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
+    diff, var = x.mean(0) - rb, x.var(0) / n + rv
+    # blocks that see only the sky: both exact (zero variance), equal up to float rounding
+    assert bool((diff.abs() <= 1e-4 * rb.abs() + 1e-6)[var == 0].all())
+    zb = diff[var > 0] / torch.sqrt(var[var > 0])
+    tot = x.sum(1)
+    z_all = float((tot.mean() - rb.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
+    print(f"\n[restir_pt envmap] z_all {z_all:+.2f}, worst block |z| {float(zb.abs().max()):.2f}")
+    assert float(frames.mean()) > 0.01
+    assert abs(z_all) < 4.0 and float(zb.abs().max()) < 4.5
