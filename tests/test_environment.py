@@ -181,6 +181,25 @@ def test_loader_rejects_bad_envmaps(tmp_path, bad):
         load_scene(_xml(tmp_path, ENVMAP.format(scale=1, angle=0) + extra))
 
 
+def test_rgbe_envmap_reads_like_mitsuba(mi, tmp_path):
+    """A Radiance .hdr written by Mitsuba (run-length scanlines; and a narrow one, flat) reads as Mitsuba reads it."""
+    from torch_restcv.io.rgbe import read_rgbe
+
+    for W in (40, 6):
+        img = sky(H=5, W=W)
+        p = tmp_path / f"sky{W}.hdr"
+        mi.Bitmap(img).write(str(p))
+        ours, theirs = read_rgbe(p), np.array(mi.Bitmap(str(p)), dtype=np.float32)
+        assert ours.shape == theirs.shape == img.shape
+        assert np.allclose(ours, theirs, rtol=1e-6, atol=0), np.abs(ours - theirs).max()
+        assert np.abs(ours - img).max() < 0.01 * img.max()       # 8-bit mantissas
+    sc = load_scene(_xml(tmp_path, ENVMAP.format(scale=1, angle=0).replace("sky.exr", "sky40.hdr")))
+    assert np.allclose(sc.envmap.data.numpy(), read_rgbe(tmp_path / "sky40.hdr"))
+    (tmp_path / "bad.hdr").write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 5 +X 40\n\x02\x02\x00")
+    with pytest.raises(SceneError, match="bad.hdr"):
+        load_scene(_xml(tmp_path, ENVMAP.format(scale=1, angle=0).replace("sky.exr", "bad.hdr")))
+
+
 # ---- pt against Mitsuba ------------------------------------------------------------------------------------
 def _mitsuba_passes(mi, path: Path, passes: int, spp: int):
     scene = mi.load_file(str(path))

@@ -61,7 +61,8 @@ class EnvironmentMap:
 
 def load_envmap(path: str | Path, scale: float = 1.0, to_world: np.ndarray | None = None,
                 where: str = "envmap") -> EnvironmentMap:
-    """Read and validate an environment bitmap (EXR, or an 8/16-bit image decoded from sRGB like Mitsuba).
+    """Read and validate an environment bitmap: EXR, Radiance ``.hdr`` (:mod:`torch_restcv.io.rgbe`), or an
+    8/16-bit image decoded from sRGB, as Mitsuba does.
 
     Raises:
         SceneError: unreadable file, NaN/Inf or negative values, fewer than 2 x 3 pixels, a
@@ -69,12 +70,16 @@ def load_envmap(path: str | Path, scale: float = 1.0, to_world: np.ndarray | Non
     """
     from ..scene.textures import read_image   # scene.textures imports the sampling package
 
+    from ..io.errors import ImageIOError
+    from ..io.rgbe import read_rgbe
+
     path = Path(path)
-    if path.suffix.lower() == ".hdr":
-        raise SceneError(f"{where}: '{path}': Radiance .hdr environment maps are not supported (convert to .exr)")
     try:
-        data = read_image(path)   # (H, W, 3) float32 linear; SceneError on missing file / NaN / Inf
-    except SceneError as e:
+        if path.suffix.lower() == ".hdr" and path.is_file():
+            data = read_rgbe(path)    # RGBE decodes to finite values >= 0
+        else:
+            data = read_image(path)   # (H, W, 3) float32 linear; SceneError on missing file / NaN / Inf
+    except (SceneError, ImageIOError) as e:
         raise SceneError(f"{where}: envmap: {e}") from None
     if (data < 0).any():
         bad = int((data < 0).any(axis=-1).sum())
