@@ -167,6 +167,17 @@ def test_loader_reads_envmap(tmp_path):
     assert np.allclose(sc.envmap.to_world.numpy(), _rotation([0, 1, 0], 30), atol=1e-6)
 
 
+def test_loader_envmap_from_dict_data():
+    base = {"type": "scene", "floor": {"type": "rectangle"}}
+    sc = trc.load_scene({**base, "sky": {"type": "envmap", "data": sky(), "scale": 2.0}})
+    assert np.allclose(sc.envmap.data.numpy(), sky()) and sc.envmap.scale == 2.0
+    for bad, msg in (({"data": np.ones((2, 4, 3))}, "at least"), ({"data": sky(), "scale": -1.0}, "scale"),
+                     ({}, "exactly one"), ({"data": sky(), "to_world": np.diag([1.0, 2.0, 1.0, 1.0])}, "rotation"),
+                     ({"data": sky(), "radiance": 1.0}, "unknown")):
+        with pytest.raises(SceneError, match=msg):
+            trc.load_scene({**base, "sky": {"type": "envmap", **bad}})
+
+
 @pytest.mark.parametrize("bad", ["nan", "negative", "missing", "two"])
 def test_loader_rejects_bad_envmaps(tmp_path, bad):
     img = sky()

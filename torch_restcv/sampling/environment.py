@@ -90,7 +90,10 @@ def load_envmap(path: str | Path, scale: float = 1.0, to_world: np.ndarray | Non
 def make_envmap(data, scale: float = 1.0, to_world=None, where: str = "envmap",
                 filename: str = "<array>") -> EnvironmentMap:
     """Validate an in-memory (H, W, 3) radiance array into an :class:`EnvironmentMap`."""
-    arr = np.asarray(data, dtype=np.float32)
+    try:
+        arr = np.asarray(data, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise SceneError(f"{where}: '{filename}': environment map data must be an (H, W, 3) array of numbers") from None
     if arr.ndim != 3 or arr.shape[-1] != 3:
         raise SceneError(f"{where}: '{filename}': environment map must be (H, W, 3), got {arr.shape}")
     if arr.shape[0] < 3 or arr.shape[1] < 2:

@@ -21,8 +21,8 @@ bsdfs                 any Mitsuba BSDF dict; refs are resolved, ``spectrum`` val
                       Mitsuba's RGB variants (:mod:`.spectra`), bitmaps are decoded (``textures``),
                       ``checkerboard`` passes through; ``torch_restcv.materials`` validates them.
 emitters              ``area`` (in a shape, or at the top level and attached by ``ref``) -> per-triangle
-                      ``emission``; ``constant`` -> ``env_radiance``; ``envmap`` (``filename``, ``scale``,
-                      ``to_world``; one per scene, as in Mitsuba) -> ``Scene.envmap``. Delta lights are
+                      ``emission``; ``constant`` -> ``env_radiance``; ``envmap`` (``filename`` or an (H, W, 3)
+                      ``data`` array, ``scale``, ``to_world``; one per scene, as in Mitsuba) -> ``Scene.envmap``. Delta lights are
                       not supported yet (SceneError naming the element).
 sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
                       ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp;
@@ -58,7 +58,7 @@ from .scene import Camera, Scene
 from .serialized import read_serialized
 from .spectra import spectrum_value_to_rgb
 from .textures import resolve_bitmap
-from ..sampling.environment import EnvironmentMap, load_envmap
+from ..sampling.environment import EnvironmentMap, load_envmap, make_envmap
 
 __all__ = ["load_scene", "build_scene", "MESH_EXTENSIONS"]
 
@@ -540,15 +540,19 @@ class _Builder:
         where = self.where(obj, key)
         t = obj["type"]
         if t == "envmap":
-            extra = set(obj) - {"type", "id", "filename", "scale", "to_world"}
+            extra = set(obj) - {"type", "id", "filename", "data", "scale", "to_world", "mis_compensation"}
             if extra:
                 raise SceneError(f"{where}: unknown parameter(s) {sorted(extra)} for an envmap emitter")
-            if "filename" not in obj:
-                raise SceneError(f"{where}: envmap needs a 'filename'")
+            if ("filename" in obj) == ("data" in obj):
+                raise SceneError(f"{where}: envmap needs exactly one of 'filename' and 'data' ((H, W, 3) array)")
+            if obj.get("mis_compensation"):   # changes the variance only, not the expectation
+                self.warn_once(f"{where}: envmap 'mis_compensation' ignored", where)
             scale, _ = self.deref(obj.get("scale", 1.0), where)
             if isinstance(scale, bool) or not isinstance(scale, (int, float, np.integer, np.floating)):
                 raise SceneError(f"{where}: envmap 'scale' must be a number, got {scale!r}")
             m = _matrix(obj["to_world"], where) if "to_world" in obj else None
+            if "data" in obj:
+                return make_envmap(obj["data"], float(scale), m, where)
             return load_envmap(str(obj["filename"]), float(scale), m, where)
         if t == "area":
             raise SceneError(f"{where}: an 'area' emitter must be attached to a shape")
