@@ -136,7 +136,14 @@ def test_sampler_concentrates_on_the_sun():
 
 
 # ---- Loader --------------------------------------------------------------------------------------------
-def _xml(tmp_path: Path, emitters: str, name: str = "scene.xml") -> Path:
+SPHERE = '''<shape type="sphere"><point name="center" x="0" y="0.5" z="0"/><float name="radius" value="0.5"/>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>'''
+# A box is exact in both renderers (our spheres are tessellated: a bias of ~0.3 % under point lights)
+BOX = '''<shape type="cube"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>
+        <translate y="0.3"/></transform><bsdf type="diffuse"><rgb name="reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>'''
+
+
+def _xml(tmp_path: Path, emitters: str, name: str = "scene.xml", obj: str = SPHERE) -> Path:
     p = tmp_path / name
     p.write_text(f'''<scene version="3.0.0">
     <integrator type="path"><integer name="max_depth" value="3"/></integrator>
@@ -146,8 +153,7 @@ def _xml(tmp_path: Path, emitters: str, name: str = "scene.xml") -> Path:
             <rfilter type="box"/></film></sensor>
     <shape type="rectangle"><bsdf type="diffuse"><rgb name="reflectance" value="0.6, 0.5, 0.4"/></bsdf>
         <transform name="to_world"><scale value="2"/><rotate x="1" angle="-90"/></transform></shape>
-    <shape type="sphere"><point name="center" x="0" y="0.5" z="0"/><float name="radius" value="0.5"/>
-        <bsdf type="diffuse"><rgb name="reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>
+    {obj}
     {emitters}
 </scene>
 ''')
@@ -227,7 +233,9 @@ def _block_z_test(ours, ref, ref_var, label: str, block: int = 4):
     H, W, C = diff.shape
     d = diff.reshape(H // block, block, W // block, block, C).sum((1, 3))
     v = var.reshape(H // block, block, W // block, block, C).sum((1, 3))
-    z = d / np.sqrt(v)
+    ok = v > 0                                   # blocks that see only the black background
+    assert np.all(np.abs(d[~ok]) < 1e-6) and ok.mean() > 0.5
+    z = d[ok] / np.sqrt(v[ok])
     print(f"\n[{label}] image z {z_all:+.2f}, worst {block}x{block} block |z| {np.abs(z).max():.2f}, "
           f"block mean z^2 {np.mean(z ** 2):.2f} over {z.size} block-channels")
     # 48 block-channels: Bonferroni 4.5 sigma; a wrong mapping (rotated sky, missed sun) moves the

@@ -246,16 +246,23 @@ class _Events(Recorder):
             self.out.append((lanes.lane[sel], lanes.bconst[sel] * ev.w[sel].unsqueeze(-1), lanes.chain[sel],
                              self.tri_group[si.prim[sel]]))
 
-    def nee(self, lanes, v, m, es, visible):
+    def nee(self, lanes, v, m, es, visible, mis: bool = True):
         is_diff, vid = self._vertex(v.si, m)
-        idx = torch.nonzero(visible & torch.isfinite(es.value()).all(-1)).flatten()   # pt's NEE guard
+        val = es.value() if mis else es.f * es.ls.radiance / es.pdf_l.unsqueeze(-1)
+        idx = torch.nonzero(visible & torch.isfinite(val).all(-1)).flatten()   # pt's NEE guard
         if idx.numel():
             # Diffuse: f = rho cos / pi = rho * pdf_b, so the detached part is pdf_b.
             fc = torch.where(is_diff[idx].unsqueeze(-1), es.pdf_b[idx].unsqueeze(-1).expand(-1, 3), es.f[idx])
-            inv = 1.0 / (es.pdf_l[idx] + es.pdf_b[idx]).clamp_min(1e-30)
-            self.out.append((lanes.lane[idx], lanes.bconst[idx] * fc * inv.unsqueeze(-1),
-                             torch.cat([lanes.chain[idx], vid[idx]], 1),
-                             torch.where(es.ls.tri[idx] >= 0, self.tri_group[es.ls.tri[idx].clamp_min(0)], -1)))
+            inv = 1.0 / ((es.pdf_l[idx] + es.pdf_b[idx]) if mis else es.pdf_l[idx]).clamp_min(1e-30)
+            tri = es.ls.tri[idx]
+            fac = lanes.bconst[idx] * fc * inv.unsqueeze(-1)
+            # environment / delta lights (tri -1): their radiance is in the factor (group -1)
+            fac = torch.where((tri < 0).unsqueeze(-1), fac * es.ls.radiance[idx], fac)
+            self.out.append((lanes.lane[idx], fac, torch.cat([lanes.chain[idx], vid[idx]], 1),
+                             torch.where(tri >= 0, self.tri_group[tri.clamp_min(0)], -1)))
+
+    def delta_nee(self, lanes, v, m, es, visible):
+        self.nee(lanes, v, m, es, visible, mis=False)
 
     def scatter(self, lanes, v, m, bs, d_new, rr_q):
         # Diffuse BSDF-sampling weight = rho (a chain entry); the others are detached.

@@ -103,7 +103,11 @@ class Renderer:
         env = None if scene.env_radiance is None else scene.env_radiance.to(self.device, torch.float32)
         self.ctx = RenderContext(geometry=geometry, materials=materials, emitters=emitters,
                                  intersector=intersector, env_radiance=env, device=self.device,
-                                 environment=Environment.of_scene(scene, self.device, geometry.vertices))
+                                 environment=Environment.of_scene(scene, self.device, geometry.vertices),
+                                 delta_lights=None if scene.delta_lights is None else
+                                 scene.delta_lights.to(self.device, geometry.vertices))
+        if scene.delta_lights is not None and cfg.method != "pt":
+            raise ConfigError(f"method {cfg.method!r}: point / spot / directional lights are rendered by 'pt' only")
         self.build_seconds = time.perf_counter() - t0
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # ReSTIR PT: the integrator, and the reservoirs + V-buffer it keeps across frames.
@@ -216,7 +220,7 @@ class Renderer:
             return time.perf_counter() - t0
         prev = RenderContext(geometry=ctx.geometry, materials=ctx.materials, emitters=ctx.emitters,
                              intersector=ctx.intersector, env_radiance=ctx.env_radiance, device=ctx.device,
-                             environment=ctx.environment)
+                             environment=ctx.environment, delta_lights=ctx.delta_lights)
         v, n = apply_transforms(self.scene, xf)
         geometry = SceneGeometry(dataclasses.replace(self.scene, vertices=v, normals=n), self.device)
         if spare is None:

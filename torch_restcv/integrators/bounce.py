@@ -41,7 +41,7 @@ from .surface import SurfaceInteraction
 
 __all__ = ["Vertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "shadow_test",
            "sample_bsdf", "russian_roulette", "Lanes", "Recorder", "BounceEngine", "interaction",
-           "env_select_prob", "environment_hit"]
+           "env_select_prob", "environment_hit", "sample_delta_light"]
 
 
 # ---- One vertex ---------------------------------------------------------------------------------
@@ -188,6 +188,27 @@ def _sample_with_environment(ctx, p: torch.Tensor, u: torch.Tensor, env_select: 
             torch.where(pick_env, torch.ones_like(cos_l), cos_l), torch.where(pick_env, env_select * pdf_env, pdf_l))
 
 
+def sample_delta_light(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Tensor | None = None) -> EmitterSample:
+    """NEE to one of the scene's delta lights (uniform choice, ``ctx.delta_lights``), no MIS.
+
+    The sample's estimate is f Li / pdf_l with pdf_l the selection probability (``ls.radiance`` is
+    Li, ``ls.tri`` -1); ``pdf_b`` is the BSDF density of ``wi`` (for recorders that need it), not
+    a MIS partner: use ``f * ls.radiance / pdf_l``, not :meth:`EmitterSample.value`.
+    """
+    u = Sampler.uniform(key, depth, Dim.EXTRA5, 1)
+    ds = ctx.delta_lights.sample(v.si.p, u[:, 0])
+    f, pdf_b = v.bsdf.eval_pdf(v.wo, v.to_local(ds.wi))
+    ok = (max_component(f) > 0) & (max_component(ds.Li) > 0)
+    if v.bsdf.may_have_delta:
+        ok = ok & ~v.bsdf.is_delta()
+    if valid is not None:
+        ok = ok & valid
+    ls = LightSample(p=ds.q, n=-ds.wi, radiance=ds.Li, pdf_area=torch.zeros_like(ds.pdf_select),
+                     tri=torch.full_like(ok, -1, dtype=torch.int64))
+    return EmitterSample(ls=ls, u=u, wi=ds.wi, dist2=length_squared(ds.q - v.si.p), cos_l=torch.ones_like(ds.pdf_select),
+                         pdf_l=ds.pdf_select, f=f, pdf_b=pdf_b, ok=ok)
+
+
 def env_select_prob(ctx, enabled: bool) -> float:
     """Probability with which NEE samples the environment: 0 when not ``enabled`` or not samplable
     (constant environment: BSDF sampling only), 1 without area emitters, else 1/2."""
@@ -302,6 +323,9 @@ class Recorder:
     def nee(self, lanes: Lanes, v: Vertex, m: int, es: EmitterSample, visible: torch.Tensor) -> None:
         """NEE from x_m: an event of path length m + 1 on lanes ``visible`` (N,) bool."""
 
+    def delta_nee(self, lanes: Lanes, v: Vertex, m: int, es: EmitterSample, visible: torch.Tensor) -> None:
+        """NEE from x_m to a delta light (:func:`sample_delta_light`), only in engines with ``delta_nee``."""
+
     def scatter(self, lanes: Lanes, v: Vertex, m: int, bs, d_new: torch.Tensor, rr_q: torch.Tensor | None) -> None:
         """BSDF sample ``bs`` at x_m (before the engine updates its fields). ``rr_q``: Russian roulette
         survival probability (N,) where it was applied (None: no roulette at this vertex)."""
@@ -316,11 +340,14 @@ class BounceEngine:
         rr_depth: first vertex count with Russian roulette; None: no roulette.
         env_nee: NEE samples the environment too (:func:`env_select_prob`); recorders then weight
             their misses with :func:`environment_hit`'s w.
+        delta_nee: NEE to the scene's delta lights (``ctx.delta_lights``), events ``Recorder.delta_nee``.
     """
 
-    def __init__(self, ctx, max_depth: int, rr_depth: int | None = None, env_nee: bool = False):
+    def __init__(self, ctx, max_depth: int, rr_depth: int | None = None, env_nee: bool = False,
+                 delta_nee: bool = False):
         self.ctx = ctx
         self.env_nee = bool(env_nee)
+        self.delta_nee = bool(delta_nee)
         self.max_depth = int(max_depth)
         self.rr_depth = rr_depth
 
@@ -372,6 +399,12 @@ class BounceEngine:
                 vis = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
                 ctx.timed(f"{site}.shadow", t0)
                 rec.nee(lanes, v, m, es, vis)
+            if self.delta_nee and getattr(ctx, "delta_lights", None) is not None and m + 1 >= rec.nee_from:
+                ds = sample_delta_light(ctx, v, lanes.key, depth, valid)
+                t0 = time.perf_counter()
+                vis = shadow_test(ctx, si.p, si.ng, ds.ls.p, ds.ls.n, ds.ok)
+                ctx.timed(f"{site}.shadow", t0)
+                rec.delta_nee(lanes, v, m, ds, vis)
 
             # ---- BSDF sampling and Russian roulette ------------------------------------------------
             bs, d_new = sample_bsdf(v, lanes.key, depth)

@@ -49,6 +49,7 @@ class RenderContext:
     features: Any = None                                            # scene.features.SceneFeatures
     pipeline: Pipeline = field(default_factory=Pipeline.generic)    # stages that run (all: generic)
     environment: Any = None     # sampling.environment.Environment (None: no environment; built from env_radiance)
+    delta_lights: Any = None    # sampling.delta_lights.DeltaLights on the device, or None
 
     def __post_init__(self):
         if self.environment is None and self.env_radiance is not None:
@@ -86,6 +87,11 @@ class _Radiance(Recorder):
         c = torch.where(visible.unsqueeze(-1), es.value(), torch.zeros_like(es.f))
         self.L.index_add_(0, lanes.lane, lanes.beta * finite_or_zero(c, self.guards, "pt.nee"))
 
+    def delta_nee(self, lanes, v, m, es, visible):
+        c = es.f * es.ls.radiance / es.pdf_l.unsqueeze(-1)       # delta light: no MIS
+        c = torch.where(visible.unsqueeze(-1), c, torch.zeros_like(es.f))
+        self.L.index_add_(0, lanes.lane, lanes.beta * finite_or_zero(c, self.guards, "pt.delta_nee"))
+
 
 class PathTracer:
     """Wavefront path tracer (the :class:`~torch_restcv.integrators.bounce.BounceEngine` summing radiance).
@@ -104,7 +110,8 @@ class PathTracer:
         self.max_depth = self.HARD_MAX_DEPTH if max_depth < 0 else int(max_depth)
         self.rr_depth = int(rr_depth)
         self.russian_roulette = bool(russian_roulette)
-        self.engine = BounceEngine(ctx, self.max_depth, self.rr_depth if self.russian_roulette else None, env_nee=True)
+        self.engine = BounceEngine(ctx, self.max_depth, self.rr_depth if self.russian_roulette else None,
+                                   env_nee=True, delta_nee=True)
 
     def trace(self, o: torch.Tensor, d: torch.Tensor, hit: Hit, pixel: torch.Tensor, sample,
               sampler: Sampler, guards: GuardStats) -> PathOutput:

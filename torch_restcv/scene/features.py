@@ -111,6 +111,7 @@ class SceneFeatures:
         has_textures: some BSDF parameter is a texture (bitmap, checkerboard).
         texture_types: sorted texture types in use (``torch-restcv info`` lists them).
         has_environment: an environment emitter.
+        num_delta_lights: point / spot / directional emitters (0: their NEE stage is skipped).
         animated_meshes, animated_camera: the sequence moves shapes / the camera.
         max_depth: the effective Mitsuba max_depth (-1: unbounded), None if not known.
         aovs: the AOVs requested.
@@ -130,6 +131,7 @@ class SceneFeatures:
     animated_camera: bool = False
     max_depth: int | None = None
     aovs: tuple[str, ...] = ALL_AOVS
+    num_delta_lights: int = 0
 
     @property
     def single_emitter(self) -> bool:
@@ -175,7 +177,8 @@ class SceneFeatures:
             has_environment=scene.env_radiance is not None or getattr(scene, "envmap", None) is not None,
             animated_meshes=bool(animation is not None and getattr(animation, "objects", None)),
             animated_camera=bool(animation is not None and getattr(animation, "camera", None) is not None),
-            max_depth=None if md is None else int(md), aovs=tuple(aovs))
+            max_depth=None if md is None else int(md), aovs=tuple(aovs),
+            num_delta_lights=len(scene.delta_lights) if getattr(scene, "delta_lights", None) is not None else 0)
 
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}

@@ -22,8 +22,10 @@ bsdfs                 any Mitsuba BSDF dict; refs are resolved, ``spectrum`` val
                       ``checkerboard`` passes through; ``torch_restcv.materials`` validates them.
 emitters              ``area`` (in a shape, or at the top level and attached by ``ref``) -> per-triangle
                       ``emission``; ``constant`` -> ``env_radiance``; ``envmap`` (``filename`` or an (H, W, 3)
-                      ``data`` array, ``scale``, ``to_world``; one per scene, as in Mitsuba) -> ``Scene.envmap``. Delta lights are
-                      not supported yet (SceneError naming the element).
+                      ``data`` array, ``scale``, ``to_world``; one per scene, as in Mitsuba) -> ``Scene.envmap``;
+                      ``point`` (``intensity``, ``position`` | ``to_world``), ``spot`` (``intensity``,
+                      ``cutoff_angle``, ``beam_width``, ``to_world``), ``directional`` (``irradiance``,
+                      ``direction`` | ``to_world``) -> ``Scene.delta_lights``.
 sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
                       ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp;
                       film and sampler nested or referenced by id.
@@ -43,6 +45,7 @@ in front of it, as Mitsuba 2 did).
 from __future__ import annotations
 
 import copy
+import math
 import sys
 import warnings
 from pathlib import Path
@@ -58,6 +61,7 @@ from .scene import Camera, Scene
 from .serialized import read_serialized
 from .spectra import spectrum_value_to_rgb
 from .textures import resolve_bitmap
+from ..sampling.delta_lights import DIRECTIONAL, POINT, SPOT, DeltaLights, spot_angles
 from ..sampling.environment import EnvironmentMap, load_envmap, make_envmap
 
 __all__ = ["load_scene", "build_scene", "MESH_EXTENSIONS"]
@@ -564,6 +568,51 @@ class _Builder:
         rad, _ = self.deref(obj.get("radiance", 1.0), where)
         return _color(rad, where, "radiance", emitter=True)
 
+    def delta_light(self, key: str, obj: dict) -> dict:
+        """A ``point`` / ``spot`` / ``directional`` emitter as a dict for :meth:`DeltaLights.from_list`."""
+        where = self.where(obj, key)
+        t = obj["type"]
+        allowed = {"point": {"intensity", "position", "to_world"},
+                   "spot": {"intensity", "cutoff_angle", "beam_width", "to_world"},
+                   "directional": {"irradiance", "direction", "to_world"}}[t] | {"type", "id"}
+        extra = set(obj) - allowed
+        if extra:
+            raise SceneError(f"{where}: unknown or unsupported parameter(s) {sorted(extra)} for a {t} emitter")
+        if "to_world" in obj and ("position" in obj or "direction" in obj):
+            raise SceneError(f"{where}: give either 'to_world' or '{'position' if t == 'point' else 'direction'}', not both")
+        m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
+
+        def vec(name: str) -> np.ndarray:
+            v, _ = self.deref(obj[name], where)
+            try:
+                a = np.array(v, dtype=np.float64).reshape(3)
+            except (TypeError, ValueError):
+                raise SceneError(f"{where}: '{name}' must be 3 numbers, got {v!r}") from None
+            if not np.isfinite(a).all():
+                raise SceneError(f"{where}: '{name}' must be finite, got {a.tolist()}")
+            return a
+
+        pos = vec("position") if "position" in obj else m[:3, 3]
+        axis = vec("direction") if "direction" in obj else m[:3, :3] @ np.array([0.0, 0.0, 1.0])
+        n = np.linalg.norm(axis)
+        if not n > 0:
+            raise SceneError(f"{where}: the light's direction must be non-zero")
+        what = "irradiance" if t == "directional" else "intensity"
+        value, _ = self.deref(obj.get(what, 1.0), where)
+        cutoff = beam = math.pi
+        if t == "spot":
+            c, _ = self.deref(obj.get("cutoff_angle", 20.0), where)
+            b, _ = self.deref(obj.get("beam_width", None), where) if "beam_width" in obj else (None, None)
+            try:
+                cutoff, beam = spot_angles(float(c), None if b is None else float(b))
+            except (TypeError, ValueError):
+                raise SceneError(f"{where}: cutoff_angle / beam_width must be numbers in degrees") from None
+            if not (0 < cutoff <= math.pi and 0 <= beam):
+                raise SceneError(f"{where}: cutoff_angle must be in (0, 180] degrees, got {c!r}")
+        kind = {"point": POINT, "spot": SPOT, "directional": DIRECTIONAL}[t]
+        return {"kind": kind, "position": pos.tolist(), "axis": (axis / n).tolist(),
+                "value": _color(value, where, what, emitter=True).tolist(), "cutoff": cutoff, "beam": beam}
+
     # -- whole scene ---------------------------------------------------------------------------------
     def build(self, device) -> Scene:
         d = self.d
@@ -581,7 +630,7 @@ class _Builder:
         referenced: set[str] = set()
         for _, v in entries:
             _referenced_ids(v, referenced)
-        shapes, camera, spp, max_depth, env, envmap = [], None, None, None, None, None
+        shapes, camera, spp, max_depth, env, envmap, deltas = [], None, None, None, None, None, []
         n_sensors = n_integrators = 0
         for k, v in entries:
             t = v["type"]
@@ -609,6 +658,8 @@ class _Builder:
                     max_depth = self.max_depth(k, v)
                 else:
                     self.warn_once(f"{loc}: only the first integrator is used", loc)
+            elif t in ("point", "spot", "directional"):
+                deltas.append(self.delta_light(k, v))
             elif t in EMITTER_TYPES:
                 if t == "area" and used:
                     continue  # declared here, attached to shapes through <ref>
@@ -667,7 +718,8 @@ class _Builder:
             material_id=t(np.concatenate(mids), torch.int64), emission=t(np.concatenate(emis)),
             shape_id=t(np.concatenate(sids), torch.int64), materials=self.materials, camera=camera,
             material_names=self.material_names, shape_names=names,
-            env_radiance=None if env is None else t(env), envmap=envmap, max_depth=max_depth, spp=spp, source=self.source)
+            env_radiance=None if env is None else t(env), envmap=envmap,
+            delta_lights=DeltaLights.from_list(deltas) if deltas else None, max_depth=max_depth, spp=spp, source=self.source)
 
 
 def _inline_mesh(obj: dict, key: str, where: str) -> M.MeshData:

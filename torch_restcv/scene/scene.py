@@ -66,6 +66,7 @@ class Scene:
         camera: the scene's sensor.
         env_radiance: (3,) float32 radiance of a ``constant`` environment emitter, or None.
         envmap: the ``envmap`` emitter (:class:`~torch_restcv.sampling.environment.EnvironmentMap`), or None.
+        delta_lights: ``point`` / ``spot`` / ``directional`` emitters (:class:`~torch_restcv.sampling.delta_lights.DeltaLights`), or None.
         max_depth: the integrator's ``max_depth`` from the file (Mitsuba meaning), or None.
         spp: the sampler's ``sample_count`` from the file, or None.
         source: where the scene came from (a path or ``"<dict>"``), used in error messages.
@@ -83,6 +84,7 @@ class Scene:
     shape_names: list[str] = field(default_factory=list)
     env_radiance: torch.Tensor | None = None
     envmap: Any = None      # sampling.environment.EnvironmentMap
+    delta_lights: Any = None    # sampling.delta_lights.DeltaLights (point / spot / directional)
     max_depth: int | None = None
     spp: int | None = None
     source: str = "<dict>"

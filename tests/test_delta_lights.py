@@ -1,0 +1,88 @@
+"""Delta lights (torch_restcv/sampling/delta_lights.py): ``point``, ``spot`` and ``directional`` against
+Mitsuba 3's ``sample_direction`` for random points, and ``pt`` against a converged Mitsuba render."""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torch_restcv as trc
+from torch_restcv.errors import ConfigError, SceneError
+from torch_restcv.scene import load_scene
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_environment import BOX, _block_z_test, _mitsuba_passes, _xml  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def mi():
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    return mi
+
+
+LIGHTS = {
+    "point": '<emitter type="point"><point name="position" x="0.6" y="1.4" z="0.3"/>'
+             '<rgb name="intensity" value="3, 2, 1"/></emitter>',
+    "point_to_world": '<emitter type="point"><transform name="to_world"><translate x="-0.5" y="1.1" z="0.8"/></transform>'
+                      '<rgb name="intensity" value="2"/></emitter>',
+    "spot": '<emitter type="spot"><transform name="to_world"><lookat origin="-0.8, 1.6, 0.4" target="0, 0, 0" up="0, 1, 0"/>'
+            '</transform><rgb name="intensity" value="9, 8, 6"/><float name="cutoff_angle" value="25"/>'
+            '<float name="beam_width" value="12"/></emitter>',
+    "spot_default_beam": '<emitter type="spot"><transform name="to_world"><lookat origin="0.9, 1.3, -0.5" target="0, 0.3, 0" '
+                         'up="0, 1, 0"/></transform><rgb name="intensity" value="6"/></emitter>',
+    "directional": '<emitter type="directional"><vector name="direction" x="0.4" y="-1" z="-0.3"/>'
+                   '<rgb name="irradiance" value="1.5, 1.4, 1.2"/></emitter>',
+}
+
+
+@pytest.mark.parametrize("name", list(LIGHTS))
+def test_connection_matches_mitsuba(mi, tmp_path, name):
+    """Direction and Li (= Mitsuba's sample_direction weight: value / pdf, pdf 1 for a delta light)."""
+    path = _xml(tmp_path, LIGHTS[name])
+    ours = load_scene(path).delta_lights
+    em = [e for e in mi.load_file(str(path)).emitters()][0]
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-1.0, 1.0, (300, 3)) * [1.5, 0.5, 1.5]
+    ds = ours.sample(torch.tensor(p, dtype=torch.float32), torch.zeros(300))
+    for i in range(300):
+        it = mi.Interaction3f()
+        it.p = mi.Point3f(p[i])
+        d_ref, w_ref = em.sample_direction(it, mi.Point2f(0.5, 0.5))
+        assert np.allclose(ds.wi[i].numpy(), np.array(d_ref.d), atol=1e-4)
+        assert np.allclose(ds.Li[i].numpy(), np.array(w_ref), rtol=2e-3, atol=1e-5), (i, ds.Li[i], w_ref)
+    if name.startswith("spot"):   # the cone's edge is inside the test volume: some points are dark
+        lit = (ds.Li.amax(1) > 0).float().mean()
+        assert 0.05 < float(lit) < 0.95
+
+
+@pytest.mark.slow
+def test_pt_delta_lights_match_mitsuba(mi, tmp_path):
+    path = _xml(tmp_path, LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"], obj=BOX)
+    ref, ref_var = _mitsuba_passes(mi, path, passes=16, spp=64)
+    scene = load_scene(path)
+    assert scene.features().has_environment is False and len(scene.delta_lights) == 3
+    cfg = trc.RenderConfig(method="pt", width=16, height=16, max_depth=3, jitter=True, seed=5, aovs=[])
+    ours = trc.render_reference(scene, cfg, spp=512, passes=32)
+    _block_z_test(ours, ref, ref_var, "delta lights pt vs Mitsuba")
+
+
+def test_reuse_methods_refuse_delta_lights(tmp_path):
+    scene = load_scene(_xml(tmp_path, LIGHTS["point"]))
+    with pytest.raises(ConfigError, match="only"):
+        trc.Renderer(scene, trc.RenderConfig(method="restir_di", width=16, height=16, aovs=[]))
+
+
+@pytest.mark.parametrize("bad, msg", [
+    ('<emitter type="spot"><float name="cutoff_angle" value="-3"/></emitter>', "cutoff_angle"),
+    ('<emitter type="point"><rgb name="intensity" value="-1"/></emitter>', "intensity"),
+    ('<emitter type="directional"><vector name="direction" x="0" y="0" z="0"/></emitter>', "non-zero"),
+    ('<emitter type="point"><float name="radius" value="1"/></emitter>', "radius"),
+])
+def test_bad_delta_lights(tmp_path, bad, msg):
+    with pytest.raises(SceneError, match=msg):
+        load_scene(_xml(tmp_path, bad))

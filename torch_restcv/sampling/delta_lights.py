@@ -1,0 +1,105 @@
+"""Delta lights: Mitsuba 3's ``point``, ``spot`` and ``directional`` emitters.
+
+They are reached only by emitter sampling (a BSDF sample hits them with probability 0, so there is
+no MIS): NEE picks one of the L lights uniformly and adds f(wi) Li |cos| / (1 / L) where
+
+* point (intensity I at x_l): Li = I / |x_l - p|^2, wi towards x_l;
+* spot (point light along the local +z axis of ``to_world``): Li = I s(theta) / |x_l - p|^2 with
+  Mitsuba's falloff s = 1 for theta <= beam_width, (cutoff - theta) / (cutoff - beam_width) up to
+  cutoff_angle, 0 beyond;
+* directional (irradiance E propagating along ``direction``, the local +z of ``to_world``):
+  Li = E, wi = -direction, the shadow ray ends outside the scene.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ..vecmath import dot, unit
+
+__all__ = ["DeltaLights", "DeltaSample", "POINT", "SPOT", "DIRECTIONAL"]
+
+POINT, SPOT, DIRECTIONAL = 0, 1, 2
+
+
+@dataclass
+class DeltaSample:
+    """One delta light connected to each of N points: ``wi`` (N, 3) unit towards it, ``q`` (N, 3) the far
+    end of the shadow segment, ``Li`` (N, 3) incident radiance-equivalent (see module docstring),
+    ``pdf_select`` (N,) selection probability 1 / L."""
+
+    wi: torch.Tensor
+    q: torch.Tensor
+    Li: torch.Tensor
+    pdf_select: torch.Tensor
+
+
+class DeltaLights:
+    """L delta lights as struct-of-tensors (built by the loader on the host; :meth:`to` moves them).
+
+    Args:
+        kind: (L,) int64 POINT / SPOT / DIRECTIONAL.
+        position: (L, 3) light position (directional: unused).
+        axis: (L, 3) unit spot axis / direction of propagation of a directional light.
+        value: (L, 3) intensity (point, spot) or irradiance (directional).
+        cutoff, beam: (L,) spot cutoff angle and beam width in radians (others: pi).
+    """
+
+    def __init__(self, kind, position, axis, value, cutoff, beam):
+        self.kind, self.position, self.axis, self.value = kind, position, axis, value
+        self.cutoff, self.beam = cutoff, beam
+        self.center = torch.zeros(3, device=position.device)
+        self.radius = 1.0
+
+    def __len__(self) -> int:
+        return int(self.kind.shape[0])
+
+    def to(self, device, vertices: torch.Tensor | None = None) -> "DeltaLights":
+        """A copy on ``device``; ``vertices`` give the scene's bounding sphere (directional shadow rays)."""
+        f = lambda x: x.to(device)  # noqa: E731
+        out = DeltaLights(f(self.kind), f(self.position).float(), f(self.axis).float(), f(self.value).float(),
+                          f(self.cutoff).float(), f(self.beam).float())
+        if vertices is not None and vertices.numel():
+            v = vertices.reshape(-1, 3).to(device, torch.float32)
+            lo, hi = v.amin(0), v.amax(0)
+            out.center, out.radius = 0.5 * (lo + hi), max(float(0.5 * (hi - lo).norm()), 1e-4)
+        return out
+
+    def sample(self, p: torch.Tensor, u: torch.Tensor) -> DeltaSample:
+        """Pick a light uniformly by ``u`` (N,) and connect it to the points ``p`` (N, 3)."""
+        L = len(self)
+        k = (u * L).to(torch.int64).clamp_(0, L - 1)
+        kind = self.kind.index_select(0, k)
+        pos, axis = self.position.index_select(0, k), self.axis.index_select(0, k)
+        value = self.value.index_select(0, k)
+        directional = (kind == DIRECTIONAL).unsqueeze(-1)
+        to_light = pos - p
+        dist2 = dot(to_light, to_light).clamp_min(1e-30)
+        wi = torch.where(directional, -axis, unit(to_light))
+        far = p - axis * (2.0 * (self.radius + (p - self.center).norm(dim=-1, keepdim=True)))
+        q = torch.where(directional, far, pos)
+        # Spot falloff from the angle between the axis and the direction from the light to p
+        cos_t = dot(-wi, axis).clamp(-1.0, 1.0)
+        theta = torch.acos(cos_t)
+        cutoff, beam = self.cutoff.index_select(0, k), self.beam.index_select(0, k)
+        ramp = (cutoff - theta) / (cutoff - beam).clamp_min(1e-12)
+        s = torch.where(cos_t >= torch.cos(beam), torch.ones_like(cos_t), ramp)
+        s = torch.where(cos_t > torch.cos(cutoff), s, torch.zeros_like(s))
+        s = torch.where(kind == SPOT, s, torch.ones_like(s))
+        Li = torch.where(directional, value, value * (s / dist2).unsqueeze(-1))
+        return DeltaSample(wi=wi, q=q, Li=Li, pdf_select=torch.full_like(cos_t, 1.0 / L))
+
+    @staticmethod
+    def from_list(lights: list[dict]) -> "DeltaLights":
+        """From the loader's dicts: ``{"kind", "position", "axis", "value", "cutoff", "beam"}`` (radians)."""
+        t = lambda key, dt=torch.float64: torch.tensor([l[key] for l in lights], dtype=dt)  # noqa: E731
+        return DeltaLights(t("kind", torch.int64), t("position"), t("axis"), t("value"), t("cutoff"), t("beam"))
+
+
+def spot_angles(cutoff_deg: float, beam_deg: float | None) -> tuple[float, float]:
+    """(cutoff, beam) in radians with Mitsuba's default beam width 3/4 of the cutoff angle."""
+    cutoff = math.radians(cutoff_deg)
+    beam = cutoff * 0.75 if beam_deg is None else math.radians(beam_deg)
+    return cutoff, min(beam, cutoff)
