@@ -86,3 +86,21 @@ def test_reuse_methods_refuse_delta_lights(tmp_path):
 def test_bad_delta_lights(tmp_path, bad, msg):
     with pytest.raises(SceneError, match=msg):
         load_scene(_xml(tmp_path, bad))
+
+
+def test_differentiable_record_equals_pt_with_envmap_and_delta_lights(tmp_path):
+    """diff.trace_paths records the environment (NEE and misses, MIS-weighted) and delta-light events
+    exactly as pt sums them (same seed, same frame)."""
+    from test_environment import ENVMAP, sky, write_sky
+
+    from torch_restcv.diff import trace_paths
+
+    write_sky(tmp_path / "sky.exr", sky())
+    area = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
+            'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
+    scene = load_scene(_xml(tmp_path, ENVMAP.format(scale=0.5, angle=20) + LIGHTS["point"] + LIGHTS["spot"] + area))
+    cfg = trc.RenderConfig(width=16, height=16, spp=4, max_depth=4, seed=3)
+    ref = trc.Renderer(scene, cfg).render_frame(1).color
+    img = trace_paths(scene, cfg, frame=1).image()
+    assert ref.abs().max() > 0
+    torch.testing.assert_close(img, ref, rtol=1e-4, atol=1e-5)
