@@ -2,7 +2,6 @@
 Mitsuba 3's ``sample_direction`` for random points, and ``pt`` against a converged Mitsuba render."""
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 

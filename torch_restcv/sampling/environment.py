@@ -108,7 +108,8 @@ def make_envmap(data, scale: float = 1.0, to_world=None, where: str = "envmap",
     lin = m[:3, :3]
     s = np.cbrt(abs(np.linalg.det(lin)))
     if not (s > 0 and np.allclose(lin.T @ lin, (s * s) * np.eye(3), rtol=1e-4, atol=1e-6 * s * s)):
-        raise SceneError(f"{where}: envmap 'to_world' must be a rotation (times a uniform scale), got {m[:3, :3].tolist()}")
+        raise SceneError(f"{where}: envmap 'to_world' must be a rotation (times a uniform scale), "
+                         f"got {m[:3, :3].tolist()}")
     return EnvironmentMap(data=torch.from_numpy(np.ascontiguousarray(arr)), scale=scale,
                           to_world=torch.from_numpy(m.copy()), filename=filename)
 
