@@ -283,11 +283,49 @@ def test_restir_pt_envmap_unbiased(tmp_path):
     rb = ref.color.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
     rv = ref.variance.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
     diff, var = x.mean(0) - rb, x.var(0) / n + rv
-    # blocks that see only the sky: both exact (zero variance), equal up to float rounding
-    assert bool((diff.abs() <= 1e-4 * rb.abs() + 1e-6)[var == 0].all())
-    zb = diff[var > 0] / torch.sqrt(var[var > 0])
+    # blocks that see only the sky are exact in both (their spread is float rounding): compared as such
+    exact = var <= (1e-5 * rb.abs() + 1e-7) ** 2
+    assert bool((diff.abs() <= 1e-4 * rb.abs() + 1e-6)[exact].all())
+    zb = diff[~exact] / torch.sqrt(var[~exact])
     tot = x.sum(1)
     z_all = float((tot.mean() - rb.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
     print(f"\n[restir_pt envmap] z_all {z_all:+.2f}, worst block |z| {float(zb.abs().max()):.2f}")
     assert float(frames.mean()) > 0.01
+    assert abs(z_all) < 4.0 and float(zb.abs().max()) < 4.5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method, depth", [("restir_di", 2), ("restcv_di", 2), ("restir_pt", 3)])
+def test_reuse_methods_envmap_unbiased(tmp_path, method, depth):
+    """Sequences with temporal + spatial reuse under an envmap and an area light: the mean of independent
+    last frames matches pt (4 x 4 block sums, standard errors from the sequences' spread). A dim sun: the
+    reuse methods reach the sky by BSDF sampling only, and a bright sun makes those estimates so
+    heavy-tailed that 24 frames underestimate their spread."""
+    write_sky(tmp_path / "sky.exr", sky(sun_power=3.0, sun_size=0.15))
+    area = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
+            'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
+    scene = load_scene(_xml(tmp_path, ENVMAP.format(scale=0.5, angle=35) + area))
+    W, nseq, frames = 16, 24, 3
+    ref = trc.render_reference(scene, trc.RenderConfig(method="pt", width=W, height=W, max_depth=depth, seed=9,
+                                                       aovs=[]), spp=1024, passes=32)
+    out = []
+    for s in range(nseq):
+        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=W, height=W, max_depth=depth, seed=100 + s,
+                                                 aovs=[], threads=1))
+        for _ in range(frames):
+            fr = r.render_frame()
+        out.append(fr.color.double())
+    x = torch.stack(out)
+    b = 4
+    bl = x.view(nseq, W // b, b, W // b, b, 3).sum((2, 4)).reshape(nseq, -1)
+    rb = ref.color.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
+    rv = ref.variance.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
+    diff, var = bl.mean(0) - rb, bl.var(0) / nseq + rv
+    # blocks that see only the sky are exact in both (their spread is float rounding): compared as such
+    exact = var <= (1e-5 * rb.abs() + 1e-7) ** 2
+    assert bool((diff.abs() <= 1e-4 * rb.abs() + 1e-6)[exact].all())
+    zb = diff[~exact] / torch.sqrt(var[~exact])
+    tot = bl.sum(1)
+    z_all = float((tot.mean() - rb.sum()) / torch.sqrt(tot.var() / nseq + rv.sum()))
+    print(f"\n[{method} envmap] z_all {z_all:+.2f}, worst block |z| {float(zb.abs().max()):.2f}")
     assert abs(z_all) < 4.0 and float(zb.abs().max()) < 4.5

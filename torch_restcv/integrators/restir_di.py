@@ -280,8 +280,8 @@ class ReSTIRDI:
                 weight = bs.weight[idx].to(torch.float32)
                 delta = bs.delta[idx]
                 direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
-                if ctx.env_radiance is not None:
-                    direct = direct + torch.where((~h.valid)[:, None], weight * ctx.env_radiance, torch.zeros_like(Le))
+                if ctx.environment is not None:
+                    direct = direct + torch.where((~h.valid)[:, None], weight * ctx.environment.eval(dw), torch.zeros_like(Le))
                 L_direct[idx] = finite_or_zero(direct, guards, "di.bsdf_direct")
                 cand = emits & ~delta
                 yb["tri"][idx] = torch.where(cand, h.prim, torch.full_like(h.prim, -1))
