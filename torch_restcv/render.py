@@ -8,6 +8,7 @@ registered :class:`~torch_restcv.integrators.Integrator`), then the AOVs.
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,8 +25,10 @@ from .materials import MaterialTable
 from .numerics import GuardStats, storage_dtype
 from .sampling import EmitterSampler, Sampler, coordinate_system, to_local
 from .sampling.rng import Stream
+from .sampling.environment import Environment
 from .scene.camera import generate_rays, project_to_film
 from .scene.scene import Camera, Scene
+from .syncs import SyncCounter
 
 __all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
 
@@ -100,7 +103,12 @@ class Renderer:
         intersector = EmbreeIntersector(geometry.vertices, threads=cfg.threads)
         env = None if scene.env_radiance is None else scene.env_radiance.to(self.device, torch.float32)
         self.ctx = RenderContext(geometry=geometry, materials=materials, emitters=emitters,
-                                 intersector=intersector, env_radiance=env, device=self.device)
+                                 intersector=intersector, env_radiance=env, device=self.device,
+                                 environment=Environment.of_scene(scene, self.device, geometry.vertices),
+                                 delta_lights=None if scene.delta_lights is None else
+                                 scene.delta_lights.to(self.device, geometry.vertices))
+        if scene.delta_lights is not None and cfg.method != "pt":
+            raise ConfigError(f"method {cfg.method!r}: point / spot / directional lights are rendered by 'pt' only")
         self.build_seconds = time.perf_counter() - t0
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # The method's integrator, and the state it hands from frame to frame (reservoirs, V-buffers).
@@ -177,7 +185,11 @@ class Renderer:
         if frame is not None:
             self.frame_index = int(frame)
         anim_s = self._animate(self.frame_index) if self.animation is not None else None
-        out = self._render(self.frame_index, self.cfg.spp)
+        counter, batches0 = (SyncCounter(), self.ctx.intersector.stats["batches"]) if self.cfg.count_syncs else (None, 0)
+        with counter if counter is not None else contextlib.nullcontext():
+            out = self._render(self.frame_index, self.cfg.spp)
+        if counter is not None:
+            out.stats["syncs"] = {**counter.as_dict(), "embree_batches": self.ctx.intersector.stats["batches"] - batches0}
         # Negative radiance of the CV estimators: clamp (default) or keep, once per finished frame.
         out.color, raw, out.stats["negative"] = resolve_negative(out.color, self.cfg.negative)
         if "color_raw" in self.cfg.aovs:

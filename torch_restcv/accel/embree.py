@@ -65,8 +65,8 @@ class EmbreeIntersector:
         vertices: (T, 3, 3) triangle corners (any device / float dtype).
         threads: worker threads for a batch (0: all cores).
 
-    ``stats`` accumulates ``rays`` and ``seconds`` spent inside Embree (including the host copies),
-    which ``frame.stats`` reports.
+    ``stats`` accumulates ``rays``, ``batches`` (calls that reached Embree) and ``seconds`` spent
+    inside Embree (including the host copies), which ``frame.stats`` reports.
     """
 
     def __init__(self, vertices: torch.Tensor, threads: int = 0):
@@ -76,7 +76,7 @@ class EmbreeIntersector:
         self._mesh_construction = mesh_construction
         self.threads = threads if threads > 0 else (os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(max_workers=self.threads) if self.threads > 1 else None
-        self.stats = {"rays": 0, "seconds": 0.0}
+        self.stats = {"rays": 0, "seconds": 0.0, "batches": 0}
         self._scene = None
         self.build(vertices)
 
@@ -141,7 +141,8 @@ class EmbreeIntersector:
         valid = prim >= 0
         t = np.where(valid, cat("tfar"), np.float32(np.inf))
         uv = np.stack([cat("u"), cat("v")], axis=-1)
-        self.stats["rays"] += n
+        self.stats["rays"] += n if tmax is None else int(np.count_nonzero(tm >= 0))   # tmax < 0: not traced
+        self.stats["batches"] += 1
         out = Hit(t=self._device(t, dev), prim=self._device(np.where(valid, prim, -1), dev),
                   bary=self._device(uv, dev), valid=self._device(valid, dev))
         self.stats["seconds"] += time.perf_counter() - t0
@@ -153,22 +154,33 @@ class EmbreeIntersector:
         if n == 0 or self.num_triangles == 0:
             return torch.zeros(n, dtype=torch.bool, device=dev)
         t0 = time.perf_counter()
-        parts = self._run(self._host(o, 3), self._host(d, 3), self._host(tmax, None), occluded=True)
+        tm = self._host(tmax, None)
+        parts = self._run(self._host(o, 3), self._host(d, 3), tm, occluded=True)
         occ = (parts[0] if len(parts) == 1 else np.concatenate(parts)) >= 0  # embreex: 0 occluded, -1 free
-        self.stats["rays"] += n
+        self.stats["rays"] += int(np.count_nonzero(tm >= 0))   # masked-off rays (tmax < 0) are not traced
+        self.stats["batches"] += 1
         out = self._device(occ, dev)
         self.stats["seconds"] += time.perf_counter() - t0
         return out
 
-    def visible(self, p0: torch.Tensor, n0: torch.Tensor, p1: torch.Tensor, n1: torch.Tensor) -> torch.Tensor:
-        """(N,) bool: the segment between surface points p0 and p1 (geometric normals n0, n1) is free."""
+    def visible(self, p0: torch.Tensor, n0: torch.Tensor, p1: torch.Tensor, n1: torch.Tensor,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(N,) bool: the segment between surface points p0 and p1 (geometric normals n0, n1) is free.
+
+        ``mask`` (N,) bool: only these lanes are tested, the others answer False. The batch keeps
+        its shape (no compaction, no host sync): masked-off rays get ``tmax = -1``, which Embree
+        rejects before any traversal.
+        """
         d = p1 - p0
         o0 = offset_ray_origin(p0, n0, d)
         o1 = offset_ray_origin(p1, n1, -d)
         seg = o1 - o0
         dist = length(seg)
         dirs = seg / dist.clamp_min(torch.finfo(dist.dtype).tiny).unsqueeze(-1)
-        return ~self.occluded(o0, dirs, dist * (1.0 - SHADOW_EPS))
+        tmax = dist * (1.0 - SHADOW_EPS)
+        if mask is None:
+            return ~self.occluded(o0, dirs, tmax)
+        return ~self.occluded(o0, dirs, torch.where(mask, tmax, torch.full_like(tmax, -1.0))) & mask
 
     def close(self) -> None:
         if self._pool is not None:

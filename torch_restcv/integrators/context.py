@@ -10,6 +10,7 @@ import torch
 from ..accel import EmbreeIntersector
 from ..materials import MaterialTable
 from ..sampling import EmitterSampler
+from ..sampling.environment import Environment
 from ..scene.features import Pipeline
 from .surface import SceneGeometry
 
@@ -34,6 +35,12 @@ class RenderContext:
     timings: dict[str, float] = field(default_factory=dict)
     features: Any = None                                            # scene.features.SceneFeatures
     pipeline: Pipeline = field(default_factory=Pipeline.generic)    # stages that run (all: generic)
+    environment: Any = None     # sampling.environment.Environment (None: no environment; built from env_radiance)
+    delta_lights: Any = None    # sampling.delta_lights.DeltaLights on the device, or None
+
+    def __post_init__(self):
+        if self.environment is None and self.env_radiance is not None:
+            self.environment = Environment.constant(self.env_radiance, self.device)
 
     def timed(self, stage: str, t0: float) -> None:
         """Add the seconds since ``t0`` (``time.perf_counter``) to stage ``stage``."""
@@ -43,4 +50,5 @@ class RenderContext:
         """A context holding this one's current geometry, materials, emitters and BVH (the previous
         frame's scene, kept when animated shapes move)."""
         return RenderContext(geometry=self.geometry, materials=self.materials, emitters=self.emitters,
-                             intersector=self.intersector, env_radiance=self.env_radiance, device=self.device)
+                             intersector=self.intersector, env_radiance=self.env_radiance, device=self.device,
+                             environment=self.environment, delta_lights=self.delta_lights)

@@ -208,8 +208,8 @@ class ReSTIRDI(Integrator):
         pix = torch.arange(n, device=d.device, dtype=torch.int64)
         key0 = sampler.key(pix, 0)
         color = surf.emission.clone()
-        if ctx.env_radiance is not None:
-            color = torch.where(hit.valid[:, None], color, ctx.env_radiance.to(color.dtype).expand_as(color))
+        if ctx.environment is not None:
+            color = torch.where(hit.valid[:, None], color, ctx.environment.eval(d.to(torch.float32)).to(color.dtype))
         ctx.timed("di.surface", t0)
         info: dict = {}
         if self.max_depth in (0, 1):
@@ -338,7 +338,7 @@ class ReSTIRDI(Integrator):
 
     def _bsdf_candidate(self, surf: DISurface, key0, L_direct: torch.Tensor, guards: GuardStats) -> dict:
         """Trace one BSDF sample per pixel: the light point it hits (``tri`` -1 if none) as payload
-        (N rows); light reached through a delta lobe, or the constant environment, is added to
+        (N rows); light reached through a delta lobe, or the environment, is added to
         ``L_direct`` (N, 3) in place, exactly as ``pt`` adds it."""
         ctx = self.ctx
         n, dev = len(surf), key0.device
@@ -359,8 +359,8 @@ class ReSTIRDI(Integrator):
         weight = bs.weight[idx].to(torch.float32)
         delta = bs.delta[idx]
         direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
-        if ctx.env_radiance is not None:
-            direct = direct + torch.where((~h.valid)[:, None], weight * ctx.env_radiance, torch.zeros_like(Le))
+        if ctx.environment is not None:   # escaped: the environment by BSDF sampling alone (not resampled)
+            direct = direct + torch.where((~h.valid)[:, None], weight * ctx.environment.eval(dw), torch.zeros_like(Le))
         L_direct[idx] = finite_or_zero(direct, guards, "di.bsdf_direct")
         cand = emits & ~delta
         yb["tri"][idx] = torch.where(cand, h.prim, torch.full_like(h.prim, -1))

@@ -44,6 +44,8 @@ from typing import Any
 
 import torch
 
+from ..sampling.environment import Environment
+
 __all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context"]
 
 GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric", "pplastic"})
@@ -110,6 +112,7 @@ class SceneFeatures:
         has_textures: some BSDF parameter is a texture (bitmap, checkerboard).
         texture_types: sorted texture types in use (``torch-restcv info`` lists them).
         has_environment: an environment emitter.
+        num_delta_lights: point / spot / directional emitters (0: their NEE stage is skipped).
         animated_meshes, animated_camera: the sequence moves shapes / the camera.
         max_depth: the effective Mitsuba max_depth (-1: unbounded), None if not known.
         aovs: the AOVs requested.
@@ -129,6 +132,7 @@ class SceneFeatures:
     animated_camera: bool = False
     max_depth: int | None = None
     aovs: tuple[str, ...] = ALL_AOVS
+    num_delta_lights: int = 0
 
     @property
     def single_emitter(self) -> bool:
@@ -171,10 +175,11 @@ class SceneFeatures:
             uniform_emitter_power=uniform, material_types=tuple(types),
             has_glossy=bool(GLOSSY_TYPES & set(types)), has_delta=bool(DELTA_TYPES & set(types)),
             has_textures=bool(tex_types), texture_types=tuple(sorted(tex_types)),
-            has_environment=scene.env_radiance is not None,
+            has_environment=scene.env_radiance is not None or getattr(scene, "envmap", None) is not None,
             animated_meshes=bool(animation is not None and getattr(animation, "objects", None)),
             animated_camera=bool(animation is not None and getattr(animation, "camera", None) is not None),
-            max_depth=None if md is None else int(md), aovs=tuple(aovs))
+            max_depth=None if md is None else int(md), aovs=tuple(aovs),
+            num_delta_lights=len(scene.delta_lights) if getattr(scene, "delta_lights", None) is not None else 0)
 
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -254,5 +259,6 @@ def specialize_context(ctx, features: SceneFeatures, pipeline: Pipeline) -> None
     ctx.materials.specialize(dispatch=pipeline.bsdf_dispatch, delta=pipeline.delta, textures=pipeline.textures,
                              ids_valid=ids_valid)
     ctx.emitters.use_cdf = pipeline.light_cdf or ctx.emitters.num_emitters == 0
-    if pipeline.environment and ctx.env_radiance is None:
+    if pipeline.environment and ctx.env_radiance is None and getattr(ctx, "environment", None) is None:
         ctx.env_radiance = torch.zeros(3, device=ctx.device)
+        ctx.environment = Environment.constant(ctx.env_radiance, ctx.device)
