@@ -142,7 +142,7 @@ def test_failure_cases_give_zero(setup, monkeypatch):
     f, jac, valid = shift(res.sample, prim[(pix + 5) % (W * H)], ctx, RcRule("hybrid", jacobian_reject=0.01))
     assert bool((torch.maximum(jac[valid], 1 / jac[valid]) <= 1.01 + 1e-6).all())
     # Blocked reconnection: every visibility ray occluded -> every reconnecting shift fails.
-    monkeypatch.setattr(ctx.intersector, "visible", lambda p0, n0, p1, n1: torch.zeros(p0.shape[0], dtype=torch.bool))
+    monkeypatch.setattr(ctx.intersector, "visible", lambda p0, n0, p1, n1, mask=None: torch.zeros(p0.shape[0], dtype=torch.bool))
     assert is_failure(*shift(res.sample, prim, ctx, rule), rc)
 
 

@@ -137,12 +137,16 @@ class GuardStats:
 
 def finite_or_zero(x: torch.Tensor, stats: GuardStats | None = None, site: str = "value") -> torch.Tensor:
     """Replace NaN/Inf entries (any channel) of (N, C) or (N,) ``x`` by 0 for the whole row."""
-    bad = ~torch.isfinite(x)
+    # x * 0 is 0 where x is finite and NaN elsewhere; summed per row (each term is 0 or NaN, so no
+    # overflow), a row is good iff its sum is 0. Arithmetic + nan_to_num instead of isfinite / any /
+    # where: those boolean kernels are several times slower on CPU (this guard runs on every bounce).
+    z = x * 0
     if x.dim() > 1:
-        bad = bad.any(dim=-1, keepdim=True)
+        z = sum(z.unbind(-1)).unsqueeze(-1) if x.shape[-1] <= 4 else z.sum(-1, keepdim=True)
+    good = z == 0
     if stats is not None and stats.count:
-        stats.add(site, bad.sum())
-    return torch.where(bad, torch.zeros_like(x), x)
+        stats.add(site, (~good).sum())
+    return torch.nan_to_num(x, 0.0, 0.0, 0.0) * good.to(x.dtype)
 
 
 def saturate_f32(x: torch.Tensor, stats: GuardStats | None = None, site: str = "f32_overflow") -> torch.Tensor:

@@ -20,10 +20,10 @@ value. Mitsuba 3 ``path`` semantics:
 says which events it wants (emitter hits, NEE, misses) and receives them, and carries its own
 per-path state in the engine's :class:`Lanes` (compacted with the engine's). The loop is built so
 that a bounce costs one host sync besides its Embree batches: emission, NEE and misses are fixed
-shape (masked lanes, no compaction), shadow rays are traced for every lane (masked lanes get a
-negative ``tmax``, which Embree skips), a ray that misses stays in its lane until the next
-compaction, and the one ``nonzero`` per bounce compacts the paths that survive BSDF sampling and
-Russian roulette just before the next ray batch.
+shape (masked lanes, no compaction), shadow rays and continuation rays are traced for every lane
+(masked lanes get a negative ``tmax``, which Embree rejects before traversal), and the one
+``nonzero`` per bounce, right after the ray batch, keeps the paths that are still alive and hit
+something, so no shading work is spent on a lane that has ended.
 """
 from __future__ import annotations
 
@@ -97,7 +97,7 @@ def emitter_hit(ctx, si: SurfaceInteraction, wo_world: torch.Tensor, prev_p: tor
     """MIS-weighted emission of ``si`` (N lanes) reached from ``prev_p`` by a BSDF sample of density ``prev_pdf``.
 
     Distances come from the vertex positions (as the shifts recompute them), not from the ray's t.
-    ``valid`` (N,) bool masks lanes whose ray missed (their ``si`` is a placeholder).
+    ``valid`` (N,) bool, optional: the lanes to consider (the others never emit).
     """
     cos_l = dot(si.ng, wo_world)
     dist2 = length_squared(si.p - prev_p)
@@ -105,8 +105,10 @@ def emitter_hit(ctx, si: SurfaceInteraction, wo_world: torch.Tensor, prev_p: tor
     if valid is not None:
         emits = emits & valid
     pdf_l = ctx.emitters.pdf_area(si.prim) * dist2 / cos_l.clamp_min(1e-12)
-    w = torch.where(prev_delta, torch.ones_like(pdf_l), prev_pdf / (prev_pdf + pdf_l).clamp_min(1e-30))  # 0/0 -> 0
-    Le = torch.where(emits.unsqueeze(-1), si.emission, torch.zeros_like(si.emission))
+    # Masks as 0/1 factors (the operands are finite; torch.where is several times slower on CPU).
+    delta = prev_delta.to(pdf_l.dtype)
+    w = delta + (1.0 - delta) * (prev_pdf / (prev_pdf + pdf_l).clamp_min(1e-30))   # 0/0 -> 0
+    Le = si.emission * emits.to(si.emission.dtype).unsqueeze(-1)
     return EmitterHit(emits=emits, Le=Le, pdf_l=pdf_l, w=w, dist2=dist2)
 
 
@@ -236,7 +238,8 @@ class Recorder:
     guard_site = "pt"
 
     def miss(self, lanes: Lanes, miss: torch.Tensor, m: int) -> None:
-        """The ray to x_m left the scene on lanes ``miss`` (N,) bool (the environment is seen)."""
+        """The ray to x_m left the scene on lanes ``miss`` (N,) bool (the environment is seen).
+        Called before the bounce's compaction (the lanes of the previous vertex)."""
 
     def emission(self, lanes: Lanes, si: SurfaceInteraction, m: int, ev: EmitterHit) -> None:
         """Emitter hit at x_m (``ev.emits`` marks the lanes)."""
@@ -247,6 +250,9 @@ class Recorder:
     def scatter(self, lanes: Lanes, v: Vertex, m: int, bs, d_new: torch.Tensor, rr_q: torch.Tensor | None) -> None:
         """BSDF sample ``bs`` at x_m (before the engine updates its fields). ``rr_q``: Russian roulette
         survival probability (N,) where it was applied (None: no roulette at this vertex)."""
+
+    def end_vertex(self, lanes: Lanes, m: int) -> None:
+        """All events of x_m are in (called before the lanes are compacted, and before the loop ends)."""
 
 
 class BounceEngine:
@@ -269,7 +275,7 @@ class BounceEngine:
         ``lanes`` needs ``key`` (N,) int64 RNG stream, ``d`` (N, 3) direction of the ray that made
         ``hit`` and ``prev_p`` (N, 3) its origin vertex; the engine adds ``beta``, ``eta``,
         ``prev_pdf``, ``prev_delta`` (camera: delta) when absent, ``lane`` (row id), and sets
-        ``bary`` (barycentrics of x_m) and ``ng`` (face normal of the spawn vertex) as it goes.
+        ``prim`` / ``bary`` (triangle and barycentrics of x_m) as it goes.
         """
         ctx = self.ctx
         n = len(lanes)
@@ -283,40 +289,48 @@ class BounceEngine:
                 setattr(lanes, name, make())
         env = ctx.env_radiance
         site = rec.guard_site
+        alive = None                                          # lanes whose ray was traced (None: all)
         depth = 0
         while True:
             m = depth + 1                                     # the current vertex is x_m
-            valid = hit.valid
-            # ---- Misses: the lane stays (fixed shape) and is dropped at the next compaction -------
+            # ---- Misses (fixed shape), then the bounce's one compaction: live lanes that hit ------
+            valid = hit.valid if alive is None else hit.valid & alive
             if env is not None:
-                rec.miss(lanes, ~valid, m)
-            # A missed ray reads triangle 0 at barycentrics 0 (finite placeholders, masked below).
-            si = ctx.geometry.interaction(Hit(t=hit.t, prim=hit.prim.clamp_min(0), bary=hit.bary, valid=None))
-            lanes.bary = hit.bary                             # (N, 2) of x_m, for the recorders
+                rec.miss(lanes, ~hit.valid if alive is None else alive & ~hit.valid, m)
+            lanes.prim, lanes.bary = hit.prim, hit.bary       # x_m (bary: for the recorders)
+            idx = torch.nonzero(valid).flatten()
+            if idx.numel() == 0:
+                break
+            if idx.numel() != len(lanes):
+                lanes.compact(idx)
+            si = interaction(ctx, lanes.prim, lanes.bary)
             wo_world = -lanes.d
 
             # ---- Emitter hit, MIS-weighted against emitter sampling ---------------------------------
             if ctx.geometry.has_emitters and m >= rec.emission_from:
                 rec.emission(lanes, si, m, emitter_hit(ctx, si, wo_world, lanes.prev_p, lanes.prev_pdf,
-                                                       lanes.prev_delta, valid))
+                                                       lanes.prev_delta))
             if m >= self.max_depth:
+                rec.end_vertex(lanes, m)
                 break
             v = shade(ctx, si, wo_world)
 
             # ---- Emitter sampling (NEE) ------------------------------------------------------------
             if ctx.emitters.num_emitters > 0 and m + 1 >= rec.nee_from:
-                es = sample_emitter(ctx, v, lanes.key, depth, valid)
+                es = sample_emitter(ctx, v, lanes.key, depth)
                 t0 = time.perf_counter()
                 vis = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
                 ctx.timed(f"{site}.shadow", t0)
                 rec.nee(lanes, v, m, es, vis)
+
+            rec.end_vertex(lanes, m)
 
             # ---- BSDF sampling and Russian roulette ------------------------------------------------
             bs, d_new = sample_bsdf(v, lanes.key, depth)
             beta = finite_or_zero(lanes.beta * bs.weight, guards, f"{site}.bsdf_weight")
             eta = lanes.eta * bs.eta
             depth += 1
-            alive = bs.valid & valid & (max_component(beta) > 0)
+            alive = bs.valid & (max_component(beta) > 0)
             q = None
             if self.rr_depth is not None and depth >= self.rr_depth:
                 q, survive = russian_roulette(beta, eta, lanes.key, depth)
@@ -324,14 +338,11 @@ class BounceEngine:
                 alive = alive & survive
             rec.scatter(lanes, v, m, bs, d_new, q)
             lanes.beta, lanes.eta, lanes.prev_pdf, lanes.prev_delta = beta, eta, bs.pdf, bs.delta
-            lanes.prev_p, lanes.d, lanes.ng = si.p, d_new, si.ng
+            lanes.prev_p, lanes.d = si.p, d_new
 
-            # ---- The bounce's one compaction, then the next ray batch ------------------------------
-            idx = torch.nonzero(alive).flatten()
-            if idx.numel() == 0:
-                break
-            if idx.numel() != len(lanes):
-                lanes.compact(idx)
+            # ---- The next ray batch, fixed shape: terminated paths trace nothing (tmax = -1) --------
+            a = alive.to(beta.dtype)
+            tmax = a * 3.0e38 - (1.0 - a)
             t0 = time.perf_counter()
-            hit = ctx.intersector.intersect(offset_ray_origin(lanes.prev_p, lanes.ng, lanes.d), lanes.d)
+            hit = ctx.intersector.intersect(offset_ray_origin(si.p, si.ng, d_new), d_new, tmax)
             ctx.timed(f"{site}.intersect", t0)

@@ -60,23 +60,39 @@ class PathOutput:
 
 
 class _Radiance(Recorder):
-    """The pt estimator: every event is summed into rows ``lane`` of ``L`` (N, 3)."""
+    """The pt estimator: a vertex's events (environment, emitter hit, NEE), summed per lane, times
+    the path throughput, go to rows ``lane`` of ``L`` (N, 3) in one scatter per vertex."""
 
     def __init__(self, L: torch.Tensor, env: torch.Tensor | None, guards: GuardStats):
         self.L, self.env, self.guards = L, env, guards
+        self.acc = None                                  # (N, 3) this vertex's events, before beta
+
+    def _add(self, c: torch.Tensor) -> None:
+        self.acc = c if self.acc is None else self.acc + c
 
     def miss(self, lanes, miss, m):
         # Environment (no environment sampling yet: BSDF sampling only, w = 1). Masked by
-        # multiplication: hit lanes add exact zeros (beta is finite, guarded).
-        self.L.index_add_(0, lanes.lane, lanes.beta * self.env * miss.to(self.L.dtype).unsqueeze(-1))
+        # multiplication: hit lanes add exact zeros. Called before the lanes are compacted.
+        self._scatter(lanes, lanes.beta * (self.env * miss.to(self.L.dtype).unsqueeze(-1)))
+
+    def _scatter(self, lanes, c: torch.Tensor) -> None:
+        if len(lanes) == self.L.shape[0]:   # nothing compacted yet: row i is lane i
+            self.L.add_(c)
+        else:
+            self.L.index_add_(0, lanes.lane, c)
 
     def emission(self, lanes, si, m, ev):
-        c = finite_or_zero(lanes.beta * ev.Le * ev.w.unsqueeze(-1), self.guards, "pt.emission")
-        self.L.index_add_(0, lanes.lane, c)
+        self._add(finite_or_zero(ev.Le * ev.w.unsqueeze(-1), self.guards, "pt.emission"))
 
     def nee(self, lanes, v, m, es, visible):
-        c = torch.where(visible.unsqueeze(-1), es.value(), torch.zeros_like(es.f))
-        self.L.index_add_(0, lanes.lane, lanes.beta * finite_or_zero(c, self.guards, "pt.nee"))
+        # Guarded before the visibility mask multiplies (lanes without a light sample may hold inf).
+        self._add(finite_or_zero(es.value(), self.guards, "pt.nee") * visible.to(es.f.dtype).unsqueeze(-1))
+
+    def end_vertex(self, lanes, m):
+        if self.acc is None:
+            return
+        c, self.acc = lanes.beta * self.acc, None
+        self._scatter(lanes, c)
 
 
 class PathTracer:
