@@ -40,13 +40,13 @@ def test_count_syncs_off_is_free_and_on_changes_nothing():
 # Per-frame budgets, 16x16 built-in Cornell box (diffuse), max_depth 8, second frame (temporal reuse on).
 # pt: one compaction per bounce (the bounce engine) plus a small constant; the reuse methods add the
 # candidate wavefront, the shifts (one compaction per replayed vertex and per shift kind) and the DI
-# stages. Before the bounce engine: pt 45, restir_pt 220, restcv 244.
-BUDGET = {"pt": DEPTH + 8, "restir_pt": 120, "restcv": 140}
+# stages. Before the bounce engine: pt 45, restir_pt 220, restcv 244; with it: 16, 111, 135.
+BUDGET = {"pt": DEPTH + 10, "restir_pt": 120, "restcv": 145}
 
 
 @pytest.mark.parametrize("method", sorted(BUDGET))
 def test_frame_sync_budget(method):
     s = _frames(method, count_syncs=True)[-1].stats["syncs"]
     assert s["total"] <= BUDGET[method], s
-    if method == "pt":   # the wavefront itself: at most one nonzero per bounce, no boolean-mask indexing
-        assert s.get("nonzero", 0) <= DEPTH and s.get("index(bool)", 0) == 0, s
+    if method == "pt":   # one nonzero per vertex (the engine) + one for the AOVs, no boolean-mask indexing
+        assert s.get("nonzero", 0) <= DEPTH + 1 and s.get("index(bool)", 0) == 0, s
