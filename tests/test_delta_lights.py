@@ -1,5 +1,6 @@
 """Delta lights (torch_restcv/sampling/delta_lights.py): ``point``, ``spot`` and ``directional`` against
-Mitsuba 3's ``sample_direction`` for random points, and ``pt`` against a converged Mitsuba render."""
+Mitsuba 3's ``sample_direction`` for random points, and ``pt`` against a converged Mitsuba render (the
+reuse methods against ``pt``: tests/test_delta_reuse.py)."""
 from __future__ import annotations
 
 import sys
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 import torch_restcv as trc
-from torch_restcv.errors import ConfigError, SceneError
+from torch_restcv.errors import SceneError
 from torch_restcv.scene import load_scene
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -68,12 +69,6 @@ def test_pt_delta_lights_match_mitsuba(mi, tmp_path):
     cfg = trc.RenderConfig(method="pt", width=16, height=16, max_depth=3, jitter=True, seed=5, aovs=[])
     ours = trc.render_reference(scene, cfg, spp=512, passes=32)
     _block_z_test(ours, ref, ref_var, "delta lights pt vs Mitsuba")
-
-
-def test_reuse_methods_refuse_delta_lights(tmp_path):
-    scene = load_scene(_xml(tmp_path, LIGHTS["point"]))
-    with pytest.raises(ConfigError, match="only"):
-        trc.Renderer(scene, trc.RenderConfig(method="restir_di", width=16, height=16, aovs=[]))
 
 
 @pytest.mark.parametrize("bad, msg", [

@@ -107,8 +107,6 @@ class Renderer:
                                  environment=Environment.of_scene(scene, self.device, geometry.vertices),
                                  delta_lights=None if scene.delta_lights is None else
                                  scene.delta_lights.to(self.device, geometry.vertices))
-        if scene.delta_lights is not None and cfg.method != "pt":
-            raise ConfigError(f"method {cfg.method!r}: point / spot / directional lights are rendered by 'pt' only")
         self.build_seconds = time.perf_counter() - t0
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # The method's integrator, and the state it hands from frame to frame (reservoirs, V-buffers).

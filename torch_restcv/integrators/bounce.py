@@ -41,7 +41,7 @@ from .surface import SurfaceInteraction
 
 __all__ = ["Vertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "shadow_test",
            "sample_bsdf", "russian_roulette", "Lanes", "Recorder", "BounceEngine", "interaction",
-           "env_select_prob", "environment_hit", "sample_delta_light"]
+           "env_select_prob", "environment_hit", "sample_delta_light", "delta_light_value"]
 
 
 # ---- One vertex ---------------------------------------------------------------------------------
@@ -209,6 +209,13 @@ def sample_delta_light(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Te
                      tri=torch.full_like(ok, -1, dtype=torch.int64))
     return EmitterSample(ls=ls, u=u, wi=ds.wi, dist2=length_squared(ds.q - v.si.p), cos_l=torch.ones_like(ds.pdf_select),
                          pdf_l=ds.pdf_select, f=f, pdf_b=pdf_b, ok=ok)
+
+
+def delta_light_value(es: EmitterSample, visible: torch.Tensor) -> torch.Tensor:
+    """(N, 3) estimate f Li / pdf_l of a :func:`sample_delta_light` sample on lanes ``visible``
+    (0 elsewhere; delta lights take no MIS: a BSDF sample never reaches them)."""
+    c = es.f * es.ls.radiance / es.pdf_l.unsqueeze(-1)
+    return torch.where(visible.unsqueeze(-1), c, torch.zeros_like(c))
 
 
 def env_select_prob(ctx, enabled: bool) -> float:

@@ -24,6 +24,9 @@ Per frame, for every pixel (batched; Python loops only over neighbours):
    both cross visibilities traced.
 4. **Shading** with the true BSDF: ``L = Le + W f(y) Le(y) G`` (the selected sample is visible).
 
+Delta lights (point / spot / directional) are not resampled: one delta-light NEE sample per pixel
+(``pt``'s, :meth:`ReSTIRDI._delta_direct`) is added to the frame beside the reservoirs' estimate.
+
 ``restcv_di`` adds the DI control variate (supplement section 2.2, ``ALGORITHM.md`` 5): every
 reservoir carries F, an estimate of the proxy integral ∫ B̂_d G V Le (B̂_d the albedo-normalised
 diffuse proxy lobe, full-spectrum Le), built from the final selected candidate only:
@@ -101,6 +104,8 @@ from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
+from .bounce import Vertex, delta_light_value, sample_delta_light, shadow_test
+from .surface import SurfaceInteraction
 from .di.shading import DISurface, LightEval, LightTable, evaluate, visibility
 from ..vecmath import dot, length, max_component, unit
 
@@ -223,6 +228,10 @@ class ReSTIRDI(Integrator):
         res, L_direct = self._initial(surf, pix, key0, sampler, guards)
         color = color + L_direct
         ctx.timed("di.initial", t0)
+        if getattr(ctx, "delta_lights", None) is not None:   # scene.features.num_delta_lights > 0
+            t0 = time.perf_counter()
+            color = color + self._delta_direct(surf, key0, guards)
+            ctx.timed("di.delta_lights", t0)
 
         # ---- Temporal reuse --------------------------------------------------------------------
         if self.opt.temporal and state is not None and frame.prev_camera is not None:
@@ -313,6 +322,32 @@ class ReSTIRDI(Integrator):
         res = empty.scatter(live, res)
         ctx.timed("di.initial_visibility", t0)
         return res, L_direct
+
+    def _delta_direct(self, surf: DISurface, key0, guards: GuardStats) -> torch.Tensor:
+        """(N, 3) direct light from the delta lights at the primary hits, not resampled.
+
+        One :func:`~torch_restcv.integrators.bounce.sample_delta_light` sample per pixel, exactly as
+        ``pt`` takes it at x_1 (RNG slot ``Dim.EXTRA5`` of vertex 0 of the pixel's key, which no other
+        DI stage uses): f Li / p_select with its shadow ray, MIS weight 1 (BSDF samples never reach a
+        delta light). It is an unbiased estimate of the delta part of the direct light on its own; the
+        reservoirs (and ``restcv_di``'s control variate, whose proxy integral covers the area lights
+        only) estimate the rest, so the sum stays unbiased.
+        """
+        ctx = self.ctx
+        out = torch.zeros(len(surf), 3, device=surf.p.device)
+        live = torch.nonzero(surf.smooth).flatten()
+        if live.numel() == 0:
+            return out
+        sl = surf[live]
+        si = SurfaceInteraction(p=sl.p, ng=sl.ng, ns=sl.ns, uv=sl.uv, t=sl.depth, prim=sl.prim, material=sl.material,
+                                emission=sl.emission)
+        v = Vertex(si=si, s=sl.s, t=sl.t, wo=sl.wo, bsdf=sl.bsdf)
+        es = sample_delta_light(ctx, v, key0[live], 0)
+        t1 = time.perf_counter()
+        vis = shadow_test(ctx, sl.p, sl.ng, es.ls.p, es.ls.n, es.ok)
+        ctx.timed("di.shadow", t1)
+        out[live] = finite_or_zero(delta_light_value(es, vis), guards, "di.delta_lights")
+        return out
 
     def _light_candidates(self, sl: DISurface, live, K: int, nB: int, sampler: Sampler):
         """``K`` power-proportional light candidates for each live pixel and their RIS weights.

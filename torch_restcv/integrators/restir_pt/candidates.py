@@ -10,6 +10,10 @@ Emission seen directly (n = 1), environment hits and, with ``direct="unresampled
 events are not resampled: they go to ``emitted`` / ``extra``. With ``direct="none"`` the n <= 2
 part (emission seen directly, direct light at x_1, environment seen from x_0 or x_1) is left out
 entirely: ReSTIR DI estimates it (``method: restcv`` with ``pt_reuse.direct: restcv_di``).
+NEE to delta lights (point / spot / directional, ``ctx.delta_lights``) is traced as ``pt`` traces it
+(same RNG slot) but never resampled: a delta light has no area to reconnect to, so those events go to
+``extra`` for every path length the candidates are responsible for (the engine's ``nee_from``: with
+``direct="none"`` the n = 2 event at x_1 is ReSTIR DI's); the shifts never see them.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ from ...accel import Hit
 from ...numerics import GuardStats, finite_or_zero, safe_div
 from ...sampling import Dim, Sampler, square_to_uniform_triangle
 from ...shift import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
-from ..bounce import BounceEngine, Lanes, Recorder
+from ..bounce import BounceEngine, Lanes, Recorder, delta_light_value
 from .reservoir import PathReservoir, p_hat
 from ...vecmath import dot, length_squared
 
@@ -31,7 +35,7 @@ __all__ = ["CandidateOutput", "generate_candidates"]
 @dataclass
 class CandidateOutput:
     """Result per pixel: ``reservoir`` (M = K), ``emitted`` (P, 3) emission of x_1 seen directly,
-    ``extra`` (P, 3) unbiased non-resampled part (environment, excluded direct light)."""
+    ``extra`` (P, 3) unbiased non-resampled part (environment, excluded direct light, delta lights)."""
 
     reservoir: PathReservoir
     emitted: torch.Tensor
@@ -156,6 +160,11 @@ class _Candidates(Recorder):
         uu = Sampler.uniform(lanes.key, m - 1, Dim.EXTRA0, 1)[:, 0]
         self.res.add(lanes.lane, cand, c, uu, self.guards, "restir_pt.nee")
 
+    def delta_nee(self, lanes, v, m, es, visible):
+        """NEE from x_m to a delta light (length n = m + 1 >= ``nee_from``): unresampled, to ``extra``."""
+        c = lanes.beta * delta_light_value(es, visible)
+        self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.delta_nee"))
+
     def scatter(self, lanes, v, m, bs, d_new, rr_q):
         """BSDF sampling extends the path to x_{m+1}: is x_m the rc vertex of the continuing path?"""
         si = v.si
@@ -209,7 +218,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
                   rc_pk=z1, rc_pr=z1, rc_geo=z1, beta_rc=torch.ones(L, 3, device=dev))
     first = Hit(t=z1, prim=rep(prim.prim), bary=rep(prim.bary), valid=rep(prim.valid))
     rec = _Candidates(ctx, res, emitted, extra, rule, n_min, direct_in_reservoir, guards)
-    BounceEngine(ctx, max_depth, rr_depth=None).run(lanes, first, rec, guards)
+    BounceEngine(ctx, max_depth, rr_depth=None, delta_nee=True).run(lanes, first, rec, guards)
 
     # ---- Merge the K candidates of each pixel (sum M, sum F), then finalize RIS ----------------
     w_sum = res.w_sum.view(K, P)

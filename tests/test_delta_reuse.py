@@ -1,0 +1,108 @@
+"""Delta lights (``point``, ``spot``) under every reuse method: their NEE is added unresampled beside the
+reservoirs (ReSTIR DI at the primary hit, ReSTIR PT's candidates at the path lengths they own), so the
+mean of independent sequences must match pixel-centre ``pt``.
+
+Statistics as in ``tests/test_restcv_direct.py``: z of the image total and of 4 x 4 block sums, with
+standard errors from the sequences' own spread plus the reference's variance.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import torch_restcv as trc
+from torch_restcv.integrators.restir_di import ReSTIRDI
+from torch_restcv.integrators.restir_pt import candidates
+from torch_restcv.scene import load_scene
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest import reference  # noqa: E402
+from test_delta_lights import LIGHTS  # noqa: E402
+from test_environment import BOX, _xml  # noqa: E402
+from test_restir_di import _zscores  # noqa: E402
+
+RES, NSEQ, FRAMES = 16, 12, 2
+AREA = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="{L}"/></emitter><transform '
+        'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
+
+
+def _scene(tmp_path, area_radiance=4.0):
+    return load_scene(_xml(tmp_path, LIGHTS["point"] + LIGHTS["spot"] + AREA.format(L=area_radiance), obj=BOX))
+
+
+def _cfg(method, max_depth, seed=0, **kw):
+    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=max_depth, aovs=[], threads=1, seed=seed,
+                            negative="keep", **kw)
+
+
+def _sequences(scene, cfg):
+    """Last frames of NSEQ independent sequences (one Renderer, reseeded and reset per sequence)."""
+    r = trc.Renderer(scene, cfg)
+    out = []
+    for s in range(NSEQ):
+        r.cfg.seed = 1000 + s
+        r.reset()
+        for _ in range(FRAMES):
+            fr = r.render_frame()
+        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+        out.append(fr.color.numpy().astype(np.float64))
+    return np.stack(out)
+
+
+def _z(scene, method, max_depth, **kw):
+    ref = reference(scene, _cfg("pt", max_depth, seed=99), spp=1024, passes=16)
+    imgs = _sequences(scene, _cfg(method, max_depth, **kw))
+    return _zscores(imgs, ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64))
+
+
+# DI-only methods estimate pt's max_depth = 2 integral; the path-reuse methods take lengths <= 2 from
+# ReSTIR DI (default ``direct``) or resample them themselves (``direct: reservoir``).
+CASES = [("restir_di", 2, {}), ("restcv_di", 2, {}), ("restir_pt", 3, {}), ("decoupled", 3, {}), ("stcv", 3, {}),
+         ("restcv", 3, {}), ("const_ratio", 3, {}),
+         ("restir_pt", 3, {"pt_reuse": {"direct": "reservoir"}})]
+
+
+@pytest.mark.parametrize("method, depth, kw", CASES, ids=[f"{m}-{d}{'-reservoir' if k else ''}" for m, d, k in CASES])
+def test_reuse_methods_with_delta_lights_unbiased(tmp_path, method, depth, kw):
+    scene = _scene(tmp_path)
+    assert len(scene.delta_lights) == 2
+    z_tot, z = _z(scene, method, depth, **kw)
+    msg = f"{method} (max_depth {depth}) with delta lights: z_total={z_tot:+.2f}, worst block |z|={np.abs(z).max():.2f}"
+    print(msg)
+    assert abs(z_tot) < 3.5, msg
+    assert float(np.abs(z).max()) < 5.0, msg
+    assert int((np.abs(z) > 3.0).sum()) <= max(1, z.size // 8), msg
+
+
+@pytest.mark.parametrize("part", ["di", "candidates"])
+def test_dropping_the_delta_term_is_detected(tmp_path, monkeypatch, part):
+    """The statistical test can fail: without ReSTIR DI's delta term (``restcv``: n = 2) or the
+    candidates' (``restir_pt`` with ``direct: reservoir``: every n), the frames miss pt by many standard
+    errors (delta lights about 10x brighter than the area light)."""
+    scene = _scene(tmp_path, area_radiance=0.4)
+    if part == "di":
+        monkeypatch.setattr(ReSTIRDI, "_delta_direct", lambda self, surf, key0, guards: 0.0)
+    else:
+        monkeypatch.setattr(candidates._Candidates, "delta_nee", lambda self, lanes, v, m, es, visible: None)
+    z_tot, _ = _z(scene, "restcv", 3) if part == "di" else _z(scene, "restir_pt", 3, pt_reuse={"direct": "reservoir"})
+    print(f"restcv without the {part} delta term: z_total={z_tot:+.2f}")
+    assert z_tot < -10.0
+
+
+@pytest.mark.parametrize("method", ["restcv", "restir_di"])
+def test_no_delta_lights_no_delta_stage(tmp_path, monkeypatch, method):
+    """Scenes without delta lights never sample one (no extra RNG draws, shadow rays or timings)."""
+    from torch_restcv.integrators import bounce, restir_di
+
+    def boom(*a, **k):
+        raise AssertionError("delta-light NEE in a scene without delta lights")
+
+    monkeypatch.setattr(bounce, "sample_delta_light", boom)
+    monkeypatch.setattr(restir_di, "sample_delta_light", boom)
+    scene = load_scene(_xml(tmp_path, AREA.format(L=4.0), obj=BOX))
+    assert scene.delta_lights is None
+    fr = trc.Renderer(scene, _cfg(method, 3)).render_frame()
+    assert float(fr.color.sum()) > 0 and "time.di.delta_lights" not in fr.stats
