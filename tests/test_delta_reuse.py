@@ -106,3 +106,40 @@ def test_no_delta_lights_no_delta_stage(tmp_path, monkeypatch, method):
     assert scene.delta_lights is None
     fr = trc.Renderer(scene, _cfg(method, 3)).render_frame()
     assert float(fr.color.sum()) > 0 and "time.di.delta_lights" not in fr.stats
+
+
+@pytest.mark.parametrize("direct, first", [("none", 2), ("reservoir", 1), ("unresampled", 1)])
+def test_candidates_take_delta_nee_of_their_own_path_lengths(tmp_path, monkeypatch, direct, first):
+    """With ``direct="none"`` the candidates' delta NEE starts at x_2 (n = 3; n = 2 is ReSTIR DI's),
+    otherwise at x_1; every event lands in ``extra``, none in the reservoir (F and the selected sample
+    are those of a run without delta NEE)."""
+    import torch
+
+    from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
+    from torch_restcv.numerics import GuardStats
+    from torch_restcv.sampling import Sampler
+    from torch_restcv.scene.camera import generate_rays
+    from torch_restcv.shift import RcRule
+
+    r = trc.Renderer(_scene(tmp_path), _cfg("restir_pt", 4))
+    ctx = r.ctx
+    pix = torch.arange(RES * RES)
+    xy = torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1)
+    o, d = generate_rays(r.camera, xy, RES, RES)
+    prim = primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
+    rule = RcRule("hybrid", 0.2, 0.1, None)
+    seen = []
+    orig = candidates._Candidates.delta_nee
+
+    def spy(self, lanes, v, m, es, visible):
+        seen.append(m)
+        orig(self, lanes, v, m, es, visible)
+
+    monkeypatch.setattr(candidates._Candidates, "delta_nee", spy)
+    with_delta = generate_candidates(ctx, prim, Sampler(3, 0), 4, rule, 1, direct, GuardStats())
+    assert min(seen) == first and max(seen) == 3
+    monkeypatch.setattr(candidates._Candidates, "delta_nee", lambda *a: None)
+    without = generate_candidates(ctx, prim, Sampler(3, 0), 4, rule, 1, direct, GuardStats())
+    torch.testing.assert_close(with_delta.reservoir.F, without.reservoir.F)
+    torch.testing.assert_close(with_delta.reservoir.W, without.reservoir.W)
+    assert float((with_delta.extra - without.extra).amin()) >= 0 and float((with_delta.extra - without.extra).sum()) > 0
