@@ -173,6 +173,17 @@ class Reservoir:
         return Reservoir(y={k: put(v, src.y[k]) for k, v in self.y.items()}, w_sum=put(self.w_sum, src.w_sum),
                          W=put(self.W, src.W), M=put(self.M, src.M), F=put(self.F, src.F), p_hat=put(self.p_hat, src.p_hat))
 
+    def scatter_(self, idx: torch.Tensor, src: "Reservoir") -> "Reservoir":
+        """In place: rows ``idx`` (K,) replaced by ``src`` (K rows); returns self. For a reservoir
+        accumulated over many sub-batches (one copy of each field instead of one per :meth:`scatter`);
+        its tensors must not be shared with another reservoir."""
+        for k, v in self.y.items():
+            v[idx] = src.y[k].to(v.dtype)
+        for name in ("w_sum", "W", "M", "F", "p_hat"):
+            dst = getattr(self, name)
+            dst[idx] = getattr(src, name).to(dst.dtype)
+        return self
+
 
 # ---- guards ----------------------------------------------------------------------------------
 def clean_weight(w: torch.Tensor, guards: Optional[GuardStats] = None, site: str = "reservoir.w") -> torch.Tensor:

@@ -378,6 +378,27 @@ class ReSTIRDI(Integrator):
         self.ctx.timed("di.shadow", t1)
         return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
 
+    def _cross_rows(self, surf: DISurface, y: dict, rows: torch.Tensor, n: int, ctx=None):
+        """:meth:`_cross` at the pairs ``rows`` of ``n`` only (those that hold a sample to shift):
+        ``(g (n, 3), p̂ V (n,))``, zero at the other pairs, exactly what :meth:`_cross` gives there
+        (its visibility is not traced without a sample, so p̂ V = 0; g is only ever used multiplied
+        by that pair's W = 0). ``surf`` and ``y`` are already the rows ``rows``."""
+        dev = rows.device
+        g, pv = torch.zeros(n, 3, device=dev), torch.zeros(n, device=dev)
+        if rows.numel():
+            ev, pv_r = self._cross(surf, y, torch.ones(rows.numel(), dtype=torch.bool, device=dev), ctx)
+            g[rows], pv[rows] = ev.g, pv_r
+        return g, pv
+
+    def _g_rows(self, surf: DISurface, y: dict, rows: torch.Tensor, n: int, ctx=None) -> torch.Tensor:
+        """(n, 3) CV integrand g of samples ``y`` at their own surface ``surf`` (both the rows
+        ``rows`` of n), zero elsewhere (only used multiplied by a W that is 0 there)."""
+        g = torch.zeros(n, 3, device=rows.device)
+        if rows.numel():
+            ctx = self.ctx if ctx is None else ctx
+            g[rows] = evaluate(surf, y, self.lights_for(ctx.geometry), self.opt.target).g
+        return g
+
     def _temporal(self, surf: DISurface, res: Reservoir, state: DIState, frame: FrameInputs, key0):
         """Combine each pixel's fresh reservoir with its reprojected predecessor (Talbot MIS).
 
@@ -385,6 +406,10 @@ class ReSTIRDI(Integrator):
         reprojected from where its surface point was last frame, and the current sample is
         evaluated at the previous pixel in last frame's scene. A light point keeps its (triangle,
         barycentrics); the area Jacobian is the ratio of the triangle's areas.
+
+        Cost: a sample is only shifted (evaluated, its visibility traced) where its W > 0; every
+        term of an empty one is 0 (its weight, its p̂ V, and in the CV its W-scaled g's), so the
+        result is that of shifting all of them.
         """
         opt, ctx, guards = self.opt, self.ctx, frame.guards
         n = len(surf)
@@ -408,15 +433,20 @@ class ReSTIRDI(Integrator):
         if idx.numel() == 0:
             return res, 0.0
         j = j[idx]
+        m = idx.numel()
         Rc, Rp = res[idx], state.reservoir[j]
-        Sc, Sp = surf[idx], prev[j]
         Mc = Rc.M
         Mp = torch.minimum(Rp.M, opt.history * Mc)
         Wp = torch.where(Rp.p_hat > 0, Rp.W, torch.zeros_like(Rp.W))
+        rc = torch.nonzero(Rc.W > 0).flatten()   # pairs whose current sample is shifted
+        rp = torch.nonzero(Wp > 0).flatten()     # pairs whose previous sample is shifted
+        yc = {k: v[rc] for k, v in Rc.y.items()}
+        yp = {k: v[rp] for k, v in Rp.y.items()}
+        Sc_p, Sp_p = surf[idx[rp]], prev[j[rp]]  # surfaces of the shifted previous samples
 
         # ---- Cross evaluations: previous sample here, current sample at the previous point ----
-        ev_cp, h = self._cross(Sc, Rp.y, Wp > 0)                 # p̂_c(y_p) V_c(y_p)
-        ev_pc, q = self._cross(Sp, Rc.y, Rc.W > 0, pctx)         # p̂_p(y_c) V_p(y_c), last frame's scene
+        g_cp, h = self._cross_rows(Sc_p, yp, rp, m)                    # p̂_c(y_p) V_c(y_p)
+        _, q = self._cross_rows(prev[j[rc]], yc, rc, m, pctx)          # p̂_p(y_c) V_p(y_c), last frame's scene
         jac = torch.ones_like(h)                                 # J_{p→c} = dA_c / dA_p of the light point
         if ctx_prev is not None:
             tri = Rp.y["tri"].clamp_min(0)
@@ -435,9 +465,10 @@ class ReSTIRDI(Integrator):
 
         # ---- Temporal CV: previous residual + two-sample estimate of this pixel's integral ----
         if self.cv:
-            ev_pp = evaluate(Sp, Rp.y, self.lights_for(pctx.geometry), opt.target)
-            diff = (Wp[:, None] * (m_p * jac * (h > 0))[:, None] * ev_cp.g + (m_c * Rc.W)[:, None] * _g_own(Sc, Rc, self)
-                    - Wp[:, None] * ev_pp.g)
+            g_pp = self._g_rows(Sp_p, yp, rp, m, pctx)
+            g_cc = self._g_rows(surf[idx[rc]], yc, rc, m)
+            diff = (Wp[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * Rc.W)[:, None] * g_cc
+                    - Wp[:, None] * g_pp)
             hist = finite_or_zero(Rp.F, guards, "di.cv_history") + diff
             F_new = (Mp[:, None] * hist + Mc[:, None] * Rc.F) / (Mp + Mc)[:, None]
             ok_f = torch.isfinite(F_new).all(-1, keepdim=True)
@@ -448,7 +479,15 @@ class ReSTIRDI(Integrator):
         return res.scatter(idx, out), float(idx.numel()) / max(1, int(surf.valid.sum()))
 
     def _spatial(self, surf: DISurface, res: Reservoir, sampler: Sampler, key0, width, height, guards: GuardStats):
-        """Pairwise-MIS spatial reuse from ``neighbors`` random pixels in ``radius``."""
+        """Pairwise-MIS spatial reuse from ``neighbors`` random pixels in ``radius``.
+
+        Cost: of an accepted pair (i, j) only the samples with W > 0 are shifted (evaluated at the
+        other pixel, visibility traced). An empty y_i (W_i = 0) has q_ij = 0, so m̄_ij = 1, which
+        only ever multiplies W_i = 0 (canonical weight, CV difference term); an empty y_j has
+        resampling weight 0, and its CV term m_j W_j (...) is 0. Such a pair still adds M_j, 1 to
+        the pairwise normalisation and, in the CV, M_j F_j: the result is that of shifting all
+        samples. The merge is accumulated in place into one output reservoir.
+        """
         opt = self.opt
         n, dev = len(surf), surf.p.device
         N = int(opt.neighbors)
@@ -459,8 +498,9 @@ class ReSTIRDI(Integrator):
         u_sel = Sampler.uniform(keys, 0, Dim.EXTRA2, 1)[..., 0]
 
         Mi, Wi, pi = res.M, res.W, res.p_hat
-        out = Reservoir(y=dict(res.y), w_sum=torch.zeros(n, device=dev), W=torch.zeros(n, device=dev), M=Mi.clone(),
-                        F=res.F, p_hat=torch.zeros(n, device=dev))
+        Wn = torch.where(pi > 0, Wi, torch.zeros_like(Wi))          # W of each pixel as a neighbour
+        out = Reservoir(y={k: v.clone() for k, v in res.y.items()}, w_sum=torch.zeros(n, device=dev),
+                        W=torch.zeros(n, device=dev), M=Mi.clone(), F=res.F.clone(), p_hat=torch.zeros(n, device=dev))
         mbar_sum = torch.zeros(n, device=dev)
         n_valid = torch.zeros(n, device=dev)
         if self.cv:
@@ -474,31 +514,39 @@ class ReSTIRDI(Integrator):
             idx = torch.nonzero(ok).flatten()
             if idx.numel() == 0:
                 continue
+            m = idx.numel()
             jj = j[idx]
-            Rj = res[jj]
-            Si, Sj = surf[idx], surf[jj]
-            Wj = torch.where(Rj.p_hat > 0, Rj.W, torch.zeros_like(Rj.W))
-            ev_ij, q = self._cross(Sj, {kk: v[idx] for kk, v in res.y.items()}, Wi[idx] > 0)  # p̂_j(y_i) V_j
-            ev_ji, h = self._cross(Si, Rj.y, Wj > 0)                                          # p̂_i(y_j) V_i
-            mbar = pairwise_canonical_weight(Mi[idx], pi[idx], Rj.M, q, N)
-            m_j = pairwise_neighbor_weight(Rj.M, Rj.p_hat, Mi[idx], h, N)
-            sub = out[idx]
-            # M_j is added whether or not the neighbour holds a sample (M is never sample-dependent).
-            sub = merge(sub, Rj, h * Wj * m_j, u_sel[k, idx], p_hat=h, guards=guards)
-            out = out.scatter(idx, sub)
+            Mj, pj, Wj = Mi[jj], pi[jj], Wn[jj]
+            Wi_k = Wi[idx]
+            ri = torch.nonzero(Wi_k > 0).flatten()   # pairs whose canonical sample y_i is shifted to j
+            rj = torch.nonzero(Wj > 0).flatten()     # pairs whose neighbour sample y_j is shifted to i
+            i_ri, j_ri, i_rj, j_rj = idx[ri], jj[ri], idx[rj], jj[rj]
+            y_i = {kk: v[i_ri] for kk, v in res.y.items()}
+            y_j = {kk: v[j_rj] for kk, v in res.y.items()}
+            g_ij, q = self._cross_rows(surf[j_ri], y_i, ri, m)        # p̂_j(y_i) V_j
+            g_ji, h = self._cross_rows(surf[i_rj], y_j, rj, m)        # p̂_i(y_j) V_i
+            mbar = pairwise_canonical_weight(Mi[idx], pi[idx], Mj, q, N)
+            m_j = pairwise_neighbor_weight(Mj, pj, Mi[idx], h, N)
+            # Only a neighbour with a sample can be selected (the weight is 0 elsewhere, leaving
+            # w_sum, y and p̂ as they are); M_j is added whether or not it holds one (M is never
+            # sample-dependent).
+            if rj.numel():
+                sub = update(out[i_rj], y_j, (h * Wj * m_j)[rj], u_sel[k, i_rj], p_hat=h[rj], M=0.0, guards=guards)
+                out.scatter_(i_rj, sub)
+            out.M[idx] += Mj
             mbar_sum[idx] += mbar
             n_valid[idx] += 1.0
             if self.cv:
-                ev_jj = evaluate(Sj, Rj.y, self.lights, opt.target)
+                g_jj = self._g_rows(surf[j_rj], y_j, rj, m)
                 vi = (h > 0).to(h.dtype)[:, None]
                 vj = (q > 0).to(q.dtype)[:, None]
-                D = ((m_j * Wj)[:, None] * (vi * ev_ji.g - ev_jj.g)
-                     + (mbar * Wi[idx])[:, None] * (g_ii[idx] - vj * ev_ij.g))
-                term = Rj.M[:, None] * (finite_or_zero(Rj.F, guards, "di.cv_neighbor_F") + D)
+                D = ((m_j * Wj)[:, None] * (vi * g_ji - g_jj)
+                     + (mbar * Wi_k)[:, None] * (g_ii[idx] - vj * g_ij))
+                term = Mj[:, None] * (finite_or_zero(res.F[jj], guards, "di.cv_neighbor_F") + D)
                 good = torch.isfinite(term).all(-1)
                 guards.add("di.cv_spatial", (~good).sum())
                 num[idx] += torch.where(good[:, None], term, torch.zeros_like(term))
-                den[idx] += torch.where(good, Rj.M, torch.zeros_like(Rj.M))
+                den[idx] += torch.where(good, Mj, torch.zeros_like(Mj))
 
         # ---- Canonical sample, with its total pairwise weight 1 + Σ_j m̄_ij ---------------------
         out = update(out, res.y, pi * Wi * (1.0 + mbar_sum), u_sel[N], p_hat=pi, M=0.0)
@@ -510,8 +558,6 @@ class ReSTIRDI(Integrator):
             out.F = finite_or_zero(F, guards, "di.cv_spatial_out")
         nv = float(n_valid.sum()) / max(1, int(surf.valid.sum()))
         return out, nv
-
-
 
 
 def _g_own(surf: DISurface, res: Reservoir, integ: ReSTIRDI) -> torch.Tensor:
