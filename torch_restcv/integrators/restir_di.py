@@ -442,11 +442,11 @@ class ReSTIRDI(Integrator):
         rp = torch.nonzero(Wp > 0).flatten()     # pairs whose previous sample is shifted
         yc = {k: v[rc] for k, v in Rc.y.items()}
         yp = {k: v[rp] for k, v in Rp.y.items()}
-        Sc_p, Sp_p = surf[idx[rp]], prev[j[rp]]  # surfaces of the shifted previous samples
+        Sc_p, Sp_p = surf.shading_rows(idx[rp]), prev.shading_rows(j[rp])  # surfaces of the shifted previous samples
 
         # ---- Cross evaluations: previous sample here, current sample at the previous point ----
         g_cp, h = self._cross_rows(Sc_p, yp, rp, m)                    # p̂_c(y_p) V_c(y_p)
-        _, q = self._cross_rows(prev[j[rc]], yc, rc, m, pctx)          # p̂_p(y_c) V_p(y_c), last frame's scene
+        _, q = self._cross_rows(prev.shading_rows(j[rc]), yc, rc, m, pctx)          # p̂_p(y_c) V_p(y_c), last frame's scene
         jac = torch.ones_like(h)                                 # J_{p→c} = dA_c / dA_p of the light point
         if ctx_prev is not None:
             tri = Rp.y["tri"].clamp_min(0)
@@ -466,7 +466,7 @@ class ReSTIRDI(Integrator):
         # ---- Temporal CV: previous residual + two-sample estimate of this pixel's integral ----
         if self.cv:
             g_pp = self._g_rows(Sp_p, yp, rp, m, pctx)
-            g_cc = self._g_rows(surf[idx[rc]], yc, rc, m)
+            g_cc = self._g_rows(surf.shading_rows(idx[rc]), yc, rc, m)
             diff = (Wp[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * Rc.W)[:, None] * g_cc
                     - Wp[:, None] * g_pp)
             hist = finite_or_zero(Rp.F, guards, "di.cv_history") + diff
@@ -523,8 +523,8 @@ class ReSTIRDI(Integrator):
             i_ri, j_ri, i_rj, j_rj = idx[ri], jj[ri], idx[rj], jj[rj]
             y_i = {kk: v[i_ri] for kk, v in res.y.items()}
             y_j = {kk: v[j_rj] for kk, v in res.y.items()}
-            g_ij, q = self._cross_rows(surf[j_ri], y_i, ri, m)        # p̂_j(y_i) V_j
-            g_ji, h = self._cross_rows(surf[i_rj], y_j, rj, m)        # p̂_i(y_j) V_i
+            g_ij, q = self._cross_rows(surf.shading_rows(j_ri), y_i, ri, m)        # p̂_j(y_i) V_j
+            g_ji, h = self._cross_rows(surf.shading_rows(i_rj), y_j, rj, m)        # p̂_i(y_j) V_i
             mbar = pairwise_canonical_weight(Mi[idx], pi[idx], Mj, q, N)
             m_j = pairwise_neighbor_weight(Mj, pj, Mi[idx], h, N)
             # Only a neighbour with a sample can be selected (the weight is 0 elsewhere, leaving
@@ -537,7 +537,7 @@ class ReSTIRDI(Integrator):
             mbar_sum[idx] += mbar
             n_valid[idx] += 1.0
             if self.cv:
-                g_jj = self._g_rows(surf[j_rj], y_j, rj, m)
+                g_jj = self._g_rows(surf.shading_rows(j_rj), y_j, rj, m)
                 vi = (h > 0).to(h.dtype)[:, None]
                 vj = (q > 0).to(q.dtype)[:, None]
                 D = ((m_j * Wj)[:, None] * (vi * g_ji - g_jj)

@@ -49,6 +49,10 @@ def _take(t, idx):
     return t[idx] if isinstance(t, SurfaceBSDF) else take(t, idx)
 
 
+#: The :class:`DISurface` fields that :func:`evaluate` and :func:`visibility` read.
+SHADING_FIELDS = ("valid", "smooth", "p", "ng", "ns", "s", "t", "wo", "flip", "dw", "sw", "alpha", "bsdf")
+
+
 @dataclass
 class DISurface:
     """Primary-hit shading data of one frame's pixel-centre V-buffer (struct of tensors, N lanes).
@@ -100,6 +104,31 @@ class DISurface:
     def __getitem__(self, idx) -> "DISurface":
         """Sub-batch by index tensor (``index_select``), boolean mask or slice."""
         return DISurface(**{f.name: _take(getattr(self, f.name), idx) for f in fields(self)})
+
+    def shading_rows(self, idx: torch.Tensor) -> "DISurface":
+        """Rows ``idx`` (K,) holding only what :func:`evaluate` and :func:`visibility` read
+        (:data:`SHADING_FIELDS`; the other fields are None): for the cross evaluations of reuse.
+
+        The float32 and bool fields are gathered by one ``index_select`` of a (N, C) float32 copy
+        packed once per surface (bools as 0 / 1) instead of one gather per field; the values are
+        exactly those of ``self[idx]``.
+        """
+        packed = self.__dict__.get("_shading_packed")
+        if packed is None:
+            names = [n for n in SHADING_FIELDS if n != "bsdf" and getattr(self, n).dtype in (torch.float32, torch.bool)]
+            cols = [getattr(self, n).reshape(len(self), -1).to(torch.float32) for n in names]
+            packed = (names, [c.shape[1] for c in cols], torch.cat(cols, -1))
+            self.__dict__["_shading_packed"] = packed
+        names, widths, table = packed
+        out = {f.name: None for f in fields(self)}
+        for name, part in zip(names, table.index_select(0, idx).split(widths, -1)):
+            ref = getattr(self, name)
+            part = part.reshape((idx.shape[0],) + ref.shape[1:])
+            out[name] = part > 0.5 if ref.dtype == torch.bool else part
+        for name in SHADING_FIELDS:
+            if out[name] is None:
+                out[name] = _take(getattr(self, name), idx)
+        return DISurface(**out)
 
     def to(self, device) -> "DISurface":
         return DISurface(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
