@@ -537,10 +537,9 @@ class ReSTIRDI(Integrator):
             mbar_sum[idx] += mbar
             n_valid[idx] += 1.0
             if self.cv:
-                g_jj = self._g_rows(surf.shading_rows(j_rj), y_j, rj, m)
                 vi = (h > 0).to(h.dtype)[:, None]
                 vj = (q > 0).to(q.dtype)[:, None]
-                D = ((m_j * Wj)[:, None] * (vi * g_ji - g_jj)
+                D = ((m_j * Wj)[:, None] * (vi * g_ji - g_ii[jj])   # g_j(y_j): j's own g
                      + (mbar * Wi_k)[:, None] * (g_ii[idx] - vj * g_ij))
                 term = Mj[:, None] * (finite_or_zero(res.F[jj], guards, "di.cv_neighbor_F") + D)
                 good = torch.isfinite(term).all(-1)
