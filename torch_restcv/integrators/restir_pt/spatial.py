@@ -36,10 +36,11 @@ from ...reservoir import PathReservoir, path_target, resample_paths
 from ...sampling import Dim, Sampler, hash_uniform
 from ...sampling.rng import Stream
 from ...shift import PrimaryHits, shift_paths
+from ...shift.hybrid import ShiftResult
 from ..screen import pairwise_canonical_weight, pairwise_neighbor_weight, similar, spatial_neighbors
 from .passes import ReusePass
 
-__all__ = ["spatial_reuse", "spatial_update", "SpatialLinks"]
+__all__ = ["spatial_reuse", "spatial_update", "SpatialLinks", "shift_nonempty"]
 
 
 @dataclass
@@ -53,6 +54,29 @@ class SpatialLinks:
     pairs: list
     D_sum: torch.Tensor
     n_valid: torch.Tensor
+
+
+def shift_nonempty(ctx, ps, dst: PrimaryHits, W: torch.Tensor, rule, guards) -> ShiftResult:
+    """:func:`~torch_restcv.shift.shift_paths` of the samples with W > 0 only (the others cost nothing).
+
+    The lanes with W <= 0 get f = 0, J = 0, valid False and their own sample as a placeholder:
+    in the Disable mode every use of such a shift is multiplied by that W = 0 (a resampling
+    weight, or a canonical weight whose sample has W = 0), so the reuse result is that of shifting
+    them all. Not for the CV modes, whose ω fallbacks and finiteness tests see every lane.
+    """
+    rows = torch.nonzero(W > 0).flatten()
+    n = W.shape[0]
+    if rows.numel() == n:
+        return shift_paths(ctx, ps, dst, rule, guards)
+    f = torch.zeros(n, 3, device=W.device)
+    jac = torch.zeros(n, device=W.device)
+    valid = torch.zeros(n, dtype=torch.bool, device=W.device)
+    sample = ps.clone()
+    if rows.numel():
+        r = shift_paths(ctx, ps[rows], dst[rows], rule, guards)
+        f[rows], jac[rows], valid[rows] = r.f.to(f.dtype), r.jac.to(jac.dtype), r.valid
+        sample.scatter_(rows, r.sample)
+    return ShiftResult(f=f, jac=jac, valid=valid, sample=sample)
 
 
 def spatial_reuse(rp: ReusePass, res: PathReservoir, prim: PrimaryHits, round_index: int = 0,
@@ -84,6 +108,12 @@ def spatial_reuse(rp: ReusePass, res: PathReservoir, prim: PrimaryHits, round_in
         D_sum = torch.zeros_like(res.F)          # sum_j D̂_ij (update rounds)
         n_cv = torch.zeros(P, device=dev)        # neighbours with a finite CV term
         pairs = []
+
+    def shift(ps, dst, W):   # without CV terms, only the samples with W > 0 need shifting
+        if cv is not None:
+            return shift_paths(ctx, ps, dst, rp.shift_rule, guards)
+        return shift_nonempty(ctx, ps, dst, W, rp.shift_rule, guards)
+
     for slot in range(nbr.shape[0]):
         j = nbr[slot]
         pj = prim[j]
@@ -93,11 +123,11 @@ def spatial_reuse(rp: ReusePass, res: PathReservoir, prim: PrimaryHits, round_in
         jj = j[idx]
         Mi, Mj = res.M[idx], res.M[jj]
         # ---- Canonical sample shifted i -> j: local canonical weight m̄_ij ----------------------
-        a = shift_paths(ctx, res.sample[idx], prim[jj], rp.shift_rule, guards)
+        a = shift(res.sample[idx], prim[jj], res.W[idx])
         q = path_target(a.f) * a.jac
         mbar = pairwise_canonical_weight(Mi, ph_i[idx], Mj, q, n_cfg)
         # ---- Neighbour sample shifted j -> i: m_j and its resampling weight ----------------------
-        b = shift_paths(ctx, res.sample[jj], prim[idx], rp.shift_rule, guards)
+        b = shift(res.sample[jj], prim[idx], res.W[jj])
         ph_h = path_target(b.f)
         m_j = pairwise_neighbor_weight(Mj, ph_i[jj], Mi, ph_h, n_cfg, jac=b.jac, valid=b.valid)
         w_j = torch.zeros(P, device=dev)

@@ -34,6 +34,7 @@ from ...vecmath import length
 from ..context import RenderContext
 from ..screen import reproject, similar, talbot_weights
 from .passes import ReusePass
+from .spatial import shift_nonempty
 
 __all__ = ["temporal_reuse"]
 
@@ -78,8 +79,13 @@ def temporal_reuse(rp: ReusePass, cur: PathReservoir, prim: PrimaryHits, prev: P
     Mp = torch.minimum(q.M, s.history * Mc)
     ph_c, ph_p = path_target(c.f), path_target(q.f)
     # ---- Shifts: y_c -> p (previous V-buffer), y_p -> c (current V-buffer) ---------------------
-    a = shift_paths(ctx if prev_ctx is None else prev_ctx, c.sample, prim_prev[p], rp.shift_rule, guards)
-    b = shift_paths(ctx, q.sample, prim[idx], rp.shift_rule, guards)
+    # (Disable mode: only the samples with W > 0 are shifted; m_c and w_p are 0 for the others.)
+    if cv is None:
+        a = shift_nonempty(ctx if prev_ctx is None else prev_ctx, c.sample, prim_prev[p], c.W, rp.shift_rule, guards)
+        b = shift_nonempty(ctx, q.sample, prim[idx], q.W, rp.shift_rule, guards)
+    else:
+        a = shift_paths(ctx if prev_ctx is None else prev_ctx, c.sample, prim_prev[p], rp.shift_rule, guards)
+        b = shift_paths(ctx, q.sample, prim[idx], rp.shift_rule, guards)
     ph_b = path_target(b.f)
     # ---- Talbot weights ---------------------------------------------------------------------
     zero = torch.zeros_like(Mc)
