@@ -7,7 +7,7 @@ import torch
 
 from torch_restcv import reservoir as rv
 from torch_restcv.integrators.screen import pairwise_canonical_weight, pairwise_neighbor_weight, talbot_weights
-from torch_restcv.reservoir import Reservoir, finalize_gris, finalize_ris, merge, resample, update
+from torch_restcv.reservoir import Reservoir, finalize_gris, finalize_ris, merge, resample, update, update_rows_
 
 
 def _chi2_crit(dof: int, z: float = 4.0) -> float:
@@ -106,6 +106,32 @@ def test_merge_adds_confidence():
 
 
 # ---- finalisation ------------------------------------------------------------------------------
+def test_update_rows_in_place_equals_update_of_the_rows():
+    """update_rows_ (the in-place accumulator of the DI spatial pass) writes exactly what update
+    gives the same rows, including weights that are NaN, inf, negative, 0, or overflow float32."""
+    g = torch.Generator().manual_seed(3)
+    n = 64
+    res = Reservoir(y={"tri": torch.randint(0, 9, (n,), generator=g), "bary": torch.rand(n, 2, generator=g)},
+                    w_sum=torch.rand(n, generator=g), W=torch.rand(n, generator=g), M=torch.rand(n, generator=g),
+                    F=torch.rand(n, 3, generator=g), p_hat=torch.rand(n, generator=g))
+    res.w_sum[5] = 3.0e38
+    idx = torch.randperm(n, generator=g)[:40]
+    w = torch.rand(40, generator=g) * 2.0
+    w[:5] = torch.tensor([float("nan"), float("inf"), -1.0, 0.0, 3.0e38])
+    y = {"tri": torch.randint(9, 20, (40,), generator=g), "bary": torch.rand(40, 2, generator=g)}
+    u, ph = torch.rand(40, generator=g), torch.rand(40, generator=g)
+    ref = update(res[idx], y, w, u, p_hat=ph, M=0.0)
+    out = update_rows_(res.clone(), idx, y, w, u, p_hat=ph)
+    assert bool((ref.y["tri"] != res.y["tri"][idx]).any())            # some rows took their candidate
+    for name in ("w_sum", "p_hat", "W", "M", "F"):
+        assert torch.equal(getattr(out, name)[idx], getattr(ref, name)), name
+    for k in ref.y:
+        assert torch.equal(out.y[k][idx], ref.y[k]), k
+    rest = torch.ones(n, dtype=torch.bool)
+    rest[idx] = False
+    assert torch.equal(out.w_sum[rest], res.w_sum[rest]) and torch.equal(out.y["tri"][rest], res.y["tri"][rest])
+
+
 def test_finalize_edge_cases():
     r = _empty(5)
     r.w_sum = torch.tensor([2.0, 2.0, 0.0, 1e38, 3.0])

@@ -56,8 +56,8 @@ from .sampling.lights import luminance
 from .shift.sample import PathSample
 
 __all__ = [
-    "Reservoir", "PathReservoir", "update", "merge", "resample", "resample_paths", "select_candidate", "finalize_ris",
-    "finalize_gris", "clean_weight", "select_rows", "path_target",
+    "Reservoir", "PathReservoir", "update", "update_rows_", "merge", "resample", "resample_paths", "select_candidate",
+    "finalize_ris", "finalize_gris", "clean_weight", "select_rows", "path_target",
 ]
 
 #: Fields cast by :meth:`Reservoir.store` (reduced-precision storage across frames).
@@ -173,17 +173,6 @@ class Reservoir:
         return Reservoir(y={k: put(v, src.y[k]) for k, v in self.y.items()}, w_sum=put(self.w_sum, src.w_sum),
                          W=put(self.W, src.W), M=put(self.M, src.M), F=put(self.F, src.F), p_hat=put(self.p_hat, src.p_hat))
 
-    def scatter_(self, idx: torch.Tensor, src: "Reservoir") -> "Reservoir":
-        """In place: rows ``idx`` (K,) replaced by ``src`` (K rows); returns self. For a reservoir
-        accumulated over many sub-batches (one copy of each field instead of one per :meth:`scatter`);
-        its tensors must not be shared with another reservoir."""
-        for k, v in self.y.items():
-            v[idx] = src.y[k].to(v.dtype)
-        for name in ("w_sum", "W", "M", "F", "p_hat"):
-            dst = getattr(self, name)
-            dst[idx] = getattr(src, name).to(dst.dtype)
-        return self
-
 
 # ---- guards ----------------------------------------------------------------------------------
 def clean_weight(w: torch.Tensor, guards: Optional[GuardStats] = None, site: str = "reservoir.w") -> torch.Tensor:
@@ -221,6 +210,25 @@ def update(res: Reservoir, y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: 
     ph = res.p_hat if p_hat is None else torch.where(take, p_hat.to(res.p_hat.dtype), res.p_hat)
     w_sum = saturate_f32(w_sum, guards, "reservoir.w_sum_overflow")
     return Reservoir(y=select_rows(take, y, res.y), w_sum=w_sum, W=res.W, M=res.M + M, F=res.F, p_hat=ph)
+
+
+def update_rows_(res: Reservoir, idx: torch.Tensor, y: Payload, w: torch.Tensor, u: torch.Tensor,
+                 p_hat: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
+    """In place, :func:`update` of the rows ``idx`` (K,) with K candidates ``y``, ``w``, ``u``,
+    ``p_hat``, adding no confidence (the caller adds M). Only ``w_sum`` of every row and y, p̂ of
+    the rows that take their candidate are written: an accumulator over many sub-batches, without
+    a gather and write-back of whole reservoirs. Its tensors must not be shared. Returns ``res``.
+    """
+    w = clean_weight(w).to(torch.float64)
+    w_sum = res.w_sum[idx].to(torch.float64) + w
+    take = (w > 0) & (u.to(torch.float64) * w_sum < w)
+    res.w_sum[idx] = saturate_f32(w_sum, guards, "reservoir.w_sum_overflow").to(res.w_sum.dtype)
+    rows = idx[take]
+    if p_hat is not None:
+        res.p_hat[rows] = p_hat[take].to(res.p_hat.dtype)
+    for k, v in res.y.items():
+        v[rows] = y[k][take].to(v.dtype)
+    return res
 
 
 def merge(res: Reservoir, other: Reservoir, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch.Tensor] = None,

@@ -96,7 +96,7 @@ import torch
 from ..accel import Hit, offset_ray_origin
 from ..cv import center_weight_closed_form
 from ..numerics import GuardStats, finite_or_zero, safe_div
-from ..reservoir import Reservoir, finalize_gris, finalize_ris, merge, resample, update
+from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update, update_rows_
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
@@ -530,9 +530,7 @@ class ReSTIRDI(Integrator):
             # Only a neighbour with a sample can be selected (the weight is 0 elsewhere, leaving
             # w_sum, y and p̂ as they are); M_j is added whether or not it holds one (M is never
             # sample-dependent).
-            if rj.numel():
-                sub = update(out[i_rj], y_j, (h * Wj * m_j)[rj], u_sel[k, i_rj], p_hat=h[rj], M=0.0, guards=guards)
-                out.scatter_(i_rj, sub)
+            update_rows_(out, i_rj, y_j, (h * Wj * m_j)[rj], u_sel[k, i_rj], p_hat=h[rj], guards=guards)
             out.M[idx] += Mj
             mbar_sum[idx] += mbar
             n_valid[idx] += 1.0
