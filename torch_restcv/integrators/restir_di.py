@@ -442,11 +442,10 @@ class ReSTIRDI(Integrator):
         rp = torch.nonzero(Wp > 0).flatten()     # pairs whose previous sample is shifted
         yc = {k: v[rc] for k, v in Rc.y.items()}
         yp = {k: v[rp] for k, v in Rp.y.items()}
-        Sc_p, Sp_p = surf.shading_rows(idx[rp]), prev.shading_rows(j[rp])  # surfaces of the shifted previous samples
 
         # ---- Cross evaluations: previous sample here, current sample at the previous point ----
-        g_cp, h = self._cross_rows(Sc_p, yp, rp, m)                    # p̂_c(y_p) V_c(y_p)
-        _, q = self._cross_rows(prev.shading_rows(j[rc]), yc, rc, m, pctx)          # p̂_p(y_c) V_p(y_c), last frame's scene
+        g_cp, h = self._cross_rows(surf.shading_rows(idx[rp]), yp, rp, m)    # p̂_c(y_p) V_c(y_p)
+        _, q = self._cross_rows(prev.shading_rows(j[rc]), yc, rc, m, pctx)   # p̂_p(y_c) V_p(y_c), last frame's scene
         jac = torch.ones_like(h)                                 # J_{p→c} = dA_c / dA_p of the light point
         if ctx_prev is not None:
             tri = Rp.y["tri"].clamp_min(0)
@@ -465,7 +464,7 @@ class ReSTIRDI(Integrator):
 
         # ---- Temporal CV: previous residual + two-sample estimate of this pixel's integral ----
         if self.cv:
-            g_pp = self._g_rows(Sp_p, yp, rp, m, pctx)
+            g_pp = self._g_rows(prev.shading_rows(j[rp]), yp, rp, m, pctx)
             g_cc = self._g_rows(surf.shading_rows(idx[rc]), yc, rc, m)
             diff = (Wp[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * Rc.W)[:, None] * g_cc
                     - Wp[:, None] * g_pp)
