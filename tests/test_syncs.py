@@ -40,8 +40,10 @@ def test_count_syncs_off_is_free_and_on_changes_nothing():
 # Per-frame budgets, 16x16 built-in Cornell box (diffuse), max_depth 8, second frame (temporal reuse on).
 # pt: one compaction per bounce (the bounce engine) plus a small constant; the reuse methods add the
 # candidate wavefront, the shifts (one compaction per replayed vertex and per shift kind) and the DI
-# stages. Before the bounce engine: pt 45, restir_pt 220, restcv 244; with it: 16, 111, 135.
-BUDGET = {"pt": DEPTH + 10, "restir_pt": 120, "restcv": 145}
+# stages. Before the bounce engine: pt 45, restir_pt 220, restcv 244; with it: 16, 111, 135. The DI
+# reuse passes and restir_pt's shifts then learned to skip empty samples (a `nonzero` of W > 0 per pass:
+# DI spatial on veach-ajar 50.6 -> 24.0 ms on the CPU, where a sync is free): 16, 149, 167.
+BUDGET = {"pt": DEPTH + 10, "restir_pt": 155, "restcv": 175}
 
 
 @pytest.mark.parametrize("method", sorted(BUDGET))
