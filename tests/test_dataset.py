@@ -135,9 +135,10 @@ def test_kill_and_resume(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "torch_restcv", "dataset", str(path), "-q"], cwd=tmp_path, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     seq = tmp_path / "out" / "cornell_box" / "path_000" / "seed_0"
-    deadline = time.time() + 120
+    deadline = time.time() + 600   # generous: on a loaded 2-core machine the import alone can take 20 s
     while time.time() < deadline and not list(seq.glob("frame_*.json")) and p.poll() is None:
         time.sleep(0.02)
+    assert p.poll() is None, f"the dataset process exited (status {p.returncode}) before its first frame"
     p.send_signal(signal.SIGKILL)
     p.wait(timeout=30)
     done = sorted(seq.glob("frame_*.json"))
