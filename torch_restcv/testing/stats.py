@@ -1,0 +1,109 @@
+"""Bias tests of an estimator against a reference, from the spread of independent estimates.
+
+The recipe (used by ``tests/test_random_scenes.py`` and ``scripts/accuracy_sweep.py``):
+
+1. Sum pixels into B x B blocks (:func:`block_sums`): block sums are close to Gaussian where single
+   pixels are heavy-tailed, and spatial reuse correlates neighbouring pixels, which a block absorbs.
+2. For each block and channel, z = (mean_n X_n - R) / sqrt(s^2 / n + var(R)) with s^2 the sample
+   variance of the n independent estimates X_n (:func:`z_scores`; sequences or passes) and var(R) the
+   variance of the reference's mean. The image total per channel is one more hypothesis.
+3. Two-sided p-values from Student's t with n - 1 degrees of freedom (:func:`p_values`: the variance
+   is estimated from n samples), and Holm-Bonferroni over the whole family (:func:`holm_reject`:
+   scenes x channels x blocks), which keeps the family-wise false-alarm rate at ``alpha`` for any
+   dependence between the hypotheses.
+
+Arrays are numpy float64; shapes use ``*`` for leading batch dimensions.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["block_sums", "z_scores", "z_scores_of_means", "p_values", "holm_reject", "holm_adjusted"]
+
+
+def block_sums(x: np.ndarray, block: int) -> np.ndarray:
+    """Sums over ``block`` x ``block`` pixels. Shape: (*, H, W, C) -> (*, H // block, W // block, C);
+    rows / columns beyond a whole block are dropped."""
+    *lead, H, W, C = x.shape
+    hb, wb = H // block, W // block
+    if hb == 0 or wb == 0:
+        raise ValueError(f"block_sums: block {block} is larger than the image ({H} x {W})")
+    x = x[..., : hb * block, : wb * block, :]
+    return x.reshape(*lead, hb, block, wb, block, C).sum((-4, -2))
+
+
+def _with_total(blocks: np.ndarray) -> np.ndarray:
+    """(*, Hb, Wb, C) -> (*, Hb * Wb + 1, C): the blocks, then the image total."""
+    *lead, hb, wb, C = blocks.shape
+    flat = blocks.reshape(*lead, hb * wb, C)
+    return np.concatenate([flat, flat.sum(-2, keepdims=True)], -2)
+
+
+def z_scores(samples: np.ndarray, ref: np.ndarray, ref_var: np.ndarray, block: int) -> np.ndarray:
+    """z of the mean of ``n`` independent estimates against a reference, per block and channel.
+
+    Args:
+        samples: (n, H, W, C) independent estimates (last frames of independent sequences, or passes).
+        ref: (H, W, C) the reference mean.
+        ref_var: (H, W, C) variance of the reference's mean (0 for an exact reference); pixels are
+            assumed independent in the reference (independent passes per pixel).
+
+    Returns:
+        (B + 1, C): the z of each of the B blocks and, last, of the image total; NaN where both
+        variances are 0 (a block that is black in every estimate and in the reference).
+    """
+    samples, ref, ref_var = (np.asarray(a, np.float64) for a in (samples, ref, ref_var))
+    n = samples.shape[0]
+    if n < 2:
+        raise ValueError(f"z_scores: need >= 2 independent estimates, got {n}")
+    x = _with_total(block_sums(samples, block))
+    mean, var = x.mean(0), x.var(0, ddof=1) / n
+    return _z(mean, var, _with_total(block_sums(ref, block)), _with_total(block_sums(ref_var, block)))
+
+
+def z_scores_of_means(mean: np.ndarray, var: np.ndarray, ref: np.ndarray, ref_var: np.ndarray, block: int) -> np.ndarray:
+    """As :func:`z_scores` for two means given with their per-pixel variances of the mean (H, W, C)
+    each, e.g. two converged references; pixels independent within each."""
+    args = [_with_total(block_sums(np.asarray(a, np.float64), block)) for a in (mean, var, ref, ref_var)]
+    return _z(*args)
+
+
+def _z(mean, var, ref, ref_var):
+    tot = var + ref_var
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (mean - ref) / np.sqrt(tot)
+    z[tot <= 0] = np.where(mean[tot <= 0] == ref[tot <= 0], np.nan, np.inf)   # exact disagreement: infinite z
+    return z
+
+
+def p_values(z: np.ndarray, dof: int | None) -> np.ndarray:
+    """Two-sided p-values of ``z`` under Student's t with ``dof`` degrees of freedom (None: normal).
+    NaN stays NaN (no test)."""
+    from scipy import stats
+
+    a = np.abs(np.asarray(z, np.float64))
+    return 2.0 * (stats.norm.sf(a) if dof is None else stats.t.sf(a, dof))
+
+
+def holm_adjusted(p: np.ndarray) -> np.ndarray:
+    """Holm-Bonferroni adjusted p-values (same shape; NaN entries are not hypotheses and stay NaN):
+    p_(i) -> max_{j <= i} min(1, (m - j + 1) p_(j)) over the m finite p-values sorted ascending."""
+    p = np.asarray(p, np.float64)
+    out = np.full(p.shape, np.nan)
+    ok = np.isfinite(p)
+    v = p[ok]
+    m = v.size
+    if m == 0:
+        return out
+    order = np.argsort(v, kind="stable")
+    adj = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * v[order]))
+    res = np.empty(m)
+    res[order] = adj
+    out[ok] = res
+    return out
+
+
+def holm_reject(p: np.ndarray, alpha: float = 0.01) -> np.ndarray:
+    """Boolean mask of the hypotheses Holm-Bonferroni rejects at family-wise level ``alpha``."""
+    adj = holm_adjusted(p)
+    return np.isfinite(adj) & (adj <= alpha)
