@@ -92,24 +92,6 @@ def _scene(args, seed):
     return generate_scene(seed, args.out / "scenes", width=args.size, height=args.size, frames=args.frames)
 
 
-def _final_state_scene(rs):
-    """Our Scene at the last frame of ``rs``'s animation (camera and moved geometry)."""
-    import dataclasses
-
-    import torch_restcv as trc
-    from torch_restcv.scene.animation import parse_animation
-
-    scene = trc.load_scene(rs.xml)
-    if rs.animation is None:
-        return scene
-    anim, last = parse_animation(rs.animation), rs.frames - 1
-    camera = anim.camera_at(last, scene.camera) if anim.camera is not None else scene.camera
-    if anim.objects:
-        v, n = anim.vertices_at(last, scene)
-        scene = dataclasses.replace(scene, vertices=v, normals=n)
-    return dataclasses.replace(scene, camera=camera)
-
-
 def _mitsuba_reference(args, rs):
     import mitsuba as mi
 
@@ -144,9 +126,9 @@ def run_unit(job):
     rs = _scene(args, seed)
     if what == "refs":
         mi_mean, mi_var = _mitsuba_reference(args, rs)
-        static = trc.load_scene(rs.xml)
+        static = rs.load()
         pt = trc.render_reference(static, _cfg(args, rs, "pt", 7, jitter=True), spp=args.pt_spp, passes=args.passes)
-        final = _final_state_scene(rs)
+        final = rs.load(frame=rs.frames - 1)
         ref = trc.render_reference(final, _cfg(args, rs, "pt", 8), spp=args.ref_spp, passes=args.passes)
         # The DI methods estimate emission seen directly + direct light: pt at max_depth 2.
         di = trc.render_reference(final, _cfg(args, rs, "pt", 9, max_depth=min(rs.max_depth, 2)), spp=args.ref_spp,

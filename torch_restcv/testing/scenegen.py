@@ -241,6 +241,33 @@ class RandomScene:
     animation: dict | None
     summary: dict
 
+    def digest(self) -> str:
+        """SHA-256 over the names and bytes of the scene's files (sorted): what a stored reference was made from."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for p in sorted(self.xml.parent.iterdir()):
+            h.update(p.name.encode())
+            h.update(p.read_bytes())
+        return h.hexdigest()
+
+    def load(self, frame: int | None = None, device="cpu"):
+        """Our :class:`~torch_restcv.scene.Scene` of the file; with ``frame``, posed as the animation has
+        it at that frame (camera and moved shapes), e.g. the reference for a sequence's frame."""
+        from ..scene.animation import parse_animation
+        from ..scene.loader import load_scene
+
+        scene = load_scene(self.xml, device=device)
+        if frame is None or self.animation is None:
+            return scene
+        anim = parse_animation(self.animation)
+        if anim.camera is not None:
+            scene = dataclasses.replace(scene, camera=anim.camera_at(frame, scene.camera))
+        if anim.objects:
+            v, n = anim.vertices_at(frame, scene)
+            scene = dataclasses.replace(scene, vertices=v, normals=n)
+        return scene
+
 
 def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: int = 16, kind: str | None = None,
                    max_depth: int | None = None, motion: bool | None = None, frames: int = 24) -> RandomScene:

@@ -1,0 +1,164 @@
+"""Random scenes (torch_restcv.testing.scenegen) and the CI-sized version of scripts/accuracy_sweep.py.
+
+* The generator: a seed writes the same bytes, every file loads in our loader (and in Mitsuba), the
+  BSDF table, both scene kinds, the three normal modes, 1-4 lights and motion are all drawn.
+* The statistics helpers (torch_restcv.testing.stats): Holm-Bonferroni by hand, z-scores of known
+  Gaussian data.
+* Bias tests on fixed random scenes: our jittered ``pt`` against committed Mitsuba references
+  (tests/data/random_scenes, scripts/make_random_references.py), and reuse methods after a few
+  frames of independent sequences (with the scene's camera / object motion) against our converged
+  pixel-centre ``pt`` at the last frame. 4 x 4 block sums and the image total per channel, z from the
+  spread of the independent estimates plus the reference's variance, p from t(n - 1), Holm-Bonferroni
+  over channels x blocks at alpha 0.01 (the family-wise false-alarm rate of each test).
+"""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import DATA, reference
+
+import torch_restcv as trc
+from torch_restcv.testing import BSDFS, TRANSMISSIVE, generate_scene
+from torch_restcv.testing.stats import block_sums, holm_adjusted, holm_reject, p_values, z_scores, z_scores_of_means
+
+REFS = DATA / "random_scenes"
+ALPHA = 0.01
+BLOCK = 4
+
+
+# ---- Generator ---------------------------------------------------------------------------------------
+def test_generator_is_deterministic_and_loads(tmp_path):
+    a = generate_scene(5, tmp_path / "a")
+    b = generate_scene(5, tmp_path / "b")
+    files = sorted(p.name for p in a.xml.parent.iterdir())
+    assert files == sorted(p.name for p in b.xml.parent.iterdir())
+    assert all(f.endswith((".ply", ".xml")) for f in files), files          # no temporary files left behind
+    for f in files:
+        assert (a.xml.parent / f).read_bytes() == (b.xml.parent / f).read_bytes(), f
+    assert a.animation == b.animation and a.summary == b.summary
+    assert generate_scene(6, tmp_path / "a").xml.read_bytes() != a.xml.read_bytes()
+
+    scene = trc.load_scene(a.xml)
+    names = [s["name"] for s in a.summary["shapes"] + a.summary["lights"]]
+    assert sorted(scene.shape_names) == sorted(names)
+    emitting = set(scene.shape_id[scene.emission.amax(-1) > 0].unique().tolist())
+    assert {scene.shape_names[i] for i in emitting} == {s["name"] for s in a.summary["lights"]}
+    assert (scene.camera.width, scene.camera.height) == (16, 16) and scene.max_depth == a.max_depth
+
+
+def test_generator_draws_every_option(tmp_path):
+    from torch_restcv.scene.animation import parse_animation
+
+    seen = {"bsdf": set(), "normals": set(), "kind": set(), "lights": set(), "motion": set()}
+    for seed in range(30):
+        rs = generate_scene(seed, tmp_path)
+        seen["bsdf"] |= {s["bsdf"] for s in rs.summary["shapes"]}
+        seen["normals"] |= {s["normals"] for s in rs.summary["shapes"]}
+        seen["kind"].add(rs.kind)
+        seen["lights"].add(len(rs.summary["lights"]))
+        seen["motion"].add(rs.animation is not None)
+        if rs.animation is not None and "checked" not in seen:    # the animated names exist, the dict validates
+            parse_animation(rs.animation).pivots(trc.load_scene(rs.xml))
+            seen["checked"] = True
+    want = set(BSDFS) | {f"twosided {n}" for n in BSDFS if n not in TRANSMISSIVE}
+    assert want <= seen["bsdf"], want - seen["bsdf"]
+    assert seen["normals"] == {"file", "computed", "face"} and seen["kind"] == {"room", "open"}
+    assert seen["lights"] == {1, 2, 3, 4} and seen["motion"] == {True, False} and seen["checked"]
+    with pytest.raises(ValueError, match="kind"):
+        generate_scene(0, tmp_path, kind="cave")
+
+
+def test_mitsuba_loads_generated_scenes(tmp_path):
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    for seed in (1, 10):
+        rs = generate_scene(seed, tmp_path)
+        ms = mi.load_file(str(rs.xml))
+        assert len(ms.shapes()) == len(trc.load_scene(rs.xml).shape_names)
+        assert len(ms.emitters()) == len(rs.summary["lights"])
+
+
+# ---- Statistics helpers -----------------------------------------------------------------------------
+def test_holm_by_hand():
+    p = np.array([0.01, 0.04, 0.03, 0.005, np.nan])
+    adj = holm_adjusted(p)       # sorted 0.005 0.01 0.03 0.04 -> 4*0.005, 3*0.01, 2*0.03, max(0.06, 0.04)
+    np.testing.assert_allclose(adj[:4], [0.03, 0.06, 0.06, 0.02])
+    assert np.isnan(adj[4])
+    assert holm_reject(p, 0.05).tolist() == [True, False, False, True, False]
+
+
+def test_z_scores_of_gaussian_sequences():
+    rng = np.random.default_rng(0)
+    ref = rng.uniform(1, 2, (8, 8, 3))
+    sigma = 0.5
+    x = ref + rng.normal(0, sigma, (200, 64, 8, 8, 3))[:, :, :, :, :]     # 200 experiments x 64 sequences
+    z = np.stack([z_scores(e, ref, np.zeros_like(ref), BLOCK) for e in x])  # (200, 5, 3)
+    assert z.shape == (200, 5, 3) and block_sums(x[0], BLOCK).shape == (64, 2, 2, 3)
+    assert abs(z.mean()) < 0.05 and abs(z.std() - 1.0) < 0.05               # t(63) has sd 1.016
+    p = p_values(z, 63)
+    assert 0.03 < float((p < 0.05).mean()) < 0.07
+    shifted = z_scores(x[0] + 0.2, ref, np.zeros_like(ref), BLOCK)           # z ~ 0.2 * 16 / (0.5 * 4 / 8) = 12.8
+    assert holm_reject(p_values(shifted, 63), ALPHA).all()
+    same = z_scores_of_means(ref, np.full_like(ref, 1e-4), ref, np.full_like(ref, 1e-4), BLOCK)
+    assert np.all(same == 0)
+
+
+# ---- Bias on fixed random scenes ----------------------------------------------------------------------
+def _index() -> dict:
+    path = REFS / "index.json"
+    if not path.exists():
+        pytest.skip("tests/data/random_scenes not generated (scripts/make_random_references.py)")
+    return json.loads(path.read_text())["references"]
+
+
+def _assert_no_rejection(z: np.ndarray, dof: int, label: str) -> None:
+    adj = holm_adjusted(p_values(z, dof))
+    tested = np.abs(z[~np.isnan(z)])
+    print(f"{label}: {tested.size} hypotheses, max |z| {tested.max():.2f}, min Holm p {np.nanmin(adj):.3g}")
+    assert not (np.isfinite(adj) & (adj <= ALPHA)).any(), (
+        f"{label}: Holm-Bonferroni rejects at {ALPHA}: z {z[np.isfinite(adj) & (adj <= ALPHA)].round(2).tolist()}")
+
+
+@pytest.mark.parametrize("seed", [1, 10, 14])
+def test_pt_matches_mitsuba_on_random_scene(seed, tmp_path):
+    meta = _index()[str(seed)]
+    rs = generate_scene(seed, tmp_path, width=meta["width"], height=meta["height"])
+    assert rs.digest() == meta["scene_sha256"], (
+        f"seed {seed}: the generator writes a different scene than the committed reference was made from; "
+        f"regenerate: {meta['command']}")
+    ref = np.load(REFS / meta["file"])
+    cfg = trc.RenderConfig(method="pt", max_depth=rs.max_depth, jitter=True, seed=4321, aovs=[], threads=1)
+    ours = trc.render_reference(rs.load(), cfg, spp=512, passes=32)
+    z = z_scores_of_means(ours.color.double().numpy(), ours.variance.double().numpy(),
+                          ref["color"].astype(np.float64), ref["stderr"].astype(np.float64) ** 2, BLOCK)
+    _assert_no_rejection(z, 31, f"pt vs Mitsuba, random scene {seed}")
+
+
+def _reuse_case(seed, method, tmp_path, sequences=32, frames=4):
+    rs = generate_scene(seed, tmp_path, frames=frames)
+    scene = rs.load()
+    depth = 2 if method in ("restir_di", "restcv_di") else rs.max_depth
+    ref = reference(rs.load(frame=frames - 1), trc.RenderConfig(method="pt", max_depth=depth, seed=99, aovs=[]),
+                    spp=2048, passes=32)
+    last = []
+    for s in range(sequences):
+        cfg = trc.RenderConfig(method=method, max_depth=rs.max_depth, seed=100 + s, aovs=[], threads=1,
+                               pt_reuse={"radius": 6.0}, di={"radius": 6.0})
+        r = trc.Renderer(scene, cfg, animation=rs.animation)
+        for _ in range(frames):
+            fr = r.render_frame()
+        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+        last.append(fr.color.double().numpy())
+    z = z_scores(np.stack(last), ref.color.double().numpy(), ref.variance.double().numpy(), BLOCK)
+    _assert_no_rejection(z, sequences - 1, f"{method}, random scene {seed} ({'moving' if rs.animation else 'static'})")
+
+
+def test_restcv_di_unbiased_on_random_scene(tmp_path):
+    _reuse_case(14, "restcv_di", tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,method", [(10, "restcv"), (1, "restir_pt")])
+def test_path_reuse_unbiased_on_random_scene(seed, method, tmp_path):
+    _reuse_case(seed, method, tmp_path)
