@@ -21,7 +21,7 @@ script exits 1 when any method fails, 0 otherwise. ``const_ratio`` runs with one
 Every unit of work (a scene's references, one scene x method) is cached as ``.npz`` under
 ``--out`` (keyed by its settings), so an interrupted sweep resumes, and ``--report`` alone prints
 the table of what is there. Units run in ``--jobs`` processes (one torch / Embree thread each),
-scene by scene, the cheap ones (references, DI methods) first.
+scene by scene, a scene's cheap units (references, DI methods) first.
 The DI methods are compared with ``pt`` at ``max_depth`` 2 (what they estimate).
 
     nice -n 10 python scripts/accuracy_sweep.py --scenes 20 --size 16 --jobs 2 --out out/accuracy_sweep
@@ -227,6 +227,11 @@ def report(args, seeds) -> bool:
     print(f"cells: max |z| over {args.block}x{args.block} blocks + image total, 3 channels; * = Holm rejects at "
           f"alpha {args.alpha} (per method over scenes x channels x blocks); n = {args.sequences} sequences x "
           f"{args.frames} frames (reuse) / {args.passes} passes (pt vs Mitsuba)")
+    cw = {m: [float(np.nanmedian(np.load(args.out / "units" / (_key(args, m, s) + ".npz"))["center_weight"]))
+              for s in z[m]] for m in ("decoupled", "stcv", "restcv", "const_ratio") if m in z and z[m]}
+    if cw:   # the CV centre weight k at the measured frame: its fixed point (1.6 for 3 neighbours) = steady state
+        print("centre weight k at the last frame (median over sequences, per scene): " +
+              "; ".join(f"{m} {', '.join(f'{v:.3f}' for v in vs)}" for m, vs in cw.items()))
     for f in fails:
         print("FAIL", f)
     return ok_all

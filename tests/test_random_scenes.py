@@ -135,22 +135,30 @@ def test_pt_matches_mitsuba_on_random_scene(seed, tmp_path):
     _assert_no_rejection(z, 31, f"pt vs Mitsuba, random scene {seed}")
 
 
-def _reuse_case(seed, method, tmp_path, sequences=32, frames=4):
-    rs = generate_scene(seed, tmp_path, frames=frames)
+def _reuse_case(seed, method, tmp_path, sequences=32, frames=4, average=1, motion=None):
+    """``sequences`` independent sequences of ``frames`` frames; each contributes the mean of its last
+    ``average`` frames (static scenes only: one reference). Averaging frames keeps the estimate unbiased
+    and makes two-point pixels (an emitter seen through glass: L_e with probability (1 - F)^2, else a
+    reflection) look like binomials, whose spread 32 sequences do estimate."""
+    rs = generate_scene(seed, tmp_path, frames=frames, motion=motion)
+    assert average == 1 or rs.animation is None
     scene = rs.load()
     depth = 2 if method in ("restir_di", "restcv_di") else rs.max_depth
     ref = reference(rs.load(frame=frames - 1), trc.RenderConfig(method="pt", max_depth=depth, seed=99, aovs=[]),
                     spp=2048, passes=32)
-    last = []
+    est = []
     for s in range(sequences):
         cfg = trc.RenderConfig(method=method, max_depth=rs.max_depth, seed=100 + s, aovs=[], threads=1,
                                pt_reuse={"radius": 6.0}, di={"radius": 6.0})
         r = trc.Renderer(scene, cfg, animation=rs.animation)
-        for _ in range(frames):
+        acc = 0.0
+        for f in range(frames):
             fr = r.render_frame()
+            if f >= frames - average:
+                acc = acc + fr.color.double().numpy() / average
         assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-        last.append(fr.color.double().numpy())
-    z = z_scores(np.stack(last), ref.color.double().numpy(), ref.variance.double().numpy(), BLOCK)
+        est.append(acc)
+    z = z_scores(np.stack(est), ref.color.double().numpy(), ref.variance.double().numpy(), BLOCK)
     _assert_no_rejection(z, sequences - 1, f"{method}, random scene {seed} ({'moving' if rs.animation else 'static'})")
 
 
@@ -159,6 +167,7 @@ def test_restcv_di_unbiased_on_random_scene(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed,method", [(10, "restcv"), (1, "restir_pt")])
+@pytest.mark.parametrize("seed,method", [(1, "restir_pt"), (10, "restcv")])
 def test_path_reuse_unbiased_on_random_scene(seed, method, tmp_path):
-    _reuse_case(seed, method, tmp_path)
+    """Scene 10 has a pixel that sees its light through a dielectric (the two-point case above)."""
+    _reuse_case(seed, method, tmp_path, average=3, motion=False)

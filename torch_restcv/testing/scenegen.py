@@ -287,7 +287,8 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
     if kind not in ("room", "open"):
         raise ValueError(f"generate_scene: kind must be 'room' or 'open', got {kind!r}")
     depth = int(max_depth if max_depth is not None else rng.integers(3, 5))
-    moving = bool(rng.random() < 0.5) if motion is None else bool(motion)
+    draw_motion = bool(rng.random() < 0.5)       # drawn always, so that ``motion`` changes nothing else
+    moving = draw_motion if motion is None else bool(motion)
     opaque = tuple(n for n in BSDFS if n not in TRANSMISSIVE)
     root = ET.Element("scene", version="3.0.0")
     summary: dict[str, list] = {"shapes": [], "lights": []}

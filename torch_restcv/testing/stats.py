@@ -49,8 +49,9 @@ def z_scores(samples: np.ndarray, ref: np.ndarray, ref_var: np.ndarray, block: i
             assumed independent in the reference (independent passes per pixel).
 
     Returns:
-        (B + 1, C): the z of each of the B blocks and, last, of the image total; NaN where both
-        variances are 0 (a block that is black in every estimate and in the reference).
+        (B + 1, C): the z of each of the B blocks and, last, of the image total; where both
+        variances are 0 (black, or only emission seen directly): NaN (no test) if the means agree
+        to float32 rounding, else inf.
     """
     samples, ref, ref_var = (np.asarray(a, np.float64) for a in (samples, ref, ref_var))
     n = samples.shape[0]
@@ -72,7 +73,11 @@ def _z(mean, var, ref, ref_var):
     tot = var + ref_var
     with np.errstate(divide="ignore", invalid="ignore"):
         z = (mean - ref) / np.sqrt(tot)
-    z[tot <= 0] = np.where(mean[tot <= 0] == ref[tot <= 0], np.nan, np.inf)   # exact disagreement: infinite z
+    # No variance on either side (black, or emission seen directly): no test where the two agree to
+    # float32 rounding (renders accumulate in float32), an infinite z where they do not.
+    flat = tot <= 0
+    same = np.isclose(mean[flat], ref[flat], rtol=1e-5, atol=1e-7)
+    z[flat] = np.where(same, np.nan, np.inf)
     return z
 
 
