@@ -63,6 +63,10 @@ def parse_args(argv=None):
     p.add_argument("--ref-spp", type=int, default=2048, help="spp of our pixel-centre pt reference")
     p.add_argument("--pt-spp", type=int, default=2048, help="spp of our jittered pt compared with Mitsuba")
     p.add_argument("--mitsuba-spp", type=int, default=4096, help="spp of the Mitsuba reference")
+    p.add_argument("--average", type=int, default=1,
+                   help="static scenes: each sequence contributes the mean of its last K frames (still unbiased; "
+                        "turns two-point pixels, e.g. a light seen through glass, into binomials whose spread the "
+                        "sequences estimate); moving scenes always use the last frame (one reference pose)")
     p.add_argument("--radius", type=float, default=6.0, help="spatial reuse radius in pixels (DI and PT), for small images")
     p.add_argument("--block", type=int, default=4, help="block side for the block sums")
     p.add_argument("--alpha", type=float, default=0.01, help="family-wise level per method (Holm-Bonferroni)")
@@ -82,6 +86,8 @@ def _key(args, *parts) -> str:
     """File stem of a unit: readable prefix + hash of every setting that changes its result."""
     settings = dict(size=args.size, frames=args.frames, passes=args.passes, ref_spp=args.ref_spp, pt_spp=args.pt_spp,
                     mitsuba_spp=args.mitsuba_spp, sequences=args.sequences, radius=args.radius)
+    if args.average != 1:
+        settings["average"] = args.average
     h = hashlib.sha256(json.dumps([settings, parts], sort_keys=True).encode()).hexdigest()[:10]
     return "_".join(str(p) for p in parts) + "_" + h
 
@@ -141,9 +147,13 @@ def run_unit(job):
         last, cw, bad = [], [], 0
         for s in range(args.sequences):
             r = trc.Renderer(scene, _cfg(args, rs, what, 1000 + s), animation=rs.animation)
-            for _ in range(args.frames):
+            k = 1 if rs.animation is not None else max(1, min(args.average, args.frames))
+            acc = 0.0
+            for f in range(args.frames):
                 fr = r.render_frame()
-            last.append(fr.color.double().numpy())
+                if f >= args.frames - k:
+                    acc = acc + fr.color.double().numpy() / k
+            last.append(acc)
             cw.append(float(fr.stats.get("restir_pt.center_weight", [float("nan")])[-1]))
             bad += sum(fr.stats["nonfinite"].values())
         data = dict(frames=np.stack(last), center_weight=np.array(cw), nonfinite=np.array(bad))
