@@ -261,6 +261,7 @@ def test_pt_envmap_matches_mitsuba(mi, tmp_path):
 def test_restir_pt_envmap_unbiased(tmp_path):
     from test_restir_pt import settings
 
+    from torch_restcv.integrators import FrameInputs
     from torch_restcv.integrators.restir_pt import ReSTIRPT
     from torch_restcv.numerics import GuardStats
     from torch_restcv.sampling import Sampler
@@ -276,8 +277,13 @@ def test_restir_pt_envmap_unbiased(tmp_path):
     o, d = generate_rays(scene.camera, torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], -1), W, W)
     hit = r.ctx.intersector.intersect(o, d)
     pt = ReSTIRPT(r.ctx, settings(candidates=2, spatial=True), depth)
-    frames = torch.stack([pt.render(hit, o, d, scene.camera, None, Sampler(21, i), GuardStats(), W, W)[0]
-                          for i in range(n)]).double()
+
+    def frame(i):
+        inputs = FrameInputs(hit=hit, o=o, d=d, camera=scene.camera, prev_camera=None, prev_ctx=None,
+                             sampler=Sampler(21, i), guards=GuardStats(), width=W, height=W)
+        return pt.render(inputs, None).color
+
+    frames = torch.stack([frame(i) for i in range(n)]).double()
     b = 4
     x = frames.view(n, W // b, b, W // b, b, 3).sum((2, 4)).reshape(n, -1)
     rb = ref.color.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
