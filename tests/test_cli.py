@@ -116,13 +116,19 @@ def test_reference_progress_on_stderr_by_default(tmp_path, capsys):
 
 
 def test_help_and_config_errors_do_not_import_torch(tmp_path):
-    """`--help` and an invalid job file answer without importing torch (6-22 s on a loaded machine)."""
+    """`--help` and invalid job, dataset and bench files answer without importing torch (6-22 s on a loaded machine)."""
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({"scene": "builtin:cornell_box", "render": {"device": "cpu", "spp": 4, "widht": 64}}))
+    bad_dataset = tmp_path / "bad_dataset.yaml"
+    bad_dataset.write_text(yaml.safe_dump({"scenes": ["builtin:cornell_box"], "render": {"device": "cpu", "width": 8},
+                                           "methods": ["pt", "restir_pt"], "camera": {"mode": "scene", "framez": 2}}))
+    bad_bench = tmp_path / "bad_bench.yaml"
+    bad_bench.write_text(yaml.safe_dump({"entries": [{"scene": "builtin:cornell_box", "render": {"device": "cpu"},
+                                                      "methods": [{"method": "pt", "spp": [1, 2]}, {"method": "restir_pt"}]}]}))
     code = f"""
 import sys
 from torch_restcv.cli import main
-for argv in (["--help"], ["render", "--help"], ["reference", "--help"], ["dataset", "--help"]):
+for argv in (["--help"], ["render", "--help"], ["reference", "--help"], ["dataset", "--help"], ["bench", "--help"]):
     try:
         main(argv)
     except SystemExit as e:
@@ -130,8 +136,13 @@ for argv in (["--help"], ["render", "--help"], ["reference", "--help"], ["datase
 assert main(["render", {str(bad)!r}]) == 2
 assert main(["reference", {str(bad)!r}, "--spp", "0"]) == 2
 assert main(["reference", {str(bad)!r}]) == 2
+assert main(["dataset", {str(bad_dataset)!r}]) == 2                                   # unknown key in the file
+assert main(["dataset", {str(bad_dataset)!r}, "--set", "camera.framez=1", "--set", "camera.frames=0"]) == 2
+assert main(["bench", {str(bad_bench)!r}, "--set", "entries.0.methods.1.render.widht=8"]) == 2   # a bad --set
+assert main(["bench", {str(bad_bench)!r}, "--quick", "--set", "entries.0.resolution=-3"]) == 2
 import torch_restcv as trc
 trc.ConfigError, trc.SceneError, trc.__version__
+trc.bench.load_bench_config, trc.dataset_config.DatasetConfig
 loaded = sorted(m for m in sys.modules if m == "torch" or m.startswith("torch."))
 assert not loaded, loaded
 print("OK")
@@ -140,6 +151,42 @@ print("OK")
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stdout + r.stderr
     assert "render.widht" in r.stderr and "bad.yaml" in r.stderr
+    # Each error names the file and the field.
+    assert "bad_dataset.yaml: camera.framez" in r.stderr
+    assert "bad_dataset.yaml: camera.frames" in r.stderr
+    assert "bad_bench.yaml: entries.0.methods.1.render.widht" in r.stderr
+    assert "bad_bench.yaml: entries.0.resolution" in r.stderr
+
+
+def test_dataset_and_bench_valid_files_reach_the_renderer(tmp_path, monkeypatch):
+    """The CLI validates first and then runs the renderer's entry point on the validated config."""
+    import torch_restcv.bench.run as bench_run
+    import torch_restcv.dataset as dataset
+    from torch_restcv.dataset_config import DatasetConfig
+
+    seen = {}
+
+    def fake_run_dataset(cfg, **kw):
+        seen["dataset"] = (cfg, kw)
+        return {"missing": 0}
+
+    monkeypatch.setattr(dataset, "run_dataset", fake_run_dataset)
+    ds = tmp_path / "ds.yaml"
+    ds.write_text(yaml.safe_dump({"scenes": ["builtin:cornell_box"], "render": {"device": "cpu"}, "camera": {"mode": "scene"}}))
+    assert main(["dataset", str(ds), "--set", "camera.frames=3", "-q"]) == 0
+    cfg, kw = seen["dataset"]
+    assert isinstance(cfg, DatasetConfig) and cfg.camera.frames == 3 and kw["progress"] is False
+
+    def fake_run_bench(config, **kw):
+        seen["bench"] = (config, kw)
+        raise ConfigError("stop here")
+
+    monkeypatch.setattr(bench_run, "run_bench", fake_run_bench)
+    bb = tmp_path / "bb.yaml"
+    bb.write_text(yaml.safe_dump({"entries": [{"scene": "builtin:cornell_box", "methods": [{"method": "pt"}]}]}))
+    assert main(["bench", str(bb), "--quick", "--set", "defaults.frames=2", "--no-mitsuba", "-q"]) == 2
+    config, kw = seen["bench"]
+    assert config == str(bb) and kw["quick"] is True and kw["overrides"] == ["defaults.frames=2"] and kw["mitsuba"] is False
 
 
 def test_lazy_package_names_resolve():

@@ -62,10 +62,12 @@ def cmd_reference(args) -> int:
 
 
 def cmd_dataset(args) -> int:
-    from .dataset import run_dataset
+    from .dataset_config import load_dataset_config
 
-    s = run_dataset(args.config, overrides=args.set, ray_address=args.ray_address,
-                    progress=not (args.quiet or args.no_progress))
+    cfg = load_dataset_config(args.config, args.set)
+    from .dataset import run_dataset  # torch: only once the job is valid
+
+    s = run_dataset(cfg, ray_address=args.ray_address, progress=not (args.quiet or args.no_progress))
     return 1 if s["missing"] else 0
 
 
@@ -101,12 +103,16 @@ def cmd_info(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import QUICK_CONFIG, run_bench
+    from .bench import QUICK_CONFIG, load_bench_config
 
     if args.config is None and not args.quick:
         raise ConfigError("bench: expected a CONFIG file (or --quick for the smoke preset configs/bench/quick.yaml)")
     config = args.config or QUICK_CONFIG
-    r = run_bench(config, overrides=args.set, quick=args.quick and args.config is not None, out_dir=args.out,
+    quick = args.quick and args.config is not None
+    load_bench_config(config, args.set, quick=quick)  # report a bad file before importing torch (milliseconds)
+    from .bench.run import run_bench
+
+    r = run_bench(config, overrides=args.set, quick=quick, out_dir=args.out,
                   mitsuba=False if args.no_mitsuba else None, quiet=args.quiet,
                   metrics=["relmse", "mse", "flip", "psnr"] + (["ssim"] if args.ssim else []))
     if not args.quiet:

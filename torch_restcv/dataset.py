@@ -11,7 +11,8 @@ EXR with the noisy colour of each method, a reference, and the auxiliary buffers
 
 A diffuse / specular split is *not* written: the renderer does not separate its lobes.
 
-Config (YAML; relative scene paths resolve against the config file's folder)::
+Config (YAML, validated without torch by :mod:`torch_restcv.dataset_config`; relative scene paths
+resolve against the config file's folder)::
 
     scenes: [builtin:cornell_box, {scene: ../shared/scenes/veach-mis/scene_tess.xml, name: veach}]
     render: {width: 64, height: 64, max_depth: 8}          # RenderConfig fields shared by all methods
@@ -50,13 +51,14 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Callable, Literal, Optional, Union
+from typing import Callable
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .config import RenderConfig, parse_config
+from .dataset_config import (CameraSpec, DatasetConfig, MethodEntry, OutputSpec, RaySpec, ReferenceSpec,  # noqa: F401
+                             SceneEntry, _scene_label, load_dataset_config)
 from .errors import ConfigError
 
 __all__ = ["DatasetConfig", "CameraSpec", "ReferenceSpec", "load_dataset_config", "camera_paths", "random_view",
@@ -65,177 +67,11 @@ __all__ = ["DatasetConfig", "CameraSpec", "ReferenceSpec", "load_dataset_config"
 TEMPORAL_FREE_METHODS = ("pt",)
 """Methods whose frame f depends on nothing rendered before it (except the previous camera, for motion)."""
 
-_RESERVED_LAYERS = ("color", "reference", "albedo", "normal", "depth", "motion", "variance")
-
-
-# ---- Config ----------------------------------------------------------------------------------
-class SceneEntry(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    scene: str = Field(..., description="Scene file (relative to the config's folder) or builtin:cornell_box[:variant].")
-    scene_params: dict[str, Any] = Field(default_factory=dict, description="XML <default> substitutions.")
-    name: Optional[str] = Field(None, description="Name in output paths (default: as `torch-restcv render` names it).")
-
-
-class MethodEntry(BaseModel):
-    """One method: a RenderConfig ``method`` plus any RenderConfig overrides; ``name`` is its EXR layer."""
-
-    model_config = ConfigDict(extra="allow")
-
-    method: str = Field(..., description="RenderConfig.method.")
-    name: Optional[str] = Field(None, description="Layer / folder name (default: the method).")
-
-
-class CameraSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    mode: Literal["scene", "random", "trajectory", "orbit"] = Field("random", description="scene: the scene camera; random: one static random view per path; trajectory: straight move between two random views; orbit: arc around the scene camera's target.")
-    count: int = Field(1, gt=0, le=100000, description="Camera paths per scene.")
-    frames: int = Field(1, gt=0, le=100000, description="Frames per path (a continuous sequence: temporal methods reuse across it).")
-    seed: int = Field(0, ge=0, description="Seed of the random views (with the scene and path index).")
-    strategy: Literal["perturb", "bbox"] = Field("perturb", description="Random views: perturb the scene camera, or look from a point in the bounding box at another.")
-    jitter: float = Field(0.08, ge=0, description="perturb: origin jitter, in units of the bounding-box diagonal.")
-    target_jitter: float = Field(0.08, ge=0, description="perturb: target jitter, in units of the bounding-box diagonal.")
-    origin_scale: float = Field(0.8, gt=0, description="bbox: origins uniform in the bounding box scaled by this about its centre.")
-    target_scale: float = Field(0.5, gt=0, description="bbox: targets uniform in the bounding box scaled by this.")
-    min_coverage: float = Field(0.6, ge=0, le=1, description="Reject a view when fewer probe rays than this fraction hit the scene.")
-    min_distance: float = Field(0.01, ge=0, description="Reject a view whose median probe hit is closer than this (units of the bounding-box diagonal): cameras inside or against geometry.")
-    probe: int = Field(16, gt=0, le=256, description="Probe resolution (rays per side) of the coverage test.")
-    max_tries: int = Field(200, gt=0, description="Random draws per view before giving up (ConfigError).")
-    degrees_per_frame: float = Field(1.0, description="orbit: angular speed (the direction is random per path).")
-    arc: float = Field(20.0, ge=0, description="orbit: start angle uniform in [-arc, arc] degrees from the scene camera.")
-
-
-class ReferenceSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    kind: Literal["spp", "accumulate", "none"] = Field("spp", description="spp: trc.render_reference with `spp` samples; accumulate: mean of `spp` consecutive 1-spp pt frames; none.")
-    spp: int = Field(256, gt=0, description="Samples per pixel of the reference.")
-    passes: int = Field(16, ge=2, description="spp: independent passes the samples are split into (the variance comes from their spread).")
-    seed: int = Field(7919, ge=0, lt=1 << 31, description="Reference seed (independent of the noisy seeds: references also use other frame keys).")
-    variance: bool = Field(True, description="Write the per-pixel variance of the reference mean as variance.R/G/B.")
-
-
-class OutputSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    dir: str = Field("out/dataset", description="Output folder (relative: to the current directory).")
-    oidn_files: bool = Field(False, description="Also write OIDN training files per method: <name>_<spp>spp.{hdr,alb,nrm}.exr, <name>_ref.hdr.exr.")
-    half: bool = Field(False, description="Store EXR pixels as 16-bit half floats.")
-
-
-class RaySpec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    num_cpus: float = Field(1.0, gt=0, description="CPUs per task (also its torch threads).")
-    num_gpus: Optional[float] = Field(None, ge=0, description="GPUs per task (default: 1 when render.device is CUDA, else 0).")
-
-
-class DatasetConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    scenes: list[Union[str, SceneEntry]] = Field(..., min_length=1, description="Scenes.")
-    render: dict[str, Any] = Field(default_factory=dict, description="RenderConfig fields shared by every method.")
-    methods: list[Union[str, MethodEntry]] = Field(default_factory=lambda: ["pt"], min_length=1, description="Methods (names or mappings with overrides).")
-    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, description="Render seeds.")
-    camera: CameraSpec = Field(default_factory=CameraSpec)
-    reference: ReferenceSpec = Field(default_factory=ReferenceSpec)
-    output: OutputSpec = Field(default_factory=OutputSpec)
-    ray: RaySpec = Field(default_factory=RaySpec)
-    base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
-
-    @field_validator("seeds")
-    @classmethod
-    def _seeds(cls, v):
-        if any(s < 0 or s >= 1 << 31 for s in v) or len(set(v)) != len(v):
-            raise ValueError(f"expected distinct seeds in [0, 2^31), got {v}")
-        return v
-
-    # -- resolved views (after load_dataset_config) --
-    def scene_entries(self) -> list[SceneEntry]:
-        return [SceneEntry(scene=s) if isinstance(s, str) else s for s in self.scenes]
-
-    def method_configs(self) -> list[tuple[str, RenderConfig]]:
-        """(layer name, RenderConfig) per method, the shared ``render`` fields under each entry's overrides."""
-        out = []
-        for m in self.methods:
-            m = MethodEntry(method=m) if isinstance(m, str) else m
-            over = {k: v for k, v in m.model_dump().items() if k != "name"}
-            out.append((m.name or m.method, RenderConfig(**{**self.render, **over})))
-        return out
-
-
-def _scene_label(entry: SceneEntry) -> str:
-    if entry.name:
-        return entry.name
-    s = entry.scene
-    if s.startswith("builtin:"):
-        return s.split(":", 1)[1].replace(":", "_")
-    p = Path(s)
-    return p.parent.name or p.stem
-
 
 def _job_for(cfg: DatasetConfig, entry: SceneEntry, render: RenderConfig):
     from .jobs import JobConfig
 
     return JobConfig(scene=entry.scene, scene_params=entry.scene_params, render=render, base_dir=cfg.base_dir)
-
-
-def load_dataset_config(config: str | Path | dict, overrides: list[str] | None = None) -> DatasetConfig:
-    """Read, override and validate a dataset config; every check runs here, before any rendering.
-
-    Raises:
-        ConfigError: naming the file and the field (``methods[1]: ...``, ``camera.frames: ...``).
-    """
-    from .jobs import apply_overrides, read_yaml_mapping
-    from .render import Renderer
-    from .scene import cornell_box
-
-    if isinstance(config, dict):
-        source, data = "<dataset>", dict(config)
-    else:
-        source, data = str(config), read_yaml_mapping(config)
-        data.setdefault("base_dir", str(Path(config).resolve().parent))
-    data = apply_overrides(data, overrides or [], source=f"{source}: --set")
-    cfg = parse_config(data, source=source, model=DatasetConfig)
-    parse_config(cfg.render, source=source, model=RenderConfig, prefix="render.")
-    # ---- Methods: valid RenderConfigs that a Renderer accepts (checked on a 4x4 box, no duplicated rules) ----
-    probe_scene = cornell_box(width=4, height=4)
-    names = []
-    for i, m in enumerate(cfg.methods):
-        entry = MethodEntry(method=m) if isinstance(m, str) else m
-        over = {k: v for k, v in entry.model_dump().items() if k != "name"}
-        rc = parse_config({**cfg.render, **over}, source=source, model=RenderConfig, prefix=f"methods[{i}].")
-        try:
-            Renderer(probe_scene, rc.model_copy(update={"width": 4, "height": 4, "device": "cpu"}))
-        except ConfigError as e:
-            raise ConfigError(f"{source}: methods[{i}] ({entry.method}): {e}") from None
-        name = entry.name or entry.method
-        if not name.isidentifier() or name in _RESERVED_LAYERS:
-            raise ConfigError(f"{source}: methods[{i}].name: expected an identifier other than {_RESERVED_LAYERS}, got {name!r}")
-        names.append(name)
-    if len(set(names)) != len(names):
-        raise ConfigError(f"{source}: methods: layer names must be distinct (give repeated methods a `name`), got {names}")
-    # ---- Scenes: built-in names and files exist (loading them is the units' work) ----
-    labels = []
-    for i, entry in enumerate(cfg.scene_entries()):
-        if entry.scene.startswith("builtin:"):
-            parts = entry.scene.split(":")
-            from .scene.builtin import CORNELL_VARIANTS
-
-            if parts[1] != "cornell_box" or (len(parts) > 2 and parts[2] not in CORNELL_VARIANTS):
-                raise ConfigError(f"{source}: scenes[{i}]: unknown built-in {entry.scene!r} "
-                                  f"(available: builtin:cornell_box[:{'|'.join(CORNELL_VARIANTS)}])")
-        else:
-            p = Path(entry.scene)
-            if not p.is_absolute() and cfg.base_dir:
-                p = Path(cfg.base_dir) / p
-            if not p.is_file():
-                raise ConfigError(f"{source}: scenes[{i}]: scene file {entry.scene!r} does not exist (looked at {p})")
-        labels.append(_scene_label(entry))
-    if len(set(labels)) != len(labels):
-        raise ConfigError(f"{source}: scenes: output names must be distinct (set `name`), got {labels}")
-    return cfg
 
 
 # ---- Camera paths ------------------------------------------------------------------------------

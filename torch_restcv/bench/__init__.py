@@ -14,13 +14,23 @@ count (log-log slopes). Outputs: ``results.json``, CSV, markdown and PNG plots /
 Modules: ``config`` (the YAML schema), ``measure`` (one series: timings, memory, errors),
 ``references`` (the on-disk reference cache), ``mitsuba`` (the external baseline), ``run``
 (entries, Mitsuba rows, scaling sweeps), ``report`` (files).
+
+``config`` imports no torch: ``torch-restcv bench`` validates the file first and reports a bad one
+in a fraction of a second. ``run_bench`` is imported on first use (PEP 562), with torch.
 """
+from pathlib import Path as _Path
+
 from .config import BenchConfig, load_bench_config
-from .run import run_bench
 
 __all__ = ["BenchConfig", "load_bench_config", "run_bench", "QUICK_CONFIG"]
 
-from pathlib import Path as _Path
-
 QUICK_CONFIG = _Path(__file__).resolve().parents[2] / "configs" / "bench" / "quick.yaml"
 """The ``--quick`` preset used when ``torch-restcv bench --quick`` is given no CONFIG."""
+
+
+def __getattr__(name: str):
+    if name == "run_bench":
+        from .run import run_bench
+
+        return run_bench
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

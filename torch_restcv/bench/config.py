@@ -231,9 +231,11 @@ def method_runs(bench: BenchConfig, index: int, width: int, height: int, source:
 
 def _check_scene(scene: str, base_dir: str | None, source: str, where: str) -> None:
     if scene.startswith("builtin:"):
+        parts = scene.split(":")
+        if parts[1] == "cornell_box" and len(parts) == 2:
+            return  # the common case answers without importing the scene package (and torch)
         from ..scene.builtin import ALL_CORNELL_VARIANTS as CORNELL_VARIANTS
 
-        parts = scene.split(":")
         if parts[1] != "cornell_box" or len(parts) > 3 or (len(parts) == 3 and parts[2] not in CORNELL_VARIANTS):
             raise ConfigError(f"{source}: {where}: unknown built-in scene {scene!r} "
                               f"(expected builtin:cornell_box[:{'|'.join(CORNELL_VARIANTS)}])")
