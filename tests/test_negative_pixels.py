@@ -28,7 +28,7 @@ def _m(x):
 def negative_scene(res=RES):
     """The Cornell box with a tiny 3e5 light, a dim large light, a near-mirror back wall and coincident floor quads."""
     d = trc.scenes.cornell_box_dict("diffuse", width=res, height=res, max_depth=DEPTH)
-    d["light"]["to_world"] = _m(translate([0.3, 0.99, 0.2]) @ rotate([1, 0, 0], 90) @ scale([0.01, 0.01, 0.01]))
+    d["light"]["to_world"] = _m(translate([0.3, 0.97, 0.2]) @ rotate([1, 0, 0], 90) @ scale([0.01, 0.01, 0.01]))
     d["light"]["emitter"]["radiance"]["value"] = [3e5, 3e5, 3e5]
     d["dim_light"] = {"type": "rectangle", "to_world": _m(translate([0, 0.98, -0.3]) @ rotate([1, 0, 0], 90) @ scale([0.8, 0.6, 1])),
                       "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}},
