@@ -15,7 +15,7 @@ import torch
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
 
-from test_materials import F64, _mi_cfg, _mi_si, bsdf_of, chi2_pvalue, direction_pairs, draw, sphere_grid, wo_at
+from test_materials import F64, _mi_cfg, _mi_si, bsdf_of, eval_pdf_both, chi2_pvalue, direction_pairs, draw, sphere_grid, wo_at
 
 K = MaterialKind
 TEX = np.random.default_rng(1).random((4, 6, 3)).astype(np.float32)
@@ -104,15 +104,7 @@ def test_eval_pdf_match_mitsuba(mi, name):
     n = 60
     wo, wi = _transmissive_pairs(rng, n) if name.startswith(REFRACTIVE) else direction_pairs(rng, n, _both(name))
     uv = rng.uniform(-0.5, 1.5, (n, 2))
-    mb = mi.load_dict(_mi_cfg(mi, cfg))
-    ctx = mi.BSDFContext()
-    f_mi, p_mi = np.zeros((n, 3)), np.zeros(n)
-    for j in range(n):
-        si = _mi_si(mi, wo[j], uv[j])
-        f_mi[j] = np.array(mb.eval(ctx, si, mi.Vector3f(*wi[j])))
-        p_mi[j] = mb.pdf(ctx, si, mi.Vector3f(*wi[j]))
-    b = bsdf_of(cfg, n, uv=torch.from_numpy(uv))
-    f, p = b.eval_pdf(torch.from_numpy(wo), torch.from_numpy(wi))
+    f_mi, p_mi, f, p = eval_pdf_both(mi, cfg, wo, wi, uv)
     assert (p_mi > 0).mean() > 0.3
     np.testing.assert_allclose(f.numpy(), f_mi, rtol=1e-4, atol=1e-7)
     np.testing.assert_allclose(p.numpy(), p_mi, rtol=1e-4, atol=1e-7)

@@ -402,13 +402,10 @@ TEXTURED = {
 }
 
 
-@pytest.mark.parametrize("name", SMOOTH + list(TEXTURED))
-def test_eval_pdf_match_mitsuba(mi, name):
-    cfg = {**CONFIGS, **TEXTURED}[name]
-    rng = np.random.default_rng(zlib.crc32(name.encode()))
-    n = 50
-    wo, wi = direction_pairs(rng, n, both_sides=name.startswith("twosided"))
-    uv = rng.uniform(-0.5, 1.5, (n, 2))
+def eval_pdf_both(mi, cfg, wo, wi, uv):
+    """Mitsuba's and our eval / pdf of BSDF dict ``cfg`` for (n, 3) direction pairs at (n, 2) uvs:
+    ``(f_mi (n, 3), pdf_mi (n,), f (n, 3) tensor, pdf (n,) tensor)``."""
+    n = wo.shape[0]
     mb = mi.load_dict(_mi_cfg(mi, cfg))
     ctx = mi.BSDFContext()
     f_mi, p_mi = np.zeros((n, 3)), np.zeros(n)
@@ -416,8 +413,18 @@ def test_eval_pdf_match_mitsuba(mi, name):
         si = _mi_si(mi, wo[j], uv[j])
         f_mi[j] = np.array(mb.eval(ctx, si, mi.Vector3f(*wi[j])))
         p_mi[j] = mb.pdf(ctx, si, mi.Vector3f(*wi[j]))
-    b = bsdf_of(cfg, n, uv=torch.from_numpy(uv))
-    f, p = b.eval_pdf(torch.from_numpy(wo), torch.from_numpy(wi))
+    f, p = bsdf_of(cfg, n, uv=torch.from_numpy(uv)).eval_pdf(torch.from_numpy(wo), torch.from_numpy(wi))
+    return f_mi, p_mi, f, p
+
+
+@pytest.mark.parametrize("name", SMOOTH + list(TEXTURED))
+def test_eval_pdf_match_mitsuba(mi, name):
+    cfg = {**CONFIGS, **TEXTURED}[name]
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    n = 50
+    wo, wi = direction_pairs(rng, n, both_sides=name.startswith("twosided"))
+    uv = rng.uniform(-0.5, 1.5, (n, 2))
+    f_mi, p_mi, f, p = eval_pdf_both(mi, cfg, wo, wi, uv)
     rtol = 5e-3 if name.startswith("rp") else 1e-3
     assert (p_mi > 0).mean() > 0.3
     np.testing.assert_allclose(f.numpy(), f_mi, rtol=rtol, atol=1e-6)
