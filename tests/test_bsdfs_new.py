@@ -188,11 +188,12 @@ CHI2 = ["pplastic", "pplastic_aniso_dcos", "rd_ggx", "rd_beckmann", "rd_ggx_anis
         "blend_delta", "blend_rd", "mask_blend"]
 
 
-@pytest.mark.parametrize("name", CHI2)
-@pytest.mark.parametrize("side", ["outside", "inside"])
+# Views from inside only for the transmissive (two-sided) ones; the others are one-sided.
+CHI2_CASES = [(n, "outside") for n in CHI2] + [(n, "inside") for n in CHI2 if n.startswith(("rd", "blend_rd"))]
+
+
+@pytest.mark.parametrize("name, side", CHI2_CASES)
 def test_chi2_sample_matches_pdf(name, side):
-    if side == "inside" and not name.startswith(("rd", "blend_rd")):
-        pytest.skip("one-sided")
     wo = wo_at(35.0, phi=0.7) * (DOWN if side == "inside" else 1)
     pval = chi2_pvalue(CONFIGS[name], wo, n=60_000, sub=16)   # sub-bins resolve the alpha = 0.1 lobes
     assert pval > 1e-4, pval
