@@ -6,6 +6,7 @@
 """
 from .builtin import CORNELL_VARIANTS, cornell_box, cornell_box_dict
 from .loader import load_scene
-from .scene import Camera, Scene, SceneFeatures
+from .scene import Camera, Scene
+from .features import SceneFeatures
 
 __all__ = ["load_scene", "Scene", "Camera", "SceneFeatures", "cornell_box", "cornell_box_dict", "CORNELL_VARIANTS"]

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["Camera", "Scene", "SceneFeatures"]
+__all__ = ["Camera", "Scene"]
 
 
 @dataclass
@@ -107,37 +107,8 @@ class Scene:
         changes["camera"] = dataclasses.replace(self.camera, to_world=self.camera.to_world.to(device))
         return dataclasses.replace(self, **changes)
 
-    def features(self) -> "SceneFeatures":
+    def features(self):
+        """What this scene needs: :class:`~torch_restcv.scene.features.SceneFeatures` (the one home)."""
+        from .features import SceneFeatures
+
         return SceneFeatures.of(self)
-
-
-@dataclass(frozen=True)
-class SceneFeatures:
-    """What a scene needs, so the pipeline can skip the rest."""
-
-    num_triangles: int
-    num_emissive_triangles: int
-    has_environment: bool
-    material_types: tuple[str, ...]
-    has_textures: bool
-
-    @staticmethod
-    def of(scene: Scene) -> "SceneFeatures":
-        def leaf_types(m: dict) -> list[str]:
-            if m.get("type") == "twosided":
-                return leaf_types(m["bsdf"])
-            return [m.get("type", "?")]
-
-        def has_tex(m: dict) -> bool:
-            return any(isinstance(v, dict) and (v.get("type") in ("bitmap", "checkerboard") or has_tex(v))
-                       for v in m.values())
-
-        types = sorted({t for m in scene.materials for t in leaf_types(m)})
-        n_emit = int((scene.emission.amax(dim=1) > 0).sum()) if scene.num_triangles else 0
-        return SceneFeatures(
-            num_triangles=scene.num_triangles,
-            num_emissive_triangles=n_emit,
-            has_environment=scene.env_radiance is not None or scene.envmap is not None,
-            material_types=tuple(types),
-            has_textures=any(has_tex(m) for m in scene.materials),
-        )
