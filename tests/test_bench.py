@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import pytest
+import numpy as np
 import torch
 import yaml
 
@@ -59,8 +60,13 @@ def test_outputs_exist_and_parse(tiny_run):
     with open(out / "equal_time.csv") as f:
         eq = list(csv.DictReader(f))
     assert [r["label"] for r in eq] == ["restir_pt"] and float(eq[0]["ms"]) > 0 and float(eq[0]["relmse"]) > 0
-    # pt's error at restir_pt's time, unless that time is more than 2x beyond pt's curve (flagged).
-    assert float(eq[0]["pt_relmse"]) > 0 if eq[0]["pt_relmse"] else eq[0]["extrapolated"] == "True"
+    # pt's error at restir_pt's time, unless that time is more than 2x beyond pt's curve (flagged), or
+    # timing noise on these tiny frames folded pt's curve (running-max times) into a single point.
+    pt_ms = np.maximum.accumulate([float(r["ms_median"]) for r in rows if r["label"] == "pt"])
+    if len(set(pt_ms.tolist())) < 2:
+        assert eq[0]["pt_relmse"] == ""
+    else:
+        assert float(eq[0]["pt_relmse"]) > 0 if eq[0]["pt_relmse"] else eq[0]["extrapolated"] == "True"
     md = (out / "equal_time.md").read_text()
     assert "| cb | 16x16 | restir_pt |" in md
     assert "## cb" in (out / "report.md").read_text()
