@@ -83,6 +83,7 @@ class RenderConfig(BaseModel):
     di: DISettings = Field(default_factory=DISettings, description="ReSTIR DI settings (restir_di, restcv_di).")
     debug_nonfinite: bool = Field(False, description="Raise trc.NumericalError at the first guard that catches a non-finite value (names the guard site and frame). Reads every guard count on the host: slow, for debugging.")
     count_syncs: bool = Field(False, description="Count the host-syncing torch ops of each frame (nonzero, item/int/bool, unique, boolean-mask indexing, ...) and the Embree batches into frame.stats['syncs'] (a torch dispatch mode: slow, for profiling).")
+    replicas: int = Field(1, ge=1, le=4096, description="Independent copies of the sequence rendered in one batch (the Python API): frame images get a leading (replicas,) axis. Each copy has its own random numbers and reuses only its own samples, so the copies are independent estimates (variance from their spread; Noise2Noise pairs).")
     precision: Literal["float32", "float16", "bfloat16"] = Field("float32", description="Storage precision of the ReSTIR DI / PT reservoirs kept across frames (cast on store, float32 on load; compute stays float32). float16 uses a per-tensor power-of-two scale.")
 
     def __init__(self, **data):

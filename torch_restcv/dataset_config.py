@@ -96,6 +96,14 @@ class DatasetConfig(BaseModel):
     ray: RaySpec = Field(default_factory=RaySpec)
     base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
 
+    @field_validator("render")
+    @classmethod
+    def _no_replicas(cls, v: dict) -> dict:
+        # A dataset's independent realisations are its `seeds` (one file per seed and frame).
+        if int(v.get("replicas", 1)) != 1:
+            raise ValueError("replicas is not used by datasets: list several `seeds` instead")
+        return v
+
     @field_validator("seeds")
     @classmethod
     def _seeds(cls, v):

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import torch
 
 from .cv import albedo_ratio
+from .errors import ConfigError
 from .integrators.bounce import Lanes, Recorder, env_select_prob, environment_hit
 from .numerics import GuardStats
 from .sampling import Sampler
@@ -184,6 +185,8 @@ def trace_paths(scene, cfg=None, frame: int = 0) -> PathRecord:
     r = Renderer(scene, cfg)
     if r.cfg.method != "pt":
         raise ValueError(f"trace_paths: records the pt estimator, got method {r.cfg.method!r}")
+    if r.replicas != 1:
+        raise ConfigError(f"trace_paths: replicas must be 1, got {r.replicas}")
     ctx, dev, W, H, spp = r.ctx, r.device, r.width, r.height, r.cfg.spp
     rho0, diff, emission0, tri_group = scene_parameters(scene, dev)
     sampler = Sampler(r.cfg.seed, frame)

@@ -205,9 +205,13 @@ def save_resolved_config(job: JobConfig, out_dir: Path, extra: dict, name: str =
 
 
 def write_frame_outputs(job: JobConfig, frame, stem: str, out_dir: Path) -> list[Path]:
-    """EXR (all layers) and PNG preview of ``frame`` as ``out_dir/stem.{exr,png}``, written atomically."""
+    """EXR (all layers) and PNG preview of ``frame`` as ``out_dir/stem.{exr,png}``, written atomically.
+
+    With ``render.replicas`` R > 1, replica k goes to ``stem_r{k}.{exr,png}``."""
     from .io import write_exr, write_png
 
+    if frame.replicas > 1:
+        return [p for k in range(frame.replicas) for p in write_frame_outputs(job, frame.replica(k), f"{stem}_r{k}", out_dir)]
     written = []
     if job.output.exr:
         written.append(write_exr(out_dir / f"{stem}.exr", frame.layers()))

@@ -26,7 +26,7 @@ from .numerics import GuardStats, storage_dtype
 from .sampling import EmitterSampler, Sampler, coordinate_system, to_local
 from .sampling.rng import Stream
 from .sampling.environment import Environment
-from .scene.camera import generate_rays, project_to_film
+from .scene.camera import film_position, generate_rays, project_to_film
 from .scene.scene import Camera, Scene
 from .syncs import SyncCounter
 
@@ -41,7 +41,8 @@ class Frame:
     """One rendered frame. Images are float32, (H, W, C), on the renderer's device.
 
     Attributes:
-        color: (H, W, 3) linear radiance.
+        color: (H, W, 3) linear radiance; with ``RenderConfig.replicas`` R > 1 every image has a
+            leading replica axis, (R, H, W, C) (:meth:`replica`).
         aovs: ``albedo`` (H, W, 3), ``normal`` (H, W, 3) world-space shading normal, ``depth`` (H, W, 1)
             distance along the primary ray from the near plane to the hit, ``motion`` (H, W, 2) pixels from this frame to the previous
             one. Pixels without a hit hold 0. ``color_raw`` (H, W, 3) when asked: the colour before
@@ -55,6 +56,21 @@ class Frame:
     aovs: dict[str, torch.Tensor] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)
     variance: torch.Tensor | None = None
+
+    @property
+    def replicas(self) -> int:
+        """Number of replicas (``RenderConfig.replicas``): images are (R, H, W, C) when > 1."""
+        return self.color.shape[0] if self.color.dim() == 4 else 1
+
+    def replica(self, k: int) -> "Frame":
+        """Replica ``k`` as a one-view frame (images (H, W, C); the stats are the whole batch's)."""
+        if self.replicas == 1:
+            if k != 0:
+                raise IndexError(f"replica {k}: the frame has one view")
+            return self
+        pick = lambda x: None if x is None else x[k]   # noqa: E731
+        return Frame(color=self.color[k], aovs={n: a[k] for n, a in self.aovs.items()}, stats=self.stats,
+                     variance=pick(self.variance))
 
     def layers(self) -> dict[str, torch.Tensor]:
         """All image layers by name (for EXR output): color, the AOVs and ``variance`` when present."""
@@ -94,6 +110,8 @@ class Renderer:
         self.scene = scene
         self.width = int(cfg.width or scene.camera.width)
         self.height = int(cfg.height or scene.camera.height)
+        # Independent copies of the view rendered as row bands of one film (integrators/screen.py).
+        self.replicas = int(cfg.replicas)
         md = cfg.max_depth if cfg.max_depth is not None else (scene.max_depth if scene.max_depth is not None else 8)
         self.max_depth = int(md)
         t0 = time.perf_counter()
@@ -253,14 +271,14 @@ class Renderer:
         ray_count0, embree_s0 = ctx.intersector.stats["rays"], ctx.intersector.stats["seconds"]
         guards = GuardStats(debug=self.cfg.debug_nonfinite, frame=frame)
         sampler = Sampler(self.cfg.seed, frame)
-        W, H = self.width, self.height
-        npix = W * H
+        W, H, R = self.width, self.height, self.replicas
+        npix = W * H * R
         t_start = time.perf_counter()
 
         # ---- Primary rays (V-buffer at the pixel centres) ------------------------------------
         t0 = time.perf_counter()
         pixel = torch.arange(npix, device=dev, dtype=torch.int64)
-        centre = torch.stack([(pixel % W).float() + 0.5, (pixel // W).float() + 0.5], dim=-1)
+        centre = film_position(pixel, W, H, 0.5)
         o_c, d_c = generate_rays(self.camera, centre, W, H)
         hit_c = ctx.intersector.intersect(o_c, d_c)
         ctx.timed("primary", t0)
@@ -268,7 +286,8 @@ class Renderer:
         # ---- The method's integrator (state kept across frames) -------------------------------
         t0 = time.perf_counter()
         inputs = FrameInputs(hit=hit_c, o=o_c, d=d_c, camera=self.camera, prev_camera=self._prev_camera,
-                             prev_ctx=self.ctx_prev, sampler=sampler, guards=guards, width=W, height=H, spp=spp)
+                             prev_ctx=self.ctx_prev, sampler=sampler, guards=guards, width=W, height=H * R, spp=spp,
+                             view_height=H)
         out = self.integrator.render(inputs, self.state)
         self.state = out.state
         if self.integrator.stage is not None:
@@ -288,7 +307,11 @@ class Renderer:
         stats["frame"] = frame
         stats["spp"] = spp
         stats.update(out.stats)
-        return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
+        return Frame(color=color.view(self._image_shape(3)), aovs=aovs, stats=stats)
+
+    def _image_shape(self, c: int) -> tuple[int, ...]:
+        """Shape of a frame's image with ``c`` channels: (H, W, c), or (R, H, W, c) with replicas."""
+        return (self.height, self.width, c) if self.replicas == 1 else (self.replicas, self.height, self.width, c)
 
     def sample_chunks(self, sampler: Sampler, o_c: torch.Tensor, d_c: torch.Tensor, hit_c, spp: int):
         """The primary rays of ``spp`` samples per pixel, in chunks of about 2^20 paths (bounded memory).
@@ -298,7 +321,7 @@ class Renderer:
         ``o_c, d_c, hit_c`` (P rays) is repeated; with jitter each sample gets its own sub-pixel ray.
         """
         return sample_chunks(self.ctx, self.camera, self.cfg.jitter, sampler, o_c, d_c, hit_c, spp, self.width,
-                             self.height)
+                             self.height, self.replicas)
 
     def _store_states(self) -> None:
         """Reduced-precision storage (``RenderConfig.precision``) of the reservoirs kept for the next
@@ -313,7 +336,7 @@ class Renderer:
         out: dict[str, torch.Tensor] = {}
         if not wanted:
             return out
-        npix = W * H
+        npix = W * H * self.replicas
         valid = hit.valid
         idx = torch.nonzero(valid).flatten()
         from .accel import Hit
@@ -324,15 +347,15 @@ class Renderer:
             wo = to_local(-d[idx], s, t, si.ns)
             alb = torch.zeros(npix, 3, device=dev)
             alb[idx] = ctx.materials.gather(si.material, si.uv).albedo(wo).to(torch.float32)
-            out["albedo"] = alb.view(H, W, 3)
+            out["albedo"] = alb.view(self._image_shape(3))
         if "normal" in wanted:
             nrm = torch.zeros(npix, 3, device=dev)
             nrm[idx] = si.ns
-            out["normal"] = nrm.view(H, W, 3)
+            out["normal"] = nrm.view(self._image_shape(3))
         if "depth" in wanted:
             dep = torch.zeros(npix, 1, device=dev)
             dep[idx, 0] = si.t
-            out["depth"] = dep.view(H, W, 1)
+            out["depth"] = dep.view(self._image_shape(1))
         if "motion" in wanted:
             mv = torch.zeros(npix, 2, device=dev)
             prev = self._prev_camera
@@ -348,9 +371,9 @@ class Renderer:
                 if not cam_moved:  # static camera: exactly zero on static geometry
                     front = front & on_obj
                 pix = idx
-                xy_cur = torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], dim=-1)
+                xy_cur = film_position(pix, W, H, 0.5)
                 mv[idx] = torch.where(front.unsqueeze(-1), xy_prev - xy_cur, torch.zeros_like(xy_cur))
-            out["motion"] = mv.view(H, W, 2)
+            out["motion"] = mv.view(self._image_shape(2))
         return out
 
 
@@ -379,6 +402,8 @@ def render_reference(scene: Scene, cfg: RenderConfig | dict | None = None, spp: 
         from .config import parse_config
 
         cfg = parse_config(cfg)
+    if cfg.replicas != 1:
+        raise ConfigError(f"render_reference: replicas must be 1 (got {cfg.replicas}); its passes are the independent estimates")
     cfg = cfg.model_copy(update={"method": "pt"})
     r = Renderer(scene, cfg)
     npix = r.width * r.height

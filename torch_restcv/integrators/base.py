@@ -44,8 +44,10 @@ class FrameInputs:
             and BVH), else None (the current context is also last frame's).
         sampler: this frame's counter-based sampler (seed, frame).
         guards: counters of the numerical guards.
-        width, height: film size.
+        width, height: film size (with replicas: height = replicas x view_height rows).
         spp: samples per pixel (path tracing; the reuse methods run at 1).
+        view_height: rows of one view (``RenderConfig.replicas`` bands of it are stacked; None:
+            ``height``). Reuse stays inside a band (:mod:`.screen`).
     """
 
     hit: Hit
@@ -59,6 +61,7 @@ class FrameInputs:
     width: int
     height: int
     spp: int = 1
+    view_height: Optional[int] = None
 
 
 @dataclass

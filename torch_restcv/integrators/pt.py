@@ -5,7 +5,7 @@ import torch
 
 from ..numerics import finite_or_zero
 from ..sampling import Dim, Sampler
-from ..scene.camera import generate_rays
+from ..scene.camera import film_position, generate_rays
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from .context import RenderContext
 from .path import PathTracer
@@ -14,14 +14,15 @@ __all__ = ["PathTracing", "sample_chunks"]
 
 
 def sample_chunks(ctx: RenderContext, camera, jitter: bool, sampler: Sampler, o_c: torch.Tensor, d_c: torch.Tensor,
-                  hit_c, spp: int, width: int, height: int):
+                  hit_c, spp: int, width: int, height: int, replicas: int = 1):
     """The primary rays of ``spp`` samples per pixel, in chunks of about 2^20 paths (bounded memory).
 
     Yields ``(o, d, hit, pixel, sample)`` per chunk of k samples: (k P, 3) rays, their hits and
     (k P,) int64 pixel / sample indices (sample-major). Without jitter the pixel-centre V-buffer
     ``o_c, d_c, hit_c`` (P rays) is repeated; with jitter each sample gets its own sub-pixel ray.
+    ``height`` is the view's; P = width x height x ``replicas`` (row bands of the same view).
     """
-    npix = width * height
+    npix = width * height * replicas
     dev = o_c.device
     pixel = torch.arange(npix, device=dev, dtype=torch.int64)
     per_chunk = max(1, (1 << 20) // max(npix, 1))
@@ -31,7 +32,7 @@ def sample_chunks(ctx: RenderContext, camera, jitter: bool, sampler: Sampler, o_
         smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
         if jitter:
             u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
-            xy = torch.stack([(pix % width).float(), (pix // width).float()], dim=-1) + u
+            xy = film_position(pix, width, height, u)
             o, d = generate_rays(camera, xy, width, height)
             hit = ctx.intersector.intersect(o, d)
         else:
@@ -59,9 +60,10 @@ class PathTracing(Integrator):
 
     def render(self, frame: FrameInputs, state=None) -> FrameOutput:
         npix = frame.width * frame.height
+        vh = frame.view_height or frame.height
         color = torch.zeros(npix, 3, device=frame.d.device)
         for o, d, hit, pix, smp in sample_chunks(self.ctx, frame.camera, self.jitter, frame.sampler, frame.o, frame.d,
-                                                 frame.hit, frame.spp, frame.width, frame.height):
+                                                 frame.hit, frame.spp, frame.width, vh, frame.height // vh):
             L = self.tracer.trace(o, d, hit, pix, smp, frame.sampler, frame.guards).radiance
             color += L.view(-1, npix, 3).sum(0)
         color /= frame.spp

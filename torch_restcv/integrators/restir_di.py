@@ -243,7 +243,7 @@ class ReSTIRDI(Integrator):
         # ---- Spatial reuse ---------------------------------------------------------------------
         if self.opt.spatial and self.opt.neighbors > 0:
             t0 = time.perf_counter()
-            res, nv = self._spatial(surf, res, sampler, key0, width, height, guards)
+            res, nv = self._spatial(surf, res, sampler, key0, width, height, guards, frame.view_height)
             info["di.spatial_neighbors"] = nv
             ctx.timed("di.spatial", t0)
 
@@ -459,7 +459,7 @@ class ReSTIRDI(Integrator):
             sp = ctx_prev.geometry.interaction(Hit(t=surf.depth, prim=surf.prim.clamp_min(0), bary=surf.bary, valid=None))
             p_ref = torch.where(surf.valid[:, None], sp.p, surf.p)
             n_ref = torch.where(surf.valid[:, None], sp.ns, surf.ns)
-        j, on = reproject(frame.prev_camera, p_ref, frame.width, frame.height)
+        j, on = reproject(frame.prev_camera, p_ref, frame.width, frame.height, frame.view_height)
         d_prev = length(prev.p[j] - cam_pos)
         d_ref = length(p_ref - cam_pos)
         ok = on & surf.valid & prev.valid[j] & similar(n_ref, d_ref, prev.ns[j], d_prev,
@@ -512,7 +512,8 @@ class ReSTIRDI(Integrator):
             out.F = Rc.F
         return res.scatter(idx, out), float(idx.numel()) / max(1, int(surf.valid.sum()))
 
-    def _spatial(self, surf: DISurface, res: Reservoir, sampler: Sampler, key0, width, height, guards: GuardStats):
+    def _spatial(self, surf: DISurface, res: Reservoir, sampler: Sampler, key0, width, height, guards: GuardStats,
+                 view_height=None):
         """Pairwise-MIS spatial reuse from ``neighbors`` random pixels in ``radius``.
 
         Cost: of an accepted pair (i, j) only the samples with W > 0 are shifted (evaluated at the
@@ -526,7 +527,7 @@ class ReSTIRDI(Integrator):
         n, dev = len(surf), surf.p.device
         N = int(opt.neighbors)
         u_start = Sampler.uniform(key0, 0, Dim.EXTRA0, 1)[:, 0]
-        nbr, on = spatial_neighbors(width, height, u_start, N, opt.radius, self.table)
+        nbr, on = spatial_neighbors(width, height, u_start, N, opt.radius, self.table, view_height=view_height)
         pix = torch.arange(n, device=dev)
         keys = sampler.key(pix[None, :], torch.arange(N + 1, device=dev)[:, None])   # (N+1, n)
         u_sel = Sampler.uniform(keys, 0, Dim.EXTRA2, 1)[..., 0]

@@ -10,6 +10,12 @@ recursion it is the fixed point of).
 All functions are batched over pixels (linear index ``i = y * width + x``) and deterministic given
 their random inputs.
 
+Replicas (``RenderConfig.replicas``): R independent copies of the view are stacked as row bands of
+one film, ``height = R * view_height`` rows. Reuse never crosses a band: a neighbour outside the
+pixel's band is rejected like one off screen, and a reprojected point lands in the pixel's own band,
+so the R estimates share no sample and are independent (each band keeps its own random numbers,
+which are keyed by the linear pixel index).
+
 Confidence M is never derived from sampled values here: a merge adds the whole M of every
 neighbour that passed :func:`similar` (a test on the V-buffer only), so all M's, and the MIS / CV
 weights built on them, are functions of geometry and candidate counts (``cv.py``, "Unbiasedness").
@@ -57,7 +63,8 @@ def disk_offsets(n: int = 8192, device="cpu") -> torch.Tensor:
 
 
 def spatial_neighbors(width: int, height: int, u_start: torch.Tensor, count: int, radius: float,
-                      table: Optional[torch.Tensor] = None, pattern: str = "disk") -> tuple[torch.Tensor, torch.Tensor]:
+                      table: Optional[torch.Tensor] = None, pattern: str = "disk",
+                      view_height: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Neighbour pixels of every pixel.
 
     ``disk``: ``count`` consecutive entries of ``table`` from a random start, scaled by ``radius``
@@ -69,9 +76,12 @@ def spatial_neighbors(width: int, height: int, u_start: torch.Tensor, count: int
         count: neighbours per pixel (K) of the disk pattern.  radius: gather radius in pixels.
         table: (T, 2) offsets in the unit disk (default :func:`disk_offsets`).
         pattern: one of :data:`PATTERNS`.
+        view_height: rows of one replica band (None: ``height``, one view); neighbours stay in the
+            pixel's band.
 
     Returns:
-        ``(j (K, N) int64 neighbour pixel, ok (K, N) bool)``; ``ok`` is False off screen and where the
+        ``(j (K, N) int64 neighbour pixel, ok (K, N) bool)``; ``ok`` is False off screen (off the
+        pixel's band) and where the
         rounded offset is (0, 0) (the pixel itself); ``j`` is the pixel itself where not ``ok``.
     """
     n = u_start.shape[0]
@@ -89,25 +99,40 @@ def spatial_neighbors(width: int, height: int, u_start: torch.Tensor, count: int
         raise ValueError(f"spatial_neighbors: pattern must be one of {PATTERNS}, got {pattern!r}")
     pix = torch.arange(n, device=dev, dtype=torch.int64)
     x = (pix % width)[None, :] + d[..., 0]
-    y = (pix // width)[None, :] + d[..., 1]
-    ok = (x >= 0) & (x < width) & (y >= 0) & (y < height) & ((d[..., 0] != 0) | (d[..., 1] != 0))
+    y0 = pix // width
+    y = y0[None, :] + d[..., 1]
+    if view_height is None or int(view_height) >= height:
+        lo, hi = 0, height
+    else:   # the first and one-past-last row of each pixel's band, (1, N)
+        lo = (y0 - y0 % int(view_height))[None, :]
+        hi = lo + int(view_height)
+    ok = (x >= 0) & (x < width) & (y >= lo) & (y < hi) & ((d[..., 0] != 0) | (d[..., 1] != 0))
     j = torch.where(ok, y * width + x, pix[None, :].expand(d.shape[0], n))
     return j, ok
 
 
 # ---- Reprojection and geometric rejection ------------------------------------------------------
-def reproject(prev_camera, p: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+def reproject(prev_camera, p: torch.Tensor, width: int, height: int,
+              view_height: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Pixel of the previous frame that saw world points ``p`` (N, 3): ``(index (N,), on_screen (N,))``.
 
     The point is projected with the previous camera (for moving geometry, pass the point's position
     of last frame) and the pixel containing the projection is taken (no jitter). ``index`` is 0
     where not on screen.
+
+    ``p`` holds one point per pixel (N = width x height). With replica bands (``view_height`` <
+    ``height``) the projection is onto one view and the index lands in the band of the pixel the
+    point belongs to.
     """
-    xy, front = project_to_film(prev_camera, p, width, height)
+    vh = height if view_height is None else min(int(view_height), height)
+    xy, front = project_to_film(prev_camera, p, width, vh)
     fx, fy = torch.floor(xy[:, 0]), torch.floor(xy[:, 1])
-    ok = front & torch.isfinite(xy).all(-1) & (fx >= 0) & (fx < width) & (fy >= 0) & (fy < height)
+    ok = front & torch.isfinite(xy).all(-1) & (fx >= 0) & (fx < width) & (fy >= 0) & (fy < vh)
     x = torch.where(ok, fx, torch.zeros_like(fx)).to(torch.int64)
     y = torch.where(ok, fy, torch.zeros_like(fy)).to(torch.int64)
+    if vh < height:
+        band = torch.arange(p.shape[0], device=p.device, dtype=torch.int64) // (width * vh)
+        y = y + band * vh
     return y * width + x, ok
 
 

@@ -11,7 +11,19 @@ import torch
 
 from .scene import Camera
 
-__all__ = ["tan_half_fov", "generate_rays", "project_to_film"]
+__all__ = ["tan_half_fov", "film_position", "generate_rays", "project_to_film"]
+
+
+def film_position(pixel: torch.Tensor, width: int, height: int, offset=0.5) -> torch.Tensor:
+    """(N, 2) film positions of linear pixel indices ``pixel`` (N,) int64, ``i = y * width + x``.
+
+    ``offset``: a float (0.5: the pixel centres) or (N, 2) sub-pixel positions in [0, 1)^2. Rows
+    past ``height`` are replica bands of the same view (``RenderConfig.replicas``): row y maps to
+    y mod height.
+    """
+    x = (pixel % width).to(torch.float32)
+    y = ((pixel // width) % height).to(torch.float32)
+    return torch.stack([x, y], dim=-1) + offset
 
 
 def tan_half_fov(camera: Camera, width: int, height: int) -> tuple[float, float]:

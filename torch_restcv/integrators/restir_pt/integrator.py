@@ -168,7 +168,7 @@ class ReSTIRPT(Integrator):
         stats: dict = {"restir_pt.temporal_reused": 0}
         cv = self.cv if self.cv.output_F else None
         rp = ReusePass(ctx=ctx, settings=s, shift_rule=self.shift_rule, sampler=frame.sampler, width=frame.width,
-                       height=frame.height, cv=cv, guards=frame.guards)
+                       height=frame.height, cv=cv, guards=frame.guards, view_height=frame.view_height)
         center = None
         if cv is not None:
             n_eff = 4 if s.pattern == "four_connected" else int(s.neighbors)

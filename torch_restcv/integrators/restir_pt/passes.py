@@ -24,6 +24,7 @@ class ReusePass:
         shift_rule: the rc-vertex rule and shift of :func:`~torch_restcv.shift.shift_paths`.
         sampler: this frame's sampler.
         width, height: film size (P = width x height pixels).
+        view_height: rows of one replica band (None: ``height``), see :mod:`..screen`.
         cv: the switches of the CV mode (None: Disable, plain ReSTIR PT).
         guards: counters of the numerical guards.
     """
@@ -36,3 +37,4 @@ class ReusePass:
     height: int
     cv: Optional[CVRules] = None
     guards: Optional[GuardStats] = None
+    view_height: Optional[int] = None

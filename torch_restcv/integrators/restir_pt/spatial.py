@@ -95,7 +95,8 @@ def spatial_reuse(rp: ReusePass, res: PathReservoir, prim: PrimaryHits, round_in
     P = width * height
     pix = torch.arange(P, device=dev)
     stream = rp.sampler.key(pix, int(Stream.SPATIAL_REUSE) + round_index)   # reuse decisions: never a path's stream
-    nbr, on = spatial_neighbors(width, height, hash_uniform(stream, 7), int(s.neighbors), s.radius, table, s.pattern)
+    nbr, on = spatial_neighbors(width, height, hash_uniform(stream, 7), int(s.neighbors), s.radius, table, s.pattern,
+                                rp.view_height)
     n_cfg = float(nbr.shape[0])
     ph_i = path_target(res.f)
     mbar_sum = torch.zeros(P, device=dev)

@@ -64,7 +64,7 @@ def temporal_reuse(rp: ReusePass, cur: PathReservoir, prim: PrimaryHits, prev: P
     if static and prev_ctx is None:   # same camera, same geometry: pixel p was pixel p last frame
         pp, on = pix, prim.valid
     else:
-        pp, on = reproject(camera_prev, moved.p, rp.width, rp.height)
+        pp, on = reproject(camera_prev, moved.p, rp.width, rp.height, rp.view_height)
     pv = prim_prev[pp]
     d_prev = length(pv.p - cam_pos.to(pv.p))   # distance to the *current* camera
     d_ref = prim.depth if prev_ctx is None else length(moved.p - cam_pos.to(pv.p))
