@@ -18,10 +18,10 @@ reuse passes must not mis-weight:
 Test: per sequence the mean of the last WINDOW = 4 frames (two at each occluder position), whose
 expectation is the mean of the two positions' ``pt`` references (pixel centres, no jitter;
 ``conftest.reference``, 1024 spp). z of the image total and of 8 x 8 block sums, with standard errors
-from the spread of the NSEQ independent sequences (different seeds) plus the references' own. Where
-the window means are Gaussian, z is t-distributed with NSEQ - 1 = 9 degrees of freedom; the bounds
-(total < 4, each of the 27 block-channel sums < 5) then have false-alarm rates P(|t_9| > 4) = 0.3 %
-and 27 P(|t_9| > 5) = 2.0 % per method. ``negative: keep``: the raw estimate (the default clamp is biased by design,
+from the spread of the NSEQ independent sequences (replicas) plus the references' own. Where
+the window means are Gaussian, z is t-distributed with NSEQ - 1 = 15 degrees of freedom; the bounds
+(total < 4, each of the 27 block-channel sums < 5) then have false-alarm rates P(|t_15| > 4) = 0.1 %
+and 27 P(|t_15| > 5) = 0.4 % per method. ``negative: keep``: the raw estimate (the default clamp is biased by design,
 tests/test_negative_pixels.py).
 
 ``const_ratio`` with one update round is ``restcv`` with r_ij = 1 (unbiased, torch_restcv/cv.py) and
@@ -43,7 +43,7 @@ from torch_restcv.scene.transforms import scale, translate
 RES = 24
 FRAMES = 24          # k and M have converged by then (asserted)
 WINDOW = 4           # frames averaged per sequence (the last ones; two per occluder position)
-NSEQ = 10            # independent sequences per method
+NSEQ = 16            # independent sequences per method (the replicas of one render)
 BLOCK = 8
 RADIUS = 10.0        # px: neighbours at up to 10 px in a 24 px image, many off screen
 DX = 0.25            # the occluder's jump (world units; the box spans 2)
@@ -89,22 +89,21 @@ def _reference(scene, method):
 
 
 def _run(method):
-    """NSEQ sequences: window means (NSEQ, H, W, 3), and the last sequence's final stats and reservoirs."""
+    """NSEQ independent sequences, rendered as the replicas of one sequence (``RenderConfig.replicas``:
+    no reuse across replicas, tests/test_replicas.py): window means (NSEQ, H, W, 3), and the final
+    stats and reservoirs of all of them."""
     scene = _scene()
-    means = []
-    for s in range(NSEQ):
-        r = trc.Renderer(scene, _cfg(method, seed=1000 + 17 * s), animation=ANIMATION)
-        acc = torch.zeros(RES, RES, 3, dtype=torch.float64)
-        for f in range(FRAMES):
-            fr = r.render_frame()
-            assert all(v == 0 for v in fr.stats["nonfinite"].values()), (method, f, fr.stats["nonfinite"])
-            if f >= FRAMES - WINDOW:
-                acc += fr.color.double()
-        means.append(acc / WINDOW)
-        state = r._pt_state if method in PT_MODES else r._di_state
+    r = trc.Renderer(scene, _cfg(method, seed=1000).model_copy(update={"replicas": NSEQ}), animation=ANIMATION)
+    acc = torch.zeros(NSEQ, RES, RES, 3, dtype=torch.float64)
+    for f in range(FRAMES):
+        fr = r.render_frame()
+        assert all(v == 0 for v in fr.stats["nonfinite"].values()), (method, f, fr.stats["nonfinite"])
+        if f >= FRAMES - WINDOW:
+            acc += fr.color.double()
+    state = r._pt_state if method in PT_MODES else r._di_state
     info = dict(stats=fr.stats, M=state.reservoir.M, W=state.reservoir.W,
                 valid=state.prim.valid if method in PT_MODES else state.surface.valid)
-    return torch.stack(means), info
+    return acc / WINDOW, info
 
 
 def _z(x, ref, ref_var):
@@ -135,7 +134,7 @@ def test_unbiased_at_steady_state(method, scene):
     valid = info["valid"]
     n_valid = int(valid.sum())
     # ---- The scene has what the docstring promises: misses, empty reservoirs, disocclusions ----------
-    assert RES * RES - n_valid > 0.15 * RES * RES                        # image borders without a hit
+    assert NSEQ * RES * RES - n_valid > 0.15 * NSEQ * RES * RES          # image borders without a hit
     empty = float(((info["W"] == 0) & valid).sum()) / n_valid
     assert empty > 0.05, empty                                           # dark: empty reservoirs
     if method in PT_MODES:
