@@ -7,7 +7,7 @@ For each random scene (``torch_restcv.testing.generate_scene(seed)``, seeds ``--
   static file: both are the mean of ``--passes`` independent passes, each side's variance from the
   spread of its passes.
 * every reuse method at steady state (frame ``--frames`` of ``--sequences`` independent sequences,
-  with the scene's camera / object motion when it has one) against our converged pixel-centre ``pt``
+  rendered as the replicas of one render, with the scene's camera / object motion when it has one) against our converged pixel-centre ``pt``
   at the last frame's camera and geometry (Mitsuba's film integrates the pixel, the V-buffer methods
   see the pixel centre: like is compared with like).
 
@@ -85,7 +85,7 @@ def parse_args(argv=None):
 def _key(args, *parts) -> str:
     """File stem of a unit: readable prefix + hash of every setting that changes its result."""
     settings = dict(size=args.size, frames=args.frames, passes=args.passes, ref_spp=args.ref_spp, pt_spp=args.pt_spp,
-                    mitsuba_spp=args.mitsuba_spp, sequences=args.sequences, radius=args.radius)
+                    mitsuba_spp=args.mitsuba_spp, sequences=args.sequences, radius=args.radius, replicas=True)
     if args.average != 1:
         settings["average"] = args.average
     h = hashlib.sha256(json.dumps([settings, parts], sort_keys=True).encode()).hexdigest()[:10]
@@ -144,19 +144,18 @@ def run_unit(job):
                     ref_di=di.color.double().numpy(), ref_di_var=di.variance.double().numpy())
     else:
         scene = trc.load_scene(rs.xml)
-        last, cw, bad = [], [], 0
-        for s in range(args.sequences):
-            r = trc.Renderer(scene, _cfg(args, rs, what, 1000 + s), animation=rs.animation)
-            k = 1 if rs.animation is not None else max(1, min(args.average, args.frames))
-            acc = 0.0
-            for f in range(args.frames):
-                fr = r.render_frame()
-                if f >= args.frames - k:
-                    acc = acc + fr.color.double().numpy() / k
-            last.append(acc)
-            cw.append(float(fr.stats.get("restir_pt.center_weight", [float("nan")])[-1]))
-            bad += sum(fr.stats["nonfinite"].values())
-        data = dict(frames=np.stack(last), center_weight=np.array(cw), nonfinite=np.array(bad))
+        # The sequences are the replicas of one render (RenderConfig.replicas: independent, no reuse
+        # across them, tests/test_replicas.py), several times cheaper than one Renderer each.
+        r = trc.Renderer(scene, _cfg(args, rs, what, 1000, replicas=args.sequences), animation=rs.animation)
+        k = 1 if rs.animation is not None else max(1, min(args.average, args.frames))
+        acc = 0.0
+        for f in range(args.frames):
+            fr = r.render_frame()
+            if f >= args.frames - k:
+                acc = acc + fr.color.double().numpy() / k
+        cw = [float(fr.stats.get("restir_pt.center_weight", [float("nan")])[-1])]
+        bad = sum(fr.stats["nonfinite"].values())
+        data = dict(frames=acc, center_weight=np.array(cw), nonfinite=np.array(bad))
     atomic_write(path, lambda p: np.savez(p, **data))
     return path.stem, time.perf_counter() - t0
 
