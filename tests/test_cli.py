@@ -122,6 +122,8 @@ def test_help_and_config_errors_do_not_import_torch(tmp_path):
     bad_dataset = tmp_path / "bad_dataset.yaml"
     bad_dataset.write_text(yaml.safe_dump({"scenes": ["builtin:cornell_box"], "render": {"device": "cpu", "width": 8},
                                            "methods": ["pt", "restir_pt"], "camera": {"mode": "scene", "framez": 2}}))
+    bad_variant = tmp_path / "bad_variant.yaml"
+    bad_variant.write_text(yaml.safe_dump({"scenes": ["builtin:cornell_box:shiny"], "camera": {"mode": "scene"}}))
     bad_bench = tmp_path / "bad_bench.yaml"
     bad_bench.write_text(yaml.safe_dump({"entries": [{"scene": "builtin:cornell_box", "render": {"device": "cpu"},
                                                       "methods": [{"method": "pt", "spp": [1, 2]}, {"method": "restir_pt"}]}]}))
@@ -140,6 +142,8 @@ assert main(["dataset", {str(bad_dataset)!r}]) == 2                             
 assert main(["dataset", {str(bad_dataset)!r}, "--set", "camera.framez=1", "--set", "camera.frames=0"]) == 2
 assert main(["bench", {str(bad_bench)!r}, "--set", "entries.0.methods.1.render.widht=8"]) == 2   # a bad --set
 assert main(["bench", {str(bad_bench)!r}, "--quick", "--set", "entries.0.resolution=-3"]) == 2
+assert main(["dataset", {str(bad_variant)!r}]) == 2
+assert main(["bench", {str(bad_bench)!r}, "--set", "entries.0.scene=builtin:cornell_box:shiny"]) == 2
 import torch_restcv as trc
 trc.ConfigError, trc.SceneError, trc.__version__
 trc.bench.load_bench_config, trc.dataset_config.DatasetConfig
@@ -156,6 +160,8 @@ print("OK")
     assert "bad_dataset.yaml: camera.frames" in r.stderr
     assert "bad_bench.yaml: entries.0.methods.1.render.widht" in r.stderr
     assert "bad_bench.yaml: entries.0.resolution" in r.stderr
+    assert "bad_variant.yaml: scenes[0]: unknown built-in 'builtin:cornell_box:shiny'" in r.stderr
+    assert "bad_bench.yaml: entries.0.scene: unknown built-in scene 'builtin:cornell_box:shiny'" in r.stderr
 
 
 def test_dataset_and_bench_valid_files_reach_the_renderer(tmp_path, monkeypatch):

@@ -195,8 +195,7 @@ def load_dataset_config(config: str | Path | dict, overrides: list[str] | None =
 
 
 def _cornell_variants() -> tuple[str, ...]:
-    """The built-in Cornell box variants, imported only for a ``builtin:cornell_box:<variant>`` name
-    (the scene package imports torch)."""
-    from .scene.builtin import CORNELL_VARIANTS
+    """The built-in Cornell box variants (torch-free, ``scene_names``)."""
+    from .scene_names import CORNELL_VARIANTS
 
     return CORNELL_VARIANTS

@@ -39,6 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from ..config import METHODS, RenderConfig, parse_config
 from ..errors import ConfigError
 from ..jobs import apply_overrides
+from ..scene_names import ALL_CORNELL_VARIANTS
 
 __all__ = ["BenchConfig", "EntryConfig", "MethodSpec", "MitsubaConfig", "ReferenceConfig", "ScalingConfig",
            "QuickConfig", "RunSpec", "load_bench_config", "method_runs", "entry_resolution"]
@@ -232,13 +233,9 @@ def method_runs(bench: BenchConfig, index: int, width: int, height: int, source:
 def _check_scene(scene: str, base_dir: str | None, source: str, where: str) -> None:
     if scene.startswith("builtin:"):
         parts = scene.split(":")
-        if parts[1] == "cornell_box" and len(parts) == 2:
-            return  # the common case answers without importing the scene package (and torch)
-        from ..scene.builtin import ALL_CORNELL_VARIANTS as CORNELL_VARIANTS
-
-        if parts[1] != "cornell_box" or len(parts) > 3 or (len(parts) == 3 and parts[2] not in CORNELL_VARIANTS):
+        if parts[1] != "cornell_box" or len(parts) > 3 or (len(parts) == 3 and parts[2] not in ALL_CORNELL_VARIANTS):
             raise ConfigError(f"{source}: {where}: unknown built-in scene {scene!r} "
-                              f"(expected builtin:cornell_box[:{'|'.join(CORNELL_VARIANTS)}])")
+                              f"(expected builtin:cornell_box[:{'|'.join(ALL_CORNELL_VARIANTS)}])")
         return
     p = Path(scene)
     cand = Path(base_dir) / p if (base_dir and not p.is_absolute()) else p

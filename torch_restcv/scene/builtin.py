@@ -19,12 +19,11 @@ from __future__ import annotations
 from typing import Any
 
 from ..errors import ConfigError
+from ..scene_names import ALL_CORNELL_VARIANTS, CORNELL_VARIANTS
 from .transforms import look_at, rotate, scale, translate
 
 __all__ = ["cornell_box_dict", "cornell_box", "CORNELL_VARIANTS", "ALL_CORNELL_VARIANTS"]
 
-CORNELL_VARIANTS = ("diffuse", "glossy", "plastic")
-ALL_CORNELL_VARIANTS = CORNELL_VARIANTS + ("chromatic",)
 
 _WHITE = [0.725, 0.71, 0.68]
 _RED = [0.63, 0.065, 0.05]
