@@ -51,19 +51,14 @@ def _check(imgs, ref, ref_var, label):
 
 
 def _sequences(scene, cfg, nseq=NSEQ, frames=FRAMES, cameras=None):
-    """Last frames of ``nseq`` independent sequences (one Renderer, reseeded and reset per sequence)."""
-    r = trc.Renderer(scene, cfg)
-    out = []
-    for s in range(nseq):
-        r.cfg.seed = 1000 + s
-        r.reset()
-        for f in range(frames):
-            if cameras is not None:
-                r.set_camera(cameras[f])
-            fr = r.render_frame()
-        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-        out.append(fr.color.numpy().astype(np.float64))
-    return np.stack(out), fr
+    """Last frames of ``nseq`` independent sequences: the replicas of one render (tests/test_replicas.py)."""
+    r = trc.Renderer(scene, cfg.model_copy(update={"seed": 1000, "replicas": nseq}))
+    for f in range(frames):
+        if cameras is not None:
+            r.set_camera(cameras[f])
+        fr = r.render_frame()
+    assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+    return fr.color.numpy().astype(np.float64), fr
 
 
 def _reference(scene, max_depth, spp=4096, **kw):
@@ -126,7 +121,9 @@ def test_path_reuse_with_di_unbiased_moving_glossy(method):
     sc = trc.scenes.cornell_box("glossy", width=RES, height=RES)
     cams = [_camera(sc, f, True) for f in range(FRAMES)]
     cfg = _cfg(method, max_depth=DEPTH, pt_reuse={"radius": 6.0}, di={"radius": 6.0})
-    imgs, fr = _sequences(sc, cfg, cameras=cams)
+    # 64 sequences: the corner blocks (glossy walls seen at grazing angles) are heavy-tailed; with 24
+    # sequences one realisation in ~10 lacks the rare large values, and the spread underestimates.
+    imgs, fr = _sequences(sc, cfg, nseq=64, cameras=cams)
     assert "time.di" in fr.stats
     ref, ref_var = _reference(dataclasses.replace(sc, camera=cams[-1]), DEPTH, spp=2048)
     _check(imgs, ref, ref_var, f"{method} + DI glossy moving")

@@ -81,16 +81,14 @@ def _reference(variant: str, moving: bool, res: int = RES, spp: int = 4096, anim
 
 def _sequences(variant, method, di, moving, nseq=NSEQ, frames=FRAMES, seed0=SEED0, animation=None):
     sc = trc.scenes.cornell_box(variant, width=RES, height=RES)
-    out = []
     anim = None if animation is None else ANIMATIONS[animation]
-    for s in range(nseq):
-        r = trc.Renderer(sc, _cfg(method, seed=seed0 + s, di=di), animation=anim)
-        for f in range(frames):
-            r.set_camera(_camera(sc, f, moving))
-            fr = r.render_frame()
-        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-        out.append(fr.color.numpy().astype(np.float64))
-    return np.stack(out)
+    # The nseq sequences are the replicas of one render (independent: tests/test_replicas.py).
+    r = trc.Renderer(sc, _cfg(method, seed=seed0, di=di).model_copy(update={"replicas": nseq}), animation=anim)
+    for f in range(frames):
+        r.set_camera(_camera(sc, f, moving))
+        fr = r.render_frame()
+    assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+    return fr.color.numpy().astype(np.float64)
 
 
 def _blocks(x: np.ndarray, b: int = 4) -> np.ndarray:

@@ -85,21 +85,25 @@ def rel_mse(frames, ref):
 
 
 def run_frames(box, s, n, seq_len=1, cameras=None):
-    """Last frame of ``n`` independent sequences of ``seq_len`` frames, (n, P, 3)."""
+    """Last frame of ``n`` independent sequences of ``seq_len`` frames, (n, P, 3).
+
+    The sequences are n replica bands of one film (``FrameInputs.view_height``: no reuse across
+    bands, tests/test_replicas.py), each band with its own random numbers."""
     pt = ReSTIRPT(box.ctx, s, DEPTH)
     cams = cameras or [box.scene.camera] * seq_len
-    rays = [box.rays(c) for c in cams]
-    out = []
-    for i in range(n):
-        state = None
-        for t in range(seq_len):
-            o, d, hit = rays[t]
-            frame = FrameInputs(hit=hit, o=o, d=d, camera=cams[t], prev_camera=cams[t - 1] if t else None, prev_ctx=None,
-                                sampler=Sampler(11, 1000 * i + t), guards=GuardStats(), width=W, height=H)
-            res = pt.render(frame, state)
-            state = res.state
-        out.append(res.color)
-    return torch.stack(out)
+    rays = []
+    for c in cams:
+        o, d, hit = box.rays(c)
+        rays.append((o.repeat(n, 1), d.repeat(n, 1),
+                     type(hit)(t=hit.t.repeat(n), prim=hit.prim.repeat(n), bary=hit.bary.repeat(n, 1), valid=hit.valid.repeat(n))))
+    state = None
+    for t in range(seq_len):
+        o, d, hit = rays[t]
+        frame = FrameInputs(hit=hit, o=o, d=d, camera=cams[t], prev_camera=cams[t - 1] if t else None, prev_ctx=None,
+                            sampler=Sampler(11, t), guards=GuardStats(), width=W, height=H * n, view_height=H)
+        res = pt.render(frame, state)
+        state = res.state
+    return res.color.view(n, W * H, 3)
 
 
 @pytest.mark.parametrize("variant", ["diffuse", "glossy"])
