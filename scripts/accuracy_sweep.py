@@ -85,7 +85,8 @@ def parse_args(argv=None):
 def _key(args, *parts) -> str:
     """File stem of a unit: readable prefix + hash of every setting that changes its result."""
     settings = dict(size=args.size, frames=args.frames, passes=args.passes, ref_spp=args.ref_spp, pt_spp=args.pt_spp,
-                    mitsuba_spp=args.mitsuba_spp, sequences=args.sequences, radius=args.radius, replicas=True)
+                    mitsuba_spp=args.mitsuba_spp, sequences=args.sequences, radius=args.radius, replicas=True,
+                    negative="keep")
     if args.average != 1:
         settings["average"] = args.average
     h = hashlib.sha256(json.dumps([settings, parts], sort_keys=True).encode()).hexdigest()[:10]
@@ -112,8 +113,10 @@ def _cfg(args, rs, method, seed, **kw):
     import torch_restcv as trc
 
     kw.setdefault("max_depth", rs.max_depth)
+    # negative: keep, the raw estimate (the default clamp of the CV methods is biased by design,
+    # docs/negative-pixels.md; under it stcv fails this sweep on the first random scene).
     return trc.RenderConfig(method=method, seed=seed, aovs=[], threads=1, pt_reuse={"radius": args.radius},
-                            di={"radius": args.radius}, **kw)
+                            di={"radius": args.radius}, negative="keep", **kw)
 
 
 def run_unit(job):
