@@ -135,30 +135,31 @@ def test_pt_matches_mitsuba_on_random_scene(seed, tmp_path):
     _assert_no_rejection(z, 31, f"pt vs Mitsuba, random scene {seed}")
 
 
-def _reuse_case(seed, method, tmp_path, sequences=32, frames=4, average=1, motion=None):
+def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motion=None):
     """``sequences`` independent sequences of ``frames`` frames; each contributes the mean of its last
     ``average`` frames (static scenes only: one reference). Averaging frames keeps the estimate unbiased
     and makes two-point pixels (an emitter seen through glass: L_e with probability (1 - F)^2, else a
-    reflection) look like binomials, whose spread 32 sequences do estimate."""
+    reflection) look like binomials, whose spread the sequences do estimate. 96 sequences (replicas
+    are cheap): with 32, the heavy-tailed pixels of scene 1 (a room lit indirectly) gave one
+    realisation with z = -4.3 (most sequences miss the rare large paths; the spread underestimates)."""
     rs = generate_scene(seed, tmp_path, frames=frames, motion=motion)
     assert average == 1 or rs.animation is None
     scene = rs.load()
     depth = 2 if method in ("restir_di", "restcv_di") else rs.max_depth
     ref = reference(rs.load(frame=frames - 1), trc.RenderConfig(method="pt", max_depth=depth, seed=99, aovs=[]),
                     spp=2048, passes=32)
-    est = []
-    for s in range(sequences):
-        cfg = trc.RenderConfig(method=method, max_depth=rs.max_depth, seed=100 + s, aovs=[], threads=1,
-                               pt_reuse={"radius": 6.0}, di={"radius": 6.0})
-        r = trc.Renderer(scene, cfg, animation=rs.animation)
-        acc = 0.0
-        for f in range(frames):
-            fr = r.render_frame()
-            if f >= frames - average:
-                acc = acc + fr.color.double().numpy() / average
-        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-        est.append(acc)
-    z = z_scores(np.stack(est), ref.color.double().numpy(), ref.variance.double().numpy(), BLOCK)
+    # The sequences are the replicas of one render (independent, tests/test_replicas.py); negative:
+    # keep, the raw estimate (the default clamp of the CV methods is biased by design).
+    cfg = trc.RenderConfig(method=method, max_depth=rs.max_depth, seed=100, aovs=[], threads=1, replicas=sequences,
+                           negative="keep", pt_reuse={"radius": 6.0}, di={"radius": 6.0})
+    r = trc.Renderer(scene, cfg, animation=rs.animation)
+    acc = 0.0
+    for f in range(frames):
+        fr = r.render_frame()
+        if f >= frames - average:
+            acc = acc + fr.color.double().numpy() / average
+    assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+    z = z_scores(acc, ref.color.double().numpy(), ref.variance.double().numpy(), BLOCK)
     _assert_no_rejection(z, sequences - 1, f"{method}, random scene {seed} ({'moving' if rs.animation else 'static'})")
 
 
