@@ -204,3 +204,20 @@ def test_lazy_package_names_resolve():
     assert trc.load_scene is trc.scenes.load_scene and callable(trc.diff.trace_paths)
     with pytest.raises(AttributeError):
         trc.no_such_name
+
+
+def test_cli_warnings_are_one_line_naming_the_file(tmp_path, capsys):
+    """A scene warning on the command line is one ``warning: FILE: ...`` line (no source-line echo)."""
+    import warnings
+
+    obj = tmp_path / "degenerate.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 2 2 2\nf 1 2 3\nf 4 4 4\n")
+    before = warnings.showwarning
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        assert main(["info", str(obj)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    lines = [ln for ln in err if "degenerate" in ln]
+    assert lines and all(ln.startswith(f"warning: {obj}") for ln in lines), err
+    assert not any("warnings.warn" in ln or "main()" in ln for ln in err), err
+    assert warnings.showwarning is before        # restored for the caller
