@@ -10,7 +10,10 @@ from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from .context import RenderContext
 from .path import PathTracer
 
-__all__ = ["PathTracing", "sample_chunks"]
+__all__ = ["PathTracing", "sample_chunks", "PATHS_PER_CHUNK"]
+
+#: Paths traced together by ``pt`` (a chunk is a whole number of samples per pixel; bounded memory).
+PATHS_PER_CHUNK = 1 << 20
 
 
 def sample_chunks(ctx: RenderContext, camera, jitter: bool, sampler: Sampler, o_c: torch.Tensor, d_c: torch.Tensor,
@@ -25,7 +28,7 @@ def sample_chunks(ctx: RenderContext, camera, jitter: bool, sampler: Sampler, o_
     npix = width * height * replicas
     dev = o_c.device
     pixel = torch.arange(npix, device=dev, dtype=torch.int64)
-    per_chunk = max(1, (1 << 20) // max(npix, 1))
+    per_chunk = max(1, PATHS_PER_CHUNK // max(npix, 1))
     for s0 in range(0, spp, per_chunk):
         k = min(per_chunk, spp - s0)
         pix = pixel.repeat(k)
