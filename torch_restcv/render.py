@@ -323,7 +323,7 @@ class Renderer:
             s, t = coordinate_system(si.ns)
             wo = to_local(-d[idx], s, t, si.ns)
             alb = torch.zeros(npix, 3, device=dev)
-            alb[idx] = ctx.materials.gather(si.material, si.uv).albedo(wo).to(torch.float32)
+            alb[idx] = ctx.materials.at(si).albedo(wo).to(torch.float32)
             out["albedo"] = alb.view(H, W, 3)
         if "normal" in wanted:
             nrm = torch.zeros(npix, 3, device=dev)

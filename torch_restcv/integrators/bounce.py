@@ -72,7 +72,7 @@ def shade(ctx, si: SurfaceInteraction, wo_world: torch.Tensor) -> Vertex:
     """Shading frame and BSDF of ``si`` seen from ``wo_world`` (N, 3), unit, towards the viewer."""
     s, t = coordinate_system(si.ns)
     return Vertex(si=si, s=s, t=t, wo=to_local(wo_world, s, t, si.ns),
-                  bsdf=ctx.materials.gather(si.material, si.uv, in_range=True))
+                  bsdf=ctx.materials.at(si, in_range=True))
 
 
 # ---- Emitter hit (BSDF-sampled emission, MIS against emitter sampling) --------------------------

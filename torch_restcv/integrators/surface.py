@@ -3,6 +3,9 @@
 ``SceneGeometry`` holds the scene's per-triangle tensors on the render device (plus the unit winding
 normals) and turns a :class:`~torch_restcv.accel.Hit` into a :class:`SurfaceInteraction`.
 Positions are re-evaluated from the barycentrics (more accurate than ``o + t d`` in float32).
+
+Scenes with normal or bump maps also get each triangle's ``dp/du``, ``dp/dv`` (Mitsuba's mesh
+parameterisation, what ``materials.perturb`` needs); the others do not compute or gather them.
 """
 from __future__ import annotations
 
@@ -11,6 +14,8 @@ from dataclasses import dataclass, fields
 import torch
 
 from ..accel import Hit
+from ..sampling.warps import coordinate_system
+from ..scene.features import uses_normal_maps
 from ..scene.scene import Scene
 from ..vecmath import length, max_component, unit
 
@@ -25,6 +30,8 @@ class SurfaceInteraction:
         p: hit position.  ng: unit geometric (winding) normal.  ns: unit shading normal.
         uv: texture coordinates.  t: ray distance.  prim: triangle index.  material: material index.
         emission: radiance emitted on the winding side (zero when not an emitter).
+        dp_du, dp_dv: surface tangents along u and v (:meth:`SceneGeometry.tangents`), or None when
+            the geometry has none (scenes without normal / bump maps).
     """
 
     p: torch.Tensor
@@ -35,19 +42,26 @@ class SurfaceInteraction:
     prim: torch.Tensor
     material: torch.Tensor
     emission: torch.Tensor
+    dp_du: torch.Tensor | None = None
+    dp_dv: torch.Tensor | None = None
 
     def __getitem__(self, idx) -> "SurfaceInteraction":
-        return SurfaceInteraction(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+        return SurfaceInteraction(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[idx]
+                                     for f in fields(self)})
 
 
 class SceneGeometry:
     """Per-triangle scene tensors on ``device``.
 
     Shapes: vertices (T, 3, 3), normals (T, 3, 3), uvs (T, 3, 2), face_normal (T, 3),
-    material_id (T,), emission (T, 3).
+    material_id (T,), emission (T, 3); with ``has_tangents`` also dp_du, dp_dv (T, 3).
+
+    Args:
+        tangents: compute ``dp_du`` / ``dp_dv`` (default: when the scene's materials have a
+            ``normalmap`` / ``bumpmap``).
     """
 
-    def __init__(self, scene: Scene, device: torch.device | str):
+    def __init__(self, scene: Scene, device: torch.device | str, tangents: bool | None = None):
         self.vertices = scene.vertices.to(device, torch.float32)
         self.normals = scene.normals.to(device, torch.float32)
         self.uvs = scene.uvs.to(device, torch.float32)
@@ -62,8 +76,34 @@ class SceneGeometry:
         # columns [0:9] corners, [9:18] corner normals, [18:24] corner uvs, [24:27] face normal,
         # [27:30] emission.
         t = self.vertices.shape[0]
-        self._packed = torch.cat([self.vertices.reshape(t, 9), self.normals.reshape(t, 9), self.uvs.reshape(t, 6),
-                                  self.face_normal, self.emission], dim=1).contiguous()
+        self.has_tangents = uses_normal_maps(scene.materials) if tangents is None else bool(tangents)
+        cols = [self.vertices.reshape(t, 9), self.normals.reshape(t, 9), self.uvs.reshape(t, 6),
+                self.face_normal, self.emission]
+        if self.has_tangents:   # columns [30:33] dp_du, [33:36] dp_dv
+            self.dp_du, self.dp_dv = self.tangents()
+            cols += [self.dp_du, self.dp_dv]
+        self._packed = torch.cat(cols, dim=1).contiguous()
+
+    def tangents(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-triangle ``(dp/du, dp/dv)`` (T, 3) of the uv parameterisation, as Mitsuba's meshes.
+
+        With corner uvs ``uv_k`` and positions ``p_k``: ``[dp/du, dp/dv] = [p1 - p0, p2 - p0] J^-1``,
+        ``J = [uv1 - uv0, uv2 - uv0]`` (the columns), i.e. with ``d0 = uv1 - uv0``, ``d1 = uv2 - uv0``,
+        ``det = d0.u d1.v - d0.v d1.u``: ``dp/du = (d1.v dp0 - d0.v dp1) / det`` and ``dp/dv =
+        (d0.u dp1 - d1.u dp0) / det``. A degenerate parameterisation (``det = 0``) falls back to
+        ``coordinate_system(face normal)``. Meshes without uvs carry the barycentric ones (corner uvs
+        (0, 0), (1, 0), (0, 1)), so there ``dp/du = p1 - p0``, ``dp/dv = p2 - p0``, also as Mitsuba.
+        """
+        v, uv = self.vertices, self.uvs
+        dp0, dp1 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        d0, d1 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+        det = (d0[:, 0] * d1[:, 1] - d0[:, 1] * d1[:, 0])[:, None]
+        ok = det != 0
+        inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
+        s, t = coordinate_system(self.face_normal)
+        dp_du = torch.where(ok, (d1[:, 1:2] * dp0 - d0[:, 1:2] * dp1) * inv, s)
+        dp_dv = torch.where(ok, (d0[:, 0:1] * dp1 - d1[:, 0:1] * dp0) * inv, t)
+        return dp_du.contiguous(), dp_dv.contiguous()
 
     def interaction(self, hit: Hit) -> SurfaceInteraction:
         """Interaction records for the *valid* hits of ``hit`` (callers filter ``hit.valid`` first)."""
@@ -80,5 +120,9 @@ class SceneGeometry:
         # Blend with a 0/1 factor: both operands are finite, and it avoids a (slow on CPU) where().
         ok = (ns_len > 1e-6).to(ns.dtype)
         ns = ns / ns_len.clamp_min(1e-6) * ok + ng * (1.0 - ok)
+        dp_du = dp_dv = None
+        if self.has_tangents:
+            dp_du, dp_dv = g[:, 30:33], g[:, 33:36]
         return SurfaceInteraction(p=p, ng=ng, ns=ns, uv=uv, t=hit.t, prim=prim,
-                                  material=self.material_id.index_select(0, prim.reshape(-1)), emission=g[:, 27:30])
+                                  material=self.material_id.index_select(0, prim.reshape(-1)), emission=g[:, 27:30],
+                                  dp_du=dp_du, dp_dv=dp_dv)

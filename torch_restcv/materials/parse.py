@@ -9,6 +9,10 @@ Accepted spectrum values: a float, a list of 3 floats, ``{"type": "rgb", "value"
 ``{"type": "spectrum", "value": float}`` and, for ``reflectance`` / ``diffuse_reflectance`` /
 ``specular_reflectance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}`` and
 ``{"type": "checkerboard", "color0": ..., "color1": ..., "to_uv": ...}``.
+
+``normalmap`` / ``bumpmap`` (Mitsuba's shading-normal perturbations, :mod:`.perturb`) wrap the whole
+material: they are the outermost BSDF, or the only child of a ``twosided`` (then the nested BSDF is
+one-sided and the twosided flip happens before the perturbation, as Mitsuba's nesting order implies).
 """
 from __future__ import annotations
 
@@ -25,7 +29,7 @@ from .fresnel import fresnel_diffuse_reflectance
 from .record import MaterialKind
 from .texture import FILTERS, WRAP_MODES
 
-__all__ = ["Slot", "TextureSpec", "parse_material"]
+__all__ = ["Slot", "TextureSpec", "PerturbSpec", "parse_material"]
 
 _TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance")
 _COMMON = {"type", "id", "name"}
@@ -48,7 +52,9 @@ _KEYS = {
 #: BSDFs that wrap others: ``twosided`` (one or two), ``mask`` (one, plus ``opacity``),
 #: ``blendbsdf`` (two, plus ``weight``).
 _WRAPPERS = ("twosided", "mask", "blendbsdf")
-_TYPES = tuple(_KEYS) + _WRAPPERS
+#: Shading-normal perturbations (one nested BSDF; outermost, or the only child of a twosided).
+_PERTURBATIONS = ("normalmap", "bumpmap")
+_TYPES = tuple(_KEYS) + _WRAPPERS + _PERTURBATIONS
 #: Types with a transmission (or null) lobe: not allowed inside ``twosided`` (as in Mitsuba).
 _TRANSMISSIVE = ("dielectric", "roughdielectric", "thindielectric", "null", "mask")
 
@@ -66,6 +72,24 @@ class TextureSpec:
 
 
 Spectrum = Any  # tuple[float, float, float] | TextureSpec
+
+
+@dataclass
+class PerturbSpec:
+    """A validated ``normalmap`` / ``bumpmap`` around a material (see :mod:`.perturb`).
+
+    ``kind``: ``"normalmap"`` or ``"bumpmap"``; ``texture``: the normal map (RGB in [0, 1]) or the
+    height map (luminance); ``scale``: the bump map's height scale; ``flip_invalid`` /
+    ``shadowing``: Mitsuba's ``flip_invalid_normals`` / ``use_shadowing_function``; ``pre_flip``:
+    the perturbation sits inside a ``twosided`` (the back side is mirrored first).
+    """
+
+    kind: str
+    texture: TextureSpec
+    scale: float = 1.0
+    flip_invalid: bool = True
+    shadowing: bool = True
+    pre_flip: bool = False
 
 
 @dataclass
@@ -181,7 +205,8 @@ def _spectrum(ctx: _Ctx, d: dict, key: str, default, nonneg: bool = False) -> Sp
 
 def _bitmap(ctx: _Ctx, v: dict) -> TextureSpec:
     for k in v:
-        if k not in ("type", "data", "filter_type", "wrap_mode", "raw", "filename", "format", "to_uv", "id", "name"):
+        if k not in ("type", "data", "filter_type", "wrap_mode", "raw", "filename", "format", "to_uv", "id", "name",
+                     "channels"):
             raise ctx.error(k, "unsupported bitmap parameter")
     if "data" not in v:
         raise ctx.error("data", "missing (expected an (H, W, 3) float array)")
@@ -430,6 +455,8 @@ def _parse_sided(ctx: _Ctx, d: dict) -> tuple[Slot, Slot | None]:
     t = _check_type(ctx, d)
     if t in ("mask", "blendbsdf"):
         raise ctx.error("type", f"a '{t}' BSDF can only be the outermost BSDF (or a mask's child)")
+    if t in _PERTURBATIONS:
+        raise ctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
     if t != "twosided":
         return _parse_flat(ctx, d), None
     children = _children(ctx, d, t)
@@ -441,6 +468,8 @@ def _parse_sided(ctx: _Ctx, d: dict) -> tuple[Slot, Slot | None]:
         t = _check_type(cctx, child)
         if t in _WRAPPERS:
             raise cctx.error("type", f"a '{t}' BSDF cannot be nested in a twosided")
+        if t in _PERTURBATIONS:
+            raise cctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
         if t in _TRANSMISSIVE:
             raise cctx.error("type", "only materials without transmission can be nested in twosided")
         slot = _parse_flat(cctx, child)
@@ -463,16 +492,82 @@ def _twosided_blend(d: dict) -> dict:
     return out
 
 
-def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | None, tuple | None]:
-    """Validate material ``index`` and resolve it to ``(front, back, blend)``.
+def _perturbation(ctx: _Ctx, d: dict, t: str, pre_flip: bool) -> tuple[PerturbSpec, _Ctx, dict]:
+    """A ``normalmap`` / ``bumpmap`` dict -> ``(spec, context of the nested BSDF, nested BSDF dict)``."""
+    tex_keys = [k for k, v in d.items() if isinstance(v, dict) and v.get("type") in
+                ("bitmap", "checkerboard", "mesh_attribute", "rgb", "spectrum")]
+    children = _children(ctx, d, t, ("scale", "flip_invalid_normals", "use_shadowing_function", *tex_keys))
+    children = [(k, v) for k, v in children if k not in tex_keys]
+    if len(children) != 1:
+        raise ctx.error("bsdf", f"{t} needs exactly one nested BSDF, got {len(children)}")
+    if t == "normalmap":
+        if "normalmap" not in d:
+            raise ctx.error("normalmap", "missing (expected a bitmap of tangent-space normals)")
+        if tex_keys != ["normalmap"]:
+            other = [k for k in tex_keys if k != "normalmap"]
+            raise ctx.error(other[0] if other else "normalmap", "a normalmap takes one texture, named 'normalmap'")
+        key = "normalmap"
+    else:
+        if len(tex_keys) != 1:
+            raise ctx.error("texture", f"bumpmap needs exactly one nested height texture, got {len(tex_keys)}")
+        key = tex_keys[0]
+    tex = d[key]
+    if tex.get("type") != "bitmap":
+        raise ctx.expected(key, f"a bitmap texture ({t} needs a texture with a gradient / RGB texels)",
+                           tex.get("type"))
+    spec = _bitmap(ctx.child(key), tex)
+    if t == "normalmap":
+        raw = np.asarray(tex["data"].detach().cpu().numpy() if hasattr(tex["data"], "detach") else tex["data"])
+        channels = tex.get("channels", 1 if raw.ndim == 2 or raw.shape[-1] == 1 else 3)
+        if channels != 3:
+            where = f" '{tex['filename']}'" if "filename" in tex else ""
+            raise ctx.error(key, f"the normal map{where} must have 3 channels (RGB = XYZ), got {channels}")
+    else:   # the height is the luminance (Mitsuba's eval_1_grad of an RGB bitmap)
+        lum = spec.data @ np.asarray([0.212671, 0.715160, 0.072169])
+        spec.data = np.repeat(lum[..., None], 3, axis=-1)
+    out = PerturbSpec(t, spec, scale=_float(ctx, d, "scale", 1.0) if t == "bumpmap" else 1.0,
+                      flip_invalid=_bool(ctx, d, "flip_invalid_normals", True),
+                      shadowing=_bool(ctx, d, "use_shadowing_function", True), pre_flip=pre_flip)
+    if t == "normalmap" and "scale" in d:
+        raise ctx.error("scale", "unknown parameter of a 'normalmap' BSDF")
+    key, child = children[0]
+    return out, ctx.child(key), child
+
+
+def _lone_child(d: dict) -> tuple[str, Any] | None:
+    """The single nested BSDF ``(key, dict)`` of a wrapper, or None if it has none or several."""
+    children = [(k, v) for k, v in d.items() if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap"]
+    return children[0] if len(children) == 1 else None
+
+
+def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | None, tuple | None, PerturbSpec | None]:
+    """Validate material ``index`` and resolve it to ``(front, back, blend, perturb)``.
 
     ``back`` is None unless ``twosided`` wraps two different BSDFs. A ``twosided`` slot has
     ``twosided=True`` (its frame is flipped when ``wo`` is below the surface). ``blend`` is None
     or the ``(front, back)`` slots of a ``blendbsdf``'s second BSDF, whose weight is the first's
-    ``blend_w``. A ``mask`` sets ``opacity`` on the (first) front and back slots.
+    ``blend_w``. A ``mask`` sets ``opacity`` on the (first) front and back slots. ``perturb`` is
+    the material's ``normalmap`` / ``bumpmap`` (:class:`PerturbSpec`) or None.
     """
     ctx = _Ctx(index, name)
     t = _check_type(ctx, d)
+    perturb = None
+    if t in _PERTURBATIONS:
+        perturb, ctx, d = _perturbation(ctx, d, t, pre_flip=False)
+        t = _check_type(ctx, d)
+        if t in _PERTURBATIONS:
+            raise ctx.error("type", f"a '{t}' BSDF cannot be nested in another normalmap / bumpmap")
+    elif t == "twosided" and (lone := _lone_child(d)) is not None and lone[1].get("type") in _PERTURBATIONS:
+        # twosided(perturbation(X)): mirror the back side first, then perturb; X itself is one-sided
+        _children(ctx, d, t)
+        key, inner = lone
+        perturb, ctx, d = _perturbation(ctx.child(key), inner, inner["type"], pre_flip=True)
+        t = _check_type(ctx, d)
+        if t in _WRAPPERS + _PERTURBATIONS:
+            raise ctx.error("type", f"a '{t}' BSDF cannot be nested in twosided({inner['type']}(...))")
+        if t in _TRANSMISSIVE:
+            raise ctx.error("type", "only materials without transmission can be nested in twosided")
+        return _parse_flat(ctx, d), None, None, perturb
     if t == "twosided":
         d = _twosided_blend(d)
         t = d["type"]
@@ -487,6 +582,8 @@ def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | N
         t = _check_type(ctx, d)
         if t == "mask":
             raise ctx.error("type", "a mask cannot be nested in another mask")
+        if t in _PERTURBATIONS:
+            raise ctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
         if t == "twosided":
             d = _twosided_blend(d)
             t = d["type"]
@@ -507,4 +604,4 @@ def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | N
     for slot in first:
         if slot is not None:
             slot.opacity = opacity
-    return first[0], first[1], blend
+    return first[0], first[1], blend, perturb

@@ -13,7 +13,8 @@ from typing import Optional
 
 import torch
 
-from . import composite, conductor, dielectric, diffuse, null, plastic, pplastic, roughdielectric, thindielectric
+from . import composite, conductor, dielectric, diffuse, null, perturb as _perturb, plastic, pplastic, roughdielectric, \
+    thindielectric
 from ._math import finite_or_zero, flip_z, take
 from .record import BSDFSample, MaterialKind
 
@@ -70,6 +71,10 @@ class SurfaceBSDF:
 
     A ``mask`` (``_masked`` True: some lane may have ``opacity < 1``) multiplies everything by the
     opacity and adds a null lobe of probability ``1 - opacity`` (:mod:`.composite`).
+
+    ``perturb``: optional :class:`~torch_restcv.materials.perturb.Perturbation` (N lanes), a
+    ``normalmap`` / ``bumpmap`` around everything above: ``eval_pdf``, ``sample`` and ``albedo``
+    then work in the perturbed shading frame (:mod:`.perturb`).
     """
 
     kind: torch.Tensor
@@ -95,13 +100,14 @@ class SurfaceBSDF:
     back: Optional["SurfaceBSDF"] = None
     has_back: Optional[torch.Tensor] = None
     blend: Optional["SurfaceBSDF"] = None
+    perturb: Optional[_perturb.Perturbation] = None
     _kinds: Optional[list] = field(default=None, repr=False, compare=False)
     # Static knowledge from the scene (``MaterialTable.specialize``): no lane is a delta kind.
     _no_delta: bool = field(default=False, repr=False, compare=False)
     # Some lane may be masked (opacity < 1): ``eval`` scales by it and ``sample`` may pass through.
     _masked: bool = field(default=False, repr=False, compare=False)
 
-    _SHARED = ("tables", "back", "has_back", "blend", "_kinds", "_no_delta", "_masked")
+    _SHARED = ("tables", "back", "has_back", "blend", "perturb", "_kinds", "_no_delta", "_masked")
 
     # ---- Struct-of-tensors plumbing ----
     def _lane_fields(self):
@@ -110,18 +116,19 @@ class SurfaceBSDF:
     def __len__(self) -> int:
         return self.kind.shape[0]
 
-    def _replace(self, fn, back_fn=None, kinds=None, blend_fn=None) -> "SurfaceBSDF":
+    def _replace(self, fn, back_fn=None, kinds=None, blend_fn=None, perturb_fn=None) -> "SurfaceBSDF":
         vals = {name: fn(name, getattr(self, name)) for name in self._lane_fields()}
         back = has_back = None
         if self.back is not None:
             back, has_back = back_fn(self.back), fn("has_back", self.has_back)
         blend = None if self.blend is None else (blend_fn or back_fn)(self.blend)
-        return SurfaceBSDF(**vals, tables=self.tables, back=back, has_back=has_back, blend=blend, _kinds=kinds,
-                           _no_delta=self._no_delta, _masked=self._masked)
+        perturb = None if (self.perturb is None or perturb_fn is None) else perturb_fn(self.perturb)
+        return SurfaceBSDF(**vals, tables=self.tables, back=back, has_back=has_back, blend=blend, perturb=perturb,
+                           _kinds=kinds, _no_delta=self._no_delta, _masked=self._masked)
 
     def __getitem__(self, idx) -> "SurfaceBSDF":
         """Sub-batch by index tensor / boolean mask / slice."""
-        return self._replace(lambda n, t: take(t, idx), lambda b: b[idx])
+        return self._replace(lambda n, t: take(t, idx), lambda b: b[idx], perturb_fn=lambda p: p[idx])
 
     def where(self, mask: torch.Tensor, other: "SurfaceBSDF") -> "SurfaceBSDF":
         """Per lane ``self`` where ``mask (N,)``, else ``other`` (``torch.Tensor.where`` order).
@@ -141,7 +148,15 @@ class SurfaceBSDF:
             return torch.where(mask.reshape(mask.shape + (1,) * (t.dim() - 1)), t, o)
         out = a._replace(pick, lambda bk: bk.where(mask, b.back), blend_fn=lambda bl: bl.where(mask, b.blend))
         out._masked = self._masked or other._masked
+        if self.perturb is not None or other.perturb is not None:
+            out.perturb = self._perturbation().where(mask, other._perturbation())
         return out
+
+    def _perturbation(self) -> _perturb.Perturbation:
+        """``perturb``, or unperturbed lanes."""
+        if self.perturb is not None:
+            return self.perturb
+        return _perturb.Perturbation.identity(len(self), device=self.kind.device, dtype=self.alpha_u.dtype)
 
     def _with_back(self, other: "SurfaceBSDF") -> "SurfaceBSDF":
         """``self``, given (unused) back-side parameters if ``other`` has them, so both match."""
@@ -155,7 +170,8 @@ class SurfaceBSDF:
         def mv(t):
             return t.to(device=device, dtype=dtype) if (dtype is not None and t.is_floating_point()) \
                 else t.to(device=device)
-        out = self._replace(lambda n, t: mv(t), lambda b: b.to(device, dtype), kinds=self._kinds)
+        out = self._replace(lambda n, t: mv(t), lambda b: b.to(device, dtype), kinds=self._kinds,
+                            perturb_fn=lambda p: p.to(device, dtype))
         out.tables = mv(self.tables)
         return out
 
@@ -199,9 +215,10 @@ class SurfaceBSDF:
         use_back = self.has_back & (wo[:, 2] < 0)
         if not bool(use_back.any()):
             return self
-        front = dataclasses.replace(self, back=None, has_back=None, blend=None, _kinds=None)
+        front = dataclasses.replace(self, back=None, has_back=None, blend=None, perturb=None, _kinds=None)
         out = self.back.where(use_back, front)
         out.blend, out._masked = self.blend, self._masked   # both sides share the blend and the mask
+        out.perturb = self.perturb
         return out
 
     # ---- BSDF interface ----
@@ -216,6 +233,9 @@ class SurfaceBSDF:
             ``pdf`` the solid-angle density of :meth:`sample` for its non-delta part, lobe
             selection probabilities included (0 for delta-only lanes).
         """
+        if self.perturb is not None:
+            f, pdf = _perturb.eval_pdf(self, wo, wi)
+            return finite_or_zero(f), finite_or_zero(pdf)
         b = self._resolve(wo)
         f, pdf = b._eval_pdf_kinds(wo, wi)
         if b.blend is not None:
@@ -261,6 +281,8 @@ class SurfaceBSDF:
             :class:`BSDFSample` (see its docstring for the meaning of ``pdf`` and ``weight``
             of delta samples).
         """
+        if self.perturb is not None:
+            return _perturb.sample(self, wo, u1, u2)
         b = self._resolve(wo)
         nested = second = None
         if b._masked:
@@ -304,8 +326,11 @@ class SurfaceBSDF:
         the same with the tabulated rough transmittance. Dielectrics: ``F R + (1 - F) T``
         (thindielectric: with its slab reflectance); null: 1. A blend mixes its two albedos, a
         mask gives ``opacity a + 1 - opacity``. Zero on the back of one-sided BSDFs and for
-        ``MaterialKind.NONE``.
+        ``MaterialKind.NONE``. A ``normalmap`` / ``bumpmap``: the nested BSDF's, seen in the
+        perturbed frame.
         """
+        if self.perturb is not None:
+            return _perturb.albedo(self, wo)
         b = self._resolve(wo)
         flip = b.twosided & (wo[:, 2] < 0)
         wo_l = flip_z(wo, flip)

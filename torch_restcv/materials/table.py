@@ -14,8 +14,11 @@ import numpy as np
 import torch
 
 from ..errors import SceneError
+from ..sampling.warps import coordinate_system
+from ..vecmath import dot, unit
 from ._tables import RES, rough_plastic_tables
-from .parse import Slot, TextureSpec, parse_material
+from .parse import PerturbSpec, Slot, TextureSpec, parse_material
+from .perturb import Perturbation
 from .record import MaterialKind
 from .surface import SurfaceBSDF
 from .texture import BitmapTexture
@@ -45,7 +48,8 @@ class MaterialTable:
     ``null`` (:mod:`.null`), ``pplastic`` (:mod:`.pplastic`), ``twosided`` wrapping one BSDF (used on
     both sides by flipping the local frame) or two (front / back, first and second nested dict, e.g.
     ``bsdf_0`` / ``bsdf_1``), ``blendbsdf`` of two (flat or twosided) BSDFs and ``mask`` around any
-    of these (:mod:`.composite`).
+    of these (:mod:`.composite`), ``normalmap`` / ``bumpmap`` around all of that or inside a
+    ``twosided`` (:mod:`.perturb`; the BSDF of a hit is then :meth:`at`).
 
     Args:
         materials: M Mitsuba ``load_dict``-style BSDF dicts (already resolved).
@@ -63,6 +67,8 @@ class MaterialTable:
         has_glossy: some material has a microfacet lobe.
         has_mask, has_blend: some material is a ``mask`` / ``blendbsdf``.
         has_textures: some parameter is a bitmap.
+        has_perturbation: some material is a ``normalmap`` / ``bumpmap`` (its BSDF needs the hit's
+            ``dp_du`` / ``dp_dv``: :meth:`at`, or :meth:`gather` with :meth:`perturbed_normal`).
     """
 
     def __init__(self, materials: Sequence[dict], names: Sequence[str] | None = None,
@@ -82,9 +88,10 @@ class MaterialTable:
             slots.append(slot)
             return len(slots) - 1
 
-        front, back, blend_front, blend_back = [], [], [], []
+        front, back, blend_front, blend_back, perturbs = [], [], [], [], []
         for i, d in enumerate(materials):
-            f, b, blend = parse_material(i, self.names[i], d)
+            f, b, blend, pert = parse_material(i, self.names[i], d)
+            perturbs.append(pert)
             front.append(add(f))
             back.append(add(b))
             blend_front.append(add(blend[0]) if blend is not None else -1)
@@ -104,6 +111,7 @@ class MaterialTable:
         self.has_delta = bool(self.kinds & _DELTA_KINDS) or self.has_mask
         self.has_glossy = bool(self.kinds & _GLOSSY_KINDS)
         self._build(slots)
+        self._build_perturbations(perturbs)
         self.specialize()
 
     def specialize(self, dispatch: bool = True, delta: bool = True, textures: bool = True,
@@ -179,6 +187,31 @@ class MaterialTable:
         self._bools = self._ints[:, 2:] != 0   # bool columns gathered as bools (no per-lane compare)
         self._float_cols = float_cols
 
+    def _build_perturbations(self, perturbs: list) -> None:
+        """Per-material ``normalmap`` / ``bumpmap`` tables ((M + 1,) rows: the last is the out-of-range id)."""
+        dev, dt = self.device, self.dtype
+        self.has_perturbation = any(p is not None for p in perturbs)
+        self._pert_textures: list[BitmapTexture] = []
+        self._pert_specs: list[PerturbSpec] = []
+        if not self.has_perturbation:
+            return
+        tex, scale, flags = [], [], []
+        for p in perturbs + [None]:
+            if p is None:
+                tex.append(-1)
+                scale.append(0.0)
+                flags.append([False, False, False])
+                continue
+            t = p.texture
+            tex.append(len(self._pert_textures))
+            self._pert_textures.append(BitmapTexture(t.data, t.filter_type, t.wrap_mode, dev, dt, t.to_uv))
+            self._pert_specs.append(p)
+            scale.append(p.scale)
+            flags.append([p.pre_flip, p.flip_invalid, p.shadowing])
+        self._pert_tex = torch.tensor(tex, dtype=torch.int64, device=dev)
+        self._pert_scale = torch.tensor(scale, dtype=dt, device=dev)
+        self._pert_flags = torch.tensor(flags, dtype=torch.bool, device=dev)
+
     # ---- Lookup ----
     def _gather_slots(self, slot: torch.Tensor, uv: torch.Tensor, kinds: list | None = None) -> SurfaceBSDF:
         fl = self._floats.index_select(0, slot)
@@ -204,7 +237,69 @@ class MaterialTable:
         return SurfaceBSDF(**vals, tables=self._tables, _kinds=kinds, _no_delta=self._no_delta,
                            _masked=self.has_mask)
 
-    def gather(self, material_id: torch.Tensor, uv: torch.Tensor | None = None, in_range: bool = False) -> SurfaceBSDF:
+    def perturbed_normal(self, si, lanes: torch.Tensor | None = None, n: int | None = None) -> torch.Tensor | None:
+        """The ``normalmap`` / ``bumpmap`` normal of each hit in its local shading frame, for :meth:`gather`.
+
+        Args:
+            si: M hits with ``material`` (M,), ``uv`` (M, 2), ``ns``, ``ng``, ``dp_du``, ``dp_dv`` (M, 3)
+                (a :class:`~torch_restcv.integrators.surface.SurfaceInteraction` of a scene whose
+                geometry has tangents, ``SceneGeometry.has_tangents``).
+            lanes, n: optional: scatter the M rows to rows ``lanes`` (M,) of an ``n``-lane result
+                whose other rows are unperturbed.
+
+        Returns:
+            (M, 3) (or (n, 3)) unit normals in the frame ``coordinate_system(si.ns)`` that every
+            integrator builds ((0, 0, 1) for materials without a perturbation), or None when no
+            material has one. The formulas are :mod:`.perturb`'s.
+        """
+        if not self.has_perturbation:
+            return None
+        if getattr(si, "dp_du", None) is None:
+            raise ValueError("MaterialTable.perturbed_normal: the interaction has no dp_du / dp_dv (the geometry "
+                             "was built for a scene without normal or bump maps)")
+        mid = si.material.to(device=self.device, dtype=torch.int64).reshape(-1)
+        mid = torch.where((mid >= 0) & (mid < len(self.names)), mid, torch.full_like(mid, len(self.names)))
+        ns, ng = si.ns.to(self.dtype), si.ng.to(self.dtype)
+        dp_du, dp_dv, uv = si.dp_du.to(self.dtype), si.dp_dv.to(self.dtype), si.uv.to(self.dtype)
+        n_world = ns.clone()
+        tex = self._pert_tex.index_select(0, mid)
+        for t_id in torch.unique(tex[tex >= 0]).tolist():
+            idx = (tex == t_id).nonzero().squeeze(-1)
+            nsi, dpu, dpv = ns[idx], dp_du[idx], dp_dv[idx]
+            if self._pert_specs[t_id].kind == "normalmap":
+                v = 2.0 * self.textures_perturb[t_id].eval(uv[idx]) - 1.0
+                s = _uv_tangent(nsi, dpu)
+                t = torch.cross(nsi, s, dim=-1)
+                nw = unit(v[:, 0:1] * s + v[:, 1:2] * t + v[:, 2:3] * nsi, 1e-30)
+            else:
+                h = self._pert_scale[mid[idx]][:, None] * self.textures_perturb[t_id].eval_grad(uv[idx])
+                dpu = dpu + nsi * (h[:, 0:1] - dot(nsi, dpu)[:, None])
+                dpv = dpv + nsi * (h[:, 1:2] - dot(nsi, dpv)[:, None])
+                nw = unit(torch.cross(dpu, dpv, dim=-1), 1e-30)
+                nw = nw * torch.where(dot(ng[idx], nw) < 0, -1.0, 1.0)[:, None]   # to the side of n_g
+            n_world[idx] = nw
+        s, t = coordinate_system(ns)
+        local = torch.stack([dot(n_world, s), dot(n_world, t), dot(n_world, ns)], dim=-1)
+        ok = (dot(local, local) > 0.5)[:, None]            # degenerate (zero / NaN) normal: unperturbed
+        local = torch.where(ok, local, torch.tensor([0.0, 0.0, 1.0], dtype=local.dtype, device=local.device))
+        if lanes is not None:
+            out = torch.zeros(n, 3, dtype=local.dtype, device=local.device)
+            out[:, 2] = 1.0
+            local = out.index_copy(0, lanes, local)
+        return local
+
+    @property
+    def textures_perturb(self) -> list[BitmapTexture]:
+        """The normal / height maps, one per perturbed material (indexed by ``_pert_tex``)."""
+        return self._pert_textures
+
+    def at(self, si, in_range: bool = False) -> SurfaceBSDF:
+        """The BSDF of hits ``si`` (a :class:`~torch_restcv.integrators.surface.SurfaceInteraction`):
+        :meth:`gather` of its material and uv, with its normal / bump map when the scene has any."""
+        return self.gather(si.material, si.uv, in_range=in_range, n_rel=self.perturbed_normal(si))
+
+    def gather(self, material_id: torch.Tensor, uv: torch.Tensor | None = None, in_range: bool = False,
+               n_rel: torch.Tensor | None = None) -> SurfaceBSDF:
         """Per-lane BSDF parameters.
 
         Args:
@@ -216,6 +311,8 @@ class MaterialTable:
                 at real hits). With a specialised table (:meth:`specialize` with ``ids_valid``)
                 the range guard is then skipped and a single-kind scene's batches carry their
                 kind statically (no ``NONE`` lanes possible).
+            n_rel: (N, 3) :meth:`perturbed_normal` of the lanes; required when the table has
+                ``normalmap`` / ``bumpmap`` materials (:meth:`at` passes it), else ignored.
 
         Returns:
             :class:`SurfaceBSDF` with N lanes, on the table's device and dtype.
@@ -250,4 +347,19 @@ class MaterialTable:
                     if bool(has_back.any()):
                         out.blend.back = self._gather_slots(torch.where(has_back, b_back, b_slot), uv)
                         out.blend.has_back = has_back
+        if self.has_perturbation:
+            if n_rel is None:
+                raise ValueError("MaterialTable.gather: n_rel is required, the scene has normal / bump maps "
+                                 "(use MaterialTable.at(si), or pass perturbed_normal(si))")
+            flags = self._pert_flags.index_select(0, mid)
+            out.perturb = Perturbation(n_rel.to(device=self.device, dtype=self.dtype).reshape(-1, 3),
+                                       flags[:, 0], flags[:, 1], flags[:, 2])
         return out
+
+
+def _uv_tangent(ns: torch.Tensor, dp_du: torch.Tensor) -> torch.Tensor:
+    """Mitsuba's UV-aligned shading tangent (``SurfaceInteraction::initialize_sh_frame``): ``dp/du`` made
+    orthogonal to ``ns`` and normalised; ``coordinate_system(ns)``'s first axis where ``dp/du = 0``."""
+    s = dp_du - ns * dot(ns, dp_du)[:, None]
+    zero = (dp_du == 0).all(-1, keepdim=True)
+    return torch.where(zero, coordinate_system(ns)[0], unit(s, 1e-30))

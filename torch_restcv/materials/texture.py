@@ -123,3 +123,40 @@ class BitmapTexture:
         v00, v10 = self._fetch(ix, iy), self._fetch(ix + 1, iy)
         v01, v11 = self._fetch(ix, iy + 1), self._fetch(ix + 1, iy + 1)
         return (v00 * (1 - fx) + v10 * fx) * (1 - fy) + (v01 * (1 - fx) + v11 * fx) * fy
+
+    def eval_grad(self, uv: torch.Tensor) -> torch.Tensor:
+        """Gradient ``(d/du, d/dv)`` of the texture's luminance (Mitsuba's ``eval_1_grad``, used by ``bumpmap``).
+
+        The exact derivative of the bilinear interpolant inside the texel cell (zero for nearest
+        filtering, as Mitsuba). With ``f_ab`` the luminance of the four texels and ``(fx, fy)`` the
+        cell fractions: ``df/dx = (1 - fy)(f10 - f00) + fy (f11 - f01)``, ``df/dy = (1 - fx)(f01 - f00)
+        + fx (f11 - f10)``, in texels; chained through ``to_uv`` by its transposed 2x2 part and scaled
+        by the resolution ``(W, H)`` after that mix, exactly as Mitsuba orders it (the same as the
+        chain rule whenever ``to_uv`` has no shear between u and v, or the texture is square).
+
+        Args:
+            uv: (N, 2) texture coordinates (non-finite values are treated as 0).
+
+        Returns:
+            (N, 2) gradient in the texture's dtype.
+        """
+        uv = uv.to(self.data.dtype)
+        if self.filter_type == "nearest":
+            return torch.zeros_like(uv)
+        if self.to_uv is not None:
+            uv = uv @ self.to_uv[:, :2].T + self.to_uv[:, 2]
+        uv = torch.nan_to_num(uv, nan=0.0, posinf=0.0, neginf=0.0).clamp(-1e6, 1e6)
+        x = uv[:, 0] * self.width - 0.5
+        y = uv[:, 1] * self.height - 0.5
+        x0, y0 = torch.floor(x), torch.floor(y)
+        fx, fy = x - x0, y - y0
+        ix, iy = x0.long(), y0.long()
+        lum = torch.tensor(_LUMINANCE, dtype=self.data.dtype, device=self.data.device)
+        f00, f10 = self._fetch(ix, iy) @ lum, self._fetch(ix + 1, iy) @ lum
+        f01, f11 = self._fetch(ix, iy + 1) @ lum, self._fetch(ix + 1, iy + 1) @ lum
+        dfx = (1 - fy) * (f10 - f00) + fy * (f11 - f01)
+        dfy = (1 - fx) * (f01 - f00) + fx * (f11 - f10)
+        if self.to_uv is not None:
+            a = self.to_uv
+            dfx, dfy = a[0, 0] * dfx + a[1, 0] * dfy, a[0, 1] * dfx + a[1, 1] * dfy
+        return torch.stack([dfx * self.width, dfy * self.height], dim=-1)

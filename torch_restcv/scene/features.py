@@ -46,7 +46,8 @@ import torch
 
 from ..sampling.environment import Environment
 
-__all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context"]
+__all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context",
+           "uses_normal_maps"]
 
 GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric", "pplastic"})
 DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric", "thindielectric", "null", "mask"})
@@ -70,9 +71,13 @@ STAGES = {
 }
 
 
+#: BSDF adapters that bend the shading normal (they need the surface's dp/du, dp/dv).
+PERTURBATION_TYPES = frozenset({"normalmap", "bumpmap"})
+
+
 def _leaf_types(m: dict) -> list[str]:
     """BSDF types of ``m`` with wrappers unwrapped; ``mask`` stays listed (it adds a null lobe)."""
-    if m.get("type") in ("twosided", "blendbsdf", "mask"):
+    if m.get("type") in ("twosided", "blendbsdf", "mask", "normalmap", "bumpmap"):
         out = ["mask"] if m.get("type") == "mask" else []
         for k, v in m.items():
             if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap":
@@ -83,6 +88,17 @@ def _leaf_types(m: dict) -> list[str]:
 
 #: texture plugins that vary over the surface (``rgb`` / ``spectrum`` constants are not textures)
 _VARYING_TEXTURES = frozenset({"bitmap", "checkerboard"})
+
+
+def uses_normal_maps(materials) -> bool:
+    """Some (resolved) BSDF dict of ``materials`` is, or wraps, a ``normalmap`` / ``bumpmap``."""
+    def walk(m: Any) -> bool:
+        if not isinstance(m, dict):
+            return False
+        if m.get("type") in PERTURBATION_TYPES:
+            return True
+        return any(walk(v) for v in m.values() if isinstance(v, dict) and "type" in v)
+    return any(walk(m) for m in materials)
 
 
 def _texture_types(m: Any) -> set[str]:
@@ -112,6 +128,8 @@ class SceneFeatures:
         has_textures: some BSDF parameter is a texture (bitmap, checkerboard).
         texture_types: sorted texture types in use (``torch-restcv info`` lists them).
         has_environment: an environment emitter.
+        has_normal_maps: some material is (or wraps) a ``normalmap`` / ``bumpmap``: the geometry
+            computes per-triangle ``dp/du``, ``dp/dv`` and hits look up the perturbed normal.
         num_delta_lights: point / spot / directional emitters (0: their NEE stage is skipped).
         animated_meshes, animated_camera: the sequence moves shapes / the camera.
         max_depth: the effective Mitsuba max_depth (-1: unbounded), None if not known.
@@ -133,6 +151,7 @@ class SceneFeatures:
     max_depth: int | None = None
     aovs: tuple[str, ...] = ALL_AOVS
     num_delta_lights: int = 0
+    has_normal_maps: bool = False
 
     @property
     def single_emitter(self) -> bool:
@@ -179,7 +198,8 @@ class SceneFeatures:
             animated_meshes=bool(animation is not None and getattr(animation, "objects", None)),
             animated_camera=bool(animation is not None and getattr(animation, "camera", None) is not None),
             max_depth=None if md is None else int(md), aovs=tuple(aovs),
-            num_delta_lights=len(scene.delta_lights) if getattr(scene, "delta_lights", None) is not None else 0)
+            num_delta_lights=len(scene.delta_lights) if getattr(scene, "delta_lights", None) is not None else 0,
+            has_normal_maps=uses_normal_maps(scene.materials))
 
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}

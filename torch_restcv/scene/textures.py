@@ -10,7 +10,12 @@ Mitsuba's rules, reproduced here:
 The dict a bitmap texture becomes (what ``torch_restcv.materials`` receives)::
 
     {"type": "bitmap", "data": float32 (H, W, 3), "filter_type": "bilinear" | "nearest",
-     "wrap_mode": "repeat" | "mirror" | "clamp", "raw": bool, "filename": str, ["to_uv": 4x4 list]}
+     "wrap_mode": "repeat" | "mirror" | "clamp", "raw": bool, "filename": str, "channels": 1 | 3,
+     ["to_uv": 4x4 list]}
+
+``channels`` is the colour channel count of the source (1: grey, 3: RGB; alpha not counted): the data
+is always expanded to RGB, but some consumers need the original (Mitsuba's ``normalmap`` requires a
+3-channel texture).
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ __all__ = ["srgb_to_linear", "read_image", "resolve_bitmap"]
 
 _FILTER_TYPES = ("bilinear", "nearest")
 _WRAP_MODES = ("repeat", "mirror", "clamp")
-_BITMAP_KEYS = {"type", "filename", "data", "filter_type", "wrap_mode", "raw", "to_uv", "id", "format"}
+_BITMAP_KEYS = {"type", "filename", "data", "filter_type", "wrap_mode", "raw", "to_uv", "id", "format", "channels"}
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -57,6 +62,11 @@ def read_image(path: str | Path, raw: bool = False) -> np.ndarray:
     Raises:
         SceneError: the file is missing or unreadable, or holds NaN/Inf values.
     """
+    return _read_image(path, raw)[0]
+
+
+def _read_image(path: str | Path, raw: bool) -> tuple[np.ndarray, int]:
+    """:func:`read_image` and the file's colour channel count (1 or 3)."""
     path = Path(path)
     if not path.is_file():
         raise SceneError(f"bitmap texture file '{path}' does not exist")
@@ -97,13 +107,14 @@ def read_image(path: str | Path, raw: bool = False) -> np.ndarray:
         data = np.asarray(data, dtype=np.float32)
     if data.ndim == 2:
         data = data[..., None]
+    channels = 1 if data.shape[-1] == 1 else 3
     if data.shape[-1] == 1:
         data = np.repeat(data, 3, axis=-1)
     data = np.ascontiguousarray(data[..., :3], dtype=np.float32)
     if not np.isfinite(data).all():
         bad = int((~np.isfinite(data)).any(axis=-1).sum())
         raise SceneError(f"{path}: texture contains {bad} pixels with NaN/Inf values")
-    return data
+    return data, channels
 
 
 def resolve_bitmap(tex: dict[str, Any], where: str, cache: dict | None = None) -> dict[str, Any]:
@@ -130,6 +141,9 @@ def resolve_bitmap(tex: dict[str, Any], where: str, cache: dict | None = None) -
         if data.ndim != 3 or data.shape[-1] not in (1, 3, 4) or data.shape[0] == 0 or data.shape[1] == 0:
             raise SceneError(f"{where}: bitmap data must have shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), "
                              f"got {tuple(np.shape(tex['data']))}")
+        channels = 1 if data.shape[-1] == 1 else 3
+        if tex.get("channels") in (1, 3):   # an already resolved dict: keep the source's count
+            channels = int(tex["channels"])
         if data.shape[-1] == 1:
             data = np.repeat(data, 3, axis=-1)
         data = np.ascontiguousarray(data[..., :3])
@@ -144,16 +158,16 @@ def resolve_bitmap(tex: dict[str, Any], where: str, cache: dict | None = None) -
             path = Path.cwd() / path
         key = (str(path), raw)
         if cache is not None and key in cache:
-            data = cache[key]
+            data, channels = cache[key]
         else:
             try:
-                data = read_image(path, raw=raw)
+                data, channels = _read_image(path, raw=raw)
             except SceneError as e:
                 raise SceneError(f"{where}: {e}") from None
             if cache is not None:
-                cache[key] = data
+                cache[key] = (data, channels)
         out["filename"] = str(path)
-    out["data"] = data
+    out["data"], out["channels"] = data, channels
     if "to_uv" in tex:
         m = np.asarray(tex["to_uv"], dtype=np.float64)
         if m.shape == (3, 3):

@@ -142,7 +142,7 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
 def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, thr: float, dist: float, hybrid: bool):
     """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``."""
     xk = interaction(ctx, prim, bary)
-    bsdf_k = ctx.materials.gather(xk.material, xk.uv, in_range=True)
+    bsdf_k = ctx.materials.at(xk, in_range=True)
     xr = interaction(ctx, ps.rc_prim, ps.rc_bary)
     wk, d2, cos_r, geo = reconnection_geometry(xk.p, xr.p, xr.ng)   # w'_k: x'_k -> x_r
     # Connectability of (x'_k, x_r) and invertibility of the prefix (no earlier rc edge).
@@ -162,7 +162,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
     pk_end = torch.where(ps.nee_end, p_l, p_bk)
     # Case r < n: BSDF at x_r from the new incoming direction, towards the cached rc_wi.
     if getattr(getattr(ctx, "pipeline", None), "path_reuse", True):
-        bsdf_r = ctx.materials.gather(xr.material, xr.uv, in_range=True)
+        bsdf_r = ctx.materials.at(xr, in_range=True)
         f_r, p_br = _eval(bsdf_r, xr.ns, -wk, ps.rc_wi)
         nee_next = ps.nee_end & (ps.n == ps.rc + 1)
         hit_next = ~ps.nee_end & (ps.n == ps.rc + 1)

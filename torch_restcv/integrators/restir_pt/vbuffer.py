@@ -38,5 +38,5 @@ def primary_albedo(ctx, prim: PrimaryHits) -> torch.Tensor:
         si = ctx.geometry.interaction(Hit(t=torch.zeros_like(prim.depth[idx]), prim=prim.prim[idx], bary=prim.bary[idx],
                                           valid=None))
         s, t = coordinate_system(si.ns)
-        out[idx] = ctx.materials.gather(si.material, si.uv, in_range=True).albedo(to_local(prim.wo[idx], s, t, si.ns)).to(out.dtype)
+        out[idx] = ctx.materials.at(si, in_range=True).albedo(to_local(prim.wo[idx], s, t, si.ns)).to(out.dtype)
     return out
