@@ -451,3 +451,40 @@ def test_shift_to_own_pixel_is_identity_with_maps(mode):
     assert int(m.sum()) > 50 and bool(b.valid[m].all())
     eb = ((b.f[m] - res.f[m]).abs() / (res.f[m].abs() + 1e-5)).amax(-1)
     assert float(eb.max()) < 2e-3
+
+
+# ---- Textured specular_transmittance (dielectrics) ------------------------------------------
+TRANSMITTANCE = {
+    "dielectric": {"type": "dielectric", "specular_transmittance": {"type": "bitmap", "data": NMAP}},
+    "thindielectric": {"type": "thindielectric", "specular_transmittance": {"type": "bitmap", "data": NMAP,
+                                                                            "filter_type": "nearest"}},
+    "roughdielectric": {"type": "roughdielectric", "distribution": "ggx", "alpha": 0.3,
+                        "specular_transmittance": {"type": "bitmap", "data": NMAP, "wrap_mode": "mirror"}},
+}
+
+
+@pytest.mark.parametrize("name", list(TRANSMITTANCE))
+def test_textured_transmittance_matches_mitsuba(mi, name):
+    """A bitmap ``specular_transmittance``: Mitsuba's sample weights (and, rough, eval) at random uvs."""
+    from test_materials import _mi_cfg as mi_cfg, _mi_si as mi_si, bsdf_of
+
+    cfg = TRANSMITTANCE[name]
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    n = 60
+    wo = _unit(rng.normal(size=(n, 3)))
+    u1, u2, uv = rng.random(n), rng.random((n, 2)), rng.uniform(-0.5, 1.5, (n, 2))
+    mb, ctx = mi.load_dict(mi_cfg(mi, cfg)), mi.BSDFContext()
+    w_mi, wi_mi, f_mi = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    for j in range(n):
+        si = mi_si(mi, wo[j], uv[j])
+        bs, w = mb.sample(ctx, si, float(u1[j]), mi.Point2f(*u2[j]))
+        w_mi[j], wi_mi[j] = np.array(w), np.array(bs.wo)
+        f_mi[j] = np.array(mb.eval(ctx, si, bs.wo))
+    b = bsdf_of(cfg, n, uv=torch.from_numpy(uv))
+    s = b.sample(torch.from_numpy(wo), torch.from_numpy(u1), torch.from_numpy(u2))
+    transmitted = (wi_mi[:, 2] * wo[:, 2] < 0) & (np.abs(w_mi).max(1) > 0)
+    assert transmitted.sum() > 10
+    np.testing.assert_allclose(s.weight.numpy(), w_mi, rtol=1e-3, atol=1e-6)
+    if name == "roughdielectric":
+        f = b.eval(torch.from_numpy(wo), torch.from_numpy(wi_mi))
+        np.testing.assert_allclose(f.numpy(), f_mi, rtol=1e-3, atol=1e-6)

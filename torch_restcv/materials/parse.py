@@ -7,7 +7,7 @@ name) and the key path, what was expected and what arrived, e.g.::
 
 Accepted spectrum values: a float, a list of 3 floats, ``{"type": "rgb", "value": ...}``,
 ``{"type": "spectrum", "value": float}`` and, for ``reflectance`` / ``diffuse_reflectance`` /
-``specular_reflectance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}`` and
+``specular_reflectance`` / ``specular_transmittance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}`` and
 ``{"type": "checkerboard", "color0": ..., "color1": ..., "to_uv": ...}``.
 
 ``normalmap`` / ``bumpmap`` (Mitsuba's shading-normal perturbations, :mod:`.perturb`) wrap the whole
@@ -31,7 +31,7 @@ from .texture import FILTERS, WRAP_MODES
 
 __all__ = ["Slot", "TextureSpec", "PerturbSpec", "parse_material"]
 
-_TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance")
+_TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance", "specular_transmittance")
 _COMMON = {"type", "id", "name"}
 _KEYS = {
     "diffuse": {"reflectance"},
