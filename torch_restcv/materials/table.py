@@ -267,12 +267,12 @@ class MaterialTable:
             idx = (tex == t_id).nonzero().squeeze(-1)
             nsi, dpu, dpv = ns[idx], dp_du[idx], dp_dv[idx]
             if self._pert_specs[t_id].kind == "normalmap":
-                v = 2.0 * self.textures_perturb[t_id].eval(uv[idx]) - 1.0
+                v = 2.0 * self._pert_textures[t_id].eval(uv[idx]) - 1.0
                 s = _uv_tangent(nsi, dpu)
                 t = torch.cross(nsi, s, dim=-1)
                 nw = unit(v[:, 0:1] * s + v[:, 1:2] * t + v[:, 2:3] * nsi, 1e-30)
             else:
-                h = self._pert_scale[mid[idx]][:, None] * self.textures_perturb[t_id].eval_grad(uv[idx])
+                h = self._pert_scale[mid[idx]][:, None] * self._pert_textures[t_id].eval_grad(uv[idx])
                 dpu = dpu + nsi * (h[:, 0:1] - dot(nsi, dpu)[:, None])
                 dpv = dpv + nsi * (h[:, 1:2] - dot(nsi, dpv)[:, None])
                 nw = unit(torch.cross(dpu, dpv, dim=-1), 1e-30)
@@ -288,15 +288,20 @@ class MaterialTable:
             local = out.index_copy(0, lanes, local)
         return local
 
-    @property
-    def textures_perturb(self) -> list[BitmapTexture]:
-        """The normal / height maps, one per perturbed material (indexed by ``_pert_tex``)."""
-        return self._pert_textures
-
-    def at(self, si, in_range: bool = False) -> SurfaceBSDF:
+    def at(self, si, in_range: bool = False, lanes: torch.Tensor | None = None, n: int | None = None) -> SurfaceBSDF:
         """The BSDF of hits ``si`` (a :class:`~torch_restcv.integrators.surface.SurfaceInteraction`):
-        :meth:`gather` of its material and uv, with its normal / bump map when the scene has any."""
-        return self.gather(si.material, si.uv, in_range=in_range, n_rel=self.perturbed_normal(si))
+        :meth:`gather` of its material and uv, with its normal / bump map when the scene has any.
+
+        ``lanes`` (M,), ``n``: return an ``n``-lane BSDF whose rows ``lanes`` are the M hits of ``si``
+        and whose other rows are ``MaterialKind.NONE`` (misses).
+        """
+        n_rel = self.perturbed_normal(si, lanes, n)
+        if lanes is None:
+            return self.gather(si.material, si.uv, in_range=in_range, n_rel=n_rel)
+        material = torch.full((n,), -1, dtype=torch.int64, device=si.material.device).index_copy(
+            0, lanes, si.material.to(torch.int64))
+        uv = si.uv.new_zeros(n, 2).index_copy(0, lanes, si.uv)
+        return self.gather(material, uv, n_rel=n_rel)
 
     def gather(self, material_id: torch.Tensor, uv: torch.Tensor | None = None, in_range: bool = False,
                n_rel: torch.Tensor | None = None) -> SurfaceBSDF:

@@ -155,7 +155,7 @@ class DISurface:
         emission[idx] = torch.where(facing, si.emission, torch.zeros_like(si.emission))
         s, t = coordinate_system(ns)
         wo = to_local(-d, s, t, ns)
-        bsdf = ctx.materials.gather(material, uv, n_rel=ctx.materials.perturbed_normal(si, idx, n))
+        bsdf = ctx.materials.at(si, lanes=idx, n=n)
         rho = torch.where(valid[:, None], bsdf.albedo(wo).to(torch.float32), z3)
         flip = bsdf.twosided & (wo[:, 2] < 0)
         dw, sw, alpha = proxy_weights(bsdf, wo, rho)
