@@ -488,3 +488,118 @@ def test_textured_transmittance_matches_mitsuba(mi, name):
     if name == "roughdielectric":
         f = b.eval(torch.from_numpy(wo), torch.from_numpy(wi_mi))
         np.testing.assert_allclose(f.numpy(), f_mi, rtol=1e-3, atol=1e-6)
+
+
+# ---- mesh_attribute textures ----------------------------------------------------------------
+def _write_attr_ply(path, n=5, seed=0):
+    """An n x n vertex grid on [-1, 1]^2 (z = 0, normal +z) with vertex colours ``r g b`` (floats),
+    ``Col_x Col_y Col_z``, a scalar ``w_0`` and a per-face colour ``f_r f_g f_b``; ASCII PLY."""
+    rng = np.random.default_rng(seed)
+    g = np.linspace(-1, 1, n)
+    V = np.array([[x, y, 0.0] for y in g for x in g])
+    F = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = j * n + i
+            F += [[a, a + 1, a + n + 1], [a, a + n + 1, a + n]]
+    rgb, col, w = rng.random((len(V), 3)), rng.random((len(V), 3)), rng.random(len(V))
+    frgb = rng.random((len(F), 3))
+    lines = ["ply", "format ascii 1.0", f"element vertex {len(V)}"]
+    lines += [f"property float {c}" for c in ("x", "y", "z", "r", "g", "b", "Col_x", "Col_y", "Col_z", "w_0")]
+    lines += [f"element face {len(F)}", "property list uchar int vertex_indices",
+              "property float f_r", "property float f_g", "property float f_b", "end_header"]
+    lines += [" ".join(f"{x:.6f}" for x in np.concatenate([V[k], rgb[k], col[k], [w[k]]])) for k in range(len(V))]
+    lines += [f"3 {a} {b} {c} " + " ".join(f"{x:.6f}" for x in frgb[k]) for k, (a, b, c) in enumerate(F)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+ATTR_BSDFS = {
+    "vertex_color": {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color",
+                                                        "scale": 0.8}},
+    "vertex_Col": {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_Col"}},
+    "vertex_w": {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_w", "scale": 0.5}},
+    "face_f_color": {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "face_f_color"}},
+}
+
+
+@pytest.mark.parametrize("name", list(ATTR_BSDFS))
+def test_mesh_attribute_matches_mitsuba(mi, tmp_path, name):
+    """The reflectance our hits look up (interpolated PLY attribute) equals Mitsuba's
+    ``eval_diffuse_reflectance`` at the same rays; and a BSDF value with it."""
+    import torch_restcv as trc
+    from torch_restcv.accel import EmbreeIntersector
+    from torch_restcv.integrators.surface import SceneGeometry
+
+    ply = _write_attr_ply(tmp_path / "grid.ply")
+    scene_d = {"type": "scene", "grid": {"type": "ply", "filename": str(ply), "bsdf": ATTR_BSDFS[name]}}
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    n = 200
+    o = np.concatenate([rng.uniform(-0.8, 0.8, (n, 2)), np.full((n, 1), 2.0)], axis=1)
+    d = _unit(np.concatenate([rng.uniform(-0.08, 0.08, (n, 2)), -np.ones((n, 1))], axis=1))
+
+    scene = trc.load_scene(scene_d)
+    geo = SceneGeometry(scene, "cpu")
+    hit = EmbreeIntersector(geo.vertices).intersect(torch.from_numpy(o).float(), torch.from_numpy(d).float())
+    assert bool(hit.valid.all())
+    si = geo.interaction(hit)
+    table = MaterialTable(scene.materials)
+    bsdf = table.at(si, in_range=True)
+    ours = bsdf.diffuse.numpy()
+
+    mscene = mi.load_dict(scene_d)
+    shape = mscene.shapes()[0]
+    ref = np.zeros((n, 3))
+    for k in range(n):
+        msi = mscene.ray_intersect(mi.Ray3f(mi.Point3f(*o[k]), mi.Vector3f(*d[k])))
+        ref[k] = np.array(shape.bsdf().eval_diffuse_reflectance(msi))
+    np.testing.assert_allclose(ours, ref, rtol=1e-4, atol=1e-5)
+    assert ref.std(0).max() > 0.05   # the attribute varies over the surface
+    wi = torch.tensor([[0.3, 0.2, 0.9]]).expand(n, 3)
+    f = bsdf.eval(torch.tensor([[0.0, 0.0, 1.0]]).expand(n, 3), wi / wi.norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(f, torch.from_numpy(ref).float() / math.pi * float(wi[0, 2] / wi[0].norm()),
+                               rtol=1e-4, atol=1e-6)
+
+
+def test_mesh_attribute_errors(tmp_path):
+    import torch_restcv as trc
+
+    ply = _write_attr_ply(tmp_path / "grid.ply")
+
+    def load(tex, shape=None):
+        return trc.load_scene({"type": "scene", "grid": shape or {"type": "ply", "filename": str(ply), "bsdf": {
+            "type": "diffuse", "reflectance": tex}}})
+    with pytest.raises(SceneError, match="vertex_nope.*attributes: face_f_color, vertex_Col, vertex_color"):
+        load({"type": "mesh_attribute", "name": "vertex_nope"})
+    with pytest.raises(SceneError, match="must start with 'vertex_' or 'face_'"):
+        load({"type": "mesh_attribute", "name": "color"})
+    with pytest.raises(SceneError, match="does not have"):
+        load(None, {"type": "rectangle", "bsdf": ATTR_BSDFS["vertex_color"]})
+    with pytest.raises(SceneError, match="has no mean"):
+        load(None, {"type": "ply", "filename": str(ply), "bsdf": {
+            "type": "roughplastic", "diffuse_reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}})
+    with pytest.raises(SceneError, match="alpha"):
+        load(None, {"type": "ply", "filename": str(ply), "bsdf": {
+            "type": "roughconductor", "alpha": {"type": "mesh_attribute", "name": "vertex_w"}}})
+    scene = load({"type": "mesh_attribute", "name": "vertex_Col"})
+    assert list(scene.attributes) == ["vertex_Col"] and scene.features().has_textures
+
+
+def test_mesh_attribute_in_every_method(tmp_path):
+    """A vertex-coloured PLY floor in the box renders with every method (attributes reach the BSDF
+    lookups of pt, the DI reuse and the ReSTIR PT shifts), finite, and matches pt on average."""
+    import torch_restcv as trc
+    from torch_restcv.scene.builtin import cornell_box_dict
+
+    ply = _write_attr_ply(tmp_path / "grid.ply")
+    d = cornell_box_dict("diffuse", 12, 12, 3)
+    d["floor"] = {"type": "ply", "filename": str(ply), "to_world": d["floor"]["to_world"],
+                  "bsdf": ATTR_BSDFS["vertex_color"]}
+    scene = trc.load_scene(d)
+    means = {}
+    for method in ("pt", "restir_di", "restir_pt"):
+        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=12, height=12, max_depth=3, seed=1, aovs=[]))
+        c = torch.stack([r.render_frame().color for _ in range(3)])
+        assert torch.isfinite(c).all()
+        means[method] = float(c.mean())
+    assert means["pt"] > 0 and abs(means["restir_pt"] / means["pt"] - 1) < 0.25

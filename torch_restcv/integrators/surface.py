@@ -32,6 +32,8 @@ class SurfaceInteraction:
         emission: radiance emitted on the winding side (zero when not an emitter).
         dp_du, dp_dv: surface tangents along u and v (:meth:`SceneGeometry.tangents`), or None when
             the geometry has none (scenes without normal / bump maps).
+        attributes: ``{name: (N, 3)}`` mesh attributes read by ``mesh_attribute`` textures, interpolated
+            with the barycentrics (``face_*`` ones are constant per triangle); None without any.
     """
 
     p: torch.Tensor
@@ -44,10 +46,14 @@ class SurfaceInteraction:
     emission: torch.Tensor
     dp_du: torch.Tensor | None = None
     dp_dv: torch.Tensor | None = None
+    attributes: dict | None = None
 
     def __getitem__(self, idx) -> "SurfaceInteraction":
-        return SurfaceInteraction(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[idx]
-                                     for f in fields(self)})
+        def pick(v):
+            if isinstance(v, dict):
+                return {k: a[idx] for k, a in v.items()}
+            return None if v is None else v[idx]
+        return SurfaceInteraction(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
 
 
 class SceneGeometry:
@@ -82,6 +88,10 @@ class SceneGeometry:
         if self.has_tangents:   # columns [30:33] dp_du, [33:36] dp_dv
             self.dp_du, self.dp_dv = self.tangents()
             cols += [self.dp_du, self.dp_dv]
+        # Mesh attributes of mesh_attribute textures: 9 columns (3 corners x 3 channels) each
+        self.attribute_names = sorted(getattr(scene, "attributes", {}) or {})
+        self._attr_col = sum(c.shape[1] for c in cols)
+        cols += [scene.attributes[a].to(device, torch.float32).reshape(t, 9) for a in self.attribute_names]
         self._packed = torch.cat(cols, dim=1).contiguous()
 
     def tangents(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -120,9 +130,14 @@ class SceneGeometry:
         # Blend with a 0/1 factor: both operands are finite, and it avoids a (slow on CPU) where().
         ok = (ns_len > 1e-6).to(ns.dtype)
         ns = ns / ns_len.clamp_min(1e-6) * ok + ng * (1.0 - ok)
-        dp_du = dp_dv = None
+        dp_du = dp_dv = attrs = None
         if self.has_tangents:
             dp_du, dp_dv = g[:, 30:33], g[:, 33:36]
+        if self.attribute_names:
+            attrs = {}
+            for k, name in enumerate(self.attribute_names):
+                c = self._attr_col + 9 * k
+                attrs[name] = g[:, c:c + 3] * b0 + g[:, c + 3:c + 6] * b1 + g[:, c + 6:c + 9] * b2
         return SurfaceInteraction(p=p, ng=ng, ns=ns, uv=uv, t=hit.t, prim=prim,
                                   material=self.material_id.index_select(0, prim.reshape(-1)), emission=g[:, 27:30],
-                                  dp_du=dp_du, dp_dv=dp_dv)
+                                  dp_du=dp_du, dp_dv=dp_dv, attributes=attrs)

@@ -29,7 +29,7 @@ from .fresnel import fresnel_diffuse_reflectance
 from .record import MaterialKind
 from .texture import FILTERS, WRAP_MODES
 
-__all__ = ["Slot", "TextureSpec", "PerturbSpec", "parse_material"]
+__all__ = ["Slot", "TextureSpec", "AttributeSpec", "PerturbSpec", "parse_material"]
 
 _TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance", "specular_transmittance")
 _COMMON = {"type", "id", "name"}
@@ -71,7 +71,16 @@ class TextureSpec:
     to_uv: np.ndarray | None = None
 
 
-Spectrum = Any  # tuple[float, float, float] | TextureSpec
+@dataclass
+class AttributeSpec:
+    """A ``mesh_attribute`` texture: ``scale`` times the hit's interpolated mesh attribute ``name``
+    (``SurfaceInteraction.attributes``; the loader checks that every shape using it has it)."""
+
+    name: str
+    scale: float = 1.0
+
+
+Spectrum = Any  # tuple[float, float, float] | TextureSpec | AttributeSpec
 
 
 @dataclass
@@ -184,9 +193,11 @@ def _spectrum(ctx: _Ctx, d: dict, key: str, default, nonneg: bool = False) -> Sp
     v = d.get(key, default)
     if isinstance(v, dict):
         t = v.get("type")
-        if t in ("bitmap", "checkerboard"):
+        if t in ("bitmap", "checkerboard", "mesh_attribute"):
             if key not in _TEXTURABLE:
                 raise ctx.error(key, "textures are only supported for " + ", ".join(_TEXTURABLE))
+            if t == "mesh_attribute":
+                return _mesh_attribute(ctx.child(key), v)
             return _bitmap(ctx.child(key), v) if t == "bitmap" else _checkerboard(ctx.child(key), v)
         if t not in ("rgb", "spectrum") or "value" not in v:
             raise ctx.expected(key, "a float, 3 floats, {'type': 'rgb', 'value': ...}, a bitmap or a checkerboard", v)
@@ -228,6 +239,17 @@ def _bitmap(ctx: _Ctx, v: dict) -> TextureSpec:
     d3 = np.repeat(d3, 3, axis=-1) if d3.shape[-1] == 1 else d3
     mean = float((d3 @ np.asarray([0.212671, 0.715160, 0.072169])).mean())
     return TextureSpec(d3, filt, wrap, mean, _to_uv(ctx, v.get("to_uv")))
+
+
+def _mesh_attribute(ctx: _Ctx, v: dict) -> AttributeSpec:
+    """Mitsuba's ``mesh_attribute`` (``name`` starting with ``vertex_`` / ``face_``, ``scale``)."""
+    for k in v:
+        if k not in ("type", "name", "scale", "id"):
+            raise ctx.error(k, "unsupported mesh_attribute parameter (name, scale)")
+    name = v.get("name")
+    if not isinstance(name, str) or not name.startswith(("vertex_", "face_")):
+        raise ctx.expected("name", "a mesh attribute name starting with 'vertex_' or 'face_'", name)
+    return AttributeSpec(name, _float(ctx, v, "scale", 1.0))
 
 
 def _checkerboard(ctx: _Ctx, v: dict) -> TextureSpec:
@@ -303,7 +325,11 @@ def _mean(s: Spectrum) -> float:
     return s.mean if isinstance(s, TextureSpec) else float(np.mean(s))
 
 
-def _spec_weight(diffuse: Spectrum, specular: Spectrum) -> float:
+def _spec_weight(ctx: _Ctx, diffuse: Spectrum, specular: Spectrum) -> float:
+    for key, v in (("diffuse_reflectance", diffuse), ("specular_reflectance", specular)):
+        if isinstance(v, AttributeSpec):   # Mitsuba: Texture::mean is not implemented for mesh_attribute
+            raise ctx.error(key, "a mesh_attribute texture has no mean, which the plastics' sampling weight "
+                                 "needs (Mitsuba rejects it too)")
     d, s = _mean(diffuse), _mean(specular)
     return s / (d + s) if d + s > 0 else 0.5
 
@@ -375,7 +401,7 @@ def _parse_flat(ctx: _Ctx, d: dict) -> Slot:
         slot.diffuse = _spectrum(ctx, d, "diffuse_reflectance", 0.5)
         slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
         slot.nonlinear = _bool(ctx, d, "nonlinear", False)
-        slot.spec_weight = _spec_weight(slot.diffuse, slot.specular)
+        slot.spec_weight = _spec_weight(ctx, slot.diffuse, slot.specular)
         if rough:
             _microfacet(ctx, d, slot)
             if slot.alpha_u != slot.alpha_v:
@@ -398,7 +424,7 @@ def _parse_flat(ctx: _Ctx, d: dict) -> Slot:
             slot.ior = _dielectric_eta(ctx, d, "polypropylene", must_differ=True)
         slot.diffuse = _spectrum(ctx, d, "diffuse_reflectance", 0.5)
         slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
-        slot.spec_weight = _spec_weight(slot.diffuse, slot.specular)
+        slot.spec_weight = _spec_weight(ctx, slot.diffuse, slot.specular)
         _microfacet(ctx, d, slot)
         return slot
     kind = {"dielectric": MaterialKind.DIELECTRIC, "roughdielectric": MaterialKind.ROUGH_DIELECTRIC,

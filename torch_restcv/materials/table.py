@@ -17,11 +17,11 @@ from ..errors import SceneError
 from ..sampling.warps import coordinate_system
 from ..vecmath import dot, unit
 from ._tables import RES, rough_plastic_tables
-from .parse import PerturbSpec, Slot, TextureSpec, parse_material
+from .parse import AttributeSpec, PerturbSpec, Slot, TextureSpec, parse_material
 from .perturb import Perturbation
 from .record import MaterialKind
 from .surface import SurfaceBSDF
-from .texture import BitmapTexture
+from .texture import BitmapTexture, MeshAttributeTexture
 
 __all__ = ["MaterialTable"]
 
@@ -154,21 +154,24 @@ class MaterialTable:
         table_idx = [row_of[s.table_key][0] if s.table_key is not None else 0 for s in slots]
 
         # Textures: constants hold 0, a per-field index selects the bitmap
-        self.textures: list[BitmapTexture] = []
+        self.textures: list[BitmapTexture | MeshAttributeTexture] = []
         self._tex_idx = {}
         for name in _TEX_FIELDS + _TEX_SCALAR_FIELDS:
             idx = []
             for s in slots:
                 v = getattr(s, name)
-                if isinstance(v, TextureSpec):
+                if isinstance(v, (TextureSpec, AttributeSpec)):
                     idx.append(len(self.textures))
-                    self.textures.append(BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
+                    self.textures.append(MeshAttributeTexture(v.name, v.scale) if isinstance(v, AttributeSpec) else
+                                         BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
                     setattr(s, name, (0.0, 0.0, 0.0) if name in _TEX_FIELDS else 0.0)
                 else:
                     idx.append(-1)
             if name in _TEX_FIELDS or max(idx) >= 0:
                 self._tex_idx[name] = torch.tensor(idx, dtype=torch.int64, device=dev)
         self.has_textures = bool(self.textures)
+        #: names of the mesh attributes the ``mesh_attribute`` textures read
+        self.attribute_names = sorted({t.name for t in self.textures if isinstance(t, MeshAttributeTexture)})
 
         # Parameters packed into one float and one int matrix, so that a gather is two index ops
         # (not one per field); ``_float_cols`` / ``_int_cols`` name the column ranges.
@@ -213,7 +216,8 @@ class MaterialTable:
         self._pert_flags = torch.tensor(flags, dtype=torch.bool, device=dev)
 
     # ---- Lookup ----
-    def _gather_slots(self, slot: torch.Tensor, uv: torch.Tensor, kinds: list | None = None) -> SurfaceBSDF:
+    def _gather_slots(self, slot: torch.Tensor, uv: torch.Tensor, kinds: list | None = None,
+                      attributes: dict | None = None) -> SurfaceBSDF:
         fl = self._floats.index_select(0, slot)
         it = self._ints.index_select(0, slot)
         bl = self._bools.index_select(0, slot)
@@ -227,7 +231,8 @@ class MaterialTable:
             tex = tex_of_slot[slot]
             for t_id in torch.unique(tex[tex >= 0]).tolist():
                 lanes = (tex == t_id).nonzero().squeeze(-1)
-                value = self.textures[t_id].eval(uv[lanes])
+                tex = self.textures[t_id]
+                value = tex.eval(uv[lanes]) if isinstance(tex, BitmapTexture) else tex.eval_attributes(attributes, lanes)
                 if name in _TEX_FIELDS:
                     vals[name][lanes] = value
                 elif name in _TEX_WEIGHT_FIELDS:
@@ -296,15 +301,18 @@ class MaterialTable:
         and whose other rows are ``MaterialKind.NONE`` (misses).
         """
         n_rel = self.perturbed_normal(si, lanes, n)
+        attrs = getattr(si, "attributes", None) if self.attribute_names else None
         if lanes is None:
-            return self.gather(si.material, si.uv, in_range=in_range, n_rel=n_rel)
+            return self.gather(si.material, si.uv, in_range=in_range, n_rel=n_rel, attributes=attrs)
         material = torch.full((n,), -1, dtype=torch.int64, device=si.material.device).index_copy(
             0, lanes, si.material.to(torch.int64))
         uv = si.uv.new_zeros(n, 2).index_copy(0, lanes, si.uv)
-        return self.gather(material, uv, n_rel=n_rel)
+        if attrs is not None:
+            attrs = {k: a.new_zeros(n, a.shape[1]).index_copy(0, lanes, a) for k, a in attrs.items()}
+        return self.gather(material, uv, n_rel=n_rel, attributes=attrs)
 
     def gather(self, material_id: torch.Tensor, uv: torch.Tensor | None = None, in_range: bool = False,
-               n_rel: torch.Tensor | None = None) -> SurfaceBSDF:
+               n_rel: torch.Tensor | None = None, attributes: dict | None = None) -> SurfaceBSDF:
         """Per-lane BSDF parameters.
 
         Args:
@@ -318,6 +326,9 @@ class MaterialTable:
                 kind statically (no ``NONE`` lanes possible).
             n_rel: (N, 3) :meth:`perturbed_normal` of the lanes; required when the table has
                 ``normalmap`` / ``bumpmap`` materials (:meth:`at` passes it), else ignored.
+            attributes: ``{name: (N, 3)}`` interpolated mesh attributes of the lanes
+                (``SurfaceInteraction.attributes``); required when some ``mesh_attribute`` texture
+                is looked up (:meth:`at` passes it), else ignored.
 
         Returns:
             :class:`SurfaceBSDF` with N lanes, on the table's device and dtype.
@@ -332,25 +343,28 @@ class MaterialTable:
                 raise ValueError("MaterialTable.gather: uv is required, the scene has textures")
             uv = torch.zeros(mid.shape[0], 2, device=self.device, dtype=self.dtype)
         uv = uv.to(device=self.device).reshape(-1, 2)
-        out = self._gather_slots(self._front.index_select(0, mid), uv, self._static_kinds if trusted else None)
+        out = self._gather_slots(self._front.index_select(0, mid), uv, self._static_kinds if trusted else None,
+                                 attributes)
         if self._has_back:
             back_slot = self._back[mid]
             has_back = back_slot >= 0
             if bool(has_back.any()):
-                out.back = self._gather_slots(torch.where(has_back, back_slot, self._front[mid]), uv)
+                out.back = self._gather_slots(torch.where(has_back, back_slot, self._front[mid]), uv,
+                                              attributes=attributes)
                 out.has_back = has_back
         if self.has_blend:
             # The second BSDF of blendbsdf lanes (NONE elsewhere, where the weight is 0)
             b_slot = self._blend_front[mid]
             if bool((b_slot >= 0).any()):
                 b_slot = torch.where(b_slot >= 0, b_slot, torch.full_like(b_slot, self._none_slot))
-                out.blend = self._gather_slots(b_slot, uv)
+                out.blend = self._gather_slots(b_slot, uv, attributes=attributes)
                 out.blend._masked = False   # a mask wraps the whole blend (opacity of the first BSDF)
                 if self._blend_has_back:
                     b_back = self._blend_back[mid]
                     has_back = b_back >= 0
                     if bool(has_back.any()):
-                        out.blend.back = self._gather_slots(torch.where(has_back, b_back, b_slot), uv)
+                        out.blend.back = self._gather_slots(torch.where(has_back, b_back, b_slot), uv,
+                                                            attributes=attributes)
                         out.blend.has_back = has_back
         if self.has_perturbation:
             if n_rel is None:

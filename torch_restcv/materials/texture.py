@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["BitmapTexture", "FILTERS", "WRAP_MODES"]
+__all__ = ["BitmapTexture", "MeshAttributeTexture", "FILTERS", "WRAP_MODES"]
 
 FILTERS = ("bilinear", "nearest")
 WRAP_MODES = ("repeat", "clamp", "mirror")
@@ -160,3 +160,22 @@ class BitmapTexture:
             a = self.to_uv
             dfx, dfy = a[0, 0] * dfx + a[1, 0] * dfy, a[0, 1] * dfx + a[1, 1] * dfy
         return torch.stack([dfx * self.width, dfy * self.height], dim=-1)
+
+
+class MeshAttributeTexture:
+    """Mitsuba's ``mesh_attribute`` texture: ``scale`` times the hit's mesh attribute ``name``.
+
+    The attribute is interpolated with the barycentrics (``vertex_*``) or constant per triangle
+    (``face_*``) by :class:`~torch_restcv.integrators.surface.SceneGeometry` (``SurfaceInteraction.
+    attributes``); this texture only scales it. One-channel attributes arrive as three equal channels.
+    """
+
+    def __init__(self, name: str, scale: float = 1.0):
+        self.name, self.scale = name, float(scale)
+
+    def eval_attributes(self, attributes: dict | None, lanes: torch.Tensor) -> torch.Tensor:
+        """(M, 3) values at rows ``lanes`` (M,) of ``attributes`` (``{name: (N, 3)}``)."""
+        if attributes is None or self.name not in attributes:
+            raise ValueError(f"mesh_attribute texture '{self.name}': the hits carry no such attribute "
+                             "(gather needs the interaction's attributes: use MaterialTable.at(si))")
+        return attributes[self.name].index_select(0, lanes) * self.scale

@@ -87,7 +87,7 @@ def _leaf_types(m: dict) -> list[str]:
 
 
 #: texture plugins that vary over the surface (``rgb`` / ``spectrum`` constants are not textures)
-_VARYING_TEXTURES = frozenset({"bitmap", "checkerboard"})
+_VARYING_TEXTURES = frozenset({"bitmap", "checkerboard", "mesh_attribute"})
 
 
 def uses_normal_maps(materials) -> bool:

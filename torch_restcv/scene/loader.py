@@ -275,7 +275,7 @@ class _Builder:
             if t in MEDIUM_TYPES or t == "volume":
                 raise SceneError(f"{loc}: '{key}': participating media / volumes ({t!r}) are not supported")
             if t == "mesh_attribute":
-                raise SceneError(f"{loc}: '{key}': 'mesh_attribute' textures are not supported (use a bitmap)")
+                return _mesh_attribute(v, loc, key)
             return {k: self.resolve_value(x, where, stack, k) for k, x in v.items() if k != "id"}
         if isinstance(v, (list, tuple)):
             return [self.resolve_value(x, where, stack, key) for x in v]
@@ -687,9 +687,11 @@ class _Builder:
 
         verts, norms, uvs, mids, emis, sids, names = [], [], [], [], [], [], []
         dropped: list[tuple[str, int]] = []
+        with_attrs = []   # (triangles, material, where) of shapes with mesh attributes
         for i, (k, v) in enumerate(shapes):
             tris, mat, rad, name = self.shape(k, v)
             n = tris.vertices.shape[0]
+            with_attrs.append((tris if tris.attributes else n, mat, self.where(v, k)))
             verts.append(tris.vertices)
             norms.append(tris.normals)
             uvs.append(tris.uvs)
@@ -706,6 +708,10 @@ class _Builder:
             tail = f"; {len(empty)} shape(s) had only degenerate triangles and are left out ({', '.join(empty[:5])})" if empty else ""
             _warn(f"{self.source}: dropped {total} degenerate (zero-area) triangle(s) in {len(dropped)} shape(s) "
                   f"({head}){tail}")
+        # Mesh attributes read by mesh_attribute textures (materials are known once every shape is read)
+        used_attrs = [_attribute_names(m) for m in self.materials]
+        attrs = {a: [_shape_attribute(tris, a, a in used_attrs[mat], where) for tris, mat, where in with_attrs]
+                 for a in sorted(set().union(*used_attrs))}
         V = np.concatenate(verts)
         if V.shape[0] == 0:
             raise SceneError(f"{self.source}: empty scene: every triangle has zero area")
@@ -719,7 +725,57 @@ class _Builder:
             shape_id=t(np.concatenate(sids), torch.int64), materials=self.materials, camera=camera,
             material_names=self.material_names, shape_names=names,
             env_radiance=None if env is None else t(env), envmap=envmap,
-            delta_lights=DeltaLights.from_list(deltas) if deltas else None, max_depth=max_depth, spp=spp, source=self.source)
+            delta_lights=DeltaLights.from_list(deltas) if deltas else None, max_depth=max_depth, spp=spp, source=self.source,
+            attributes={a: t(np.concatenate(parts)) for a, parts in attrs.items()})
+
+
+def _mesh_attribute(v: dict, loc: Any, key: str) -> dict:
+    """A validated ``mesh_attribute`` texture: ``{"type": "mesh_attribute", "name": str, "scale": float}``.
+
+    As Mitsuba: ``name`` must start with ``vertex_`` or ``face_`` (a PLY attribute, e.g. ``vertex_color``
+    from ``r g b`` properties or ``vertex_Col`` from ``Col_x Col_y Col_z``); ``scale`` defaults to 1.
+    """
+    for k in v:
+        if k not in ("type", "name", "scale", "id"):
+            raise SceneError(f"{loc}: '{key}': unknown mesh_attribute parameter '{k}' (name, scale)")
+    name = v.get("name")
+    if not isinstance(name, str) or not name.startswith(("vertex_", "face_")):
+        raise SceneError(f"{loc}: '{key}': mesh_attribute 'name' must start with 'vertex_' or 'face_', got {name!r}")
+    try:
+        scale = float(v.get("scale", 1.0))
+    except (TypeError, ValueError):
+        raise SceneError(f"{loc}: '{key}': mesh_attribute 'scale' must be a float, got {v.get('scale')!r}") from None
+    if not np.isfinite(scale):
+        raise SceneError(f"{loc}: '{key}': mesh_attribute 'scale' must be finite")
+    return {"type": "mesh_attribute", "name": name, "scale": scale}
+
+
+def _attribute_names(m: Any) -> set[str]:
+    """Names of the ``mesh_attribute`` textures used anywhere in a resolved BSDF dict."""
+    if not isinstance(m, dict):
+        return set()
+    if m.get("type") == "mesh_attribute":
+        return {m["name"]}
+    return set().union(*(_attribute_names(x) for x in m.values())) if m else set()
+
+
+def _shape_attribute(tris: M.Triangles | int, name: str, required: bool, where: str) -> np.ndarray:
+    """(n, 3, 3) per-corner values of attribute ``name`` on one shape's n triangles (``tris``: the
+    triangles, or n for a shape without attributes); one channel is broadcast to three, as Mitsuba's
+    ``eval`` of a 1D attribute; zeros on shapes whose material does not read it."""
+    n = tris if isinstance(tris, int) else tris.vertices.shape[0]
+    a = None if isinstance(tris, int) else tris.attributes.get(name)
+    if a is None:
+        if required:
+            have = "none" if isinstance(tris, int) else ", ".join(sorted(tris.attributes))
+            raise SceneError(f"{where}: its BSDF reads mesh attribute '{name}', which the shape does not have "
+                             f"(attributes: {have})")
+        return np.zeros((n, 3, 3), dtype=np.float32)
+    if a.shape[-1] != 3:
+        a = np.repeat(a[..., :1], 3, axis=-1)
+    if not np.isfinite(a).all():
+        raise SceneError(f"{where}: mesh attribute '{name}' contains NaN/Inf values")
+    return a.astype(np.float32)
 
 
 def _inline_mesh(obj: dict, key: str, where: str) -> M.MeshData:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import functools
 import struct
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +48,8 @@ class MeshData:
         normals:    (V, 3) vertex normals, or None (then recomputed, Mitsuba-style).
         uvs:        (V, 2) texture coordinates, or None.
         corner_uvs: (F, 3, 2) per-corner texture coordinates (overrides ``uvs``; for seams), or None.
+        attributes: mesh attributes for ``mesh_attribute`` textures, ``{name: array}``: ``vertex_*``
+            names hold (V, C), ``face_*`` names (F, C) (one row per triangle), C in {1, 3}.
     Attributes:
         name: file name (or shape kind) for messages.
         n_bad_faces: polygons with fewer than 3 vertices that were skipped while reading.
@@ -60,6 +62,7 @@ class MeshData:
     corner_uvs: np.ndarray | None = None
     name: str = "mesh"
     n_bad_faces: int = 0
+    attributes: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -67,7 +70,8 @@ class Triangles:
     """A world-space triangle soup, one row per triangle (T triangles).
 
     Shapes:
-        vertices: (T, 3, 3) float32; normals: (T, 3, 3) float32 unit shading normals; uvs: (T, 3, 2) float32.
+        vertices: (T, 3, 3) float32; normals: (T, 3, 3) float32 unit shading normals; uvs: (T, 3, 2) float32;
+        attributes: ``{name: (T, 3, C) float32}`` per-corner mesh attributes (face ones equal on the corners).
     Attributes:
         n_dropped: zero-area triangles removed.
     """
@@ -76,6 +80,7 @@ class Triangles:
     normals: np.ndarray
     uvs: np.ndarray
     n_dropped: int = 0
+    attributes: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -104,25 +109,71 @@ class _PlyElement:
     props: list[_PlyProp]
 
 
-def _fan(polys: list[list[int]] | np.ndarray) -> tuple[np.ndarray, int]:
-    """Fan-triangulate polygons; returns (F, 3) int64 and the number of polygons with < 3 vertices."""
-    tris, bad = [], 0
-    for p in polys:
+def _fan(polys: list[list[int]] | np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+    """Fan-triangulate polygons; returns (F, 3) int64, the number of polygons with < 3 vertices and the
+    (F,) source polygon of each triangle."""
+    tris, src, bad = [], [], 0
+    for j, p in enumerate(polys):
         if len(p) < 3:
             bad += 1
             continue
         for i in range(1, len(p) - 1):
             tris.append((p[0], p[i], p[i + 1]))
-    return np.asarray(tris, dtype=np.int64).reshape(-1, 3), bad
+            src.append(j)
+    return np.asarray(tris, dtype=np.int64).reshape(-1, 3), bad, np.asarray(src, dtype=np.int64)
 
 
 def _fan_uniform(idx: np.ndarray) -> np.ndarray:
-    """Fan-triangulate (F, k) polygons that all have k >= 3 vertices."""
+    """Fan-triangulate (F, k) polygons that all have k >= 3 vertices (polygon j gives rows j (k - 2) ...)."""
     k = idx.shape[1]
     if k == 3:
         return idx.astype(np.int64, copy=False)
     parts = [np.stack([idx[:, 0], idx[:, i], idx[:, i + 1]], axis=1) for i in range(1, k - 1)]
     return np.stack(parts, axis=1).reshape(-1, 3).astype(np.int64)
+
+
+#: Mitsuba's PLY attribute suffix families: ``{prefix}_x, _y, _z`` / ``_r, _g, _b`` / ``_0, _1, _2`` /
+#: ``_1, _2, _3`` (a 4th component ``w`` / ``a`` / ``3`` / ``4`` may follow).
+_SUFFIXES = ("xyzw", "rgba", "0123", "1234")
+
+
+def _ply_attributes(values: dict, order: list[str], kind: str, reserved: set, path: Path) -> dict:
+    """Mesh attributes of one PLY element, grouped as Mitsuba 3's ``ply`` shape does.
+
+    ``r g b`` (or ``red green blue``) become ``{kind}_color``; consecutive properties
+    ``{prefix}_{suffix}`` of one suffix family (:data:`_SUFFIXES`) become ``{kind}_{prefix}`` (the
+    ``r g b`` family: ``{kind}_{prefix}_color``); a group must have 1 or 3 components (alpha is not
+    kept), other properties are ignored with a warning. Values are kept as stored (integer colours are
+    not rescaled, as in Mitsuba 3.9). Returns ``{name: (N, C) float64}``.
+    """
+    out: dict = {}
+    names = [n for n in order if n not in reserved]
+    for trio in (("r", "g", "b"), ("red", "green", "blue")):
+        if all(c in names for c in trio):
+            out[f"{kind}_color"] = np.stack([np.asarray(values[c], dtype=np.float64) for c in trio], axis=1)
+            names = [n for n in names if n not in trio + ("a", "alpha")]
+            break
+    i = 0
+    while i < len(names):
+        head, _, suf = names[i].rpartition("_")
+        fam = next((f for f in _SUFFIXES if head and len(suf) == 1 and suf == f[0]), None)
+        if fam is None:
+            warnings.warn(f"{path}: PLY {kind} property '{names[i]}' is not a mesh attribute "
+                          f"('<prefix>_x|r|0|1 ...'): ignored", stacklevel=4)
+            i += 1
+            continue
+        group = [names[i]]
+        while (len(group) < 4 and i + len(group) < len(names)
+               and names[i + len(group)] == f"{head}_{fam[len(group)]}"):
+            group.append(names[i + len(group)])
+        i += len(group)
+        if len(group) not in (1, 3):
+            warnings.warn(f"{path}: PLY attribute '{kind}_{head}' has {len(group)} components (1 or 3 expected): "
+                          "ignored", stacklevel=4)
+            continue
+        name = f"{kind}_{head}" + ("_color" if fam == "rgba" else "")
+        out[name] = np.stack([np.asarray(values[c], dtype=np.float64) for c in group], axis=1)
+    return out
 
 
 def _parse_ply_header(buf: bytes, path: Path) -> tuple[str, list[_PlyElement], int]:
@@ -281,6 +332,10 @@ def read_ply(path: str | Path) -> MeshData:
         if un in v and vn in v:
             uvs = np.stack([np.asarray(v[un], dtype=np.float64), np.asarray(v[vn], dtype=np.float64)], axis=1)
             break
+    order = {el.name: [p.name for p in el.props if p.count_dtype is None] for el in elements}
+    reserved = {"x", "y", "z", "nx", "ny", "nz", "u", "v", "texture_u", "texture_v", "s", "t", "texture_s",
+                "texture_t"}
+    attributes = _ply_attributes(v, order["vertex"], "vertex", reserved, path)
     faces, bad = np.zeros((0, 3), dtype=np.int64), 0
     if "face" in data:
         f = data["face"]
@@ -288,14 +343,19 @@ def read_ply(path: str | Path) -> MeshData:
         if key is None:
             raise SceneError(f"{path}: PLY face element has no vertex_indices/vertex_index list")
         idx = f[key]
+        src = None
         if isinstance(idx, np.ndarray) and idx.ndim == 2:
             if idx.shape[1] >= 3:
                 faces = _fan_uniform(idx)
+                src = np.repeat(np.arange(idx.shape[0]), idx.shape[1] - 2)
             else:
                 bad = idx.shape[0]
         else:
-            faces, bad = _fan([np.asarray(p, dtype=np.int64) for p in idx])
-    return MeshData(positions, faces, normals, uvs, name=path.name, n_bad_faces=bad)
+            faces, bad, src = _fan([np.asarray(p, dtype=np.int64) for p in idx])
+        if src is not None:
+            face_attrs = _ply_attributes(f, order["face"], "face", set(), path)
+            attributes.update({k: a[src] for k, a in face_attrs.items()})
+    return MeshData(positions, faces, normals, uvs, name=path.name, n_bad_faces=bad, attributes=attributes)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -349,7 +409,7 @@ def read_obj(path: str | Path, flip_tex_coords: bool = True) -> MeshData:
                 polys.append(poly)
         except (IndexError, ValueError):
             raise SceneError(f"{path}: line {lineno}: could not parse {line.strip()!r}") from None
-    faces, bad = _fan(polys)
+    faces, bad, _ = _fan(polys)
     k = np.asarray(keys, dtype=np.int64).reshape(-1, 3)
     P = np.asarray(pos, dtype=np.float64).reshape(-1, 3)
     positions = P[k[:, 0] - 1] if len(k) else np.zeros((0, 3))
@@ -530,19 +590,28 @@ def build_triangles(mesh: MeshData, to_world: np.ndarray, *, where: str, face_no
     else:
         cuv = np.broadcast_to(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), (faces.shape[0], 3, 2))
 
+    # Mesh attributes, per corner (vertex ones interpolate, face ones are constant on the triangle).
+    attrs = {}
+    for name, a in mesh.attributes.items():
+        a = np.asarray(a, dtype=np.float64)
+        attrs[name] = a[faces] if name.startswith("vertex_") else np.repeat(a[:, None, :], 3, axis=1)
+
     # Emitting side: analytic shapes keep their transformed analytic normal's side.
     swap = flip_normals ^ (analytic and np.linalg.det(m[:3, :3]) < 0)
     if swap:
         order = [0, 2, 1]
         tri, cn, cuv = tri[:, order], cn[:, order], cuv[:, order]
+        attrs = {k: a[:, order] for k, a in attrs.items()}
     if flip_normals:
         cn = -cn
 
     n_drop = int((~keep).sum())
     if n_drop:
         tri, cn, cuv = tri[keep], cn[keep], cuv[keep]
+        attrs = {k: a[keep] for k, a in attrs.items()}
     return Triangles(np.ascontiguousarray(tri, dtype=np.float32), np.ascontiguousarray(cn, dtype=np.float32),
-                     np.ascontiguousarray(cuv, dtype=np.float32), n_drop + mesh.n_bad_faces)
+                     np.ascontiguousarray(cuv, dtype=np.float32), n_drop + mesh.n_bad_faces,
+                     {k: np.ascontiguousarray(a, dtype=np.float32) for k, a in attrs.items()})
 
 
 # --------------------------------------------------------------------------------------------------

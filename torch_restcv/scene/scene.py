@@ -58,6 +58,8 @@ class Scene:
         material_id: (T,) int64 index into ``materials``.
         emission:    (T, 3) float32 emitted radiance of area emitters (zero rows: not emissive).
         shape_id:    (T,) int64 index of the shape (mesh instance) a triangle came from.
+        attributes:  ``{name: (T, 3, 3) float32}`` per-corner mesh attributes read by ``mesh_attribute``
+                     textures (only those; zero on shapes whose material does not read them).
 
     Attributes:
         materials: M Mitsuba-style BSDF dicts (resolved, see module docstring).
@@ -88,6 +90,7 @@ class Scene:
     max_depth: int | None = None
     spp: int | None = None
     source: str = "<dict>"
+    attributes: dict[str, torch.Tensor] = field(default_factory=dict)
 
     @property
     def num_triangles(self) -> int:
@@ -105,6 +108,7 @@ class Scene:
             if isinstance(v, torch.Tensor):
                 changes[f.name] = v.to(device)
         changes["camera"] = dataclasses.replace(self.camera, to_world=self.camera.to_world.to(device))
+        changes["attributes"] = {k: v.to(device) for k, v in self.attributes.items()}
         return dataclasses.replace(self, **changes)
 
     def features(self):
