@@ -53,6 +53,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..sampling.warps import to_local, to_world
 from ._math import dot, flip_z, normalize, safe_div, take
 
 __all__ = ["Perturbation", "eval_pdf", "sample", "albedo", "shadow_terminator"]
@@ -121,14 +122,6 @@ def _frame(p: Perturbation, wo: torch.Tensor):
     return pre, s, t, n
 
 
-def _to_frame(v, s, t, n):
-    return torch.stack([dot(v, s), dot(v, t), dot(v, n)], dim=-1)
-
-
-def _from_frame(v, s, t, n):
-    return v[:, 0:1] * s + v[:, 1:2] * t + v[:, 2:3] * n
-
-
 def _tan2(v: torch.Tensor) -> torch.Tensor:
     """``tan^2 theta`` of (N, 3) unit vectors (0 where ``cos theta = 0``: only met where the value is 0)."""
     z2 = v[:, 2] * v[:, 2]
@@ -154,8 +147,8 @@ def eval_pdf(bsdf, wo: torch.Tensor, wi: torch.Tensor):
     inner = dataclasses.replace(bsdf, perturb=None)
     pre, s, t, n = _frame(p, wo)
     wo, wi = flip_z(wo, pre), flip_z(wi, pre)
-    wi_p = _to_frame(wi, s, t, n)
-    f, pdf = inner.eval_pdf(_to_frame(wo, s, t, n), wi_p)
+    wi_p = to_local(wi, s, t, n)
+    f, pdf = inner.eval_pdf(to_local(wo, s, t, n), wi_p)
     ok = _same_side(wi, wi_p).to(f.dtype)
     g = torch.where(p.shadowing, shadow_terminator(n, wi), torch.ones_like(ok))
     return f * (ok * g)[:, None], pdf * ok
@@ -168,8 +161,8 @@ def sample(bsdf, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor):
     inner = dataclasses.replace(bsdf, perturb=None)
     pre, s, t, n = _frame(p, wo)
     wo = flip_z(wo, pre)
-    bs = inner.sample(_to_frame(wo, s, t, n), u1, u2)
-    wi = _from_frame(bs.wi, s, t, n)
+    bs = inner.sample(to_local(wo, s, t, n), u1, u2)
+    wi = to_world(bs.wi, s, t, n)
     ok = _same_side(wi, bs.wi) & bs.valid
     g = torch.where(p.shadowing, shadow_terminator(n, wi), torch.ones_like(bs.pdf))
     okf = ok.to(bs.weight.dtype)
@@ -184,4 +177,4 @@ def albedo(bsdf, wo: torch.Tensor) -> torch.Tensor:
     """(N, 3) the nested BSDF's albedo seen from ``wo`` in the perturbed frame."""
     inner = dataclasses.replace(bsdf, perturb=None)
     pre, s, t, n = _frame(bsdf.perturb, wo)
-    return inner.albedo(_to_frame(flip_z(wo, pre), s, t, n))
+    return inner.albedo(to_local(flip_z(wo, pre), s, t, n))

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..errors import SceneError
-from ..sampling.warps import coordinate_system
+from ..sampling.warps import coordinate_system, to_local
 from ..vecmath import dot, unit
 from ._tables import RES, rough_plastic_tables
 from .parse import AttributeSpec, PerturbSpec, Slot, TextureSpec, parse_material
@@ -284,7 +284,7 @@ class MaterialTable:
                 nw = nw * torch.where(dot(ng[idx], nw) < 0, -1.0, 1.0)[:, None]   # to the side of n_g
             n_world[idx] = nw
         s, t = coordinate_system(ns)
-        local = torch.stack([dot(n_world, s), dot(n_world, t), dot(n_world, ns)], dim=-1)
+        local = to_local(n_world, s, t, ns)
         ok = (dot(local, local) > 0.5)[:, None]            # degenerate (zero / NaN) normal: unperturbed
         local = torch.where(ok, local, torch.tensor([0.0, 0.0, 1.0], dtype=local.dtype, device=local.device))
         if lanes is not None:
