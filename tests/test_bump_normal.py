@@ -603,3 +603,20 @@ def test_mesh_attribute_in_every_method(tmp_path):
         assert torch.isfinite(c).all()
         means[method] = float(c.mean())
     assert means["pt"] > 0 and abs(means["restir_pt"] / means["pt"] - 1) < 0.25
+
+
+def test_mixed_textures_in_one_batch():
+    """Lanes of several textured materials (two bitmaps, a mesh attribute) in one gather: each lane
+    gets its own material's texture."""
+    tex_a, tex_b = np.full((2, 2, 3), 0.2, np.float32), np.full((2, 2, 3), 0.7, np.float32)
+    mats = [{"type": "diffuse", "reflectance": {"type": "bitmap", "data": tex_a}},
+            {"type": "diffuse", "reflectance": {"type": "bitmap", "data": tex_b}},
+            {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_w", "scale": 2.0}}]
+    table = MaterialTable(mats)
+    mid = torch.tensor([0, 1, 2, 1, 0, 2])
+    w = torch.arange(6, dtype=torch.float32)[:, None].expand(6, 3) / 10
+    b = table.gather(mid, torch.rand(6, 2), attributes={"vertex_w": w})
+    expect = torch.tensor([0.2, 0.7, 0.4, 0.7, 0.2, 1.0])
+    torch.testing.assert_close(b.diffuse[:, 0], expect)
+    with pytest.raises(ValueError, match="vertex_w"):
+        table.gather(mid, torch.rand(6, 2))

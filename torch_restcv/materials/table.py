@@ -231,8 +231,9 @@ class MaterialTable:
             tex = tex_of_slot[slot]
             for t_id in torch.unique(tex[tex >= 0]).tolist():
                 lanes = (tex == t_id).nonzero().squeeze(-1)
-                tex = self.textures[t_id]
-                value = tex.eval(uv[lanes]) if isinstance(tex, BitmapTexture) else tex.eval_attributes(attributes, lanes)
+                texture = self.textures[t_id]
+                value = (texture.eval(uv[lanes]) if isinstance(texture, BitmapTexture)
+                         else texture.eval_attributes(attributes, lanes))
                 if name in _TEX_FIELDS:
                     vals[name][lanes] = value
                 elif name in _TEX_WEIGHT_FIELDS:
