@@ -620,3 +620,44 @@ def test_mixed_textures_in_one_batch():
     torch.testing.assert_close(b.diffuse[:, 0], expect)
     with pytest.raises(ValueError, match="vertex_w"):
         table.gather(mid, torch.rand(6, 2))
+
+
+DELTA = {
+    "normal_conductor": {"type": "normalmap", "normalmap": {"type": "bitmap", "data": NMAP},
+                         "bsdf": {"type": "conductor", "material": "Au"}},
+    "bump_dielectric": {"type": "bumpmap", "scale": 0.1, "tex": {"type": "bitmap", "data": HMAP},
+                        "bsdf": {"type": "dielectric", "int_ior": 1.5}},
+    "twosided_normal_plastic": {"type": "twosided", "bsdf": {
+        "type": "normalmap", "normalmap": {"type": "bitmap", "data": NMAP}, "bsdf": {"type": "plastic"}}},
+}
+
+
+@pytest.mark.parametrize("name", list(DELTA))
+def test_delta_sample_matches_mitsuba(mi, name):
+    """Delta lobes under a perturbation: the sampled direction (a mirror / refraction about the bent
+    normal, independent of the tangent) and its weight equal Mitsuba's, in world space."""
+    cfg = DELTA[name]
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    n = 160
+    ns, ng, dp_du, dp_dv, uv = _surface_points(rng, n)
+    wo_m, _ = _directions(rng, n, below=name.startswith("twosided") or "dielectric" in name)
+    u1, u2 = rng.random(n), rng.random((n, 2))
+    ms, mt, mn = _mi_frame(ns, dp_du)
+    to_world = lambda v: v[:, 0:1] * ms + v[:, 1:2] * mt + v[:, 2:3] * mn  # noqa: E731
+    bsdf, (s, t, nn) = _ours(cfg, ns, ng, dp_du, dp_dv, uv)
+    bs = bsdf.sample(to_local(torch.from_numpy(to_world(wo_m)), s, t, nn), torch.from_numpy(u1),
+                     torch.from_numpy(u2))
+    wi_ours = (bs.wi[:, 0:1] * s + bs.wi[:, 1:2] * t + bs.wi[:, 2:3] * nn).numpy()
+    mb, ctx = mi.load_dict(_mi_cfg(mi, cfg)), mi.BSDFContext()
+    w_mi, wi_mi = np.zeros((n, 3)), np.zeros((n, 3))
+    for k in range(n):
+        si = _mi_si(mi, k, ns, ng, dp_du, dp_dv, uv, wo_m[k])
+        b, w = mb.sample(ctx, si, float(u1[k]), mi.Point2f(*u2[k]))
+        w_mi[k], wi_mi[k] = np.array(w), np.array(b.wo)
+    ok = np.abs(w_mi).max(1) > 0
+    assert ok.mean() > 0.5
+    delta = bs.delta.numpy() & ok
+    assert delta.sum() > 15
+    np.testing.assert_allclose(bs.weight.numpy()[delta], w_mi[delta], rtol=2e-4, atol=1e-6)
+    np.testing.assert_allclose(wi_ours[delta], to_world(wi_mi)[delta], atol=2e-5)
+    np.testing.assert_array_equal(bs.valid.numpy() & bs.delta.numpy(), delta)
