@@ -19,7 +19,7 @@ delta            no delta lobes (conductor, plastic, (thin)dielectric, null, mas
                  delta mask in NEE and the rc-vertex rule
 random_replay    restir methods, every vertex rough and reconnection always applies (near-field
                  distance 0 or ``shift: reconnection``): no prefix-replay pass in the shifts
-textures         no textures (bitmap, checkerboard): no texture lookups
+textures         no textures (bitmap, checkerboard, mesh_attribute): no texture lookups
 light_cdf        a single emitter, or emitters of equal power: uniform selection, no alias table
 environment      no environment emitter: no miss lookups
 reprojection     temporal methods, static camera: previous pixel = current pixel
@@ -31,6 +31,10 @@ path_reuse       ``max_depth <= 2`` (direct light only): the rc vertex is always
 embree_rebuild   no animated meshes: the BVH is built once
 aovs             only the AOVs in ``RenderConfig.aovs`` are produced
 ================ ================================================================================
+
+Normal and bump maps are not a switch: a scene without them has no ``dp/du``, ``dp/dv`` in its
+geometry and no perturbation in its BSDF batches (``SceneFeatures.has_normal_maps``), so it runs none
+of that code in either pipeline.
 
 ``previous_scene``, ``embree_rebuild`` and ``aovs`` are reported here but decided by the Renderer
 itself (it rebuilds only the shapes whose transform changed and renders only ``cfg.aovs``); the
@@ -60,7 +64,7 @@ STAGES = {
     "bsdf_dispatch": "per-batch material-kind dispatch (unique kinds, sub-batches; GGX for glossy kinds)",
     "delta": "delta-lobe handling (per-lane delta test and masks in NEE and the rc-vertex rule)",
     "random_replay": "prefix random replay in the ReSTIR PT shifts",
-    "textures": "texture lookups (bitmap, checkerboard)",
+    "textures": "texture lookups (bitmap, checkerboard, mesh_attribute)",
     "light_cdf": "alias-table (CDF) light selection",
     "environment": "environment lookups on misses",
     "reprojection": "temporal reprojection of the primary hits",
@@ -125,7 +129,7 @@ class SceneFeatures:
         material_types: sorted leaf BSDF types (``twosided`` unwrapped).
         has_glossy: microfacet lobes (roughconductor, roughplastic, roughdielectric, pplastic).
         has_delta: delta lobes (conductor, plastic's coat, (thin)dielectric, null, a mask's pass-through).
-        has_textures: some BSDF parameter is a texture (bitmap, checkerboard).
+        has_textures: some BSDF parameter is a texture (bitmap, checkerboard, mesh_attribute).
         texture_types: sorted texture types in use (``torch-restcv info`` lists them).
         has_environment: an environment emitter.
         has_normal_maps: some material is (or wraps) a ``normalmap`` / ``bumpmap``: the geometry
