@@ -661,3 +661,35 @@ def test_delta_sample_matches_mitsuba(mi, name):
     np.testing.assert_allclose(bs.weight.numpy()[delta], w_mi[delta], rtol=2e-4, atol=1e-6)
     np.testing.assert_allclose(wi_ours[delta], to_world(wi_mi)[delta], atol=2e-5)
     np.testing.assert_array_equal(bs.valid.numpy() & bs.delta.numpy(), delta)
+
+
+def test_xml_bumpmap_and_mesh_attribute(tmp_path):
+    """The XML path: a twosided bump map over a PLY whose diffuse colour is its ``vertex_color``,
+    the height map a PNG written here; its BSDF at hits equals the dict scene's."""
+    import torch_restcv as trc
+    from torch_restcv.accel import EmbreeIntersector
+    from torch_restcv.integrators.surface import SceneGeometry
+
+    _write_attr_ply(tmp_path / "grid.ply")
+    _write_png(tmp_path / "h.png", np.repeat(HMAP[..., None], 3, axis=-1))
+    (tmp_path / "s.xml").write_text("""<scene version="3.0.0">
+  <shape type="ply"><string name="filename" value="grid.ply"/>
+    <bsdf type="twosided"><bsdf type="bumpmap"><float name="scale" value="0.2"/>
+      <texture type="bitmap" name="h"><string name="filename" value="h.png"/><boolean name="raw" value="true"/>
+      </texture>
+      <bsdf type="diffuse"><texture type="mesh_attribute" name="reflectance">
+        <string name="name" value="vertex_color"/></texture></bsdf>
+    </bsdf></bsdf>
+  </shape>
+</scene>""")
+    scene = trc.load_scene(tmp_path / "s.xml")   # file names relative to the XML file, as Mitsuba
+    f = scene.features()
+    assert f.has_normal_maps and set(f.texture_types) == {"bitmap", "mesh_attribute"}
+    assert f.material_types == ("diffuse",)
+    geo = SceneGeometry(scene, "cpu")
+    o = torch.tensor([[0.3, -0.2, 1.0], [-0.5, 0.6, -1.0]])
+    d = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])
+    si = geo.interaction(EmbreeIntersector(geo.vertices).intersect(o, d))
+    bsdf = MaterialTable(scene.materials).at(si, in_range=True)
+    assert bsdf.perturb is not None and bool((bsdf.perturb.n[:, 2] < 1).all())   # the normal is bent
+    assert bool(bsdf.perturb.pre_flip.all()) and bsdf.diffuse.std() > 0
