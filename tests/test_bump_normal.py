@@ -693,3 +693,18 @@ def test_xml_bumpmap_and_mesh_attribute(tmp_path):
     bsdf = MaterialTable(scene.materials).at(si, in_range=True)
     assert bsdf.perturb is not None and bool((bsdf.perturb.n[:, 2] < 1).all())   # the normal is bent
     assert bool(bsdf.perturb.pre_flip.all()) and bsdf.diffuse.std() > 0
+
+
+def test_generic_pipeline_gives_the_same_image():
+    """``specialize = False`` (every stage forced on) renders the bump / normal-mapped box exactly as
+    the specialised pipeline does."""
+    import torch_restcv as trc
+
+    scene = trc.load_scene(_image_scene_dict(12))
+    imgs = []
+    for spec in (True, False):
+        r = trc.Renderer(scene, trc.RenderConfig(method="pt", width=12, height=12, max_depth=3, seed=2, aovs=[],
+                                                 specialize=spec))
+        imgs.append(r.render_frame().color)
+    torch.testing.assert_close(imgs[0], imgs[1], rtol=1e-5, atol=1e-6)
+    assert float(imgs[0].mean()) > 0
