@@ -13,8 +13,8 @@ from typing import Optional
 
 import torch
 
-from . import composite, conductor, dielectric, diffuse, null, perturb as _perturb, plastic, pplastic, roughdielectric, \
-    thindielectric
+from . import composite, conductor, dielectric, diffuse, null, plastic, pplastic, roughdielectric, thindielectric
+from . import perturb as _perturb
 from ._math import finite_or_zero, flip_z, take
 from .record import BSDFSample, MaterialKind
 
