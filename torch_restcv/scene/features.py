@@ -19,7 +19,7 @@ delta            no delta lobes (conductor, plastic, (thin)dielectric, null, mas
                  delta mask in NEE and the rc-vertex rule
 random_replay    restir methods, every vertex rough and reconnection always applies (near-field
                  distance 0 or ``shift: reconnection``): no prefix-replay pass in the shifts
-textures         no textures (bitmap, checkerboard): no texture lookups
+textures         no textures (bitmap, checkerboard, mesh_attribute): no texture lookups
 light_cdf        a single emitter, or emitters of equal power: uniform selection, no alias table
 environment      no environment emitter: no miss lookups
 reprojection     temporal methods, static camera: previous pixel = current pixel
@@ -31,6 +31,10 @@ path_reuse       ``max_depth <= 2`` (direct light only): the rc vertex is always
 embree_rebuild   no animated meshes: the BVH is built once
 aovs             only the AOVs in ``RenderConfig.aovs`` are produced
 ================ ================================================================================
+
+Normal and bump maps are not a switch: a scene without them has no ``dp/du``, ``dp/dv`` in its
+geometry and no perturbation in its BSDF batches (``SceneFeatures.has_normal_maps``), so it runs none
+of that code in either pipeline.
 
 ``previous_scene``, ``embree_rebuild`` and ``aovs`` are reported here but decided by the Renderer
 itself (it rebuilds only the shapes whose transform changed and renders only ``cfg.aovs``); the
@@ -46,7 +50,8 @@ import torch
 
 from ..sampling.environment import Environment
 
-__all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context"]
+__all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context",
+           "uses_normal_maps"]
 
 GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric", "pplastic"})
 DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric", "thindielectric", "null", "mask"})
@@ -59,7 +64,7 @@ STAGES = {
     "bsdf_dispatch": "per-batch material-kind dispatch (unique kinds, sub-batches; GGX for glossy kinds)",
     "delta": "delta-lobe handling (per-lane delta test and masks in NEE and the rc-vertex rule)",
     "random_replay": "prefix random replay in the ReSTIR PT shifts",
-    "textures": "texture lookups (bitmap, checkerboard)",
+    "textures": "texture lookups (bitmap, checkerboard, mesh_attribute)",
     "light_cdf": "alias-table (CDF) light selection",
     "environment": "environment lookups on misses",
     "reprojection": "temporal reprojection of the primary hits",
@@ -70,9 +75,13 @@ STAGES = {
 }
 
 
+#: BSDF adapters that bend the shading normal (they need the surface's dp/du, dp/dv).
+PERTURBATION_TYPES = frozenset({"normalmap", "bumpmap"})
+
+
 def _leaf_types(m: dict) -> list[str]:
     """BSDF types of ``m`` with wrappers unwrapped; ``mask`` stays listed (it adds a null lobe)."""
-    if m.get("type") in ("twosided", "blendbsdf", "mask"):
+    if m.get("type") in ("twosided", "blendbsdf", "mask", "normalmap", "bumpmap"):
         out = ["mask"] if m.get("type") == "mask" else []
         for k, v in m.items():
             if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap":
@@ -82,7 +91,18 @@ def _leaf_types(m: dict) -> list[str]:
 
 
 #: texture plugins that vary over the surface (``rgb`` / ``spectrum`` constants are not textures)
-_VARYING_TEXTURES = frozenset({"bitmap", "checkerboard"})
+_VARYING_TEXTURES = frozenset({"bitmap", "checkerboard", "mesh_attribute"})
+
+
+def uses_normal_maps(materials) -> bool:
+    """Some (resolved) BSDF dict of ``materials`` is, or wraps, a ``normalmap`` / ``bumpmap``."""
+    def walk(m: Any) -> bool:
+        if not isinstance(m, dict):
+            return False
+        if m.get("type") in PERTURBATION_TYPES:
+            return True
+        return any(walk(v) for v in m.values() if isinstance(v, dict) and "type" in v)
+    return any(walk(m) for m in materials)
 
 
 def _texture_types(m: Any) -> set[str]:
@@ -109,9 +129,11 @@ class SceneFeatures:
         material_types: sorted leaf BSDF types (``twosided`` unwrapped).
         has_glossy: microfacet lobes (roughconductor, roughplastic, roughdielectric, pplastic).
         has_delta: delta lobes (conductor, plastic's coat, (thin)dielectric, null, a mask's pass-through).
-        has_textures: some BSDF parameter is a texture (bitmap, checkerboard).
+        has_textures: some BSDF parameter is a texture (bitmap, checkerboard, mesh_attribute).
         texture_types: sorted texture types in use (``torch-restcv info`` lists them).
         has_environment: an environment emitter.
+        has_normal_maps: some material is (or wraps) a ``normalmap`` / ``bumpmap``: the geometry
+            computes per-triangle ``dp/du``, ``dp/dv`` and hits look up the perturbed normal.
         num_delta_lights: point / spot / directional emitters (0: their NEE stage is skipped).
         animated_meshes, animated_camera: the sequence moves shapes / the camera.
         max_depth: the effective Mitsuba max_depth (-1: unbounded), None if not known.
@@ -133,6 +155,7 @@ class SceneFeatures:
     max_depth: int | None = None
     aovs: tuple[str, ...] = ALL_AOVS
     num_delta_lights: int = 0
+    has_normal_maps: bool = False
 
     @property
     def single_emitter(self) -> bool:
@@ -179,7 +202,8 @@ class SceneFeatures:
             animated_meshes=bool(animation is not None and getattr(animation, "objects", None)),
             animated_camera=bool(animation is not None and getattr(animation, "camera", None) is not None),
             max_depth=None if md is None else int(md), aovs=tuple(aovs),
-            num_delta_lights=len(scene.delta_lights) if getattr(scene, "delta_lights", None) is not None else 0)
+            num_delta_lights=len(scene.delta_lights) if getattr(scene, "delta_lights", None) is not None else 0,
+            has_normal_maps=uses_normal_maps(scene.materials))
 
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
