@@ -104,9 +104,10 @@ from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
-from .bounce import Vertex, delta_light_value, sample_delta_light, shadow_test
+from .bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
 from .surface import SurfaceInteraction
-from .di.shading import DISurface, LightEval, LightTable, evaluate, visibility
+from .di.shading import ENV_TRI, DISurface, LightEval, LightTable, evaluate, visibility
+from ..sampling.environment import split_light_choice
 from ..vecmath import dot, length, max_component, unit
 
 __all__ = ["ReSTIRDI", "DIState", "DIDefaults"]
@@ -118,6 +119,7 @@ class DIDefaults:
 
     light_candidates: int = 8
     bsdf_candidate: bool = True
+    environment_candidates: bool = True
     target: str = "luminance"
     temporal: bool = True
     spatial: bool = True
@@ -147,8 +149,12 @@ class DIState:
         return self
 
 
-def _y_empty(n: int, device) -> dict:
-    return {"tri": torch.full((n,), -1, dtype=torch.int64, device=device), "bary": torch.zeros(n, 2, device=device)}
+def _y_empty(n: int, device, directions: bool = False) -> dict:
+    """n empty light samples (``tri`` -1); ``directions``: with the environment field ``dir`` (n, 3)."""
+    y = {"tri": torch.full((n,), -1, dtype=torch.int64, device=device), "bary": torch.zeros(n, 2, device=device)}
+    if directions:
+        y["dir"] = torch.zeros(n, 3, device=device)
+    return y
 
 
 @register_integrator("restir_di", "restcv_di")
@@ -173,6 +179,10 @@ class ReSTIRDI(Integrator):
         self.max_depth = int(max_depth)
         self.table = disk_offsets(8192, ctx.device)
         self._light_tables: list[LightTable] = []
+        # Environment candidates: the probability p_env of a light candidate being an environment
+        # direction (``pt``'s NEE mixture); 0 without a samplable environment (nothing of it runs).
+        self.p_env = env_select_prob(ctx, bool(self.opt.environment_candidates))
+        self.env = ctx.environment if self.p_env > 0 else None
         c = self.opt.center_weight
         # Centre weight of the spatial CV merge: supplement eq. (7) with N = 0.8 x neighbours.
         self.c = float(c) if c is not None else center_weight_closed_form(max(float(self.opt.neighbors) * 0.8, 0.0))[0]
@@ -187,7 +197,7 @@ class ReSTIRDI(Integrator):
         for t in self._light_tables:
             if t.geometry is geometry:
                 return t
-        t = LightTable(geometry)
+        t = LightTable(geometry, self.env)
         self._light_tables = [t] + self._light_tables[:1]
         return t
 
@@ -220,7 +230,7 @@ class ReSTIRDI(Integrator):
         if self.max_depth in (0, 1):
             if self.max_depth == 0:
                 color = torch.zeros_like(color)
-            res = Reservoir.empty(_y_empty(n, d.device))
+            res = Reservoir.empty(self._y_empty(n, d.device))
             return FrameOutput(color, DIState(res, surf), info)
 
         # ---- Initial candidates (RIS) and their visibility ------------------------------------
@@ -267,10 +277,10 @@ class ReSTIRDI(Integrator):
         """
         ctx, opt = self.ctx, self.opt
         n, dev = len(surf), pix.device
-        K = int(opt.light_candidates) if ctx.emitters.num_emitters > 0 else 0
+        K = int(opt.light_candidates) if ctx.emitters.num_emitters > 0 or self.p_env > 0 else 0
         nB = 1 if opt.bsdf_candidate else 0
         L_direct = torch.zeros(n, 3, device=dev)
-        empty = Reservoir.empty(_y_empty(n, dev), M=1.0)
+        empty = Reservoir.empty(self._y_empty(n, dev), M=1.0)
         live = torch.nonzero(surf.smooth).flatten()
         sl = surf[live]
         ys, ws, ps = [], [], []
@@ -283,14 +293,14 @@ class ReSTIRDI(Integrator):
             ps.append(p)
         ctx.timed("di.light_candidates", t0)
 
-        # One BSDF candidate; delta lobes and escaped rays are added directly (no reservoir).
+        # One BSDF candidate; delta lobes (and, without environment candidates, escaped rays) are
+        # added directly (no reservoir).
         t0 = time.perf_counter()
         if nB:
             yb = self._bsdf_candidate(surf, key0, L_direct, guards)
             yb = {k: v[live] for k, v in yb.items()}
             ev = evaluate(sl, yb, self.lights, opt.target, need_g=False)
-            src = K * ctx.emitters.pdf_area(yb["tri"].clamp_min(0)) * (yb["tri"] >= 0) if K > 0 else \
-                torch.zeros_like(ev.pdf_b)
+            src = K * self._light_pdf(yb) if K > 0 else torch.zeros_like(ev.pdf_b)
             src = src + ev.pdf_b
             w = safe_div(ev.p_hat * (K + nB), src)
             ys.append({k: v[:, None] for k, v in yb.items()})
@@ -313,7 +323,7 @@ class ReSTIRDI(Integrator):
         t0 = time.perf_counter()
         ev = evaluate(sl, res.y, self.lights, opt.target, need_g=self.cv)
         t1 = time.perf_counter()
-        vis = visibility(ctx.intersector, sl, ev, res.W > 0)
+        vis = visibility(ctx.intersector, sl, ev, res.W > 0, directions=self.env is not None)
         ctx.timed("di.shadow", t1)
         res.W = torch.where(vis, res.W, torch.zeros_like(res.W))
         res.p_hat = torch.where(vis, res.p_hat, torch.zeros_like(res.p_hat))
@@ -349,37 +359,75 @@ class ReSTIRDI(Integrator):
         out[live] = finite_or_zero(delta_light_value(es, vis), guards, "di.delta_lights")
         return out
 
+    def _y_empty(self, n: int, device) -> dict:
+        """n empty light samples in this integrator's payload layout (``dir`` with environment candidates)."""
+        return _y_empty(n, device, directions=self.env is not None)
+
+    def _sample_lights(self, u: torch.Tensor) -> tuple[dict, torch.Tensor]:
+        """Light samples from uniforms ``u`` (R, 3) and their density under the light mixture (R,).
+
+        Without environment candidates: a power-proportional emitter point (area density). With them,
+        ``pt``'s NEE mixture: u0 < p_env picks an environment direction (``Environment.sample``,
+        density p_env p_env(w) in solid angle), else an emitter point (density (1 - p_env) p_area).
+        """
+        ctx, p_env = self.ctx, self.p_env
+        if p_env <= 0:
+            tri = ctx.emitters.select(u[:, 0])
+            return {"tri": tri, "bary": square_to_uniform_triangle(u[:, 1:3])}, ctx.emitters.pdf_area(tri)
+        pick, u_env, u_area = split_light_choice(u[:, 0], p_env)
+        d, _, pdf_env = self.env.sample(torch.stack([u_env, u[:, 1], u[:, 2]], -1))
+        p_dir = p_env * pdf_env
+        env_tri = torch.full(pick.shape, ENV_TRI, dtype=torch.int64, device=u.device)
+        if p_env >= 1:
+            return {"tri": env_tri, "bary": torch.zeros_like(u[:, 1:3]), "dir": d}, p_dir
+        tri = ctx.emitters.select(u_area)
+        y = {"tri": torch.where(pick, env_tri, tri), "bary": square_to_uniform_triangle(u[:, 1:3]),
+             "dir": torch.where(pick[:, None], d, torch.zeros_like(d))}
+        return y, torch.where(pick, p_dir, (1.0 - p_env) * ctx.emitters.pdf_area(tri))
+
+    def _light_pdf(self, y: dict) -> torch.Tensor:
+        """(R,) density of samples ``y`` under :meth:`_sample_lights` (area measure for emitter points,
+        solid angle for environment directions, 0 for no sample)."""
+        tri = y["tri"]
+        pdf = self.ctx.emitters.pdf_area(tri.clamp_min(0)) * (tri >= 0)
+        if self.p_env <= 0:
+            return pdf
+        p_dir = self.p_env * self.env.pdf(y["dir"])
+        return torch.where(tri == ENV_TRI, p_dir, (1.0 - self.p_env) * pdf)
+
     def _light_candidates(self, sl: DISurface, live, K: int, nB: int, sampler: Sampler):
-        """``K`` power-proportional light candidates for each live pixel and their RIS weights.
+        """``K`` light candidates (:meth:`_sample_lights`) for each live pixel and their RIS weights.
 
         Keys of samples k = 0 .. K-1 of each pixel; the surface data of a pixel is broadcast over its
         candidates (:func:`evaluate` with ``per_surface = K``). The balance-heuristic weight of a
-        candidate with target p̂ is ``(K + nB) p̂ / (K p_light + nB p_bsdf)`` (densities in area measure).
+        candidate with target p̂ is ``(K + nB) p̂ / (K p_light + nB p_bsdf)`` (densities in area measure
+        for emitter points, in solid angle for environment directions).
 
         Returns:
-            ``(y, w, p̂)``: payload ``{"tri": (L, K), "bary": (L, K, 2)}``, weights and targets (L, K),
-            for the L = ``len(sl)`` pixels ``live``.
+            ``(y, w, p̂)``: payload ``{"tri": (L, K), "bary": (L, K, 2)}`` (and ``"dir": (L, K, 3)`` with
+            environment candidates), weights and targets (L, K), for the L = ``len(sl)`` pixels ``live``.
         """
-        ctx, dev = self.ctx, live.device
+        dev = live.device
         nl = live.numel()
         keys = sampler.key(live[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1)   # (L K,) pixel-major
         u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
-        tri = ctx.emitters.select(u[:, 0])
-        y = {"tri": tri, "bary": square_to_uniform_triangle(u[:, 1:3])}
+        y, p_light = self._sample_lights(u)
         ev = evaluate(sl, y, self.lights, self.opt.target, need_g=False, per_surface=K)
-        src = K * ctx.emitters.pdf_area(tri) + nB * ev.pdf_b
+        src = K * p_light + nB * ev.pdf_b
         w = safe_div(ev.p_hat * (K + nB), src)
         return {k: v.view(nl, K, *v.shape[1:]) for k, v in y.items()}, w.view(nl, K), ev.p_hat.view(nl, K)
 
     def _bsdf_candidate(self, surf: DISurface, key0, L_direct: torch.Tensor, guards: GuardStats) -> dict:
         """Trace one BSDF sample per pixel: the light point it hits (``tri`` -1 if none) as payload
-        (N rows); light reached through a delta lobe, or the environment, is added to
-        ``L_direct`` (N, 3) in place, exactly as ``pt`` adds it."""
+        (N rows); light reached through a delta lobe is added to ``L_direct`` (N, 3) in place,
+        exactly as ``pt`` adds it. An escaped ray of a non-delta lobe is an environment candidate
+        (``tri`` = ``ENV_TRI``, ``dir``) with environment candidates; without them it is added to
+        ``L_direct`` too (BSDF sampling alone, MIS weight 1)."""
         ctx = self.ctx
         n, dev = len(surf), key0.device
         u = Sampler.uniform(key0, 0, Dim.BSDF_LOBE, 3)
         bs = surf.bsdf.sample(surf.wo, u[:, 0], u[:, 1:3])
-        yb = _y_empty(n, dev)
+        yb = self._y_empty(n, dev)
         idx = torch.nonzero(surf.valid & bs.valid).flatten()
         if idx.numel() == 0:
             return yb
@@ -394,11 +442,20 @@ class ReSTIRDI(Integrator):
         weight = bs.weight[idx].to(torch.float32)
         delta = bs.delta[idx]
         direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
-        if ctx.environment is not None:   # escaped: the environment by BSDF sampling alone (not resampled)
-            direct = direct + torch.where((~h.valid)[:, None], weight * ctx.environment.eval(dw), torch.zeros_like(Le))
+        escaped = ~h.valid
+        if ctx.environment is not None:
+            # Escaped: the environment by BSDF sampling alone (not resampled), all of it without
+            # environment candidates, else only through delta lobes (the rest is a candidate below).
+            add = escaped if self.env is None else escaped & delta
+            direct = direct + torch.where(add[:, None], weight * ctx.environment.eval(dw), torch.zeros_like(Le))
         L_direct[idx] = finite_or_zero(direct, guards, "di.bsdf_direct")
         cand = emits & ~delta
-        yb["tri"][idx] = torch.where(cand, h.prim, torch.full_like(h.prim, -1))
+        tri = torch.where(cand, h.prim, torch.full_like(h.prim, -1))
+        if self.env is not None:
+            to_env = escaped & ~delta
+            tri = torch.where(to_env, torch.full_like(tri, ENV_TRI), tri)
+            yb["dir"][idx] = torch.where(to_env[:, None], dw, torch.zeros_like(dw))
+        yb["tri"][idx] = tri
         yb["bary"][idx] = h.bary
         return yb
 
@@ -409,7 +466,7 @@ class ReSTIRDI(Integrator):
         ctx = self.ctx if ctx is None else ctx
         ev = evaluate(surf, y, self.lights_for(ctx.geometry), self.opt.target, need_g=self.cv)
         t1 = time.perf_counter()
-        vis = visibility(ctx.intersector, surf, ev, need & ev.ok)
+        vis = visibility(ctx.intersector, surf, ev, need & ev.ok, directions=self.env is not None)
         self.ctx.timed("di.shadow", t1)
         return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
 
@@ -482,11 +539,13 @@ class ReSTIRDI(Integrator):
         g_cp, h = self._cross_rows(surf.shading_rows(idx[rp]), yp, rp, m)    # p̂_c(y_p) V_c(y_p)
         _, q = self._cross_rows(prev.shading_rows(j[rc]), yc, rc, m, pctx)   # p̂_p(y_c) V_p(y_c), last frame's scene
         jac = torch.ones_like(h)                                 # J_{p→c} = dA_c / dA_p of the light point
-        if ctx_prev is not None:
+        if ctx_prev is not None:   # (an environment direction is kept: Jacobian 1 in solid angle)
             tri = Rp.y["tri"].clamp_min(0)
-            jac = safe_div(self.lights.area[tri], self.lights_for(pctx.geometry).area[tri])
+            jac = torch.where(Rp.y["tri"] == ENV_TRI, jac,
+                              safe_div(self.lights.area[tri], self.lights_for(pctx.geometry).area[tri]))
             tri_c = Rc.y["tri"].clamp_min(0)
-            q = q * safe_div(self.lights_for(pctx.geometry).area[tri_c], self.lights.area[tri_c])   # J_{c→p}
+            jac_c = safe_div(self.lights_for(pctx.geometry).area[tri_c], self.lights.area[tri_c])   # J_{c→p}
+            q = q * torch.where(Rc.y["tri"] == ENV_TRI, torch.ones_like(jac_c), jac_c)
 
         # ---- Talbot MIS weights and GRIS ----------------------------------------------------
         m_c = talbot_weights(torch.stack([Mc * Rc.p_hat, Mp * q], -1))[:, 0]

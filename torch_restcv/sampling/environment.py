@@ -39,7 +39,7 @@ from ..errors import SceneError
 from ..vecmath import unit
 from .lights import luminance
 
-__all__ = ["EnvironmentMap", "Environment", "load_envmap"]
+__all__ = ["EnvironmentMap", "Environment", "load_envmap", "split_light_choice"]
 
 
 @dataclass
@@ -242,3 +242,18 @@ class Environment:
         """(N, 3) end point of a shadow ray from ``p`` towards the environment along ``d``: outside the scene."""
         r = self.radius + (p - self.center).norm(dim=-1, keepdim=True)
         return p + d * (2.0 * r)
+
+
+def split_light_choice(u: torch.Tensor, env_select: float):
+    """Split uniforms ``u`` (N,) between the environment (``u < env_select``) and the area emitters.
+
+    Returns ``(pick_env (N,) bool, u_env (N,), u_area (N,))``: each part rescaled to [0, 1), so that
+    the chosen sampler sees a uniform variable (the other one's is a placeholder). ``env_select`` in
+    (0, 1]; with 1 every sample is an environment one.
+    """
+    below = 1.0 - 2.0 ** -24
+    pick_env = u < env_select
+    u_env = (u / env_select).clamp(max=below)
+    if env_select >= 1:
+        return pick_env, u_env, torch.zeros_like(u)
+    return pick_env, u_env, ((u - env_select) / (1.0 - env_select)).clamp(0.0, below)

@@ -5,6 +5,15 @@ A DI sample ``y`` is a point on an emissive triangle, ``{"tri": (N,) int64, "bar
 pixel's primary hit, so the DI "shift" is the identity on the light point and the Jacobian is 1
 (all densities are in the area measure of the emitters).
 
+Where the scene has a samplable environment map (the :class:`LightTable` holds it), a sample can
+also be a direction w to the environment, a point at infinity: ``tri`` = :data:`ENV_TRI` and the
+payload's third field ``"dir": (N, 3)`` the unit world direction (``bary`` unused). Its measure is the
+solid angle: the same formulas hold with ``G = 1`` and ``Le = Le_env(w)``, the shift between pixels
+keeps w (Jacobian 1 in solid angle), and its visibility is a ray towards w with no end
+(:func:`visibility`). Light points and directions are disjoint parts of one sample space, each with
+its own measure, so RIS, the reuse passes and the CV treat them alike. Without an environment the
+payload has no ``"dir"`` and none of this runs.
+
 At a surface x with BSDF f_s, for the light point y with normal n_y and radiance Le(y):
 
 * ``G(x, y) = max(0, -n_y . w) / |y - x|^2`` with w = (y - x) / |y - x|;
@@ -27,7 +36,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ...accel import Hit
+from ...accel import Hit, offset_ray_origin
 from ...materials import MaterialKind, SurfaceBSDF
 from ...materials._math import take
 from ...materials.fresnel import fresnel_dielectric
@@ -35,13 +44,17 @@ from ...sampling import coordinate_system, to_local
 from ...sampling.lights import luminance
 from ...vecmath import dot, unit
 
-__all__ = ["DISurface", "LightEval", "LightTable", "evaluate", "proxy_lobes", "proxy_weights", "visibility"]
+__all__ = ["DISurface", "LightEval", "LightTable", "ENV_TRI", "evaluate", "proxy_lobes", "proxy_weights", "visibility"]
 
 _INV_PI = 1.0 / math.pi
 MIX_EPS = 1e-7        # release: diffuseSpecularMix guard (dw + sw <= 1e-7 -> mix 1)
 FRESNEL_EPS = 1e-8    # release: specularWeight < 1e-8 -> no specular proxy lobe
 ALPHA_MIN = 1e-4      # release: ROUGHNESS_THRESHOLD 0.01 on linear roughness -> alpha = 1e-4
 K = MaterialKind
+#: ``y["tri"]`` of an environment sample (a direction ``y["dir"]``); -1 is "no sample".
+ENV_TRI = -2
+#: tmax of an environment shadow ray (unbounded, as Embree's default).
+_RAY_INF = 3.0e38
 
 
 def _take(t, idx):
@@ -178,6 +191,9 @@ class LightEval:
         c: (N, 3) integrand ``f_s Le G`` (area measure).  p_hat: (N,) target p̂.
         g: (N, 3) CV integrand ``B̂_d Le G`` (0 outside the support of p̂).  pdf_b: (N,) BSDF-sampling density of q (area measure).
         ok: (N,) bool, p̂ > 0 (the sample is in the target's support).
+        w: (N, 3) unit world direction from the surface to the sample.
+        env: (N,) bool, environment samples (q, n_l meaningless, dist inf, G 1, densities in solid
+            angle); all False where the payload holds no directions.
     """
 
     q: torch.Tensor
@@ -190,6 +206,8 @@ class LightEval:
     g: torch.Tensor
     pdf_b: torch.Tensor
     ok: torch.Tensor
+    w: torch.Tensor
+    env: torch.Tensor
 
 
 class LightTable:
@@ -200,9 +218,13 @@ class LightTable:
     whose triangle was scaled). Separate tables, gathered with ``index_select``: the lookups and the
     arithmetic on them run on contiguous rows (several times cheaper on CPU than slices of one packed
     row table read through advanced indexing).
+
+    ``environment``: the scene's :class:`~torch_restcv.sampling.environment.Environment` where DI
+    samples may be environment directions (``tri`` = :data:`ENV_TRI`), else None.
     """
 
-    def __init__(self, geometry):
+    def __init__(self, geometry, environment=None):
+        self.environment = environment
         v = geometry.vertices
         e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         self.geometry = geometry
@@ -334,6 +356,17 @@ def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "lumina
     cos_l = -dot(n_l, w)
     live = lanes(surf.valid & surf.smooth) & (tri >= 0) & (cos_l > 0) & (dist2 > 0)
     G = torch.where(live, cos_l / dist2.clamp_min(1e-30), torch.zeros_like(dist2))
+    env = None
+    if lights.environment is not None and "dir" in y:
+        # Environment directions: solid-angle measure, G = 1, the radiance arriving along w.
+        env = tri == ENV_TRI
+        e3 = env.unsqueeze(-1)
+        w = torch.where(e3, y["dir"].view(n, k, 3), w)
+        Le = torch.where(e3, lights.environment.eval(y["dir"]).view(n, k, 3), Le)
+        dist = torch.where(env, torch.full_like(dist, math.inf), dist)
+        env_live = lanes(surf.valid & surf.smooth) & env
+        live = live | env_live
+        G = torch.where(env_live, torch.ones_like(G), G)
     wi = to_local(w, lanes(surf.s), lanes(surf.t), lanes(surf.ns))
     wo = lanes(surf.wo).expand(n, k, 3)
     f, pdf = _repeat_bsdf(surf.bsdf, k).eval_pdf(wo.reshape(n * k, 3), wi.reshape(n * k, 3))
@@ -362,14 +395,31 @@ def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "lumina
         g = torch.zeros_like(c)
     m = n * k
     return LightEval(q=q.view(m, 3), n_l=n_l.view(m, 3), Le=Le.view(m, 3), dist=dist.view(m), G=G.view(m),
-                     c=c.view(m, 3), p_hat=p_hat.view(m), g=g.view(m, 3), pdf_b=pdf_b.view(m), ok=ok.view(m))
+                     c=c.view(m, 3), p_hat=p_hat.view(m), g=g.view(m, 3), pdf_b=pdf_b.view(m), ok=ok.view(m),
+                     w=w.view(m, 3), env=torch.zeros_like(ok.view(m)) if env is None else env.view(m))
 
 
-def visibility(intersector, surf: DISurface, ev: LightEval, need: torch.Tensor, timings=None) -> torch.Tensor:
-    """(N,) bool: the segment surface -> light point is free, traced only where ``need`` (else False)."""
+def visibility(intersector, surf: DISurface, ev: LightEval, need: torch.Tensor, timings=None,
+               directions: bool = False) -> torch.Tensor:
+    """(N,) bool: the segment surface -> light point is free, traced only where ``need`` (else False).
+
+    ``directions``: the samples may be environment directions (``ev.env``, a payload with ``dir``).
+    Such a sample is visible when the ray from the surface towards its direction ``ev.w`` leaves the
+    scene (no tmax): one more ray batch over the same rows.
+    """
     out = torch.zeros_like(need)
     idx = torch.nonzero(need).flatten()
     if idx.numel() == 0:
         return out
-    out[idx] = intersector.visible(take(surf.p, idx), take(surf.ng, idx), take(ev.q, idx), take(ev.n_l, idx))
+    p, ng = take(surf.p, idx), take(surf.ng, idx)
+    if not directions:
+        out[idx] = intersector.visible(p, ng, take(ev.q, idx), take(ev.n_l, idx))
+        return out
+    env = take(ev.env, idx)
+    # Masked lanes (tmax -1 / mask False) are skipped by Embree before traversal: two fixed-shape batches.
+    vis = intersector.visible(p, ng, take(ev.q, idx), take(ev.n_l, idx), mask=~env)
+    w = take(ev.w, idx)
+    tmax = torch.where(env, torch.full_like(w[:, 0], _RAY_INF), torch.full_like(w[:, 0], -1.0))
+    free = ~intersector.occluded(offset_ray_origin(p, ng, w), w, tmax) & env
+    out[idx] = vis | free
     return out
