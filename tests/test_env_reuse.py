@@ -1,0 +1,185 @@
+"""Environment maps in ReSTIR DI (``restir_di`` / ``restcv_di``): environment directions as light
+candidates, reused spatially and temporally (integrators/restir_di.py, integrators/di/shading.py).
+
+* Unbiased: the mean of the last frames of independent sequences (temporal + spatial reuse) matches
+  converged pixel-centre ``pt`` at max_depth 2 on an open scene lit by a procedural sky EXR (a bright
+  sun, written by the test) plus one area light, and by the sky alone (every light candidate is then
+  a direction). 4 x 4 block sums, z from the sequences' spread plus the reference's, Student's t with
+  n - 1 dof and Holm-Bonferroni over blocks x channels + the image total (torch_restcv/testing/stats.py).
+* Variance: at equal frames, environment candidates give a far lower relMSE than reaching the sky by
+  BSDF sampling alone (``di.environment_candidates: false``, the previous behaviour).
+* Scenes without a samplable environment (none, or a constant one) never enter the environment branch:
+  same payload, same frames with the option on and off, the environment sampler never called.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from test_environment import ENVMAP, _xml, sky, write_sky
+
+import torch_restcv as trc
+from torch_restcv.integrators.di.shading import ENV_TRI, DISurface, LightTable, evaluate, visibility
+from torch_restcv.sampling.environment import Environment
+from torch_restcv.scene import load_scene
+from torch_restcv.scene.camera import generate_rays
+from torch_restcv.testing.stats import holm_reject, p_values, z_scores
+
+RES = 16
+NSEQ = 32
+FRAMES = 2          # frame 1 reuses frame 0 temporally, and both reuse spatially
+ALPHA = 0.002
+AREA = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
+        'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
+# A glossy box (rough plastic: a diffuse and a GGX lobe, so the BSDF candidate's MIS matters)
+GLOSSY_BOX = '''<shape type="cube"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>
+        <translate y="0.3"/></transform><bsdf type="roughplastic"><float name="alpha" value="0.15"/>
+        <rgb name="diffuse_reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>'''
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    """``{"sky+area": scene, "sky": scene}``: the sun at about 35 degrees elevation, casting the box's shadow."""
+    tmp = tmp_path_factory.mktemp("env_reuse")
+    write_sky(tmp / "sky.exr", sky())
+    env = ENVMAP.format(scale=0.5, angle=35)
+    return {"sky+area": load_scene(_xml(tmp, env + AREA, "a.xml", obj=GLOSSY_BOX)),
+            "sky": load_scene(_xml(tmp, env, "b.xml", obj=GLOSSY_BOX))}
+
+
+_REFS: dict = {}
+
+
+def _reference(scenes, name):
+    if name not in _REFS:
+        ref = trc.render_reference(scenes[name], _cfg("pt", seed=9), spp=2048, passes=32)
+        _REFS[name] = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+    return _REFS[name]
+
+
+def _cfg(method, **kw):
+    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=2, aovs=[], threads=1,
+                            negative="keep", **kw)
+
+
+def _sequences(scene, method, env_candidates=True, nseq=NSEQ, frames=FRAMES, seed0=100):
+    """(nseq, H, W, 3) last frames of independent sequences, static camera, temporal + spatial reuse."""
+    out = []
+    for s in range(nseq):
+        r = trc.Renderer(scene, _cfg(method, seed=seed0 + s,
+                                     di={"radius": 6.0, "environment_candidates": env_candidates}))
+        for _ in range(frames):
+            fr = r.render_frame()
+        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+        out.append(fr.color.numpy().astype(np.float64))
+    return np.stack(out)
+
+
+_SEQ: dict = {}
+
+
+def _cached_sequences(scenes, name, method, env_candidates=True):
+    key = (name, method, env_candidates)
+    if key not in _SEQ:
+        _SEQ[key] = _sequences(scenes[name], method, env_candidates)
+    return _SEQ[key]
+
+
+def _relmse(x: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> np.ndarray:
+    """(n,) relMSE of each image, mean((x - ref)^2 / (ref^2 + 1e-2)) minus the reference's own share."""
+    den = ref ** 2 + 1e-2
+    return ((x - ref) ** 2 / den).mean((1, 2, 3)) - float(np.mean(ref_var / den))
+
+
+# ---- Unbiased against pt -------------------------------------------------------------------------
+@pytest.mark.parametrize("name, method", [("sky+area", "restir_di"), ("sky+area", "restcv_di"), ("sky", "restir_di")])
+def test_environment_candidates_unbiased(scenes, name, method):
+    x = _cached_sequences(scenes, name, method)
+    ref, ref_var = _reference(scenes, name)
+    z = z_scores(x, ref, ref_var, 4)                       # (16 blocks + total, 3)
+    reject = holm_reject(p_values(z, NSEQ - 1), ALPHA)
+    print(f"\n[{name} {method}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
+    # NaN: blocks that see only the sky, exact in both (agreeing to float32 rounding); inf: they disagree
+    assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
+    assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"
+
+
+# ---- Variance: environment candidates against the sky by BSDF sampling alone ----------------------
+def test_environment_candidates_lower_error_than_bsdf_sampling(scenes):
+    ref, ref_var = _reference(scenes, "sky+area")
+    e_env = _relmse(_cached_sequences(scenes, "sky+area", "restir_di"), ref, ref_var)
+    e_bsdf = _relmse(_cached_sequences(scenes, "sky+area", "restir_di", env_candidates=False), ref, ref_var)
+    se = math.sqrt(e_env.var(ddof=1) / e_env.size + e_bsdf.var(ddof=1) / e_bsdf.size)
+    print(f"\n[relMSE at {FRAMES} frames] environment candidates {e_env.mean():.4f}, BSDF sampling only "
+          f"{e_bsdf.mean():.4f} (ratio {e_env.mean() / e_bsdf.mean():.3f}, difference {e_bsdf.mean() - e_env.mean():.3f}"
+          f" +- {se:.3f})")
+    # Measured ratio about 0.03: a sun reached only by BSDF sampling is a few fireflies per frame.
+    assert e_bsdf.mean() - e_env.mean() > 4.0 * se
+    assert e_env.mean() < 0.25 * e_bsdf.mean()
+
+
+# ---- Environment samples: evaluation and visibility ------------------------------------------------
+def test_environment_sample_evaluation_and_visibility(scenes):
+    """An environment direction's c is f Le (solid angle, G = 1); its visibility is the ray towards it
+    leaving the scene (closest-hit check), with no end point."""
+    r = trc.Renderer(scenes["sky+area"], _cfg("restir_di", seed=1))
+    ctx = r.ctx
+    pix = torch.arange(RES * RES)
+    o, d = generate_rays(scenes["sky+area"].camera, torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1),
+                         RES, RES)
+    surf = DISurface.from_hits(ctx, ctx.intersector.intersect(o, d), d)
+    surf = surf[torch.nonzero(surf.smooth).flatten()]
+    n = len(surf)
+    g = torch.Generator().manual_seed(3)
+    w = torch.randn(n, 3, generator=g)
+    w = w / w.norm(dim=-1, keepdim=True)
+    w = torch.where((w * surf.ns).sum(-1, keepdim=True) < 0, -w, w)       # upper hemisphere
+    y = {"tri": torch.full((n,), ENV_TRI), "bary": torch.zeros(n, 2), "dir": w}
+    ev = evaluate(surf, y, LightTable(ctx.geometry, ctx.environment), "luminance")
+    from torch_restcv.sampling import to_local
+
+    f, pdf = surf.bsdf.eval_pdf(surf.wo, to_local(w, surf.s, surf.t, surf.ns))
+    assert torch.allclose(ev.c, f * ctx.environment.eval(w), rtol=1e-5, atol=1e-7)
+    assert torch.allclose(ev.pdf_b, torch.where(ev.G > 0, pdf, torch.zeros_like(pdf)))
+    assert bool(ev.env.all()) and bool((ev.G == 1).all()) and int(ev.ok.sum()) > n // 2
+    vis = visibility(ctx.intersector, surf, ev, torch.ones(n, dtype=torch.bool), directions=True)
+    from torch_restcv.accel import offset_ray_origin
+
+    escapes = ~ctx.intersector.intersect(offset_ray_origin(surf.p, surf.ng, w), w).valid
+    assert torch.equal(vis, escapes)
+    assert 0 < int((~vis).sum()) < n                        # the box shadows part of the floor
+
+
+# ---- Scenes without a samplable environment: the environment branch is skipped --------------------
+def _no_env_sampling(monkeypatch):
+    def fail(*a, **k):
+        raise AssertionError("the environment sampler must not run")
+
+    monkeypatch.setattr(Environment, "sample", fail)
+    monkeypatch.setattr(Environment, "pdf", fail)
+
+
+@pytest.mark.parametrize("which", ["none", "constant", "envmap-off"])
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di"])
+def test_without_samplable_environment_branch_is_skipped(tmp_path, monkeypatch, scenes, which, method):
+    if which == "none":
+        scene = trc.scenes.cornell_box("glossy", width=RES, height=RES)
+    elif which == "constant":
+        scene = load_scene(_xml(tmp_path, '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>' + AREA))
+    else:
+        scene = scenes["sky+area"]
+    _no_env_sampling(monkeypatch)
+    frames = {}
+    for on in ((True, False) if which != "envmap-off" else (False,)):
+        r = trc.Renderer(scene, _cfg(method, seed=4, di={"radius": 6.0, "environment_candidates": on}))
+        frames[on] = torch.stack([r.render_frame().color for _ in range(3)])
+        assert r._di.p_env == 0 and r._di.env is None
+        assert set(r.state.reservoir.y) == {"tri", "bary"}, "light samples without a direction field"
+        assert not bool((r.state.reservoir.y["tri"] == ENV_TRI).any())
+    if which != "envmap-off":
+        assert torch.equal(frames[True], frames[False])
+    assert float(frames[next(iter(frames))].mean()) > 0.01
