@@ -115,8 +115,8 @@ def test_environment_candidates_lower_error_than_bsdf_sampling(scenes):
     e_bsdf = _relmse(_cached_sequences(scenes, "sky+area", "restir_di", env_candidates=False), ref, ref_var)
     se = math.sqrt(e_env.var(ddof=1) / e_env.size + e_bsdf.var(ddof=1) / e_bsdf.size)
     print(f"\n[relMSE at {FRAMES} frames] environment candidates {e_env.mean():.4f}, BSDF sampling only "
-          f"{e_bsdf.mean():.4f} (ratio {e_env.mean() / e_bsdf.mean():.3f}, difference {e_bsdf.mean() - e_env.mean():.3f}"
-          f" +- {se:.3f})")
+          f"{e_bsdf.mean():.4f} (ratio {e_env.mean() / e_bsdf.mean():.3f}, "
+          f"difference {e_bsdf.mean() - e_env.mean():.3f} +- {se:.3f})")
     # Measured ratio about 0.03: a sun reached only by BSDF sampling is a few fireflies per frame.
     assert e_bsdf.mean() - e_env.mean() > 4.0 * se
     assert e_env.mean() < 0.25 * e_bsdf.mean()
@@ -129,8 +129,8 @@ def test_environment_sample_evaluation_and_visibility(scenes):
     r = trc.Renderer(scenes["sky+area"], _cfg("restir_di", seed=1))
     ctx = r.ctx
     pix = torch.arange(RES * RES)
-    o, d = generate_rays(scenes["sky+area"].camera, torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1),
-                         RES, RES)
+    centre = torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1)
+    o, d = generate_rays(scenes["sky+area"].camera, centre, RES, RES)
     surf = DISurface.from_hits(ctx, ctx.intersector.intersect(o, d), d)
     surf = surf[torch.nonzero(surf.smooth).flatten()]
     n = len(surf)
@@ -160,6 +160,7 @@ def _no_env_sampling(monkeypatch):
         raise AssertionError("the environment sampler must not run")
 
     monkeypatch.setattr(Environment, "sample", fail)
+    monkeypatch.setattr(Environment, "sample_direction", fail)
     monkeypatch.setattr(Environment, "pdf", fail)
 
 
@@ -169,7 +170,8 @@ def test_without_samplable_environment_branch_is_skipped(tmp_path, monkeypatch, 
     if which == "none":
         scene = trc.scenes.cornell_box("glossy", width=RES, height=RES)
     elif which == "constant":
-        scene = load_scene(_xml(tmp_path, '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>' + AREA))
+        const = '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>'
+        scene = load_scene(_xml(tmp_path, const + AREA))
     else:
         scene = scenes["sky+area"]
     _no_env_sampling(monkeypatch)

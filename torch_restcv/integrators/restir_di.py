@@ -8,9 +8,10 @@ direct light at the primary hit, i.e. the same integral as ``pt`` with ``max_dep
 
 Per frame, for every pixel (batched; Python loops only over neighbours):
 
-1. **Initial candidates**: ``light_candidates`` (8) power-proportional light samples and one BSDF
-   sample, combined by the balance heuristic into RIS with a target p̂ that ignores visibility;
-   then the visibility of the chosen candidate is traced (occluded: W = 0), and M = 1.
+1. **Initial candidates**: ``light_candidates`` (8) power-proportional light samples (environment
+   directions too, see below) and one BSDF sample, combined by the balance heuristic into RIS with a
+   target p̂ that ignores visibility; then the visibility of the chosen candidate is traced
+   (occluded: W = 0), and M = 1.
    BSDF samples of delta lobes (and BSDF rays escaping to a constant environment) cannot be light
    points; they are added directly, unweighted, exactly as ``pt`` does.
 2. **Temporal reuse**: the primary hit is reprojected with the previous camera, the previous
@@ -23,6 +24,20 @@ Per frame, for every pixel (batched; Python loops only over neighbours):
    with a random per-pixel start, the same rejection, pairwise MIS against the canonical sample,
    both cross visibilities traced.
 4. **Shading** with the true BSDF: ``L = Le + W f(y) Le(y) G`` (the selected sample is visible).
+
+Environment maps (a samplable ``envmap``; ``environment_candidates``) are light samples like the
+area emitters: a light candidate is an environment direction with ``pt``'s NEE probability p_env
+(1/2, or 1 without area emitters; ``Environment.sample``, density p_env p_env(w) in solid angle) and
+an emitter point otherwise (density (1 - p_env) p_area), and a BSDF candidate of a non-delta lobe
+that escapes is an environment candidate, resampled with the same balance heuristic
+``(K + 1) p̂ / (K p_light + p_bsdf)`` instead of being added unresampled. The reservoir stores a
+direction as ``tri = ENV_TRI`` and ``dir`` (:mod:`.di.shading`); at another pixel (temporal,
+spatial, pairwise MIS, the CV's cross terms) its target is ``p̂(f(x', w) Le(w))`` with the same w
+(Jacobian 1 in solid angle, also under animated meshes) and its visibility a ray towards w without
+end. Measured with ``scripts/di_environment.py`` (64 x 64, sky with a bright sun + one area light,
+relMSE per frame against ``pt`` at max_depth 2): restir_di 0.060 instead of 3.74 with the sky by BSDF
+sampling alone (restcv_di 0.029 instead of 3.74) at 1.26x (1.23x) the frame time. Scenes without a
+samplable environment (none, or ``constant``) keep the two-field payload and never enter this code.
 
 Delta lights (point / spot / directional) are not resampled: one delta-light NEE sample per pixel
 (``pt``'s, :meth:`ReSTIRDI._delta_direct`) is added to the frame beside the reservoirs' estimate.
@@ -72,21 +87,23 @@ history was accepted) and ``di.spatial_neighbors`` (accepted neighbours per hit 
 
 Parameters (``RenderConfig.di``):
 
-=================  =========  ====================================================================
-name               default    meaning
-=================  =========  ====================================================================
-light_candidates   8          light samples per pixel in the initial RIS (the release: 32, see above)
-bsdf_candidate     True       add one BSDF sample to the initial RIS
-target             luminance  p̂: ``luminance`` of f Le G, or the paper's scalar ``proxy``
-temporal           True       temporal reuse
-spatial            True       spatial reuse
-history            20         temporal M cap, in multiples of the current M
-neighbors          5          spatial neighbours
-radius             30         spatial radius in pixels
-normal_threshold   0.5        rejection: minimum n_i . n_j
-depth_threshold    0.1        rejection: maximum relative depth difference
-center_weight      None       ``restcv_di`` centre weight c (None: eq. 7)
-=================  =========  ====================================================================
+======================  =========  ====================================================================
+name                    default    meaning
+======================  =========  ====================================================================
+light_candidates        8          light samples per pixel in the initial RIS (the release: 32, see above)
+bsdf_candidate          True       add one BSDF sample to the initial RIS
+environment_candidates  True       environment directions as candidates (samplable envmap only; False:
+                                   the sky by BSDF sampling alone, unresampled)
+target                  luminance  p̂: ``luminance`` of f Le G, or the paper's scalar ``proxy``
+temporal                True       temporal reuse
+spatial                 True       spatial reuse
+history                 20         temporal M cap, in multiples of the current M
+neighbors               5          spatial neighbours
+radius                  30         spatial radius in pixels
+normal_threshold        0.5        rejection: minimum n_i . n_j
+depth_threshold         0.1        rejection: maximum relative depth difference
+center_weight           None       ``restcv_di`` centre weight c (None: eq. 7)
+======================  =========  ====================================================================
 """
 from __future__ import annotations
 
@@ -367,7 +384,7 @@ class ReSTIRDI(Integrator):
         """Light samples from uniforms ``u`` (R, 3) and their density under the light mixture (R,).
 
         Without environment candidates: a power-proportional emitter point (area density). With them,
-        ``pt``'s NEE mixture: u0 < p_env picks an environment direction (``Environment.sample``,
+        ``pt``'s NEE mixture: u0 < p_env picks an environment direction (``Environment.sample_direction``,
         density p_env p_env(w) in solid angle), else an emitter point (density (1 - p_env) p_area).
         """
         ctx, p_env = self.ctx, self.p_env
@@ -375,7 +392,7 @@ class ReSTIRDI(Integrator):
             tri = ctx.emitters.select(u[:, 0])
             return {"tri": tri, "bary": square_to_uniform_triangle(u[:, 1:3])}, ctx.emitters.pdf_area(tri)
         pick, u_env, u_area = split_light_choice(u[:, 0], p_env)
-        d, _, pdf_env = self.env.sample(torch.stack([u_env, u[:, 1], u[:, 2]], -1))
+        d, pdf_env = self.env.sample_direction(torch.stack([u_env, u[:, 1], u[:, 2]], -1))   # Le: in evaluate
         p_dir = p_env * pdf_env
         env_tri = torch.full(pick.shape, ENV_TRI, dtype=torch.int64, device=u.device)
         if p_env >= 1:

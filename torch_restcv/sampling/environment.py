@@ -5,7 +5,7 @@ Renderer on its device and answers, for unit world directions ``d`` (pointing aw
 
 * :meth:`Environment.eval` -- radiance L_e(d), (N, 3);
 * :meth:`Environment.sample` -- a direction drawn proportionally to (approximately) luminance,
-  with its radiance and solid-angle density;
+  with its radiance and solid-angle density (:meth:`Environment.sample_direction`: without the radiance);
 * :meth:`Environment.pdf` -- that density for given directions (0 for a constant environment,
   which is not sampled: its misses are BSDF-sampled with MIS weight 1).
 
@@ -226,6 +226,12 @@ class Environment:
         ``u[:, 0]`` picks the cell through the CDF, ``u[:, 1:3]`` place the direction uniformly in
         solid angle inside it (cos theta linear in u1, phi linear in u2). Only for ``samplable``.
         """
+        d, pdf = self.sample_direction(u)
+        return d, self.eval(d), pdf
+
+    def sample_direction(self, u: torch.Tensor):
+        """:meth:`sample` without the radiance lookup: ``(d (N, 3), pdf (N,))``, for callers that
+        evaluate the radiance later themselves (ReSTIR DI's candidates)."""
         C = self._cdf.shape[0]
         k = torch.searchsorted(self._cdf, u[:, 0].to(torch.float64).unsqueeze(-1), right=True).squeeze(-1)
         k = k.clamp_(0, C - 1)
@@ -236,7 +242,7 @@ class Environment:
         phi = (2.0 * math.pi) * ((ix.to(u.dtype) + u[:, 2] + 0.5) / self.W)
         local = torch.stack([torch.sin(phi) * sin_t, cos_t, -torch.cos(phi) * sin_t], dim=-1)
         d = unit(local @ self._R.T)
-        return d, self.eval(d), self._pdf_cell.index_select(0, k)
+        return d, self._pdf_cell.index_select(0, k)
 
     def far_point(self, p: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         """(N, 3) end point of a shadow ray from ``p`` towards the environment along ``d``: outside the scene."""
