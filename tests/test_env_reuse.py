@@ -13,8 +13,8 @@ candidates, reused spatially and temporally (integrators/restir_di.py, integrato
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,12 +33,20 @@ RES = 16
 NSEQ = 32
 FRAMES = 2          # frame 1 reuses frame 0 temporally, and both reuse spatially
 ALPHA = 0.002
-AREA = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
+AREA = ('<shape type="rectangle" id="lamp"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
         'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
 # A glossy box (rough plastic: a diffuse and a GGX lobe, so the BSDF candidate's MIS matters)
-GLOSSY_BOX = '''<shape type="cube"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>
+GLOSSY_BOX = '''<shape type="cube" id="box"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>
         <translate y="0.3"/></transform><bsdf type="roughplastic"><float name="alpha" value="0.15"/>
         <rgb name="diffuse_reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>'''
+# Animated meshes: the lamp slides and grows (area Jacobian != 1 for light points, 1 for directions),
+# the box slides and turns (its shadow moves between the frames), the floor (triangle 0, where an
+# environment sample's placeholder triangle index points) grows.
+ANIMATION = {"objects": {
+    "shape_000": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "scale": 1.1}]},
+    "lamp": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "translate": [0.1, 0.0, 0.05], "scale": 1.2}]},
+    "box": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "translate": [-0.1, 0.0, 0.1], "rotate": [0, 12, 0]}]},
+}}
 
 
 @pytest.fixture(scope="module")
@@ -54,11 +62,18 @@ def scenes(tmp_path_factory):
 _REFS: dict = {}
 
 
-def _reference(scenes, name):
-    if name not in _REFS:
-        ref = trc.render_reference(scenes[name], _cfg("pt", seed=9), spp=2048, passes=32)
-        _REFS[name] = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
-    return _REFS[name]
+def _reference(scenes, name, animated=False):
+    """pt at max_depth 2 (the measured frame's geometry when ``animated``): (mean, variance of the mean)."""
+    if (name, animated) not in _REFS:
+        scene = scenes[name]
+        if animated:
+            from torch_restcv.scene.animation import parse_animation
+
+            v, nrm = parse_animation(ANIMATION).vertices_at(FRAMES - 1, scene)
+            scene = dataclasses.replace(scene, vertices=v, normals=nrm)
+        ref = trc.render_reference(scene, _cfg("pt", seed=9), spp=2048, passes=32)
+        _REFS[name, animated] = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+    return _REFS[name, animated]
 
 
 def _cfg(method, **kw):
@@ -66,12 +81,12 @@ def _cfg(method, **kw):
                             negative="keep", **kw)
 
 
-def _sequences(scene, method, env_candidates=True, nseq=NSEQ, frames=FRAMES, seed0=100):
+def _sequences(scene, method, env_candidates=True, nseq=NSEQ, frames=FRAMES, seed0=100, animated=False):
     """(nseq, H, W, 3) last frames of independent sequences, static camera, temporal + spatial reuse."""
     out = []
     for s in range(nseq):
-        r = trc.Renderer(scene, _cfg(method, seed=seed0 + s,
-                                     di={"radius": 6.0, "environment_candidates": env_candidates}))
+        r = trc.Renderer(scene, _cfg(method, seed=seed0 + s, di={"radius": 6.0, "environment_candidates": env_candidates}),
+                         animation=ANIMATION if animated else None)
         for _ in range(frames):
             fr = r.render_frame()
         assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
@@ -82,10 +97,10 @@ def _sequences(scene, method, env_candidates=True, nseq=NSEQ, frames=FRAMES, see
 _SEQ: dict = {}
 
 
-def _cached_sequences(scenes, name, method, env_candidates=True):
-    key = (name, method, env_candidates)
+def _cached_sequences(scenes, name, method, env_candidates=True, animated=False):
+    key = (name, method, env_candidates, animated)
     if key not in _SEQ:
-        _SEQ[key] = _sequences(scenes[name], method, env_candidates)
+        _SEQ[key] = _sequences(scenes[name], method, env_candidates, animated=animated)
     return _SEQ[key]
 
 
@@ -96,13 +111,14 @@ def _relmse(x: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> np.ndarray:
 
 
 # ---- Unbiased against pt -------------------------------------------------------------------------
-@pytest.mark.parametrize("name, method", [("sky+area", "restir_di"), ("sky+area", "restcv_di"), ("sky", "restir_di")])
-def test_environment_candidates_unbiased(scenes, name, method):
-    x = _cached_sequences(scenes, name, method)
-    ref, ref_var = _reference(scenes, name)
+@pytest.mark.parametrize("name, method, animated", [("sky+area", "restir_di", False), ("sky+area", "restcv_di", True),
+                                                    ("sky", "restir_di", False)])
+def test_environment_candidates_unbiased(scenes, name, method, animated):
+    x = _cached_sequences(scenes, name, method, animated=animated)
+    ref, ref_var = _reference(scenes, name, animated)
     z = z_scores(x, ref, ref_var, 4)                       # (16 blocks + total, 3)
     reject = holm_reject(p_values(z, NSEQ - 1), ALPHA)
-    print(f"\n[{name} {method}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
+    print(f"\n[{name} {method}{' animated' if animated else ''}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
     # NaN: blocks that see only the sky, exact in both (agreeing to float32 rounding); inf: they disagree
     assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
     assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"
