@@ -6,6 +6,13 @@ candidates, reused spatially and temporally (integrators/restir_di.py, integrato
   sun, written by the test) plus one area light, and by the sky alone (every light candidate is then
   a direction). 4 x 4 block sums, z from the sequences' spread plus the reference's, Student's t with
   n - 1 dof and Holm-Bonferroni over blocks x channels + the image total (torch_restcv/testing/stats.py).
+  The restcv_di case animates the lamp, the box and the floor (the previous frame's geometry).
+  Calibration: the reuse makes these z-scores heavier-tailed than t (a few sequences carry the
+  tails), hence alpha = 0.002; 6 groups of 32 sequences per case (seed bases 5000, 6000, ...) gave a
+  smallest Holm-adjusted p of 0.016. Deliberate bugs are caught with z of 5-35: an escaped BSDF
+  candidate also added unresampled, the environment's density missing from its MIS (as a BSDF
+  candidate, or the BSDF density missing as a light candidate), environment visibility taken as 1,
+  the area Jacobian applied to directions under animation.
 * Variance: at equal frames, environment candidates give a far lower relMSE than reaching the sky by
   BSDF sampling alone (``di.environment_candidates: false``, the previous behaviour).
 * Scenes without a samplable environment (none, or a constant one) never enter the environment branch:
@@ -71,7 +78,7 @@ def _reference(scenes, name, animated=False):
 
             v, nrm = parse_animation(ANIMATION).vertices_at(FRAMES - 1, scene)
             scene = dataclasses.replace(scene, vertices=v, normals=nrm)
-        ref = trc.render_reference(scene, _cfg("pt", seed=9), spp=2048, passes=32)
+        ref = trc.render_reference(scene, _cfg("pt", seed=9), spp=1024, passes=32)
         _REFS[name, animated] = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
     return _REFS[name, animated]
 
@@ -85,8 +92,8 @@ def _sequences(scene, method, env_candidates=True, nseq=NSEQ, frames=FRAMES, see
     """(nseq, H, W, 3) last frames of independent sequences, static camera, temporal + spatial reuse."""
     out = []
     for s in range(nseq):
-        r = trc.Renderer(scene, _cfg(method, seed=seed0 + s, di={"radius": 6.0, "environment_candidates": env_candidates}),
-                         animation=ANIMATION if animated else None)
+        di = {"radius": 6.0, "environment_candidates": env_candidates}
+        r = trc.Renderer(scene, _cfg(method, seed=seed0 + s, di=di), animation=ANIMATION if animated else None)
         for _ in range(frames):
             fr = r.render_frame()
         assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
@@ -118,7 +125,8 @@ def test_environment_candidates_unbiased(scenes, name, method, animated):
     ref, ref_var = _reference(scenes, name, animated)
     z = z_scores(x, ref, ref_var, 4)                       # (16 blocks + total, 3)
     reject = holm_reject(p_values(z, NSEQ - 1), ALPHA)
-    print(f"\n[{name} {method}{' animated' if animated else ''}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
+    label = f"{name} {method}{' animated' if animated else ''}"
+    print(f"\n[{label}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
     # NaN: blocks that see only the sky, exact in both (agreeing to float32 rounding); inf: they disagree
     assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
     assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"

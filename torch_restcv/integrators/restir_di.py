@@ -36,7 +36,9 @@ spatial, pairwise MIS, the CV's cross terms) its target is ``p̂(f(x', w) Le(w))
 (Jacobian 1 in solid angle, also under animated meshes) and its visibility a ray towards w without
 end. Measured with ``scripts/di_environment.py`` (64 x 64, sky with a bright sun + one area light,
 relMSE per frame against ``pt`` at max_depth 2): restir_di 0.060 instead of 3.74 with the sky by BSDF
-sampling alone (restcv_di 0.029 instead of 3.74) at 1.26x (1.23x) the frame time. Scenes without a
+sampling alone (restcv_di 0.029 instead of 3.74) at 1.23x (1.16x) the frame time, i.e. 51x (112x)
+lower relMSE at equal time; with the sky alone 0.057 (restcv_di 0.025) instead of 4.07 at 2.7x the
+frame time (there the BSDF-only variant has no light candidate at all). Scenes without a
 samplable environment (none, or ``constant``) keep the two-field payload and never enter this code.
 
 Delta lights (point / spot / directional) are not resampled: one delta-light NEE sample per pixel
@@ -357,8 +359,8 @@ class ReSTIRDI(Integrator):
         ``pt`` takes it at x_1 (RNG slot ``Dim.EXTRA5`` of vertex 0 of the pixel's key, which no other
         DI stage uses): f Li / p_select with its shadow ray, MIS weight 1 (BSDF samples never reach a
         delta light). It is an unbiased estimate of the delta part of the direct light on its own; the
-        reservoirs (and ``restcv_di``'s control variate, whose proxy integral covers the area lights
-        only) estimate the rest, so the sum stays unbiased.
+        reservoirs (and ``restcv_di``'s control variate, whose proxy integral covers the area lights and
+        an environment map only) estimate the rest, so the sum stays unbiased.
         """
         ctx = self.ctx
         out = torch.zeros(len(surf), 3, device=surf.p.device)

@@ -44,7 +44,8 @@ from ...sampling import coordinate_system, to_local
 from ...sampling.lights import luminance
 from ...vecmath import dot, unit
 
-__all__ = ["DISurface", "LightEval", "LightTable", "ENV_TRI", "evaluate", "proxy_lobes", "proxy_weights", "visibility"]
+__all__ = ["DISurface", "LightEval", "LightTable", "ENV_TRI", "evaluate", "proxy_lobes", "proxy_weights",
+           "visibility"]
 
 _INV_PI = 1.0 / math.pi
 MIX_EPS = 1e-7        # release: diffuseSpecularMix guard (dw + sw <= 1e-7 -> mix 1)
@@ -188,7 +189,7 @@ class LightEval:
     Shapes:
         q, n_l: (N, 3) light point and its emitting-side normal.  Le: (N, 3) its radiance.
         dist: (N,) |q - p|.  G: (N,) geometry term |cos_l| / dist^2 (0 on the back of the emitter).
-        c: (N, 3) integrand ``f_s Le G`` (area measure).  p_hat: (N,) target p̂.
+        c: (N, 3) integrand ``f_s Le G`` (area measure; solid angle for directions).  p_hat: (N,) target p̂.
         g: (N, 3) CV integrand ``B̂_d Le G`` (0 outside the support of p̂).  pdf_b: (N,) BSDF-sampling density of q (area measure).
         ok: (N,) bool, p̂ > 0 (the sample is in the target's support).
         w: (N, 3) unit world direction from the surface to the sample.
