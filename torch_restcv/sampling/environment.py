@@ -5,7 +5,7 @@ Renderer on its device and answers, for unit world directions ``d`` (pointing aw
 
 * :meth:`Environment.eval` -- radiance L_e(d), (N, 3);
 * :meth:`Environment.sample` -- a direction drawn proportionally to (approximately) luminance,
-  with its radiance and solid-angle density;
+  with its radiance and solid-angle density (:meth:`Environment.sample_direction`: without the radiance);
 * :meth:`Environment.pdf` -- that density for given directions (0 for a constant environment,
   which is not sampled: its misses are BSDF-sampled with MIS weight 1).
 
@@ -39,7 +39,7 @@ from ..errors import SceneError
 from ..vecmath import unit
 from .lights import luminance
 
-__all__ = ["EnvironmentMap", "Environment", "load_envmap"]
+__all__ = ["EnvironmentMap", "Environment", "load_envmap", "split_light_choice"]
 
 
 @dataclass
@@ -226,6 +226,12 @@ class Environment:
         ``u[:, 0]`` picks the cell through the CDF, ``u[:, 1:3]`` place the direction uniformly in
         solid angle inside it (cos theta linear in u1, phi linear in u2). Only for ``samplable``.
         """
+        d, pdf = self.sample_direction(u)
+        return d, self.eval(d), pdf
+
+    def sample_direction(self, u: torch.Tensor):
+        """:meth:`sample` without the radiance lookup: ``(d (N, 3), pdf (N,))``, for callers that
+        evaluate the radiance later themselves (ReSTIR DI's candidates)."""
         C = self._cdf.shape[0]
         k = torch.searchsorted(self._cdf, u[:, 0].to(torch.float64).unsqueeze(-1), right=True).squeeze(-1)
         k = k.clamp_(0, C - 1)
@@ -236,9 +242,24 @@ class Environment:
         phi = (2.0 * math.pi) * ((ix.to(u.dtype) + u[:, 2] + 0.5) / self.W)
         local = torch.stack([torch.sin(phi) * sin_t, cos_t, -torch.cos(phi) * sin_t], dim=-1)
         d = unit(local @ self._R.T)
-        return d, self.eval(d), self._pdf_cell.index_select(0, k)
+        return d, self._pdf_cell.index_select(0, k)
 
     def far_point(self, p: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         """(N, 3) end point of a shadow ray from ``p`` towards the environment along ``d``: outside the scene."""
         r = self.radius + (p - self.center).norm(dim=-1, keepdim=True)
         return p + d * (2.0 * r)
+
+
+def split_light_choice(u: torch.Tensor, env_select: float):
+    """Split uniforms ``u`` (N,) between the environment (``u < env_select``) and the area emitters.
+
+    Returns ``(pick_env (N,) bool, u_env (N,), u_area (N,))``: each part rescaled to [0, 1), so that
+    the chosen sampler sees a uniform variable (the other one's is a placeholder). ``env_select`` in
+    (0, 1]; with 1 every sample is an environment one.
+    """
+    below = 1.0 - 2.0 ** -24
+    pick_env = u < env_select
+    u_env = (u / env_select).clamp(max=below)
+    if env_select >= 1:
+        return pick_env, u_env, torch.zeros_like(u)
+    return pick_env, u_env, ((u - env_select) / (1.0 - env_select)).clamp(0.0, below)
