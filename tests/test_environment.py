@@ -256,7 +256,8 @@ def test_pt_envmap_matches_mitsuba(mi, tmp_path):
     _block_z_test(ours, ref, ref_var, "envmap pt vs Mitsuba")
 
 
-# ---- Reuse methods stay unbiased under an envmap (environment reached by BSDF sampling, weight 1) ----
+# ---- Reuse methods stay unbiased under an envmap (ReSTIR DI resamples environment directions; ReSTIR PT's
+# longer paths reach the environment by BSDF sampling, weight 1) ----
 @pytest.mark.slow
 def test_restir_pt_envmap_unbiased(tmp_path):
     from test_restir_pt import settings
@@ -304,9 +305,10 @@ def test_restir_pt_envmap_unbiased(tmp_path):
 @pytest.mark.parametrize("method, depth", [("restir_di", 2), ("restcv_di", 2), ("restir_pt", 3)])
 def test_reuse_methods_envmap_unbiased(tmp_path, method, depth):
     """Sequences with temporal + spatial reuse under an envmap and an area light: the mean of independent
-    last frames matches pt (4 x 4 block sums, standard errors from the sequences' spread). A dim sun: the
-    reuse methods reach the sky by BSDF sampling only, and a bright sun makes those estimates so
-    heavy-tailed that 24 frames underestimate their spread."""
+    last frames matches pt (4 x 4 block sums, standard errors from the sequences' spread). A dim sun:
+    ReSTIR PT's candidate paths of length >= 3 reach the sky by BSDF sampling only, and a bright sun
+    makes those estimates so heavy-tailed that 24 frames underestimate their spread (ReSTIR DI's
+    environment candidates: tests/test_env_reuse.py)."""
     write_sky(tmp_path / "sky.exr", sky(sun_power=3.0, sun_size=0.15))
     area = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
             'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
