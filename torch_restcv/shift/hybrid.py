@@ -10,6 +10,16 @@ Integrands are in primary sample space (throughput / pdf, MIS-weighted like ``me
 the Jacobian is |J| = [ |cos'_r| / d'^2 ] / [ |cos_r| / d^2 ] * p'(w'_k) / p(w_k) * [p'(w_r) / p(w_r)]
 with the last factor only when x_r scatters by BSDF sampling (ALGORITHM.md 4.1).
 
+Environment ends (``PathSample.env_end``, with ``RcRule.environment_nee``): x_n is a direction.
+When it is the rc vertex (r = n) the offset path's x'_k connects along the same direction
+(``rc_wi``), measured in solid angle: no |cos| / d^2 factor (G = 1), so |J| = p'(w) / p(w), which
+is 1 for an NEE end (the environment's density does not depend on x'_k) and the BSDF pdf ratio for
+a BSDF-sampled escape; the edge's visibility is a ray leaving the scene. When r < n the end is part
+of the reused suffix (``rc_L``, ``light_pdf`` of the fixed direction) and needs nothing new; random
+replay re-samples it with the source's uniforms (environment NEE, or an escape that must miss).
+With environment NEE the area lights' light densities carry the selection factor 1 - p_env as in
+the bounce engine.
+
 Failure (integrand 0, J 0, valid False), ALGORITHM.md 4.3: invalid destination, empty sample,
 replay lost (BSDF sample invalid, miss), a prefix edge that satisfies the rc rule earlier than
 k (non-invertible), reconnection edge not rough / shorter than the near-field distance, BSDF or
@@ -23,7 +33,8 @@ from dataclasses import dataclass
 import torch
 
 from ..accel import offset_ray_origin
-from ..integrators.bounce import emitter_hit, interaction, sample_bsdf, sample_emitter, shade, shadow_test
+from ..integrators.bounce import (emitter_hit, env_select_prob, environment_hit, interaction, sample_bsdf, sample_emitter,
+                                  shade, shadow_test)
 from ..numerics import GuardStats, finite_or_zero, jacobian_valid
 from ..sampling import coordinate_system, to_local
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
@@ -74,6 +85,9 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
         ok = ok & (ps.rc == 2)
     use_rc = rc > 0
     n_scatter = torch.where(use_rc, rc - 2, torch.where(ps.nee_end, ps.n - 2, ps.n - 1))
+    p_env = env_select_prob(ctx, rule.environment_nee)   # NEE's environment probability (0: none)
+    # Replayed BSDF-sampled escapes: their last replayed ray must leave the scene.
+    escape = (ps.env_end & ~ps.nee_end & ~use_rc) if p_env > 0 else None
 
     # ---- Replay the prefix x'_1 .. x'_{last} with the source's random numbers -----------------
     prim, bary, wo = dst.prim.clone(), dst.bary.clone(), dst.wo.clone()
@@ -108,7 +122,11 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
         # Fixed shape: lanes that failed trace nothing (tmax = -1 reads as a miss).
         tmax = torch.where(good, torch.full_like(bs.pdf, float("inf")), torch.full_like(bs.pdf, -1.0))
         hit = ctx.intersector.intersect(offset_ray_origin(si.p, si.ng, d_new), d_new, tmax)
-        ok.index_copy_(0, idx, good & hit.valid)
+        arrived = hit.valid
+        if escape is not None:
+            last = escape.index_select(0, idx) & (n_scatter.index_select(0, idx) == b + 1)
+            arrived = torch.where(last, ~hit.valid, hit.valid)
+        ok.index_copy_(0, idx, good & arrived)
         prim.index_copy_(0, idx, torch.where(hit.valid, hit.prim, prim.index_select(0, idx)))
         bary.index_copy_(0, idx, hit.bary)
         wo.index_copy_(0, idx, -d_new)
@@ -120,14 +138,14 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     a = torch.nonzero(ok & use_rc).flatten()
     if a.numel() > 0:
         fa, ja, ga, pk, pr, geo = _reconnect(ctx, ps[a], prim[a], bary[a], wo[a], beta[a], prev_p[a], prev_rough[a],
-                                             thr, dist, hybrid)
+                                             thr, dist, hybrid, p_env)
         f[a], jac[a], ok[a] = fa, ja, ga
         out.jac_pk[a], out.jac_pr[a], out.jac_geo[a] = pk, pr, geo
     # ---- Random replay to the end of the path ----------------------------------------------------
     r = torch.nonzero(ok & ~use_rc).flatten() if replay else ok.new_zeros(0, dtype=torch.int64)
     if r.numel() > 0:
         fr, gr = _replay_end(ctx, ps[r], prim[r], bary[r], wo[r], beta[r], prev_p[r], prev_rough[r], prev_pdf[r],
-                             prev_delta[r], thr, dist, hybrid)
+                             prev_delta[r], thr, dist, hybrid, p_env)
         f[r], jac[r], ok[r] = fr, torch.ones_like(fr[:, 0]), gr
 
     # ---- Guards: J <= 0 / non-finite, integrand non-finite, Jacobian-ratio rejection -------------
@@ -139,25 +157,49 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     return ShiftResult(f=f, jac=jac, valid=ok, sample=out)
 
 
-def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, thr: float, dist: float, hybrid: bool):
-    """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``."""
+def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, thr: float, dist: float, hybrid: bool,
+               p_env: float = 0.0):
+    """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``.
+
+    ``p_env`` > 0: NEE samples the environment with that probability (environment rc vertices, the
+    area lights' densities scaled by 1 - p_env)."""
     xk = interaction(ctx, prim, bary)
     bsdf_k = ctx.materials.at(xk, in_range=True)
     xr = interaction(ctx, ps.rc_prim, ps.rc_bary)
     wk, d2, cos_r, geo = reconnection_geometry(xk.p, xr.p, xr.ng)   # w'_k: x'_k -> x_r
     # Connectability of (x'_k, x_r) and invertibility of the prefix (no earlier rc edge).
     rough_k = rough_vertex(bsdf_k, thr)
-    good = (d2 > 0) & is_connectable(rough_k, torch.ones_like(rough_k), xk.p, xr.p, dist)
+    connect = (d2 > 0) & is_connectable(rough_k, torch.ones_like(rough_k), xk.p, xr.p, dist)
+    at_end = ps.rc == ps.n
+    env_r = None
+    if p_env > 0:
+        # x_r is the environment: the direction rc_wi from any x'_k, an infinite edge (connectable when
+        # x'_k is rough), G = 1; its "point" for the shadow ray lies outside the scene.
+        env_r = ps.env_end & at_end
+        e = env_r.unsqueeze(-1)
+        wk = torch.where(e, ps.rc_wi, wk)
+        connect = torch.where(env_r, rough_k, connect)
+        cos_r = torch.where(env_r, -torch.ones_like(cos_r), cos_r)
+        geo = torch.where(env_r, torch.ones_like(geo), geo)
+        p_end = torch.where(e, ctx.environment.far_point(xk.p, wk), xr.p)
+        n_end = torch.where(e, -wk, xr.ng)
+    else:
+        p_end, n_end = xr.p, xr.ng
+    good = connect
     if hybrid:
         good = good & ~((ps.rc >= 3) & is_connectable(prev_rough, rough_k, prev_p, xk.p, dist))
     # BSDF at x'_k towards x_r.
     f_k, p_bk = _eval(bsdf_k, xk.ns, wo, wk)
     good = good & (max_component(f_k) > 0) & (p_bk > 0)
-    at_end = ps.rc == ps.n
     # Case r = n: x_r is the emitter vertex (NEE or BSDF hit): f_k Le / (p_bsdf + p_light), balance heuristic.
     emits = -cos_r > 0
     Le = torch.where(emits.unsqueeze(-1), xr.emission, torch.zeros_like(xr.emission))
     p_l = ctx.emitters.pdf_area(ps.rc_prim) * d2 / (-cos_r).clamp_min(1e-12)
+    if env_r is not None:
+        p_l = p_l * (1.0 - p_env)
+        # The direction's NEE density is the source's (it does not depend on x'_k).
+        Le = torch.where(env_r.unsqueeze(-1), ctx.environment.eval(wk), Le)
+        p_l = torch.where(env_r, ps.light_pdf, p_l)
     f_end = f_k * Le / (p_l + p_bk).clamp_min(1e-30).unsqueeze(-1)
     pk_end = torch.where(ps.nee_end, p_l, p_bk)
     # Case r < n: BSDF at x_r from the new incoming direction, towards the cached rc_wi.
@@ -182,28 +224,37 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
     f = beta * torch.where(at_end.unsqueeze(-1), f_end, f_mid)
     good = good & torch.where(at_end, max_component(Le) > 0, good_mid)
     # Visibility of the reconnection edge (always evaluated, only where it can matter).
-    good = shadow_test(ctx, xk.p, xk.ng, xr.p, xr.ng, good)
+    good = shadow_test(ctx, xk.p, xk.ng, p_end, n_end, good)
     pr = torch.where(at_end, ps.jac_pr, p_br)
     return f, jac, good, pk, pr, geo
 
 
 def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, prev_pdf, prev_delta,
-                thr: float, dist: float, hybrid: bool):
+                thr: float, dist: float, hybrid: bool, p_env: float = 0.0):
     """Finish a fully replayed path: emitter hit at x'_n, or NEE from x'_{n-1} (same uniforms).
 
     Both ends are evaluated on every lane (fixed shape, the bounce engine's steps) and picked by
-    ``ps.nee_end``.
+    ``ps.nee_end``; with environment NEE (``p_env`` > 0) a BSDF-sampled environment end is the escaped
+    ray's radiance (``wo`` is then minus its direction) with its balance weight.
     """
     si = interaction(ctx, prim, bary)
     v = shade(ctx, si, wo)
     # BSDF-sampled emitter hit at x'_n: Le times the balance weight against light sampling.
-    ev = emitter_hit(ctx, si, wo, prev_p, prev_pdf, prev_delta)
+    ev = emitter_hit(ctx, si, wo, prev_p, prev_pdf, prev_delta, None, p_env)
     f_hit = beta * ev.Le * ev.w.unsqueeze(-1)
     g_hit = ev.emits
     if hybrid:  # the edge (x'_{n-1}, x'_n) must not be an rc edge
         g_hit = g_hit & ~is_connectable(prev_rough, torch.ones_like(g_hit), prev_p, si.p, dist)
+    if p_env > 0:
+        # Escape: the edge to a direction is an rc edge exactly when x'_{n-1} is rough (infinite length).
+        Le_env, w_env = environment_hit(ctx, -wo, prev_pdf, prev_delta, p_env)
+        g_env = max_component(Le_env) > 0
+        if hybrid:
+            g_env = g_env & ~prev_rough
+        f_hit = torch.where(ps.env_end.unsqueeze(-1), beta * Le_env * w_env.unsqueeze(-1), f_hit)
+        g_hit = torch.where(ps.env_end, g_env, g_hit)
     # NEE from x'_{n-1} with the source's light uniforms of vertex n - 2.
-    es = sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.nee_end)
+    es = sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.nee_end, p_env)
     g_nee = es.ok
     if hybrid:
         rough = rough_vertex(v.bsdf, thr)

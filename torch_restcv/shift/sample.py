@@ -4,6 +4,10 @@ Vertex numbering follows ALGORITHM.md 4.1: x_0 is the camera, x_1 the primary hi
 V-buffer), x_n the emitter vertex of the path (n >= 2). The reconnection (rc) vertex is x_r with
 r = k + 1 >= 2; the shift replays x'_1 .. x'_k with the source's random numbers and reconnects
 x'_k -> x_r. ``rc = 0`` means "no rc vertex": the path is shifted by random replay.
+
+A path may end at the environment (``env_end``): x_n is then a direction at infinity, not a point.
+Its end edge is measured in solid angle (G = 1, no |cos| / d^2), is always long enough for the
+near-field rule, and its visibility is a ray leaving the scene.
 """
 from __future__ import annotations
 
@@ -59,21 +63,27 @@ class PathSample(_Struct):
         key:       (N,) int64 RNG stream key of the source path (random replay, ``Sampler.uniform``).
         n:         (N,) int64 index of the emitter vertex x_n (path length in vertices); 0: empty.
         nee_end:   (N,) bool, x_n was sampled by next-event estimation (else a BSDF-sampled hit).
+        env_end:   (N,) bool, x_n is the environment (environment NEE, or a BSDF-sampled escape).
         rc:        (N,) int64 index r of the rc vertex x_r (2 <= r <= n), 0: none (random replay).
         rc_prim:   (N,) int64 triangle of x_r.   rc_bary: (N, 2) its barycentrics (b1, b2).
-        rc_wi:     (N, 3) world direction leaving x_r towards x_{r+1} (unused when r = n).
+                   (r = n with ``env_end``: unused, 0.)
+        rc_wi:     (N, 3) world direction leaving x_r towards x_{r+1} (r < n); r = n with
+                   ``env_end``: the end's direction x_{n-1} -> environment (else unused).
         rc_L:      (N, 3) cached suffix: r = n: unused (emission is re-read); r = n - 1 with NEE
                    end: Le / p_light; r = n - 1 with BSDF end: Le; r < n - 1: throughput after
                    x_{r+1}'s incoming edge times Le times the end's MIS weight.
-        light_pdf: (N,) solid-angle light pdf of x_n seen from x_{n-1} (MIS at r = n - 1).
+        light_pdf: (N,) solid-angle light pdf of x_n seen from x_{n-1} (MIS at r = n - 1; for an
+                   environment end the NEE density of its direction, the same from every x_{n-1}).
         jac_pk:    (N,) source pdf (solid angle) of the direction x_k -> x_r (BSDF, or light for
                    an NEE rc vertex).  jac_pr: (N,) source BSDF pdf of rc_wi at x_r (r < n).
-        jac_geo:   (N,) source |cos theta_r| / |x_r - x_k|^2 (face normal at x_r).
+        jac_geo:   (N,) source |cos theta_r| / |x_r - x_k|^2 (face normal at x_r); 1 when x_r is
+                   the environment (solid angle).
     """
 
     key: torch.Tensor
     n: torch.Tensor
     nee_end: torch.Tensor
+    env_end: torch.Tensor
     rc: torch.Tensor
     rc_prim: torch.Tensor
     rc_bary: torch.Tensor
@@ -88,7 +98,8 @@ class PathSample(_Struct):
     def empty(n: int, device) -> "PathSample":
         i = lambda: torch.zeros(n, dtype=torch.int64, device=device)  # noqa: E731
         z = lambda *s: torch.zeros(n, *s, device=device)  # noqa: E731
-        return PathSample(key=i(), n=i(), nee_end=torch.zeros(n, dtype=torch.bool, device=device), rc=i(),
+        b = lambda: torch.zeros(n, dtype=torch.bool, device=device)  # noqa: E731
+        return PathSample(key=i(), n=i(), nee_end=b(), env_end=b(), rc=i(),
                           rc_prim=i(), rc_bary=z(2), rc_wi=z(3), rc_L=z(3), light_pdf=z(), jac_pk=z(),
                           jac_pr=z(), jac_geo=z())
 
@@ -122,12 +133,17 @@ class RcRule:
         roughness: a vertex is rough when its BSDF roughness exceeds this and its lobe is not delta.
         distance: the reconnection segment must be at least this long (near-field rejection).
         jacobian_reject: reject shifts with max(J, 1/J) > 1 + this (None: off).
+        environment_nee: the paths' NEE samples a samplable environment too
+            (:func:`~torch_restcv.integrators.bounce.env_select_prob`): their light densities and
+            MIS weights include it, and environment ends are resampled and shifted. Without a
+            samplable environment it changes nothing.
     """
 
     mode: str = "hybrid"
     roughness: float = 0.2
     distance: float = 0.1
     jacobian_reject: float | None = None
+    environment_nee: bool = True
 
     @property
     def gen_roughness(self) -> float:

@@ -6,10 +6,17 @@ and BSDF sampling with balance-heuristic MIS, Mitsuba's ``max_depth``), without 
 event of path length n >= 2 (NEE at x_{n-1}, or a BSDF-sampled emitter hit x_n) is streamed
 into the candidate's reservoir with weight p̂ = luminance of its PSS contribution; for the
 selected event we record what the shifts need (:class:`~torch_restcv.shift.PathSample`).
-Emission seen directly (n = 1), environment hits and, with ``direct="unresampled"``, the n = 2
-events are not resampled: they go to ``emitted`` / ``extra``. With ``direct="none"`` the n <= 2
-part (emission seen directly, direct light at x_1, environment seen from x_0 or x_1) is left out
-entirely: ReSTIR DI estimates it (``method: restcv`` with ``pt_reuse.direct: restcv_di``).
+Emission seen directly (n = 1) and, with ``direct="unresampled"``, the n = 2 events are not
+resampled: they go to ``emitted`` / ``extra``. With ``direct="none"`` the n <= 2 part (emission
+seen directly, direct light at x_1, environment seen from x_0 or x_1) is left out entirely: ReSTIR
+DI estimates it (``method: restcv`` with ``pt_reuse.direct: restcv_di``).
+
+Environment (``RcRule.environment_nee`` and a samplable environment, ``env_select_prob`` > 0): NEE
+samples the environment as ``pt`` does (same slot and selection), and both an environment NEE
+event and a BSDF-sampled escape (weighted with ``environment_hit``'s balance weight) are events
+whose end x_n is a direction (``PathSample.env_end``), streamed into the reservoir like area-light
+ends. Otherwise (no samplable environment, or the setting off) escapes are not resampled: they go
+to ``extra`` with weight 1 (BSDF sampling alone), as before.
 NEE to delta lights (point / spot / directional, ``ctx.delta_lights``) is traced as ``pt`` traces it
 (same RNG slot) but never resampled: a delta light has no area to reconnect to, so those events go to
 ``extra`` for every path length the candidates are responsible for (the engine's ``nee_from``: with
@@ -25,7 +32,7 @@ from ...accel import Hit
 from ...numerics import GuardStats, finite_or_zero, safe_div
 from ...sampling import Dim, Sampler, square_to_uniform_triangle
 from ...shift import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
-from ..bounce import BounceEngine, Lanes, Recorder, delta_light_value
+from ..bounce import BounceEngine, Lanes, Recorder, delta_light_value, env_select_prob, environment_hit
 from .reservoir import PathReservoir, p_hat
 from ...vecmath import dot, length_squared
 
@@ -35,7 +42,8 @@ __all__ = ["CandidateOutput", "generate_candidates"]
 @dataclass
 class CandidateOutput:
     """Result per pixel: ``reservoir`` (M = K), ``emitted`` (P, 3) emission of x_1 seen directly,
-    ``extra`` (P, 3) unbiased non-resampled part (environment, excluded direct light, delta lights)."""
+    ``extra`` (P, 3) unbiased non-resampled part (environment without environment NEE, excluded
+    direct light, delta lights)."""
 
     reservoir: PathReservoir
     emitted: torch.Tensor
@@ -87,6 +95,8 @@ class _Candidates(Recorder):
         self.thr, self.dist = rule.gen_roughness, rule.gen_distance
         self.n_min, self.direct_in_reservoir = n_min, direct_in_reservoir
         self.emission_from, self.nee_from = n_min, n_min
+        # Probability with which NEE picks the environment (0: no environment NEE, escapes unresampled).
+        self.p_env = env_select_prob(ctx, rule.environment_nee)
         self._geo_m = None
 
     def _geo_in(self, lanes, si, m: int) -> torch.Tensor:
@@ -98,11 +108,40 @@ class _Candidates(Recorder):
         return self._geo
 
     def miss(self, lanes, miss, m):
-        # Environment: not resampled (BSDF-sampled only, w = 1: candidates do no environment NEE).
-        if m >= self.n_min:
+        """The ray to x_m escaped (lanes ``miss``): an environment end of path length n = m."""
+        if m < self.n_min:
+            return
+        if self.p_env <= 0:   # BSDF sampling alone (w = 1), not resampled
             out = self.emitted if m == 1 else self.extra
             Le = self.ctx.environment.eval(lanes.d)
             out.index_add_(0, lanes.lane, lanes.beta * Le * miss.to(out.dtype).unsqueeze(-1))
+            return
+        d = lanes.d
+        Le, w = environment_hit(self.ctx, d, lanes.prev_pdf, lanes.prev_delta, self.p_env)
+        c = lanes.beta * Le * (w * miss.to(w.dtype)).unsqueeze(-1)
+        if m == 1 or not (m >= 3 or self.direct_in_reservoir):
+            out = self.emitted if m == 1 else self.extra
+            out.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.environment"))
+            return
+        # x_n is a direction: the edge x_{n-1} -> x_n is connectable when x_{n-1} is rough (an
+        # infinite edge passes the near-field rule); its geometry factor is 1 (solid angle).
+        rc_r = lanes.rc_r
+        has_rc = rc_r > 0
+        here = ~has_rc & lanes.prev_rough
+        adj = has_rc & (rc_r == m - 1)
+        cand = PathSample(
+            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc), env_end=torch.ones_like(has_rc),
+            rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
+            rc_prim=torch.where(has_rc, lanes.rc_prim, torch.zeros_like(lanes.rc_prim)),
+            rc_bary=_w(has_rc, lanes.rc_bary, torch.zeros_like(lanes.rc_bary)), rc_wi=_w(has_rc, lanes.rc_wi, d),
+            rc_L=_w(has_rc & ~adj, lanes.beta_rc * Le * w.unsqueeze(-1), Le),
+            light_pdf=self.p_env * self.ctx.environment.pdf(d),
+            jac_pk=torch.where(has_rc, lanes.rc_pk, lanes.prev_pdf),
+            jac_pr=torch.where(has_rc, lanes.rc_pr, torch.zeros_like(lanes.rc_pr)),
+            jac_geo=torch.where(has_rc, lanes.rc_geo, torch.ones_like(lanes.rc_geo)))
+        # The slot of the BSDF-sampled end at x_m (a lane either hits x_m or escapes).
+        u = Sampler.uniform(lanes.key, m - 1, Dim.RESERVOIR, 1)[:, 0]
+        self.res.add(lanes.lane, cand, c, u, self.guards, "restir_pt.environment")
 
     def emission(self, lanes, si, m, ev):
         """Emission of x_m: seen directly (m = 1) or a BSDF-sampled event of length n = m."""
@@ -119,7 +158,7 @@ class _Candidates(Recorder):
                                         self.dist)
         adj = has_rc & (rc_r == m - 1)
         cand = PathSample(
-            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc),
+            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc), env_end=torch.zeros_like(has_rc),
             rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
             rc_prim=torch.where(has_rc, lanes.rc_prim, si.prim), rc_bary=_w(has_rc, lanes.rc_bary, lanes.bary),
             rc_wi=_w(has_rc, lanes.rc_wi, torch.zeros_like(lanes.rc_wi)),
@@ -146,17 +185,26 @@ class _Candidates(Recorder):
         b_l = square_to_uniform_triangle(es.u[:, 1:3])
         rc_c = torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
                                                       torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r))))
+        # The light end as the rc vertex (here2): a point (triangle, barycentrics, |cos| / d^2), or for an
+        # environment sample (ls.tri = -1, its point far outside the scene) a direction with G = 1.
+        end_prim, end_wi, end_geo = ls.tri, torch.zeros_like(es.wi), safe_div(es.cos_l, es.dist2)
+        env = torch.zeros_like(has_rc)
+        if self.p_env > 0:
+            env = ls.tri < 0
+            end_prim = torch.where(env, torch.zeros_like(ls.tri), ls.tri)
+            end_wi = _w(env, es.wi, end_wi)
+            end_geo = torch.where(env, torch.ones_like(end_geo), end_geo)
         cand = PathSample(
-            key=lanes.key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), rc=rc_c,
-            rc_prim=torch.where(has_rc, lanes.rc_prim, torch.where(here1, si.prim, ls.tri)),
+            key=lanes.key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), env_end=env, rc=rc_c,
+            rc_prim=torch.where(has_rc, lanes.rc_prim, torch.where(here1, si.prim, end_prim)),
             rc_bary=_w(has_rc, lanes.rc_bary, _w(here1, lanes.bary, b_l)),
-            rc_wi=_w(has_rc, lanes.rc_wi, _w(here1, es.wi, torch.zeros_like(es.wi))),
+            rc_wi=_w(has_rc, lanes.rc_wi, _w(here1, es.wi, end_wi)),
             rc_L=_w(has_rc, lanes.beta_rc * es.value(),
                     _w(here1, ls.radiance / es.pdf_l.clamp_min(1e-30).unsqueeze(-1), ls.radiance)),
             light_pdf=es.pdf_l,
             jac_pk=torch.where(has_rc, lanes.rc_pk, torch.where(here1, lanes.prev_pdf, es.pdf_l)),
             jac_pr=torch.where(has_rc, lanes.rc_pr, torch.zeros_like(lanes.rc_pr)),
-            jac_geo=torch.where(has_rc, lanes.rc_geo, torch.where(here1, geo_in, safe_div(es.cos_l, es.dist2))))
+            jac_geo=torch.where(has_rc, lanes.rc_geo, torch.where(here1, geo_in, end_geo)))
         uu = Sampler.uniform(lanes.key, m - 1, Dim.EXTRA0, 1)[:, 0]
         self.res.add(lanes.lane, cand, c, uu, self.guards, "restir_pt.nee")
 
@@ -218,7 +266,7 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
                   rc_pk=z1, rc_pr=z1, rc_geo=z1, beta_rc=torch.ones(L, 3, device=dev))
     first = Hit(t=z1, prim=rep(prim.prim), bary=rep(prim.bary), valid=rep(prim.valid))
     rec = _Candidates(ctx, res, emitted, extra, rule, n_min, direct_in_reservoir, guards)
-    BounceEngine(ctx, max_depth, rr_depth=None, delta_nee=True).run(lanes, first, rec, guards)
+    BounceEngine(ctx, max_depth, rr_depth=None, env_nee=rec.p_env > 0, delta_nee=True).run(lanes, first, rec, guards)
 
     # ---- Merge the K candidates of each pixel (sum M, sum F), then finalize RIS ----------------
     w_sum = res.w_sum.view(K, P)

@@ -10,7 +10,8 @@ spatial CV passes; the centre weight k follows the variance recursion of
 Per frame: candidate paths from the pixel-centre V-buffer (``candidates``), temporal reuse with
 Talbot MIS against the previous frame's reservoirs (``temporal``), then ``spatial_rounds``
 rounds of pairwise-MIS spatial reuse (``spatial``). The pixel value is
-``Le(x_1) + f(y) W + extra`` (extra: the non-resampled environment / unresampled direct light).
+``Le(x_1) + f(y) W + extra`` (extra: unresampled direct light, delta lights, and the environment
+when it is not sampled by NEE).
 With ``direct`` = ``restcv_di`` / ``restir_di`` (the default, ALGORITHM.md 0) the candidates leave path
 lengths <= 2 out entirely (``Le(x_1)`` and ``extra``'s length-2 part are then 0) and the Renderer adds
 ReSTIR DI's estimate of them: the two parts partition pt's paths, so their sum stays unbiased.
@@ -39,6 +40,8 @@ normal_threshold   0.5       rejection: N_i . N_j >= this
 depth_threshold    0.1       rejection: |d_i - d_j| < this d_i
 center_weight      None      CV centre weight k: None = variance recursion (-> 1.6), else fixed
 spatial_update_rounds 1      U: CV-only update rounds (stored differences) after each spatial round
+environment_nee    true      candidate paths sample the environment in NEE; environment ends are
+                             resampled and shifted (false: escapes unresampled, BSDF sampling only)
 ================== ========= ==============================================================
 """
 from __future__ import annotations
@@ -114,7 +117,7 @@ class ReSTIRPT(Integrator):
         self.cv = cv_rules(self.mode)
         self.max_depth = 1024 if max_depth < 0 else int(max_depth)
         self.shift_rule = RcRule(settings.shift, settings.roughness_threshold, settings.near_field_distance,
-                                 settings.jacobian_rejection)
+                                 settings.jacobian_rejection, getattr(settings, "environment_nee", True))
         self._table = None
         self.direct = resolve_direct(getattr(settings, "direct", "reservoir"), self.mode)
         self.di = di

@@ -1,0 +1,196 @@
+"""Environment maps in ReSTIR PT's candidate paths (integrators/restir_pt/candidates.py, shift/hybrid.py):
+with ``pt_reuse.environment_nee`` (the default) the candidates sample the environment in NEE as ``pt``
+does, and an environment NEE event or a BSDF-sampled escape is a path whose end x_n is a direction
+(``PathSample.env_end``), resampled and reused through the hybrid shift like an area-light end.
+
+* Unbiased: the mean of the last frames of independent sequences (``replicas``; temporal + spatial
+  reuse) matches converged pixel-centre ``pt`` at max_depth 3 on an open scene lit by a procedural
+  sky EXR (a bright sun) and an area light: ``restir_pt`` with ReSTIR DI for n <= 2 (the candidates'
+  environment ends are the n = 3 ones), ``restir_pt`` with every length in the path reservoir, and
+  ``restcv``. 4 x 4 block sums, Student's t, Holm-Bonferroni (torch_restcv/testing/stats.py).
+* Variance: at equal frames, environment NEE in the candidates gives a lower relMSE than reaching the
+  sky by BSDF sampling alone (``environment_nee: false``, the previous behaviour).
+* Shifts: an environment-ended sample shifted to its own pixel gives back its integrand with J = 1,
+  for every end (NEE / escape) and rc position (r = n: a reconnection to a direction; r < n: the end
+  in the reused suffix; none: random replay); shifted to a neighbour and back it returns with
+  J J^-1 = 1.
+* Scenes without a samplable environment (none, constant) never enter the environment branch: the
+  same frames with the setting on and off, the environment sampler never called.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from test_env_reuse import AREA, GLOSSY_BOX, _no_env_sampling, _relmse
+from test_environment import ENVMAP, SPHERE, _xml, sky, write_sky
+
+import torch_restcv as trc
+from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
+from torch_restcv.sampling import Sampler
+from torch_restcv.scene import load_scene
+from torch_restcv.scene.camera import generate_rays
+from torch_restcv.shift import RcRule, shift_paths
+from torch_restcv.testing.stats import holm_reject, p_values, z_scores
+
+RES = 16
+DEPTH = 3           # n = 3 events: NEE and escapes from x_2, the candidates' part under ReSTIR DI
+NSEQ = 32
+FRAMES = 2
+ALPHA = 0.002       # as tests/test_env_reuse.py: reuse makes the block z-scores heavier-tailed than t
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("env_paths")
+    write_sky(tmp / "sky.exr", sky())
+    return load_scene(_xml(tmp, ENVMAP.format(scale=0.5, angle=35) + AREA, "a.xml", obj=GLOSSY_BOX))
+
+
+@pytest.fixture(scope="module")
+def reference(scene):
+    """Converged pixel-centre pt: (mean, variance of the mean), (H, W, 3) float64."""
+    ref = trc.render_reference(scene, trc.RenderConfig(method="pt", width=RES, height=RES, max_depth=DEPTH, seed=9,
+                                                       aovs=[], threads=1), spp=512, passes=32)
+    return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+
+
+def _cfg(method, direct, environment_nee=True, **kw):
+    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=DEPTH, aovs=[], threads=1,
+                            negative="keep", pt_reuse={"direct": direct, "environment_nee": environment_nee,
+                                                       "radius": 6.0}, di={"radius": 6.0}, **kw)
+
+
+_SEQ: dict = {}
+
+
+def _sequences(scene, method, direct, environment_nee=True):
+    """(NSEQ, H, W, 3) last frames of NSEQ independent sequences (replicas), static camera."""
+    key = (method, direct, environment_nee)
+    if key not in _SEQ:
+        r = trc.Renderer(scene, _cfg(method, direct, environment_nee, seed=100, replicas=NSEQ))
+        for _ in range(FRAMES):
+            fr = r.render_frame()
+        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+        _SEQ[key] = fr.color.numpy().astype(np.float64)
+    return _SEQ[key]
+
+
+# ---- Unbiased against pt -------------------------------------------------------------------------
+@pytest.mark.parametrize("method, direct", [("restir_pt", "auto"), ("restir_pt", "reservoir"), ("restcv", "reservoir")])
+def test_environment_paths_unbiased(scene, reference, method, direct):
+    x = _sequences(scene, method, direct)
+    ref, ref_var = reference
+    z = z_scores(x, ref, ref_var, 4)                       # (16 blocks + total, 3)
+    reject = holm_reject(p_values(z, NSEQ - 1), ALPHA)
+    print(f"\n[{method} direct={direct}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
+    assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
+    assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"
+
+
+# ---- Variance: environment NEE against the sky by BSDF sampling alone ------------------------------
+def test_environment_nee_lowers_error(scene, reference):
+    ref, ref_var = reference
+    e_nee = _relmse(_sequences(scene, "restir_pt", "reservoir"), ref, ref_var)
+    e_bsdf = _relmse(_sequences(scene, "restir_pt", "reservoir", environment_nee=False), ref, ref_var)
+    se = math.sqrt(e_nee.var(ddof=1) / e_nee.size + e_bsdf.var(ddof=1) / e_bsdf.size)
+    print(f"\n[relMSE at {FRAMES} frames] environment NEE {e_nee.mean():.4f}, BSDF sampling only {e_bsdf.mean():.4f} "
+          f"(ratio {e_nee.mean() / e_bsdf.mean():.3f}, difference {e_bsdf.mean() - e_nee.mean():.3f} +- {se:.3f})")
+    assert e_bsdf.mean() - e_nee.mean() > 4.0 * se
+    assert e_nee.mean() < 0.5 * e_bsdf.mean()
+
+
+# ---- Shifts of environment-ended samples ----------------------------------------------------------
+def _close(err_f, err_j, strict):
+    """As tests/test_shift.py: float32 agreement; without the near-field rule (reconnection mode) very
+    short edges lose float32 precision, so there 95% of lanes must agree to 1%."""
+    if strict:
+        assert float(err_f.max()) < 2e-3 and float(err_j.max()) < 5e-3, (float(err_f.max()), float(err_j.max()))
+    else:
+        assert float((err_f < 1e-2).float().mean()) > 0.95 and float((err_j < 1e-2).float().mean()) > 0.95
+
+
+@pytest.fixture(scope="module")
+def sphere_scene(tmp_path_factory):
+    """A diffuse sphere (its normals vary from pixel to pixel, so do the BSDF pdfs of a fixed direction)
+    beside the glossy box (not rough: rc vertices after it, and random replay), under the sky and the lamp."""
+    tmp = tmp_path_factory.mktemp("env_paths_sphere")
+    write_sky(tmp / "sky.exr", sky())
+    box = GLOSSY_BOX.replace('<translate y="0.3"/>', '<translate x="0.9" y="0.3"/>')
+    return load_scene(_xml(tmp, ENVMAP.format(scale=0.5, angle=35) + AREA, obj=SPHERE + box))
+
+
+@pytest.mark.parametrize("mode", ["hybrid", "random_replay", "reconnection"])
+def test_environment_end_shift_identity_and_round_trip(sphere_scene, mode):
+    r = trc.Renderer(sphere_scene, _cfg("restir_pt", "reservoir"))
+    ctx = r.ctx
+    pix = torch.arange(RES * RES)
+    o, d = generate_rays(r.camera, torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1), RES, RES)
+    prim = primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
+    rule = RcRule(mode)
+    strict = mode != "reconnection"
+    kinds = torch.zeros(5)
+    n_ratio = 0
+    # direct="none": only paths of length >= 3 (more rc vertices before the environment end)
+    for f, direct in enumerate(["reservoir", "reservoir", "none", "none"]):
+        res = generate_candidates(ctx, prim, Sampler(3, f), 4, rule, 2, direct).reservoir
+        s = res.sample
+        env = (res.W > 0) & s.env_end
+        kinds += torch.stack([(env & s.nee_end).sum(), (env & ~s.nee_end).sum(), (env & (s.rc == s.n)).sum(),
+                              (env & (s.rc > 0) & (s.rc < s.n)).sum(), (env & (s.rc == 0)).sum()]).float()
+        # Own pixel: the same integrand, J = 1.
+        a = shift_paths(ctx, s, prim, rule)
+        assert bool(a.valid[env].all())
+        ef = ((a.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
+        _close(ef[env], (a.jac[env] - 1).abs(), strict)
+        # To a neighbour and back: f back, J J^-1 = 1; failures are exact zeros.
+        for step in (1, RES + 1):
+            dst = (pix + step) % (RES * RES)
+            fw = shift_paths(ctx, s, prim[dst], rule)
+            bw = shift_paths(ctx, fw.sample, prim, rule)
+            m = env & fw.valid
+            assert bool(bw.valid[m].all()) and int(m.sum()) > 0
+            eb = ((bw.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
+            _close(eb[m], (fw.jac * bw.jac - 1)[m].abs(), strict)
+            assert bool((fw.f[~fw.valid] == 0).all()) and bool((fw.jac[~fw.valid] == 0).all())
+            if mode != "hybrid":
+                continue
+            # Reconnection of x'_1 to the direction w: J = p'(w) / p(w), 1 for environment NEE and the
+            # cosine ratio of the diffuse x_1, x'_1 for an escape (solid angle: no |cos| / d^2 factor).
+            # (Hybrid: the rough vertices are the diffuse ones; reconnection mode takes the box too.)
+            rn = m & (s.rc == s.n) & (s.n == 2)
+            nee = rn & s.nee_end
+            assert torch.allclose(fw.jac[nee], torch.ones_like(fw.jac[nee]), rtol=1e-5)
+            esc = rn & ~s.nee_end
+            w = s.rc_wi[esc]
+            ratio = (prim.ns[dst][esc] * w).sum(-1) / (prim.ns[esc] * w).sum(-1)
+            assert torch.allclose(fw.jac[esc], ratio, rtol=2e-3, atol=1e-5)
+            n_ratio += int(((ratio - 1).abs() > 1e-2).sum())
+    # Every kind of environment end was exercised (reconnection mode: r = 2 always).
+    need = [0, 1, 2, 3] if mode == "reconnection" else [0, 1, 2, 3, 4]
+    assert bool((kinds[need] > 5).all()), kinds
+    assert mode != "hybrid" or n_ratio > 5
+
+
+# ---- Scenes without a samplable environment: the environment branch is skipped --------------------
+@pytest.mark.parametrize("which", ["none", "constant", "envmap-off"])
+def test_without_samplable_environment_branch_is_skipped(tmp_path, monkeypatch, scene, which):
+    if which == "none":
+        sc = trc.scenes.cornell_box("glossy", width=RES, height=RES)
+    elif which == "constant":
+        sc = load_scene(_xml(tmp_path, '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>' + AREA,
+                             obj=GLOSSY_BOX))
+    else:
+        sc = scene
+    _no_env_sampling(monkeypatch)
+    frames = {}
+    for on in ((True, False) if which != "envmap-off" else (False,)):
+        r = trc.Renderer(sc, _cfg("restir_pt", "reservoir", on, seed=4))
+        frames[on] = torch.stack([r.render_frame().color for _ in range(2)])
+        assert not bool(r.state.reservoir.sample.env_end.any())
+    if which != "envmap-off":
+        assert torch.equal(frames[True], frames[False])
+    assert float(frames[next(iter(frames))].mean()) > 0.01
