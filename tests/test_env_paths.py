@@ -7,7 +7,13 @@ does, and an environment NEE event or a BSDF-sampled escape is a path whose end 
   reuse) matches converged pixel-centre ``pt`` at max_depth 3 on an open scene lit by a procedural
   sky EXR (a bright sun) and an area light: ``restir_pt`` with ReSTIR DI for n <= 2 (the candidates'
   environment ends are the n = 3 ones), ``restir_pt`` with every length in the path reservoir, and
-  ``restcv``. 4 x 4 block sums, Student's t, Holm-Bonferroni (torch_restcv/testing/stats.py).
+  ``restcv`` (with ReSTIR DI's control variate for n <= 2, and with every length in its path
+  reservoir). 4 x 4 block sums, Student's t, Holm-Bonferroni (torch_restcv/testing/stats.py).
+  Calibration: 5 other groups of 32 sequences per case (seed bases 1000 .. 5000) gave a smallest
+  Holm-adjusted p of 0.087. Deliberate bugs are caught (by this test, or by the shift tests below):
+  an escape also added unresampled, an escape without its balance weight, the area lights' densities
+  without the 1 - p_env selection factor in the shift, the replayed NEE without the environment,
+  an escape's reconnection Jacobian taken as 1, environment visibility taken as 1.
 * Variance: at equal frames, environment NEE in the candidates gives a lower relMSE than reaching the
   sky by BSDF sampling alone (``environment_nee: false``, the previous behaviour).
 * Shifts: an environment-ended sample shifted to its own pixel gives back its integrand with J = 1,
@@ -29,6 +35,7 @@ from test_env_reuse import AREA, GLOSSY_BOX, _no_env_sampling, _relmse
 from test_environment import ENVMAP, SPHERE, _xml, sky, write_sky
 
 import torch_restcv as trc
+from torch_restcv.accel import offset_ray_origin
 from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
@@ -40,7 +47,7 @@ RES = 16
 DEPTH = 3           # n = 3 events: NEE and escapes from x_2, the candidates' part under ReSTIR DI
 NSEQ = 32
 FRAMES = 2
-ALPHA = 0.002       # as tests/test_env_reuse.py: reuse makes the block z-scores heavier-tailed than t
+ALPHA = 0.01
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +87,8 @@ def _sequences(scene, method, direct, environment_nee=True):
 
 
 # ---- Unbiased against pt -------------------------------------------------------------------------
-@pytest.mark.parametrize("method, direct", [("restir_pt", "auto"), ("restir_pt", "reservoir"), ("restcv", "reservoir")])
+@pytest.mark.parametrize("method, direct", [("restir_pt", "auto"), ("restir_pt", "reservoir"), ("restcv", "auto"),
+                                           ("restcv", "reservoir")])
 def test_environment_paths_unbiased(scene, reference, method, direct):
     x = _sequences(scene, method, direct)
     ref, ref_var = reference
@@ -100,7 +108,8 @@ def test_environment_nee_lowers_error(scene, reference):
     print(f"\n[relMSE at {FRAMES} frames] environment NEE {e_nee.mean():.4f}, BSDF sampling only {e_bsdf.mean():.4f} "
           f"(ratio {e_nee.mean() / e_bsdf.mean():.3f}, difference {e_bsdf.mean() - e_nee.mean():.3f} +- {se:.3f})")
     assert e_bsdf.mean() - e_nee.mean() > 4.0 * se
-    assert e_nee.mean() < 0.5 * e_bsdf.mean()
+    # Measured ratio about 0.06: a sun reached only by BSDF sampling is a few fireflies per frame.
+    assert e_nee.mean() < 0.25 * e_bsdf.mean()
 
 
 # ---- Shifts of environment-ended samples ----------------------------------------------------------
@@ -141,11 +150,14 @@ def test_environment_end_shift_identity_and_round_trip(sphere_scene, mode):
         env = (res.W > 0) & s.env_end
         kinds += torch.stack([(env & s.nee_end).sum(), (env & ~s.nee_end).sum(), (env & (s.rc == s.n)).sum(),
                               (env & (s.rc > 0) & (s.rc < s.n)).sum(), (env & (s.rc == 0)).sum()]).float()
-        # Own pixel: the same integrand, J = 1.
+        # Own pixel: the same integrand, J = 1 (every sample: the area-light ends' densities carry the
+        # environment's selection probability too).
         a = shift_paths(ctx, s, prim, rule)
-        assert bool(a.valid[env].all())
+        full = res.W > 0
+        assert bool(a.valid[env].all()) and (mode == "reconnection" or bool(a.valid[full].all()))
         ef = ((a.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
-        _close(ef[env], (a.jac[env] - 1).abs(), strict)
+        for sel in (env, full & a.valid):
+            _close(ef[sel], (a.jac[sel] - 1).abs(), strict)
         # To a neighbour and back: f back, J J^-1 = 1; failures are exact zeros.
         for step in (1, RES + 1):
             dst = (pix + step) % (RES * RES)
@@ -154,7 +166,8 @@ def test_environment_end_shift_identity_and_round_trip(sphere_scene, mode):
             m = env & fw.valid
             assert bool(bw.valid[m].all()) and int(m.sum()) > 0
             eb = ((bw.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
-            _close(eb[m], (fw.jac * bw.jac - 1)[m].abs(), strict)
+            for sel in (m, full & fw.valid & bw.valid):
+                _close(eb[sel], (fw.jac * bw.jac - 1)[sel].abs(), strict)
             assert bool((fw.f[~fw.valid] == 0).all()) and bool((fw.jac[~fw.valid] == 0).all())
             if mode != "hybrid":
                 continue
@@ -173,6 +186,35 @@ def test_environment_end_shift_identity_and_round_trip(sphere_scene, mode):
     need = [0, 1, 2, 3] if mode == "reconnection" else [0, 1, 2, 3, 4]
     assert bool((kinds[need] > 5).all()), kinds
     assert mode != "hybrid" or n_ratio > 5
+
+
+def test_environment_reconnection_visibility_is_a_ray(scene):
+    """x'_1 -> direction w: the shift succeeds on the floor exactly where the ray from x'_1 along w
+    leaves the scene (the box's shadow: it fails), NEE end or escape alike."""
+    r = trc.Renderer(scene, _cfg("restir_pt", "reservoir"))
+    ctx = r.ctx
+    pix = torch.arange(RES * RES)
+    o, d = generate_rays(r.camera, torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1), RES, RES)
+    prim = primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
+    rule = RcRule()
+    picked = []
+    for f in range(4):
+        s = generate_candidates(ctx, prim, Sampler(7, f), 3, rule, 2, "reservoir").reservoir
+        sel = (s.W > 0) & s.sample.env_end & (s.sample.rc == 2) & (s.sample.n == 2)
+        picked.append(s.sample[torch.nonzero(sel).flatten()])
+    ps = picked[0]
+    for q in picked[1:]:
+        ps = type(ps)(**{k: torch.cat([getattr(ps, k), getattr(q, k)]) for k in ps.__dataclass_fields__})
+    floor = torch.nonzero(prim.valid & (prim.ns[:, 1] > 0.999) & (prim.p[:, 1].abs() < 1e-4)).flatten()
+    i = floor.repeat(len(ps))
+    j = torch.arange(len(ps)).repeat_interleave(floor.numel())
+    ps_j = ps[j]
+    res = shift_paths(ctx, ps_j, prim[i], rule)
+    w = ps_j.rc_wi
+    escapes = ~ctx.intersector.intersect(offset_ray_origin(prim.p[i], prim.ng[i], w), w).valid
+    lit = escapes & ((prim.ns[i] * w).sum(-1) > 0)
+    assert torch.equal(res.valid, lit)
+    assert int((~escapes).sum()) > 20 and int(ps.nee_end.sum()) > 5 and int((~ps.nee_end).sum()) > 5
 
 
 # ---- Scenes without a samplable environment: the environment branch is skipped --------------------
