@@ -6,7 +6,8 @@ does, and an environment NEE event or a BSDF-sampled escape is a path whose end 
 * Unbiased: the mean of the last frames of independent sequences (``replicas``; temporal + spatial
   reuse) matches converged pixel-centre ``pt`` at max_depth 3 on an open scene lit by a procedural
   sky EXR (a bright sun) and an area light: ``restir_pt`` with ReSTIR DI for n <= 2 (the candidates'
-  environment ends are the n = 3 ones), ``restir_pt`` with every length in the path reservoir, and
+  environment ends are the n = 3 ones), ``restir_pt`` with every length in the path reservoir or with
+  the n = 2 part unresampled (plain NEE + BSDF MIS), and
   ``restcv`` (with ReSTIR DI's control variate for n <= 2, and with every length in its path
   reservoir). 4 x 4 block sums, Student's t, Holm-Bonferroni (torch_restcv/testing/stats.py).
   Calibration: 5 other groups of 32 sequences per case (seed bases 1000 .. 5000) gave a smallest
@@ -87,8 +88,8 @@ def _sequences(scene, method, direct, environment_nee=True):
 
 
 # ---- Unbiased against pt -------------------------------------------------------------------------
-@pytest.mark.parametrize("method, direct", [("restir_pt", "auto"), ("restir_pt", "reservoir"), ("restcv", "auto"),
-                                           ("restcv", "reservoir")])
+@pytest.mark.parametrize("method, direct", [("restir_pt", "auto"), ("restir_pt", "reservoir"), ("restir_pt", "unresampled"),
+                                           ("restcv", "auto"), ("restcv", "reservoir")])
 def test_environment_paths_unbiased(scene, reference, method, direct):
     x = _sequences(scene, method, direct)
     ref, ref_var = reference

@@ -257,7 +257,7 @@ def test_pt_envmap_matches_mitsuba(mi, tmp_path):
 
 
 # ---- Reuse methods stay unbiased under an envmap (ReSTIR DI resamples environment directions; ReSTIR PT's
-# longer paths reach the environment by BSDF sampling, weight 1) ----
+# longer paths sample it in NEE and resample their environment ends: tests/test_env_paths.py) ----
 @pytest.mark.slow
 def test_restir_pt_envmap_unbiased(tmp_path):
     from test_restir_pt import settings
@@ -305,10 +305,10 @@ def test_restir_pt_envmap_unbiased(tmp_path):
 @pytest.mark.parametrize("method, depth", [("restir_di", 2), ("restcv_di", 2), ("restir_pt", 3)])
 def test_reuse_methods_envmap_unbiased(tmp_path, method, depth):
     """Sequences with temporal + spatial reuse under an envmap and an area light: the mean of independent
-    last frames matches pt (4 x 4 block sums, standard errors from the sequences' spread). A dim sun:
-    ReSTIR PT's candidate paths of length >= 3 reach the sky by BSDF sampling only, and a bright sun
-    makes those estimates so heavy-tailed that 24 frames underestimate their spread (ReSTIR DI's
-    environment candidates: tests/test_env_reuse.py)."""
+    last frames matches pt (4 x 4 block sums, standard errors from the sequences' spread). A dim sun
+    (written when ReSTIR PT's paths of length >= 3 reached the sky by BSDF sampling only, whose estimates
+    a bright sun made too heavy-tailed for 24 frames; bright suns: tests/test_env_reuse.py for ReSTIR
+    DI, tests/test_env_paths.py for ReSTIR PT's environment ends)."""
     write_sky(tmp_path / "sky.exr", sky(sun_power=3.0, sun_size=0.15))
     area = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
             'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
