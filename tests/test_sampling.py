@@ -21,10 +21,10 @@ class TestSampler:
 
     def test_keys_decorrelate(self):
         pix = torch.arange(4096)
-        base = Sampler(0, 0).get1(pix, 0, 0, Dim.BSDF_U)
-        for other in (Sampler(1, 0).get1(pix, 0, 0, Dim.BSDF_U), Sampler(0, 1).get1(pix, 0, 0, Dim.BSDF_U),
-                      Sampler(0, 0).get1(pix, 1, 0, Dim.BSDF_U), Sampler(0, 0).get1(pix, 0, 1, Dim.BSDF_U),
-                      Sampler(0, 0).get1(pix, 0, 0, Dim.BSDF_V)):
+        base = Sampler(0, 0).get(pix, 0, 0, Dim.BSDF_U)[:, 0]
+        for other in (Sampler(1, 0).get(pix, 0, 0, Dim.BSDF_U)[:, 0], Sampler(0, 1).get(pix, 0, 0, Dim.BSDF_U)[:, 0],
+                      Sampler(0, 0).get(pix, 1, 0, Dim.BSDF_U)[:, 0], Sampler(0, 0).get(pix, 0, 1, Dim.BSDF_U)[:, 0],
+                      Sampler(0, 0).get(pix, 0, 0, Dim.BSDF_V)[:, 0]):
             r = np.corrcoef(base.numpy(), other.numpy())[0, 1]
             assert abs(r) < 4 / math.sqrt(4096)
             assert not torch.equal(base, other)
@@ -65,7 +65,7 @@ class TestAlias:
     def test_matches_pmf_chi2(self):
         w = torch.tensor([1.0, 0.0, 3.0, 0.5, 10.0, 2.0])
         t = AliasTable(w)
-        idx = t.sample(Sampler(1, 1).get1(torch.arange(200000), 0, 0, 0))
+        idx = t.sample(Sampler(1, 1).get(torch.arange(200000), 0, 0, 0)[:, 0])
         counts = torch.bincount(idx, minlength=6).double().numpy()
         expected = (w / w.sum()).double().numpy() * 200000
         assert counts[1] == 0
@@ -87,7 +87,7 @@ def test_emitter_sampler_power_and_pdf():
     assert es.num_emitters == 2
     s = Sampler(0, 0)
     pix = torch.arange(100000)
-    ls = es.sample(s.get1(pix, 0, 0, 0), s.get(pix, 0, 0, 1, 2))
+    ls = es.sample(s.get(pix, 0, 0, 0)[:, 0], s.get(pix, 0, 0, 1, 2))
     frac = float((ls.tri == 1).float().mean())
     assert abs(frac - 0.8) < 4 * math.sqrt(0.16 / 100000)
     # area pdf is constant = 1 / total emitting area for power-uniform radiance

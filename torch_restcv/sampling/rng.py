@@ -126,7 +126,3 @@ class Sampler:
 
     def get(self, pixel: torch.Tensor, sample, bounce, dim: int, n: int = 1) -> torch.Tensor:
         return self.uniform(self.key(pixel, sample), bounce, dim, n)
-
-    def get1(self, pixel: torch.Tensor, sample, bounce, dim: int) -> torch.Tensor:
-        """(N,) uniforms: ``get(...)[:, 0]``."""
-        return self.get(pixel, sample, bounce, dim, 1)[..., 0]
