@@ -79,7 +79,8 @@ def test_reuse_methods_with_delta_lights_unbiased(tmp_path, method, depth, kw):
 
 @pytest.mark.parametrize("part", ["di", "candidates"])
 def test_dropping_the_delta_term_is_detected(tmp_path, monkeypatch, part):
-    """The statistical test can fail: without ReSTIR DI's delta term (``restcv``: n = 2) or the
+    """The statistical test can fail: without ReSTIR DI's unresampled delta term (``restcv``: n = 2,
+    ``di.delta_candidates: false``; the resampled one: tests/test_delta_di.py) or the
     candidates' (``restir_pt`` with ``direct: reservoir``: every n), the frames miss pt by many standard
     errors (delta lights about 10x brighter than the area light)."""
     scene = _scene(tmp_path, area_radiance=0.4)
@@ -87,7 +88,10 @@ def test_dropping_the_delta_term_is_detected(tmp_path, monkeypatch, part):
         monkeypatch.setattr(ReSTIRDI, "_delta_direct", lambda self, surf, key0, guards: 0.0)
     else:
         monkeypatch.setattr(candidates._Candidates, "delta_nee", lambda self, lanes, v, m, es, visible: None)
-    z_tot, _ = _z(scene, "restcv", 3) if part == "di" else _z(scene, "restir_pt", 3, pt_reuse={"direct": "reservoir"})
+    if part == "di":
+        z_tot, _ = _z(scene, "restcv", 3, di={"delta_candidates": False})
+    else:
+        z_tot, _ = _z(scene, "restir_pt", 3, pt_reuse={"direct": "reservoir"})
     print(f"restcv without the {part} delta term: z_total={z_tot:+.2f}")
     assert z_tot < -10.0
 

@@ -24,6 +24,7 @@ class DISettings(BaseModel):
     light_candidates: int = Field(8, ge=0, le=1024, description="Power-proportional light samples per pixel in the initial RIS (the release: 32; 8 is cheaper at equal error, see restir_di).")
     bsdf_candidate: bool = Field(True, description="Add one BSDF sample to the initial RIS (balance-heuristic MIS with the light samples).")
     environment_candidates: bool = Field(True, description="With a samplable environment map: light candidates are environment directions with pt's NEE probability (1/2, or 1 without area emitters) and escaped BSDF candidates are resampled (False: the environment by BSDF sampling alone, unresampled).")
+    delta_candidates: bool = Field(True, description="With point / spot / directional lights: half of the light candidates (all without other lights) are delta lights chosen by power, resampled and reused like the other light samples (False: one delta-light NEE sample per pixel added unresampled, as pt).")
     target: Literal["luminance", "proxy"] = Field("luminance", description="Target p_hat: luminance of the unshadowed f*Le*G, or the paper's scalar proxy (albedo-normalised diffuse + GGX lobes).")
     temporal: bool = Field(True, description="Temporal reuse of the reprojected previous reservoir.")
     spatial: bool = Field(True, description="Spatial reuse from random neighbours.")

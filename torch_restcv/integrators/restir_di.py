@@ -120,12 +120,13 @@ from ..cv import center_weight_closed_form
 from ..numerics import GuardStats, finite_or_zero, safe_div
 from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update, update_rows_
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
+from ..sampling.lights import AliasTable
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from .bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
 from .surface import SurfaceInteraction
-from .di.shading import ENV_TRI, DISurface, LightEval, LightTable, evaluate, visibility
+from .di.shading import DELTA_TRI, ENV_TRI, DISurface, LightEval, LightTable, evaluate, visibility
 from ..sampling.environment import split_light_choice
 from ..vecmath import dot, length, max_component, unit
 
@@ -139,6 +140,7 @@ class DIDefaults:
     light_candidates: int = 8
     bsdf_candidate: bool = True
     environment_candidates: bool = True
+    delta_candidates: bool = True
     target: str = "luminance"
     temporal: bool = True
     spatial: bool = True
@@ -168,12 +170,26 @@ class DIState:
         return self
 
 
-def _y_empty(n: int, device, directions: bool = False) -> dict:
-    """n empty light samples (``tri`` -1); ``directions``: with the environment field ``dir`` (n, 3)."""
+def _y_empty(n: int, device, directions: bool = False, delta: bool = False) -> dict:
+    """n empty light samples (``tri`` -1); ``directions``: with the environment field ``dir`` (n, 3);
+    ``delta``: with the delta-light field ``light`` (n,) int64 (0 where the sample is no delta light)."""
     y = {"tri": torch.full((n,), -1, dtype=torch.int64, device=device), "bary": torch.zeros(n, 2, device=device)}
     if directions:
         y["dir"] = torch.zeros(n, 3, device=device)
+    if delta:
+        y["light"] = torch.zeros(n, dtype=torch.int64, device=device)
     return y
+
+
+def delta_select_prob(ctx, enabled: bool, p_env: float) -> float:
+    """Probability with which a DI light candidate is a delta light: 0 when not ``enabled`` or without
+    delta lights, 1 when they are the only light candidates (no area emitter, no environment candidate:
+    ``p_env`` 0), else 1/2 (the other half goes to the area emitters / environment as without delta
+    lights)."""
+    dl = getattr(ctx, "delta_lights", None)
+    if not enabled or dl is None or len(dl) == 0:
+        return 0.0
+    return 0.5 if ctx.emitters.num_emitters > 0 or p_env > 0 else 1.0
 
 
 @register_integrator("restir_di", "restcv_di")
@@ -202,6 +218,15 @@ class ReSTIRDI(Integrator):
         # direction (``pt``'s NEE mixture); 0 without a samplable environment (nothing of it runs).
         self.p_env = env_select_prob(ctx, bool(self.opt.environment_candidates))
         self.env = ctx.environment if self.p_env > 0 else None
+        # Delta candidates: the probability p_delta of a light candidate being a delta light, chosen
+        # among them proportionally to power (0 without delta lights: the payload has no "light").
+        self.p_delta = delta_select_prob(ctx, bool(getattr(self.opt, "delta_candidates", True)), self.p_env)
+        self.delta = ctx.delta_lights if self.p_delta > 0 else None
+        if self.delta is not None:
+            power = self.delta.power()
+            self.delta_choice = AliasTable(power if float(power.sum()) > 0 else torch.ones_like(power))
+        # Samples whose visibility may be a ray without end (environment directions, directional lights).
+        self._far = self.env is not None or self.delta is not None
         c = self.opt.center_weight
         # Centre weight of the spatial CV merge: supplement eq. (7) with N = 0.8 x neighbours.
         self.c = float(c) if c is not None else center_weight_closed_form(max(float(self.opt.neighbors) * 0.8, 0.0))[0]
@@ -216,7 +241,7 @@ class ReSTIRDI(Integrator):
         for t in self._light_tables:
             if t.geometry is geometry:
                 return t
-        t = LightTable(geometry, self.env)
+        t = LightTable(geometry, self.env, self.delta)
         self._light_tables = [t] + self._light_tables[:1]
         return t
 
@@ -257,7 +282,7 @@ class ReSTIRDI(Integrator):
         res, L_direct = self._initial(surf, pix, key0, sampler, guards)
         color = color + L_direct
         ctx.timed("di.initial", t0)
-        if getattr(ctx, "delta_lights", None) is not None:   # scene.features.num_delta_lights > 0
+        if self.delta is None and getattr(ctx, "delta_lights", None) is not None:   # unresampled delta lights
             t0 = time.perf_counter()
             color = color + self._delta_direct(surf, key0, guards)
             ctx.timed("di.delta_lights", t0)
@@ -296,7 +321,7 @@ class ReSTIRDI(Integrator):
         """
         ctx, opt = self.ctx, self.opt
         n, dev = len(surf), pix.device
-        K = int(opt.light_candidates) if ctx.emitters.num_emitters > 0 or self.p_env > 0 else 0
+        K = int(opt.light_candidates) if ctx.emitters.num_emitters > 0 or self.p_env > 0 or self.p_delta > 0 else 0
         nB = 1 if opt.bsdf_candidate else 0
         L_direct = torch.zeros(n, 3, device=dev)
         empty = Reservoir.empty(self._y_empty(n, dev), M=1.0)
@@ -342,7 +367,7 @@ class ReSTIRDI(Integrator):
         t0 = time.perf_counter()
         ev = evaluate(sl, res.y, self.lights, opt.target, need_g=self.cv)
         t1 = time.perf_counter()
-        vis = visibility(ctx.intersector, sl, ev, res.W > 0, directions=self.env is not None)
+        vis = visibility(ctx.intersector, sl, ev, res.W > 0, directions=self._far)
         ctx.timed("di.shadow", t1)
         res.W = torch.where(vis, res.W, torch.zeros_like(res.W))
         res.p_hat = torch.where(vis, res.p_hat, torch.zeros_like(res.p_hat))
@@ -379,16 +404,39 @@ class ReSTIRDI(Integrator):
         return out
 
     def _y_empty(self, n: int, device) -> dict:
-        """n empty light samples in this integrator's payload layout (``dir`` with environment candidates)."""
-        return _y_empty(n, device, directions=self.env is not None)
+        """n empty light samples in this integrator's payload layout (``dir`` with environment candidates,
+        ``light`` with delta candidates)."""
+        return _y_empty(n, device, directions=self.env is not None, delta=self.delta is not None)
 
     def _sample_lights(self, u: torch.Tensor) -> tuple[dict, torch.Tensor]:
         """Light samples from uniforms ``u`` (R, 3) and their density under the light mixture (R,).
 
-        Without environment candidates: a power-proportional emitter point (area density). With them,
-        ``pt``'s NEE mixture: u0 < p_env picks an environment direction (``Environment.sample_direction``,
-        density p_env p_env(w) in solid angle), else an emitter point (density (1 - p_env) p_area).
+        With delta candidates, u0 < p_delta picks a delta light k proportionally to power (discrete
+        density p_delta P(k)); the rest of u0, rescaled, drives the mixture below with densities
+        scaled by 1 - p_delta. Without environment candidates: a power-proportional emitter point
+        (area density). With them, ``pt``'s NEE mixture: u0 < p_env picks an environment direction
+        (``Environment.sample_direction``, density p_env p_env(w) in solid angle), else an emitter
+        point (density (1 - p_env) p_area).
         """
+        if self.p_delta <= 0:
+            return self._sample_area_env(u)
+        pick, u_delta, u_rest = split_light_choice(u[:, 0], self.p_delta)
+        k = self.delta_choice.sample(u_delta)
+        p_k = self.p_delta * self.delta_choice.pmf.index_select(0, k)
+        delta_tri = torch.full(pick.shape, DELTA_TRI, dtype=torch.int64, device=u.device)
+        if self.p_delta >= 1:
+            y = self._y_empty(u.shape[0], u.device)
+            y["tri"], y["light"] = delta_tri, k
+            return y, p_k
+        y, pdf = self._sample_area_env(torch.stack([u_rest, u[:, 1], u[:, 2]], -1))
+        y["tri"] = torch.where(pick, delta_tri, y["tri"])
+        y["light"] = torch.where(pick, k, torch.zeros_like(k))
+        if "dir" in y:
+            y["dir"] = torch.where(pick[:, None], torch.zeros_like(y["dir"]), y["dir"])
+        return y, torch.where(pick, p_k, (1.0 - self.p_delta) * pdf)
+
+    def _sample_area_env(self, u: torch.Tensor) -> tuple[dict, torch.Tensor]:
+        """:meth:`_sample_lights` without delta lights: emitter points and environment directions."""
         ctx, p_env = self.ctx, self.p_env
         if p_env <= 0:
             tri = ctx.emitters.select(u[:, 0])
@@ -406,13 +454,16 @@ class ReSTIRDI(Integrator):
 
     def _light_pdf(self, y: dict) -> torch.Tensor:
         """(R,) density of samples ``y`` under :meth:`_sample_lights` (area measure for emitter points,
-        solid angle for environment directions, 0 for no sample)."""
+        solid angle for environment directions, discrete for delta lights, 0 for no sample)."""
         tri = y["tri"]
         pdf = self.ctx.emitters.pdf_area(tri.clamp_min(0)) * (tri >= 0)
-        if self.p_env <= 0:
+        if self.p_env > 0:
+            p_dir = self.p_env * self.env.pdf(y["dir"])
+            pdf = torch.where(tri == ENV_TRI, p_dir, (1.0 - self.p_env) * pdf)
+        if self.p_delta <= 0:
             return pdf
-        p_dir = self.p_env * self.env.pdf(y["dir"])
-        return torch.where(tri == ENV_TRI, p_dir, (1.0 - self.p_env) * pdf)
+        p_k = self.p_delta * self.delta_choice.pmf.index_select(0, y["light"].clamp_min(0))
+        return torch.where(tri == DELTA_TRI, p_k, (1.0 - self.p_delta) * pdf)
 
     def _light_candidates(self, sl: DISurface, live, K: int, nB: int, sampler: Sampler):
         """``K`` light candidates (:meth:`_sample_lights`) for each live pixel and their RIS weights.
@@ -485,7 +536,7 @@ class ReSTIRDI(Integrator):
         ctx = self.ctx if ctx is None else ctx
         ev = evaluate(surf, y, self.lights_for(ctx.geometry), self.opt.target, need_g=self.cv)
         t1 = time.perf_counter()
-        vis = visibility(ctx.intersector, surf, ev, need & ev.ok, directions=self.env is not None)
+        vis = visibility(ctx.intersector, surf, ev, need & ev.ok, directions=self._far)
         self.ctx.timed("di.shadow", t1)
         return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
 
@@ -558,13 +609,13 @@ class ReSTIRDI(Integrator):
         g_cp, h = self._cross_rows(surf.shading_rows(idx[rp]), yp, rp, m)    # p̂_c(y_p) V_c(y_p)
         _, q = self._cross_rows(prev.shading_rows(j[rc]), yc, rc, m, pctx)   # p̂_p(y_c) V_p(y_c), last frame's scene
         jac = torch.ones_like(h)                                 # J_{p→c} = dA_c / dA_p of the light point
-        if ctx_prev is not None:   # (an environment direction is kept: Jacobian 1 in solid angle)
+        if ctx_prev is not None:   # (an environment direction or a delta light is kept: Jacobian 1)
             tri = Rp.y["tri"].clamp_min(0)
-            jac = torch.where(Rp.y["tri"] == ENV_TRI, jac,
+            jac = torch.where(_kept(Rp.y["tri"]), jac,
                               safe_div(self.lights.area[tri], self.lights_for(pctx.geometry).area[tri]))
             tri_c = Rc.y["tri"].clamp_min(0)
             jac_c = safe_div(self.lights_for(pctx.geometry).area[tri_c], self.lights.area[tri_c])   # J_{c→p}
-            q = q * torch.where(Rc.y["tri"] == ENV_TRI, torch.ones_like(jac_c), jac_c)
+            q = q * torch.where(_kept(Rc.y["tri"]), torch.ones_like(jac_c), jac_c)
 
         # ---- Talbot MIS weights and GRIS ----------------------------------------------------
         m_c = talbot_weights(torch.stack([Mc * Rc.p_hat, Mp * q], -1))[:, 0]
@@ -668,6 +719,12 @@ class ReSTIRDI(Integrator):
             out.F = finite_or_zero(F, guards, "di.cv_spatial_out")
         nv = float(n_valid.sum()) / max(1, int(surf.valid.sum()))
         return out, nv
+
+
+def _kept(tri: torch.Tensor) -> torch.Tensor:
+    """(R,) bool: samples that no mesh animation moves (environment directions, delta lights): their
+    shift Jacobian is 1."""
+    return (tri == ENV_TRI) | (tri == DELTA_TRI)
 
 
 def _g_own(surf: DISurface, res: Reservoir, integ: ReSTIRDI) -> torch.Tensor:

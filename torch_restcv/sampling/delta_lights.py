@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .lights import luminance
 from ..vecmath import dot, unit
 
 __all__ = ["DeltaLights", "DeltaSample", "POINT", "SPOT", "DIRECTIONAL"]
@@ -71,6 +72,12 @@ class DeltaLights:
         """Pick a light uniformly by ``u`` (N,) and connect it to the points ``p`` (N, 3)."""
         L = len(self)
         k = (u * L).to(torch.int64).clamp_(0, L - 1)
+        return self.connect(p, k)
+
+    def connect(self, p: torch.Tensor, k: torch.Tensor) -> DeltaSample:
+        """Connect light ``k`` (N,) int64 to the points ``p`` (N, 3) (``pdf_select``: the uniform 1 / L
+        of :meth:`sample`; callers with another light choice use their own probability)."""
+        L = len(self)
         kind = self.kind.index_select(0, k)
         pos, axis = self.position.index_select(0, k), self.axis.index_select(0, k)
         value = self.value.index_select(0, k)
@@ -90,6 +97,20 @@ class DeltaLights:
         s = torch.where(kind == SPOT, s, torch.ones_like(s))
         Li = torch.where(directional, value, value * (s / dist2).unsqueeze(-1))
         return DeltaSample(wi=wi, q=q, Li=Li, pdf_select=torch.full_like(cos_t, 1.0 / L))
+
+    def power(self) -> torch.Tensor:
+        """(L,) float64 luminance power of each light, for a power-proportional light choice.
+
+        Point: 4 pi I; spot: I times the solid angle of a cone of half-angle (cutoff + beam) / 2
+        (the linear falloff's midpoint), 2 pi (1 - cos); directional: E times the cross-section
+        pi r^2 of the scene's bounding sphere (set by :meth:`to` with the vertices).
+        """
+        lum = luminance(self.value.double()).clamp_min(0.0)
+        half = 0.5 * (self.cutoff.double() + self.beam.double())
+        cone = 2.0 * math.pi * (1.0 - torch.cos(half))
+        area = math.pi * self.radius ** 2
+        solid = torch.where(self.kind == SPOT, cone, torch.full_like(cone, 4.0 * math.pi))
+        return lum * torch.where(self.kind == DIRECTIONAL, torch.full_like(cone, area), solid)
 
     @staticmethod
     def from_list(lights: list[dict]) -> "DeltaLights":

@@ -14,6 +14,15 @@ keeps w (Jacobian 1 in solid angle), and its visibility is a ray towards w with 
 its own measure, so RIS, the reuse passes and the CV treat them alike. Without an environment the
 payload has no ``"dir"`` and none of this runs.
 
+Where DI resamples the scene's delta lights (point / spot / directional; the table holds them), a
+sample can also be "delta light k": ``tri`` = :data:`DELTA_TRI` and the payload field
+``"light": (N,) int64`` = k. Its measure is the counting measure over the lights: at a surface x the
+same formulas hold with ``G = 1`` and ``Le = Li_k(x)``, the light's own incident radiance-equivalent
+(``I s(theta) / d^2`` for point and spot, ``E`` for directional, :meth:`DeltaLights.connect`); the
+shift between pixels keeps k (Jacobian 1), its BSDF-sampling density is 0 (no BSDF sample reaches a
+delta light), and its visibility is the segment to the light's position, or for a directional light a
+ray towards it without end. Without such lights the payload has no ``"light"``.
+
 At a surface x with BSDF f_s, for the light point y with normal n_y and radiance Le(y):
 
 * ``G(x, y) = max(0, -n_y . w) / |y - x|^2`` with w = (y - x) / |y - x|;
@@ -41,10 +50,11 @@ from ...materials import MaterialKind, SurfaceBSDF
 from ...materials._math import take
 from ...materials.fresnel import fresnel_dielectric
 from ...sampling import coordinate_system, to_local
+from ...sampling.delta_lights import DIRECTIONAL
 from ...sampling.lights import luminance
 from ...vecmath import dot, unit
 
-__all__ = ["DISurface", "LightEval", "LightTable", "ENV_TRI", "evaluate", "proxy_lobes", "proxy_weights",
+__all__ = ["DISurface", "LightEval", "LightTable", "ENV_TRI", "DELTA_TRI", "evaluate", "proxy_lobes", "proxy_weights",
            "visibility"]
 
 _INV_PI = 1.0 / math.pi
@@ -54,6 +64,8 @@ ALPHA_MIN = 1e-4      # release: ROUGHNESS_THRESHOLD 0.01 on linear roughness ->
 K = MaterialKind
 #: ``y["tri"]`` of an environment sample (a direction ``y["dir"]``); -1 is "no sample".
 ENV_TRI = -2
+#: ``y["tri"]`` of a delta-light sample (the light ``y["light"]``).
+DELTA_TRI = -3
 #: tmax of an environment shadow ray (unbounded, as Embree's default).
 _RAY_INF = 3.0e38
 
@@ -195,6 +207,9 @@ class LightEval:
         w: (N, 3) unit world direction from the surface to the sample.
         env: (N,) bool, environment samples (q, n_l meaningless, dist inf, G 1, densities in solid
             angle); all False where the payload holds no directions.
+        delta: (N,) bool, delta-light samples (q the light position or, directional, a point beyond
+            the scene; n_l = -w; G 1; Le the incident Li; pdf_b 0); all False without a ``"light"`` field.
+        far: (N,) bool, visibility is a ray towards ``w`` without end (environment and directional).
     """
 
     q: torch.Tensor
@@ -209,6 +224,14 @@ class LightEval:
     ok: torch.Tensor
     w: torch.Tensor
     env: torch.Tensor
+    delta: torch.Tensor = None
+    far: torch.Tensor = None
+
+    def __post_init__(self):
+        if self.delta is None:
+            self.delta = torch.zeros_like(self.env)
+        if self.far is None:
+            self.far = self.env
 
 
 class LightTable:
@@ -222,10 +245,13 @@ class LightTable:
 
     ``environment``: the scene's :class:`~torch_restcv.sampling.environment.Environment` where DI
     samples may be environment directions (``tri`` = :data:`ENV_TRI`), else None.
+    ``delta``: the scene's :class:`~torch_restcv.sampling.delta_lights.DeltaLights` where DI samples
+    may be delta lights (``tri`` = :data:`DELTA_TRI`), else None.
     """
 
-    def __init__(self, geometry, environment=None):
+    def __init__(self, geometry, environment=None, delta=None):
         self.environment = environment
+        self.delta = delta
         v = geometry.vertices
         e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         self.geometry = geometry
@@ -368,6 +394,23 @@ def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "lumina
         env_live = lanes(surf.valid & surf.smooth) & env
         live = live | env_live
         G = torch.where(env_live, torch.ones_like(G), G)
+    delta = None
+    if lights.delta is not None and "light" in y:
+        # Delta lights: counting measure, G = 1, Le = Li_k at this surface point (falloff and 1/d^2 in it).
+        delta = tri == DELTA_TRI
+        ds = lights.delta.connect(lanes(surf.p).expand(n, k, 3).reshape(n * k, 3), y["light"].clamp_min(0))
+        d3 = delta.unsqueeze(-1)
+        wi_d, q_d, Li = ds.wi.view(n, k, 3), ds.q.view(n, k, 3), ds.Li.view(n, k, 3)
+        w = torch.where(d3, wi_d, w)
+        q = torch.where(d3, q_d, q)
+        n_l = torch.where(d3, -wi_d, n_l)
+        Le = torch.where(d3, Li, Le)
+        directional = delta & (lights.delta.kind.index_select(0, y["light"].clamp_min(0)).view(n, k) == DIRECTIONAL)
+        dist = torch.where(directional, torch.full_like(dist, math.inf),
+                           torch.where(delta, torch.linalg.norm(q_d - lanes(surf.p), dim=-1), dist))
+        delta_live = lanes(surf.valid & surf.smooth) & delta
+        live = live | delta_live
+        G = torch.where(delta_live, torch.ones_like(G), G)
     wi = to_local(w, lanes(surf.s), lanes(surf.t), lanes(surf.ns))
     wo = lanes(surf.wo).expand(n, k, 3)
     f, pdf = _repeat_bsdf(surf.bsdf, k).eval_pdf(wo.reshape(n * k, 3), wi.reshape(n * k, 3))
@@ -385,6 +428,8 @@ def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "lumina
         p_hat = torch.where(p_prox > 0, p_prox, p_hat)
     p_hat = torch.where(live & torch.isfinite(p_hat), p_hat, torch.zeros_like(p_hat))
     pdf_b = torch.where(live, pdf * G, torch.zeros_like(G))
+    if delta is not None:   # a BSDF sample never reaches a delta light
+        pdf_b = torch.where(delta, torch.zeros_like(pdf_b), pdf_b)
     ok = p_hat > 0
     if need_g:
         lam = torch.where((wo_p[..., 2] > 0) & (wi_p[..., 2] > 0), wi_p[..., 2] * _INV_PI, torch.zeros_like(G))
@@ -395,18 +440,24 @@ def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "lumina
     else:
         g = torch.zeros_like(c)
     m = n * k
+    env = torch.zeros_like(ok.view(m)) if env is None else env.view(m)
+    far = env
+    if delta is not None:
+        delta = delta.view(m)
+        far = env | directional.view(m)
     return LightEval(q=q.view(m, 3), n_l=n_l.view(m, 3), Le=Le.view(m, 3), dist=dist.view(m), G=G.view(m),
                      c=c.view(m, 3), p_hat=p_hat.view(m), g=g.view(m, 3), pdf_b=pdf_b.view(m), ok=ok.view(m),
-                     w=w.view(m, 3), env=torch.zeros_like(ok.view(m)) if env is None else env.view(m))
+                     w=w.view(m, 3), env=env, delta=delta, far=far)
 
 
 def visibility(intersector, surf: DISurface, ev: LightEval, need: torch.Tensor, timings=None,
                directions: bool = False) -> torch.Tensor:
     """(N,) bool: the segment surface -> light point is free, traced only where ``need`` (else False).
 
-    ``directions``: the samples may be environment directions (``ev.env``, a payload with ``dir``).
-    Such a sample is visible when the ray from the surface towards its direction ``ev.w`` leaves the
-    scene (no tmax): one more ray batch over the same rows.
+    ``directions``: the samples may be environment directions or directional lights (``ev.far``, a
+    payload with ``dir`` or ``light``). Such a sample is visible when the ray from the surface towards
+    its direction ``ev.w`` leaves the scene (no tmax): one more ray batch over the same rows. Point and
+    spot lights take the segment batch, to the light's position ``ev.q``.
     """
     out = torch.zeros_like(need)
     idx = torch.nonzero(need).flatten()
@@ -416,7 +467,7 @@ def visibility(intersector, surf: DISurface, ev: LightEval, need: torch.Tensor, 
     if not directions:
         out[idx] = intersector.visible(p, ng, take(ev.q, idx), take(ev.n_l, idx))
         return out
-    env = take(ev.env, idx)
+    env = take(ev.far, idx)
     # Masked lanes (tmax -1 / mask False) are skipped by Embree before traversal: two fixed-shape batches.
     vis = intersector.visible(p, ng, take(ev.q, idx), take(ev.n_l, idx), mask=~env)
     w = take(ev.w, idx)
