@@ -6,8 +6,8 @@ resampled, reused temporally and spatially, and part of ``restcv_di``'s control 
   + spatial reuse) matches converged pixel-centre ``pt`` at max_depth 2 in a scene lit by a point, a
   spot and a directional light and an area light. 4 x 4 block sums, z from the sequences' spread plus
   the reference's, Student's t and Holm-Bonferroni over blocks x channels + the image total
-  (torch_restcv/testing/stats.py). ``restir_di`` under a moving camera, ``restcv_di`` with the box and
-  the lamp moving (the previous frame's geometry in the temporal pass).
+  (torch_restcv/testing/stats.py). ``restir_di`` under a moving camera, ``restcv_di`` with the box,
+  the lamp and the floor moving (the previous frame's geometry in the temporal pass).
 * Variance: with eight point lights of different power, delta candidates give a lower relMSE at equal
   frames than one unresampled delta-light NEE sample per pixel (``delta_candidates: false``).
 * A delta sample's c is f Li (counting measure, G = 1, pdf_b 0) and its visibility is pt's shadow test.
@@ -48,6 +48,8 @@ GLOSSY_BOX = '''<shape type="cube" id="box"><transform name="to_world"><scale va
 MOVING = {
     "camera": {"dolly": {"start": [0.0, 1.2, 3.2], "end": [0.15, 1.25, 3.0], "frames": FRAMES - 1}},
     "objects": {
+        # the floor (triangle 0, where a delta sample's placeholder triangle index points) grows
+        "shape_000": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "scale": 1.1}]},
         "lamp": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "translate": [0.1, 0.0, 0.05], "scale": 1.2}]},
         "box": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "translate": [-0.1, 0.0, 0.1], "rotate": [0, 12, 0]}]},
     }}

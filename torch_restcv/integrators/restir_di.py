@@ -9,7 +9,7 @@ direct light at the primary hit, i.e. the same integral as ``pt`` with ``max_dep
 Per frame, for every pixel (batched; Python loops only over neighbours):
 
 1. **Initial candidates**: ``light_candidates`` (8) power-proportional light samples (environment
-   directions too, see below) and one BSDF sample, combined by the balance heuristic into RIS with a
+   directions and delta lights too, see below) and one BSDF sample, combined by the balance heuristic into RIS with a
    target p̂ that ignores visibility; then the visibility of the chosen candidate is traced
    (occluded: W = 0), and M = 1.
    BSDF samples of delta lobes (and BSDF rays escaping to a constant environment) cannot be light
@@ -41,8 +41,20 @@ lower relMSE at equal time; with the sky alone 0.057 (restcv_di 0.025) instead o
 frame time (there the BSDF-only variant has no light candidate at all). Scenes without a
 samplable environment (none, or ``constant``) keep the two-field payload and never enter this code.
 
-Delta lights (point / spot / directional) are not resampled: one delta-light NEE sample per pixel
-(``pt``'s, :meth:`ReSTIRDI._delta_direct`) is added to the frame beside the reservoirs' estimate.
+Delta lights (point / spot / directional; ``delta_candidates``) are light samples too: a light
+candidate is a delta light with probability p_delta (1/2 beside area emitters or environment
+candidates, whose densities are then scaled by 1 - p_delta; 1 when they are the only lights), the
+light k chosen among them proportionally to power (``DeltaLights.power``), a discrete density
+p_delta P(k) with no MIS partner (a BSDF sample never reaches a delta light: its BSDF density is 0,
+the candidate's weight ``(K + 1) p̂ / (K p_delta P(k))``). The reservoir stores the light index
+(``tri = DELTA_TRI`` and ``light``, :mod:`.di.shading`); at another pixel its target is
+``p̂(f(x', w_k) Li_k(x'))`` with that light's own geometry (1/d^2 and the spot's falloff, or a
+direction), the Jacobian is 1 (the sample space is the discrete light choice, also under animated
+meshes), and its visibility the segment to the light (a ray without end for a directional light).
+In ``restcv_di`` the proxy integral of F then includes the delta part, ``Σ_k B̂_d(w_k) Li_k V``,
+estimated by the same steps. MEASURED_DELTA With ``delta_candidates`` off, one delta-light NEE sample per pixel (``pt``'s, :meth:`ReSTIRDI._delta_direct`) is added to
+the frame beside the reservoirs' estimate, unresampled; scenes without delta lights keep the payload
+without ``light`` and never enter this code.
 
 ``restcv_di`` adds the DI control variate (supplement section 2.2, ``ALGORITHM.md`` 5): every
 reservoir carries F, an estimate of the proxy integral ∫ B̂_d G V Le (B̂_d the albedo-normalised
@@ -96,6 +108,7 @@ light_candidates        8          light samples per pixel in the initial RIS (t
 bsdf_candidate          True       add one BSDF sample to the initial RIS
 environment_candidates  True       environment directions as candidates (samplable envmap only; False:
                                    the sky by BSDF sampling alone, unresampled)
+delta_candidates        True       delta lights as candidates (False: one unresampled NEE sample per pixel)
 target                  luminance  p̂: ``luminance`` of f Le G, or the paper's scalar ``proxy``
 temporal                True       temporal reuse
 spatial                 True       spatial reuse
@@ -383,9 +396,10 @@ class ReSTIRDI(Integrator):
         One :func:`~torch_restcv.integrators.bounce.sample_delta_light` sample per pixel, exactly as
         ``pt`` takes it at x_1 (RNG slot ``Dim.EXTRA5`` of vertex 0 of the pixel's key, which no other
         DI stage uses): f Li / p_select with its shadow ray, MIS weight 1 (BSDF samples never reach a
-        delta light). It is an unbiased estimate of the delta part of the direct light on its own; the
-        reservoirs (and ``restcv_di``'s control variate, whose proxy integral covers the area lights and
-        an environment map only) estimate the rest, so the sum stays unbiased.
+        delta light). Only with ``delta_candidates`` off: it is an unbiased estimate of the delta part
+        of the direct light on its own; the reservoirs (and ``restcv_di``'s control variate, whose proxy
+        integral then covers the area lights and an environment map only) estimate the rest, so the
+        sum stays unbiased.
         """
         ctx = self.ctx
         out = torch.zeros(len(surf), 3, device=surf.p.device)

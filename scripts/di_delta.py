@@ -1,0 +1,91 @@
+#!/usr/bin/env python3
+"""Study (not a test): ReSTIR DI with delta lights, resampled (``di.delta_candidates``) or one
+unresampled NEE sample per pixel beside the reservoirs (the previous behaviour).
+
+The scenes are those of ``tests/test_delta_di.py`` (floor, a rough-plastic box) at ``--res``:
+``points``, eight point lights of powers a factor 2 apart and a dim area light; ``mixed``, a point,
+a spot and a directional light and an area light. For each variant (``restir_di`` / ``restcv_di`` x
+``delta_candidates`` on / off, and ``pt`` at 1 spp as a baseline) ``--seqs`` sequences of ``--frames``
+frames (static camera) are rendered, interleaved so that machine load hits all alike. The error of a
+frame is its relMSE against a converged ``pt`` (max_depth 2), ``mean((x - ref)^2 / (ref^2 + 1e-2))``
+minus the reference's own share, averaged over the frames after ``--skip`` and over the sequences.
+Frame time is CPU time (``time.process_time``, single-threaded torch and Embree). Equal-time error:
+``relMSE x time`` (inverse efficiency), as in ``scripts/di_environment.py``.
+
+    python scripts/di_delta.py --scene points --res 64 --seqs 4 --frames 10
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import torch_restcv as trc  # noqa: E402
+from test_delta_di import AREA, GLOSSY_BOX, _point  # noqa: E402
+from test_delta_lights import LIGHTS  # noqa: E402
+from test_environment import _xml  # noqa: E402
+
+
+def _emitters(name: str) -> str:
+    if name == "mixed":
+        return LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"] + AREA.format(L=4)
+    return "".join(_point(round(1.2 * math.cos(k * 0.785), 3), 0.8 + 0.1 * k, round(1.2 * math.sin(k * 0.785), 3),
+                          0.05 * 2 ** k) for k in range(8)) + AREA.format(L=0.5)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", choices=("points", "mixed"), default="points")
+    ap.add_argument("--res", type=int, default=64)
+    ap.add_argument("--seqs", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--skip", type=int, default=3)
+    ap.add_argument("--ref-spp", type=int, default=2048)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    xml = _xml(Path(tempfile.mkdtemp()), _emitters(args.scene), obj=GLOSSY_BOX)
+    xml.write_text(xml.read_text().replace('value="16"', f'value="{args.res}"'))   # film width / height
+    sc = trc.load_scene(xml)
+    base = dict(width=args.res, height=args.res, aovs=[], threads=1, max_depth=2, negative="keep")
+    ref = trc.render_reference(sc, trc.RenderConfig(method="pt", seed=99, **base), spp=args.ref_spp, passes=32)
+    R, V = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+    den = R ** 2 + 1e-2
+    ref_share = float(np.mean(V / den))
+    variants = [("pt", None), ("restir_di", False), ("restir_di", True), ("restcv_di", False), ("restcv_di", True)]
+    errs = {v: [] for v in variants}
+    times = {v: [] for v in variants}
+    for s in range(args.seqs):
+        rs = {}
+        for v in variants:
+            di = {} if v[1] is None else {"di": {"delta_candidates": v[1]}}
+            rs[v] = trc.Renderer(sc, trc.RenderConfig(method=v[0], seed=11 + s, **base, **di))
+        for f in range(args.frames):
+            for v, r in rs.items():
+                t0 = time.process_time()
+                x = r.render_frame().color.numpy().astype(np.float64)
+                dt = time.process_time() - t0
+                if f >= args.skip:
+                    errs[v].append(float(np.mean((x - R) ** 2 / den)) - ref_share)
+                    times[v].append(dt)
+    print(f"{args.res} x {args.res}, scene {args.scene}, {args.seqs} sequences x {args.frames} frames "
+          f"(first {args.skip} skipped), reference {args.ref_spp} spp")
+    print(f"{'method':<10} {'delta cand.':>11} {'relMSE':>10} {'+-':>8} {'ms/frame':>9} {'relMSE x s':>11}")
+    for v in variants:
+        e, t = np.array(errs[v]), float(np.median(times[v]))
+        on = "-" if v[1] is None else str(v[1])
+        print(f"{v[0]:<10} {on:>11} {e.mean():10.4f} {e.std(ddof=1) / np.sqrt(e.size):8.4f} "
+              f"{1e3 * t:9.1f} {e.mean() * t:11.5f}")
+
+
+if __name__ == "__main__":
+    main()
