@@ -168,6 +168,14 @@ def test_delta_sample_evaluation_and_visibility(scenes):
             ref_vis = ctx.intersector.visible(surf.p, surf.ng, ds.q, -ds.wi)
         assert torch.equal(vis, ref_vis)
         assert 0 < int((~vis & ev.ok).sum()), "the box shadows part of the floor"
+    # K samples of the light mixture per surface (broadcast, as the light candidates) = materialised lanes.
+    K = 4
+    y, _ = di._sample_lights(torch.rand(n * K, 3, generator=torch.Generator().manual_seed(1)))
+    assert 0 < int((y["tri"] == DELTA_TRI).sum()) < n * K
+    ev_b = evaluate(surf, y, di.lights, "luminance", per_surface=K)
+    ev_m = evaluate(surf[torch.arange(n).repeat_interleave(K)], y, di.lights, "luminance")
+    for name in ("c", "p_hat", "pdf_b", "g", "w", "delta", "far"):
+        torch.testing.assert_close(getattr(ev_b, name), getattr(ev_m, name), rtol=1e-6, atol=1e-7)
     # The light choice is by power: its probabilities and the delta share of the light mixture.
     p = di.delta_choice.pmf.double()
     torch.testing.assert_close(p, ctx.delta_lights.power() / ctx.delta_lights.power().sum(), rtol=1e-6, atol=0)

@@ -52,7 +52,12 @@ the candidate's weight ``(K + 1) p̂ / (K p_delta P(k))``). The reservoir stores
 direction), the Jacobian is 1 (the sample space is the discrete light choice, also under animated
 meshes), and its visibility the segment to the light (a ray without end for a directional light).
 In ``restcv_di`` the proxy integral of F then includes the delta part, ``Σ_k B̂_d(w_k) Li_k V``,
-estimated by the same steps. MEASURED_DELTA With ``delta_candidates`` off, one delta-light NEE sample per pixel (``pt``'s, :meth:`ReSTIRDI._delta_direct`) is added to
+estimated by the same steps. Measured with ``scripts/di_delta.py`` (64 x 64, relMSE per frame against
+``pt`` at max_depth 2): with eight point lights of powers a factor 2 apart and a dim area light,
+restir_di 0.038 instead of 0.68 with one unresampled delta-light sample per pixel (restcv_di 0.043
+instead of 0.68) at 1.14x (1.12x) the frame time, i.e. 15x lower relMSE at equal time; with a
+point, a spot, a directional and an area light 0.038 (restcv_di 0.036) instead of 0.37 at 1.13x
+(1.15x). With ``delta_candidates`` off, one delta-light NEE sample per pixel (``pt``'s, :meth:`ReSTIRDI._delta_direct`) is added to
 the frame beside the reservoirs' estimate, unresampled; scenes without delta lights keep the payload
 without ``light`` and never enter this code.
 
@@ -133,6 +138,7 @@ from ..cv import center_weight_closed_form
 from ..numerics import GuardStats, finite_or_zero, safe_div
 from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update, update_rows_
 from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
+from ..sampling.delta_lights import DIRECTIONAL
 from ..sampling.lights import AliasTable
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
@@ -238,8 +244,9 @@ class ReSTIRDI(Integrator):
         if self.delta is not None:
             power = self.delta.power()
             self.delta_choice = AliasTable(power if float(power.sum()) > 0 else torch.ones_like(power))
-        # Samples whose visibility may be a ray without end (environment directions, directional lights).
-        self._far = self.env is not None or self.delta is not None
+        # Samples whose visibility may be a ray without end (environment directions, directional lights):
+        # without them the shadow rays are one segment batch.
+        self._far = self.env is not None or (self.delta is not None and bool((self.delta.kind == DIRECTIONAL).any()))
         c = self.opt.center_weight
         # Centre weight of the spatial CV merge: supplement eq. (7) with N = 0.8 x neighbours.
         self.c = float(c) if c is not None else center_weight_closed_form(max(float(self.opt.neighbors) * 0.8, 0.0))[0]
