@@ -51,7 +51,8 @@ MOVING = {
         # the floor (triangle 0, where a delta sample's placeholder triangle index points) grows
         "shape_000": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "scale": 1.1}]},
         "lamp": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "translate": [0.1, 0.0, 0.05], "scale": 1.2}]},
-        "box": {"keyframes": [{"frame": 0}, {"frame": FRAMES - 1, "translate": [-0.1, 0.0, 0.1], "rotate": [0, 12, 0]}]},
+        "box": {"keyframes": [{"frame": 0},
+                              {"frame": FRAMES - 1, "translate": [-0.1, 0.0, 0.1], "rotate": [0, 12, 0]}]},
     }}
 ANIMATIONS = {"camera": {"camera": MOVING["camera"]}, "objects": {"objects": MOVING["objects"]}}
 
@@ -109,7 +110,8 @@ def test_delta_candidates_unbiased(scenes, method, moving):
     ref, ref_var = _reference(scenes["mixed"], anim)
     z = z_scores(x, ref, ref_var, 4)                       # (16 blocks + total, 3)
     reject = holm_reject(p_values(z, NSEQ - 1), ALPHA)
-    print(f"\n[{method}, moving {moving}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
+    print(f"\n[{method}, moving {moving}] image z {np.round(z[-1], 2)}, "
+          f"worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
     # NaN: blocks that see only the black background, exact in both; inf: they disagree
     assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
     assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"

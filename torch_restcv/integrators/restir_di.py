@@ -9,9 +9,9 @@ direct light at the primary hit, i.e. the same integral as ``pt`` with ``max_dep
 Per frame, for every pixel (batched; Python loops only over neighbours):
 
 1. **Initial candidates**: ``light_candidates`` (8) power-proportional light samples (environment
-   directions and delta lights too, see below) and one BSDF sample, combined by the balance heuristic into RIS with a
-   target p̂ that ignores visibility; then the visibility of the chosen candidate is traced
-   (occluded: W = 0), and M = 1.
+   directions and delta lights too, see below) and one BSDF sample, combined by the balance
+   heuristic into RIS with a target p̂ that ignores visibility; then the visibility of the chosen
+   candidate is traced (occluded: W = 0), and M = 1.
    BSDF samples of delta lobes (and BSDF rays escaping to a constant environment) cannot be light
    points; they are added directly, unweighted, exactly as ``pt`` does.
 2. **Temporal reuse**: the primary hit is reprojected with the previous camera, the previous
@@ -57,9 +57,9 @@ estimated by the same steps. Measured with ``scripts/di_delta.py`` (64 x 64, rel
 restir_di 0.038 instead of 0.68 with one unresampled delta-light sample per pixel (restcv_di 0.043
 instead of 0.68) at 1.14x (1.12x) the frame time, i.e. 15x lower relMSE at equal time; with a
 point, a spot, a directional and an area light 0.038 (restcv_di 0.036) instead of 0.37 at 1.13x
-(1.15x). With ``delta_candidates`` off, one delta-light NEE sample per pixel (``pt``'s, :meth:`ReSTIRDI._delta_direct`) is added to
-the frame beside the reservoirs' estimate, unresampled; scenes without delta lights keep the payload
-without ``light`` and never enter this code.
+(1.15x). With ``delta_candidates`` off, one delta-light NEE sample per pixel (``pt``'s,
+:meth:`ReSTIRDI._delta_direct`) is added to the frame beside the reservoirs' estimate, unresampled;
+scenes without delta lights keep the payload without ``light`` and never enter this code.
 
 ``restcv_di`` adds the DI control variate (supplement section 2.2, ``ALGORITHM.md`` 5): every
 reservoir carries F, an estimate of the proxy integral ∫ B̂_d G V Le (B̂_d the albedo-normalised
