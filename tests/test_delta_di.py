@@ -7,7 +7,11 @@ resampled, reused temporally and spatially, and part of ``restcv_di``'s control 
   spot and a directional light and an area light. 4 x 4 block sums, z from the sequences' spread plus
   the reference's, Student's t and Holm-Bonferroni over blocks x channels + the image total
   (torch_restcv/testing/stats.py). ``restir_di`` under a moving camera, ``restcv_di`` with the box,
-  the lamp and the floor moving (the previous frame's geometry in the temporal pass).
+  the lamp and the floor moving (the previous frame's geometry in the temporal pass), and ``restcv_di``
+  with the proxy target where the delta lights are the only lights (p_delta = 1). Calibration: seeds
+  100 - 700 (48 sequences each) gave a smallest Holm-adjusted p of 0.26; deliberate bugs are caught
+  with z of 10-70: delta visibility taken as 1, the area Jacobian applied to delta samples under
+  animation, a uniform light-choice density where the choice is by power.
 * Variance: with eight point lights of different power, delta candidates give a lower relMSE at equal
   frames than one unresampled delta-light NEE sample per pixel (``delta_candidates: false``).
 * A delta sample's c is f Li (counting measure, G = 1, pdf_b 0) and its visibility is pt's shadow test.
@@ -54,7 +58,7 @@ MOVING = {
         "box": {"keyframes": [{"frame": 0},
                               {"frame": FRAMES - 1, "translate": [-0.1, 0.0, 0.1], "rotate": [0, 12, 0]}]},
     }}
-ANIMATIONS = {"camera": {"camera": MOVING["camera"]}, "objects": {"objects": MOVING["objects"]}}
+ANIMATIONS = {"camera": {"camera": MOVING["camera"]}, "objects": {"objects": MOVING["objects"]}, "static": None}
 
 
 def _point(x, y, z, i):
@@ -64,13 +68,16 @@ def _point(x, y, z, i):
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
-    """``mixed``: point + spot + directional + area light; ``points``: eight point lights of powers
-    0.05 .. 1.6 (a factor 2 apart) and a dim area light."""
+    """``mixed``: point + spot + directional + area light; ``delta``: the same without the area light
+    (every light candidate a delta light); ``points``: eight point lights of powers 0.05 .. 1.6 (a
+    factor 2 apart) and a dim area light."""
     tmp = tmp_path_factory.mktemp("delta_di")
     mixed = LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"] + AREA.format(L=4)
     pts = "".join(_point(round(1.2 * math.cos(k * 0.785), 3), 0.8 + 0.1 * k, round(1.2 * math.sin(k * 0.785), 3),
                          0.05 * 2 ** k) for k in range(8))
+    delta = LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"]
     return {"mixed": load_scene(_xml(tmp, mixed, "mixed.xml", obj=GLOSSY_BOX)),
+            "delta": load_scene(_xml(tmp, delta, "delta.xml", obj=GLOSSY_BOX)),
             "points": load_scene(_xml(tmp, pts + AREA.format(L=0.5), "points.xml", obj=GLOSSY_BOX))}
 
 
@@ -91,10 +98,11 @@ def _reference(scene, animation=None):
     return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
 
 
-def _sequences(scene, method, delta_candidates=True, frames=FRAMES, animation=None, nseq=NSEQ, seed=100):
+def _sequences(scene, method, delta_candidates=True, frames=FRAMES, animation=None, nseq=NSEQ, seed=100,
+               target="luminance"):
     """(nseq, H, W, 3) last frames of ``nseq`` independent sequences (replicas of one render)."""
-    r = trc.Renderer(scene, _cfg(method, seed=seed, replicas=nseq,
-                                 di={"radius": 6.0, "delta_candidates": delta_candidates}), animation=animation)
+    di = {"radius": 6.0, "delta_candidates": delta_candidates, "target": target}
+    r = trc.Renderer(scene, _cfg(method, seed=seed, replicas=nseq, di=di), animation=animation)
     for _ in range(frames):
         fr = r.render_frame()
     assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
@@ -103,14 +111,16 @@ def _sequences(scene, method, delta_candidates=True, frames=FRAMES, animation=No
 
 
 # ---- Unbiased against pt -------------------------------------------------------------------------
-@pytest.mark.parametrize("method, moving", [("restir_di", "camera"), ("restcv_di", "objects")])
-def test_delta_candidates_unbiased(scenes, method, moving):
+@pytest.mark.parametrize("name, method, moving, target", [("mixed", "restir_di", "camera", "luminance"),
+                                                         ("mixed", "restcv_di", "objects", "luminance"),
+                                                         ("delta", "restcv_di", "static", "proxy")])
+def test_delta_candidates_unbiased(scenes, name, method, moving, target):
     anim = ANIMATIONS[moving]
-    x = _sequences(scenes["mixed"], method, animation=anim)
-    ref, ref_var = _reference(scenes["mixed"], anim)
+    x = _sequences(scenes[name], method, animation=anim, target=target)
+    ref, ref_var = _reference(scenes[name], anim)
     z = z_scores(x, ref, ref_var, 4)                       # (16 blocks + total, 3)
     reject = holm_reject(p_values(z, NSEQ - 1), ALPHA)
-    print(f"\n[{method}, moving {moving}] image z {np.round(z[-1], 2)}, "
+    print(f"\n[{name} {method} {target}, {moving}] image z {np.round(z[-1], 2)}, "
           f"worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
     # NaN: blocks that see only the black background, exact in both; inf: they disagree
     assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
@@ -149,6 +159,7 @@ def test_delta_sample_evaluation_and_visibility(scenes):
     surf = surf[torch.nonzero(surf.smooth).flatten()]
     n, L = len(surf), len(ctx.delta_lights)
     assert L == 3 and di.p_delta == 0.5
+    assert trc.Renderer(scenes["delta"], _cfg("restir_di"))._di.p_delta == 1.0
     from torch_restcv.accel import offset_ray_origin
     from torch_restcv.sampling import to_local
     from torch_restcv.sampling.delta_lights import DIRECTIONAL
