@@ -83,6 +83,7 @@ class RenderConfig(BaseModel):
     di: DISettings = Field(default_factory=DISettings, description="ReSTIR DI settings (restir_di, restcv_di).")
     debug_nonfinite: bool = Field(False, description="Raise trc.NumericalError at the first guard that catches a non-finite value (names the guard site and frame). Reads every guard count on the host: slow, for debugging.")
     count_syncs: bool = Field(False, description="Count the host-syncing torch ops of each frame (nonzero, item/int/bool, unique, boolean-mask indexing, ...) and the Embree batches into frame.stats['syncs'] (a torch dispatch mode: slow, for profiling).")
+    compile: Literal["off", "on", "auto"] = Field("off", description="torch.compile of the bounce engine's fixed-shape stages (inductor; integrators/compiled.py): off (eager), on (compiled from the first frame, which carries 10-45 s of compile time, frame.stats['time.compile']), auto (eager for the first 400 frames of a renderer, then compiled: on the CPU the compile pays back only over long sequences). Images equal the eager ones to float rounding. docs/performance.md.")
     precision: Literal["float32", "float16", "bfloat16"] = Field("float32", description="Storage precision of the ReSTIR DI / PT reservoirs kept across frames (cast on store, float32 on load; compute stays float32). float16 uses a per-tensor power-of-two scale.")
 
     def __init__(self, **data):

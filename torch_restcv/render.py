@@ -19,6 +19,7 @@ from .accel import EmbreeIntersector
 from .config import RenderConfig
 from .errors import ConfigError
 from .integrators import INTEGRATORS, FrameInputs, PathTracer, RenderContext, SceneGeometry, create_integrator
+from .integrators.compiled import Stages
 from .integrators.output import resolve_negative
 from .integrators.pt import sample_chunks
 from .materials import MaterialTable
@@ -107,6 +108,7 @@ class Renderer:
                                  environment=Environment.of_scene(scene, self.device, geometry.vertices),
                                  delta_lights=None if scene.delta_lights is None else
                                  scene.delta_lights.to(self.device, geometry.vertices))
+        self.ctx.stages = Stages(cfg.compile, self.ctx.timings)   # bounce stages, eager or compiled
         self.build_seconds = time.perf_counter() - t0
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # The method's integrator, and the state it hands from frame to frame (reservoirs, V-buffers).
@@ -287,6 +289,7 @@ class Renderer:
         stats["nonfinite"] = guards.as_dict()
         stats["frame"] = frame
         stats["spp"] = spp
+        stats.update(ctx.stages.end_frame())
         stats.update(out.stats)
         return Frame(color=color.view(H, W, 3), aovs=aovs, stats=stats)
 

@@ -18,7 +18,9 @@ _COMPONENT_WISE_MIN = 3 * 4096   # elements from which the component form is che
 
 
 def _component_wise(v: torch.Tensor) -> bool:
-    return v.device.type == "cpu" and v.numel() >= _COMPONENT_WISE_MIN
+    # Compiled stages (RenderConfig.compile) take the reduction form: inductor fuses it, and the size
+    # test would specialise the graph on the batch size.
+    return not torch.compiler.is_compiling() and v.device.type == "cpu" and v.numel() >= _COMPONENT_WISE_MIN
 
 
 def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -385,6 +385,7 @@ class BounceEngine:
         env = ctx.environment
         p_env = env_select_prob(ctx, self.env_nee)
         site = rec.guard_site
+        st = ctx.stages                                       # the stage functions, eager or compiled
         alive = None                                          # lanes whose ray was traced (None: all)
         depth = 0
         while True:
@@ -399,21 +400,21 @@ class BounceEngine:
                 break
             if idx.numel() != len(lanes):
                 lanes.compact(idx)
-            si = interaction(ctx, lanes.prim, lanes.bary)
+            si = st.interaction(ctx, lanes.prim, lanes.bary)
             wo_world = -lanes.d
 
             # ---- Emitter hit, MIS-weighted against emitter sampling ---------------------------------
             if ctx.geometry.has_emitters and m >= rec.emission_from:
-                rec.emission(lanes, si, m, emitter_hit(ctx, si, wo_world, lanes.prev_p, lanes.prev_pdf,
+                rec.emission(lanes, si, m, st.emitter_hit(ctx, si, wo_world, lanes.prev_p, lanes.prev_pdf,
                                                        lanes.prev_delta, None, p_env))
             if m >= self.max_depth:
                 rec.end_vertex(lanes, m)
                 break
-            v = shade(ctx, si, wo_world)
+            v = st.shade(ctx, si, wo_world)
 
             # ---- Emitter sampling (NEE) ------------------------------------------------------------
             if (ctx.emitters.num_emitters > 0 or p_env > 0) and m + 1 >= rec.nee_from:
-                es = sample_emitter(ctx, v, lanes.key, depth, None, p_env)
+                es = st.sample_emitter(ctx, v, lanes.key, depth, None, p_env)
                 t0 = time.perf_counter()
                 vis = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
                 ctx.timed(f"{site}.shadow", t0)
@@ -428,7 +429,7 @@ class BounceEngine:
             rec.end_vertex(lanes, m)
 
             # ---- BSDF sampling and Russian roulette ------------------------------------------------
-            bs, d_new = sample_bsdf(v, lanes.key, depth)
+            bs, d_new = st.sample_bsdf(v, lanes.key, depth)
             beta = finite_or_zero(lanes.beta * bs.weight, guards, f"{site}.bsdf_weight")
             eta = lanes.eta * bs.eta
             depth += 1

@@ -12,6 +12,7 @@ from ..materials import MaterialTable
 from ..sampling import EmitterSampler
 from ..sampling.environment import Environment
 from ..scene.features import Pipeline
+from .compiled import Stages
 from .surface import SceneGeometry
 
 __all__ = ["RenderContext"]
@@ -37,6 +38,7 @@ class RenderContext:
     pipeline: Pipeline = field(default_factory=Pipeline.generic)    # stages that run (all: generic)
     environment: Any = None     # sampling.environment.Environment (None: no environment; built from env_radiance)
     delta_lights: Any = None    # sampling.delta_lights.DeltaLights on the device, or None
+    stages: Stages = field(default_factory=Stages.eager)   # bounce stages, eager or compiled (RenderConfig.compile)
 
     def __post_init__(self):
         if self.environment is None and self.env_radiance is not None:
@@ -51,4 +53,4 @@ class RenderContext:
         frame's scene, kept when animated shapes move)."""
         return RenderContext(geometry=self.geometry, materials=self.materials, emitters=self.emitters,
                              intersector=self.intersector, env_radiance=self.env_radiance, device=self.device,
-                             environment=self.environment, delta_lights=self.delta_lights)
+                             environment=self.environment, delta_lights=self.delta_lights, stages=self.stages)

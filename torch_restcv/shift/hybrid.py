@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from ..accel import offset_ray_origin
-from ..integrators.bounce import emitter_hit, interaction, sample_bsdf, sample_emitter, shade, shadow_test
+from ..integrators.bounce import shadow_test
 from ..numerics import GuardStats, finite_or_zero, jacobian_valid
 from ..sampling import coordinate_system, to_local
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
@@ -93,9 +93,10 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
         idx = torch.nonzero(ok & (n_scatter > b)).flatten()
         if idx.numel() == 0:
             break
-        v = shade(ctx, interaction(ctx, prim.index_select(0, idx), bary.index_select(0, idx)), wo.index_select(0, idx))
+        st = ctx.stages   # the bounce stages, eager or compiled (RenderConfig.compile)
+        v = st.shade(ctx, st.interaction(ctx, prim.index_select(0, idx), bary.index_select(0, idx)), wo.index_select(0, idx))
         si = v.si
-        bs, d_new = sample_bsdf(v, ps.key.index_select(0, idx), b)
+        bs, d_new = st.sample_bsdf(v, ps.key.index_select(0, idx), b)
         rough = rough_vertex(v.bsdf, thr, bs.delta)
         good = bs.valid & (max_component(bs.weight) > 0)
         if hybrid and b >= 1:  # non-invertible: the edge (x'_b, x'_{b+1}) would be an earlier rc edge
@@ -141,9 +142,9 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
 
 def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, thr: float, dist: float, hybrid: bool):
     """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``."""
-    xk = interaction(ctx, prim, bary)
+    xk = ctx.stages.interaction(ctx, prim, bary)
     bsdf_k = ctx.materials.gather(xk.material, xk.uv, in_range=True)
-    xr = interaction(ctx, ps.rc_prim, ps.rc_bary)
+    xr = ctx.stages.interaction(ctx, ps.rc_prim, ps.rc_bary)
     wk, d2, cos_r, geo = reconnection_geometry(xk.p, xr.p, xr.ng)   # w'_k: x'_k -> x_r
     # Connectability of (x'_k, x_r) and invertibility of the prefix (no earlier rc edge).
     rough_k = rough_vertex(bsdf_k, thr)
@@ -194,16 +195,16 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
     Both ends are evaluated on every lane (fixed shape, the bounce engine's steps) and picked by
     ``ps.nee_end``.
     """
-    si = interaction(ctx, prim, bary)
-    v = shade(ctx, si, wo)
+    si = ctx.stages.interaction(ctx, prim, bary)
+    v = ctx.stages.shade(ctx, si, wo)
     # BSDF-sampled emitter hit at x'_n: Le times the balance weight against light sampling.
-    ev = emitter_hit(ctx, si, wo, prev_p, prev_pdf, prev_delta)
+    ev = ctx.stages.emitter_hit(ctx, si, wo, prev_p, prev_pdf, prev_delta)
     f_hit = beta * ev.Le * ev.w.unsqueeze(-1)
     g_hit = ev.emits
     if hybrid:  # the edge (x'_{n-1}, x'_n) must not be an rc edge
         g_hit = g_hit & ~is_connectable(prev_rough, torch.ones_like(g_hit), prev_p, si.p, dist)
     # NEE from x'_{n-1} with the source's light uniforms of vertex n - 2.
-    es = sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.nee_end)
+    es = ctx.stages.sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.nee_end)
     g_nee = es.ok
     if hybrid:
         rough = rough_vertex(v.bsdf, thr)

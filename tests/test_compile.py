@@ -1,0 +1,117 @@
+"""RenderConfig.compile: the switch validates, ``off`` never compiles, ``auto`` switches at its frame,
+and compiled bounce stages give the eager images to float rounding (integrators/compiled.py).
+
+The one test that really compiles (``test_compiled_equals_eager``) costs the inductor compile of
+the stages: about 15 s with a warm on-disk cache, up to a minute cold, on 2 cores.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torch_restcv as trc
+from torch_restcv.integrators import bounce, compiled
+
+W, H = 8, 6   # not 8x8: 64 lanes would equal the 64-entry BSDF tables and duck-size the first graph
+
+
+@pytest.fixture(scope="module")
+def box():
+    return trc.scenes.cornell_box("diffuse", width=W, height=H)
+
+
+def render(scene, frames: int, **cfg):
+    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], **cfg))
+    return r, [r.render_frame() for _ in range(frames)]
+
+
+def test_config_validates_compile():
+    assert trc.RenderConfig().compile == "off"
+    for mode in ("off", "on", "auto"):
+        assert trc.RenderConfig(compile=mode).compile == mode
+    with pytest.raises(trc.ConfigError, match=r"compile"):
+        trc.RenderConfig(compile="yes")
+    with pytest.raises(trc.ConfigError, match=r"job\.yaml: render\.compile"):
+        trc.config.parse_config({"compile": True}, "job.yaml", prefix="render.")
+    with pytest.raises(ValueError, match="compile mode"):
+        compiled.Stages("fast")
+
+
+def _forbid_compile(monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError("torch.compile was called")
+    monkeypatch.setattr(torch, "compile", refuse)
+    monkeypatch.setattr(compiled, "_COMPILED", {})   # no compiled stage left from another test
+
+
+@pytest.mark.parametrize("method", ["pt", "restir_pt"])
+def test_off_and_early_auto_never_compile(box, monkeypatch, method):
+    _forbid_compile(monkeypatch)
+    for mode in ("off", "auto"):
+        r, frames = render(box, 2, method=method, max_depth=3, compile=mode)
+        assert r.ctx.stages.sample_bsdf is bounce.sample_bsdf     # the eager functions themselves
+        for f in frames:
+            assert "time.compile" not in f.stats
+            if mode == "off":
+                assert not any(k.startswith("compile.") for k in f.stats)
+            else:
+                assert f.stats["compile.on"] is False and f.stats["compile.graphs"] == 0
+
+
+def test_auto_switches_at_its_frame(box, monkeypatch):
+    """``auto`` runs eager frames until AUTO_AFTER_FRAMES, then the compiled stages (here a stand-in
+    for torch.compile that records its calls and runs the function as is)."""
+    calls = []
+
+    def fake_compile(fn, **kwargs):
+        assert kwargs == {"dynamic": True, "fullgraph": True}
+
+        def run(*a, **k):
+            calls.append(fn.__name__)
+            return fn(*a, **k)
+        return run
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    monkeypatch.setattr(compiled, "_COMPILED", {})
+    monkeypatch.setattr(compiled, "AUTO_AFTER_FRAMES", 2)
+    _, frames = render(box, 4, method="pt", max_depth=3, compile="auto")
+    _, ref = render(box, 4, method="pt", max_depth=3)
+    assert [f.stats["compile.on"] for f in frames] == [False, False, True, True]
+    assert set(calls) == set(compiled.STAGES)
+    for f, g in zip(frames, ref):
+        assert torch.equal(f.color, g.color)
+
+
+def test_a_stage_dynamo_cannot_capture_runs_eager(box, monkeypatch):
+    """A stage whose tracing fails (fullgraph: a graph break) falls back to eager for good, with a
+    warning naming it, and the image is the eager one."""
+    from torch._dynamo.exc import Unsupported
+
+    def breaking_compile(fn, **kwargs):
+        def run(*a, **k):
+            if fn.__name__ == "sample_bsdf":
+                raise Unsupported("graph break (test)")
+            return fn(*a, **k)
+        return run
+    monkeypatch.setattr(torch, "compile", breaking_compile)
+    monkeypatch.setattr(compiled, "_COMPILED", {})
+    with pytest.warns(UserWarning, match="'sample_bsdf' runs eager"):
+        _, frames = render(box, 2, method="pt", max_depth=3, compile="on")
+    _, ref = render(box, 2, method="pt", max_depth=3)
+    assert frames[1].stats["compile.eager"] == ["sample_bsdf"]
+    for f, g in zip(frames, ref):
+        assert torch.equal(f.color, g.color)
+
+
+def test_compiled_equals_eager(box):
+    """Real inductor compile: pt and restir_pt (its candidates and hybrid shift use the stages) agree
+    with eager to float rounding; the first frame carries the compile time, the next compiles nothing."""
+    for method in ("pt", "restir_pt"):
+        _, eager = render(box, 2, method=method, max_depth=3, seed=3)
+        _, comp = render(box, 2, method=method, max_depth=3, seed=3, compile="on")
+        assert comp[0].stats["compile.eager"] == []
+        if method == "pt":   # restir_pt reuses the graphs pt compiled: it may compile none
+            assert comp[0].stats["compile.graphs"] > 0 and comp[0].stats["time.compile"] > 0
+        assert comp[1].stats["compile.graphs"] == 0 and "time.compile" not in comp[1].stats
+        for e, c in zip(eager, comp):
+            assert float(e.color.amax()) > 0
+            torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))

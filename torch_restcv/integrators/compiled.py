@@ -1,0 +1,200 @@
+"""Compiled bounce stages: the one home of ``RenderConfig.compile``.
+
+The bounce engine (:mod:`.bounce`) asks the render context for its stage functions
+(``ctx.stages.shade(ctx, si, wo)``, ...); a :class:`Stages` hands out either the eager functions
+of :mod:`.bounce` or ``torch.compile(fn, dynamic=True, fullgraph=True)`` versions of them
+(inductor: C++ on CPU, Triton on CUDA), which fuse each stage's elementwise ops into a few
+kernels. The compiled functions are made once per process (``_COMPILED``) and shared by every
+renderer; inductor's on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
+``/tmp/torchinductor_<user>``) is left on, so a later process compiles a stage in seconds instead of
+tens of seconds.
+
+Policy (``RenderConfig.compile``, measured in docs/performance.md):
+
+================ ===============================================================================
+``off``          eager stages (the default: the compile costs 10-45 s and saves ~30 ms a frame on
+                 the CPU, so it pays back only after hundreds of frames).
+``on``           compiled stages from the first frame (it carries the compile time).
+``auto``         eager for the first :data:`AUTO_AFTER_FRAMES` frames of a renderer, compiled from
+                 then on: the ski-rental rule. A renderer switches once the eager overhead it has
+                 already paid about equals the (warm-cache) compile cost, so a job never pays more
+                 than about twice what the better of the two choices would have cost, whatever its
+                 length; short renders, tests and references never compile.
+================ ===============================================================================
+
+A stage that dynamo cannot capture as one graph (``fullgraph``: a data-dependent branch such as a
+BSDF dispatch over several material kinds with ``unique``) raises while it is traced, before any
+of it runs; it then stays eager for this renderer (counted in ``frame.stats["compile.eager"]``),
+so the images are the eager ones there. Compiled stages agree with the eager ones to float
+rounding (inductor reorders arithmetic), not bit for bit.
+
+``frame.stats`` (modes ``on`` / ``auto``): ``time.compile`` seconds spent compiling in the frame
+(part of the stage time and ``time.total``), ``compile.graphs`` graphs compiled in the frame,
+``compile.on`` whether the compiled stages ran, ``compile.eager`` the stages left eager.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from typing import Callable
+
+import torch
+
+from . import bounce
+
+__all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES"]
+
+#: The values of ``RenderConfig.compile``.
+COMPILE_MODES = ("off", "on", "auto")
+
+#: ``auto`` compiles from this frame of a renderer on: about the warm-cache compile cost (11-13 s)
+#: over the per-frame saving (~30 ms, Cornell box, 2 cores), docs/performance.md.
+AUTO_AFTER_FRAMES = 400
+
+#: The fixed-shape stages of :mod:`.bounce` that run compiled (no Embree call, no compaction). Per call
+#: at 15k lanes (Cornell box, 1 thread, eager -> compiled): interaction 3.3 -> 1.3 ms, sample_emitter
+#: 4.7 -> 2.5 ms, sample_bsdf 4.4 -> 2.4 ms. ``shade`` (1.0 -> 2.6 ms: its output is the ~20 fields of
+#: the BSDF batch, which the compiled graph writes out one by one where eager returns views of one
+#: gather) and ``emitter_hit`` (1.7 ms either way) stay eager.
+STAGES = ("interaction", "sample_emitter", "sample_bsdf")
+
+_COMPILED: dict[str, Callable] = {}     # stage name -> torch.compile wrapper, shared by all renderers
+
+
+class _CompileClock:
+    """Seconds and count of dynamo compilations in this process (dynamo's start / end callbacks,
+    which bracket tracing, inductor's code generation and the C++ / Triton builds)."""
+
+    seconds = 0.0
+    count = 0
+    _t0: float | None = None
+    _installed = False
+
+    @classmethod
+    def install(cls) -> None:
+        if cls._installed:
+            return
+        from torch._dynamo.callback import callback_handler
+
+        callback_handler.register_start_callback(cls._start)
+        callback_handler.register_end_callback(cls._end)
+        cls._installed = True
+
+    @classmethod
+    def _start(cls, *args) -> None:
+        cls._t0 = time.perf_counter()
+
+    @classmethod
+    def _end(cls, *args) -> None:
+        if cls._t0 is not None:
+            cls.seconds += time.perf_counter() - cls._t0
+            cls.count += 1
+            cls._t0 = None
+
+
+def _compiled(name: str) -> Callable:
+    """The process-wide compiled version of stage ``name`` (made on first use)."""
+    fn = _COMPILED.get(name)
+    if fn is None:
+        fn = _COMPILED[name] = torch.compile(getattr(bounce, name), dynamic=True, fullgraph=True)
+    return fn
+
+
+def _fresh(t):
+    """``t`` itself when it is a contiguous tensor of its own, else a contiguous copy."""
+    return t if t._base is None and t.is_contiguous() else t.clone(memory_format=torch.contiguous_format)
+
+
+class _CompiledStage:
+    """One stage run through its compiled version; falls back to the eager one for good when dynamo
+    cannot capture it whole (the error is raised while tracing, before anything ran)."""
+
+    def __init__(self, owner: "Stages", name: str):
+        self.owner, self.name = owner, name
+        self.eager = getattr(bounce, name)
+        self.fn = _compiled(name)
+
+    def __call__(self, *args, **kwargs):
+        # The lane count N is the leading size of the first tensor argument (prim or key).
+        lanes = next((a for a in args if isinstance(a, torch.Tensor)), None)
+        if self.fn is self.eager or lanes is None or lanes.shape[0] < 2:
+            return self.eager(*args, **kwargs)   # (N < 2: dynamo would specialise a graph on N = 0 / 1)
+        from torch._dynamo.exc import TorchDynamoException
+
+        # Fresh contiguous tensor arguments (a copy of N values at most), so that one graph serves
+        # every bounce: the engine's compacted int64 lanes are columns of a packed matrix, and dynamo
+        # guards on an argument's strides, offset and whether it is a view. No duck sizing: lane
+        # counts that happen to equal a table size (64 BSDF table entries, the triangle count) would
+        # otherwise specialise the graph on that equality.
+        args = tuple(_fresh(a) if isinstance(a, torch.Tensor) else a for a in args)
+        s0, n0 = _CompileClock.seconds, _CompileClock.count
+        try:
+            with torch.fx.experimental._config.patch(use_duck_shape=False):
+                out = self.fn(*args, **kwargs)
+        except TorchDynamoException as e:
+            self.fn = self.eager
+            self.owner.eager_stages.add(self.name)
+            warnings.warn(f"RenderConfig.compile: stage {self.name!r} runs eager, torch.compile cannot capture it "
+                          f"as one graph here ({type(e).__name__}: {str(e).splitlines()[0][:160]})", stacklevel=2)
+            out = self.eager(*args, **kwargs)
+        if _CompileClock.count != n0:
+            self.owner._charge(_CompileClock.seconds - s0, _CompileClock.count - n0)
+        return out
+
+
+class Stages:
+    """The bounce engine's stage functions for one renderer, eager or compiled (``RenderConfig.compile``).
+
+    Attributes ``interaction``, ``shade``, ``emitter_hit``, ``sample_emitter``, ``sample_bsdf``
+    have the signatures of the :mod:`.bounce` functions of the same names (the :data:`STAGES`
+    compiled when on, the others always eager).
+
+    Args:
+        mode: ``off`` / ``on`` / ``auto`` (module docstring).
+        timings: the render context's stage timings; compile seconds go to its ``compile`` key
+            (``frame.stats["time.compile"]``).
+    """
+
+    def __init__(self, mode: str = "off", timings: dict | None = None):
+        if mode not in COMPILE_MODES:
+            raise ValueError(f"compile mode must be one of {COMPILE_MODES}, got {mode!r}")
+        self.mode = mode
+        self.timings = timings
+        self.frames = 0                  # frames finished (end_frame calls)
+        self.graphs = 0                  # graphs compiled during the current frame
+        self.eager_stages: set[str] = set()
+        self.on = False
+        self._use_eager()
+        if mode == "on":
+            self._use_compiled()
+
+    @classmethod
+    def eager(cls) -> "Stages":
+        """The eager stages (the bounce module's functions themselves)."""
+        return cls("off")
+
+    def _use_eager(self) -> None:
+        for name in ("interaction", "shade", "emitter_hit", "sample_emitter", "sample_bsdf"):
+            setattr(self, name, getattr(bounce, name))
+
+    def _use_compiled(self) -> None:
+        _CompileClock.install()
+        for name in STAGES:
+            setattr(self, name, _CompiledStage(self, name))
+        self.on = True
+
+    def _charge(self, seconds: float, graphs: int) -> None:
+        """Book ``seconds`` of compilation (``graphs`` graphs) on the current frame."""
+        self.graphs += graphs
+        if self.timings is not None:
+            self.timings["compile"] = self.timings.get("compile", 0.0) + seconds
+
+    def end_frame(self) -> dict:
+        """The frame's ``compile.*`` stats (none when ``off``); ``auto`` switches on from here when due."""
+        self.frames += 1
+        stats = {} if self.mode == "off" else {"compile.on": self.on, "compile.graphs": self.graphs,
+                                               "compile.eager": sorted(self.eager_stages)}
+        self.graphs = 0
+        if self.mode == "auto" and not self.on and self.frames >= AUTO_AFTER_FRAMES:
+            self._use_compiled()
+        return stats
