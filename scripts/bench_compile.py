@@ -4,8 +4,10 @@
 For each method, two renderers of the same scene (``compile: off`` and ``compile: on``) render
 one frame each (the compiled one's first frame carries the compile time, printed with its
 ``frame.stats["time.compile"]`` and ``compile.graphs``), then ``--frames`` frames each,
-interleaved (off, on, off, on, ...); the table gives the min ms/frame of each, the ratio, the
-frames after which the first frame's compile cost is paid back, and the images' largest
+interleaved (off, on, off, on, ...); the table gives the min wall ms/frame of each and their ratio,
+the min CPU ms/frame of the process (``time.process_time``: with one torch and one Embree thread
+it is the frame's work, little changed by other processes sharing the cores) and their ratio, the
+frames after which the first frame's compile cost is paid back (CPU times), and the images' largest
 difference relative to the image mean.
 
     python scripts/bench_compile.py                                   # built-in diffuse Cornell box, 128x128, pt
@@ -51,9 +53,10 @@ def main(argv=None) -> int:
     print(f"scene {args.scene}, {args.res}x{args.res}, max_depth {args.depth}, {args.threads} thread(s), "
           f"torch {torch.__version__}")
     print(f"{'method':10s} {'first off s':>11s} {'first on s':>10s} {'compile s':>9s} {'graphs':>6s} "
-          f"{'off ms':>8s} {'on ms':>8s} {'ratio':>6s} {'payback':>8s} {'max|d|/mean':>11s}")
+          f"{'off ms':>8s} {'on ms':>8s} {'ratio':>6s} {'off cpu':>8s} {'on cpu':>8s} {'ratio':>6s} {'payback':>8s} "
+          f"{'max|d|/mean':>11s}")
     for method in args.methods:
-        rs, first, times, last = {}, {}, {"off": [], "on": []}, {}
+        rs, first, times, cpu, last = {}, {}, {"off": [], "on": []}, {"off": [], "on": []}, {}
         for mode in ("off", "on"):
             cfg = trc.RenderConfig(method=method, width=args.res, height=args.res, max_depth=args.depth,
                                    threads=args.threads, compile=mode, aovs=[])
@@ -63,16 +66,19 @@ def main(argv=None) -> int:
             first[mode] = (time.perf_counter() - t0, f.stats)
         for _ in range(args.frames):
             for mode in ("off", "on"):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 last[mode] = rs[mode].render_frame().color
                 times[mode].append(time.perf_counter() - t0)
+                cpu[mode].append(time.process_time() - c0)
         off, on = min(times["off"]), min(times["on"])
+        c_off, c_on = min(cpu["off"]), min(cpu["on"])
         st = first["on"][1]
         comp = st.get("time.compile", 0.0)
-        payback = comp / (off - on) if off > on else float("inf")
+        payback = comp / (c_off - c_on) if c_off > c_on else float("inf")
         diff = float((last["on"] - last["off"]).abs().max() / last["off"].abs().mean().clamp_min(1e-30))
         print(f"{method:10s} {first['off'][0]:11.2f} {first['on'][0]:10.2f} {comp:9.2f} {st.get('compile.graphs', 0):6d} "
-              f"{off * 1e3:8.1f} {on * 1e3:8.1f} {off / on:6.2f} {payback:8.0f} {diff:11.2e}"
+              f"{off * 1e3:8.1f} {on * 1e3:8.1f} {off / on:6.2f} {c_off * 1e3:8.1f} {c_on * 1e3:8.1f} {c_off / c_on:6.2f} "
+              f"{payback:8.0f} {diff:11.2e}"
               + (f"  eager: {','.join(st['compile.eager'])}" if st.get("compile.eager") else ""))
     return 0
 

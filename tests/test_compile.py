@@ -2,7 +2,7 @@
 and compiled bounce stages give the eager images to float rounding (integrators/compiled.py).
 
 The one test that really compiles (``test_compiled_equals_eager``) costs the inductor compile of
-the stages: about 15 s with a warm on-disk cache, up to a minute cold, on 2 cores.
+the three stages: 8 s with a warm on-disk cache, 48 s cold, on 2 busy cores.
 """
 from __future__ import annotations
 
@@ -32,7 +32,12 @@ def test_config_validates_compile():
     with pytest.raises(trc.ConfigError, match=r"compile"):
         trc.RenderConfig(compile="yes")
     with pytest.raises(trc.ConfigError, match=r"job\.yaml: render\.compile"):
-        trc.config.parse_config({"compile": True}, "job.yaml", prefix="render.")
+        trc.config.parse_config({"compile": 1}, "job.yaml", prefix="render.")
+    # YAML 1.1 reads a bare on / off as a bool: `compile: on` in a job file means "on"
+    import yaml
+
+    assert trc.config.parse_config(yaml.safe_load("compile: on")).compile == "on"
+    assert trc.config.parse_config(yaml.safe_load("compile: off")).compile == "off"
     with pytest.raises(ValueError, match="compile mode"):
         compiled.Stages("fast")
 
@@ -102,6 +107,7 @@ def test_a_stage_dynamo_cannot_capture_runs_eager(box, monkeypatch):
         assert torch.equal(f.color, g.color)
 
 
+@pytest.mark.slow   # the real compile: 8 s with a warm inductor cache, 48 s cold (2 busy cores)
 def test_compiled_equals_eager(box):
     """Real inductor compile: pt and restir_pt (its candidates and hybrid shift use the stages) agree
     with eager to float rounding; the first frame carries the compile time, the next compiles nothing."""

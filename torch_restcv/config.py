@@ -83,7 +83,7 @@ class RenderConfig(BaseModel):
     di: DISettings = Field(default_factory=DISettings, description="ReSTIR DI settings (restir_di, restcv_di).")
     debug_nonfinite: bool = Field(False, description="Raise trc.NumericalError at the first guard that catches a non-finite value (names the guard site and frame). Reads every guard count on the host: slow, for debugging.")
     count_syncs: bool = Field(False, description="Count the host-syncing torch ops of each frame (nonzero, item/int/bool, unique, boolean-mask indexing, ...) and the Embree batches into frame.stats['syncs'] (a torch dispatch mode: slow, for profiling).")
-    compile: Literal["off", "on", "auto"] = Field("off", description="torch.compile of the bounce engine's fixed-shape stages (inductor; integrators/compiled.py): off (eager), on (compiled from the first frame, which carries 10-45 s of compile time, frame.stats['time.compile']), auto (eager for the first 400 frames of a renderer, then compiled: on the CPU the compile pays back only over long sequences). Images equal the eager ones to float rounding. docs/performance.md.")
+    compile: Literal["off", "on", "auto"] = Field("off", description="torch.compile of the bounce engine's fixed-shape stages (inductor; integrators/compiled.py): off (eager), on (compiled from the first frame, which carries 6-13 s of compile time with a warm inductor cache, ~50 s cold: frame.stats['time.compile']), auto (eager for the first 400 frames of a renderer, then compiled: on the CPU the compile pays back only over long sequences). Images equal the eager ones to float rounding. docs/performance.md.")
     precision: Literal["float32", "float16", "bfloat16"] = Field("float32", description="Storage precision of the ReSTIR DI / PT reservoirs kept across frames (cast on store, float32 on load; compute stays float32). float16 uses a per-tensor power-of-two scale.")
 
     def __init__(self, **data):
@@ -93,6 +93,12 @@ class RenderConfig(BaseModel):
             err = ConfigError(format_validation_error(e, "RenderConfig"))
             err.validation_error = e  # keeps the field paths when pydantic re-wraps this error
             raise err from None
+
+    @field_validator("compile", mode="before")
+    @classmethod
+    def _yaml_switch(cls, v):
+        # YAML 1.1 reads a bare on / off (a job file's `compile: on`, `--set render.compile=off`) as a bool.
+        return {True: "on", False: "off"}.get(v, v) if isinstance(v, bool) else v
 
     @field_validator("device")
     @classmethod

@@ -12,24 +12,27 @@ tens of seconds.
 Policy (``RenderConfig.compile``, measured in docs/performance.md):
 
 ================ ===============================================================================
-``off``          eager stages (the default: the compile costs 10-45 s and saves ~30 ms a frame on
-                 the CPU, so it pays back only after hundreds of frames).
+``off``          eager stages (the default: on the CPU the compile costs 6-13 s with a warm cache,
+                 ~50 s cold, and saves 10-60 ms a frame, so it pays back only after hundreds of
+                 frames).
 ``on``           compiled stages from the first frame (it carries the compile time).
 ``auto``         eager for the first :data:`AUTO_AFTER_FRAMES` frames of a renderer, compiled from
                  then on: the ski-rental rule. A renderer switches once the eager overhead it has
-                 already paid about equals the (warm-cache) compile cost, so a job never pays more
-                 than about twice what the better of the two choices would have cost, whatever its
-                 length; short renders, tests and references never compile.
+                 already paid about equals the (warm-cache) compile cost, so the time a job loses
+                 to the choice is at most about twice what the better choice in hindsight would
+                 have lost, whatever its length; short renders, tests and references never compile.
 ================ ===============================================================================
 
-A stage that dynamo cannot capture as one graph (``fullgraph``: a data-dependent branch such as a
-BSDF dispatch over several material kinds with ``unique``) raises while it is traced, before any
-of it runs; it then stays eager for this renderer (counted in ``frame.stats["compile.eager"]``),
-so the images are the eager ones there. Compiled stages agree with the eager ones to float
-rounding (inductor reorders arithmetic), not bit for bit.
+A stage that dynamo cannot capture as one graph (``fullgraph``: a data-dependent branch such as the
+BSDF dispatch over several material kinds with ``unique``), or whose compile fails for any other
+reason, raises while it is traced or built, before any of it runs; that call is rerun eagerly (an
+error of the stage itself is then raised by the eager code) and the stage stays eager for this
+renderer, with a warning, listed in ``frame.stats["compile.eager"]``. Compiled stages agree with the
+eager ones to float rounding (inductor reorders arithmetic), not bit for bit.
 
 ``frame.stats`` (modes ``on`` / ``auto``): ``time.compile`` seconds spent compiling in the frame
-(part of the stage time and ``time.total``), ``compile.graphs`` graphs compiled in the frame,
+(part of the stage time and ``time.total``), ``compile.graphs`` dynamo compilations in the frame
+(one graph each; failed attempts included),
 ``compile.on`` whether the compiled stages ran, ``compile.eager`` the stages left eager.
 """
 from __future__ import annotations
@@ -47,8 +50,8 @@ __all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES"]
 #: The values of ``RenderConfig.compile``.
 COMPILE_MODES = ("off", "on", "auto")
 
-#: ``auto`` compiles from this frame of a renderer on: about the warm-cache compile cost (11-13 s)
-#: over the per-frame saving (~30 ms, Cornell box, 2 cores), docs/performance.md.
+#: ``auto`` compiles from this frame of a renderer on: about the warm-cache compile cost (6-13 s)
+#: over the per-frame saving (10-60 ms, Cornell box 128-256 px, 2 cores), docs/performance.md.
 AUTO_AFTER_FRAMES = 400
 
 #: The fixed-shape stages of :mod:`.bounce` that run compiled (no Embree call, no compaction). Per call
@@ -119,8 +122,6 @@ class _CompiledStage:
         lanes = next((a for a in args if isinstance(a, torch.Tensor)), None)
         if self.fn is self.eager or lanes is None or lanes.shape[0] < 2:
             return self.eager(*args, **kwargs)   # (N < 2: dynamo would specialise a graph on N = 0 / 1)
-        from torch._dynamo.exc import TorchDynamoException
-
         # Fresh contiguous tensor arguments (a copy of N values at most), so that one graph serves
         # every bounce: the engine's compacted int64 lanes are columns of a packed matrix, and dynamo
         # guards on an argument's strides, offset and whether it is a view. No duck sizing: lane
@@ -131,7 +132,7 @@ class _CompiledStage:
         try:
             with torch.fx.experimental._config.patch(use_duck_shape=False):
                 out = self.fn(*args, **kwargs)
-        except TorchDynamoException as e:
+        except Exception as e:   # dynamo's Unsupported, a data-dependent guard, an inductor build failure
             self.fn = self.eager
             self.owner.eager_stages.add(self.name)
             warnings.warn(f"RenderConfig.compile: stage {self.name!r} runs eager, torch.compile cannot capture it "
