@@ -69,7 +69,7 @@ def test_auto_switches_at_its_frame(box, monkeypatch):
     calls = []
 
     def fake_compile(fn, **kwargs):
-        assert kwargs == {"dynamic": True, "fullgraph": True}
+        assert kwargs["fullgraph"] is True
 
         def run(*a, **k):
             calls.append(fn.__name__)

@@ -354,6 +354,9 @@ class BounceEngine:
         env_nee: NEE samples the environment too (:func:`env_select_prob`); recorders then weight
             their misses with :func:`environment_hit`'s w.
         delta_nee: NEE to the scene's delta lights (``ctx.delta_lights``), events ``Recorder.delta_nee``.
+
+    The stage functions come from ``ctx.stages`` (:class:`~torch_restcv.integrators.compiled.Stages`:
+    this module's functions, or compiled versions of some of them with ``RenderConfig.compile``).
     """
 
     def __init__(self, ctx, max_depth: int, rr_depth: int | None = None, env_nee: bool = False,
@@ -406,7 +409,7 @@ class BounceEngine:
             # ---- Emitter hit, MIS-weighted against emitter sampling ---------------------------------
             if ctx.geometry.has_emitters and m >= rec.emission_from:
                 rec.emission(lanes, si, m, st.emitter_hit(ctx, si, wo_world, lanes.prev_p, lanes.prev_pdf,
-                                                       lanes.prev_delta, None, p_env))
+                                                          lanes.prev_delta, None, p_env))
             if m >= self.max_depth:
                 rec.end_vertex(lanes, m)
                 break

@@ -2,9 +2,13 @@
 
 The bounce engine (:mod:`.bounce`) asks the render context for its stage functions
 (``ctx.stages.shade(ctx, si, wo)``, ...); a :class:`Stages` hands out either the eager functions
-of :mod:`.bounce` or ``torch.compile(fn, dynamic=True, fullgraph=True)`` versions of them
-(inductor: C++ on CPU, Triton on CUDA), which fuse each stage's elementwise ops into a few
-kernels. The compiled functions are made once per process (``_COMPILED``) and shared by every
+of :mod:`.bounce` or ``torch.compile(fn, fullgraph=True)`` versions of them (inductor: C++ on CPU,
+Triton on CUDA), which fuse each stage's elementwise ops into a few kernels. Dynamic are exactly
+the lane count N (the leading axis of every per-lane tensor argument) and the vertex index
+``depth``; every other size (3-vectors, table widths) is static, so that the generated loops run
+over N: with ``dynamic=True`` the 3 of an (N, 3) tensor becomes a symbol, and the C++ loops
+vectorise that axis of length 3 (16 float lanes each), which made ``sample_emitter`` 1.2x faster
+instead of 1.5x. The compiled functions are made once per process (``_COMPILED``) and shared by every
 renderer; inductor's on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
 ``/tmp/torchinductor_<user>``) is left on, so a later process compiles a stage in seconds instead of
 tens of seconds.
@@ -37,6 +41,7 @@ eager ones to float rounding (inductor reorders arithmetic), not bit for bit.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from typing import Callable
@@ -99,8 +104,20 @@ def _compiled(name: str) -> Callable:
     """The process-wide compiled version of stage ``name`` (made on first use)."""
     fn = _COMPILED.get(name)
     if fn is None:
-        fn = _COMPILED[name] = torch.compile(getattr(bounce, name), dynamic=True, fullgraph=True)
+        # dynamic=None: static sizes except those marked (_mark_lanes, dynamic_sources in __call__).
+        fn = _COMPILED[name] = torch.compile(getattr(bounce, name), dynamic=None, fullgraph=True)
     return fn
+
+
+def _mark_lanes(obj, n: int, depth: int = 0) -> None:
+    """Mark the lane axis (leading size ``n``) of every tensor in ``obj`` (a tensor or a dataclass of
+    them, nested: Vertex -> SurfaceInteraction, SurfaceBSDF) dynamic; all other sizes stay static."""
+    if isinstance(obj, torch.Tensor):
+        if obj.dim() >= 1 and obj.shape[0] == n:
+            torch._dynamo.maybe_mark_dynamic(obj, 0)
+    elif depth < 3 and dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            _mark_lanes(getattr(obj, f.name), n, depth + 1)
 
 
 def _fresh(t):
@@ -122,15 +139,19 @@ class _CompiledStage:
         lanes = next((a for a in args if isinstance(a, torch.Tensor)), None)
         if self.fn is self.eager or lanes is None or lanes.shape[0] < 2:
             return self.eager(*args, **kwargs)   # (N < 2: dynamo would specialise a graph on N = 0 / 1)
-        # Fresh contiguous tensor arguments (a copy of N values at most), so that one graph serves
-        # every bounce: the engine's compacted int64 lanes are columns of a packed matrix, and dynamo
-        # guards on an argument's strides, offset and whether it is a view. No duck sizing: lane
-        # counts that happen to equal a table size (64 BSDF table entries, the triangle count) would
-        # otherwise specialise the graph on that equality.
+        # One graph per stage for every bounce, frame size and depth: fresh contiguous tensor
+        # arguments (a copy of N values at most; the engine's compacted int64 lanes are columns of a
+        # packed matrix, and dynamo guards on strides, offset and view-ness), the lane axis and
+        # ``depth`` dynamic from the first compile (else a second graph when they first change), and
+        # no duck sizing (a lane count equal to a table size, 64 BSDF table entries or the triangle
+        # count, would specialise the graph on that equality).
         args = tuple(_fresh(a) if isinstance(a, torch.Tensor) else a for a in args)
+        for a in args:
+            _mark_lanes(a, lanes.shape[0])
         s0, n0 = _CompileClock.seconds, _CompileClock.count
         try:
-            with torch.fx.experimental._config.patch(use_duck_shape=False):
+            with torch.fx.experimental._config.patch(use_duck_shape=False), \
+                    torch.compiler.config.patch(dynamic_sources="L['depth']"):
                 out = self.fn(*args, **kwargs)
         except Exception as e:   # dynamo's Unsupported, a data-dependent guard, an inductor build failure
             self.fn = self.eager
