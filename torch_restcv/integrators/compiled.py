@@ -16,8 +16,8 @@ tens of seconds.
 Policy (``RenderConfig.compile``, measured in docs/performance.md):
 
 ================ ===============================================================================
-``off``          eager stages (the default: on the CPU the compile costs 6-13 s with a warm cache,
-                 ~50 s cold, and saves 10-60 ms a frame, so it pays back only after hundreds of
+``off``          eager stages (the default: on the CPU the compile costs 7-18 s with a warm cache,
+                 50-65 s cold, and saves 5-70 ms a frame, so it pays back only after hundreds of
                  frames).
 ``on``           compiled stages from the first frame (it carries the compile time).
 ``auto``         eager for the first :data:`AUTO_AFTER_FRAMES` frames of a renderer, compiled from
@@ -55,15 +55,16 @@ __all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES"]
 #: The values of ``RenderConfig.compile``.
 COMPILE_MODES = ("off", "on", "auto")
 
-#: ``auto`` compiles from this frame of a renderer on: about the warm-cache compile cost (6-13 s)
-#: over the per-frame saving (10-60 ms, Cornell box 128-256 px, 2 cores), docs/performance.md.
+#: ``auto`` compiles from this frame of a renderer on: about the warm-cache compile cost (7-18 s)
+#: over the per-frame saving (5-70 ms, Cornell box 128-256 px, 2 cores), docs/performance.md.
 AUTO_AFTER_FRAMES = 400
 
-#: The fixed-shape stages of :mod:`.bounce` that run compiled (no Embree call, no compaction). Per call
-#: at 15k lanes (Cornell box, 1 thread, eager -> compiled): interaction 3.3 -> 1.3 ms, sample_emitter
-#: 4.7 -> 2.5 ms, sample_bsdf 4.4 -> 2.4 ms. ``shade`` (1.0 -> 2.6 ms: its output is the ~20 fields of
-#: the BSDF batch, which the compiled graph writes out one by one where eager returns views of one
-#: gather) and ``emitter_hit`` (1.7 ms either way) stay eager.
+#: The fixed-shape stages of :mod:`.bounce` that run compiled (no Embree call, no compaction). CPU time
+#: of one 128x128 Cornell frame's calls (8 bounces, 15k lanes down to 200; one thread, eager ->
+#: compiled): interaction 8.6 -> 4.9 ms, sample_emitter 11.0 -> 7.0 ms, sample_bsdf 10.1 -> 5.3 ms.
+#: ``shade`` (5.4 -> 10.7 ms: its output is the ~20 fields of the BSDF batch, which the graph writes
+#: out one by one where eager returns views of one gather) and ``emitter_hit`` (3.7 -> 4.6 ms) stay
+#: eager.
 STAGES = ("interaction", "sample_emitter", "sample_bsdf")
 
 _COMPILED: dict[str, Callable] = {}     # stage name -> torch.compile wrapper, shared by all renderers
