@@ -26,12 +26,17 @@ import numpy as np
 from ..errors import SceneError
 from ._ior import CONDUCTOR_IOR, DIELECTRIC_IOR
 from .fresnel import fresnel_diffuse_reflectance
+from .principled import DEFAULTS as _PRINCIPLED_DEFAULTS, PARAMS as _PRINCIPLED_PARAMS, \
+    TEXTURABLE as _PRINCIPLED_TEXTURABLE
 from .record import MaterialKind
 from .texture import FILTERS, WRAP_MODES
 
 __all__ = ["Slot", "TextureSpec", "AttributeSpec", "PerturbSpec", "parse_material"]
 
-_TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance", "specular_transmittance")
+_TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance", "specular_transmittance", "base_color")
+#: principled's float sampling rates: Mitsuba key -> column of :data:`.principled.PARAMS`
+_PRINCIPLED_RATES = {"diffuse_reflectance_sampling_rate": "diffuse_rate",
+                     "main_specular_sampling_rate": "specular_rate", "clearcoat_sampling_rate": "clearcoat_rate"}
 _COMMON = {"type", "id", "name"}
 _KEYS = {
     "diffuse": {"reflectance"},
@@ -48,6 +53,7 @@ _KEYS = {
     "null": set(),
     "pplastic": {"distribution", "alpha", "alpha_u", "alpha_v", "int_ior", "ext_ior", "eta", "diffuse_reflectance",
                  "specular_reflectance", "sample_visible"},
+    "principled": {"base_color", "eta", "specular", *_PRINCIPLED_TEXTURABLE, *_PRINCIPLED_RATES},
 }
 #: BSDFs that wrap others: ``twosided`` (one or two), ``mask`` (one, plus ``opacity``),
 #: ``blendbsdf`` (two, plus ``weight``).
@@ -124,6 +130,7 @@ class Slot:
     table_key: tuple | None = None   # (ggx, alpha, eta) of the roughplastic tables
     opacity: Any = 1.0               # float | TextureSpec (luminance): ``mask`` opacity, 1 when unmasked
     blend_w: Any = 0.0               # float | TextureSpec (luminance): ``blendbsdf`` weight of the second BSDF
+    principled: tuple | None = None  # ``principled``: the values of :data:`.principled.PARAMS` (float | TextureSpec)
 
 
 class _Ctx:
@@ -380,6 +387,64 @@ def _dielectric_eta(ctx: _Ctx, d: dict, default_int: str, must_differ: bool = Fa
     return int_ior / ext_ior
 
 
+def _principled_flag(d: dict, key: str) -> bool:
+    """Mitsuba's ``get_flag``: the parameter is given and is not the float 0 (a texture always counts)."""
+    return key in d and not (_is_real(d[key]) and float(d[key]) == 0.0)
+
+
+def _transmissive(d: dict) -> bool:
+    """The BSDF dict has a transmission (or null) lobe: Mitsuba's twosided rejects it."""
+    return d.get("type") in _TRANSMISSIVE or (d.get("type") == "principled" and _principled_flag(d, "spec_trans"))
+
+
+def _unit_texture(ctx: _Ctx, d: dict, key: str, default: float) -> float | TextureSpec:
+    """A principled weight: a float in [0, 1], a single-value rgb / spectrum, or a bitmap / checkerboard
+    looked up as Mitsuba's ``eval_1`` (texel values in [0, 1])."""
+    v = d.get(key, default)
+    if isinstance(v, dict):
+        t = v.get("type")
+        if t in ("bitmap", "checkerboard"):
+            spec = _scalar_texture(ctx.child(key), v)
+            if spec.data.min() < 0.0 or spec.data.max() > 1.0:
+                raise ctx.expected(key, "texture values in [0, 1]",
+                                   f"values in [{spec.data.min():g}, {spec.data.max():g}]")
+            return spec
+        if t == "mesh_attribute":
+            raise ctx.error(key, "float parameters do not take a mesh_attribute texture (only base_color does)")
+        vals = np.atleast_1d(np.asarray(v.get("value"), dtype=object)) if t in ("rgb", "spectrum") else None
+        if vals is None or vals.size != 1:
+            raise ctx.expected(key, "a float in [0, 1], a bitmap or a checkerboard", v)
+        v = vals[0]
+    if not _is_real(v) or not 0.0 <= float(v) <= 1.0:
+        raise ctx.expected(key, "a float in [0, 1], a bitmap or a checkerboard", v)
+    return float(v)
+
+
+def _parse_principled(ctx: _Ctx, d: dict) -> Slot:
+    """Mitsuba's ``principled`` (see :mod:`.principled`): ``base_color`` in ``diffuse``, the rest in
+    ``principled``. ``eta`` and ``specular`` are exclusive; transmission moves the implausible eta 1
+    (specular 0) to 1.001 (1e-3), as Mitsuba's constructor."""
+    slot = Slot(MaterialKind.PRINCIPLED, diffuse=_spectrum(ctx, d, "base_color", 0.5, nonneg=True))
+    vals = {key: _unit_texture(ctx, d, key, _PRINCIPLED_DEFAULTS.get(key, 0.0)) for key in _PRINCIPLED_TEXTURABLE}
+    has_trans = _principled_flag(d, "spec_trans")
+    if "eta" in d and "specular" in d:
+        raise ctx.error("eta", "specify either eta or specular, not both (they define the same IOR)")
+    if "eta" in d:
+        eta = _float(ctx, d, "eta", 1.5, lo=0.0, lo_open=True)
+        eta = 1.001 if (has_trans and eta == 1.0) else eta
+    else:
+        specular = _float(ctx, d, "specular", 0.5, lo=0.0)
+        if specular >= 12.5:
+            raise ctx.expected("specular", "a float in [0, 12.5) (eta = 2 / (1 - sqrt(0.08 specular)) - 1)", specular)
+        specular = 1e-3 if (has_trans and specular == 0.0) else specular
+        eta = 2.0 / (1.0 - math.sqrt(0.08 * specular)) - 1.0
+    vals["eta"] = eta
+    for key, col in _PRINCIPLED_RATES.items():
+        vals[col] = _float(ctx, d, key, 1.0, lo=0.0)
+    slot.principled = tuple(vals[name] for name in _PRINCIPLED_PARAMS)
+    return slot
+
+
 def _parse_flat(ctx: _Ctx, d: dict) -> Slot:
     t = d["type"]
     for key in d:
@@ -414,6 +479,8 @@ def _parse_flat(ctx: _Ctx, d: dict) -> Slot:
         return slot
     if t == "null":
         return Slot(MaterialKind.NULL)
+    if t == "principled":
+        return _parse_principled(ctx, d)
     if t == "pplastic":
         slot = Slot(MaterialKind.P_PLASTIC)
         if "eta" in d:
@@ -442,6 +509,8 @@ def _check_type(ctx: _Ctx, d: Any, key: str = "type") -> str:
     if not isinstance(d, dict):
         raise ctx.expected("bsdf", "a dict", d)
     t = d.get("type")
+    if t == "principledthin":
+        raise ctx.error(key, "Mitsuba's 'principledthin' is not supported (the 'principled' BSDF is)")
     if t not in _TYPES:
         raise ctx.expected(key, "a BSDF type (" + ", ".join(_TYPES) + ")", t)
     return t
@@ -496,7 +565,7 @@ def _parse_sided(ctx: _Ctx, d: dict) -> tuple[Slot, Slot | None]:
             raise cctx.error("type", f"a '{t}' BSDF cannot be nested in a twosided")
         if t in _PERTURBATIONS:
             raise cctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
-        if t in _TRANSMISSIVE:
+        if _transmissive(child):
             raise cctx.error("type", "only materials without transmission can be nested in twosided")
         slot = _parse_flat(cctx, child)
         slot.twosided = True
@@ -591,7 +660,7 @@ def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | N
         t = _check_type(ctx, d)
         if t in _WRAPPERS + _PERTURBATIONS:
             raise ctx.error("type", f"a '{t}' BSDF cannot be nested in twosided({inner['type']}(...))")
-        if t in _TRANSMISSIVE:
+        if _transmissive(d):
             raise ctx.error("type", "only materials without transmission can be nested in twosided")
         return _parse_flat(ctx, d), None, None, perturb
     if t == "twosided":

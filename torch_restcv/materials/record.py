@@ -28,6 +28,7 @@ class MaterialKind(enum.IntEnum):
     THIN_DIELECTRIC = 8
     NULL = 9
     P_PLASTIC = 10
+    PRINCIPLED = 11
 
 
 class LobeFlags(enum.IntFlag):

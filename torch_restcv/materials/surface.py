@@ -13,7 +13,8 @@ from typing import Optional
 
 import torch
 
-from . import composite, conductor, dielectric, diffuse, null, plastic, pplastic, roughdielectric, thindielectric
+from . import composite, conductor, dielectric, diffuse, null, plastic, pplastic, principled, roughdielectric
+from . import thindielectric
 from . import perturb as _perturb
 from ._math import finite_or_zero, flip_z, take
 from .record import BSDFSample, MaterialKind
@@ -33,6 +34,7 @@ _IMPL = {
     K.THIN_DIELECTRIC: (thindielectric.eval_pdf, thindielectric.sample, thindielectric.albedo),
     K.NULL: (null.eval_pdf, null.sample, null.albedo),
     K.P_PLASTIC: (pplastic.eval_pdf, pplastic.sample, pplastic.albedo),
+    K.PRINCIPLED: (principled.eval_pdf, principled.sample, principled.albedo),
 }
 _DELTA_ONLY = (int(K.CONDUCTOR), int(K.DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL))
 _TRANSMISSIVE = (int(K.DIELECTRIC), int(K.ROUGH_DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL))
@@ -62,6 +64,8 @@ class SurfaceBSDF:
         t_avg:         (N,) plastics' cosine-averaged external transmittance (albedo only).
         opacity:       (N,) ``mask`` opacity in [0, 1] (1: opaque); read only when ``_masked``.
         blend_w:       (N,) ``blendbsdf`` weight of ``blend`` in [0, 1] (0: no blend).
+        principled:    (N, P) ``principled`` parameters (:data:`.principled.PARAMS`; ``base_color`` is
+                       ``diffuse``); P = 0 when the table has no principled material.
         table:         (N,) int64 row of ``tables`` (roughplastic).
         tables:        (T, 64) shared rough transmittance tables (not per lane).
         back:          optional SurfaceBSDF (N lanes) of a distinct back-side BSDF, used where
@@ -95,6 +99,7 @@ class SurfaceBSDF:
     t_avg: torch.Tensor
     opacity: torch.Tensor
     blend_w: torch.Tensor
+    principled: torch.Tensor
     table: torch.Tensor
     tables: torch.Tensor
     back: Optional["SurfaceBSDF"] = None
@@ -180,6 +185,8 @@ class SurfaceBSDF:
         """(N,) bool: the lane has a transmission or null lobe (dielectrics, ``null``, a ``mask``
         with opacity < 1, a blend with such a BSDF)."""
         t = _kind_in(self.kind, _TRANSMISSIVE)
+        if self.principled.shape[1]:   # the table has principled materials: those with spec_trans
+            t = t | ((self.kind == int(K.PRINCIPLED)) & principled.has_transmission(self))
         if self._masked:
             t = t | (self.opacity < 1)
         if self.blend is not None:
@@ -342,7 +349,7 @@ class SurfaceBSDF:
                 a = ak.clone()
             else:
                 a.index_copy_(0, idx, ak.to(a.dtype))
-        front = (wo_l[:, 2] > 0) | _kind_in(b.kind, _TRANSMISSIVE)
+        front = (wo_l[:, 2] > 0) | _kind_in(b.kind, _TRANSMISSIVE + (int(K.PRINCIPLED),))  # principled: own rule
         a = torch.where(front[:, None], a, torch.zeros_like(a))
         if b.blend is not None:
             w = b.blend_w[:, None]
@@ -357,7 +364,8 @@ class SurfaceBSDF:
         1 for diffuse and for smooth ``plastic`` (its only non-delta lobe is the diffuse base),
         ``sqrt(alpha_u alpha_v)`` for rough conductors, rough dielectrics and pplastic, ``alpha`` for
         roughplastic (Beckmann alpha taken as is: both distributions share ``D(0) = 1 / (pi alpha^2)``),
-        0 for delta-only kinds (conductor, dielectric, thindielectric, null) and ``NONE``. A blend
+        0 for delta-only kinds (conductor, dielectric, thindielectric, null) and ``NONE``; principled:
+        its main GGX lobe's, or its clearcoat's where sharper (:func:`.principled.roughness`). A blend
         takes the smaller non-zero value of its two BSDFs; a mask's null lobe is a delta (it does
         not change the value).
         """
@@ -369,6 +377,8 @@ class SurfaceBSDF:
         r = torch.where((self.kind == int(K.DIFFUSE)) | (self.kind == int(K.PLASTIC)), one, r)
         r = torch.where(_kind_in(self.kind, (int(K.ROUGH_CONDUCTOR), int(K.ROUGH_PLASTIC), int(K.ROUGH_DIELECTRIC),
                                              int(K.P_PLASTIC))), rough, r)
+        if self.principled.shape[1]:
+            r = torch.where(self.kind == int(K.PRINCIPLED), principled.roughness(self), r)
         if self.blend is not None:
             r = composite.blend_roughness(self.blend_w, r, self.blend.roughness())
         return r

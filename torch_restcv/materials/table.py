@@ -19,6 +19,7 @@ from ..vecmath import dot, unit
 from ._tables import RES, rough_plastic_tables
 from .parse import AttributeSpec, PerturbSpec, Slot, TextureSpec, parse_material
 from .perturb import Perturbation
+from .principled import PARAMS as _PRINCIPLED_PARAMS
 from .record import MaterialKind
 from .surface import SurfaceBSDF
 from .texture import BitmapTexture, MeshAttributeTexture
@@ -34,7 +35,7 @@ _SCALAR_FIELDS = ("alpha_u", "alpha_v", "ior", "spec_weight", "r_int", "t_avg") 
 _DELTA_KINDS = frozenset({MaterialKind.CONDUCTOR, MaterialKind.PLASTIC, MaterialKind.DIELECTRIC,
                           MaterialKind.THIN_DIELECTRIC, MaterialKind.NULL})
 _GLOSSY_KINDS = frozenset({MaterialKind.ROUGH_CONDUCTOR, MaterialKind.ROUGH_PLASTIC, MaterialKind.ROUGH_DIELECTRIC,
-                           MaterialKind.P_PLASTIC})
+                           MaterialKind.P_PLASTIC, MaterialKind.PRINCIPLED})
 _BOOL_FIELDS = ("twosided", "ggx", "visible", "nonlinear")
 
 
@@ -169,6 +170,24 @@ class MaterialTable:
                     idx.append(-1)
             if name in _TEX_FIELDS or max(idx) >= 0:
                 self._tex_idx[name] = torch.tensor(idx, dtype=torch.int64, device=dev)
+        # principled: (S, P) columns, none when no slot is principled (then every batch has (N, 0))
+        n_pr = len(_PRINCIPLED_PARAMS) if any(s.principled is not None for s in slots) else 0
+        pr_rows = []
+        for s in slots:
+            row = list(s.principled) if s.principled is not None else [0.0] * len(_PRINCIPLED_PARAMS)
+            pr_rows.append(row[:n_pr])
+        for col in range(n_pr):
+            idx = []
+            for row in pr_rows:
+                if isinstance(row[col], TextureSpec):
+                    idx.append(len(self.textures))
+                    v = row[col]
+                    self.textures.append(BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
+                    row[col] = 0.0
+                else:
+                    idx.append(-1)
+            if max(idx) >= 0:
+                self._tex_idx[("principled", col)] = torch.tensor(idx, dtype=torch.int64, device=dev)
         self.has_textures = bool(self.textures)
         #: names of the mesh attributes the ``mesh_attribute`` textures read
         self.attribute_names = sorted({t.name for t in self.textures if isinstance(t, MeshAttributeTexture)})
@@ -184,6 +203,9 @@ class MaterialTable:
             cols.append(np.array([[float(getattr(s, name))] for s in slots], dtype=np.float64))
             float_cols[name] = (c, c + 1)
             c += 1
+        cols.append(np.array(pr_rows, dtype=np.float64).reshape(len(slots), n_pr))
+        float_cols["principled"] = (c, c + n_pr)
+        c += n_pr
         self._floats = torch.tensor(np.concatenate(cols, axis=1), dtype=dt, device=dev)
         ints = [[int(s.kind), t] + [int(bool(getattr(s, b))) for b in _BOOL_FIELDS] for s, t in zip(slots, table_idx)]
         self._ints = torch.tensor(ints, dtype=torch.int64, device=dev).reshape(len(slots), 2 + len(_BOOL_FIELDS))
@@ -221,7 +243,8 @@ class MaterialTable:
         fl = self._floats.index_select(0, slot)
         it = self._ints.index_select(0, slot)
         bl = self._bools.index_select(0, slot)
-        vals = {name: (fl[:, a:b] if b - a > 1 else fl[:, a]) for name, (a, b) in self._float_cols.items()}
+        vals = {name: (fl[:, a:b] if (b - a != 1 or name == "principled") else fl[:, a])
+                for name, (a, b) in self._float_cols.items()}
         vals["kind"], vals["table"] = it[:, 0], it[:, 1]
         for j, name in enumerate(_BOOL_FIELDS):
             vals[name] = bl[:, j]
@@ -234,7 +257,9 @@ class MaterialTable:
                 texture = self.textures[t_id]
                 value = (texture.eval(uv[lanes]) if isinstance(texture, BitmapTexture)
                          else texture.eval_attributes(attributes, lanes))
-                if name in _TEX_FIELDS:
+                if isinstance(name, tuple):              # a principled column: eval_1 texels
+                    vals[name[0]][lanes, name[1]] = value[:, 0]
+                elif name in _TEX_FIELDS:
                     vals[name][lanes] = value
                 elif name in _TEX_WEIGHT_FIELDS:
                     vals[name][lanes] = value[:, 0].clamp(0.0, 1.0)

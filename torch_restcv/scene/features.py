@@ -53,7 +53,7 @@ from ..sampling.environment import Environment
 __all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context",
            "uses_normal_maps"]
 
-GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric", "pplastic"})
+GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric", "pplastic", "principled"})
 DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric", "thindielectric", "null", "mask"})
 ALL_AOVS = ("albedo", "normal", "depth", "motion")
 _TEMPORAL_METHODS = frozenset({"restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"})
@@ -127,7 +127,7 @@ class SceneFeatures:
         uniform_emitter_power: every emissive triangle has the same power (one quad light, or a
             single triangle): light selection is uniform, no CDF needed.
         material_types: sorted leaf BSDF types (``twosided`` unwrapped).
-        has_glossy: microfacet lobes (roughconductor, roughplastic, roughdielectric, pplastic).
+        has_glossy: microfacet lobes (roughconductor, roughplastic, roughdielectric, pplastic, principled).
         has_delta: delta lobes (conductor, plastic's coat, (thin)dielectric, null, a mask's pass-through).
         has_textures: some BSDF parameter is a texture (bitmap, checkerboard, mesh_attribute).
         texture_types: sorted texture types in use (``torch-restcv info`` lists them).
