@@ -1,5 +1,5 @@
 """BSDFs of torch_restcv: Mitsuba 3's diffuse, (rough)conductor, (rough)plastic, pplastic,
-(rough / thin) dielectric and null models, and the twosided, blendbsdf and mask wrappers,
+(rough / thin) dielectric, principled and null models, and the twosided, blendbsdf and mask wrappers,
 batched in PyTorch.
 
 Public API::

@@ -305,8 +305,9 @@ def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     """(M, 3) cheap directional albedo: the lobes' Fresnel / colour weights at ``h = n``, no roughness.
 
     Front: ``brdf base_color + F_p(cos_o) + bsdf (1 - F(cos_o)) sqrt(base_color) + clearcoat F_cc(cos_o)
-    (2 cos_o)``; inside: ``bsdf (F + (1 - F) sqrt(base_color))``; 0 inside without transmission. The
-    clearcoat factor ``2 cos_o`` is the integral of Mitsuba's clearcoat form in the smooth limit.
+    cos_o^2``; inside: ``bsdf (F + (1 - F) sqrt(base_color))``; 0 inside without transmission. The
+    clearcoat factor ``cos_o^2`` is the integral of Mitsuba's clearcoat form (no ``1 / (4 cos cos)``) in
+    the smooth limit. Grazing views of rough lobes come out high (no single-scattering energy loss).
     """
     p = _Params(b)
     cos_o = wo[:, 2]
@@ -314,7 +315,7 @@ def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     f_d = fresnel_dielectric(cos_o, p.eta)[0]
     f_p = _principled_fresnel(p, f_d, cos_o, front)
     trans = (p.bsdf * (1.0 - f_d))[:, None] * torch.sqrt(p.base)
-    coat = p.clearcoat * _schlick_fresnel(torch.full_like(cos_o, 0.04), cos_o, p.eta) * 2.0 * cos_o.abs()
+    coat = p.clearcoat * _schlick_fresnel(torch.full_like(cos_o, 0.04), cos_o, p.eta) * cos_o * cos_o
     a_front = p.brdf[:, None] * p.base + f_p + trans + coat[:, None]
     return torch.where(front[:, None], a_front, f_p + trans)
 

@@ -46,11 +46,11 @@ class MaterialTable:
     ``diffuse`` (:mod:`.diffuse`), ``roughconductor`` / ``conductor`` (:mod:`.conductor`),
     ``roughplastic`` / ``plastic`` (:mod:`.plastic`), ``dielectric`` (:mod:`.dielectric`),
     ``roughdielectric`` (:mod:`.roughdielectric`), ``thindielectric`` (:mod:`.thindielectric`),
-    ``null`` (:mod:`.null`), ``pplastic`` (:mod:`.pplastic`), ``twosided`` wrapping one BSDF (used on
-    both sides by flipping the local frame) or two (front / back, first and second nested dict, e.g.
-    ``bsdf_0`` / ``bsdf_1``), ``blendbsdf`` of two (flat or twosided) BSDFs and ``mask`` around any
-    of these (:mod:`.composite`), ``normalmap`` / ``bumpmap`` around all of that or inside a
-    ``twosided`` (:mod:`.perturb`; the BSDF of a hit is then :meth:`at`).
+    ``null`` (:mod:`.null`), ``pplastic`` (:mod:`.pplastic`), ``principled`` (:mod:`.principled`),
+    ``twosided`` wrapping one BSDF (used on both sides by flipping the local frame) or two (front /
+    back, first and second nested dict, e.g. ``bsdf_0`` / ``bsdf_1``), ``blendbsdf`` of two (flat or
+    twosided) BSDFs and ``mask`` around any of these (:mod:`.composite`), ``normalmap`` / ``bumpmap``
+    around all of that or inside a ``twosided`` (:mod:`.perturb`; the BSDF of a hit is then :meth:`at`).
 
     Args:
         materials: M Mitsuba ``load_dict``-style BSDF dicts (already resolved).
@@ -65,7 +65,7 @@ class MaterialTable:
         kinds: set of :class:`MaterialKind` present.
         has_delta: some material has a delta lobe (conductor, plastic, dielectric, thindielectric,
             null, mask).
-        has_glossy: some material has a microfacet lobe.
+        has_glossy: some material has a microfacet lobe (principled included).
         has_mask, has_blend: some material is a ``mask`` / ``blendbsdf``.
         has_textures: some parameter is a bitmap.
         has_perturbation: some material is a ``normalmap`` / ``bumpmap`` (its BSDF needs the hit's

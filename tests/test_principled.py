@@ -1,0 +1,448 @@
+"""Tests of Mitsuba 3's ``principled`` BSDF (torch_restcv/materials/principled.py).
+
+Checked against Mitsuba 3's ``eval`` / ``pdf`` / ``sample`` (scalar_rgb) like the other BSDFs
+(``test_materials.py``, ``test_bsdfs_new.py``), plus math properties (chi-square of ``sample``
+against ``pdf``, the pdf's integral, ``weight = eval / pdf``), the flags the integrators read, the
+parameter errors, and one ``pt`` image against a converged Mitsuba render.
+"""
+import math
+import zlib
+
+import numpy as np
+import pytest
+import torch
+
+import torch_restcv as trc
+from torch_restcv.errors import SceneError
+from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
+from torch_restcv.materials.principled import PARAMS
+
+from test_materials import (F64, _mi_cfg, _mi_si, bsdf_of, chi2_pvalue, direction_pairs, draw, eval_pdf_both,
+                            sphere_grid, wo_at)
+
+K = MaterialKind
+TEX = np.random.default_rng(3).random((4, 5, 3)).astype(np.float32)
+GREY = np.random.default_rng(4).random((3, 6)).astype(np.float32)
+
+
+def _rgb(*v):
+    return {"type": "rgb", "value": list(v)}
+
+
+CONFIGS = {
+    "diffuse": {"type": "principled", "base_color": _rgb(0.7, 0.4, 0.2), "roughness": 0.6},
+    "defaults": {"type": "principled"},
+    "metal": {"type": "principled", "base_color": _rgb(0.9, 0.6, 0.3), "metallic": 0.8, "roughness": 0.3,
+              "spec_tint": 0.4},
+    "metal_smooth": {"type": "principled", "base_color": _rgb(0.95, 0.9, 0.8), "metallic": 1.0, "roughness": 0.1},
+    "aniso": {"type": "principled", "metallic": 0.5, "roughness": 0.4, "anisotropic": 0.7},
+    "coat": {"type": "principled", "clearcoat": 0.8, "clearcoat_gloss": 0.6, "roughness": 0.5, "specular": 0.7},
+    "sheen_flat": {"type": "principled", "base_color": _rgb(0.2, 0.5, 0.8), "sheen": 0.9, "sheen_tint": 0.5,
+                   "flatness": 0.4},
+    "rates": {"type": "principled", "metallic": 0.2, "clearcoat": 0.5, "diffuse_reflectance_sampling_rate": 0.3,
+              "main_specular_sampling_rate": 2.0, "clearcoat_sampling_rate": 0.5},
+    "trans": {"type": "principled", "base_color": _rgb(0.9, 0.8, 0.7), "spec_trans": 0.7, "roughness": 0.3,
+              "eta": 1.4, "metallic": 0.1},
+    "trans_full": {"type": "principled", "spec_trans": 1.0, "roughness": 0.2, "specular": 0.0},
+    "all": {"type": "principled", "base_color": _rgb(1.0, 0.8, 0.6), "metallic": 0.3, "specular": 0.6,
+            "roughness": 0.35, "spec_tint": 0.4, "anisotropic": 0.5, "sheen": 0.3, "sheen_tint": 0.2,
+            "clearcoat": 0.6, "clearcoat_gloss": 0.3, "spec_trans": 0.4, "flatness": 0.2},
+    "textured": {"type": "principled", "base_color": {"type": "bitmap", "data": TEX},
+                 "roughness": {"type": "checkerboard", "color0": 0.2, "color1": 0.7},
+                 "metallic": {"type": "bitmap", "data": GREY, "filter_type": "nearest"},
+                 "clearcoat": {"type": "bitmap", "data": TEX, "wrap_mode": "mirror"}, "clearcoat_gloss": 0.5},
+    "twosided": {"type": "twosided", "bsdf": {"type": "principled", "base_color": _rgb(0.3, 0.6, 0.4),
+                                              "metallic": 0.4, "roughness": 0.25, "clearcoat": 0.3}},
+}
+TRANSMISSIVE = ("trans", "trans_full", "all")
+BOTH_SIDES = TRANSMISSIVE + ("twosided",)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+@pytest.fixture(scope="module")
+def mi():
+    mi = pytest.importorskip("mitsuba")
+    prev = mi.variant()
+    mi.set_variant("scalar_rgb")
+    yield mi
+    if prev is not None:
+        mi.set_variant(prev)
+
+
+def _pairs(name, rng, n):
+    """(wo, wi) pairs: both sides and about half across the surface for the transmissive ones."""
+    wo, wi = direction_pairs(rng, n, both_sides=name in BOTH_SIDES)
+    if name in TRANSMISSIVE:
+        cross = rng.random(n) < 0.5
+        wi[:, 2] = np.where(cross, -wi[:, 2], wi[:, 2])
+    return wo, wi
+
+
+# ---- Agreement with Mitsuba 3 ----------------------------------------------------------------
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_eval_pdf_match_mitsuba(mi, name):
+    cfg = CONFIGS[name]
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    n = 80
+    wo, wi = _pairs(name, rng, n)
+    uv = rng.uniform(-0.5, 1.5, (n, 2))
+    f_mi, p_mi, f, p = eval_pdf_both(mi, cfg, wo, wi, uv)
+    f, p = f.numpy(), p.numpy()
+    assert (p_mi > 0).mean() > 0.4 and (np.abs(f_mi).max(1) > 0).mean() > 0.4
+    np.testing.assert_allclose(f, f_mi, rtol=1e-4, atol=1e-7)
+    # Seen from inside a BSDF without transmission Mitsuba's pdf reports a reflection density
+    # where its eval and sample give nothing; ours is 0 there (the density of our sample)
+    inside_opaque = (wo[:, 2] < 0) & (name not in BOTH_SIDES)
+    np.testing.assert_allclose(p[~inside_opaque], p_mi[~inside_opaque], rtol=1e-4, atol=1e-7)
+    assert (p[inside_opaque] == 0).all() and (f[inside_opaque] == 0).all()
+    if name not in BOTH_SIDES:
+        assert inside_opaque.any() and (p_mi[inside_opaque] > 0).any()   # the difference is exercised
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_sample_match_mitsuba(mi, name):
+    """Same uniforms, same lobe and direction as Mitsuba (the GGX normal is drawn first, so the
+    lobe probabilities that use its Fresnel term agree too)."""
+    cfg = CONFIGS[name]
+    rng = np.random.default_rng(zlib.crc32(name.encode()) + 1)
+    n = 80
+    wo = direction_pairs(rng, n, both_sides=name in BOTH_SIDES)[0]
+    u1, u2 = rng.random(n), rng.random((n, 2))
+    uv = rng.uniform(0, 1, (n, 2))
+    mb = mi.load_dict(_mi_cfg(mi, cfg))
+    ctx = mi.BSDFContext()
+    wi_mi, w_mi, pdf_mi, eta_mi = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n), np.zeros(n)
+    lobe_mi = np.zeros(n, np.int64)
+    for j in range(n):
+        bs, w = mb.sample(ctx, _mi_si(mi, wo[j], uv[j]), float(u1[j]), mi.Point2f(*u2[j]))
+        wi_mi[j], w_mi[j], pdf_mi[j], eta_mi[j] = np.array(bs.wo), np.array(w), bs.pdf, bs.eta
+        lobe_mi[j] = (int(LobeFlags.DIFFUSE_REFLECTION) if mi.has_flag(bs.sampled_type, mi.BSDFFlags.DiffuseReflection)
+                      else int(LobeFlags.GLOSSY_TRANSMISSION) if mi.has_flag(bs.sampled_type, mi.BSDFFlags.Transmission)
+                      else int(LobeFlags.GLOSSY_REFLECTION))
+    s = bsdf_of(cfg, n, uv=torch.from_numpy(uv)).sample(torch.from_numpy(wo), torch.from_numpy(u1),
+                                                        torch.from_numpy(u2))
+    ok = s.valid.numpy()
+    np.testing.assert_array_equal(ok, np.abs(w_mi).max(1) > 0)
+    assert ok.mean() > 0.5
+    # Mitsuba draws the normals in float32: 1e-3 on the weights (1e-4 for eval / pdf above)
+    np.testing.assert_allclose(s.weight.numpy(), w_mi, rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(s.wi.numpy()[ok], wi_mi[ok], atol=1e-4)
+    np.testing.assert_allclose(s.pdf.numpy()[ok], pdf_mi[ok], rtol=1e-3, atol=1e-7)
+    np.testing.assert_allclose(s.eta.numpy()[ok], eta_mi[ok], rtol=1e-6)
+    np.testing.assert_array_equal(s.lobe.numpy()[ok], lobe_mi[ok])
+    assert not s.delta.any()
+
+
+# ---- Math properties -------------------------------------------------------------------------
+CHI2_CASES = [("diffuse", 40.0), ("metal", 50.0), ("aniso", 30.0), ("coat", 60.0), ("rates", 45.0),
+              ("trans", 35.0), ("trans", 140.0), ("all", 50.0), ("all", 120.0)]
+
+
+@pytest.mark.parametrize("name, theta", CHI2_CASES)
+def test_chi2_sample_matches_pdf(name, theta):
+    pval = chi2_pvalue(CONFIGS[name], wo_at(theta, phi=0.7), n=40_000, sub=12)
+    assert pval > 1e-4, pval
+
+
+@pytest.mark.parametrize("name, theta", [("coat", 30.0), ("trans", 70.0), ("trans", 150.0), ("all", 160.0)])
+def test_pdf_integrates_to_sampled_mass(name, theta):
+    """The pdf integrates to the probability that ``sample`` returns a valid direction."""
+    d, w = sphere_grid(200, 400)
+    wo = wo_at(theta, phi=0.4)
+    integral = float((bsdf_of(CONFIGS[name], d.shape[0]).pdf(wo.expand_as(d), d) * w).sum())
+    n = 40_000
+    s = bsdf_of(CONFIGS[name], n).sample(wo.expand(n, 3), *draw(n, 3))
+    mass = float(s.valid.double().mean())
+    assert integral <= 1.0 + 1e-2
+    assert abs(integral - mass) < 1e-2 + 3 * math.sqrt(mass * (1 - mass) / n), (integral, mass)
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_weight_is_eval_over_pdf(name):
+    n = 3000
+    wo = torch.from_numpy(direction_pairs(np.random.default_rng(12), n, both_sides=name in BOTH_SIDES)[0])
+    uv = torch.rand(n, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
+    b = bsdf_of(CONFIGS[name], n, uv=uv)
+    s = b.sample(wo, *draw(n, 5))
+    m = s.valid
+    assert m.sum() > n // 2
+    f, p = b[m].eval_pdf(wo[m], s.wi[m])
+    torch.testing.assert_close(s.pdf[m], p, rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(s.weight[m], f / p[:, None], rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["diffuse", "metal_smooth", "coat", "trans"])
+def test_albedo_near_monte_carlo(name):
+    """``albedo`` is a cheap estimate (smooth-surface weights, no roughness): within 15 % of the
+    expected sample weight (refraction without its 1 / eta^2 radiance scaling)."""
+    n = 100_000
+    wo = wo_at(40.0, n)
+    b = bsdf_of(CONFIGS[name], n)
+    s = b.sample(wo, *draw(n, 9))
+    refr = (s.lobe & int(LobeFlags.GLOSSY_TRANSMISSION)) != 0
+    mc = (s.weight * torch.where(refr, s.eta ** 2, 1.0)[:, None]).mean(0)
+    a = b[:1].albedo(wo[:1])[0]
+    assert ((a - mc).abs() <= 0.15 * mc + 1e-3).all(), (a, mc)
+
+
+def test_energy_bounded_metal():
+    """A white smooth metal reflects at most what arrives (single scattering: a little less)."""
+    n = 100_000
+    cfg = {"type": "principled", "base_color": 1.0, "metallic": 1.0, "roughness": 0.3}
+    for theta in (0.0, 60.0):
+        s = bsdf_of(cfg, n).sample(wo_at(theta, n), *draw(n, 4))
+        w = s.weight[:, 0]
+        mean, se = float(w.mean()), float(w.std()) / math.sqrt(n)
+        assert 0.9 <= mean <= 1.0 + 3 * se, (theta, mean)
+
+
+# ---- Flags, batches, parsing ---------------------------------------------------------------
+def test_flags_and_features():
+    names = ["diffuse", "coat", "trans", "metal_smooth", "twosided"]
+    table = MaterialTable([CONFIGS[k] for k in names] + [{"type": "diffuse"}], dtype=F64)
+    b = table.gather(torch.arange(len(names) + 1), torch.zeros(len(names) + 1, 2, dtype=F64))
+    assert b.kind.tolist() == [int(K.PRINCIPLED)] * len(names) + [int(K.DIFFUSE)]
+    assert table.has_glossy and not table.has_delta
+    assert not b.is_delta().any()
+    assert b.has_transmission.tolist() == [False, False, True, False, False, False]
+    # roughness: the main lobe's sqrt(alpha_u alpha_v) (alpha = roughness^2), or the sharper clearcoat
+    a_cc = 0.1 + (0.001 - 0.1) * 0.6
+    coat = a_cc * math.sqrt(-math.log(a_cc ** 2) / (1 - a_cc ** 2))
+    expect = [0.36, min(0.25, coat), 0.09, 0.01, min(0.0625, 0.1 * math.sqrt(-math.log(0.01) / 0.99)), 1.0]
+    torch.testing.assert_close(b.roughness(), torch.tensor(expect, dtype=F64))
+    assert b.principled.shape == (len(names) + 1, len(PARAMS))
+    # a table without principled materials carries no principled columns
+    assert MaterialTable([{"type": "diffuse"}]).gather(torch.zeros(2, dtype=torch.int64)).principled.shape == (2, 0)
+
+
+def test_scene_features_and_info(tmp_path, capsys):
+    from torch_restcv.cli import main
+    from torch_restcv.scene.builtin import cornell_box_dict
+    from torch_restcv.scene.features import SceneFeatures
+
+    d = cornell_box_dict("diffuse", 8, 8, 3)
+    d["tall_box"]["bsdf"] = CONFIGS["coat"]
+    f = SceneFeatures.of(trc.load_scene(d))
+    assert "principled" in f.material_types and f.has_glossy and not f.has_delta
+    xml = tmp_path / "s.xml"
+    xml.write_text("""<scene version="3.0.0">
+  <bsdf type="principled" id="p"><rgb name="base_color" value="0.8, 0.2, 0.1"/>
+    <float name="metallic" value="0.5"/><float name="clearcoat" value="0.3"/></bsdf>
+  <shape type="rectangle"><ref id="p"/></shape>
+  <shape type="sphere"><transform name="to_world"><translate z="3"/></transform>
+    <emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>
+  <sensor type="perspective"><transform name="to_world"><lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/>
+    </transform><film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="8"/></film>
+  </sensor>
+</scene>""")
+    assert main(["info", str(xml)]) == 0
+    assert '"principled"' in capsys.readouterr().out
+
+
+def test_mixed_batch_matches_single_material():
+    cfgs = list(CONFIGS.values()) + [{"type": "diffuse"}, {"type": "roughdielectric", "alpha": 0.2}]
+    table = MaterialTable(cfgs, dtype=F64)
+    n = 24 * len(cfgs)
+    wo, wi = (torch.from_numpy(a) for a in _pairs("all", np.random.default_rng(3), n))
+    mid = torch.arange(n) % len(cfgs)
+    uv = torch.rand(n, 2, generator=torch.Generator().manual_seed(1), dtype=F64)
+    u1, u2 = draw(n, 5)
+    b = table.gather(mid, uv)
+    f, p = b.eval_pdf(wo, wi)
+    s = b.sample(wo, u1, u2)
+    a = b.albedo(wo)
+    for i, cfg in enumerate(cfgs):
+        lanes = mid == i
+        bi = bsdf_of(cfg, int(lanes.sum()), uv=uv[lanes])
+        fi, pi_ = bi.eval_pdf(wo[lanes], wi[lanes])
+        si = bi.sample(wo[lanes], u1[lanes], u2[lanes])
+        torch.testing.assert_close(f[lanes], fi)
+        torch.testing.assert_close(p[lanes], pi_)
+        torch.testing.assert_close(s.weight[lanes], si.weight)
+        torch.testing.assert_close(a[lanes], bi.albedo(wo[lanes]))
+
+
+def test_edge_cases_finite():
+    wos = torch.tensor([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0], [0.6, 0, -0.8], [1e-7, 0, 1.0]])
+    cfgs = list(CONFIGS.values()) + [{"type": "principled", "roughness": 0.0, "spec_trans": 1.0, "eta": 1.0},
+                                     {"type": "principled", "roughness": 0.0, "clearcoat": 1.0, "clearcoat_gloss": 1.0,
+                                      "specular": 0.0, "main_specular_sampling_rate": 0.0}]
+    table = MaterialTable(cfgs)
+    n = len(cfgs)
+    b = table.gather(torch.arange(n), torch.zeros(n, 2))
+    for wo in wos:
+        for u in (0.0, 0.5, 1.0 - 1e-7):
+            w = wo.expand(n, 3)
+            s = b.sample(w, torch.full((n,), u), torch.full((n, 2), u))
+            f, p = b.eval_pdf(w, torch.nn.functional.normalize(w * torch.tensor([-1, -1, 1.0]) + 1e-3, dim=-1))
+            f2, p2 = b.eval_pdf(w, -w)
+            for t in (s.wi, s.weight, s.pdf, f, p, f2, p2, b.albedo(w), b.roughness()):
+                assert torch.isfinite(t).all()
+
+
+def test_eta_from_specular_and_transmission_guards():
+    def eta(cfg):
+        return float(MaterialTable([cfg], dtype=F64)._floats[0, MaterialTable([cfg])._float_cols["principled"][0]
+                                                             + PARAMS.index("eta")])
+    assert eta({"type": "principled"}) == pytest.approx(1.5)
+    assert eta({"type": "principled", "specular": 0.7}) == pytest.approx(2 / (1 - math.sqrt(0.056)) - 1)
+    assert eta({"type": "principled", "specular": 0.0}) == 1.0
+    assert eta({"type": "principled", "specular": 0.0, "spec_trans": 0.5}) == pytest.approx(
+        2 / (1 - math.sqrt(0.08e-3)) - 1)
+    assert eta({"type": "principled", "eta": 1.0, "spec_trans": 0.5}) == pytest.approx(1.001)
+    assert eta({"type": "principled", "eta": 1.0, "spec_trans": 0.0}) == 1.0
+
+
+@pytest.mark.parametrize("cfg, field", [
+    ({"type": "principledthin"}, "type"),
+    ({"type": "twosided", "bsdf": {"type": "principledthin"}}, "bsdf.type"),
+    ({"type": "principled", "roughness": {"type": "mesh_attribute", "name": "vertex_color"}}, "roughness"),
+    ({"type": "principled", "metallic": 1.5}, "metallic"),
+    ({"type": "principled", "sheen": {"type": "bitmap", "data": TEX * 3}}, "sheen"),
+    ({"type": "principled", "spec_tint": _rgb(0.1, 0.2, 0.3)}, "spec_tint"),
+    ({"type": "principled", "eta": 1.4, "specular": 0.5}, "eta"),
+    ({"type": "principled", "eta": -1.0}, "eta"),
+    ({"type": "principled", "specular": 13.0}, "specular"),
+    ({"type": "principled", "clearcoat_sampling_rate": -1.0}, "clearcoat_sampling_rate"),
+    ({"type": "principled", "alpha": 0.1}, "alpha"),
+    ({"type": "principled", "base_color": {"type": "bitmap"}}, "base_color.data"),
+    ({"type": "twosided", "bsdf": {"type": "principled", "spec_trans": 0.3}}, "bsdf.type"),
+    ({"type": "twosided", "bsdf": {"type": "principled", "spec_trans": {"type": "bitmap", "data": GREY}}}, "bsdf.type"),
+])
+def test_exceptions(cfg, field):
+    with pytest.raises(SceneError, match=f"material 1 \\('Mat'\\): {field}: "):
+        MaterialTable([{"type": "diffuse"}, cfg], names=["ok", "Mat"])
+
+
+def test_twosided_without_transmission_is_accepted():
+    """Mitsuba's twosided rejects a principled only where spec_trans is on (``get_flag``: given, not 0.0)."""
+    MaterialTable([{"type": "twosided", "bsdf": {"type": "principled", "spec_trans": 0.0}}])
+
+
+def test_loader_rejects_principledthin(tmp_path):
+    xml = tmp_path / "thin.xml"
+    xml.write_text('<scene version="3.0.0"><shape type="rectangle"><bsdf type="principledthin"/></shape></scene>')
+    with pytest.raises(SceneError, match="principledthin"):
+        trc.load_scene(xml)
+
+
+# ---- Image: pt against Mitsuba 3 ---------------------------------------------------------------
+IMG = 24
+IMG_DEPTH = 4
+
+
+def _image_scene_dict(size: int = IMG):
+    """The Cornell box with a clear-coated semi-metallic tall box, a rough glass-like short box with
+    sheen, and a textured principled back wall (bitmap base colour, checkerboard roughness)."""
+    from torch_restcv.scene.builtin import cornell_box_dict
+
+    d = cornell_box_dict("diffuse", size, size, IMG_DEPTH)
+    d["tall_box"]["bsdf"] = {"type": "twosided", "bsdf": {
+        "type": "principled", "base_color": _rgb(0.8, 0.6, 0.3), "metallic": 0.6, "roughness": 0.35,
+        "clearcoat": 0.7, "clearcoat_gloss": 0.4, "spec_tint": 0.3}}
+    d["short_box"]["bsdf"] = {"type": "principled", "base_color": _rgb(0.7, 0.9, 0.8), "spec_trans": 0.8,
+                              "roughness": 0.3, "eta": 1.45, "sheen": 0.5}
+    d["back"]["bsdf"] = {"type": "twosided", "bsdf": {
+        "type": "principled", "base_color": {"type": "bitmap", "data": TEX},
+        "roughness": {"type": "checkerboard", "color0": 0.15, "color1": 0.6}, "flatness": 0.3}}
+    return d
+
+
+def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
+    """z-scores of ``block`` x ``block`` sums of ``diff`` (H, W, 3) with per-pixel variances ``var``."""
+    h, w, c = diff.shape
+    d = diff.reshape(h // block, block, w // block, block, c).sum((1, 3))
+    v = var.reshape(h // block, block, w // block, block, c).sum((1, 3))
+    return d / np.sqrt(v)
+
+
+def _mitsuba_reference(passes: int = 8, spp: int = 64):
+    """Mitsuba's ``path`` on :func:`_image_scene_dict`: (mean (H, W, 3), variance of the mean)."""
+    from conftest import run_once
+
+    def render():
+        mi = pytest.importorskip("mitsuba")
+        mi.set_variant("scalar_rgb")
+
+        def conv(v):
+            if isinstance(v, dict):
+                if v.get("type") == "bitmap":
+                    return dict(_mi_cfg(mi, v))
+                return {k: (mi.ScalarTransform4f(x) if k == "to_world" else conv(x)) for k, x in v.items()}
+            return v
+        scene = mi.load_dict(conv(_image_scene_dict()))
+        integrator = mi.load_dict({"type": "path", "max_depth": IMG_DEPTH})
+        imgs = np.stack([np.array(mi.render(scene, integrator=integrator, spp=spp, seed=k), dtype=np.float64)[..., :3]
+                         for k in range(passes)])
+        return {"color": torch.from_numpy(imgs.mean(0)), "variance": torch.from_numpy(imgs.var(0, ddof=1) / passes)}
+
+    out = run_once(("principled.mitsuba", _image_scene_dict(), IMG_DEPTH, passes, spp), render)
+    return {k: v.numpy() for k, v in out.items()}
+
+
+def test_pt_matches_mitsuba(mi):
+    """Block z-test of our ``pt`` (jittered, as Mitsuba's box-filtered film) against Mitsuba; the same
+    scene with the principled BSDFs replaced by diffuse ones is clearly different (the test sees them)."""
+    ref = _mitsuba_reference()
+    scene = trc.load_scene(_image_scene_dict())
+    cfg = trc.RenderConfig(method="pt", width=IMG, height=IMG, max_depth=IMG_DEPTH, jitter=True, seed=5, aovs=[])
+    ours = trc.render_reference(scene, cfg, spp=64, passes=8)
+    m = ours.color.numpy().astype(np.float64)
+    assert np.isfinite(m).all()
+    diff = m - ref["color"]
+    var = ours.variance.numpy().astype(np.float64) + ref["variance"]
+    z_all = diff.sum() / math.sqrt(var.sum())
+    z = _block_z(diff, var, 4)
+    print(f"\n[principled] pt vs Mitsuba: image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
+          f"mean z^2 {np.mean(z ** 2):.2f}, relative difference {diff.sum() / ref['color'].sum():+.4f}")
+    # Variances from 8 passes each (t-distributed z with 7+ dof): 5 sigma bounds on 108 block-channels
+    assert abs(z_all) < 4.5
+    assert np.abs(z).max() < 5.0
+    assert np.mean(z ** 2) < 1.4 + 5.0 * math.sqrt(2.0 / z.size)
+    plain = trc.load_scene({k: (dict(v, bsdf={"type": "diffuse"}) if k in ("tall_box", "short_box", "back") else v)
+                            for k, v in _image_scene_dict().items()})
+    other = trc.render_reference(plain, cfg, spp=64, passes=8)
+    zp = _block_z(other.color.numpy() - ref["color"], other.variance.numpy() + ref["variance"], 4)
+    assert np.abs(zp).max() > 8.0
+
+
+@pytest.mark.parametrize("method", ["restir_di", pytest.param("restcv_di", marks=pytest.mark.slow),
+                                    pytest.param("restir_pt", marks=pytest.mark.slow),
+                                    pytest.param("restcv", marks=pytest.mark.slow)])
+def test_restir_methods_unbiased(method):
+    """Mean of independent 2-frame sequences (temporal and spatial reuse in the second frame) against
+    our converged pixel-centre ``pt`` (max_depth 2 for the direct-light method): the shifts and the DI
+    reuse re-evaluate the principled BSDFs (transmission included) at other pixels' vertices."""
+    from conftest import reference
+
+    size = 16
+    depth = 2 if method.endswith("_di") else IMG_DEPTH
+    scene = trc.load_scene(_image_scene_dict(size))
+    ref = reference(scene, trc.RenderConfig(width=size, height=size, max_depth=depth, aovs=[]), spp=256, passes=16)
+    frames = []
+    for seed in range(10):
+        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=size, height=size, max_depth=depth,
+                                                 seed=seed, aovs=[], negative="keep"))
+        for _ in range(2):
+            color = r.render_frame().color
+        frames.append(color.reshape(-1, 3))
+    frames = torch.stack(frames)
+    assert torch.isfinite(frames).all()
+    n, b = frames.shape[0], 8
+    x = frames.double().view(n, size // b, b, size // b, b, 3).sum((2, 4)).reshape(n, -1)
+    r = ref.color.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
+    rv = ref.variance.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
+    zb = (x.mean(0) - r) / torch.sqrt(x.var(0) / n + rv)
+    tot = x.sum(1)
+    z_all = float((tot.mean() - r.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
+    print(f"\n[principled] {method}: z_all {z_all:+.2f}, worst 8x8 block |z| {float(zb.abs().max()):.2f}")
+    # 10 sequences: t-distributed with 9 dof; 12 block z-scores
+    assert abs(z_all) < 4.5
+    assert float(zb.abs().max()) < 5.5
