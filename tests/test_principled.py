@@ -446,3 +446,35 @@ def test_restir_methods_unbiased(method):
     # 10 sequences: t-distributed with 9 dof; 12 block z-scores
     assert abs(z_all) < 4.5
     assert float(zb.abs().max()) < 5.5
+
+
+def test_xml_png_textures_match_mitsuba(mi, tmp_path):
+    """The XML path: PNG textures (sRGB base colour, grey roughness and metallic) loaded from files by
+    our loader and by Mitsuba give the same BSDF values at the same uvs."""
+    from PIL import Image
+
+    rng = np.random.default_rng(6)
+    Image.fromarray((rng.random((5, 6, 3)) * 255).astype(np.uint8), mode="RGB").save(tmp_path / "color.png")
+    Image.fromarray((rng.uniform(0.1, 0.9, (4, 3)) * 255).astype(np.uint8), mode="L").save(tmp_path / "rough.png")
+    (tmp_path / "s.xml").write_text("""<scene version="3.0.0">
+  <shape type="rectangle"><bsdf type="principled">
+    <texture type="bitmap" name="base_color"><string name="filename" value="color.png"/></texture>
+    <texture type="bitmap" name="roughness"><string name="filename" value="rough.png"/>
+      <string name="filter_type" value="nearest"/></texture>
+    <texture type="bitmap" name="metallic"><string name="filename" value="rough.png"/></texture>
+    <float name="clearcoat" value="0.4"/><float name="specular" value="0.3"/>
+  </bsdf></shape>
+</scene>""")
+    scene = trc.load_scene(tmp_path / "s.xml")
+    mb = mi.load_file(str(tmp_path / "s.xml")).shapes()[0].bsdf()
+    n = 60
+    wo, wi = direction_pairs(rng, n)
+    wo[:, 2], wi[:, 2] = np.abs(wo[:, 2]) + 0.05, np.abs(wi[:, 2]) + 0.05
+    wo, wi = wo / np.linalg.norm(wo, axis=1, keepdims=True), wi / np.linalg.norm(wi, axis=1, keepdims=True)
+    uv = rng.uniform(0, 1, (n, 2))
+    ctx = mi.BSDFContext()
+    f_mi = np.array([np.array(mb.eval(ctx, _mi_si(mi, wo[j], uv[j]), mi.Vector3f(*wi[j]))) for j in range(n)])
+    b = MaterialTable(scene.materials, dtype=F64).gather(torch.zeros(n, dtype=torch.int64), torch.from_numpy(uv))
+    assert b.principled[:, PARAMS.index("roughness")].unique().numel() > 2      # the texture varies
+    f = b.eval(torch.from_numpy(wo), torch.from_numpy(wi)).numpy()
+    np.testing.assert_allclose(f, f_mi, rtol=1e-4, atol=1e-6)
