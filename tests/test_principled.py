@@ -36,6 +36,7 @@ CONFIGS = {
               "spec_tint": 0.4},
     "metal_smooth": {"type": "principled", "base_color": _rgb(0.95, 0.9, 0.8), "metallic": 1.0, "roughness": 0.1},
     "aniso": {"type": "principled", "metallic": 0.5, "roughness": 0.4, "anisotropic": 0.7},
+    "very_rough": {"type": "principled", "metallic": 0.6, "roughness": 1.2, "anisotropic": 1.0},
     "coat": {"type": "principled", "clearcoat": 0.8, "clearcoat_gloss": 0.6, "roughness": 0.5, "specular": 0.7},
     "sheen_flat": {"type": "principled", "base_color": _rgb(0.2, 0.5, 0.8), "sheen": 0.9, "sheen_tint": 0.5,
                    "flatness": 0.4},
@@ -172,7 +173,7 @@ def test_weight_is_eval_over_pdf(name):
     b = bsdf_of(CONFIGS[name], n, uv=uv)
     s = b.sample(wo, *draw(n, 5))
     m = s.valid
-    assert m.sum() > n // 2
+    assert m.sum() > n // 3      # very rough metal: many reflections end below the horizon
     f, p = b[m].eval_pdf(wo[m], s.wi[m])
     torch.testing.assert_close(s.pdf[m], p, rtol=1e-6, atol=1e-9)
     torch.testing.assert_close(s.weight[m], f / p[:, None], rtol=1e-6, atol=1e-9)
@@ -305,6 +306,8 @@ def test_eta_from_specular_and_transmission_guards():
     ({"type": "twosided", "bsdf": {"type": "principledthin"}}, "bsdf.type"),
     ({"type": "principled", "roughness": {"type": "mesh_attribute", "name": "vertex_color"}}, "roughness"),
     ({"type": "principled", "metallic": 1.5}, "metallic"),
+    ({"type": "principled", "roughness": -0.1}, "roughness"),
+    ({"type": "principled", "anisotropic": {"type": "checkerboard", "color0": 1.2}}, "anisotropic"),
     ({"type": "principled", "sheen": {"type": "bitmap", "data": TEX * 3}}, "sheen"),
     ({"type": "principled", "spec_tint": _rgb(0.1, 0.2, 0.3)}, "spec_tint"),
     ({"type": "principled", "eta": 1.4, "specular": 0.5}, "eta"),
@@ -321,9 +324,12 @@ def test_exceptions(cfg, field):
         MaterialTable([{"type": "diffuse"}, cfg], names=["ok", "Mat"])
 
 
-def test_twosided_without_transmission_is_accepted():
-    """Mitsuba's twosided rejects a principled only where spec_trans is on (``get_flag``: given, not 0.0)."""
+def test_accepted_edge_values():
+    """Mitsuba's twosided rejects a principled only where spec_trans is on (``get_flag``: given, not 0.0);
+    roughness above 1 is a valid (very rough) lobe."""
     MaterialTable([{"type": "twosided", "bsdf": {"type": "principled", "spec_trans": 0.0}}])
+    b = bsdf_of({"type": "principled", "roughness": 1.3}, 1)
+    assert float(b.roughness()[0]) == pytest.approx(1.69)
 
 
 def test_loader_rejects_principledthin(tmp_path):

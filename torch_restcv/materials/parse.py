@@ -397,26 +397,29 @@ def _transmissive(d: dict) -> bool:
     return d.get("type") in _TRANSMISSIVE or (d.get("type") == "principled" and _principled_flag(d, "spec_trans"))
 
 
-def _unit_texture(ctx: _Ctx, d: dict, key: str, default: float) -> float | TextureSpec:
-    """A principled weight: a float in [0, 1], a single-value rgb / spectrum, or a bitmap / checkerboard
-    looked up as Mitsuba's ``eval_1`` (texel values in [0, 1])."""
+def _principled_scalar(ctx: _Ctx, d: dict, key: str, default: float) -> float | TextureSpec:
+    """A principled float parameter: a float, a single-value rgb / spectrum, or a bitmap / checkerboard
+    looked up as Mitsuba's ``eval_1``. Weights must lie in [0, 1] (outside, the lobe weights turn
+    negative or the anisotropic aspect ratio imaginary); ``roughness`` only needs to be >= 0."""
+    hi = math.inf if key == "roughness" else 1.0
+    what = "a float >= 0" if hi == math.inf else "a float in [0, 1]"
     v = d.get(key, default)
     if isinstance(v, dict):
         t = v.get("type")
         if t in ("bitmap", "checkerboard"):
             spec = _scalar_texture(ctx.child(key), v)
-            if spec.data.min() < 0.0 or spec.data.max() > 1.0:
-                raise ctx.expected(key, "texture values in [0, 1]",
+            if spec.data.min() < 0.0 or spec.data.max() > hi:
+                raise ctx.expected(key, "texture values " + ("in [0, 1]" if hi == 1.0 else ">= 0"),
                                    f"values in [{spec.data.min():g}, {spec.data.max():g}]")
             return spec
         if t == "mesh_attribute":
             raise ctx.error(key, "float parameters do not take a mesh_attribute texture (only base_color does)")
         vals = np.atleast_1d(np.asarray(v.get("value"), dtype=object)) if t in ("rgb", "spectrum") else None
         if vals is None or vals.size != 1:
-            raise ctx.expected(key, "a float in [0, 1], a bitmap or a checkerboard", v)
+            raise ctx.expected(key, f"{what}, a bitmap or a checkerboard", v)
         v = vals[0]
-    if not _is_real(v) or not 0.0 <= float(v) <= 1.0:
-        raise ctx.expected(key, "a float in [0, 1], a bitmap or a checkerboard", v)
+    if not _is_real(v) or not 0.0 <= float(v) <= hi:
+        raise ctx.expected(key, f"{what}, a bitmap or a checkerboard", v)
     return float(v)
 
 
@@ -425,7 +428,7 @@ def _parse_principled(ctx: _Ctx, d: dict) -> Slot:
     ``principled``. ``eta`` and ``specular`` are exclusive; transmission moves the implausible eta 1
     (specular 0) to 1.001 (1e-3), as Mitsuba's constructor."""
     slot = Slot(MaterialKind.PRINCIPLED, diffuse=_spectrum(ctx, d, "base_color", 0.5, nonneg=True))
-    vals = {key: _unit_texture(ctx, d, key, _PRINCIPLED_DEFAULTS.get(key, 0.0)) for key in _PRINCIPLED_TEXTURABLE}
+    vals = {key: _principled_scalar(ctx, d, key, _PRINCIPLED_DEFAULTS.get(key, 0.0)) for key in _PRINCIPLED_TEXTURABLE}
     has_trans = _principled_flag(d, "spec_trans")
     if "eta" in d and "specular" in d:
         raise ctx.error("eta", "specify either eta or specular, not both (they define the same IOR)")
