@@ -219,20 +219,19 @@ def _eval_pdf(p: _Params, wo: torch.Tensor, wi: torch.Tensor):
     d = p.distr.D(h)
     g = p.distr.G(wo, wi, h)
     abs_o, abs_i = cos_o.abs(), cos_i.abs()
-    # Main specular reflection
-    spec = _principled_fresnel(p, f_d, dot_o, front) * safe_div(d * g, 4.0 * abs_o)[:, None]
-    f = torch.where((compat_r & (f_d > 0))[:, None], spec, torch.zeros_like(spec))
+    zero = torch.zeros_like(cos_o)
+    # Each lobe as a per-lane scalar (0 where the lobe is off), times its colour at the end
+    # Main specular reflection (colour: the principled Fresnel)
+    spec = torch.where(active & compat_r & (f_d > 0), safe_div(d * g, 4.0 * abs_o), zero)
     # Transmission: Walter's Eq. 21 times |cos(theta_i)| and the radiance scaling 1 / eta^2
     den_t = dot_o + eta_path * dot_i
     trans = safe_div((1.0 - f_d) * d * g * dot_o * dot_i, cos_o * den_t * den_t).abs()
-    on_t = compat_t & (p.bsdf > 0) & (f_d < 1)
-    f = f + torch.where(on_t[:, None], torch.sqrt(p.base) * (p.bsdf * trans)[:, None], torch.zeros_like(f))
-    # Clearcoat (front only)
-    on_c = compat_r & front & (p.clearcoat > 0)
+    trans = torch.where(active & compat_t & (p.bsdf > 0) & (f_d < 1), p.bsdf * trans, zero)
+    # Clearcoat (front only; grey)
     d_c = _gtr1_d(h, p.alpha_cc)
     g_c = _smith_ggx1(wo, h, _CLEARCOAT_G_ALPHA) * _smith_ggx1(wi, h, _CLEARCOAT_G_ALPHA)
     coat = 0.25 * p.clearcoat * _schlick_fresnel(torch.full_like(dot_o, 0.04), dot_o, p.eta) * d_c * g_c * abs_i
-    f = f + torch.where(on_c, coat, torch.zeros_like(coat))[:, None]
+    coat = torch.where(active & compat_r & front & (p.clearcoat > 0), coat, zero)
     # Diffuse, retro-reflection, fake subsurface (front only), and the sheen with them
     f_wi, f_wo = _schlick_weight(abs_i), _schlick_weight(abs_o)
     f_diff = (1.0 - 0.5 * f_wo) * (1.0 - 0.5 * f_wi)
@@ -241,13 +240,13 @@ def _eval_pdf(p: _Params, wo: torch.Tensor, wi: torch.Tensor):
     f_ss90 = 0.5 * r_r
     f_ss = lerp(torch.ones_like(f_ss90), f_ss90, f_wi) * lerp(torch.ones_like(f_ss90), f_ss90, f_wo)
     ss = 1.25 * (f_ss * (safe_div(torch.ones_like(abs_o), abs_o + abs_i) - 0.5) + 0.5)
-    lobe_d = p.brdf * abs_i * _INV_PI * lerp(f_diff + f_retro, ss, p.flatness)
-    on_d = reflected & front & (p.brdf > 0)
+    on_d = active & reflected & front & (p.brdf > 0)
+    diff = torch.where(on_d, p.brdf * abs_i * _INV_PI * lerp(f_diff + f_retro, ss, p.flatness), zero)
+    sheen = p.sheen * (1.0 - p.metallic) * _schlick_weight(dot_i.abs()) * abs_i
+    sheen = torch.where(on_d & (p.sheen > 0) & (p.metallic < 1), sheen, zero)
     sheen_tint = lerp(torch.ones_like(p.tint), p.tint, p.sheen_tint[:, None])
-    sheen = (p.sheen * (1.0 - p.metallic) * _schlick_weight(dot_i.abs()) * abs_i)[:, None] * sheen_tint
-    on_s = on_d & (p.sheen > 0) & (p.metallic < 1)
-    f = f + torch.where(on_d[:, None], p.base * lobe_d[:, None], torch.zeros_like(f))
-    f = f + torch.where(on_s[:, None], sheen, torch.zeros_like(f))
+    f = (_principled_fresnel(p, f_d, dot_o, front) * spec[:, None] + torch.sqrt(p.base) * trans[:, None]
+         + p.base * diff[:, None] + sheen_tint * sheen[:, None] + coat[:, None])
 
     # Density: lobe probabilities (F at h) times each lobe's density
     p_d, p_c, p_t, p_r = p.lobe_probabilities(front, f_d)
@@ -258,8 +257,7 @@ def _eval_pdf(p: _Params, wo: torch.Tensor, wi: torch.Tensor):
     pdf = torch.where(compat_r, pdf_r, torch.zeros_like(pdf_r))
     pdf = pdf + torch.where(reflected, p_d * cos_i.clamp(min=0.0) * _INV_PI, torch.zeros_like(pdf))
     pdf = pdf + torch.where(compat_t, p_t * vis * dh_dwi, torch.zeros_like(pdf))
-    return (torch.where(active[:, None], f, torch.zeros_like(f)),
-            torch.where(active, pdf, torch.zeros_like(pdf)))
+    return f, torch.where(active, pdf, torch.zeros_like(pdf))
 
 
 def sample(b, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSample:
