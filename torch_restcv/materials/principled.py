@@ -115,8 +115,7 @@ class _Params:
         self.distr = Microfacet((r2 / aspect).clamp(min=1e-3), (r2 * aspect).clamp(min=1e-3),
                                 torch.ones_like(self.base[:, 0], dtype=torch.bool),
                                 torch.ones_like(self.base[:, 0], dtype=torch.bool), mode="ggx")
-        self.alpha_cc = lerp(torch.full_like(self.clearcoat_gloss, 0.1), torch.full_like(self.clearcoat_gloss, 1e-3),
-                             self.clearcoat_gloss)
+        self.alpha_cc = lerp(0.1, 1e-3, self.clearcoat_gloss)   # GTR1 roughness of the clearcoat
 
     def lobe_probabilities(self, front: torch.Tensor, f_dielectric: torch.Tensor):
         """Normalised selection probabilities ``(diffuse, clearcoat, transmission, reflection)`` (M,) each,
