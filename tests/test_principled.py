@@ -54,6 +54,8 @@ CONFIGS = {
                  "clearcoat": {"type": "bitmap", "data": TEX, "wrap_mode": "mirror"}, "clearcoat_gloss": 0.5},
     "twosided": {"type": "twosided", "bsdf": {"type": "principled", "base_color": _rgb(0.3, 0.6, 0.4),
                                               "metallic": 0.4, "roughness": 0.25, "clearcoat": 0.3}},
+    "blend": {"type": "blendbsdf", "weight": 0.4, "bsdf_0": {"type": "diffuse", "reflectance": 0.3},
+              "bsdf_1": {"type": "principled", "metallic": 0.7, "roughness": 0.2, "sheen": 0.4}},
 }
 TRANSMISSIVE = ("trans", "trans_full", "all")
 BOTH_SIDES = TRANSMISSIVE + ("twosided",)
