@@ -157,35 +157,34 @@ class MaterialTable:
         # Textures: constants hold 0, a per-field index selects the bitmap
         self.textures: list[BitmapTexture | MeshAttributeTexture] = []
         self._tex_idx = {}
-        for name in _TEX_FIELDS + _TEX_SCALAR_FIELDS:
+
+        def texture_ids(values: list) -> list[int]:
+            """Register the textures among ``values`` (one per slot): their index, -1 for constants."""
             idx = []
-            for s in slots:
-                v = getattr(s, name)
+            for v in values:
                 if isinstance(v, (TextureSpec, AttributeSpec)):
                     idx.append(len(self.textures))
                     self.textures.append(MeshAttributeTexture(v.name, v.scale) if isinstance(v, AttributeSpec) else
                                          BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
-                    setattr(s, name, (0.0, 0.0, 0.0) if name in _TEX_FIELDS else 0.0)
                 else:
                     idx.append(-1)
+            return idx
+
+        for name in _TEX_FIELDS + _TEX_SCALAR_FIELDS:
+            idx = texture_ids([getattr(s, name) for s in slots])
+            for s, i in zip(slots, idx):
+                if i >= 0:   # the lookup writes the lane's value over this constant
+                    setattr(s, name, (0.0, 0.0, 0.0) if name in _TEX_FIELDS else 0.0)
             if name in _TEX_FIELDS or max(idx) >= 0:
                 self._tex_idx[name] = torch.tensor(idx, dtype=torch.int64, device=dev)
         # principled: (S, P) columns, none when no slot is principled (then every batch has (N, 0))
         n_pr = len(_PRINCIPLED_PARAMS) if any(s.principled is not None for s in slots) else 0
-        pr_rows = []
-        for s in slots:
-            row = list(s.principled) if s.principled is not None else [0.0] * len(_PRINCIPLED_PARAMS)
-            pr_rows.append(row[:n_pr])
+        pr_rows = [list(s.principled if s.principled is not None else [0.0] * n_pr)[:n_pr] for s in slots]
         for col in range(n_pr):
-            idx = []
-            for row in pr_rows:
-                if isinstance(row[col], TextureSpec):
-                    idx.append(len(self.textures))
-                    v = row[col]
-                    self.textures.append(BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
+            idx = texture_ids([row[col] for row in pr_rows])
+            for row, i in zip(pr_rows, idx):
+                if i >= 0:
                     row[col] = 0.0
-                else:
-                    idx.append(-1)
             if max(idx) >= 0:
                 self._tex_idx[("principled", col)] = torch.tensor(idx, dtype=torch.int64, device=dev)
         self.has_textures = bool(self.textures)
