@@ -19,6 +19,7 @@ from ..vecmath import dot, unit
 from ._tables import RES, rough_plastic_tables
 from .parse import AttributeSpec, PerturbSpec, Slot, TextureSpec, parse_material
 from .perturb import Perturbation
+from .principled import PARAMS as _PRINCIPLED_PARAMS
 from .record import MaterialKind
 from .surface import SurfaceBSDF
 from .texture import BitmapTexture, MeshAttributeTexture
@@ -34,7 +35,7 @@ _SCALAR_FIELDS = ("alpha_u", "alpha_v", "ior", "spec_weight", "r_int", "t_avg") 
 _DELTA_KINDS = frozenset({MaterialKind.CONDUCTOR, MaterialKind.PLASTIC, MaterialKind.DIELECTRIC,
                           MaterialKind.THIN_DIELECTRIC, MaterialKind.NULL})
 _GLOSSY_KINDS = frozenset({MaterialKind.ROUGH_CONDUCTOR, MaterialKind.ROUGH_PLASTIC, MaterialKind.ROUGH_DIELECTRIC,
-                           MaterialKind.P_PLASTIC})
+                           MaterialKind.P_PLASTIC, MaterialKind.PRINCIPLED})
 _BOOL_FIELDS = ("twosided", "ggx", "visible", "nonlinear")
 
 
@@ -45,11 +46,11 @@ class MaterialTable:
     ``diffuse`` (:mod:`.diffuse`), ``roughconductor`` / ``conductor`` (:mod:`.conductor`),
     ``roughplastic`` / ``plastic`` (:mod:`.plastic`), ``dielectric`` (:mod:`.dielectric`),
     ``roughdielectric`` (:mod:`.roughdielectric`), ``thindielectric`` (:mod:`.thindielectric`),
-    ``null`` (:mod:`.null`), ``pplastic`` (:mod:`.pplastic`), ``twosided`` wrapping one BSDF (used on
-    both sides by flipping the local frame) or two (front / back, first and second nested dict, e.g.
-    ``bsdf_0`` / ``bsdf_1``), ``blendbsdf`` of two (flat or twosided) BSDFs and ``mask`` around any
-    of these (:mod:`.composite`), ``normalmap`` / ``bumpmap`` around all of that or inside a
-    ``twosided`` (:mod:`.perturb`; the BSDF of a hit is then :meth:`at`).
+    ``null`` (:mod:`.null`), ``pplastic`` (:mod:`.pplastic`), ``principled`` (:mod:`.principled`),
+    ``twosided`` wrapping one BSDF (used on both sides by flipping the local frame) or two (front /
+    back, first and second nested dict, e.g. ``bsdf_0`` / ``bsdf_1``), ``blendbsdf`` of two (flat or
+    twosided) BSDFs and ``mask`` around any of these (:mod:`.composite`), ``normalmap`` / ``bumpmap``
+    around all of that or inside a ``twosided`` (:mod:`.perturb`; the BSDF of a hit is then :meth:`at`).
 
     Args:
         materials: M Mitsuba ``load_dict``-style BSDF dicts (already resolved).
@@ -64,7 +65,7 @@ class MaterialTable:
         kinds: set of :class:`MaterialKind` present.
         has_delta: some material has a delta lobe (conductor, plastic, dielectric, thindielectric,
             null, mask).
-        has_glossy: some material has a microfacet lobe.
+        has_glossy: some material has a microfacet lobe (principled included).
         has_mask, has_blend: some material is a ``mask`` / ``blendbsdf``.
         has_textures: some parameter is a bitmap.
         has_perturbation: some material is a ``normalmap`` / ``bumpmap`` (its BSDF needs the hit's
@@ -156,19 +157,36 @@ class MaterialTable:
         # Textures: constants hold 0, a per-field index selects the bitmap
         self.textures: list[BitmapTexture | MeshAttributeTexture] = []
         self._tex_idx = {}
-        for name in _TEX_FIELDS + _TEX_SCALAR_FIELDS:
+
+        def texture_ids(values: list) -> list[int]:
+            """Register the textures among ``values`` (one per slot): their index, -1 for constants."""
             idx = []
-            for s in slots:
-                v = getattr(s, name)
+            for v in values:
                 if isinstance(v, (TextureSpec, AttributeSpec)):
                     idx.append(len(self.textures))
                     self.textures.append(MeshAttributeTexture(v.name, v.scale) if isinstance(v, AttributeSpec) else
                                          BitmapTexture(v.data, v.filter_type, v.wrap_mode, dev, dt, v.to_uv))
-                    setattr(s, name, (0.0, 0.0, 0.0) if name in _TEX_FIELDS else 0.0)
                 else:
                     idx.append(-1)
+            return idx
+
+        for name in _TEX_FIELDS + _TEX_SCALAR_FIELDS:
+            idx = texture_ids([getattr(s, name) for s in slots])
+            for s, i in zip(slots, idx):
+                if i >= 0:   # the lookup writes the lane's value over this constant
+                    setattr(s, name, (0.0, 0.0, 0.0) if name in _TEX_FIELDS else 0.0)
             if name in _TEX_FIELDS or max(idx) >= 0:
                 self._tex_idx[name] = torch.tensor(idx, dtype=torch.int64, device=dev)
+        # principled: (S, P) columns, none when no slot is principled (then every batch has (N, 0))
+        n_pr = len(_PRINCIPLED_PARAMS) if any(s.principled is not None for s in slots) else 0
+        pr_rows = [list(s.principled if s.principled is not None else [0.0] * n_pr)[:n_pr] for s in slots]
+        for col in range(n_pr):
+            idx = texture_ids([row[col] for row in pr_rows])
+            for row, i in zip(pr_rows, idx):
+                if i >= 0:
+                    row[col] = 0.0
+            if max(idx) >= 0:
+                self._tex_idx[("principled", col)] = torch.tensor(idx, dtype=torch.int64, device=dev)
         self.has_textures = bool(self.textures)
         #: names of the mesh attributes the ``mesh_attribute`` textures read
         self.attribute_names = sorted({t.name for t in self.textures if isinstance(t, MeshAttributeTexture)})
@@ -184,6 +202,9 @@ class MaterialTable:
             cols.append(np.array([[float(getattr(s, name))] for s in slots], dtype=np.float64))
             float_cols[name] = (c, c + 1)
             c += 1
+        cols.append(np.array(pr_rows, dtype=np.float64).reshape(len(slots), n_pr))
+        float_cols["principled"] = (c, c + n_pr)
+        c += n_pr
         self._floats = torch.tensor(np.concatenate(cols, axis=1), dtype=dt, device=dev)
         ints = [[int(s.kind), t] + [int(bool(getattr(s, b))) for b in _BOOL_FIELDS] for s, t in zip(slots, table_idx)]
         self._ints = torch.tensor(ints, dtype=torch.int64, device=dev).reshape(len(slots), 2 + len(_BOOL_FIELDS))
@@ -221,7 +242,8 @@ class MaterialTable:
         fl = self._floats.index_select(0, slot)
         it = self._ints.index_select(0, slot)
         bl = self._bools.index_select(0, slot)
-        vals = {name: (fl[:, a:b] if b - a > 1 else fl[:, a]) for name, (a, b) in self._float_cols.items()}
+        vals = {name: (fl[:, a:b] if (b - a != 1 or name == "principled") else fl[:, a])
+                for name, (a, b) in self._float_cols.items()}
         vals["kind"], vals["table"] = it[:, 0], it[:, 1]
         for j, name in enumerate(_BOOL_FIELDS):
             vals[name] = bl[:, j]
@@ -234,7 +256,9 @@ class MaterialTable:
                 texture = self.textures[t_id]
                 value = (texture.eval(uv[lanes]) if isinstance(texture, BitmapTexture)
                          else texture.eval_attributes(attributes, lanes))
-                if name in _TEX_FIELDS:
+                if isinstance(name, tuple):              # a principled column: eval_1 texels
+                    vals[name[0]][lanes, name[1]] = value[:, 0]
+                elif name in _TEX_FIELDS:
                     vals[name][lanes] = value
                 elif name in _TEX_WEIGHT_FIELDS:
                     vals[name][lanes] = value[:, 0].clamp(0.0, 1.0)
