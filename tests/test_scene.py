@@ -620,3 +620,49 @@ def test_mesh_file_sources(tmp_path):
 def test_device_and_to():
     sc = load_scene(cornell_box_dict(), device="cpu")
     assert sc.device.type == "cpu" and sc.to("cpu").num_triangles == sc.num_triangles
+
+
+def test_cylinder_matches_mitsuba_intersections():
+    """Mitsuba's open ``cylinder`` (p0, p1, radius, to_world, flip_normals): random rays hit our
+    tessellation where Mitsuba's analytic cylinder is hit: distance, shading normal and uv agree to the
+    tessellation error (1 - cos(pi / 256) ~ 8e-5 of the radius), and misses agree."""
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    from torch_restcv.accel import EmbreeIntersector
+    from torch_restcv.integrators.surface import SceneGeometry
+
+    shape = {"type": "cylinder", "p0": [0.2, -0.3, 0.1], "p1": [-0.4, 0.8, 0.5], "radius": 0.35,
+             "to_world": (translate([0.1, 0.0, -0.2]) @ rotate([0, 1, 0], 25)).tolist()}
+    d = {"type": "scene", "c": shape}
+    ours = load_scene(d)
+    assert ours.num_triangles == 2 * M.CYLINDER_SEGMENTS
+    rng = np.random.default_rng(3)
+    n = 400
+    o = rng.uniform(-2.0, 2.0, (n, 3))
+    tgt = rng.uniform(-0.5, 0.5, (n, 3)) + np.array([-0.05, 0.25, 0.1])
+    dirs = (tgt - o) / np.linalg.norm(tgt - o, axis=1, keepdims=True)
+    geo = SceneGeometry(ours, "cpu")
+    hit = EmbreeIntersector(geo.vertices).intersect(torch.from_numpy(o).float(), torch.from_numpy(dirs).float())
+    valid = hit.valid.numpy()
+    idx = torch.nonzero(hit.valid).flatten()
+    si = geo.interaction(type(hit)(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=hit.valid[idx]))
+    ns, uv = np.zeros((n, 3)), np.zeros((n, 2))
+    ns[valid], uv[valid] = si.ns.numpy(), si.uv.numpy()
+    mscene = mi.load_dict({"type": "scene", "c": {**shape, "to_world": mi.ScalarTransform4f(shape["to_world"])}})
+    ref_hit, t_ref, n_ref, uv_ref = np.zeros(n, bool), np.zeros(n), np.zeros((n, 3)), np.zeros((n, 2))
+    for k in range(n):
+        s = mscene.ray_intersect(mi.Ray3f(mi.Point3f(*o[k]), mi.Vector3f(*dirs[k])))
+        ref_hit[k] = bool(s.is_valid())
+        if ref_hit[k]:
+            t_ref[k], n_ref[k], uv_ref[k] = s.t, np.array(s.sh_frame.n), np.array(s.uv)
+    both = valid & ref_hit
+    assert both.sum() > 150 and (valid != ref_hit).sum() <= 2      # grazing rays may differ
+    t = hit.t.numpy()
+    np.testing.assert_allclose(t[both], t_ref[both], atol=2e-3 * 0.35 * 4)
+    assert (np.abs((ns[both] * n_ref[both]).sum(-1)) > 0.999).all()
+    assert ((ns[both] * n_ref[both]).sum(-1) > 0).all()               # outward, as Mitsuba's
+    np.testing.assert_allclose(uv[both, 1], uv_ref[both, 1], atol=2e-3)   # along the axis
+    flipped = load_scene({"type": "scene", "c": {**shape, "flip_normals": True}})
+    assert torch.allclose(flipped.normals.sum(1), -ours.normals.sum(1), atol=1e-5)   # (corner order is swapped)
+    with pytest.raises(SceneError, match="p0 != p1"):
+        load_scene({"type": "scene", "c": {"type": "cylinder", "p0": [0, 0, 0], "p1": [0, 0, 0]}})

@@ -48,7 +48,7 @@ def test_missing_mesh_file(tmp_path):
 
 def test_unknown_shape_type(tmp_path):
     expect(xml(tmp_path, '<shape type="teapot"/>'), r"broken\.xml", r'<shape type="teapot">', "teapot")
-    expect(xml(tmp_path, '<shape type="cylinder"/>'), r"broken\.xml", "not supported")
+    expect(xml(tmp_path, '<shape type="bsplinecurve"/>'), r"broken\.xml", "not supported")
     expect(xml(tmp_path, '<shape type="serialized"/>'), r"broken\.xml", "missing 'filename'")
     expect(xml(tmp_path, '<shape type="Rectangle"/>'), r"broken\.xml", r"did you mean 'rectangle'")
 

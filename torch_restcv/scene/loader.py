@@ -11,7 +11,8 @@ ignored):
 ====================  ==============================================================================
 shapes                ``ply``, ``obj`` (``filename``, ``face_normals``, ``flip_tex_coords``), ``serialized``
                       (``filename``, ``shape_index``, ``face_normals``; :mod:`.serialized`), ``sphere``
-                      (``center``, ``radius``), ``rectangle``, ``cube``, ``disk``; all with ``to_world``,
+                      (``center``, ``radius``), ``cylinder`` (``p0``, ``p1``, ``radius``; open, no caps),
+                      ``rectangle``, ``cube``, ``disk``; all with ``to_world``,
                       ``flip_normals``, one BSDF (default: diffuse 0.5, like Mitsuba) and optionally an
                       ``area`` emitter (``radiance``). ``mesh`` (ours): inline ``vertices``/``faces``
                       [``normals``, ``uvs``] arrays. Analytic shapes are tessellated (``meshes``).
@@ -68,8 +69,8 @@ __all__ = ["load_scene", "build_scene", "MESH_EXTENSIONS"]
 
 MESH_EXTENSIONS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 
-SHAPE_TYPES = {"ply", "obj", "serialized", "sphere", "rectangle", "cube", "disk", "mesh", "instance"}
-_UNSUPPORTED_SHAPES = {"cylinder", "bsplinecurve", "linearcurve", "sdfgrid", "ellipsoids", "ellipsoidsmesh",
+SHAPE_TYPES = {"ply", "obj", "serialized", "sphere", "cylinder", "rectangle", "cube", "disk", "mesh", "instance"}
+_UNSUPPORTED_SHAPES = {"bsplinecurve", "linearcurve", "sdfgrid", "ellipsoids", "ellipsoidsmesh",
                        "merge", "blender"}
 BSDF_TYPES = {"diffuse", "roughdiffuse", "conductor", "roughconductor", "plastic", "roughplastic", "pplastic",
               "dielectric", "roughdielectric", "thindielectric", "twosided", "principled", "principledthin",
@@ -96,10 +97,34 @@ _SHAPE_KEYS = {
     "instance": set(),
     "obj": {"filename", "face_normals", "flip_tex_coords"},
     "sphere": {"center", "radius"},
+    "cylinder": {"p0", "p1", "radius"},
     "rectangle": set(), "cube": set(), "disk": set(),
     "mesh": {"vertices", "faces", "normals", "uvs", "face_normals", "name"},
 }
 DEFAULT_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}}
+
+
+def _cylinder_frame(obj: dict, where: str) -> np.ndarray:
+    """(4, 4) map of the unit cylinder (z in [0, 1], radius 1) onto Mitsuba's ``p0``, ``p1``, ``radius``:
+    translate(p0) x frame(p1 - p0) x scale(radius, radius, |p1 - p0|), the frame's x / y axes completing
+    the axis direction (they only turn the uv seam about the axis)."""
+    p0 = np.asarray(obj.get("p0", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(-1)
+    p1 = np.asarray(obj.get("p1", [0.0, 0.0, 1.0]), dtype=np.float64).reshape(-1)
+    r = float(obj.get("radius", 1.0))
+    if p0.size != 3 or p1.size != 3 or not (np.isfinite(p0).all() and np.isfinite(p1).all() and np.isfinite(r)):
+        raise SceneError(f"{where}: cylinder needs finite 3-vectors p0, p1 and a finite radius")
+    d = p1 - p0
+    h = float(np.linalg.norm(d))
+    if r <= 0 or h <= 0:
+        raise SceneError(f"{where}: cylinder needs radius > 0 and p0 != p1, got radius {r}, p0 {p0.tolist()}, p1 {p1.tolist()}")
+    z = d / h
+    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    out = np.eye(4)
+    out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = x * r, y * r, z * h, p0
+    return out
 
 
 def _user_stacklevel() -> int:
@@ -333,7 +358,7 @@ class _Builder:
         m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
         flip = bool(obj.get("flip_normals", False))
         face_normals = bool(obj.get("face_normals", False))
-        analytic = t in ("rectangle", "disk", "sphere")
+        analytic = t in ("rectangle", "disk", "sphere", "cylinder")
         if t in ("ply", "obj", "serialized"):
             if "filename" not in obj:
                 raise SceneError(f"{where}: missing 'filename'")
@@ -365,6 +390,9 @@ class _Builder:
             local[:3, :3] *= r
             local[:3, 3] = c
             m = m @ local
+        elif t == "cylinder":
+            mesh = M.cylinder_mesh()
+            m = m @ _cylinder_frame(obj, where)
         elif t == "rectangle":
             mesh = M.rectangle_mesh()
         elif t == "cube":

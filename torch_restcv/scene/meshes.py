@@ -31,11 +31,12 @@ from ..errors import SceneError
 
 __all__ = [
     "MeshData", "Triangles", "read_ply", "read_obj", "rectangle_mesh", "cube_mesh", "sphere_mesh",
-    "disk_mesh", "recompute_vertex_normals", "build_triangles", "mesh_file_to_dict",
+    "disk_mesh", "cylinder_mesh", "recompute_vertex_normals", "build_triangles", "mesh_file_to_dict",
 ]
 
 SPHERE_SUBDIVISIONS = 4  #: icosphere level of a tessellated ``sphere`` (5120 triangles), as scene_tess.xml
 DISK_SEGMENTS = 256      #: triangles of a tessellated ``disk``
+CYLINDER_SEGMENTS = 256  #: quads (two triangles each) around a tessellated ``cylinder``
 
 
 @dataclass
@@ -494,6 +495,22 @@ def disk_mesh(segments: int = DISK_SEGMENTS) -> MeshData:
     cuv = np.stack([np.stack([np.zeros(segments), (v0 + v1) / 2], 1), np.stack([np.ones(segments), v0], 1),
                     np.stack([np.ones(segments), v1], 1)], axis=1)
     return MeshData(p, f, normals=np.tile([0.0, 0.0, 1.0], (segments + 1, 1)), corner_uvs=cuv, name="disk")
+
+
+def cylinder_mesh(segments: int = CYLINDER_SEGMENTS) -> MeshData:
+    """Mitsuba's ``cylinder`` in its local frame: the open tube of radius 1 around +z from z = 0 to 1 (no
+    caps), outward normals (x, y, 0), uv = (phi / 2pi, z), as ``segments`` quads. Every corner of the
+    seam quad gets its own uv (u = 1 on the far side), so the texture does not wrap backwards."""
+    phi = 2 * np.pi * np.arange(segments + 1) / segments          # ring with a duplicated seam column
+    ring = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=1)
+    p = np.vstack([ring, ring + [0.0, 0.0, 1.0]])
+    k = np.arange(segments)
+    lo0, lo1, hi0, hi1 = k, k + 1, k + segments + 1, k + segments + 2
+    # Counter-clockwise seen from outside: the winding normal points away from the axis.
+    f = np.concatenate([np.stack([lo0, lo1, hi1], 1), np.stack([lo0, hi1, hi0], 1)]).astype(np.int64)
+    u = np.concatenate([phi, phi]) / (2 * np.pi)
+    uv = np.stack([u, np.concatenate([np.zeros(segments + 1), np.ones(segments + 1)])], axis=1)
+    return MeshData(p, f, normals=np.vstack([ring, ring]), corner_uvs=uv[f], name="cylinder")
 
 
 # --------------------------------------------------------------------------------------------------
