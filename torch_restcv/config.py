@@ -24,6 +24,7 @@ class DISettings(BaseModel):
     light_candidates: int = Field(8, ge=0, le=1024, description="Power-proportional light samples per pixel in the initial RIS (the release: 32; 8 is cheaper at equal error, see restir_di).")
     bsdf_candidate: bool = Field(True, description="Add one BSDF sample to the initial RIS (balance-heuristic MIS with the light samples).")
     environment_candidates: bool = Field(True, description="With a samplable environment map: light candidates are environment directions with pt's NEE probability (1/2, or 1 without area emitters) and escaped BSDF candidates are resampled (False: the environment by BSDF sampling alone, unresampled).")
+    delta_candidates: bool = Field(True, description="With point / spot / directional lights: half of the light candidates (all without other lights) are delta lights chosen by power, resampled and reused like the other light samples (False: one delta-light NEE sample per pixel added unresampled, as pt).")
     target: Literal["luminance", "proxy"] = Field("luminance", description="Target p_hat: luminance of the unshadowed f*Le*G, or the paper's scalar proxy (albedo-normalised diffuse + GGX lobes).")
     temporal: bool = Field(True, description="Temporal reuse of the reprojected previous reservoir.")
     spatial: bool = Field(True, description="Spatial reuse from random neighbours.")
@@ -86,6 +87,7 @@ class RenderConfig(BaseModel):
     debug_nonfinite: bool = Field(False, description="Raise trc.NumericalError at the first guard that catches a non-finite value (names the guard site and frame). Reads every guard count on the host: slow, for debugging.")
     count_syncs: bool = Field(False, description="Count the host-syncing torch ops of each frame (nonzero, item/int/bool, unique, boolean-mask indexing, ...) and the Embree batches into frame.stats['syncs'] (a torch dispatch mode: slow, for profiling).")
     replicas: int = Field(1, ge=1, le=4096, description="Independent copies of the sequence rendered in one batch (the Python API): frame images get a leading (replicas,) axis. Each copy has its own random numbers and reuses only its own samples, so the copies are independent estimates (variance from their spread; Noise2Noise pairs).")
+    compile: Literal["off", "on", "auto"] = Field("off", description="torch.compile of the bounce engine's fixed-shape stages (inductor; integrators/compiled.py): off (eager), on (compiled from the first frame, which carries 7-18 s of compile time with a warm inductor cache, 50-65 s cold: frame.stats['time.compile']), auto (eager for the first 400 frames of a renderer, then compiled: on the CPU the compile pays back only over long sequences). Images equal the eager ones to float rounding. docs/performance.md.")
     precision: Literal["float32", "float16", "bfloat16"] = Field("float32", description="Storage precision of the ReSTIR DI / PT reservoirs kept across frames (cast on store, float32 on load; compute stays float32). float16 uses a per-tensor power-of-two scale.")
 
     def __init__(self, **data):
@@ -95,6 +97,12 @@ class RenderConfig(BaseModel):
             err = ConfigError(format_validation_error(e, "RenderConfig"))
             err.validation_error = e  # keeps the field paths when pydantic re-wraps this error
             raise err from None
+
+    @field_validator("compile", mode="before")
+    @classmethod
+    def _yaml_switch(cls, v):
+        # YAML 1.1 reads a bare on / off (a job file's `compile: on`, `--set render.compile=off`) as a bool.
+        return {True: "on", False: "off"}.get(v, v) if isinstance(v, bool) else v
 
     @field_validator("device")
     @classmethod
