@@ -13,7 +13,7 @@ from .path import PathTracer
 __all__ = ["PathTracing", "sample_chunks", "PATHS_PER_CHUNK"]
 
 #: Paths traced together by ``pt`` (a chunk is a whole number of samples per pixel; bounded memory).
-PATHS_PER_CHUNK = 1 << 20
+PATHS_PER_CHUNK = 1 << 18   # 2^18 paths: 9.7 s vs 10.8 s (2^20) per warm 64-spp 256x256 frame, 2 cores; a quarter of the memory
 
 
 def sample_chunks(ctx: RenderContext, camera, jitter: bool, sampler: Sampler, o_c: torch.Tensor, d_c: torch.Tensor,
