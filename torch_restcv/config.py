@@ -25,7 +25,7 @@ class DISettings(BaseModel):
     bsdf_candidate: bool = Field(True, description="Add one BSDF sample to the initial RIS (balance-heuristic MIS with the light samples).")
     environment_candidates: bool = Field(True, description="With a samplable environment map: light candidates are environment directions with pt's NEE probability (1/2, or 1 without area emitters) and escaped BSDF candidates are resampled (False: the environment by BSDF sampling alone, unresampled).")
     delta_candidates: bool = Field(True, description="With point / spot / directional lights: half of the light candidates (all without other lights) are delta lights chosen by power, resampled and reused like the other light samples (False: one delta-light NEE sample per pixel added unresampled, as pt).")
-    target: Literal["luminance", "proxy"] = Field("luminance", description="Target p_hat: luminance of the unshadowed f*Le*G, or the paper's scalar proxy (albedo-normalised diffuse + GGX lobes).")
+    target: Literal["auto", "luminance", "proxy"] = Field("auto", description="Target p_hat: luminance of the unshadowed f*Le*G, or the paper's scalar proxy (albedo-normalised diffuse + GGX lobes); auto: proxy with the DI control variate (restcv_di and the direct light of the CV path methods: its F needs a target that covers the diffuse proxy lobe), luminance without.")
     temporal: bool = Field(True, description="Temporal reuse of the reprojected previous reservoir.")
     spatial: bool = Field(True, description="Spatial reuse from random neighbours.")
     history: float = Field(20.0, gt=0, description="Temporal M cap, in multiples of the current reservoir's M.")

@@ -114,7 +114,8 @@ bsdf_candidate          True       add one BSDF sample to the initial RIS
 environment_candidates  True       environment directions as candidates (samplable envmap only; False:
                                    the sky by BSDF sampling alone, unresampled)
 delta_candidates        True       delta lights as candidates (False: one unresampled NEE sample per pixel)
-target                  luminance  p̂: ``luminance`` of f Le G, or the paper's scalar ``proxy``
+target                  auto       p̂: ``luminance`` of f Le G, or the paper's scalar ``proxy``; ``auto``:
+                                   proxy with the control variate (``restcv_di``), luminance without
 temporal                True       temporal reuse
 spatial                 True       spatial reuse
 history                 20         temporal M cap, in multiples of the current M
@@ -160,7 +161,7 @@ class DIDefaults:
     bsdf_candidate: bool = True
     environment_candidates: bool = True
     delta_candidates: bool = True
-    target: str = "luminance"
+    target: str = "auto"
     temporal: bool = True
     spatial: bool = True
     history: float = 20.0
@@ -227,9 +228,15 @@ class ReSTIRDI(Integrator):
     def __init__(self, ctx, settings: Any = None, control_variate: bool = False, max_depth: int = 2):
         self.ctx = ctx
         self.opt = settings if settings is not None else DIDefaults()
-        if self.opt.target not in ("luminance", "proxy"):
-            raise ValueError(f"di.target: expected 'luminance' or 'proxy', got {self.opt.target!r}")
+        if self.opt.target not in ("auto", "luminance", "proxy"):
+            raise ValueError(f"di.target: expected 'auto', 'luminance' or 'proxy', got {self.opt.target!r}")
         self.cv = bool(control_variate)
+        # The CV's F estimates the integral of g (diffuse proxy lobe x G x Le) with the reservoir's
+        # samples, i.e. W g(y) = w_sum g(y) / p̂(y): unbounded where p̂ is a narrow glossy lobe and g is
+        # not (Beckmann alpha 0.07: p̂ down to 1e-20 under g ~ 0.1). The proxy target contains g's lobe,
+        # so g / p̂ stays bounded; `auto` takes it with the CV (the luminance target left restcv_di 2x too
+        # bright on glossy-adjacent pixels of random scene 2, |z| 6.8 at 1024 sequences), luminance without.
+        self.target = self.opt.target if self.opt.target != "auto" else ("proxy" if self.cv else "luminance")
         self.max_depth = int(max_depth)
         self.table = disk_offsets(8192, ctx.device)
         self._light_tables: list[LightTable] = []
@@ -323,7 +330,7 @@ class ReSTIRDI(Integrator):
 
         # ---- Shading with the true BSDF ------------------------------------------------------
         t0 = time.perf_counter()
-        ev = evaluate(surf, res.y, self.lights, self.opt.target, need_g=self.cv)
+        ev = evaluate(surf, res.y, self.lights, self.target, need_g=self.cv)
         L = res.W[:, None] * ev.c
         if self.cv:
             L = L + surf.cv_scale * (res.F - res.W[:, None] * ev.g)
@@ -363,7 +370,7 @@ class ReSTIRDI(Integrator):
         if nB:
             yb = self._bsdf_candidate(surf, key0, L_direct, guards)
             yb = {k: v[live] for k, v in yb.items()}
-            ev = evaluate(sl, yb, self.lights, opt.target, need_g=False)
+            ev = evaluate(sl, yb, self.lights, self.target, need_g=False)
             src = K * self._light_pdf(yb) if K > 0 else torch.zeros_like(ev.pdf_b)
             src = src + ev.pdf_b
             w = safe_div(ev.p_hat * (K + nB), src)
@@ -385,7 +392,7 @@ class ReSTIRDI(Integrator):
 
         # Visibility of the chosen candidate: occluded -> W = 0 (and p̂ V = 0).
         t0 = time.perf_counter()
-        ev = evaluate(sl, res.y, self.lights, opt.target, need_g=self.cv)
+        ev = evaluate(sl, res.y, self.lights, self.target, need_g=self.cv)
         t1 = time.perf_counter()
         vis = visibility(ctx.intersector, sl, ev, res.W > 0, directions=self._far)
         ctx.timed("di.shadow", t1)
@@ -503,7 +510,7 @@ class ReSTIRDI(Integrator):
         keys = sampler.key(live[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1)   # (L K,) pixel-major
         u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
         y, p_light = self._sample_lights(u)
-        ev = evaluate(sl, y, self.lights, self.opt.target, need_g=False, per_surface=K)
+        ev = evaluate(sl, y, self.lights, self.target, need_g=False, per_surface=K)
         src = K * p_light + nB * ev.pdf_b
         w = safe_div(ev.p_hat * (K + nB), src)
         return {k: v.view(nl, K, *v.shape[1:]) for k, v in y.items()}, w.view(nl, K), ev.p_hat.view(nl, K)
@@ -555,7 +562,7 @@ class ReSTIRDI(Integrator):
         """Evaluate samples ``y`` at ``surf`` in the scene of ``ctx`` (default: this frame's) and trace
         their visibility where ``need``: ``(ev, p̂ V)``."""
         ctx = self.ctx if ctx is None else ctx
-        ev = evaluate(surf, y, self.lights_for(ctx.geometry), self.opt.target, need_g=self.cv)
+        ev = evaluate(surf, y, self.lights_for(ctx.geometry), self.target, need_g=self.cv)
         t1 = time.perf_counter()
         vis = visibility(ctx.intersector, surf, ev, need & ev.ok, directions=self._far)
         self.ctx.timed("di.shadow", t1)
@@ -579,7 +586,7 @@ class ReSTIRDI(Integrator):
         g = torch.zeros(n, 3, device=rows.device)
         if rows.numel():
             ctx = self.ctx if ctx is None else ctx
-            g[rows] = evaluate(surf, y, self.lights_for(ctx.geometry), self.opt.target).g
+            g[rows] = evaluate(surf, y, self.lights_for(ctx.geometry), self.target).g
         return g
 
     def _temporal(self, surf: DISurface, res: Reservoir, state: DIState, frame: FrameInputs, key0):
@@ -750,4 +757,4 @@ def _kept(tri: torch.Tensor) -> torch.Tensor:
 
 def _g_own(surf: DISurface, res: Reservoir, integ: ReSTIRDI) -> torch.Tensor:
     """CV integrand g of each reservoir's own sample at its own surface (visible where W > 0)."""
-    return evaluate(surf, res.y, integ.lights, integ.opt.target).g
+    return evaluate(surf, res.y, integ.lights, integ.target).g
