@@ -62,12 +62,11 @@ def main(argv=None) -> int:
     se2 = x.var(0) / a.replicas + ref.variance.double()
     z = (x.mean(0) - ref.color.double()) / se2.clamp_min(1e-30).sqrt()
     z = torch.where(se2 > 0, z, torch.zeros_like(z))
-    hit = trc.Renderer(scene, trc.RenderConfig(width=a.size, height=a.size)).ctx.intersector
     from torch_restcv.scene.camera import film_position, generate_rays
 
-    pix = torch.arange(a.size * a.size)
-    o, d = generate_rays(scene.camera, film_position(pix, a.size, a.size, 0.5), a.size, a.size)
-    h = hit.intersect(o, d)
+    pix = torch.arange(a.size * a.size)    # the materials at the pixel centres, in the last frame's scene
+    o, d = generate_rays(r.camera, film_position(pix, a.size, a.size, 0.5), a.size, a.size)
+    h = r.ctx.intersector.intersect(o, d)
     mat = torch.where(h.valid, scene.material_id[h.prim.clamp_min(0)], torch.full_like(h.prim, -1)).view(a.size, a.size)
     print(f"scene {a.seed} ({rs.kind}, max_depth {rs.max_depth}), {a.method}, {a.frames} frames x {a.replicas} replicas")
     zmax = z.abs().amax(-1).flatten()

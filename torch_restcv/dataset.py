@@ -82,12 +82,12 @@ def _bbox(scene) -> tuple[np.ndarray, np.ndarray]:
 
 def _coverage(intersector, camera, res: int) -> tuple[float, float]:
     """(fraction of probe rays that hit, median hit distance) of a ``res``-wide probe image of ``camera``."""
-    from .scene.camera import generate_rays
+    from .scene.camera import film_position, generate_rays
 
     aspect = camera.width / camera.height
     w, h = (res, max(1, round(res / aspect))) if aspect >= 1 else (max(1, round(res * aspect)), res)
     pix = torch.arange(w * h)
-    xy = torch.stack([(pix % w).float() + 0.5, (pix // w).float() + 0.5], -1)
+    xy = film_position(pix, w, h, 0.5)
     o, d = generate_rays(camera.with_resolution(w, h), xy, w, h)
     hit = intersector.intersect(o, d)
     t = hit.t[hit.valid]

@@ -180,7 +180,7 @@ def trace_paths(scene, cfg=None, frame: int = 0) -> PathRecord:
     so :meth:`PathRecord.image` at the traced parameters equals ``Renderer(scene, cfg).render_frame(frame).color``.
     """
     from .render import Renderer
-    from .scene.camera import generate_rays
+    from .scene.camera import film_position, generate_rays
 
     r = Renderer(scene, cfg)
     if r.cfg.method != "pt":
@@ -192,7 +192,7 @@ def trace_paths(scene, cfg=None, frame: int = 0) -> PathRecord:
     sampler = Sampler(r.cfg.seed, frame)
     npix = W * H
     pixel = torch.arange(npix, device=dev, dtype=torch.int64)
-    centre = torch.stack([(pixel % W).float() + 0.5, (pixel // W).float() + 0.5], dim=-1)
+    centre = film_position(pixel, W, H, 0.5)
     o_c, d_c = generate_rays(r.camera, centre, W, H)
     hit_c = ctx.intersector.intersect(o_c, d_c)
     events: list[tuple] = []
