@@ -1,6 +1,7 @@
-"""Delta lights (``point``, ``spot``) under every reuse method: their NEE is added unresampled beside the
-reservoirs (ReSTIR DI at the primary hit, ReSTIR PT's candidates at the path lengths they own), so the
-mean of independent sequences must match pixel-centre ``pt``.
+"""Delta lights (``point``, ``spot``) under every reuse method: their NEE is resampled (ReSTIR DI's
+delta candidates at the primary hit, ReSTIR PT's delta-ended paths at the lengths the path reservoir
+holds; tests/test_delta_di.py, tests/test_delta_paths.py) or added unresampled beside the reservoirs
+(the settings off), and the mean of independent sequences must match pixel-centre ``pt``.
 
 Statistics as in ``tests/test_restcv_direct.py``: z of the image total and of 4 x 4 block sums, with
 standard errors from the sequences' own spread plus the reference's variance.
@@ -112,11 +113,14 @@ def test_no_delta_lights_no_delta_stage(tmp_path, monkeypatch, method):
     assert float(fr.color.sum()) > 0 and "time.di.delta_lights" not in fr.stats
 
 
+@pytest.mark.parametrize("delta_ends", [False, True])
 @pytest.mark.parametrize("direct, first", [("none", 2), ("reservoir", 1), ("unresampled", 1)])
-def test_candidates_take_delta_nee_of_their_own_path_lengths(tmp_path, monkeypatch, direct, first):
+def test_candidates_take_delta_nee_of_their_own_path_lengths(tmp_path, monkeypatch, direct, first, delta_ends):
     """With ``direct="none"`` the candidates' delta NEE starts at x_2 (n = 3; n = 2 is ReSTIR DI's),
-    otherwise at x_1; every event lands in ``extra``, none in the reservoir (F and the selected sample
-    are those of a run without delta NEE)."""
+    otherwise at x_1. ``RcRule.delta_ends`` off: every event lands in ``extra``, none in the reservoir
+    (F and the selected sample are those of a run without delta NEE). On: the events of the lengths the
+    reservoir holds land in it (F grows, ``extra`` does not), the n = 2 ones of ``direct="unresampled"``
+    in ``extra``; the resampled ones in tests/test_delta_paths.py."""
     import torch
 
     from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
@@ -131,7 +135,7 @@ def test_candidates_take_delta_nee_of_their_own_path_lengths(tmp_path, monkeypat
     xy = torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1)
     o, d = generate_rays(r.camera, xy, RES, RES)
     prim = primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
-    rule = RcRule("hybrid", 0.2, 0.1, None)
+    rule = RcRule("hybrid", 0.2, 0.1, None, delta_ends=delta_ends)
     seen = []
     orig = candidates._Candidates.delta_nee
 
@@ -144,6 +148,16 @@ def test_candidates_take_delta_nee_of_their_own_path_lengths(tmp_path, monkeypat
     assert min(seen) == first and max(seen) == 3
     monkeypatch.setattr(candidates._Candidates, "delta_nee", lambda *a: None)
     without = generate_candidates(ctx, prim, Sampler(3, 0), 4, rule, 1, direct, GuardStats())
-    torch.testing.assert_close(with_delta.reservoir.F, without.reservoir.F)
-    torch.testing.assert_close(with_delta.reservoir.W, without.reservoir.W)
-    assert float((with_delta.extra - without.extra).amin()) >= 0 and float((with_delta.extra - without.extra).sum()) > 0
+    d_extra = with_delta.extra - without.extra
+    d_F = with_delta.reservoir.F - without.reservoir.F
+    if not delta_ends:
+        torch.testing.assert_close(with_delta.reservoir.F, without.reservoir.F)
+        torch.testing.assert_close(with_delta.reservoir.W, without.reservoir.W)
+        assert float(d_extra.amin()) >= 0 and float(d_extra.sum()) > 0
+        return
+    assert float(d_F.amin()) >= -1e-6 and float(d_F.sum()) > 0
+    assert bool(with_delta.reservoir.sample.delta_end.any())
+    if direct == "unresampled":
+        assert float(d_extra.amin()) >= 0 and float(d_extra.sum()) > 0
+    else:
+        torch.testing.assert_close(with_delta.extra, without.extra)

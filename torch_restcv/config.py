@@ -60,6 +60,7 @@ class PTReuseSettings(BaseModel):
     center_weight: Optional[float] = Field(None, gt=0, description="CV modes: centre weight k of the spatial CV merge (None: the variance recursion of ALGORITHM.md 2.5, -> 1.6 for 3 neighbours).")
     spatial_update_rounds: int = Field(1, ge=1, le=16, description="CV modes: U; U - 1 extra CV-only update rounds with the stored differences after each spatial round (ablation, ALGORITHM.md 2.4).")
     environment_nee: bool = Field(True, description="Candidate paths sample a samplable environment in NEE (MIS with BSDF sampling, as pt does) and their environment ends are resampled and reused by the shifts. false: escapes reach the environment by BSDF sampling only and are added unresampled (the previous behaviour). No effect without an envmap.")
+    delta_ends: bool = Field(True, description="Candidate paths' NEE events at delta lights (point / spot / directional) are resampled and reused by the shifts like area-light ends (the light is kept, |J| = 1 when it is the reconnection vertex). false: they are added unresampled (the previous behaviour). No effect without delta lights.")
 
 
 class RenderConfig(BaseModel):

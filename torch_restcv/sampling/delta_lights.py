@@ -68,11 +68,14 @@ class DeltaLights:
             out.center, out.radius = 0.5 * (lo + hi), max(float(0.5 * (hi - lo).norm()), 1e-4)
         return out
 
+    def pick(self, u: torch.Tensor) -> torch.Tensor:
+        """(N,) int64 index of the light that :meth:`sample` chooses for the uniforms ``u`` (N,)."""
+        L = len(self)
+        return (u * L).to(torch.int64).clamp_(0, L - 1)
+
     def sample(self, p: torch.Tensor, u: torch.Tensor) -> DeltaSample:
         """Pick a light uniformly by ``u`` (N,) and connect it to the points ``p`` (N, 3)."""
-        L = len(self)
-        k = (u * L).to(torch.int64).clamp_(0, L - 1)
-        return self.connect(p, k)
+        return self.connect(p, self.pick(u))
 
     def connect(self, p: torch.Tensor, k: torch.Tensor) -> DeltaSample:
         """Connect light ``k`` (N,) int64 to the points ``p`` (N, 3) (``pdf_select``: the uniform 1 / L

@@ -20,6 +20,12 @@ replay re-samples it with the source's uniforms (environment NEE, or an escape t
 With environment NEE the area lights' light densities carry the selection factor 1 - p_env as in
 the bounce engine.
 
+Delta-light ends (``PathSample.delta_end``, with ``RcRule.delta_ends``): the light is a discrete part
+of the sample. When it is the rc vertex (r = n) x'_k connects to the same light (its position, or a
+directional light's direction) with |J| = 1 and the value f Li / p_select, no MIS; at r = n - 1 the
+cached Li / p_select of the fixed x_r is reused without a MIS weight; random replay re-samples the
+light with the source's uniform (the same light) from x'_{n-1}.
+
 Failure (integrand 0, J 0, valid False), ALGORITHM.md 4.3: invalid destination, empty sample,
 replay lost (BSDF sample invalid, miss), a prefix edge that satisfies the rc rule earlier than
 k (non-invertible), reconnection edge not rough / shorter than the near-field distance, BSDF or
@@ -33,7 +39,7 @@ from dataclasses import dataclass
 import torch
 
 from ..accel import offset_ray_origin
-from ..integrators.bounce import env_select_prob, environment_hit, shadow_test
+from ..integrators.bounce import delta_light_value, env_select_prob, environment_hit, sample_delta_light, shadow_test
 from ..numerics import GuardStats, finite_or_zero, jacobian_valid
 from ..sampling import coordinate_system, to_local
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
@@ -85,6 +91,8 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     use_rc = rc > 0
     n_scatter = torch.where(use_rc, rc - 2, torch.where(ps.nee_end, ps.n - 2, ps.n - 1))
     p_env = env_select_prob(ctx, rule.environment_nee)   # NEE's environment probability (0: none)
+    # Delta-light ends can occur (scene.features: no delta lights -> the branches are skipped).
+    deltas = bool(rule.delta_ends) and getattr(ctx, "delta_lights", None) is not None
     # Replayed BSDF-sampled escapes: their last replayed ray must leave the scene.
     escape = (ps.env_end & ~ps.nee_end & ~use_rc) if p_env > 0 else None
 
@@ -138,14 +146,14 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     a = torch.nonzero(ok & use_rc).flatten()
     if a.numel() > 0:
         fa, ja, ga, pk, pr, geo = _reconnect(ctx, ps[a], prim[a], bary[a], wo[a], beta[a], prev_p[a], prev_rough[a],
-                                             thr, dist, hybrid, p_env)
+                                             thr, dist, hybrid, p_env, deltas)
         f[a], jac[a], ok[a] = fa, ja, ga
         out.jac_pk[a], out.jac_pr[a], out.jac_geo[a] = pk, pr, geo
     # ---- Random replay to the end of the path ----------------------------------------------------
     r = torch.nonzero(ok & ~use_rc).flatten() if replay else ok.new_zeros(0, dtype=torch.int64)
     if r.numel() > 0:
         fr, gr = _replay_end(ctx, ps[r], prim[r], bary[r], wo[r], beta[r], prev_p[r], prev_rough[r], prev_pdf[r],
-                             prev_delta[r], thr, dist, hybrid, p_env)
+                             prev_delta[r], thr, dist, hybrid, p_env, deltas)
         f[r], jac[r], ok[r] = fr, torch.ones_like(fr[:, 0]), gr
 
     # ---- Guards: J <= 0 / non-finite, integrand non-finite, Jacobian-ratio rejection -------------
@@ -158,19 +166,22 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
 
 
 def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, thr: float, dist: float, hybrid: bool,
-               p_env: float = 0.0):
+               p_env: float = 0.0, deltas: bool = False):
     """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``.
 
     ``p_env`` > 0: NEE samples the environment with that probability (environment rc vertices, the
-    area lights' densities scaled by 1 - p_env)."""
+    area lights' densities scaled by 1 - p_env). ``deltas``: samples may end at delta lights."""
     xk = ctx.stages.interaction(ctx, prim, bary)
     bsdf_k = ctx.materials.at(xk, in_range=True)
-    xr = ctx.stages.interaction(ctx, ps.rc_prim, ps.rc_bary)
+    at_end = ps.rc == ps.n
+    delta_r = ps.delta_end & at_end if deltas else None
+    # A delta light as x_r: rc_prim is the light's index, not a triangle (any triangle stands in).
+    rc_prim = ps.rc_prim if delta_r is None else torch.where(delta_r, torch.zeros_like(ps.rc_prim), ps.rc_prim)
+    xr = ctx.stages.interaction(ctx, rc_prim, ps.rc_bary)
     wk, d2, cos_r, geo = reconnection_geometry(xk.p, xr.p, xr.ng)   # w'_k: x'_k -> x_r
     # Connectability of (x'_k, x_r) and invertibility of the prefix (no earlier rc edge).
     rough_k = rough_vertex(bsdf_k, thr)
     connect = (d2 > 0) & is_connectable(rough_k, torch.ones_like(rough_k), xk.p, xr.p, dist)
-    at_end = ps.rc == ps.n
     env_r = None
     if p_env > 0:
         # x_r is the environment: the direction rc_wi from any x'_k, an infinite edge (connectable when
@@ -185,6 +196,15 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
         n_end = torch.where(e, -wk, xr.ng)
     else:
         p_end, n_end = xr.p, xr.ng
+    if delta_r is not None:
+        # x_r is the source's delta light, connected to x'_k: its direction and Li from x'_k; the
+        # edge obeys the rc rule like any other (a directional light's is infinitely long).
+        ds = ctx.delta_lights.connect(xk.p, torch.where(delta_r, ps.rc_prim, torch.zeros_like(ps.rc_prim)))
+        e = delta_r.unsqueeze(-1)
+        wk = torch.where(e, ds.wi, wk)
+        connect = torch.where(delta_r, is_connectable(rough_k, torch.ones_like(rough_k), xk.p, ds.q, dist), connect)
+        geo = torch.where(delta_r, torch.ones_like(geo), geo)
+        p_end, n_end = torch.where(e, ds.q, p_end), torch.where(e, -ds.wi, n_end)
     good = connect
     if hybrid:
         good = good & ~((ps.rc >= 3) & is_connectable(prev_rough, rough_k, prev_p, xk.p, dist))
@@ -194,7 +214,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
     # Case r = n: x_r is the emitter vertex (NEE or BSDF hit): f_k Le / (p_bsdf + p_light), balance heuristic.
     emits = -cos_r > 0
     Le = torch.where(emits.unsqueeze(-1), xr.emission, torch.zeros_like(xr.emission))
-    p_l = ctx.emitters.pdf_area(ps.rc_prim) * d2 / (-cos_r).clamp_min(1e-12)
+    p_l = ctx.emitters.pdf_area(rc_prim) * d2 / (-cos_r).clamp_min(1e-12)
     if env_r is not None:
         p_l = p_l * (1.0 - p_env)
         # The direction's NEE density is the source's (it does not depend on x'_k).
@@ -202,6 +222,10 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
         p_l = torch.where(env_r, ps.light_pdf, p_l)
     f_end = f_k * Le / (p_l + p_bk).clamp_min(1e-30).unsqueeze(-1)
     pk_end = torch.where(ps.nee_end, p_l, p_bk)
+    if delta_r is not None:   # f Li / p_select, no MIS; no density: J = 1
+        Le = torch.where(delta_r.unsqueeze(-1), ds.Li, Le)
+        f_end = torch.where(delta_r.unsqueeze(-1), f_k * ds.Li / ds.pdf_select.unsqueeze(-1), f_end)
+        pk_end = torch.where(delta_r, torch.ones_like(pk_end), pk_end)
     # Case r < n: BSDF at x_r from the new incoming direction, towards the cached rc_wi.
     if getattr(getattr(ctx, "pipeline", None), "path_reuse", True):
         bsdf_r = ctx.materials.at(xr, in_range=True)
@@ -209,7 +233,10 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
         nee_next = ps.nee_end & (ps.n == ps.rc + 1)
         hit_next = ~ps.nee_end & (ps.n == ps.rc + 1)
         lp = ps.light_pdf
-        fac_r = torch.where(nee_next.unsqueeze(-1), f_r * ps.rc_L * (lp / (lp + p_br).clamp_min(1e-30)).unsqueeze(-1),
+        w_nee = lp / (lp + p_br).clamp_min(1e-30)
+        if deltas:   # NEE to a delta light from x_r: no MIS (its light_pdf is 0)
+            w_nee = torch.where(ps.delta_end, torch.ones_like(w_nee), w_nee)
+        fac_r = torch.where(nee_next.unsqueeze(-1), f_r * ps.rc_L * w_nee.unsqueeze(-1),
                             torch.where(hit_next.unsqueeze(-1), f_r * ps.rc_L / (p_br + lp).clamp_min(1e-30).unsqueeze(-1),
                                         f_r * ps.rc_L / p_br.clamp_min(1e-30).unsqueeze(-1)))
         f_mid = f_k / p_bk.clamp_min(1e-30).unsqueeze(-1) * fac_r
@@ -230,12 +257,13 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
 
 
 def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, prev_pdf, prev_delta,
-                thr: float, dist: float, hybrid: bool, p_env: float = 0.0):
+                thr: float, dist: float, hybrid: bool, p_env: float = 0.0, deltas: bool = False):
     """Finish a fully replayed path: emitter hit at x'_n, or NEE from x'_{n-1} (same uniforms).
 
     Both ends are evaluated on every lane (fixed shape, the bounce engine's steps) and picked by
     ``ps.nee_end``; with environment NEE (``p_env`` > 0) a BSDF-sampled environment end is the escaped
-    ray's radiance (``wo`` is then minus its direction) with its balance weight.
+    ray's radiance (``wo`` is then minus its direction) with its balance weight; with ``deltas`` a
+    delta-light end is NEE to the delta light the source's uniform picks (no MIS).
     """
     si = ctx.stages.interaction(ctx, prim, bary)
     v = ctx.stages.shade(ctx, si, wo)
@@ -254,14 +282,24 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
         f_hit = torch.where(ps.env_end.unsqueeze(-1), beta * Le_env * w_env.unsqueeze(-1), f_hit)
         g_hit = torch.where(ps.env_end, g_env, g_hit)
     # NEE from x'_{n-1} with the source's light uniforms of vertex n - 2.
-    es = ctx.stages.sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.nee_end, p_env)
+    area_nee = ps.nee_end & ~ps.delta_end if deltas else ps.nee_end
+    es = ctx.stages.sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), area_nee, p_env)
     g_nee = es.ok
+    rough = rough_vertex(v.bsdf, thr) if hybrid else None
     if hybrid:
-        rough = rough_vertex(v.bsdf, thr)
         g_nee = g_nee & ~((ps.n >= 3) & is_connectable(prev_rough, rough, prev_p, si.p, dist))
         g_nee = g_nee & ~is_connectable(rough, torch.ones_like(rough), si.p, es.ls.p, dist)
     g_nee = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, g_nee)
     f_nee = beta * es.value()
+    if deltas:
+        ds = sample_delta_light(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.delta_end)
+        g_delta = ds.ok
+        if hybrid:
+            g_delta = g_delta & ~((ps.n >= 3) & is_connectable(prev_rough, rough, prev_p, si.p, dist))
+            g_delta = g_delta & ~is_connectable(rough, torch.ones_like(rough), si.p, ds.ls.p, dist)
+        g_delta = shadow_test(ctx, si.p, si.ng, ds.ls.p, ds.ls.n, g_delta)
+        f_nee = torch.where(ps.delta_end.unsqueeze(-1), beta * delta_light_value(ds, g_delta), f_nee)
+        g_nee = torch.where(ps.delta_end, g_delta, g_nee)
     nee = ps.nee_end
     return torch.where(nee.unsqueeze(-1), f_nee, f_hit), torch.where(nee, g_nee, g_hit)
 

@@ -8,6 +8,11 @@ x'_k -> x_r. ``rc = 0`` means "no rc vertex": the path is shifted by random repl
 A path may end at the environment (``env_end``): x_n is then a direction at infinity, not a point.
 Its end edge is measured in solid angle (G = 1, no |cos| / d^2), is always long enough for the
 near-field rule, and its visibility is a ray leaving the scene.
+
+A path may end at a delta light (``delta_end``: point / spot / directional, always by NEE): x_n is
+then not a point of the integration domain (the light's position is fixed, or it is a direction), so
+the light choice is a discrete part of the sample: a reconnection to it (r = n) keeps the light and
+has |J| = 1, and its NEE takes no MIS weight (a BSDF sample never reaches a delta light).
 """
 from __future__ import annotations
 
@@ -64,13 +69,16 @@ class PathSample(_Struct):
         n:         (N,) int64 index of the emitter vertex x_n (path length in vertices); 0: empty.
         nee_end:   (N,) bool, x_n was sampled by next-event estimation (else a BSDF-sampled hit).
         env_end:   (N,) bool, x_n is the environment (environment NEE, or a BSDF-sampled escape).
+        delta_end: (N,) bool, x_n is a delta light reached by NEE (``nee_end`` is set too).
         rc:        (N,) int64 index r of the rc vertex x_r (2 <= r <= n), 0: none (random replay).
         rc_prim:   (N,) int64 triangle of x_r.   rc_bary: (N, 2) its barycentrics (b1, b2).
-                   (r = n with ``env_end``: unused, 0.)
+                   (r = n with ``env_end``: unused, 0; r = n with ``delta_end``: the delta light's
+                   index in ``ctx.delta_lights``, barycentrics unused.)
         rc_wi:     (N, 3) world direction leaving x_r towards x_{r+1} (r < n); r = n with
                    ``env_end``: the end's direction x_{n-1} -> environment (else unused).
         rc_L:      (N, 3) cached suffix: r = n: unused (emission is re-read); r = n - 1 with NEE
-                   end: Le / p_light; r = n - 1 with BSDF end: Le; r < n - 1: throughput after
+                   end: Le / p_light (delta end: Li / p_select, Li of the fixed x_r);
+                   r = n - 1 with BSDF end: Le; r < n - 1: throughput after
                    x_{r+1}'s incoming edge times Le times the end's MIS weight.
         light_pdf: (N,) solid-angle light pdf of x_n seen from x_{n-1} (MIS at r = n - 1; for an
                    environment end the NEE density of its direction, the same from every x_{n-1}).
@@ -84,6 +92,7 @@ class PathSample(_Struct):
     n: torch.Tensor
     nee_end: torch.Tensor
     env_end: torch.Tensor
+    delta_end: torch.Tensor
     rc: torch.Tensor
     rc_prim: torch.Tensor
     rc_bary: torch.Tensor
@@ -99,7 +108,7 @@ class PathSample(_Struct):
         i = lambda: torch.zeros(n, dtype=torch.int64, device=device)  # noqa: E731
         z = lambda *s: torch.zeros(n, *s, device=device)  # noqa: E731
         b = lambda: torch.zeros(n, dtype=torch.bool, device=device)  # noqa: E731
-        return PathSample(key=i(), n=i(), nee_end=b(), env_end=b(), rc=i(),
+        return PathSample(key=i(), n=i(), nee_end=b(), env_end=b(), delta_end=b(), rc=i(),
                           rc_prim=i(), rc_bary=z(2), rc_wi=z(3), rc_L=z(3), light_pdf=z(), jac_pk=z(),
                           jac_pr=z(), jac_geo=z())
 
@@ -137,6 +146,8 @@ class RcRule:
             (:func:`~torch_restcv.integrators.bounce.env_select_prob`): their light densities and
             MIS weights include it, and environment ends are resampled and shifted. Without a
             samplable environment it changes nothing.
+        delta_ends: the paths' NEE events at delta lights are resampled and shifted (``delta_end``);
+            off: they are added unresampled. Without delta lights it changes nothing.
     """
 
     mode: str = "hybrid"
@@ -144,6 +155,7 @@ class RcRule:
     distance: float = 0.1
     jacobian_reject: float | None = None
     environment_nee: bool = True
+    delta_ends: bool = True
 
     @property
     def gen_roughness(self) -> float:

@@ -18,9 +18,11 @@ whose end x_n is a direction (``PathSample.env_end``), streamed into the reservo
 ends. Otherwise (no samplable environment, or the setting off) escapes are not resampled: they go
 to ``extra`` with weight 1 (BSDF sampling alone), as before.
 NEE to delta lights (point / spot / directional, ``ctx.delta_lights``) is traced as ``pt`` traces it
-(same RNG slot) but never resampled: a delta light has no area to reconnect to, so those events go to
-``extra`` for every path length the candidates are responsible for (the engine's ``nee_from``: with
-``direct="none"`` the n = 2 event at x_1 is ReSTIR DI's); the shifts never see them.
+(same RNG slot, no MIS). With ``RcRule.delta_ends`` (the default) each such event is a path whose end
+x_n is the delta light (``PathSample.delta_end``), streamed into the reservoir like the other ends
+for every path length the reservoir holds (the engine's ``nee_from``: with ``direct="none"`` the
+n = 2 event at x_1 is ReSTIR DI's); without it, or for n = 2 with ``direct="unresampled"``, the event
+goes to ``extra``.
 """
 from __future__ import annotations
 
@@ -97,6 +99,7 @@ class _Candidates(Recorder):
         self.emission_from, self.nee_from = n_min, n_min
         # Probability with which NEE picks the environment (0: no environment NEE, escapes unresampled).
         self.p_env = env_select_prob(ctx, rule.environment_nee)
+        self.delta_ends = rule.delta_ends
         self._geo_m = None
 
     def _geo_in(self, lanes, si, m: int) -> torch.Tensor:
@@ -130,7 +133,7 @@ class _Candidates(Recorder):
         here = ~has_rc & lanes.prev_rough
         adj = has_rc & (rc_r == m - 1)
         cand = PathSample(
-            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc), env_end=torch.ones_like(has_rc),
+            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc), env_end=torch.ones_like(has_rc), delta_end=torch.zeros_like(has_rc),
             rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
             rc_prim=torch.where(has_rc, lanes.rc_prim, torch.zeros_like(lanes.rc_prim)),
             rc_bary=_w(has_rc, lanes.rc_bary, torch.zeros_like(lanes.rc_bary)), rc_wi=_w(has_rc, lanes.rc_wi, d),
@@ -159,6 +162,7 @@ class _Candidates(Recorder):
         adj = has_rc & (rc_r == m - 1)
         cand = PathSample(
             key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc), env_end=torch.zeros_like(has_rc),
+            delta_end=torch.zeros_like(has_rc),
             rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
             rc_prim=torch.where(has_rc, lanes.rc_prim, si.prim), rc_bary=_w(has_rc, lanes.rc_bary, lanes.bary),
             rc_wi=_w(has_rc, lanes.rc_wi, torch.zeros_like(lanes.rc_wi)),
@@ -195,7 +199,7 @@ class _Candidates(Recorder):
             end_wi = _w(env, es.wi, end_wi)
             end_geo = torch.where(env, torch.ones_like(end_geo), end_geo)
         cand = PathSample(
-            key=lanes.key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), env_end=env, rc=rc_c,
+            key=lanes.key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), env_end=env, delta_end=torch.zeros_like(has_rc), rc=rc_c,
             rc_prim=torch.where(has_rc, lanes.rc_prim, torch.where(here1, si.prim, end_prim)),
             rc_bary=_w(has_rc, lanes.rc_bary, _w(here1, lanes.bary, b_l)),
             rc_wi=_w(has_rc, lanes.rc_wi, _w(here1, es.wi, end_wi)),
@@ -209,9 +213,43 @@ class _Candidates(Recorder):
         self.res.add(lanes.lane, cand, c, uu, self.guards, "restir_pt.nee")
 
     def delta_nee(self, lanes, v, m, es, visible):
-        """NEE from x_m to a delta light (length n = m + 1 >= ``nee_from``): unresampled, to ``extra``."""
+        """NEE from x_m to a delta light (:func:`sample_delta_light`): an event of length n = m + 1.
+
+        With ``RcRule.delta_ends`` (and n in the reservoir's range) it is streamed into the reservoir
+        as a ``delta_end`` sample: its value is f Li / p_select (no MIS), the light index is kept for a
+        reconnection to the light itself (r = n: the edge x_m -> light satisfies the rc rule, with a
+        directional light's edge infinitely long), else the cached suffix carries Li / p_select.
+        Otherwise it is added unresampled to ``extra``.
+        """
         c = lanes.beta * delta_light_value(es, visible)
-        self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.delta_nee"))
+        if not self.delta_ends or not (m >= 2 or self.direct_in_reservoir):
+            self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.delta_nee"))
+            return
+        si, dist = v.si, self.dist
+        rc_r = lanes.rc_r
+        has_rc = rc_r > 0
+        rough_m = rough_vertex(v.bsdf, self.thr)
+        here1 = ~has_rc & is_connectable(lanes.prev_rough, rough_m, lanes.prev_p, si.p, dist)      # r = m
+        here2 = ~has_rc & ~here1 & is_connectable(rough_m, torch.ones_like(rough_m), si.p, es.ls.p, dist)  # r = n
+        light = self.ctx.delta_lights.pick(es.u[:, 0])
+        Li_sel = es.ls.radiance / es.pdf_l.unsqueeze(-1)
+        zero = torch.zeros_like(lanes.rc_pk)
+        cand = PathSample(
+            key=lanes.key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), env_end=torch.zeros_like(has_rc),
+            delta_end=torch.ones_like(has_rc),
+            rc=torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
+                                                     torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r)))),
+            rc_prim=torch.where(has_rc, lanes.rc_prim, torch.where(here1, si.prim, light)),
+            rc_bary=_w(has_rc, lanes.rc_bary, _w(here1, lanes.bary, torch.zeros_like(lanes.bary))),
+            rc_wi=_w(has_rc, lanes.rc_wi, es.wi),
+            rc_L=_w(has_rc, lanes.beta_rc * delta_light_value(es, torch.ones_like(visible)), Li_sel),
+            light_pdf=zero,
+            # Delta end as the rc vertex: no density and no geometry term (|J| = 1 for every x'_k).
+            jac_pk=torch.where(has_rc, lanes.rc_pk, torch.where(here1, lanes.prev_pdf, torch.ones_like(zero))),
+            jac_pr=torch.where(has_rc, lanes.rc_pr, zero),
+            jac_geo=torch.where(has_rc, lanes.rc_geo, torch.where(here1, self._geo_in(lanes, si, m), torch.ones_like(zero))))
+        uu = Sampler.uniform(lanes.key, m - 1, Dim.EXTRA4, 1)[:, 0]
+        self.res.add(lanes.lane, cand, c, uu, self.guards, "restir_pt.delta_nee")
 
     def scatter(self, lanes, v, m, bs, d_new, rr_q):
         """BSDF sampling extends the path to x_{m+1}: is x_m the rc vertex of the continuing path?"""

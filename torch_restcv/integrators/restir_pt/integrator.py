@@ -42,6 +42,8 @@ center_weight      None      CV centre weight k: None = variance recursion (-> 1
 spatial_update_rounds 1      U: CV-only update rounds (stored differences) after each spatial round
 environment_nee    true      candidate paths sample the environment in NEE; environment ends are
                              resampled and shifted (false: escapes unresampled, BSDF sampling only)
+delta_ends         true      NEE events at delta lights are path ends resampled and shifted (false:
+                             added unresampled)
 ================== ========= ==============================================================
 """
 from __future__ import annotations
@@ -117,7 +119,8 @@ class ReSTIRPT(Integrator):
         self.cv = cv_rules(self.mode)
         self.max_depth = 1024 if max_depth < 0 else int(max_depth)
         self.shift_rule = RcRule(settings.shift, settings.roughness_threshold, settings.near_field_distance,
-                                 settings.jacobian_rejection, getattr(settings, "environment_nee", True))
+                                 settings.jacobian_rejection, getattr(settings, "environment_nee", True),
+                                 getattr(settings, "delta_ends", True))
         self._table = None
         self.direct = resolve_direct(getattr(settings, "direct", "reservoir"), self.mode)
         self.di = di

@@ -1,0 +1,240 @@
+"""Delta lights as the ends of ReSTIR PT's reused paths (integrators/restir_pt/candidates.py,
+shift/hybrid.py): with ``pt_reuse.delta_ends`` (the default) an NEE event at a point / spot /
+directional light is a path whose end x_n is that light (``PathSample.delta_end``), resampled with the
+other events and reused through the hybrid shift.
+
+* Unbiased: the mean of the last frames of independent sequences (``replicas``; temporal + spatial
+  reuse) matches converged pixel-centre ``pt`` at max_depth 4 on a scene lit by a point, a spot and a
+  directional light beside a dim area light, for ``restir_pt`` and ``restcv`` with ReSTIR DI under
+  n <= 2 (the candidates own the delta ends of lengths 3 and 4) and with every length in the path
+  reservoir, and under a moving camera. 4 x 4 block sums, Student's t, Holm-Bonferroni.
+  Deliberate bugs are caught (this test, or the shift tests below): a MIS weight taken on a delta end
+  at r = n - 1 (z -6 to -25), the delta visibility of a reconnection taken as 1 (shifts differ from
+  the ray test), the spot's falloff from the source's x_k instead of x'_k (round trip fails).
+* Variance: at equal frames, delta ends in the reservoir give a lower relMSE than adding their NEE
+  unresampled (``delta_ends: false``, the previous behaviour).
+* Shifts: a delta-ended sample shifted to its own pixel gives back its integrand with J = 1, for every
+  rc position (r = n: a reconnection to the light; r = n - 1; r < n - 1; none: random replay);
+  to a neighbour and back it returns with J J^-1 = 1; a reconnection to the light has J = 1 and
+  succeeds exactly where the segment to the light is free.
+* Scenes without delta lights never enter the branch: same frames with the setting on and off.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torch_restcv as trc
+from torch_restcv.accel import offset_ray_origin
+from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
+from torch_restcv.sampling import Sampler
+from torch_restcv.scene import load_scene
+from torch_restcv.scene.camera import generate_rays
+from torch_restcv.shift import RcRule, shift_paths
+from torch_restcv.testing.stats import holm_reject, p_values, z_scores
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest import reference  # noqa: E402
+from test_delta_lights import LIGHTS  # noqa: E402
+from test_env_reuse import GLOSSY_BOX, _relmse  # noqa: E402
+from test_environment import SPHERE, _xml  # noqa: E402
+
+RES = 16
+DEPTH = 4
+NSEQ = 32
+FRAMES = 2
+ALPHA = 0.01
+AREA = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="0.4"/></emitter><transform '
+        'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
+DELTAS = LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"]
+CAMERA = {"camera": {"dolly": {"start": [0.0, 1.2, 3.2], "end": [0.12, 1.25, 3.05], "frames": FRAMES - 1}}}
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return load_scene(_xml(tmp_path_factory.mktemp("delta_paths"), DELTAS + AREA, "a.xml", obj=GLOSSY_BOX))
+
+
+@pytest.fixture(scope="module")
+def sphere_scene(tmp_path_factory):
+    """A diffuse sphere (normals vary between pixels: the BSDF values of a fixed direction do too)
+    beside the glossy box (not rough: rc vertices after it, and random replay)."""
+    box = GLOSSY_BOX.replace('<translate y="0.3"/>', '<translate x="0.9" y="0.3"/>')
+    return load_scene(_xml(tmp_path_factory.mktemp("delta_paths_sphere"), DELTAS + AREA, obj=SPHERE + box))
+
+
+def _reference(scene, animated):
+    sc = scene
+    if animated:
+        from torch_restcv.scene.animation import parse_animation
+
+        anim = parse_animation(CAMERA)
+        import dataclasses
+        sc = dataclasses.replace(scene, camera=anim.camera_at(FRAMES - 1, scene.camera))
+    ref = reference(sc, trc.RenderConfig(method="pt", width=RES, height=RES, max_depth=DEPTH, seed=9, aovs=[],
+                                         threads=1), spp=512, passes=32)
+    return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+
+
+def _cfg(method, direct, delta_ends=True, **kw):
+    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=DEPTH, aovs=[], threads=1,
+                            negative="keep", pt_reuse={"direct": direct, "delta_ends": delta_ends, "radius": 6.0},
+                            di={"radius": 6.0}, **kw)
+
+
+_SEQ: dict = {}
+
+
+def _sequences(scene, method, direct, delta_ends=True, animated=False):
+    """(NSEQ, H, W, 3) last frames of NSEQ independent sequences (replicas)."""
+    key = (id(scene), method, direct, delta_ends, animated)
+    if key not in _SEQ:
+        r = trc.Renderer(scene, _cfg(method, direct, delta_ends, seed=100, replicas=NSEQ),
+                         animation=CAMERA if animated else None)
+        for _ in range(FRAMES):
+            fr = r.render_frame()
+        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+        assert bool(r.state.reservoir.sample.delta_end.any()) == delta_ends
+        _SEQ[key] = fr.color.numpy().astype(np.float64)
+    return _SEQ[key]
+
+
+# ---- Unbiased against pt -------------------------------------------------------------------------
+CASES = [("restir_pt", "auto", False), ("restir_pt", "reservoir", False), ("restcv", "auto", True),
+         ("restcv", "reservoir", False)]
+
+
+@pytest.mark.parametrize("method, direct, animated", CASES)
+def test_delta_paths_unbiased(scene, method, direct, animated):
+    x = _sequences(scene, method, direct, animated=animated)
+    ref, ref_var = _reference(scene, animated)
+    z = z_scores(x, ref, ref_var, 4)                       # (16 blocks + total, 3)
+    reject = holm_reject(p_values(z, NSEQ - 1), ALPHA)
+    print(f"\n[{method} direct={direct}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
+    assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
+    assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"
+
+
+# ---- Variance: delta ends resampled against their NEE added unresampled ----------------------------
+def test_delta_ends_lower_error(scene):
+    ref, ref_var = _reference(scene, False)
+    e_on = _relmse(_sequences(scene, "restir_pt", "reservoir"), ref, ref_var)
+    e_off = _relmse(_sequences(scene, "restir_pt", "reservoir", delta_ends=False), ref, ref_var)
+    se = math.sqrt(e_on.var(ddof=1) / e_on.size + e_off.var(ddof=1) / e_off.size)
+    print(f"\n[relMSE at {FRAMES} frames] delta ends resampled {e_on.mean():.4f}, unresampled {e_off.mean():.4f} "
+          f"(ratio {e_on.mean() / e_off.mean():.3f}, difference {e_off.mean() - e_on.mean():.3f} +- {se:.3f})")
+    assert e_off.mean() - e_on.mean() > 4.0 * se
+
+
+# ---- Shifts of delta-ended samples ------------------------------------------------------------------
+def _close(err_f, err_j, strict):
+    """As tests/test_shift.py: float32 agreement; reconnection mode (no near-field rule) loses float32
+    precision on very short edges, so there 95 % of lanes must agree to 1 %."""
+    if strict:
+        assert float(err_f.max()) < 2e-3 and float(err_j.max()) < 5e-3, (float(err_f.max()), float(err_j.max()))
+    else:
+        assert float((err_f < 1e-2).float().mean()) > 0.95 and float((err_j < 1e-2).float().mean()) > 0.95
+
+
+def _primary(r):
+    ctx = r.ctx
+    pix = torch.arange(RES * RES)
+    o, d = generate_rays(r.camera, torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1), RES, RES)
+    return ctx, pix, primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
+
+
+@pytest.mark.parametrize("mode", ["hybrid", "random_replay", "reconnection"])
+def test_delta_end_shift_identity_and_round_trip(sphere_scene, mode):
+    r = trc.Renderer(sphere_scene, _cfg("restir_pt", "reservoir"))
+    ctx, pix, prim = _primary(r)
+    rule = RcRule(mode)
+    strict = mode != "reconnection"
+    kinds = torch.zeros(4)
+    n_j1 = 0
+    for f, direct in enumerate(["reservoir", "reservoir", "none", "none", "none"]):
+        res = generate_candidates(ctx, prim, Sampler(3, f), DEPTH, rule, 2, direct).reservoir
+        s = res.sample
+        dl = (res.W > 0) & s.delta_end
+        assert bool((s.nee_end | ~s.delta_end).all()) and not bool((s.delta_end & s.env_end).any())
+        kinds += torch.stack([(dl & (s.rc == s.n)).sum(), (dl & (s.rc == s.n - 1)).sum(),
+                              (dl & (s.rc > 0) & (s.rc < s.n - 1)).sum(), (dl & (s.rc == 0)).sum()]).float()
+        # Own pixel: the same integrand, J = 1.
+        a = shift_paths(ctx, s, prim, rule)
+        full = res.W > 0
+        assert bool(a.valid[dl].all()) and (mode == "reconnection" or bool(a.valid[full].all()))
+        ef = ((a.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
+        for sel in (dl, full & a.valid):
+            _close(ef[sel], (a.jac[sel] - 1).abs(), strict)
+        # To a neighbour and back: f back, J J^-1 = 1; failures are exact zeros.
+        for step in (1, RES + 1):
+            dst = (pix + step) % (RES * RES)
+            fw = shift_paths(ctx, s, prim[dst], rule)
+            bw = shift_paths(ctx, fw.sample, prim, rule)
+            m = dl & fw.valid
+            assert bool(bw.valid[m].all()) and int(m.sum()) > 0
+            eb = ((bw.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
+            for sel in (m, full & fw.valid & bw.valid):
+                _close(eb[sel], (fw.jac * bw.jac - 1)[sel].abs(), strict)
+            assert bool((fw.f[~fw.valid] == 0).all()) and bool((fw.jac[~fw.valid] == 0).all())
+            # A reconnection to the light itself (x'_1 -> light): J = 1 whatever the geometry.
+            rn = m & (s.rc == s.n) & (s.n == 2)
+            assert torch.allclose(fw.jac[rn], torch.ones_like(fw.jac[rn]), rtol=1e-5)
+            n_j1 += int(rn.sum())
+    need = [0, 1, 2] if mode == "reconnection" else [0, 1, 2, 3]
+    if mode == "random_replay":
+        need = [0, 1, 2, 3]   # the kinds are the samples' (generated with the rule); the shift replays all
+    assert bool((kinds[need] > 5).all()), kinds
+    assert mode == "random_replay" or n_j1 > 5
+
+
+def test_delta_reconnection_visibility_is_a_ray(scene):
+    """x'_1 -> delta light: the shift succeeds on the floor exactly where the segment from x'_1 to the
+    light is free and the light reaches x'_1 (the spot's cone), and its integrand is f Li / p_select."""
+    r = trc.Renderer(scene, _cfg("restir_pt", "reservoir"))
+    ctx, pix, prim = _primary(r)
+    rule = RcRule()
+    picked = []
+    for f in range(6):
+        s = generate_candidates(ctx, prim, Sampler(7, f), 2, rule, 2, "reservoir").reservoir
+        sel = (s.W > 0) & s.sample.delta_end & (s.sample.rc == 2) & (s.sample.n == 2)
+        picked.append(s.sample[torch.nonzero(sel).flatten()])
+    ps = picked[0]
+    for q in picked[1:]:
+        ps = type(ps)(**{k: torch.cat([getattr(ps, k), getattr(q, k)]) for k in ps.__dataclass_fields__})
+    floor = torch.nonzero(prim.valid & (prim.ns[:, 1] > 0.999) & (prim.p[:, 1].abs() < 1e-4)).flatten()
+    i = floor.repeat(len(ps))
+    j = torch.arange(len(ps)).repeat_interleave(floor.numel())
+    ps_j = ps[j]
+    res = shift_paths(ctx, ps_j, prim[i], rule)
+    ds = ctx.delta_lights.connect(prim.p[i], ps_j.rc_prim)
+    seg = ds.q - prim.p[i]
+    t = seg.norm(dim=-1)
+    o = offset_ray_origin(prim.p[i], prim.ng[i], ds.wi)
+    free = ~ctx.intersector.intersect(o, ds.wi, t * (1 - 1e-3)).valid
+    lit = free & ((prim.ns[i] * ds.wi).sum(-1) > 0) & (ds.Li.amax(-1) > 0)
+    agree = (res.valid == lit).float().mean()
+    assert float(agree) > 0.995, float(agree)
+    # Three lights, blocked and unblocked lanes, lit and dark ones
+    assert len(torch.unique(ps.rc_prim)) == 3 and int((~free).sum()) > 20 and int(lit.sum()) > 20
+    cos = (prim.ns[i] * ds.wi).sum(-1).clamp_min(0)
+    albedo = torch.tensor([0.6, 0.5, 0.4])
+    expect = albedo / math.pi * cos.unsqueeze(-1) * ds.Li * 3.0    # diffuse floor, p_select = 1 / 3
+    ok = res.valid & lit
+    torch.testing.assert_close(res.f[ok], expect[ok], rtol=2e-3, atol=1e-6)
+
+
+# ---- Scenes without delta lights: the branch is skipped ---------------------------------------------
+def test_without_delta_lights_setting_changes_nothing(tmp_path):
+    sc = load_scene(_xml(tmp_path, AREA, obj=GLOSSY_BOX))
+    assert sc.delta_lights is None
+    frames = {}
+    for on in (True, False):
+        r = trc.Renderer(sc, _cfg("restir_pt", "reservoir", on, seed=4))
+        frames[on] = torch.stack([r.render_frame().color for _ in range(2)])
+        assert not bool(r.state.reservoir.sample.delta_end.any())
+    assert torch.equal(frames[True], frames[False]) and float(frames[True].mean()) > 0.001
