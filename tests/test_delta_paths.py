@@ -8,9 +8,10 @@ other events and reused through the hybrid shift.
   directional light beside a dim area light, for ``restir_pt`` and ``restcv`` with ReSTIR DI under
   n <= 2 (the candidates own the delta ends of lengths 3 and 4) and with every length in the path
   reservoir, and under a moving camera. 4 x 4 block sums, Student's t, Holm-Bonferroni.
-  Deliberate bugs are caught (this test, or the shift tests below): a MIS weight taken on a delta end
-  at r = n - 1 (z -6 to -25), the delta visibility of a reconnection taken as 1 (shifts differ from
-  the ray test), the spot's falloff from the source's x_k instead of x'_k (round trip fails).
+  Deliberate bugs are caught (checked by hand): a reconnection to the light with the source's Li
+  (1 / d^2 and the spot's falloff from x_k instead of x'_k) fails the ``direct: reservoir`` cases and
+  the shift tests; the delta visibility of a reconnection taken as 1 fails the ray test below; a MIS
+  weight taken on a delta end at r = n - 1 fails the shift identity (it is unbiased: the shifts fail).
 * Variance: at equal frames, delta ends in the reservoir give a lower relMSE than adding their NEE
   unresampled (``delta_ends: false``, the previous behaviour).
 * Shifts: a delta-ended sample shifted to its own pixel gives back its integrand with J = 1, for every

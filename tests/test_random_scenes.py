@@ -135,14 +135,14 @@ def test_pt_matches_mitsuba_on_random_scene(seed, tmp_path):
     _assert_no_rejection(z, 31, f"pt vs Mitsuba, random scene {seed}")
 
 
-def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motion=None):
+def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motion=None, delta_lights=False):
     """``sequences`` independent sequences of ``frames`` frames; each contributes the mean of its last
     ``average`` frames (static scenes only: one reference). Averaging frames keeps the estimate unbiased
     and makes two-point pixels (an emitter seen through glass: L_e with probability (1 - F)^2, else a
     reflection) look like binomials, whose spread the sequences do estimate. 96 sequences (replicas
     are cheap): with 32, the heavy-tailed pixels of scene 1 (a room lit indirectly) gave one
     realisation with z = -4.3 (most sequences miss the rare large paths; the spread underestimates)."""
-    rs = generate_scene(seed, tmp_path, frames=frames, motion=motion)
+    rs = generate_scene(seed, tmp_path, frames=frames, motion=motion, delta_lights=delta_lights)
     assert average == 1 or rs.animation is None
     scene = rs.load()
     depth = 2 if method in ("restir_di", "restcv_di") else rs.max_depth
@@ -172,3 +172,51 @@ def test_restcv_di_unbiased_on_random_scene(tmp_path):
 def test_path_reuse_unbiased_on_random_scene(seed, method, tmp_path):
     """Scene 10 has a pixel that sees its light through a dielectric (the two-point case above)."""
     _reuse_case(seed, method, tmp_path, average=3, motion=False)
+
+
+# ---- Delta lights (opt-in: the scenes above are unchanged) ----------------------------------------------
+def test_generator_delta_lights(tmp_path):
+    """``delta_lights=True`` adds point / spot / directional lights from their own generator: the rest of
+    the scene is the same, both loaders read them, and every kind is drawn over a few seeds."""
+    import re
+    import xml.etree.ElementTree as ET
+
+    kinds = set()
+    for seed in range(12):
+        plain = generate_scene(seed, tmp_path / "plain")
+        assert generate_scene(seed, tmp_path / "off", delta_lights=False).digest() == plain.digest()
+        rs = generate_scene(seed, tmp_path / "delta", delta_lights=True)
+        assert rs.digest() != plain.digest()
+        tree = ET.fromstring(rs.xml.read_text())
+        for el in [e for e in tree if e.tag == "emitter" and e.get("type") in ("point", "spot", "directional")]:
+            tree.remove(el)
+        assert ET.tostring(tree) == ET.tostring(ET.fromstring(plain.xml.read_text()))
+        found = re.findall(r'<emitter type="(point|spot|directional)"', rs.xml.read_text())
+        assert len(found) == rs.summary["delta_lights_n"] == len(rs.load().delta_lights)
+        assert rs.kind == "open" or "directional" not in found
+        kinds.update(found)
+    assert kinds == {"point", "spot", "directional"}
+
+
+@pytest.mark.slow
+def test_pt_matches_mitsuba_with_delta_lights(tmp_path):
+    """Random scene 7 with a directional, a point and a spot light: jittered pt against Mitsuba 3."""
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    rs = generate_scene(7, tmp_path, delta_lights=True)
+    assert rs.summary["delta_lights_n"] == 3
+    scene = mi.load_file(str(rs.xml))
+    imgs = np.stack([np.array(mi.render(scene, spp=64, seed=s), dtype=np.float64) for s in range(16)])
+    cfg = trc.RenderConfig(method="pt", max_depth=rs.max_depth, jitter=True, seed=4321, aovs=[], threads=1)
+    ours = trc.render_reference(rs.load(), cfg, spp=512, passes=16)
+    z = z_scores_of_means(ours.color.double().numpy(), ours.variance.double().numpy(), imgs.mean(0),
+                          imgs.var(0, ddof=1) / 16, BLOCK)
+    _assert_no_rejection(z, 15, "pt vs Mitsuba, random scene 7 with delta lights")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,method", [(7, "restir_pt"), (1, "restcv")])
+def test_delta_ends_unbiased_on_random_scene(seed, method, tmp_path):
+    """Delta lights as the ends of reused paths (``pt_reuse.delta_ends``) on random scenes: 7 (open: a
+    directional, a point and a spot light, moving) and 1 (a room lit by three point lights)."""
+    _reuse_case(seed, method, tmp_path, delta_lights=True)

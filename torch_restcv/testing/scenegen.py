@@ -21,6 +21,10 @@ BSDFs             every entry of :data:`BSDFS`, one-sided or wrapped in ``twosid
                   allows it (not around transmissive BSDFs); walls and ground draw from the opaque ones
 lights            1-4 emitting quads or icospheres; saturated colours (HSV saturation 0.6-1), sizes
                   and radiance scales log-uniform over 100x (radiance) and 10x (size)
+delta lights      opt-in (``delta_lights=True``; drawn from their own generator, so the rest of the
+                  scene is the one without them): 1-3 ``point`` / ``spot`` lights inside the scene
+                  (a spot aimed near the scene's centre, cutoff 20-60 degrees) and, in open scenes, a
+                  ``directional`` light from above; powers log-uniform over 30x
 camera            perspective, ``fov`` 35-70 degrees about x, looking from a random point at the scene
 motion            optional: camera keyframes (a small dolly and pan) and one or two moving objects
                   (possibly a light), as an animation dict (:mod:`torch_restcv.scene.animation`)
@@ -270,7 +274,8 @@ class RandomScene:
 
 
 def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: int = 16, kind: str | None = None,
-                   max_depth: int | None = None, motion: bool | None = None, frames: int = 24) -> RandomScene:
+                   max_depth: int | None = None, motion: bool | None = None, frames: int = 24,
+                   delta_lights: bool = False) -> RandomScene:
     """Write random scene ``seed`` as ``<out_dir>/scene_<seed>/scene.xml`` + PLY files (atomically).
 
     Args:
@@ -280,6 +285,7 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
         max_depth: the integrator's ``max_depth`` (default: drawn from 3-4).
         motion: add camera and object motion (default: drawn, probability 1/2).
         frames: length of the motion (keyframes at frames 0 and ``frames`` - 1).
+        delta_lights: add point / spot / directional lights (see the module table).
     """
     rng = np.random.default_rng([0x5CE9E, int(seed)])
     folder = Path(out_dir) / f"scene_{int(seed)}"
@@ -398,12 +404,42 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
                 {"frame": last, "translate": (rng.normal(size=3) * 0.05 * float(half.min())).tolist(),
                  "rotate": (rng.normal(size=3) * 4.0).round(3).tolist(), "scale": round(float(rng.uniform(0.9, 1.1)), 4)}]}
 
+    n_delta = _add_delta_lights(np.random.default_rng([0x5CE9E, int(seed), 1]), root, kind, half, floor_y, top) \
+        if delta_lights else 0
+
     ET.indent(root)
     xml_bytes = ET.tostring(root, encoding="utf-8", xml_declaration=False) + b"\n"
     atomic_write(folder / "scene.xml", lambda p: p.write_bytes(xml_bytes))
-    summary.update(kind=kind, max_depth=depth, motion=moving, lights_n=n_lights)
+    summary.update(kind=kind, max_depth=depth, motion=moving, lights_n=n_lights, delta_lights_n=n_delta)
     return RandomScene(seed=int(seed), xml=folder / "scene.xml", kind=kind, width=int(width), height=int(height),
                        max_depth=depth, frames=int(frames), animation=animation, summary=summary)
+
+
+def _add_delta_lights(rng: Rng, root: ET.Element, kind: str, half: np.ndarray, floor_y: float, top: float) -> int:
+    """Append 1-3 delta lights to ``root`` (see the module table); returns how many."""
+    n = int(rng.integers(1, 4))
+    for i in range(n):
+        rgb = np.array(colorsys.hsv_to_rgb(float(rng.random()), float(rng.uniform(0.0, 0.6)), 1.0))
+        power = 10 ** float(rng.uniform(0.0, 1.5))
+        pick = rng.random()
+        if kind == "open" and i == 0 and pick < 0.5:   # the sun: from above, tilted by up to 50 degrees
+            d = _axis_angle(rng.normal(size=3), math.radians(rng.uniform(0, 50))) @ np.array([0.0, -1.0, 0.0])
+            em = {"type": "directional", "irradiance": [round(float(x), 5) for x in rgb * 0.3 * power],
+                  "to_world": _look_at(np.zeros(3), d, up=(1.0, 0.0, 0.0) if abs(d[0]) < 0.9 else (0.0, 0.0, 1.0))}
+        else:
+            pos = [*(rng.uniform(-0.7, 0.7, 1) * half[0]), floor_y + float(rng.uniform(0.5, 0.9)) * (top - floor_y),
+                   *(rng.uniform(-0.7, 0.7, 1) * half[2])]
+            intensity = [round(float(x), 5) for x in rgb * 0.2 * power * float(half.mean()) ** 2]
+            if pick < 0.75:
+                em = {"type": "point", "intensity": intensity, "to_world": _affine(np.eye(3), pos)}
+            else:
+                aim = np.array([*(rng.uniform(-0.3, 0.3, 1) * half[0]), floor_y, *(rng.uniform(-0.3, 0.3, 1) * half[2])])
+                cutoff = float(rng.uniform(20.0, 60.0))
+                em = {"type": "spot", "intensity": [x * 3.0 for x in intensity], "cutoff_angle": round(cutoff, 3),
+                      "beam_width": round(cutoff * float(rng.uniform(0.3, 0.9)), 3),
+                      "to_world": _look_at(pos, aim, up=(1.0, 0.0, 0.0))}
+        plugin_xml("emitter", em, root)
+    return n
 
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
