@@ -182,6 +182,9 @@ def trace_paths(scene, cfg=None, frame: int = 0) -> PathRecord:
     from .render import Renderer
     from .scene.camera import film_position, generate_rays
 
+    if getattr(scene, "emission_texture", None) is not None:
+        raise ConfigError("trace_paths: textured area emitters are not differentiable parameters "
+                          "(emission is one radiance row per emitter group here)")
     r = Renderer(scene, cfg)
     if r.cfg.method != "pt":
         raise ValueError(f"trace_paths: records the pt estimator, got method {r.cfg.method!r}")

@@ -118,7 +118,7 @@ class Renderer:
         t0 = time.perf_counter()
         geometry = SceneGeometry(scene, self.device)
         materials = MaterialTable(scene.materials, names=scene.material_names, device=self.device)
-        emitters = EmitterSampler(geometry.vertices, geometry.emission)
+        emitters = EmitterSampler(geometry.vertices, geometry.emission, geometry.emission_textures)
         intersector = EmbreeIntersector(geometry.vertices, threads=cfg.threads)
         env = None if scene.env_radiance is None else scene.env_radiance.to(self.device, torch.float32)
         self.ctx = RenderContext(geometry=geometry, materials=materials, emitters=emitters,
@@ -260,7 +260,7 @@ class Renderer:
             spare.build(geometry.vertices)
         ctx.geometry, ctx.intersector = geometry, spare
         if any(s in self._emissive_shapes for s in changed):
-            ctx.emitters = EmitterSampler(geometry.vertices, geometry.emission)
+            ctx.emitters = EmitterSampler(geometry.vertices, geometry.emission, geometry.emission_textures)
         has_prev = self._prev_camera is not None
         self.ctx_prev = prev if has_prev else None
         self._moved_tri = torch.isin(self._shape_id, torch.tensor(changed, device=self.device)) if has_prev else None

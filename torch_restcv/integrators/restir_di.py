@@ -535,7 +535,7 @@ class ReSTIRDI(Integrator):
         h = ctx.intersector.intersect(offset_ray_origin(surf.p[idx], surf.ng[idx], dw), dw)
         ctx.timed("di.bsdf_ray", t1)
         prim = h.prim.clamp_min(0)
-        Le = ctx.geometry.emission[prim]
+        Le = ctx.geometry.emission_at(prim, h.bary)
         emits = h.valid & (dot(ctx.geometry.face_normal[prim], dw) < 0) & (max_component(Le) > 0)
         weight = bs.weight[idx].to(torch.float32)
         delta = bs.delta[idx]

@@ -6,6 +6,11 @@ Positions are re-evaluated from the barycentrics (more accurate than ``o + t d``
 
 Scenes with normal or bump maps also get each triangle's ``dp/du``, ``dp/dv`` (Mitsuba's mesh
 parameterisation, what ``materials.perturb`` needs); the others do not compute or gather them.
+
+Scenes with textured area emitters (``Scene.emission_texture``) look the emitted radiance up at the
+hit's uv (:class:`~torch_restcv.materials.emission.EmissionTextures`) for the hits on those
+triangles; every stage that reads emission at a surface point goes through :meth:`SceneGeometry.
+interaction` or :meth:`SceneGeometry.emission_at`, so they all see the same radiance.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from ..accel import Hit
+from ..materials.emission import EmissionTextures
 from ..sampling.warps import coordinate_system
 from ..scene.features import uses_normal_maps
 from ..scene.scene import Scene
@@ -61,6 +67,8 @@ class SceneGeometry:
 
     Shapes: vertices (T, 3, 3), normals (T, 3, 3), uvs (T, 3, 2), face_normal (T, 3),
     material_id (T,), emission (T, 3); with ``has_tangents`` also dp_du, dp_dv (T, 3).
+    ``emission_textures``: the scene's :class:`~torch_restcv.materials.emission.EmissionTextures`,
+    or None (no textured area emitter: ``emission`` is each triangle's radiance).
 
     Args:
         tangents: compute ``dp_du`` / ``dp_dv`` (default: when the scene's materials have a
@@ -78,6 +86,7 @@ class SceneGeometry:
         cr = torch.cross(e1, e2, dim=-1)
         self.face_normal = unit(cr, 1e-30)
         self.has_emitters = bool((max_component(self.emission) > 0).any())
+        self.emission_textures = EmissionTextures.of_scene(scene, device)
         # Everything an interaction reads, packed per triangle so that a hit costs one gather:
         # columns [0:9] corners, [9:18] corner normals, [18:24] corner uvs, [24:27] face normal,
         # [27:30] emission.
@@ -138,6 +147,18 @@ class SceneGeometry:
             for k, name in enumerate(self.attribute_names):
                 c = self._attr_col + 9 * k
                 attrs[name] = g[:, c:c + 3] * b0 + g[:, c + 3:c + 6] * b1 + g[:, c + 6:c + 9] * b2
+        emission = g[:, 27:30]
+        if self.emission_textures is not None:
+            emission = self.emission_textures.eval_uv(prim, uv, emission)
         return SurfaceInteraction(p=p, ng=ng, ns=ns, uv=uv, t=hit.t, prim=prim,
-                                  material=self.material_id.index_select(0, prim.reshape(-1)), emission=g[:, 27:30],
+                                  material=self.material_id.index_select(0, prim.reshape(-1)), emission=emission,
                                   dp_du=dp_du, dp_dv=dp_dv, attributes=attrs)
+
+    def emission_at(self, prim: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+        """Emitted radiance (N, 3) on the winding side at barycentrics ``bary`` = (b1, b2) (N, 2) of
+        triangles ``prim`` (N,): what :meth:`interaction` puts in ``SurfaceInteraction.emission``,
+        without the rest of the interaction."""
+        Le = self.emission.index_select(0, prim.reshape(-1))
+        if self.emission_textures is not None:
+            Le = self.emission_textures.eval_bary(prim, bary, Le)
+        return Le

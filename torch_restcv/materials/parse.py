@@ -31,7 +31,7 @@ from .principled import DEFAULTS as _PRINCIPLED_DEFAULTS, PARAMS as _PRINCIPLED_
 from .record import MaterialKind
 from .texture import FILTERS, WRAP_MODES
 
-__all__ = ["Slot", "TextureSpec", "AttributeSpec", "PerturbSpec", "parse_material"]
+__all__ = ["Slot", "TextureSpec", "AttributeSpec", "PerturbSpec", "parse_material", "parse_texture"]
 
 _TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance", "specular_transmittance", "base_color")
 #: principled's float sampling rates: Mitsuba key -> column of :data:`.principled.PARAMS`
@@ -134,16 +134,16 @@ class Slot:
 
 
 class _Ctx:
-    """Error context: ``material <i> ('<name>'): <path>``."""
+    """Error context: ``material <i> ('<name>'): <path>`` (or ``<who>: <path>`` outside a material)."""
 
-    def __init__(self, index: int, name: str | None, path: str = ""):
-        self.index, self.name, self.path = index, name, path
+    def __init__(self, index: int, name: str | None, path: str = "", who: str | None = None):
+        self.index, self.name, self.path, self.who = index, name, path, who
 
     def child(self, key: str) -> "_Ctx":
-        return _Ctx(self.index, self.name, f"{self.path}{key}.")
+        return _Ctx(self.index, self.name, f"{self.path}{key}.", self.who)
 
     def error(self, key: str, msg: str) -> SceneError:
-        who = f"material {self.index}" + (f" ({self.name!r})" if self.name else "")
+        who = self.who or f"material {self.index}" + (f" ({self.name!r})" if self.name else "")
         return SceneError(f"{who}: {self.path}{key}: {msg}")
 
     def expected(self, key: str, what: str, got: Any) -> SceneError:
@@ -276,6 +276,16 @@ def _checkerboard(ctx: _Ctx, v: dict) -> TextureSpec:
     data = np.stack([np.stack([c0, c1]), np.stack([c1, c0])])   # (2, 2, 3): rows v, columns u
     mean = 0.5 * (float(c0.mean()) + float(c1.mean()))
     return TextureSpec(data, "nearest", "repeat", mean, _to_uv(ctx, v.get("to_uv")))
+
+
+def parse_texture(d: dict, who: str, key: str = "radiance") -> TextureSpec:
+    """A ``bitmap`` / ``checkerboard`` dict used outside a BSDF (an area emitter's ``radiance``) as an
+    RGB :class:`TextureSpec`, validated as the BSDFs' spectrum textures are; errors read ``<who>: <key>: ...``."""
+    ctx = _Ctx(-1, None, who=who)
+    t = d.get("type") if isinstance(d, dict) else None
+    if t not in ("bitmap", "checkerboard"):
+        raise ctx.expected(key, "a bitmap or a checkerboard", d)
+    return _bitmap(ctx.child(key), d) if t == "bitmap" else _checkerboard(ctx.child(key), d)
 
 
 def _scalar_texture(ctx: _Ctx, v: dict) -> TextureSpec:

@@ -81,7 +81,15 @@ class EmitterSampler:
 
     Args:
         vertices: (T, 3, 3) scene triangles.
-        emission: (T, 3) emitted radiance per triangle.
+        emission: (T, 3) emitted radiance per triangle (the selection weight: on a textured triangle
+            the estimate of its mean radiance, see :mod:`torch_restcv.materials.emission`).
+        textures: the scene's :class:`~torch_restcv.materials.emission.EmissionTextures` (``SceneGeometry.
+            emission_textures``), or None: a sampled point's radiance is then the texture there.
+
+    Textured emitters keep this pmf (area x luminance of the mean estimate) and the uniform point on
+    the triangle: any fixed positive per-triangle pmf gives an unbiased estimator as long as the
+    density :meth:`pdf_area` reports is the one the point was drawn with, which NEE and the MIS
+    weights of emitter hits both use; only the variance depends on how well it follows the texture.
 
     Attributes:
         emissive: (E,) int64 indices of emissive triangles in the scene.
@@ -91,7 +99,8 @@ class EmitterSampler:
             turns the CDF off).
     """
 
-    def __init__(self, vertices: torch.Tensor, emission: torch.Tensor):
+    def __init__(self, vertices: torch.Tensor, emission: torch.Tensor, textures=None):
+        self.textures = textures
         e1 = vertices[:, 1] - vertices[:, 0]
         e2 = vertices[:, 2] - vertices[:, 0]
         cr = torch.cross(e1, e2, dim=-1)
@@ -138,7 +147,10 @@ class EmitterSampler:
         b = square_to_uniform_triangle(u_pos)
         b1, b2 = b[:, 0:1], b[:, 1:2]
         p = g[:, 0:3] * (1.0 - b1 - b2) + g[:, 3:6] * b1 + g[:, 6:9] * b2
-        return LightSample(p=p, n=g[:, 9:12], radiance=g[:, 12:15], pdf_area=g[:, 15], tri=tri)
+        radiance = g[:, 12:15]
+        if self.textures is not None:   # the texture at the sampled point (its uv from the same (b1, b2))
+            radiance = self.textures.eval_bary(tri, b, radiance)
+        return LightSample(p=p, n=g[:, 9:12], radiance=radiance, pdf_area=g[:, 15], tri=tri)
 
     def pdf_area(self, tri: torch.Tensor) -> torch.Tensor:
         """Area density with which :meth:`sample` produces a point on scene triangle ``tri`` (N,)."""

@@ -134,6 +134,10 @@ class SceneFeatures:
         has_environment: an environment emitter.
         has_normal_maps: some material is (or wraps) a ``normalmap`` / ``bumpmap``: the geometry
             computes per-triangle ``dp/du``, ``dp/dv`` and hits look up the perturbed normal.
+        has_textured_emitters: some area emitter's ``radiance`` is a texture (``Scene.emission_texture``):
+            emitter hits, light samples and ReSTIR DI light points look the radiance up per point
+            (:mod:`torch_restcv.materials.emission`); without one none of that code runs.
+        emission_texture_types: sorted texture types of the textured emitters (``torch-restcv info``).
         num_delta_lights: point / spot / directional emitters (0: their NEE stage is skipped).
         animated_meshes, animated_camera: the sequence moves shapes / the camera.
         max_depth: the effective Mitsuba max_depth (-1: unbounded), None if not known.
@@ -156,6 +160,8 @@ class SceneFeatures:
     aovs: tuple[str, ...] = ALL_AOVS
     num_delta_lights: int = 0
     has_normal_maps: bool = False
+    has_textured_emitters: bool = False
+    emission_texture_types: tuple[str, ...] = ()
 
     @property
     def single_emitter(self) -> bool:
@@ -203,13 +209,16 @@ class SceneFeatures:
             animated_camera=bool(animation is not None and getattr(animation, "camera", None) is not None),
             max_depth=None if md is None else int(md), aovs=tuple(aovs),
             num_delta_lights=len(scene.delta_lights) if getattr(scene, "delta_lights", None) is not None else 0,
-            has_normal_maps=uses_normal_maps(scene.materials))
+            has_normal_maps=uses_normal_maps(scene.materials),
+            has_textured_emitters=getattr(scene, "emission_texture", None) is not None,
+            emission_texture_types=tuple(sorted({str(t.get("type")) for t in getattr(scene, "emission_textures", [])})))
 
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d.update(single_emitter=self.single_emitter, direct_only=self.direct_only, all_rough=self.all_rough)
         d["material_types"], d["aovs"] = list(self.material_types), list(self.aovs)
         d["texture_types"] = list(self.texture_types)
+        d["emission_texture_types"] = list(self.emission_texture_types)
         return d
 
 

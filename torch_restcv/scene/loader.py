@@ -22,7 +22,8 @@ bsdfs                 any Mitsuba BSDF dict; refs are resolved, ``spectrum`` val
                       Mitsuba's RGB variants (:mod:`.spectra`), bitmaps are decoded (``textures``),
                       ``checkerboard`` passes through; ``torch_restcv.materials`` validates them.
 emitters              ``area`` (in a shape, or at the top level and attached by ``ref``) -> per-triangle
-                      ``emission``; ``constant`` -> ``env_radiance``; ``envmap`` (``filename`` or an (H, W, 3)
+                      ``emission``; a ``bitmap`` / ``checkerboard`` ``radiance`` -> ``emission_texture(s)``
+                      (:mod:`torch_restcv.materials.emission`); ``constant`` -> ``env_radiance``; ``envmap`` (``filename`` or an (H, W, 3)
                       ``data`` array, ``scale``, ``to_world``; one per scene, as in Mitsuba) -> ``Scene.envmap``;
                       ``point`` (``intensity``, ``position`` | ``to_world``), ``spot`` (``intensity``,
                       ``cutoff_angle``, ``beam_width``, ``to_world``), ``directional`` (``irradiance``,
@@ -238,6 +239,9 @@ class _Builder:
         self.registry: dict[str, Any] = {}
         self.tex_cache: dict = {}
         self.materials: list[dict] = []
+        self.emission_textures: list[dict] = []   # resolved radiance textures of area emitters
+        self.emission_specs: list = []            # their validated TextureSpecs
+        self.emission_tex_index: dict[int, int] = {}
         self.material_names: list[str] = []
         self.material_index: dict[Any, int] = {}
         self.warned: set[str] = set()
@@ -326,7 +330,9 @@ class _Builder:
         return self.material_index[key]
 
     # -- shapes --------------------------------------------------------------------------------------
-    def shape(self, key: str, obj: dict) -> tuple[M.Triangles, int, np.ndarray, str]:
+    def shape(self, key: str, obj: dict) -> tuple[M.Triangles, int, np.ndarray | int, str]:
+        """(triangles, material, radiance, name) of a shape; the radiance is an (3,) rgb, or the
+        index of its emission texture (:meth:`emission_texture`) when the area emitter is textured."""
         where = self.where(obj, key)
         t = obj["type"]
         allowed = _SHAPE_KEYS["common"] | _SHAPE_KEYS[t]
@@ -413,11 +419,37 @@ class _Builder:
             if extra:
                 raise SceneError(f"{ewhere}: unknown parameter(s) {sorted(extra)} for an area emitter")
             rad, _ = self.deref(emitter.get("radiance", 1.0), ewhere)
-            radiance = _color(rad, ewhere, "radiance", emitter=True)
+            if isinstance(rad, dict) and rad.get("type") in ("bitmap", "checkerboard"):
+                radiance = self.emission_texture(rad, ewhere)
+            elif isinstance(rad, dict) and rad.get("type") == "mesh_attribute":
+                raise SceneError(f"{ewhere}: radiance: a mesh_attribute texture is not supported on an area "
+                                 "emitter (rgb, spectrum, bitmap and checkerboard are)")
+            else:
+                radiance = _color(rad, ewhere, "radiance", emitter=True)
         name = key
         if "filename" in obj and Path(str(obj["filename"])).stem not in key:
             name = f"{key}:{Path(str(obj['filename'])).name}"  # e.g. "shape_004:Mesh015.ply"
         return tris, mat, radiance, name
+
+    def emission_texture(self, rad: dict, where: str) -> int:
+        """Index into ``self.emission_textures`` of a textured area emitter's ``radiance`` (one entry
+        per distinct texture object). Bitmaps are decoded as the BSDFs' (sRGB -> linear unless
+        ``raw``), checkerboard colours resolved as reflectances (Mitsuba's RGB variants bound them);
+        the texels must be finite and >= 0 (an emitted radiance)."""
+        key = id(rad)
+        if key not in self.emission_tex_index:
+            from ..materials.emission import texture_specs
+
+            tex = self.resolve_value(rad, where, key="radiance")
+            spec = texture_specs([tex], where)[0]
+            if (spec.data < 0).any():
+                what = f"texture '{tex['filename']}'" if tex.get("filename") not in (None, "<array>") else "texture"
+                raise SceneError(f"{where}: radiance: {what} has negative texels (minimum {spec.data.min():g}); "
+                                 "an emitted radiance must be >= 0")
+            self.emission_tex_index[key] = len(self.emission_textures)
+            self.emission_textures.append(tex)
+            self.emission_specs.append(spec)
+        return self.emission_tex_index[key]
 
     # -- instancing --------------------------------------------------------------------------------
     def shapegroup_children(self, key: str, group: dict) -> list[tuple[str, dict]]:
@@ -713,7 +745,7 @@ class _Builder:
         # One material slot per BSDF actually used, in order of first use; shapes left without
         # triangles (all degenerate) keep their place in shape_names.
 
-        verts, norms, uvs, mids, emis, sids, names = [], [], [], [], [], [], []
+        verts, norms, uvs, mids, emis, sids, names, etex = [], [], [], [], [], [], [], []
         dropped: list[tuple[str, int]] = []
         with_attrs = []   # (triangles, material, where) of shapes with mesh attributes
         for i, (k, v) in enumerate(shapes):
@@ -724,7 +756,9 @@ class _Builder:
             norms.append(tris.normals)
             uvs.append(tris.uvs)
             mids.append(np.full(n, mat, dtype=np.int64))
-            emis.append(np.broadcast_to(rad, (n, 3)))
+            textured = isinstance(rad, int)   # an emission texture's index (the rows are filled below)
+            emis.append(np.zeros((n, 3), np.float32) if textured else np.broadcast_to(rad, (n, 3)))
+            etex.append(np.full(n, rad if textured else -1, dtype=np.int64))
             sids.append(np.full(n, i, dtype=np.int64))
             names.append(name)
             if tris.n_dropped:
@@ -745,16 +779,26 @@ class _Builder:
             raise SceneError(f"{self.source}: empty scene: every triangle has zero area")
         if camera is None:
             camera = _default_camera(V)
+        E = np.concatenate(emis)
+        tex_id = np.concatenate(etex) if self.emission_textures else None
+        if tex_id is not None:   # textured triangles: the selection weight (materials/emission.py)
+            from ..materials.emission import triangle_mean_radiance
+
+            E = np.array(E, dtype=np.float32)
+            on = tex_id >= 0
+            E[on] = triangle_mean_radiance(self.emission_specs, np.concatenate(uvs), tex_id)[on]
         t = lambda a, dt=torch.float32: torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dt)  # noqa: E731
         camera.to_world = camera.to_world.to(device=device, dtype=torch.float64)
         return Scene(
             vertices=t(V), normals=t(np.concatenate(norms)), uvs=t(np.concatenate(uvs)),
-            material_id=t(np.concatenate(mids), torch.int64), emission=t(np.concatenate(emis)),
+            material_id=t(np.concatenate(mids), torch.int64), emission=t(E),
             shape_id=t(np.concatenate(sids), torch.int64), materials=self.materials, camera=camera,
             material_names=self.material_names, shape_names=names,
             env_radiance=None if env is None else t(env), envmap=envmap,
             delta_lights=DeltaLights.from_list(deltas) if deltas else None, max_depth=max_depth, spp=spp, source=self.source,
-            attributes={a: t(np.concatenate(parts)) for a, parts in attrs.items()})
+            attributes={a: t(np.concatenate(parts)) for a, parts in attrs.items()},
+            emission_texture=None if tex_id is None else t(tex_id, torch.int64),
+            emission_textures=self.emission_textures)
 
 
 def _mesh_attribute(v: dict, loc: Any, key: str) -> dict:

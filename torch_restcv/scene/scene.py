@@ -56,10 +56,15 @@ class Scene:
         uvs:         (T, 3, 2) float32 per-corner texture coordinates; where the mesh has none the corners
                      are (0, 0), (1, 0), (0, 1), so interpolation gives the barycentrics, like Mitsuba.
         material_id: (T,) int64 index into ``materials``.
-        emission:    (T, 3) float32 emitted radiance of area emitters (zero rows: not emissive).
+        emission:    (T, 3) float32 emitted radiance of area emitters (zero rows: not emissive); on a
+                     triangle with an emission texture, the estimated mean of the texture over the
+                     triangle (its light-selection weight; :mod:`torch_restcv.materials.emission`).
         shape_id:    (T,) int64 index of the shape (mesh instance) a triangle came from.
         attributes:  ``{name: (T, 3, 3) float32}`` per-corner mesh attributes read by ``mesh_attribute``
                      textures (only those; zero on shapes whose material does not read them).
+        emission_texture: (T,) int64 index into ``emission_textures`` of triangles whose area emitter's
+                     ``radiance`` is a texture (-1: the ``emission`` row is the radiance), or None
+                     when no emitter is textured.
 
     Attributes:
         materials: M Mitsuba-style BSDF dicts (resolved, see module docstring).
@@ -72,6 +77,8 @@ class Scene:
         max_depth: the integrator's ``max_depth`` from the file (Mitsuba meaning), or None.
         spp: the sampler's ``sample_count`` from the file, or None.
         source: where the scene came from (a path or ``"<dict>"``), used in error messages.
+        emission_textures: resolved ``bitmap`` / ``checkerboard`` dicts of textured area emitters
+            (as the materials' textures, see module docstring), indexed by ``emission_texture``.
     """
 
     vertices: torch.Tensor
@@ -91,6 +98,8 @@ class Scene:
     spp: int | None = None
     source: str = "<dict>"
     attributes: dict[str, torch.Tensor] = field(default_factory=dict)
+    emission_texture: torch.Tensor | None = None
+    emission_textures: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def num_triangles(self) -> int:

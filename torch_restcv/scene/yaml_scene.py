@@ -10,6 +10,7 @@ Example (all keys but ``shapes`` optional)::
       - {type: ply, filename: mesh.ply, material: white,
          transform: {translate: [0, 1, 0], rotate: {axis: [0, 1, 0], angle: 30}, scale: 2}}
       - {type: rectangle, material: white, emitter: {radiance: [10, 10, 10]}, to_world: [[1, 0, 0, 0], ...]}
+      - {type: rectangle, emitter: {radiance: {type: bitmap, filename: screen.exr}}, transform: ...}
       - {type: sphere, center: [0, 1, 0], radius: 0.5, material: {type: dielectric, int_ior: 1.5}}
     environment: {radiance: [0.1, 0.1, 0.1]}
     max_depth: 8
@@ -225,7 +226,10 @@ class _YamlConverter:
             elif k == "emitter":
                 if not isinstance(v, dict) or set(v) - {"radiance", "type"}:
                     raise SceneError(f"{w}: emitter must be {{radiance: [r, g, b]}}, got {v!r}")
-                e = {"type": v.get("type", "area"), "radiance": self.radiance(v.get("radiance", 1.0), f"{w}.emitter")}
+                rad = v.get("radiance", 1.0)   # an rgb, or a texture (bitmap / checkerboard) as a material's
+                rad = self.value(rad, f"{w}.emitter.radiance") if isinstance(rad, dict) else \
+                    self.radiance(rad, f"{w}.emitter")
+                e = {"type": v.get("type", "area"), "radiance": rad}
                 self.where[id(e)] = f"{w}.emitter"
                 out["emitter"] = e
             elif k == "transform":

@@ -270,6 +270,8 @@ class LightTable:
         q = self.v0.index_select(0, row) + self.e1.index_select(0, row) * b1[:, None] \
             + self.e2.index_select(0, row) * b2[:, None]
         Le = self.emission.index_select(0, row)
+        if self.geometry.emission_textures is not None:   # textured emitters: the texture at the light point
+            Le = self.geometry.emission_textures.eval_bary(row, y["bary"], Le)
         Le = torch.where((tri >= 0)[:, None], Le, torch.zeros_like(Le))
         return q, self.normal.index_select(0, row), Le
 
