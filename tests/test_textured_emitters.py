@@ -1,0 +1,460 @@
+"""Textured area emitters: an ``area`` emitter whose ``radiance`` is a ``bitmap`` or ``checkerboard``.
+
+* The radiance at ray hits equals Mitsuba 3's ``si.emitter(scene).eval(si)`` (scalar_rgb) for data
+  arrays, sRGB PNG and linear EXR files, filters, wraps, ``to_uv`` and checkerboards.
+* Light sampling: a sampled point's radiance is the texture there (checked against Mitsuba's lookup
+  at the same point), ``pdf_area`` is the density the points are drawn with (pmf sums to 1,
+  ``E[1 / pdf_area]`` = the emissive area, ``E[Le / pdf_area]`` = the exact integral of the
+  bilinear texture), and the irradiance below a textured quad from light sampling alone equals the
+  one from cosine (BSDF) sampling alone within their standard errors.
+* Images: ``pt`` against a converged Mitsuba render (block z-test); restir_di / restcv_di / restir_pt
+  / restcv against our converged ``pt`` (independent replicas, Holm-Bonferroni); a constant texture
+  renders as the equal ``rgb`` radiance in every method.
+* Scenes without textured emitters run none of the new code; bad textures are a SceneError naming
+  the file.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import reference
+
+import torch_restcv as trc
+from torch_restcv.accel.embree import EmbreeIntersector
+from torch_restcv.errors import SceneError
+from torch_restcv.integrators.surface import SceneGeometry
+from torch_restcv.sampling.lights import EmitterSampler
+from torch_restcv.accel import Hit
+from torch_restcv.materials._warp import square_to_cosine_hemisphere
+from torch_restcv.scene.transforms import look_at
+from torch_restcv.testing.stats import holm_adjusted, p_values, z_scores
+
+ALPHA = 0.01
+
+
+@pytest.fixture(scope="module")
+def mi():
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    return mi
+
+
+# ---- Scenes --------------------------------------------------------------------------------------------
+def _rot_x(deg):
+    t = math.radians(deg)
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
+
+
+def _tr(x, y, z):
+    m = np.eye(4)
+    m[:3, 3] = [x, y, z]
+    return m
+
+
+def _sc(a, b=None, c=None):
+    return np.diag([a, a if b is None else b, a if c is None else c, 1.0])
+
+
+def texels() -> np.ndarray:
+    """(6, 8, 3) linear radiance with a black band (u < 1/4): its triangles emit near the band's edge only."""
+    rng = np.random.default_rng(7)
+    d = rng.random((6, 8, 3)).astype(np.float32) * 4.0
+    d[:, :2] = 0.0
+    d[..., 0] *= np.linspace(0.2, 1.5, 8, dtype=np.float32)[None]
+    return d
+
+
+SCREEN = _tr(-0.2, 1.2, 0) @ _rot_x(90) @ _sc(0.7, 0.5, 1)        # faces -y, 1.4 x 1.0
+CHECKER = {"type": "checkerboard", "color0": {"type": "rgb", "value": [0.9, 0.6, 0.2]}, "color1": 0.1,
+           "to_uv": _sc(3, 2, 1).tolist()}
+
+
+#: The emitters reflect too (an emitter vertex inside a path). Given explicitly: Mitsuba 3 gives an
+#: emitting shape without a BSDF a black diffuse one, our loader its 0.5 default (see the docs).
+EMITTER_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.2, 0.2, 0.2]}}
+
+
+def room(width=16, height=16, max_depth=3, screen=None, lamp=(2.0, 2.0, 1.5)) -> dict:
+    """A floor and a box lit by a textured screen, a checkerboard tile and a small constant lamp."""
+    L = lambda m: m.tolist()  # noqa: E731
+    return {
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": max_depth},
+        "sensor": {"type": "perspective", "fov": 50, "to_world": L(np.asarray(look_at([0, 0.5, 3.2], [0, 0.6, 0], [0, 1, 0]))),
+                   "film": {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"}}},
+        "floor": {"type": "rectangle", "to_world": L(_rot_x(-90) @ _sc(2)),
+                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.6, 0.5, 0.4]}}},
+        "box": {"type": "cube", "to_world": L(_tr(0.3, 0.25, 0.2) @ _sc(0.25)),
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.3, 0.5, 0.7]}}},
+        "screen": {"type": "rectangle", "to_world": L(SCREEN), "bsdf": EMITTER_BSDF,
+                   "emitter": {"type": "area", "radiance": screen or {"type": "bitmap", "data": texels()}}},
+        "tile": {"type": "rectangle", "to_world": L(_tr(0.9, 0.8, -0.5) @ _rot_x(60) @ _sc(0.3)), "bsdf": EMITTER_BSDF,
+                 "emitter": {"type": "area", "radiance": CHECKER}},
+        "lamp": {"type": "rectangle", "to_world": L(_tr(-1.0, 0.6, -0.3) @ _rot_x(70) @ _sc(0.15)), "bsdf": EMITTER_BSDF,
+                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": list(lamp)}}},
+    }
+
+
+def _mitsuba_radiance(mi, tex: dict):
+    """Our texture dict as Mitsuba's (bitmap data -> mi.Bitmap, rgb colours as dicts, to_uv as a transform)."""
+    out = {k: v for k, v in tex.items() if k != "data"}
+    if "data" in tex:
+        out["bitmap"] = mi.Bitmap(np.asarray(tex["data"], np.float32))
+    if "to_uv" in tex:
+        out["to_uv"] = mi.ScalarTransform4f(tex["to_uv"])
+    return out
+
+
+def _mitsuba_emitter_eval(mi, ms, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(N, 3) ``si.emitter(scene).eval(si)`` of Mitsuba scene ``ms`` along rays (o, d) (zero on a miss)."""
+    out = np.zeros((len(o), 3))
+    for i in range(len(o)):
+        si = ms.ray_intersect(mi.Ray3f(mi.Point3f(*o[i]), mi.Vector3f(*d[i])))
+        if si.is_valid() and si.emitter(ms) is not None:
+            out[i] = np.array(si.emitter(ms).eval(si))
+    return out
+
+
+# ---- Radiance at ray hits -------------------------------------------------------------------------------
+def write_rgb_exr(path, img: np.ndarray):
+    """A plain RGB EXR (the project's writer adds a named layer, whose pixel format Mitsuba rejects)."""
+    OpenEXR = pytest.importorskip("OpenEXR")
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                      {"RGB": np.ascontiguousarray(img, dtype=np.float32)}) as f:
+        f.write(str(path))
+    return path
+
+
+def _texture_cases(tmp_path):
+    from torch_restcv.io.png import write_png
+
+    d = texels()
+    png = write_png(tmp_path / "screen.png", d / 4.0)            # 8-bit sRGB: decoded to linear on load
+    exr = write_rgb_exr(tmp_path / "screen.exr", d)              # linear float
+    return {
+        "data": {"type": "bitmap", "data": d},
+        "png": {"type": "bitmap", "filename": str(png)},
+        "png_raw": {"type": "bitmap", "filename": str(png), "raw": True},
+        "exr_nearest_clamp": {"type": "bitmap", "filename": str(exr), "filter_type": "nearest", "wrap_mode": "clamp",
+                              "to_uv": (_tr(0.1, -0.2, 0) @ _sc(1.5, 1.3, 1)).tolist()},
+        "mirror": {"type": "bitmap", "data": d, "wrap_mode": "mirror", "to_uv": _sc(2.5, 1.7, 1).tolist()},
+        "checkerboard": CHECKER,
+    }
+
+
+@pytest.mark.parametrize("case", ["data", "png", "png_raw", "exr_nearest_clamp", "mirror", "checkerboard"])
+def test_radiance_at_hits_matches_mitsuba(mi, tmp_path, case):
+    tex = _texture_cases(tmp_path)[case]
+    xf = _tr(0.1, 0.0, 0.0) @ np.array([[1, 0.2, 0, 0], [0, 1, 0, 0], [0, 0.3, 1, 0], [0, 0, 0, 1.0]]) @ _sc(1.2, 0.8, 1)
+    ours_scene = trc.load_scene({"type": "scene", "s": {"type": "rectangle", "to_world": xf.tolist(),
+                                                        "emitter": {"type": "area", "radiance": tex}}})
+    ms = mi.load_dict({"type": "scene", "s": {"type": "rectangle", "to_world": mi.ScalarTransform4f(xf),
+                                              "emitter": {"type": "area", "radiance": _mitsuba_radiance(mi, tex)}}})
+    assert ours_scene.features().has_textured_emitters
+    rng = np.random.default_rng(1)
+    n = 300
+    local = np.concatenate([rng.uniform(-0.98, 0.98, (n, 2)), np.zeros((n, 1))], 1)
+    p = local @ xf[:3, :3].T + xf[:3, 3]
+    nrm = np.linalg.inv(xf[:3, :3]).T @ [0, 0, 1.0]
+    nrm /= np.linalg.norm(nrm)
+    d = -(nrm + rng.normal(0, 0.2, (n, 3)))                       # towards the emitting side, varied angles
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = p - 2.0 * d
+    geo = SceneGeometry(ours_scene, "cpu")
+    hit = EmbreeIntersector(geo.vertices, threads=1).intersect(torch.tensor(o, dtype=torch.float32),
+                                                                torch.tensor(d, dtype=torch.float32))
+    assert bool(hit.valid.all())
+    ours = geo.interaction(hit).emission.double().numpy()
+    theirs = _mitsuba_emitter_eval(mi, ms, o, d)
+    assert theirs.max() > 0.05
+    err = np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-3)
+    assert err.max() < 1e-4, f"{case}: worst relative difference {err.max():.2e}"
+    # emission_at (the DI light table's and the BSDF rays' lookup) agrees with the interaction bit for bit
+    assert torch.equal(geo.emission_at(hit.prim, hit.bary), geo.interaction(hit).emission)
+
+
+# ---- Light sampling -------------------------------------------------------------------------------------
+def _screen_only(tex=None) -> trc.Scene:
+    return trc.load_scene({"type": "scene", "s": {"type": "rectangle", "to_world": SCREEN.tolist(),
+                                                  "emitter": {"type": "area", "radiance": tex or {"type": "bitmap", "data": texels()}}}})
+
+
+def _sampler(scene):
+    geo = SceneGeometry(scene, "cpu")
+    return geo, EmitterSampler(geo.vertices, geo.emission, geo.emission_textures)
+
+
+def test_light_sample_radiance_is_the_texture_at_the_point(mi):
+    scene = trc.load_scene(room())
+    geo, es = _sampler(scene)
+    g = torch.Generator().manual_seed(3)
+    n = 400
+    ls = es.sample(torch.rand(n, generator=g), torch.rand(n, 2, generator=g))
+    # Independent lookup: Mitsuba's emitter at the sampled point (a ray along -n onto it).
+    ms = mi.load_dict({k: ({**v, "emitter": {"type": "area", "radiance": _mitsuba_radiance(mi, v["emitter"]["radiance"])},
+                            "to_world": mi.ScalarTransform4f(v["to_world"])} if "emitter" in v else v)
+                       for k, v in room().items() if k not in ("floor", "box", "sensor", "integrator")})
+    p, nrm = ls.p.double().numpy(), ls.n.double().numpy()
+    theirs = _mitsuba_emitter_eval(mi, ms, p + 0.5 * nrm, -nrm)
+    ours = ls.radiance.double().numpy()
+    err = np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-3)
+    assert err.max() < 1e-4, err.max()
+    textured = scene.emission_texture[ls.tri] >= 0
+    assert textured.float().mean() > 0.5 and (~textured).any()
+    # The point's radiance is the one an emitter hit there sees (same uv arithmetic).
+    assert torch.allclose(geo.emission_at(ls.tri, _bary_of(geo, ls)), ls.radiance, rtol=1e-5, atol=1e-6)
+
+
+def _bary_of(geo, ls) -> torch.Tensor:
+    """(b1, b2) of the sampled points on their triangles, solved from the positions (float64)."""
+    v = geo.vertices.double()[ls.tri]
+    e1, e2, q = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], ls.p.double() - v[:, 0]
+    a = torch.stack([e1, e2], -1)                                  # (N, 3, 2)
+    return torch.linalg.lstsq(a, q.unsqueeze(-1)).solution.squeeze(-1).float()
+
+
+def test_pdf_area_is_the_sampling_density():
+    scene = _screen_only()
+    geo, es = _sampler(scene)
+    # Every triangle of the screen is selectable (the black band only covers part of each), the pmf is 1.
+    assert es.num_emitters == scene.num_triangles
+    assert abs(float(es.tri_pdf.double().sum()) - 1.0) < 1e-6
+    n = 200_000
+    g = torch.Generator().manual_seed(5)
+    ls = es.sample(torch.rand(n, generator=g), torch.rand(n, 2, generator=g))
+    assert torch.equal(es.pdf_area(ls.tri), ls.pdf_area)
+    inv = 1.0 / ls.pdf_area.double()
+    area = 1.4 * 1.0
+    assert abs(inv.mean() - area) < 4 * inv.std() / math.sqrt(n)
+    # E[Le / pdf_area] = the integral of the texture over the quad; for a bilinear texture with repeat
+    # wrapping over one whole period that is exactly the area x the texel mean.
+    est = ls.radiance.double() * inv[:, None]
+    exact = area * texels().astype(np.float64).mean((0, 1))
+    z = (est.mean(0).numpy() - exact) / (est.std(0).numpy() / math.sqrt(n))
+    assert np.abs(z).max() < 4.0, z
+
+
+def test_black_texture_emits_nothing_and_is_not_a_light():
+    scene = _screen_only({"type": "bitmap", "data": np.zeros((2, 2, 3), np.float32)})
+    assert scene.features().num_emissive_triangles == 0
+    geo, es = _sampler(scene)
+    assert es.num_emitters == 0 and not geo.has_emitters
+
+
+def test_irradiance_light_sampling_equals_bsdf_sampling():
+    """E at a point below the screen: NEE alone (area sampling) and cosine sampling alone (emitter hits)."""
+    scene = _screen_only()
+    geo, es = _sampler(scene)
+    isect = EmbreeIntersector(geo.vertices, threads=1)
+    x, nx = torch.tensor([[0.1, 0.3, 0.2]]), torch.tensor([0.0, 1.0, 0.0])
+    n = 100_000
+    g = torch.Generator().manual_seed(11)
+    # Light sampling: Le cos_x cos_l / (d^2 pdf_area)
+    ls = es.sample(torch.rand(n, generator=g), torch.rand(n, 2, generator=g))
+    dv = ls.p - x
+    d2 = (dv * dv).sum(-1)
+    w = dv / d2.sqrt()[:, None]
+    cos_x, cos_l = (w @ nx).clamp_min(0), (-(w * ls.n).sum(-1)).clamp_min(0)
+    nee = (ls.radiance * (cos_x * cos_l / (d2 * ls.pdf_area))[:, None]).double()
+    # Cosine sampling: pi Le(hit) (cos / pdf = pi), emission only on the winding side
+    wl = square_to_cosine_hemisphere(torch.rand(n, 2, generator=g))
+    wd = torch.stack([wl[:, 0], wl[:, 2], wl[:, 1]], -1)           # local z -> world +y
+    hit = isect.intersect(x.expand(n, 3).contiguous(), wd.contiguous())
+    bsdf = torch.zeros(n, 3, dtype=torch.float64)
+    idx = hit.valid.nonzero().flatten()
+    si = geo.interaction(Hit(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=None))
+    facing = ((si.ng * wd[idx]).sum(-1) < 0).double()[:, None]
+    bsdf[idx] = math.pi * si.emission.double() * facing
+    assert idx.numel() > 0.2 * n and nee.mean() > 0.1
+    diff = nee.mean(0) - bsdf.mean(0)
+    se = (nee.var(0) / n + bsdf.var(0) / n).sqrt()
+    z = (diff / se).numpy()
+    assert np.abs(z).max() < 4.0, z
+
+
+# ---- Images ---------------------------------------------------------------------------------------------
+ROOM_XML = """<scene version="3.0.0">
+    <integrator type="path"><integer name="max_depth" value="3"/></integrator>
+    <sensor type="perspective"><float name="fov" value="50"/>
+        <transform name="to_world"><lookat origin="0, 0.5, 3.2" target="0, 0.6, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="16"/>
+            <rfilter type="box"/></film></sensor>
+    <shape type="rectangle"><bsdf type="diffuse"><rgb name="reflectance" value="0.6, 0.5, 0.4"/></bsdf>
+        <transform name="to_world"><scale value="2"/><rotate x="1" angle="-90"/></transform></shape>
+    <shape type="cube"><bsdf type="diffuse"><rgb name="reflectance" value="0.3, 0.5, 0.7"/></bsdf>
+        <transform name="to_world"><scale value="0.25"/><translate value="0.3, 0.25, 0.2"/></transform></shape>
+    <shape type="rectangle">
+        <transform name="to_world"><scale x="0.7" y="0.5"/><rotate x="1" angle="90"/><translate value="-0.2, 1.2, 0"/></transform>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.2"/></bsdf>
+        <emitter type="area"><texture type="bitmap" name="radiance"><string name="filename" value="{png}"/></texture></emitter>
+    </shape>
+    <shape type="rectangle">
+        <transform name="to_world"><scale value="0.3"/><rotate x="1" angle="60"/><translate value="0.9, 0.8, -0.5"/></transform>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.2"/></bsdf>
+        <emitter type="area"><texture type="checkerboard" name="radiance">
+            <rgb name="color0" value="0.9, 0.6, 0.2"/><float name="color1" value="0.1"/>
+            <transform name="to_uv"><scale x="3" y="2"/></transform></texture></emitter>
+    </shape>
+</scene>
+"""
+
+
+def _block_z(mean, var, ref, ref_var, block=4):
+    """z of the image total and of each block-channel with nonzero variance."""
+    d, v = mean - ref, var + ref_var
+    H, W, C = d.shape
+    db = d.reshape(H // block, block, W // block, block, C).sum((1, 3))
+    vb = v.reshape(H // block, block, W // block, block, C).sum((1, 3))
+    ok = vb > 0
+    return d.sum() / math.sqrt(v.sum()), db[ok] / np.sqrt(vb[ok]), ok.mean()
+
+
+def test_pt_matches_mitsuba(mi, tmp_path):
+    """A room lit by a textured sRGB PNG screen and a checkerboard tile (XML loader), jittered pt
+    against Mitsuba's box-filtered film at max_depth 3."""
+    from torch_restcv.io.png import write_png
+
+    png = write_png(tmp_path / "screen.png", texels() * 0.25)
+    path = tmp_path / "room.xml"
+    path.write_text(ROOM_XML.format(png=png))
+    ms = mi.load_file(str(path))
+    passes, spp = 16, 256
+    imgs = np.stack([np.array(mi.render(ms, spp=spp, seed=s), dtype=np.float64)[..., :3] for s in range(passes)])
+    ref, ref_var = imgs.mean(0), imgs.var(0, ddof=1) / passes
+    scene = trc.load_scene(path)
+    assert scene.features().emission_texture_types == ("bitmap", "checkerboard")
+    cfg = trc.RenderConfig(method="pt", jitter=True, seed=11, aovs=[], threads=1)
+    ours = trc.render_reference(scene, cfg, spp=2048, passes=32)
+    z_all, z, frac = _block_z(ours.color.double().numpy(), ours.variance.double().numpy(), ref, ref_var)
+    print(f"\n[textured emitters pt vs Mitsuba] image z {z_all:+.2f}, worst block |z| {np.abs(z).max():.2f} "
+          f"over {z.size} block-channels, mean z^2 {np.mean(z ** 2):.2f}")
+    assert ref.mean() > 0.02 and frac > 0.5
+    # 48 block-channels: Bonferroni at 4.5 sigma
+    assert abs(z_all) < 4.5 and np.abs(z).max() < 4.5
+    assert float(np.mean(z ** 2)) < 1.0 + 5.0 * math.sqrt(2.0 / z.size) + 0.25
+
+
+def _assert_no_rejection(z: np.ndarray, dof: int, label: str) -> None:
+    adj = holm_adjusted(p_values(z, dof))
+    tested = np.abs(z[~np.isnan(z)])
+    print(f"\n[{label}] {tested.size} hypotheses, max |z| {tested.max():.2f}, min Holm p {np.nanmin(adj):.3g}")
+    assert not (np.isfinite(adj) & (adj <= ALPHA)).any(), (
+        f"{label}: Holm-Bonferroni rejects at {ALPHA}: z {z[np.isfinite(adj) & (adj <= ALPHA)].round(2).tolist()}")
+
+
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di", "restir_pt", "restcv"])
+def test_reuse_methods_unbiased(method):
+    """Independent replicas after 3 frames of temporal + spatial reuse against converged pt (direct
+    light only for the DI methods). Reuse re-evaluates the light points' radiance at every neighbour's
+    and last frame's shading point: a per-triangle value there would move the screen's pool of light."""
+    scene = trc.load_scene(room())
+    depth = 2 if method.endswith("_di") else 3
+    ref = reference(scene, trc.RenderConfig(method="pt", max_depth=depth, seed=99, aovs=[], threads=1),
+                    spp=4096, passes=32)
+    seq = 64
+    cfg = trc.RenderConfig(method=method, max_depth=depth, seed=100, aovs=[], threads=1, replicas=seq,
+                           negative="keep", pt_reuse={"radius": 6.0}, di={"radius": 6.0})
+    r = trc.Renderer(scene, cfg)
+    for _ in range(3):
+        fr = r.render_frame()
+    assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+    z = z_scores(fr.color.double().numpy(), ref.color.double().numpy(), ref.variance.double().numpy(), 4)
+    _assert_no_rejection(z, seq - 1, f"{method}, textured emitters")
+
+
+@pytest.mark.parametrize("method", ["pt", "restir_di", "restcv_di", "restir_pt", "restcv"])
+def test_constant_texture_renders_as_rgb(method):
+    """A 1 x 1 bitmap of value c and an rgb c give the same image (same selection weights, the lookup
+    returns c up to rounding), frame after frame of reuse."""
+    c = [1.5, 0.8, 0.4]
+    flat = trc.load_scene(room(8, 8, screen={"type": "rgb", "value": c}))
+    tex = trc.load_scene(room(8, 8, screen={"type": "bitmap", "data": np.asarray(c, np.float32).reshape(1, 1, 3)}))
+    assert tex.emission_texture is not None and flat.emission_texture is not None    # the tile is textured in both
+    assert torch.allclose(tex.emission, flat.emission, rtol=1e-6, atol=0)
+    cfg = trc.RenderConfig(method=method, seed=3, aovs=[], threads=1, negative="keep")
+    ra, rb = trc.Renderer(flat, cfg), trc.Renderer(tex, cfg)
+    for _ in range(2):
+        a, b = ra.render_frame().color, rb.render_frame().color
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6), (a - b).abs().max()
+
+
+# ---- Scenes without textured emitters, loaders, errors -----------------------------------------------------
+def test_untextured_scene_runs_no_texture_code():
+    scene = trc.load_scene(room(screen={"type": "rgb", "value": [1, 1, 1]}) | {"tile": {"type": "rectangle"}})
+    assert scene.emission_texture is None and not scene.features().has_textured_emitters
+    r = trc.Renderer(scene, trc.RenderConfig(method="pt", width=4, height=4, aovs=[], threads=1))
+    assert r.ctx.geometry.emission_textures is None and r.ctx.emitters.textures is None
+
+
+def test_yaml_scene_with_textured_emitter(tmp_path):
+    from torch_restcv.io.png import write_png
+
+    (tmp_path / "tex").mkdir()
+    write_png(tmp_path / "tex" / "screen.png", texels() * 0.25)
+    (tmp_path / "s.yaml").write_text(
+        "shapes:\n"
+        "  - {type: rectangle, transform: {rotate: {axis: [1, 0, 0], angle: 90}},\n"
+        "     emitter: {radiance: {type: bitmap, filename: tex/screen.png, filter_type: nearest}}}\n"
+        "  - {type: rectangle, emitter: {radiance: {type: checkerboard, color0: [0.9, 0.1, 0.1]}}}\n")
+    scene = trc.load_scene(tmp_path / "s.yaml")
+    assert [t["type"] for t in scene.emission_textures] == ["bitmap", "checkerboard"]
+    assert scene.emission_textures[0]["filter_type"] == "nearest"
+    assert scene.emission_texture.tolist() == [0, 0, 1, 1]
+
+
+def test_cli_info_lists_textured_emitters(tmp_path, capsys):
+    import json
+
+    from torch_restcv.cli import main
+    from torch_restcv.io.png import write_png
+
+    png = write_png(tmp_path / "screen.png", texels() * 0.25)
+    path = tmp_path / "room.xml"
+    path.write_text(ROOM_XML.format(png=png))
+    assert main(["info", str(path)]) == 0
+    feats = json.loads(capsys.readouterr().out)["features"]
+    assert feats["has_textured_emitters"] and feats["emission_texture_types"] == ["bitmap", "checkerboard"]
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "negative", "missing"])
+def test_bad_emitter_texture_file_is_a_scene_error(tmp_path, bad):
+    img = texels()
+    if bad == "nan":
+        img[2, 3, 1] = np.nan
+    elif bad == "inf":
+        img[0, 5, 0] = np.inf
+    elif bad == "negative":
+        img[1, 1, 2] = -0.5
+    if bad != "missing":
+        write_rgb_exr(tmp_path / "screen.exr", img)
+    d = {"type": "scene", "s": {"type": "rectangle", "emitter": {"type": "area", "radiance": {
+        "type": "bitmap", "filename": str(tmp_path / "screen.exr")}}}}
+    with pytest.raises(SceneError, match="screen.exr"):
+        trc.load_scene(d)
+
+
+def test_bad_emitter_textures_in_dicts_are_scene_errors():
+    def load(rad):
+        return trc.load_scene({"type": "scene", "s": {"type": "rectangle", "emitter": {"type": "area", "radiance": rad}}})
+
+    with pytest.raises(SceneError, match="NaN"):
+        load({"type": "bitmap", "data": np.full((2, 2, 3), np.nan, np.float32)})
+    with pytest.raises(SceneError, match="negative"):
+        load({"type": "bitmap", "data": -np.ones((2, 2, 3), np.float32)})
+    with pytest.raises(SceneError, match="mesh_attribute"):
+        load({"type": "mesh_attribute", "name": "vertex_color"})
+    with pytest.raises(SceneError, match="filter_type"):
+        load({"type": "bitmap", "data": np.ones((2, 2, 3), np.float32), "filter_type": "cubic"})
+    with pytest.raises(SceneError, match="checkerboard"):
+        load({"type": "checkerboard", "colour0": 0.3})
+
+
+def test_trace_paths_refuses_textured_emitters():
+    from torch_restcv.diff import trace_paths
+    from torch_restcv.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="textured"):
+        trace_paths(trc.load_scene(room(4, 4)), trc.RenderConfig(method="pt", aovs=[]))
