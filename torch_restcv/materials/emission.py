@@ -20,6 +20,10 @@ NEE and in the MIS weights of emitter hits -- it only moves variance. A triangle
 may still emit between the sample points, so the estimate has a floor (``MEAN_FLOOR`` times the
 texture's mean luminance): every triangle that can emit stays selectable. A texture that is zero
 everywhere emits nothing, and its triangles are not emissive at all.
+
+The lookups select the lanes of each texture with ``nonzero`` (one host sync per texture and call):
+cheap in eager mode, but ``RenderConfig.compile`` then runs the ``interaction`` and ``sample_emitter``
+stages eager in scenes with textured emitters (with a warning; same images).
 """
 from __future__ import annotations
 

@@ -23,8 +23,9 @@ bsdfs                 any Mitsuba BSDF dict; refs are resolved, ``spectrum`` val
                       ``checkerboard`` passes through; ``torch_restcv.materials`` validates them.
 emitters              ``area`` (in a shape, or at the top level and attached by ``ref``) -> per-triangle
                       ``emission``; a ``bitmap`` / ``checkerboard`` ``radiance`` -> ``emission_texture(s)``
-                      (:mod:`torch_restcv.materials.emission`); ``constant`` -> ``env_radiance``; ``envmap`` (``filename`` or an (H, W, 3)
-                      ``data`` array, ``scale``, ``to_world``; one per scene, as in Mitsuba) -> ``Scene.envmap``;
+                      (:mod:`torch_restcv.materials.emission`); ``constant`` -> ``env_radiance``;
+                      ``envmap`` (``filename`` or an (H, W, 3) ``data`` array, ``scale``, ``to_world``; one
+                      per scene, as in Mitsuba) -> ``Scene.envmap``;
                       ``point`` (``intensity``, ``position`` | ``to_world``), ``spot`` (``intensity``,
                       ``cutoff_angle``, ``beam_width``, ``to_world``), ``directional`` (``irradiance``,
                       ``direction`` | ``to_world``) -> ``Scene.delta_lights``.
