@@ -458,3 +458,51 @@ def test_trace_paths_refuses_textured_emitters():
 
     with pytest.raises(ConfigError, match="textured"):
         trace_paths(trc.load_scene(room(4, 4)), trc.RenderConfig(method="pt", aovs=[]))
+
+
+def _spot_between_estimate_points(uvs: torch.Tensor, res: int, size: int):
+    """(row, column) of a size x size texel block of a res x res texture inside triangle 0's uv
+    footprint (corner uvs ``uvs`` (T, 3, 2)) that holds none of the triangles' estimate points."""
+    from torch_restcv.materials.emission import MEAN_GRID, interpolate_uv
+    from torch_restcv.sampling.warps import square_to_uniform_triangle
+
+    c = (torch.arange(MEAN_GRID, dtype=torch.float64) + 0.5) / MEAN_GRID
+    b = square_to_uniform_triangle(torch.stack(torch.meshgrid(c, c, indexing="ij"), -1).reshape(-1, 2))
+    pts = torch.cat([interpolate_uv(uvs[t:t + 1].double().expand(len(b), 3, 2), b) for t in range(len(uvs))])
+    a, e1, e2 = (uvs[0, k].double() for k in range(3))
+    m = torch.stack([e1 - a, e2 - a], 1)
+    for y in range(res - size):
+        for x in range(res - size):
+            lo, hi = torch.tensor([x, y]) / res, torch.tensor([x + size, y + size]) / res
+            corners = torch.stack([lo, torch.stack([hi[0], lo[1]]), torch.stack([lo[0], hi[1]]), hi]).double()
+            bc = torch.linalg.solve(m, (corners - a).T).T                     # (4, 2) barycentrics in triangle 0
+            inside = bool(((bc > 0.02) & (bc.sum(-1, keepdim=True) < 0.98)).all())
+            empty = not bool(((pts >= lo) & (pts < hi)).all(-1).any())
+            if inside and empty:
+                return y, x
+    raise AssertionError("no texel block between the estimate points")
+
+
+def test_triangles_missing_every_estimate_point_stay_selectable():
+    """A bright 3 x 3-texel spot of a black 64 x 64 texture (nearest) placed inside one triangle and
+    between all of its estimate points: the estimate sees only black, yet the triangle emits. The
+    floor keeps it selectable, and E[Le / pdf_area] is still the texture's exact integral."""
+    from torch_restcv.materials.emission import MEAN_FLOOR
+
+    res, size = 64, 3
+    y, x = _spot_between_estimate_points(_screen_only().uvs, res, size)
+    d = np.zeros((res, res, 3), np.float32)
+    d[y:y + size, x:x + size] = [40.0, 30.0, 20.0]
+    scene = _screen_only({"type": "bitmap", "data": d, "filter_type": "nearest"})
+    floor = MEAN_FLOOR * float((d.astype(np.float64) @ [0.212671, 0.715160, 0.072169]).mean())
+    assert torch.allclose(scene.emission[0].double(), torch.full((3,), floor, dtype=torch.float64), rtol=1e-5)
+    geo, es = _sampler(scene)
+    assert es.num_emitters == scene.num_triangles
+    n = 400_000
+    g = torch.Generator().manual_seed(2)
+    ls = es.sample(torch.rand(n, generator=g), torch.rand(n, 2, generator=g))
+    assert bool((ls.radiance[ls.tri == 0] > 0).any())
+    est = ls.radiance.double() / ls.pdf_area.double()[:, None]
+    exact = 1.4 * d.astype(np.float64).mean((0, 1))
+    z = (est.mean(0).numpy() - exact) / (est.std(0).numpy() / math.sqrt(n))
+    assert np.abs(z).max() < 4.0, z
