@@ -365,6 +365,23 @@ def test_reuse_methods_unbiased(method):
     _assert_no_rejection(z, seq - 1, f"{method}, textured emitters")
 
 
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di"])
+def test_di_sees_textured_screen_in_a_mirror(method):
+    """A silver floor: ReSTIR DI adds the screen seen through the delta lobe from its BSDF ray
+    (not resampled), which must read the texture at the ray's hit."""
+    d = room()
+    d["floor"]["bsdf"] = {"type": "conductor", "material": "Ag"}
+    scene = trc.load_scene(d)
+    ref = reference(scene, trc.RenderConfig(method="pt", max_depth=2, seed=99, aovs=[], threads=1), spp=4096, passes=32)
+    seq = 64
+    r = trc.Renderer(scene, trc.RenderConfig(method=method, max_depth=2, seed=100, aovs=[], threads=1, replicas=seq,
+                                             negative="keep", di={"radius": 6.0}))
+    for _ in range(3):
+        fr = r.render_frame()
+    z = z_scores(fr.color.double().numpy(), ref.color.double().numpy(), ref.variance.double().numpy(), 4)
+    _assert_no_rejection(z, seq - 1, f"{method}, textured screen in a mirror")
+
+
 @pytest.mark.parametrize("method", ["pt", "restir_di", "restcv_di", "restir_pt", "restcv"])
 def test_constant_texture_renders_as_rgb(method):
     """A 1 x 1 bitmap of value c and an rgb c give the same image (same selection weights, the lookup
