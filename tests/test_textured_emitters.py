@@ -385,10 +385,14 @@ def test_di_sees_textured_screen_in_a_mirror(method):
 @pytest.mark.parametrize("method", ["pt", "restir_di", "restcv_di", "restir_pt", "restcv"])
 def test_constant_texture_renders_as_rgb(method):
     """A 1 x 1 bitmap of value c and an rgb c give the same image (same selection weights, the lookup
-    returns c up to rounding), frame after frame of reuse."""
+    returns c up to rounding), frame after frame of reuse; the floor is a glossy conductor, so ReSTIR
+    PT's hybrid shift replays prefixes onto the screen too."""
     c = [1.5, 0.8, 0.4]
-    flat = trc.load_scene(room(8, 8, screen={"type": "rgb", "value": c}))
-    tex = trc.load_scene(room(8, 8, screen={"type": "bitmap", "data": np.asarray(c, np.float32).reshape(1, 1, 3)}))
+    floor = {"type": "roughconductor", "material": "Al", "alpha": 0.08}
+    flat, tex = room(8, 8, screen={"type": "rgb", "value": c}), \
+        room(8, 8, screen={"type": "bitmap", "data": np.asarray(c, np.float32).reshape(1, 1, 3)})
+    flat["floor"]["bsdf"] = tex["floor"]["bsdf"] = floor
+    flat, tex = trc.load_scene(flat), trc.load_scene(tex)
     assert tex.emission_texture is not None and flat.emission_texture is not None    # the tile is textured in both
     assert torch.allclose(tex.emission, flat.emission, rtol=1e-6, atol=0)
     cfg = trc.RenderConfig(method=method, seed=3, aovs=[], threads=1, negative="keep")
