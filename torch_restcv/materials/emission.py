@@ -33,7 +33,7 @@ import torch
 from .parse import TextureSpec, parse_texture
 from .texture import BitmapTexture
 
-__all__ = ["EmissionTextures", "texture_specs", "triangle_mean_radiance", "MEAN_FLOOR", "MEAN_GRID"]
+__all__ = ["EmissionTextures", "texture_specs", "triangle_mean_radiance", "interpolate_uv", "MEAN_FLOOR", "MEAN_GRID"]
 
 #: Floor of a triangle's mean-radiance estimate, relative to its texture's mean luminance.
 MEAN_FLOOR = 1e-3
@@ -122,25 +122,27 @@ class EmissionTextures:
             return None
         return EmissionTextures(texture_specs(scene.emission_textures), tid, scene.uvs, device)
 
-    def eval_uv(self, prim: torch.Tensor, uv: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
-        """Radiance (N, 3) at texture coordinates ``uv`` (N, 2) on triangles ``prim`` (N,): the texture's
-        value where the triangle is textured, ``Le`` (N, 3, the constant rows) elsewhere."""
+    def _lanes(self, prim: torch.Tensor):
+        """``(texture, lanes)`` for each texture some of triangles ``prim`` (N,) carry: ``lanes`` (M,)
+        indexes those rows (one ``nonzero``, a host sync, per texture)."""
         tid = self.tex_id.index_select(0, prim.reshape(-1))
-        out = Le
-        for k, tex in enumerate(self.textures):
-            lanes = torch.nonzero(tid == k).flatten()      # one host sync per texture
-            if lanes.numel():
-                out = out.index_copy(0, lanes, tex.eval(uv.index_select(0, lanes)).to(Le.dtype))
-        return out
-
-    def eval_bary(self, prim: torch.Tensor, bary: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
-        """:meth:`eval_uv` at barycentrics ``bary`` = (b1, b2) (N, 2) of triangles ``prim`` (N,)."""
-        tid = self.tex_id.index_select(0, prim.reshape(-1))
-        out = Le
         for k, tex in enumerate(self.textures):
             lanes = torch.nonzero(tid == k).flatten()
             if lanes.numel():
-                uv = interpolate_uv(self.uvs.index_select(0, prim.index_select(0, lanes)),
-                                    bary.index_select(0, lanes).to(self.uvs.dtype))
-                out = out.index_copy(0, lanes, tex.eval(uv).to(Le.dtype))
-        return out
+                yield tex, lanes
+
+    def eval_uv(self, prim: torch.Tensor, uv: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
+        """Radiance (N, 3) at texture coordinates ``uv`` (N, 2) on triangles ``prim`` (N,): the texture's
+        value where the triangle is textured, ``Le`` (N, 3, the constant rows) elsewhere."""
+        for tex, lanes in self._lanes(prim):
+            Le = Le.index_copy(0, lanes, tex.eval(uv.index_select(0, lanes)).to(Le.dtype))
+        return Le
+
+    def eval_bary(self, prim: torch.Tensor, bary: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
+        """:meth:`eval_uv` at barycentrics ``bary`` = (b1, b2) (N, 2) of triangles ``prim`` (N,)."""
+        prim = prim.reshape(-1)
+        for tex, lanes in self._lanes(prim):
+            uv = interpolate_uv(self.uvs.index_select(0, prim.index_select(0, lanes)),
+                                bary.index_select(0, lanes).to(self.uvs.dtype))
+            Le = Le.index_copy(0, lanes, tex.eval(uv).to(Le.dtype))
+        return Le
