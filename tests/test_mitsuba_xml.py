@@ -381,3 +381,21 @@ def test_info_lists_texture_types(tmp_path, capsys):
     info = json.loads(capsys.readouterr().out)
     assert info["textures"] is True and info["features"]["texture_types"] == ["checkerboard"]
     assert "textures" not in info["skipped_stages"]["pt"]
+
+
+def test_emitter_without_bsdf_is_black_like_mitsuba(mi):
+    """Mitsuba 3 gives an emitting shape without a BSDF a black diffuse one (a shape without either
+    keeps the 0.5 grey): light reflected off a lamp's face would otherwise add a few per cent."""
+    d = {"type": "scene", "lamp": {"type": "rectangle", "emitter": {"type": "area"}},
+         "wall": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, -1])}}
+    ms = mi.load_dict(d)
+    ctx = mi.BSDFContext()
+    ref = []
+    for z in (1.0, -0.5):
+        si = ms.ray_intersect(mi.Ray3f([0.1, 0.1, z], [0, 0, -1]))
+        ref.append(float(np.array(si.bsdf().eval(ctx, si, mi.Vector3f(0, 0, 1)))[0]) * math.pi)
+    ours = load_scene({"type": "scene", "lamp": {"type": "rectangle", "emitter": {"type": "area"}},
+                       "wall": {"type": "rectangle", "to_world": np.array(mi.ScalarTransform4f().translate([0, 0, -1]).matrix)}})
+    mats = [ours.materials[int(ours.material_id[ours.emission.amax(-1) > 0][0])],
+            ours.materials[int(ours.material_id[ours.emission.amax(-1) == 0][0])]]
+    assert [m["reflectance"]["value"][0] for m in mats] == pytest.approx(ref, abs=1e-6) and ref == pytest.approx([0.0, 0.5])

@@ -104,6 +104,8 @@ _SHAPE_KEYS = {
     "mesh": {"vertices", "faces", "normals", "uvs", "face_normals", "name"},
 }
 DEFAULT_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}}
+# Mitsuba 3 gives an emitting shape without a BSDF a black diffuse one (it reflects nothing).
+DEFAULT_EMITTER_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
 
 
 def _cylinder_frame(obj: dict, where: str) -> np.ndarray:
@@ -312,8 +314,10 @@ class _Builder:
         return copy.deepcopy(v)
 
     # -- materials -----------------------------------------------------------------------------------
-    def material(self, bsdf: Any, shape_key: str, where: str) -> int:
-        if bsdf is None:
+    def material(self, bsdf: Any, shape_key: str, where: str, emitter: bool = False) -> int:
+        if bsdf is None and emitter:
+            key, name, obj = "__default_emitter__", "default_emitter", DEFAULT_EMITTER_BSDF
+        elif bsdf is None:
             key, name, obj = "__default__", "default", DEFAULT_BSDF
         else:
             obj, rid = self.deref(bsdf, where)
@@ -410,7 +414,7 @@ class _Builder:
             mesh = _inline_mesh(obj, key, where)
         tris = M.build_triangles(mesh, m, where=where, face_normals=face_normals, flip_normals=flip,
                                  analytic=analytic)
-        mat = self.material(bsdf, key, where)
+        mat = self.material(bsdf, key, where, emitter=emitter is not None)
         radiance = np.zeros(3, dtype=np.float32)
         if emitter is not None:
             ewhere = self.locs.get(id(emitter), where)
