@@ -190,12 +190,21 @@ def test_generator_delta_lights(tmp_path):
         tree = ET.fromstring(rs.xml.read_text())
         for el in [e for e in tree if e.tag == "emitter" and e.get("type") in ("point", "spot", "directional")]:
             tree.remove(el)
-        assert ET.tostring(tree) == ET.tostring(ET.fromstring(plain.xml.read_text()))
+        assert _canonical(tree) == _canonical(ET.fromstring(plain.xml.read_text()))
         found = re.findall(r'<emitter type="(point|spot|directional)"', rs.xml.read_text())
         assert len(found) == rs.summary["delta_lights_n"] == len(rs.load().delta_lights)
         assert rs.kind == "open" or "directional" not in found
         kinds.update(found)
     assert kinds == {"point", "spot", "directional"}
+
+
+def _canonical(root) -> bytes:
+    """XML bytes without the indentation whitespace (removing an element changes its neighbour's tail)."""
+    import xml.etree.ElementTree as ET
+
+    for e in root.iter():
+        e.text, e.tail = (e.text or "").strip() or None, None
+    return ET.tostring(root)
 
 
 @pytest.mark.slow
