@@ -69,6 +69,8 @@ def parse_args(argv=None):
                         "sequences estimate); moving scenes always use the last frame (one reference pose)")
     p.add_argument("--radius", type=float, default=6.0, help="spatial reuse radius in pixels (DI and PT), for small images")
     p.add_argument("--block", type=int, default=4, help="block side for the block sums")
+    p.add_argument("--delta-lights", action="store_true",
+                   help="scenes with point / spot / directional lights too (generate_scene(..., delta_lights=True))")
     p.add_argument("--alpha", type=float, default=0.01, help="family-wise level per method (Holm-Bonferroni)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--out", type=Path, default=REPO / "out" / "accuracy_sweep")
@@ -89,6 +91,8 @@ def _key(args, *parts) -> str:
                     negative="keep")
     if args.average != 1:
         settings["average"] = args.average
+    if args.delta_lights:
+        settings["delta_lights"] = True
     h = hashlib.sha256(json.dumps([settings, parts], sort_keys=True).encode()).hexdigest()[:10]
     return "_".join(str(p) for p in parts) + "_" + h
 
@@ -96,7 +100,8 @@ def _key(args, *parts) -> str:
 def _scene(args, seed):
     from torch_restcv.testing import generate_scene
 
-    return generate_scene(seed, args.out / "scenes", width=args.size, height=args.size, frames=args.frames)
+    return generate_scene(seed, args.out / "scenes" / ("delta" if args.delta_lights else "plain"), width=args.size,
+                          height=args.size, frames=args.frames, delta_lights=args.delta_lights)
 
 
 def _mitsuba_reference(args, rs):

@@ -44,6 +44,7 @@ from conftest import reference  # noqa: E402
 from test_delta_lights import LIGHTS  # noqa: E402
 from test_env_reuse import GLOSSY_BOX, _relmse  # noqa: E402
 from test_environment import SPHERE, _xml  # noqa: E402
+from shift_checks import identity_and_round_trips  # noqa: E402
 
 RES = 16
 DEPTH = 4
@@ -133,15 +134,6 @@ def test_delta_ends_lower_error(scene):
 
 
 # ---- Shifts of delta-ended samples ------------------------------------------------------------------
-def _close(err_f, err_j, strict):
-    """As tests/test_shift.py: float32 agreement; reconnection mode (no near-field rule) loses float32
-    precision on very short edges, so there 95 % of lanes must agree to 1 %."""
-    if strict:
-        assert float(err_f.max()) < 2e-3 and float(err_j.max()) < 5e-3, (float(err_f.max()), float(err_j.max()))
-    else:
-        assert float((err_f < 1e-2).float().mean()) > 0.95 and float((err_j < 1e-2).float().mean()) > 0.95
-
-
 def _primary(r):
     ctx = r.ctx
     pix = torch.arange(RES * RES)
@@ -164,31 +156,14 @@ def test_delta_end_shift_identity_and_round_trip(sphere_scene, mode):
         assert bool((s.nee_end | ~s.delta_end).all()) and not bool((s.delta_end & s.env_end).any())
         kinds += torch.stack([(dl & (s.rc == s.n)).sum(), (dl & (s.rc == s.n - 1)).sum(),
                               (dl & (s.rc > 0) & (s.rc < s.n - 1)).sum(), (dl & (s.rc == 0)).sum()]).float()
-        # Own pixel: the same integrand, J = 1.
-        a = shift_paths(ctx, s, prim, rule)
-        full = res.W > 0
-        assert bool(a.valid[dl].all()) and (mode == "reconnection" or bool(a.valid[full].all()))
-        ef = ((a.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
-        for sel in (dl, full & a.valid):
-            _close(ef[sel], (a.jac[sel] - 1).abs(), strict)
-        # To a neighbour and back: f back, J J^-1 = 1; failures are exact zeros.
-        for step in (1, RES + 1):
-            dst = (pix + step) % (RES * RES)
-            fw = shift_paths(ctx, s, prim[dst], rule)
-            bw = shift_paths(ctx, fw.sample, prim, rule)
-            m = dl & fw.valid
-            assert bool(bw.valid[m].all()) and int(m.sum()) > 0
-            eb = ((bw.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
-            for sel in (m, full & fw.valid & bw.valid):
-                _close(eb[sel], (fw.jac * bw.jac - 1)[sel].abs(), strict)
-            assert bool((fw.f[~fw.valid] == 0).all()) and bool((fw.jac[~fw.valid] == 0).all())
+        # Own pixel: the same integrand, J = 1; to a neighbour and back: J J^-1 = 1.
+        for _, fw, m in identity_and_round_trips(ctx, res, prim, pix, rule, dl, strict, (1, RES + 1)):
             # A reconnection to the light itself (x'_1 -> light): J = 1 whatever the geometry.
             rn = m & (s.rc == s.n) & (s.n == 2)
             assert torch.allclose(fw.jac[rn], torch.ones_like(fw.jac[rn]), rtol=1e-5)
             n_j1 += int(rn.sum())
+    # Every rc position of a delta end was exercised (reconnection mode: r = 2 always, never none).
     need = [0, 1, 2] if mode == "reconnection" else [0, 1, 2, 3]
-    if mode == "random_replay":
-        need = [0, 1, 2, 3]   # the kinds are the samples' (generated with the rule); the shift replays all
     assert bool((kinds[need] > 5).all()), kinds
     assert mode == "random_replay" or n_j1 > 5
 

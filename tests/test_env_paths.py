@@ -34,6 +34,7 @@ import torch
 
 from test_env_reuse import AREA, GLOSSY_BOX, _no_env_sampling, _relmse
 from test_environment import ENVMAP, SPHERE, _xml, sky, write_sky
+from shift_checks import identity_and_round_trips
 
 import torch_restcv as trc
 from torch_restcv.accel import offset_ray_origin
@@ -114,15 +115,6 @@ def test_environment_nee_lowers_error(scene, reference):
 
 
 # ---- Shifts of environment-ended samples ----------------------------------------------------------
-def _close(err_f, err_j, strict):
-    """As tests/test_shift.py: float32 agreement; without the near-field rule (reconnection mode) very
-    short edges lose float32 precision, so there 95% of lanes must agree to 1%."""
-    if strict:
-        assert float(err_f.max()) < 2e-3 and float(err_j.max()) < 5e-3, (float(err_f.max()), float(err_j.max()))
-    else:
-        assert float((err_f < 1e-2).float().mean()) > 0.95 and float((err_j < 1e-2).float().mean()) > 0.95
-
-
 @pytest.fixture(scope="module")
 def sphere_scene(tmp_path_factory):
     """A diffuse sphere (its normals vary from pixel to pixel, so do the BSDF pdfs of a fixed direction)
@@ -152,24 +144,8 @@ def test_environment_end_shift_identity_and_round_trip(sphere_scene, mode):
         kinds += torch.stack([(env & s.nee_end).sum(), (env & ~s.nee_end).sum(), (env & (s.rc == s.n)).sum(),
                               (env & (s.rc > 0) & (s.rc < s.n)).sum(), (env & (s.rc == 0)).sum()]).float()
         # Own pixel: the same integrand, J = 1 (every sample: the area-light ends' densities carry the
-        # environment's selection probability too).
-        a = shift_paths(ctx, s, prim, rule)
-        full = res.W > 0
-        assert bool(a.valid[env].all()) and (mode == "reconnection" or bool(a.valid[full].all()))
-        ef = ((a.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
-        for sel in (env, full & a.valid):
-            _close(ef[sel], (a.jac[sel] - 1).abs(), strict)
-        # To a neighbour and back: f back, J J^-1 = 1; failures are exact zeros.
-        for step in (1, RES + 1):
-            dst = (pix + step) % (RES * RES)
-            fw = shift_paths(ctx, s, prim[dst], rule)
-            bw = shift_paths(ctx, fw.sample, prim, rule)
-            m = env & fw.valid
-            assert bool(bw.valid[m].all()) and int(m.sum()) > 0
-            eb = ((bw.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
-            for sel in (m, full & fw.valid & bw.valid):
-                _close(eb[sel], (fw.jac * bw.jac - 1)[sel].abs(), strict)
-            assert bool((fw.f[~fw.valid] == 0).all()) and bool((fw.jac[~fw.valid] == 0).all())
+        # environment's selection probability too); to a neighbour and back: J J^-1 = 1.
+        for dst, fw, m in identity_and_round_trips(ctx, res, prim, pix, rule, env, strict, (1, RES + 1)):
             if mode != "hybrid":
                 continue
             # Reconnection of x'_1 to the direction w: J = p'(w) / p(w), 1 for environment NEE and the

@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from conftest import reference
+from test_random_scenes import _assert_no_rejection
 
 import torch_restcv as trc
 from torch_restcv.accel.embree import EmbreeIntersector
@@ -29,7 +30,7 @@ from torch_restcv.sampling.lights import EmitterSampler
 from torch_restcv.accel import Hit
 from torch_restcv.materials._warp import square_to_cosine_hemisphere
 from torch_restcv.scene.transforms import look_at
-from torch_restcv.testing.stats import holm_adjusted, p_values, z_scores
+from torch_restcv.testing.stats import z_scores
 
 ALPHA = 0.01
 
@@ -335,14 +336,6 @@ def test_pt_matches_mitsuba(mi, tmp_path):
     # 48 block-channels: Bonferroni at 4.5 sigma
     assert abs(z_all) < 4.5 and np.abs(z).max() < 4.5
     assert float(np.mean(z ** 2)) < 1.0 + 5.0 * math.sqrt(2.0 / z.size) + 0.25
-
-
-def _assert_no_rejection(z: np.ndarray, dof: int, label: str) -> None:
-    adj = holm_adjusted(p_values(z, dof))
-    tested = np.abs(z[~np.isnan(z)])
-    print(f"\n[{label}] {tested.size} hypotheses, max |z| {tested.max():.2f}, min Holm p {np.nanmin(adj):.3g}")
-    assert not (np.isfinite(adj) & (adj <= ALPHA)).any(), (
-        f"{label}: Holm-Bonferroni rejects at {ALPHA}: z {z[np.isfinite(adj) & (adj <= ALPHA)].round(2).tolist()}")
 
 
 @pytest.mark.parametrize("method", ["restir_di", "restcv_di", "restir_pt", "restcv"])

@@ -1,0 +1,41 @@
+"""Shared checks of the shift tests for special path ends (tests/test_env_paths.py, tests/test_delta_paths.py)."""
+from __future__ import annotations
+
+from torch_restcv.shift import shift_paths
+
+
+def close(err_f, err_j, strict):
+    """As tests/test_shift.py: float32 agreement; without the near-field rule (reconnection mode) very
+    short edges lose float32 precision, so there 95 % of lanes must agree to 1 %."""
+    if strict:
+        assert float(err_f.max()) < 2e-3 and float(err_j.max()) < 5e-3, (float(err_f.max()), float(err_j.max()))
+    else:
+        assert float((err_f < 1e-2).float().mean()) > 0.95 and float((err_j < 1e-2).float().mean()) > 0.95
+
+
+def identity_and_round_trips(ctx, res, prim, pix, rule, sel, strict, steps):
+    """The samples of reservoir ``res`` shifted to their own pixels give back f with J = 1 (``sel``: the
+    samples under test must all succeed, and all of them must outside reconnection mode); shifted to
+    the pixel ``step`` further on (for each of ``steps``) and back they return with J J^-1 = 1, and
+    failures are exact zeros. Returns ``[(step, forward ShiftResult, sel & forward valid)]``."""
+    s = res.sample
+    a = shift_paths(ctx, s, prim, rule)
+    full = res.W > 0
+    assert bool(a.valid[sel].all()) and (rule.mode == "reconnection" or bool(a.valid[full].all()))
+    ef = ((a.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
+    for m in (sel, full & a.valid):
+        close(ef[m], (a.jac[m] - 1).abs(), strict)
+    out = []
+    n = pix.numel()
+    for step in steps:
+        dst = (pix + step) % n
+        fw = shift_paths(ctx, s, prim[dst], rule)
+        bw = shift_paths(ctx, fw.sample, prim, rule)
+        m = sel & fw.valid
+        assert bool(bw.valid[m].all()) and int(m.sum()) > 0
+        eb = ((bw.f - res.f).abs() / (res.f.abs() + 1e-5)).amax(-1)
+        for mm in (m, full & fw.valid & bw.valid):
+            close(eb[mm], (fw.jac * bw.jac - 1)[mm].abs(), strict)
+        assert bool((fw.f[~fw.valid] == 0).all()) and bool((fw.jac[~fw.valid] == 0).all())
+        out.append((dst, fw, m))
+    return out
