@@ -399,3 +399,50 @@ def test_emitter_without_bsdf_is_black_like_mitsuba(mi):
     mats = [ours.materials[int(ours.material_id[ours.emission.amax(-1) > 0][0])],
             ours.materials[int(ours.material_id[ours.emission.amax(-1) == 0][0])]]
     assert [m["reflectance"]["value"][0] for m in mats] == pytest.approx(ref, abs=1e-6) and ref == pytest.approx([0.0, 0.5])
+
+
+# ---- spectrum plugins --------------------------------------------------------------------------------
+SPECTRUM_PLUGINS = [
+    '<spectrum type="d65" name="{n}"><float name="scale" value="3"/></spectrum>',
+    '<spectrum type="d65" name="{n}"><rgb name="color" value="0.2, 0.5, 0.9"/></spectrum>',
+    '<spectrum type="uniform" name="{n}"><float name="value" value="0.45"/></spectrum>',
+    '<spectrum type="srgb" name="{n}"><rgb name="color" value="0.7, 0.1, 0.3"/></spectrum>',
+]
+
+
+@pytest.mark.parametrize("plugin", SPECTRUM_PLUGINS)
+def test_spectrum_plugins_match_mitsuba(mi, tmp_path, plugin):
+    """``<spectrum type=...>`` as an area emitter's radiance, a reflectance, a constant environment's
+    radiance and a point light's intensity: the colours Mitsuba 3's RGB variant evaluates."""
+    body = (f'<shape type="rectangle"><bsdf type="diffuse">{plugin.format(n="reflectance")}</bsdf>'
+            f'<emitter type="area">{plugin.format(n="radiance")}</emitter></shape>'
+            f'<emitter type="constant">{plugin.format(n="radiance")}</emitter>'
+            f'<emitter type="point"><point name="position" x="0" y="0" z="2"/>{plugin.format(n="intensity")}</emitter>')
+    path = scene_xml(tmp_path, body)
+    ms = mi.load_file(str(path))
+    si = ms.ray_intersect(mi.Ray3f([0.1, 0.1, 1], [0, 0, -1]))
+    ref_le = np.array(si.emitter(ms).eval(si))
+    ref_refl = np.array(si.bsdf().eval(mi.BSDFContext(), si, mi.Vector3f(0, 0, 1))) * math.pi
+    env = [e for e in ms.emitters() if e.is_environment()][0]
+    miss = mi.SurfaceInteraction3f()
+    miss.wi = mi.Vector3f(0, 0, -1)
+    ref_env = np.array(env.eval(miss))
+    point = [e for e in ms.emitters() if str(e).startswith("PointLight")][0]
+    it = mi.Interaction3f()
+    it.p = mi.Point3f(0, 0, 0)
+    ref_point = np.array(point.sample_direction(it, mi.Point2f(0.5, 0.5))[1]) * 4.0   # I / d^2 at d = 2
+    ours = load_scene(path)
+    assert np.allclose(ours.emission[0].numpy(), ref_le, rtol=1e-5)
+    assert np.allclose(ours.materials[int(ours.material_id[0])]["reflectance"]["value"], ref_refl, rtol=1e-5)
+    assert np.allclose(np.asarray(ours.env_radiance), ref_env, rtol=1e-5)
+    assert np.allclose(ours.delta_lights.value[0].numpy(), ref_point, rtol=1e-4)
+
+
+@pytest.mark.parametrize("plugin", ['<spectrum type="blackbody" name="radiance"><float name="temperature" value="3000"/></spectrum>',
+                                    '<spectrum type="d65" name="radiance"><float name="temperature" value="3000"/></spectrum>',
+                                    '<spectrum type="uniform" name="radiance"><float name="value" value="-1"/></spectrum>'])
+def test_bad_spectrum_plugins(tmp_path, plugin):
+    path = scene_xml(tmp_path, f'<shape type="rectangle"><emitter type="area">{plugin}</emitter></shape>')
+    with pytest.raises(SceneError, match=r"spectral variants|unknown parameter|>= 0") as e:
+        load_scene(path)
+    assert "radiance" in str(e.value)

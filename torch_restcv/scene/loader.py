@@ -62,7 +62,7 @@ from . import meshes as M
 from .mitsuba import Location
 from .scene import Camera, Scene
 from .serialized import read_serialized
-from .spectra import spectrum_value_to_rgb
+from .spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, spectrum_plugin_to_rgb, spectrum_value_to_rgb
 from .textures import resolve_bitmap
 from ..sampling.delta_lights import DIRECTIONAL, POINT, SPOT, DeltaLights, spot_angles
 from ..sampling.environment import EnvironmentMap, load_envmap, make_envmap
@@ -82,7 +82,8 @@ EMITTER_TYPES = {"area", "constant", "envmap", "point", "spot", "directional", "
 SENSOR_TYPES = {"perspective", "thinlens", "orthographic", "radiancemeter", "irradiancemeter", "batch", "distant"}
 INTEGRATOR_TYPES = {"path", "volpath", "volpathmis", "direct", "aov", "ptracer", "prb", "prb_basic", "depth",
                     "direct_projective", "prb_projective", "moment", "stokes"}
-TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "volume", "rgb", "spectrum"}
+TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "volume", "rgb", "spectrum"} | SPECTRUM_PLUGINS \
+    | SPECTRAL_ONLY_PLUGINS
 FILM_TYPES = {"hdrfilm", "specfilm"}
 SAMPLER_TYPES = {"independent", "stratified", "multijitter", "orthogonal", "ldsampler"}
 RFILTER_TYPES = {"box", "tent", "gaussian", "mitchell", "catmullrom", "lanczos"}
@@ -219,6 +220,11 @@ def _color(value: Any, where: str, what: str, emitter: bool = False) -> np.ndarr
                 raise SceneError(f"{where}: {what}: {e}") from None
         elif t == "rgb":
             value = value.get("value")
+        elif t in SPECTRUM_PLUGINS or t in SPECTRAL_ONLY_PLUGINS:
+            try:
+                value = spectrum_plugin_to_rgb(value)
+            except ValueError as e:
+                raise SceneError(f"{where}: {what}: {e}") from None
         else:
             raise SceneError(f"{where}: {what}: textured ({t!r}) values are not supported here, use an rgb")
     try:
@@ -302,6 +308,12 @@ class _Builder:
                 return {"type": "rgb", "value": rgb}
             if t == "rgb":
                 return {"type": "rgb", "value": _color(v, loc, "rgb").astype(float).tolist()}
+            if t in SPECTRUM_PLUGINS or t in SPECTRAL_ONLY_PLUGINS:
+                try:
+                    rgb = spectrum_plugin_to_rgb(v)
+                except ValueError as e:
+                    raise SceneError(f"{loc}: '{key}': {e}") from None
+                return {"type": "rgb", "value": rgb}
             if t == "bitmap":
                 return resolve_bitmap(v, loc, self.tex_cache)
             if t in MEDIUM_TYPES or t == "volume":

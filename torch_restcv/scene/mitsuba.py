@@ -14,7 +14,8 @@ Reproduced from Mitsuba's ``src/core/xml.cpp``:
     ``target`` [``up``].
   * ``<rgb value="a, b, c">`` (or one value) -> ``{"type": "rgb", "value": [a, b, c]}``; ``<spectrum value="x">``
     -> ``{"type": "spectrum", "value": x}``, ``<spectrum value="400:0.1, 500:0.5">`` (or ``filename`` of a
-    ``.spd`` file) -> ``{"type": "spectrum", "value": [[400, 0.1], [500, 0.5]]}``; ``<ref id>`` -> ``{"type": "ref", "id": ...}``; ``<include>``
+    ``.spd`` file) -> ``{"type": "spectrum", "value": [[400, 0.1], [500, 0.5]]}``; a spectrum plugin
+    ``<spectrum type="d65" name="radiance">...</spectrum>`` -> ``{"type": "d65", ...}`` (its parameters); ``<ref id>`` -> ``{"type": "ref", "id": ...}``; ``<include>``
     and ``<path>`` are supported; version < 2.0.0 files get the camelCase -> snake_case upgrade.
 
 Errors are :class:`~torch_restcv.errors.SceneError` naming the file, the line and the element.
@@ -316,6 +317,9 @@ class _Converter:
             ref = {"type": "ref", "id": rid}
             self.where[id(ref)] = ch.where()
             return self.attr(ch, "name", required=False) or self.ids[rid], ref
+        if tag == "spectrum" and "type" in ch.attrs:
+            # A spectrum plugin (``<spectrum type="d65" name="radiance">`` with parameters), as Mitsuba 3 reads it.
+            return self.attr(ch, "name"), self.object(ch)
         if tag in _PROPERTY_TAGS:
             return self.attr(ch, "name"), self.prop(ch)
         if tag == "include":

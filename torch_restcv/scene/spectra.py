@@ -18,7 +18,8 @@ import numpy as np
 
 from . import _cie
 
-__all__ = ["spectrum_to_rgb", "spectrum_value_to_rgb", "XYZ_TO_SRGB", "UNIFORM_EMITTER_RGB"]
+__all__ = ["spectrum_to_rgb", "spectrum_value_to_rgb", "spectrum_plugin_to_rgb", "SPECTRUM_PLUGINS",
+           "SPECTRAL_ONLY_PLUGINS", "XYZ_TO_SRGB", "UNIFORM_EMITTER_RGB"]
 
 #: XYZ -> linear sRGB (D65 white), the matrix Mitsuba's ``xyz_to_srgb`` uses.
 XYZ_TO_SRGB = np.array([[3.240479, -1.537150, -0.498535],
@@ -107,3 +108,47 @@ def spectrum_value_to_rgb(value, emitter: bool = False, bounded: bool | None = N
     if pairs.ndim != 2 or pairs.shape[1] != 2:
         raise ValueError(f"expected a number or [[wavelength, value], ...] pairs, got shape {pairs.shape}")
     return spectrum_to_rgb(pairs[:, 0], pairs[:, 1], emitter=emitter, bounded=bounded).tolist()
+
+
+#: Mitsuba 3 spectrum plugins its RGB variants evaluate (a constant colour each).
+SPECTRUM_PLUGINS = frozenset({"uniform", "d65", "srgb"})
+#: spectrum plugins Mitsuba 3 evaluates only in its spectral variants (its RGB variants refuse them at render time).
+SPECTRAL_ONLY_PLUGINS = frozenset({"blackbody", "regular", "irregular"})
+
+
+def spectrum_plugin_to_rgb(d: dict) -> list[float]:
+    """Linear sRGB of a Mitsuba 3 spectrum plugin dict as its RGB variants evaluate it.
+
+    ``uniform`` (``value``, default 1): grey ``value`` (for emitters too: unlike a ``<spectrum value>``
+    property, the plugin carries no illuminant colour); ``d65`` (``color``, default white, times
+    ``scale``): the colour itself, D65 being the RGB variants' white point; ``srgb`` (``color``): the
+    colour. Raises ValueError for spectral-only plugins (``blackbody``, ``regular``, ``irregular``),
+    unknown parameters and non-finite or negative values.
+    """
+    t = d.get("type")
+    if t in SPECTRAL_ONLY_PLUGINS:
+        raise ValueError(f"the {t!r} spectrum exists only in Mitsuba's spectral variants (its RGB variants "
+                         "cannot render it either): give an rgb or wavelength:value pairs instead")
+    allowed = {"uniform": {"value"}, "d65": {"color", "scale"}, "srgb": {"color"}}.get(t)
+    if allowed is None:
+        raise ValueError(f"unknown spectrum plugin {t!r}")
+    extra = set(d) - allowed - {"type", "id"}
+    if extra:
+        raise ValueError(f"{t!r} spectrum: unknown parameter(s) {sorted(extra)} (expected {sorted(allowed)})")
+
+    def three(v, what):
+        if isinstance(v, dict) and v.get("type") == "rgb":
+            v = v.get("value")
+        a = np.asarray(v, dtype=np.float64).reshape(-1)
+        if a.size == 1:
+            a = np.repeat(a, 3)
+        if a.size != 3 or not np.isfinite(a).all() or (a < 0).any():
+            raise ValueError(f"{t!r} spectrum: {what} must be one or three finite numbers >= 0, got {v!r}")
+        return a
+
+    if t == "uniform":
+        return three(d.get("value", 1.0), "value").tolist()
+    rgb = three(d.get("color", 1.0), "color")
+    if t == "d65":
+        rgb = rgb * float(three(d.get("scale", 1.0), "scale")[0])
+    return rgb.tolist()
