@@ -158,6 +158,30 @@ def test_info_prints_features_and_skipped_stages(capsys):
     assert "light_cdf" in skipped and "delta" in skipped and "environment" in skipped
     assert all(s in STAGES for s in skipped)
     assert "reprojection" in info["skipped_stages"]["restcv"]
+    # The Cornell box uses none of the optional features (one diffuse kind, one lamp)
+    assert info["switched_on"] == {}
+
+
+def test_info_lists_what_each_feature_switches_on(tmp_path, capsys):
+    """A scene with an envmap, delta lights, a textured emitter and glossy / delta lobes: each feature
+    is listed with the work it adds; the same scene without them lists none of those."""
+    import numpy as np
+
+    from torch_restcv.io.exr import write_exr
+
+    write_exr(tmp_path / "sky.exr", {"color": np.ones((8, 16, 3), np.float32)})
+    tex = {"type": "bitmap", "data": np.full((2, 2, 3), 0.5, np.float32)}
+    full = {"type": "scene", "sky": {"type": "envmap", "filename": str(tmp_path / "sky.exr")},
+            "sun": {"type": "point", "position": [0, 2, 0]},
+            "lamp": {"type": "rectangle", "emitter": {"type": "area", "radiance": tex}},
+            "mirror": {"type": "cube", "bsdf": {"type": "conductor"}},
+            "gloss": {"type": "sphere", "bsdf": {"type": "roughplastic"}}}
+    feats = trc.load_scene(full).features().switched_on()
+    assert {"envmap", "delta lights", "textured emitters", "delta lobes", "glossy lobes",
+            "several material kinds"} <= set(feats)
+    assert all(isinstance(v, str) and v for v in feats.values())
+    plain = trc.load_scene({"type": "scene", "lamp": {"type": "rectangle", "emitter": {"type": "area"}}})
+    assert plain.features().switched_on() == {}
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(),

@@ -96,6 +96,7 @@ def cmd_info(args) -> int:
 
     feats = SceneFeatures.of(scene, scene.max_depth if scene.max_depth is not None else 8)
     info["features"] = feats.as_dict()
+    info["switched_on"] = feats.switched_on()
     info["skipped_stages"] = {m: Pipeline.of(feats, m).skipped() for m in ("pt", "restir_di", "restir_pt", "restcv")}
     info["stages"] = STAGES
     print(json.dumps(info, indent=2))

@@ -162,6 +162,40 @@ class SceneFeatures:
     has_normal_maps: bool = False
     has_textured_emitters: bool = False
     emission_texture_types: tuple[str, ...] = ()
+    has_envmap: bool = False
+
+    def switched_on(self) -> dict[str, str]:
+        """What each feature this scene uses switches on, feature -> the work it adds (only the
+        features present; a scene without one runs none of it). For ``torch-restcv info``."""
+        out = {}
+        if self.has_envmap:
+            out["envmap"] = ("importance-sampled environment NEE with MIS (pt, ReSTIR PT candidates), environment "
+                             "light candidates in ReSTIR DI, environment path ends in the ReSTIR PT shifts")
+        elif self.has_environment:
+            out["constant environment"] = "environment radiance on misses (BSDF sampling only, not sampled)"
+        if self.num_delta_lights:
+            out["delta lights"] = ("delta-light NEE and its shadow rays (pt, ReSTIR PT candidates), delta light "
+                                   "candidates in ReSTIR DI, delta path ends in the ReSTIR PT shifts")
+        if self.has_textured_emitters:
+            out["textured emitters"] = ("emission texture lookups at emitter hits, light samples and ReSTIR DI light "
+                                        "points (compile: the interaction / sample_emitter stages stay eager)")
+        if self.has_textures:
+            out["textures"] = "texture lookups in the BSDF batches"
+        if self.has_normal_maps:
+            out["normal / bump maps"] = "per-triangle dp/du, dp/dv and the shading-normal perturbation in every BSDF batch"
+        if self.has_delta:
+            out["delta lobes"] = "per-lane delta tests in NEE and the rc-vertex rule"
+        if self.has_glossy:
+            out["glossy lobes"] = "microfacet (GGX / Beckmann) evaluation and sampling"
+        if len(self.material_types) > 1:
+            out["several material kinds"] = "per-batch material-kind dispatch (unique kinds, sub-batches)"
+        if self.num_emissive_triangles > 1 and not self.uniform_emitter_power:
+            out["emitters of unequal power"] = "alias-table light selection"
+        if self.animated_meshes:
+            out["animated meshes"] = "per-frame BVH rebuild, previous-frame geometry for temporal reuse"
+        if self.animated_camera:
+            out["animated camera"] = "temporal reprojection of the primary hits"
+        return out
 
     @property
     def single_emitter(self) -> bool:
@@ -211,7 +245,8 @@ class SceneFeatures:
             num_delta_lights=len(scene.delta_lights) if getattr(scene, "delta_lights", None) is not None else 0,
             has_normal_maps=uses_normal_maps(scene.materials),
             has_textured_emitters=getattr(scene, "emission_texture", None) is not None,
-            emission_texture_types=tuple(sorted({str(t.get("type")) for t in getattr(scene, "emission_textures", [])})))
+            emission_texture_types=tuple(sorted({str(t.get("type")) for t in getattr(scene, "emission_textures", [])})),
+            has_envmap=getattr(scene, "envmap", None) is not None)
 
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
