@@ -71,6 +71,8 @@ def parse_args(argv=None):
     p.add_argument("--block", type=int, default=4, help="block side for the block sums")
     p.add_argument("--delta-lights", action="store_true",
                    help="scenes with point / spot / directional lights too (generate_scene(..., delta_lights=True))")
+    p.add_argument("--textured-emitters", action="store_true",
+                   help="quad lights with EXR radiance textures (generate_scene(..., textured_emitters=True))")
     p.add_argument("--alpha", type=float, default=0.01, help="family-wise level per method (Holm-Bonferroni)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--out", type=Path, default=REPO / "out" / "accuracy_sweep")
@@ -93,6 +95,8 @@ def _key(args, *parts) -> str:
         settings["average"] = args.average
     if args.delta_lights:
         settings["delta_lights"] = True
+    if args.textured_emitters:
+        settings["textured_emitters"] = True
     h = hashlib.sha256(json.dumps([settings, parts], sort_keys=True).encode()).hexdigest()[:10]
     return "_".join(str(p) for p in parts) + "_" + h
 
@@ -100,8 +104,9 @@ def _key(args, *parts) -> str:
 def _scene(args, seed):
     from torch_restcv.testing import generate_scene
 
-    return generate_scene(seed, args.out / "scenes" / ("delta" if args.delta_lights else "plain"), width=args.size,
-                          height=args.size, frames=args.frames, delta_lights=args.delta_lights)
+    kind = "_".join(k for k, on in (("delta", args.delta_lights), ("textured", args.textured_emitters)) if on) or "plain"
+    return generate_scene(seed, args.out / "scenes" / kind, width=args.size, height=args.size, frames=args.frames,
+                          delta_lights=args.delta_lights, textured_emitters=args.textured_emitters)
 
 
 def _mitsuba_reference(args, rs):

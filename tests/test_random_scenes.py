@@ -135,14 +135,16 @@ def test_pt_matches_mitsuba_on_random_scene(seed, tmp_path):
     _assert_no_rejection(z, 31, f"pt vs Mitsuba, random scene {seed}")
 
 
-def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motion=None, delta_lights=False):
+def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motion=None, delta_lights=False,
+                textured_emitters=False):
     """``sequences`` independent sequences of ``frames`` frames; each contributes the mean of its last
     ``average`` frames (static scenes only: one reference). Averaging frames keeps the estimate unbiased
     and makes two-point pixels (an emitter seen through glass: L_e with probability (1 - F)^2, else a
     reflection) look like binomials, whose spread the sequences do estimate. 96 sequences (replicas
     are cheap): with 32, the heavy-tailed pixels of scene 1 (a room lit indirectly) gave one
     realisation with z = -4.3 (most sequences miss the rare large paths; the spread underestimates)."""
-    rs = generate_scene(seed, tmp_path, frames=frames, motion=motion, delta_lights=delta_lights)
+    rs = generate_scene(seed, tmp_path, frames=frames, motion=motion, delta_lights=delta_lights,
+                        textured_emitters=textured_emitters)
     assert average == 1 or rs.animation is None
     scene = rs.load()
     depth = 2 if method in ("restir_di", "restcv_di") else rs.max_depth
@@ -207,25 +209,58 @@ def _canonical(root) -> bytes:
     return ET.tostring(root)
 
 
-@pytest.mark.slow
-def test_pt_matches_mitsuba_with_delta_lights(tmp_path):
-    """Random scene 7 with a directional, a point and a spot light: jittered pt against Mitsuba 3."""
+def test_generator_textured_emitters(tmp_path):
+    """``textured_emitters=True`` turns the quad lights into rectangles with an EXR radiance (their own
+    generator: the scene without the flag is unchanged); both loaders read them."""
     mi = pytest.importorskip("mitsuba")
     mi.set_variant("scalar_rgb")
-    rs = generate_scene(7, tmp_path, delta_lights=True)
-    assert rs.summary["delta_lights_n"] == 3
+    n_tex = 0
+    for seed in range(4):
+        assert generate_scene(seed, tmp_path / "off", textured_emitters=False).digest() == \
+            generate_scene(seed, tmp_path / "plain").digest()
+        rs = generate_scene(seed, tmp_path / "tex", textured_emitters=True)
+        textured = [light for light in rs.summary["lights"] if "texture" in light]
+        n_tex += len(textured)
+        sc = rs.load()
+        assert sc.features().has_textured_emitters == bool(textured)
+        assert len(sc.emission_textures) == len(textured)
+        assert len([e for e in mi.load_file(str(rs.xml)).emitters()]) == len(rs.summary["lights"])
+    assert n_tex >= 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed, delta, textured", [(7, True, False), (1, False, True)])
+def test_pt_matches_mitsuba_with_delta_lights(tmp_path, seed, delta, textured):
+    """Random scene 7 with a directional, a point and a spot light, and scene 1 with four textured
+    lights: jittered pt against Mitsuba 3."""
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    rs = generate_scene(seed, tmp_path, delta_lights=delta, textured_emitters=textured)
+    assert rs.summary["delta_lights_n"] == (3 if delta else 0)
+    assert sum("texture" in light for light in rs.summary["lights"]) == (4 if textured else 0)
     scene = mi.load_file(str(rs.xml))
     imgs = np.stack([np.array(mi.render(scene, spp=64, seed=s), dtype=np.float64) for s in range(16)])
     cfg = trc.RenderConfig(method="pt", max_depth=rs.max_depth, jitter=True, seed=4321, aovs=[], threads=1)
     ours = trc.render_reference(rs.load(), cfg, spp=512, passes=16)
     z = z_scores_of_means(ours.color.double().numpy(), ours.variance.double().numpy(), imgs.mean(0),
                           imgs.var(0, ddof=1) / 16, BLOCK)
-    _assert_no_rejection(z, 15, "pt vs Mitsuba, random scene 7 with delta lights")
+    _assert_no_rejection(z, 15, f"pt vs Mitsuba, random scene {seed} (delta lights {delta}, textured lights {textured})")
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed,method", [(7, "restir_pt"), (1, "restcv")])
 def test_delta_ends_unbiased_on_random_scene(seed, method, tmp_path):
     """Delta lights as the ends of reused paths (``pt_reuse.delta_ends``) on random scenes: 7 (open: a
-    directional, a point and a spot light, moving) and 1 (a room lit by three point lights)."""
-    _reuse_case(seed, method, tmp_path, delta_lights=True)
+    directional, a point and a spot light, moving) and 1 (a room lit by three point lights, static,
+    its indirect light heavy-tailed: 256 sequences; with 96 the smallest Holm p is 0.03)."""
+    _reuse_case(seed, method, tmp_path, delta_lights=True, **({"sequences": 256} if seed == 1 else {}))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,method", [(1, "restir_pt"), (5, "restcv")])
+def test_textured_emitters_unbiased_on_random_scene(seed, method, tmp_path):
+    """Textured quad lights on random scenes 1 (a room, four of them; 256 sequences as above: with 96 the
+    smallest Holm p is 0.05, with 384 it is 1) and 5 (a room, two of them beside two untextured
+    spheres, and a spot light)."""
+    _reuse_case(seed, method, tmp_path, textured_emitters=True, delta_lights=seed == 5,
+                **({"sequences": 256} if seed == 1 else {}))

@@ -21,6 +21,9 @@ BSDFs             every entry of :data:`BSDFS`, one-sided or wrapped in ``twosid
                   allows it (not around transmissive BSDFs); walls and ground draw from the opaque ones
 lights            1-4 emitting quads or icospheres; saturated colours (HSV saturation 0.6-1), sizes
                   and radiance scales log-uniform over 100x (radiance) and 10x (size)
+textured lights   opt-in (``textured_emitters=True``; own generator): the quad lights become ``rectangle``
+                  shapes whose radiance is a 2-8 texel EXR bitmap (texels: the drawn radiance times
+                  0.1-1.9, hue-shifted; bilinear or nearest filtering)
 delta lights      opt-in (``delta_lights=True``; drawn from their own generator, so the rest of the
                   scene is the one without them): 1-3 ``point`` / ``spot`` lights inside the scene
                   (a spot aimed near the scene's centre, cutoff 20-60 degrees) and, in open scenes, a
@@ -140,7 +143,9 @@ def plugin_xml(tag: str, d: dict, parent: ET.Element | None = None) -> ET.Elemen
     for k, v in d.items():
         if k in ("type", "id"):
             continue
-        if isinstance(v, dict):
+        if isinstance(v, dict) and v.get("type") in ("bitmap", "checkerboard"):
+            plugin_xml("texture", v, el).set("name", k)   # a texture parameter: <texture name="radiance" ...>
+        elif isinstance(v, dict):
             plugin_xml(k.split(":")[0], v, el)       # "bsdf:2" style keys allow several children of one tag
         elif k == "to_world":
             t = ET.SubElement(el, "transform", name=k)
@@ -275,7 +280,7 @@ class RandomScene:
 
 def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: int = 16, kind: str | None = None,
                    max_depth: int | None = None, motion: bool | None = None, frames: int = 24,
-                   delta_lights: bool = False) -> RandomScene:
+                   delta_lights: bool = False, textured_emitters: bool = False) -> RandomScene:
     """Write random scene ``seed`` as ``<out_dir>/scene_<seed>/scene.xml`` + PLY files (atomically).
 
     Args:
@@ -286,6 +291,7 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
         motion: add camera and object motion (default: drawn, probability 1/2).
         frames: length of the motion (keyframes at frames 0 and ``frames`` - 1).
         delta_lights: add point / spot / directional lights (see the module table).
+        textured_emitters: texture the quad lights (see the module table).
     """
     rng = np.random.default_rng([0x5CE9E, int(seed)])
     folder = Path(out_dir) / f"scene_{int(seed)}"
@@ -296,6 +302,7 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
     draw_motion = bool(rng.random() < 0.5)       # drawn always, so that ``motion`` changes nothing else
     moving = draw_motion if motion is None else bool(motion)
     opaque = tuple(n for n in BSDFS if n not in TRANSMISSIVE)
+    rng_tex = np.random.default_rng([0x5CE9E, int(seed), 2]) if textured_emitters else None
     root = ET.Element("scene", version="3.0.0")
     summary: dict[str, list] = {"shapes": [], "lights": []}
 
@@ -358,9 +365,19 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
         if rng.random() < 0.7:                   # a quad facing down, tilted by up to 30 degrees
             tilt = _axis_angle(rng.normal(size=3), math.radians(rng.uniform(0, 30)))
             down = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)
-            v, f = _quad(size, size * float(rng.uniform(0.5, 1.0)))
-            add_mesh(f"light{i}", v, f, _affine(tilt @ down, centre), {"type": "diffuse", "reflectance": 0.0},
-                     "computed", emitter)
+            aspect = float(rng.uniform(0.5, 1.0))
+            if textured_emitters:   # the same quad as a rectangle ([-1, 1]^2, uv over it) with a bitmap radiance
+                name = f"light{i}"
+                emitter = {"type": "area", "radiance": _emitter_texture(rng_tex, folder / f"{name}.exr", radiance)}
+                to_world = _affine(tilt @ down @ np.diag([0.5 * size, 0.5 * size * aspect, 1.0]), centre)
+                plugin_xml("shape", {"type": "rectangle", "id": name, "to_world": to_world,
+                                     "bsdf": {"type": "diffuse", "reflectance": 0.0}, "emitter": emitter}, root)
+                summary["lights"].append({"name": name, "bsdf": "diffuse", "normals": "face", "radiance": radiance,
+                                          "texture": f"{name}.exr"})
+            else:
+                v, f = _quad(size, size * aspect)
+                add_mesh(f"light{i}", v, f, _affine(tilt @ down, centre), {"type": "diffuse", "reflectance": 0.0},
+                         "computed", emitter)
         else:                                    # a small floating icosphere, emitting outwards
             import trimesh
 
@@ -413,6 +430,23 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
     summary.update(kind=kind, max_depth=depth, motion=moving, lights_n=n_lights, delta_lights_n=n_delta)
     return RandomScene(seed=int(seed), xml=folder / "scene.xml", kind=kind, width=int(width), height=int(height),
                        max_depth=depth, frames=int(frames), animation=animation, summary=summary)
+
+
+def _emitter_texture(rng: Rng, path: Path, radiance: list[float]) -> dict:
+    """Write a small random EXR around ``radiance`` (plain RGB channels, as Mitsuba reads them) and
+    return its bitmap texture dict."""
+    import OpenEXR
+
+    h, w = (int(x) for x in rng.integers(2, 9, 2))
+    scale = rng.uniform(0.1, 1.9, (h, w, 1)) * rng.uniform(0.7, 1.3, (h, w, 3))
+    img = np.ascontiguousarray((np.asarray(radiance, float) * scale).astype(np.float32))
+
+    def write(p: Path) -> None:
+        with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, {"RGB": img}) as f:
+            f.write(str(p))
+
+    atomic_write(path, write)
+    return {"type": "bitmap", "filename": path.name, "filter_type": str(rng.choice(["bilinear", "nearest"]))}
 
 
 def _add_delta_lights(rng: Rng, root: ET.Element, kind: str, half: np.ndarray, floor_y: float, top: float) -> int:
