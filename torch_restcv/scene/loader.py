@@ -66,6 +66,7 @@ from .spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, spectrum_plugin_to
 from .textures import resolve_bitmap
 from ..sampling.delta_lights import DIRECTIONAL, POINT, SPOT, DeltaLights, spot_angles
 from ..sampling.environment import EnvironmentMap, load_envmap, make_envmap
+from ..sampling.warps import coordinate_system
 
 __all__ = ["load_scene", "build_scene", "MESH_EXTENSIONS"]
 
@@ -111,8 +112,9 @@ DEFAULT_EMITTER_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value
 
 def _cylinder_frame(obj: dict, where: str) -> np.ndarray:
     """(4, 4) map of the unit cylinder (z in [0, 1], radius 1) onto Mitsuba's ``p0``, ``p1``, ``radius``:
-    translate(p0) x frame(p1 - p0) x scale(radius, radius, |p1 - p0|), the frame's x / y axes completing
-    the axis direction (they only turn the uv seam about the axis)."""
+    translate(p0) x frame(p1 - p0) x scale(radius, radius, |p1 - p0|). The frame is Mitsuba's
+    ``Frame3f(p1 - p0)`` (the basis of :func:`~torch_restcv.sampling.warps.coordinate_system`): its x / y
+    axes fix where u = phi / 2pi starts, so textures on the cylinder sit where Mitsuba's do."""
     p0 = np.asarray(obj.get("p0", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(-1)
     p1 = np.asarray(obj.get("p1", [0.0, 0.0, 1.0]), dtype=np.float64).reshape(-1)
     r = float(obj.get("radius", 1.0))
@@ -123,10 +125,7 @@ def _cylinder_frame(obj: dict, where: str) -> np.ndarray:
     if r <= 0 or h <= 0:
         raise SceneError(f"{where}: cylinder needs radius > 0 and p0 != p1, got radius {r}, p0 {p0.tolist()}, p1 {p1.tolist()}")
     z = d / h
-    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(a, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    x, y = (v.numpy() for v in coordinate_system(torch.from_numpy(z)))
     out = np.eye(4)
     out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = x * r, y * r, z * h, p0
     return out

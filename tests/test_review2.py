@@ -1,0 +1,63 @@
+"""Review findings (review2): deterministic checks against Mitsuba 3 (scalar_rgb) of what today's
+textured-emitter and spectrum-plugin work relies on.
+
+* A textured area emitter on a ``cylinder`` shows the texture where Mitsuba shows it: Mitsuba's
+  cylinder frame is ``Frame3f(p1 - p0)`` (Duff et al.'s basis), which fixes where u = phi / 2pi
+  starts; the loader's own completion of the axis turned u by a quarter turn (for the default
+  axis), so every texture on a cylinder (emitter or BSDF) was rotated about the axis.
+"""
+import numpy as np
+import pytest
+import torch
+
+import torch_restcv as trc
+from torch_restcv.accel.embree import EmbreeIntersector
+from torch_restcv.errors import SceneError
+from torch_restcv.integrators.surface import SceneGeometry
+from test_textured_emitters import _mitsuba_emitter_eval, _mitsuba_radiance, texels
+
+
+@pytest.fixture(scope="module")
+def mi():
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    return mi
+
+
+CYLINDERS = {
+    "default": {"type": "cylinder"},
+    "tilted": {"type": "cylinder", "p0": [0.2, -0.3, 0.1], "p1": [-0.4, 0.8, 0.5], "radius": 0.6},
+    "down": {"type": "cylinder", "p0": [0.0, 0.0, 0.5], "p1": [0.1, 0.0, -0.5], "radius": 0.8},
+}
+
+
+@pytest.mark.parametrize("case", list(CYLINDERS))
+def test_textured_cylinder_emitter_matches_mitsuba(mi, case):
+    """Emitted radiance at ray hits on a cylinder with a bitmap radiance (nearest filter: the texel
+    is exact away from texel edges) equals Mitsuba's ``si.emitter(scene).eval(si)``."""
+    tex = {"type": "bitmap", "data": texels(), "filter_type": "nearest"}
+    shape = CYLINDERS[case]
+    ours = trc.load_scene({"type": "scene", "c": {**shape, "emitter": {"type": "area", "radiance": tex}}})
+    ms = mi.load_dict({"type": "scene", "c": {**shape, "emitter": {"type": "area", "radiance": _mitsuba_radiance(mi, tex)}}})
+    p0 = np.asarray(shape.get("p0", [0, 0, 0]), float)
+    p1 = np.asarray(shape.get("p1", [0, 0, 1]), float)
+    rng = np.random.default_rng(4)
+    n = 300
+    o = rng.normal(size=(n, 3))
+    o = 4.0 * o / np.linalg.norm(o, axis=1, keepdims=True) + 0.5 * (p0 + p1)
+    tgt = p0 + (p1 - p0) * rng.uniform(0.1, 0.9, (n, 1)) + rng.normal(0, 0.05, (n, 3))
+    d = (tgt - o) / np.linalg.norm(tgt - o, axis=1, keepdims=True)
+    geo = SceneGeometry(ours, "cpu")
+    hit = EmbreeIntersector(geo.vertices, threads=1).intersect(torch.tensor(o, dtype=torch.float32),
+                                                                torch.tensor(d, dtype=torch.float32))
+    idx = torch.nonzero(hit.valid).flatten()
+    si = geo.interaction(type(hit)(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=hit.valid[idx]))
+    front = (si.ng * torch.tensor(d, dtype=torch.float32)[idx]).sum(-1) < 0
+    got = np.zeros((n, 3))
+    got[idx.numpy()] = torch.where(front[:, None], si.emission, torch.zeros_like(si.emission)).double().numpy()
+    want = _mitsuba_emitter_eval(mi, ms, o, d)
+    lit = want.max(1) > 0
+    assert lit.sum() > 80
+    # Texel edges: the tessellation moves a hit by < 1e-4 of the circumference; allow 3 % of the lanes.
+    wrong = (np.abs(got - want).max(1) > 1e-4 * np.maximum(want.max(1), 1.0))
+    assert wrong.mean() < 0.03, f"{case}: {int(wrong.sum())} of {n} hits see another texel than Mitsuba"
