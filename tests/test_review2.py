@@ -5,6 +5,8 @@ textured-emitter and spectrum-plugin work relies on.
   cylinder frame is ``Frame3f(p1 - p0)`` (Duff et al.'s basis), which fixes where u = phi / 2pi
   starts; the loader's own completion of the axis turned u by a quarter turn (for the default
   axis), so every texture on a cylinder (emitter or BSDF) was rotated about the axis.
+* ``<spectrum type="srgb">`` takes Mitsuba's ``unbounded`` flag and, without it, refuses colours
+  outside [0, 1] as Mitsuba does (they loaded silently, a reflectance of 2 made energy).
 """
 import numpy as np
 import pytest
@@ -61,3 +63,26 @@ def test_textured_cylinder_emitter_matches_mitsuba(mi, case):
     # Texel edges: the tessellation moves a hit by < 1e-4 of the circumference; allow 3 % of the lanes.
     wrong = (np.abs(got - want).max(1) > 1e-4 * np.maximum(want.max(1), 1.0))
     assert wrong.mean() < 0.03, f"{case}: {int(wrong.sum())} of {n} hits see another texel than Mitsuba"
+
+
+def test_srgb_spectrum_plugin_bounds_as_mitsuba(mi, tmp_path):
+    """``srgb`` with ``unbounded`` loads (Mitsuba's value); without it a colour > 1 is a SceneError."""
+    from torch_restcv.scene import load_scene
+
+    def scene(body):
+        p = tmp_path / "s.xml"
+        p.write_text(f'<scene version="3.0.0"><shape type="rectangle"><bsdf type="diffuse">{body}</bsdf></shape></scene>')
+        return p
+
+    ok = scene('<spectrum type="srgb" name="reflectance"><rgb name="color" value="1.5, 0.2, 0.1"/>'
+               '<boolean name="unbounded" value="true"/></spectrum>')
+    ms = mi.load_file(str(ok))
+    si = ms.ray_intersect(mi.Ray3f([0.1, 0.1, 1], [0, 0, -1]))
+    ref = np.array(si.bsdf().eval(mi.BSDFContext(), si, mi.Vector3f(0, 0, 1))) * np.pi
+    ours = load_scene(ok)
+    assert np.allclose(ours.materials[int(ours.material_id[0])]["reflectance"]["value"], ref, rtol=1e-5)
+    bad = scene('<spectrum type="srgb" name="reflectance"><rgb name="color" value="2, 0.2, 0.1"/></spectrum>')
+    with pytest.raises(Exception):
+        mi.load_file(str(bad))
+    with pytest.raises(SceneError, match=r"\[0, 1\].*unbounded"):
+        load_scene(bad)

@@ -121,15 +121,16 @@ def spectrum_plugin_to_rgb(d: dict) -> list[float]:
 
     ``uniform`` (``value``, default 1): grey ``value`` (for emitters too: unlike a ``<spectrum value>``
     property, the plugin carries no illuminant colour); ``d65`` (``color``, default white, times
-    ``scale``): the colour itself, D65 being the RGB variants' white point; ``srgb`` (``color``): the
-    colour. Raises ValueError for spectral-only plugins (``blackbody``, ``regular``, ``irregular``),
-    unknown parameters and non-finite or negative values.
+    ``scale``): the colour itself, D65 being the RGB variants' white point; ``srgb`` (``color``,
+    ``unbounded``): the colour, which Mitsuba requires in [0, 1] unless ``unbounded`` is true. Raises
+    ValueError for spectral-only plugins (``blackbody``, ``regular``, ``irregular``), unknown
+    parameters, non-finite or negative values and a bounded ``srgb`` colour above 1.
     """
     t = d.get("type")
     if t in SPECTRAL_ONLY_PLUGINS:
         raise ValueError(f"the {t!r} spectrum exists only in Mitsuba's spectral variants (its RGB variants "
                          "cannot render it either): give an rgb or wavelength:value pairs instead")
-    allowed = {"uniform": {"value"}, "d65": {"color", "scale"}, "srgb": {"color"}}.get(t)
+    allowed = {"uniform": {"value"}, "d65": {"color", "scale"}, "srgb": {"color", "unbounded"}}.get(t)
     if allowed is None:
         raise ValueError(f"unknown spectrum plugin {t!r}")
     extra = set(d) - allowed - {"type", "id"}
@@ -151,4 +152,7 @@ def spectrum_plugin_to_rgb(d: dict) -> list[float]:
     rgb = three(d.get("color", 1.0), "color")
     if t == "d65":
         rgb = rgb * float(three(d.get("scale", 1.0), "scale")[0])
+    elif not bool(d.get("unbounded", False)) and (rgb > 1.0).any():
+        raise ValueError(f"'srgb' spectrum: color {rgb.tolist()} must lie in [0, 1] (as in Mitsuba; "
+                         "set unbounded = true for larger values)")
     return rgb.tolist()
