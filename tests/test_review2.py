@@ -7,6 +7,8 @@ textured-emitter and spectrum-plugin work relies on.
   axis), so every texture on a cylinder (emitter or BSDF) was rotated about the axis.
 * ``<spectrum type="srgb">`` takes Mitsuba's ``unbounded`` flag and, without it, refuses colours
   outside [0, 1] as Mitsuba does (they loaded silently, a reflectance of 2 made energy).
+* A spectrum plugin at the top level with an ``id``, used through ``<ref>``, loads as in Mitsuba
+  (was "property <spectrum> cannot appear here").
 """
 import numpy as np
 import pytest
@@ -86,3 +88,29 @@ def test_srgb_spectrum_plugin_bounds_as_mitsuba(mi, tmp_path):
         mi.load_file(str(bad))
     with pytest.raises(SceneError, match=r"\[0, 1\].*unbounded"):
         load_scene(bad)
+
+
+def test_referenced_spectrum_plugin_matches_mitsuba(mi, tmp_path):
+    """``<spectrum type="d65" id=...>`` / ``uniform`` at the top level, referenced as an area emitter's
+    radiance, a reflectance and a point light's intensity: Mitsuba's values."""
+    from torch_restcv.scene import load_scene
+
+    p = tmp_path / "s.xml"
+    p.write_text('<scene version="3.0.0"><spectrum type="d65" id="warm"><rgb name="color" value="0.8, 0.4, 0.2"/>'
+                 '<float name="scale" value="2"/></spectrum><spectrum type="uniform" id="grey">'
+                 '<float name="value" value="0.3"/></spectrum><shape type="rectangle"><bsdf type="diffuse">'
+                 '<ref name="reflectance" id="grey"/></bsdf><emitter type="area"><ref name="radiance" id="warm"/>'
+                 '</emitter></shape><emitter type="point"><point name="position" x="0" y="0" z="2"/>'
+                 '<ref name="intensity" id="warm"/></emitter></scene>')
+    ms = mi.load_file(str(p))
+    si = ms.ray_intersect(mi.Ray3f([0.1, 0.1, 1], [0, 0, -1]))
+    le = np.array(si.emitter(ms).eval(si))
+    refl = np.array(si.bsdf().eval(mi.BSDFContext(), si, mi.Vector3f(0, 0, 1))) * np.pi
+    point = [e for e in ms.emitters() if str(e).startswith("PointLight")][0]
+    it = mi.Interaction3f()
+    it.p = mi.Point3f(0, 0, 0)
+    intensity = np.array(point.sample_direction(it, mi.Point2f(0.5, 0.5))[1]) * 4.0   # I / d^2 at d = 2
+    ours = load_scene(p)
+    assert np.allclose(ours.emission[0].numpy(), le, rtol=1e-5) and le.max() > 1.0
+    assert np.allclose(ours.materials[int(ours.material_id[0])]["reflectance"]["value"], refl, rtol=1e-5)
+    assert np.allclose(ours.delta_lights.value[0].numpy(), intensity, rtol=1e-4)

@@ -179,7 +179,8 @@ class _Converter:
         return True
 
     def gather_ids(self, node: _Node, depth: int = 0) -> None:
-        if node.tag in _OBJECT_TAGS and "id" in node.attrs and "$" not in node.attrs["id"]:
+        plugin = node.tag in _OBJECT_TAGS or (node.tag == "spectrum" and "type" in node.attrs)
+        if plugin and "id" in node.attrs and "$" not in node.attrs["id"]:
             self.ids[node.attrs["id"]] = node.tag
         if node.tag == "path" and "$" not in node.attrs.get("value", "$"):
             self.add_search_path(node.attrs["value"])
@@ -222,7 +223,8 @@ class _Converter:
                 self.check_attrs(ch, {"value"})
                 if not self.add_search_path(self.attr(ch, "value")):
                     raise SceneError(f"{ch.where()}: folder '{self.resolve(self.attr(ch, 'value'))}' not found")
-            elif ch.tag in _OBJECT_TAGS:
+            elif ch.tag in _OBJECT_TAGS or (ch.tag == "spectrum" and "type" in ch.attrs):
+                # (a spectrum plugin with an id, referenced by <ref>, as Mitsuba 3 allows)
                 obj = self.object(ch)
                 key = obj.pop("id", None) or self.auto_key(ch.tag)
                 if key in out:
