@@ -9,6 +9,10 @@ textured-emitter and spectrum-plugin work relies on.
   outside [0, 1] as Mitsuba does (they loaded silently, a reflectance of 2 made energy).
 * A spectrum plugin at the top level with an ``id``, used through ``<ref>``, loads as in Mitsuba
   (was "property <spectrum> cannot appear here").
+* Open (xfail, not fixed): Mitsuba's area emitter emits on the side of the *shading* normal
+  (``Frame3f::cos_theta(si.wi) > 0`` in the shading frame; ``Mesh::sample_position`` returns the
+  interpolated normal too), ours on the winding side of the face normal: meshes with vertex normals
+  tilted from the face differ near grazing angles, textured or not.
 """
 import numpy as np
 import pytest
@@ -114,3 +118,35 @@ def test_referenced_spectrum_plugin_matches_mitsuba(mi, tmp_path):
     assert np.allclose(ours.emission[0].numpy(), le, rtol=1e-5) and le.max() > 1.0
     assert np.allclose(ours.materials[int(ours.material_id[0])]["reflectance"]["value"], refl, rtol=1e-5)
     assert np.allclose(ours.delta_lights.value[0].numpy(), intensity, rtol=1e-4)
+
+
+@pytest.mark.xfail(strict=True, reason="pre-existing: the emitting side is the face normal's, Mitsuba's is the "
+                   "shading normal's (emitter_hit, NEE's cos_l, the DI light table and the shifts would all change)")
+def test_emitting_side_follows_the_shading_normal_as_mitsuba(mi, tmp_path):
+    """One emitting triangle (face normal +z) with vertex normals tilted to (0.8, 0, 0.6): rays from
+    directions between the two normals' horizons see emission in Mitsuba exactly where the shading
+    normal faces them; ours must agree (``emitter_hit``'s Le)."""
+    from torch_restcv.integrators.bounce import emitter_hit
+
+    obj = tmp_path / "tilt.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0.8 0 0.6\nf 1//1 2//1 3//1\n")
+    d = {"type": "scene", "m": {"type": "obj", "filename": str(obj), "bsdf": {"type": "diffuse"},
+                                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}}}
+    ms = mi.load_dict(d)
+    r = trc.Renderer(trc.load_scene(d), trc.RenderConfig(method="pt", width=4, height=4, aovs=[], threads=1))
+    ctx = r.ctx
+    # Directions in the xz plane, from above the face (z > 0) towards the point (0.2, 0.2, 0).
+    ang = np.radians(np.linspace(5.0, 175.0, 35))
+    wo = np.stack([np.cos(ang), np.zeros_like(ang), np.sin(ang)], 1)     # towards the viewer
+    p = np.array([0.2, 0.2, 0.0])
+    o = p + 2.0 * wo
+    want = _mitsuba_emitter_eval(mi, ms, o, -wo)[:, 0]
+    hit = ctx.intersector.intersect(torch.tensor(o, dtype=torch.float32), torch.tensor(-wo, dtype=torch.float32))
+    assert bool(hit.valid.all())
+    si = ctx.geometry.interaction(hit)
+    n = len(ang)
+    ev = emitter_hit(ctx, si, torch.tensor(wo, dtype=torch.float32), torch.tensor(o, dtype=torch.float32),
+                     torch.ones(n), torch.ones(n, dtype=torch.bool))
+    got = ev.Le[:, 0].double().numpy()
+    assert 0 < (want > 0).sum() < n          # Mitsuba: dark where the shading normal faces away
+    np.testing.assert_allclose(got, want, atol=1e-5)
