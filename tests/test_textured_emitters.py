@@ -73,8 +73,8 @@ CHECKER = {"type": "checkerboard", "color0": {"type": "rgb", "value": [0.9, 0.6,
            "to_uv": _sc(3, 2, 1).tolist()}
 
 
-#: The emitters reflect too (an emitter vertex inside a path). Given explicitly: Mitsuba 3 gives an
-#: emitting shape without a BSDF a black diffuse one, our loader its 0.5 default (see the docs).
+#: The emitters reflect too (an emitter vertex inside a path), so they get a grey BSDF (without one,
+#: Mitsuba 3 and our loader make an emitting shape black).
 EMITTER_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.2, 0.2, 0.2]}}
 
 
