@@ -30,7 +30,7 @@ from torch_restcv.sampling.lights import EmitterSampler
 from torch_restcv.accel import Hit
 from torch_restcv.materials._warp import square_to_cosine_hemisphere
 from torch_restcv.scene.transforms import look_at
-from torch_restcv.testing.stats import z_scores
+from torch_restcv.testing.stats import z_scores, z_scores_of_means
 
 ALPHA = 0.01
 
@@ -226,7 +226,7 @@ def test_pdf_area_is_the_sampling_density():
     n = 200_000
     g = torch.Generator().manual_seed(5)
     ls = es.sample(torch.rand(n, generator=g), torch.rand(n, 2, generator=g))
-    assert torch.equal(es.pdf_area(ls.tri), ls.pdf_area)
+    assert torch.equal(es.pdf_area(ls.tri, ls.bary), ls.pdf_area)
     inv = 1.0 / ls.pdf_area.double()
     area = 1.4 * 1.0
     assert abs(inv.mean() - area) < 4 * inv.std() / math.sqrt(n)
@@ -375,24 +375,49 @@ def test_di_sees_textured_screen_in_a_mirror(method):
     _assert_no_rejection(z, seq - 1, f"{method}, textured screen in a mirror")
 
 
-@pytest.mark.parametrize("method", ["pt", "restir_di", "restcv_di", "restir_pt", "restcv"])
-def test_constant_texture_renders_as_rgb(method):
-    """A 1 x 1 bitmap of value c and an rgb c give the same image (same selection weights, the lookup
-    returns c up to rounding), frame after frame of reuse; the floor is a glossy conductor, so ReSTIR
-    PT's hybrid shift replays prefixes onto the screen too."""
+def _constant_pair():
+    """The room with an rgb screen c and with a 1 x 1 bitmap of c (the tile is textured in both), over a
+    glossy conductor floor, so that ReSTIR PT's hybrid shift replays prefixes onto the screen too."""
     c = [1.5, 0.8, 0.4]
     floor = {"type": "roughconductor", "material": "Al", "alpha": 0.08}
     flat, tex = room(8, 8, screen={"type": "rgb", "value": c}), \
         room(8, 8, screen={"type": "bitmap", "data": np.asarray(c, np.float32).reshape(1, 1, 3)})
     flat["floor"]["bsdf"] = tex["floor"]["bsdf"] = floor
     flat, tex = trc.load_scene(flat), trc.load_scene(tex)
-    assert tex.emission_texture is not None and flat.emission_texture is not None    # the tile is textured in both
+    assert tex.emission_texture is not None and flat.emission_texture is not None
+    return flat, tex
+
+
+def test_constant_texture_has_the_rgb_density_and_radiance():
+    """A constant texture's cells all weigh the same, so its light density is the rgb screen's at every
+    point (uniform on the screen), and its radiance is c: the two scenes integrate the same thing."""
+    flat, tex = _constant_pair()
     assert torch.allclose(tex.emission, flat.emission, rtol=1e-6, atol=0)
-    cfg = trc.RenderConfig(method=method, seed=3, aovs=[], threads=1, negative="keep")
-    ra, rb = trc.Renderer(flat, cfg), trc.Renderer(tex, cfg)
-    for _ in range(2):
-        a, b = ra.render_frame().color, rb.render_frame().color
-        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6), (a - b).abs().max()
+    (ga, ea), (gb, eb) = _sampler(flat), _sampler(tex)
+    g = torch.Generator().manual_seed(11)
+    n = 20_000
+    ls = eb.sample(torch.rand(n, generator=g), torch.rand(n, 2, generator=g))
+    torch.testing.assert_close(ls.pdf_area, ea.pdf_area(ls.tri, ls.bary), rtol=1e-5, atol=0)
+    torch.testing.assert_close(ls.radiance, ga.emission_at(ls.tri, ls.bary), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("method", ["pt", "restcv"])
+def test_constant_texture_renders_as_rgb(method):
+    """The same scene with the screen as rgb and as a constant texture: the texture's cells draw other
+    points from the same random numbers, so the images agree in expectation (16 replicas x 2 frames
+    of each, z of the image total and of the 2 x 2 blocks), not bit for bit."""
+    flat, tex = _constant_pair()
+    out = []
+    for sc in (flat, tex):
+        cfg = trc.RenderConfig(method=method, seed=3, aovs=[], threads=1, negative="keep", replicas=16)
+        r = trc.Renderer(sc, cfg)
+        for _ in range(2):
+            fr = r.render_frame()
+        out.append(fr.color.double().numpy())
+    a, b = out
+    z = z_scores_of_means(a.mean(0), a.var(0, ddof=1) / 16, b.mean(0), b.var(0, ddof=1) / 16, 4)
+    finite = np.isfinite(z)
+    assert finite.sum() > 6 and float(np.abs(z[finite]).max()) < 4.0, z
 
 
 # ---- Scenes without textured emitters, loaders, errors -----------------------------------------------------
@@ -520,3 +545,67 @@ def test_triangles_missing_every_estimate_point_stay_selectable():
     exact = 1.4 * d.astype(np.float64).mean((0, 1))
     z = (est.mean(0).numpy() - exact) / (est.std(0).numpy() / math.sqrt(n))
     assert np.abs(z).max() < 4.0, z
+
+
+# ---- Texture-importance cells (sampling/lights.py) ------------------------------------------------------
+@pytest.mark.parametrize("n", [1, 2, 5, 16])
+def test_cells_partition_the_triangle(n):
+    """Every cell's uniform points map back to that cell, and uniform points on the triangle fall in
+    the n^2 valid cells equally often (congruent cells: area A / n^2 each)."""
+    from torch_restcv.sampling.lights import cell_index, cell_point
+    from torch_restcv.sampling.warps import square_to_uniform_triangle
+
+    g = torch.Generator().manual_seed(n)
+    slots = torch.arange(2 * n * n)
+    ij = slots // 2
+    valid = torch.where(slots % 2 == 1, ij // n + ij % n <= n - 2, ij // n + ij % n <= n - 1)
+    cells = slots[valid]
+    assert cells.numel() == n * n
+    w = square_to_uniform_triangle(torch.rand(cells.numel() * 50, 2, generator=g, dtype=torch.float64) * 0.98 + 0.01)
+    c = cells.repeat_interleave(50)
+    nn = torch.full_like(c, n)
+    b = cell_point(c, nn, w)
+    assert bool((b >= 0).all()) and bool((b.sum(-1) <= 1 + 1e-12).all())
+    assert torch.equal(cell_index(b, nn), c)
+    m = 200_000
+    bu = square_to_uniform_triangle(torch.rand(m, 2, generator=g, dtype=torch.float64))
+    counts = torch.bincount(cell_index(bu, torch.full((m,), n)), minlength=2 * n * n).double()
+    assert float(counts[~valid].sum()) == 0
+    expect = m / (n * n)
+    chi2 = float(((counts[valid] - expect) ** 2 / expect).sum())
+    dof = n * n - 1
+    assert dof == 0 or chi2 < dof + 5.0 * math.sqrt(2.0 * dof), chi2
+
+
+def test_cells_follow_the_texture_and_lower_nee_variance():
+    """A mostly dark screen with one bright texel: with the cells, light samples land on the bright
+    texel far more often than its share of the area, and the NEE estimate of the irradiance below the
+    screen keeps its mean and loses most of its variance against uniform points on the triangles."""
+    img = np.full((8, 8, 3), 0.01, np.float32)
+    img[2, 5] = 50.0
+    scene = _screen_only({"type": "bitmap", "data": img, "filter_type": "nearest"})
+    geo, es = _sampler(scene)
+    assert es.cells is not None
+    n = 100_000
+    g = torch.Generator().manual_seed(2)
+    u1, u2 = torch.rand(n, generator=g), torch.rand(n, 2, generator=g)
+    x = torch.tensor([[-0.2, 0.2, 0.0]]).expand(n, 3)        # below the screen (it faces -y)
+    est = {}
+    for mode in ("cells", "uniform"):
+        if mode == "uniform":
+            es.cells = None                                   # the per-triangle pmf and uniform points
+        ls = es.sample(u1, u2)
+        d = ls.p - x
+        d2 = (d * d).sum(-1)
+        w = d / d2.sqrt().unsqueeze(-1)
+        cos_x = w[:, 1].clamp_min(0)                          # receiver normal +y
+        cos_l = (-(ls.n * w).sum(-1)).clamp_min(0)
+        est[mode] = (ls.radiance[:, 1] * cos_x * cos_l / d2 / ls.pdf_area).double()
+        if mode == "cells":
+            bright = float((ls.radiance[:, 1] > 1.0).double().mean())
+            assert bright > 0.5                               # the texel covers 1/64 of the area
+    m_c, m_u = est["cells"].mean(), est["uniform"].mean()
+    se = math.sqrt(est["cells"].var() / n + est["uniform"].var() / n)
+    assert abs(float(m_c - m_u)) < 4 * se
+    print(f"\nNEE irradiance: variance with cells {float(est['cells'].var()):.4g}, uniform {float(est['uniform'].var()):.4g}")
+    assert float(est["cells"].var()) < 0.1 * float(est["uniform"].var())

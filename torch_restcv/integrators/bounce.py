@@ -106,7 +106,7 @@ def emitter_hit(ctx, si: SurfaceInteraction, wo_world: torch.Tensor, prev_p: tor
     emits = (cos_l > 0) & (max_component(si.emission) > 0)
     if valid is not None:
         emits = emits & valid
-    pdf_l = ctx.emitters.pdf_area(si.prim) * dist2 / cos_l.clamp_min(1e-12)
+    pdf_l = ctx.emitters.pdf_area(si.prim, si.bary) * dist2 / cos_l.clamp_min(1e-12)
     if env_select > 0:
         pdf_l = pdf_l * (1.0 - env_select)
     # Masks as 0/1 factors (the operands are finite; torch.where is several times slower on CPU).
@@ -180,12 +180,13 @@ def _sample_with_environment(ctx, p: torch.Tensor, u: torch.Tensor, env_select: 
         return ls, d, (far - p).pow(2).sum(-1), ones, pdf_env
     u_area = ((u[:, 0] - env_select) / (1.0 - env_select)).clamp(0.0, 1.0 - 2 ** -24)
     la = ctx.emitters.sample(u_area, u[:, 1:3])
-    la = LightSample(p=la.p, n=la.n, radiance=la.radiance, pdf_area=la.pdf_area * (1.0 - env_select), tri=la.tri)
+    la = LightSample(p=la.p, n=la.n, radiance=la.radiance, pdf_area=la.pdf_area * (1.0 - env_select), tri=la.tri,
+                     bary=la.bary)
     wi, dist2, cos_l, pdf_l = connect_to_light(la, p)
     pe = pick_env.unsqueeze(-1)
     ls = LightSample(p=torch.where(pe, far, la.p), n=torch.where(pe, -d, la.n), radiance=torch.where(pe, Le, la.radiance),
                      pdf_area=torch.where(pick_env, torch.zeros_like(la.pdf_area), la.pdf_area),
-                     tri=torch.where(pick_env, torch.full_like(la.tri, -1), la.tri))
+                     tri=torch.where(pick_env, torch.full_like(la.tri, -1), la.tri), bary=la.bary)
     return (ls, torch.where(pe, d, wi), torch.where(pick_env, (far - p).pow(2).sum(-1), dist2),
             torch.where(pick_env, torch.ones_like(cos_l), cos_l), torch.where(pick_env, env_select * pdf_env, pdf_l))
 

@@ -138,7 +138,7 @@ from ..accel import Hit, offset_ray_origin
 from ..cv import center_weight_closed_form
 from ..numerics import GuardStats, finite_or_zero, safe_div
 from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update, update_rows_
-from ..sampling import Dim, Sampler, square_to_uniform_triangle, to_world
+from ..sampling import Dim, Sampler, to_world
 from ..sampling.delta_lights import DIRECTIONAL
 from ..sampling.lights import AliasTable
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
@@ -467,24 +467,24 @@ class ReSTIRDI(Integrator):
         """:meth:`_sample_lights` without delta lights: emitter points and environment directions."""
         ctx, p_env = self.ctx, self.p_env
         if p_env <= 0:
-            tri = ctx.emitters.select(u[:, 0])
-            return {"tri": tri, "bary": square_to_uniform_triangle(u[:, 1:3])}, ctx.emitters.pdf_area(tri)
+            tri, bary = ctx.emitters.point(u[:, 0], u[:, 1:3])
+            return {"tri": tri, "bary": bary}, ctx.emitters.pdf_area(tri, bary)
         pick, u_env, u_area = split_light_choice(u[:, 0], p_env)
         d, pdf_env = self.env.sample_direction(torch.stack([u_env, u[:, 1], u[:, 2]], -1))   # Le: in evaluate
         p_dir = p_env * pdf_env
         env_tri = torch.full(pick.shape, ENV_TRI, dtype=torch.int64, device=u.device)
         if p_env >= 1:
             return {"tri": env_tri, "bary": torch.zeros_like(u[:, 1:3]), "dir": d}, p_dir
-        tri = ctx.emitters.select(u_area)
-        y = {"tri": torch.where(pick, env_tri, tri), "bary": square_to_uniform_triangle(u[:, 1:3]),
+        tri, bary = ctx.emitters.point(u_area, u[:, 1:3])
+        y = {"tri": torch.where(pick, env_tri, tri), "bary": bary,
              "dir": torch.where(pick[:, None], d, torch.zeros_like(d))}
-        return y, torch.where(pick, p_dir, (1.0 - p_env) * ctx.emitters.pdf_area(tri))
+        return y, torch.where(pick, p_dir, (1.0 - p_env) * ctx.emitters.pdf_area(tri, bary))
 
     def _light_pdf(self, y: dict) -> torch.Tensor:
         """(R,) density of samples ``y`` under :meth:`_sample_lights` (area measure for emitter points,
         solid angle for environment directions, discrete for delta lights, 0 for no sample)."""
         tri = y["tri"]
-        pdf = self.ctx.emitters.pdf_area(tri.clamp_min(0)) * (tri >= 0)
+        pdf = self.ctx.emitters.pdf_area(tri.clamp_min(0), y["bary"]) * (tri >= 0)
         if self.p_env > 0:
             p_dir = self.p_env * self.env.pdf(y["dir"])
             pdf = torch.where(tri == ENV_TRI, p_dir, (1.0 - self.p_env) * pdf)

@@ -40,6 +40,8 @@ class SurfaceInteraction:
             the geometry has none (scenes without normal / bump maps).
         attributes: ``{name: (N, 3)}`` mesh attributes read by ``mesh_attribute`` textures, interpolated
             with the barycentrics (``face_*`` ones are constant per triangle); None without any.
+        bary: (N, 2) barycentrics (b1, b2) of the hit, kept only in scenes with textured emitters (the
+            light sampler's density depends on them there), else None.
     """
 
     p: torch.Tensor
@@ -53,6 +55,7 @@ class SurfaceInteraction:
     dp_du: torch.Tensor | None = None
     dp_dv: torch.Tensor | None = None
     attributes: dict | None = None
+    bary: torch.Tensor | None = None
 
     def __getitem__(self, idx) -> "SurfaceInteraction":
         def pick(v):
@@ -152,7 +155,8 @@ class SceneGeometry:
             emission = self.emission_textures.eval_uv(prim, uv, emission)
         return SurfaceInteraction(p=p, ng=ng, ns=ns, uv=uv, t=hit.t, prim=prim,
                                   material=self.material_id.index_select(0, prim.reshape(-1)), emission=emission,
-                                  dp_du=dp_du, dp_dv=dp_dv, attributes=attrs)
+                                  dp_du=dp_du, dp_dv=dp_dv, attributes=attrs,
+                                  bary=None if self.emission_textures is None else hit.bary)
 
     def emission_at(self, prim: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
         """Emitted radiance (N, 3) on the winding side at barycentrics ``bary`` = (b1, b2) (N, 2) of

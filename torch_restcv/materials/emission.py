@@ -13,12 +13,13 @@ but an estimate of the texture's mean over the triangle (:func:`triangle_mean_ra
 per-triangle consumer needs (the "is emissive" tests, the light selection weights, the features'
 equal-power test), while the radiance at a point always comes from :meth:`EmissionTextures.eval_uv`.
 
-Light sampling stays "triangle by power, then uniform on the triangle": with the estimated mean as
-the triangle's weight, the selection pmf is some fixed positive function of the triangle, which keeps
-every estimator unbiased as long as the same area density (``EmitterSampler.pdf_area``) is used in
-NEE and in the MIS weights of emitter hits -- it only moves variance. A triangle whose estimate is 0
-may still emit between the sample points, so the estimate has a floor (``MEAN_FLOOR`` times the
-texture's mean luminance): every triangle that can emit stays selectable. A texture that is zero
+Light sampling follows the texture inside each triangle (texture-importance cells, see
+:mod:`torch_restcv.sampling.lights`): a fixed positive, piecewise-constant density, which keeps
+every estimator unbiased as long as the same area density (``EmitterSampler.pdf_area`` of the
+point's triangle and barycentrics) is used in NEE and in the MIS weights of emitter hits -- it only
+moves variance. A triangle whose estimate is 0 may still emit between the sample points, so the
+estimate has a floor (``MEAN_FLOOR`` times the texture's mean luminance): every triangle that can
+emit stays selectable (and each cell, floored against its triangle's estimate). A texture that is zero
 everywhere emits nothing, and its triangles are not emissive at all.
 
 The lookups select the lanes of each texture with ``nonzero`` (one host sync per texture and call):

@@ -214,7 +214,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
     # Case r = n: x_r is the emitter vertex (NEE or BSDF hit): f_k Le / (p_bsdf + p_light), balance heuristic.
     emits = -cos_r > 0
     Le = torch.where(emits.unsqueeze(-1), xr.emission, torch.zeros_like(xr.emission))
-    p_l = ctx.emitters.pdf_area(rc_prim) * d2 / (-cos_r).clamp_min(1e-12)
+    p_l = ctx.emitters.pdf_area(rc_prim, ps.rc_bary) * d2 / (-cos_r).clamp_min(1e-12)
     if env_r is not None:
         p_l = p_l * (1.0 - p_env)
         # The direction's NEE density is the source's (it does not depend on x'_k).

@@ -186,7 +186,7 @@ class _Candidates(Recorder):
         rough_m = rough_vertex(v.bsdf, self.thr)
         here1 = ~has_rc & is_connectable(lanes.prev_rough, rough_m, lanes.prev_p, si.p, dist)      # r = m
         here2 = ~has_rc & ~here1 & is_connectable(rough_m, torch.ones_like(rough_m), si.p, ls.p, dist)
-        b_l = square_to_uniform_triangle(es.u[:, 1:3])
+        b_l = ls.bary if ls.bary is not None else square_to_uniform_triangle(es.u[:, 1:3])
         rc_c = torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
                                                       torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r))))
         # The light end as the rc vertex (here2): a point (triangle, barycentrics, |cos| / d^2), or for an
