@@ -35,6 +35,7 @@ import torch
 from ..accel import Hit, offset_ray_origin
 from ..numerics import GuardStats, finite_or_zero
 from ..sampling import Dim, LightSample, Sampler, coordinate_system, to_local, to_world
+from ..sampling.environment import split_light_choice
 from ..sampling.lights import connect_to_light
 from ..vecmath import dot, length_squared, max_component, unit
 from .surface import SurfaceInteraction
@@ -170,15 +171,14 @@ def sample_emitter(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Tensor
 def _sample_with_environment(ctx, p: torch.Tensor, u: torch.Tensor, env_select: float):
     """NEE over area emitters and the environment: (LightSample, wi, dist2, cos_l, pdf_l), see :func:`sample_emitter`."""
     env = ctx.environment
-    pick_env = u[:, 0] < env_select
-    d, Le, pdf_env = env.sample(torch.cat([(u[:, :1] / env_select).clamp(max=1.0 - 2 ** -24), u[:, 1:3]], dim=1))
+    pick_env, u_env, u_area = split_light_choice(u[:, 0], env_select)
+    d, Le, pdf_env = env.sample(torch.cat([u_env.unsqueeze(-1), u[:, 1:3]], dim=1))
     far = env.far_point(p, d)
     if env_select >= 1:
         ones = torch.ones_like(pdf_env)
         ls = LightSample(p=far, n=-d, radiance=Le, pdf_area=torch.zeros_like(pdf_env),
                          tri=torch.full_like(pick_env, -1, dtype=torch.int64))
         return ls, d, (far - p).pow(2).sum(-1), ones, pdf_env
-    u_area = ((u[:, 0] - env_select) / (1.0 - env_select)).clamp(0.0, 1.0 - 2 ** -24)
     la = ctx.emitters.sample(u_area, u[:, 1:3])
     la = LightSample(p=la.p, n=la.n, radiance=la.radiance, pdf_area=la.pdf_area * (1.0 - env_select), tri=la.tri,
                      bary=la.bary)

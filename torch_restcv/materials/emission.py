@@ -33,11 +33,11 @@ import torch
 
 from .parse import TextureSpec, parse_texture
 from .texture import BitmapTexture
+from ..sampling.lights import MEAN_FLOOR   # noqa: F401  (re-exported: the floor of the selection weights)
+from ..sampling.warps import stratified_triangle_points
 
 __all__ = ["EmissionTextures", "texture_specs", "triangle_mean_radiance", "interpolate_uv", "MEAN_FLOOR", "MEAN_GRID"]
 
-#: Floor of a triangle's mean-radiance estimate, relative to its texture's mean luminance.
-MEAN_FLOOR = 1e-3
 #: The mean over a triangle is estimated from MEAN_GRID^2 fixed points (a stratified grid of the
 #: unit square mapped onto the triangle, the light sampler's own warp).
 MEAN_GRID = 8
@@ -60,16 +60,6 @@ def interpolate_uv(uvs: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
     return uvs[:, 0] * b0 + uvs[:, 1] * b1 + uvs[:, 2] * b2
 
 
-def _mean_grid(n: int) -> torch.Tensor:
-    """(n^2, 2) barycentrics (b1, b2) of the cell centres of an n x n grid on the unit square, mapped
-    by ``square_to_uniform_triangle`` (a uniform, stratified set of points on any triangle)."""
-    from ..sampling.warps import square_to_uniform_triangle
-
-    c = (torch.arange(n, dtype=torch.float64) + 0.5) / n
-    u = torch.stack(torch.meshgrid(c, c, indexing="ij"), -1).reshape(-1, 2)
-    return square_to_uniform_triangle(u)
-
-
 def triangle_mean_radiance(specs: list[TextureSpec], uvs: np.ndarray, tex_id: np.ndarray) -> np.ndarray:
     """Per-triangle estimate of the mean emitted radiance (the light selection weight, see module doc).
 
@@ -83,7 +73,7 @@ def triangle_mean_radiance(specs: list[TextureSpec], uvs: np.ndarray, tex_id: np
         untextured triangles (the caller keeps their constant radiance).
     """
     out = np.zeros((len(tex_id), 3), dtype=np.float32)
-    grid = _mean_grid(MEAN_GRID)                                  # (G, 2)
+    grid = stratified_triangle_points(MEAN_GRID)                  # (G, 2)
     for k, spec in enumerate(specs):
         rows = np.nonzero(tex_id == k)[0]
         if rows.size == 0:

@@ -20,12 +20,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .warps import square_to_uniform_triangle
+from .warps import square_to_uniform_triangle, stratified_triangle_points
 from ..vecmath import dot, length
 
-__all__ = ["AliasTable", "EmitterSampler", "LightSample", "luminance", "connect_to_light", "cell_index", "cell_point",
-           "TEXTURE_CELLS_MAX", "TEXTURE_CELLS_TOTAL"]
+__all__ = ["AliasTable", "EmitterSampler", "LightSample", "luminance", "connect_to_light", "cell_index", "cell_point", "cell_valid",
+           "TEXTURE_CELLS_MAX", "TEXTURE_CELLS_TOTAL", "MEAN_FLOOR"]
 
+#: Floor of a textured emitter's selection weights, relative to the mean luminance they are measured
+#: against (a triangle's: its texture's; a cell's: its triangle's), so that every part that can emit
+#: between the estimate points stays selectable.
+MEAN_FLOOR = 1e-3
 #: Largest grid resolution n (n^2 cells) of a textured emitter triangle.
 TEXTURE_CELLS_MAX = 16
 #: Budget of cells over all textured emitter triangles: n shrinks for meshes with many of them.
@@ -102,6 +106,13 @@ def cell_index(bary: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     j = torch.minimum(y.floor().to(torch.int64).clamp_min(0), top)
     upper = ((x - i.to(x.dtype)) + (y - j.to(y.dtype)) > 1.0) & (i + j <= n - 2)
     return 2 * (i * n + j) + upper.to(torch.int64)
+
+
+def cell_valid(cell: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: slot ``cell`` of an n x n grid is a cell of the triangle (lower cells need
+    i + j <= n - 1, upper ones i + j <= n - 2; the other slots of the 2 n^2 stay empty)."""
+    ij = cell // 2
+    return ij // n + ij % n <= n - 1 - (cell % 2)
 
 
 def cell_point(cell: torch.Tensor, n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -186,15 +197,13 @@ class EmitterSampler:
         row = torch.repeat_interleave(torch.arange(len(e), device=dev), slots)
         cell = torch.arange(K, device=dev) - first.index_select(0, row)
         g = grid.index_select(0, row)
-        ij = cell // 2
-        valid = torch.where(cell % 2 == 1, ij // g + ij % g <= g - 2, ij // g + ij % g <= g - 1)
+        valid = cell_valid(cell, g)
         # Weight of a cell: its area A / n^2 times the mean luminance over it (4 x 4 stratified points
         # in the cell, the sampler's own warp), floored like the triangles' mean estimates.
         weight = (power.to(dev).index_select(0, e) / (grid * grid).to(torch.float64)).index_select(0, row)
         t_rows = torch.nonzero(tex.index_select(0, row) & valid).flatten()
         if t_rows.numel():
-            c = (torch.arange(4, dtype=torch.float64, device=dev) + 0.5) / 4
-            w = square_to_uniform_triangle(torch.stack(torch.meshgrid(c, c, indexing="ij"), -1).reshape(-1, 2))
+            w = stratified_triangle_points(4, device=dev)
             S = w.shape[0]
             tri_of = e.index_select(0, row.index_select(0, t_rows))
             lum = torch.zeros(t_rows.numel(), dtype=torch.float64, device=dev)
@@ -207,7 +216,7 @@ class EmitterSampler:
                 lum[lo:lo + r.numel()] = luminance(Le.double()).reshape(-1, S).mean(1)
             tex_mean = luminance(self._emission.double().index_select(0, tri_of))   # the triangle's mean estimate
             area_cell = (self.area.double().index_select(0, tri_of) / (g.index_select(0, t_rows) ** 2).double())
-            weight[t_rows] = area_cell * torch.maximum(lum, 1e-3 * tex_mean)
+            weight[t_rows] = area_cell * torch.maximum(lum, MEAN_FLOOR * tex_mean)
         weight = torch.where(valid, weight, torch.zeros_like(weight))
         table = AliasTable(weight)
         T = self.area.shape[0]

@@ -6,7 +6,7 @@ import torch
 from ..vecmath import to_local  # noqa: F401  (re-exported: the frame transforms live together here)
 
 __all__ = [
-    "coordinate_system", "to_local", "to_world", "square_to_uniform_triangle",
+    "coordinate_system", "to_local", "to_world", "square_to_uniform_triangle", "stratified_triangle_points",
     "uniform_triangle_to_square", "square_to_uniform_sphere", "uniform_sphere_pdf",
 ]
 
@@ -37,6 +37,13 @@ def square_to_uniform_triangle(u: torch.Tensor) -> torch.Tensor:
     """
     su = torch.sqrt(u[..., 0])
     return torch.stack([1.0 - su, u[..., 1] * su], dim=-1)
+
+
+def stratified_triangle_points(n: int, dtype=torch.float64, device=None) -> torch.Tensor:
+    """(n^2, 2) barycentrics (b1, b2) of the cell centres of an n x n grid on the unit square mapped by
+    :func:`square_to_uniform_triangle`: a uniform, stratified set of points on any triangle."""
+    c = (torch.arange(n, dtype=dtype, device=device) + 0.5) / n
+    return square_to_uniform_triangle(torch.stack(torch.meshgrid(c, c, indexing="ij"), -1).reshape(-1, 2))
 
 
 def uniform_triangle_to_square(b: torch.Tensor) -> torch.Tensor:

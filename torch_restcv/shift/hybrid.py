@@ -285,18 +285,17 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
     area_nee = ps.nee_end & ~ps.delta_end if deltas else ps.nee_end
     es = ctx.stages.sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), area_nee, p_env)
     g_nee = es.ok
-    rough = rough_vertex(v.bsdf, thr) if hybrid else None
-    if hybrid:
-        g_nee = g_nee & ~((ps.n >= 3) & is_connectable(prev_rough, rough, prev_p, si.p, dist))
-        g_nee = g_nee & ~is_connectable(rough, torch.ones_like(rough), si.p, es.ls.p, dist)
+    if hybrid:   # no rc edge on the path: neither (x'_{n-2}, x'_{n-1}) nor the edge to the light
+        rough = rough_vertex(v.bsdf, thr)
+        no_rc = ~((ps.n >= 3) & is_connectable(prev_rough, rough, prev_p, si.p, dist))
+        g_nee = g_nee & no_rc & ~is_connectable(rough, torch.ones_like(rough), si.p, es.ls.p, dist)
     g_nee = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, g_nee)
     f_nee = beta * es.value()
     if deltas:
         ds = sample_delta_light(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.delta_end)
         g_delta = ds.ok
         if hybrid:
-            g_delta = g_delta & ~((ps.n >= 3) & is_connectable(prev_rough, rough, prev_p, si.p, dist))
-            g_delta = g_delta & ~is_connectable(rough, torch.ones_like(rough), si.p, ds.ls.p, dist)
+            g_delta = g_delta & no_rc & ~is_connectable(rough, torch.ones_like(rough), si.p, ds.ls.p, dist)
         g_delta = shadow_test(ctx, si.p, si.ng, ds.ls.p, ds.ls.n, g_delta)
         f_nee = torch.where(ps.delta_end.unsqueeze(-1), beta * delta_light_value(ds, g_delta), f_nee)
         g_nee = torch.where(ps.delta_end, g_delta, g_nee)

@@ -221,7 +221,8 @@ class _Candidates(Recorder):
         directional light's edge infinitely long), else the cached suffix carries Li / p_select.
         Otherwise it is added unresampled to ``extra``.
         """
-        c = lanes.beta * delta_light_value(es, visible)
+        value = delta_light_value(es, torch.ones_like(visible))          # f Li / p_select, unshadowed
+        c = lanes.beta * torch.where(visible.unsqueeze(-1), value, torch.zeros_like(value))
         if not self.delta_ends or not (m >= 2 or self.direct_in_reservoir):
             self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.delta_nee"))
             return
@@ -242,7 +243,7 @@ class _Candidates(Recorder):
             rc_prim=torch.where(has_rc, lanes.rc_prim, torch.where(here1, si.prim, light)),
             rc_bary=_w(has_rc, lanes.rc_bary, _w(here1, lanes.bary, torch.zeros_like(lanes.bary))),
             rc_wi=_w(has_rc, lanes.rc_wi, es.wi),
-            rc_L=_w(has_rc, lanes.beta_rc * delta_light_value(es, torch.ones_like(visible)), Li_sel),
+            rc_L=_w(has_rc, lanes.beta_rc * value, Li_sel),
             light_pdf=zero,
             # Delta end as the rc vertex: no density and no geometry term (|J| = 1 for every x'_k).
             jac_pk=torch.where(has_rc, lanes.rc_pk, torch.where(here1, lanes.prev_pdf, torch.ones_like(zero))),
