@@ -71,9 +71,10 @@ def main(argv=None) -> int:
             st = last[slow]
             parts = ", ".join(f"{k} {1e3 * st['time.' + k]:.0f} ms ({st['time.' + k] / st['time.total']:.0%})"
                               for k in TOP_STAGES if "time." + k in st)
+            pt_embree = (f"; pt Embree {last['pt']['embree_seconds'] / last['pt']['time.total']:.0%}"
+                         if "pt" in last else "")
             splits.append(f"{name} {w}x{h} {slow}: {1e3 * st['time.total']:.0f} ms = {parts}; Embree "
-                          f"{st['embree_seconds'] / st['time.total']:.0%}; pt Embree "
-                          f"{last['pt']['embree_seconds'] / last['pt']['time.total']:.0%}" if "pt" in last else "")
+                          f"{st['embree_seconds'] / st['time.total']:.0%}{pt_embree}")
     print()
     for s in splits:
         print(s)

@@ -22,15 +22,8 @@ sys.path.insert(0, str(REPO))
 import torch  # noqa: E402
 
 import torch_restcv as trc  # noqa: E402
+from torch_restcv.jobs import apply_overrides  # noqa: E402
 from torch_restcv.testing import generate_scene  # noqa: E402
-
-
-def _settings(items: list[str]) -> dict:
-    out = {}
-    for it in items:
-        k, v = it.split("=", 1)
-        out[k] = {"true": True, "false": False}.get(v.lower(), v)
-    return out
 
 
 def main(argv=None) -> int:
@@ -53,8 +46,8 @@ def main(argv=None) -> int:
     ref = trc.render_reference(scene, trc.RenderConfig(method="pt", max_depth=depth, seed=8, aovs=[], threads=1),
                                spp=a.ref_spp, passes=32)
     cfg = trc.RenderConfig(method=a.method, max_depth=rs.max_depth, seed=1000, aovs=[], threads=1, replicas=a.replicas,
-                           negative="keep", di={"radius": a.radius, **_settings(a.di)},
-                           pt_reuse={"radius": a.radius, **_settings(a.pt_reuse)})
+                           negative="keep", di={"radius": a.radius, **apply_overrides({}, a.di, "--di")},
+                           pt_reuse={"radius": a.radius, **apply_overrides({}, a.pt_reuse, "--pt-reuse")})
     r = trc.Renderer(trc.load_scene(rs.xml), cfg, animation=rs.animation)
     for _ in range(a.frames):
         fr = r.render_frame()

@@ -37,6 +37,7 @@ from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 sys.path.insert(0, str(Path(__file__).parent))
 from conftest import reference  # noqa: E402
 from test_delta_lights import LIGHTS  # noqa: E402
+from test_env_reuse import GLOSSY_BOX, _relmse  # noqa: E402
 from test_environment import _xml  # noqa: E402
 
 RES = 16
@@ -45,10 +46,6 @@ FRAMES = 2          # frame 1 reuses frame 0 temporally, and both reuse spatiall
 ALPHA = 0.002
 AREA = ('<shape type="rectangle" id="lamp"><emitter type="area"><rgb name="radiance" value="{L}"/></emitter><transform '
         'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
-# Rough plastic: a diffuse and a GGX lobe (the CV's residual is not 0 on it)
-GLOSSY_BOX = '''<shape type="cube" id="box"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>
-        <translate y="0.3"/></transform><bsdf type="roughplastic"><float name="alpha" value="0.15"/>
-        <rgb name="diffuse_reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>'''
 MOVING = {
     "camera": {"dolly": {"start": [0.0, 1.2, 3.2], "end": [0.15, 1.25, 3.0], "frames": FRAMES - 1}},
     "objects": {
@@ -128,10 +125,7 @@ def test_delta_candidates_unbiased(scenes, name, method, moving, target):
 
 
 # ---- Variance: resampled delta lights against one unresampled NEE sample ---------------------------
-def _relmse(x: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> np.ndarray:
-    """(n,) relMSE of each image, mean((x - ref)^2 / (ref^2 + 1e-2)) minus the reference's own share."""
-    den = ref ** 2 + 1e-2
-    return ((x - ref) ** 2 / den).mean((1, 2, 3)) - float(np.mean(ref_var / den))
+
 
 
 def test_delta_candidates_lower_error_than_unresampled(scenes):

@@ -13,7 +13,6 @@ spread, Holm-Bonferroni over pixels at 0.01. The luminance target is shown to fa
 """
 import numpy as np
 import pytest
-import torch
 
 import torch_restcv as trc
 from torch_restcv.integrators.restir_di import _g_own

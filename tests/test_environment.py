@@ -12,6 +12,7 @@ import torch
 
 import torch_restcv as trc
 from torch_restcv.errors import SceneError
+from torch_restcv.io.exr import write_rgb_exr
 from torch_restcv.sampling.environment import Environment, make_envmap
 from torch_restcv.sampling.lights import luminance
 from torch_restcv.scene import load_scene
@@ -37,12 +38,8 @@ def sky(H: int = 16, W: int = 32, sun=(0.35, 0.3), sun_size: float = 0.06, sun_p
 
 
 def write_sky(path: Path, img: np.ndarray) -> Path:
-    """A plain RGB EXR, as light probes are (the project's writer adds named layers Mitsuba would read too)."""
-    OpenEXR = pytest.importorskip("OpenEXR")
-    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
-                      {"RGB": np.ascontiguousarray(img, dtype=np.float32)}) as f:
-        f.write(str(path))
-    return path
+    """A plain RGB EXR, as light probes are (``write_exr``'s named layers are not what Mitsuba reads)."""
+    return write_rgb_exr(path, img)
 
 
 def _rotation(axis, angle_deg) -> np.ndarray:

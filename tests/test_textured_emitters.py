@@ -25,6 +25,7 @@ from test_random_scenes import _assert_no_rejection
 import torch_restcv as trc
 from torch_restcv.accel.embree import EmbreeIntersector
 from torch_restcv.errors import SceneError
+from torch_restcv.io.exr import write_rgb_exr
 from torch_restcv.integrators.surface import SceneGeometry
 from torch_restcv.sampling.lights import EmitterSampler
 from torch_restcv.accel import Hit
@@ -120,13 +121,7 @@ def _mitsuba_emitter_eval(mi, ms, o: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 
 # ---- Radiance at ray hits -------------------------------------------------------------------------------
-def write_rgb_exr(path, img: np.ndarray):
-    """A plain RGB EXR (the project's writer adds a named layer, whose pixel format Mitsuba rejects)."""
-    OpenEXR = pytest.importorskip("OpenEXR")
-    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
-                      {"RGB": np.ascontiguousarray(img, dtype=np.float32)}) as f:
-        f.write(str(path))
-    return path
+
 
 
 def _texture_cases(tmp_path):
@@ -393,7 +388,7 @@ def test_constant_texture_has_the_rgb_density_and_radiance():
     point (uniform on the screen), and its radiance is c: the two scenes integrate the same thing."""
     flat, tex = _constant_pair()
     assert torch.allclose(tex.emission, flat.emission, rtol=1e-6, atol=0)
-    (ga, ea), (gb, eb) = _sampler(flat), _sampler(tex)
+    (ga, ea), (_, eb) = _sampler(flat), _sampler(tex)
     g = torch.Generator().manual_seed(11)
     n = 20_000
     ls = eb.sample(torch.rand(n, generator=g), torch.rand(n, 2, generator=g))

@@ -36,7 +36,7 @@ import torch
 from .atomic import atomic_path
 from .errors import ImageIOError
 
-__all__ = ["write_exr", "read_exr", "read_exr_metadata", "channel_names"]
+__all__ = ["write_exr", "write_rgb_exr", "read_exr", "read_exr_metadata", "channel_names"]
 
 DEFAULT_LAYER_ATTR = "torch_restcv.default_layer"
 """Header attribute naming the layer that the plain R, G, B channels duplicate."""
@@ -172,6 +172,24 @@ def write_exr(
                 f.write(str(tmp))
     except ImageIOError:
         raise
+    except Exception as e:  # OpenEXR raises RuntimeError / ValueError without the path
+        raise ImageIOError(f"{path}: cannot write EXR: {e}") from e
+    return path
+
+
+def write_rgb_exr(path: str | os.PathLike, img) -> Path:
+    """Write an (H, W, 3) image as one plain float32 ``RGB`` part, atomically: the layout of light probes
+    and texture files, which Mitsuba's bitmap reader takes (it refuses :func:`write_exr`'s named layers)."""
+    import OpenEXR
+
+    path = Path(path)
+    a = np.ascontiguousarray(_to_hwc("RGB", img, path), dtype=np.float32)
+    if a.shape[2] != 3:
+        raise ImageIOError(f"{path}: write_rgb_exr needs (H, W, 3), got {a.shape}")
+    try:
+        with atomic_path(path) as tmp:
+            with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, {"RGB": a}) as f:
+                f.write(str(tmp))
     except Exception as e:  # OpenEXR raises RuntimeError / ValueError without the path
         raise ImageIOError(f"{path}: cannot write EXR: {e}") from e
     return path

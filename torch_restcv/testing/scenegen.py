@@ -435,17 +435,11 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
 def _emitter_texture(rng: Rng, path: Path, radiance: list[float]) -> dict:
     """Write a small random EXR around ``radiance`` (plain RGB channels, as Mitsuba reads them) and
     return its bitmap texture dict."""
-    import OpenEXR
+    from ..io.exr import write_rgb_exr
 
     h, w = (int(x) for x in rng.integers(2, 9, 2))
     scale = rng.uniform(0.1, 1.9, (h, w, 1)) * rng.uniform(0.7, 1.3, (h, w, 3))
-    img = np.ascontiguousarray((np.asarray(radiance, float) * scale).astype(np.float32))
-
-    def write(p: Path) -> None:
-        with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, {"RGB": img}) as f:
-            f.write(str(p))
-
-    atomic_write(path, write)
+    write_rgb_exr(path, (np.asarray(radiance, float) * scale).astype(np.float32))
     return {"type": "bitmap", "filename": path.name, "filter_type": str(rng.choice(["bilinear", "nearest"]))}
 
 
