@@ -123,3 +123,15 @@ def pytest_collection_modifyitems(config, items):
     the end (longest-first scheduling; pytest-xdist's ``worksteal`` mode, set in pyproject.toml, lets an
     idle worker take queued tests from a busy one, which ``load`` mode's contiguous chunks would not)."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+@pytest.fixture(scope="module")
+def mi():
+    """Mitsuba 3 in its ``scalar_rgb`` variant (the independent reference of the tests; skipped where
+    mitsuba is not installed); the previous variant is restored after the module."""
+    mi = pytest.importorskip("mitsuba")
+    prev = mi.variant()
+    mi.set_variant("scalar_rgb")
+    yield mi
+    if prev is not None:
+        mi.set_variant(prev)

@@ -78,16 +78,6 @@ def _one_torch_thread():
     torch.set_num_threads(prev)
 
 
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    prev = mi.variant()
-    mi.set_variant("scalar_rgb")
-    yield mi
-    if prev is not None:
-        mi.set_variant(prev)
-
-
 def _transmissive_pairs(rng, n):
     """(wo, wi) pairs on both sides, about half of them across the surface (refraction-like)."""
     wo, wi = direction_pairs(rng, n, both_sides=True)

@@ -60,13 +60,6 @@ CONFIGS = {
 }
 
 
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    mi.set_variant("scalar_rgb")
-    return mi
-
-
 def _mi_cfg(mi, cfg):
     """Our dict -> Mitsuba's (bitmap ``data`` arrays become raw ``mi.Bitmap``)."""
     if isinstance(cfg, dict):

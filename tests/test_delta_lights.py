@@ -18,13 +18,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_environment import BOX, _block_z_test, _mitsuba_passes, _xml  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    mi.set_variant("scalar_rgb")
-    return mi
-
-
 LIGHTS = {
     "point": '<emitter type="point"><point name="position" x="0.6" y="1.4" z="0.3"/>'
              '<rgb name="intensity" value="3, 2, 1"/></emitter>',

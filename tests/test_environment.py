@@ -18,13 +18,6 @@ from torch_restcv.sampling.lights import luminance
 from torch_restcv.scene import load_scene
 
 
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    mi.set_variant("scalar_rgb")
-    return mi
-
-
 def sky(H: int = 16, W: int = 32, sun=(0.35, 0.3), sun_size: float = 0.06, sun_power: float = 60.0) -> np.ndarray:
     """Procedural lat-long sky (H, W, 3): a blue gradient, a dark ground and a bright sun blob at (u, v)."""
     v = (np.arange(H) + 0.5)[:, None] / H

@@ -360,16 +360,6 @@ def test_reciprocity(name):
 
 
 # ---- Agreement with Mitsuba 3 (scalar_rgb) ---------------------------------------------------
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    prev = mi.variant()
-    mi.set_variant("scalar_rgb")
-    yield mi
-    if prev is not None:
-        mi.set_variant(prev)
-
-
 def _mi_si(mi, wo, uv=(0.0, 0.0)):
     si = mi.SurfaceInteraction3f()
     si.sh_frame = mi.Frame3f([0, 0, 1])

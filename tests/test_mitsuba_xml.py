@@ -20,13 +20,6 @@ from torch_restcv.scene.serialized import read_serialized, write_serialized
 from torch_restcv.scene.spectra import spectrum_to_rgb
 
 
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    mi.set_variant("scalar_rgb")
-    return mi
-
-
 def scene_xml(tmp_path: Path, body: str, name: str = "scene.xml") -> Path:
     p = tmp_path / name
     p.write_text('<scene version="3.0.0">\n' + body + "\n</scene>\n")

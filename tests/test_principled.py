@@ -69,16 +69,6 @@ def _one_torch_thread():
     torch.set_num_threads(prev)
 
 
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    prev = mi.variant()
-    mi.set_variant("scalar_rgb")
-    yield mi
-    if prev is not None:
-        mi.set_variant(prev)
-
-
 def _pairs(name, rng, n):
     """(wo, wi) pairs: both sides and about half across the surface for the transmissive ones."""
     wo, wi = direction_pairs(rng, n, both_sides=name in BOTH_SIDES)

@@ -36,13 +36,6 @@ from torch_restcv.testing.stats import z_scores, z_scores_of_means
 ALPHA = 0.01
 
 
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    mi.set_variant("scalar_rgb")
-    return mi
-
-
 # ---- Scenes --------------------------------------------------------------------------------------------
 def _rot_x(deg):
     t = math.radians(deg)

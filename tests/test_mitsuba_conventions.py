@@ -1,5 +1,6 @@
-"""Review findings (review2): deterministic checks against Mitsuba 3 (scalar_rgb) of what today's
-textured-emitter and spectrum-plugin work relies on.
+"""Mitsuba 3 conventions the loader and the emitters must follow, checked deterministically against
+Mitsuba 3 (scalar_rgb): the cylinder's uv frame, the ``srgb`` spectrum plugin, spectrum plugins by
+``<ref>``, and (a documented difference) the emitting side of smooth-shaded emitter meshes.
 
 * A textured area emitter on a ``cylinder`` shows the texture where Mitsuba shows it: Mitsuba's
   cylinder frame is ``Frame3f(p1 - p0)`` (Duff et al.'s basis), which fixes where u = phi / 2pi
@@ -9,10 +10,12 @@ textured-emitter and spectrum-plugin work relies on.
   outside [0, 1] as Mitsuba does (they loaded silently, a reflectance of 2 made energy).
 * A spectrum plugin at the top level with an ``id``, used through ``<ref>``, loads as in Mitsuba
   (was "property <spectrum> cannot appear here").
-* Open (xfail, not fixed): Mitsuba's area emitter emits on the side of the *shading* normal
-  (``Frame3f::cos_theta(si.wi) > 0`` in the shading frame; ``Mesh::sample_position`` returns the
+* Kept on purpose (a strict xfail, docs/scenes.md "Differences from Mitsuba"): Mitsuba's area
+  emitter emits on the side of the *shading* normal (``Frame3f::cos_theta(si.wi) > 0`` in the shading frame; ``Mesh::sample_position`` returns the
   interpolated normal too), ours on the winding side of the face normal: meshes with vertex normals
-  tilted from the face differ near grazing angles, textured or not.
+  tilted from the face differ near grazing angles, textured or not. Mitsuba also converts its light
+  samples to solid angle with the shading normal's cosine, which is not their density; we keep the
+  geometric one. Should the project follow Mitsuba here, the test turns green and must lose the mark.
 """
 import numpy as np
 import pytest
@@ -23,13 +26,6 @@ from torch_restcv.accel.embree import EmbreeIntersector
 from torch_restcv.errors import SceneError
 from torch_restcv.integrators.surface import SceneGeometry
 from test_textured_emitters import _mitsuba_emitter_eval, _mitsuba_radiance, texels
-
-
-@pytest.fixture(scope="module")
-def mi():
-    mi = pytest.importorskip("mitsuba")
-    mi.set_variant("scalar_rgb")
-    return mi
 
 
 CYLINDERS = {
@@ -120,8 +116,8 @@ def test_referenced_spectrum_plugin_matches_mitsuba(mi, tmp_path):
     assert np.allclose(ours.delta_lights.value[0].numpy(), intensity, rtol=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason="pre-existing: the emitting side is the face normal's, Mitsuba's is the "
-                   "shading normal's (emitter_hit, NEE's cos_l, the DI light table and the shifts would all change)")
+@pytest.mark.xfail(strict=True, reason="documented difference (docs/scenes.md): the emitting side is the face "
+                   "normal's, Mitsuba's the shading normal's (emitter_hit, NEE's cos_l, the DI light table and the shifts would all change)")
 def test_emitting_side_follows_the_shading_normal_as_mitsuba(mi, tmp_path):
     """One emitting triangle (face normal +z) with vertex normals tilted to (0.8, 0, 0.6): rays from
     directions between the two normals' horizons see emission in Mitsuba exactly where the shading
