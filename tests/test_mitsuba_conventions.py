@@ -11,9 +11,10 @@ Mitsuba 3 (scalar_rgb): the cylinder's uv frame, the ``srgb`` spectrum plugin, s
 * A spectrum plugin at the top level with an ``id``, used through ``<ref>``, loads as in Mitsuba
   (was "property <spectrum> cannot appear here").
 * Kept on purpose (a strict xfail, docs/scenes.md "Differences from Mitsuba"): Mitsuba's area
-  emitter emits on the side of the *shading* normal (``Frame3f::cos_theta(si.wi) > 0`` in the shading frame; ``Mesh::sample_position`` returns the
-  interpolated normal too), ours on the winding side of the face normal: meshes with vertex normals
-  tilted from the face differ near grazing angles, textured or not. Mitsuba also converts its light
+  emitter emits on the side of the *shading* normal (``Frame3f::cos_theta(si.wi) > 0`` in the
+  shading frame; ``Mesh::sample_position`` returns the interpolated normal too), ours on the winding
+  side of the face normal: meshes with vertex normals tilted from the face differ near grazing
+  angles, textured or not. Mitsuba also converts its light
   samples to solid angle with the shading normal's cosine, which is not their density; we keep the
   geometric one. Should the project follow Mitsuba here, the test turns green and must lose the mark.
 """
