@@ -1,7 +1,21 @@
-"""Shared checks of the shift tests for special path ends (tests/test_env_paths.py, tests/test_delta_paths.py)."""
+"""Shared pieces of the shift tests (tests/test_shift.py, tests/test_env_paths.py, tests/test_delta_paths.py,
+tests/test_delta_reuse.py): pixel-centre primary hits and the identity / round-trip checks."""
 from __future__ import annotations
 
+import torch
+
+from torch_restcv.integrators.restir_pt import primary_hits
+from torch_restcv.scene.camera import film_position, generate_rays
 from torch_restcv.shift import shift_paths
+
+
+def primary_at_centres(r, width: int, height: int):
+    """``(ctx, pix, prim)``: the Renderer ``r``'s context, the linear pixel indices (W H,) and the
+    pixel-centre primary hits (the shifts' destination vertices) of a ``width`` x ``height`` image."""
+    ctx = r.ctx
+    pix = torch.arange(width * height)
+    o, d = generate_rays(r.camera, film_position(pix, width, height), width, height)
+    return ctx, pix, primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
 
 
 def close(err_f, err_j, strict):

@@ -19,7 +19,6 @@ resampled, reused temporally and spatially, and part of ``restcv_di``'s control 
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -88,9 +87,7 @@ def _reference(scene, animation=None):
     if animation is not None:
         from torch_restcv.scene.animation import parse_animation
 
-        anim = parse_animation(animation)
-        v, nrm = anim.vertices_at(FRAMES - 1, scene)
-        scene = dataclasses.replace(scene, vertices=v, normals=nrm, camera=anim.camera_at(FRAMES - 1, scene.camera))
+        scene = parse_animation(animation).pose(scene, FRAMES - 1)
     ref = reference(scene, _cfg("pt", seed=9), spp=1024, passes=16)
     return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
 

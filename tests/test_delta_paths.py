@@ -32,10 +32,9 @@ import torch
 
 import torch_restcv as trc
 from torch_restcv.accel import offset_ray_origin
-from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
+from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
-from torch_restcv.scene.camera import generate_rays
 from torch_restcv.shift import RcRule, shift_paths
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 
@@ -44,7 +43,7 @@ from conftest import reference  # noqa: E402
 from test_delta_lights import LIGHTS  # noqa: E402
 from test_env_reuse import GLOSSY_BOX, _relmse  # noqa: E402
 from test_environment import SPHERE, _xml  # noqa: E402
-from shift_checks import identity_and_round_trips  # noqa: E402
+from shift_checks import identity_and_round_trips, primary_at_centres  # noqa: E402
 
 RES = 16
 DEPTH = 4
@@ -75,9 +74,7 @@ def _reference(scene, animated):
     if animated:
         from torch_restcv.scene.animation import parse_animation
 
-        anim = parse_animation(CAMERA)
-        import dataclasses
-        sc = dataclasses.replace(scene, camera=anim.camera_at(FRAMES - 1, scene.camera))
+        sc = parse_animation(CAMERA).pose(scene, FRAMES - 1)
     ref = reference(sc, trc.RenderConfig(method="pt", width=RES, height=RES, max_depth=DEPTH, seed=9, aovs=[],
                                          threads=1), spp=512, passes=32)
     return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
@@ -134,17 +131,10 @@ def test_delta_ends_lower_error(scene):
 
 
 # ---- Shifts of delta-ended samples ------------------------------------------------------------------
-def _primary(r):
-    ctx = r.ctx
-    pix = torch.arange(RES * RES)
-    o, d = generate_rays(r.camera, torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1), RES, RES)
-    return ctx, pix, primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
-
-
 @pytest.mark.parametrize("mode", ["hybrid", "random_replay", "reconnection"])
 def test_delta_end_shift_identity_and_round_trip(sphere_scene, mode):
     r = trc.Renderer(sphere_scene, _cfg("restir_pt", "reservoir"))
-    ctx, pix, prim = _primary(r)
+    ctx, pix, prim = primary_at_centres(r, RES, RES)
     rule = RcRule(mode)
     strict = mode != "reconnection"
     kinds = torch.zeros(4)
@@ -172,7 +162,7 @@ def test_delta_reconnection_visibility_is_a_ray(scene):
     """x'_1 -> delta light: the shift succeeds on the floor exactly where the segment from x'_1 to the
     light is free and the light reaches x'_1 (the spot's cone), and its integrand is f Li / p_select."""
     r = trc.Renderer(scene, _cfg("restir_pt", "reservoir"))
-    ctx, pix, prim = _primary(r)
+    ctx, pix, prim = primary_at_centres(r, RES, RES)
     rule = RcRule()
     picked = []
     for f in range(6):

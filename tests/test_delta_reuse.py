@@ -123,18 +123,14 @@ def test_candidates_take_delta_nee_of_their_own_path_lengths(tmp_path, monkeypat
     in ``extra``; the resampled ones in tests/test_delta_paths.py."""
     import torch
 
-    from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
+    from torch_restcv.integrators.restir_pt import generate_candidates
     from torch_restcv.numerics import GuardStats
     from torch_restcv.sampling import Sampler
-    from torch_restcv.scene.camera import generate_rays
+    from shift_checks import primary_at_centres
     from torch_restcv.shift import RcRule
 
     r = trc.Renderer(_scene(tmp_path), _cfg("restir_pt", 4))
-    ctx = r.ctx
-    pix = torch.arange(RES * RES)
-    xy = torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1)
-    o, d = generate_rays(r.camera, xy, RES, RES)
-    prim = primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
+    ctx, _, prim = primary_at_centres(r, RES, RES)
     rule = RcRule("hybrid", 0.2, 0.1, None, delta_ends=delta_ends)
     seen = []
     orig = candidates._Candidates.delta_nee

@@ -34,14 +34,13 @@ import torch
 
 from test_env_reuse import AREA, GLOSSY_BOX, _no_env_sampling, _relmse
 from test_environment import ENVMAP, SPHERE, _xml, sky, write_sky
-from shift_checks import identity_and_round_trips
+from shift_checks import identity_and_round_trips, primary_at_centres
 
 import torch_restcv as trc
 from torch_restcv.accel import offset_ray_origin
-from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
+from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
-from torch_restcv.scene.camera import generate_rays
 from torch_restcv.shift import RcRule, shift_paths
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 
@@ -128,10 +127,7 @@ def sphere_scene(tmp_path_factory):
 @pytest.mark.parametrize("mode", ["hybrid", "random_replay", "reconnection"])
 def test_environment_end_shift_identity_and_round_trip(sphere_scene, mode):
     r = trc.Renderer(sphere_scene, _cfg("restir_pt", "reservoir"))
-    ctx = r.ctx
-    pix = torch.arange(RES * RES)
-    o, d = generate_rays(r.camera, torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1), RES, RES)
-    prim = primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
+    ctx, pix, prim = primary_at_centres(r, RES, RES)
     rule = RcRule(mode)
     strict = mode != "reconnection"
     kinds = torch.zeros(5)
@@ -169,10 +165,7 @@ def test_environment_reconnection_visibility_is_a_ray(scene):
     """x'_1 -> direction w: the shift succeeds on the floor exactly where the ray from x'_1 along w
     leaves the scene (the box's shadow: it fails), NEE end or escape alike."""
     r = trc.Renderer(scene, _cfg("restir_pt", "reservoir"))
-    ctx = r.ctx
-    pix = torch.arange(RES * RES)
-    o, d = generate_rays(r.camera, torch.stack([(pix % RES).float() + 0.5, (pix // RES).float() + 0.5], -1), RES, RES)
-    prim = primary_hits(ctx, ctx.intersector.intersect(o, d), o, d)
+    ctx, pix, prim = primary_at_centres(r, RES, RES)
     rule = RcRule()
     picked = []
     for f in range(4):

@@ -20,7 +20,6 @@ candidates, reused spatially and temporally (integrators/restir_di.py, integrato
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -76,8 +75,7 @@ def _reference(scenes, name, animated=False):
         if animated:
             from torch_restcv.scene.animation import parse_animation
 
-            v, nrm = parse_animation(ANIMATION).vertices_at(FRAMES - 1, scene)
-            scene = dataclasses.replace(scene, vertices=v, normals=nrm)
+            scene = parse_animation(ANIMATION).pose(scene, FRAMES - 1)
         ref = trc.render_reference(scene, _cfg("pt", seed=9), spp=1024, passes=32)
         _REFS[name, animated] = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
     return _REFS[name, animated]

@@ -8,10 +8,11 @@ import pytest
 import torch
 
 import torch_restcv as trc
-from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
+from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
-from torch_restcv.scene.camera import generate_rays
 from torch_restcv.shift import PathSample, RcRule, reconnection_geometry, shift, shift_paths
+
+from shift_checks import primary_at_centres
 
 W = H = 16
 
@@ -19,11 +20,8 @@ W = H = 16
 def _setup(variant):
     scene = trc.scenes.cornell_box(variant, width=W, height=H)
     r = trc.Renderer(scene, trc.RenderConfig(width=W, height=H, max_depth=6, aovs=[]))
-    pix = torch.arange(W * H)
-    xy = torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], -1)
-    o, d = generate_rays(r.camera, xy, W, H)
-    prim = primary_hits(r.ctx, r.ctx.intersector.intersect(o, d), o, d)
-    return r.ctx, prim
+    ctx, _, prim = primary_at_centres(r, W, H)
+    return ctx, prim
 
 
 @pytest.fixture(scope="module", params=["diffuse", "glossy"])

@@ -275,6 +275,16 @@ class Animation(BaseModel):
         transforms = transforms if transforms is not None else self.transforms_at(frame, scene)
         return apply_transforms(scene, transforms)
 
+    def pose(self, scene: Scene, frame: float) -> Scene:
+        """``scene`` as the animation has it at ``frame``: its camera and moved shapes (e.g. the
+        converged reference of a sequence's frame)."""
+        if self.camera is not None:
+            scene = dataclasses.replace(scene, camera=self.camera_at(frame, scene.camera))
+        if self.objects:
+            v, n = self.vertices_at(frame, scene)
+            scene = dataclasses.replace(scene, vertices=v, normals=n)
+        return scene
+
 
 def apply_transforms(scene: Scene, transforms: dict[int, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
     """Scene vertices / normals with ``transforms`` (shape index -> (4, 4)) applied to their shapes' triangles."""

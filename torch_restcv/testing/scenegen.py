@@ -269,13 +269,7 @@ class RandomScene:
         scene = load_scene(self.xml, device=device)
         if frame is None or self.animation is None:
             return scene
-        anim = parse_animation(self.animation)
-        if anim.camera is not None:
-            scene = dataclasses.replace(scene, camera=anim.camera_at(frame, scene.camera))
-        if anim.objects:
-            v, n = anim.vertices_at(frame, scene)
-            scene = dataclasses.replace(scene, vertices=v, normals=n)
-        return scene
+        return parse_animation(self.animation).pose(scene, frame)
 
 
 def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: int = 16, kind: str | None = None,
