@@ -2,6 +2,7 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -135,3 +136,15 @@ def mi():
     yield mi
     if prev is not None:
         mi.set_variant(prev)
+
+
+def mitsuba_passes(mi, scene, passes: int, spp: int, max_depth: int | None = None):
+    """Mean and variance of the mean (H, W, 3) float64 of ``passes`` independent Mitsuba 3 renders
+    (seeds 0 .. passes - 1) of ``scene`` (a loaded Mitsuba scene or a file path), with the scene's own
+    integrator or a ``path`` integrator of ``max_depth``."""
+    if not hasattr(scene, "sensors"):
+        scene = mi.load_file(str(scene))
+    kw = {} if max_depth is None else {"integrator": mi.load_dict({"type": "path", "max_depth": int(max_depth)})}
+    imgs = np.stack([np.array(mi.render(scene, spp=spp, seed=s, **kw), dtype=np.float64)[..., :3]
+                     for s in range(passes)])
+    return imgs.mean(0), imgs.var(0, ddof=1) / passes

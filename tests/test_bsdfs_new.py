@@ -396,7 +396,7 @@ def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
 
 def _mitsuba_reference(passes: int = 16, spp: int = 64):
     """Mitsuba's ``path`` on :func:`_scene_dict`: (mean (H, W, 3), variance of the mean), once per run."""
-    from conftest import run_once
+    from conftest import mitsuba_passes, run_once
 
     def render():
         mi = pytest.importorskip("mitsuba")
@@ -406,11 +406,8 @@ def _mitsuba_reference(passes: int = 16, spp: int = 64):
             if isinstance(v, dict):
                 return {k: (mi.ScalarTransform4f(x) if k == "to_world" else conv(x)) for k, x in v.items()}
             return v
-        scene = mi.load_dict(conv(_scene_dict()))
-        integrator = mi.load_dict({"type": "path", "max_depth": IMG_DEPTH})
-        imgs = np.stack([np.array(mi.render(scene, integrator=integrator, spp=spp, seed=k), dtype=np.float64)[..., :3]
-                         for k in range(passes)])
-        return {"color": torch.from_numpy(imgs.mean(0)), "variance": torch.from_numpy(imgs.var(0, ddof=1) / passes)}
+        mean, var = mitsuba_passes(mi, mi.load_dict(conv(_scene_dict())), passes, spp, max_depth=IMG_DEPTH)
+        return {"color": torch.from_numpy(mean), "variance": torch.from_numpy(var)}
 
     return run_once(("bsdfs_new.mitsuba", _scene_dict(), passes, spp), render)
 

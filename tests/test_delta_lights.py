@@ -15,7 +15,8 @@ from torch_restcv.errors import SceneError
 from torch_restcv.scene import load_scene
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_environment import BOX, _block_z_test, _mitsuba_passes, _xml  # noqa: E402
+from conftest import mitsuba_passes  # noqa: E402
+from test_environment import BOX, _block_z_test, _xml  # noqa: E402
 
 
 LIGHTS = {
@@ -56,7 +57,7 @@ def test_connection_matches_mitsuba(mi, tmp_path, name):
 @pytest.mark.slow
 def test_pt_delta_lights_match_mitsuba(mi, tmp_path):
     path = _xml(tmp_path, LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"], obj=BOX)
-    ref, ref_var = _mitsuba_passes(mi, path, passes=16, spp=64)
+    ref, ref_var = mitsuba_passes(mi, path, passes=16, spp=64)
     scene = load_scene(path)
     assert scene.features().has_environment is False and len(scene.delta_lights) == 3
     cfg = trc.RenderConfig(method="pt", width=16, height=16, max_depth=3, jitter=True, seed=5, aovs=[])

@@ -13,6 +13,8 @@ import torch
 import torch_restcv as trc
 from torch_restcv.errors import SceneError
 from torch_restcv.io.exr import write_rgb_exr
+
+from conftest import mitsuba_passes
 from torch_restcv.sampling.environment import Environment, make_envmap
 from torch_restcv.sampling.lights import luminance
 from torch_restcv.scene import load_scene
@@ -208,12 +210,6 @@ def test_rgbe_envmap_reads_like_mitsuba(mi, tmp_path):
 
 
 # ---- pt against Mitsuba ------------------------------------------------------------------------------------
-def _mitsuba_passes(mi, path: Path, passes: int, spp: int):
-    scene = mi.load_file(str(path))
-    imgs = np.stack([np.array(mi.render(scene, spp=spp, seed=s), dtype=np.float64) for s in range(passes)])
-    return imgs.mean(0), imgs.var(0, ddof=1) / passes
-
-
 def _block_z_test(ours, ref, ref_var, label: str, block: int = 4):
     m = ours.color.numpy().astype(np.float64)
     var = ours.variance.numpy().astype(np.float64) + ref_var
@@ -239,7 +235,7 @@ def _block_z_test(ours, ref, ref_var, label: str, block: int = 4):
 def test_pt_envmap_matches_mitsuba(mi, tmp_path):
     write_sky(tmp_path / "sky.exr", sky())
     path = _xml(tmp_path, ENVMAP.format(scale=0.8, angle=35))
-    ref, ref_var = _mitsuba_passes(mi, path, passes=16, spp=64)
+    ref, ref_var = mitsuba_passes(mi, path, passes=16, spp=64)
     scene = load_scene(path)
     cfg = trc.RenderConfig(method="pt", width=16, height=16, max_depth=3, jitter=True, seed=11, aovs=[])
     ours = trc.render_reference(scene, cfg, spp=512, passes=32)

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import mitsuba_passes
+
 import torch_restcv as trc
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import MaterialTable
@@ -252,13 +254,6 @@ def test_checkerboard_eval_matches_mitsuba(mi):
     assert math.isclose(float(t2._floats[0, t2._float_cols["spec_weight"][0]]), 1.0 / (1.0 + d_mean), rel_tol=1e-5)
 
 
-def _mitsuba_passes(mi, path: Path, passes: int, spp: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and variance of the mean from independent Mitsuba renders (seeds 0..passes-1)."""
-    scene = mi.load_file(str(path))
-    imgs = np.stack([np.array(mi.render(scene, spp=spp, seed=s), dtype=np.float64) for s in range(passes)])
-    return imgs.mean(0), imgs.var(0, ddof=1) / passes
-
-
 @pytest.mark.slow
 def test_checkerboard_image_matches_mitsuba(mi, tmp_path):
     """A checkerboard-textured floor (plastic coat on a checkerboard, diffuse checkerboard) under an area
@@ -280,7 +275,7 @@ def test_checkerboard_image_matches_mitsuba(mi, tmp_path):
         <transform name="to_world"><scale value="0.5"/><rotate x="1" angle="180"/><translate z="2.5"/></transform>
     </shape>'''
     path = scene_xml(tmp_path, body)
-    ref, ref_var = _mitsuba_passes(mi, path, passes=16, spp=64)
+    ref, ref_var = mitsuba_passes(mi, path, passes=16, spp=64)
     scene = load_scene(path)
     cfg = trc.RenderConfig(method="pt", width=24, height=24, max_depth=3, jitter=True, seed=7, aovs=[])
     ours = trc.render_reference(scene, cfg, spp=512, passes=32)

@@ -363,7 +363,7 @@ def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
 
 def _mitsuba_reference(passes: int = 8, spp: int = 64):
     """Mitsuba's ``path`` on :func:`_image_scene_dict`: (mean (H, W, 3), variance of the mean)."""
-    from conftest import run_once
+    from conftest import mitsuba_passes, run_once
 
     def render():
         mi = pytest.importorskip("mitsuba")
@@ -375,11 +375,8 @@ def _mitsuba_reference(passes: int = 8, spp: int = 64):
                     return dict(_mi_cfg(mi, v))
                 return {k: (mi.ScalarTransform4f(x) if k == "to_world" else conv(x)) for k, x in v.items()}
             return v
-        scene = mi.load_dict(conv(_image_scene_dict()))
-        integrator = mi.load_dict({"type": "path", "max_depth": IMG_DEPTH})
-        imgs = np.stack([np.array(mi.render(scene, integrator=integrator, spp=spp, seed=k), dtype=np.float64)[..., :3]
-                         for k in range(passes)])
-        return {"color": torch.from_numpy(imgs.mean(0)), "variance": torch.from_numpy(imgs.var(0, ddof=1) / passes)}
+        mean, var = mitsuba_passes(mi, mi.load_dict(conv(_image_scene_dict())), passes, spp, max_depth=IMG_DEPTH)
+        return {"color": torch.from_numpy(mean), "variance": torch.from_numpy(var)}
 
     out = run_once(("principled.mitsuba", _image_scene_dict(), IMG_DEPTH, passes, spp), render)
     return {k: v.numpy() for k, v in out.items()}

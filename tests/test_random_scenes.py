@@ -16,7 +16,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import DATA, reference
+from conftest import DATA, mitsuba_passes, reference
 
 import torch_restcv as trc
 from torch_restcv.testing import BSDFS, TRANSMISSIVE, generate_scene
@@ -238,12 +238,10 @@ def test_pt_matches_mitsuba_with_delta_lights(tmp_path, seed, delta, textured):
     rs = generate_scene(seed, tmp_path, delta_lights=delta, textured_emitters=textured)
     assert rs.summary["delta_lights_n"] == (3 if delta else 0)
     assert sum("texture" in light for light in rs.summary["lights"]) == (4 if textured else 0)
-    scene = mi.load_file(str(rs.xml))
-    imgs = np.stack([np.array(mi.render(scene, spp=64, seed=s), dtype=np.float64) for s in range(16)])
+    ref, ref_var = mitsuba_passes(mi, rs.xml, passes=16, spp=64)
     cfg = trc.RenderConfig(method="pt", max_depth=rs.max_depth, jitter=True, seed=4321, aovs=[], threads=1)
     ours = trc.render_reference(rs.load(), cfg, spp=512, passes=16)
-    z = z_scores_of_means(ours.color.double().numpy(), ours.variance.double().numpy(), imgs.mean(0),
-                          imgs.var(0, ddof=1) / 16, BLOCK)
+    z = z_scores_of_means(ours.color.double().numpy(), ours.variance.double().numpy(), ref, ref_var, BLOCK)
     _assert_no_rejection(z, 15, f"pt vs Mitsuba, random scene {seed} (delta lights {delta}, textured lights {textured})")
 
 

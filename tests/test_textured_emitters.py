@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import reference
+from conftest import mitsuba_passes, reference
 from test_random_scenes import _assert_no_rejection
 
 import torch_restcv as trc
@@ -309,10 +309,7 @@ def test_pt_matches_mitsuba(mi, tmp_path):
     png = write_png(tmp_path / "screen.png", texels() * 0.25)
     path = tmp_path / "room.xml"
     path.write_text(ROOM_XML.format(png=png))
-    ms = mi.load_file(str(path))
-    passes, spp = 16, 256
-    imgs = np.stack([np.array(mi.render(ms, spp=spp, seed=s), dtype=np.float64)[..., :3] for s in range(passes)])
-    ref, ref_var = imgs.mean(0), imgs.var(0, ddof=1) / passes
+    ref, ref_var = mitsuba_passes(mi, path, passes=16, spp=256)
     scene = trc.load_scene(path)
     assert scene.features().emission_texture_types == ("bitmap", "checkerboard")
     cfg = trc.RenderConfig(method="pt", jitter=True, seed=11, aovs=[], threads=1)
