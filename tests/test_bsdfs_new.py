@@ -402,11 +402,7 @@ def _mitsuba_reference(passes: int = 16, spp: int = 64):
         mi = pytest.importorskip("mitsuba")
         mi.set_variant("scalar_rgb")
 
-        def conv(v):
-            if isinstance(v, dict):
-                return {k: (mi.ScalarTransform4f(x) if k == "to_world" else conv(x)) for k, x in v.items()}
-            return v
-        mean, var = mitsuba_passes(mi, mi.load_dict(conv(_scene_dict())), passes, spp, max_depth=IMG_DEPTH)
+        mean, var = mitsuba_passes(mi, mi.load_dict(_mi_cfg(mi, _scene_dict(), transforms=True)), passes, spp, max_depth=IMG_DEPTH)
         return {"color": torch.from_numpy(mean), "variance": torch.from_numpy(var)}
 
     return run_once(("bsdfs_new.mitsuba", _scene_dict(), passes, spp), render)

@@ -16,6 +16,7 @@ import torch
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import MaterialTable
 from torch_restcv.sampling import coordinate_system, to_local
+from test_materials import _mi_cfg
 
 F64 = torch.float64
 
@@ -58,17 +59,6 @@ CONFIGS = {
     "normal_blend": {"type": "normalmap", "normalmap": {"type": "bitmap", "data": NMAP}, "bsdf": {
         "type": "blendbsdf", "weight": 0.4, "bsdf_0": {"type": "diffuse"}, "bsdf_1": ROUGH}},
 }
-
-
-def _mi_cfg(mi, cfg):
-    """Our dict -> Mitsuba's (bitmap ``data`` arrays become raw ``mi.Bitmap``)."""
-    if isinstance(cfg, dict):
-        if cfg.get("type") == "bitmap":
-            out = {k: v for k, v in cfg.items() if k != "data"}
-            data = np.ascontiguousarray(cfg["data"], dtype=np.float32)
-            return dict(out, bitmap=mi.Bitmap(data if data.ndim == 3 else data[..., None]), raw=True)
-        return {k: _mi_cfg(mi, v) for k, v in cfg.items()}
-    return cfg
 
 
 def _surface_points(rng, n):
@@ -332,13 +322,7 @@ def _mitsuba_reference(passes: int = 8, spp: int = 64):
         mi = pytest.importorskip("mitsuba")
         mi.set_variant("scalar_rgb")
 
-        def conv(v):
-            if isinstance(v, dict):
-                if v.get("type") == "bitmap":
-                    return dict(_mi_cfg(mi, v))
-                return {k: (mi.ScalarTransform4f(x) if k == "to_world" else conv(x)) for k, x in v.items()}
-            return v
-        mean, var = mitsuba_passes(mi, mi.load_dict(conv(_image_scene_dict())), passes, spp, max_depth=IMG_DEPTH)
+        mean, var = mitsuba_passes(mi, mi.load_dict(_mi_cfg(mi, _image_scene_dict(), transforms=True)), passes, spp, max_depth=IMG_DEPTH)
         return {"color": torch.from_numpy(mean), "variance": torch.from_numpy(var)}
 
     out = run_once(("bump_normal.mitsuba", _image_scene_dict(), IMG_DEPTH, passes, spp), render)

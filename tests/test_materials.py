@@ -369,15 +369,18 @@ def _mi_si(mi, wo, uv=(0.0, 0.0)):
     return si
 
 
-def _mi_cfg(mi, cfg):
-    """Our dict -> Mitsuba's (bitmap ``data`` arrays become ``mi.Bitmap``)."""
+def _mi_cfg(mi, cfg, transforms: bool = False):
+    """Our dict -> Mitsuba's: bitmap ``data`` arrays (H, W) or (H, W, C) become raw ``mi.Bitmap``s
+    (``to_uv`` a transform); with ``transforms`` (scene dicts) every ``to_world`` becomes one too."""
     if isinstance(cfg, dict):
         if cfg.get("type") == "bitmap":
             out = {k: v for k, v in cfg.items() if k != "data"}
             if "to_uv" in out:
                 out["to_uv"] = mi.ScalarTransform4f(np.asarray(out["to_uv"], dtype=np.float64))
-            return dict(out, bitmap=mi.Bitmap(np.ascontiguousarray(cfg["data"], dtype=np.float32)), raw=True)
-        return {k: _mi_cfg(mi, v) for k, v in cfg.items()}
+            data = np.ascontiguousarray(cfg["data"], dtype=np.float32)
+            return dict(out, bitmap=mi.Bitmap(data if data.ndim == 3 else data[..., None]), raw=True)
+        return {k: (mi.ScalarTransform4f(np.asarray(v, dtype=np.float64)) if transforms and k == "to_world"
+                    else _mi_cfg(mi, v, transforms)) for k, v in cfg.items()}
     return cfg
 
 

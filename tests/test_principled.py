@@ -369,13 +369,7 @@ def _mitsuba_reference(passes: int = 8, spp: int = 64):
         mi = pytest.importorskip("mitsuba")
         mi.set_variant("scalar_rgb")
 
-        def conv(v):
-            if isinstance(v, dict):
-                if v.get("type") == "bitmap":
-                    return dict(_mi_cfg(mi, v))
-                return {k: (mi.ScalarTransform4f(x) if k == "to_world" else conv(x)) for k, x in v.items()}
-            return v
-        mean, var = mitsuba_passes(mi, mi.load_dict(conv(_image_scene_dict())), passes, spp, max_depth=IMG_DEPTH)
+        mean, var = mitsuba_passes(mi, mi.load_dict(_mi_cfg(mi, _image_scene_dict(), transforms=True)), passes, spp, max_depth=IMG_DEPTH)
         return {"color": torch.from_numpy(mean), "variance": torch.from_numpy(var)}
 
     out = run_once(("principled.mitsuba", _image_scene_dict(), IMG_DEPTH, passes, spp), render)
