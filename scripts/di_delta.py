@@ -20,17 +20,16 @@ import argparse
 import math
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import torch_restcv as trc  # noqa: E402
+from _study import print_table, relmse_study  # noqa: E402
 from test_delta_di import AREA, GLOSSY_BOX, _point  # noqa: E402
 from test_delta_lights import LIGHTS  # noqa: E402
 from test_environment import _xml  # noqa: E402
@@ -54,37 +53,16 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     xml = _xml(Path(tempfile.mkdtemp()), _emitters(args.scene), obj=GLOSSY_BOX)
-    xml.write_text(xml.read_text().replace('value="16"', f'value="{args.res}"'))   # film width / height
     sc = trc.load_scene(xml)
     base = dict(width=args.res, height=args.res, aovs=[], threads=1, max_depth=2, negative="keep")
-    ref = trc.render_reference(sc, trc.RenderConfig(method="pt", seed=99, **base), spp=args.ref_spp, passes=32)
-    R, V = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
-    den = R ** 2 + 1e-2
-    ref_share = float(np.mean(V / den))
-    variants = [("pt", None), ("restir_di", False), ("restir_di", True), ("restcv_di", False), ("restcv_di", True)]
-    errs = {v: [] for v in variants}
-    times = {v: [] for v in variants}
-    for s in range(args.seqs):
-        rs = {}
-        for v in variants:
-            di = {} if v[1] is None else {"di": {"delta_candidates": v[1]}}
-            rs[v] = trc.Renderer(sc, trc.RenderConfig(method=v[0], seed=11 + s, **base, **di))
-        for f in range(args.frames):
-            for v, r in rs.items():
-                t0 = time.process_time()
-                x = r.render_frame().color.numpy().astype(np.float64)
-                dt = time.process_time() - t0
-                if f >= args.skip:
-                    errs[v].append(float(np.mean((x - R) ** 2 / den)) - ref_share)
-                    times[v].append(dt)
+    variants = {("pt", "-"): {"method": "pt"}}
+    for m in ("restir_di", "restcv_di"):
+        for on in (False, True):
+            variants[(m, on)] = {"method": m, "di": {"delta_candidates": on}}
+    results = relmse_study(sc, base, variants, args.seqs, args.frames, args.skip, args.ref_spp)
     print(f"{args.res} x {args.res}, scene {args.scene}, {args.seqs} sequences x {args.frames} frames "
           f"(first {args.skip} skipped), reference {args.ref_spp} spp")
-    print(f"{'method':<10} {'delta cand.':>11} {'relMSE':>10} {'+-':>8} {'ms/frame':>9} {'relMSE x s':>11}")
-    for v in variants:
-        e, t = np.array(errs[v]), float(np.median(times[v]))
-        on = "-" if v[1] is None else str(v[1])
-        print(f"{v[0]:<10} {on:>11} {e.mean():10.4f} {e.std(ddof=1) / np.sqrt(e.size):8.4f} "
-              f"{1e3 * t:9.1f} {e.mean() * t:11.5f}")
+    print_table(results, ['method', 'delta cand.'], [10, 11])
 
 
 if __name__ == "__main__":

@@ -18,17 +18,16 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import torch_restcv as trc  # noqa: E402
+from _study import print_table, relmse_study  # noqa: E402
 from test_delta_paths import AREA, DELTAS  # noqa: E402
 from test_env_reuse import GLOSSY_BOX  # noqa: E402
 from test_environment import _xml  # noqa: E402
@@ -45,37 +44,17 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     xml = _xml(Path(tempfile.mkdtemp()), DELTAS + AREA, obj=GLOSSY_BOX)
-    xml.write_text(xml.read_text().replace('value="16"', f'value="{args.res}"'))   # film width / height
     sc = trc.load_scene(xml)
     base = dict(width=args.res, height=args.res, aovs=[], threads=1, max_depth=args.depth, negative="keep")
-    ref = trc.render_reference(sc, trc.RenderConfig(method="pt", seed=99, **base), spp=args.ref_spp, passes=32)
-    R, V = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
-    den = R ** 2 + 1e-2
-    ref_share = float(np.mean(V / den))
-    variants = [("pt", None, None)] + [(m, d, on) for m in ("restir_pt", "restcv") for d in ("auto", "reservoir")
-                                       for on in (False, True)]
-    errs = {v: [] for v in variants}
-    times = {v: [] for v in variants}
-    for s in range(args.seqs):
-        rs = {}
-        for v in variants:
-            pr = {} if v[1] is None else {"pt_reuse": {"direct": v[1], "delta_ends": v[2]}}
-            rs[v] = trc.Renderer(sc, trc.RenderConfig(method=v[0], seed=11 + s, **base, **pr))
-        for f in range(args.frames):
-            for v, r in rs.items():
-                t0 = time.process_time()
-                x = r.render_frame().color.numpy().astype(np.float64)
-                dt = time.process_time() - t0
-                if f >= args.skip:
-                    errs[v].append(float(np.mean((x - R) ** 2 / den)) - ref_share)
-                    times[v].append(dt)
+    variants = {("pt", "-", "-"): {"method": "pt"}}
+    for m in ("restir_pt", "restcv"):
+        for d in ("auto", "reservoir"):
+            for on in (False, True):
+                variants[(m, d, on)] = {"method": m, "pt_reuse": {"direct": d, "delta_ends": on}}
+    results = relmse_study(sc, base, variants, args.seqs, args.frames, args.skip, args.ref_spp)
     print(f"{args.res} x {args.res}, max_depth {args.depth}, {args.seqs} sequences x {args.frames} frames "
           f"(first {args.skip} skipped), reference {args.ref_spp} spp")
-    print(f"{'method':<10} {'direct':>9} {'delta ends':>10} {'relMSE':>10} {'+-':>8} {'ms/frame':>9} {'relMSE x s':>11}")
-    for v in variants:
-        e, t = np.array(errs[v]), float(np.median(times[v]))
-        print(f"{v[0]:<10} {str(v[1] or '-'):>9} {str('-' if v[2] is None else v[2]):>10} {e.mean():10.4f} "
-              f"{e.std(ddof=1) / np.sqrt(e.size):8.4f} {1e3 * t:9.1f} {e.mean() * t:11.5f}")
+    print_table(results, ['method', 'direct', 'delta ends'], [10, 9, 10])
 
 
 if __name__ == "__main__":
