@@ -2,16 +2,19 @@
 """Mitsuba 3 references of a few fixed random scenes, for ``tests/test_random_scenes.py``.
 
 Each seed's scene is written by ``torch_restcv.testing.generate_scene(seed, width=SIZE, height=SIZE)``
-into a temporary folder and rendered by Mitsuba (``path`` integrator, the file's ``max_depth``,
+into ``tests/data/random_scenes/scene_<seed>/`` (committed: the test renders these files, so the
+reference does not depend on the generator reproducing them to the bit, which it does not across
+machines: numpy's SIMD kernels differ in the last bits between CPUs) and rendered by Mitsuba (``path`` integrator, the file's ``max_depth``,
 ``scalar_rgb``: ``llvm_ad_rgb`` aborts in LLVM on these scenes) as ``--passes`` independent passes
 (seeds 0 .. passes - 1). ``tests/data/random_scenes/seed_<seed>.npz`` holds
 
     ``color``   (H, W, 3) float32  mean of the passes
     ``stderr``  (H, W, 3) float32  standard error of that mean, from the spread of the passes
 
-and ``index.json`` the settings, the Mitsuba version, the command, and the SHA-256 of the scene's
-files (XML + PLY), which the test compares with a freshly generated scene: a changed generator makes
-the test fail with "regenerate" instead of comparing against the wrong scene.
+and ``index.json`` the settings, the Mitsuba version, the command, and the SHA-256 of the committed
+scene files (XML + PLY), which the test checks before it renders them: an edited file makes the test
+fail with "regenerate" instead of comparing against the wrong scene. Whether the generator still
+writes these scenes is a separate test, with a tolerance (``test_generator_reproduces_committed_scenes``).
 
     nice -n 10 python scripts/make_random_references.py            # the committed files
 """
@@ -22,8 +25,8 @@ import datetime
 import importlib.util
 import json
 import shlex
+import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -59,18 +62,18 @@ def main(argv=None) -> int:
     command = " ".join(shlex.quote(x) for x in ["python", "scripts/make_random_references.py", *(argv or sys.argv[1:])])
     for seed in a.seeds:
         t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory() as tmp:
-            rs = generate_scene(seed, tmp, width=a.size, height=a.size)
-            digest = rs.digest()
-            scene = mi.load_file(str(rs.xml))
-            imgs = np.stack([np.array(mi.render(scene, spp=a.spp_per_pass, seed=k), np.float64)[..., :3]
-                             for k in range(a.passes)])
+        shutil.rmtree(a.out / f"scene_{seed}", ignore_errors=True)
+        rs = generate_scene(seed, a.out, width=a.size, height=a.size)
+        digest = rs.digest()
+        scene = mi.load_file(str(rs.xml))
+        imgs = np.stack([np.array(mi.render(scene, spp=a.spp_per_pass, seed=k), np.float64)[..., :3]
+                         for k in range(a.passes)])
         mean, stderr = imgs.mean(0), np.sqrt(imgs.var(0, ddof=1) / a.passes)
         name = f"seed_{seed}.npz"
         atomic_write(a.out / name, lambda q: np.savez_compressed(q, color=mean.astype(np.float32),
                                                                  stderr=stderr.astype(np.float32)))
         index["references"][str(seed)] = {
-            "file": name, "seed": seed, "width": a.size, "height": a.size, "max_depth": rs.max_depth,
+            "file": name, "scene": f"scene_{seed}/{rs.xml.name}", "seed": seed, "width": a.size, "height": a.size, "max_depth": rs.max_depth,
             "kind": rs.kind, "passes": a.passes, "spp_per_pass": a.spp_per_pass, "variant": "scalar_rgb",
             "mitsuba_version": mi.__version__, "scene_sha256": digest, "command": command,
             "wall_time_s": round(time.perf_counter() - t0, 1),

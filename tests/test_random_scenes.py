@@ -5,7 +5,7 @@
 * The statistics helpers (torch_restcv.testing.stats): Holm-Bonferroni by hand, z-scores of known
   Gaussian data.
 * Bias tests on fixed random scenes: our jittered ``pt`` against committed Mitsuba references
-  (tests/data/random_scenes, scripts/make_random_references.py), and reuse methods after a few
+  (tests/data/random_scenes: the scene files and their renders, scripts/make_random_references.py), and reuse methods after a few
   frames of independent sequences (with the scene's camera / object motion) against our converged
   pixel-centre ``pt`` at the last frame. 4 x 4 block sums and the image total per channel, z from the
   spread of the independent estimates plus the reference's variance, p from t(n - 1), Holm-Bonferroni
@@ -120,16 +120,63 @@ def _assert_no_rejection(z: np.ndarray, dof: int, label: str) -> None:
         f"{label}: Holm-Bonferroni rejects at {ALPHA}: z {z[np.isfinite(adj) & (adj <= ALPHA)].round(2).tolist()}")
 
 
+def _committed_scene(seed: int, meta: dict):
+    """The committed scene files of reference ``seed``, after checking they are the files the reference was
+    rendered from (SHA-256 over names and bytes, as ``RandomScene.digest``)."""
+    import hashlib
+
+    folder = (REFS / meta["scene"]).parent
+    h = hashlib.sha256()
+    for p in sorted(folder.iterdir()):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    assert h.hexdigest() == meta["scene_sha256"], (
+        f"seed {seed}: {folder} is not the scene the committed reference was made from; regenerate: {meta['command']}")
+    return REFS / meta["scene"]
+
+
+def _assert_scenes_close(a, b, label: str) -> None:
+    """Two loaded scenes agree: every tensor to float32 rounding of generated geometry, everything else exactly."""
+    import dataclasses
+
+    import torch
+
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "source":
+            continue
+        if isinstance(x, torch.Tensor):
+            assert x.shape == y.shape and x.dtype == y.dtype, f"{label}: {f.name} {x.shape} vs {y.shape}"
+            if x.is_floating_point():
+                torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6, msg=lambda m: f"{label}: {f.name}: {m}")
+            else:
+                assert torch.equal(x, y), f"{label}: {f.name} differs"
+        elif dataclasses.is_dataclass(x):
+            _assert_scenes_close(x, y, f"{label}.{f.name}")
+        else:
+            assert x == y, f"{label}: {f.name}: {x!r} vs {y!r}"
+
+
 @pytest.mark.parametrize("seed", [1, 10, 14])
-def test_pt_matches_mitsuba_on_random_scene(seed, tmp_path):
+def test_generator_reproduces_committed_scenes(seed, tmp_path):
+    """The generator still writes the committed reference scenes, up to the last bits of float64 geometry
+    (numpy's SIMD kernels differ between CPUs, so the bytes may differ on another machine; the loaded
+    scenes must agree to float32 rounding). A failure means the generator changed what a seed draws."""
     meta = _index()[str(seed)]
     rs = generate_scene(seed, tmp_path, width=meta["width"], height=meta["height"])
-    assert rs.digest() == meta["scene_sha256"], (
-        f"seed {seed}: the generator writes a different scene than the committed reference was made from; "
-        f"regenerate: {meta['command']}")
+    assert rs.max_depth == meta["max_depth"] and rs.kind == meta["kind"]
+    committed = trc.load_scene(_committed_scene(seed, meta))
+    _assert_scenes_close(rs.load(), committed, f"seed {seed}")
+
+
+@pytest.mark.parametrize("seed", [1, 10, 14])
+def test_pt_matches_mitsuba_on_random_scene(seed):
+    """Our jittered ``pt`` on the committed scene files against the Mitsuba reference rendered from them."""
+    meta = _index()[str(seed)]
+    scene = trc.load_scene(_committed_scene(seed, meta))
     ref = np.load(REFS / meta["file"])
-    cfg = trc.RenderConfig(method="pt", max_depth=rs.max_depth, jitter=True, seed=4321, aovs=[], threads=1)
-    ours = trc.render_reference(rs.load(), cfg, spp=512, passes=32)
+    cfg = trc.RenderConfig(method="pt", max_depth=meta["max_depth"], jitter=True, seed=4321, aovs=[], threads=1)
+    ours = trc.render_reference(scene, cfg, spp=512, passes=32)
     z = z_scores_of_means(ours.color.double().numpy(), ours.variance.double().numpy(),
                           ref["color"].astype(np.float64), ref["stderr"].astype(np.float64) ** 2, BLOCK)
     _assert_no_rejection(z, 31, f"pt vs Mitsuba, random scene {seed}")
