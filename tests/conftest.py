@@ -15,10 +15,25 @@ SHARED_SCENES = REPO.parent / "shared" / "scenes"
 DATA = REPO / "tests" / "data"
 
 
+# The shared third-party scenes lie beside the repository (../shared/scenes), not in it: a clone without
+# them skips the tests that need them, unless $TORCH_RESTCV_REQUIRE_SHARED_SCENES is set (.ci/run sets
+# it), where a missing scene fails the test instead, so that a CI run cannot turn green by skipping.
+REQUIRE_SHARED_SCENES = os.environ.get("TORCH_RESTCV_REQUIRE_SHARED_SCENES", "") not in ("", "0")
+
+
+def missing_shared(what: str) -> None:
+    """Skip the calling test for the missing shared scene(s) ``what``, or fail it where they are required."""
+    msg = f"{what} not available at {SHARED_SCENES}"
+    if REQUIRE_SHARED_SCENES:
+        pytest.fail(f"{msg}, and TORCH_RESTCV_REQUIRE_SHARED_SCENES is set", pytrace=False)
+    pytest.skip(msg)
+
+
 def shared_scene(rel: str) -> Path:
+    """Path of the shared scene file ``rel``; skips (or fails, see above) the test where it is missing."""
     p = SHARED_SCENES / rel
     if not p.exists():
-        pytest.skip(f"shared scene {rel} not available at {SHARED_SCENES}")
+        missing_shared(f"shared scene {rel}")
     return p
 
 

@@ -17,7 +17,7 @@ from torch_restcv.bench import load_bench_config, run_bench
 from torch_restcv.bench.measure import interp_log_log, log_log_slope
 from torch_restcv.bench.run import emitter_grid_dict, equal_time_rows
 
-from conftest import REPO, SHARED_SCENES
+from conftest import REPO, SHARED_SCENES, missing_shared
 
 TINY = {
     "description": "test: cornell box 16x16",
@@ -168,15 +168,18 @@ def test_cli_quick_and_errors(tmp_path, capsys):
     assert "entries.0.max_depth" in capsys.readouterr().err
 
 
-def test_presets_validate():
+@pytest.mark.parametrize("preset", sorted(p.name for p in (REPO / "configs" / "bench").glob("*.yaml")))
+def test_presets_validate(preset):
     # Every shipped preset parses (scenes exist, every RenderConfig override is valid); --quick too.
-    for p in sorted((REPO / "configs" / "bench").glob("*.yaml")):
-        needs_shared = "/shared/" in p.read_text() or "../../../shared" in p.read_text()
-        if needs_shared and not SHARED_SCENES.exists():
-            continue
-        for quick in (False, True):
-            b = load_bench_config(p, quick=quick)
-            assert b.entries or b.scaling is not None
+    p = REPO / "configs" / "bench" / preset
+    if ("/shared/" in p.read_text() or "../../../shared" in p.read_text()) and not SHARED_SCENES.is_dir():
+        missing_shared(f"the shared scenes of {preset}")
+    for quick in (False, True):
+        b = load_bench_config(p, quick=quick)
+        assert b.entries or b.scaling is not None
+
+
+def test_quick_preset_settings():
     q = load_bench_config(REPO / "configs" / "bench" / "quick.yaml")
     assert q.defaults.resolution == 64 and q.entries[0].methods[0].spp == [1, 2, 4, 8, 16]
 

@@ -46,9 +46,9 @@ def test_reference_command(tmp_path):
 def test_info_prints_features(capsys):
     from torch_restcv.scene import cornell_box_dict  # noqa: F401  (the info command takes files)
 
-    scene = REPO.parent / "shared" / "scenes" / "cornell-box" / "scene.xml"
-    if not scene.exists():
-        pytest.skip("shared scenes not available")
+    from conftest import shared_scene
+
+    scene = shared_scene("cornell-box/scene.xml")
     assert main(["info", str(scene)]) == 0
     out = capsys.readouterr().out
     assert '"triangles"' in out and '"emissive_triangles": 2' in out

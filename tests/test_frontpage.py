@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import SHARED_SCENES, missing_shared
+
 import torch_restcv as trc
 
 REPO = Path(__file__).resolve().parents[1]
@@ -82,15 +84,16 @@ def test_readme_and_docs_commands_are_valid():
     """Every `torch-restcv render|reference|dataset` line parses and its job validates (nothing renders)."""
     cmds = [c for p in [README] + DOCS for c in _commands(p)]
     assert any(a[0] == "render" for a, _ in cmds) and any(a[0] == "dataset" for a, _ in cmds)
-    checked = 0
+    cmds = [(a, c) for a, c in cmds if a[0] in ("render", "reference", "dataset")]
+    assert len(cmds) >= 6
+    skipped = []
     for argv, comment in cmds:
-        if argv[0] not in ("render", "reference", "dataset"):
+        if "../shared" in (REPO / argv[1]).read_text() and not SHARED_SCENES.is_dir():
+            skipped.append(argv[1])        # checked below, after every command that runs without them
             continue
-        if "../shared" in (REPO / argv[1]).read_text() and not (REPO.parent / "shared" / "scenes").is_dir():
-            continue  # configs that need the shared scenes beside the repository
         _check_command(argv, comment, REPO)
-        checked += 1
-    assert checked >= 6
+    if skipped:
+        missing_shared(f"the shared scenes of {skipped}")
 
 
 def test_width_example_renders_the_size_it_says(tmp_path):

@@ -18,7 +18,7 @@ import torch
 import torch_restcv as trc
 from torch_restcv.io import read_exr, read_exr_metadata
 
-from conftest import DATA, SHARED_SCENES
+from conftest import DATA, shared_scene
 
 REFS = DATA / "references"
 
@@ -49,10 +49,7 @@ def _load(meta: dict):
     if meta["source_kind"] == "builtin":
         variant = meta["name"].split("-", 1)[1]
         return trc.scenes.cornell_box(variant, width=meta["width"], height=meta["height"], max_depth=meta["max_depth"])
-    rel = meta["source"].split("shared/scenes/", 1)[1]
-    path = SHARED_SCENES / rel
-    if not path.exists():
-        pytest.skip(f"shared scene {rel} not available")
+    path = shared_scene(meta["source"].split("shared/scenes/", 1)[1])
     return trc.load_scene(str(path), resx=meta["width"], resy=meta["height"])
 
 

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
+
+from conftest import REQUIRE_SHARED_SCENES, SHARED_SCENES as SHARED, missing_shared
 from hypothesis import strategies as st
 
 from torch_restcv.errors import SceneError
@@ -21,13 +23,14 @@ from torch_restcv.scene.textures import read_image, srgb_to_linear
 from torch_restcv.scene.transforms import look_at, rotate, scale, translate
 from torch_restcv.scene.yaml_scene import yaml_to_dict
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "scenes"
 SCENE_FILES = [
     ("cornell-box", "scene.xml"), ("veach-mis", "scene.xml"), ("veach-mis", "scene_tess.xml"),
     ("veach-mis-colorized", "scene.xml"), ("veach-mis-colorized", "scene_tess.xml"),
     ("veach-ajar", "scene.xml"), ("staircase", "scene.xml"), ("bathroom", "scene.xml"),
 ]
-needs_shared = pytest.mark.skipif(not (SHARED / "MANIFEST.md").is_file(),
+# Skipped without the shared scenes, unless they are required (conftest.REQUIRE_SHARED_SCENES): then the
+# tests run and fail in the ``shared_scenes`` fixture.
+needs_shared = pytest.mark.skipif(not (SHARED / "MANIFEST.md").is_file() and not REQUIRE_SHARED_SCENES,
                                   reason=f"shared test scenes not found at {SHARED}")
 
 
@@ -74,7 +77,7 @@ def manifest() -> dict[str, dict]:
 def shared_scenes():
     """All shared scene files, loaded once: {(dir, file): (scene, seconds, warning messages)}."""
     if not (SHARED / "MANIFEST.md").is_file():
-        pytest.skip(f"shared test scenes not found at {SHARED}")
+        missing_shared("the shared test scenes")
     out = {}
     for d, f in SCENE_FILES:
         with warnings.catch_warnings(record=True) as w:
