@@ -23,7 +23,8 @@ import torch_restcv as trc
 from torch_restcv.cv import CVMode
 
 SEQ = 3        # frames per sequence (the test looks at the last one)
-RUNS = 24      # independent sequences
+RUNS = 96      # independent sequences (the power bar: docs/methods.md, "The power of the bias tests")
+GLOSSY_RUNS = 192   # the glossy box's reuse estimate is noisier: twice the sequences for the same bar
 
 
 def cv_settings(**kw):
@@ -66,20 +67,22 @@ def test_unbiased_moving_camera_diffuse(mode, boxes):
 @pytest.mark.parametrize("mode", ["restcv"])   # stcv passes too (it is checked on the moving diffuse box); kept out for time
 def test_unbiased_static_glossy(mode, boxes):
     box = _box(boxes, "glossy")
-    frames = run_mode(box, mode)
+    frames = run_mode(box, mode, n=GLOSSY_RUNS)
     assert_unbiased(frames, box.reference(box.scene.camera), f"{mode} glossy static")
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["restcv"])   # stcv passes too (z_all -0.44, worst block 1.96); kept out for time
 def test_unbiased_veach_mis_colorized_moving(mode):
-    """Chromatic lights of very different sizes and powers, glossy plates, moving camera."""
+    """Chromatic lights of very different sizes and powers, glossy plates, moving camera. Heavy-tailed as
+    veach-mis (test_restir_pt), more so at the moved camera: 384 sequences detect 3.5 % of the image, so
+    the power is stated with a 5 % / 8 % bar; the 1 % bar is met on the Cornell boxes."""
     from test_restir_pt import SharedSceneBox
 
     box = SharedSceneBox("veach-mis-colorized/scene_tess.xml")
     cams = _moving_cameras(box.scene.camera, SEQ)
-    frames = run_mode(box, mode, cameras=cams)
-    assert_unbiased(frames, box.reference(cams[-1]), f"{mode} veach-mis-colorized moving")
+    frames = run_mode(box, mode, n=384, cameras=cams)
+    assert_unbiased(frames, box.reference(cams[-1]), f"{mode} veach-mis-colorized moving", image_bar=0.05, reuse_bar=0.08)
 
 
 @pytest.mark.slow
@@ -95,8 +98,8 @@ def test_restcv_variance_below_restir_pt(boxes):
     """Per-pixel variance over independent sequences at equal frame count: restcv < restir_pt."""
     box = _box(boxes, "glossy")
     ref = box.reference(box.scene.camera)
-    cv = run_mode(box, "restcv")
-    pt = run_mode(box, "restir_pt")
+    cv = run_mode(box, "restcv", n=GLOSSY_RUNS)
+    pt = run_mode(box, "restir_pt", n=GLOSSY_RUNS)
     v_cv, v_pt = cv.double().var(0).sum(-1), pt.double().var(0).sum(-1)
     ratio = float(v_cv.mean() / v_pt.mean())
     lit = v_pt > 0

@@ -17,6 +17,7 @@ from torch_restcv.numerics import GuardStats
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene.camera import generate_rays
 from torch_restcv.shift import RcRule
+from torch_restcv.testing.power import IMAGE_BAR, REUSE_BAR, assert_powerful, bias_power, emitted_image
 
 W = H = 24
 DEPTH = 6
@@ -46,7 +47,10 @@ class Box:
     def reference(self, camera):
         """Converged ``pt`` at ``camera`` (rendered once per test run, conftest.reference). 1024 spp: the
         reference then carries ~5 % of the variance of the z-scores (the sequences the rest)."""
-        return reference(dataclasses.replace(self.scene, camera=camera), self.cfg, spp=1024, passes=32)
+        scene = dataclasses.replace(self.scene, camera=camera)
+        ref = reference(scene, self.cfg, spp=1024, passes=32)
+        ref.emitted = torch.from_numpy(emitted_image(scene, self.cfg))     # the part no reuse pass estimates
+        return ref
 
 
 @pytest.fixture(scope="module")
@@ -72,11 +76,22 @@ def z_scores(frames: torch.Tensor, ref: trc.Frame, block: int = 8):
     return float(z_all), zb
 
 
-def assert_unbiased(frames, ref, label):
+Z_TOTAL, Z_BLOCK = 4.0, 4.5     # the bounds on |z| of the image total and of each block
+
+
+def assert_unbiased(frames, ref, label, image_bar=IMAGE_BAR, reuse_bar=REUSE_BAR):
+    """No bias beyond the bounds, and the power to see one (torch_restcv.testing.power): the image total
+    (summed over channels) must detect a 1 % bias of the image and 3 % of its reuse part (a test given
+    other bars says why)."""
     z_all, zb = z_scores(frames, ref)
     print(f"{label}: z_all={z_all:.2f} max|z_block|={float(zb.abs().max()):.2f} mean z^2={float((zb ** 2).mean()):.2f}")
-    assert abs(z_all) < 4.0, f"{label}: image total off by {z_all:.2f} standard errors"
-    assert float(zb.abs().max()) < 4.5, f"{label}: worst block off by {float(zb.abs().max()):.2f} standard errors"
+    assert abs(z_all) < Z_TOTAL, f"{label}: image total off by {z_all:.2f} standard errors"
+    assert float(zb.abs().max()) < Z_BLOCK, f"{label}: worst block off by {float(zb.abs().max()):.2f} standard errors"
+    emitted = getattr(ref, "emitted", None)
+    assert_powerful(bias_power(frames.double().sum((1, 2))[:, None], ref.color.double().sum().view(1),
+                               ref.variance.double().sum().view(1),
+                               None if emitted is None else emitted.sum().view(1), Z_TOTAL, label,
+                               image_bar, reuse_bar))
 
 
 def rel_mse(frames, ref):
@@ -125,7 +140,7 @@ def test_candidates_equal_path_tracer_events(variant, boxes):
 @pytest.mark.parametrize("variant", ["diffuse", "glossy"])
 def test_candidates_unbiased(variant, boxes):
     box = _box(boxes, variant)
-    frames = run_frames(box, settings(candidates=2), 48)
+    frames = run_frames(box, settings(candidates=2), 192)
     assert_unbiased(frames, box.reference(box.scene.camera), f"candidates {variant}")
 
 
@@ -134,11 +149,11 @@ def test_candidates_unbiased(variant, boxes):
 def test_spatial_unbiased_and_lower_error(variant, boxes):
     box = _box(boxes, variant)
     ref = box.reference(box.scene.camera)
-    frames = run_frames(box, settings(spatial=True, radius=4.0), 64)
+    frames = run_frames(box, settings(spatial=True, radius=4.0), 512)
     assert_unbiased(frames, ref, f"spatial {variant}")
     # Error against no reuse (one selected event per pixel) and against pt at 1 spp (all events summed).
     # At 24 x 24 few neighbours pass the rejection tests, so the gain is modest here.
-    base = run_frames(box, settings(), 64)
+    base = run_frames(box, settings(), 512)
     ratio = rel_mse(frames, ref) / rel_mse(base, ref)
     print(f"relMSE(spatial) / relMSE(no reuse) {variant}: {ratio:.3f}; vs pt 1spp: {rel_mse(frames, ref) / pt_rel_mse(box, ref):.3f}")
     assert ratio < 0.95
@@ -166,7 +181,7 @@ def test_temporal_unbiased(spatial, moving, boxes):
     box = _box(boxes, "diffuse")
     cams = _moving_cameras(box.scene.camera, 4) if moving else None
     s = settings(temporal=True, spatial=spatial)
-    frames = run_frames(box, s, 32, seq_len=4, cameras=cams)
+    frames = run_frames(box, s, 128, seq_len=4, cameras=cams)
     ref = box.reference(box.scene.camera)
     assert_unbiased(frames, ref, f"temporal spatial={spatial} moving={moving}")
     if spatial and not moving:  # the full pipeline after 3 frames of history is well below pt at 1 spp
@@ -208,18 +223,21 @@ class SharedSceneBox(Box):
 
 @pytest.mark.slow
 def test_veach_mis_temporal_spatial_unbiased():
-    """The glossy plates and the 3000x brighter small light of veach-mis (tessellated spheres)."""
+    """The glossy plates and the 3000x brighter small light of veach-mis (tessellated spheres). Its
+    pixels are heavy-tailed (the small light through the glossy plates), so 384 sequences detect 3 % of
+    the image, not 1 %: the power is stated, with that bar; the 1 % bar is met on the Cornell boxes."""
     box = SharedSceneBox("veach-mis/scene_tess.xml")
     cams = _moving_cameras(box.scene.camera, 3)
-    frames = run_frames(box, settings(temporal=True, spatial=True), 24, seq_len=3, cameras=cams)
-    assert_unbiased(frames, box.reference(box.scene.camera), "veach-mis temporal+spatial moving")
+    frames = run_frames(box, settings(temporal=True, spatial=True), 384, seq_len=3, cameras=cams)
+    assert_unbiased(frames, box.reference(box.scene.camera), "veach-mis temporal+spatial moving",
+                    image_bar=0.03, reuse_bar=0.05)
 
 
 @pytest.mark.slow
 def test_two_spatial_rounds_unbiased(boxes):
     """Several spatial rounds per frame (with the confidence normalisation M / (0.8 N) between them)."""
     box = _box(boxes, "diffuse")
-    frames = run_frames(box, settings(spatial=True, spatial_rounds=2, radius=4.0), 96)
+    frames = run_frames(box, settings(spatial=True, spatial_rounds=2, radius=4.0), 256)
     assert_unbiased(frames, box.reference(box.scene.camera), "spatial 2 rounds")
 
 
