@@ -19,9 +19,10 @@ Test: per sequence the mean of the last WINDOW = 4 frames (two at each occluder 
 expectation is the mean of the two positions' ``pt`` references (pixel centres, no jitter;
 ``conftest.reference``, 1024 spp). z of the image total and of 8 x 8 block sums, with standard errors
 from the spread of the NSEQ independent sequences (replicas) plus the references' own. Where
-the window means are Gaussian, z is t-distributed with NSEQ - 1 = 15 degrees of freedom; the bounds
-(total < 4, each of the 27 block-channel sums < 5) then have false-alarm rates P(|t_15| > 4) = 0.1 %
-and 27 P(|t_15| > 5) = 0.4 % per method. ``negative: keep``: the raw estimate (the default clamp is biased by design,
+the window means are Gaussian, z is t-distributed with NSEQ - 1 = 63 degrees of freedom; the bounds
+(total < 4, each of the 27 block-channel sums < 5) then have false-alarm rates P(|t_63| > 4) = 0.02 %
+and 27 P(|t_63| > 5) = 0.01 % per method. The total must also detect a 1 % bias of the image and 3 %
+of its reuse part (torch_restcv.testing.power), which sets NSEQ. ``negative: keep``: the raw estimate (the default clamp is biased by design,
 tests/test_negative_pixels.py).
 
 ``const_ratio`` with one update round is ``restcv`` with r_ij = 1 (unbiased, torch_restcv/cv.py) and
@@ -39,11 +40,13 @@ import torch_restcv as trc
 from torch_restcv.cv import center_weight_closed_form
 from torch_restcv.scene.animation import parse_animation
 from torch_restcv.scene.transforms import scale, translate
+from torch_restcv.testing.power import assert_powerful, bias_power, emitted_image
 
 RES = 24
 FRAMES = 24          # k and M have converged by then (asserted)
 WINDOW = 4           # frames averaged per sequence (the last ones; two per occluder position)
-NSEQ = 16            # independent sequences per method (the replicas of one render)
+NSEQ = 64            # independent sequences per method (the replicas of one render; the power bar)
+NSEQ_STCV = 192      # stcv's estimate is the noisiest: 3x the sequences (its case is an xfail, see below)
 BLOCK = 8
 RADIUS = 10.0        # px: neighbours at up to 10 px in a 24 px image, many off screen
 DX = 0.25            # the occluder's jump (world units; the box spans 2)
@@ -77,15 +80,16 @@ def _cfg(method, seed=0):
 def _reference(scene, method):
     """Expectation of the window mean: the two occluder positions' ``pt`` references, averaged."""
     anim = parse_animation(ANIMATION)
-    cols, vars_ = [], []
+    cols, vars_, emitted = [], [], []
     for f in (FRAMES - 2, FRAMES - 1):
         v, n = anim.vertices_at(f, scene)
-        ref = reference(dataclasses.replace(scene, vertices=v, normals=n),
-                        trc.RenderConfig(width=RES, height=RES, max_depth=_depth(method), aovs=[], threads=1),
-                        spp=1024, passes=32)
+        posed = dataclasses.replace(scene, vertices=v, normals=n)
+        cfg = trc.RenderConfig(width=RES, height=RES, max_depth=_depth(method), aovs=[], threads=1)
+        ref = reference(posed, cfg, spp=1024, passes=32)
         cols.append(ref.color.double())
         vars_.append(ref.variance.double())
-    return (cols[0] + cols[1]) / 2, (vars_[0] + vars_[1]) / 4
+        emitted.append(torch.from_numpy(emitted_image(posed, cfg)))
+    return (cols[0] + cols[1]) / 2, (vars_[0] + vars_[1]) / 4, (emitted[0] + emitted[1]) / 2
 
 
 def _run(method):
@@ -93,8 +97,9 @@ def _run(method):
     no reuse across replicas, tests/test_replicas.py): window means (NSEQ, H, W, 3), and the final
     stats and reservoirs of all of them."""
     scene = _scene()
-    r = trc.Renderer(scene, _cfg(method, seed=1000).model_copy(update={"replicas": NSEQ}), animation=ANIMATION)
-    acc = torch.zeros(NSEQ, RES, RES, 3, dtype=torch.float64)
+    nseq = NSEQ_STCV if method == "stcv" else NSEQ
+    r = trc.Renderer(scene, _cfg(method, seed=1000).model_copy(update={"replicas": nseq}), animation=ANIMATION)
+    acc = torch.zeros(nseq, RES, RES, 3, dtype=torch.float64)
     for f in range(FRAMES):
         fr = r.render_frame()
         assert all(v == 0 for v in fr.stats["nonfinite"].values()), (method, f, fr.stats["nonfinite"])
@@ -126,15 +131,26 @@ def scene():
     return _scene()
 
 
+# Found by the power bar (2026-12-24): with enough sequences to see a 1 % bias, stcv at steady state is
+# biased near the moving occluder: the two bottom blocks (the floor beside the short box) come out 16 %
+# high, z = +6.5 / +7.4 over 224 sequences, with a smooth (not heavy-tailed) spread; restcv and
+# decoupled on the same sequences, and stcv with the occluder held still (z within 2.4), pass. Strict:
+# the case fails once the bias is fixed, so that the mark goes with it. docs/methods.md, "Known bias".
+STCV_MOVING_BIAS = pytest.mark.xfail(strict=True, reason="stcv biased at steady state beside a moving occluder "
+                                     "(docs/methods.md, Known bias)")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("method", PT_MODES + DI_MODES)
+@pytest.mark.parametrize("method", [pytest.param(m, marks=STCV_MOVING_BIAS) if m == "stcv" else m
+                                    for m in PT_MODES + DI_MODES])
 def test_unbiased_at_steady_state(method, scene):
     x, info = _run(method)
-    ref, ref_var = _reference(scene, method)
+    ref, ref_var, emitted = _reference(scene, method)
     valid = info["valid"]
     n_valid = int(valid.sum())
     # ---- The scene has what the docstring promises: misses, empty reservoirs, disocclusions ----------
-    assert NSEQ * RES * RES - n_valid > 0.15 * NSEQ * RES * RES          # image borders without a hit
+    nseq = x.shape[0]
+    assert nseq * RES * RES - n_valid > 0.15 * nseq * RES * RES          # image borders without a hit
     empty = float(((info["W"] == 0) & valid).sum()) / n_valid
     assert empty > 0.05, empty                                           # dark: empty reservoirs
     if method in PT_MODES:
@@ -155,3 +171,6 @@ def test_unbiased_at_steady_state(method, scene):
     assert at_cap > 0.5, at_cap
     assert abs(z_tot) < 4.0, (method, z_tot)
     assert float(zb.abs().max()) < 5.0, (method, zb)
+    # ---- ... and the power to see a bias: 1 % of the image, 3 % of its reuse part (testing.power) ------
+    assert_powerful(bias_power(x.sum((1, 2, 3))[:, None], ref.sum().view(1), ref_var.sum().view(1),
+                               emitted.sum().view(1), 4.0, f"{method} steady state"))
