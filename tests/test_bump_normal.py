@@ -204,7 +204,7 @@ def test_bitmap_gradient_matches_finite_differences():
 def test_geometry_tangents_match_uv_derivatives():
     """SceneGeometry's dp/du, dp/dv satisfy p(uv) = p0 + dp/du (u - u0) + dp/dv (v - v0) on each triangle."""
     import torch_restcv as trc
-    from torch_restcv.integrators.surface import SceneGeometry
+    from torch_restcv.tracing.surface import SceneGeometry
 
     scene = trc.load_scene(_image_scene_dict())
     g = SceneGeometry(scene, "cpu")
@@ -503,7 +503,7 @@ def test_mesh_attribute_matches_mitsuba(mi, tmp_path, name):
     ``eval_diffuse_reflectance`` at the same rays; and a BSDF value with it."""
     import torch_restcv as trc
     from torch_restcv.accel import EmbreeIntersector
-    from torch_restcv.integrators.surface import SceneGeometry
+    from torch_restcv.tracing.surface import SceneGeometry
 
     ply = _write_attr_ply(tmp_path / "grid.ply")
     scene_d = {"type": "scene", "grid": {"type": "ply", "filename": str(ply), "bsdf": ATTR_BSDFS[name]}}
@@ -642,7 +642,7 @@ def test_xml_bumpmap_and_mesh_attribute(tmp_path):
     the height map a PNG written here; its BSDF at hits equals the dict scene's."""
     import torch_restcv as trc
     from torch_restcv.accel import EmbreeIntersector
-    from torch_restcv.integrators.surface import SceneGeometry
+    from torch_restcv.tracing.surface import SceneGeometry
 
     _write_attr_ply(tmp_path / "grid.ply")
     _write_png(tmp_path / "h.png", np.repeat(HMAP[..., None], 3, axis=-1))

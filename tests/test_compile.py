@@ -10,7 +10,8 @@ import pytest
 import torch
 
 import torch_restcv as trc
-from torch_restcv.integrators import bounce, compiled
+from torch_restcv.integrators import compiled
+from torch_restcv.tracing import bounce
 
 W, H = 8, 6   # not 8x8: 64 lanes would equal the 64-entry BSDF tables and duck-size the first graph
 

@@ -100,7 +100,8 @@ def test_dropping_the_delta_term_is_detected(tmp_path, monkeypatch, part):
 @pytest.mark.parametrize("method", ["restcv", "restir_di"])
 def test_no_delta_lights_no_delta_stage(tmp_path, monkeypatch, method):
     """Scenes without delta lights never sample one (no extra RNG draws, shadow rays or timings)."""
-    from torch_restcv.integrators import bounce, restir_di
+    from torch_restcv.integrators import restir_di
+    from torch_restcv.tracing import bounce
 
     def boom(*a, **k):
         raise AssertionError("delta-light NEE in a scene without delta lights")

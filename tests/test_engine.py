@@ -1,9 +1,9 @@
-"""The bounce engine (integrators/bounce.py): packed lane state, fixed-shape shadow rays and misses."""
+"""The bounce engine (tracing/bounce.py): packed lane state, fixed-shape shadow rays and misses."""
 import torch
 
 import torch_restcv as trc
 from torch_restcv.accel import EmbreeIntersector
-from torch_restcv.integrators.bounce import Lanes
+from torch_restcv.tracing.bounce import Lanes
 from torch_restcv.scene.transforms import look_at
 
 

@@ -25,7 +25,7 @@ import torch
 import torch_restcv as trc
 from torch_restcv.accel.embree import EmbreeIntersector
 from torch_restcv.errors import SceneError
-from torch_restcv.integrators.surface import SceneGeometry
+from torch_restcv.tracing.surface import SceneGeometry
 from test_textured_emitters import _mitsuba_emitter_eval, _mitsuba_radiance, texels
 
 
@@ -123,7 +123,7 @@ def test_emitting_side_follows_the_shading_normal_as_mitsuba(mi, tmp_path):
     """One emitting triangle (face normal +z) with vertex normals tilted to (0.8, 0, 0.6): rays from
     directions between the two normals' horizons see emission in Mitsuba exactly where the shading
     normal faces them; ours must agree (``emitter_hit``'s Le)."""
-    from torch_restcv.integrators.bounce import emitter_hit
+    from torch_restcv.tracing.bounce import emitter_hit
 
     obj = tmp_path / "tilt.obj"
     obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0.8 0 0.6\nf 1//1 2//1 3//1\n")

@@ -632,7 +632,7 @@ def test_cylinder_matches_mitsuba_intersections():
     mi = pytest.importorskip("mitsuba")
     mi.set_variant("scalar_rgb")
     from torch_restcv.accel import EmbreeIntersector
-    from torch_restcv.integrators.surface import SceneGeometry
+    from torch_restcv.tracing.surface import SceneGeometry
 
     shape = {"type": "cylinder", "p0": [0.2, -0.3, 0.1], "p1": [-0.4, 0.8, 0.5], "radius": 0.35,
              "to_world": (translate([0.1, 0.0, -0.2]) @ rotate([0, 1, 0], 25)).tolist()}

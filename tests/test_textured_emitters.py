@@ -26,7 +26,7 @@ import torch_restcv as trc
 from torch_restcv.accel.embree import EmbreeIntersector
 from torch_restcv.errors import SceneError
 from torch_restcv.io.exr import write_rgb_exr
-from torch_restcv.integrators.surface import SceneGeometry
+from torch_restcv.tracing.surface import SceneGeometry
 from torch_restcv.sampling.lights import EmitterSampler
 from torch_restcv.accel import Hit
 from torch_restcv.materials._warp import square_to_cosine_hemisphere

@@ -42,7 +42,7 @@ import torch
 
 from .cv import albedo_ratio
 from .errors import ConfigError
-from .integrators.bounce import Lanes, Recorder, env_select_prob, environment_hit
+from .tracing.bounce import Lanes, Recorder, env_select_prob, environment_hit
 from .numerics import GuardStats
 from .sampling import Sampler
 from .vecmath import max_component

@@ -6,7 +6,7 @@ Each method is an :class:`Integrator` registered under its ``RenderConfig.method
 from .base import INTEGRATORS, FrameInputs, FrameOutput, Integrator, create_integrator, register_integrator
 from .context import RenderContext
 from .path import PathTracer
-from .surface import SceneGeometry, SurfaceInteraction
+from ..tracing.surface import SceneGeometry, SurfaceInteraction
 from . import pt, restir_di, restir_pt  # noqa: F401  (register pt, restir_di / restcv_di, restir_pt and the CV modes)
 
 __all__ = ["PathTracer", "RenderContext", "SceneGeometry", "SurfaceInteraction", "Integrator", "FrameInputs",

@@ -48,7 +48,7 @@ from typing import Callable
 
 import torch
 
-from . import bounce
+from ..tracing import bounce
 
 __all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES"]
 

@@ -13,7 +13,7 @@ from ..sampling import EmitterSampler
 from ..sampling.environment import Environment
 from ..scene.features import Pipeline
 from .compiled import Stages
-from .surface import SceneGeometry
+from ..tracing.surface import SceneGeometry
 
 __all__ = ["RenderContext"]
 

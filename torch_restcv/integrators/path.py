@@ -9,7 +9,7 @@ integrator semantics exactly:
 * Russian roulette from vertex ``rr_depth`` on, survival q = min(max(beta) * eta^2, 0.95);
 * BSDFs evaluated in the shading frame, emitters emit on their winding side.
 
-The loop is :class:`~torch_restcv.integrators.bounce.BounceEngine`'s wavefront (shared with ReSTIR
+The loop is :class:`~torch_restcv.tracing.bounce.BounceEngine`'s wavefront (shared with ReSTIR
 PT's candidates, the shift's replay and ``diff.trace_paths``): all live paths advance one vertex per
 iteration, emission / NEE / misses are fixed-shape masked stages summed with ``index_add_``, and the
 paths that survive are compacted once per bounce. Random numbers come from the counter-based
@@ -24,7 +24,7 @@ import torch
 from ..accel import Hit
 from ..numerics import GuardStats, finite_or_zero
 from ..sampling import Sampler
-from .bounce import BounceEngine, Lanes, Recorder, env_select_prob, environment_hit
+from ..tracing.bounce import BounceEngine, Lanes, Recorder, env_select_prob, environment_hit
 from .context import RenderContext
 
 __all__ = ["RenderContext", "PathTracer", "PathOutput"]
@@ -80,7 +80,7 @@ class _Radiance(Recorder):
 
 
 class PathTracer:
-    """Wavefront path tracer (the :class:`~torch_restcv.integrators.bounce.BounceEngine` summing radiance).
+    """Wavefront path tracer (the :class:`~torch_restcv.tracing.bounce.BounceEngine` summing radiance).
 
     Args:
         ctx: the scene context.

@@ -144,8 +144,8 @@ from ..sampling.lights import AliasTable
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
-from .bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
-from .surface import SurfaceInteraction
+from ..tracing.bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
+from ..tracing.surface import SurfaceInteraction
 from .di.shading import DELTA_TRI, ENV_TRI, DISurface, LightEval, LightTable, evaluate, visibility
 from ..sampling.environment import split_light_choice
 from ..vecmath import dot, length, max_component, unit
@@ -407,7 +407,7 @@ class ReSTIRDI(Integrator):
     def _delta_direct(self, surf: DISurface, key0, guards: GuardStats) -> torch.Tensor:
         """(N, 3) direct light from the delta lights at the primary hits, not resampled.
 
-        One :func:`~torch_restcv.integrators.bounce.sample_delta_light` sample per pixel, exactly as
+        One :func:`~torch_restcv.tracing.bounce.sample_delta_light` sample per pixel, exactly as
         ``pt`` takes it at x_1 (RNG slot ``Dim.EXTRA5`` of vertex 0 of the pixel's key, which no other
         DI stage uses): f Li / p_select with its shadow ray, MIS weight 1 (BSDF samples never reach a
         delta light). Only with ``delta_candidates`` off: it is an unbiased estimate of the delta part

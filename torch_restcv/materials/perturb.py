@@ -27,7 +27,7 @@
        (Default: true).
 
 The perturbed normal (Mitsuba's ``frame``), in world space, from the surface's ``dp/du``, ``dp/dv``
-(:class:`~torch_restcv.integrators.surface.SceneGeometry`), shading normal ``n_s`` and geometric
+(:class:`~torch_restcv.tracing.surface.SceneGeometry`), shading normal ``n_s`` and geometric
 normal ``n_g``:
 
 * normal map: ``n' = normalize(x s + y t + z n_s)``, ``(x, y, z) = 2 c - 1``, with the UV-aligned

@@ -272,7 +272,7 @@ class MaterialTable:
 
         Args:
             si: M hits with ``material`` (M,), ``uv`` (M, 2), ``ns``, ``ng``, ``dp_du``, ``dp_dv`` (M, 3)
-                (a :class:`~torch_restcv.integrators.surface.SurfaceInteraction` of a scene whose
+                (a :class:`~torch_restcv.tracing.surface.SurfaceInteraction` of a scene whose
                 geometry has tangents, ``SceneGeometry.has_tangents``).
             lanes, n: optional: scatter the M rows to rows ``lanes`` (M,) of an ``n``-lane result
                 whose other rows are unperturbed.
@@ -319,7 +319,7 @@ class MaterialTable:
         return local
 
     def at(self, si, in_range: bool = False, lanes: torch.Tensor | None = None, n: int | None = None) -> SurfaceBSDF:
-        """The BSDF of hits ``si`` (a :class:`~torch_restcv.integrators.surface.SurfaceInteraction`):
+        """The BSDF of hits ``si`` (a :class:`~torch_restcv.tracing.surface.SurfaceInteraction`):
         :meth:`gather` of its material and uv, with its normal / bump map when the scene has any.
 
         ``lanes`` (M,), ``n``: return an ``n``-lane BSDF whose rows ``lanes`` are the M hits of ``si``

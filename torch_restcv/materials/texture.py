@@ -166,7 +166,7 @@ class MeshAttributeTexture:
     """Mitsuba's ``mesh_attribute`` texture: ``scale`` times the hit's mesh attribute ``name``.
 
     The attribute is interpolated with the barycentrics (``vertex_*``) or constant per triangle
-    (``face_*``) by :class:`~torch_restcv.integrators.surface.SceneGeometry` (``SurfaceInteraction.
+    (``face_*``) by :class:`~torch_restcv.tracing.surface.SceneGeometry` (``SurfaceInteraction.
     attributes``); this texture only scales it. One-channel attributes arrive as three equal channels.
     """
 

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import torch
 
 from ..accel import offset_ray_origin
-from ..integrators.bounce import delta_light_value, env_select_prob, environment_hit, sample_delta_light, shadow_test
+from ..tracing.bounce import delta_light_value, env_select_prob, environment_hit, sample_delta_light, shadow_test
 from ..numerics import GuardStats, finite_or_zero, jacobian_valid
 from ..sampling import coordinate_system, to_local
 from .sample import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex

@@ -143,7 +143,7 @@ class RcRule:
         distance: the reconnection segment must be at least this long (near-field rejection).
         jacobian_reject: reject shifts with max(J, 1/J) > 1 + this (None: off).
         environment_nee: the paths' NEE samples a samplable environment too
-            (:func:`~torch_restcv.integrators.bounce.env_select_prob`): their light densities and
+            (:func:`~torch_restcv.tracing.bounce.env_select_prob`): their light densities and
             MIS weights include it, and environment ends are resampled and shifted. Without a
             samplable environment it changes nothing.
         delta_ends: the paths' NEE events at delta lights are resampled and shifted (``delta_end``);

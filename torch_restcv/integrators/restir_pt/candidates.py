@@ -34,7 +34,7 @@ from ...accel import Hit
 from ...numerics import GuardStats, finite_or_zero, safe_div
 from ...sampling import Dim, Sampler, square_to_uniform_triangle
 from ...shift import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
-from ..bounce import BounceEngine, Lanes, Recorder, delta_light_value, env_select_prob, environment_hit
+from ...tracing.bounce import BounceEngine, Lanes, Recorder, delta_light_value, env_select_prob, environment_hit
 from .reservoir import PathReservoir, p_hat
 from ...vecmath import dot, length_squared
 
