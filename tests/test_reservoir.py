@@ -242,44 +242,61 @@ def test_ris_unbiased_1d(batched):
     assert float(est.var()) < float(f(x[:, 0]).var())
 
 
-def test_sample_dependent_confidence_biases_the_next_frame():
-    """Why M must not depend on sampled values (torch_restcv/cv.py, "Unbiasedness"), with the shared helpers.
+def _penumbra_scene(size: int = 16):
+    """A floor under a square light, half of which a thin slab just below it hides from every floor
+    point: about half of the floor's DI reservoirs select an occluded candidate and are empty, at
+    random, next to non-empty ones."""
+    import torch_restcv as trc
+    from torch_restcv.scene.transforms import look_at, rotate, scale, translate
 
-    Pixel p and one neighbour k share f(x) = (1 + 4x) [x < 0.3] on [0, 1] (∫f = 0.48, identity shift).
-    Frame 0: one uniform candidate each, pairwise spatial reuse at p. Frame 1: a fresh candidate and
-    p's reservoir, Talbot temporal reuse. With M_p = 1 + M_k (fixed) frame 1 is unbiased; with M_k
-    counted only where k holds a sample, the history weight M_p / (M_p + 1) is larger exactly when p's
-    estimate is high, and frame 1 is biased by P_empty Δ (2/3 - 1/2) = 0.7 * 0.12 / 6 = 0.014.
+    def m(x):
+        return torch.as_tensor(x, dtype=torch.float64).tolist()
+
+    white = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.8, 0.8]}}
+    return trc.load_scene({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 50, "to_world": m(look_at([0, 1.6, 2.2], [0, 0, 0], [0, 1, 0])),
+                   "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"}}},
+        "floor": {"type": "rectangle", "to_world": m(rotate([1, 0, 0], -90)), "bsdf": white},
+        "slab": {"type": "cube", "to_world": m(translate([0.3, 0.95, 0]) @ scale([0.3, 0.01, 0.7])), "bsdf": white},
+        "light": {"type": "rectangle", "to_world": m(translate([0, 1.0, 0]) @ rotate([1, 0, 0], 90) @ scale([0.6] * 3)),
+                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0] * 3}},
+                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [5.0] * 3}}},
+    })
+
+
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di"])
+def test_confidence_rule_leaves_the_next_frame_unbiased(method):
+    """Why M must not depend on sampled values (torch_restcv/cv.py, "Unbiasedness"), on the renderer.
+
+    With M counting a neighbour only when it holds a sample, a pixel's M after frame 0's spatial pass
+    is larger exactly when its estimate is high (its neighbours were not empty), so frame 1's Talbot
+    weights give that history more weight and frame 1 is brighter than the integral. Frame 0 itself
+    is unbiased under either rule (every M_j is 1 there), so with a static camera frame 1 must have
+    frame 0's expectation: checked on the per-sequence difference of the image totals of R
+    independent sequences (``replicas``), |z| < 4, on a penumbra scene where about half the
+    reservoirs are empty. Measured (R = 2048, seed 1; 42 % of the reservoirs empty): restir_di z -1.2
+    (frame 1 - frame 0 = -0.2 % of the total), restcv_di z -1.0 (-0.2 %); with DI's spatial pass
+    counting only non-empty neighbours (that mutation of ``ReSTIRDI._spatial`` in a copy of the
+    repository) z +11.6 (+1.8 %) and +9.5 (+2.2 %). (Seeds 1-3 with R = 4096 give restir_di
+    z -0.8, -0.3, +0.3.) This replaces a test that showed the bias of the old rule on a two-pixel
+    example re-implemented inside the test, which could not fail on the renderer; the renderer's M
+    itself is checked to be sample-independent, pass by pass, in tests/test_confidence.py.
     """
-    from torch_restcv.integrators.screen import pairwise_canonical_weight, pairwise_neighbor_weight, talbot_weights
+    import torch_restcv as trc
 
-    g = torch.Generator().manual_seed(11)
-    S = 1 << 18
-
-    def f(x):
-        return torch.where(x < 0.3, 1.0 + 4.0 * x, torch.zeros_like(x))
-
-    def resample2(x0, w0, x1, w1):
-        """Pick x0 or x1 by weight, W = Σw / f(y) (the GRIS step of both passes)."""
-        idx, w_sum = rv.select_candidate(torch.stack([w0, w1], 1), torch.rand(S, generator=g))
-        y = torch.where(idx == 0, x0, x1)
-        return y, torch.where(f(y) > 0, w_sum.float() / f(y).clamp_min(1e-30), torch.zeros(S))
-
-    one = torch.ones(S)
-    means = {}
-    for rule in ("fixed", "sample_dependent"):
-        xp, xk, xc = (torch.rand(S, generator=g) for _ in range(3))
-        W0 = (f(xp) > 0).float(), (f(xk) > 0).float()   # one-candidate RIS from U[0, 1]: W = 1 where p̂ > 0
-        mbar = pairwise_canonical_weight(one, f(xp), one, f(xp), 1.0)
-        m_k = pairwise_neighbor_weight(one, f(xk), one, f(xk), 1.0)
-        y, W = resample2(xp, f(xp) * W0[0] * (1 + mbar), xk, f(xk) * W0[1] * m_k)
-        W = W / 2.0                                                      # N_v + 1
-        M_p = 1.0 + (one if rule == "fixed" else W0[1])
-        m_c = talbot_weights(torch.stack([f(xc), M_p * f(xc)], -1))[:, 0]
-        m_p = talbot_weights(torch.stack([M_p * f(y), f(y)], -1))[:, 0]
-        z, W1 = resample2(xc, f(xc) * (f(xc) > 0).float() * m_c, y, f(y) * W * m_p)
-        est = (f(z) * W1).double()
-        means[rule] = (float(est.mean()), float(est.std()) / S ** 0.5)
-    (m_fixed, se_fixed), (m_dep, se_dep) = means["fixed"], means["sample_dependent"]
-    assert abs(m_fixed - 0.48) < 4 * se_fixed, means
-    assert abs(m_dep - 0.48 - 0.014) < 4 * se_dep + 1e-3 and (m_dep - 0.48) > 6 * se_dep, means
+    R = 2048
+    r = trc.Renderer(_penumbra_scene(), trc.RenderConfig(method=method, max_depth=2, seed=1, aovs=[], threads=1,
+                                                          negative="keep", replicas=R, di={"radius": 6.0}))
+    totals = []
+    for f in range(2):
+        totals.append(r.render_frame().color.double().sum((1, 2, 3)))
+        if f == 0:
+            st = r._di_state
+            empty = float((st.reservoir.W[st.surface.valid] == 0).double().mean())
+            assert empty > 0.3, empty                       # many reservoirs (and neighbours) are empty
+    d = totals[1] - totals[0]
+    z = float(d.mean() / (d.var() / R).sqrt())
+    rel = float(d.mean() / totals[0].mean())
+    print(f"{method}: frame 1 - frame 0 = {rel:+.4f} of the image total, z {z:+.2f}, {empty:.2f} of the reservoirs empty")
+    assert abs(z) < 4.0, (z, rel)

@@ -1,4 +1,4 @@
-"""Host syncs per frame: the counter itself, and the pinned per-frame budgets (issue 16, part 2)."""
+"""Host syncs per frame: the counter itself, and the exact per-frame counts of every method, pinned (issue 16, part 2)."""
 import pytest
 import torch
 
@@ -37,18 +37,58 @@ def test_count_syncs_off_is_free_and_on_changes_nothing():
     assert torch.equal(off.color, on.color)
 
 
-# Per-frame budgets, 16x16 built-in Cornell box (diffuse), max_depth 8, second frame (temporal reuse on).
-# pt: one compaction per bounce (the bounce engine) plus a small constant; the reuse methods add the
-# candidate wavefront, the shifts (one compaction per replayed vertex and per shift kind) and the DI
-# stages. Before the bounce engine: pt 45, restir_pt 220, restcv 244; with it: 16, 111, 135. The DI
-# reuse passes and restir_pt's shifts then learned to skip empty samples (a `nonzero` of W > 0 per pass:
-# DI spatial on veach-ajar 50.6 -> 24.0 ms on the CPU, where a sync is free): 16, 149, 167.
-BUDGET = {"pt": DEPTH + 10, "restir_pt": 155, "restcv": 175}
+# Exact per-frame counts, pinned: one host sync more or less (an added `.item()`, `bool(t)`, `nonzero`,
+# boolean-mask index, ... anywhere in a frame) fails the method's case. Built-in Cornell box, 16x16,
+# max_depth 8, seed 0, one Embree thread; frame 0 (no history) and frame 1 (temporal reuse on), so the
+# code paths with and without history are both covered; the glossy box adds the microfacet BSDFs'
+# checks and the glossy rc-vertex cases of the shifts. The counts depend on the scene's content
+# (a pass skips a compaction when no lane needs it, paths end at different bounces), so they are
+# measured, not derived: `python scripts/count_syncs.py --methods pt restir_di restcv_di restir_pt
+# decoupled stcv restcv const_ratio [--variant glossy] --frames 1` (frame 0) and `--frames 2` (frame 1),
+# the same settings as `_frames`; on the CPU they are deterministic (two renderers give the same counts,
+# `test_sync_counts_are_deterministic`). After a change that adds or removes syncs on purpose, re-measure
+# and update the table (the failure message prints the frame's counts by kind).
+# History of the diffuse frame-1 totals: before the bounce engine pt 45, restir_pt 220, restcv 244; with
+# it 16, 111, 135; after the DI reuse passes and restir_pt's shifts learned to skip empty samples (a
+# `nonzero` of W > 0 per pass: DI spatial on veach-ajar 50.6 -> 24.0 ms on the CPU, where a sync is
+# free) 16, 149, 167.
+# (variant, method): ((syncs, embree batches) of frame 0, (syncs, embree batches) of frame 1)
+PINNED = {
+    ("diffuse", "pt"): ((16, 15), (16, 15)),
+    ("diffuse", "restir_di"): ((52, 9), (76, 13)),
+    ("diffuse", "restcv_di"): ((56, 9), (84, 13)),
+    ("diffuse", "restir_pt"): ((124, 37), (149, 49)),
+    ("diffuse", "decoupled"): ((139, 37), (167, 49)),
+    ("diffuse", "stcv"): ((139, 37), (167, 49)),
+    ("diffuse", "restcv"): ((139, 37), (167, 49)),
+    ("diffuse", "const_ratio"): ((139, 37), (167, 49)),
+    ("glossy", "pt"): ((74, 15), (65, 13)),
+    ("glossy", "restir_di"): ((86, 9), (114, 13)),
+    ("glossy", "restcv_di"): ((93, 9), (131, 13)),
+    ("glossy", "restir_pt"): ((262, 40), (369, 54)),
+    ("glossy", "decoupled"): ((283, 40), (399, 54)),
+    ("glossy", "stcv"): ((283, 40), (376, 49)),
+    ("glossy", "restcv"): ((283, 40), (399, 54)),
+    ("glossy", "const_ratio"): ((283, 40), (399, 54)),
+}
 
 
-@pytest.mark.parametrize("method", sorted(BUDGET))
-def test_frame_sync_budget(method):
-    s = _frames(method, count_syncs=True)[-1].stats["syncs"]
-    assert s["total"] <= BUDGET[method], s
-    if method == "pt":   # one nonzero per vertex (the engine) + one for the AOVs, no boolean-mask indexing
-        assert s.get("nonzero", 0) <= DEPTH + 1 and s.get("index(bool)", 0) == 0, s
+@pytest.mark.parametrize("variant,method", sorted(PINNED), ids=[f"{v}-{m}" for v, m in sorted(PINNED)])
+def test_frame_sync_count_pinned(variant, method):
+    """Frames 0 and 1 make exactly the pinned number of host syncs and Embree batches (see above)."""
+    frames = _frames(method, variant, count_syncs=True)
+    for f, (frame, (syncs, batches)) in enumerate(zip(frames, PINNED[variant, method])):
+        s = frame.stats["syncs"]
+        where = f"{variant} {method} frame {f}"
+        assert s["total"] == syncs, f"{where}: {s['total']} host syncs, pinned {syncs}: {s}"
+        assert s["embree_batches"] == batches, f"{where}: {s['embree_batches']} Embree batches, pinned {batches}: {s}"
+    s = frames[-1].stats["syncs"]
+    if (variant, method) == ("diffuse", "pt"):   # one nonzero per vertex (the engine) + one for the AOVs, no mask indexing
+        assert s.get("nonzero", 0) == DEPTH + 1 and s.get("index(bool)", 0) == 0, s
+
+
+def test_sync_counts_are_deterministic():
+    """Two renderers of the same sequence count the same syncs by kind in every frame (the pins above
+    rely on it): glossy restcv, the case with the most syncs, over three frames."""
+    a, b = (_frames("restcv", "glossy", n=3, count_syncs=True) for _ in range(2))
+    assert [f.stats["syncs"] for f in a] == [f.stats["syncs"] for f in b]

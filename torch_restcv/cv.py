@@ -30,10 +30,11 @@ so the mean is I + P_e Δ (2/3 - 1/2) > 0, a brightening bias while M is below t
 first frames, and dark or shadowed regions with many empty neighbours). The DI CV merge, which
 weights F_j by M_j, is biased the same way. So a merge adds every accepted neighbour's M, empty or
 not (M = M_i + Σ_j M_j over the neighbours that passed the V-buffer rejection), as ALGORITHM.md
-2.3 specifies. ``tests/test_restcv.py::test_confidence_independent_of_samples`` checks that M does
-not change when the sampled values do (same geometry and seed, black materials);
-``tests/test_reservoir.py::test_sample_dependent_confidence_biases_the_next_frame`` measures the
-bias of the old rule on this two-pixel example (+0.014 on 0.48, as derived).
+2.3 specifies. ``tests/test_confidence.py`` checks that M does not change when the sampled values
+do (same geometry and seed; black and mirror materials, so that DI reservoirs are empty under any
+target), and that a spatial merge adds one per accepted neighbour;
+``tests/test_reservoir.py::test_confidence_rule_leaves_the_next_frame_unbiased`` renders the
+brightening that the old rule gives (z +9.5 to +11.6 over 2048 replicas) and its absence.
 """
 from __future__ import annotations
 
