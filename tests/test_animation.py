@@ -14,6 +14,7 @@ from torch_restcv.scene.animation import Animation, CameraPath, dolly, orbit, pa
 from torch_restcv.scene.camera import generate_rays, tan_half_fov
 
 from conftest import REPO, reference, shared_scene
+from torch_restcv.testing.power import assert_powerful, bias_power, emitted_image
 
 
 def _box(w=16, h=16):
@@ -159,28 +160,29 @@ def test_motion_vectors_for_a_moving_object(camera_moves):
 def test_unbiased_with_a_moving_object(method):
     """Mean of the 3rd frame over independent sequences (temporal + spatial reuse, the tall box sliding
     0.06 per frame) matches a ``pt`` reference of that frame's geometry: the image total within 4 and
-    every 8 x 8 block (per channel) within 4.5 standard errors (from the spread of the 24 sequences plus
-    the reference's own; the bounds of tests/test_restir_pt.py). Blocks, not only the total: a bias at
+    every 8 x 8 block (per channel) within 4.5 standard errors (from the spread of the 128 sequences plus
+    the reference's own; the bounds of tests/test_restir_pt.py). 128 sequences (the replicas of one
+    render): the total then detects a 1 % bias of the image and 3 % of its reuse part (24 gave 1.4-1.8 %
+    and 3.8-5 %). Blocks, not only the total: a bias at
     the box's edges (disocclusion, shifts into last frame's geometry) cancels in an image total."""
     W = H = 16
-    n, seq, dx, b = 24, 3, 0.06, 8
+    n, seq, dx, b = 128, 3, 0.06, 8
     scene = _box(W, H)
     anim = _slide(dx)
     cfg = trc.RenderConfig(method=method, width=W, height=H, max_depth=4, aovs=[], negative="keep",
                            pt_reuse={"radius": 6.0, "neighbors": 3})
-    frames, reused = [], 0
-    for i in range(n):
-        r = trc.Renderer(scene, cfg.model_copy(update={"seed": 100 + i}), animation=anim)
-        for _ in range(seq):
-            f = r.render_frame()
-        assert r.ctx_prev is not None and r.ctx_prev.intersector is not r.ctx.intersector
-        reused += f.stats["restir_pt.temporal_reused"]
-        frames.append(f.color.double())
-    assert reused > n * W * H * 0.5          # temporal reuse did run on most pixels
+    # The n sequences are the replicas of one render (independent: tests/test_replicas.py).
+    r = trc.Renderer(scene, cfg.model_copy(update={"seed": 100, "replicas": n}), animation=anim)
+    for _ in range(seq):
+        f = r.render_frame()
+    assert r.ctx_prev is not None and r.ctx_prev.intersector is not r.ctx.intersector
+    assert f.stats["restir_pt.temporal_reused"] > n * W * H * 0.5          # temporal reuse did run on most pixels
     v, nrm = anim.vertices_at(seq - 1, scene)
-    ref = reference(dataclasses.replace(scene, vertices=v, normals=nrm),
-                    trc.RenderConfig(width=W, height=H, max_depth=4, aovs=[]), spp=1024, passes=32)
-    x = torch.stack(frames)
+    posed = dataclasses.replace(scene, vertices=v, normals=nrm)
+    ref_cfg = trc.RenderConfig(width=W, height=H, max_depth=4, aovs=[])
+    ref = reference(posed, ref_cfg, spp=1024, passes=32)
+    x = f.color.double()
+    assert x.shape == (n, H, W, 3), x.shape
     rc, rv = ref.color.double(), ref.variance.double()
 
     def blocks(t):
@@ -193,6 +195,10 @@ def test_unbiased_with_a_moving_object(method):
     print(f"{method} moving object: z_total = {z:+.2f}, worst block |z| = {float(zb.abs().max()):.2f} of {zb.numel()}")
     assert abs(z) < 4.0
     assert float(zb.abs().max()) < 4.5, zb
+    # ... and the power to see a bias of the total: 1 % of the image, 3 % of its reuse part (testing.power).
+    assert_powerful(bias_power(tot[:, None], rc.sum().view(1), rv.sum().view(1),
+                               torch.from_numpy(emitted_image(posed, ref_cfg)).sum().view(1), 4.0,
+                               f"{method} moving object"))
 
 
 # ---- The shipped job ----------------------------------------------------------------------------

@@ -42,6 +42,7 @@ from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
 from torch_restcv.shift import RcRule, shift_paths
+from torch_restcv.testing.power import assert_powerful, bias_power, bonferroni_z, emitted_image
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 
 RES = 16
@@ -98,6 +99,16 @@ def test_environment_paths_unbiased(scene, reference, method, direct):
     print(f"\n[{method} direct={direct}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
     assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
     assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"
+    # ... and the power of its image totals (per channel; Holm's first step over the finite hypotheses),
+    # held to wider bars than the project's 1 % / 3 % (torch_restcv.testing.power): the sun makes the
+    # totals of 32 sequences heavy-tailed, most of all with the n <= 2 part in the path reservoir (a 1 %
+    # bar would take 10-30x the sequences). Measured: auto 3.1 % / 3.4 %, reservoir 4.6-5.4 % / 5.5-6.4 %,
+    # unresampled 5.0 % / 5.9 %. The project's bars are met per method by test_restir_pt and test_restcv.
+    emitted = emitted_image(scene, _cfg("pt", "auto"))
+    bars = {"auto": (0.035, 0.04), "reservoir": (0.06, 0.07), "unresampled": (0.055, 0.065)}[direct]
+    assert_powerful(bias_power(x.sum((1, 2)), ref.sum((0, 1)), ref_var.sum((0, 1)), emitted.sum((0, 1)),
+                               bonferroni_z(int(np.isfinite(z).sum()), ALPHA, NSEQ - 1), f"{method} direct={direct}",
+                               *bars))
 
 
 # ---- Variance: environment NEE against the sky by BSDF sampling alone ------------------------------

@@ -33,6 +33,7 @@ from torch_restcv.integrators.di.shading import ENV_TRI, DISurface, LightTable, 
 from torch_restcv.sampling.environment import Environment
 from torch_restcv.scene import load_scene
 from torch_restcv.scene.camera import generate_rays
+from torch_restcv.testing.power import assert_powerful, bias_power, bonferroni_z, emitted_image
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 
 RES = 16
@@ -68,15 +69,20 @@ def scenes(tmp_path_factory):
 _REFS: dict = {}
 
 
+def _posed(scenes, name, animated=False):
+    """The scene of the measured frame (its geometry when ``animated``), at which the reference is rendered."""
+    scene = scenes[name]
+    if animated:
+        from torch_restcv.scene.animation import parse_animation
+
+        scene = parse_animation(ANIMATION).pose(scene, FRAMES - 1)
+    return scene
+
+
 def _reference(scenes, name, animated=False):
     """pt at max_depth 2 (the measured frame's geometry when ``animated``): (mean, variance of the mean)."""
     if (name, animated) not in _REFS:
-        scene = scenes[name]
-        if animated:
-            from torch_restcv.scene.animation import parse_animation
-
-            scene = parse_animation(ANIMATION).pose(scene, FRAMES - 1)
-        ref = trc.render_reference(scene, _cfg("pt", seed=9), spp=1024, passes=32)
+        ref = trc.render_reference(_posed(scenes, name, animated), _cfg("pt", seed=9), spp=1024, passes=32)
         _REFS[name, animated] = ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
     return _REFS[name, animated]
 
@@ -128,6 +134,14 @@ def test_environment_candidates_unbiased(scenes, name, method, animated):
     # NaN: blocks that see only the sky, exact in both (agreeing to float32 rounding); inf: they disagree
     assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
     assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"
+    # ... and the power of its image totals (per channel; Holm's first step over the finite hypotheses),
+    # held to wider bars than the project's 1 % / 3 % (torch_restcv.testing.power): the sun makes the
+    # totals of 32 sequences heavy-tailed (a 1 % bar would take ~14x the sequences); measured 3.8 % / 4.2 %
+    # (sky+area), 2.0 % / 2.2 % (sky). The project's bars are met per method by test_restir_di.
+    emitted = emitted_image(_posed(scenes, name, animated), _cfg("pt"))
+    bars = (0.045, 0.05) if name == "sky+area" else (0.025, 0.03)
+    assert_powerful(bias_power(x.sum((1, 2)), ref.sum((0, 1)), ref_var.sum((0, 1)), emitted.sum((0, 1)),
+                               bonferroni_z(int(np.isfinite(z).sum()), ALPHA, NSEQ - 1), label, *bars))
 
 
 # ---- Variance: environment candidates against the sky by BSDF sampling alone ----------------------

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from conftest import reference, shared_scene
-from test_restir_di import _blocks, _camera, _zscores  # noqa: F401
+from test_restir_di import _blocks, _camera, _zscores, assert_power_of_total  # noqa: F401
 
 import torch_restcv as trc
 from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
@@ -40,7 +40,9 @@ def _cfg(method, res=RES, seed=0, **kw):
                             seed=seed, negative="keep", **kw)
 
 
-def _check(imgs, ref, ref_var, label):
+def _check(imgs, ref, ref_var, label, scene=None, cfg=None, bars=()):
+    """The bounds, and (given the reference's ``scene`` and ``cfg``) the power of the image-total bound
+    (torch_restcv.testing.power; ``bars``: (image, reuse) where a test is held to other bars, saying why)."""
     z_tot, z = _zscores(imgs, ref, ref_var)
     msg = (f"{label}: z_total={z_tot:+.2f}, worst block |z|={np.abs(z).max():.2f}, "
            f"{int((np.abs(z) > 3).sum())} of {z.size} blocks beyond 3")
@@ -48,6 +50,8 @@ def _check(imgs, ref, ref_var, label):
     assert abs(z_tot) < 3.0, msg
     assert float(np.abs(z).max()) < 5.0, msg
     assert int((np.abs(z) > 3.0).sum()) <= max(1, z.size // 8), msg
+    if scene is not None:
+        assert_power_of_total(imgs, ref, ref_var, scene, cfg, 3.0, label, *bars)
 
 
 def _sequences(scene, cfg, nseq=NSEQ, frames=FRAMES, cameras=None):
@@ -125,8 +129,11 @@ def test_path_reuse_with_di_unbiased_moving_glossy(method):
     # sequences one realisation in ~10 lacks the rare large values, and the spread underestimates.
     imgs, fr = _sequences(sc, cfg, nseq=64, cameras=cams)
     assert "time.di" in fr.stats
-    ref, ref_var = _reference(dataclasses.replace(sc, camera=cams[-1]), DEPTH, spp=2048)
-    _check(imgs, ref, ref_var, f"{method} + DI glossy moving")
+    posed = dataclasses.replace(sc, camera=cams[-1])
+    ref, ref_var = _reference(posed, DEPTH, spp=2048)
+    # Power: 1.5 % of the image, 4.9 % of its reuse part (the same heavy-tailed corners; the 3 % bar
+    # would take ~2.7x the sequences). The project's bars are met per method by test_restcv / test_steady_state.
+    _check(imgs, ref, ref_var, f"{method} + DI glossy moving", posed, _cfg("pt", max_depth=DEPTH), (0.02, 0.06))
 
 
 # ---- ReSTIR DI on many-light scenes (tessellated veach-mis lights) -----------------------------------
@@ -147,7 +154,10 @@ def test_di_unbiased_many_lights(name, method):
     imgs, _ = _sequences(sc, cfg, nseq=NSEQ)
     # 16k spp: at 4k the reference's own heavy tail (tiny bright lights) moves z_total by ~1.6.
     ref, ref_var = _reference(sc, 2, spp=16384, width=32, height=16)
-    _check(imgs, ref, ref_var, f"{method} {name} ({n_emissive} emissive triangles)")
+    # Power: 4.9-5.8 % of the image, 8.7-9.2 % of its reuse part (tiny bright lights: heavy-tailed totals;
+    # the 1 % bar would take ~30x the sequences). The project's bars are met per method by test_restir_di.
+    _check(imgs, ref, ref_var, f"{method} {name} ({n_emissive} emissive triangles)", sc,
+           _cfg("pt", max_depth=2, width=32, height=16), (0.07, 0.11))
 
 
 # ---- colour noise: the paper's claim, end to end ----------------------------------------------------

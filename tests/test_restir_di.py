@@ -17,6 +17,9 @@ about half of it from the 3-sigma total. (The bounds were first calibrated for 4
 The 128-sequence populations themselves give |z_total| <= 1.85 and no block beyond 2.7; skipping the
 visibility of shifted samples (a known bias) gives block |z| > 10, ignoring the animated meshes'
 previous geometry z_total = -284.
+Three moving cases, whose camera sees no light at a pixel centre, run 96-128 sequences (NSEQ_MOVING) for
+the power to detect a 1 % bias of the image total (torch_restcv.testing.power); more sequences only
+thin the tails that the bounds were calibrated for.
 ``TRC_DI_SEED`` overrides the seed base.
 """
 import dataclasses
@@ -36,6 +39,7 @@ from torch_restcv.integrators.screen import disk_offsets, reproject, similar, sp
 from torch_restcv.integrators.di.shading import LightTable
 from torch_restcv.scene.camera import generate_rays, project_to_film
 from torch_restcv.scene.transforms import look_at
+from torch_restcv.testing.power import IMAGE_BAR, REUSE_BAR, assert_powerful, bias_power, emitted_image
 
 RES = 16            # image side for the unbiasedness tests
 FRAMES = 4          # 3 warm-up frames, the 4th is measured
@@ -66,8 +70,8 @@ ANIMATIONS = {
 }
 
 
-def _reference(variant: str, moving: bool, res: int = RES, spp: int = 4096, animation: str | None = None):
-    """``pt`` with max_depth 2 at the measured frame's camera: (mean, variance of the mean), float64 numpy."""
+def _reference_scene(variant: str, moving: bool, res: int = RES, animation: str | None = None):
+    """The scene (camera, animated geometry) of the measured frame, at which the reference is rendered."""
     sc = trc.scenes.cornell_box(variant, width=res, height=res)
     sc = dataclasses.replace(sc, camera=_camera(sc, FRAMES - 1, moving))
     if animation is not None:
@@ -75,6 +79,12 @@ def _reference(variant: str, moving: bool, res: int = RES, spp: int = 4096, anim
 
         v, nrm = parse_animation(ANIMATIONS[animation]).vertices_at(FRAMES - 1, sc)
         sc = dataclasses.replace(sc, vertices=v, normals=nrm)
+    return sc
+
+
+def _reference(variant: str, moving: bool, res: int = RES, spp: int = 4096, animation: str | None = None):
+    """``pt`` with max_depth 2 at the measured frame's camera: (mean, variance of the mean), float64 numpy."""
+    sc = _reference_scene(variant, moving, res, animation)
     ref = reference(sc, _cfg("pt", res, max_depth=2, seed=99), spp=spp, passes=32)
     return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
 
@@ -108,6 +118,16 @@ def _zscores(imgs: np.ndarray, ref: np.ndarray, ref_var: np.ndarray):
     return float(z_tot), z
 
 
+def assert_power_of_total(imgs, ref, ref_var, scene, cfg, z_crit, label, image_bar=IMAGE_BAR, reuse_bar=REUSE_BAR):
+    """The power of the image-total bound |z_total| < ``z_crit`` (channels summed, as in ``_zscores``;
+    torch_restcv.testing.power): it must detect a 1 % bias of the image and 3 % of its reuse part (the
+    image less the emission seen directly at the pixel centres of ``scene`` / ``cfg``, the reference's).
+    """
+    emitted = emitted_image(scene, cfg)
+    assert_powerful(bias_power(imgs.sum((1, 2, 3))[:, None], np.array([ref.sum()]), np.array([ref_var.sum()]),
+                               np.array([emitted.sum()]), z_crit, label, image_bar, reuse_bar))
+
+
 CASES = {
     # name: (variant, method, temporal, spatial, moving)
     "diffuse-both-moving": ("diffuse", "restir_di", True, True, True),
@@ -122,6 +142,11 @@ CASES = {
 }
 
 
+# Sequences of the moving cases whose camera sees no emitter at a pixel centre (their image is all reuse
+# part), enough to detect a 1 % bias of the image total (32 give 1.3-1.7 %).
+NSEQ_MOVING = {"diffuse-both-moving": 96, "cv-glossy-both-moving": 128, "cv-animated-both-moving": 96}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_unbiased_against_pt_depth2(case):
@@ -129,7 +154,10 @@ def test_unbiased_against_pt_depth2(case):
     di = {"temporal": temporal, "spatial": spatial, "radius": RADIUS,
           "target": "proxy" if case.endswith("proxy") else "luminance"}
     anim = "light-and-box" if "animated" in case else None
-    imgs = _sequences(variant, method, di, moving, animation=anim)
+    # The moving cases without the light in view (no emission seen directly: all of the image is the
+    # reuse part) need more sequences for the power to see a 1 % bias of the image total.
+    nseq = NSEQ_MOVING.get(case, NSEQ)
+    imgs = _sequences(variant, method, di, moving, nseq=nseq, animation=anim)
     ref, ref_var = _reference(variant, moving, animation=anim)
     z_tot, z = _zscores(imgs, ref, ref_var)
     msg = (f"{case}: z_total={z_tot:+.2f}, worst block |z|={np.abs(z).max():.2f}, "
@@ -138,6 +166,8 @@ def test_unbiased_against_pt_depth2(case):
     assert abs(z_tot) < 3.0, msg
     assert float(np.abs(z).max()) < 5.0, msg
     assert int((np.abs(z) > 3.0).sum()) <= z.size // 8, msg
+    assert_power_of_total(imgs, ref, ref_var, _reference_scene(variant, moving, animation=anim), _cfg("pt", max_depth=2),
+                          3.0, case)
 
 
 # ---- variance ------------------------------------------------------------------------------------
