@@ -30,6 +30,12 @@ def _test_files() -> list[str]:
                   if "assert_powerful(" in p.read_text() or "assert_unbiased(" in p.read_text())
 
 
+def bars(r: dict) -> str:
+    if not r.get("held", True):
+        return "stated (injected x 1.25)"
+    return f"{100 * r['image_bar']:g} % / {100 * r['reuse_bar']:g} %"
+
+
 def table(rows: list[dict]) -> str:
     head = ("| test case | n | z_crit | detects: image | detects: reuse part | reuse share | bars (image / reuse) "
             "| z after injecting the bars |\n|---|---|---|---|---|---|---|---|")
@@ -39,7 +45,7 @@ def table(rows: list[dict]) -> str:
         share = "-" if r["reuse_share"] is None else f"{r['reuse_share']:.2f}"
         inj = ", ".join(f"{k} {v:+.1f}" for k, v in r["injected"].items())
         lines.append(f"| {r['label']} | {r['n']} | {r['z_crit']:.2f} | {100 * r['image']:.2f} % | {reuse} | {share} "
-                     f"| {100 * r['image_bar']:g} % / {100 * r['reuse_bar']:g} % | {inj} |")
+                     f"| {bars(r)} | {inj} |")
     return "\n".join(lines)
 
 

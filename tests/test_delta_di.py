@@ -31,6 +31,7 @@ import torch_restcv as trc
 from torch_restcv.integrators.di.shading import DELTA_TRI, DISurface, evaluate, visibility
 from torch_restcv.scene import load_scene
 from torch_restcv.scene.camera import generate_rays
+from torch_restcv.testing.power import state_power_of_holm_test
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -119,6 +120,7 @@ def test_delta_candidates_unbiased(scenes, name, method, moving, target):
     # NaN: blocks that see only the black background, exact in both; inf: they disagree
     assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
     assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"
+    state_power_of_holm_test(x, ref, ref_var, z, NSEQ - 1, ALPHA, f"delta DI {name} {method} {target} {moving}")
 
 
 # ---- Variance: resampled delta lights against one unresampled NEE sample ---------------------------

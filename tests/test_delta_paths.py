@@ -36,6 +36,7 @@ from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
 from torch_restcv.shift import RcRule, shift_paths
+from torch_restcv.testing.power import state_power_of_holm_test
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -117,6 +118,7 @@ def test_delta_paths_unbiased(scene, method, direct, animated):
     print(f"\n[{method} direct={direct}] image z {np.round(z[-1], 2)}, worst block |z| {np.nanmax(np.abs(z[:-1])):.2f}")
     assert float(ref.mean()) > 0.05 and not np.isinf(z).any() and np.isfinite(z).mean() > 0.5
     assert not reject.any(), f"{int(reject.sum())} of {z.size} block-channels differ: z = {np.round(z, 2)}"
+    state_power_of_holm_test(x, ref, ref_var, z, NSEQ - 1, ALPHA, f"delta ends {method} direct={direct} animated={animated}")
 
 
 # ---- Variance: delta ends resampled against their NEE added unresampled ----------------------------

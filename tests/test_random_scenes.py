@@ -20,6 +20,7 @@ from conftest import DATA, mitsuba_passes, reference
 
 import torch_restcv as trc
 from torch_restcv.testing import BSDFS, TRANSMISSIVE, generate_scene
+from torch_restcv.testing.power import emitted_image, state_power_of_holm_test
 from torch_restcv.testing.stats import block_sums, holm_adjusted, holm_reject, p_values, z_scores, z_scores_of_means
 
 REFS = DATA / "random_scenes"
@@ -112,12 +113,17 @@ def _index() -> dict:
     return json.loads(path.read_text())["references"]
 
 
-def _assert_no_rejection(z: np.ndarray, dof: int, label: str) -> None:
+def _assert_no_rejection(z: np.ndarray, dof: int, label: str, power=None) -> None:
+    """Holm-Bonferroni over ``z`` rejects nothing at ALPHA; ``power``: (samples, ref, ref_var, emitted) of
+    a test of independent estimates, whose power is then stated (torch_restcv.testing.power)."""
     adj = holm_adjusted(p_values(z, dof))
     tested = np.abs(z[~np.isnan(z)])
     print(f"{label}: {tested.size} hypotheses, max |z| {tested.max():.2f}, min Holm p {np.nanmin(adj):.3g}")
     assert not (np.isfinite(adj) & (adj <= ALPHA)).any(), (
         f"{label}: Holm-Bonferroni rejects at {ALPHA}: z {z[np.isfinite(adj) & (adj <= ALPHA)].round(2).tolist()}")
+    if power is not None:
+        samples, ref, ref_var, emitted = power
+        state_power_of_holm_test(samples, ref, ref_var, z, dof, ALPHA, label, emitted=emitted)
 
 
 def _committed_scene(seed: int, meta: dict):
@@ -195,8 +201,8 @@ def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motio
     assert average == 1 or rs.animation is None
     scene = rs.load()
     depth = 2 if method in ("restir_di", "restcv_di") else rs.max_depth
-    ref = reference(rs.load(frame=frames - 1), trc.RenderConfig(method="pt", max_depth=depth, seed=99, aovs=[]),
-                    spp=2048, passes=32)
+    ref_cfg = trc.RenderConfig(method="pt", max_depth=depth, seed=99, aovs=[])
+    ref = reference(rs.load(frame=frames - 1), ref_cfg, spp=2048, passes=32)
     # The sequences are the replicas of one render (independent, tests/test_replicas.py); negative:
     # keep, the raw estimate (the default clamp of the CV methods is biased by design).
     cfg = trc.RenderConfig(method=method, max_depth=rs.max_depth, seed=100, aovs=[], threads=1, replicas=sequences,
@@ -208,8 +214,11 @@ def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motio
         if f >= frames - average:
             acc = acc + fr.color.double().numpy() / average
     assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-    z = z_scores(acc, ref.color.double().numpy(), ref.variance.double().numpy(), BLOCK)
-    _assert_no_rejection(z, sequences - 1, f"{method}, random scene {seed} ({'moving' if rs.animation else 'static'})")
+    rc, rv = ref.color.double().numpy(), ref.variance.double().numpy()
+    z = z_scores(acc, rc, rv, BLOCK)
+    _assert_no_rejection(z, sequences - 1, f"{method}, random scene {seed} ({'moving' if rs.animation else 'static'})"
+                         f"{', delta lights' if delta_lights else ''}{', textured lights' if textured_emitters else ''}",
+                         power=(acc, rc, rv, emitted_image(rs.load(frame=frames - 1), ref_cfg)))
 
 
 def test_restcv_di_unbiased_on_random_scene(tmp_path):

@@ -31,6 +31,7 @@ from torch_restcv.sampling.lights import EmitterSampler
 from torch_restcv.accel import Hit
 from torch_restcv.materials._warp import square_to_cosine_hemisphere
 from torch_restcv.scene.transforms import look_at
+from torch_restcv.testing.power import emitted_image
 from torch_restcv.testing.stats import z_scores, z_scores_of_means
 
 ALPHA = 0.01
@@ -339,8 +340,10 @@ def test_reuse_methods_unbiased(method):
     for _ in range(3):
         fr = r.render_frame()
     assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-    z = z_scores(fr.color.double().numpy(), ref.color.double().numpy(), ref.variance.double().numpy(), 4)
-    _assert_no_rejection(z, seq - 1, f"{method}, textured emitters")
+    x, rc, rv = fr.color.double().numpy(), ref.color.double().numpy(), ref.variance.double().numpy()
+    z = z_scores(x, rc, rv, 4)
+    _assert_no_rejection(z, seq - 1, f"{method}, textured emitters",
+                         power=(x, rc, rv, emitted_image(scene, trc.RenderConfig(max_depth=depth, aovs=[]))))
 
 
 @pytest.mark.parametrize("method", ["restir_di", "restcv_di"])
@@ -356,8 +359,10 @@ def test_di_sees_textured_screen_in_a_mirror(method):
                                              negative="keep", di={"radius": 6.0}))
     for _ in range(3):
         fr = r.render_frame()
-    z = z_scores(fr.color.double().numpy(), ref.color.double().numpy(), ref.variance.double().numpy(), 4)
-    _assert_no_rejection(z, seq - 1, f"{method}, textured screen in a mirror")
+    x, rc, rv = fr.color.double().numpy(), ref.color.double().numpy(), ref.variance.double().numpy()
+    z = z_scores(x, rc, rv, 4)
+    _assert_no_rejection(z, seq - 1, f"{method}, textured screen in a mirror",
+                         power=(x, rc, rv, emitted_image(scene, trc.RenderConfig(max_depth=2, aovs=[]))))
 
 
 def _constant_pair():

@@ -36,12 +36,15 @@ import os
 
 import numpy as np
 
-__all__ = ["POWER", "IMAGE_BAR", "REUSE_BAR", "BiasPower", "bias_power", "assert_powerful", "bonferroni_z",
-           "emitted_image"]
+__all__ = ["POWER", "IMAGE_BAR", "REUSE_BAR", "STATED_MARGIN", "BiasPower", "bias_power", "assert_powerful",
+           "bonferroni_z", "emitted_image", "state_power_of_holm_test"]
 
 POWER = 0.95
 IMAGE_BAR = 0.01      # a test must detect a 1 % bias of the image total ...
 REUSE_BAR = 0.03      # ... and a 3 % bias of the reuse part, each with probability >= POWER
+#: A test that only *states* its power (bars None: scene-specific tests whose method meets the bar in
+#: its main tests) injects its own detectable bias times this margin, which must reject.
+STATED_MARGIN = 1.25
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,7 +59,9 @@ class BiasPower:
         image: smallest relative bias of the image total detected with probability >= POWER.
         reuse: the same for the reuse part (None where the image has no reuse part).
         reuse_share: R / T, the reuse part's share of the image total.
-        image_bar, reuse_bar: the bars the test is held to (the injected biases).
+        image_bar, reuse_bar: the bars the test is held to (the injected biases); for a test that
+            only states its power (``held`` False), its own detectable biases x ``STATED_MARGIN``.
+        held: whether the test is held to bars given in advance (else it states its power).
         injected: z of the image total (largest |z| over channels) after each injection of a bar:
             ``{"reuse+3%": z, "reuse-3%": z, "image+1%": z, "image-1%": z}``.
     """
@@ -71,6 +76,7 @@ class BiasPower:
     image_bar: float
     reuse_bar: float
     injected: dict
+    held: bool = True
 
     def summary(self) -> str:
         inj = ", ".join(f"{k} z {v:+.1f}" for k, v in self.injected.items())
@@ -100,9 +106,10 @@ def _z_of_totals(totals: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> np
 
 
 def bias_power(totals, ref_total, ref_var_total, emitted_total, z_crit: float, label: str,
-               image_bar: float = IMAGE_BAR, reuse_bar: float = REUSE_BAR) -> BiasPower:
+               image_bar: float | None = IMAGE_BAR, reuse_bar: float | None = REUSE_BAR) -> BiasPower:
     """The power of a test whose image-total hypothesis rejects at |z| >= ``z_crit``, held to the bars
-    ``image_bar`` / ``reuse_bar`` (a test with other bars than the project's says why).
+    ``image_bar`` / ``reuse_bar`` (a test with other bars than the project's says why; None: the test
+    states its power and injects that, times ``STATED_MARGIN``).
 
     Args:
         totals: (n, C) image totals of the n independent estimates (C channels, or 1).
@@ -124,12 +131,17 @@ def bias_power(totals, ref_total, ref_var_total, emitted_total, z_crit: float, l
     z = _z_of_totals(x, ref, rv)
     injected = {}
     reuse = share = None
+    held = image_bar is not None
+    if not held:
+        image_bar = round(STATED_MARGIN * image, 4)
     if emitted_total is not None:
         e = _np(emitted_total).reshape(-1)
         part = ref - e
         ok = lit & (np.abs(part) > 1e-6 * np.abs(ref))
         reuse = float(np.min(shift[ok] / np.abs(part[ok]))) if ok.any() else float("inf")
         share = float(part.sum() / ref.sum())
+        if not held:
+            reuse_bar = round(STATED_MARGIN * reuse, 4)
         for sign in (1, -1):
             xi = e + (1 + sign * reuse_bar) * (x - e)
             zi = _z_of_totals(xi, ref, rv)
@@ -138,8 +150,8 @@ def bias_power(totals, ref_total, ref_var_total, emitted_total, z_crit: float, l
         zi = _z_of_totals((1 + sign * image_bar) * x, ref, rv)
         injected[f"image{'+' if sign > 0 else '-'}{100 * image_bar:g}%"] = float(zi[np.argmax(np.abs(zi))])
     return BiasPower(label=label, n=n, z_crit=float(z_crit), z_total=float(z[np.argmax(np.abs(z))]), image=image,
-                     reuse=reuse, reuse_share=share, image_bar=float(image_bar), reuse_bar=float(reuse_bar),
-                     injected=injected)
+                     reuse=reuse, reuse_share=share, image_bar=float(image_bar),
+                     reuse_bar=float(reuse_bar if reuse_bar is not None else float("nan")), injected=injected, held=held)
 
 
 def assert_powerful(power: BiasPower) -> None:
@@ -152,6 +164,10 @@ def assert_powerful(power: BiasPower) -> None:
     if log:
         with open(log, "a") as f:
             f.write(json.dumps(dataclasses.asdict(power)) + "\n")
+    if not power.held:         # states its power: only the injection of what it states is checked
+        missed = {k: v for k, v in power.injected.items() if abs(v) < power.z_crit}
+        assert not missed, f"{power.label}: injected biases the test would miss (|z| < {power.z_crit:.2f}): {missed}"
+        return
     assert power.image <= image_bar, (
         f"{power.label}: the test detects only image biases above {100 * power.image:.2f} % "
         f"(bar {100 * image_bar:g} %): more independent estimates needed")
@@ -172,3 +188,22 @@ def emitted_image(scene, cfg):
     one = cfg.model_copy(update={"method": "pt", "max_depth": 1, "spp": 1, "jitter": False, "replicas": 1,
                                  "aovs": []})
     return _np(Renderer(scene, one).render_frame().color)
+
+
+def state_power_of_holm_test(samples, ref, ref_var, z, dof: int, alpha: float, label: str, emitted=None,
+                             image_bar: float | None = None, reuse_bar: float | None = None) -> BiasPower:
+    """State (and record) the power of a Holm-Bonferroni bias test of ``torch_restcv.testing.stats``.
+
+    Args:
+        samples: (n, H, W, C) the independent estimates; ref, ref_var: (H, W, C) the reference and the
+            variance of its mean; z: the test's z-scores (NaN: not a hypothesis), whose finite count is
+            the family size m, so that its image totals reject at ``bonferroni_z(m, alpha, dof)``.
+        emitted: (H, W, C) emission seen directly (None: the reuse part is not split off).
+        image_bar, reuse_bar: bars to hold the test to (None: it states its power).
+    """
+    x, r, rv = _np(samples), _np(ref), _np(ref_var)
+    z_crit = bonferroni_z(int(np.isfinite(_np(z)).sum()), alpha, dof)
+    e = None if emitted is None else _np(emitted).sum((0, 1))
+    power = bias_power(x.sum((1, 2)), r.sum((0, 1)), rv.sum((0, 1)), e, z_crit, label, image_bar, reuse_bar)
+    assert_powerful(power)
+    return power
