@@ -54,6 +54,30 @@ def test_info_prints_features(capsys):
     assert '"triangles"' in out and '"emissive_triangles": 2' in out
 
 
+def test_info_on_the_repository_scene(capsys):
+    """The README's `info` example runs on a scene the clone has (configs/scenes/glossy_room.xml); it
+    loads in Mitsuba (which merges the meshes that share a BSDF, so only the emitters are counted), and
+    every method renders it finite."""
+    import torch
+
+    import torch_restcv as trc
+
+    path = REPO / "configs" / "scenes" / "glossy_room.xml"
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert '"emissive_triangles": 2' in out and '"roughconductor"' in out
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    ms = mi.load_file(str(path))
+    scene = trc.load_scene(path, resx=16, resy=12)
+    assert len(scene.shape_names) == 9 and len(ms.emitters()) == 2
+    for method in ("pt", "restir_di", "restir_pt", "restcv"):
+        r = trc.Renderer(scene, trc.RenderConfig(method=method, max_depth=4, aovs=[]))
+        for _ in range(2):
+            f = r.render_frame()
+        assert bool(torch.isfinite(f.color).all()) and float(f.color.mean()) > 0.01, method
+
+
 @pytest.mark.parametrize("override,field", [("render.spp=-1", "render.spp"), ("render.method=nope", "render.method"),
                                             ("render.bogus=1", "render.bogus"), ("frames=0", "frames")])
 def test_bad_config_names_field(tmp_path, capsys, override, field):

@@ -5,7 +5,7 @@ job, plus any of::
 
     base: ../other.yaml                # inherit (deep merge) another job or batch file; may chain
     matrix:                            # cartesian product over dotted job fields
-      scene: [builtin:cornell_box, ../../shared/scenes/veach-mis/scene_tess.xml]
+      scene: [builtin:cornell_box, ../scenes/glossy_room.xml]
       render.method: [pt, restir_pt]
       render.seed: [0, 1]
     jobs:                              # and/or an explicit list, each merged over the defaults

@@ -14,7 +14,7 @@ A diffuse / specular split is *not* written: the renderer does not separate its 
 Config (YAML, validated without torch by :mod:`torch_restcv.dataset_config`; relative scene paths
 resolve against the config file's folder)::
 
-    scenes: [builtin:cornell_box, {scene: ../shared/scenes/veach-mis/scene_tess.xml, name: veach}]
+    scenes: [builtin:cornell_box, {scene: ../scenes/glossy_room.xml, name: room}]
     render: {width: 64, height: 64, max_depth: 8}          # RenderConfig fields shared by all methods
     methods: [pt, {method: restir_pt, name: restir}, {method: pt, spp: 4, name: pt4}]
     seeds: [0, 1]
