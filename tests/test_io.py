@@ -292,7 +292,6 @@ class TestSrgb:
 REFERENCES = Path(__file__).parent / "data" / "references"
 
 
-@pytest.mark.skipif(not (REFERENCES / "index.json").is_file(), reason="no references generated")
 class TestReferenceFiles:
     """The checked-in Mitsuba references are readable and agree with their index."""
 

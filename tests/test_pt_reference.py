@@ -41,7 +41,7 @@ CASES = {
 def _meta(name: str) -> dict:
     path = REFS / f"{name}.exr"
     if not path.exists():
-        pytest.skip(f"reference {path.name} not generated")
+        pytest.fail(f"committed reference {path} is missing (scripts/make_references.py writes it)", pytrace=False)
     return json.loads(read_exr_metadata(path)["reference"])
 
 

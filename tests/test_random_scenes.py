@@ -109,7 +109,7 @@ def test_z_scores_of_gaussian_sequences():
 def _index() -> dict:
     path = REFS / "index.json"
     if not path.exists():
-        pytest.skip("tests/data/random_scenes not generated (scripts/make_random_references.py)")
+        pytest.fail(f"committed {path} is missing (scripts/make_random_references.py writes it)", pytrace=False)
     return json.loads(path.read_text())["references"]
 
 
