@@ -1,4 +1,4 @@
-"""The spatial CV merges use their centre weight k (ALGORITHM.md 2.3-2.5, supplement eq. 1-8).
+"""The spatial CV merges use their centre weight k (docs/algorithm.md 2.3-2.5, supplement eq. 1-8).
 
 The path CV (``restcv``, ``const_ratio``; ``integrators/restir_pt/spatial.py``) merges
 

@@ -1,4 +1,4 @@
-"""The centre-weight variance model of ReSTCV (supplement section 1, eq. 1-8; ALGORITHM.md 2.5):
+"""The centre-weight variance model of ReSTCV (supplement section 1, eq. 1-8; docs/algorithm.md 2.5):
 iterating the per-frame recursion (temporal pass, then spatial pass) converges to the closed form."""
 import math
 
@@ -51,7 +51,7 @@ def test_fixed_and_untracked():
 
 
 def test_modes_table():
-    """ALGORITHM.md section 3: which switches each mode turns on (the one mode switch in cv.py)."""
+    """docs/algorithm.md section 3: which switches each mode turns on (the one mode switch in cv.py)."""
     r = {m: cv_rules(m) for m in CVMode}
     assert not r[CVMode.DISABLE].output_F
     assert r[CVMode.DECOUPLED].decoupled and not r[CVMode.DECOUPLED].control and not r[CVMode.DECOUPLED].center_k

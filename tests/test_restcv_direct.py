@@ -1,4 +1,4 @@
-"""Direct light for the path-reuse methods (``pt_reuse.direct``, ALGORITHM.md 0) and ReSTIR DI on
+"""Direct light for the path-reuse methods (``pt_reuse.direct``, docs/algorithm.md 0) and ReSTIR DI on
 many-light scenes.
 
 ``method: restcv`` takes the emission seen directly and the direct light at the primary hit (path

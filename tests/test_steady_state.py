@@ -1,7 +1,7 @@
 """Steady state: every reuse method stays unbiased once its recursions have converged.
 
 The other statistical tests look at frames 3-4 of a sequence, where the centre weight k of the CV
-modes is still 1.10-1.24 (its fixed point is 1.6, ALGORITHM.md 2.5) and the confidences M are below
+modes is still 1.10-1.24 (its fixed point is 1.6, docs/algorithm.md 2.5) and the confidences M are below
 the temporal cap. Here each sequence runs FRAMES = 24 frames and the test asserts that k sits at its
 fixed point (closed form of ``cv.center_weight_closed_form``) and that M sits at the cap
 (history x M_c) on most pixels before it looks at the image. The scene has every kind of pixel the
@@ -134,7 +134,8 @@ def scene():
 # Found by the power bar (2026-12-24): with enough sequences to see a 1 % bias, stcv at steady state is
 # biased near the moving occluder: the two bottom blocks (the floor beside the short box) come out 16 %
 # high, z = +6.5 / +7.4 over 224 sequences, with a smooth (not heavy-tailed) spread; restcv and
-# decoupled on the same sequences, and stcv with the occluder held still (z within 2.4), pass. Strict:
+# decoupled on the same sequences, and stcv with the occluder held still (z within 2.4), pass; stcv
+# with temporal reuse only stays biased (z +7.1), with spatial reuse only it does not. Strict:
 # the case fails once the bias is fixed, so that the mark goes with it. docs/methods.md, "Known bias".
 STCV_MOVING_BIAS = pytest.mark.xfail(strict=True, reason="stcv biased at steady state beside a moving occluder "
                                      "(docs/methods.md, Known bias)")

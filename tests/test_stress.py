@@ -108,7 +108,7 @@ def test_case_table_has_bias_columns():
 # ---- long sequences: unbiased, no drift, M capped, centre weight at its fixed point ----------------
 def _centre_fixed_point(n_hat, history):
     """k* of the centre-weight recursion (a temporal pass then a spatial pass per frame), by bisection
-    on v = g(v + 1) with g the spatial step of ALGORITHM.md 2.5 eq. (4)."""
+    on v = g(v + 1) with g the spatial step of docs/algorithm.md 2.5 eq. (4)."""
     def g(v):
         k = (v + 1.0) / v
         return v * (k / (k + n_hat)) ** 2 + n_hat * (v + 1.0) / (k + n_hat) ** 2

@@ -17,7 +17,7 @@ Method = Literal["pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv
 
 
 class DISettings(BaseModel):
-    """ReSTIR DI settings (``method: restir_di`` / ``restcv_di``); defaults follow the release (ALGORITHM.md 6)."""
+    """ReSTIR DI settings (``method: restir_di`` / ``restcv_di``); defaults follow the release (docs/algorithm.md 6)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
@@ -37,13 +37,13 @@ class DISettings(BaseModel):
 
 
 class PTReuseSettings(BaseModel):
-    """ReSTIR PT settings (``method: restir_pt``); defaults follow the release (ALGORITHM.md 6)."""
+    """ReSTIR PT settings (``method: restir_pt``); defaults follow the release (docs/algorithm.md 6)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     candidates: int = Field(1, ge=1, le=64, description="Candidate paths per pixel per frame (M of the fresh reservoir).")
     direct: Literal["auto", "restcv_di", "restir_di", "reservoir", "unresampled"] = Field(
-        "auto", description="Direct light at the primary hit (path length 2): restcv_di / restir_di (ReSTIR DI, with or without the DI control variate; the path reservoir then holds lengths >= 3), reservoir (resampled inside the path reservoir), unresampled (added as plain NEE + BSDF MIS). auto: restcv_di for the CV modes, restir_di for restir_pt (ALGORITHM.md 0).")
+        "auto", description="Direct light at the primary hit (path length 2): restcv_di / restir_di (ReSTIR DI, with or without the DI control variate; the path reservoir then holds lengths >= 3), reservoir (resampled inside the path reservoir), unresampled (added as plain NEE + BSDF MIS). auto: restcv_di for the CV modes, restir_di for restir_pt (docs/algorithm.md 0).")
     shift: Literal["hybrid", "reconnection", "random_replay"] = Field("hybrid", description="Shift mapping: hybrid (replay to the rc vertex, then reconnect), reconnection (always at x_2), random_replay.")
     roughness_threshold: float = Field(0.2, ge=0, le=1, description="rc-vertex rule: a vertex is rough when its BSDF roughness exceeds this (and its lobe is not delta).")
     near_field_distance: float = Field(0.1, ge=0, description="rc-vertex rule: the reconnection edge must be at least this long (world units).")
@@ -57,8 +57,8 @@ class PTReuseSettings(BaseModel):
     spatial_rounds: int = Field(1, ge=1, le=8, description="Spatial reuse rounds per frame.")
     normal_threshold: float = Field(0.5, ge=-1, le=1, description="Reuse rejection: minimum dot product of the shading normals.")
     depth_threshold: float = Field(0.1, gt=0, description="Reuse rejection: maximum relative difference of camera distances.")
-    center_weight: Optional[float] = Field(None, gt=0, description="CV modes: centre weight k of the spatial CV merge (None: the variance recursion of ALGORITHM.md 2.5, -> 1.6 for 3 neighbours).")
-    spatial_update_rounds: int = Field(1, ge=1, le=16, description="CV modes: U; U - 1 extra CV-only update rounds with the stored differences after each spatial round (ablation, ALGORITHM.md 2.4).")
+    center_weight: Optional[float] = Field(None, gt=0, description="CV modes: centre weight k of the spatial CV merge (None: the variance recursion of docs/algorithm.md 2.5, -> 1.6 for 3 neighbours).")
+    spatial_update_rounds: int = Field(1, ge=1, le=16, description="CV modes: U; U - 1 extra CV-only update rounds with the stored differences after each spatial round (ablation, docs/algorithm.md 2.4).")
     environment_nee: bool = Field(True, description="Candidate paths sample a samplable environment in NEE (MIS with BSDF sampling, as pt does) and their environment ends are resampled and reused by the shifts. false: escapes reach the environment by BSDF sampling only and are added unresampled (the previous behaviour). No effect without an envmap.")
     delta_ends: bool = Field(True, description="Candidate paths' NEE events at delta lights (point / spot / directional) are resampled and reused by the shifts like area-light ends (the light is kept, |J| = 1 when it is the reconnection vertex). false: they are added unresampled (the previous behaviour). No effect without delta lights.")
 

@@ -1,4 +1,4 @@
-"""Control-variate modes of ReSTIR PT (ALGORITHM.md 3) and the centre-weight variance model (2.5).
+"""Control-variate modes of ReSTIR PT (docs/algorithm.md 3) and the centre-weight variance model (2.5).
 
 :class:`CVMode` names the five modes of the release (``ReSTIRCVMode``); :func:`cv_rules` is the one
 place that says what each mode does. The reuse passes (``integrators/restir_pt/temporal.py`` and
@@ -29,7 +29,7 @@ with a static target gives the history the weight M_p / (M_p + M_c): 1/2 when em
 so the mean is I + P_e Δ (2/3 - 1/2) > 0, a brightening bias while M is below the history cap (the
 first frames, and dark or shadowed regions with many empty neighbours). The DI CV merge, which
 weights F_j by M_j, is biased the same way. So a merge adds every accepted neighbour's M, empty or
-not (M = M_i + Σ_j M_j over the neighbours that passed the V-buffer rejection), as ALGORITHM.md
+not (M = M_i + Σ_j M_j over the neighbours that passed the V-buffer rejection), as docs/algorithm.md
 2.3 specifies. ``tests/test_confidence.py`` checks that M does not change when the sampled values
 do (same geometry and seed; black and mirror materials, so that DI reservoirs are empty under any
 target), and that a spatial merge adds one per accepted neighbour;
@@ -71,7 +71,7 @@ class CVRules:
         ratio_round0: apply the albedo ratio r_ij in the first spatial update.
         ratio_update: apply r_ij to F_j in the update rounds u >= 1.
         center_k: the spatial centre weight is k (else 1).
-        track_variance: the variance recursion of ALGORITHM.md 2.5 advances after spatial passes.
+        track_variance: the variance recursion of docs/algorithm.md 2.5 advances after spatial passes.
     """
 
     output_F: bool
@@ -84,7 +84,7 @@ class CVRules:
     track_variance: bool
 
 
-#: The switches of every mode (ALGORITHM.md 3, table of modes), in CVRules' field order:
+#: The switches of every mode (docs/algorithm.md 3, table of modes), in CVRules' field order:
 #: output_F, resample, decoupled, control, ratio_round0, ratio_update, center_k, track_variance.
 _MODE_RULES = {
     CVMode.DISABLE: CVRules(False, True, False, False, False, False, False, False),
@@ -115,7 +115,7 @@ def center_weight_closed_form(n_hat: float) -> tuple[float, float]:
 
 
 class CenterWeight:
-    """The global centre weight k of the spatial CV merge (ALGORITHM.md 2.5; supplement eq. 1-8).
+    """The global centre weight k of the spatial CV merge (docs/algorithm.md 2.5; supplement eq. 1-8).
 
     Var(F) = ``var_F`` and Var(F_j + D̂_ij) = var_F + var_D with var_D = 1. A temporal pass adds
     var_D (eq. 1); each spatial or update pass uses k = (var_F + var_D) / var_F (eq. 5) and, when
@@ -148,7 +148,7 @@ class CenterWeight:
 
 
 def albedo_ratio(rho_i: torch.Tensor, rho_j: torch.Tensor, clamp: float = 2.0) -> torch.Tensor:
-    """r_ij = min(ρ_i / ρ_j, 2) per channel, non-finite -> 1 (ALGORITHM.md 2.3, 7). (N, 3) -> (N, 3)."""
+    """r_ij = min(ρ_i / ρ_j, 2) per channel, non-finite -> 1 (docs/algorithm.md 2.3, 7). (N, 3) -> (N, 3)."""
     r = rho_i / rho_j
     r = torch.where(torch.isfinite(r), r, torch.ones_like(r))
     return r.clamp_max(clamp)

@@ -19,7 +19,7 @@ detached sampling:
 
    At the traced parameters this *is* the renderer's ``pt`` image for the same seed and frame
    (tested to float tolerance), so gradients are those of the real estimator with its paths held.
-3. :func:`spatial_cv_merge` is the spatial control-variate merge of ALGORITHM.md 2.3 as a pure
+3. :func:`spatial_cv_merge` is the spatial control-variate merge of docs/algorithm.md 2.3 as a pure
    function of the centre weight ``k`` and the albedo-ratio clamp.
 
 Differentiable: reflectances of untextured ``diffuse`` materials (also inside a one-BSDF
@@ -294,7 +294,7 @@ def _trace(tracer, o, d, hit, pixel, sample, sampler, diff, tri_group) -> list[t
 def spatial_cv_merge(F_i: torch.Tensor, F_j: torch.Tensor, S_i: torch.Tensor, S_j: torch.Tensor,
                      rho_i: torch.Tensor, rho_j: torch.Tensor, valid: torch.Tensor,
                      k: torch.Tensor | float, clamp: torch.Tensor | float = 2.0) -> torch.Tensor:
-    """Spatial CV merge (ALGORITHM.md 2.3) as a pure, differentiable function.
+    """Spatial CV merge (docs/algorithm.md 2.3) as a pure, differentiable function.
 
         r_ij = min(rho_i / rho_j, clamp)   (non-finite -> 1; cv.albedo_ratio)
         D_ij = S_i^(j) - r_ij S_j^(i)

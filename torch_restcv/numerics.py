@@ -1,4 +1,4 @@
-"""Numerical guards, in one place (ALGORITHM.md section 7 lists the reference guards they mirror).
+"""Numerical guards, in one place (docs/algorithm.md section 7 lists the reference guards they mirror).
 
 Every guard returns the cleaned tensor; ``GuardStats`` counts what each guard caught so that
 ``frame.stats["nonfinite"]`` shows trouble instead of a silently clamped image. The table of all
@@ -94,7 +94,7 @@ def safe_normalize(v: torch.Tensor, eps: float = 1e-30) -> tuple[torch.Tensor, t
 def jacobian_valid(jac: torch.Tensor, reject: Optional[float] = None) -> torch.Tensor:
     """(*,) bool: the shift Jacobian is usable: finite, > 0 and, with ``reject``, max(J, 1/J) <= 1 + reject.
 
-    Release ``isJacobianInvalid`` plus the optional Jacobian-ratio rejection (ALGORITHM.md 4.3, 7).
+    Release ``isJacobianInvalid`` plus the optional Jacobian-ratio rejection (docs/algorithm.md 4.3, 7).
     """
     ok = torch.isfinite(jac) & (jac > 0)
     if reject is not None:

@@ -228,7 +228,7 @@ class Renderer:
         Scene tensors and the BVH are rebuilt only when a shape's transform differs from the last
         rendered frame's. That frame's context is then kept as ``self.ctx_prev`` and passed to the
         integrator (``FrameInputs.prev_ctx``: ReSTIR's temporal passes reproject and shift into it,
-        ALGORITHM.md 0), else it is None (same geometry).
+        docs/algorithm.md 0), else it is None (same geometry).
         The two Embree scenes are double-buffered (the older one is rebuilt) and share one ``stats``.
         """
         import dataclasses

@@ -4,13 +4,13 @@ One reservoir type serves every reuse method (ReSTIR DI, ReSTIR PT, the control 
 ``y`` is a *generic payload*: a dict of ``(N, ...)`` tensors (a light point ``{"tri", "bary"}`` for DI,
 path records for PT). Nothing here looks inside it; the functions only select rows.
 
-Notation of ``ALGORITHM.md``: ``p_hat`` is the target function p̂, ``W`` the unbiased contribution
+Notation of docs/algorithm.md: ``p_hat`` is the target function p̂, ``W`` the unbiased contribution
 weight, ``M`` the confidence, ``F`` the accumulated colour estimate (control variate) F_i.
 
 Random numbers come in as arguments (``u``), never drawn inside, so that every decision is a pure
-function of the counter-based sampler (``STYLE.md`` 3).
+function of the counter-based sampler (:mod:`torch_restcv.sampling.rng`).
 
-Guards (``ALGORITHM.md`` section 7, ``PathReservoir.slang`` / DI ``Reservoir.slang``):
+Guards (docs/algorithm.md section 7, ``PathReservoir.slang`` / DI ``Reservoir.slang``):
 
 * a candidate with w NaN, inf, <= 0 is not added and never selected (``add`` / ``merge*``);
 * ``finalize_ris``: p̂ = 0 or M = 0 -> W = 0; ``finalize_gris``: p̂ = 0 -> W = 0;
@@ -331,7 +331,7 @@ def path_target(f: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class PathReservoir:
-    """One ReSTIR PT reservoir per pixel (ALGORITHM.md 1.1). p̂ = :func:`path_target` (f).
+    """One ReSTIR PT reservoir per pixel (docs/algorithm.md 1.1). p̂ = :func:`path_target` (f).
 
     Reduced-precision storage across frames (``RenderConfig.precision``): :meth:`store` casts f, W,
     F and the cached suffix radiance ``sample.rc_L``; indexing a stored reservoir gives float32 rows.

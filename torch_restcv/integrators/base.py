@@ -7,7 +7,7 @@ and the RNG; ``state`` is what the integrator returned last frame (None on the f
 ``Renderer.reset``). Integrators keep nothing across frames themselves, so a sequence is a pure
 function of (scene, config, seed).
 
-Register next to the definition (``STYLE.md``, Mitsuba's ``register_integrator``)::
+Register next to the definition (as Mitsuba's ``register_integrator``)::
 
     @register_integrator("restir_di", "restcv_di")
     class ReSTIRDI(Integrator):

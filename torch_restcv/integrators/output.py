@@ -1,6 +1,6 @@
 """The frame's output colour: what happens to negative radiance (``RenderConfig.negative``).
 
-The control-variate estimators (``restcv_di``, ``stcv``, ``restcv``, ``const_ratio``; ALGORITHM.md 2.2-2.4, 5)
+The control-variate estimators (``restcv_di``, ``stcv``, ``restcv``, ``const_ratio``; docs/algorithm.md 2.2-2.4, 5)
 output F_i, a sum of unbiased estimates *and differences* D̂ of estimates, so a pixel can come out
 negative where a neighbour's or last frame's sample was much brighter than this pixel's (a tiny bright
 light, a near-mirror, coincident surfaces). The unbiased estimate is then negative with some

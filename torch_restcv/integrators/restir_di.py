@@ -1,7 +1,7 @@
 """ReSTIR DI (``method: restir_di``) and ReSTIR DI with the DI control variate (``method: restcv_di``).
 
 Direct illumination at the pixel-centre primary hit, with spatio-temporal reservoir reuse
-(Bitterli et al. 2020; the unbiased pairwise-MIS variant of Lin et al. 2022 / ``ALGORITHM.md`` 5).
+(Bitterli et al. 2020; the unbiased pairwise-MIS variant of Lin et al. 2022 / docs/algorithm.md 5).
 **Indirect light is not part of these methods**: a frame holds the emission seen directly plus the
 direct light at the primary hit, i.e. the same integral as ``pt`` with ``max_depth = 2`` (and a
 ``max_depth`` of 0 or 1 gives black / emission only, as there).
@@ -61,7 +61,7 @@ point, a spot, a directional and an area light 0.038 (restcv_di 0.036) instead o
 :meth:`ReSTIRDI._delta_direct`) is added to the frame beside the reservoirs' estimate, unresampled;
 scenes without delta lights keep the payload without ``light`` and never enter this code.
 
-``restcv_di`` adds the DI control variate (supplement section 2.2, ``ALGORITHM.md`` 5): every
+``restcv_di`` adds the DI control variate (supplement section 2.2, docs/algorithm.md 5): every
 reservoir carries F, an estimate of the proxy integral ∫ B̂_d G V Le (B̂_d the albedo-normalised
 diffuse proxy lobe, full-spectrum Le), built from the final selected candidate only:
 
@@ -76,7 +76,7 @@ diffuse proxy lobe, full-spectrum Le), built from the final selected candidate o
   equal to the proxy integral, so ``restcv_di`` is unbiased too; on Lambertian surfaces the
   residual vanishes and the pixel is ρ F, averaged over about 20 frames and 6 pixels.
 
-Where we differ from the release (``ALGORITHM.md`` 0: "where the release is biased, do better"):
+Where we differ from the release (docs/algorithm.md 0: "where the release is biased, do better"):
 
 * the visibility of the current sample at the previous frame's point is traced (the release assumes
   1); the geometry is static, so the current BVH is exact for the previous frame;

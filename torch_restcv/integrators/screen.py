@@ -1,6 +1,6 @@
 """Screen-space reuse, shared by ReSTIR DI, ReSTIR PT and the control variates.
 
-One home for what every spatio-temporal reuse pass does around its reservoirs (ALGORITHM.md 2.2,
+One home for what every spatio-temporal reuse pass does around its reservoirs (docs/algorithm.md 2.2,
 2.3, 5): which pixels it reuses from (:func:`disk_offsets`, :func:`spatial_neighbors`,
 :func:`reproject`), which of them it rejects (:func:`similar`), and the MIS weights it merges them
 with (:func:`pairwise_canonical_weight`, :func:`pairwise_neighbor_weight`, :func:`talbot_weights`).
@@ -159,7 +159,7 @@ def pairwise_canonical_weight(M_c: torch.Tensor, p_c: torch.Tensor, M_j: torch.T
     """Local canonical weight m̄_ij of the canonical sample y_i against neighbour j (pairwise MIS).
 
     ``m̄_ij = (M_i p̂_i(y_i) / N) / (M_j q_ij + M_i p̂_i(y_i) / N)`` with q_ij = p̂_j(T_{i→j} y_i) J_{i→j};
-    1 when the denominator is 0 (ALGORITHM.md 2.3). ``p_c`` = p̂_i(y_i), ``q_j`` = q_ij, ``n`` = N.
+    1 when the denominator is 0 (docs/algorithm.md 2.3). ``p_c`` = p̂_i(y_i), ``q_j`` = q_ij, ``n`` = N.
     All (K,) tensors; the result is in [0, 1].
     """
     a = M_c * p_c / n

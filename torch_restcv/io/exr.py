@@ -1,4 +1,4 @@
-"""Multi-layer OpenEXR read / write with the channel names of DESIGN.md.
+"""Multi-layer OpenEXR read / write with the channel names below (one convention for every frame).
 
 A frame is a dict of layers, each ``(H, W, C)`` (or ``(H, W)`` for one channel), written as one
 single-part scanline EXR. Channel names are ``<layer>.<suffix>`` where the suffix follows the

@@ -2,7 +2,7 @@
 
 Everything here follows the input's device and dtype and never produces NaN/Inf for finite
 inputs. The project will later get a shared numerics module; until then this file is
-self-contained (see ``ALGORITHM.md`` §7 for the guards these mirror).
+self-contained (see docs/algorithm.md §7 for the guards these mirror).
 
 Shapes: ``(*,)`` for scalars per lane, ``(*, 3)`` for vectors.
 """

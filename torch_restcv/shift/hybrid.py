@@ -1,4 +1,4 @@
-"""The hybrid shift T_{a->b} of ReSTIR PT (Lin et al. 2022, section 7; ALGORITHM.md 4.1-4.3).
+"""The hybrid shift T_{a->b} of ReSTIR PT (Lin et al. 2022, section 7; docs/algorithm.md 4.1-4.3).
 
 The offset path starts at the destination pixel's primary hit x'_1, replays the source's random
 numbers (its RNG ``key``) for the scatterings at x'_1 .. x'_{k-1}, and reconnects x'_k -> x_r;
@@ -8,7 +8,7 @@ reconnection-only (r = 2 or failure) or pure random replay.
 
 Integrands are in primary sample space (throughput / pdf, MIS-weighted like ``method: pt``), and
 the Jacobian is |J| = [ |cos'_r| / d'^2 ] / [ |cos_r| / d^2 ] * p'(w'_k) / p(w_k) * [p'(w_r) / p(w_r)]
-with the last factor only when x_r scatters by BSDF sampling (ALGORITHM.md 4.1).
+with the last factor only when x_r scatters by BSDF sampling (docs/algorithm.md 4.1).
 
 Environment ends (``PathSample.env_end``, with ``RcRule.environment_nee``): x_n is a direction.
 When it is the rc vertex (r = n) the offset path's x'_k connects along the same direction
@@ -26,7 +26,7 @@ directional light's direction) with |J| = 1 and the value f Li / p_select, no MI
 cached Li / p_select of the fixed x_r is reused without a MIS weight; random replay re-samples the
 light with the source's uniform (the same light) from x'_{n-1}.
 
-Failure (integrand 0, J 0, valid False), ALGORITHM.md 4.3: invalid destination, empty sample,
+Failure (integrand 0, J 0, valid False), docs/algorithm.md 4.3: invalid destination, empty sample,
 replay lost (BSDF sample invalid, miss), a prefix edge that satisfies the rc rule earlier than
 k (non-invertible), reconnection edge not rough / shorter than the near-field distance, BSDF or
 emission zero, blocked visibility, J <= 0 or non-finite, non-finite integrand, optional
@@ -245,7 +245,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
     else:  # scene.features: max_depth <= 2, so r = n on every path (no suffix after x_r)
         p_br, f_mid, j_r = torch.zeros_like(p_bk), torch.zeros_like(f_end), torch.ones_like(p_bk)
         good_mid = torch.zeros_like(at_end)
-    # Jacobian (ALGORITHM.md 4.1) and integrand.
+    # Jacobian (docs/algorithm.md 4.1) and integrand.
     pk = torch.where(at_end, pk_end, p_bk)
     jac = geo / ps.jac_geo * pk / ps.jac_pk * torch.where(at_end, torch.ones_like(j_r), j_r)
     f = beta * torch.where(at_end.unsqueeze(-1), f_end, f_mid)

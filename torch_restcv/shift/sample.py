@@ -1,6 +1,6 @@
 """Records shared by the shift mappings: :class:`PathSample`, :class:`PrimaryHits`, :class:`RcRule`.
 
-Vertex numbering follows ALGORITHM.md 4.1: x_0 is the camera, x_1 the primary hit (pixel-centre
+Vertex numbering follows docs/algorithm.md 4.1: x_0 is the camera, x_1 the primary hit (pixel-centre
 V-buffer), x_n the emitter vertex of the path (n >= 2). The reconnection (rc) vertex is x_r with
 r = k + 1 >= 2; the shift replays x'_1 .. x'_k with the source's random numbers and reconnects
 x'_k -> x_r. ``rc = 0`` means "no rc vertex": the path is shifted by random replay.
@@ -62,7 +62,7 @@ class _Struct:
 
 @dataclass
 class PathSample(_Struct):
-    """The reservoir sample y of ReSTIR PT: everything a shift needs (ALGORITHM.md 1.1).
+    """The reservoir sample y of ReSTIR PT: everything a shift needs (docs/algorithm.md 1.1).
 
     Shapes (N lanes):
         key:       (N,) int64 RNG stream key of the source path (random replay, ``Sampler.uniform``).
@@ -134,7 +134,7 @@ class PrimaryHits(_Struct):
 
 @dataclass(frozen=True)
 class RcRule:
-    """Reconnection-vertex rule and shift options (ALGORITHM.md 4.1, 4.3).
+    """Reconnection-vertex rule and shift options (docs/algorithm.md 4.1, 4.3).
 
     Attributes:
         mode: ``hybrid`` (replay up to x_k, reconnect to x_r), ``reconnection`` (always reconnect at
@@ -179,6 +179,6 @@ def rough_vertex(bsdf, threshold: float, lobe_delta: torch.Tensor | None = None)
 
 def is_connectable(rough_a: torch.Tensor, rough_b: torch.Tensor, pa: torch.Tensor, pb: torch.Tensor,
                    distance: float) -> torch.Tensor:
-    """(N,) bool: the edge (x_k = a, x_{k+1} = b) satisfies the rc-vertex rule of ALGORITHM.md 4.1."""
+    """(N,) bool: the edge (x_k = a, x_{k+1} = b) satisfies the rc-vertex rule of docs/algorithm.md 4.1."""
     d2 = length_squared(pb - pa)
     return rough_a & rough_b & (d2 >= distance * distance)

@@ -30,7 +30,7 @@ At a surface x with BSDF f_s, for the light point y with normal n_y and radiance
   integrates; f_s includes the cosine at x, ``SurfaceBSDF.eval``);
 * the target p̂ (scalar): ``luminance(c)``, or the paper's scalar proxy
   ``p̂ = lum(Le) G B̂`` with ``B̂ = mix Lambert + (1 - mix) GGX`` (albedo-normalised lobes,
-  supplement eq. 10; ``ALGORITHM.md`` 5 "Scalar proxies"), see :func:`proxy_lobes`;
+  supplement eq. 10; docs/algorithm.md 5 "Scalar proxies"), see :func:`proxy_lobes`;
 * the control-variate integrand ``g(y) = (|cos_x| / pi) Le(y) G`` (RGB): the albedo-normalised
   diffuse proxy lobe B̂_d with the *full-spectrum* light (supplement eq. 12). The auxiliary
   function of the CV is ``Ḋ = cv_scale * g * V`` with ``cv_scale = (ρ / ρ̂) mix``.

@@ -1,4 +1,4 @@
-"""Candidate generation for ReSTIR PT (ALGORITHM.md 2.1): one path per candidate from the V-buffer.
+"""Candidate generation for ReSTIR PT (docs/algorithm.md 2.1): one path per candidate from the V-buffer.
 
 Each candidate path is traced exactly like ``method: pt`` (same RNG keys and dimension slots, NEE
 and BSDF sampling with balance-heuristic MIS, Mitsuba's ``max_depth``), without Russian roulette

@@ -1,4 +1,4 @@
-"""ReSTIR PT (Lin et al. 2022) and ReSTCV over it (ALGORITHM.md 2.1-2.5, 3, 4).
+"""ReSTIR PT (Lin et al. 2022) and ReSTCV over it (docs/algorithm.md 2.1-2.5, 3, 4).
 
 ``method: restir_pt`` is CV mode Disable; ``decoupled``, ``stcv``, ``restcv`` and ``const_ratio``
 are the CV modes of :class:`~torch_restcv.cv.CVMode` (switches: :func:`~torch_restcv.cv.cv_rules`).
@@ -12,7 +12,7 @@ Talbot MIS against the previous frame's reservoirs (``temporal``), then ``spatia
 rounds of pairwise-MIS spatial reuse (``spatial``). The pixel value is
 ``Le(x_1) + f(y) W + extra`` (extra: unresampled direct light, delta lights, and the environment
 when it is not sampled by NEE).
-With ``direct`` = ``restcv_di`` / ``restir_di`` (the default, ALGORITHM.md 0) the candidates leave path
+With ``direct`` = ``restcv_di`` / ``restir_di`` (the default, docs/algorithm.md 0) the candidates leave path
 lengths <= 2 out entirely (``Le(x_1)`` and ``extra``'s length-2 part are then 0) and the Renderer adds
 ReSTIR DI's estimate of them: the two parts partition pt's paths, so their sum stays unbiased.
 
@@ -77,7 +77,7 @@ DI_DIRECT = ("restcv_di", "restir_di")
 def resolve_direct(direct: str, mode: CVMode | str) -> str:
     """Where length-2 light (direct light at the primary hit) comes from, ``auto`` resolved.
 
-    ``auto`` follows ALGORITHM.md 0 (the release's demo graph): the CV modes take it from ReSTIR DI
+    ``auto`` follows docs/algorithm.md 0 (the release's demo graph): the CV modes take it from ReSTIR DI
     with the DI control variate (``restcv_di``), ``restir_pt`` from plain ReSTIR DI. ``reservoir``
     keeps it in the path reservoir (the release's ``useDirectLighting=False``).
     """

@@ -1,4 +1,4 @@
-"""Spatial reuse with pairwise MIS (ALGORITHM.md 2.3; Lin et al. 2022, GRIS with pairwise MIS).
+"""Spatial reuse with pairwise MIS (docs/algorithm.md 2.3; Lin et al. 2022, GRIS with pairwise MIS).
 
 For the canonical pixel i and each valid neighbour j (Python loop over neighbours only):
 
@@ -22,7 +22,7 @@ Control variates (``cv``, :func:`torch_restcv.cv.cv_rules`), with g_ij = f_j(T_{
     F_i     = (F_i + sum_j Ŝ_i^(j)) / (N_v + 1)                           (Decoupled)
 
 F_j are the neighbours' values before this round (Jacobi). :func:`spatial_update` iterates only
-the CV with the stored sum_j D̂_ij (``spatial_update_rounds`` > 1, ALGORITHM.md 2.4).
+the CV with the stored sum_j D̂_ij (``spatial_update_rounds`` > 1, docs/algorithm.md 2.4).
 """
 from __future__ import annotations
 
@@ -182,7 +182,7 @@ def spatial_reuse(rp: ReusePass, res: PathReservoir, prim: PrimaryHits, round_in
 
 
 def spatial_update(F: torch.Tensor, links: SpatialLinks, k: float) -> torch.Tensor:
-    """One update round u >= 1 (ALGORITHM.md 2.4): F_i = (k F_i + sum_j r_ij F_j + sum_j D̂_ij) / (N_v + k).
+    """One update round u >= 1 (docs/algorithm.md 2.4): F_i = (k F_i + sum_j r_ij F_j + sum_j D̂_ij) / (N_v + k).
 
     ``F`` (P, 3) is the previous update's output (Jacobi); the neighbour sets, ratios and D̂ sums
     are those of round 0. Non-finite results keep the previous F.

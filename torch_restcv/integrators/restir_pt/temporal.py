@@ -1,4 +1,4 @@
-"""Temporal reuse with Talbot MIS over the current and the reprojected previous sample (ALGORITHM.md 2.2).
+"""Temporal reuse with Talbot MIS over the current and the reprojected previous sample (docs/algorithm.md 2.2).
 
     M_p' = min(H M_c, M_p)
     m_c  = M_c p̂_c(y_c) / (M_c p̂_c(y_c) + M_p' p̂_p(T_{c->p} y_c) J_{c->p})        (0 if W_c = 0)

@@ -31,7 +31,7 @@ def primary_hits(ctx, hit: Hit, o: torch.Tensor, d: torch.Tensor) -> PrimaryHits
 
 
 def primary_albedo(ctx, prim: PrimaryHits) -> torch.Tensor:
-    """(P, 3) ``SurfaceBSDF.albedo`` at the primary hits (0 where invalid): ρ of the CV ratio (ALGORITHM.md 4.4)."""
+    """(P, 3) ``SurfaceBSDF.albedo`` at the primary hits (0 where invalid): ρ of the CV ratio (docs/algorithm.md 4.4)."""
     out = torch.zeros(prim.p.shape[0], 3, device=prim.p.device)
     idx = torch.nonzero(prim.valid).flatten()
     if idx.numel() > 0:
