@@ -26,8 +26,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _test_files() -> list[str]:
-    return sorted(str(p.relative_to(REPO)) for p in (REPO / "tests").glob("test_*.py")
-                  if "assert_powerful(" in p.read_text() or "assert_unbiased(" in p.read_text())
+    """The test files that state a power: those importing torch_restcv.testing.power, and their users."""
+    files = {p for p in (REPO / "tests").glob("test_*.py") if "testing.power import" in p.read_text()}
+    users = {p for p in (REPO / "tests").glob("test_*.py") if any(f"from {f.stem} import" in p.read_text() for f in files)}
+    return sorted(str(p.relative_to(REPO)) for p in files | users)
 
 
 def bars(r: dict) -> str:

@@ -14,7 +14,7 @@ from torch_restcv.scene.animation import Animation, CameraPath, dolly, orbit, pa
 from torch_restcv.scene.camera import generate_rays, tan_half_fov
 
 from conftest import REPO, reference, shared_scene
-from torch_restcv.testing.power import assert_powerful, bias_power, emitted_image
+from torch_restcv.testing.power import assert_power_of_total, emitted_image
 
 
 def _box(w=16, h=16):
@@ -196,9 +196,7 @@ def test_unbiased_with_a_moving_object(method):
     assert abs(z) < 4.0
     assert float(zb.abs().max()) < 4.5, zb
     # ... and the power to see a bias of the total: 1 % of the image, 3 % of its reuse part (testing.power).
-    assert_powerful(bias_power(tot[:, None], rc.sum().view(1), rv.sum().view(1),
-                               torch.from_numpy(emitted_image(posed, ref_cfg)).sum().view(1), 4.0,
-                               f"{method} moving object"))
+    assert_power_of_total(x, rc, rv, emitted_image(posed, ref_cfg), 4.0, f"{method} moving object")
 
 
 # ---- The shipped job ----------------------------------------------------------------------------

@@ -42,7 +42,7 @@ from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
 from torch_restcv.shift import RcRule, shift_paths
-from torch_restcv.testing.power import assert_powerful, bias_power, bonferroni_z, emitted_image
+from torch_restcv.testing.power import emitted_image, state_power_of_holm_test
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 
 RES = 16
@@ -106,9 +106,7 @@ def test_environment_paths_unbiased(scene, reference, method, direct):
     # unresampled 5.0 % / 5.9 %. The project's bars are met per method by test_restir_pt and test_restcv.
     emitted = emitted_image(scene, _cfg("pt", "auto"))
     bars = {"auto": (0.035, 0.04), "reservoir": (0.06, 0.07), "unresampled": (0.055, 0.065)}[direct]
-    assert_powerful(bias_power(x.sum((1, 2)), ref.sum((0, 1)), ref_var.sum((0, 1)), emitted.sum((0, 1)),
-                               bonferroni_z(int(np.isfinite(z).sum()), ALPHA, NSEQ - 1), f"{method} direct={direct}",
-                               *bars))
+    state_power_of_holm_test(x, ref, ref_var, z, NSEQ - 1, ALPHA, f"{method} direct={direct}", emitted, *bars)
 
 
 # ---- Variance: environment NEE against the sky by BSDF sampling alone ------------------------------

@@ -33,7 +33,7 @@ from torch_restcv.integrators.di.shading import ENV_TRI, DISurface, LightTable, 
 from torch_restcv.sampling.environment import Environment
 from torch_restcv.scene import load_scene
 from torch_restcv.scene.camera import generate_rays
-from torch_restcv.testing.power import assert_powerful, bias_power, bonferroni_z, emitted_image
+from torch_restcv.testing.power import emitted_image, state_power_of_holm_test
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores
 
 RES = 16
@@ -140,8 +140,7 @@ def test_environment_candidates_unbiased(scenes, name, method, animated):
     # (sky+area), 2.0 % / 2.2 % (sky). The project's bars are met per method by test_restir_di.
     emitted = emitted_image(_posed(scenes, name, animated), _cfg("pt"))
     bars = (0.045, 0.05) if name == "sky+area" else (0.025, 0.03)
-    assert_powerful(bias_power(x.sum((1, 2)), ref.sum((0, 1)), ref_var.sum((0, 1)), emitted.sum((0, 1)),
-                               bonferroni_z(int(np.isfinite(z).sum()), ALPHA, NSEQ - 1), label, *bars))
+    state_power_of_holm_test(x, ref, ref_var, z, NSEQ - 1, ALPHA, label, emitted, *bars)
 
 
 # ---- Variance: environment candidates against the sky by BSDF sampling alone ----------------------

@@ -19,13 +19,14 @@ import pytest
 import torch
 
 from conftest import reference, shared_scene
-from test_restir_di import _blocks, _camera, _zscores, assert_power_of_total  # noqa: F401
+from test_restir_di import _blocks, _camera, _zscores  # noqa: F401
 
 import torch_restcv as trc
 from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
 from torch_restcv.integrators.restir_pt.integrator import resolve_direct
 from torch_restcv.numerics import GuardStats
 from torch_restcv.sampling import Sampler
+from torch_restcv.testing.power import assert_power_of_total, emitted_image
 from torch_restcv.scene.camera import generate_rays
 
 RES = 16
@@ -51,7 +52,7 @@ def _check(imgs, ref, ref_var, label, scene=None, cfg=None, bars=()):
     assert float(np.abs(z).max()) < 5.0, msg
     assert int((np.abs(z) > 3.0).sum()) <= max(1, z.size // 8), msg
     if scene is not None:
-        assert_power_of_total(imgs, ref, ref_var, scene, cfg, 3.0, label, *bars)
+        assert_power_of_total(imgs, ref, ref_var, emitted_image(scene, cfg), 3.0, label, *bars)
 
 
 def _sequences(scene, cfg, nseq=NSEQ, frames=FRAMES, cameras=None):

@@ -39,7 +39,7 @@ from torch_restcv.integrators.screen import disk_offsets, reproject, similar, sp
 from torch_restcv.integrators.di.shading import LightTable
 from torch_restcv.scene.camera import generate_rays, project_to_film
 from torch_restcv.scene.transforms import look_at
-from torch_restcv.testing.power import IMAGE_BAR, REUSE_BAR, assert_powerful, bias_power, emitted_image
+from torch_restcv.testing.power import assert_power_of_total, emitted_image
 
 RES = 16            # image side for the unbiasedness tests
 FRAMES = 4          # 3 warm-up frames, the 4th is measured
@@ -118,16 +118,6 @@ def _zscores(imgs: np.ndarray, ref: np.ndarray, ref_var: np.ndarray):
     return float(z_tot), z
 
 
-def assert_power_of_total(imgs, ref, ref_var, scene, cfg, z_crit, label, image_bar=IMAGE_BAR, reuse_bar=REUSE_BAR):
-    """The power of the image-total bound |z_total| < ``z_crit`` (channels summed, as in ``_zscores``;
-    torch_restcv.testing.power): it must detect a 1 % bias of the image and 3 % of its reuse part (the
-    image less the emission seen directly at the pixel centres of ``scene`` / ``cfg``, the reference's).
-    """
-    emitted = emitted_image(scene, cfg)
-    assert_powerful(bias_power(imgs.sum((1, 2, 3))[:, None], np.array([ref.sum()]), np.array([ref_var.sum()]),
-                               np.array([emitted.sum()]), z_crit, label, image_bar, reuse_bar))
-
-
 CASES = {
     # name: (variant, method, temporal, spatial, moving)
     "diffuse-both-moving": ("diffuse", "restir_di", True, True, True),
@@ -166,8 +156,10 @@ def test_unbiased_against_pt_depth2(case):
     assert abs(z_tot) < 3.0, msg
     assert float(np.abs(z).max()) < 5.0, msg
     assert int((np.abs(z) > 3.0).sum()) <= z.size // 8, msg
-    assert_power_of_total(imgs, ref, ref_var, _reference_scene(variant, moving, animation=anim), _cfg("pt", max_depth=2),
-                          3.0, case)
+    # The power of the image-total bound (channels summed, as in _zscores): 1 % of the image, 3 % of its
+    # reuse part (the image less the emission seen directly at the reference's pixel centres).
+    emitted = emitted_image(_reference_scene(variant, moving, animation=anim), _cfg("pt", max_depth=2))
+    assert_power_of_total(imgs, ref, ref_var, emitted, 3.0, case)
 
 
 # ---- variance ------------------------------------------------------------------------------------

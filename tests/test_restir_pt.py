@@ -17,7 +17,7 @@ from torch_restcv.numerics import GuardStats
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene.camera import generate_rays
 from torch_restcv.shift import RcRule
-from torch_restcv.testing.power import IMAGE_BAR, REUSE_BAR, assert_powerful, bias_power, emitted_image
+from torch_restcv.testing.power import IMAGE_BAR, REUSE_BAR, assert_power_of_total, emitted_image
 
 W = H = 24
 DEPTH = 6
@@ -87,11 +87,8 @@ def assert_unbiased(frames, ref, label, image_bar=IMAGE_BAR, reuse_bar=REUSE_BAR
     print(f"{label}: z_all={z_all:.2f} max|z_block|={float(zb.abs().max()):.2f} mean z^2={float((zb ** 2).mean()):.2f}")
     assert abs(z_all) < Z_TOTAL, f"{label}: image total off by {z_all:.2f} standard errors"
     assert float(zb.abs().max()) < Z_BLOCK, f"{label}: worst block off by {float(zb.abs().max()):.2f} standard errors"
-    emitted = getattr(ref, "emitted", None)
-    assert_powerful(bias_power(frames.double().sum((1, 2))[:, None], ref.color.double().sum().view(1),
-                               ref.variance.double().sum().view(1),
-                               None if emitted is None else emitted.sum().view(1), Z_TOTAL, label,
-                               image_bar, reuse_bar))
+    assert_power_of_total(frames, ref.color, ref.variance, getattr(ref, "emitted", None), Z_TOTAL, label,
+                          image_bar, reuse_bar)
 
 
 def rel_mse(frames, ref):

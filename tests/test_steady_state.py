@@ -40,7 +40,7 @@ import torch_restcv as trc
 from torch_restcv.cv import center_weight_closed_form
 from torch_restcv.scene.animation import parse_animation
 from torch_restcv.scene.transforms import scale, translate
-from torch_restcv.testing.power import assert_powerful, bias_power, emitted_image
+from torch_restcv.testing.power import assert_power_of_total, emitted_image
 
 RES = 24
 FRAMES = 24          # k and M have converged by then (asserted)
@@ -173,5 +173,4 @@ def test_unbiased_at_steady_state(method, scene):
     assert abs(z_tot) < 4.0, (method, z_tot)
     assert float(zb.abs().max()) < 5.0, (method, zb)
     # ---- ... and the power to see a bias: 1 % of the image, 3 % of its reuse part (testing.power) ------
-    assert_powerful(bias_power(x.sum((1, 2, 3))[:, None], ref.sum().view(1), ref_var.sum().view(1),
-                               emitted.sum().view(1), 4.0, f"{method} steady state"))
+    assert_power_of_total(x, ref, ref_var, emitted, 4.0, f"{method} steady state")

@@ -37,7 +37,7 @@ import os
 import numpy as np
 
 __all__ = ["POWER", "IMAGE_BAR", "REUSE_BAR", "STATED_MARGIN", "BiasPower", "bias_power", "assert_powerful",
-           "bonferroni_z", "emitted_image", "state_power_of_holm_test"]
+           "bonferroni_z", "emitted_image", "assert_power_of_total", "state_power_of_holm_test"]
 
 POWER = 0.95
 IMAGE_BAR = 0.01      # a test must detect a 1 % bias of the image total ...
@@ -205,5 +205,22 @@ def state_power_of_holm_test(samples, ref, ref_var, z, dof: int, alpha: float, l
     z_crit = bonferroni_z(int(np.isfinite(_np(z)).sum()), alpha, dof)
     e = None if emitted is None else _np(emitted).sum((0, 1))
     power = bias_power(x.sum((1, 2)), r.sum((0, 1)), rv.sum((0, 1)), e, z_crit, label, image_bar, reuse_bar)
+    assert_powerful(power)
+    return power
+
+
+def assert_power_of_total(samples, ref, ref_var, emitted, z_crit: float, label: str,
+                          image_bar: float | None = IMAGE_BAR, reuse_bar: float | None = REUSE_BAR) -> BiasPower:
+    """The power of a test whose one image-total hypothesis sums every pixel and channel (|z| < ``z_crit``).
+
+    Args:
+        samples: (n, ...) the independent estimates (any image shape, e.g. (n, P, 3) or (n, H, W, 3));
+        ref, ref_var: the reference and the variance of its mean (the same image shape);
+        emitted: the emission seen directly (the same image shape; None: no reuse part).
+    """
+    x = _np(samples)
+    e = None if emitted is None else np.array([_np(emitted).sum()])
+    power = bias_power(x.reshape(x.shape[0], -1).sum(1)[:, None], np.array([_np(ref).sum()]),
+                       np.array([_np(ref_var).sum()]), e, z_crit, label, image_bar, reuse_bar)
     assert_powerful(power)
     return power
