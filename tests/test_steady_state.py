@@ -135,7 +135,8 @@ def scene():
 # biased near the moving occluder: the two bottom blocks (the floor beside the short box) come out 16 %
 # high, z = +6.5 / +7.4 over 224 sequences, with a smooth (not heavy-tailed) spread; restcv and
 # decoupled on the same sequences, and stcv with the occluder held still (z within 2.4), pass; stcv
-# with temporal reuse only stays biased (z +7.1), with spatial reuse only it does not. Strict:
+# with temporal reuse only stays biased (z +7.1), with spatial reuse only, or temporal reuse with the
+# random_replay shift, it does not. Strict:
 # the case fails once the bias is fixed, so that the mark goes with it. docs/methods.md, "Known bias".
 STCV_MOVING_BIAS = pytest.mark.xfail(strict=True, reason="stcv biased at steady state beside a moving occluder "
                                      "(docs/methods.md, Known bias)")
