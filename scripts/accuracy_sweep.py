@@ -73,6 +73,9 @@ def parse_args(argv=None):
                    help="scenes with point / spot / directional lights too (generate_scene(..., delta_lights=True))")
     p.add_argument("--textured-emitters", action="store_true",
                    help="quad lights with EXR radiance textures (generate_scene(..., textured_emitters=True))")
+    p.add_argument("--lights", default=None,
+                   help="one lighting of torch_restcv.testing.LIGHTINGS (e.g. environment+delta: no area light); "
+                        "overrides --delta-lights / --textured-emitters")
     p.add_argument("--alpha", type=float, default=0.01, help="family-wise level per method (Holm-Bonferroni)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--out", type=Path, default=REPO / "out" / "accuracy_sweep")
@@ -97,6 +100,8 @@ def _key(args, *parts) -> str:
         settings["delta_lights"] = True
     if args.textured_emitters:
         settings["textured_emitters"] = True
+    if args.lights:
+        settings["lights"] = args.lights
     h = hashlib.sha256(json.dumps([settings, parts], sort_keys=True).encode()).hexdigest()[:10]
     return "_".join(str(p) for p in parts) + "_" + h
 
@@ -105,8 +110,10 @@ def _scene(args, seed):
     from torch_restcv.testing import generate_scene
 
     kind = "_".join(k for k, on in (("delta", args.delta_lights), ("textured", args.textured_emitters)) if on) or "plain"
+    if args.lights:
+        kind = args.lights.replace("+", "_")
     return generate_scene(seed, args.out / "scenes" / kind, width=args.size, height=args.size, frames=args.frames,
-                          delta_lights=args.delta_lights, textured_emitters=args.textured_emitters)
+                          delta_lights=args.delta_lights, textured_emitters=args.textured_emitters, lights=args.lights)
 
 
 def _mitsuba_reference(args, rs):

@@ -15,6 +15,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import DATA, mitsuba_passes, reference
 
@@ -189,7 +190,7 @@ def test_pt_matches_mitsuba_on_random_scene(seed):
 
 
 def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motion=None, delta_lights=False,
-                textured_emitters=False):
+                textured_emitters=False, lights=None):
     """``sequences`` independent sequences of ``frames`` frames; each contributes the mean of its last
     ``average`` frames (static scenes only: one reference). Averaging frames keeps the estimate unbiased
     and makes two-point pixels (an emitter seen through glass: L_e with probability (1 - F)^2, else a
@@ -197,7 +198,7 @@ def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motio
     are cheap): with 32, the heavy-tailed pixels of scene 1 (a room lit indirectly) gave one
     realisation with z = -4.3 (most sequences miss the rare large paths; the spread underestimates)."""
     rs = generate_scene(seed, tmp_path, frames=frames, motion=motion, delta_lights=delta_lights,
-                        textured_emitters=textured_emitters)
+                        textured_emitters=textured_emitters, lights=lights)
     assert average == 1 or rs.animation is None
     scene = rs.load()
     depth = 2 if method in ("restir_di", "restcv_di") else rs.max_depth
@@ -217,7 +218,8 @@ def _reuse_case(seed, method, tmp_path, sequences=96, frames=4, average=1, motio
     rc, rv = ref.color.double().numpy(), ref.variance.double().numpy()
     z = z_scores(acc, rc, rv, BLOCK)
     _assert_no_rejection(z, sequences - 1, f"{method}, random scene {seed} ({'moving' if rs.animation else 'static'})"
-                         f"{', delta lights' if delta_lights else ''}{', textured lights' if textured_emitters else ''}",
+                         f"{', delta lights' if delta_lights else ''}{', textured lights' if textured_emitters else ''}"
+                         f"{', lights ' + lights if lights else ''}",
                          power=(acc, rc, rv, emitted_image(rs.load(frame=frames - 1), ref_cfg)))
 
 
@@ -318,3 +320,108 @@ def test_textured_emitters_unbiased_on_random_scene(seed, method, tmp_path):
     spheres, and a spot light)."""
     _reuse_case(seed, method, tmp_path, textured_emitters=True, delta_lights=seed == 5,
                 **({"sequences": 256} if seed == 1 else {}))
+
+
+# ---- Every combination of emitter kinds (scenegen.LIGHTINGS) ----------------------------------------
+def test_generator_lightings(tmp_path):
+    """Each lighting writes the emitters it names and nothing else: area lights only where it says so
+    (drawn always, so the objects and walls are those of the plain scene), a sky (envmap or constant)
+    with the room's ceiling removed, delta lights; both loaders read every file with the same emitters."""
+    from torch_restcv.testing.scenegen import LIGHTINGS, lighting_flags
+
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    for i, lights in enumerate(LIGHTINGS):
+        for kind in ("room", "open"):
+            seed = 3 + i
+            plain = generate_scene(seed, tmp_path / "plain", kind=kind)
+            rs = generate_scene(seed, tmp_path / lights.replace("+", "_"), kind=kind, lights=lights)
+            flags = lighting_flags(lights)
+            sc = rs.load()
+            assert bool(rs.summary["lights"]) == flags["area"] and (sc.emission.amax() > 0).item() == flags["area"]
+            assert bool(sc.delta_lights) == flags["delta"] == (rs.summary["delta_lights_n"] > 0)
+            assert (sc.envmap is not None) == flags["envmap"], lights
+            assert (sc.env_radiance is not None and float(torch.as_tensor(sc.env_radiance).amax()) > 0) == flags["constant"]
+            sky = flags["envmap"] or flags["constant"]
+            shapes = {s["name"] for s in rs.summary["shapes"]}
+            want = {s["name"] for s in plain.summary["shapes"]} - ({"ceiling"} if sky else set())
+            assert shapes == want, (lights, kind)
+            ms = mi.load_file(str(rs.xml))
+            n_env = int(flags["envmap"] or flags["constant"])
+            assert len(ms.emitters()) == len(rs.summary["lights"]) + rs.summary["delta_lights_n"] + n_env, lights
+    with pytest.raises(ValueError, match="lights"):
+        generate_scene(0, tmp_path, lights="candles")
+
+
+def test_empty_emitter_sampler_answers_with_invalid_samples():
+    """Without area emitters (environment / delta lights only) the area-light sampler still answers:
+    zero radiance and density on triangle -1, a light that faces nowhere (cos 0), so every caller's
+    connection is invalid, where it raised AttributeError from the hybrid shift's replay (issue 24)."""
+    from torch_restcv.sampling.lights import EmitterSampler, connect_to_light
+
+    g = torch.Generator().manual_seed(0)
+    sampler = EmitterSampler(torch.rand(6, 3, 3, generator=g), torch.zeros(6, 3))
+    assert sampler.num_emitters == 0 and sampler.cells is None
+    u, u2 = torch.rand(32, generator=g), torch.rand(32, 2, generator=g)
+    ls = sampler.sample(u, u2)
+    assert (ls.tri == -1).all() and (ls.radiance == 0).all() and (ls.pdf_area == 0).all()
+    wi, d2, cos_l, pdf = connect_to_light(ls, torch.rand(32, 3, generator=g) + 2.0)
+    assert not (cos_l > 0).any() and torch.isfinite(pdf).all()
+    assert (sampler.select(u) == -1).all() and (sampler.point(u, u2)[0] == -1).all()
+    assert (sampler.pdf_area(torch.arange(6)) == 0).all()
+
+
+@pytest.mark.parametrize("lights", ["area", "textured", "delta", "area+delta", "environment", "environment+delta",
+                                    "constant", "constant+delta", "all"])
+def test_every_method_renders_every_lighting(lights, tmp_path):
+    """Every method renders every emitter combination (a room and an open scene, moving, two replicas,
+    three frames): finite, no guarded non-finite value, the same mean brightness as pt within a
+    generous factor (a method that drops a kind of light renders it black). The seeds are ones whose
+    shifts replay whole paths (the hybrid shift's replay end samples the area lights even where there
+    are none: the crash of a scene lit by an envmap and delta lights only)."""
+    from torch_restcv.config import METHODS
+
+    for seed, kind in ((4, "room"), (5, "open")):
+        rs = generate_scene(seed, tmp_path, kind=kind, lights=lights, width=12, height=12, frames=3, motion=True)
+        scene = rs.load()
+        means = {}
+        for method in ("pt_direct",) + METHODS:   # the DI methods render direct light: pt at max_depth 2 for them
+            depth = 2 if method in ("pt_direct", "restir_di", "restcv_di") else rs.max_depth
+            cfg = trc.RenderConfig(method=method.replace("_direct", ""), max_depth=depth, seed=3, aovs=[], threads=1,
+                                   replicas=2, spp=4 if method.startswith("pt") else 1)
+            r = trc.Renderer(scene, cfg, animation=rs.animation)
+            for _ in range(3):
+                fr = r.render_frame()
+            label = f"{method}, {lights}, {kind} scene {seed}"
+            assert torch.isfinite(fr.color).all(), label
+            assert all(v == 0 for v in fr.stats["nonfinite"].values()), (label, fr.stats["nonfinite"])
+            means[method] = float(fr.color.double().mean())
+        assert means["pt"] > 0 and means["pt_direct"] > 0, (lights, kind)
+        for method, m in means.items():
+            ref = means["pt_direct" if method in ("pt_direct", "restir_di", "restcv_di") else "pt"]
+            assert 0.3 * ref < m < 3.0 * ref, (lights, kind, method, means)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,method,lights", [(4, "restcv", "environment+delta"), (5, "restir_pt", "environment+delta"),
+                                                (4, "restir_pt", "constant+delta"), (5, "restcv", "all"),
+                                                (4, "restir_di", "environment+delta")])
+def test_reuse_unbiased_without_area_lights(seed, method, lights, tmp_path):
+    """The reuse methods on scenes with no area light (an envmap or a constant sky and delta lights; the
+    lighting of the issue-24 crash) and with every kind at once, against converged pixel-centre pt."""
+    _reuse_case(seed, method, tmp_path, lights=lights)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,lights", [(4, "environment+delta"), (5, "all")])
+def test_pt_matches_mitsuba_without_area_lights(seed, lights, tmp_path):
+    """Jittered pt against Mitsuba 3 on the generated sky scenes (envmap orientation and scale, the
+    open-ceiling room, delta lights together)."""
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    rs = generate_scene(seed, tmp_path, lights=lights)
+    ref, ref_var = mitsuba_passes(mi, rs.xml, passes=16, spp=64)
+    cfg = trc.RenderConfig(method="pt", max_depth=rs.max_depth, jitter=True, seed=4321, aovs=[], threads=1)
+    ours = trc.render_reference(rs.load(), cfg, spp=512, passes=16)
+    z = z_scores_of_means(ours.color.double().numpy(), ours.variance.double().numpy(), ref, ref_var, BLOCK)
+    _assert_no_rejection(z, 15, f"pt vs Mitsuba, random scene {seed} ({lights})")

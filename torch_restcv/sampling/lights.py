@@ -166,9 +166,18 @@ class EmitterSampler:
         self._emission = emission
         self._normal = cr / area.clamp_min(torch.finfo(area.dtype).tiny).unsqueeze(-1) * 0.5
         self.use_cdf = True
+        self.cells = None
         if self.num_emitters == 0:
+            # No area emitter (a scene lit by an environment or delta lights only): sampling still
+            # answers, with one all-zero row (no radiance, density 0, a normal of length 0 so that the
+            # cosine at the light is 0 and every connection is invalid) on scene triangle -1, so that
+            # callers that sample unconditionally get exact zeros instead of an error.
             self.table = None
+            self._pdf_area = self.tri_pdf
+            self._row_tri = torch.full((1,), -1, dtype=torch.int64, device=area.device)
+            self._rows = torch.zeros(1, 16, dtype=vertices.dtype, device=vertices.device)
             return
+        self._row_tri = self.emissive
         self.table = AliasTable(power[self.emissive])
         self.tri_pdf[self.emissive] = self.table.pmf.to(area.dtype)
         self._pdf_area = self.tri_pdf / area.clamp_min(torch.finfo(area.dtype).tiny)   # (T,) area density
@@ -177,7 +186,6 @@ class EmitterSampler:
         e = self.emissive
         self._rows = torch.cat([vertices[e].reshape(-1, 9), self._normal[e], emission[e],
                                 (self.tri_pdf[e] / area[e]).unsqueeze(-1)], dim=1).contiguous()
-        self.cells = None
         if textures is not None:
             self._build_cells(power)
 
@@ -227,6 +235,8 @@ class EmitterSampler:
 
     def _select(self, u_select: torch.Tensor) -> torch.Tensor:
         """(N,) rows of the emissive triangles chosen by (N,) uniforms (proportionally to power)."""
+        if self.num_emitters == 0:
+            return torch.zeros(u_select.shape, dtype=torch.int64, device=u_select.device)   # the zero row
         if self.use_cdf:
             return self.table.sample(u_select)
         # equal powers: uniform selection, no alias-table lookups
@@ -238,7 +248,7 @@ class EmitterSampler:
         b = square_to_uniform_triangle(u_pos)
         if self.cells is None:
             k = self._select(u_select)
-            return k, self.emissive.index_select(0, k), b, None
+            return k, self._row_tri.index_select(0, k), b, None
         c = self.cells
         entry = c["table"].sample(u_select)
         k = c["row"].index_select(0, entry)
@@ -252,7 +262,7 @@ class EmitterSampler:
     def select(self, u_select: torch.Tensor) -> torch.Tensor:
         """(N,) scene triangles chosen by (N,) uniforms, the triangle choice of :meth:`sample` alone
         (scenes without textured emitters; with them use :meth:`point`)."""
-        return self.emissive.index_select(0, self._select(u_select))
+        return self._row_tri.index_select(0, self._select(u_select))
 
     def point(self, u_select: torch.Tensor, u_pos: torch.Tensor):
         """``(tri, bary)``: the triangle (N,) and barycentrics (N, 2) of the points :meth:`sample` draws

@@ -28,6 +28,12 @@ delta lights      opt-in (``delta_lights=True``; drawn from their own generator,
                   scene is the one without them): 1-3 ``point`` / ``spot`` lights inside the scene
                   (a spot aimed near the scene's centre, cutoff 20-60 degrees) and, in open scenes, a
                   ``directional`` light from above; powers log-uniform over 30x
+lighting          ``lights=`` one of :data:`LIGHTINGS` (default ``area``): which kinds of emitter light the
+                  scene. Without ``area`` the area lights are drawn but not written (the rest of the
+                  scene stays the same); ``environment`` is an ``envmap`` (a 16 x 8 EXR sky with one
+                  bright sun patch, its own generator) and ``constant`` a constant environment; with
+                  either, a room loses its ceiling so that the sky lights it; ``all`` is textured and
+                  untextured area lights, the envmap and delta lights together
 camera            perspective, ``fov`` 35-70 degrees about x, looking from a random point at the scene
 motion            optional: camera keyframes (a small dolly and pan) and one or two moving objects
                   (possibly a light), as an animation dict (:mod:`torch_restcv.scene.animation`)
@@ -53,9 +59,28 @@ import numpy as np
 
 from ..io.atomic import atomic_write
 
-__all__ = ["BSDFS", "TRANSMISSIVE", "RandomScene", "generate_scene", "random_bsdf", "plugin_xml"]
+__all__ = ["BSDFS", "LIGHTINGS", "TRANSMISSIVE", "RandomScene", "generate_scene", "lighting_flags", "random_bsdf",
+           "plugin_xml"]
 
 Rng = np.random.Generator
+
+# ---- Lighting table ---------------------------------------------------------------------------------
+#: Every combination of emitter kinds the generator writes (``generate_scene(lights=...)``): each
+#: reuse method must render each of them (tests/test_random_scenes.py).
+LIGHTINGS = ("area", "textured", "delta", "area+delta", "environment", "environment+delta", "constant",
+             "constant+delta", "all")
+
+
+def lighting_flags(lights: str) -> dict[str, bool]:
+    """What a :data:`LIGHTINGS` entry writes: ``area`` (the drawn area lights), ``textured`` (their quads
+    textured), ``delta`` (point / spot / directional lights), ``envmap`` and ``constant`` (environments)."""
+    if lights not in LIGHTINGS:
+        raise ValueError(f"generate_scene: lights must be one of {LIGHTINGS}, got {lights!r}")
+    parts = set(lights.split("+"))
+    every = lights == "all"
+    return {"area": every or bool(parts & {"area", "textured"}), "textured": every or "textured" in parts,
+            "delta": every or "delta" in parts, "envmap": every or "environment" in parts, "constant": "constant" in parts}
+
 
 # ---- BSDF table ------------------------------------------------------------------------------------
 _CONDUCTORS = ("Au", "Cu", "Ag", "Al", "Cr", "W")
@@ -274,7 +299,8 @@ class RandomScene:
 
 def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: int = 16, kind: str | None = None,
                    max_depth: int | None = None, motion: bool | None = None, frames: int = 24,
-                   delta_lights: bool = False, textured_emitters: bool = False) -> RandomScene:
+                   delta_lights: bool = False, textured_emitters: bool = False, lights: str | None = None
+                   ) -> RandomScene:
     """Write random scene ``seed`` as ``<out_dir>/scene_<seed>/scene.xml`` + PLY files (atomically).
 
     Args:
@@ -286,7 +312,16 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
         frames: length of the motion (keyframes at frames 0 and ``frames`` - 1).
         delta_lights: add point / spot / directional lights (see the module table).
         textured_emitters: texture the quad lights (see the module table).
+        lights: the lighting, one of :data:`LIGHTINGS` (see the module table); ``None``: area lights,
+            with ``delta_lights`` / ``textured_emitters`` as given (which a given ``lights`` overrides).
     """
+    if lights is None:
+        flags = {"area": True, "textured": bool(textured_emitters), "delta": bool(delta_lights), "envmap": False,
+                 "constant": False}
+    else:
+        flags = lighting_flags(lights)
+    delta_lights, textured_emitters = flags["delta"], flags["textured"]
+    sky = flags["envmap"] or flags["constant"]
     rng = np.random.default_rng([0x5CE9E, int(seed)])
     folder = Path(out_dir) / f"scene_{int(seed)}"
     kind = kind or str(rng.choice(["room", "open"]))
@@ -301,6 +336,8 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
     summary: dict[str, list] = {"shapes": [], "lights": []}
 
     def add_mesh(name: str, vertices, faces, to_world, bsdf: dict, normals: str, emitter: dict | None = None):
+        if emitter is not None and not flags["area"]:
+            return                                   # drawn (the same scene otherwise) but not written
         _write_ply(folder / f"{name}.ply", vertices, faces, normals == "file")
         shape = {"type": "ply", "id": name, "filename": f"{name}.ply", "to_world": to_world}
         if normals == "face":
@@ -328,7 +365,9 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
         }
         for name, (rot, centre, size) in walls.items():
             v, f = _quad(*size)
-            add_mesh(name, v, f, _affine(rot.astype(float), centre), random_bsdf(rng, opaque), "computed")
+            bsdf = random_bsdf(rng, opaque)
+            if not (sky and name == "ceiling"):      # under a sky the room is open at the top
+                add_mesh(name, v, f, _affine(rot.astype(float), centre), bsdf, "computed")
     else:
         v, f = _quad(12.0, 12.0)
         rot = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], float)
@@ -360,7 +399,7 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
             tilt = _axis_angle(rng.normal(size=3), math.radians(rng.uniform(0, 30)))
             down = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)
             aspect = float(rng.uniform(0.5, 1.0))
-            if textured_emitters:   # the same quad as a rectangle ([-1, 1]^2, uv over it) with a bitmap radiance
+            if textured_emitters and flags["area"]:   # the same quad as a rectangle ([-1, 1]^2, uv over it) with a bitmap radiance
                 name = f"light{i}"
                 emitter = {"type": "area", "radiance": _emitter_texture(rng_tex, folder / f"{name}.exr", radiance)}
                 to_world = _affine(tilt @ down @ np.diag([0.5 * size, 0.5 * size * aspect, 1.0]), centre)
@@ -418,10 +457,17 @@ def generate_scene(seed: int, out_dir: str | Path, *, width: int = 16, height: i
     n_delta = _add_delta_lights(np.random.default_rng([0x5CE9E, int(seed), 1]), root, kind, half, floor_y, top) \
         if delta_lights else 0
 
+    if flags["envmap"]:
+        plugin_xml("emitter", _sky(np.random.default_rng([0x5CE9E, int(seed), 3]), folder / "sky.exr"), root)
+    elif flags["constant"]:
+        c = np.random.default_rng([0x5CE9E, int(seed), 3]).uniform(0.2, 1.0, 3)
+        plugin_xml("emitter", {"type": "constant", "radiance": [round(float(x), 5) for x in c]}, root)
+
     ET.indent(root)
     xml_bytes = ET.tostring(root, encoding="utf-8", xml_declaration=False) + b"\n"
     atomic_write(folder / "scene.xml", lambda p: p.write_bytes(xml_bytes))
-    summary.update(kind=kind, max_depth=depth, motion=moving, lights_n=n_lights, delta_lights_n=n_delta)
+    summary.update(kind=kind, max_depth=depth, motion=moving, lights_n=len(summary["lights"]), delta_lights_n=n_delta,
+                   environment="envmap" if flags["envmap"] else "constant" if flags["constant"] else None)
     return RandomScene(seed=int(seed), xml=folder / "scene.xml", kind=kind, width=int(width), height=int(height),
                        max_depth=depth, frames=int(frames), animation=animation, summary=summary)
 
@@ -435,6 +481,22 @@ def _emitter_texture(rng: Rng, path: Path, radiance: list[float]) -> dict:
     scale = rng.uniform(0.1, 1.9, (h, w, 1)) * rng.uniform(0.7, 1.3, (h, w, 3))
     write_rgb_exr(path, (np.asarray(radiance, float) * scale).astype(np.float32))
     return {"type": "bitmap", "filename": path.name, "filter_type": str(rng.choice(["bilinear", "nearest"]))}
+
+
+def _sky(rng: Rng, path: Path) -> dict:
+    """Write a 16 x 8 lat-long EXR sky (a vertical gradient times a random tint, plus one bright 2 x 2
+    texel sun 10-100x the sky) and return its ``envmap`` dict (random ``scale`` and turn about y)."""
+    from ..io.exr import write_rgb_exr
+
+    h, w = 8, 16
+    up = np.linspace(1.0, 0.2, h)[:, None, None] * rng.uniform(0.3, 1.0, 3)
+    img = np.broadcast_to(up, (h, w, 3)).copy()
+    y, x = int(rng.integers(1, h // 2)), int(rng.integers(0, w - 1))
+    img[y:y + 2, x:x + 2] *= 10 ** float(rng.uniform(1.0, 2.0))
+    write_rgb_exr(path, img.astype(np.float32))
+    turn = _axis_angle(np.array([0.0, 1.0, 0.0]), float(rng.uniform(0, 2 * math.pi)))
+    return {"type": "envmap", "filename": path.name, "scale": round(float(rng.uniform(0.5, 2.0)), 4),
+            "to_world": _affine(turn, [0.0, 0.0, 0.0])}
 
 
 def _add_delta_lights(rng: Rng, root: ET.Element, kind: str, half: np.ndarray, floor_y: float, top: float) -> int:
