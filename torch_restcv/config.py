@@ -9,11 +9,12 @@ from typing import Literal, Optional
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import ConfigError
+from .methods import METHODS
 
 __all__ = ["RenderConfig", "DISettings", "METHODS", "parse_config"]
 
-METHODS = ("pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio")
-Method = Literal["pt", "restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"]
+#: ``RenderConfig.method`` choices: the names of :data:`torch_restcv.methods.METHOD_TABLE`.
+Method = Literal[METHODS]  # type: ignore[valid-type]
 
 
 class DISettings(BaseModel):
@@ -68,7 +69,7 @@ class RenderConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
-    method: Method = Field("pt", description="Estimator: pt, restir_di, restcv_di, restir_pt, decoupled, stcv, restcv, const_ratio.")
+    method: Method = Field("pt", description="Estimator: " + ", ".join(METHODS) + " (torch_restcv.methods, docs/methods.md).")
     width: Optional[int] = Field(None, gt=0, le=16384, description="Image width in pixels (default: the scene's film).")
     height: Optional[int] = Field(None, gt=0, le=16384, description="Image height in pixels (default: the scene's film).")
     max_depth: Optional[int] = Field(None, ge=-1, description="Longest path in vertices, Mitsuba's meaning (1: emitters seen directly, 2: direct light, -1: unbounded). Default: the scene file's, else 8.")

@@ -60,11 +60,12 @@ from .config import RenderConfig, parse_config
 from .dataset_config import (CameraSpec, DatasetConfig, MethodEntry, OutputSpec, RaySpec, ReferenceSpec,  # noqa: F401
                              SceneEntry, _scene_label, load_dataset_config)
 from .errors import ConfigError
+from .methods import METHOD_TABLE
 
 __all__ = ["DatasetConfig", "CameraSpec", "ReferenceSpec", "load_dataset_config", "camera_paths", "random_view",
            "run_dataset", "run_unit", "expected_frames", "TEMPORAL_FREE_METHODS"]
 
-TEMPORAL_FREE_METHODS = ("pt",)
+TEMPORAL_FREE_METHODS = tuple(m.name for m in METHOD_TABLE if not m.temporal)
 """Methods whose frame f depends on nothing rendered before it (except the previous camera, for motion)."""
 
 

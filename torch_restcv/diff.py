@@ -200,7 +200,7 @@ def trace_paths(scene, cfg=None, frame: int = 0) -> PathRecord:
     hit_c = ctx.intersector.intersect(o_c, d_c)
     events: list[tuple] = []
     for o, d, hit, pix, smp in r.sample_chunks(sampler, o_c, d_c, hit_c, spp):
-        events += _trace(r.tracer, o, d, hit, pix, smp, sampler, diff, tri_group)
+        events += _trace(r.integrator.tracer, o, d, hit, pix, smp, sampler, diff, tri_group)
     D = max([c.shape[1] for _, _, c, _ in events] + [0])
     pad = lambda c: torch.cat([c, torch.full((c.shape[0], D - c.shape[1]), -1, dtype=torch.int64, device=dev)], 1)  # noqa: E731
     cat = lambda i: torch.cat([e[i] for e in events]) if events else None  # noqa: E731

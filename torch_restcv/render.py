@@ -18,7 +18,8 @@ import torch
 from .accel import EmbreeIntersector
 from .config import RenderConfig
 from .errors import ConfigError
-from .integrators import INTEGRATORS, FrameInputs, PathTracer, RenderContext, SceneGeometry, create_integrator
+from .integrators import FrameInputs, RenderContext, SceneGeometry, create_integrator
+from .methods import METHODS
 from .integrators.compiled import Stages
 from .integrators.output import resolve_negative
 from .integrators.pt import sample_chunks
@@ -34,7 +35,7 @@ from .syncs import SyncCounter
 __all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
 
 #: Every method a Renderer accepts (the registered integrators).
-IMPLEMENTED_METHODS = tuple(INTEGRATORS)
+IMPLEMENTED_METHODS = METHODS
 
 
 @dataclass
@@ -128,7 +129,6 @@ class Renderer:
                                  scene.delta_lights.to(self.device, geometry.vertices))
         self.ctx.stages = Stages(cfg.compile, self.ctx.timings)   # bounce stages, eager or compiled
         self.build_seconds = time.perf_counter() - t0
-        self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # The method's integrator, and the state it hands from frame to frame (reservoirs, V-buffers).
         self.integrator = create_integrator(self.ctx, cfg, self.max_depth)
         self.state = None
@@ -167,32 +167,27 @@ class Renderer:
         self._moved_tri = None
 
     # ---- Read-only views of the integrator and its state (tests, scripts/stress.py) -------------
+    # The integrator answers (Integrator.path_reuse / direct_reuse / path_state / direct_state): the
+    # Renderer knows no integrator class.
     @property
     def _pt(self):
         """The ReSTIR PT integrator (None for other methods)."""
-        from .integrators.restir_pt import ReSTIRPT
-
-        return self.integrator if isinstance(self.integrator, ReSTIRPT) else None
+        return self.integrator.path_reuse()
 
     @property
     def _di(self):
         """The ReSTIR DI integrator: the method's, or the one adding direct light to ReSTIR PT."""
-        from .integrators.restir_di import ReSTIRDI
-
-        return self._pt.di if self._pt is not None else (self.integrator if isinstance(self.integrator, ReSTIRDI) else None)
+        return self.integrator.direct_reuse()
 
     @property
     def _pt_state(self):
         """ReSTIR PT's state when it holds path reservoirs, else None."""
-        st = self.state if self._pt is not None else None
-        return st if st is not None and st.reservoir is not None else None
+        return self.integrator.path_state(self.state)
 
     @property
     def _di_state(self):
         """ReSTIR DI's state: the method's, or the one kept beside ReSTIR PT's."""
-        if self._pt is not None:
-            return self.state.di if self.state is not None else None
-        return self.state if self._di is not None else None
+        return self.integrator.direct_state(self.state)
 
     def set_camera(self, camera: Camera) -> None:
         """Use ``camera`` from the next frame on (the previous one is kept for motion vectors)."""

@@ -37,6 +37,7 @@ from typing import Any, Literal, Optional, Union
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..config import METHODS, RenderConfig, parse_config
+from ..methods import temporal_methods
 from ..errors import ConfigError
 from ..jobs import apply_overrides
 from ..scene_names import ALL_CORNELL_VARIANTS
@@ -45,7 +46,7 @@ __all__ = ["BenchConfig", "EntryConfig", "MethodSpec", "MitsubaConfig", "Referen
            "QuickConfig", "RunSpec", "load_bench_config", "method_runs", "entry_resolution"]
 
 Resolution = Union[int, tuple[int, int]]
-TEMPORAL_METHODS = ("restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio")
+TEMPORAL_METHODS = tuple(m for m in METHODS if m in temporal_methods())
 
 
 class _Strict(BaseModel):

@@ -7,7 +7,9 @@ and the RNG; ``state`` is what the integrator returned last frame (None on the f
 ``Renderer.reset``). Integrators keep nothing across frames themselves, so a sequence is a pure
 function of (scene, config, seed).
 
-Register next to the definition (as Mitsuba's ``register_integrator``)::
+Register next to the definition (as Mitsuba's ``register_integrator``), and give the method its row in
+:data:`torch_restcv.methods.METHOD_TABLE`, which names this module: :func:`create_integrator` imports it
+on first use::
 
     @register_integrator("restir_di", "restcv_di")
     class ReSTIRDI(Integrator):
@@ -16,6 +18,7 @@ Register next to the definition (as Mitsuba's ``register_integrator``)::
 """
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Optional
@@ -24,6 +27,7 @@ import torch
 
 from ..accel import Hit
 from ..errors import ConfigError
+from ..methods import METHODS, method_info
 from ..numerics import GuardStats
 from ..sampling import Sampler
 from .context import RenderContext
@@ -83,6 +87,23 @@ class Integrator(ABC):
     #: integrator times its own stages.
     stage: Optional[str] = None
 
+    def path_reuse(self) -> Optional["Integrator"]:
+        """The integrator resampling whole paths in this method (ReSTIR PT), or None."""
+        return None
+
+    def direct_reuse(self) -> Optional["Integrator"]:
+        """The integrator resampling direct light in this method (ReSTIR DI: the method's own, or the
+        one ReSTIR PT adds for path length 2), or None."""
+        return None
+
+    def path_state(self, state: Any) -> Any:
+        """The path-reuse part of this method's ``state`` (None if it keeps none)."""
+        return None
+
+    def direct_state(self, state: Any) -> Any:
+        """The direct-light-reuse part of this method's ``state`` (None if it keeps none)."""
+        return None
+
     @classmethod
     @abstractmethod
     def from_config(cls, method: str, ctx: RenderContext, cfg, max_depth: int) -> "Integrator":
@@ -111,8 +132,11 @@ def register_integrator(*methods: str):
 def create_integrator(ctx: RenderContext, cfg, max_depth: int) -> Integrator:
     """The integrator of ``cfg.method``; a method that is not registered raises ConfigError."""
     cls = INTEGRATORS.get(cfg.method)
+    if cls is None and cfg.method in METHODS:   # the table names the module that registers it
+        importlib.import_module(method_info(cfg.method).module)
+        cls = INTEGRATORS.get(cfg.method)
     if cls is None:
-        raise ConfigError(f"method: {cfg.method!r} is not available in this version (available: {', '.join(INTEGRATORS)})")
+        raise ConfigError(f"method: {cfg.method!r} is not available in this version (available: {', '.join(METHODS)})")
     integ = cls.from_config(cfg.method, ctx, cfg, max_depth)
     if integ.vbuffer_only and (cfg.spp != 1 or cfg.jitter):
         raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "

@@ -225,6 +225,12 @@ class ReSTIRDI(Integrator):
 
     stage = "di"
 
+    def direct_reuse(self):
+        return self
+
+    def direct_state(self, state):
+        return state
+
     def __init__(self, ctx, settings: Any = None, control_variate: bool = False, max_depth: int = 2):
         self.ctx = ctx
         self.opt = settings if settings is not None else DIDefaults()

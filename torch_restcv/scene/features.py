@@ -48,6 +48,7 @@ from typing import Any
 
 import torch
 
+from ..methods import path_reuse_methods, temporal_methods
 from ..sampling.environment import Environment
 
 __all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context",
@@ -56,8 +57,8 @@ __all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES",
 GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric", "pplastic", "principled"})
 DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric", "thindielectric", "null", "mask"})
 ALL_AOVS = ("albedo", "normal", "depth", "motion")
-_TEMPORAL_METHODS = frozenset({"restir_di", "restcv_di", "restir_pt", "decoupled", "stcv", "restcv", "const_ratio"})
-_PT_REUSE_METHODS = frozenset({"restir_pt", "decoupled", "stcv", "restcv", "const_ratio"})
+_TEMPORAL_METHODS = temporal_methods()
+_PT_REUSE_METHODS = path_reuse_methods()
 
 #: stage name -> what it does (for ``torch-restcv info`` and the docs).
 STAGES = {

@@ -112,6 +112,18 @@ class ReSTIRPT(Integrator):
     integrator of the direct light when ``settings.direct`` resolves to ``restir_di`` /
     ``restcv_di`` (None: this object does not add it; :meth:`from_config` builds it)."""
 
+    def path_reuse(self):
+        return self
+
+    def direct_reuse(self):
+        return self.di
+
+    def path_state(self, state):
+        return state if state is not None and state.reservoir is not None else None
+
+    def direct_state(self, state):
+        return state.di if state is not None else None
+
     def __init__(self, ctx, settings, max_depth: int, mode: CVMode | str = CVMode.DISABLE, di: ReSTIRDI | None = None):
         self.ctx = ctx
         self.s = settings
