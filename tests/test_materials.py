@@ -207,7 +207,7 @@ class TestAPI:
         ({"type": "plastic", "nonlinear": "yes"}, "nonlinear"),
         ({"type": "conductor", "eta": {"type": "bitmap", "data": np.ones((2, 2, 3))}}, "eta"),
         ({"type": "twosided", "bsdf": {"type": "dielectric"}}, "bsdf.type"),
-        ({"type": "twosided", "bsdf": {"type": "twosided", "bsdf": {"type": "diffuse"}}}, "bsdf.type"),
+        ({"type": "twosided", "bsdf": {"type": "mask", "bsdf": {"type": "diffuse"}}}, "bsdf.type"),
         ({"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": [1, 2]}}, "bsdf.reflectance"),
     ])
     def test_exceptions(self, cfg, field):

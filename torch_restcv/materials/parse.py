@@ -530,31 +530,63 @@ def _check_type(ctx: _Ctx, d: Any, key: str = "type") -> str:
 
 
 def _children(ctx: _Ctx, d: dict, t: str, params: tuple = ()) -> list:
-    """The nested BSDF dicts ``[(key, dict)]`` of wrapper ``d`` (type ``t``); other keys must be ``params``."""
-    children = [(k, v) for k, v in d.items() if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap"]
+    """The nested BSDF dicts ``[(key, dict)]`` of wrapper ``d`` (type ``t``).
+
+    Children are told apart by their role, as Mitsuba's plugins do: the wrapper's own parameters are
+    looked up by name (``params``: mask's ``opacity``, blendbsdf's ``weight``), whatever their value
+    (a float, an rgb, a bitmap, a checkerboard); every other nested object is a BSDF (checked by
+    :func:`_check_type`). Any other plain key is an unknown parameter.
+    """
+    children = [(k, v) for k, v in d.items()
+                if k not in params and k not in _COMMON and isinstance(v, dict) and "type" in v]
+    for key, v in children:
+        _check_type(ctx.child(key), v)
+    nested = dict(children)
     for key in d:
-        if key not in _COMMON and key not in params and key not in dict(children):
+        if key not in _COMMON and key not in params and key not in nested:
             raise ctx.error(key, f"unknown parameter of a '{t}' BSDF")
     return children
 
 
+def _front_of_twosided(ctx: _Ctx, d: dict) -> dict:
+    """A ``twosided`` with every nested ``twosided`` child replaced by that child's front BSDF.
+
+    Mitsuba's twosided mirrors ``wi`` (and ``wo``) into the upper hemisphere before it calls a child
+    whose side it has chosen, so a nested twosided only ever sees ``cos(theta_i) > 0``: it always
+    answers with its first (front) BSDF, unflipped. Hence ``twosided(twosided(a[, b]))`` is
+    ``twosided(a)`` and ``twosided(twosided(a, b), c)`` is ``twosided(a, c)`` (recursively).
+    """
+    out = {}
+    for key, v in d.items():
+        cctx = ctx.child(key)
+        while isinstance(v, dict) and v.get("type") == "twosided" and key not in _COMMON:
+            inner = _children(cctx, v, "twosided")
+            if not 1 <= len(inner) <= 2:
+                raise cctx.error("bsdf", f"twosided needs one or two nested BSDFs, got {len(inner)}")
+            k2, v = inner[0]
+            cctx = cctx.child(k2)
+        out[key] = v
+    return out
+
+
 def _unit_scalar(ctx: _Ctx, d: dict, key: str, default: float | None) -> Any:
-    """A float in [0, 1] or a bitmap (stored as its luminance, Mitsuba's ``eval_1``; values are
-    clipped to [0, 1] at lookup)."""
+    """``opacity`` (mask) / ``weight`` (blendbsdf): Mitsuba reads them with ``Texture::eval_1``, clipped
+    to [0, 1] at lookup. So a float is itself; an ``rgb`` (Mitsuba's ``srgb`` texture, whose ``eval_1`` is
+    its ``mean()``) the mean of its three channels, not its luminance; a bitmap its luminance (stored
+    as a grey texture); a checkerboard the channel mean of its colours (:func:`_scalar_texture`).
+    Constants must lie in [0, 1] (Mitsuba rejects rgb reflectances outside it)."""
+    what = "a float in [0, 1], an rgb, a bitmap or a checkerboard"
     if key not in d and default is None:
-        raise ctx.error(key, "missing (expected a float in [0, 1] or a bitmap)")
+        raise ctx.error(key, f"missing (expected {what})")
     v = d.get(key, default)
-    if isinstance(v, dict) and v.get("type") == "bitmap":
-        tex = _bitmap(ctx.child(key), v)
-        lum = tex.data @ np.asarray([0.212671, 0.715160, 0.072169])
-        tex.data = np.repeat(lum[..., None], 3, axis=-1)
-        return tex
+    if isinstance(v, dict) and v.get("type") in ("bitmap", "checkerboard"):
+        return _scalar_texture(ctx.child(key), v)
     if isinstance(v, dict) and v.get("type") in ("rgb", "spectrum") and "value" in v:
-        vals = np.atleast_1d(np.asarray(v["value"], dtype=object))
-        if vals.size == 1 and _is_real(vals[0]):
-            v = vals[0]
+        vals = np.atleast_1d(np.asarray(v["value"], dtype=object)).ravel()
+        if vals.size in (1, 3) and all(_is_real(x) for x in vals):
+            v = float(np.mean(np.asarray(vals, dtype=np.float64)))
     if not _is_real(v) or not 0.0 <= float(v) <= 1.0:
-        raise ctx.expected(key, "a float in [0, 1] or a bitmap", v)
+        raise ctx.expected(key, what, v)
     return float(v)
 
 
@@ -567,7 +599,7 @@ def _parse_sided(ctx: _Ctx, d: dict) -> tuple[Slot, Slot | None]:
         raise ctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
     if t != "twosided":
         return _parse_flat(ctx, d), None
-    children = _children(ctx, d, t)
+    children = _children(ctx, _front_of_twosided(ctx, d), t)
     if not 1 <= len(children) <= 2:
         raise ctx.error("bsdf", f"twosided needs one or two nested BSDFs, got {len(children)}")
     slots = []
@@ -586,17 +618,19 @@ def _parse_sided(ctx: _Ctx, d: dict) -> tuple[Slot, Slot | None]:
     return slots[0], (slots[1] if len(slots) == 2 else None)
 
 
-def _twosided_blend(d: dict) -> dict:
+def _twosided_blend(ctx: _Ctx, d: dict) -> dict:
     """``twosided(blendbsdf(a, b))`` -> ``blendbsdf(twosided(a), twosided(b))`` (the same BSDF: both
-    children are evaluated in the flipped frame)."""
-    children = [(k, v) for k, v in d.items() if isinstance(v, dict) and "type" in v]
-    if len(children) != 1 or children[0][1].get("type") != "blendbsdf":
+    children are evaluated in the flipped frame); the blend's ``weight`` stays where it is, and a
+    twosided child of the blend collapses to its front BSDF (:func:`_front_of_twosided`)."""
+    d = _front_of_twosided(ctx, d)
+    lone = _lone_child(d)
+    if lone is None or lone[1].get("type") != "blendbsdf":
         return d
-    key, blend = children[0]
-    out = {k: v for k, v in blend.items()}
-    for k, v in blend.items():
-        if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap":
-            out[k] = {"type": "twosided", key: v}
+    key, blend = lone
+    bctx = ctx.child(key)
+    out = dict(blend)
+    for k, v in _children(bctx, blend, "blendbsdf", ("weight",)):
+        out[k] = _front_of_twosided(bctx, {"type": "twosided", key: v})
     return out
 
 
@@ -644,7 +678,7 @@ def _perturbation(ctx: _Ctx, d: dict, t: str, pre_flip: bool) -> tuple[PerturbSp
 
 def _lone_child(d: dict) -> tuple[str, Any] | None:
     """The single nested BSDF ``(key, dict)`` of a wrapper, or None if it has none or several."""
-    children = [(k, v) for k, v in d.items() if isinstance(v, dict) and "type" in v and v.get("type") != "bitmap"]
+    children = [(k, v) for k, v in d.items() if k not in _COMMON and isinstance(v, dict) and "type" in v]
     return children[0] if len(children) == 1 else None
 
 
@@ -665,7 +699,9 @@ def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | N
         t = _check_type(ctx, d)
         if t in _PERTURBATIONS:
             raise ctx.error("type", f"a '{t}' BSDF cannot be nested in another normalmap / bumpmap")
-    elif t == "twosided" and (lone := _lone_child(d)) is not None and lone[1].get("type") in _PERTURBATIONS:
+    if t == "twosided":
+        d = _front_of_twosided(ctx, d)
+    if t == "twosided" and (lone := _lone_child(d)) is not None and lone[1].get("type") in _PERTURBATIONS:
         # twosided(perturbation(X)): mirror the back side first, then perturb; X itself is one-sided
         _children(ctx, d, t)
         key, inner = lone
@@ -677,7 +713,7 @@ def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | N
             raise ctx.error("type", "only materials without transmission can be nested in twosided")
         return _parse_flat(ctx, d), None, None, perturb
     if t == "twosided":
-        d = _twosided_blend(d)
+        d = _twosided_blend(ctx, d)
         t = d["type"]
     opacity: Any = 1.0
     if t == "mask":
@@ -693,7 +729,7 @@ def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | N
         if t in _PERTURBATIONS:
             raise ctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
         if t == "twosided":
-            d = _twosided_blend(d)
+            d = _twosided_blend(ctx, d)
             t = d["type"]
     blend = None
     if t == "blendbsdf":
