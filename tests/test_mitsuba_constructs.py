@@ -122,3 +122,90 @@ def test_wrapper_errors_name_the_field(tmp_path, body, match):
     with pytest.raises(SceneError, match=match) as e:
         load_scene(_scene(tmp_path, body))
     assert "scene.xml" in str(e.value)
+
+
+# ---- PFM images -----------------------------------------------------------------------------------------
+def write_pfm(path: Path, img: np.ndarray, scale: float) -> Path:
+    """Write (H, W, C) float samples as a PFM (C = 3: ``PF``, 1: ``Pf``), rows bottom to top, in the
+    byte order the sign of ``scale`` announces; the samples are divided by |scale| (a reader multiplies)."""
+    H, W, C = img.shape
+    order = "<" if scale < 0 else ">"
+    body = (img[::-1] / abs(scale)).astype(f"{order}f4").tobytes()
+    path.write_bytes(f"{'PF' if C == 3 else 'Pf'}\n{W} {H}\n{scale:g}\n".encode() + body)
+    return path
+
+
+def _pfm_image(C: int, H: int = 5, W: int = 7) -> np.ndarray:
+    """An image with distinct rows, columns and channels (no symmetry would hide a flip or a swap)."""
+    rng = np.random.default_rng(C)
+    return (rng.random((H, W, C)) * 4).astype(np.float32) + np.arange(H, dtype=np.float32)[:, None, None]
+
+
+@pytest.mark.parametrize("channels", [3, 1])
+@pytest.mark.parametrize("scale", [-1.0, 1.0, -0.5, 2.0])
+def test_pfm_reads_like_mitsuba(mi, tmp_path, channels, scale):
+    """Both byte orders (the sign of the scale), both channel counts, the |scale| factor Mitsuba
+    applies, and the bottom-to-top rows: our reader returns exactly ``mi.Bitmap``'s samples."""
+    from torch_restcv.io import read_pfm
+    from torch_restcv.scene.textures import read_image
+
+    img = _pfm_image(channels)
+    p = write_pfm(tmp_path / "img.pfm", img, scale)
+    theirs = np.array(mi.Bitmap(str(p)), dtype=np.float32).reshape(img.shape)
+    ours = read_pfm(p)
+    assert ours.shape == img.shape and ours.dtype == np.float32
+    np.testing.assert_array_equal(ours, theirs)
+    np.testing.assert_allclose(ours, img, rtol=1e-6)
+    assert not np.allclose(ours[::-1], theirs)                       # the row order is checked
+    np.testing.assert_array_equal(read_image(p), np.repeat(ours, 3 // channels, axis=-1))   # grey -> RGB
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"P6\n2 2\n255\n" + bytes(12), "not a PFM"),
+    (b"PF\n2 two\n-1\n" + bytes(48), "malformed PFM header"),
+    (b"PF\n2 2\n0\n" + bytes(48), "non-zero"),
+    (b"Pf\n2 2\n-1\n" + bytes(15), "truncated"),
+    (b"PF\n0 2\n-1\n", "positive"),
+])
+def test_malformed_pfm_is_a_scene_error(tmp_path, content, match):
+    (tmp_path / "bad.pfm").write_bytes(content)
+    body = ('<bsdf type="diffuse"><texture type="bitmap" name="reflectance"><string name="filename" '
+            f'value="{tmp_path / "bad.pfm"}"/></texture></bsdf>')
+    with pytest.raises(SceneError, match=match) as e:
+        load_scene(_scene(tmp_path, body))
+    assert "bad.pfm" in str(e.value) and "scene.xml" in str(e.value)
+
+
+def test_pfm_bitmap_texture_and_envmap_match_mitsuba(mi, tmp_path):
+    """A colour PFM as a diffuse reflectance and a grey one as an envmap: Mitsuba's texture lookups
+    (BSDF eval) and environment radiance for the same files."""
+    import torch
+
+    from torch_restcv.sampling.environment import Environment
+
+    tex = write_pfm(tmp_path / "tex.pfm", _pfm_image(3) / 5.0, -1.0)          # reflectances < 1
+    sky = write_pfm(tmp_path / "sky.pfm", _pfm_image(1, H=6, W=10), 1.0)       # big-endian, grey
+    body = (f'<bsdf type="diffuse"><texture type="bitmap" name="reflectance"><string name="filename" value="{tex}"/>'
+            '</texture></bsdf>')
+    env = (f'<emitter type="envmap"><string name="filename" value="{sky}"/><float name="scale" value="1.5"/>'
+           '<transform name="to_world"><rotate y="1" angle="30"/></transform></emitter>')
+    path = _scene(tmp_path, body, env)
+    ms, ours = mi.load_file(str(path)), load_scene(path)
+    rng = np.random.default_rng(5)
+    wo, wi = random_direction_pairs(rng, 60, both_sides=False)
+    uv = rng.random((60, 2))
+    f_mi, _ = mitsuba_bsdf_eval_pdf(mi, ms.shapes()[0].bsdf(), wo, wi, uv)
+    f, _ = our_bsdf_eval_pdf(ours, 0, wo, wi, uv)
+    assert f_mi.max() > 0.1
+    np.testing.assert_allclose(f, f_mi, rtol=1e-5, atol=1e-7)
+    d = rng.normal(size=(200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    emitter = ms.emitters()[0]
+    ref = np.empty((200, 3))
+    for i, di in enumerate(d):
+        si = mi.SurfaceInteraction3f()
+        si.wi = mi.Vector3f(*(-di))
+        ref[i] = np.array(emitter.eval(si))
+    got = Environment.of_scene(ours, "cpu").eval(torch.from_numpy(d).float()).numpy()
+    assert ref.max() > 1.0 and np.allclose(ref[:, 0], ref[:, 2])            # grey, scaled
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5)

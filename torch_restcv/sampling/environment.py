@@ -61,7 +61,7 @@ class EnvironmentMap:
 
 def load_envmap(path: str | Path, scale: float = 1.0, to_world: np.ndarray | None = None,
                 where: str = "envmap") -> EnvironmentMap:
-    """Read and validate an environment bitmap: EXR, Radiance ``.hdr`` (:mod:`torch_restcv.io.rgbe`), or an
+    """Read and validate an environment bitmap: EXR, PFM, Radiance ``.hdr`` (:mod:`torch_restcv.io.rgbe`), or an
     8/16-bit image decoded from sRGB, as Mitsuba does.
 
     Raises:

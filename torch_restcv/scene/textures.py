@@ -3,7 +3,8 @@
 Mitsuba's rules, reproduced here:
   * 8- and 16-bit images (PNG, JPEG, TGA, BMP, ...) are sRGB-encoded; unless ``raw`` is true they are
     decoded to linear with the exact piecewise sRGB curve (:func:`srgb_to_linear`).
-  * Floating-point images (OpenEXR, float TIFF) are linear and kept as they are.
+  * Floating-point images (OpenEXR, PFM (:mod:`torch_restcv.io.pfm`), float TIFF) are linear and kept
+    as they are.
   * Grey images become 3 equal channels; an alpha channel is dropped (no cut-outs).
   * Row 0 of ``data`` is the *top* row of the file, which Mitsuba maps to ``v = 0``.
 
@@ -77,6 +78,14 @@ def _read_image(path: str | Path, raw: bool) -> tuple[np.ndarray, int]:
             raise
         except Exception as e:  # noqa: BLE001 - any reader failure is a bad input file
             raise SceneError(f"{path}: could not read EXR texture: {e}") from e
+    elif path.suffix.lower() == ".pfm":   # PIL opens only greyscale PFM ('Pf'): our own reader
+        from ..io.errors import ImageIOError
+        from ..io.pfm import read_pfm
+
+        try:
+            data = read_pfm(path)   # float samples: linear, kept as they are (raw does not apply)
+        except ImageIOError as e:
+            raise SceneError(f"could not read PFM image: {e}") from None
     else:
         from PIL import Image
 
