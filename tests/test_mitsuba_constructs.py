@@ -209,3 +209,68 @@ def test_pfm_bitmap_texture_and_envmap_match_mitsuba(mi, tmp_path):
     got = Environment.of_scene(ours, "cpu").eval(torch.from_numpy(d).float()).numpy()
     assert ref.max() > 1.0 and np.allclose(ref[:, 0], ref[:, 2])            # grey, scaled
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5)
+
+
+# ---- Films of Mitsuba add-ons ---------------------------------------------------------------------------
+TRANSIENT = ('<film type="transient_hdr_film" {id}><integer name="width" value="12"/><integer name="height" value="6"/>'
+             '<integer name="temporal_bins" value="300"/><float name="bin_width_opl" value="0.01"/>'
+             '<float name="start_opl" value="0"/>{crop}<rfilter type="gaussian"/></film>')
+
+
+def _film_scene(tmp_path: Path, film: str, top: str = "", name: str = "film.xml") -> Path:
+    p = tmp_path / name
+    p.write_text(f'<scene version="3.0.0">{top}<shape type="cube"/><sensor type="perspective">'
+                 '<float name="fov" value="40"/><transform name="to_world"><lookat origin="0, 0, 5" target="0, 0, 0" '
+                 f'up="0, 1, 0"/></transform>{film}</sensor></scene>')
+    return p
+
+
+@pytest.mark.parametrize("how", ["nested", "referenced"])
+def test_addon_film_gives_its_size_with_one_warning(mi, tmp_path, how):
+    """A film type we do not know (a Mitsuba add-on's) gives the camera its size: the same as Mitsuba's
+    for the file with an hdrfilm of that size; one warning names the type and the file; its other
+    parameters (and its filter) are no errors."""
+    crop = ('<integer name="crop_offset_x" value="0"/><integer name="crop_width" value="12"/>'
+            '<integer name="crop_height" value="6"/>')                 # the whole film: a no-op
+    if how == "nested":
+        path = _film_scene(tmp_path, TRANSIENT.format(id="", crop=crop))
+    else:
+        path = _film_scene(tmp_path, '<ref id="tf"/>', TRANSIENT.format(id='id="tf"', crop=crop))
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        cam = load_scene(path).camera
+    msgs = [str(w.message) for w in rec]
+    film_msgs = [m for m in msgs if "transient_hdr_film" in m]
+    assert len(film_msgs) == 1 and str(path) in film_msgs[0] + rec[msgs.index(film_msgs[0])].filename
+    assert not [m for m in msgs if "temporal_bins" in m or "gaussian" in m]
+    assert (cam.width, cam.height) == (12, 6)
+    ms = mi.load_string(_as_hdrfilm(path.read_text()))
+    assert tuple(ms.sensors()[0].film().size()) == (cam.width, cam.height)
+    assert tuple(ms.sensors()[0].film().crop_size()) == (cam.width, cam.height)
+
+
+def _as_hdrfilm(xml: str) -> str:
+    """The file with an hdrfilm in place of the add-on film (whose own parameters Mitsuba's hdrfilm refuses)."""
+    import re
+
+    xml = xml.replace("transient_hdr_film", "hdrfilm")
+    return re.sub(r'<(integer|float) name="(temporal_bins|bin_width_opl|start_opl)" value="[^"]*"/>', "", xml)
+
+
+@pytest.mark.parametrize("film", ["hdrfilm", "phasor_hdr_film"])
+def test_partial_crop_is_refused_for_every_film(tmp_path, film):
+    crop = '<integer name="crop_offset_x" value="2"/><integer name="crop_width" value="4"/>'
+    body = TRANSIENT.format(id="", crop=crop).replace("transient_hdr_film", film)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(SceneError, match="film cropping") as e:
+            load_scene(_film_scene(tmp_path, body))
+        with pytest.raises(SceneError, match="does not lie inside"):
+            load_scene(_film_scene(tmp_path, body.replace('value="4"', 'value="11"')))
+    assert "film.xml" in str(e.value)
+
+
+def test_unknown_sensor_child_is_still_an_error(tmp_path):
+    """Only the film role is open to unknown types: another unknown object in a sensor is an error."""
+    with pytest.raises(SceneError, match="cannot be part of a sensor"):
+        load_scene(_film_scene(tmp_path, '<texture type="noise" name="weird"/>'))

@@ -86,6 +86,9 @@ INTEGRATOR_TYPES = {"path", "volpath", "volpathmis", "direct", "aov", "ptracer",
 TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "volume", "rgb", "spectrum"} | SPECTRUM_PLUGINS \
     | SPECTRAL_ONLY_PLUGINS
 FILM_TYPES = {"hdrfilm", "specfilm"}
+#: Film parameters we read; a film of another type (a Mitsuba add-on's, e.g. ``transient_hdr_film``) is
+#: read for these alone, with one warning (see :func:`_is_film_key`).
+_FILM_CROP = ("crop_offset_x", "crop_offset_y", "crop_width", "crop_height")
 SAMPLER_TYPES = {"independent", "stratified", "multijitter", "orthogonal", "ldsampler"}
 RFILTER_TYPES = {"box", "tent", "gaussian", "mitchell", "catmullrom", "lanczos"}
 #: participating media: an error only where a shape or the sensor uses one
@@ -108,6 +111,31 @@ _SHAPE_KEYS = {
 DEFAULT_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}}
 # Mitsuba 3 gives an emitting shape without a BSDF a black diffuse one (it reflects nothing).
 DEFAULT_EMITTER_BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
+
+
+def _is_film_key(key: str) -> bool:
+    """A sensor child (or a top-level object) in the role of a film: Mitsuba knows a film of a plugin it
+    loaded by the plugin's kind; a dict only says so by its key, which the XML converter derives from
+    the ``<film>`` tag (``film``, ``film_1`` for a second one, ``film_000`` at the top level) and which
+    ``mi.load_dict`` users spell ``film`` too."""
+    head, _, tail = key.partition("_")
+    return head == "film" and (tail == "" or tail.isdigit())
+
+
+def _film_crop(film: Mapping[str, Any], width: int, height: int, where: str) -> None:
+    """Mitsuba's crop window (``crop_offset_x/y``, ``crop_width/height``; default: the whole film) must lie
+    inside the film; we render whole films only, so a crop smaller than the film is a SceneError."""
+    try:
+        ox, oy = int(film.get("crop_offset_x", 0)), int(film.get("crop_offset_y", 0))
+        cw, ch = int(film.get("crop_width", width - ox)), int(film.get("crop_height", height - oy))
+    except (TypeError, ValueError):
+        raise SceneError(f"{where}: film crop parameters must be integers") from None
+    if ox < 0 or oy < 0 or cw <= 0 or ch <= 0 or ox + cw > width or oy + ch > height:
+        raise SceneError(f"{where}: film crop window {cw} x {ch} at ({ox}, {oy}) does not lie inside the "
+                         f"{width} x {height} film")
+    if (ox, oy, cw, ch) != (0, 0, width, height):
+        raise SceneError(f"{where}: film cropping (a {cw} x {ch} window at ({ox}, {oy}) of the {width} x {height} "
+                         "film) is not supported; a crop window covering the whole film is")
 
 
 def _cylinder_frame(obj: dict, where: str) -> np.ndarray:
@@ -526,7 +554,7 @@ class _Builder:
                 # Nested or referenced (<ref id="film"/>) objects are told apart by type, as Mitsuba does
                 target, _ = self.deref(v, where)
                 tt = target.get("type") if isinstance(target, dict) else None
-                if tt in FILM_TYPES and film is None:
+                if (tt in FILM_TYPES or (_is_film_key(k) and tt not in _KNOWN_TYPES)) and film is None:
                     film = target
                 elif tt in SAMPLER_TYPES and sampler is None:
                     sampler = target
@@ -564,8 +592,13 @@ class _Builder:
         width, height = 768, 576
         if film is not None:
             fw = self.locs.get(id(film), where)
+            addon = film["type"] not in FILM_TYPES
+            if addon:
+                self.warn_once(f"{fw}: film type {film['type']!r} is not one of Mitsuba's built-in films "
+                               f"{sorted(FILM_TYPES)}: only its width, height and crop window are used, its other "
+                               "parameters are ignored", fw)
             for k, v in film.items():
-                if k in ("type", "id", "width", "height"):
+                if k in ("type", "id", "width", "height", *_FILM_CROP) or addon:
                     continue
                 if isinstance(v, dict) and v.get("type") == "ref":
                     v, _ = self.deref(v, fw)
@@ -576,13 +609,12 @@ class _Builder:
                 elif k == "pixel_format":
                     if str(v).lower() not in ("rgb", "rgba"):
                         self.warn_once(f"{fw}: pixel_format {v!r} ignored: frames are linear RGB", fw)
-                elif k.startswith("crop_"):
-                    raise SceneError(f"{fw}: film cropping ('{k}') is not supported")
                 else:
                     self.warn_once(f"{fw}: ignoring film parameter '{k}'", fw)
             width, height = int(film.get("width", width)), int(film.get("height", height))
             if width <= 0 or height <= 0:
                 raise SceneError(f"{fw}: film width/height must be > 0, got {width} x {height}")
+            _film_crop(film, width, height, fw)
         spp = None
         if sampler is not None:
             sw = self.locs.get(id(sampler), where)
@@ -706,6 +738,9 @@ class _Builder:
         referenced: set[str] = set()
         for _, v in entries:
             _referenced_ids(v, referenced)
+        # Ids that a sensor uses as its film (those of an add-on film type are known only by that role)
+        film_ids = {r.get("id") for _, v in entries if v["type"] in SENSOR_TYPES for fk, r in v.items()
+                    if _is_film_key(fk) and isinstance(r, dict) and r.get("type") == "ref"}
         shapes, camera, spp, max_depth, env, envmap, deltas = [], None, None, None, None, None, []
         n_sensors = n_integrators = 0
         for k, v in entries:
@@ -748,7 +783,8 @@ class _Builder:
                 env = e if env is None else env + e
             elif t in BSDF_TYPES | TEXTURE_TYPES:
                 continue  # used through references; a library of unused materials is normal (Mitsuba is silent)
-            elif t in FILM_TYPES | SAMPLER_TYPES | RFILTER_TYPES | MEDIUM_TYPES:
+            elif t in FILM_TYPES | SAMPLER_TYPES | RFILTER_TYPES | MEDIUM_TYPES or (
+                    t not in _KNOWN_TYPES and (k in film_ids or v.get("id") in film_ids or _is_film_key(k))):
                 # Declared at the top level for references; media are only an error where something uses one
                 if not used:
                     self.warn_once(f"{loc}: unused {t!r} object '{k}' (nothing references it): ignored", loc)
