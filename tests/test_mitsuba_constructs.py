@@ -274,3 +274,127 @@ def test_unknown_sensor_child_is_still_an_error(tmp_path):
     """Only the film role is open to unknown types: another unknown object in a sensor is an error."""
     with pytest.raises(SceneError, match="cannot be part of a sensor"):
         load_scene(_film_scene(tmp_path, '<texture type="noise" name="weird"/>'))
+
+
+# ---- Spot lights with a projected texture ---------------------------------------------------------------
+SPOT = ('<emitter type="spot"><transform name="to_world"><lookat origin="-0.6, 1.5, 0.4" target="0.1, 0, -0.1" '
+        'up="0.3, 1, 0"/></transform><rgb name="intensity" value="9, 8, 6"/><float name="cutoff_angle" value="35"/>'
+        '<float name="beam_width" value="20"/><texture type="bitmap" name="texture">'
+        '<string name="filename" value="{png}"/>{filt}</texture></emitter>')
+FLOOR = ('<shape type="rectangle"><bsdf type="diffuse"><rgb name="reflectance" value="0.6, 0.5, 0.4"/></bsdf>'
+         '<transform name="to_world"><scale value="2"/><rotate x="1" angle="-90"/></transform></shape>'
+         '<shape type="cube"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>'
+         '<translate y="0.3"/></transform><bsdf type="diffuse"><rgb name="reflectance" value="0.3, 0.6, 0.3"/></bsdf>'
+         '</shape>')
+
+
+def _spot_scene(tmp_path: Path, spot: str, size: int = 16, name: str = "spot.xml") -> Path:
+    p = tmp_path / name
+    p.write_text(f'''<scene version="3.0.0"><integrator type="path"><integer name="max_depth" value="3"/></integrator>
+    <sensor type="perspective"><float name="fov" value="45"/>
+        <transform name="to_world"><lookat origin="0, 1.2, 3.2" target="0, 0.2, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="{size}"/><integer name="height" value="{size}"/>
+        <rfilter type="box"/></film></sensor>{FLOOR}{spot}</scene>''')
+    return p
+
+
+def _spot_li(mi, path: Path, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mitsuba's ``sample_direction`` weight (pdf 1: the radiance-equivalent Li) and ours at points ``p``."""
+    import torch
+
+    em = mi.load_file(str(path)).emitters()[0]
+    ref = np.empty((len(p), 3))
+    for i in range(len(p)):
+        it = mi.Interaction3f()
+        it.p = mi.Point3f(p[i])
+        ref[i] = np.array(em.sample_direction(it, mi.Point2f(0.5, 0.5))[1])
+    ds = load_scene(path).delta_lights.sample(torch.tensor(p), torch.zeros(len(p), dtype=torch.float64))
+    return ref, ds.Li.numpy()
+
+
+@pytest.mark.parametrize("filt", ["", '<string name="filter_type" value="nearest"/>'])
+def test_spot_texture_matches_mitsuba(mi, tmp_path, filt):
+    """Li of a textured spot equals Mitsuba's for points in and around the cone: the texture is projected
+    over the cone (uv from the local direction, scaled by tan(cutoff)), sRGB-decoded and multiplied into
+    the intensity and falloff. A flipped texture is rejected by the same comparison."""
+    from PIL import Image
+
+    png = _write_png(tmp_path)
+    rng = np.random.default_rng(11)
+    p = rng.uniform(-1.0, 1.0, (300, 3)) * [1.5, 0.4, 1.5]
+    ref, ours = _spot_li(mi, _spot_scene(tmp_path, SPOT.format(png=png, filt=filt)), p)
+    lit = ref.max(1) > 0
+    assert 0.1 < lit.mean() < 0.9
+    np.testing.assert_allclose(ours, ref, rtol=2e-3, atol=1e-5)
+    plain = load_scene(_spot_scene(tmp_path, SPOT.format(png=png, filt=filt).split("<texture")[0] + "</emitter>",
+                                   name="plain.xml"))
+    import torch
+
+    untextured = plain.delta_lights.sample(torch.tensor(p), torch.zeros(len(p), dtype=torch.float64)).Li.numpy()
+    ratio = ref[lit] / untextured[lit]
+    assert ratio.std(0).min() > 0.05                                     # the texture does vary over the cone
+    with Image.open(png) as im:
+        im.transpose(Image.FLIP_TOP_BOTTOM).save(tmp_path / "flipped.png")
+    _, flipped = _spot_li(mi, _spot_scene(tmp_path, SPOT.format(png=tmp_path / "flipped.png", filt=filt),
+                                          name="flipped.xml"), p)
+    assert not np.allclose(flipped, ref, rtol=2e-3, atol=1e-5)
+
+
+def test_spot_texture_errors(tmp_path):
+    png = _write_png(tmp_path)
+    constant = SPOT.format(png=png, filt="").split("<texture")[0] + '<rgb name="texture" value="0.5"/></emitter>'
+    with pytest.raises(SceneError, match="texture: a spot's texture must vary"):
+        load_scene(_spot_scene(tmp_path, constant))
+    with pytest.raises(SceneError, match="texture.*does not exist"):
+        load_scene(_spot_scene(tmp_path, SPOT.format(png=tmp_path / "missing.png", filt="")))
+
+
+def test_textured_spot_pt_matches_mitsuba(mi, tmp_path):
+    """``pt`` renders a textured spot as Mitsuba does: z-scores of the 4 x 4 block sums and the image
+    total of the difference of the means of independent passes (standard errors of both), with a
+    Bonferroni bound over the blocks. Ignoring the texture moves the lit floor by ~100 sigma."""
+    import torch_restcv as trc
+    from torch_restcv.testing.stats import z_scores_of_means
+
+    from conftest import mitsuba_passes
+
+    path = _spot_scene(tmp_path, SPOT.format(png=_write_png(tmp_path), filt=""))
+    ref, ref_var = mitsuba_passes(mi, path, passes=8, spp=64, max_depth=3)
+    cfg = trc.RenderConfig(method="pt", width=16, height=16, max_depth=3, jitter=True, seed=5, aovs=[])
+    ours = trc.render_reference(load_scene(path), cfg, spp=256, passes=16)
+    z = z_scores_of_means(ours.color.numpy(), ours.variance.numpy(), ref, ref_var, block=4)
+    z = z[np.isfinite(z)]
+    assert ref.mean() > 0.01 and z.size > 20
+    # two-sided alpha 0.01, Bonferroni over <= 51 block-channels and totals: 3.9 sigma (8 Mitsuba passes: 4.5)
+    assert np.abs(z).max() < 4.5, f"worst |z| {np.abs(z).max():.2f}"
+
+
+@pytest.mark.parametrize("method, depth", [("restir_di", 2), ("restir_pt", 3)])
+def test_textured_spot_reuse_methods_match_pt(tmp_path, method, depth):
+    """ReSTIR DI (which resamples the spot and reevaluates it at its neighbours' points) and ReSTIR PT
+    (whose reused paths may end at it) see the same textured radiance as ``pt``: the mean of
+    independent sequences against pixel-centre ``pt`` (which the test above ties to Mitsuba), z of
+    the 4 x 4 block sums and the total from the sequences' spread plus the reference's variance."""
+    import torch_restcv as trc
+    from torch_restcv.testing.stats import z_scores
+
+    # With the spot alone, direct light at pixel centres is deterministic: a small area light makes the
+    # reservoirs choose between the two (and reuse pick the spot from neighbours)
+    area = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="3"/></emitter><transform '
+            'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate x="0.6" y="1.8"/></transform></shape>')
+    scene = load_scene(_spot_scene(tmp_path, SPOT.format(png=_write_png(tmp_path), filt="") + area))
+    kw = dict(width=16, height=16, max_depth=depth, aovs=[], threads=1, negative="keep")
+    ref = trc.render_reference(scene, trc.RenderConfig(method="pt", seed=99, **kw), spp=512, passes=16)
+    r = trc.Renderer(scene, trc.RenderConfig(method=method, **kw))
+    frames = []
+    for s in range(16):
+        r.cfg.seed = 1000 + s
+        r.reset()
+        for _ in range(2):
+            fr = r.render_frame()
+        frames.append(fr.color.numpy().astype(np.float64))
+    z = z_scores(np.stack(frames), ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64), 4)
+    z = z[np.isfinite(z)]
+    assert z.size > 20
+    # 15 degrees of freedom per z: the 0.01 Bonferroni bound over ~50 values is about 5 (t tails)
+    assert np.abs(z).max() < 5.0, f"{method}: worst |z| {np.abs(z).max():.2f}"

@@ -4,9 +4,12 @@ They are reached only by emitter sampling (a BSDF sample hits them with probabil
 no MIS): NEE picks one of the L lights uniformly and adds f(wi) Li |cos| / (1 / L) where
 
 * point (intensity I at x_l): Li = I / |x_l - p|^2, wi towards x_l;
-* spot (point light along the local +z axis of ``to_world``): Li = I s(theta) / |x_l - p|^2 with
+* spot (point light along the local +z axis of ``to_world``): Li = I s(theta) T(uv) / |x_l - p|^2 with
   Mitsuba's falloff s = 1 for theta <= beam_width, (cutoff - theta) / (cutoff - beam_width) up to
-  cutoff_angle, 0 beyond;
+  cutoff_angle, 0 beyond, and T its optional projected ``texture`` (1 without one): Mitsuba's spot
+  looks the texture up at the local direction d = to_world^-1 (p - x_l) (unnormalised) projected over
+  the cone, uv = 1/2 + (d_x, d_y) / (2 d_z tan(cutoff)) (the cone's edge touches the unit square's
+  sides), and multiplies it into the intensity;
 * directional (irradiance E propagating along ``direction``, the local +z of ``to_world``):
   Li = E, wi = -direction, the shadow ray ends outside the scene.
 """
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from .lights import luminance
+from ..materials.texture import BitmapTexture
 from ..vecmath import dot, unit
 
 __all__ = ["DeltaLights", "DeltaSample", "POINT", "SPOT", "DIRECTIONAL"]
@@ -46,11 +50,19 @@ class DeltaLights:
         axis: (L, 3) unit spot axis / direction of propagation of a directional light.
         value: (L, 3) intensity (point, spot) or irradiance (directional).
         cutoff, beam: (L,) spot cutoff angle and beam width in radians (others: pi).
+        to_local: (L, 3, 3) inverse of each light's ``to_world`` linear part (used by textured spots).
+        tex_id: (L,) int64 index into ``textures`` of each spot's projected texture, -1 for none.
+        textures: the spot textures (:class:`~torch_restcv.materials.texture.BitmapTexture`).
     """
 
-    def __init__(self, kind, position, axis, value, cutoff, beam):
+    def __init__(self, kind, position, axis, value, cutoff, beam, to_local=None, tex_id=None, textures=()):
         self.kind, self.position, self.axis, self.value = kind, position, axis, value
         self.cutoff, self.beam = cutoff, beam
+        L = kind.shape[0]
+        self.to_local = torch.eye(3, dtype=position.dtype, device=position.device).expand(L, 3, 3) \
+            if to_local is None else to_local
+        self.tex_id = torch.full((L,), -1, dtype=torch.int64, device=kind.device) if tex_id is None else tex_id
+        self.textures = list(textures)
         self.center = torch.zeros(3, device=position.device)
         self.radius = 1.0
 
@@ -61,7 +73,8 @@ class DeltaLights:
         """A copy on ``device``; ``vertices`` give the scene's bounding sphere (directional shadow rays)."""
         f = lambda x: x.to(device)  # noqa: E731
         out = DeltaLights(f(self.kind), f(self.position).float(), f(self.axis).float(), f(self.value).float(),
-                          f(self.cutoff).float(), f(self.beam).float())
+                          f(self.cutoff).float(), f(self.beam).float(), f(self.to_local).float(), f(self.tex_id),
+                          [t.to(device, torch.float32) for t in self.textures])
         if vertices is not None and vertices.numel():
             v = vertices.reshape(-1, 3).to(device, torch.float32)
             lo, hi = v.amin(0), v.amax(0)
@@ -99,7 +112,25 @@ class DeltaLights:
         s = torch.where(cos_t > torch.cos(cutoff), s, torch.zeros_like(s))
         s = torch.where(kind == SPOT, s, torch.ones_like(s))
         Li = torch.where(directional, value, value * (s / dist2).unsqueeze(-1))
+        if self.textures:
+            Li = Li * self._projected_texture(k, -wi, cutoff)
         return DeltaSample(wi=wi, q=q, Li=Li, pdf_select=torch.full_like(cos_t, 1.0 / L))
+
+    def _projected_texture(self, k: torch.Tensor, d: torch.Tensor, cutoff: torch.Tensor) -> torch.Tensor:
+        """(N, 3) factor of the textured spots ``k`` (N,) in the world directions ``d`` (N, 3) from the
+        light (1 for the other lights): the texture at uv = 1/2 + (l_x, l_y) / (2 l_z tan(cutoff)),
+        l = to_local d (see the module docstring). Where l_z <= 0 the falloff is already 0; the uv
+        there is kept finite. Every texture is looked up on all lanes and selected per lane (no host
+        sync; a scene has few spot textures)."""
+        local = (self.to_local.index_select(0, k) @ d.unsqueeze(-1)).squeeze(-1)
+        z = local[:, 2:3] * torch.tan(cutoff).unsqueeze(-1)
+        z = torch.where(z > 0, z, torch.ones_like(z))
+        uv = 0.5 + 0.5 * local[:, :2] / z
+        tid = self.tex_id.index_select(0, k).unsqueeze(-1)
+        out = torch.ones_like(d)
+        for j, tex in enumerate(self.textures):
+            out = torch.where(tid == j, tex.eval(uv).to(d.dtype), out)
+        return out
 
     def power(self) -> torch.Tensor:
         """(L,) float64 luminance power of each light, for a power-proportional light choice.
@@ -113,13 +144,28 @@ class DeltaLights:
         cone = 2.0 * math.pi * (1.0 - torch.cos(half))
         area = math.pi * self.radius ** 2
         solid = torch.where(self.kind == SPOT, cone, torch.full_like(cone, 4.0 * math.pi))
+        # A projected texture scales the spot by about its mean luminance (the selection weight only)
+        means = torch.tensor([1.0] + [t.mean for t in self.textures], dtype=lum.dtype, device=lum.device)
+        lum = lum * means.index_select(0, (self.tex_id + 1).to(lum.device))
         return lum * torch.where(self.kind == DIRECTIONAL, torch.full_like(cone, area), solid)
 
     @staticmethod
     def from_list(lights: list[dict]) -> "DeltaLights":
-        """From the loader's dicts: ``{"kind", "position", "axis", "value", "cutoff", "beam"}`` (radians)."""
+        """From the loader's dicts: ``{"kind", "position", "axis", "value", "cutoff", "beam"}`` (radians),
+        optionally ``"to_local"`` (3 x 3) and a spot's ``"texture"`` (a validated
+        :class:`~torch_restcv.materials.parse.TextureSpec`)."""
         t = lambda key, dt=torch.float64: torch.tensor([l[key] for l in lights], dtype=dt)  # noqa: E731
-        return DeltaLights(t("kind", torch.int64), t("position"), t("axis"), t("value"), t("cutoff"), t("beam"))
+        eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        to_local = torch.tensor([l.get("to_local", eye) for l in lights], dtype=torch.float64)
+        specs = [l["texture"] for l in lights if l.get("texture") is not None]
+        ids, n = [], 0
+        for l in lights:
+            ids.append(n if l.get("texture") is not None else -1)
+            n += l.get("texture") is not None
+        textures = [BitmapTexture(sp.data, sp.filter_type, sp.wrap_mode, dtype=torch.float64, to_uv=sp.to_uv)
+                    for sp in specs]
+        return DeltaLights(t("kind", torch.int64), t("position"), t("axis"), t("value"), t("cutoff"), t("beam"),
+                           to_local, torch.tensor(ids, dtype=torch.int64), textures)
 
 
 def spot_angles(cutoff_deg: float, beam_deg: float | None) -> tuple[float, float]:

@@ -681,7 +681,7 @@ class _Builder:
         where = self.where(obj, key)
         t = obj["type"]
         allowed = {"point": {"intensity", "position", "to_world"},
-                   "spot": {"intensity", "cutoff_angle", "beam_width", "to_world"},
+                   "spot": {"intensity", "cutoff_angle", "beam_width", "to_world", "texture"},
                    "directional": {"irradiance", "direction", "to_world"}}[t] | {"type", "id"}
         extra = set(obj) - allowed
         if extra:
@@ -718,8 +718,29 @@ class _Builder:
             if not (0 < cutoff <= math.pi and 0 <= beam):
                 raise SceneError(f"{where}: cutoff_angle must be in (0, 180] degrees, got {c!r}")
         kind = {"point": POINT, "spot": SPOT, "directional": DIRECTIONAL}[t]
-        return {"kind": kind, "position": pos.tolist(), "axis": (axis / n).tolist(),
-                "value": _color(value, where, what, emitter=True).tolist(), "cutoff": cutoff, "beam": beam}
+        out = {"kind": kind, "position": pos.tolist(), "axis": (axis / n).tolist(),
+               "value": _color(value, where, what, emitter=True).tolist(), "cutoff": cutoff, "beam": beam,
+               "to_local": np.linalg.inv(m[:3, :3]).tolist()}
+        if "texture" in obj:
+            out["texture"] = self.spot_texture(obj["texture"], where)
+        return out
+
+    def spot_texture(self, tex: Any, where: str):
+        """A spot's projected ``texture`` as a validated TextureSpec: as in Mitsuba it must vary over
+        uv (a bitmap or a checkerboard; a constant belongs in ``intensity``), and as an emitted
+        quantity its texels must be >= 0."""
+        from ..materials.parse import parse_texture
+
+        resolved = self.resolve_value(tex, where, key="texture")
+        if not isinstance(resolved, dict) or resolved.get("type") not in ("bitmap", "checkerboard"):
+            got = resolved.get("type") if isinstance(resolved, dict) else resolved
+            raise SceneError(f"{where}: texture: a spot's texture must vary over the image (a bitmap or a "
+                             f"checkerboard, as in Mitsuba; a constant colour goes in 'intensity'), got {got!r}")
+        spec = parse_texture(resolved, where, key="texture")
+        if (spec.data < 0).any():
+            raise SceneError(f"{where}: texture: negative texels (minimum {spec.data.min():g}); a spot's "
+                             "texture scales an emitted intensity and must be >= 0")
+        return spec
 
     # -- whole scene ---------------------------------------------------------------------------------
     def build(self, device) -> Scene:
