@@ -27,10 +27,10 @@ emitters              ``area`` (in a shape, or at the top level and attached by 
                       ``envmap`` (``filename`` or an (H, W, 3) ``data`` array, ``scale``, ``to_world``; one
                       per scene, as in Mitsuba) -> ``Scene.envmap``;
                       ``point`` (``intensity``, ``position`` | ``to_world``), ``spot`` (``intensity``,
-                      ``cutoff_angle``, ``beam_width``, ``to_world``), ``directional`` (``irradiance``,
+                      ``cutoff_angle``, ``beam_width``, ``to_world``, ``texture``), ``directional`` (``irradiance``,
                       ``direction`` | ``to_world``) -> ``Scene.delta_lights``.
 sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
-                      ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp;
+                      ``width``/``height`` (default 768 x 576, as Mitsuba; films of add-on types too), sampler ``sample_count`` -> spp;
                       film and sampler nested or referenced by id.
 integrator            ``max_depth`` (Mitsuba meaning) -> ``Scene.max_depth``.
 media                 ``medium`` / ``phase`` / ``volume`` objects are a SceneError only where a shape (or the
