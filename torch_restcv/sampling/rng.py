@@ -50,6 +50,9 @@ class Stream(IntEnum):
     CANDIDATE_MERGE = 1 << 20   #: ReSTIR PT: choice among a pixel's K candidate paths
     SPATIAL_REUSE = 1 << 21     #: ReSTIR PT spatial reuse, + the round index (< 2^20)
     TEMPORAL_REUSE = 1 << 22    #: ReSTIR PT temporal reuse
+    APERTURE = 1 << 23          #: thin-lens aperture sample of a primary ray: ``key(p, APERTURE + sample)``,
+                                #: slots ``CAMERA_X``, ``CAMERA_Y`` of vertex 0 (its own stream: a path's
+                                #: 16 slots of vertex 0 are all taken, and perspective renders stay as they were)
     REFERENCE_FRAME = 1 << 30   #: frame keys of ``render_reference`` passes: 2^30 + pass index
     DI_SEED_OFFSET = 1 << 31    #: seed offset of ReSTIR DI's direct light beside the path reuse
 

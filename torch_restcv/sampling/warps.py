@@ -7,7 +7,7 @@ from ..vecmath import to_local  # noqa: F401  (re-exported: the frame transforms
 
 __all__ = [
     "coordinate_system", "to_local", "to_world", "square_to_uniform_triangle", "stratified_triangle_points",
-    "uniform_triangle_to_square", "square_to_uniform_sphere", "uniform_sphere_pdf",
+    "uniform_triangle_to_square", "square_to_uniform_sphere", "uniform_sphere_pdf", "square_to_uniform_disk_concentric",
 ]
 
 
@@ -64,3 +64,21 @@ def square_to_uniform_sphere(u: torch.Tensor) -> torch.Tensor:
 
 def uniform_sphere_pdf(d: torch.Tensor) -> torch.Tensor:
     return torch.full_like(d[..., 0], 1.0 / (4.0 * torch.pi))
+
+
+def square_to_uniform_disk_concentric(u: torch.Tensor) -> torch.Tensor:
+    """Point in the unit disk (*, 2) from ``u`` (*, 2), uniform (density 1/pi), by Shirley and Chiu's
+    concentric map (the one Mitsuba's thin lens uses, so that the same aperture sample gives the same
+    lens point): a = 2u - 1 in [-1, 1]^2; the square ring max(|a_x|, |a_y|) = r goes to the circle of
+    radius r, the angle growing linearly along the ring, phi = pi/4 a_y / a_x where |a_x| >= |a_y|,
+    else phi = pi/2 - pi/4 a_x / a_y.
+    """
+    a = 2.0 * u - 1.0
+    ax, ay = a[..., 0], a[..., 1]
+    steep = ax.abs() < ay.abs()            # the ring's top / bottom sides
+    r = torch.where(steep, ay, ax)         # signed: its sign turns phi by pi
+    other = torch.where(steep, ax, ay)
+    safe_r = torch.where(r == 0, torch.ones_like(r), r)   # the centre: phi is irrelevant (r = 0)
+    phi = (0.25 * torch.pi) * other / safe_r
+    phi = torch.where(steep, 0.5 * torch.pi - phi, phi)
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi)], dim=-1)

@@ -18,20 +18,30 @@ from typing import Any
 
 import torch
 
-__all__ = ["Camera", "Scene"]
+__all__ = ["Camera", "Scene", "CAMERA_TYPES"]
+
+#: The sensor types a :class:`Camera` models (Mitsuba 3 plugin names).
+CAMERA_TYPES = ("perspective", "thinlens", "orthographic")
 
 
 @dataclass
 class Camera:
-    """A perspective pinhole camera.
+    """A Mitsuba 3 projective sensor: ``perspective`` (pinhole), ``thinlens`` or ``orthographic``.
 
     Attributes:
         to_world: (4, 4) float64 camera-to-world matrix, Mitsuba convention (+Z forward, +X left).
-        fov: field of view in degrees along ``fov_axis``.
+            Rigid for ``perspective`` and ``thinlens``; for ``orthographic`` its scale sets the view
+            extent (camera space [-1, 1] x [-1/aspect, 1/aspect] on the film, as Mitsuba).
+        type: ``perspective``, ``thinlens`` or ``orthographic`` (:data:`CAMERA_TYPES`).
+        fov: field of view in degrees along ``fov_axis`` (perspective, thin lens).
         fov_axis: one of ``x``, ``y``, ``diagonal``, ``smaller``, ``larger`` (Mitsuba's meaning).
         width, height: film resolution in pixels.
         near_clip: distance from the camera to the near plane, where primary rays start
             (Mitsuba's default 0.01). Keeps a camera placed on a surface from hitting it at t = 0.
+            For ``orthographic`` it is in camera space (scaled by ``to_world``'s z axis, as Mitsuba).
+        aperture_radius: ``thinlens``: radius of the lens aperture in scene units.
+        focus_distance: ``thinlens``: distance from the lens plane to the plane in focus (Mitsuba's
+            default is ``far_clip``, 1e4).
     """
 
     to_world: torch.Tensor
@@ -40,6 +50,9 @@ class Camera:
     width: int = 256
     height: int = 256
     near_clip: float = 1e-2
+    type: str = "perspective"
+    aperture_radius: float = 0.0
+    focus_distance: float = 1e4
 
     def with_resolution(self, width: int, height: int) -> "Camera":
         return dataclasses.replace(self, width=int(width), height=int(height))
