@@ -18,7 +18,8 @@ import torch
 from .accel import EmbreeIntersector
 from .config import RenderConfig
 from .errors import ConfigError
-from .integrators import INTEGRATORS, FrameInputs, PathTracer, RenderContext, SceneGeometry, create_integrator
+from .integrators import (INTEGRATORS, FrameInputs, PathTracer, RenderContext, SceneGeometry, check_camera,
+                          create_integrator)
 from .integrators.compiled import Stages
 from .integrators.output import resolve_negative
 from .integrators.pt import sample_chunks
@@ -131,6 +132,7 @@ class Renderer:
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # The method's integrator, and the state it hands from frame to frame (reservoirs, V-buffers).
         self.integrator = create_integrator(self.ctx, cfg, self.max_depth)
+        check_camera(self.integrator, cfg.method, scene.camera, scene.source)
         self.state = None
         self.frame_index = 0
         self._prev_camera: Camera | None = None
@@ -196,6 +198,7 @@ class Renderer:
 
     def set_camera(self, camera: Camera) -> None:
         """Use ``camera`` from the next frame on (the previous one is kept for motion vectors)."""
+        check_camera(self.integrator, self.cfg.method, camera, self.scene.source)
         self.camera = camera
 
     def render_frame(self, frame: int | None = None) -> Frame:

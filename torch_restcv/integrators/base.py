@@ -28,7 +28,8 @@ from ..numerics import GuardStats
 from ..sampling import Sampler
 from .context import RenderContext
 
-__all__ = ["FrameInputs", "FrameOutput", "Integrator", "register_integrator", "create_integrator", "INTEGRATORS"]
+__all__ = ["FrameInputs", "FrameOutput", "Integrator", "register_integrator", "create_integrator", "check_camera",
+           "INTEGRATORS"]
 
 
 @dataclass
@@ -118,3 +119,16 @@ def create_integrator(ctx: RenderContext, cfg, max_depth: int) -> Integrator:
         raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "
                           f"expected spp=1 and jitter=false, got spp={cfg.spp}, jitter={cfg.jitter}")
     return integ
+
+
+def check_camera(integrator: Integrator, method: str, camera, source: str = "scene") -> None:
+    """ConfigError where ``method``'s integrator cannot render ``camera``'s sensor type.
+
+    A V-buffer method (:attr:`Integrator.vbuffer_only`) shades one ray per pixel, the pixel centre's;
+    a ``thinlens`` sensor's pixel value is an integral over its aperture as well, which that ray
+    (the lens centre's) does not sample, so the image would be a pinhole's (no depth of field).
+    """
+    if integrator.vbuffer_only and getattr(camera, "type", "perspective") == "thinlens":
+        raise ConfigError(f"{source}: sensor type 'thinlens' is not supported by method {method!r}: it shades one "
+                          f"pixel-centre ray per pixel and cannot integrate over the lens aperture (depth of "
+                          f"field); render it with method 'pt', or use a 'perspective' sensor")

@@ -5,6 +5,7 @@ import torch
 
 from ..numerics import finite_or_zero
 from ..sampling import Dim, Sampler
+from ..sampling.rng import Stream
 from ..scene.camera import film_position, generate_rays
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from .context import RenderContext
@@ -23,20 +24,26 @@ def sample_chunks(ctx: RenderContext, camera, jitter: bool, sampler: Sampler, o_
     Yields ``(o, d, hit, pixel, sample)`` per chunk of k samples: (k P, 3) rays, their hits and
     (k P,) int64 pixel / sample indices (sample-major). Without jitter the pixel-centre V-buffer
     ``o_c, d_c, hit_c`` (P rays) is repeated; with jitter each sample gets its own sub-pixel ray.
+    A ``thinlens`` camera always traces a ray per sample: its V-buffer holds the chief rays, and
+    each sample takes its own lens point (through the pixel centre without jitter).
     ``height`` is the view's; P = width x height x ``replicas`` (row bands of the same view).
     """
     npix = width * height * replicas
     dev = o_c.device
+    thin_lens = camera.type == "thinlens"
     pixel = torch.arange(npix, device=dev, dtype=torch.int64)
     per_chunk = max(1, PATHS_PER_CHUNK // max(npix, 1))
     for s0 in range(0, spp, per_chunk):
         k = min(per_chunk, spp - s0)
         pix = pixel.repeat(k)
         smp = torch.arange(s0, s0 + k, device=dev, dtype=torch.int64).repeat_interleave(npix)
-        if jitter:
-            u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2)
+        if jitter or thin_lens:
+            u = sampler.get(pix, smp, 0, Dim.CAMERA_X, 2) if jitter else 0.5
             xy = film_position(pix, width, height, u)
-            o, d = generate_rays(camera, xy, width, height)
+            # The lens point has its own stream (Stream.APERTURE): the film sample and every
+            # path dimension are those of the same sample with a pinhole.
+            lens = sampler.get(pix, smp + int(Stream.APERTURE), 0, Dim.CAMERA_X, 2) if thin_lens else None
+            o, d = generate_rays(camera, xy, width, height, lens)
             hit = ctx.intersector.intersect(o, d)
         else:
             o, d = o_c.repeat(k, 1), d_c.repeat(k, 1)

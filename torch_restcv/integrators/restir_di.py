@@ -141,6 +141,7 @@ from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update
 from ..sampling import Dim, Sampler, to_world
 from ..sampling.delta_lights import DIRECTIONAL
 from ..sampling.lights import AliasTable
+from ..scene.camera import camera_distance
 from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
                      spatial_neighbors, talbot_weights)
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
@@ -608,15 +609,14 @@ class ReSTIRDI(Integrator):
             return res, 0.0
         ctx_prev = frame.prev_ctx
         pctx = ctx if ctx_prev is None else ctx_prev
-        cam_pos = frame.camera.to_world[:3, 3].to(surf.p.device, torch.float32)
         p_ref, n_ref = surf.p, surf.ns
         if ctx_prev is not None:  # last frame's position of the same surface point
             sp = ctx_prev.geometry.interaction(Hit(t=surf.depth, prim=surf.prim.clamp_min(0), bary=surf.bary, valid=None))
             p_ref = torch.where(surf.valid[:, None], sp.p, surf.p)
             n_ref = torch.where(surf.valid[:, None], sp.ns, surf.ns)
         j, on = reproject(frame.prev_camera, p_ref, frame.width, frame.height, frame.view_height)
-        d_prev = length(prev.p[j] - cam_pos)
-        d_ref = length(p_ref - cam_pos)
+        d_prev = camera_distance(frame.camera, prev.p[j])
+        d_ref = camera_distance(frame.camera, p_ref)
         ok = on & surf.valid & prev.valid[j] & similar(n_ref, d_ref, prev.ns[j], d_prev,
                                                        opt.normal_threshold, opt.depth_threshold)
         idx = torch.nonzero(ok).flatten()

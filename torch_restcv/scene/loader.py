@@ -60,7 +60,7 @@ import torch
 from ..errors import SceneError
 from . import meshes as M
 from .mitsuba import Location
-from .scene import Camera, Scene
+from .scene import CAMERA_TYPES, Camera, Scene
 from .serialized import read_serialized
 from .spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, spectrum_plugin_to_rgb, spectrum_value_to_rgb
 from .textures import resolve_bitmap
@@ -516,10 +516,19 @@ class _Builder:
     # -- sensor / integrator / environment -----------------------------------------------------------
     def camera(self, key: str, obj: dict) -> tuple[Camera, int | None]:
         where = self.where(obj, key)
-        if obj["type"] != "perspective":
-            raise SceneError(f"{where}: sensor type {obj['type']!r} is not supported (only 'perspective')")
-        known = {"type", "id", "fov", "fov_axis", "focal_length", "to_world", "near_clip"}
-        ignorable = {"far_clip", "focus_distance", "shutter_open", "shutter_close", "srf"}
+        kind = obj["type"]
+        if kind not in CAMERA_TYPES:
+            raise SceneError(f"{where}: sensor type {kind!r} is not supported (supported: {', '.join(CAMERA_TYPES)})")
+        # Parameters per type, as Mitsuba's plugins read them; far_clip (only a ray's maxt here),
+        # the shutter (no motion blur) and srf (RGB) are read and ignored.
+        known = {"type", "id", "to_world", "near_clip"}
+        if kind != "orthographic":
+            known |= {"fov", "fov_axis", "focal_length"}
+        if kind == "thinlens":
+            known |= {"aperture_radius", "focus_distance"}
+        ignorable = {"far_clip", "shutter_open", "shutter_close", "srf"}
+        if kind == "perspective":
+            ignorable.add("focus_distance")   # every projective sensor has one; a pinhole does not use it
         film = sampler = None
         for k, v in obj.items():
             if isinstance(v, dict) and "type" in v and k != "to_world":
@@ -538,10 +547,13 @@ class _Builder:
             elif k in ignorable:
                 self.warn_once(f"{where}: ignoring sensor parameter '{k}'", where)
             elif k not in known:
-                raise SceneError(f"{where}: unknown or unsupported sensor parameter '{k}'")
-        if "fov" in obj and "focal_length" in obj:
+                raise SceneError(f"{where}: unknown or unsupported parameter '{k}' of a {kind!r} sensor")
+        fov, axis = 45.0, "x"   # (orthographic: unused)
+        if kind == "orthographic":
+            pass
+        elif "fov" in obj and "focal_length" in obj:
             raise SceneError(f"{where}: give either 'fov' or 'focal_length', not both")
-        if "fov" in obj:
+        elif "fov" in obj:
             fov = float(obj["fov"])
             axis = str(obj.get("fov_axis", "x")).lower()
         else:
@@ -558,9 +570,29 @@ class _Builder:
         if not 0 < fov < 180:
             raise SceneError(f"{where}: fov must be in (0, 180) degrees, got {fov}")
         m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
-        if not np.allclose(np.linalg.norm(m[:3, :3], axis=0), 1.0, atol=1e-3):
+        if kind == "orthographic":
+            # The scale of to_world is the view's extent; it must leave the camera a 3-D frame.
+            if not (np.isfinite(m).all() and abs(np.linalg.det(m[:3, :3])) > 1e-12):
+                raise SceneError(f"{where}: the orthographic to_world must be invertible (determinant "
+                                 f"{np.linalg.det(m[:3, :3]):.3g})")
+        elif not np.allclose(np.linalg.norm(m[:3, :3], axis=0), 1.0, atol=1e-3):
             raise SceneError(f"{where}: the camera to_world must not scale (column norms "
                              f"{np.linalg.norm(m[:3, :3], axis=0).round(4).tolist()})")
+        lens = {}
+        if kind == "thinlens":
+            # Mitsuba requires the radius; focus_distance defaults to far_clip (1e4).
+            if "aperture_radius" not in obj:
+                raise SceneError(f"{where}: a 'thinlens' sensor needs 'aperture_radius'")
+            for name, default, lo in (("aperture_radius", None, 0.0), ("focus_distance", obj.get("far_clip", 1e4), None)):
+                raw = obj.get(name, default)
+                try:
+                    val = float(raw)
+                except (TypeError, ValueError):
+                    raise SceneError(f"{where}: {name} must be a number, got {raw!r}") from None
+                if not np.isfinite(val) or (val < 0 if lo is not None else val <= 0):
+                    raise SceneError(f"{where}: {name} must be a finite distance "
+                                     f"{'>= 0' if lo is not None else '> 0'}, got {raw!r}")
+                lens[name] = val
         width, height = 768, 576
         if film is not None:
             fw = self.locs.get(id(film), where)
@@ -599,7 +631,7 @@ class _Builder:
         if not (np.isfinite(near) and near >= 0):
             raise SceneError(f"{where}: near_clip must be a finite distance >= 0, got {obj['near_clip']!r}")
         cam = Camera(to_world=torch.from_numpy(m.copy()), fov=fov, fov_axis=axis, width=width, height=height,
-                     near_clip=near)
+                     near_clip=near, type=kind, **lens)
         return cam, spp
 
     def max_depth(self, key: str, obj: dict) -> int | None:

@@ -29,8 +29,8 @@ from ...numerics import finite_or_zero, safe_div
 from ...reservoir import PathReservoir, path_target, resample_paths
 from ...sampling import Dim, Sampler
 from ...sampling.rng import Stream
+from ...scene.camera import camera_distance
 from ...shift import PrimaryHits, shift_paths
-from ...vecmath import length
 from ..context import RenderContext
 from ..screen import reproject, similar, talbot_weights
 from .passes import ReusePass
@@ -52,7 +52,6 @@ def temporal_reuse(rp: ReusePass, cur: PathReservoir, prim: PrimaryHits, prev: P
     dev = cur.W.device
     P = rp.width * rp.height
     pix = torch.arange(P, device=dev)
-    cam_pos = camera.to_world[:3, 3].to(prim.p)
     # ---- Reprojection and rejection -----------------------------------------------------------
     # Moving shapes: the current hits are reprojected from where their surface points were last
     # frame, and y_c -> p is shifted in last frame's scene.
@@ -66,8 +65,8 @@ def temporal_reuse(rp: ReusePass, cur: PathReservoir, prim: PrimaryHits, prev: P
     else:
         pp, on = reproject(camera_prev, moved.p, rp.width, rp.height, rp.view_height)
     pv = prim_prev[pp]
-    d_prev = length(pv.p - cam_pos.to(pv.p))   # distance to the *current* camera
-    d_ref = prim.depth if prev_ctx is None else length(moved.p - cam_pos.to(pv.p))
+    d_prev = camera_distance(camera, pv.p)   # distance to the *current* camera
+    d_ref = prim.depth if prev_ctx is None else camera_distance(camera, moved.p)
     ok = on & pv.valid & prim.valid & similar(moved.ns, d_ref, pv.ns, d_prev, s.normal_threshold, s.depth_threshold)
     idx = torch.nonzero(ok).flatten()
     out = cur.clone()
