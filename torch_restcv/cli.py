@@ -88,7 +88,8 @@ def cmd_info(args) -> int:
         "material_types": list(f.material_types),
         "textures": f.has_textures,
         "environment": f.has_environment,
-        "camera": {"width": scene.camera.width, "height": scene.camera.height, "fov": scene.camera.fov, "fov_axis": scene.camera.fov_axis},
+        "camera": {"type": scene.camera.type, "width": scene.camera.width, "height": scene.camera.height,
+                   "fov": scene.camera.fov, "fov_axis": scene.camera.fov_axis},
         "max_depth": scene.max_depth,
     }
     # What the pipeline will skip for this scene (scene/features.py), per method family.

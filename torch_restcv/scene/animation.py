@@ -118,7 +118,11 @@ class CameraPath(BaseModel):
         return self
 
     def matrix_at(self, frame: float, base: Camera) -> tuple[np.ndarray, float]:
-        """(4, 4) float64 camera-to-world matrix and fov (degrees) at ``frame``."""
+        """(4, 4) float64 camera-to-world matrix and fov (degrees) at ``frame``.
+
+        Look-at poses (orbit, keyframes, a dolly with a target) keep an ``orthographic`` base
+        camera's view extent (its to_world's axis scales); ``matrices`` are taken as given.
+        """
         f = float(frame)
         if self.matrices is not None:
             i = min(max(int(round(f)), 0), len(self.matrices) - 1)
@@ -135,13 +139,13 @@ class CameraPath(BaseModel):
             a = np.deg2rad(o.start_degrees + o.degrees_per_frame * f)
             c = np.asarray(o.center, np.float64)
             origin = c + o.radius * (np.sin(a) * e1 + np.cos(a) * e2) + o.height * up
-            return look_at(origin, c, up), base.fov
+            return _keep_extent(look_at(origin, c, up), base), base.fov
         if self.dolly is not None:
             d = self.dolly
             s = 1.0 if d.frames <= 1 else min(max(f / (d.frames - 1), 0.0), 1.0)
             origin = (1.0 - s) * np.asarray(d.start, np.float64) + s * np.asarray(d.end, np.float64)
             if d.target is not None:
-                return look_at(origin, d.target, d.up), base.fov
+                return _keep_extent(look_at(origin, d.target, d.up), base), base.fov
             m = base.to_world.detach().cpu().double().numpy().copy()
             m[:3, 3] = origin
             return m, base.fov
@@ -150,8 +154,17 @@ class CameraPath(BaseModel):
         lerp = lambda x, y: (1.0 - w) * np.asarray(x, np.float64) + w * np.asarray(y, np.float64)  # noqa: E731
         fa = ks[a].fov if ks[a].fov is not None else base.fov
         fb = ks[b].fov if ks[b].fov is not None else base.fov
-        return look_at(lerp(ks[a].origin, ks[b].origin), lerp(ks[a].target, ks[b].target),
-                       lerp(ks[a].up, ks[b].up)), float((1.0 - w) * fa + w * fb)
+        m = look_at(lerp(ks[a].origin, ks[b].origin), lerp(ks[a].target, ks[b].target), lerp(ks[a].up, ks[b].up))
+        return _keep_extent(m, base), float((1.0 - w) * fa + w * fb)
+
+
+def _keep_extent(m: np.ndarray, base: Camera) -> np.ndarray:
+    """Rigid pose ``m`` (4, 4) with ``base``'s axis scales where ``base`` is orthographic (its
+    to_world's scale is the view extent, Mitsuba's convention); ``m`` itself otherwise."""
+    if getattr(base, "type", "perspective") != "orthographic":
+        return m
+    scale = np.linalg.norm(base.to_world.detach().cpu().double().numpy()[:3, :3], axis=0)
+    return m @ np.diag([*scale, 1.0])
 
 
 def orbit(center, radius: float, height: float = 0.0, degrees_per_frame: float = 1.0, start_degrees: float = 0.0,

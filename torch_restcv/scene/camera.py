@@ -175,14 +175,17 @@ def _project_perspective(camera: Camera, p: torch.Tensor, width: int, height: in
 
 def camera_distance(camera: Camera, p: torch.Tensor) -> torch.Tensor:
     """(N,) distance of world points ``p`` (N, 3) from the camera: the depth that reuse's similarity
-    test compares (:func:`~torch_restcv.integrators.screen.similar`), like a primary hit's t.
+    test compares (:func:`~torch_restcv.integrators.screen.similar`) with a primary hit's t.
 
-    Perspective / thin lens: to the camera position. Orthographic: along the view axis from the
-    plane z = 0 (rays are parallel, so the distance to one point would grow across the film).
+    Perspective / thin lens: to the camera position (t differs by the short way to the near plane).
+    Orthographic: the ray parameter t itself, the way along the axis from the near plane,
+    (z_cam - near_clip) |M e_z| (rays are parallel: the distance to one point would grow across the film
+    and, with a long near clip, not match t).
     """
     cam_pos = camera.to_world[:3, 3].to(p)
     if camera.type != "orthographic":
         return length(p - cam_pos)
-    axis = camera.to_world[:3, 2].to(torch.float64)
-    axis = (axis / torch.linalg.norm(axis)).to(p)
-    return ((p - cam_pos) * axis).sum(-1).abs()
+    m = camera.to_world.to(p.device, torch.float64)
+    inv_row = torch.linalg.inv(m)[2]                          # z_cam = inv_row . (p, 1)
+    z = p.to(torch.float64) @ inv_row[:3] + inv_row[3]
+    return ((z - camera.near_clip) * torch.linalg.norm(m[:3, 2])).to(p.dtype)

@@ -526,7 +526,9 @@ class _Builder:
             known |= {"fov", "fov_axis", "focal_length"}
         if kind == "thinlens":
             known |= {"aperture_radius", "focus_distance"}
-        ignorable = {"far_clip", "shutter_open", "shutter_close", "srf"}
+            if "focus_distance" not in obj:
+                known.add("far_clip")   # the focus distance then (Mitsuba's default), not ignored
+        ignorable = {"far_clip", "shutter_open", "shutter_close", "srf"} - known
         if kind == "perspective":
             ignorable.add("focus_distance")   # every projective sensor has one; a pinhole does not use it
         film = sampler = None
@@ -570,12 +572,8 @@ class _Builder:
         if not 0 < fov < 180:
             raise SceneError(f"{where}: fov must be in (0, 180) degrees, got {fov}")
         m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
-        if kind == "orthographic":
-            # The scale of to_world is the view's extent; it must leave the camera a 3-D frame.
-            if not (np.isfinite(m).all() and abs(np.linalg.det(m[:3, :3])) > 1e-12):
-                raise SceneError(f"{where}: the orthographic to_world must be invertible (determinant "
-                                 f"{np.linalg.det(m[:3, :3]):.3g})")
-        elif not np.allclose(np.linalg.norm(m[:3, :3], axis=0), 1.0, atol=1e-3):
+        # An orthographic sensor's to_world scale is its view extent (_matrix has refused singular ones)
+        if kind != "orthographic" and not np.allclose(np.linalg.norm(m[:3, :3], axis=0), 1.0, atol=1e-3):
             raise SceneError(f"{where}: the camera to_world must not scale (column norms "
                              f"{np.linalg.norm(m[:3, :3], axis=0).round(4).tolist()})")
         lens = {}

@@ -18,7 +18,10 @@ Example (all keys but ``shapes`` optional)::
 
 Rules:
   * ``camera``: ``origin``/``target``/``up`` (a look-at) or ``to_world`` (4x4); ``fov`` (degrees, default 45)
-    along ``fov_axis`` (default ``x``); ``width``/``height`` (default 256). Without a camera, the scene's
+    along ``fov_axis`` (default ``x``); ``width``/``height`` (default 256); ``near_clip``. ``type`` is a
+    Mitsuba sensor type: ``perspective`` (default), ``thinlens`` (with ``aperture_radius`` and
+    ``focus_distance``) or ``orthographic`` (``extent``: the half-width of the view, ``s`` or ``[sx, sy]``,
+    a scale after the look-at as in Mitsuba, default 1; no ``fov``). Without a camera, the scene's
     bounding box is framed.
   * Material parameters: a list of 3 numbers is an ``rgb``; numbers and strings are kept; nested dicts
     (textures, the ``bsdf`` of a ``twosided``) are converted the same way. Shapes name a material by key
@@ -43,7 +46,10 @@ from .transforms import look_at, rotate, scale, translate
 __all__ = ["parse_yaml", "yaml_to_dict", "yaml_transform"]
 
 _TOP_KEYS = {"camera", "materials", "shapes", "environment", "max_depth", "spp"}
-_CAMERA_KEYS = {"origin", "target", "up", "to_world", "fov", "fov_axis", "width", "height"}
+_CAMERA_KEYS = {"origin", "target", "up", "to_world", "fov", "fov_axis", "width", "height", "near_clip", "type",
+                "aperture_radius", "focus_distance", "extent"}
+#: camera keys of one sensor type only (the loader checks their values)
+_CAMERA_TYPE_KEYS = {"thinlens": {"aperture_radius", "focus_distance"}, "orthographic": {"extent"}}
 _SHAPE_PASS = {"filename", "flip_normals", "face_normals", "flip_tex_coords", "center", "radius"}
 
 
@@ -191,10 +197,24 @@ class _YamlConverter:
                 raise SceneError(f"{w}: {e}") from None
         else:
             raise SceneError(f"{w}: needs origin and target (or to_world)")
+        kind = str(c.get("type", "perspective"))
+        other = {k for t, keys in _CAMERA_TYPE_KEYS.items() if t != kind for k in keys} & set(c)
+        if kind == "orthographic":
+            other |= {"fov", "fov_axis"} & set(c)
+        if other:
+            raise SceneError(f"{w}: {sorted(other)} do not apply to a {kind!r} camera")
         film = {"type": "hdrfilm", "width": int(c.get("width", 256)), "height": int(c.get("height", 256)),
                 "rfilter": {"type": "box"}}
-        sensor = {"type": "perspective", "fov": float(c.get("fov", 45.0)), "fov_axis": str(c.get("fov_axis", "x")),
-                  "to_world": m.tolist(), "film": film}
+        sensor: dict[str, Any] = {"type": kind}
+        if kind == "orthographic":
+            ext = c.get("extent", 1.0)
+            sx, sy = (ext, ext) if isinstance(ext, (int, float)) and not isinstance(ext, bool) else \
+                _num_list(ext, 2, f"{w}.extent")
+            m = m @ np.diag([float(sx), float(sy), 1.0, 1.0])   # Mitsuba: the scale sets the view extent
+        else:
+            sensor.update(fov=float(c.get("fov", 45.0)), fov_axis=str(c.get("fov_axis", "x")))
+        sensor.update({k: c[k] for k in ("near_clip", "aperture_radius", "focus_distance") if k in c})
+        sensor.update(to_world=m.tolist(), film=film)
         if spp is not None:
             sensor["sampler"] = {"type": "independent", "sample_count": spp}
         self.where[id(sensor)] = w
