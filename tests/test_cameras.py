@@ -188,16 +188,17 @@ def test_loader_parameters_and_errors():
 
 def test_yaml_cameras(tmp_path):
     p = tmp_path / "s.yaml"
-    p.write_text("camera: {type: orthographic, origin: [0, 0, 4], target: [0, 0, 0], extent: [2, 3], width: 8, height: 4}\n"
-                 "shapes: [{type: rectangle}]\n")
+    p.write_text("camera: {type: orthographic, origin: [0, 0, 4], target: [0, 0, 0], extent: [2, 3],"
+                 " width: 8, height: 4}\nshapes: [{type: rectangle}]\n")
     cam = load_scene(p).camera
     assert cam.type == "orthographic"
     assert torch.allclose(cam.to_world.norm(dim=0)[:3], torch.tensor([2.0, 3.0, 1.0], dtype=torch.float64))
-    p.write_text("camera: {type: thinlens, origin: [0, 0, 4], target: [0, 0, 0], aperture_radius: 0.2, focus_distance: 4,"
-                 " fov: 30}\nshapes: [{type: rectangle}]\n")
+    p.write_text("camera: {type: thinlens, origin: [0, 0, 4], target: [0, 0, 0], aperture_radius: 0.2,"
+                 " focus_distance: 4, fov: 30}\nshapes: [{type: rectangle}]\n")
     cam = load_scene(p).camera
     assert (cam.type, cam.aperture_radius, cam.focus_distance, cam.fov) == ("thinlens", 0.2, 4.0, 30.0)
-    p.write_text("camera: {type: orthographic, origin: [0, 0, 4], target: [0, 0, 0], fov: 30}\nshapes: [{type: rectangle}]\n")
+    p.write_text("camera: {type: orthographic, origin: [0, 0, 4], target: [0, 0, 0], fov: 30}\n"
+                 "shapes: [{type: rectangle}]\n")
     with pytest.raises(SceneError, match=r"s\.yaml: camera.*fov.*'orthographic'"):
         load_scene(p)
 
@@ -345,7 +346,8 @@ def test_orthographic_reuse_unbiased(ortho_box, method):
     for _ in range(FRAMES):
         f = r.render_frame()
     # Reprojection found most pixels (restir_pt counts them, ReSTIR DI gives the fraction of hits)
-    reused = f.stats["di.temporal_reused"] if method == "restir_di" else f.stats["restir_pt.temporal_reused"] / (NSEQ * RES * RES)
+    reused = (f.stats["di.temporal_reused"] if method == "restir_di"
+              else f.stats["restir_pt.temporal_reused"] / (NSEQ * RES * RES))
     assert reused > 0.5, f.stats
     x = f.color.numpy().astype(np.float64)
     z = z_scores(x, ref, ref_var, 4)

@@ -149,7 +149,7 @@ from ..tracing.bounce import Vertex, delta_light_value, env_select_prob, sample_
 from ..tracing.surface import SurfaceInteraction
 from .di.shading import DELTA_TRI, ENV_TRI, DISurface, LightEval, LightTable, evaluate, visibility
 from ..sampling.environment import split_light_choice
-from ..vecmath import dot, length, max_component, unit
+from ..vecmath import dot, max_component, unit
 
 __all__ = ["ReSTIRDI", "DIState", "DIDefaults"]
 

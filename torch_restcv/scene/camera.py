@@ -85,7 +85,8 @@ def generate_rays(camera: Camera, film_xy: torch.Tensor, width: int, height: int
     return _perspective_rays(camera, film_xy, width, height)
 
 
-def _perspective_rays(camera: Camera, film_xy: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _perspective_rays(camera: Camera, film_xy: torch.Tensor, width: int,
+                      height: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Pinhole rays (also a thin lens' chief rays): the module docstring's ``perspective``."""
     tx, ty = tan_half_fov(camera, width, height)
     sx = film_xy[:, 0] / width
@@ -122,7 +123,8 @@ def _thin_lens_rays(camera: Camera, film_xy: torch.Tensor, width: int, height: i
     return o.to(torch.float32).contiguous(), d.to(torch.float32)
 
 
-def _orthographic_rays(camera: Camera, film_xy: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _orthographic_rays(camera: Camera, film_xy: torch.Tensor, width: int,
+                       height: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Parallel rays along camera +z from the near plane (module docstring); extent from ``to_world``."""
     aspect = width / height
     sx = film_xy[:, 0].to(torch.float64) / width
@@ -147,7 +149,8 @@ def project_to_film(camera: Camera, p: torch.Tensor, width: int, height: int) ->
     return _project_perspective(camera, p, width, height)
 
 
-def _project_orthographic(camera: Camera, p: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _project_orthographic(camera: Camera, p: torch.Tensor, width: int,
+                          height: int) -> tuple[torch.Tensor, torch.Tensor]:
     aspect = width / height
     m = camera.to_world.to(p.device, torch.float64)
     inv = torch.linalg.inv(m)

@@ -29,7 +29,9 @@ emitters              ``area`` (in a shape, or at the top level and attached by 
                       ``point`` (``intensity``, ``position`` | ``to_world``), ``spot`` (``intensity``,
                       ``cutoff_angle``, ``beam_width``, ``to_world``), ``directional`` (``irradiance``,
                       ``direction`` | ``to_world``) -> ``Scene.delta_lights``.
-sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
+sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, ``near_clip``;
+                      ``thinlens``: the same + ``aperture_radius``, ``focus_distance``; ``orthographic``:
+                      ``to_world`` (its scale is the view extent), ``near_clip`` (:mod:`.camera`); film
                       ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp;
                       film and sampler nested or referenced by id.
 integrator            ``max_depth`` (Mitsuba meaning) -> ``Scene.max_depth``.
