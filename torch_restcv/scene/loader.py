@@ -29,8 +29,11 @@ emitters              ``area`` (in a shape, or at the top level and attached by 
                       ``point`` (``intensity``, ``position`` | ``to_world``), ``spot`` (``intensity``,
                       ``cutoff_angle``, ``beam_width``, ``to_world``, ``texture``), ``directional`` (``irradiance``,
                       ``direction`` | ``to_world``) -> ``Scene.delta_lights``.
-sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
-                      ``width``/``height`` (default 768 x 576, as Mitsuba; films of add-on types too), sampler ``sample_count`` -> spp;
+sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, ``near_clip``;
+                      ``thinlens``: the same + ``aperture_radius``, ``focus_distance``; ``orthographic``:
+                      ``to_world`` (its scale is the view extent), ``near_clip`` (:mod:`.camera`); film
+                      ``width``/``height`` (default 768 x 576, as Mitsuba; films of add-on types too),
+                      sampler ``sample_count`` -> spp;
                       film and sampler nested or referenced by id.
 integrator            ``max_depth`` (Mitsuba meaning) -> ``Scene.max_depth``.
 media                 ``medium`` / ``phase`` / ``volume`` objects are a SceneError only where a shape (or the
@@ -60,7 +63,7 @@ import torch
 from ..errors import SceneError
 from . import meshes as M
 from .mitsuba import Location
-from .scene import Camera, Scene
+from .scene import CAMERA_TYPES, Camera, Scene
 from .serialized import read_serialized
 from .spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, spectrum_plugin_to_rgb, spectrum_value_to_rgb
 from .textures import resolve_bitmap
@@ -544,10 +547,21 @@ class _Builder:
     # -- sensor / integrator / environment -----------------------------------------------------------
     def camera(self, key: str, obj: dict) -> tuple[Camera, int | None]:
         where = self.where(obj, key)
-        if obj["type"] != "perspective":
-            raise SceneError(f"{where}: sensor type {obj['type']!r} is not supported (only 'perspective')")
-        known = {"type", "id", "fov", "fov_axis", "focal_length", "to_world", "near_clip"}
-        ignorable = {"far_clip", "focus_distance", "shutter_open", "shutter_close", "srf"}
+        kind = obj["type"]
+        if kind not in CAMERA_TYPES:
+            raise SceneError(f"{where}: sensor type {kind!r} is not supported (supported: {', '.join(CAMERA_TYPES)})")
+        # Parameters per type, as Mitsuba's plugins read them; far_clip (only a ray's maxt here),
+        # the shutter (no motion blur) and srf (RGB) are read and ignored.
+        known = {"type", "id", "to_world", "near_clip"}
+        if kind != "orthographic":
+            known |= {"fov", "fov_axis", "focal_length"}
+        if kind == "thinlens":
+            known |= {"aperture_radius", "focus_distance"}
+            if "focus_distance" not in obj:
+                known.add("far_clip")   # the focus distance then (Mitsuba's default), not ignored
+        ignorable = {"far_clip", "shutter_open", "shutter_close", "srf"} - known
+        if kind == "perspective":
+            ignorable.add("focus_distance")   # every projective sensor has one; a pinhole does not use it
         film = sampler = None
         for k, v in obj.items():
             if isinstance(v, dict) and "type" in v and k != "to_world":
@@ -566,10 +580,13 @@ class _Builder:
             elif k in ignorable:
                 self.warn_once(f"{where}: ignoring sensor parameter '{k}'", where)
             elif k not in known:
-                raise SceneError(f"{where}: unknown or unsupported sensor parameter '{k}'")
-        if "fov" in obj and "focal_length" in obj:
+                raise SceneError(f"{where}: unknown or unsupported parameter '{k}' of a {kind!r} sensor")
+        fov, axis = 45.0, "x"   # (orthographic: unused)
+        if kind == "orthographic":
+            pass
+        elif "fov" in obj and "focal_length" in obj:
             raise SceneError(f"{where}: give either 'fov' or 'focal_length', not both")
-        if "fov" in obj:
+        elif "fov" in obj:
             fov = float(obj["fov"])
             axis = str(obj.get("fov_axis", "x")).lower()
         else:
@@ -586,9 +603,25 @@ class _Builder:
         if not 0 < fov < 180:
             raise SceneError(f"{where}: fov must be in (0, 180) degrees, got {fov}")
         m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
-        if not np.allclose(np.linalg.norm(m[:3, :3], axis=0), 1.0, atol=1e-3):
+        # An orthographic sensor's to_world scale is its view extent (_matrix has refused singular ones)
+        if kind != "orthographic" and not np.allclose(np.linalg.norm(m[:3, :3], axis=0), 1.0, atol=1e-3):
             raise SceneError(f"{where}: the camera to_world must not scale (column norms "
                              f"{np.linalg.norm(m[:3, :3], axis=0).round(4).tolist()})")
+        lens = {}
+        if kind == "thinlens":
+            # Mitsuba requires the radius; focus_distance defaults to far_clip (1e4).
+            if "aperture_radius" not in obj:
+                raise SceneError(f"{where}: a 'thinlens' sensor needs 'aperture_radius'")
+            for name, default, lo in (("aperture_radius", None, 0.0), ("focus_distance", obj.get("far_clip", 1e4), None)):
+                raw = obj.get(name, default)
+                try:
+                    val = float(raw)
+                except (TypeError, ValueError):
+                    raise SceneError(f"{where}: {name} must be a number, got {raw!r}") from None
+                if not np.isfinite(val) or (val < 0 if lo is not None else val <= 0):
+                    raise SceneError(f"{where}: {name} must be a finite distance "
+                                     f"{'>= 0' if lo is not None else '> 0'}, got {raw!r}")
+                lens[name] = val
         width, height = 768, 576
         if film is not None:
             fw = self.locs.get(id(film), where)
@@ -631,7 +664,7 @@ class _Builder:
         if not (np.isfinite(near) and near >= 0):
             raise SceneError(f"{where}: near_clip must be a finite distance >= 0, got {obj['near_clip']!r}")
         cam = Camera(to_world=torch.from_numpy(m.copy()), fov=fov, fov_axis=axis, width=width, height=height,
-                     near_clip=near)
+                     near_clip=near, type=kind, **lens)
         return cam, spp
 
     def max_depth(self, key: str, obj: dict) -> int | None:
