@@ -186,7 +186,7 @@ def test_unperturbed_lanes_are_unchanged():
 
 def test_bitmap_gradient_matches_finite_differences():
     """``BitmapTexture.eval_grad`` is the derivative of ``eval``'s luminance (inside texel cells)."""
-    from torch_restcv.materials.texture import BitmapTexture
+    from torch_restcv.texture import BitmapTexture
 
     tex = BitmapTexture(RNG.random((6, 9, 3)), dtype=F64, to_uv=[[2.0, 0, 0.1], [0, 3.0, -0.2], [0, 0, 1]])
     uv = torch.from_numpy(np.random.default_rng(2).uniform(-1, 2, (300, 2)))

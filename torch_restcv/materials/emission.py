@@ -3,7 +3,7 @@
 Mitsuba 3's area emitter returns ``radiance.eval(si)`` on the winding side: with a texture, the
 emitted radiance varies over the surface as the texture does at the hit's uv (scalar_rgb: a bitmap's
 texels as the BSDF textures read them, sRGB-decoded unless ``raw``; a checkerboard's two colours).
-The lookup is the BSDF textures' (:class:`~torch_restcv.materials.texture.BitmapTexture`, parsed by
+The lookup is the BSDF textures' (:class:`~torch_restcv.texture.BitmapTexture`, parsed by
 :func:`~torch_restcv.materials.parse.parse_texture`), so uv conventions, filtering and wrapping agree.
 
 Where the scene keeps it (:class:`~torch_restcv.scene.scene.Scene`): ``emission_textures`` (the
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from .parse import TextureSpec, parse_texture
-from .texture import BitmapTexture
+from ..texture import BitmapTexture
 from ..sampling.lights import MEAN_FLOOR   # noqa: F401  (re-exported: the floor of the selection weights)
 from ..sampling.warps import stratified_triangle_points
 

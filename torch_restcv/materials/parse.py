@@ -29,7 +29,7 @@ from .fresnel import fresnel_diffuse_reflectance
 from .principled import DEFAULTS as _PRINCIPLED_DEFAULTS, PARAMS as _PRINCIPLED_PARAMS, \
     TEXTURABLE as _PRINCIPLED_TEXTURABLE
 from .record import MaterialKind
-from .texture import FILTERS, WRAP_MODES
+from ..texture import FILTERS, WRAP_MODES
 
 __all__ = ["Slot", "TextureSpec", "AttributeSpec", "PerturbSpec", "parse_material", "parse_texture"]
 

@@ -22,7 +22,7 @@ from .perturb import Perturbation
 from .principled import PARAMS as _PRINCIPLED_PARAMS
 from .record import MaterialKind
 from .surface import SurfaceBSDF
-from .texture import BitmapTexture, MeshAttributeTexture
+from ..texture import BitmapTexture, MeshAttributeTexture
 
 __all__ = ["MaterialTable"]
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from .lights import luminance
-from ..materials.texture import BitmapTexture
+from ..texture import BitmapTexture
 from ..vecmath import dot, unit
 
 __all__ = ["DeltaLights", "DeltaSample", "POINT", "SPOT", "DIRECTIONAL"]
@@ -52,7 +52,7 @@ class DeltaLights:
         cutoff, beam: (L,) spot cutoff angle and beam width in radians (others: pi).
         to_local: (L, 3, 3) inverse of each light's ``to_world`` linear part (used by textured spots).
         tex_id: (L,) int64 index into ``textures`` of each spot's projected texture, -1 for none.
-        textures: the spot textures (:class:`~torch_restcv.materials.texture.BitmapTexture`).
+        textures: the spot textures (:class:`~torch_restcv.texture.BitmapTexture`).
     """
 
     def __init__(self, kind, position, axis, value, cutoff, beam, to_local=None, tex_id=None, textures=()):

@@ -68,9 +68,8 @@ def load_envmap(path: str | Path, scale: float = 1.0, to_world: np.ndarray | Non
         SceneError: unreadable file, NaN/Inf or negative values, fewer than 2 x 3 pixels, a
             ``to_world`` that is not a rotation (times a uniform scale), or a bad ``scale``.
     """
-    from ..scene.textures import read_image   # scene.textures imports the sampling package
-
     from ..io.errors import ImageIOError
+    from ..io.images import read_image
     from ..io.rgbe import read_rgbe
 
     path = Path(path)
