@@ -127,6 +127,8 @@ class Renderer:
                                  delta_lights=None if scene.delta_lights is None else
                                  scene.delta_lights.to(self.device, geometry.vertices))
         self.ctx.stages = Stages(cfg.compile, self.ctx.timings)   # bounce stages, eager or compiled
+        if scene.media is not None:   # participating media: pt renders them (integrators/volpath.py)
+            self.ctx.media = scene.media.on(self.device, scene.shape_id, scene.material_id, scene.materials)
         self.build_seconds = time.perf_counter() - t0
         self.tracer = PathTracer(self.ctx, self.max_depth, cfg.rr_depth, cfg.russian_roulette)
         # The method's integrator, and the state it hands from frame to frame (reservoirs, V-buffers).

@@ -113,6 +113,11 @@ def create_integrator(ctx: RenderContext, cfg, max_depth: int) -> Integrator:
     cls = INTEGRATORS.get(cfg.method)
     if cls is None:
         raise ConfigError(f"method: {cfg.method!r} is not available in this version (available: {', '.join(INTEGRATORS)})")
+    media = getattr(ctx, "media", None)
+    if media is not None and cfg.method != "pt":
+        names = ", ".join(f"'{m}'" for m in media.names)
+        raise ConfigError(f"method: {cfg.method} does not render participating media, and the scene has "
+                          f"{'a medium' if len(media.names) == 1 else 'media'} {names}; use method: pt")
     integ = cls.from_config(cfg.method, ctx, cfg, max_depth)
     if integ.vbuffer_only and (cfg.spp != 1 or cfg.jitter):
         raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "

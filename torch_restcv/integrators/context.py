@@ -39,6 +39,7 @@ class RenderContext:
     environment: Any = None     # sampling.environment.Environment (None: no environment; built from env_radiance)
     delta_lights: Any = None    # sampling.delta_lights.DeltaLights on the device, or None
     stages: Stages = field(default_factory=Stages.eager)   # bounce stages, eager or compiled (RenderConfig.compile)
+    media: Any = None           # media.MediaContext of a scene with participating media, else None
 
     def __post_init__(self):
         if self.environment is None and self.env_radiance is not None:
@@ -53,4 +54,5 @@ class RenderContext:
         frame's scene, kept when animated shapes move)."""
         return RenderContext(geometry=self.geometry, materials=self.materials, emitters=self.emitters,
                              intersector=self.intersector, env_radiance=self.env_radiance, device=self.device,
-                             environment=self.environment, delta_lights=self.delta_lights, stages=self.stages)
+                             environment=self.environment, delta_lights=self.delta_lights, stages=self.stages,
+                             media=self.media)

@@ -59,7 +59,16 @@ class PathTracing(Integrator):
 
     @classmethod
     def from_config(cls, method, ctx, cfg, max_depth):
-        return cls(ctx, PathTracer(ctx, max_depth, cfg.rr_depth, cfg.russian_roulette), cfg.jitter)
+        media = getattr(ctx, "media", None)
+        if media is None:
+            return cls(ctx, PathTracer(ctx, max_depth, cfg.rr_depth, cfg.russian_roulette), cfg.jitter)
+        # Participating media: the volumetric path tracer; the file's volpath rr_depth / hide_emitters
+        # apply unless the config sets rr_depth itself.
+        from .volpath import VolPathTracer
+
+        sm = media.scene_media
+        rr = cfg.rr_depth if ("rr_depth" in cfg.model_fields_set or sm.rr_depth is None) else sm.rr_depth
+        return cls(ctx, VolPathTracer(ctx, max_depth, rr, cfg.russian_roulette, sm.hide_emitters), cfg.jitter)
 
     def render(self, frame: FrameInputs, state=None) -> FrameOutput:
         npix = frame.width * frame.height

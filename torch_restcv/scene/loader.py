@@ -32,10 +32,13 @@ emitters              ``area`` (in a shape, or at the top level and attached by 
 sensor                ``perspective``: ``fov`` | ``focal_length``, ``fov_axis``, ``to_world``, film
                       ``width``/``height`` (default 768 x 576, as Mitsuba), sampler ``sample_count`` -> spp;
                       film and sampler nested or referenced by id.
-integrator            ``max_depth`` (Mitsuba meaning) -> ``Scene.max_depth``.
-media                 ``medium`` / ``phase`` / ``volume`` objects are a SceneError only where a shape (or the
-                      sensor, or a used BSDF) uses one; unused ones (and unused films, samplers, filters,
-                      shapegroups) are ignored with a warning. Unused BSDFs and textures are silent.
+integrator            ``max_depth`` (Mitsuba meaning) -> ``Scene.max_depth``; ``path`` / ``volpath``'s
+                      ``rr_depth`` and ``hide_emitters`` -> ``Scene.media`` in scenes with media (else
+                      ignored with a warning).
+media                 ``homogeneous`` / ``heterogeneous`` media as a shape's ``interior`` / ``exterior`` and
+                      the sensor's medium (nested or by ref; ``torch_restcv.media.parse``) -> ``Scene.media``;
+                      unused ones (and unused films, samplers, filters, shapegroups) are ignored with a
+                      warning. Unused BSDFs and textures are silent. A volume inside a BSDF is an error.
 ====================  ==============================================================================
 
 Warnings name the element and are issued at the user's file and line (XML) or at the user's call.
@@ -253,6 +256,13 @@ class _Builder:
         self.material_names: list[str] = []
         self.material_index: dict[Any, int] = {}
         self.warned: set[str] = set()
+        # Participating media (torch_restcv.media): one entry per medium object used, each shape's
+        # (interior, exterior) indices by id(shape dict), the sensor's medium, volpath parameters.
+        self.media: list = []
+        self.media_index: dict[int, int] = {}
+        self.shape_media: dict[int, tuple[int, int]] = {}
+        self.sensor_medium = -1
+        self.volpath_params: dict[str, Any] = {}
 
     # -- messages ------------------------------------------------------------------------------------
     def where(self, obj: Any, key: str) -> str:
@@ -324,6 +334,34 @@ class _Builder:
             return [self.resolve_value(x, where, stack, key) for x in v]
         return copy.deepcopy(v)
 
+    # -- media ---------------------------------------------------------------------------------------
+    def medium(self, v: Any, where: str, key: str) -> int:
+        """Index into ``self.media`` of the medium ``v`` (nested or a ref; one entry per object)."""
+        from ..media.parse import parse_medium
+
+        obj, rid = self.deref(v, where)
+        if id(obj) not in self.media_index:
+            loc = self.locs.get(id(obj), f"{where}: '{key}'")
+            self.media_index[id(obj)] = len(self.media)
+            self.media.append(parse_medium(obj, str(rid or obj.get("id") or key), loc, self.deref, self.locs))
+        return self.media_index[id(obj)]
+
+    def scene_media(self, shapes: list[tuple[str, dict]]):
+        """The scene's :class:`~torch_restcv.media.SceneMedia` (None without media: the volpath
+        integrator's own parameters are then ignored with a warning, as before)."""
+        if not self.media:
+            for k, (loc, _) in self.volpath_params.items():
+                self.warn_once(f"{loc}: ignoring integrator parameter '{k}'", loc)
+            return None
+        from ..media import SceneMedia
+
+        pairs = np.array([self.shape_media.get(id(v), (-1, -1)) for _, v in shapes], dtype=np.int64).reshape(-1, 2)
+        declared = np.array([id(v) in self.shape_media for _, v in shapes], dtype=bool)
+        rr = self.volpath_params.get("rr_depth", (None, None))[1]
+        hide = self.volpath_params.get("hide_emitters", (None, False))[1]
+        return SceneMedia(media=self.media, interior=pairs[:, 0], exterior=pairs[:, 1], transition=declared,
+                          camera=self.sensor_medium, rr_depth=rr, hide_emitters=bool(hide))
+
     # -- materials -----------------------------------------------------------------------------------
     def material(self, bsdf: Any, shape_key: str, where: str, emitter: bool = False) -> int:
         if bsdf is None and emitter:
@@ -368,13 +406,18 @@ class _Builder:
                 elif k.startswith("bsdf") or "bsdf" in str(target.get("id", "")).lower():
                     raise SceneError(f"{where}: '{k}': unknown BSDF type {tt!r}{_did_you_mean(tt)} "
                                      f"({_bsdf_types_message()})")
+                elif tt in ("homogeneous", "heterogeneous") and k in ("interior", "exterior"):
+                    media = list(self.shape_media.get(id(obj), (-1, -1)))
+                    media[k == "exterior"] = self.medium(v, where, k)
+                    self.shape_media[id(obj)] = (media[0], media[1])
                 elif tt in MEDIUM_TYPES:
-                    raise SceneError(f"{where}: '{k}': participating media ({tt!r}) are not supported")
+                    raise SceneError(f"{where}: '{k}': a shape takes media named 'interior' or 'exterior' "
+                                     f"(got {tt!r} as '{k}')")
                 else:
                     raise SceneError(f"{where}: '{k}' of type {tt!r} cannot be attached to a shape{_did_you_mean(tt)}")
             elif k not in allowed:
                 if k in ("interior", "exterior"):
-                    raise SceneError(f"{where}: participating media ('{k}') are not supported")
+                    raise SceneError(f"{where}: '{k}' must be a medium (homogeneous, heterogeneous), got {v!r}")
                 raise SceneError(f"{where}: unknown parameter '{k}' for shape type '{t}' "
                                  f"(allowed: {sorted(allowed - {'type', 'id'})})")
         m = _matrix(obj["to_world"], where) if "to_world" in obj else np.eye(4)
@@ -530,8 +573,11 @@ class _Builder:
                     film = target
                 elif tt in SAMPLER_TYPES and sampler is None:
                     sampler = target
+                elif tt in ("homogeneous", "heterogeneous") and self.sensor_medium < 0:
+                    self.sensor_medium = self.medium(v, where, k)
                 elif tt in MEDIUM_TYPES:
-                    raise SceneError(f"{where}: '{k}': participating media ({tt!r}) are not supported")
+                    raise SceneError(f"{where}: '{k}': a sensor takes one medium (homogeneous, heterogeneous), "
+                                     f"got {tt!r}")
                 else:
                     raise SceneError(f"{where}: '{k}' of type {tt!r} cannot be part of a sensor (expected one film "
                                      f"{sorted(FILM_TYPES)} and one sampler {sorted(SAMPLER_TYPES)})")
@@ -607,7 +653,16 @@ class _Builder:
         if obj["type"] not in ("path", "volpath"):
             self.warn_once(f"{where}: integrator {obj['type']!r} is rendered as a path tracer", where)
         for k in obj:
-            if k not in ("type", "id", "max_depth"):
+            if obj["type"] in ("path", "volpath") and k in ("rr_depth", "hide_emitters"):
+                # volpath's own parameters: used by pt in scenes with media (scene_media), else ignored
+                v = obj[k]
+                ok = isinstance(v, bool) if k == "hide_emitters" else \
+                    (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1)
+                if not ok:
+                    raise SceneError(f"{where}: '{k}' must be {'a boolean' if k == 'hide_emitters' else 'an integer >= 1'}"
+                                     f", got {v!r}")
+                self.volpath_params[k] = (where, v if k == "hide_emitters" else int(v))
+            elif k not in ("type", "id", "max_depth"):
                 self.warn_once(f"{where}: ignoring integrator parameter '{k}'", where)
         if "max_depth" not in obj:
             return None
@@ -814,7 +869,7 @@ class _Builder:
             delta_lights=DeltaLights.from_list(deltas) if deltas else None, max_depth=max_depth, spp=spp, source=self.source,
             attributes={a: t(np.concatenate(parts)) for a, parts in attrs.items()},
             emission_texture=None if tex_id is None else t(tex_id, torch.int64),
-            emission_textures=self.emission_textures)
+            emission_textures=self.emission_textures, media=self.scene_media(shapes))
 
 
 def _mesh_attribute(v: dict, loc: Any, key: str) -> dict:

@@ -79,6 +79,8 @@ class Scene:
         source: where the scene came from (a path or ``"<dict>"``), used in error messages.
         emission_textures: resolved ``bitmap`` / ``checkerboard`` dicts of textured area emitters
             (as the materials' textures, see module docstring), indexed by ``emission_texture``.
+        media: participating media (:class:`~torch_restcv.media.SceneMedia`: the media, each shape's
+            interior / exterior, the sensor's), or None: a scene without media.
     """
 
     vertices: torch.Tensor
@@ -100,6 +102,7 @@ class Scene:
     attributes: dict[str, torch.Tensor] = field(default_factory=dict)
     emission_texture: torch.Tensor | None = None
     emission_textures: list[dict[str, Any]] = field(default_factory=list)
+    media: Any = None           # media.SceneMedia, or None
 
     @property
     def num_triangles(self) -> int:
