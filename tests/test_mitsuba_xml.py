@@ -1,5 +1,5 @@
 """Mitsuba 3 scene-file features that public scenes use: serialized meshes, shapegroup/instance, top-level
-objects referenced by id, wavelength:value spectra, checkerboard textures, media only where used, and
+objects referenced by id, wavelength:value spectra, checkerboard textures, volumes in BSDFs only where used, and
 warnings that point at the user's file. Mitsuba itself (scalar_rgb) is the oracle wherever it can be."""
 from __future__ import annotations
 
@@ -138,18 +138,21 @@ def test_top_level_emitter_film_sampler_refs(tmp_path):
     np.testing.assert_allclose(s.emission.numpy(), np.tile([3.0, 2.0, 1.0], (2, 1)))
 
 
-def test_media_only_an_error_where_used(tmp_path):
+def test_volumes_in_bsdfs_only_an_error_where_used(tmp_path):
     vol = '<bsdf type="diffuse" id="odd"><texture type="volume" name="reflectance">' \
           '<volume type="constvolume" name="volume"/></texture></bsdf>'
     s = load_scene(scene_xml(tmp_path, vol + '<shape type="cube"/>'))   # the BSDF is never used
-    assert s.num_triangles == 12
+    assert s.num_triangles == 12 and s.media is None
     with pytest.raises(SceneError, match=r"scene\.xml: line \d+: .*not supported"):
         load_scene(scene_xml(tmp_path, vol + '<shape type="cube"><ref id="odd"/></shape>'))
-    with pytest.raises(SceneError, match=r'<shape type="cube">.*exterior.*not supported'):
-        load_scene(scene_xml(tmp_path, '<shape type="cube"><medium type="homogeneous" name="exterior"/></shape>'))
-    with pytest.raises(SceneError, match=r'<sensor type="perspective">.*participating media'):
-        load_scene(scene_xml(tmp_path, '<medium type="homogeneous" id="m"/><shape type="cube"/>'
+    # Media on shapes and the sensor load (tests/test_media.py); an unused one is a warning
+    s = load_scene(scene_xml(tmp_path, '<shape type="cube"><medium type="homogeneous" name="exterior"/></shape>'))
+    assert s.media.exterior.tolist() == [0]
+    s = load_scene(scene_xml(tmp_path, '<medium type="homogeneous" id="m"/><shape type="cube"/>'
                                        '<sensor type="perspective"><ref id="m"/></sensor>'))
+    assert s.media.camera == 0
+    with pytest.warns(UserWarning, match=r"unused 'homogeneous' object 'm'"):
+        assert load_scene(scene_xml(tmp_path, '<medium type="homogeneous" id="m"/><shape type="cube"/>')).media is None
 
 
 # ---- warnings and messages --------------------------------------------------------------------
