@@ -55,9 +55,10 @@ def test_unknown_shape_type(tmp_path):
 
 def test_unknown_element_and_unsupported_objects(tmp_path):
     expect(xml(tmp_path, "<shapes/>"), r"broken\.xml", r"line 2", r"unknown element <shapes>")
-    # A medium is only an error where a shape uses one; an unused one is a warning naming it
-    expect(xml(tmp_path, '<medium type="homogeneous" id="fog"/>' + SHAPE.format('<ref name="interior" id="fog"/>')),
-           r"broken\.xml", r'<shape type="rectangle">', "interior", "not supported")
+    # A used medium with an unsupported parameter is an error naming it; an unused medium is a warning
+    expect(xml(tmp_path, '<medium type="homogeneous" id="fog"><float name="density" value="1"/></medium>'
+                         + SHAPE.format('<ref name="interior" id="fog"/>')),
+           r"broken\.xml", r'<medium type="homogeneous" id="fog">', "'density'")
     with pytest.warns(UserWarning, match=r'<medium type="homogeneous" id="fog">.*unused'):
         load_scene(xml(tmp_path, '<medium type="homogeneous" id="fog"/>' + SHAPE.format("")))
     expect(xml(tmp_path, '<emitter type="envmap"><string name="filename" value="sky.exr"/></emitter>'),
