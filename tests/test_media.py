@@ -352,3 +352,21 @@ def test_scenes_without_media_run_none_of_it():
     s = trc.scenes.cornell_box(width=8, height=8)
     r = trc.Renderer(s, trc.RenderConfig(spp=2, seed=5, aovs=[]))
     assert float(r.render_frame().color.sum()) == float(out.stdout.strip())
+
+
+def test_info_lists_media(tmp_path):
+    f = trc.load_scene(str(_write(tmp_path, volpath_scene(homogeneous(1.0))))).features()
+    assert f.media == ("med",) and "participating media" in f.switched_on() and f.as_dict()["media"] == ["med"]
+    assert trc.scenes.cornell_box(width=8, height=8).features().media == ()
+
+
+def test_hide_emitters_matches_mitsuba(mi, tmp_path):
+    # an emitter seen directly behind the medium: hidden (and passed through) on the camera's first stretch
+    wall = ('<shape type="rectangle"><transform name="to_world"><scale value="1.5"/><rotate x="1" angle="90"/>'
+            '<translate y="2" z="0"/></transform><emitter type="area"><rgb name="radiance" value="2,3,4"/></emitter></shape>')
+    xml = volpath_scene(homogeneous(1.5), extra=wall).replace(
+        '<integer name="max_depth" value="-1"/>', '<integer name="max_depth" value="-1"/><boolean name="hide_emitters" value="true"/>')
+    path = _write(tmp_path, xml)
+    assert trc.load_scene(str(path)).media.hide_emitters
+    ours, theirs = _ours(path, 128), mitsuba_passes(mi, path, PASSES, 128)
+    assert not _rejected(ours, theirs).any()

@@ -139,6 +139,8 @@ class SceneFeatures:
             (:mod:`torch_restcv.materials.emission`); without one none of that code runs.
         emission_texture_types: sorted texture types of the textured emitters (``torch-restcv info``).
         num_delta_lights: point / spot / directional emitters (0: their NEE stage is skipped).
+        media: names of the participating media (``Scene.media``): ``pt`` then runs the volumetric
+            path tracer and the other methods refuse the scene; () without media.
         animated_meshes, animated_camera: the sequence moves shapes / the camera.
         max_depth: the effective Mitsuba max_depth (-1: unbounded), None if not known.
         aovs: the AOVs requested.
@@ -163,11 +165,15 @@ class SceneFeatures:
     has_textured_emitters: bool = False
     emission_texture_types: tuple[str, ...] = ()
     has_envmap: bool = False
+    media: tuple[str, ...] = ()
 
     def switched_on(self) -> dict[str, str]:
         """What each feature this scene uses switches on, feature -> the work it adds (only the
         features present; a scene without one runs none of it). For ``torch-restcv info``."""
         out = {}
+        if self.media:
+            out["participating media"] = ("the volumetric path tracer in pt (free flights, ratio-tracked shadow rays, "
+                                          "phase sampling); the reuse methods refuse the scene")
         if self.has_envmap:
             out["envmap"] = ("importance-sampled environment NEE with MIS (pt, ReSTIR PT candidates), environment "
                              "light candidates in ReSTIR DI, environment path ends in the ReSTIR PT shifts")
@@ -246,7 +252,8 @@ class SceneFeatures:
             has_normal_maps=uses_normal_maps(scene.materials),
             has_textured_emitters=getattr(scene, "emission_texture", None) is not None,
             emission_texture_types=tuple(sorted({str(t.get("type")) for t in getattr(scene, "emission_textures", [])})),
-            has_envmap=getattr(scene, "envmap", None) is not None)
+            has_envmap=getattr(scene, "envmap", None) is not None,
+            media=tuple(scene.media.names) if getattr(scene, "media", None) is not None else ())
 
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -254,6 +261,7 @@ class SceneFeatures:
         d["material_types"], d["aovs"] = list(self.material_types), list(self.aovs)
         d["texture_types"] = list(self.texture_types)
         d["emission_texture_types"] = list(self.emission_texture_types)
+        d["media"] = list(self.media)
         return d
 
 
