@@ -35,6 +35,7 @@ class MethodInfo:
             fields only).
         module: the module that defines and registers its integrator (imported on first use).
         summary: one line for help texts and tables.
+        renders_media: renders scenes with participating media (the others refuse them with a ConfigError).
     """
 
     name: str
@@ -44,11 +45,12 @@ class MethodInfo:
     settings: Optional[str]
     module: str
     summary: str
+    renders_media: bool = False
 
 
 METHOD_TABLE: tuple[MethodInfo, ...] = (
     MethodInfo("pt", "none", False, None, None, "torch_restcv.integrators.pt",
-               "unidirectional path tracing with NEE and MIS (the reference)"),
+               "unidirectional path tracing with NEE and MIS (the reference; volumetric with media)", renders_media=True),
     MethodInfo("restir_di", "direct", True, None, "di", "torch_restcv.integrators.restir_di",
                "ReSTIR DI: spatio-temporal resampling of light samples (direct light only)"),
     MethodInfo("restcv_di", "direct", True, "di", "di", "torch_restcv.integrators.restir_di",
