@@ -205,7 +205,9 @@ def _unit_definition(cfg: DatasetConfig, scene_index: int, path_index: int) -> d
     return {"scene": scene, "scene_params": entry.scene_params,
             "methods": [(n, rc.model_dump(mode="json")) for n, rc in cfg.method_configs()],
             "camera": cfg.camera.model_dump(mode="json"), "reference": cfg.reference.model_dump(mode="json"),
-            "half": cfg.output.half, "oidn_files": cfg.output.oidn_files, "scene_index": scene_index, "path": path_index}
+            "half": cfg.output.half, "oidn_files": cfg.output.oidn_files, "scene_index": scene_index, "path": path_index,
+            **({"format": "noisebase", "noisebase_color": cfg.output.noisebase_color, "seeds": cfg.seeds}
+               if cfg.output.format == "noisebase" else {})}
 
 
 def _frame_paths(cfg: DatasetConfig, scene_index: int, path_index: int, seed: int, frame: int) -> tuple[Path, Path]:
@@ -218,12 +220,52 @@ def _config_hash(unit_hash: str, seed: int, frame: int) -> str:
     return _sha([unit_hash, seed, frame])
 
 
+_STORE_HASHES: dict[tuple[str, int], dict] = {}
+
+
+def _store_hashes(stem: str) -> dict:
+    """Frame hashes of a Noisebase store (cached by the zip's / the attributes file's mtime)."""
+    from .noisebase_store import NoisebaseSequence
+
+    seq = NoisebaseSequence(Path(stem), 0, 0, 0, 0)
+    probe = seq.zip if seq.zip.is_file() else seq.dir / ".zattrs"
+    try:
+        key = (str(probe), probe.stat().st_mtime_ns)
+    except OSError:
+        return {}
+    if key not in _STORE_HASHES:
+        _STORE_HASHES[key] = seq.hashes()
+    return _STORE_HASHES[key]
+
+
 def _complete(record_path: Path, config_hash: str) -> bool:
     try:
         rec = json.loads(record_path.read_text())
     except (OSError, json.JSONDecodeError):
         return False
-    return rec.get("config_hash") == config_hash and all(Path(f).is_file() for f in rec.get("files", []))
+    if rec.get("config_hash") != config_hash or not all(Path(f).is_file() for f in rec.get("files", [])):
+        return False
+    # Noisebase format: the frame is in each method's sequence store (packed or not) under this hash
+    return all(_store_hashes(stem).get(str(rec.get("frame"))) == config_hash for stem in rec.get("stores", []))
+
+
+def _store_stem(cfg: DatasetConfig, method: str, scene_index: int, path_index: int, seed: int) -> Path:
+    """``<output.dir>/noisebase/<method>/seq_NNNN`` (NNNN: the sequence's index in plan order)."""
+    from .noisebase_store import sequence_index
+
+    idx = sequence_index(cfg.camera.count, len(cfg.seeds), scene_index, path_index, cfg.seeds.index(seed))
+    return Path(cfg.output.dir) / "noisebase" / method / f"seq_{idx:04d}"
+
+
+def sample_config(rc: RenderConfig) -> tuple[RenderConfig, int]:
+    """(RenderConfig, samples per pixel S) a method renders with in the Noisebase format.
+
+    ``pt`` with ``spp`` n (and ``replicas`` R) renders n x R one-sample replicas, each one sample of
+    the samples axis; the other methods render their ``replicas`` (each an independent estimate).
+    """
+    if rc.method == "pt" and rc.spp > 1:
+        rc = rc.model_copy(update={"replicas": rc.spp * rc.replicas, "spp": 1})
+    return rc, int(rc.replicas)
 
 
 def expected_frames(cfg: DatasetConfig) -> list[tuple[int, int, int, int, Path, Path, str]]:
@@ -239,12 +281,18 @@ def expected_frames(cfg: DatasetConfig) -> list[tuple[int, int, int, int, Path, 
     return out
 
 
-def _reference(scene, camera, cfg: DatasetConfig, render: RenderConfig):
-    """(colour (H, W, 3), variance of the mean (H, W, 3) or None, seconds) of the reference at ``camera``."""
+def _reference(scene, camera, cfg: DatasetConfig, render: RenderConfig, mitsuba=None):
+    """(colour (H, W, 3), variance of the mean (H, W, 3) or None, seconds) of the reference at ``camera``.
+
+    ``mitsuba``: the unit's :class:`~torch_restcv.bench.mitsuba.MitsubaReference` (``kind: mitsuba``).
+    """
     from .render import Renderer, render_reference
 
     t0 = time.perf_counter()
     spec = cfg.reference
+    if spec.kind == "mitsuba":
+        mean, var = mitsuba.render(camera, spp=spec.spp, passes=min(spec.passes, spec.spp), seed=spec.seed)
+        return (torch.from_numpy(mean), torch.from_numpy(var), time.perf_counter() - t0)
     sc = dataclasses.replace(scene, camera=camera)
     rc = render.model_copy(update={"method": "pt", "seed": spec.seed, "aovs": []})
     if spec.kind == "spp":
@@ -297,11 +345,27 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
     static_cam = anim is None or cfg.camera.mode == "random" or frames == 1
     temporal = any(rc.method not in TEMPORAL_FREE_METHODS for _, rc in methods)
     label = _scene_label(entry)
+    nb = cfg.output.format == "noisebase"
+    if nb:
+        from .noisebase_store import NoisebaseSequence
+    mitsuba = None
+    if cfg.reference.kind == "mitsuba":
+        from .bench.mitsuba import MitsubaReference
+
+        mitsuba = MitsubaReference.for_entry(entry, cfg.base_dir, width, height,
+                                             _max_depth(render0, scene), variant=cfg.reference.mitsuba_variant)
     refs: dict[int, tuple] = {}
     git = git_revision()
     rendered = 0
     for seed, missing in todo.items():
-        renderers = [(name, Renderer(scene, rc.model_copy(update={"seed": seed}), animation=anim)) for name, rc in methods]
+        run_cfgs = [(name, sample_config(rc) if nb else (rc, 1)) for name, rc in methods]
+        renderers = [(name, Renderer(scene, rc.model_copy(update={"seed": seed}), animation=anim))
+                     for name, (rc, _) in run_cfgs]
+        stores = {}
+        if nb:
+            stores = {name: NoisebaseSequence(_store_stem(cfg, name, scene_index, path_index, seed), frames, height, width,
+                                              spp, cfg.output.noisebase_color).open()
+                      for name, (_, spp) in run_cfgs}
         want = set(missing)
         # Frames before the first missing one are re-rendered (not written) for the temporal state
         # (temporal methods) or for the previous camera of the motion vectors (pt only).
@@ -317,24 +381,40 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
             rkey = 0 if static_cam else f
             ref_s = 0.0   # seconds spent on this frame's reference (0 when shared with an earlier frame)
             if cfg.reference.kind != "none" and rkey not in refs:
-                refs[rkey] = _reference(scene, cam, cfg, render0)
+                refs[rkey] = _reference(scene, cam, cfg, render0, mitsuba)
                 ref_s = refs[rkey][2]
             ref, var, _ = refs.get(rkey, (None, None, 0.0))
-            # ---- The frame's EXR: methods, reference, buffers --------------------------------
-            first = outs[0][1]
-            layers = {"color": first.color, **{name: fr.color for name, fr in outs}}
-            if ref is not None:
-                layers["reference"] = ref
-            layers.update(first.aovs)
-            if var is not None and cfg.reference.variance:
-                layers["variance"] = var
             exr, rec_path = _frame_paths(cfg, scene_index, path_index, seed, f)
             chash = _config_hash(unit_hash, seed, f)
-            meta = {"torch_restcv.config_hash": chash, "torch_restcv.frame": f, "torch_restcv.seed": seed,
-                    "torch_restcv.methods": [n for n, _ in outs]}
-            files = [write_exr(exr, layers, half=cfg.output.half, metadata=meta)]
-            if cfg.output.oidn_files:
-                files += _write_oidn(cfg, label, path_index, seed, f, outs, ref)
+            t_write = time.perf_counter()
+            files, store_stems = [], []
+            if nb:
+                # ---- Noisebase: one chunk per array in each method's sequence store ------------
+                cam_data = _noisebase_camera(cam, width, height)
+                layers = sorted(stores[outs[0][0]]._arrays())
+                for mi_, (name, fr) in enumerate(outs):
+                    data = _noisebase_frame(fr, cam, width, height, ref, var, cfg.output.noisebase_color,
+                                            np.random.default_rng([seed, f, mi_, 0x4E42]))
+                    stores[name].write_frame(f, {**data, **cam_data}, chash)
+                    store_stems.append(str(_store_stem(cfg, name, scene_index, path_index, seed)))
+            else:
+                # ---- The frame's EXR: methods, reference, buffers --------------------------------
+                first = outs[0][1]
+                layers = {"color": first.color, **{name: fr.color for name, fr in outs}}
+                if ref is not None:
+                    layers["reference"] = ref
+                layers.update(first.aovs)
+                if var is not None and cfg.reference.variance:
+                    layers["variance"] = var
+                meta = {"torch_restcv.config_hash": chash, "torch_restcv.frame": f, "torch_restcv.seed": seed,
+                        "torch_restcv.methods": [n for n, _ in outs]}
+                files = [write_exr(exr, layers, half=cfg.output.half, metadata=meta)]
+                if cfg.output.oidn_files:
+                    files += _write_oidn(cfg, label, path_index, seed, f, outs, ref)
+                layers = sorted(layers)
+            write_s = time.perf_counter() - t_write
+            frame_s = time.perf_counter() - t0
+            times = {n: float(fr.stats["time.total"]) for n, fr in outs}
             record = {
                 "id": f"{label}/path_{path_index:03d}/seed_{seed}/frame_{f:04d}", "scene": label, "scene_index": scene_index,
                 "path": path_index, "seed": seed, "frame": f, "config_hash": chash, "unit_hash": unit_hash,
@@ -342,21 +422,138 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
                           "camera": [cfg.camera.seed, scene_index, path_index]},
                 "width": width, "height": height, "methods": [n for n, _ in outs],
                 "spp": {n: int(fr.stats.get("spp", 1)) for n, fr in outs},
-                "camera": cam.to_world.double().cpu().tolist(), "fov": cam.fov,
-                "timings": {**{n: float(fr.stats["time.total"]) for n, fr in outs}, "reference": ref_s,
-                            "frame": time.perf_counter() - t0},
+                "samples": {n: int(fr.replicas) for n, fr in outs},
+                "camera": cam.to_world.double().cpu().tolist(), "fov": cam.fov, "fov_axis": cam.fov_axis,
+                "camera_matrices": {k: v.tolist() for k, v in _noisebase_camera(cam, width, height).items()
+                                    if k in ("view_proj_mat", "proj_mat")} if cam.type != "orthographic" else None,
+                "format": cfg.output.format, "reference_kind": cfg.reference.kind,
+                "timings": {**times, "reference": ref_s, "write": write_s, "frame": frame_s},
+                "throughput": _frame_throughput(times, ref_s, frame_s),
                 "nonfinite": {n: int(sum(fr.stats["nonfinite"].values())) for n, fr in outs},
-                "error": ({n: {"relmse": relmse(fr.color, ref), "mse": mse(fr.color, ref)} for n, fr in outs}
-                          if ref is not None else None),
-                "layers": sorted(layers), "files": [str(p) for p in files], "git": git,
+                "error": ({n: {"relmse": relmse(_mean_samples(fr.color), ref), "mse": mse(_mean_samples(fr.color), ref)}
+                           for n, fr in outs} if ref is not None else None),
+                "layers": layers, "files": [str(p) for p in files], "git": git,
             }
+            if nb:
+                record["stores"] = store_stems
             text = json.dumps(record, sort_keys=True)
             atomic_write(rec_path, lambda tmp: Path(tmp).write_text(text))   # last: marks the frame complete
             rendered += 1
             if on_frame is not None:
                 on_frame(record)
+        for st in stores.values():
+            st.pack_if_complete()
     skipped = len(cfg.seeds) * frames - rendered
     return {"rendered": rendered, "skipped": skipped, "seconds": time.perf_counter() - t_unit}
+
+
+def _max_depth(rc: RenderConfig, scene) -> int:
+    """The max_depth a Renderer uses for ``rc`` on ``scene`` (config, else the scene's, else 8)."""
+    md = rc.max_depth if rc.max_depth is not None else (scene.max_depth if scene.max_depth is not None else 8)
+    return int(md)
+
+
+def _mean_samples(color: torch.Tensor) -> torch.Tensor:
+    """A frame's colour as one image: the mean over replicas (the Noisebase samples) when it has them."""
+    return color.mean(0) if color.dim() == 4 else color
+
+
+def _noisebase_camera(cam, width: int, height: int) -> dict[str, np.ndarray]:
+    from .noisebase_store import camera_arrays
+
+    return camera_arrays(cam, width, height)
+
+
+def _noisebase_frame(fr, cam, width: int, height: int, ref, var, color_format: str, rng) -> dict[str, np.ndarray]:
+    """One frame's per-pixel Noisebase arrays (channels first, samples last) from a rendered frame.
+
+    Positions come from the pixel-centre primary rays and the ``depth`` buffer (distance from the
+    near plane); misses are put at :data:`~torch_restcv.noisebase_store.FAR` along the ray. The
+    dataset animates cameras only, so the world-space motion of every surface point is 0.
+    """
+    from .noisebase_store import FAR, compress_rgbe
+    from .scene.camera import film_position, generate_rays
+
+    S = fr.replicas
+    per = lambda x: (x if x.dim() == 4 else x.unsqueeze(0)).permute(3, 1, 2, 0).contiguous().cpu().numpy()  # noqa: E731
+    color = per(fr.color.float())
+    out = {}
+    if color_format == "rgbe":
+        out["color"], out["exposure"] = compress_rgbe(color, rng)
+    else:
+        out["color"] = color
+    pix = torch.arange(width * height)
+    o, d = generate_rays(cam, film_position(pix, width, height, 0.5), width, height)
+    depth = fr.aovs["depth"]
+    depth = (depth if depth.dim() == 4 else depth.unsqueeze(0)).reshape(S, -1, 1).cpu().double()
+    o, d = o.double().unsqueeze(0), d.double().unsqueeze(0)
+    p = torch.where(depth > 0, o + d * depth, o + d * FAR)
+    out["position"] = per(p.reshape(S, height, width, 3).float())
+    out["motion"] = np.zeros_like(out["position"])
+    out["normal"] = per(fr.aovs["normal"])
+    out["diffuse"] = per(fr.aovs["albedo"])
+    first = lambda x: (x[0] if x.dim() == 4 else x).permute(2, 0, 1).contiguous().cpu().numpy()  # noqa: E731
+    out["depth"] = first(fr.aovs["depth"])
+    out["screen_motion"] = first(fr.aovs["motion"])
+    if ref is not None:
+        out["reference"] = ref.permute(2, 0, 1).cpu().numpy()
+    if var is not None:
+        out["reference_variance"] = var.permute(2, 0, 1).cpu().numpy()
+    return out
+
+
+def _frame_throughput(times: dict[str, float], ref_s: float, frame_s: float) -> dict:
+    """Frames per hour of each method alone, of the whole frame (methods + reference + writes), reference share."""
+    return {"frames_per_hour": {n: 3600.0 / max(t, 1e-9) for n, t in times.items()},
+            "frame_frames_per_hour": 3600.0 / max(frame_s, 1e-9),
+            "reference_share": ref_s / max(frame_s, 1e-9)}
+
+
+def throughput_summary(records: list[dict]) -> dict:
+    """Job throughput from frame records: frames per hour per method (alone and with the reference
+    and writes of its frames' share), of whole frames, and the share of frame time spent on references."""
+    if not records:
+        return {}
+    n = len(records)
+    ref = sum(r["timings"].get("reference", 0.0) for r in records)
+    tot = sum(r["timings"].get("frame", 0.0) for r in records)
+    methods = records[0]["methods"]
+    per = {m: sum(r["timings"].get(m, 0.0) for r in records) for m in methods}
+    write = sum(r["timings"].get("write", 0.0) for r in records)
+    return {"frames": n, "reference_seconds": ref, "frame_seconds": tot, "reference_share": ref / max(tot, 1e-9),
+            "frames_per_hour": 3600.0 * n / max(tot, 1e-9),
+            "method_frames_per_hour": {m: 3600.0 * n / max(t, 1e-9) for m, t in per.items()},
+            "method_frames_per_hour_with_reference": {m: 3600.0 * n / max(t + ref + write, 1e-9) for m, t in per.items()}}
+
+
+def _write_noisebase_index(cfg: DatasetConfig) -> list[Path]:
+    """``noisebase/<method>/noisebase.json``: the ``src`` options of Noisebase's TrainingSampleLoader_v1
+    for the method's stores, and which (scene, path, seed) each sequence index is."""
+    from .io import atomic_write
+    from .noisebase_store import sequence_index
+
+    out = []
+    width = height = None
+    for name, rc in cfg.method_configs():
+        rows = []
+        for si, entry in enumerate(cfg.scene_entries()):
+            for p in range(cfg.camera.count):
+                for k, seed in enumerate(cfg.seeds):
+                    idx = sequence_index(cfg.camera.count, len(cfg.seeds), si, p, k)
+                    stem = _store_stem(cfg, name, si, p, seed)
+                    rows.append({"index": idx, "scene": _scene_label(entry), "path": p, "seed": seed,
+                                 "file": f"{stem.name}.zip", "complete": Path(str(stem) + ".zip").is_file()})
+        rec = next((json.loads(r.read_text()) for *_, r, h in expected_frames(cfg) if _complete(r, h)), None)
+        if rec is not None:
+            width, height = rec["width"], rec["height"]
+        src = {"files": "seq_{index:04d}.zip", "sequences": len(rows), "frames_per_sequence": cfg.camera.frames,
+               "crop": min(width, height) if width else None, "samples": sample_config(rc)[1],
+               "rendering_height": height, "rendering_width": width}
+        body = json.dumps({"src": src, "data_path": str(Path(cfg.output.dir) / "noisebase" / name),
+                           "color": cfg.output.noisebase_color, "sequences": rows}, indent=1)
+        path = Path(cfg.output.dir) / "noisebase" / name / "noisebase.json"
+        out.append(atomic_write(path, lambda tmp: Path(tmp).write_text(body)))
+    return out
 
 
 def _write_oidn(cfg, label, path_index, seed, frame, outs, ref) -> list[Path]:
@@ -455,10 +652,11 @@ def run_dataset(config: str | Path | dict | DatasetConfig, overrides: list[str] 
             results = [run_unit(cfg, si, p, on_frame=lambda rec: bar.update(1)) for si, p in units]
     seconds = time.perf_counter() - t0
     # ---- Manifest: every complete frame's record, in plan order (rebuilt each run, atomically) ----
-    lines, missing = [], 0
+    lines, missing, records = [], 0, []
     for *_, rec, h in plan:
         if _complete(rec, h):
-            lines.append(json.dumps(json.loads(rec.read_text()), sort_keys=True))
+            records.append(json.loads(rec.read_text()))
+            lines.append(json.dumps(records[-1], sort_keys=True))
         else:
             missing += 1
     body = "".join(line + "\n" for line in lines)
@@ -466,10 +664,21 @@ def run_dataset(config: str | Path | dict | DatasetConfig, overrides: list[str] 
     rendered = sum(r["rendered"] for r in results)
     summary = {"frames": len(plan), "complete": len(lines), "missing": missing, "rendered": rendered,
                "skipped": len(plan) - todo, "seconds": seconds, "frames_per_second": rendered / max(seconds, 1e-9),
-               "units": len(units), "ray_address": ray_address, "manifest": str(out / "manifest.jsonl")}
+               "units": len(units), "ray_address": ray_address, "manifest": str(out / "manifest.jsonl"),
+               "format": cfg.output.format, "reference_kind": cfg.reference.kind,
+               "frames_per_hour": 3600.0 * rendered / max(seconds, 1e-9),
+               "throughput": throughput_summary(records)}
+    if cfg.output.format == "noisebase":
+        summary["noisebase"] = [str(p) for p in _write_noisebase_index(cfg)]
     stext = json.dumps(summary, indent=1)
     atomic_write(out / "summary.json", lambda tmp: Path(tmp).write_text(stext))
     if progress:
         print(f"dataset: {rendered} frame(s) rendered, {summary['skipped']} skipped, {len(plan)} in the job, "
-              f"{seconds:.1f} s ({summary['frames_per_second']:.2f} frames/s) -> {summary['manifest']}")
+              f"{seconds:.1f} s ({summary['frames_per_second']:.2f} frames/s, {summary['frames_per_hour']:.0f} frames/h) "
+              f"-> {summary['manifest']}")
+        tp = summary["throughput"]
+        if tp:
+            per = ", ".join(f"{m} {v:.0f}" for m, v in tp["method_frames_per_hour"].items())
+            print(f"dataset: frames/h per method (rendering alone): {per}; reference share of frame time "
+                  f"{100 * tp['reference_share']:.0f}% ({cfg.reference.kind})")
     return summary

@@ -61,11 +61,12 @@ class CameraSpec(BaseModel):
 class ReferenceSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["spp", "accumulate", "none"] = Field("spp", description="spp: trc.render_reference with `spp` samples; accumulate: mean of `spp` consecutive 1-spp pt frames; none.")
+    kind: Literal["spp", "accumulate", "mitsuba", "none"] = Field("spp", description="spp: trc.render_reference with `spp` samples; accumulate: mean of `spp` consecutive 1-spp pt frames; mitsuba: Mitsuba 3's `path` on the exported scene (same camera, max_depth; box pixel filter), `spp` samples in `passes` passes; none.")
     spp: int = Field(256, gt=0, description="Samples per pixel of the reference.")
     passes: int = Field(16, ge=2, description="spp: independent passes the samples are split into (the variance comes from their spread).")
     seed: int = Field(7919, ge=0, lt=1 << 31, description="Reference seed (independent of the noisy seeds: references also use other frame keys).")
     variance: bool = Field(True, description="Write the per-pixel variance of the reference mean as variance.R/G/B.")
+    mitsuba_variant: Optional[str] = Field(None, description="mitsuba: the Mitsuba variant (default: llvm_ad_rgb where it renders, else scalar_rgb).")
 
 
 class OutputSpec(BaseModel):
@@ -74,6 +75,8 @@ class OutputSpec(BaseModel):
     dir: str = Field("out/dataset", description="Output folder (relative: to the current directory).")
     oidn_files: bool = Field(False, description="Also write OIDN training files per method: <name>_<spp>spp.{hdr,alb,nrm}.exr, <name>_ref.hdr.exr.")
     half: bool = Field(False, description="Store EXR pixels as 16-bit half floats.")
+    format: Literal["exr", "noisebase"] = Field("exr", description="exr: one multi-layer EXR per frame; noisebase: one Zarr store per sequence and method in the noisebase package's training-sample layout (noisebase/<method>/seq_NNNN.zip; pip install torch_restcv[noisebase]).")
+    noisebase_color: Literal["rgbe", "float"] = Field("rgbe", description="noisebase: per-sample radiance as RGBE uint8 with a per-frame exposure (what Noisebase's loader decodes) or float32.")
 
 
 class RaySpec(BaseModel):
@@ -101,7 +104,8 @@ class DatasetConfig(BaseModel):
     def _no_replicas(cls, v: dict) -> dict:
         # A dataset's independent realisations are its `seeds` (one file per seed and frame).
         if int(v.get("replicas", 1)) != 1:
-            raise ValueError("replicas is not used by datasets: list several `seeds` instead")
+            raise ValueError("replicas is not a shared setting: list several `seeds` (EXR files), or give a method "
+                             "`replicas` (output.format noisebase: its samples axis)")
         return v
 
     @field_validator("seeds")
@@ -164,6 +168,16 @@ def load_dataset_config(config: str | Path | dict, overrides: list[str] | None =
         names.append(name)
     if len(set(names)) != len(names):
         raise ConfigError(f"{source}: methods: layer names must be distinct (give repeated methods a `name`), got {names}")
+    for i, (method, rc) in enumerate(methods):
+        if rc.replicas != 1 and cfg.output.format != "noisebase":
+            raise ConfigError(f"{source}: methods[{i}] ({method}): replicas: only output.format noisebase stores several "
+                              f"samples per pixel (its samples axis); with EXR files list several `seeds`")
+    if cfg.output.format == "noisebase":
+        if cfg.output.oidn_files:
+            raise ConfigError(f"{source}: output.oidn_files: OIDN files are written with output.format exr only")
+        from .noisebase_store import require_zarr
+
+        require_zarr()
     # ---- Scenes: built-in names and files exist (loading them is the units' work) ----
     labels = []
     for i, entry in enumerate(cfg.scene_entries()):

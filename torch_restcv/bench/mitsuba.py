@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["mitsuba_variant", "to_mitsuba_dict", "load_mitsuba_scene", "MitsubaBaseline"]
+__all__ = ["mitsuba_variant", "to_mitsuba_dict", "load_mitsuba_scene", "MitsubaBaseline", "mitsuba_sensor", "MitsubaReference"]
 
 _VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 
@@ -130,3 +130,72 @@ class MitsubaBaseline:
             a, _ = self.render(per, seed=seed + i)
             acc = a.astype(np.float64) if acc is None else acc + a
         return (acc / passes).astype(np.float32)
+
+
+def mitsuba_sensor(mi, camera, width: int, height: int, spp: int):
+    """A Mitsuba sensor posed like ``camera`` (a :class:`~torch_restcv.scene.scene.Camera`, Mitsuba's
+    conventions): same type, ``to_world``, field of view, near clip and lens, an ``hdrfilm`` of
+    width x height with a **box** pixel filter and an ``independent`` sampler of ``spp``."""
+    sensor = {"type": camera.type, "to_world": mi.ScalarTransform4f(camera.to_world.double().cpu().tolist()),
+              "near_clip": float(camera.near_clip),
+              "film": {"type": "hdrfilm", "width": int(width), "height": int(height), "pixel_format": "rgb",
+                       "rfilter": {"type": "box"}},
+              "sampler": {"type": "independent", "sample_count": int(spp)}}
+    if camera.type != "orthographic":
+        sensor.update(fov=float(camera.fov), fov_axis=str(camera.fov_axis))
+    if camera.type == "thinlens":
+        sensor.update(aperture_radius=float(camera.aperture_radius), focus_distance=float(camera.focus_distance))
+    return mi.load_dict(sensor)
+
+
+class MitsubaReference:
+    """References rendered by Mitsuba 3's ``path`` (``reference: {kind: mitsuba}`` of a dataset).
+
+    The scene is loaded once (:func:`load_mitsuba_scene`: a built-in's dict, or the XML file with
+    its ``scene_params``) and rendered from a sensor built from each frame's camera
+    (:func:`mitsuba_sensor`), so the frame's pose (camera path) is the Mitsuba render's. The
+    dataset animates cameras only; shapes stay where the file puts them in both renderers.
+    """
+
+    def __init__(self, scene: str, scene_file: Path | None, scene_params: dict, width: int, height: int,
+                 max_depth: int, variant: str | None = None):
+        self.mi, self.variant = mitsuba_variant(variant)
+        self.width, self.height, self.max_depth = int(width), int(height), int(max_depth)
+        self.scene = load_mitsuba_scene(self.mi, scene, scene_file, scene_params, self.width, self.height, 1,
+                                        self.max_depth)
+        self.integrator = self.mi.load_dict({"type": "path", "max_depth": self.max_depth})
+        self._sensors: dict = {}
+
+    @classmethod
+    def for_entry(cls, entry, base_dir: str | None, width: int, height: int, max_depth: int,
+                  variant: str | None = None) -> "MitsubaReference":
+        """From a dataset's scene entry (``builtin:...`` or a file relative to ``base_dir``)."""
+        if entry.scene.startswith("builtin:"):
+            return cls(entry.scene, None, entry.scene_params, width, height, max_depth, variant)
+        p = Path(entry.scene)
+        if not p.is_absolute() and base_dir:
+            p = Path(base_dir) / p
+        return cls(entry.scene, p, entry.scene_params, width, height, max_depth, variant)
+
+    def render(self, camera, spp: int, passes: int = 16, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(mean (H, W, 3), variance of the mean (H, W, 3)) float32 of ``passes`` independent renders
+        (seeds ``seed * 65536 + i``) of ``spp // passes`` samples each (at least one)."""
+        passes = max(1, int(passes))
+        per = max(1, int(spp) // passes)
+        key = (tuple(np.asarray(camera.to_world.double().cpu()).ravel().tolist()), camera.fov, per)
+        if key not in self._sensors:
+            self._sensors = {key: mitsuba_sensor(self.mi, camera, self.width, self.height, per)}
+        sensor = self._sensors[key]
+        mean = m2 = None
+        for i in range(passes):
+            img = self.mi.render(self.scene, sensor=sensor, integrator=self.integrator, spp=per,
+                                 seed=int(seed) * 65536 + i)
+            x = np.array(img, dtype=np.float64)[..., :3]
+            if mean is None:
+                mean, m2 = x.copy(), np.zeros_like(x)
+            else:
+                d = x - mean
+                mean += d / (i + 1)
+                m2 += d * (x - mean)
+        var = m2 / max(passes - 1, 1) / passes if passes > 1 else np.full_like(mean, np.nan)
+        return mean.astype(np.float32), var.astype(np.float32)
