@@ -55,6 +55,30 @@ def test_exported_scene_at_a_dataset_camera_matches_ours(variant):
     assert np.abs(other - m_mean).sum() / np.sqrt(var.sum()) > 10
 
 
+def test_exported_file_and_dict_scenes_match_ours():
+    from pathlib import Path
+
+    from torch_restcv.scene.builtin import cornell_box_dict
+
+    path = Path(__file__).parent / "data" / "random_scenes" / "scene_10" / "scene.xml"
+    if not path.is_file():
+        pytest.skip(f"{path} is not there")
+    scene = trc.load_scene(str(path), resx=RES, resy=RES)
+    spec = CameraSpec(mode="random", count=1, jitter=0.03, target_jitter=0.03, min_coverage=0.2)
+    cam = camera_paths(scene, spec, 0, RES, RES)[0].camera_at(0, scene.camera.with_resolution(RES, RES))
+    import dataclasses
+
+    cfg = trc.RenderConfig(method="pt", width=RES, height=RES, max_depth=DEPTH, jitter=True, seed=5, aovs=[])
+    for mref, sc in ((MitsubaReference.for_entry(SceneEntry(scene=str(path)), None, RES, RES, DEPTH), scene),
+                     (MitsubaReference.from_dict(cornell_box_dict("diffuse", RES, RES, DEPTH), RES, RES, DEPTH),
+                      trc.scenes.cornell_box("diffuse", width=RES, height=RES, max_depth=DEPTH))):
+        c = cam if sc is scene else sc.camera.with_resolution(RES, RES)
+        m_mean, m_var = mref.render(c, spp=512, passes=16, seed=9)
+        ours = trc.render_reference(dataclasses.replace(sc, camera=c), cfg, spp=512, passes=16)
+        z, z_all = _block_z(ours.color.numpy().astype(np.float64) - m_mean, ours.variance.numpy() + m_var.astype(np.float64))
+        assert abs(z_all) < 4.5 and np.abs(z).max() < 5.0, (z_all, np.abs(z).max())
+
+
 def test_dataset_writes_mitsuba_references(tmp_path):
     job = {"scenes": ["builtin:cornell_box"], "render": {"width": RES, "height": RES, "max_depth": DEPTH},
            "methods": ["pt"], "seeds": [0], "camera": {"mode": "trajectory", "count": 1, "frames": 2},

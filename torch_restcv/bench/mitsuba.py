@@ -151,8 +151,8 @@ def mitsuba_sensor(mi, camera, width: int, height: int, spp: int):
 class MitsubaReference:
     """References rendered by Mitsuba 3's ``path`` (``reference: {kind: mitsuba}`` of a dataset).
 
-    The scene is loaded once (:func:`load_mitsuba_scene`: a built-in's dict, or the XML file with
-    its ``scene_params``) and rendered from a sensor built from each frame's camera
+    The scene is loaded once (a built-in's dict, the XML file with its ``scene_params`` only, or a
+    dict: :meth:`from_dict`) and rendered from a sensor built from each frame's camera
     (:func:`mitsuba_sensor`), so the frame's pose (camera path) is the Mitsuba render's. The
     dataset animates cameras only; shapes stay where the file puts them in both renderers.
     """
@@ -161,10 +161,27 @@ class MitsubaReference:
                  max_depth: int, variant: str | None = None):
         self.mi, self.variant = mitsuba_variant(variant)
         self.width, self.height, self.max_depth = int(width), int(height), int(max_depth)
-        self.scene = load_mitsuba_scene(self.mi, scene, scene_file, scene_params, self.width, self.height, 1,
-                                        self.max_depth)
+        if scene_file is None:
+            self.scene = load_mitsuba_scene(self.mi, scene, None, scene_params, self.width, self.height, 1, self.max_depth)
+        else:   # the file's own film / sensor are replaced per frame: pass only its scene_params
+            if Path(scene_file).suffix.lower() != ".xml":
+                raise RuntimeError(f"{scene_file}: Mitsuba loads XML scenes only")
+            self.scene = self.mi.load_file(str(scene_file), **{k: v for k, v in scene_params.items()})
         self.integrator = self.mi.load_dict({"type": "path", "max_depth": self.max_depth})
         self._sensors: dict = {}
+
+    @classmethod
+    def from_dict(cls, scene_dict: dict, width: int, height: int, max_depth: int,
+                  variant: str | None = None) -> "MitsubaReference":
+        """From a Mitsuba scene dict (``to_world`` entries as nested lists or transforms), e.g.
+        :func:`~torch_restcv.scene.builtin.cornell_box_dict`; its own sensor is not used."""
+        self = cls.__new__(cls)
+        self.mi, self.variant = mitsuba_variant(variant)
+        self.width, self.height, self.max_depth = int(width), int(height), int(max_depth)
+        self.scene = self.mi.load_dict(to_mitsuba_dict(scene_dict, self.mi))
+        self.integrator = self.mi.load_dict({"type": "path", "max_depth": self.max_depth})
+        self._sensors = {}
+        return self
 
     @classmethod
     def for_entry(cls, entry, base_dir: str | None, width: int, height: int, max_depth: int,
