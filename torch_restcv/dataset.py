@@ -265,6 +265,9 @@ def sample_config(rc: RenderConfig) -> tuple[RenderConfig, int]:
     """
     if rc.method == "pt" and rc.spp > 1:
         rc = rc.model_copy(update={"replicas": rc.spp * rc.replicas, "spp": 1})
+    need = [a for a in ("albedo", "normal", "depth", "motion") if a not in rc.aovs]
+    if need:   # the store's buffers
+        rc = rc.model_copy(update={"aovs": [*rc.aovs, *need]})
     return rc, int(rc.replicas)
 
 
