@@ -203,3 +203,26 @@ def test_config_errors(tmp_path):
         ds.load_dataset_config(_job(tmp_path, output={"dir": str(tmp_path), "format": "exr"}))
     with pytest.raises(ConfigError, match="oidn_files"):
         ds.load_dataset_config(_job(tmp_path, output={"dir": str(tmp_path), "format": "noisebase", "oidn_files": True}))
+
+
+def test_noisebase_dataloader_with_flip_rotate_on_square_frames(tmp_path):
+    """The full TrainingSampleLoader_v1 (VideoSampler, collate, flip / rotate augmentation) over our stores."""
+    import warnings
+
+    job = _job(tmp_path / "sq", render={"width": 8, "height": 8, "max_depth": 2}, methods=["pt"], seeds=[0, 1, 2, 3],
+               reference={"kind": "spp", "spp": 4, "passes": 2})
+    run_dataset(job, progress=False)
+    meta = json.loads((tmp_path / "sq/noisebase/pt/noisebase.json").read_text())
+    assert meta["src"]["crop"] == 8 and meta["src"]["sequences"] == 4   # noisebase holds max(round(0), batch) = 2 out
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # pin_memory without an accelerator
+        loader = nb_loader.TrainingSampleLoader_v1(
+            src=meta["src"], stage="train", seed=0, val_split=0.0, shuffle=True, batch_size=2, drop_last=True,
+            num_workers=0, flip_rotate=True, buffers=["color", "normal", "motion", "depth", "diffuse", "reference"],
+            samples=1, data_path=meta["data_path"])
+        batches = list(loader)
+    assert len(batches) == F   # one batch of 2 sequences per frame index
+    for k, b in enumerate(batches):
+        assert b["color"].shape == (2, 3, 8, 8, 1) and b["reference"].shape == (2, 3, 8, 8)
+        assert b["motion"].shape == (2, 2, 8, 8, 1) and torch.isfinite(b["motion"]).all()
+        assert b["frame_index"] == k

@@ -119,3 +119,23 @@ def test_errors(both):
         FrameSequences(both["exr"], length=F + 1)
     with pytest.raises(ValueError, match="crop"):
         FrameSequences(both["exr"], crop=64)
+
+
+@pytest.mark.parametrize("fmt", ["exr", "noisebase"])
+def test_tiny_denoiser_example_trains_from_files(tmp_path, fmt):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if fmt == "noisebase" and not _has_zarr():
+        pytest.skip("zarr 2 is not installed")
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(repo), "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, str(repo / "examples" / "train_tiny_denoiser.py"), "--steps", "3", "--res", "16",
+                        "--crop", "8", "--paths", "2", "--frames", "2", "--reference-spp", "4", "--max-depth", "2",
+                        "--format", fmt, "--out", str(tmp_path / "o")], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"4 frames of 2 sequences ({fmt}); training on 2, holding out" in r.stdout
+    assert "held-out relMSE (2 frames)" in r.stdout
+    assert (tmp_path / "o" / "held_out.exr").is_file() and (tmp_path / "o" / "tiny_denoiser.pt").is_file()
