@@ -19,8 +19,8 @@ resolve against the config file's folder)::
     methods: [pt, {method: restir_pt, name: restir}, {method: pt, spp: 4, name: pt4}]
     seeds: [0, 1]
     camera: {mode: trajectory, count: 2, frames: 8}       # scene | random | trajectory | orbit
-    reference: {kind: spp, spp: 256}                      # spp | accumulate | none
-    output: {dir: out/dataset, oidn_files: true}
+    reference: {kind: spp, spp: 256}                      # spp | accumulate | mitsuba | none
+    output: {dir: out/dataset, oidn_files: true}          # format: exr | noisebase
     ray: {num_cpus: 1}                                    # per task, with --ray-address
 
 Camera paths are reproducible (seeded by ``camera.seed``, the scene and the path index) and reuse
@@ -38,6 +38,13 @@ frames, so a sequence resumed at frame k re-renders frames 0..k-1 *without writi
 produces exactly the frames of an uninterrupted run; ``pt`` re-renders only frame k-1 (its camera
 gives frame k's motion vectors). ``manifest.jsonl`` (one record per frame, sorted) and
 ``summary.json`` are rebuilt from the records at the end of every run.
+
+``output.format: noisebase`` writes, instead of EXRs, one Zarr store per sequence and method in the
+noisebase package's training-sample layout (:mod:`torch_restcv.noisebase_store`), with several
+samples per pixel where a method renders several (``pt`` with ``spp`` > 1, a method's
+``replicas``). ``reference.kind: mitsuba`` renders references with Mitsuba 3
+(:class:`torch_restcv.bench.mitsuba.MitsubaReference`). Records and the summary carry frames per
+hour per method and the share of frame time spent on the reference.
 
 Distributed: ``ray_address`` (``auto``, ``local`` or ``HOST:PORT``) runs one Ray task per (scene,
 path) unit, with ``ray.num_gpus`` GPUs per task (default 1 when the render device is CUDA). Tasks
