@@ -75,7 +75,7 @@ def test_saturate_f32():
 def test_alpha_floor_of_near_mirror_material():
     """roughness -> 0: the BSDF code floors alpha at ALPHA_MIN (Mitsuba's 1e-4); pdf and value stay finite."""
     from torch_restcv.materials import MaterialTable
-    from torch_restcv.materials._math import ALPHA_MIN
+    from torch_restcv.materials.microfacet import ALPHA_MIN
 
     mats = [{"type": "roughconductor", "distribution": "ggx", "alpha": a} for a in (1e-12, 1e-4, 0.3)]
     table = MaterialTable(mats)

@@ -36,7 +36,7 @@ import torch
 from .errors import ConfigError, NumericalError
 
 __all__ = [
-    "safe_div", "finite_or_zero", "positive_or_zero", "balance_heuristic", "safe_normalize", "jacobian_valid",
+    "safe_div", "safe_sqrt", "tiny", "finite_or_zero", "nan_to_zero", "positive_or_zero", "balance_heuristic", "safe_normalize", "jacobian_valid",
     "saturate_f32", "GuardStats", "F32_MAX", "PRECISIONS", "storage_dtype", "pack", "unpack",
 ]
 
@@ -50,6 +50,16 @@ def safe_div(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     b_ok = b != 0
     q = a / torch.where(b_ok, b, torch.ones_like(b))
     return torch.where(b_ok & torch.isfinite(q), q, torch.zeros_like(q))
+
+
+def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
+    """``sqrt(max(x, 0))`` (Dr.Jit's ``safe_sqrt``): rounding below 0 gives 0, not NaN."""
+    return torch.sqrt(torch.clamp(x, min=0.0))
+
+
+def tiny(x: torch.Tensor) -> float:
+    """Smallest positive normal number of ``x``'s dtype (kornia's ``safe_zero_division`` eps)."""
+    return torch.finfo(x.dtype).tiny
 
 
 def positive_or_zero(x: torch.Tensor) -> torch.Tensor:
@@ -147,6 +157,17 @@ def finite_or_zero(x: torch.Tensor, stats: GuardStats | None = None, site: str =
     if stats is not None and stats.count:
         stats.add(site, (~good).sum())
     return torch.nan_to_num(x, 0.0, 0.0, 0.0) * good.to(x.dtype)
+
+
+def nan_to_zero(x: torch.Tensor) -> torch.Tensor:
+    """Replace each NaN/Inf *entry* of ``x`` by 0, keeping the row's other channels (uncounted).
+
+    The BSDFs' last-resort guard on what they return (``SurfaceBSDF.eval_pdf`` / ``sample`` /
+    ``albedo``): per entry, where :func:`finite_or_zero` drops the whole row and counts it.
+    ``nan_to_num`` is one fused pass; ``where(isfinite(x), x, 0)`` costs about 10x more on CPU
+    (torch's boolean kernels are not vectorised).
+    """
+    return torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def saturate_f32(x: torch.Tensor, stats: GuardStats | None = None, site: str = "f32_overflow") -> torch.Tensor:

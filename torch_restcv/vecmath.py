@@ -1,6 +1,8 @@
-"""Row-wise 3-vector arithmetic: dot products, lengths, largest components. Shapes ``(*, 3) -> (*,)``.
+"""Row-wise 3-vector arithmetic: dot products, lengths, largest components, unit vectors, the
+twosided z flip, and row gathers. Shapes ``(*, 3) -> (*,)`` unless said otherwise.
 
-One home for the small reductions every stage needs (pbrt-v4's ``util/vecmath``). They are written
+One home for the small vector helpers every stage needs (pbrt-v4's ``util/vecmath``); the numerical
+guards (``safe_div``, ``safe_sqrt``, ``finite_or_zero``, ...) are :mod:`torch_restcv.numerics`'. They are written
 over the three components rather than as a reduction over the last axis because torch's CPU kernels
 reduce a trailing axis of length 3 very slowly: ``(a * b).sum(-1)`` on 65k rows costs about 2.5x
 ``a0 b0 + a1 b1 + a2 b2`` with fused multiply-adds, ``v.amax(-1)`` about 1.7x two ``maximum``
@@ -12,7 +14,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["dot", "length_squared", "length", "unit", "max_component", "to_local"]
+__all__ = ["dot", "length_squared", "length", "unit", "normalize", "max_component", "to_local", "flip_z", "take",
+           "lerp"]
 
 _COMPONENT_WISE_MIN = 3 * 4096   # elements from which the component form is cheaper on CPU
 
@@ -45,8 +48,22 @@ def length(v: torch.Tensor) -> torch.Tensor:
 def unit(v: torch.Tensor, min_length: float = 1e-12) -> torch.Tensor:
     """``v / max(|v|, min_length)``: ``(*, 3) -> (*, 3)``; renormalises directions that are unit up to
     rounding (sampled, rotated) and maps zero vectors to zero. Overflow-safe scaling for arbitrary
-    magnitudes is ``materials._math.normalize`` / ``numerics.safe_normalize``."""
+    magnitudes is :func:`normalize` / ``numerics.safe_normalize``."""
     return v / length(v).clamp_min(min_length).unsqueeze(-1)
+
+
+def normalize(v: torch.Tensor) -> torch.Tensor:
+    """Unit vectors ``(*, 3) -> (*, 3)``; zero vectors stay zero instead of becoming NaN.
+
+    The vector is first scaled by its largest component so that huge inputs (e.g. microfacet
+    normals built from steep slopes) do not overflow when squared. (The BSDF code's normalisation;
+    ``numerics.safe_normalize`` also returns which rows were valid.)
+    """
+    eps = torch.finfo(v.dtype).tiny
+    s = torch.clamp(max_component(v.abs()), min=eps).unsqueeze(-1)
+    v = v / s
+    n = length(v).unsqueeze(-1)
+    return v / torch.clamp(n, min=eps)
 
 
 def max_component(v: torch.Tensor) -> torch.Tensor:
@@ -67,3 +84,22 @@ def to_local(v: torch.Tensor, s: torch.Tensor, t: torch.Tensor, n: torch.Tensor)
     for k, axis in enumerate((s, t, n)):
         out.select(-1, k).copy_(dot(v, axis))
     return out
+
+
+def flip_z(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Negate the z component of ``v (*, 3)`` where ``mask (*,)`` is set (twosided frame flip)."""
+    sign = 1.0 - 2.0 * mask.to(v.dtype)   # arithmetic, not where(): exact (+-1) and cheaper
+    return torch.cat([v[..., :2], (v[..., 2] * sign)[..., None]], dim=-1)
+
+
+def take(t: torch.Tensor, idx) -> torch.Tensor:
+    """Rows ``t[idx]`` of a per-lane tensor; ``index_select`` for an int64 index vector (several times
+    cheaper on CPU than advanced indexing), plain indexing for masks and slices."""
+    if isinstance(idx, torch.Tensor) and idx.dtype == torch.int64 and idx.dim() == 1:
+        return t.index_select(0, idx)
+    return t[idx]
+
+
+def lerp(a: torch.Tensor, b: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``a + (b - a) t`` (broadcasting)."""
+    return a + (b - a) * t

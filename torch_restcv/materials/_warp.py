@@ -11,7 +11,7 @@ import math
 
 import torch
 
-from ._math import safe_sqrt
+from ..numerics import safe_sqrt
 
 __all__ = ["square_to_uniform_disk_concentric", "square_to_cosine_hemisphere",
            "square_to_cosine_hemisphere_pdf"]

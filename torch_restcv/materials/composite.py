@@ -33,7 +33,8 @@ from __future__ import annotations
 
 import torch
 
-from ._math import safe_div, take
+from ..numerics import safe_div
+from ..vecmath import take
 from .null import pass_through
 from .record import BSDFSample
 

@@ -36,7 +36,8 @@ from __future__ import annotations
 
 import torch
 
-from ._math import dot, normalize, safe_div
+from ..numerics import safe_div
+from ..vecmath import dot, normalize
 from .fresnel import fresnel_conductor, reflect, reflect_local
 from .microfacet import Microfacet
 from .record import BSDFSample, LobeFlags

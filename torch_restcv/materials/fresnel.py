@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from ._math import safe_sqrt
+from ..numerics import safe_sqrt
 from ..vecmath import dot
 
 __all__ = ["fresnel_dielectric", "fresnel_conductor", "fresnel_diffuse_reflectance", "reflect",

@@ -22,12 +22,14 @@ from dataclasses import dataclass
 
 import torch
 
-from ._math import ALPHA_MIN, normalize, safe_sqrt, tiny
 from ._warp import square_to_uniform_disk_concentric
-from ..vecmath import dot
+from ..numerics import safe_sqrt, tiny
+from ..vecmath import dot, normalize
 
-__all__ = ["Microfacet"]
+__all__ = ["Microfacet", "ALPHA_MIN"]
 
+#: Roughness floor, as Mitsuba's ``MicrofacetDistribution::configure`` (alpha clamped to 1e-4).
+ALPHA_MIN = 1e-4
 _INV_SQRT_PI = 1.0 / math.sqrt(math.pi)
 
 

@@ -54,7 +54,8 @@ from dataclasses import dataclass
 import torch
 
 from ..sampling.warps import to_local, to_world
-from ._math import dot, flip_z, normalize, safe_div, take
+from ..numerics import safe_div
+from ..vecmath import dot, flip_z, normalize, take
 
 __all__ = ["Perturbation", "eval_pdf", "sample", "albedo", "shadow_terminator"]
 

@@ -30,7 +30,8 @@ import math
 
 import torch
 
-from ._math import dot, normalize, safe_div
+from ..numerics import safe_div
+from ..vecmath import dot, normalize
 from ._warp import square_to_cosine_hemisphere
 from .fresnel import fresnel_dielectric, reflect
 from .microfacet import Microfacet

@@ -70,7 +70,8 @@ import math
 
 import torch
 
-from ._math import dot, lerp, normalize, safe_div, safe_sqrt
+from ..numerics import safe_div, safe_sqrt
+from ..vecmath import dot, lerp, normalize
 from ._warp import square_to_cosine_hemisphere
 from .fresnel import fresnel_dielectric, reflect, refract
 from .microfacet import Microfacet

@@ -95,7 +95,7 @@ class BSDFSample:
         return self.pdf.shape[0]
 
     def __getitem__(self, idx) -> "BSDFSample":
-        from ._math import take
+        from ..vecmath import take
 
         return BSDFSample(**{f.name: take(getattr(self, f.name), idx) for f in fields(self)})
 

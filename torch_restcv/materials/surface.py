@@ -16,7 +16,8 @@ import torch
 from . import composite, conductor, dielectric, diffuse, null, plastic, pplastic, principled, roughdielectric
 from . import thindielectric
 from . import perturb as _perturb
-from ._math import finite_or_zero, flip_z, take
+from ..numerics import nan_to_zero
+from ..vecmath import flip_z, take
 from .record import BSDFSample, MaterialKind
 
 __all__ = ["SurfaceBSDF"]
@@ -242,14 +243,14 @@ class SurfaceBSDF:
         """
         if self.perturb is not None:
             f, pdf = _perturb.eval_pdf(self, wo, wi)
-            return finite_or_zero(f), finite_or_zero(pdf)
+            return nan_to_zero(f), nan_to_zero(pdf)
         b = self._resolve(wo)
         f, pdf = b._eval_pdf_kinds(wo, wi)
         if b.blend is not None:
             f, pdf = composite.blend_eval_pdf(b, wo, wi, f, pdf)
         if b._masked:
             f, pdf = composite.mask_eval_pdf(b.opacity, f, pdf)
-        return finite_or_zero(f), finite_or_zero(pdf)
+        return nan_to_zero(f), nan_to_zero(pdf)
 
     def _eval_pdf_kinds(self, wo: torch.Tensor, wi: torch.Tensor):
         """``eval_pdf`` of the per-lane kinds alone (no blend, no mask) on a resolved batch."""
@@ -301,8 +302,8 @@ class SurfaceBSDF:
             out = composite.blend_sample(b, wo, u1, u2, second, out)
         if nested is not None:
             out = composite.mask_sample(b.opacity, wo, nested, out)
-        out.weight = finite_or_zero(out.weight)
-        out.pdf = finite_or_zero(out.pdf)
+        out.weight = nan_to_zero(out.weight)
+        out.pdf = nan_to_zero(out.pdf)
         out.valid = out.valid & (out.pdf > 0) & torch.isfinite(out.wi).all(-1)
         return out
 
@@ -356,7 +357,7 @@ class SurfaceBSDF:
             a = (1.0 - w) * a + w * b.blend.albedo(wo)
         if b._masked:
             a = b.opacity[:, None] * a + (1.0 - b.opacity[:, None])
-        return finite_or_zero(a)
+        return nan_to_zero(a)
 
     def roughness(self) -> torch.Tensor:
         """(N,) GGX-equivalent alpha of the least rough *non-delta* lobe.

@@ -47,12 +47,11 @@ import torch
 
 from ...accel import Hit, offset_ray_origin
 from ...materials import MaterialKind, SurfaceBSDF
-from ...materials._math import take
 from ...materials.fresnel import fresnel_dielectric
 from ...sampling import coordinate_system, to_local
 from ...sampling.delta_lights import DIRECTIONAL
 from ...sampling.lights import luminance
-from ...vecmath import dot, unit
+from ...vecmath import dot, take, unit
 
 __all__ = ["DISurface", "LightEval", "LightTable", "ENV_TRI", "DELTA_TRI", "evaluate", "proxy_lobes", "proxy_weights",
            "visibility"]
