@@ -36,7 +36,8 @@ import torch
 from .errors import ConfigError, NumericalError
 
 __all__ = [
-    "safe_div", "safe_sqrt", "tiny", "finite_or_zero", "nan_to_zero", "positive_or_zero", "balance_heuristic", "safe_normalize", "jacobian_valid",
+    "safe_div", "safe_sqrt", "tiny", "finite_or_zero", "nan_to_zero", "positive_or_zero", "balance_heuristic",
+    "safe_normalize", "jacobian_valid",
     "saturate_f32", "GuardStats", "F32_MAX", "PRECISIONS", "storage_dtype", "pack", "unpack",
 ]
 

@@ -8,9 +8,14 @@ Public API::
     bsdf = table.gather(material_id, uv)          # SurfaceBSDF, N lanes
     f, pdf = bsdf.eval_pdf(wo, wi)                 # local frame, (N, 3), (N,)
     bs = bsdf.sample(wo, u1, u2)                   # BSDFSample
+
+Each BSDF kind is declared once, in its module (``BSDFS``, :class:`BSDFSpec`), and collected by
+:mod:`.registry`, from which every per-kind table is derived (docs/adding-a-bsdf.md).
 """
-from .record import BSDFSample, LobeFlags, MaterialKind
+from .record import BSDFSample, BSDFSpec, LobeFlags
+from .registry import MaterialKind, register, unregister
 from .surface import SurfaceBSDF
 from .table import MaterialTable
 
-__all__ = ["MaterialTable", "SurfaceBSDF", "BSDFSample", "MaterialKind", "LobeFlags"]
+__all__ = ["MaterialTable", "SurfaceBSDF", "BSDFSample", "MaterialKind", "LobeFlags", "BSDFSpec", "register",
+           "unregister"]

@@ -40,9 +40,11 @@ from ..numerics import safe_div
 from ..vecmath import dot, normalize
 from .fresnel import fresnel_conductor, reflect, reflect_local
 from .microfacet import Microfacet
-from .record import BSDFSample, LobeFlags
+from . import parse as P
+from ._ior import CONDUCTOR_IOR
+from .record import BSDFSample, BSDFSpec, LobeFlags
 
-__all__ = ["rough_eval_pdf", "rough_sample", "smooth_eval_pdf", "smooth_sample", "albedo"]
+__all__ = ["rough_eval_pdf", "rough_sample", "smooth_eval_pdf", "smooth_sample", "albedo", "BSDFS"]
 
 
 def _distr(b) -> Microfacet:
@@ -113,3 +115,49 @@ def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     """``specular_reflectance * F(|cos(theta_o)|)``: exact for the mirror, an upper-bound-ish
     approximation for rough conductors (ignores shadowing and the spread of ``wo.m``)."""
     return fresnel_conductor(wo[:, 2].abs(), b.eta, b.k) * b.specular
+
+
+# ---- Declarations -----------------------------------------------------------------------------
+def _ior(ctx, d: dict, slot) -> None:
+    """``material`` or ``eta`` / ``k`` -> ``slot.eta``, ``slot.k``."""
+    material = d.get("material", "none")
+    if not isinstance(material, str):
+        raise ctx.expected("material", "a conductor name", material)
+    if material != "none" and material not in CONDUCTOR_IOR:
+        lower = {m.lower(): m for m in CONDUCTOR_IOR}
+        if material.lower() not in lower:
+            raise ctx.expected("material", "a known conductor (" + ", ".join(sorted(CONDUCTOR_IOR)[:12]) + ", ...)",
+                               material)
+        material = lower[material.lower()]
+    if material == "none" or "eta" in d:
+        if material != "none":
+            raise ctx.error("eta", "specify either (eta, k) or material, not both")
+        slot.eta = P.spectrum(ctx, d, "eta", 0.0, nonneg=True)
+        slot.k = P.spectrum(ctx, d, "k", 1.0, nonneg=True)
+    else:
+        if "k" in d:
+            raise ctx.error("k", "cannot be combined with material (give eta and k, or material)")
+        slot.eta, slot.k = CONDUCTOR_IOR[material]
+
+
+def _parse_rough(ctx, d: dict, slot) -> None:
+    P.microfacet(ctx, d, slot)
+    _ior(ctx, d, slot)
+    slot.specular = P.spectrum(ctx, d, "specular_reflectance", 1.0)
+
+
+def _parse_smooth(ctx, d: dict, slot) -> None:
+    _ior(ctx, d, slot)
+    slot.specular = P.spectrum(ctx, d, "specular_reflectance", 1.0)
+
+
+_SMOOTH_PARAMS = frozenset({"eta", "k", "material", "specular_reflectance"})
+BSDFS = (
+    BSDFSpec("ROUGH_CONDUCTOR", ("roughconductor",), LobeFlags.GLOSSY_REFLECTION,
+             params=_SMOOTH_PARAMS | P.MICROFACET_PARAMS, textures=P.ALPHAS | {"specular_reflectance"},
+             parse=_parse_rough, eval_pdf=rough_eval_pdf, sample=rough_sample, albedo=albedo,
+             roughness="alpha", proxy=(None, "albedo")),
+    BSDFSpec("CONDUCTOR", ("conductor",), LobeFlags.DELTA_REFLECTION,
+             params=_SMOOTH_PARAMS, textures=frozenset({"specular_reflectance"}),
+             parse=_parse_smooth, eval_pdf=smooth_eval_pdf, sample=smooth_sample, albedo=albedo),
+)

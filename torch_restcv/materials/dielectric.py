@@ -29,9 +29,10 @@ from __future__ import annotations
 import torch
 
 from .fresnel import fresnel_dielectric, reflect_local, refract_local
-from .record import BSDFSample, LobeFlags
+from . import parse as P
+from .record import BSDFSample, BSDFSpec, LobeFlags
 
-__all__ = ["eval_pdf", "sample", "albedo"]
+__all__ = ["eval_pdf", "sample", "albedo", "BSDFS"]
 
 
 def eval_pdf(b, wo: torch.Tensor, wi: torch.Tensor):
@@ -59,3 +60,10 @@ def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     """``F specular_reflectance + (1 - F) specular_transmittance`` (no ``1/eta^2`` factor)."""
     r = fresnel_dielectric(wo[:, 2], b.ior)[0][:, None]
     return r * b.specular + (1.0 - r) * b.transmittance
+
+
+# ---- Declarations -----------------------------------------------------------------------------
+# Two-sided (albedo_below): wo below the surface is inside.
+BSDFS = (BSDFSpec("DIELECTRIC", ("dielectric",), LobeFlags.DELTA_REFLECTION | LobeFlags.DELTA_TRANSMISSION,
+                  params=P.DIELECTRIC_PARAMS, textures=P.DIELECTRIC_TEXTURES, parse=P.dielectric,
+                  eval_pdf=eval_pdf, sample=sample, albedo=albedo, albedo_below=True),)

@@ -23,10 +23,16 @@ import math
 
 import torch
 
+from . import parse as P
 from ._warp import square_to_cosine_hemisphere
-from .record import BSDFSample, LobeFlags
+from .record import BSDFSample, BSDFSpec, LobeFlags
 
-__all__ = ["eval_pdf", "sample", "albedo"]
+__all__ = ["eval_pdf", "sample", "albedo", "parse", "BSDFS"]
+
+
+def parse(ctx, d: dict, slot) -> None:
+    """``reflectance`` -> ``slot.diffuse``."""
+    slot.diffuse = P.spectrum(ctx, d, "reflectance", 0.5)
 
 
 def eval_pdf(b, wo: torch.Tensor, wi: torch.Tensor):
@@ -53,3 +59,10 @@ def sample(b, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSampl
 def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     """Directional albedo: exactly the reflectance."""
     return b.diffuse
+
+
+BSDFS = (BSDFSpec(
+    "DIFFUSE", ("diffuse",), LobeFlags.DIFFUSE_REFLECTION,
+    params=frozenset({"reflectance"}), textures=frozenset({"reflectance"}),
+    parse=parse, eval_pdf=eval_pdf, sample=sample, albedo=albedo,
+    roughness=1.0, proxy=("albedo", None)),)

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import torch
 
-from .record import BSDFSample, LobeFlags
+from .record import BSDFSample, BSDFSpec, LobeFlags
 
-__all__ = ["eval_pdf", "sample", "albedo", "pass_through"]
+__all__ = ["eval_pdf", "sample", "albedo", "pass_through", "BSDFS"]
 
 
 def pass_through(wo: torch.Tensor, prob: torch.Tensor) -> BSDFSample:
@@ -37,3 +37,12 @@ def sample(b, wo: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> BSDFSampl
 def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     """All energy continues: 1."""
     return torch.ones_like(wo)
+
+
+def _parse(ctx, d: dict, slot) -> None:
+    """No parameters."""
+
+
+BSDFS = (BSDFSpec(
+    "NULL", ("null",), LobeFlags.NULL, params=frozenset(), textures=frozenset(),
+    parse=_parse, eval_pdf=eval_pdf, sample=sample, albedo=albedo, albedo_below=True),)

@@ -6,9 +6,15 @@ name) and the key path, what was expected and what arrived, e.g.::
     material 3 ('Glass'): int_ior: expected a float > 0 or a known IOR name, got -1
 
 Accepted spectrum values: a float, a list of 3 floats, ``{"type": "rgb", "value": ...}``,
-``{"type": "spectrum", "value": float}`` and, for ``reflectance`` / ``diffuse_reflectance`` /
-``specular_reflectance`` / ``specular_transmittance`` only, ``{"type": "bitmap", "data": (H, W, 3), ...}`` and
-``{"type": "checkerboard", "color0": ..., "color1": ..., "to_uv": ...}``.
+``{"type": "spectrum", "value": float}`` and, for the parameters a BSDF kind lists in its spec's
+``textures`` (:mod:`.registry`) only, ``{"type": "bitmap", "data": (H, W, 3), ...}``,
+``{"type": "checkerboard", "color0": ..., "color1": ..., "to_uv": ...}`` and ``mesh_attribute``.
+
+Each kind's own parameters are read by its module's ``parse(ctx, d, slot)`` (declared in its
+``BSDFS``) with the value parsers here: :func:`spectrum`, :func:`float_param`, :func:`bool_param`,
+:func:`choice_param`, :func:`microfacet`, :func:`dielectric_eta`, :func:`dielectric`, :func:`spec_weight`,
+:func:`scalar_texture`. This module keeps what is not a kind: the wrappers (``twosided``, ``mask``,
+``blendbsdf``: :data:`WRAPPERS`) and the perturbations below.
 
 ``normalmap`` / ``bumpmap`` (Mitsuba's shading-normal perturbations, :mod:`.perturb`) wrap the whole
 material: they are the outermost BSDF, or the only child of a ``twosided`` (then the nested BSDF is
@@ -24,45 +30,20 @@ from typing import Any
 import numpy as np
 
 from ..errors import SceneError
-from ._ior import CONDUCTOR_IOR, DIELECTRIC_IOR
-from .fresnel import fresnel_diffuse_reflectance
-from .principled import DEFAULTS as _PRINCIPLED_DEFAULTS, PARAMS as _PRINCIPLED_PARAMS, \
-    TEXTURABLE as _PRINCIPLED_TEXTURABLE
-from .record import MaterialKind
+from ._ior import DIELECTRIC_IOR
 from ..texture import FILTERS, WRAP_MODES
 
-__all__ = ["Slot", "TextureSpec", "AttributeSpec", "PerturbSpec", "parse_material", "parse_texture"]
+__all__ = ["Slot", "TextureSpec", "AttributeSpec", "PerturbSpec", "parse_material", "parse_texture", "WRAPPERS",
+           "PERTURBATIONS", "spectrum", "float_param", "bool_param", "choice_param", "microfacet", "dielectric_eta",
+           "spec_weight", "scalar_texture", "is_real", "dielectric", "DIELECTRIC_PARAMS", "DIELECTRIC_TEXTURES",
+           "MICROFACET_PARAMS", "ALPHAS"]
 
-_TEXTURABLE = ("reflectance", "diffuse_reflectance", "specular_reflectance", "specular_transmittance", "base_color")
-#: principled's float sampling rates: Mitsuba key -> column of :data:`.principled.PARAMS`
-_PRINCIPLED_RATES = {"diffuse_reflectance_sampling_rate": "diffuse_rate",
-                     "main_specular_sampling_rate": "specular_rate", "clearcoat_sampling_rate": "clearcoat_rate"}
 _COMMON = {"type", "id", "name"}
-_KEYS = {
-    "diffuse": {"reflectance"},
-    "roughconductor": {"distribution", "alpha", "alpha_u", "alpha_v", "eta", "k", "material",
-                       "specular_reflectance", "sample_visible"},
-    "conductor": {"eta", "k", "material", "specular_reflectance"},
-    "roughplastic": {"distribution", "alpha", "alpha_u", "alpha_v", "int_ior", "ext_ior", "diffuse_reflectance",
-                     "specular_reflectance", "nonlinear", "sample_visible"},
-    "plastic": {"int_ior", "ext_ior", "diffuse_reflectance", "specular_reflectance", "nonlinear"},
-    "dielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
-    "roughdielectric": {"distribution", "alpha", "alpha_u", "alpha_v", "int_ior", "ext_ior", "specular_reflectance",
-                        "specular_transmittance", "sample_visible"},
-    "thindielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
-    "null": set(),
-    "pplastic": {"distribution", "alpha", "alpha_u", "alpha_v", "int_ior", "ext_ior", "eta", "diffuse_reflectance",
-                 "specular_reflectance", "sample_visible"},
-    "principled": {"base_color", "eta", "specular", *_PRINCIPLED_TEXTURABLE, *_PRINCIPLED_RATES},
-}
 #: BSDFs that wrap others: ``twosided`` (one or two), ``mask`` (one, plus ``opacity``),
-#: ``blendbsdf`` (two, plus ``weight``).
-_WRAPPERS = ("twosided", "mask", "blendbsdf")
+#: ``blendbsdf`` (two, plus ``weight``). They are not kinds (:mod:`.registry`): they act on kinds.
+WRAPPERS = ("twosided", "mask", "blendbsdf")
 #: Shading-normal perturbations (one nested BSDF; outermost, or the only child of a twosided).
-_PERTURBATIONS = ("normalmap", "bumpmap")
-_TYPES = tuple(_KEYS) + _WRAPPERS + _PERTURBATIONS
-#: Types with a transmission (or null) lobe: not allowed inside ``twosided`` (as in Mitsuba).
-_TRANSMISSIVE = ("dielectric", "roughdielectric", "thindielectric", "null", "mask")
+PERTURBATIONS = ("normalmap", "bumpmap")
 
 
 @dataclass
@@ -111,7 +92,7 @@ class PerturbSpec:
 class Slot:
     """One flat (non-``twosided``) BSDF with all model parameters resolved; see :class:`SurfaceBSDF`."""
 
-    kind: MaterialKind
+    kind: int                        # the kind's code (``MaterialKind``, :mod:`.registry`)
     twosided: bool = False
     ggx: bool = False
     visible: bool = True
@@ -136,11 +117,18 @@ class Slot:
 class _Ctx:
     """Error context: ``material <i> ('<name>'): <path>`` (or ``<who>: <path>`` outside a material)."""
 
-    def __init__(self, index: int, name: str | None, path: str = "", who: str | None = None):
+    def __init__(self, index: int, name: str | None, path: str = "", who: str | None = None,
+                 textures: frozenset = frozenset()):
         self.index, self.name, self.path, self.who = index, name, path, who
+        #: the parameters of the BSDF being parsed that take a texture (its spec's ``textures``)
+        self.textures = textures
 
     def child(self, key: str) -> "_Ctx":
-        return _Ctx(self.index, self.name, f"{self.path}{key}.", self.who)
+        return _Ctx(self.index, self.name, f"{self.path}{key}.", self.who, self.textures)
+
+    def of_bsdf(self, textures: frozenset) -> "_Ctx":
+        """The context for one BSDF kind's parameters, of which ``textures`` take a texture."""
+        return _Ctx(self.index, self.name, self.path, self.who, frozenset(textures))
 
     def error(self, key: str, msg: str) -> SceneError:
         who = self.who or f"material {self.index}" + (f" ({self.name!r})" if self.name else "")
@@ -160,27 +148,27 @@ def _fmt(v: Any) -> str:
     return repr(v)
 
 
-def _is_real(v: Any) -> bool:
+def is_real(v: Any) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 # ---- Value parsers ---------------------------------------------------------------------------
-def _float(ctx: _Ctx, d: dict, key: str, default: float, lo: float = -math.inf, lo_open: bool = False) -> float:
+def float_param(ctx: _Ctx, d: dict, key: str, default: float, lo: float = -math.inf, lo_open: bool = False) -> float:
     v = d.get(key, default)
     bound = f" {'>' if lo_open else '>='} {lo:g}" if lo > -math.inf else ""
-    if not _is_real(v) or not math.isfinite(float(v)) or (float(v) <= lo if lo_open else float(v) < lo):
+    if not is_real(v) or not math.isfinite(float(v)) or (float(v) <= lo if lo_open else float(v) < lo):
         raise ctx.expected(key, f"a finite float{bound}", v)
     return float(v)
 
 
-def _bool(ctx: _Ctx, d: dict, key: str, default: bool) -> bool:
+def bool_param(ctx: _Ctx, d: dict, key: str, default: bool) -> bool:
     v = d.get(key, default)
     if not isinstance(v, (bool, np.bool_)):
         raise ctx.expected(key, "a bool", v)
     return bool(v)
 
 
-def _choice(ctx: _Ctx, d: dict, key: str, default: str, choices) -> str:
+def choice_param(ctx: _Ctx, d: dict, key: str, default: str, choices) -> str:
     v = d.get(key, default)
     if not isinstance(v, str) or v.lower() not in choices:
         raise ctx.expected(key, "one of " + ", ".join(repr(c) for c in choices), v)
@@ -191,26 +179,27 @@ def _ior(ctx: _Ctx, d: dict, key: str, default: str) -> float:
     v = d.get(key, default)
     if isinstance(v, str) and v.lower() in DIELECTRIC_IOR:
         return DIELECTRIC_IOR[v.lower()]
-    if _is_real(v) and math.isfinite(float(v)) and float(v) > 0:
+    if is_real(v) and math.isfinite(float(v)) and float(v) > 0:
         return float(v)
     raise ctx.expected(key, "a float > 0 or a known IOR name", v)
 
 
-def _spectrum(ctx: _Ctx, d: dict, key: str, default, nonneg: bool = False) -> Spectrum:
+def spectrum(ctx: _Ctx, d: dict, key: str, default, nonneg: bool = False) -> Spectrum:
     v = d.get(key, default)
     if isinstance(v, dict):
         t = v.get("type")
         if t in ("bitmap", "checkerboard", "mesh_attribute"):
-            if key not in _TEXTURABLE:
-                raise ctx.error(key, "textures are only supported for " + ", ".join(_TEXTURABLE))
+            if key not in ctx.textures:
+                raise ctx.error(key, ("textures are only supported for " + ", ".join(sorted(ctx.textures)))
+                                if ctx.textures else "no parameter here takes a texture")
             if t == "mesh_attribute":
                 return _mesh_attribute(ctx.child(key), v)
             return _bitmap(ctx.child(key), v) if t == "bitmap" else _checkerboard(ctx.child(key), v)
         if t not in ("rgb", "spectrum") or "value" not in v:
             raise ctx.expected(key, "a float, 3 floats, {'type': 'rgb', 'value': ...}, a bitmap or a checkerboard", v)
         v = v["value"]
-    arr = np.asarray(v, dtype=object).ravel() if not _is_real(v) else np.asarray([v], dtype=object)
-    if arr.size not in (1, 3) or not all(_is_real(x) for x in arr):
+    arr = np.asarray(v, dtype=object).ravel() if not is_real(v) else np.asarray([v], dtype=object)
+    if arr.size not in (1, 3) or not all(is_real(x) for x in arr):
         raise ctx.expected(key, "a float or 3 floats", v)
     vals = np.asarray(arr, dtype=np.float64)
     vals = np.repeat(vals, 3) if vals.size == 1 else vals
@@ -240,8 +229,8 @@ def _bitmap(ctx: _Ctx, v: dict) -> TextureSpec:
         raise ctx.expected("data", "an (H, W, 3) float array", data)
     if not np.all(np.isfinite(data)):
         raise ctx.error("data", "expected finite texel values, got NaN/Inf")
-    filt = _choice(ctx, v, "filter_type", "bilinear", FILTERS)
-    wrap = _choice(ctx, v, "wrap_mode", "repeat", WRAP_MODES)
+    filt = choice_param(ctx, v, "filter_type", "bilinear", FILTERS)
+    wrap = choice_param(ctx, v, "wrap_mode", "repeat", WRAP_MODES)
     d3 = data[..., None] if data.ndim == 2 else data[..., :3]
     d3 = np.repeat(d3, 3, axis=-1) if d3.shape[-1] == 1 else d3
     mean = float((d3 @ np.asarray([0.212671, 0.715160, 0.072169])).mean())
@@ -256,7 +245,7 @@ def _mesh_attribute(ctx: _Ctx, v: dict) -> AttributeSpec:
     name = v.get("name")
     if not isinstance(name, str) or not name.startswith(("vertex_", "face_")):
         raise ctx.expected("name", "a mesh attribute name starting with 'vertex_' or 'face_'", name)
-    return AttributeSpec(name, _float(ctx, v, "scale", 1.0))
+    return AttributeSpec(name, float_param(ctx, v, "scale", 1.0))
 
 
 def _checkerboard(ctx: _Ctx, v: dict) -> TextureSpec:
@@ -271,8 +260,8 @@ def _checkerboard(ctx: _Ctx, v: dict) -> TextureSpec:
     for k in v:
         if k not in ("type", "color0", "color1", "to_uv", "id", "name"):
             raise ctx.error(k, "unsupported checkerboard parameter (color0, color1, to_uv)")
-    c0 = np.asarray(_spectrum(ctx, v, "color0", 0.4))
-    c1 = np.asarray(_spectrum(ctx, v, "color1", 0.2))
+    c0 = np.asarray(spectrum(ctx, v, "color0", 0.4))
+    c1 = np.asarray(spectrum(ctx, v, "color1", 0.2))
     data = np.stack([np.stack([c0, c1]), np.stack([c1, c0])])   # (2, 2, 3): rows v, columns u
     mean = 0.5 * (float(c0.mean()) + float(c1.mean()))
     return TextureSpec(data, "nearest", "repeat", mean, _to_uv(ctx, v.get("to_uv")))
@@ -288,7 +277,7 @@ def parse_texture(d: dict, who: str, key: str = "radiance") -> TextureSpec:
     return _bitmap(ctx.child(key), d) if t == "bitmap" else _checkerboard(ctx.child(key), d)
 
 
-def _scalar_texture(ctx: _Ctx, v: dict) -> TextureSpec:
+def scalar_texture(ctx: _Ctx, v: dict) -> TextureSpec:
     """A bitmap or checkerboard used for a float parameter (roughness), as Mitsuba's ``Texture::eval_1``:
     the luminance of an RGB bitmap (the value of a grey one), and for a checkerboard the channel mean of
     its colours -- with color0 / color1 on the *other* squares than ``eval`` puts them (Mitsuba's
@@ -307,17 +296,17 @@ def _scalar_texture(ctx: _Ctx, v: dict) -> TextureSpec:
 
 
 def _roughness(ctx: _Ctx, d: dict, key: str) -> float | TextureSpec:
-    """``alpha`` / ``alpha_u`` / ``alpha_v``: a float >= 0, or a texture where Mitsuba takes one (not
-    roughplastic, whose roughness is a plain float there)."""
+    """``alpha`` / ``alpha_u`` / ``alpha_v``: a float >= 0, or a texture where Mitsuba takes one (the kind
+    lists the key in its ``textures``; not roughplastic, whose roughness is a plain float there)."""
     v = d.get(key)
     if isinstance(v, dict) and v.get("type") in ("bitmap", "checkerboard"):
-        if d.get("type") == "roughplastic":
-            raise ctx.error(key, "roughplastic takes a float roughness, not a texture (as in Mitsuba)")
-        spec = _scalar_texture(ctx.child(key), v)
+        if key not in ctx.textures:
+            raise ctx.error(key, f"{d.get('type')} takes a float roughness, not a texture (as in Mitsuba)")
+        spec = scalar_texture(ctx.child(key), v)
         if (spec.data < 0).any():
             raise ctx.expected(key, "texture values >= 0", f"a minimum of {spec.data.min():g}")
         return spec
-    return _float(ctx, d, key, 0.1, lo=0.0)
+    return float_param(ctx, d, key, 0.1, lo=0.0)
 
 
 def _to_uv(ctx: _Ctx, m: Any) -> np.ndarray | None:
@@ -342,7 +331,7 @@ def _mean(s: Spectrum) -> float:
     return s.mean if isinstance(s, TextureSpec) else float(np.mean(s))
 
 
-def _spec_weight(ctx: _Ctx, diffuse: Spectrum, specular: Spectrum) -> float:
+def spec_weight(ctx: _Ctx, diffuse: Spectrum, specular: Spectrum) -> float:
     for key, v in (("diffuse_reflectance", diffuse), ("specular_reflectance", specular)):
         if isinstance(v, AttributeSpec):   # Mitsuba: Texture::mean is not implemented for mesh_attribute
             raise ctx.error(key, "a mesh_attribute texture has no mean, which the plastics' sampling weight "
@@ -352,9 +341,9 @@ def _spec_weight(ctx: _Ctx, diffuse: Spectrum, specular: Spectrum) -> float:
 
 
 # ---- BSDF parsers ----------------------------------------------------------------------------
-def _microfacet(ctx: _Ctx, d: dict, slot: Slot) -> None:
-    slot.ggx = _choice(ctx, d, "distribution", "beckmann", ("beckmann", "ggx")) == "ggx"
-    slot.visible = _bool(ctx, d, "sample_visible", True)
+def microfacet(ctx: _Ctx, d: dict, slot: Slot) -> None:
+    slot.ggx = choice_param(ctx, d, "distribution", "beckmann", ("beckmann", "ggx")) == "ggx"
+    slot.visible = bool_param(ctx, d, "sample_visible", True)
     has_uv = "alpha_u" in d or "alpha_v" in d
     if has_uv and "alpha" in d:
         raise ctx.error("alpha", "specify either 'alpha' or 'alpha_u'/'alpha_v', not both")
@@ -368,28 +357,24 @@ def _microfacet(ctx: _Ctx, d: dict, slot: Slot) -> None:
         slot.alpha_u = slot.alpha_v = _roughness(ctx, d, "alpha")
 
 
-def _conductor_ior(ctx: _Ctx, d: dict, slot: Slot) -> None:
-    material = d.get("material", "none")
-    if not isinstance(material, str):
-        raise ctx.expected("material", "a conductor name", material)
-    if material != "none" and material not in CONDUCTOR_IOR:
-        lower = {m.lower(): m for m in CONDUCTOR_IOR}
-        if material.lower() not in lower:
-            raise ctx.expected("material", "a known conductor (" + ", ".join(sorted(CONDUCTOR_IOR)[:12]) + ", ...)",
-                               material)
-        material = lower[material.lower()]
-    if material == "none" or "eta" in d:
-        if material != "none":
-            raise ctx.error("eta", "specify either (eta, k) or material, not both")
-        slot.eta = _spectrum(ctx, d, "eta", 0.0, nonneg=True)
-        slot.k = _spectrum(ctx, d, "k", 1.0, nonneg=True)
-    else:
-        if "k" in d:
-            raise ctx.error("k", "cannot be combined with material (give eta and k, or material)")
-        slot.eta, slot.k = CONDUCTOR_IOR[material]
+#: The parameters of Mitsuba's dielectrics (``dielectric``, ``thindielectric``, ``roughdielectric``: the
+#: last adds :data:`MICROFACET_PARAMS`) and those of them that take a texture.
+DIELECTRIC_PARAMS = frozenset({"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"})
+DIELECTRIC_TEXTURES = frozenset({"specular_reflectance", "specular_transmittance"})
+#: The microfacet parameters read by :func:`microfacet`; ``alpha*`` take a texture where Mitsuba allows it.
+MICROFACET_PARAMS = frozenset({"distribution", "alpha", "alpha_u", "alpha_v", "sample_visible"})
+ALPHAS = frozenset({"alpha", "alpha_u", "alpha_v"})
 
 
-def _dielectric_eta(ctx: _Ctx, d: dict, default_int: str, must_differ: bool = False) -> float:
+def dielectric(ctx: _Ctx, d: dict, slot: Slot, must_differ: bool = False) -> None:
+    """A dielectric's :data:`DIELECTRIC_PARAMS` -> ``slot.ior`` (``int_ior / ext_ior``, default bk7 / air),
+    ``slot.specular``, ``slot.transmittance``."""
+    slot.ior = dielectric_eta(ctx, d, "bk7", must_differ=must_differ)
+    slot.specular = spectrum(ctx, d, "specular_reflectance", 1.0)
+    slot.transmittance = spectrum(ctx, d, "specular_transmittance", 1.0)
+
+
+def dielectric_eta(ctx: _Ctx, d: dict, default_int: str, must_differ: bool = False) -> float:
     int_ior = _ior(ctx, d, "int_ior", default_int)
     ext_ior = _ior(ctx, d, "ext_ior", "air")
     if must_differ and int_ior == ext_ior:
@@ -397,135 +382,42 @@ def _dielectric_eta(ctx: _Ctx, d: dict, default_int: str, must_differ: bool = Fa
     return int_ior / ext_ior
 
 
-def _principled_flag(d: dict, key: str) -> bool:
-    """Mitsuba's ``get_flag``: the parameter is given and is not the float 0 (a texture always counts)."""
-    return key in d and not (_is_real(d[key]) and float(d[key]) == 0.0)
-
-
 def _transmissive(d: dict) -> bool:
-    """The BSDF dict has a transmission (or null) lobe: Mitsuba's twosided rejects it."""
-    return d.get("type") in _TRANSMISSIVE or (d.get("type") == "principled" and _principled_flag(d, "spec_trans"))
+    """The BSDF dict has a transmission (or null) lobe: Mitsuba's twosided rejects it (a ``mask``'s
+    pass-through is one; a kind says so by its lobes or its ``transmits`` test)."""
+    from .registry import spec_of_type
 
-
-def _principled_scalar(ctx: _Ctx, d: dict, key: str, default: float) -> float | TextureSpec:
-    """A principled float parameter: a float, a single-value rgb / spectrum, or a bitmap / checkerboard
-    looked up as Mitsuba's ``eval_1``. Weights must lie in [0, 1] (outside, the lobe weights turn
-    negative or the anisotropic aspect ratio imaginary); ``roughness`` only needs to be >= 0."""
-    hi = math.inf if key == "roughness" else 1.0
-    what = "a float >= 0" if hi == math.inf else "a float in [0, 1]"
-    v = d.get(key, default)
-    if isinstance(v, dict):
-        t = v.get("type")
-        if t in ("bitmap", "checkerboard"):
-            spec = _scalar_texture(ctx.child(key), v)
-            if spec.data.min() < 0.0 or spec.data.max() > hi:
-                raise ctx.expected(key, "texture values " + ("in [0, 1]" if hi == 1.0 else ">= 0"),
-                                   f"values in [{spec.data.min():g}, {spec.data.max():g}]")
-            return spec
-        if t == "mesh_attribute":
-            raise ctx.error(key, "float parameters do not take a mesh_attribute texture (only base_color does)")
-        vals = np.atleast_1d(np.asarray(v.get("value"), dtype=object)) if t in ("rgb", "spectrum") else None
-        if vals is None or vals.size != 1:
-            raise ctx.expected(key, f"{what}, a bitmap or a checkerboard", v)
-        v = vals[0]
-    if not _is_real(v) or not 0.0 <= float(v) <= hi:
-        raise ctx.expected(key, f"{what}, a bitmap or a checkerboard", v)
-    return float(v)
-
-
-def _parse_principled(ctx: _Ctx, d: dict) -> Slot:
-    """Mitsuba's ``principled`` (see :mod:`.principled`): ``base_color`` in ``diffuse``, the rest in
-    ``principled``. ``eta`` and ``specular`` are exclusive; transmission moves the implausible eta 1
-    (specular 0) to 1.001 (1e-3), as Mitsuba's constructor."""
-    slot = Slot(MaterialKind.PRINCIPLED, diffuse=_spectrum(ctx, d, "base_color", 0.5, nonneg=True))
-    vals = {key: _principled_scalar(ctx, d, key, _PRINCIPLED_DEFAULTS.get(key, 0.0)) for key in _PRINCIPLED_TEXTURABLE}
-    has_trans = _principled_flag(d, "spec_trans")
-    if "eta" in d and "specular" in d:
-        raise ctx.error("eta", "specify either eta or specular, not both (they define the same IOR)")
-    if "eta" in d:
-        eta = _float(ctx, d, "eta", 1.5, lo=0.0, lo_open=True)
-        eta = 1.001 if (has_trans and eta == 1.0) else eta
-    else:
-        specular = _float(ctx, d, "specular", 0.5, lo=0.0)
-        if specular >= 12.5:
-            raise ctx.expected("specular", "a float in [0, 12.5) (eta = 2 / (1 - sqrt(0.08 specular)) - 1)", specular)
-        specular = 1e-3 if (has_trans and specular == 0.0) else specular
-        eta = 2.0 / (1.0 - math.sqrt(0.08 * specular)) - 1.0
-    vals["eta"] = eta
-    for key, col in _PRINCIPLED_RATES.items():
-        vals[col] = _float(ctx, d, key, 1.0, lo=0.0)
-    slot.principled = tuple(vals[name] for name in _PRINCIPLED_PARAMS)
-    return slot
+    spec = spec_of_type(d.get("type"))
+    return d.get("type") == "mask" or (spec is not None and spec.transmits_dict(d))
 
 
 def _parse_flat(ctx: _Ctx, d: dict) -> Slot:
+    """A BSDF kind's dict (no wrapper) -> its :class:`Slot`, by the kind's declaration (:mod:`.registry`):
+    its ``params`` are the keys it accepts, its ``textures`` those that take a texture, its ``parse``
+    fills the slot."""
+    from .registry import spec_of_type
+
     t = d["type"]
+    spec = spec_of_type(t)
     for key in d:
-        if key not in _KEYS[t] and key not in _COMMON:
+        if key not in spec.params and key not in _COMMON:
             raise ctx.error(key, f"unknown parameter of a '{t}' BSDF")
-    if t == "diffuse":
-        return Slot(MaterialKind.DIFFUSE, diffuse=_spectrum(ctx, d, "reflectance", 0.5))
-    if t in ("roughconductor", "conductor"):
-        slot = Slot(MaterialKind.ROUGH_CONDUCTOR if t == "roughconductor" else MaterialKind.CONDUCTOR)
-        if t == "roughconductor":
-            _microfacet(ctx, d, slot)
-        _conductor_ior(ctx, d, slot)
-        slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
-        return slot
-    if t in ("roughplastic", "plastic"):
-        rough = t == "roughplastic"
-        slot = Slot(MaterialKind.ROUGH_PLASTIC if rough else MaterialKind.PLASTIC)
-        slot.ior = _dielectric_eta(ctx, d, "polypropylene", must_differ=rough)
-        slot.diffuse = _spectrum(ctx, d, "diffuse_reflectance", 0.5)
-        slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
-        slot.nonlinear = _bool(ctx, d, "nonlinear", False)
-        slot.spec_weight = _spec_weight(ctx, slot.diffuse, slot.specular)
-        if rough:
-            _microfacet(ctx, d, slot)
-            if slot.alpha_u != slot.alpha_v:
-                raise ctx.error("alpha_u", "roughplastic does not support anisotropic roughness")
-            slot.table_key = (slot.ggx, max(slot.alpha_u, 1e-4), slot.ior)
-        else:
-            # Hemispherical Fresnel averages of the smooth coating (inside and outside)
-            slot.r_int = fresnel_diffuse_reflectance(1.0 / slot.ior)
-            slot.t_avg = 1.0 - fresnel_diffuse_reflectance(slot.ior)
-        return slot
-    if t == "null":
-        return Slot(MaterialKind.NULL)
-    if t == "principled":
-        return _parse_principled(ctx, d)
-    if t == "pplastic":
-        slot = Slot(MaterialKind.P_PLASTIC)
-        if "eta" in d:
-            if "int_ior" in d or "ext_ior" in d:
-                raise ctx.error("eta", "specify either eta or int_ior / ext_ior, not both")
-            slot.ior = _float(ctx, d, "eta", 1.0, lo=0.0, lo_open=True)
-        else:
-            slot.ior = _dielectric_eta(ctx, d, "polypropylene", must_differ=True)
-        slot.diffuse = _spectrum(ctx, d, "diffuse_reflectance", 0.5)
-        slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
-        slot.spec_weight = _spec_weight(ctx, slot.diffuse, slot.specular)
-        _microfacet(ctx, d, slot)
-        return slot
-    kind = {"dielectric": MaterialKind.DIELECTRIC, "roughdielectric": MaterialKind.ROUGH_DIELECTRIC,
-            "thindielectric": MaterialKind.THIN_DIELECTRIC}[t]
-    slot = Slot(kind)
-    slot.ior = _dielectric_eta(ctx, d, "bk7", must_differ=kind == MaterialKind.ROUGH_DIELECTRIC)
-    slot.specular = _spectrum(ctx, d, "specular_reflectance", 1.0)
-    slot.transmittance = _spectrum(ctx, d, "specular_transmittance", 1.0)
-    if kind == MaterialKind.ROUGH_DIELECTRIC:
-        _microfacet(ctx, d, slot)
+    slot = Slot(spec.code)
+    spec.parse(ctx.of_bsdf(spec.textures), d, slot)
     return slot
 
 
 def _check_type(ctx: _Ctx, d: Any, key: str = "type") -> str:
     if not isinstance(d, dict):
         raise ctx.expected("bsdf", "a dict", d)
+    from .registry import supported_types
+
     t = d.get("type")
     if t == "principledthin":
         raise ctx.error(key, "Mitsuba's 'principledthin' is not supported (the 'principled' BSDF is)")
-    if t not in _TYPES:
-        raise ctx.expected(key, "a BSDF type (" + ", ".join(_TYPES) + ")", t)
+    types = supported_types()
+    if t not in types:
+        raise ctx.expected(key, "a BSDF type (" + ", ".join(types) + ")", t)
     return t
 
 
@@ -573,19 +465,19 @@ def _unit_scalar(ctx: _Ctx, d: dict, key: str, default: float | None) -> Any:
     """``opacity`` (mask) / ``weight`` (blendbsdf): Mitsuba reads them with ``Texture::eval_1``, clipped
     to [0, 1] at lookup. So a float is itself; an ``rgb`` (Mitsuba's ``srgb`` texture, whose ``eval_1`` is
     its ``mean()``) the mean of its three channels, not its luminance; a bitmap its luminance (stored
-    as a grey texture); a checkerboard the channel mean of its colours (:func:`_scalar_texture`).
+    as a grey texture); a checkerboard the channel mean of its colours (:func:`scalar_texture`).
     Constants must lie in [0, 1] (Mitsuba rejects rgb reflectances outside it)."""
     what = "a float in [0, 1], an rgb, a bitmap or a checkerboard"
     if key not in d and default is None:
         raise ctx.error(key, f"missing (expected {what})")
     v = d.get(key, default)
     if isinstance(v, dict) and v.get("type") in ("bitmap", "checkerboard"):
-        return _scalar_texture(ctx.child(key), v)
+        return scalar_texture(ctx.child(key), v)
     if isinstance(v, dict) and v.get("type") in ("rgb", "spectrum") and "value" in v:
         vals = np.atleast_1d(np.asarray(v["value"], dtype=object)).ravel()
-        if vals.size in (1, 3) and all(_is_real(x) for x in vals):
+        if vals.size in (1, 3) and all(is_real(x) for x in vals):
             v = float(np.mean(np.asarray(vals, dtype=np.float64)))
-    if not _is_real(v) or not 0.0 <= float(v) <= 1.0:
+    if not is_real(v) or not 0.0 <= float(v) <= 1.0:
         raise ctx.expected(key, what, v)
     return float(v)
 
@@ -595,7 +487,7 @@ def _parse_sided(ctx: _Ctx, d: dict) -> tuple[Slot, Slot | None]:
     t = _check_type(ctx, d)
     if t in ("mask", "blendbsdf"):
         raise ctx.error("type", f"a '{t}' BSDF can only be the outermost BSDF (or a mask's child)")
-    if t in _PERTURBATIONS:
+    if t in PERTURBATIONS:
         raise ctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
     if t != "twosided":
         return _parse_flat(ctx, d), None
@@ -606,9 +498,9 @@ def _parse_sided(ctx: _Ctx, d: dict) -> tuple[Slot, Slot | None]:
     for key, child in children:
         cctx = ctx.child(key)
         t = _check_type(cctx, child)
-        if t in _WRAPPERS:
+        if t in WRAPPERS:
             raise cctx.error("type", f"a '{t}' BSDF cannot be nested in a twosided")
-        if t in _PERTURBATIONS:
+        if t in PERTURBATIONS:
             raise cctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
         if _transmissive(child):
             raise cctx.error("type", "only materials without transmission can be nested in twosided")
@@ -667,9 +559,9 @@ def _perturbation(ctx: _Ctx, d: dict, t: str, pre_flip: bool) -> tuple[PerturbSp
     else:   # the height is the luminance (Mitsuba's eval_1_grad of an RGB bitmap)
         lum = spec.data @ np.asarray([0.212671, 0.715160, 0.072169])
         spec.data = np.repeat(lum[..., None], 3, axis=-1)
-    out = PerturbSpec(t, spec, scale=_float(ctx, d, "scale", 1.0) if t == "bumpmap" else 1.0,
-                      flip_invalid=_bool(ctx, d, "flip_invalid_normals", True),
-                      shadowing=_bool(ctx, d, "use_shadowing_function", True), pre_flip=pre_flip)
+    out = PerturbSpec(t, spec, scale=float_param(ctx, d, "scale", 1.0) if t == "bumpmap" else 1.0,
+                      flip_invalid=bool_param(ctx, d, "flip_invalid_normals", True),
+                      shadowing=bool_param(ctx, d, "use_shadowing_function", True), pre_flip=pre_flip)
     if t == "normalmap" and "scale" in d:
         raise ctx.error("scale", "unknown parameter of a 'normalmap' BSDF")
     key, child = children[0]
@@ -694,20 +586,20 @@ def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | N
     ctx = _Ctx(index, name)
     t = _check_type(ctx, d)
     perturb = None
-    if t in _PERTURBATIONS:
+    if t in PERTURBATIONS:
         perturb, ctx, d = _perturbation(ctx, d, t, pre_flip=False)
         t = _check_type(ctx, d)
-        if t in _PERTURBATIONS:
+        if t in PERTURBATIONS:
             raise ctx.error("type", f"a '{t}' BSDF cannot be nested in another normalmap / bumpmap")
     if t == "twosided":
         d = _front_of_twosided(ctx, d)
-    if t == "twosided" and (lone := _lone_child(d)) is not None and lone[1].get("type") in _PERTURBATIONS:
+    if t == "twosided" and (lone := _lone_child(d)) is not None and lone[1].get("type") in PERTURBATIONS:
         # twosided(perturbation(X)): mirror the back side first, then perturb; X itself is one-sided
         _children(ctx, d, t)
         key, inner = lone
         perturb, ctx, d = _perturbation(ctx.child(key), inner, inner["type"], pre_flip=True)
         t = _check_type(ctx, d)
-        if t in _WRAPPERS + _PERTURBATIONS:
+        if t in WRAPPERS + PERTURBATIONS:
             raise ctx.error("type", f"a '{t}' BSDF cannot be nested in twosided({inner['type']}(...))")
         if _transmissive(d):
             raise ctx.error("type", "only materials without transmission can be nested in twosided")
@@ -726,7 +618,7 @@ def parse_material(index: int, name: str | None, d: Any) -> tuple[Slot, Slot | N
         t = _check_type(ctx, d)
         if t == "mask":
             raise ctx.error("type", "a mask cannot be nested in another mask")
-        if t in _PERTURBATIONS:
+        if t in PERTURBATIONS:
             raise ctx.error("type", f"a '{t}' BSDF must be the outermost BSDF or the only child of a twosided")
         if t == "twosided":
             d = _twosided_blend(ctx, d)

@@ -46,12 +46,14 @@ import torch
 from ..numerics import safe_div
 from ..vecmath import dot, normalize
 from ._warp import square_to_cosine_hemisphere
-from .fresnel import fresnel_dielectric, reflect, reflect_local
+from . import parse as P
+from .fresnel import fresnel_dielectric, fresnel_diffuse_reflectance, reflect, reflect_local
 from .microfacet import Microfacet
-from .record import BSDFSample, LobeFlags
+from .record import BSDFSample, BSDFSpec, LobeFlags
 from ._tables import RES
 
-__all__ = ["rough_eval_pdf", "rough_sample", "smooth_eval_pdf", "smooth_sample", "rough_albedo", "smooth_albedo"]
+__all__ = ["rough_eval_pdf", "rough_sample", "smooth_eval_pdf", "smooth_sample", "rough_albedo", "smooth_albedo",
+           "BSDFS"]
 
 _INV_PI = 1.0 / math.pi
 
@@ -177,3 +179,43 @@ def smooth_albedo(b, wo: torch.Tensor) -> torch.Tensor:
     """Exact directional albedo: ``F specular + (1 - F) rho' (1 - F_dr(eta)) / eta^2``."""
     f_o = fresnel_dielectric(wo[:, 2].abs(), b.ior)[0][:, None]
     return b.specular * f_o + _base(b) * ((1.0 - f_o) * b.t_avg[:, None] / (b.ior * b.ior)[:, None])
+
+
+# ---- Declarations -----------------------------------------------------------------------------
+def _parse_common(ctx, d: dict, slot, rough: bool) -> None:
+    slot.ior = P.dielectric_eta(ctx, d, "polypropylene", must_differ=rough)
+    slot.diffuse = P.spectrum(ctx, d, "diffuse_reflectance", 0.5)
+    slot.specular = P.spectrum(ctx, d, "specular_reflectance", 1.0)
+    slot.nonlinear = P.bool_param(ctx, d, "nonlinear", False)
+    slot.spec_weight = P.spec_weight(ctx, slot.diffuse, slot.specular)
+
+
+def _parse_rough(ctx, d: dict, slot) -> None:
+    _parse_common(ctx, d, slot, rough=True)
+    P.microfacet(ctx, d, slot)
+    if slot.alpha_u != slot.alpha_v:
+        raise ctx.error("alpha_u", "roughplastic does not support anisotropic roughness")
+    slot.table_key = (slot.ggx, max(slot.alpha_u, 1e-4), slot.ior)   # its rows of the rough transmittance tables
+
+
+def _parse_smooth(ctx, d: dict, slot) -> None:
+    _parse_common(ctx, d, slot, rough=False)
+    # Hemispherical Fresnel averages of the smooth coating (inside and outside)
+    slot.r_int = fresnel_diffuse_reflectance(1.0 / slot.ior)
+    slot.t_avg = 1.0 - fresnel_diffuse_reflectance(slot.ior)
+
+
+_PARAMS = frozenset({"int_ior", "ext_ior", "diffuse_reflectance", "specular_reflectance", "nonlinear"})
+_COLOURS = frozenset({"diffuse_reflectance", "specular_reflectance"})
+BSDFS = (
+    # Mitsuba's roughplastic takes a float roughness only: no alpha in its textures.
+    BSDFSpec("ROUGH_PLASTIC", ("roughplastic",), LobeFlags.DIFFUSE_REFLECTION | LobeFlags.GLOSSY_REFLECTION,
+             params=_PARAMS | P.MICROFACET_PARAMS, textures=_COLOURS,
+             parse=_parse_rough, eval_pdf=rough_eval_pdf, sample=rough_sample, albedo=rough_albedo,
+             roughness="alpha", proxy=("albedo-coat", "coat")),
+    # The smooth coat is a delta lobe: outside the DI proxy, whose only lobe is the diffuse base.
+    BSDFSpec("PLASTIC", ("plastic",), LobeFlags.DIFFUSE_REFLECTION | LobeFlags.DELTA_REFLECTION,
+             params=_PARAMS, textures=_COLOURS,
+             parse=_parse_smooth, eval_pdf=smooth_eval_pdf, sample=smooth_sample, albedo=smooth_albedo,
+             roughness=1.0, proxy=("albedo-coat", None)),
+)

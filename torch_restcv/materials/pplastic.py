@@ -35,9 +35,10 @@ from ..vecmath import dot, normalize
 from ._warp import square_to_cosine_hemisphere
 from .fresnel import fresnel_dielectric, reflect
 from .microfacet import Microfacet
-from .record import BSDFSample, LobeFlags
+from . import parse as P
+from .record import BSDFSample, BSDFSpec, LobeFlags
 
-__all__ = ["eval_pdf", "sample", "albedo"]
+__all__ = ["eval_pdf", "sample", "albedo", "BSDFS"]
 
 _INV_PI = 1.0 / math.pi
 
@@ -82,3 +83,24 @@ def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     f_o = fresnel_dielectric(wo[:, 2].abs(), b.ior)[0][:, None]
     f_0 = fresnel_dielectric(torch.ones_like(wo[:, 2]), b.ior)[0][:, None]
     return f_o * b.specular + (1.0 - f_o) * (1.0 - f_0) * b.diffuse
+
+
+# ---- Declarations -----------------------------------------------------------------------------
+def _parse(ctx, d: dict, slot) -> None:
+    if "eta" in d:
+        if "int_ior" in d or "ext_ior" in d:
+            raise ctx.error("eta", "specify either eta or int_ior / ext_ior, not both")
+        slot.ior = P.float_param(ctx, d, "eta", 1.0, lo=0.0, lo_open=True)
+    else:
+        slot.ior = P.dielectric_eta(ctx, d, "polypropylene", must_differ=True)
+    slot.diffuse = P.spectrum(ctx, d, "diffuse_reflectance", 0.5)
+    slot.specular = P.spectrum(ctx, d, "specular_reflectance", 1.0)
+    slot.spec_weight = P.spec_weight(ctx, slot.diffuse, slot.specular)
+    P.microfacet(ctx, d, slot)
+
+
+BSDFS = (BSDFSpec(
+    "P_PLASTIC", ("pplastic",), LobeFlags.DIFFUSE_REFLECTION | LobeFlags.GLOSSY_REFLECTION,
+    params=P.MICROFACET_PARAMS | {"int_ior", "ext_ior", "eta", "diffuse_reflectance", "specular_reflectance"},
+    textures=P.ALPHAS | {"diffuse_reflectance", "specular_reflectance"},
+    parse=_parse, eval_pdf=eval_pdf, sample=sample, albedo=albedo, roughness="alpha"),)

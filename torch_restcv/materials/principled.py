@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..numerics import safe_div, safe_sqrt
@@ -75,9 +76,11 @@ from ..vecmath import dot, lerp, normalize
 from ._warp import square_to_cosine_hemisphere
 from .fresnel import fresnel_dielectric, reflect, refract
 from .microfacet import Microfacet
-from .record import BSDFSample, LobeFlags
+from . import parse as P
+from .record import BSDFSample, BSDFSpec, LobeFlags
 
-__all__ = ["PARAMS", "TEXTURABLE", "DEFAULTS", "eval_pdf", "sample", "albedo", "roughness", "has_transmission"]
+__all__ = ["PARAMS", "TEXTURABLE", "DEFAULTS", "eval_pdf", "sample", "albedo", "roughness", "has_transmission",
+           "BSDFS"]
 
 #: Columns of ``SurfaceBSDF.principled`` (M, P), in this order; the last four are plain floats.
 PARAMS = ("roughness", "anisotropic", "metallic", "spec_tint", "sheen", "sheen_tint", "clearcoat",
@@ -87,6 +90,9 @@ TEXTURABLE = PARAMS[:10]
 #: Mitsuba's defaults (``eta`` from the default ``specular = 0.5``).
 DEFAULTS = {"roughness": 0.5, "eta": 1.5, "diffuse_rate": 1.0, "specular_rate": 1.0, "clearcoat_rate": 1.0}
 _COL = {name: i for i, name in enumerate(PARAMS)}
+#: The float sampling rates: Mitsuba key -> column of :data:`PARAMS`
+_RATES = {"diffuse_reflectance_sampling_rate": "diffuse_rate",
+          "main_specular_sampling_rate": "specular_rate", "clearcoat_sampling_rate": "clearcoat_rate"}
 
 #: Mitsuba's RGB luminance weights (``mitsuba::luminance``; the tints divide by it)
 _LUM = (0.212671, 0.715160, 0.072169)
@@ -333,3 +339,79 @@ def has_transmission(b) -> torch.Tensor:
     """(M,) bool: the transmission lobe has a weight (``(1 - metallic) spec_trans > 0``)."""
     p = b.principled
     return (1.0 - p[:, _COL["metallic"]]) * p[:, _COL["spec_trans"]] > 0
+
+
+# ---- Declarations -----------------------------------------------------------------------------
+def _flag(d: dict, key: str) -> bool:
+    """Mitsuba's ``get_flag``: the parameter is given and is not the float 0 (a texture always counts)."""
+    return key in d and not (P.is_real(d[key]) and float(d[key]) == 0.0)
+
+
+def _scalar(ctx, d: dict, key: str, default: float) -> float | P.TextureSpec:
+    """A principled float parameter: a float, a single-value rgb / spectrum, or a bitmap / checkerboard
+    looked up as Mitsuba's ``eval_1``. Weights must lie in [0, 1] (outside, the lobe weights turn
+    negative or the anisotropic aspect ratio imaginary); ``roughness`` only needs to be >= 0."""
+    hi = math.inf if key == "roughness" else 1.0
+    what = "a float >= 0" if hi == math.inf else "a float in [0, 1]"
+    v = d.get(key, default)
+    if isinstance(v, dict):
+        t = v.get("type")
+        if t in ("bitmap", "checkerboard"):
+            spec = P.scalar_texture(ctx.child(key), v)
+            if spec.data.min() < 0.0 or spec.data.max() > hi:
+                raise ctx.expected(key, "texture values " + ("in [0, 1]" if hi == 1.0 else ">= 0"),
+                                   f"values in [{spec.data.min():g}, {spec.data.max():g}]")
+            return spec
+        if t == "mesh_attribute":
+            raise ctx.error(key, "float parameters do not take a mesh_attribute texture (only base_color does)")
+        vals = np.atleast_1d(np.asarray(v.get("value"), dtype=object)) if t in ("rgb", "spectrum") else None
+        if vals is None or vals.size != 1:
+            raise ctx.expected(key, f"{what}, a bitmap or a checkerboard", v)
+        v = vals[0]
+    if not P.is_real(v) or not 0.0 <= float(v) <= hi:
+        raise ctx.expected(key, f"{what}, a bitmap or a checkerboard", v)
+    return float(v)
+
+
+def _parse(ctx, d: dict, slot) -> None:
+    """Mitsuba's ``principled`` (see :mod:`.principled`): ``base_color`` in ``diffuse``, the rest in
+    ``principled``. ``eta`` and ``specular`` are exclusive; transmission moves the implausible eta 1
+    (specular 0) to 1.001 (1e-3), as Mitsuba's constructor."""
+    slot.diffuse = P.spectrum(ctx, d, "base_color", 0.5, nonneg=True)
+    vals = {key: _scalar(ctx, d, key, DEFAULTS.get(key, 0.0)) for key in TEXTURABLE}
+    has_trans = _flag(d, "spec_trans")
+    if "eta" in d and "specular" in d:
+        raise ctx.error("eta", "specify either eta or specular, not both (they define the same IOR)")
+    if "eta" in d:
+        eta = P.float_param(ctx, d, "eta", 1.5, lo=0.0, lo_open=True)
+        eta = 1.001 if (has_trans and eta == 1.0) else eta
+    else:
+        specular = P.float_param(ctx, d, "specular", 0.5, lo=0.0)
+        if specular >= 12.5:
+            raise ctx.expected("specular", "a float in [0, 12.5) (eta = 2 / (1 - sqrt(0.08 specular)) - 1)", specular)
+        specular = 1e-3 if (has_trans and specular == 0.0) else specular
+        eta = 2.0 / (1.0 - math.sqrt(0.08 * specular)) - 1.0
+    vals["eta"] = eta
+    for key, col in _RATES.items():
+        vals[col] = P.float_param(ctx, d, key, 1.0, lo=0.0)
+    slot.principled = tuple(vals[name] for name in PARAMS)
+
+
+def _roughness_hook(b):
+    # The principled columns exist only in tables with a principled material: none, no principled lane.
+    return roughness(b) if b.principled.shape[1] else None
+
+
+def _transmission_hook(b):
+    return has_transmission(b) if b.principled.shape[1] else None
+
+
+BSDFS = (BSDFSpec(
+    "PRINCIPLED", ("principled",),
+    LobeFlags.DIFFUSE_REFLECTION | LobeFlags.GLOSSY_REFLECTION | LobeFlags.GLOSSY_TRANSMISSION,
+    params=frozenset({"base_color", "eta", "specular", *TEXTURABLE, *_RATES}),
+    textures=frozenset({"base_color", *TEXTURABLE}),
+    parse=_parse, eval_pdf=eval_pdf, sample=sample, albedo=albedo,
+    roughness=_roughness_hook, albedo_below=True,     # its albedo has its own rule below the surface
+    # only lanes with (1 - metallic) spec_trans > 0 transmit; a dict with spec_trans given and not 0
+    transmission=_transmission_hook, transmits=lambda d: _flag(d, "spec_trans")),)

@@ -1,34 +1,14 @@
-"""Records and enums of the BSDF interface: :class:`MaterialKind`, :class:`LobeFlags`, :class:`BSDFSample`."""
+"""Records and enums of the BSDF interface: :class:`LobeFlags`, :class:`BSDFSample`, and :class:`BSDFSpec`, the
+declaration of one BSDF kind (collected by :mod:`.registry`, which also makes ``MaterialKind``)."""
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
+from typing import Callable, Optional, Union
 
 import torch
 
-__all__ = ["MaterialKind", "LobeFlags", "BSDFSample"]
-
-
-class MaterialKind(enum.IntEnum):
-    """Per-lane BSDF model (after unwrapping ``twosided``).
-
-    ``NONE`` is used for lanes whose material id is out of range (e.g. ``-1`` for misses):
-    they evaluate to zero and never produce a valid sample. ``mask`` and ``blendbsdf`` are not
-    kinds: they wrap kinds (``SurfaceBSDF.opacity`` / ``SurfaceBSDF.blend``).
-    """
-
-    NONE = 0
-    DIFFUSE = 1
-    ROUGH_CONDUCTOR = 2
-    CONDUCTOR = 3
-    ROUGH_PLASTIC = 4
-    PLASTIC = 5
-    DIELECTRIC = 6
-    ROUGH_DIELECTRIC = 7
-    THIN_DIELECTRIC = 8
-    NULL = 9
-    P_PLASTIC = 10
-    PRINCIPLED = 11
+__all__ = ["LobeFlags", "BSDFSample", "BSDFSpec"]   # and MaterialKind (below)
 
 
 class LobeFlags(enum.IntFlag):
@@ -126,3 +106,101 @@ class BSDFSample:
             else:
                 dst[idx] = getattr(src, f.name).to(dst.dtype)
         return self
+
+
+_DELTA = LobeFlags.DELTA
+_GLOSSY = LobeFlags.GLOSSY_REFLECTION | LobeFlags.GLOSSY_TRANSMISSION
+_DIFFUSE = LobeFlags.DIFFUSE_REFLECTION | LobeFlags.DIFFUSE_TRANSMISSION
+
+Roughness = Union[float, str, Callable]
+
+
+@dataclass(eq=False)
+class BSDFSpec:
+    """What one BSDF kind is: its Mitsuba names, lobes, parameters and kernels.
+
+    Attributes:
+        name: the :class:`MaterialKind` member name (``"ROUGH_CONDUCTOR"``).
+        types: the Mitsuba plugin names parsed into this kind (usually one).
+        lobes: every :class:`LobeFlags` lobe its ``sample`` can return. Derived from it: delta-only
+            (``is_delta``), has a delta lobe (``MaterialTable.has_delta``), glossy
+            (``has_glossy``, ``GLOSSY_TYPES``), transmissive (``has_transmission``, refused in a
+            ``twosided``).
+        params: the Mitsuba parameters it accepts (besides ``type``, ``id``, ``name``); any
+            other is a ``SceneError``.
+        textures: the ``params`` that take a texture (``bitmap``, ``checkerboard``; colour
+            parameters also ``mesh_attribute``); a texture on any other is a ``SceneError``.
+        parse: ``parse(ctx, d, slot)``: validate the dict ``d`` and fill the
+            :class:`~.parse.Slot` ``slot`` (its ``kind`` already set) with the helpers of :mod:`.parse`.
+        eval_pdf: ``eval_pdf(b, wo (M, 3), wi (M, 3)) -> (f cos (M, 3), pdf (M,))`` on a batch ``b``
+            of this kind alone, local frame (``SurfaceBSDF.eval_pdf``).
+        sample: ``sample(b, wo (M, 3), u1 (M,), u2 (M, 2)) -> BSDFSample``.
+        albedo: ``albedo(b, wo (M, 3)) -> (M, 3)`` (``SurfaceBSDF.albedo``).
+        roughness: ``SurfaceBSDF.roughness`` of its lanes: a constant (1 for a diffuse lobe, 0 when
+            delta-only), ``"alpha"`` (``sqrt(alpha_u alpha_v)``, floored at 1e-4) or
+            ``fn(b) -> (N,) | None`` evaluated on the whole batch (None: the batch has no lane of it,
+            known without looking at the lanes).
+        albedo_below: its ``albedo`` answers for ``wo`` below the surface itself (transmissive
+            kinds); False: the albedo is 0 there (one-sided).
+        transmission: for a kind with a transmission lobe that only some lanes have:
+            ``fn(b) -> (N,) bool | None`` (as ``roughness``); None: every lane transmits iff
+            ``lobes`` has a transmission lobe.
+        transmits: for such a kind, the parse-time test of a dict (``twosided`` refuses
+            transmissive BSDFs, as Mitsuba); None: from ``lobes``.
+        proxy: the DI target's proxy lobe weights ``(diffuse, specular)``, each a name of
+            :data:`PROXY_TERMS` or None (0); ``(None, None)``: no proxy lobe (delta-only kinds,
+            and kinds whose proxy is not modelled).
+        code: the :class:`MaterialKind` value, set by :func:`register`.
+    """
+
+    name: str
+    types: tuple
+    lobes: LobeFlags
+    params: frozenset
+    textures: frozenset
+    parse: Callable
+    eval_pdf: Callable
+    sample: Callable
+    albedo: Callable
+    roughness: Roughness = 0.0
+    albedo_below: bool = False
+    transmission: Optional[Callable] = None
+    transmits: Optional[Callable] = None
+    proxy: tuple = (None, None)
+    code: int = field(default=0, compare=False)
+
+    @property
+    def delta_only(self) -> bool:
+        """Every lobe is a Dirac delta (``SurfaceBSDF.is_delta``)."""
+        return bool(self.lobes) and not (self.lobes & ~_DELTA)
+
+    @property
+    def has_delta(self) -> bool:
+        return bool(self.lobes & _DELTA)
+
+    @property
+    def glossy(self) -> bool:
+        return bool(self.lobes & _GLOSSY)
+
+    @property
+    def transmissive(self) -> bool:
+        """Some lane may transmit (a transmission or null lobe)."""
+        return bool(self.lobes & LobeFlags.TRANSMISSION)
+
+    @property
+    def diffuse_only(self) -> bool:
+        """Only diffuse lobes, roughness 1 (``SurfaceBSDF.roughness``'s static shortcut)."""
+        return bool(self.lobes) and not (self.lobes & ~_DIFFUSE) and self.roughness == 1.0
+
+    def transmits_dict(self, d: dict) -> bool:
+        """The (validated-type) dict ``d`` of this kind has a transmission lobe."""
+        return self.transmits(d) if self.transmits is not None else self.transmissive
+
+
+def __getattr__(name: str):
+    # ``MaterialKind`` is made by the registry from the kinds' declarations (which import this module).
+    if name == "MaterialKind":
+        from .registry import MaterialKind
+
+        return MaterialKind
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

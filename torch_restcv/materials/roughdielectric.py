@@ -47,9 +47,10 @@ from ..numerics import safe_div
 from ..vecmath import dot, normalize
 from .fresnel import fresnel_dielectric, reflect, refract
 from .microfacet import Microfacet
-from .record import BSDFSample, LobeFlags
+from . import parse as P
+from .record import BSDFSample, BSDFSpec, LobeFlags
 
-__all__ = ["eval_pdf", "sample", "albedo"]
+__all__ = ["eval_pdf", "sample", "albedo", "BSDFS"]
 
 
 def _distrs(b, cos_o: torch.Tensor):
@@ -144,3 +145,16 @@ def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     interface (no ``1/eta^2`` factor): an approximation that ignores the roughness."""
     r = fresnel_dielectric(wo[:, 2], b.ior)[0][:, None]
     return r * b.specular + (1.0 - r) * b.transmittance
+
+
+# ---- Declarations -----------------------------------------------------------------------------
+def _parse(ctx, d: dict, slot) -> None:
+    P.dielectric(ctx, d, slot, must_differ=True)
+    P.microfacet(ctx, d, slot)
+
+
+BSDFS = (BSDFSpec(
+    "ROUGH_DIELECTRIC", ("roughdielectric",), LobeFlags.GLOSSY_REFLECTION | LobeFlags.GLOSSY_TRANSMISSION,
+    params=P.DIELECTRIC_PARAMS | P.MICROFACET_PARAMS, textures=P.DIELECTRIC_TEXTURES | P.ALPHAS,
+    parse=_parse, eval_pdf=eval_pdf, sample=sample, albedo=albedo, roughness="alpha",
+    albedo_below=True),)   # two-sided: wo below the surface is inside

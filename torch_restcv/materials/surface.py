@@ -13,33 +13,16 @@ from typing import Optional
 
 import torch
 
-from . import composite, conductor, dielectric, diffuse, null, plastic, pplastic, principled, roughdielectric
-from . import thindielectric
+from . import composite, registry
 from . import perturb as _perturb
 from ..numerics import nan_to_zero
 from ..vecmath import flip_z, take
-from .record import BSDFSample, MaterialKind
+from .record import BSDFSample
 
 __all__ = ["SurfaceBSDF"]
 
-K = MaterialKind
-# kind -> (eval_pdf, sample, albedo)
-_IMPL = {
-    K.DIFFUSE: (diffuse.eval_pdf, diffuse.sample, diffuse.albedo),
-    K.ROUGH_CONDUCTOR: (conductor.rough_eval_pdf, conductor.rough_sample, conductor.albedo),
-    K.CONDUCTOR: (conductor.smooth_eval_pdf, conductor.smooth_sample, conductor.albedo),
-    K.ROUGH_PLASTIC: (plastic.rough_eval_pdf, plastic.rough_sample, plastic.rough_albedo),
-    K.PLASTIC: (plastic.smooth_eval_pdf, plastic.smooth_sample, plastic.smooth_albedo),
-    K.DIELECTRIC: (dielectric.eval_pdf, dielectric.sample, dielectric.albedo),
-    K.ROUGH_DIELECTRIC: (roughdielectric.eval_pdf, roughdielectric.sample, roughdielectric.albedo),
-    K.THIN_DIELECTRIC: (thindielectric.eval_pdf, thindielectric.sample, thindielectric.albedo),
-    K.NULL: (null.eval_pdf, null.sample, null.albedo),
-    K.P_PLASTIC: (pplastic.eval_pdf, pplastic.sample, pplastic.albedo),
-    K.PRINCIPLED: (principled.eval_pdf, principled.sample, principled.albedo),
-}
-_DELTA_ONLY = (int(K.CONDUCTOR), int(K.DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL))
-_TRANSMISSIVE = (int(K.DIELECTRIC), int(K.ROUGH_DIELECTRIC), int(K.THIN_DIELECTRIC), int(K.NULL))
-
+# Every per-kind table (kernels, delta-only, transmissive, roughness, ...) is derived from the kinds'
+# declarations (``BSDFS`` of each BSDF module): ``registry.tables()``.
 
 @dataclass
 class SurfaceBSDF:
@@ -185,9 +168,12 @@ class SurfaceBSDF:
     def has_transmission(self) -> torch.Tensor:
         """(N,) bool: the lane has a transmission or null lobe (dielectrics, ``null``, a ``mask``
         with opacity < 1, a blend with such a BSDF)."""
-        t = _kind_in(self.kind, _TRANSMISSIVE)
-        if self.principled.shape[1]:   # the table has principled materials: those with spec_trans
-            t = t | ((self.kind == int(K.PRINCIPLED)) & principled.has_transmission(self))
+        tab = registry.tables()
+        t = _kind_in(self.kind, tab.transmissive)
+        for code, lanes in tab.transmission_hooks:   # kinds of which only some lanes transmit (principled)
+            v = lanes(self)
+            if v is not None:
+                t = t | ((self.kind == code) & v)
         if self._masked:
             t = t | (self.opacity < 1)
         if self.blend is not None:
@@ -202,19 +188,20 @@ class SurfaceBSDF:
 
     def _groups(self):
         """Yield ``(kind, idx)``: ``idx`` None when the batch is a single kind."""
-        kinds = [k for k in self.kinds_present() if k in _IMPL]
+        impl = registry.tables().by_code
+        kinds = [k for k in self.kinds_present() if k in impl]
         if len(kinds) == 1 and len(self.kinds_present()) == 1:
-            yield K(kinds[0]), None
+            yield impl[kinds[0]], None
             return
         for k in kinds:
-            yield K(k), (self.kind == k).nonzero().squeeze(-1)
+            yield impl[k], (self.kind == k).nonzero().squeeze(-1)
 
-    def _sub(self, kind, idx):
-        """The lanes ``idx`` of one kind, for that kind's kernels: a :class:`_LaneView` that gathers
-        only the fields the kernel reads (a diffuse kernel reads one of the 18)."""
+    def _sub(self, spec, idx):
+        """The lanes ``idx`` of one kind (its :class:`~.record.BSDFSpec`), for that kind's kernels: a
+        :class:`_LaneView` that gathers only the fields the kernel reads (a diffuse kernel reads one of the 18)."""
         if idx is None:
             return self
-        return _LaneView(self, idx, int(kind))
+        return _LaneView(self, idx, spec.code)
 
     def _resolve(self, wo: torch.Tensor) -> "SurfaceBSDF":
         """Swap in the back-side BSDF where one exists and ``wo`` is below the surface."""
@@ -258,9 +245,9 @@ class SurfaceBSDF:
         wo, wi = flip_z(wo, flip), flip_z(wi, flip)
         f = wo.new_zeros(wo.shape[0], 3)
         pdf = wo.new_zeros(wo.shape[0])
-        for kind, idx in self._groups():
-            sub = self._sub(kind, idx)
-            fk, pk = _IMPL[kind][0](sub, wo if idx is None else take(wo, idx), wi if idx is None else take(wi, idx))
+        for spec, idx in self._groups():
+            sub = self._sub(spec, idx)
+            fk, pk = spec.eval_pdf(sub, wo if idx is None else take(wo, idx), wi if idx is None else take(wi, idx))
             if idx is None:
                 f, pdf = fk, pk
             else:
@@ -313,14 +300,14 @@ class SurfaceBSDF:
         flip = self.twosided & (wo[:, 2] < 0)
         wo_l = flip_z(wo, flip)
         out = None
-        for kind, idx in self._groups():
-            sub = self._sub(kind, idx)
+        for spec, idx in self._groups():
+            sub = self._sub(spec, idx)
             if idx is None:
-                out = _IMPL[kind][1](sub, wo_l, u1, u2)
+                out = spec.sample(sub, wo_l, u1, u2)
             else:
                 if out is None:
                     out = BSDFSample.invalid(n, device=wo.device, dtype=wo.dtype)
-                out.scatter_(idx, _IMPL[kind][1](sub, take(wo_l, idx), take(u1, idx), take(u2, idx)))
+                out.scatter_(idx, spec.sample(sub, take(wo_l, idx), take(u1, idx), take(u2, idx)))
         if out is None:
             return BSDFSample.invalid(n, device=wo.device, dtype=wo.dtype)
         out.wi = flip_z(out.wi, flip)
@@ -343,14 +330,15 @@ class SurfaceBSDF:
         flip = b.twosided & (wo[:, 2] < 0)
         wo_l = flip_z(wo, flip)
         a = wo.new_zeros(wo.shape[0], 3)
-        for kind, idx in b._groups():
-            sub = b._sub(kind, idx)
-            ak = _IMPL[kind][2](sub, wo_l if idx is None else take(wo_l, idx))
+        for spec, idx in b._groups():
+            sub = b._sub(spec, idx)
+            ak = spec.albedo(sub, wo_l if idx is None else take(wo_l, idx))
             if idx is None:
                 a = ak.clone()
             else:
                 a.index_copy_(0, idx, ak.to(a.dtype))
-        front = (wo_l[:, 2] > 0) | _kind_in(b.kind, _TRANSMISSIVE + (int(K.PRINCIPLED),))  # principled: own rule
+        # one-sided kinds have no albedo seen from below; the others' albedo answers there itself
+        front = (wo_l[:, 2] > 0) | _kind_in(b.kind, registry.tables().albedo_below)
         a = torch.where(front[:, None], a, torch.zeros_like(a))
         if b.blend is not None:
             w = b.blend_w[:, None]
@@ -370,16 +358,19 @@ class SurfaceBSDF:
         takes the smaller non-zero value of its two BSDFs; a mask's null lobe is a delta (it does
         not change the value).
         """
-        if self._kinds is not None and set(self._kinds) <= {int(K.DIFFUSE)}:
+        tab = registry.tables()
+        if self._kinds is not None and set(self._kinds) <= tab.diffuse_only:
             return torch.ones_like(self.alpha_u)   # statically all diffuse: no per-kind selection
-        one = torch.ones_like(self.alpha_u)
-        rough = torch.sqrt(self.alpha_u * self.alpha_v).clamp(min=1e-4)
         r = torch.zeros_like(self.alpha_u)
-        r = torch.where((self.kind == int(K.DIFFUSE)) | (self.kind == int(K.PLASTIC)), one, r)
-        r = torch.where(_kind_in(self.kind, (int(K.ROUGH_CONDUCTOR), int(K.ROUGH_PLASTIC), int(K.ROUGH_DIELECTRIC),
-                                             int(K.P_PLASTIC))), rough, r)
-        if self.principled.shape[1]:
-            r = torch.where(self.kind == int(K.PRINCIPLED), principled.roughness(self), r)
+        for value, codes in tab.roughness_const:
+            r = torch.where(_kind_in(self.kind, codes), torch.full_like(self.alpha_u, value), r)
+        if tab.roughness_alpha:
+            rough = torch.sqrt(self.alpha_u * self.alpha_v).clamp(min=1e-4)
+            r = torch.where(_kind_in(self.kind, tab.roughness_alpha), rough, r)
+        for code, fn in tab.roughness_hooks:
+            v = fn(self)
+            if v is not None:
+                r = torch.where(self.kind == code, v, r)
         if self.blend is not None:
             r = composite.blend_roughness(self.blend_w, r, self.blend.roughness())
         return r
@@ -395,7 +386,7 @@ class SurfaceBSDF:
         blend of two such; a mask of one)."""
         if self._no_delta:
             return torch.zeros_like(self.twosided)
-        d = _kind_in(self.kind, _DELTA_ONLY)
+        d = _kind_in(self.kind, registry.tables().delta_only)
         if self.blend is not None:
             w = self.blend_w
             d_b = self.blend.is_delta()
@@ -405,6 +396,8 @@ class SurfaceBSDF:
 
 def _kind_in(kind: torch.Tensor, kinds) -> torch.Tensor:
     """(N,) bool: ``kind`` is one of ``kinds`` (a few compares; ``isin`` is slower at these sizes)."""
+    if not kinds:
+        return torch.zeros_like(kind, dtype=torch.bool)
     out = kind == kinds[0]
     for k in kinds[1:]:
         out = out | (kind == k)

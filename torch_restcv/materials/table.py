@@ -20,7 +20,7 @@ from ._tables import RES, rough_plastic_tables
 from .parse import AttributeSpec, PerturbSpec, Slot, TextureSpec, parse_material
 from .perturb import Perturbation
 from .principled import PARAMS as _PRINCIPLED_PARAMS
-from .record import MaterialKind
+from . import registry
 from .surface import SurfaceBSDF
 from ..texture import BitmapTexture, MeshAttributeTexture
 
@@ -32,17 +32,14 @@ _TEX_WEIGHT_FIELDS = ("opacity", "blend_w")      # mask opacity / blend weight: 
 _TEX_SCALAR_FIELDS = _TEX_ROUGHNESS_FIELDS + _TEX_WEIGHT_FIELDS
 _VEC_FIELDS = ("eta", "k") + _TEX_FIELDS
 _SCALAR_FIELDS = ("alpha_u", "alpha_v", "ior", "spec_weight", "r_int", "t_avg") + _TEX_WEIGHT_FIELDS
-_DELTA_KINDS = frozenset({MaterialKind.CONDUCTOR, MaterialKind.PLASTIC, MaterialKind.DIELECTRIC,
-                          MaterialKind.THIN_DIELECTRIC, MaterialKind.NULL})
-_GLOSSY_KINDS = frozenset({MaterialKind.ROUGH_CONDUCTOR, MaterialKind.ROUGH_PLASTIC, MaterialKind.ROUGH_DIELECTRIC,
-                           MaterialKind.P_PLASTIC, MaterialKind.PRINCIPLED})
 _BOOL_FIELDS = ("twosided", "ggx", "visible", "nonlinear")
 
 
 class MaterialTable:
     """All BSDFs of a scene, validated once and stored as (S,)-stacked tensors.
 
-    Supported types (Mitsuba 3 semantics and defaults; see each module's parameter table):
+    Supported types (Mitsuba 3 semantics and defaults; see each module's parameter table; the kinds
+    are those declared to :mod:`.registry`):
     ``diffuse`` (:mod:`.diffuse`), ``roughconductor`` / ``conductor`` (:mod:`.conductor`),
     ``roughplastic`` / ``plastic`` (:mod:`.plastic`), ``dielectric`` (:mod:`.dielectric`),
     ``roughdielectric`` (:mod:`.roughdielectric`), ``thindielectric`` (:mod:`.thindielectric`),
@@ -62,7 +59,7 @@ class MaterialTable:
             (index and name) and the field.
 
     Attributes:
-        kinds: set of :class:`MaterialKind` present.
+        kinds: set of the :class:`MaterialKind` values (codes) present.
         has_delta: some material has a delta lobe (conductor, plastic, dielectric, thindielectric,
             null, mask).
         has_glossy: some material has a microfacet lobe (principled included).
@@ -98,7 +95,7 @@ class MaterialTable:
             blend_front.append(add(blend[0]) if blend is not None else -1)
             blend_back.append(add(blend[1]) if blend is not None else -1)
         none_slot = len(slots)  # target of out-of-range material ids
-        slots.append(Slot(MaterialKind.NONE))
+        slots.append(Slot(0))   # MaterialKind.NONE
         self._none_slot = none_slot
         idx = lambda v: torch.tensor(v, dtype=torch.int64, device=self.device)  # noqa: E731
         self._front, self._back = idx(front + [none_slot]), idx(back + [-1])
@@ -109,8 +106,9 @@ class MaterialTable:
         self.has_mask = any(isinstance(s.opacity, TextureSpec) or s.opacity < 1.0 for s in slots)
 
         self.kinds = {s.kind for s in slots[:-1]}
-        self.has_delta = bool(self.kinds & _DELTA_KINDS) or self.has_mask
-        self.has_glossy = bool(self.kinds & _GLOSSY_KINDS)
+        kinds = registry.tables()   # which kinds have delta / glossy lobes: their declarations
+        self.has_delta = bool(self.kinds & kinds.has_delta) or self.has_mask
+        self.has_glossy = bool(self.kinds & kinds.glossy)
         self._build(slots)
         self._build_perturbations(perturbs)
         self.specialize()

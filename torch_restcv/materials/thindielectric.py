@@ -25,9 +25,10 @@ from __future__ import annotations
 import torch
 
 from .fresnel import fresnel_dielectric, reflect_local
-from .record import BSDFSample, LobeFlags
+from . import parse as P
+from .record import BSDFSample, BSDFSpec, LobeFlags
 
-__all__ = ["eval_pdf", "sample", "albedo", "reflectance"]
+__all__ = ["eval_pdf", "sample", "albedo", "reflectance", "BSDFS"]
 
 
 def reflectance(b, cos_theta_o: torch.Tensor) -> torch.Tensor:
@@ -60,3 +61,10 @@ def albedo(b, wo: torch.Tensor) -> torch.Tensor:
     """``R specular_reflectance + (1 - R) specular_transmittance`` (exact)."""
     r = reflectance(b, wo[:, 2])[:, None]
     return r * b.specular + (1.0 - r) * b.transmittance
+
+
+# ---- Declarations -----------------------------------------------------------------------------
+# Two-sided (albedo_below): wo below the surface is inside.
+BSDFS = (BSDFSpec("THIN_DIELECTRIC", ("thindielectric",), LobeFlags.DELTA_REFLECTION | LobeFlags.NULL,
+                  params=P.DIELECTRIC_PARAMS, textures=P.DIELECTRIC_TEXTURES, parse=P.dielectric,
+                  eval_pdf=eval_pdf, sample=sample, albedo=albedo, albedo_below=True),)

@@ -48,14 +48,17 @@ from typing import Any
 
 import torch
 
+from ..materials import registry as _bsdf_registry
 from ..methods import path_reuse_methods, temporal_methods
 from ..sampling.environment import Environment
 
 __all__ = ["SceneFeatures", "Pipeline", "STAGES", "GLOSSY_TYPES", "DELTA_TYPES", "specialize_context",
            "uses_normal_maps"]
 
-GLOSSY_TYPES = frozenset({"roughconductor", "roughplastic", "roughdielectric", "pplastic", "principled"})
-DELTA_TYPES = frozenset({"conductor", "plastic", "dielectric", "thindielectric", "null", "mask"})
+#: Mitsuba BSDF types with a glossy / a delta lobe (and ``mask``): the materials registry's sets, derived
+#: from the kinds' declared lobes and kept up to date as kinds register.
+GLOSSY_TYPES = _bsdf_registry.GLOSSY_TYPES
+DELTA_TYPES = _bsdf_registry.DELTA_TYPES
 ALL_AOVS = ("albedo", "normal", "depth", "motion")
 _TEMPORAL_METHODS = temporal_methods()
 _PT_REUSE_METHODS = path_reuse_methods()

@@ -64,6 +64,7 @@ import numpy as np
 import torch
 
 from ..errors import SceneError
+from ..materials import registry as _bsdf_registry
 from . import meshes as M
 from .mitsuba import Location
 from .scene import CAMERA_TYPES, Camera, Scene
@@ -81,10 +82,9 @@ MESH_EXTENSIONS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 SHAPE_TYPES = {"ply", "obj", "serialized", "sphere", "cylinder", "rectangle", "cube", "disk", "mesh", "instance"}
 _UNSUPPORTED_SHAPES = {"bsplinecurve", "linearcurve", "sdfgrid", "ellipsoids", "ellipsoidsmesh",
                        "merge", "blender"}
-BSDF_TYPES = {"diffuse", "roughdiffuse", "conductor", "roughconductor", "plastic", "roughplastic", "pplastic",
-              "dielectric", "roughdielectric", "thindielectric", "twosided", "principled", "principledthin",
-              "bumpmap", "normalmap", "blendbsdf", "mask", "null", "hair", "measured", "polarizer",
-              "retarder", "circular", "measured_polarized"}
+#: Every Mitsuba BSDF type we know, supported or not: the materials registry's set (the kinds' declared
+#: types, the wrappers, Mitsuba's unsupported plugins), which it keeps up to date as kinds register.
+BSDF_TYPES = _bsdf_registry.MITSUBA_TYPES
 EMITTER_TYPES = {"area", "constant", "envmap", "point", "spot", "directional", "projector", "directionalarea"}
 SENSOR_TYPES = {"perspective", "thinlens", "orthographic", "radiancemeter", "irradiancemeter", "batch", "distant"}
 INTEGRATOR_TYPES = {"path", "volpath", "volpathmis", "direct", "aov", "ptracer", "prb", "prb_basic", "depth",
@@ -192,9 +192,7 @@ def _did_you_mean(t: Any) -> str:
 
 
 def _supported_bsdfs() -> tuple[str, ...]:
-    from ..materials.parse import _TYPES  # the materials package is the one home of what it accepts
-
-    return tuple(_TYPES)
+    return _bsdf_registry.supported_types()   # the materials package is the one home of what it accepts
 
 
 def _bsdf_types_message() -> str:

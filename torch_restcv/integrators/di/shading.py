@@ -46,7 +46,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from ...accel import Hit, offset_ray_origin
-from ...materials import MaterialKind, SurfaceBSDF
+from ...materials import MaterialKind, SurfaceBSDF, registry
 from ...materials.fresnel import fresnel_dielectric
 from ...sampling import coordinate_system, to_local
 from ...sampling.delta_lights import DIRECTIONAL
@@ -54,13 +54,15 @@ from ...sampling.lights import luminance
 from ...vecmath import dot, take, unit
 
 __all__ = ["DISurface", "LightEval", "LightTable", "ENV_TRI", "DELTA_TRI", "evaluate", "proxy_lobes", "proxy_weights",
-           "visibility"]
+           "visibility", "PROXY_TERMS"]
 
 _INV_PI = 1.0 / math.pi
 MIX_EPS = 1e-7        # release: diffuseSpecularMix guard (dw + sw <= 1e-7 -> mix 1)
 FRESNEL_EPS = 1e-8    # release: specularWeight < 1e-8 -> no specular proxy lobe
 ALPHA_MIN = 1e-4      # release: ROUGHNESS_THRESHOLD 0.01 on linear roughness -> alpha = 1e-4
 K = MaterialKind
+#: The proxy weight terms :func:`proxy_weights` computes (``BSDFSpec.proxy`` names them).
+PROXY_TERMS = registry.PROXY_TERMS
 #: ``y["tri"]`` of an environment sample (a direction ``y["dir"]``); -1 is "no sample".
 ENV_TRI = -2
 #: ``y["tri"]`` of a delta-light sample (the light ``y["light"]``).
@@ -284,20 +286,28 @@ def _mix(dw: torch.Tensor, sw: torch.Tensor) -> torch.Tensor:
 def proxy_weights(bsdf: SurfaceBSDF, wo: torch.Tensor, rho: torch.Tensor):
     """Diffuse and specular weights ``(dw, sw)`` and alpha of the scalar proxy BSDF, each (N,).
 
-    From our BSDF models (``PrepareSurfaceData.cs.slang`` uses Falcor's diffuse / specular albedos):
-    diffuse ``dw = lum(ρ)``; rough conductor ``sw = lum(ρ)``; (rough) plastic: the coating's Fresnel
-    reflectance ``lum(specular) F(cos_o)`` is specular (0 for the smooth ``plastic``, whose coat is a
-    delta lobe handled outside the reservoirs) and the rest of ``lum(ρ)`` diffuse; delta-only BSDFs
-    get 0 and 0. ``alpha = max(roughness, 1e-4)``.
+    From our BSDF models (``PrepareSurfaceData.cs.slang`` uses Falcor's diffuse / specular albedos).
+    Each kind declares its two weights (``BSDFSpec.proxy``) as one of the terms of
+    :data:`PROXY_TERMS` or none (0): ``albedo`` = ``lum(ρ)`` (diffuse: dw; rough conductor: sw),
+    ``coat`` = the coating's Fresnel reflectance ``lum(specular) F(cos_o)`` (roughplastic's sw; the smooth
+    ``plastic``'s coat is a delta lobe handled outside the reservoirs) and ``albedo-coat`` = the rest of
+    ``lum(ρ)`` (the plastics' dw); delta-only BSDFs get 0 and 0. ``alpha = max(roughness, 1e-4)``.
     """
     kind = bsdf.kind
     lum_rho = luminance(rho).clamp_min(0.0)
     cos_o = wo[:, 2].abs().clamp(0.0, 1.0)
     coat = fresnel_dielectric(cos_o, bsdf.ior)[0] * luminance(bsdf.specular).clamp_min(0.0)
-    plastic = (kind == int(K.PLASTIC)) | (kind == int(K.ROUGH_PLASTIC))
-    zero = torch.zeros_like(lum_rho)
-    dw = torch.where(kind == int(K.DIFFUSE), lum_rho, torch.where(plastic, (lum_rho - coat).clamp_min(0.0), zero))
-    sw = torch.where(kind == int(K.ROUGH_CONDUCTOR), lum_rho, torch.where(kind == int(K.ROUGH_PLASTIC), coat, zero))
+    terms = {"albedo": lum_rho, "coat": coat, "albedo-coat": (lum_rho - coat).clamp_min(0.0)}
+    weights = {}
+    for role, groups in registry.tables().proxy.items():   # role: "diffuse" / "specular"
+        w = torch.zeros_like(lum_rho)
+        for term, codes in groups:   # the kinds' groups are disjoint: the order does not matter
+            in_group = kind == codes[0]
+            for c in codes[1:]:
+                in_group = in_group | (kind == c)
+            w = torch.where(in_group, terms[term], w)
+        weights[role] = w
+    dw, sw = weights["diffuse"], weights["specular"]
     alpha = bsdf.roughness().clamp_min(ALPHA_MIN)
     return dw, sw, alpha
 
