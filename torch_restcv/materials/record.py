@@ -148,9 +148,9 @@ class BSDFSpec:
         transmits: for such a kind, the parse-time test of a dict (``twosided`` refuses
             transmissive BSDFs, as Mitsuba); None: from ``lobes``.
         proxy: the DI target's proxy lobe weights ``(diffuse, specular)``, each a name of
-            :data:`PROXY_TERMS` or None (0); ``(None, None)``: no proxy lobe (delta-only kinds,
+            :data:`.registry.PROXY_TERMS` or None (0); ``(None, None)``: no proxy lobe (delta-only kinds,
             and kinds whose proxy is not modelled).
-        code: the :class:`MaterialKind` value, set by :func:`register`.
+        code: the ``MaterialKind`` value, set by :func:`.registry.register`.
     """
 
     name: str

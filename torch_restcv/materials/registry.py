@@ -1,4 +1,4 @@
-"""The BSDF registry: every BSDF kind declares its facts once, in its own module (:class:`BSDFSpec`).
+"""The BSDF registry: every BSDF kind declares its facts once, in its own module (:class:`~.record.BSDFSpec`).
 
 A BSDF module (``diffuse.py``, ``conductor.py``, ...) ends with ``BSDFS = (BSDFSpec(...), ...)``, one
 spec per :class:`MaterialKind` it implements (Mitsuba 3's plugin files declare their flags the same
@@ -55,6 +55,7 @@ MITSUBA_UNSUPPORTED = ("roughdiffuse", "principledthin", "hair", "measured", "po
 #: ``albedo`` lum(rho); ``coat`` the coating's Fresnel reflectance lum(specular) F(cos_o);
 #: ``albedo-coat`` max(lum(rho) - coat, 0).
 PROXY_TERMS = ("albedo", "coat", "albedo-coat")
+
 
 @dataclass(frozen=True)
 class Tables:
