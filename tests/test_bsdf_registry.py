@@ -194,3 +194,19 @@ def test_unregistered_toy_is_gone(tmp_path):
         trc.load_scene(tmp_path / "toy.xml")
     with pytest.raises(ValueError, match="built-in"):
         registry.unregister(SPECS[0])
+
+
+def test_blend_roughness_does_not_depend_on_earlier_calls():
+    """A blend whose first BSDF is diffuse: its roughness is the rough partner's alpha whether or not an
+    albedo / eval call came first (the all-diffuse shortcut once looked only at the first BSDF's kinds,
+    which those calls record, so ReSTIR DI's proxy lobe, computed after the albedo, saw alpha = 1)."""
+    blend = {"type": "blendbsdf", "weight": 0.5,
+             "bsdf_0": {"type": "diffuse", "reflectance": 0.5},
+             "bsdf_1": {"type": "roughconductor", "alpha": 0.1, "material": "Au"}}
+    wo, _, _ = _directions()
+    idx = torch.zeros(len(wo), dtype=torch.int64)
+    fresh = MaterialTable([blend]).gather(idx).roughness()
+    after = MaterialTable([blend]).gather(idx)
+    after.albedo(wo)
+    assert torch.allclose(fresh, torch.full_like(fresh, 0.1), atol=1e-6), fresh[:4]
+    assert torch.equal(after.roughness(), fresh)

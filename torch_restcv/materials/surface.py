@@ -359,8 +359,10 @@ class SurfaceBSDF:
         not change the value).
         """
         tab = registry.tables()
-        if self._kinds is not None and set(self._kinds) <= tab.diffuse_only:
-            return torch.ones_like(self.alpha_u)   # statically all diffuse: no per-kind selection
+        if self._kinds is not None and set(self._kinds) <= tab.diffuse_only and self.blend is None:
+            # statically all diffuse, no blend partner: no per-kind selection (``_kinds`` is what an
+            # earlier eval / sample / albedo call saw of *this* record; a blend's second BSDF may be rough)
+            return torch.ones_like(self.alpha_u)
         r = torch.zeros_like(self.alpha_u)
         for value, codes in tab.roughness_const:
             r = torch.where(_kind_in(self.kind, codes), torch.full_like(self.alpha_u, value), r)
