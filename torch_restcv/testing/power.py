@@ -37,7 +37,7 @@ import os
 import numpy as np
 
 __all__ = ["POWER", "IMAGE_BAR", "REUSE_BAR", "STATED_MARGIN", "BiasPower", "bias_power", "assert_powerful",
-           "bonferroni_z", "emitted_image", "assert_power_of_total", "state_power_of_holm_test"]
+           "bonferroni_z", "emitted_image", "assert_power_of_total", "state_power_of_holm_test", "assert_no_rejection"]
 
 POWER = 0.95
 IMAGE_BAR = 0.01      # a test must detect a 1 % bias of the image total ...
@@ -224,3 +224,19 @@ def assert_power_of_total(samples, ref, ref_var, emitted, z_crit: float, label: 
                        np.array([_np(ref_var).sum()]), e, z_crit, label, image_bar, reuse_bar)
     assert_powerful(power)
     return power
+
+
+def assert_no_rejection(z: np.ndarray, dof: int, label: str, alpha: float, power=None) -> None:
+    """Holm-Bonferroni over ``z`` (any shape; NaN: no test) rejects nothing at ``alpha`` (Student's t
+    with ``dof``); ``power``: (samples, ref, ref_var, emitted) of a test of independent estimates,
+    whose power is then stated (:func:`state_power_of_holm_test`)."""
+    from .stats import holm_adjusted, p_values
+
+    adj = holm_adjusted(p_values(z, dof))
+    tested = np.abs(z[~np.isnan(z)])
+    print(f"{label}: {tested.size} hypotheses, max |z| {tested.max():.2f}, min Holm p {np.nanmin(adj):.3g}")
+    assert not (np.isfinite(adj) & (adj <= alpha)).any(), (
+        f"{label}: Holm-Bonferroni rejects at {alpha}: z {z[np.isfinite(adj) & (adj <= alpha)].round(2).tolist()}")
+    if power is not None:
+        samples, ref, ref_var, emitted = power
+        state_power_of_holm_test(samples, ref, ref_var, z, dof, alpha, label, emitted=emitted)

@@ -12,13 +12,22 @@ The recipe (used by ``tests/test_random_scenes.py`` and ``scripts/accuracy_sweep
    scenes x channels x blocks), which keeps the family-wise false-alarm rate at ``alpha`` for any
    dependence between the hypotheses.
 
+The simpler fixed-bound z tests of single images (a converged render against another:
+:func:`block_z`, :func:`total_and_block_z`, :func:`assert_block_z_matches`) and of independent
+sequences (:func:`sequence_z_scores`), and the relative MSE of the variance comparisons
+(:func:`rel_mse_per_image`, :func:`rel_mse_of_mean`), are here too.
+
 Arrays are numpy float64; shapes use ``*`` for leading batch dimensions.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["block_sums", "z_scores", "z_scores_of_means", "p_values", "holm_reject", "holm_adjusted"]
+__all__ = ["block_sums", "z_scores", "z_scores_of_means", "p_values", "holm_reject", "holm_adjusted",
+           "block_z", "total_and_block_z", "assert_block_z_matches", "sequence_z_scores", "rel_mse_per_image",
+           "rel_mse_of_mean"]
 
 
 def block_sums(x: np.ndarray, block: int) -> np.ndarray:
@@ -112,3 +121,78 @@ def holm_reject(p: np.ndarray, alpha: float = 0.01) -> np.ndarray:
     """Boolean mask of the hypotheses Holm-Bonferroni rejects at family-wise level ``alpha``."""
     adj = holm_adjusted(p)
     return np.isfinite(adj) & (adj <= alpha)
+
+
+# ---- Fixed-bound z tests ----------------------------------------------------------------------------
+def block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
+    """z-scores of ``block`` x ``block`` sums of ``diff`` (H, W, 3) with per-pixel variances ``var``
+    (H, W, 3): (H // block, W // block, 3) (inf / NaN where a block has no variance)."""
+    h, w, c = diff.shape
+    d = diff.reshape(h // block, block, w // block, block, c).sum((1, 3))
+    v = var.reshape(h // block, block, w // block, block, c).sum((1, 3))
+    return d / np.sqrt(v)
+
+
+def total_and_block_z(mean, var, ref, ref_var, block=4):
+    """Two images given with their per-pixel variances of the mean, all (H, W, C): (z of the image
+    total, (K,) z of the K block-channels with nonzero variance, the share of those among all)."""
+    d, v = mean - ref, var + ref_var
+    H, W, C = d.shape
+    db = d.reshape(H // block, block, W // block, block, C).sum((1, 3))
+    vb = v.reshape(H // block, block, W // block, block, C).sum((1, 3))
+    ok = vb > 0
+    return d.sum() / math.sqrt(v.sum()), db[ok] / np.sqrt(vb[ok]), ok.mean()
+
+
+def assert_block_z_matches(ours, ref, ref_var, label: str, block: int = 4):
+    """Our converged render ``ours`` (``color``, ``variance``: (H, W, 3) tensors) matches ``ref`` with
+    variance of the mean ``ref_var`` ((H, W, 3) float64, e.g. Mitsuba's): the image total and every
+    ``block`` x ``block`` block-channel within 4.5 standard errors, the blocks' mean z^2 near 1;
+    blocks without variance (black background) must agree exactly and be under half the image."""
+    m = ours.color.numpy().astype(np.float64)
+    var = ours.variance.numpy().astype(np.float64) + ref_var
+    diff = m - ref
+    assert np.isfinite(m).all() and ref.mean() > 0.01
+    z_all = diff.sum() / math.sqrt(var.sum())
+    H, W, C = diff.shape
+    d = diff.reshape(H // block, block, W // block, block, C).sum((1, 3))
+    v = var.reshape(H // block, block, W // block, block, C).sum((1, 3))
+    ok = v > 0                                   # blocks that see only the black background
+    assert np.all(np.abs(d[~ok]) < 1e-6) and ok.mean() > 0.5
+    z = d[ok] / np.sqrt(v[ok])
+    print(f"\n[{label}] image z {z_all:+.2f}, worst {block}x{block} block |z| {np.abs(z).max():.2f}, "
+          f"block mean z^2 {np.mean(z ** 2):.2f} over {z.size} block-channels")
+    # 48 block-channels: Bonferroni 4.5 sigma; a wrong mapping (rotated sky, missed sun) moves the
+    # sunlit floor and the sphere's shading by many sigma
+    assert abs(z_all) < 4.5, f"image total differs by {z_all:.2f} standard errors"
+    assert np.abs(z).max() < 4.5, f"worst block differs by {np.abs(z).max():.2f} standard errors"
+    assert float(np.mean(z ** 2)) < 1.0 + 5.0 * math.sqrt(2.0 / z.size) + 0.25
+
+
+def sequence_z_scores(imgs: np.ndarray, ref: np.ndarray, ref_var: np.ndarray, block: int = 4):
+    """(z of the image total, (K,) z of ``block`` x ``block`` block sums per channel, blocks without
+    variance dropped) of the mean of ``imgs`` (n, H, W, C), n independent sequences, against the
+    reference ``ref`` with variance of the mean ``ref_var`` (H, W, C); the sequences' spread (ddof 1)
+    plus the reference's variance."""
+    n = imgs.shape[0]
+    tot = imgs.sum((1, 2, 3))
+    z_tot = (tot.mean() - ref.sum()) / math.sqrt(tot.var(ddof=1) / n + ref_var.sum())
+    bl = block_sums(imgs, block)
+    var = bl.var(0, ddof=1) / n + block_sums(ref_var, block)
+    ok = var > 0
+    z = (bl.mean(0) - block_sums(ref, block))[ok] / np.sqrt(var[ok])
+    return float(z_tot), z
+
+
+def rel_mse_per_image(x: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> np.ndarray:
+    """(n,) relMSE of each image of ``x`` (n, H, W, C), mean((x - ref)^2 / (ref^2 + 1e-2)), minus the
+    reference's own share (``ref_var``: its variance of the mean)."""
+    den = ref ** 2 + 1e-2
+    return ((x - ref) ** 2 / den).mean((1, 2, 3)) - float(np.mean(ref_var / den))
+
+
+def rel_mse_of_mean(img: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> float:
+    """relMSE = mean((img - ref)^2 / (ref^2 + 1e-2)) over all of ``img`` (any shape broadcasting with
+    ``ref``), minus the reference's own share: one number."""
+    den = ref ** 2 + 1e-2
+    return float(np.mean((img - ref) ** 2 / den) - np.mean(ref_var / den))

@@ -1,0 +1,120 @@
+"""Checks of one BSDF against its math and against Mitsuba 3 (``scalar_rgb``), shared by the material
+tests (tests/test_materials.py, test_principled.py, test_bsdfs_*.py, test_bump_normal.py).
+
+:func:`bsdf_of` builds a batch of one material from its dict; :func:`direction_pairs`,
+:func:`sphere_grid`, :func:`wo_at` and :func:`draw` give directions and random numbers (float64);
+:func:`chi2_pvalue` tests ``sample`` against ``pdf``; :func:`eval_pdf_both` evaluates Mitsuba's and
+our eval / pdf side by side (Mitsuba dicts: :func:`torch_restcv.testing.mitsuba_ref.mitsuba_dict`).
+Directions are in the local shading frame (normal +z).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..materials import MaterialTable, SurfaceBSDF
+from .mitsuba_ref import mitsuba_dict, mitsuba_si
+
+__all__ = ["F64", "bsdf_of", "unit", "direction_pairs", "sphere_grid", "wo_at", "draw", "chi2_pvalue", "eval_pdf_both"]
+
+F64 = torch.float64
+
+
+def bsdf_of(cfg, n, dtype=F64, device="cpu", uv=None) -> SurfaceBSDF:
+    """The BSDF of material dict ``cfg`` at ``n`` surface points (uv (n, 2), zero by default)."""
+    table = MaterialTable([cfg], device=device, dtype=dtype)
+    uv = torch.zeros(n, 2, dtype=dtype, device=device) if uv is None else uv
+    return table.gather(torch.zeros(n, dtype=torch.int64, device=device), uv)
+
+
+def unit(v):
+    """``v`` (*, 3) normalised along its last axis (numpy)."""
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def direction_pairs(rng, n, both_sides=False):
+    """``(wo, wi)`` (n, 3): random, near-specular and (optionally) lower-hemisphere pairs."""
+    wo = unit(rng.normal(size=(n, 3)))
+    if not both_sides:
+        wo[:, 2] = np.where(rng.random(n) < 0.85, np.abs(wo[:, 2]), wo[:, 2])
+    mirror = unit(wo * np.array([-1, -1, 1]) + 0.3 * rng.normal(size=(n, 3)))
+    wi = np.where((rng.random(n) < 0.5)[:, None], mirror, unit(rng.normal(size=(n, 3))))
+    if both_sides:  # mostly same-side pairs
+        same = rng.random(n) < 0.8
+        wi[:, 2] = np.where(same, np.abs(wi[:, 2]) * np.sign(wo[:, 2]), wi[:, 2])
+    return wo, wi
+
+
+def sphere_grid(n_theta=400, n_phi=400):
+    """Midpoint grid over the sphere: directions (M, 3) and solid-angle weights (M,)."""
+    th = (torch.arange(n_theta, dtype=F64) + 0.5) * (math.pi / n_theta)
+    ph = (torch.arange(n_phi, dtype=F64) + 0.5) * (2 * math.pi / n_phi)
+    t, p = torch.meshgrid(th, ph, indexing="ij")
+    d = torch.stack([t.sin() * p.cos(), t.sin() * p.sin(), t.cos()], -1).reshape(-1, 3)
+    w = (t.sin() * (math.pi / n_theta) * (2 * math.pi / n_phi)).reshape(-1)
+    return d, w
+
+
+def wo_at(theta_deg, n=1, phi=0.3):
+    """(n, 3) copies of the direction at polar angle ``theta_deg`` (degrees) and azimuth ``phi``."""
+    t = math.radians(theta_deg)
+    return torch.tensor([[math.sin(t) * math.cos(phi), math.sin(t) * math.sin(phi), math.cos(t)]], dtype=F64).expand(n, 3)
+
+
+def draw(n, seed):
+    """Seeded random numbers of ``sample``: (u1 (n,), u2 (n, 2)) float64."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, generator=g, dtype=F64), torch.rand(n, 2, generator=g, dtype=F64)
+
+
+def chi2_pvalue(cfg: dict, wo: torch.Tensor, n: int = 100_000, seed: int = 7, n_cos: int = 16, n_phi: int = 32,
+                sub: int = 8) -> float:
+    """p-value of a chi-square test of ``sample`` against ``pdf`` for the view direction ``wo`` (1, 3).
+
+    Samples are binned over the whole sphere in (cos(theta), phi); expected counts are a midpoint
+    quadrature of the pdf over each bin; small bins are pooled, and one more bin holds invalid and
+    delta samples (expected: ``n`` minus the pdf's integral).
+    """
+    import pytest
+
+    chi2 = pytest.importorskip("scipy.stats").chi2
+    b = bsdf_of(cfg, n)
+    s = b.sample(wo.expand(n, 3), *draw(n, seed))
+    keep = s.valid & ~s.delta
+    wi = s.wi[keep]
+    phi = torch.remainder(torch.atan2(wi[:, 1], wi[:, 0]), 2 * math.pi)
+    ic = ((wi[:, 2] + 1) * 0.5 * n_cos).long().clamp(0, n_cos - 1)
+    ip = (phi / (2 * math.pi) * n_phi).long().clamp(0, n_phi - 1)
+    obs = torch.bincount(ic * n_phi + ip, minlength=n_cos * n_phi).double()
+    c = -1 + (torch.arange(n_cos * sub, dtype=F64) + 0.5) * (2.0 / (n_cos * sub))
+    p = (torch.arange(n_phi * sub, dtype=F64) + 0.5) * (2 * math.pi / (n_phi * sub))
+    cc, pp = torch.meshgrid(c, p, indexing="ij")
+    st = torch.sqrt(1 - cc * cc)
+    d = torch.stack([st * pp.cos(), st * pp.sin(), cc], -1).reshape(-1, 3)
+    bq = bsdf_of(cfg, d.shape[0])
+    dens = bq.pdf(wo.expand_as(d), d).reshape(n_cos, sub, n_phi, sub)
+    exp = dens.sum((1, 3)).reshape(-1) * (2.0 / (n_cos * sub)) * (2 * math.pi / (n_phi * sub)) * n
+    small = exp < 5
+    o = torch.cat([obs[~small], obs[small].sum()[None], torch.tensor([n - obs.sum()], dtype=F64)])
+    e = torch.cat([exp[~small], exp[small].sum()[None], torch.tensor([n - exp.sum()], dtype=F64)])
+    ok = e > 0
+    assert (o[~ok] == 0).all()
+    stat = float(((o[ok] - e[ok]) ** 2 / e[ok]).sum())
+    return float(chi2.sf(stat, int(ok.sum()) - 1))
+
+
+def eval_pdf_both(mi, cfg, wo, wi, uv):
+    """Mitsuba's and our eval / pdf of BSDF dict ``cfg`` for (n, 3) direction pairs at (n, 2) uvs:
+    ``(f_mi (n, 3), pdf_mi (n,), f (n, 3) tensor, pdf (n,) tensor)``."""
+    n = wo.shape[0]
+    mb = mi.load_dict(mitsuba_dict(mi, cfg))
+    ctx = mi.BSDFContext()
+    f_mi, p_mi = np.zeros((n, 3)), np.zeros(n)
+    for j in range(n):
+        si = mitsuba_si(mi, wo[j], uv[j])
+        f_mi[j] = np.array(mb.eval(ctx, si, mi.Vector3f(*wi[j])))
+        p_mi[j] = mb.pdf(ctx, si, mi.Vector3f(*wi[j]))
+    f, p = bsdf_of(cfg, n, uv=torch.from_numpy(uv)).eval_pdf(torch.from_numpy(wo), torch.from_numpy(wi))
+    return f_mi, p_mi, f, p
