@@ -2,7 +2,7 @@
 """Study (not a test): ReSTIR DI with delta lights, resampled (``di.delta_candidates``) or one
 unresampled NEE sample per pixel beside the reservoirs (the previous behaviour).
 
-The scenes are those of ``tests/test_delta_di.py`` (floor, a rough-plastic box) at ``--res``:
+The scenes are those of ``tests/test_delta_lights_di.py`` (floor, a rough-plastic box) at ``--res``:
 ``points``, eight point lights of powers a factor 2 apart and a dim area light; ``mixed``, a point,
 a spot and a directional light and an area light. For each variant (``restir_di`` / ``restcv_di`` x
 ``delta_candidates`` on / off, and ``pt`` at 1 spp as a baseline) ``--seqs`` sequences of ``--frames``
@@ -24,15 +24,15 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
 
 import torch  # noqa: E402
 
 import torch_restcv as trc  # noqa: E402
 from _study import print_table, relmse_study  # noqa: E402
-from test_delta_di import AREA, GLOSSY_BOX, _point  # noqa: E402
-from test_delta_lights import LIGHTS  # noqa: E402
-from test_environment import _xml  # noqa: E402
+from torch_restcv.testing.scenes import DELTA_LIGHTS as LIGHTS, GLOSSY_BOX, area_light, scene_xml  # noqa: E402
+from torch_restcv.testing.scenes import point_light as _point  # noqa: E402
+
+AREA = area_light("{L}", id="lamp")
 
 
 def _emitters(name: str) -> str:
@@ -52,7 +52,7 @@ def main() -> None:
     ap.add_argument("--ref-spp", type=int, default=2048)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    xml = _xml(Path(tempfile.mkdtemp()), _emitters(args.scene), obj=GLOSSY_BOX)
+    xml = scene_xml(Path(tempfile.mkdtemp()), _emitters(args.scene), obj=GLOSSY_BOX)
     sc = trc.load_scene(xml)
     base = dict(width=args.res, height=args.res, aovs=[], threads=1, max_depth=2, negative="keep")
     variants = {("pt", "-"): {"method": "pt"}}

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Study (not a test): ReSTIR DI under an environment map, with and without environment candidates.
 
-The scene is the one of ``tests/test_env_reuse.py`` (floor, a rough-plastic box, a procedural sky with
+The scene is the one of ``tests/test_environment_di.py`` (floor, a rough-plastic box, a procedural sky with
 a bright sun written as EXR, optionally one small area light), rendered at ``--res``. For each variant
 (``restir_di`` / ``restcv_di`` x ``di.environment_candidates`` on / off, and ``pt`` at 1 spp as a
 baseline) ``--seqs`` sequences of ``--frames`` frames (static camera) are rendered, interleaved so
@@ -23,14 +23,14 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
 
 import torch  # noqa: E402
 
 import torch_restcv as trc  # noqa: E402
 from _study import print_table, relmse_study  # noqa: E402
-from test_env_reuse import AREA, GLOSSY_BOX  # noqa: E402
-from test_environment import ENVMAP, _xml, sky, write_sky  # noqa: E402
+from torch_restcv.testing.scenes import ENVMAP, GLOSSY_BOX, area_light, scene_xml, sky, write_sky  # noqa: E402
+
+AREA = area_light(4, id="lamp")
 
 
 def main() -> None:
@@ -45,7 +45,7 @@ def main() -> None:
     torch.set_num_threads(1)
     tmp = Path(tempfile.mkdtemp())
     write_sky(tmp / "sky.exr", sky())
-    xml = _xml(tmp, ENVMAP.format(scale=0.5, angle=35) + ("" if args.no_area else AREA), obj=GLOSSY_BOX)
+    xml = scene_xml(tmp, ENVMAP.format(scale=0.5, angle=35) + ("" if args.no_area else AREA), obj=GLOSSY_BOX)
     sc = trc.load_scene(xml)
     base = dict(width=args.res, height=args.res, aovs=[], threads=1, max_depth=2, negative="keep")
     variants = {("pt", "-"): {"method": "pt"}}

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The power table of the bias tests (docs/methods.md, "The power of the bias tests").
 
-Runs the test files that call ``torch_restcv.testing.power.assert_powerful`` with
+Runs the test files that call ``torch_restcv.testing.power.assert_powerful`` (found by their imports) with
 ``$TORCH_RESTCV_POWER_LOG`` set, so that each test case writes one JSON line: its independent
 estimates, the |z| at which it rejects, the smallest relative bias of the image total and of the
 reuse part that it detects with probability 0.95, and the z of its image total after the bars were
@@ -15,6 +15,7 @@ Markdown table (``--out`` also writes it to a file).
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import subprocess
@@ -25,11 +26,28 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _imports(path: Path) -> set[str]:
+    """The modules that ``path`` imports (dotted names; every import statement, nested ones too)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            if node.level:       # a relative import inside torch_restcv.testing
+                out.add("torch_restcv.testing." + node.module)
+            else:
+                out.add(node.module)
+    return out
+
+
 def _test_files() -> list[str]:
-    """The test files that state a power: those importing torch_restcv.testing.power, and their users."""
-    files = {p for p in (REPO / "tests").glob("test_*.py") if "testing.power import" in p.read_text()}
-    users = {p for p in (REPO / "tests").glob("test_*.py") if any(f"from {f.stem} import" in p.read_text() for f in files)}
-    return sorted(str(p.relative_to(REPO)) for p in files | users)
+    """The test files that state a power: those importing torch_restcv.testing.power, or a module of
+    torch_restcv.testing that imports it (e.g. restir_pt_runs' assert_unbiased)."""
+    power = "torch_restcv.testing.power"
+    stating = {power} | {f"torch_restcv.testing.{p.stem}" for p in (REPO / "torch_restcv" / "testing").glob("*.py")
+                         if power in _imports(p)}
+    files = [p for p in (REPO / "tests").glob("test_*.py") if _imports(p) & stating]
+    return sorted(str(p.relative_to(REPO)) for p in files)
 
 
 def bars(r: dict) -> str:

@@ -2,7 +2,7 @@
 """Study (not a test): ReSTIR PT with delta lights as the ends of reused paths (``pt_reuse.delta_ends``)
 or with the candidates' delta-light NEE added unresampled (the previous behaviour).
 
-The scene is that of ``tests/test_delta_paths.py`` (floor, a rough-plastic box; a point, a spot and a
+The scene is that of ``tests/test_delta_lights_paths.py`` (floor, a rough-plastic box; a point, a spot and a
 directional light beside a dim area light) at ``--res``, max_depth ``--depth``. For each variant
 (``restir_pt`` / ``restcv`` x ``direct`` auto / reservoir x ``delta_ends`` on / off, and ``pt`` at 1 spp
 as a baseline) ``--seqs`` sequences of ``--frames`` frames (static camera) are rendered, interleaved so
@@ -22,15 +22,15 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
 
 import torch  # noqa: E402
 
 import torch_restcv as trc  # noqa: E402
 from _study import print_table, relmse_study  # noqa: E402
-from test_delta_paths import AREA, DELTAS  # noqa: E402
-from test_env_reuse import GLOSSY_BOX  # noqa: E402
-from test_environment import _xml  # noqa: E402
+from torch_restcv.testing.scenes import DELTA_LIGHTS, GLOSSY_BOX, area_light, scene_xml  # noqa: E402
+
+AREA = area_light(0.4)
+DELTAS = DELTA_LIGHTS["point"] + DELTA_LIGHTS["spot"] + DELTA_LIGHTS["directional"]
 
 
 def main() -> None:
@@ -43,7 +43,7 @@ def main() -> None:
     ap.add_argument("--ref-spp", type=int, default=2048)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    xml = _xml(Path(tempfile.mkdtemp()), DELTAS + AREA, obj=GLOSSY_BOX)
+    xml = scene_xml(Path(tempfile.mkdtemp()), DELTAS + AREA, obj=GLOSSY_BOX)
     sc = trc.load_scene(xml)
     base = dict(width=args.res, height=args.res, aovs=[], threads=1, max_depth=args.depth, negative="keep")
     variants = {("pt", "-", "-"): {"method": "pt"}}

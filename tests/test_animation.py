@@ -12,8 +12,8 @@ import torch_restcv as trc
 from torch_restcv.accel import Hit
 from torch_restcv.scene.animation import Animation, CameraPath, dolly, orbit, parse_animation
 from torch_restcv.scene.camera import generate_rays, tan_half_fov
-
-from conftest import REPO, reference, shared_scene
+from torch_restcv.testing.cache import reference
+from torch_restcv.testing.checkout import REPO, shared_scene
 from torch_restcv.testing.power import assert_power_of_total, emitted_image
 
 

@@ -16,8 +16,7 @@ import torch_restcv as trc
 from torch_restcv.bench import load_bench_config, run_bench
 from torch_restcv.bench.measure import interp_log_log, log_log_slope
 from torch_restcv.bench.run import emitter_grid_dict, equal_time_rows
-
-from conftest import REPO, SHARED_SCENES, missing_shared
+from torch_restcv.testing.checkout import REPO, SHARED_SCENES, missing_shared
 
 TINY = {
     "description": "test: cornell box 16x16",

@@ -16,7 +16,8 @@ import torch
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import MaterialTable
 from torch_restcv.sampling import coordinate_system, to_local
-from test_materials import _mi_cfg
+from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference
+from torch_restcv.testing.stats import block_z
 
 F64 = torch.float64
 
@@ -123,7 +124,7 @@ def test_eval_pdf_match_mitsuba(mi, name):
     wi = to_local(torch.from_numpy(to_world(wi_m)), s, t, nn)
     f, p = bsdf.eval_pdf(wo, wi)
 
-    mb = mi.load_dict(_mi_cfg(mi, cfg))
+    mb = mi.load_dict(mitsuba_dict(mi, cfg))
     ctx = mi.BSDFContext()
     f_mi, p_mi = np.zeros((n, 3)), np.zeros(n)
     for k in range(n):
@@ -306,26 +307,10 @@ def _image_scene_dict(size: int = IMG):
     return d
 
 
-def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
-    """z-scores of ``block`` x ``block`` sums of ``diff`` (H, W, 3) with per-pixel variances ``var``."""
-    h, w, c = diff.shape
-    d = diff.reshape(h // block, block, w // block, block, c).sum((1, 3))
-    v = var.reshape(h // block, block, w // block, block, c).sum((1, 3))
-    return d / np.sqrt(v)
-
-
 def _mitsuba_reference(passes: int = 8, spp: int = 64):
     """Mitsuba's ``path`` on :func:`_image_scene_dict`: (mean (H, W, 3), variance of the mean)."""
-    from conftest import mitsuba_passes, run_once
-
-    def render():
-        mi = pytest.importorskip("mitsuba")
-        mi.set_variant("scalar_rgb")
-
-        mean, var = mitsuba_passes(mi, mi.load_dict(_mi_cfg(mi, _image_scene_dict(), transforms=True)), passes, spp, max_depth=IMG_DEPTH)
-        return {"color": torch.from_numpy(mean), "variance": torch.from_numpy(var)}
-
-    out = run_once(("bump_normal.mitsuba", _image_scene_dict(), IMG_DEPTH, passes, spp), render)
+    key = ("bump_normal.mitsuba", _image_scene_dict(), IMG_DEPTH, passes, spp)
+    out = mitsuba_path_reference(key, _image_scene_dict(), IMG_DEPTH, passes, spp)
     return {k: v.numpy() for k, v in out.items()}
 
 
@@ -344,7 +329,7 @@ def test_pt_matches_mitsuba_normal_and_bump_maps(mi):
     diff = m - ref["color"]
     var = ours.variance.numpy().astype(np.float64) + ref["variance"]
     z_all = diff.sum() / math.sqrt(var.sum())
-    z = _block_z(diff, var, 4)
+    z = block_z(diff, var, 4)
     print(f"\n[bump/normal] pt vs Mitsuba: image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
           f"mean z^2 {np.mean(z ** 2):.2f}")
     # Variances from 8 passes each (t-distributed z with 7+ dof): 5 sigma bounds on 108 blocks
@@ -355,7 +340,7 @@ def test_pt_matches_mitsuba_normal_and_bump_maps(mi):
     flat["floor"]["bsdf"] = flat["floor"]["bsdf"]["bsdf"]
     flat["back"]["bsdf"] = {"type": "twosided", "bsdf": flat["back"]["bsdf"]["bsdf"]["bsdf"]}
     plain = trc.render_reference(trc.load_scene(flat), cfg, spp=64, passes=8)
-    zp = _block_z(plain.color.numpy() - ref["color"], plain.variance.numpy() + ref["variance"], 4)
+    zp = block_z(plain.color.numpy() - ref["color"], plain.variance.numpy() + ref["variance"], 4)
     assert np.abs(zp).max() > 8.0
 
 
@@ -366,7 +351,7 @@ def test_restir_methods_unbiased_with_normal_and_bump_maps(method):
     DI reuse re-evaluate the perturbed BSDFs at other pixels' vertices, so any frame inconsistency
     would show as bias."""
     import torch_restcv as trc
-    from conftest import reference
+    from torch_restcv.testing.cache import reference
 
     size = 16
     depth = 2 if method.endswith("_di") else IMG_DEPTH
@@ -440,7 +425,8 @@ TRANSMITTANCE = {
 @pytest.mark.parametrize("name", list(TRANSMITTANCE))
 def test_textured_transmittance_matches_mitsuba(mi, name):
     """A bitmap ``specular_transmittance``: Mitsuba's sample weights (and, rough, eval) at random uvs."""
-    from test_materials import _mi_cfg as mi_cfg, _mi_si as mi_si, bsdf_of
+    from torch_restcv.testing.mitsuba_ref import mitsuba_dict as mi_cfg, mitsuba_si as mi_si
+    from torch_restcv.testing.bsdf_checks import bsdf_of
 
     cfg = TRANSMITTANCE[name]
     rng = np.random.default_rng(zlib.crc32(name.encode()))
@@ -622,7 +608,7 @@ def test_delta_sample_matches_mitsuba(mi, name):
     bs = bsdf.sample(to_local(torch.from_numpy(to_world(wo_m)), s, t, nn), torch.from_numpy(u1),
                      torch.from_numpy(u2))
     wi_ours = (bs.wi[:, 0:1] * s + bs.wi[:, 1:2] * t + bs.wi[:, 2:3] * nn).numpy()
-    mb, ctx = mi.load_dict(_mi_cfg(mi, cfg)), mi.BSDFContext()
+    mb, ctx = mi.load_dict(mitsuba_dict(mi, cfg)), mi.BSDFContext()
     w_mi, wi_mi = np.zeros((n, 3)), np.zeros((n, 3))
     for k in range(n):
         si = _mi_si(mi, k, ns, ng, dp_du, dp_dv, uv, wo_m[k])

@@ -46,7 +46,7 @@ def test_reference_command(tmp_path):
 def test_info_prints_features(capsys):
     from torch_restcv.scene import cornell_box_dict  # noqa: F401  (the info command takes files)
 
-    from conftest import shared_scene
+    from torch_restcv.testing.checkout import shared_scene
 
     scene = shared_scene("cornell-box/scene.xml")
     assert main(["info", str(scene)]) == 0

@@ -1,10 +1,7 @@
 """Delta lights (torch_restcv/sampling/delta_lights.py): ``point``, ``spot`` and ``directional`` against
 Mitsuba 3's ``sample_direction`` for random points, and ``pt`` against a converged Mitsuba render (the
-reuse methods against ``pt``: tests/test_delta_reuse.py)."""
+reuse methods against ``pt``: tests/test_delta_lights_reuse.py)."""
 from __future__ import annotations
-
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,31 +10,15 @@ import torch
 import torch_restcv as trc
 from torch_restcv.errors import SceneError
 from torch_restcv.scene import load_scene
-
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest import mitsuba_passes  # noqa: E402
-from test_environment import BOX, _block_z_test, _xml  # noqa: E402
-
-
-LIGHTS = {
-    "point": '<emitter type="point"><point name="position" x="0.6" y="1.4" z="0.3"/>'
-             '<rgb name="intensity" value="3, 2, 1"/></emitter>',
-    "point_to_world": '<emitter type="point"><transform name="to_world"><translate x="-0.5" y="1.1" z="0.8"/></transform>'
-                      '<rgb name="intensity" value="2"/></emitter>',
-    "spot": '<emitter type="spot"><transform name="to_world"><lookat origin="-0.8, 1.6, 0.4" target="0, 0, 0" up="0, 1, 0"/>'
-            '</transform><rgb name="intensity" value="9, 8, 6"/><float name="cutoff_angle" value="25"/>'
-            '<float name="beam_width" value="12"/></emitter>',
-    "spot_default_beam": '<emitter type="spot"><transform name="to_world"><lookat origin="0.9, 1.3, -0.5" target="0, 0.3, 0" '
-                         'up="0, 1, 0"/></transform><rgb name="intensity" value="6"/></emitter>',
-    "directional": '<emitter type="directional"><vector name="direction" x="0.4" y="-1" z="-0.3"/>'
-                   '<rgb name="irradiance" value="1.5, 1.4, 1.2"/></emitter>',
-}
+from torch_restcv.testing.mitsuba_ref import mitsuba_passes
+from torch_restcv.testing.scenes import BOX, DELTA_LIGHTS, scene_xml
+from torch_restcv.testing.stats import assert_block_z_matches
 
 
-@pytest.mark.parametrize("name", list(LIGHTS))
+@pytest.mark.parametrize("name", list(DELTA_LIGHTS))
 def test_connection_matches_mitsuba(mi, tmp_path, name):
     """Direction and Li (= Mitsuba's sample_direction weight: value / pdf, pdf 1 for a delta light)."""
-    path = _xml(tmp_path, LIGHTS[name])
+    path = scene_xml(tmp_path, DELTA_LIGHTS[name])
     ours = load_scene(path).delta_lights
     em = [e for e in mi.load_file(str(path)).emitters()][0]
     rng = np.random.default_rng(3)
@@ -56,13 +37,13 @@ def test_connection_matches_mitsuba(mi, tmp_path, name):
 
 @pytest.mark.slow
 def test_pt_delta_lights_match_mitsuba(mi, tmp_path):
-    path = _xml(tmp_path, LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"], obj=BOX)
+    path = scene_xml(tmp_path, DELTA_LIGHTS["point"] + DELTA_LIGHTS["spot"] + DELTA_LIGHTS["directional"], obj=BOX)
     ref, ref_var = mitsuba_passes(mi, path, passes=16, spp=64)
     scene = load_scene(path)
     assert scene.features().has_environment is False and len(scene.delta_lights) == 3
     cfg = trc.RenderConfig(method="pt", width=16, height=16, max_depth=3, jitter=True, seed=5, aovs=[])
     ours = trc.render_reference(scene, cfg, spp=512, passes=32)
-    _block_z_test(ours, ref, ref_var, "delta lights pt vs Mitsuba")
+    assert_block_z_matches(ours, ref, ref_var, "delta lights pt vs Mitsuba")
 
 
 @pytest.mark.parametrize("bad, msg", [
@@ -73,20 +54,21 @@ def test_pt_delta_lights_match_mitsuba(mi, tmp_path):
 ])
 def test_bad_delta_lights(tmp_path, bad, msg):
     with pytest.raises(SceneError, match=msg):
-        load_scene(_xml(tmp_path, bad))
+        load_scene(scene_xml(tmp_path, bad))
 
 
 def test_differentiable_record_equals_pt_with_envmap_and_delta_lights(tmp_path):
     """diff.trace_paths records the environment (NEE and misses, MIS-weighted) and delta-light events
     exactly as pt sums them (same seed, same frame)."""
-    from test_environment import ENVMAP, sky, write_sky
+    from torch_restcv.testing.scenes import ENVMAP, sky, write_sky
 
     from torch_restcv.diff import trace_paths
 
     write_sky(tmp_path / "sky.exr", sky())
     area = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
             'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
-    scene = load_scene(_xml(tmp_path, ENVMAP.format(scale=0.5, angle=20) + LIGHTS["point"] + LIGHTS["spot"] + area))
+    scene = load_scene(scene_xml(tmp_path, ENVMAP.format(scale=0.5, angle=20) + DELTA_LIGHTS["point"] + DELTA_LIGHTS["spot"]
+                                 + area))
     cfg = trc.RenderConfig(width=16, height=16, spp=4, max_depth=4, seed=3)
     ref = trc.Renderer(scene, cfg).render_frame(1).color
     img = trace_paths(scene, cfg, frame=1).image()

@@ -4,7 +4,6 @@ scene lit by a procedural environment EXR (written by the test, nothing download
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,29 +11,13 @@ import torch
 
 import torch_restcv as trc
 from torch_restcv.errors import SceneError
-from torch_restcv.io.exr import write_rgb_exr
 
-from conftest import mitsuba_passes
 from torch_restcv.sampling.environment import Environment, make_envmap
 from torch_restcv.sampling.lights import luminance
 from torch_restcv.scene import load_scene
-
-
-def sky(H: int = 16, W: int = 32, sun=(0.35, 0.3), sun_size: float = 0.06, sun_power: float = 60.0) -> np.ndarray:
-    """Procedural lat-long sky (H, W, 3): a blue gradient, a dark ground and a bright sun blob at (u, v)."""
-    v = (np.arange(H) + 0.5)[:, None] / H
-    u = (np.arange(W) + 0.5)[None, :] / W
-    img = np.zeros((H, W, 3))
-    img[...] = np.where(v[..., None] < 0.5, [0.3, 0.5, 1.0] * (1.2 - v[..., None]), [0.15, 0.1, 0.05])
-    du = np.minimum(abs(u - sun[0]), 1 - abs(u - sun[0]))
-    blob = np.exp(-((du / sun_size) ** 2 + ((v - sun[1]) / sun_size) ** 2))
-    img += sun_power * blob[..., None] * np.array([1.0, 0.9, 0.7])
-    return img.astype(np.float32)
-
-
-def write_sky(path: Path, img: np.ndarray) -> Path:
-    """A plain RGB EXR, as light probes are (``write_exr``'s named layers are not what Mitsuba reads)."""
-    return write_rgb_exr(path, img)
+from torch_restcv.testing.mitsuba_ref import mitsuba_passes
+from torch_restcv.testing.scenes import ENVMAP, scene_xml, sky, write_sky
+from torch_restcv.testing.stats import assert_block_z_matches
 
 
 def _rotation(axis, angle_deg) -> np.ndarray:
@@ -128,37 +111,9 @@ def test_sampler_concentrates_on_the_sun():
 
 
 # ---- Loader --------------------------------------------------------------------------------------------
-SPHERE = '''<shape type="sphere"><point name="center" x="0" y="0.5" z="0"/><float name="radius" value="0.5"/>
-        <bsdf type="diffuse"><rgb name="reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>'''
-# A box is exact in both renderers (our spheres are tessellated: a bias of ~0.3 % under point lights)
-BOX = '''<shape type="cube"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>
-        <translate y="0.3"/></transform><bsdf type="diffuse"><rgb name="reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>'''
-
-
-def _xml(tmp_path: Path, emitters: str, name: str = "scene.xml", obj: str = SPHERE) -> Path:
-    p = tmp_path / name
-    p.write_text(f'''<scene version="3.0.0">
-    <integrator type="path"><integer name="max_depth" value="3"/></integrator>
-    <sensor type="perspective"><float name="fov" value="45"/>
-        <transform name="to_world"><lookat origin="0, 1.2, 3.2" target="0, 0.2, 0" up="0, 1, 0"/></transform>
-        <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="16"/>
-            <rfilter type="box"/></film></sensor>
-    <shape type="rectangle"><bsdf type="diffuse"><rgb name="reflectance" value="0.6, 0.5, 0.4"/></bsdf>
-        <transform name="to_world"><scale value="2"/><rotate x="1" angle="-90"/></transform></shape>
-    {obj}
-    {emitters}
-</scene>
-''')
-    return p
-
-
-ENVMAP = '''<emitter type="envmap"><string name="filename" value="sky.exr"/><float name="scale" value="{scale}"/>
-        <transform name="to_world"><rotate y="1" angle="{angle}"/></transform></emitter>'''
-
-
 def test_loader_reads_envmap(tmp_path):
     write_sky(tmp_path / "sky.exr", sky())
-    sc = load_scene(_xml(tmp_path, ENVMAP.format(scale=0.5, angle=30)))
+    sc = load_scene(scene_xml(tmp_path, ENVMAP.format(scale=0.5, angle=30)))
     assert sc.envmap is not None and sc.env_radiance is None
     assert np.allclose(sc.envmap.data.numpy(), sky()) and sc.envmap.scale == 0.5
     assert sc.features().has_environment
@@ -187,7 +142,7 @@ def test_loader_rejects_bad_envmaps(tmp_path, bad):
         write_sky(tmp_path / "sky.exr", img)
     extra = '<emitter type="constant"><rgb name="radiance" value="1"/></emitter>' if bad == "two" else ""
     with pytest.raises(SceneError, match="sky.exr" if bad != "two" else "one environment"):
-        load_scene(_xml(tmp_path, ENVMAP.format(scale=1, angle=0) + extra))
+        load_scene(scene_xml(tmp_path, ENVMAP.format(scale=1, angle=0) + extra))
 
 
 def test_rgbe_envmap_reads_like_mitsuba(mi, tmp_path):
@@ -202,124 +157,20 @@ def test_rgbe_envmap_reads_like_mitsuba(mi, tmp_path):
         assert ours.shape == theirs.shape == img.shape
         assert np.allclose(ours, theirs, rtol=1e-6, atol=0), np.abs(ours - theirs).max()
         assert np.abs(ours - img).max() < 0.01 * img.max()       # 8-bit mantissas
-    sc = load_scene(_xml(tmp_path, ENVMAP.format(scale=1, angle=0).replace("sky.exr", "sky40.hdr")))
+    sc = load_scene(scene_xml(tmp_path, ENVMAP.format(scale=1, angle=0).replace("sky.exr", "sky40.hdr")))
     assert np.allclose(sc.envmap.data.numpy(), read_rgbe(tmp_path / "sky40.hdr"))
     (tmp_path / "bad.hdr").write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 5 +X 40\n\x02\x02\x00")
     with pytest.raises(SceneError, match="bad.hdr"):
-        load_scene(_xml(tmp_path, ENVMAP.format(scale=1, angle=0).replace("sky.exr", "bad.hdr")))
+        load_scene(scene_xml(tmp_path, ENVMAP.format(scale=1, angle=0).replace("sky.exr", "bad.hdr")))
 
 
 # ---- pt against Mitsuba ------------------------------------------------------------------------------------
-def _block_z_test(ours, ref, ref_var, label: str, block: int = 4):
-    m = ours.color.numpy().astype(np.float64)
-    var = ours.variance.numpy().astype(np.float64) + ref_var
-    diff = m - ref
-    assert np.isfinite(m).all() and ref.mean() > 0.01
-    z_all = diff.sum() / math.sqrt(var.sum())
-    H, W, C = diff.shape
-    d = diff.reshape(H // block, block, W // block, block, C).sum((1, 3))
-    v = var.reshape(H // block, block, W // block, block, C).sum((1, 3))
-    ok = v > 0                                   # blocks that see only the black background
-    assert np.all(np.abs(d[~ok]) < 1e-6) and ok.mean() > 0.5
-    z = d[ok] / np.sqrt(v[ok])
-    print(f"\n[{label}] image z {z_all:+.2f}, worst {block}x{block} block |z| {np.abs(z).max():.2f}, "
-          f"block mean z^2 {np.mean(z ** 2):.2f} over {z.size} block-channels")
-    # 48 block-channels: Bonferroni 4.5 sigma; a wrong mapping (rotated sky, missed sun) moves the
-    # sunlit floor and the sphere's shading by many sigma
-    assert abs(z_all) < 4.5, f"image total differs by {z_all:.2f} standard errors"
-    assert np.abs(z).max() < 4.5, f"worst block differs by {np.abs(z).max():.2f} standard errors"
-    assert float(np.mean(z ** 2)) < 1.0 + 5.0 * math.sqrt(2.0 / z.size) + 0.25
-
-
 @pytest.mark.slow
 def test_pt_envmap_matches_mitsuba(mi, tmp_path):
     write_sky(tmp_path / "sky.exr", sky())
-    path = _xml(tmp_path, ENVMAP.format(scale=0.8, angle=35))
+    path = scene_xml(tmp_path, ENVMAP.format(scale=0.8, angle=35))
     ref, ref_var = mitsuba_passes(mi, path, passes=16, spp=64)
     scene = load_scene(path)
     cfg = trc.RenderConfig(method="pt", width=16, height=16, max_depth=3, jitter=True, seed=11, aovs=[])
     ours = trc.render_reference(scene, cfg, spp=512, passes=32)
-    _block_z_test(ours, ref, ref_var, "envmap pt vs Mitsuba")
-
-
-# ---- Reuse methods stay unbiased under an envmap (ReSTIR DI resamples environment directions; ReSTIR PT's
-# longer paths sample it in NEE and resample their environment ends: tests/test_env_paths.py) ----
-@pytest.mark.slow
-def test_restir_pt_envmap_unbiased(tmp_path):
-    from test_restir_pt import settings
-
-    from torch_restcv.integrators import FrameInputs
-    from torch_restcv.integrators.restir_pt import ReSTIRPT
-    from torch_restcv.numerics import GuardStats
-    from torch_restcv.sampling import Sampler
-    from torch_restcv.scene.camera import generate_rays
-
-    write_sky(tmp_path / "sky.exr", sky())
-    scene = load_scene(_xml(tmp_path, ENVMAP.format(scale=0.8, angle=35)))
-    n, depth, W = 48, 4, 16
-    cfg = trc.RenderConfig(method="pt", width=W, height=W, max_depth=depth, jitter=False, seed=3, aovs=[])
-    ref = trc.render_reference(scene, cfg, spp=1024, passes=32)
-    r = trc.Renderer(scene, cfg)
-    pix = torch.arange(W * W)
-    o, d = generate_rays(scene.camera, torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], -1), W, W)
-    hit = r.ctx.intersector.intersect(o, d)
-    pt = ReSTIRPT(r.ctx, settings(candidates=2, spatial=True), depth)
-
-    def frame(i):
-        inputs = FrameInputs(hit=hit, o=o, d=d, camera=scene.camera, prev_camera=None, prev_ctx=None,
-                             sampler=Sampler(21, i), guards=GuardStats(), width=W, height=W)
-        return pt.render(inputs, None).color
-
-    frames = torch.stack([frame(i) for i in range(n)]).double()
-    b = 4
-    x = frames.view(n, W // b, b, W // b, b, 3).sum((2, 4)).reshape(n, -1)
-    rb = ref.color.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
-    rv = ref.variance.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
-    diff, var = x.mean(0) - rb, x.var(0) / n + rv
-    # blocks that see only the sky are exact in both (their spread is float rounding): compared as such
-    exact = var <= (1e-5 * rb.abs() + 1e-7) ** 2
-    assert bool((diff.abs() <= 1e-4 * rb.abs() + 1e-6)[exact].all())
-    zb = diff[~exact] / torch.sqrt(var[~exact])
-    tot = x.sum(1)
-    z_all = float((tot.mean() - rb.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
-    print(f"\n[restir_pt envmap] z_all {z_all:+.2f}, worst block |z| {float(zb.abs().max()):.2f}")
-    assert float(frames.mean()) > 0.01
-    assert abs(z_all) < 4.0 and float(zb.abs().max()) < 4.5
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("method, depth", [("restir_di", 2), ("restcv_di", 2), ("restir_pt", 3)])
-def test_reuse_methods_envmap_unbiased(tmp_path, method, depth):
-    """Sequences with temporal + spatial reuse under an envmap and an area light: the mean of independent
-    last frames matches pt (4 x 4 block sums, standard errors from the sequences' spread). A dim sun
-    (written when ReSTIR PT's paths of length >= 3 reached the sky by BSDF sampling only, whose estimates
-    a bright sun made too heavy-tailed for 24 frames; bright suns: tests/test_env_reuse.py for ReSTIR
-    DI, tests/test_env_paths.py for ReSTIR PT's environment ends)."""
-    write_sky(tmp_path / "sky.exr", sky(sun_power=3.0, sun_size=0.15))
-    area = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
-            'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
-    scene = load_scene(_xml(tmp_path, ENVMAP.format(scale=0.5, angle=35) + area))
-    W, nseq, frames = 16, 24, 3
-    ref = trc.render_reference(scene, trc.RenderConfig(method="pt", width=W, height=W, max_depth=depth, seed=9,
-                                                       aovs=[]), spp=1024, passes=32)
-    out = []
-    for s in range(nseq):
-        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=W, height=W, max_depth=depth, seed=100 + s,
-                                                 aovs=[], threads=1))
-        for _ in range(frames):
-            fr = r.render_frame()
-        out.append(fr.color.double())
-    x = torch.stack(out)
-    b = 4
-    bl = x.view(nseq, W // b, b, W // b, b, 3).sum((2, 4)).reshape(nseq, -1)
-    rb = ref.color.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
-    rv = ref.variance.double().view(W // b, b, W // b, b, 3).sum((1, 3)).reshape(-1)
-    diff, var = bl.mean(0) - rb, bl.var(0) / nseq + rv
-    # blocks that see only the sky are exact in both (their spread is float rounding): compared as such
-    exact = var <= (1e-5 * rb.abs() + 1e-7) ** 2
-    assert bool((diff.abs() <= 1e-4 * rb.abs() + 1e-6)[exact].all())
-    zb = diff[~exact] / torch.sqrt(var[~exact])
-    tot = bl.sum(1)
-    z_all = float((tot.mean() - rb.sum()) / torch.sqrt(tot.var() / nseq + rv.sum()))
-    print(f"\n[{method} envmap] z_all {z_all:+.2f}, worst block |z| {float(zb.abs().max()):.2f}")
-    assert abs(z_all) < 4.0 and float(zb.abs().max()) < 4.5
+    assert_block_z_matches(ours, ref, ref_var, "envmap pt vs Mitsuba")

@@ -15,8 +15,7 @@ import torch_restcv as trc
 from torch_restcv.cli import main
 from torch_restcv.scene.animation import Animation
 from torch_restcv.scene.features import STAGES, Pipeline, SceneFeatures
-
-from conftest import shared_scene
+from torch_restcv.testing.checkout import shared_scene
 
 RES = 16
 

@@ -6,9 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from conftest import SHARED_SCENES, missing_shared
-
 import torch_restcv as trc
+from torch_restcv.testing.checkout import SHARED_SCENES, missing_shared
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"

@@ -7,9 +7,11 @@ import pytest
 import torch
 
 from torch_restcv.errors import SceneError
-from torch_restcv.materials import BSDFSample, LobeFlags, MaterialKind, MaterialTable, SurfaceBSDF
+from torch_restcv.materials import BSDFSample, LobeFlags, MaterialKind, MaterialTable
+from torch_restcv.testing.bsdf_checks import (F64, bsdf_of, chi2_pvalue, direction_pairs, draw, eval_pdf_both,
+                                              sphere_grid, wo_at)
+from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_si
 
-F64 = torch.float64
 K = MaterialKind
 
 CONFIGS = {
@@ -56,49 +58,6 @@ def _one_torch_thread():
 @pytest.fixture(params=[torch.float32, torch.float64], ids=["f32", "f64"])
 def dtype(request):
     return request.param
-
-
-def bsdf_of(cfg, n, dtype=F64, device="cpu", uv=None) -> SurfaceBSDF:
-    table = MaterialTable([cfg], device=device, dtype=dtype)
-    uv = torch.zeros(n, 2, dtype=dtype, device=device) if uv is None else uv
-    return table.gather(torch.zeros(n, dtype=torch.int64, device=device), uv)
-
-
-def unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def direction_pairs(rng, n, both_sides=False):
-    """``(wo, wi)`` (n, 3): random, near-specular and (optionally) lower-hemisphere pairs."""
-    wo = unit(rng.normal(size=(n, 3)))
-    if not both_sides:
-        wo[:, 2] = np.where(rng.random(n) < 0.85, np.abs(wo[:, 2]), wo[:, 2])
-    mirror = unit(wo * np.array([-1, -1, 1]) + 0.3 * rng.normal(size=(n, 3)))
-    wi = np.where((rng.random(n) < 0.5)[:, None], mirror, unit(rng.normal(size=(n, 3))))
-    if both_sides:  # mostly same-side pairs
-        same = rng.random(n) < 0.8
-        wi[:, 2] = np.where(same, np.abs(wi[:, 2]) * np.sign(wo[:, 2]), wi[:, 2])
-    return wo, wi
-
-
-def sphere_grid(n_theta=400, n_phi=400):
-    """Midpoint grid over the sphere: directions (M, 3) and solid-angle weights (M,)."""
-    th = (torch.arange(n_theta, dtype=F64) + 0.5) * (math.pi / n_theta)
-    ph = (torch.arange(n_phi, dtype=F64) + 0.5) * (2 * math.pi / n_phi)
-    t, p = torch.meshgrid(th, ph, indexing="ij")
-    d = torch.stack([t.sin() * p.cos(), t.sin() * p.sin(), t.cos()], -1).reshape(-1, 3)
-    w = (t.sin() * (math.pi / n_theta) * (2 * math.pi / n_phi)).reshape(-1)
-    return d, w
-
-
-def wo_at(theta_deg, n=1, phi=0.3):
-    t = math.radians(theta_deg)
-    return torch.tensor([[math.sin(t) * math.cos(phi), math.sin(t) * math.sin(phi), math.cos(t)]], dtype=F64).expand(n, 3)
-
-
-def draw(n, seed):
-    g = torch.Generator().manual_seed(seed)
-    return torch.rand(n, generator=g, dtype=F64), torch.rand(n, 2, generator=g, dtype=F64)
 
 
 # ---- API checklist: smoke, shapes, dtype/device, exceptions ----------------------------------
@@ -262,40 +221,6 @@ def test_pdf_integrates_to_sampled_mass(name, theta):
         assert abs(integral - 1.0) < 1e-3
 
 
-def chi2_pvalue(cfg: dict, wo: torch.Tensor, n: int = 100_000, seed: int = 7, n_cos: int = 16, n_phi: int = 32,
-                sub: int = 8) -> float:
-    """p-value of a chi-square test of ``sample`` against ``pdf`` for the view direction ``wo`` (1, 3).
-
-    Samples are binned over the whole sphere in (cos(theta), phi); expected counts are a midpoint
-    quadrature of the pdf over each bin; small bins are pooled, and one more bin holds invalid and
-    delta samples (expected: ``n`` minus the pdf's integral).
-    """
-    chi2 = pytest.importorskip("scipy.stats").chi2
-    b = bsdf_of(cfg, n)
-    s = b.sample(wo.expand(n, 3), *draw(n, seed))
-    keep = s.valid & ~s.delta
-    wi = s.wi[keep]
-    phi = torch.remainder(torch.atan2(wi[:, 1], wi[:, 0]), 2 * math.pi)
-    ic = ((wi[:, 2] + 1) * 0.5 * n_cos).long().clamp(0, n_cos - 1)
-    ip = (phi / (2 * math.pi) * n_phi).long().clamp(0, n_phi - 1)
-    obs = torch.bincount(ic * n_phi + ip, minlength=n_cos * n_phi).double()
-    c = -1 + (torch.arange(n_cos * sub, dtype=F64) + 0.5) * (2.0 / (n_cos * sub))
-    p = (torch.arange(n_phi * sub, dtype=F64) + 0.5) * (2 * math.pi / (n_phi * sub))
-    cc, pp = torch.meshgrid(c, p, indexing="ij")
-    st = torch.sqrt(1 - cc * cc)
-    d = torch.stack([st * pp.cos(), st * pp.sin(), cc], -1).reshape(-1, 3)
-    bq = bsdf_of(cfg, d.shape[0])
-    dens = bq.pdf(wo.expand_as(d), d).reshape(n_cos, sub, n_phi, sub)
-    exp = dens.sum((1, 3)).reshape(-1) * (2.0 / (n_cos * sub)) * (2 * math.pi / (n_phi * sub)) * n
-    small = exp < 5
-    o = torch.cat([obs[~small], obs[small].sum()[None], torch.tensor([n - obs.sum()], dtype=F64)])
-    e = torch.cat([exp[~small], exp[small].sum()[None], torch.tensor([n - exp.sum()], dtype=F64)])
-    ok = e > 0
-    assert (o[~ok] == 0).all()
-    stat = float(((o[ok] - e[ok]) ** 2 / e[ok]).sum())
-    return float(chi2.sf(stat, int(ok.sum()) - 1))
-
-
 @pytest.mark.parametrize("name", ["diffuse", "rc_ggx", "rc_beckmann", "rc_ggx_aniso", "rc_beckmann_aniso_dcos",
                                   "rc_ggx_dcos", "rp_ggx", "rp_beckmann_nonlinear", "plastic", "twosided_two"])
 def test_chi2_sample_matches_pdf(name):
@@ -360,30 +285,6 @@ def test_reciprocity(name):
 
 
 # ---- Agreement with Mitsuba 3 (scalar_rgb) ---------------------------------------------------
-def _mi_si(mi, wo, uv=(0.0, 0.0)):
-    si = mi.SurfaceInteraction3f()
-    si.sh_frame = mi.Frame3f([0, 0, 1])
-    si.n = [0, 0, 1]
-    si.wi = mi.Vector3f(*wo)
-    si.uv = mi.Point2f(*uv)
-    return si
-
-
-def _mi_cfg(mi, cfg, transforms: bool = False):
-    """Our dict -> Mitsuba's: bitmap ``data`` arrays (H, W) or (H, W, C) become raw ``mi.Bitmap``s
-    (``to_uv`` a transform); with ``transforms`` (scene dicts) every ``to_world`` becomes one too."""
-    if isinstance(cfg, dict):
-        if cfg.get("type") == "bitmap":
-            out = {k: v for k, v in cfg.items() if k != "data"}
-            if "to_uv" in out:
-                out["to_uv"] = mi.ScalarTransform4f(np.asarray(out["to_uv"], dtype=np.float64))
-            data = np.ascontiguousarray(cfg["data"], dtype=np.float32)
-            return dict(out, bitmap=mi.Bitmap(data if data.ndim == 3 else data[..., None]), raw=True)
-        return {k: (mi.ScalarTransform4f(np.asarray(v, dtype=np.float64)) if transforms and k == "to_world"
-                    else _mi_cfg(mi, v, transforms)) for k, v in cfg.items()}
-    return cfg
-
-
 TEX = np.random.default_rng(0).random((5, 7, 3)).astype(np.float32)
 TEXTURED = {
     "diffuse_bitmap": {"type": "diffuse", "reflectance": {"type": "bitmap", "data": TEX}},
@@ -392,21 +293,6 @@ TEXTURED = {
     "rp_bitmap_clamp": {"type": "roughplastic", "distribution": "ggx", "alpha": 0.3, "specular_reflectance": {
         "type": "bitmap", "data": TEX[..., ::-1].copy(), "wrap_mode": "clamp"}},
 }
-
-
-def eval_pdf_both(mi, cfg, wo, wi, uv):
-    """Mitsuba's and our eval / pdf of BSDF dict ``cfg`` for (n, 3) direction pairs at (n, 2) uvs:
-    ``(f_mi (n, 3), pdf_mi (n,), f (n, 3) tensor, pdf (n,) tensor)``."""
-    n = wo.shape[0]
-    mb = mi.load_dict(_mi_cfg(mi, cfg))
-    ctx = mi.BSDFContext()
-    f_mi, p_mi = np.zeros((n, 3)), np.zeros(n)
-    for j in range(n):
-        si = _mi_si(mi, wo[j], uv[j])
-        f_mi[j] = np.array(mb.eval(ctx, si, mi.Vector3f(*wi[j])))
-        p_mi[j] = mb.pdf(ctx, si, mi.Vector3f(*wi[j]))
-    f, p = bsdf_of(cfg, n, uv=torch.from_numpy(uv)).eval_pdf(torch.from_numpy(wo), torch.from_numpy(wi))
-    return f_mi, p_mi, f, p
 
 
 @pytest.mark.parametrize("name", SMOOTH + list(TEXTURED))
@@ -434,7 +320,7 @@ def test_sample_match_mitsuba(mi, name):
     ctx = mi.BSDFContext()
     wi_mi, w_mi, pdf_mi, eta_mi = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n), np.zeros(n)
     for j in range(n):
-        bs, w = mb.sample(ctx, _mi_si(mi, wo[j]), float(u1[j]), mi.Point2f(*u2[j]))
+        bs, w = mb.sample(ctx, mitsuba_si(mi, wo[j]), float(u1[j]), mi.Point2f(*u2[j]))
         wi_mi[j], w_mi[j], pdf_mi[j], eta_mi[j] = np.array(bs.wo), np.array(w), bs.pdf, bs.eta
     s = bsdf_of(cfg, n).sample(torch.from_numpy(wo), torch.from_numpy(u1), torch.from_numpy(u2))
     ok = s.valid.numpy()
@@ -454,8 +340,8 @@ def test_texture_lookup_matches_mitsuba(mi):
             cfg = {"type": "bitmap", "data": TEX, "filter_type": filt, "wrap_mode": wrap}
             if wrap == "repeat":
                 cfg["to_uv"] = to_uv
-            tex = mi.load_dict(_mi_cfg(mi, cfg))
-            ref = np.array([np.array(tex.eval(_mi_si(mi, (0, 0, 1), (u, v)))) for u, v in uv])
+            tex = mi.load_dict(mitsuba_dict(mi, cfg))
+            ref = np.array([np.array(tex.eval(mitsuba_si(mi, (0, 0, 1), (u, v)))) for u, v in uv])
             ours = MaterialTable([{"type": "diffuse", "reflectance": cfg}], dtype=F64).gather(
                 torch.zeros(len(uv), dtype=torch.int64), torch.from_numpy(uv)).diffuse.numpy()
             np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-6, err_msg=f"{filt}/{wrap}")

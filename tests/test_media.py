@@ -23,12 +23,12 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, mitsuba_passes
-
 import torch_restcv as trc
 from torch_restcv.errors import ConfigError, SceneError
 from torch_restcv.media import GridVolume, Medium, ConstVolume, free_flight, read_vol, transmittance, write_vol
 from torch_restcv.media.phase import phase_pdf, sample_phase
+from torch_restcv.testing.checkout import REPO
+from torch_restcv.testing.mitsuba_ref import mitsuba_passes
 from torch_restcv.testing.stats import holm_reject, p_values, z_scores_of_means
 
 ALPHA = 0.01

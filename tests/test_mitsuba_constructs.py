@@ -356,7 +356,7 @@ def test_textured_spot_pt_matches_mitsuba(mi, tmp_path):
     import torch_restcv as trc
     from torch_restcv.testing.stats import z_scores_of_means
 
-    from conftest import mitsuba_passes
+    from torch_restcv.testing.mitsuba_ref import mitsuba_passes
 
     path = _spot_scene(tmp_path, SPOT.format(png=_write_png(tmp_path), filt=""))
     ref, ref_var = mitsuba_passes(mi, path, passes=8, spp=64, max_depth=3)

@@ -26,7 +26,8 @@ import torch_restcv as trc
 from torch_restcv.accel.embree import EmbreeIntersector
 from torch_restcv.errors import SceneError
 from torch_restcv.tracing.surface import SceneGeometry
-from test_textured_emitters import _mitsuba_emitter_eval, _mitsuba_radiance, texels
+from torch_restcv.testing.mitsuba_ref import mitsuba_emitter_eval, mitsuba_texture
+from torch_restcv.testing.scenes import texels
 
 
 CYLINDERS = {
@@ -43,7 +44,7 @@ def test_textured_cylinder_emitter_matches_mitsuba(mi, case):
     tex = {"type": "bitmap", "data": texels(), "filter_type": "nearest"}
     shape = CYLINDERS[case]
     ours = trc.load_scene({"type": "scene", "c": {**shape, "emitter": {"type": "area", "radiance": tex}}})
-    ms = mi.load_dict({"type": "scene", "c": {**shape, "emitter": {"type": "area", "radiance": _mitsuba_radiance(mi, tex)}}})
+    ms = mi.load_dict({"type": "scene", "c": {**shape, "emitter": {"type": "area", "radiance": mitsuba_texture(mi, tex)}}})
     p0 = np.asarray(shape.get("p0", [0, 0, 0]), float)
     p1 = np.asarray(shape.get("p1", [0, 0, 1]), float)
     rng = np.random.default_rng(4)
@@ -60,7 +61,7 @@ def test_textured_cylinder_emitter_matches_mitsuba(mi, case):
     front = (si.ng * torch.tensor(d, dtype=torch.float32)[idx]).sum(-1) < 0
     got = np.zeros((n, 3))
     got[idx.numpy()] = torch.where(front[:, None], si.emission, torch.zeros_like(si.emission)).double().numpy()
-    want = _mitsuba_emitter_eval(mi, ms, o, d)
+    want = mitsuba_emitter_eval(mi, ms, o, d)
     lit = want.max(1) > 0
     assert lit.sum() > 80
     # Texel edges: the tessellation moves a hit by < 1e-4 of the circumference; allow 3 % of the lanes.
@@ -137,7 +138,7 @@ def test_emitting_side_follows_the_shading_normal_as_mitsuba(mi, tmp_path):
     wo = np.stack([np.cos(ang), np.zeros_like(ang), np.sin(ang)], 1)     # towards the viewer
     p = np.array([0.2, 0.2, 0.0])
     o = p + 2.0 * wo
-    want = _mitsuba_emitter_eval(mi, ms, o, -wo)[:, 0]
+    want = mitsuba_emitter_eval(mi, ms, o, -wo)[:, 0]
     hit = ctx.intersector.intersect(torch.tensor(o, dtype=torch.float32), torch.tensor(-wo, dtype=torch.float32))
     assert bool(hit.valid.all())
     si = ctx.geometry.interaction(hit)

@@ -11,8 +11,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import mitsuba_passes
-
 import torch_restcv as trc
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import MaterialTable
@@ -20,6 +18,7 @@ from torch_restcv.scene import load_scene
 from torch_restcv.scene.meshes import MeshData
 from torch_restcv.scene.serialized import read_serialized, write_serialized
 from torch_restcv.scene.spectra import spectrum_to_rgb
+from torch_restcv.testing.mitsuba_ref import mitsuba_passes
 
 
 def scene_xml(tmp_path: Path, body: str, name: str = "scene.xml") -> Path:

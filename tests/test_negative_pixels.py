@@ -12,10 +12,9 @@ import math
 import pytest
 import torch
 
-from conftest import reference
-
 import torch_restcv as trc
 from torch_restcv.scene.transforms import rotate, scale, translate
+from torch_restcv.testing.cache import reference
 
 RES = 24
 DEPTH = 4

@@ -1,7 +1,7 @@
 """Tests of Mitsuba 3's ``principled`` BSDF (torch_restcv/materials/principled.py).
 
 Checked against Mitsuba 3's ``eval`` / ``pdf`` / ``sample`` (scalar_rgb) like the other BSDFs
-(``test_materials.py``, ``test_bsdfs_new.py``), plus math properties (chi-square of ``sample``
+(``test_materials.py``, ``test_dielectric_and_wrapper_bsdfs.py``), plus math properties (chi-square of ``sample``
 against ``pdf``, the pdf's integral, ``weight = eval / pdf``), the flags the integrators read, the
 parameter errors, and one ``pt`` image against a converged Mitsuba render.
 """
@@ -16,9 +16,10 @@ import torch_restcv as trc
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
 from torch_restcv.materials.principled import PARAMS
-
-from test_materials import (F64, _mi_cfg, _mi_si, bsdf_of, chi2_pvalue, direction_pairs, draw, eval_pdf_both,
-                            sphere_grid, wo_at)
+from torch_restcv.testing.bsdf_checks import (F64, bsdf_of, chi2_pvalue, direction_pairs, draw, eval_pdf_both,
+                                              sphere_grid, wo_at)
+from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference, mitsuba_si
+from torch_restcv.testing.stats import block_z
 
 K = MaterialKind
 TEX = np.random.default_rng(3).random((4, 5, 3)).astype(np.float32)
@@ -109,12 +110,12 @@ def test_sample_match_mitsuba(mi, name):
     wo = direction_pairs(rng, n, both_sides=name in BOTH_SIDES)[0]
     u1, u2 = rng.random(n), rng.random((n, 2))
     uv = rng.uniform(0, 1, (n, 2))
-    mb = mi.load_dict(_mi_cfg(mi, cfg))
+    mb = mi.load_dict(mitsuba_dict(mi, cfg))
     ctx = mi.BSDFContext()
     wi_mi, w_mi, pdf_mi, eta_mi = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n), np.zeros(n)
     lobe_mi = np.zeros(n, np.int64)
     for j in range(n):
-        bs, w = mb.sample(ctx, _mi_si(mi, wo[j], uv[j]), float(u1[j]), mi.Point2f(*u2[j]))
+        bs, w = mb.sample(ctx, mitsuba_si(mi, wo[j], uv[j]), float(u1[j]), mi.Point2f(*u2[j]))
         wi_mi[j], w_mi[j], pdf_mi[j], eta_mi[j] = np.array(bs.wo), np.array(w), bs.pdf, bs.eta
         lobe_mi[j] = (int(LobeFlags.DIFFUSE_REFLECTION) if mi.has_flag(bs.sampled_type, mi.BSDFFlags.DiffuseReflection)
                       else int(LobeFlags.GLOSSY_TRANSMISSION) if mi.has_flag(bs.sampled_type, mi.BSDFFlags.Transmission)
@@ -353,26 +354,10 @@ def _image_scene_dict(size: int = IMG):
     return d
 
 
-def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
-    """z-scores of ``block`` x ``block`` sums of ``diff`` (H, W, 3) with per-pixel variances ``var``."""
-    h, w, c = diff.shape
-    d = diff.reshape(h // block, block, w // block, block, c).sum((1, 3))
-    v = var.reshape(h // block, block, w // block, block, c).sum((1, 3))
-    return d / np.sqrt(v)
-
-
 def _mitsuba_reference(passes: int = 8, spp: int = 64):
     """Mitsuba's ``path`` on :func:`_image_scene_dict`: (mean (H, W, 3), variance of the mean)."""
-    from conftest import mitsuba_passes, run_once
-
-    def render():
-        mi = pytest.importorskip("mitsuba")
-        mi.set_variant("scalar_rgb")
-
-        mean, var = mitsuba_passes(mi, mi.load_dict(_mi_cfg(mi, _image_scene_dict(), transforms=True)), passes, spp, max_depth=IMG_DEPTH)
-        return {"color": torch.from_numpy(mean), "variance": torch.from_numpy(var)}
-
-    out = run_once(("principled.mitsuba", _image_scene_dict(), IMG_DEPTH, passes, spp), render)
+    key = ("principled.mitsuba", _image_scene_dict(), IMG_DEPTH, passes, spp)
+    out = mitsuba_path_reference(key, _image_scene_dict(), IMG_DEPTH, passes, spp)
     return {k: v.numpy() for k, v in out.items()}
 
 
@@ -388,7 +373,7 @@ def test_pt_matches_mitsuba(mi):
     diff = m - ref["color"]
     var = ours.variance.numpy().astype(np.float64) + ref["variance"]
     z_all = diff.sum() / math.sqrt(var.sum())
-    z = _block_z(diff, var, 4)
+    z = block_z(diff, var, 4)
     print(f"\n[principled] pt vs Mitsuba: image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
           f"mean z^2 {np.mean(z ** 2):.2f}, relative difference {diff.sum() / ref['color'].sum():+.4f}")
     # Variances from 8 passes each (t-distributed z with 7+ dof): 5 sigma bounds on 108 block-channels
@@ -398,7 +383,7 @@ def test_pt_matches_mitsuba(mi):
     plain = trc.load_scene({k: (dict(v, bsdf={"type": "diffuse"}) if k in ("tall_box", "short_box", "back") else v)
                             for k, v in _image_scene_dict().items()})
     other = trc.render_reference(plain, cfg, spp=64, passes=8)
-    zp = _block_z(other.color.numpy() - ref["color"], other.variance.numpy() + ref["variance"], 4)
+    zp = block_z(other.color.numpy() - ref["color"], other.variance.numpy() + ref["variance"], 4)
     assert np.abs(zp).max() > 8.0
 
 
@@ -409,7 +394,7 @@ def test_restir_methods_unbiased(method):
     """Mean of independent 2-frame sequences (temporal and spatial reuse in the second frame) against
     our converged pixel-centre ``pt`` (max_depth 2 for the direct-light method): the shifts and the DI
     reuse re-evaluate the principled BSDFs (transmission included) at other pixels' vertices."""
-    from conftest import reference
+    from torch_restcv.testing.cache import reference
 
     size = 16
     depth = 2 if method.endswith("_di") else IMG_DEPTH
@@ -462,7 +447,7 @@ def test_xml_png_textures_match_mitsuba(mi, tmp_path):
     wo, wi = wo / np.linalg.norm(wo, axis=1, keepdims=True), wi / np.linalg.norm(wi, axis=1, keepdims=True)
     uv = rng.uniform(0, 1, (n, 2))
     ctx = mi.BSDFContext()
-    f_mi = np.array([np.array(mb.eval(ctx, _mi_si(mi, wo[j], uv[j]), mi.Vector3f(*wi[j]))) for j in range(n)])
+    f_mi = np.array([np.array(mb.eval(ctx, mitsuba_si(mi, wo[j], uv[j]), mi.Vector3f(*wi[j]))) for j in range(n)])
     b = MaterialTable(scene.materials, dtype=F64).gather(torch.zeros(n, dtype=torch.int64), torch.from_numpy(uv))
     assert b.principled[:, PARAMS.index("roughness")].unique().numel() > 2      # the texture varies
     f = b.eval(torch.from_numpy(wo), torch.from_numpy(wi)).numpy()

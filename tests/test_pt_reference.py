@@ -17,8 +17,7 @@ import torch
 
 import torch_restcv as trc
 from torch_restcv.io import read_exr, read_exr_metadata
-
-from conftest import DATA, shared_scene
+from torch_restcv.testing.checkout import DATA, shared_scene
 
 REFS = DATA / "references"
 

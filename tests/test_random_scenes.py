@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import DATA, mitsuba_passes, reference
-
 import torch_restcv as trc
 from torch_restcv.testing import BSDFS, TRANSMISSIVE, generate_scene
-from torch_restcv.testing.power import emitted_image, state_power_of_holm_test
+from torch_restcv.testing.cache import reference
+from torch_restcv.testing.checkout import DATA
+from torch_restcv.testing.mitsuba_ref import mitsuba_passes
+from torch_restcv.testing.power import assert_no_rejection, emitted_image
 from torch_restcv.testing.stats import block_sums, holm_adjusted, holm_reject, p_values, z_scores, z_scores_of_means
 
 REFS = DATA / "random_scenes"
@@ -115,16 +116,8 @@ def _index() -> dict:
 
 
 def _assert_no_rejection(z: np.ndarray, dof: int, label: str, power=None) -> None:
-    """Holm-Bonferroni over ``z`` rejects nothing at ALPHA; ``power``: (samples, ref, ref_var, emitted) of
-    a test of independent estimates, whose power is then stated (torch_restcv.testing.power)."""
-    adj = holm_adjusted(p_values(z, dof))
-    tested = np.abs(z[~np.isnan(z)])
-    print(f"{label}: {tested.size} hypotheses, max |z| {tested.max():.2f}, min Holm p {np.nanmin(adj):.3g}")
-    assert not (np.isfinite(adj) & (adj <= ALPHA)).any(), (
-        f"{label}: Holm-Bonferroni rejects at {ALPHA}: z {z[np.isfinite(adj) & (adj <= ALPHA)].round(2).tolist()}")
-    if power is not None:
-        samples, ref, ref_var, emitted = power
-        state_power_of_holm_test(samples, ref, ref_var, z, dof, ALPHA, label, emitted=emitted)
+    """Holm-Bonferroni over ``z`` rejects nothing at ALPHA, and the power is stated (torch_restcv.testing.power)."""
+    assert_no_rejection(z, dof, label, ALPHA, power)
 
 
 def _committed_scene(seed: int, meta: dict):

@@ -9,18 +9,17 @@ with one spatial update round (r_ij ≡ 1 in F_j *and* D̂_ij), and biased with 
 and documented here, not asserted away.
 
 Test: mean over independent sequences at frame n equals the ``pt`` reference within a few standard
-errors of 8 x 8 block sums (helpers of tests/test_restir_pt.py), static and moving camera, diffuse
+errors of 8 x 8 block sums (torch_restcv/testing/restir_pt_runs.py), static and moving camera, diffuse
 and glossy Cornell box, 24 x 24.
 """
 import pytest
 import torch
 
-from test_restir_pt import DEPTH, _box, _moving_cameras, assert_unbiased, boxes, rel_mse, run_frames, settings, z_scores  # noqa: F401
-
-from conftest import run_once
-
 import torch_restcv as trc
 from torch_restcv.cv import CVMode
+from torch_restcv.testing.cache import run_once
+from torch_restcv.testing.restir_pt_runs import (assert_unbiased, box_of, moving_cameras, rel_mse, run_frames, settings,
+                                                 z_scores)
 
 SEQ = 3        # frames per sequence (the test looks at the last one)
 RUNS = 96      # independent sequences (the power bar: docs/methods.md, "The power of the bias tests")
@@ -40,15 +39,7 @@ def run_mode(box, mode, n=RUNS, seq=SEQ, cameras=None, **kw):
 
 
 def _run_mode(box, mode, n, seq, cameras, **kw):
-    from torch_restcv.integrators.restir_pt import ReSTIRPT
-    import test_restir_pt as base
-
-    orig = base.ReSTIRPT
-    base.ReSTIRPT = lambda ctx, s, depth: ReSTIRPT(ctx, s, depth, mode)   # run_frames builds the integrator
-    try:
-        return run_frames(box, cv_settings(**kw), n, seq_len=seq, cameras=cameras)
-    finally:
-        base.ReSTIRPT = orig
+    return run_frames(box, cv_settings(**kw), n, seq_len=seq, cameras=cameras, cv_mode=mode)
 
 
 UNBIASED = ["decoupled", "restcv", "stcv", "const_ratio"]
@@ -57,8 +48,8 @@ UNBIASED = ["decoupled", "restcv", "stcv", "const_ratio"]
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", UNBIASED)
 def test_unbiased_moving_camera_diffuse(mode, boxes):
-    box = _box(boxes, "diffuse")
-    cams = _moving_cameras(box.scene.camera, SEQ)
+    box = box_of(boxes, "diffuse")
+    cams = moving_cameras(box.scene.camera, SEQ)
     frames = run_mode(box, mode, cameras=cams)
     assert_unbiased(frames, box.reference(box.scene.camera), f"{mode} diffuse moving")
 
@@ -66,7 +57,7 @@ def test_unbiased_moving_camera_diffuse(mode, boxes):
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["restcv"])   # stcv passes too (it is checked on the moving diffuse box); kept out for time
 def test_unbiased_static_glossy(mode, boxes):
-    box = _box(boxes, "glossy")
+    box = box_of(boxes, "glossy")
     frames = run_mode(box, mode, n=GLOSSY_RUNS)
     assert_unbiased(frames, box.reference(box.scene.camera), f"{mode} glossy static")
 
@@ -77,10 +68,10 @@ def test_unbiased_veach_mis_colorized_moving(mode):
     """Chromatic lights of very different sizes and powers, glossy plates, moving camera. Heavy-tailed as
     veach-mis (test_restir_pt), more so at the moved camera: 384 sequences detect 3.5 % of the image, so
     the power is stated with a 5 % / 8 % bar; the 1 % bar is met on the Cornell boxes."""
-    from test_restir_pt import SharedSceneBox
+    from torch_restcv.testing.restir_pt_runs import SharedSceneBox
 
     box = SharedSceneBox("veach-mis-colorized/scene_tess.xml")
-    cams = _moving_cameras(box.scene.camera, SEQ)
+    cams = moving_cameras(box.scene.camera, SEQ)
     frames = run_mode(box, mode, n=384, cameras=cams)
     assert_unbiased(frames, box.reference(cams[-1]), f"{mode} veach-mis-colorized moving", image_bar=0.05, reuse_bar=0.08)
 
@@ -88,7 +79,7 @@ def test_unbiased_veach_mis_colorized_moving(mode):
 @pytest.mark.slow
 def test_ablations_unbiased_four_connected_multi_update(boxes):
     """Supplement 3.2 ablations: 4 fixed neighbours and U = 5 CV update rounds (restcv stays unbiased)."""
-    box = _box(boxes, "diffuse")
+    box = box_of(boxes, "diffuse")
     frames = run_mode(box, "restcv", pattern="four_connected", spatial_update_rounds=5)
     assert_unbiased(frames, box.reference(box.scene.camera), "restcv diffuse static four_connected U=5")
 
@@ -96,7 +87,7 @@ def test_ablations_unbiased_four_connected_multi_update(boxes):
 @pytest.mark.slow
 def test_restcv_variance_below_restir_pt(boxes):
     """Per-pixel variance over independent sequences at equal frame count: restcv < restir_pt."""
-    box = _box(boxes, "glossy")
+    box = box_of(boxes, "glossy")
     ref = box.reference(box.scene.camera)
     cv = run_mode(box, "restcv", n=GLOSSY_RUNS)
     pt = run_mode(box, "restir_pt", n=GLOSSY_RUNS)
@@ -134,7 +125,7 @@ def test_const_ratio_biased_with_update_rounds(boxes):
     """Documented bias: const_ratio with U = 5 (as in the release, update rounds apply r_ij to F_j but
     the stored D̂_ij used r_ij = 1). The Cornell box's coloured walls next to the white floor / ceiling
     (4-connected neighbours) make it visible: the image total is off by more than 3 standard errors."""
-    box = _box(boxes, "diffuse")
+    box = box_of(boxes, "diffuse")
     frames = run_mode(box, "const_ratio", pattern="four_connected", spatial_update_rounds=5)
     z_all, zb = z_scores(frames, box.reference(box.scene.camera))
     print(f"const_ratio U=5 four_connected diffuse: z_all={z_all:.2f} max|z_block|={float(zb.abs().max()):.2f}")

@@ -30,8 +30,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import reference
-
 import torch_restcv as trc
 from torch_restcv.cv import center_weight_closed_form
 from torch_restcv.integrators.di import DISurface, evaluate, proxy_lobes
@@ -39,7 +37,11 @@ from torch_restcv.integrators.screen import disk_offsets, reproject, similar, sp
 from torch_restcv.integrators.di.shading import LightTable
 from torch_restcv.scene.camera import generate_rays, project_to_film
 from torch_restcv.scene.transforms import look_at
+from torch_restcv.testing.cache import reference, reference_arrays
 from torch_restcv.testing.power import assert_power_of_total, emitted_image
+from torch_restcv.testing.scenes import cornell_camera
+from torch_restcv.testing.sequences import last_frames, small_config
+from torch_restcv.testing.stats import rel_mse_of_mean, sequence_z_scores
 
 RES = 16            # image side for the unbiasedness tests
 FRAMES = 4          # 3 warm-up frames, the 4th is measured
@@ -48,17 +50,8 @@ RADIUS = 6.0        # spatial radius scaled to the small image (default 30 px is
 SEED0 = int(os.environ.get("TRC_DI_SEED", "1"))
 
 
-def _camera(scene, f: int, moving: bool):
-    """Frame f's camera: static, or sliding right/up while turning (~0.5 px per frame at 16 px)."""
-    if not moving:
-        return scene.camera
-    eye = [0.1 * f, 0.05 * f, 3.9]
-    return dataclasses.replace(scene.camera, to_world=torch.tensor(look_at(eye, [0.05 * f, 0.0, 0.0], [0, 1, 0])))
-
-
 def _cfg(method="pt", res=RES, **kw):
-    # negative: keep, the raw estimate (the default clamp is biased by design, docs/negative-pixels.md).
-    return trc.RenderConfig(method=method, width=res, height=res, aovs=[], threads=1, negative="keep", **kw)
+    return small_config(method, res, **kw)
 
 
 # Animated meshes: the light slides and grows (area Jacobian != 1), the short box slides and turns.
@@ -73,7 +66,7 @@ ANIMATIONS = {
 def _reference_scene(variant: str, moving: bool, res: int = RES, animation: str | None = None):
     """The scene (camera, animated geometry) of the measured frame, at which the reference is rendered."""
     sc = trc.scenes.cornell_box(variant, width=res, height=res)
-    sc = dataclasses.replace(sc, camera=_camera(sc, FRAMES - 1, moving))
+    sc = dataclasses.replace(sc, camera=cornell_camera(sc, FRAMES - 1, moving))
     if animation is not None:
         from torch_restcv.scene.animation import parse_animation
 
@@ -85,37 +78,16 @@ def _reference_scene(variant: str, moving: bool, res: int = RES, animation: str 
 def _reference(variant: str, moving: bool, res: int = RES, spp: int = 4096, animation: str | None = None):
     """``pt`` with max_depth 2 at the measured frame's camera: (mean, variance of the mean), float64 numpy."""
     sc = _reference_scene(variant, moving, res, animation)
-    ref = reference(sc, _cfg("pt", res, max_depth=2, seed=99), spp=spp, passes=32)
-    return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+    return reference_arrays(sc, _cfg("pt", res, max_depth=2, seed=99), spp=spp, passes=32)
 
 
 def _sequences(variant, method, di, moving, nseq=NSEQ, frames=FRAMES, seed0=SEED0, animation=None):
     sc = trc.scenes.cornell_box(variant, width=RES, height=RES)
     anim = None if animation is None else ANIMATIONS[animation]
     # The nseq sequences are the replicas of one render (independent: tests/test_replicas.py).
-    r = trc.Renderer(sc, _cfg(method, seed=seed0, di=di).model_copy(update={"replicas": nseq}), animation=anim)
-    for f in range(frames):
-        r.set_camera(_camera(sc, f, moving))
-        fr = r.render_frame()
-    assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-    return fr.color.numpy().astype(np.float64)
-
-
-def _blocks(x: np.ndarray, b: int = 4) -> np.ndarray:
-    *lead, H, W, C = x.shape
-    return x.reshape(*lead, H // b, b, W // b, b, C).sum((-4, -2))
-
-
-def _zscores(imgs: np.ndarray, ref: np.ndarray, ref_var: np.ndarray):
-    """z of the image total and of 4 x 4 block sums (per channel; blocks without variance dropped)."""
-    n = imgs.shape[0]
-    tot = imgs.sum((1, 2, 3))
-    z_tot = (tot.mean() - ref.sum()) / math.sqrt(tot.var(ddof=1) / n + ref_var.sum())
-    bl = _blocks(imgs)
-    var = bl.var(0, ddof=1) / n + _blocks(ref_var)
-    ok = var > 0
-    z = (bl.mean(0) - _blocks(ref))[ok] / np.sqrt(var[ok])
-    return float(z_tot), z
+    cfg = _cfg(method, seed=seed0, di=di).model_copy(update={"replicas": nseq})
+    cameras = [cornell_camera(sc, f, moving) for f in range(frames)]
+    return last_frames(sc, cfg, frames, animation=anim, cameras=cameras)[0]
 
 
 CASES = {
@@ -149,26 +121,20 @@ def test_unbiased_against_pt_depth2(case):
     nseq = NSEQ_MOVING.get(case, NSEQ)
     imgs = _sequences(variant, method, di, moving, nseq=nseq, animation=anim)
     ref, ref_var = _reference(variant, moving, animation=anim)
-    z_tot, z = _zscores(imgs, ref, ref_var)
+    z_tot, z = sequence_z_scores(imgs, ref, ref_var)
     msg = (f"{case}: z_total={z_tot:+.2f}, worst block |z|={np.abs(z).max():.2f}, "
            f"{int((np.abs(z) > 3).sum())} of {z.size} blocks beyond 3, mean z^2={np.mean(z**2):.2f}")
     print(msg)
     assert abs(z_tot) < 3.0, msg
     assert float(np.abs(z).max()) < 5.0, msg
     assert int((np.abs(z) > 3.0).sum()) <= z.size // 8, msg
-    # The power of the image-total bound (channels summed, as in _zscores): 1 % of the image, 3 % of its
+    # The power of the image-total bound (channels summed, as in sequence_z_scores): 1 % of the image, 3 % of its
     # reuse part (the image less the emission seen directly at the reference's pixel centres).
     emitted = emitted_image(_reference_scene(variant, moving, animation=anim), _cfg("pt", max_depth=2))
     assert_power_of_total(imgs, ref, ref_var, emitted, 3.0, case)
 
 
 # ---- variance ------------------------------------------------------------------------------------
-def _relmse(img: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> float:
-    """relMSE = mean((x - ref)^2 / (ref^2 + 1e-2)), minus the reference's own share."""
-    den = ref ** 2 + 1e-2
-    return float(np.mean((img - ref) ** 2 / den) - np.mean(ref_var / den))
-
-
 def _two_colour_box(res: int):
     """The Cornell box with its light split into a red and a blue triangle (colour noise for one-sample DI)."""
     sc = trc.scenes.cornell_box("diffuse", width=res, height=res)
@@ -185,7 +151,7 @@ def _mean_relmse(scene, methods, res, frames, ref_spp):
     err = {}
     for name, method, kw in methods:
         r = trc.Renderer(scene, _cfg(method, res, seed=5, **kw))
-        err[name] = float(np.mean([_relmse(r.render_frame().color.numpy().astype(np.float64), R, V)
+        err[name] = float(np.mean([rel_mse_of_mean(r.render_frame().color.numpy().astype(np.float64), R, V)
                                    for _ in range(frames)]))
     return err
 

@@ -2,126 +2,24 @@
 is unbiased: the mean over independent frames / sequences matches the ``pt`` reference within a few
 standard errors. Standard errors come from the spread of per-frame *block sums* (8 x 8 pixels), so the
 pixel correlations introduced by spatial reuse are accounted for."""
-import dataclasses
-import types
-
 import pytest
 import torch
-
-from conftest import reference
 
 import torch_restcv as trc
 from torch_restcv.integrators import FrameInputs
 from torch_restcv.integrators.restir_pt import ReSTIRPT, generate_candidates, primary_hits
 from torch_restcv.numerics import GuardStats
 from torch_restcv.sampling import Sampler
-from torch_restcv.scene.camera import generate_rays
 from torch_restcv.shift import RcRule
-from torch_restcv.testing.power import IMAGE_BAR, REUSE_BAR, assert_power_of_total, emitted_image
+from torch_restcv.testing.restir_pt_runs import (DEPTH, H, W, assert_unbiased, box_of, moving_cameras, rel_mse,
+                                                 run_frames, settings, SharedSceneBox)
 
-W = H = 24
-DEPTH = 6
-
-
-def settings(**kw):
-    base = dict(candidates=1, direct="reservoir", shift="hybrid", roughness_threshold=0.2, near_field_distance=0.1,
-                jacobian_rejection=None, temporal=False, history=20.0, spatial=False, neighbors=3, radius=8.0,
-                pattern="disk", spatial_rounds=1, normal_threshold=0.5, depth_threshold=0.1)
-    base.update(kw)
-    return types.SimpleNamespace(**base)
-
-
-class Box:
-    def __init__(self, variant):
-        self.scene = trc.scenes.cornell_box(variant, width=W, height=H)
-        self.cfg = trc.RenderConfig(width=W, height=H, max_depth=DEPTH, aovs=[])
-        self.r = trc.Renderer(self.scene, self.cfg)
-        self.ctx = self.r.ctx
-
-    def rays(self, camera):
-        pix = torch.arange(W * H)
-        xy = torch.stack([(pix % W).float() + 0.5, (pix // W).float() + 0.5], -1)
-        o, d = generate_rays(camera, xy, W, H)
-        return o, d, self.ctx.intersector.intersect(o, d)
-
-    def reference(self, camera):
-        """Converged ``pt`` at ``camera`` (rendered once per test run, conftest.reference). 1024 spp: the
-        reference then carries ~5 % of the variance of the z-scores (the sequences the rest)."""
-        scene = dataclasses.replace(self.scene, camera=camera)
-        ref = reference(scene, self.cfg, spp=1024, passes=32)
-        ref.emitted = torch.from_numpy(emitted_image(scene, self.cfg))     # the part no reuse pass estimates
-        return ref
-
-
-@pytest.fixture(scope="module")
-def boxes():
-    return {}
-
-
-def _box(boxes, variant):
-    if variant not in boxes:
-        boxes[variant] = Box(variant)
-    return boxes[variant]
-
-
-def z_scores(frames: torch.Tensor, ref: trc.Frame, block: int = 8):
-    """(z of the image total, (B,) z of block sums) of the mean of ``frames`` (F, P, 3) against ``ref``."""
-    n = frames.shape[0]
-    x = frames.double().view(n, H // block, block, W // block, block, 3).sum((2, 4)).reshape(n, -1)
-    r = ref.color.double().view(H // block, block, W // block, block, 3).sum((1, 3)).reshape(-1)
-    rv = ref.variance.double().view(H // block, block, W // block, block, 3).sum((1, 3)).reshape(-1)
-    zb = (x.mean(0) - r) / torch.sqrt(x.var(0) / n + rv)
-    tot = x.sum(1)
-    z_all = (tot.mean() - r.sum()) / torch.sqrt(tot.var() / n + rv.sum())
-    return float(z_all), zb
-
-
-Z_TOTAL, Z_BLOCK = 4.0, 4.5     # the bounds on |z| of the image total and of each block
-
-
-def assert_unbiased(frames, ref, label, image_bar=IMAGE_BAR, reuse_bar=REUSE_BAR):
-    """No bias beyond the bounds, and the power to see one (torch_restcv.testing.power): the image total
-    (summed over channels) must detect a 1 % bias of the image and 3 % of its reuse part (a test given
-    other bars says why)."""
-    z_all, zb = z_scores(frames, ref)
-    print(f"{label}: z_all={z_all:.2f} max|z_block|={float(zb.abs().max()):.2f} mean z^2={float((zb ** 2).mean()):.2f}")
-    assert abs(z_all) < Z_TOTAL, f"{label}: image total off by {z_all:.2f} standard errors"
-    assert float(zb.abs().max()) < Z_BLOCK, f"{label}: worst block off by {float(zb.abs().max()):.2f} standard errors"
-    assert_power_of_total(frames, ref.color, ref.variance, getattr(ref, "emitted", None), Z_TOTAL, label,
-                          image_bar, reuse_bar)
-
-
-def rel_mse(frames, ref):
-    r = ref.color.view(1, -1, 3).double()
-    return float(((frames.double() - r) ** 2 / (r ** 2 + 1e-2)).mean())
-
-
-def run_frames(box, s, n, seq_len=1, cameras=None):
-    """Last frame of ``n`` independent sequences of ``seq_len`` frames, (n, P, 3).
-
-    The sequences are n replica bands of one film (``FrameInputs.view_height``: no reuse across
-    bands, tests/test_replicas.py), each band with its own random numbers."""
-    pt = ReSTIRPT(box.ctx, s, DEPTH)
-    cams = cameras or [box.scene.camera] * seq_len
-    rays = []
-    for c in cams:
-        o, d, hit = box.rays(c)
-        rays.append((o.repeat(n, 1), d.repeat(n, 1),
-                     type(hit)(t=hit.t.repeat(n), prim=hit.prim.repeat(n), bary=hit.bary.repeat(n, 1), valid=hit.valid.repeat(n))))
-    state = None
-    for t in range(seq_len):
-        o, d, hit = rays[t]
-        frame = FrameInputs(hit=hit, o=o, d=d, camera=cams[t], prev_camera=cams[t - 1] if t else None, prev_ctx=None,
-                            sampler=Sampler(11, t), guards=GuardStats(), width=W, height=H * n, view_height=H)
-        res = pt.render(frame, state)
-        state = res.state
-    return res.color.view(n, W * H, 3)
 
 
 @pytest.mark.parametrize("variant", ["diffuse", "glossy"])
 def test_candidates_equal_path_tracer_events(variant, boxes):
     """Sum of the streamed events (+ emission seen directly) is exactly pt's path (same keys, no RR)."""
-    box = _box(boxes, variant)
+    box = box_of(boxes, variant)
     o, d, hit = box.rays(box.scene.camera)
     prim = primary_hits(box.ctx, hit, o, d)
     tracer = trc.integrators.PathTracer(box.ctx, DEPTH, russian_roulette=False)
@@ -136,7 +34,7 @@ def test_candidates_equal_path_tracer_events(variant, boxes):
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["diffuse", "glossy"])
 def test_candidates_unbiased(variant, boxes):
-    box = _box(boxes, variant)
+    box = box_of(boxes, variant)
     frames = run_frames(box, settings(candidates=2), 192)
     assert_unbiased(frames, box.reference(box.scene.camera), f"candidates {variant}")
 
@@ -144,7 +42,7 @@ def test_candidates_unbiased(variant, boxes):
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["diffuse", "glossy"])
 def test_spatial_unbiased_and_lower_error(variant, boxes):
-    box = _box(boxes, variant)
+    box = box_of(boxes, variant)
     ref = box.reference(box.scene.camera)
     frames = run_frames(box, settings(spatial=True, radius=4.0), 512)
     assert_unbiased(frames, ref, f"spatial {variant}")
@@ -161,22 +59,12 @@ def pt_rel_mse(box, ref, n=64):
     return rel_mse(torch.stack([r.render_frame(i).color.view(-1, 3) for i in range(n)]), ref)
 
 
-def _moving_cameras(camera, n):
-    cams = []
-    for t in range(n):
-        m = camera.to_world.clone()
-        m[0, 3] += 0.02 * (t - n + 1)      # slides along x, ending at the scene's camera
-        m[1, 3] += 0.01 * (t - n + 1)
-        cams.append(dataclasses.replace(camera, to_world=m))
-    return cams
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("moving", [False, True])
 @pytest.mark.parametrize("spatial", [False, True])
 def test_temporal_unbiased(spatial, moving, boxes):
-    box = _box(boxes, "diffuse")
-    cams = _moving_cameras(box.scene.camera, 4) if moving else None
+    box = box_of(boxes, "diffuse")
+    cams = moving_cameras(box.scene.camera, 4) if moving else None
     s = settings(temporal=True, spatial=spatial)
     frames = run_frames(box, s, 128, seq_len=4, cameras=cams)
     ref = box.reference(box.scene.camera)
@@ -206,25 +94,13 @@ def test_renderer_dispatch_state_and_stats():
         trc.Renderer(scene, trc.RenderConfig(method="restir_pt", spp=2))
 
 
-class SharedSceneBox(Box):
-    """A shared test scene at W x H, same interface as :class:`Box`."""
-
-    def __init__(self, rel):
-        from conftest import shared_scene
-
-        self.scene = trc.load_scene(str(shared_scene(rel)))
-        self.cfg = trc.RenderConfig(width=W, height=H, max_depth=DEPTH, aovs=[])
-        self.r = trc.Renderer(self.scene, self.cfg)
-        self.ctx = self.r.ctx
-
-
 @pytest.mark.slow
 def test_veach_mis_temporal_spatial_unbiased():
     """The glossy plates and the 3000x brighter small light of veach-mis (tessellated spheres). Its
     pixels are heavy-tailed (the small light through the glossy plates), so 384 sequences detect 3 % of
     the image, not 1 %: the power is stated, with that bar; the 1 % bar is met on the Cornell boxes."""
     box = SharedSceneBox("veach-mis/scene_tess.xml")
-    cams = _moving_cameras(box.scene.camera, 3)
+    cams = moving_cameras(box.scene.camera, 3)
     frames = run_frames(box, settings(temporal=True, spatial=True), 384, seq_len=3, cameras=cams)
     assert_unbiased(frames, box.reference(box.scene.camera), "veach-mis temporal+spatial moving",
                     image_bar=0.03, reuse_bar=0.05)
@@ -233,7 +109,7 @@ def test_veach_mis_temporal_spatial_unbiased():
 @pytest.mark.slow
 def test_two_spatial_rounds_unbiased(boxes):
     """Several spatial rounds per frame (with the confidence normalisation M / (0.8 N) between them)."""
-    box = _box(boxes, "diffuse")
+    box = box_of(boxes, "diffuse")
     frames = run_frames(box, settings(spatial=True, spatial_rounds=2, radius=4.0), 256)
     assert_unbiased(frames, box.reference(box.scene.camera), "spatial 2 rounds")
 
@@ -258,7 +134,7 @@ def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
         return screen.pairwise_neighbor_weight(*a, **kw)
 
     monkeypatch.setattr(spatial, "pairwise_neighbor_weight", spy)
-    box = _box(boxes, "diffuse")
+    box = box_of(boxes, "diffuse")
     o, d, hit = box.rays(box.scene.camera)
     frame = FrameInputs(hit=hit, o=o, d=d, camera=box.scene.camera, prev_camera=None, prev_ctx=None,
                         sampler=Sampler(1, 0), guards=GuardStats(), width=W, height=H)

@@ -12,7 +12,6 @@ import pytest
 import torch
 from hypothesis import given, settings
 
-from conftest import REQUIRE_SHARED_SCENES, SHARED_SCENES as SHARED, missing_shared
 from hypothesis import strategies as st
 
 from torch_restcv.errors import SceneError
@@ -22,14 +21,15 @@ from torch_restcv.scene.mitsuba import xml_to_dict
 from torch_restcv.scene.textures import read_image, srgb_to_linear
 from torch_restcv.scene.transforms import look_at, rotate, scale, translate
 from torch_restcv.scene.yaml_scene import yaml_to_dict
+from torch_restcv.testing.checkout import REQUIRE_SHARED_SCENES, SHARED_SCENES as SHARED, missing_shared
 
 SCENE_FILES = [
     ("cornell-box", "scene.xml"), ("veach-mis", "scene.xml"), ("veach-mis", "scene_tess.xml"),
     ("veach-mis-colorized", "scene.xml"), ("veach-mis-colorized", "scene_tess.xml"),
     ("veach-ajar", "scene.xml"), ("staircase", "scene.xml"), ("bathroom", "scene.xml"),
 ]
-# Skipped without the shared scenes, unless they are required (conftest.REQUIRE_SHARED_SCENES): then the
-# tests run and fail in the ``shared_scenes`` fixture.
+# Skipped without the shared scenes, unless they are required
+# (torch_restcv.testing.checkout.REQUIRE_SHARED_SCENES): then the tests run and fail in the ``shared_scenes`` fixture.
 needs_shared = pytest.mark.skipif(not (SHARED / "MANIFEST.md").is_file() and not REQUIRE_SHARED_SCENES,
                                   reason=f"shared test scenes not found at {SHARED}")
 

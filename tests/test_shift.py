@@ -11,8 +11,7 @@ import torch_restcv as trc
 from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
 from torch_restcv.shift import PathSample, RcRule, reconnection_geometry, shift, shift_paths
-
-from shift_checks import primary_at_centres
+from torch_restcv.testing.shift_checks import primary_at_centres
 
 W = H = 16
 

@@ -40,8 +40,7 @@ from torch_restcv.materials.record import MaterialKind
 from torch_restcv.sampling import Dim, Sampler, coordinate_system, to_local, to_world
 from torch_restcv.scene.builtin import cornell_box_dict
 from torch_restcv.shift import RcRule, shift_paths
-
-from shift_checks import primary_at_centres
+from torch_restcv.testing.shift_checks import primary_at_centres
 
 W = H = 16
 DEPTH = 6

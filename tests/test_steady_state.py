@@ -17,7 +17,7 @@ reuse passes must not mis-weight:
 
 Test: per sequence the mean of the last WINDOW = 4 frames (two at each occluder position), whose
 expectation is the mean of the two positions' ``pt`` references (pixel centres, no jitter;
-``conftest.reference``, 1024 spp). z of the image total and of 8 x 8 block sums, with standard errors
+``torch_restcv.testing.cache.reference``, 1024 spp). z of the image total and of 8 x 8 block sums, with standard errors
 from the spread of the NSEQ independent sequences (replicas) plus the references' own. Where
 the window means are Gaussian, z is t-distributed with NSEQ - 1 = 63 degrees of freedom; the bounds
 (total < 4, each of the 27 block-channel sums < 5) then have false-alarm rates P(|t_63| > 4) = 0.02 %
@@ -34,13 +34,13 @@ import math
 import pytest
 import torch
 
-from conftest import reference
-
 import torch_restcv as trc
 from torch_restcv.cv import center_weight_closed_form
 from torch_restcv.scene.animation import parse_animation
 from torch_restcv.scene.transforms import scale, translate
+from torch_restcv.testing.cache import reference
 from torch_restcv.testing.power import assert_power_of_total, emitted_image
+from torch_restcv.testing.sequences import small_config
 
 RES = 24
 FRAMES = 24          # k and M have converged by then (asserted)
@@ -73,8 +73,8 @@ def _depth(method):
 
 
 def _cfg(method, seed=0):
-    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=_depth(method), aovs=[], threads=1,
-                            seed=seed, negative="keep", pt_reuse={"radius": RADIUS}, di={"radius": RADIUS})
+    return small_config(method, RES, max_depth=_depth(method), seed=seed, pt_reuse={"radius": RADIUS},
+                        di={"radius": RADIUS})
 
 
 def _reference(scene, method):

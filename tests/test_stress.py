@@ -22,8 +22,7 @@ from hypothesis import strategies as st
 import torch_restcv as trc
 from torch_restcv.cv import CenterWeight
 from torch_restcv.scene.transforms import look_at
-
-from conftest import REPO
+from torch_restcv.testing.checkout import REPO
 
 _spec = importlib.util.spec_from_file_location("stress", REPO / "scripts" / "stress.py")
 stress = importlib.util.module_from_spec(_spec)

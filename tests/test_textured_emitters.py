@@ -19,9 +19,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import mitsuba_passes, reference
-from test_random_scenes import _assert_no_rejection
-
 import torch_restcv as trc
 from torch_restcv.accel.embree import EmbreeIntersector
 from torch_restcv.errors import SceneError
@@ -31,10 +28,18 @@ from torch_restcv.sampling.lights import EmitterSampler
 from torch_restcv.accel import Hit
 from torch_restcv.materials._warp import square_to_cosine_hemisphere
 from torch_restcv.scene.transforms import look_at
-from torch_restcv.testing.power import emitted_image
-from torch_restcv.testing.stats import z_scores, z_scores_of_means
+from torch_restcv.testing.cache import reference
+from torch_restcv.testing.mitsuba_ref import mitsuba_emitter_eval, mitsuba_passes, mitsuba_texture
+from torch_restcv.testing.power import assert_no_rejection, emitted_image
+from torch_restcv.testing.scenes import texels
+from torch_restcv.testing.stats import total_and_block_z, z_scores, z_scores_of_means
 
 ALPHA = 0.01
+
+
+def _assert_no_rejection(z, dof, label, power=None):
+    """Holm-Bonferroni over ``z`` rejects nothing at ALPHA, and the power is stated (torch_restcv.testing.power)."""
+    assert_no_rejection(z, dof, label, ALPHA, power)
 
 
 # ---- Scenes --------------------------------------------------------------------------------------------
@@ -52,15 +57,6 @@ def _tr(x, y, z):
 
 def _sc(a, b=None, c=None):
     return np.diag([a, a if b is None else b, a if c is None else c, 1.0])
-
-
-def texels() -> np.ndarray:
-    """(6, 8, 3) linear radiance with a black band (u < 1/4): its triangles emit near the band's edge only."""
-    rng = np.random.default_rng(7)
-    d = rng.random((6, 8, 3)).astype(np.float32) * 4.0
-    d[:, :2] = 0.0
-    d[..., 0] *= np.linspace(0.2, 1.5, 8, dtype=np.float32)[None]
-    return d
 
 
 SCREEN = _tr(-0.2, 1.2, 0) @ _rot_x(90) @ _sc(0.7, 0.5, 1)        # faces -y, 1.4 x 1.0
@@ -94,26 +90,6 @@ def room(width=16, height=16, max_depth=3, screen=None, lamp=(2.0, 2.0, 1.5)) ->
     }
 
 
-def _mitsuba_radiance(mi, tex: dict):
-    """Our texture dict as Mitsuba's (bitmap data -> mi.Bitmap, rgb colours as dicts, to_uv as a transform)."""
-    out = {k: v for k, v in tex.items() if k != "data"}
-    if "data" in tex:
-        out["bitmap"] = mi.Bitmap(np.asarray(tex["data"], np.float32))
-    if "to_uv" in tex:
-        out["to_uv"] = mi.ScalarTransform4f(tex["to_uv"])
-    return out
-
-
-def _mitsuba_emitter_eval(mi, ms, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """(N, 3) ``si.emitter(scene).eval(si)`` of Mitsuba scene ``ms`` along rays (o, d) (zero on a miss)."""
-    out = np.zeros((len(o), 3))
-    for i in range(len(o)):
-        si = ms.ray_intersect(mi.Ray3f(mi.Point3f(*o[i]), mi.Vector3f(*d[i])))
-        if si.is_valid() and si.emitter(ms) is not None:
-            out[i] = np.array(si.emitter(ms).eval(si))
-    return out
-
-
 # ---- Radiance at ray hits -------------------------------------------------------------------------------
 
 
@@ -142,7 +118,7 @@ def test_radiance_at_hits_matches_mitsuba(mi, tmp_path, case):
     ours_scene = trc.load_scene({"type": "scene", "s": {"type": "rectangle", "to_world": xf.tolist(),
                                                         "emitter": {"type": "area", "radiance": tex}}})
     ms = mi.load_dict({"type": "scene", "s": {"type": "rectangle", "to_world": mi.ScalarTransform4f(xf),
-                                              "emitter": {"type": "area", "radiance": _mitsuba_radiance(mi, tex)}}})
+                                              "emitter": {"type": "area", "radiance": mitsuba_texture(mi, tex)}}})
     assert ours_scene.features().has_textured_emitters
     rng = np.random.default_rng(1)
     n = 300
@@ -158,7 +134,7 @@ def test_radiance_at_hits_matches_mitsuba(mi, tmp_path, case):
                                                                 torch.tensor(d, dtype=torch.float32))
     assert bool(hit.valid.all())
     ours = geo.interaction(hit).emission.double().numpy()
-    theirs = _mitsuba_emitter_eval(mi, ms, o, d)
+    theirs = mitsuba_emitter_eval(mi, ms, o, d)
     assert theirs.max() > 0.05
     err = np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-3)
     assert err.max() < 1e-4, f"{case}: worst relative difference {err.max():.2e}"
@@ -184,11 +160,11 @@ def test_light_sample_radiance_is_the_texture_at_the_point(mi):
     n = 400
     ls = es.sample(torch.rand(n, generator=g), torch.rand(n, 2, generator=g))
     # Independent lookup: Mitsuba's emitter at the sampled point (a ray along -n onto it).
-    ms = mi.load_dict({k: ({**v, "emitter": {"type": "area", "radiance": _mitsuba_radiance(mi, v["emitter"]["radiance"])},
+    ms = mi.load_dict({k: ({**v, "emitter": {"type": "area", "radiance": mitsuba_texture(mi, v["emitter"]["radiance"])},
                             "to_world": mi.ScalarTransform4f(v["to_world"])} if "emitter" in v else v)
                        for k, v in room().items() if k not in ("floor", "box", "sensor", "integrator")})
     p, nrm = ls.p.double().numpy(), ls.n.double().numpy()
-    theirs = _mitsuba_emitter_eval(mi, ms, p + 0.5 * nrm, -nrm)
+    theirs = mitsuba_emitter_eval(mi, ms, p + 0.5 * nrm, -nrm)
     ours = ls.radiance.double().numpy()
     err = np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-3)
     assert err.max() < 1e-4, err.max()
@@ -292,16 +268,6 @@ ROOM_XML = """<scene version="3.0.0">
 """
 
 
-def _block_z(mean, var, ref, ref_var, block=4):
-    """z of the image total and of each block-channel with nonzero variance."""
-    d, v = mean - ref, var + ref_var
-    H, W, C = d.shape
-    db = d.reshape(H // block, block, W // block, block, C).sum((1, 3))
-    vb = v.reshape(H // block, block, W // block, block, C).sum((1, 3))
-    ok = vb > 0
-    return d.sum() / math.sqrt(v.sum()), db[ok] / np.sqrt(vb[ok]), ok.mean()
-
-
 def test_pt_matches_mitsuba(mi, tmp_path):
     """A room lit by a textured sRGB PNG screen and a checkerboard tile (XML loader), jittered pt
     against Mitsuba's box-filtered film at max_depth 3."""
@@ -315,7 +281,7 @@ def test_pt_matches_mitsuba(mi, tmp_path):
     assert scene.features().emission_texture_types == ("bitmap", "checkerboard")
     cfg = trc.RenderConfig(method="pt", jitter=True, seed=11, aovs=[], threads=1)
     ours = trc.render_reference(scene, cfg, spp=2048, passes=32)
-    z_all, z, frac = _block_z(ours.color.double().numpy(), ours.variance.double().numpy(), ref, ref_var)
+    z_all, z, frac = total_and_block_z(ours.color.double().numpy(), ours.variance.double().numpy(), ref, ref_var)
     print(f"\n[textured emitters pt vs Mitsuba] image z {z_all:+.2f}, worst block |z| {np.abs(z).max():.2f} "
           f"over {z.size} block-channels, mean z^2 {np.mean(z ** 2):.2f}")
     assert ref.mean() > 0.02 and frac > 0.5

@@ -1,15 +1,12 @@
 """Delta lights (``point``, ``spot``) under every reuse method: their NEE is resampled (ReSTIR DI's
 delta candidates at the primary hit, ReSTIR PT's delta-ended paths at the lengths the path reservoir
-holds; tests/test_delta_di.py, tests/test_delta_paths.py) or added unresampled beside the reservoirs
+holds; tests/test_delta_lights_di.py, tests/test_delta_lights_paths.py) or added unresampled beside the reservoirs
 (the settings off), and the mean of independent sequences must match pixel-centre ``pt``.
 
-Statistics as in ``tests/test_restcv_direct.py``: z of the image total and of 4 x 4 block sums, with
+Statistics as in ``tests/test_path_reuse_direct_light.py``: z of the image total and of 4 x 4 block sums, with
 standard errors from the sequences' own spread plus the reference's variance.
 """
 from __future__ import annotations
-
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,45 +15,33 @@ import torch_restcv as trc
 from torch_restcv.integrators.restir_di import ReSTIRDI
 from torch_restcv.integrators.restir_pt import candidates
 from torch_restcv.scene import load_scene
-
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest import reference  # noqa: E402
-from test_delta_lights import LIGHTS  # noqa: E402
-from test_environment import BOX, _xml  # noqa: E402
-from test_restir_di import _zscores  # noqa: E402
+from torch_restcv.testing.cache import reference_arrays
+from torch_restcv.testing.scenes import BOX, DELTA_LIGHTS, area_light, scene_xml
+from torch_restcv.testing.sequences import reseeded_last_frames, small_config
+from torch_restcv.testing.stats import sequence_z_scores
 
 RES, NSEQ, FRAMES = 16, 12, 2
-AREA = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="{L}"/></emitter><transform '
-        'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
+AREA = area_light("{L}")
 
 
 def _scene(tmp_path, area_radiance=4.0):
-    return load_scene(_xml(tmp_path, LIGHTS["point"] + LIGHTS["spot"] + AREA.format(L=area_radiance), obj=BOX))
+    return load_scene(scene_xml(tmp_path, DELTA_LIGHTS["point"] + DELTA_LIGHTS["spot"] + AREA.format(L=area_radiance),
+                                obj=BOX))
 
 
 def _cfg(method, max_depth, seed=0, **kw):
-    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=max_depth, aovs=[], threads=1, seed=seed,
-                            negative="keep", **kw)
+    return small_config(method, RES, max_depth=max_depth, seed=seed, **kw)
 
 
 def _sequences(scene, cfg):
     """Last frames of NSEQ independent sequences (one Renderer, reseeded and reset per sequence)."""
-    r = trc.Renderer(scene, cfg)
-    out = []
-    for s in range(NSEQ):
-        r.cfg.seed = 1000 + s
-        r.reset()
-        for _ in range(FRAMES):
-            fr = r.render_frame()
-        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-        out.append(fr.color.numpy().astype(np.float64))
-    return np.stack(out)
+    return reseeded_last_frames(scene, cfg, NSEQ, FRAMES, seed0=1000)
 
 
 def _z(scene, method, max_depth, **kw):
-    ref = reference(scene, _cfg("pt", max_depth, seed=99), spp=1024, passes=16)
+    ref, ref_var = reference_arrays(scene, _cfg("pt", max_depth, seed=99), spp=1024, passes=16)
     imgs = _sequences(scene, _cfg(method, max_depth, **kw))
-    return _zscores(imgs, ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64))
+    return sequence_z_scores(imgs, ref, ref_var)
 
 
 # DI-only methods estimate pt's max_depth = 2 integral; the path-reuse methods take lengths <= 2 from
@@ -81,7 +66,7 @@ def test_reuse_methods_with_delta_lights_unbiased(tmp_path, method, depth, kw):
 @pytest.mark.parametrize("part", ["di", "candidates"])
 def test_dropping_the_delta_term_is_detected(tmp_path, monkeypatch, part):
     """The statistical test can fail: without ReSTIR DI's unresampled delta term (``restcv``: n = 2,
-    ``di.delta_candidates: false``; the resampled one: tests/test_delta_di.py) or the
+    ``di.delta_candidates: false``; the resampled one: tests/test_delta_lights_di.py) or the
     candidates' (``restir_pt`` with ``direct: reservoir``: every n), the frames miss pt by many standard
     errors (delta lights about 10x brighter than the area light)."""
     scene = _scene(tmp_path, area_radiance=0.4)
@@ -108,7 +93,7 @@ def test_no_delta_lights_no_delta_stage(tmp_path, monkeypatch, method):
 
     monkeypatch.setattr(bounce, "sample_delta_light", boom)
     monkeypatch.setattr(restir_di, "sample_delta_light", boom)
-    scene = load_scene(_xml(tmp_path, AREA.format(L=4.0), obj=BOX))
+    scene = load_scene(scene_xml(tmp_path, AREA.format(L=4.0), obj=BOX))
     assert scene.delta_lights is None
     fr = trc.Renderer(scene, _cfg(method, 3)).render_frame()
     assert float(fr.color.sum()) > 0 and "time.di.delta_lights" not in fr.stats
@@ -121,13 +106,13 @@ def test_candidates_take_delta_nee_of_their_own_path_lengths(tmp_path, monkeypat
     otherwise at x_1. ``RcRule.delta_ends`` off: every event lands in ``extra``, none in the reservoir
     (F and the selected sample are those of a run without delta NEE). On: the events of the lengths the
     reservoir holds land in it (F grows, ``extra`` does not), the n = 2 ones of ``direct="unresampled"``
-    in ``extra``; the resampled ones in tests/test_delta_paths.py."""
+    in ``extra``; the resampled ones in tests/test_delta_lights_paths.py."""
     import torch
 
     from torch_restcv.integrators.restir_pt import generate_candidates
     from torch_restcv.numerics import GuardStats
     from torch_restcv.sampling import Sampler
-    from shift_checks import primary_at_centres
+    from torch_restcv.testing.shift_checks import primary_at_centres
     from torch_restcv.shift import RcRule
 
     r = trc.Renderer(_scene(tmp_path), _cfg("restir_pt", 4))

@@ -32,10 +32,6 @@ import numpy as np
 import pytest
 import torch
 
-from test_env_reuse import AREA, GLOSSY_BOX, _no_env_sampling, _relmse
-from test_environment import ENVMAP, SPHERE, _xml, sky, write_sky
-from shift_checks import identity_and_round_trips, primary_at_centres
-
 import torch_restcv as trc
 from torch_restcv.accel import offset_ray_origin
 from torch_restcv.integrators.restir_pt import generate_candidates
@@ -43,20 +39,25 @@ from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
 from torch_restcv.shift import RcRule, shift_paths
 from torch_restcv.testing.power import emitted_image, state_power_of_holm_test
-from torch_restcv.testing.stats import holm_reject, p_values, z_scores
+from torch_restcv.testing.scenes import (ENVMAP, GLOSSY_BOX, SPHERE, area_light, forbid_environment_sampling, scene_xml,
+                                         sky, write_sky)
+from torch_restcv.testing.sequences import last_frames, small_config
+from torch_restcv.testing.shift_checks import identity_and_round_trips, primary_at_centres
+from torch_restcv.testing.stats import holm_reject, p_values, rel_mse_per_image, z_scores
 
 RES = 16
 DEPTH = 3           # n = 3 events: NEE and escapes from x_2, the candidates' part under ReSTIR DI
 NSEQ = 32
 FRAMES = 2
 ALPHA = 0.01
+AREA = area_light(4, id="lamp")
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("env_paths")
     write_sky(tmp / "sky.exr", sky())
-    return load_scene(_xml(tmp, ENVMAP.format(scale=0.5, angle=35) + AREA, "a.xml", obj=GLOSSY_BOX))
+    return load_scene(scene_xml(tmp, ENVMAP.format(scale=0.5, angle=35) + AREA, "a.xml", obj=GLOSSY_BOX))
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +69,8 @@ def reference(scene):
 
 
 def _cfg(method, direct, environment_nee=True, **kw):
-    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=DEPTH, aovs=[], threads=1,
-                            negative="keep", pt_reuse={"direct": direct, "environment_nee": environment_nee,
-                                                       "radius": 6.0}, di={"radius": 6.0}, **kw)
+    return small_config(method, RES, max_depth=DEPTH, pt_reuse={"direct": direct, "environment_nee": environment_nee,
+                                                                "radius": 6.0}, di={"radius": 6.0}, **kw)
 
 
 _SEQ: dict = {}
@@ -80,11 +80,7 @@ def _sequences(scene, method, direct, environment_nee=True):
     """(NSEQ, H, W, 3) last frames of NSEQ independent sequences (replicas), static camera."""
     key = (method, direct, environment_nee)
     if key not in _SEQ:
-        r = trc.Renderer(scene, _cfg(method, direct, environment_nee, seed=100, replicas=NSEQ))
-        for _ in range(FRAMES):
-            fr = r.render_frame()
-        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-        _SEQ[key] = fr.color.numpy().astype(np.float64)
+        _SEQ[key] = last_frames(scene, _cfg(method, direct, environment_nee, seed=100, replicas=NSEQ), FRAMES)[0]
     return _SEQ[key]
 
 
@@ -112,8 +108,8 @@ def test_environment_paths_unbiased(scene, reference, method, direct):
 # ---- Variance: environment NEE against the sky by BSDF sampling alone ------------------------------
 def test_environment_nee_lowers_error(scene, reference):
     ref, ref_var = reference
-    e_nee = _relmse(_sequences(scene, "restir_pt", "reservoir"), ref, ref_var)
-    e_bsdf = _relmse(_sequences(scene, "restir_pt", "reservoir", environment_nee=False), ref, ref_var)
+    e_nee = rel_mse_per_image(_sequences(scene, "restir_pt", "reservoir"), ref, ref_var)
+    e_bsdf = rel_mse_per_image(_sequences(scene, "restir_pt", "reservoir", environment_nee=False), ref, ref_var)
     se = math.sqrt(e_nee.var(ddof=1) / e_nee.size + e_bsdf.var(ddof=1) / e_bsdf.size)
     print(f"\n[relMSE at {FRAMES} frames] environment NEE {e_nee.mean():.4f}, BSDF sampling only {e_bsdf.mean():.4f} "
           f"(ratio {e_nee.mean() / e_bsdf.mean():.3f}, difference {e_bsdf.mean() - e_nee.mean():.3f} +- {se:.3f})")
@@ -130,7 +126,7 @@ def sphere_scene(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("env_paths_sphere")
     write_sky(tmp / "sky.exr", sky())
     box = GLOSSY_BOX.replace('<translate y="0.3"/>', '<translate x="0.9" y="0.3"/>')
-    return load_scene(_xml(tmp, ENVMAP.format(scale=0.5, angle=35) + AREA, obj=SPHERE + box))
+    return load_scene(scene_xml(tmp, ENVMAP.format(scale=0.5, angle=35) + AREA, obj=SPHERE + box))
 
 
 @pytest.mark.parametrize("mode", ["hybrid", "random_replay", "reconnection"])
@@ -202,11 +198,11 @@ def test_without_samplable_environment_branch_is_skipped(tmp_path, monkeypatch, 
     if which == "none":
         sc = trc.scenes.cornell_box("glossy", width=RES, height=RES)
     elif which == "constant":
-        sc = load_scene(_xml(tmp_path, '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>' + AREA,
+        sc = load_scene(scene_xml(tmp_path, '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>' + AREA,
                              obj=GLOSSY_BOX))
     else:
         sc = scene
-    _no_env_sampling(monkeypatch)
+    forbid_environment_sampling(monkeypatch)
     frames = {}
     for on in ((True, False) if which != "envmap-off" else (False,)):
         r = trc.Renderer(sc, _cfg("restir_pt", "reservoir", on, seed=4))

@@ -20,8 +20,6 @@ resampled, reused temporally and spatially, and part of ``restcv_di``'s control 
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,21 +29,17 @@ import torch_restcv as trc
 from torch_restcv.integrators.di.shading import DELTA_TRI, DISurface, evaluate, visibility
 from torch_restcv.scene import load_scene
 from torch_restcv.scene.camera import generate_rays
+from torch_restcv.testing.cache import reference_arrays
 from torch_restcv.testing.power import state_power_of_holm_test
-from torch_restcv.testing.stats import holm_reject, p_values, z_scores
-
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest import reference  # noqa: E402
-from test_delta_lights import LIGHTS  # noqa: E402
-from test_env_reuse import GLOSSY_BOX, _relmse  # noqa: E402
-from test_environment import _xml  # noqa: E402
+from torch_restcv.testing.scenes import DELTA_LIGHTS, GLOSSY_BOX, area_light, point_light, scene_xml
+from torch_restcv.testing.sequences import last_frames, small_config
+from torch_restcv.testing.stats import holm_reject, p_values, rel_mse_per_image, z_scores
 
 RES = 16
 NSEQ = 48
 FRAMES = 2          # frame 1 reuses frame 0 temporally, and both reuse spatially
 ALPHA = 0.002
-AREA = ('<shape type="rectangle" id="lamp"><emitter type="area"><rgb name="radiance" value="{L}"/></emitter><transform '
-        'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
+AREA = area_light("{L}", id="lamp")
 MOVING = {
     "camera": {"dolly": {"start": [0.0, 1.2, 3.2], "end": [0.15, 1.25, 3.0], "frames": FRAMES - 1}},
     "objects": {
@@ -58,29 +52,23 @@ MOVING = {
 ANIMATIONS = {"camera": {"camera": MOVING["camera"]}, "objects": {"objects": MOVING["objects"]}, "static": None}
 
 
-def _point(x, y, z, i):
-    return (f'<emitter type="point"><point name="position" x="{x}" y="{y}" z="{z}"/>'
-            f'<rgb name="intensity" value="{i}"/></emitter>')
-
-
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     """``mixed``: point + spot + directional + area light; ``delta``: the same without the area light
     (every light candidate a delta light); ``points``: eight point lights of powers 0.05 .. 1.6 (a
     factor 2 apart) and a dim area light."""
     tmp = tmp_path_factory.mktemp("delta_di")
-    mixed = LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"] + AREA.format(L=4)
-    pts = "".join(_point(round(1.2 * math.cos(k * 0.785), 3), 0.8 + 0.1 * k, round(1.2 * math.sin(k * 0.785), 3),
+    mixed = DELTA_LIGHTS["point"] + DELTA_LIGHTS["spot"] + DELTA_LIGHTS["directional"] + AREA.format(L=4)
+    pts = "".join(point_light(round(1.2 * math.cos(k * 0.785), 3), 0.8 + 0.1 * k, round(1.2 * math.sin(k * 0.785), 3),
                          0.05 * 2 ** k) for k in range(8))
-    delta = LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"]
-    return {"mixed": load_scene(_xml(tmp, mixed, "mixed.xml", obj=GLOSSY_BOX)),
-            "delta": load_scene(_xml(tmp, delta, "delta.xml", obj=GLOSSY_BOX)),
-            "points": load_scene(_xml(tmp, pts + AREA.format(L=0.5), "points.xml", obj=GLOSSY_BOX))}
+    delta = DELTA_LIGHTS["point"] + DELTA_LIGHTS["spot"] + DELTA_LIGHTS["directional"]
+    return {"mixed": load_scene(scene_xml(tmp, mixed, "mixed.xml", obj=GLOSSY_BOX)),
+            "delta": load_scene(scene_xml(tmp, delta, "delta.xml", obj=GLOSSY_BOX)),
+            "points": load_scene(scene_xml(tmp, pts + AREA.format(L=0.5), "points.xml", obj=GLOSSY_BOX))}
 
 
 def _cfg(method, **kw):
-    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=2, aovs=[], threads=1,
-                            negative="keep", **kw)
+    return small_config(method, RES, max_depth=2, **kw)
 
 
 def _reference(scene, animation=None):
@@ -89,20 +77,16 @@ def _reference(scene, animation=None):
         from torch_restcv.scene.animation import parse_animation
 
         scene = parse_animation(animation).pose(scene, FRAMES - 1)
-    ref = reference(scene, _cfg("pt", seed=9), spp=1024, passes=16)
-    return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+    return reference_arrays(scene, _cfg("pt", seed=9), spp=1024, passes=16)
 
 
 def _sequences(scene, method, delta_candidates=True, frames=FRAMES, animation=None, nseq=NSEQ, seed=100,
                target="luminance"):
     """(nseq, H, W, 3) last frames of ``nseq`` independent sequences (replicas of one render)."""
     di = {"radius": 6.0, "delta_candidates": delta_candidates, "target": target}
-    r = trc.Renderer(scene, _cfg(method, seed=seed, replicas=nseq, di=di), animation=animation)
-    for _ in range(frames):
-        fr = r.render_frame()
-    assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+    imgs, r, _ = last_frames(scene, _cfg(method, seed=seed, replicas=nseq, di=di), frames, animation=animation)
     assert ("light" in r.state.reservoir.y) == delta_candidates
-    return fr.color.numpy().astype(np.float64)
+    return imgs
 
 
 # ---- Unbiased against pt -------------------------------------------------------------------------
@@ -129,8 +113,8 @@ def test_delta_candidates_unbiased(scenes, name, method, moving, target):
 
 def test_delta_candidates_lower_error_than_unresampled(scenes):
     ref, ref_var = _reference(scenes["points"])
-    e_res = _relmse(_sequences(scenes["points"], "restir_di", frames=3, nseq=32), ref, ref_var)
-    e_nee = _relmse(_sequences(scenes["points"], "restir_di", False, frames=3, nseq=32), ref, ref_var)
+    e_res = rel_mse_per_image(_sequences(scenes["points"], "restir_di", frames=3, nseq=32), ref, ref_var)
+    e_nee = rel_mse_per_image(_sequences(scenes["points"], "restir_di", False, frames=3, nseq=32), ref, ref_var)
     se = math.sqrt(e_res.var(ddof=1) / e_res.size + e_nee.var(ddof=1) / e_nee.size)
     print(f"\n[relMSE at 3 frames] delta candidates {e_res.mean():.4f}, unresampled {e_nee.mean():.4f} "
           f"(ratio {e_res.mean() / e_nee.mean():.3f}, difference {e_nee.mean() - e_res.mean():.4f} +- {se:.4f})")

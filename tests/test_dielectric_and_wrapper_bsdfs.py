@@ -1,4 +1,5 @@
-"""Tests of the BSDFs added for real scenes: roughdielectric, thindielectric, null, mask, blendbsdf.
+"""Tests of the dielectric BSDFs (roughdielectric, thindielectric), the wrapper BSDFs (null, mask, blendbsdf,
+twosided around them) and pplastic.
 
 Each is checked against Mitsuba 3's ``eval`` / ``pdf`` / ``sample`` (scalar_rgb) like the BSDFs of
 ``test_materials.py``, plus math properties (chi-square of ``sample`` against ``pdf``, the pdf's
@@ -14,8 +15,10 @@ import torch
 
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
-
-from test_materials import F64, _mi_cfg, _mi_si, bsdf_of, eval_pdf_both, chi2_pvalue, direction_pairs, draw, sphere_grid, wo_at
+from torch_restcv.testing.bsdf_checks import (F64, bsdf_of, chi2_pvalue, direction_pairs, draw, eval_pdf_both,
+                                              sphere_grid, wo_at)
+from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference, mitsuba_si
+from torch_restcv.testing.stats import block_z
 
 K = MaterialKind
 TEX = np.random.default_rng(1).random((4, 6, 3)).astype(np.float32)
@@ -108,12 +111,12 @@ def test_sample_match_mitsuba(mi, name):
     wo = direction_pairs(rng, n, both_sides=_both(name))[0]
     u1, u2 = rng.random(n), rng.random((n, 2))
     uv = rng.uniform(0, 1, (n, 2))
-    mb = mi.load_dict(_mi_cfg(mi, cfg))
+    mb = mi.load_dict(mitsuba_dict(mi, cfg))
     ctx = mi.BSDFContext()
     wi_mi, w_mi, pdf_mi, eta_mi = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n), np.zeros(n)
     null_mi = np.zeros(n, bool)
     for j in range(n):
-        bs, w = mb.sample(ctx, _mi_si(mi, wo[j], uv[j]), float(u1[j]), mi.Point2f(*u2[j]))
+        bs, w = mb.sample(ctx, mitsuba_si(mi, wo[j], uv[j]), float(u1[j]), mi.Point2f(*u2[j]))
         wi_mi[j], w_mi[j], pdf_mi[j], eta_mi[j] = np.array(bs.wo), np.array(w), bs.pdf, bs.eta
         null_mi[j] = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
     s = bsdf_of(cfg, n, uv=torch.from_numpy(uv)).sample(torch.from_numpy(wo), torch.from_numpy(u1),
@@ -127,7 +130,7 @@ def test_sample_match_mitsuba(mi, name):
         # Mitsuba's weight leaves out D / D_widened here (see roughdielectric.sample): compare
         # with Mitsuba's eval / pdf at its sampled direction instead
         for j in np.flatnonzero(ok):
-            si = _mi_si(mi, wo[j], uv[j])
+            si = mitsuba_si(mi, wo[j], uv[j])
             w_mi[j] = np.array(mb.eval(ctx, si, mi.Vector3f(*wi_mi[j]))) / mb.pdf(ctx, si, mi.Vector3f(*wi_mi[j]))
     np.testing.assert_allclose(s.weight.numpy(), w_mi, rtol=1e-3, atol=1e-6)
     np.testing.assert_allclose(s.wi.numpy()[ok], wi_mi[ok], atol=1e-4)
@@ -153,7 +156,7 @@ def test_blend_delta_lobe_is_not_mixed(mi):
     w = cfg["weight"]
     n_delta = 0
     for j in range(n):
-        si = _mi_si(mi, wo[j])
+        si = mitsuba_si(mi, wo[j])
         bs, weight = mb.sample(ctx, si, float(u1[j]), mi.Point2f(*u2[j]))
         if not s.valid[j]:
             assert np.abs(np.array(weight)).max() == 0
@@ -386,26 +389,10 @@ def _scene_dict(size: int = IMG):
     return d
 
 
-def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
-    """z-scores of ``block`` x ``block`` sums of ``diff`` (H, W, 3) with per-pixel variances ``var``."""
-    h, w, c = diff.shape
-    d = diff.reshape(h // block, block, w // block, block, c).sum((1, 3))
-    v = var.reshape(h // block, block, w // block, block, c).sum((1, 3))
-    return d / np.sqrt(v)
-
-
 def _mitsuba_reference(passes: int = 16, spp: int = 64):
     """Mitsuba's ``path`` on :func:`_scene_dict`: (mean (H, W, 3), variance of the mean), once per run."""
-    from conftest import mitsuba_passes, run_once
-
-    def render():
-        mi = pytest.importorskip("mitsuba")
-        mi.set_variant("scalar_rgb")
-
-        mean, var = mitsuba_passes(mi, mi.load_dict(_mi_cfg(mi, _scene_dict(), transforms=True)), passes, spp, max_depth=IMG_DEPTH)
-        return {"color": torch.from_numpy(mean), "variance": torch.from_numpy(var)}
-
-    return run_once(("bsdfs_new.mitsuba", _scene_dict(), passes, spp), render)
+    out = mitsuba_path_reference(("bsdfs_new.mitsuba", _scene_dict(), passes, spp), _scene_dict(), IMG_DEPTH, passes, spp)
+    return out
 
 
 @pytest.mark.slow
@@ -422,7 +409,7 @@ def test_pt_matches_mitsuba_new_bsdfs(mi):
     diff = m - ref["color"].numpy()
     var = ours.variance.numpy().astype(np.float64) + ref["variance"].numpy()
     z_all = diff.sum() / math.sqrt(var.sum())
-    z = _block_z(diff, var, 4)
+    z = block_z(diff, var, 4)
     print(f"\n[new bsdfs] pt vs Mitsuba: image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
           f"mean z^2 {np.mean(z ** 2):.2f}, relative difference {diff.sum() / ref['color'].numpy().sum():+.4f}")
     # Both variances are estimated from 16 passes (t-distributed z, variance ~1.15): 4.5 sigma bounds
@@ -438,7 +425,7 @@ def test_restir_methods_unbiased_new_bsdfs(method):
     against our converged pixel-centre ``pt``: the rough dielectric is a reconnectable vertex, the
     delta lobes (thin pane, null sheet, mask pass-through) are not."""
     import torch_restcv as trc
-    from conftest import reference
+    from torch_restcv.testing.cache import reference
 
     size = IMG_RESTIR
     scene = trc.load_scene(_scene_dict(size))

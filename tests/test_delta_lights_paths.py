@@ -23,8 +23,6 @@ other events and reused through the hybrid shift.
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,30 +34,26 @@ from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
 from torch_restcv.shift import RcRule, shift_paths
+from torch_restcv.testing.cache import reference_arrays
 from torch_restcv.testing.power import state_power_of_holm_test
-from torch_restcv.testing.stats import holm_reject, p_values, z_scores
-
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest import reference  # noqa: E402
-from test_delta_lights import LIGHTS  # noqa: E402
-from test_env_reuse import GLOSSY_BOX, _relmse  # noqa: E402
-from test_environment import SPHERE, _xml  # noqa: E402
-from shift_checks import identity_and_round_trips, primary_at_centres  # noqa: E402
+from torch_restcv.testing.scenes import DELTA_LIGHTS, GLOSSY_BOX, SPHERE, area_light, scene_xml
+from torch_restcv.testing.sequences import last_frames, small_config
+from torch_restcv.testing.shift_checks import identity_and_round_trips, primary_at_centres
+from torch_restcv.testing.stats import holm_reject, p_values, rel_mse_per_image, z_scores
 
 RES = 16
 DEPTH = 4
 NSEQ = 32
 FRAMES = 2
 ALPHA = 0.01
-AREA = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="0.4"/></emitter><transform '
-        'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
-DELTAS = LIGHTS["point"] + LIGHTS["spot"] + LIGHTS["directional"]
+AREA = area_light(0.4)
+DELTAS = DELTA_LIGHTS["point"] + DELTA_LIGHTS["spot"] + DELTA_LIGHTS["directional"]
 CAMERA = {"camera": {"dolly": {"start": [0.0, 1.2, 3.2], "end": [0.12, 1.25, 3.05], "frames": FRAMES - 1}}}
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    return load_scene(_xml(tmp_path_factory.mktemp("delta_paths"), DELTAS + AREA, "a.xml", obj=GLOSSY_BOX))
+    return load_scene(scene_xml(tmp_path_factory.mktemp("delta_paths"), DELTAS + AREA, "a.xml", obj=GLOSSY_BOX))
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +61,7 @@ def sphere_scene(tmp_path_factory):
     """A diffuse sphere (normals vary between pixels: the BSDF values of a fixed direction do too)
     beside the glossy box (not rough: rc vertices after it, and random replay)."""
     box = GLOSSY_BOX.replace('<translate y="0.3"/>', '<translate x="0.9" y="0.3"/>')
-    return load_scene(_xml(tmp_path_factory.mktemp("delta_paths_sphere"), DELTAS + AREA, obj=SPHERE + box))
+    return load_scene(scene_xml(tmp_path_factory.mktemp("delta_paths_sphere"), DELTAS + AREA, obj=SPHERE + box))
 
 
 def _reference(scene, animated):
@@ -76,15 +70,13 @@ def _reference(scene, animated):
         from torch_restcv.scene.animation import parse_animation
 
         sc = parse_animation(CAMERA).pose(scene, FRAMES - 1)
-    ref = reference(sc, trc.RenderConfig(method="pt", width=RES, height=RES, max_depth=DEPTH, seed=9, aovs=[],
-                                         threads=1), spp=512, passes=32)
-    return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+    return reference_arrays(sc, trc.RenderConfig(method="pt", width=RES, height=RES, max_depth=DEPTH, seed=9, aovs=[],
+                                                 threads=1), spp=512, passes=32)
 
 
 def _cfg(method, direct, delta_ends=True, **kw):
-    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=DEPTH, aovs=[], threads=1,
-                            negative="keep", pt_reuse={"direct": direct, "delta_ends": delta_ends, "radius": 6.0},
-                            di={"radius": 6.0}, **kw)
+    return small_config(method, RES, max_depth=DEPTH, di={"radius": 6.0},
+                        pt_reuse={"direct": direct, "delta_ends": delta_ends, "radius": 6.0}, **kw)
 
 
 _SEQ: dict = {}
@@ -94,13 +86,10 @@ def _sequences(scene, method, direct, delta_ends=True, animated=False):
     """(NSEQ, H, W, 3) last frames of NSEQ independent sequences (replicas)."""
     key = (id(scene), method, direct, delta_ends, animated)
     if key not in _SEQ:
-        r = trc.Renderer(scene, _cfg(method, direct, delta_ends, seed=100, replicas=NSEQ),
-                         animation=CAMERA if animated else None)
-        for _ in range(FRAMES):
-            fr = r.render_frame()
-        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
+        imgs, r, _ = last_frames(scene, _cfg(method, direct, delta_ends, seed=100, replicas=NSEQ), FRAMES,
+                                 animation=CAMERA if animated else None)
         assert bool(r.state.reservoir.sample.delta_end.any()) == delta_ends
-        _SEQ[key] = fr.color.numpy().astype(np.float64)
+        _SEQ[key] = imgs
     return _SEQ[key]
 
 
@@ -124,8 +113,8 @@ def test_delta_paths_unbiased(scene, method, direct, animated):
 # ---- Variance: delta ends resampled against their NEE added unresampled ----------------------------
 def test_delta_ends_lower_error(scene):
     ref, ref_var = _reference(scene, False)
-    e_on = _relmse(_sequences(scene, "restir_pt", "reservoir"), ref, ref_var)
-    e_off = _relmse(_sequences(scene, "restir_pt", "reservoir", delta_ends=False), ref, ref_var)
+    e_on = rel_mse_per_image(_sequences(scene, "restir_pt", "reservoir"), ref, ref_var)
+    e_off = rel_mse_per_image(_sequences(scene, "restir_pt", "reservoir", delta_ends=False), ref, ref_var)
     se = math.sqrt(e_on.var(ddof=1) / e_on.size + e_off.var(ddof=1) / e_off.size)
     print(f"\n[relMSE at {FRAMES} frames] delta ends resampled {e_on.mean():.4f}, unresampled {e_off.mean():.4f} "
           f"(ratio {e_on.mean() / e_off.mean():.3f}, difference {e_off.mean() - e_on.mean():.3f} +- {se:.3f})")
@@ -198,7 +187,7 @@ def test_delta_reconnection_visibility_is_a_ray(scene):
 
 # ---- Scenes without delta lights: the branch is skipped ---------------------------------------------
 def test_without_delta_lights_setting_changes_nothing(tmp_path):
-    sc = load_scene(_xml(tmp_path, AREA, obj=GLOSSY_BOX))
+    sc = load_scene(scene_xml(tmp_path, AREA, obj=GLOSSY_BOX))
     assert sc.delta_lights is None
     frames = {}
     for on in (True, False):

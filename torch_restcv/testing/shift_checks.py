@@ -1,5 +1,5 @@
-"""Shared pieces of the shift tests (tests/test_shift.py, tests/test_env_paths.py, tests/test_delta_paths.py,
-tests/test_delta_reuse.py): pixel-centre primary hits and the identity / round-trip checks."""
+"""Shared pieces of the shift tests (tests/test_shift.py, tests/test_environment_paths.py, tests/test_delta_lights_paths.py,
+tests/test_delta_lights_reuse.py): pixel-centre primary hits and the identity / round-trip checks."""
 from __future__ import annotations
 
 import torch

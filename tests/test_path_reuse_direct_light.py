@@ -18,16 +18,18 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import reference, shared_scene
-from test_restir_di import _blocks, _camera, _zscores  # noqa: F401
-
 import torch_restcv as trc
 from torch_restcv.integrators.restir_pt import generate_candidates, primary_hits
 from torch_restcv.integrators.restir_pt.integrator import resolve_direct
 from torch_restcv.numerics import GuardStats
 from torch_restcv.sampling import Sampler
-from torch_restcv.testing.power import assert_power_of_total, emitted_image
 from torch_restcv.scene.camera import generate_rays
+from torch_restcv.testing.cache import reference_arrays
+from torch_restcv.testing.checkout import shared_scene
+from torch_restcv.testing.power import assert_power_of_total, emitted_image
+from torch_restcv.testing.scenes import cornell_camera
+from torch_restcv.testing.sequences import last_frames, small_config
+from torch_restcv.testing.stats import sequence_z_scores
 
 RES = 16
 DEPTH = 5
@@ -36,15 +38,13 @@ FRAMES = 3
 
 
 def _cfg(method, res=RES, seed=0, **kw):
-    # negative: keep, the raw estimate (the default clamp is biased by design, docs/negative-pixels.md).
-    return trc.RenderConfig(method=method, width=kw.pop("width", res), height=kw.pop("height", res), aovs=[], threads=1,
-                            seed=seed, negative="keep", **kw)
+    return small_config(method, res, seed=seed, **kw)
 
 
 def _check(imgs, ref, ref_var, label, scene=None, cfg=None, bars=()):
     """The bounds, and (given the reference's ``scene`` and ``cfg``) the power of the image-total bound
     (torch_restcv.testing.power; ``bars``: (image, reuse) where a test is held to other bars, saying why)."""
-    z_tot, z = _zscores(imgs, ref, ref_var)
+    z_tot, z = sequence_z_scores(imgs, ref, ref_var)
     msg = (f"{label}: z_total={z_tot:+.2f}, worst block |z|={np.abs(z).max():.2f}, "
            f"{int((np.abs(z) > 3).sum())} of {z.size} blocks beyond 3")
     print(msg)
@@ -57,18 +57,12 @@ def _check(imgs, ref, ref_var, label, scene=None, cfg=None, bars=()):
 
 def _sequences(scene, cfg, nseq=NSEQ, frames=FRAMES, cameras=None):
     """Last frames of ``nseq`` independent sequences: the replicas of one render (tests/test_replicas.py)."""
-    r = trc.Renderer(scene, cfg.model_copy(update={"seed": 1000, "replicas": nseq}))
-    for f in range(frames):
-        if cameras is not None:
-            r.set_camera(cameras[f])
-        fr = r.render_frame()
-    assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-    return fr.color.numpy().astype(np.float64), fr
+    imgs, _, fr = last_frames(scene, cfg.model_copy(update={"seed": 1000, "replicas": nseq}), frames, cameras=cameras)
+    return imgs, fr
 
 
 def _reference(scene, max_depth, spp=4096, **kw):
-    ref = reference(scene, _cfg("pt", max_depth=max_depth, seed=99, **kw), spp=spp, passes=32)
-    return ref.color.numpy().astype(np.float64), ref.variance.numpy().astype(np.float64)
+    return reference_arrays(scene, _cfg("pt", max_depth=max_depth, seed=99, **kw), spp=spp, passes=32)
 
 
 # ---- the direct / indirect split --------------------------------------------------------------------
@@ -124,7 +118,7 @@ def test_renderer_stats_and_options():
 def test_path_reuse_with_di_unbiased_moving_glossy(method):
     """ReSTIR DI (+ DI CV) for lengths <= 2 and ReSTIR PT (+ ReSTCV) for the rest, moving camera."""
     sc = trc.scenes.cornell_box("glossy", width=RES, height=RES)
-    cams = [_camera(sc, f, True) for f in range(FRAMES)]
+    cams = [cornell_camera(sc, f, True) for f in range(FRAMES)]
     cfg = _cfg(method, max_depth=DEPTH, pt_reuse={"radius": 6.0}, di={"radius": 6.0})
     # 64 sequences: the corner blocks (glossy walls seen at grazing angles) are heavy-tailed; with 24
     # sequences one realisation in ~10 lacks the rare large values, and the spread underestimates.

@@ -26,26 +26,21 @@ import numpy as np
 import pytest
 import torch
 
-from test_environment import ENVMAP, _xml, sky, write_sky
-
 import torch_restcv as trc
 from torch_restcv.integrators.di.shading import ENV_TRI, DISurface, LightTable, evaluate, visibility
-from torch_restcv.sampling.environment import Environment
 from torch_restcv.scene import load_scene
 from torch_restcv.scene.camera import generate_rays
 from torch_restcv.testing.power import emitted_image, state_power_of_holm_test
-from torch_restcv.testing.stats import holm_reject, p_values, z_scores
+from torch_restcv.testing.scenes import (ENVMAP, GLOSSY_BOX, area_light, forbid_environment_sampling, scene_xml, sky,
+                                         write_sky)
+from torch_restcv.testing.sequences import fresh_last_frames, small_config
+from torch_restcv.testing.stats import holm_reject, p_values, rel_mse_per_image, z_scores
 
 RES = 16
 NSEQ = 32
 FRAMES = 2          # frame 1 reuses frame 0 temporally, and both reuse spatially
 ALPHA = 0.002
-AREA = ('<shape type="rectangle" id="lamp"><emitter type="area"><rgb name="radiance" value="4"/></emitter><transform '
-        'name="to_world"><scale value="0.3"/><rotate x="1" angle="90"/><translate y="1.8"/></transform></shape>')
-# A glossy box (rough plastic: a diffuse and a GGX lobe, so the BSDF candidate's MIS matters)
-GLOSSY_BOX = '''<shape type="cube" id="box"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>
-        <translate y="0.3"/></transform><bsdf type="roughplastic"><float name="alpha" value="0.15"/>
-        <rgb name="diffuse_reflectance" value="0.3, 0.6, 0.3"/></bsdf></shape>'''
+AREA = area_light(4, id="lamp")
 # Animated meshes: the lamp slides and grows (area Jacobian != 1 for light points, 1 for directions),
 # the box slides and turns (its shadow moves between the frames), the floor (triangle 0, where an
 # environment sample's placeholder triangle index points) grows.
@@ -62,8 +57,8 @@ def scenes(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("env_reuse")
     write_sky(tmp / "sky.exr", sky())
     env = ENVMAP.format(scale=0.5, angle=35)
-    return {"sky+area": load_scene(_xml(tmp, env + AREA, "a.xml", obj=GLOSSY_BOX)),
-            "sky": load_scene(_xml(tmp, env, "b.xml", obj=GLOSSY_BOX))}
+    return {"sky+area": load_scene(scene_xml(tmp, env + AREA, "a.xml", obj=GLOSSY_BOX)),
+            "sky": load_scene(scene_xml(tmp, env, "b.xml", obj=GLOSSY_BOX))}
 
 
 _REFS: dict = {}
@@ -88,21 +83,14 @@ def _reference(scenes, name, animated=False):
 
 
 def _cfg(method, **kw):
-    return trc.RenderConfig(method=method, width=RES, height=RES, max_depth=2, aovs=[], threads=1,
-                            negative="keep", **kw)
+    return small_config(method, RES, max_depth=2, **kw)
 
 
 def _sequences(scene, method, env_candidates=True, nseq=NSEQ, frames=FRAMES, seed0=100, animated=False):
     """(nseq, H, W, 3) last frames of independent sequences, static camera, temporal + spatial reuse."""
-    out = []
-    for s in range(nseq):
-        di = {"radius": 6.0, "environment_candidates": env_candidates}
-        r = trc.Renderer(scene, _cfg(method, seed=seed0 + s, di=di), animation=ANIMATION if animated else None)
-        for _ in range(frames):
-            fr = r.render_frame()
-        assert all(v == 0 for v in fr.stats["nonfinite"].values()), fr.stats["nonfinite"]
-        out.append(fr.color.numpy().astype(np.float64))
-    return np.stack(out)
+    di = {"radius": 6.0, "environment_candidates": env_candidates}
+    return fresh_last_frames(scene, [_cfg(method, seed=seed0 + s, di=di) for s in range(nseq)], frames,
+                             animation=ANIMATION if animated else None)
 
 
 _SEQ: dict = {}
@@ -113,12 +101,6 @@ def _cached_sequences(scenes, name, method, env_candidates=True, animated=False)
     if key not in _SEQ:
         _SEQ[key] = _sequences(scenes[name], method, env_candidates, animated=animated)
     return _SEQ[key]
-
-
-def _relmse(x: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> np.ndarray:
-    """(n,) relMSE of each image, mean((x - ref)^2 / (ref^2 + 1e-2)) minus the reference's own share."""
-    den = ref ** 2 + 1e-2
-    return ((x - ref) ** 2 / den).mean((1, 2, 3)) - float(np.mean(ref_var / den))
 
 
 # ---- Unbiased against pt -------------------------------------------------------------------------
@@ -146,8 +128,8 @@ def test_environment_candidates_unbiased(scenes, name, method, animated):
 # ---- Variance: environment candidates against the sky by BSDF sampling alone ----------------------
 def test_environment_candidates_lower_error_than_bsdf_sampling(scenes):
     ref, ref_var = _reference(scenes, "sky+area")
-    e_env = _relmse(_cached_sequences(scenes, "sky+area", "restir_di"), ref, ref_var)
-    e_bsdf = _relmse(_cached_sequences(scenes, "sky+area", "restir_di", env_candidates=False), ref, ref_var)
+    e_env = rel_mse_per_image(_cached_sequences(scenes, "sky+area", "restir_di"), ref, ref_var)
+    e_bsdf = rel_mse_per_image(_cached_sequences(scenes, "sky+area", "restir_di", env_candidates=False), ref, ref_var)
     se = math.sqrt(e_env.var(ddof=1) / e_env.size + e_bsdf.var(ddof=1) / e_bsdf.size)
     print(f"\n[relMSE at {FRAMES} frames] environment candidates {e_env.mean():.4f}, BSDF sampling only "
           f"{e_bsdf.mean():.4f} (ratio {e_env.mean() / e_bsdf.mean():.3f}, "
@@ -190,15 +172,6 @@ def test_environment_sample_evaluation_and_visibility(scenes):
 
 
 # ---- Scenes without a samplable environment: the environment branch is skipped --------------------
-def _no_env_sampling(monkeypatch):
-    def fail(*a, **k):
-        raise AssertionError("the environment sampler must not run")
-
-    monkeypatch.setattr(Environment, "sample", fail)
-    monkeypatch.setattr(Environment, "sample_direction", fail)
-    monkeypatch.setattr(Environment, "pdf", fail)
-
-
 @pytest.mark.parametrize("which", ["none", "constant", "envmap-off"])
 @pytest.mark.parametrize("method", ["restir_di", "restcv_di"])
 def test_without_samplable_environment_branch_is_skipped(tmp_path, monkeypatch, scenes, which, method):
@@ -206,10 +179,10 @@ def test_without_samplable_environment_branch_is_skipped(tmp_path, monkeypatch, 
         scene = trc.scenes.cornell_box("glossy", width=RES, height=RES)
     elif which == "constant":
         const = '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>'
-        scene = load_scene(_xml(tmp_path, const + AREA))
+        scene = load_scene(scene_xml(tmp_path, const + AREA))
     else:
         scene = scenes["sky+area"]
-    _no_env_sampling(monkeypatch)
+    forbid_environment_sampling(monkeypatch)
     frames = {}
     for on in ((True, False) if which != "envmap-off" else (False,)):
         r = trc.Renderer(scene, _cfg(method, seed=4, di={"radius": 6.0, "environment_candidates": on}))
