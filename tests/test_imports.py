@@ -80,3 +80,84 @@ def test_no_test_module_imports_another():
         if p.parent.name == "scripts":
             bad += [f"{where}:{line}: puts tests/ on sys.path" for line in _puts_tests_on_path(tree)]
     assert not bad, "test modules imported:\n" + "\n".join(bad)
+
+
+# ---- Layers (docs/architecture.md): every import runs down, never up --------------------------------
+#: The package's layers from the bottom; a module may import its own layer and those below. Keys are
+#: module paths relative to torch_restcv/ (a folder: every module in it); docs/architecture.md's table.
+LAYERS = (
+    ("errors", "methods", "cv", "vecmath", "syncs", "metrics", "scene_names"),
+    ("io",),
+    ("numerics", "config", "texture", "sampling", "accel"),
+    ("materials",),
+    ("scene", "media"),
+    ("tracing",),
+    ("shift",),
+    ("reservoir", "struct"),
+    ("integrators",),
+    ("render", "diff"),
+    ("jobs", "batch", "dataset", "dataset_config", "bench", "denoise", "training_data", "noisebase_store",
+     "testing", "cli", "__main__", "__init__"),
+)
+PACKAGE = Path(__file__).resolve().parents[1] / "torch_restcv"
+
+
+def _layer(parts: tuple[str, ...]) -> int:
+    """Layer index of the module at ``parts`` (path parts below torch_restcv/, no suffix)."""
+    for i, names in enumerate(LAYERS):
+        if parts[0] in names:
+            return i
+    raise AssertionError(f"torch_restcv/{'/'.join(parts)}: in no layer of LAYERS (docs/architecture.md)")
+
+
+def _internal_imports(path: Path, root: Path = PACKAGE):
+    """(line, target module parts) of every import of a torch_restcv module in ``path`` (relative or
+    absolute), ``path`` lying below the package folder ``root``."""
+    rel = path.relative_to(root).with_suffix("").parts
+    pkg = rel[:-1] if rel[-1] != "__init__" else rel[:-1]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = pkg[:len(pkg) - (node.level - 1)] if node.level > 1 else pkg
+            mod = tuple(node.module.split(".")) if node.module else ()
+            target = base + mod
+            if not mod:      # "from . import x": x is a module of that package
+                for a in node.names:
+                    yield node.lineno, target + (a.name,)
+                continue
+            yield node.lineno, target
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("torch_restcv."):
+            yield node.lineno, tuple(node.module.split(".")[1:])
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("torch_restcv."):
+                    yield node.lineno, tuple(a.name.split(".")[1:])
+
+
+def test_no_import_runs_back_up_the_layers():
+    """Every module of the package, every import (lazy ones inside functions too): the target's layer is
+    at most the importer's (the lazy package ``__init__`` re-exports from every layer and sits on top)."""
+    upward = []
+    files = sorted(PACKAGE.rglob("*.py"))
+    assert len(files) > 50
+    for path in files:
+        rel = path.relative_to(PACKAGE).with_suffix("").parts
+        own = _layer(rel)
+        for line, target in _internal_imports(path):
+            if not target:
+                continue
+            if _layer(target) > own:
+                upward.append(f"torch_restcv/{'/'.join(rel)}.py:{line} imports {'.'.join(target)} "
+                              f"(layer {_layer(target)} above {own})")
+    assert not upward, "imports that run back up the layers:\n" + "\n".join(upward)
+
+
+def test_the_layer_check_can_fail(tmp_path):
+    """The rule sees an upward import: a materials module importing the integrators (relatively, and
+    lazily inside a function) is reported as landing in a higher layer."""
+    root = tmp_path / "torch_restcv"
+    (root / "materials").mkdir(parents=True)
+    fake = root / "materials" / "diffuse.py"
+    fake.write_text("def f():\n    from ..integrators.pt import PathTracing\n    from .. import render\n")
+    targets = [t for _, t in _internal_imports(fake, root)]
+    assert targets == [("integrators", "pt"), ("render",)]
+    assert all(_layer(t) > _layer(("materials", "diffuse")) for t in targets)
