@@ -20,6 +20,7 @@ A bench file (see ``configs/bench/*.yaml``)::
           - {method: restcv, label: restcv U=5, render: {pt_reuse: {spatial_update_rounds: 5}}}
     scaling:                            # optional, see ScalingConfig
       resolution: {sizes: [64, 128, 256, 512]}
+    denoise: {oidn: true, torch: true, epochs: 30}   # optional: the denoised equal-time table (DenoiseConfig)
     quick: {resolution: 32, frames: 2}  # what ``--quick`` shrinks to (QuickConfig)
 
 ``--set key=value`` overrides any field before validation; paths may index lists
@@ -42,7 +43,7 @@ from ..errors import ConfigError
 from ..jobs import apply_overrides
 from ..scene_names import ALL_CORNELL_VARIANTS
 
-__all__ = ["BenchConfig", "EntryConfig", "MethodSpec", "MitsubaConfig", "ReferenceConfig", "ScalingConfig",
+__all__ = ["BenchConfig", "EntryConfig", "MethodSpec", "MitsubaConfig", "ReferenceConfig", "ScalingConfig", "DenoiseConfig",
            "QuickConfig", "RunSpec", "load_bench_config", "method_runs", "entry_resolution"]
 
 Resolution = Union[int, tuple[int, int]]
@@ -150,6 +151,32 @@ class ScalingConfig(_Strict):
     emitters: Optional[EmitterScaling] = None
 
 
+class DenoiseConfig(_Strict):
+    """The denoised equal-time table (bench/denoised.py): every measured frame denoised, its error against the reference.
+
+    A ``denoise`` section switches it on. The torch denoiser (``trc.denoise.TinyDenoiser``) is trained per
+    entry on a held-out split: frames of the entry's own series rendered at ``poses`` other camera poses
+    (the scene camera turned by +-``pose_degrees``, +-2x, ... about its up axis) with other seeds
+    (the series' seed + ``seed_offset`` + pose), against references of those poses; never the evaluated view,
+    seed or frames.
+    """
+
+    enabled: bool = Field(True, description="Off: no denoised table (``--set denoise.enabled=false`` turns a preset's off).")
+    oidn: bool = Field(True, description="Intel Open Image Denoise (pyoidn; skipped with a reason where it is not installed).")
+    torch: bool = Field(True, description="The tiny torch CNN, trained on the held-out split (costs renders: off under --quick unless quick.denoise_torch).")
+    quality: Literal["high", "balanced", "fast", "default"] = Field("high", description="OIDN quality.")
+    poses: int = Field(2, ge=1, le=16, description="Training camera poses (none is the evaluated one).")
+    pose_degrees: float = Field(6.0, gt=0.0, le=45.0, description="Yaw step of the training poses about the camera's up axis, degrees.")
+    train_frames: int = Field(2, ge=1, description="Training frames per series and pose (after the series' warm-up).")
+    reference_spp: int = Field(256, ge=1, description="spp of the training poses' references (cached like the entry's).")
+    seed_offset: int = Field(1000, ge=1, description="Training seeds: the series' seed + seed_offset + pose index.")
+    epochs: int = Field(30, ge=1, description="Passes over the training set (images drawn with equal weight per method).")
+    batch: int = Field(4, ge=1, description="Images per training step.")
+    lr: float = Field(3e-3, gt=0.0, description="Adam learning rate.")
+    width: int = Field(16, ge=1, description="TinyDenoiser hidden channels.")
+    depth: int = Field(3, ge=1, description="TinyDenoiser hidden layers.")
+
+
 class QuickConfig(_Strict):
     """What ``--quick`` shrinks a bench to (caps: larger values in the file are reduced to these)."""
 
@@ -161,6 +188,7 @@ class QuickConfig(_Strict):
     mitsuba_repeats: int = Field(1, ge=1, description="Mitsuba timed renders.")
     max_entries: Optional[int] = Field(None, ge=1, description="Keep only the first N entries.")
     max_emitters: int = Field(100, ge=1, description="Emitter-scaling cap.")
+    denoise_torch: bool = Field(False, description="Keep the torch denoiser under --quick (its training renders cost more than a quick run; OIDN is kept).")
 
 
 class BenchConfig(_Strict):
@@ -173,6 +201,7 @@ class BenchConfig(_Strict):
     mitsuba: MitsubaConfig = Field(default_factory=MitsubaConfig)
     entries: list[EntryConfig] = Field(default_factory=list, description="Scenes x methods x settings.")
     scaling: Optional[ScalingConfig] = Field(None, description="Scaling sweeps.")
+    denoise: Optional[DenoiseConfig] = Field(None, description="Denoised equal-time table (None: off).")
     quick: QuickConfig = Field(default_factory=QuickConfig, description="The --quick preset's caps.")
     output: str = Field("out/bench", description="Results root (relative: to the current directory; out/ is git-ignored); a run writes <output>/<name>-<timestamp>/.")
     base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
@@ -268,6 +297,8 @@ def _apply_quick(data: dict) -> dict:
     if mit.get("spp"):
         mit["spp"] = [s for s in mit["spp"] if int(s) <= q.max_spp] or [min(int(s) for s in mit["spp"])]
     d["mitsuba"] = mit
+    if isinstance(d.get("denoise"), dict) and not q.denoise_torch:
+        d["denoise"] = dict(d["denoise"], torch=False)
     entries = []
     for e in list(d.get("entries") or [])[: q.max_entries]:
         if not isinstance(e, dict):

@@ -125,7 +125,7 @@ def _spread(x: list[float]) -> dict[str, float]:
 
 
 def measure_series(scene, cfg, frames: int, warmup: int, ref: torch.Tensor | None, metrics: list[str],
-                   animation=None) -> tuple[dict[str, Any], torch.Tensor]:
+                   animation=None, keep: list | None = None) -> tuple[dict[str, Any], torch.Tensor]:
     """Render ``warmup`` + ``frames`` frames of ``cfg`` on ``scene``; returns (record, last frame's colour).
 
     Record keys: ``per_frame`` (list of dicts: ``ms`` (``time.total``), ``wall_ms`` (around
@@ -133,6 +133,7 @@ def measure_series(scene, cfg, frames: int, warmup: int, ref: torch.Tensor | Non
     ``embree_share``, errors), ``ms`` / ``wall_ms`` (median/min/max/iqr/mean over frames), ``stages_ms``
     (median per top-level stage), ``substages_ms``, ``rays`` (median), ``mrays_per_s``, ``embree_share``
     (median), ``peak_mb`` / ``cuda_peak_mb``, ``build_ms`` and the mean over frames of each error metric.
+    ``keep``: a list that receives every measured frame's colour (CPU float32), e.g. to denoise them.
     """
     from ..render import Renderer
 
@@ -162,6 +163,8 @@ def measure_series(scene, cfg, frames: int, warmup: int, ref: torch.Tensor | Non
                 rec.update(frame_errors(f.color, ref, metrics))
             per_frame.append(rec)
             last = f.color.detach().float().cpu()
+            if keep is not None:
+                keep.append(last)
     ms = _spread([p["ms"] for p in per_frame])
     wall = _spread([p["wall_ms"] for p in per_frame])
     stage_names = sorted({k for p in per_frame for k in p["stages_ms"]})

@@ -145,10 +145,14 @@ def _run_entry(bench: BenchConfig, i: int, cache: ReferenceCache, metrics: list[
     ref, ref_rec = our_reference(cache, scene, e.scene, scene_file, e.scene_params, ref_cfg, ref_spp)
     _log(f"[{label}] reference {'cached' if ref_rec['cached'] else 'rendered'} ({ref_rec['path']})", quiet)
     series, images = [], {"reference": ref}
+    dn = bench.denoise if (bench.denoise is not None and bench.denoise.enabled) else None
+    kept: list[list[torch.Tensor]] = []
     for run in runs:
         # pt has no state across frames: one warm-up frame (caches, allocator) is enough.
         wu = min(warmup, 1) if run.method == "pt" else warmup
-        rec, last = measure_series(scene, run.cfg, frames, wu, ref, metrics)
+        keep = [] if dn is not None else None
+        rec, last = measure_series(scene, run.cfg, frames, wu, ref, metrics, keep=keep)
+        kept.append(keep)
         rec.update({"scene": label, "label": run.label, "method": run.method, "spp": run.spp,
                     "settings": run.cfg.model_dump(mode="json")})
         series.append(rec)
@@ -162,6 +166,18 @@ def _run_entry(bench: BenchConfig, i: int, cache: ReferenceCache, metrics: list[
            "triangles": f.num_triangles, "emissive_triangles": f.num_emissive_triangles,
            "reference": {k: v for k, v in ref_rec.items() if k != "variance"}, "series": series,
            "equal_time": equal_time_rows(series), "crop": _crop(e, w, h)}
+    if dn is not None:
+        from .denoised import run_denoise
+
+        def pose_reference(pose_scene, yaw: float):
+            # The training poses' references: cached like the entry's, keyed by the turned camera too.
+            rcfg = ref_cfg.model_copy(update={"method": "pt", "spp": 1, "jitter": False, "aovs": []})
+            return our_reference(cache, pose_scene, e.scene, scene_file, {**e.scene_params, "_denoise_yaw_degrees": yaw},
+                                 rcfg, dn.reference_spp)
+
+        out["denoised"], dimgs = run_denoise(bench, i, scene, runs, series, kept, ref, ref_cfg, pose_reference, metrics,
+                                             warmup, label, quiet)
+        images["_denoised"] = dimgs
     use_mi = e.mitsuba if e.mitsuba is not None else bench.mitsuba.enabled
     if use_mi:
         out["mitsuba"] = _run_mitsuba(bench, e, scene, scene_file, w, h, md, ref_spp, series, cache, metrics, mitsuba,
