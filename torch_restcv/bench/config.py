@@ -172,7 +172,7 @@ class DenoiseConfig(_Strict):
     seed_offset: int = Field(1000, ge=1, description="Training seeds: the series' seed + seed_offset + pose index.")
     epochs: int = Field(30, ge=1, description="Passes over the training set (images drawn with equal weight per method).")
     batch: int = Field(4, ge=1, description="Images per training step.")
-    lr: float = Field(3e-3, gt=0.0, description="Adam learning rate.")
+    lr: float = Field(1e-3, gt=0.0, description="Adam learning rate (3e-3 left the CNN at the identity on a 128 px Cornell box).")
     width: int = Field(16, ge=1, description="TinyDenoiser hidden channels.")
     depth: int = Field(3, ge=1, description="TinyDenoiser hidden layers.")
 

@@ -261,7 +261,7 @@ def run_denoise(bench, entry_index: int, scene, runs, series: list[dict], frames
         eval_seeds = sorted({int(r.cfg.seed) for r in runs})
         train = ts.summary()
         train.update({"render_seconds": t1 - t0, "train_seconds": time.perf_counter() - t1, "epochs": dcfg.epochs,
-                      "loss_first_epoch": losses[0], "loss_last_epoch": losses[-1],
+                      "loss_first_epoch": losses[0], "loss_last_epoch": losses[-1], "losses": losses,
                       "evaluated_seeds": eval_seeds, "evaluated_yaw_degrees": 0.0,
                       "overlap_with_evaluated": sum(d in evaluated for d in ts.digests),
                       "seed_overlap": sorted(set(train["seeds"]) & set(eval_seeds))})
