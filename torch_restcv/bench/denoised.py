@@ -228,7 +228,7 @@ def denoised_rows(series: list[dict], denoiser: str, metrics: tuple[str, ...] = 
     return rows
 
 
-def run_denoise(bench, entry_index: int, scene, runs, series: list[dict], frames: list[list[torch.Tensor]],
+def run_denoise(bench, scene, runs, series: list[dict], frames: list[list[torch.Tensor]],
                 ref: torch.Tensor, ref_cfg, reference_of, metrics: list[str], warmup: int, label: str,
                 quiet: bool) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Denoise an entry's measured frames; fills ``series[i]["denoised"]``; returns (record, last denoised images).

@@ -175,7 +175,7 @@ def _run_entry(bench: BenchConfig, i: int, cache: ReferenceCache, metrics: list[
             return our_reference(cache, pose_scene, e.scene, scene_file, {**e.scene_params, "_denoise_yaw_degrees": yaw},
                                  rcfg, dn.reference_spp)
 
-        out["denoised"], dimgs = run_denoise(bench, i, scene, runs, series, kept, ref, ref_cfg, pose_reference, metrics,
+        out["denoised"], dimgs = run_denoise(bench, scene, runs, series, kept, ref, ref_cfg, pose_reference, metrics,
                                              warmup, label, quiet)
         images["_denoised"] = dimgs
     use_mi = e.mitsuba if e.mitsuba is not None else bench.mitsuba.enabled
