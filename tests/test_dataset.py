@@ -253,3 +253,43 @@ def test_accumulated_reference_static_view(tmp_path):
     assert np.abs(b["motion"]).max() == 0
     rec = json.loads((seq / "frame_0001.json").read_text())
     assert rec["error"]["pt"]["relmse"] > 0
+
+
+def test_seeds_together_writes_what_one_render_per_seed_writes(local_run, tmp_path):
+    """The seeds of a unit render as replicas of one renderer (``seeds_together``, the default) and every
+    seed's frames are bit for bit those of its own render (RenderConfig.replica_seeds): the same files,
+    layers and record fields as ``seeds_together: false``."""
+    out, summary = local_run
+    alone = tmp_path / "alone"
+    s = run_dataset(_job(alone, seeds_together=False), progress=False)
+    assert s["rendered"] == summary["rendered"] > 0
+    _same_frames(out, alone)
+    for rec in sorted(out.rglob("frame_*.json")):
+        a, b = json.loads(rec.read_text()), json.loads((alone / rec.relative_to(out)).read_text())
+        assert a.keys() == b.keys(), rec
+        for key in set(a) - {"timings", "throughput", "git", "files"}:
+            assert a[key] == b[key], (rec, key)
+        assert [Path(f).relative_to(out) for f in a["files"]] == [Path(f).relative_to(alone) for f in b["files"]]
+
+
+def test_replica_seeds_are_the_seeds_own_renders():
+    """Replica r of a render with replica_seeds is the render with seed replica_seeds[r], for every method
+    on a moving scene (the random numbers are keyed by the replica's seed and its pixel in the view)."""
+    from torch_restcv.testing import generate_scene
+
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        rs = generate_scene(5, d, lights="all", width=8, height=6, frames=2, motion=True)
+        scene = rs.load()
+        seeds = [3, 21]
+        for method in trc.METHODS:
+            base = dict(method=method, max_depth=rs.max_depth, aovs=[], threads=1)
+            together = trc.Renderer(scene, trc.RenderConfig(**base, replicas=2, replica_seeds=seeds), animation=rs.animation)
+            alone = [trc.Renderer(scene, trc.RenderConfig(**base, seed=s), animation=rs.animation) for s in seeds]
+            for _ in range(2):
+                batch = together.render_frame().color
+                for r, a in enumerate(alone):
+                    assert torch.equal(batch[r], a.render_frame().color), (method, r)
+    with pytest.raises(trc.ConfigError, match="replica_seeds"):
+        trc.RenderConfig(replicas=2, replica_seeds=[1])

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError
 from .methods import METHODS
@@ -89,6 +89,7 @@ class RenderConfig(BaseModel):
     debug_nonfinite: bool = Field(False, description="Raise trc.NumericalError at the first guard that catches a non-finite value (names the guard site and frame). Reads every guard count on the host: slow, for debugging.")
     count_syncs: bool = Field(False, description="Count the host-syncing torch ops of each frame (nonzero, item/int/bool, unique, boolean-mask indexing, ...) and the Embree batches into frame.stats['syncs'] (a torch dispatch mode: slow, for profiling).")
     replicas: int = Field(1, ge=1, le=4096, description="Independent copies of the sequence rendered in one batch (the Python API): frame images get a leading (replicas,) axis. Each copy has its own random numbers and reuses only its own samples, so the copies are independent estimates (variance from their spread; Noise2Noise pairs).")
+    replica_seeds: Optional[list[int]] = Field(None, description="The seed of each replica (as many as replicas; each in [0, 2^31)): replica r then renders bit for bit what a render with seed replica_seeds[r] and one replica renders (the same random numbers; only its own samples are reused), so R seeds of a dataset or a bench render as one wavefront. None: the replicas are keyed by their band of the film under the one seed.")
     compile: Literal["off", "on", "auto"] = Field("off", description="torch.compile of the bounce engine's fixed-shape stages (inductor; integrators/compiled.py): off (eager), on (compiled from the first frame, which carries 7-18 s of compile time with a warm inductor cache, 50-65 s cold: frame.stats['time.compile']), auto (eager for the first 400 frames of a renderer, then compiled: on the CPU the compile pays back only over long sequences). Images equal the eager ones to float rounding. docs/performance.md.")
     precision: Literal["float32", "float16", "bfloat16"] = Field("float32", description="Storage precision of the ReSTIR DI / PT reservoirs kept across frames (cast on store, float32 on load; compute stays float32). float16 uses a per-tensor power-of-two scale.")
 
@@ -99,6 +100,17 @@ class RenderConfig(BaseModel):
             err = ConfigError(format_validation_error(e, "RenderConfig"))
             err.validation_error = e  # keeps the field paths when pydantic re-wraps this error
             raise err from None
+
+    @model_validator(mode="after")
+    def _check_replica_seeds(self):
+        if self.replica_seeds is not None:
+            if len(self.replica_seeds) != self.replicas:
+                raise ValueError(f"replica_seeds: {len(self.replica_seeds)} seeds for replicas={self.replicas} "
+                                 f"(give one seed per replica)")
+            bad = [x for x in self.replica_seeds if not 0 <= int(x) < (1 << 31)]
+            if bad:
+                raise ValueError(f"replica_seeds: seeds must be in [0, 2^31), got {bad}")
+        return self
 
     @field_validator("compile", mode="before")
     @classmethod

@@ -325,9 +325,7 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
 
     Every written frame's record is passed to ``on_frame`` (progress bars).
     """
-    from .io import atomic_write, write_exr
     from .jobs import git_revision, load_job_scene
-    from .metrics import mse, relmse
     from .render import Renderer
 
     t_unit = time.perf_counter()
@@ -367,12 +365,18 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
     refs: dict[int, tuple] = {}
     git = git_revision()
     rendered = 0
-    for seed, missing in todo.items():
+    for group, missing in seed_groups(todo, together=cfg.seeds_together and not nb):
         run_cfgs = [(name, sample_config(rc) if nb else (rc, 1)) for name, rc in methods]
-        renderers = [(name, Renderer(scene, rc.model_copy(update={"seed": seed}), animation=anim))
-                     for name, (rc, _) in run_cfgs]
+        if len(group) == 1:
+            renderers = [(name, Renderer(scene, rc.model_copy(update={"seed": group[0]}), animation=anim))
+                         for name, (rc, _) in run_cfgs]
+        else:   # the group's seeds as replicas of one renderer: each replica is its seed's render, bit for bit
+            renderers = [(name, Renderer(scene, rc.model_copy(update={"seed": group[0], "replicas": len(group),
+                                                                      "replica_seeds": list(group)}), animation=anim))
+                         for name, (rc, _) in run_cfgs]
         stores = {}
         if nb:
+            seed = group[0]
             stores = {name: NoisebaseSequence(_store_stem(cfg, name, scene_index, path_index, seed), frames, height, width,
                                               spp, cfg.output.noisebase_color).open()
                       for name, (_, spp) in run_cfgs}
@@ -384,77 +388,112 @@ def run_unit(cfg: DatasetConfig, scene_index: int, path_index: int, on_frame: Ca
             if not temporal and f not in want and f + 1 not in want:
                 continue
             t0 = time.perf_counter()
-            outs = [(name, r.render_frame(f)) for name, r in renderers]
+            batch = [(name, r.render_frame(f)) for name, r in renderers]
             if f not in want:
                 continue
-            cam = renderers[0][1].camera
-            rkey = 0 if static_cam else f
-            ref_s = 0.0   # seconds spent on this frame's reference (0 when shared with an earlier frame)
-            if cfg.reference.kind != "none" and rkey not in refs:
-                refs[rkey] = _reference(scene, cam, cfg, render0, mitsuba)
-                ref_s = refs[rkey][2]
-            ref, var, _ = refs.get(rkey, (None, None, 0.0))
-            exr, rec_path = _frame_paths(cfg, scene_index, path_index, seed, f)
-            chash = _config_hash(unit_hash, seed, f)
-            t_write = time.perf_counter()
-            files, store_stems = [], []
-            if nb:
-                # ---- Noisebase: one chunk per array in each method's sequence store ------------
-                cam_data = _noisebase_camera(cam, width, height)
-                layers = sorted(stores[outs[0][0]]._arrays())
-                for mi_, (name, fr) in enumerate(outs):
-                    data = _noisebase_frame(fr, cam, width, height, ref, var, cfg.output.noisebase_color,
-                                            np.random.default_rng([seed, f, mi_, 0x4E42]))
-                    stores[name].write_frame(f, {**data, **cam_data}, chash)
-                    store_stems.append(str(_store_stem(cfg, name, scene_index, path_index, seed)))
-            else:
-                # ---- The frame's EXR: methods, reference, buffers --------------------------------
-                first = outs[0][1]
-                layers = {"color": first.color, **{name: fr.color for name, fr in outs}}
-                if ref is not None:
-                    layers["reference"] = ref
-                layers.update(first.aovs)
-                if var is not None and cfg.reference.variance:
-                    layers["variance"] = var
-                meta = {"torch_restcv.config_hash": chash, "torch_restcv.frame": f, "torch_restcv.seed": seed,
-                        "torch_restcv.methods": [n for n, _ in outs]}
-                files = [write_exr(exr, layers, half=cfg.output.half, metadata=meta)]
-                if cfg.output.oidn_files:
-                    files += _write_oidn(cfg, label, path_index, seed, f, outs, ref)
-                layers = sorted(layers)
-            write_s = time.perf_counter() - t_write
-            frame_s = time.perf_counter() - t0
-            times = {n: float(fr.stats["time.total"]) for n, fr in outs}
-            record = {
-                "id": f"{label}/path_{path_index:03d}/seed_{seed}/frame_{f:04d}", "scene": label, "scene_index": scene_index,
-                "path": path_index, "seed": seed, "frame": f, "config_hash": chash, "unit_hash": unit_hash,
-                "seeds": {"render": seed, "reference": cfg.reference.seed if ref is not None else None,
-                          "camera": [cfg.camera.seed, scene_index, path_index]},
-                "width": width, "height": height, "methods": [n for n, _ in outs],
-                "spp": {n: int(fr.stats.get("spp", 1)) for n, fr in outs},
-                "samples": {n: int(fr.replicas) for n, fr in outs},
-                "camera": cam.to_world.double().cpu().tolist(), "fov": cam.fov, "fov_axis": cam.fov_axis,
-                "camera_matrices": {k: v.tolist() for k, v in _noisebase_camera(cam, width, height).items()
-                                    if k in ("view_proj_mat", "proj_mat")} if cam.type != "orthographic" else None,
-                "format": cfg.output.format, "reference_kind": cfg.reference.kind,
-                "timings": {**times, "reference": ref_s, "write": write_s, "frame": frame_s},
-                "throughput": _frame_throughput(times, ref_s, frame_s),
-                "nonfinite": {n: int(sum(fr.stats["nonfinite"].values())) for n, fr in outs},
-                "error": ({n: {"relmse": relmse(_mean_samples(fr.color), ref), "mse": mse(_mean_samples(fr.color), ref)}
-                           for n, fr in outs} if ref is not None else None),
-                "layers": layers, "files": [str(p) for p in files], "git": git,
-            }
-            if nb:
-                record["stores"] = store_stems
-            text = json.dumps(record, sort_keys=True)
-            atomic_write(rec_path, lambda tmp: Path(tmp).write_text(text))   # last: marks the frame complete
-            rendered += 1
-            if on_frame is not None:
-                on_frame(record)
+            batch_s = time.perf_counter() - t0
+            for r_index, seed in enumerate(group):
+                t0 = time.perf_counter() - batch_s / len(group)   # this seed's share of the batch
+                outs = batch if len(group) == 1 else [(name, _seed_view(fr, r_index, len(group))) for name, fr in batch]
+                rendered += _write_frame(cfg, scene, scene_index, path_index, entry, unit_hash, label, seed, f, outs,
+                                         renderers, refs, static_cam, render0, mitsuba, nb, stores, width, height, git,
+                                         t0, on_frame)
         for st in stores.values():
             st.pack_if_complete()
     skipped = len(cfg.seeds) * frames - rendered
     return {"rendered": rendered, "skipped": skipped, "seconds": time.perf_counter() - t_unit}
+
+
+def seed_groups(todo: dict[int, list[int]], together: bool) -> list[tuple[tuple[int, ...], list[int]]]:
+    """The seeds to render in one renderer each: seeds whose missing frames agree form one group (in
+    the job's seed order) when ``together``, else every seed alone. ``todo``: seed -> missing frames."""
+    if not together:
+        return [((s,), m) for s, m in todo.items()]
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for s, m in todo.items():
+        groups.setdefault(tuple(m), []).append(s)
+    return [(tuple(seeds), list(m)) for m, seeds in groups.items()]
+
+
+def _seed_view(fr, r: int, n: int):
+    """Replica ``r`` of a batch frame as that seed's frame; its timings are the batch's over ``n``."""
+    one = fr.replica(r)
+    stats = dict(one.stats)
+    stats["time.total"] = float(fr.stats["time.total"]) / n
+    stats["batched_seeds"] = n
+    return dataclasses.replace(one, stats=stats)
+
+
+def _write_frame(cfg, scene, scene_index, path_index, entry, unit_hash, label, seed, f, outs, renderers, refs,
+                 static_cam, render0, mitsuba, nb, stores, width, height, git, t0, on_frame) -> int:
+    """Write frame ``f`` of ``seed`` (its EXR or Noisebase chunks, then its record, last). Returns 1."""
+    from .io import atomic_write, write_exr
+    from .metrics import mse, relmse
+
+    cam = renderers[0][1].camera
+    rkey = 0 if static_cam else f
+    ref_s = 0.0   # seconds spent on this frame's reference (0 when shared with an earlier frame)
+    if cfg.reference.kind != "none" and rkey not in refs:
+        refs[rkey] = _reference(scene, cam, cfg, render0, mitsuba)
+        ref_s = refs[rkey][2]
+    ref, var, _ = refs.get(rkey, (None, None, 0.0))
+    exr, rec_path = _frame_paths(cfg, scene_index, path_index, seed, f)
+    chash = _config_hash(unit_hash, seed, f)
+    t_write = time.perf_counter()
+    files, store_stems = [], []
+    if nb:
+        # ---- Noisebase: one chunk per array in each method's sequence store ------------
+        cam_data = _noisebase_camera(cam, width, height)
+        layers = sorted(stores[outs[0][0]]._arrays())
+        for mi_, (name, fr) in enumerate(outs):
+            data = _noisebase_frame(fr, cam, width, height, ref, var, cfg.output.noisebase_color,
+                                    np.random.default_rng([seed, f, mi_, 0x4E42]))
+            stores[name].write_frame(f, {**data, **cam_data}, chash)
+            store_stems.append(str(_store_stem(cfg, name, scene_index, path_index, seed)))
+    else:
+        # ---- The frame's EXR: methods, reference, buffers --------------------------------
+        first = outs[0][1]
+        layers = {"color": first.color, **{name: fr.color for name, fr in outs}}
+        if ref is not None:
+            layers["reference"] = ref
+        layers.update(first.aovs)
+        if var is not None and cfg.reference.variance:
+            layers["variance"] = var
+        meta = {"torch_restcv.config_hash": chash, "torch_restcv.frame": f, "torch_restcv.seed": seed,
+                "torch_restcv.methods": [n for n, _ in outs]}
+        files = [write_exr(exr, layers, half=cfg.output.half, metadata=meta)]
+        if cfg.output.oidn_files:
+            files += _write_oidn(cfg, label, path_index, seed, f, outs, ref)
+        layers = sorted(layers)
+    write_s = time.perf_counter() - t_write
+    frame_s = time.perf_counter() - t0
+    times = {n: float(fr.stats["time.total"]) for n, fr in outs}
+    record = {
+        "id": f"{label}/path_{path_index:03d}/seed_{seed}/frame_{f:04d}", "scene": label, "scene_index": scene_index,
+        "path": path_index, "seed": seed, "frame": f, "config_hash": chash, "unit_hash": unit_hash,
+        "seeds": {"render": seed, "reference": cfg.reference.seed if ref is not None else None,
+                  "camera": [cfg.camera.seed, scene_index, path_index]},
+        "width": width, "height": height, "methods": [n for n, _ in outs],
+        "spp": {n: int(fr.stats.get("spp", 1)) for n, fr in outs},
+        "samples": {n: int(fr.replicas) for n, fr in outs},
+        "camera": cam.to_world.double().cpu().tolist(), "fov": cam.fov, "fov_axis": cam.fov_axis,
+        "camera_matrices": {k: v.tolist() for k, v in _noisebase_camera(cam, width, height).items()
+                            if k in ("view_proj_mat", "proj_mat")} if cam.type != "orthographic" else None,
+        "format": cfg.output.format, "reference_kind": cfg.reference.kind,
+        "timings": {**times, "reference": ref_s, "write": write_s, "frame": frame_s},
+        "throughput": _frame_throughput(times, ref_s, frame_s),
+        "nonfinite": {n: int(sum(fr.stats["nonfinite"].values())) for n, fr in outs},
+        "error": ({n: {"relmse": relmse(_mean_samples(fr.color), ref), "mse": mse(_mean_samples(fr.color), ref)}
+                   for n, fr in outs} if ref is not None else None),
+        "layers": layers, "files": [str(p) for p in files], "git": git,
+    }
+    if nb:
+        record["stores"] = store_stems
+    text = json.dumps(record, sort_keys=True)
+    atomic_write(rec_path, lambda tmp: Path(tmp).write_text(text))   # last: marks the frame complete
+    if on_frame is not None:
+        on_frame(record)
+    return 1
 
 
 def _max_depth(rc: RenderConfig, scene) -> int:

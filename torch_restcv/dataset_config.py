@@ -97,6 +97,7 @@ class DatasetConfig(BaseModel):
     reference: ReferenceSpec = Field(default_factory=ReferenceSpec)
     output: OutputSpec = Field(default_factory=OutputSpec)
     ray: RaySpec = Field(default_factory=RaySpec)
+    seeds_together: bool = Field(True, description="EXR format: render the seeds of a (scene, path) unit whose missing frames agree as the replicas of one renderer per method (RenderConfig.replica_seeds): one wavefront instead of one render per seed, the same files (every seed's frames bit for bit its own render's) and records (timings: the batch's time over its seeds). false: one renderer per seed.")
     base_dir: Optional[str] = Field(None, description="Folder relative scene paths resolve against (default: the config file's).")
 
     @field_validator("render")

@@ -271,8 +271,9 @@ class Renderer:
         ctx.timings.clear()
         ray_count0, embree_s0 = ctx.intersector.stats["rays"], ctx.intersector.stats["seconds"]
         guards = GuardStats(debug=self.cfg.debug_nonfinite, frame=frame)
-        sampler = Sampler(self.cfg.seed, frame)
         W, H, R = self.width, self.height, self.replicas
+        sampler = Sampler(self.cfg.seed, frame, self.cfg.replica_seeds,
+                          None if self.cfg.replica_seeds is None else W * H)
         npix = W * H * R
         t_start = time.perf_counter()
 

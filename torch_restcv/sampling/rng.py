@@ -90,17 +90,39 @@ class Sampler:
     Args:
         seed: base seed of the run.
         frame: frame index in the sequence.
+        band_seeds: optional seeds of the replica bands (``RenderConfig.replica_seeds``): pixel
+            ``p`` of band ``r = p // band_pixels`` then draws exactly the numbers that pixel
+            ``p mod band_pixels`` of a single render with seed ``band_seeds[r]`` draws, so a replica
+            is bit for bit that render (None: one seed, bands keyed by their pixel index).
+        band_pixels: pixels of one band (width x view height); required with ``band_seeds``.
 
     ``sampler.get(pixel, sample, bounce, dim, n)`` returns (N, n) uniforms for the ``n`` consecutive
     dimension slots starting at ``dim`` of vertex ``bounce``. ``pixel`` (N,) int64 is the linear pixel
     index, ``sample`` an int or (N,) tensor with the sample index inside the pixel.
     """
 
-    def __init__(self, seed: int, frame: int):
+    def __init__(self, seed: int, frame: int, band_seeds: list[int] | None = None, band_pixels: int | None = None):
         self.seed = int(seed)
         self.frame = int(frame)
+        self.band_seeds = None if band_seeds is None else [int(b) for b in band_seeds]
+        self.band_pixels = None if band_pixels is None else int(band_pixels)
         # Fold the (seed, frame) prefix once on the host.
-        self._prefix = int(mix32(torch.tensor(int(mix32(torch.tensor(self.seed & _MASK))) ^ (self.frame & _MASK))))
+        self._prefix = self._fold(self.seed, self.frame)
+        self._band_prefix = None
+        if self.band_seeds is not None:
+            if self.band_pixels is None or self.band_pixels <= 0:
+                raise ValueError("Sampler: band_seeds need band_pixels > 0")
+            self._band_prefix = torch.tensor([self._fold(b, self.frame) for b in self.band_seeds], dtype=torch.int64)
+
+    @staticmethod
+    def _fold(seed: int, frame: int) -> int:
+        return int(mix32(torch.tensor(int(mix32(torch.tensor(seed & _MASK))) ^ (frame & _MASK))))
+
+    def with_seed_offset(self, offset: int) -> "Sampler":
+        """The sampler of the same frame with every seed (the bands' too) moved by ``offset``: an
+        independent stream family, e.g. ReSTIR DI's beside the path reuse."""
+        bands = None if self.band_seeds is None else [b + int(offset) for b in self.band_seeds]
+        return Sampler(self.seed + int(offset), self.frame, bands, self.band_pixels)
 
     def key(self, pixel: torch.Tensor, sample) -> torch.Tensor:
         """(N,) int64 stream key of (pixel, sample) in this frame; pass it to :meth:`uniform`.
@@ -109,7 +131,14 @@ class Sampler:
         pixel for every dimension).
         """
         s = sample if isinstance(sample, int) else sample.to(torch.int64)
-        return mix32(mix32(pixel.to(torch.int64) ^ self._prefix) ^ s)
+        pixel = pixel.to(torch.int64)
+        if self._band_prefix is None:
+            return mix32(mix32(pixel ^ self._prefix) ^ s)
+        # (N,) or any shape: the band's prefix gathered per pixel (the device copy is cached)
+        if self._band_prefix.device != pixel.device:
+            self._band_prefix = self._band_prefix.to(pixel.device)
+        prefix = self._band_prefix[pixel // self.band_pixels]
+        return mix32(mix32((pixel % self.band_pixels) ^ prefix) ^ s)
 
     @staticmethod
     def uniform(key: torch.Tensor, bounce, dim: int, n: int = 1) -> torch.Tensor:

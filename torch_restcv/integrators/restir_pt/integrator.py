@@ -57,7 +57,6 @@ import torch
 from ...cv import CenterWeight, CVMode, cv_rules
 from ...numerics import finite_or_zero
 from ...reservoir import PathReservoir
-from ...sampling import Sampler
 from ...sampling.rng import Stream
 from ...shift import PrimaryHits, RcRule
 from ..base import FrameInputs, FrameOutput, Integrator, register_integrator
@@ -157,7 +156,7 @@ class ReSTIRPT(Integrator):
             # reservoirs left out. Its own RNG stream (seed + 2^31, unreachable by user seeds) keeps it
             # independent of the path candidates, which use the same (pixel, sample) keys.
             t0 = time.perf_counter()
-            sampler = Sampler(frame.sampler.seed + int(Stream.DI_SEED_OFFSET), frame.sampler.frame)
+            sampler = frame.sampler.with_seed_offset(int(Stream.DI_SEED_OFFSET))
             di_frame = dataclasses.replace(frame, sampler=sampler)
             di = self.di.render(di_frame, state.di if state is not None else None)
             # Each part is guarded; the sum can still overflow float32 near 3.4e38.
