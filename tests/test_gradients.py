@@ -103,9 +103,9 @@ def _merge_inputs(P=6, N=3, seed=0, dtype=torch.float64):
 
 
 def test_cv_merge_matches_the_integrators_update_round():
-    """spatial_cv_merge == restir_pt.spatial.spatial_update for the same pairs, ratios and differences."""
+    """spatial_cv_merge == integrators.passes.spatial_update for the same pairs, ratios and differences."""
     from torch_restcv.cv import albedo_ratio
-    from torch_restcv.integrators.restir_pt.spatial import SpatialLinks, spatial_update
+    from torch_restcv.integrators.passes import SpatialLinks, spatial_update
 
     F, jj, S_i, S_j, rho, valid = _merge_inputs(dtype=torch.float32)
     P, N = jj.shape
@@ -116,7 +116,7 @@ def test_cv_merge_matches_the_integrators_update_round():
         gi = torch.nonzero(valid[:, n]).flatten()
         r = albedo_ratio(rho[gi], rho[jj[gi, n]])
         D_sum[gi] += S_i[gi, n] - r * S_j[gi, n]
-        pairs.append((gi, jj[gi, n], r))
+        pairs.append((gi, jj[gi, n], r, torch.ones(gi.numel(), dtype=torch.bool)))
     ref = spatial_update(F, SpatialLinks(pairs=pairs, D_sum=D_sum, n_valid=valid.float().sum(1)), k)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
 

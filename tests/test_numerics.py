@@ -7,7 +7,7 @@ import torch
 
 import torch_restcv as trc
 from torch_restcv import numerics
-from torch_restcv.integrators.restir_pt.reservoir import PathReservoir, resample as pt_resample
+from torch_restcv.reservoir import PathReservoir, resample_paths as pt_resample
 from torch_restcv.numerics import (F32_MAX, GuardStats, balance_heuristic, finite_or_zero, jacobian_valid, pack,
                                    positive_or_zero, safe_div, safe_normalize, saturate_f32, storage_dtype, unpack)
 from torch_restcv.reservoir import Reservoir, finalize_gris, finalize_ris, resample, update

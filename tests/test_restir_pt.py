@@ -3,7 +3,6 @@ is unbiased: the mean over independent frames / sequences matches the ``pt`` ref
 standard errors. Standard errors come from the spread of per-frame *block sums* (8 x 8 pixels), so the
 pixel correlations introduced by spatial reuse are accounted for."""
 import dataclasses
-import types
 
 import pytest
 import torch
@@ -12,6 +11,7 @@ from conftest import reference
 
 import torch_restcv as trc
 from torch_restcv.integrators import FrameInputs
+from torch_restcv.config import PTReuseSettings
 from torch_restcv.integrators.restir_pt import ReSTIRPT, generate_candidates, primary_hits
 from torch_restcv.numerics import GuardStats
 from torch_restcv.sampling import Sampler
@@ -28,7 +28,7 @@ def settings(**kw):
                 jacobian_rejection=None, temporal=False, history=20.0, spatial=False, neighbors=3, radius=8.0,
                 pattern="disk", spatial_rounds=1, normal_threshold=0.5, depth_threshold=0.1)
     base.update(kw)
-    return types.SimpleNamespace(**base)
+    return PTReuseSettings(**base)
 
 
 class Box:
@@ -239,25 +239,24 @@ def test_two_spatial_rounds_unbiased(boxes):
 
 
 def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
-    """ReSTIR PT's passes call the pairwise / Talbot weights, neighbour pattern and rejection of
-    integrators/screen.py (the ones tests/test_reservoir.py and test_restir_di.py check), the same
-    objects ReSTIR DI uses."""
-    from torch_restcv.integrators import restir_di, screen
-    from torch_restcv.integrators.restir_pt import spatial, temporal
+    """ReSTIR PT and ReSTIR DI run the one reuse-pass driver (integrators/passes.py), which calls the
+    pairwise / Talbot weights, neighbour pattern and rejection of integrators/screen.py (the ones
+    tests/test_reservoir.py and test_restir_di.py check)."""
+    from torch_restcv.integrators import passes, restir_di, screen
+    from torch_restcv.integrators.restir_pt import reuse
 
-    for mod, names in ((spatial, ("pairwise_canonical_weight", "pairwise_neighbor_weight", "similar", "spatial_neighbors")),
-                       (temporal, ("talbot_weights", "reproject", "similar")),
-                       (restir_di, ("pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "reproject",
-                                    "similar", "spatial_neighbors"))):
-        for name in names:
-            assert getattr(mod, name) is getattr(screen, name), (mod.__name__, name)
+    for name in ("pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "reproject", "similar",
+                 "spatial_neighbors"):
+        assert getattr(passes, name) is getattr(screen, name), name
+    for mod in (reuse, restir_di):
+        assert mod.spatial_pass is passes.spatial_pass and mod.temporal_pass is passes.temporal_pass, mod.__name__
     calls = []
 
     def spy(*a, **kw):
         calls.append(1)
         return screen.pairwise_neighbor_weight(*a, **kw)
 
-    monkeypatch.setattr(spatial, "pairwise_neighbor_weight", spy)
+    monkeypatch.setattr(passes, "pairwise_neighbor_weight", spy)
     box = _box(boxes, "diffuse")
     o, d, hit = box.rays(box.scene.camera)
     frame = FrameInputs(hit=hit, o=o, d=d, camera=box.scene.camera, prev_camera=None, prev_ctx=None,

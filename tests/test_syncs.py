@@ -51,25 +51,26 @@ def test_count_syncs_off_is_free_and_on_changes_nothing():
 # History of the diffuse frame-1 totals: before the bounce engine pt 45, restir_pt 220, restcv 244; with
 # it 16, 111, 135; after the DI reuse passes and restir_pt's shifts learned to skip empty samples (a
 # `nonzero` of W > 0 per pass: DI spatial on veach-ajar 50.6 -> 24.0 ms on the CPU, where a sync is
-# free) 16, 149, 167.
+# free) 16, 149, 167; after the one reuse-pass driver (integrators/passes.py: the CV merge drops a
+# non-finite pair by adding -0.0 instead of five boolean-mask indexes per neighbour slot) 16, 149, 152.
 # (variant, method): ((syncs, embree batches) of frame 0, (syncs, embree batches) of frame 1)
 PINNED = {
     ("diffuse", "pt"): ((16, 15), (16, 15)),
     ("diffuse", "restir_di"): ((52, 9), (76, 13)),
     ("diffuse", "restcv_di"): ((56, 9), (84, 13)),
     ("diffuse", "restir_pt"): ((124, 37), (149, 49)),
-    ("diffuse", "decoupled"): ((139, 37), (167, 49)),
-    ("diffuse", "stcv"): ((139, 37), (167, 49)),
-    ("diffuse", "restcv"): ((139, 37), (167, 49)),
-    ("diffuse", "const_ratio"): ((139, 37), (167, 49)),
+    ("diffuse", "decoupled"): ((124, 37), (152, 49)),
+    ("diffuse", "stcv"): ((123, 37), (151, 49)),
+    ("diffuse", "restcv"): ((124, 37), (152, 49)),
+    ("diffuse", "const_ratio"): ((124, 37), (152, 49)),
     ("glossy", "pt"): ((74, 15), (65, 13)),
     ("glossy", "restir_di"): ((86, 9), (114, 13)),
     ("glossy", "restcv_di"): ((93, 9), (131, 13)),
     ("glossy", "restir_pt"): ((262, 40), (369, 54)),
-    ("glossy", "decoupled"): ((283, 40), (399, 54)),
-    ("glossy", "stcv"): ((283, 40), (376, 49)),
-    ("glossy", "restcv"): ((283, 40), (399, 54)),
-    ("glossy", "const_ratio"): ((283, 40), (399, 54)),
+    ("glossy", "decoupled"): ((268, 40), (384, 54)),
+    ("glossy", "stcv"): ((267, 40), (360, 49)),
+    ("glossy", "restcv"): ((268, 40), (384, 54)),
+    ("glossy", "const_ratio"): ((268, 40), (384, 54)),
 }
 
 

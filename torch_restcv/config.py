@@ -4,23 +4,47 @@ Each field carries a description; ``torch-restcv render --help`` and the docs re
 """
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import ConfigError
 from .methods import METHODS
 
-__all__ = ["RenderConfig", "DISettings", "METHODS", "parse_config"]
+__all__ = ["RenderConfig", "ReuseSettings", "DISettings", "PTReuseSettings", "METHODS", "parse_config"]
 
 #: ``RenderConfig.method`` choices: the names of :data:`torch_restcv.methods.METHOD_TABLE`.
 Method = Literal[METHODS]  # type: ignore[valid-type]
 
 
-class DISettings(BaseModel):
-    """ReSTIR DI settings (``method: restir_di`` / ``restcv_di``); defaults follow the release (docs/algorithm.md 6)."""
+# ---- The settings every reuse pass reads (integrators/passes.py) ---------------------------------------
+# One definition of each shared field's type, bounds and description. Each settings class declares the
+# field at its own place with its own default (DI and PT differ in both), so their field order, defaults,
+# descriptions and validation are those they always had.
+HistoryCap = Annotated[float, Field(gt=0, description="Temporal M cap, in multiples of the current reservoir's M.")]
+NeighborCount = Annotated[int, Field(ge=0, le=16)]
+ReuseRadius = Annotated[float, Field(gt=0)]
+NeighborPattern = Annotated[Literal["disk", "four_connected"], Field(description="Neighbours: R2-sequence disk offsets with a random per-pixel start, or the 4-connected pixels.")]
+NormalThreshold = Annotated[float, Field(ge=-1, le=1, description="Reuse rejection: minimum dot product of the shading normals.")]
+DepthThreshold = Annotated[float, Field(gt=0, description="Reuse rejection: maximum relative difference of camera distances.")]
+CenterWeight = Annotated[Optional[float], Field(gt=0)]
+
+
+class ReuseSettings(BaseModel):
+    """Base of the reuse methods' settings: what :func:`~torch_restcv.integrators.passes.temporal_pass` and
+    :func:`~torch_restcv.integrators.passes.spatial_pass` read.
+
+    Every subclass has ``temporal``, ``spatial`` (bool), ``history`` (:data:`HistoryCap`), ``neighbors``,
+    ``radius``, ``pattern`` (:data:`NeighborPattern`), ``normal_threshold``, ``depth_threshold`` and
+    ``center_weight``, declared with the shared types above at its own position and with its own defaults.
+    Unknown keys are rejected; assignments are validated.
+    """
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class DISettings(ReuseSettings):
+    """ReSTIR DI settings (``method: restir_di`` / ``restcv_di``); defaults follow the release (docs/algorithm.md 6)."""
 
     light_candidates: int = Field(8, ge=0, le=1024, description="Power-proportional light samples per pixel in the initial RIS (the release: 32; 8 is cheaper at equal error, see restir_di).")
     bsdf_candidate: bool = Field(True, description="Add one BSDF sample to the initial RIS (balance-heuristic MIS with the light samples).")
@@ -29,18 +53,17 @@ class DISettings(BaseModel):
     target: Literal["auto", "luminance", "proxy"] = Field("auto", description="Target p_hat: luminance of the unshadowed f*Le*G, or the paper's scalar proxy (albedo-normalised diffuse + GGX lobes); auto: proxy with the DI control variate (restcv_di and the direct light of the CV path methods: its F needs a target that covers the diffuse proxy lobe), luminance without.")
     temporal: bool = Field(True, description="Temporal reuse of the reprojected previous reservoir.")
     spatial: bool = Field(True, description="Spatial reuse from random neighbours.")
-    history: float = Field(20.0, gt=0, description="Temporal M cap, in multiples of the current reservoir's M.")
-    neighbors: int = Field(5, ge=0, le=16, description="Spatial neighbours per pixel.")
-    radius: float = Field(30.0, gt=0, description="Spatial reuse radius in pixels.")
-    normal_threshold: float = Field(0.5, ge=-1, le=1, description="Reuse rejection: minimum dot product of the shading normals.")
-    depth_threshold: float = Field(0.1, gt=0, description="Reuse rejection: maximum relative difference of camera distances.")
-    center_weight: Optional[float] = Field(None, gt=0, description="restcv_di: centre weight of the spatial CV merge (default: supplement eq. 7 for 0.8 x neighbors).")
+    history: HistoryCap = 20.0
+    neighbors: NeighborCount = Field(5, description="Spatial neighbours per pixel.")
+    radius: ReuseRadius = Field(30.0, description="Spatial reuse radius in pixels.")
+    pattern: NeighborPattern = "disk"
+    normal_threshold: NormalThreshold = 0.5
+    depth_threshold: DepthThreshold = 0.1
+    center_weight: CenterWeight = Field(None, description="restcv_di: centre weight of the spatial CV merge (default: supplement eq. 7 for 0.8 x neighbors).")
 
 
-class PTReuseSettings(BaseModel):
+class PTReuseSettings(ReuseSettings):
     """ReSTIR PT settings (``method: restir_pt``); defaults follow the release (docs/algorithm.md 6)."""
-
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     candidates: int = Field(1, ge=1, le=64, description="Candidate paths per pixel per frame (M of the fresh reservoir).")
     direct: Literal["auto", "restcv_di", "restir_di", "reservoir", "unresampled"] = Field(
@@ -50,15 +73,15 @@ class PTReuseSettings(BaseModel):
     near_field_distance: float = Field(0.1, ge=0, description="rc-vertex rule: the reconnection edge must be at least this long (world units).")
     jacobian_rejection: Optional[float] = Field(None, gt=0, description="Reject shifts with max(J, 1/J) > 1 + this (None: off; the release uses 10 for animated scenes).")
     temporal: bool = Field(True, description="Temporal reuse of the reprojected previous reservoir (Talbot MIS).")
-    history: float = Field(20.0, gt=0, description="Temporal M cap, in multiples of the current reservoir's M.")
+    history: HistoryCap = 20.0
     spatial: bool = Field(True, description="Spatial reuse (pairwise MIS).")
-    neighbors: int = Field(3, ge=0, le=16, description="Spatial neighbours per pixel (disk pattern).")
-    radius: float = Field(20.0, gt=0, description="Spatial reuse radius in pixels (disk pattern).")
-    pattern: Literal["disk", "four_connected"] = Field("disk", description="Neighbours: R2-sequence disk offsets with a random per-pixel start, or the 4-connected pixels.")
+    neighbors: NeighborCount = Field(3, description="Spatial neighbours per pixel (disk pattern).")
+    radius: ReuseRadius = Field(20.0, description="Spatial reuse radius in pixels (disk pattern).")
+    pattern: NeighborPattern = "disk"
     spatial_rounds: int = Field(1, ge=1, le=8, description="Spatial reuse rounds per frame.")
-    normal_threshold: float = Field(0.5, ge=-1, le=1, description="Reuse rejection: minimum dot product of the shading normals.")
-    depth_threshold: float = Field(0.1, gt=0, description="Reuse rejection: maximum relative difference of camera distances.")
-    center_weight: Optional[float] = Field(None, gt=0, description="CV modes: centre weight k of the spatial CV merge (None: the variance recursion of docs/algorithm.md 2.5, -> 1.6 for 3 neighbours).")
+    normal_threshold: NormalThreshold = 0.5
+    depth_threshold: DepthThreshold = 0.1
+    center_weight: CenterWeight = Field(None, description="CV modes: centre weight k of the spatial CV merge (None: the variance recursion of docs/algorithm.md 2.5, -> 1.6 for 3 neighbours).")
     spatial_update_rounds: int = Field(1, ge=1, le=16, description="CV modes: U; U - 1 extra CV-only update rounds with the stored differences after each spatial round (ablation, docs/algorithm.md 2.4).")
     environment_nee: bool = Field(True, description="Candidate paths sample a samplable environment in NEE (MIS with BSDF sampling, as pt does) and their environment ends are resampled and reused by the shifts. false: escapes reach the environment by BSDF sampling only and are added unresampled (the previous behaviour). No effect without an envmap.")
     delta_ends: bool = Field(True, description="Candidate paths' NEE events at delta lights (point / spot / directional) are resampled and reused by the shifts like area-light ends (the light is kept, |J| = 1 when it is the reconnection vertex). false: they are added unresampled (the previous behaviour). No effect without delta lights.")

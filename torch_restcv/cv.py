@@ -1,8 +1,8 @@
 """Control-variate modes of ReSTIR PT (docs/algorithm.md 3) and the centre-weight variance model (2.5).
 
 :class:`CVMode` names the five modes of the release (``ReSTIRCVMode``); :func:`cv_rules` is the one
-place that says what each mode does. The reuse passes (``integrators/restir_pt/temporal.py`` and
-``spatial.py``) only read the returned :class:`CVRules` switches.
+place that says what each mode does. The reuse passes (``integrators/passes.py`` with ReSTIR PT's
+domain ``integrators/restir_pt/reuse.py``) only read the returned :class:`CVRules` switches.
 
 Unbiasedness (tested in ``tests/test_restcv.py``). Every per-pixel estimate F_i is a fixed-weight
 combination of unbiased estimates of the pixel integral I_i: the fresh F⁰, F_p + D̂_t (temporal) and

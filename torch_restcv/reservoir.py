@@ -16,7 +16,7 @@ Guards (docs/algorithm.md section 7, ``PathReservoir.slang`` / DI ``Reservoir.sl
 * ``finalize_ris``: p̂ = 0 or M = 0 -> W = 0; ``finalize_gris``: p̂ = 0 -> W = 0;
 * W negative or non-finite -> 0 (``Reservoir.unpack``, temporal and spatial passes);
 * F is only increased by finite values (``add``, ``mergeWithResamplingMIS``): the CV passes drop a
-  non-finite term (``restir_pt.temporal`` / ``spatial``, ``restir_di``);
+  non-finite term (``integrators.passes.CVMerge``, the domains' temporal updates);
 * pairwise MIS (``integrators.screen``): a zero denominator gives weight 0 (the canonical weight is
   1 when q = 0);
 * ``w_sum`` is accumulated in float64 (:func:`update`, :func:`resample`) and stored as float32
@@ -57,7 +57,7 @@ from .shift.sample import PathSample
 
 __all__ = [
     "Reservoir", "PathReservoir", "update", "update_rows_", "merge", "resample", "resample_paths", "select_candidate",
-    "finalize_ris", "finalize_gris", "clean_weight", "select_rows", "path_target",
+    "finalize_ris", "finalize_gris", "contribution_weight", "clean_weight", "select_rows", "path_target",
 ]
 
 #: Fields cast by :meth:`Reservoir.store` (reduced-precision storage across frames).
@@ -291,31 +291,38 @@ def select_candidate(w: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, to
     return idx, w_sum
 
 
-def finalize_ris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
-    """RIS contribution weight ``W = w_sum / (p̂(y) M)``; 0 where p̂ = 0, M = 0 or W is not finite.
+def contribution_weight(w_sum: torch.Tensor, p_hat: torch.Tensor, norm=1.0, guards: Optional[GuardStats] = None,
+                        site: str = "reservoir.finalize") -> torch.Tensor:
+    """The one finaliser: W = w_sum / (p̂(y) norm), 0 where p̂ norm <= 0 or W is not finite. (N,) -> (N,).
 
-    ``p_hat`` defaults to ``res.p_hat`` (Talbot et al. 2005, Eq. 3; Lin et al. 2022 Eq. 4.1).
+    RIS (Talbot et al. 2005, eq. 3): ``norm`` = M, the candidate count. GRIS (Lin et al. 2022, eq. 4.1):
+    the MIS weights are in ``w_sum`` and ``norm`` is 1, or N_v + 1 for pairwise MIS (eq. 5.4). The
+    quotient is taken in float64 and rounded once to float32, which is the correctly rounded float32
+    quotient (float64 has more than 2 x 24 + 2 bits), so W is the same as a float32 division; a W that
+    overflows float32 is counted at ``site`` and zeroed.
+    """
+    den = p_hat * norm
+    ok = den > 0
+    W = (w_sum.to(torch.float64) / torch.where(ok, den, torch.ones_like(den)).to(torch.float64)).to(p_hat.dtype)
+    return clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, site)
+
+
+def finalize_ris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
+    """RIS contribution weight ``W = w_sum / (p̂(y) M)`` (:func:`contribution_weight` with norm M).
+
+    ``p_hat`` defaults to ``res.p_hat``.
     """
     ph = res.p_hat if p_hat is None else p_hat
-    ok = (ph > 0) & (res.M > 0)
-    den = torch.where(ok, ph * res.M, torch.ones_like(ph)).to(torch.float64)
-    W = (res.w_sum.to(torch.float64) / den).to(ph.dtype)   # inf if W itself overflows float32: counted
-    W = clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, "reservoir.finalize_ris")
+    W = contribution_weight(res.w_sum, ph, res.M, guards, "reservoir.finalize_ris")
     return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
 
 
 def finalize_gris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, norm=1.0,
                   guards: Optional[GuardStats] = None) -> Reservoir:
-    """GRIS contribution weight ``W = w_sum / (p̂(y) norm)`` (MIS weights already in ``w``).
-
-    ``norm`` is e.g. ``N_v + 1`` for pairwise MIS (Lin et al. 2022, Eq. 5.4). 0 where p̂ = 0 or W is
-    not finite.
-    """
+    """GRIS contribution weight ``W = w_sum / (p̂(y) norm)`` (MIS weights already in ``w``;
+    :func:`contribution_weight`), e.g. ``norm`` = N_v + 1 for pairwise MIS."""
     ph = res.p_hat if p_hat is None else p_hat
-    den = ph * norm
-    ok = den > 0
-    W = (res.w_sum.to(torch.float64) / torch.where(ok, den, torch.ones_like(den)).to(torch.float64)).to(ph.dtype)
-    W = clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, "reservoir.finalize_gris")
+    W = contribution_weight(res.w_sum, ph, norm, guards, "reservoir.finalize_gris")
     return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
 
 

@@ -6,7 +6,10 @@ Direct illumination at the pixel-centre primary hit, with spatio-temporal reserv
 direct light at the primary hit, i.e. the same integral as ``pt`` with ``max_depth = 2`` (and a
 ``max_depth`` of 0 or 1 gives black / emission only, as there).
 
-Per frame, for every pixel (batched; Python loops only over neighbours):
+Per frame, for every pixel (batched; Python loops only over neighbours). The temporal and spatial
+passes are the shared ones of :mod:`~torch_restcv.integrators.passes`; :class:`DIDomain` supplies
+what is DI's (the light sample, its identity shift with the area Jacobian, p̂ V as the target,
+streaming selection, the M-weighted CV merge):
 
 1. **Initial candidates**: ``light_candidates`` (8) power-proportional light samples (environment
    directions and delta lights too, see below) and one BSDF sample, combined by the balance
@@ -121,6 +124,7 @@ spatial                 True       spatial reuse
 history                 20         temporal M cap, in multiples of the current M
 neighbors               5          spatial neighbours
 radius                  30         spatial radius in pixels
+pattern                 disk       neighbours: ``disk`` (R2 sequence, random start) or ``four_connected``
 normal_threshold        0.5        rejection: minimum n_i . n_j
 depth_threshold         0.1        rejection: maximum relative depth difference
 center_weight           None       ``restcv_di`` centre weight c (None: eq. 7)
@@ -130,20 +134,20 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Optional
 
 import torch
 
-from ..accel import Hit, offset_ray_origin
+from ..accel import offset_ray_origin
+from ..config import DISettings
 from ..cv import center_weight_closed_form
 from ..numerics import GuardStats, finite_or_zero, safe_div
 from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update, update_rows_
 from ..sampling import Dim, Sampler, to_world
 from ..sampling.delta_lights import DIRECTIONAL
 from ..sampling.lights import AliasTable
-from ..scene.camera import camera_distance
-from .screen import (disk_offsets, pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar,
-                     spatial_neighbors, talbot_weights)
+from .passes import CVMerge, Shifted, nominal_neighbors, spatial_pass, temporal_pass
+from .screen import disk_offsets
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from ..tracing.bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
 from ..tracing.surface import SurfaceInteraction
@@ -151,26 +155,7 @@ from .di.shading import DELTA_TRI, ENV_TRI, DISurface, LightEval, LightTable, ev
 from ..sampling.environment import split_light_choice
 from ..vecmath import dot, max_component, unit
 
-__all__ = ["ReSTIRDI", "DIState", "DIDefaults"]
-
-
-@dataclass
-class DIDefaults:
-    """The settings :class:`ReSTIRDI` reads, with their defaults (``RenderConfig.di`` has the same fields)."""
-
-    light_candidates: int = 8
-    bsdf_candidate: bool = True
-    environment_candidates: bool = True
-    delta_candidates: bool = True
-    target: str = "auto"
-    temporal: bool = True
-    spatial: bool = True
-    history: float = 20.0
-    neighbors: int = 5
-    radius: float = 30.0
-    normal_threshold: float = 0.5
-    depth_threshold: float = 0.1
-    center_weight: Optional[float] = None
+__all__ = ["ReSTIRDI", "DIState", "DIDomain"]
 
 
 @dataclass
@@ -207,7 +192,7 @@ def delta_select_prob(ctx, enabled: bool, p_env: float) -> float:
     delta lights, 1 when they are the only light candidates (no area emitter, no environment candidate:
     ``p_env`` 0), else 1/2 (the other half goes to the area emitters / environment as without delta
     lights)."""
-    dl = getattr(ctx, "delta_lights", None)
+    dl = ctx.delta_lights
     if not enabled or dl is None or len(dl) == 0:
         return 0.0
     return 0.5 if ctx.emitters.num_emitters > 0 or p_env > 0 else 1.0
@@ -219,7 +204,7 @@ class ReSTIRDI(Integrator):
 
     Args:
         ctx: the scene's :class:`~torch_restcv.integrators.RenderContext`.
-        settings: an object with the fields of :class:`DIDefaults` (``RenderConfig.di``).
+        settings: ``RenderConfig.di`` (:class:`~torch_restcv.config.DISettings`; None: its defaults).
         control_variate: ``restcv_di`` (True) or ``restir_di`` (False).
         max_depth: Mitsuba's max_depth; 0 black, 1 emission only, anything else direct light.
     """
@@ -232,11 +217,9 @@ class ReSTIRDI(Integrator):
     def direct_state(self, state):
         return state
 
-    def __init__(self, ctx, settings: Any = None, control_variate: bool = False, max_depth: int = 2):
+    def __init__(self, ctx, settings: Optional[DISettings] = None, control_variate: bool = False, max_depth: int = 2):
         self.ctx = ctx
-        self.opt = settings if settings is not None else DIDefaults()
-        if self.opt.target not in ("auto", "luminance", "proxy"):
-            raise ValueError(f"di.target: expected 'auto', 'luminance' or 'proxy', got {self.opt.target!r}")
+        self.opt = settings if settings is not None else DISettings()
         self.cv = bool(control_variate)
         # The CV's F estimates the integral of g (diffuse proxy lobe x G x Le) with the reservoir's
         # samples, i.e. W g(y) = w_sum g(y) / p̂(y): unbounded where p̂ is a narrow glossy lobe and g is
@@ -253,7 +236,7 @@ class ReSTIRDI(Integrator):
         self.env = ctx.environment if self.p_env > 0 else None
         # Delta candidates: the probability p_delta of a light candidate being a delta light, chosen
         # among them proportionally to power (0 without delta lights: the payload has no "light").
-        self.p_delta = delta_select_prob(ctx, bool(getattr(self.opt, "delta_candidates", True)), self.p_env)
+        self.p_delta = delta_select_prob(ctx, bool(self.opt.delta_candidates), self.p_env)
         self.delta = ctx.delta_lights if self.p_delta > 0 else None
         if self.delta is not None:
             power = self.delta.power()
@@ -263,7 +246,7 @@ class ReSTIRDI(Integrator):
         self._far = self.env is not None or (self.delta is not None and bool((self.delta.kind == DIRECTIONAL).any()))
         c = self.opt.center_weight
         # Centre weight of the spatial CV merge: supplement eq. (7) with N = 0.8 x neighbours.
-        self.c = float(c) if c is not None else center_weight_closed_form(max(float(self.opt.neighbors) * 0.8, 0.0))[0]
+        self.c = float(c) if c is not None else center_weight_closed_form(max(0.8 * nominal_neighbors(self.opt), 0.0))[0]
 
     @classmethod
     def from_config(cls, method, ctx, cfg, max_depth):
@@ -316,7 +299,7 @@ class ReSTIRDI(Integrator):
         res, L_direct = self._initial(surf, pix, key0, sampler, guards)
         color = color + L_direct
         ctx.timed("di.initial", t0)
-        if self.delta is None and getattr(ctx, "delta_lights", None) is not None:   # unresampled delta lights
+        if self.delta is None and ctx.delta_lights is not None:   # unresampled delta lights
             t0 = time.perf_counter()
             color = color + self._delta_direct(surf, key0, guards)
             ctx.timed("di.delta_lights", t0)
@@ -597,162 +580,182 @@ class ReSTIRDI(Integrator):
         return g
 
     def _temporal(self, surf: DISurface, res: Reservoir, state: DIState, frame: FrameInputs, key0):
-        """Combine each pixel's fresh reservoir with its reprojected predecessor (Talbot MIS).
-
-        With animated meshes (``frame.prev_ctx``: last frame's geometry and BVH) the current hit is
-        reprojected from where its surface point was last frame, and the current sample is
-        evaluated at the previous pixel in last frame's scene. A light point keeps its (triangle,
-        barycentrics); the area Jacobian is the ratio of the triangle's areas.
-
-        Cost: a sample is only shifted (evaluated, its visibility traced) where its W > 0; every
-        term of an empty one is 0 (its weight, its p̂ V, and in the CV its W-scaled g's), so the
-        result is that of shifting all of them.
-        """
-        opt, ctx, guards = self.opt, self.ctx, frame.guards
-        n = len(surf)
+        """Talbot-MIS temporal reuse of each pixel's fresh reservoir with its reprojected predecessor
+        (:func:`~.passes.temporal_pass` over :class:`DIDomain`). Returns (reservoirs, fraction of hit
+        pixels whose history was accepted)."""
         prev = state.surface
-        if len(prev) != n:
+        if len(prev) != len(surf):
             return res, 0.0
-        ctx_prev = frame.prev_ctx
-        pctx = ctx if ctx_prev is None else ctx_prev
-        p_ref, n_ref = surf.p, surf.ns
-        if ctx_prev is not None:  # last frame's position of the same surface point
-            sp = ctx_prev.geometry.interaction(Hit(t=surf.depth, prim=surf.prim.clamp_min(0), bary=surf.bary, valid=None))
-            p_ref = torch.where(surf.valid[:, None], sp.p, surf.p)
-            n_ref = torch.where(surf.valid[:, None], sp.ns, surf.ns)
-        j, on = reproject(frame.prev_camera, p_ref, frame.width, frame.height, frame.view_height)
-        d_prev = camera_distance(frame.camera, prev.p[j])
-        d_ref = camera_distance(frame.camera, p_ref)
-        ok = on & surf.valid & prev.valid[j] & similar(n_ref, d_ref, prev.ns[j], d_prev,
-                                                       opt.normal_threshold, opt.depth_threshold)
-        idx = torch.nonzero(ok).flatten()
-        if idx.numel() == 0:
+        dom = DIDomain(self, surf, frame.guards, key0, prev_vbuf=prev, prev_ctx=frame.prev_ctx)
+        out, _, count = temporal_pass(dom, res, surf, state.reservoir, prev, frame.camera, frame.prev_camera,
+                                      frame.prev_ctx, frame.width, frame.height, frame.view_height,
+                                      depth_from_camera=True)
+        if count == 0:
             return res, 0.0
-        j = j[idx]
-        m = idx.numel()
-        Rc, Rp = res[idx], state.reservoir[j]
-        Mc = Rc.M
-        Mp = torch.minimum(Rp.M, opt.history * Mc)
-        Wp = torch.where(Rp.p_hat > 0, Rp.W, torch.zeros_like(Rp.W))
-        rc = torch.nonzero(Rc.W > 0).flatten()   # pairs whose current sample is shifted
-        rp = torch.nonzero(Wp > 0).flatten()     # pairs whose previous sample is shifted
-        yc = {k: v[rc] for k, v in Rc.y.items()}
-        yp = {k: v[rp] for k, v in Rp.y.items()}
-
-        # ---- Cross evaluations: previous sample here, current sample at the previous point ----
-        g_cp, h = self._cross_rows(surf.shading_rows(idx[rp]), yp, rp, m)    # p̂_c(y_p) V_c(y_p)
-        _, q = self._cross_rows(prev.shading_rows(j[rc]), yc, rc, m, pctx)   # p̂_p(y_c) V_p(y_c), last frame's scene
-        jac = torch.ones_like(h)                                 # J_{p→c} = dA_c / dA_p of the light point
-        if ctx_prev is not None:   # (an environment direction or a delta light is kept: Jacobian 1)
-            tri = Rp.y["tri"].clamp_min(0)
-            jac = torch.where(_kept(Rp.y["tri"]), jac,
-                              safe_div(self.lights.area[tri], self.lights_for(pctx.geometry).area[tri]))
-            tri_c = Rc.y["tri"].clamp_min(0)
-            jac_c = safe_div(self.lights_for(pctx.geometry).area[tri_c], self.lights.area[tri_c])   # J_{c→p}
-            q = q * torch.where(_kept(Rc.y["tri"]), torch.ones_like(jac_c), jac_c)
-
-        # ---- Talbot MIS weights and GRIS ----------------------------------------------------
-        m_c = talbot_weights(torch.stack([Mc * Rc.p_hat, Mp * q], -1))[:, 0]
-        m_p = talbot_weights(torch.stack([Mp * Rp.p_hat, Mc * h * jac], -1))[:, 0]
-        w = torch.stack([m_c * Rc.p_hat * Rc.W, m_p * h * jac * Wp], -1)
-        y = {k: torch.stack([Rc.y[k], Rp.y[k]], 1) for k in Rc.y}
-        u = Sampler.uniform(key0[idx], 0, Dim.EXTRA1, 1)[:, 0]
-        out = resample(y, w, u, torch.stack([Rc.p_hat, h], -1), M=Mc + Mp, guards=guards)
-        out = finalize_gris(out, guards=guards)
-
-        # ---- Temporal CV: previous residual + two-sample estimate of this pixel's integral ----
-        if self.cv:
-            g_pp = self._g_rows(prev.shading_rows(j[rp]), yp, rp, m, pctx)
-            g_cc = self._g_rows(surf.shading_rows(idx[rc]), yc, rc, m)
-            diff = (Wp[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * Rc.W)[:, None] * g_cc
-                    - Wp[:, None] * g_pp)
-            hist = finite_or_zero(Rp.F, guards, "di.cv_history") + diff
-            F_new = (Mp[:, None] * hist + Mc[:, None] * Rc.F) / (Mp + Mc)[:, None]
-            ok_f = torch.isfinite(F_new).all(-1, keepdim=True)
-            guards.add("di.cv_temporal", (~ok_f).sum())
-            out.F = torch.where(ok_f, F_new, Rc.F)
-        else:
-            out.F = Rc.F
-        return res.scatter(idx, out), float(idx.numel()) / max(1, int(surf.valid.sum()))
+        return out, float(count) / max(1, int(surf.valid.sum()))
 
     def _spatial(self, surf: DISurface, res: Reservoir, sampler: Sampler, key0, width, height, guards: GuardStats,
                  view_height=None):
-        """Pairwise-MIS spatial reuse from ``neighbors`` random pixels in ``radius``.
-
-        Cost: of an accepted pair (i, j) only the samples with W > 0 are shifted (evaluated at the
-        other pixel, visibility traced). An empty y_i (W_i = 0) has q_ij = 0, so m̄_ij = 1, which
-        only ever multiplies W_i = 0 (canonical weight, CV difference term); an empty y_j has
-        resampling weight 0, and its CV term m_j W_j (...) is 0. Such a pair still adds M_j, 1 to
-        the pairwise normalisation and, in the CV, M_j F_j: the result is that of shifting all
-        samples. The merge is accumulated in place into one output reservoir.
-        """
-        opt = self.opt
-        n, dev = len(surf), surf.p.device
-        N = int(opt.neighbors)
+        """Pairwise-MIS spatial reuse from the ``pattern``'s neighbours (:func:`~.passes.spatial_pass` over
+        :class:`DIDomain`), with the DI control variate's merge in ``restcv_di``. Returns (reservoirs,
+        accepted neighbours per hit pixel)."""
+        dom = DIDomain(self, surf, guards, key0, sampler=sampler)
         u_start = Sampler.uniform(key0, 0, Dim.EXTRA0, 1)[:, 0]
-        nbr, on = spatial_neighbors(width, height, u_start, N, opt.radius, self.table, view_height=view_height)
+        merge = None
+        if self.cv:   # neighbours weighted by M_j, no ratio, centre weight c of [S] eq. (7) (docs/algorithm.md 5)
+            merge = CVMerge(len(surf), surf.p.device, guards, "di.cv_spatial", weighted=True,
+                            out_site="di.cv_spatial_out")
+        out, n_valid = spatial_pass(dom, res, surf, width, height, u_start, self.table, view_height, merge, self.c)
+        return out, float(n_valid.sum()) / max(1, int(surf.valid.sum()))
+
+
+class DIDomain:
+    """ReSTIR DI as a reuse domain of :mod:`~torch_restcv.integrators.passes` (docs/algorithm.md 5).
+
+    The sample is a light point (area measure), an environment direction (solid angle) or a delta-light
+    index. The shift is the identity on it; its Jacobian is 1, or the ratio of the triangle's areas
+    when meshes move (temporal pass, last frame's scene). The target of a shifted sample is p̂ · V at the
+    destination, with its visibility traced (:meth:`ReSTIRDI._cross_rows`), so the weights of
+    :mod:`~..passes` see the visibility too. Selection streams the candidates into the reservoir with
+    one uniform per neighbour slot.
+
+    Cost: a sample is only shifted (evaluated, its visibility traced) where its W > 0; every term of an
+    empty one is 0 (its weight, its p̂ V, and in the CV its W-scaled g's), so the result is that of
+    shifting all of them. An empty y_i (W_i = 0) has q_ij = 0, so m̄_ij = 1, which only ever multiplies
+    W_i = 0; such a pair still adds M_j, 1 to the pairwise normalisation and, in the CV, M_j F_j.
+
+    Args:
+        integ: the :class:`ReSTIRDI` (settings, light tables, CV switch, its shading helpers).
+        vbuf: this frame's V-buffer; ``prev_vbuf`` last frame's (temporal), ``prev_ctx`` last frame's
+            scene when shapes moved.
+        key0: (N,) the pixels' RNG keys of vertex 0; ``sampler`` this frame's sampler (spatial).
+    """
+
+    resamples = True
+
+    def __init__(self, integ: ReSTIRDI, vbuf: DISurface, guards: GuardStats, key0, sampler: Optional[Sampler] = None,
+                 prev_vbuf: Optional[DISurface] = None, prev_ctx=None):
+        self.integ, self.settings, self.vbuf, self.guards = integ, integ.opt, vbuf, guards
+        self.key0, self.sampler, self.prev_vbuf = key0, sampler, prev_vbuf
+        self.pctx = integ.ctx if prev_ctx is None else prev_ctx
+        self._g_ii = None
+
+    def target(self, res: Reservoir) -> torch.Tensor:
+        return res.p_hat
+
+    def source_weight(self, res: Reservoir, p_hat: torch.Tensor) -> torch.Tensor:
+        """W of a reservoir used as a source: 0 where its p̂ is (no sample)."""
+        return torch.where(p_hat > 0, res.W, torch.zeros_like(res.W))
+
+    def rows(self, res: Reservoir, idx: torch.Tensor) -> Reservoir:
+        return res[idx]
+
+    # ---- temporal ------------------------------------------------------------------------------
+    def temporal_shifts(self, c: Reservoir, q: Reservoir, Wq, idx, p, prev_ctx):
+        """y_p at this pixel (p̂_c(y_p) V_c) and y_c at the previous one in last frame's scene
+        (p̂_p(y_c) V_p J_{c→p}); a light point keeps (triangle, barycentrics), J = dA_c / dA_p."""
+        integ, surf, prev = self.integ, self.vbuf, self.prev_vbuf
+        m = idx.numel()
+        rc = torch.nonzero(c.W > 0).flatten()   # pairs whose current sample is shifted
+        rp = torch.nonzero(Wq > 0).flatten()    # pairs whose previous sample is shifted
+        yc = {k: v[rc] for k, v in c.y.items()}
+        yp = {k: v[rp] for k, v in q.y.items()}
+        g_cp, h = integ._cross_rows(surf.shading_rows(idx[rp]), yp, rp, m)           # p̂_c(y_p) V_c(y_p)
+        _, q_c = integ._cross_rows(prev.shading_rows(p[rc]), yc, rc, m, self.pctx)  # p̂_p(y_c) V_p(y_c)
+        jac = torch.ones_like(h)                                   # J_{p→c} = dA_c / dA_p of the light point
+        if prev_ctx is not None:   # (an environment direction or a delta light is kept: Jacobian 1)
+            lights, lights_p = integ.lights, integ.lights_for(self.pctx.geometry)
+            tri = q.y["tri"].clamp_min(0)
+            jac = torch.where(_kept(q.y["tri"]), jac, safe_div(lights.area[tri], lights_p.area[tri]))
+            tri_c = c.y["tri"].clamp_min(0)
+            jac_c = safe_div(lights_p.area[tri_c], lights.area[tri_c])   # J_{c→p}
+            q_c = q_c * torch.where(_kept(c.y["tri"]), torch.ones_like(jac_c), jac_c)
+        rows = {"rc": rc, "rp": rp, "yc": yc, "yp": yp, "p": p}
+        return Shifted(q_c, data=rows), Shifted(h, jac=jac, data=g_cp)
+
+    def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq):
+        # DI's evaluation order (m first), kept so that its frames stay bit-identical.
+        return m_c * ph_c * c.W, m_p * b.p_hat * b.jac * Wq
+
+    def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p):
+        """Resample {y_c, y_p}, W by GRIS; restcv_di: F ← [M_p (F_p − W_p g_p(y_p) + m_p W_p J V g_c(y_p)
+        + m_c W_c g_c(y_c)) + M_c F_c] / (M_p + M_c), the previous residual plus a two-sample Talbot
+        estimate of this pixel's integral (docs/algorithm.md 5)."""
+        integ, guards = self.integ, self.guards
+        y = {k: torch.stack([c.y[k], q.y[k]], 1) for k in c.y}
+        u = Sampler.uniform(self.key0[idx], 0, Dim.EXTRA1, 1)[:, 0]
+        out = resample(y, torch.stack([w_c, w_p], -1), u, torch.stack([c.p_hat, b.p_hat], -1), M=Mc + Mp, guards=guards)
+        out = finalize_gris(out, guards=guards)
+        if integ.cv:
+            r, m = a.data, idx.numel()
+            g_pp = integ._g_rows(self.prev_vbuf.shading_rows(r["p"][r["rp"]]), r["yp"], r["rp"], m, self.pctx)
+            g_cc = integ._g_rows(self.vbuf.shading_rows(idx[r["rc"]]), r["yc"], r["rc"], m)
+            h, jac, g_cp = b.p_hat, b.jac, b.data
+            diff = (Wq[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * c.W)[:, None] * g_cc
+                    - Wq[:, None] * g_pp)
+            hist = finite_or_zero(q.F, guards, "di.cv_history") + diff
+            F_new = (Mp[:, None] * hist + Mc[:, None] * c.F) / (Mp + Mc)[:, None]
+            ok_f = torch.isfinite(F_new).all(-1, keepdim=True)
+            guards.add("di.cv_temporal", (~ok_f).sum())
+            out.F = torch.where(ok_f, F_new, c.F)
+        else:
+            out.F = c.F
+        return cur.scatter(idx, out)
+
+    # ---- spatial -------------------------------------------------------------------------------
+    def spatial_shifts(self, res: Reservoir, idx, jj, W_src):
+        """y_i at j and y_j at i (p̂ V of each), the rows with W > 0 only."""
+        integ, surf = self.integ, self.vbuf
+        m = idx.numel()
+        ri = torch.nonzero(res.W[idx] > 0).flatten()   # pairs whose canonical sample y_i is shifted to j
+        rj = torch.nonzero(W_src[jj] > 0).flatten()    # pairs whose neighbour sample y_j is shifted to i
+        i_ri, j_ri, i_rj, j_rj = idx[ri], jj[ri], idx[rj], jj[rj]
+        y_i = {k: v[i_ri] for k, v in res.y.items()}
+        y_j = {k: v[j_rj] for k, v in res.y.items()}
+        g_ij, q = integ._cross_rows(surf.shading_rows(j_ri), y_i, ri, m)        # p̂_j(y_i) V_j
+        g_ji, h = integ._cross_rows(surf.shading_rows(i_rj), y_j, rj, m)        # p̂_i(y_j) V_i
+        return Shifted(q, data=g_ij), Shifted(h, data={"rj": rj, "i_rj": i_rj, "y_j": y_j, "g": g_ji})
+
+    def spatial_collector(self, res: Reservoir, slots: int) -> "_LightCandidates":
+        if self.integ.cv:
+            self._g_ii = _g_own(self.vbuf, res, self.integ)
+        return _LightCandidates(self, res, slots)
+
+    def spatial_cv_terms(self, res: Reservoir, idx, jj, a: Shifted, b: Shifted, mbar, m_j, W_src):
+        """D̂_ij = m_j W_j (V_i g_i(y_j) − g_j(y_j)) + m̄_ij W_i (g_i(y_i) − V_j g_j(y_i)), weighted by M_j."""
+        g_ii, h, q = self._g_ii, b.p_hat, a.p_hat
+        vi = (h > 0).to(h.dtype)[:, None]
+        vj = (q > 0).to(q.dtype)[:, None]
+        D = ((m_j * W_src[jj])[:, None] * (vi * b.data["g"] - g_ii[jj])
+             + (mbar * res.W[idx])[:, None] * (g_ii[idx] - vj * a.data))
+        return finite_or_zero(res.F[jj], self.guards, "di.cv_neighbor_F"), D, res.M[jj], None, None
+
+
+class _LightCandidates:
+    """The DI spatial pass's candidates, streamed into one output reservoir in place (one uniform per
+    neighbour slot, the canonical sample last): only the rows that hold a sample are written."""
+
+    def __init__(self, dom: DIDomain, res: Reservoir, slots: int):
+        n, dev = len(res), res.W.device
+        self.dom, self.res = dom, res
         pix = torch.arange(n, device=dev)
-        keys = sampler.key(pix[None, :], torch.arange(N + 1, device=dev)[:, None])   # (N+1, n)
-        u_sel = Sampler.uniform(keys, 0, Dim.EXTRA2, 1)[..., 0]
+        keys = dom.sampler.key(pix[None, :], torch.arange(slots + 1, device=dev)[:, None])   # (slots + 1, n)
+        self.u_sel = Sampler.uniform(keys, 0, Dim.EXTRA2, 1)[..., 0]
+        self.out = Reservoir(y={k: v.clone() for k, v in res.y.items()}, w_sum=torch.zeros(n, device=dev),
+                             W=torch.zeros(n, device=dev), M=res.M.clone(), F=res.F.clone(),
+                             p_hat=torch.zeros(n, device=dev))
 
-        Mi, Wi, pi = res.M, res.W, res.p_hat
-        Wn = torch.where(pi > 0, Wi, torch.zeros_like(Wi))          # W of each pixel as a neighbour
-        out = Reservoir(y={k: v.clone() for k, v in res.y.items()}, w_sum=torch.zeros(n, device=dev),
-                        W=torch.zeros(n, device=dev), M=Mi.clone(), F=res.F.clone(), p_hat=torch.zeros(n, device=dev))
-        mbar_sum = torch.zeros(n, device=dev)
-        n_valid = torch.zeros(n, device=dev)
-        if self.cv:
-            g_ii = _g_own(surf, res, self)
-            num = torch.zeros(n, 3, device=dev)
-            den = torch.zeros(n, device=dev)
-        for k in range(N):
-            j = nbr[k]
-            ok = on[k] & surf.valid & surf.valid[j] & similar(surf.ns, surf.depth, surf.ns[j], surf.depth[j],
-                                                              opt.normal_threshold, opt.depth_threshold)
-            idx = torch.nonzero(ok).flatten()
-            if idx.numel() == 0:
-                continue
-            m = idx.numel()
-            jj = j[idx]
-            Mj, pj, Wj = Mi[jj], pi[jj], Wn[jj]
-            Wi_k = Wi[idx]
-            ri = torch.nonzero(Wi_k > 0).flatten()   # pairs whose canonical sample y_i is shifted to j
-            rj = torch.nonzero(Wj > 0).flatten()     # pairs whose neighbour sample y_j is shifted to i
-            i_ri, j_ri, i_rj, j_rj = idx[ri], jj[ri], idx[rj], jj[rj]
-            y_i = {kk: v[i_ri] for kk, v in res.y.items()}
-            y_j = {kk: v[j_rj] for kk, v in res.y.items()}
-            g_ij, q = self._cross_rows(surf.shading_rows(j_ri), y_i, ri, m)        # p̂_j(y_i) V_j
-            g_ji, h = self._cross_rows(surf.shading_rows(i_rj), y_j, rj, m)        # p̂_i(y_j) V_i
-            mbar = pairwise_canonical_weight(Mi[idx], pi[idx], Mj, q, N)
-            m_j = pairwise_neighbor_weight(Mj, pj, Mi[idx], h, N)
-            # Only a neighbour with a sample can be selected (the weight is 0 elsewhere, leaving
-            # w_sum, y and p̂ as they are); M_j is added whether or not it holds one (M is never
-            # sample-dependent).
-            update_rows_(out, i_rj, y_j, (h * Wj * m_j)[rj], u_sel[k, i_rj], p_hat=h[rj], guards=guards)
-            out.M[idx] += Mj
-            mbar_sum[idx] += mbar
-            n_valid[idx] += 1.0
-            if self.cv:
-                vi = (h > 0).to(h.dtype)[:, None]
-                vj = (q > 0).to(q.dtype)[:, None]
-                D = ((m_j * Wj)[:, None] * (vi * g_ji - g_ii[jj])   # g_j(y_j): j's own g
-                     + (mbar * Wi_k)[:, None] * (g_ii[idx] - vj * g_ij))
-                term = Mj[:, None] * (finite_or_zero(res.F[jj], guards, "di.cv_neighbor_F") + D)
-                good = torch.isfinite(term).all(-1)
-                guards.add("di.cv_spatial", (~good).sum())
-                num[idx] += torch.where(good[:, None], term, torch.zeros_like(term))
-                den[idx] += torch.where(good, Mj, torch.zeros_like(Mj))
+    def add(self, slot, idx, jj, w, b: Shifted):
+        # Only a neighbour with a sample can be selected (the weight is 0 elsewhere, leaving w_sum, y
+        # and p̂ as they are).
+        d = b.data
+        update_rows_(self.out, d["i_rj"], d["y_j"], w[d["rj"]], self.u_sel[slot, d["i_rj"]], p_hat=b.p_hat[d["rj"]],
+                     guards=self.dom.guards)
 
-        # ---- Canonical sample, with its total pairwise weight 1 + Σ_j m̄_ij ---------------------
-        out = update(out, res.y, pi * Wi * (1.0 + mbar_sum), u_sel[N], p_hat=pi, M=0.0)
-        out = finalize_gris(out, norm=n_valid + 1.0, guards=guards)
-        if self.cv:
-            c = self.c
-            F = (num + c * Mi[:, None] * res.F) / (den + c * Mi)[:, None].clamp_min(1e-30)
-            F = torch.where(((den + c * Mi) > 0)[:, None], F, torch.zeros_like(F))
-            out.F = finite_or_zero(F, guards, "di.cv_spatial_out")
-        nv = float(n_valid.sum()) / max(1, int(surf.valid.sum()))
-        return out, nv
+    def finish(self, w_c, n_valid, M) -> Reservoir:
+        self.out.M = M
+        out = update(self.out, self.res.y, w_c, self.u_sel[-1], p_hat=self.res.p_hat, M=0.0)
+        return finalize_gris(out, norm=n_valid + 1.0, guards=self.dom.guards)
 
 
 def _kept(tri: torch.Tensor) -> torch.Tensor:

@@ -35,7 +35,7 @@ from ...numerics import GuardStats, finite_or_zero, safe_div
 from ...sampling import Dim, Sampler, square_to_uniform_triangle
 from ...shift import PathSample, PrimaryHits, RcRule, is_connectable, rough_vertex
 from ...tracing.bounce import BounceEngine, Lanes, Recorder, delta_light_value, env_select_prob, environment_hit
-from .reservoir import PathReservoir, p_hat
+from ...reservoir import PathReservoir, contribution_weight, path_target as p_hat, resample_paths
 from ...vecmath import dot, length_squared
 
 __all__ = ["CandidateOutput", "generate_candidates"]
@@ -312,11 +312,10 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
     sample, f = res.sample[torch.arange(P, device=dev)], res.f[:P]
     if K > 1:
         u = Sampler.uniform(sampler.key(torch.arange(P, device=dev), 1 << 20), 0, Dim.RESERVOIR, 1)[:, 0]
-        from .reservoir import resample
-        _, sample, f = resample(u, [w_sum[s] for s in range(K)], [res.sample[s * P + torch.arange(P, device=dev)] for s in range(K)],
+        _, sample, f = resample_paths(u, [w_sum[s] for s in range(K)], [res.sample[s * P + torch.arange(P, device=dev)] for s in range(K)],
                                 [res.f[s * P:(s + 1) * P] for s in range(K)])
     total = w_sum.sum(0)
-    W = safe_div(total, p_hat(f) * K)
+    W = contribution_weight(total, p_hat(f), K)   # RIS: W = w_sum / (p̂(y) K)
     reservoir = PathReservoir(sample=sample, f=f, W=W, M=torch.full((P,), float(K), device=dev),
                               F=res.F.view(K, P, 3).sum(0) / K)
     return CandidateOutput(reservoir=reservoir, emitted=emitted[:P], extra=extra.view(K, P, 3).sum(0) / K)

@@ -63,10 +63,9 @@ from ...shift import PrimaryHits, RcRule
 from ..base import FrameInputs, FrameOutput, Integrator, register_integrator
 from ..restir_di import DIState, ReSTIRDI
 from ..screen import disk_offsets
+from ..passes import nominal_neighbors, spatial_update
 from .candidates import generate_candidates
-from .passes import ReusePass
-from .spatial import spatial_reuse, spatial_update
-from .temporal import temporal_reuse
+from .reuse import PathDomain, spatial_reuse, temporal_reuse
 from .vbuffer import primary_albedo, primary_hits
 
 __all__ = ["ReSTIRPT", "PTState", "resolve_direct", "DI_DIRECT"]
@@ -107,7 +106,7 @@ class PTState:
 
 @register_integrator(*(m.value for m in CVMode))
 class ReSTIRPT(Integrator):
-    """ReSTIR PT integrator. ``settings``: a ``PTReuseSettings`` (or any object with its fields);
+    """ReSTIR PT integrator. ``settings``: a :class:`~torch_restcv.config.PTReuseSettings`;
     ``mode``: a :class:`~torch_restcv.cv.CVMode` (or its method name); ``di``: the ReSTIR DI
     integrator of the direct light when ``settings.direct`` resolves to ``restir_di`` /
     ``restcv_di`` (None: this object does not add it; :meth:`from_config` builds it)."""
@@ -131,10 +130,9 @@ class ReSTIRPT(Integrator):
         self.cv = cv_rules(self.mode)
         self.max_depth = 1024 if max_depth < 0 else int(max_depth)
         self.shift_rule = RcRule(settings.shift, settings.roughness_threshold, settings.near_field_distance,
-                                 settings.jacobian_rejection, getattr(settings, "environment_nee", True),
-                                 getattr(settings, "delta_ends", True))
+                                 settings.jacobian_rejection, settings.environment_nee, settings.delta_ends)
         self._table = None
-        self.direct = resolve_direct(getattr(settings, "direct", "reservoir"), self.mode)
+        self.direct = resolve_direct(settings.direct, self.mode)
         self.di = di
 
     @classmethod
@@ -185,22 +183,22 @@ class ReSTIRPT(Integrator):
         ctx.timed("candidates", t0)
         stats: dict = {"restir_pt.temporal_reused": 0}
         cv = self.cv if self.cv.output_F else None
-        rp = ReusePass(ctx=ctx, settings=s, shift_rule=self.shift_rule, sampler=frame.sampler, width=frame.width,
-                       height=frame.height, cv=cv, guards=frame.guards, view_height=frame.view_height)
+        dom = PathDomain(ctx=ctx, settings=s, shift_rule=self.shift_rule, sampler=frame.sampler, vbuf=prim, cv=cv,
+                         guards=frame.guards)
         center = None
         if cv is not None:
-            n_eff = 4 if s.pattern == "four_connected" else int(s.neighbors)
             center = state.center if (state is not None and state.center is not None) else None
             if center is None:
-                center = CenterWeight(0.8 * n_eff, s.history, getattr(s, "center_weight", None), cv.track_variance)
+                center = CenterWeight(0.8 * nominal_neighbors(s), s.history, s.center_weight, cv.track_variance)
             if not (s.temporal and state is not None):
                 center.reset()
-            albedo = primary_albedo(ctx, prim)
+            dom.albedo = primary_albedo(ctx, prim)
         if s.temporal and state is not None and state.reservoir is not None:
             t0 = time.perf_counter()
             static = not pipe.reprojection and state.camera is camera
-            res, used = temporal_reuse(rp, res, prim, state.reservoir, state.prim, camera, state.camera,
-                                       frame.prev_ctx, static=static)
+            dom.prev_vbuf = state.prim
+            res, used = temporal_reuse(dom, res, state.reservoir, camera, state.camera, frame.prev_ctx, static=static,
+                                       width=frame.width, height=frame.height, view_height=frame.view_height)
             if center is not None:
                 center.temporal_pass()
             stats["restir_pt.temporal_reused"] = int(used.sum())
@@ -212,14 +210,15 @@ class ReSTIRPT(Integrator):
             ks = []
             for r in range(int(s.spatial_rounds)):
                 k = center.spatial_pass() if center is not None else 1.0
-                res, links = spatial_reuse(rp, res, prim, r, self._table, k, albedo if cv is not None else None)
+                dom.round_index = r
+                res, links = spatial_reuse(dom, res, frame.width, frame.height, self._table, k, frame.view_height)
                 ks.append(k)
                 if int(s.spatial_rounds) > 1:
                     # Several rounds: normalise confidence by the expected number of valid neighbours
                     # (release: M <- M / (0.8 N)), so that M does not grow geometrically with the rounds.
                     res.M = res.M / (0.8 * max(int(s.neighbors), 1))
                 if cv is not None and not cv.decoupled:
-                    for _ in range(int(getattr(s, "spatial_update_rounds", 1)) - 1):
+                    for _ in range(int(s.spatial_update_rounds) - 1):
                         k = center.spatial_pass()
                         res.F = spatial_update(res.F, links, k if cv.center_k else 1.0)
                         ks.append(k)

@@ -1,0 +1,305 @@
+"""The reuse passes of every ReSTIR method, written once: temporal (Talbot MIS) and spatial (pairwise MIS).
+
+ReSTIR DI and ReSTIR PT reuse their samples the same way (docs/algorithm.md 2.2, 2.3, 5): reproject the
+primary hit (into last frame's position of the surface point when shapes move), reject by the V-buffer
+similarity test, cap and sum the confidences, weight the techniques by Talbot or pairwise MIS, resample
+with the GRIS weights ``w = p̂(T y) J W m`` and form the control variate's merge. :func:`temporal_pass`
+and :func:`spatial_pass` hold that skeleton; a *domain* (:class:`ReuseDomain`) supplies what differs:
+
+========================  ===========================================  ============================================
+                          ReSTIR DI (:class:`~.restir_di.DIDomain`)    ReSTIR PT (:class:`~.restir_pt.reuse.PathDomain`)
+========================  ===========================================  ============================================
+sample y                  light point / env. direction / delta light   :class:`~torch_restcv.shift.PathSample`
+shift T, Jacobian J       identity; J = ratio of triangle areas when   hybrid shift (docs 4.1), its J
+                          meshes move (1 for directions, delta lights)
+target p̂(T y)             p̂ · V at the destination (visibility traced)  lum(f(T y))
+selection                 streaming (one uniform per neighbour)        one pick over all candidates
+spatial CV (docs 5, 2.3)  neighbours weighted by M_j, no ratio         weight 1 each, albedo ratio r_ij
+========================  ===========================================  ============================================
+
+The confidence rule lives here only: a merge adds the whole M of every neighbour that passed the
+geometric test, empty or not (docs/algorithm.md 2.3 "Choice: confidence"), so M depends on geometry and
+candidate counts only. The spatial CV merge (:class:`CVMerge`) and its update rounds
+(:func:`spatial_update`, docs 2.4) are the one implementation both domains use.
+
+All tensors are per pixel (P = width x height lanes) or per accepted pair (m lanes); Python loops run
+over neighbour slots only. The passes add no host syncs besides one ``nonzero`` per pass or neighbour
+slot (the accepted pairs).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Optional, Protocol
+
+import torch
+
+from ..accel import Hit
+from ..numerics import GuardStats, finite_or_zero
+from ..scene.camera import camera_distance
+from .screen import pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar, spatial_neighbors, \
+    talbot_weights
+
+__all__ = ["Shifted", "ReuseDomain", "temporal_pass", "spatial_pass", "reproject_history", "CVMerge", "SpatialLinks",
+           "spatial_update", "nominal_neighbors"]
+
+
+def nominal_neighbors(settings) -> int:
+    """Neighbours a spatial pass visits per pixel: 4 for ``four_connected``, else ``settings.neighbors``."""
+    return 4 if settings.pattern == "four_connected" else int(settings.neighbors)
+
+
+@dataclass
+class Shifted:
+    """Samples moved to other pixels by a domain's shift (m lanes).
+
+    Attributes:
+        p_hat: (m,) target of the shifted sample at its destination, p̂(T y) (0: failed or empty).
+        jac: (m,) Jacobian J of the shift, or None where the domain folds it into ``p_hat`` already
+            (or it is 1): the GRIS weight is then ``p_hat`` alone.
+        valid: (m,) bool, the shift succeeded (None: ``p_hat`` = 0 says it).
+        data: whatever the domain needs later (the shifted sample, its integrand, row lists).
+    """
+
+    p_hat: torch.Tensor
+    jac: Optional[torch.Tensor] = None
+    valid: Optional[torch.Tensor] = None
+    data: Any = None
+
+    def weighted_target(self) -> torch.Tensor:
+        """p̂(T y) J, the shifted sample's target expressed in the source's domain (docs/algorithm.md 1)."""
+        return self.p_hat if self.jac is None else self.p_hat * self.jac
+
+
+class ReuseDomain(Protocol):
+    """What a reuse method tells :func:`temporal_pass` and :func:`spatial_pass` (see the module table).
+
+    ``settings`` holds the reuse settings (:class:`~torch_restcv.config.ReuseSettings`: neighbours,
+    radius, pattern, history cap, rejection thresholds); ``guards`` the guard counters; ``resamples``
+    is False where the samples stay put and only M and F accumulate (STCV).
+    """
+
+    settings: Any
+    guards: Optional[GuardStats]
+    resamples: bool
+
+    def target(self, res) -> torch.Tensor: ...                    # (n,) p̂ of each reservoir's own sample
+    def source_weight(self, res, p_hat) -> torch.Tensor: ...      # (n,) W of a reservoir used as a source
+    def rows(self, res, idx): ...                                  # float32 rows idx (stored: upcast)
+    def temporal_shifts(self, c, q, Wq, idx, p, prev_ctx) -> tuple[Shifted, Shifted]: ...
+    def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq) -> tuple[torch.Tensor, torch.Tensor]: ...
+    def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p): ...
+    def spatial_shifts(self, res, idx, jj, W_src) -> tuple[Shifted, Shifted]: ...
+    def spatial_collector(self, res, slots: int): ...
+    def spatial_cv_terms(self, res, idx, jj, a, b, mbar, m_j, W_src): ...
+
+
+# ---- Temporal reuse (docs/algorithm.md 2.2, 5) ------------------------------------------------------------
+def reproject_history(vbuf, prev_vbuf, camera, camera_prev, prev_ctx, settings, width: int, height: int,
+                      view_height: Optional[int] = None, static: bool = False,
+                      depth_from_camera: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Last frame's pixel of every pixel's primary hit, and whether its history is accepted.
+
+    Moving shapes (``prev_ctx``: last frame's scene): the hit is reprojected from where its surface point
+    was last frame, and tested with that point's normal. ``static``: same camera, same geometry, pixel p
+    was pixel p (no projection). The rejection is :func:`~.screen.similar` with d = distance to the
+    *current* camera; the current pixel's d is its V-buffer depth, or with ``depth_from_camera`` (DI)
+    the camera distance of the (moved) point, as the previous pixel's is.
+
+    Returns:
+        ``(pp (P,) int64 previous pixel, ok (P,) bool accepted)``.
+    """
+    p_ref, n_ref = vbuf.p, vbuf.ns
+    if prev_ctx is not None:   # last frame's position of the same surface point
+        sp = prev_ctx.geometry.interaction(Hit(t=vbuf.depth, prim=vbuf.prim.clamp_min(0), bary=vbuf.bary, valid=None))
+        p_ref, n_ref = sp.p, sp.ns
+    if static and prev_ctx is None:
+        pp, on = torch.arange(vbuf.p.shape[0], device=vbuf.p.device), vbuf.valid
+    else:
+        pp, on = reproject(camera_prev, p_ref, width, height, view_height)
+    d_prev = camera_distance(camera, prev_vbuf.p[pp])
+    d_ref = camera_distance(camera, p_ref) if (depth_from_camera or prev_ctx is not None) else vbuf.depth
+    ok = on & vbuf.valid & prev_vbuf.valid[pp] & similar(n_ref, d_ref, prev_vbuf.ns[pp], d_prev,
+                                                          settings.normal_threshold, settings.depth_threshold)
+    return pp, ok
+
+
+def temporal_pass(dom: ReuseDomain, cur, vbuf, prev, prev_vbuf, camera, camera_prev, prev_ctx, width: int,
+                  height: int, view_height: Optional[int] = None, static: bool = False,
+                  depth_from_camera: bool = False):
+    """Talbot-MIS temporal reuse of every pixel's fresh reservoir ``cur`` with last frame's ``prev``.
+
+        M_p' = min(H M_c, M_p)
+        m_c  = M_c p̂_c(y_c) / (M_c p̂_c(y_c) + M_p' p̂_p(T_{c→p} y_c) J_{c→p})     (0 if W_c = 0)
+        m_p  = M_p' p̂_p(y_p) / (M_p' p̂_p(y_p) + M_c p̂_c(T_{p→c} y_p) J_{p→c})   (0 on failure)
+        w_c  = p̂_c(y_c) W_c m_c,   w_p = p̂_c(T_{p→c} y_p) J_{p→c} W_p m_p,   M = M_c + M_p'
+
+    y_c → p goes onto last frame's V-buffer ``prev_vbuf`` (last frame's scene ``prev_ctx`` when shapes
+    moved), y_p → c onto this frame's ``vbuf``. The domain resamples {y_c, y_p}, finalises W and updates
+    F (:meth:`ReuseDomain.temporal_merge`). Rejected pixels keep their fresh reservoir.
+
+    Returns:
+        ``(reservoirs, ok (P,) bool history accepted, number of accepted pixels)``.
+    """
+    s = dom.settings
+    pp, ok = reproject_history(vbuf, prev_vbuf, camera, camera_prev, prev_ctx, s, width, height, view_height, static,
+                               depth_from_camera)
+    idx = torch.nonzero(ok).flatten()
+    if idx.numel() == 0:
+        return cur, ok, 0
+    p = pp[idx]
+    c, q = dom.rows(cur, idx), dom.rows(prev, p)
+    Mc = c.M
+    Mp = torch.minimum(q.M, s.history * Mc)     # confidence cap
+    ph_c, ph_p = dom.target(c), dom.target(q)
+    Wq = dom.source_weight(q, ph_p)
+    a, b = dom.temporal_shifts(c, q, Wq, idx, p, prev_ctx)
+    zero = torch.zeros_like(Mc)
+    q_a = Mp * a.p_hat if a.jac is None else Mp * a.p_hat * a.jac
+    m_c = torch.where(c.W > 0, talbot_weights(torch.stack([Mc * ph_c, q_a], -1))[:, 0], zero)
+    m_p = talbot_weights(torch.stack([Mp * ph_p, Mc * b.p_hat * b.jac], -1))[:, 0]
+    if b.valid is not None:
+        m_p = torch.where(b.valid, m_p, zero)
+    w_c, w_p = dom.temporal_weights(m_c, m_p, ph_c, c, b, Wq)
+    out = dom.temporal_merge(cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p)
+    return out, ok, idx.numel()
+
+
+# ---- Spatial reuse (docs/algorithm.md 2.3, 5) -------------------------------------------------------------
+def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: torch.Tensor,
+                 table: Optional[torch.Tensor] = None, view_height: Optional[int] = None,
+                 merge: Optional["CVMerge"] = None, center: float = 1.0):
+    """One round of pairwise-MIS spatial reuse of the reservoirs ``res`` at the V-buffer ``vbuf``.
+
+    For the canonical pixel i and each accepted neighbour j (N = the pattern's neighbour count, N_v the
+    accepted ones):
+
+        q_ij  = p̂_j(T_{i→j} y_i) J_{i→j},   h_ji = p̂_i(T_{j→i} y_j)
+        m̄_ij = (M_i p̂_i(y_i)/N) / (M_j q_ij + M_i p̂_i(y_i)/N)                      (1 if the denominator is 0)
+        m_j   = (M_j p̂_j(y_j)/J_{j→i}) / (M_j p̂_j(y_j)/J_{j→i} + M_i h_ji/N)        (0 on failure)
+        w_j   = h_ji J_{j→i} W_j m_j,   w_c = p̂_i(y_i) W_i (1 + Σ_j m̄_ij),   M = M_i + Σ_j M_j
+
+    and the domain's collector resamples and finalises W = Σ w / p̂_i(y) / (N_v + 1). Neighbours come from
+    ``settings.pattern`` (``disk``: ``neighbors`` R2 offsets scaled by ``radius`` from a start drawn by
+    ``u_start`` (P,), over ``table``; ``four_connected``: the 4 adjacent pixels). With ``merge`` the pair
+    terms of the domain's control variate are merged with centre weight ``center`` (:class:`CVMerge`).
+
+    Returns:
+        ``(reservoirs, n_valid (P,) accepted neighbours per pixel)``; ``merge`` holds the merged F.
+    """
+    s = dom.settings
+    nbr, on = spatial_neighbors(width, height, u_start, int(s.neighbors), s.radius, table, s.pattern, view_height)
+    n_cfg = float(nbr.shape[0])
+    P, dev = res.W.shape[0], res.W.device
+    p_hat = dom.target(res)
+    W_src = dom.source_weight(res, p_hat)
+    mbar_sum = torch.zeros(P, device=dev)
+    n_valid = torch.zeros(P, device=dev)
+    M = res.M.clone()
+    collector = dom.spatial_collector(res, nbr.shape[0])
+    for slot in range(nbr.shape[0]):
+        j = nbr[slot]
+        ok = on[slot] & vbuf.valid & vbuf.valid[j] & similar(vbuf.ns, vbuf.depth, vbuf.ns[j], vbuf.depth[j],
+                                                             s.normal_threshold, s.depth_threshold)
+        idx = torch.nonzero(ok).flatten()
+        if idx.numel() == 0:
+            continue
+        jj = j[idx]
+        Mi, Mj = res.M[idx], res.M[jj]
+        a, b = dom.spatial_shifts(res, idx, jj, W_src)     # y_i -> j, y_j -> i
+        mbar = pairwise_canonical_weight(Mi, p_hat[idx], Mj, a.weighted_target(), n_cfg)
+        m_j = pairwise_neighbor_weight(Mj, p_hat[jj], Mi, b.p_hat, n_cfg, jac=b.jac, valid=b.valid)
+        collector.add(slot, idx, jj, b.weighted_target() * W_src[jj] * m_j, b)
+        mbar_sum[idx] += mbar
+        n_valid[idx] += 1.0
+        M[idx] += Mj   # every accepted neighbour, empty or not: M never depends on sampled values
+        if merge is not None:
+            merge.add(idx, jj, *dom.spatial_cv_terms(res, idx, jj, a, b, mbar, m_j, W_src))
+    # ---- Canonical sample, with its total pairwise weight 1 + Σ_j m̄_ij --------------------------
+    w_c = p_hat * res.W * (1.0 + mbar_sum)
+    out = collector.finish(w_c, n_valid, M) if dom.resamples else collector.keep(M)
+    if merge is not None:
+        out.F = merge.finish(res.F, center, res.M)
+    return out, n_valid
+
+
+# ---- The spatial control-variate merge (docs/algorithm.md 2.3, 2.4, 5) ------------------------------------
+@dataclass
+class SpatialLinks:
+    """The accepted neighbour pairs of one spatial round, kept for the CV update rounds (docs 2.4).
+
+    Shapes: ``pairs`` is a list over neighbour slots of (idx (V,), jj (V,), r (V, 3), keep (V,) bool): the
+    canonical pixels, their neighbours, the ratios applied to F_j and whether the pair's terms were finite;
+    D_sum (P, 3) Σ_j D̂_ij; n_valid (P,) the pairs kept per pixel.
+    """
+
+    pairs: list
+    D_sum: torch.Tensor
+    n_valid: torch.Tensor
+
+
+class CVMerge:
+    """The spatial CV merge of one round, accumulated over the neighbour slots:
+
+        F_i ← ( k w_i F_i + Σ_j w_j [r_ij F_j + D̂_ij] ) / ( k w_i + Σ_j w_j )
+
+    ReSTIR PT (docs/algorithm.md 2.3): w = 1 (``weighted`` False), r_ij the albedo ratio, k the centre
+    weight of §2.5 (``decoupled``: the term is Ŝ_i^(j) alone). ReSTIR DI (docs 5): w = M (``weighted``),
+    r = 1, k = c of [S] eq. (7). A pair whose term or D̂ is not finite is dropped from both sums (counted
+    at ``site``); with ``weighted`` a non-finite result becomes 0 (counted at ``out_site``).
+    ``links`` keeps the pairs and Σ D̂ for :func:`spatial_update`.
+
+    Dropped pairs add -0.0 instead of being removed by a boolean index (a host sync per slot): x + (-0.0)
+    is x for every float x, signed zeros included.
+    """
+
+    def __init__(self, n: int, device, guards: Optional[GuardStats] = None, site: str = "restcv.spatial",
+                 weighted: bool = False, out_site: Optional[str] = None, links: bool = False):
+        self.num = torch.zeros(n, 3, device=device)      # Σ_j w_j [r_ij F_j + D̂_ij]
+        self.den = torch.zeros(n, device=device)         # Σ_j w_j over the kept pairs
+        self.guards, self.site, self.weighted, self.out_site = guards, site, weighted, out_site
+        self.D_sum = torch.zeros(n, 3, device=device) if links else None
+        self.pairs: list = []
+
+    def add(self, idx: torch.Tensor, jj: torch.Tensor, F_j: Optional[torch.Tensor], D: torch.Tensor,
+            weight: Optional[torch.Tensor] = None, r: Optional[torch.Tensor] = None,
+            r_links: Optional[torch.Tensor] = None) -> None:
+        """Pairs (idx, jj) (V,): neighbour estimates ``F_j`` (V, 3) (None: no history term, Decoupled),
+        differences ``D`` (V, 3), weights ``weight`` (V,) (None: 1), ratios ``r`` (V, 3) applied to F_j
+        (None: 1) and ``r_links`` those the update rounds apply."""
+        term = D if F_j is None else (F_j if r is None else r * F_j) + D
+        if weight is not None:
+            term = weight[:, None] * term
+        good = torch.isfinite(term).all(-1) & torch.isfinite(D).all(-1)    # non-finite terms are dropped
+        if self.guards is not None:
+            self.guards.add(self.site, (~good).sum())
+        self.num[idx] += torch.where(good[:, None], term, -0.0)
+        self.den[idx] += torch.where(good, torch.ones_like(self.den[idx]) if weight is None else weight, -0.0)
+        if self.D_sum is not None:
+            self.D_sum[idx] += torch.where(good[:, None], D, -0.0)
+            self.pairs.append((idx, jj, r_links, good))
+
+    def finish(self, F_i: torch.Tensor, k: float, M_i: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """(P, 3) merged F with centre weight ``k`` (times ``M_i`` when ``weighted``)."""
+        if not self.weighted:
+            return (k * F_i + self.num) / (self.den + k).unsqueeze(-1)
+        kw = k * M_i
+        den = self.den + kw
+        F = (self.num + kw[:, None] * F_i) / den[:, None].clamp_min(1e-30)
+        F = torch.where((den > 0)[:, None], F, torch.zeros_like(F))
+        return finite_or_zero(F, self.guards, self.out_site)
+
+    def links(self) -> SpatialLinks:
+        return SpatialLinks(pairs=self.pairs, D_sum=self.D_sum, n_valid=self.den)
+
+
+def spatial_update(F: torch.Tensor, links: SpatialLinks, k: float) -> torch.Tensor:
+    """One update round u >= 1 (docs/algorithm.md 2.4): F_i = (k F_i + Σ_j r_ij F_j + Σ_j D̂_ij) / (N_v + k).
+
+    ``F`` (P, 3) is the previous update's output (Jacobi); the neighbour sets, ratios and D̂ sums are
+    those of round 0. Non-finite results keep the previous F.
+    """
+    acc = k * F + links.D_sum
+    for idx, jj, r, keep in links.pairs:
+        acc[idx] += torch.where(keep[:, None], r * F[jj], -0.0)
+    out = acc / (links.n_valid + k).unsqueeze(-1)
+    return torch.where(torch.isfinite(out).all(-1, keepdim=True), out, F)
