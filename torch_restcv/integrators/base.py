@@ -138,7 +138,7 @@ def create_integrator(ctx: RenderContext, cfg, max_depth: int) -> Integrator:
         cls = INTEGRATORS.get(cfg.method)
     if cls is None:
         raise ConfigError(f"method: {cfg.method!r} is not available in this version (available: {', '.join(METHODS)})")
-    media = getattr(ctx, "media", None)
+    media = ctx.media
     if media is not None and not method_info(cfg.method).renders_media:
         names = ", ".join(f"'{m}'" for m in media.names)
         raise ConfigError(f"method: {cfg.method} does not render participating media, and the scene has "

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Optional
 
 import torch
 
@@ -14,6 +14,11 @@ from ..sampling.environment import Environment
 from ..scene.features import Pipeline
 from .compiled import Stages
 from ..tracing.surface import SceneGeometry
+
+if TYPE_CHECKING:   # annotations only (these modules import torch-heavy code or sit above this one)
+    from ..media import MediaContext
+    from ..sampling.delta_lights import DeltaLights
+    from ..scene.features import SceneFeatures
 
 __all__ = ["RenderContext"]
 
@@ -34,12 +39,12 @@ class RenderContext:
     env_radiance: torch.Tensor | None
     device: torch.device
     timings: dict[str, float] = field(default_factory=dict)
-    features: Any = None                                            # scene.features.SceneFeatures
+    features: Optional["SceneFeatures"] = None                      # what the scene contains and needs
     pipeline: Pipeline = field(default_factory=Pipeline.generic)    # stages that run (all: generic)
-    environment: Any = None     # sampling.environment.Environment (None: no environment; built from env_radiance)
-    delta_lights: Any = None    # sampling.delta_lights.DeltaLights on the device, or None
+    environment: Optional[Environment] = None    # None: no environment (a constant one is built from env_radiance)
+    delta_lights: Optional["DeltaLights"] = None  # point / spot / directional lights on the device, or None
     stages: Stages = field(default_factory=Stages.eager)   # bounce stages, eager or compiled (RenderConfig.compile)
-    media: Any = None           # media.MediaContext of a scene with participating media, else None
+    media: Optional["MediaContext"] = None        # participating media of the scene, else None
 
     def __post_init__(self):
         if self.environment is None and self.env_radiance is not None:

@@ -66,7 +66,7 @@ class PathTracing(Integrator):
 
     @classmethod
     def from_config(cls, method, ctx, cfg, max_depth):
-        media = getattr(ctx, "media", None)
+        media = ctx.media
         if media is None:
             return cls(ctx, PathTracer(ctx, max_depth, cfg.rr_depth, cfg.russian_roulette), cfg.jitter)
         # Participating media: the volumetric path tracer; the file's volpath rr_depth / hide_emitters

@@ -170,7 +170,7 @@ class VolPathTracer:
         env = ctx.environment
         p_env = env_select_prob(ctx, True)
         has_lights = ctx.emitters.num_emitters > 0 or p_env > 0
-        deltas = getattr(ctx, "delta_lights", None)
+        deltas = ctx.delta_lights
 
         def add(rows: torch.Tensor, c: torch.Tensor, site: str) -> None:
             L.index_add_(0, rows, finite_or_zero(c, guards, site))

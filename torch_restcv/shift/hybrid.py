@@ -92,7 +92,7 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     n_scatter = torch.where(use_rc, rc - 2, torch.where(ps.nee_end, ps.n - 2, ps.n - 1))
     p_env = env_select_prob(ctx, rule.environment_nee)   # NEE's environment probability (0: none)
     # Delta-light ends can occur (scene.features: no delta lights -> the branches are skipped).
-    deltas = bool(rule.delta_ends) and getattr(ctx, "delta_lights", None) is not None
+    deltas = bool(rule.delta_ends) and ctx.delta_lights is not None
     # Replayed BSDF-sampled escapes: their last replayed ray must leave the scene.
     escape = (ps.env_end & ~ps.nee_end & ~use_rc) if p_env > 0 else None
 
@@ -103,7 +103,7 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     prev_rough = torch.zeros(n_lanes, dtype=torch.bool, device=dev)
     prev_pdf = torch.zeros(n_lanes, device=dev)                 # pdf of the last BSDF sample
     prev_delta = torch.ones(n_lanes, dtype=torch.bool, device=dev)
-    pipe = getattr(ctx, "pipeline", None)
+    pipe = ctx.pipeline
     # scene.features: every vertex rough and reconnection always applies -> rc = 2 on every path,
     # nothing to replay (skips the pass and its host sync).
     replay = hybrid is False or pipe is None or pipe.random_replay or not (thr < 1.0)
@@ -227,7 +227,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, th
         f_end = torch.where(delta_r.unsqueeze(-1), f_k * ds.Li / ds.pdf_select.unsqueeze(-1), f_end)
         pk_end = torch.where(delta_r, torch.ones_like(pk_end), pk_end)
     # Case r < n: BSDF at x_r from the new incoming direction, towards the cached rc_wi.
-    if getattr(getattr(ctx, "pipeline", None), "path_reuse", True):
+    if ctx.pipeline.path_reuse:
         bsdf_r = ctx.materials.at(xr, in_range=True)
         f_r, p_br = _eval(bsdf_r, xr.ns, -wk, ps.rc_wi)
         nee_next = ps.nee_end & (ps.n == ps.rc + 1)

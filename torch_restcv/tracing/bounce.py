@@ -222,7 +222,7 @@ def delta_light_value(es: EmitterSample, visible: torch.Tensor) -> torch.Tensor:
 def env_select_prob(ctx, enabled: bool) -> float:
     """Probability with which NEE samples the environment: 0 when not ``enabled`` or not samplable
     (constant environment: BSDF sampling only), 1 without area emitters, else 1/2."""
-    env = getattr(ctx, "environment", None)
+    env = ctx.environment
     if not enabled or env is None or not env.samplable:
         return 0.0
     return 1.0 if ctx.emitters.num_emitters == 0 else 0.5
@@ -423,7 +423,7 @@ class BounceEngine:
                 vis = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
                 ctx.timed(f"{site}.shadow", t0)
                 rec.nee(lanes, v, m, es, vis)
-            if self.delta_nee and getattr(ctx, "delta_lights", None) is not None and m + 1 >= rec.nee_from:
+            if self.delta_nee and ctx.delta_lights is not None and m + 1 >= rec.nee_from:
                 ds = sample_delta_light(ctx, v, lanes.key, depth)
                 t0 = time.perf_counter()
                 vis = shadow_test(ctx, si.p, si.ng, ds.ls.p, ds.ls.n, ds.ok)
