@@ -47,16 +47,17 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Optional
+from typing import ClassVar, Optional
 
 import torch
 
 from .numerics import GuardStats, pack, saturate_f32, unpack
 from .sampling.lights import luminance
 from .shift.sample import PathSample
+from .struct import TensorStruct, pick_rows
 
 __all__ = [
-    "Reservoir", "PathReservoir", "update", "update_rows_", "merge", "resample", "resample_paths", "select_candidate",
+    "ReservoirBatch", "Reservoir", "PathReservoir", "update", "update_rows_", "merge", "resample", "resample_paths", "select_candidate",
     "finalize_ris", "finalize_gris", "contribution_weight", "clean_weight", "select_rows", "path_target",
 ]
 
@@ -66,20 +67,66 @@ STORED_FIELDS = ("W", "F", "p_hat")
 Payload = dict  # dict[str, torch.Tensor], every value (N, ...)
 
 
-def _bcast(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """``mask`` (N,) reshaped to broadcast against ``t`` (N, ...)."""
-    return mask.reshape(mask.shape + (1,) * (t.dim() - mask.dim()))
-
-
 def select_rows(mask: torch.Tensor, a: Payload, b: Payload) -> Payload:
     """Per row: payload ``a`` where ``mask`` (N,) else ``b`` (same keys and shapes)."""
-    if a.keys() != b.keys():
-        raise ValueError(f"payload keys differ: {sorted(a)} vs {sorted(b)}")
-    return {k: torch.where(_bcast(mask, a[k]), a[k], b[k]) for k in a}
+    return pick_rows(mask, a, b)
+
+
+def _get(obj, path: str):
+    for name in path.split("."):
+        obj = getattr(obj, name)
+    return obj
+
+
+def _replace(obj, path: str, value):
+    """``obj`` with the field at dotted ``path`` (e.g. ``sample.rc_L``) replaced by ``value`` (a copy, no tensor copied)."""
+    head, _, rest = path.partition(".")
+    return dataclasses.replace(obj, **{head: _replace(getattr(obj, head), rest, value) if rest else value})
+
+
+class ReservoirBatch(TensorStruct):
+    """The base of every reservoir type: N reservoirs of one sample type, struct of tensors.
+
+    A subclass is a dataclass with its sample (a payload dict for DI, a
+    :class:`~torch_restcv.shift.PathSample` for PT), its value fields (p̂ or the integrand f), W, M, F and
+    ``scales``, and names in ``_stored`` the fields that reduced-precision storage across frames casts
+    (``RenderConfig.precision``; a dotted name is a field of the sample). :meth:`store` casts them
+    (``numerics.pack``; ``scales`` keeps their float16 scales), indexing or :meth:`load` of a stored batch
+    gives float32 rows; everything else (sample geometry, M, integer fields) stays as it is.
+    """
+
+    _meta = ("scales",)
+    _stored: ClassVar[tuple[str, ...]] = ()
+
+    def __getitem__(self, idx):
+        """Rows ``idx`` (index tensor, boolean mask or slice); float32 rows of a stored batch."""
+        return self.load(idx) if self.scales is not None else super().__getitem__(idx)
+
+    def store(self, dtype: Optional[torch.dtype]):
+        """Copy for storage across frames with the ``_stored`` fields cast to ``dtype`` (None: self).
+
+        Cast on store, upcast on load (:meth:`load`, indexing): compute stays float32.
+        """
+        if dtype is None or self.scales is not None:
+            return self
+        out, scales = self, {}
+        for name in self._stored:
+            data, scales[name] = pack(_get(self, name), dtype)
+            out = _replace(out, name, data)
+        return dataclasses.replace(out, scales=scales)
+
+    def load(self, idx=slice(None)):
+        """float32 compute batch of rows ``idx`` of a stored one (``self[idx]`` for a compute one)."""
+        if self.scales is None:
+            return super().__getitem__(idx)
+        rows = super(ReservoirBatch, dataclasses.replace(self, scales=None)).__getitem__(idx)
+        for name in self._stored:
+            rows = _replace(rows, name, unpack(_get(rows, name), self.scales[name]))
+        return rows
 
 
 @dataclass
-class Reservoir:
+class Reservoir(ReservoirBatch):
     """A batch of N reservoirs (one per pixel, or per candidate chain).
 
     Shapes:
@@ -93,7 +140,7 @@ class Reservoir:
         p_hat: (N,) target function of ``y`` at the reservoir's owner, p̂(y) (kept so that
                finalisation and MIS need not re-evaluate it).
         scales: None for a compute reservoir; for one made by :meth:`store`, the float16 scale of
-               each stored field (``numerics.pack``). Indexing a stored reservoir gives float32 rows.
+               each stored field (W, F, p̂; ``numerics.pack``).
     """
 
     y: Payload
@@ -104,7 +151,8 @@ class Reservoir:
     p_hat: torch.Tensor
     scales: Optional[dict] = None
 
-    # ---- construction ----
+    _stored: ClassVar[tuple[str, ...]] = STORED_FIELDS
+
     @staticmethod
     def empty(y: Payload, M: float = 0.0) -> "Reservoir":
         """N empty reservoirs; ``y`` gives the payload layout (its values are kept as placeholders)."""
@@ -119,59 +167,11 @@ class Reservoir:
         return Reservoir(y=dict(y), w_sum=z, W=z.clone(), M=torch.full((n,), float(M), device=dev),
                          F=torch.zeros(n, 3, device=dev), p_hat=z.clone())
 
-    # ---- struct-of-tensors plumbing ----
-    def _map(self, fn) -> "Reservoir":
-        return Reservoir(y={k: fn(v) for k, v in self.y.items()}, w_sum=fn(self.w_sum), W=fn(self.W), M=fn(self.M),
-                         F=fn(self.F), p_hat=fn(self.p_hat))
-
-    def __len__(self) -> int:
-        return self.W.shape[0]
-
-    def __getitem__(self, idx) -> "Reservoir":
-        """Sub-batch by index tensor, boolean mask or slice (float32 rows of a stored reservoir)."""
-        if self.scales is not None:
-            return self.load(idx)
-        return self._map(lambda t: t[idx])
-
-    # ---- reduced-precision storage across frames ----
-    def store(self, dtype: Optional[torch.dtype]) -> "Reservoir":
-        """Copy for storage across frames: W, F, p̂ cast to ``dtype`` (None: self, unchanged).
-
-        Cast on store, upcast on load (:meth:`load`, indexing): compute stays float32.
-        """
-        if dtype is None or self.scales is not None:
-            return self
-        packed = {name: pack(getattr(self, name), dtype) for name in STORED_FIELDS}
-        return Reservoir(y=self.y, w_sum=self.w_sum, M=self.M, scales={k: v[1] for k, v in packed.items()},
-                         **{k: v[0] for k, v in packed.items()})
-
-    def load(self, idx=slice(None)) -> "Reservoir":
-        """float32 compute reservoir of rows ``idx`` of a stored one (``self[idx]`` for a compute one)."""
-        if self.scales is None:
-            return self._map(lambda t: t[idx])
-        up = {name: unpack(getattr(self, name)[idx], self.scales[name]) for name in STORED_FIELDS}
-        return Reservoir(y={k: v[idx] for k, v in self.y.items()}, w_sum=self.w_sum[idx], M=self.M[idx], **up)
-
-    def where(self, mask: torch.Tensor, other: "Reservoir") -> "Reservoir":
-        """Per row ``self`` where ``mask`` (N,) else ``other`` (``torch.Tensor.where`` order)."""
-        return Reservoir(y=select_rows(mask, self.y, other.y),
-                         **{name: torch.where(_bcast(mask, getattr(self, name)), getattr(self, name), getattr(other, name))
-                            for name in ("w_sum", "W", "M", "F", "p_hat")})
-
-    def to(self, device) -> "Reservoir":
-        return self._map(lambda t: t.to(device))
-
-    def clone(self) -> "Reservoir":
-        return self._map(lambda t: t.clone())
-
     def scatter(self, idx: torch.Tensor, src: "Reservoir") -> "Reservoir":
         """Copy with rows ``idx`` (K,) replaced by ``src`` (K rows)."""
-        def put(dst, s):
-            out = dst.clone()
-            out[idx] = s.to(dst.dtype)
-            return out
-        return Reservoir(y={k: put(v, src.y[k]) for k, v in self.y.items()}, w_sum=put(self.w_sum, src.w_sum),
-                         W=put(self.W, src.W), M=put(self.M, src.M), F=put(self.F, src.F), p_hat=put(self.p_hat, src.p_hat))
+        out = self.clone()
+        out.scatter_(idx, src)
+        return out
 
 
 # ---- guards ----------------------------------------------------------------------------------
@@ -327,8 +327,8 @@ def finalize_gris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, norm=1.0
 
 
 # ---- The ReSTIR PT reservoir ---------------------------------------------------------------------
-#: Fields cast by :meth:`PathReservoir.store` (plus ``sample.rc_L``).
-PATH_STORED_FIELDS = ("f", "W", "F")
+#: Fields cast by :meth:`PathReservoir.store`: f, W, F and the cached suffix radiance ``sample.rc_L``.
+PATH_STORED_FIELDS = ("f", "W", "F", "sample.rc_L")
 
 
 def path_target(f: torch.Tensor) -> torch.Tensor:
@@ -337,7 +337,7 @@ def path_target(f: torch.Tensor) -> torch.Tensor:
 
 
 @dataclass
-class PathReservoir:
+class PathReservoir(ReservoirBatch):
     """One ReSTIR PT reservoir per pixel (docs/algorithm.md 1.1). p̂ = :func:`path_target` (f).
 
     Reduced-precision storage across frames (``RenderConfig.precision``): :meth:`store` casts f, W,
@@ -363,44 +363,12 @@ class PathReservoir:
     F: torch.Tensor
     scales: Optional[dict] = None
 
-    def __getitem__(self, idx) -> "PathReservoir":
-        """Rows ``idx``; always float32 (a stored reservoir is upcast on load)."""
-        if self.scales is not None:
-            return self.load(idx)
-        return PathReservoir(self.sample[idx], self.f[idx], self.W[idx], self.M[idx], self.F[idx])
-
-    def __len__(self) -> int:
-        return self.W.shape[0]
-
-    def clone(self) -> "PathReservoir":
-        return PathReservoir(self.sample.clone(), self.f.clone(), self.W.clone(), self.M.clone(), self.F.clone(),
-                             None if self.scales is None else dict(self.scales))
+    _stored: ClassVar[tuple[str, ...]] = PATH_STORED_FIELDS
 
     def estimate(self) -> torch.Tensor:
         """(N, 3) f(y) W, the Disable-mode pixel estimate."""
         r = self.load() if self.scales is not None else self
         return r.f * r.W.unsqueeze(-1)
-
-    # ---- reduced-precision storage across frames ----
-    def store(self, dtype: Optional[torch.dtype]) -> "PathReservoir":
-        """Copy for storage across frames with f, W, F, ``sample.rc_L`` cast to ``dtype`` (None: self)."""
-        if dtype is None or self.scales is not None:
-            return self
-        packed = {name: pack(getattr(self, name), dtype) for name in PATH_STORED_FIELDS}
-        rc_L, s_rc = pack(self.sample.rc_L, dtype)
-        scales = {k: v[1] for k, v in packed.items()}
-        scales["rc_L"] = s_rc
-        return PathReservoir(sample=dataclasses.replace(self.sample, rc_L=rc_L), M=self.M, scales=scales,
-                             **{k: v[0] for k, v in packed.items()})
-
-    def load(self, idx=slice(None)) -> "PathReservoir":
-        """float32 compute copy of rows ``idx`` (of a stored reservoir; a compute one is just indexed)."""
-        if self.scales is None:
-            return self[idx]
-        sample = self.sample[idx]
-        sample.rc_L = unpack(sample.rc_L, self.scales["rc_L"])
-        up = {name: unpack(getattr(self, name)[idx], self.scales[name]) for name in PATH_STORED_FIELDS}
-        return PathReservoir(sample=sample, M=self.M[idx], **up)
 
     def nbytes(self) -> int:
         """Bytes held by the reservoir's tensors (storage size across frames)."""

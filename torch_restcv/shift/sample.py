@@ -16,52 +16,18 @@ has |J| = 1, and its NEE takes no MIS weight (a BSDF sample never reaches a delt
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
+
+from ..struct import TensorStruct
 from ..vecmath import length_squared
 
 __all__ = ["PathSample", "PrimaryHits", "RcRule", "rough_vertex", "is_connectable"]
 
 
-def _pick(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return torch.where(mask.reshape(mask.shape + (1,) * (a.dim() - 1)), a, b)
-
-
-class _Struct:
-    """Struct-of-tensors plumbing: every field shares the leading (N,)."""
-
-    def __getitem__(self, idx):
-        if isinstance(idx, torch.Tensor) and idx.dtype == torch.int64 and idx.dim() == 1:
-            # index_select: several times cheaper on CPU than advanced indexing, same result
-            return type(self)(**{f.name: getattr(self, f.name).index_select(0, idx) for f in fields(self)})
-        return type(self)(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
-
-    def where(self, mask: torch.Tensor, other):
-        """Per lane ``self`` where ``mask`` (N,) else ``other`` (``torch.where`` order)."""
-        return type(self)(**{f.name: _pick(mask, getattr(self, f.name), getattr(other, f.name)) for f in fields(self)})
-
-    def scatter_(self, idx: torch.Tensor, src) -> None:
-        """In place: lanes ``idx`` (M,) take ``src``'s (M lanes) values."""
-        for f in fields(self):
-            dst = getattr(self, f.name)
-            if idx.dtype == torch.int64:   # index_copy_: much cheaper than index_put_ on CPU
-                dst.index_copy_(0, idx, getattr(src, f.name).to(dst.dtype))
-            else:
-                dst[idx] = getattr(src, f.name).to(dst.dtype)
-
-    def clone(self):
-        return type(self)(**{f.name: getattr(self, f.name).clone() for f in fields(self)})
-
-    def to(self, device):
-        return type(self)(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
-
-    def __len__(self) -> int:
-        return getattr(self, fields(self)[0].name).shape[0]
-
-
 @dataclass
-class PathSample(_Struct):
+class PathSample(TensorStruct):
     """The reservoir sample y of ReSTIR PT: everything a shift needs (docs/algorithm.md 1.1).
 
     Shapes (N lanes):
@@ -114,7 +80,7 @@ class PathSample(_Struct):
 
 
 @dataclass
-class PrimaryHits(_Struct):
+class PrimaryHits(TensorStruct):
     """Destination vertices of a shift: the primary hit x_1 of each pixel (a V-buffer).
 
     Shapes: valid (N,) bool; p, ng, ns (N, 3) position, face and shading normals; wo (N, 3) unit

@@ -14,13 +14,14 @@ interaction` or :meth:`SceneGeometry.emission_at`, so they all see the same radi
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
 from ..accel import Hit
 from ..materials.emission import EmissionTextures
 from ..sampling.warps import coordinate_system
+from ..struct import TensorStruct
 from ..scene.features import uses_normal_maps
 from ..scene.scene import Scene
 from ..vecmath import length, max_component, unit
@@ -29,7 +30,7 @@ __all__ = ["SceneGeometry", "SurfaceInteraction"]
 
 
 @dataclass
-class SurfaceInteraction:
+class SurfaceInteraction(TensorStruct):
     """A ray-surface hit. Shapes: (N, 3) vectors, (N, 2) uvs, (N,) scalars.
 
     Attributes:
@@ -56,13 +57,6 @@ class SurfaceInteraction:
     dp_dv: torch.Tensor | None = None
     attributes: dict | None = None
     bary: torch.Tensor | None = None
-
-    def __getitem__(self, idx) -> "SurfaceInteraction":
-        def pick(v):
-            if isinstance(v, dict):
-                return {k: a[idx] for k, a in v.items()}
-            return None if v is None else v[idx]
-        return SurfaceInteraction(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
 
 
 class SceneGeometry:
