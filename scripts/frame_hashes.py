@@ -126,7 +126,8 @@ def main(argv=None) -> int:
     if a.out:
         Path(a.out).write_text(json.dumps(hashes, indent=1, sort_keys=True))
     if a.compare:
-        print(f"{len(bad)} of {sum(1 for k in hashes if k in ref)} compared cases differ" + (": " + ", ".join(bad) if bad else ""))
+        n = sum(1 for k, v in hashes.items() if k in ref and "n/a" not in (v, ref[k]))
+        print(f"{len(bad)} of {n} compared cases differ" + (": " + ", ".join(bad) if bad else ""))
     return 1 if bad else 0
 
 

@@ -243,13 +243,13 @@ def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
     pairwise / Talbot weights, neighbour pattern and rejection of integrators/screen.py (the ones
     tests/test_reservoir.py and test_restir_di.py check)."""
     from torch_restcv.integrators import passes, restir_di, screen
-    from torch_restcv.integrators.restir_pt import reuse
+    from torch_restcv.integrators.restir_pt import integrator, reuse
 
     for name in ("pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "reproject", "similar",
                  "spatial_neighbors"):
         assert getattr(passes, name) is getattr(screen, name), name
-    for mod in (reuse, restir_di):
-        assert mod.spatial_pass is passes.spatial_pass and mod.temporal_pass is passes.temporal_pass, mod.__name__
+    assert reuse.spatial_pass is passes.spatial_pass and integrator.temporal_pass is passes.temporal_pass
+    assert restir_di.spatial_pass is passes.spatial_pass and restir_di.temporal_pass is passes.temporal_pass
     calls = []
 
     def spy(*a, **kw):

@@ -2,10 +2,10 @@
 from .candidates import CandidateOutput, generate_candidates
 from .integrator import PTState, ReSTIRPT
 from ...reservoir import PathReservoir, path_target as p_hat
-from .reuse import PathDomain, spatial_reuse, temporal_reuse
+from .reuse import PathDomain, spatial_reuse
 from ..passes import SpatialLinks, spatial_update
 from .vbuffer import primary_albedo, primary_hits
 
 __all__ = ["CandidateOutput", "generate_candidates", "PTState", "ReSTIRPT", "PathReservoir", "p_hat",
-           "PathDomain", "spatial_reuse", "spatial_update", "SpatialLinks", "temporal_reuse", "primary_hits",
+           "PathDomain", "spatial_reuse", "spatial_update", "SpatialLinks", "primary_hits",
            "primary_albedo"]

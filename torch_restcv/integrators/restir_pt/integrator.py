@@ -63,9 +63,9 @@ from ...shift import PrimaryHits, RcRule
 from ..base import FrameInputs, FrameOutput, Integrator, register_integrator
 from ..restir_di import DIState, ReSTIRDI
 from ..screen import disk_offsets
-from ..passes import nominal_neighbors, spatial_update
+from ..passes import nominal_neighbors, spatial_update, temporal_pass
 from .candidates import generate_candidates
-from .reuse import PathDomain, spatial_reuse, temporal_reuse
+from .reuse import PathDomain, spatial_reuse
 from .vbuffer import primary_albedo, primary_hits
 
 __all__ = ["ReSTIRPT", "PTState", "resolve_direct", "DI_DIRECT"]
@@ -197,8 +197,8 @@ class ReSTIRPT(Integrator):
             t0 = time.perf_counter()
             static = not pipe.reprojection and state.camera is camera
             dom.prev_vbuf = state.prim
-            res, used = temporal_reuse(dom, res, state.reservoir, camera, state.camera, frame.prev_ctx, static=static,
-                                       width=frame.width, height=frame.height, view_height=frame.view_height)
+            res, used, _ = temporal_pass(dom, res, prim, state.reservoir, state.prim, camera, state.camera,
+                                         frame.prev_ctx, frame.width, frame.height, frame.view_height, static=static)
             if center is not None:
                 center.temporal_pass()
             stats["restir_pt.temporal_reused"] = int(used.sum())

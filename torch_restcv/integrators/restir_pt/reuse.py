@@ -39,9 +39,9 @@ from ...sampling.rng import Stream
 from ...shift import PrimaryHits, RcRule, shift_paths
 from ...shift.hybrid import ShiftResult
 from ..context import RenderContext
-from ..passes import CVMerge, Shifted, SpatialLinks, spatial_pass, temporal_pass
+from ..passes import CVMerge, Shifted, SpatialLinks, spatial_pass
 
-__all__ = ["PathDomain", "shift_nonempty", "temporal_reuse", "spatial_reuse"]
+__all__ = ["PathDomain", "shift_nonempty", "spatial_reuse"]
 
 
 def shift_nonempty(ctx, ps, dst: PrimaryHits, W: torch.Tensor, rule, guards) -> ShiftResult:
@@ -220,19 +220,6 @@ class _PathCandidates:
         """STCV: the pixel's own sample and W; M still accumulates."""
         res = self.res
         return PathReservoir(sample=res.sample, f=res.f, W=res.W, M=M, F=res.F)
-
-
-def temporal_reuse(dom: PathDomain, cur: PathReservoir, prev: PathReservoir, camera, camera_prev,
-                   prev_ctx: RenderContext | None = None, static: bool = False, width: int = 0, height: int = 0,
-                   view_height: Optional[int] = None) -> tuple[PathReservoir, torch.Tensor]:
-    """Talbot-MIS temporal reuse of ReSTIR PT (:func:`~..passes.temporal_pass` over :class:`PathDomain`).
-
-    Returns (reservoirs, (P,) bool reused). ``prev_ctx``: last frame's scene when animated shapes moved;
-    ``static``: the camera did not move (``scene.features``), reprojection is the identity.
-    """
-    out, ok, _ = temporal_pass(dom, cur, dom.vbuf, prev, dom.prev_vbuf, camera, camera_prev, prev_ctx, width, height,
-                               view_height, static=static)
-    return out, ok
 
 
 def spatial_reuse(dom: PathDomain, res: PathReservoir, width: int, height: int, table: torch.Tensor | None = None,
