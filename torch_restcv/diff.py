@@ -19,8 +19,9 @@ detached sampling:
 
    At the traced parameters this *is* the renderer's ``pt`` image for the same seed and frame
    (tested to float tolerance), so gradients are those of the real estimator with its paths held.
-3. :func:`spatial_cv_merge` is the spatial control-variate merge of docs/algorithm.md 2.3 as a pure
-   function of the centre weight ``k`` and the albedo-ratio clamp.
+3. :func:`spatial_cv_merge` is the spatial control-variate merge of docs/algorithm.md 2.3 (the renderer's
+   :class:`~torch_restcv.integrators.passes.CVMerge`, on dense (P, N) pair inputs) as a pure function of
+   the centre weight ``k`` and the albedo-ratio clamp.
 
 Differentiable: reflectances of untextured ``diffuse`` materials (also inside a one-BSDF
 ``twosided``); emitted radiance of area emitters, one parameter row per emitting shape with one
@@ -308,17 +309,23 @@ def spatial_cv_merge(F_i: torch.Tensor, F_j: torch.Tensor, S_i: torch.Tensor, S_
 
     Returns:
         (P, 3) merged F. Differentiable in every float input, ``k`` and ``clamp`` included (a zero
-        neighbour albedo gives r = 1 without a NaN gradient).
+        neighbour albedo gives r = 1 without a NaN gradient). A pair with a non-finite term is
+        dropped, as in the renderer (:class:`~torch_restcv.integrators.passes.CVMerge`).
     """
     if F_j.dim() != 3 or F_j.shape[-1] != 3 or F_i.shape != (F_j.shape[0], 3) or valid.shape != F_j.shape[:2]:
         raise ValueError(f"spatial_cv_merge: expected F_i (P, 3), F_j (P, N, 3), valid (P, N); got "
                          f"{tuple(F_i.shape)}, {tuple(F_j.shape)}, {tuple(valid.shape)}")
+    from .integrators.passes import CVMerge
+
     k = torch.as_tensor(k, dtype=F_i.dtype, device=F_i.device)
     clamp = torch.as_tensor(clamp, dtype=F_i.dtype, device=F_i.device)
     zero = rho_j == 0
     r = albedo_ratio(rho_i.unsqueeze(1).expand_as(rho_j), torch.where(zero, torch.ones_like(rho_j), rho_j), clamp)
     r = torch.where(zero, torch.ones_like(r), r)
-    term = r * F_j + (S_i - r * S_j)
-    v = valid.unsqueeze(-1)
-    acc = k * F_i + torch.where(v, term, torch.zeros_like(term)).sum(1)
-    return acc / (valid.to(F_i.dtype).sum(1, keepdim=True) + k)
+    # The renderer's merge (integrators.passes.CVMerge), one neighbour column at a time.
+    merge = CVMerge(F_i.shape[0], F_i.device, dtype=F_i.dtype)
+    for n in range(valid.shape[1]):
+        idx = torch.nonzero(valid[:, n]).flatten()
+        r_n = r[idx, n]
+        merge.add(idx, None, F_j[idx, n], S_i[idx, n] - r_n * S_j[idx, n], r=r_n)
+    return merge.finish(F_i, k)

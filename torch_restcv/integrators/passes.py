@@ -253,11 +253,12 @@ class CVMerge:
     """
 
     def __init__(self, n: int, device, guards: Optional[GuardStats] = None, site: str = "restcv.spatial",
-                 weighted: bool = False, out_site: Optional[str] = None, links: bool = False):
-        self.num = torch.zeros(n, 3, device=device)      # Σ_j w_j [r_ij F_j + D̂_ij]
-        self.den = torch.zeros(n, device=device)         # Σ_j w_j over the kept pairs
+                 weighted: bool = False, out_site: Optional[str] = None, links: bool = False,
+                 dtype: torch.dtype = torch.float32):
+        self.num = torch.zeros(n, 3, device=device, dtype=dtype)      # Σ_j w_j [r_ij F_j + D̂_ij]
+        self.den = torch.zeros(n, device=device, dtype=dtype)         # Σ_j w_j over the kept pairs
         self.guards, self.site, self.weighted, self.out_site = guards, site, weighted, out_site
-        self.D_sum = torch.zeros(n, 3, device=device) if links else None
+        self.D_sum = torch.zeros(n, 3, device=device, dtype=dtype) if links else None
         self.pairs: list = []
 
     def add(self, idx: torch.Tensor, jj: torch.Tensor, F_j: Optional[torch.Tensor], D: torch.Tensor,
