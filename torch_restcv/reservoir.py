@@ -167,6 +167,10 @@ class Reservoir(ReservoirBatch):
         return Reservoir(y=dict(y), w_sum=z, W=z.clone(), M=torch.full((n,), float(M), device=dev),
                          F=torch.zeros(n, 3, device=dev), p_hat=z.clone())
 
+    def target(self) -> torch.Tensor:
+        """(N,) p̂ of each reservoir's own sample at its owner."""
+        return self.p_hat
+
     def scatter(self, idx: torch.Tensor, src: "Reservoir") -> "Reservoir":
         """Copy with rows ``idx`` (K,) replaced by ``src`` (K rows)."""
         out = self.clone()
@@ -364,6 +368,10 @@ class PathReservoir(ReservoirBatch):
     scales: Optional[dict] = None
 
     _stored: ClassVar[tuple[str, ...]] = PATH_STORED_FIELDS
+
+    def target(self) -> torch.Tensor:
+        """(N,) p̂ = lum(f) of each reservoir's own path at its owner pixel."""
+        return path_target(self.f)
 
     def estimate(self) -> torch.Tensor:
         """(N, 3) f(y) W, the Disable-mode pixel estimate."""

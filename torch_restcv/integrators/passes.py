@@ -75,22 +75,26 @@ class ReuseDomain(Protocol):
 
     ``settings`` holds the reuse settings (:class:`~torch_restcv.config.ReuseSettings`: neighbours,
     radius, pattern, history cap, rejection thresholds); ``guards`` the guard counters; ``resamples``
-    is False where the samples stay put and only M and F accumulate (STCV).
+    is False where the samples stay put and only M and F accumulate (STCV). The reservoirs are
+    :class:`~torch_restcv.reservoir.ReservoirBatch` rows with their own target (``res.target()``).
     """
 
     settings: Any
     guards: Optional[GuardStats]
     resamples: bool
 
-    def target(self, res) -> torch.Tensor: ...                    # (n,) p̂ of each reservoir's own sample
-    def source_weight(self, res, p_hat) -> torch.Tensor: ...      # (n,) W of a reservoir used as a source
-    def rows(self, res, idx): ...                                  # float32 rows idx (stored: upcast)
     def temporal_shifts(self, c, q, Wq, idx, p, prev_ctx) -> tuple[Shifted, Shifted]: ...
     def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq) -> tuple[torch.Tensor, torch.Tensor]: ...
     def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p): ...
     def spatial_shifts(self, res, idx, jj, W_src) -> tuple[Shifted, Shifted]: ...
     def spatial_collector(self, res, slots: int): ...
     def spatial_cv_terms(self, res, idx, jj, a, b, mbar, m_j, W_src): ...
+
+
+def source_weight(res, p_hat: torch.Tensor) -> torch.Tensor:
+    """(n,) W of reservoirs used as the source of a shift: 0 where their own p̂ is (no sample to reuse;
+    every term of such a sample is weighted by an MIS weight that is 0 then)."""
+    return torch.where(p_hat > 0, res.W, torch.zeros_like(res.W))
 
 
 # ---- Temporal reuse (docs/algorithm.md 2.2, 5) ------------------------------------------------------------
@@ -147,11 +151,11 @@ def temporal_pass(dom: ReuseDomain, cur, vbuf, prev, prev_vbuf, camera, camera_p
     if idx.numel() == 0:
         return cur, ok, 0
     p = pp[idx]
-    c, q = dom.rows(cur, idx), dom.rows(prev, p)
+    c, q = cur[idx], prev[p]
     Mc = c.M
     Mp = torch.minimum(q.M, s.history * Mc)     # confidence cap
-    ph_c, ph_p = dom.target(c), dom.target(q)
-    Wq = dom.source_weight(q, ph_p)
+    ph_c, ph_p = c.target(), q.target()
+    Wq = source_weight(q, ph_p)
     a, b = dom.temporal_shifts(c, q, Wq, idx, p, prev_ctx)
     zero = torch.zeros_like(Mc)
     q_a = Mp * a.p_hat if a.jac is None else Mp * a.p_hat * a.jac
@@ -190,8 +194,8 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     nbr, on = spatial_neighbors(width, height, u_start, int(s.neighbors), s.radius, table, s.pattern, view_height)
     n_cfg = float(nbr.shape[0])
     P, dev = res.W.shape[0], res.W.device
-    p_hat = dom.target(res)
-    W_src = dom.source_weight(res, p_hat)
+    p_hat = res.target()
+    W_src = source_weight(res, p_hat)
     mbar_sum = torch.zeros(P, device=dev)
     n_valid = torch.zeros(P, device=dev)
     M = res.M.clone()

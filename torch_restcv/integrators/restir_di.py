@@ -640,16 +640,6 @@ class DIDomain:
         self.pctx = integ.ctx if prev_ctx is None else prev_ctx
         self._g_ii = None
 
-    def target(self, res: Reservoir) -> torch.Tensor:
-        return res.p_hat
-
-    def source_weight(self, res: Reservoir, p_hat: torch.Tensor) -> torch.Tensor:
-        """W of a reservoir used as a source: 0 where its p̂ is (no sample)."""
-        return torch.where(p_hat > 0, res.W, torch.zeros_like(res.W))
-
-    def rows(self, res: Reservoir, idx: torch.Tensor) -> Reservoir:
-        return res[idx]
-
     # ---- temporal ------------------------------------------------------------------------------
     def temporal_shifts(self, c: Reservoir, q: Reservoir, Wq, idx, p, prev_ctx):
         """y_p at this pixel (p̂_c(y_p) V_c) and y_c at the previous one in last frame's scene

@@ -8,8 +8,9 @@ spatial CV passes; the centre weight k follows the variance recursion of
 :class:`~torch_restcv.cv.CenterWeight` (reset on the first frame of a sequence).
 
 Per frame: candidate paths from the pixel-centre V-buffer (``candidates``), temporal reuse with
-Talbot MIS against the previous frame's reservoirs (``temporal``), then ``spatial_rounds``
-rounds of pairwise-MIS spatial reuse (``spatial``). The pixel value is
+Talbot MIS against the previous frame's reservoirs, then ``spatial_rounds`` rounds of pairwise-MIS
+spatial reuse: the shared passes of :mod:`~torch_restcv.integrators.passes` over the path domain
+(:class:`~.reuse.PathDomain`: hybrid shift, p̂ = lum(f), the path CV). The pixel value is
 ``Le(x_1) + f(y) W + extra`` (extra: unresampled direct light, delta lights, and the environment
 when it is not sampled by NEE).
 With ``direct`` = ``restcv_di`` / ``restir_di`` (the default, docs/algorithm.md 0) the candidates leave path

@@ -100,15 +100,6 @@ class PathDomain:
     def resamples(self) -> bool:
         return self.cv is None or self.cv.resample
 
-    def target(self, res: PathReservoir) -> torch.Tensor:
-        return path_target(res.f)
-
-    def source_weight(self, res: PathReservoir, p_hat: torch.Tensor) -> torch.Tensor:
-        return res.W
-
-    def rows(self, res: PathReservoir, idx: torch.Tensor) -> PathReservoir:
-        return res[idx]
-
     def _shift(self, ctx, ps, dst, W):
         # Without CV terms only the samples with W > 0 need shifting (shift_nonempty).
         if self.cv is None:
