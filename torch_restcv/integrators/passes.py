@@ -12,7 +12,7 @@ and :func:`spatial_pass` hold that skeleton; a *domain* (:class:`ReuseDomain`) s
 sample y                  light point / env. direction / delta light   :class:`~torch_restcv.shift.PathSample`
 shift T, Jacobian J       identity; J = ratio of triangle areas when   hybrid shift (docs 4.1), its J
                           meshes move (1 for directions, delta lights)
-target p̂(T y)             p̂ · V at the destination (visibility traced)  lum(f(T y))
+target p̂(T y)             p̂ · V at the destination (V traced)          lum(f(T y))
 selection                 streaming (one uniform per neighbour)        one pick over all candidates
 spatial CV (docs 5, 2.3)  neighbours weighted by M_j, no ratio         weight 1 each, albedo ratio r_ij
 ========================  ===========================================  ============================================
@@ -23,8 +23,13 @@ candidate counts only. The spatial CV merge (:class:`CVMerge`) and its update ro
 (:func:`spatial_update`, docs 2.4) are the one implementation both domains use.
 
 All tensors are per pixel (P = width x height lanes) or per accepted pair (m lanes); Python loops run
-over neighbour slots only. The passes add no host syncs besides one ``nonzero`` per pass or neighbour
-slot (the accepted pairs).
+over neighbour slots only. The driver itself syncs once per pass or neighbour slot (the ``nonzero`` of the
+accepted pairs); a domain adds its own (DI compacts the pairs whose samples are not empty, PT's Disable
+mode the paths to shift).
+
+A new reuse method is a new domain: its sample and reservoir type (a
+:class:`~torch_restcv.reservoir.ReservoirBatch` with ``target()``), its shift (:class:`Shifted`), how it
+collects and selects candidates, and its CV terms, if any.
 """
 from __future__ import annotations
 
