@@ -47,14 +47,16 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import ClassVar, Optional
+from typing import TYPE_CHECKING, ClassVar, Optional
 
 import torch
 
 from .numerics import GuardStats, pack, saturate_f32, unpack
 from .sampling.lights import luminance
-from .shift.sample import PathSample
 from .struct import TensorStruct, pick_rows
+
+if TYPE_CHECKING:   # the sample types are the methods' (reservoirs only select their rows)
+    from .shift.sample import PathSample
 
 __all__ = [
     "ReservoirBatch", "Reservoir", "PathReservoir", "update", "update_rows_", "merge", "resample", "resample_paths", "select_candidate",
