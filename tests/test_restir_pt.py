@@ -115,25 +115,24 @@ def test_two_spatial_rounds_unbiased(boxes):
 
 
 def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
-    """ReSTIR PT's passes call the pairwise / Talbot weights, neighbour pattern and rejection of
-    integrators/screen.py (the ones tests/test_reservoir.py and test_restir_di.py check), the same
-    objects ReSTIR DI uses."""
-    from torch_restcv.integrators import restir_di, screen
-    from torch_restcv.integrators.restir_pt import spatial, temporal
+    """ReSTIR PT and ReSTIR DI run the one reuse-pass driver (integrators/passes.py), which calls the
+    pairwise / Talbot weights, neighbour pattern and rejection of integrators/screen.py (the ones
+    tests/test_reservoir.py and test_restir_di.py check)."""
+    from torch_restcv.integrators import passes, restir_di, screen
+    from torch_restcv.integrators.restir_pt import integrator, reuse
 
-    for mod, names in ((spatial, ("pairwise_canonical_weight", "pairwise_neighbor_weight", "similar", "spatial_neighbors")),
-                       (temporal, ("talbot_weights", "reproject", "similar")),
-                       (restir_di, ("pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "reproject",
-                                    "similar", "spatial_neighbors"))):
-        for name in names:
-            assert getattr(mod, name) is getattr(screen, name), (mod.__name__, name)
+    for name in ("pairwise_canonical_weight", "pairwise_neighbor_weight", "talbot_weights", "reproject", "similar",
+                 "spatial_neighbors"):
+        assert getattr(passes, name) is getattr(screen, name), name
+    assert reuse.spatial_pass is passes.spatial_pass and integrator.temporal_pass is passes.temporal_pass
+    assert restir_di.spatial_pass is passes.spatial_pass and restir_di.temporal_pass is passes.temporal_pass
     calls = []
 
     def spy(*a, **kw):
         calls.append(1)
         return screen.pairwise_neighbor_weight(*a, **kw)
 
-    monkeypatch.setattr(spatial, "pairwise_neighbor_weight", spy)
+    monkeypatch.setattr(passes, "pairwise_neighbor_weight", spy)
     box = box_of(boxes, "diffuse")
     o, d, hit = box.rays(box.scene.camera)
     frame = FrameInputs(hit=hit, o=o, d=d, camera=box.scene.camera, prev_camera=None, prev_ctx=None,

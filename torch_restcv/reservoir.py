@@ -16,7 +16,7 @@ Guards (docs/algorithm.md section 7, ``PathReservoir.slang`` / DI ``Reservoir.sl
 * ``finalize_ris``: p̂ = 0 or M = 0 -> W = 0; ``finalize_gris``: p̂ = 0 -> W = 0;
 * W negative or non-finite -> 0 (``Reservoir.unpack``, temporal and spatial passes);
 * F is only increased by finite values (``add``, ``mergeWithResamplingMIS``): the CV passes drop a
-  non-finite term (``restir_pt.temporal`` / ``spatial``, ``restir_di``);
+  non-finite term (``integrators.passes.CVMerge``, the domains' temporal updates);
 * pairwise MIS (``integrators.screen``): a zero denominator gives weight 0 (the canonical weight is
   1 when q = 0);
 * ``w_sum`` is accumulated in float64 (:func:`update`, :func:`resample`) and stored as float32
@@ -47,17 +47,20 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Optional
+from typing import TYPE_CHECKING, ClassVar, Optional
 
 import torch
 
 from .numerics import GuardStats, pack, saturate_f32, unpack
 from .sampling.lights import luminance
-from .shift.sample import PathSample
+from .struct import TensorStruct, pick_rows
+
+if TYPE_CHECKING:   # the sample types are the methods' (reservoirs only select their rows)
+    from .shift.sample import PathSample
 
 __all__ = [
-    "Reservoir", "PathReservoir", "update", "update_rows_", "merge", "resample", "resample_paths", "select_candidate",
-    "finalize_ris", "finalize_gris", "clean_weight", "select_rows", "path_target",
+    "ReservoirBatch", "Reservoir", "PathReservoir", "update", "update_rows_", "merge", "resample", "resample_paths", "select_candidate",
+    "finalize_ris", "finalize_gris", "contribution_weight", "clean_weight", "select_rows", "path_target",
 ]
 
 #: Fields cast by :meth:`Reservoir.store` (reduced-precision storage across frames).
@@ -66,20 +69,66 @@ STORED_FIELDS = ("W", "F", "p_hat")
 Payload = dict  # dict[str, torch.Tensor], every value (N, ...)
 
 
-def _bcast(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """``mask`` (N,) reshaped to broadcast against ``t`` (N, ...)."""
-    return mask.reshape(mask.shape + (1,) * (t.dim() - mask.dim()))
-
-
 def select_rows(mask: torch.Tensor, a: Payload, b: Payload) -> Payload:
     """Per row: payload ``a`` where ``mask`` (N,) else ``b`` (same keys and shapes)."""
-    if a.keys() != b.keys():
-        raise ValueError(f"payload keys differ: {sorted(a)} vs {sorted(b)}")
-    return {k: torch.where(_bcast(mask, a[k]), a[k], b[k]) for k in a}
+    return pick_rows(mask, a, b)
+
+
+def _get(obj, path: str):
+    for name in path.split("."):
+        obj = getattr(obj, name)
+    return obj
+
+
+def _replace(obj, path: str, value):
+    """``obj`` with the field at dotted ``path`` (e.g. ``sample.rc_L``) replaced by ``value`` (a copy, no tensor copied)."""
+    head, _, rest = path.partition(".")
+    return dataclasses.replace(obj, **{head: _replace(getattr(obj, head), rest, value) if rest else value})
+
+
+class ReservoirBatch(TensorStruct):
+    """The base of every reservoir type: N reservoirs of one sample type, struct of tensors.
+
+    A subclass is a dataclass with its sample (a payload dict for DI, a
+    :class:`~torch_restcv.shift.PathSample` for PT), its value fields (p̂ or the integrand f), W, M, F and
+    ``scales``, and names in ``_stored`` the fields that reduced-precision storage across frames casts
+    (``RenderConfig.precision``; a dotted name is a field of the sample). :meth:`store` casts them
+    (``numerics.pack``; ``scales`` keeps their float16 scales), indexing or :meth:`load` of a stored batch
+    gives float32 rows; everything else (sample geometry, M, integer fields) stays as it is.
+    """
+
+    _meta = ("scales",)
+    _stored: ClassVar[tuple[str, ...]] = ()
+
+    def __getitem__(self, idx):
+        """Rows ``idx`` (index tensor, boolean mask or slice); float32 rows of a stored batch."""
+        return self.load(idx) if self.scales is not None else super().__getitem__(idx)
+
+    def store(self, dtype: Optional[torch.dtype]):
+        """Copy for storage across frames with the ``_stored`` fields cast to ``dtype`` (None: self).
+
+        Cast on store, upcast on load (:meth:`load`, indexing): compute stays float32.
+        """
+        if dtype is None or self.scales is not None:
+            return self
+        out, scales = self, {}
+        for name in self._stored:
+            data, scales[name] = pack(_get(self, name), dtype)
+            out = _replace(out, name, data)
+        return dataclasses.replace(out, scales=scales)
+
+    def load(self, idx=slice(None)):
+        """float32 compute batch of rows ``idx`` of a stored one (``self[idx]`` for a compute one)."""
+        if self.scales is None:
+            return super().__getitem__(idx)
+        rows = super(ReservoirBatch, dataclasses.replace(self, scales=None)).__getitem__(idx)
+        for name in self._stored:
+            rows = _replace(rows, name, unpack(_get(rows, name), self.scales[name]))
+        return rows
 
 
 @dataclass
-class Reservoir:
+class Reservoir(ReservoirBatch):
     """A batch of N reservoirs (one per pixel, or per candidate chain).
 
     Shapes:
@@ -93,7 +142,7 @@ class Reservoir:
         p_hat: (N,) target function of ``y`` at the reservoir's owner, p̂(y) (kept so that
                finalisation and MIS need not re-evaluate it).
         scales: None for a compute reservoir; for one made by :meth:`store`, the float16 scale of
-               each stored field (``numerics.pack``). Indexing a stored reservoir gives float32 rows.
+               each stored field (W, F, p̂; ``numerics.pack``).
     """
 
     y: Payload
@@ -104,7 +153,8 @@ class Reservoir:
     p_hat: torch.Tensor
     scales: Optional[dict] = None
 
-    # ---- construction ----
+    _stored: ClassVar[tuple[str, ...]] = STORED_FIELDS
+
     @staticmethod
     def empty(y: Payload, M: float = 0.0) -> "Reservoir":
         """N empty reservoirs; ``y`` gives the payload layout (its values are kept as placeholders)."""
@@ -119,59 +169,15 @@ class Reservoir:
         return Reservoir(y=dict(y), w_sum=z, W=z.clone(), M=torch.full((n,), float(M), device=dev),
                          F=torch.zeros(n, 3, device=dev), p_hat=z.clone())
 
-    # ---- struct-of-tensors plumbing ----
-    def _map(self, fn) -> "Reservoir":
-        return Reservoir(y={k: fn(v) for k, v in self.y.items()}, w_sum=fn(self.w_sum), W=fn(self.W), M=fn(self.M),
-                         F=fn(self.F), p_hat=fn(self.p_hat))
-
-    def __len__(self) -> int:
-        return self.W.shape[0]
-
-    def __getitem__(self, idx) -> "Reservoir":
-        """Sub-batch by index tensor, boolean mask or slice (float32 rows of a stored reservoir)."""
-        if self.scales is not None:
-            return self.load(idx)
-        return self._map(lambda t: t[idx])
-
-    # ---- reduced-precision storage across frames ----
-    def store(self, dtype: Optional[torch.dtype]) -> "Reservoir":
-        """Copy for storage across frames: W, F, p̂ cast to ``dtype`` (None: self, unchanged).
-
-        Cast on store, upcast on load (:meth:`load`, indexing): compute stays float32.
-        """
-        if dtype is None or self.scales is not None:
-            return self
-        packed = {name: pack(getattr(self, name), dtype) for name in STORED_FIELDS}
-        return Reservoir(y=self.y, w_sum=self.w_sum, M=self.M, scales={k: v[1] for k, v in packed.items()},
-                         **{k: v[0] for k, v in packed.items()})
-
-    def load(self, idx=slice(None)) -> "Reservoir":
-        """float32 compute reservoir of rows ``idx`` of a stored one (``self[idx]`` for a compute one)."""
-        if self.scales is None:
-            return self._map(lambda t: t[idx])
-        up = {name: unpack(getattr(self, name)[idx], self.scales[name]) for name in STORED_FIELDS}
-        return Reservoir(y={k: v[idx] for k, v in self.y.items()}, w_sum=self.w_sum[idx], M=self.M[idx], **up)
-
-    def where(self, mask: torch.Tensor, other: "Reservoir") -> "Reservoir":
-        """Per row ``self`` where ``mask`` (N,) else ``other`` (``torch.Tensor.where`` order)."""
-        return Reservoir(y=select_rows(mask, self.y, other.y),
-                         **{name: torch.where(_bcast(mask, getattr(self, name)), getattr(self, name), getattr(other, name))
-                            for name in ("w_sum", "W", "M", "F", "p_hat")})
-
-    def to(self, device) -> "Reservoir":
-        return self._map(lambda t: t.to(device))
-
-    def clone(self) -> "Reservoir":
-        return self._map(lambda t: t.clone())
+    def target(self) -> torch.Tensor:
+        """(N,) p̂ of each reservoir's own sample at its owner."""
+        return self.p_hat
 
     def scatter(self, idx: torch.Tensor, src: "Reservoir") -> "Reservoir":
         """Copy with rows ``idx`` (K,) replaced by ``src`` (K rows)."""
-        def put(dst, s):
-            out = dst.clone()
-            out[idx] = s.to(dst.dtype)
-            return out
-        return Reservoir(y={k: put(v, src.y[k]) for k, v in self.y.items()}, w_sum=put(self.w_sum, src.w_sum),
-                         W=put(self.W, src.W), M=put(self.M, src.M), F=put(self.F, src.F), p_hat=put(self.p_hat, src.p_hat))
+        out = self.clone()
+        out.scatter_(idx, src)
+        return out
 
 
 # ---- guards ----------------------------------------------------------------------------------
@@ -291,37 +297,44 @@ def select_candidate(w: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, to
     return idx, w_sum
 
 
-def finalize_ris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
-    """RIS contribution weight ``W = w_sum / (p̂(y) M)``; 0 where p̂ = 0, M = 0 or W is not finite.
+def contribution_weight(w_sum: torch.Tensor, p_hat: torch.Tensor, norm=1.0, guards: Optional[GuardStats] = None,
+                        site: str = "reservoir.finalize") -> torch.Tensor:
+    """The one finaliser: W = w_sum / (p̂(y) norm), 0 where p̂ norm <= 0 or W is not finite. (N,) -> (N,).
 
-    ``p_hat`` defaults to ``res.p_hat`` (Talbot et al. 2005, Eq. 3; Lin et al. 2022 Eq. 4.1).
+    RIS (Talbot et al. 2005, eq. 3): ``norm`` = M, the candidate count. GRIS (Lin et al. 2022, eq. 4.1):
+    the MIS weights are in ``w_sum`` and ``norm`` is 1, or N_v + 1 for pairwise MIS (eq. 5.4). The
+    quotient is taken in float64 and rounded once to float32, which is the correctly rounded float32
+    quotient (float64 has more than 2 x 24 + 2 bits), so W is the same as a float32 division; a W that
+    overflows float32 is counted at ``site`` and zeroed.
+    """
+    den = p_hat * norm
+    ok = den > 0
+    W = (w_sum.to(torch.float64) / torch.where(ok, den, torch.ones_like(den)).to(torch.float64)).to(p_hat.dtype)
+    return clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, site)
+
+
+def finalize_ris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, guards: Optional[GuardStats] = None) -> Reservoir:
+    """RIS contribution weight ``W = w_sum / (p̂(y) M)`` (:func:`contribution_weight` with norm M).
+
+    ``p_hat`` defaults to ``res.p_hat``.
     """
     ph = res.p_hat if p_hat is None else p_hat
-    ok = (ph > 0) & (res.M > 0)
-    den = torch.where(ok, ph * res.M, torch.ones_like(ph)).to(torch.float64)
-    W = (res.w_sum.to(torch.float64) / den).to(ph.dtype)   # inf if W itself overflows float32: counted
-    W = clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, "reservoir.finalize_ris")
+    W = contribution_weight(res.w_sum, ph, res.M, guards, "reservoir.finalize_ris")
     return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
 
 
 def finalize_gris(res: Reservoir, p_hat: Optional[torch.Tensor] = None, norm=1.0,
                   guards: Optional[GuardStats] = None) -> Reservoir:
-    """GRIS contribution weight ``W = w_sum / (p̂(y) norm)`` (MIS weights already in ``w``).
-
-    ``norm`` is e.g. ``N_v + 1`` for pairwise MIS (Lin et al. 2022, Eq. 5.4). 0 where p̂ = 0 or W is
-    not finite.
-    """
+    """GRIS contribution weight ``W = w_sum / (p̂(y) norm)`` (MIS weights already in ``w``;
+    :func:`contribution_weight`), e.g. ``norm`` = N_v + 1 for pairwise MIS."""
     ph = res.p_hat if p_hat is None else p_hat
-    den = ph * norm
-    ok = den > 0
-    W = (res.w_sum.to(torch.float64) / torch.where(ok, den, torch.ones_like(den)).to(torch.float64)).to(ph.dtype)
-    W = clean_weight(torch.where(ok, W, torch.zeros_like(W)), guards, "reservoir.finalize_gris")
+    W = contribution_weight(res.w_sum, ph, norm, guards, "reservoir.finalize_gris")
     return Reservoir(y=res.y, w_sum=res.w_sum, W=W, M=res.M, F=res.F, p_hat=ph)
 
 
 # ---- The ReSTIR PT reservoir ---------------------------------------------------------------------
-#: Fields cast by :meth:`PathReservoir.store` (plus ``sample.rc_L``).
-PATH_STORED_FIELDS = ("f", "W", "F")
+#: Fields cast by :meth:`PathReservoir.store`: f, W, F and the cached suffix radiance ``sample.rc_L``.
+PATH_STORED_FIELDS = ("f", "W", "F", "sample.rc_L")
 
 
 def path_target(f: torch.Tensor) -> torch.Tensor:
@@ -330,7 +343,7 @@ def path_target(f: torch.Tensor) -> torch.Tensor:
 
 
 @dataclass
-class PathReservoir:
+class PathReservoir(ReservoirBatch):
     """One ReSTIR PT reservoir per pixel (docs/algorithm.md 1.1). p̂ = :func:`path_target` (f).
 
     Reduced-precision storage across frames (``RenderConfig.precision``): :meth:`store` casts f, W,
@@ -356,44 +369,16 @@ class PathReservoir:
     F: torch.Tensor
     scales: Optional[dict] = None
 
-    def __getitem__(self, idx) -> "PathReservoir":
-        """Rows ``idx``; always float32 (a stored reservoir is upcast on load)."""
-        if self.scales is not None:
-            return self.load(idx)
-        return PathReservoir(self.sample[idx], self.f[idx], self.W[idx], self.M[idx], self.F[idx])
+    _stored: ClassVar[tuple[str, ...]] = PATH_STORED_FIELDS
 
-    def __len__(self) -> int:
-        return self.W.shape[0]
-
-    def clone(self) -> "PathReservoir":
-        return PathReservoir(self.sample.clone(), self.f.clone(), self.W.clone(), self.M.clone(), self.F.clone(),
-                             None if self.scales is None else dict(self.scales))
+    def target(self) -> torch.Tensor:
+        """(N,) p̂ = lum(f) of each reservoir's own path at its owner pixel."""
+        return path_target(self.f)
 
     def estimate(self) -> torch.Tensor:
         """(N, 3) f(y) W, the Disable-mode pixel estimate."""
         r = self.load() if self.scales is not None else self
         return r.f * r.W.unsqueeze(-1)
-
-    # ---- reduced-precision storage across frames ----
-    def store(self, dtype: Optional[torch.dtype]) -> "PathReservoir":
-        """Copy for storage across frames with f, W, F, ``sample.rc_L`` cast to ``dtype`` (None: self)."""
-        if dtype is None or self.scales is not None:
-            return self
-        packed = {name: pack(getattr(self, name), dtype) for name in PATH_STORED_FIELDS}
-        rc_L, s_rc = pack(self.sample.rc_L, dtype)
-        scales = {k: v[1] for k, v in packed.items()}
-        scales["rc_L"] = s_rc
-        return PathReservoir(sample=dataclasses.replace(self.sample, rc_L=rc_L), M=self.M, scales=scales,
-                             **{k: v[0] for k, v in packed.items()})
-
-    def load(self, idx=slice(None)) -> "PathReservoir":
-        """float32 compute copy of rows ``idx`` (of a stored reservoir; a compute one is just indexed)."""
-        if self.scales is None:
-            return self[idx]
-        sample = self.sample[idx]
-        sample.rc_L = unpack(sample.rc_L, self.scales["rc_L"])
-        up = {name: unpack(getattr(self, name)[idx], self.scales[name]) for name in PATH_STORED_FIELDS}
-        return PathReservoir(sample=sample, M=self.M[idx], **up)
 
     def nbytes(self) -> int:
         """Bytes held by the reservoir's tensors (storage size across frames)."""

@@ -7,11 +7,11 @@ film (:func:`run_frames`) and the 8 x 8 block z test of their mean against a con
 Frames are (n, P, 3) tensors, P = W H pixels; references have ``color`` and ``variance`` (H, W, 3).
 """
 import dataclasses
-import types
 
 import torch
 
 import torch_restcv as trc
+from torch_restcv.config import PTReuseSettings
 from torch_restcv.integrators import FrameInputs
 from torch_restcv.integrators.restir_pt import ReSTIRPT
 from torch_restcv.numerics import GuardStats
@@ -29,12 +29,12 @@ DEPTH = 6
 
 
 def settings(**kw):
-    """ReSTIR PT's settings (a namespace as ``ReSTIRPT`` reads them): candidates only, no reuse; ``kw`` overrides."""
+    """ReSTIR PT's settings (a real ``PTReuseSettings``): candidates only, no reuse; ``kw`` overrides."""
     base = dict(candidates=1, direct="reservoir", shift="hybrid", roughness_threshold=0.2, near_field_distance=0.1,
                 jacobian_rejection=None, temporal=False, history=20.0, spatial=False, neighbors=3, radius=8.0,
                 pattern="disk", spatial_rounds=1, normal_threshold=0.5, depth_threshold=0.1)
     base.update(kw)
-    return types.SimpleNamespace(**base)
+    return PTReuseSettings(**base)
 
 
 class Box:
