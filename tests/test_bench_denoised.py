@@ -18,7 +18,7 @@ from torch_restcv.bench.denoised import (aux_buffers, denoised_rows, digest, pos
                                          yawed_camera)
 from torch_restcv.bench.measure import measure_series
 
-from conftest import REPO
+from torch_restcv.testing.checkout import REPO
 
 TINY = {
     "description": "test: denoised table, cornell box 16x16",
