@@ -63,7 +63,7 @@ def test_unknown_element_and_unsupported_objects(tmp_path):
         load_scene(xml(tmp_path, '<medium type="homogeneous" id="fog"/>' + SHAPE.format("")))
     expect(xml(tmp_path, '<emitter type="envmap"><string name="filename" value="sky.exr"/></emitter>'),
            r"broken\.xml", r'<emitter type="envmap">', "sky.exr", "does not exist")
-    expect(xml(tmp_path, '<emitter type="projector"/>' + SHAPE.format("")), r"broken\.xml", r"projector")
+    expect(xml(tmp_path, '<emitter type="directionalarea"/>' + SHAPE.format("")), r"broken\.xml", r"directionalarea")
     expect(xml(tmp_path, '<sensor type="thinlens"/>' + SHAPE.format("")), r"broken\.xml", r"thinlens")
     expect(xml(tmp_path, SHAPE.format('<float name="radius" value="1"/>')), r"broken\.xml",
            r'<shape type="rectangle">', r"unknown parameter 'radius'")

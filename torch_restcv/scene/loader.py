@@ -70,7 +70,7 @@ from .scene import CAMERA_TYPES, Camera, Scene
 from .serialized import read_serialized
 from .spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, spectrum_plugin_to_rgb, spectrum_value_to_rgb
 from .textures import resolve_bitmap
-from ..sampling.delta_lights import DIRECTIONAL, POINT, SPOT, DeltaLights, spot_angles
+from ..sampling.delta_lights import DIRECTIONAL, POINT, PROJECTOR, SPOT, DeltaLights, spot_angles
 from ..sampling.environment import EnvironmentMap, load_envmap, make_envmap
 from ..sampling.warps import coordinate_system
 
@@ -403,16 +403,39 @@ class _Builder:
             obj, rid = self.deref(bsdf, where)
             if not isinstance(obj, dict) or obj.get("type") not in BSDF_TYPES:
                 raise SceneError(f"{where}: expected a BSDF, got type {obj.get('type') if isinstance(obj, dict) else obj!r}")
+            key = rid if rid is not None else (obj.get("id") or id(obj))
+            name = rid or obj.get("id") or f"{shape_key}.bsdf"
+            if obj["type"] == "polarizer":
+                obj = self.polarizer(obj, self.locs.get(id(obj), where))
             if obj["type"] not in _supported_bsdfs():
                 raise SceneError(f"{self.locs.get(id(obj), where)}: BSDF type {obj['type']!r} is not supported "
                                  f"({_bsdf_types_message()})")
-            key = rid if rid is not None else (obj.get("id") or id(obj))
-            name = rid or obj.get("id") or f"{shape_key}.bsdf"
         if key not in self.material_index:
             self.material_index[key] = len(self.materials)
             self.materials.append(self.resolve_value(obj, self.locs.get(id(obj), where)))
             self.material_names.append(str(name))
         return self.material_index[key]
+
+    def polarizer(self, obj: dict, where: Any) -> dict:
+        """Mitsuba's ``polarizer`` as its RGB variants render it: a null-like surface whose crossing
+        (``wo = -wi``, a delta vertex) weighs 0.5 x ``transmittance`` (unpolarised light through a linear
+        polariser; ``theta`` and ``polarizing`` only matter in polarised variants). That is exactly a
+        ``thindielectric`` of relative index 1 (no reflection, transmission weight = its
+        ``specular_transmittance``), which is what it becomes here."""
+        extra = set(obj) - {"type", "id", "theta", "transmittance", "polarizing"}
+        if extra:
+            raise SceneError(f"{where}: unknown parameter(s) {sorted(extra)} for a polarizer (theta, "
+                             "transmittance, polarizing)")
+        t, _ = self.deref(obj.get("transmittance", 1.0), where)
+        if isinstance(t, dict) and t.get("type") not in ("rgb", "spectrum"):
+            raise SceneError(f"{where}: transmittance: a textured polarizer transmittance is not supported "
+                             f"(a float or an rgb is), got {t.get('type')!r}")
+        rgb = np.clip(_color(t, where, "transmittance"), 0.0, 1.0)
+        out = {"type": "thindielectric", "int_ior": 1.0, "ext_ior": 1.0,
+               "specular_transmittance": {"type": "rgb", "value": (0.5 * rgb).tolist()}}
+        if "id" in obj:
+            out["id"] = obj["id"]
+        return out
 
     # -- shapes --------------------------------------------------------------------------------------
     def shape(self, key: str, obj: dict) -> tuple[M.Triangles, int, np.ndarray | int, str]:
@@ -770,7 +793,8 @@ class _Builder:
         t = obj["type"]
         allowed = {"point": {"intensity", "position", "to_world"},
                    "spot": {"intensity", "cutoff_angle", "beam_width", "to_world", "texture"},
-                   "directional": {"irradiance", "direction", "to_world"}}[t] | {"type", "id"}
+                   "directional": {"irradiance", "direction", "to_world"},
+                   "projector": {"irradiance", "scale", "fov", "fov_axis", "focal_length", "to_world"}}[t] | {"type", "id"}
         extra = set(obj) - allowed
         if extra:
             raise SceneError(f"{where}: unknown or unsupported parameter(s) {sorted(extra)} for a {t} emitter")
@@ -793,8 +817,10 @@ class _Builder:
         n = np.linalg.norm(axis)
         if not n > 0:
             raise SceneError(f"{where}: the light's direction must be non-zero")
-        what = "irradiance" if t == "directional" else "intensity"
+        what = "irradiance" if t in ("directional", "projector") else "intensity"
         value, _ = self.deref(obj.get(what, 1.0), where)
+        if t == "projector":
+            return self.projector(obj, where, m, pos, axis / n, value)
         cutoff = beam = math.pi
         if t == "spot":
             c, _ = self.deref(obj.get("cutoff_angle", 20.0), where)
@@ -811,6 +837,56 @@ class _Builder:
                "to_local": np.linalg.inv(m[:3, :3]).tolist()}
         if "texture" in obj:
             out["texture"] = self.spot_texture(obj["texture"], where)
+        return out
+
+    def projector(self, obj: dict, where: str, m: np.ndarray, pos: np.ndarray, axis: np.ndarray, value: Any) -> dict:
+        """Mitsuba's ``projector``: a delta light projecting its ``irradiance`` (a constant, or a bitmap /
+        checkerboard image whose aspect ratio shapes the frustum) times ``scale`` over the field of
+        view ``fov`` / ``fov_axis`` or ``focal_length`` (Mitsuba's ``parse_fov``, as for sensors)."""
+        from ..materials.parse import parse_texture
+        from .camera import tan_half_fov
+
+        try:
+            scale = float(self.deref(obj.get("scale", 1.0), where)[0])
+        except (TypeError, ValueError):
+            raise SceneError(f"{where}: 'scale' must be a float, got {obj.get('scale')!r}") from None
+        resolved = self.resolve_value(value, where, key="irradiance")
+        spec = None
+        if isinstance(resolved, dict) and resolved.get("type") in ("bitmap", "checkerboard"):
+            spec = parse_texture(resolved, where, key="irradiance")
+            if (spec.data < 0).any():
+                raise SceneError(f"{where}: irradiance: negative texels (minimum {spec.data.min():g})")
+            h, w = spec.data.shape[:2]
+            rgb = np.full(3, scale)
+        else:
+            h = w = 1
+            rgb = _color(resolved, where, "irradiance", emitter=True) * scale
+        if "fov" in obj and "focal_length" in obj:
+            raise SceneError(f"{where}: give either 'fov' or 'focal_length', not both")
+        if "focal_length" in obj:
+            f = str(obj["focal_length"])
+            try:
+                fl = float(f[:-2] if f.endswith("mm") else f)
+            except ValueError:
+                raise SceneError(f"{where}: focal_length must look like '50mm', got {f!r}") from None
+            fov, axis_name = float(np.degrees(2 * np.arctan(np.hypot(36.0, 24.0) / (2 * fl)))), "diagonal"
+        else:
+            try:
+                fov = float(self.deref(obj.get("fov", 45.0), where)[0])
+            except (TypeError, ValueError):
+                raise SceneError(f"{where}: 'fov' must be a float in degrees, got {obj.get('fov')!r}") from None
+            axis_name = str(obj.get("fov_axis", "x")).lower()
+        if axis_name not in _FOV_AXES:
+            raise SceneError(f"{where}: fov_axis must be one of {_FOV_AXES}, got {axis_name!r}")
+        if not 0 < fov < 180:
+            raise SceneError(f"{where}: fov must be in (0, 180) degrees, got {fov}")
+        tx, ty = tan_half_fov(Camera(to_world=torch.eye(4, dtype=torch.float64), fov=fov, fov_axis=axis_name),
+                              int(w), int(h))
+        out = {"kind": PROJECTOR, "position": pos.tolist(), "axis": axis.tolist(), "value": rgb.tolist(),
+               "cutoff": math.pi, "beam": math.pi, "to_local": np.linalg.inv(m[:3, :3]).tolist(),
+               "frustum": [0.5 / tx, 0.5 / ty]}
+        if spec is not None:
+            out["texture"] = spec
         return out
 
     def spot_texture(self, tex: Any, where: str):
@@ -878,7 +954,7 @@ class _Builder:
                     max_depth = self.max_depth(k, v)
                 else:
                     self.warn_once(f"{loc}: only the first integrator is used", loc)
-            elif t in ("point", "spot", "directional"):
+            elif t in ("point", "spot", "directional", "projector"):
                 deltas.append(self.delta_light(k, v))
             elif t in EMITTER_TYPES:
                 if t == "area" and used:

@@ -1,0 +1,174 @@
+"""Constructs found by the public-scene survey (scripts/scene_survey.py) that Mitsuba 3 accepts and that
+we used to refuse: the ``projector`` emitter and the ``polarizer`` BSDF (as Mitsuba's RGB variants
+render it). Mitsuba 3 (scalar_rgb) is the oracle: the same XML is loaded by both; emitter values are
+compared to float tolerance and images with block z-tests against Mitsuba's ``path``."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torch_restcv.errors import SceneError
+from torch_restcv.scene import load_scene
+
+IMG = 16
+
+
+def _png(tmp_path: Path, shape=(5, 9)) -> Path:
+    from PIL import Image
+
+    rng = np.random.default_rng(3)
+    path = tmp_path / "tex.png"
+    Image.fromarray((rng.random((*shape, 3)) * 255).astype(np.uint8)).save(path)
+    return path
+
+
+FLOOR = ('<shape type="rectangle"><bsdf type="diffuse"><rgb name="reflectance" value="0.6, 0.5, 0.4"/></bsdf>'
+         '<transform name="to_world"><scale value="2"/><rotate x="1" angle="-90"/></transform></shape>'
+         '<shape type="cube"><transform name="to_world"><scale value="0.3"/><rotate y="1" angle="30"/>'
+         '<translate y="0.3"/></transform><bsdf type="diffuse"><rgb name="reflectance" value="0.3, 0.6, 0.3"/></bsdf>'
+         '</shape>')
+PROJECTOR = ('<emitter type="projector">{params}<transform name="to_world"><lookat origin="-0.6, 1.5, 0.4" '
+             'target="0.1, 0, -0.1" up="0.3, 1, 0"/></transform>{irradiance}</emitter>')
+BITMAP = '<texture type="bitmap" name="irradiance"><string name="filename" value="{png}"/></texture>'
+
+
+def _scene(tmp_path: Path, body: str, name: str = "scene.xml", depth: int = 3) -> Path:
+    p = tmp_path / name
+    p.write_text(f'''<scene version="3.0.0"><integrator type="path"><integer name="max_depth" value="{depth}"/></integrator>
+    <sensor type="perspective"><float name="fov" value="45"/>
+        <transform name="to_world"><lookat origin="0, 1.2, 3.2" target="0, 0.2, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="{IMG}"/><integer name="height" value="{IMG}"/>
+        <rfilter type="box"/></film></sensor>{body}</scene>''')
+    return p
+
+
+PROJECTOR_CASES = {
+    "constant_fov_x": ('<float name="fov" value="40"/>', '<rgb name="irradiance" value="2, 3, 4"/>'),
+    "bitmap_fov_y_scale": ('<float name="fov" value="50"/><string name="fov_axis" value="y"/>'
+                           '<float name="scale" value="3"/>', BITMAP),
+    "bitmap_focal_length": ('<string name="focal_length" value="35mm"/>', BITMAP),
+    "bitmap_nearest_diagonal": ('<float name="fov" value="60"/><string name="fov_axis" value="diagonal"/>',
+                                BITMAP.replace("</texture>", '<string name="filter_type" value="nearest"/></texture>')),
+}
+
+
+@pytest.mark.parametrize("case", sorted(PROJECTOR_CASES))
+def test_projector_matches_mitsuba_sample_direction(mi, tmp_path, case):
+    """Li of a projector equals Mitsuba's ``sample_direction`` weight (pdf 1) at points inside and outside
+    its frustum: the image's uv from the perspective projection over the x field of view (Mitsuba's
+    ``parse_fov`` with the image's aspect ratio), pi E(uv) scale / (z_local^2 cos), 0 outside."""
+    params, irr = PROJECTOR_CASES[case]
+    path = _scene(tmp_path, FLOOR + PROJECTOR.format(params=params, irradiance=irr.format(png=_png(tmp_path))))
+    em = mi.load_file(str(path)).emitters()[0]
+    rng = np.random.default_rng(7)
+    p = rng.uniform(-1.0, 1.0, (400, 3)) * [1.5, 0.4, 1.5]
+    ref = np.empty((len(p), 3))
+    for i in range(len(p)):
+        it = mi.Interaction3f()
+        it.p = mi.Point3f(p[i])
+        ref[i] = np.array(em.sample_direction(it, mi.Point2f(0.5, 0.5))[1])
+    ours = load_scene(path).delta_lights.sample(torch.tensor(p), torch.zeros(len(p), dtype=torch.float64)).Li.numpy()
+    lit = ref.max(1) > 0
+    assert 0.1 < lit.mean() < 0.9
+    np.testing.assert_allclose(ours, ref, rtol=2e-4, atol=1e-5)
+
+
+def test_projector_errors(tmp_path):
+    with pytest.raises(SceneError, match="unknown or unsupported parameter.*cutoff_angle"):
+        load_scene(_scene(tmp_path, FLOOR + PROJECTOR.format(params='<float name="cutoff_angle" value="3"/>',
+                                                             irradiance="")))
+    with pytest.raises(SceneError, match="fov must be in"):
+        load_scene(_scene(tmp_path, FLOOR + PROJECTOR.format(params='<float name="fov" value="190"/>', irradiance="")))
+
+
+def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
+    h, w, c = diff.shape
+    d = diff.reshape(h // block, block, w // block, block, c).sum((1, 3))
+    v = var.reshape(h // block, block, w // block, block, c).sum((1, 3))
+    assert np.all(np.abs(d[v == 0]) < 1e-6)          # blocks that are black in both (outside every light)
+    return d[v > 0] / np.sqrt(v[v > 0])
+
+
+def _against_mitsuba(mi, path: Path, label: str, spp: int = 256, passes: int = 8) -> None:
+    """Block z-test of our jittered ``pt`` against Mitsuba's ``path`` on the same file."""
+    from conftest import mitsuba_passes
+
+    import torch_restcv as trc
+
+    ref, ref_var = mitsuba_passes(mi, path, passes, 64)
+    scene = load_scene(path)
+    cfg = trc.RenderConfig(method="pt", width=IMG, height=IMG, jitter=True, seed=3, aovs=[])
+    ours = trc.render_reference(scene, cfg, spp=spp, passes=passes)
+    m = ours.color.numpy().astype(np.float64)
+    assert np.isfinite(m).all() and ref.sum() > 0
+    diff = m - ref
+    var = ours.variance.numpy().astype(np.float64) + ref_var
+    z_all = diff.sum() / math.sqrt(var.sum())
+    z = _block_z(diff, var, 4)
+    print(f"\n[{label}] pt vs Mitsuba: image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
+          f"relative difference {diff.sum() / ref.sum():+.4f}")
+    assert abs(z_all) < 4.5
+    assert np.abs(z).max() < 4.5
+
+
+def test_projector_pt_matches_mitsuba_render(mi, tmp_path):
+    """A textured projector lighting a floor and a cube: our ``pt`` against Mitsuba's render (direct
+    and one bounce)."""
+    body = FLOOR + PROJECTOR.format(params='<float name="fov" value="45"/><float name="scale" value="2"/>',
+                                    irradiance=BITMAP.format(png=_png(tmp_path)))
+    _against_mitsuba(mi, _scene(tmp_path, body), "projector")
+
+
+POLARIZER = ('<shape type="rectangle"><bsdf type="polarizer">{params}</bsdf><transform name="to_world">'
+             '<scale value="0.6"/><translate y="0.5" z="1.2"/></transform></shape>')
+LIGHT = ('<shape type="rectangle"><emitter type="area"><rgb name="radiance" value="6, 5, 4"/></emitter>'
+         '<transform name="to_world"><scale value="0.5"/><rotate x="1" angle="90"/><translate y="1.8"/></transform>'
+         '</shape>')
+
+
+def test_polarizer_pt_matches_mitsuba_render(mi, tmp_path):
+    """Two polarizer sheets (one with an rgb transmittance) in front of the camera and one under the light:
+    Mitsuba's RGB variants pass light through with weight 0.5 x transmittance (a null-like delta vertex;
+    ``theta`` has no effect without polarisation). Our ``pt`` against Mitsuba's render."""
+    sheets = (POLARIZER.format(params='<spectrum name="theta" value="90"/>')
+              + POLARIZER.format(params='<rgb name="transmittance" value="0.9, 0.5, 0.2"/>').replace(
+                  '<translate y="0.5" z="1.2"/>', '<translate x="0.3" y="0.2" z="1.6"/>')
+              + POLARIZER.format(params="").replace('<scale value="0.6"/><translate y="0.5" z="1.2"/>',
+                                                    '<scale value="0.7"/><rotate x="1" angle="90"/><translate y="1.5"/>'))
+    path = _scene(tmp_path, FLOOR + LIGHT + sheets, depth=5)
+    scene = load_scene(path)
+    assert [m["type"] for m in scene.materials].count("thindielectric") == 3
+    _against_mitsuba(mi, path, "polarizer")
+
+
+def test_polarizer_errors(tmp_path):
+    png = _png(tmp_path)
+    with pytest.raises(SceneError, match="textured polarizer transmittance"):
+        load_scene(_scene(tmp_path, FLOOR + LIGHT + POLARIZER.format(
+            params=f'<texture type="bitmap" name="transmittance"><string name="filename" value="{png}"/></texture>')))
+    with pytest.raises(SceneError, match="unknown parameter.*for a polarizer"):
+        load_scene(_scene(tmp_path, FLOOR + LIGHT + POLARIZER.format(params='<float name="alpha" value="0.1"/>')))
+
+
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di", "restir_pt", "restcv"])
+def test_reuse_methods_render_projector_and_polarizer(tmp_path, method):
+    """Every method renders both constructs (the projector is reached through ``DeltaLights.connect`` by
+    all of them; the polarizer is a thin pane of index 1): finite images whose mean over a few
+    frames is close to ``pt``'s (direct light only for the DI methods)."""
+    import torch_restcv as trc
+
+    body = (FLOOR + LIGHT + POLARIZER.format(params="")
+            + PROJECTOR.format(params='<float name="fov" value="45"/>', irradiance=BITMAP.format(png=_png(tmp_path))))
+    scene = load_scene(_scene(tmp_path, body))
+    depth = 2 if method.endswith("_di") else None     # the DI methods render direct light only
+    ref = trc.render_reference(scene, trc.RenderConfig(method="pt", width=IMG, height=IMG, seed=1, aovs=[],
+                                                       max_depth=depth), spp=64, passes=4).color.numpy()
+    r = trc.Renderer(scene, trc.RenderConfig(method=method, width=IMG, height=IMG, seed=2, aovs=[], max_depth=depth))
+    frames = [r.render_frame().color.numpy() for _ in range(8)]
+    mean = np.mean(frames, 0)
+    assert np.isfinite(mean).all()
+    assert abs(mean.mean() / ref.mean() - 1) < 0.15
