@@ -172,3 +172,55 @@ def test_reuse_methods_render_projector_and_polarizer(tmp_path, method):
     mean = np.mean(frames, 0)
     assert np.isfinite(mean).all()
     assert abs(mean.mean() / ref.mean() - 1) < 0.15
+
+
+# ---- Perspective sensors with a principal point offset (Blender exports write it) --------------------
+PPO_CASES = [  # (width, height, fov_axis, offset x, offset y)
+    (40, 24, "x", 0.1, -0.05),
+    (24, 40, "y", -0.2, 0.15),
+    (32, 32, "diagonal", 0.0, -0.0),
+]
+
+
+@pytest.mark.parametrize("case", range(len(PPO_CASES)))
+def test_principal_point_offset_rays_match_mitsuba(mi, tmp_path, case):
+    """Rays of a ``perspective`` sensor with ``principal_point_offset_x`` / ``_y`` equal Mitsuba's
+    ``sample_ray``; projecting the rays' points back to the film gives the film positions again (the
+    reprojection and motion vectors of the reuse methods)."""
+    from torch_restcv.scene.camera import generate_rays, project_to_film
+
+    W, H, axis, px, py = PPO_CASES[case]
+    path = tmp_path / "ppo.xml"
+    path.write_text(f'''<scene version="3.0.0"><shape type="rectangle"/>
+    <sensor type="perspective"><float name="fov" value="50"/><string name="fov_axis" value="{axis}"/>
+        <float name="principal_point_offset_x" value="{px}"/><float name="principal_point_offset_y" value="{py}"/>
+        <float name="near_clip" value="0.05"/>
+        <transform name="to_world"><lookat origin="1, 2, 3" target="0, 0.5, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="{W}"/><integer name="height" value="{H}"/></film>
+    </sensor></scene>''')
+    sensor = mi.load_file(str(path)).sensors()[0]
+    cam = load_scene(path).camera
+    assert cam.principal_point == (px, py)
+    rng = np.random.default_rng(case)
+    uv = rng.random((64, 2))
+    o_mi, d_mi = [], []
+    for u in uv.tolist():
+        ray, _ = sensor.sample_ray(0.0, 0.5, mi.ScalarPoint2f(*u), mi.ScalarPoint2f(0.5, 0.5))
+        o_mi.append(np.array(ray.o))
+        d_mi.append(np.array(ray.d))
+    xy = torch.from_numpy(uv).float() * torch.tensor([float(W), float(H)])
+    o, d = generate_rays(cam, xy, W, H)
+    np.testing.assert_allclose(o.double().numpy(), np.array(o_mi), atol=2e-5)
+    np.testing.assert_allclose(d.double().numpy(), np.array(d_mi), atol=2e-5)
+    back, front = project_to_film(cam, o + 2.0 * d, W, H)
+    assert bool(front.all())
+    np.testing.assert_allclose(back.numpy(), xy.numpy(), atol=2e-3)
+
+
+def test_principal_point_offset_only_on_perspective(tmp_path):
+    """Mitsuba's thinlens and orthographic sensors have no principal point offset (an unused parameter)."""
+    path = tmp_path / "thin.xml"
+    path.write_text('''<scene version="3.0.0"><shape type="rectangle"/><sensor type="thinlens">
+        <float name="aperture_radius" value="0.1"/><float name="principal_point_offset_x" value="0.1"/></sensor></scene>''')
+    with pytest.raises(SceneError, match="principal_point_offset_x"):
+        load_scene(path)

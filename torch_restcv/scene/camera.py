@@ -5,7 +5,9 @@ Film coordinates ``(x, y)`` are in pixels, x to the right and y down, with pixel
 t = y / height the three sensor types (``Camera.type``) map the film as Mitsuba 3 does:
 
 * ``perspective``: the ray from the camera origin through the point
-  ((1 - 2s) tan_x, (1 - 2t) tan_y, 1) (:func:`tan_half_fov`), started on the plane z = near_clip.
+  ((1 - 2s) tan_x, (1 - 2t) tan_y, 1) (:func:`tan_half_fov`), started on the plane z = near_clip;
+  a ``principal_point`` offset (x, y) replaces (s, t) by (s + x, t + y) (Mitsuba's
+  ``principal_point_offset_x`` / ``_y``; :func:`project_to_film` subtracts it).
 * ``thinlens``: a lens of radius R at z = 0 focused at z = F (``focus_distance``). The film point
   gives the focus point q = F ((1 - 2s) tan_x, (1 - 2t) tan_y, 1); a uniform aperture sample
   (concentric disk) gives the lens point a = R (u_x, u_y, 0); the ray runs from a towards q and
@@ -89,8 +91,9 @@ def _perspective_rays(camera: Camera, film_xy: torch.Tensor, width: int,
                       height: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Pinhole rays (also a thin lens' chief rays): the module docstring's ``perspective``."""
     tx, ty = tan_half_fov(camera, width, height)
-    sx = film_xy[:, 0] / width
-    sy = film_xy[:, 1] / height
+    px, py = camera.principal_point
+    sx = film_xy[:, 0] / width + px
+    sy = film_xy[:, 1] / height + py
     local = torch.stack([(1.0 - 2.0 * sx) * tx, (1.0 - 2.0 * sy) * ty, torch.ones_like(sx)], dim=-1)
     m = camera.to_world.to(film_xy.device, torch.float64)
     d = (local.to(torch.float64) @ m[:3, :3].T)
@@ -170,8 +173,9 @@ def _project_perspective(camera: Camera, p: torch.Tensor, width: int, height: in
     z = q[:, 2]
     front = z > 0
     zs = torch.where(front, z, torch.ones_like(z))
-    sx = (1.0 - q[:, 0] / (zs * tx)) * 0.5
-    sy = (1.0 - q[:, 1] / (zs * ty)) * 0.5
+    px, py = camera.principal_point
+    sx = (1.0 - q[:, 0] / (zs * tx)) * 0.5 - px
+    sy = (1.0 - q[:, 1] / (zs * ty)) * 0.5 - py
     xy = torch.stack([sx * width, sy * height], dim=-1).to(torch.float32)
     return xy, front
 

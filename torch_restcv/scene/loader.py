@@ -621,6 +621,8 @@ class _Builder:
         known = {"type", "id", "to_world", "near_clip"}
         if kind != "orthographic":
             known |= {"fov", "fov_axis", "focal_length"}
+        if kind == "perspective":
+            known |= {"principal_point_offset_x", "principal_point_offset_y"}
         if kind == "thinlens":
             known |= {"aperture_radius", "focus_distance"}
             if "focus_distance" not in obj:
@@ -732,8 +734,14 @@ class _Builder:
         near = float(obj.get("near_clip", 1e-2))
         if not (np.isfinite(near) and near >= 0):
             raise SceneError(f"{where}: near_clip must be a finite distance >= 0, got {obj['near_clip']!r}")
+        try:
+            pp = tuple(float(obj.get(f"principal_point_offset_{a}", 0.0)) for a in "xy")
+        except (TypeError, ValueError):
+            raise SceneError(f"{where}: principal_point_offset_x / _y must be floats") from None
+        if not all(np.isfinite(pp)):
+            raise SceneError(f"{where}: principal_point_offset_x / _y must be finite, got {list(pp)}")
         cam = Camera(to_world=torch.from_numpy(m.copy()), fov=fov, fov_axis=axis, width=width, height=height,
-                     near_clip=near, type=kind, **lens)
+                     near_clip=near, type=kind, principal_point=pp, **lens)
         return cam, spp
 
     def max_depth(self, key: str, obj: dict) -> int | None:

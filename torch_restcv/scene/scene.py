@@ -42,6 +42,9 @@ class Camera:
         aperture_radius: ``thinlens``: radius of the lens aperture in scene units.
         focus_distance: ``thinlens``: distance from the lens plane to the plane in focus (Mitsuba's
             default is ``far_clip``, 1e4).
+        principal_point: ``perspective``: Mitsuba's ``principal_point_offset_x`` / ``_y``, the shift of
+            the principal point in units of the film's width / height: film position (s, t) (in [0, 1])
+            takes the pinhole ray of (s + x, t + y).
     """
 
     to_world: torch.Tensor
@@ -53,6 +56,7 @@ class Camera:
     type: str = "perspective"
     aperture_radius: float = 0.0
     focus_distance: float = 1e4
+    principal_point: tuple[float, float] = (0.0, 0.0)
 
     def with_resolution(self, width: int, height: int) -> "Camera":
         return dataclasses.replace(self, width=int(width), height=int(height))
