@@ -149,7 +149,6 @@ def test_bad_values(tmp_path):
            r"broken\.xml", r'<sensor type="perspective">', "fov_axis")
     expect(xml(tmp_path, SHAPE.format('<bsdf type="diffuse"/><bsdf type="diffuse"/>')), r"broken\.xml", "only one BSDF")
     expect(xml(tmp_path, '<bsdf type="diffuse" id="a"/><bsdf type="diffuse" id="a"/>'), r"broken\.xml", "duplicate id 'a'")
-    expect(xml(tmp_path, '<integrator type="path"/>'), r"broken\.xml", "no shapes")
 
 
 def test_bad_textures(tmp_path):

@@ -224,3 +224,24 @@ def test_principal_point_offset_only_on_perspective(tmp_path):
         <float name="aperture_radius" value="0.1"/><float name="principal_point_offset_x" value="0.1"/></sensor></scene>''')
     with pytest.raises(SceneError, match="principal_point_offset_x"):
         load_scene(path)
+
+
+# ---- Scenes without shapes (Mitsuba loads them: its test stubs, environment-only scenes) -------------
+@pytest.mark.parametrize("sky", ["", '<emitter type="constant"><rgb name="radiance" value="0.3, 0.5, 0.7"/></emitter>'])
+def test_scene_without_shapes(mi, tmp_path, sky):
+    """A scene without shapes loads, as in Mitsuba: ``pt`` renders what Mitsuba renders (black, or the
+    constant environment); the reuse methods refuse it with a ConfigError naming why."""
+    import torch_restcv as trc
+
+    path = tmp_path / "empty.xml"
+    path.write_text(f'<scene version="3.0.0"><integrator type="path"/>{sky}<sensor type="perspective">'
+                    '<film type="hdrfilm"><integer name="width" value="6"/><integer name="height" value="4"/>'
+                    '</film></sensor></scene>')
+    ref = np.array(mi.render(mi.load_file(str(path)), spp=4), dtype=np.float64)[..., :3]
+    scene = load_scene(path)
+    ours = trc.Renderer(scene, trc.RenderConfig(method="pt", spp=2)).render_frame().color.numpy()
+    assert ours.shape == ref.shape
+    np.testing.assert_allclose(ours, ref, atol=1e-5)
+    for method in ("restir_di", "restir_pt", "restcv"):
+        with pytest.raises(trc.ConfigError, match="no shapes"):
+            trc.Renderer(scene, trc.RenderConfig(method=method))

@@ -143,6 +143,9 @@ def create_integrator(ctx: RenderContext, cfg, max_depth: int) -> Integrator:
         names = ", ".join(f"'{m}'" for m in media.names)
         raise ConfigError(f"method: {cfg.method} does not render participating media, and the scene has "
                           f"{'a medium' if len(media.names) == 1 else 'media'} {names}; use method: pt")
+    if cfg.method != "pt" and int(ctx.geometry.vertices.shape[0]) == 0:
+        raise ConfigError(f"method: {cfg.method} reuses samples on surfaces, and the scene has no shapes "
+                          "(Mitsuba renders it: only its environment, or black); use method: pt")
     integ = cls.from_config(cfg.method, ctx, cfg, max_depth)
     if integ.vbuffer_only and (cfg.spp != 1 or cfg.jitter):
         raise ConfigError(f"spp, jitter: {cfg.method} keeps one reservoir per pixel on the pixel-centre V-buffer, "

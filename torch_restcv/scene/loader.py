@@ -985,12 +985,14 @@ class _Builder:
                 raise SceneError(f"{self.source}: '{k}': a reference cannot stand at the top level")
             else:
                 raise SceneError(f"{loc}: unknown object type {t!r}{_did_you_mean(t)}")
-        if not shapes:
-            raise SceneError(f"{self.source}: the scene has no shapes")
         # One material slot per BSDF actually used, in order of first use; shapes left without
         # triangles (all degenerate) keep their place in shape_names.
 
-        verts, norms, uvs, mids, emis, sids, names, etex = [], [], [], [], [], [], [], []
+        # (A scene without shapes loads, as in Mitsuba: pt renders its environment or black; the
+        # reuse methods refuse it, integrators/base.py. The empty rows keep every concatenation valid.)
+        verts, norms, uvs = [np.zeros((0, 3, 3), np.float32)], [np.zeros((0, 3, 3), np.float32)], [np.zeros((0, 3, 2), np.float32)]
+        mids, sids, etex = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        emis, names = [np.zeros((0, 3), np.float32)], []
         dropped: list[tuple[str, int]] = []
         with_attrs = []   # (triangles, material, where) of shapes with mesh attributes
         for i, (k, v) in enumerate(shapes):
@@ -1011,7 +1013,7 @@ class _Builder:
         if dropped:
             total = sum(n for _, n in dropped)
             head = ", ".join(f"{s}: {n}" for s, n in dropped[:5]) + (", ..." if len(dropped) > 5 else "")
-            empty = [nm for nm, v in zip(names, verts) if v.shape[0] == 0]
+            empty = [nm for nm, v in zip(names, verts[1:]) if v.shape[0] == 0]
             tail = f"; {len(empty)} shape(s) had only degenerate triangles and are left out ({', '.join(empty[:5])})" if empty else ""
             _warn(f"{self.source}: dropped {total} degenerate (zero-area) triangle(s) in {len(dropped)} shape(s) "
                   f"({head}){tail}")
@@ -1020,10 +1022,10 @@ class _Builder:
         attrs = {a: [_shape_attribute(tris, a, a in used_attrs[mat], where) for tris, mat, where in with_attrs]
                  for a in sorted(set().union(*used_attrs))}
         V = np.concatenate(verts)
-        if V.shape[0] == 0:
+        if V.shape[0] == 0 and shapes:
             raise SceneError(f"{self.source}: empty scene: every triangle has zero area")
         if camera is None:
-            camera = _default_camera(V)
+            camera = _default_camera(V if V.shape[0] else np.zeros((1, 3, 3)))
         E = np.concatenate(emis)
         tex_id = np.concatenate(etex) if self.emission_textures else None
         if tex_id is not None:   # textured triangles: the selection weight (materials/emission.py)
