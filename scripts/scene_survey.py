@@ -185,13 +185,21 @@ def mitsuba_check(files: list[Path], cache: Path, timeout: int, params: dict[str
     return res
 
 
-def image_check(color) -> str | None:
+def has_emitters(scene) -> bool:
+    """Whether anything in the scene emits (a black image of a scene without emitters is right)."""
+    env = scene.env_radiance is not None and float(scene.env_radiance.abs().max()) > 0
+    return bool(env or scene.envmap is not None or scene.delta_lights is not None
+                or (scene.emission.numel() and float(scene.emission.abs().max()) > 0)
+                or getattr(scene, "emission_texture", None) is not None)
+
+
+def image_check(color, emits: bool = True) -> str | None:
     import torch
 
     c = color.float()
     if not bool(torch.isfinite(c).all()):
         return f"non-finite pixels: {int((~torch.isfinite(c)).any(-1).sum())}"
-    if float(c.abs().max()) == 0.0:
+    if float(c.abs().max()) == 0.0 and emits:
         return "black image"
     return None
 
@@ -236,6 +244,9 @@ def survey_file(f: Path, methods: list[str], width: int, spp: int, frames: int, 
     w = min(width, cw)
     h = max(1, round(w * ch / cw))
     rec["film"] = [cw, ch]
+    emits = has_emitters(scene)
+    if not emits:
+        rec["note"] = "no emitters: black is the right image (as Mitsuba renders it)"
     rec["render_size"] = [w, h]
     for m in methods:
         nfr = 1 if m == "pt" else frames
@@ -247,7 +258,7 @@ def survey_file(f: Path, methods: list[str], width: int, spp: int, frames: int, 
                 bad = None
                 for _ in range(nfr):
                     fr = r.render_frame()
-                    bad = bad or image_check(fr.color)
+                    bad = bad or image_check(fr.color, emits)
             rec["methods"][m] = {"status": "bad image", "message": bad} if bad else {"status": "ok"}
         except BaseException as e:  # noqa: BLE001
             if isinstance(e, KeyboardInterrupt):
@@ -296,16 +307,16 @@ def write_report(recs: list[dict], out: Path, mitsuba: dict | None, args) -> Non
     statuses = ["ok", "refused", "missing data", "crash", "bad image", "timeout"]
     L = ["# Scene survey", "", f"{len(scenes)} scene files ({len(recs) - len(scenes)} include fragments apart), "
          f"methods {', '.join(args.methods)}, {args.width} px wide, pt {args.spp} spp, {args.frames} frames of the others.", ""]
-    L += ["| repository | files | " + " | ".join(statuses) + (" | Mitsuba loads |" if mitsuba else " |"),
-          "|---|---:|" + "---:|" * len(statuses) + ("---:|" if mitsuba else "")]
+    L += ["| repository | files | " + " | ".join(statuses) + (" | Mitsuba loads |" if mitsuba is not None else " |"),
+          "|---|---:|" + "---:|" * len(statuses) + ("---:|" if mitsuba is not None else "")]
     for repo in sorted(by_repo):
         c = by_repo[repo]
         row = f"| {repo} | {sum(c.values())} | " + " | ".join(str(c[s]) for s in statuses) + " |"
-        if mitsuba:
+        if mitsuba is not None:
             row += f" {sum(1 for r in scenes if r['repo'] == repo and r.get('mitsuba') == 'ok')} |"
         L.append(row)
     tot = f"| **all** | {len(scenes)} | " + " | ".join(str(counts[s]) for s in statuses) + " |"
-    if mitsuba:
+    if mitsuba is not None:
         tot += f" {sum(1 for r in scenes if r.get('mitsuba') == 'ok')} |"
     L.append(tot)
     # per method
@@ -349,7 +360,7 @@ def write_report(recs: list[dict], out: Path, mitsuba: dict | None, args) -> Non
     order = {s: i for i, s in enumerate(["crash", "bad image", "timeout", "refused", "missing data", "ok, method refuses"])}
     for (st, key), rs in sorted(causes.items(), key=lambda kv: (order.get(kv[0][0], 9), -len(kv[1]))):
         mi_ok = sum(1 for r in rs if r.get("mitsuba") == "ok")
-        L.append(f"* **{st}** ({len(rs)} files" + (f", Mitsuba loads {mi_ok}" if mitsuba else "") + f"): `{key}`")
+        L.append(f"* **{st}** ({len(rs)} files" + (f", Mitsuba loads {mi_ok}" if mitsuba is not None else "") + f"): `{key}`")
         for r in rs[:3]:
             L.append(f"  * {r['rel']}" + (f" — {r.get('traceback', [''])[-1]}" if r.get("traceback") else ""))
         for r in rs:
@@ -371,7 +382,12 @@ def write_report(recs: list[dict], out: Path, mitsuba: dict | None, args) -> Non
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("paths", nargs="+", help="folders (searched recursively for .xml scenes) or files")
+    ap.add_argument("paths", nargs="*", help="folders (searched recursively for .xml scenes) or files")
+    ap.add_argument("--merge", nargs="+", metavar="JSON",
+                    help="write the report of earlier runs' survey.json files instead (a file's record in a later "
+                         "JSON replaces an earlier one; --root names the corpus folder for the repository names)")
+    ap.add_argument("--root", default=None, help="with --merge: the corpus folder")
+    ap.add_argument("--mitsuba-cache", default=None, help="with --merge: a mitsuba.json of mi.load_file results")
     ap.add_argument("--out", default="out/survey")
     ap.add_argument("--width", type=int, default=32)
     ap.add_argument("--spp", type=int, default=2)
@@ -388,6 +404,29 @@ def main(argv=None) -> int:
         from torch_restcv.methods import METHODS
 
         args.methods = list(METHODS)
+    if args.merge:
+        by_file: dict[str, dict] = {}
+        for j in args.merge:
+            for r in json.loads(Path(j).read_text()):
+                by_file[r["file"]] = r
+        recs = sorted(by_file.values(), key=lambda r: r["file"])
+        for r in recs:   # the missing-data rule of this version (older runs' files are reclassified)
+            if r["status"] in ("refused", "missing data") and not r["methods"]:
+                miss = r.get("missing_refs") and names_missing(r.get("message", ""), r["missing_refs"])
+                r["status"] = "missing data" if miss else "refused"
+        if args.root:
+            root = Path(args.root).resolve()
+            for r in recs:
+                rel = Path(r["file"]).resolve().relative_to(root)
+                r["rel"], r["repo"] = str(rel), rel.parts[0]
+                r["scene_key"] = scene_key(r, root)
+        mi_res = json.loads(Path(args.mitsuba_cache).read_text()) if args.mitsuba_cache else None
+        if mi_res is not None:
+            for r in recs:
+                r["mitsuba"] = mi_res.get(r["file"])
+        write_report(recs, Path(args.out), mi_res, args)
+        print((Path(args.out) / "survey.md").read_text().split("## Per method")[0])
+        return 0
     params = dict(d.split("=", 1) for d in args.define)
     files = scene_files(args.paths)
     if args.only:

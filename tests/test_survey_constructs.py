@@ -245,3 +245,26 @@ def test_scene_without_shapes(mi, tmp_path, sky):
     for method in ("restir_di", "restir_pt", "restcv"):
         with pytest.raises(trc.ConfigError, match="no shapes"):
             trc.Renderer(scene, trc.RenderConfig(method=method))
+
+
+# ---- rawconstant textures (Mitsuba's test scenes use one as a constant normal map) ---------------------
+@pytest.mark.parametrize("normal", ["0.5, 0.5, 1.0", "0.75, 0.4, 0.85"])
+def test_rawconstant_normal_map_matches_mitsuba(mi, tmp_path, normal):
+    """A ``normalmap`` whose normals are a ``rawconstant`` vector (the identity (0.5, 0.5, 1) and a tilted
+    one) under a rough plastic floor: it is the 1 x 1 raw bitmap of that value; our ``pt`` against
+    Mitsuba's render."""
+    floor = ('<shape type="rectangle"><bsdf type="normalmap"><texture type="rawconstant" name="normalmap">'
+             f'<vector name="value" value="{normal}"/></texture><bsdf type="roughplastic">'
+             '<rgb name="diffuse_reflectance" value="0.5, 0.3, 0.2"/><float name="alpha" value="0.3"/></bsdf></bsdf>'
+             '<transform name="to_world"><scale value="2"/><rotate x="1" angle="-90"/></transform></shape>')
+    path = _scene(tmp_path, floor + LIGHT.replace('<translate y="1.8"/>', '<rotate z="1" angle="25"/><translate x="0.4" y="1.2"/>'))
+    spec = load_scene(path).materials[0]["normalmap"]
+    assert spec["data"].shape == (1, 1, 3) and spec["raw"]
+    _against_mitsuba(mi, path, f"rawconstant normal {normal}")
+
+
+def test_rawconstant_errors(tmp_path):
+    floor = ('<shape type="rectangle"><bsdf type="normalmap"><texture type="rawconstant" name="normalmap">'
+             '<string name="value" value="up"/></texture><bsdf type="diffuse"/></bsdf></shape>')
+    with pytest.raises(SceneError, match="rawconstant 'value'"):
+        load_scene(_scene(tmp_path, floor))

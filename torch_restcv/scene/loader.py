@@ -89,7 +89,7 @@ EMITTER_TYPES = {"area", "constant", "envmap", "point", "spot", "directional", "
 SENSOR_TYPES = {"perspective", "thinlens", "orthographic", "radiancemeter", "irradiancemeter", "batch", "distant"}
 INTEGRATOR_TYPES = {"path", "volpath", "volpathmis", "direct", "aov", "ptracer", "prb", "prb_basic", "depth",
                     "direct_projective", "prb_projective", "moment", "stokes"}
-TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "volume", "rgb", "spectrum"} | SPECTRUM_PLUGINS \
+TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "rawconstant", "volume", "rgb", "spectrum"} | SPECTRUM_PLUGINS \
     | SPECTRAL_ONLY_PLUGINS
 FILM_TYPES = {"hdrfilm", "specfilm"}
 #: Film parameters we read; a film of another type (a Mitsuba add-on's, e.g. ``transient_hdr_film``) is
@@ -356,6 +356,8 @@ class _Builder:
                 return {"type": "rgb", "value": rgb}
             if t == "bitmap":
                 return resolve_bitmap(v, loc, self.tex_cache)
+            if t == "rawconstant":
+                return resolve_bitmap(_rawconstant_bitmap(v, loc, key), loc)
             if t in MEDIUM_TYPES or t == "volume":
                 raise SceneError(f"{loc}: '{key}': participating media / volumes ({t!r}) are not supported")
             if t == "mesh_attribute":
@@ -1046,6 +1048,23 @@ class _Builder:
             attributes={a: t(np.concatenate(parts)) for a, parts in attrs.items()},
             emission_texture=None if tex_id is None else t(tex_id, torch.int64),
             emission_textures=self.emission_textures, media=self.scene_media(shapes))
+
+
+def _rawconstant_bitmap(v: dict, loc: Any, key: str) -> dict:
+    """Mitsuba's ``rawconstant`` texture (``value``: a float or a 3-vector, returned as given, with no
+    colour conversion) as the 1 x 1 raw bitmap that returns the same value everywhere (a normal map's
+    constant normal, a constant roughness, ...)."""
+    extra = set(v) - {"type", "id", "value"}
+    if extra:
+        raise SceneError(f"{loc}: '{key}': unknown rawconstant parameter(s) {sorted(extra)} (value)")
+    try:
+        a = np.array(v.get("value", 1.0), dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise SceneError(f"{loc}: '{key}': rawconstant 'value' must be a float or 3 floats, got {v.get('value')!r}") from None
+    if a.size not in (1, 3) or not np.isfinite(a).all():
+        raise SceneError(f"{loc}: '{key}': rawconstant 'value' must be a finite float or 3 floats, got {a.tolist()}")
+    return {"type": "bitmap", "data": a.reshape(1, 1, -1).astype(np.float32), "raw": True,
+            "filter_type": "nearest", "filename": "<rawconstant>"}
 
 
 def _mesh_attribute(v: dict, loc: Any, key: str) -> dict:
