@@ -191,6 +191,11 @@ def _did_you_mean(t: Any) -> str:
     return ""
 
 
+#: BSDF types the loader rewrites into supported ones before the materials package sees them
+#: (``polarizer``: :meth:`_Builder.polarizer`).
+_REWRITTEN_BSDFS = ("polarizer",)
+
+
 def _supported_bsdfs() -> tuple[str, ...]:
     from ..materials.parse import _TYPES  # the materials package is the one home of what it accepts
 
@@ -198,7 +203,7 @@ def _supported_bsdfs() -> tuple[str, ...]:
 
 
 def _bsdf_types_message() -> str:
-    ok = _supported_bsdfs()
+    ok = _supported_bsdfs() + _REWRITTEN_BSDFS
     missing = sorted(BSDF_TYPES - set(ok))
     return f"supported: {', '.join(ok)}" + (f"; Mitsuba types not supported yet: {', '.join(missing)}" if missing else "")
 
