@@ -268,3 +268,73 @@ def test_rawconstant_errors(tmp_path):
              '<string name="value" value="up"/></texture><bsdf type="diffuse"/></bsdf></shape>')
     with pytest.raises(SceneError, match="rawconstant 'value'"):
         load_scene(_scene(tmp_path, floor))
+
+
+# ---- A one-channel mesh attribute as a blend weight / opacity (Mitsuba's eval_1) ---------------------
+def _face_attr_ply(path: Path, n: int = 5) -> Path:
+    """An n x n vertex grid in z = 0 with a one-channel face attribute ``k_x`` (-> ``face_k``) and a
+    face colour ``f_r f_g f_b`` (-> ``face_f_color``); ASCII PLY."""
+    rng = np.random.default_rng(5)
+    g = np.linspace(-1, 1, n)
+    V = np.array([[x, y, 0.0] for y in g for x in g])
+    F = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = j * n + i
+            F += [[a, a + 1, a + n + 1], [a, a + n + 1, a + n]]
+    k, col = rng.random(len(F)), rng.random((len(F), 3))
+    lines = ["ply", "format ascii 1.0", f"element vertex {len(V)}", "property float x", "property float y",
+             "property float z", f"element face {len(F)}", "property list uchar int vertex_indices",
+             "property float k_x", "property float f_r", "property float f_g", "property float f_b", "end_header"]
+    lines += [" ".join(f"{x:.6f}" for x in v) for v in V]
+    lines += [f"3 {a} {b} {c} {k[i]:.6f} " + " ".join(f"{x:.6f}" for x in col[i]) for i, (a, b, c) in enumerate(F)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("kind", ["blendbsdf", "mask"])
+def test_mesh_attribute_weight_matches_mitsuba(mi, tmp_path, kind):
+    """A ``blendbsdf`` weight / ``mask`` opacity read from a one-channel face attribute: the BSDF value
+    at hits on the grid equals Mitsuba's (its ``eval_1`` of the attribute)."""
+    import torch_restcv as trc
+    from torch_restcv.accel import EmbreeIntersector
+    from torch_restcv.materials import MaterialTable
+    from torch_restcv.tracing.surface import SceneGeometry
+
+    ply = _face_attr_ply(tmp_path / "grid.ply")
+    red = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.1, 0.1]}}
+    blue = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.1, 0.2, 0.9]}}
+    attr = {"type": "mesh_attribute", "name": "face_k"}
+    bsdf = ({"type": "blendbsdf", "weight": attr, "a": red, "b": blue} if kind == "blendbsdf"
+            else {"type": "mask", "opacity": attr, "bsdf": red})
+    scene_d = {"type": "scene", "grid": {"type": "ply", "filename": str(ply), "bsdf": bsdf}}
+    rng = np.random.default_rng(9)
+    n = 200
+    o = np.concatenate([rng.uniform(-0.95, 0.95, (n, 2)), np.full((n, 1), 2.0)], axis=1)
+    d = np.tile([0.0, 0.0, -1.0], (n, 1))
+    scene = trc.load_scene(scene_d)
+    geo = SceneGeometry(scene, "cpu")
+    hit = EmbreeIntersector(geo.vertices).intersect(torch.from_numpy(o).float(), torch.from_numpy(d).float())
+    assert bool(hit.valid.all())
+    table = MaterialTable(scene.materials)
+    ours_bsdf = table.at(geo.interaction(hit), in_range=True)
+    wo = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float32).expand(n, 3)
+    wi = torch.tensor([[0.3, 0.2, 0.9327379]], dtype=torch.float32).expand(n, 3)
+    ours = ours_bsdf.eval_pdf(wo, wi)[0].numpy()
+    mscene = mi.load_dict(scene_d)
+    shape = mscene.shapes()[0]
+    ref = np.zeros((n, 3))
+    for j in range(n):
+        msi = mscene.ray_intersect(mi.Ray3f(mi.Point3f(*o[j]), mi.Vector3f(*d[j])))
+        msi.wi = mi.Vector3f(0.0, 0.0, 1.0)
+        ref[j] = np.array(shape.bsdf().eval(mi.BSDFContext(), msi, mi.Vector3f(0.3, 0.2, 0.9327379)))
+    assert np.ptp(ref[:, 0]) > 0.05                       # the weight does vary over the faces
+    np.testing.assert_allclose(ours, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_mesh_attribute_weight_needs_one_channel(tmp_path):
+    ply = _face_attr_ply(tmp_path / "grid.ply")
+    bsdf = {"type": "blendbsdf", "weight": {"type": "mesh_attribute", "name": "face_f_color"},
+            "a": {"type": "diffuse"}, "b": {"type": "conductor"}}
+    with pytest.raises(SceneError, match="one-channel attribute"):
+        load_scene({"type": "scene", "grid": {"type": "ply", "filename": str(ply), "bsdf": bsdf}})

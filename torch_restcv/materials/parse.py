@@ -575,12 +575,16 @@ def _unit_scalar(ctx: _Ctx, d: dict, key: str, default: float | None) -> Any:
     its ``mean()``) the mean of its three channels, not its luminance; a bitmap its luminance (stored
     as a grey texture); a checkerboard the channel mean of its colours (:func:`_scalar_texture`).
     Constants must lie in [0, 1] (Mitsuba rejects rgb reflectances outside it)."""
-    what = "a float in [0, 1], an rgb, a bitmap or a checkerboard"
+    what = "a float in [0, 1], an rgb, a bitmap, a checkerboard or a one-channel mesh_attribute"
     if key not in d and default is None:
         raise ctx.error(key, f"missing (expected {what})")
     v = d.get(key, default)
     if isinstance(v, dict) and v.get("type") in ("bitmap", "checkerboard"):
         return _scalar_texture(ctx.child(key), v)
+    if isinstance(v, dict) and v.get("type") == "mesh_attribute":
+        # Mitsuba's eval_1 of a one-channel attribute (the loader rejects three-channel ones, as
+        # Mitsuba's eval_attribute_1 does); the lookup takes channel 0, clipped to [0, 1]
+        return _mesh_attribute(ctx.child(key), v)
     if isinstance(v, dict) and v.get("type") in ("rgb", "spectrum") and "value" in v:
         vals = np.atleast_1d(np.asarray(v["value"], dtype=object)).ravel()
         if vals.size in (1, 3) and all(_is_real(x) for x in vals):

@@ -106,7 +106,7 @@ class MaterialTable:
         self._has_back = any(b >= 0 for b in back)
         self.has_blend = any(b >= 0 for b in blend_front)
         self._blend_has_back = any(b >= 0 for b in blend_back)
-        self.has_mask = any(isinstance(s.opacity, TextureSpec) or s.opacity < 1.0 for s in slots)
+        self.has_mask = any(isinstance(s.opacity, (TextureSpec, AttributeSpec)) or s.opacity < 1.0 for s in slots)
 
         self.kinds = {s.kind for s in slots[:-1]}
         self.has_delta = bool(self.kinds & _DELTA_KINDS) or self.has_mask

@@ -1026,7 +1026,9 @@ class _Builder:
                   f"({head}){tail}")
         # Mesh attributes read by mesh_attribute textures (materials are known once every shape is read)
         used_attrs = [_attribute_names(m) for m in self.materials]
-        attrs = {a: [_shape_attribute(tris, a, a in used_attrs[mat], where) for tris, mat, where in with_attrs]
+        scalar_attrs = [_attribute_names(m, scalar_only=True) for m in self.materials]
+        attrs = {a: [_shape_attribute(tris, a, a in used_attrs[mat], where, one_channel=a in scalar_attrs[mat])
+                     for tris, mat, where in with_attrs]
                  for a in sorted(set().union(*used_attrs))}
         V = np.concatenate(verts)
         if V.shape[0] == 0 and shapes:
@@ -1093,19 +1095,32 @@ def _mesh_attribute(v: dict, loc: Any, key: str) -> dict:
     return {"type": "mesh_attribute", "name": name, "scale": scale}
 
 
-def _attribute_names(m: Any) -> set[str]:
-    """Names of the ``mesh_attribute`` textures used anywhere in a resolved BSDF dict."""
+#: BSDF parameters read as one float (Mitsuba's ``eval_1``): a mesh_attribute there needs one channel
+_SCALAR_PARAMS = ("weight", "opacity")
+
+
+def _attribute_names(m: Any, scalar_only: bool = False) -> set[str]:
+    """Names of the ``mesh_attribute`` textures used anywhere in a resolved BSDF dict (``scalar_only``:
+    those used as a float parameter, :data:`_SCALAR_PARAMS`)."""
     if not isinstance(m, dict):
         return set()
     if m.get("type") == "mesh_attribute":
-        return {m["name"]}
-    return set().union(*(_attribute_names(x) for x in m.values())) if m else set()
+        return set() if scalar_only else {m["name"]}
+    out = set()
+    for k, x in m.items():
+        if scalar_only and k in _SCALAR_PARAMS and isinstance(x, dict) and x.get("type") == "mesh_attribute":
+            out.add(x["name"])
+        else:
+            out |= _attribute_names(x, scalar_only)
+    return out
 
 
-def _shape_attribute(tris: M.Triangles | int, name: str, required: bool, where: str) -> np.ndarray:
+def _shape_attribute(tris: M.Triangles | int, name: str, required: bool, where: str,
+                     one_channel: bool = False) -> np.ndarray:
     """(n, 3, 3) per-corner values of attribute ``name`` on one shape's n triangles (``tris``: the
     triangles, or n for a shape without attributes); one channel is broadcast to three, as Mitsuba's
-    ``eval`` of a 1D attribute; zeros on shapes whose material does not read it."""
+    ``eval`` of a 1D attribute; zeros on shapes whose material does not read it. ``one_channel``: the
+    material reads it as a float (a blend weight, an opacity), which needs a one-channel attribute."""
     n = tris if isinstance(tris, int) else tris.vertices.shape[0]
     a = None if isinstance(tris, int) else tris.attributes.get(name)
     if a is None:
@@ -1114,6 +1129,10 @@ def _shape_attribute(tris: M.Triangles | int, name: str, required: bool, where: 
             raise SceneError(f"{where}: its BSDF reads mesh attribute '{name}', which the shape does not have "
                              f"(attributes: {have})")
         return np.zeros((n, 3, 3), dtype=np.float32)
+    if one_channel and required and a.shape[-1] != 1:
+        raise SceneError(f"{where}: its BSDF reads mesh attribute '{name}' as a float (a blend weight or an "
+                         f"opacity), which needs a one-channel attribute; it has {a.shape[-1]} (Mitsuba's "
+                         "eval_attribute_1 rejects it too)")
     if a.shape[-1] != 3:
         a = np.repeat(a[..., :1], 3, axis=-1)
     if not np.isfinite(a).all():
