@@ -63,7 +63,7 @@ def test_unknown_element_and_unsupported_objects(tmp_path):
         load_scene(xml(tmp_path, '<medium type="homogeneous" id="fog"/>' + SHAPE.format("")))
     expect(xml(tmp_path, '<emitter type="envmap"><string name="filename" value="sky.exr"/></emitter>'),
            r"broken\.xml", r'<emitter type="envmap">', "sky.exr", "does not exist")
-    expect(xml(tmp_path, '<emitter type="projector"/>' + SHAPE.format("")), r"broken\.xml", r"projector")
+    expect(xml(tmp_path, '<emitter type="directionalarea"/>' + SHAPE.format("")), r"broken\.xml", r"directionalarea")
     expect(xml(tmp_path, '<sensor type="thinlens"/>' + SHAPE.format("")), r"broken\.xml", r"thinlens")
     expect(xml(tmp_path, SHAPE.format('<float name="radius" value="1"/>')), r"broken\.xml",
            r'<shape type="rectangle">', r"unknown parameter 'radius'")
@@ -149,7 +149,6 @@ def test_bad_values(tmp_path):
            r"broken\.xml", r'<sensor type="perspective">', "fov_axis")
     expect(xml(tmp_path, SHAPE.format('<bsdf type="diffuse"/><bsdf type="diffuse"/>')), r"broken\.xml", "only one BSDF")
     expect(xml(tmp_path, '<bsdf type="diffuse" id="a"/><bsdf type="diffuse" id="a"/>'), r"broken\.xml", "duplicate id 'a'")
-    expect(xml(tmp_path, '<integrator type="path"/>'), r"broken\.xml", "no shapes")
 
 
 def test_bad_textures(tmp_path):

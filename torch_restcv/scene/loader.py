@@ -71,7 +71,7 @@ from .scene import CAMERA_TYPES, Camera, Scene
 from .serialized import read_serialized
 from .spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, spectrum_plugin_to_rgb, spectrum_value_to_rgb
 from .textures import resolve_bitmap
-from ..sampling.delta_lights import DIRECTIONAL, POINT, SPOT, DeltaLights, spot_angles
+from ..sampling.delta_lights import DIRECTIONAL, POINT, PROJECTOR, SPOT, DeltaLights, spot_angles
 from ..sampling.environment import EnvironmentMap, load_envmap, make_envmap
 from ..sampling.warps import coordinate_system
 
@@ -89,7 +89,7 @@ EMITTER_TYPES = {"area", "constant", "envmap", "point", "spot", "directional", "
 SENSOR_TYPES = {"perspective", "thinlens", "orthographic", "radiancemeter", "irradiancemeter", "batch", "distant"}
 INTEGRATOR_TYPES = {"path", "volpath", "volpathmis", "direct", "aov", "ptracer", "prb", "prb_basic", "depth",
                     "direct_projective", "prb_projective", "moment", "stokes"}
-TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "volume", "rgb", "spectrum"} | SPECTRUM_PLUGINS \
+TEXTURE_TYPES = {"bitmap", "checkerboard", "mesh_attribute", "rawconstant", "volume", "rgb", "spectrum"} | SPECTRUM_PLUGINS \
     | SPECTRAL_ONLY_PLUGINS
 FILM_TYPES = {"hdrfilm", "specfilm"}
 #: Film parameters we read; a film of another type (a Mitsuba add-on's, e.g. ``transient_hdr_film``) is
@@ -191,12 +191,17 @@ def _did_you_mean(t: Any) -> str:
     return ""
 
 
+#: BSDF types the loader rewrites into supported ones before the materials package sees them
+#: (``polarizer``: :meth:`_Builder.polarizer`).
+_REWRITTEN_BSDFS = ("polarizer",)
+
+
 def _supported_bsdfs() -> tuple[str, ...]:
     return _bsdf_registry.supported_types()   # the materials package is the one home of what it accepts
 
 
 def _bsdf_types_message() -> str:
-    ok = _supported_bsdfs()
+    ok = _supported_bsdfs() + _REWRITTEN_BSDFS
     missing = sorted(BSDF_TYPES - set(ok))
     return f"supported: {', '.join(ok)}" + (f"; Mitsuba types not supported yet: {', '.join(missing)}" if missing else "")
 
@@ -354,6 +359,8 @@ class _Builder:
                 return {"type": "rgb", "value": rgb}
             if t == "bitmap":
                 return resolve_bitmap(v, loc, self.tex_cache)
+            if t == "rawconstant":
+                return resolve_bitmap(_rawconstant_bitmap(v, loc, key), loc)
             if t in MEDIUM_TYPES or t == "volume":
                 raise SceneError(f"{loc}: '{key}': participating media / volumes ({t!r}) are not supported")
             if t == "mesh_attribute":
@@ -401,16 +408,39 @@ class _Builder:
             obj, rid = self.deref(bsdf, where)
             if not isinstance(obj, dict) or obj.get("type") not in BSDF_TYPES:
                 raise SceneError(f"{where}: expected a BSDF, got type {obj.get('type') if isinstance(obj, dict) else obj!r}")
+            key = rid if rid is not None else (obj.get("id") or id(obj))
+            name = rid or obj.get("id") or f"{shape_key}.bsdf"
+            if obj["type"] == "polarizer":
+                obj = self.polarizer(obj, self.locs.get(id(obj), where))
             if obj["type"] not in _supported_bsdfs():
                 raise SceneError(f"{self.locs.get(id(obj), where)}: BSDF type {obj['type']!r} is not supported "
                                  f"({_bsdf_types_message()})")
-            key = rid if rid is not None else (obj.get("id") or id(obj))
-            name = rid or obj.get("id") or f"{shape_key}.bsdf"
         if key not in self.material_index:
             self.material_index[key] = len(self.materials)
             self.materials.append(self.resolve_value(obj, self.locs.get(id(obj), where)))
             self.material_names.append(str(name))
         return self.material_index[key]
+
+    def polarizer(self, obj: dict, where: Any) -> dict:
+        """Mitsuba's ``polarizer`` as its RGB variants render it: a null-like surface whose crossing
+        (``wo = -wi``, a delta vertex) weighs 0.5 x ``transmittance`` (unpolarised light through a linear
+        polariser; ``theta`` and ``polarizing`` only matter in polarised variants). That is exactly a
+        ``thindielectric`` of relative index 1 (no reflection, transmission weight = its
+        ``specular_transmittance``), which is what it becomes here."""
+        extra = set(obj) - {"type", "id", "theta", "transmittance", "polarizing"}
+        if extra:
+            raise SceneError(f"{where}: unknown parameter(s) {sorted(extra)} for a polarizer (theta, "
+                             "transmittance, polarizing)")
+        t, _ = self.deref(obj.get("transmittance", 1.0), where)
+        if isinstance(t, dict) and t.get("type") not in ("rgb", "spectrum"):
+            raise SceneError(f"{where}: transmittance: a textured polarizer transmittance is not supported "
+                             f"(a float or an rgb is), got {t.get('type')!r}")
+        rgb = np.clip(_color(t, where, "transmittance"), 0.0, 1.0)
+        out = {"type": "thindielectric", "int_ior": 1.0, "ext_ior": 1.0,
+               "specular_transmittance": {"type": "rgb", "value": (0.5 * rgb).tolist()}}
+        if "id" in obj:
+            out["id"] = obj["id"]
+        return out
 
     # -- shapes --------------------------------------------------------------------------------------
     def shape(self, key: str, obj: dict) -> tuple[M.Triangles, int, np.ndarray | int, str]:
@@ -596,6 +626,8 @@ class _Builder:
         known = {"type", "id", "to_world", "near_clip"}
         if kind != "orthographic":
             known |= {"fov", "fov_axis", "focal_length"}
+        if kind == "perspective":
+            known |= {"principal_point_offset_x", "principal_point_offset_y"}
         if kind == "thinlens":
             known |= {"aperture_radius", "focus_distance"}
             if "focus_distance" not in obj:
@@ -707,8 +739,14 @@ class _Builder:
         near = float(obj.get("near_clip", 1e-2))
         if not (np.isfinite(near) and near >= 0):
             raise SceneError(f"{where}: near_clip must be a finite distance >= 0, got {obj['near_clip']!r}")
+        try:
+            pp = tuple(float(obj.get(f"principal_point_offset_{a}", 0.0)) for a in "xy")
+        except (TypeError, ValueError):
+            raise SceneError(f"{where}: principal_point_offset_x / _y must be floats") from None
+        if not all(np.isfinite(pp)):
+            raise SceneError(f"{where}: principal_point_offset_x / _y must be finite, got {list(pp)}")
         cam = Camera(to_world=torch.from_numpy(m.copy()), fov=fov, fov_axis=axis, width=width, height=height,
-                     near_clip=near, type=kind, **lens)
+                     near_clip=near, type=kind, principal_point=pp, **lens)
         return cam, spp
 
     def max_depth(self, key: str, obj: dict) -> int | None:
@@ -768,7 +806,8 @@ class _Builder:
         t = obj["type"]
         allowed = {"point": {"intensity", "position", "to_world"},
                    "spot": {"intensity", "cutoff_angle", "beam_width", "to_world", "texture"},
-                   "directional": {"irradiance", "direction", "to_world"}}[t] | {"type", "id"}
+                   "directional": {"irradiance", "direction", "to_world"},
+                   "projector": {"irradiance", "scale", "fov", "fov_axis", "focal_length", "to_world"}}[t] | {"type", "id"}
         extra = set(obj) - allowed
         if extra:
             raise SceneError(f"{where}: unknown or unsupported parameter(s) {sorted(extra)} for a {t} emitter")
@@ -791,8 +830,10 @@ class _Builder:
         n = np.linalg.norm(axis)
         if not n > 0:
             raise SceneError(f"{where}: the light's direction must be non-zero")
-        what = "irradiance" if t == "directional" else "intensity"
+        what = "irradiance" if t in ("directional", "projector") else "intensity"
         value, _ = self.deref(obj.get(what, 1.0), where)
+        if t == "projector":
+            return self.projector(obj, where, m, pos, axis / n, value)
         cutoff = beam = math.pi
         if t == "spot":
             c, _ = self.deref(obj.get("cutoff_angle", 20.0), where)
@@ -809,6 +850,56 @@ class _Builder:
                "to_local": np.linalg.inv(m[:3, :3]).tolist()}
         if "texture" in obj:
             out["texture"] = self.spot_texture(obj["texture"], where)
+        return out
+
+    def projector(self, obj: dict, where: str, m: np.ndarray, pos: np.ndarray, axis: np.ndarray, value: Any) -> dict:
+        """Mitsuba's ``projector``: a delta light projecting its ``irradiance`` (a constant, or a bitmap /
+        checkerboard image whose aspect ratio shapes the frustum) times ``scale`` over the field of
+        view ``fov`` / ``fov_axis`` or ``focal_length`` (Mitsuba's ``parse_fov``, as for sensors)."""
+        from ..materials.parse import parse_texture
+        from .camera import tan_half_fov
+
+        try:
+            scale = float(self.deref(obj.get("scale", 1.0), where)[0])
+        except (TypeError, ValueError):
+            raise SceneError(f"{where}: 'scale' must be a float, got {obj.get('scale')!r}") from None
+        resolved = self.resolve_value(value, where, key="irradiance")
+        spec = None
+        if isinstance(resolved, dict) and resolved.get("type") in ("bitmap", "checkerboard"):
+            spec = parse_texture(resolved, where, key="irradiance")
+            if (spec.data < 0).any():
+                raise SceneError(f"{where}: irradiance: negative texels (minimum {spec.data.min():g})")
+            h, w = spec.data.shape[:2]
+            rgb = np.full(3, scale)
+        else:
+            h = w = 1
+            rgb = _color(resolved, where, "irradiance", emitter=True) * scale
+        if "fov" in obj and "focal_length" in obj:
+            raise SceneError(f"{where}: give either 'fov' or 'focal_length', not both")
+        if "focal_length" in obj:
+            f = str(obj["focal_length"])
+            try:
+                fl = float(f[:-2] if f.endswith("mm") else f)
+            except ValueError:
+                raise SceneError(f"{where}: focal_length must look like '50mm', got {f!r}") from None
+            fov, axis_name = float(np.degrees(2 * np.arctan(np.hypot(36.0, 24.0) / (2 * fl)))), "diagonal"
+        else:
+            try:
+                fov = float(self.deref(obj.get("fov", 45.0), where)[0])
+            except (TypeError, ValueError):
+                raise SceneError(f"{where}: 'fov' must be a float in degrees, got {obj.get('fov')!r}") from None
+            axis_name = str(obj.get("fov_axis", "x")).lower()
+        if axis_name not in _FOV_AXES:
+            raise SceneError(f"{where}: fov_axis must be one of {_FOV_AXES}, got {axis_name!r}")
+        if not 0 < fov < 180:
+            raise SceneError(f"{where}: fov must be in (0, 180) degrees, got {fov}")
+        tx, ty = tan_half_fov(Camera(to_world=torch.eye(4, dtype=torch.float64), fov=fov, fov_axis=axis_name),
+                              int(w), int(h))
+        out = {"kind": PROJECTOR, "position": pos.tolist(), "axis": axis.tolist(), "value": rgb.tolist(),
+               "cutoff": math.pi, "beam": math.pi, "to_local": np.linalg.inv(m[:3, :3]).tolist(),
+               "frustum": [0.5 / tx, 0.5 / ty]}
+        if spec is not None:
+            out["texture"] = spec
         return out
 
     def spot_texture(self, tex: Any, where: str):
@@ -876,7 +967,7 @@ class _Builder:
                     max_depth = self.max_depth(k, v)
                 else:
                     self.warn_once(f"{loc}: only the first integrator is used", loc)
-            elif t in ("point", "spot", "directional"):
+            elif t in ("point", "spot", "directional", "projector"):
                 deltas.append(self.delta_light(k, v))
             elif t in EMITTER_TYPES:
                 if t == "area" and used:
@@ -899,12 +990,14 @@ class _Builder:
                 raise SceneError(f"{self.source}: '{k}': a reference cannot stand at the top level")
             else:
                 raise SceneError(f"{loc}: unknown object type {t!r}{_did_you_mean(t)}")
-        if not shapes:
-            raise SceneError(f"{self.source}: the scene has no shapes")
         # One material slot per BSDF actually used, in order of first use; shapes left without
         # triangles (all degenerate) keep their place in shape_names.
 
-        verts, norms, uvs, mids, emis, sids, names, etex = [], [], [], [], [], [], [], []
+        # (A scene without shapes loads, as in Mitsuba: pt renders its environment or black; the
+        # reuse methods refuse it, integrators/base.py. The empty rows keep every concatenation valid.)
+        verts, norms, uvs = [np.zeros((0, 3, 3), np.float32)], [np.zeros((0, 3, 3), np.float32)], [np.zeros((0, 3, 2), np.float32)]
+        mids, sids, etex = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        emis, names = [np.zeros((0, 3), np.float32)], []
         dropped: list[tuple[str, int]] = []
         with_attrs = []   # (triangles, material, where) of shapes with mesh attributes
         for i, (k, v) in enumerate(shapes):
@@ -925,19 +1018,21 @@ class _Builder:
         if dropped:
             total = sum(n for _, n in dropped)
             head = ", ".join(f"{s}: {n}" for s, n in dropped[:5]) + (", ..." if len(dropped) > 5 else "")
-            empty = [nm for nm, v in zip(names, verts) if v.shape[0] == 0]
+            empty = [nm for nm, v in zip(names, verts[1:]) if v.shape[0] == 0]
             tail = f"; {len(empty)} shape(s) had only degenerate triangles and are left out ({', '.join(empty[:5])})" if empty else ""
             _warn(f"{self.source}: dropped {total} degenerate (zero-area) triangle(s) in {len(dropped)} shape(s) "
                   f"({head}){tail}")
         # Mesh attributes read by mesh_attribute textures (materials are known once every shape is read)
         used_attrs = [_attribute_names(m) for m in self.materials]
-        attrs = {a: [_shape_attribute(tris, a, a in used_attrs[mat], where) for tris, mat, where in with_attrs]
+        scalar_attrs = [_attribute_names(m, scalar_only=True) for m in self.materials]
+        attrs = {a: [_shape_attribute(tris, a, a in used_attrs[mat], where, one_channel=a in scalar_attrs[mat])
+                     for tris, mat, where in with_attrs]
                  for a in sorted(set().union(*used_attrs))}
         V = np.concatenate(verts)
-        if V.shape[0] == 0:
+        if V.shape[0] == 0 and shapes:
             raise SceneError(f"{self.source}: empty scene: every triangle has zero area")
         if camera is None:
-            camera = _default_camera(V)
+            camera = _default_camera(V if V.shape[0] else np.zeros((1, 3, 3)))
         E = np.concatenate(emis)
         tex_id = np.concatenate(etex) if self.emission_textures else None
         if tex_id is not None:   # textured triangles: the selection weight (materials/emission.py)
@@ -958,6 +1053,23 @@ class _Builder:
             attributes={a: t(np.concatenate(parts)) for a, parts in attrs.items()},
             emission_texture=None if tex_id is None else t(tex_id, torch.int64),
             emission_textures=self.emission_textures, media=self.scene_media(shapes))
+
+
+def _rawconstant_bitmap(v: dict, loc: Any, key: str) -> dict:
+    """Mitsuba's ``rawconstant`` texture (``value``: a float or a 3-vector, returned as given, with no
+    colour conversion) as the 1 x 1 raw bitmap that returns the same value everywhere (a normal map's
+    constant normal, a constant roughness, ...)."""
+    extra = set(v) - {"type", "id", "value"}
+    if extra:
+        raise SceneError(f"{loc}: '{key}': unknown rawconstant parameter(s) {sorted(extra)} (value)")
+    try:
+        a = np.array(v.get("value", 1.0), dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise SceneError(f"{loc}: '{key}': rawconstant 'value' must be a float or 3 floats, got {v.get('value')!r}") from None
+    if a.size not in (1, 3) or not np.isfinite(a).all():
+        raise SceneError(f"{loc}: '{key}': rawconstant 'value' must be a finite float or 3 floats, got {a.tolist()}")
+    return {"type": "bitmap", "data": a.reshape(1, 1, -1).astype(np.float32), "raw": True,
+            "filter_type": "nearest", "filename": "<rawconstant>"}
 
 
 def _mesh_attribute(v: dict, loc: Any, key: str) -> dict:
@@ -981,19 +1093,32 @@ def _mesh_attribute(v: dict, loc: Any, key: str) -> dict:
     return {"type": "mesh_attribute", "name": name, "scale": scale}
 
 
-def _attribute_names(m: Any) -> set[str]:
-    """Names of the ``mesh_attribute`` textures used anywhere in a resolved BSDF dict."""
+#: BSDF parameters read as one float (Mitsuba's ``eval_1``): a mesh_attribute there needs one channel
+_SCALAR_PARAMS = ("weight", "opacity")
+
+
+def _attribute_names(m: Any, scalar_only: bool = False) -> set[str]:
+    """Names of the ``mesh_attribute`` textures used anywhere in a resolved BSDF dict (``scalar_only``:
+    those used as a float parameter, :data:`_SCALAR_PARAMS`)."""
     if not isinstance(m, dict):
         return set()
     if m.get("type") == "mesh_attribute":
-        return {m["name"]}
-    return set().union(*(_attribute_names(x) for x in m.values())) if m else set()
+        return set() if scalar_only else {m["name"]}
+    out = set()
+    for k, x in m.items():
+        if scalar_only and k in _SCALAR_PARAMS and isinstance(x, dict) and x.get("type") == "mesh_attribute":
+            out.add(x["name"])
+        else:
+            out |= _attribute_names(x, scalar_only)
+    return out
 
 
-def _shape_attribute(tris: M.Triangles | int, name: str, required: bool, where: str) -> np.ndarray:
+def _shape_attribute(tris: M.Triangles | int, name: str, required: bool, where: str,
+                     one_channel: bool = False) -> np.ndarray:
     """(n, 3, 3) per-corner values of attribute ``name`` on one shape's n triangles (``tris``: the
     triangles, or n for a shape without attributes); one channel is broadcast to three, as Mitsuba's
-    ``eval`` of a 1D attribute; zeros on shapes whose material does not read it."""
+    ``eval`` of a 1D attribute; zeros on shapes whose material does not read it. ``one_channel``: the
+    material reads it as a float (a blend weight, an opacity), which needs a one-channel attribute."""
     n = tris if isinstance(tris, int) else tris.vertices.shape[0]
     a = None if isinstance(tris, int) else tris.attributes.get(name)
     if a is None:
@@ -1002,6 +1127,10 @@ def _shape_attribute(tris: M.Triangles | int, name: str, required: bool, where: 
             raise SceneError(f"{where}: its BSDF reads mesh attribute '{name}', which the shape does not have "
                              f"(attributes: {have})")
         return np.zeros((n, 3, 3), dtype=np.float32)
+    if one_channel and required and a.shape[-1] != 1:
+        raise SceneError(f"{where}: its BSDF reads mesh attribute '{name}' as a float (a blend weight or an "
+                         f"opacity), which needs a one-channel attribute; it has {a.shape[-1]} (Mitsuba's "
+                         "eval_attribute_1 rejects it too)")
     if a.shape[-1] != 3:
         a = np.repeat(a[..., :1], 3, axis=-1)
     if not np.isfinite(a).all():
