@@ -95,7 +95,7 @@ def _block_z(diff: np.ndarray, var: np.ndarray, block: int) -> np.ndarray:
 
 def _against_mitsuba(mi, path: Path, label: str, spp: int = 256, passes: int = 8) -> None:
     """Block z-test of our jittered ``pt`` against Mitsuba's ``path`` on the same file."""
-    from conftest import mitsuba_passes
+    from torch_restcv.testing.mitsuba_ref import mitsuba_passes
 
     import torch_restcv as trc
 
