@@ -18,6 +18,7 @@ from torch_restcv.materials import MaterialTable
 from torch_restcv.sampling import coordinate_system, to_local
 from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference
 from torch_restcv.testing.stats import block_z
+from torch_restcv.testing.scenes import grid_mesh
 
 F64 = torch.float64
 
@@ -352,27 +353,13 @@ def test_restir_methods_unbiased_with_normal_and_bump_maps(method):
     would show as bias."""
     import torch_restcv as trc
     from torch_restcv.testing.cache import reference
+    from torch_restcv.testing.sequences import seeded_sequence_z
 
     size = 16
     depth = 2 if method.endswith("_di") else IMG_DEPTH
     scene = trc.load_scene(_image_scene_dict(size))
     ref = reference(scene, trc.RenderConfig(width=size, height=size, max_depth=depth, aovs=[]), spp=256, passes=16)
-    frames = []
-    for seed in range(10):
-        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=size, height=size, max_depth=depth,
-                                                 seed=seed, aovs=[], negative="keep"))
-        for _ in range(2):
-            color = r.render_frame().color
-        frames.append(color.reshape(-1, 3))
-    frames = torch.stack(frames)
-    assert torch.isfinite(frames).all()
-    n, b = frames.shape[0], 8
-    x = frames.double().view(n, size // b, b, size // b, b, 3).sum((2, 4)).reshape(n, -1)
-    r = ref.color.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
-    rv = ref.variance.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
-    zb = (x.mean(0) - r) / torch.sqrt(x.var(0) / n + rv)
-    tot = x.sum(1)
-    z_all = float((tot.mean() - r.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
+    z_all, zb = seeded_sequence_z(scene, method, size, depth, ref, seeds=10)
     print(f"\n[bump/normal] {method}: z_all {z_all:+.2f}, worst 8x8 block |z| {float(zb.abs().max()):.2f}")
     # 10 sequences: t-distributed with 9 dof; 12 block z-scores
     assert abs(z_all) < 4.5
@@ -455,13 +442,7 @@ def _write_attr_ply(path, n=5, seed=0):
     """An n x n vertex grid on [-1, 1]^2 (z = 0, normal +z) with vertex colours ``r g b`` (floats),
     ``Col_x Col_y Col_z``, a scalar ``w_0`` and a per-face colour ``f_r f_g f_b``; ASCII PLY."""
     rng = np.random.default_rng(seed)
-    g = np.linspace(-1, 1, n)
-    V = np.array([[x, y, 0.0] for y in g for x in g])
-    F = []
-    for j in range(n - 1):
-        for i in range(n - 1):
-            a = j * n + i
-            F += [[a, a + 1, a + n + 1], [a, a + n + 1, a + n]]
+    V, F = grid_mesh(n)
     rgb, col, w = rng.random((len(V), 3)), rng.random((len(V), 3)), rng.random(len(V))
     frgb = rng.random((len(F), 3))
     lines = ["ply", "format ascii 1.0", f"element vertex {len(V)}"]

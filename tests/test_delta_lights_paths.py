@@ -33,12 +33,12 @@ from torch_restcv.accel import offset_ray_origin
 from torch_restcv.integrators.restir_pt import generate_candidates
 from torch_restcv.sampling import Sampler
 from torch_restcv.scene import load_scene
-from torch_restcv.shift import RcRule, shift_paths
+from torch_restcv.shift import RcRule
 from torch_restcv.testing.cache import reference_arrays
 from torch_restcv.testing.power import state_power_of_holm_test
 from torch_restcv.testing.scenes import DELTA_LIGHTS, GLOSSY_BOX, SPHERE, area_light, scene_xml
 from torch_restcv.testing.sequences import last_frames, small_config
-from torch_restcv.testing.shift_checks import identity_and_round_trips, primary_at_centres
+from torch_restcv.testing.shift_checks import floor_reconnections, identity_and_round_trips, primary_at_centres
 from torch_restcv.testing.stats import holm_reject, p_values, rel_mse_per_image, z_scores
 
 RES = 16
@@ -153,21 +153,7 @@ def test_delta_reconnection_visibility_is_a_ray(scene):
     """x'_1 -> delta light: the shift succeeds on the floor exactly where the segment from x'_1 to the
     light is free and the light reaches x'_1 (the spot's cone), and its integrand is f Li / p_select."""
     r = trc.Renderer(scene, _cfg("restir_pt", "reservoir"))
-    ctx, pix, prim = primary_at_centres(r, RES, RES)
-    rule = RcRule()
-    picked = []
-    for f in range(6):
-        s = generate_candidates(ctx, prim, Sampler(7, f), 2, rule, 2, "reservoir").reservoir
-        sel = (s.W > 0) & s.sample.delta_end & (s.sample.rc == 2) & (s.sample.n == 2)
-        picked.append(s.sample[torch.nonzero(sel).flatten()])
-    ps = picked[0]
-    for q in picked[1:]:
-        ps = type(ps)(**{k: torch.cat([getattr(ps, k), getattr(q, k)]) for k in ps.__dataclass_fields__})
-    floor = torch.nonzero(prim.valid & (prim.ns[:, 1] > 0.999) & (prim.p[:, 1].abs() < 1e-4)).flatten()
-    i = floor.repeat(len(ps))
-    j = torch.arange(len(ps)).repeat_interleave(floor.numel())
-    ps_j = ps[j]
-    res = shift_paths(ctx, ps_j, prim[i], rule)
+    ctx, prim, ps, ps_j, i, res = floor_reconnections(r, RES, 6, 2, lambda s: s.delta_end)
     ds = ctx.delta_lights.connect(prim.p[i], ps_j.rc_prim)
     seg = ds.q - prim.p[i]
     t = seg.norm(dim=-1)

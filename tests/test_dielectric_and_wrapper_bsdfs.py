@@ -15,8 +15,8 @@ import torch
 
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
-from torch_restcv.testing.bsdf_checks import (F64, bsdf_of, chi2_pvalue, direction_pairs, draw, eval_pdf_both,
-                                              sphere_grid, wo_at)
+from torch_restcv.testing.bsdf_checks import (F64, assert_mixed_batch_matches, bsdf_of, chi2_pvalue, direction_pairs,
+                                              draw, eval_pdf_both, sphere_grid, wo_at)
 from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference, mitsuba_si
 from torch_restcv.testing.stats import block_z
 
@@ -290,26 +290,9 @@ def test_mixed_batch_matches_single_material():
     """New kinds and wrappers mixed with each other and the old kinds give per-lane the same results."""
     names = list(CONFIGS)
     cfgs = [CONFIGS[k] for k in names] + [{"type": "diffuse"}, {"type": "dielectric"}]
-    table = MaterialTable(cfgs, dtype=F64)
     n = 30 * len(cfgs)
     wo, wi = (torch.from_numpy(a) for a in _transmissive_pairs(np.random.default_rng(3), n))
-    mid = torch.arange(n) % len(cfgs)
-    uv = torch.rand(n, 2, generator=torch.Generator().manual_seed(1), dtype=F64)
-    u1, u2 = draw(n, 5)
-    b = table.gather(mid, uv)
-    f, p = b.eval_pdf(wo, wi)
-    s = b.sample(wo, u1, u2)
-    a = b.albedo(wo)
-    for i, cfg in enumerate(cfgs):
-        lanes = mid == i
-        bi = bsdf_of(cfg, int(lanes.sum()), uv=uv[lanes])
-        fi, pi_ = bi.eval_pdf(wo[lanes], wi[lanes])
-        si = bi.sample(wo[lanes], u1[lanes], u2[lanes])
-        torch.testing.assert_close(f[lanes], fi)
-        torch.testing.assert_close(p[lanes], pi_)
-        torch.testing.assert_close(s.weight[lanes], si.weight)
-        torch.testing.assert_close(s.wi[lanes], si.wi)
-        torch.testing.assert_close(a[lanes], bi.albedo(wo[lanes]))
+    table, b, f, uv = assert_mixed_batch_matches(cfgs, wo, wi)
     # struct plumbing: sub-batches and where() keep the blend / mask parts
     half = torch.arange(n) % 2 == 0
     torch.testing.assert_close(b[half].eval_pdf(wo[half], wi[half])[0], f[half])
@@ -426,26 +409,12 @@ def test_restir_methods_unbiased_new_bsdfs(method):
     delta lobes (thin pane, null sheet, mask pass-through) are not."""
     import torch_restcv as trc
     from torch_restcv.testing.cache import reference
+    from torch_restcv.testing.sequences import seeded_sequence_z
 
     size = IMG_RESTIR
     scene = trc.load_scene(_scene_dict(size))
     ref = reference(scene, trc.RenderConfig(width=size, height=size, max_depth=IMG_DEPTH, aovs=[]), spp=512, passes=32)
-    frames = []
-    for seed in range(12):
-        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=size, height=size, max_depth=IMG_DEPTH,
-                                                 seed=seed, aovs=[], negative="keep"))
-        for _ in range(2):
-            color = r.render_frame().color
-        frames.append(color.reshape(-1, 3))
-    frames = torch.stack(frames)
-    assert torch.isfinite(frames).all()
-    n, b = frames.shape[0], 8
-    x = frames.double().view(n, size // b, b, size // b, b, 3).sum((2, 4)).reshape(n, -1)
-    r = ref.color.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
-    rv = ref.variance.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
-    zb = (x.mean(0) - r) / torch.sqrt(x.var(0) / n + rv)
-    tot = x.sum(1)
-    z_all = float((tot.mean() - r.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
+    z_all, zb = seeded_sequence_z(scene, method, size, IMG_DEPTH, ref, seeds=12)
     print(f"\n[new bsdfs] {method}: z_all {z_all:+.2f}, worst 8x8 block |z| {float(zb.abs().max()):.2f}")
     assert abs(z_all) < 4.0
     assert float(zb.abs().max()) < 4.5

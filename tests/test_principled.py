@@ -16,8 +16,8 @@ import torch_restcv as trc
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
 from torch_restcv.materials.principled import PARAMS
-from torch_restcv.testing.bsdf_checks import (F64, bsdf_of, chi2_pvalue, direction_pairs, draw, eval_pdf_both,
-                                              sphere_grid, wo_at)
+from torch_restcv.testing.bsdf_checks import (F64, assert_mixed_batch_matches, bsdf_of, chi2_pvalue, direction_pairs,
+                                              draw, eval_pdf_both, sphere_grid, wo_at)
 from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference, mitsuba_si
 from torch_restcv.testing.stats import block_z
 
@@ -242,25 +242,9 @@ def test_scene_features_and_info(tmp_path, capsys):
 
 def test_mixed_batch_matches_single_material():
     cfgs = list(CONFIGS.values()) + [{"type": "diffuse"}, {"type": "roughdielectric", "alpha": 0.2}]
-    table = MaterialTable(cfgs, dtype=F64)
     n = 24 * len(cfgs)
     wo, wi = (torch.from_numpy(a) for a in _pairs("all", np.random.default_rng(3), n))
-    mid = torch.arange(n) % len(cfgs)
-    uv = torch.rand(n, 2, generator=torch.Generator().manual_seed(1), dtype=F64)
-    u1, u2 = draw(n, 5)
-    b = table.gather(mid, uv)
-    f, p = b.eval_pdf(wo, wi)
-    s = b.sample(wo, u1, u2)
-    a = b.albedo(wo)
-    for i, cfg in enumerate(cfgs):
-        lanes = mid == i
-        bi = bsdf_of(cfg, int(lanes.sum()), uv=uv[lanes])
-        fi, pi_ = bi.eval_pdf(wo[lanes], wi[lanes])
-        si = bi.sample(wo[lanes], u1[lanes], u2[lanes])
-        torch.testing.assert_close(f[lanes], fi)
-        torch.testing.assert_close(p[lanes], pi_)
-        torch.testing.assert_close(s.weight[lanes], si.weight)
-        torch.testing.assert_close(a[lanes], bi.albedo(wo[lanes]))
+    assert_mixed_batch_matches(cfgs, wo, wi)
 
 
 def test_edge_cases_finite():
@@ -395,27 +379,13 @@ def test_restir_methods_unbiased(method):
     our converged pixel-centre ``pt`` (max_depth 2 for the direct-light method): the shifts and the DI
     reuse re-evaluate the principled BSDFs (transmission included) at other pixels' vertices."""
     from torch_restcv.testing.cache import reference
+    from torch_restcv.testing.sequences import seeded_sequence_z
 
     size = 16
     depth = 2 if method.endswith("_di") else IMG_DEPTH
     scene = trc.load_scene(_image_scene_dict(size))
     ref = reference(scene, trc.RenderConfig(width=size, height=size, max_depth=depth, aovs=[]), spp=256, passes=16)
-    frames = []
-    for seed in range(10):
-        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=size, height=size, max_depth=depth,
-                                                 seed=seed, aovs=[], negative="keep"))
-        for _ in range(2):
-            color = r.render_frame().color
-        frames.append(color.reshape(-1, 3))
-    frames = torch.stack(frames)
-    assert torch.isfinite(frames).all()
-    n, b = frames.shape[0], 8
-    x = frames.double().view(n, size // b, b, size // b, b, 3).sum((2, 4)).reshape(n, -1)
-    r = ref.color.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
-    rv = ref.variance.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
-    zb = (x.mean(0) - r) / torch.sqrt(x.var(0) / n + rv)
-    tot = x.sum(1)
-    z_all = float((tot.mean() - r.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
+    z_all, zb = seeded_sequence_z(scene, method, size, depth, ref, seeds=10)
     print(f"\n[principled] {method}: z_all {z_all:+.2f}, worst 8x8 block |z| {float(zb.abs().max()):.2f}")
     # 10 sequences: t-distributed with 9 dof; 12 block z-scores
     assert abs(z_all) < 4.5

@@ -13,6 +13,7 @@ import torch
 
 from torch_restcv.errors import SceneError
 from torch_restcv.scene import load_scene
+from torch_restcv.testing.scenes import grid_mesh
 
 IMG = 16
 
@@ -275,13 +276,7 @@ def _face_attr_ply(path: Path, n: int = 5) -> Path:
     """An n x n vertex grid in z = 0 with a one-channel face attribute ``k_x`` (-> ``face_k``) and a
     face colour ``f_r f_g f_b`` (-> ``face_f_color``); ASCII PLY."""
     rng = np.random.default_rng(5)
-    g = np.linspace(-1, 1, n)
-    V = np.array([[x, y, 0.0] for y in g for x in g])
-    F = []
-    for j in range(n - 1):
-        for i in range(n - 1):
-            a = j * n + i
-            F += [[a, a + 1, a + n + 1], [a, a + n + 1, a + n]]
+    V, F = grid_mesh(n)
     k, col = rng.random(len(F)), rng.random((len(F), 3))
     lines = ["ply", "format ascii 1.0", f"element vertex {len(V)}", "property float x", "property float y",
              "property float z", f"element face {len(F)}", "property list uchar int vertex_indices",

@@ -24,7 +24,8 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import SceneError
-from ..scene.spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, spectrum_plugin_to_rgb, spectrum_value_to_rgb
+from ..scene.spectra import (SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, rgb_triple, spectrum_plugin_to_rgb,
+                             spectrum_value_to_rgb)
 from .grid import read_vol
 from .medium import Medium
 from .volume import ConstVolume, GridVolume
@@ -67,15 +68,7 @@ def _rgb(v: Any, where: str, what: str) -> np.ndarray:
             if isinstance(e, SceneError):
                 raise
             raise SceneError(f"{where}: '{what}': {e}") from None
-    try:
-        a = np.array(v, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise SceneError(f"{where}: '{what}' must be a number or 3 numbers, got {v!r}") from None
-    if a.size == 1:
-        a = np.repeat(a, 3)
-    if a.size != 3 or not np.isfinite(a).all() or (a < 0).any():
-        raise SceneError(f"{where}: '{what}' must be one or three finite numbers >= 0, got {a.tolist()}")
-    return a.astype(np.float32)
+    return rgb_triple(v, where, f"'{what}'")
 
 
 def _matrix(v: Any, where: str) -> np.ndarray:

@@ -69,7 +69,7 @@ from . import meshes as M
 from .mitsuba import Location
 from .scene import CAMERA_TYPES, Camera, Scene
 from .serialized import read_serialized
-from .spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, spectrum_plugin_to_rgb, spectrum_value_to_rgb
+from .spectra import SPECTRAL_ONLY_PLUGINS, SPECTRUM_PLUGINS, rgb_triple, spectrum_plugin_to_rgb, spectrum_value_to_rgb
 from .textures import resolve_bitmap
 from ..sampling.delta_lights import DIRECTIONAL, POINT, PROJECTOR, SPOT, DeltaLights, spot_angles
 from ..sampling.environment import EnvironmentMap, load_envmap, make_envmap
@@ -263,17 +263,7 @@ def _color(value: Any, where: str, what: str, emitter: bool = False) -> np.ndarr
                 raise SceneError(f"{where}: {what}: {e}") from None
         else:
             raise SceneError(f"{where}: {what}: textured ({t!r}) values are not supported here, use an rgb")
-    try:
-        v = np.array(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise SceneError(f"{where}: {what} must be a number or 3 numbers, got {value!r}") from None
-    if v.size == 1:
-        v = np.repeat(v, 3)
-    if v.size != 3:
-        raise SceneError(f"{where}: {what} must be a number or 3 numbers, got {v.size}")
-    if not np.isfinite(v).all() or (v < 0).any():
-        raise SceneError(f"{where}: {what} must be finite and >= 0, got {v.tolist()}")
-    return v.astype(np.float32)
+    return rgb_triple(value, where, what)
 
 
 class _Builder:

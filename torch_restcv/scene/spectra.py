@@ -19,7 +19,7 @@ import numpy as np
 from . import _cie
 
 __all__ = ["spectrum_to_rgb", "spectrum_value_to_rgb", "spectrum_plugin_to_rgb", "SPECTRUM_PLUGINS",
-           "SPECTRAL_ONLY_PLUGINS", "XYZ_TO_SRGB", "UNIFORM_EMITTER_RGB"]
+           "SPECTRAL_ONLY_PLUGINS", "XYZ_TO_SRGB", "UNIFORM_EMITTER_RGB", "rgb_triple"]
 
 #: XYZ -> linear sRGB (D65 white), the matrix Mitsuba's ``xyz_to_srgb`` uses.
 XYZ_TO_SRGB = np.array([[3.240479, -1.537150, -0.498535],
@@ -156,3 +156,22 @@ def spectrum_plugin_to_rgb(d: dict) -> list[float]:
         raise ValueError(f"'srgb' spectrum: color {rgb.tolist()} must lie in [0, 1] (as in Mitsuba; "
                          "set unbounded = true for larger values)")
     return rgb.tolist()
+
+
+def rgb_triple(value, where: str, what: str) -> np.ndarray:
+    """(3,) float32 of a number (grey) or a 3-sequence, finite and >= 0; SceneError naming ``where`` and
+    ``what`` otherwise. The last step of every colour parameter's parsing (after rgb / spectrum dicts
+    became numbers)."""
+    from ..errors import SceneError
+
+    try:
+        v = np.array(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise SceneError(f"{where}: {what} must be a number or 3 numbers, got {value!r}") from None
+    if v.size == 1:
+        v = np.repeat(v, 3)
+    if v.size != 3:
+        raise SceneError(f"{where}: {what} must be a number or 3 numbers, got {v.size}")
+    if not np.isfinite(v).all() or (v < 0).any():
+        raise SceneError(f"{where}: {what} must be finite and >= 0, got {v.tolist()}")
+    return v.astype(np.float32)

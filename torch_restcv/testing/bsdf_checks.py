@@ -17,7 +17,8 @@ import torch
 from ..materials import MaterialTable, SurfaceBSDF
 from .mitsuba_ref import mitsuba_dict, mitsuba_si
 
-__all__ = ["F64", "bsdf_of", "unit", "direction_pairs", "sphere_grid", "wo_at", "draw", "chi2_pvalue", "eval_pdf_both"]
+__all__ = ["F64", "bsdf_of", "unit", "direction_pairs", "sphere_grid", "wo_at", "draw", "chi2_pvalue", "eval_pdf_both",
+           "assert_mixed_batch_matches"]
 
 F64 = torch.float64
 
@@ -118,3 +119,30 @@ def eval_pdf_both(mi, cfg, wo, wi, uv):
         p_mi[j] = mb.pdf(ctx, si, mi.Vector3f(*wi[j]))
     f, p = bsdf_of(cfg, n, uv=torch.from_numpy(uv)).eval_pdf(torch.from_numpy(wo), torch.from_numpy(wi))
     return f_mi, p_mi, f, p
+
+
+def assert_mixed_batch_matches(cfgs: list[dict], wo: torch.Tensor, wi: torch.Tensor):
+    """Materials ``cfgs`` interleaved lane by lane in one table (float64, random uv) give per lane what
+    each material gives alone: eval / pdf, the sample's weight and direction, the albedo. ``wo``, ``wi``
+    (n, 3) local directions, n a multiple of ``len(cfgs)``. Returns ``(table, bsdf, f, uv)`` of the
+    mixed batch for further checks."""
+    n = wo.shape[0]
+    table = MaterialTable(cfgs, dtype=F64)
+    mid = torch.arange(n) % len(cfgs)
+    uv = torch.rand(n, 2, generator=torch.Generator().manual_seed(1), dtype=F64)
+    u1, u2 = draw(n, 5)
+    b = table.gather(mid, uv)
+    f, p = b.eval_pdf(wo, wi)
+    s = b.sample(wo, u1, u2)
+    a = b.albedo(wo)
+    for i, cfg in enumerate(cfgs):
+        lanes = mid == i
+        bi = bsdf_of(cfg, int(lanes.sum()), uv=uv[lanes])
+        fi, pi_ = bi.eval_pdf(wo[lanes], wi[lanes])
+        si = bi.sample(wo[lanes], u1[lanes], u2[lanes])
+        torch.testing.assert_close(f[lanes], fi)
+        torch.testing.assert_close(p[lanes], pi_)
+        torch.testing.assert_close(s.weight[lanes], si.weight)
+        torch.testing.assert_close(s.wi[lanes], si.wi)
+        torch.testing.assert_close(a[lanes], bi.albedo(wo[lanes]))
+    return table, b, f, uv

@@ -131,3 +131,16 @@ def forbid_environment_sampling(monkeypatch) -> None:
     monkeypatch.setattr(Environment, "sample", fail)
     monkeypatch.setattr(Environment, "sample_direction", fail)
     monkeypatch.setattr(Environment, "pdf", fail)
+
+
+def grid_mesh(n: int = 5) -> tuple[np.ndarray, list[list[int]]]:
+    """An n x n vertex grid on [-1, 1]^2 in z = 0 (normal +z; row-major, x fastest) and its 2 (n - 1)^2
+    counter-clockwise triangles: ``(V (n^2, 3), F list of [a, b, c])``, for PLY files with attributes."""
+    g = np.linspace(-1, 1, n)
+    V = np.array([[x, y, 0.0] for y in g for x in g])
+    F = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = j * n + i
+            F += [[a, a + 1, a + n + 1], [a, a + n + 1, a + n]]
+    return V, F

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["small_config", "last_frames", "reseeded_last_frames", "fresh_last_frames"]
+__all__ = ["small_config", "last_frames", "reseeded_last_frames", "fresh_last_frames", "seeded_sequence_z"]
 
 
 def small_config(method: str, res: int, **kw):
@@ -74,3 +74,32 @@ def fresh_last_frames(scene, cfgs, frames: int, animation=None) -> np.ndarray:
         _finite(fr)
         out.append(fr.color.numpy().astype(np.float64))
     return np.stack(out)
+
+
+def seeded_sequence_z(scene, method: str, size: int, depth: int, ref, seeds: int, frames: int = 2,
+                      block: int = 8) -> tuple:
+    """Independent sequences of ``method`` (seeds 0 .. seeds - 1, ``frames`` frames each, raw estimate)
+    against a reference ``ref`` (``.color``, ``.variance`` (size, size, 3)): ``(z_all, z_blocks)``, the
+    z-score of the image total and of each ``block`` x ``block`` block sum (all channels), from the
+    spread of the sequences' last frames plus the reference's variance. Asserts the frames are finite."""
+    import torch
+
+    import torch_restcv as trc
+
+    last = []
+    for seed in range(seeds):
+        r = trc.Renderer(scene, trc.RenderConfig(method=method, width=size, height=size, max_depth=depth,
+                                                 seed=seed, aovs=[], negative="keep"))
+        for _ in range(frames):
+            color = r.render_frame().color
+        last.append(color.reshape(-1, 3))
+    x = torch.stack(last)
+    assert torch.isfinite(x).all()
+    n, b = x.shape[0], block
+    x = x.double().view(n, size // b, b, size // b, b, 3).sum((2, 4)).reshape(n, -1)
+    r = ref.color.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
+    rv = ref.variance.double().view(size // b, b, size // b, b, 3).sum((1, 3)).reshape(-1)
+    zb = (x.mean(0) - r) / torch.sqrt(x.var(0) / n + rv)
+    tot = x.sum(1)
+    z_all = float((tot.mean() - r.sum()) / torch.sqrt(tot.var() / n + rv.sum()))
+    return z_all, zb

@@ -53,3 +53,31 @@ def identity_and_round_trips(ctx, res, prim, pix, rule, sel, strict, steps):
         assert bool((fw.f[~fw.valid] == 0).all()) and bool((fw.jac[~fw.valid] == 0).all())
         out.append((dst, fw, m))
     return out
+
+
+def floor_reconnections(r, res: int, frames: int, lights: int, end):
+    """Length-2 candidate paths that reconnect at the light end (rc = n = 2) and whose end is ``end``
+    (a function of the PathSample: ``delta_end`` / ``env_end``), drawn over ``frames`` frames of seed 7
+    with ``lights`` light candidates, each shifted to every floor pixel (normal +y at height 0).
+
+    Returns ``(ctx, prim, ps, ps_j, i, shifted)``: the picked samples ``ps``, the pairs' samples
+    ``ps_j`` and floor pixels ``i`` (every floor pixel with every sample) and the shift results."""
+    from torch_restcv.integrators.restir_pt import generate_candidates
+    from torch_restcv.sampling import Sampler
+    from torch_restcv.shift import RcRule
+
+    ctx, pix, prim = primary_at_centres(r, res, res)
+    rule = RcRule()
+    picked = []
+    for f in range(frames):
+        s = generate_candidates(ctx, prim, Sampler(7, f), lights, rule, 2, "reservoir").reservoir
+        sel = (s.W > 0) & end(s.sample) & (s.sample.rc == 2) & (s.sample.n == 2)
+        picked.append(s.sample[torch.nonzero(sel).flatten()])
+    ps = picked[0]
+    for q in picked[1:]:
+        ps = type(ps)(**{k: torch.cat([getattr(ps, k), getattr(q, k)]) for k in ps.__dataclass_fields__})
+    floor = torch.nonzero(prim.valid & (prim.ns[:, 1] > 0.999) & (prim.p[:, 1].abs() < 1e-4)).flatten()
+    i = floor.repeat(len(ps))
+    j = torch.arange(len(ps)).repeat_interleave(floor.numel())
+    ps_j = ps[j]
+    return ctx, prim, ps, ps_j, i, shift_paths(ctx, ps_j, prim[i], rule)
