@@ -51,7 +51,7 @@ from ...materials.fresnel import fresnel_dielectric
 from ...sampling import coordinate_system, to_local
 from ...sampling.delta_lights import DIRECTIONAL
 from ...sampling.lights import luminance
-from ...vecmath import dot, take, unit
+from ...vecmath import dot, flip_z, take, unit
 
 __all__ = ["DISurface", "LightEval", "LightTable", "ENV_TRI", "DELTA_TRI", "evaluate", "proxy_lobes", "proxy_weights",
            "visibility", "PROXY_TERMS"]
@@ -344,11 +344,6 @@ def proxy_lobes(wo: torch.Tensor, wi: torch.Tensor, dw: torch.Tensor, sw: torch.
     return mix * lam + (1.0 - mix) * spec, lam
 
 
-def _flip_z(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``v`` (*, 3) with z negated where ``mask`` (*,)."""
-    return torch.cat([v[..., :2], torch.where(mask, -v[..., 2], v[..., 2])[..., None]], dim=-1)
-
-
 def _repeat_bsdf(bsdf: SurfaceBSDF, k: int) -> SurfaceBSDF:
     """Every lane of ``bsdf`` repeated ``k`` times in a row (lane ``i * k + r``).
 
@@ -431,7 +426,7 @@ def evaluate(surf: DISurface, y: dict, lights: LightTable, target: str = "lumina
     if target == "proxy" or need_g:
         # Two-sided BSDFs flip the frame so that wo.z > 0 (as the materials do).
         flip = lanes(surf.flip)
-        wo_p, wi_p = _flip_z(wo, flip), _flip_z(wi, flip)
+        wo_p, wi_p = flip_z(wo, flip), flip_z(wi, flip)
     if target == "proxy":
         B, _ = proxy_lobes(wo_p, wi_p, lanes(surf.dw), lanes(surf.sw), lanes(surf.alpha))
         p_prox = luminance(Le).clamp_min(0.0) * G * B
