@@ -87,6 +87,10 @@ class PTReuseSettings(ReuseSettings):
     delta_ends: bool = Field(True, description="Candidate paths' NEE events at delta lights (point / spot / directional) are resampled and reused by the shifts like area-light ends (the light is kept, |J| = 1 when it is the reconnection vertex). false: they are added unresampled (the previous behaviour). No effect without delta lights.")
 
 
+#: AOVs of the reuse state (``Frame.aovs``, (H, W, 1) each): what the reuse methods' integrators report.
+REUSE_AOVS = ("confidence", "weight", "disocclusion", "centre_weight")
+
+
 class RenderConfig(BaseModel):
     """How to render a scene. Unknown keys are rejected so that typos do not pass silently."""
 
@@ -104,8 +108,9 @@ class RenderConfig(BaseModel):
     russian_roulette: bool = Field(True, description="Enable Russian roulette (unbiased) in the path tracer.")
     threads: int = Field(0, ge=0, description="Threads for Embree ray batches (0: all cores).")
     specialize: bool = Field(True, description="Skip the stages the scene does not need (scene.features: no glossy / delta lobes, textures, environment, single light, static sequence, ...). False forces every stage on (the generic pipeline, for comparisons); the image is the same.")
-    aovs: list[Literal["albedo", "normal", "depth", "motion", "color_raw"]] = Field(
-        default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce (color_raw: the colour before the `negative` policy).")
+    aovs: list[Literal["albedo", "normal", "depth", "motion", "color_raw", "confidence", "weight", "disocclusion",
+                       "centre_weight"]] = Field(
+        default_factory=lambda: ["albedo", "normal", "depth", "motion"], description="Auxiliary buffers to produce (color_raw: the colour before the `negative` policy). The reuse methods also give their reuse state (docs/training-data.md, 'Reuse diagnostics'): confidence (M of the pixel's final reservoir), weight (its contribution weight W), disocclusion (1 where this frame's temporal reuse took no history, 0 where it did) and, for the control-variate methods, centre_weight (k of the last spatial CV merge).")
     negative: Literal["clamp", "keep"] = Field("clamp", description="Negative radiance of the control-variate estimators: clamp (frame.color = max(0, .) per channel, biased upwards by the clamped mass, counted in frame.stats['negative']) or keep (the raw unbiased estimate). Reservoirs are never clamped. docs/negative-pixels.md.")
     pt_reuse: PTReuseSettings = Field(default_factory=PTReuseSettings, description="ReSTIR PT settings (restir_pt, decoupled, stcv, restcv, const_ratio).")
     di: DISettings = Field(default_factory=DISettings, description="ReSTIR DI settings (restir_di, restcv_di).")
@@ -123,6 +128,18 @@ class RenderConfig(BaseModel):
             err = ConfigError(format_validation_error(e, "RenderConfig"))
             err.validation_error = e  # keeps the field paths when pydantic re-wraps this error
             raise err from None
+
+    @model_validator(mode="after")
+    def _check_reuse_aovs(self):
+        from .methods import method_info
+
+        info = method_info(self.method)
+        asked = [a for a in self.aovs if a in REUSE_AOVS]
+        if asked and info.reuses == "none":
+            raise ValueError(f"aovs: {asked} are the reuse state of a reuse method; method {self.method!r} reuses nothing")
+        if "centre_weight" in self.aovs and info.cv_mode is None:
+            raise ValueError(f"aovs: centre_weight is the control variate's centre weight; method {self.method!r} has none")
+        return self
 
     @model_validator(mode="after")
     def _check_replica_seeds(self):

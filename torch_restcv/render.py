@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from .accel import EmbreeIntersector
-from .config import RenderConfig
+from .config import REUSE_AOVS, RenderConfig
 from .errors import ConfigError
 from .integrators import FrameInputs, RenderContext, SceneGeometry, check_camera, create_integrator
 from .methods import METHODS
@@ -299,6 +299,11 @@ class Renderer:
         # ---- Auxiliary buffers at the primary hit ---------------------------------------------
         t0 = time.perf_counter()
         aovs = self._aovs(hit_c, d_c)
+        for name in REUSE_AOVS:      # the reuse state, as the integrator reported it (config checks the method)
+            if name in self.cfg.aovs:
+                v = out.diagnostics.get(name)
+                v = torch.zeros(npix, device=dev) if v is None else v.to(torch.float32)
+                aovs[name] = v.reshape(self._image_shape(1))
         ctx.timed("aovs", t0)
 
         stats: dict[str, Any] = {f"time.{k}": v for k, v in ctx.timings.items()}

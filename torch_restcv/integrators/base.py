@@ -71,12 +71,15 @@ class FrameInputs:
 
 @dataclass
 class FrameOutput:
-    """``color`` (P, 3) linear radiance, the ``state`` for the next frame, and ``stats`` (frame.stats
-    entries, already prefixed, e.g. ``di.temporal_reused``)."""
+    """``color`` (P, 3) linear radiance, the ``state`` for the next frame, ``stats`` (frame.stats
+    entries, already prefixed, e.g. ``di.temporal_reused``) and ``diagnostics``: the reuse state per
+    pixel, (P,) tensors under the names of ``config.REUSE_AOVS`` that the method has (references to
+    tensors the passes computed anyway: the Renderer copies out the ones asked for as AOVs)."""
 
     color: torch.Tensor
     state: Any = None
     stats: dict[str, Any] = field(default_factory=dict)
+    diagnostics: dict[str, torch.Tensor] = field(default_factory=dict)
 
 
 class Integrator(ABC):

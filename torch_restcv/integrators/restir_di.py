@@ -305,9 +305,10 @@ class ReSTIRDI(Integrator):
             ctx.timed("di.delta_lights", t0)
 
         # ---- Temporal reuse --------------------------------------------------------------------
+        used = None
         if self.opt.temporal and state is not None and frame.prev_camera is not None:
             t0 = time.perf_counter()
-            res, frac = self._temporal(surf, res, state, frame, key0)
+            res, frac, used = self._temporal(surf, res, state, frame, key0)
             info["di.temporal_reused"] = frac
             ctx.timed("di.temporal", t0)
 
@@ -326,7 +327,11 @@ class ReSTIRDI(Integrator):
             L = L + surf.cv_scale * (res.F - res.W[:, None] * ev.g)
         color = color + finite_or_zero(L, guards, "di.shade")
         ctx.timed("di.shade", t0)
-        return FrameOutput(color, DIState(res, surf), info)
+        diag = {"confidence": res.M, "weight": res.W,
+                "disocclusion": (surf.valid & (~used if used is not None else torch.ones_like(surf.valid))).float()}
+        if self.cv:
+            diag["centre_weight"] = torch.full_like(res.W, float(self.c) if self.opt.spatial else 1.0)
+        return FrameOutput(color, DIState(res, surf), info, diag)
 
     # ------------------------------------------------------------------------------------------
     def _initial(self, surf: DISurface, pix, key0, sampler: Sampler, guards: GuardStats):
@@ -582,17 +587,17 @@ class ReSTIRDI(Integrator):
     def _temporal(self, surf: DISurface, res: Reservoir, state: DIState, frame: FrameInputs, key0):
         """Talbot-MIS temporal reuse of each pixel's fresh reservoir with its reprojected predecessor
         (:func:`~.passes.temporal_pass` over :class:`DIDomain`). Returns (reservoirs, fraction of hit
-        pixels whose history was accepted)."""
+        pixels whose history was accepted, (N,) bool accepted or None)."""
         prev = state.surface
         if len(prev) != len(surf):
-            return res, 0.0
+            return res, 0.0, None
         dom = DIDomain(self, surf, frame.guards, key0, prev_vbuf=prev, prev_ctx=frame.prev_ctx)
-        out, _, count = temporal_pass(dom, res, surf, state.reservoir, prev, frame.camera, frame.prev_camera,
-                                      frame.prev_ctx, frame.width, frame.height, frame.view_height,
-                                      depth_from_camera=True)
+        out, ok, count = temporal_pass(dom, res, surf, state.reservoir, prev, frame.camera, frame.prev_camera,
+                                       frame.prev_ctx, frame.width, frame.height, frame.view_height,
+                                       depth_from_camera=True)
         if count == 0:
-            return res, 0.0
-        return out, float(count) / max(1, int(surf.valid.sum()))
+            return res, 0.0, ok
+        return out, float(count) / max(1, int(surf.valid.sum())), ok
 
     def _spatial(self, surf: DISurface, res: Reservoir, sampler: Sampler, key0, width, height, guards: GuardStats,
                  view_height=None):

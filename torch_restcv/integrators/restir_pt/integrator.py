@@ -162,6 +162,8 @@ class ReSTIRPT(Integrator):
             out.color = finite_or_zero(out.color + di.color, frame.guards, "restir_pt.color_with_di")
             out.state.di = di.state
             out.stats.update(di.stats)
+            if "confidence" not in out.diagnostics:    # no path reuse (max_depth <= 2): the DI reuse's state
+                out.diagnostics = di.diagnostics
             self.ctx.timed("di", t0)
         return out
 
@@ -182,6 +184,7 @@ class ReSTIRPT(Integrator):
         res = cand.reservoir
         ctx.timed("candidates", t0)
         stats: dict = {"restir_pt.temporal_reused": 0}
+        used = None
         cv = self.cv if self.cv.output_F else None
         dom = PathDomain(ctx=ctx, settings=s, shift_rule=self.shift_rule, sampler=frame.sampler, vbuf=prim, cv=cv,
                          guards=frame.guards)
@@ -227,4 +230,10 @@ class ReSTIRPT(Integrator):
             ctx.timed("spatial", t0)
         est = res.F if cv is not None else res.estimate()
         color = finite_or_zero(cand.emitted + est + cand.extra, frame.guards, "restir_pt.color")
-        return FrameOutput(color, PTState(reservoir=res, prim=prim, camera=camera, center=center), stats)
+        diag = {"confidence": res.M, "weight": res.W,
+                "disocclusion": (prim.valid & (~used if used is not None else torch.ones_like(prim.valid))).float()}
+        if center is not None and s.spatial:
+            diag["centre_weight"] = torch.full_like(res.W, float(ks[-1]))
+        elif center is not None:
+            diag["centre_weight"] = torch.ones_like(res.W)    # no spatial merge: the centre keeps weight 1
+        return FrameOutput(color, PTState(reservoir=res, prim=prim, camera=camera, center=center), stats, diag)
