@@ -17,7 +17,7 @@ from torch_restcv.errors import SceneError
 from torch_restcv.materials import MaterialTable
 from torch_restcv.sampling import coordinate_system, to_local
 from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference
-from torch_restcv.testing.stats import block_z
+from torch_restcv.testing.stats import assert_pt_matches, block_z
 from torch_restcv.testing.scenes import grid_mesh
 
 F64 = torch.float64
@@ -325,18 +325,7 @@ def test_pt_matches_mitsuba_normal_and_bump_maps(mi):
     scene = trc.load_scene(_image_scene_dict())
     cfg = trc.RenderConfig(method="pt", width=IMG, height=IMG, max_depth=IMG_DEPTH, jitter=True, seed=5, aovs=[])
     ours = trc.render_reference(scene, cfg, spp=64, passes=8)
-    m = ours.color.numpy().astype(np.float64)
-    assert np.isfinite(m).all()
-    diff = m - ref["color"]
-    var = ours.variance.numpy().astype(np.float64) + ref["variance"]
-    z_all = diff.sum() / math.sqrt(var.sum())
-    z = block_z(diff, var, 4)
-    print(f"\n[bump/normal] pt vs Mitsuba: image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
-          f"mean z^2 {np.mean(z ** 2):.2f}")
-    # Variances from 8 passes each (t-distributed z with 7+ dof): 5 sigma bounds on 108 blocks
-    assert abs(z_all) < 4.5
-    assert np.abs(z).max() < 5.0
-    assert np.mean(z ** 2) < 1.4 + 5.0 * math.sqrt(2.0 / z.size)
+    assert_pt_matches(ours, ref, "bump/normal")   # 8 passes each: 5 sigma bounds on 108 block-channels
     flat = _image_scene_dict()
     flat["floor"]["bsdf"] = flat["floor"]["bsdf"]["bsdf"]
     flat["back"]["bsdf"] = {"type": "twosided", "bsdf": flat["back"]["bsdf"]["bsdf"]["bsdf"]}

@@ -15,8 +15,9 @@ import torch
 
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
-from torch_restcv.testing.bsdf_checks import (F64, assert_mixed_batch_matches, bsdf_of, chi2_pvalue, direction_pairs,
-                                              draw, eval_pdf_both, sphere_grid, wo_at)
+from torch_restcv.testing.bsdf_checks import (F64, assert_edge_cases_finite, assert_mixed_batch_matches,
+                                              assert_pdf_integrates_to_sampled_mass, bsdf_of, chi2_pvalue,
+                                              direction_pairs, draw, eval_pdf_both, wo_at)
 from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference, mitsuba_si
 from torch_restcv.testing.stats import block_z
 
@@ -196,14 +197,7 @@ def test_chi2_sample_matches_pdf(name, side):
 @pytest.mark.parametrize("theta", [20.0, 70.0, 160.0])
 def test_pdf_integrates_to_sampled_mass(name, theta):
     """The pdf integrates to the probability that ``sample`` returns a valid non-delta direction."""
-    d, w = sphere_grid(200, 400)
-    wo = wo_at(theta, phi=0.4)
-    integral = float((bsdf_of(CONFIGS[name], d.shape[0]).pdf(wo.expand_as(d), d) * w).sum())
-    n = 40_000
-    s = bsdf_of(CONFIGS[name], n).sample(wo.expand(n, 3), *draw(n, 3))
-    mass = float((s.valid & ~s.delta).double().mean())
-    assert integral <= 1.0 + 1e-2
-    assert abs(integral - mass) < 1e-2 + 3 * math.sqrt(mass * (1 - mass) / n), (integral, mass)
+    assert_pdf_integrates_to_sampled_mass(CONFIGS[name], theta, exclude_delta=True)
 
 
 @pytest.mark.parametrize("name", SMOOTH)
@@ -305,20 +299,9 @@ def test_mixed_batch_matches_single_material():
 
 
 def test_edge_cases_finite():
-    wos = torch.tensor([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0], [0.6, 0, -0.8], [1e-7, 0, 1.0]], dtype=torch.float32)
     cfgs = list(CONFIGS.values()) + [{"type": "roughdielectric", "alpha": 0.0},
                                      {"type": "roughdielectric", "distribution": "ggx", "alpha": 0.0}]
-    table = MaterialTable(cfgs)
-    n = len(cfgs)
-    b = table.gather(torch.arange(n), torch.zeros(n, 2))
-    for wo in wos:
-        for u in (0.0, 0.5, 1.0 - 1e-7):
-            w = wo.expand(n, 3)
-            s = b.sample(w, torch.full((n,), u), torch.full((n, 2), u))
-            f, p = b.eval_pdf(w, torch.nn.functional.normalize(w * torch.tensor([-1, -1, 1.0]) + 1e-3, dim=-1))
-            f2, p2 = b.eval_pdf(w, -w)
-            for t in (s.wi, s.weight, s.pdf, f, p, f2, p2, b.albedo(w)):
-                assert torch.isfinite(t).all()
+    assert_edge_cases_finite(cfgs)
 
 
 @pytest.mark.parametrize("cfg, field", [

@@ -16,10 +16,11 @@ import torch_restcv as trc
 from torch_restcv.errors import SceneError
 from torch_restcv.materials import LobeFlags, MaterialKind, MaterialTable
 from torch_restcv.materials.principled import PARAMS
-from torch_restcv.testing.bsdf_checks import (F64, assert_mixed_batch_matches, bsdf_of, chi2_pvalue, direction_pairs,
-                                              draw, eval_pdf_both, sphere_grid, wo_at)
+from torch_restcv.testing.bsdf_checks import (F64, assert_edge_cases_finite, assert_mixed_batch_matches,
+                                              assert_pdf_integrates_to_sampled_mass, bsdf_of, chi2_pvalue,
+                                              direction_pairs, draw, eval_pdf_both, wo_at)
 from torch_restcv.testing.mitsuba_ref import mitsuba_dict, mitsuba_path_reference, mitsuba_si
-from torch_restcv.testing.stats import block_z
+from torch_restcv.testing.stats import assert_pt_matches, block_z
 
 K = MaterialKind
 TEX = np.random.default_rng(3).random((4, 5, 3)).astype(np.float32)
@@ -148,14 +149,7 @@ def test_chi2_sample_matches_pdf(name, theta):
 @pytest.mark.parametrize("name, theta", [("coat", 30.0), ("trans", 70.0), ("trans", 150.0), ("all", 160.0)])
 def test_pdf_integrates_to_sampled_mass(name, theta):
     """The pdf integrates to the probability that ``sample`` returns a valid direction."""
-    d, w = sphere_grid(200, 400)
-    wo = wo_at(theta, phi=0.4)
-    integral = float((bsdf_of(CONFIGS[name], d.shape[0]).pdf(wo.expand_as(d), d) * w).sum())
-    n = 40_000
-    s = bsdf_of(CONFIGS[name], n).sample(wo.expand(n, 3), *draw(n, 3))
-    mass = float(s.valid.double().mean())
-    assert integral <= 1.0 + 1e-2
-    assert abs(integral - mass) < 1e-2 + 3 * math.sqrt(mass * (1 - mass) / n), (integral, mass)
+    assert_pdf_integrates_to_sampled_mass(CONFIGS[name], theta)
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
@@ -248,21 +242,10 @@ def test_mixed_batch_matches_single_material():
 
 
 def test_edge_cases_finite():
-    wos = torch.tensor([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0], [0.6, 0, -0.8], [1e-7, 0, 1.0]])
     cfgs = list(CONFIGS.values()) + [{"type": "principled", "roughness": 0.0, "spec_trans": 1.0, "eta": 1.0},
                                      {"type": "principled", "roughness": 0.0, "clearcoat": 1.0, "clearcoat_gloss": 1.0,
                                       "specular": 0.0, "main_specular_sampling_rate": 0.0}]
-    table = MaterialTable(cfgs)
-    n = len(cfgs)
-    b = table.gather(torch.arange(n), torch.zeros(n, 2))
-    for wo in wos:
-        for u in (0.0, 0.5, 1.0 - 1e-7):
-            w = wo.expand(n, 3)
-            s = b.sample(w, torch.full((n,), u), torch.full((n, 2), u))
-            f, p = b.eval_pdf(w, torch.nn.functional.normalize(w * torch.tensor([-1, -1, 1.0]) + 1e-3, dim=-1))
-            f2, p2 = b.eval_pdf(w, -w)
-            for t in (s.wi, s.weight, s.pdf, f, p, f2, p2, b.albedo(w), b.roughness()):
-                assert torch.isfinite(t).all()
+    assert_edge_cases_finite(cfgs)
 
 
 def test_eta_from_specular_and_transmission_guards():
@@ -352,18 +335,7 @@ def test_pt_matches_mitsuba(mi):
     scene = trc.load_scene(_image_scene_dict())
     cfg = trc.RenderConfig(method="pt", width=IMG, height=IMG, max_depth=IMG_DEPTH, jitter=True, seed=5, aovs=[])
     ours = trc.render_reference(scene, cfg, spp=64, passes=8)
-    m = ours.color.numpy().astype(np.float64)
-    assert np.isfinite(m).all()
-    diff = m - ref["color"]
-    var = ours.variance.numpy().astype(np.float64) + ref["variance"]
-    z_all = diff.sum() / math.sqrt(var.sum())
-    z = block_z(diff, var, 4)
-    print(f"\n[principled] pt vs Mitsuba: image z {z_all:+.2f}, worst 4x4 block |z| {np.abs(z).max():.2f}, "
-          f"mean z^2 {np.mean(z ** 2):.2f}, relative difference {diff.sum() / ref['color'].sum():+.4f}")
-    # Variances from 8 passes each (t-distributed z with 7+ dof): 5 sigma bounds on 108 block-channels
-    assert abs(z_all) < 4.5
-    assert np.abs(z).max() < 5.0
-    assert np.mean(z ** 2) < 1.4 + 5.0 * math.sqrt(2.0 / z.size)
+    assert_pt_matches(ours, ref, "principled")   # 8 passes each: 5 sigma bounds on 108 block-channels
     plain = trc.load_scene({k: (dict(v, bsdf={"type": "diffuse"}) if k in ("tall_box", "short_box", "back") else v)
                             for k, v in _image_scene_dict().items()})
     other = trc.render_reference(plain, cfg, spp=64, passes=8)

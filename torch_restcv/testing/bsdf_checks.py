@@ -18,7 +18,7 @@ from ..materials import MaterialTable, SurfaceBSDF
 from .mitsuba_ref import mitsuba_dict, mitsuba_si
 
 __all__ = ["F64", "bsdf_of", "unit", "direction_pairs", "sphere_grid", "wo_at", "draw", "chi2_pvalue", "eval_pdf_both",
-           "assert_mixed_batch_matches"]
+           "assert_mixed_batch_matches", "assert_edge_cases_finite", "assert_pdf_integrates_to_sampled_mass"]
 
 F64 = torch.float64
 
@@ -146,3 +146,35 @@ def assert_mixed_batch_matches(cfgs: list[dict], wo: torch.Tensor, wi: torch.Ten
         torch.testing.assert_close(s.wi[lanes], si.wi)
         torch.testing.assert_close(a[lanes], bi.albedo(wo[lanes]))
     return table, b, f, uv
+
+
+def assert_edge_cases_finite(cfgs: list[dict]) -> None:
+    """Every material of ``cfgs`` answers finite values at grazing, normal and below-surface ``wo``, with
+    uniforms at 0, 1/2 and just below 1: sample, eval / pdf (near-mirror and opposite ``wi``), albedo,
+    roughness."""
+    wos = torch.tensor([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0], [0.6, 0, -0.8], [1e-7, 0, 1.0]], dtype=torch.float32)
+    table = MaterialTable(cfgs)
+    n = len(cfgs)
+    b = table.gather(torch.arange(n), torch.zeros(n, 2))
+    for wo in wos:
+        for u in (0.0, 0.5, 1.0 - 1e-7):
+            w = wo.expand(n, 3)
+            s = b.sample(w, torch.full((n,), u), torch.full((n, 2), u))
+            f, p = b.eval_pdf(w, torch.nn.functional.normalize(w * torch.tensor([-1, -1, 1.0]) + 1e-3, dim=-1))
+            f2, p2 = b.eval_pdf(w, -w)
+            for t in (s.wi, s.weight, s.pdf, f, p, f2, p2, b.albedo(w), b.roughness()):
+                assert torch.isfinite(t).all()
+
+
+def assert_pdf_integrates_to_sampled_mass(cfg: dict, theta: float, exclude_delta: bool = False) -> None:
+    """The pdf of ``cfg`` at ``wo`` (``theta`` degrees) integrated over the sphere (a 200 x 400 grid) is the
+    probability that ``sample`` returns a valid direction (a non-delta one with ``exclude_delta``), within
+    the grid's 1 % and three binomial standard errors of 40,000 samples."""
+    d, w = sphere_grid(200, 400)
+    wo = wo_at(theta, phi=0.4)
+    integral = float((bsdf_of(cfg, d.shape[0]).pdf(wo.expand_as(d), d) * w).sum())
+    n = 40_000
+    s = bsdf_of(cfg, n).sample(wo.expand(n, 3), *draw(n, 3))
+    mass = float(((s.valid & ~s.delta) if exclude_delta else s.valid).double().mean())
+    assert integral <= 1.0 + 1e-2
+    assert abs(integral - mass) < 1e-2 + 3 * math.sqrt(mass * (1 - mass) / n), (integral, mass)

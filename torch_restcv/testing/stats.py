@@ -196,3 +196,24 @@ def rel_mse_of_mean(img: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> fl
     ``ref``), minus the reference's own share: one number."""
     den = ref ** 2 + 1e-2
     return float(np.mean((img - ref) ** 2 / den) - np.mean(ref_var / den))
+
+
+def assert_pt_matches(ours, ref: dict, label: str, block: int = 4, extra: str = ""):
+    """Block z-test of a jittered ``pt`` reference ``ours`` (a Frame with ``variance``) against a Mitsuba
+    reference ``ref`` (``{"color", "variance"}`` (H, W, 3) arrays, variances of the mean): the image total
+    within 4.5, every ``block`` x ``block`` block channel within 5 and mean z^2 near 1 (both from 8+
+    passes: t-distributed with 7+ dof). Returns ``(z_all, z, diff)`` for further checks."""
+    import math
+
+    m = ours.color.numpy().astype(np.float64)
+    assert np.isfinite(m).all()
+    diff = m - ref["color"]
+    var = ours.variance.numpy().astype(np.float64) + ref["variance"]
+    z_all = diff.sum() / math.sqrt(var.sum())
+    z = block_z(diff, var, block)
+    print(f"\n[{label}] pt vs Mitsuba: image z {z_all:+.2f}, worst {block}x{block} block |z| {np.abs(z).max():.2f}, "
+          f"mean z^2 {np.mean(z ** 2):.2f}, relative difference {diff.sum() / ref['color'].sum():+.4f}{extra}")
+    assert abs(z_all) < 4.5
+    assert np.abs(z).max() < 5.0
+    assert np.mean(z ** 2) < 1.4 + 5.0 * math.sqrt(2.0 / z.size)
+    return z_all, z, diff
