@@ -60,9 +60,7 @@ def test_exported_file_and_dict_scenes_match_ours():
 
     from torch_restcv.scene.builtin import cornell_box_dict
 
-    path = Path(__file__).parent / "data" / "random_scenes" / "scene_10" / "scene.xml"
-    if not path.is_file():
-        pytest.skip(f"{path} is not there")
+    path = Path(__file__).parent / "data" / "random_scenes" / "scene_10" / "scene.xml"   # committed: must exist
     scene = trc.load_scene(str(path), resx=RES, resy=RES)
     spec = CameraSpec(mode="random", count=1, jitter=0.03, target_jitter=0.03, min_coverage=0.2)
     cam = camera_paths(scene, spec, 0, RES, RES)[0].camera_at(0, scene.camera.with_resolution(RES, RES))

@@ -301,9 +301,7 @@ class Renderer:
         aovs = self._aovs(hit_c, d_c)
         for name in REUSE_AOVS:      # the reuse state, as the integrator reported it (config checks the method)
             if name in self.cfg.aovs:
-                v = out.diagnostics.get(name)
-                v = torch.zeros(npix, device=dev) if v is None else v.to(torch.float32)
-                aovs[name] = v.reshape(self._image_shape(1))
+                aovs[name] = self._reuse_aov(name, out.diagnostics, npix).reshape(self._image_shape(1))
         ctx.timed("aovs", t0)
 
         stats: dict[str, Any] = {f"time.{k}": v for k, v in ctx.timings.items()}
@@ -316,6 +314,15 @@ class Renderer:
         stats.update(ctx.stages.end_frame())
         stats.update(out.stats)
         return Frame(color=color.view(self._image_shape(3)), aovs=aovs, stats=stats)
+
+    def _reuse_aov(self, name: str, diag: dict, npix: int) -> torch.Tensor:
+        """(npix,) float32 image of reuse AOV ``name`` from the integrator's ``FrameOutput.diagnostics``."""
+        if name in ("confidence", "weight"):
+            return diag[name].to(torch.float32)
+        if name == "disocclusion":    # hit pixels whose temporal pass took no history (all of them without one)
+            valid, reused = diag["valid"], diag["reused"]
+            return (valid if reused is None else valid & ~reused).to(torch.float32)
+        return torch.full((npix,), float(diag["centre_weight"]), device=self.device)
 
     def _image_shape(self, c: int) -> tuple[int, ...]:
         """Shape of a frame's image with ``c`` channels: (H, W, c), or (R, H, W, c) with replicas."""

@@ -72,14 +72,16 @@ class FrameInputs:
 @dataclass
 class FrameOutput:
     """``color`` (P, 3) linear radiance, the ``state`` for the next frame, ``stats`` (frame.stats
-    entries, already prefixed, e.g. ``di.temporal_reused``) and ``diagnostics``: the reuse state per
-    pixel, (P,) tensors under the names of ``config.REUSE_AOVS`` that the method has (references to
-    tensors the passes computed anyway: the Renderer copies out the ones asked for as AOVs)."""
+    entries, already prefixed, e.g. ``di.temporal_reused``) and ``diagnostics``: the reuse state as the
+    passes left it, references only (the Renderer turns the ones asked for into ``config.REUSE_AOVS``):
+    ``confidence`` / ``weight`` (P,) of the final reservoirs, ``valid`` (P,) bool primary hits,
+    ``reused`` (P,) bool history accepted this frame (None: no temporal pass ran) and
+    ``centre_weight`` (the CV merge's k of the frame, None without a control variate)."""
 
     color: torch.Tensor
     state: Any = None
     stats: dict[str, Any] = field(default_factory=dict)
-    diagnostics: dict[str, torch.Tensor] = field(default_factory=dict)
+    diagnostics: dict[str, Any] = field(default_factory=dict)
 
 
 class Integrator(ABC):

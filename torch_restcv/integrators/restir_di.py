@@ -327,10 +327,8 @@ class ReSTIRDI(Integrator):
             L = L + surf.cv_scale * (res.F - res.W[:, None] * ev.g)
         color = color + finite_or_zero(L, guards, "di.shade")
         ctx.timed("di.shade", t0)
-        diag = {"confidence": res.M, "weight": res.W,
-                "disocclusion": (surf.valid & (~used if used is not None else torch.ones_like(surf.valid))).float()}
-        if self.cv:
-            diag["centre_weight"] = torch.full_like(res.W, float(self.c) if self.opt.spatial else 1.0)
+        diag = {"confidence": res.M, "weight": res.W, "valid": surf.valid, "reused": used,
+                "centre_weight": (float(self.c) if self.opt.spatial else 1.0) if self.cv else None}
         return FrameOutput(color, DIState(res, surf), info, diag)
 
     # ------------------------------------------------------------------------------------------

@@ -55,10 +55,8 @@ from ..accel.embree import SHADOW_EPS
 from ..media import free_flight, phase_pdf, sample_phase, transmittance
 from ..numerics import GuardStats, finite_or_zero
 from ..sampling import Dim, Sampler
-from ..sampling.lights import connect_to_light
 from ..sampling.rng import mix32
-from ..tracing.bounce import _sample_with_environment, env_select_prob, sample_bsdf, sample_delta_light, \
-    sample_emitter, shade
+from ..tracing.bounce import env_select_prob, sample_bsdf, sample_delta_light, sample_emitter, sample_light, shade
 from ..vecmath import dot, length_squared, max_component, unit
 from .path import PathOutput
 
@@ -216,11 +214,7 @@ class VolPathTracer:
                 nee = media.sample_emitters.index_select(0, mk)
                 if has_lights:
                     u = Sampler.uniform(km, it, Dim.LIGHT_SELECT, 3)
-                    if p_env <= 0:
-                        ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-                        wl, dist2, cos_l, pdf_l = connect_to_light(ls, x)
-                    else:
-                        ls, wl, dist2, cos_l, pdf_l = _sample_with_environment(ctx, x, u, p_env)
+                    ls, wl, dist2, cos_l, pdf_l = sample_light(ctx, x, u, p_env)
                     ph = phase_pdf(wi, wl, g)
                     ok = nee & (cos_l > 0) & (dist2 > 0) & (pdf_l > 0)
                     tr = self.shadow_transmittance(x, None, ls.p, ls.n, mk, _substream(km, it, Dim.EXTRA3), ok)

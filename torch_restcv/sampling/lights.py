@@ -173,7 +173,6 @@ class EmitterSampler:
             # cosine at the light is 0 and every connection is invalid) on scene triangle -1, so that
             # callers that sample unconditionally get exact zeros instead of an error.
             self.table = None
-            self._pdf_area = self.tri_pdf
             self._row_tri = torch.full((1,), -1, dtype=torch.int64, device=area.device)
             self._rows = torch.zeros(1, 16, dtype=vertices.dtype, device=vertices.device)
             return

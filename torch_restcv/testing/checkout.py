@@ -1,6 +1,7 @@
 """Where the tests find their data in a source checkout: the repository (:data:`REPO`), its committed
-test data (:data:`DATA`, ``tests/data``) and the shared third-party scenes beside it
-(:data:`SHARED_SCENES`, ``../shared/scenes``).
+test data (:data:`DATA`, ``tests/data``) and the optional third-party test scenes
+(:data:`SHARED_SCENES`: ``$TORCH_RESTCV_SHARED_SCENES``, by default a ``shared/scenes`` folder next to
+the repository folder, where CI puts them; they are not part of the repository, docs/scenes.md).
 
 A clone without the shared scenes skips the tests that need them (:func:`shared_scene`,
 :func:`missing_shared`), unless ``$TORCH_RESTCV_REQUIRE_SHARED_SCENES`` is set (.ci/run sets it),
@@ -17,7 +18,7 @@ __all__ = ["REPO", "DATA", "SHARED_SCENES", "REQUIRE_SHARED_SCENES", "missing_sh
 
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO / "tests" / "data"
-SHARED_SCENES = REPO.parent / "shared" / "scenes"
+SHARED_SCENES = Path(os.environ.get("TORCH_RESTCV_SHARED_SCENES") or REPO.parent / "shared" / "scenes")
 REQUIRE_SHARED_SCENES = os.environ.get("TORCH_RESTCV_REQUIRE_SHARED_SCENES", "") not in ("", "0")
 
 

@@ -40,7 +40,7 @@ from ..sampling.lights import connect_to_light
 from ..vecmath import dot, length_squared, max_component, unit
 from .surface import SurfaceInteraction
 
-__all__ = ["Vertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "shadow_test",
+__all__ = ["Vertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "sample_light", "shadow_test",
            "sample_bsdf", "russian_roulette", "Lanes", "Recorder", "BounceEngine", "interaction",
            "env_select_prob", "environment_hit", "sample_delta_light", "delta_light_value"]
 
@@ -154,11 +154,7 @@ def sample_emitter(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Tensor
     solid-angle density times ``env_select``.
     """
     u = Sampler.uniform(key, depth, Dim.LIGHT_SELECT, 3)
-    if env_select <= 0:
-        ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
-        wi, dist2, cos_l, pdf_l = connect_to_light(ls, v.si.p)
-    else:
-        ls, wi, dist2, cos_l, pdf_l = _sample_with_environment(ctx, v.si.p, u, env_select)
+    ls, wi, dist2, cos_l, pdf_l = sample_light(ctx, v.si.p, u, env_select)
     f, pdf_b = v.bsdf.eval_pdf(v.wo, v.to_local(wi))
     ok = (cos_l > 0) & (dist2 > 0) & (max_component(f) > 0)
     if v.bsdf.may_have_delta:   # scene.features: no delta lobes -> no delta mask
@@ -166,6 +162,17 @@ def sample_emitter(ctx, v: Vertex, key: torch.Tensor, depth, valid: torch.Tensor
     if valid is not None:
         ok = ok & valid
     return EmitterSample(ls=ls, u=u, wi=wi, dist2=dist2, cos_l=cos_l, pdf_l=pdf_l, f=f, pdf_b=pdf_b, ok=ok)
+
+
+def sample_light(ctx, p: torch.Tensor, u: torch.Tensor, env_select: float = 0.0):
+    """A light point for each shading point ``p`` (N, 3) from uniforms ``u`` (N, 3) (selection, position),
+    connected to it: ``(LightSample, wi, dist2, cos_l, pdf_l)`` as :func:`sample_emitter` describes (the
+    environment with probability ``env_select``). The part of NEE that needs no BSDF: surface and
+    medium vertices share it."""
+    if env_select <= 0:
+        ls = ctx.emitters.sample(u[:, 0], u[:, 1:3])
+        return (ls, *connect_to_light(ls, p))
+    return _sample_with_environment(ctx, p, u, env_select)
 
 
 def _sample_with_environment(ctx, p: torch.Tensor, u: torch.Tensor, env_select: float):

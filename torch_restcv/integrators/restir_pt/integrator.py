@@ -230,10 +230,7 @@ class ReSTIRPT(Integrator):
             ctx.timed("spatial", t0)
         est = res.F if cv is not None else res.estimate()
         color = finite_or_zero(cand.emitted + est + cand.extra, frame.guards, "restir_pt.color")
-        diag = {"confidence": res.M, "weight": res.W,
-                "disocclusion": (prim.valid & (~used if used is not None else torch.ones_like(prim.valid))).float()}
-        if center is not None and s.spatial:
-            diag["centre_weight"] = torch.full_like(res.W, float(ks[-1]))
-        elif center is not None:
-            diag["centre_weight"] = torch.ones_like(res.W)    # no spatial merge: the centre keeps weight 1
+        # The reuse state as it stands (references, nothing computed): config.REUSE_AOVS.
+        diag = {"confidence": res.M, "weight": res.W, "valid": prim.valid, "reused": used,
+                "centre_weight": None if center is None else (float(ks[-1]) if s.spatial else 1.0)}
         return FrameOutput(color, PTState(reservoir=res, prim=prim, camera=camera, center=center), stats, diag)
