@@ -441,9 +441,10 @@ def _write_frame(cfg, scene, scene_index, path_index, entry, unit_hash, label, s
     chash = _config_hash(unit_hash, seed, f)
     t_write = time.perf_counter()
     files, store_stems = [], []
+    # The camera's Noisebase arrays (matrices for the record too; no projection matrix for orthographic)
+    cam_data = _noisebase_camera(cam, width, height) if cam.type != "orthographic" else None
     if nb:
         # ---- Noisebase: one chunk per array in each method's sequence store ------------
-        cam_data = _noisebase_camera(cam, width, height)
         layers = sorted(stores[outs[0][0]]._arrays())
         for mi_, (name, fr) in enumerate(outs):
             data = _noisebase_frame(fr, cam, width, height, ref, var, cfg.output.noisebase_color,
@@ -477,8 +478,8 @@ def _write_frame(cfg, scene, scene_index, path_index, entry, unit_hash, label, s
         "spp": {n: int(fr.stats.get("spp", 1)) for n, fr in outs},
         "samples": {n: int(fr.replicas) for n, fr in outs},
         "camera": cam.to_world.double().cpu().tolist(), "fov": cam.fov, "fov_axis": cam.fov_axis,
-        "camera_matrices": {k: v.tolist() for k, v in _noisebase_camera(cam, width, height).items()
-                            if k in ("view_proj_mat", "proj_mat")} if cam.type != "orthographic" else None,
+        "camera_matrices": {k: v.tolist() for k, v in cam_data.items()
+                            if k in ("view_proj_mat", "proj_mat")} if cam_data is not None else None,
         "format": cfg.output.format, "reference_kind": cfg.reference.kind,
         "timings": {**times, "reference": ref_s, "write": write_s, "frame": frame_s},
         "throughput": _frame_throughput(times, ref_s, frame_s),
