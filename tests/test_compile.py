@@ -1,5 +1,5 @@
 """RenderConfig.compile: the switch validates, ``off`` never compiles, ``auto`` switches at its frame,
-and compiled stages (the bounce engine's and the hybrid shift's reconnection) give the eager images
+and compiled stages (the bounce engine's, the hybrid shift's and ReSTIR DI's) give the eager images
 to float rounding (integrators/compiled.py).
 
 The tests that really compile (``test_compiled_equals_eager``, ``test_compiled_shift_equals_eager``,
@@ -262,7 +262,7 @@ def test_masked_dispatch_only_for_multi_kind_tables():
 def _spy_stages(r):
     """Wrap every compiled stage of renderer ``r`` in a :class:`_CallSpy`; returns them by name."""
     spies = {}
-    for name in compiled.STAGES + compiled._QUERY:
+    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES):
         stage = getattr(r.ctx.stages, name)
         assert isinstance(stage, compiled._CompiledStage)
         spies[name] = _CallSpy(stage)
@@ -294,7 +294,7 @@ def test_compiled_multi_material_scene(tmp_path):
         comp = [r.render_frame() for _ in range(3)]
         assert all(c.stats["compile.eager"] == [] for c in comp)
         bsdf_stages = ["interaction", "sample_emitter_visible", "sample_bsdf"] + (
-            list(compiled.SHIFT_STAGES) if method != "pt" else [])
+            list(compiled.SHIFT_STAGES + compiled.DI_STAGES) if method != "pt" else [])
         _assert_bsdf_stages_compiled(spies, bsdf_stages)
         for e, c in zip(eager, comp):
             assert float(e.color.amax()) > 0
@@ -355,8 +355,66 @@ def test_compiled_shift_environment_and_delta_ends(tmp_path, traced_only):
     anim = moving_camera(scene)
     cfg = dict(method="restir_pt", max_depth=4, seed=3, width=12, height=10)
     _, eager = render(scene, 3, animation=anim, **cfg)
-    r, comp = render(scene, 3, animation=anim, compile="on", **cfg)
+    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg), animation=anim)
+    spies = _spy_stages(r)
+    comp = [r.render_frame() for _ in range(3)]
     assert all(c.stats["compile.eager"] == [] for c in comp)
+    # ReSTIR DI's direct light: environment and delta-light samples through the compiled DI stages
+    _assert_bsdf_stages_compiled(spies, compiled.DI_STAGES)
     for e, c in zip(eager, comp):
         assert float(e.color.amax()) > 0
         torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
+
+
+@pytest.mark.slow   # the real inductor compile of ReSTIR DI's three stages: about 20 s with a warm cache
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di"])
+def test_compiled_di_stages_equal_eager(box, method):
+    """ReSTIR DI with a moving camera: its light candidates, evaluations and the reuse passes' cross
+    evaluations with their shadow rays run as the compiled DI stages (one graph each, nothing left eager)
+    and the frames equal eager to float rounding."""
+    torch._dynamo.reset()   # dynamo's recompile limit per function counts the graphs earlier tests traced
+    anim = moving_camera(box)
+    _, eager = render(box, 4, animation=anim, method=method, seed=3)
+    r = trc.Renderer(box, trc.RenderConfig(aovs=[], method=method, seed=3, compile="on"), animation=anim)
+    spies = _spy_stages(r)
+    comp = [r.render_frame() for _ in range(4)]
+    _assert_bsdf_stages_compiled(spies, compiled.DI_STAGES)
+    # (a stage compiles one graph per argument layout it meets, all within the first frames of reuse)
+    assert comp[-1].stats["compile.eager"] == [] and comp[-1].stats["compile.graphs"] == 0
+    for e, c in zip(eager, comp):
+        assert float(e.color.amax()) > 0
+        torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
+
+
+def test_masked_di_visibility_equals_the_compacted_one(tmp_path):
+    """DI's fixed-shape visibility (an intersector id: every row in the batch, the others masked; what the
+    compiled stage traces) answers exactly as the compacted eager one, for area-light points, environment
+    directions and point / directional lights, on random rows."""
+    from torch_restcv.integrators.di.shading import DIShading, evaluate, visibility
+    from torch_restcv.integrators.restir_di import ReSTIRDI
+    from torch_restcv.testing.scenes import DELTA_LIGHTS, ENVMAP, SPHERE, area_light, scene_xml, sky, write_sky
+
+    write_sky(tmp_path / "sky.exr", sky())
+    lights = ENVMAP.format(scale=0.5, angle=35) + area_light(4) + DELTA_LIGHTS["point"] + DELTA_LIGHTS["directional"]
+    scene = trc.load_scene(str(scene_xml(tmp_path, lights, "a.xml", obj=SPHERE)))
+    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], method="restir_di", width=24, height=20, seed=1))
+    ctx, cam = r.ctx, r.camera
+    integ = r.integrator
+    assert isinstance(integ, ReSTIRDI) and integ._far
+    from torch_restcv.scene.camera import film_position, generate_rays
+
+    n = 24 * 20
+    o, d = generate_rays(cam, film_position(torch.arange(n), 24, 20, 0.5), 24, 20)
+    surf = DIShading.from_hits(ctx, ctx.intersector.intersect(o, d), o, d)
+    g = torch.Generator().manual_seed(0)
+    y, _ = integ._sample_lights(torch.rand(n, 3, generator=g))
+    ev = evaluate(surf, y, integ.lights, integ.target, need_g=False)
+    need = (torch.rand(n, generator=g) < 0.7) & ev.ok
+    kinds = {"env": ev.env, "delta": ev.delta, "far": ev.far, "area": ~ev.env & ~ev.delta}
+    assert all(bool((need & k).any()) for k in kinds.values()), {k: int((need & v).sum()) for k, v in kinds.items()}
+    eager = visibility(ctx.intersector, surf, ev, need, directions=True)
+    masked = visibility(ctx.intersector.id, surf, ev, need, directions=True)
+    assert torch.equal(eager, masked)
+    assert bool(eager.any()) and not bool(eager[~need].any())
+    assert torch.equal(visibility(ctx.intersector, surf, ev, need & kinds["area"]),
+                       visibility(ctx.intersector.id, surf, ev, need & kinds["area"]))

@@ -49,8 +49,14 @@ graph; the intersector's id is passed as ``scene_id``, a dynamic int (``dynamic_
 renderer shares the one graph. The hybrid shift's :data:`SHIFT_STAGES` do the same: ``reconnect``
 (the reconnection with its visibility ray, ``occluded``) and ``replay_vertex`` (one replayed prefix
 vertex with its continuation ray, ``intersect``); the shift's row selections (``nonzero`` of the
-lanes still alive, the gathers and scatters of their rows) stay eager between the graphs. A stage
-compiles in the first frame that calls it (the temporal pass's shifts: the second frame).
+lanes still alive, the gathers and scatters of their rows) stay eager between the graphs. ReSTIR DI's
+:data:`DI_STAGES` do the same for the direct light: the initial light candidates (light sampling and the
+K BSDF evaluations per pixel), every evaluation of a light sample at a surface, and the reuse passes'
+cross evaluations with their shadow rays (fixed shape: the rows that trace nothing are masked, not
+compacted). A DI stage's lane count is that of its surfaces (``len`` of the DIShading batch) and, with
+``per_surface`` = k, the k N light samples'. A stage compiles in the first frame that calls it (the
+temporal pass's shifts: the second frame), one graph per argument layout it meets (a packed row gather
+or a contiguous batch; the DI stages meet a few in the first frames of reuse).
 
 ``frame.stats`` (modes ``on`` / ``auto``): ``time.compile`` seconds spent compiling in the frame
 (part of the stage time and ``time.total``), ``compile.graphs`` dynamo compilations in the frame
@@ -70,7 +76,7 @@ from .. import profile as _profile
 from ..shift import hybrid as _hybrid
 from ..tracing import bounce
 
-__all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES", "SHIFT_STAGES"]
+__all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES", "SHIFT_STAGES", "DI_STAGES"]
 
 #: The values of ``RenderConfig.compile``.
 COMPILE_MODES = ("off", "on", "auto")
@@ -95,7 +101,14 @@ _WITH_QUERY = ("sample_emitter_visible",)   # bounce-engine stages whose graph h
 #: through the ``intersect`` op). The compactions between them (``nonzero`` of the lanes that go on,
 #: their gathers and scatters) stay eager in ``shift_paths``.
 SHIFT_STAGES = ("reconnect", "replay_vertex")
-_QUERY = _WITH_QUERY + SHIFT_STAGES   # stages that get the intersector's id as ``scene_id``
+#: ReSTIR DI's stages (integrators/restir_di.py, di/shading.py), each one graph: ``di_light_candidates`` the
+#: initial RIS candidates (light sampling, the K BSDF evaluations per pixel at L K lanes, the RIS weights:
+#: ``restir_di.light_candidates``), ``di_evaluate`` a light sample's evaluation at a surface (``evaluate``:
+#: the initial pick, the BSDF candidate, the CV's own terms, the shading) and ``di_evaluate_visible`` the
+#: cross evaluation of the reuse passes with its shadow rays (``evaluate_visible``: fixed shape, the
+#: ``occluded`` op inside). The passes' row selections stay eager between them.
+DI_STAGES = ("di_light_candidates", "di_evaluate", "di_evaluate_visible")
+_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_visible",)   # stages that get the intersector's id as ``scene_id``
 
 
 
@@ -113,9 +126,21 @@ def sample_emitter_visible(ctx, v, si, key, depth, valid=None, env_select: float
     return es, visible(scene_id, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
 
 
-#: Stage functions that are not :mod:`.bounce`'s own (name -> function).
+#: Stage functions that are not :mod:`.bounce`'s own (name -> function); ReSTIR DI's are added on first
+#: use (:func:`_own`: restir_di imports the render context, which imports this module).
 _OWN = {"sample_emitter_visible": sample_emitter_visible, "reconnect": _hybrid._reconnect,
         "replay_vertex": _hybrid._replay_vertex}
+
+
+def _own() -> dict:
+    """:data:`_OWN` with ReSTIR DI's :data:`DI_STAGES`."""
+    if "di_evaluate" not in _OWN:
+        from . import restir_di
+        from .di import shading
+
+        _OWN.update(di_light_candidates=restir_di.light_candidates, di_evaluate=shading.evaluate,
+                    di_evaluate_visible=shading.evaluate_visible)
+    return _OWN
 
 _COMPILED: dict[str, Callable] = {}     # stage name -> torch.compile wrapper, shared by all renderers
 _KERNELS: dict[str, int] = {}           # stage name -> kernels inductor generated for its latest graph
@@ -163,20 +188,23 @@ def _compiled(name: str) -> Callable:
     fn = _COMPILED.get(name)
     if fn is None:
         # dynamic=None: static sizes except those marked (_mark_lanes, dynamic_sources in __call__).
-        fn = _COMPILED[name] = torch.compile(_OWN.get(name) or getattr(bounce, name), dynamic=None, fullgraph=True,
+        fn = _COMPILED[name] = torch.compile(_own().get(name) or getattr(bounce, name), dynamic=None, fullgraph=True,
                                              backend=BACKEND)
     return fn
 
 
-def _mark_lanes(obj, n: int, depth: int = 0) -> None:
-    """Mark the lane axis (leading size ``n``) of every tensor in ``obj`` (a tensor, or a dataclass or
-    tuple of them, nested: Vertex -> SurfaceInteraction, SurfaceBSDF; the footprint rule's cone tuples)
-    dynamic; all other sizes stay static."""
+def _mark_lanes(obj, n, depth: int = 0) -> None:
+    """Mark the lane axis (leading size ``n``, an int or a set of them) of every tensor in ``obj`` (a tensor,
+    or a dataclass, tuple or dict of them, nested: Vertex -> SurfaceInteraction, SurfaceBSDF; the footprint
+    rule's cone tuples; DI's light payloads) dynamic; all other sizes stay static."""
     if isinstance(obj, torch.Tensor):
-        if obj.dim() >= 1 and obj.shape[0] == n:
+        if obj.dim() >= 1 and (obj.shape[0] == n if isinstance(n, int) else obj.shape[0] in n):
             torch._dynamo.maybe_mark_dynamic(obj, 0)
     elif depth < 3 and isinstance(obj, (tuple, list)):
         for x in obj:
+            _mark_lanes(x, n, depth + 1)
+    elif depth < 3 and isinstance(obj, dict):   # a DI light-sample payload
+        for x in obj.values():
             _mark_lanes(x, n, depth + 1)
     elif depth < 3 and dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         for f in dataclasses.fields(obj):
@@ -194,6 +222,8 @@ def _fresh_all(a):
         return _fresh(a)
     if isinstance(a, tuple):
         return tuple(_fresh(x) if isinstance(x, torch.Tensor) else x for x in a)
+    if isinstance(a, dict):
+        return {k: _fresh(x) if isinstance(x, torch.Tensor) else x for k, x in a.items()}
     return a
 
 
@@ -203,17 +233,22 @@ class _CompiledStage:
 
     def __init__(self, owner: "Stages", name: str):
         self.owner, self.name = owner, name
-        self.eager = _OWN.get(name) or getattr(bounce, name)
+        self.eager = _own().get(name) or getattr(bounce, name)
         self.fn = _compiled(name)
         from torch._inductor import metrics   # generated_kernel_count: the kernels of a graph (profile.py)
 
         self._metrics = metrics
 
     def __call__(self, *args, **kwargs):
-        # The lane count N is the leading size of the first tensor argument (prim or key).
-        lanes = next((a for a in args if isinstance(a, torch.Tensor)), None)
-        if self.fn is self.eager or lanes is None or lanes.shape[0] < 2:
+        # The lane count N is the leading size of the first tensor argument (prim or key), or of the first
+        # DI shading batch (the DI stages' surfaces); ``per_surface`` = k: the k N (or N / k) lanes of the
+        # light samples are lanes too.
+        lanes = next((a.shape[0] if isinstance(a, torch.Tensor) else len(a) for a in args
+                      if isinstance(a, torch.Tensor) or hasattr(a, "shading_rows")), None)
+        if self.fn is self.eager or lanes is None or lanes < 2:
             return self.eager(*args, **kwargs)   # (N < 2: dynamo would specialise a graph on N = 0 / 1)
+        k = int(kwargs.get("per_surface", 1))
+        sizes = {lanes, lanes * k, lanes // k} if k > 1 else lanes
         if self.name in _QUERY:   # the intersector's id: an int of the graph, dynamic (one graph for every scene)
             kwargs = {**kwargs, "scene_id": args[0].intersector.id}
         # One graph per stage for every bounce, frame size and depth: fresh contiguous tensor
@@ -225,7 +260,7 @@ class _CompiledStage:
         args = tuple(_fresh_all(a) for a in args)
         kwargs = {k: _fresh_all(v) for k, v in kwargs.items()}
         for a in (*args, *kwargs.values()):
-            _mark_lanes(a, lanes.shape[0])
+            _mark_lanes(a, sizes)
         s0, n0 = _CompileClock.seconds, _CompileClock.count
         k0 = self._metrics.generated_kernel_count
         try:
@@ -287,12 +322,12 @@ class Stages:
     def _use_eager(self) -> None:
         for name in ("interaction", "shade", "emitter_hit", "sample_emitter", "sample_bsdf"):
             setattr(self, name, getattr(bounce, name))
-        for name, fn in _OWN.items():
+        for name, fn in _own().items():
             setattr(self, name, fn)
 
     def _use_compiled(self) -> None:
         _CompileClock.install()
-        for name in STAGES + _QUERY:
+        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES):
             setattr(self, name, _CompiledStage(self, name))
         self.on = True
 

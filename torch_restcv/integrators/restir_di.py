@@ -324,7 +324,7 @@ class ReSTIRDI(Integrator):
 
         # ---- Shading with the true BSDF ------------------------------------------------------
         t0 = time.perf_counter()
-        ev = evaluate(surf, res.y, self.lights, self.target, need_g=self.cv)
+        ev = ctx.stages.di_evaluate(surf, res.y, self.lights, self.target, need_g=self.cv)
         L = res.W[:, None] * ev.c
         if self.cv:
             L = L + surf.cv_scale * (res.F - res.W[:, None] * ev.g)
@@ -366,7 +366,7 @@ class ReSTIRDI(Integrator):
         if nB:
             yb = self._bsdf_candidate(surf, key0, L_direct, guards)
             yb = {k: v[live] for k, v in yb.items()}
-            ev = evaluate(sl, yb, self.lights, self.target, need_g=False)
+            ev = ctx.stages.di_evaluate(sl, yb, self.lights, self.target, need_g=False)
             src = K * self._light_pdf(yb) if K > 0 else torch.zeros_like(ev.pdf_b)
             src = src + ev.pdf_b
             w = safe_div(ev.p_hat * (K + nB), src)
@@ -388,7 +388,7 @@ class ReSTIRDI(Integrator):
 
         # Visibility of the chosen candidate: occluded -> W = 0 (and p̂ V = 0).
         t0 = time.perf_counter()
-        ev = evaluate(sl, res.y, self.lights, self.target, need_g=self.cv)
+        ev = ctx.stages.di_evaluate(sl, res.y, self.lights, self.target, need_g=self.cv)
         t1 = time.perf_counter()
         vis = visibility(ctx.intersector, sl, ev, res.W > 0, directions=self._far)
         ctx.timed("di.shadow", t1)
@@ -504,12 +504,8 @@ class ReSTIRDI(Integrator):
         dev = live.device
         nl = live.numel()
         keys = sampler.key(live[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1)   # (L K,) pixel-major
-        u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
-        y, p_light = self._sample_lights(u)
-        ev = evaluate(sl, y, self.lights, self.target, need_g=False, per_surface=K)
-        src = K * p_light + nB * ev.pdf_b
-        w = safe_div(ev.p_hat * (K + nB), src)
-        return {k: v.view(nl, K, *v.shape[1:]) for k, v in y.items()}, w.view(nl, K), ev.p_hat.view(nl, K)
+        y, w, p_hat = self.ctx.stages.di_light_candidates(self, keys, sl, self.lights, nB, per_surface=K)
+        return {k: v.view(nl, K, *v.shape[1:]) for k, v in y.items()}, w.view(nl, K), p_hat.view(nl, K)
 
     def _bsdf_candidate(self, surf: DIShading, key0, L_direct: torch.Tensor, guards: GuardStats) -> dict:
         """Trace one BSDF sample per pixel: the light point it hits (``tri`` -1 if none) as payload
@@ -558,6 +554,9 @@ class ReSTIRDI(Integrator):
         """Evaluate samples ``y`` at ``surf`` in the scene of ``ctx`` (default: this frame's) and trace
         their visibility where ``need``: ``(ev, p̂ V)``."""
         ctx = self.ctx if ctx is None else ctx
+        if self.ctx.stages.on:   # one compiled stage, its shadow rays inside (no di.shadow timing then)
+            return self.ctx.stages.di_evaluate_visible(ctx, surf, y, self.lights_for(ctx.geometry), self.target,
+                                                       self.cv, need, self._far)
         ev = evaluate(surf, y, self.lights_for(ctx.geometry), self.target, need_g=self.cv)
         t1 = time.perf_counter()
         vis = visibility(ctx.intersector, surf, ev, need & ev.ok, directions=self._far)
@@ -582,7 +581,7 @@ class ReSTIRDI(Integrator):
         g = torch.zeros(n, 3, device=rows.device)
         if rows.numel():
             ctx = self.ctx if ctx is None else ctx
-            g[rows] = evaluate(surf, y, self.lights_for(ctx.geometry), self.target).g
+            g[rows] = self.ctx.stages.di_evaluate(surf, y, self.lights_for(ctx.geometry), self.target).g
         return g
 
     def _temporal(self, surf: DIShading, res: Reservoir, state: DIState, frame: FrameInputs, key0):
@@ -775,6 +774,22 @@ class _LightCandidates:
         return finalize_gris(out, norm=n_valid + 1.0, guards=self.dom.guards)
 
 
+def light_candidates(integ: ReSTIRDI, keys: torch.Tensor, sl: DIShading, lights: LightTable, nB: int, per_surface: int):
+    """The RIS candidates of :meth:`ReSTIRDI._light_candidates`: K = ``per_surface`` light samples
+    (:meth:`ReSTIRDI._sample_lights` from the uniforms of ``keys`` (L K,), pixel-major) for each of the L
+    surfaces ``sl``, evaluated there (``lights``: the frame's :class:`LightTable`), with their balance-heuristic RIS weights over K light and ``nB`` BSDF
+    candidates, ``(K + nB) p̂ / (K p_light + nB p_bsdf)``. Returns ``(y, w (L K,), p̂ (L K,))``.
+
+    The ``di_light_candidates`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, the light
+    sampling, the L K BSDF evaluations and the weights are one graph."""
+    K = int(per_surface)
+    u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
+    y, p_light = integ._sample_lights(u)
+    ev = evaluate(sl, y, lights, integ.target, need_g=False, per_surface=K)
+    src = K * p_light + nB * ev.pdf_b
+    return y, safe_div(ev.p_hat * (K + nB), src), ev.p_hat
+
+
 def _kept(tri: torch.Tensor) -> torch.Tensor:
     """(R,) bool: samples that no mesh animation moves (environment directions, delta lights): their
     shift Jacobian is 1."""
@@ -783,4 +798,4 @@ def _kept(tri: torch.Tensor) -> torch.Tensor:
 
 def _g_own(surf: DIShading, res: Reservoir, integ: ReSTIRDI) -> torch.Tensor:
     """CV integrand g of each reservoir's own sample at its own surface (visible where W > 0)."""
-    return evaluate(surf, res.y, integ.lights, integ.target).g
+    return integ.ctx.stages.di_evaluate(surf, res.y, integ.lights, integ.target).g

@@ -251,8 +251,10 @@ class SurfaceBSDF:
             return None
         impl = registry.tables().by_code
         sk = self._scene_kinds
-        if (sk is None or len(sk) <= 1) and self._kinds is not None:
+        if (sk is None or len(sk) <= 1) and self._kinds is not None and len(self._kinds) <= 1:
             return None   # the kind is static (a single-kind table): today's path
+        # (a single-kind table's batch that also holds lanes without a hit, kind NONE, as DI's V-buffer
+        # does: masked over the table's kind, so that the NONE lanes keep 0 without a sub-batch)
         if sk is None:
             sk = tuple(sorted(impl))
         return tuple(impl[k] for k in sk if k in impl)

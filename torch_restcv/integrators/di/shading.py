@@ -55,8 +55,8 @@ from ...shift import PrimaryHits
 from ...vecmath import dot, flip_z, take, unit
 from ..vbuffer import primary_interaction
 
-__all__ = ["DIShading", "LightEval", "LightTable", "ENV_TRI", "DELTA_TRI", "evaluate", "proxy_lobes", "proxy_weights",
-           "visibility", "PROXY_TERMS"]
+__all__ = ["DIShading", "LightEval", "LightTable", "ENV_TRI", "DELTA_TRI", "evaluate", "evaluate_visible", "proxy_lobes",
+           "proxy_weights", "visibility", "PROXY_TERMS"]
 
 _INV_PI = 1.0 / math.pi
 MIX_EPS = 1e-7        # release: diffuseSpecularMix guard (dw + sw <= 1e-7 -> mix 1)
@@ -355,7 +355,8 @@ def _repeat_bsdf(bsdf: SurfaceBSDF, k: int) -> SurfaceBSDF:
     """
     if k == 1:
         return bsdf
-    kinds = bsdf.kinds_present()
+    # (traced, the kinds are the scene's: the masked dispatch reads ``_scene_kinds``, not these)
+    kinds = bsdf._kinds if torch.compiler.is_compiling() else bsdf.kinds_present()
     rows = torch.arange(len(bsdf), device=bsdf.kind.device).repeat_interleave(k)
     return dataclasses.replace(bsdf[rows], _kinds=kinds)
 
@@ -468,7 +469,14 @@ def visibility(intersector, surf: DIShading, ev: LightEval, need: torch.Tensor, 
     payload with ``dir`` or ``light``). Such a sample is visible when the ray from the surface towards
     its direction ``ev.w`` leaves the scene (no tmax): one more ray batch over the same rows. Point and
     spot lights take the segment batch, to the light's position ``ev.q``.
+
+    ``intersector``: an :class:`~torch_restcv.accel.EmbreeIntersector` (eager: the rows ``need`` are
+    compacted first, one host sync), or its ``id`` (an int: the fixed-shape form of a compiled stage, every
+    row in the batch and the others masked, through the ``torch_restcv`` ray-query ops of accel/ops.py;
+    Embree skips a masked ray before traversal, and the answers are those of the compacted batch).
     """
+    if isinstance(intersector, int):
+        return _visibility_masked(intersector, surf, ev, need, directions)
     out = torch.zeros_like(need)
     idx = torch.nonzero(need).flatten()
     if idx.numel() == 0:
@@ -485,3 +493,28 @@ def visibility(intersector, surf: DIShading, ev: LightEval, need: torch.Tensor, 
     free = ~intersector.occluded(offset_ray_origin(p, ng, w), w, tmax) & env
     out[idx] = vis | free
     return out
+
+
+def _visibility_masked(scene_id: int, surf: DIShading, ev: LightEval, need: torch.Tensor, directions: bool):
+    """:func:`visibility` without compaction: every row traced where ``need``, the others masked."""
+    from ...accel.ops import occluded, visible
+
+    if not directions:
+        return visible(scene_id, surf.p, surf.ng, ev.q, ev.n_l, mask=need)
+    vis = visible(scene_id, surf.p, surf.ng, ev.q, ev.n_l, mask=need & ~ev.far)
+    far = need & ev.far
+    tmax = torch.where(far, torch.full_like(ev.dist, _RAY_INF), torch.full_like(ev.dist, -1.0))
+    free = ~occluded(scene_id, offset_ray_origin(surf.p, surf.ng, ev.w), ev.w, tmax) & far
+    return vis | free
+
+
+def evaluate_visible(ctx, surf: DIShading, y: dict, lights: LightTable, target: str, need_g: bool,
+                     need: torch.Tensor, directions: bool = False, scene_id: int | None = None):
+    """:func:`evaluate` of samples ``y`` at ``surf`` (N rows) and their :func:`visibility` where ``need`` and
+    p̂ > 0: ``(ev, p̂ V (N,))``. The ``di_evaluate_visible`` stage of ``ctx.stages`` (integrators/compiled.py):
+    eager (``scene_id`` None) the rows to trace are compacted; compiled, one fixed-shape graph with the
+    ``torch_restcv::occluded`` query inside."""
+    ev = evaluate(surf, y, lights, target, need_g=need_g)
+    vis = visibility(ctx.intersector if scene_id is None else scene_id, surf, ev, need & ev.ok,
+                     directions=directions)
+    return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
