@@ -73,6 +73,9 @@ VARIANTS = {
                   ("cornell_moving_camera", "random_all")),
     "pt_reservoir_direct": (("restir_pt", "restcv"), {"pt_reuse": {"direct": "reservoir", "neighbors": 4}},
                             ("cornell_glossy_moving_meshes", "random_area")),
+    "reciprocal": (("restir_di", "restcv_di", "restir_pt", "restcv", "stcv"),
+                   {"di": {"pattern": "reciprocal"}, "pt_reuse": {"pattern": "reciprocal"}},
+                   ("cornell_moving_camera", "random_all", "glossy_room")),
     "float16": (("restir_di", "restcv_di", "restir_pt", "restcv"), {"precision": "float16"},
                 ("cornell_moving_camera",)),
 }

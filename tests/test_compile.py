@@ -162,14 +162,15 @@ def test_compiled_shift_equals_eager(box, method):
     reconnection and prefix replay run as their compiled stages (one graph each, with the occluded /
     intersect op inside; compile.eager empty) and the frames equal eager to float rounding."""
     anim = moving_camera(box)
-    _, eager = render(box, 3, animation=anim, method=method, max_depth=4, seed=3)
+    _, eager = render(box, 4, animation=anim, method=method, max_depth=4, seed=3)
     r = trc.Renderer(box, trc.RenderConfig(aovs=[], method=method, max_depth=4, seed=3, compile="on"), animation=anim)
     spies = []
     for name in compiled.SHIFT_STAGES:
         assert isinstance(getattr(r.ctx.stages, name), compiled._CompiledStage)
         spies.append(_CallSpy(getattr(r.ctx.stages, name)))
         setattr(r.ctx.stages, name, spies[-1])
-    comp = [r.render_frame() for _ in range(3)]
+    # (the direct light's DI stages compile one graph per argument layout within the first frames of reuse)
+    comp = [r.render_frame() for _ in range(4)]
     for spy in spies:
         assert spy.calls > 0 and spy.fn.fn is not spy.fn.eager       # called, and still compiled
     assert comp[-1].stats["compile.eager"] == [] and comp[-1].stats["compile.graphs"] == 0

@@ -82,6 +82,7 @@ def test_spatial_over_empty_reservoirs_costs_nothing_and_counts_every_neighbor(m
         return lambda *a, **k: (calls.append(name), fn(*a, **k))[1]
     monkeypatch.setattr(di_mod, "evaluate", counted("evaluate", evaluate))
     monkeypatch.setattr(di_mod, "visibility", counted("visibility", visibility))
+    monkeypatch.setattr(r.ctx.stages, "di_evaluate", counted("evaluate", r.ctx.stages.di_evaluate))   # (eager stages)
     sampler = Sampler(0, 0)
     key0 = sampler.key(torch.arange(n), 0)
     out, _ = integ._spatial(surf, res, sampler, key0, RES, RES, GuardStats())

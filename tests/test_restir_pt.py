@@ -129,7 +129,7 @@ def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
     calls = []
 
     def spy(*a, **kw):
-        calls.append(1)
+        calls.append(a[0].shape[0])
         return screen.pairwise_neighbor_weight(*a, **kw)
 
     monkeypatch.setattr(passes, "pairwise_neighbor_weight", spy)
@@ -137,8 +137,9 @@ def test_reuse_passes_use_the_shared_screen_space_toolkit(boxes, monkeypatch):
     o, d, hit = box.rays(box.scene.camera)
     frame = FrameInputs(hit=hit, o=o, d=d, camera=box.scene.camera, prev_camera=None, prev_ctx=None,
                         sampler=Sampler(1, 0), guards=GuardStats(), width=W, height=H)
-    ReSTIRPT(box.ctx, settings(spatial=True), DEPTH).render(frame, None)
-    assert len(calls) == 3   # one per neighbour slot
+    out = ReSTIRPT(box.ctx, settings(spatial=True), DEPTH).render(frame, None)
+    # once per round, over the accepted pairs of all 3 neighbour slots (2 shifts each)
+    assert len(calls) == 1 and 2 * calls[0] == out.stats["restir_pt.spatial_shifts"] > 0
 
 
 def test_method_registry():

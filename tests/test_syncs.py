@@ -54,25 +54,27 @@ def test_count_syncs_off_is_free_and_on_changes_nothing():
 # free) 16, 149, 167; after the one reuse-pass driver (integrators/passes.py: the CV merge drops a
 # non-finite pair by adding -0.0 instead of five boolean-mask indexes per neighbour slot) 16, 149, 152; with the
 # footprint rc rule as the default (the shifts replay where the roughness rule skipped the pass on the all-diffuse
-# box, and its replayed vertices shade and trace) 16, 161, 164.
+# box, and its replayed vertices shade and trace) 16, 161, 164; with one shift batch per spatial round (every
+# slot's pairs, both directions) and per temporal pass, and DI's cross evaluations likewise, 16, 89, 98 (and
+# Embree batches 68 -> 32).
 # (variant, method): ((syncs, embree batches) of frame 0, (syncs, embree batches) of frame 1)
 PINNED = {
     ("diffuse", "pt"): ((16, 15), (16, 15)),
-    ("diffuse", "restir_di"): ((52, 9), (76, 13)),
-    ("diffuse", "restcv_di"): ((56, 9), (84, 13)),
-    ("diffuse", "restir_pt"): ((132, 46), (161, 68)),
-    ("diffuse", "decoupled"): ((132, 46), (164, 68)),
-    ("diffuse", "stcv"): ((131, 46), (159, 61)),
-    ("diffuse", "restcv"): ((132, 46), (164, 68)),
-    ("diffuse", "const_ratio"): ((132, 46), (164, 68)),
+    ("diffuse", "restir_di"): ((33, 4), (49, 6)),
+    ("diffuse", "restcv_di"): ((37, 4), (57, 6)),
+    ("diffuse", "restir_pt"): ((67, 21), (89, 32)),
+    ("diffuse", "decoupled"): ((72, 21), (98, 32)),
+    ("diffuse", "stcv"): ((71, 21), (96, 31)),
+    ("diffuse", "restcv"): ((72, 21), (98, 32)),
+    ("diffuse", "const_ratio"): ((72, 21), (98, 32)),
     ("glossy", "pt"): ((74, 15), (65, 13)),
-    ("glossy", "restir_di"): ((86, 9), (114, 13)),
-    ("glossy", "restcv_di"): ((93, 9), (131, 13)),
-    ("glossy", "restir_pt"): ((274, 48), (444, 72)),
-    ("glossy", "decoupled"): ((280, 48), (459, 72)),
-    ("glossy", "stcv"): ((279, 48), (433, 64)),
-    ("glossy", "restcv"): ((280, 48), (459, 72)),
-    ("glossy", "const_ratio"): ((280, 48), (459, 72)),
+    ("glossy", "restir_di"): ((56, 4), (78, 6)),
+    ("glossy", "restcv_di"): ((63, 4), (95, 6)),
+    ("glossy", "restir_pt"): ((170, 23), (247, 34)),
+    ("glossy", "decoupled"): ((181, 23), (268, 34)),
+    ("glossy", "stcv"): ((180, 23), (265, 34)),
+    ("glossy", "restcv"): ((181, 23), (268, 34)),
+    ("glossy", "const_ratio"): ((181, 23), (268, 34)),
 }
 
 

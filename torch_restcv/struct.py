@@ -93,6 +93,21 @@ class TensorStruct:
             if f.name not in self._meta:
                 put(getattr(self, f.name), getattr(src, f.name))
 
+    @classmethod
+    def cat(cls, parts: list):
+        """The lanes of ``parts`` (structs of this type, the same fields present) one after another."""
+        def join(vs):
+            if vs[0] is None:
+                return None
+            if isinstance(vs[0], torch.Tensor):
+                return torch.cat(vs)
+            if isinstance(vs[0], dict):
+                return {k: join([v[k] for v in vs]) for k in vs[0]}
+            return type(vs[0]).cat(vs)
+        first = parts[0]
+        return cls(**{f.name: getattr(first, f.name) if f.name in cls._meta else join([getattr(p, f.name) for p in parts])
+                      for f in fields(first)})
+
     def clone(self):
         return self.map(lambda t: t.clone())
 

@@ -53,6 +53,9 @@ class FrameInputs:
         spp: samples per pixel (path tracing; the reuse methods run at 1).
         view_height: rows of one view (``RenderConfig.replicas`` bands of it are stacked; None:
             ``height``). Reuse stays inside a band (:mod:`.screen`).
+        primary: the V-buffer of ``hit`` as :func:`~.vbuffer.primary_interaction` built it (``(PrimaryHits,
+            SurfaceInteraction, idx)``), where a method of the frame already did (ReSTIR PT hands it to the
+            ReSTIR DI of its direct light); None: built by whoever needs it.
     """
 
     hit: Hit
@@ -67,6 +70,7 @@ class FrameInputs:
     height: int
     spp: int = 1
     view_height: Optional[int] = None
+    primary: Optional[tuple] = None
 
 
 @dataclass

@@ -31,7 +31,7 @@ Policy (``RenderConfig.compile``, measured in docs/performance.md):
 Multi-material scenes: while a stage is traced, ``SurfaceBSDF`` dispatches its kinds *masked* (every
 kind of the scene's material table on all lanes, picked with ``where``; the table's kind codes are a
 Python constant of the graph, guarded, so a scene with another kind set gets its own graph, up to
-dynamo's ``recompile_limit`` of 8 per stage and process) and the microfacet kernels take their
+the stages' :data:`RECOMPILE_LIMIT` per stage and process) and the microfacet kernels take their
 data-independent branches, so the BSDF stages compile there too (docs/performance.md, "Masked BSDF
 dispatch"). What still cannot be traced is left eager as below: the texture lookups (``nonzero`` per
 texture), ``blendbsdf`` (its sub-batches in ``materials/composite.py``) and normal / bump maps.
@@ -177,6 +177,12 @@ class _CompileClock:
             cls._t0 = None
 
 
+#: Graphs a stage may compile per process (dynamo's ``recompile_limit``, 8 by default, raised for the stages'
+#: calls only): one per scene kind set, argument layout and switch (ReSTIR DI's ``di_evaluate`` meets up to
+#: about 8 in one method on one scene: the V-buffer's packed BSDF rows and the gathered ones, with and without
+#: the CV integrand), so a process that renders several methods and scenes would otherwise run out.
+RECOMPILE_LIMIT = 64
+
 #: torch.compile backend of the stages: "inductor" (generated C++ / Triton kernels). The tests that check
 #: only what dynamo captures (whole graphs, no eager fallback) on large multi-kind graphs set "aot_eager",
 #: which traces the same graphs and runs them op by op, without inductor's minutes of C++ compilation.
@@ -207,8 +213,16 @@ def _mark_lanes(obj, n, depth: int = 0) -> None:
         for x in obj.values():
             _mark_lanes(x, n, depth + 1)
     elif depth < 3 and dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        for f in dataclasses.fields(obj):
-            _mark_lanes(getattr(obj, f.name), n, depth + 1)
+        names = _FIELDS.get(type(obj))
+        if names is None:
+            # The render context (the scene's tables, no lanes) and rule records hold no per-lane tensor.
+            names = _FIELDS[type(obj)] = () if hasattr(obj, "intersector") else tuple(
+                f.name for f in dataclasses.fields(obj))
+        for name in names:
+            _mark_lanes(getattr(obj, name), n, depth + 1)
+
+
+_FIELDS: dict[type, tuple] = {}   # dataclass type -> the field names _mark_lanes walks
 
 
 def _fresh(t):
@@ -265,6 +279,7 @@ class _CompiledStage:
         k0 = self._metrics.generated_kernel_count
         try:
             with torch.fx.experimental._config.patch(use_duck_shape=False), \
+                    torch._dynamo.config.patch(recompile_limit=RECOMPILE_LIMIT), \
                     torch.compiler.config.patch(dynamic_sources="L['depth'],L['scene_id']"):
                 out = self.fn(*args, **kwargs)
         except Exception as e:   # dynamo's Unsupported, a data-dependent guard, an inductor build failure

@@ -23,9 +23,12 @@ candidate counts only. The spatial CV merge (:class:`CVMerge`) and its update ro
 (:func:`spatial_update`, docs 2.4) are the one implementation both domains use.
 
 All tensors are per pixel (P = width x height lanes) or per accepted pair (m lanes); Python loops run
-over neighbour slots only. The driver itself syncs once per pass or neighbour slot (the ``nonzero`` of the
-accepted pairs); a domain adds its own (DI compacts the pairs whose samples are not empty, PT's Disable
-mode the paths to shift).
+over neighbour slots only. A spatial round hands the domain the accepted pairs of all its slots at once
+(one shift batch per round, both directions: the fixed cost of a shift batch, its replay loop, stage calls and
+ray batches, is paid once instead of twice per slot), and a temporal pass its pairs (both directions in
+one batch where the domain can). The driver itself syncs twice per pass (the ``nonzero`` of the accepted
+pairs and the slots' pair counts); a domain adds its own (DI compacts the pairs whose samples are not empty,
+PT's Disable mode the paths to shift).
 
 A new reuse method is a new domain: its sample and reservoir type (a
 :class:`~torch_restcv.reservoir.ReservoirBatch` with ``target()``), its shift (:class:`Shifted`), how it
@@ -70,6 +73,17 @@ class Shifted:
     valid: Optional[torch.Tensor] = None
     data: Any = None
 
+    def rows(self, rows) -> "Shifted":
+        """The lanes ``rows`` (an index tensor or a slice) of these shifts; ``data`` must support ``[rows]``
+        (a struct, or a dict of per-lane tensors)."""
+        def take(t):
+            if t is None:
+                return None
+            if isinstance(t, dict):
+                return {k: take(v) for k, v in t.items()}
+            return t[rows]
+        return Shifted(p_hat=self.p_hat[rows], jac=take(self.jac), valid=take(self.valid), data=take(self.data))
+
     def weighted_target(self) -> torch.Tensor:
         """p̂(T y) J, the shifted sample's target expressed in the source's domain (docs/algorithm.md 1)."""
         return self.p_hat if self.jac is None else self.p_hat * self.jac
@@ -83,6 +97,9 @@ class ReuseDomain(Protocol):
     is False where the samples stay put and only M and F accumulate (STCV); ``spatial_shift_count`` counts
     the spatial shifts the driver asked for (2 per pair, 2 per reciprocal edge). The reservoirs are
     :class:`~torch_restcv.reservoir.ReservoirBatch` rows with their own target (``res.target()``).
+    The spatial pass calls ``spatial_shifts`` once per round with the pairs of all slots and then takes
+    each slot's lanes with :meth:`Shifted.rows`, so a :class:`Shifted`'s ``data`` is per pair (a struct or
+    a dict of tensors); ``spatial_cv_terms`` gets all pairs too and returns per-pair tensors (or None).
     """
 
     settings: Any
@@ -218,6 +235,11 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     CV terms per pair). Half the shifts (and DI's visibility rays) per accepted pair; each domain counts
     the lanes it was asked to shift in ``spatial_shift_count`` (``frame.stats``' ``*.spatial_shifts``).
 
+    The domain shifts the accepted pairs of every slot in one call (``spatial_shifts`` /
+    ``spatial_shifts_reciprocal`` over the slot-major concatenation); the MIS weights and the CV terms are
+    computed over all of them at once and accumulated slot by slot in slot order (the collector's streaming
+    order), so the result is that of reusing one slot after the other, bit for bit.
+
     Returns:
         ``(reservoirs, n_valid (P,) accepted neighbours per pixel)``; ``merge`` holds the merged F.
     """
@@ -226,13 +248,19 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     n_cfg = float(nbr.shape[0])
     P, dev = res.W.shape[0], res.W.device
     reciprocal = s.pattern == "reciprocal"
-    pix = torch.arange(P, device=dev) if reciprocal else None
+    pix = torch.arange(P, device=dev)
     p_hat = res.target()
     W_src = source_weight(res, p_hat)
     mbar_sum = torch.zeros(P, device=dev)
     n_valid = torch.zeros(P, device=dev)
     M = res.M.clone()
     collector = dom.spatial_collector(res, nbr.shape[0])
+    # ---- The accepted pairs of every slot, and all their shifts in one batch --------------------------
+    # The slots' pairs are independent (every shift reads the round's input reservoirs), so the domain
+    # shifts them together: one wide batch instead of one per slot and direction (a shift's fixed cost,
+    # its replay loop and stage calls, is paid once; docs/performance.md "One shift batch per round").
+    # The per-slot accumulations below keep the slot order, so the result is that of slot-by-slot reuse.
+    oks = []
     for slot in range(nbr.shape[0]):
         j = nbr[slot]
         ok = on[slot] & vbuf.valid & vbuf.valid[j] & similar(vbuf.ns, vbuf.depth, vbuf.ns[j], vbuf.depth[j],
@@ -241,29 +269,51 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
             # The pair is accepted at both ends or at neither (j's own test of i too), and its two shifts
             # are computed once, at the edge's lower end: idx = (lo, hi), jj = (hi, lo), a and b swapped.
             ok = ok & similar(vbuf.ns[j], vbuf.depth[j], vbuf.ns, vbuf.depth, s.normal_threshold, s.depth_threshold)
-            lo = torch.nonzero(ok & (pix < j)).flatten()
-            if lo.numel() == 0:
-                continue
-            hi = j[lo]
-            idx, jj = torch.cat([lo, hi]), torch.cat([hi, lo])
-            a, b = dom.spatial_shifts_reciprocal(res, lo, hi, W_src)
-            dom.spatial_shift_count += 2 * lo.numel()
-        else:
-            idx = torch.nonzero(ok).flatten()
-            if idx.numel() == 0:
-                continue
-            jj = j[idx]
-            a, b = dom.spatial_shifts(res, idx, jj, W_src)     # y_i -> j, y_j -> i
-            dom.spatial_shift_count += 2 * idx.numel()
-        Mi, Mj = res.M[idx], res.M[jj]
-        mbar = pairwise_canonical_weight(Mi, p_hat[idx], Mj, a.weighted_target(), n_cfg)
-        m_j = pairwise_neighbor_weight(Mj, p_hat[jj], Mi, b.p_hat, n_cfg, jac=b.jac, valid=b.valid)
-        collector.add(slot, idx, jj, b.weighted_target() * W_src[jj] * m_j, b)
-        mbar_sum[idx] += mbar
+            ok = ok & (pix < j)
+        oks.append(ok)
+    if not oks:
+        return _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M)
+    ok_all = torch.stack(oks)                              # (S, P)
+    flat = torch.nonzero(ok_all.reshape(-1)).flatten()     # slot-major: slot s's accepted pixels, ascending
+    counts = ok_all.sum(1).tolist()                        # (one host sync for the round's slot sizes)
+    first = flat % P
+    second = nbr.reshape(-1).index_select(0, flat)
+    E = first.numel()
+    if E == 0:
+        return _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M)
+    if reciprocal:   # edges (lo, hi); the pairs are (lo, hi) then (hi, lo)
+        idx_all, jj_all = torch.cat([first, second]), torch.cat([second, first])
+        a, b = dom.spatial_shifts_reciprocal(res, first, second, W_src)
+    else:
+        idx_all, jj_all = first, second
+        a, b = dom.spatial_shifts(res, idx_all, jj_all, W_src)     # y_i -> j, y_j -> i
+    dom.spatial_shift_count += 2 * E
+    Mi, Mj = res.M[idx_all], res.M[jj_all]
+    mbar_all = pairwise_canonical_weight(Mi, p_hat[idx_all], Mj, a.weighted_target(), n_cfg)
+    m_j_all = pairwise_neighbor_weight(Mj, p_hat[jj_all], Mi, b.p_hat, n_cfg, jac=b.jac, valid=b.valid)
+    w_all = b.weighted_target() * W_src[jj_all] * m_j_all
+    cv_all = dom.spatial_cv_terms(res, idx_all, jj_all, a, b, mbar_all, m_j_all, W_src) if merge is not None else None
+    start = 0
+    for slot, count in enumerate(counts):
+        if count == 0:
+            continue
+        rows = slice(start, start + count)
+        if reciprocal:   # the slot's edges at both ends: rows (lo side), then E + rows (hi side)
+            rows = torch.cat([torch.arange(start, start + count, device=dev),
+                              torch.arange(E + start, E + start + count, device=dev)])
+        start += count
+        idx, jj = idx_all[rows], jj_all[rows]
+        collector.add(slot, idx, jj, w_all[rows], b.rows(rows))
+        mbar_sum[idx] += mbar_all[rows]
         n_valid[idx] += 1.0
-        M[idx] += Mj   # every accepted neighbour, empty or not: M never depends on sampled values
+        M[idx] += Mj[rows]   # every accepted neighbour, empty or not: M never depends on sampled values
         if merge is not None:
-            merge.add(idx, jj, *dom.spatial_cv_terms(res, idx, jj, a, b, mbar, m_j, W_src))
+            merge.add(idx, jj, *(t if t is None else t[rows] for t in cv_all))
+    return _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M)
+
+
+def _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M):
+    """The end of :func:`spatial_pass`: the canonical sample and the merged F."""
     # ---- Canonical sample, with its total pairwise weight 1 + Σ_j m̄_ij --------------------------
     w_c = p_hat * res.W * (1.0 + mbar_sum)
     out = collector.finish(w_c, n_valid, M) if dom.resamples else collector.keep(M)

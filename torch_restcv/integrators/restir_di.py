@@ -282,7 +282,7 @@ class ReSTIRDI(Integrator):
         width, height = frame.width, frame.height
         ctx = self.ctx
         t0 = time.perf_counter()
-        surf = DIShading.from_hits(ctx, hit, frame.o, d)
+        surf = DIShading.from_hits(ctx, hit, frame.o, d, frame.primary)
         n = len(surf)
         pix = torch.arange(n, device=d.device, dtype=torch.int64)
         key0 = sampler.key(pix, 0)
@@ -702,35 +702,28 @@ class DIDomain:
 
     # ---- spatial -------------------------------------------------------------------------------
     def spatial_shifts(self, res: Reservoir, idx, jj, W_src):
-        """y_i at j and y_j at i (p̂ V of each), the rows with W > 0 only."""
-        integ, surf = self.integ, self.vbuf
+        """y_i at j and y_j at i (p̂ V of each) of the pairs (idx, jj) (m,): one batch of both directions, the
+        rows with W > 0 only (:meth:`ReSTIRDI._cross_rows`)."""
         m = idx.numel()
-        ri = torch.nonzero(res.W[idx] > 0).flatten()   # pairs whose canonical sample y_i is shifted to j
-        rj = torch.nonzero(W_src[jj] > 0).flatten()    # pairs whose neighbour sample y_j is shifted to i
-        i_ri, j_ri, i_rj, j_rj = idx[ri], jj[ri], idx[rj], jj[rj]
-        y_i = {k: v[i_ri] for k, v in res.y.items()}
-        y_j = {k: v[j_rj] for k, v in res.y.items()}
-        g_ij, q = integ._cross_rows(surf.shading_rows(j_ri), y_i, ri, m)        # p̂_j(y_i) V_j
-        g_ji, h = integ._cross_rows(surf.shading_rows(i_rj), y_j, rj, m)        # p̂_i(y_j) V_i
-        return Shifted(q, data={"g": g_ij}), Shifted(h, data={"rj": rj, "i_rj": i_rj, "y_j": y_j, "g": g_ji})
+        g, pv = self._cross_pairs(res, torch.cat([idx, jj]), torch.cat([jj, idx]), torch.cat([res.W[idx], W_src[jj]]))
+        return Shifted(pv[:m], data={"g": g[:m]}), Shifted(pv[m:], data={"g": g[m:]})   # p̂_j(y_i) V_j, p̂_i(y_j) V_i
 
     def spatial_shifts_reciprocal(self, res: Reservoir, lo, hi, W_src):
         """The ``reciprocal`` pattern: y_lo at hi and y_hi at lo once per edge (each where its own W > 0), laid
         out as :meth:`spatial_shifts` of the pairs idx = (lo, hi), jj = (hi, lo): a = (y_lo at hi, y_hi at lo),
-        b = (y_hi at lo, y_lo at hi) with the rows, destinations and samples the collector streams."""
-        integ, surf = self.integ, self.vbuf
+        b = (y_hi at lo, y_lo at hi)."""
         e = lo.numel()
-        rx = torch.nonzero(res.W[lo] > 0).flatten()   # edges whose y_lo is shifted to hi
-        ry = torch.nonzero(res.W[hi] > 0).flatten()   # edges whose y_hi is shifted to lo
-        y_lo = {k: v[lo[rx]] for k, v in res.y.items()}
-        y_hi = {k: v[hi[ry]] for k, v in res.y.items()}
-        g_x, p_x = integ._cross_rows(surf.shading_rows(hi[rx]), y_lo, rx, e)     # p̂_hi(y_lo) V_hi
-        g_y, p_y = integ._cross_rows(surf.shading_rows(lo[ry]), y_hi, ry, e)     # p̂_lo(y_hi) V_lo
-        a = Shifted(torch.cat([p_x, p_y]), data={"g": torch.cat([g_x, g_y])})
-        b = Shifted(torch.cat([p_y, p_x]), data={"rj": torch.cat([ry, rx + e]), "i_rj": torch.cat([lo[ry], hi[rx]]),
-                                                 "y_j": {k: torch.cat([y_hi[k], y_lo[k]]) for k in res.y},
-                                                 "g": torch.cat([g_y, g_x])})
-        return a, b
+        src = torch.cat([lo, hi])
+        g, pv = self._cross_pairs(res, src, torch.cat([hi, lo]), res.W[src])
+        swap = torch.cat([torch.arange(e, 2 * e, device=lo.device), torch.arange(e, device=lo.device)])
+        return Shifted(pv, data={"g": g}), Shifted(pv[swap], data={"g": g[swap]})
+
+    def _cross_pairs(self, res: Reservoir, src, dst, W):
+        """The samples of the pixels ``src`` evaluated, with their visibility, at the surfaces of ``dst`` (both
+        (m,)) where ``W`` > 0: ``(g (m, 3), p̂ V (m,))``, zero at the other rows."""
+        rows = torch.nonzero(W > 0).flatten()
+        y = {k: v[src[rows]] for k, v in res.y.items()}
+        return self.integ._cross_rows(self.vbuf.shading_rows(dst[rows]), y, rows, src.numel())
 
     def spatial_collector(self, res: Reservoir, slots: int) -> "_LightCandidates":
         if self.integ.cv:
@@ -762,11 +755,10 @@ class _LightCandidates:
                              p_hat=torch.zeros(n, device=dev))
 
     def add(self, slot, idx, jj, w, b: Shifted):
-        # Only a neighbour with a sample can be selected (the weight is 0 elsewhere, leaving w_sum, y
-        # and p̂ as they are).
-        d = b.data
-        update_rows_(self.out, d["i_rj"], d["y_j"], w[d["rj"]], self.u_sel[slot, d["i_rj"]], p_hat=b.p_hat[d["rj"]],
-                     guards=self.dom.guards)
+        # Only a neighbour with a sample can be selected: its weight is 0 elsewhere, which leaves w_sum, y
+        # and p̂ as they are (exactly: w_sum + 0).
+        y_j = {k: v[jj] for k, v in self.res.y.items()}
+        update_rows_(self.out, idx, y_j, w, self.u_sel[slot, idx], p_hat=b.p_hat, guards=self.dom.guards)
 
     def finish(self, w_c, n_valid, M) -> Reservoir:
         self.out.M = M

@@ -52,6 +52,7 @@ from ..tracing import bounce as _bounce
 from ..tracing.bounce import delta_light_value, env_select_prob, environment_hit, sample_delta_light, shadow_test
 from ..numerics import GuardStats, finite_or_zero, jacobian_valid
 from ..sampling import coordinate_system, to_local
+from ..struct import TensorStruct
 from .sample import (PathSample, PrimaryHits, RcRule, footprint_at, is_connectable, lobe_width, rc_edge, rc_edge_to_direction,
                      rc_vertex, rough_vertex)
 from ..vecmath import dot, max_component
@@ -60,7 +61,7 @@ __all__ = ["ShiftResult", "shift_paths", "shift", "reconnection_geometry"]
 
 
 @dataclass
-class ShiftResult:
+class ShiftResult(TensorStruct):
     """Output of :func:`shift_paths`. Shapes: f (N, 3), jac (N,), valid (N,) bool, sample (N lanes).
 
     ``sample`` is T(y) expressed as a sample owned by the destination (cached Jacobian terms of

@@ -172,10 +172,11 @@ class DIShading:
         return DIShading(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
     @staticmethod
-    def from_hits(ctx, hit: Hit, o: torch.Tensor, d: torch.Tensor) -> "DIShading":
+    def from_hits(ctx, hit: Hit, o: torch.Tensor, d: torch.Tensor, primary: tuple | None = None) -> "DIShading":
         """The V-buffer of all N camera rays (``o``, ``d`` (N, 3) origins and unit directions, ``hit`` their
-        hits, :func:`~torch_restcv.integrators.vbuffer.primary_interaction`) and its shading."""
-        hits, si, idx = primary_interaction(ctx, hit, o, d)
+        hits, :func:`~torch_restcv.integrators.vbuffer.primary_interaction`, or ``primary``: what it returned,
+        already built this frame) and its shading."""
+        hits, si, idx = primary_interaction(ctx, hit, o, d) if primary is None else primary
         n, dev = d.shape[0], d.device
         valid = hits.valid
         z3 = torch.zeros(n, 3, device=dev)

@@ -84,6 +84,7 @@ from ..screen import disk_offsets
 from ..passes import nominal_neighbors, spatial_update, temporal_pass
 from .candidates import generate_candidates
 from .reuse import PathDomain, spatial_reuse
+from ..vbuffer import primary_interaction
 from .vbuffer import primary_albedo, primary_hits
 
 __all__ = ["ReSTIRPT", "PTState", "resolve_direct", "DI_DIRECT", "CompactVBuffer", "duplication_counts",
@@ -261,6 +262,12 @@ class ReSTIRPT(Integrator):
         with ``pattern: reciprocal``), and
         ReSTIR DI's ``di.*`` when it adds the direct light.
         """
+        primary = None
+        if self.di is not None:   # one V-buffer for both reuses: built here, shaded by ReSTIR DI too
+            t0 = time.perf_counter()
+            primary = primary_interaction(self.ctx, frame.hit, frame.o, frame.d)
+            frame = dataclasses.replace(frame, primary=primary)
+            self.ctx.timed("primary", t0)
         out = self._render_paths(frame, state)
         if self.di is not None:
             # Emission seen directly + direct light at x_1 (path lengths 1, 2), which the path
@@ -290,7 +297,7 @@ class ReSTIRPT(Integrator):
             empty = state if state is not None else PTState(reservoir=None, prim=None, camera=camera)
             return FrameOutput(torch.zeros(d_c.shape[0], 3, device=d_c.device), empty, {"restir_pt.temporal_reused": 0})
         t0 = time.perf_counter()
-        prim = primary_hits(ctx, hit_c, o_c, d_c)
+        prim = primary_hits(ctx, hit_c, o_c, d_c) if frame.primary is None else frame.primary[0]
         if self.shift_rule.footprint and self.shift_rule.pixel_angle <= 0:
             # The footprint criterion's start spread: the first frame's pixel angle, kept for the sequence
             # (one rule for every frame's paths, so that temporal shifts stay bijections).

@@ -36,7 +36,7 @@ from ...numerics import GuardStats, finite_or_zero
 from ...reservoir import PathReservoir, contribution_weight, path_target, resample_paths
 from ...sampling import Dim, Sampler, hash_uniform
 from ...sampling.rng import Stream
-from ...shift import PrimaryHits, RcRule, shift_paths
+from ...shift import PathSample, PrimaryHits, RcRule, shift_paths
 from ...shift.hybrid import ShiftResult
 from ..context import RenderContext
 from ..passes import CVMerge, Shifted, SpatialLinks, spatial_pass
@@ -65,15 +65,6 @@ def shift_nonempty(ctx, ps, dst: PrimaryHits, W: torch.Tensor, rule, guards) -> 
         f[rows], jac[rows], valid[rows] = r.f.to(f.dtype), r.jac.to(jac.dtype), r.valid
         sample.scatter_(rows, r.sample)
     return ShiftResult(f=f, jac=jac, valid=valid, sample=sample)
-
-
-def _cat(x: ShiftResult, y: ShiftResult) -> ShiftResult:
-    """The lanes of ``x`` then those of ``y``."""
-    n, m = x.f.shape[0], y.f.shape[0]
-    sample = x.sample[torch.arange(n + m, device=x.f.device) % max(n, 1)]   # n + m lanes, then y's scattered in
-    sample.scatter_(torch.arange(n, n + m, device=x.f.device), y.sample)
-    return ShiftResult(f=torch.cat([x.f, y.f]), jac=torch.cat([x.jac, y.jac]), valid=torch.cat([x.valid, y.valid]),
-                       sample=sample)
 
 
 def _shifted(r: ShiftResult) -> Shifted:
@@ -118,10 +109,16 @@ class PathDomain:
 
     # ---- temporal ------------------------------------------------------------------------------
     def temporal_shifts(self, c, q, Wq, idx, p, prev_ctx):
-        """y_c → p onto last frame's V-buffer (in last frame's scene when shapes moved), y_p → c."""
-        a = self._shift(self.ctx if prev_ctx is None else prev_ctx, c.sample, self.prev_vbuf[p], c.W)
-        b = self._shift(self.ctx, q.sample, self.vbuf[idx], Wq)
-        return _shifted(a), _shifted(b)
+        """y_c → p onto last frame's V-buffer (in last frame's scene when shapes moved), y_p → c: one shift
+        batch of both directions where both are in this frame's scene."""
+        if prev_ctx is not None:
+            a = self._shift(prev_ctx, c.sample, self.prev_vbuf[p], c.W)
+            b = self._shift(self.ctx, q.sample, self.vbuf[idx], Wq)
+            return _shifted(a), _shifted(b)
+        m = idx.numel()
+        r = self._shift(self.ctx, PathSample.cat([c.sample, q.sample]), PrimaryHits.cat([self.prev_vbuf[p], self.vbuf[idx]]),
+                        torch.cat([c.W, Wq]))
+        return _shifted(r[:m]), _shifted(r[m:])
 
     def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq):
         w_c = ph_c * c.W * m_c
@@ -163,18 +160,26 @@ class PathDomain:
         return torch.where(bad.unsqueeze(-1), c.F, F)
 
     # ---- spatial -------------------------------------------------------------------------------
+    def _shift_pairs(self, res, src, dst, W):
+        """The samples of the pixels ``src`` shifted onto the V-buffer of ``dst`` (both (m,)), where ``W`` > 0
+        (:meth:`_shift`): one batch (every pair of a spatial round, both directions)."""
+        return self._shift(self.ctx, res.sample[src], self.vbuf[dst], W)
+
     def spatial_shifts(self, res, idx, jj, W_src):
-        a = self._shift(self.ctx, res.sample[idx], self.vbuf[jj], res.W[idx])   # y_i -> j
-        b = self._shift(self.ctx, res.sample[jj], self.vbuf[idx], W_src[jj])    # y_j -> i
-        return _shifted(a), _shifted(b)
+        """y_i -> j and y_j -> i of the pairs (idx, jj) (m,), in one shift batch of 2 m lanes."""
+        m = idx.numel()
+        r = self._shift_pairs(res, torch.cat([idx, jj]), torch.cat([jj, idx]), torch.cat([res.W[idx], W_src[jj]]))
+        return _shifted(r[:m]), _shifted(r[m:])
 
     def spatial_shifts_reciprocal(self, res, lo, hi, W_src):
         """The ``reciprocal`` pattern: both shifts of the edges (lo, hi) once, y_lo -> hi and y_hi -> lo, laid
         out as :meth:`spatial_shifts` of the pairs idx = (lo, hi), jj = (hi, lo): a = (y_lo->hi, y_hi->lo),
         b = a swapped. Each sample is shifted where its own W > 0 (it is a canonical sample at one end)."""
-        x = self._shift(self.ctx, res.sample[lo], self.vbuf[hi], res.W[lo])   # y_lo -> hi
-        y = self._shift(self.ctx, res.sample[hi], self.vbuf[lo], res.W[hi])   # y_hi -> lo
-        return _shifted(_cat(x, y)), _shifted(_cat(y, x))
+        e = lo.numel()
+        src = torch.cat([lo, hi])
+        a = self._shift_pairs(res, src, torch.cat([hi, lo]), res.W[src])     # (y_lo -> hi, y_hi -> lo)
+        swap = torch.cat([torch.arange(e, 2 * e, device=lo.device), torch.arange(e, device=lo.device)])
+        return _shifted(a), _shifted(a[swap])
 
     def spatial_collector(self, res, slots: int) -> "_PathCandidates":
         return _PathCandidates(self, res)
