@@ -101,10 +101,23 @@ class _Stream:
     """
 
     def __init__(self, n: int, device):
-        self.sample = PathSample.empty(n, device)
-        self.f = torch.zeros(n, 3, device=device)
+        # The selected sample and integrand have one spare row n: a lane whose event is not taken writes
+        # it there, so that an event is one index_copy_ per field (no gather of the current rows, no where).
+        self.n = n
+        self._sample = PathSample.empty(n + 1, device)
+        self._f = torch.zeros(n + 1, 3, device=device)
         self.w_sum = torch.zeros(n, device=device)
         self.F = torch.zeros(n, 3, device=device)
+
+    @property
+    def sample(self) -> PathSample:
+        """(n lanes) the selected path of every row."""
+        return self._sample[: self.n]
+
+    @property
+    def f(self) -> torch.Tensor:
+        """(n, 3) its integrand f / p."""
+        return self._f[: self.n]
 
     def add(self, lane: torch.Tensor, cand: PathSample, c: torch.Tensor, u: torch.Tensor, guards: GuardStats, site: str,
             rr: torch.Tensor | None = None):
@@ -120,9 +133,9 @@ class _Stream:
         self.F.index_add_(0, lane, c)
         self.w_sum.index_add_(0, lane, w)
         acc = (w > 0) & (u * self.w_sum.index_select(0, lane) < w)
-        self.sample.scatter_(lane, cand.where(acc, self.sample[lane]))
-        f = c if rr is None else c * rr.unsqueeze(-1)
-        self.f.index_copy_(0, lane, _w(acc, f, self.f.index_select(0, lane)))
+        row = torch.where(acc, lane, torch.full_like(lane, self.n))   # the events taken; the others: the spare row
+        self._sample.scatter_(row, cand)
+        self._f.index_copy_(0, row, c if rr is None else c * rr.unsqueeze(-1))
 
 
 class _Candidates(Recorder):
