@@ -12,6 +12,8 @@ masked-dispatch tests (``test_masked_dispatch_*``) compile nothing and take abou
 """
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -330,7 +332,9 @@ def test_compiled_every_bsdf_kind_in_one_scene(tmp_path, traced_only):
     scene = trc.load_scene(str(scene_xml(tmp_path, area_light(4), obj="".join(spheres))))
     anim = moving_camera(scene)
     for method in ("restir_pt",):   # its candidates run pt's bounce stages, its shifts the shift stages
-        cfg = dict(method=method, max_depth=5, seed=3, width=12, height=10)
+        # (the direct light in the path reservoir: ReSTIR DI's stages, traced with every kind, would triple the
+        # test's time; test_compiled_multi_material_scene compiles them on a multi-kind scene)
+        cfg = dict(method=method, max_depth=5, seed=3, width=12, height=10, pt_reuse={"direct": "reservoir"})
         _, eager = render(scene, 3, animation=anim, **cfg)
         r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg), animation=anim)
         spies = _spy_stages(r)
@@ -419,3 +423,23 @@ def test_masked_di_visibility_equals_the_compacted_one(tmp_path):
     assert bool(eager.any()) and not bool(eager[~need].any())
     assert torch.equal(visibility(ctx.intersector, surf, ev, need & kinds["area"]),
                        visibility(ctx.intersector.id, surf, ev, need & kinds["area"]))
+
+
+def test_lane_marking_skips_shared_tables_and_the_context():
+    """Only lane axes are marked dynamic: a BSDF batch's shared ``tables`` and the render context's tensors are
+    not, even when their size equals the lane count. (The mark stays on the tensor object: a shared table
+    marked once made every stage compiled before recompile, 5 extra graphs in the every-kind scene's second
+    frame.)"""
+    n = 7
+    box = trc.scenes.cornell_box("diffuse", width=W, height=H)
+    r = trc.Renderer(box, trc.RenderConfig(aovs=[], method="pt"))
+    bsdf = r.ctx.materials.gather(torch.zeros(n, dtype=torch.int64))
+    bsdf = dataclasses.replace(bsdf, tables=torch.zeros(n, 4))   # a table that happens to have n rows
+    ctx_table = torch.zeros(n, 3)
+    r.ctx.env_radiance = ctx_table
+    lanes = torch.zeros(n)
+    compiled._mark_lanes((r.ctx, bsdf, lanes), n)
+    assert getattr(lanes, "_dynamo_weak_dynamic_indices", None) == {0}
+    assert getattr(bsdf.kind, "_dynamo_weak_dynamic_indices", None) == {0}
+    assert not hasattr(bsdf.tables, "_dynamo_weak_dynamic_indices")
+    assert not hasattr(ctx_table, "_dynamo_weak_dynamic_indices")

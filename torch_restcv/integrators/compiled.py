@@ -215,14 +215,19 @@ def _mark_lanes(obj, n, depth: int = 0) -> None:
     elif depth < 3 and dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         names = _FIELDS.get(type(obj))
         if names is None:
-            # The render context (the scene's tables, no lanes) and rule records hold no per-lane tensor.
+            # The render context (the scene's tables, no lanes) holds no per-lane tensor, nor do the fields of
+            # _NOT_LANES. Marking such a tensor would be permanent (the mark is an attribute of the tensor
+            # object): a shared table whose size once equals a batch's lane count would be marked, and every
+            # stage compiled before would recompile at its next call.
             names = _FIELDS[type(obj)] = () if hasattr(obj, "intersector") else tuple(
-                f.name for f in dataclasses.fields(obj))
+                f.name for f in dataclasses.fields(obj) if f.name not in _NOT_LANES)
         for name in names:
             _mark_lanes(getattr(obj, name), n, depth + 1)
 
 
 _FIELDS: dict[type, tuple] = {}   # dataclass type -> the field names _mark_lanes walks
+#: Dataclass fields that are shared tables, not lanes (``SurfaceBSDF.tables``: the BSDFs' lookup tables).
+_NOT_LANES = frozenset({"tables"})
 
 
 def _fresh(t):
