@@ -332,8 +332,9 @@ def test_compiled_every_bsdf_kind_in_one_scene(tmp_path, traced_only):
     scene = trc.load_scene(str(scene_xml(tmp_path, area_light(4), obj="".join(spheres))))
     anim = moving_camera(scene)
     for method in ("restir_pt",):   # its candidates run pt's bounce stages, its shifts the shift stages
-        # (the direct light in the path reservoir: ReSTIR DI's stages, traced with every kind, would triple the
-        # test's time; test_compiled_multi_material_scene compiles them on a multi-kind scene)
+        # (the direct light in the path reservoir: ReSTIR DI's stages, traced with every kind, would add half to
+        # the test's time, 141 s instead of 96 s; test_compiled_multi_material_scene compiles them on a
+        # multi-kind scene)
         cfg = dict(method=method, max_depth=5, seed=3, width=12, height=10, pt_reuse={"direct": "reservoir"})
         _, eager = render(scene, 3, animation=anim, **cfg)
         r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg), animation=anim)
