@@ -47,8 +47,16 @@ from ..scene.camera import camera_distance
 from .screen import pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar, spatial_neighbors, \
     talbot_weights
 
-__all__ = ["Shifted", "ReuseDomain", "temporal_pass", "spatial_pass", "reproject_history", "CVMerge", "SpatialLinks",
+__all__ = ["Shifted", "ReuseDomain", "temporal_pass", "spatial_pass", "swapped_ends", "reproject_history", "CVMerge", "SpatialLinks",
            "spatial_update", "nominal_neighbors"]
+
+
+def swapped_ends(a: Shifted) -> Shifted:
+    """The shifts ``a`` of a reciprocal round's pairs (lo, hi) then (hi, lo) with their halves swapped: each
+    end's ``b`` is the other end's ``a`` (``spatial_shifts_reciprocal``)."""
+    e = a.p_hat.shape[0] // 2
+    dev = a.p_hat.device
+    return a.rows(torch.cat([torch.arange(e, 2 * e, device=dev), torch.arange(e, device=dev)]))
 
 
 def nominal_neighbors(settings) -> int:
@@ -248,7 +256,7 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     n_cfg = float(nbr.shape[0])
     P, dev = res.W.shape[0], res.W.device
     reciprocal = s.pattern == "reciprocal"
-    pix = torch.arange(P, device=dev)
+    pix = torch.arange(P, device=dev) if reciprocal else None
     p_hat = res.target()
     W_src = source_weight(res, p_hat)
     mbar_sum = torch.zeros(P, device=dev)

@@ -147,7 +147,7 @@ from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update
 from ..sampling import Dim, Sampler, to_world
 from ..sampling.delta_lights import DIRECTIONAL
 from ..sampling.lights import AliasTable
-from .passes import CVMerge, Shifted, nominal_neighbors, spatial_pass, temporal_pass
+from .passes import CVMerge, Shifted, nominal_neighbors, spatial_pass, swapped_ends, temporal_pass
 from .screen import disk_offsets
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from ..tracing.bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
@@ -389,9 +389,7 @@ class ReSTIRDI(Integrator):
         # Visibility of the chosen candidate: occluded -> W = 0 (and p̂ V = 0).
         t0 = time.perf_counter()
         ev = ctx.stages.di_evaluate(sl, res.y, self.lights, self.target, need_g=self.cv)
-        t1 = time.perf_counter()
-        vis = visibility(ctx.intersector, sl, ev, res.W > 0, directions=self._far)
-        ctx.timed("di.shadow", t1)
+        vis = visibility(ctx.intersector, sl, ev, res.W > 0, ctx.timings, directions=self._far)
         res.W = torch.where(vis, res.W, torch.zeros_like(res.W))
         res.p_hat = torch.where(vis, res.p_hat, torch.zeros_like(res.p_hat))
         if self.cv:
@@ -554,14 +552,11 @@ class ReSTIRDI(Integrator):
         """Evaluate samples ``y`` at ``surf`` in the scene of ``ctx`` (default: this frame's) and trace
         their visibility where ``need``: ``(ev, p̂ V)``."""
         ctx = self.ctx if ctx is None else ctx
-        if self.ctx.stages.on:   # one compiled stage, its shadow rays inside (no di.shadow timing then)
-            return self.ctx.stages.di_evaluate_visible(ctx, surf, y, self.lights_for(ctx.geometry), self.target,
-                                                       self.cv, need, self._far)
-        ev = evaluate(surf, y, self.lights_for(ctx.geometry), self.target, need_g=self.cv)
-        t1 = time.perf_counter()
-        vis = visibility(ctx.intersector, surf, ev, need & ev.ok, directions=self._far)
-        self.ctx.timed("di.shadow", t1)
-        return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
+        st = self.ctx.stages
+        # Eager, the shadow rays' seconds go to this frame's di.shadow; compiled, they are inside the graph.
+        timing = {} if st.on else {"timings": self.ctx.timings}
+        return st.di_evaluate_visible(ctx, surf, y, self.lights_for(ctx.geometry), self.target, self.cv, need,
+                                      self._far, **timing)
 
     def _cross_rows(self, surf: DIShading, y: dict, rows: torch.Tensor, n: int, ctx=None):
         """:meth:`_cross` at the pairs ``rows`` of ``n`` only (those that hold a sample to shift):
@@ -711,12 +706,11 @@ class DIDomain:
     def spatial_shifts_reciprocal(self, res: Reservoir, lo, hi, W_src):
         """The ``reciprocal`` pattern: y_lo at hi and y_hi at lo once per edge (each where its own W > 0), laid
         out as :meth:`spatial_shifts` of the pairs idx = (lo, hi), jj = (hi, lo): a = (y_lo at hi, y_hi at lo),
-        b = (y_hi at lo, y_lo at hi)."""
-        e = lo.numel()
+        b = a with its halves swapped."""
         src = torch.cat([lo, hi])
         g, pv = self._cross_pairs(res, src, torch.cat([hi, lo]), res.W[src])
-        swap = torch.cat([torch.arange(e, 2 * e, device=lo.device), torch.arange(e, device=lo.device)])
-        return Shifted(pv, data={"g": g}), Shifted(pv[swap], data={"g": g[swap]})
+        a = Shifted(pv, data={"g": g})
+        return a, swapped_ends(a)
 
     def _cross_pairs(self, res: Reservoir, src, dst, W):
         """The samples of the pixels ``src`` evaluated, with their visibility, at the surfaces of ``dst`` (both
@@ -769,8 +763,9 @@ class _LightCandidates:
 def light_candidates(integ: ReSTIRDI, keys: torch.Tensor, sl: DIShading, lights: LightTable, nB: int, per_surface: int):
     """The RIS candidates of :meth:`ReSTIRDI._light_candidates`: K = ``per_surface`` light samples
     (:meth:`ReSTIRDI._sample_lights` from the uniforms of ``keys`` (L K,), pixel-major) for each of the L
-    surfaces ``sl``, evaluated there (``lights``: the frame's :class:`LightTable`), with their balance-heuristic RIS weights over K light and ``nB`` BSDF
-    candidates, ``(K + nB) p̂ / (K p_light + nB p_bsdf)``. Returns ``(y, w (L K,), p̂ (L K,))``.
+    surfaces ``sl``, evaluated there (``lights``: the frame's :class:`LightTable`), with their balance-heuristic
+    RIS weights over K light and ``nB`` BSDF candidates, ``(K + nB) p̂ / (K p_light + nB p_bsdf)``. Returns
+    ``(y, w (L K,), p̂ (L K,))``.
 
     The ``di_light_candidates`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, the light
     sampling, the L K BSDF evaluations and the weights are one graph."""

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass, fields
 
 import torch
@@ -462,7 +463,7 @@ def evaluate(surf: DIShading, y: dict, lights: LightTable, target: str = "lumina
                      w=w.view(m, 3), env=env, delta=delta, far=far)
 
 
-def visibility(intersector, surf: DIShading, ev: LightEval, need: torch.Tensor, timings=None,
+def visibility(intersector, surf: DIShading, ev: LightEval, need: torch.Tensor, timings: dict | None = None,
                directions: bool = False) -> torch.Tensor:
     """(N,) bool: the segment surface -> light point is free, traced only where ``need`` (else False).
 
@@ -472,50 +473,49 @@ def visibility(intersector, surf: DIShading, ev: LightEval, need: torch.Tensor, 
     spot lights take the segment batch, to the light's position ``ev.q``.
 
     ``intersector``: an :class:`~torch_restcv.accel.EmbreeIntersector` (eager: the rows ``need`` are
-    compacted first, one host sync), or its ``id`` (an int: the fixed-shape form of a compiled stage, every
-    row in the batch and the others masked, through the ``torch_restcv`` ray-query ops of accel/ops.py;
-    Embree skips a masked ray before traversal, and the answers are those of the compacted batch).
+    compacted first, one host sync; ``timings``: a stage-timing dict whose ``di.shadow`` gets the seconds), or
+    its ``id`` (an int: the fixed-shape form of a compiled stage, every row in the batch and the others
+    masked; Embree skips a masked ray before traversal, and the answers are those of the compacted batch).
+    Both trace through the ``torch_restcv`` ray-query ops of accel/ops.py.
     """
     if isinstance(intersector, int):
-        return _visibility_masked(intersector, surf, ev, need, directions)
+        return _trace_visibility(intersector, surf.p, surf.ng, ev.q, ev.n_l, ev.w, ev.far if directions else None, need)
+    t0 = time.perf_counter()
     out = torch.zeros_like(need)
     idx = torch.nonzero(need).flatten()
-    if idx.numel() == 0:
-        return out
-    p, ng = take(surf.p, idx), take(surf.ng, idx)
-    if not directions:
-        out[idx] = intersector.visible(p, ng, take(ev.q, idx), take(ev.n_l, idx))
-        return out
-    env = take(ev.far, idx)
-    # Masked lanes (tmax -1 / mask False) are skipped by Embree before traversal: two fixed-shape batches.
-    vis = intersector.visible(p, ng, take(ev.q, idx), take(ev.n_l, idx), mask=~env)
-    w = take(ev.w, idx)
-    tmax = torch.where(env, torch.full_like(w[:, 0], _RAY_INF), torch.full_like(w[:, 0], -1.0))
-    free = ~intersector.occluded(offset_ray_origin(p, ng, w), w, tmax) & env
-    out[idx] = vis | free
+    if idx.numel():
+        far = take(ev.far, idx) if directions else None
+        out[idx] = _trace_visibility(intersector, take(surf.p, idx), take(surf.ng, idx), take(ev.q, idx),
+                                     take(ev.n_l, idx), take(ev.w, idx), far)
+    if timings is not None:
+        timings["di.shadow"] = timings.get("di.shadow", 0.0) + (time.perf_counter() - t0)
     return out
 
 
-def _visibility_masked(scene_id: int, surf: DIShading, ev: LightEval, need: torch.Tensor, directions: bool):
-    """:func:`visibility` without compaction: every row traced where ``need``, the others masked."""
+def _trace_visibility(scene, p, ng, q, n_l, w, far=None, need=None) -> torch.Tensor:
+    """The shadow rays of :func:`visibility` for the rows given (all of them where ``need`` is None): the
+    segments p -> q, and with ``far`` (rows whose sample is a direction) the rays towards ``w`` without
+    end in a second batch; each batch masks the rows that are not its own (``tmax = -1``)."""
     from ...accel.ops import occluded, visible
 
-    if not directions:
-        return visible(scene_id, surf.p, surf.ng, ev.q, ev.n_l, mask=need)
-    vis = visible(scene_id, surf.p, surf.ng, ev.q, ev.n_l, mask=need & ~ev.far)
-    far = need & ev.far
-    tmax = torch.where(far, torch.full_like(ev.dist, _RAY_INF), torch.full_like(ev.dist, -1.0))
-    free = ~occluded(scene_id, offset_ray_origin(surf.p, surf.ng, ev.w), ev.w, tmax) & far
+    if far is None:
+        return visible(scene, p, ng, q, n_l, mask=need)
+    seg = ~far if need is None else need & ~far
+    far = far if need is None else need & far
+    vis = visible(scene, p, ng, q, n_l, mask=seg)
+    tmax = torch.where(far, torch.full_like(w[:, 0], _RAY_INF), torch.full_like(w[:, 0], -1.0))
+    free = ~occluded(scene, offset_ray_origin(p, ng, w), w, tmax) & far
     return vis | free
 
 
 def evaluate_visible(ctx, surf: DIShading, y: dict, lights: LightTable, target: str, need_g: bool,
-                     need: torch.Tensor, directions: bool = False, scene_id: int | None = None):
+                     need: torch.Tensor, directions: bool = False, timings: dict | None = None,
+                     scene_id: int | None = None):
     """:func:`evaluate` of samples ``y`` at ``surf`` (N rows) and their :func:`visibility` where ``need`` and
     p̂ > 0: ``(ev, p̂ V (N,))``. The ``di_evaluate_visible`` stage of ``ctx.stages`` (integrators/compiled.py):
-    eager (``scene_id`` None) the rows to trace are compacted; compiled, one fixed-shape graph with the
-    ``torch_restcv::occluded`` query inside."""
+    eager (``scene_id`` None) the rows to trace are compacted (their seconds go to ``timings``); compiled, one
+    fixed-shape graph with the ``torch_restcv::occluded`` query inside."""
     ev = evaluate(surf, y, lights, target, need_g=need_g)
-    vis = visibility(ctx.intersector if scene_id is None else scene_id, surf, ev, need & ev.ok,
+    vis = visibility(ctx.intersector if scene_id is None else scene_id, surf, ev, need & ev.ok, timings,
                      directions=directions)
     return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))

@@ -262,11 +262,9 @@ class ReSTIRPT(Integrator):
         with ``pattern: reciprocal``), and
         ReSTIR DI's ``di.*`` when it adds the direct light.
         """
-        primary = None
         if self.di is not None:   # one V-buffer for both reuses: built here, shaded by ReSTIR DI too
             t0 = time.perf_counter()
-            primary = primary_interaction(self.ctx, frame.hit, frame.o, frame.d)
-            frame = dataclasses.replace(frame, primary=primary)
+            frame = dataclasses.replace(frame, primary=primary_interaction(self.ctx, frame.hit, frame.o, frame.d))
             self.ctx.timed("primary", t0)
         out = self._render_paths(frame, state)
         if self.di is not None:

@@ -39,7 +39,7 @@ from ...sampling.rng import Stream
 from ...shift import PathSample, PrimaryHits, RcRule, shift_paths
 from ...shift.hybrid import ShiftResult
 from ..context import RenderContext
-from ..passes import CVMerge, Shifted, SpatialLinks, spatial_pass
+from ..passes import CVMerge, Shifted, SpatialLinks, spatial_pass, swapped_ends
 
 __all__ = ["PathDomain", "shift_nonempty", "spatial_reuse"]
 
@@ -174,12 +174,11 @@ class PathDomain:
     def spatial_shifts_reciprocal(self, res, lo, hi, W_src):
         """The ``reciprocal`` pattern: both shifts of the edges (lo, hi) once, y_lo -> hi and y_hi -> lo, laid
         out as :meth:`spatial_shifts` of the pairs idx = (lo, hi), jj = (hi, lo): a = (y_lo->hi, y_hi->lo),
-        b = a swapped. Each sample is shifted where its own W > 0 (it is a canonical sample at one end)."""
-        e = lo.numel()
+        b = a with its halves swapped. Each sample is shifted where its own W > 0 (it is a canonical sample at
+        one end)."""
         src = torch.cat([lo, hi])
-        a = self._shift_pairs(res, src, torch.cat([hi, lo]), res.W[src])     # (y_lo -> hi, y_hi -> lo)
-        swap = torch.cat([torch.arange(e, 2 * e, device=lo.device), torch.arange(e, device=lo.device)])
-        return _shifted(a), _shifted(a[swap])
+        a = _shifted(self._shift_pairs(res, src, torch.cat([hi, lo]), res.W[src]))
+        return a, swapped_ends(a)
 
     def spatial_collector(self, res, slots: int) -> "_PathCandidates":
         return _PathCandidates(self, res)
