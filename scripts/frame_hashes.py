@@ -76,6 +76,11 @@ VARIANTS = {
     "reciprocal": (("restir_di", "restcv_di", "restir_pt", "restcv", "stcv"),
                    {"di": {"pattern": "reciprocal"}, "pt_reuse": {"pattern": "reciprocal"}},
                    ("cornell_moving_camera", "random_all", "glossy_room")),
+    "candidate_options": (("restir_pt", "restcv"),
+                          {"pt_reuse": {"candidate_rr": True, "reconnection": "roughness", "direct": "unresampled"}},
+                          ("random_all", "glossy_room")),
+    "candidate_rr_reservoir": (("restir_pt",), {"pt_reuse": {"candidate_rr": True, "direct": "reservoir"}},
+                               ("random_all", "cornell_glossy_moving_meshes")),
     "float16": (("restir_di", "restcv_di", "restir_pt", "restcv"), {"precision": "float16"},
                 ("cornell_moving_camera",)),
 }

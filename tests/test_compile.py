@@ -162,12 +162,13 @@ def test_compiled_equals_eager(box):
 def test_compiled_shift_equals_eager(box, method):
     """ReSTIR PT and restcv with a moving camera (temporal and spatial shifts): the hybrid shift's
     reconnection and prefix replay run as their compiled stages (one graph each, with the occluded /
-    intersect op inside; compile.eager empty) and the frames equal eager to float rounding."""
+    intersect op inside; compile.eager empty), so do the candidates' vertex events and rc tracking
+    (compiled.CANDIDATE_STAGES), and the frames equal eager to float rounding."""
     anim = moving_camera(box)
     _, eager = render(box, 4, animation=anim, method=method, max_depth=4, seed=3)
     r = trc.Renderer(box, trc.RenderConfig(aovs=[], method=method, max_depth=4, seed=3, compile="on"), animation=anim)
     spies = []
-    for name in compiled.SHIFT_STAGES:
+    for name in compiled.SHIFT_STAGES + compiled.CANDIDATE_STAGES:
         assert isinstance(getattr(r.ctx.stages, name), compiled._CompiledStage)
         spies.append(_CallSpy(getattr(r.ctx.stages, name)))
         setattr(r.ctx.stages, name, spies[-1])
@@ -265,7 +266,7 @@ def test_masked_dispatch_only_for_multi_kind_tables():
 def _spy_stages(r):
     """Wrap every compiled stage of renderer ``r`` in a :class:`_CallSpy`; returns them by name."""
     spies = {}
-    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES):
+    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES + compiled.CANDIDATE_STAGES):
         stage = getattr(r.ctx.stages, name)
         assert isinstance(stage, compiled._CompiledStage)
         spies[name] = _CallSpy(stage)
@@ -297,7 +298,7 @@ def test_compiled_multi_material_scene(tmp_path):
         comp = [r.render_frame() for _ in range(3)]
         assert all(c.stats["compile.eager"] == [] for c in comp)
         bsdf_stages = ["interaction", "sample_emitter_visible", "sample_bsdf"] + (
-            list(compiled.SHIFT_STAGES + compiled.DI_STAGES) if method != "pt" else [])
+            list(compiled.SHIFT_STAGES + compiled.DI_STAGES + compiled.CANDIDATE_STAGES) if method != "pt" else [])
         _assert_bsdf_stages_compiled(spies, bsdf_stages)
         for e, c in zip(eager, comp):
             assert float(e.color.amax()) > 0
@@ -342,7 +343,7 @@ def test_compiled_every_bsdf_kind_in_one_scene(tmp_path, traced_only):
         comp = [r.render_frame() for _ in range(3)]
         assert all(c.stats["compile.eager"] == [] for c in comp)
         _assert_bsdf_stages_compiled(spies, ["sample_emitter_visible", "sample_bsdf"]
-                                     + (list(compiled.SHIFT_STAGES) if method != "pt" else []))
+                                     + (list(compiled.SHIFT_STAGES + compiled.CANDIDATE_STAGES) if method != "pt" else []))
         for e, c in zip(eager, comp):
             assert float(e.color.amax()) > 0
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
@@ -366,7 +367,37 @@ def test_compiled_shift_environment_and_delta_ends(tmp_path, traced_only):
     comp = [r.render_frame() for _ in range(3)]
     assert all(c.stats["compile.eager"] == [] for c in comp)
     # ReSTIR DI's direct light: environment and delta-light samples through the compiled DI stages
-    _assert_bsdf_stages_compiled(spies, compiled.DI_STAGES)
+    _assert_bsdf_stages_compiled(spies, compiled.DI_STAGES + compiled.CANDIDATE_STAGES)
+    for e, c in zip(eager, comp):
+        assert float(e.color.amax()) > 0
+        torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("pt_reuse", [
+    {"direct": "reservoir", "candidate_rr": True},
+    {"direct": "unresampled", "reconnection": "roughness"},
+    {"direct": "restir_di", "candidate_rr": True, "reconnection": "roughness"},
+], ids=["reservoir-rr", "unresampled-roughness", "restir_di-rr-roughness"])
+def test_compiled_candidate_stages_every_option(tmp_path, traced_only, pt_reuse):
+    """The candidate recorder's stages (``candidate_events``, ``candidate_scatter``) under every option that
+    changes their graph: where the n <= 2 events go (``direct``), candidate roulette (the lanes' ``rr``) and
+    both rc rules, on a scene with an environment, an area light and point / directional lights (every
+    event kind: emitter hits, area, environment and delta NEE, escapes). They are traced whole (nothing left
+    eager), called, and the frames equal eager to float rounding (``direct: restir_di``: the candidates leave
+    the n <= 2 events to ReSTIR DI, as ``restcv``'s default does)."""
+    from torch_restcv.testing.scenes import DELTA_LIGHTS, ENVMAP, SPHERE, area_light, scene_xml, sky, write_sky
+
+    write_sky(tmp_path / "sky.exr", sky())
+    lights = ENVMAP.format(scale=0.5, angle=35) + area_light(4) + DELTA_LIGHTS["point"] + DELTA_LIGHTS["directional"]
+    scene = trc.load_scene(str(scene_xml(tmp_path, lights, "a.xml", obj=SPHERE)))
+    cfg = dict(method="restir_pt", max_depth=5, rr_depth=2, seed=3, width=12, height=10, pt_reuse=pt_reuse)
+    _, eager = render(scene, 2, **cfg)
+    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg))
+    spies = _spy_stages(r)
+    comp = [r.render_frame() for _ in range(2)]
+    assert all(c.stats["compile.eager"] == [] for c in comp)
+    _assert_bsdf_stages_compiled(spies, compiled.CANDIDATE_STAGES)
     for e, c in zip(eager, comp):
         assert float(e.color.amax()) > 0
         torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))

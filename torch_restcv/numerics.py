@@ -36,7 +36,7 @@ import torch
 from .errors import ConfigError, NumericalError
 
 __all__ = [
-    "safe_div", "safe_sqrt", "tiny", "finite_or_zero", "nan_to_zero", "positive_or_zero", "balance_heuristic",
+    "safe_div", "safe_sqrt", "tiny", "finite_rows", "finite_or_zero", "nan_to_zero", "positive_or_zero", "balance_heuristic",
     "safe_normalize", "jacobian_valid",
     "saturate_f32", "GuardStats", "F32_MAX", "PRECISIONS", "storage_dtype", "pack", "unpack",
 ]
@@ -146,8 +146,10 @@ class GuardStats:
         return {k: int(v) for k, v in self.counts.items()}
 
 
-def finite_or_zero(x: torch.Tensor, stats: GuardStats | None = None, site: str = "value") -> torch.Tensor:
-    """Replace NaN/Inf entries (any channel) of (N, C) or (N,) ``x`` by 0 for the whole row."""
+def finite_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(clean, good)``: (N, C) or (N,) ``x`` with every row that holds a NaN/Inf (any channel) set to 0, and
+    ``good`` ((N, 1) or (N,) bool) the rows kept. The guard of :func:`finite_or_zero` without its counter, for
+    the compiled stages, which return what they caught instead of booking it."""
     # x * 0 is 0 where x is finite and NaN elsewhere; summed per row (each term is 0 or NaN, so no
     # overflow), a row is good iff its sum is 0. Arithmetic + nan_to_num instead of isfinite / any /
     # where: those boolean kernels are several times slower on CPU (this guard runs on every bounce).
@@ -155,9 +157,16 @@ def finite_or_zero(x: torch.Tensor, stats: GuardStats | None = None, site: str =
     if x.dim() > 1:
         z = sum(z.unbind(-1)).unsqueeze(-1) if x.shape[-1] <= 4 else z.sum(-1, keepdim=True)
     good = z == 0
+    return torch.nan_to_num(x, 0.0, 0.0, 0.0) * good.to(x.dtype), good
+
+
+def finite_or_zero(x: torch.Tensor, stats: GuardStats | None = None, site: str = "value") -> torch.Tensor:
+    """Replace NaN/Inf entries (any channel) of (N, C) or (N,) ``x`` by 0 for the whole row (counted in
+    ``stats`` under ``site``)."""
+    clean, good = finite_rows(x)
     if stats is not None and stats.count:
         stats.add(site, (~good).sum())
-    return torch.nan_to_num(x, 0.0, 0.0, 0.0) * good.to(x.dtype)
+    return clean
 
 
 def nan_to_zero(x: torch.Tensor) -> torch.Tensor:

@@ -76,7 +76,7 @@ from .. import profile as _profile
 from ..shift import hybrid as _hybrid
 from ..tracing import bounce
 
-__all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES", "SHIFT_STAGES", "DI_STAGES"]
+__all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES", "SHIFT_STAGES", "DI_STAGES", "CANDIDATE_STAGES"]
 
 #: The values of ``RenderConfig.compile``.
 COMPILE_MODES = ("off", "on", "auto")
@@ -108,6 +108,12 @@ SHIFT_STAGES = ("reconnect", "replay_vertex")
 #: cross evaluation of the reuse passes with its shadow rays (``evaluate_visible``: fixed shape, the
 #: ``occluded`` op inside). The passes' row selections stay eager between them.
 DI_STAGES = ("di_light_candidates", "di_evaluate", "di_evaluate_visible")
+#: ReSTIR PT's candidate stages (integrators/restir_pt/candidates.py), the candidate recorder's work at a vertex:
+#: ``candidate_events`` every event of the vertex (its emitter hit, NEE and delta-light NEE as path samples, their
+#: guards, RIS weights and the streaming choice against the lanes' reservoir rows: ``vertex_events``) and
+#: ``candidate_scatter`` the rc-vertex tracking of the continuing path (``vertex_scatter``). The reservoir rows'
+#: gather and write-back (three packed blocks) stay eager between them.
+CANDIDATE_STAGES = ("candidate_events", "candidate_scatter")
 _QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_visible",)   # stages that get the intersector's id as ``scene_id``
 
 
@@ -133,13 +139,15 @@ _OWN = {"sample_emitter_visible": sample_emitter_visible, "reconnect": _hybrid._
 
 
 def _own() -> dict:
-    """:data:`_OWN` with ReSTIR DI's :data:`DI_STAGES`."""
+    """:data:`_OWN` with ReSTIR DI's :data:`DI_STAGES` and ReSTIR PT's :data:`CANDIDATE_STAGES`."""
     if "di_evaluate" not in _OWN:
         from . import restir_di
         from .di import shading
+        from .restir_pt import candidates
 
         _OWN.update(di_light_candidates=restir_di.light_candidates, di_evaluate=shading.evaluate,
-                    di_evaluate_visible=shading.evaluate_visible)
+                    di_evaluate_visible=shading.evaluate_visible, candidate_events=candidates.vertex_events,
+                    candidate_scatter=candidates.vertex_scatter)
     return _OWN
 
 _COMPILED: dict[str, Callable] = {}     # stage name -> torch.compile wrapper, shared by all renderers
@@ -347,7 +355,7 @@ class Stages:
 
     def _use_compiled(self) -> None:
         _CompileClock.install()
-        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES):
+        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES):
             setattr(self, name, _CompiledStage(self, name))
         self.on = True
 

@@ -67,7 +67,7 @@ from dataclasses import dataclass
 import torch
 
 from ...accel import Hit
-from ...numerics import GuardStats, finite_or_zero, safe_div
+from ...numerics import GuardStats, finite_or_zero, finite_rows, safe_div
 from ...sampling import Dim, Sampler, square_to_uniform_triangle
 from ...shift import PathSample, PrimaryHits, RcRule, footprint_at, rc_edge, rc_edge_to_direction, rc_vertex
 from ...tracing.bounce import BounceEngine, Lanes, Recorder, delta_light_value, env_select_prob, environment_hit
@@ -93,49 +93,323 @@ def _w(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.where(mask.reshape(mask.shape + (1,) * (a.dim() - 1)), a, b)
 
 
+# ---- The reservoir stream's packed sample rows -----------------------------------------------------
+# A streamed event is one row of three tensors (its int64, bool and float32 fields, the float block ending
+# with the stored integrand f), so that taking an event costs three index_copy_ instead of one per field.
+_INTS = ("key", "n", "rc", "rc_prim")
+_BOOLS = ("nee_end", "env_end", "delta_end")
+_FLOATS = (("rc_bary", 2), ("rc_wi", 3), ("rc_L", 3), ("light_pdf", 1), ("jac_pk", 1), ("jac_pr", 1), ("jac_geo", 1))
+_F_COL = 12      # the float block's columns of f / p (3 after the sample's 12)
+
+
+def _pack(fields: dict, f: torch.Tensor):
+    """``(ints (N, 4), bools (N, 3), floats (N, 15))``: the rows of the sample ``fields`` (PathSample's field
+    names) and its integrand ``f`` (N, 3)."""
+    ints = torch.stack([fields[k] for k in _INTS], 1)
+    bools = torch.stack([fields[k] for k in _BOOLS], 1)
+    floats = torch.cat([fields[k].to(torch.float32).reshape(-1, w) for k, w in _FLOATS] + [f.to(torch.float32)], 1)
+    return ints, bools, floats
+
+
+def _unpack(ints: torch.Tensor, bools: torch.Tensor, floats: torch.Tensor) -> PathSample:
+    """The :class:`PathSample` whose fields are the columns of packed rows (views, no copy)."""
+    out, c = {}, 0
+    for k, w in _FLOATS:
+        out[k] = floats[:, c:c + w] if w > 1 else floats[:, c]
+        c += w
+    return PathSample(**{k: ints[:, i] for i, k in enumerate(_INTS)}, **{k: bools[:, i] for i, k in enumerate(_BOOLS)},
+                      **out)
+
+
+def _event(fields: dict, c: torch.Tensor, u: torch.Tensor, rr, count: bool, site: str) -> dict:
+    """One event of a path as a stream item: its sample ``fields``, contribution ``c`` (N, 3) (= f / (p q) with
+    candidate RR, ``rr`` the survival product q, else f / p) and uniform ``u`` (N,) of the streaming choice.
+    ``c`` is guarded (a non-finite row becomes 0, counted under ``site`` when ``count``), its RIS weight is
+    w = p̂(c) and the stored integrand the RR-free f / p = c q."""
+    c, good = finite_rows(c)
+    ints, bools, floats = _pack(fields, c if rr is None else c * rr.unsqueeze(-1))
+    return dict(ints=ints, bools=bools, floats=floats, c=c, w=p_hat(c), u=u, site=site,
+                bad=(~good).sum() if count else None)
+
+
+def _select(w_rows: torch.Tensor, F_rows: torch.Tensor, events: list) -> dict:
+    """Streaming RIS of ``events`` (in order) into the rows ``w_rows`` (N,) / ``F_rows`` (N, 3) of the lanes'
+    reservoirs: F += c and w_sum += w per event, which is taken with probability w / w_sum (the later taken
+    event replaces the earlier). Returns the new rows, ``taken`` (N,) and the taken event's packed rows."""
+    ws, F, sel, taken = w_rows, F_rows, None, None
+    for e in events:
+        F = F + e["c"]
+        ws = ws + e["w"]
+        acc = (e["w"] > 0) & (e["u"] * ws < e["w"])
+        if sel is None:
+            sel, taken = (e["ints"], e["bools"], e["floats"]), acc
+        else:
+            sel = (_w(acc, e["ints"], sel[0]), _w(acc, e["bools"], sel[1]), _w(acc, e["floats"], sel[2]))
+            taken = taken | acc
+    return dict(w_sum=ws, F=F, taken=taken, ints=sel[0], bools=sel[1], floats=sel[2])
+
+
 class _Stream:
     """Per-lane streaming RIS over the events of one path (weight = p̂ of the event), fixed shape.
 
-    Every call covers all live paths (``lane``: their distinct rows); lanes without an event bring
+    Every update covers all live paths (``lane``: their distinct rows); lanes without an event bring
     c = 0 (weight 0, never selected), so no lane list is compacted and nothing syncs.
     """
 
     def __init__(self, n: int, device):
-        # The selected sample and integrand have one spare row n: a lane whose event is not taken writes
-        # it there, so that an event is one index_copy_ per field (no gather of the current rows, no where).
+        # The selected samples (packed rows, f included) have one spare row n: a lane whose event is not taken
+        # writes it there, so that an update is one index_copy_ per block (no gather of the current rows, no where).
         self.n = n
-        self._sample = PathSample.empty(n + 1, device)
-        self._f = torch.zeros(n + 1, 3, device=device)
+        self._ints = torch.zeros(n + 1, len(_INTS), dtype=torch.int64, device=device)
+        self._bools = torch.zeros(n + 1, len(_BOOLS), dtype=torch.bool, device=device)
+        self._floats = torch.zeros(n + 1, _F_COL + 3, device=device)
         self.w_sum = torch.zeros(n, device=device)
         self.F = torch.zeros(n, 3, device=device)
 
     @property
     def sample(self) -> PathSample:
-        """(n lanes) the selected path of every row."""
-        return self._sample[: self.n]
+        """(n lanes) the selected path of every row (views of the packed rows)."""
+        return _unpack(self._ints[: self.n], self._bools[: self.n], self._floats[: self.n])
 
     @property
     def f(self) -> torch.Tensor:
         """(n, 3) its integrand f / p."""
-        return self._f[: self.n]
+        return self._floats[: self.n, _F_COL:]
 
-    def add(self, lane: torch.Tensor, cand: PathSample, c: torch.Tensor, u: torch.Tensor, guards: GuardStats, site: str,
-            rr: torch.Tensor | None = None):
-        """Stream the events ``c`` (their contributions f / p, divided by ``rr`` where candidate RR ran).
+    def rows(self, lane: torch.Tensor):
+        """``(w_sum, F)`` of the rows ``lane``."""
+        return self.w_sum.index_select(0, lane), self.F.index_select(0, lane)
 
-        ``rr`` (N,): the product of the roulette's survival probabilities on each lane's path (None: no
-        roulette). Then ``c`` = f / (p q) is the event's estimate: it goes into F and its luminance
-        p̂(f) / (p q) is the RIS weight, while the stored integrand is the RR-free f / p = c q (the
-        target of the sample, the same function at every pixel; see :func:`generate_candidates`).
-        """
-        c = finite_or_zero(c, guards, site)
-        w = p_hat(c)
-        self.F.index_add_(0, lane, c)
-        self.w_sum.index_add_(0, lane, w)
-        acc = (w > 0) & (u * self.w_sum.index_select(0, lane) < w)
-        row = torch.where(acc, lane, torch.full_like(lane, self.n))   # the events taken; the others: the spare row
-        self._sample.scatter_(row, cand)
-        self._f.index_copy_(0, row, c if rr is None else c * rr.unsqueeze(-1))
+    def commit(self, lane: torch.Tensor, sel: dict) -> None:
+        """Write a :func:`_select` result back to the rows ``lane``."""
+        self.F.index_copy_(0, lane, sel["F"])
+        self.w_sum.index_copy_(0, lane, sel["w_sum"])
+        row = torch.where(sel["taken"], lane, torch.full_like(lane, self.n))   # the events taken; the others: the spare row
+        self._ints.index_copy_(0, row, sel["ints"])
+        self._bools.index_copy_(0, row, sel["bools"])
+        self._floats.index_copy_(0, row, sel["floats"])
+
+
+@dataclass(frozen=True)
+class _Options:
+    """What the candidate recorder does with a vertex's events (Python constants of the compiled stages)."""
+
+    n_min: int                  # path lengths below it are ReSTIR DI's (3) or none (1)
+    direct_in_reservoir: bool   # n = 2 events are streamed (else added to ``extra``)
+    p_env: float                # environment NEE probability (0: escapes unresampled)
+    delta_ends: bool            # delta-light NEE events are streamed
+    roulette: bool              # candidate RR: lanes carry ``rr``
+    count: bool                 # count the guarded rows (GuardStats.count)
+
+
+def _routes(opt: _Options, m: int) -> tuple[str, str, str]:
+    """Where the emission, NEE and delta-NEE events of vertex x_m go: ``reservoir``, ``extra`` or ``emitted``."""
+    emission = "emitted" if m == 1 else ("reservoir" if m >= 3 or opt.direct_in_reservoir else "extra")
+    nee = "reservoir" if m >= 2 or opt.direct_in_reservoir else "extra"
+    delta = nee if opt.delta_ends else "extra"
+    return emission, nee, delta
+
+
+def _geo_in(ln: dict, si) -> torch.Tensor:
+    """|cos| / d^2 of the edge x_{m-1} -> x_m from the vertex positions, exactly as the shifts compute it."""
+    seg2 = length_squared(si.p - ln["prev_p"])
+    return safe_div(dot(si.ng, ln["prev_p"] - si.p).abs(), seg2 * torch.sqrt(seg2))
+
+
+def _w_here(rule: RcRule, ln: dict, si, m: int):
+    """Footprint criterion: the cone width at x_m (None for the roughness rule)."""
+    if not rule.footprint:
+        return None
+    # A Python bool, not m == 1 itself: in a compiled stage m is symbolic (the branch makes a guard on m == 1).
+    first = True if m == 1 else False
+    return footprint_at(ln["fp_w"], ln["fp_s"], si.p, ln["prev_p"], first, ln["fp_d1"], rule.pixel_angle)
+
+
+def _emission_fields(ctx, rule, ln, si, ev, m, geo):
+    """The sample of the BSDF-sampled emitter hit x_m (path length n = m)."""
+    rc_r = ln["rc_r"]
+    has_rc = rc_r > 0
+    here = ~has_rc & rc_edge(rule, ln["prev_rough"], ln.get("fp_w"), torch.ones_like(ln["prev_rough"]), ln["prev_p"], si.p)
+    adj = has_rc & (rc_r == m - 1)
+    no = torch.zeros_like(has_rc)
+    return dict(
+        key=ln["key"], n=torch.full_like(rc_r, m), nee_end=no, env_end=no, delta_end=no,
+        rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
+        rc_prim=torch.where(has_rc, ln["rc_prim"], si.prim), rc_bary=_w(has_rc, ln["rc_bary"], ln["bary"]),
+        rc_wi=_w(has_rc, ln["rc_wi"], torch.zeros_like(ln["rc_wi"])),
+        rc_L=_w(has_rc & ~adj, ln["beta_rc"] * ev.Le * ev.w.unsqueeze(-1), ev.Le), light_pdf=ev.pdf_l,
+        jac_pk=torch.where(has_rc, ln["rc_pk"], ln["prev_pdf"]),
+        jac_pr=torch.where(has_rc, ln["rc_pr"], torch.zeros_like(ln["rc_pr"])),
+        jac_geo=torch.where(has_rc, ln["rc_geo"], geo()))
+
+
+def _nee_fields(ctx, rule, opt, ln, v, es, m, geo, w_m, rough_m):
+    """The sample of NEE from x_m (path length n = m + 1): the rc vertex is x_m, the light end or earlier."""
+    si, ls = v.si, es.ls
+    rc_r = ln["rc_r"]
+    has_rc = rc_r > 0
+    here1 = ~has_rc & rc_edge(rule, ln["prev_rough"], ln.get("fp_w"), rough_m, ln["prev_p"], si.p)      # r = m
+    here2 = ~has_rc & ~here1 & rc_edge(rule, rough_m, w_m, torch.ones_like(rough_m), si.p, ls.p)
+    b_l = ls.bary if ls.bary is not None else square_to_uniform_triangle(es.u[:, 1:3])
+    rc_c = torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
+                                                  torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r))))
+    # The light end as the rc vertex (here2): a point (triangle, barycentrics, |cos| / d^2), or for an
+    # environment sample (ls.tri = -1, its point far outside the scene) a direction with G = 1.
+    end_prim, end_wi, end_geo = ls.tri, torch.zeros_like(es.wi), safe_div(es.cos_l, es.dist2)
+    env = torch.zeros_like(has_rc)
+    if opt.p_env > 0:
+        env = ls.tri < 0
+        end_prim = torch.where(env, torch.zeros_like(ls.tri), ls.tri)
+        end_wi = _w(env, es.wi, end_wi)
+        end_geo = torch.where(env, torch.ones_like(end_geo), end_geo)
+    return dict(
+        key=ln["key"], n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), env_end=env,
+        delta_end=torch.zeros_like(has_rc), rc=rc_c,
+        rc_prim=torch.where(has_rc, ln["rc_prim"], torch.where(here1, si.prim, end_prim)),
+        rc_bary=_w(has_rc, ln["rc_bary"], _w(here1, ln["bary"], b_l)),
+        rc_wi=_w(has_rc, ln["rc_wi"], _w(here1, es.wi, end_wi)),
+        rc_L=_w(has_rc, ln["beta_rc"] * es.value(),
+                _w(here1, ls.radiance / es.pdf_l.clamp_min(1e-30).unsqueeze(-1), ls.radiance)),
+        light_pdf=es.pdf_l,
+        jac_pk=torch.where(has_rc, ln["rc_pk"], torch.where(here1, ln["prev_pdf"], es.pdf_l)),
+        jac_pr=torch.where(has_rc, ln["rc_pr"], torch.zeros_like(ln["rc_pr"])),
+        jac_geo=torch.where(has_rc, ln["rc_geo"], torch.where(here1, geo(), end_geo)))
+
+
+def _delta_fields(ctx, rule, ln, v, es, m, value, geo, w_m, rough_m):
+    """The sample of NEE from x_m to a delta light (path length n = m + 1, ``delta_end``): its value is
+    f Li / p_select (no MIS), the light index is kept for a reconnection to the light itself (r = n: the edge
+    x_m -> light satisfies the rc rule, with a directional light's edge infinitely long), else the cached
+    suffix carries Li / p_select."""
+    si = v.si
+    rc_r = ln["rc_r"]
+    has_rc = rc_r > 0
+    here1 = ~has_rc & rc_edge(rule, ln["prev_rough"], ln.get("fp_w"), rough_m, ln["prev_p"], si.p)      # r = m
+    here2 = ~has_rc & ~here1 & rc_edge(rule, rough_m, w_m, torch.ones_like(rough_m), si.p, es.ls.p)  # r = n
+    light = ctx.delta_lights.pick(es.u[:, 0])
+    Li_sel = es.ls.radiance / es.pdf_l.unsqueeze(-1)
+    zero = torch.zeros_like(ln["rc_pk"])
+    return dict(
+        key=ln["key"], n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), env_end=torch.zeros_like(has_rc),
+        delta_end=torch.ones_like(has_rc),
+        rc=torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
+                                                 torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r)))),
+        rc_prim=torch.where(has_rc, ln["rc_prim"], torch.where(here1, si.prim, light)),
+        rc_bary=_w(has_rc, ln["rc_bary"], _w(here1, ln["bary"], torch.zeros_like(ln["bary"]))),
+        rc_wi=_w(has_rc, ln["rc_wi"], es.wi),
+        rc_L=_w(has_rc, ln["beta_rc"] * value, Li_sel),
+        light_pdf=zero,
+        # Delta end as the rc vertex: no density and no geometry term (|J| = 1 for every x'_k).
+        jac_pk=torch.where(has_rc, ln["rc_pk"], torch.where(here1, ln["prev_pdf"], torch.ones_like(zero))),
+        jac_pr=torch.where(has_rc, ln["rc_pr"], zero),
+        jac_geo=torch.where(has_rc, ln["rc_geo"], torch.where(here1, geo(), torch.ones_like(zero))))
+
+
+def vertex_events(key, ln: dict, ctx, rule: RcRule, opt: _Options, depth, si, ev=None, v=None, es=None, vis=None,
+                  ds=None, dvis=None, w_rows=None, F_rows=None) -> dict:
+    """The candidate events of vertex x_m (m = ``depth`` + 1) and their streaming RIS, one stage (compiled with
+    ``RenderConfig.compile``: integrators/compiled.py ``candidate_events``).
+
+    ``ln``: the lanes' fields (N lanes; ``key`` is ``ln["key"]``, first for the stage's lane count); ``ev`` the
+    emitter hit at x_m (None: none), ``v`` / ``es`` / ``vis`` NEE from x_m and ``ds`` / ``dvis`` delta-light NEE
+    (None: none); ``w_rows`` / ``F_rows`` the lanes' reservoir rows (:meth:`_Stream.rows`, None when no event of
+    the vertex is streamed, :func:`_routes`). Returns the :func:`_select` result (``w_sum`` None: no streamed
+    event), ``emitted`` (N, 3) emission seen directly (m = 1) or None, ``extra`` the unresampled contributions in
+    event order, ``bad`` the guarded rows per guard site and, for the scatter, ``geo`` / ``w_here`` of x_m (or
+    None where not computed)."""
+    m = depth + 1
+    r_em, r_nee, r_delta = _routes(opt, m)
+    memo = {}
+
+    def geo():   # computed once per vertex (the events and the scatter share it)
+        if "geo" not in memo:
+            memo["geo"] = _geo_in(ln, si)
+        return memo["geo"]
+
+    def w_m():
+        if "w" not in memo:
+            memo["w"] = _w_here(rule, ln, si, m)
+        return memo["w"]
+
+    def rough_m():
+        if "rough" not in memo:
+            memo["rough"] = rc_vertex(rule, v.bsdf)
+        return memo["rough"]
+
+    rr = ln["rr"] if opt.roulette else None
+    events, extra, bad, emitted = [], [], {}, None
+
+    def unresampled(c, site):
+        c, good = finite_rows(c)
+        if opt.count:
+            bad[site] = (~good).sum()
+        extra.append(c)
+
+    if ev is not None:
+        if r_em == "emitted":
+            emitted = ev.Le
+        else:
+            c = ln["beta"] * ev.Le * ev.w.unsqueeze(-1)
+            if r_em == "extra":
+                unresampled(c, "restir_pt.emission")
+            else:
+                u = Sampler.uniform(key, m - 1, Dim.RESERVOIR, 1)[:, 0]
+                events.append(_event(_emission_fields(ctx, rule, ln, si, ev, m, geo), c, u, rr, opt.count,
+                                     "restir_pt.emission"))
+    if es is not None:
+        c = _w(vis, ln["beta"] * es.value(), torch.zeros_like(es.f))
+        if r_nee == "extra":
+            unresampled(c, "restir_pt.nee")
+        else:
+            u = Sampler.uniform(key, m - 1, Dim.EXTRA0, 1)[:, 0]
+            events.append(_event(_nee_fields(ctx, rule, opt, ln, v, es, m, geo, w_m(), rough_m()), c, u, rr, opt.count,
+                                 "restir_pt.nee"))
+    if ds is not None:
+        value = delta_light_value(ds, torch.ones_like(dvis))          # f Li / p_select, unshadowed
+        c = ln["beta"] * torch.where(dvis.unsqueeze(-1), value, torch.zeros_like(value))
+        if r_delta == "extra":
+            unresampled(c, "restir_pt.delta_nee")
+        else:
+            u = Sampler.uniform(key, m - 1, Dim.EXTRA4, 1)[:, 0]
+            events.append(_event(_delta_fields(ctx, rule, ln, v, ds, m, value, geo, w_m(), rough_m()), c, u, rr,
+                                 opt.count, "restir_pt.delta_nee"))
+    for e in events:
+        if e["bad"] is not None:
+            bad[e["site"]] = e["bad"]
+    out = _select(w_rows, F_rows, events) if events else dict(w_sum=None)
+    out.update(emitted=emitted, extra=extra, bad=bad, geo=memo.get("geo"), w_here=memo.get("w"))
+    return out
+
+
+def vertex_scatter(key, ln: dict, rule: RcRule, opt: _Options, depth, v, bs, d_new, rr_q=None, geo=None,
+                   w_here=None) -> dict:
+    """BSDF sampling extends the path to x_{m+1} (m = ``depth`` + 1): is x_m the rc vertex of the continuing
+    path? Returns the lanes' new rc-tracking fields (one stage: integrators/compiled.py ``candidate_scatter``).
+    ``geo`` / ``w_here``: x_m's values from :func:`vertex_events` (None: computed here)."""
+    m = depth + 1
+    si = v.si
+    has_rc = ln["rc_r"] > 0
+    rough_s = rc_vertex(rule, v.bsdf, bs.delta)
+    beta_rc = _w(has_rc, ln["beta_rc"] * bs.weight, ln["beta_rc"])
+    found = ~has_rc & rc_edge(rule, ln["prev_rough"], ln.get("fp_w"), rough_s, ln["prev_p"], si.p)   # rc vertex x_m
+    geo = _geo_in(ln, si) if geo is None else geo
+    out = dict(rc_r=torch.where(found, torch.full_like(ln["rc_r"], m), ln["rc_r"]),
+               rc_prim=torch.where(found, si.prim, ln["rc_prim"]),
+               rc_bary=_w(found, ln["bary"], ln["rc_bary"]), rc_wi=_w(found, d_new, ln["rc_wi"]),
+               rc_pk=torch.where(found, ln["prev_pdf"], ln["rc_pk"]), rc_pr=torch.where(found, bs.pdf, ln["rc_pr"]),
+               rc_geo=torch.where(found, geo, ln["rc_geo"]),
+               beta_rc=_w(found, torch.ones_like(beta_rc), beta_rc), prev_rough=rough_s)
+    if rr_q is not None and opt.roulette:   # the engine divided beta by q (survivors; the others end)
+        out["rr"] = ln["rr"] * rr_q
+    if rule.footprint:   # the cone at x_m and its spread leaving x_m (grown by x_m's sampled lobe)
+        out["fp_w"] = _w_here(rule, ln, si, m) if w_here is None else w_here
+        out["fp_s"] = ln["fp_s"] + rough_s
+    return out
+
+
+#: The lane fields the candidate stages read (with ``rr`` under candidate RR, ``fp_*`` under the footprint rule).
+_LANE_FIELDS = ("key", "beta", "prev_p", "prev_pdf", "prev_rough", "bary", "rc_r", "rc_prim", "rc_bary", "rc_wi",
+                "rc_pk", "rc_pr", "rc_geo", "beta_rc")
 
 
 class _Candidates(Recorder):
@@ -148,54 +422,66 @@ class _Candidates(Recorder):
     after the rc vertex). With the footprint criterion (``RcRule.footprint``) ``prev_rough`` is the
     previous vertex's lobe width and ``fp_w`` / ``fp_s`` / ``fp_d1`` carry its ray cone (width at
     x_{m-1}, spread leaving it, camera distance of x_1), as the shifts compute them.
+
+    The hooks ``emission`` / ``nee`` / ``delta_nee`` only keep their inputs: ``end_vertex`` makes all the
+    vertex's events in one stage (:func:`vertex_events`) and ``scatter`` is :func:`vertex_scatter`, so that
+    with ``RenderConfig.compile`` a vertex's candidate work is two graphs (``ctx.stages``).
     """
 
     guard_site = "restir_pt"
 
     def __init__(self, ctx, res: _Stream, emitted, extra, rule: RcRule, n_min: int, direct_in_reservoir: bool,
-                 guards: GuardStats):
+                 guards: GuardStats, roulette: bool = False):
         self.ctx, self.res, self.emitted, self.extra, self.guards = ctx, res, emitted, extra, guards
-        self.rule, self.fp = rule, rule.footprint
-        self.n_min, self.direct_in_reservoir = n_min, direct_in_reservoir
+        self.rule = rule
         self.emission_from, self.nee_from = n_min, n_min
         # Probability with which NEE picks the environment (0: no environment NEE, escapes unresampled).
         self.p_env = env_select_prob(ctx, rule.environment_nee)
-        self.delta_ends = rule.delta_ends
-        self.roulette = False      # candidate RR: lanes carry ``rr`` (product of the survival probabilities)
+        self.opt = _Options(n_min=n_min, direct_in_reservoir=direct_in_reservoir, p_env=self.p_env,
+                            delta_ends=rule.delta_ends, roulette=roulette, count=guards.count)
+        self.fields = _LANE_FIELDS + (("rr",) if roulette else ()) + (("fp_w", "fp_s", "fp_d1") if rule.footprint else ())
         self.vertices = 0          # path vertices shaded (the live lanes summed over the bounces)
-        self._geo_m = None
-        self._w_m = None
+        self._pending = {}         # the vertex's events (emission / nee / delta_nee inputs) until end_vertex
+        self._x_m = (None, None)   # geo / w_here of the vertex, for its scatter
 
-    def _rr(self, lanes):
-        return lanes.rr if self.roulette else None
+    def _ln(self, lanes) -> dict:
+        return {k: getattr(lanes, k) for k in self.fields}
+
+    def emission(self, lanes, si, m, ev):
+        self._pending.update(si=si, ev=ev)
+
+    def nee(self, lanes, v, m, es, visible):
+        self._pending.update(si=v.si, v=v, es=es, vis=visible)
+
+    def delta_nee(self, lanes, v, m, es, visible):
+        self._pending.update(si=v.si, v=v, ds=es, dvis=visible)
 
     def end_vertex(self, lanes, m):
         self.vertices += len(lanes)
-
-    def _geo_in(self, lanes, si, m: int) -> torch.Tensor:
-        """|cos| / d^2 of the edge x_{m-1} -> x_m from the vertex positions, exactly as the shifts compute it."""
-        if self._geo_m != m:
-            seg2 = length_squared(si.p - lanes.prev_p)
-            self._geo = safe_div(dot(si.ng, lanes.prev_p - si.p).abs(), seg2 * torch.sqrt(seg2))
-            self._geo_m = m
-        return self._geo
-
-    def _w_prev(self, lanes):
-        """Footprint criterion: the cone width at the previous vertex (None for the roughness rule)."""
-        return lanes.fp_w if self.fp else None
-
-    def _w_here(self, lanes, si, m: int):
-        """Footprint criterion: the cone width at x_m (None for the roughness rule)."""
-        if not self.fp:
-            return None
-        if self._w_m != m:   # once per vertex (NEE, delta NEE and the scatter share it)
-            self._w = footprint_at(lanes.fp_w, lanes.fp_s, si.p, lanes.prev_p, m == 1, lanes.fp_d1, self.rule.pixel_angle)
-            self._w_m = m
-        return self._w
+        ev, self._pending = self._pending, {}
+        self._x_m = (None, None)
+        if not ev:
+            return
+        routes = _routes(self.opt, m)
+        streamed = ((ev.get("ev") is not None and routes[0] == "reservoir") or (ev.get("es") is not None and routes[1] == "reservoir")
+                    or (ev.get("ds") is not None and routes[2] == "reservoir"))
+        w_rows, F_rows = self.res.rows(lanes.lane) if streamed else (None, None)
+        out = self.ctx.stages.candidate_events(lanes.key, self._ln(lanes), self.ctx, self.rule, self.opt, m - 1, ev["si"],
+                                               ev.get("ev"), ev.get("v"), ev.get("es"), ev.get("vis"), ev.get("ds"),
+                                               ev.get("dvis"), w_rows, F_rows)
+        if out["emitted"] is not None:
+            self.emitted.index_add_(0, lanes.lane, out["emitted"])
+        for c in out["extra"]:
+            self.extra.index_add_(0, lanes.lane, c)
+        for site, n in out["bad"].items():
+            self.guards.add(site, n)
+        if out["w_sum"] is not None:
+            self.res.commit(lanes.lane, out)
+        self._x_m = (out["geo"], out["w_here"])
 
     def miss(self, lanes, miss, m):
         """The ray to x_m escaped (lanes ``miss``): an environment end of path length n = m."""
-        if m < self.n_min:
+        if m < self.opt.n_min:
             return
         if self.p_env <= 0:   # BSDF sampling alone (w = 1), not resampled
             out = self.emitted if m == 1 else self.extra
@@ -205,7 +491,7 @@ class _Candidates(Recorder):
         d = lanes.d
         Le, w = environment_hit(self.ctx, d, lanes.prev_pdf, lanes.prev_delta, self.p_env)
         c = lanes.beta * Le * (w * miss.to(w.dtype)).unsqueeze(-1)
-        if m == 1 or not (m >= 3 or self.direct_in_reservoir):
+        if m == 1 or not (m >= 3 or self.opt.direct_in_reservoir):
             out = self.emitted if m == 1 else self.extra
             out.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.environment"))
             return
@@ -215,8 +501,9 @@ class _Candidates(Recorder):
         has_rc = rc_r > 0
         here = ~has_rc & rc_edge_to_direction(lanes.prev_rough)
         adj = has_rc & (rc_r == m - 1)
-        cand = PathSample(
-            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc), env_end=torch.ones_like(has_rc), delta_end=torch.zeros_like(has_rc),
+        fields = dict(
+            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc), env_end=torch.ones_like(has_rc),
+            delta_end=torch.zeros_like(has_rc),
             rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
             rc_prim=torch.where(has_rc, lanes.rc_prim, torch.zeros_like(lanes.rc_prim)),
             rc_bary=_w(has_rc, lanes.rc_bary, torch.zeros_like(lanes.rc_bary)), rc_wi=_w(has_rc, lanes.rc_wi, d),
@@ -227,135 +514,18 @@ class _Candidates(Recorder):
             jac_geo=torch.where(has_rc, lanes.rc_geo, torch.ones_like(lanes.rc_geo)))
         # The slot of the BSDF-sampled end at x_m (a lane either hits x_m or escapes).
         u = Sampler.uniform(lanes.key, m - 1, Dim.RESERVOIR, 1)[:, 0]
-        self.res.add(lanes.lane, cand, c, u, self.guards, "restir_pt.environment", self._rr(lanes))
-
-    def emission(self, lanes, si, m, ev):
-        """Emission of x_m: seen directly (m = 1) or a BSDF-sampled event of length n = m."""
-        if m == 1:
-            self.emitted.index_add_(0, lanes.lane, ev.Le)
-            return
-        c = lanes.beta * ev.Le * ev.w.unsqueeze(-1)
-        if not (m >= 3 or self.direct_in_reservoir):
-            self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.emission"))
-            return
-        rc_r = lanes.rc_r
-        has_rc = rc_r > 0
-        here = ~has_rc & rc_edge(self.rule, lanes.prev_rough, self._w_prev(lanes),
-                                 torch.ones_like(lanes.prev_rough), lanes.prev_p, si.p)
-        adj = has_rc & (rc_r == m - 1)
-        cand = PathSample(
-            key=lanes.key, n=torch.full_like(rc_r, m), nee_end=torch.zeros_like(has_rc), env_end=torch.zeros_like(has_rc),
-            delta_end=torch.zeros_like(has_rc),
-            rc=torch.where(has_rc, rc_r, torch.where(here, torch.full_like(rc_r, m), torch.zeros_like(rc_r))),
-            rc_prim=torch.where(has_rc, lanes.rc_prim, si.prim), rc_bary=_w(has_rc, lanes.rc_bary, lanes.bary),
-            rc_wi=_w(has_rc, lanes.rc_wi, torch.zeros_like(lanes.rc_wi)),
-            rc_L=_w(has_rc & ~adj, lanes.beta_rc * ev.Le * ev.w.unsqueeze(-1), ev.Le), light_pdf=ev.pdf_l,
-            jac_pk=torch.where(has_rc, lanes.rc_pk, lanes.prev_pdf),
-            jac_pr=torch.where(has_rc, lanes.rc_pr, torch.zeros_like(lanes.rc_pr)),
-            jac_geo=torch.where(has_rc, lanes.rc_geo, self._geo_in(lanes, si, m)))
-        u = Sampler.uniform(lanes.key, m - 1, Dim.RESERVOIR, 1)[:, 0]
-        self.res.add(lanes.lane, cand, c, u, self.guards, "restir_pt.emission", self._rr(lanes))
-
-    def nee(self, lanes, v, m, es, visible):
-        """Emitter sampling at x_m: an event of length n = m + 1."""
-        c = _w(visible, lanes.beta * es.value(), torch.zeros_like(es.f))
-        if not (m >= 2 or self.direct_in_reservoir):
-            self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.nee"))
-            return
-        si, ls, rule = v.si, es.ls, self.rule
-        rc_r = lanes.rc_r
-        has_rc = rc_r > 0
-        geo_in = self._geo_in(lanes, si, m)
-        rough_m = rc_vertex(rule, v.bsdf)
-        w_prev, w_m = self._w_prev(lanes), self._w_here(lanes, si, m)
-        here1 = ~has_rc & rc_edge(rule, lanes.prev_rough, w_prev, rough_m, lanes.prev_p, si.p)      # r = m
-        here2 = ~has_rc & ~here1 & rc_edge(rule, rough_m, w_m, torch.ones_like(rough_m), si.p, ls.p)
-        b_l = ls.bary if ls.bary is not None else square_to_uniform_triangle(es.u[:, 1:3])
-        rc_c = torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
-                                                      torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r))))
-        # The light end as the rc vertex (here2): a point (triangle, barycentrics, |cos| / d^2), or for an
-        # environment sample (ls.tri = -1, its point far outside the scene) a direction with G = 1.
-        end_prim, end_wi, end_geo = ls.tri, torch.zeros_like(es.wi), safe_div(es.cos_l, es.dist2)
-        env = torch.zeros_like(has_rc)
-        if self.p_env > 0:
-            env = ls.tri < 0
-            end_prim = torch.where(env, torch.zeros_like(ls.tri), ls.tri)
-            end_wi = _w(env, es.wi, end_wi)
-            end_geo = torch.where(env, torch.ones_like(end_geo), end_geo)
-        cand = PathSample(
-            key=lanes.key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), env_end=env, delta_end=torch.zeros_like(has_rc), rc=rc_c,
-            rc_prim=torch.where(has_rc, lanes.rc_prim, torch.where(here1, si.prim, end_prim)),
-            rc_bary=_w(has_rc, lanes.rc_bary, _w(here1, lanes.bary, b_l)),
-            rc_wi=_w(has_rc, lanes.rc_wi, _w(here1, es.wi, end_wi)),
-            rc_L=_w(has_rc, lanes.beta_rc * es.value(),
-                    _w(here1, ls.radiance / es.pdf_l.clamp_min(1e-30).unsqueeze(-1), ls.radiance)),
-            light_pdf=es.pdf_l,
-            jac_pk=torch.where(has_rc, lanes.rc_pk, torch.where(here1, lanes.prev_pdf, es.pdf_l)),
-            jac_pr=torch.where(has_rc, lanes.rc_pr, torch.zeros_like(lanes.rc_pr)),
-            jac_geo=torch.where(has_rc, lanes.rc_geo, torch.where(here1, geo_in, end_geo)))
-        uu = Sampler.uniform(lanes.key, m - 1, Dim.EXTRA0, 1)[:, 0]
-        self.res.add(lanes.lane, cand, c, uu, self.guards, "restir_pt.nee", self._rr(lanes))
-
-    def delta_nee(self, lanes, v, m, es, visible):
-        """NEE from x_m to a delta light (:func:`sample_delta_light`): an event of length n = m + 1.
-
-        With ``RcRule.delta_ends`` (and n in the reservoir's range) it is streamed into the reservoir
-        as a ``delta_end`` sample: its value is f Li / p_select (no MIS), the light index is kept for a
-        reconnection to the light itself (r = n: the edge x_m -> light satisfies the rc rule, with a
-        directional light's edge infinitely long), else the cached suffix carries Li / p_select.
-        Otherwise it is added unresampled to ``extra``.
-        """
-        value = delta_light_value(es, torch.ones_like(visible))          # f Li / p_select, unshadowed
-        c = lanes.beta * torch.where(visible.unsqueeze(-1), value, torch.zeros_like(value))
-        if not self.delta_ends or not (m >= 2 or self.direct_in_reservoir):
-            self.extra.index_add_(0, lanes.lane, finite_or_zero(c, self.guards, "restir_pt.delta_nee"))
-            return
-        si, rule = v.si, self.rule
-        rc_r = lanes.rc_r
-        has_rc = rc_r > 0
-        rough_m = rc_vertex(rule, v.bsdf)
-        w_prev, w_m = self._w_prev(lanes), self._w_here(lanes, si, m)
-        here1 = ~has_rc & rc_edge(rule, lanes.prev_rough, w_prev, rough_m, lanes.prev_p, si.p)      # r = m
-        here2 = ~has_rc & ~here1 & rc_edge(rule, rough_m, w_m, torch.ones_like(rough_m), si.p, es.ls.p)  # r = n
-        light = self.ctx.delta_lights.pick(es.u[:, 0])
-        Li_sel = es.ls.radiance / es.pdf_l.unsqueeze(-1)
-        zero = torch.zeros_like(lanes.rc_pk)
-        cand = PathSample(
-            key=lanes.key, n=torch.full_like(rc_r, m + 1), nee_end=torch.ones_like(has_rc), env_end=torch.zeros_like(has_rc),
-            delta_end=torch.ones_like(has_rc),
-            rc=torch.where(has_rc, rc_r, torch.where(here1, torch.full_like(rc_r, m),
-                                                     torch.where(here2, torch.full_like(rc_r, m + 1), torch.zeros_like(rc_r)))),
-            rc_prim=torch.where(has_rc, lanes.rc_prim, torch.where(here1, si.prim, light)),
-            rc_bary=_w(has_rc, lanes.rc_bary, _w(here1, lanes.bary, torch.zeros_like(lanes.bary))),
-            rc_wi=_w(has_rc, lanes.rc_wi, es.wi),
-            rc_L=_w(has_rc, lanes.beta_rc * value, Li_sel),
-            light_pdf=zero,
-            # Delta end as the rc vertex: no density and no geometry term (|J| = 1 for every x'_k).
-            jac_pk=torch.where(has_rc, lanes.rc_pk, torch.where(here1, lanes.prev_pdf, torch.ones_like(zero))),
-            jac_pr=torch.where(has_rc, lanes.rc_pr, zero),
-            jac_geo=torch.where(has_rc, lanes.rc_geo, torch.where(here1, self._geo_in(lanes, si, m), torch.ones_like(zero))))
-        uu = Sampler.uniform(lanes.key, m - 1, Dim.EXTRA4, 1)[:, 0]
-        self.res.add(lanes.lane, cand, c, uu, self.guards, "restir_pt.delta_nee", self._rr(lanes))
+        e = _event(fields, c, u, lanes.rr if self.opt.roulette else None, self.opt.count, "restir_pt.environment")
+        if e["bad"] is not None:
+            self.guards.add(e["site"], e["bad"])
+        self.res.commit(lanes.lane, _select(*self.res.rows(lanes.lane), [e]))
 
     def scatter(self, lanes, v, m, bs, d_new, rr_q):
-        """BSDF sampling extends the path to x_{m+1}: is x_m the rc vertex of the continuing path?"""
-        si = v.si
-        has_rc = lanes.rc_r > 0
-        rough_s = rc_vertex(self.rule, v.bsdf, bs.delta)
-        beta_rc = _w(has_rc, lanes.beta_rc * bs.weight, lanes.beta_rc)
-        found = ~has_rc & rc_edge(self.rule, lanes.prev_rough, self._w_prev(lanes), rough_s, lanes.prev_p,
-                                  si.p)   # rc vertex x_m
-        lanes.rc_r = torch.where(found, torch.full_like(lanes.rc_r, m), lanes.rc_r)
-        lanes.rc_prim = torch.where(found, si.prim, lanes.rc_prim)
-        lanes.rc_bary, lanes.rc_wi = _w(found, lanes.bary, lanes.rc_bary), _w(found, d_new, lanes.rc_wi)
-        lanes.rc_pk, lanes.rc_pr = torch.where(found, lanes.prev_pdf, lanes.rc_pk), torch.where(found, bs.pdf, lanes.rc_pr)
-        lanes.rc_geo = torch.where(found, self._geo_in(lanes, si, m), lanes.rc_geo)
-        lanes.beta_rc = _w(found, torch.ones_like(beta_rc), beta_rc)
-        lanes.prev_rough = rough_s
-        if rr_q is not None and self.roulette:   # the engine divided beta by q (survivors; the others end)
-            lanes.rr = lanes.rr * rr_q
-        if self.fp:   # the cone at x_m and its spread leaving x_m (grown by x_m's sampled lobe)
-            lanes.fp_w, lanes.fp_s = self._w_here(lanes, si, m), lanes.fp_s + rough_s
+        """BSDF sampling extends the path to x_{m+1}: :func:`vertex_scatter`."""
+        geo, w_here = self._x_m
+        for k, x in self.ctx.stages.candidate_scatter(lanes.key, self._ln(lanes), self.rule, self.opt, m - 1, v, bs, d_new,
+                                                      rr_q, geo, w_here).items():
+            setattr(lanes, k, x)
+
 
 
 def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int, rule: RcRule,
@@ -401,9 +571,8 @@ def generate_candidates(ctx, prim: PrimaryHits, sampler: Sampler, max_depth: int
         lanes.prev_rough = torch.zeros(L, device=dev)
         lanes.fp_w, lanes.fp_s, lanes.fp_d1 = torch.zeros(L, device=dev), torch.full((L,), float(rule.pixel_angle), device=dev), rep(prim.depth)
     first = Hit(t=z1, prim=rep(prim.prim), bary=rep(prim.bary), valid=rep(prim.valid))
-    rec = _Candidates(ctx, res, emitted, extra, rule, n_min, direct_in_reservoir, guards)
+    rec = _Candidates(ctx, res, emitted, extra, rule, n_min, direct_in_reservoir, guards, roulette=rr_depth is not None)
     if rr_depth is not None:   # candidate RR (pt's roulette): lanes carry the product of survival probabilities
-        rec.roulette = True
         lanes.rr = torch.ones(L, device=dev)
     BounceEngine(ctx, max_depth, rr_depth=rr_depth, env_nee=rec.p_env > 0, delta_nee=True).run(lanes, first, rec, guards)
 
