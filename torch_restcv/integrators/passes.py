@@ -105,9 +105,11 @@ class ReuseDomain(Protocol):
     is False where the samples stay put and only M and F accumulate (STCV); ``spatial_shift_count`` counts
     the spatial shifts the driver asked for (2 per pair, 2 per reciprocal edge). The reservoirs are
     :class:`~torch_restcv.reservoir.ReservoirBatch` rows with their own target (``res.target()``).
-    The spatial pass calls ``spatial_shifts`` once per round with the pairs of all slots and then takes
-    each slot's lanes with :meth:`Shifted.rows`, so a :class:`Shifted`'s ``data`` is per pair (a struct or
-    a dict of tensors); ``spatial_cv_terms`` gets all pairs too and returns per-pair tensors (or None).
+    The spatial pass calls ``spatial_shifts`` once per round with the pairs of all slots; the collector's
+    ``add(slot, idx, jj, w, b, rows)`` gets the round's shifts ``b`` whole with the slot's lanes ``rows`` of
+    them (a slice or an index tensor; :meth:`Shifted.rows` takes them, so a :class:`Shifted`'s ``data`` is per
+    pair, a struct or a dict of tensors); ``spatial_cv_terms`` gets all pairs too and returns per-pair
+    tensors (or None).
     """
 
     settings: Any
@@ -311,7 +313,7 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
                               torch.arange(E + start, E + start + count, device=dev)])
         start += count
         idx, jj = idx_all[rows], jj_all[rows]
-        collector.add(slot, idx, jj, w_all[rows], b.rows(rows))
+        collector.add(slot, idx, jj, w_all[rows], b, rows)
         mbar_sum[idx] += mbar_all[rows]
         n_valid[idx] += 1.0
         M[idx] += Mj[rows]   # every accepted neighbour, empty or not: M never depends on sampled values

@@ -748,11 +748,12 @@ class _LightCandidates:
                              W=torch.zeros(n, device=dev), M=res.M.clone(), F=res.F.clone(),
                              p_hat=torch.zeros(n, device=dev))
 
-    def add(self, slot, idx, jj, w, b: Shifted):
+    def add(self, slot, idx, jj, w, b: Shifted, rows):
+        """The slot's pairs (idx, jj) with weights ``w``; ``b`` the round's shifts, ``rows`` the slot's lanes."""
         # Only a neighbour with a sample can be selected: its weight is 0 elsewhere, which leaves w_sum, y
         # and p̂ as they are (exactly: w_sum + 0).
         y_j = {k: v[jj] for k, v in self.res.y.items()}
-        update_rows_(self.out, idx, y_j, w, self.u_sel[slot, idx], p_hat=b.p_hat, guards=self.dom.guards)
+        update_rows_(self.out, idx, y_j, w, self.u_sel[slot, idx], p_hat=b.p_hat[rows], guards=self.dom.guards)
 
     def finish(self, w_c, n_valid, M) -> Reservoir:
         self.out.M = M

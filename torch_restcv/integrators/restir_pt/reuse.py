@@ -26,14 +26,15 @@ F_j are the neighbours' values before this round (Jacobi).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Optional
 
 import torch
 
 from ...cv import CVRules, albedo_ratio
-from ...numerics import GuardStats, finite_or_zero
-from ...reservoir import PathReservoir, contribution_weight, path_target, resample_paths
+from ...numerics import GuardStats, finite_or_zero, saturate_f32
+from ...reservoir import PathReservoir, contribution_weight, path_target, resample_paths, select_candidate
 from ...sampling import Dim, Sampler, hash_uniform
 from ...sampling.rng import Stream
 from ...shift import PathSample, PrimaryHits, RcRule, shift_paths
@@ -198,33 +199,47 @@ class PathDomain:
         return res.F[jj], S_i - r0 * S_j, None, r0, (r if cv.ratio_update else torch.ones_like(r))
 
 
+_SAMPLE_FIELDS = tuple(f.name for f in dataclasses.fields(PathSample))
+
+
 class _PathCandidates:
-    """The spatial pass's candidates as lists (one per accepted slot), resampled at once at the end."""
+    """The spatial pass's candidates, resampled at once at the end: per slot its weights (P,) and, per pixel,
+    the row of its candidate in the pool [the round's reservoirs (P rows); the round's shifted samples], so
+    that the selected sample is one row gather from the pool (no per-slot copy of the reservoirs' samples)."""
 
     def __init__(self, dom: PathDomain, res: PathReservoir):
         self.dom, self.res = dom, res
-        self.weights, self.samples, self.fs = [], [], []
+        self.weights, self.pool_rows = [], []
+        self.shifted: Optional[ShiftResult] = None      # the round's shifts (b.data), rows P.. of the pool
 
-    def add(self, slot, idx, jj, w, b: Shifted):
-        res, P = self.res, self.res.W.shape[0]
+    def add(self, slot, idx, jj, w, b: Shifted, rows):
+        P = self.res.W.shape[0]
         w_j = torch.zeros(P, device=w.device)
         w_j[idx] = finite_or_zero(w, self.dom.guards, "restir_pt.spatial_weight")
-        s_j = res.sample.clone()
-        s_j.scatter_(idx, b.data.sample)
-        f_j = torch.zeros_like(res.f)
-        f_j[idx] = b.data.f
+        self.shifted = b.data
+        lanes = torch.arange(b.p_hat.shape[0], device=w.device)[rows]
+        row = torch.arange(P, device=w.device)        # a pixel without this neighbour: its own row (weight 0)
+        row[idx] = P + lanes
         self.weights.append(w_j)
-        self.samples.append(s_j)
-        self.fs.append(f_j)
+        self.pool_rows.append(row)
 
     def finish(self, w_c, n_valid, M) -> PathReservoir:
         """Resample canonical + neighbours; W = (Σ w / p̂(y)) / (N_v + 1)."""
         res, dom = self.res, self.dom
         P = res.W.shape[0]
-        stream = dom.sampler.key(torch.arange(P, device=w_c.device), int(Stream.SPATIAL_REUSE) + dom.round_index)
+        pix = torch.arange(P, device=w_c.device)
+        stream = dom.sampler.key(pix, int(Stream.SPATIAL_REUSE) + dom.round_index)
         u = Sampler.uniform(stream, 0, Dim.RESERVOIR, 1)[:, 0]
-        total, sample, f = resample_paths(u, [w_c] + self.weights, [res.sample] + self.samples, [res.f] + self.fs,
-                                          dom.guards)
+        k, total = select_candidate(torch.stack([w_c] + self.weights, 1), u)
+        total = saturate_f32(total, dom.guards, "restir_pt.w_sum_overflow")
+        if self.shifted is None:
+            sample, f = res.sample, res.f
+        else:   # candidate k of pixel i: row pool_rows[k - 1][i] of the pool (k = 0: i's own sample)
+            row = torch.stack([pix] + self.pool_rows).gather(0, k.unsqueeze(0)).squeeze(0)
+            own = res.sample   # the shifted samples in the reservoirs' dtypes (as a scatter into them casts)
+            shifted = PathSample(**{n: getattr(self.shifted.sample, n).to(getattr(own, n).dtype) for n in _SAMPLE_FIELDS})
+            sample = PathSample.cat([own, shifted])[row]
+            f = torch.cat([res.f, self.shifted.f.to(res.f.dtype)]).index_select(0, row)
         # N_v + 1 divides after the finaliser (the rounding order of ReSTIR PT's frames since its first version).
         W = contribution_weight(total, path_target(f)) / (n_valid + 1.0)
         return PathReservoir(sample=sample, f=f, W=W, M=M, F=res.F)
