@@ -162,6 +162,27 @@ class SurfaceBSDF:
         """Sub-batch by index tensor / boolean mask / slice."""
         return self._replace(lambda n, t: take(t, idx), lambda b: b[idx], perturb_fn=lambda p: p[idx])
 
+    def gather_rows(self, idx: torch.Tensor) -> "SurfaceBSDF":
+        """``self[idx]`` for an int64 index vector (K,), with one ``index_select`` per dtype (float, int64, bool)
+        of a packed copy of the lane fields instead of one per field: the same values, the fields are views of
+        the gathered blocks. The copy is made on first use and kept, so it pays for a batch whose rows are
+        gathered many times (ReSTIR DI's V-buffer shading, once per cross evaluation of its reuse passes)."""
+        packed = self.__dict__.get("_packed_rows")
+        if packed is None:
+            groups: dict = {}
+            for name in self._lane_fields():
+                groups.setdefault(getattr(self, name).dtype, []).append(name)
+            packed = []
+            for names in groups.values():
+                cols = [getattr(self, name).reshape(len(self), -1) for name in names]
+                packed.append((names, [c.shape[1] for c in cols], torch.cat(cols, 1)))
+            self.__dict__["_packed_rows"] = packed
+        vals = {}
+        for names, widths, table in packed:
+            for name, part in zip(names, table.index_select(0, idx).split(widths, 1)):
+                vals[name] = part.reshape((idx.shape[0],) + getattr(self, name).shape[1:])
+        return self._replace(lambda n, t: vals[n], lambda b: b[idx], perturb_fn=lambda p: p[idx])
+
     def where(self, mask: torch.Tensor, other: "SurfaceBSDF") -> "SurfaceBSDF":
         """Per lane ``self`` where ``mask (N,)``, else ``other`` (``torch.Tensor.where`` order).
 

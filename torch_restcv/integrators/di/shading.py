@@ -148,8 +148,8 @@ class DIShading:
         evaluations of reuse.
 
         The float32 and bool fields are gathered by one ``index_select`` of a (N, C) float32 copy
-        packed once per surface (bools as 0 / 1) instead of one gather per field; the values are
-        exactly those of ``self[idx]``.
+        packed once per surface (bools as 0 / 1) instead of one gather per field, the BSDF by one per dtype
+        (:meth:`SurfaceBSDF.gather_rows`); the values are exactly those of ``self[idx]``.
         """
         packed = self.__dict__.get("_shading_packed")
         if packed is None:
@@ -163,6 +163,7 @@ class DIShading:
             ref = getattr(self, name)
             part = part.reshape((idx.shape[0],) + ref.shape[1:])
             out[name] = part > 0.5 if ref.dtype == torch.bool else part
+        out["bsdf"] = self.bsdf.gather_rows(idx)
         for name in SHADING_FIELDS:
             if out[name] is None:
                 out[name] = _take(getattr(self, name), idx)
