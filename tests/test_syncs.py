@@ -56,25 +56,26 @@ def test_count_syncs_off_is_free_and_on_changes_nothing():
 # footprint rc rule as the default (the shifts replay where the roughness rule skipped the pass on the all-diffuse
 # box, and its replayed vertices shade and trace) 16, 161, 164; with one shift batch per spatial round (every
 # slot's pairs, both directions) and per temporal pass, and DI's cross evaluations likewise, 16, 89, 98 (and
-# Embree batches 68 -> 32).
+# Embree batches 68 -> 32); with the reservoirs' row updates compacting once for all their fields (one `nonzero`
+# instead of a boolean-mask index per field) 16, 74, 83.
 # (variant, method): ((syncs, embree batches) of frame 0, (syncs, embree batches) of frame 1)
 PINNED = {
     ("diffuse", "pt"): ((16, 15), (16, 15)),
-    ("diffuse", "restir_di"): ((33, 4), (49, 6)),
-    ("diffuse", "restcv_di"): ((37, 4), (57, 6)),
-    ("diffuse", "restir_pt"): ((67, 21), (89, 32)),
-    ("diffuse", "decoupled"): ((72, 21), (98, 32)),
-    ("diffuse", "stcv"): ((71, 21), (96, 31)),
-    ("diffuse", "restcv"): ((72, 21), (98, 32)),
-    ("diffuse", "const_ratio"): ((72, 21), (98, 32)),
+    ("diffuse", "restir_di"): ((24, 4), (34, 6)),
+    ("diffuse", "restcv_di"): ((28, 4), (42, 6)),
+    ("diffuse", "restir_pt"): ((52, 21), (74, 32)),
+    ("diffuse", "decoupled"): ((57, 21), (83, 32)),
+    ("diffuse", "stcv"): ((56, 21), (81, 31)),
+    ("diffuse", "restcv"): ((57, 21), (83, 32)),
+    ("diffuse", "const_ratio"): ((57, 21), (83, 32)),
     ("glossy", "pt"): ((74, 15), (65, 13)),
-    ("glossy", "restir_di"): ((56, 4), (78, 6)),
-    ("glossy", "restcv_di"): ((63, 4), (95, 6)),
-    ("glossy", "restir_pt"): ((170, 23), (247, 34)),
-    ("glossy", "decoupled"): ((181, 23), (268, 34)),
-    ("glossy", "stcv"): ((180, 23), (265, 34)),
-    ("glossy", "restcv"): ((181, 23), (268, 34)),
-    ("glossy", "const_ratio"): ((181, 23), (268, 34)),
+    ("glossy", "restir_di"): ((47, 4), (63, 6)),
+    ("glossy", "restcv_di"): ((54, 4), (80, 6)),
+    ("glossy", "restir_pt"): ((155, 23), (232, 34)),
+    ("glossy", "decoupled"): ((166, 23), (253, 34)),
+    ("glossy", "stcv"): ((165, 23), (250, 34)),
+    ("glossy", "restcv"): ((166, 23), (253, 34)),
+    ("glossy", "const_ratio"): ((166, 23), (253, 34)),
 }
 
 

@@ -33,6 +33,7 @@ from .scene.camera import film_position, generate_rays, project_to_film
 from .scene.scene import Camera, Scene
 from .profile import KernelCounter
 from .syncs import SyncCounter
+from .vecmath import put_, take
 
 __all__ = ["Frame", "Renderer", "render_reference", "IMPLEMENTED_METHODS"]
 
@@ -369,16 +370,17 @@ class Renderer:
         idx = torch.nonzero(valid).flatten()
         from .accel import Hit
 
-        si = ctx.geometry.interaction(Hit(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=valid[idx]))
+        si = ctx.geometry.interaction(Hit(t=take(hit.t, idx), prim=take(hit.prim, idx), bary=take(hit.bary, idx),
+                                          valid=take(valid, idx)))
         if "albedo" in wanted:
             s, t = coordinate_system(si.ns)
-            wo = to_local(-d[idx], s, t, si.ns)
+            wo = to_local(-take(d, idx), s, t, si.ns)
             alb = torch.zeros(npix, 3, device=dev)
-            alb[idx] = ctx.materials.at(si).albedo(wo).to(torch.float32)
+            put_(alb, idx, ctx.materials.at(si).albedo(wo))
             out["albedo"] = alb.view(self._image_shape(3))
         if "normal" in wanted:
             nrm = torch.zeros(npix, 3, device=dev)
-            nrm[idx] = si.ns
+            put_(nrm, idx, si.ns)
             out["normal"] = nrm.view(self._image_shape(3))
         if "depth" in wanted:
             dep = torch.zeros(npix, 1, device=dev)

@@ -231,14 +231,16 @@ def update_rows_(res: Reservoir, idx: torch.Tensor, y: Payload, w: torch.Tensor,
     a gather and write-back of whole reservoirs. Its tensors must not be shared. Returns ``res``.
     """
     w = clean_weight(w).to(torch.float64)
-    w_sum = res.w_sum[idx].to(torch.float64) + w
+    # (index_select / index_copy_: the same values as indexing, several times cheaper on the CPU)
+    w_sum = res.w_sum.index_select(0, idx).to(torch.float64) + w
     take = (w > 0) & (u.to(torch.float64) * w_sum < w)
-    res.w_sum[idx] = saturate_f32(w_sum, guards, "reservoir.w_sum_overflow").to(res.w_sum.dtype)
-    rows = idx[take]
+    res.w_sum.index_copy_(0, idx, saturate_f32(w_sum, guards, "reservoir.w_sum_overflow").to(res.w_sum.dtype))
+    sel = torch.nonzero(take).flatten()     # one compaction for every field (a boolean index is one each)
+    rows = idx.index_select(0, sel)
     if p_hat is not None:
-        res.p_hat[rows] = p_hat[take].to(res.p_hat.dtype)
+        res.p_hat.index_copy_(0, rows, p_hat.index_select(0, sel).to(res.p_hat.dtype))
     for k, v in res.y.items():
-        v[rows] = y[k][take].to(v.dtype)
+        v.index_copy_(0, rows, y[k].index_select(0, sel).to(v.dtype))
     return res
 
 
@@ -272,10 +274,12 @@ def resample(y: Payload, w: torch.Tensor, u: torch.Tensor, p_hat: Optional[torch
     """
     n, k = w.shape
     idx, w_sum = select_candidate(w, u)
-    rows = torch.arange(n, device=w.device)
-    sel = {key: v[rows, idx] for key, v in y.items()}
+    # Row i's candidate idx_i: element i k + idx_i of the flattened (n k) candidates (index_select, the values
+    # of v[rows, idx], several times cheaper on the CPU)
+    flat = torch.arange(n, device=w.device) * k + idx
+    sel = {key: v.reshape((n * k,) + v.shape[2:]).index_select(0, flat) for key, v in y.items()}
     z = torch.zeros(n, device=w.device)
-    ph = z if p_hat is None else torch.where(w_sum > 0, p_hat[rows, idx].to(z.dtype), z)
+    ph = z if p_hat is None else torch.where(w_sum > 0, p_hat.reshape(n * k).index_select(0, flat).to(z.dtype), z)
     m = torch.full_like(z, float(k)) if M is None else M.to(z.dtype)
     return Reservoir(y=sel, w_sum=saturate_f32(w_sum, guards, "reservoir.w_sum_overflow"), W=z.clone(), M=m, F=torch.zeros(n, 3, device=w.device), p_hat=ph)
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["dot", "length_squared", "length", "unit", "normalize", "max_component", "to_local", "flip_z", "take",
+__all__ = ["dot", "length_squared", "length", "unit", "normalize", "max_component", "to_local", "flip_z", "take", "put_", "add_at_",
            "lerp"]
 
 _COMPONENT_WISE_MIN = 3 * 4096   # elements from which the component form is cheaper on CPU
@@ -98,6 +98,21 @@ def take(t: torch.Tensor, idx) -> torch.Tensor:
     if isinstance(idx, torch.Tensor) and idx.dtype == torch.int64 and idx.dim() == 1:
         return t.index_select(0, idx)
     return t[idx]
+
+
+def put_(dst: torch.Tensor, idx, src: torch.Tensor) -> None:
+    """In place ``dst[idx] = src`` (rows; ``src`` cast to ``dst``'s dtype, as indexing casts): ``index_copy_``
+    for an int64 index vector (several times cheaper on CPU than ``index_put_``), plain indexing otherwise."""
+    if isinstance(idx, torch.Tensor) and idx.dtype == torch.int64 and idx.dim() == 1:
+        dst.index_copy_(0, idx, src.to(dst.dtype))
+    else:
+        dst[idx] = src
+
+
+def add_at_(dst: torch.Tensor, idx, src: torch.Tensor) -> None:
+    """In place ``dst[idx] += src`` (the same arithmetic: the rows gathered, ``src`` added in the promoted dtype,
+    the sum cast back), with :func:`take` and :func:`put_`."""
+    put_(dst, idx, take(dst, idx) + src)
 
 
 def lerp(a: torch.Tensor, b: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

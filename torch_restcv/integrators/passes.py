@@ -44,6 +44,7 @@ import torch
 from ..accel import Hit
 from ..numerics import GuardStats, finite_or_zero
 from ..scene.camera import camera_distance
+from ..vecmath import add_at_, take
 from .screen import pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar, spatial_neighbors, \
     talbot_weights
 
@@ -155,10 +156,10 @@ def reproject_history(vbuf, prev_vbuf, camera, camera_prev, prev_ctx, settings, 
         pp, on = torch.arange(vbuf.p.shape[0], device=vbuf.p.device), vbuf.valid
     else:
         pp, on = reproject(camera_prev, p_ref, width, height, view_height)
-    d_prev = camera_distance(camera, prev_vbuf.p[pp])
+    d_prev = camera_distance(camera, take(prev_vbuf.p, pp))
     d_ref = camera_distance(camera, p_ref) if (depth_from_camera or prev_ctx is not None) else vbuf.depth
-    ok = on & vbuf.valid & prev_vbuf.valid[pp] & similar(n_ref, d_ref, prev_vbuf.ns[pp], d_prev,
-                                                          settings.normal_threshold, settings.depth_threshold)
+    ok = on & vbuf.valid & take(prev_vbuf.valid, pp) & similar(n_ref, d_ref, take(prev_vbuf.ns, pp), d_prev,
+                                                                settings.normal_threshold, settings.depth_threshold)
     return pp, ok
 
 
@@ -194,10 +195,10 @@ def temporal_pass(dom: ReuseDomain, cur, vbuf, prev, prev_vbuf, camera, camera_p
     idx = torch.nonzero(ok).flatten()
     if idx.numel() == 0:
         return cur, ok, 0
-    p = pp[idx]
+    p = take(pp, idx)
     c, q = cur[idx], prev[p]
     Mc = c.M
-    cap = s.history * Mc if cap_scale is None else s.history * cap_scale[p] * Mc
+    cap = s.history * Mc if cap_scale is None else s.history * take(cap_scale, p) * Mc
     Mp = torch.minimum(q.M, cap)     # confidence cap
     ph_c, ph_p = c.target(), q.target()
     Wq = source_weight(q, ph_p)
@@ -210,7 +211,7 @@ def temporal_pass(dom: ReuseDomain, cur, vbuf, prev, prev_vbuf, camera, camera_p
         m_p = torch.where(b.valid, m_p, zero)
     w_c, w_p = dom.temporal_weights(m_c, m_p, ph_c, c, b, Wq)
     if history_keep is not None:   # roulette on the history's resampling weight, reweighted by 1 / g
-        g, u = history_keep[0][p], history_keep[1][idx]
+        g, u = take(history_keep[0], p), take(history_keep[1], idx)
         w_p = torch.where(u < g, w_p / g, torch.zeros_like(w_p))
     out = dom.temporal_merge(cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p)
     return out, ok, idx.numel()
@@ -273,12 +274,14 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     oks = []
     for slot in range(nbr.shape[0]):
         j = nbr[slot]
-        ok = on[slot] & vbuf.valid & vbuf.valid[j] & similar(vbuf.ns, vbuf.depth, vbuf.ns[j], vbuf.depth[j],
-                                                             s.normal_threshold, s.depth_threshold)
+        ok = on[slot] & vbuf.valid & take(vbuf.valid, j) & similar(vbuf.ns, vbuf.depth, take(vbuf.ns, j),
+                                                                   take(vbuf.depth, j), s.normal_threshold,
+                                                                   s.depth_threshold)
         if reciprocal:
             # The pair is accepted at both ends or at neither (j's own test of i too), and its two shifts
             # are computed once, at the edge's lower end: idx = (lo, hi), jj = (hi, lo), a and b swapped.
-            ok = ok & similar(vbuf.ns[j], vbuf.depth[j], vbuf.ns, vbuf.depth, s.normal_threshold, s.depth_threshold)
+            ok = ok & similar(take(vbuf.ns, j), take(vbuf.depth, j), vbuf.ns, vbuf.depth, s.normal_threshold,
+                              s.depth_threshold)
             ok = ok & (pix < j)
         oks.append(ok)
     if not oks:
@@ -298,10 +301,10 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
         idx_all, jj_all = first, second
         a, b = dom.spatial_shifts(res, idx_all, jj_all, W_src)     # y_i -> j, y_j -> i
     dom.spatial_shift_count += 2 * E
-    Mi, Mj = res.M[idx_all], res.M[jj_all]
-    mbar_all = pairwise_canonical_weight(Mi, p_hat[idx_all], Mj, a.weighted_target(), n_cfg)
-    m_j_all = pairwise_neighbor_weight(Mj, p_hat[jj_all], Mi, b.p_hat, n_cfg, jac=b.jac, valid=b.valid)
-    w_all = b.weighted_target() * W_src[jj_all] * m_j_all
+    Mi, Mj = take(res.M, idx_all), take(res.M, jj_all)
+    mbar_all = pairwise_canonical_weight(Mi, take(p_hat, idx_all), Mj, a.weighted_target(), n_cfg)
+    m_j_all = pairwise_neighbor_weight(Mj, take(p_hat, jj_all), Mi, b.p_hat, n_cfg, jac=b.jac, valid=b.valid)
+    w_all = b.weighted_target() * take(W_src, jj_all) * m_j_all
     cv_all = dom.spatial_cv_terms(res, idx_all, jj_all, a, b, mbar_all, m_j_all, W_src) if merge is not None else None
     start = 0
     for slot, count in enumerate(counts):
@@ -312,13 +315,13 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
             rows = torch.cat([torch.arange(start, start + count, device=dev),
                               torch.arange(E + start, E + start + count, device=dev)])
         start += count
-        idx, jj = idx_all[rows], jj_all[rows]
-        collector.add(slot, idx, jj, w_all[rows], b, rows)
-        mbar_sum[idx] += mbar_all[rows]
-        n_valid[idx] += 1.0
-        M[idx] += Mj[rows]   # every accepted neighbour, empty or not: M never depends on sampled values
+        idx, jj = take(idx_all, rows), take(jj_all, rows)
+        collector.add(slot, idx, jj, take(w_all, rows), b, rows)
+        add_at_(mbar_sum, idx, take(mbar_all, rows))
+        add_at_(n_valid, idx, 1.0)
+        add_at_(M, idx, take(Mj, rows))   # every accepted neighbour, empty or not: M never depends on sampled values
         if merge is not None:
-            merge.add(idx, jj, *(t if t is None else t[rows] for t in cv_all))
+            merge.add(idx, jj, *(t if t is None else take(t, rows) for t in cv_all))
     return _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M)
 
 
@@ -383,10 +386,10 @@ class CVMerge:
         good = torch.isfinite(term).all(-1) & torch.isfinite(D).all(-1)    # non-finite terms are dropped
         if self.guards is not None:
             self.guards.add(self.site, (~good).sum())
-        self.num[idx] += torch.where(good[:, None], term, -0.0)
-        self.den[idx] += torch.where(good, torch.ones_like(self.den[idx]) if weight is None else weight, -0.0)
+        add_at_(self.num, idx, torch.where(good[:, None], term, -0.0))
+        add_at_(self.den, idx, torch.where(good, torch.ones_like(good, dtype=self.den.dtype) if weight is None else weight, -0.0))
         if self.D_sum is not None:
-            self.D_sum[idx] += torch.where(good[:, None], D, -0.0)
+            add_at_(self.D_sum, idx, torch.where(good[:, None], D, -0.0))
             self.pairs.append((idx, jj, r_links, good))
 
     def finish(self, F_i: torch.Tensor, k: float, M_i: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -411,6 +414,6 @@ def spatial_update(F: torch.Tensor, links: SpatialLinks, k: float) -> torch.Tens
     """
     acc = k * F + links.D_sum
     for idx, jj, r, keep in links.pairs:
-        acc[idx] += torch.where(keep[:, None], r * F[jj], -0.0)
+        add_at_(acc, idx, torch.where(keep[:, None], r * take(F, jj), -0.0))
     out = acc / (links.n_valid + k).unsqueeze(-1)
     return torch.where(torch.isfinite(out).all(-1, keepdim=True), out, F)

@@ -154,7 +154,7 @@ from ..tracing.bounce import Vertex, delta_light_value, env_select_prob, sample_
 from ..tracing.surface import SurfaceInteraction
 from .di.shading import DELTA_TRI, ENV_TRI, DIShading, LightEval, LightTable, evaluate, visibility
 from ..sampling.environment import split_light_choice
-from ..vecmath import dot, max_component, unit
+from ..vecmath import dot, max_component, put_, take, unit
 
 __all__ = ["ReSTIRDI", "DIState", "DIDomain"]
 
@@ -365,7 +365,7 @@ class ReSTIRDI(Integrator):
         t0 = time.perf_counter()
         if nB:
             yb = self._bsdf_candidate(surf, key0, L_direct, guards)
-            yb = {k: v[live] for k, v in yb.items()}
+            yb = {k: take(v, live) for k, v in yb.items()}
             ev = ctx.stages.di_evaluate(sl, yb, self.lights, self.target, need_g=False)
             src = K * self._light_pdf(yb) if K > 0 else torch.zeros_like(ev.pdf_b)
             src = src + ev.pdf_b
@@ -519,16 +519,16 @@ class ReSTIRDI(Integrator):
         idx = torch.nonzero(surf.valid & bs.valid).flatten()
         if idx.numel() == 0:
             return yb
-        dw = to_world(bs.wi[idx], surf.s[idx], surf.t[idx], surf.ns[idx])
+        dw = to_world(take(bs.wi, idx), take(surf.s, idx), take(surf.t, idx), take(surf.ns, idx))
         dw = unit(dw)
         t1 = time.perf_counter()
-        h = ctx.intersector.intersect(offset_ray_origin(surf.p[idx], surf.ng[idx], dw), dw)
+        h = ctx.intersector.intersect(offset_ray_origin(take(surf.p, idx), take(surf.ng, idx), dw), dw)
         ctx.timed("di.bsdf_ray", t1)
         prim = h.prim.clamp_min(0)
         Le = ctx.geometry.emission_at(prim, h.bary)
         emits = h.valid & (dot(ctx.geometry.face_normal[prim], dw) < 0) & (max_component(Le) > 0)
-        weight = bs.weight[idx].to(torch.float32)
-        delta = bs.delta[idx]
+        weight = take(bs.weight, idx).to(torch.float32)
+        delta = take(bs.delta, idx)
         direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
         escaped = ~h.valid
         if ctx.environment is not None:
@@ -536,15 +536,15 @@ class ReSTIRDI(Integrator):
             # environment candidates, else only through delta lobes (the rest is a candidate below).
             add = escaped if self.env is None else escaped & delta
             direct = direct + torch.where(add[:, None], weight * ctx.environment.eval(dw), torch.zeros_like(Le))
-        L_direct[idx] = finite_or_zero(direct, guards, "di.bsdf_direct")
+        put_(L_direct, idx, finite_or_zero(direct, guards, "di.bsdf_direct"))
         cand = emits & ~delta
         tri = torch.where(cand, h.prim, torch.full_like(h.prim, -1))
         if self.env is not None:
             to_env = escaped & ~delta
             tri = torch.where(to_env, torch.full_like(tri, ENV_TRI), tri)
-            yb["dir"][idx] = torch.where(to_env[:, None], dw, torch.zeros_like(dw))
-        yb["tri"][idx] = tri
-        yb["bary"][idx] = h.bary
+            put_(yb["dir"], idx, torch.where(to_env[:, None], dw, torch.zeros_like(dw)))
+        put_(yb["tri"], idx, tri)
+        put_(yb["bary"], idx, h.bary)
         return yb
 
     # ------------------------------------------------------------------------------------------
@@ -567,7 +567,7 @@ class ReSTIRDI(Integrator):
         g, pv = torch.zeros(n, 3, device=dev), torch.zeros(n, device=dev)
         if rows.numel():
             ev, pv_r = self._cross(surf, y, torch.ones(rows.numel(), dtype=torch.bool, device=dev), ctx)
-            g[rows], pv[rows] = ev.g, pv_r
+            put_(g, rows, ev.g), put_(pv, rows, pv_r)
         return g, pv
 
     def _g_rows(self, surf: DIShading, y: dict, rows: torch.Tensor, n: int, ctx=None) -> torch.Tensor:
@@ -576,7 +576,7 @@ class ReSTIRDI(Integrator):
         g = torch.zeros(n, 3, device=rows.device)
         if rows.numel():
             ctx = self.ctx if ctx is None else ctx
-            g[rows] = self.ctx.stages.di_evaluate(surf, y, self.lights_for(ctx.geometry), self.target).g
+            put_(g, rows, self.ctx.stages.di_evaluate(surf, y, self.lights_for(ctx.geometry), self.target).g)
         return g
 
     def _temporal(self, surf: DIShading, res: Reservoir, state: DIState, frame: FrameInputs, key0):
@@ -651,10 +651,10 @@ class DIDomain:
         m = idx.numel()
         rc = torch.nonzero(c.W > 0).flatten()   # pairs whose current sample is shifted
         rp = torch.nonzero(Wq > 0).flatten()    # pairs whose previous sample is shifted
-        yc = {k: v[rc] for k, v in c.y.items()}
-        yp = {k: v[rp] for k, v in q.y.items()}
-        g_cp, h = integ._cross_rows(surf.shading_rows(idx[rp]), yp, rp, m)           # p̂_c(y_p) V_c(y_p)
-        _, q_c = integ._cross_rows(prev.shading_rows(p[rc]), yc, rc, m, self.pctx)  # p̂_p(y_c) V_p(y_c)
+        yc = {k: take(v, rc) for k, v in c.y.items()}
+        yp = {k: take(v, rp) for k, v in q.y.items()}
+        g_cp, h = integ._cross_rows(surf.shading_rows(take(idx, rp)), yp, rp, m)           # p̂_c(y_p) V_c(y_p)
+        _, q_c = integ._cross_rows(prev.shading_rows(take(p, rc)), yc, rc, m, self.pctx)  # p̂_p(y_c) V_p(y_c)
         jac = torch.ones_like(h)                                   # J_{p→c} = dA_c / dA_p of the light point
         if prev_ctx is not None:   # (an environment direction or a delta light is kept: Jacobian 1)
             lights, lights_p = integ.lights, integ.lights_for(self.pctx.geometry)
@@ -676,13 +676,13 @@ class DIDomain:
         estimate of this pixel's integral (docs/algorithm.md 5)."""
         integ, guards = self.integ, self.guards
         y = {k: torch.stack([c.y[k], q.y[k]], 1) for k in c.y}
-        u = Sampler.uniform(self.key0[idx], 0, Dim.EXTRA1, 1)[:, 0]
+        u = Sampler.uniform(take(self.key0, idx), 0, Dim.EXTRA1, 1)[:, 0]
         out = resample(y, torch.stack([w_c, w_p], -1), u, torch.stack([c.p_hat, b.p_hat], -1), M=Mc + Mp, guards=guards)
         out = finalize_gris(out, guards=guards)
         if integ.cv:
             r, m = a.data, idx.numel()
-            g_pp = integ._g_rows(self.prev_vbuf.shading_rows(r["p"][r["rp"]]), r["yp"], r["rp"], m, self.pctx)
-            g_cc = integ._g_rows(self.vbuf.shading_rows(idx[r["rc"]]), r["yc"], r["rc"], m)
+            g_pp = integ._g_rows(self.prev_vbuf.shading_rows(take(r["p"], r["rp"])), r["yp"], r["rp"], m, self.pctx)
+            g_cc = integ._g_rows(self.vbuf.shading_rows(take(idx, r["rc"])), r["yc"], r["rc"], m)
             h, jac, g_cp = b.p_hat, b.jac, b.data
             diff = (Wq[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * c.W)[:, None] * g_cc
                     - Wq[:, None] * g_pp)
@@ -700,7 +700,7 @@ class DIDomain:
         """y_i at j and y_j at i (p̂ V of each) of the pairs (idx, jj) (m,): one batch of both directions, the
         rows with W > 0 only (:meth:`ReSTIRDI._cross_rows`)."""
         m = idx.numel()
-        g, pv = self._cross_pairs(res, torch.cat([idx, jj]), torch.cat([jj, idx]), torch.cat([res.W[idx], W_src[jj]]))
+        g, pv = self._cross_pairs(res, torch.cat([idx, jj]), torch.cat([jj, idx]), torch.cat([take(res.W, idx), take(W_src, jj)]))
         return Shifted(pv[:m], data={"g": g[:m]}), Shifted(pv[m:], data={"g": g[m:]})   # p̂_j(y_i) V_j, p̂_i(y_j) V_i
 
     def spatial_shifts_reciprocal(self, res: Reservoir, lo, hi, W_src):
@@ -716,8 +716,9 @@ class DIDomain:
         """The samples of the pixels ``src`` evaluated, with their visibility, at the surfaces of ``dst`` (both
         (m,)) where ``W`` > 0: ``(g (m, 3), p̂ V (m,))``, zero at the other rows."""
         rows = torch.nonzero(W > 0).flatten()
-        y = {k: v[src[rows]] for k, v in res.y.items()}
-        return self.integ._cross_rows(self.vbuf.shading_rows(dst[rows]), y, rows, src.numel())
+        src_rows = take(src, rows)
+        y = {k: take(v, src_rows) for k, v in res.y.items()}
+        return self.integ._cross_rows(self.vbuf.shading_rows(take(dst, rows)), y, rows, src.numel())
 
     def spatial_collector(self, res: Reservoir, slots: int) -> "_LightCandidates":
         if self.integ.cv:
@@ -729,9 +730,9 @@ class DIDomain:
         g_ii, h, q = self._g_ii, b.p_hat, a.p_hat
         vi = (h > 0).to(h.dtype)[:, None]
         vj = (q > 0).to(q.dtype)[:, None]
-        D = ((m_j * W_src[jj])[:, None] * (vi * b.data["g"] - g_ii[jj])
-             + (mbar * res.W[idx])[:, None] * (g_ii[idx] - vj * a.data["g"]))
-        return finite_or_zero(res.F[jj], self.guards, "di.cv_neighbor_F"), D, res.M[jj], None, None
+        D = ((m_j * take(W_src, jj))[:, None] * (vi * b.data["g"] - take(g_ii, jj))
+             + (mbar * take(res.W, idx))[:, None] * (take(g_ii, idx) - vj * a.data["g"]))
+        return finite_or_zero(take(res.F, jj), self.guards, "di.cv_neighbor_F"), D, take(res.M, jj), None, None
 
 
 class _LightCandidates:
@@ -752,8 +753,8 @@ class _LightCandidates:
         """The slot's pairs (idx, jj) with weights ``w``; ``b`` the round's shifts, ``rows`` the slot's lanes."""
         # Only a neighbour with a sample can be selected: its weight is 0 elsewhere, which leaves w_sum, y
         # and p̂ as they are (exactly: w_sum + 0).
-        y_j = {k: v[jj] for k, v in self.res.y.items()}
-        update_rows_(self.out, idx, y_j, w, self.u_sel[slot, idx], p_hat=b.p_hat[rows], guards=self.dom.guards)
+        y_j = {k: take(v, jj) for k, v in self.res.y.items()}
+        update_rows_(self.out, idx, y_j, w, take(self.u_sel[slot], idx), p_hat=take(b.p_hat, rows), guards=self.dom.guards)
 
     def finish(self, w_c, n_valid, M) -> Reservoir:
         self.out.M = M

@@ -145,7 +145,8 @@ def spatial_neighbors(width: int, height: int, u_start: torch.Tensor, count: int
         T = table.shape[0]
         start = (u_start * T).to(torch.int64).clamp_(0, T - 1)
         k = torch.arange(int(count), device=dev, dtype=torch.int64)
-        off = table[(start[None, :] + k[:, None]) % T]            # (K, N, 2)
+        pick = (start[None, :] + k[:, None]) % T
+        off = table.index_select(0, pick.reshape(-1)).reshape(pick.shape + (2,))   # (K, N, 2)
         d = torch.round(off * float(radius)).to(torch.int64)
     else:
         raise ValueError(f"spatial_neighbors: pattern must be one of {PATTERNS}, got {pattern!r}")

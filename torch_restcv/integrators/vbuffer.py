@@ -11,7 +11,7 @@ import torch
 from ..accel import Hit
 from ..shift import PrimaryHits
 from ..tracing.surface import SurfaceInteraction
-from ..vecmath import length
+from ..vecmath import length, put_, take
 
 __all__ = ["primary_hits", "primary_interaction"]
 
@@ -35,8 +35,10 @@ def primary_interaction(ctx, hit: Hit, o: torch.Tensor,
     bary = torch.zeros(P, 2, device=dev)
     prim = torch.zeros(P, dtype=torch.int64, device=dev)
     t = torch.zeros(P, device=dev)
-    si = ctx.geometry.interaction(Hit(t=hit.t[idx], prim=hit.prim[idx], bary=hit.bary[idx], valid=None))
-    p[idx], ng[idx], ns[idx], prim[idx], bary[idx], t[idx] = si.p, si.ng, si.ns, si.prim, hit.bary[idx], si.t
+    bary_hit = take(hit.bary, idx)
+    si = ctx.geometry.interaction(Hit(t=take(hit.t, idx), prim=take(hit.prim, idx), bary=bary_hit, valid=None))
+    for dst, src in ((p, si.p), (ng, si.ng), (ns, si.ns), (prim, si.prim), (bary, bary_hit), (t, si.t)):
+        put_(dst, idx, src)
     depth = torch.where(valid, length(p - o), torch.zeros(P, device=dev))
     return PrimaryHits(valid=valid, p=p, ng=ng, ns=ns, wo=-d, prim=prim, bary=bary, depth=depth, t=t), si, idx
 

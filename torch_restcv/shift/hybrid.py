@@ -55,7 +55,7 @@ from ..sampling import coordinate_system, to_local
 from ..struct import TensorStruct
 from .sample import (PathSample, PrimaryHits, RcRule, footprint_at, is_connectable, lobe_width, rc_edge, rc_edge_to_direction,
                      rc_vertex, rough_vertex)
-from ..vecmath import dot, max_component
+from ..vecmath import dot, max_component, put_, take
 
 __all__ = ["ShiftResult", "shift_paths", "shift", "reconnection_geometry"]
 
@@ -163,18 +163,18 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     if a.numel() > 0:
         # The reconnection stage (ctx.stages: eager, or one compiled graph with its visibility ray inside);
         # with the footprint criterion, the offset path's cone at x'_{k-1}.
-        fpa = (prev_w[a], prev_s[a], dst.depth[a]) if fp else None
-        fa, ja, ga, pk, pr, geo = ctx.stages.reconnect(ctx, ps[a], prim[a], bary[a], wo[a], beta[a], prev_p[a],
-                                                       prev_rough[a], hybrid, p_env, deltas, rule, fpa)
-        f[a], jac[a], ok[a] = fa, ja, ga
-        out.jac_pk[a], out.jac_pr[a], out.jac_geo[a] = pk, pr, geo
+        fpa = (take(prev_w, a), take(prev_s, a), take(dst.depth, a)) if fp else None
+        fa, ja, ga, pk, pr, geo = ctx.stages.reconnect(ctx, ps[a], take(prim, a), take(bary, a), take(wo, a), take(beta, a),
+                                                       take(prev_p, a), take(prev_rough, a), hybrid, p_env, deltas, rule, fpa)
+        put_(f, a, fa), put_(jac, a, ja), put_(ok, a, ga)
+        put_(out.jac_pk, a, pk), put_(out.jac_pr, a, pr), put_(out.jac_geo, a, geo)
     # ---- Random replay to the end of the path ----------------------------------------------------
     r = torch.nonzero(ok & ~use_rc).flatten() if replay else ok.new_zeros(0, dtype=torch.int64)
     if r.numel() > 0:
-        fpr = (prev_w[r], prev_s[r], dst.depth[r]) if fp else None
-        fr, gr = _replay_end(ctx, ps[r], prim[r], bary[r], wo[r], beta[r], prev_p[r], prev_rough[r], prev_pdf[r],
-                             prev_delta[r], hybrid, p_env, deltas, rule, fpr)
-        f[r], jac[r], ok[r] = fr, torch.ones_like(fr[:, 0]), gr
+        fpr = (take(prev_w, r), take(prev_s, r), take(dst.depth, r)) if fp else None
+        fr, gr = _replay_end(ctx, ps[r], take(prim, r), take(bary, r), take(wo, r), take(beta, r), take(prev_p, r),
+                             take(prev_rough, r), take(prev_pdf, r), take(prev_delta, r), hybrid, p_env, deltas, rule, fpr)
+        put_(f, r, fr), put_(jac, r, torch.ones_like(fr[:, 0])), put_(ok, r, gr)
 
     # ---- Guards: J <= 0 / non-finite, integrand non-finite, Jacobian-ratio rejection -------------
     ok = ok & jacobian_valid(jac, rule.jacobian_reject) & torch.isfinite(f).all(-1)

@@ -53,7 +53,7 @@ from ...sampling import coordinate_system, to_local
 from ...sampling.delta_lights import DIRECTIONAL
 from ...sampling.lights import luminance
 from ...shift import PrimaryHits
-from ...vecmath import dot, flip_z, take, unit
+from ...vecmath import dot, flip_z, put_, take, unit
 from ..vbuffer import primary_interaction
 
 __all__ = ["DIShading", "LightEval", "LightTable", "ENV_TRI", "DELTA_TRI", "evaluate", "evaluate_visible", "proxy_lobes",
@@ -185,10 +185,10 @@ class DIShading:
         emission = z3.clone()
         material = torch.full((n,), -1, dtype=torch.int64, device=dev)
         uv = torch.zeros(n, 2, device=dev)
-        material[idx], uv[idx] = si.material, si.uv
+        put_(material, idx, si.material), put_(uv, idx, si.uv)
         # Emission seen directly (emitters are one-sided: the winding side faces the camera).
-        facing = (-dot(si.ng, d[idx]) > 0).unsqueeze(-1)
-        emission[idx] = torch.where(facing, si.emission, torch.zeros_like(si.emission))
+        facing = (-dot(si.ng, take(d, idx)) > 0).unsqueeze(-1)
+        put_(emission, idx, torch.where(facing, si.emission, torch.zeros_like(si.emission)))
         s, t = coordinate_system(hits.ns)
         wo = to_local(hits.wo, s, t, hits.ns)
         bsdf = ctx.materials.at(si, lanes=idx, n=n)
@@ -486,8 +486,8 @@ def visibility(intersector, surf: DIShading, ev: LightEval, need: torch.Tensor, 
     idx = torch.nonzero(need).flatten()
     if idx.numel():
         far = take(ev.far, idx) if directions else None
-        out[idx] = _trace_visibility(intersector, take(surf.p, idx), take(surf.ng, idx), take(ev.q, idx),
-                                     take(ev.n_l, idx), take(ev.w, idx), far)
+        put_(out, idx, _trace_visibility(intersector, take(surf.p, idx), take(surf.ng, idx), take(ev.q, idx),
+                                         take(ev.n_l, idx), take(ev.w, idx), far))
     if timings is not None:
         timings["di.shadow"] = timings.get("di.shadow", 0.0) + (time.perf_counter() - t0)
     return out

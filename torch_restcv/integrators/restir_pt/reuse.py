@@ -39,6 +39,7 @@ from ...sampling import Dim, Sampler, hash_uniform
 from ...sampling.rng import Stream
 from ...shift import PathSample, PrimaryHits, RcRule, shift_paths
 from ...shift.hybrid import ShiftResult
+from ...vecmath import put_, take
 from ..context import RenderContext
 from ..passes import CVMerge, Shifted, SpatialLinks, spatial_pass, swapped_ends
 
@@ -129,15 +130,15 @@ class PathDomain:
     def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p):
         out = cur.clone()
         if self.cv is not None and self.cv.output_F:
-            out.F[idx] = self._temporal_F(c, q, Mc, Mp, m_c, m_p, a.data, b.data)
+            put_(out.F, idx, self._temporal_F(c, q, Mc, Mp, m_c, m_p, a.data, b.data))
         if not self.resamples:  # STCV: keep the fresh sample and W, accumulate M
-            out.M[idx] = Mc + Mp
+            put_(out.M, idx, Mc + Mp)
             return out
         pix = torch.arange(self.vbuf.p.shape[0], device=idx.device)
-        u = Sampler.uniform(self.sampler.key(pix[idx], int(Stream.TEMPORAL_REUSE)), 0, Dim.RESERVOIR, 1)[:, 0]
+        u = Sampler.uniform(self.sampler.key(take(pix, idx), int(Stream.TEMPORAL_REUSE)), 0, Dim.RESERVOIR, 1)[:, 0]
         total, sample, f = resample_paths(u, [w_c, w_p], [c.sample, b.data.sample], [c.f, b.data.f], self.guards)
         out.sample.scatter_(idx, sample)
-        out.f[idx], out.W[idx], out.M[idx] = f, contribution_weight(total, path_target(f)), Mc + Mp
+        put_(out.f, idx, f), put_(out.W, idx, contribution_weight(total, path_target(f))), put_(out.M, idx, Mc + Mp)
         return out
 
     def _temporal_F(self, c, q, Mc, Mp, m_c, m_p, a: ShiftResult, b: ShiftResult) -> torch.Tensor:
@@ -187,16 +188,16 @@ class PathDomain:
     def spatial_cv_terms(self, res, idx, jj, a: Shifted, b: Shifted, mbar, m_j, W_src):
         """The pair's CV terms for :meth:`CVMerge.add`: (F_j, D̂_ij, weight 1, r_ij on F_j, r_ij of the updates)."""
         cv, a, b = self.cv, a.data, b.data
-        Wi, Wj = res.W[idx].unsqueeze(-1), res.W[jj].unsqueeze(-1)
-        S_i = Wj * (m_j * b.jac).unsqueeze(-1) * b.f + Wi * mbar.unsqueeze(-1) * res.f[idx]
+        Wi, Wj = take(res.W, idx).unsqueeze(-1), take(res.W, jj).unsqueeze(-1)
+        S_i = Wj * (m_j * b.jac).unsqueeze(-1) * b.f + Wi * mbar.unsqueeze(-1) * take(res.f, idx)
         if cv.decoupled:   # F_i ← (F_i + Σ_j Ŝ_i^(j)) / (N_v + 1): no history term, ratio or difference
             return None, S_i, None, None, None
         omega_j = torch.where(b.valid, m_j, torch.ones_like(m_j))                          # ω_j
         omega_bar = torch.where(path_target(a.f) * a.jac > 0, mbar, torch.zeros_like(mbar))  # ω̄_ij
-        S_j = Wj * omega_j.unsqueeze(-1) * res.f[jj] + Wi * (omega_bar * a.jac).unsqueeze(-1) * a.f
-        r = albedo_ratio(self.albedo[idx], self.albedo[jj])
+        S_j = Wj * omega_j.unsqueeze(-1) * take(res.f, jj) + Wi * (omega_bar * a.jac).unsqueeze(-1) * a.f
+        r = albedo_ratio(take(self.albedo, idx), take(self.albedo, jj))
         r0 = r if cv.ratio_round0 else torch.ones_like(r)
-        return res.F[jj], S_i - r0 * S_j, None, r0, (r if cv.ratio_update else torch.ones_like(r))
+        return take(res.F, jj), S_i - r0 * S_j, None, r0, (r if cv.ratio_update else torch.ones_like(r))
 
 
 _SAMPLE_FIELDS = tuple(f.name for f in dataclasses.fields(PathSample))

@@ -9,6 +9,7 @@ import torch
 from ...accel import Hit
 from ...sampling import coordinate_system, to_local
 from ...shift import PrimaryHits
+from ...vecmath import put_, take
 from ..vbuffer import primary_hits
 
 __all__ = ["primary_hits", "primary_albedo"]
@@ -19,8 +20,8 @@ def primary_albedo(ctx, prim: PrimaryHits) -> torch.Tensor:
     out = torch.zeros(prim.p.shape[0], 3, device=prim.p.device)
     idx = torch.nonzero(prim.valid).flatten()
     if idx.numel() > 0:
-        si = ctx.geometry.interaction(Hit(t=torch.zeros_like(prim.depth[idx]), prim=prim.prim[idx], bary=prim.bary[idx],
-                                          valid=None))
+        si = ctx.geometry.interaction(Hit(t=torch.zeros_like(take(prim.depth, idx)), prim=take(prim.prim, idx),
+                                          bary=take(prim.bary, idx), valid=None))
         s, t = coordinate_system(si.ns)
-        out[idx] = ctx.materials.at(si, in_range=True).albedo(to_local(prim.wo[idx], s, t, si.ns)).to(out.dtype)
+        put_(out, idx, ctx.materials.at(si, in_range=True).albedo(to_local(take(prim.wo, idx), s, t, si.ns)))
     return out
