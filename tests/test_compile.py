@@ -373,34 +373,36 @@ def test_compiled_shift_environment_and_delta_ends(tmp_path, traced_only):
         torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
+#: The candidate options that change the candidate stages' graphs (where the n <= 2 events go, candidate
+#: roulette, the rc rule); ``direct: restir_di``: the candidates leave n <= 2 to ReSTIR DI, as restcv's default.
+CANDIDATE_OPTIONS = ({"direct": "reservoir", "candidate_rr": True},
+                     {"direct": "unresampled", "reconnection": "roughness"},
+                     {"direct": "restir_di", "candidate_rr": True, "reconnection": "roughness"})
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("pt_reuse", [
-    {"direct": "reservoir", "candidate_rr": True},
-    {"direct": "unresampled", "reconnection": "roughness"},
-    {"direct": "restir_di", "candidate_rr": True, "reconnection": "roughness"},
-], ids=["reservoir-rr", "unresampled-roughness", "restir_di-rr-roughness"])
-def test_compiled_candidate_stages_every_option(tmp_path, traced_only, pt_reuse):
+def test_compiled_candidate_stages_every_option(tmp_path, traced_only):
     """The candidate recorder's stages (``candidate_events``, ``candidate_scatter``) under every option that
-    changes their graph: where the n <= 2 events go (``direct``), candidate roulette (the lanes' ``rr``) and
-    both rc rules, on a scene with an environment, an area light and point / directional lights (every
-    event kind: emitter hits, area, environment and delta NEE, escapes). They are traced whole (nothing left
-    eager), called, and the frames equal eager to float rounding (``direct: restir_di``: the candidates leave
-    the n <= 2 events to ReSTIR DI, as ``restcv``'s default does)."""
+    changes their graph (:data:`CANDIDATE_OPTIONS`), on a scene with an environment, an area light and point /
+    directional lights (every event kind: emitter hits, area, environment and delta NEE, escapes): traced
+    whole (nothing left eager), called, and the frames equal eager to float rounding. One test for the three
+    settings, so that the bounce stages they share are traced once."""
     from torch_restcv.testing.scenes import DELTA_LIGHTS, ENVMAP, SPHERE, area_light, scene_xml, sky, write_sky
 
     write_sky(tmp_path / "sky.exr", sky())
     lights = ENVMAP.format(scale=0.5, angle=35) + area_light(4) + DELTA_LIGHTS["point"] + DELTA_LIGHTS["directional"]
     scene = trc.load_scene(str(scene_xml(tmp_path, lights, "a.xml", obj=SPHERE)))
-    cfg = dict(method="restir_pt", max_depth=5, rr_depth=2, seed=3, width=12, height=10, pt_reuse=pt_reuse)
-    _, eager = render(scene, 2, **cfg)
-    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg))
-    spies = _spy_stages(r)
-    comp = [r.render_frame() for _ in range(2)]
-    assert all(c.stats["compile.eager"] == [] for c in comp)
-    _assert_bsdf_stages_compiled(spies, compiled.CANDIDATE_STAGES)
-    for e, c in zip(eager, comp):
-        assert float(e.color.amax()) > 0
-        torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
+    for pt_reuse in CANDIDATE_OPTIONS:
+        cfg = dict(method="restir_pt", max_depth=5, rr_depth=2, seed=3, width=12, height=10, pt_reuse=pt_reuse)
+        _, eager = render(scene, 2, **cfg)
+        r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg))
+        spies = _spy_stages(r)
+        comp = [r.render_frame() for _ in range(2)]
+        assert all(c.stats["compile.eager"] == [] for c in comp), pt_reuse
+        _assert_bsdf_stages_compiled(spies, compiled.CANDIDATE_STAGES)
+        for e, c in zip(eager, comp):
+            assert float(e.color.amax()) > 0
+            torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
 @pytest.mark.slow   # the real inductor compile of ReSTIR DI's three stages: about 20 s with a warm cache

@@ -84,20 +84,21 @@ class SceneGeometry:
         self.face_normal = unit(cr, 1e-30)
         self.has_emitters = bool((max_component(self.emission) > 0).any())
         self.emission_textures = EmissionTextures.of_scene(scene, device)
-        # Everything an interaction reads, packed per triangle so that a hit costs one gather:
-        # columns [0:9] corners, [9:18] corner normals, [18:24] corner uvs, [24:27] face normal,
-        # [27:30] emission.
-        t = self.vertices.shape[0]
+        # Everything an interaction reads, packed per triangle so that a hit costs one gather. Corner-major:
+        # corner k's block [position (3), shading normal (3), uv (2), each mesh attribute of mesh_attribute
+        # textures (3)] for k = 0, 1, 2, so that the barycentric interpolation of all of them is three
+        # multiplies and two adds over whole blocks; then the face normal (3), the emission (3) and, with
+        # normal maps, dp_du (3) and dp_dv (3).
         self.has_tangents = uses_normal_maps(scene.materials) if tangents is None else bool(tangents)
-        cols = [self.vertices.reshape(t, 9), self.normals.reshape(t, 9), self.uvs.reshape(t, 6),
-                self.face_normal, self.emission]
-        if self.has_tangents:   # columns [30:33] dp_du, [33:36] dp_dv
+        self.attribute_names = sorted(getattr(scene, "attributes", {}) or {})
+        attrs = [scene.attributes[a].to(device, torch.float32) for a in self.attribute_names]
+        cols = [torch.cat([self.vertices[:, k], self.normals[:, k], self.uvs[:, k]] + [a[:, k] for a in attrs], 1)
+                for k in range(3)]
+        self._corner = cols[0].shape[1]      # width of a corner's block
+        cols += [self.face_normal, self.emission]
+        if self.has_tangents:
             self.dp_du, self.dp_dv = self.tangents()
             cols += [self.dp_du, self.dp_dv]
-        # Mesh attributes of mesh_attribute textures: 9 columns (3 corners x 3 channels) each
-        self.attribute_names = sorted(getattr(scene, "attributes", {}) or {})
-        self._attr_col = sum(c.shape[1] for c in cols)
-        cols += [scene.attributes[a].to(device, torch.float32).reshape(t, 9) for a in self.attribute_names]
         self._packed = torch.cat(cols, dim=1).contiguous()
 
     def tangents(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -127,10 +128,11 @@ class SceneGeometry:
         g = self._packed.index_select(0, prim.reshape(-1))   # one row gather (cheaper than packed[prim])
         b1, b2 = hit.bary[:, 0:1], hit.bary[:, 1:2]
         b0 = 1.0 - b1 - b2
-        p = g[:, 0:3] * b0 + g[:, 3:6] * b1 + g[:, 6:9] * b2
-        ns = g[:, 9:12] * b0 + g[:, 12:15] * b1 + g[:, 15:18] * b2
-        uv = g[:, 18:20] * b0 + g[:, 20:22] * b1 + g[:, 22:24] * b2
-        ng = g[:, 24:27]
+        w = self._corner
+        corners = g[:, 0:w] * b0 + g[:, w:2 * w] * b1 + g[:, 2 * w:3 * w] * b2   # (N, w) interpolated block
+        p, ns, uv = corners[:, 0:3], corners[:, 3:6], corners[:, 6:8]
+        c = 3 * w
+        ng, emission = g[:, c:c + 3], g[:, c + 3:c + 6]
         ns_len = length(ns).unsqueeze(-1)
         # Guard: degenerate interpolated normals (opposite corner normals) fall back to the face normal.
         # Blend with a 0/1 factor: both operands are finite, and it avoids a (slow on CPU) where().
@@ -138,13 +140,9 @@ class SceneGeometry:
         ns = ns / ns_len.clamp_min(1e-6) * ok + ng * (1.0 - ok)
         dp_du = dp_dv = attrs = None
         if self.has_tangents:
-            dp_du, dp_dv = g[:, 30:33], g[:, 33:36]
+            dp_du, dp_dv = g[:, c + 6:c + 9], g[:, c + 9:c + 12]
         if self.attribute_names:
-            attrs = {}
-            for k, name in enumerate(self.attribute_names):
-                c = self._attr_col + 9 * k
-                attrs[name] = g[:, c:c + 3] * b0 + g[:, c + 3:c + 6] * b1 + g[:, c + 6:c + 9] * b2
-        emission = g[:, 27:30]
+            attrs = {name: corners[:, 8 + 3 * k:11 + 3 * k] for k, name in enumerate(self.attribute_names)}
         if self.emission_textures is not None:
             emission = self.emission_textures.eval_uv(prim, uv, emission)
         return SurfaceInteraction(p=p, ng=ng, ns=ns, uv=uv, t=hit.t, prim=prim,
