@@ -54,7 +54,10 @@ lanes still alive, the gathers and scatters of their rows) stay eager between th
 K BSDF evaluations per pixel), every evaluation of a light sample at a surface, and the reuse passes'
 cross evaluations with their shadow rays (fixed shape: the rows that trace nothing are masked, not
 compacted). A DI stage's lane count is that of its surfaces (``len`` of the DIShading batch) and, with
-``per_surface`` = k, the k N light samples'. A stage compiles in the first frame that calls it (the
+``per_surface`` = k, the k N light samples'. ReSTIR PT's :data:`CANDIDATE_STAGES` are the candidate
+recorder's work at a vertex (every event of the vertex as a path sample with its streaming choice, and the
+rc-vertex tracking of the continuing path); the reservoir rows' gather and write-back stay eager between
+them. A stage compiles in the first frame that calls it (the
 temporal pass's shifts: the second frame), one graph per argument layout it meets (a packed row gather
 or a contiguous batch; the DI stages meet a few in the first frames of reuse).
 
@@ -321,7 +324,9 @@ class Stages:
     ``sample_emitter`` and then ``shadow_test``, which keeps the ``<site>.shadow`` timing;
     docs/performance.md gives what the fused stage gains. ``reconnect`` and ``replay_vertex`` are the
     hybrid shift's stages (:data:`SHIFT_STAGES`, the signatures of ``shift.hybrid._reconnect`` /
-    ``_replay_vertex``), compiled when on with their ray queries inside the graph.
+    ``_replay_vertex``), compiled when on with their ray queries inside the graph; ReSTIR DI's
+    :data:`DI_STAGES` and ReSTIR PT's candidate stages :data:`CANDIDATE_STAGES` (``candidate_events``,
+    ``candidate_scatter``: ``restir_pt.candidates.vertex_events`` / ``vertex_scatter``) likewise.
 
     Args:
         mode: ``off`` / ``on`` / ``auto`` (module docstring).
