@@ -243,9 +243,9 @@ def _emission_fields(ctx, rule, ln, si, ev, m, geo):
         jac_geo=torch.where(has_rc, ln["rc_geo"], geo()))
 
 
-def _nee_fields(ctx, rule, opt, ln, v, es, m, geo, w_m, rough_m):
+def _nee_fields(ctx, rule, opt, ln, si, es, m, geo, w_m, rough_m):
     """The sample of NEE from x_m (path length n = m + 1): the rc vertex is x_m, the light end or earlier."""
-    si, ls = v.si, es.ls
+    ls = es.ls
     rc_r = ln["rc_r"]
     has_rc = rc_r > 0
     here1 = ~has_rc & rc_edge(rule, ln["prev_rough"], ln.get("fp_w"), rough_m, ln["prev_p"], si.p)      # r = m
@@ -276,12 +276,11 @@ def _nee_fields(ctx, rule, opt, ln, v, es, m, geo, w_m, rough_m):
         jac_geo=torch.where(has_rc, ln["rc_geo"], torch.where(here1, geo(), end_geo)))
 
 
-def _delta_fields(ctx, rule, ln, v, es, m, value, geo, w_m, rough_m):
+def _delta_fields(ctx, rule, ln, si, es, m, value, geo, w_m, rough_m):
     """The sample of NEE from x_m to a delta light (path length n = m + 1, ``delta_end``): its value is
     f Li / p_select (no MIS), the light index is kept for a reconnection to the light itself (r = n: the edge
     x_m -> light satisfies the rc rule, with a directional light's edge infinitely long), else the cached
     suffix carries Li / p_select."""
-    si = v.si
     rc_r = ln["rc_r"]
     has_rc = rc_r > 0
     here1 = ~has_rc & rc_edge(rule, ln["prev_rough"], ln.get("fp_w"), rough_m, ln["prev_p"], si.p)      # r = m
@@ -305,14 +304,15 @@ def _delta_fields(ctx, rule, ln, v, es, m, value, geo, w_m, rough_m):
         jac_geo=torch.where(has_rc, ln["rc_geo"], torch.where(here1, geo(), torch.ones_like(zero))))
 
 
-def vertex_events(key, ln: dict, ctx, rule: RcRule, opt: _Options, depth, si, ev=None, v=None, es=None, vis=None,
+def vertex_events(key, ln: dict, ctx, rule: RcRule, opt: _Options, depth, si, ev=None, rough_m=None, es=None, vis=None,
                   ds=None, dvis=None, w_rows=None, F_rows=None) -> dict:
     """The candidate events of vertex x_m (m = ``depth`` + 1) and their streaming RIS, one stage (compiled with
     ``RenderConfig.compile``: integrators/compiled.py ``candidate_events``).
 
-    ``ln``: the lanes' fields (N lanes; ``key`` is ``ln["key"]``, first for the stage's lane count); ``ev`` the
-    emitter hit at x_m (None: none), ``v`` / ``es`` / ``vis`` NEE from x_m and ``ds`` / ``dvis`` delta-light NEE
-    (None: none); ``w_rows`` / ``F_rows`` the lanes' reservoir rows (:meth:`_Stream.rows`, None when no event of
+    ``ln``: the lanes' fields (N lanes; ``key`` is ``ln["key"]``, first for the stage's lane count); ``si`` the
+    interaction at x_m, ``ev`` the emitter hit there (None: none), ``es`` / ``vis`` NEE from x_m and ``ds`` /
+    ``dvis`` delta-light NEE (None: none), ``rough_m`` x_m's rc-rule value (:func:`rc_vertex`, computed by the
+    caller: the stage reads no BSDF, so its graph is the same for every material table); ``w_rows`` / ``F_rows`` the lanes' reservoir rows (:meth:`_Stream.rows`, None when no event of
     the vertex is streamed, :func:`_routes`). Returns the :func:`_select` result (``w_sum`` None: no streamed
     event), ``emitted`` (N, 3) emission seen directly (m = 1) or None, ``extra`` the unresampled contributions in
     event order, ``bad`` the guarded rows per guard site and, for the scatter, ``geo`` / ``w_here`` of x_m (or
@@ -330,11 +330,6 @@ def vertex_events(key, ln: dict, ctx, rule: RcRule, opt: _Options, depth, si, ev
         if "w" not in memo:
             memo["w"] = _w_here(rule, ln, si, m)
         return memo["w"]
-
-    def rough_m():
-        if "rough" not in memo:
-            memo["rough"] = rc_vertex(rule, v.bsdf)
-        return memo["rough"]
 
     rr = ln["rr"] if opt.roulette else None
     events, extra, bad, emitted = [], [], {}, None
@@ -362,7 +357,7 @@ def vertex_events(key, ln: dict, ctx, rule: RcRule, opt: _Options, depth, si, ev
             unresampled(c, "restir_pt.nee")
         else:
             u = Sampler.uniform(key, m - 1, Dim.EXTRA0, 1)[:, 0]
-            events.append(_event(_nee_fields(ctx, rule, opt, ln, v, es, m, geo, w_m(), rough_m()), c, u, rr, opt.count,
+            events.append(_event(_nee_fields(ctx, rule, opt, ln, si, es, m, geo, w_m(), rough_m), c, u, rr, opt.count,
                                  "restir_pt.nee"))
     if ds is not None:
         value = delta_light_value(ds, torch.ones_like(dvis))          # f Li / p_select, unshadowed
@@ -371,7 +366,7 @@ def vertex_events(key, ln: dict, ctx, rule: RcRule, opt: _Options, depth, si, ev
             unresampled(c, "restir_pt.delta_nee")
         else:
             u = Sampler.uniform(key, m - 1, Dim.EXTRA4, 1)[:, 0]
-            events.append(_event(_delta_fields(ctx, rule, ln, v, ds, m, value, geo, w_m(), rough_m()), c, u, rr,
+            events.append(_event(_delta_fields(ctx, rule, ln, si, ds, m, value, geo, w_m(), rough_m), c, u, rr,
                                  opt.count, "restir_pt.delta_nee"))
     for e in events:
         if e["bad"] is not None:
@@ -381,15 +376,14 @@ def vertex_events(key, ln: dict, ctx, rule: RcRule, opt: _Options, depth, si, ev
     return out
 
 
-def vertex_scatter(key, ln: dict, rule: RcRule, opt: _Options, depth, v, bs, d_new, rr_q=None, geo=None,
+def vertex_scatter(key, ln: dict, rule: RcRule, opt: _Options, depth, si, rough_s, bs, d_new, rr_q=None, geo=None,
                    w_here=None) -> dict:
     """BSDF sampling extends the path to x_{m+1} (m = ``depth`` + 1): is x_m the rc vertex of the continuing
     path? Returns the lanes' new rc-tracking fields (one stage: integrators/compiled.py ``candidate_scatter``).
-    ``geo`` / ``w_here``: x_m's values from :func:`vertex_events` (None: computed here)."""
+    ``si``: the interaction at x_m, ``rough_s`` its rc-rule value with the sampled lobe (:func:`rc_vertex`, by
+    the caller), ``geo`` / ``w_here``: x_m's values from :func:`vertex_events` (None: computed here)."""
     m = depth + 1
-    si = v.si
     has_rc = ln["rc_r"] > 0
-    rough_s = rc_vertex(rule, v.bsdf, bs.delta)
     beta_rc = _w(has_rc, ln["beta_rc"] * bs.weight, ln["beta_rc"])
     found = ~has_rc & rc_edge(rule, ln["prev_rough"], ln.get("fp_w"), rough_s, ln["prev_p"], si.p)   # rc vertex x_m
     geo = _geo_in(ln, si) if geo is None else geo
@@ -451,10 +445,10 @@ class _Candidates(Recorder):
         self._pending.update(si=si, ev=ev)
 
     def nee(self, lanes, v, m, es, visible):
-        self._pending.update(si=v.si, v=v, es=es, vis=visible)
+        self._pending.update(si=v.si, bsdf=v.bsdf, es=es, vis=visible)
 
     def delta_nee(self, lanes, v, m, es, visible):
-        self._pending.update(si=v.si, v=v, ds=es, dvis=visible)
+        self._pending.update(si=v.si, bsdf=v.bsdf, ds=es, dvis=visible)
 
     def end_vertex(self, lanes, m):
         self.vertices += len(lanes)
@@ -466,8 +460,11 @@ class _Candidates(Recorder):
         streamed = ((ev.get("ev") is not None and routes[0] == "reservoir") or (ev.get("es") is not None and routes[1] == "reservoir")
                     or (ev.get("ds") is not None and routes[2] == "reservoir"))
         w_rows, F_rows = self.res.rows(lanes.lane) if streamed else (None, None)
+        # x_m's rc-rule value, for the NEE events that are streamed (the stage itself reads no BSDF)
+        nee_streamed = (ev.get("es") is not None and routes[1] == "reservoir") or (ev.get("ds") is not None and routes[2] == "reservoir")
+        rough_m = rc_vertex(self.rule, ev["bsdf"]) if nee_streamed else None
         out = self.ctx.stages.candidate_events(lanes.key, self._ln(lanes), self.ctx, self.rule, self.opt, m - 1, ev["si"],
-                                               ev.get("ev"), ev.get("v"), ev.get("es"), ev.get("vis"), ev.get("ds"),
+                                               ev.get("ev"), rough_m, ev.get("es"), ev.get("vis"), ev.get("ds"),
                                                ev.get("dvis"), w_rows, F_rows)
         if out["emitted"] is not None:
             self.emitted.index_add_(0, lanes.lane, out["emitted"])
@@ -522,8 +519,9 @@ class _Candidates(Recorder):
     def scatter(self, lanes, v, m, bs, d_new, rr_q):
         """BSDF sampling extends the path to x_{m+1}: :func:`vertex_scatter`."""
         geo, w_here = self._x_m
-        for k, x in self.ctx.stages.candidate_scatter(lanes.key, self._ln(lanes), self.rule, self.opt, m - 1, v, bs, d_new,
-                                                      rr_q, geo, w_here).items():
+        rough_s = rc_vertex(self.rule, v.bsdf, bs.delta)   # (the stage itself reads no BSDF)
+        for k, x in self.ctx.stages.candidate_scatter(lanes.key, self._ln(lanes), self.rule, self.opt, m - 1, v.si, rough_s,
+                                                      bs, d_new, rr_q, geo, w_here).items():
             setattr(lanes, k, x)
 
 
