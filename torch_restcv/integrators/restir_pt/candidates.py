@@ -70,6 +70,7 @@ from ...accel import Hit
 from ...numerics import GuardStats, finite_or_zero, finite_rows, safe_div
 from ...sampling import Dim, Sampler, square_to_uniform_triangle
 from ...shift import PathSample, PrimaryHits, RcRule, footprint_at, rc_edge, rc_edge_to_direction, rc_vertex
+from ...struct import pick_rows
 from ...tracing.bounce import BounceEngine, Lanes, Recorder, delta_light_value, env_select_prob, environment_hit
 from ...reservoir import PathReservoir, contribution_weight, path_target as p_hat, resample_paths
 from ...vecmath import dot, length_squared
@@ -89,8 +90,7 @@ class CandidateOutput:
     vertices: int = 0     # path vertices shaded by the candidates (live lanes summed over the bounces)
 
 
-def _w(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return torch.where(mask.reshape(mask.shape + (1,) * (a.dim() - 1)), a, b)
+_w = pick_rows   # per lane a where mask (N,) else b, any trailing axes
 
 
 # ---- The reservoir stream's packed sample rows -----------------------------------------------------
@@ -99,7 +99,7 @@ def _w(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 _INTS = ("key", "n", "rc", "rc_prim")
 _BOOLS = ("nee_end", "env_end", "delta_end")
 _FLOATS = (("rc_bary", 2), ("rc_wi", 3), ("rc_L", 3), ("light_pdf", 1), ("jac_pk", 1), ("jac_pr", 1), ("jac_geo", 1))
-_F_COL = 12      # the float block's columns of f / p (3 after the sample's 12)
+_F_COL = sum(w for _, w in _FLOATS)      # the float block's first column of f / p (3 after the sample's)
 
 
 def _pack(fields: dict, f: torch.Tensor):
@@ -312,8 +312,9 @@ def vertex_events(key, ln: dict, ctx, rule: RcRule, opt: _Options, depth, si, ev
     ``ln``: the lanes' fields (N lanes; ``key`` is ``ln["key"]``, first for the stage's lane count); ``si`` the
     interaction at x_m, ``ev`` the emitter hit there (None: none), ``es`` / ``vis`` NEE from x_m and ``ds`` /
     ``dvis`` delta-light NEE (None: none), ``rough_m`` x_m's rc-rule value (:func:`rc_vertex`, computed by the
-    caller: the stage reads no BSDF, so its graph is the same for every material table); ``w_rows`` / ``F_rows`` the lanes' reservoir rows (:meth:`_Stream.rows`, None when no event of
-    the vertex is streamed, :func:`_routes`). Returns the :func:`_select` result (``w_sum`` None: no streamed
+    caller: the stage reads no BSDF, so its graph is the same for every material table); ``w_rows`` /
+    ``F_rows`` the lanes' reservoir rows (:meth:`_Stream.rows`, None when no event of the vertex is streamed,
+    :func:`_routes`). Returns the :func:`_select` result (``w_sum`` None: no streamed
     event), ``emitted`` (N, 3) emission seen directly (m = 1) or None, ``extra`` the unresampled contributions in
     event order, ``bad`` the guarded rows per guard site and, for the scatter, ``geo`` / ``w_here`` of x_m (or
     None where not computed)."""
@@ -456,13 +457,11 @@ class _Candidates(Recorder):
         self._x_m = (None, None)
         if not ev:
             return
-        routes = _routes(self.opt, m)
-        streamed = ((ev.get("ev") is not None and routes[0] == "reservoir") or (ev.get("es") is not None and routes[1] == "reservoir")
-                    or (ev.get("ds") is not None and routes[2] == "reservoir"))
+        # The events of this vertex that go into the reservoir (:func:`_routes`)
+        streamed = {k for k, r in zip(("ev", "es", "ds"), _routes(self.opt, m)) if ev.get(k) is not None and r == "reservoir"}
         w_rows, F_rows = self.res.rows(lanes.lane) if streamed else (None, None)
         # x_m's rc-rule value, for the NEE events that are streamed (the stage itself reads no BSDF)
-        nee_streamed = (ev.get("es") is not None and routes[1] == "reservoir") or (ev.get("ds") is not None and routes[2] == "reservoir")
-        rough_m = rc_vertex(self.rule, ev["bsdf"]) if nee_streamed else None
+        rough_m = rc_vertex(self.rule, ev["bsdf"]) if streamed & {"es", "ds"} else None
         out = self.ctx.stages.candidate_events(lanes.key, self._ln(lanes), self.ctx, self.rule, self.opt, m - 1, ev["si"],
                                                ev.get("ev"), rough_m, ev.get("es"), ev.get("vis"), ev.get("ds"),
                                                ev.get("dvis"), w_rows, F_rows)

@@ -216,11 +216,11 @@ class _PathCandidates:
     def add(self, slot, idx, jj, w, b: Shifted, rows):
         P = self.res.W.shape[0]
         w_j = torch.zeros(P, device=w.device)
-        w_j[idx] = finite_or_zero(w, self.dom.guards, "restir_pt.spatial_weight")
-        self.shifted = b.data
-        lanes = torch.arange(b.p_hat.shape[0], device=w.device)[rows]
+        put_(w_j, idx, finite_or_zero(w, self.dom.guards, "restir_pt.spatial_weight"))
+        self.shifted = b.data                        # (the same batch for every slot of the round)
+        lanes = take(torch.arange(b.p_hat.shape[0], device=w.device), rows)
         row = torch.arange(P, device=w.device)        # a pixel without this neighbour: its own row (weight 0)
-        row[idx] = P + lanes
+        put_(row, idx, P + lanes)
         self.weights.append(w_j)
         self.pool_rows.append(row)
 
