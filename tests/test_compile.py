@@ -477,3 +477,47 @@ def test_lane_marking_skips_shared_tables_and_the_context():
     assert getattr(bsdf.kind, "_dynamo_weak_dynamic_indices", None) == {0}
     assert not hasattr(bsdf.tables, "_dynamo_weak_dynamic_indices")
     assert not hasattr(ctx_table, "_dynamo_weak_dynamic_indices")
+
+
+def _axpy(x, y, scale: float = 2.0):
+    """A one-line stage for the settled-path test (lanes: the leading axis of x and y)."""
+    return x * scale + y
+
+
+def test_settled_stages_run_unmarked_and_a_new_graph_is_still_dynamic(monkeypatch):
+    """Once a frame compiled nothing (``Stages.settled``) a stage runs its cached graph without marking lanes,
+    for every lane count (the graph's lane axis is dynamic); a call that needs a new graph (here a new dtype)
+    is not compiled unmarked (that would be a graph static in N) but rerun on the marked path: its graph too
+    serves every lane count, and the stages are unsettled until a frame compiles nothing again."""
+    monkeypatch.setitem(compiled._own(), "_test_axpy", _axpy)
+    monkeypatch.setattr(compiled, "BACKEND", "aot_eager")   # what dynamo captures is the point, not inductor's code
+    monkeypatch.setitem(compiled._COMPILED, "_test_axpy", None)   # (so that teardown removes the entry made below)
+    del compiled._COMPILED["_test_axpy"]
+    marks = []
+    orig_mark = compiled._mark_lanes
+    monkeypatch.setattr(compiled, "_mark_lanes", lambda obj, n, depth=0: (marks.append(n), orig_mark(obj, n, depth)))
+    owner = compiled.Stages("off")
+    owner.on = True
+    stage = compiled._CompiledStage(owner, "_test_axpy")
+    compiled._CompileClock.install()
+    n0 = compiled._CompileClock.count
+
+    def call(n, dtype=torch.float32):
+        x, y = torch.arange(n, dtype=dtype), torch.ones(n, dtype=dtype)
+        out = stage(x, y)
+        assert torch.equal(out, x * 2.0 + y)
+
+    call(10)
+    assert compiled._CompileClock.count - n0 == 1 and len(marks) == 2
+    owner.settled = True
+    for n in (17, 5, 300):                       # the cached dynamic graph, no marks, no compile
+        call(n)
+    assert compiled._CompileClock.count - n0 == 1 and len(marks) == 2 and owner.settled
+    call(12, torch.float64)                      # a new graph: rerun marked, the stages unsettled
+    assert compiled._CompileClock.count - n0 == 2 and len(marks) == 4 and not owner.settled
+    for n in (33, 7):                            # that graph is dynamic in N too: no further compile
+        call(n, torch.float64)
+    assert compiled._CompileClock.count - n0 == 2
+    owner.graphs = 0
+    owner.end_frame()                            # a frame that compiled nothing settles the stages
+    assert owner.settled

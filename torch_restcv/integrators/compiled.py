@@ -257,6 +257,9 @@ def _fresh_all(a):
     return a
 
 
+_RECOMPILE = "fail_on_recompile"   # in the message of the error dynamo raises under that stance
+
+
 class _CompiledStage:
     """One stage run through its compiled version; falls back to the eager one for good when dynamo
     cannot capture it whole (the error is raised while tracing, before anything ran)."""
@@ -289,6 +292,22 @@ class _CompiledStage:
         # count, would specialise the graph on that equality).
         args = tuple(_fresh_all(a) for a in args)
         kwargs = {k: _fresh_all(v) for k, v in kwargs.items()}
+        if self.owner.settled:
+            # Every graph this renderer's frames need exists (a whole frame compiled nothing): run the cached
+            # graph without marking the lanes or patching dynamo's configs (they matter only when dynamo
+            # compiles: ~15 % of a compiled 128x128 frame's time). A call that would compile raises instead
+            # (the ``fail_on_recompile`` stance, before anything ran) and is rerun on the marked path below.
+            try:
+                with torch.compiler.set_stance("fail_on_recompile"):
+                    out = self.fn(*args, **kwargs)
+            except RuntimeError as e:
+                if _RECOMPILE not in str(e):
+                    raise
+                self.owner.settled = False
+            else:
+                if _profile.counting():
+                    _profile.note_compiled_call(_KERNELS.get(self.name, 0))
+                return out
         for a in (*args, *kwargs.values()):
             _mark_lanes(a, sizes)
         s0, n0 = _CompileClock.seconds, _CompileClock.count
@@ -343,6 +362,9 @@ class Stages:
         self.graphs = 0                  # graphs compiled during the current frame
         self.eager_stages: set[str] = set()
         self.on = False
+        #: True once a whole frame compiled nothing: the stages then run their cached graphs unmarked
+        #: (:class:`_CompiledStage`), until a call needs a new graph.
+        self.settled = False
         self._use_eager()
         if mode == "on":
             self._use_compiled()
@@ -375,6 +397,7 @@ class Stages:
         self.frames += 1
         stats = {} if self.mode == "off" else {"compile.on": self.on, "compile.graphs": self.graphs,
                                                "compile.eager": sorted(self.eager_stages)}
+        self.settled = self.on and self.graphs == 0
         self.graphs = 0
         if self.mode == "auto" and not self.on and self.frames >= AUTO_AFTER_FRAMES:
             self._use_compiled()
