@@ -55,7 +55,7 @@ class DISettings(ReuseSettings):
     spatial: bool = Field(True, description="Spatial reuse from random neighbours.")
     history: HistoryCap = 20.0
     neighbors: NeighborCount = Field(5, description="Spatial neighbours per pixel.")
-    radius: ReuseRadius = Field(30.0, description="Spatial reuse radius in pixels.")
+    radius: ReuseRadius = Field(5.0, description="Spatial reuse radius in pixels (the release: 30 at 1080p; 5 wins at equal time at 64-256 px, docs/methods.md 'Spatial reuse radius').")
     pattern: NeighborPattern = "disk"
     normal_threshold: NormalThreshold = 0.5
     depth_threshold: DepthThreshold = 0.1
@@ -76,7 +76,7 @@ class PTReuseSettings(ReuseSettings):
     history: HistoryCap = 20.0
     spatial: bool = Field(True, description="Spatial reuse (pairwise MIS).")
     neighbors: NeighborCount = Field(3, description="Spatial neighbours per pixel (disk pattern).")
-    radius: ReuseRadius = Field(20.0, description="Spatial reuse radius in pixels (disk pattern).")
+    radius: ReuseRadius = Field(3.0, description="Spatial reuse radius in pixels (disk and reciprocal patterns; the release: 20 at 1080p; 3 wins at equal time at 64-256 px, docs/methods.md 'Spatial reuse radius').")
     pattern: NeighborPattern = "disk"
     spatial_rounds: int = Field(1, ge=1, le=8, description="Spatial reuse rounds per frame.")
     normal_threshold: NormalThreshold = 0.5
