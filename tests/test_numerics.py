@@ -159,7 +159,9 @@ def test_debug_mode_raises_normal_mode_finite(method):
     assert bool(torch.isfinite(f.color).all())
     assert sum(v for k, v in f.stats["nonfinite"].items() if "w_sum_overflow" in k) > 0
     r = trc.Renderer(scene, trc.RenderConfig(debug_nonfinite=True, **cfg))
-    with pytest.raises(trc.NumericalError, match=r"frame 0: guard '[a-z_.]*w_sum_overflow'"):
+    # The first guard to trip: a reservoir's weight sum, or (restir_pt) a shift's integrand, whichever pass first
+    # meets the overflowing radiance (that depends on which neighbour pairs pass).
+    with pytest.raises(trc.NumericalError, match=r"frame 0: guard '[a-z_.]*(w_sum_overflow|shift\.nonfinite)'"):
         r.render_frame()
 
 
