@@ -140,19 +140,15 @@ def test_polarizer_errors(tmp_path):
         load_scene(_scene(tmp_path, FLOOR + LIGHT + POLARIZER.format(params='<float name="alpha" value="0.1"/>')))
 
 
-_PATH_LOW = pytest.mark.xfail(strict=True, reason=(
-    "open: the path-reuse methods' mean is 7-16 % below pt's on this projector + polarizer scene (restir_pt, 32 "
-    "frames, seeds 2-4: -6.5 to -9.6 % at the default radius 3, -2.2 to -6.6 % at radius 20); the 15 % bound of "
-    "this smoke test hid it at radius 20. Needs an SE-based unbiasedness test of delta projectors behind thin "
-    "dielectrics."))
-
-
-@pytest.mark.parametrize("method", ["restir_di", "restcv_di", pytest.param("restir_pt", marks=_PATH_LOW),
-                                    pytest.param("restcv", marks=_PATH_LOW)])
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di", "restir_pt", "restcv"])
 def test_reuse_methods_render_projector_and_polarizer(tmp_path, method):
     """Every method renders both constructs (the projector is reached through ``DeltaLights.connect`` by
-    all of them; the polarizer is a thin pane of index 1): finite images whose mean over a few
-    frames is close to ``pt``'s (direct light only for the DI methods)."""
+    all of them; the polarizer is a thin pane of index 1): finite images whose mean agrees with ``pt``'s
+    (direct light only for the DI methods) within 4 standard errors of the method's own spread.
+
+    The spread comes from R independent sequences (``replicas``). One sequence's frames are correlated by the
+    temporal reuse, so their mean can sit 10-15 % off for many frames: a single-sequence test with a fixed
+    tolerance would have to be loose, and the reuse radius alone moved it across a 15 % bound."""
     import torch_restcv as trc
 
     body = (FLOOR + LIGHT + POLARIZER.format(params="")
@@ -160,12 +156,16 @@ def test_reuse_methods_render_projector_and_polarizer(tmp_path, method):
     scene = load_scene(_scene(tmp_path, body))
     depth = 2 if method.endswith("_di") else None     # the DI methods render direct light only
     ref = trc.render_reference(scene, trc.RenderConfig(method="pt", width=IMG, height=IMG, seed=1, aovs=[],
-                                                       max_depth=depth), spp=64, passes=4).color.numpy()
-    r = trc.Renderer(scene, trc.RenderConfig(method=method, width=IMG, height=IMG, seed=2, aovs=[], max_depth=depth))
-    frames = [r.render_frame().color.numpy() for _ in range(8)]
-    mean = np.mean(frames, 0)
-    assert np.isfinite(mean).all()
-    assert abs(mean.mean() / ref.mean() - 1) < 0.15
+                                                       max_depth=depth), spp=1024, passes=4).color.numpy()
+    R = 64   # standard error of the mean: 0.5 % (DI methods), 1.5 % (path methods), so 4 SE is a 2-6 % bias
+    r = trc.Renderer(scene, trc.RenderConfig(method=method, width=IMG, height=IMG, seed=2, aovs=[], max_depth=depth,
+                                             replicas=R))
+    frames = np.stack([r.render_frame().color.numpy() for _ in range(6)])   # (6, R, H, W, 3)
+    assert np.isfinite(frames).all()
+    per_sequence = frames[2:].mean(axis=(0, 2, 3, 4))                     # frames 2-5 of each sequence, (R,)
+    se = per_sequence.std(ddof=1) / np.sqrt(R)
+    z = (per_sequence.mean() - ref.mean()) / se
+    assert se > 0 and abs(z) < 4, f"{method}: mean {per_sequence.mean():.5f} vs pt {ref.mean():.5f}, z = {z:.2f}"
 
 
 # ---- Perspective sensors with a principal point offset (Blender exports write it) --------------------
