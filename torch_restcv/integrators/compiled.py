@@ -257,7 +257,8 @@ def _fresh_all(a):
     return a
 
 
-_RECOMPILE = "fail_on_recompile"   # in the message of the error dynamo raises under that stance
+_FAIL_ON_COMPILE = "fail_on_recompile"   # the settled path's dynamo stance (its error message names it)
+_NEEDS_GRAPH = object()                  # _CompiledStage._cached: the call needs a graph compiled
 
 
 class _CompiledStage:
@@ -274,14 +275,11 @@ class _CompiledStage:
 
     def __call__(self, *args, **kwargs):
         # The lane count N is the leading size of the first tensor argument (prim or key), or of the first
-        # DI shading batch (the DI stages' surfaces); ``per_surface`` = k: the k N (or N / k) lanes of the
-        # light samples are lanes too.
+        # DI shading batch (the DI stages' surfaces).
         lanes = next((a.shape[0] if isinstance(a, torch.Tensor) else len(a) for a in args
                       if isinstance(a, torch.Tensor) or hasattr(a, "shading_rows")), None)
         if self.fn is self.eager or lanes is None or lanes < 2:
             return self.eager(*args, **kwargs)   # (N < 2: dynamo would specialise a graph on N = 0 / 1)
-        k = int(kwargs.get("per_surface", 1))
-        sizes = {lanes, lanes * k, lanes // k} if k > 1 else lanes
         if self.name in _QUERY:   # the intersector's id: an int of the graph, dynamic (one graph for every scene)
             kwargs = {**kwargs, "scene_id": args[0].intersector.id}
         # One graph per stage for every bounce, frame size and depth: fresh contiguous tensor
@@ -292,22 +290,34 @@ class _CompiledStage:
         # count, would specialise the graph on that equality).
         args = tuple(_fresh_all(a) for a in args)
         kwargs = {k: _fresh_all(v) for k, v in kwargs.items()}
-        if self.owner.settled:
-            # Every graph this renderer's frames need exists (a whole frame compiled nothing): run the cached
-            # graph without marking the lanes or patching dynamo's configs (they matter only when dynamo
-            # compiles: ~15 % of a compiled 128x128 frame's time). A call that would compile raises instead
-            # (the ``fail_on_recompile`` stance, before anything ran) and is rerun on the marked path below.
-            try:
-                with torch.compiler.set_stance("fail_on_recompile"):
-                    out = self.fn(*args, **kwargs)
-            except RuntimeError as e:
-                if _RECOMPILE not in str(e):
-                    raise
-                self.owner.settled = False
-            else:
-                if _profile.counting():
-                    _profile.note_compiled_call(_KERNELS.get(self.name, 0))
-                return out
+        out = self._cached(args, kwargs) if self.owner.settled else _NEEDS_GRAPH
+        if out is _NEEDS_GRAPH:
+            out = self._marked(lanes, args, kwargs)
+        if _profile.counting() and self.fn is not self.eager:
+            _profile.note_compiled_call(_KERNELS.get(self.name, 0))
+        return out
+
+    def _cached(self, args, kwargs):
+        """The settled path: every graph this renderer's frames need exists (a whole frame compiled nothing), so
+        the cached graph runs without the lane marks and dynamo config patches of :meth:`_marked`, which matter
+        only when dynamo compiles (about 5 % of a compiled 128x128 frame). A call that would compile raises
+        under the :data:`_FAIL_ON_COMPILE` stance before anything ran: the stages are unsettled and
+        :data:`_NEEDS_GRAPH` is returned, for the marked path (so that a new graph is dynamic in N too)."""
+        try:
+            with torch.compiler.set_stance(_FAIL_ON_COMPILE):
+                return self.fn(*args, **kwargs)
+        except RuntimeError as e:
+            if _FAIL_ON_COMPILE not in str(e):   # (dynamo's message names the stance)
+                raise
+            self.owner.settled = False
+            return _NEEDS_GRAPH
+
+    def _marked(self, lanes: int, args, kwargs):
+        """The call with the lane axes marked dynamic and dynamo's configs patched (it may compile a graph);
+        a stage dynamo cannot capture falls back to eager for good. ``per_surface`` = k: the k N (or N / k)
+        lanes of the light samples are lanes too."""
+        k = int(kwargs.get("per_surface", 1))
+        sizes = {lanes, lanes * k, lanes // k} if k > 1 else lanes
         for a in (*args, *kwargs.values()):
             _mark_lanes(a, sizes)
         s0, n0 = _CompileClock.seconds, _CompileClock.count
@@ -321,14 +331,12 @@ class _CompiledStage:
             self.fn = self.eager
             self.owner.eager_stages.add(self.name)
             warnings.warn(f"RenderConfig.compile: stage {self.name!r} runs eager, torch.compile cannot capture it "
-                          f"as one graph here ({type(e).__name__}: {str(e).splitlines()[0][:160]})", stacklevel=2)
+                          f"as one graph here ({type(e).__name__}: {str(e).splitlines()[0][:160]})", stacklevel=3)
             out = self.eager(*args, **kwargs)
         if _CompileClock.count != n0:
             self.owner._charge(_CompileClock.seconds - s0, _CompileClock.count - n0)
             if self.fn is not self.eager:   # the kernels of the graph just made (inductor restores them on a cache hit)
                 _KERNELS[self.name] = self._metrics.generated_kernel_count - k0
-        if _profile.counting() and self.fn is not self.eager:
-            _profile.note_compiled_call(_KERNELS.get(self.name, 0))
         return out
 
 
