@@ -172,3 +172,29 @@ def test_spatial_rounds_normalise_by_the_patterns_neighbour_count():
 
     for a, b in zip(frames(4), frames(9)):
         assert torch.equal(a, b)
+
+
+def test_module_parameter_table_states_the_settings_defaults():
+    """The parameter table of ``integrators/restir_pt/integrator.py``'s docstring lists every
+    ``PTReuseSettings`` field with its current default (it had kept the release's radius 20 and the
+    roughness rule after both defaults moved)."""
+    import re
+
+    from torch_restcv.config import PTReuseSettings
+    from torch_restcv.integrators.restir_pt import integrator
+
+    table = integrator.__doc__.split("================== ========= ")[2]
+    rows = dict(re.findall(r"^([a-z_]+)\s+(\S+)\s", table, re.M))
+    assert set(rows) == set(PTReuseSettings.model_fields)
+
+    def spellings(value) -> set[str]:
+        if isinstance(value, bool):
+            return {str(value).lower()}
+        if isinstance(value, float) and value.is_integer():
+            return {str(int(value)), str(value)}
+        return {str(value)}
+
+    defaults = PTReuseSettings()
+    wrong = {name: (text, getattr(defaults, name)) for name, text in rows.items()
+             if text not in spellings(getattr(defaults, name))}
+    assert not wrong, f"docstring defaults differ from PTReuseSettings (docstring, field): {wrong}"

@@ -29,14 +29,14 @@ direct             auto      length-2 light: restcv_di / restir_di (ReSTIR DI, a
 shift              hybrid    hybrid, reconnection or random_replay
 roughness_threshold 0.2      rc-vertex rule: rough when roughness > this
 near_field_distance 0.1      rc-vertex rule: reconnection edge at least this long
-reconnection       roughness roughness (the two above) or footprint (ray-cone criterion)
+reconnection       footprint footprint (ray-cone criterion) or roughness (the two above)
 footprint_threshold 0.25     footprint criterion: tau (dimensionless)
 jacobian_rejection None      reject shifts with max(J, 1/J) > 1 + this
 temporal           true      temporal reuse (Talbot MIS)
 history            20        M cap of the previous reservoir, in multiples of M_c
 spatial            true      spatial reuse (pairwise MIS)
 neighbors          3         spatial neighbours (disk pattern)
-radius             20        spatial radius in pixels
+radius             3         spatial radius in pixels (the release: 20 at 1080p)
 pattern            disk      disk (R2 sequence, random start), four_connected, or reciprocal (XOR-mask
                              pairs whose shifts serve both ends: half the spatial shifts)
 spatial_rounds     1         spatial rounds per frame
