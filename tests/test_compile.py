@@ -110,30 +110,32 @@ def test_auto_switches_at_its_frame(box, monkeypatch):
     _, frames = render(box, 4, method="pt", max_depth=3, compile="auto")
     _, ref = render(box, 4, method="pt", max_depth=3)
     assert [f.stats["compile.on"] for f in frames] == [False, False, True, True]
-    # the engine's NEE runs light sampling and its shadow rays as one stage when compiled
-    # (pt shifts nothing: the hybrid shift's stages, compiled.SHIFT_STAGES, are never called)
-    assert set(calls) == (set(compiled.STAGES) - {"sample_emitter"}) | set(compiled._WITH_QUERY)
-    for f, g in zip(frames, ref):
+    # compiled, pt's whole vertex is one stage (interaction to the next ray, NEE's shadow rays inside); pt shifts
+    # nothing (the hybrid shift's stages, compiled.SHIFT_STAGES, are never called)
+    assert set(calls) == set(compiled.PT_STAGES)
+    for f, g in zip(frames, ref):   # the fused vertex run as is: the step-by-step body's arithmetic, bit for bit
         assert torch.equal(f.color, g.color)
 
 
-def test_a_stage_dynamo_cannot_capture_runs_eager(box, monkeypatch):
+@pytest.mark.parametrize("breaks", [("radiance_vertex",), ("radiance_vertex", "sample_bsdf")])
+def test_a_stage_dynamo_cannot_capture_runs_eager(box, monkeypatch, breaks):
     """A stage whose tracing fails (fullgraph: a graph break) falls back to eager for good, with a
-    warning naming it, and the image is the eager one."""
+    warning naming it, and the image is the eager one: pt's fused vertex, after which the engine runs its
+    step-by-step stages (compiled), and one of those as well."""
     from torch._dynamo.exc import Unsupported
 
     def breaking_compile(fn, **kwargs):
         def run(*a, **k):
-            if fn.__name__ == "sample_bsdf":
+            if fn.__name__ in breaks:
                 raise Unsupported("graph break (test)")
             return fn(*a, **k)
         return run
     monkeypatch.setattr(torch, "compile", breaking_compile)
     monkeypatch.setattr(compiled, "_COMPILED", {})
-    with pytest.warns(UserWarning, match="'sample_bsdf' runs eager"):
+    with pytest.warns(UserWarning, match=f"'{breaks[-1]}' runs eager"):
         _, frames = render(box, 2, method="pt", max_depth=3, compile="on")
     _, ref = render(box, 2, method="pt", max_depth=3)
-    assert frames[1].stats["compile.eager"] == ["sample_bsdf"]
+    assert frames[1].stats["compile.eager"] == sorted(breaks)
     for f, g in zip(frames, ref):
         assert torch.equal(f.color, g.color)
 
@@ -266,7 +268,8 @@ def test_masked_dispatch_only_for_multi_kind_tables():
 def _spy_stages(r):
     """Wrap every compiled stage of renderer ``r`` in a :class:`_CallSpy`; returns them by name."""
     spies = {}
-    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES + compiled.CANDIDATE_STAGES):
+    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES + compiled.CANDIDATE_STAGES
+                              + compiled.PT_STAGES):
         stage = getattr(r.ctx.stages, name)
         assert isinstance(stage, compiled._CompiledStage)
         spies[name] = _CallSpy(stage)
@@ -303,6 +306,29 @@ def test_compiled_multi_material_scene(tmp_path):
         for e, c in zip(eager, comp):
             assert float(e.color.amax()) > 0
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
+
+
+def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, traced_only):
+    """pt compiled: each vertex of the wavefront is the one ``radiance_vertex`` graph (interaction, emitter hit,
+    shading with the masked kind dispatch, NEE with its shadow rays, BSDF sampling, roulette and the next ray),
+    on a random multi-material scene with textured area lights (no delta lights: their NEE stays step by step);
+    none of the step-by-step stages runs, nothing falls back, and the image equals eager to
+    float rounding. It fails if the fused stage breaks a graph (an eager fallback with a warning), if the engine
+    leaves it unused, or if its arithmetic departs from the engine's body."""
+    rs = generate_scene(2, tmp_path, width=12, height=10, max_depth=5, textured_emitters=True)
+    scene = trc.load_scene(str(rs.xml))
+    cfg = dict(aovs=[], method="pt", max_depth=rs.max_depth, seed=5, spp=2)
+    _, eager = render(scene, 2, **{k: v for k, v in cfg.items() if k != "aovs"})
+    r = trc.Renderer(scene, trc.RenderConfig(compile="on", **cfg))
+    assert len(r.features.material_types) > 1 and r.features.num_delta_lights == 0
+    spies = _spy_stages(r)
+    comp = [r.render_frame() for _ in range(2)]
+    assert all(c.stats["compile.eager"] == [] for c in comp)
+    _assert_bsdf_stages_compiled(spies, list(compiled.PT_STAGES))
+    assert all(spies[name].calls == 0 for name in ("interaction", "sample_emitter_visible", "sample_bsdf"))
+    for e, c in zip(eager, comp):
+        assert float(e.color.amax()) > 0
+        torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
 @pytest.fixture

@@ -68,5 +68,5 @@ def test_compiled_stages_report_their_kernels():
         assert c.stats["kernels.total"] < e.stats["kernels.total"]
     from torch_restcv.integrators import compiled
 
-    used = (set(compiled.STAGES) - {"sample_emitter"}) | set(compiled._WITH_QUERY)   # NEE: light + shadow rays fused
+    used = compiled.PT_STAGES   # pt's whole vertex is one graph
     assert all(compiled._KERNELS[s] > 0 for s in used)   # recorded when compiled, here or before

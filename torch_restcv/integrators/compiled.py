@@ -57,7 +57,10 @@ compacted). A DI stage's lane count is that of its surfaces (``len`` of the DISh
 ``per_surface`` = k, the k N light samples'. ReSTIR PT's :data:`CANDIDATE_STAGES` are the candidate
 recorder's work at a vertex (every event of the vertex as a path sample with its streaming choice, and the
 rc-vertex tracking of the continuing path); the reservoir rows' gather and write-back stay eager between
-them. A stage compiles in the first frame that calls it (the
+them. ``pt``'s recorder runs its whole vertex as one graph, :data:`PT_STAGES` (``radiance_vertex``: the
+interaction, emitter hit, shading, NEE with its shadow rays, BSDF sampling, roulette and the next ray), where
+the scene lets a graph hold its shading and NEE (``MaterialTable.traceable``, no delta lights); the
+bounce engine then calls no other stage. A stage compiles in the first frame that calls it (the
 temporal pass's shifts: the second frame), one graph per argument layout it meets (a packed row gather
 or a contiguous batch; the DI stages meet a few in the first frames of reuse).
 
@@ -79,7 +82,8 @@ from .. import profile as _profile
 from ..shift import hybrid as _hybrid
 from ..tracing import bounce
 
-__all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES", "SHIFT_STAGES", "DI_STAGES", "CANDIDATE_STAGES"]
+__all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES", "SHIFT_STAGES", "DI_STAGES", "CANDIDATE_STAGES",
+           "PT_STAGES"]
 
 #: The values of ``RenderConfig.compile``.
 COMPILE_MODES = ("off", "on", "auto")
@@ -117,7 +121,12 @@ DI_STAGES = ("di_light_candidates", "di_evaluate", "di_evaluate_visible")
 #: ``candidate_scatter`` the rc-vertex tracking of the continuing path (``vertex_scatter``). The reservoir rows'
 #: gather and write-back (three packed blocks) stay eager between them.
 CANDIDATE_STAGES = ("candidate_events", "candidate_scatter")
-_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_visible",)   # stages that get the intersector's id as ``scene_id``
+#: ``pt``'s whole vertex as one graph (integrators/path.py ``radiance_vertex``: interaction, emitter hit, shading,
+#: NEE with its shadow rays, the recorder's sum, BSDF sampling, roulette and the continuation ray, both ray
+#: queries inside); the bounce engine calls it in place of the stages above for the ``pt`` recorder, and only the
+#: compaction between vertices and the radiance scatter stay eager.
+PT_STAGES = ("radiance_vertex",)
+_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_visible",) + PT_STAGES   # stages that get the intersector's id as ``scene_id``
 
 
 
@@ -144,13 +153,13 @@ _OWN = {"sample_emitter_visible": sample_emitter_visible, "reconnect": _hybrid._
 def _own() -> dict:
     """:data:`_OWN` with ReSTIR DI's :data:`DI_STAGES` and ReSTIR PT's :data:`CANDIDATE_STAGES`."""
     if "di_evaluate" not in _OWN:
-        from . import restir_di
+        from . import path, restir_di
         from .di import shading
         from .restir_pt import candidates
 
         _OWN.update(di_light_candidates=restir_di.light_candidates, di_evaluate=shading.evaluate,
                     di_evaluate_visible=shading.evaluate_visible, candidate_events=candidates.vertex_events,
-                    candidate_scatter=candidates.vertex_scatter)
+                    candidate_scatter=candidates.vertex_scatter, radiance_vertex=path.radiance_vertex)
     return _OWN
 
 _COMPILED: dict[str, Callable] = {}     # stage name -> torch.compile wrapper, shared by all renderers
@@ -164,17 +173,16 @@ class _CompileClock:
     seconds = 0.0
     count = 0
     _t0: float | None = None
-    _installed = False
 
     @classmethod
     def install(cls) -> None:
-        if cls._installed:
-            return
+        # (Re)registered when absent: ``torch._dynamo.reset()`` clears dynamo's callbacks.
         from torch._dynamo.callback import callback_handler
 
-        callback_handler.register_start_callback(cls._start)
-        callback_handler.register_end_callback(cls._end)
-        cls._installed = True
+        if cls._start not in callback_handler.start_callbacks:
+            callback_handler.register_start_callback(cls._start)
+        if cls._end not in callback_handler.end_callbacks:
+            callback_handler.register_end_callback(cls._end)
 
     @classmethod
     def _start(cls, *args) -> None:
@@ -353,7 +361,8 @@ class Stages:
     hybrid shift's stages (:data:`SHIFT_STAGES`, the signatures of ``shift.hybrid._reconnect`` /
     ``_replay_vertex``), compiled when on with their ray queries inside the graph; ReSTIR DI's
     :data:`DI_STAGES` and ReSTIR PT's candidate stages :data:`CANDIDATE_STAGES` (``candidate_events``,
-    ``candidate_scatter``: ``restir_pt.candidates.vertex_events`` / ``vertex_scatter``) likewise.
+    ``candidate_scatter``: ``restir_pt.candidates.vertex_events`` / ``vertex_scatter``) likewise, and ``pt``'s
+    whole vertex ``radiance_vertex`` (:data:`PT_STAGES`, ``integrators.path.radiance_vertex``).
 
     Args:
         mode: ``off`` / ``on`` / ``auto`` (module docstring).
@@ -390,7 +399,7 @@ class Stages:
 
     def _use_compiled(self) -> None:
         _CompileClock.install()
-        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES):
+        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES + PT_STAGES):
             setattr(self, name, _CompiledStage(self, name))
         self.on = True
 

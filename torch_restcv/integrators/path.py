@@ -21,13 +21,15 @@ from dataclasses import dataclass
 
 import torch
 
-from ..accel import Hit
-from ..numerics import GuardStats, finite_or_zero
+from ..accel import Hit, offset_ray_origin
+from ..numerics import GuardStats, finite_or_zero, finite_rows
 from ..sampling import Sampler
-from ..tracing.bounce import BounceEngine, Lanes, Recorder, env_select_prob, environment_hit
+from ..tracing import bounce as _bounce
+from ..tracing.bounce import BounceEngine, FusedVertex, Lanes, Recorder, env_select_prob, environment_hit
+from ..vecmath import max_component
 from .context import RenderContext
 
-__all__ = ["RenderContext", "PathTracer", "PathOutput"]
+__all__ = ["RenderContext", "PathTracer", "PathOutput", "radiance_vertex"]
 
 
 @dataclass
@@ -37,9 +39,76 @@ class PathOutput:
     radiance: torch.Tensor
 
 
+def radiance_vertex(ctx, prim, bary, d, prev_p, prev_pdf, prev_delta, beta, eta, key, depth, p_env: float = 0.0,
+                    emission: bool = True, nee: bool = True, rr: bool = False, last: bool = False,
+                    scene_id: int | None = None) -> FusedVertex:
+    """One vertex x_m (m = ``depth`` + 1) of the ``pt`` estimator for N lanes, from its hit (``prim`` (N,),
+    ``bary`` (N, 2)) to the next ray's hit: the emitter hit and NEE with its shadow ray, summed and times
+    ``beta`` (the :class:`_Radiance` recorder's value of the vertex), then BSDF sampling, the
+    throughput update, Russian roulette (``rr``, at vertex count m + 1) and the continuation ray; ``last``: the
+    vertex at max_depth (its emission only). The arithmetic of :class:`~torch_restcv.tracing.bounce.BounceEngine`'s
+    step-by-step body with this recorder, in the same order. Scenes with delta lights take that body instead
+    (the engine's choice: the delta lights' NEE looks up their textures and projectors per light, data-dependent
+    row selections that no graph holds).
+
+    The ``radiance_vertex`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, the whole vertex is one
+    graph, with Embree's queries inside as the ``torch_restcv::occluded`` / ``intersect`` ops on the intersector
+    ``scene_id`` (only the compaction between vertices and the radiance scatter stay eager). Eager (``scene_id``
+    None) it calls the bounce module and the intersector directly."""
+    st = _bounce
+    caught = {}
+    si = st.interaction(ctx, prim, bary)
+    wo_world = -d
+    acc = None
+    if emission:
+        ev = st.emitter_hit(ctx, si, wo_world, prev_p, prev_pdf, prev_delta, None, p_env)
+        acc, good = finite_rows(ev.Le * ev.w.unsqueeze(-1))
+        caught["pt.emission"] = (~good).sum()
+    if not last:
+        v = st.shade(ctx, si, wo_world)
+        if nee:
+            es = st.sample_emitter(ctx, v, key, depth, None, p_env)
+            if scene_id is None:
+                vis = st.shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
+            else:
+                from ..accel.ops import visible
+
+                vis = visible(scene_id, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
+            c, good = finite_rows(es.value())
+            caught["pt.nee"] = (~good).sum()
+            c = c * vis.to(es.f.dtype).unsqueeze(-1)
+            acc = c if acc is None else acc + c
+    value = beta * acc if acc is not None else torch.zeros_like(beta)
+    if last:
+        return FusedVertex(value=value, caught=caught)
+    bs, d_new = st.sample_bsdf(v, key, depth)
+    beta, good = finite_rows(beta * bs.weight)
+    caught["pt.bsdf_weight"] = (~good).sum()
+    eta = eta * bs.eta
+    alive = bs.valid & (max_component(beta) > 0)
+    if rr:
+        q, survive = st.russian_roulette(beta, eta, key, depth + 1)
+        beta = beta / torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
+        alive = alive & survive
+    a = alive.to(beta.dtype)
+    tmax = a * 3.0e38 - (1.0 - a)
+    o = offset_ray_origin(si.p, si.ng, d_new)
+    if scene_id is None:
+        hit = ctx.intersector.intersect(o, d_new, tmax)
+    else:
+        from ..accel.ops import intersect
+
+        hit = intersect(scene_id, o, d_new, tmax)
+    return FusedVertex(value=value, caught=caught, beta=beta, eta=eta, pdf=bs.pdf, delta=bs.delta, p=si.p, d=d_new,
+                       alive=alive, hit=hit)
+
+
 class _Radiance(Recorder):
     """The pt estimator: a vertex's events (environment, emitter hit, NEE), summed per lane, times
-    the path throughput, go to rows ``lane`` of ``L`` (N, 3) in one scatter per vertex."""
+    the path throughput, go to rows ``lane`` of ``L`` (N, 3) in one scatter per vertex. With compiled
+    stages the vertex is one graph, :func:`radiance_vertex`."""
+
+    fused_stage = "radiance_vertex"
 
     def __init__(self, L: torch.Tensor, ctx, env_select: float, guards: GuardStats):
         self.L, self.ctx, self.env_select, self.guards = L, ctx, env_select, guards
@@ -73,6 +142,12 @@ class _Radiance(Recorder):
             return
         c, self.acc = lanes.beta * self.acc, None
         self._scatter(lanes, c)
+
+    def fused_vertex(self, lanes, m, out):
+        if self.guards is not None and self.guards.count:
+            for site, n in out.caught.items():
+                self.guards.add(site, n)
+        self._scatter(lanes, out.value)
 
     def delta_nee(self, lanes, v, m, es, visible):
         c = es.f * es.ls.radiance / es.pdf_l.unsqueeze(-1)       # delta light: no MIS

@@ -318,6 +318,12 @@ class MaterialTable:
             local = out.index_copy(0, lanes, local)
         return local
 
+    @property
+    def traceable(self) -> bool:
+        """Whether :meth:`at` builds its BSDF batch without data-dependent row selections (no texture lookups,
+        ``blendbsdf`` sub-batches or normal / bump maps), so that the shading can be part of a compiled graph."""
+        return not (self.has_textures or self._force_tex or self.has_blend or self.has_perturbation)
+
     def at(self, si, in_range: bool = False, lanes: torch.Tensor | None = None, n: int | None = None) -> SurfaceBSDF:
         """The BSDF of hits ``si`` (a :class:`~torch_restcv.tracing.surface.SurfaceInteraction`):
         :meth:`gather` of its material and uv, with its normal / bump map when the scene has any.

@@ -40,7 +40,7 @@ from ..sampling.lights import connect_to_light
 from ..vecmath import dot, length_squared, max_component, unit
 from .surface import SurfaceInteraction
 
-__all__ = ["Vertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "sample_light", "shadow_test",
+__all__ = ["Vertex", "FusedVertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "sample_light", "shadow_test",
            "sample_bsdf", "russian_roulette", "Lanes", "Recorder", "BounceEngine", "interaction",
            "env_select_prob", "environment_hit", "sample_delta_light", "delta_light_value"]
 
@@ -293,8 +293,13 @@ class Lanes:
     def __len__(self) -> int:
         return self.__dict__[self._names[0]].shape[0]
 
-    def compact(self, idx: torch.Tensor) -> None:
-        """In place: keep rows ``idx`` (M,) int64 of every field."""
+    def compact(self, idx: torch.Tensor, packed: bool = True) -> None:
+        """In place: keep rows ``idx`` (M,) int64 of every field (``packed`` False: one gather per field, each
+        field then a contiguous tensor of its own, as a compiled stage takes its arguments)."""
+        if not packed:
+            for name in self._names:
+                self.__dict__[name] = self.__dict__[name].index_select(0, idx)
+            return
         groups: dict[torch.dtype, list[str]] = {}
         for name in self._names:
             groups.setdefault(self.__dict__[name].dtype, []).append(name)
@@ -314,6 +319,27 @@ class Lanes:
                 c += w
 
 
+@dataclass
+class FusedVertex:
+    """What a recorder's fused stage returns for the N lanes of vertex x_m: the recorder's value of the vertex
+    ``value`` (N, 3) (for ``pt``: the vertex's events times the throughput), the lane state after BSDF sampling
+    and roulette (``beta``, ``eta``, ``pdf``, ``delta``, ``p`` = x_m's position, ``d`` the new direction),
+    ``alive`` (N,) bool, the next ray's hit (``t``, ``prim``, ``bary``, ``valid``) and ``caught``: the rows each
+    guard site replaced, as 0-d counts ({site: count}), which the recorder books (a graph books nothing).
+    After the last vertex (``last``) only ``value`` and ``caught`` are set."""
+
+    value: torch.Tensor
+    caught: dict
+    beta: torch.Tensor | None = None
+    eta: torch.Tensor | None = None
+    pdf: torch.Tensor | None = None
+    delta: torch.Tensor | None = None
+    p: torch.Tensor | None = None
+    d: torch.Tensor | None = None
+    alive: torch.Tensor | None = None
+    hit: Hit | None = None
+
+
 class Recorder:
     """What a tracer does with the events of the engine's paths (all hooks optional).
 
@@ -330,6 +356,10 @@ class Recorder:
     emission_from = 1
     nee_from = 2
     guard_site = "pt"
+    #: Name of a compiled stage (integrators/compiled.py) that runs a whole vertex of this recorder, from
+    #: the interaction to the next ray, as one graph, or None. With compiled stages on, the engine then calls
+    #: it instead of the step-by-step body, and :meth:`fused_vertex` books its result.
+    fused_stage: str | None = None
 
     def miss(self, lanes: Lanes, miss: torch.Tensor, m: int) -> None:
         """The ray to x_m left the scene on lanes ``miss`` (N,) bool (the environment is seen).
@@ -350,6 +380,9 @@ class Recorder:
 
     def end_vertex(self, lanes: Lanes, m: int) -> None:
         """All events of x_m are in (called before the lanes are compacted, and before the loop ends)."""
+
+    def fused_vertex(self, lanes: Lanes, m: int, out: "FusedVertex") -> None:
+        """The result of the :attr:`fused_stage` at x_m (in place of the hooks above, ``miss`` excepted)."""
 
 
 class BounceEngine:
@@ -399,6 +432,13 @@ class BounceEngine:
         st = ctx.stages                                       # the stage functions, eager or compiled
         alive = None                                          # lanes whose ray was traced (None: all)
         depth = 0
+        # Compiled: the recorder's whole vertex as one graph (interaction to next ray), unless it fell back.
+        # What no graph holds keeps the step-by-step body: delta lights (their NEE's per-light texture and
+        # projector lookups) and BSDF textures, blends and normal / bump maps (per-texture / per-kind row
+        # selections in the shading, which stays eager there).
+        traceable = ctx.materials.traceable and not (self.delta_nee and ctx.delta_lights is not None)
+        fused = rec.fused_stage if st.on and rec.fused_stage is not None and traceable else None
+        nee = ctx.emitters.num_emitters > 0 or p_env > 0
         while True:
             m = depth + 1                                     # the current vertex is x_m
             # ---- Misses (fixed shape), then the bounce's one compaction: live lanes that hit ------
@@ -409,8 +449,24 @@ class BounceEngine:
             idx = torch.nonzero(valid).flatten()
             if idx.numel() == 0:
                 break
+            fused_now = fused is not None and fused not in st.eager_stages
             if idx.numel() != len(lanes):
-                lanes.compact(idx)
+                lanes.compact(idx, packed=not fused_now)
+            if fused_now:
+                last = m >= self.max_depth
+                out = getattr(st, fused)(
+                    ctx, lanes.prim, lanes.bary, lanes.d, lanes.prev_p, lanes.prev_pdf, lanes.prev_delta, lanes.beta,
+                    lanes.eta, lanes.key, depth, p_env, emission=bool(ctx.geometry.has_emitters and m >= rec.emission_from),
+                    nee=bool(nee and m + 1 >= rec.nee_from),
+                    rr=bool(not last and self.rr_depth is not None and depth + 1 >= self.rr_depth), last=last)
+                rec.fused_vertex(lanes, m, out)
+                if last:
+                    break
+                depth += 1
+                lanes.beta, lanes.eta, lanes.prev_pdf, lanes.prev_delta = out.beta, out.eta, out.pdf, out.delta
+                lanes.prev_p, lanes.d = out.p, out.d
+                alive, hit = out.alive, out.hit
+                continue
             si = st.interaction(ctx, lanes.prim, lanes.bary)
             wo_world = -lanes.d
 
