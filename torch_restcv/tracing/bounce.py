@@ -436,8 +436,10 @@ class BounceEngine:
         # What no graph holds keeps the step-by-step body: delta lights (their NEE's per-light texture and
         # projector lookups) and BSDF textures, blends and normal / bump maps (per-texture / per-kind row
         # selections in the shading, which stays eager there).
-        traceable = ctx.materials.traceable and not (self.delta_nee and ctx.delta_lights is not None)
-        fused = rec.fused_stage if st.on and rec.fused_stage is not None and traceable else None
+        fused = None
+        if st.on and rec.fused_stage is not None and ctx.materials.traceable and not (
+                self.delta_nee and ctx.delta_lights is not None):
+            fused = rec.fused_stage
         nee = ctx.emitters.num_emitters > 0 or p_env > 0
         while True:
             m = depth + 1                                     # the current vertex is x_m
