@@ -308,14 +308,15 @@ def test_compiled_multi_material_scene(tmp_path):
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
-def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, traced_only):
+@pytest.mark.parametrize("lights", ["textured", "environment"])
+def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, traced_only, lights):
     """pt compiled: each vertex of the wavefront is the one ``radiance_vertex`` graph (interaction, emitter hit,
     shading with the masked kind dispatch, NEE with its shadow rays, BSDF sampling, roulette and the next ray),
-    on a random multi-material scene with textured area lights (no delta lights: their NEE stays step by step);
-    none of the step-by-step stages runs, nothing falls back, and the image equals eager to
+    on a random multi-material scene with textured area lights, or with an environment map (NEE samples it, the
+    misses between the graphs see it; no delta lights: their NEE stays step by step); none of the step-by-step stages runs, nothing falls back, and the image equals eager to
     float rounding. It fails if the fused stage breaks a graph (an eager fallback with a warning), if the engine
     leaves it unused, or if its arithmetic departs from the engine's body."""
-    rs = generate_scene(2, tmp_path, width=12, height=10, max_depth=5, textured_emitters=True)
+    rs = generate_scene(2, tmp_path, width=12, height=10, max_depth=5, lights=lights)
     scene = trc.load_scene(str(rs.xml))
     cfg = dict(aovs=[], method="pt", max_depth=rs.max_depth, seed=5, spp=2)
     _, eager = render(scene, 2, **{k: v for k, v in cfg.items() if k != "aovs"})
