@@ -151,7 +151,7 @@ _OWN = {"sample_emitter_visible": sample_emitter_visible, "reconnect": _hybrid._
 
 
 def _own() -> dict:
-    """:data:`_OWN` with ReSTIR DI's :data:`DI_STAGES` and ReSTIR PT's :data:`CANDIDATE_STAGES`."""
+    """:data:`_OWN` with ReSTIR DI's :data:`DI_STAGES`, ReSTIR PT's :data:`CANDIDATE_STAGES` and ``pt``'s :data:`PT_STAGES`."""
     if "di_evaluate" not in _OWN:
         from . import path, restir_di
         from .di import shading
