@@ -268,8 +268,7 @@ def test_masked_dispatch_only_for_multi_kind_tables():
 def _spy_stages(r):
     """Wrap every compiled stage of renderer ``r`` in a :class:`_CallSpy`; returns them by name."""
     spies = {}
-    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES + compiled.CANDIDATE_STAGES
-                              + compiled.PT_STAGES):
+    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES + compiled.CANDIDATE_STAGES):
         stage = getattr(r.ctx.stages, name)
         assert isinstance(stage, compiled._CompiledStage)
         spies[name] = _CallSpy(stage)

@@ -399,7 +399,7 @@ class Stages:
 
     def _use_compiled(self) -> None:
         _CompileClock.install()
-        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES + PT_STAGES):
+        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES):   # (_QUERY holds PT_STAGES)
             setattr(self, name, _CompiledStage(self, name))
         self.on = True
 

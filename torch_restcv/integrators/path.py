@@ -21,12 +21,12 @@ from dataclasses import dataclass
 
 import torch
 
-from ..accel import Hit, offset_ray_origin
+from ..accel import Hit
 from ..numerics import GuardStats, finite_or_zero, finite_rows
 from ..sampling import Sampler
 from ..tracing import bounce as _bounce
 from ..tracing.bounce import BounceEngine, FusedVertex, Lanes, Recorder, env_select_prob, environment_hit
-from ..vecmath import max_component
+from .compiled import sample_emitter_visible
 from .context import RenderContext
 
 __all__ = ["RenderContext", "PathTracer", "PathOutput", "radiance_vertex"]
@@ -61,46 +61,32 @@ def radiance_vertex(ctx, prim, bary, d, prev_p, prev_pdf, prev_delta, beta, eta,
     wo_world = -d
     acc = None
     if emission:
-        ev = st.emitter_hit(ctx, si, wo_world, prev_p, prev_pdf, prev_delta, None, p_env)
-        acc, good = finite_rows(ev.Le * ev.w.unsqueeze(-1))
-        caught["pt.emission"] = (~good).sum()
+        acc, caught["pt.emission"] = _emitted(st.emitter_hit(ctx, si, wo_world, prev_p, prev_pdf, prev_delta, None, p_env))
     if not last:
         v = st.shade(ctx, si, wo_world)
         if nee:
-            es = st.sample_emitter(ctx, v, key, depth, None, p_env)
-            if scene_id is None:
-                vis = st.shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
-            else:
-                from ..accel.ops import visible
-
-                vis = visible(scene_id, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
-            c, good = finite_rows(es.value())
-            caught["pt.nee"] = (~good).sum()
-            c = c * vis.to(es.f.dtype).unsqueeze(-1)
+            c, caught["pt.nee"] = _nee_value(*sample_emitter_visible(ctx, v, si, key, depth, None, p_env, scene_id))
             acc = c if acc is None else acc + c
     value = beta * acc if acc is not None else torch.zeros_like(beta)
     if last:
         return FusedVertex(value=value, caught=caught)
-    bs, d_new = st.sample_bsdf(v, key, depth)
-    beta, good = finite_rows(beta * bs.weight)
-    caught["pt.bsdf_weight"] = (~good).sum()
-    eta = eta * bs.eta
-    alive = bs.valid & (max_component(beta) > 0)
-    if rr:
-        q, survive = st.russian_roulette(beta, eta, key, depth + 1)
-        beta = beta / torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
-        alive = alive & survive
-    a = alive.to(beta.dtype)
-    tmax = a * 3.0e38 - (1.0 - a)
-    o = offset_ray_origin(si.p, si.ng, d_new)
-    if scene_id is None:
-        hit = ctx.intersector.intersect(o, d_new, tmax)
-    else:
-        from ..accel.ops import intersect
+    nxt = st.continue_path(ctx, v, key, beta, eta, depth, rr, scene_id=scene_id)
+    caught["pt.bsdf_weight"] = nxt.caught
+    return FusedVertex(value=value, caught=caught, beta=nxt.beta, eta=nxt.eta, pdf=nxt.bs.pdf, delta=nxt.bs.delta,
+                       p=si.p, d=nxt.d, alive=nxt.alive, hit=nxt.hit)
 
-        hit = intersect(scene_id, o, d_new, tmax)
-    return FusedVertex(value=value, caught=caught, beta=beta, eta=eta, pdf=bs.pdf, delta=bs.delta, p=si.p, d=d_new,
-                       alive=alive, hit=hit)
+
+def _emitted(ev):
+    """The pt value of an emitter hit (N, 3), guarded, and the rows the guard replaced (0-d count)."""
+    c, good = finite_rows(ev.Le * ev.w.unsqueeze(-1))
+    return c, (~good).sum()
+
+
+def _nee_value(es, visible):
+    """The pt value of an NEE sample (N, 3) on lanes ``visible``, guarded before the visibility mask multiplies
+    (lanes without a light sample may hold inf), and the rows the guard replaced (0-d count)."""
+    c, good = finite_rows(es.value())
+    return c * visible.to(es.f.dtype).unsqueeze(-1), (~good).sum()
 
 
 class _Radiance(Recorder):
@@ -130,12 +116,19 @@ class _Radiance(Recorder):
         else:
             self.L.index_add_(0, lanes.lane, c)
 
+    def _book(self, site, n):
+        if self.guards is not None and self.guards.count:
+            self.guards.add(site, n)
+
     def emission(self, lanes, si, m, ev):
-        self._add(finite_or_zero(ev.Le * ev.w.unsqueeze(-1), self.guards, "pt.emission"))
+        c, n = _emitted(ev)
+        self._book("pt.emission", n)
+        self._add(c)
 
     def nee(self, lanes, v, m, es, visible):
-        # Guarded before the visibility mask multiplies (lanes without a light sample may hold inf).
-        self._add(finite_or_zero(es.value(), self.guards, "pt.nee") * visible.to(es.f.dtype).unsqueeze(-1))
+        c, n = _nee_value(es, visible)
+        self._book("pt.nee", n)
+        self._add(c)
 
     def end_vertex(self, lanes, m):
         if self.acc is None:
@@ -144,9 +137,8 @@ class _Radiance(Recorder):
         self._scatter(lanes, c)
 
     def fused_vertex(self, lanes, m, out):
-        if self.guards is not None and self.guards.count:
-            for site, n in out.caught.items():
-                self.guards.add(site, n)
+        for site, n in out.caught.items():
+            self._book(site, n)
         self._scatter(lanes, out.value)
 
     def delta_nee(self, lanes, v, m, es, visible):

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import torch
 
 from ..accel import Hit, offset_ray_origin
-from ..numerics import GuardStats, finite_or_zero
+from ..numerics import GuardStats, finite_rows
 from ..sampling import Dim, LightSample, Sampler, coordinate_system, to_local, to_world
 from ..sampling.environment import split_light_choice
 from ..sampling.lights import connect_to_light
@@ -41,7 +41,7 @@ from ..vecmath import dot, length_squared, max_component, unit
 from .surface import SurfaceInteraction
 
 __all__ = ["Vertex", "FusedVertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "sample_light", "shadow_test",
-           "sample_bsdf", "russian_roulette", "Lanes", "Recorder", "BounceEngine", "interaction",
+           "sample_bsdf", "russian_roulette", "continue_path", "Continuation", "Lanes", "Recorder", "BounceEngine", "interaction",
            "env_select_prob", "environment_hit", "sample_delta_light", "delta_light_value"]
 
 
@@ -272,6 +272,54 @@ def russian_roulette(beta: torch.Tensor, eta: torch.Tensor, key: torch.Tensor, d
     return q, survive
 
 
+@dataclass
+class Continuation:
+    """What :func:`continue_path` returns for N lanes at x_m: the BSDF sample ``bs`` and its world direction
+    ``d`` (N, 3), the updated throughput ``beta`` (N, 3) and ``eta`` (N,), ``alive`` (N,) bool, the roulette's
+    survival probability ``q`` (N,) (None without roulette), the next ray's ``hit`` and ``caught``: the rows
+    the throughput guard replaced (a 0-d count)."""
+
+    bs: object
+    d: torch.Tensor
+    beta: torch.Tensor
+    eta: torch.Tensor
+    alive: torch.Tensor
+    q: torch.Tensor | None
+    hit: Hit
+    caught: torch.Tensor
+
+
+def continue_path(ctx, v: Vertex, key: torch.Tensor, beta: torch.Tensor, eta: torch.Tensor, depth, rr: bool,
+                  sample=None, scene_id: int | None = None, site: str | None = None) -> Continuation:
+    """The step x_m -> x_{m+1} of the lanes of vertex ``v`` (vertex index ``depth`` = m - 1): BSDF sampling
+    (``sample``: a :func:`sample_bsdf` stage, default this module's), the throughput update with its finiteness
+    guard, Russian roulette at vertex count m + 1 (``rr``) and the continuation ray, fixed shape (ended lanes
+    trace with tmax = -1). The ray goes to ``ctx.intersector`` (timed as ``<site>.intersect`` when ``site`` is
+    given), or through the ``torch_restcv::intersect`` op on intersector ``scene_id`` inside a compiled graph."""
+    bs, d_new = (sample or sample_bsdf)(v, key, depth)
+    beta, good = finite_rows(beta * bs.weight)
+    eta = eta * bs.eta
+    alive = bs.valid & (max_component(beta) > 0)
+    q = None
+    if rr:
+        q, survive = russian_roulette(beta, eta, key, depth + 1)
+        beta = beta / torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
+        alive = alive & survive
+    a = alive.to(beta.dtype)
+    tmax = a * 3.0e38 - (1.0 - a)
+    o = offset_ray_origin(v.si.p, v.si.ng, d_new)
+    if scene_id is None:
+        t0 = time.perf_counter()
+        hit = ctx.intersector.intersect(o, d_new, tmax)
+        if site is not None:
+            ctx.timed(f"{site}.intersect", t0)
+    else:
+        from ..accel.ops import intersect
+
+        hit = intersect(scene_id, o, d_new, tmax)
+    return Continuation(bs=bs, d=d_new, beta=beta, eta=eta, alive=alive, q=q, hit=hit, caught=(~good).sum())
+
+
 # ---- Wavefront state ----------------------------------------------------------------------------
 class Lanes:
     """Struct-of-tensors state of the live paths, every field with the leading (N,).
@@ -440,7 +488,7 @@ class BounceEngine:
         if st.on and rec.fused_stage is not None and ctx.materials.traceable and not (
                 self.delta_nee and ctx.delta_lights is not None):
             fused = rec.fused_stage
-        nee = ctx.emitters.num_emitters > 0 or p_env > 0
+        nee = ctx.emitters.num_emitters > 0 or p_env > 0   # something for NEE to sample
         while True:
             m = depth + 1                                     # the current vertex is x_m
             # ---- Misses (fixed shape), then the bounce's one compaction: live lanes that hit ------
@@ -482,7 +530,7 @@ class BounceEngine:
             v = st.shade(ctx, si, wo_world)
 
             # ---- Emitter sampling (NEE) ------------------------------------------------------------
-            if (ctx.emitters.num_emitters > 0 or p_env > 0) and m + 1 >= rec.nee_from:
+            if nee and m + 1 >= rec.nee_from:
                 if st.on:   # compiled: light sampling and its shadow rays in one graph (no <site>.shadow split)
                     es, vis = st.sample_emitter_visible(ctx, v, si, lanes.key, depth, None, p_env)
                 else:
@@ -500,24 +548,13 @@ class BounceEngine:
 
             rec.end_vertex(lanes, m)
 
-            # ---- BSDF sampling and Russian roulette ------------------------------------------------
-            bs, d_new = st.sample_bsdf(v, lanes.key, depth)
-            beta = finite_or_zero(lanes.beta * bs.weight, guards, f"{site}.bsdf_weight")
-            eta = lanes.eta * bs.eta
+            # ---- BSDF sampling, Russian roulette and the next ray batch (fixed shape) -----------------
+            nxt = continue_path(ctx, v, lanes.key, lanes.beta, lanes.eta, depth,
+                                self.rr_depth is not None and depth + 1 >= self.rr_depth, st.sample_bsdf, site=site)
+            if guards is not None and guards.count:
+                guards.add(f"{site}.bsdf_weight", nxt.caught)
             depth += 1
-            alive = bs.valid & (max_component(beta) > 0)
-            q = None
-            if self.rr_depth is not None and depth >= self.rr_depth:
-                q, survive = russian_roulette(beta, eta, lanes.key, depth)
-                beta = beta / torch.where(survive, q, torch.ones_like(q)).unsqueeze(-1)
-                alive = alive & survive
-            rec.scatter(lanes, v, m, bs, d_new, q)
-            lanes.beta, lanes.eta, lanes.prev_pdf, lanes.prev_delta = beta, eta, bs.pdf, bs.delta
-            lanes.prev_p, lanes.d = si.p, d_new
-
-            # ---- The next ray batch, fixed shape: terminated paths trace nothing (tmax = -1) --------
-            a = alive.to(beta.dtype)
-            tmax = a * 3.0e38 - (1.0 - a)
-            t0 = time.perf_counter()
-            hit = ctx.intersector.intersect(offset_ray_origin(si.p, si.ng, d_new), d_new, tmax)
-            ctx.timed(f"{site}.intersect", t0)
+            rec.scatter(lanes, v, m, nxt.bs, nxt.d, nxt.q)
+            lanes.beta, lanes.eta, lanes.prev_pdf, lanes.prev_delta = nxt.beta, nxt.eta, nxt.bs.pdf, nxt.bs.delta
+            lanes.prev_p, lanes.d = si.p, nxt.d
+            alive, hit = nxt.alive, nxt.hit
