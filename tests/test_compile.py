@@ -117,11 +117,12 @@ def test_auto_switches_at_its_frame(box, monkeypatch):
         assert torch.equal(f.color, g.color)
 
 
-@pytest.mark.parametrize("breaks", [("radiance_vertex",), ("radiance_vertex", "sample_bsdf")])
-def test_a_stage_dynamo_cannot_capture_runs_eager(box, monkeypatch, breaks):
+@pytest.mark.parametrize("method,breaks", [("pt", ("radiance_vertex",)), ("pt", ("radiance_vertex", "sample_bsdf")),
+                                           ("restir_pt", ("candidate_vertex",))])
+def test_a_stage_dynamo_cannot_capture_runs_eager(box, monkeypatch, method, breaks):
     """A stage whose tracing fails (fullgraph: a graph break) falls back to eager for good, with a
     warning naming it, and the image is the eager one: pt's fused vertex, after which the engine runs its
-    step-by-step stages (compiled), and one of those as well."""
+    step-by-step stages (compiled), and one of those as well; the candidates' fused vertex likewise."""
     from torch._dynamo.exc import Unsupported
 
     def breaking_compile(fn, **kwargs):
@@ -133,8 +134,8 @@ def test_a_stage_dynamo_cannot_capture_runs_eager(box, monkeypatch, breaks):
     monkeypatch.setattr(torch, "compile", breaking_compile)
     monkeypatch.setattr(compiled, "_COMPILED", {})
     with pytest.warns(UserWarning, match=f"'{breaks[-1]}' runs eager"):
-        _, frames = render(box, 2, method="pt", max_depth=3, compile="on")
-    _, ref = render(box, 2, method="pt", max_depth=3)
+        _, frames = render(box, 2, method=method, max_depth=3, compile="on")
+    _, ref = render(box, 2, method=method, max_depth=3)
     assert frames[1].stats["compile.eager"] == sorted(breaks)
     for f, g in zip(frames, ref):
         assert torch.equal(f.color, g.color)
@@ -164,13 +165,13 @@ def test_compiled_equals_eager(box):
 def test_compiled_shift_equals_eager(box, method):
     """ReSTIR PT and restcv with a moving camera (temporal and spatial shifts): the hybrid shift's
     reconnection and prefix replay run as their compiled stages (one graph each, with the occluded /
-    intersect op inside; compile.eager empty), so do the candidates' vertex events and rc tracking
-    (compiled.CANDIDATE_STAGES), and the frames equal eager to float rounding."""
+    intersect op inside; compile.eager empty), so does each vertex of the candidates (one graph,
+    compiled.CANDIDATE_VERTEX_STAGES), and the frames equal eager to float rounding."""
     anim = moving_camera(box)
     _, eager = render(box, 4, animation=anim, method=method, max_depth=4, seed=3)
     r = trc.Renderer(box, trc.RenderConfig(aovs=[], method=method, max_depth=4, seed=3, compile="on"), animation=anim)
     spies = []
-    for name in compiled.SHIFT_STAGES + compiled.CANDIDATE_STAGES:
+    for name in compiled.SHIFT_STAGES + compiled.CANDIDATE_VERTEX_STAGES:
         assert isinstance(getattr(r.ctx.stages, name), compiled._CompiledStage)
         spies.append(_CallSpy(getattr(r.ctx.stages, name)))
         setattr(r.ctx.stages, name, spies[-1])
@@ -358,7 +359,7 @@ def test_compiled_every_bsdf_kind_in_one_scene(tmp_path, traced_only):
                        f'<float name="radius" value="0.22"/>{bsdf}</shape>')
     scene = trc.load_scene(str(scene_xml(tmp_path, area_light(4), obj="".join(spheres))))
     anim = moving_camera(scene)
-    for method in ("restir_pt",):   # its candidates run pt's bounce stages, its shifts the shift stages
+    for method in ("restir_pt",):   # its candidates' vertices are graphs with the BSDFs inside, its shifts the shift stages
         # (the direct light in the path reservoir: ReSTIR DI's stages, traced with every kind, would add half to
         # the test's time, 141 s instead of 96 s; test_compiled_multi_material_scene compiles them on a
         # multi-kind scene)
@@ -368,8 +369,8 @@ def test_compiled_every_bsdf_kind_in_one_scene(tmp_path, traced_only):
         spies = _spy_stages(r)
         comp = [r.render_frame() for _ in range(3)]
         assert all(c.stats["compile.eager"] == [] for c in comp)
-        _assert_bsdf_stages_compiled(spies, ["sample_emitter_visible", "sample_bsdf"]
-                                     + (list(compiled.SHIFT_STAGES + compiled.CANDIDATE_STAGES) if method != "pt" else []))
+        # (no delta light: each candidate vertex is the one candidate_vertex graph, shading and NEE inside)
+        _assert_bsdf_stages_compiled(spies, compiled.SHIFT_STAGES + compiled.CANDIDATE_VERTEX_STAGES)
         for e, c in zip(eager, comp):
             assert float(e.color.amax()) > 0
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
@@ -407,17 +408,24 @@ CANDIDATE_OPTIONS = ({"direct": "reservoir", "candidate_rr": True},
 
 
 @pytest.mark.slow
-def test_compiled_candidate_stages_every_option(tmp_path, traced_only):
-    """The candidate recorder's stages (``candidate_events``, ``candidate_scatter``) under every option that
-    changes their graph (:data:`CANDIDATE_OPTIONS`), on a scene with an environment, an area light and point /
-    directional lights (every event kind: emitter hits, area, environment and delta NEE, escapes): traced
-    whole (nothing left eager), called, and the frames equal eager to float rounding. One test for the three
-    settings, so that the bounce stages they share are traced once."""
+@pytest.mark.parametrize("delta", [True, False], ids=["delta_lights", "fused_vertex"])
+def test_compiled_candidate_stages_every_option(tmp_path, traced_only, delta):
+    """The candidate recorder's stages under every option that changes their graph (:data:`CANDIDATE_OPTIONS`),
+    on a scene with an environment and an area light (emitter hits, area and environment NEE, escapes):
+    with point / directional lights too (``delta``: delta NEE, which keeps the step-by-step stages
+    ``candidate_events`` and ``candidate_scatter``), or without them (each vertex the one ``candidate_vertex``
+    graph, none of the step-by-step stages called). Traced whole (nothing left eager), called, and the frames
+    equal eager to float rounding. One test for the three settings, so that the stages they share are traced
+    once."""
     from torch_restcv.testing.scenes import DELTA_LIGHTS, ENVMAP, SPHERE, area_light, scene_xml, sky, write_sky
 
     write_sky(tmp_path / "sky.exr", sky())
-    lights = ENVMAP.format(scale=0.5, angle=35) + area_light(4) + DELTA_LIGHTS["point"] + DELTA_LIGHTS["directional"]
+    lights = ENVMAP.format(scale=0.5, angle=35) + area_light(4)
+    if delta:
+        lights += DELTA_LIGHTS["point"] + DELTA_LIGHTS["directional"]
     scene = trc.load_scene(str(scene_xml(tmp_path, lights, "a.xml", obj=SPHERE)))
+    used = compiled.CANDIDATE_STAGES if delta else compiled.CANDIDATE_VERTEX_STAGES
+    unused = compiled.CANDIDATE_VERTEX_STAGES if delta else compiled.CANDIDATE_STAGES
     for pt_reuse in CANDIDATE_OPTIONS:
         cfg = dict(method="restir_pt", max_depth=5, rr_depth=2, seed=3, width=12, height=10, pt_reuse=pt_reuse)
         _, eager = render(scene, 2, **cfg)
@@ -425,7 +433,8 @@ def test_compiled_candidate_stages_every_option(tmp_path, traced_only):
         spies = _spy_stages(r)
         comp = [r.render_frame() for _ in range(2)]
         assert all(c.stats["compile.eager"] == [] for c in comp), pt_reuse
-        _assert_bsdf_stages_compiled(spies, compiled.CANDIDATE_STAGES)
+        _assert_bsdf_stages_compiled(spies, used)
+        assert all(spies[name].calls == 0 for name in unused), pt_reuse
         for e, c in zip(eager, comp):
             assert float(e.color.amax()) > 0
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))

@@ -83,7 +83,7 @@ from ..shift import hybrid as _hybrid
 from ..tracing import bounce
 
 __all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES", "SHIFT_STAGES", "DI_STAGES", "CANDIDATE_STAGES",
-           "PT_STAGES"]
+           "PT_STAGES", "CANDIDATE_VERTEX_STAGES"]
 
 #: The values of ``RenderConfig.compile``.
 COMPILE_MODES = ("off", "on", "auto")
@@ -126,7 +126,12 @@ CANDIDATE_STAGES = ("candidate_events", "candidate_scatter")
 #: queries inside); the bounce engine calls it in place of the stages above for the ``pt`` recorder, and only the
 #: compaction between vertices and the radiance scatter stay eager.
 PT_STAGES = ("radiance_vertex",)
-_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_visible",) + PT_STAGES   # stages that get the intersector's id as ``scene_id``
+#: ReSTIR PT's candidate vertex as one graph (integrators/restir_pt/candidates.py ``candidate_vertex``: what
+#: :data:`PT_STAGES` holds, with the candidate recorder's :data:`CANDIDATE_STAGES` and the rc rule's BSDF values in
+#: place of the radiance sum); the bounce engine calls it in place of the stages above for the candidate recorder.
+#: The reservoir rows' gather and write-back, the misses and the compaction between vertices stay eager.
+CANDIDATE_VERTEX_STAGES = ("candidate_vertex",)
+_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_visible",) + PT_STAGES + CANDIDATE_VERTEX_STAGES   # stages that get the intersector's id as ``scene_id``
 
 
 
@@ -151,7 +156,8 @@ _OWN = {"sample_emitter_visible": sample_emitter_visible, "reconnect": _hybrid._
 
 
 def _own() -> dict:
-    """:data:`_OWN` with ReSTIR DI's :data:`DI_STAGES`, ReSTIR PT's :data:`CANDIDATE_STAGES` and ``pt``'s :data:`PT_STAGES`."""
+    """:data:`_OWN` with ReSTIR DI's :data:`DI_STAGES`, ReSTIR PT's :data:`CANDIDATE_STAGES` and
+    :data:`CANDIDATE_VERTEX_STAGES`, and ``pt``'s :data:`PT_STAGES`."""
     if "di_evaluate" not in _OWN:
         from . import path, restir_di
         from .di import shading
@@ -159,7 +165,8 @@ def _own() -> dict:
 
         _OWN.update(di_light_candidates=restir_di.light_candidates, di_evaluate=shading.evaluate,
                     di_evaluate_visible=shading.evaluate_visible, candidate_events=candidates.vertex_events,
-                    candidate_scatter=candidates.vertex_scatter, radiance_vertex=path.radiance_vertex)
+                    candidate_scatter=candidates.vertex_scatter, radiance_vertex=path.radiance_vertex,
+                    candidate_vertex=candidates.candidate_vertex)
     return _OWN
 
 _COMPILED: dict[str, Callable] = {}     # stage name -> torch.compile wrapper, shared by all renderers

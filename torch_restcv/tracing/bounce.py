@@ -370,13 +370,14 @@ class Lanes:
 @dataclass
 class FusedVertex:
     """What a recorder's fused stage returns for the N lanes of vertex x_m: the recorder's value of the vertex
-    ``value`` (N, 3) (for ``pt``: the vertex's events times the throughput), the lane state after BSDF sampling
+    ``value`` (for ``pt``: the vertex's events times the throughput, (N, 3); for ReSTIR PT's candidates: a dict
+    of the streamed events and the recorder's updated lane fields), the lane state after BSDF sampling
     and roulette (``beta``, ``eta``, ``pdf``, ``delta``, ``p`` = x_m's position, ``d`` the new direction),
     ``alive`` (N,) bool, the next ray's hit (``t``, ``prim``, ``bary``, ``valid``) and ``caught``: the rows each
     guard site replaced, as 0-d counts ({site: count}), which the recorder books (a graph books nothing).
     After the last vertex (``last``) only ``value`` and ``caught`` are set."""
 
-    value: torch.Tensor
+    value: object
     caught: dict
     beta: torch.Tensor | None = None
     eta: torch.Tensor | None = None
@@ -428,6 +429,12 @@ class Recorder:
 
     def end_vertex(self, lanes: Lanes, m: int) -> None:
         """All events of x_m are in (called before the lanes are compacted, and before the loop ends)."""
+
+    def fused_args(self, lanes: Lanes, m: int, emission: bool, nee: bool, last: bool) -> dict:
+        """The recorder's own keyword arguments of its :attr:`fused_stage` at x_m (its lane fields, its rows of
+        an output), given which events the vertex has: an emitter hit (``emission``), NEE (``nee``), and whether
+        it is the vertex at max_depth (``last``)."""
+        return {}
 
     def fused_vertex(self, lanes: Lanes, m: int, out: "FusedVertex") -> None:
         """The result of the :attr:`fused_stage` at x_m (in place of the hooks above, ``miss`` excepted)."""
@@ -504,11 +511,13 @@ class BounceEngine:
                 lanes.compact(idx, packed=not fused_now)
             if fused_now:
                 last = m >= self.max_depth
+                events = dict(emission=bool(ctx.geometry.has_emitters and m >= rec.emission_from),
+                              nee=bool(not last and nee and m + 1 >= rec.nee_from), last=last)
                 out = getattr(st, fused)(
                     ctx, lanes.prim, lanes.bary, lanes.d, lanes.prev_p, lanes.prev_pdf, lanes.prev_delta, lanes.beta,
-                    lanes.eta, lanes.key, depth, p_env, emission=bool(ctx.geometry.has_emitters and m >= rec.emission_from),
-                    nee=bool(nee and m + 1 >= rec.nee_from),
-                    rr=bool(not last and self.rr_depth is not None and depth + 1 >= self.rr_depth), last=last)
+                    lanes.eta, lanes.key, depth, p_env, **events,
+                    rr=bool(not last and self.rr_depth is not None and depth + 1 >= self.rr_depth),
+                    **rec.fused_args(lanes, m, **events))
                 rec.fused_vertex(lanes, m, out)
                 if last:
                     break

@@ -71,9 +71,12 @@ from ...numerics import GuardStats, finite_or_zero, finite_rows, safe_div
 from ...sampling import Dim, Sampler, square_to_uniform_triangle
 from ...shift import PathSample, PrimaryHits, RcRule, footprint_at, rc_edge, rc_edge_to_direction, rc_vertex
 from ...struct import pick_rows
-from ...tracing.bounce import BounceEngine, Lanes, Recorder, delta_light_value, env_select_prob, environment_hit
+from ...tracing import bounce as _bounce
+from ...tracing.bounce import (BounceEngine, FusedVertex, Lanes, Recorder, delta_light_value, env_select_prob,
+                                 environment_hit)
 from ...reservoir import PathReservoir, contribution_weight, path_target as p_hat, resample_paths
 from ...vecmath import dot, length_squared
+from ..compiled import sample_emitter_visible
 
 __all__ = ["CandidateOutput", "generate_candidates"]
 
@@ -402,9 +405,56 @@ def vertex_scatter(key, ln: dict, rule: RcRule, opt: _Options, depth, si, rough_
     return out
 
 
+def candidate_vertex(ctx, prim, bary, d, prev_p, prev_pdf, prev_delta, beta, eta, key, depth, p_env: float = 0.0,
+                     emission: bool = True, nee: bool = True, rr: bool = False, last: bool = False,
+                     scene_id: int | None = None, *, own: dict, rule: RcRule, opt: _Options, w_rows=None,
+                     F_rows=None) -> FusedVertex:
+    """One vertex x_m (m = ``depth`` + 1) of candidate generation for N lanes, from its hit (``prim`` (N,), ``bary``
+    (N, 2)) to the next ray's hit, as one stage: the interaction, the emitter hit (``emission``), the shading, NEE
+    with its shadow rays (``nee``), x_m's events and their streaming RIS (:func:`vertex_events`), then BSDF
+    sampling, the throughput update, Russian roulette (``rr``), the continuation ray and the rc-vertex tracking
+    of the continuing path (:func:`vertex_scatter`); ``last``: the vertex at max_depth (its emitter hit only).
+    The arithmetic of the bounce engine's step-by-step body with the :class:`_Candidates` recorder, in the same
+    order. ``own``: the recorder's own lane fields (:data:`_LANE_FIELDS` less the engine's, with ``rr`` /
+    ``fp_*``), ``w_rows`` / ``F_rows`` the lanes' reservoir rows where an event is streamed (:func:`_routes`).
+
+    Returns a :class:`~torch_restcv.tracing.bounce.FusedVertex` whose ``value`` is ``{"events": vertex_events'
+    result or None, "lanes": vertex_scatter's new lane fields or None}``. The ``candidate_vertex`` stage of
+    ``ctx.stages`` (integrators/compiled.py): compiled, the vertex is one graph with both ray queries inside (as
+    ``pt``'s :func:`~torch_restcv.integrators.path.radiance_vertex`); the reservoir rows' gather and write-back,
+    the compaction between vertices and the misses stay eager."""
+    st = _bounce
+    ln = dict(own, key=key, beta=beta, prev_p=prev_p, prev_pdf=prev_pdf, bary=bary)
+    si = st.interaction(ctx, prim, bary)
+    wo_world = -d
+    ev = st.emitter_hit(ctx, si, wo_world, prev_p, prev_pdf, prev_delta, None, p_env) if emission else None
+    es = vis = rough_m = None
+    if not last:
+        v = st.shade(ctx, si, wo_world)
+        if nee:
+            es, vis = sample_emitter_visible(ctx, v, si, key, depth, None, p_env, scene_id)
+            if _routes(opt, depth + 1)[1] == "reservoir":   # x_m's rc-rule value, for the streamed NEE event
+                rough_m = rc_vertex(rule, v.bsdf)
+    events = None
+    if ev is not None or es is not None:
+        events = vertex_events(key, ln, ctx, rule, opt, depth, si, ev, rough_m, es, vis, None, None, w_rows, F_rows)
+    caught = dict(events["bad"]) if events is not None else {}
+    if last:
+        return FusedVertex(value=dict(events=events, lanes=None), caught=caught)
+    nxt = st.continue_path(ctx, v, key, beta, eta, depth, rr, scene_id=scene_id)
+    caught["restir_pt.bsdf_weight"] = nxt.caught
+    geo, w_here = (events["geo"], events["w_here"]) if events is not None else (None, None)
+    fields = vertex_scatter(key, ln, rule, opt, depth, si, rc_vertex(rule, v.bsdf, nxt.bs.delta), nxt.bs, nxt.d,
+                            nxt.q, geo, w_here)
+    return FusedVertex(value=dict(events=events, lanes=fields), caught=caught, beta=nxt.beta, eta=nxt.eta,
+                       pdf=nxt.bs.pdf, delta=nxt.bs.delta, p=si.p, d=nxt.d, alive=nxt.alive, hit=nxt.hit)
+
+
 #: The lane fields the candidate stages read (with ``rr`` under candidate RR, ``fp_*`` under the footprint rule).
 _LANE_FIELDS = ("key", "beta", "prev_p", "prev_pdf", "prev_rough", "bary", "rc_r", "rc_prim", "rc_bary", "rc_wi",
                 "rc_pk", "rc_pr", "rc_geo", "beta_rc")
+#: Those of them that are the engine's own (:func:`candidate_vertex` takes them as its positional arguments).
+_ENGINE_FIELDS = frozenset({"key", "beta", "prev_p", "prev_pdf", "bary"})
 
 
 class _Candidates(Recorder):
@@ -424,6 +474,7 @@ class _Candidates(Recorder):
     """
 
     guard_site = "restir_pt"
+    fused_stage = "candidate_vertex"   # with compiled stages, the whole vertex as one graph (:func:`candidate_vertex`)
 
     def __init__(self, ctx, res: _Stream, emitted, extra, rule: RcRule, n_min: int, direct_in_reservoir: bool,
                  guards: GuardStats, roulette: bool = False):
@@ -451,20 +502,46 @@ class _Candidates(Recorder):
     def delta_nee(self, lanes, v, m, es, visible):
         self._pending.update(si=v.si, bsdf=v.bsdf, ds=es, dvis=visible)
 
+    def _streamed(self, m: int, ev: bool, es: bool, ds: bool) -> set:
+        """Which of x_m's events (``ev`` emitter hit, ``es`` NEE, ``ds`` delta NEE: present) go into the reservoir."""
+        return {k for k, here, r in zip(("ev", "es", "ds"), (ev, es, ds), _routes(self.opt, m)) if here and r == "reservoir"}
+
     def end_vertex(self, lanes, m):
         self.vertices += len(lanes)
         ev, self._pending = self._pending, {}
         self._x_m = (None, None)
         if not ev:
             return
-        # The events of this vertex that go into the reservoir (:func:`_routes`)
-        streamed = {k for k, r in zip(("ev", "es", "ds"), _routes(self.opt, m)) if ev.get(k) is not None and r == "reservoir"}
+        streamed = self._streamed(m, *(ev.get(k) is not None for k in ("ev", "es", "ds")))
         w_rows, F_rows = self.res.rows(lanes.lane) if streamed else (None, None)
         # x_m's rc-rule value, for the NEE events that are streamed (the stage itself reads no BSDF)
         rough_m = rc_vertex(self.rule, ev["bsdf"]) if streamed & {"es", "ds"} else None
         out = self.ctx.stages.candidate_events(lanes.key, self._ln(lanes), self.ctx, self.rule, self.opt, m - 1, ev["si"],
                                                ev.get("ev"), rough_m, ev.get("es"), ev.get("vis"), ev.get("ds"),
                                                ev.get("dvis"), w_rows, F_rows)
+        self._take(lanes, out)
+        self._x_m = (out["geo"], out["w_here"])
+
+    def fused_args(self, lanes, m, emission, nee, last):
+        own = {k: getattr(lanes, k) for k in self.fields if k not in _ENGINE_FIELDS}
+        rows = self.res.rows(lanes.lane) if self._streamed(m, emission, nee and not last, False) else (None, None)
+        return dict(own=own, rule=self.rule, opt=self.opt, w_rows=rows[0], F_rows=rows[1])
+
+    def fused_vertex(self, lanes, m, out):
+        """:func:`candidate_vertex`'s result: the events go in as :meth:`end_vertex`'s, the lane fields as
+        :meth:`scatter`'s."""
+        self.vertices += len(lanes)
+        if out.value["events"] is not None:
+            self._take(lanes, out.value["events"])
+        n = out.caught.get("restir_pt.bsdf_weight")
+        if n is not None and self.guards.count:
+            self.guards.add("restir_pt.bsdf_weight", n)
+        for k, x in (out.value["lanes"] or {}).items():
+            setattr(lanes, k, x)
+
+    def _take(self, lanes, out: dict) -> None:
+        """Book a :func:`vertex_events` result on the rows ``lanes.lane``: emission seen directly, the unresampled
+        part, the guarded rows and the streamed events."""
         if out["emitted"] is not None:
             self.emitted.index_add_(0, lanes.lane, out["emitted"])
         for c in out["extra"]:
@@ -473,7 +550,6 @@ class _Candidates(Recorder):
             self.guards.add(site, n)
         if out["w_sum"] is not None:
             self.res.commit(lanes.lane, out)
-        self._x_m = (out["geo"], out["w_here"])
 
     def miss(self, lanes, miss, m):
         """The ray to x_m escaped (lanes ``miss``): an environment end of path length n = m."""
