@@ -60,7 +60,10 @@ rc-vertex tracking of the continuing path); the reservoir rows' gather and write
 them. ``pt``'s recorder runs its whole vertex as one graph, :data:`PT_STAGES` (``radiance_vertex``: the
 interaction, emitter hit, shading, NEE with its shadow rays, BSDF sampling, roulette and the next ray), where
 the scene lets a graph hold its shading and NEE (``MaterialTable.traceable``, no delta lights); the
-bounce engine then calls no other stage. A stage compiles in the first frame that calls it (the
+bounce engine then calls no other stage. ReSTIR PT's candidate recorder does the same there,
+:data:`CANDIDATE_VERTEX_STAGES` (``candidate_vertex``: that vertex with the candidate stages' work inside), and
+the hybrid shift's ``reconnect`` runs on every lane of a shift batch with the reconnecting lanes as its mask
+(no row gathers of its arguments). A stage compiles in the first frame that calls it (the
 temporal pass's shifts: the second frame), one graph per argument layout it meets (a packed row gather
 or a contiguous batch; the DI stages meet a few in the first frames of reuse).
 

@@ -159,8 +159,20 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     jac = torch.zeros(n_lanes, device=dev)
     out = ps.clone()
     # ---- Reconnection x'_k -> x_r ----------------------------------------------------------------
-    a = torch.nonzero(ok & use_rc).flatten()
-    if a.numel() > 0:
+    if ctx.stages.on and n_lanes > 1:
+        # Compiled: the reconnection graph runs on every lane with the reconnecting ones as its mask (fixed
+        # shape; the masked lanes trace nothing), so that the ~30 row gathers of its arguments and the scatters
+        # of its results into the lanes are not made: most lanes reconnect (docs/performance.md).
+        a = ok & use_rc
+        fa, ja, ga, pk, pr, geo = ctx.stages.reconnect(ctx, ps, prim.clamp_min(0), bary, wo, beta, prev_p, prev_rough,
+                                                       hybrid, p_env, deltas, rule, (prev_w, prev_s, dst.depth) if fp else None,
+                                                       mask=a)
+        f = torch.where(a.unsqueeze(-1), fa, f)
+        jac = torch.where(a, ja, jac)
+        ok = torch.where(a, ga, ok)
+        out.jac_pk, out.jac_pr, out.jac_geo = (torch.where(a, x, y) for x, y in ((pk, out.jac_pk), (pr, out.jac_pr),
+                                                                                  (geo, out.jac_geo)))
+    elif (a := torch.nonzero(ok & use_rc).flatten()).numel() > 0:
         # The reconnection stage (ctx.stages: eager, or one compiled graph with its visibility ray inside);
         # with the footprint criterion, the offset path's cone at x'_{k-1}.
         fpa = (take(prev_w, a), take(prev_s, a), take(dst.depth, a)) if fp else None
@@ -238,13 +250,14 @@ def _replay_vertex(ctx, prim, bary, wo, key, depth, prev_rough, prev_p, last, hy
 
 
 def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, hybrid: bool, p_env: float,
-               deltas: bool, rule: RcRule, fps=None, scene_id: int | None = None):
+               deltas: bool, rule: RcRule, fps=None, scene_id: int | None = None, mask: torch.Tensor | None = None):
     """Reconnect x'_k (hit ``prim``/``bary``, viewer direction ``wo``) to the rc vertex x_r of ``ps``.
 
     ``p_env`` > 0: NEE samples the environment with that probability (environment rc vertices, the
     area lights' densities scaled by 1 - p_env). ``deltas``: samples may end at delta lights.
     ``rule``: the rc rule; ``fps``: with the footprint
-    criterion, (cone width at x'_{k-1}, spread leaving it, camera distance of x'_1).
+    criterion, (cone width at x'_{k-1}, spread leaving it, camera distance of x'_1). ``mask`` (N,) bool: the lanes
+    to reconnect (the others trace no ray and come out not ``good``; None: all).
 
     The ``reconnect`` stage of ``ctx.stages`` (integrators/compiled.py).
     Eager (``scene_id`` None) it calls the context's interaction stage and ``shadow_test``; compiled
@@ -338,6 +351,8 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, hy
     jac = geo / ps.jac_geo * pk / ps.jac_pk * torch.where(at_end, torch.ones_like(j_r), j_r)
     f = beta * torch.where(at_end.unsqueeze(-1), f_end, f_mid)
     good = good & torch.where(at_end, max_component(Le) > 0, good_mid)
+    if mask is not None:
+        good = good & mask
     # Visibility of the reconnection edge (always evaluated, only where it can matter).
     if scene_id is None:
         good = shadow_test(ctx, xk.p, xk.ng, p_end, n_end, good)

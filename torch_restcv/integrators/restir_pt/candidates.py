@@ -470,7 +470,9 @@ class _Candidates(Recorder):
 
     The hooks ``emission`` / ``nee`` / ``delta_nee`` only keep their inputs: ``end_vertex`` makes all the
     vertex's events in one stage (:func:`vertex_events`) and ``scatter`` is :func:`vertex_scatter`, so that
-    with ``RenderConfig.compile`` a vertex's candidate work is two graphs (``ctx.stages``).
+    with ``RenderConfig.compile`` a vertex's candidate work is two graphs (``ctx.stages``). Where the engine
+    runs the fused stage (compiled, no delta lights, traceable shading) the whole vertex is one graph,
+    :func:`candidate_vertex`, and :meth:`fused_vertex` books it in place of those hooks.
     """
 
     guard_site = "restir_pt"
