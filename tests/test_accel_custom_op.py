@@ -111,9 +111,10 @@ def test_opcheck(box):
 
 
 def test_compiled_nee_stage_holds_the_shadow_query():
-    """integrators/compiled.py's sample_emitter_visible: eager it is sample_emitter + shadow_test; compiled
+    """tracing/bounce.py's sample_emitter_visible: eager it is sample_emitter + shadow_test; compiled
     (compile: on) it is one graph with the torch_restcv::occluded op inside and agrees with eager."""
-    from torch_restcv.integrators.compiled import Stages, sample_emitter_visible
+    from torch_restcv.integrators.compiled import Stages
+    from torch_restcv.tracing.bounce import sample_emitter_visible
     from torch_restcv.tracing import bounce
 
     r = trc.Renderer(trc.scenes.cornell_box(width=16, height=16), trc.RenderConfig(threads=1, aovs=[]))

@@ -43,7 +43,7 @@ error of the stage itself is then raised by the eager code) and the stage stays 
 renderer, with a warning, listed in ``frame.stats["compile.eager"]``. Compiled stages agree with the
 eager ones to float rounding (inductor reorders arithmetic), not bit for bit.
 
-A stage may hold a ray query: :func:`sample_emitter_visible` traces its shadow rays through the
+A stage may hold a ray query: :func:`.bounce.sample_emitter_visible` traces its shadow rays through the
 ``torch_restcv::occluded`` custom op (accel/ops.py), which dynamo keeps as one opaque node of the
 graph; the intersector's id is passed as ``scene_id``, a dynamic int (``dynamic_sources``), so every
 renderer shares the one graph. The hybrid shift's :data:`SHIFT_STAGES` do the same: ``reconnect``
@@ -138,24 +138,9 @@ _QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_visible",) + PT_STAGES + CAN
 
 
 
-def sample_emitter_visible(ctx, v, si, key, depth, valid=None, env_select: float = 0.0, scene_id: int | None = None):
-    """NEE with its shadow rays as one stage: ``(es, vis)`` = :func:`.bounce.sample_emitter` and the
-    visibility of each light sample (:func:`.bounce.shadow_test`). Eager (``scene_id`` None) it is those two
-    calls; compiled, the shadow rays go through the ``torch_restcv::occluded`` custom op (accel/ops.py)
-    on the intersector ``scene_id``, so one graph holds the light sampling, the BSDF evaluation, the
-    shadow rays' set-up and the query."""
-    es = bounce.sample_emitter(ctx, v, key, depth, valid, env_select)
-    if scene_id is None:
-        return es, bounce.shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
-    from ..accel.ops import visible
-
-    return es, visible(scene_id, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
-
-
 #: Stage functions that are not :mod:`.bounce`'s own (name -> function); ReSTIR DI's are added on first
 #: use (:func:`_own`: restir_di imports the render context, which imports this module).
-_OWN = {"sample_emitter_visible": sample_emitter_visible, "reconnect": _hybrid._reconnect,
-        "replay_vertex": _hybrid._replay_vertex}
+_OWN = {"reconnect": _hybrid._reconnect, "replay_vertex": _hybrid._replay_vertex}
 
 
 def _own() -> dict:
@@ -364,15 +349,16 @@ class Stages:
     Attributes ``interaction``, ``shade``, ``emitter_hit``, ``sample_emitter``, ``sample_bsdf``
     have the signatures of the :mod:`.bounce` functions of the same names (the :data:`STAGES`
     compiled when on, the others always eager); ``sample_emitter_visible`` is NEE with its shadow rays
-    in one stage (:func:`sample_emitter_visible`: compiled, the graph holds the Embree query as the
+    in one stage (:func:`.bounce.sample_emitter_visible`: compiled, the graph holds the Embree query as the
     ``torch_restcv::occluded`` op). The bounce engine calls it when compiled (``on``); eager, it calls
     ``sample_emitter`` and then ``shadow_test``, which keeps the ``<site>.shadow`` timing;
     docs/performance.md gives what the fused stage gains. ``reconnect`` and ``replay_vertex`` are the
     hybrid shift's stages (:data:`SHIFT_STAGES`, the signatures of ``shift.hybrid._reconnect`` /
     ``_replay_vertex``), compiled when on with their ray queries inside the graph; ReSTIR DI's
     :data:`DI_STAGES` and ReSTIR PT's candidate stages :data:`CANDIDATE_STAGES` (``candidate_events``,
-    ``candidate_scatter``: ``restir_pt.candidates.vertex_events`` / ``vertex_scatter``) likewise, and ``pt``'s
-    whole vertex ``radiance_vertex`` (:data:`PT_STAGES`, ``integrators.path.radiance_vertex``).
+    ``candidate_scatter``: ``restir_pt.candidates.vertex_events`` / ``vertex_scatter``) likewise, and the whole
+    vertex of ``pt`` and of ReSTIR PT's candidates (:data:`PT_STAGES` ``radiance_vertex``,
+    :data:`CANDIDATE_VERTEX_STAGES` ``candidate_vertex``).
 
     Args:
         mode: ``off`` / ``on`` / ``auto`` (module docstring).
@@ -402,14 +388,14 @@ class Stages:
         return cls("off")
 
     def _use_eager(self) -> None:
-        for name in ("interaction", "shade", "emitter_hit", "sample_emitter", "sample_bsdf"):
+        for name in ("interaction", "shade", "emitter_hit", "sample_emitter", "sample_bsdf", "sample_emitter_visible"):
             setattr(self, name, getattr(bounce, name))
         for name, fn in _own().items():
             setattr(self, name, fn)
 
     def _use_compiled(self) -> None:
         _CompileClock.install()
-        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES):   # (_QUERY holds PT_STAGES)
+        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES):   # (_QUERY holds the vertex stages)
             setattr(self, name, _CompiledStage(self, name))
         self.on = True
 

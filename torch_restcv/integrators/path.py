@@ -26,7 +26,6 @@ from ..numerics import GuardStats, finite_or_zero, finite_rows
 from ..sampling import Sampler
 from ..tracing import bounce as _bounce
 from ..tracing.bounce import BounceEngine, FusedVertex, Lanes, Recorder, env_select_prob, environment_hit
-from .compiled import sample_emitter_visible
 from .context import RenderContext
 
 __all__ = ["RenderContext", "PathTracer", "PathOutput", "radiance_vertex"]
@@ -57,23 +56,21 @@ def radiance_vertex(ctx, prim, bary, d, prev_p, prev_pdf, prev_delta, beta, eta,
     None) it calls the bounce module and the intersector directly."""
     st = _bounce
     caught = {}
-    si = st.interaction(ctx, prim, bary)
-    wo_world = -d
+    lit = st.vertex_lighting(ctx, prim, bary, d, prev_p, prev_pdf, prev_delta, key, depth, p_env, emission, nee, last,
+                             scene_id)
     acc = None
-    if emission:
-        acc, caught["pt.emission"] = _emitted(st.emitter_hit(ctx, si, wo_world, prev_p, prev_pdf, prev_delta, None, p_env))
-    if not last:
-        v = st.shade(ctx, si, wo_world)
-        if nee:
-            c, caught["pt.nee"] = _nee_value(*sample_emitter_visible(ctx, v, si, key, depth, None, p_env, scene_id))
-            acc = c if acc is None else acc + c
+    if lit.ev is not None:
+        acc, caught["pt.emission"] = _emitted(lit.ev)
+    if lit.es is not None:
+        c, caught["pt.nee"] = _nee_value(lit.es, lit.vis)
+        acc = c if acc is None else acc + c
     value = beta * acc if acc is not None else torch.zeros_like(beta)
     if last:
         return FusedVertex(value=value, caught=caught)
-    nxt = st.continue_path(ctx, v, key, beta, eta, depth, rr, scene_id=scene_id)
+    nxt = st.continue_path(ctx, lit.v, key, beta, eta, depth, rr, scene_id=scene_id)
     caught["pt.bsdf_weight"] = nxt.caught
     return FusedVertex(value=value, caught=caught, beta=nxt.beta, eta=nxt.eta, pdf=nxt.bs.pdf, delta=nxt.bs.delta,
-                       p=si.p, d=nxt.d, alive=nxt.alive, hit=nxt.hit)
+                       p=lit.si.p, d=nxt.d, alive=nxt.alive, hit=nxt.hit)
 
 
 def _emitted(ev):

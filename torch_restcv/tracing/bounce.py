@@ -40,7 +40,7 @@ from ..sampling.lights import connect_to_light
 from ..vecmath import dot, length_squared, max_component, unit
 from .surface import SurfaceInteraction
 
-__all__ = ["Vertex", "FusedVertex", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "sample_light", "shadow_test",
+__all__ = ["Vertex", "FusedVertex", "VertexLighting", "vertex_lighting", "sample_emitter_visible", "shade", "emitter_hit", "EmitterHit", "EmitterSample", "sample_emitter", "sample_light", "shadow_test",
            "sample_bsdf", "russian_roulette", "continue_path", "Continuation", "Lanes", "Recorder", "BounceEngine", "interaction",
            "env_select_prob", "environment_hit", "sample_delta_light", "delta_light_value"]
 
@@ -255,6 +255,49 @@ def shadow_test(ctx, p: torch.Tensor, ng: torch.Tensor, q: torch.Tensor, nq: tor
     reports as blocked), so the ray batch is the only host round trip.
     """
     return ctx.intersector.visible(p, ng, q, nq, mask=mask)
+
+
+def sample_emitter_visible(ctx, v, si, key, depth, valid=None, env_select: float = 0.0, scene_id: int | None = None):
+    """NEE with its shadow rays as one stage: ``(es, vis)`` = :func:`sample_emitter` and the
+    visibility of each light sample (:func:`shadow_test`). Eager (``scene_id`` None) it is those two
+    calls; compiled, the shadow rays go through the ``torch_restcv::occluded`` custom op (accel/ops.py)
+    on the intersector ``scene_id``, so one graph holds the light sampling, the BSDF evaluation, the
+    shadow rays' set-up and the query."""
+    es = sample_emitter(ctx, v, key, depth, valid, env_select)
+    if scene_id is None:
+        return es, shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
+    from ..accel.ops import visible
+
+    return es, visible(scene_id, si.p, si.ng, es.ls.p, es.ls.n, es.ok)
+
+
+@dataclass
+class VertexLighting:
+    """The light events of vertex x_m for N lanes, as a fused vertex stage needs them: the interaction ``si``, the
+    emitter hit ``ev`` (None where not wanted), the shaded vertex ``v`` and NEE ``es`` with its visibility ``vis``
+    (None at the last vertex; ``es`` / ``vis`` None without NEE)."""
+
+    si: SurfaceInteraction
+    ev: EmitterHit | None
+    v: Vertex | None
+    es: EmitterSample | None
+    vis: torch.Tensor | None
+
+
+def vertex_lighting(ctx, prim, bary, d, prev_p, prev_pdf, prev_delta, key, depth, p_env: float, emission: bool,
+                    nee: bool, last: bool, scene_id: int | None = None) -> VertexLighting:
+    """The part of a fused vertex stage (``pt``'s ``radiance_vertex``, the candidates' ``candidate_vertex``) before
+    its recorder's arithmetic: the interaction at the hit (``prim`` (N,), ``bary`` (N, 2)) of the ray ``d`` from
+    ``prev_p``, its MIS-weighted emitter hit (``emission``), and unless ``last`` its shading and NEE with the shadow
+    rays (``nee``; :func:`sample_emitter_visible`, through the ``occluded`` op on ``scene_id`` when given)."""
+    si = interaction(ctx, prim, bary)
+    wo_world = -d
+    ev = emitter_hit(ctx, si, wo_world, prev_p, prev_pdf, prev_delta, None, p_env) if emission else None
+    if last:
+        return VertexLighting(si=si, ev=ev, v=None, es=None, vis=None)
+    v = shade(ctx, si, wo_world)
+    es, vis = sample_emitter_visible(ctx, v, si, key, depth, None, p_env, scene_id) if nee else (None, None)
+    return VertexLighting(si=si, ev=ev, v=v, es=es, vis=vis)
 
 
 # ---- BSDF sampling and Russian roulette ----------------------------------------------------------

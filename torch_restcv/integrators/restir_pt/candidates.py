@@ -76,7 +76,6 @@ from ...tracing.bounce import (BounceEngine, FusedVertex, Lanes, Recorder, delta
                                  environment_hit)
 from ...reservoir import PathReservoir, contribution_weight, path_target as p_hat, resample_paths
 from ...vecmath import dot, length_squared
-from ..compiled import sample_emitter_visible
 
 __all__ = ["CandidateOutput", "generate_candidates"]
 
@@ -425,29 +424,24 @@ def candidate_vertex(ctx, prim, bary, d, prev_p, prev_pdf, prev_delta, beta, eta
     the compaction between vertices and the misses stay eager."""
     st = _bounce
     ln = dict(own, key=key, beta=beta, prev_p=prev_p, prev_pdf=prev_pdf, bary=bary)
-    si = st.interaction(ctx, prim, bary)
-    wo_world = -d
-    ev = st.emitter_hit(ctx, si, wo_world, prev_p, prev_pdf, prev_delta, None, p_env) if emission else None
-    es = vis = rough_m = None
-    if not last:
-        v = st.shade(ctx, si, wo_world)
-        if nee:
-            es, vis = sample_emitter_visible(ctx, v, si, key, depth, None, p_env, scene_id)
-            if _routes(opt, depth + 1)[1] == "reservoir":   # x_m's rc-rule value, for the streamed NEE event
-                rough_m = rc_vertex(rule, v.bsdf)
+    lit = st.vertex_lighting(ctx, prim, bary, d, prev_p, prev_pdf, prev_delta, key, depth, p_env, emission, nee, last,
+                             scene_id)
+    # x_m's rc-rule value, for the streamed NEE event
+    rough_m = rc_vertex(rule, lit.v.bsdf) if lit.es is not None and _routes(opt, depth + 1)[1] == "reservoir" else None
     events = None
-    if ev is not None or es is not None:
-        events = vertex_events(key, ln, ctx, rule, opt, depth, si, ev, rough_m, es, vis, None, None, w_rows, F_rows)
+    if lit.ev is not None or lit.es is not None:
+        events = vertex_events(key, ln, ctx, rule, opt, depth, lit.si, lit.ev, rough_m, lit.es, lit.vis, None, None,
+                               w_rows, F_rows)
     caught = dict(events["bad"]) if events is not None else {}
     if last:
         return FusedVertex(value=dict(events=events, lanes=None), caught=caught)
-    nxt = st.continue_path(ctx, v, key, beta, eta, depth, rr, scene_id=scene_id)
+    nxt = st.continue_path(ctx, lit.v, key, beta, eta, depth, rr, scene_id=scene_id)
     caught["restir_pt.bsdf_weight"] = nxt.caught
     geo, w_here = (events["geo"], events["w_here"]) if events is not None else (None, None)
-    fields = vertex_scatter(key, ln, rule, opt, depth, si, rc_vertex(rule, v.bsdf, nxt.bs.delta), nxt.bs, nxt.d,
-                            nxt.q, geo, w_here)
+    fields = vertex_scatter(key, ln, rule, opt, depth, lit.si, rc_vertex(rule, lit.v.bsdf, nxt.bs.delta), nxt.bs,
+                            nxt.d, nxt.q, geo, w_here)
     return FusedVertex(value=dict(events=events, lanes=fields), caught=caught, beta=nxt.beta, eta=nxt.eta,
-                       pdf=nxt.bs.pdf, delta=nxt.bs.delta, p=si.p, d=nxt.d, alive=nxt.alive, hit=nxt.hit)
+                       pdf=nxt.bs.pdf, delta=nxt.bs.delta, p=lit.si.p, d=nxt.d, alive=nxt.alive, hit=nxt.hit)
 
 
 #: The lane fields the candidate stages read (with ``rr`` under candidate RR, ``fp_*`` under the footprint rule).
