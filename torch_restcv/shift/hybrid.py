@@ -164,6 +164,7 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
         # shape; the masked lanes trace nothing), so that the ~30 row gathers of its arguments and the scatters
         # of its results into the lanes are not made: most lanes reconnect (docs/performance.md).
         a = ok & use_rc
+        # (prim.clamp_min(0): a lane whose replayed ray missed holds no triangle; its results are dropped below)
         fa, ja, ga, pk, pr, geo = ctx.stages.reconnect(ctx, ps, prim.clamp_min(0), bary, wo, beta, prev_p, prev_rough,
                                                        hybrid, p_env, deltas, rule, (prev_w, prev_s, dst.depth) if fp else None,
                                                        mask=a)
