@@ -460,6 +460,31 @@ def test_compiled_di_stages_equal_eager(box, method):
         torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
+@pytest.mark.parametrize("method,di", [("restir_di", {}), ("restcv_di", {}), ("restcv", {}),
+                                       ("restir_di", {"pattern": "reciprocal"})])
+def test_di_cross_evaluations_gathered_in_the_graph_give_eager_bits(tmp_path, monkeypatch, method, di):
+    """Run as is (a stand-in compile that returns the function), the compiled DI stages, with the reuse passes'
+    cross evaluations gathering their rows inside ``di_evaluate_rows`` and masking the empty ones, give the bits
+    of eager's compacted evaluation: a generated scene with every kind of light (an environment, area, point and
+    spot lights), moving shapes (the temporal pass's last-frame scene) and a moving camera, for ReSTIR DI, its CV
+    (temporal and spatial merges), restcv's DI and the reciprocal pattern."""
+    rs = generate_scene(3, tmp_path, width=12, height=10, motion=True, frames=4, lights="all")
+    scene = trc.load_scene(str(rs.xml))
+    cfg = dict(method=method, max_depth=3, seed=3, di=di)
+    _, ref = render(scene, 4, animation=rs.animation, **cfg)
+    monkeypatch.setattr(torch, "compile", lambda fn, **kwargs: fn)
+    monkeypatch.setattr(compiled, "_COMPILED", {})
+    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg), animation=rs.animation)
+    spy = _CallSpy(r.ctx.stages.di_evaluate_rows)
+    r.ctx.stages.di_evaluate_rows = spy
+    frames = [r.render_frame() for _ in range(4)]
+    assert spy.calls >= 3 * 2   # the spatial pass from frame 1, the temporal pass's two directions from frame 2
+    assert frames[-1].stats["di.temporal_reused"] > 0 and frames[-1].stats["di.spatial_shifts"] > 0
+    for f, g in zip(frames, ref):
+        assert float(g.color.amax()) > 0
+        assert torch.equal(f.color, g.color)
+
+
 def test_masked_di_visibility_equals_the_compacted_one(tmp_path):
     """DI's fixed-shape visibility (an intersector id: every row in the batch, the others masked; what the
     compiled stage traces) answers exactly as the compacted eager one, for area-light points, environment

@@ -52,9 +52,10 @@ vertex with its continuation ray, ``intersect``); the shift's row selections (``
 lanes still alive, the gathers and scatters of their rows) stay eager between the graphs. ReSTIR DI's
 :data:`DI_STAGES` do the same for the direct light: the initial light candidates (light sampling and the
 K BSDF evaluations per pixel), every evaluation of a light sample at a surface, and the reuse passes'
-cross evaluations with their shadow rays (fixed shape: the rows that trace nothing are masked, not
-compacted). A DI stage's lane count is that of its surfaces (``len`` of the DIShading batch) and, with
-``per_surface`` = k, the k N light samples'. ReSTIR PT's :data:`CANDIDATE_STAGES` are the candidate
+cross evaluations with the gathers of their rows and their shadow rays (fixed shape: the rows that trace
+nothing are masked, not compacted). A DI stage's lane count is that of its surfaces (``len`` of the DIShading
+batch; ``di_evaluate_rows``: its m pairs, and the P rows of the V-buffer it gathers from are lanes too) and,
+with ``per_surface`` = k, the k N light samples'. ReSTIR PT's :data:`CANDIDATE_STAGES` are the candidate
 recorder's work at a vertex (every event of the vertex as a path sample with its streaming choice, and the
 rc-vertex tracking of the continuing path); the reservoir rows' gather and write-back stay eager between
 them. ``pt``'s recorder runs its whole vertex as one graph, :data:`PT_STAGES` (``radiance_vertex``: the
@@ -114,10 +115,11 @@ SHIFT_STAGES = ("reconnect", "replay_vertex")
 #: ReSTIR DI's stages (integrators/restir_di.py, di/shading.py), each one graph: ``di_light_candidates`` the
 #: initial RIS candidates (light sampling, the K BSDF evaluations per pixel at L K lanes, the RIS weights:
 #: ``restir_di.light_candidates``), ``di_evaluate`` a light sample's evaluation at a surface (``evaluate``:
-#: the initial pick, the BSDF candidate, the CV's own terms, the shading) and ``di_evaluate_visible`` the
-#: cross evaluation of the reuse passes with its shadow rays (``evaluate_visible``: fixed shape, the
-#: ``occluded`` op inside). The passes' row selections stay eager between them.
-DI_STAGES = ("di_light_candidates", "di_evaluate", "di_evaluate_visible")
+#: the initial pick, the BSDF candidate, the CV's own terms, the shading) and ``di_evaluate_rows`` the reuse
+#: passes' cross evaluations (``evaluate_rows``: the gathers of the V-buffer rows and light samples, the
+#: evaluation and its shadow rays through the ``occluded`` op, fixed shape: the empty rows are masked, not
+#: compacted). The passes' pair selections stay eager between them.
+DI_STAGES = ("di_light_candidates", "di_evaluate", "di_evaluate_rows")
 #: ReSTIR PT's candidate stages (integrators/restir_pt/candidates.py), the candidate recorder's work at a vertex:
 #: ``candidate_events`` every event of the vertex (its emitter hit, NEE and delta-light NEE as path samples, their
 #: guards, RIS weights and the streaming choice against the lanes' reservoir rows: ``vertex_events``) and
@@ -134,7 +136,7 @@ PT_STAGES = ("radiance_vertex",)
 #: place of the radiance sum); the bounce engine calls it in place of the stages above for the candidate recorder.
 #: The reservoir rows' gather and write-back, the misses and the compaction between vertices stay eager.
 CANDIDATE_VERTEX_STAGES = ("candidate_vertex",)
-_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_visible",) + PT_STAGES + CANDIDATE_VERTEX_STAGES   # stages that get the intersector's id as ``scene_id``
+_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_rows",) + PT_STAGES + CANDIDATE_VERTEX_STAGES   # stages that get the intersector's id as ``scene_id``
 
 
 
@@ -152,7 +154,8 @@ def _own() -> dict:
         from .restir_pt import candidates
 
         _OWN.update(di_light_candidates=restir_di.light_candidates, di_evaluate=shading.evaluate,
-                    di_evaluate_visible=shading.evaluate_visible, candidate_events=candidates.vertex_events,
+                    di_evaluate_rows=shading.evaluate_rows,
+                    candidate_events=candidates.vertex_events,
                     candidate_scatter=candidates.vertex_scatter, radiance_vertex=path.radiance_vertex,
                     candidate_vertex=candidates.candidate_vertex)
     return _OWN
@@ -318,9 +321,11 @@ class _CompiledStage:
     def _marked(self, lanes: int, args, kwargs):
         """The call with the lane axes marked dynamic and dynamo's configs patched (it may compile a graph);
         a stage dynamo cannot capture falls back to eager for good. ``per_surface`` = k: the k N (or N / k)
-        lanes of the light samples are lanes too."""
+        lanes of the light samples are lanes too, and so are the rows of a DI shading batch that the stage gathers
+        from (``di_evaluate_rows``: m pairs of P pixels)."""
         k = int(kwargs.get("per_surface", 1))
-        sizes = {lanes, lanes * k, lanes // k} if k > 1 else lanes
+        sizes = {lanes, lanes * k, lanes // k} if k > 1 else {lanes}
+        sizes |= {len(a) for a in args if hasattr(a, "shading_rows")}
         for a in (*args, *kwargs.values()):
             _mark_lanes(a, sizes)
         s0, n0 = _CompileClock.seconds, _CompileClock.count

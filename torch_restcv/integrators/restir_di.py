@@ -152,7 +152,7 @@ from .screen import disk_offsets
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from ..tracing.bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
 from ..tracing.surface import SurfaceInteraction
-from .di.shading import DELTA_TRI, ENV_TRI, DIShading, LightEval, LightTable, evaluate, visibility
+from .di.shading import DELTA_TRI, ENV_TRI, DIShading, LightTable, evaluate, evaluate_visible, visibility
 from ..sampling.environment import split_light_choice
 from ..vecmath import dot, max_component, put_, take, unit
 
@@ -548,36 +548,38 @@ class ReSTIRDI(Integrator):
         return yb
 
     # ------------------------------------------------------------------------------------------
-    def _cross(self, surf: DIShading, y: dict, need: torch.Tensor, ctx=None) -> tuple[LightEval, torch.Tensor]:
-        """Evaluate samples ``y`` at ``surf`` in the scene of ``ctx`` (default: this frame's) and trace
-        their visibility where ``need``: ``(ev, p̂ V)``."""
+    def _cross_at(self, surfaces: DIShading, dst: torch.Tensor, y: dict, src, W: torch.Tensor, ctx=None,
+                  visible: bool = True):
+        """The reuse passes' cross evaluation: the samples ``y`` (the rows ``src`` (m,) of a payload table, or its m
+        rows where ``src`` is None) at the rows ``dst`` (m,) of ``surfaces``, in the scene of ``ctx`` (default: this
+        frame's), where ``W`` (m,) > 0: ``(g (m, 3), p̂ V (m,))``, zero at the other rows (an empty sample's
+        visibility is not traced, so its p̂ V is 0; g is only ever used multiplied by that row's W = 0), and
+        ``(g, None)`` without ``visible`` (the CV integrand alone).
+
+        Compiled (``ctx.stages.on``): the ``di_evaluate_rows`` stage, one graph with the row gathers inside and
+        the empty rows masked (:func:`~.di.shading.evaluate_rows`). Eager: the rows with W > 0 are compacted,
+        gathered (:meth:`DIShading.shading_rows`: one packed gather) and evaluated, and the results scattered."""
         ctx = self.ctx if ctx is None else ctx
-        st = self.ctx.stages
-        # Eager, the shadow rays' seconds go to this frame's di.shadow; compiled, they are inside the graph.
-        timing = {} if st.on else {"timings": self.ctx.timings}
-        return st.di_evaluate_visible(ctx, surf, y, self.lights_for(ctx.geometry), self.target, self.cv, need,
-                                      self._far, **timing)
-
-    def _cross_rows(self, surf: DIShading, y: dict, rows: torch.Tensor, n: int, ctx=None):
-        """:meth:`_cross` at the pairs ``rows`` of ``n`` only (those that hold a sample to shift):
-        ``(g (n, 3), p̂ V (n,))``, zero at the other pairs, exactly what :meth:`_cross` gives there
-        (its visibility is not traced without a sample, so p̂ V = 0; g is only ever used multiplied
-        by that pair's W = 0). ``surf`` and ``y`` are already the rows ``rows``."""
-        dev = rows.device
-        g, pv = torch.zeros(n, 3, device=dev), torch.zeros(n, device=dev)
+        st, m = self.ctx.stages, dst.numel()
+        lights = self.lights_for(ctx.geometry)
+        if st.on:
+            g, pv = st.di_evaluate_rows(ctx, dst, surfaces, y, src, W, lights, self.target, self.cv, self._far,
+                                        visible)
+            return (g, pv) if visible else (g, None)
+        dev = dst.device
+        rows = torch.nonzero(W > 0).flatten()
+        g, pv = torch.zeros(m, 3, device=dev), (torch.zeros(m, device=dev) if visible else None)
         if rows.numel():
-            ev, pv_r = self._cross(surf, y, torch.ones(rows.numel(), dtype=torch.bool, device=dev), ctx)
-            put_(g, rows, ev.g), put_(pv, rows, pv_r)
+            ys = {k: take(v, rows if src is None else take(src, rows)) for k, v in y.items()}
+            surf = surfaces.shading_rows(take(dst, rows))
+            if visible:   # (the shadow rays' seconds go to this frame's di.shadow)
+                ev, pv_r = evaluate_visible(ctx, surf, ys, lights, self.target, self.cv,
+                                            torch.ones(rows.numel(), dtype=torch.bool, device=dev), self._far,
+                                            timings=self.ctx.timings)
+                put_(g, rows, ev.g), put_(pv, rows, pv_r)
+            else:
+                put_(g, rows, st.di_evaluate(surf, ys, lights, self.target).g)
         return g, pv
-
-    def _g_rows(self, surf: DIShading, y: dict, rows: torch.Tensor, n: int, ctx=None) -> torch.Tensor:
-        """(n, 3) CV integrand g of samples ``y`` at their own surface ``surf`` (both the rows
-        ``rows`` of n), zero elsewhere (only used multiplied by a W that is 0 there)."""
-        g = torch.zeros(n, 3, device=rows.device)
-        if rows.numel():
-            ctx = self.ctx if ctx is None else ctx
-            put_(g, rows, self.ctx.stages.di_evaluate(surf, y, self.lights_for(ctx.geometry), self.target).g)
-        return g
 
     def _temporal(self, surf: DIShading, res: Reservoir, state: DIState, frame: FrameInputs, key0):
         """Talbot-MIS temporal reuse of each pixel's fresh reservoir with its reprojected predecessor
@@ -617,7 +619,7 @@ class DIDomain:
     The sample is a light point (area measure), an environment direction (solid angle) or a delta-light
     index. The shift is the identity on it; its Jacobian is 1, or the ratio of the triangle's areas
     when meshes move (temporal pass, last frame's scene). The target of a shifted sample is p̂ · V at the
-    destination, with its visibility traced (:meth:`ReSTIRDI._cross_rows`), so the weights of
+    destination, with its visibility traced (:meth:`ReSTIRDI._cross_at`), so the weights of
     :mod:`~..passes` see the visibility too. Selection streams the candidates into the reservoir with
     one uniform per neighbour slot.
 
@@ -648,13 +650,8 @@ class DIDomain:
         """y_p at this pixel (p̂_c(y_p) V_c) and y_c at the previous one in last frame's scene
         (p̂_p(y_c) V_p J_{c→p}); a light point keeps (triangle, barycentrics), J = dA_c / dA_p."""
         integ, surf, prev = self.integ, self.vbuf, self.prev_vbuf
-        m = idx.numel()
-        rc = torch.nonzero(c.W > 0).flatten()   # pairs whose current sample is shifted
-        rp = torch.nonzero(Wq > 0).flatten()    # pairs whose previous sample is shifted
-        yc = {k: take(v, rc) for k, v in c.y.items()}
-        yp = {k: take(v, rp) for k, v in q.y.items()}
-        g_cp, h = integ._cross_rows(surf.shading_rows(take(idx, rp)), yp, rp, m)           # p̂_c(y_p) V_c(y_p)
-        _, q_c = integ._cross_rows(prev.shading_rows(take(p, rc)), yc, rc, m, self.pctx)  # p̂_p(y_c) V_p(y_c)
+        g_cp, h = integ._cross_at(surf, idx, q.y, None, Wq)                # p̂_c(y_p) V_c(y_p)
+        _, q_c = integ._cross_at(prev, p, c.y, None, c.W, self.pctx)      # p̂_p(y_c) V_p(y_c)
         jac = torch.ones_like(h)                                   # J_{p→c} = dA_c / dA_p of the light point
         if prev_ctx is not None:   # (an environment direction or a delta light is kept: Jacobian 1)
             lights, lights_p = integ.lights, integ.lights_for(self.pctx.geometry)
@@ -663,8 +660,7 @@ class DIDomain:
             tri_c = c.y["tri"].clamp_min(0)
             jac_c = safe_div(lights_p.area[tri_c], lights.area[tri_c])   # J_{c→p}
             q_c = q_c * torch.where(_kept(c.y["tri"]), torch.ones_like(jac_c), jac_c)
-        rows = {"rc": rc, "rp": rp, "yc": yc, "yp": yp, "p": p}
-        return Shifted(q_c, data=rows), Shifted(h, jac=jac, data=g_cp)
+        return Shifted(q_c, data=p), Shifted(h, jac=jac, data=g_cp)
 
     def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq):
         # DI's evaluation order (m first), kept so that its frames stay bit-identical.
@@ -680,9 +676,8 @@ class DIDomain:
         out = resample(y, torch.stack([w_c, w_p], -1), u, torch.stack([c.p_hat, b.p_hat], -1), M=Mc + Mp, guards=guards)
         out = finalize_gris(out, guards=guards)
         if integ.cv:
-            r, m = a.data, idx.numel()
-            g_pp = integ._g_rows(self.prev_vbuf.shading_rows(take(r["p"], r["rp"])), r["yp"], r["rp"], m, self.pctx)
-            g_cc = integ._g_rows(self.vbuf.shading_rows(take(idx, r["rc"])), r["yc"], r["rc"], m)
+            g_pp, _ = integ._cross_at(self.prev_vbuf, a.data, q.y, None, Wq, self.pctx, visible=False)   # g_p(y_p)
+            g_cc, _ = integ._cross_at(self.vbuf, idx, c.y, None, c.W, visible=False)                     # g_c(y_c)
             h, jac, g_cp = b.p_hat, b.jac, b.data
             diff = (Wq[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * c.W)[:, None] * g_cc
                     - Wq[:, None] * g_pp)
@@ -698,7 +693,7 @@ class DIDomain:
     # ---- spatial -------------------------------------------------------------------------------
     def spatial_shifts(self, res: Reservoir, idx, jj, W_src):
         """y_i at j and y_j at i (p̂ V of each) of the pairs (idx, jj) (m,): one batch of both directions, the
-        rows with W > 0 only (:meth:`ReSTIRDI._cross_rows`)."""
+        rows with W > 0 only (:meth:`ReSTIRDI._cross_at`)."""
         m = idx.numel()
         g, pv = self._cross_pairs(res, torch.cat([idx, jj]), torch.cat([jj, idx]), torch.cat([take(res.W, idx), take(W_src, jj)]))
         return Shifted(pv[:m], data={"g": g[:m]}), Shifted(pv[m:], data={"g": g[m:]})   # p̂_j(y_i) V_j, p̂_i(y_j) V_i
@@ -715,10 +710,7 @@ class DIDomain:
     def _cross_pairs(self, res: Reservoir, src, dst, W):
         """The samples of the pixels ``src`` evaluated, with their visibility, at the surfaces of ``dst`` (both
         (m,)) where ``W`` > 0: ``(g (m, 3), p̂ V (m,))``, zero at the other rows."""
-        rows = torch.nonzero(W > 0).flatten()
-        src_rows = take(src, rows)
-        y = {k: take(v, src_rows) for k, v in res.y.items()}
-        return self.integ._cross_rows(self.vbuf.shading_rows(take(dst, rows)), y, rows, src.numel())
+        return self.integ._cross_at(self.vbuf, dst, res.y, src, W)
 
     def spatial_collector(self, res: Reservoir, slots: int) -> "_LightCandidates":
         if self.integ.cv:

@@ -57,7 +57,7 @@ from ...vecmath import dot, flip_z, put_, take, unit
 from ..vbuffer import primary_interaction
 
 __all__ = ["DIShading", "LightEval", "LightTable", "ENV_TRI", "DELTA_TRI", "evaluate", "evaluate_visible", "proxy_lobes",
-           "proxy_weights", "visibility", "PROXY_TERMS"]
+           "proxy_weights", "visibility", "evaluate_rows", "PROXY_TERMS"]
 
 _INV_PI = 1.0 / math.pi
 MIX_EPS = 1e-7        # release: diffuseSpecularMix guard (dw + sw <= 1e-7 -> mix 1)
@@ -170,6 +170,15 @@ class DIShading:
         hits = PrimaryHits(**{f.name: out[f.name] if f.name in VBUFFER_FIELDS else None for f in fields(PrimaryHits)})
         return DIShading(hits=hits, **{f.name: out.get(f.name) for f in fields(self) if f.name != "hits"})
 
+    def evaluation_rows(self, idx: torch.Tensor) -> "DIShading":
+        """Rows ``idx`` (K,) of what :func:`evaluate` and :func:`visibility` read, one gather per field (the other
+        fields None), as :meth:`shading_rows` gives them. For a compiled graph (:func:`evaluate_rows`), whose
+        kernels read each gathered field where they use it; eager, :meth:`shading_rows`' packed gather is cheaper."""
+        # (constant field lists: dynamo cannot trace ``dataclasses.fields``)
+        hits = PrimaryHits(**{n: _take(getattr(self.hits, n), idx) if n in VBUFFER_FIELDS else None for n in _HIT_NAMES})
+        return DIShading(hits=hits, **{n: _take(getattr(self, n), idx) if n in SHADING_FIELDS else None
+                                       for n in _SHADING_NAMES if n != "hits"})
+
     def to(self, device) -> "DIShading":
         return DIShading(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
@@ -200,6 +209,10 @@ class DIShading:
         cv_scale = torch.where(smooth[:, None], rho * mix[:, None], z3)
         return DIShading(hits=hits, s=s, t=t, wo=wo, emission=emission, bsdf=bsdf, rho=rho, flip=flip, dw=dw, sw=sw,
                          alpha=alpha, smooth=smooth, cv_scale=cv_scale, material=material, uv=uv)
+
+
+_HIT_NAMES = tuple(f.name for f in fields(PrimaryHits))
+_SHADING_NAMES = tuple(f.name for f in fields(DIShading))
 
 
 @dataclass
@@ -513,10 +526,31 @@ def evaluate_visible(ctx, surf: DIShading, y: dict, lights: LightTable, target: 
                      need: torch.Tensor, directions: bool = False, timings: dict | None = None,
                      scene_id: int | None = None):
     """:func:`evaluate` of samples ``y`` at ``surf`` (N rows) and their :func:`visibility` where ``need`` and
-    p̂ > 0: ``(ev, p̂ V (N,))``. The ``di_evaluate_visible`` stage of ``ctx.stages`` (integrators/compiled.py):
-    eager (``scene_id`` None) the rows to trace are compacted (their seconds go to ``timings``); compiled, one
-    fixed-shape graph with the ``torch_restcv::occluded`` query inside."""
+    p̂ > 0: ``(ev, p̂ V (N,))``. Eager (``scene_id`` None) the rows to trace are compacted (their seconds go to
+    ``timings``); inside a compiled graph (:func:`evaluate_rows`, the ``di_evaluate_rows`` stage) every row is in
+    the ray batch and the others are masked, through the ``torch_restcv::occluded`` query."""
     ev = evaluate(surf, y, lights, target, need_g=need_g)
     vis = visibility(ctx.intersector if scene_id is None else scene_id, surf, ev, need & ev.ok, timings,
                      directions=directions)
     return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
+
+
+def evaluate_rows(ctx, dst: torch.Tensor, surfaces: DIShading, y: dict, src, W: torch.Tensor, lights: LightTable,
+                  target: str, need_g: bool, directions: bool = False, visible: bool = True,
+                  scene_id: int | None = None):
+    """The light samples ``y`` (the rows ``src`` (m,) of a payload table, or its m rows themselves where ``src`` is
+    None) evaluated at the rows ``dst`` (m,) of ``surfaces`` where ``W`` (m,) > 0, with their visibility
+    (``visible``, :func:`evaluate_visible`) or without: ``(g (m, 3), p̂ V (m,))``, zero at the other rows (p̂ alone
+    without ``visible``). The reuse passes' cross evaluations as the ``di_evaluate_rows`` stage of
+    ``ctx.stages`` (integrators/compiled.py), compiled only: one fixed-shape graph whose kernels read the
+    gathered rows where they use them, every row in the batch and the empty ones masked. Eager, the caller
+    compacts the rows with W > 0 first (``ReSTIRDI._cross_at``): a masked row costs a whole evaluation there."""
+    need = W > 0
+    surf = surfaces.evaluation_rows(dst)
+    ys = y if src is None else {k: take(v, src) for k, v in y.items()}
+    if visible:
+        ev, pv = evaluate_visible(ctx, surf, ys, lights, target, need_g, need, directions, scene_id=scene_id)
+    else:
+        ev = evaluate(surf, ys, lights, target, need_g=need_g)
+        pv = ev.p_hat
+    return torch.where(need[:, None], ev.g, torch.zeros_like(ev.g)), torch.where(need, pv, torch.zeros_like(pv))
