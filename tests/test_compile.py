@@ -464,8 +464,8 @@ def test_compiled_di_stages_equal_eager(box, method):
                                        ("restir_di", {"pattern": "reciprocal"})])
 def test_di_cross_evaluations_gathered_in_the_graph_give_eager_bits(tmp_path, monkeypatch, method, di):
     """Run as is (a stand-in compile that returns the function), the compiled DI stages, with the reuse passes'
-    cross evaluations gathering their rows inside ``di_evaluate_rows`` and masking the empty ones, give the bits
-    of eager's compacted evaluation: a generated scene with every kind of light (an environment, area, point and
+    cross evaluations gathering their rows inside ``di_evaluate_rows``, give the bits of eager's evaluation of
+    rows gathered packed: a generated scene with every kind of light (an environment, area, point and
     spot lights), moving shapes (the temporal pass's last-frame scene) and a moving camera, for ReSTIR DI, its CV
     (temporal and spatial merges), restcv's DI and the reciprocal pattern."""
     rs = generate_scene(3, tmp_path, width=12, height=10, motion=True, frames=4, lights="all")

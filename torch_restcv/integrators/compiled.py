@@ -52,9 +52,9 @@ vertex with its continuation ray, ``intersect``); the shift's row selections (``
 lanes still alive, the gathers and scatters of their rows) stay eager between the graphs. ReSTIR DI's
 :data:`DI_STAGES` do the same for the direct light: the initial light candidates (light sampling and the
 K BSDF evaluations per pixel), every evaluation of a light sample at a surface, and the reuse passes'
-cross evaluations with the gathers of their rows and their shadow rays (fixed shape: the rows that trace
-nothing are masked, not compacted). A DI stage's lane count is that of its surfaces (``len`` of the DIShading
-batch; ``di_evaluate_rows``: its m pairs, and the P rows of the V-buffer it gathers from are lanes too) and,
+cross evaluations with the gathers of their rows and their shadow rays (the passes compact the rows that
+hold a sample first: 1 % to 75 % of them, so masking the others would cost more). A DI stage's lane count is
+that of its surfaces (``len`` of the DIShading batch; ``di_evaluate_rows``: its m pairs, and the P rows of the V-buffer it gathers from are lanes too) and,
 with ``per_surface`` = k, the k N light samples'. ReSTIR PT's :data:`CANDIDATE_STAGES` are the candidate
 recorder's work at a vertex (every event of the vertex as a path sample with its streaming choice, and the
 rc-vertex tracking of the continuing path); the reservoir rows' gather and write-back stay eager between
@@ -117,8 +117,8 @@ SHIFT_STAGES = ("reconnect", "replay_vertex")
 #: ``restir_di.light_candidates``), ``di_evaluate`` a light sample's evaluation at a surface (``evaluate``:
 #: the initial pick, the BSDF candidate, the CV's own terms, the shading) and ``di_evaluate_rows`` the reuse
 #: passes' cross evaluations (``evaluate_rows``: the gathers of the V-buffer rows and light samples, the
-#: evaluation and its shadow rays through the ``occluded`` op, fixed shape: the empty rows are masked, not
-#: compacted). The passes' pair selections stay eager between them.
+#: evaluation and its shadow rays through the ``occluded`` op, at the rows that hold a sample, which the passes
+#: compact). The passes' pair selections stay eager between them.
 DI_STAGES = ("di_light_candidates", "di_evaluate", "di_evaluate_rows")
 #: ReSTIR PT's candidate stages (integrators/restir_pt/candidates.py), the candidate recorder's work at a vertex:
 #: ``candidate_events`` every event of the vertex (its emitter hit, NEE and delta-light NEE as path samples, their

@@ -556,29 +556,34 @@ class ReSTIRDI(Integrator):
         visibility is not traced, so its p̂ V is 0; g is only ever used multiplied by that row's W = 0), and
         ``(g, None)`` without ``visible`` (the CV integrand alone).
 
-        Compiled (``ctx.stages.on``): the ``di_evaluate_rows`` stage, one graph with the row gathers inside and
-        the empty rows masked (:func:`~.di.shading.evaluate_rows`). Eager: the rows with W > 0 are compacted,
-        gathered (:meth:`DIShading.shading_rows`: one packed gather) and evaluated, and the results scattered."""
+        The rows with W > 0 are compacted (their share is anything from 1 % to 75 % of the pairs: a masked
+        row would cost a whole evaluation), evaluated and scattered back. Compiled (``ctx.stages.on``), the
+        ``di_evaluate_rows`` stage gathers the rows inside its graph (:func:`~.di.shading.evaluate_rows`); eager,
+        :meth:`DIShading.shading_rows` gathers them packed and the evaluation traces the shadow rays."""
         ctx = self.ctx if ctx is None else ctx
-        st, m = self.ctx.stages, dst.numel()
+        st, m, dev = self.ctx.stages, dst.numel(), dst.device
         lights = self.lights_for(ctx.geometry)
-        if st.on:
-            g, pv = st.di_evaluate_rows(ctx, dst, surfaces, y, src, W, lights, self.target, self.cv, self._far,
-                                        visible)
-            return (g, pv) if visible else (g, None)
-        dev = dst.device
         rows = torch.nonzero(W > 0).flatten()
         g, pv = torch.zeros(m, 3, device=dev), (torch.zeros(m, device=dev) if visible else None)
-        if rows.numel():
-            ys = {k: take(v, rows if src is None else take(src, rows)) for k, v in y.items()}
+        if rows.numel() == 0:
+            return g, pv
+        src_rows = rows if src is None else take(src, rows)
+        if st.on:
+            g_r, pv_r = st.di_evaluate_rows(ctx, take(dst, rows), surfaces, y, src_rows, lights, self.target,
+                                            self.cv, self._far, visible)
+        else:
+            ys = {k: take(v, src_rows) for k, v in y.items()}
             surf = surfaces.shading_rows(take(dst, rows))
             if visible:   # (the shadow rays' seconds go to this frame's di.shadow)
                 ev, pv_r = evaluate_visible(ctx, surf, ys, lights, self.target, self.cv,
                                             torch.ones(rows.numel(), dtype=torch.bool, device=dev), self._far,
                                             timings=self.ctx.timings)
-                put_(g, rows, ev.g), put_(pv, rows, pv_r)
+                g_r = ev.g
             else:
-                put_(g, rows, st.di_evaluate(surf, ys, lights, self.target).g)
+                g_r = st.di_evaluate(surf, ys, lights, self.target).g
+        put_(g, rows, g_r)
+        if visible:
+            put_(pv, rows, pv_r)
         return g, pv
 
     def _temporal(self, surf: DIShading, res: Reservoir, state: DIState, frame: FrameInputs, key0):

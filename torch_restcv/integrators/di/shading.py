@@ -535,22 +535,19 @@ def evaluate_visible(ctx, surf: DIShading, y: dict, lights: LightTable, target: 
     return ev, torch.where(vis, ev.p_hat, torch.zeros_like(ev.p_hat))
 
 
-def evaluate_rows(ctx, dst: torch.Tensor, surfaces: DIShading, y: dict, src, W: torch.Tensor, lights: LightTable,
+def evaluate_rows(ctx, dst: torch.Tensor, surfaces: DIShading, y: dict, src: torch.Tensor, lights: LightTable,
                   target: str, need_g: bool, directions: bool = False, visible: bool = True,
                   scene_id: int | None = None):
-    """The light samples ``y`` (the rows ``src`` (m,) of a payload table, or its m rows themselves where ``src`` is
-    None) evaluated at the rows ``dst`` (m,) of ``surfaces`` where ``W`` (m,) > 0, with their visibility
-    (``visible``, :func:`evaluate_visible`) or without: ``(g (m, 3), p̂ V (m,))``, zero at the other rows (p̂ alone
-    without ``visible``). The reuse passes' cross evaluations as the ``di_evaluate_rows`` stage of
-    ``ctx.stages`` (integrators/compiled.py), compiled only: one fixed-shape graph whose kernels read the
-    gathered rows where they use them, every row in the batch and the empty ones masked. Eager, the caller
-    compacts the rows with W > 0 first (``ReSTIRDI._cross_at``): a masked row costs a whole evaluation there."""
-    need = W > 0
+    """The light samples of the rows ``src`` (m,) of the payload table ``y`` evaluated at the rows ``dst`` (m,) of
+    ``surfaces``, with their visibility (``visible``, :func:`evaluate_visible`) or without: ``(g (m, 3), p̂ V
+    (m,))`` (p̂ alone without ``visible``). The reuse passes' cross evaluations as the ``di_evaluate_rows`` stage
+    of ``ctx.stages`` (integrators/compiled.py), compiled only: one fixed-shape graph whose kernels read the
+    gathered rows where they use them (eager, ``ReSTIRDI._cross_at`` gathers them packed, which is cheaper)."""
     surf = surfaces.evaluation_rows(dst)
-    ys = y if src is None else {k: take(v, src) for k, v in y.items()}
-    if visible:
-        ev, pv = evaluate_visible(ctx, surf, ys, lights, target, need_g, need, directions, scene_id=scene_id)
-    else:
+    ys = {k: take(v, src) for k, v in y.items()}
+    if not visible:
         ev = evaluate(surf, ys, lights, target, need_g=need_g)
-        pv = ev.p_hat
-    return torch.where(need[:, None], ev.g, torch.zeros_like(ev.g)), torch.where(need, pv, torch.zeros_like(pv))
+        return ev.g, ev.p_hat
+    need = torch.ones_like(dst, dtype=torch.bool)
+    ev, pv = evaluate_visible(ctx, surf, ys, lights, target, need_g, need, directions, scene_id=scene_id)
+    return ev.g, pv
