@@ -44,7 +44,7 @@ import torch
 from ..accel import Hit
 from ..numerics import GuardStats, finite_or_zero
 from ..scene.camera import camera_distance
-from ..vecmath import add_at_, take
+from ..vecmath import take
 from .screen import pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar, spatial_neighbors, \
     talbot_weights
 
@@ -306,7 +306,10 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     m_j_all = pairwise_neighbor_weight(Mj, take(p_hat, jj_all), Mi, b.p_hat, n_cfg, jac=b.jac, valid=b.valid)
     w_all = b.weighted_target() * take(W_src, jj_all) * m_j_all
     cv_all = dom.spatial_cv_terms(res, idx_all, jj_all, a, b, mbar_all, m_j_all, W_src) if merge is not None else None
-    start = 0
+    # The collector streams slot by slot (its selection reads the running sums); the sums over the accepted
+    # neighbours are one ``index_add_`` each over the pairs in slot order, which adds them to a pixel in the
+    # order of slot-by-slot reuse (on the CPU ``index_add_`` adds its rows one after the other, in index order).
+    start, slot_rows = 0, []
     for slot, count in enumerate(counts):
         if count == 0:
             continue
@@ -314,14 +317,19 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
         if reciprocal:   # the slot's edges at both ends: rows (lo side), then E + rows (hi side)
             rows = torch.cat([torch.arange(start, start + count, device=dev),
                               torch.arange(E + start, E + start + count, device=dev)])
+            slot_rows.append(rows)
         start += count
-        idx, jj = take(idx_all, rows), take(jj_all, rows)
-        collector.add(slot, idx, jj, take(w_all, rows), b, rows)
-        add_at_(mbar_sum, idx, take(mbar_all, rows))
-        add_at_(n_valid, idx, 1.0)
-        add_at_(M, idx, take(Mj, rows))   # every accepted neighbour, empty or not: M never depends on sampled values
-        if merge is not None:
-            merge.add(idx, jj, *(t if t is None else take(t, rows) for t in cv_all))
+        collector.add(slot, take(idx_all, rows), take(jj_all, rows), take(w_all, rows), b, rows)
+    order = torch.cat(slot_rows) if reciprocal else None   # the pairs in slot order (else they are already)
+
+    def in_order(t):
+        return t if order is None or t is None else take(t, order)
+    idx_o = in_order(idx_all)
+    mbar_sum.index_add_(0, idx_o, in_order(mbar_all))
+    n_valid.index_add_(0, idx_o, torch.ones_like(idx_o, dtype=n_valid.dtype))
+    M.index_add_(0, idx_o, in_order(Mj))   # every accepted neighbour, empty or not: M never depends on sampled values
+    if merge is not None:
+        merge.add(idx_o, in_order(jj_all), *(in_order(t) for t in cv_all))
     return _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M)
 
 
@@ -386,10 +394,10 @@ class CVMerge:
         good = torch.isfinite(term).all(-1) & torch.isfinite(D).all(-1)    # non-finite terms are dropped
         if self.guards is not None:
             self.guards.add(self.site, (~good).sum())
-        add_at_(self.num, idx, torch.where(good[:, None], term, -0.0))
-        add_at_(self.den, idx, torch.where(good, torch.ones_like(good, dtype=self.den.dtype) if weight is None else weight, -0.0))
+        self.num.index_add_(0, idx, torch.where(good[:, None], term, -0.0))
+        self.den.index_add_(0, idx, torch.where(good, torch.ones_like(good, dtype=self.den.dtype) if weight is None else weight, -0.0))
         if self.D_sum is not None:
-            add_at_(self.D_sum, idx, torch.where(good[:, None], D, -0.0))
+            self.D_sum.index_add_(0, idx, torch.where(good[:, None], D, -0.0))
             self.pairs.append((idx, jj, r_links, good))
 
     def finish(self, F_i: torch.Tensor, k: float, M_i: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -414,6 +422,6 @@ def spatial_update(F: torch.Tensor, links: SpatialLinks, k: float) -> torch.Tens
     """
     acc = k * F + links.D_sum
     for idx, jj, r, keep in links.pairs:
-        add_at_(acc, idx, torch.where(keep[:, None], r * take(F, jj), -0.0))
+        acc.index_add_(0, idx, torch.where(keep[:, None], r * take(F, jj), -0.0))
     out = acc / (links.n_valid + k).unsqueeze(-1)
     return torch.where(torch.isfinite(out).all(-1, keepdim=True), out, F)
