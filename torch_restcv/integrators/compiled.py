@@ -54,8 +54,8 @@ lanes still alive, the gathers and scatters of their rows) stay eager between th
 K BSDF evaluations per pixel), every evaluation of a light sample at a surface, and the reuse passes'
 cross evaluations with the gathers of their rows and their shadow rays (the passes compact the rows that
 hold a sample first: 1 % to 75 % of them, so masking the others would cost more). A DI stage's lane count is
-that of its surfaces (``len`` of the DIShading batch; ``di_evaluate_rows``: its m pairs, and the P rows of the V-buffer it gathers from are lanes too) and,
-with ``per_surface`` = k, the k N light samples'. ReSTIR PT's :data:`CANDIDATE_STAGES` are the candidate
+that of its surfaces (``len`` of the DIShading batch; ``di_evaluate_rows``: its m pairs, and the P rows of the
+V-buffer it gathers from are lanes too) and, with ``per_surface`` = k, the k N light samples'. ReSTIR PT's :data:`CANDIDATE_STAGES` are the candidate
 recorder's work at a vertex (every event of the vertex as a path sample with its streaming choice, and the
 rc-vertex tracking of the continuing path); the reservoir rows' gather and write-back stay eager between
 them. ``pt``'s recorder runs its whole vertex as one graph, :data:`PT_STAGES` (``radiance_vertex``: the

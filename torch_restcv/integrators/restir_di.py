@@ -548,22 +548,22 @@ class ReSTIRDI(Integrator):
         return yb
 
     # ------------------------------------------------------------------------------------------
-    def _cross_at(self, surfaces: DIShading, dst: torch.Tensor, y: dict, src, W: torch.Tensor, ctx=None,
+    def _cross_at(self, surfaces: DIShading, dst: torch.Tensor, y: dict, src, rows: torch.Tensor, ctx=None,
                   visible: bool = True):
         """The reuse passes' cross evaluation: the samples ``y`` (the rows ``src`` (m,) of a payload table, or its m
         rows where ``src`` is None) at the rows ``dst`` (m,) of ``surfaces``, in the scene of ``ctx`` (default: this
-        frame's), where ``W`` (m,) > 0: ``(g (m, 3), p̂ V (m,))``, zero at the other rows (an empty sample's
-        visibility is not traced, so its p̂ V is 0; g is only ever used multiplied by that row's W = 0), and
-        ``(g, None)`` without ``visible`` (the CV integrand alone).
+        frame's), at the pairs ``rows`` only (``nonzero(W > 0)``: those whose sample is not empty): ``(g (m, 3),
+        p̂ V (m,))``, zero at the other pairs (an empty sample's visibility is not traced, so its p̂ V is 0; g is
+        only ever used multiplied by that pair's W = 0), and ``(g, None)`` without ``visible`` (the CV integrand
+        alone).
 
-        The rows with W > 0 are compacted (their share is anything from 1 % to 75 % of the pairs: a masked
-        row would cost a whole evaluation), evaluated and scattered back. Compiled (``ctx.stages.on``), the
+        Only the pairs ``rows`` are evaluated (their share is anything from 1 % to 75 % of the pairs: a masked
+        pair would cost a whole evaluation), and their results scattered back. Compiled (``ctx.stages.on``), the
         ``di_evaluate_rows`` stage gathers the rows inside its graph (:func:`~.di.shading.evaluate_rows`); eager,
         :meth:`DIShading.shading_rows` gathers them packed and the evaluation traces the shadow rays."""
         ctx = self.ctx if ctx is None else ctx
         st, m, dev = self.ctx.stages, dst.numel(), dst.device
         lights = self.lights_for(ctx.geometry)
-        rows = torch.nonzero(W > 0).flatten()
         g, pv = torch.zeros(m, 3, device=dev), (torch.zeros(m, device=dev) if visible else None)
         if rows.numel() == 0:
             return g, pv
@@ -655,8 +655,10 @@ class DIDomain:
         """y_p at this pixel (p̂_c(y_p) V_c) and y_c at the previous one in last frame's scene
         (p̂_p(y_c) V_p J_{c→p}); a light point keeps (triangle, barycentrics), J = dA_c / dA_p."""
         integ, surf, prev = self.integ, self.vbuf, self.prev_vbuf
-        g_cp, h = integ._cross_at(surf, idx, q.y, None, Wq)                # p̂_c(y_p) V_c(y_p)
-        _, q_c = integ._cross_at(prev, p, c.y, None, c.W, self.pctx)      # p̂_p(y_c) V_p(y_c)
+        rc = torch.nonzero(c.W > 0).flatten()   # pairs whose current sample is shifted
+        rp = torch.nonzero(Wq > 0).flatten()    # pairs whose previous sample is shifted
+        g_cp, h = integ._cross_at(surf, idx, q.y, None, rp)             # p̂_c(y_p) V_c(y_p)
+        _, q_c = integ._cross_at(prev, p, c.y, None, rc, self.pctx)     # p̂_p(y_c) V_p(y_c)
         jac = torch.ones_like(h)                                   # J_{p→c} = dA_c / dA_p of the light point
         if prev_ctx is not None:   # (an environment direction or a delta light is kept: Jacobian 1)
             lights, lights_p = integ.lights, integ.lights_for(self.pctx.geometry)
@@ -665,7 +667,7 @@ class DIDomain:
             tri_c = c.y["tri"].clamp_min(0)
             jac_c = safe_div(lights_p.area[tri_c], lights.area[tri_c])   # J_{c→p}
             q_c = q_c * torch.where(_kept(c.y["tri"]), torch.ones_like(jac_c), jac_c)
-        return Shifted(q_c, data=p), Shifted(h, jac=jac, data=g_cp)
+        return Shifted(q_c, data={"p": p, "rc": rc, "rp": rp}), Shifted(h, jac=jac, data=g_cp)
 
     def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq):
         # DI's evaluation order (m first), kept so that its frames stay bit-identical.
@@ -681,8 +683,9 @@ class DIDomain:
         out = resample(y, torch.stack([w_c, w_p], -1), u, torch.stack([c.p_hat, b.p_hat], -1), M=Mc + Mp, guards=guards)
         out = finalize_gris(out, guards=guards)
         if integ.cv:
-            g_pp, _ = integ._cross_at(self.prev_vbuf, a.data, q.y, None, Wq, self.pctx, visible=False)   # g_p(y_p)
-            g_cc, _ = integ._cross_at(self.vbuf, idx, c.y, None, c.W, visible=False)                     # g_c(y_c)
+            r = a.data
+            g_pp, _ = integ._cross_at(self.prev_vbuf, r["p"], q.y, None, r["rp"], self.pctx, visible=False)  # g_p(y_p)
+            g_cc, _ = integ._cross_at(self.vbuf, idx, c.y, None, r["rc"], visible=False)                    # g_c(y_c)
             h, jac, g_cp = b.p_hat, b.jac, b.data
             diff = (Wq[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * c.W)[:, None] * g_cc
                     - Wq[:, None] * g_pp)
@@ -715,7 +718,7 @@ class DIDomain:
     def _cross_pairs(self, res: Reservoir, src, dst, W):
         """The samples of the pixels ``src`` evaluated, with their visibility, at the surfaces of ``dst`` (both
         (m,)) where ``W`` > 0: ``(g (m, 3), p̂ V (m,))``, zero at the other rows."""
-        return self.integ._cross_at(self.vbuf, dst, res.y, src, W)
+        return self.integ._cross_at(self.vbuf, dst, res.y, src, torch.nonzero(W > 0).flatten())
 
     def spatial_collector(self, res: Reservoir, slots: int) -> "_LightCandidates":
         if self.integ.cv:
