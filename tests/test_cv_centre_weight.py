@@ -130,7 +130,7 @@ def test_di_cv_merge_uses_centre_weight(method):
 def _merge(F_in: torch.Tensor, links, k: float) -> torch.Tensor:
     """(k F_i + sum_j r_ij F_j + sum_j D_ij) / (n_i + k) in float64, from a pass's own links."""
     acc = k * F_in.double() + links.D_sum.double()
-    for gi, jj, r, keep in links.pairs:   # the pairs of each slot and which of them were kept (finite)
+    for gi, jj, r, keep, _ in links.pairs:   # the round's pairs and which of them were kept (finite)
         acc.index_add_(0, gi[keep], r[keep].double() * F_in[jj[keep]].double())
     return acc / (links.n_valid.double() + k)[:, None]
 

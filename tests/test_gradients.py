@@ -116,7 +116,7 @@ def test_cv_merge_matches_the_integrators_update_round():
         gi = torch.nonzero(valid[:, n]).flatten()
         r = albedo_ratio(rho[gi], rho[jj[gi, n]])
         D_sum[gi] += S_i[gi, n] - r * S_j[gi, n]
-        pairs.append((gi, jj[gi, n], r, torch.ones(gi.numel(), dtype=torch.bool)))
+        pairs.append((gi, jj[gi, n], r, torch.ones(gi.numel(), dtype=torch.bool), None))
     ref = spatial_update(F, SpatialLinks(pairs=pairs, D_sum=D_sum, n_valid=valid.float().sum(1)), k)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
 

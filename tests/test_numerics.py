@@ -265,3 +265,41 @@ def test_float16_storage_survives_extreme_radiance(k):
         assert bool(torch.isfinite(acc).all())
         out[prec] = float(acc.mean())
     assert out["float32"] > 0 and abs(out["float16"] / out["float32"] - 1.0) < 0.05, out
+
+
+# ---- ordered row sums (the reuse passes' pairs) ------------------------------------------------------------
+def _slot_pairs(P: int = 4096, slots: int = 5, seed: int = 0):
+    """A spatial round's pairs in slot order: each slot a random subset of the P pixels (each at most once), with
+    float32 terms of widely spread magnitudes (so that a different order of addition changes the last bits)."""
+    g = torch.Generator().manual_seed(seed)
+    idx, counts = [], []
+    for _ in range(slots):
+        rows = torch.nonzero(torch.rand(P, generator=g) < 0.7).flatten()
+        idx.append(rows[torch.randperm(rows.numel(), generator=g)])
+        counts.append(rows.numel())
+    idx = torch.cat(idx)
+    src = torch.rand(idx.numel(), 3, generator=g) * 10.0 ** torch.randint(-6, 6, (idx.numel(), 1), generator=g)
+    return idx, src, counts
+
+
+def test_add_rows_adds_in_index_order(device):
+    """vecmath.add_rows_ adds a pixel's rows in the order of the index vector, bit for bit the pairs added one
+    after the other (what slot-by-slot reuse computed), with and without slot groups; on CUDA (per-slot batches)
+    too, with the CPU's bits. A plain sum in another order gives other bits, so the check can fail."""
+    from torch_restcv.vecmath import add_rows_
+
+    P = 4096
+    idx, src, counts = _slot_pairs(P)
+    ref = torch.zeros(P, 3)
+    start = 0
+    for c in counts:   # slot by slot: a pixel at most once per slot, so this is exact slot order
+        rows = idx[start:start + c]
+        ref[rows] = ref[rows] + src[start:start + c]
+        start += c
+    for groups in (counts, None):   # (CUDA without groups: one atomic batch, in no fixed order)
+        out = torch.zeros(P, 3, device=device)
+        add_rows_(out, idx.to(device), src.to(device), groups)
+        if device.type == "cpu" or groups is not None:
+            assert torch.equal(out.cpu(), ref)
+    other = torch.zeros(P, 3).index_add_(0, idx.flip(0), src.flip(0))   # the reverse order: other last bits
+    assert not torch.equal(other, ref)

@@ -12,10 +12,12 @@ calls. The component form costs more kernel calls, which only pays from a few th
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 
 __all__ = ["dot", "length_squared", "length", "unit", "normalize", "max_component", "to_local", "flip_z", "take", "put_", "add_at_",
-           "lerp"]
+           "add_rows_", "lerp"]
 
 _COMPONENT_WISE_MIN = 3 * 4096   # elements from which the component form is cheaper on CPU
 
@@ -113,6 +115,23 @@ def add_at_(dst: torch.Tensor, idx, src: torch.Tensor) -> None:
     """In place ``dst[idx] += src`` (the same arithmetic: the rows gathered, ``src`` added in the promoted dtype,
     the sum cast back), with :func:`take` and :func:`put_`."""
     put_(dst, idx, take(dst, idx) + src)
+
+
+def add_rows_(dst: torch.Tensor, idx: torch.Tensor, src: torch.Tensor, groups: Optional[list] = None) -> None:
+    """In place ``dst[idx] += src`` for an int64 index vector ``idx`` (K,) that may repeat a row, the rows added in
+    the order of ``idx``: the sums of the reuse passes' pairs, which must not depend on the device's choice of
+    order. On the CPU one ``index_add_`` (it adds its rows one after the other, in index order). On another
+    device ``index_add_`` adds the rows of one destination in any order (atomics), so with ``groups`` (the row
+    counts of consecutive groups of ``idx`` in which no row repeats, e.g. a spatial round's slots) it runs once per
+    group: the same order, and the same bits from run to run."""
+    if dst.device.type == "cpu" or groups is None:
+        dst.index_add_(0, idx, src.to(dst.dtype))
+        return
+    start = 0
+    for count in groups:
+        if count:
+            dst.index_add_(0, idx[start:start + count], src[start:start + count].to(dst.dtype))
+        start += count
 
 
 def lerp(a: torch.Tensor, b: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

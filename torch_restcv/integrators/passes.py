@@ -44,7 +44,7 @@ import torch
 from ..accel import Hit
 from ..numerics import GuardStats, finite_or_zero
 from ..scene.camera import camera_distance
-from ..vecmath import take
+from ..vecmath import add_rows_, take
 from .screen import pairwise_canonical_weight, pairwise_neighbor_weight, reproject, similar, spatial_neighbors, \
     talbot_weights
 
@@ -307,8 +307,8 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     w_all = b.weighted_target() * take(W_src, jj_all) * m_j_all
     cv_all = dom.spatial_cv_terms(res, idx_all, jj_all, a, b, mbar_all, m_j_all, W_src) if merge is not None else None
     # The collector streams slot by slot (its selection reads the running sums); the sums over the accepted
-    # neighbours are one ``index_add_`` each over the pairs in slot order, which adds them to a pixel in the
-    # order of slot-by-slot reuse (on the CPU ``index_add_`` adds its rows one after the other, in index order).
+    # neighbours are one ``add_rows_`` each over the pairs in slot order, which adds them to a pixel in the
+    # order of slot-by-slot reuse (on the CPU one ``index_add_``, elsewhere one per slot).
     start, slot_rows = 0, []
     for slot, count in enumerate(counts):
         if count == 0:
@@ -325,11 +325,12 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     def in_order(t):
         return t if order is None or t is None else take(t, order)
     idx_o = in_order(idx_all)
-    mbar_sum.index_add_(0, idx_o, in_order(mbar_all))
-    n_valid.index_add_(0, idx_o, torch.ones_like(idx_o, dtype=n_valid.dtype))
-    M.index_add_(0, idx_o, in_order(Mj))   # every accepted neighbour, empty or not: M never depends on sampled values
+    groups = [2 * c for c in counts] if reciprocal else counts   # the pairs of each slot (a pixel once in each)
+    add_rows_(mbar_sum, idx_o, in_order(mbar_all), groups)
+    add_rows_(n_valid, idx_o, torch.ones_like(idx_o, dtype=n_valid.dtype), groups)
+    add_rows_(M, idx_o, in_order(Mj), groups)   # every accepted neighbour, empty or not: M never depends on sampled values
     if merge is not None:
-        merge.add(idx_o, in_order(jj_all), *(in_order(t) for t in cv_all))
+        merge.add(idx_o, in_order(jj_all), *(in_order(t) for t in cv_all), groups=groups)
     return _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M)
 
 
@@ -348,8 +349,9 @@ def _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid
 class SpatialLinks:
     """The accepted neighbour pairs of one spatial round, kept for the CV update rounds (docs 2.4).
 
-    Shapes: ``pairs`` is a list over neighbour slots of (idx (V,), jj (V,), r (V, 3), keep (V,) bool): the
-    canonical pixels, their neighbours, the ratios applied to F_j and whether the pair's terms were finite;
+    Shapes: ``pairs`` is a list of the merges' pair batches (idx (V,), jj (V,), r (V, 3), keep (V,) bool, groups):
+    the canonical pixels, their neighbours, the ratios applied to F_j, whether the pair's terms were finite and
+    the pair counts of the batch's slots (:meth:`CVMerge.add`);
     D_sum (P, 3) Σ_j D̂_ij; n_valid (P,) the pairs kept per pixel.
     """
 
@@ -384,21 +386,23 @@ class CVMerge:
 
     def add(self, idx: torch.Tensor, jj: torch.Tensor, F_j: Optional[torch.Tensor], D: torch.Tensor,
             weight: Optional[torch.Tensor] = None, r: Optional[torch.Tensor] = None,
-            r_links: Optional[torch.Tensor] = None) -> None:
+            r_links: Optional[torch.Tensor] = None, groups: Optional[list] = None) -> None:
         """Pairs (idx, jj) (V,): neighbour estimates ``F_j`` (V, 3) (None: no history term, Decoupled),
         differences ``D`` (V, 3), weights ``weight`` (V,) (None: 1), ratios ``r`` (V, 3) applied to F_j
-        (None: 1) and ``r_links`` those the update rounds apply."""
+        (None: 1) and ``r_links`` those the update rounds apply. A pixel may occur in several pairs, which are
+        added in their order (:func:`~torch_restcv.vecmath.add_rows_`; ``groups``: the pair counts of the
+        neighbour slots, in each of which it occurs at most once)."""
         term = D if F_j is None else (F_j if r is None else r * F_j) + D
         if weight is not None:
             term = weight[:, None] * term
         good = torch.isfinite(term).all(-1) & torch.isfinite(D).all(-1)    # non-finite terms are dropped
         if self.guards is not None:
             self.guards.add(self.site, (~good).sum())
-        self.num.index_add_(0, idx, torch.where(good[:, None], term, -0.0))
-        self.den.index_add_(0, idx, torch.where(good, torch.ones_like(good, dtype=self.den.dtype) if weight is None else weight, -0.0))
+        add_rows_(self.num, idx, torch.where(good[:, None], term, -0.0), groups)
+        add_rows_(self.den, idx, torch.where(good, torch.ones_like(good, dtype=self.den.dtype) if weight is None else weight, -0.0), groups)
         if self.D_sum is not None:
-            self.D_sum.index_add_(0, idx, torch.where(good[:, None], D, -0.0))
-            self.pairs.append((idx, jj, r_links, good))
+            add_rows_(self.D_sum, idx, torch.where(good[:, None], D, -0.0), groups)
+            self.pairs.append((idx, jj, r_links, good, groups))
 
     def finish(self, F_i: torch.Tensor, k: float, M_i: Optional[torch.Tensor] = None) -> torch.Tensor:
         """(P, 3) merged F with centre weight ``k`` (times ``M_i`` when ``weighted``)."""
@@ -421,7 +425,7 @@ def spatial_update(F: torch.Tensor, links: SpatialLinks, k: float) -> torch.Tens
     those of round 0. Non-finite results keep the previous F.
     """
     acc = k * F + links.D_sum
-    for idx, jj, r, keep in links.pairs:
-        acc.index_add_(0, idx, torch.where(keep[:, None], r * take(F, jj), -0.0))
+    for idx, jj, r, keep, groups in links.pairs:
+        add_rows_(acc, idx, torch.where(keep[:, None], r * take(F, jj), -0.0), groups)
     out = acc / (links.n_valid + k).unsqueeze(-1)
     return torch.where(torch.isfinite(out).all(-1, keepdim=True), out, F)
