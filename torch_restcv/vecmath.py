@@ -16,7 +16,7 @@ from typing import Optional
 
 import torch
 
-__all__ = ["dot", "length_squared", "length", "unit", "normalize", "max_component", "to_local", "flip_z", "take", "put_", "add_at_",
+__all__ = ["dot", "length_squared", "length", "unit", "normalize", "max_component", "to_local", "flip_z", "take", "put_",
            "add_rows_", "lerp"]
 
 _COMPONENT_WISE_MIN = 3 * 4096   # elements from which the component form is cheaper on CPU
@@ -109,12 +109,6 @@ def put_(dst: torch.Tensor, idx, src: torch.Tensor) -> None:
         dst.index_copy_(0, idx, src.to(dst.dtype))
     else:
         dst[idx] = src
-
-
-def add_at_(dst: torch.Tensor, idx, src: torch.Tensor) -> None:
-    """In place ``dst[idx] += src`` (the same arithmetic: the rows gathered, ``src`` added in the promoted dtype,
-    the sum cast back), with :func:`take` and :func:`put_`."""
-    put_(dst, idx, take(dst, idx) + src)
 
 
 def add_rows_(dst: torch.Tensor, idx: torch.Tensor, src: torch.Tensor, groups: Optional[list] = None) -> None:

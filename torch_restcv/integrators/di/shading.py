@@ -167,17 +167,13 @@ class DIShading:
         for name in SHADING_FIELDS:
             if out[name] is None:
                 out[name] = _take(getattr(self, name), idx)
-        hits = PrimaryHits(**{f.name: out[f.name] if f.name in VBUFFER_FIELDS else None for f in fields(PrimaryHits)})
-        return DIShading(hits=hits, **{f.name: out.get(f.name) for f in fields(self) if f.name != "hits"})
+        return _shading_batch(out)
 
     def evaluation_rows(self, idx: torch.Tensor) -> "DIShading":
         """Rows ``idx`` (K,) of what :func:`evaluate` and :func:`visibility` read, one gather per field (the other
         fields None), as :meth:`shading_rows` gives them. For a compiled graph (:func:`evaluate_rows`), whose
         kernels read each gathered field where they use it; eager, :meth:`shading_rows`' packed gather is cheaper."""
-        # (constant field lists: dynamo cannot trace ``dataclasses.fields``)
-        hits = PrimaryHits(**{n: _take(getattr(self.hits, n), idx) if n in VBUFFER_FIELDS else None for n in _HIT_NAMES})
-        return DIShading(hits=hits, **{n: _take(getattr(self, n), idx) if n in SHADING_FIELDS else None
-                                       for n in _SHADING_NAMES if n != "hits"})
+        return _shading_batch({n: _take(getattr(self, n), idx) for n in SHADING_FIELDS})
 
     def to(self, device) -> "DIShading":
         return DIShading(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
@@ -213,6 +209,13 @@ class DIShading:
 
 _HIT_NAMES = tuple(f.name for f in fields(PrimaryHits))
 _SHADING_NAMES = tuple(f.name for f in fields(DIShading))
+
+
+def _shading_batch(rows: dict) -> DIShading:
+    """The DIShading of the :data:`SHADING_FIELDS` ``rows`` (name -> gathered rows), every other field None (constant
+    field lists: dynamo cannot trace ``dataclasses.fields``)."""
+    hits = PrimaryHits(**{n: rows.get(n) if n in VBUFFER_FIELDS else None for n in _HIT_NAMES})
+    return DIShading(hits=hits, **{n: rows.get(n) for n in _SHADING_NAMES if n != "hits"})
 
 
 @dataclass

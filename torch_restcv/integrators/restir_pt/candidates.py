@@ -520,7 +520,7 @@ class _Candidates(Recorder):
 
     def fused_args(self, lanes, m, emission, nee, last):
         own = {k: getattr(lanes, k) for k in self.fields if k not in _ENGINE_FIELDS}
-        rows = self.res.rows(lanes.lane) if self._streamed(m, emission, nee and not last, False) else (None, None)
+        rows = self.res.rows(lanes.lane) if self._streamed(m, emission, nee, False) else (None, None)   # (nee: not last)
         return dict(own=own, rule=self.rule, opt=self.opt, w_rows=rows[0], F_rows=rows[1])
 
     def fused_vertex(self, lanes, m, out):
