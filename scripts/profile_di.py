@@ -8,7 +8,8 @@ each in turn, ``--frames`` rounds, so that load on a shared machine hits all of 
 table gives the median over the rounds of every ``frame.stats["time.*"]`` stage in ms (the
 ``di.*`` rows are the ReSTIR DI stages: ``di.light_candidates``, ``di.bsdf_candidate``, ``di.ris``,
 ``di.initial_visibility`` inside ``di.initial``; ``di.shadow`` / ``di.bsdf_ray`` are the Embree
-parts of all of them), the frame's CPU time (``cpu_total``, process time: less sensitive than the
+parts of all of them; the script renders eager: with ``compile: on`` the initial pass is one graph and only
+``di.initial`` is timed), the frame's CPU time (``cpu_total``, process time: less sensitive than the
 wall-clock stages to other processes on a shared machine) and each method's frame time over the
 ``pt`` 1-spp frame of its checkout (wall and CPU).
 

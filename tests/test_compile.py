@@ -485,6 +485,39 @@ def test_di_cross_evaluations_gathered_in_the_graph_give_eager_bits(tmp_path, mo
         assert torch.equal(f.color, g.color)
 
 
+@pytest.mark.parametrize("seed,lights,method", [(2, "all", "restcv_di"), (1, "area", "restir_di"), (6, "all", "restcv")])
+def test_di_initial_pass_as_one_masked_graph_gives_eager_bits(tmp_path, monkeypatch, seed, lights, method):
+    """Run as is (a stand-in compile), ReSTIR DI's initial pass as the one fixed-shape stage ``di_initial`` (every
+    row, those without a non-delta lobe and the misses masked, the BSDF candidate's ray through the ``intersect``
+    op) gives the bits of eager's pass over the compacted live rows: generated scenes with delta BSDFs on 7 to 85
+    of 120 pixels and misses, every kind of light or area lights alone, moving shapes and camera (the later frames'
+    temporal and spatial passes read the masked rows' reservoirs)."""
+    from torch_restcv.integrators.di.shading import DIShading
+    from torch_restcv.scene.camera import film_position, generate_rays
+
+    rs = generate_scene(seed, tmp_path, width=12, height=10, motion=True, frames=3, lights=lights)
+    scene = trc.load_scene(str(rs.xml))
+    cfg = dict(method=method, max_depth=3, seed=3, width=12, height=10)
+    eager = trc.Renderer(scene, trc.RenderConfig(aovs=[], **cfg), animation=rs.animation)
+    monkeypatch.setattr(torch, "compile", lambda fn, **kwargs: fn)
+    monkeypatch.setattr(compiled, "_COMPILED", {})
+    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg), animation=rs.animation)
+    o, d = generate_rays(r.camera, film_position(torch.arange(120), 12, 10, 0.5), 12, 10)
+    surf = DIShading.from_hits(r.ctx, r.ctx.intersector.intersect(o, d), o, d)
+    assert bool((surf.valid & ~surf.smooth).any()) and bool(surf.smooth.any())   # masked rows and live ones
+    spy = _CallSpy(r.ctx.stages.di_initial)
+    r.ctx.stages.di_initial = spy
+    for _ in range(3):
+        f, g = r.render_frame(), eager.render_frame()
+        assert float(g.color.amax()) > 0
+        assert torch.equal(f.color, g.color)
+        assert f.stats["nonfinite"] == g.stats["nonfinite"]
+        a, b = r._di_state.reservoir, eager._di_state.reservoir   # the kept reservoirs, samples included
+        assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in ("W", "M", "F", "p_hat", "w_sum"))
+        assert a.y.keys() == b.y.keys() and all(torch.equal(a.y[k], b.y[k]) for k in a.y)
+    assert spy.calls == 3
+
+
 def test_masked_di_visibility_equals_the_compacted_one(tmp_path):
     """DI's fixed-shape visibility (an intersector id: every row in the batch, the others masked; what the
     compiled stage traces) answers exactly as the compacted eager one, for area-light points, environment

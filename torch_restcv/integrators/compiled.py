@@ -50,9 +50,10 @@ renderer shares the one graph. The hybrid shift's :data:`SHIFT_STAGES` do the sa
 (the reconnection with its visibility ray, ``occluded``) and ``replay_vertex`` (one replayed prefix
 vertex with its continuation ray, ``intersect``); the shift's row selections (``nonzero`` of the
 lanes still alive, the gathers and scatters of their rows) stay eager between the graphs. ReSTIR DI's
-:data:`DI_STAGES` do the same for the direct light: the initial light candidates (light sampling and the
-K BSDF evaluations per pixel), every evaluation of a light sample at a surface, and the reuse passes'
-cross evaluations with the gathers of their rows and their shadow rays (the passes compact the rows that
+:data:`DI_STAGES` do the same for the direct light: the whole initial pass (light sampling and the K BSDF
+evaluations per pixel, the BSDF candidate with its ray, the RIS pick and the chosen sample's shadow ray, over
+every pixel with those that cannot resample masked), every evaluation of a light sample at a surface, and the
+reuse passes' cross evaluations with the gathers of their rows and their shadow rays (the passes compact the rows that
 hold a sample first: 1 % to 75 % of them, so masking the others would cost more). A DI stage's lane count is
 that of its surfaces (``len`` of the DIShading batch; ``di_evaluate_rows``: its m pairs, and the P rows of the
 V-buffer it gathers from are lanes too) and, with ``per_surface`` = k, the k N light samples'. ReSTIR PT's :data:`CANDIDATE_STAGES` are the candidate
@@ -112,14 +113,16 @@ _WITH_QUERY = ("sample_emitter_visible",)   # bounce-engine stages whose graph h
 #: through the ``intersect`` op). The compactions between them (``nonzero`` of the lanes that go on,
 #: their gathers and scatters) stay eager in ``shift_paths``.
 SHIFT_STAGES = ("reconnect", "replay_vertex")
-#: ReSTIR DI's stages (integrators/restir_di.py, di/shading.py), each one graph: ``di_light_candidates`` the
-#: initial RIS candidates (light sampling, the K BSDF evaluations per pixel at L K lanes, the RIS weights:
-#: ``restir_di.light_candidates``), ``di_evaluate`` a light sample's evaluation at a surface (``evaluate``:
-#: the initial pick, the BSDF candidate, the CV's own terms, the shading) and ``di_evaluate_rows`` the reuse
+#: ReSTIR DI's stages (integrators/restir_di.py, di/shading.py), each one graph: ``di_initial`` the initial pass
+#: (``restir_di.initial_reservoirs``: the light candidates, i.e. light sampling, the K BSDF evaluations per pixel at
+#: K N lanes and the RIS weights; the BSDF candidate with its ray through the ``intersect`` op; the RIS pick and the
+#: chosen sample's shadow ray through ``occluded``; fixed shape, the pixels without a non-delta lobe masked; eager,
+#: ``ReSTIRDI._initial`` compacts them), ``di_evaluate`` a light sample's
+#: evaluation at a surface (``evaluate``: the CV's own terms, the shading) and ``di_evaluate_rows`` the reuse
 #: passes' cross evaluations (``evaluate_rows``: the gathers of the V-buffer rows and light samples, the
 #: evaluation and its shadow rays through the ``occluded`` op, at the rows that hold a sample, which the passes
 #: compact). The passes' pair selections stay eager between them.
-DI_STAGES = ("di_light_candidates", "di_evaluate", "di_evaluate_rows")
+DI_STAGES = ("di_initial", "di_evaluate", "di_evaluate_rows")
 #: ReSTIR PT's candidate stages (integrators/restir_pt/candidates.py), the candidate recorder's work at a vertex:
 #: ``candidate_events`` every event of the vertex (its emitter hit, NEE and delta-light NEE as path samples, their
 #: guards, RIS weights and the streaming choice against the lanes' reservoir rows: ``vertex_events``) and
@@ -136,7 +139,7 @@ PT_STAGES = ("radiance_vertex",)
 #: place of the radiance sum); the bounce engine calls it in place of the stages above for the candidate recorder.
 #: The reservoir rows' gather and write-back, the misses and the compaction between vertices stay eager.
 CANDIDATE_VERTEX_STAGES = ("candidate_vertex",)
-_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_evaluate_rows",) + PT_STAGES + CANDIDATE_VERTEX_STAGES   # stages that get the intersector's id as ``scene_id``
+_QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_initial", "di_evaluate_rows") + PT_STAGES + CANDIDATE_VERTEX_STAGES   # stages that get the intersector's id as ``scene_id``
 
 
 
@@ -153,7 +156,7 @@ def _own() -> dict:
         from .di import shading
         from .restir_pt import candidates
 
-        _OWN.update(di_light_candidates=restir_di.light_candidates, di_evaluate=shading.evaluate,
+        _OWN.update(di_initial=restir_di.initial_reservoirs, di_evaluate=shading.evaluate,
                     di_evaluate_rows=shading.evaluate_rows,
                     candidate_events=candidates.vertex_events,
                     candidate_scatter=candidates.vertex_scatter, radiance_vertex=path.radiance_vertex,

@@ -140,10 +140,11 @@ from typing import Optional
 import torch
 
 from ..accel import offset_ray_origin
+from ..accel.ops import intersect
 from ..config import DISettings
 from ..cv import center_weight_closed_form
 from ..numerics import GuardStats, finite_or_zero, safe_div
-from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, update, update_rows_
+from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, select_rows, update, update_rows_
 from ..sampling import Dim, Sampler, to_world
 from ..sampling.delta_lights import DIRECTIONAL
 from ..sampling.lights import AliasTable
@@ -340,12 +341,22 @@ class ReSTIRDI(Integrator):
 
         Only pixels whose BSDF has a non-delta lobe (``surf.smooth``, the "live" rows) can have p̂ > 0:
         the RIS runs over those rows alone and the others keep an empty reservoir (W = 0, M = 1).
-        Stage timings: ``di.light_candidates``, ``di.bsdf_candidate``, ``di.ris``, ``di.initial_visibility``.
+        Eager, the live rows are compacted and the stage timings are ``di.light_candidates``,
+        ``di.bsdf_candidate``, ``di.ris`` and ``di.initial_visibility``; with compiled stages the whole pass is
+        the one fixed-shape graph ``di_initial`` (:func:`initial_reservoirs`, the other rows masked), timed as
+        ``di.initial`` only.
         """
         ctx, opt = self.ctx, self.opt
         n, dev = len(surf), pix.device
-        K = int(opt.light_candidates) if ctx.emitters.num_emitters > 0 or self.p_env > 0 or self.p_delta > 0 else 0
+        K = self._light_count()
         nB = 1 if opt.bsdf_candidate else 0
+        if ctx.stages.on and n > 1 and K + nB > 0:
+            keys = sampler.key(pix[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1) if K > 0 else None
+            res, L_direct, caught = ctx.stages.di_initial(ctx, self, surf, key0, keys, self.lights, nB,
+                                                          per_surface=max(K, 1))
+            for site, count in caught.items():
+                guards.add(site, count)
+            return res, L_direct
         L_direct = torch.zeros(n, 3, device=dev)
         empty = Reservoir.empty(self._y_empty(n, dev), M=1.0)
         live = torch.nonzero(surf.smooth).flatten()
@@ -364,39 +375,32 @@ class ReSTIRDI(Integrator):
         # added directly (no reservoir).
         t0 = time.perf_counter()
         if nB:
-            yb = self._bsdf_candidate(surf, key0, L_direct, guards)
+            yb, L_direct = bsdf_candidate(ctx, self, surf, key0, guards)
             yb = {k: take(v, live) for k, v in yb.items()}
             ev = ctx.stages.di_evaluate(sl, yb, self.lights, self.target, need_g=False)
-            src = K * self._light_pdf(yb) if K > 0 else torch.zeros_like(ev.pdf_b)
-            src = src + ev.pdf_b
-            w = safe_div(ev.p_hat * (K + nB), src)
-            ys.append({k: v[:, None] for k, v in yb.items()})
-            ws.append(w[:, None])
-            ps.append(ev.p_hat[:, None])
+            _add_bsdf_candidate(self, yb, ev, K, nB, ys, ws, ps)
         ctx.timed("di.bsdf_candidate", t0)
         if not ws or live.numel() == 0:
             return empty, L_direct
 
         t0 = time.perf_counter()
-        y = {k: torch.cat([c[k] for c in ys], dim=1) for k in ys[0]}
         u_sel = Sampler.uniform(key0[live], 0, Dim.RESERVOIR, 1)[:, 0]
-        res = resample(y, torch.cat(ws, 1), u_sel, torch.cat(ps, 1),
-                       M=torch.full((live.numel(),), float(K + nB), device=dev), guards=guards)
-        res = finalize_ris(res, guards=guards)
-        res.M = torch.ones_like(res.M)
+        res = _initial_pick(ys, ws, ps, u_sel, K + nB, guards)
         ctx.timed("di.ris", t0)
 
         # Visibility of the chosen candidate: occluded -> W = 0 (and p̂ V = 0).
         t0 = time.perf_counter()
         ev = ctx.stages.di_evaluate(sl, res.y, self.lights, self.target, need_g=self.cv)
         vis = visibility(ctx.intersector, sl, ev, res.W > 0, ctx.timings, directions=self._far)
-        res.W = torch.where(vis, res.W, torch.zeros_like(res.W))
-        res.p_hat = torch.where(vis, res.p_hat, torch.zeros_like(res.p_hat))
-        if self.cv:
-            res.F = finite_or_zero(res.W[:, None] * ev.g, guards, "di.cv_initial")
+        res = _visible_only(res, vis, ev, self.cv, guards)
         res = empty.scatter(live, res)
         ctx.timed("di.initial_visibility", t0)
         return res, L_direct
+
+    def _light_count(self) -> int:
+        """K, the light candidates per pixel of the initial RIS (0 without any light to sample)."""
+        ctx = self.ctx
+        return int(self.opt.light_candidates) if ctx.emitters.num_emitters > 0 or self.p_env > 0 or self.p_delta > 0 else 0
 
     def _delta_direct(self, surf: DIShading, key0, guards: GuardStats) -> torch.Tensor:
         """(N, 3) direct light from the delta lights at the primary hits, not resampled.
@@ -502,50 +506,8 @@ class ReSTIRDI(Integrator):
         dev = live.device
         nl = live.numel()
         keys = sampler.key(live[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1)   # (L K,) pixel-major
-        y, w, p_hat = self.ctx.stages.di_light_candidates(self, keys, sl, self.lights, nB, per_surface=K)
+        y, w, p_hat = light_candidates(self, keys, sl, self.lights, nB, per_surface=K)
         return {k: v.view(nl, K, *v.shape[1:]) for k, v in y.items()}, w.view(nl, K), p_hat.view(nl, K)
-
-    def _bsdf_candidate(self, surf: DIShading, key0, L_direct: torch.Tensor, guards: GuardStats) -> dict:
-        """Trace one BSDF sample per pixel: the light point it hits (``tri`` -1 if none) as payload
-        (N rows); light reached through a delta lobe is added to ``L_direct`` (N, 3) in place,
-        exactly as ``pt`` adds it. An escaped ray of a non-delta lobe is an environment candidate
-        (``tri`` = ``ENV_TRI``, ``dir``) with environment candidates; without them it is added to
-        ``L_direct`` too (BSDF sampling alone, MIS weight 1)."""
-        ctx = self.ctx
-        n, dev = len(surf), key0.device
-        u = Sampler.uniform(key0, 0, Dim.BSDF_LOBE, 3)
-        bs = surf.bsdf.sample(surf.wo, u[:, 0], u[:, 1:3])
-        yb = self._y_empty(n, dev)
-        idx = torch.nonzero(surf.valid & bs.valid).flatten()
-        if idx.numel() == 0:
-            return yb
-        dw = to_world(take(bs.wi, idx), take(surf.s, idx), take(surf.t, idx), take(surf.ns, idx))
-        dw = unit(dw)
-        t1 = time.perf_counter()
-        h = ctx.intersector.intersect(offset_ray_origin(take(surf.p, idx), take(surf.ng, idx), dw), dw)
-        ctx.timed("di.bsdf_ray", t1)
-        prim = h.prim.clamp_min(0)
-        Le = ctx.geometry.emission_at(prim, h.bary)
-        emits = h.valid & (dot(ctx.geometry.face_normal[prim], dw) < 0) & (max_component(Le) > 0)
-        weight = take(bs.weight, idx).to(torch.float32)
-        delta = take(bs.delta, idx)
-        direct = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
-        escaped = ~h.valid
-        if ctx.environment is not None:
-            # Escaped: the environment by BSDF sampling alone (not resampled), all of it without
-            # environment candidates, else only through delta lobes (the rest is a candidate below).
-            add = escaped if self.env is None else escaped & delta
-            direct = direct + torch.where(add[:, None], weight * ctx.environment.eval(dw), torch.zeros_like(Le))
-        put_(L_direct, idx, finite_or_zero(direct, guards, "di.bsdf_direct"))
-        cand = emits & ~delta
-        tri = torch.where(cand, h.prim, torch.full_like(h.prim, -1))
-        if self.env is not None:
-            to_env = escaped & ~delta
-            tri = torch.where(to_env, torch.full_like(tri, ENV_TRI), tri)
-            put_(yb["dir"], idx, torch.where(to_env[:, None], dw, torch.zeros_like(dw)))
-        put_(yb["tri"], idx, tri)
-        put_(yb["bary"], idx, h.bary)
-        return yb
 
     # ------------------------------------------------------------------------------------------
     def _cross_at(self, surfaces: DIShading, dst: torch.Tensor, y: dict, src, rows: torch.Tensor, ctx=None,
@@ -769,14 +731,159 @@ def light_candidates(integ: ReSTIRDI, keys: torch.Tensor, sl: DIShading, lights:
     RIS weights over K light and ``nB`` BSDF candidates, ``(K + nB) p̂ / (K p_light + nB p_bsdf)``. Returns
     ``(y, w (L K,), p̂ (L K,))``.
 
-    The ``di_light_candidates`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, the light
-    sampling, the L K BSDF evaluations and the weights are one graph."""
+    Compiled stages run it inside the ``di_initial`` graph (:func:`initial_reservoirs`)."""
     K = int(per_surface)
     u = Sampler.uniform(keys, 0, Dim.LIGHT_SELECT, 3)
     y, p_light = integ._sample_lights(u)
     ev = evaluate(sl, y, lights, integ.target, need_g=False, per_surface=K)
     src = K * p_light + nB * ev.pdf_b
     return y, safe_div(ev.p_hat * (K + nB), src), ev.p_hat
+
+
+def bsdf_candidate(ctx, integ: ReSTIRDI, surf: DIShading, key0: torch.Tensor, guards: Optional[GuardStats],
+                   scene_id: Optional[int] = None) -> tuple[dict, torch.Tensor]:
+    """One BSDF sample per pixel of ``surf`` (N rows, RNG keys ``key0``) traced to what it hits: ``(y, direct)``.
+
+    ``y`` is the light point it reaches as a payload (N rows, ``tri`` -1 where none); ``direct`` (N, 3) the light
+    reached through a delta lobe, added unresampled exactly as ``pt`` adds it. An escaped ray of a non-delta lobe
+    is an environment candidate (``tri`` = ``ENV_TRI``, ``dir``) with environment candidates; without them it
+    goes to ``direct`` too (BSDF sampling alone, MIS weight 1).
+
+    Eager (``scene_id`` None) the rows that trace a ray are compacted and traced by the intersector (timing
+    ``di.bsdf_ray``); with an intersector id it is fixed shape for a compiled stage: every row, the others
+    masked (tmax = -1 traces nothing), through the ``torch_restcv::intersect`` op, with the same values.
+    """
+    n, dev = len(surf), key0.device
+    u = Sampler.uniform(key0, 0, Dim.BSDF_LOBE, 3)
+    bs = surf.bsdf.sample(surf.wo, u[:, 0], u[:, 1:3])
+    y = integ._y_empty(n, dev)
+    direct = torch.zeros(n, 3, device=dev)
+    traced = surf.valid & bs.valid
+    if scene_id is None:
+        idx = torch.nonzero(traced).flatten()
+        if idx.numel() == 0:
+            return y, direct
+
+        def rows(t):
+            return take(t, idx)
+    else:
+        def rows(t):
+            return t
+    dw = unit(to_world(rows(bs.wi), rows(surf.s), rows(surf.t), rows(surf.ns)))
+    o = offset_ray_origin(rows(surf.p), rows(surf.ng), dw)
+    if scene_id is None:
+        t1 = time.perf_counter()
+        h = ctx.intersector.intersect(o, dw)
+        ctx.timed("di.bsdf_ray", t1)
+    else:
+        far = torch.full((n,), float("inf"), device=dev)
+        h = intersect(scene_id, o, dw, torch.where(traced, far, -torch.ones_like(far)))
+    prim = h.prim.clamp_min(0)
+    Le = ctx.geometry.emission_at(prim, h.bary)
+    emits = h.valid & (dot(ctx.geometry.face_normal[prim], dw) < 0) & (max_component(Le) > 0)
+    weight = rows(bs.weight).to(torch.float32)
+    delta = rows(bs.delta)
+    d = torch.where((delta & emits)[:, None], weight * Le, torch.zeros_like(Le))
+    escaped = ~h.valid
+    if ctx.environment is not None:
+        # Escaped: the environment by BSDF sampling alone (not resampled), all of it without
+        # environment candidates, else only through delta lobes (the rest is a candidate below).
+        add = escaped if integ.env is None else escaped & delta
+        d = d + torch.where(add[:, None], weight * ctx.environment.eval(dw), torch.zeros_like(Le))
+    tri = torch.where(emits & ~delta, h.prim, torch.full_like(h.prim, -1))
+    dirs = None
+    if integ.env is not None:
+        to_env = escaped & ~delta
+        tri = torch.where(to_env, torch.full_like(tri, ENV_TRI), tri)
+        dirs = torch.where(to_env[:, None], dw, torch.zeros_like(dw))
+    if scene_id is None:
+        put_(direct, idx, finite_or_zero(d, guards, "di.bsdf_direct"))
+        put_(y["tri"], idx, tri)
+        put_(y["bary"], idx, h.bary)
+        if dirs is not None:
+            put_(y["dir"], idx, dirs)
+        return y, direct
+    direct = finite_or_zero(torch.where(traced[:, None], d, direct), guards, "di.bsdf_direct")
+    y["tri"] = torch.where(traced, tri, y["tri"])
+    y["bary"] = torch.where(traced[:, None], h.bary, y["bary"])
+    if dirs is not None:
+        y["dir"] = torch.where(traced[:, None], dirs, y["dir"])
+    return y, direct
+
+
+def _add_bsdf_candidate(integ: ReSTIRDI, y: dict, ev, K: int, nB: int, ys: list, ws: list, ps: list) -> None:
+    """Append the BSDF candidate ``y`` (N rows, evaluated as ``ev``) to the initial RIS's candidate lists, with its
+    balance-heuristic weight ``(K + nB) p̂ / (K p_light + nB p_bsdf)``."""
+    src = K * integ._light_pdf(y) if K > 0 else torch.zeros_like(ev.pdf_b)
+    src = src + ev.pdf_b
+    ys.append({k: v[:, None] for k, v in y.items()})
+    ws.append(safe_div(ev.p_hat * (K + nB), src)[:, None])
+    ps.append(ev.p_hat[:, None])
+
+
+def _initial_pick(ys: list, ws: list, ps: list, u: torch.Tensor, count: int, guards: Optional[GuardStats],
+                  live: Optional[torch.Tensor] = None) -> Reservoir:
+    """The initial RIS pick over the candidate lists (each (N, k) with its payload), one uniform ``u`` (N,) per
+    row: W = w_sum / (p̂ ``count``), then M = 1. ``live`` (N,) bool: the rows that resample (the others get no
+    candidate: w_sum = W = p̂ = 0)."""
+    y = {k: torch.cat([c[k] for c in ys], dim=1) for k in ys[0]}
+    w = torch.cat(ws, 1)
+    if live is not None:
+        w = torch.where(live[:, None], w, torch.zeros_like(w))
+    res = resample(y, w, u, torch.cat(ps, 1), M=torch.full(u.shape, float(count), device=u.device), guards=guards)
+    res = finalize_ris(res, guards=guards)
+    res.M = torch.ones_like(res.M)
+    return res
+
+
+def _visible_only(res: Reservoir, vis: torch.Tensor, ev, cv: bool, guards: Optional[GuardStats],
+                  live: Optional[torch.Tensor] = None) -> Reservoir:
+    """The initial reservoirs after their sample's visibility ``vis`` (N,): occluded -> W = p̂ V = 0; with the
+    CV, F = W g (``live``: g counts at those rows only)."""
+    res.W = torch.where(vis, res.W, torch.zeros_like(res.W))
+    res.p_hat = torch.where(vis, res.p_hat, torch.zeros_like(res.p_hat))
+    if cv:
+        g = ev.g if live is None else torch.where(live[:, None], ev.g, torch.zeros_like(ev.g))
+        res.F = finite_or_zero(res.W[:, None] * g, guards, "di.cv_initial")
+    return res
+
+
+def initial_reservoirs(ctx, integ: ReSTIRDI, surf: DIShading, key0: torch.Tensor, keys: Optional[torch.Tensor],
+                       lights: LightTable, nB: int, per_surface: int, scene_id: Optional[int] = None):
+    """ReSTIR DI's initial pass as one fixed-shape pass over every row of ``surf`` (N): the K = ``per_surface``
+    light candidates of ``keys`` (N K,) (None: no light candidate), the BSDF candidate with its ray
+    (:func:`bsdf_candidate`), the RIS pick and the chosen sample's shadow ray, with the rows that are not live
+    (``surf.smooth`` False: no non-delta lobe) masked, exactly what :meth:`ReSTIRDI._initial` computes at the live
+    rows it compacts, and its empty reservoir elsewhere.
+
+    Returns ``(reservoirs (N), direct (N, 3), caught)``: the light reached through delta lobes and the rows the
+    guards caught per site, for the caller to book (a graph does not write to the frame's counters).
+
+    The ``di_initial`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, with ``scene_id`` the
+    intersector's id, it is one graph with its two ray queries inside.
+    """
+    caught = GuardStats()
+    scene = ctx.intersector.id if scene_id is None else scene_id   # (called as is: still the fixed-shape form)
+    n, dev = len(surf), key0.device
+    live = surf.smooth
+    K = int(per_surface) if keys is not None else 0
+    ys, ws, ps = [], [], []
+    if K > 0:
+        y, w, p = light_candidates(integ, keys, surf, lights, nB, per_surface=K)
+        ys.append({k: v.view(n, K, *v.shape[1:]) for k, v in y.items()})
+        ws.append(w.view(n, K))
+        ps.append(p.view(n, K))
+    direct = torch.zeros(n, 3, device=dev)
+    if nB:
+        yb, direct = bsdf_candidate(ctx, integ, surf, key0, caught, scene)
+        _add_bsdf_candidate(integ, yb, evaluate(surf, yb, lights, integ.target, need_g=False), K, nB, ys, ws, ps)
+    u = Sampler.uniform(key0, 0, Dim.RESERVOIR, 1)[:, 0]
+    res = _initial_pick(ys, ws, ps, u, K + nB, caught, live)
+    ev = evaluate(surf, res.y, lights, integ.target, need_g=integ.cv)
+    vis = visibility(scene, surf, ev, res.W > 0, directions=integ._far)
+    res = _visible_only(res, vis, ev, integ.cv, caught, live)
+    res.y = select_rows(live, res.y, integ._y_empty(n, dev))
+    return res, direct, dict(caught.counts)
 
 
 def _kept(tri: torch.Tensor) -> torch.Tensor:
