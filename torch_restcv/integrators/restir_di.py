@@ -354,8 +354,9 @@ class ReSTIRDI(Integrator):
             keys = sampler.key(pix[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1) if K > 0 else None
             res, L_direct, caught = ctx.stages.di_initial(ctx, self, surf, key0, keys, self.lights, nB,
                                                           per_surface=max(K, 1))
-            for site, count in caught.items():
-                guards.add(site, count)
+            if guards.count:
+                for site, count in caught.items():
+                    guards.add(site, count)
             return res, L_direct
         L_direct = torch.zeros(n, 3, device=dev)
         empty = Reservoir.empty(self._y_empty(n, dev), M=1.0)
