@@ -348,7 +348,7 @@ class ReSTIRDI(Integrator):
         """
         ctx, opt = self.ctx, self.opt
         n, dev = len(surf), pix.device
-        K = self._light_count()
+        K = int(opt.light_candidates) if ctx.emitters.num_emitters > 0 or self.p_env > 0 or self.p_delta > 0 else 0
         nB = 1 if opt.bsdf_candidate else 0
         if ctx.stages.on and n > 1 and K + nB > 0:
             keys = sampler.key(pix[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1) if K > 0 else None
@@ -397,11 +397,6 @@ class ReSTIRDI(Integrator):
         res = empty.scatter(live, res)
         ctx.timed("di.initial_visibility", t0)
         return res, L_direct
-
-    def _light_count(self) -> int:
-        """K, the light candidates per pixel of the initial RIS (0 without any light to sample)."""
-        ctx = self.ctx
-        return int(self.opt.light_candidates) if ctx.emitters.num_emitters > 0 or self.p_env > 0 or self.p_delta > 0 else 0
 
     def _delta_direct(self, surf: DIShading, key0, guards: GuardStats) -> torch.Tensor:
         """(N, 3) direct light from the delta lights at the primary hits, not resampled.
