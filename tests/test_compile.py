@@ -166,12 +166,13 @@ def test_compiled_shift_equals_eager(box, method):
     """ReSTIR PT and restcv with a moving camera (temporal and spatial shifts): the hybrid shift's
     reconnection and prefix replay run as their compiled stages (one graph each, with the occluded /
     intersect op inside; compile.eager empty), so does each vertex of the candidates (one graph,
-    compiled.CANDIDATE_VERTEX_STAGES), and the frames equal eager to float rounding."""
+    compiled.CANDIDATE_VERTEX_STAGES) and each spatial round's pair terms (compiled.PASS_STAGES: restcv's with
+    its CV terms, its direct light's), and the frames equal eager to float rounding."""
     anim = moving_camera(box)
     _, eager = render(box, 4, animation=anim, method=method, max_depth=4, seed=3)
     r = trc.Renderer(box, trc.RenderConfig(aovs=[], method=method, max_depth=4, seed=3, compile="on"), animation=anim)
     spies = []
-    for name in compiled.SHIFT_STAGES + compiled.CANDIDATE_VERTEX_STAGES:
+    for name in compiled.SHIFT_STAGES + compiled.CANDIDATE_VERTEX_STAGES + compiled.PASS_STAGES:
         assert isinstance(getattr(r.ctx.stages, name), compiled._CompiledStage)
         spies.append(_CallSpy(getattr(r.ctx.stages, name)))
         setattr(r.ctx.stages, name, spies[-1])
@@ -269,7 +270,8 @@ def test_masked_dispatch_only_for_multi_kind_tables():
 def _spy_stages(r):
     """Wrap every compiled stage of renderer ``r`` in a :class:`_CallSpy`; returns them by name."""
     spies = {}
-    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES + compiled.CANDIDATE_STAGES):
+    for name in dict.fromkeys(compiled.STAGES + compiled._QUERY + compiled.DI_STAGES + compiled.CANDIDATE_STAGES
+                              + compiled.PASS_STAGES):
         stage = getattr(r.ctx.stages, name)
         assert isinstance(stage, compiled._CompiledStage)
         spies[name] = _CallSpy(stage)
@@ -452,7 +454,7 @@ def test_compiled_di_stages_equal_eager(box, method):
     r = trc.Renderer(box, trc.RenderConfig(aovs=[], method=method, seed=3, compile="on"), animation=anim)
     spies = _spy_stages(r)
     comp = [r.render_frame() for _ in range(4)]
-    _assert_bsdf_stages_compiled(spies, compiled.DI_STAGES)
+    _assert_bsdf_stages_compiled(spies, compiled.DI_STAGES + ("light_pair_terms",))   # (its CV terms in restcv_di)
     # (a stage compiles one graph per argument layout it meets, all within the first frames of reuse)
     assert comp[-1].stats["compile.eager"] == [] and comp[-1].stats["compile.graphs"] == 0
     for e, c in zip(eager, comp):
@@ -516,6 +518,118 @@ def test_di_initial_pass_as_one_masked_graph_gives_eager_bits(tmp_path, monkeypa
         assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in ("W", "M", "F", "p_hat", "w_sum"))
         assert a.y.keys() == b.y.keys() and all(torch.equal(a.y[k], b.y[k]) for k in a.y)
     assert spy.calls == 3
+
+
+@pytest.mark.parametrize("method,reuse", [("restir_pt", {}), ("restcv", {"pattern": "reciprocal"}), ("decoupled", {}),
+                                          ("const_ratio", {"spatial_update_rounds": 2}), ("stcv", {}),
+                                          ("restcv", {"duplication_map": True, "duplication_mode": "roulette"}),
+                                          ("restir_di", {"pattern": "reciprocal"}), ("restcv_di", {})])
+def test_reuse_pass_terms_as_graphs_give_eager_bits(tmp_path, monkeypatch, method, reuse):
+    """Run through a stand-in compile, the reuse passes' own arithmetic as the stages of ``compiled.PASS_STAGES``
+    gives eager's bits: a spatial round's pair terms (the pairwise MIS and resampling weights and the CV modes'
+    merge terms); ReSTIR DI's streaming of the round's candidates over every pixel, where eager streams the pairs'
+    rows; the temporal pass's Talbot weights, pick, W and CV update. A generated scene with every kind of
+    light and moving shapes, each CV mode of the paths (its ratios, Decoupled's lone estimate, STCV's kept
+    samples, the update rounds' links, the history roulette of the duplication map), ReSTIR DI with and without
+    its CV, and the reciprocal pattern; the guards' counts agree."""
+    rs = generate_scene(4, tmp_path, width=12, height=10, motion=True, frames=3, lights="all")
+    scene = trc.load_scene(str(rs.xml))
+    key = "di" if method.endswith("_di") else "pt_reuse"
+    cfg = dict(method=method, max_depth=3, seed=5, width=12, height=10, **{key: reuse})
+    eager = trc.Renderer(scene, trc.RenderConfig(aovs=[], **cfg), animation=rs.animation)
+    # A new function object as the pass stages' stand-in: their calls take the compiled stages' path (fresh
+    # contiguous arguments, the lanes marked), the other stages stay eager.
+    own = {compiled._own()[name] for name in compiled.PASS_STAGES}
+    monkeypatch.setattr(torch, "compile", lambda fn, **kwargs: (lambda *a, **k: fn(*a, **k)) if fn in own else fn)
+    monkeypatch.setattr(compiled, "_COMPILED", {})
+    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg), animation=rs.animation)
+    spies = {name: _CallSpy(getattr(r.ctx.stages, name)) for name in compiled.PASS_STAGES}
+    for name, spy in spies.items():
+        assert isinstance(spy.fn, compiled._CompiledStage) and spy.fn.fn is not spy.fn.eager
+        setattr(r.ctx.stages, name, spy)
+    for _ in range(3):
+        f, g = r.render_frame(), eager.render_frame()
+        assert float(g.color.amax()) > 0
+        assert torch.equal(f.color, g.color)
+        assert f.stats["nonfinite"] == g.stats["nonfinite"]
+    # a spatial round every frame, a temporal pass from the second; the path methods' direct light is ReSTIR DI's
+    assert spies["light_pair_terms"].calls >= 3 and spies["light_temporal_terms"].calls >= 2
+    assert spies["light_spatial_pick"].calls == 3
+    paths = key == "pt_reuse"
+    assert spies["path_pair_terms"].calls == (3 if paths else 0)
+    assert spies["path_temporal_terms"].calls == (2 if paths else 0)
+
+
+@pytest.mark.parametrize("seed,method,reuse", [(1, "restir_pt", {}), (5, "restcv", {"reconnection": "roughness"}),
+                                               (6, "restcv", {"shift": "random_replay"})])
+def test_replay_end_as_one_graph_gives_eager_bits(tmp_path, monkeypatch, seed, method, reuse):
+    """Run as is (a stand-in compile), the end of a path the hybrid shift replays to its last vertex as the stage
+    ``replay_end`` (interaction, shading, the emitter hit, NEE to area and delta lights and the environment, with
+    the shadow rays through the ``occluded`` op on the intersector's id) gives the bits of eager's end with its
+    host-side shadow rays: generated scenes with every kind of light and material, moving shapes, both rc rules and
+    random replay."""
+    rs = generate_scene(seed, tmp_path, width=12, height=10, motion=True, frames=3, lights="all")
+    scene = trc.load_scene(str(rs.xml))
+    cfg = dict(method=method, max_depth=4, seed=2, width=12, height=10, pt_reuse=reuse)
+    eager = trc.Renderer(scene, trc.RenderConfig(aovs=[], **cfg), animation=rs.animation)
+    # The stand-in of replay_end's compile is a new function object, so that the stage takes its compiled path
+    # (the plain bounce functions, the occluded op on the intersector's id); the other stages stay eager.
+    ids = []
+
+    def stand_in(fn, **kwargs):
+        if fn is not hybrid._replay_end:
+            return fn
+        return lambda *a, **k: ids.append(k["scene_id"]) or fn(*a, **k)
+
+    monkeypatch.setattr(torch, "compile", stand_in)
+    monkeypatch.setattr(compiled, "_COMPILED", {})
+    r = trc.Renderer(scene, trc.RenderConfig(aovs=[], compile="on", **cfg), animation=rs.animation)
+    stage, lanes = r.ctx.stages.replay_end, []
+    r.ctx.stages.replay_end = lambda *a, **k: lanes.append(a[2].shape[0]) or stage(*a, **k)
+    for _ in range(3):
+        f, g = r.render_frame(), eager.render_frame()
+        assert float(g.color.amax()) > 0
+        assert torch.equal(f.color, g.color)
+        assert f.stats["nonfinite"] == g.stats["nonfinite"]
+    # Its compiled path at every call of 2 lanes or more (a single lane runs eager): this frame's intersector, or
+    # last frame's (the temporal shifts of moving shapes).
+    assert len(ids) == sum(n >= 2 for n in lanes) >= 2 and all(isinstance(i, int) for i in ids)
+
+
+def test_merge_terms_drop_exactly_the_non_finite_pairs():
+    """:func:`~torch_restcv.integrators.passes.merge_terms` on random pairs with NaN / Inf planted in F_j, in D̂ and
+    in the weight: a pair is dropped (term, den and D̂ all -0.0) iff its weighted term or D̂ holds a non-finite
+    value, its count is the dropped pairs', and :meth:`CVMerge.add` equals :meth:`CVMerge.add_terms` of those
+    terms, so that the sums of the kept pairs are unchanged by the dropped ones, signed zeros included."""
+    from torch_restcv.integrators.passes import CVMerge, merge_terms
+
+    g = torch.Generator().manual_seed(7)
+    V, P = 400, 37
+    F_j, D, w = torch.randn(V, 3, generator=g), torch.randn(V, 3, generator=g), torch.rand(V, generator=g)
+    r = torch.rand(V, 3, generator=g) * 2
+    bad_F, bad_D, bad_w = (torch.rand(V, generator=g) < 0.1 for _ in range(3))
+    F_j[bad_F, 1] = float("nan")
+    D[bad_D, 2] = float("inf")
+    w[bad_w] = float("inf")
+    idx = torch.randint(0, P, (V,), generator=g)
+    for weight in (None, w):
+        expect_bad = bad_F | bad_D | (bad_w if weight is not None else torch.zeros_like(bad_w))
+        term, den, D_kept, good, bad = merge_terms(F_j, D, weight, r)
+        assert torch.equal(good, ~expect_bad) and int(bad) == int(expect_bad.sum()) > 0
+        for t in (term, D_kept):
+            assert torch.equal(t[expect_bad], torch.full_like(t[expect_bad], -0.0))
+            assert bool(torch.signbit(t[expect_bad]).all()) and bool(torch.isfinite(t).all())
+        assert bool(torch.signbit(den[expect_bad]).all()) and bool((den[expect_bad] == 0).all())
+        ref = r * F_j + D if weight is None else w[:, None] * (r * F_j + D)
+        assert torch.equal(term[good], ref[good]) and torch.equal(D_kept[good], D[good])
+        a = CVMerge(P, "cpu", links=True, weighted=weight is not None)
+        b = CVMerge(P, "cpu", links=True, weighted=weight is not None)
+        a.add(idx, idx, F_j, D, weight, r)
+        b.add_terms(idx, idx, term, den, D_kept, good, bad=bad)
+        assert torch.equal(a.num, b.num) and torch.equal(a.den, b.den) and torch.equal(a.D_sum, b.D_sum)
+        kept = CVMerge(P, "cpu", links=True, weighted=weight is not None)   # only the kept pairs, no -0.0 added
+        kept.add(idx[good], idx[good], F_j[good], D[good], None if weight is None else weight[good], r[good])
+        assert torch.equal(a.num, kept.num) and torch.equal(a.den, kept.den)
 
 
 def test_masked_di_visibility_equals_the_compacted_one(tmp_path):

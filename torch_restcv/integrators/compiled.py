@@ -65,7 +65,10 @@ the scene lets a graph hold its shading and NEE (``MaterialTable.traceable``, no
 bounce engine then calls no other stage. ReSTIR PT's candidate recorder does the same there,
 :data:`CANDIDATE_VERTEX_STAGES` (``candidate_vertex``: that vertex with the candidate stages' work inside), and
 the hybrid shift's ``reconnect`` runs on every lane of a shift batch with the reconnecting lanes as its mask
-(no row gathers of its arguments). A stage compiles in the first frame that calls it (the
+(no row gathers of its arguments). The reuse passes' own arithmetic has :data:`PASS_STAGES`: a spatial round's
+pair terms (the pairwise MIS weights, the resampling weights and the CV modes' merge terms of every accepted pair)
+and the temporal pass's terms (Talbot weights, pick, W, the CV update), over rows the domain gathers before the call,
+so that the graph reads contiguous lanes only. A stage compiles in the first frame that calls it (the
 temporal pass's shifts: the second frame), one graph per argument layout it meets (a packed row gather
 or a contiguous batch; the DI stages meet a few in the first frames of reuse).
 
@@ -88,7 +91,7 @@ from ..shift import hybrid as _hybrid
 from ..tracing import bounce
 
 __all__ = ["Stages", "COMPILE_MODES", "AUTO_AFTER_FRAMES", "STAGES", "SHIFT_STAGES", "DI_STAGES", "CANDIDATE_STAGES",
-           "PT_STAGES", "CANDIDATE_VERTEX_STAGES"]
+           "PT_STAGES", "CANDIDATE_VERTEX_STAGES", "PASS_STAGES"]
 
 #: The values of ``RenderConfig.compile``.
 COMPILE_MODES = ("off", "on", "auto")
@@ -110,9 +113,11 @@ _WITH_QUERY = ("sample_emitter_visible",)   # bounce-engine stages whose graph h
 #: x'_k and x_r, the geometry term, the Jacobian, the integrand and the edge's visibility ray through the
 #: ``occluded`` op), ``replay_vertex`` one replayed prefix vertex (``_replay_vertex``: interaction,
 #: shading, BSDF sampling with the source's uniforms, the invertibility check and the continuation ray
-#: through the ``intersect`` op). The compactions between them (``nonzero`` of the lanes that go on,
-#: their gathers and scatters) stay eager in ``shift_paths``.
-SHIFT_STAGES = ("reconnect", "replay_vertex")
+#: through the ``intersect`` op), ``replay_end`` the end of a path replayed to its last vertex (``_replay_end``:
+#: interaction, shading, the emitter hit, NEE to area and delta lights with their shadow rays through the
+#: ``occluded`` op). The compactions between them (``nonzero`` of the lanes that go on, their gathers and
+#: scatters) stay eager in ``shift_paths``.
+SHIFT_STAGES = ("reconnect", "replay_vertex", "replay_end")
 #: ReSTIR DI's stages (integrators/restir_di.py, di/shading.py), each one graph: ``di_initial`` the initial pass
 #: (``restir_di.initial_reservoirs``: the light candidates, i.e. light sampling, the K BSDF evaluations per pixel at
 #: K N lanes and the RIS weights; the BSDF candidate with its ray through the ``intersect`` op; the RIS pick and the
@@ -139,13 +144,22 @@ PT_STAGES = ("radiance_vertex",)
 #: place of the radiance sum); the bounce engine calls it in place of the stages above for the candidate recorder.
 #: The reservoir rows' gather and write-back, the misses and the compaction between vertices stay eager.
 CANDIDATE_VERTEX_STAGES = ("candidate_vertex",)
+#: The reuse passes' own arithmetic, one graph each (integrators/passes.py), over rows the domains gather before
+#: the call: ``path_pair_terms`` and ``light_pair_terms`` a spatial round's pair terms of ReSTIR PT and ReSTIR DI
+#: (``restir_pt.reuse.path_pair_terms``, ``restir_di.light_pair_terms``: the pairwise MIS weights, the resampling
+#: weights and, in the CV modes, the pairs' control-variate terms as the merge adds them) over the accepted pairs of
+#: every slot; ``path_temporal_terms`` and ``light_temporal_terms`` the temporal pass at its accepted pixels (the
+#: Talbot weights, the resampling weights, the pick and its W, the CV update of F); ``light_spatial_pick`` ReSTIR DI's
+#: streaming of a round's candidates over every pixel and its W. The pair selection, the neighbour tests, ReSTIR PT's
+#: pick (both slower as graphs: their row gathers), the merge's sums and the scatters of the results stay eager.
+PASS_STAGES = ("path_pair_terms", "light_pair_terms", "path_temporal_terms", "light_temporal_terms", "light_spatial_pick")
 _QUERY = _WITH_QUERY + SHIFT_STAGES + ("di_initial", "di_evaluate_rows") + PT_STAGES + CANDIDATE_VERTEX_STAGES   # stages that get the intersector's id as ``scene_id``
 
 
 
 #: Stage functions that are not :mod:`.bounce`'s own (name -> function); ReSTIR DI's are added on first
 #: use (:func:`_own`: restir_di imports the render context, which imports this module).
-_OWN = {"reconnect": _hybrid._reconnect, "replay_vertex": _hybrid._replay_vertex}
+_OWN = {"reconnect": _hybrid._reconnect, "replay_vertex": _hybrid._replay_vertex, "replay_end": _hybrid._replay_end}
 
 
 def _own() -> dict:
@@ -154,13 +168,16 @@ def _own() -> dict:
     if "di_evaluate" not in _OWN:
         from . import path, restir_di
         from .di import shading
-        from .restir_pt import candidates
+        from .restir_pt import candidates, reuse
 
         _OWN.update(di_initial=restir_di.initial_reservoirs, di_evaluate=shading.evaluate,
                     di_evaluate_rows=shading.evaluate_rows,
                     candidate_events=candidates.vertex_events,
                     candidate_scatter=candidates.vertex_scatter, radiance_vertex=path.radiance_vertex,
-                    candidate_vertex=candidates.candidate_vertex)
+                    candidate_vertex=candidates.candidate_vertex, path_pair_terms=reuse.path_pair_terms,
+                    light_pair_terms=restir_di.light_pair_terms, path_temporal_terms=reuse.path_temporal_terms,
+                    light_temporal_terms=restir_di.light_temporal_terms,
+                    light_spatial_pick=restir_di.light_spatial_pick)
     return _OWN
 
 _COMPILED: dict[str, Callable] = {}     # stage name -> torch.compile wrapper, shared by all renderers
@@ -220,11 +237,12 @@ def _compiled(name: str) -> Callable:
 
 
 def _mark_lanes(obj, n, depth: int = 0) -> None:
-    """Mark the lane axis (leading size ``n``, an int or a set of them) of every tensor in ``obj`` (a tensor,
-    or a dataclass, tuple or dict of them, nested: Vertex -> SurfaceInteraction, SurfaceBSDF; the footprint
-    rule's cone tuples; DI's light payloads) dynamic; all other sizes stay static."""
+    """Mark the lane axis (leading size ``n``, an int or a set of them; None: any leading size from 2) of every
+    tensor in ``obj`` (a tensor, or a dataclass, tuple or dict of them, nested: Vertex -> SurfaceInteraction,
+    SurfaceBSDF; the footprint rule's cone tuples; DI's light payloads) dynamic; all other sizes stay static."""
     if isinstance(obj, torch.Tensor):
-        if obj.dim() >= 1 and (obj.shape[0] == n if isinstance(n, int) else obj.shape[0] in n):
+        if obj.dim() >= 1 and (obj.shape[0] == n if isinstance(n, int) else obj.shape[0] >= 2 if n is None
+                               else obj.shape[0] in n):
             torch._dynamo.maybe_mark_dynamic(obj, 0)
     elif depth < 3 and isinstance(obj, (tuple, list)):
         for x in obj:
@@ -329,6 +347,8 @@ class _CompiledStage:
         k = int(kwargs.get("per_surface", 1))
         sizes = {lanes, lanes * k, lanes // k} if k > 1 else {lanes}
         sizes |= {len(a) for a in args if hasattr(a, "shading_rows")}
+        if self.name in PASS_STAGES:   # (no shared table among their arguments: every leading axis is lanes, of up
+            sizes = None               # to three counts, e.g. the P pixels and the 2 E shifted samples of a round)
         for a in (*args, *kwargs.values()):
             _mark_lanes(a, sizes)
         s0, n0 = _CompileClock.seconds, _CompileClock.count
@@ -403,7 +423,7 @@ class Stages:
 
     def _use_compiled(self) -> None:
         _CompileClock.install()
-        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES):   # (_QUERY holds the vertex stages)
+        for name in dict.fromkeys(STAGES + _QUERY + DI_STAGES + CANDIDATE_STAGES + PASS_STAGES):   # (_QUERY holds the vertex stages)
             setattr(self, name, _CompiledStage(self, name))
         self.on = True
 

@@ -49,7 +49,8 @@ from .screen import pairwise_canonical_weight, pairwise_neighbor_weight, reproje
     talbot_weights
 
 __all__ = ["Shifted", "ReuseDomain", "temporal_pass", "spatial_pass", "swapped_ends", "reproject_history", "CVMerge", "SpatialLinks",
-           "spatial_update", "nominal_neighbors"]
+           "spatial_update", "nominal_neighbors", "pair_weights", "merge_terms", "temporal_mis", "history_roulette",
+           "neighbor_tests"]
 
 
 def swapped_ends(a: Shifted) -> Shifted:
@@ -109,8 +110,8 @@ class ReuseDomain(Protocol):
     The spatial pass calls ``spatial_shifts`` once per round with the pairs of all slots; the collector's
     ``add(slot, idx, jj, w, b, rows)`` gets the round's shifts ``b`` whole with the slot's lanes ``rows`` of
     them (a slice or an index tensor; :meth:`Shifted.rows` takes them, so a :class:`Shifted`'s ``data`` is per
-    pair, a struct or a dict of tensors); ``spatial_cv_terms`` gets all pairs too and returns per-pair
-    tensors (or None).
+    pair, a struct or a dict of tensors); ``spatial_pair_terms`` gets all pairs too and returns their
+    weights (:func:`pair_weights`) and, with ``cv``, their merge terms (:func:`merge_terms`).
     """
 
     settings: Any
@@ -119,12 +120,11 @@ class ReuseDomain(Protocol):
     spatial_shift_count: int
 
     def temporal_shifts(self, c, q, Wq, idx, p, prev_ctx) -> tuple[Shifted, Shifted]: ...
-    def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq) -> tuple[torch.Tensor, torch.Tensor]: ...
-    def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p): ...
+    def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, ph_c, ph_p, a, b, keep): ...
     def spatial_shifts(self, res, idx, jj, W_src) -> tuple[Shifted, Shifted]: ...
     def spatial_shifts_reciprocal(self, res, lo, hi, W_src) -> tuple[Shifted, Shifted]: ...
     def spatial_collector(self, res, slots: int): ...
-    def spatial_cv_terms(self, res, idx, jj, a, b, mbar, m_j, W_src): ...
+    def spatial_pair_terms(self, res, idx, jj, a, b, p_hat, W_src, n: float, cv: bool) -> tuple: ...
 
 
 def source_weight(res, p_hat: torch.Tensor) -> torch.Tensor:
@@ -203,21 +203,84 @@ def temporal_pass(dom: ReuseDomain, cur, vbuf, prev, prev_vbuf, camera, camera_p
     ph_c, ph_p = c.target(), q.target()
     Wq = source_weight(q, ph_p)
     a, b = dom.temporal_shifts(c, q, Wq, idx, p, prev_ctx)
-    zero = torch.zeros_like(Mc)
-    q_a = Mp * a.p_hat if a.jac is None else Mp * a.p_hat * a.jac
-    m_c = torch.where(c.W > 0, talbot_weights(torch.stack([Mc * ph_c, q_a], -1))[:, 0], zero)
-    m_p = talbot_weights(torch.stack([Mp * ph_p, Mc * b.p_hat * b.jac], -1))[:, 0]
-    if b.valid is not None:
-        m_p = torch.where(b.valid, m_p, zero)
-    w_c, w_p = dom.temporal_weights(m_c, m_p, ph_c, c, b, Wq)
-    if history_keep is not None:   # roulette on the history's resampling weight, reweighted by 1 / g
-        g, u = take(history_keep[0], p), take(history_keep[1], idx)
-        w_p = torch.where(u < g, w_p / g, torch.zeros_like(w_p))
-    out = dom.temporal_merge(cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p)
+    # The Talbot weights, the resampling and the CV update: the domain's fixed-shape stage (:func:`temporal_mis`,
+    # :func:`history_roulette`), a graph when compiled.
+    keep = None if history_keep is None else (take(history_keep[0], p), take(history_keep[1], idx))
+    out = dom.temporal_merge(cur, idx, c, q, Wq, Mc, Mp, ph_c, ph_p, a, b, keep)
     return out, ok, idx.numel()
 
 
+def temporal_mis(Mc, Mp, ph_c, ph_p, W_c, q_a, jac_a, h_b, jac_b, valid_b):
+    """The Talbot weights ``(m_c, m_p)`` of :func:`temporal_pass`'s pairs (every argument (m,)): from the
+    confidences ``Mc`` / ``Mp`` (capped), the targets p̂_c(y_c) ``ph_c`` and p̂_p(y_p) ``ph_p``, the fresh W_c, and the
+    shifts y_c -> p (``q_a`` = p̂_p(T y_c), ``jac_a``: None for 1) and y_p -> c (``h_b``, ``jac_b``, ``valid_b``)."""
+    zero = torch.zeros_like(Mc)
+    q_a = Mp * q_a if jac_a is None else Mp * q_a * jac_a
+    m_c = torch.where(W_c > 0, talbot_weights(torch.stack([Mc * ph_c, q_a], -1))[:, 0], zero)
+    m_p = talbot_weights(torch.stack([Mp * ph_p, Mc * h_b * jac_b], -1))[:, 0]
+    if valid_b is not None:
+        m_p = torch.where(valid_b, m_p, zero)
+    return m_c, m_p
+
+
+def history_roulette(w_p: torch.Tensor, keep) -> torch.Tensor:
+    """:func:`temporal_pass`'s ``history_keep`` at the pairs, ``keep`` = (g, u) (m,) each, or None: the history's
+    resampling weight w_p where u < g, divided by g (0 elsewhere)."""
+    if keep is None:
+        return w_p
+    g, u = keep
+    return torch.where(u < g, w_p / g, torch.zeros_like(w_p))
+
+
 # ---- Spatial reuse (docs/algorithm.md 2.3, 5) -------------------------------------------------------------
+def pair_weights(Mi, Mj, p_i, p_j, W_src_j, q_a, jac_a, h_b, jac_b, valid_b, n: float):
+    """The pairwise-MIS weights of :func:`spatial_pass`'s pairs (i, j) (every argument (m,), gathered at the pairs):
+    ``(m̄_ij, m_j, w_j)``, from the confidences ``Mi`` / ``Mj``, the targets p̂_i(y_i) ``p_i`` and p̂_j(y_j) ``p_j``,
+    the sources' W ``W_src_j``, the shifts y_i -> j (``q_a`` = p̂_j(T y_i), ``jac_a``) and y_j -> i (``h_b``, ``jac_b``,
+    ``valid_b``; a Jacobian or ``valid`` None: 1 / every shift succeeded) and the pattern's neighbour count ``n``."""
+    q = q_a if jac_a is None else q_a * jac_a
+    mbar = pairwise_canonical_weight(Mi, p_i, Mj, q, n)
+    m_j = pairwise_neighbor_weight(Mj, p_j, Mi, h_b, n, jac=jac_b, valid=valid_b)
+    w = (h_b if jac_b is None else h_b * jac_b) * W_src_j * m_j
+    return mbar, m_j, w
+
+
+def merge_terms(F_j: Optional[torch.Tensor], D: torch.Tensor, weight: Optional[torch.Tensor] = None,
+                r: Optional[torch.Tensor] = None):
+    """The per-pair terms of :meth:`CVMerge.add` (shapes there): ``(term (V, 3), den (V,), D (V, 3), good (V,),
+    bad ())``, the weighted term w_j [r_ij F_j + D̂_ij] and the pair's weight w_j (1: None), each -0.0 where the
+    pair is dropped (its term or D̂ not finite; ``good`` False; ``bad`` counts them), for :meth:`CVMerge.add_terms`."""
+    term = D if F_j is None else (F_j if r is None else r * F_j) + D
+    if weight is not None:
+        term = weight[:, None] * term
+    good = torch.isfinite(term).all(-1) & torch.isfinite(D).all(-1)    # non-finite terms are dropped
+    den = torch.where(good, torch.ones_like(good, dtype=D.dtype) if weight is None else weight, -0.0)
+    return (torch.where(good[:, None], term, -0.0), den, torch.where(good[:, None], D, -0.0), good,
+            (~good).sum())
+
+
+def neighbor_tests(ns, depth, valid, nbr: torch.Tensor, on: torch.Tensor, normal_threshold: float,
+                   depth_threshold: float, reciprocal: bool = False) -> torch.Tensor:
+    """(S, P) bool: which of the S slots' pairs (i, j) :func:`spatial_pass` accepts, from the V-buffer's shading
+    normals ``ns`` (P, 3), depths ``depth`` and ``valid`` (P,) and the slots' neighbours ``nbr`` (S, P) and screen
+    tests ``on`` (S, P) (:func:`~.screen.spatial_neighbors`): both hits valid and :func:`~.screen.similar`;
+    ``reciprocal``: j's test of i too, and only the edge's lower end (i < j) keeps the pair.
+
+    Eager in both modes: as a compiled graph it took 1.3x the eager time (its row gathers run as scalar loops with
+    a bounds test per value; docs/performance.md, tenth session)."""
+    oks = []
+    for j, on_j in zip(nbr, on):
+        ns_j, depth_j = take(ns, j), take(depth, j)
+        ok = on_j & valid & take(valid, j) & similar(ns, depth, ns_j, depth_j, normal_threshold, depth_threshold)
+        if reciprocal:
+            # The pair is accepted at both ends or at neither (j's own test of i too), and its two shifts
+            # are computed once, at the edge's lower end: idx = (lo, hi), jj = (hi, lo), a and b swapped.
+            ok = ok & similar(ns_j, depth_j, ns, depth, normal_threshold, depth_threshold)
+            ok = ok & (torch.arange(ns.shape[0], device=ns.device) < j)
+        oks.append(ok)
+    return torch.stack(oks)
+
+
 def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: torch.Tensor,
                  table: Optional[torch.Tensor] = None, view_height: Optional[int] = None,
                  merge: Optional["CVMerge"] = None, center: float = 1.0):
@@ -259,7 +322,6 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     n_cfg = float(nbr.shape[0])
     P, dev = res.W.shape[0], res.W.device
     reciprocal = s.pattern == "reciprocal"
-    pix = torch.arange(P, device=dev) if reciprocal else None
     p_hat = res.target()
     W_src = source_weight(res, p_hat)
     mbar_sum = torch.zeros(P, device=dev)
@@ -271,22 +333,10 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     # shifts them together: one wide batch instead of one per slot and direction (a shift's fixed cost,
     # its replay loop and stage calls, is paid once; docs/performance.md "One shift batch per round").
     # The per-slot accumulations below keep the slot order, so the result is that of slot-by-slot reuse.
-    oks = []
-    for slot in range(nbr.shape[0]):
-        j = nbr[slot]
-        ok = on[slot] & vbuf.valid & take(vbuf.valid, j) & similar(vbuf.ns, vbuf.depth, take(vbuf.ns, j),
-                                                                   take(vbuf.depth, j), s.normal_threshold,
-                                                                   s.depth_threshold)
-        if reciprocal:
-            # The pair is accepted at both ends or at neither (j's own test of i too), and its two shifts
-            # are computed once, at the edge's lower end: idx = (lo, hi), jj = (hi, lo), a and b swapped.
-            ok = ok & similar(take(vbuf.ns, j), take(vbuf.depth, j), vbuf.ns, vbuf.depth, s.normal_threshold,
-                              s.depth_threshold)
-            ok = ok & (pix < j)
-        oks.append(ok)
-    if not oks:
+    if nbr.shape[0] == 0:
         return _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M)
-    ok_all = torch.stack(oks)                              # (S, P)
+    ok_all = neighbor_tests(vbuf.ns, vbuf.depth, vbuf.valid, nbr, on, s.normal_threshold, s.depth_threshold,
+                            reciprocal)   # (S, P)
     flat = torch.nonzero(ok_all.reshape(-1)).flatten()     # slot-major: slot s's accepted pixels, ascending
     counts = ok_all.sum(1).tolist()                        # (one host sync for the round's slot sizes)
     first = flat % P
@@ -301,11 +351,10 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
         idx_all, jj_all = first, second
         a, b = dom.spatial_shifts(res, idx_all, jj_all, W_src)     # y_i -> j, y_j -> i
     dom.spatial_shift_count += 2 * E
-    Mi, Mj = take(res.M, idx_all), take(res.M, jj_all)
-    mbar_all = pairwise_canonical_weight(Mi, take(p_hat, idx_all), Mj, a.weighted_target(), n_cfg)
-    m_j_all = pairwise_neighbor_weight(Mj, take(p_hat, jj_all), Mi, b.p_hat, n_cfg, jac=b.jac, valid=b.valid)
-    w_all = b.weighted_target() * take(W_src, jj_all) * m_j_all
-    cv_all = dom.spatial_cv_terms(res, idx_all, jj_all, a, b, mbar_all, m_j_all, W_src) if merge is not None else None
+    # The pairs' MIS and resampling weights and, with a merge, their CV terms: one fixed-shape stage of the
+    # domain's (:func:`pair_weights`, :func:`merge_terms`), a graph when compiled.
+    Mj, mbar_all, m_j_all, w_all, kept = dom.spatial_pair_terms(res, idx_all, jj_all, a, b, p_hat, W_src, n_cfg,
+                                                                merge is not None)
     # The collector streams slot by slot (its selection reads the running sums); the sums over the accepted
     # neighbours are one ``add_rows_`` each over the pairs in slot order, which adds them to a pixel in the
     # order of slot-by-slot reuse (on the CPU one ``index_add_``, elsewhere one per slot).
@@ -330,7 +379,7 @@ def spatial_pass(dom: ReuseDomain, res, vbuf, width: int, height: int, u_start: 
     add_rows_(n_valid, idx_o, torch.ones_like(idx_o, dtype=n_valid.dtype), groups)
     add_rows_(M, idx_o, in_order(Mj), groups)   # every accepted neighbour, empty or not: M never depends on sampled values
     if merge is not None:
-        merge.add(idx_o, in_order(jj_all), *(in_order(t) for t in cv_all), groups=groups)
+        merge.add_terms(idx_o, in_order(jj_all), *(in_order(t) for t in kept[:-1]), groups=groups, bad=kept[-1])
     return _spatial_finish(dom, res, collector, merge, center, p_hat, mbar_sum, n_valid, M)
 
 
@@ -392,16 +441,19 @@ class CVMerge:
         (None: 1) and ``r_links`` those the update rounds apply. A pixel may occur in several pairs, which are
         added in their order (:func:`~torch_restcv.vecmath.add_rows_`; ``groups``: the pair counts of the
         neighbour slots, in each of which it occurs at most once)."""
-        term = D if F_j is None else (F_j if r is None else r * F_j) + D
-        if weight is not None:
-            term = weight[:, None] * term
-        good = torch.isfinite(term).all(-1) & torch.isfinite(D).all(-1)    # non-finite terms are dropped
+        term, den, D_kept, good, bad = merge_terms(F_j, D, weight, r)
+        self.add_terms(idx, jj, term, den, D_kept, good, r_links, groups, bad)
+
+    def add_terms(self, idx: torch.Tensor, jj: torch.Tensor, term: torch.Tensor, den: torch.Tensor,
+                  D: torch.Tensor, good: torch.Tensor, r_links: Optional[torch.Tensor] = None,
+                  groups: Optional[list] = None, bad: Optional[torch.Tensor] = None) -> None:
+        """:meth:`add` of the terms :func:`merge_terms` made (``bad``: its count of dropped pairs)."""
         if self.guards is not None:
-            self.guards.add(self.site, (~good).sum())
-        add_rows_(self.num, idx, torch.where(good[:, None], term, -0.0), groups)
-        add_rows_(self.den, idx, torch.where(good, torch.ones_like(good, dtype=self.den.dtype) if weight is None else weight, -0.0), groups)
+            self.guards.add(self.site, (~good).sum() if bad is None else bad)
+        add_rows_(self.num, idx, term, groups)
+        add_rows_(self.den, idx, den, groups)
         if self.D_sum is not None:
-            add_rows_(self.D_sum, idx, torch.where(good[:, None], D, -0.0), groups)
+            add_rows_(self.D_sum, idx, D, groups)
             self.pairs.append((idx, jj, r_links, good, groups))
 
     def finish(self, F_i: torch.Tensor, k: float, M_i: Optional[torch.Tensor] = None) -> torch.Tensor:

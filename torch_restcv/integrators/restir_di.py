@@ -143,12 +143,14 @@ from ..accel import offset_ray_origin
 from ..accel.ops import intersect
 from ..config import DISettings
 from ..cv import center_weight_closed_form
-from ..numerics import GuardStats, finite_or_zero, safe_div
-from ..reservoir import Reservoir, finalize_gris, finalize_ris, resample, select_rows, update, update_rows_
+from ..numerics import GuardStats, finite_or_zero, finite_rows, safe_div, saturate_f32
+from ..reservoir import Reservoir, clean_weight, contribution_weight, finalize_gris, finalize_ris, resample, select_candidate, \
+    select_rows, update, update_rows_
 from ..sampling import Dim, Sampler, to_world
 from ..sampling.delta_lights import DIRECTIONAL
 from ..sampling.lights import AliasTable
-from .passes import CVMerge, Shifted, nominal_neighbors, spatial_pass, swapped_ends, temporal_pass
+from .passes import CVMerge, Shifted, history_roulette, merge_terms, nominal_neighbors, pair_weights, spatial_pass, \
+    swapped_ends, temporal_mis, temporal_pass
 from .screen import disk_offsets
 from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from ..tracing.bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
@@ -627,33 +629,25 @@ class DIDomain:
             q_c = q_c * torch.where(_kept(c.y["tri"]), torch.ones_like(jac_c), jac_c)
         return Shifted(q_c, data={"p": p, "rc": rc, "rp": rp}), Shifted(h, jac=jac, data=g_cp)
 
-    def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq):
-        # DI's evaluation order (m first), kept so that its frames stay bit-identical.
-        return m_c * ph_c * c.W, m_p * b.p_hat * b.jac * Wq
-
-    def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p):
+    def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, ph_c, ph_p, a, b, keep):
         """Resample {y_c, y_p}, W by GRIS; restcv_di: F ← [M_p (F_p − W_p g_p(y_p) + m_p W_p J V g_c(y_p)
         + m_c W_c g_c(y_c)) + M_c F_c] / (M_p + M_c), the previous residual plus a two-sample Talbot
-        estimate of this pixel's integral (docs/algorithm.md 5)."""
+        estimate of this pixel's integral (docs/algorithm.md 5): the CV's own evaluations, then the
+        ``light_temporal_terms`` stage of ``ctx.stages`` (:func:`light_temporal_terms`)."""
         integ, guards = self.integ, self.guards
-        y = {k: torch.stack([c.y[k], q.y[k]], 1) for k in c.y}
         u = Sampler.uniform(take(self.key0, idx), 0, Dim.EXTRA1, 1)[:, 0]
-        out = resample(y, torch.stack([w_c, w_p], -1), u, torch.stack([c.p_hat, b.p_hat], -1), M=Mc + Mp, guards=guards)
-        out = finalize_gris(out, guards=guards)
+        rows = None
         if integ.cv:
             r = a.data
             g_pp, _ = integ._cross_at(self.prev_vbuf, r["p"], q.y, None, r["rp"], self.pctx, visible=False)  # g_p(y_p)
             g_cc, _ = integ._cross_at(self.vbuf, idx, c.y, None, r["rc"], visible=False)                    # g_c(y_c)
-            h, jac, g_cp = b.p_hat, b.jac, b.data
-            diff = (Wq[:, None] * (m_p * jac * (h > 0))[:, None] * g_cp + (m_c * c.W)[:, None] * g_cc
-                    - Wq[:, None] * g_pp)
-            hist = finite_or_zero(q.F, guards, "di.cv_history") + diff
-            F_new = (Mp[:, None] * hist + Mc[:, None] * c.F) / (Mp + Mc)[:, None]
-            ok_f = torch.isfinite(F_new).all(-1, keepdim=True)
-            guards.add("di.cv_temporal", (~ok_f).sum())
-            out.F = torch.where(ok_f, F_new, c.F)
-        else:
-            out.F = c.F
+            rows = (g_pp, g_cc, b.data, c.F, q.F)
+        y, w_sum, W, p_hat, F, caught = integ.ctx.stages.light_temporal_terms(
+            Mc, Mp, ph_c, ph_p, c.W, Wq, a.p_hat, a.jac, b.p_hat, b.jac, b.valid, c.y, q.y, c.p_hat, u, keep, rows)
+        if guards is not None and guards.count:
+            for site, k in caught.items():
+                guards.add(site, k)
+        out = Reservoir(y=y, w_sum=w_sum, W=W, M=(Mc + Mp).to(W.dtype), F=c.F if F is None else F, p_hat=p_hat)
         return cur.scatter(idx, out)
 
     # ---- spatial -------------------------------------------------------------------------------
@@ -683,19 +677,93 @@ class DIDomain:
             self._g_ii = _g_own(self.vbuf, res, self.integ)
         return _LightCandidates(self, res, slots)
 
-    def spatial_cv_terms(self, res: Reservoir, idx, jj, a: Shifted, b: Shifted, mbar, m_j, W_src):
-        """D̂_ij = m_j W_j (V_i g_i(y_j) − g_j(y_j)) + m̄_ij W_i (g_i(y_i) − V_j g_j(y_i)), weighted by M_j."""
-        g_ii, h, q = self._g_ii, b.p_hat, a.p_hat
-        vi = (h > 0).to(h.dtype)[:, None]
-        vj = (q > 0).to(q.dtype)[:, None]
-        D = ((m_j * take(W_src, jj))[:, None] * (vi * b.data["g"] - take(g_ii, jj))
-             + (mbar * take(res.W, idx))[:, None] * (take(g_ii, idx) - vj * a.data["g"]))
-        return finite_or_zero(take(res.F, jj), self.guards, "di.cv_neighbor_F"), D, take(res.M, jj), None, None
+    def spatial_pair_terms(self, res: Reservoir, idx, jj, a: Shifted, b: Shifted, p_hat, W_src, n: float, cv: bool):
+        """The pairs' weights and, with ``cv`` (``restcv_di``), their merge terms: the ``light_pair_terms`` stage
+        of ``ctx.stages`` (:func:`light_pair_terms`) on the pairs' rows, gathered here. Returns ``(M_j, m̄, m_j,
+        w, kept)`` (:meth:`PathDomain.spatial_pair_terms`)."""
+        Mi, Mj = take(res.M, idx), take(res.M, jj)
+        W_src_j = take(W_src, jj)
+        pair = (Mi, Mj, take(p_hat, idx), take(p_hat, jj), W_src_j, a.p_hat, a.jac, b.p_hat, b.jac, b.valid)
+        st = self.integ.ctx.stages
+        if not cv:
+            return (Mj, *st.light_pair_terms(*pair, n=n)[:3], None)
+        g_ii = self._g_ii
+        rows = (take(res.W, idx), take(g_ii, idx), take(g_ii, jj), take(res.F, jj), a.data["g"], b.data["g"])
+        mbar, m_j, w, kept, caught = st.light_pair_terms(*pair, n=n, cv=rows)
+        if self.guards is not None and self.guards.count:
+            for site, k in caught.items():
+                self.guards.add(site, k)
+        return Mj, mbar, m_j, w, kept
+
+
+def light_pair_terms(Mi, Mj, p_i, p_j, W_src_j, q_a, jac_a, h_b, jac_b, valid_b, n: float, cv=None):
+    """ReSTIR DI's spatial pair terms, one fixed-shape pass over the m pairs (i, j) (every tensor gathered at them):
+    :func:`~.passes.pair_weights` and, with ``cv`` = (W_i, g_i(y_i), g_j(y_j), F_j, g_j(y_i), g_i(y_j)) of the
+    pairs (the unshadowed CV integrands), the DI control variate's pair difference (docs/algorithm.md 5)
+
+        D̂_ij = m_j W_j (V_i g_i(y_j) − g_j(y_j)) + m̄_ij W_i (g_i(y_i) − V_j g_j(y_i)),   weighted by M_j
+
+    (V from the shifted targets: p̂ V > 0), as :func:`~.passes.merge_terms` of (F_j, D̂_ij, M_j), F_j cleaned of
+    non-finite rows. Returns ``(m̄, m_j, w, kept, caught)``: ``kept`` = (term, den, D, good, None, dropped) or
+    None, ``caught`` the rows the F_j guard caught (site -> count), for the caller to book.
+
+    The ``light_pair_terms`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, one graph.
+    """
+    mbar, m_j, w = pair_weights(Mi, Mj, p_i, p_j, W_src_j, q_a, jac_a, h_b, jac_b, valid_b, n)
+    if cv is None:
+        return mbar, m_j, w, None, {}
+    W_i, g_ii_i, g_ii_j, F_j, g_a, g_b = cv
+    vi = (h_b > 0).to(h_b.dtype)[:, None]
+    vj = (q_a > 0).to(q_a.dtype)[:, None]
+    D = ((m_j * W_src_j)[:, None] * (vi * g_b - g_ii_j) + (mbar * W_i)[:, None] * (g_ii_i - vj * g_a))
+    F_j, good_F = finite_rows(F_j)
+    term, den, D, good, bad = merge_terms(F_j, D, Mj)
+    return mbar, m_j, w, (term, den, D, good, None, bad), {"di.cv_neighbor_F": (~good_F).sum()}
+
+
+def light_temporal_terms(Mc, Mp, ph_c, ph_p, W_c, Wq, q_a, jac_a, h_b, jac_b, valid_b, y_c: dict, y_p: dict, p_c, u,
+                         keep=None, cv=None):
+    """ReSTIR DI's temporal reuse at the m accepted pixels as one fixed-shape pass (every tensor gathered at them):
+    the Talbot weights (:func:`~.passes.temporal_mis`), the resampling weights w_c = m_c p̂_c(y_c) W_c and
+    w_p = m_p p̂_c(y_p) V J W_p (the history roulette of ``keep``), the pick of {y_c, y_p} with the uniforms ``u``,
+    its w_sum and GRIS W = w_sum / p̂(y), and with ``cv`` = (g_p(y_p), g_c(y_c), g_c(y_p), F_c, F_p) the update of
+    F of :meth:`DIDomain.temporal_merge` (non-finite: F_c). ``p_c`` is y_c's own p̂ V.
+
+    Returns ``(y, w_sum, W, p̂, F, caught)``: the picked payload, its sums and weights (m,), F (m, 3) or None
+    (the fresh F), and the rows the guards caught (site -> count), for the caller to book.
+
+    The ``light_temporal_terms`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, one graph.
+    """
+    caught = GuardStats()
+    m_c, m_p = temporal_mis(Mc, Mp, ph_c, ph_p, W_c, q_a, jac_a, h_b, jac_b, valid_b)
+    # DI's evaluation order (m first), kept so that its frames stay bit-identical.
+    w_c, w_p = m_c * ph_c * W_c, history_roulette(m_p * h_b * jac_b * Wq, keep)
+    k, w_sum = select_candidate(torch.stack([w_c, w_p], -1), u)
+    pick = k == 1
+    y = {key: torch.where(pick.view(-1, *([1] * (v.dim() - 1))), y_p[key], v) for key, v in y_c.items()}
+    zero = torch.zeros_like(W_c)
+    p_hat = torch.where(w_sum > 0, torch.where(pick, h_b, p_c).to(zero.dtype), zero)
+    w_sum = saturate_f32(w_sum, caught, "reservoir.w_sum_overflow")
+    W = contribution_weight(w_sum, p_hat, 1.0, caught, "reservoir.finalize_gris")
+    F = None
+    if cv is not None:
+        g_pp, g_cc, g_cp, F_c, F_p = cv
+        diff = (Wq[:, None] * (m_p * jac_b * (h_b > 0))[:, None] * g_cp + (m_c * W_c)[:, None] * g_cc
+                - Wq[:, None] * g_pp)
+        F_p, good_p = finite_rows(F_p)
+        caught.add("di.cv_history", (~good_p).sum())
+        F_new = (Mp[:, None] * (F_p + diff) + Mc[:, None] * F_c) / (Mp + Mc)[:, None]
+        ok_f = torch.isfinite(F_new).all(-1, keepdim=True)
+        caught.add("di.cv_temporal", (~ok_f).sum())
+        F = torch.where(ok_f, F_new, F_c)
+    return y, w_sum, W, p_hat, F, dict(caught.counts)
 
 
 class _LightCandidates:
-    """The DI spatial pass's candidates, streamed into one output reservoir in place (one uniform per
-    neighbour slot, the canonical sample last): only the rows that hold a sample are written."""
+    """The DI spatial pass's candidates, streamed into one output reservoir (one uniform per neighbour slot, the
+    canonical sample last). Eager, each slot is streamed in place at its ``add``, at the rows that hold a pair only;
+    compiled (``ctx.stages.on``), the slots are kept and streamed at :meth:`finish` by the ``light_spatial_pick``
+    stage (:func:`light_spatial_pick`: every slot over every pixel, the pixels without a pair masked)."""
 
     def __init__(self, dom: DIDomain, res: Reservoir, slots: int):
         n, dev = len(res), res.W.device
@@ -703,21 +771,70 @@ class _LightCandidates:
         pix = torch.arange(n, device=dev)
         keys = dom.sampler.key(pix[None, :], torch.arange(slots + 1, device=dev)[:, None])   # (slots + 1, n)
         self.u_sel = Sampler.uniform(keys, 0, Dim.EXTRA2, 1)[..., 0]
-        self.out = Reservoir(y={k: v.clone() for k, v in res.y.items()}, w_sum=torch.zeros(n, device=dev),
-                             W=torch.zeros(n, device=dev), M=res.M.clone(), F=res.F.clone(),
-                             p_hat=torch.zeros(n, device=dev))
+        # Compiled: every slot's weights, shifted targets and neighbour rows per pixel (0, 0 and the pixel itself
+        # where the slot has no pair), streamed at finish; one graph for every frame (a slot without pairs too).
+        self.compiled = dom.integ.ctx.stages.on
+        if self.compiled:
+            self.w, self.p_hat = torch.zeros(slots, n, device=dev), torch.zeros(slots, n, device=dev)
+            self.src = pix.expand(slots, n).clone()
+        else:
+            self.out = Reservoir(y={k: v.clone() for k, v in res.y.items()}, w_sum=torch.zeros(n, device=dev),
+                                 W=torch.zeros(n, device=dev), M=res.M.clone(), F=res.F.clone(),
+                                 p_hat=torch.zeros(n, device=dev))
 
     def add(self, slot, idx, jj, w, b: Shifted, rows):
         """The slot's pairs (idx, jj) with weights ``w``; ``b`` the round's shifts, ``rows`` the slot's lanes."""
+        if self.compiled:
+            self.w[slot].index_copy_(0, idx, w)
+            self.p_hat[slot].index_copy_(0, idx, take(b.p_hat, rows))
+            self.src[slot].index_copy_(0, idx, jj)
+            return
         # Only a neighbour with a sample can be selected: its weight is 0 elsewhere, which leaves w_sum, y
         # and p̂ as they are (exactly: w_sum + 0).
         y_j = {k: take(v, jj) for k, v in self.res.y.items()}
         update_rows_(self.out, idx, y_j, w, take(self.u_sel[slot], idx), p_hat=take(b.p_hat, rows), guards=self.dom.guards)
 
     def finish(self, w_c, n_valid, M) -> Reservoir:
+        guards, res = self.dom.guards, self.res
+        if self.compiled:
+            slots = tuple(zip(self.w.unbind(0), self.p_hat.unbind(0), self.src.unbind(0), self.u_sel.unbind(0)))
+            out, caught = self.dom.integ.ctx.stages.light_spatial_pick(res.y, res.p_hat, res.F, M, w_c, n_valid, slots,
+                                                                       self.u_sel[-1])
+            if guards is not None and guards.count:
+                for site, k in caught.items():
+                    guards.add(site, k)
+            return out
         self.out.M = M
-        out = update(self.out, self.res.y, w_c, self.u_sel[-1], p_hat=self.res.p_hat, M=0.0)
-        return finalize_gris(out, norm=n_valid + 1.0, guards=self.dom.guards)
+        out = update(self.out, res.y, w_c, self.u_sel[-1], p_hat=res.p_hat, M=0.0)
+        return finalize_gris(out, norm=n_valid + 1.0, guards=guards)
+
+
+def light_spatial_pick(y: dict, p_hat, F, M, w_c, n_valid, slots: tuple, u_own):
+    """ReSTIR DI's spatial candidates streamed as one fixed-shape pass over the P pixels: slot by slot (``slots``:
+    per slot (w, p̂ V, j, u), each (P,): the pixel's resampling weight, shifted target and neighbour, 0, 0 and the
+    pixel itself where it has no pair in the slot, and the slot's uniforms) y_j streams into the pixel's reservoir
+    (:func:`update`: a weight of 0 leaves w_sum as it is, w_sum + 0, and is never taken), then the canonical
+    sample (its own ``y``, ``p_hat``, weight ``w_c``, uniforms ``u_own``), and W = w_sum / p̂(y) / (N_v + 1)
+    (GRIS). The values of the eager streaming over the pairs' rows (:meth:`_LightCandidates.add`).
+
+    Returns ``(reservoirs (P), caught)``, ``caught`` the rows the guards caught (site -> count), for the caller to
+    book. The ``light_spatial_pick`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, one graph.
+    """
+    caught = GuardStats()
+    P, dev = w_c.shape[0], w_c.device
+    w_sum, ph = torch.zeros(P, device=dev), torch.zeros(P, device=dev)
+    out_y = y
+    for w, p_j, src, u in slots:
+        w = clean_weight(w).to(torch.float64)
+        total = w_sum.to(torch.float64) + w
+        take_j = (w > 0) & (u.to(torch.float64) * total < w)
+        w_sum = saturate_f32(total, caught, "reservoir.w_sum_overflow").to(w_sum.dtype)
+        ph = torch.where(take_j, p_j.to(ph.dtype), ph)
+        out_y = {k: torch.where(take_j.view(-1, *([1] * (v.dim() - 1))), y[k].index_select(0, src).to(v.dtype), v)
+                 for k, v in out_y.items()}
+    out = Reservoir(y=out_y, w_sum=w_sum, W=torch.zeros(P, device=dev), M=M, F=F.clone(), p_hat=ph)
+    out = update(out, y, w_c, u_own, p_hat=p_hat, M=0.0)
+    return finalize_gris(out, norm=n_valid + 1.0, guards=caught), dict(caught.counts)
 
 
 def light_candidates(integ: ReSTIRDI, keys: torch.Tensor, sl: DIShading, lights: LightTable, nB: int, per_surface: int):

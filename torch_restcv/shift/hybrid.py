@@ -185,8 +185,10 @@ def shift_paths(ctx, ps: PathSample, dst: PrimaryHits, rule: RcRule, guards: Gua
     r = torch.nonzero(ok & ~use_rc).flatten() if replay else ok.new_zeros(0, dtype=torch.int64)
     if r.numel() > 0:
         fpr = (take(prev_w, r), take(prev_s, r), take(dst.depth, r)) if fp else None
-        fr, gr = _replay_end(ctx, ps[r], take(prim, r), take(bary, r), take(wo, r), take(beta, r), take(prev_p, r),
-                             take(prev_rough, r), take(prev_pdf, r), take(prev_delta, r), hybrid, p_env, deltas, rule, fpr)
+        # The path's end (ctx.stages: eager, or one compiled graph with its shadow rays inside)
+        fr, gr = ctx.stages.replay_end(ctx, ps[r], take(prim, r), take(bary, r), take(wo, r), take(beta, r),
+                                       take(prev_p, r), take(prev_rough, r), take(prev_pdf, r), take(prev_delta, r),
+                                       hybrid, p_env, deltas, rule, fpr)
         put_(f, r, fr), put_(jac, r, torch.ones_like(fr[:, 0])), put_(ok, r, gr)
 
     # ---- Guards: J <= 0 / non-finite, integrand non-finite, Jacobian-ratio rejection -------------
@@ -366,7 +368,7 @@ def _reconnect(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, hy
 
 
 def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, prev_pdf, prev_delta,
-                hybrid: bool, p_env: float, deltas: bool, rule: RcRule, fps=None):
+                hybrid: bool, p_env: float, deltas: bool, rule: RcRule, fps=None, scene_id: int | None = None):
     """Finish a fully replayed path: emitter hit at x'_n, or NEE from x'_{n-1} (same uniforms).
 
     Both ends are evaluated on every lane (fixed shape, the bounce engine's steps) and picked by
@@ -374,12 +376,26 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
     ray's radiance (``wo`` is then minus its direction) with its balance weight; with ``deltas`` a
     delta-light end is NEE to the delta light the source's uniform picks (no MIS). ``rule`` and
     ``fps`` as in :func:`_reconnect` (here the cone at x'_{last-1}).
+
+    The ``replay_end`` stage of ``ctx.stages`` (integrators/compiled.py). Eager (``scene_id`` None) it calls the
+    context's stages and ``shadow_test``; compiled, the plain :mod:`.bounce` functions and the
+    ``torch_restcv::occluded`` op, so that the path's end, its shadow rays included, is one graph (the same
+    arithmetic).
     """
+    st = ctx.stages if scene_id is None else _bounce   # the bounce stages, eager or compiled (RenderConfig.compile)
+
+    def visible(p, ng, q, nq, mask):
+        if scene_id is None:
+            return shadow_test(ctx, p, ng, q, nq, mask)
+        from ..accel.ops import visible as visible_op
+
+        return visible_op(scene_id, p, ng, q, nq, mask)
+
     w_prev = None if fps is None else fps[0]
-    si = ctx.stages.interaction(ctx, prim, bary)
-    v = ctx.stages.shade(ctx, si, wo)
+    si = st.interaction(ctx, prim, bary)
+    v = st.shade(ctx, si, wo)
     # BSDF-sampled emitter hit at x'_n: Le times the balance weight against light sampling.
-    ev = ctx.stages.emitter_hit(ctx, si, wo, prev_p, prev_pdf, prev_delta, None, p_env)
+    ev = st.emitter_hit(ctx, si, wo, prev_p, prev_pdf, prev_delta, None, p_env)
     f_hit = beta * ev.Le * ev.w.unsqueeze(-1)
     g_hit = ev.emits
     if hybrid:  # the edge (x'_{n-1}, x'_n) must not be an rc edge
@@ -394,7 +410,7 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
         g_hit = torch.where(ps.env_end, g_env, g_hit)
     # NEE from x'_{n-1} with the source's light uniforms of vertex n - 2.
     area_nee = ps.nee_end & ~ps.delta_end if deltas else ps.nee_end
-    es = ctx.stages.sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), area_nee, p_env)
+    es = st.sample_emitter(ctx, v, ps.key, (ps.n - 2).clamp_min(0), area_nee, p_env)
     g_nee = es.ok
     if hybrid:   # no rc edge on the path: neither (x'_{n-2}, x'_{n-1}) nor the edge to the light
         rough = rc_vertex(rule, v.bsdf)
@@ -402,14 +418,14 @@ def _replay_end(ctx, ps: PathSample, prim, bary, wo, beta, prev_p, prev_rough, p
         w_cur = None if fps is None else footprint_at(w_prev, fps[1], si.p, prev_p, ps.n == 2, fps[2], rule.pixel_angle)
         no_rc = ~((ps.n >= 3) & rc_edge(rule, prev_rough, w_prev, rough, prev_p, si.p))
         g_nee = g_nee & no_rc & ~rc_edge(rule, rough, w_cur, torch.ones_like(rough), si.p, es.ls.p)
-    g_nee = shadow_test(ctx, si.p, si.ng, es.ls.p, es.ls.n, g_nee)
+    g_nee = visible(si.p, si.ng, es.ls.p, es.ls.n, g_nee)
     f_nee = beta * es.value()
     if deltas:
         ds = sample_delta_light(ctx, v, ps.key, (ps.n - 2).clamp_min(0), ps.delta_end)
         g_delta = ds.ok
         if hybrid:
             g_delta = g_delta & no_rc & ~rc_edge(rule, rough, w_cur, torch.ones_like(rough), si.p, ds.ls.p)
-        g_delta = shadow_test(ctx, si.p, si.ng, ds.ls.p, ds.ls.n, g_delta)
+        g_delta = visible(si.p, si.ng, ds.ls.p, ds.ls.n, g_delta)
         f_nee = torch.where(ps.delta_end.unsqueeze(-1), beta * delta_light_value(ds, g_delta), f_nee)
         g_nee = torch.where(ps.delta_end, g_delta, g_nee)
     nee = ps.nee_end

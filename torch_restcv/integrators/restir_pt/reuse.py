@@ -33,17 +33,18 @@ from typing import Optional
 import torch
 
 from ...cv import CVRules, albedo_ratio
-from ...numerics import GuardStats, finite_or_zero, saturate_f32
-from ...reservoir import PathReservoir, contribution_weight, path_target, resample_paths, select_candidate
+from ...numerics import GuardStats, finite_or_zero, finite_rows, saturate_f32
+from ...reservoir import PathReservoir, contribution_weight, path_target, select_candidate
 from ...sampling import Dim, Sampler, hash_uniform
 from ...sampling.rng import Stream
 from ...shift import PathSample, PrimaryHits, RcRule, shift_paths
 from ...shift.hybrid import ShiftResult
 from ...vecmath import put_, take
 from ..context import RenderContext
-from ..passes import CVMerge, Shifted, SpatialLinks, spatial_pass, swapped_ends
+from ..passes import CVMerge, Shifted, SpatialLinks, history_roulette, merge_terms, pair_weights, spatial_pass, \
+    swapped_ends, temporal_mis
 
-__all__ = ["PathDomain", "shift_nonempty", "spatial_reuse"]
+__all__ = ["PathDomain", "shift_nonempty", "spatial_reuse", "path_pair_terms", "path_temporal_terms", "path_spatial_pick"]
 
 
 def shift_nonempty(ctx, ps, dst: PrimaryHits, W: torch.Tensor, rule, guards) -> ShiftResult:
@@ -122,44 +123,31 @@ class PathDomain:
                         torch.cat([c.W, Wq]))
         return _shifted(r[:m]), _shifted(r[m:])
 
-    def temporal_weights(self, m_c, m_p, ph_c, c, b: Shifted, Wq):
-        w_c = ph_c * c.W * m_c
-        w_p = finite_or_zero(b.p_hat * b.jac * Wq * m_p, self.guards, "restir_pt.temporal_weight")
-        return w_c, w_p
-
-    def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, m_c, m_p, a, b, w_c, w_p):
+    def temporal_merge(self, cur, idx, c, q, Wq, Mc, Mp, ph_c, ph_p, a, b, keep):
+        """Resample {y_c, y_p} and update F at the accepted pixels ``idx``: the ``path_temporal_terms`` stage of
+        ``ctx.stages`` (:func:`path_temporal_terms`), then the selected sample's scatter (STCV: only M and F)."""
         out = cur.clone()
-        if self.cv is not None and self.cv.output_F:
-            put_(out.F, idx, self._temporal_F(c, q, Mc, Mp, m_c, m_p, a.data, b.data))
+        cv, ra, rb = self.cv, a.data, b.data
+        want_F = cv is not None and cv.output_F
+        u = None
+        if self.resamples:
+            pix = torch.arange(self.vbuf.p.shape[0], device=idx.device)
+            u = Sampler.uniform(self.sampler.key(take(pix, idx), int(Stream.TEMPORAL_REUSE)), 0, Dim.RESERVOIR, 1)[:, 0]
+        rows = (q.W, q.f, c.F, q.F, ra.f) if want_F else None
+        pick, f, W, F, caught = self.ctx.stages.path_temporal_terms(
+            Mc, Mp, ph_c, ph_p, c.W, Wq, a.p_hat, a.jac, b.p_hat, b.jac, b.valid, c.f, rb.f, keep, u, rows,
+            decoupled=bool(want_F and cv.decoupled))
+        if self.guards is not None and self.guards.count:
+            for site, k in caught.items():
+                self.guards.add(site, k)
+        if want_F:
+            put_(out.F, idx, F)
         if not self.resamples:  # STCV: keep the fresh sample and W, accumulate M
             put_(out.M, idx, Mc + Mp)
             return out
-        pix = torch.arange(self.vbuf.p.shape[0], device=idx.device)
-        u = Sampler.uniform(self.sampler.key(take(pix, idx), int(Stream.TEMPORAL_REUSE)), 0, Dim.RESERVOIR, 1)[:, 0]
-        total, sample, f = resample_paths(u, [w_c, w_p], [c.sample, b.data.sample], [c.f, b.data.f], self.guards)
-        out.sample.scatter_(idx, sample)
-        put_(out.f, idx, f), put_(out.W, idx, contribution_weight(total, path_target(f))), put_(out.M, idx, Mc + Mp)
+        out.sample.scatter_(idx, rb.sample.where(pick, c.sample))
+        put_(out.f, idx, f), put_(out.W, idx, W), put_(out.M, idx, Mc + Mp)
         return out
-
-    def _temporal_F(self, c, q, Mc, Mp, m_c, m_p, a: ShiftResult, b: ShiftResult) -> torch.Tensor:
-        """Temporal update of the accumulated estimate F (module docstring). Non-finite: keep F_c."""
-        cv = self.cv
-        Wc, Wp = c.W.unsqueeze(-1), q.W.unsqueeze(-1)
-        # ---- Current-domain estimate of ∫f_c from both samples (Talbot MIS) -------------------------
-        s_c = Wc * m_c.unsqueeze(-1) * c.f + Wp * (m_p * b.jac).unsqueeze(-1) * b.f
-        if cv.decoupled:
-            F = s_c
-        else:
-            # ---- Previous-domain estimate of ∫f_p with the same weights, ω / ω̄ fallbacks ----------
-            omega_bar = torch.where(path_target(a.f) * a.jac > 0, m_c, torch.zeros_like(m_c))   # ω̄_c
-            omega_p = torch.where(b.valid, m_p, torch.ones_like(m_p))                            # ω_p
-            s_p = Wc * (omega_bar * a.jac).unsqueeze(-1) * a.f + Wp * omega_p.unsqueeze(-1) * q.f
-            D = s_c - s_p
-            F = (Mc.unsqueeze(-1) * c.F + Mp.unsqueeze(-1) * (q.F + D)) / (Mc + Mp).unsqueeze(-1)
-        bad = ~torch.isfinite(F).all(-1)
-        if self.guards is not None:
-            self.guards.add("restcv.temporal", bad.sum())
-        return torch.where(bad.unsqueeze(-1), c.F, F)
 
     # ---- spatial -------------------------------------------------------------------------------
     def _shift_pairs(self, res, src, dst, W):
@@ -183,21 +171,107 @@ class PathDomain:
         return a, swapped_ends(a)
 
     def spatial_collector(self, res, slots: int) -> "_PathCandidates":
-        return _PathCandidates(self, res)
+        return _PathCandidates(self, res, slots)
 
-    def spatial_cv_terms(self, res, idx, jj, a: Shifted, b: Shifted, mbar, m_j, W_src):
-        """The pair's CV terms for :meth:`CVMerge.add`: (F_j, D̂_ij, weight 1, r_ij on F_j, r_ij of the updates)."""
-        cv, a, b = self.cv, a.data, b.data
-        Wi, Wj = take(res.W, idx).unsqueeze(-1), take(res.W, jj).unsqueeze(-1)
-        S_i = Wj * (m_j * b.jac).unsqueeze(-1) * b.f + Wi * mbar.unsqueeze(-1) * take(res.f, idx)
-        if cv.decoupled:   # F_i ← (F_i + Σ_j Ŝ_i^(j)) / (N_v + 1): no history term, ratio or difference
-            return None, S_i, None, None, None
-        omega_j = torch.where(b.valid, m_j, torch.ones_like(m_j))                          # ω_j
-        omega_bar = torch.where(path_target(a.f) * a.jac > 0, mbar, torch.zeros_like(mbar))  # ω̄_ij
-        S_j = Wj * omega_j.unsqueeze(-1) * take(res.f, jj) + Wi * (omega_bar * a.jac).unsqueeze(-1) * a.f
-        r = albedo_ratio(take(self.albedo, idx), take(self.albedo, jj))
-        r0 = r if cv.ratio_round0 else torch.ones_like(r)
-        return take(res.F, jj), S_i - r0 * S_j, None, r0, (r if cv.ratio_update else torch.ones_like(r))
+    def spatial_pair_terms(self, res, idx, jj, a: Shifted, b: Shifted, p_hat, W_src, n: float, cv: bool):
+        """The pairs' weights and, with ``cv``, their merge terms: the ``path_pair_terms`` stage of
+        ``ctx.stages`` (:func:`path_pair_terms`) on the pairs' rows, gathered here. Returns ``(M_j, m̄, m_j, w,
+        kept)``, ``kept`` :func:`~..passes.merge_terms`' terms with the update rounds' ratios (or None)."""
+        Mi, Mj = take(res.M, idx), take(res.M, jj)
+        pair = (Mi, Mj, take(p_hat, idx), take(p_hat, jj), take(W_src, jj), a.p_hat, a.jac, b.p_hat, b.jac, b.valid)
+        if not cv:
+            return (Mj, *self.ctx.stages.path_pair_terms(*pair, n=n)[:3], None)
+        c, ra, rb = self.cv, a.data, b.data
+        rows = (take(res.W, idx), take(res.W, jj), take(res.f, idx), take(res.f, jj), take(res.F, jj),
+                take(self.albedo, idx), take(self.albedo, jj), ra.f, rb.f)
+        mbar, m_j, w, kept = self.ctx.stages.path_pair_terms(*pair, n=n, cv=rows, decoupled=c.decoupled,
+                                                             ratio_round0=c.ratio_round0, ratio_update=c.ratio_update)
+        return Mj, mbar, m_j, w, kept
+
+
+def path_pair_terms(Mi, Mj, p_i, p_j, W_src_j, q_a, jac_a, h_b, jac_b, valid_b, n: float, cv=None,
+                    decoupled: bool = False, ratio_round0: bool = True, ratio_update: bool = True):
+    """ReSTIR PT's spatial pair terms, one fixed-shape pass over the m pairs (i, j) (every tensor gathered at them):
+    :func:`~..passes.pair_weights` and, with ``cv`` = (W_i, W_j, f_i, f_j, F_j, ρ_i, ρ_j, f(T y_i), f(T y_j)) of
+    the pairs, the pair's CV estimates and difference (module docstring)
+
+        Ŝ_i^(j) = m_j W_j J_{j→i} h_ji + m̄_ij W_i f_i(y_i),   Ŝ_j^(i) = ω_j W_j f_j(y_j) + ω̄_ij W_i J_{i→j} g_ij
+        D̂_ij = Ŝ_i^(j) - r_ij Ŝ_j^(i)            (Decoupled: Ŝ_i^(j) alone, no ratio, no history term)
+
+    as :func:`~..passes.merge_terms` of (F_j, D̂_ij, weight 1, r_ij on F_j) with the update rounds' r_ij.
+    Returns ``(m̄, m_j, w, kept)``: ``kept`` = (term, den, D, good, r of the updates, dropped) or None.
+
+    The ``path_pair_terms`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, one graph.
+    """
+    mbar, m_j, w = pair_weights(Mi, Mj, p_i, p_j, W_src_j, q_a, jac_a, h_b, jac_b, valid_b, n)
+    if cv is None:
+        return mbar, m_j, w, None
+    W_i, W_j, f_i, f_j, F_j, rho_i, rho_j, g_ij, h_ji = cv
+    Wi, Wj = W_i.unsqueeze(-1), W_j.unsqueeze(-1)
+    S_i = Wj * (m_j * jac_b).unsqueeze(-1) * h_ji + Wi * mbar.unsqueeze(-1) * f_i
+    if decoupled:   # F_i ← (F_i + Σ_j Ŝ_i^(j)) / (N_v + 1): no history term, ratio or difference
+        term, den, D, good, bad = merge_terms(None, S_i)
+        return mbar, m_j, w, (term, den, D, good, None, bad)
+    omega_j = torch.where(valid_b, m_j, torch.ones_like(m_j))                       # ω_j
+    omega_bar = torch.where(q_a * jac_a > 0, mbar, torch.zeros_like(mbar))        # ω̄_ij (q_a = p̂(g_ij))
+    S_j = Wj * omega_j.unsqueeze(-1) * f_j + Wi * (omega_bar * jac_a).unsqueeze(-1) * g_ij
+    r = albedo_ratio(rho_i, rho_j)
+    r0 = r if ratio_round0 else torch.ones_like(r)
+    term, den, D, good, bad = merge_terms(F_j, S_i - r0 * S_j, None, r0)
+    return mbar, m_j, w, (term, den, D, good, r if ratio_update else torch.ones_like(r), bad)
+
+
+def path_temporal_terms(Mc, Mp, ph_c, ph_p, W_c, Wq, q_a, jac_a, h_b, jac_b, valid_b, f_c, f_b, keep=None, u=None,
+                        cv=None, decoupled: bool = False):
+    """ReSTIR PT's temporal reuse at the m accepted pixels as one fixed-shape pass (every tensor gathered at them):
+    the Talbot weights (:func:`~..passes.temporal_mis`), the resampling weights w_c = p̂_c(y_c) W_c m_c and
+    w_p = p̂_c(T y_p) J W_p m_p (non-finite: 0) with the history roulette of ``keep``
+    (:func:`~..passes.history_roulette`), the pick of {y_c, y_p} with the uniforms ``u`` (None: STCV, no pick) and
+    its W, and with ``cv`` = (W_p, f_p(y_p), F_c, F_p, f_p(T y_c)) the update of F (module docstring; non-finite:
+    F_c). ``f_c`` / ``f_b`` are f_c(y_c) and f_c(T y_p).
+
+    Returns ``(pick, f, W, F, caught)``: whether y_p was picked (m,) bool, its integrand (m, 3) and W (m,) (None
+    without ``u``), F (m, 3) or None, and the rows the guards caught (site -> count), for the caller to book.
+
+    The ``path_temporal_terms`` stage of ``ctx.stages`` (integrators/compiled.py): compiled, one graph.
+    """
+    caught = GuardStats()
+    m_c, m_p = temporal_mis(Mc, Mp, ph_c, ph_p, W_c, q_a, jac_a, h_b, jac_b, valid_b)
+    w_c = ph_c * W_c * m_c
+    w_p, good = finite_rows(h_b * jac_b * Wq * m_p)
+    caught.add("restir_pt.temporal_weight", (~good).sum())
+    w_p = history_roulette(w_p, keep)
+    F = None
+    if cv is not None:
+        F = _temporal_F(W_c, m_c, m_p, f_c, Mc, Mp, q_a, jac_a, h_b, jac_b, valid_b, f_b, *cv, decoupled, caught)
+    if u is None:
+        return None, None, None, F, dict(caught.counts)
+    k, total = select_candidate(torch.stack([w_c, w_p], 1), u)
+    pick = k == 1
+    f = torch.where(pick.unsqueeze(-1), f_b, f_c)
+    total = saturate_f32(total, caught, "restir_pt.w_sum_overflow")
+    return pick, f, contribution_weight(total, path_target(f)), F, dict(caught.counts)
+
+
+def _temporal_F(W_c, m_c, m_p, f_c, Mc, Mp, q_a, jac_a, h_b, jac_b, valid_b, f_b, W_q, f_q, F_c, F_q, f_a,
+                decoupled: bool, caught: GuardStats) -> torch.Tensor:
+    """Temporal update of the accumulated estimate F (module docstring; ``q_a`` = p̂_p(T y_c) = lum f_a). Non-finite:
+    keep F_c (counted in ``caught``)."""
+    Wc, Wp = W_c.unsqueeze(-1), W_q.unsqueeze(-1)
+    # ---- Current-domain estimate of ∫f_c from both samples (Talbot MIS) -------------------------
+    s_c = Wc * m_c.unsqueeze(-1) * f_c + Wp * (m_p * jac_b).unsqueeze(-1) * f_b
+    if decoupled:
+        F = s_c
+    else:
+        # ---- Previous-domain estimate of ∫f_p with the same weights, ω / ω̄ fallbacks ----------
+        omega_bar = torch.where(q_a * jac_a > 0, m_c, torch.zeros_like(m_c))     # ω̄_c
+        omega_p = torch.where(valid_b, m_p, torch.ones_like(m_p))                 # ω_p
+        s_p = Wc * (omega_bar * jac_a).unsqueeze(-1) * f_a + Wp * omega_p.unsqueeze(-1) * f_q
+        D = s_c - s_p
+        F = (Mc.unsqueeze(-1) * F_c + Mp.unsqueeze(-1) * (F_q + D)) / (Mc + Mp).unsqueeze(-1)
+    bad = ~torch.isfinite(F).all(-1)
+    caught.add("restcv.temporal", bad.sum())
+    return torch.where(bad.unsqueeze(-1), F_c, F)
 
 
 _SAMPLE_FIELDS = tuple(f.name for f in dataclasses.fields(PathSample))
@@ -206,49 +280,70 @@ _SAMPLE_FIELDS = tuple(f.name for f in dataclasses.fields(PathSample))
 class _PathCandidates:
     """The spatial pass's candidates, resampled at once at the end: per slot its weights (P,) and, per pixel,
     the row of its candidate in the pool [the round's reservoirs (P rows); the round's shifted samples], so
-    that the selected sample is one row gather from the pool (no per-slot copy of the reservoirs' samples)."""
+    that the selected sample is one row gather from the pool (no per-slot copy of the reservoirs' samples).
+    A slot without pairs has weight 0 and the pixel's own row everywhere (never picked)."""
 
-    def __init__(self, dom: PathDomain, res: PathReservoir):
+    def __init__(self, dom: PathDomain, res: PathReservoir, slots: int):
         self.dom, self.res = dom, res
-        self.weights, self.pool_rows = [], []
+        P, dev = res.W.shape[0], res.W.device
+        self.weights = [torch.zeros(P, device=dev) for _ in range(slots)]
+        self.pool_rows = [torch.arange(P, device=dev) for _ in range(slots)]
         self.shifted: Optional[ShiftResult] = None      # the round's shifts (b.data), rows P.. of the pool
 
     def add(self, slot, idx, jj, w, b: Shifted, rows):
-        P = self.res.W.shape[0]
-        w_j = torch.zeros(P, device=w.device)
-        put_(w_j, idx, finite_or_zero(w, self.dom.guards, "restir_pt.spatial_weight"))
+        put_(self.weights[slot], idx, finite_or_zero(w, self.dom.guards, "restir_pt.spatial_weight"))
         self.shifted = b.data                        # (the same batch for every slot of the round)
+        P = self.res.W.shape[0]
         lanes = take(torch.arange(b.p_hat.shape[0], device=w.device), rows)
-        row = torch.arange(P, device=w.device)        # a pixel without this neighbour: its own row (weight 0)
-        put_(row, idx, P + lanes)
-        self.weights.append(w_j)
-        self.pool_rows.append(row)
+        put_(self.pool_rows[slot], idx, P + lanes)   # a pixel without this neighbour: its own row (weight 0)
 
     def finish(self, w_c, n_valid, M) -> PathReservoir:
-        """Resample canonical + neighbours; W = (Σ w / p̂(y)) / (N_v + 1)."""
+        """Resample canonical + neighbours; W = (Σ w / p̂(y)) / (N_v + 1) (:func:`path_spatial_pick`)."""
         res, dom = self.res, self.dom
         P = res.W.shape[0]
         pix = torch.arange(P, device=w_c.device)
         stream = dom.sampler.key(pix, int(Stream.SPATIAL_REUSE) + dom.round_index)
         u = Sampler.uniform(stream, 0, Dim.RESERVOIR, 1)[:, 0]
-        k, total = select_candidate(torch.stack([w_c] + self.weights, 1), u)
-        total = saturate_f32(total, dom.guards, "restir_pt.w_sum_overflow")
-        if self.shifted is None:
-            sample, f = res.sample, res.f
-        else:   # candidate k of pixel i: row pool_rows[k - 1][i] of the pool (k = 0: i's own sample)
-            row = torch.stack([pix] + self.pool_rows).gather(0, k.unsqueeze(0)).squeeze(0)
-            own = res.sample   # the shifted samples in the reservoirs' dtypes (as a scatter into them casts)
-            shifted = PathSample(**{n: getattr(self.shifted.sample, n).to(getattr(own, n).dtype) for n in _SAMPLE_FIELDS})
-            sample = PathSample.cat([own, shifted])[row]
-            f = torch.cat([res.f, self.shifted.f.to(res.f.dtype)]).index_select(0, row)
-        # N_v + 1 divides after the finaliser (the rounding order of ReSTIR PT's frames since its first version).
-        W = contribution_weight(total, path_target(f)) / (n_valid + 1.0)
+        pool = None if self.shifted is None else (tuple(self.pool_rows), self.shifted.sample, self.shifted.f)
+        sample, f, W, caught = path_spatial_pick(w_c, tuple(self.weights), u, res.sample, res.f, n_valid, pool)
+        if dom.guards is not None and dom.guards.count:
+            for site, k in caught.items():
+                dom.guards.add(site, k)
         return PathReservoir(sample=sample, f=f, W=W, M=M, F=res.F)
 
     def keep(self, M) -> PathReservoir:
         """STCV: the pixel's own sample and W; M still accumulates."""
         res = self.res
         return PathReservoir(sample=res.sample, f=res.f, W=res.W, M=M, F=res.F)
+
+
+def path_spatial_pick(w_c, weights: tuple, u, own: PathSample, f_own, n_valid, pool=None):
+    """The end of ReSTIR PT's spatial round as one fixed-shape pass over the P pixels: the pick among the canonical
+    sample (weight ``w_c``) and the neighbours' shifted samples (``weights``: one (P,) tensor per slot, 0 where the
+    slot has no pair) with the uniforms ``u``, the picked sample and integrand, and W = (Σ w / p̂(y)) / (N_v + 1).
+    ``pool`` = (rows, shifted samples, their integrands): per slot the row of each pixel's candidate in the pool
+    [the reservoirs' samples ``own``, ``f_own`` (P rows); the round's shifted samples], or None (no pair: every
+    pixel keeps its own sample).
+
+    Returns ``(sample, f, W, caught)``, ``caught`` the totals the float32 guard saturated (site -> count), for the
+    caller to book. Eager in both modes: as a compiled graph it took 1.5x the eager time (the pool's gathers of the
+    sample's 14 fields run as scalar loops; docs/performance.md, tenth session).
+    """
+    caught = GuardStats()
+    k, total = select_candidate(torch.stack([w_c, *weights], 1), u)
+    total = saturate_f32(total, caught, "restir_pt.w_sum_overflow")
+    if pool is None:
+        sample, f = own, f_own
+    else:   # candidate k of pixel i: row rows[k - 1][i] of the pool (k = 0: i's own sample)
+        rows, shifted, f_shifted = pool
+        pix = torch.arange(w_c.shape[0], device=w_c.device)
+        row = torch.stack([pix, *rows]).gather(0, k.unsqueeze(0)).squeeze(0)
+        # the shifted samples in the reservoirs' dtypes (as a scatter into them casts)
+        shifted = PathSample(**{n: getattr(shifted, n).to(getattr(own, n).dtype) for n in _SAMPLE_FIELDS})
+        sample = PathSample.cat([own, shifted])[row]
+        f = torch.cat([f_own, f_shifted.to(f_own.dtype)]).index_select(0, row)
+    # N_v + 1 divides after the finaliser (the rounding order of ReSTIR PT's frames since its first version).
+    return sample, f, contribution_weight(total, path_target(f)) / (n_valid + 1.0), dict(caught.counts)
 
 
 def spatial_reuse(dom: PathDomain, res: PathReservoir, width: int, height: int, table: torch.Tensor | None = None,
