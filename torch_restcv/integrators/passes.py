@@ -269,6 +269,7 @@ def neighbor_tests(ns, depth, valid, nbr: torch.Tensor, on: torch.Tensor, normal
     Eager in both modes: as a compiled graph it took 1.3x the eager time (its row gathers run as scalar loops with
     a bounds test per value; docs/performance.md, tenth session)."""
     oks = []
+    pix = torch.arange(ns.shape[0], device=ns.device) if reciprocal else None
     for j, on_j in zip(nbr, on):
         ns_j, depth_j = take(ns, j), take(depth, j)
         ok = on_j & valid & take(valid, j) & similar(ns, depth, ns_j, depth_j, normal_threshold, depth_threshold)
@@ -276,7 +277,7 @@ def neighbor_tests(ns, depth, valid, nbr: torch.Tensor, on: torch.Tensor, normal
             # The pair is accepted at both ends or at neither (j's own test of i too), and its two shifts
             # are computed once, at the edge's lower end: idx = (lo, hi), jj = (hi, lo), a and b swapped.
             ok = ok & similar(ns_j, depth_j, ns, depth, normal_threshold, depth_threshold)
-            ok = ok & (torch.arange(ns.shape[0], device=ns.device) < j)
+            ok = ok & (pix < j)
         oks.append(ok)
     return torch.stack(oks)
 

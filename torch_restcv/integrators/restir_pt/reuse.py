@@ -4,7 +4,7 @@ The temporal and spatial passes themselves are :func:`~..passes.temporal_pass` a
 :func:`~..passes.spatial_pass`; :class:`PathDomain` supplies the ReSTIR PT parts (docs/algorithm.md 2.2,
 2.3, 4): the sample is a :class:`~torch_restcv.shift.PathSample`, the shift
 :func:`~torch_restcv.shift.shift_paths` with its Jacobian, the target p̂ = lum(f), one categorical
-pick over all candidates (:func:`~torch_restcv.reservoir.resample_paths`), and the control variate of
+pick over all candidates (:func:`~torch_restcv.reservoir.select_candidate`), and the control variate of
 the CV modes (``cv``, :func:`torch_restcv.cv.cv_rules`), with g = f_p(T_{c→p} y_c), h = f_c(T_{p→c} y_p)
 in the temporal pass:
 
