@@ -142,6 +142,13 @@ class GuardStats:
                                      f"(RenderConfig.debug_nonfinite; normal renders replace them by 0 and "
                                      f"count them in frame.stats['nonfinite']['{site}'])")
 
+    def book(self, caught: dict) -> None:
+        """Add the counts a compiled stage returned (site -> count: a graph does not write to the frame's
+        counters), when counting."""
+        if self.count:
+            for site, n in caught.items():
+                self.add(site, n)
+
     def as_dict(self) -> dict[str, int]:
         return {k: int(v) for k, v in self.counts.items()}
 

@@ -356,9 +356,7 @@ class ReSTIRDI(Integrator):
             keys = sampler.key(pix[:, None], torch.arange(K, device=dev)[None, :]).reshape(-1) if K > 0 else None
             res, L_direct, caught = ctx.stages.di_initial(ctx, self, surf, key0, keys, self.lights, nB,
                                                           per_surface=max(K, 1))
-            if guards.count:
-                for site, count in caught.items():
-                    guards.add(site, count)
+            guards.book(caught)
             return res, L_direct
         L_direct = torch.zeros(n, 3, device=dev)
         empty = Reservoir.empty(self._y_empty(n, dev), M=1.0)
@@ -644,9 +642,8 @@ class DIDomain:
             rows = (g_pp, g_cc, b.data, c.F, q.F)
         y, w_sum, W, p_hat, F, caught = integ.ctx.stages.light_temporal_terms(
             Mc, Mp, ph_c, ph_p, c.W, Wq, a.p_hat, a.jac, b.p_hat, b.jac, b.valid, c.y, q.y, c.p_hat, u, keep, rows)
-        if guards is not None and guards.count:
-            for site, k in caught.items():
-                guards.add(site, k)
+        if guards is not None:
+            guards.book(caught)
         out = Reservoir(y=y, w_sum=w_sum, W=W, M=(Mc + Mp).to(W.dtype), F=c.F if F is None else F, p_hat=p_hat)
         return cur.scatter(idx, out)
 
@@ -690,9 +687,8 @@ class DIDomain:
         g_ii = self._g_ii
         rows = (take(res.W, idx), take(g_ii, idx), take(g_ii, jj), take(res.F, jj), a.data["g"], b.data["g"])
         mbar, m_j, w, kept, caught = st.light_pair_terms(*pair, n=n, cv=rows)
-        if self.guards is not None and self.guards.count:
-            for site, k in caught.items():
-                self.guards.add(site, k)
+        if self.guards is not None:
+            self.guards.book(caught)
         return Mj, mbar, m_j, w, kept
 
 
@@ -800,9 +796,8 @@ class _LightCandidates:
             slots = tuple(zip(self.w.unbind(0), self.p_hat.unbind(0), self.src.unbind(0), self.u_sel.unbind(0)))
             out, caught = self.dom.integ.ctx.stages.light_spatial_pick(res.y, res.p_hat, res.F, M, w_c, n_valid, slots,
                                                                        self.u_sel[-1])
-            if guards is not None and guards.count:
-                for site, k in caught.items():
-                    guards.add(site, k)
+            if guards is not None:
+                guards.book(caught)
             return out
         self.out.M = M
         out = update(self.out, res.y, w_c, self.u_sel[-1], p_hat=res.p_hat, M=0.0)

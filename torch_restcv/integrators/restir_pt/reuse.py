@@ -130,16 +130,14 @@ class PathDomain:
         cv, ra, rb = self.cv, a.data, b.data
         want_F = cv is not None and cv.output_F
         u = None
-        if self.resamples:
-            pix = torch.arange(self.vbuf.p.shape[0], device=idx.device)
-            u = Sampler.uniform(self.sampler.key(take(pix, idx), int(Stream.TEMPORAL_REUSE)), 0, Dim.RESERVOIR, 1)[:, 0]
+        if self.resamples:   # (the accepted pixels' own streams: idx are pixel indices)
+            u = Sampler.uniform(self.sampler.key(idx, int(Stream.TEMPORAL_REUSE)), 0, Dim.RESERVOIR, 1)[:, 0]
         rows = (q.W, q.f, c.F, q.F, ra.f) if want_F else None
         pick, f, W, F, caught = self.ctx.stages.path_temporal_terms(
             Mc, Mp, ph_c, ph_p, c.W, Wq, a.p_hat, a.jac, b.p_hat, b.jac, b.valid, c.f, rb.f, keep, u, rows,
             decoupled=bool(want_F and cv.decoupled))
-        if self.guards is not None and self.guards.count:
-            for site, k in caught.items():
-                self.guards.add(site, k)
+        if self.guards is not None:
+            self.guards.book(caught)
         if want_F:
             put_(out.F, idx, F)
         if not self.resamples:  # STCV: keep the fresh sample and W, accumulate M
@@ -304,11 +302,8 @@ class _PathCandidates:
         pix = torch.arange(P, device=w_c.device)
         stream = dom.sampler.key(pix, int(Stream.SPATIAL_REUSE) + dom.round_index)
         u = Sampler.uniform(stream, 0, Dim.RESERVOIR, 1)[:, 0]
-        pool = None if self.shifted is None else (tuple(self.pool_rows), self.shifted.sample, self.shifted.f)
-        sample, f, W, caught = path_spatial_pick(w_c, tuple(self.weights), u, res.sample, res.f, n_valid, pool)
-        if dom.guards is not None and dom.guards.count:
-            for site, k in caught.items():
-                dom.guards.add(site, k)
+        pool = None if self.shifted is None else (self.pool_rows, self.shifted.sample, self.shifted.f)
+        sample, f, W = path_spatial_pick(w_c, self.weights, u, res.sample, res.f, n_valid, pool, dom.guards)
         return PathReservoir(sample=sample, f=f, W=W, M=M, F=res.F)
 
     def keep(self, M) -> PathReservoir:
@@ -317,7 +312,8 @@ class _PathCandidates:
         return PathReservoir(sample=res.sample, f=res.f, W=res.W, M=M, F=res.F)
 
 
-def path_spatial_pick(w_c, weights: tuple, u, own: PathSample, f_own, n_valid, pool=None):
+def path_spatial_pick(w_c, weights: list, u, own: PathSample, f_own, n_valid, pool=None,
+                      guards: Optional[GuardStats] = None):
     """The end of ReSTIR PT's spatial round as one fixed-shape pass over the P pixels: the pick among the canonical
     sample (weight ``w_c``) and the neighbours' shifted samples (``weights``: one (P,) tensor per slot, 0 where the
     slot has no pair) with the uniforms ``u``, the picked sample and integrand, and W = (Σ w / p̂(y)) / (N_v + 1).
@@ -325,13 +321,12 @@ def path_spatial_pick(w_c, weights: tuple, u, own: PathSample, f_own, n_valid, p
     [the reservoirs' samples ``own``, ``f_own`` (P rows); the round's shifted samples], or None (no pair: every
     pixel keeps its own sample).
 
-    Returns ``(sample, f, W, caught)``, ``caught`` the totals the float32 guard saturated (site -> count), for the
-    caller to book. Eager in both modes: as a compiled graph it took 1.5x the eager time (the pool's gathers of the
-    sample's 14 fields run as scalar loops; docs/performance.md, tenth session).
+    Returns ``(sample, f, W)``; ``guards`` counts the totals saturated at the float32 maximum. Eager in both modes:
+    as a compiled graph it took 1.5x the eager time (the pool's gathers of the sample's 14 fields run as scalar
+    loops; docs/performance.md, tenth session).
     """
-    caught = GuardStats()
     k, total = select_candidate(torch.stack([w_c, *weights], 1), u)
-    total = saturate_f32(total, caught, "restir_pt.w_sum_overflow")
+    total = saturate_f32(total, guards, "restir_pt.w_sum_overflow")
     if pool is None:
         sample, f = own, f_own
     else:   # candidate k of pixel i: row rows[k - 1][i] of the pool (k = 0: i's own sample)
@@ -343,7 +338,7 @@ def path_spatial_pick(w_c, weights: tuple, u, own: PathSample, f_own, n_valid, p
         sample = PathSample.cat([own, shifted])[row]
         f = torch.cat([f_own, f_shifted.to(f_own.dtype)]).index_select(0, row)
     # N_v + 1 divides after the finaliser (the rounding order of ReSTIR PT's frames since its first version).
-    return sample, f, contribution_weight(total, path_target(f)) / (n_valid + 1.0), dict(caught.counts)
+    return sample, f, contribution_weight(total, path_target(f)) / (n_valid + 1.0)
 
 
 def spatial_reuse(dom: PathDomain, res: PathReservoir, width: int, height: int, table: torch.Tensor | None = None,
