@@ -114,6 +114,7 @@ class RenderConfig(BaseModel):
     rr_depth: int = Field(5, ge=1, description="Path vertex index from which Russian roulette may terminate paths (Mitsuba's rr_depth).")
     russian_roulette: bool = Field(True, description="Enable Russian roulette (unbiased) in the path tracer.")
     threads: int = Field(0, ge=0, description="Threads for Embree ray batches (0: all cores).")
+    host_allocator: Literal["tuned", "system"] = Field("tuned", description="The C library's allocator for the frame's tensors (torch_restcv/host_allocator.py, docs/performance.md 'The host allocator'): tuned (glibc only; set once per process by the first renderer: freed buffers stay in the heap instead of going back to the kernel, so frames do not page-fault them in again; the process keeps its largest frame's heap) or system (left as the process has it).")
     specialize: bool = Field(True, description="Skip the stages the scene does not need (scene.features: no glossy / delta lobes, textures, environment, single light, static sequence, ...). False forces every stage on (the generic pipeline, for comparisons); the image is the same.")
     aovs: list[Literal["albedo", "normal", "depth", "motion", "color_raw", "confidence", "weight", "disocclusion",
                        "centre_weight"]] = Field(

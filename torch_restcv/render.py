@@ -17,6 +17,7 @@ import torch
 
 from .accel import EmbreeIntersector
 from .config import REUSE_AOVS, RenderConfig
+from . import host_allocator
 from .errors import ConfigError
 from .integrators import FrameInputs, RenderContext, SceneGeometry, check_camera, create_integrator
 from .methods import METHODS
@@ -110,6 +111,7 @@ class Renderer:
 
             cfg = parse_config(cfg)
         self.cfg = cfg
+        host_allocator.apply(cfg.host_allocator)   # process-wide, once (the frame's buffers stay in the heap)
         self.device = torch.device(cfg.device)
         # Reservoirs kept across frames are stored in this dtype (None: float32), see _store_states.
         self._storage = storage_dtype(cfg.precision)

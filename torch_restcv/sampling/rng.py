@@ -71,6 +71,17 @@ def mix32(x: torch.Tensor) -> torch.Tensor:
     return x ^ (x >> 16)
 
 
+def _mix32_int(x: int) -> int:
+    """:func:`mix32` of one host integer (the same rounds; Python's integers do not wrap, and the masks keep the
+    low 32 bits, which is all the tensor version keeps)."""
+    x &= _MASK
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & _MASK
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & _MASK
+    return x ^ (x >> 16)
+
+
 def hash_uniform(*keys: torch.Tensor | int) -> torch.Tensor:
     """Uniform float32 in [0, 1) from a tuple of integer keys (tensors broadcast together).
 
@@ -116,7 +127,8 @@ class Sampler:
 
     @staticmethod
     def _fold(seed: int, frame: int) -> int:
-        return int(mix32(torch.tensor(int(mix32(torch.tensor(seed & _MASK))) ^ (frame & _MASK))))
+        # Host integers: no tensor ops for two scalars (a Sampler is made several times a frame).
+        return _mix32_int(_mix32_int(seed & _MASK) ^ (frame & _MASK))
 
     def with_seed_offset(self, offset: int) -> "Sampler":
         """The sampler of the same frame with every seed (the bands' too) moved by ``offset``: an
