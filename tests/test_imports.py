@@ -86,7 +86,7 @@ def test_no_test_module_imports_another():
 #: The package's layers from the bottom; a module may import its own layer and those below. Keys are
 #: module paths relative to torch_restcv/ (a folder: every module in it); docs/architecture.md's table.
 LAYERS = (
-    ("errors", "methods", "cv", "vecmath", "syncs", "profile", "metrics", "scene_names", "struct"),
+    ("errors", "methods", "cv", "vecmath", "syncs", "profile", "metrics", "scene_names", "struct", "host_allocator"),
     ("io",),
     ("numerics", "config", "texture", "sampling", "accel"),
     ("materials",),

@@ -58,25 +58,26 @@ def test_count_syncs_off_is_free_and_on_changes_nothing():
 # slot's pairs, both directions) and per temporal pass, and DI's cross evaluations likewise, 16, 89, 98 (and
 # Embree batches 68 -> 32); with the reservoirs' row updates compacting once for all their fields (one `nonzero`
 # instead of a boolean-mask index per field) 16, 74, 83; with the small spatial radius (3 px path reuse, 5 px DI: more pairs pass, so the shifts replay
-# more vertices, each its own batch) 16, 76, 85.
+# more vertices, each its own batch) 16, 76, 85; with the Sampler's (seed, frame) prefix folded on host integers
+# (two `int()` reads of a 0-d tensor fewer per Sampler) 14, 72, 81.
 # (variant, method): ((syncs, embree batches) of frame 0, (syncs, embree batches) of frame 1)
 PINNED = {
-    ("diffuse", "pt"): ((16, 15), (16, 15)),
-    ("diffuse", "restir_di"): ((26, 4), (34, 6)),
-    ("diffuse", "restcv_di"): ((30, 4), (42, 6)),
-    ("diffuse", "restir_pt"): ((55, 25), (76, 34)),
-    ("diffuse", "decoupled"): ((60, 25), (85, 34)),
-    ("diffuse", "stcv"): ((59, 25), (84, 34)),
-    ("diffuse", "restcv"): ((60, 25), (85, 34)),
-    ("diffuse", "const_ratio"): ((60, 25), (85, 34)),
-    ("glossy", "pt"): ((74, 15), (65, 13)),
-    ("glossy", "restir_di"): ((49, 4), (63, 6)),
-    ("glossy", "restcv_di"): ((56, 4), (80, 6)),
-    ("glossy", "restir_pt"): ((167, 25), (238, 35)),
-    ("glossy", "decoupled"): ((178, 25), (259, 35)),
-    ("glossy", "stcv"): ((177, 25), (258, 35)),
-    ("glossy", "restcv"): ((178, 25), (259, 35)),
-    ("glossy", "const_ratio"): ((178, 25), (259, 35)),
+    ("diffuse", "pt"): ((14, 15), (14, 15)),
+    ("diffuse", "restir_di"): ((24, 4), (32, 6)),
+    ("diffuse", "restcv_di"): ((28, 4), (40, 6)),
+    ("diffuse", "restir_pt"): ((51, 25), (72, 34)),
+    ("diffuse", "decoupled"): ((56, 25), (81, 34)),
+    ("diffuse", "stcv"): ((55, 25), (80, 34)),
+    ("diffuse", "restcv"): ((56, 25), (81, 34)),
+    ("diffuse", "const_ratio"): ((56, 25), (81, 34)),
+    ("glossy", "pt"): ((72, 15), (63, 13)),
+    ("glossy", "restir_di"): ((47, 4), (61, 6)),
+    ("glossy", "restcv_di"): ((54, 4), (78, 6)),
+    ("glossy", "restir_pt"): ((163, 25), (234, 35)),
+    ("glossy", "decoupled"): ((174, 25), (255, 35)),
+    ("glossy", "stcv"): ((173, 25), (254, 35)),
+    ("glossy", "restcv"): ((174, 25), (255, 35)),
+    ("glossy", "const_ratio"): ((174, 25), (255, 35)),
 }
 
 
