@@ -6,16 +6,14 @@ the top of its heap back to the kernel once more than its trim threshold lies fr
 adapt on their own (the mmap threshold rises to the size of a freed mapped block, the trim threshold to twice
 that), but a frame's pattern of frees still defeats them: every frame page-faults a good part of its buffers
 in again, and the kernel zeroes each page first. Measured (docs/performance.md, "The host allocator"): a
-compiled ``restcv`` frame at 256x256 took 27,600 minor page faults and 103 ms of kernel time, a ``pt`` frame
-at 256x256 with 4 spp 6,400-14,700 faults and 20-52 ms.
+compiled ``restcv`` frame at 256x256 took 23,700-27,600 minor page faults and 69-103 ms of kernel time, a
+compiled ``pt`` frame at 256x256 with 4 spp 6,400-14,700 faults and 20-52 ms.
 
 ``tuned`` (the default) sets three of malloc's parameters once per process with ``mallopt``:
 
-================== ========================= ==========================================================
-``M_MMAP_THRESHOLD`` :data:`MMAP_THRESHOLD`  blocks up to 32 MiB (glibc's largest value) come from the heap
-``M_TRIM_THRESHOLD`` :data:`TRIM_THRESHOLD`  the heap's free top is kept up to 1 GiB
-``M_TOP_PAD``        :data:`TOP_PAD`         the heap grows in steps of 64 MiB more than asked
-================== ========================= ==========================================================
+- ``M_MMAP_THRESHOLD`` = :data:`MMAP_THRESHOLD`: blocks up to 32 MiB (glibc's largest value) come from the heap;
+- ``M_TRIM_THRESHOLD`` = :data:`TRIM_THRESHOLD`: up to 1 GiB of free memory is kept at the top of the heap;
+- ``M_TOP_PAD`` = :data:`TOP_PAD`: the heap grows by 64 MiB more than it is asked for.
 
 Freed buffers then stay in the heap and the next frame reuses them (a few hundred faults a frame). The
 price: the process keeps the heap of its largest frame until it exits (its resident size does not shrink
