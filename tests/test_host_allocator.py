@@ -64,6 +64,9 @@ def test_modes_are_checked_and_other_c_libraries_are_left_alone(monkeypatch):
     with pytest.raises(trc.ConfigError, match="host_allocator: Input should be 'tuned' or 'system'"):
         trc.RenderConfig(host_allocator="jemalloc")
     monkeypatch.setitem(host_allocator._STATE, "tuned", False)
-    monkeypatch.setattr(platform, "libc_ver", lambda *a, **k: ("musl", "1.2"))
+    monkeypatch.delitem(host_allocator._STATE, "libc", raising=False)   # (looked up once per process)
+    calls = []
+    monkeypatch.setattr(platform, "libc_ver", lambda *a, **k: calls.append(1) or ("musl", "1.2"))
     assert host_allocator.apply("tuned") is False and host_allocator.tuned() is False
-    assert host_allocator.apply("system") is False
+    assert host_allocator.apply("tuned") is False and host_allocator.apply("system") is False
+    assert len(calls) <= 1   # not looked up again by every renderer

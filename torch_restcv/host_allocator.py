@@ -43,7 +43,7 @@ TRIM_THRESHOLD = 1 << 30
 #: Extra bytes the heap grows by when it grows.
 TOP_PAD = 64 << 20
 
-_STATE = {"tuned": False}
+_STATE: dict = {"tuned": False}   # and "libc": the C library once looked up (_libc)
 
 
 def tuned() -> bool:
@@ -52,14 +52,17 @@ def tuned() -> bool:
 
 
 def _libc():
-    """The C library when it is glibc (``mallopt`` with the parameters above), else None."""
-    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
-        return None
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return libc if hasattr(libc, "mallopt") else None
-    except OSError:
-        return None
+    """The C library when it is glibc (``mallopt`` with the parameters above), else None; looked up once per
+    process (``platform.libc_ver`` reads the interpreter's binary, and every renderer asks)."""
+    if "libc" not in _STATE:
+        libc = None
+        if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            except OSError:
+                libc = None
+        _STATE["libc"] = libc if libc is not None and hasattr(libc, "mallopt") else None
+    return _STATE["libc"]
 
 
 def apply(mode: str = "tuned") -> bool:
