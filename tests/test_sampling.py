@@ -98,14 +98,14 @@ def test_emitter_sampler_power_and_pdf():
 
 
 def test_host_integer_hash_equals_the_tensor_hash():
-    # The Sampler folds (seed, frame) on the host with _mix32_int; it must give the tensor mix32's bits, including
+    # The Sampler folds (seed, frame) on host integers with mix32; it must give the tensor mix32's bits, including
     # for keys above 32 bits (masked) and the words whose products wrap past 2^63 in int64.
-    from torch_restcv.sampling.rng import _MASK, _mix32_int, mix32
+    from torch_restcv.sampling.rng import _MASK, mix32
 
     g = torch.Generator().manual_seed(11)
     keys = torch.randint(0, 1 << 62, (4096,), generator=g).tolist() + [0, 1, _MASK, _MASK + 1, (1 << 63) - 1]
     want = mix32(torch.tensor(keys, dtype=torch.int64)).tolist()
-    assert [_mix32_int(k) for k in keys] == want
+    assert [mix32(k) for k in keys] == want
     for seed, frame in ((0, 0), (7, 3), ((1 << 31) - 1, 123456), (2 ** 31 + 5, 2 ** 30)):
         old = int(mix32(torch.tensor(int(mix32(torch.tensor(seed & _MASK))) ^ (frame & _MASK))))
         assert Sampler(seed, frame)._prefix == old

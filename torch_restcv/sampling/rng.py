@@ -57,27 +57,16 @@ class Stream(IntEnum):
     DI_SEED_OFFSET = 1 << 31    #: seed offset of ReSTIR DI's direct light beside the path reuse
 
 
-def mix32(x: torch.Tensor) -> torch.Tensor:
+def mix32(x: torch.Tensor | int) -> torch.Tensor | int:
     """Bijective 32-bit hash with low bias ("lowbias32", C. Wellons 2018: xor-shift / multiply rounds).
 
-    ``x``: int64 tensor holding uint32 values. Products may wrap past 2^63; only the low 32 bits
-    are kept, which two's-complement wrapping leaves exact.
+    ``x``: int64 tensor holding uint32 values, or a host integer (the same bits, no tensor op). Tensor
+    products may wrap past 2^63; only the low 32 bits are kept, which two's-complement wrapping leaves exact.
     """
     x = x & _MASK
     x = x ^ (x >> 16)
     x = (x * 0x7FEB352D) & _MASK
     x = x ^ (x >> 15)
-    x = (x * 0x846CA68B) & _MASK
-    return x ^ (x >> 16)
-
-
-def _mix32_int(x: int) -> int:
-    """:func:`mix32` of one host integer (the same rounds; Python's integers do not wrap, and the masks keep the
-    low 32 bits, which is all the tensor version keeps)."""
-    x &= _MASK
-    x ^= x >> 16
-    x = (x * 0x7FEB352D) & _MASK
-    x ^= x >> 15
     x = (x * 0x846CA68B) & _MASK
     return x ^ (x >> 16)
 
@@ -127,8 +116,8 @@ class Sampler:
 
     @staticmethod
     def _fold(seed: int, frame: int) -> int:
-        # Host integers: no tensor ops for two scalars (a Sampler is made several times a frame).
-        return _mix32_int(_mix32_int(seed & _MASK) ^ (frame & _MASK))
+        # On host integers: no tensor ops or int() reads for two scalars (a Sampler is made several times a frame).
+        return mix32(mix32(seed & _MASK) ^ (frame & _MASK))
 
     def with_seed_offset(self, offset: int) -> "Sampler":
         """The sampler of the same frame with every seed (the bands' too) moved by ``offset``: an
