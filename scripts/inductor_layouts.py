@@ -13,7 +13,11 @@ both cosines and a local frame. It runs, in one process and on the same data:
 - ``aos gathered first``: the three vertex gathers eager (``index_select``), then the compiled arithmetic;
 - ``soa compiled``: x, y, z as separate (N,) tensors, gathers inside the graph;
 - ``soa gathered first``: the gathers eager (``index_select`` per component), then the compiled arithmetic on
-  contiguous (N,) lanes.
+  contiguous (N,) lanes;
+- ``aos lane split``: the AoS function compiled with the stages' options (``lane_split.inductor_options()``: the
+  graph pass that splits the (N, 3) tensors into lane tensors);
+- ``aos lane split, tiling off``: the same with inductor's tiling heuristic off (it vectorises the loops with
+  strided loads and gathers too).
 
     python scripts/inductor_layouts.py                   # 86k lanes (a 128x128 spatial shift batch)
     python scripts/inductor_layouts.py --lanes 300000 --no-index-checks
@@ -26,9 +30,14 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from torch_restcv.integrators.lane_split import inductor_options  # noqa: E402
 
 
 def geometry_aos(p, n, tri, verts):
@@ -100,6 +109,9 @@ def main(argv=None) -> int:
     soa_c = torch.compile(geometry_soa, dynamic=False, options=opts)
     arith_c = torch.compile(_arith_soa, dynamic=False, options=opts)
     arith_aos_c = torch.compile(_arith_aos, dynamic=False, options=opts)
+    split_c = torch.compile(geometry_aos, dynamic=False, options={**(opts or {}), **inductor_options()})
+    split_untiled_c = torch.compile(geometry_aos, dynamic=False, options={**(opts or {}), **inductor_options(),
+                                                                          "cpp.enable_tiling_heuristics": False})
     tri_cols = [tri[:, k].contiguous() for k in range(3)]
 
     def aos_gathered_first():
@@ -113,7 +125,9 @@ def main(argv=None) -> int:
              "aos compiled": lambda: aos_c(p, n, tri, verts),
              "aos gathered first": aos_gathered_first,
              "soa compiled": lambda: soa_c(*p_c, *n_c, tri, *v_c),
-             "soa gathered first": gathered_first}
+             "soa gathered first": gathered_first,
+             "aos lane split": lambda: split_c(p, n, tri, verts),
+             "aos lane split, tiling off": lambda: split_untiled_c(p, n, tri, verts)}
     ref = forms["aos eager"]()[0]
     times = {k: [] for k in forms}
     for f in forms.values():   # compile and warm up
@@ -129,7 +143,7 @@ def main(argv=None) -> int:
     for k, f in forms.items():
         t = statistics.median(times[k])
         diff = float((f()[0] - ref).abs().max())
-        print(f"{k:20s} {1e3 * t:8.2f} ms   {base / t:5.2f}x of 'aos compiled'   max |diff| {diff:.2e}")
+        print(f"{k:27s} {1e3 * t:8.2f} ms   {base / t:5.2f}x of 'aos compiled'   max |diff| {diff:.2e}")
     return 0
 
 

@@ -9,9 +9,11 @@ the lane count N (the leading axis of every per-lane tensor argument) and the ve
 ``depth``; every other size (3-vectors, table widths) is static, so that the generated loops run
 over N: with ``dynamic=True`` the 3 of an (N, 3) tensor becomes a symbol, and the C++ loops
 vectorise that axis of length 3 (16 float lanes each), which made ``sample_emitter`` 1.2x faster
-instead of 1.5x. The compiled functions are made once per process (``_COMPILED``) and shared by every
-renderer; inductor's on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
-``/tmp/torchinductor_<user>``) is left on, so a later process compiles a stage in seconds instead of
+instead of 1.5x. Inductor's stages run the lane split (:mod:`.lane_split`, :data:`LANE_SPLIT`): a pass over the
+lowered graph that splits those (N, 3) tensors into three (N,) lane tensors, so that the loops run over the
+lanes, vectorised, as they would in code written over separate x, y, z (``pt`` frames 1.3x faster). The
+compiled functions are made once per process (``_COMPILED``) and shared by every renderer; inductor's
+on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default ``/tmp/torchinductor_<user>``) is left on, so a later process compiles a stage in seconds instead of
 tens of seconds.
 
 Policy (``RenderConfig.compile``, measured in docs/performance.md):
@@ -87,6 +89,7 @@ from typing import Callable
 import torch
 
 from .. import profile as _profile
+from . import lane_split as _lane_split
 from ..shift import hybrid as _hybrid
 from ..tracing import bounce
 
@@ -180,7 +183,7 @@ def _own() -> dict:
                     light_spatial_pick=restir_di.light_spatial_pick)
     return _OWN
 
-_COMPILED: dict[str, Callable] = {}     # stage name -> torch.compile wrapper, shared by all renderers
+_COMPILED: dict[tuple, Callable] = {}   # (stage name, backend, lane split) -> torch.compile wrapper, shared
 _KERNELS: dict[str, int] = {}           # stage name -> kernels inductor generated for its latest graph
 
 
@@ -226,13 +229,21 @@ RECOMPILE_LIMIT = 64
 BACKEND = "inductor"
 
 
+#: Whether inductor's stages run the lane split (:mod:`.lane_split`: the 3-vector arithmetic split into lane
+#: tensors, 1.2-1.3x on ``pt`` frames, docs/performance.md "The lane split"). A switch for A/B measurements: a
+#: renderer made after it changes gets the other compiled stages (both stay cached in the process).
+LANE_SPLIT = True
+
+
 def _compiled(name: str) -> Callable:
     """The process-wide compiled version of stage ``name`` (made on first use)."""
-    fn = _COMPILED.get(name)
+    key = (name, BACKEND, LANE_SPLIT)
+    fn = _COMPILED.get(key)
     if fn is None:
+        options = _lane_split.inductor_options() if BACKEND == "inductor" and LANE_SPLIT else None
         # dynamic=None: static sizes except those marked (_mark_lanes, dynamic_sources in __call__).
-        fn = _COMPILED[name] = torch.compile(_own().get(name) or getattr(bounce, name), dynamic=None, fullgraph=True,
-                                             backend=BACKEND)
+        fn = _COMPILED[key] = torch.compile(_own().get(name) or getattr(bounce, name), dynamic=None, fullgraph=True,
+                                            backend=BACKEND, options=options)
     return fn
 
 
