@@ -2,8 +2,8 @@
 stages' tensors into lane tensors.
 
 Generated programs of the ops our stages use (3-vector arithmetic, trailing-axis reductions, broadcasts of lane
-values, column picks and slices, concatenations, table gathers, comparisons, casts, and ops the pass does not
-split) are traced to aten graphs the way inductor sees them (its decompositions, fake values); the split graph
+values, column picks and slices, concatenations, reshapes of the leading axes, unbinds, table gathers,
+comparisons, casts, and ops the pass does not split) are traced to aten graphs the way inductor sees them (its decompositions, fake values); the split graph
 must give the unsplit graph's values bit for bit, and must actually have split: no arithmetic node of a split
 program keeps a small last axis.
 """
@@ -47,7 +47,7 @@ def _copy_graph(graph):
 def _program(rng: random.Random):
     """A random stage-like program over lanes: (fn, inputs). Values stay finite (no division by ~0, sqrt of
     |x| + 1), so that outputs compare bit for bit."""
-    steps = [rng.randrange(12) for _ in range(rng.randint(4, 14))]
+    steps = [rng.randrange(14) for _ in range(rng.randint(4, 14))]
     k_out = rng.choice([0, 1, 2])
 
     def fn(a, b, s, t, table, idx):
@@ -78,8 +78,14 @@ def _program(rng: random.Random):
             elif op == 10:   # ops the pass keeps whole: a matrix product and a reshape
                 vecs.append((x @ torch.tensor([[1.0, 0.5, 0.0], [0.0, 1.0, 0.25], [0.5, 0.0, 1.0]]))
                             .reshape(-1).reshape(-1, 3))
-            else:
+            elif op == 11:
                 vecs.append(torch.maximum(x, y).exp().clamp_max(10.0) * (u > 0).to(x.dtype).unsqueeze(-1))
+            elif op == 12:   # leading axes reshaped around arithmetic (DI's k samples per surface)
+                pairs = (x.reshape(-1, 1, 3) * y.unsqueeze(1)).reshape(-1, 3)
+                vecs.append(pairs + (u.unsqueeze(-1) * 2.0).reshape(-1, 1))
+            else:
+                c0, c1, c2 = (x * y).unbind(-1)
+                lanes.append(c0 - c1 * c2)
         outs = (vecs[-1], lanes[-1], vecs[len(vecs) // 2])
         return outs[: k_out + 1]
 

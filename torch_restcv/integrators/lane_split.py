@@ -39,6 +39,7 @@ reassociation inductor itself may do; they agree with eager to float rounding, a
 from __future__ import annotations
 
 import collections
+import operator
 
 import torch
 from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
@@ -111,7 +112,9 @@ class _Splitter:
         self.fake_mode = fake_mode
         self.parts: dict = {}
         self.alias: dict = {}
+        self.unbound: dict = {}   # unbind node of a split tensor's last axis -> its components
         self._columns: dict = {}
+        self.current = None       # the node being rewritten
 
     # -- building nodes ------------------------------------------------------------------------------------
     def call(self, target, args, kwargs=None):
@@ -169,9 +172,11 @@ class _Splitter:
     def rewrite(self, node):
         """The split form of ``node`` (a list of components, or one node that replaces it), or None."""
         t = node.target
+        args, kwargs = self.resolve(node.args), self.resolve(dict(node.kwargs))
+        if t is operator.getitem and args[0] in self.unbound:   # one piece of an unbind of the last axis
+            return self.unbound[args[0]][args[1]]
         if not isinstance(t, torch._ops.OpOverload) or t._schema.is_mutable:
             return None
-        args, kwargs = self.resolve(node.args), self.resolve(dict(node.kwargs))
         v = _val(node)
         if torch.Tag.pointwise in t.tags:
             return self._pointwise(t, args, kwargs, v)
@@ -308,6 +313,29 @@ def _cat(s: _Splitter, args, kwargs, v):
     return out if all(list(_val(c).shape) == shape for c in out) else None
 
 
+def _reshape(s: _Splitter, args, kwargs, v):
+    """A reshape that keeps the last axis (leading axes merged or split) is one per component; one of a tensor whose
+    last axis is 1 is that of its one component, which holds the same values in the same order."""
+    x, shape = args[0], list(args[1])
+    if x not in s.parts or kwargs or not _is_tensor(v):
+        return None
+    parts = s.parts[x]
+    if len(parts) == 1:
+        return s.call(aten.reshape.default, (parts[0], shape))
+    if v.dim() >= 1 and _static(v.shape[-1]) and v.shape[-1] == len(parts) and len(shape) >= 1:
+        return [s.call(aten.reshape.default, (c, shape[:-1])) for c in parts]
+    return None
+
+
+def _unbind(s: _Splitter, args, kwargs, v):
+    """``unbind`` of the last axis: its pieces (``getitem`` of the node) are the components."""
+    x = args[0]
+    dim = args[1] if len(args) > 1 else kwargs.get("dim", 0)
+    if x in s.parts and dim % _val(x).dim() == _val(x).dim() - 1 and len(s.parts[x]) == _val(x).shape[-1]:
+        s.unbound[s.current] = s.parts[x]
+    return None
+
+
 def _clone(s: _Splitter, args, kwargs, v):
     x = args[0]
     return list(s.parts[x]) if x in s.parts and not kwargs else None
@@ -334,7 +362,8 @@ def _index_select(s: _Splitter, args, kwargs, v):
 _RULES = {aten.select.int: _select, aten.slice.Tensor: _slice, aten.unsqueeze.default: _unsqueeze,
           aten.squeeze.dim: _squeeze, aten.squeeze.dims: _squeeze, aten.expand.default: _expand,
           aten.cat.default: _cat, aten.clone.default: _clone, aten.alias.default: _clone,
-          aten.index.Tensor: _index, aten.index_select.default: _index_select}
+          aten.index.Tensor: _index, aten.index_select.default: _index_select, aten.reshape.default: _reshape,
+          aten.view.default: _reshape, aten._unsafe_view.default: _reshape, aten.unbind.int: _unbind}
 
 
 def _fake_mode(graph: torch.fx.Graph):
@@ -360,6 +389,7 @@ def split_lanes(graph: torch.fx.Graph) -> None:
         for node in list(graph.nodes):
             if node.op != "call_function":
                 continue
+            s.current = node
             with graph.inserting_before(node):
                 out = s.rewrite(node)
             if isinstance(out, list):
@@ -374,6 +404,8 @@ def split_lanes(graph: torch.fx.Graph) -> None:
     order = {n: i for i, n in enumerate(graph.nodes)}
 
     def whole_use(user) -> bool:   # a user the pass did not rewrite (a rewritten one is dead code now)
+        if user in s.unbound:
+            return not all(piece in s.alias for piece in user.users)
         return user not in s.parts and user not in s.alias
 
     for node, parts in s.parts.items():
