@@ -82,7 +82,7 @@ def _program(rng: random.Random):
                 vecs.append(torch.maximum(x, y).exp().clamp_max(10.0) * (u > 0).to(x.dtype).unsqueeze(-1))
             elif op == 12:   # leading axes reshaped around arithmetic (DI's k samples per surface)
                 pairs = (x.reshape(-1, 1, 3) * y.unsqueeze(1)).reshape(-1, 3)
-                vecs.append(pairs + (u.unsqueeze(-1) * 2.0).reshape(-1, 1))
+                vecs.append(pairs + (u.unsqueeze(-1) * 2.0).reshape(-1, 1).expand(-1, 3))
             else:
                 c0, c1, c2 = (x * y).unbind(-1)
                 lanes.append(c0 - c1 * c2)

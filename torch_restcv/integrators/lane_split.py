@@ -290,12 +290,11 @@ def _expand(s: _Splitter, args, kwargs, v):
     width, parts = v.shape[-1], s.parts[x]
     if len(parts) not in (1, width):
         return None
-    shape = list(v.shape[:-1])
-    out = []
-    for k in range(width):
-        c = parts[0] if len(parts) == 1 else parts[k]
-        out.append(c if list(_val(c).shape) == shape else s.call(aten.expand.default, (c, shape)))
-    return out
+    # The op's own sizes without the last (ints, -1 or the graph's size nodes): never the fake values' symbolic
+    # sizes, which are no graph values, and comparing them would add guards.
+    sizes = list(args[1])[:-1]
+    expanded = [s.call(aten.expand.default, (c, sizes)) for c in parts]
+    return expanded * width if len(parts) == 1 else expanded
 
 
 def _cat(s: _Splitter, args, kwargs, v):
@@ -306,11 +305,9 @@ def _cat(s: _Splitter, args, kwargs, v):
     if not all(_is_tensor(_val(a)) and _val(a).dim() == v.dim() and _static(_val(a).shape[-1]) for a in tensors):
         return None
     out = []
-    for a in tensors:
+    for a in tensors:   # cat needs equal leading shapes, so the components have them too
         out.extend(s.components(a))
-    # A component of 1 that broadcast inside its own tensor is as wide as the others here only if shapes match.
-    shape = list(v.shape[:-1])
-    return out if all(list(_val(c).shape) == shape for c in out) else None
+    return out
 
 
 def _reshape(s: _Splitter, args, kwargs, v):
@@ -320,9 +317,10 @@ def _reshape(s: _Splitter, args, kwargs, v):
     if x not in s.parts or kwargs or not _is_tensor(v):
         return None
     parts = s.parts[x]
-    if len(parts) == 1:
+    keeps_last = v.dim() >= 1 and _static(v.shape[-1]) and v.shape[-1] == len(parts) and len(shape) >= 1
+    if len(parts) == 1 and not keeps_last:
         return s.call(aten.reshape.default, (parts[0], shape))
-    if v.dim() >= 1 and _static(v.shape[-1]) and v.shape[-1] == len(parts) and len(shape) >= 1:
+    if keeps_last:
         return [s.call(aten.reshape.default, (c, shape[:-1])) for c in parts]
     return None
 
@@ -346,7 +344,7 @@ def _index(s: _Splitter, args, kwargs, v):
     x, indices = args
     xv = _val(x)
     if (not _splittable(v) or not _is_tensor(xv) or len(indices) >= xv.dim() or any(i is None for i in indices)
-            or xv.shape[-1] != v.shape[-1]):
+            or not _static(xv.shape[-1]) or xv.shape[-1] != v.shape[-1]):
         return None
     return [s.call(aten.index.Tensor, (c, indices)) for c in s.components(x)]
 
