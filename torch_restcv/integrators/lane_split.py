@@ -98,10 +98,6 @@ def _splittable(v) -> bool:
             and not v.dtype.is_complex)
 
 
-class _Skip(Exception):
-    """The op cannot be split here; it keeps its operands whole."""
-
-
 class _Splitter:
     """One pass over a graph. ``parts[n]``: the component nodes of split node n (a list; one component for a
     trailing axis of 1, which broadcasts); ``alias[n]``: the new node that replaces n (a component picked by a
