@@ -2,13 +2,14 @@
 and compiled stages (the bounce engine's, the hybrid shift's and ReSTIR DI's) give the eager images
 to float rounding (integrators/compiled.py).
 
-The tests that really compile (``test_compiled_equals_eager``, ``test_compiled_shift_equals_eager``,
-``test_compiled_multi_material_scene``, ``test_compiled_every_bsdf_kind_in_one_scene``,
-``test_compiled_shift_environment_and_delta_ends``) cost the inductor compile of the stages (the
-multi-kind scenes: one graph per stage and scene kind set, the masked BSDF dispatch): the file took
-365 s with the multi-kind graphs not yet in the on-disk cache, 284 s with most of them in it (2 cores
-shared with a benchmark); the
-masked-dispatch tests (``test_masked_dispatch_*``) compile nothing and take about a second.
+The tests that compile with inductor (``test_compiled_equals_eager``, restir_pt's
+``test_compiled_shift_equals_eager``, restir_di's ``test_compiled_di_stages_equal_eager``, pt's vertex on a
+multi-material scene with textured lights) cost inductor's C++ code generation of the stages on a cold cache
+(minutes each). The multi-kind scenes' tests and the CV methods' run traced instead (``traced_only``: dynamo's
+graphs, lowered as inductor lowers them, lane-split and run op by op), which checks what dynamo captures and
+the lane split on the real graphs in a fraction of the time: the multi-material scene's test took 24 minutes
+with inductor on a cold cache. The masked-dispatch tests (``test_masked_dispatch_*``) compile nothing and take
+about a second.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import pytest
 import torch
 
 import torch_restcv as trc
-from torch_restcv.integrators import compiled
+from torch_restcv.integrators import compiled, lane_split
 from torch_restcv.scene.animation import Animation, dolly
 from torch_restcv.shift import hybrid
 from torch_restcv.testing.scenegen import generate_scene
@@ -160,14 +161,18 @@ def test_compiled_equals_eager(box):
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
-@pytest.mark.slow   # the real compile of the reconnection stage: about 10 s with a warm inductor cache
-@pytest.mark.parametrize("method", ["restir_pt", "restcv"])
-def test_compiled_shift_equals_eager(box, method):
+@pytest.mark.slow   # restir_pt's real compile: about 60 s on a cold inductor cache, restcv traced: 30 s
+@pytest.mark.parametrize("method,backend", [("restir_pt", "inductor"), ("restcv", "traced")])
+def test_compiled_shift_equals_eager(box, monkeypatch, method, backend):
     """ReSTIR PT and restcv with a moving camera (temporal and spatial shifts): the hybrid shift's
     reconnection and prefix replay run as their compiled stages (one graph each, with the occluded /
     intersect op inside; compile.eager empty), so does each vertex of the candidates (one graph,
     compiled.CANDIDATE_VERTEX_STAGES) and each spatial round's pair terms (compiled.PASS_STAGES: restcv's with
-    its CV terms, its direct light's), and the frames equal eager to float rounding."""
+    its CV terms, its direct light's), and the frames equal eager to float rounding. restir_pt compiles with
+    inductor; restcv, whose CV stages would add three minutes of inductor's code generation on a cold cache, is
+    traced and lane-split (:func:`_trace_only`)."""
+    if backend == "traced":
+        _trace_only(monkeypatch)
     anim = moving_camera(box)
     _, eager = render(box, 4, animation=anim, method=method, max_depth=4, seed=3)
     r = trc.Renderer(box, trc.RenderConfig(aovs=[], method=method, max_depth=4, seed=3, compile="on"), animation=anim)
@@ -286,9 +291,10 @@ def _assert_bsdf_stages_compiled(spies, names):
 
 
 @pytest.mark.slow
-def test_compiled_multi_material_scene(tmp_path):
+def test_compiled_multi_material_scene(tmp_path, traced_only):
     """A random multi-material scene (conductor, plastic, roughplastic, roughconductor, diffuse; every
-    kind of light, a textured emitter among them; a moving camera and a moving light): with compile on,
+    kind of light, a textured emitter among them; a moving camera and a moving light): with compile on (traced and
+    lane-split, :func:`_trace_only`),
     ``interaction`` (the emission texture lookup, masked when traced) and the stages that evaluate or sample BSDFs
     (``sample_emitter_visible``, ``sample_bsdf``, the shift's ``reconnect`` and ``replay_vertex``) are
     compiled, not eager (the masked kind dispatch), and pt, restir_pt and restcv equal eager to float
@@ -310,14 +316,21 @@ def test_compiled_multi_material_scene(tmp_path):
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
-@pytest.mark.parametrize("lights", ["textured", "environment"])
-def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, traced_only, lights):
+@pytest.mark.parametrize("lights,backend", [("textured", "inductor"), ("environment", "traced")])
+def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, monkeypatch, lights, backend):
     """pt compiled: each vertex of the wavefront is the one ``radiance_vertex`` graph (interaction, emitter hit,
     shading with the masked kind dispatch, NEE with its shadow rays, BSDF sampling, roulette and the next ray),
     on a random multi-material scene with textured area lights, or with an environment map (NEE samples it, the
     misses between the graphs see it; no delta lights: their NEE stays step by step); none of the step-by-step stages runs, nothing falls back, and the image equals eager to
     float rounding. It fails if the fused stage breaks a graph (an eager fallback with a warning), if the engine
-    leaves it unused, or if its arithmetic departs from the engine's body."""
+    leaves it unused, or if its arithmetic departs from the engine's body. With textured lights, inductor's
+    code of the multi-kind graph (the masked dispatch and the lane split: about 90 s on a cold cache); with the
+    environment, the traced graph (:func:`_trace_only`)."""
+    if backend == "traced":
+        _trace_only(monkeypatch)
+    else:
+        monkeypatch.setattr(compiled, "_COMPILED", {})
+        torch._dynamo.reset()
     rs = generate_scene(2, tmp_path, width=12, height=10, max_depth=5, lights=lights)
     scene = trc.load_scene(str(rs.xml))
     cfg = dict(aovs=[], method="pt", max_depth=rs.max_depth, seed=5, spp=2)
@@ -334,14 +347,21 @@ def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, traced_only,
         torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
-@pytest.fixture
-def traced_only(monkeypatch):
-    """The stages traced by dynamo as with ``compile: on`` and run by the ``aot_eager`` backend: what a test
-    of graph capture needs, without inductor's C++ compilation of large multi-kind graphs (minutes on a cold
-    cache); the inductor numerics are the other tests' (same graphs, smaller kind sets)."""
-    monkeypatch.setattr(compiled, "BACKEND", "aot_eager")
+def _trace_only(monkeypatch):
+    """The stages traced by dynamo as with ``compile: on``, lowered to aten as inductor lowers them, split by the
+    lane split and run op by op (:func:`~torch_restcv.integrators.lane_split.split_eager`): what a test of graph
+    capture and of the pass on real stage graphs needs, without inductor's C++ code generation of large multi-kind
+    graphs (the multi-material scene's three methods took 24 minutes on a cold cache, 2 busy cores; traced, about
+    3). The inductor numerics are the other tests' (the same stages on the Cornell box, pt's vertex on a
+    multi-material scene)."""
+    monkeypatch.setattr(compiled, "BACKEND", lane_split.split_eager)
     monkeypatch.setattr(compiled, "_COMPILED", {})
     torch._dynamo.reset()   # dynamo's per-function recompile limit counts every kind set this process traced
+
+
+@pytest.fixture
+def traced_only(monkeypatch):
+    _trace_only(monkeypatch)
 
 
 @pytest.mark.slow
@@ -442,12 +462,15 @@ def test_compiled_candidate_stages_every_option(tmp_path, traced_only, delta):
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
-@pytest.mark.slow   # the real inductor compile of ReSTIR DI's three stages: about 20 s with a warm cache
-@pytest.mark.parametrize("method", ["restir_di", "restcv_di"])
-def test_compiled_di_stages_equal_eager(box, method):
+@pytest.mark.slow   # restir_di's real inductor compile: about 130 s on a cold cache (2 busy cores)
+@pytest.mark.parametrize("method,backend", [("restir_di", "inductor"), ("restcv_di", "traced")])
+def test_compiled_di_stages_equal_eager(box, monkeypatch, method, backend):
     """ReSTIR DI with a moving camera: its light candidates, evaluations and the reuse passes' cross
     evaluations with their shadow rays run as the compiled DI stages (one graph each, nothing left eager)
-    and the frames equal eager to float rounding."""
+    and the frames equal eager to float rounding. restir_di compiles with inductor; restcv_di (the same stages
+    with the CV integrand, 180 s more on a cold cache) is traced and lane-split (:func:`_trace_only`)."""
+    if backend == "traced":
+        _trace_only(monkeypatch)
     torch._dynamo.reset()   # dynamo's recompile limit per function counts the graphs earlier tests traced
     anim = moving_camera(box)
     _, eager = render(box, 4, animation=anim, method=method, seed=3)

@@ -215,3 +215,32 @@ def test_inductor_compiles_a_split_graph_to_the_unsplit_values():
     for p, s, e in zip(plain, split, eager):
         torch.testing.assert_close(s, p, rtol=1e-6, atol=1e-7)
         torch.testing.assert_close(s, e, rtol=1e-6, atol=1e-7)
+
+
+def test_split_eager_backend_splits_the_real_stage_graphs(monkeypatch):
+    """The tests' traced backend (:func:`lane_split.split_eager`, what ``traced_only`` in test_compile.py sets):
+    pt's stages on the Cornell box, compiled through it, run the lane split on their real graphs (a graph's arithmetic
+    on (N, 3) rows leaves, its node count grows) and give eager's image to float rounding."""
+    import torch_restcv as trc
+
+    seen = []
+    orig = lane_split.split_lanes
+
+    def counting(graph):
+        rows = len(_arith_with_small_last_axis(graph))
+        orig(graph)
+        seen.append((rows, len(_arith_with_small_last_axis(graph))))
+
+    monkeypatch.setattr(lane_split, "split_lanes", counting)
+    monkeypatch.setattr(compiled, "BACKEND", lane_split.split_eager)
+    monkeypatch.setattr(compiled, "_COMPILED", {})
+    torch._dynamo.reset()
+    box = trc.scenes.cornell_box("diffuse", width=8, height=6)
+    cfg = dict(aovs=[], method="pt", max_depth=3, seed=4)
+    eager, comp = trc.Renderer(box, trc.RenderConfig(**cfg)), trc.Renderer(box, trc.RenderConfig(compile="on", **cfg))
+    for _ in range(2):
+        e, c = eager.render_frame(), comp.render_frame()
+        assert c.stats["compile.eager"] == [] and float(e.color.amax()) > 0
+        torch.testing.assert_close(c.color, e.color, rtol=1e-5, atol=1e-6 * float(e.color.mean()))
+    assert seen and max(before for before, _ in seen) > 50
+    assert all(after < before / 4 for before, after in seen if before > 50), seen

@@ -44,7 +44,7 @@ import operator
 import torch
 from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
 
-__all__ = ["LaneSplit", "split_lanes", "MAX_COMPONENTS", "inductor_options", "WHOLE_USES"]
+__all__ = ["LaneSplit", "split_lanes", "split_eager", "MAX_COMPONENTS", "inductor_options", "WHOLE_USES"]
 
 aten = torch.ops.aten
 prims = torch.ops.prims
@@ -68,6 +68,26 @@ _CHAIN = {aten.sum.dim_IntList: aten.add.Tensor, aten.amax.default: aten.maximum
 def inductor_options() -> dict:
     """``torch.compile`` options of the compiled stages: the pass as inductor's post-grad hook."""
     return {"post_grad_custom_pre_pass": LaneSplit()}
+
+
+def split_eager(gm: torch.fx.GraphModule, example_inputs):
+    """A ``torch.compile`` backend that lowers a graph as inductor does (AOT autograd with inductor's
+    decompositions), runs the lane split on it, and runs the result op by op, without generating code.
+
+    What the tests use to check the pass on the real stages' graphs (multi-kind BSDF dispatch, every light) at
+    the cost of tracing: inductor's C++ code generation of those graphs takes minutes each on a cold cache.
+    The values are those of the split aten graph run eagerly; inductor's own passes and its reassociation are
+    not in them (the tests that compile with inductor check those)."""
+    from torch._dynamo.backends.common import aot_autograd
+    from torch._functorch.aot_autograd import make_boxed_func
+    from torch._inductor.decomposition import select_decomp_table
+
+    def forward(fx: torch.fx.GraphModule, _inputs):
+        split_lanes(fx.graph)
+        fx.recompile()
+        return make_boxed_func(fx.forward)
+
+    return aot_autograd(fw_compiler=forward, decompositions=select_decomp_table())(gm, example_inputs)
 
 
 class LaneSplit(CustomGraphPass):
