@@ -316,7 +316,8 @@ def test_compiled_multi_material_scene(tmp_path, traced_only):
             torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
-@pytest.mark.parametrize("lights,backend", [("textured", "inductor"), ("environment", "traced")])
+@pytest.mark.parametrize("lights,backend", [pytest.param("textured", "inductor", marks=pytest.mark.slow),
+                                            ("environment", "traced")])
 def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, monkeypatch, lights, backend):
     """pt compiled: each vertex of the wavefront is the one ``radiance_vertex`` graph (interaction, emitter hit,
     shading with the masked kind dispatch, NEE with its shadow rays, BSDF sampling, roulette and the next ray),

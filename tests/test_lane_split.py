@@ -217,10 +217,11 @@ def test_inductor_compiles_a_split_graph_to_the_unsplit_values():
         torch.testing.assert_close(s, e, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.slow   # AOT-traces pt's stages
 def test_split_eager_backend_splits_the_real_stage_graphs(monkeypatch):
     """The tests' traced backend (:func:`lane_split.split_eager`, what ``traced_only`` in test_compile.py sets):
-    pt's stages on the Cornell box, compiled through it, run the lane split on their real graphs (a graph's arithmetic
-    on (N, 3) rows leaves, its node count grows) and give eager's image to float rounding."""
+    pt's stages on the Cornell box, compiled through it, run the lane split on their real graphs (no arithmetic on
+    (N, 3) rows is left in the vertex graph) and give eager's image to float rounding."""
     import torch_restcv as trc
 
     seen = []
@@ -243,4 +244,4 @@ def test_split_eager_backend_splits_the_real_stage_graphs(monkeypatch):
         assert c.stats["compile.eager"] == [] and float(e.color.amax()) > 0
         torch.testing.assert_close(c.color, e.color, rtol=1e-5, atol=1e-6 * float(e.color.mean()))
     assert seen and max(before for before, _ in seen) > 50
-    assert all(after < before / 4 for before, after in seen if before > 50), seen
+    assert all(after == 0 for before, after in seen if before > 50), seen

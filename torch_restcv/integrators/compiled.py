@@ -223,9 +223,10 @@ class _CompileClock:
 #: the CV integrand), so a process that renders several methods and scenes would otherwise run out.
 RECOMPILE_LIMIT = 64
 
-#: torch.compile backend of the stages: "inductor" (generated C++ / Triton kernels). The tests that check
-#: only what dynamo captures (whole graphs, no eager fallback) on large multi-kind graphs set "aot_eager",
-#: which traces the same graphs and runs them op by op, without inductor's minutes of C++ compilation.
+#: torch.compile backend of the stages: "inductor" (generated C++ / Triton kernels), or a backend's name or
+#: callable. The tests of large multi-kind graphs and of the CV methods' stages set
+#: :func:`.lane_split.split_eager`, which traces the same graphs, lane-splits them and runs them op by op,
+#: without inductor's minutes of C++ code generation on a cold cache.
 BACKEND = "inductor"
 
 

@@ -71,19 +71,20 @@ def inductor_options() -> dict:
 
 
 def split_eager(gm: torch.fx.GraphModule, example_inputs):
-    """A ``torch.compile`` backend that lowers a graph as inductor does (AOT autograd with inductor's
-    decompositions), runs the lane split on it, and runs the result op by op, without generating code.
+    """A ``torch.compile`` backend that lowers a graph to aten with inductor's decompositions (AOT autograd), runs
+    the lane split on it (strict: a rule that fails raises instead of leaving the graph whole), and runs the
+    result op by op, without generating code. It always splits, whatever :data:`compiled.LANE_SPLIT` says.
 
     What the tests use to check the pass on the real stages' graphs (multi-kind BSDF dispatch, every light) at
     the cost of tracing: inductor's C++ code generation of those graphs takes minutes each on a cold cache.
-    The values are those of the split aten graph run eagerly; inductor's own passes and its reassociation are
-    not in them (the tests that compile with inductor check those)."""
+    The values are those of the split aten graph run eagerly; inductor's joint-graph and other post-grad passes
+    and its reassociation are not in them (the tests that compile with inductor check those)."""
     from torch._dynamo.backends.common import aot_autograd
     from torch._functorch.aot_autograd import make_boxed_func
     from torch._inductor.decomposition import select_decomp_table
 
     def forward(fx: torch.fx.GraphModule, _inputs):
-        split_lanes(fx.graph)
+        split_lanes(fx.graph, strict=True)
         fx.recompile()
         return make_boxed_func(fx.forward)
 
@@ -392,9 +393,10 @@ def _fake_mode(graph: torch.fx.Graph):
     return mode
 
 
-def split_lanes(graph: torch.fx.Graph) -> None:
+def split_lanes(graph: torch.fx.Graph, strict: bool = False) -> None:
     """Split the small last axes of ``graph``'s tensors (in place; see the module docstring). A graph with a value
-    off the CPU is left as it is, and so is the whole graph when a rule fails: the new nodes are dropped unused."""
+    off the CPU is left as it is, and so is the whole graph when a rule fails: the new nodes are dropped unused
+    (``strict``: the failure is raised instead, what the tests' :func:`split_eager` wants)."""
     fake_mode = _fake_mode(graph)
     if fake_mode is None:
         return
@@ -411,6 +413,8 @@ def split_lanes(graph: torch.fx.Graph) -> None:
             elif out is not None:
                 s.alias[node] = out
     except Exception:   # leave the graph whole: nothing uses the new nodes yet
+        if strict:
+            raise
         graph.eliminate_dead_code()
         return
     for node, new in s.alias.items():
