@@ -227,9 +227,9 @@ def test_split_eager_backend_splits_the_real_stage_graphs(monkeypatch):
     seen = []
     orig = lane_split.split_lanes
 
-    def counting(graph):
+    def counting(graph, strict=False):
         rows = len(_arith_with_small_last_axis(graph))
-        orig(graph)
+        orig(graph, strict=strict)
         seen.append((rows, len(_arith_with_small_last_axis(graph))))
 
     monkeypatch.setattr(lane_split, "split_lanes", counting)
