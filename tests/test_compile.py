@@ -19,10 +19,11 @@ import pytest
 import torch
 
 import torch_restcv as trc
-from torch_restcv.integrators import compiled, lane_split
+from torch_restcv.integrators import compiled
 from torch_restcv.scene.animation import Animation, dolly
 from torch_restcv.shift import hybrid
 from torch_restcv.testing.scenegen import generate_scene
+from torch_restcv.testing.stages import fresh_stages, trace_only
 from torch_restcv.tracing import bounce
 
 W, H = 8, 6   # not 8x8: 64 lanes would equal the 64-entry BSDF tables and duck-size the first graph
@@ -330,8 +331,7 @@ def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, monkeypatch,
     if backend == "traced":
         _trace_only(monkeypatch)
     else:
-        monkeypatch.setattr(compiled, "_COMPILED", {})
-        torch._dynamo.reset()
+        fresh_stages(monkeypatch)
     rs = generate_scene(2, tmp_path, width=12, height=10, max_depth=5, lights=lights)
     scene = trc.load_scene(str(rs.xml))
     cfg = dict(aovs=[], method="pt", max_depth=rs.max_depth, seed=5, spp=2)
@@ -355,9 +355,7 @@ def _trace_only(monkeypatch):
     graphs (the multi-material scene's three methods took 24 minutes on a cold cache, 2 busy cores; traced, about
     3). The inductor numerics are the other tests' (the same stages on the Cornell box, pt's vertex on a
     multi-material scene)."""
-    monkeypatch.setattr(compiled, "BACKEND", lane_split.split_eager)
-    monkeypatch.setattr(compiled, "_COMPILED", {})
-    torch._dynamo.reset()   # dynamo's per-function recompile limit counts every kind set this process traced
+    trace_only(monkeypatch)
 
 
 @pytest.fixture

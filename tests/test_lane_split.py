@@ -223,6 +223,7 @@ def test_split_eager_backend_splits_the_real_stage_graphs(monkeypatch):
     pt's stages on the Cornell box, compiled through it, run the lane split on their real graphs (no arithmetic on
     (N, 3) rows is left in the vertex graph) and give eager's image to float rounding."""
     import torch_restcv as trc
+    from torch_restcv.testing.stages import trace_only
 
     seen = []
     orig = lane_split.split_lanes
@@ -233,9 +234,7 @@ def test_split_eager_backend_splits_the_real_stage_graphs(monkeypatch):
         seen.append((rows, len(_arith_with_small_last_axis(graph))))
 
     monkeypatch.setattr(lane_split, "split_lanes", counting)
-    monkeypatch.setattr(compiled, "BACKEND", lane_split.split_eager)
-    monkeypatch.setattr(compiled, "_COMPILED", {})
-    torch._dynamo.reset()
+    trace_only(monkeypatch)
     box = trc.scenes.cornell_box("diffuse", width=8, height=6)
     cfg = dict(aovs=[], method="pt", max_depth=3, seed=4)
     eager, comp = trc.Renderer(box, trc.RenderConfig(**cfg)), trc.Renderer(box, trc.RenderConfig(compile="on", **cfg))

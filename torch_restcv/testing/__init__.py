@@ -9,6 +9,7 @@ another; tests/test_imports.py checks it):
 * :mod:`.mitsuba_ref`: side-by-side Mitsuba 3 queries and Mitsuba reference images;
   :mod:`.bsdf_checks`: one BSDF against its math and Mitsuba; :mod:`.shift_checks`: shift identities.
 * :mod:`.checkout`: the repository's test data and shared scenes (skips where missing).
+* :mod:`.stages`: fresh compiled stages for a test (a backend, the traced and lane-split one).
 
 Only :mod:`.scenegen` is imported here; the other modules are imported by name."""
 from .scenegen import BSDFS, LIGHTINGS, TRANSMISSIVE, RandomScene, generate_scene, lighting_flags, plugin_xml, random_bsdf
