@@ -1,16 +1,18 @@
-"""Compact reservoirs (``pt_reuse.compact_reservoirs``, docs/methods.md "Compact reservoirs"): the
-bytes-per-pixel stat of every reuse method and its halving, the encode / decode round trips within their
-stated bounds, and the unbiasedness of restir_pt and restcv with the compact layout on a random scene."""
+"""Compact reservoirs (``pt_reuse.compact_reservoirs``, ``di.compact_vbuffer``, docs/methods.md "Compact
+reservoirs"): the bytes-per-pixel stat of every reuse method and its halving, the encode / decode round trips
+within their stated bounds, ReSTIR DI's frames with its V-buffer compact bit for bit those without, and the
+unbiasedness of restir_pt and restcv with the compact layout on a random scene."""
 from __future__ import annotations
 
 import pytest
 import torch
 
 import torch_restcv as trc
-from torch_restcv.integrators.restir_pt.integrator import CompactVBuffer
+from torch_restcv.integrators.vbuffer import CompactVBuffer
 from torch_restcv.methods import METHODS, method_info
 from torch_restcv.reservoir import CompactPathReservoir, stochastic_bf16
 from torch_restcv.sampling.rng import mix32
+from torch_restcv.testing import generate_scene
 from torch_restcv.testing.reuse_settings import assert_setting_unbiased
 from torch_restcv.testing.sequences import small_config
 
@@ -44,8 +46,53 @@ def test_compact_halves_the_path_state(method):
     assert a == plain.stats["reservoir.path_bytes_per_pixel"] == 188.0      # 115 B reservoir + 73 B V-buffer (its t beside depth)
     assert b <= 0.5 * a, (a, b)
     assert b == {"restir_pt": 80.0, "restcv": 92.0}[method]                  # docs/methods.md table
-    _, di = _frames(method, compact_reservoirs=True)                         # with ReSTIR DI's own state beside
+    _, di_plain = _frames(method)                                            # with ReSTIR DI's own state beside
+    _, di = _frames(method, compact_reservoirs=True)                         # (its V-buffer compact too)
     assert di.stats["reservoir.path_bytes_per_pixel"] == b < di.stats["reservoir.bytes_per_pixel"]
+    assert di.stats["reservoir.bytes_per_pixel"] <= 0.5 * di_plain.stats["reservoir.bytes_per_pixel"]
+
+
+_MOVING = {"camera": {"dolly": {"start": [0.0, 1.0, 3.4], "end": [0.1, 1.05, 3.3], "frames": 3}},
+           "objects": {"short_box": {"keyframes": [{"frame": 0}, {"frame": 3, "translate": [-0.1, 0.0, 0.1]}]}}}
+
+
+def _di_frames(scene, method, compact, animation, frames=4, max_depth=4, size=(RES, RES)):
+    cfg = small_config(method, size[0], height=size[1], max_depth=max_depth, di={"compact_vbuffer": compact})
+    r = trc.Renderer(scene, cfg, animation=animation)
+    return r, [r.render_frame() for _ in range(frames)]
+
+
+@pytest.mark.parametrize("method", ["restir_di", "restcv_di"])
+def test_di_compact_vbuffer_frames_bit_for_bit(method):
+    """ReSTIR DI keeps triangle + barycentrics and shades last frame's V-buffer again, in last frame's scene
+    and camera (shapes and camera move here): every frame equals the full V-buffer's, bit for bit, and the
+    state is a sixth of the size (the 290-B shading cache -> 12 B)."""
+    scene = trc.scenes.cornell_box(width=RES, height=RES)
+    r_full, full = _di_frames(scene, method, False, _MOVING)
+    r_comp, comp = _di_frames(scene, method, True, _MOVING)
+    assert r_comp.state.surface is None and isinstance(r_comp.state.compact, CompactVBuffer)
+    assert r_full.state.compact is None
+    assert all(c.stats["di.temporal_reused"] > 0.5 for c in comp[1:])        # the history is read
+    for a, b in zip(full, comp):
+        assert torch.equal(a.color, b.color)
+    assert "time.di.previous_surface" in comp[-1].stats and "time.di.previous_surface" not in full[-1].stats
+    assert full[-1].stats["reservoir.bytes_per_pixel"] == 331.0               # docs/methods.md
+    assert comp[-1].stats["reservoir.bytes_per_pixel"] == 56.0                # 44-B reservoir + 12-B V-buffer
+
+
+@pytest.mark.parametrize("seed,lights", [(3, "all"), (5, "textured"), (6, "environment+delta")])
+def test_di_compact_vbuffer_bit_for_bit_on_random_scenes(seed, lights, tmp_path):
+    """Generated scenes with motion (every kind of light, textured emitters, an environment with delta lights;
+    their drawn materials): the re-shaded V-buffer (textures, two-sided frames, the CV's proxy) is the kept one."""
+    rs = generate_scene(seed, tmp_path, width=12, height=10, motion=True, frames=3, lights=lights)
+    scene = trc.load_scene(str(rs.xml))
+    for method in ("restir_di", "restcv_di"):
+        kw = dict(frames=3, max_depth=rs.max_depth, size=(rs.width, rs.height))
+        _, full = _di_frames(scene, method, False, rs.animation, **kw)
+        _, comp = _di_frames(scene, method, True, rs.animation, **kw)
+        assert comp[-1].stats["di.temporal_reused"] > 0.3, (seed, lights, method)   # the history is read
+        for a, b in zip(full, comp):
+            assert torch.equal(a.color, b.color), (seed, lights, method)
 
 
 def test_stochastic_rounding_bounds_and_mean():

@@ -156,6 +156,7 @@ from .base import FrameInputs, FrameOutput, Integrator, register_integrator
 from ..tracing.bounce import Vertex, delta_light_value, env_select_prob, sample_delta_light, shadow_test
 from ..tracing.surface import SurfaceInteraction
 from .di.shading import DELTA_TRI, ENV_TRI, DIShading, LightTable, evaluate, evaluate_visible, visibility
+from .vbuffer import CompactVBuffer
 from ..sampling.environment import split_light_choice
 from ..vecmath import dot, max_component, put_, take, unit
 
@@ -168,11 +169,26 @@ class DIState:
 
     Attributes:
         reservoir: final reservoirs of the last frame (N = width x height).
-        surface: the last frame's V-buffer shading data (its ``wo`` uses that frame's camera).
+        surface: the last frame's V-buffer shading data (its ``wo`` uses that frame's camera), or None where
+            ``compact`` holds it (``di.compact_vbuffer``).
+        compact: the last frame's V-buffer as triangle and barycentrics, shaded again by :meth:`previous`.
     """
 
     reservoir: Reservoir
-    surface: DIShading
+    surface: Optional[DIShading]
+    compact: Optional[CompactVBuffer] = None
+
+    def previous(self, ctx, camera, width: int, view_height: int) -> DIShading:
+        """The last frame's V-buffer shading: kept, or shaded again from :attr:`compact` in the scene ``ctx``
+        that rendered it (last frame's when shapes moved), seen by its ``camera`` (the same functions of the
+        same inputs: bit for bit the kept one, but for the ray distance ``t``, which no pass reads)."""
+        if self.surface is not None:
+            return self.surface
+        o, d, hit, primary = self.compact.interaction(ctx, camera, width, view_height)
+        return DIShading.from_hits(ctx, hit, o, d, primary)
+
+    def pixels(self) -> int:
+        return len(self.surface) if self.surface is not None else len(self.compact)
 
     def store(self, dtype) -> "DIState":
         """This state with its reservoir in reduced-precision storage (``Reservoir.store``)."""
@@ -221,10 +237,13 @@ class ReSTIRDI(Integrator):
     def direct_state(self, state):
         return state
 
-    def __init__(self, ctx, settings: Optional[DISettings] = None, control_variate: bool = False, max_depth: int = 2):
+    def __init__(self, ctx, settings: Optional[DISettings] = None, control_variate: bool = False, max_depth: int = 2,
+                 compact_vbuffer: Optional[bool] = None):
         self.ctx = ctx
         self.opt = settings if settings is not None else DISettings()
         self.cv = bool(control_variate)
+        # The kept V-buffer as 12 B per pixel (DIState.compact); None: di.compact_vbuffer.
+        self.compact_vbuffer = bool(self.opt.compact_vbuffer if compact_vbuffer is None else compact_vbuffer)
         # The CV's F estimates the integral of g (diffuse proxy lobe x G x Le) with the reservoir's
         # samples, i.e. W g(y) = w_sum g(y) / p̂(y): unbounded where p̂ is a narrow glossy lobe and g is
         # not (Beckmann alpha 0.07: p̂ down to 1e-20 under g ~ 0.1). The proxy target contains g's lobe,
@@ -298,7 +317,7 @@ class ReSTIRDI(Integrator):
             if self.max_depth == 0:
                 color = torch.zeros_like(color)
             res = Reservoir.empty(self._y_empty(n, d.device))
-            return FrameOutput(color, DIState(res, surf), info)
+            return FrameOutput(color, self._state(res, surf), info)
 
         # ---- Initial candidates (RIS) and their visibility ------------------------------------
         t0 = time.perf_counter()
@@ -335,7 +354,13 @@ class ReSTIRDI(Integrator):
         ctx.timed("di.shade", t0)
         diag = {"confidence": res.M, "weight": res.W, "valid": surf.valid, "reused": used,
                 "centre_weight": (float(self.c) if self.opt.spatial else 1.0) if self.cv else None}
-        return FrameOutput(color, DIState(res, surf), info, diag)
+        return FrameOutput(color, self._state(res, surf), info, diag)
+
+    def _state(self, res: Reservoir, surf: DIShading) -> DIState:
+        """What the next frame keeps: the reservoirs and the V-buffer shading, or its 12-B form."""
+        if self.compact_vbuffer:
+            return DIState(res, None, CompactVBuffer.encode(surf.hits))
+        return DIState(res, surf)
 
     # ------------------------------------------------------------------------------------------
     def _initial(self, surf: DIShading, pix, key0, sampler: Sampler, guards: GuardStats):
@@ -548,9 +573,13 @@ class ReSTIRDI(Integrator):
         """Talbot-MIS temporal reuse of each pixel's fresh reservoir with its reprojected predecessor
         (:func:`~.passes.temporal_pass` over :class:`DIDomain`). Returns (reservoirs, fraction of hit
         pixels whose history was accepted, (N,) bool accepted or None)."""
-        prev = state.surface
-        if len(prev) != len(surf):
+        if state.pixels() != len(surf):
             return res, 0.0, None
+        t0 = time.perf_counter()
+        prev = state.previous(frame.prev_ctx if frame.prev_ctx is not None else self.ctx, frame.prev_camera,
+                              frame.width, frame.view_height or frame.height)
+        if state.surface is None:
+            self.ctx.timed("di.previous_surface", t0)
         dom = DIDomain(self, surf, frame.guards, key0, prev_vbuf=prev, prev_ctx=frame.prev_ctx)
         out, ok, count = temporal_pass(dom, res, surf, state.reservoir, prev, frame.camera, frame.prev_camera,
                                        frame.prev_ctx, frame.width, frame.height, frame.view_height,

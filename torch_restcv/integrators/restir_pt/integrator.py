@@ -70,12 +70,10 @@ import torch
 
 from ...cv import CenterWeight, CVMode, cv_rules
 from ...errors import ConfigError
-from ...accel import Hit
 from ...numerics import finite_or_zero
 from ...reservoir import CompactPathReservoir, PathReservoir, state_bytes_per_pixel
 from ...sampling import hash_uniform
 from ...sampling.rng import Stream
-from ...scene.camera import film_position, generate_rays
 from ...shift import PrimaryHits, RcRule
 from ...shift.sample import pixel_angle
 from ..base import FrameInputs, FrameOutput, Integrator, register_integrator
@@ -84,7 +82,7 @@ from ..screen import disk_offsets
 from ..passes import nominal_neighbors, spatial_update, temporal_pass
 from .candidates import generate_candidates
 from .reuse import PathDomain, spatial_reuse
-from ..vbuffer import primary_interaction
+from ..vbuffer import CompactVBuffer, primary_interaction
 from .vbuffer import primary_albedo, primary_hits
 
 __all__ = ["ReSTIRPT", "PTState", "resolve_direct", "DI_DIRECT", "CompactVBuffer", "duplication_counts",
@@ -96,38 +94,6 @@ DI_DIRECT = ("restcv_di", "restir_di")
 COMPACT_ROUNDING = int(Stream.TEMPORAL_REUSE) + 1
 #: RNG stream of the duplication map's history roulette (the same free range).
 HISTORY_ROULETTE = int(Stream.TEMPORAL_REUSE) + 2
-
-
-@dataclass
-class CompactVBuffer:
-    """Last frame's V-buffer as kept with ``compact_reservoirs``: 12 B per pixel instead of 73 B.
-
-    ``prim`` (P,) int32 the primary triangle (-1: no hit), ``bary`` (P, 2) float32 its barycentrics.
-    :meth:`decode` recomputes what :func:`~.vbuffer.primary_hits` computed from them and the
-    pixel-centre rays of the camera that rendered the frame: the same functions of the same inputs,
-    so the decoded V-buffer is bit for bit the original (``tests/test_compact_reservoirs.py``), except its
-    ray distance ``t`` (ReSTIR DI's rejection depth, which the path passes never read): Embree's value is not
-    recomputable, so ``t`` is the recomputed ``depth`` |p - o|.
-    """
-
-    prim: torch.Tensor
-    bary: torch.Tensor
-
-    @staticmethod
-    def encode(prim: PrimaryHits) -> "CompactVBuffer":
-        return CompactVBuffer(prim=torch.where(prim.valid, prim.prim, -1).to(torch.int32), bary=prim.bary)
-
-    def decode(self, ctx, camera, width: int, view_height: int) -> PrimaryHits:
-        """The V-buffer, in the scene ``ctx`` of the frame that rendered it, seen by its ``camera``."""
-        P = self.prim.shape[0]
-        pixel = torch.arange(P, device=self.prim.device, dtype=torch.int64)
-        o, d = generate_rays(camera, film_position(pixel, width, view_height, 0.5), width, view_height)
-        valid = self.prim >= 0
-        hit = Hit(t=torch.zeros(P, device=self.bary.device), prim=self.prim.to(torch.int64).clamp_min(0), bary=self.bary,
-                  valid=valid)
-        v = primary_hits(ctx, hit, o, d)
-        v.t = v.depth
-        return v
 
 
 def duplication_counts(res: PathReservoir) -> torch.Tensor:
@@ -250,7 +216,8 @@ class ReSTIRPT(Integrator):
         direct = resolve_direct(cfg.pt_reuse.direct, method)
         di = None
         if direct in DI_DIRECT:   # lengths <= 2 from ReSTIR DI, beside the path reuse
-            di = ReSTIRDI(ctx, cfg.di, control_variate=direct == "restcv_di", max_depth=max_depth)
+            di = ReSTIRDI(ctx, cfg.di, control_variate=direct == "restcv_di", max_depth=max_depth,
+                          compact_vbuffer=cfg.di.compact_vbuffer or cfg.pt_reuse.compact_reservoirs)
         return cls(ctx, cfg.pt_reuse, max_depth, mode=method, di=di, rr_depth=cfg.rr_depth)
 
     def render(self, frame: FrameInputs, state: PTState | None) -> FrameOutput:
