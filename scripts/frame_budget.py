@@ -57,7 +57,8 @@ class Recorder:
         self.embree: list[tuple[float, float]] = []
 
     def clear(self):
-        self.passes.clear(), self.stages.clear(), self.embree.clear()
+        for intervals in (self.passes, self.stages, self.embree):
+            intervals.clear()
 
     @contextlib.contextmanager
     def installed(self):
@@ -115,19 +116,17 @@ class Recorder:
         """The frame's split: {pass: {"ms", "graphs", "embree", "calls"}} and {stage: {"ms", "embree", "calls"}}."""
         passes = [("frame", t_start, t_end)] + self.passes
 
-        def owner(a: float, b: float) -> str:
-            inside = [p for p in passes if p[1] <= a and b <= p[2]]
-            return min(inside, key=lambda p: p[2] - p[1])[0] if inside else "frame"
+        def owner(a: float, b: float, skip=None) -> str:
+            """The innermost pass (other than ``skip``) whose interval holds [a, b]; the frame holds all."""
+            inside = [p for p in passes if p is not skip and p[1] <= a and b <= p[2]]
+            return min(inside, key=lambda p: p[2] - p[1])[0]
 
         out = defaultdict(lambda: {"ms": 0.0, "graphs": 0.0, "embree": 0.0, "calls": 0})
-        for name, a, b in passes:
-            out[name]["ms"] += 1e3 * (b - a)
-        # a pass's own time: its interval minus the passes nested in it (restir_pt's "primary" inside "paths")
-        nested = defaultdict(float)
-        for name, a, b in self.passes:
-            enclosing = [p for p in passes if p[1] <= a and b <= p[2] and p[0] != name and (p[2] - p[1]) > (b - a)]
-            if enclosing:
-                nested[min(enclosing, key=lambda p: p[2] - p[1])[0]] += 1e3 * (b - a)
+        nested = defaultdict(float)   # per pass, the time of the passes nested in it (restir_pt's "primary")
+        for p in passes:
+            out[p[0]]["ms"] += 1e3 * (p[2] - p[1])
+            if p is not passes[0]:
+                nested[owner(p[1], p[2], skip=p)] += 1e3 * (p[2] - p[1])
         stages = defaultdict(lambda: {"ms": 0.0, "embree": 0.0, "calls": 0})
         for name, a, b in self.stages:
             inner = sum(min(b, e1) - max(a, e0) for e0, e1 in self.embree if e0 < b and e1 > a)

@@ -171,9 +171,9 @@ def test_compiled_shift_equals_eager(box, monkeypatch, method, backend):
     compiled.CANDIDATE_VERTEX_STAGES) and each spatial round's pair terms (compiled.PASS_STAGES: restcv's with
     its CV terms, its direct light's), and the frames equal eager to float rounding. restir_pt compiles with
     inductor; restcv, whose CV stages would add three minutes of inductor's code generation on a cold cache, is
-    traced and lane-split (:func:`_trace_only`)."""
+    traced and lane-split (:func:`~torch_restcv.testing.stages.trace_only`)."""
     if backend == "traced":
-        _trace_only(monkeypatch)
+        trace_only(monkeypatch)
     anim = moving_camera(box)
     _, eager = render(box, 4, animation=anim, method=method, max_depth=4, seed=3)
     r = trc.Renderer(box, trc.RenderConfig(aovs=[], method=method, max_depth=4, seed=3, compile="on"), animation=anim)
@@ -295,7 +295,7 @@ def _assert_bsdf_stages_compiled(spies, names):
 def test_compiled_multi_material_scene(tmp_path, traced_only):
     """A random multi-material scene (conductor, plastic, roughplastic, roughconductor, diffuse; every
     kind of light, a textured emitter among them; a moving camera and a moving light): with compile on (traced and
-    lane-split, :func:`_trace_only`),
+    lane-split, :func:`~torch_restcv.testing.stages.trace_only`),
     ``interaction`` (the emission texture lookup, masked when traced) and the stages that evaluate or sample BSDFs
     (``sample_emitter_visible``, ``sample_bsdf``, the shift's ``reconnect`` and ``replay_vertex``) are
     compiled, not eager (the masked kind dispatch), and pt, restir_pt and restcv equal eager to float
@@ -327,9 +327,9 @@ def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, monkeypatch,
     float rounding. It fails if the fused stage breaks a graph (an eager fallback with a warning), if the engine
     leaves it unused, or if its arithmetic departs from the engine's body. With textured lights, inductor's
     code of the multi-kind graph (the masked dispatch and the lane split: about 90 s on a cold cache); with the
-    environment, the traced graph (:func:`_trace_only`)."""
+    environment, the traced graph (:func:`~torch_restcv.testing.stages.trace_only`)."""
     if backend == "traced":
-        _trace_only(monkeypatch)
+        trace_only(monkeypatch)
     else:
         fresh_stages(monkeypatch)
     rs = generate_scene(2, tmp_path, width=12, height=10, max_depth=5, lights=lights)
@@ -348,19 +348,15 @@ def test_pt_vertex_is_one_graph_on_a_multi_material_scene(tmp_path, monkeypatch,
         torch.testing.assert_close(c.color, e.color, rtol=1e-4, atol=1e-5 * float(e.color.mean()))
 
 
-def _trace_only(monkeypatch):
-    """The stages traced by dynamo as with ``compile: on``, lowered to aten as inductor lowers them, split by the
-    lane split and run op by op (:func:`~torch_restcv.integrators.lane_split.split_eager`): what a test of graph
-    capture and of the pass on real stage graphs needs, without inductor's C++ code generation of large multi-kind
-    graphs (the multi-material scene's three methods took 24 minutes on a cold cache, 2 busy cores; traced, about
-    3). The inductor numerics are the other tests' (the same stages on the Cornell box, pt's vertex on a
-    multi-material scene)."""
-    trace_only(monkeypatch)
-
-
 @pytest.fixture
 def traced_only(monkeypatch):
-    _trace_only(monkeypatch)
+    """The stages traced by dynamo as with ``compile: on``, lowered to aten as inductor lowers them, split by the
+    lane split and run op by op (:func:`~torch_restcv.testing.stages.trace_only`): what a test of graph capture and
+    of the pass on real stage graphs needs, without inductor's C++ code generation of large multi-kind graphs (the
+    multi-material scene's three methods took 24 minutes on a cold cache, 2 busy cores; traced, about 3). The
+    inductor numerics are the other tests' (the same stages on the Cornell box, pt's vertex on a multi-material
+    scene)."""
+    trace_only(monkeypatch)
 
 
 @pytest.mark.slow
@@ -467,9 +463,9 @@ def test_compiled_di_stages_equal_eager(box, monkeypatch, method, backend):
     """ReSTIR DI with a moving camera: its light candidates, evaluations and the reuse passes' cross
     evaluations with their shadow rays run as the compiled DI stages (one graph each, nothing left eager)
     and the frames equal eager to float rounding. restir_di compiles with inductor; restcv_di (the same stages
-    with the CV integrand, 180 s more on a cold cache) is traced and lane-split (:func:`_trace_only`)."""
+    with the CV integrand, 180 s more on a cold cache) is traced and lane-split (:func:`~torch_restcv.testing.stages.trace_only`)."""
     if backend == "traced":
-        _trace_only(monkeypatch)
+        trace_only(monkeypatch)
     torch._dynamo.reset()   # dynamo's recompile limit per function counts the graphs earlier tests traced
     anim = moving_camera(box)
     _, eager = render(box, 4, animation=anim, method=method, seed=3)
