@@ -79,7 +79,15 @@ class CompactVBuffer:
     def interaction(self, ctx, camera, width: int, view_height: int):
         """What :func:`primary_interaction` returned for the frame, recomputed in the scene ``ctx`` that
         rendered it, seen by its ``camera``: ``(o, d, hit, (PrimaryHits, SurfaceInteraction, idx))``, with
-        the camera rays (o, d) (P, 3) and the hits (``t`` = |p - o|, see the class docstring)."""
+        the camera rays (o, d) (P, 3) and the hits (``t`` = |p - o|, see the class docstring).
+
+        Computed once for the same arguments: ReSTIR PT's path history and ReSTIR DI's previous surface decode
+        one shared CompactVBuffer in the same temporal pass (the result lives as long as this object, which is
+        one frame's state)."""
+        key = (id(ctx), id(camera), width, view_height)
+        kept = self.__dict__.get("_decoded")
+        if kept is not None and kept[0] == key:
+            return kept[1]
         P = self.prim.shape[0]
         pixel = torch.arange(P, device=self.prim.device, dtype=torch.int64)
         o, d = generate_rays(camera, film_position(pixel, width, view_height, 0.5), width, view_height)
@@ -89,7 +97,9 @@ class CompactVBuffer:
         v, si, idx = primary_interaction(ctx, hit, o, d)
         v.t = v.depth
         si = dataclasses.replace(si, t=take(v.depth, idx))
-        return o, d, dataclasses.replace(hit, t=v.depth), (v, si, idx)
+        out = (o, d, dataclasses.replace(hit, t=v.depth), (v, si, idx))
+        self.__dict__["_decoded"] = (key, out)
+        return out
 
     def decode(self, ctx, camera, width: int, view_height: int) -> PrimaryHits:
         """The V-buffer, in the scene ``ctx`` of the frame that rendered it, seen by its ``camera``."""

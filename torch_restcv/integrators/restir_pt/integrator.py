@@ -245,6 +245,9 @@ class ReSTIRPT(Integrator):
             # Each part is guarded; the sum can still overflow float32 near 3.4e38.
             out.color = finite_or_zero(out.color + di.color, frame.guards, "restir_pt.color_with_di")
             out.state.di = di.state
+            if isinstance(out.state.prim, CompactVBuffer) and di.state.compact is not None:
+                # Both encode this frame's primary hits: one 12-B V-buffer, decoded once next frame.
+                di.state.compact = out.state.prim
             out.stats.update(di.stats)
             if "confidence" not in out.diagnostics:    # no path reuse (max_depth <= 2): the DI reuse's state
                 out.diagnostics = di.diagnostics
